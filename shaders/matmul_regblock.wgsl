@@ -1,0 +1,167 @@
+// Batched C = op(A) op(B), register-blocked with no workgroup memory: the variant for CPU
+// adapters (lavapipe), where workgroup barriers are expensive and each invocation is one SIMD
+// lane, so the win is many FMAs per load held in registers.
+//
+// A workgroup of 8x8 threads computes an (8*TM) x (8*4*NV) tile of C; thread (x, y) owns TM rows
+// and NV vec4 column groups, 32 columns apart so that neighbouring lanes read neighbouring vec4s
+// of B. K advances by 4 per iteration. Out-of-range rows and columns are clamped on load and
+// skipped on store, so every shape is correct.
+//
+// The constants below are rewritten per variant by src/ops/matmul.rs (the file as it stands is
+// the default variant and validates on its own).
+const TM: u32 = 4u;           // rows of C per thread
+const NV: u32 = 2u;           // vec4 column groups of C per thread
+const TRANS_A: bool = false;  // A is stored [K, M]
+const TRANS_B: bool = false;  // B is stored [N, K]
+const A_VEC: bool = true;     // A's contiguous dim (K, or M when transposed) is a multiple of 4
+const B_VEC: bool = true;     // B's contiguous dim (N, or K when transposed) is a multiple of 4
+
+struct Params {
+    m: u32,
+    n: u32,
+    k: u32,
+    batch_a: u32, // elements between consecutive A matrices (0 broadcasts A)
+    batch_b: u32,
+    batch_c: u32,
+    alpha: f32,
+    _pad: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> a: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> b: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read_write> c: array<f32>;
+
+fn a_scalar(i: u32) -> f32 {
+    return a[i >> 2u][i & 3u];
+}
+fn b_scalar(i: u32) -> f32 {
+    return b[i >> 2u][i & 3u];
+}
+
+// op(A)[row, k .. k+4], zero past K.
+fn load_a_row(a_off: u32, row: u32, k: u32) -> vec4<f32> {
+    if (!TRANS_A && A_VEC) {
+        return a[(a_off + row * p.k + k) >> 2u];
+    }
+    var v = vec4<f32>(0.0);
+    for (var t = 0u; t < 4u; t = t + 1u) {
+        let kk = min(k + t, p.k - 1u);
+        var x: f32;
+        if (TRANS_A) {
+            x = a_scalar(a_off + kk * p.m + row);
+        } else {
+            x = a_scalar(a_off + row * p.k + kk);
+        }
+        v[t] = select(0.0, x, k + t < p.k);
+    }
+    return v;
+}
+
+// op(B)[k, col .. col+4], zero past K; columns already clamped in range by the caller.
+fn load_b_row(b_off: u32, k: u32, col: u32) -> vec4<f32> {
+    let kk = min(k, p.k - 1u);
+    var v: vec4<f32>;
+    if (!TRANS_B && B_VEC) {
+        v = b[(b_off + kk * p.n + col) >> 2u];
+    } else {
+        for (var t = 0u; t < 4u; t = t + 1u) {
+            let cc = min(col + t, p.n - 1u);
+            if (TRANS_B) {
+                v[t] = b_scalar(b_off + cc * p.k + kk);
+            } else {
+                v[t] = b_scalar(b_off + kk * p.n + cc);
+            }
+        }
+    }
+    return select(vec4<f32>(0.0), v, k < p.k);
+}
+
+@compute @workgroup_size(8, 8, 1)
+fn matmul(
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(local_invocation_id) lid: vec3<u32>,
+) {
+    let row0 = (wg.y * 8u + lid.y) * TM;
+    let col0 = wg.x * (32u * NV) + lid.x * 4u;
+    if (row0 >= p.m || col0 >= p.n) {
+        return;
+    }
+    let a_off = wg.z * p.batch_a;
+    let b_off = wg.z * p.batch_b;
+    let c_off = wg.z * p.batch_c;
+
+    var rows: array<u32, TM>;
+    for (var i = 0u; i < TM; i = i + 1u) {
+        rows[i] = min(row0 + i, p.m - 1u);
+    }
+    var cols: array<u32, NV>;
+    for (var j = 0u; j < NV; j = j + 1u) {
+        // A vec4 load needs 4 columns in range; N % 4 == 0 there, so clamping keeps alignment.
+        cols[j] = min(col0 + 32u * j, select(p.n - 1u, p.n - 4u, B_VEC && !TRANS_B));
+    }
+
+    var acc: array<array<vec4<f32>, NV>, TM>;
+    for (var k = 0u; k < p.k; k = k + 4u) {
+        var av: array<vec4<f32>, TM>;
+        if (TRANS_A && A_VEC && TM % 4u == 0u) {
+            // A stored [K, M] with M % 4 == 0: one vec4 holds 4 rows at one k.
+            for (var q = 0u; q < TM / 4u; q = q + 1u) {
+                for (var t = 0u; t < 4u; t = t + 1u) {
+                    let kk = min(k + t, p.k - 1u);
+                    var v = a[(a_off + kk * p.m + min(row0 + 4u * q, p.m - 4u)) >> 2u];
+                    v = select(vec4<f32>(0.0), v, k + t < p.k);
+                    av[4u * q][t] = v.x;
+                    av[4u * q + 1u][t] = v.y;
+                    av[4u * q + 2u][t] = v.z;
+                    av[4u * q + 3u][t] = v.w;
+                }
+            }
+        } else {
+            for (var i = 0u; i < TM; i = i + 1u) {
+                av[i] = load_a_row(a_off, rows[i], k);
+            }
+        }
+        // B stored [N, K] with K % 4 == 0: one vec4 holds 4 k of one column; load the 4x4
+        // block of each column group once per k step and pick its components below.
+        var bt: array<array<vec4<f32>, 4>, NV>;
+        if (TRANS_B && B_VEC) {
+            for (var j = 0u; j < NV; j = j + 1u) {
+                for (var u = 0u; u < 4u; u = u + 1u) {
+                    bt[j][u] = b[(b_off + min(cols[j] + u, p.n - 1u) * p.k + k) >> 2u];
+                }
+            }
+        }
+        for (var t = 0u; t < 4u; t = t + 1u) {
+            var bv: array<vec4<f32>, NV>;
+            for (var j = 0u; j < NV; j = j + 1u) {
+                if (TRANS_B && B_VEC) {
+                    bv[j] = vec4<f32>(bt[j][0][t], bt[j][1][t], bt[j][2][t], bt[j][3][t]);
+                } else {
+                    bv[j] = load_b_row(b_off, k + t, cols[j]);
+                }
+            }
+            for (var i = 0u; i < TM; i = i + 1u) {
+                let s = vec4<f32>(av[i][t]);
+                for (var j = 0u; j < NV; j = j + 1u) {
+                    acc[i][j] = fma(s, bv[j], acc[i][j]);
+                }
+            }
+        }
+    }
+
+    for (var i = 0u; i < TM; i = i + 1u) {
+        let row = row0 + i;
+        if (row >= p.m) {
+            break;
+        }
+        for (var j = 0u; j < NV; j = j + 1u) {
+            let col = col0 + 32u * j;
+            for (var u = 0u; u < 4u; u = u + 1u) {
+                if (col + u < p.n) {
+                    c[c_off + row * p.n + col + u] = p.alpha * acc[i][j][u];
+                }
+            }
+        }
+    }
+}

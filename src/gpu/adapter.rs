@@ -1,0 +1,160 @@
+//! Adapter choice: a hardware GPU when there is one, the software adapter (lavapipe) otherwise.
+
+use crate::error::{Error, Result};
+use std::fmt;
+
+/// Packages that provide the software adapter on Debian and Ubuntu.
+pub const SOFTWARE_ADAPTER_PACKAGES: &str = "mesa-vulkan-drivers libvulkan1";
+
+/// Which adapter the engine should run on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum AdapterChoice {
+    /// A hardware GPU if one is present, else the software adapter.
+    #[default]
+    Auto,
+    /// A hardware GPU or an error.
+    Gpu,
+    /// The software adapter (wgpu's fallback adapter) even when a GPU is present.
+    Software,
+}
+
+impl AdapterChoice {
+    /// Name of the environment variable read by [`AdapterChoice::from_env`].
+    pub const ENV: &'static str = "DECISIONNCE_ADAPTER";
+
+    /// `auto`, `gpu` or `software` (also `cpu`, `fallback`).
+    pub fn parse(s: &str) -> Result<Self> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "auto" | "" => Ok(Self::Auto),
+            "gpu" | "hardware" => Ok(Self::Gpu),
+            "software" | "cpu" | "fallback" => Ok(Self::Software),
+            other => Err(Error::invalid(
+                "adapter",
+                format!("unknown adapter choice '{other}': expected auto, gpu or software"),
+            )),
+        }
+    }
+
+    /// The choice from `DECISIONNCE_ADAPTER`, `Auto` when it is unset.
+    pub fn from_env() -> Result<Self> {
+        match std::env::var(Self::ENV) {
+            Ok(v) => Self::parse(&v),
+            Err(_) => Ok(Self::Auto),
+        }
+    }
+}
+
+impl fmt::Display for AdapterChoice {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Self::Auto => "auto",
+            Self::Gpu => "gpu",
+            Self::Software => "software",
+        })
+    }
+}
+
+impl std::str::FromStr for AdapterChoice {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        Self::parse(s)
+    }
+}
+
+pub(crate) fn is_software(info: &wgpu::AdapterInfo) -> bool {
+    info.device_type == wgpu::DeviceType::Cpu
+}
+
+/// Higher is better: discrete before integrated before virtual; native APIs before GL.
+fn rank(info: &wgpu::AdapterInfo) -> (u8, u8) {
+    let kind = match info.device_type {
+        wgpu::DeviceType::DiscreteGpu => 4,
+        wgpu::DeviceType::IntegratedGpu => 3,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Other => 1,
+        wgpu::DeviceType::Cpu => 0,
+    };
+    let backend = match info.backend {
+        wgpu::Backend::Vulkan | wgpu::Backend::Metal | wgpu::Backend::Dx12 => 2,
+        wgpu::Backend::Gl => 1,
+        _ => 0,
+    };
+    (kind, backend)
+}
+
+/// One line describing an adapter, as `decisionnce info` prints it.
+pub fn describe(info: &wgpu::AdapterInfo) -> String {
+    let driver = if info.driver.is_empty() {
+        String::from("-")
+    } else if info.driver_info.is_empty() {
+        info.driver.clone()
+    } else {
+        format!("{} ({})", info.driver, info.driver_info)
+    };
+    format!(
+        "{} [{:?}, {:?}, driver {}]",
+        info.name, info.backend, info.device_type, driver
+    )
+}
+
+/// Every adapter wgpu can see on this machine.
+pub fn enumerate(instance: &wgpu::Instance) -> Vec<wgpu::Adapter> {
+    pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()))
+}
+
+/// Picks the adapter for `choice` from `adapters`. Returns the index and, when `Auto` fell back to
+/// the software adapter, a note saying so.
+pub(crate) fn choose(
+    infos: &[wgpu::AdapterInfo],
+    choice: AdapterChoice,
+) -> Result<(usize, Option<String>)> {
+    let found = || {
+        if infos.is_empty() {
+            String::from("none")
+        } else {
+            infos.iter().map(describe).collect::<Vec<_>>().join("; ")
+        }
+    };
+    if infos.is_empty() {
+        return Err(Error::NoAdapter(format!(
+            "wgpu found no adapter at all. On Debian/Ubuntu install the software adapter with \
+             `apt-get install {SOFTWARE_ADAPTER_PACKAGES}`, or install your GPU's Vulkan driver"
+        )));
+    }
+    let best = |pred: &dyn Fn(&wgpu::AdapterInfo) -> bool| {
+        infos
+            .iter()
+            .enumerate()
+            .filter(|(_, i)| pred(i))
+            .max_by_key(|(_, i)| rank(i))
+            .map(|(n, _)| n)
+    };
+    let hardware = best(&|i| !is_software(i));
+    let software = best(&is_software);
+    match choice {
+        AdapterChoice::Gpu => hardware.map(|n| (n, None)).ok_or_else(|| {
+            Error::NoAdapter(format!(
+                "--adapter gpu asks for a hardware GPU, but only these adapters were found: {}",
+                found()
+            ))
+        }),
+        AdapterChoice::Software => software.map(|n| (n, None)).ok_or_else(|| {
+            Error::NoAdapter(format!(
+                "--adapter software asks for the software adapter, which was not found \
+                 (install `{SOFTWARE_ADAPTER_PACKAGES}`); adapters found: {}",
+                found()
+            ))
+        }),
+        AdapterChoice::Auto => match (hardware, software) {
+            (Some(n), _) => Ok((n, None)),
+            (None, Some(n)) => Ok((
+                n,
+                Some(format!(
+                    "no hardware GPU adapter found; falling back to the software adapter {} (slow)",
+                    describe(&infos[n])
+                )),
+            )),
+            (None, None) => unreachable!("infos is not empty"),
+        },
+    }
+}

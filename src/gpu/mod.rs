@@ -1,0 +1,359 @@
+//! The device: adapter choice, buffer pool, pipeline cache, command batching and readback.
+
+pub mod adapter;
+mod kernels;
+pub mod pool;
+mod recorder;
+
+pub use adapter::{AdapterChoice, SOFTWARE_ADAPTER_PACKAGES};
+pub use kernels::{Kernel, ShaderSource, parse_and_validate};
+pub use pool::{PoolStats, PooledBuffer};
+pub use recorder::{Binding, DispatchStats};
+
+use crate::error::{Error, Result};
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, MutexGuard};
+
+/// Device features the engine reports and uses where present.
+pub const ENGINE_FEATURES: [(wgpu::Features, &str); 3] = [
+    (wgpu::Features::SHADER_F16, "SHADER_F16"),
+    (wgpu::Features::SUBGROUP, "SUBGROUP"),
+    (wgpu::Features::TIMESTAMP_QUERY, "TIMESTAMP_QUERY"),
+];
+
+/// A handle to the compute device. Cheap to clone; every tensor holds one.
+#[derive(Clone)]
+pub struct Gpu {
+    shared: Arc<Shared>,
+}
+
+struct Shared {
+    device: wgpu::Device,
+    queue: wgpu::Queue,
+    info: wgpu::AdapterInfo,
+    limits: wgpu::Limits,
+    note: Option<String>,
+    pool: Arc<pool::BufferPool>,
+    kernels: Mutex<HashMap<String, Arc<Kernel>>>,
+    recorder: Mutex<recorder::Recorder>,
+    /// The first uncaptured device error since the last sync point.
+    error: Arc<Mutex<Option<String>>>,
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+impl Gpu {
+    /// Opens a device on the adapter `choice` selects (see [`AdapterChoice`]).
+    pub fn new(choice: AdapterChoice) -> Result<Self> {
+        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+        let adapters = adapter::enumerate(&instance);
+        let infos: Vec<_> = adapters.iter().map(|a| a.get_info()).collect();
+        let (index, note) = adapter::choose(&infos, choice)?;
+        let adapter = &adapters[index];
+        let info = infos[index].clone();
+        let wanted = wgpu::Features::TIMESTAMP_QUERY;
+        let features = adapter.features() & wanted;
+        let limits = adapter.limits();
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("decisionnce"),
+            required_features: features,
+            required_limits: limits.clone(),
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        }))
+        .map_err(|e| Error::Device { adapter: info.name.clone(), reason: e.to_string() })?;
+        let error = Arc::new(Mutex::new(None::<String>));
+        let sink = Arc::clone(&error);
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+            let mut slot = lock(&sink);
+            if slot.is_none() {
+                *slot = Some(e.to_string());
+            }
+        }));
+        let recorder = recorder::Recorder::new(&device);
+        Ok(Self {
+            shared: Arc::new(Shared {
+                pool: pool::BufferPool::new(device.clone()),
+                device,
+                queue,
+                info,
+                limits,
+                note,
+                kernels: Mutex::new(HashMap::new()),
+                recorder: Mutex::new(recorder),
+                error,
+            }),
+        })
+    }
+
+    /// Opens the adapter named by `DECISIONNCE_ADAPTER` (default `auto`).
+    pub fn from_env() -> Result<Self> {
+        Self::new(AdapterChoice::from_env()?)
+    }
+
+    pub fn adapter_info(&self) -> &wgpu::AdapterInfo {
+        &self.shared.info
+    }
+    /// One line naming the adapter, its backend, type and driver.
+    pub fn adapter_description(&self) -> String {
+        adapter::describe(&self.shared.info)
+    }
+    /// Whether this is the software adapter (lavapipe or similar).
+    pub fn is_software(&self) -> bool {
+        adapter::is_software(&self.shared.info)
+    }
+    /// Set when `auto` fell back to the software adapter: the line to show the user.
+    pub fn fallback_note(&self) -> Option<&str> {
+        self.shared.note.as_deref()
+    }
+    pub fn limits(&self) -> &wgpu::Limits {
+        &self.shared.limits
+    }
+    pub fn features(&self) -> wgpu::Features {
+        self.shared.device.features()
+    }
+    pub fn has_timestamps(&self) -> bool {
+        self.features().contains(wgpu::Features::TIMESTAMP_QUERY)
+    }
+    pub fn device(&self) -> &wgpu::Device {
+        &self.shared.device
+    }
+    pub fn queue(&self) -> &wgpu::Queue {
+        &self.shared.queue
+    }
+
+    pub fn pool_stats(&self) -> PoolStats {
+        self.shared.pool.stats()
+    }
+    pub fn reset_peak_memory(&self) {
+        self.shared.pool.reset_peak()
+    }
+    /// Frees the pool's idle buffers.
+    pub fn trim_pool(&self) {
+        self.shared.pool.trim()
+    }
+    pub fn dispatch_stats(&self) -> DispatchStats {
+        lock(&self.shared.recorder).stats
+    }
+
+    /// A buffer of at least `bytes` bytes from the pool, checked against the binding limit.
+    pub(crate) fn alloc(&self, bytes: u64, what: &dyn Fn() -> String) -> Result<PooledBuffer> {
+        let limit = self
+            .shared
+            .limits
+            .max_storage_buffer_binding_size
+            .min(self.shared.limits.max_buffer_size);
+        if bytes > limit {
+            return Err(Error::TooLarge { what: what(), bytes, limit });
+        }
+        Ok(self.shared.pool.acquire(bytes))
+    }
+
+    /// The cached pipeline for `entry` of `source`, compiled on first use.
+    pub fn kernel(&self, source: &ShaderSource, entry: &str) -> Result<Arc<Kernel>> {
+        let key = format!("{}::{entry}", source.key);
+        if let Some(k) = lock(&self.shared.kernels).get(&key) {
+            return Ok(Arc::clone(k));
+        }
+        // Compile outside the lock: first use of a pipeline can take a while.
+        let kernel = Arc::new(kernels::compile(&self.shared.device, source, entry)?);
+        Ok(Arc::clone(lock(&self.shared.kernels).entry(key).or_insert(kernel)))
+    }
+
+    /// Records one dispatch into the pending batch.
+    pub fn dispatch(
+        &self,
+        kernel: &Kernel,
+        params: &[u8],
+        storage: &[Binding<'_>],
+        groups: [u32; 3],
+    ) -> Result<()> {
+        for &slot in kernel.bindings.iter().filter(|&&s| s != 0) {
+            if !storage.iter().any(|b| b.slot == slot) {
+                return Err(Error::Gpu(format!(
+                    "kernel {} uses binding {slot}, which the launch did not supply",
+                    kernel.name
+                )));
+            }
+        }
+        let max = self.shared.limits.max_compute_workgroups_per_dimension;
+        if groups.iter().any(|&g| g > max) {
+            return Err(Error::Gpu(format!(
+                "kernel {}: grid {groups:?} exceeds the adapter's {max} workgroups per dimension",
+                kernel.name
+            )));
+        }
+        if groups.contains(&0) {
+            return Ok(());
+        }
+        lock(&self.shared.recorder).dispatch(
+            &self.shared.device,
+            &self.shared.queue,
+            kernel,
+            params,
+            storage,
+            groups,
+        );
+        Ok(())
+    }
+
+    /// Submits the pending batch without waiting for it.
+    pub fn flush(&self) {
+        lock(&self.shared.recorder).flush(&self.shared.queue);
+    }
+
+    /// Submits the pending batch and waits until the device is idle.
+    pub fn sync(&self) -> Result<()> {
+        self.flush();
+        self.shared
+            .device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| Error::Gpu(format!("waiting for the device: {e}")))?;
+        self.take_error()
+    }
+
+    fn take_error(&self) -> Result<()> {
+        match lock(&self.shared.error).take() {
+            Some(e) => Err(Error::Gpu(e)),
+            None => Ok(()),
+        }
+    }
+
+    /// Number of dispatches recorded but not yet submitted.
+    pub fn pending_dispatches(&self) -> u64 {
+        lock(&self.shared.recorder).pending()
+    }
+
+    /// Records a host-to-device copy into the pending batch (ordered with the recorded kernels).
+    pub(crate) fn upload(&self, dst: &wgpu::Buffer, data: &[u8]) -> Result<()> {
+        if data.is_empty() {
+            return Ok(());
+        }
+        let size = (data.len() as u64).next_multiple_of(wgpu::COPY_BUFFER_ALIGNMENT);
+        let staging = self.shared.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("upload"),
+            size,
+            usage: wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: true,
+        });
+        {
+            let mut view = staging
+                .slice(..)
+                .get_mapped_range_mut()
+                .map_err(|e| Error::Gpu(format!("mapping an upload buffer: {e}")))?;
+            view.slice(..data.len()).copy_from_slice(data);
+        }
+        staging.unmap();
+        let mut rec = lock(&self.shared.recorder);
+        rec.encoder_outside_pass(&self.shared.device)
+            .copy_buffer_to_buffer(&staging, 0, dst, 0, size);
+        Ok(())
+    }
+
+    /// Copies `bytes` bytes of `src` to the host: submits the batch and waits (the one sync point).
+    pub(crate) fn read(&self, src: &wgpu::Buffer, bytes: u64) -> Result<Vec<u8>> {
+        if bytes == 0 {
+            return Ok(Vec::new());
+        }
+        let size = bytes.next_multiple_of(wgpu::COPY_BUFFER_ALIGNMENT);
+        let readback = self.shared.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        {
+            let mut rec = lock(&self.shared.recorder);
+            rec.encoder_outside_pass(&self.shared.device)
+                .copy_buffer_to_buffer(src, 0, &readback, 0, size);
+            rec.flush(&self.shared.queue);
+        }
+        self.map_and_read(&readback, bytes)
+    }
+
+    fn map_and_read(&self, readback: &wgpu::Buffer, bytes: u64) -> Result<Vec<u8>> {
+        let (tx, rx) = std::sync::mpsc::channel();
+        readback.map_async(wgpu::MapMode::Read, .., move |r| {
+            let _ = tx.send(r);
+        });
+        self.shared
+            .device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| Error::Gpu(format!("waiting for the device: {e}")))?;
+        self.take_error()?;
+        rx.recv()
+            .map_err(|_| Error::Gpu("buffer map callback never ran".into()))?
+            .map_err(|e| Error::Gpu(format!("mapping a readback buffer: {e}")))?;
+        let view = readback
+            .get_mapped_range(..)
+            .map_err(|e| Error::Gpu(format!("reading a mapped buffer: {e}")))?;
+        let out = view[..bytes as usize].to_vec();
+        drop(view);
+        readback.unmap();
+        Ok(out)
+    }
+
+    /// Runs `region` `reps` times, each inside its own timestamped compute pass, and returns the
+    /// GPU time of each repetition in milliseconds. `None` when the adapter has no timestamp
+    /// queries or the region recorded something other than dispatches (then time it on the host).
+    pub fn time_region(
+        &self,
+        reps: u32,
+        mut region: impl FnMut() -> Result<()>,
+    ) -> Result<Option<Vec<f64>>> {
+        if !self.has_timestamps() || reps == 0 {
+            return Ok(None);
+        }
+        let device = &self.shared.device;
+        let count = 2 * reps;
+        let queries = device.create_query_set(&wgpu::QuerySetDescriptor {
+            label: Some("bench timestamps"),
+            ty: wgpu::QueryType::Timestamp,
+            count,
+        });
+        let mut whole = true;
+        for i in 0..reps {
+            lock(&self.shared.recorder).begin_timed_pass(device, &queries, 2 * i, 2 * i + 1);
+            region()?;
+            whole &= lock(&self.shared.recorder).end_timed_pass();
+        }
+        let bytes = 8 * count as u64;
+        let resolve = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("timestamps"),
+            size: bytes,
+            usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
+        });
+        {
+            let mut rec = lock(&self.shared.recorder);
+            rec.encoder_outside_pass(device).resolve_query_set(&queries, 0..count, &resolve, 0);
+        }
+        let raw = self.read(&resolve, bytes)?;
+        if !whole {
+            return Ok(None);
+        }
+        let ticks: &[u64] = bytemuck::cast_slice(&raw);
+        let period_ns = self.shared.queue.get_timestamp_period() as f64;
+        Ok(Some(
+            ticks
+                .chunks_exact(2)
+                .map(|t| t[1].saturating_sub(t[0]) as f64 * period_ns * 1e-6)
+                .collect(),
+        ))
+    }
+}
+
+/// Workgroup counts for `n` threads in groups of `wg`, spread over x and y so that no dimension
+/// exceeds the 65535 limit every adapter has. Kernels rebuild the linear index from both.
+pub fn grid_1d(n: usize, wg: u32) -> [u32; 3] {
+    let groups = n.div_ceil(wg as usize) as u64;
+    if groups <= 65535 {
+        [groups as u32, 1, 1]
+    } else {
+        let y = groups.div_ceil(65535);
+        [groups.div_ceil(y) as u32, y as u32, 1]
+    }
+}

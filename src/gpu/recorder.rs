@@ -1,0 +1,209 @@
+//! Command batching. Dispatches are recorded into one pending encoder, inside one compute pass
+//! while nothing else intervenes, and submitted together; a readback is the only forced sync.
+//!
+//! Kernel parameters of a batch live in one uniform arena: each dispatch appends its struct at an
+//! aligned offset, and the arena is written once, just before the batch is submitted.
+
+use super::kernels::Kernel;
+
+/// Bytes of kernel parameters one batch can hold before it is submitted early.
+const UNIFORM_ARENA_BYTES: u64 = 256 * 1024;
+
+/// Counters for the dispatch-overhead measurements.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct DispatchStats {
+    pub dispatches: u64,
+    pub submits: u64,
+}
+
+pub(crate) struct Recorder {
+    encoder: Option<wgpu::CommandEncoder>,
+    pass: Option<wgpu::ComputePass<'static>>,
+    uniforms: Vec<u8>,
+    uniform_buffer: wgpu::Buffer,
+    uniform_align: usize,
+    /// Open the next pass with these timestamp writes (query set, begin index, end index).
+    timed: Option<(wgpu::QuerySet, u32, u32)>,
+    /// Set when a timed pass had to be closed before the timed region ended.
+    pub(crate) timed_pass_broken: bool,
+    pub(crate) stats: DispatchStats,
+    pending: u64,
+}
+
+/// One storage binding: slot number, buffer and the bytes the kernel may see.
+pub struct Binding<'a> {
+    pub slot: u32,
+    pub buffer: &'a wgpu::Buffer,
+    pub size: u64,
+}
+
+impl Recorder {
+    pub(crate) fn new(device: &wgpu::Device) -> Self {
+        let uniform_buffer = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("kernel parameters"),
+            size: UNIFORM_ARENA_BYTES,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let uniform_align = device.limits().min_uniform_buffer_offset_alignment.max(16) as usize;
+        Self {
+            encoder: None,
+            pass: None,
+            uniforms: Vec::new(),
+            uniform_buffer,
+            uniform_align,
+            timed: None,
+            timed_pass_broken: false,
+            stats: DispatchStats::default(),
+            pending: 0,
+        }
+    }
+
+    fn encoder(&mut self, device: &wgpu::Device) -> &mut wgpu::CommandEncoder {
+        self.encoder.get_or_insert_with(|| {
+            device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("batch") })
+        })
+    }
+
+    /// The encoder with no compute pass open, for copies and query resolves.
+    pub(crate) fn encoder_outside_pass(
+        &mut self,
+        device: &wgpu::Device,
+    ) -> &mut wgpu::CommandEncoder {
+        self.end_pass();
+        self.encoder(device)
+    }
+
+    pub(crate) fn end_pass(&mut self) {
+        if self.pass.take().is_some() && self.timed.is_some() {
+            self.timed_pass_broken = true;
+        }
+    }
+
+    /// Makes the next pass a timed one and opens it now.
+    pub(crate) fn begin_timed_pass(
+        &mut self,
+        device: &wgpu::Device,
+        queries: &wgpu::QuerySet,
+        begin: u32,
+        end: u32,
+    ) {
+        self.end_pass();
+        self.timed = Some((queries.clone(), begin, end));
+        self.pass_mut(device);
+    }
+
+    /// Closes the timed pass; returns whether the whole region ran inside it.
+    pub(crate) fn end_timed_pass(&mut self) -> bool {
+        self.pass = None;
+        self.timed = None;
+        !std::mem::take(&mut self.timed_pass_broken)
+    }
+
+    fn pass_mut(&mut self, device: &wgpu::Device) -> &mut wgpu::ComputePass<'static> {
+        if self.pass.is_none() {
+            let timed = self.timed.clone();
+            let encoder = self.encoder(device);
+            let timestamp_writes = timed.as_ref().map(|(q, b, e)| wgpu::ComputePassTimestampWrites {
+                query_set: q,
+                beginning_of_pass_write_index: Some(*b),
+                end_of_pass_write_index: Some(*e),
+            });
+            let pass = encoder
+                .begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some("kernels"),
+                    timestamp_writes,
+                })
+                .forget_lifetime();
+            self.pass = Some(pass);
+        }
+        self.pass.as_mut().expect("pass just opened")
+    }
+
+    /// Appends parameters to the arena; returns their offset, or None when the arena is full.
+    fn push_uniform(&mut self, params: &[u8]) -> Option<(u64, u64)> {
+        let offset = self.uniforms.len().next_multiple_of(self.uniform_align);
+        let size = params.len().max(16).next_multiple_of(16);
+        if (offset + size) as u64 > UNIFORM_ARENA_BYTES {
+            return None;
+        }
+        self.uniforms.resize(offset, 0);
+        self.uniforms.extend_from_slice(params);
+        self.uniforms.resize(offset + size, 0);
+        Some((offset as u64, size as u64))
+    }
+
+    pub(crate) fn dispatch(
+        &mut self,
+        device: &wgpu::Device,
+        queue: &wgpu::Queue,
+        kernel: &Kernel,
+        params: &[u8],
+        storage: &[Binding<'_>],
+        groups: [u32; 3],
+    ) {
+        let uses_params = kernel.bindings.contains(&0);
+        let uniform = if uses_params {
+            match self.push_uniform(params) {
+                Some(slot) => Some(slot),
+                None => {
+                    self.flush(queue);
+                    Some(self.push_uniform(params).expect("empty arena holds one struct"))
+                }
+            }
+        } else {
+            None
+        };
+        let mut entries = Vec::with_capacity(kernel.bindings.len());
+        if let Some((offset, size)) = uniform {
+            entries.push(wgpu::BindGroupEntry {
+                binding: 0,
+                resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                    buffer: &self.uniform_buffer,
+                    offset,
+                    size: std::num::NonZeroU64::new(size),
+                }),
+            });
+        }
+        for b in storage.iter().filter(|b| kernel.bindings.contains(&b.slot)) {
+            entries.push(wgpu::BindGroupEntry {
+                binding: b.slot,
+                resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                    buffer: b.buffer,
+                    offset: 0,
+                    size: std::num::NonZeroU64::new(b.size.max(16).next_multiple_of(16)),
+                }),
+            });
+        }
+        let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some(&kernel.name),
+            layout: &kernel.layout,
+            entries: &entries,
+        });
+        let pass = self.pass_mut(device);
+        pass.set_pipeline(&kernel.pipeline);
+        pass.set_bind_group(0, &bind_group, &[]);
+        pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
+        self.stats.dispatches += 1;
+        self.pending += 1;
+    }
+
+    /// Submits everything recorded so far.
+    pub(crate) fn flush(&mut self, queue: &wgpu::Queue) {
+        self.end_pass();
+        let Some(encoder) = self.encoder.take() else {
+            return;
+        };
+        if !self.uniforms.is_empty() {
+            queue.write_buffer(&self.uniform_buffer, 0, &self.uniforms);
+            self.uniforms.clear();
+        }
+        queue.submit([encoder.finish()]);
+        self.stats.submits += 1;
+        self.pending = 0;
+    }
+
+    pub(crate) fn pending(&self) -> u64 {
+        self.pending
+    }
+}

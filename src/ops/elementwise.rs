@@ -1,0 +1,415 @@
+//! Elementwise maps: unary functions, broadcasting binary arithmetic, scalar affine maps, fill.
+//! Kernels: shaders/elementwise.wgsl.
+
+use super::{WG, contiguous_strides, row_threads, shader};
+use crate::error::{Error, Result};
+use crate::gpu::grid_1d;
+use crate::tensor::Tensor;
+
+/// Up to this many dimensions in broadcasting and strided kernels.
+pub const MAX_RANK: usize = 8;
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+pub(crate) struct Params {
+    pub n: u32,
+    pub op: u32,
+    pub rank: u32,
+    pub row: u32,
+    pub alpha: f32,
+    pub beta: f32,
+    pub contiguous: u32,
+    pub _pad: u32,
+    pub shape: [u32; 8],
+    pub sa: [u32; 8],
+    pub sb: [u32; 8],
+}
+
+impl Params {
+    fn new(n: usize, op: u32, groups: [u32; 3]) -> Self {
+        Self {
+            n: n as u32,
+            op,
+            rank: 0,
+            row: row_threads(groups),
+            alpha: 1.0,
+            beta: 0.0,
+            contiguous: 1,
+            _pad: 0,
+            shape: [1; 8],
+            sa: [0; 8],
+            sb: [0; 8],
+        }
+    }
+}
+
+/// A unary map. Its derivative is computed from the forward input in the backward kernel.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Unary {
+    Identity,
+    Neg,
+    Exp,
+    Log,
+    Relu,
+    Sigmoid,
+    Tanh,
+    Sqrt,
+    Abs,
+    Square,
+    /// `scale * x + shift`
+    Affine { scale: f32, shift: f32 },
+    Recip,
+    /// `x ^ p`
+    Pow(f32),
+    /// `x * sigmoid(1.702 x)`, CLIP's activation.
+    QuickGelu,
+}
+
+impl Unary {
+    fn code(self) -> (u32, f32, f32) {
+        match self {
+            Unary::Identity => (0, 1.0, 0.0),
+            Unary::Neg => (1, 1.0, 0.0),
+            Unary::Exp => (2, 1.0, 0.0),
+            Unary::Log => (3, 1.0, 0.0),
+            Unary::Relu => (4, 1.0, 0.0),
+            Unary::Sigmoid => (5, 1.0, 0.0),
+            Unary::Tanh => (6, 1.0, 0.0),
+            Unary::Sqrt => (7, 1.0, 0.0),
+            Unary::Abs => (8, 1.0, 0.0),
+            Unary::Square => (9, 1.0, 0.0),
+            Unary::Affine { scale, shift } => (10, scale, shift),
+            Unary::Recip => (11, 1.0, 0.0),
+            Unary::Pow(p) => (12, p, 0.0),
+            Unary::QuickGelu => (13, 1.0, 0.0),
+        }
+    }
+}
+
+/// Binary arithmetic with NumPy broadcasting.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Binary {
+    Add,
+    Sub,
+    Mul,
+    Div,
+    Max,
+    Min,
+    /// 1 where `a >= b`, else 0 (no gradient).
+    GreaterEq,
+}
+
+impl Binary {
+    fn code(self) -> u32 {
+        self as u32
+    }
+}
+
+fn launch(
+    entry: &'static str,
+    params: Params,
+    a: &Tensor,
+    b: Option<&Tensor>,
+    out: &Tensor,
+    groups: [u32; 3],
+) -> Result<()> {
+    let gpu = out.gpu();
+    let kernel = gpu.kernel(shader("elementwise"), entry)?;
+    let mut bindings = vec![a.bind(1), out.bind(3)];
+    if let Some(b) = b {
+        bindings.push(b.bind(2));
+    }
+    gpu.dispatch(&kernel, bytemuck::bytes_of(&params), &bindings, groups)
+}
+
+pub(crate) fn fill_into(t: &Tensor, value: f32) -> Result<()> {
+    let groups = grid_1d(t.numel(), WG);
+    let mut p = Params::new(t.numel(), 0, groups);
+    p.alpha = value;
+    let kernel = t.gpu().kernel(shader("elementwise"), "fill")?;
+    t.gpu().dispatch(&kernel, bytemuck::bytes_of(&p), &[t.bind(3)], groups)
+}
+
+fn unary_raw(x: &Tensor, op: Unary) -> Result<Tensor> {
+    let out = Tensor::empty(x.gpu(), x.shape())?;
+    let groups = grid_1d(x.numel(), WG);
+    let (code, alpha, beta) = op.code();
+    let mut p = Params::new(x.numel(), code, groups);
+    p.alpha = alpha;
+    p.beta = beta;
+    launch("unary_forward", p, x, None, &out, groups)?;
+    Ok(out)
+}
+
+/// `g * op'(x)`
+fn unary_backward_raw(x: &Tensor, g: &Tensor, op: Unary) -> Result<Tensor> {
+    let out = Tensor::empty(x.gpu(), x.shape())?;
+    let groups = grid_1d(x.numel(), WG);
+    let (code, alpha, beta) = op.code();
+    let mut p = Params::new(x.numel(), code, groups);
+    p.alpha = alpha;
+    p.beta = beta;
+    launch("unary_backward", p, x, Some(g), &out, groups)?;
+    Ok(out)
+}
+
+/// The shape two operands broadcast to, NumPy style.
+pub fn broadcast_shape(op: &'static str, a: &[usize], b: &[usize]) -> Result<Vec<usize>> {
+    let rank = a.len().max(b.len());
+    let mut out = vec![0; rank];
+    for d in 0..rank {
+        let da = if d + a.len() >= rank { a[d + a.len() - rank] } else { 1 };
+        let db = if d + b.len() >= rank { b[d + b.len() - rank] } else { 1 };
+        out[d] = match (da, db) {
+            (x, y) if x == y => x,
+            (1, y) => y,
+            (x, 1) => x,
+            _ => {
+                return Err(Error::shape(op, format!("{a:?} and {b:?} do not broadcast")));
+            }
+        };
+    }
+    Ok(out)
+}
+
+/// Element strides that read `shape` as if it were broadcast to `out` (0 on broadcast dims).
+pub(crate) fn broadcast_strides(shape: &[usize], out: &[usize]) -> Vec<usize> {
+    let strides = contiguous_strides(shape);
+    let offset = out.len() - shape.len();
+    (0..out.len())
+        .map(|d| if d < offset || shape[d - offset] == 1 { 0 } else { strides[d - offset] })
+        .collect()
+}
+
+/// Fills `shape`/`sa`/`sb` for a strided launch, merging dimensions where both inputs allow it so
+/// that the per-element index arithmetic stays short.
+fn set_strides(p: &mut Params, op: &'static str, out: &[usize], sa: &[usize], sb: &[usize]) -> Result<()> {
+    // Merge d into d+1 when both inputs are contiguous across the boundary (or both broadcast).
+    let mut dims: Vec<(usize, usize, usize)> = Vec::new();
+    for d in 0..out.len() {
+        if out[d] == 1 {
+            continue;
+        }
+        if let Some(last) = dims.last_mut() {
+            let (size, la, lb) = *last;
+            if la == sa[d] * out[d] && lb == sb[d] * out[d] {
+                *last = (size * out[d], sa[d], sb[d]);
+                continue;
+            }
+        }
+        dims.push((out[d], sa[d], sb[d]));
+    }
+    if dims.len() > MAX_RANK {
+        return Err(Error::invalid(op, format!("at most {MAX_RANK} non-mergeable dimensions, shape {out:?}")));
+    }
+    p.rank = dims.len() as u32;
+    for (d, (size, a, b)) in dims.into_iter().enumerate() {
+        p.shape[d] = size as u32;
+        p.sa[d] = a as u32;
+        p.sb[d] = b as u32;
+    }
+    p.contiguous = 0;
+    Ok(())
+}
+
+fn binary_raw(a: &Tensor, b: &Tensor, op: Binary) -> Result<Tensor> {
+    let name = "binary";
+    let out_shape = broadcast_shape(name, a.shape(), b.shape())?;
+    let out = Tensor::empty(a.gpu(), &out_shape)?;
+    let groups = grid_1d(out.numel(), WG);
+    let mut p = Params::new(out.numel(), op.code(), groups);
+    if a.shape() != out_shape.as_slice() || b.shape() != out_shape.as_slice() {
+        let sa = broadcast_strides(a.shape(), &out_shape);
+        let sb = broadcast_strides(b.shape(), &out_shape);
+        set_strides(&mut p, name, &out_shape, &sa, &sb)?;
+    }
+    launch("binary_forward", p, a, Some(b), &out, groups)?;
+    Ok(out)
+}
+
+/// out[i] = alpha * x[strided(i)] for an output of `out_shape`.
+pub(crate) fn strided_copy(x: &Tensor, out_shape: &[usize], strides: &[usize], alpha: f32) -> Result<Tensor> {
+    let out = Tensor::empty(x.gpu(), out_shape)?;
+    let groups = grid_1d(out.numel(), WG);
+    let mut p = Params::new(out.numel(), 0, groups);
+    p.alpha = alpha;
+    let zeros = vec![0; out_shape.len()];
+    set_strides(&mut p, "strided_copy", out_shape, strides, &zeros)?;
+    launch("strided_copy", p, x, None, &out, groups)?;
+    Ok(out)
+}
+
+impl Tensor {
+    /// Applies a unary map, recording its backward.
+    pub fn unary(&self, op: Unary) -> Result<Tensor> {
+        let out = unary_raw(self, op)?;
+        let x = self.clone();
+        Ok(out.record("unary", &[self], Box::new(move |g, _| Ok(vec![Some(unary_backward_raw(&x, g, op)?)]))))
+    }
+    pub fn neg(&self) -> Result<Tensor> {
+        self.unary(Unary::Neg)
+    }
+    pub fn exp(&self) -> Result<Tensor> {
+        self.unary(Unary::Exp)
+    }
+    pub fn log(&self) -> Result<Tensor> {
+        self.unary(Unary::Log)
+    }
+    pub fn relu(&self) -> Result<Tensor> {
+        self.unary(Unary::Relu)
+    }
+    pub fn sigmoid(&self) -> Result<Tensor> {
+        self.unary(Unary::Sigmoid)
+    }
+    pub fn tanh(&self) -> Result<Tensor> {
+        self.unary(Unary::Tanh)
+    }
+    pub fn sqrt(&self) -> Result<Tensor> {
+        self.unary(Unary::Sqrt)
+    }
+    pub fn abs(&self) -> Result<Tensor> {
+        self.unary(Unary::Abs)
+    }
+    pub fn square(&self) -> Result<Tensor> {
+        self.unary(Unary::Square)
+    }
+    pub fn recip(&self) -> Result<Tensor> {
+        self.unary(Unary::Recip)
+    }
+    pub fn powf(&self, p: f32) -> Result<Tensor> {
+        self.unary(Unary::Pow(p))
+    }
+    pub fn quick_gelu(&self) -> Result<Tensor> {
+        self.unary(Unary::QuickGelu)
+    }
+    /// `scale * self`
+    pub fn scale(&self, scale: f32) -> Result<Tensor> {
+        self.unary(Unary::Affine { scale, shift: 0.0 })
+    }
+    /// `self + shift`
+    pub fn add_scalar(&self, shift: f32) -> Result<Tensor> {
+        self.unary(Unary::Affine { scale: 1.0, shift })
+    }
+
+    /// Broadcasting binary arithmetic, recording its backward.
+    pub fn binary(&self, other: &Tensor, op: Binary) -> Result<Tensor> {
+        let out = binary_raw(self, other, op)?;
+        let (a, b) = (self.clone(), other.clone());
+        Ok(out.record(
+            "binary",
+            &[self, other],
+            Box::new(move |g, needs| {
+                let (ga, gb) = match op {
+                    Binary::Add => (needs[0].then(|| g.clone()), needs[1].then(|| g.clone())),
+                    Binary::Sub => (needs[0].then(|| g.clone()), needs[1].then(|| g.neg()).transpose()?),
+                    Binary::Mul => (
+                        needs[0].then(|| binary_raw(g, &b, Binary::Mul)).transpose()?,
+                        needs[1].then(|| binary_raw(g, &a, Binary::Mul)).transpose()?,
+                    ),
+                    Binary::Div => {
+                        let ga = binary_raw(g, &b, Binary::Div)?;
+                        // d(a/b)/db = -(a/b)/b = -ga * a / b
+                        let gb = if needs[1] {
+                            Some(binary_raw(&binary_raw(&ga, &a, Binary::Mul)?, &b, Binary::Div)?.neg()?)
+                        } else {
+                            None
+                        };
+                        (needs[0].then_some(ga), gb)
+                    }
+                    Binary::Max | Binary::Min => {
+                        // The gradient goes to the operand that won (to a on ties).
+                        let mask = if op == Binary::Max {
+                            binary_raw(&a, &b, Binary::GreaterEq)?
+                        } else {
+                            binary_raw(&b, &a, Binary::GreaterEq)?
+                        };
+                        let ga = binary_raw(g, &mask, Binary::Mul)?;
+                        let gb = if needs[1] { Some(binary_raw(g, &ga, Binary::Sub)?) } else { None };
+                        (needs[0].then_some(ga), gb)
+                    }
+                    // A comparison is piecewise constant: no gradient flows through it.
+                    Binary::GreaterEq => (None, None),
+                };
+                Ok(vec![
+                    ga.map(|t| t.sum_to_shape(a.shape())).transpose()?,
+                    gb.map(|t| t.sum_to_shape(b.shape())).transpose()?,
+                ])
+            }),
+        ))
+    }
+    pub fn add(&self, other: &Tensor) -> Result<Tensor> {
+        self.binary(other, Binary::Add)
+    }
+    pub fn sub(&self, other: &Tensor) -> Result<Tensor> {
+        self.binary(other, Binary::Sub)
+    }
+    pub fn mul(&self, other: &Tensor) -> Result<Tensor> {
+        self.binary(other, Binary::Mul)
+    }
+    pub fn div(&self, other: &Tensor) -> Result<Tensor> {
+        self.binary(other, Binary::Div)
+    }
+    pub fn maximum(&self, other: &Tensor) -> Result<Tensor> {
+        self.binary(other, Binary::Max)
+    }
+    pub fn minimum(&self, other: &Tensor) -> Result<Tensor> {
+        self.binary(other, Binary::Min)
+    }
+}
+
+/// Plain-CPU references for the tests.
+pub mod cpu {
+    use super::{Binary, Unary, broadcast_strides};
+
+    fn sigmoid(x: f32) -> f32 {
+        1.0 / (1.0 + (-x).exp())
+    }
+
+    pub fn unary(x: &[f32], op: Unary) -> Vec<f32> {
+        x.iter()
+            .map(|&x| match op {
+                Unary::Identity => x,
+                Unary::Neg => -x,
+                Unary::Exp => x.exp(),
+                Unary::Log => x.ln(),
+                Unary::Relu => x.max(0.0),
+                Unary::Sigmoid => sigmoid(x),
+                Unary::Tanh => x.tanh(),
+                Unary::Sqrt => x.sqrt(),
+                Unary::Abs => x.abs(),
+                Unary::Square => x * x,
+                Unary::Affine { scale, shift } => scale * x + shift,
+                Unary::Recip => 1.0 / x,
+                Unary::Pow(p) => x.powf(p),
+                Unary::QuickGelu => x * sigmoid(1.702 * x),
+            })
+            .collect()
+    }
+
+    pub fn binary(a: &[f32], sa: &[usize], b: &[f32], sb: &[usize], op: Binary) -> (Vec<f32>, Vec<usize>) {
+        let out = super::broadcast_shape("cpu", sa, sb).expect("broadcastable");
+        let (ta, tb) = (broadcast_strides(sa, &out), broadcast_strides(sb, &out));
+        let n: usize = out.iter().product();
+        let mut y = vec![0.0; n];
+        for (i, yi) in y.iter_mut().enumerate() {
+            let (mut rem, mut ia, mut ib) = (i, 0, 0);
+            for d in (0..out.len()).rev() {
+                let c = rem % out[d];
+                rem /= out[d];
+                ia += c * ta[d];
+                ib += c * tb[d];
+            }
+            let (x, z) = (a[ia], b[ib]);
+            *yi = match op {
+                Binary::Add => x + z,
+                Binary::Sub => x - z,
+                Binary::Mul => x * z,
+                Binary::Div => x / z,
+                Binary::Max => x.max(z),
+                Binary::Min => x.min(z),
+                Binary::GreaterEq => f32::from(u8::from(x >= z)),
+            };
+        }
+        (y, out)
+    }
+}

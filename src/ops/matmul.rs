@@ -1,0 +1,314 @@
+//! Batched matrix multiply with either operand transposed, and its backward.
+//!
+//! Two kernel families, chosen per adapter: `regblock` (shaders/matmul_regblock.wgsl, register
+//! blocking with vec4 loads and no workgroup memory: fastest on CPU adapters such as lavapipe)
+//! and `tiled` (shaders/matmul_tiled.wgsl, workgroup-memory tiles: what GPUs want). Each is
+//! generated per transpose and alignment case and cached with its pipeline.
+
+use super::shader;
+use crate::error::{Error, Result};
+use crate::gpu::{Gpu, ShaderSource};
+use crate::tensor::{Tensor, numel};
+use std::sync::OnceLock;
+
+/// Which matmul kernel family runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum MatmulKernel {
+    /// Register-blocked, no workgroup memory (default on CPU adapters).
+    RegBlock,
+    /// Workgroup-memory tiles (default on GPUs).
+    Tiled,
+}
+
+impl MatmulKernel {
+    /// Environment variable that overrides the per-adapter choice: `regblock` or `tiled`.
+    pub const ENV: &'static str = "DECISIONNCE_MATMUL";
+
+    pub fn parse(s: &str) -> Result<Self> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "regblock" => Ok(Self::RegBlock),
+            "tiled" => Ok(Self::Tiled),
+            other => Err(Error::invalid("matmul", format!("unknown kernel '{other}': expected regblock or tiled"))),
+        }
+    }
+    /// The kernel for this adapter (the environment override first).
+    pub fn for_gpu(gpu: &Gpu) -> Self {
+        static OVERRIDE: OnceLock<Option<MatmulKernel>> = OnceLock::new();
+        let forced = *OVERRIDE.get_or_init(|| std::env::var(Self::ENV).ok().and_then(|v| Self::parse(&v).ok()));
+        forced.unwrap_or(if gpu.is_software() { Self::RegBlock } else { Self::Tiled })
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::RegBlock => "regblock",
+            Self::Tiled => "tiled",
+        }
+    }
+}
+
+/// Transposes applied to the operands: C = op(A) op(B).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct MatmulOptions {
+    /// A is stored [.., K, M] and used as its transpose.
+    pub trans_a: bool,
+    /// B is stored [.., N, K] and used as its transpose.
+    pub trans_b: bool,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    m: u32,
+    n: u32,
+    k: u32,
+    batch_a: u32,
+    batch_b: u32,
+    batch_c: u32,
+    alpha: f32,
+    _pad: u32,
+}
+
+/// Register-block shape of the `regblock` kernel: TM rows by 4*NV columns per thread.
+const REG_TM: u32 = 4;
+const REG_NV: u32 = 2;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+struct Variant {
+    kernel: MatmulKernel,
+    trans_a: bool,
+    trans_b: bool,
+    a_vec: bool,
+    b_vec: bool,
+}
+
+fn set_const(code: &str, name: &str, value: &str) -> String {
+    let prefix = format!("const {name}: ");
+    let mut out = String::with_capacity(code.len());
+    for line in code.lines() {
+        if line.starts_with(&prefix) {
+            let ty = line[prefix.len()..].split('=').next().unwrap_or("").trim();
+            let comment = line.find("//").map(|i| &line[i..]).unwrap_or("");
+            out.push_str(&format!("{prefix}{ty} = {value}; {comment}"));
+        } else {
+            out.push_str(line);
+        }
+        out.push('\n');
+    }
+    out
+}
+
+impl Variant {
+    fn source(self) -> ShaderSource {
+        let (file, mut code) = match self.kernel {
+            MatmulKernel::RegBlock => ("matmul_regblock", shader("matmul_regblock").code.clone()),
+            MatmulKernel::Tiled => ("matmul_tiled", shader("matmul_tiled").code.clone()),
+        };
+        code = set_const(&code, "TRANS_A", &self.trans_a.to_string());
+        code = set_const(&code, "TRANS_B", &self.trans_b.to_string());
+        if self.kernel == MatmulKernel::RegBlock {
+            code = set_const(&code, "TM", &format!("{REG_TM}u"));
+            code = set_const(&code, "NV", &format!("{REG_NV}u"));
+            code = set_const(&code, "A_VEC", &self.a_vec.to_string());
+            code = set_const(&code, "B_VEC", &self.b_vec.to_string());
+        }
+        let key = format!(
+            "{file}[ta={} tb={} av={} bv={}]",
+            self.trans_a as u8, self.trans_b as u8, self.a_vec as u8, self.b_vec as u8
+        );
+        ShaderSource::new(key, code)
+    }
+}
+
+/// Every generated matmul program (for shader validation tests).
+pub fn all_variants() -> Vec<ShaderSource> {
+    let mut out = Vec::new();
+    for kernel in [MatmulKernel::RegBlock, MatmulKernel::Tiled] {
+        for bits in 0..16u8 {
+            let v = Variant { kernel, trans_a: bits & 1 != 0, trans_b: bits & 2 != 0, a_vec: bits & 4 != 0, b_vec: bits & 8 != 0 };
+            if kernel == MatmulKernel::Tiled && (v.a_vec || v.b_vec) {
+                continue;
+            }
+            out.push(v.source());
+        }
+    }
+    out
+}
+
+fn source_for(v: Variant) -> ShaderSource {
+    use std::collections::HashMap;
+    use std::sync::Mutex;
+    static CACHE: OnceLock<Mutex<HashMap<Variant, ShaderSource>>> = OnceLock::new();
+    let mut cache = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|e| e.into_inner());
+    cache.entry(v).or_insert_with(|| v.source()).clone()
+}
+
+/// A matrix problem: C[batch] = op(A[batch]) op(B[batch]), with batch strides (0 = broadcast).
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Problem {
+    pub m: usize,
+    pub n: usize,
+    pub k: usize,
+    pub batch: usize,
+    pub batch_a: usize,
+    pub batch_b: usize,
+    pub opts: MatmulOptions,
+}
+
+/// Records one matmul launch writing a fresh [batch * m * n] tensor.
+pub(crate) fn matmul_raw(a: &Tensor, b: &Tensor, pr: Problem, kernel: MatmulKernel, alpha: f32) -> Result<Tensor> {
+    let gpu = a.gpu();
+    let out = Tensor::empty(gpu, &[pr.batch, pr.m, pr.n])?;
+    if pr.m == 0 || pr.n == 0 || pr.batch == 0 {
+        return Ok(out);
+    }
+    if pr.k == 0 {
+        super::elementwise::fill_into(&out, 0.0)?;
+        return Ok(out);
+    }
+    let (ta, tb) = (pr.opts.trans_a, pr.opts.trans_b);
+    let v = Variant {
+        kernel,
+        trans_a: ta,
+        trans_b: tb,
+        a_vec: kernel == MatmulKernel::RegBlock && (if ta { pr.m % 4 == 0 } else { pr.k % 4 == 0 }),
+        b_vec: kernel == MatmulKernel::RegBlock && (if tb { pr.k % 4 == 0 } else { pr.n % 4 == 0 }),
+    };
+    let k = gpu.kernel(&source_for(v), "matmul")?;
+    let params = Params {
+        m: pr.m as u32,
+        n: pr.n as u32,
+        k: pr.k as u32,
+        batch_a: pr.batch_a as u32,
+        batch_b: pr.batch_b as u32,
+        batch_c: (pr.m * pr.n) as u32,
+        alpha,
+        _pad: 0,
+    };
+    let groups = match kernel {
+        MatmulKernel::RegBlock => [
+            pr.n.div_ceil(32 * REG_NV as usize) as u32,
+            pr.m.div_ceil(8 * REG_TM as usize) as u32,
+            pr.batch as u32,
+        ],
+        MatmulKernel::Tiled => [pr.n.div_ceil(64) as u32, pr.m.div_ceil(64) as u32, pr.batch as u32],
+    };
+    gpu.dispatch(&k, bytemuck::bytes_of(&params), &[a.bind(1), b.bind(2), out.bind(3)], groups)?;
+    Ok(out)
+}
+
+/// Splits [.., r, c] into (batch dims, r, c).
+fn split_matrix<'a>(what: &str, shape: &'a [usize]) -> Result<(&'a [usize], usize, usize)> {
+    if shape.len() < 2 {
+        return Err(Error::shape("matmul", format!("{what} must have at least 2 dimensions, got {shape:?}")));
+    }
+    let r = shape.len();
+    Ok((&shape[..r - 2], shape[r - 2], shape[r - 1]))
+}
+
+impl Tensor {
+    /// `self @ other` over the last two dimensions (leading batch dimensions equal, or absent on
+    /// one side, which is then shared by every batch entry).
+    pub fn matmul(&self, other: &Tensor) -> Result<Tensor> {
+        self.matmul_t(other, MatmulOptions::default())
+    }
+
+    /// `op(self) @ op(other)` with the transposes in `opts`.
+    pub fn matmul_t(&self, other: &Tensor, opts: MatmulOptions) -> Result<Tensor> {
+        self.matmul_with(other, opts, MatmulKernel::for_gpu(self.gpu()))
+    }
+
+    /// As [`Tensor::matmul_t`] on a chosen kernel family (for benchmarks and tests).
+    pub fn matmul_with(&self, other: &Tensor, opts: MatmulOptions, kernel: MatmulKernel) -> Result<Tensor> {
+        let (ba, ra, ca) = split_matrix("left operand", self.shape())?;
+        let (bb, rb, cb) = split_matrix("right operand", other.shape())?;
+        let (m, ka) = if opts.trans_a { (ca, ra) } else { (ra, ca) };
+        let (kb, n) = if opts.trans_b { (cb, rb) } else { (rb, cb) };
+        if ka != kb {
+            return Err(Error::shape(
+                "matmul",
+                format!(
+                    "inner dimensions differ: {:?}{} @ {:?}{}",
+                    self.shape(),
+                    if opts.trans_a { "^T" } else { "" },
+                    other.shape(),
+                    if opts.trans_b { "^T" } else { "" }
+                ),
+            ));
+        }
+        let batch_dims: Vec<usize> = match (ba.is_empty(), bb.is_empty()) {
+            (_, true) => ba.to_vec(),
+            (true, false) => bb.to_vec(),
+            (false, false) if ba == bb => ba.to_vec(),
+            _ => {
+                return Err(Error::shape(
+                    "matmul",
+                    format!("batch dimensions differ: {:?} @ {:?}", self.shape(), other.shape()),
+                ));
+            }
+        };
+        let batch = numel(&batch_dims);
+        let mut out_shape = batch_dims.clone();
+        out_shape.extend([m, n]);
+        // A batch of row-major A against one shared B is a single taller GEMM.
+        if !ba.is_empty() && bb.is_empty() && !opts.trans_a {
+            let flat = self.reshape(&[batch * m, ka])?;
+            return flat.matmul_with(other, opts, kernel)?.reshape(&out_shape);
+        }
+        let pr = Problem {
+            m,
+            n,
+            k: ka,
+            batch,
+            batch_a: if ba.is_empty() { 0 } else { m * ka },
+            batch_b: if bb.is_empty() { 0 } else { ka * n },
+            opts,
+        };
+        let out = matmul_raw(self, other, pr, kernel, 1.0)?.reshape(&out_shape)?;
+        let (a, b) = (self.clone(), other.clone());
+        Ok(out.record(
+            "matmul",
+            &[self, other],
+            Box::new(move |g, needs| {
+                let MatmulOptions { trans_a: ta, trans_b: tb } = opts;
+                let t = |x: bool, y: bool| MatmulOptions { trans_a: x, trans_b: y };
+                // dop(A) = dC op(B)^T and dop(B) = op(A)^T dC, written back in storage layout.
+                let ga = if needs[0] {
+                    let full = if ta { b.matmul_with(g, t(tb, true), kernel)? } else { g.matmul_with(&b, t(false, !tb), kernel)? };
+                    Some(if a.rank() < full.rank() { full.sum_to_shape(a.shape())? } else { full })
+                } else {
+                    None
+                };
+                let gb = if needs[1] {
+                    let full = if tb { g.matmul_with(&a, t(true, ta), kernel)? } else { a.matmul_with(g, t(!ta, false), kernel)? };
+                    Some(if b.rank() < full.rank() { full.sum_to_shape(b.shape())? } else { full })
+                } else {
+                    None
+                };
+                Ok(vec![ga, gb])
+            }),
+        ))
+    }
+}
+
+/// Plain-CPU reference: C[batch] = op(A) op(B), accumulated in f64.
+pub mod cpu {
+    #[allow(clippy::too_many_arguments)]
+    pub fn matmul(a: &[f32], b: &[f32], batch: usize, m: usize, n: usize, k: usize, trans_a: bool, trans_b: bool, broadcast_b: bool) -> Vec<f32> {
+        let mut c = vec![0.0f32; batch * m * n];
+        for z in 0..batch {
+            let ao = z * m * k;
+            let bo = if broadcast_b { 0 } else { z * k * n };
+            for i in 0..m {
+                for j in 0..n {
+                    let mut s = 0.0f64;
+                    for l in 0..k {
+                        let x = if trans_a { a[ao + l * m + i] } else { a[ao + i * k + l] };
+                        let y = if trans_b { b[bo + j * k + l] } else { b[bo + l * n + j] };
+                        s += x as f64 * y as f64;
+                    }
+                    c[z * m * n + i * n + j] = s as f32;
+                }
+            }
+        }
+        c
+    }
+}

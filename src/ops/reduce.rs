@@ -1,0 +1,157 @@
+//! Reductions: sum and mean over an axis, over everything, and back to a broadcast operand's
+//! shape (the backward of broadcasting). Kernel: shaders/reduce.wgsl.
+
+use super::{WG, row_threads, shader};
+use crate::error::{Error, Result};
+use crate::gpu::grid_1d;
+use crate::tensor::{Tensor, numel};
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    outer: u32,
+    len: u32,
+    inner: u32,
+    chunk: u32,
+    chunks: u32,
+    n: u32,
+    row: u32,
+    scale: f32,
+}
+
+/// Below this many outputs a pass splits the axis into chunks so enough threads run.
+const PARALLEL_OUTPUTS: usize = 8192;
+const CHUNK: usize = 64;
+
+/// Sums `x` viewed as [outer, len, inner] over the middle axis, times `scale`: [outer, inner].
+pub(crate) fn sum_axis_raw(x: &Tensor, outer: usize, len: usize, inner: usize, scale: f32) -> Result<Tensor> {
+    let gpu = x.gpu();
+    let kernel = gpu.kernel(shader("reduce"), "sum_chunks")?;
+    let mut current = x.clone();
+    let mut len = len;
+    loop {
+        let chunk = if outer * inner >= PARALLEL_OUTPUTS || len <= CHUNK { len.max(1) } else { CHUNK };
+        let chunks = len.div_ceil(chunk).max(1);
+        let last = chunks == 1;
+        let n = outer * chunks * inner;
+        let out = Tensor::empty(gpu, &[outer * chunks * inner])?;
+        let groups = grid_1d(n, WG);
+        let p = Params {
+            outer: outer as u32,
+            len: len as u32,
+            inner: inner as u32,
+            chunk: chunk as u32,
+            chunks: chunks as u32,
+            n: n as u32,
+            row: row_threads(groups),
+            scale: if last { scale } else { 1.0 },
+        };
+        gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &[current.bind(1), out.bind(2)], groups)?;
+        current = out;
+        if last {
+            return Ok(current);
+        }
+        len = chunks;
+    }
+}
+
+impl Tensor {
+    fn reduce_axis(&self, axis: isize, keepdim: bool, mean: bool) -> Result<Tensor> {
+        let a = self.axis(axis, if mean { "mean" } else { "sum" })?;
+        let shape = self.shape().to_vec();
+        let (outer, len, inner) = (numel(&shape[..a]), shape[a], numel(&shape[a + 1..]));
+        let scale = if mean { 1.0 / len.max(1) as f32 } else { 1.0 };
+        let mut out_shape = shape.clone();
+        if keepdim {
+            out_shape[a] = 1;
+        } else {
+            out_shape.remove(a);
+        }
+        let out = sum_axis_raw(self, outer, len, inner, scale)?.reshape(&out_shape)?;
+        let mut kept = shape.clone();
+        kept[a] = 1;
+        Ok(out.record(
+            if mean { "mean" } else { "sum" },
+            &[self],
+            Box::new(move |g, _| {
+                let g = g.reshape(&kept)?;
+                let strides = super::elementwise::broadcast_strides(&kept, &shape);
+                Ok(vec![Some(super::elementwise::strided_copy(&g, &shape, &strides, scale)?)])
+            }),
+        ))
+    }
+
+    /// Sum over `axis` (negative counts from the end).
+    pub fn sum(&self, axis: isize, keepdim: bool) -> Result<Tensor> {
+        self.reduce_axis(axis, keepdim, false)
+    }
+    /// Mean over `axis` (negative counts from the end).
+    pub fn mean(&self, axis: isize, keepdim: bool) -> Result<Tensor> {
+        self.reduce_axis(axis, keepdim, true)
+    }
+    /// Sum of every element, as a tensor of shape [1].
+    pub fn sum_all(&self) -> Result<Tensor> {
+        self.reshape(&[1, self.numel(), 1])?.sum(1, false)?.reshape(&[1])
+    }
+    /// Mean of every element, as a tensor of shape [1].
+    pub fn mean_all(&self) -> Result<Tensor> {
+        self.reshape(&[1, self.numel(), 1])?.mean(1, false)?.reshape(&[1])
+    }
+
+    /// Sums a tensor of a broadcast result's shape back to `shape`, the shape of one operand
+    /// (the backward of broadcasting). Adjacent reduced dimensions are merged into one pass.
+    pub fn sum_to_shape(&self, shape: &[usize]) -> Result<Tensor> {
+        if self.shape() == shape {
+            return Ok(self.clone());
+        }
+        let out_shape = self.shape();
+        let broadcast = super::elementwise::broadcast_shape("sum_to_shape", shape, out_shape)?;
+        if broadcast != out_shape {
+            return Err(Error::shape("sum_to_shape", format!("{out_shape:?} cannot be summed to {shape:?}")));
+        }
+        let offset = out_shape.len() - shape.len();
+        // Runs of (size, reduced?) with neighbours of the same kind merged.
+        let mut runs: Vec<(usize, bool)> = Vec::new();
+        for (d, &size) in out_shape.iter().enumerate() {
+            let reduced = size != 1 && (d < offset || shape[d - offset] == 1);
+            match runs.last_mut() {
+                Some((s, r)) if *r == reduced => *s *= size,
+                _ => runs.push((size, reduced)),
+            }
+        }
+        let mut t = self.detach();
+        for j in 0..runs.len() {
+            if runs[j].1 && runs[j].0 > 1 {
+                let outer = numel(&runs[..j].iter().map(|r| r.0).collect::<Vec<_>>());
+                let inner = numel(&runs[j + 1..].iter().map(|r| r.0).collect::<Vec<_>>());
+                t = sum_axis_raw(&t, outer, runs[j].0, inner, 1.0)?;
+                runs[j].0 = 1;
+            }
+        }
+        let out = t.reshape(shape)?;
+        let (from, to) = (shape.to_vec(), out_shape.to_vec());
+        Ok(out.record(
+            "sum_to_shape",
+            &[self],
+            Box::new(move |g, _| {
+                let strides = super::elementwise::broadcast_strides(&from, &to);
+                Ok(vec![Some(super::elementwise::strided_copy(g, &to, &strides, 1.0)?)])
+            }),
+        ))
+    }
+}
+
+/// Plain-CPU references for the tests.
+pub mod cpu {
+    /// Sum of x viewed as [outer, len, inner] over the middle axis, in f64.
+    pub fn sum_axis(x: &[f32], outer: usize, len: usize, inner: usize) -> Vec<f32> {
+        let mut out = vec![0.0; outer * inner];
+        for o in 0..outer {
+            for i in 0..inner {
+                let s: f64 = (0..len).map(|l| x[(o * len + l) * inner + i] as f64).sum();
+                out[o * inner + i] = s as f32;
+            }
+        }
+        out
+    }
+}

@@ -1,0 +1,5 @@
+//! Engine tests on whatever adapter `DECISIONNCE_ADAPTER` picks (the software adapter on a machine
+//! without a GPU). One binary, one device: pipelines compile once for all tests.
+
+mod common;
+mod smoke;

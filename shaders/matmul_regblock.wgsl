@@ -1,16 +1,20 @@
 // Batched C = op(A) op(B), register-blocked with no workgroup memory: the variant for CPU
-// adapters (lavapipe), where workgroup barriers are expensive and each invocation is one SIMD
-// lane, so the win is many FMAs per load held in registers.
+// adapters (lavapipe). There a workgroup runs on one core with invocations as SIMD lanes,
+// barriers are expensive, and a storage load is cheap only when its address is the same for
+// every lane (the compiler proves that from workgroup_id and loop counters; anything derived
+// from local_invocation_id is a per-lane gather). So:
 //
-// A workgroup of 8x8 threads computes an (8*TM) x (8*4*NV) tile of C; thread (x, y) owns TM rows
-// and NV vec4 column groups, 32 columns apart so that neighbouring lanes read neighbouring vec4s
-// of B. K advances by 4 per iteration. Out-of-range rows and columns are clamped on load and
-// skipped on store, so every shape is correct.
+// - every thread of a workgroup shares the same TM rows of C: loads of op(A) are uniform;
+// - thread x owns NV vec4 column groups, WG*4 columns apart, so its op(B) loads are one vec4
+//   per group per k, neighbouring lanes on neighbouring vec4s;
+// - K advances by 4: a uniform vec4 of A serves four FMA steps.
 //
-// The constants below are rewritten per variant by src/ops/matmul.rs (the file as it stands is
+// Out-of-range rows and columns are clamped on load and skipped on store, so every shape is
+// correct. The constants are rewritten per variant by src/ops/matmul.rs (the file as it stands is
 // the default variant and validates on its own).
-const TM: u32 = 4u;           // rows of C per thread
+const TM: u32 = 4u;           // rows of C per workgroup (and per thread)
 const NV: u32 = 2u;           // vec4 column groups of C per thread
+const WG: u32 = 16u;          // threads per workgroup
 const TRANS_A: bool = false;  // A is stored [K, M]
 const TRANS_B: bool = false;  // B is stored [N, K]
 const A_VEC: bool = true;     // A's contiguous dim (K, or M when transposed) is a multiple of 4
@@ -39,7 +43,7 @@ fn b_scalar(i: u32) -> f32 {
     return b[i >> 2u][i & 3u];
 }
 
-// op(A)[row, k .. k+4], zero past K.
+// op(A)[row, k .. k+4], zero past K (uniform across the workgroup).
 fn load_a_row(a_off: u32, row: u32, k: u32) -> vec4<f32> {
     if (!TRANS_A && A_VEC) {
         return a[(a_off + row * p.k + k) >> 2u];
@@ -77,28 +81,22 @@ fn load_b_row(b_off: u32, k: u32, col: u32) -> vec4<f32> {
     return select(vec4<f32>(0.0), v, k < p.k);
 }
 
-@compute @workgroup_size(8, 8, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn matmul(
     @builtin(workgroup_id) wg: vec3<u32>,
     @builtin(local_invocation_id) lid: vec3<u32>,
 ) {
-    let row0 = (wg.y * 8u + lid.y) * TM;
-    let col0 = wg.x * (32u * NV) + lid.x * 4u;
-    if (row0 >= p.m || col0 >= p.n) {
-        return;
-    }
+    let row0 = wg.y * TM;
+    // No early return for out-of-range lanes: the uniform-load path needs every lane active.
+    let col0 = wg.x * (WG * 4u * NV) + lid.x * 4u;
     let a_off = wg.z * p.batch_a;
     let b_off = wg.z * p.batch_b;
     let c_off = wg.z * p.batch_c;
 
-    var rows: array<u32, TM>;
-    for (var i = 0u; i < TM; i = i + 1u) {
-        rows[i] = min(row0 + i, p.m - 1u);
-    }
     var cols: array<u32, NV>;
     for (var j = 0u; j < NV; j = j + 1u) {
         // A vec4 load needs 4 columns in range; N % 4 == 0 there, so clamping keeps alignment.
-        cols[j] = min(col0 + 32u * j, select(p.n - 1u, p.n - 4u, B_VEC && !TRANS_B));
+        cols[j] = min(col0 + WG * 4u * j, select(p.n - 1u, p.n - 4u, B_VEC && !TRANS_B));
     }
 
     var acc: array<array<vec4<f32>, NV>, TM>;
@@ -119,7 +117,7 @@ fn matmul(
             }
         } else {
             for (var i = 0u; i < TM; i = i + 1u) {
-                av[i] = load_a_row(a_off, rows[i], k);
+                av[i] = load_a_row(a_off, min(row0 + i, p.m - 1u), k);
             }
         }
         // B stored [N, K] with K % 4 == 0: one vec4 holds 4 k of one column; load the 4x4
@@ -156,7 +154,7 @@ fn matmul(
             break;
         }
         for (var j = 0u; j < NV; j = j + 1u) {
-            let col = col0 + 32u * j;
+            let col = col0 + WG * 4u * j;
             for (var u = 0u; u < 4u; u = u + 1u) {
                 if (col + u < p.n) {
                     c[c_off + row * p.n + col + u] = p.alpha * acc[i][j][u];

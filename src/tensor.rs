@@ -65,6 +65,11 @@ impl Tensor {
         Self::full(gpu, shape, 1.0)
     }
 
+    /// Overwrites every element with `value` (recorded like any kernel; not on the tape).
+    pub fn fill_(&self, value: f32) -> Result<()> {
+        crate::ops::elementwise::fill_into(self, value)
+    }
+
     /// A trainable leaf: uploads `data` and marks it as requiring a gradient.
     pub fn parameter(gpu: &Gpu, data: &[f32], shape: &[usize]) -> Result<Self> {
         Ok(Self::from_slice(gpu, data, shape)?.requires_grad_())

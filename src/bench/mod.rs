@@ -1,1 +1,145 @@
-pub fn placeholder(){}
+//! The benchmark harness behind `decisionnce bench` and `benches/`: warm-up, repeated runs timed
+//! with GPU timestamp queries where the adapter has them (host wall clock around a full sync
+//! otherwise), the median, and one JSON object per line for scripts.
+
+use crate::error::Result;
+use crate::gpu::Gpu;
+use std::time::Instant;
+
+/// How a benchmark was timed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Timing {
+    /// GPU timestamps around the recorded kernels (no submit or host overhead).
+    GpuTimestamps,
+    /// Host clock around record, submit and wait.
+    Wall,
+}
+
+/// One measured kernel at one shape.
+#[derive(Clone, Debug)]
+pub struct BenchResult {
+    pub kernel: String,
+    pub shape: String,
+    pub median_ms: f64,
+    pub min_ms: f64,
+    pub runs: usize,
+    /// Useful floating-point work per run, when the kernel is compute-bound.
+    pub flops: Option<f64>,
+    /// Bytes moved per run, when the kernel is memory-bound.
+    pub bytes: Option<f64>,
+    pub adapter: String,
+    pub timing: Timing,
+}
+
+impl BenchResult {
+    pub fn gflops(&self) -> Option<f64> {
+        self.flops.map(|f| f / (self.median_ms * 1e-3) / 1e9)
+    }
+    pub fn gbps(&self) -> Option<f64> {
+        self.bytes.map(|b| b / (self.median_ms * 1e-3) / 1e9)
+    }
+
+    /// The `--json` line: kernel, shape, median_ms, gflops or gbps, adapter, and how it was timed.
+    pub fn to_json(&self) -> String {
+        let mut v = serde_json::json!({
+            "kernel": self.kernel,
+            "shape": self.shape,
+            "median_ms": self.median_ms,
+            "min_ms": self.min_ms,
+            "runs": self.runs,
+            "adapter": self.adapter,
+            "timing": match self.timing { Timing::GpuTimestamps => "gpu-timestamps", Timing::Wall => "wall" },
+        });
+        if let Some(g) = self.gflops() {
+            v["gflops"] = serde_json::json!(g);
+        }
+        if let Some(g) = self.gbps() {
+            v["gbps"] = serde_json::json!(g);
+        }
+        v.to_string()
+    }
+
+    /// One human-readable line.
+    pub fn to_line(&self) -> String {
+        let rate = match (self.gflops(), self.gbps()) {
+            (Some(g), _) => format!("{g:9.2} GFLOP/s"),
+            (None, Some(b)) => format!("{b:9.2} GB/s"),
+            _ => String::new(),
+        };
+        format!(
+            "{:<24} {:<28} median {:>10.3} ms  min {:>10.3} ms  {rate}  ({} runs, {})",
+            self.kernel,
+            self.shape,
+            self.median_ms,
+            self.min_ms,
+            self.runs,
+            match self.timing { Timing::GpuTimestamps => "GPU timestamps", Timing::Wall => "wall clock" }
+        )
+    }
+}
+
+/// Warm-up and measurement counts.
+#[derive(Clone, Copy, Debug)]
+pub struct BenchConfig {
+    pub warmup: usize,
+    pub runs: usize,
+    /// Time with the host clock even when timestamps are available.
+    pub wall_clock: bool,
+}
+
+impl Default for BenchConfig {
+    fn default() -> Self {
+        Self { warmup: 2, runs: 7, wall_clock: false }
+    }
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
+}
+
+/// Runs `body` (which records GPU work) `warmup` times, then `runs` timed times.
+pub fn measure(
+    gpu: &Gpu,
+    kernel: &str,
+    shape: &str,
+    flops: Option<f64>,
+    bytes: Option<f64>,
+    cfg: BenchConfig,
+    mut body: impl FnMut() -> Result<()>,
+) -> Result<BenchResult> {
+    for _ in 0..cfg.warmup {
+        body()?;
+    }
+    gpu.sync()?;
+    let runs = cfg.runs.max(1);
+    let gpu_times = if cfg.wall_clock { None } else { gpu.time_region(runs as u32, &mut body)? };
+    let (times, timing) = match gpu_times {
+        Some(t) if t.iter().all(|&x| x > 0.0) => (t, Timing::GpuTimestamps),
+        _ => {
+            let mut t = Vec::with_capacity(runs);
+            for _ in 0..runs {
+                let start = Instant::now();
+                body()?;
+                gpu.sync()?;
+                t.push(start.elapsed().as_secs_f64() * 1e3);
+            }
+            (t, Timing::Wall)
+        }
+    };
+    let min_ms = times.iter().copied().fold(f64::INFINITY, f64::min);
+    Ok(BenchResult {
+        kernel: kernel.to_string(),
+        shape: shape.to_string(),
+        median_ms: median(times),
+        min_ms,
+        runs,
+        flops,
+        bytes,
+        adapter: gpu.adapter_info().name.clone(),
+        timing,
+    })
+}
+
+pub mod kernels;

@@ -31,6 +31,7 @@ struct Shared {
     device: wgpu::Device,
     queue: wgpu::Queue,
     info: wgpu::AdapterInfo,
+    adapter_features: wgpu::Features,
     limits: wgpu::Limits,
     note: Option<String>,
     pool: Arc<pool::BufferPool>,
@@ -53,7 +54,7 @@ impl Gpu {
         let (index, note) = adapter::choose(&infos, choice)?;
         let adapter = &adapters[index];
         let info = infos[index].clone();
-        let wanted = wgpu::Features::TIMESTAMP_QUERY;
+        let wanted = wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::SUBGROUP;
         let features = adapter.features() & wanted;
         let limits = adapter.limits();
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
@@ -80,6 +81,7 @@ impl Gpu {
                 device,
                 queue,
                 info,
+                adapter_features: adapter.features(),
                 limits,
                 note,
                 kernels: Mutex::new(HashMap::new()),
@@ -112,8 +114,20 @@ impl Gpu {
     pub fn limits(&self) -> &wgpu::Limits {
         &self.shared.limits
     }
+    /// What the adapter offers (the device enables only what the engine uses).
+    pub fn adapter_features(&self) -> wgpu::Features {
+        self.shared.adapter_features
+    }
     pub fn features(&self) -> wgpu::Features {
         self.shared.device.features()
+    }
+    /// The subgroup width when the device has subgroups of one fixed size.
+    pub fn fixed_subgroup_size(&self) -> Option<u32> {
+        let info = &self.shared.info;
+        (self.features().contains(wgpu::Features::SUBGROUP)
+            && info.subgroup_min_size == info.subgroup_max_size
+            && info.subgroup_min_size > 0)
+            .then_some(info.subgroup_min_size)
     }
     pub fn has_timestamps(&self) -> bool {
         self.features().contains(wgpu::Features::TIMESTAMP_QUERY)

@@ -17,6 +17,7 @@ pub const SHADER_FILES: &[(&str, &str)] = &[
     ("reduce", include_str!("../../shaders/reduce.wgsl")),
     ("matmul_regblock", include_str!("../../shaders/matmul_regblock.wgsl")),
     ("matmul_tiled", include_str!("../../shaders/matmul_tiled.wgsl")),
+    ("matmul_subgroup", include_str!("../../shaders/matmul_subgroup.wgsl")),
 ];
 
 /// The source of a shader file that has no generated variants.

@@ -2,4 +2,5 @@
 //! without a GPU). One binary, one device: pipelines compile once for all tests.
 
 mod common;
+mod matmul;
 mod smoke;

@@ -1,11 +1,18 @@
 //! Batched matrix multiply with either operand transposed, and its backward.
 //!
-//! Two kernel families, chosen per adapter: `regblock` (shaders/matmul_regblock.wgsl, register
-//! blocking with vec4 loads and no workgroup memory: fastest on CPU adapters such as lavapipe)
-//! and `tiled` (shaders/matmul_tiled.wgsl, workgroup-memory tiles: what GPUs want). Each is
-//! generated per transpose and alignment case and cached with its pipeline.
+//! Three kernel families, chosen per adapter:
+//! - `subgroup` (shaders/matmul_subgroup.wgsl): CPU adapters with fixed-width subgroups
+//!   (lavapipe). Lanes load different slices and share them by register shuffles.
+//! - `regblock` (shaders/matmul_regblock.wgsl): register blocking with vec4 loads and no
+//!   workgroup memory, for CPU adapters without subgroups.
+//! - `tiled` (shaders/matmul_tiled.wgsl): workgroup-memory tiles, what GPUs want.
+//!
+//! Each is generated per transpose and alignment case and cached with its pipeline.
+
+mod subgroup;
 
 use super::shader;
+use subgroup::SubgroupVariant;
 use crate::error::{Error, Result};
 use crate::gpu::{Gpu, ShaderSource};
 use crate::tensor::{Tensor, numel};
@@ -14,7 +21,9 @@ use std::sync::OnceLock;
 /// Which matmul kernel family runs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum MatmulKernel {
-    /// Register-blocked, no workgroup memory (default on CPU adapters).
+    /// Subgroup-shared register blocks (default on CPU adapters with fixed-width subgroups).
+    Subgroup,
+    /// Register-blocked, no workgroup memory (default on other CPU adapters).
     RegBlock,
     /// Workgroup-memory tiles (default on GPUs).
     Tiled,
@@ -26,19 +35,39 @@ impl MatmulKernel {
 
     pub fn parse(s: &str) -> Result<Self> {
         match s.trim().to_ascii_lowercase().as_str() {
+            "subgroup" => Ok(Self::Subgroup),
             "regblock" => Ok(Self::RegBlock),
             "tiled" => Ok(Self::Tiled),
-            other => Err(Error::invalid("matmul", format!("unknown kernel '{other}': expected regblock or tiled"))),
+            other => Err(Error::invalid(
+                "matmul",
+                format!("unknown kernel '{other}': expected subgroup, regblock or tiled"),
+            )),
         }
     }
     /// The kernel for this adapter (the environment override first).
     pub fn for_gpu(gpu: &Gpu) -> Self {
         static OVERRIDE: OnceLock<Option<MatmulKernel>> = OnceLock::new();
         let forced = *OVERRIDE.get_or_init(|| std::env::var(Self::ENV).ok().and_then(|v| Self::parse(&v).ok()));
-        forced.unwrap_or(if gpu.is_software() { Self::RegBlock } else { Self::Tiled })
+        let default = if !gpu.is_software() {
+            Self::Tiled
+        } else if subgroup_lanes(gpu).is_some() {
+            Self::Subgroup
+        } else {
+            Self::RegBlock
+        };
+        match forced {
+            Some(Self::Subgroup) if subgroup_lanes(gpu).is_none() => default,
+            Some(k) => k,
+            None => default,
+        }
+    }
+    /// Whether this family can run on `gpu`.
+    pub fn available(self, gpu: &Gpu) -> bool {
+        self != Self::Subgroup || subgroup_lanes(gpu).is_some()
     }
     pub fn name(self) -> &'static str {
         match self {
+            Self::Subgroup => "subgroup",
             Self::RegBlock => "regblock",
             Self::Tiled => "tiled",
         }
@@ -67,9 +96,40 @@ struct Params {
     _pad: u32,
 }
 
-/// Register-block shape of the `regblock` kernel: TM rows by 4*NV columns per thread.
-const REG_TM: u32 = 4;
-const REG_NV: u32 = 2;
+/// Register-block shape of the `regblock` kernel: TM rows by 4*NV columns per thread, REG_WG
+/// threads per workgroup sharing the rows. Overridable for tuning with DECISIONNCE_REGBLOCK=TM,NV,WG.
+fn reg_shape() -> (u32, u32, u32) {
+    static SHAPE: OnceLock<(u32, u32, u32)> = OnceLock::new();
+    *SHAPE.get_or_init(|| {
+        std::env::var("DECISIONNCE_REGBLOCK")
+            .ok()
+            .and_then(|v| {
+                let p: Vec<u32> = v.split(',').filter_map(|x| x.trim().parse().ok()).collect();
+                (p.len() == 3).then(|| (p[0], p[1], p[2]))
+            })
+            .unwrap_or((4, 2, 16))
+    })
+}
+
+/// The subgroup width the `subgroup` kernel uses on `gpu`, if it can run there.
+fn subgroup_lanes(gpu: &Gpu) -> Option<u32> {
+    gpu.fixed_subgroup_size().filter(|s| [4, 8, 16, 32].contains(s))
+}
+
+/// Register blocking of the `subgroup` kernel: RA vec4s of A and NB column groups per lane.
+/// Overridable for tuning with DECISIONNCE_SUBGROUP_BLOCK=RA,NB.
+fn subgroup_block() -> (u32, u32) {
+    static BLOCK: OnceLock<(u32, u32)> = OnceLock::new();
+    *BLOCK.get_or_init(|| {
+        std::env::var("DECISIONNCE_SUBGROUP_BLOCK")
+            .ok()
+            .and_then(|v| {
+                let p: Vec<u32> = v.split(',').filter_map(|x| x.trim().parse().ok()).collect();
+                (p.len() == 2 && p[0] > 0 && p[1] > 0).then(|| (p[0], p[1]))
+            })
+            .unwrap_or((4, 1))
+    })
+}
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 struct Variant {
@@ -101,12 +161,15 @@ impl Variant {
         let (file, mut code) = match self.kernel {
             MatmulKernel::RegBlock => ("matmul_regblock", shader("matmul_regblock").code.clone()),
             MatmulKernel::Tiled => ("matmul_tiled", shader("matmul_tiled").code.clone()),
+            MatmulKernel::Subgroup => unreachable!("subgroup variants are generated by subgroup_source"),
         };
         code = set_const(&code, "TRANS_A", &self.trans_a.to_string());
         code = set_const(&code, "TRANS_B", &self.trans_b.to_string());
         if self.kernel == MatmulKernel::RegBlock {
-            code = set_const(&code, "TM", &format!("{REG_TM}u"));
-            code = set_const(&code, "NV", &format!("{REG_NV}u"));
+            let (tm, nv, wg) = reg_shape();
+            code = set_const(&code, "TM", &format!("{tm}u"));
+            code = set_const(&code, "NV", &format!("{nv}u"));
+            code = set_const(&code, "WG", &format!("{wg}u"));
             code = set_const(&code, "A_VEC", &self.a_vec.to_string());
             code = set_const(&code, "B_VEC", &self.b_vec.to_string());
         }
@@ -118,9 +181,29 @@ impl Variant {
     }
 }
 
+fn subgroup_source(v: SubgroupVariant) -> ShaderSource {
+    let key = format!(
+        "matmul_subgroup[l={} ra={} nb={} ta={} tb={} av={} bv={}]",
+        v.lanes, v.ra, v.nb, v.trans_a as u8, v.trans_b as u8, v.a_vec as u8, v.b_vec as u8
+    );
+    ShaderSource::new(key, v.generate(&shader("matmul_subgroup").code))
+}
+
 /// Every generated matmul program (for shader validation tests).
 pub fn all_variants() -> Vec<ShaderSource> {
     let mut out = Vec::new();
+    for bits in 0..16u8 {
+        let (ra, nb) = subgroup_block();
+        out.push(subgroup_source(SubgroupVariant {
+            lanes: 8,
+            ra,
+            nb,
+            trans_a: bits & 1 != 0,
+            trans_b: bits & 2 != 0,
+            a_vec: bits & 4 != 0,
+            b_vec: bits & 8 != 0,
+        }));
+    }
     for kernel in [MatmulKernel::RegBlock, MatmulKernel::Tiled] {
         for bits in 0..16u8 {
             let v = Variant { kernel, trans_a: bits & 1 != 0, trans_b: bits & 2 != 0, a_vec: bits & 4 != 0, b_vec: bits & 8 != 0 };
@@ -133,12 +216,23 @@ pub fn all_variants() -> Vec<ShaderSource> {
     out
 }
 
-fn source_for(v: Variant) -> ShaderSource {
+fn source_for(v: Variant, lanes: u32) -> ShaderSource {
     use std::collections::HashMap;
     use std::sync::Mutex;
     static CACHE: OnceLock<Mutex<HashMap<Variant, ShaderSource>>> = OnceLock::new();
     let mut cache = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|e| e.into_inner());
-    cache.entry(v).or_insert_with(|| v.source()).clone()
+    cache
+        .entry(v)
+        .or_insert_with(|| match v.kernel {
+            MatmulKernel::Subgroup => subgroup_source(sg_variant(v, lanes)),
+            _ => v.source(),
+        })
+        .clone()
+}
+
+fn sg_variant(v: Variant, lanes: u32) -> SubgroupVariant {
+    let (ra, nb) = subgroup_block();
+    SubgroupVariant { lanes, ra, nb, trans_a: v.trans_a, trans_b: v.trans_b, a_vec: v.a_vec, b_vec: v.b_vec }
 }
 
 /// A matrix problem: C[batch] = op(A[batch]) op(B[batch]), with batch strides (0 = broadcast).
@@ -165,14 +259,21 @@ pub(crate) fn matmul_raw(a: &Tensor, b: &Tensor, pr: Problem, kernel: MatmulKern
         return Ok(out);
     }
     let (ta, tb) = (pr.opts.trans_a, pr.opts.trans_b);
+    let lanes = match kernel {
+        MatmulKernel::Subgroup => subgroup_lanes(gpu).ok_or_else(|| {
+            Error::invalid("matmul", "the subgroup kernel needs an adapter with fixed-width subgroups")
+        })?,
+        _ => 0,
+    };
+    let vectorised = kernel != MatmulKernel::Tiled;
     let v = Variant {
         kernel,
         trans_a: ta,
         trans_b: tb,
-        a_vec: kernel == MatmulKernel::RegBlock && (if ta { pr.m % 4 == 0 } else { pr.k % 4 == 0 }),
-        b_vec: kernel == MatmulKernel::RegBlock && (if tb { pr.k % 4 == 0 } else { pr.n % 4 == 0 }),
+        a_vec: vectorised && (if ta { pr.m % 4 == 0 } else { pr.k % 4 == 0 }),
+        b_vec: vectorised && (if tb { pr.k % 4 == 0 } else { pr.n % 4 == 0 }),
     };
-    let k = gpu.kernel(&source_for(v), "matmul")?;
+    let k = gpu.kernel(&source_for(v, lanes), "matmul")?;
     let params = Params {
         m: pr.m as u32,
         n: pr.n as u32,
@@ -184,12 +285,15 @@ pub(crate) fn matmul_raw(a: &Tensor, b: &Tensor, pr: Problem, kernel: MatmulKern
         _pad: 0,
     };
     let groups = match kernel {
-        MatmulKernel::RegBlock => [
-            pr.n.div_ceil(32 * REG_NV as usize) as u32,
-            pr.m.div_ceil(8 * REG_TM as usize) as u32,
-            pr.batch as u32,
-        ],
+        MatmulKernel::RegBlock => {
+            let (tm, nv, wg) = reg_shape();
+            [pr.n.div_ceil((4 * nv * wg) as usize) as u32, pr.m.div_ceil(tm as usize) as u32, pr.batch as u32]
+        }
         MatmulKernel::Tiled => [pr.n.div_ceil(64) as u32, pr.m.div_ceil(64) as u32, pr.batch as u32],
+        MatmulKernel::Subgroup => {
+            let sv = sg_variant(v, lanes);
+            [pr.n.div_ceil(sv.cols() as usize) as u32, pr.m.div_ceil(sv.rows() as usize) as u32, pr.batch as u32]
+        }
     };
     gpu.dispatch(&k, bytemuck::bytes_of(&params), &[a.bind(1), b.bind(2), out.bind(3)], groups)?;
     Ok(out)

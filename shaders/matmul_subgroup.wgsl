@@ -1,0 +1,70 @@
+// Batched C = op(A) op(B) for CPU adapters with subgroups (lavapipe): one workgroup is exactly
+// one subgroup, LANES invocations wide, which the driver runs as one SIMD vector.
+//
+// Why this shape: on lavapipe every storage load is a loop over the SIMD lanes, costing several
+// cycles per float whether or not the lanes share an address, while FMAs are nearly free. So
+// each float loaded must feed as many FMAs as possible. Each lane loads a different slice of
+// op(A) (RA vec4s: rows x 4 k) and its own vec4 column groups of op(B); the A values are then
+// shared across the subgroup with subgroupBroadcast (a register shuffle) instead of being loaded
+// again by every lane. A workgroup computes (LANES*RA) rows x (4*LANES*NB) columns of C.
+//
+// This file is a template: src/ops/matmul/subgroup.rs writes the straight-line code at the
+// three `@...` markers (accumulators, one K step of loads/broadcasts/FMAs, stores) and the
+// constants below for each variant. As it stands it is valid WGSL that computes nothing.
+const LANES: u32 = 8u;
+const ROWS: u32 = 16u;        // LANES * RA
+const COLS: u32 = 32u;        // 4 * LANES * NB
+
+struct Params {
+    m: u32,
+    n: u32,
+    k: u32,
+    batch_a: u32, // elements between consecutive A matrices (0 broadcasts A)
+    batch_b: u32,
+    batch_c: u32,
+    alpha: f32,
+    _pad: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> a: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> b: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read_write> c: array<f32>;
+
+fn a_scalar(i: u32) -> f32 {
+    return a[i >> 2u][i & 3u];
+}
+fn b_scalar(i: u32) -> f32 {
+    return b[i >> 2u][i & 3u];
+}
+
+// Four bounds-checked stores of one vec4 of C at (row, col .. col+4).
+fn store4(c_off: u32, row: u32, col: u32, v: vec4<f32>) {
+    if (row >= p.m) {
+        return;
+    }
+    let base = c_off + row * p.n;
+    for (var u = 0u; u < 4u; u = u + 1u) {
+        if (col + u < p.n) {
+            c[base + col + u] = p.alpha * v[u];
+        }
+    }
+}
+
+@compute @workgroup_size(LANES, 1, 1)
+fn matmul(
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(subgroup_invocation_id) lane: u32,
+) {
+    // Every lane stays active to the end: subgroupBroadcast needs all of them.
+    let row0 = wg.y * ROWS;
+    let col0 = wg.x * COLS + lane * 4u;
+    let a_off = wg.z * p.batch_a;
+    let b_off = wg.z * p.batch_b;
+    let c_off = wg.z * p.batch_c;
+    // @DECLARE
+    for (var k = 0u; k < p.k; k = k + 4u) {
+        // @STEP
+    }
+    // @STORE
+}

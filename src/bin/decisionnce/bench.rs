@@ -1,0 +1,99 @@
+//! `decisionnce bench`: kernel benchmarks on the chosen adapter.
+
+use clap::{Args, Subcommand};
+use decisionnce::bench::{BenchConfig, BenchResult, kernels};
+use decisionnce::ops::{MatmulKernel, MatmulOptions};
+use decisionnce::{AdapterChoice, Error, Result};
+
+#[derive(Args)]
+pub struct BenchArgs {
+    #[command(subcommand)]
+    what: What,
+    /// One JSON object per line instead of a table.
+    #[arg(long, global = true)]
+    json: bool,
+    /// Timed runs per benchmark (the median is reported).
+    #[arg(long, global = true, default_value_t = 7)]
+    runs: usize,
+    /// Untimed runs first (pipeline compilation, caches).
+    #[arg(long, global = true, default_value_t = 2)]
+    warmup: usize,
+    /// Time with the host clock (record + submit + wait) even when GPU timestamps exist.
+    #[arg(long, global = true)]
+    wall_clock: bool,
+}
+
+#[derive(Subcommand)]
+enum What {
+    /// C = op(A) op(B). With no shape, the suite of squares and transformer shapes.
+    Matmul {
+        #[arg(long)]
+        m: Option<usize>,
+        #[arg(long)]
+        n: Option<usize>,
+        #[arg(long)]
+        k: Option<usize>,
+        /// Independent matrices in the batch.
+        #[arg(long, default_value_t = 1)]
+        batch: usize,
+        /// A is stored transposed ([K, M]).
+        #[arg(long)]
+        trans_a: bool,
+        /// B is stored transposed ([N, K]).
+        #[arg(long)]
+        trans_b: bool,
+        /// Kernel family: subgroup, regblock or tiled (default: the adapter's choice).
+        #[arg(long, value_parser = MatmulKernel::parse)]
+        kernel: Option<MatmulKernel>,
+    },
+    /// Host cost per recorded dispatch; one submit for many dispatches against one each.
+    Dispatch {
+        #[arg(long, default_value_t = 2000)]
+        count: usize,
+    },
+}
+
+fn print(r: &BenchResult, json: bool) {
+    if json {
+        println!("{}", r.to_json());
+    } else {
+        println!("{}", r.to_line());
+    }
+}
+
+pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
+    let gpu = crate::open_gpu(choice)?;
+    let cfg = BenchConfig { warmup: args.warmup, runs: args.runs, wall_clock: args.wall_clock };
+    if !args.json {
+        println!("adapter: {}", gpu.adapter_description());
+    }
+    match args.what {
+        What::Matmul { m, n, k, batch, trans_a, trans_b, kernel } => {
+            let opts = MatmulOptions { trans_a, trans_b };
+            let shapes = match (m, n, k) {
+                (None, None, None) => kernels::matmul_suite(),
+                (Some(m), Some(n), Some(k)) if m > 0 && n > 0 && k > 0 && batch > 0 => {
+                    vec![kernels::MatmulShape { batch, m, n, k, opts }]
+                }
+                _ => {
+                    return Err(Error::Invalid {
+                        op: "bench matmul",
+                        detail: "give all of --m, --n, --k (each at least 1), or none for the suite".into(),
+                    });
+                }
+            };
+            for s in shapes {
+                print(&kernels::matmul(&gpu, s, kernel, cfg)?, args.json);
+            }
+        }
+        What::Dispatch { count } => {
+            let r = kernels::dispatch_overhead(&gpu, count.max(1))?;
+            if args.json {
+                println!("{}", r.to_json());
+            } else {
+                println!("{}", r.to_lines());
+            }
+        }
+    }
+    Ok(())
+}

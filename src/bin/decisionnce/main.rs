@@ -1,0 +1,63 @@
+//! The `decisionnce` command.
+
+mod bench;
+mod info;
+
+use clap::{Parser, Subcommand};
+use decisionnce::{AdapterChoice, Gpu};
+use std::process::ExitCode;
+
+#[derive(Parser)]
+#[command(name = "decisionnce", version, about = "DecisionNCE on a GPU-portable WGSL compute engine")]
+struct Cli {
+    /// Adapter: auto (a GPU if present, else the software adapter), gpu, or software.
+    #[arg(long, global = true, env = "DECISIONNCE_ADAPTER", default_value = "auto")]
+    adapter: AdapterChoice,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// List the adapters found, the one chosen, its features and limits.
+    Info,
+    /// Benchmark kernels (median time and GFLOP/s or GB/s).
+    Bench(bench::BenchArgs),
+}
+
+/// Opens the device, printing the one line that says when `auto` fell back to software.
+pub fn open_gpu(choice: AdapterChoice) -> decisionnce::Result<Gpu> {
+    let gpu = Gpu::new(choice)?;
+    if let Some(note) = gpu.fallback_note() {
+        eprintln!("note: {note}");
+    }
+    Ok(gpu)
+}
+
+fn quiet_mesa() {
+    // Mesa's software drivers complain on every start when XDG_RUNTIME_DIR is unset; give them a
+    // private directory instead. Done first thing, before any thread exists.
+    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
+        let dir = std::env::temp_dir().join(format!("decisionnce-runtime-{}", std::process::id()));
+        if std::fs::create_dir_all(&dir).is_ok() {
+            // SAFETY: single-threaded at this point.
+            unsafe { std::env::set_var("XDG_RUNTIME_DIR", &dir) };
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    quiet_mesa();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Info => info::run(cli.adapter),
+        Command::Bench(args) => bench::run(cli.adapter, args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,153 @@
+//! Generates the straight-line parts of shaders/matmul_subgroup.wgsl for one variant.
+//!
+//! The code is unrolled here rather than looped in WGSL so that every accumulator is a named
+//! register and every subgroupBroadcast takes a literal lane, which is what the SIMD compilers of
+//! CPU adapters turn into plain register shuffles.
+
+use std::fmt::Write;
+
+/// One generated program: subgroup width, register blocking, operand layouts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub(crate) struct SubgroupVariant {
+    pub lanes: u32,
+    /// vec4 registers of op(A) per lane: the tile has lanes * ra rows.
+    pub ra: u32,
+    /// vec4 column groups per lane: the tile has 4 * lanes * nb columns.
+    pub nb: u32,
+    pub trans_a: bool,
+    pub trans_b: bool,
+    /// op(A)'s contiguous dimension is a multiple of 4 (K, or M when transposed).
+    pub a_vec: bool,
+    /// op(B)'s contiguous dimension is a multiple of 4 (N, or K when transposed).
+    pub b_vec: bool,
+}
+
+const COMP: [&str; 4] = ["x", "y", "z", "w"];
+
+impl SubgroupVariant {
+    pub fn rows(&self) -> u32 {
+        self.lanes * self.ra
+    }
+    pub fn cols(&self) -> u32 {
+        4 * self.lanes * self.nb
+    }
+    /// The transposed-A vec4 layout holds 4 rows x 4 k per lane pair of quads.
+    fn a_layout_t(&self) -> bool {
+        self.trans_a && self.a_vec && self.lanes % 4 == 0
+    }
+
+    pub fn generate(&self, template: &str) -> String {
+        let (l, ra, nb) = (self.lanes, self.ra, self.nb);
+        let mut declare = String::new();
+        for r in 0..self.rows() {
+            for j in 0..nb {
+                let _ = writeln!(declare, "    var acc{r}_{j} = vec4<f32>(0.0);");
+            }
+        }
+        let mut step = String::new();
+        // op(A): lane-distributed vec4 registers av{q}.
+        for q in 0..ra {
+            if self.a_layout_t() {
+                // Lane holds rows row0 + l*q + 4*(lane/4) .. +4 at k + lane % 4.
+                let _ = writeln!(
+                    step,
+                    "        let kt{q} = k + lane % 4u;\n        var av{q} = a[(a_off + min(kt{q}, p.k - 1u) * p.m + min(row0 + {}u + 4u * (lane / 4u), p.m - 4u)) >> 2u];\n        av{q} = select(vec4<f32>(0.0), av{q}, kt{q} < p.k);",
+                    l * q
+                );
+            } else if !self.trans_a && self.a_vec {
+                let _ = writeln!(
+                    step,
+                    "        let av{q} = a[(a_off + min(row0 + lane + {}u, p.m - 1u) * p.k + k) >> 2u];",
+                    l * q
+                );
+            } else {
+                let _ = writeln!(step, "        var av{q} = vec4<f32>(0.0);");
+                let _ = writeln!(step, "        {{\n            let row = min(row0 + lane + {}u, p.m - 1u);", l * q);
+                for t in 0..4 {
+                    let idx = if self.trans_a {
+                        format!("a_off + min(k + {t}u, p.k - 1u) * p.m + row")
+                    } else {
+                        format!("a_off + row * p.k + min(k + {t}u, p.k - 1u)")
+                    };
+                    let _ = writeln!(step, "            av{q}.{} = select(0.0, a_scalar({idx}), k + {t}u < p.k);", COMP[t]);
+                }
+                step.push_str("        }\n");
+            }
+        }
+        // op(B): per column group j, four vec4 rows b{j}_{t} = op(B)[k + t, col .. col + 4].
+        for j in 0..nb {
+            let col = format!("col0 + {}u", 4 * l * j);
+            if self.trans_b && self.b_vec {
+                for u in 0..4 {
+                    let _ = writeln!(
+                        step,
+                        "        let bt{j}_{u} = b[(b_off + min({col} + {u}u, p.n - 1u) * p.k + k) >> 2u];"
+                    );
+                }
+                for t in 0..4 {
+                    let c = COMP[t];
+                    let _ = writeln!(step, "        let b{j}_{t} = vec4<f32>(bt{j}_0.{c}, bt{j}_1.{c}, bt{j}_2.{c}, bt{j}_3.{c});");
+                }
+            } else if !self.trans_b && self.b_vec {
+                for t in 0..4 {
+                    let _ = writeln!(
+                        step,
+                        "        let b{j}_{t} = select(vec4<f32>(0.0), b[(b_off + min(k + {t}u, p.k - 1u) * p.n + min({col}, p.n - 4u)) >> 2u], k + {t}u < p.k);"
+                    );
+                }
+            } else {
+                for t in 0..4 {
+                    let _ = writeln!(step, "        var b{j}_{t} = vec4<f32>(0.0);");
+                    for u in 0..4 {
+                        let idx = if self.trans_b {
+                            format!("b_off + min({col} + {u}u, p.n - 1u) * p.k + min(k + {t}u, p.k - 1u)")
+                        } else {
+                            format!("b_off + min(k + {t}u, p.k - 1u) * p.n + min({col} + {u}u, p.n - 1u)")
+                        };
+                        let _ = writeln!(step, "        b{j}_{t}.{} = select(0.0, b_scalar({idx}), k + {t}u < p.k);", COMP[u]);
+                    }
+                }
+            }
+        }
+        // Broadcast each op(A) value from the lane that holds it and accumulate.
+        for t in 0..4u32 {
+            for r in 0..self.rows() {
+                let (q, rr) = (r / l, r % l);
+                let (src, comp) = if self.a_layout_t() { (t + 4 * (rr / 4), rr % 4) } else { (rr, t) };
+                let _ = writeln!(step, "        let s{r}_{t} = vec4<f32>(subgroupBroadcast(av{q}.{}, {src}u));", COMP[comp as usize]);
+                for j in 0..nb {
+                    let _ = writeln!(step, "        acc{r}_{j} = fma(s{r}_{t}, b{j}_{t}, acc{r}_{j});");
+                }
+            }
+        }
+        let mut store = String::new();
+        for r in 0..self.rows() {
+            for j in 0..nb {
+                let _ = writeln!(store, "    store4(c_off, row0 + {r}u, col0 + {}u, acc{r}_{j});", 4 * l * j);
+            }
+        }
+        let mut code = String::with_capacity(template.len() + step.len() + declare.len() + store.len());
+        for line in template.lines() {
+            let trimmed = line.trim();
+            match trimmed {
+                "// @DECLARE" => code.push_str(&declare),
+                "// @STEP" => code.push_str(&step),
+                "// @STORE" => code.push_str(&store),
+                _ if trimmed.starts_with("const LANES:") => {
+                    let _ = writeln!(code, "const LANES: u32 = {l}u;");
+                }
+                _ if trimmed.starts_with("const ROWS:") => {
+                    let _ = writeln!(code, "const ROWS: u32 = {}u;", self.rows());
+                }
+                _ if trimmed.starts_with("const COLS:") => {
+                    let _ = writeln!(code, "const COLS: u32 = {}u;", self.cols());
+                }
+                _ => {
+                    code.push_str(line);
+                    code.push('\n');
+                }
+            }
+        }
+        code
+    }
+}

@@ -158,3 +158,62 @@ pub(crate) fn choose(
         },
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn info(name: &str, device_type: wgpu::DeviceType, backend: wgpu::Backend) -> wgpu::AdapterInfo {
+        wgpu::AdapterInfo {
+            name: name.into(),
+            vendor: 0,
+            device: 0,
+            device_type,
+            device_pci_bus_id: String::new(),
+            driver: String::new(),
+            driver_info: String::new(),
+            backend,
+            subgroup_min_size: 8,
+            subgroup_max_size: 8,
+            transient_saves_memory: None,
+            limit_bucket: None,
+        }
+    }
+
+    #[test]
+    fn parses_choices() {
+        assert_eq!(AdapterChoice::parse("AUTO").unwrap(), AdapterChoice::Auto);
+        assert_eq!(AdapterChoice::parse("gpu").unwrap(), AdapterChoice::Gpu);
+        assert_eq!(AdapterChoice::parse(" software ").unwrap(), AdapterChoice::Software);
+        let err = AdapterChoice::parse("tpu").unwrap_err().to_string();
+        assert!(err.contains("tpu") && err.contains("auto, gpu or software"), "{err}");
+    }
+
+    #[test]
+    fn auto_prefers_discrete_native_gpus_and_notes_the_fallback() {
+        use wgpu::{Backend::*, DeviceType::*};
+        let all = [
+            info("lavapipe", Cpu, Vulkan),
+            info("igpu-gl", IntegratedGpu, Gl),
+            info("dgpu", DiscreteGpu, Vulkan),
+            info("igpu", IntegratedGpu, Vulkan),
+        ];
+        assert_eq!(choose(&all, AdapterChoice::Auto).unwrap(), (2, None));
+        assert_eq!(choose(&all, AdapterChoice::Gpu).unwrap().0, 2);
+        assert_eq!(choose(&all, AdapterChoice::Software).unwrap().0, 0);
+        let soft = [info("llvmpipe-gl", Cpu, Gl), info("lavapipe", Cpu, Vulkan)];
+        let (n, note) = choose(&soft, AdapterChoice::Auto).unwrap();
+        assert_eq!(n, 1, "Vulkan before GL");
+        assert!(note.unwrap().contains("falling back to the software adapter lavapipe"));
+        let err = choose(&soft, AdapterChoice::Gpu).unwrap_err().to_string();
+        assert!(err.contains("hardware GPU") && err.contains("lavapipe"), "{err}");
+        let err = choose(&all[1..], AdapterChoice::Software).unwrap_err().to_string();
+        assert!(err.contains(SOFTWARE_ADAPTER_PACKAGES), "{err}");
+    }
+
+    #[test]
+    fn no_adapter_names_the_packages() {
+        let err = choose(&[], AdapterChoice::Auto).unwrap_err().to_string();
+        assert!(err.contains("mesa-vulkan-drivers libvulkan1"), "{err}");
+    }
+}

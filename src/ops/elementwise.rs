@@ -240,6 +240,19 @@ pub(crate) fn strided_copy(x: &Tensor, out_shape: &[usize], strides: &[usize], a
 }
 
 impl Tensor {
+    /// Overwrites this tensor's values with `src`'s (same shape), in place and off the tape: how
+    /// optimisers write updated parameters back.
+    pub fn assign_(&self, src: &Tensor) -> Result<()> {
+        if src.shape() != self.shape() {
+            return Err(Error::shape("assign_", format!("cannot write {:?} into {:?}", src.shape(), self.shape())));
+        }
+        if src.same_storage(self) {
+            return Ok(());
+        }
+        let groups = grid_1d(self.numel(), WG);
+        launch("unary_forward", Params::new(self.numel(), 0, groups), src, None, self, groups)
+    }
+
     /// Applies a unary map, recording its backward.
     pub fn unary(&self, op: Unary) -> Result<Tensor> {
         let out = unary_raw(self, op)?;

@@ -2,5 +2,9 @@
 //! without a GPU). One binary, one device: pipelines compile once for all tests.
 
 mod common;
+mod device;
+mod autograd;
+mod elementwise;
 mod matmul;
+mod reduce_shape;
 mod smoke;

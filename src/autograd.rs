@@ -125,8 +125,7 @@ fn accumulate(slot: &mut Option<Tensor>, g: Tensor) -> Result<()> {
 pub(crate) fn backward(root: &Tensor, grad: Tensor) -> Result<()> {
     let Some(root_meta) = root.meta().cloned() else {
         return Err(Error::Autograd(
-            "backward() on a tensor that does not require grad (no parameter contributed to it)"
-                .into(),
+            "backward() on a tensor that does not require grad (no parameter contributed to it)".into(),
         ));
     };
     let _no_grad = no_grad();
@@ -139,14 +138,12 @@ pub(crate) fn backward(root: &Tensor, grad: Tensor) -> Result<()> {
             accumulate(&mut slot, g)?;
             continue;
         };
-        let closure = node.backward.lock().unwrap_or_else(|e| e.into_inner()).take().ok_or_else(
-            || {
-                Error::Autograd(format!(
-                    "backward through '{}' a second time: its saved tensors were already released",
-                    node.name
-                ))
-            },
-        )?;
+        let closure = node.backward.lock().unwrap_or_else(|e| e.into_inner()).take().ok_or_else(|| {
+            Error::Autograd(format!(
+                "backward through '{}' a second time: its saved tensors were already released",
+                node.name
+            ))
+        })?;
         let needs: Vec<bool> = node.inputs.iter().map(Option::is_some).collect();
         let input_grads = closure(&g, &needs)?; // the closure and what it saved drop here
         drop(g);

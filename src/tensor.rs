@@ -186,7 +186,10 @@ impl Tensor {
     /// The single value of a one-element tensor.
     pub fn item(&self) -> Result<f32> {
         if self.numel() != 1 {
-            return Err(Error::shape("item", format!("needs one element, tensor has shape {:?}", self.shape)));
+            return Err(Error::shape(
+                "item",
+                format!("needs one element, tensor has shape {:?}", self.shape),
+            ));
         }
         Ok(self.to_vec()?[0])
     }
@@ -196,7 +199,12 @@ impl Tensor {
         if numel(shape) != self.numel() {
             return Err(Error::shape(
                 "reshape",
-                format!("cannot view {:?} ({} elements) as {shape:?} ({} elements)", self.shape, self.numel(), numel(shape)),
+                format!(
+                    "cannot view {:?} ({} elements) as {shape:?} ({} elements)",
+                    self.shape,
+                    self.numel(),
+                    numel(shape)
+                ),
             ));
         }
         let from = self.shape.to_vec();

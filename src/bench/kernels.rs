@@ -45,7 +45,12 @@ impl MatmulShape {
 }
 
 /// Times one matmul (forward only) on `kernel` (the adapter's default when `None`).
-pub fn matmul(gpu: &Gpu, s: MatmulShape, kernel: Option<MatmulKernel>, cfg: BenchConfig) -> Result<BenchResult> {
+pub fn matmul(
+    gpu: &Gpu,
+    s: MatmulShape,
+    kernel: Option<MatmulKernel>,
+    cfg: BenchConfig,
+) -> Result<BenchResult> {
     let kernel = kernel.unwrap_or_else(|| MatmulKernel::for_gpu(gpu));
     let a_shape = if s.opts.trans_a { [s.batch, s.k, s.m] } else { [s.batch, s.m, s.k] };
     let b_shape = if s.opts.trans_b { [s.batch, s.n, s.k] } else { [s.batch, s.k, s.n] };

@@ -73,7 +73,10 @@ impl BenchResult {
             self.median_ms,
             self.min_ms,
             self.runs,
-            match self.timing { Timing::GpuTimestamps => "GPU timestamps", Timing::Wall => "wall clock" }
+            match self.timing {
+                Timing::GpuTimestamps => "GPU timestamps",
+                Timing::Wall => "wall clock",
+            }
         )
     }
 }

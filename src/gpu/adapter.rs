@@ -91,10 +91,7 @@ pub fn describe(info: &wgpu::AdapterInfo) -> String {
     } else {
         format!("{} ({})", info.driver, info.driver_info)
     };
-    format!(
-        "{} [{:?}, {:?}, driver {}]",
-        info.name, info.backend, info.device_type, driver
-    )
+    format!("{} [{:?}, {:?}, driver {}]", info.name, info.backend, info.device_type, driver)
 }
 
 /// Every adapter wgpu can see on this machine.
@@ -104,10 +101,7 @@ pub fn enumerate(instance: &wgpu::Instance) -> Vec<wgpu::Adapter> {
 
 /// Picks the adapter for `choice` from `adapters`. Returns the index and, when `Auto` fell back to
 /// the software adapter, a note saying so.
-pub(crate) fn choose(
-    infos: &[wgpu::AdapterInfo],
-    choice: AdapterChoice,
-) -> Result<(usize, Option<String>)> {
+pub(crate) fn choose(infos: &[wgpu::AdapterInfo], choice: AdapterChoice) -> Result<(usize, Option<String>)> {
     let found = || {
         if infos.is_empty() {
             String::from("none")
@@ -122,12 +116,7 @@ pub(crate) fn choose(
         )));
     }
     let best = |pred: &dyn Fn(&wgpu::AdapterInfo) -> bool| {
-        infos
-            .iter()
-            .enumerate()
-            .filter(|(_, i)| pred(i))
-            .max_by_key(|(_, i)| rank(i))
-            .map(|(n, _)| n)
+        infos.iter().enumerate().filter(|(_, i)| pred(i)).max_by_key(|(_, i)| rank(i)).map(|(n, _)| n)
     };
     let hardware = best(&|i| !is_software(i));
     let software = best(&is_software);

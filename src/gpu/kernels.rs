@@ -29,18 +29,13 @@ pub struct Kernel {
 }
 
 /// Parses and validates WGSL with naga; returns the module and its validation info.
-pub fn parse_and_validate(
-    key: &str,
-    code: &str,
-) -> Result<(naga::Module, naga::valid::ModuleInfo)> {
+pub fn parse_and_validate(key: &str, code: &str) -> Result<(naga::Module, naga::valid::ModuleInfo)> {
     let module = naga::front::wgsl::parse_str(code)
         .map_err(|e| Error::Gpu(format!("shader {key}: {}", e.emit_to_string(code))))?;
-    let info = naga::valid::Validator::new(
-        naga::valid::ValidationFlags::all(),
-        naga::valid::Capabilities::all(),
-    )
-    .validate(&module)
-    .map_err(|e| Error::Gpu(format!("shader {key}: {}", e.emit_to_string(code))))?;
+    let info =
+        naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::all())
+            .validate(&module)
+            .map_err(|e| Error::Gpu(format!("shader {key}: {}", e.emit_to_string(code))))?;
     Ok((module, info))
 }
 
@@ -66,11 +61,7 @@ fn used_bindings(key: &str, code: &str, entry: &str) -> Result<Vec<u32>> {
     Ok(bindings)
 }
 
-pub(crate) fn compile(
-    device: &wgpu::Device,
-    source: &ShaderSource,
-    entry: &str,
-) -> Result<Kernel> {
+pub(crate) fn compile(device: &wgpu::Device, source: &ShaderSource, entry: &str) -> Result<Kernel> {
     let bindings = used_bindings(&source.key, &source.code, entry)?;
     let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
         label: Some(&source.key),

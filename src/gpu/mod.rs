@@ -155,11 +155,8 @@ impl Gpu {
 
     /// A buffer of at least `bytes` bytes from the pool, checked against the binding limit.
     pub(crate) fn alloc(&self, bytes: u64, what: &dyn Fn() -> String) -> Result<PooledBuffer> {
-        let limit = self
-            .shared
-            .limits
-            .max_storage_buffer_binding_size
-            .min(self.shared.limits.max_buffer_size);
+        let limit =
+            self.shared.limits.max_storage_buffer_binding_size.min(self.shared.limits.max_buffer_size);
         if bytes > limit {
             return Err(Error::TooLarge { what: what(), bytes, limit });
         }
@@ -262,8 +259,7 @@ impl Gpu {
         }
         staging.unmap();
         let mut rec = lock(&self.shared.recorder);
-        rec.encoder_outside_pass(&self.shared.device)
-            .copy_buffer_to_buffer(&staging, 0, dst, 0, size);
+        rec.encoder_outside_pass(&self.shared.device).copy_buffer_to_buffer(&staging, 0, dst, 0, size);
         Ok(())
     }
 
@@ -281,8 +277,7 @@ impl Gpu {
         });
         {
             let mut rec = lock(&self.shared.recorder);
-            rec.encoder_outside_pass(&self.shared.device)
-                .copy_buffer_to_buffer(src, 0, &readback, 0, size);
+            rec.encoder_outside_pass(&self.shared.device).copy_buffer_to_buffer(src, 0, &readback, 0, size);
             rec.flush(&self.shared.queue);
         }
         self.map_and_read(&readback, bytes)
@@ -301,9 +296,8 @@ impl Gpu {
         rx.recv()
             .map_err(|_| Error::Gpu("buffer map callback never ran".into()))?
             .map_err(|e| Error::Gpu(format!("mapping a readback buffer: {e}")))?;
-        let view = readback
-            .get_mapped_range(..)
-            .map_err(|e| Error::Gpu(format!("reading a mapped buffer: {e}")))?;
+        let view =
+            readback.get_mapped_range(..).map_err(|e| Error::Gpu(format!("reading a mapped buffer: {e}")))?;
         let out = view[..bytes as usize].to_vec();
         drop(view);
         readback.unmap();
@@ -313,11 +307,7 @@ impl Gpu {
     /// Runs `region` `reps` times, each inside its own timestamped compute pass, and returns the
     /// GPU time of each repetition in milliseconds. `None` when the adapter has no timestamp
     /// queries or the region recorded something other than dispatches (then time it on the host).
-    pub fn time_region(
-        &self,
-        reps: u32,
-        mut region: impl FnMut() -> Result<()>,
-    ) -> Result<Option<Vec<f64>>> {
+    pub fn time_region(&self, reps: u32, mut region: impl FnMut() -> Result<()>) -> Result<Option<Vec<f64>>> {
         if !self.has_timestamps() || reps == 0 {
             return Ok(None);
         }
@@ -351,12 +341,7 @@ impl Gpu {
         }
         let ticks: &[u64] = bytemuck::cast_slice(&raw);
         let period_ns = self.shared.queue.get_timestamp_period() as f64;
-        Ok(Some(
-            ticks
-                .chunks_exact(2)
-                .map(|t| t[1].saturating_sub(t[0]) as f64 * period_ns * 1e-6)
-                .collect(),
-        ))
+        Ok(Some(ticks.chunks_exact(2).map(|t| t[1].saturating_sub(t[0]) as f64 * period_ns * 1e-6).collect()))
     }
 }
 

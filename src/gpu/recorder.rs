@@ -66,10 +66,7 @@ impl Recorder {
     }
 
     /// The encoder with no compute pass open, for copies and query resolves.
-    pub(crate) fn encoder_outside_pass(
-        &mut self,
-        device: &wgpu::Device,
-    ) -> &mut wgpu::CommandEncoder {
+    pub(crate) fn encoder_outside_pass(&mut self, device: &wgpu::Device) -> &mut wgpu::CommandEncoder {
         self.end_pass();
         self.encoder(device)
     }
@@ -110,10 +107,7 @@ impl Recorder {
                 end_of_pass_write_index: Some(*e),
             });
             let pass = encoder
-                .begin_compute_pass(&wgpu::ComputePassDescriptor {
-                    label: Some("kernels"),
-                    timestamp_writes,
-                })
+                .begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("kernels"), timestamp_writes })
                 .forget_lifetime();
             self.pass = Some(pass);
         }

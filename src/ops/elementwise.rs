@@ -57,7 +57,10 @@ pub enum Unary {
     Abs,
     Square,
     /// `scale * x + shift`
-    Affine { scale: f32, shift: f32 },
+    Affine {
+        scale: f32,
+        shift: f32,
+    },
     Recip,
     /// `x ^ p`
     Pow(f32),
@@ -200,7 +203,10 @@ fn set_strides(p: &mut Params, op: &'static str, out: &[usize], sa: &[usize], sb
         dims.push((out[d], sa[d], sb[d]));
     }
     if dims.len() > MAX_RANK {
-        return Err(Error::invalid(op, format!("at most {MAX_RANK} non-mergeable dimensions, shape {out:?}")));
+        return Err(Error::invalid(
+            op,
+            format!("at most {MAX_RANK} non-mergeable dimensions, shape {out:?}"),
+        ));
     }
     p.rank = dims.len() as u32;
     for (d, (size, a, b)) in dims.into_iter().enumerate() {
@@ -244,7 +250,10 @@ impl Tensor {
     /// optimisers write updated parameters back.
     pub fn assign_(&self, src: &Tensor) -> Result<()> {
         if src.shape() != self.shape() {
-            return Err(Error::shape("assign_", format!("cannot write {:?} into {:?}", src.shape(), self.shape())));
+            return Err(Error::shape(
+                "assign_",
+                format!("cannot write {:?} into {:?}", src.shape(), self.shape()),
+            ));
         }
         if src.same_storage(self) {
             return Ok(());

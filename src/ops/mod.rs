@@ -24,9 +24,8 @@ pub const SHADER_FILES: &[(&str, &str)] = &[
 pub(crate) fn shader(name: &'static str) -> &'static ShaderSource {
     use std::sync::OnceLock;
     static SOURCES: OnceLock<Vec<ShaderSource>> = OnceLock::new();
-    let all = SOURCES.get_or_init(|| {
-        SHADER_FILES.iter().map(|(n, code)| ShaderSource::new(*n, *code)).collect()
-    });
+    let all =
+        SOURCES.get_or_init(|| SHADER_FILES.iter().map(|(n, code)| ShaderSource::new(*n, *code)).collect());
     all.iter().find(|s| s.key == name).expect("shader name is one of SHADER_FILES")
 }
 

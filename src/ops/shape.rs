@@ -40,7 +40,10 @@ impl Tensor {
     pub fn expand(&self, shape: &[usize]) -> Result<Tensor> {
         let target = broadcast_shape("expand", self.shape(), shape)?;
         if target != shape {
-            return Err(Error::shape("expand", format!("{:?} cannot be broadcast to {shape:?}", self.shape())));
+            return Err(Error::shape(
+                "expand",
+                format!("{:?} cannot be broadcast to {shape:?}", self.shape()),
+            ));
         }
         let strides = broadcast_strides(self.shape(), shape);
         let out = strided_copy(self, shape, &strides, 1.0)?;

@@ -68,7 +68,11 @@ fn saved_activations_are_released_during_backward() {
     // Forward holds `depth` saved activations; backward frees each as it goes, so the peak stays
     // near the forward footprint plus a couple of gradient buffers, never twice the graph.
     assert!(after_forward >= depth as u64 * act, "forward keeps its activations: {after_forward}");
-    assert!(stats.peak_live_bytes <= after_forward + 3 * act, "peak {} vs forward {after_forward}", stats.peak_live_bytes);
+    assert!(
+        stats.peak_live_bytes <= after_forward + 3 * act,
+        "peak {} vs forward {after_forward}",
+        stats.peak_live_bytes
+    );
     drop(loss);
     let w_grad = w.grad().unwrap();
     assert_eq!(w_grad.shape(), &[n]);

@@ -47,15 +47,15 @@ pub fn check_gradients(
     tol: f32,
 ) {
     let g = gpu();
-    let params: Vec<Tensor> =
-        inputs.iter().map(|(d, s)| Tensor::parameter(&g, d, s).unwrap()).collect();
+    let params: Vec<Tensor> = inputs.iter().map(|(d, s)| Tensor::parameter(&g, d, s).unwrap()).collect();
     let out = f(&params).unwrap();
     let weights = random(99, out.numel(), -1.0, 1.0);
     let w = Tensor::from_slice(&g, &weights, out.shape()).unwrap();
     out.mul(&w).unwrap().sum_all().unwrap().backward().unwrap();
     let eval = |values: &[Vec<f32>]| -> f64 {
         let _ng = decisionnce::no_grad();
-        let ts: Vec<Tensor> = values.iter().zip(inputs).map(|(v, (_, s))| Tensor::from_slice(&g, v, s).unwrap()).collect();
+        let ts: Vec<Tensor> =
+            values.iter().zip(inputs).map(|(v, (_, s))| Tensor::from_slice(&g, v, s).unwrap()).collect();
         let y = f(&ts).unwrap().to_vec().unwrap();
         y.iter().zip(&weights).map(|(a, b)| *a as f64 * *b as f64).sum()
     };
@@ -71,11 +71,7 @@ pub fn check_gradients(
             values[i][e] = x0;
             let numeric = ((up - down) / (2.0 * h as f64)) as f32;
             let err = (analytic[e] - numeric).abs() / (tol + tol * numeric.abs());
-            assert!(
-                err <= 1.0,
-                "{name}: d/d input{i}[{e}] analytic {} vs numeric {numeric}",
-                analytic[e]
-            );
+            assert!(err <= 1.0, "{name}: d/d input{i}[{e}] analytic {} vs numeric {numeric}", analytic[e]);
         }
     }
 }

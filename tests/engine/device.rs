@@ -23,12 +23,17 @@ fn bench_harness_reports_positive_times_and_json() {
     let g = gpu();
     let a = upload(&random(1, 64 * 64, -1.0, 1.0), &[64, 64]);
     let cfg = BenchConfig { warmup: 1, runs: 3, wall_clock: false };
-    let r = measure(&g, "matmul", "64x64x64", Some(2.0 * 64f64.powi(3)), None, cfg, || a.matmul(&a).map(drop)).unwrap();
+    let r =
+        measure(&g, "matmul", "64x64x64", Some(2.0 * 64f64.powi(3)), None, cfg, || a.matmul(&a).map(drop))
+            .unwrap();
     assert!(r.median_ms > 0.0 && r.min_ms <= r.median_ms);
     let v: serde_json::Value = serde_json::from_str(&r.to_json()).unwrap();
     for key in ["kernel", "shape", "median_ms", "gflops", "adapter"] {
         assert!(v.get(key).is_some(), "missing {key} in {v}");
     }
-    let wall = measure(&g, "matmul", "64", None, Some(1.0), BenchConfig { wall_clock: true, ..cfg }, || a.matmul(&a).map(drop)).unwrap();
+    let wall = measure(&g, "matmul", "64", None, Some(1.0), BenchConfig { wall_clock: true, ..cfg }, || {
+        a.matmul(&a).map(drop)
+    })
+    .unwrap();
     assert!(wall.gbps().unwrap() > 0.0);
 }

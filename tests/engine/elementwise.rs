@@ -61,7 +61,9 @@ fn binary_broadcasting_matches_reference() {
         (&[17, 33], &[17, 1]),
         (&[257, 3], &[1]),
     ];
-    for op in [Binary::Add, Binary::Sub, Binary::Mul, Binary::Div, Binary::Max, Binary::Min, Binary::GreaterEq] {
+    for op in
+        [Binary::Add, Binary::Sub, Binary::Mul, Binary::Div, Binary::Max, Binary::Min, Binary::GreaterEq]
+    {
         for (sa, sb) in cases {
             let a = random(1, sa.iter().product(), -2.0, 2.0);
             let b: Vec<f32> = random(2, sb.iter().product(), 0.5, 2.0);
@@ -86,7 +88,10 @@ fn binary_backward_reduces_over_broadcast_dims() {
         );
         check_gradients(
             &format!("{op:?} channel bias"),
-            &[(random(3, 2 * 3 * 2 * 2, -2.0, 2.0), vec![2, 3, 2, 2]), (random(4, 3, 0.5, 2.0), vec![1, 3, 1, 1])],
+            &[
+                (random(3, 2 * 3 * 2 * 2, -2.0, 2.0), vec![2, 3, 2, 2]),
+                (random(4, 3, 0.5, 2.0), vec![1, 3, 1, 1]),
+            ],
             &|t| t[0].binary(&t[1], op),
             1e-3,
             1e-2,
@@ -105,7 +110,13 @@ fn scalar_ops_and_fill() {
     let x = random(5, 100, -1.0, 1.0);
     let t = upload(&x, &[10, 10]);
     let want: Vec<f32> = x.iter().map(|v| 3.0 * v + 0.5).collect();
-    assert_close("scale+shift", &t.scale(3.0).unwrap().add_scalar(0.5).unwrap().to_vec().unwrap(), &want, 1e-6, 1e-6);
+    assert_close(
+        "scale+shift",
+        &t.scale(3.0).unwrap().add_scalar(0.5).unwrap().to_vec().unwrap(),
+        &want,
+        1e-6,
+        1e-6,
+    );
     let f = Tensor::full(&gpu(), &[3, 33], -2.5).unwrap();
     assert_eq!(f.to_vec().unwrap(), vec![-2.5; 99]);
     f.fill_(4.0).unwrap();

@@ -1,9 +1,9 @@
 //! Engine tests on whatever adapter `DECISIONNCE_ADAPTER` picks (the software adapter on a machine
 //! without a GPU). One binary, one device: pipelines compile once for all tests.
 
+mod autograd;
 mod common;
 mod device;
-mod autograd;
 mod elementwise;
 mod matmul;
 mod reduce_shape;

@@ -10,7 +10,15 @@ fn kernels() -> Vec<MatmulKernel> {
         .collect()
 }
 
-fn check(batch: usize, m: usize, n: usize, k: usize, opts: MatmulOptions, kernel: MatmulKernel, shared_b: bool) {
+fn check(
+    batch: usize,
+    m: usize,
+    n: usize,
+    k: usize,
+    opts: MatmulOptions,
+    kernel: MatmulKernel,
+    shared_b: bool,
+) {
     let a_shape = if opts.trans_a { vec![batch, k, m] } else { vec![batch, m, k] };
     let b_shape: Vec<usize> = match (opts.trans_b, shared_b) {
         (true, true) => vec![n, k],
@@ -43,7 +51,16 @@ const ALL_OPTS: [MatmulOptions; 4] = [
 
 #[test]
 fn awkward_shapes_every_kernel_and_transpose() {
-    let shapes = [(1, 1, 1), (3, 5, 7), (17, 33, 9), (33, 17, 64), (64, 64, 64), (1, 257, 3), (257, 1, 33), (20, 36, 44)];
+    let shapes = [
+        (1, 1, 1),
+        (3, 5, 7),
+        (17, 33, 9),
+        (33, 17, 64),
+        (64, 64, 64),
+        (1, 257, 3),
+        (257, 1, 33),
+        (20, 36, 44),
+    ];
     for kernel in kernels() {
         for opts in ALL_OPTS {
             for &(m, n, k) in &shapes {

@@ -38,8 +38,20 @@ fn full_sum_of_a_large_tensor() {
 
 #[test]
 fn reductions_backward() {
-    check_gradients("sum axis 1", &[(random(1, 24, -1.0, 1.0), vec![2, 3, 4])], &|t| t[0].sum(1, false), 1e-2, 1e-2);
-    check_gradients("mean axis -1", &[(random(2, 24, -1.0, 1.0), vec![2, 3, 4])], &|t| t[0].mean(-1, true), 1e-2, 1e-2);
+    check_gradients(
+        "sum axis 1",
+        &[(random(1, 24, -1.0, 1.0), vec![2, 3, 4])],
+        &|t| t[0].sum(1, false),
+        1e-2,
+        1e-2,
+    );
+    check_gradients(
+        "mean axis -1",
+        &[(random(2, 24, -1.0, 1.0), vec![2, 3, 4])],
+        &|t| t[0].mean(-1, true),
+        1e-2,
+        1e-2,
+    );
     check_gradients("sum all", &[(random(3, 7, -1.0, 1.0), vec![7])], &|t| t[0].sum_all(), 1e-2, 1e-2);
 }
 
@@ -67,9 +79,27 @@ fn permute_transpose_expand() {
 
 #[test]
 fn layout_ops_backward() {
-    check_gradients("permute", &[(random(6, 24, -1.0, 1.0), vec![2, 3, 4])], &|t| t[0].permute(&[2, 0, 1]), 1e-2, 1e-2);
-    check_gradients("expand", &[(random(7, 3, -1.0, 1.0), vec![3, 1])], &|t| t[0].expand(&[2, 3, 4]), 1e-2, 1e-2);
-    check_gradients("reshape", &[(random(8, 6, -1.0, 1.0), vec![2, 3])], &|t| t[0].reshape(&[3, 2]), 1e-2, 1e-2);
+    check_gradients(
+        "permute",
+        &[(random(6, 24, -1.0, 1.0), vec![2, 3, 4])],
+        &|t| t[0].permute(&[2, 0, 1]),
+        1e-2,
+        1e-2,
+    );
+    check_gradients(
+        "expand",
+        &[(random(7, 3, -1.0, 1.0), vec![3, 1])],
+        &|t| t[0].expand(&[2, 3, 4]),
+        1e-2,
+        1e-2,
+    );
+    check_gradients(
+        "reshape",
+        &[(random(8, 6, -1.0, 1.0), vec![2, 3])],
+        &|t| t[0].reshape(&[3, 2]),
+        1e-2,
+        1e-2,
+    );
     check_gradients(
         "sum_to_shape",
         &[(random(9, 2 * 3 * 4, -1.0, 1.0), vec![2, 3, 4])],

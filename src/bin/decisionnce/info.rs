@@ -38,7 +38,11 @@ pub fn run(choice: AdapterChoice) -> Result<()> {
     );
     println!("  max_compute_workgroups_per_dim    {}", l.max_compute_workgroups_per_dimension);
     println!("  max_storage_buffers_per_stage     {}", l.max_storage_buffers_per_shader_stage);
-    println!("  min_subgroup_size..max            {}..{}", gpu.adapter_info().subgroup_min_size, gpu.adapter_info().subgroup_max_size);
+    println!(
+        "  min_subgroup_size..max            {}..{}",
+        gpu.adapter_info().subgroup_min_size,
+        gpu.adapter_info().subgroup_max_size
+    );
     println!("matmul kernel: {}", MatmulKernel::for_gpu(&gpu).name());
     Ok(())
 }

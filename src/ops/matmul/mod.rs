@@ -12,11 +12,11 @@
 mod subgroup;
 
 use super::shader;
-use subgroup::SubgroupVariant;
 use crate::error::{Error, Result};
 use crate::gpu::{Gpu, ShaderSource};
 use crate::tensor::{Tensor, numel};
 use std::sync::OnceLock;
+use subgroup::SubgroupVariant;
 
 /// Which matmul kernel family runs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -47,7 +47,8 @@ impl MatmulKernel {
     /// The kernel for this adapter (the environment override first).
     pub fn for_gpu(gpu: &Gpu) -> Self {
         static OVERRIDE: OnceLock<Option<MatmulKernel>> = OnceLock::new();
-        let forced = *OVERRIDE.get_or_init(|| std::env::var(Self::ENV).ok().and_then(|v| Self::parse(&v).ok()));
+        let forced =
+            *OVERRIDE.get_or_init(|| std::env::var(Self::ENV).ok().and_then(|v| Self::parse(&v).ok()));
         let default = if !gpu.is_software() {
             Self::Tiled
         } else if subgroup_lanes(gpu).is_some() {
@@ -206,7 +207,13 @@ pub fn all_variants() -> Vec<ShaderSource> {
     }
     for kernel in [MatmulKernel::RegBlock, MatmulKernel::Tiled] {
         for bits in 0..16u8 {
-            let v = Variant { kernel, trans_a: bits & 1 != 0, trans_b: bits & 2 != 0, a_vec: bits & 4 != 0, b_vec: bits & 8 != 0 };
+            let v = Variant {
+                kernel,
+                trans_a: bits & 1 != 0,
+                trans_b: bits & 2 != 0,
+                a_vec: bits & 4 != 0,
+                b_vec: bits & 8 != 0,
+            };
             if kernel == MatmulKernel::Tiled && (v.a_vec || v.b_vec) {
                 continue;
             }
@@ -248,7 +255,13 @@ pub(crate) struct Problem {
 }
 
 /// Records one matmul launch writing a fresh [batch * m * n] tensor.
-pub(crate) fn matmul_raw(a: &Tensor, b: &Tensor, pr: Problem, kernel: MatmulKernel, alpha: f32) -> Result<Tensor> {
+pub(crate) fn matmul_raw(
+    a: &Tensor,
+    b: &Tensor,
+    pr: Problem,
+    kernel: MatmulKernel,
+    alpha: f32,
+) -> Result<Tensor> {
     let gpu = a.gpu();
     let out = Tensor::empty(gpu, &[pr.batch, pr.m, pr.n])?;
     if pr.m == 0 || pr.n == 0 || pr.batch == 0 {
@@ -292,7 +305,11 @@ pub(crate) fn matmul_raw(a: &Tensor, b: &Tensor, pr: Problem, kernel: MatmulKern
         MatmulKernel::Tiled => [pr.n.div_ceil(64) as u32, pr.m.div_ceil(64) as u32, pr.batch as u32],
         MatmulKernel::Subgroup => {
             let sv = sg_variant(v, lanes);
-            [pr.n.div_ceil(sv.cols() as usize) as u32, pr.m.div_ceil(sv.rows() as usize) as u32, pr.batch as u32]
+            [
+                pr.n.div_ceil(sv.cols() as usize) as u32,
+                pr.m.div_ceil(sv.rows() as usize) as u32,
+                pr.batch as u32,
+            ]
         }
     };
     gpu.dispatch(&k, bytemuck::bytes_of(&params), &[a.bind(1), b.bind(2), out.bind(3)], groups)?;
@@ -376,13 +393,21 @@ impl Tensor {
                 let t = |x: bool, y: bool| MatmulOptions { trans_a: x, trans_b: y };
                 // dop(A) = dC op(B)^T and dop(B) = op(A)^T dC, written back in storage layout.
                 let ga = if needs[0] {
-                    let full = if ta { b.matmul_with(g, t(tb, true), kernel)? } else { g.matmul_with(&b, t(false, !tb), kernel)? };
+                    let full = if ta {
+                        b.matmul_with(g, t(tb, true), kernel)?
+                    } else {
+                        g.matmul_with(&b, t(false, !tb), kernel)?
+                    };
                     Some(if a.rank() < full.rank() { full.sum_to_shape(a.shape())? } else { full })
                 } else {
                     None
                 };
                 let gb = if needs[1] {
-                    let full = if tb { g.matmul_with(&a, t(true, ta), kernel)? } else { a.matmul_with(g, t(!ta, false), kernel)? };
+                    let full = if tb {
+                        g.matmul_with(&a, t(true, ta), kernel)?
+                    } else {
+                        a.matmul_with(g, t(!ta, false), kernel)?
+                    };
                     Some(if b.rank() < full.rank() { full.sum_to_shape(b.shape())? } else { full })
                 } else {
                     None
@@ -396,7 +421,17 @@ impl Tensor {
 /// Plain-CPU reference: C[batch] = op(A) op(B), accumulated in f64.
 pub mod cpu {
     #[allow(clippy::too_many_arguments)]
-    pub fn matmul(a: &[f32], b: &[f32], batch: usize, m: usize, n: usize, k: usize, trans_a: bool, trans_b: bool, broadcast_b: bool) -> Vec<f32> {
+    pub fn matmul(
+        a: &[f32],
+        b: &[f32],
+        batch: usize,
+        m: usize,
+        n: usize,
+        k: usize,
+        trans_a: bool,
+        trans_b: bool,
+        broadcast_b: bool,
+    ) -> Vec<f32> {
         let mut c = vec![0.0f32; batch * m * n];
         for z in 0..batch {
             let ao = z * m * k;

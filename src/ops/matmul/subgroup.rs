@@ -62,14 +62,22 @@ impl SubgroupVariant {
                 );
             } else {
                 let _ = writeln!(step, "        var av{q} = vec4<f32>(0.0);");
-                let _ = writeln!(step, "        {{\n            let row = min(row0 + lane + {}u, p.m - 1u);", l * q);
+                let _ = writeln!(
+                    step,
+                    "        {{\n            let row = min(row0 + lane + {}u, p.m - 1u);",
+                    l * q
+                );
                 for t in 0..4 {
                     let idx = if self.trans_a {
                         format!("a_off + min(k + {t}u, p.k - 1u) * p.m + row")
                     } else {
                         format!("a_off + row * p.k + min(k + {t}u, p.k - 1u)")
                     };
-                    let _ = writeln!(step, "            av{q}.{} = select(0.0, a_scalar({idx}), k + {t}u < p.k);", COMP[t]);
+                    let _ = writeln!(
+                        step,
+                        "            av{q}.{} = select(0.0, a_scalar({idx}), k + {t}u < p.k);",
+                        COMP[t]
+                    );
                 }
                 step.push_str("        }\n");
             }
@@ -86,7 +94,10 @@ impl SubgroupVariant {
                 }
                 for t in 0..4 {
                     let c = COMP[t];
-                    let _ = writeln!(step, "        let b{j}_{t} = vec4<f32>(bt{j}_0.{c}, bt{j}_1.{c}, bt{j}_2.{c}, bt{j}_3.{c});");
+                    let _ = writeln!(
+                        step,
+                        "        let b{j}_{t} = vec4<f32>(bt{j}_0.{c}, bt{j}_1.{c}, bt{j}_2.{c}, bt{j}_3.{c});"
+                    );
                 }
             } else if !self.trans_b && self.b_vec {
                 for t in 0..4 {
@@ -104,7 +115,11 @@ impl SubgroupVariant {
                         } else {
                             format!("b_off + min(k + {t}u, p.k - 1u) * p.n + min({col} + {u}u, p.n - 1u)")
                         };
-                        let _ = writeln!(step, "        b{j}_{t}.{} = select(0.0, b_scalar({idx}), k + {t}u < p.k);", COMP[u]);
+                        let _ = writeln!(
+                            step,
+                            "        b{j}_{t}.{} = select(0.0, b_scalar({idx}), k + {t}u < p.k);",
+                            COMP[u]
+                        );
                     }
                 }
             }
@@ -114,7 +129,11 @@ impl SubgroupVariant {
             for r in 0..self.rows() {
                 let (q, rr) = (r / l, r % l);
                 let (src, comp) = if self.a_layout_t() { (t + 4 * (rr / 4), rr % 4) } else { (rr, t) };
-                let _ = writeln!(step, "        let s{r}_{t} = vec4<f32>(subgroupBroadcast(av{q}.{}, {src}u));", COMP[comp as usize]);
+                let _ = writeln!(
+                    step,
+                    "        let s{r}_{t} = vec4<f32>(subgroupBroadcast(av{q}.{}, {src}u));",
+                    COMP[comp as usize]
+                );
                 for j in 0..nb {
                     let _ = writeln!(step, "        acc{r}_{j} = fma(s{r}_{t}, b{j}_{t}, acc{r}_{j});");
                 }

@@ -1,0 +1,57 @@
+//! The `decisionnce` binary: info, bench output format, and errors as exit status 1.
+
+use std::process::Command;
+
+fn run(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_decisionnce")).args(args).output().expect("binary runs")
+}
+
+#[test]
+fn info_lists_adapters_features_and_limits() {
+    let out = run(&["info"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout);
+    for needle in [
+        "adapters found",
+        "chosen",
+        "SHADER_F16",
+        "SUBGROUP",
+        "TIMESTAMP_QUERY",
+        "max_storage_buffer_binding_size",
+    ] {
+        assert!(text.contains(needle), "missing {needle} in:\n{text}");
+    }
+}
+
+#[test]
+fn bench_matmul_json_has_the_documented_fields() {
+    let out = run(&[
+        "bench", "matmul", "--m", "33", "--n", "17", "--k", "9", "--runs", "2", "--warmup", "1", "--json",
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let line = String::from_utf8_lossy(&out.stdout);
+    let v: serde_json::Value = serde_json::from_str(line.trim()).expect("one JSON object");
+    assert_eq!(v["kernel"].as_str().unwrap().split('/').next(), Some("matmul"));
+    assert_eq!(v["shape"], "33x17x9 nn");
+    assert!(v["median_ms"].as_f64().unwrap() > 0.0);
+    assert!(v["gflops"].as_f64().unwrap() > 0.0);
+    assert!(v["adapter"].is_string());
+}
+
+#[test]
+fn bench_dispatch_reports_overhead() {
+    let out = run(&["bench", "dispatch", "--count", "50", "--json"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap();
+    assert!(v["record_us_per_dispatch"].as_f64().unwrap() > 0.0);
+}
+
+#[test]
+fn bad_input_is_an_error_with_status_1() {
+    let out = run(&["bench", "matmul", "--m", "4"]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--m, --n, --k"));
+    let out = run(&["--adapter", "tpu", "info"]);
+    assert_ne!(out.status.code(), Some(0));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("tpu"));
+}

@@ -20,6 +20,7 @@ pub mod error;
 pub mod gpu;
 pub mod ops;
 pub mod tensor;
+pub mod train;
 
 pub use autograd::{is_grad_enabled, no_grad};
 pub use error::{Error, Result};

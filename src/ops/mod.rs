@@ -18,10 +18,11 @@ pub const SHADER_FILES: &[(&str, &str)] = &[
     ("matmul_regblock", include_str!("../../shaders/matmul_regblock.wgsl")),
     ("matmul_tiled", include_str!("../../shaders/matmul_tiled.wgsl")),
     ("matmul_subgroup", include_str!("../../shaders/matmul_subgroup.wgsl")),
+    ("optim", include_str!("../../shaders/optim.wgsl")),
 ];
 
 /// The source of a shader file that has no generated variants.
-pub(crate) fn shader(name: &'static str) -> &'static ShaderSource {
+pub fn shader(name: &'static str) -> &'static ShaderSource {
     use std::sync::OnceLock;
     static SOURCES: OnceLock<Vec<ShaderSource>> = OnceLock::new();
     let all =

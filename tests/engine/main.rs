@@ -6,5 +6,6 @@ mod common;
 mod device;
 mod elementwise;
 mod matmul;
+mod optim;
 mod reduce_shape;
 mod smoke;

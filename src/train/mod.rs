@@ -1,0 +1,7 @@
+//! Training: the optimizer and learning-rate schedule (the training loop builds on these).
+
+pub mod optim;
+pub mod schedule;
+
+pub use optim::{Adam, AdamConfig};
+pub use schedule::CosineSchedule;

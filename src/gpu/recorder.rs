@@ -1,13 +1,17 @@
 //! Command batching. Dispatches are recorded into one pending encoder, inside one compute pass
 //! while nothing else intervenes, and submitted together; a readback is the only forced sync.
 //!
-//! Kernel parameters of a batch live in one uniform arena: each dispatch appends its struct at an
-//! aligned offset, and the arena is written once, just before the batch is submitted.
+//! Kernel parameters of a batch live in a uniform arena: each dispatch appends its struct at an
+//! aligned offset, and the arena is written once, just before the batch is submitted. The arena
+//! grows in chunks, so a whole training step (thousands of dispatches) is still one submit.
 
 use super::kernels::Kernel;
 
-/// Bytes of kernel parameters one batch can hold before it is submitted early.
-const UNIFORM_ARENA_BYTES: u64 = 256 * 1024;
+/// Bytes of one arena chunk (a uniform buffer).
+const UNIFORM_CHUNK_BYTES: u64 = 256 * 1024;
+/// Chunks one batch may use before it is submitted early (64 x 256 KiB = 16 MiB of parameters,
+/// about 65 000 dispatches at 256-byte alignment).
+const MAX_UNIFORM_CHUNKS: usize = 64;
 
 /// Counters for the dispatch-overhead measurements.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -19,8 +23,11 @@ pub struct DispatchStats {
 pub(crate) struct Recorder {
     encoder: Option<wgpu::CommandEncoder>,
     pass: Option<wgpu::ComputePass<'static>>,
-    uniforms: Vec<u8>,
-    uniform_buffer: wgpu::Buffer,
+    /// Host copy of each chunk's parameters for the pending batch.
+    uniforms: Vec<Vec<u8>>,
+    uniform_buffers: Vec<wgpu::Buffer>,
+    /// The chunk being filled.
+    current: usize,
     uniform_align: usize,
     /// Open the next pass with these timestamp writes (query set, begin index, end index).
     timed: Option<(wgpu::QuerySet, u32, u32)>,
@@ -39,18 +46,13 @@ pub struct Binding<'a> {
 
 impl Recorder {
     pub(crate) fn new(device: &wgpu::Device) -> Self {
-        let uniform_buffer = device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("kernel parameters"),
-            size: UNIFORM_ARENA_BYTES,
-            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
         let uniform_align = device.limits().min_uniform_buffer_offset_alignment.max(16) as usize;
         Self {
             encoder: None,
             pass: None,
             uniforms: Vec::new(),
-            uniform_buffer,
+            uniform_buffers: Vec::new(),
+            current: 0,
             uniform_align,
             timed: None,
             timed_pass_broken: false,
@@ -114,17 +116,35 @@ impl Recorder {
         self.pass.as_mut().expect("pass just opened")
     }
 
-    /// Appends parameters to the arena; returns their offset, or None when the arena is full.
-    fn push_uniform(&mut self, params: &[u8]) -> Option<(u64, u64)> {
-        let offset = self.uniforms.len().next_multiple_of(self.uniform_align);
+    /// Appends parameters to the arena; returns (chunk, offset, size), or None when the batch
+    /// has used every chunk it may.
+    fn push_uniform(&mut self, device: &wgpu::Device, params: &[u8]) -> Option<(usize, u64, u64)> {
         let size = params.len().max(16).next_multiple_of(16);
-        if (offset + size) as u64 > UNIFORM_ARENA_BYTES {
-            return None;
+        loop {
+            if self.current == self.uniforms.len() {
+                if self.current == MAX_UNIFORM_CHUNKS {
+                    return None;
+                }
+                self.uniforms.push(Vec::new());
+            }
+            if self.current == self.uniform_buffers.len() {
+                self.uniform_buffers.push(device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some("kernel parameters"),
+                    size: UNIFORM_CHUNK_BYTES,
+                    usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+                    mapped_at_creation: false,
+                }));
+            }
+            let chunk = &mut self.uniforms[self.current];
+            let offset = chunk.len().next_multiple_of(self.uniform_align);
+            if (offset + size) as u64 <= UNIFORM_CHUNK_BYTES {
+                chunk.resize(offset, 0);
+                chunk.extend_from_slice(params);
+                chunk.resize(offset + size, 0);
+                return Some((self.current, offset as u64, size as u64));
+            }
+            self.current += 1;
         }
-        self.uniforms.resize(offset, 0);
-        self.uniforms.extend_from_slice(params);
-        self.uniforms.resize(offset + size, 0);
-        Some((offset as u64, size as u64))
     }
 
     pub(crate) fn dispatch(
@@ -138,22 +158,22 @@ impl Recorder {
     ) {
         let uses_params = kernel.bindings.contains(&0);
         let uniform = if uses_params {
-            match self.push_uniform(params) {
+            match self.push_uniform(device, params) {
                 Some(slot) => Some(slot),
                 None => {
                     self.flush(queue);
-                    Some(self.push_uniform(params).expect("empty arena holds one struct"))
+                    Some(self.push_uniform(device, params).expect("an empty arena holds one struct"))
                 }
             }
         } else {
             None
         };
         let mut entries = Vec::with_capacity(kernel.bindings.len());
-        if let Some((offset, size)) = uniform {
+        if let Some((chunk, offset, size)) = uniform {
             entries.push(wgpu::BindGroupEntry {
                 binding: 0,
                 resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                    buffer: &self.uniform_buffer,
+                    buffer: &self.uniform_buffers[chunk],
                     offset,
                     size: std::num::NonZeroU64::new(size),
                 }),
@@ -188,10 +208,13 @@ impl Recorder {
         let Some(encoder) = self.encoder.take() else {
             return;
         };
-        if !self.uniforms.is_empty() {
-            queue.write_buffer(&self.uniform_buffer, 0, &self.uniforms);
-            self.uniforms.clear();
+        for (chunk, buffer) in self.uniforms.iter_mut().zip(&self.uniform_buffers) {
+            if !chunk.is_empty() {
+                queue.write_buffer(buffer, 0, chunk);
+                chunk.clear();
+            }
         }
+        self.current = 0;
         queue.submit([encoder.finish()]);
         self.stats.submits += 1;
         self.pending = 0;

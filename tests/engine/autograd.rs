@@ -87,19 +87,6 @@ fn saved_activations_are_released_during_backward() {
     assert_eq!(g.pool_stats().created, created, "second step should reuse pooled buffers");
 }
 
-#[test]
-fn dispatches_are_batched_until_a_readback() {
-    let g = gpu();
-    let t = Tensor::zeros(&g, &[64]).unwrap();
-    g.sync().unwrap();
-    let before = g.dispatch_stats();
-    for i in 0..50 {
-        t.fill_(i as f32).unwrap();
-    }
-    assert!(g.pending_dispatches() >= 50 || g.dispatch_stats().submits > before.submits);
-    assert_eq!(t.to_vec().unwrap(), vec![49.0; 64]);
-}
-
 /// A two-layer MLP trained by plain gradient descent on the engine's own autograd.
 #[test]
 fn mlp_regression_loss_falls_tenfold() {
@@ -137,4 +124,20 @@ fn mlp_regression_loss_falls_tenfold() {
     let first = losses[0].item().unwrap();
     let last = losses.last().unwrap().item().unwrap();
     assert!(last * 10.0 <= first, "loss went from {first} to {last}");
+}
+
+#[test]
+fn thousands_of_dispatches_fit_in_one_submit() {
+    // Own device: the submit counter must not see other tests' readbacks.
+    let g = Gpu::from_env().unwrap();
+    let t = Tensor::zeros(&g, &[16]).unwrap();
+    g.sync().unwrap();
+    let before = g.dispatch_stats();
+    for i in 0..5000 {
+        t.fill_(i as f32).unwrap();
+    }
+    assert_eq!(t.to_vec().unwrap(), vec![4999.0; 16]);
+    let after = g.dispatch_stats();
+    assert_eq!(after.dispatches - before.dispatches, 5000);
+    assert_eq!(after.submits - before.submits, 1, "one submit for the whole batch");
 }

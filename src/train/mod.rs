@@ -1,5 +1,6 @@
 //! Training: the optimizer and learning-rate schedule (the training loop builds on these).
 
+pub mod checkpoint;
 pub mod optim;
 pub mod schedule;
 

@@ -2,6 +2,7 @@
 //! the tape, and a plain-CPU reference (`cpu`) that the tests compare the kernels with.
 
 pub mod elementwise;
+pub mod infonce;
 pub mod matmul;
 pub mod reduce;
 pub mod shape;
@@ -18,6 +19,7 @@ pub const SHADER_FILES: &[(&str, &str)] = &[
     ("matmul_regblock", include_str!("../../shaders/matmul_regblock.wgsl")),
     ("matmul_tiled", include_str!("../../shaders/matmul_tiled.wgsl")),
     ("matmul_subgroup", include_str!("../../shaders/matmul_subgroup.wgsl")),
+    ("infonce", include_str!("../../shaders/infonce.wgsl")),
 ];
 
 /// The source of a shader file that has no generated variants.

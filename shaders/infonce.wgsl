@@ -1,0 +1,275 @@
+// The DecisionNCE objective's own kernels: L2-normalise-and-combine (the per-segment vector that is
+// compared with the text) and the symmetric cross-entropy over a [B, B] logit matrix, each with its
+// backward next to it. The similarity matrix between them is the engine's matmul.
+//
+// combine_*: x is viewed as [rows, frames, dim]. A segment yields `count` vectors v_k: the frames
+// themselves (transitions == 0, count == frames) or the consecutive differences
+// x_{k+1} - x_k (transitions == 1, count == frames - 1). Its output row is
+//     u = sum_k w_k v_k / (|v_k| + eps),   w_k = -scale for k < neg_end, +scale for k >= pos_begin,
+// and vectors in between are skipped. Plain row normalisation is frames == 1, pos_begin == 0.
+// One workgroup per segment: lanes stride over dim, the norms come from workgroup reductions.
+//
+// ce_*: loss = (sum_i (lse_row_i - L_ii) + sum_j (lse_col_j - L_jj)) / (2 B), the mean of the
+// cross-entropy over rows (each segment against every instruction) and over columns (each
+// instruction against every segment), with diagonal labels. Every log-sum-exp is the stable one.
+
+struct Params {
+    rows: u32,        // segments (combine) or B (ce)
+    frames: u32,      // frames per segment
+    dim: u32,         // embedding width
+    count: u32,       // vectors per segment: frames, or frames - 1 for transitions
+    transitions: u32, // 1: combine consecutive differences instead of the frames
+    neg_end: u32,     // vectors [0, neg_end) enter with weight -scale
+    pos_begin: u32,   // vectors [pos_begin, count) enter with weight +scale
+    nx: u32,          // workgroups in x of the grid (workgroup index = x + y * nx)
+    row: u32,         // threads per grid row (one-thread-per-element entries)
+    eps: f32,         // added to each norm
+    scale: f32,
+    _pad: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+// combine
+@group(0) @binding(1) var<storage, read> x: array<f32>;
+@group(0) @binding(2) var<storage, read> g: array<f32>;
+@group(0) @binding(3) var<storage, read_write> out: array<f32>;
+// ce
+@group(0) @binding(4) var<storage, read> logits: array<f32>;
+@group(0) @binding(5) var<storage, read_write> lse_out: array<f32>;
+@group(0) @binding(6) var<storage, read> lse: array<f32>;
+@group(0) @binding(7) var<storage, read> gout: array<f32>;
+
+const WG: u32 = 64u;
+const MAX_VECTORS: u32 = 64u;
+// Columns per workgroup in the column log-sum-exp: 8 consecutive floats are one 32-byte sector.
+const TILE: u32 = 8u;
+const NEG_BIG: f32 = -3.0e38;
+
+var<workgroup> red: array<vec2<f32>, WG>;
+var<workgroup> coef_a: array<f32, MAX_VECTORS>;
+var<workgroup> coef_b: array<f32, MAX_VECTORS>;
+
+fn used(k: u32) -> bool {
+    return k < p.neg_end || k >= p.pos_begin;
+}
+
+fn weight(k: u32) -> f32 {
+    return select(p.scale, -p.scale, k < p.neg_end);
+}
+
+// Component d of vector k of the segment whose frames start at `base`.
+fn vec_at(base: u32, k: u32, d: u32) -> f32 {
+    let v = x[base + k * p.dim + d];
+    if (p.transitions == 1u) {
+        return x[base + (k + 1u) * p.dim + d] - v;
+    }
+    return v;
+}
+
+// Sum of `v` over the workgroup (every lane gets it). Leaves `red` free for the next call.
+fn reduce_sum(t: u32, v: vec2<f32>) -> vec2<f32> {
+    red[t] = v;
+    workgroupBarrier();
+    for (var s = WG / 2u; s > 0u; s = s >> 1u) {
+        if (t < s) {
+            red[t] = red[t] + red[t + s];
+        }
+        workgroupBarrier();
+    }
+    let r = red[0];
+    workgroupBarrier();
+    return r;
+}
+
+@compute @workgroup_size(64)
+fn combine_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) t: u32) {
+    let s = wid.x + wid.y * p.nx;
+    if (s >= p.rows) {
+        return;
+    }
+    let base = s * p.frames * p.dim;
+    for (var k = 0u; k < p.count; k++) {
+        if (!used(k)) {
+            continue;
+        }
+        var ss = 0.0;
+        for (var d = t; d < p.dim; d += WG) {
+            let v = vec_at(base, k, d);
+            ss += v * v;
+        }
+        let n = sqrt(reduce_sum(t, vec2<f32>(ss, 0.0)).x);
+        if (t == 0u) {
+            coef_a[k] = weight(k) / (n + p.eps);
+        }
+    }
+    workgroupBarrier();
+    for (var d = t; d < p.dim; d += WG) {
+        var acc = 0.0;
+        for (var k = 0u; k < p.count; k++) {
+            if (used(k)) {
+                acc += coef_a[k] * vec_at(base, k, d);
+            }
+        }
+        out[s * p.dim + d] = acc;
+    }
+}
+
+// g = d loss / d u [rows, dim] -> out = d loss / d x [rows, frames, dim]. For y = v / (|v| + eps):
+//     dv = w (g / (|v| + eps) - v <v, g> / (|v| (|v| + eps)^2)),
+// the second term taken as 0 where v = 0 (as PyTorch's norm backward does).
+@compute @workgroup_size(64)
+fn combine_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) t: u32) {
+    let s = wid.x + wid.y * p.nx;
+    if (s >= p.rows) {
+        return;
+    }
+    let base = s * p.frames * p.dim;
+    let gbase = s * p.dim;
+    for (var k = 0u; k < p.count; k++) {
+        if (!used(k)) {
+            continue;
+        }
+        var ss = 0.0;
+        var dot = 0.0;
+        for (var d = t; d < p.dim; d += WG) {
+            let v = vec_at(base, k, d);
+            ss += v * v;
+            dot += v * g[gbase + d];
+        }
+        let r = reduce_sum(t, vec2<f32>(ss, dot));
+        if (t == 0u) {
+            let n = sqrt(r.x);
+            let ne = n + p.eps;
+            let w = weight(k);
+            coef_a[k] = w / ne;
+            coef_b[k] = select(0.0, w * r.y / (n * ne * ne), n > 0.0);
+        }
+    }
+    workgroupBarrier();
+    for (var d = t; d < p.dim; d += WG) {
+        let gd = g[gbase + d];
+        if (p.transitions == 1u) {
+            // Vector k = x_{k+1} - x_k: frame f gets dv_{f-1} - dv_f.
+            var prev = 0.0;
+            var xc = x[base + d];
+            for (var f = 0u; f < p.frames; f++) {
+                var cur = 0.0;
+                if (f < p.count) {
+                    let xn = x[base + (f + 1u) * p.dim + d];
+                    if (used(f)) {
+                        cur = coef_a[f] * gd - coef_b[f] * (xn - xc);
+                    }
+                    xc = xn;
+                }
+                out[base + f * p.dim + d] = prev - cur;
+                prev = cur;
+            }
+        } else {
+            for (var f = 0u; f < p.frames; f++) {
+                var v = 0.0;
+                if (used(f)) {
+                    v = coef_a[f] * gd - coef_b[f] * x[base + f * p.dim + d];
+                }
+                out[base + f * p.dim + d] = v;
+            }
+        }
+    }
+}
+
+// Running (max, sum of exp(. - max)) with one exp per value.
+fn lse_push(acc: vec2<f32>, v: f32) -> vec2<f32> {
+    let e = exp(-abs(v - acc.x));
+    if (v > acc.x) {
+        return vec2<f32>(v, acc.y * e + 1.0);
+    }
+    return vec2<f32>(acc.x, acc.y + e);
+}
+
+fn lse_merge(a: vec2<f32>, b: vec2<f32>) -> vec2<f32> {
+    let m = max(a.x, b.x);
+    return vec2<f32>(m, a.y * exp(a.x - m) + b.y * exp(b.x - m));
+}
+
+// Workgroups [0, B) take a row each (lanes stride along it); the next ceil(B / TILE) take TILE
+// consecutive columns each (lane t reads column t % TILE, rows t / TILE + 8 i), so every load of a
+// column pass is part of a contiguous run. lse_out[0, B) gets the row log-sum-exps, [B, 2B) the
+// column ones.
+@compute @workgroup_size(64)
+fn ce_lse(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) t: u32) {
+    let w = wid.x + wid.y * p.nx;
+    let n = p.rows;
+    if (w < n) {
+        var acc = vec2<f32>(NEG_BIG, 0.0);
+        let base = w * n;
+        for (var j = t; j < n; j += WG) {
+            acc = lse_push(acc, logits[base + j]);
+        }
+        red[t] = acc;
+        workgroupBarrier();
+        for (var s = WG / 2u; s > 0u; s = s >> 1u) {
+            if (t < s) {
+                red[t] = lse_merge(red[t], red[t + s]);
+            }
+            workgroupBarrier();
+        }
+        if (t == 0u) {
+            lse_out[w] = red[0].x + log(red[0].y);
+        }
+        return;
+    }
+    let tile = w - n;
+    if (tile * TILE >= n) {
+        return;
+    }
+    let c = tile * TILE + t % TILE;
+    var acc = vec2<f32>(NEG_BIG, 0.0);
+    if (c < n) {
+        for (var i = t / TILE; i < n; i += WG / TILE) {
+            acc = lse_push(acc, logits[i * n + c]);
+        }
+    }
+    red[t] = acc;
+    workgroupBarrier();
+    for (var s = WG / 2u; s >= TILE; s = s >> 1u) {
+        if (t < s) {
+            red[t] = lse_merge(red[t], red[t + s]);
+        }
+        workgroupBarrier();
+    }
+    if (t < TILE && c < n) {
+        lse_out[n + c] = red[t].x + log(red[t].y);
+    }
+}
+
+// One workgroup: out[0] = the loss.
+@compute @workgroup_size(64)
+fn ce_loss(@builtin(local_invocation_index) t: u32) {
+    let n = p.rows;
+    var s = 0.0;
+    for (var i = t; i < n; i += WG) {
+        s += (lse[i] - logits[i * n + i]) + (lse[n + i] - logits[i * n + i]);
+    }
+    let r = reduce_sum(t, vec2<f32>(s, 0.0));
+    if (t == 0u) {
+        out[0] = r.x / (2.0 * f32(n));
+    }
+}
+
+// d loss / d L_ij = gout (softmax_row_i(j) + softmax_col_j(i) - 2 [i == j]) / (2 B), one thread
+// per element, from the saved log-sum-exps.
+@compute @workgroup_size(256)
+fn ce_backward(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let n = p.rows;
+    let e = gid.x + gid.y * p.row;
+    if (e >= n * n) {
+        return;
+    }
+    let i = e / n;
+    let j = e - i * n;
+    let l = logits[e];
+    var v = exp(l - lse[i]) + exp(l - lse[n + j]);
+    if (i == j) {
+        v -= 2.0;
+    }
+    out[e] = v * (gout[0] / (2.0 * f32(n)));
+}

@@ -1,0 +1,357 @@
+//! The contrastive objective's kernels (shaders/infonce.wgsl), each with its backward:
+//!
+//! - [`normalize_combine`]: each segment's frames (or consecutive frame differences) L2-normalised
+//!   and summed with weights -scale / +scale, one workgroup per segment. [`Tensor::l2_normalize`] is
+//!   its one-frame case.
+//! - [`symmetric_cross_entropy`]: the mean of the row-wise and column-wise cross-entropy of a
+//!   [B, B] logit matrix with diagonal labels, with stable log-sum-exps computed on the device and
+//!   saved for the backward.
+//!
+//! The similarity matrix between the two is the engine's matmul.
+
+use super::shader;
+use crate::error::{Error, Result};
+use crate::gpu::grid_1d;
+use crate::tensor::Tensor;
+
+#[repr(C)]
+#[derive(Clone, Copy, Default, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    rows: u32,
+    frames: u32,
+    dim: u32,
+    count: u32,
+    transitions: u32,
+    neg_end: u32,
+    pos_begin: u32,
+    nx: u32,
+    row: u32,
+    eps: f32,
+    scale: f32,
+    _pad: u32,
+}
+
+/// At most this many vectors are combined per segment (the kernels keep one weight each in
+/// workgroup memory).
+pub const MAX_VECTORS: usize = 64;
+/// Columns per workgroup of the column log-sum-exp.
+const TILE: usize = 8;
+/// Workgroup size of `ce_backward`.
+const WG_ELEMENTS: u32 = 256;
+
+/// How the frames of each segment become one vector: with v_k the frames (or the consecutive
+/// differences x_{k+1} - x_k when `transitions`), the result is
+/// `sum_k w_k v_k / (|v_k| + eps)` with `w_k = -scale` for `k < neg_end`, `+scale` for
+/// `k >= pos_begin`, and the vectors in between left out.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Combine {
+    pub transitions: bool,
+    pub neg_end: usize,
+    pub pos_begin: usize,
+    pub eps: f32,
+    pub scale: f32,
+}
+
+impl Combine {
+    /// Plain normalisation of single vectors: `scale * x / (|x| + eps)`.
+    pub fn normalize(eps: f32) -> Self {
+        Self { transitions: false, neg_end: 0, pos_begin: 0, eps, scale: 1.0 }
+    }
+
+    /// Vectors per segment of `frames` frames.
+    pub fn vectors(&self, frames: usize) -> usize {
+        if self.transitions { frames.saturating_sub(1) } else { frames }
+    }
+
+    /// Whether vector `k` enters the sum.
+    pub fn used(&self, k: usize) -> bool {
+        k < self.neg_end || k >= self.pos_begin
+    }
+
+    /// The weight of vector `k` (0 when it is left out).
+    pub fn weight(&self, k: usize) -> f32 {
+        if k < self.neg_end {
+            -self.scale
+        } else if k >= self.pos_begin {
+            self.scale
+        } else {
+            0.0
+        }
+    }
+
+    fn check(&self, op: &'static str, frames: usize) -> Result<usize> {
+        let count = self.vectors(frames);
+        if count == 0 {
+            return Err(Error::invalid(
+                op,
+                format!(
+                    "a segment of {frames} frame(s) has no {}",
+                    if self.transitions { "transition (needs at least 2 frames)" } else { "frame" }
+                ),
+            ));
+        }
+        if count > MAX_VECTORS {
+            return Err(Error::invalid(
+                op,
+                format!("at most {MAX_VECTORS} vectors per segment, {frames} frames give {count}"),
+            ));
+        }
+        if self.neg_end > self.pos_begin || self.pos_begin > count {
+            return Err(Error::invalid(
+                op,
+                format!(
+                    "need neg_end <= pos_begin <= {count} vectors, got neg_end {} and pos_begin {}",
+                    self.neg_end, self.pos_begin
+                ),
+            ));
+        }
+        if !self.eps.is_finite() || self.eps < 0.0 || !self.scale.is_finite() {
+            return Err(Error::invalid(
+                op,
+                format!(
+                    "eps must be finite and >= 0 and scale finite, got eps {} scale {}",
+                    self.eps, self.scale
+                ),
+            ));
+        }
+        Ok(count)
+    }
+
+    fn params(&self, rows: usize, frames: usize, dim: usize, count: usize, groups: [u32; 3]) -> Params {
+        Params {
+            rows: rows as u32,
+            frames: frames as u32,
+            dim: dim as u32,
+            count: count as u32,
+            transitions: self.transitions as u32,
+            neg_end: self.neg_end as u32,
+            pos_begin: self.pos_begin as u32,
+            nx: groups[0],
+            eps: self.eps,
+            scale: self.scale,
+            ..Params::default()
+        }
+    }
+}
+
+/// One workgroup per item for `n` items, spread over x and y below the 65535 per-dimension limit.
+fn workgroup_grid(n: usize) -> [u32; 3] {
+    grid_1d(n, 1)
+}
+
+fn combine_forward_raw(x: &Tensor, rows: usize, frames: usize, dim: usize, c: Combine) -> Result<Tensor> {
+    let count = c.check("normalize_combine", frames)?;
+    let gpu = x.gpu();
+    let out = Tensor::empty(gpu, &[rows, dim])?;
+    let groups = workgroup_grid(rows);
+    let p = c.params(rows, frames, dim, count, groups);
+    let kernel = gpu.kernel(shader("infonce"), "combine_forward")?;
+    gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &[x.bind(1), out.bind(3)], groups)?;
+    Ok(out)
+}
+
+fn combine_backward_raw(
+    x: &Tensor,
+    g: &Tensor,
+    rows: usize,
+    frames: usize,
+    dim: usize,
+    c: Combine,
+) -> Result<Tensor> {
+    let count = c.check("normalize_combine", frames)?;
+    let gpu = x.gpu();
+    let out = Tensor::empty(gpu, &[rows, frames, dim])?;
+    let groups = workgroup_grid(rows);
+    let p = c.params(rows, frames, dim, count, groups);
+    let kernel = gpu.kernel(shader("infonce"), "combine_backward")?;
+    gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &[x.bind(1), g.bind(2), out.bind(3)], groups)?;
+    Ok(out)
+}
+
+/// Combines the frames of each segment of `x` [B, F, D] into one vector per segment, [B, D], as
+/// [`Combine`] says, recording the backward.
+pub fn normalize_combine(x: &Tensor, c: Combine) -> Result<Tensor> {
+    let op = "normalize_combine";
+    let &[rows, frames, dim] = x.shape() else {
+        return Err(Error::shape(op, format!("expected [segments, frames, dim], got {:?}", x.shape())));
+    };
+    if rows == 0 || dim == 0 {
+        return Err(Error::shape(
+            op,
+            format!("needs at least one segment and dim >= 1, got {:?}", x.shape()),
+        ));
+    }
+    let out = combine_forward_raw(x, rows, frames, dim, c)?;
+    let saved = x.clone();
+    Ok(out.record(
+        op,
+        &[x],
+        Box::new(move |g, _| Ok(vec![Some(combine_backward_raw(&saved, g, rows, frames, dim, c)?)])),
+    ))
+}
+
+impl Tensor {
+    /// Each vector along the last axis divided by its L2 norm plus `eps` (`eps = 0`: plain
+    /// normalisation, as for CLIP's and DecisionNCE's embeddings).
+    pub fn l2_normalize(&self, eps: f32) -> Result<Tensor> {
+        let Some(&dim) = self.shape().last() else {
+            return Err(Error::shape("l2_normalize", "needs at least one dimension, got a scalar"));
+        };
+        let rows = if dim == 0 { 0 } else { self.numel() / dim };
+        normalize_combine(&self.reshape(&[rows, 1, dim])?, Combine::normalize(eps))?.reshape(self.shape())
+    }
+}
+
+fn ce_params(n: usize, groups: [u32; 3]) -> Params {
+    Params { rows: n as u32, nx: groups[0], row: groups[0] * WG_ELEMENTS, ..Params::default() }
+}
+
+/// Row log-sum-exps in [0, B) and column ones in [B, 2B) of `logits` [B, B].
+fn ce_lse_raw(logits: &Tensor, n: usize) -> Result<Tensor> {
+    let gpu = logits.gpu();
+    let lse = Tensor::empty(gpu, &[2 * n])?;
+    let groups = workgroup_grid(n + n.div_ceil(TILE));
+    let kernel = gpu.kernel(shader("infonce"), "ce_lse")?;
+    gpu.dispatch(&kernel, bytemuck::bytes_of(&ce_params(n, groups)), &[logits.bind(4), lse.bind(5)], groups)?;
+    Ok(lse)
+}
+
+/// The symmetric InfoNCE loss of a [B, B] logit matrix whose diagonal holds the matching pairs:
+/// `(CE(L, diag) + CE(L^T, diag)) / 2`, each cross-entropy the mean over its B rows. Shape [1].
+pub fn symmetric_cross_entropy(logits: &Tensor) -> Result<Tensor> {
+    let op = "symmetric_cross_entropy";
+    let &[n, m] = logits.shape() else {
+        return Err(Error::shape(op, format!("expected a square [B, B] matrix, got {:?}", logits.shape())));
+    };
+    if n != m || n == 0 {
+        return Err(Error::shape(op, format!("expected a square [B, B] matrix with B >= 1, got [{n}, {m}]")));
+    }
+    if n > u16::MAX as usize {
+        return Err(Error::invalid(op, format!("B = {n} is above the kernels' limit of {}", u16::MAX)));
+    }
+    let gpu = logits.gpu();
+    let lse = ce_lse_raw(logits, n)?;
+    let loss = Tensor::empty(gpu, &[1])?;
+    let kernel = gpu.kernel(shader("infonce"), "ce_loss")?;
+    let p = ce_params(n, [1, 1, 1]);
+    gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &[logits.bind(4), lse.bind(6), loss.bind(3)], [1, 1, 1])?;
+    let saved = logits.clone();
+    Ok(loss.record(
+        op,
+        &[logits],
+        Box::new(move |g, _| {
+            let gpu = saved.gpu();
+            let out = Tensor::empty(gpu, &[n, n])?;
+            let groups = grid_1d(n * n, WG_ELEMENTS);
+            let kernel = gpu.kernel(shader("infonce"), "ce_backward")?;
+            gpu.dispatch(
+                &kernel,
+                bytemuck::bytes_of(&ce_params(n, groups)),
+                &[saved.bind(4), lse.bind(6), g.bind(7), out.bind(3)],
+                groups,
+            )?;
+            Ok(vec![Some(out)])
+        }),
+    ))
+}
+
+/// Plain-CPU references in f64 for the tests.
+pub mod cpu {
+    use super::Combine;
+
+    /// The vector k of segment s: a frame or a consecutive difference.
+    fn vector(x: &[f64], frames: usize, dim: usize, s: usize, k: usize, c: &Combine) -> Vec<f64> {
+        let at = |f: usize, d: usize| x[(s * frames + f) * dim + d];
+        (0..dim).map(|d| if c.transitions { at(k + 1, d) - at(k, d) } else { at(k, d) }).collect()
+    }
+
+    fn norm(v: &[f64]) -> f64 {
+        v.iter().map(|a| a * a).sum::<f64>().sqrt()
+    }
+
+    /// `normalize_combine` of x [rows, frames, dim]: [rows, dim].
+    pub fn combine(x: &[f64], rows: usize, frames: usize, dim: usize, c: &Combine) -> Vec<f64> {
+        let mut out = vec![0.0; rows * dim];
+        for s in 0..rows {
+            for k in 0..c.vectors(frames) {
+                if !c.used(k) {
+                    continue;
+                }
+                let w = c.weight(k) as f64;
+                let v = vector(x, frames, dim, s, k, c);
+                let ne = norm(&v) + c.eps as f64;
+                for d in 0..dim {
+                    out[s * dim + d] += w * v[d] / ne;
+                }
+            }
+        }
+        out
+    }
+
+    /// The gradient of `sum(combine(x) * g)` with respect to x: [rows, frames, dim].
+    pub fn combine_backward(
+        x: &[f64],
+        g: &[f64],
+        rows: usize,
+        frames: usize,
+        dim: usize,
+        c: &Combine,
+    ) -> Vec<f64> {
+        let mut out = vec![0.0; rows * frames * dim];
+        for s in 0..rows {
+            let gs = &g[s * dim..(s + 1) * dim];
+            for k in 0..c.vectors(frames) {
+                if !c.used(k) {
+                    continue;
+                }
+                let w = c.weight(k) as f64;
+                let v = vector(x, frames, dim, s, k, c);
+                let n = norm(&v);
+                let ne = n + c.eps as f64;
+                let dot: f64 = v.iter().zip(gs).map(|(a, b)| a * b).sum();
+                let b = if n > 0.0 { w * dot / (n * ne * ne) } else { 0.0 };
+                for d in 0..dim {
+                    let dv = w * gs[d] / ne - b * v[d];
+                    if c.transitions {
+                        out[(s * frames + k + 1) * dim + d] += dv;
+                        out[(s * frames + k) * dim + d] -= dv;
+                    } else {
+                        out[(s * frames + k) * dim + d] += dv;
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// Row log-sum-exps of an [n, n] matrix (transposed: the column ones).
+    fn lse(l: &[f64], n: usize, transposed: bool) -> Vec<f64> {
+        (0..n)
+            .map(|i| {
+                let at = |j: usize| if transposed { l[j * n + i] } else { l[i * n + j] };
+                let m = (0..n).map(at).fold(f64::NEG_INFINITY, f64::max);
+                m + (0..n).map(|j| (at(j) - m).exp()).sum::<f64>().ln()
+            })
+            .collect()
+    }
+
+    /// The symmetric cross-entropy of `l` [n, n] and its gradient d loss / d l.
+    pub fn symmetric_cross_entropy(l: &[f64], n: usize) -> (f64, Vec<f64>) {
+        let (rows, cols) = (lse(l, n, false), lse(l, n, true));
+        let loss = (0..n).map(|i| rows[i] + cols[i] - 2.0 * l[i * n + i]).sum::<f64>() / (2.0 * n as f64);
+        let mut grad = vec![0.0; n * n];
+        for i in 0..n {
+            for j in 0..n {
+                let v = l[i * n + j];
+                let delta = if i == j { 2.0 } else { 0.0 };
+                grad[i * n + j] = ((v - rows[i]).exp() + (v - cols[j]).exp() - delta) / (2.0 * n as f64);
+            }
+        }
+        (loss, grad)
+    }
+
+    /// Widens f32 data for the references.
+    pub fn to_f64(x: &[f32]) -> Vec<f64> {
+        x.iter().map(|&v| v as f64).collect()
+    }
+}

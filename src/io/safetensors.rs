@@ -1,0 +1,140 @@
+//! Reading and writing safetensors files (the format PyTorch, JAX and the Hugging Face hub use for
+//! tensors): named, typed, shaped little-endian arrays after a JSON header. A malformed file, a
+//! missing tensor or an unexpected dtype is an error that names the file and what was expected.
+
+use crate::error::{Error, Result};
+use crate::gpu::Gpu;
+use crate::tensor::Tensor;
+use ::safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use std::collections::HashMap;
+use std::path::Path;
+
+const OP: &str = "safetensors";
+
+/// A safetensors file held in memory, its header checked on open.
+pub struct TensorFile {
+    path: String,
+    bytes: Vec<u8>,
+}
+
+impl TensorFile {
+    /// Reads and checks `path`.
+    pub fn open(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        let bytes =
+            std::fs::read(path).map_err(|source| Error::Io { path: path.display().to_string(), source })?;
+        Self::from_bytes(path.display().to_string(), bytes)
+    }
+
+    /// Checks `bytes` as the contents of a file named `path` (the name is for messages).
+    pub fn from_bytes(path: impl Into<String>, bytes: Vec<u8>) -> Result<Self> {
+        let file = Self { path: path.into(), bytes };
+        file.parse()?;
+        Ok(file)
+    }
+
+    fn parse(&self) -> Result<SafeTensors<'_>> {
+        SafeTensors::deserialize(&self.bytes)
+            .map_err(|e| Error::invalid(OP, format!("{}: not a valid safetensors file: {e}", self.path)))
+    }
+
+    pub fn path(&self) -> &str {
+        &self.path
+    }
+
+    /// The tensor names, sorted.
+    pub fn names(&self) -> Vec<String> {
+        let mut names: Vec<String> =
+            self.parse().map(|st| st.names().into_iter().map(str::to_string).collect()).unwrap_or_default();
+        names.sort();
+        names
+    }
+
+    /// A string from the header's `__metadata__` table.
+    pub fn metadata(&self, key: &str) -> Option<String> {
+        let (_, meta) = SafeTensors::read_metadata(&self.bytes).ok()?;
+        meta.metadata().as_ref()?.get(key).cloned()
+    }
+
+    fn view(&self, name: &str) -> Result<TensorView<'_>> {
+        let st = self.parse()?;
+        st.tensor(name).map_err(|_| {
+            let names = self.names();
+            Error::invalid(
+                OP,
+                format!(
+                    "{}: no tensor named '{name}' (the file has {})",
+                    self.path,
+                    if names.is_empty() { "no tensors".to_string() } else { names.join(", ") }
+                ),
+            )
+        })
+    }
+
+    /// The shape of tensor `name`.
+    pub fn shape(&self, name: &str) -> Result<Vec<usize>> {
+        Ok(self.view(name)?.shape().to_vec())
+    }
+
+    /// Tensor `name`, which must be stored as f32: its values and shape.
+    pub fn f32(&self, name: &str) -> Result<(Vec<f32>, Vec<usize>)> {
+        let view = self.view(name)?;
+        if view.dtype() != Dtype::F32 {
+            return Err(Error::invalid(
+                OP,
+                format!("{}: tensor '{name}' must be F32, found {:?}", self.path, view.dtype()),
+            ));
+        }
+        let data =
+            view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+        Ok((data, view.shape().to_vec()))
+    }
+
+    /// Tensor `name` stored as f64 or f32, widened to f64: its values and shape.
+    pub fn f64(&self, name: &str) -> Result<(Vec<f64>, Vec<usize>)> {
+        let view = self.view(name)?;
+        let data: Vec<f64> = match view.dtype() {
+            Dtype::F64 => view
+                .data()
+                .chunks_exact(8)
+                .map(|b| f64::from_le_bytes(b.try_into().expect("chunks of 8 bytes")))
+                .collect(),
+            Dtype::F32 => self.f32(name)?.0.into_iter().map(f64::from).collect(),
+            other => {
+                return Err(Error::invalid(
+                    OP,
+                    format!("{}: tensor '{name}' must be F64 or F32, found {other:?}", self.path),
+                ));
+            }
+        };
+        Ok((data, view.shape().to_vec()))
+    }
+
+    /// Tensor `name` (f32) uploaded to `gpu`.
+    pub fn tensor(&self, gpu: &Gpu, name: &str) -> Result<Tensor> {
+        let (data, shape) = self.f32(name)?;
+        Tensor::from_slice(gpu, &data, &shape)
+    }
+}
+
+/// Writes f32 tensors `(name, shape, values)` and string metadata to `path`.
+pub fn write_f32(
+    path: impl AsRef<Path>,
+    tensors: &[(&str, &[usize], &[f32])],
+    metadata: &[(&str, &str)],
+) -> Result<()> {
+    let path = path.as_ref();
+    let bytes: Vec<Vec<u8>> =
+        tensors.iter().map(|(_, _, v)| v.iter().flat_map(|x| x.to_le_bytes()).collect()).collect();
+    let mut views = Vec::with_capacity(tensors.len());
+    for ((name, shape, _), data) in tensors.iter().zip(&bytes) {
+        let view = TensorView::new(Dtype::F32, shape.to_vec(), data)
+            .map_err(|e| Error::invalid(OP, format!("tensor '{name}' of shape {shape:?}: {e}")))?;
+        views.push((*name, view));
+    }
+    let meta = (!metadata.is_empty())
+        .then(|| metadata.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect::<HashMap<_, _>>());
+    let out = ::safetensors::tensor::serialize(views, meta)
+        .map_err(|e| Error::invalid(OP, format!("{}: {e}", path.display())))?;
+    std::fs::write(path, out).map_err(|source| Error::Io { path: path.display().to_string(), source })
+}

@@ -16,8 +16,10 @@
 
 pub mod autograd;
 pub mod bench;
+pub mod decisionnce;
 pub mod error;
 pub mod gpu;
+pub mod io;
 pub mod ops;
 pub mod tensor;
 

@@ -5,6 +5,7 @@ mod autograd;
 mod common;
 mod device;
 mod elementwise;
+mod infonce;
 mod matmul;
 mod reduce_shape;
 mod smoke;

@@ -1,0 +1,270 @@
+//! The DecisionNCE objective on a batch of B segments of F frames with their B instructions.
+//!
+//! Inputs: visual embeddings `v` [B, F, D] (the frames of each segment in time order) and text
+//! embeddings `t` [B, D]. Every variant builds one vector `u_i` per segment, then
+//! `reward = u t̂^T` [B, B] with `t̂_j = t_j / |t_j|`, and
+//! `loss = (CE(reward, diag) + CE(reward^T, diag)) / 2`, as the official code does. With
+//! `n(x) = x / |x|` and `s` the logit scale (100 by default):
+//!
+//! - **P** (potential-based reward): `u_i = s (sum_{f >= F/2} n(v_if) - sum_{f < F/2} n(v_if))`,
+//!   so for F = 2 `reward_ij = s (cos(goal_i, t_j) - cos(start_i, t_j))`. For F > 2 this is the
+//!   official code's later half minus earlier half of the per-frame similarities (its
+//!   `torch.chunk(.., 2)` halves summed over the frame axis); summing the frames before the
+//!   similarity instead of after is the same number by linearity and needs one matmul instead of
+//!   F. F must be even: for odd F the official halves have different lengths (F = 3 only
+//!   broadcasts by accident, F >= 5 fails), so there is no definition to follow.
+//! - **T** (transition-direction reward): `u_i = s sum_{k < F-1} d_ik / (|d_ik| + 1e-6)` with
+//!   `d_ik = v_i,k+1 - v_ik`, the official code's sum of the F - 1 consecutive transitions, each
+//!   normalised with the 1e-6 on its norm. F frames give F - 1 transitions: the paper's "4 frames"
+//!   ablation formula, with 4 transitions, is F = 5 here.
+//! - **Clip** (the single-frame baseline): `u_i = s n(v_i,F-1)`, image-text InfoNCE on the goal
+//!   (last) frame; the other frames get zero gradient. Any F >= 1.
+//!
+//! Everything runs on the device (normalise-and-combine kernel, the engine's matmul, the fused
+//! cross-entropy) and is recorded on the tape, so `loss.backward()` gives the gradients with
+//! respect to both embeddings.
+
+use crate::error::{Error, Result};
+use crate::ops::MatmulOptions;
+use crate::ops::infonce::{Combine, MAX_VECTORS, normalize_combine, symmetric_cross_entropy};
+use crate::tensor::Tensor;
+use std::fmt;
+
+/// The logit scale of the official training (a fixed 1 / temperature).
+pub const DEFAULT_LOGIT_SCALE: f32 = 100.0;
+/// Added to the norm of each transition vector in T, as the official code does.
+pub const TRANSITION_EPS: f32 = 1e-6;
+
+/// Which reward the objective contrasts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Variant {
+    /// DecisionNCE-P: difference of the goal and start frames' cosine similarities.
+    P,
+    /// DecisionNCE-T: cosine similarity of the start-to-goal transition direction.
+    T,
+    /// CLIP: image-text InfoNCE on the goal frame alone.
+    Clip,
+}
+
+impl Variant {
+    /// `p`, `t` or `clip` (case-insensitive; `decisionnce-p` and `decisionnce-t` also work).
+    pub fn parse(s: &str) -> Result<Self> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "p" | "decisionnce-p" => Ok(Self::P),
+            "t" | "decisionnce-t" => Ok(Self::T),
+            "clip" => Ok(Self::Clip),
+            other => {
+                Err(Error::invalid("variant", format!("unknown variant '{other}': expected p, t or clip")))
+            }
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::P => "p",
+            Self::T => "t",
+            Self::Clip => "clip",
+        }
+    }
+}
+
+impl fmt::Display for Variant {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Variant {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        Self::parse(s)
+    }
+}
+
+/// The objective's configuration.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Objective {
+    pub variant: Variant,
+    /// Frames per segment, F (2: start and goal).
+    pub frames: usize,
+    pub logit_scale: f32,
+}
+
+/// The loss [1] and the reward matrix [B, B] (`reward[i, j]`: segment i against instruction j,
+/// logit scale included). Both are on the tape.
+pub struct ObjectiveOutput {
+    pub loss: Tensor,
+    pub reward: Tensor,
+}
+
+impl Objective {
+    /// `variant` on start-goal pairs (F = 2) at the default logit scale.
+    pub fn new(variant: Variant) -> Self {
+        Self { variant, frames: 2, logit_scale: DEFAULT_LOGIT_SCALE }
+    }
+    pub fn with_frames(self, frames: usize) -> Self {
+        Self { frames, ..self }
+    }
+    pub fn with_logit_scale(self, logit_scale: f32) -> Self {
+        Self { logit_scale, ..self }
+    }
+
+    /// Checks the frame count and logit scale.
+    pub fn validate(&self) -> Result<()> {
+        let op = "objective";
+        let f = self.frames;
+        let min = if self.variant == Variant::Clip { 1 } else { 2 };
+        if f < min {
+            return Err(Error::invalid(
+                op,
+                format!("{} needs at least {min} frames per segment, got {f}", self.variant),
+            ));
+        }
+        if self.variant == Variant::P && f % 2 != 0 {
+            return Err(Error::invalid(
+                op,
+                format!("p needs an even number of frames (earlier half against later half), got {f}"),
+            ));
+        }
+        if self.combine().vectors(f) > MAX_VECTORS {
+            return Err(Error::invalid(op, format!("at most {MAX_VECTORS} frames per segment, got {f}")));
+        }
+        if !self.logit_scale.is_finite() || self.logit_scale <= 0.0 {
+            return Err(Error::invalid(
+                op,
+                format!("the logit scale must be finite and > 0, got {}", self.logit_scale),
+            ));
+        }
+        Ok(())
+    }
+
+    /// How the kernel combines each segment's frames for this variant.
+    pub fn combine(&self) -> Combine {
+        let (f, s) = (self.frames, self.logit_scale);
+        match self.variant {
+            Variant::P => {
+                Combine { transitions: false, neg_end: f / 2, pos_begin: f / 2, eps: 0.0, scale: s }
+            }
+            Variant::T => {
+                Combine { transitions: true, neg_end: 0, pos_begin: 0, eps: TRANSITION_EPS, scale: s }
+            }
+            Variant::Clip => {
+                Combine { transitions: false, neg_end: 0, pos_begin: f.saturating_sub(1), eps: 0.0, scale: s }
+            }
+        }
+    }
+
+    /// Checks visual [B, F, D] and text [B, D] against each other and this configuration;
+    /// returns (B, F, D).
+    pub fn check_shapes(&self, visual: &[usize], text: &[usize]) -> Result<(usize, usize, usize)> {
+        let op = "objective";
+        self.validate()?;
+        let &[b, f, d] = visual else {
+            return Err(Error::shape(
+                op,
+                format!("visual must be [B, F, D], got {visual:?} (rank {})", visual.len()),
+            ));
+        };
+        let &[bt, dt] = text else {
+            return Err(Error::shape(op, format!("text must be [B, D], got {text:?} (rank {})", text.len())));
+        };
+        if f != self.frames {
+            return Err(Error::shape(
+                op,
+                format!("expected {} frames per segment, visual {visual:?} has {f}", self.frames),
+            ));
+        }
+        if b != bt {
+            return Err(Error::shape(
+                op,
+                format!("batch sizes differ: visual {visual:?} has B = {b}, text {text:?} has B = {bt}"),
+            ));
+        }
+        if d != dt {
+            return Err(Error::shape(
+                op,
+                format!("embedding widths differ: visual {visual:?} has D = {d}, text {text:?} has D = {dt}"),
+            ));
+        }
+        if b == 0 || d == 0 {
+            return Err(Error::shape(op, format!("needs B >= 1 and D >= 1, got visual {visual:?}")));
+        }
+        Ok((b, f, d))
+    }
+
+    /// The per-segment vectors u [B, D] (logit scale included).
+    pub fn segment_vectors(&self, visual: &Tensor) -> Result<Tensor> {
+        self.validate()?;
+        normalize_combine(visual, self.combine())
+    }
+
+    /// The reward matrix [B, B].
+    pub fn reward(&self, visual: &Tensor, text: &Tensor) -> Result<Tensor> {
+        self.check_shapes(visual.shape(), text.shape())?;
+        let u = normalize_combine(visual, self.combine())?;
+        let t = text.l2_normalize(0.0)?;
+        u.matmul_t(&t, MatmulOptions { trans_a: false, trans_b: true })
+    }
+
+    /// The loss and the reward matrix.
+    pub fn forward(&self, visual: &Tensor, text: &Tensor) -> Result<ObjectiveOutput> {
+        let reward = self.reward(visual, text)?;
+        let loss = symmetric_cross_entropy(&reward)?;
+        Ok(ObjectiveOutput { loss, reward })
+    }
+}
+
+/// The objective on the CPU in f64, with its gradients (for tests and `decisionnce loss
+/// --frames-check`).
+pub mod cpu {
+    use super::Objective;
+    use crate::ops::infonce::{Combine, cpu};
+
+    /// Loss, reward [B, B], d loss / d visual [B, F, D] and d loss / d text [B, D].
+    pub struct Reference {
+        pub loss: f64,
+        pub reward: Vec<f64>,
+        pub grad_visual: Vec<f64>,
+        pub grad_text: Vec<f64>,
+    }
+
+    /// Evaluates `obj` on visual [b, f, d] and text [b, d] (shapes as `Objective::check_shapes`
+    /// accepts them).
+    pub fn objective(
+        obj: &Objective,
+        visual: &[f32],
+        text: &[f32],
+        b: usize,
+        f: usize,
+        d: usize,
+    ) -> Reference {
+        let (v, t) = (cpu::to_f64(visual), cpu::to_f64(text));
+        let c = obj.combine();
+        let norm = Combine::normalize(0.0);
+        let u = cpu::combine(&v, b, f, d, &c);
+        let tn = cpu::combine(&t, b, 1, d, &norm);
+        let dot = |x: &[f64], y: &[f64]| x.iter().zip(y).map(|(a, b)| a * b).sum::<f64>();
+        let mut reward = vec![0.0; b * b];
+        for i in 0..b {
+            for j in 0..b {
+                reward[i * b + j] = dot(&u[i * d..(i + 1) * d], &tn[j * d..(j + 1) * d]);
+            }
+        }
+        let (loss, dr) = cpu::symmetric_cross_entropy(&reward, b);
+        let (mut du, mut dt) = (vec![0.0; b * d], vec![0.0; b * d]);
+        for i in 0..b {
+            for j in 0..b {
+                let g = dr[i * b + j];
+                for k in 0..d {
+                    du[i * d + k] += g * tn[j * d + k];
+                    dt[j * d + k] += g * u[i * d + k];
+                }
+            }
+        }
+        Reference {
+            loss,
+            reward,
+            grad_visual: cpu::combine_backward(&v, &du, b, f, d, &c),
+            grad_text: cpu::combine_backward(&t, &dt, b, 1, d, &norm),
+        }
+    }
+}

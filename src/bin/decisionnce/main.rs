@@ -2,6 +2,7 @@
 
 mod bench;
 mod info;
+mod loss;
 
 use clap::{Parser, Subcommand};
 use decisionnce::{AdapterChoice, Gpu};
@@ -23,6 +24,8 @@ enum Command {
     Info,
     /// Benchmark kernels (median time and GFLOP/s or GB/s).
     Bench(bench::BenchArgs),
+    /// The DecisionNCE loss, reward matrix and gradients for embeddings in a safetensors file.
+    Loss(loss::LossArgs),
 }
 
 /// Opens the device, printing the one line that says when `auto` fell back to software.
@@ -52,6 +55,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Info => info::run(cli.adapter),
         Command::Bench(args) => bench::run(cli.adapter, args),
+        Command::Loss(args) => loss::run(cli.adapter, args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

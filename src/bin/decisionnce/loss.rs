@@ -1,0 +1,129 @@
+//! `decisionnce loss`: the objective on embeddings from a file, with its gradients.
+
+use clap::Args;
+use decisionnce::decisionnce::objective::cpu;
+use decisionnce::decisionnce::{DEFAULT_LOGIT_SCALE, Objective, Variant};
+use decisionnce::io::{TensorFile, write_f32};
+use decisionnce::{AdapterChoice, Error, Result, Tensor};
+use std::path::PathBuf;
+
+#[derive(Args)]
+pub struct LossArgs {
+    /// safetensors file with `visual` [B, F, D] (frames in time order) and `text` [B, D], both F32.
+    #[arg(long)]
+    input: PathBuf,
+    /// p (potential), t (transition direction) or clip (goal frame only).
+    #[arg(long, value_parser = Variant::parse)]
+    variant: Variant,
+    /// Multiplies the cosine similarities (1 / temperature).
+    #[arg(long, default_value_t = DEFAULT_LOGIT_SCALE)]
+    logit_scale: f32,
+    /// Print how each frame enters the reward, recompute everything with the float64 CPU
+    /// reference and fail when the device result differs beyond float32 rounding.
+    #[arg(long)]
+    frames_check: bool,
+    /// Where to write `loss` [], `reward` [B, B], `grad_visual` [B, F, D], `grad_text` [B, D].
+    #[arg(long)]
+    out: PathBuf,
+}
+
+fn invalid(detail: String) -> Error {
+    Error::Invalid { op: "loss", detail }
+}
+
+/// Rank and shape of the two inputs, checked before any device work.
+fn read_inputs(args: &LossArgs) -> Result<(Objective, (Vec<f32>, Vec<usize>), (Vec<f32>, Vec<usize>))> {
+    let file = TensorFile::open(&args.input)?;
+    let visual = file.f32("visual")?;
+    let text = file.f32("text")?;
+    let path = file.path();
+    if visual.1.len() != 3 {
+        return Err(invalid(format!("{path}: 'visual' must be [B, F, D], found shape {:?}", visual.1)));
+    }
+    if text.1.len() != 2 {
+        return Err(invalid(format!("{path}: 'text' must be [B, D], found shape {:?}", text.1)));
+    }
+    let obj = Objective::new(args.variant).with_frames(visual.1[1]).with_logit_scale(args.logit_scale);
+    obj.check_shapes(&visual.1, &text.1).map_err(|e| invalid(format!("{path}: {e}")))?;
+    Ok((obj, visual, text))
+}
+
+fn frame_plan(obj: &Objective) -> String {
+    let c = obj.combine();
+    let what = if c.transitions { "transition" } else { "frame" };
+    let parts: Vec<String> = (0..c.vectors(obj.frames))
+        .map(|k| {
+            let label = if c.transitions { format!("{}->{}", k, k + 1) } else { k.to_string() };
+            format!("{what} {label}: {:+}", if c.used(k) { c.weight(k) } else { 0.0 })
+        })
+        .collect();
+    parts.join(", ")
+}
+
+fn max_diff(got: &[f32], want: &[f64]) -> f64 {
+    got.iter()
+        .zip(want)
+        .fold(0.0, |m, (&g, &w)| m.max(if g.is_finite() { (g as f64 - w).abs() } else { f64::INFINITY }))
+}
+
+pub fn run(choice: AdapterChoice, args: LossArgs) -> Result<()> {
+    let (obj, (visual, vshape), (text, tshape)) = read_inputs(&args)?;
+    let (b, f, d) = (vshape[0], vshape[1], vshape[2]);
+    let gpu = crate::open_gpu(choice)?;
+    let v = Tensor::parameter(&gpu, &visual, &vshape)?;
+    let t = Tensor::parameter(&gpu, &text, &tshape)?;
+    let out = obj.forward(&v, &t)?;
+    out.loss.backward()?;
+    let missing = || Error::Autograd("no gradient reached the embeddings".into());
+    let loss = out.loss.to_vec()?;
+    let reward = out.reward.to_vec()?;
+    let grad_visual = v.grad().ok_or_else(missing)?.to_vec()?;
+    let grad_text = t.grad().ok_or_else(missing)?.to_vec()?;
+    let (scale, variant) = (obj.logit_scale.to_string(), obj.variant.to_string());
+    write_f32(
+        &args.out,
+        &[
+            ("loss", &[], &loss),
+            ("reward", &[b, b], &reward),
+            ("grad_visual", &vshape, &grad_visual),
+            ("grad_text", &tshape, &grad_text),
+        ],
+        &[("variant", &variant), ("logit_scale", &scale), ("frames", &f.to_string())],
+    )?;
+    println!(
+        "loss {:.6} ({variant}, B = {b}, F = {f}, D = {d}, logit scale {scale}) -> {}",
+        loss[0],
+        args.out.display()
+    );
+    if args.frames_check {
+        println!("frames: {}", frame_plan(&obj));
+        let r = cpu::objective(&obj, &visual, &text, b, f, d);
+        let mut failed = Vec::new();
+        for (name, got, want) in [
+            ("loss", &loss, &vec![r.loss]),
+            ("reward", &reward, &r.reward),
+            ("grad_visual", &grad_visual, &r.grad_visual),
+            ("grad_text", &grad_text, &r.grad_text),
+        ] {
+            let scale = want.iter().fold(0.0f64, |m, x| m.max(x.abs())).max(1e-3);
+            let err = max_diff(got, want);
+            // Float32 sums over D and B terms: allow a few units in the 4th decimal of the scale.
+            let tol = 1e-4 * scale;
+            let ok = err <= tol;
+            println!(
+                "  {name:<12} max |device - f64 reference| {err:.3e} (tolerance {tol:.3e}) {}",
+                if ok { "ok" } else { "FAIL" }
+            );
+            if !ok {
+                failed.push(name);
+            }
+        }
+        if !failed.is_empty() {
+            return Err(invalid(format!(
+                "the device result differs from the f64 reference in {}",
+                failed.join(", ")
+            )));
+        }
+    }
+    Ok(())
+}

@@ -8,6 +8,8 @@
 //     u = sum_k w_k v_k / (|v_k| + eps),   w_k = -scale for k < neg_end, +scale for k >= pos_begin,
 // and vectors in between are skipped. Plain row normalisation is frames == 1, pos_begin == 0.
 // One workgroup per segment: lanes stride over dim, the norms come from workgroup reductions.
+// x, g and out hold V values: f32, or vec4<f32> in the variant the launcher generates when dim
+// is a multiple of 4 (then `dim` counts vec4s), so each load brings four floats.
 //
 // ce_*: loss = (sum_i (lse_row_i - L_ii) + sum_j (lse_col_j - L_jj)) / (2 B), the mean of the
 // cross-entropy over rows (each segment against every instruction) and over columns (each
@@ -29,15 +31,20 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
+alias V = f32;
+// Sum of the components of a V.
+fn hsum(v: V) -> f32 { return v; }
+
 // combine
-@group(0) @binding(1) var<storage, read> x: array<f32>;
-@group(0) @binding(2) var<storage, read> g: array<f32>;
-@group(0) @binding(3) var<storage, read_write> out: array<f32>;
+@group(0) @binding(1) var<storage, read> x: array<V>;
+@group(0) @binding(2) var<storage, read> g: array<V>;
+@group(0) @binding(3) var<storage, read_write> out: array<V>;
 // ce
 @group(0) @binding(4) var<storage, read> logits: array<f32>;
 @group(0) @binding(5) var<storage, read_write> lse_out: array<f32>;
 @group(0) @binding(6) var<storage, read> lse: array<f32>;
 @group(0) @binding(7) var<storage, read> gout: array<f32>;
+@group(0) @binding(8) var<storage, read_write> ce_out: array<f32>;
 
 const WG: u32 = 64u;
 const MAX_VECTORS: u32 = 64u;
@@ -58,7 +65,7 @@ fn weight(k: u32) -> f32 {
 }
 
 // Component d of vector k of the segment whose frames start at `base`.
-fn vec_at(base: u32, k: u32, d: u32) -> f32 {
+fn vec_at(base: u32, k: u32, d: u32) -> V {
     let v = x[base + k * p.dim + d];
     if (p.transitions == 1u) {
         return x[base + (k + 1u) * p.dim + d] - v;
@@ -95,7 +102,7 @@ fn combine_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocat
         var ss = 0.0;
         for (var d = t; d < p.dim; d += WG) {
             let v = vec_at(base, k, d);
-            ss += v * v;
+            ss += hsum(v * v);
         }
         let n = sqrt(reduce_sum(t, vec2<f32>(ss, 0.0)).x);
         if (t == 0u) {
@@ -104,7 +111,7 @@ fn combine_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocat
     }
     workgroupBarrier();
     for (var d = t; d < p.dim; d += WG) {
-        var acc = 0.0;
+        var acc = V(0.0);
         for (var k = 0u; k < p.count; k++) {
             if (used(k)) {
                 acc += coef_a[k] * vec_at(base, k, d);
@@ -133,8 +140,8 @@ fn combine_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoca
         var dot = 0.0;
         for (var d = t; d < p.dim; d += WG) {
             let v = vec_at(base, k, d);
-            ss += v * v;
-            dot += v * g[gbase + d];
+            ss += hsum(v * v);
+            dot += hsum(v * g[gbase + d]);
         }
         let r = reduce_sum(t, vec2<f32>(ss, dot));
         if (t == 0u) {
@@ -150,10 +157,10 @@ fn combine_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoca
         let gd = g[gbase + d];
         if (p.transitions == 1u) {
             // Vector k = x_{k+1} - x_k: frame f gets dv_{f-1} - dv_f.
-            var prev = 0.0;
+            var prev = V(0.0);
             var xc = x[base + d];
             for (var f = 0u; f < p.frames; f++) {
-                var cur = 0.0;
+                var cur = V(0.0);
                 if (f < p.count) {
                     let xn = x[base + (f + 1u) * p.dim + d];
                     if (used(f)) {
@@ -166,7 +173,7 @@ fn combine_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoca
             }
         } else {
             for (var f = 0u; f < p.frames; f++) {
-                var v = 0.0;
+                var v = V(0.0);
                 if (used(f)) {
                     v = coef_a[f] * gd - coef_b[f] * x[base + f * p.dim + d];
                 }
@@ -241,7 +248,7 @@ fn ce_lse(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index
     }
 }
 
-// One workgroup: out[0] = the loss.
+// One workgroup: ce_out[0] = the loss.
 @compute @workgroup_size(64)
 fn ce_loss(@builtin(local_invocation_index) t: u32) {
     let n = p.rows;
@@ -251,7 +258,7 @@ fn ce_loss(@builtin(local_invocation_index) t: u32) {
     }
     let r = reduce_sum(t, vec2<f32>(s, 0.0));
     if (t == 0u) {
-        out[0] = r.x / (2.0 * f32(n));
+        ce_out[0] = r.x / (2.0 * f32(n));
     }
 }
 
@@ -271,5 +278,5 @@ fn ce_backward(@builtin(global_invocation_id) gid: vec3<u32>) {
     if (i == j) {
         v -= 2.0;
     }
-    out[e] = v * (gout[0] / (2.0 * f32(n)));
+    ce_out[e] = v * (gout[0] / (2.0 * f32(n)));
 }

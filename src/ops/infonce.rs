@@ -11,8 +11,9 @@
 
 use super::shader;
 use crate::error::{Error, Result};
-use crate::gpu::grid_1d;
+use crate::gpu::{ShaderSource, grid_1d};
 use crate::tensor::Tensor;
+use std::sync::OnceLock;
 
 #[repr(C)]
 #[derive(Clone, Copy, Default, bytemuck::Pod, bytemuck::Zeroable)]
@@ -134,6 +135,33 @@ impl Combine {
     }
 }
 
+const SCALAR_TYPE: &str = "alias V = f32;";
+const SCALAR_HSUM: &str = "fn hsum(v: V) -> f32 { return v; }";
+
+/// The program whose combine kernels load and store vec4s (for widths that are a multiple of 4):
+/// a quarter of the loads, which is what the software adapter's per-lane loads are slow at.
+fn vec4_source() -> &'static ShaderSource {
+    static SOURCE: OnceLock<ShaderSource> = OnceLock::new();
+    SOURCE.get_or_init(|| {
+        let code = &shader("infonce").code;
+        debug_assert!(code.contains(SCALAR_TYPE) && code.contains(SCALAR_HSUM));
+        let code = code
+            .replace(SCALAR_TYPE, "alias V = vec4<f32>;")
+            .replace(SCALAR_HSUM, "fn hsum(v: V) -> f32 { return (v.x + v.y) + (v.z + v.w); }");
+        ShaderSource::new("infonce[vec4]", code)
+    })
+}
+
+/// The generated programs (for shader validation tests).
+pub fn all_variants() -> Vec<ShaderSource> {
+    vec![vec4_source().clone()]
+}
+
+/// The combine program for rows of `dim` floats, and `dim` in that program's units.
+fn combine_source(dim: usize) -> (&'static ShaderSource, usize) {
+    if dim % 4 == 0 { (vec4_source(), dim / 4) } else { (shader("infonce"), dim) }
+}
+
 /// One workgroup per item for `n` items, spread over x and y below the 65535 per-dimension limit.
 fn workgroup_grid(n: usize) -> [u32; 3] {
     grid_1d(n, 1)
@@ -144,8 +172,9 @@ fn combine_forward_raw(x: &Tensor, rows: usize, frames: usize, dim: usize, c: Co
     let gpu = x.gpu();
     let out = Tensor::empty(gpu, &[rows, dim])?;
     let groups = workgroup_grid(rows);
-    let p = c.params(rows, frames, dim, count, groups);
-    let kernel = gpu.kernel(shader("infonce"), "combine_forward")?;
+    let (source, units) = combine_source(dim);
+    let p = c.params(rows, frames, units, count, groups);
+    let kernel = gpu.kernel(source, "combine_forward")?;
     gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &[x.bind(1), out.bind(3)], groups)?;
     Ok(out)
 }
@@ -162,8 +191,9 @@ fn combine_backward_raw(
     let gpu = x.gpu();
     let out = Tensor::empty(gpu, &[rows, frames, dim])?;
     let groups = workgroup_grid(rows);
-    let p = c.params(rows, frames, dim, count, groups);
-    let kernel = gpu.kernel(shader("infonce"), "combine_backward")?;
+    let (source, units) = combine_source(dim);
+    let p = c.params(rows, frames, units, count, groups);
+    let kernel = gpu.kernel(source, "combine_backward")?;
     gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &[x.bind(1), g.bind(2), out.bind(3)], groups)?;
     Ok(out)
 }
@@ -234,7 +264,7 @@ pub fn symmetric_cross_entropy(logits: &Tensor) -> Result<Tensor> {
     let loss = Tensor::empty(gpu, &[1])?;
     let kernel = gpu.kernel(shader("infonce"), "ce_loss")?;
     let p = ce_params(n, [1, 1, 1]);
-    gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &[logits.bind(4), lse.bind(6), loss.bind(3)], [1, 1, 1])?;
+    gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &[logits.bind(4), lse.bind(6), loss.bind(8)], [1, 1, 1])?;
     let saved = logits.clone();
     Ok(loss.record(
         op,
@@ -247,7 +277,7 @@ pub fn symmetric_cross_entropy(logits: &Tensor) -> Result<Tensor> {
             gpu.dispatch(
                 &kernel,
                 bytemuck::bytes_of(&ce_params(n, groups)),
-                &[saved.bind(4), lse.bind(6), g.bind(7), out.bind(3)],
+                &[saved.bind(4), lse.bind(6), g.bind(7), out.bind(8)],
                 groups,
             )?;
             Ok(vec![Some(out)])

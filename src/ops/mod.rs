@@ -36,6 +36,7 @@ pub fn all_shader_programs() -> Vec<ShaderSource> {
     let mut out: Vec<ShaderSource> =
         SHADER_FILES.iter().map(|(n, code)| ShaderSource::new(*n, *code)).collect();
     out.extend(matmul::all_variants());
+    out.extend(infonce::all_variants());
     out
 }
 

@@ -158,13 +158,14 @@ fn normalization_and_combine_backward_finite_differences() {
             1e-2,
         );
     }
-    for f in [3, 4] {
+    // D = 8 runs the vec4 program, D = 5 the scalar one.
+    for (f, d) in [(3, 5), (4, 5), (3, 8), (4, 8)] {
         for (name, c) in combines(f) {
             // Unit weights keep the finite differences of the float32 forward accurate.
             let c = Combine { scale: 1.0, ..c };
             check_gradients(
-                &name,
-                &[(random(12, 2 * f * 5, -1.0, 1.0), vec![2, f, 5])],
+                &format!("{name} D={d}"),
+                &[(random(12, 2 * f * d, -1.0, 1.0), vec![2, f, d])],
                 &|t| normalize_combine(&t[0], c),
                 1e-2,
                 1e-2,
@@ -186,11 +187,17 @@ fn cross_entropy_backward_finite_differences() {
 
 #[test]
 fn objective_backward_finite_differences() {
-    for (variant, frames) in
-        [(Variant::P, 2), (Variant::P, 4), (Variant::T, 2), (Variant::T, 3), (Variant::Clip, 2)]
-    {
+    for (variant, frames) in [
+        (Variant::P, 2),
+        (Variant::P, 4),
+        (Variant::T, 2),
+        (Variant::T, 3),
+        (Variant::T, 4),
+        (Variant::Clip, 2),
+    ] {
         let obj = Objective::new(variant).with_frames(frames).with_logit_scale(4.0);
-        let (b, d) = (3, 5);
+        // D = 8 for the vec4 program on the 4-frame cases.
+        let (b, d) = (3, if frames == 4 { 8 } else { 5 });
         check_gradients(
             &format!("objective {variant} F={frames}"),
             &[

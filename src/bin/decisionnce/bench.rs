@@ -1,7 +1,8 @@
 //! `decisionnce bench`: kernel benchmarks on the chosen adapter.
 
 use clap::{Args, Subcommand};
-use decisionnce::bench::{BenchConfig, BenchResult, kernels};
+use decisionnce::bench::{BenchConfig, BenchResult, kernels, objective};
+use decisionnce::decisionnce::Variant;
 use decisionnce::ops::{MatmulKernel, MatmulOptions};
 use decisionnce::{AdapterChoice, Error, Result};
 
@@ -46,6 +47,19 @@ enum What {
         #[arg(long, value_parser = MatmulKernel::parse)]
         kernel: Option<MatmulKernel>,
     },
+    /// The DecisionNCE loss, forward and backward (GFLOP/s counts the similarity matmuls).
+    Infonce {
+        #[arg(long, default_value_t = 1024)]
+        batch: usize,
+        #[arg(long, default_value_t = 1024)]
+        dim: usize,
+        /// p, t or clip.
+        #[arg(long, default_value = "t", value_parser = Variant::parse)]
+        variant: Variant,
+        /// Frames per segment.
+        #[arg(long, default_value_t = 2)]
+        frames: usize,
+    },
     /// Host cost per recorded dispatch; one submit for many dispatches against one each.
     Dispatch {
         #[arg(long, default_value_t = 2000)]
@@ -85,6 +99,9 @@ pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
             for s in shapes {
                 print(&kernels::matmul(&gpu, s, kernel, cfg)?, args.json);
             }
+        }
+        What::Infonce { batch, dim, variant, frames } => {
+            print(&objective::infonce(&gpu, batch, dim, frames, variant, cfg)?, args.json);
         }
         What::Dispatch { count } => {
             let r = kernels::dispatch_overhead(&gpu, count.max(1))?;

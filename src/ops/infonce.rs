@@ -227,7 +227,7 @@ impl Tensor {
         let Some(&dim) = self.shape().last() else {
             return Err(Error::shape("l2_normalize", "needs at least one dimension, got a scalar"));
         };
-        let rows = if dim == 0 { 0 } else { self.numel() / dim };
+        let rows = self.numel().checked_div(dim).unwrap_or(0);
         normalize_combine(&self.reshape(&[rows, 1, dim])?, Combine::normalize(eps))?.reshape(self.shape())
     }
 }

@@ -31,8 +31,11 @@ fn invalid(detail: String) -> Error {
     Error::Invalid { op: "loss", detail }
 }
 
+/// Values and shape of one tensor.
+type Values = (Vec<f32>, Vec<usize>);
+
 /// Rank and shape of the two inputs, checked before any device work.
-fn read_inputs(args: &LossArgs) -> Result<(Objective, (Vec<f32>, Vec<usize>), (Vec<f32>, Vec<usize>))> {
+fn read_inputs(args: &LossArgs) -> Result<(Objective, Values, Values)> {
     let file = TensorFile::open(&args.input)?;
     let visual = file.f32("visual")?;
     let text = file.f32("text")?;

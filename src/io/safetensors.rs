@@ -117,13 +117,8 @@ impl TensorFile {
     }
 }
 
-/// Writes f32 tensors `(name, shape, values)` and string metadata to `path`.
-pub fn write_f32(
-    path: impl AsRef<Path>,
-    tensors: &[(&str, &[usize], &[f32])],
-    metadata: &[(&str, &str)],
-) -> Result<()> {
-    let path = path.as_ref();
+/// Serialises f32 tensors `(name, shape, values)` and string metadata to safetensors bytes.
+pub fn serialize_f32(tensors: &[(&str, &[usize], &[f32])], metadata: &[(&str, &str)]) -> Result<Vec<u8>> {
     let bytes: Vec<Vec<u8>> =
         tensors.iter().map(|(_, _, v)| v.iter().flat_map(|x| x.to_le_bytes()).collect()).collect();
     let mut views = Vec::with_capacity(tensors.len());
@@ -134,7 +129,17 @@ pub fn write_f32(
     }
     let meta = (!metadata.is_empty())
         .then(|| metadata.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect::<HashMap<_, _>>());
-    let out = ::safetensors::tensor::serialize(views, meta)
+    ::safetensors::tensor::serialize(views, meta).map_err(|e| Error::invalid(OP, e.to_string()))
+}
+
+/// Writes f32 tensors `(name, shape, values)` and string metadata to `path`.
+pub fn write_f32(
+    path: impl AsRef<Path>,
+    tensors: &[(&str, &[usize], &[f32])],
+    metadata: &[(&str, &str)],
+) -> Result<()> {
+    let path = path.as_ref();
+    let out = serialize_f32(tensors, metadata)
         .map_err(|e| Error::invalid(OP, format!("{}: {e}", path.display())))?;
     std::fs::write(path, out).map_err(|source| Error::Io { path: path.display().to_string(), source })
 }

@@ -7,7 +7,7 @@
 //! truncated checkpoint where the newest one is looked for.
 
 use crate::error::{Error, Result};
-use std::collections::HashMap;
+use crate::io::safetensors::{self, TensorFile};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -38,21 +38,10 @@ pub fn save(
     state: &serde_json::Value,
 ) -> Result<PathBuf> {
     std::fs::create_dir_all(dir).map_err(|e| io_err(dir, e))?;
-    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = tensors
-        .iter()
-        .map(|(name, t)| {
-            safetensors::tensor::TensorView::new(
-                safetensors::Dtype::F32,
-                t.shape.clone(),
-                bytemuck::cast_slice(&t.data),
-            )
-            .map(|v| (name.clone(), v))
-            .map_err(|e| Error::invalid("checkpoint", format!("tensor '{name}': {e}")))
-        })
-        .collect::<Result<_>>()?;
-    let metadata = HashMap::from([(STATE_KEY.to_string(), state.to_string())]);
-    let bytes = safetensors::serialize(views, Some(metadata))
-        .map_err(|e| Error::invalid("checkpoint", format!("serialising: {e}")))?;
+    let views: Vec<(&str, &[usize], &[f32])> =
+        tensors.iter().map(|(n, t)| (n.as_str(), t.shape.as_slice(), t.data.as_slice())).collect();
+    let state_text = state.to_string();
+    let bytes = safetensors::serialize_f32(&views, &[(STATE_KEY, &state_text)])?;
     let path = dir.join(file_name(step));
     let tmp = dir.join(format!(".{}.tmp", file_name(step)));
     {
@@ -85,29 +74,19 @@ pub fn latest(dir: &Path) -> Result<Option<PathBuf>> {
     Ok(best.map(|(_, p)| p))
 }
 
-/// Reads a checkpoint written by [`save`]: its tensors and its JSON state.
+/// Reads a checkpoint written by [`save`]: its tensors (sorted by name) and its JSON state.
 pub fn load(path: &Path) -> Result<(Vec<(String, HostTensor)>, serde_json::Value)> {
-    let bytes = std::fs::read(path).map_err(|e| io_err(path, e))?;
+    let file = TensorFile::open(path)?;
     let bad = |detail: String| Error::invalid("checkpoint", format!("{}: {detail}", path.display()));
-    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
-    let state_text = meta
-        .metadata()
-        .as_ref()
-        .and_then(|m| m.get(STATE_KEY))
+    let state_text = file
+        .metadata(STATE_KEY)
         .ok_or_else(|| bad(format!("no '{STATE_KEY}' metadata: not a training checkpoint")))?;
-    let state: serde_json::Value = serde_json::from_str(state_text).map_err(|e| bad(e.to_string()))?;
-    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| bad(e.to_string()))?;
+    let state: serde_json::Value = serde_json::from_str(&state_text).map_err(|e| bad(e.to_string()))?;
     let mut tensors = Vec::new();
-    for (name, view) in st.tensors() {
-        if view.dtype() != safetensors::Dtype::F32 {
-            return Err(bad(format!("tensor '{name}' is {:?}, expected F32", view.dtype())));
-        }
-        tensors.push((
-            name,
-            HostTensor { shape: view.shape().to_vec(), data: bytemuck::pod_collect_to_vec(view.data()) },
-        ));
+    for name in file.names() {
+        let (data, shape) = file.f32(&name)?;
+        tensors.push((name, HostTensor { shape, data }));
     }
-    tensors.sort_by(|a, b| a.0.cmp(&b.0));
     Ok((tensors, state))
 }
 

@@ -3,23 +3,18 @@
 
 use crate::common::*;
 use decisionnce::Tensor;
+use decisionnce::io::safetensors::TensorFile;
 use decisionnce::train::{Adam, AdamConfig};
-use safetensors::SafeTensors;
 
 const NAMES: [&str; 4] = ["layer.weight", "layer.bias", "norm.weight", "proj"];
 
-fn fixture() -> Vec<u8> {
-    std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/adam.safetensors")).unwrap()
-}
-
-fn tensor(st: &SafeTensors, name: &str) -> (Vec<f32>, Vec<usize>) {
-    let t = st.tensor(name).unwrap_or_else(|_| panic!("fixture has {name}"));
-    (bytemuck::pod_collect_to_vec(t.data()), t.shape().to_vec())
+fn tensor(st: &TensorFile, name: &str) -> (Vec<f32>, Vec<usize>) {
+    st.f32(name).unwrap()
 }
 
 fn check(kind: &str, config: AdamConfig) {
-    let bytes = fixture();
-    let st = SafeTensors::deserialize(&bytes).unwrap();
+    let st =
+        TensorFile::open(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/adam.safetensors")).unwrap();
     let g = gpu();
     let params: Vec<(String, Tensor)> = NAMES
         .iter()

@@ -1,7 +1,9 @@
 //! The `decisionnce` command.
 
 mod bench;
+mod data;
 mod info;
+mod synth;
 
 use clap::{Parser, Subcommand};
 use decisionnce::{AdapterChoice, Gpu};
@@ -23,6 +25,10 @@ enum Command {
     Info,
     /// Benchmark kernels (median time and GFLOP/s or GB/s).
     Bench(bench::BenchArgs),
+    /// Write the built-in synthetic videos in the EPIC-KITCHENS layout.
+    Synth(synth::SynthArgs),
+    /// Check a dataset (clips, instructions, frames) and optionally dump augmented segments.
+    Data(data::DataArgs),
 }
 
 /// Opens the device, printing the one line that says when `auto` fell back to software.
@@ -52,6 +58,8 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Info => info::run(cli.adapter),
         Command::Bench(args) => bench::run(cli.adapter, args),
+        Command::Synth(args) => synth::run(args),
+        Command::Data(args) => data::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,0 +1,139 @@
+//! `decisionnce data`: checks a dataset before a long run, and shows what the model will see.
+
+use clap::Args;
+use decisionnce::data::augment::contact_sheet;
+use decisionnce::data::{Augment, Dataset, Loader, LoaderConfig, SamplingMode};
+use decisionnce::{Error, Result};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+#[derive(Args)]
+pub struct DataArgs {
+    /// Folder holding <video_id>/frame_%010d.jpg.
+    #[arg(long)]
+    data_root: PathBuf,
+    /// EPIC-KITCHENS style annotation CSV.
+    #[arg(long)]
+    annotations: PathBuf,
+    /// Write augmented segments as PNG contact sheets into this folder.
+    #[arg(long)]
+    dump: Option<PathBuf>,
+    /// Segments to write with --dump.
+    #[arg(long, default_value_t = 8, requires = "dump")]
+    samples: usize,
+    /// Frames per segment.
+    #[arg(long, default_value_t = 2)]
+    frames: usize,
+    /// Side of the model's input in pixels.
+    #[arg(long, default_value_t = 224)]
+    resolution: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Frame sampling: official or paper.
+    #[arg(long, default_value = "official", value_parser = SamplingMode::parse)]
+    mode: SamplingMode,
+    /// Decode every frame (slow on a large dataset); without it only file headers are read.
+    #[arg(long)]
+    decode: bool,
+    /// Also check that batches of this many distinct instructions can be formed.
+    #[arg(long)]
+    batch_size: Option<usize>,
+}
+
+/// A file-name-safe form of an instruction: lower-case letters and digits, '_' between words.
+pub fn sanitise(text: &str) -> String {
+    let mut s = String::new();
+    for c in text.chars() {
+        if c.is_ascii_alphanumeric() {
+            s.push(c.to_ascii_lowercase());
+        } else if !s.ends_with('_') {
+            s.push('_');
+        }
+    }
+    let s: String = s.trim_matches('_').chars().take(80).collect();
+    let s = s.trim_end_matches('_').to_string();
+    if s.is_empty() { "instruction".into() } else { s }
+}
+
+pub fn run(args: DataArgs) -> Result<()> {
+    let mut data = Dataset::open_epic(&args.data_root, &args.annotations)?;
+    println!("dataset: {}", data.name());
+    println!("clips annotated: {}", data.clips().len() + data.dropped_at_open());
+    if data.dropped_at_open() > 0 {
+        println!("clips dropped (video folder missing): {}", data.dropped_at_open());
+    }
+    let mut err = std::io::stderr();
+    let total = data.clips().len();
+    let step = (total / 100).max(1);
+    let report = data.check(args.decode, |done, total| {
+        if done == total || done % step == 0 {
+            let _ = write!(err, "\rchecking clips: {done}/{total}");
+            let _ = err.flush();
+        }
+    });
+    eprintln!();
+    let report = report?;
+    let how = if args.decode { "every frame decoded" } else { "headers read; --decode to decode" };
+    println!(
+        "frames: {} found, {} missing, {} unreadable ({how})",
+        report.frames_found, report.frames_missing, report.frames_unreadable
+    );
+    println!(
+        "clips with no readable frame: {} (dropped); instructions left without a clip: {}",
+        report.clips_dropped, report.instructions_dropped
+    );
+    println!("clips: {}", report.clips);
+    println!("distinct instructions: {}", report.instructions);
+    println!(
+        "clip length (frames): min {}, median {}, mean {:.1}, max {}",
+        report.length_min, report.length_median, report.length_mean, report.length_max
+    );
+    let short = data.clips().iter().filter(|c| (c.len() as usize) < args.frames).count();
+    if short > 0 {
+        println!("clips shorter than {} frames (frames repeat in their segments): {short}", args.frames);
+    }
+    if let Some(b) = args.batch_size {
+        data.require_instructions(b)?;
+        println!("batches of {b}: {} per epoch", report.instructions / b.max(1));
+    }
+    if let Some(dir) = &args.dump {
+        dump(Arc::new(data), &args, dir)?;
+    }
+    Ok(())
+}
+
+fn dump(data: Arc<Dataset>, args: &DataArgs, dir: &Path) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|source| Error::Io { path: dir.display().to_string(), source })?;
+    let cfg = LoaderConfig {
+        batch_size: 1,
+        frames: args.frames,
+        mode: args.mode,
+        augment: Augment::with_resolution(args.resolution),
+        threads: 2,
+        prefetch: 4,
+        seed: args.seed,
+    };
+    let mut loader = Loader::new(data.clone(), cfg)?;
+    for i in 0..args.samples {
+        let batch = loader.next_batch()?;
+        let sheet = contact_sheet(batch.segment(0), args.frames, args.resolution);
+        let frames: Vec<String> = batch.frames[0].iter().map(|f| f.to_string()).collect();
+        let name = format!("{i:03}_{}.png", sanitise(&batch.texts[0]));
+        let path = dir.join(&name);
+        sheet
+            .save_with_format(&path, image::ImageFormat::Png)
+            .map_err(|e| Error::Io { path: path.display().to_string(), source: std::io::Error::other(e) })?;
+        let clip = &data.clips()[batch.clips[0]];
+        println!("  {name}: {} frames {} of {}", clip.video_id, frames.join(","), batch.texts[0]);
+    }
+    let stats = data.stats();
+    println!(
+        "wrote {} contact sheets to {} (frames replaced: {}, clips dropped while loading: {})",
+        args.samples,
+        dir.display(),
+        stats.frames_replaced,
+        stats.clips_dropped
+    );
+    Ok(())
+}

@@ -1,0 +1,287 @@
+//! Trajectory-consistent augmentation: one RandomResizedCrop for all frames of a segment (so the
+//! change from start to goal is not confused with a change of crop), brightness jitter drawn per
+//! frame, CLIP normalisation, planar f32 output.
+//!
+//! The official pipeline applies `ColorJitter(0.5)` to each frame, then one
+//! `RandomResizedCrop(224, scale=(0.2, 1.0))` to the stacked frames. Here both happen in one pass:
+//! brightness scales each source pixel and clips it to [0, 1] before it is filtered, as it would
+//! be on the full frame, and only the pixels under the crop are touched.
+
+use image::RgbImage;
+use rand::Rng;
+
+/// CLIP's per-channel mean and standard deviation (RGB, on [0, 1] pixels).
+pub const CLIP_MEAN: [f32; 3] = [0.481_454_66, 0.457_827_5, 0.408_210_73];
+pub const CLIP_STD: [f32; 3] = [0.268_629_54, 0.261_302_58, 0.275_777_11];
+
+/// A crop in source pixels: columns `x..x + w`, rows `y..y + h`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub struct CropBox {
+    pub x: u32,
+    pub y: u32,
+    pub w: u32,
+    pub h: u32,
+}
+
+impl CropBox {
+    pub fn full(width: u32, height: u32) -> CropBox {
+        CropBox { x: 0, y: 0, w: width, h: height }
+    }
+
+    /// The same crop on a frame of another size (replacement frames normally share the size).
+    pub fn rescaled(self, from: (u32, u32), to: (u32, u32)) -> CropBox {
+        if from == to {
+            return self;
+        }
+        let sx = to.0 as f64 / from.0 as f64;
+        let sy = to.1 as f64 / from.1 as f64;
+        let x = ((self.x as f64 * sx).round() as u32).min(to.0 - 1);
+        let y = ((self.y as f64 * sy).round() as u32).min(to.1 - 1);
+        let w = ((self.w as f64 * sx).round() as u32).clamp(1, to.0 - x);
+        let h = ((self.h as f64 * sy).round() as u32).clamp(1, to.1 - y);
+        CropBox { x, y, w, h }
+    }
+}
+
+/// torchvision's `RandomResizedCrop.get_params`: up to ten tries at an area fraction uniform in
+/// `scale` and an aspect ratio log-uniform in `ratio`, then a centred crop of the nearest allowed
+/// aspect ratio.
+pub fn random_resized_crop(
+    width: u32,
+    height: u32,
+    scale: (f64, f64),
+    ratio: (f64, f64),
+    rng: &mut impl Rng,
+) -> CropBox {
+    let area = width as f64 * height as f64;
+    let (lr0, lr1) = (ratio.0.ln(), ratio.1.ln());
+    for _ in 0..10 {
+        let target = area * uniform(rng, scale.0, scale.1);
+        let aspect = uniform(rng, lr0, lr1).exp();
+        let w = (target * aspect).sqrt().round() as i64;
+        let h = (target / aspect).sqrt().round() as i64;
+        if 0 < w && w <= width as i64 && 0 < h && h <= height as i64 {
+            let y = rng.random_range(0..=(height as i64 - h)) as u32;
+            let x = rng.random_range(0..=(width as i64 - w)) as u32;
+            return CropBox { x, y, w: w as u32, h: h as u32 };
+        }
+    }
+    let in_ratio = width as f64 / height as f64;
+    let (min_r, max_r) = (ratio.0.min(ratio.1), ratio.0.max(ratio.1));
+    let (w, h) = if in_ratio < min_r {
+        (width, ((width as f64 / min_r).round() as u32).clamp(1, height))
+    } else if in_ratio > max_r {
+        (((height as f64 * max_r).round() as u32).clamp(1, width), height)
+    } else {
+        (width, height)
+    };
+    CropBox { x: (width - w) / 2, y: (height - h) / 2, w, h }
+}
+
+fn uniform(rng: &mut impl Rng, lo: f64, hi: f64) -> f64 {
+    if hi <= lo { lo } else { lo + (hi - lo) * rng.random::<f64>() }
+}
+
+/// The augmentation drawn for one segment.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SegmentAugment {
+    /// Shared by every frame (in the first frame's pixels).
+    pub crop: CropBox,
+    /// One brightness factor per frame.
+    pub brightness: Vec<f32>,
+}
+
+/// The augmentation settings (defaults: the official training's).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Augment {
+    /// Output side in pixels (square).
+    pub resolution: usize,
+    /// RandomResizedCrop area fraction range.
+    pub scale: (f64, f64),
+    /// RandomResizedCrop aspect ratio range.
+    pub ratio: (f64, f64),
+    /// ColorJitter brightness: factors uniform in [max(0, 1 - b), 1 + b]; 0 turns it off.
+    pub brightness: f32,
+    /// False: no crop and no jitter, the whole frame resized (for looking at data, evaluation).
+    pub random: bool,
+}
+
+impl Default for Augment {
+    fn default() -> Self {
+        Augment {
+            resolution: 224,
+            scale: (0.2, 1.0),
+            ratio: (3.0 / 4.0, 4.0 / 3.0),
+            brightness: 0.5,
+            random: true,
+        }
+    }
+}
+
+impl Augment {
+    pub fn with_resolution(resolution: usize) -> Self {
+        Augment { resolution, ..Augment::default() }
+    }
+
+    /// Floats per frame in the output: 3 * resolution^2.
+    pub fn frame_len(&self) -> usize {
+        3 * self.resolution * self.resolution
+    }
+
+    /// Draws the crop (for a first frame of `width` x `height`) and `frames` brightness factors.
+    pub fn draw(&self, width: u32, height: u32, frames: usize, rng: &mut impl Rng) -> SegmentAugment {
+        if !self.random {
+            return SegmentAugment { crop: CropBox::full(width, height), brightness: vec![1.0; frames] };
+        }
+        let crop = random_resized_crop(width, height, self.scale, self.ratio, rng);
+        let b = self.brightness as f64;
+        let brightness = (0..frames)
+            .map(|_| if b > 0.0 { uniform(rng, (1.0 - b).max(0.0), 1.0 + b) as f32 } else { 1.0 })
+            .collect();
+        SegmentAugment { crop, brightness }
+    }
+
+    /// Writes the frames of a segment, each as normalised planar RGB, into `out`
+    /// (`frames.len() * frame_len()` floats: [F, 3, H, W]).
+    pub fn apply(&self, frames: &[&RgbImage], params: &SegmentAugment, out: &mut [f32]) {
+        let n = self.frame_len();
+        assert_eq!(out.len(), frames.len() * n, "augment output length");
+        let first = frames.first().map(|f| f.dimensions()).unwrap_or((1, 1));
+        for (k, frame) in frames.iter().enumerate() {
+            let crop = params.crop.rescaled(first, frame.dimensions());
+            let b = params.brightness.get(k).copied().unwrap_or(1.0);
+            resize_crop_normalize(frame, crop, b, self.resolution, &mut out[k * n..(k + 1) * n]);
+        }
+    }
+}
+
+/// Filter taps of one output coordinate: the first source index and normalised weights.
+struct Taps {
+    start: Vec<u32>,
+    weights: Vec<f32>,
+    width: usize,
+}
+
+/// Triangle-filter taps mapping `len` source pixels (from `offset`) onto `out` pixels, widened by
+/// the downscale factor (antialiased bilinear, as PIL and torchvision's `antialias=True` do).
+fn taps(offset: u32, len: u32, out: usize) -> Taps {
+    let scale = len as f64 / out as f64;
+    let filter_scale = scale.max(1.0);
+    let support = filter_scale;
+    let width = (support.ceil() as usize) * 2 + 1;
+    let mut start = Vec::with_capacity(out);
+    let mut weights = vec![0.0f32; out * width];
+    for i in 0..out {
+        let center = (i as f64 + 0.5) * scale;
+        let lo = ((center - support + 0.5).floor().max(0.0)) as i64;
+        let hi = ((center + support + 0.5).floor() as i64).min(len as i64);
+        let mut total = 0.0;
+        let w = &mut weights[i * width..(i + 1) * width];
+        for (t, j) in (lo..hi).enumerate().take(width) {
+            let x = ((j as f64 - center + 0.5) / filter_scale).abs();
+            let v = (1.0 - x).max(0.0);
+            w[t] = v as f32;
+            total += v;
+        }
+        if total > 0.0 {
+            for v in w.iter_mut() {
+                *v = (*v as f64 / total) as f32;
+            }
+        } else {
+            w[0] = 1.0;
+        }
+        start.push(offset + lo.max(0) as u32);
+    }
+    Taps { start, weights, width }
+}
+
+/// Crops `crop` out of `src`, scales brightness by `brightness` (clipped to [0, 1]), resizes to
+/// `res` x `res` and writes CLIP-normalised planar RGB (3 * res * res floats) to `out`.
+pub fn resize_crop_normalize(src: &RgbImage, crop: CropBox, brightness: f32, res: usize, out: &mut [f32]) {
+    let (sw, sh) = src.dimensions();
+    let crop = CropBox {
+        x: crop.x.min(sw - 1),
+        y: crop.y.min(sh - 1),
+        w: crop.w.clamp(1, sw - crop.x.min(sw - 1)),
+        h: crop.h.clamp(1, sh - crop.y.min(sh - 1)),
+    };
+    let lut: Vec<f32> = (0..256).map(|v| (v as f32 / 255.0 * brightness).min(1.0)).collect();
+    let hx = taps(crop.x, crop.w, res);
+    let vy = taps(crop.y, crop.h, res);
+    let raw = src.as_raw();
+    let stride = sw as usize * 3;
+    // Horizontal pass over the rows under the crop: [crop.h][res][3].
+    let rows = crop.h as usize;
+    let mut tmp = vec![0.0f32; rows * res * 3];
+    for r in 0..rows {
+        let row = &raw[(crop.y as usize + r) * stride..(crop.y as usize + r + 1) * stride];
+        let t = &mut tmp[r * res * 3..(r + 1) * res * 3];
+        for i in 0..res {
+            let s = hx.start[i] as usize;
+            let w = &hx.weights[i * hx.width..(i + 1) * hx.width];
+            let (mut a, mut b, mut c) = (0.0f32, 0.0f32, 0.0f32);
+            for (k, &wk) in w.iter().enumerate() {
+                if wk == 0.0 {
+                    continue;
+                }
+                let p = (s + k) * 3;
+                a += wk * lut[row[p] as usize];
+                b += wk * lut[row[p + 1] as usize];
+                c += wk * lut[row[p + 2] as usize];
+            }
+            t[i * 3] = a;
+            t[i * 3 + 1] = b;
+            t[i * 3 + 2] = c;
+        }
+    }
+    // Vertical pass, then normalisation into the three planes.
+    let plane = res * res;
+    let inv_std = [1.0 / CLIP_STD[0], 1.0 / CLIP_STD[1], 1.0 / CLIP_STD[2]];
+    let mut acc = vec![0.0f32; res * 3];
+    for o in 0..res {
+        acc.iter_mut().for_each(|v| *v = 0.0);
+        let s = (vy.start[o] - crop.y) as usize;
+        let w = &vy.weights[o * vy.width..(o + 1) * vy.width];
+        for (k, &wk) in w.iter().enumerate() {
+            if wk == 0.0 {
+                continue;
+            }
+            let t = &tmp[(s + k) * res * 3..(s + k + 1) * res * 3];
+            for (a, &v) in acc.iter_mut().zip(t) {
+                *a += wk * v;
+            }
+        }
+        for i in 0..res {
+            for ch in 0..3 {
+                out[ch * plane + o * res + i] = (acc[i * 3 + ch] - CLIP_MEAN[ch]) * inv_std[ch];
+            }
+        }
+    }
+}
+
+/// A normalised planar frame (3 * res * res floats) back to viewable 8-bit RGB.
+pub fn denormalize(chw: &[f32], res: usize) -> RgbImage {
+    let plane = res * res;
+    let mut img = RgbImage::new(res as u32, res as u32);
+    for (idx, px) in img.pixels_mut().enumerate() {
+        for ch in 0..3 {
+            let v = chw[ch * plane + idx] * CLIP_STD[ch] + CLIP_MEAN[ch];
+            px.0[ch] = (v.clamp(0.0, 1.0) * 255.0).round() as u8;
+        }
+    }
+    img
+}
+
+/// The frames of one segment ([F, 3, res, res] floats) side by side, with a thin gap.
+pub fn contact_sheet(segment: &[f32], frames: usize, res: usize) -> RgbImage {
+    let gap = 4u32;
+    let r = res as u32;
+    let width = frames as u32 * r + gap * frames.saturating_sub(1) as u32;
+    let mut sheet = RgbImage::from_pixel(width.max(1), r, image::Rgb([255, 255, 255]));
+    let n = 3 * res * res;
+    for k in 0..frames {
+        let img = denormalize(&segment[k * n..(k + 1) * n], res);
+        image::imageops::replace(&mut sheet, &img, (k as u32 * (r + gap)) as i64, 0);
+    }
+    sheet
+}

@@ -397,6 +397,49 @@ fn output_is_clip_normalised_planar_rgb() {
     assert_eq!(sheet.dimensions(), (8 * 2 + 4, 8));
 }
 
+/// The image `scripts/augment_fixture.py` crops.
+fn fixture_image(w: u32, h: u32) -> RgbImage {
+    RgbImage::from_fn(w, h, |x, y| {
+        image::Rgb([
+            ((x * 7 + y * 3) % 256) as u8,
+            ((x * x + 5 * y) % 256) as u8,
+            ((11 * x * y + 40) % 256) as u8,
+        ])
+    })
+}
+
+#[test]
+fn resized_crop_matches_torchvision_antialiased_bilinear() {
+    let text = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/augment_torchvision.json"
+    ))
+    .unwrap();
+    let fx: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let img = fixture_image(fx["width"].as_u64().unwrap() as u32, fx["height"].as_u64().unwrap() as u32);
+    let cases = fx["cases"].as_array().unwrap();
+    assert_eq!(cases.len(), 6);
+    for c in cases {
+        let g = |k: &str| c[k].as_u64().unwrap() as u32;
+        let crop = CropBox { x: g("x"), y: g("y"), w: g("w"), h: g("h") };
+        let res = g("res") as usize;
+        let b = c["brightness"].as_f64().unwrap() as f32;
+        let mut out = vec![0.0f32; 3 * res * res];
+        resize_crop_normalize(&img, crop, b, res, &mut out);
+        let plane = res * res;
+        let want: Vec<f32> =
+            c["values"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect();
+        for (i, w) in want.iter().enumerate() {
+            let ch = i / plane;
+            let got = out[i] * CLIP_STD[ch] + CLIP_MEAN[ch];
+            assert!(
+                (got - w).abs() < 2e-4,
+                "crop {crop:?} res {res} b {b}: value {i} is {got}, torchvision {w}"
+            );
+        }
+    }
+}
+
 #[test]
 fn downscaling_averages_instead_of_aliasing() {
     // A one-pixel checkerboard shrunk 8x is mid-grey everywhere with antialiasing.

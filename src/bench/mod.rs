@@ -146,3 +146,4 @@ pub fn measure(
 }
 
 pub mod kernels;
+pub mod loader;

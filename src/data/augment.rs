@@ -155,105 +155,106 @@ impl Augment {
     }
 }
 
-/// Filter taps of one output coordinate: the first source index and normalised weights.
+/// Filter taps: for each output coordinate the first source index (relative to the crop), the
+/// number of taps and their normalised weights (`width` slots each).
 struct Taps {
-    start: Vec<u32>,
+    start: Vec<usize>,
+    len: Vec<usize>,
     weights: Vec<f32>,
     width: usize,
 }
 
-/// Triangle-filter taps mapping `len` source pixels (from `offset`) onto `out` pixels, widened by
-/// the downscale factor (antialiased bilinear, as PIL and torchvision's `antialias=True` do).
-fn taps(offset: u32, len: u32, out: usize) -> Taps {
+/// Triangle-filter taps mapping `len` source pixels onto `out` pixels, widened by the downscale
+/// factor (antialiased bilinear, as PIL and torchvision's `antialias=True` do).
+fn taps(len: u32, out: usize) -> Taps {
     let scale = len as f64 / out as f64;
     let filter_scale = scale.max(1.0);
     let support = filter_scale;
     let width = (support.ceil() as usize) * 2 + 1;
-    let mut start = Vec::with_capacity(out);
-    let mut weights = vec![0.0f32; out * width];
+    let mut t = Taps {
+        start: Vec::with_capacity(out),
+        len: Vec::with_capacity(out),
+        weights: vec![0.0; out * width],
+        width,
+    };
     for i in 0..out {
         let center = (i as f64 + 0.5) * scale;
         let lo = ((center - support + 0.5).floor().max(0.0)) as i64;
-        let hi = ((center + support + 0.5).floor() as i64).min(len as i64);
+        let hi = ((center + support + 0.5).floor() as i64).min(len as i64).max(lo + 1);
+        let n = ((hi - lo) as usize).min(width);
+        let w = &mut t.weights[i * width..i * width + n];
         let mut total = 0.0;
-        let w = &mut weights[i * width..(i + 1) * width];
-        for (t, j) in (lo..hi).enumerate().take(width) {
-            let x = ((j as f64 - center + 0.5) / filter_scale).abs();
-            let v = (1.0 - x).max(0.0);
-            w[t] = v as f32;
-            total += v;
+        for (k, v) in w.iter_mut().enumerate() {
+            let x = (((lo + k as i64) as f64 - center + 0.5) / filter_scale).abs();
+            let f = (1.0 - x).max(0.0);
+            *v = f as f32;
+            total += f;
         }
         if total > 0.0 {
-            for v in w.iter_mut() {
-                *v = (*v as f64 / total) as f32;
-            }
+            w.iter_mut().for_each(|v| *v = (*v as f64 / total) as f32);
         } else {
-            w[0] = 1.0;
+            w.iter_mut().for_each(|v| *v = 1.0 / n as f32);
         }
-        start.push(offset + lo.max(0) as u32);
+        t.start.push(lo as usize);
+        t.len.push(n);
     }
-    Taps { start, weights, width }
+    t
 }
 
 /// Crops `crop` out of `src`, scales brightness by `brightness` (clipped to [0, 1]), resizes to
 /// `res` x `res` and writes CLIP-normalised planar RGB (3 * res * res floats) to `out`.
 pub fn resize_crop_normalize(src: &RgbImage, crop: CropBox, brightness: f32, res: usize, out: &mut [f32]) {
     let (sw, sh) = src.dimensions();
-    let crop = CropBox {
-        x: crop.x.min(sw - 1),
-        y: crop.y.min(sh - 1),
-        w: crop.w.clamp(1, sw - crop.x.min(sw - 1)),
-        h: crop.h.clamp(1, sh - crop.y.min(sh - 1)),
-    };
+    let (cx, cy) = (crop.x.min(sw - 1), crop.y.min(sh - 1));
+    let crop = CropBox { x: cx, y: cy, w: crop.w.clamp(1, sw - cx), h: crop.h.clamp(1, sh - cy) };
+    let plane = res * res;
+    assert!(out.len() >= 3 * plane, "output holds 3 x {res} x {res} floats");
     let lut: Vec<f32> = (0..256).map(|v| (v as f32 / 255.0 * brightness).min(1.0)).collect();
-    let hx = taps(crop.x, crop.w, res);
-    let vy = taps(crop.y, crop.h, res);
+    let hx = taps(crop.w, res);
+    let vy = taps(crop.h, res);
     let raw = src.as_raw();
     let stride = sw as usize * 3;
-    // Horizontal pass over the rows under the crop: [crop.h][res][3].
-    let rows = crop.h as usize;
-    let mut tmp = vec![0.0f32; rows * res * 3];
+    let (cw, rows) = (crop.w as usize, crop.h as usize);
+    // Horizontal pass over the rows under the crop, into planes [3][rows][res].
+    let mut tmp = vec![0.0f32; 3 * rows * res];
+    let mut line = vec![0.0f32; cw * 3];
     for r in 0..rows {
-        let row = &raw[(crop.y as usize + r) * stride..(crop.y as usize + r + 1) * stride];
-        let t = &mut tmp[r * res * 3..(r + 1) * res * 3];
+        let off = (crop.y as usize + r) * stride + crop.x as usize * 3;
+        for (d, &v) in line.iter_mut().zip(&raw[off..off + cw * 3]) {
+            *d = lut[v as usize];
+        }
         for i in 0..res {
-            let s = hx.start[i] as usize;
-            let w = &hx.weights[i * hx.width..(i + 1) * hx.width];
+            let (s, n) = (hx.start[i], hx.len[i]);
+            let w = &hx.weights[i * hx.width..i * hx.width + n];
+            let px = &line[s * 3..(s + n) * 3];
             let (mut a, mut b, mut c) = (0.0f32, 0.0f32, 0.0f32);
-            for (k, &wk) in w.iter().enumerate() {
-                if wk == 0.0 {
-                    continue;
-                }
-                let p = (s + k) * 3;
-                a += wk * lut[row[p] as usize];
-                b += wk * lut[row[p + 1] as usize];
-                c += wk * lut[row[p + 2] as usize];
+            for (wk, p) in w.iter().zip(px.chunks_exact(3)) {
+                a += wk * p[0];
+                b += wk * p[1];
+                c += wk * p[2];
             }
-            t[i * 3] = a;
-            t[i * 3 + 1] = b;
-            t[i * 3 + 2] = c;
+            tmp[r * res + i] = a;
+            tmp[(rows + r) * res + i] = b;
+            tmp[(2 * rows + r) * res + i] = c;
         }
     }
-    // Vertical pass, then normalisation into the three planes.
-    let plane = res * res;
-    let inv_std = [1.0 / CLIP_STD[0], 1.0 / CLIP_STD[1], 1.0 / CLIP_STD[2]];
-    let mut acc = vec![0.0f32; res * 3];
-    for o in 0..res {
-        acc.iter_mut().for_each(|v| *v = 0.0);
-        let s = (vy.start[o] - crop.y) as usize;
-        let w = &vy.weights[o * vy.width..(o + 1) * vy.width];
-        for (k, &wk) in w.iter().enumerate() {
-            if wk == 0.0 {
-                continue;
+    // Vertical pass straight into the normalised output planes (contiguous rows: vectorises).
+    for ch in 0..3 {
+        let (mean, inv_std) = (CLIP_MEAN[ch], 1.0 / CLIP_STD[ch]);
+        let src_plane = &tmp[ch * rows * res..(ch + 1) * rows * res];
+        for o in 0..res {
+            let (s, n) = (vy.start[o], vy.len[o]);
+            let w = &vy.weights[o * vy.width..o * vy.width + n];
+            let dst = &mut out[ch * plane + o * res..ch * plane + (o + 1) * res];
+            dst.fill(0.0);
+            for (k, &wk) in w.iter().enumerate() {
+                let row = &src_plane[(s + k) * res..(s + k + 1) * res];
+                for (d, &v) in dst.iter_mut().zip(row) {
+                    *d += wk * v;
+                }
             }
-            let t = &tmp[(s + k) * res * 3..(s + k + 1) * res * 3];
-            for (a, &v) in acc.iter_mut().zip(t) {
-                *a += wk * v;
-            }
-        }
-        for i in 0..res {
-            for ch in 0..3 {
-                out[ch * plane + o * res + i] = (acc[i * 3 + ch] - CLIP_MEAN[ch]) * inv_std[ch];
+            for d in dst.iter_mut() {
+                *d = (*d - mean) * inv_std;
             }
         }
     }

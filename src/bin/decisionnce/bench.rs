@@ -51,6 +51,55 @@ enum What {
         #[arg(long, default_value_t = 2000)]
         count: usize,
     },
+    /// Data loader: segments/s and frames/s of JPEG decode + augment (no GPU).
+    Loader(LoaderArgs),
+}
+
+#[derive(Args)]
+struct LoaderArgs {
+    #[arg(long)]
+    data_root: std::path::PathBuf,
+    #[arg(long)]
+    annotations: std::path::PathBuf,
+    /// Loader threads (default: 1, then every core).
+    #[arg(long)]
+    threads: Option<usize>,
+    #[arg(long, default_value_t = 32)]
+    batch_size: usize,
+    /// Batches timed per thread count.
+    #[arg(long, default_value_t = 12)]
+    batches: usize,
+    #[arg(long, default_value_t = 2)]
+    frames: usize,
+    #[arg(long, default_value_t = 224)]
+    resolution: usize,
+}
+
+fn bench_loader(args: &LoaderArgs, warmup: usize, json: bool) -> Result<()> {
+    use decisionnce::data::{Augment, Dataset, LoaderConfig};
+    let data = std::sync::Arc::new(Dataset::open_epic(&args.data_root, &args.annotations)?);
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let counts = match args.threads {
+        Some(t) => vec![t.max(1)],
+        None if cores > 1 => vec![1, cores],
+        None => vec![1],
+    };
+    if !json {
+        println!("{}", data.name());
+    }
+    for threads in counts {
+        let cfg = LoaderConfig {
+            batch_size: args.batch_size,
+            frames: args.frames,
+            augment: Augment::with_resolution(args.resolution),
+            threads,
+            prefetch: 2,
+            ..LoaderConfig::default()
+        };
+        let r = decisionnce::bench::loader::loader(data.clone(), cfg, warmup, args.batches)?;
+        println!("{}", if json { r.to_json() } else { r.to_line() });
+    }
+    Ok(())
 }
 
 fn print(r: &BenchResult, json: bool) {
@@ -62,6 +111,9 @@ fn print(r: &BenchResult, json: bool) {
 }
 
 pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
+    if let What::Loader(l) = &args.what {
+        return bench_loader(l, args.warmup, args.json);
+    }
     let gpu = crate::open_gpu(choice)?;
     let cfg = BenchConfig { warmup: args.warmup, runs: args.runs, wall_clock: args.wall_clock };
     if !args.json {
@@ -94,6 +146,7 @@ pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
                 println!("{}", r.to_lines());
             }
         }
+        What::Loader(_) => {}
     }
     Ok(())
 }

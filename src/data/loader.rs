@@ -101,11 +101,11 @@ struct Sample {
 }
 
 struct Pending {
-    epoch: u64,
-    index: u64,
     samples: Vec<Option<Sample>>,
     remaining: usize,
     error: Option<Error>,
+    /// The assembled batch (or its error), once every sample is in.
+    ready: Option<Result<Batch>>,
 }
 
 struct State {
@@ -153,8 +153,6 @@ pub struct Loader {
     shared: Arc<Shared>,
     job: Arc<Job>,
     threads: Vec<JoinHandle<()>>,
-    batch_size: usize,
-    frame_shape: [usize; 4],
 }
 
 impl Loader {
@@ -188,8 +186,6 @@ impl Loader {
         let Some(start) = start else {
             return Err(Error::invalid("loader", format!("position epoch {} is too large", position.epoch)));
         };
-        let r = cfg.augment.resolution;
-        let frame_shape = [cfg.frames, 3, r, r];
         let job = Arc::new(Job { dataset, sampler, augment: cfg.augment.clone(), start });
         let shared = Arc::new(Shared {
             state: Mutex::new(State {
@@ -203,16 +199,17 @@ impl Loader {
             done: Condvar::new(),
         });
         let prefetch = cfg.prefetch.max(1) as u64;
-        let mut threads = Vec::new();
+        let mut loader = Loader { shared, job, threads: Vec::new() };
         for t in 0..cfg.threads.max(1) {
-            let (shared, job) = (shared.clone(), job.clone());
+            let (shared, job) = (loader.shared.clone(), loader.job.clone());
+            // On failure, dropping `loader` stops and joins the threads already started.
             let handle = std::thread::Builder::new()
                 .name(format!("data-loader-{t}"))
                 .spawn(move || worker(&shared, &job, prefetch))
                 .map_err(|e| Error::invalid("loader", format!("could not start a loader thread: {e}")))?;
-            threads.push(handle);
+            loader.threads.push(handle);
         }
-        Ok(Loader { shared, job, threads, batch_size: cfg.batch_size, frame_shape })
+        Ok(loader)
     }
 
     /// The batch that [`Loader::next_batch`] returns next.
@@ -235,47 +232,55 @@ impl Loader {
         let mut st = lock(&self.shared.state);
         loop {
             let d = st.deliver;
-            let finished = st.pending.get(&d).map(|p| p.remaining == 0).unwrap_or(false);
-            if finished {
-                let p = st.pending.remove(&d).expect("finished batch");
+            if let Some(ready) = st.pending.get_mut(&d).and_then(|p| p.ready.take()) {
+                st.pending.remove(&d);
                 st.deliver += 1;
                 drop(st);
                 self.shared.room.notify_all();
-                return self.assemble(p);
+                return ready;
             }
             st = self.shared.done.wait(st).unwrap_or_else(|p| p.into_inner());
         }
     }
+}
 
-    fn assemble(&self, p: Pending) -> Result<Batch> {
-        if let Some(e) = p.error {
-            return Err(e);
-        }
-        let per_sample: usize = self.frame_shape.iter().product();
-        let b = self.batch_size;
-        let mut batch = Batch {
-            epoch: p.epoch,
-            index: p.index,
-            pixels: Vec::with_capacity(b * per_sample),
-            shape: [b, self.frame_shape[0], self.frame_shape[1], self.frame_shape[2], self.frame_shape[3]],
-            instructions: Vec::with_capacity(b),
-            texts: Vec::with_capacity(b),
-            clips: Vec::with_capacity(b),
-            frames: Vec::with_capacity(b),
-            crops: Vec::with_capacity(b),
-        };
-        let instructions = self.job.dataset.instructions();
-        for s in p.samples.into_iter() {
-            let s = s.expect("every sample of a finished batch is present");
-            batch.pixels.extend_from_slice(&s.pixels);
-            batch.texts.push(instructions[s.instruction].text.clone());
-            batch.instructions.push(s.instruction);
-            batch.clips.push(s.clip);
-            batch.frames.push(s.frames);
-            batch.crops.push(s.crop);
-        }
-        Ok(batch)
+/// Joins a batch's samples into one [B, F, 3, H, W] buffer (on the thread that finished the
+/// batch, so the consumer only takes it).
+fn assemble(
+    job: &Job,
+    epoch: u64,
+    index: u64,
+    samples: Vec<Option<Sample>>,
+    error: Option<Error>,
+) -> Result<Batch> {
+    if let Some(e) = error {
+        return Err(e);
     }
+    let r = job.augment.resolution;
+    let shape = [job.sampler.batch_size, job.sampler.frames, 3, r, r];
+    let b = shape[0];
+    let mut batch = Batch {
+        epoch,
+        index,
+        pixels: Vec::with_capacity(shape.iter().product()),
+        shape,
+        instructions: Vec::with_capacity(b),
+        texts: Vec::with_capacity(b),
+        clips: Vec::with_capacity(b),
+        frames: Vec::with_capacity(b),
+        crops: Vec::with_capacity(b),
+    };
+    let instructions = job.dataset.instructions();
+    for s in samples.into_iter() {
+        let s = s.expect("every sample of a finished batch is present");
+        batch.pixels.extend_from_slice(&s.pixels);
+        batch.texts.push(instructions[s.instruction].text.clone());
+        batch.instructions.push(s.instruction);
+        batch.clips.push(s.clip);
+        batch.frames.push(s.frames);
+        batch.crops.push(s.crop);
+    }
+    Ok(batch)
 }
 
 impl Iterator for Loader {
@@ -313,15 +318,13 @@ fn worker(shared: &Shared, job: &Job, prefetch: u64) {
             }
             let (batch, j) = (st.claim_batch, st.claim_sample);
             if j == 0 {
-                let (epoch, index) = job.locate(batch);
                 st.pending.insert(
                     batch,
                     Pending {
-                        epoch,
-                        index,
                         samples: (0..b).map(|_| None).collect(),
                         remaining: b,
                         error: None,
+                        ready: None,
                     },
                 );
             }
@@ -349,19 +352,26 @@ fn worker(shared: &Shared, job: &Job, prefetch: u64) {
             Err(Error::invalid("loader", format!("building sample {j} of batch {index} panicked: {what}")))
         });
         let mut st = lock(&shared.state);
-        if let Some(p) = st.pending.get_mut(&batch) {
-            match result {
-                Ok(s) => p.samples[j] = Some(s),
-                Err(e) => {
-                    if p.error.is_none() {
-                        p.error = Some(e);
-                    }
+        let Some(p) = st.pending.get_mut(&batch) else { continue };
+        match result {
+            Ok(s) => p.samples[j] = Some(s),
+            Err(e) => {
+                if p.error.is_none() {
+                    p.error = Some(e);
                 }
             }
-            p.remaining -= 1;
-            if p.remaining == 0 {
-                shared.done.notify_all();
+        }
+        p.remaining -= 1;
+        if p.remaining == 0 {
+            let (samples, error) = (std::mem::take(&mut p.samples), p.error.take());
+            drop(st);
+            let ready = assemble(job, epoch, index, samples, error);
+            let mut st = lock(&shared.state);
+            if let Some(p) = st.pending.get_mut(&batch) {
+                p.ready = Some(ready);
             }
+            drop(st);
+            shared.done.notify_all();
         }
     }
 }

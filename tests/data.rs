@@ -192,6 +192,21 @@ fn clips_grouped_by_instruction_in_first_appearance_order() {
     assert_eq!(texts, vec!["open door", "close door", "wash cup"]);
     assert_eq!(d.instructions()[0].clips, vec![0, 2]);
     assert_eq!(d.clips()[2].instruction, 0);
+    // Rows built in code get the same frame-range checks as parsed ones.
+    let bad = Annotation {
+        narration_id: "x_1".into(),
+        video_id: "a".into(),
+        start_frame: 5,
+        stop_frame: 4,
+        narration: "n".into(),
+        ..Default::default()
+    };
+    let e = err_text(Dataset::from_annotations(
+        "rows",
+        &[bad],
+        Arc::new(MemoryFrames { videos: Default::default() }),
+    ));
+    assert!(e.contains("row 1 ('x_1') has frames 5..=4"), "{e}");
 }
 
 #[test]

@@ -6,7 +6,7 @@
 //! use decisionnce::data::{Dataset, Loader, LoaderConfig};
 //! use std::sync::Arc;
 //! let data = Arc::new(Dataset::open_epic("epic/frames".as_ref(), "epic/train.csv".as_ref())?);
-//! let mut loader = Loader::new(data, LoaderConfig { batch_size: 64, ..LoaderConfig::default() }, None)?;
+//! let mut loader = Loader::new(data, LoaderConfig { batch_size: 64, ..LoaderConfig::default() })?;
 //! let batch = loader.next_batch()?; // batch.pixels: [64, 2, 3, 224, 224]
 //! let resume_here = loader.position(); // saved with the training checkpoint
 //! # Ok::<(), decisionnce::Error>(())
@@ -179,7 +179,20 @@ impl Dataset {
         let mut by_text: HashMap<&str, usize> = HashMap::new();
         let mut video_ok: HashMap<&str, bool> = HashMap::new();
         let mut dropped = 0;
-        for r in rows {
+        for (i, r) in rows.iter().enumerate() {
+            if r.start_frame == 0 || r.stop_frame < r.start_frame {
+                return Err(Error::invalid(
+                    "dataset",
+                    format!(
+                        "{name}: row {} ('{}') has frames {}..={}; frames are numbered from 1 and stop_frame \
+                         may not come before start_frame",
+                        i + 1,
+                        r.narration_id,
+                        r.start_frame,
+                        r.stop_frame
+                    ),
+                ));
+            }
             let ok = *video_ok.entry(&r.video_id).or_insert_with(|| source.has_video(&r.video_id));
             if !ok {
                 dropped += 1;

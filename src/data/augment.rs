@@ -10,8 +10,10 @@
 use image::RgbImage;
 use rand::Rng;
 
-/// CLIP's per-channel mean and standard deviation (RGB, on [0, 1] pixels).
+/// CLIP's per-channel mean and standard deviation (RGB, on [0, 1] pixels), digits as published.
+#[allow(clippy::excessive_precision)]
 pub const CLIP_MEAN: [f32; 3] = [0.481_454_66, 0.457_827_5, 0.408_210_73];
+#[allow(clippy::excessive_precision)]
 pub const CLIP_STD: [f32; 3] = [0.268_629_54, 0.261_302_58, 0.275_777_11];
 
 /// A crop in source pixels: columns `x..x + w`, rows `y..y + h`.

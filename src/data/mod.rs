@@ -347,28 +347,31 @@ impl Dataset {
         let mut report = CheckReport::default();
         let mut keep = vec![false; self.clips.len()];
         let total = self.clips.len();
-        // Frames shared by overlapping clips are looked at once.
-        let mut seen: HashMap<(&str, u32), FrameStatus> = HashMap::new();
-        for (i, c) in self.clips.iter().enumerate() {
+        // Video by video, so frames shared by overlapping clips are looked at once while only one
+        // video's frames are remembered.
+        let mut by_video: Vec<usize> = (0..total).collect();
+        by_video.sort_by(|&a, &b| self.clips[a].video_id.cmp(&self.clips[b].video_id));
+        let mut seen: HashMap<u32, FrameStatus> = HashMap::new();
+        for (done, &i) in by_video.iter().enumerate() {
+            let c = &self.clips[i];
+            if done > 0 && self.clips[by_video[done - 1]].video_id != c.video_id {
+                seen.clear();
+            }
             let mut readable = false;
             for f in c.start_frame..=c.stop_frame {
-                let status = match seen.get(&(c.video_id.as_str(), f)) {
-                    Some(s) => *s,
-                    None => {
-                        let s = self.source.probe(&c.video_id, f, decode);
-                        match s {
-                            FrameStatus::Found => report.frames_found += 1,
-                            FrameStatus::Missing => report.frames_missing += 1,
-                            FrameStatus::Unreadable => report.frames_unreadable += 1,
-                        }
-                        seen.insert((c.video_id.as_str(), f), s);
-                        s
+                let status = *seen.entry(f).or_insert_with(|| {
+                    let s = self.source.probe(&c.video_id, f, decode);
+                    match s {
+                        FrameStatus::Found => report.frames_found += 1,
+                        FrameStatus::Missing => report.frames_missing += 1,
+                        FrameStatus::Unreadable => report.frames_unreadable += 1,
                     }
-                };
+                    s
+                });
                 readable |= status == FrameStatus::Found;
             }
             keep[i] = readable;
-            progress(i + 1, total);
+            progress(done + 1, total);
         }
         drop(seen);
         report.clips_dropped = keep.iter().filter(|k| !**k).count();

@@ -268,7 +268,7 @@ impl Scene {
             wall: rgb(WALLS[rng.random_range(0..WALLS.len())]),
             table: rgb(TABLES[rng.random_range(0..TABLES.len())]),
             stripe_freq: rng.random_range(25.0..60.0),
-            stripe_phase: rng.random_range(0.0..6.28),
+            stripe_phase: rng.random_range(0.0..std::f32::consts::TAU),
             task,
             x,
             y,
@@ -388,8 +388,8 @@ impl Canvas {
     fn to_image(&self, light: f32) -> RgbImage {
         let mut img = RgbImage::new(self.size, self.size);
         for (dst, p) in img.pixels_mut().zip(&self.px) {
-            for c in 0..3 {
-                dst.0[c] = ((p[c] * light).clamp(0.0, 1.0) * 255.0).round() as u8;
+            for (d, v) in dst.0.iter_mut().zip(p) {
+                *d = ((v * light).clamp(0.0, 1.0) * 255.0).round() as u8;
             }
         }
         img

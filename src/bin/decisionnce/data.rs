@@ -137,3 +137,18 @@ fn dump(data: Arc<Dataset>, args: &DataArgs, dir: &Path) -> Result<()> {
     );
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::sanitise;
+
+    #[test]
+    fn file_names_from_instructions() {
+        assert_eq!(sanitise("move the red block left"), "move_the_red_block_left");
+        assert_eq!(sanitise("  Put 'the' cup, then /../ go!  "), "put_the_cup_then_go");
+        assert_eq!(sanitise("ünïcode ☕"), "n_code");
+        assert_eq!(sanitise("!!!"), "instruction");
+        assert_eq!(sanitise(&"ab ".repeat(60)).len(), 80);
+        assert!(!sanitise(&"ab ".repeat(60)).ends_with('_'));
+    }
+}

@@ -146,4 +146,5 @@ pub fn measure(
 }
 
 pub mod kernels;
+pub mod loader;
 pub mod objective;

@@ -1,8 +1,10 @@
 //! The `decisionnce` command.
 
 mod bench;
+mod data;
 mod info;
 mod loss;
+mod synth;
 
 use clap::{Parser, Subcommand};
 use decisionnce::{AdapterChoice, Gpu};
@@ -26,6 +28,10 @@ enum Command {
     Bench(bench::BenchArgs),
     /// The DecisionNCE loss, reward matrix and gradients for embeddings in a safetensors file.
     Loss(loss::LossArgs),
+    /// Write the built-in synthetic videos in the EPIC-KITCHENS layout.
+    Synth(synth::SynthArgs),
+    /// Check a dataset (clips, instructions, frames) and optionally dump augmented segments.
+    Data(data::DataArgs),
 }
 
 /// Opens the device, printing the one line that says when `auto` fell back to software.
@@ -56,6 +62,8 @@ fn main() -> ExitCode {
         Command::Info => info::run(cli.adapter),
         Command::Bench(args) => bench::run(cli.adapter, args),
         Command::Loss(args) => loss::run(cli.adapter, args),
+        Command::Synth(args) => synth::run(args),
+        Command::Data(args) => data::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -145,4 +145,5 @@ pub fn measure(
     })
 }
 
+pub mod conv;
 pub mod kernels;

@@ -1,11 +1,17 @@
 //! Ops: one module per kernel family. Each holds the launch code, the backward rule recorded on
 //! the tape, and a plain-CPU reference (`cpu`) that the tests compare the kernels with.
 
+pub mod batchnorm;
+pub mod concat;
+pub mod conv2d;
 pub mod elementwise;
 pub mod matmul;
+pub mod pool;
 pub mod reduce;
 pub mod shape;
 
+pub use batchnorm::BatchNormOptions;
+pub use conv2d::{Conv2dKernel, Conv2dOptions};
 pub use elementwise::Unary;
 pub use matmul::{MatmulKernel, MatmulOptions};
 
@@ -18,6 +24,11 @@ pub const SHADER_FILES: &[(&str, &str)] = &[
     ("matmul_regblock", include_str!("../../shaders/matmul_regblock.wgsl")),
     ("matmul_tiled", include_str!("../../shaders/matmul_tiled.wgsl")),
     ("matmul_subgroup", include_str!("../../shaders/matmul_subgroup.wgsl")),
+    ("conv2d", include_str!("../../shaders/conv2d.wgsl")),
+    ("conv2d_subgroup", include_str!("../../shaders/conv2d_subgroup.wgsl")),
+    ("batchnorm", include_str!("../../shaders/batchnorm.wgsl")),
+    ("pool", include_str!("../../shaders/pool.wgsl")),
+    ("concat", include_str!("../../shaders/concat.wgsl")),
 ];
 
 /// The source of a shader file that has no generated variants.
@@ -34,6 +45,7 @@ pub fn all_shader_programs() -> Vec<ShaderSource> {
     let mut out: Vec<ShaderSource> =
         SHADER_FILES.iter().map(|(n, code)| ShaderSource::new(*n, *code)).collect();
     out.extend(matmul::all_variants());
+    out.extend(conv2d::all_variants());
     out
 }
 

@@ -2,9 +2,12 @@
 //! without a GPU). One binary, one device: pipelines compile once for all tests.
 
 mod autograd;
+mod batchnorm;
 mod common;
+mod conv;
 mod device;
 mod elementwise;
 mod matmul;
+mod pool;
 mod reduce_shape;
 mod smoke;

@@ -1,8 +1,8 @@
 //! `decisionnce bench`: kernel benchmarks on the chosen adapter.
 
 use clap::{Args, Subcommand};
-use decisionnce::bench::{BenchConfig, BenchResult, kernels};
-use decisionnce::ops::{MatmulKernel, MatmulOptions};
+use decisionnce::bench::{BenchConfig, BenchResult, conv, kernels};
+use decisionnce::ops::{Conv2dKernel, MatmulKernel, MatmulOptions};
 use decisionnce::{AdapterChoice, Error, Result};
 
 #[derive(Args)]
@@ -46,6 +46,35 @@ enum What {
         #[arg(long, value_parser = MatmulKernel::parse)]
         kernel: Option<MatmulKernel>,
     },
+    /// conv2d (NCHW) forward or backward. With no shape, representative RN50 layers.
+    Conv2d {
+        /// Images in the batch (also the batch of the RN50 suite).
+        #[arg(long)]
+        batch: Option<usize>,
+        #[arg(long)]
+        cin: Option<usize>,
+        #[arg(long)]
+        cout: Option<usize>,
+        /// Input height and width.
+        #[arg(long)]
+        hw: Option<usize>,
+        /// Kernel height and width.
+        #[arg(long)]
+        kernel: Option<usize>,
+        #[arg(long, default_value_t = 1)]
+        stride: usize,
+        #[arg(long, default_value_t = 0)]
+        pad: usize,
+        /// Time the data and weight gradients instead of the forward pass.
+        #[arg(long)]
+        backward: bool,
+        /// Kernel family: subgroup or tiled (default: the adapter's choice).
+        #[arg(long, value_parser = Conv2dKernel::parse)]
+        variant: Option<Conv2dKernel>,
+        /// Also time the GEMM of the same size (M = cout, N = batch*oh*ow, K = cin*k*k).
+        #[arg(long)]
+        vs_gemm: bool,
+    },
     /// Host cost per recorded dispatch; one submit for many dispatches against one each.
     Dispatch {
         #[arg(long, default_value_t = 2000)]
@@ -84,6 +113,34 @@ pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
             };
             for s in shapes {
                 print(&kernels::matmul(&gpu, s, kernel, cfg)?, args.json);
+            }
+        }
+        What::Conv2d { batch, cin, cout, hw, kernel, stride, pad, backward, variant, vs_gemm } => {
+            let shapes = match (cin, cout, hw, kernel) {
+                (None, None, None, None) => conv::conv_suite(batch.unwrap_or(2)),
+                (Some(cin), Some(cout), Some(hw), Some(kernel)) => {
+                    vec![conv::ConvShape { batch: batch.unwrap_or(1), cin, cout, hw, kernel, stride, pad }]
+                }
+                _ => {
+                    return Err(Error::Invalid {
+                        op: "bench conv2d",
+                        detail: "give all of --cin, --cout, --hw, --kernel, or none for the RN50 suite"
+                            .into(),
+                    });
+                }
+            };
+            for s in shapes {
+                let r = conv::conv2d(&gpu, s, backward, variant, cfg)?;
+                print(&r, args.json);
+                if vs_gemm {
+                    let gemm = conv::conv_equivalent_gemm(&gpu, s, cfg)?;
+                    print(&gemm, args.json);
+                    if !args.json && !backward {
+                        if let (Some(a), Some(b)) = (r.gflops(), gemm.gflops()) {
+                            println!("  conv2d / equal GEMM: {:.0}%", 100.0 * a / b);
+                        }
+                    }
+                }
             }
         }
         What::Dispatch { count } => {

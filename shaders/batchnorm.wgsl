@@ -1,0 +1,242 @@
+// batchnorm2d over x[N, C, HW]: per-channel statistics, normalisation, and their backward.
+//
+// Statistics are a two-stage reduction so that few channels with a large N*HW still spread over
+// many workgroups: `*_partial` has one workgroup per (chunk of N*HW, channel) and writes one
+// partial pair per workgroup; `*_finish` has one thread per channel and combines the chunks.
+// Forward sums are shifted by the channel's first element (a cheap guard against cancellation
+// in E[x^2] - E[x]^2). The elementwise passes (`normalize`, `grad_input`) have the channel on
+// the grid's y axis and the image on z, so the per-channel coefficients are uniform loads.
+//
+// stats[c] = (mean, invstd, scale, shift) with y = x * scale + shift; train mode uses the batch
+// statistics (biased variance), eval mode the running ones. coef[c] = (k1, k2, k3, 0) with
+// dx = k1 * dy + k2 * x + k3.
+
+const WG: u32 = 256u;
+const EW: u32 = 64u;   // threads per workgroup of the elementwise passes
+const PER: u32 = 4u;   // elements per thread of the elementwise passes, EW apart
+
+struct Params {
+    c: u32,
+    hw: u32,
+    count: u32,  // N * HW, elements per channel
+    chunk: u32,  // elements per partial workgroup
+    chunks: u32,
+    step_q: u32, // WG / hw: whole images a stride of WG elements crosses
+    step_r: u32, // WG % hw
+    flags: u32,  // bit 0: training (batch statistics in the input gradient)
+    eps: f32,
+    momentum: f32,
+    _pad0: u32,
+    _pad1: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> x: array<f32>;
+@group(0) @binding(2) var<storage, read> dy: array<f32>;
+@group(0) @binding(3) var<storage, read> weight: array<f32>;
+@group(0) @binding(4) var<storage, read> bias: array<f32>;
+@group(0) @binding(5) var<storage, read> part_in: array<vec2<f32>>;
+@group(0) @binding(6) var<storage, read> stats_in: array<vec4<f32>>;
+@group(0) @binding(7) var<storage, read_write> part: array<vec2<f32>>;
+@group(0) @binding(8) var<storage, read_write> stats: array<vec4<f32>>;
+@group(0) @binding(9) var<storage, read_write> running_mean: array<f32>;
+@group(0) @binding(10) var<storage, read_write> running_var: array<f32>;
+@group(0) @binding(11) var<storage, read_write> out: array<f32>;
+@group(0) @binding(12) var<storage, read_write> dweight: array<f32>;
+@group(0) @binding(13) var<storage, read_write> dbias: array<f32>;
+
+var<workgroup> red: array<vec2<f32>, 256>;
+
+// Sums v over the workgroup; the total is in red[0] afterwards.
+fn workgroup_sum(tid: u32, v: vec2<f32>) {
+    red[tid] = v;
+    workgroupBarrier();
+    for (var s = WG / 2u; s > 0u; s = s >> 1u) {
+        if (tid < s) {
+            red[tid] = red[tid] + red[tid + s];
+        }
+        workgroupBarrier();
+    }
+}
+
+// The element positions of one partial workgroup: chunk wg.x of channel wg.y. Returns the first
+// index (n*C + c)*hw + i of this thread, or the end marker; walk with `advance`.
+struct Walk {
+    e: u32,   // flattened position in [0, count)
+    n: u32,
+    i: u32,
+    end: u32,
+}
+
+fn walk_start(chunk: u32, tid: u32) -> Walk {
+    let begin = chunk * p.chunk;
+    let e = begin + tid;
+    return Walk(e, e / p.hw, e % p.hw, min(begin + p.chunk, p.count));
+}
+
+fn advance(w: Walk) -> Walk {
+    var r = w;
+    r.e = r.e + WG;
+    r.n = r.n + p.step_q;
+    r.i = r.i + p.step_r;
+    if (r.i >= p.hw) {
+        r.i = r.i - p.hw;
+        r.n = r.n + 1u;
+    }
+    return r;
+}
+
+fn at(w: Walk, c: u32) -> u32 {
+    return (w.n * p.c + c) * p.hw + w.i;
+}
+
+// Per (chunk, channel): (sum of x - pivot, sum of (x - pivot)^2), pivot = the channel's first element.
+@compute @workgroup_size(256)
+fn stats_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let c = wg.y;
+    let pivot = x[c * p.hw];
+    var s = vec2<f32>(0.0);
+    for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
+        let d = x[at(w, c)] - pivot;
+        s = s + vec2<f32>(d, d * d);
+    }
+    workgroup_sum(tid, s);
+    if (tid == 0u) {
+        part[c * p.chunks + wg.x] = red[0];
+    }
+}
+
+// Mean and biased variance of channel c from its partials.
+fn channel_moments(c: u32) -> vec2<f32> {
+    var s = vec2<f32>(0.0);
+    for (var k = 0u; k < p.chunks; k = k + 1u) {
+        s = s + part_in[c * p.chunks + k];
+    }
+    let m = f32(p.count);
+    let d = s.x / m;
+    return vec2<f32>(x[c * p.hw] + d, max(s.y / m - d * d, 0.0));
+}
+
+fn write_stats(c: u32, mean: f32, var_: f32) {
+    let invstd = inverseSqrt(var_ + p.eps);
+    let scale = weight[c] * invstd;
+    stats[c] = vec4<f32>(mean, invstd, scale, bias[c] - mean * scale);
+}
+
+// Train mode: batch statistics.
+@compute @workgroup_size(64)
+fn stats_finish(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let c = gid.x;
+    if (c >= p.c) {
+        return;
+    }
+    let mv = channel_moments(c);
+    write_stats(c, mv.x, mv.y);
+}
+
+// Train mode with running statistics: also r = (1 - momentum) r + momentum * batch value, with
+// the unbiased variance, as PyTorch does.
+@compute @workgroup_size(64)
+fn stats_finish_running(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let c = gid.x;
+    if (c >= p.c) {
+        return;
+    }
+    let mv = channel_moments(c);
+    write_stats(c, mv.x, mv.y);
+    let m = f32(p.count);
+    let unbiased = mv.y * m / max(m - 1.0, 1.0);
+    running_mean[c] = (1.0 - p.momentum) * running_mean[c] + p.momentum * mv.x;
+    running_var[c] = (1.0 - p.momentum) * running_var[c] + p.momentum * unbiased;
+}
+
+// Eval mode: the running statistics.
+@compute @workgroup_size(64)
+fn stats_eval(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let c = gid.x;
+    if (c >= p.c) {
+        return;
+    }
+    write_stats(c, running_mean[c], running_var[c]);
+}
+
+// y = x * scale[c] + shift[c]; grid (hw / (EW * PER), C, N).
+@compute @workgroup_size(64)
+fn normalize(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let s = stats_in[wg.y];
+    let base = (wg.z * p.c + wg.y) * p.hw;
+    for (var j = 0u; j < PER; j = j + 1u) {
+        let i = wg.x * EW * PER + j * EW + tid;
+        if (i < p.hw) {
+            out[base + i] = fma(x[base + i], s.z, s.w);
+        }
+    }
+}
+
+// Per (chunk, channel): (sum of dy, sum of dy * (x - mean)).
+@compute @workgroup_size(256)
+fn grad_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let c = wg.y;
+    let mean = stats_in[c].x;
+    var s = vec2<f32>(0.0);
+    for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
+        let k = at(w, c);
+        let g = dy[k];
+        s = s + vec2<f32>(g, g * (x[k] - mean));
+    }
+    workgroup_sum(tid, s);
+    if (tid == 0u) {
+        part[c * p.chunks + wg.x] = red[0];
+    }
+}
+
+// dbias = sum dy, dweight = sum dy * xhat, and the input-gradient coefficients per channel.
+@compute @workgroup_size(64)
+fn grad_finish(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let c = gid.x;
+    if (c >= p.c) {
+        return;
+    }
+    var s = vec2<f32>(0.0);
+    for (var k = 0u; k < p.chunks; k = k + 1u) {
+        s = s + part_in[c * p.chunks + k];
+    }
+    let st = stats_in[c];
+    let mean = st.x;
+    let invstd = st.y;
+    let dw = s.y * invstd;
+    dweight[c] = dw;
+    dbias[c] = s.x;
+    let k1 = weight[c] * invstd;
+    var coef = vec4<f32>(k1, 0.0, 0.0, 0.0);
+    if ((p.flags & 1u) != 0u) {
+        // dx = k1 (dy - mean(dy) - xhat mean(dy xhat)), xhat = (x - mean) invstd.
+        let m = f32(p.count);
+        let k2 = -k1 * invstd * dw / m;
+        coef = vec4<f32>(k1, k2, -k1 * s.x / m - k2 * mean, 0.0);
+    }
+    stats[c] = coef;
+}
+
+// Eval mode without parameter gradients: only dx = dy * scale.
+@compute @workgroup_size(64)
+fn grad_coef_eval(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let c = gid.x;
+    if (c >= p.c) {
+        return;
+    }
+    stats[c] = vec4<f32>(stats_in[c].z, 0.0, 0.0, 0.0);
+}
+
+// dx = k1 dy + k2 x + k3; grid as `normalize`.
+@compute @workgroup_size(64)
+fn grad_input(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let k = stats_in[wg.y];
+    let base = (wg.z * p.c + wg.y) * p.hw;
+    for (var j = 0u; j < PER; j = j + 1u) {
+        let i = wg.x * EW * PER + j * EW + tid;
+        if (i < p.hw) {
+            out[base + i] = fma(k.x, dy[base + i], fma(k.y, x[base + i], k.z));
+        }
+    }
+}

@@ -1,0 +1,297 @@
+// conv2d (NCHW, stride, zero padding, no groups) forward, backward-data and backward-weight as
+// implicit GEMMs, for CPU adapters with fixed-width subgroups (lavapipe). The GEMM operands are
+// gathered from the tensors on the fly; no im2col buffer is ever written.
+//
+//   forward        Y[co, (n,oh,ow)]   = sum over (kh,kw,ci) of  W[co, ci, kh, kw] X[n, ci, ih, iw]
+//   backward-data  dX[ci, (n,ih,iw)]  = sum over (kh,kw,co) of  W[co, ci, kh, kw] dY[n, co, oh, ow]
+//   backward-wt    dW[co, (ci,kh,kw)] = sum over (n,oh,ow)  of  dY[n, co, oh, ow] X[n, ci, ih, iw]
+//
+// The tiling is the subgroup matmul's (shaders/matmul_subgroup.wgsl): one workgroup is one
+// subgroup; each lane loads a different slice of the row operand and shares it across the
+// subgroup with subgroupBroadcast, and owns its own columns of the column operand, so every float
+// loaded (on lavapipe a per-lane loop of several cycles) feeds many FMAs. A workgroup computes
+// ROWS = LANES*RA rows by COLS = 4*LANES*NB columns.
+//
+// The reduction loops are ordered so that the gather index arithmetic leaves the inner loop:
+// forward and backward-data walk the kernel taps (kh, kw) outside and the channels inside, so a
+// column's input offset and padding test are computed once per tap; backward-weight walks the
+// output positions with a carried (n, oh, ow) counter instead of dividing.
+//
+// This file is a template: src/ops/conv2d.rs writes the straight-line code at the `@...` markers
+// (per-column setup, accumulators, one reduction step, stores) and the constants below. As it
+// stands it is valid WGSL that computes nothing.
+const LANES: u32 = 8u;
+const ROWS: u32 = 32u;        // LANES * RA
+const COLS: u32 = 32u;        // 4 * LANES * NB
+
+struct Params {
+    batch: u32,
+    cin: u32,
+    h: u32,
+    w: u32,
+    cout: u32,
+    oh: u32,
+    ow: u32,
+    kh: u32,
+    kw: u32,
+    stride: u32,
+    pad: u32,
+    has_bias: u32,
+    m: u32,       // GEMM rows of this launch
+    n: u32,       // GEMM columns
+    k: u32,       // GEMM reduction length (backward-weight: per split)
+    k_total: u32, // backward-weight: batch * oh * ow
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> x: array<f32>;
+@group(0) @binding(2) var<storage, read> wt: array<f32>;
+@group(0) @binding(3) var<storage, read> gy: array<f32>;
+@group(0) @binding(4) var<storage, read> bias: array<f32>;
+@group(0) @binding(5) var<storage, read_write> out: array<f32>;
+
+// ---- forward: columns are output positions (n, oh, ow) ----
+
+struct FwdCol {
+    ok: bool,
+    xbase: u32, // n * cin * h * w
+    ybase: u32, // n * cout * oh * ow + oh_ * ow + ow_
+    ih0: i32,
+    iw0: i32,
+}
+
+fn fwd_col(col: u32) -> FwdCol {
+    let plane = p.oh * p.ow;
+    let c = min(col, p.n - 1u);
+    let n = c / plane;
+    let pos = c % plane;
+    let oy = pos / p.ow;
+    let ox = pos % p.ow;
+    return FwdCol(
+        col < p.n,
+        n * p.cin * p.h * p.w,
+        n * p.cout * plane + pos,
+        i32(oy * p.stride) - i32(p.pad),
+        i32(ox * p.stride) - i32(p.pad),
+    );
+}
+
+struct Tap {
+    ok: bool,
+    off: u32,
+}
+
+fn fwd_tap(c: FwdCol, kh: u32, kw: u32) -> Tap {
+    let ih = c.ih0 + i32(kh);
+    let iw = c.iw0 + i32(kw);
+    let ok = c.ok && ih >= 0 && ih < i32(p.h) && iw >= 0 && iw < i32(p.w);
+    return Tap(ok, select(0u, c.xbase + u32(ih) * p.w + u32(iw), ok));
+}
+
+// X[n, ci, ih, iw] at a tap; `cof` = min(ci, cin-1) * h * w, `cin_ok` = ci < cin (both uniform).
+fn fwd_b(t: Tap, cof: u32, cin_ok: bool) -> f32 {
+    return select(0.0, x[t.off + cof], t.ok && cin_ok);
+}
+
+// W[row, ci, tap] with `arow` = min(row, m-1) * cin * kh * kw, `wof` = min(ci, cin-1) * kh * kw + tap.
+fn fwd_a(arow: u32, wof: u32) -> f32 {
+    return wt[arow + wof];
+}
+
+fn fwd_store(c: FwdCol, row: u32, v: f32) {
+    if (row < p.m && c.ok) {
+        var y = v;
+        if (p.has_bias != 0u) {
+            y = y + bias[row];
+        }
+        out[c.ybase + row * p.oh * p.ow] = y;
+    }
+}
+
+@compute @workgroup_size(LANES, 1, 1)
+fn conv2d_forward(
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(subgroup_invocation_id) lane: u32,
+) {
+    // Every lane stays active to the end: subgroupBroadcast needs all of them.
+    let row0 = wg.y * ROWS;
+    let col0 = wg.x * COLS + lane * 4u;
+    let taps = p.kh * p.kw;
+    // @FWD_SETUP
+    // @DECLARE
+    for (var kh = 0u; kh < p.kh; kh = kh + 1u) {
+        for (var kw = 0u; kw < p.kw; kw = kw + 1u) {
+            let tap = kh * p.kw + kw;
+            // @FWD_TAP
+            for (var ci = 0u; ci < p.cin; ci = ci + 4u) {
+                // @FWD_STEP
+            }
+        }
+    }
+    // @FWD_STORE
+}
+
+// ---- backward-data: columns are input positions (n, ih, iw) ----
+
+struct BdCol {
+    ok: bool,
+    gbase: u32, // n * cout * oh * ow
+    xout: u32,  // n * cin * h * w + ih * w + iw
+    ih: i32,
+    iw: i32,
+}
+
+fn bd_col(col: u32) -> BdCol {
+    let plane = p.h * p.w;
+    let c = min(col, p.n - 1u);
+    let n = c / plane;
+    let pos = c % plane;
+    return BdCol(
+        col < p.n,
+        n * p.cout * p.oh * p.ow,
+        n * p.cin * plane + pos,
+        i32(pos / p.w) + i32(p.pad),
+        i32(pos % p.w) + i32(p.pad),
+    );
+}
+
+// The output position that tap (kh, kw) of input position (ih, iw) came from, if any:
+// oh * stride - pad + kh = ih.
+fn bd_tap(c: BdCol, kh: u32, kw: u32) -> Tap {
+    let ny = c.ih - i32(kh);
+    let nx = c.iw - i32(kw);
+    let s = i32(p.stride);
+    var oy = ny;
+    var ox = nx;
+    var ok = c.ok && ny >= 0 && nx >= 0;
+    if (p.stride != 1u) {
+        oy = ny / s;
+        ox = nx / s;
+        ok = ok && oy * s == ny && ox * s == nx;
+    }
+    ok = ok && oy < i32(p.oh) && ox < i32(p.ow);
+    return Tap(ok, select(0u, c.gbase + u32(oy) * p.ow + u32(ox), ok));
+}
+
+// dY[n, co, oh, ow] at a tap; `cof` = min(co, cout-1) * oh * ow.
+fn bd_b(t: Tap, cof: u32, co_ok: bool) -> f32 {
+    return select(0.0, gy[t.off + cof], t.ok && co_ok);
+}
+
+// W[co, row, tap] with `arow` = min(row, m-1) * kh * kw, `wof` = min(co, cout-1) * cin * kh * kw + tap.
+fn bd_a(arow: u32, wof: u32) -> f32 {
+    return wt[arow + wof];
+}
+
+fn bd_store(c: BdCol, row: u32, v: f32) {
+    if (row < p.m && c.ok) {
+        out[c.xout + row * p.h * p.w] = v;
+    }
+}
+
+@compute @workgroup_size(LANES, 1, 1)
+fn conv2d_backward_data(
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(subgroup_invocation_id) lane: u32,
+) {
+    let row0 = wg.y * ROWS;
+    let col0 = wg.x * COLS + lane * 4u;
+    let taps = p.kh * p.kw;
+    // @BD_SETUP
+    // @DECLARE
+    for (var kh = 0u; kh < p.kh; kh = kh + 1u) {
+        for (var kw = 0u; kw < p.kw; kw = kw + 1u) {
+            let tap = kh * p.kw + kw;
+            // @BD_TAP
+            for (var co = 0u; co < p.cout; co = co + 4u) {
+                // @BD_STEP
+            }
+        }
+    }
+    // @BD_STORE
+}
+
+// ---- backward-weight: columns are weight entries (ci, kh, kw), K runs over (n, oh, ow) ----
+
+struct BwCol {
+    ok: bool,
+    xoff: u32, // ci * h * w
+    kh: i32,
+    kw: i32,
+}
+
+fn bw_col(col: u32) -> BwCol {
+    let taps = p.kh * p.kw;
+    let c = min(col, p.n - 1u);
+    let tap = c % taps;
+    return BwCol(col < p.n, (c / taps) * p.h * p.w, i32(tap / p.kw) - i32(p.pad), i32(tap % p.kw) - i32(p.pad));
+}
+
+// One output position of the reduction, carried from step to step without division.
+struct Pos {
+    ok: bool,
+    n: u32,
+    oy: u32,
+    ox: u32,
+}
+
+fn pos_at(k: u32) -> Pos {
+    let plane = p.oh * p.ow;
+    let kk = min(k, p.k_total - 1u);
+    let r = kk % plane;
+    return Pos(k < p.k_total, kk / plane, r / p.ow, r % p.ow);
+}
+
+fn pos_next(q: Pos, end: u32, k: u32) -> Pos {
+    var r = q;
+    r.ox = r.ox + 1u;
+    if (r.ox == p.ow) {
+        r.ox = 0u;
+        r.oy = r.oy + 1u;
+        if (r.oy == p.oh) {
+            r.oy = 0u;
+            r.n = r.n + 1u;
+        }
+    }
+    r.ok = k < end;
+    return r;
+}
+
+// dY[n, row, oy, ox] with `arow` = min(row, m-1) * oh * ow; `qoff` = n * cout * oh * ow + oy * ow + ox.
+fn bw_a(arow: u32, qoff: u32) -> f32 {
+    return gy[arow + qoff];
+}
+
+// X[n, ci, oy * s - pad + kh, ox * s - pad + kw]; `nbase` = n * cin * h * w, (iy0, ix0) = (oy, ox) * s.
+fn bw_b(c: BwCol, q: Pos, nbase: u32, iy0: i32, ix0: i32) -> f32 {
+    let ih = iy0 + c.kh;
+    let iw = ix0 + c.kw;
+    let ok = c.ok && q.ok && ih >= 0 && ih < i32(p.h) && iw >= 0 && iw < i32(p.w);
+    return select(0.0, x[select(0u, nbase + c.xoff + u32(ih) * p.w + u32(iw), ok)], ok);
+}
+
+fn bw_store(split: u32, row: u32, col: u32, v: f32) {
+    if (row < p.m && col < p.n) {
+        out[(split * p.m + row) * p.n + col] = v;
+    }
+}
+
+@compute @workgroup_size(LANES, 1, 1)
+fn conv2d_backward_weight(
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(subgroup_invocation_id) lane: u32,
+) {
+    let row0 = wg.y * ROWS;
+    let col0 = wg.x * COLS + lane * 4u;
+    // This workgroup reduces k in [kbeg, kend) and writes split wg.z of the partial results.
+    let kbeg = wg.z * p.k;
+    let kend = min(kbeg + p.k, p.k_total);
+    let plane = p.oh * p.ow;
+    // @BW_SETUP
+    // @DECLARE
+    var q = pos_at(kbeg);
+    for (var k = kbeg; k < kend; k = k + 4u) {
+        // @BW_STEP
+    }
+    // @BW_STORE
+}

@@ -1,0 +1,353 @@
+//! Batch normalisation over the channels of [N, C, ...] (BatchNorm2d on [N, C, H, W]) in train
+//! mode (batch statistics, running statistics updated in place on the device) and eval mode
+//! (running statistics), with the backward for the input, weight and bias.
+//! Kernels: shaders/batchnorm.wgsl.
+
+use super::shader;
+use crate::error::{Error, Result};
+use crate::gpu::grid_1d;
+use crate::tensor::{Tensor, numel};
+
+/// Mode and constants, PyTorch's defaults.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BatchNormOptions {
+    /// Normalise with the batch statistics (and update the running ones); otherwise use the
+    /// running statistics.
+    pub training: bool,
+    /// Weight of the new batch value in the running-statistics update.
+    pub momentum: f32,
+    pub eps: f32,
+}
+
+impl Default for BatchNormOptions {
+    fn default() -> Self {
+        Self { training: true, momentum: 0.1, eps: 1e-5 }
+    }
+}
+
+impl BatchNormOptions {
+    pub fn eval() -> Self {
+        Self { training: false, ..Self::default() }
+    }
+}
+
+/// Partial workgroups have this many threads; each reduces at least `MIN_PER_THREAD` elements.
+const WG: usize = 256;
+const MIN_PER_THREAD: usize = 16;
+/// Elementwise passes: EW threads per workgroup, PER elements per thread.
+const EW: usize = 64;
+const PER: usize = 4;
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    c: u32,
+    hw: u32,
+    count: u32,
+    chunk: u32,
+    chunks: u32,
+    step_q: u32,
+    step_r: u32,
+    flags: u32,
+    eps: f32,
+    momentum: f32,
+    _pad0: u32,
+    _pad1: u32,
+}
+
+/// The sizes of one batchnorm: batch, channels, elements per channel per image.
+#[derive(Clone, Copy, Debug)]
+struct Dims {
+    n: usize,
+    c: usize,
+    hw: usize,
+}
+
+impl Dims {
+    fn count(&self) -> usize {
+        self.n * self.hw
+    }
+    /// Chunks of N*HW per channel: enough workgroups in all, each with real work per thread.
+    fn chunks(&self) -> (usize, usize) {
+        let count = self.count().max(1);
+        let chunks = count.div_ceil(WG * MIN_PER_THREAD).clamp(1, 1024);
+        let chunk = count.div_ceil(chunks);
+        (chunk, count.div_ceil(chunk))
+    }
+    fn params(&self, opts: &BatchNormOptions) -> Params {
+        let (chunk, chunks) = self.chunks();
+        let hw = self.hw.max(1);
+        Params {
+            c: self.c as u32,
+            hw: hw as u32,
+            count: self.count() as u32,
+            chunk: chunk as u32,
+            chunks: chunks as u32,
+            step_q: (WG / hw) as u32,
+            step_r: (WG % hw) as u32,
+            flags: opts.training as u32,
+            eps: opts.eps,
+            momentum: opts.momentum,
+            _pad0: 0,
+            _pad1: 0,
+        }
+    }
+    fn elementwise_groups(&self) -> [u32; 3] {
+        [self.hw.div_ceil(EW * PER) as u32, self.c as u32, self.n as u32]
+    }
+}
+
+fn dispatch(entry: &'static str, p: &Params, bindings: &[(u32, &Tensor)], groups: [u32; 3]) -> Result<()> {
+    let gpu = bindings[0].1.gpu();
+    let kernel = gpu.kernel(shader("batchnorm"), entry)?;
+    let b: Vec<_> = bindings.iter().map(|(slot, t)| t.bind(*slot)).collect();
+    gpu.dispatch(&kernel, bytemuck::bytes_of(p), &b, groups)
+}
+
+/// Per-channel (mean, invstd, scale, shift): from the batch (updating `running` when given) in
+/// train mode, from `running` in eval mode.
+fn stats_raw(
+    x: &Tensor,
+    d: Dims,
+    weight: &Tensor,
+    bias: &Tensor,
+    running: Option<(&Tensor, &Tensor)>,
+    opts: &BatchNormOptions,
+) -> Result<Tensor> {
+    let gpu = x.gpu();
+    let p = d.params(opts);
+    let stats = Tensor::empty(gpu, &[d.c, 4])?;
+    let per_channel = grid_1d(d.c, 64);
+    if !opts.training {
+        let (rm, rv) =
+            running.ok_or_else(|| Error::invalid("batch_norm", "eval mode needs running statistics"))?;
+        let b = [(3, weight), (4, bias), (9, rm), (10, rv), (8, &stats)];
+        dispatch("stats_eval", &p, &b, per_channel)?;
+        return Ok(stats);
+    }
+    let part = Tensor::empty(gpu, &[d.c, p.chunks as usize, 2])?;
+    dispatch("stats_partial", &p, &[(1, x), (7, &part)], [p.chunks, d.c as u32, 1])?;
+    match running {
+        Some((rm, rv)) => {
+            let b = [(1, x), (5, &part), (3, weight), (4, bias), (9, rm), (10, rv), (8, &stats)];
+            dispatch("stats_finish_running", &p, &b, per_channel)?;
+        }
+        None => {
+            dispatch(
+                "stats_finish",
+                &p,
+                &[(1, x), (5, &part), (3, weight), (4, bias), (8, &stats)],
+                per_channel,
+            )?;
+        }
+    }
+    Ok(stats)
+}
+
+/// Gradients of one batchnorm: dx (when `want_dx`), dweight and dbias (when `want_params`).
+fn backward_raw(
+    x: &Tensor,
+    gy: &Tensor,
+    weight: &Tensor,
+    stats: &Tensor,
+    d: Dims,
+    opts: &BatchNormOptions,
+    want_dx: bool,
+    want_params: bool,
+) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    let gpu = x.gpu();
+    let p = d.params(opts);
+    let per_channel = grid_1d(d.c, 64);
+    let coef = Tensor::empty(gpu, &[d.c, 4])?;
+    let (mut dw, mut db) = (None, None);
+    if want_params || opts.training {
+        let part = Tensor::empty(gpu, &[d.c, p.chunks as usize, 2])?;
+        dispatch("grad_partial", &p, &[(1, x), (2, gy), (6, stats), (7, &part)], [p.chunks, d.c as u32, 1])?;
+        let (gw, gb) = (Tensor::empty(gpu, &[d.c])?, Tensor::empty(gpu, &[d.c])?);
+        let b = [(5, &part), (6, stats), (3, weight), (8, &coef), (12, &gw), (13, &gb)];
+        dispatch("grad_finish", &p, &b, per_channel)?;
+        if want_params {
+            (dw, db) = (Some(gw), Some(gb));
+        }
+    } else {
+        dispatch("grad_coef_eval", &p, &[(6, stats), (8, &coef)], per_channel)?;
+    }
+    let dx = if want_dx {
+        let dx = Tensor::empty(gpu, x.shape())?;
+        dispatch("grad_input", &p, &[(1, x), (2, gy), (6, &coef), (11, &dx)], d.elementwise_groups())?;
+        Some(dx)
+    } else {
+        None
+    };
+    Ok((dx, dw, db))
+}
+
+impl Tensor {
+    /// Batch normalisation of this [N, C, ...] tensor over all but the channel dimension, as
+    /// PyTorch's `batch_norm`: y = (x - mean) / sqrt(var + eps) * weight + bias.
+    ///
+    /// In train mode mean and var are the batch's (biased variance), and `running` = (mean, var),
+    /// when given, is updated in place with `momentum` and the unbiased variance. In eval mode
+    /// `running` is required and used. The running tensors are buffers: never on the tape.
+    pub fn batch_norm(
+        &self,
+        weight: &Tensor,
+        bias: &Tensor,
+        running: Option<(&Tensor, &Tensor)>,
+        opts: BatchNormOptions,
+    ) -> Result<Tensor> {
+        let op = "batch_norm";
+        let shape = self.shape();
+        if shape.len() < 2 {
+            return Err(Error::shape(op, format!("input must be [N, C, ...], got {shape:?}")));
+        }
+        let d = Dims { n: shape[0], c: shape[1], hw: numel(&shape[2..]) };
+        for (what, t) in [("weight", weight), ("bias", bias)]
+            .into_iter()
+            .chain(running.into_iter().flat_map(|(m, v)| [("running mean", m), ("running var", v)]))
+        {
+            if t.shape() != [d.c] {
+                return Err(Error::shape(
+                    op,
+                    format!("{what} must be [{}] for input {shape:?}, got {:?}", d.c, t.shape()),
+                ));
+            }
+        }
+        // The running statistics are written in place: they may share storage with nothing the
+        // same launch reads.
+        if let Some((rm, rv)) = running {
+            let read = [self, weight, bias];
+            if rm.same_storage(rv) || read.iter().any(|t| t.same_storage(rm) || t.same_storage(rv)) {
+                return Err(Error::invalid(
+                    op,
+                    "running mean and var must be two buffers of their own (they are updated in place)",
+                ));
+            }
+        }
+        if opts.training && d.count() <= 1 {
+            return Err(Error::invalid(
+                op,
+                format!(
+                    "train mode needs more than one value per channel, input {shape:?} has {}",
+                    d.count()
+                ),
+            ));
+        }
+        if self.numel() > u32::MAX as usize / 2 || d.n > 65535 || d.c > 65535 {
+            return Err(Error::invalid(op, format!("input {shape:?} is too large for one launch")));
+        }
+        let out = Tensor::empty(self.gpu(), shape)?;
+        if self.numel() == 0 {
+            return Ok(out);
+        }
+        let stats = stats_raw(self, d, weight, bias, running, &opts)?;
+        let p = d.params(&opts);
+        dispatch("normalize", &p, &[(1, self), (6, &stats), (11, &out)], d.elementwise_groups())?;
+        let (x, w) = (self.clone(), weight.clone());
+        Ok(out.record(
+            "batch_norm",
+            &[self, weight, bias],
+            Box::new(move |gy, needs| {
+                let (dx, dw, db) =
+                    backward_raw(&x, gy, &w, &stats, d, &opts, needs[0], needs[1] || needs[2])?;
+                Ok(vec![dx, dw.filter(|_| needs[1]), db.filter(|_| needs[2])])
+            }),
+        ))
+    }
+}
+
+/// Plain-CPU references (f64 accumulation) for x viewed as [N, C, HW].
+pub mod cpu {
+    /// Per-channel mean and biased variance.
+    pub fn moments(x: &[f32], n: usize, c: usize, hw: usize) -> (Vec<f64>, Vec<f64>) {
+        let m = (n * hw) as f64;
+        let mut mean = vec![0.0; c];
+        let mut var = vec![0.0; c];
+        for ch in 0..c {
+            let vals = (0..n).flat_map(|b| (0..hw).map(move |i| (b * c + ch) * hw + i));
+            let mu = vals.clone().map(|k| x[k] as f64).sum::<f64>() / m;
+            var[ch] = vals.map(|k| (x[k] as f64 - mu).powi(2)).sum::<f64>() / m;
+            mean[ch] = mu;
+        }
+        (mean, var)
+    }
+
+    /// y = (x - mean) / sqrt(var + eps) * weight + bias with the given per-channel statistics.
+    #[allow(clippy::too_many_arguments)]
+    pub fn normalize(
+        x: &[f32],
+        n: usize,
+        c: usize,
+        hw: usize,
+        mean: &[f64],
+        var: &[f64],
+        weight: &[f32],
+        bias: &[f32],
+        eps: f32,
+    ) -> Vec<f32> {
+        let _ = n;
+        x.iter()
+            .enumerate()
+            .map(|(k, &v)| {
+                let ch = (k / hw) % c;
+                ((v as f64 - mean[ch]) / (var[ch] + eps as f64).sqrt() * weight[ch] as f64 + bias[ch] as f64)
+                    as f32
+            })
+            .collect()
+    }
+
+    /// PyTorch's running update: r = (1 - momentum) r + momentum * batch value, unbiased variance.
+    pub fn running_update(
+        running_mean: &mut [f32],
+        running_var: &mut [f32],
+        mean: &[f64],
+        var_biased: &[f64],
+        count: usize,
+        momentum: f32,
+    ) {
+        let m = momentum as f64;
+        let unbias = count as f64 / (count as f64 - 1.0);
+        for ch in 0..running_mean.len() {
+            running_mean[ch] = ((1.0 - m) * running_mean[ch] as f64 + m * mean[ch]) as f32;
+            running_var[ch] = ((1.0 - m) * running_var[ch] as f64 + m * var_biased[ch] * unbias) as f32;
+        }
+    }
+
+    /// (dx, dweight, dbias) given the statistics used in the forward; `training` says whether
+    /// they were the batch's (so depend on x).
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward(
+        x: &[f32],
+        gy: &[f32],
+        n: usize,
+        c: usize,
+        hw: usize,
+        mean: &[f64],
+        var: &[f64],
+        weight: &[f32],
+        eps: f32,
+        training: bool,
+    ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let m = (n * hw) as f64;
+        let mut dx = vec![0.0; x.len()];
+        let (mut dw, mut db) = (vec![0.0; c], vec![0.0; c]);
+        for ch in 0..c {
+            let idx: Vec<usize> = (0..n).flat_map(|b| (0..hw).map(move |i| (b * c + ch) * hw + i)).collect();
+            let invstd = 1.0 / (var[ch] + eps as f64).sqrt();
+            let xhat = |k: usize| (x[k] as f64 - mean[ch]) * invstd;
+            let sum_g: f64 = idx.iter().map(|&k| gy[k] as f64).sum();
+            let sum_gx: f64 = idx.iter().map(|&k| gy[k] as f64 * xhat(k)).sum();
+            let g = weight[ch] as f64 * invstd;
+            for &k in &idx {
+                dx[k] = if training {
+                    (g * (gy[k] as f64 - sum_g / m - xhat(k) * sum_gx / m)) as f32
+                } else {
+                    (g * gy[k] as f64) as f32
+                };
+            }
+            dw[ch] = sum_gx as f32;
+            db[ch] = sum_g as f32;
+        }
+        (dx, dw, db)
+    }
+}

@@ -1,0 +1,696 @@
+//! 2-D convolution (NCHW, stride, zero padding, optional bias, no groups) and its backward, as
+//! implicit GEMMs: the GEMM operands are gathered from the tensors inside the kernels, so no
+//! im2col buffer the size of the activations exists.
+//!
+//! Two kernel families, chosen per adapter like [`MatmulKernel`](super::MatmulKernel):
+//! - `subgroup` (shaders/conv2d_subgroup.wgsl, unrolled here per subgroup width and register
+//!   block): CPU adapters with fixed-width subgroups (lavapipe), where loads are costly and
+//!   subgroup shuffles are not.
+//! - `tiled` (shaders/conv2d.wgsl): workgroup-memory tiles, what GPUs want (and the fallback on
+//!   CPU adapters without subgroups).
+//!
+//! The bias gradient is a sum of the output gradient over (n, h, w), done with the reductions.
+
+use super::elementwise::{broadcast_strides, strided_copy};
+use super::reduce::sum_axis_raw;
+use super::shader;
+use crate::error::{Error, Result};
+use crate::gpu::{Gpu, ShaderSource};
+use crate::tensor::Tensor;
+use std::fmt::Write;
+use std::sync::OnceLock;
+
+/// Which conv2d kernel family runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Conv2dKernel {
+    /// Subgroup-shared register blocks (default on CPU adapters with fixed-width subgroups).
+    Subgroup,
+    /// Workgroup-memory tiles (default on GPUs and on CPU adapters without subgroups).
+    Tiled,
+}
+
+impl Conv2dKernel {
+    /// Environment variable that overrides the per-adapter choice: `subgroup` or `tiled`.
+    pub const ENV: &'static str = "DECISIONNCE_CONV";
+
+    pub fn parse(s: &str) -> Result<Self> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "subgroup" => Ok(Self::Subgroup),
+            "tiled" => Ok(Self::Tiled),
+            other => {
+                Err(Error::invalid("conv2d", format!("unknown kernel '{other}': expected subgroup or tiled")))
+            }
+        }
+    }
+    /// The kernel for this adapter (the environment override first, where it can run).
+    pub fn for_gpu(gpu: &Gpu) -> Self {
+        static OVERRIDE: OnceLock<Option<Conv2dKernel>> = OnceLock::new();
+        let forced =
+            *OVERRIDE.get_or_init(|| std::env::var(Self::ENV).ok().and_then(|v| Self::parse(&v).ok()));
+        let default =
+            if gpu.is_software() && subgroup_lanes(gpu).is_some() { Self::Subgroup } else { Self::Tiled };
+        match forced {
+            Some(k) if k.available(gpu) => k,
+            _ => default,
+        }
+    }
+    /// Whether this family can run on `gpu`.
+    pub fn available(self, gpu: &Gpu) -> bool {
+        self != Self::Subgroup || subgroup_lanes(gpu).is_some()
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Subgroup => "subgroup",
+            Self::Tiled => "tiled",
+        }
+    }
+}
+
+/// Stride and zero padding, the same along height and width.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Conv2dOptions {
+    pub stride: usize,
+    pub padding: usize,
+}
+
+impl Default for Conv2dOptions {
+    fn default() -> Self {
+        Self { stride: 1, padding: 0 }
+    }
+}
+
+impl Conv2dOptions {
+    pub fn new(stride: usize, padding: usize) -> Self {
+        Self { stride, padding }
+    }
+}
+
+/// The sizes of one convolution.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Conv2dGeometry {
+    pub batch: usize,
+    pub cin: usize,
+    pub h: usize,
+    pub w: usize,
+    pub cout: usize,
+    pub kh: usize,
+    pub kw: usize,
+    pub oh: usize,
+    pub ow: usize,
+    pub stride: usize,
+    pub pad: usize,
+}
+
+impl Conv2dGeometry {
+    /// Checks an input [N, Cin, H, W] against a weight [Cout, Cin, KH, KW] (and a bias [Cout]).
+    pub fn new(x: &[usize], weight: &[usize], bias: Option<&[usize]>, opts: Conv2dOptions) -> Result<Self> {
+        let op = "conv2d";
+        if x.len() != 4 {
+            return Err(Error::shape(op, format!("input must be [N, C, H, W], got {x:?}")));
+        }
+        if weight.len() != 4 {
+            return Err(Error::shape(op, format!("weight must be [Cout, Cin, KH, KW], got {weight:?}")));
+        }
+        if weight[1] != x[1] {
+            return Err(Error::shape(
+                op,
+                format!("weight {weight:?} expects {} input channels, input {x:?} has {}", weight[1], x[1]),
+            ));
+        }
+        if let Some(b) = bias {
+            if b != [weight[0]] {
+                return Err(Error::shape(op, format!("bias must be [{}], got {b:?}", weight[0])));
+            }
+        }
+        if opts.stride == 0 {
+            return Err(Error::invalid(op, "stride must be at least 1"));
+        }
+        let (kh, kw) = (weight[2], weight[3]);
+        let (hp, wp) = (x[2] + 2 * opts.padding, x[3] + 2 * opts.padding);
+        if kh == 0 || kw == 0 || hp < kh || wp < kw {
+            return Err(Error::shape(
+                op,
+                format!(
+                    "kernel {kh}x{kw} does not fit the {}x{} input padded by {} ({hp}x{wp})",
+                    x[2], x[3], opts.padding
+                ),
+            ));
+        }
+        let g = Self {
+            batch: x[0],
+            cin: x[1],
+            h: x[2],
+            w: x[3],
+            cout: weight[0],
+            kh,
+            kw,
+            oh: (hp - kh) / opts.stride + 1,
+            ow: (wp - kw) / opts.stride + 1,
+            stride: opts.stride,
+            pad: opts.padding,
+        };
+        // Kernels index with u32.
+        let largest = [g.batch * g.cin * g.h * g.w, g.batch * g.cout * g.oh * g.ow, g.cout * g.cin * kh * kw];
+        if largest.iter().any(|&n| n > u32::MAX as usize / 2) {
+            return Err(Error::invalid(op, format!("{g:?} is too large for 32-bit indexing")));
+        }
+        Ok(g)
+    }
+    pub fn out_shape(&self) -> [usize; 4] {
+        [self.batch, self.cout, self.oh, self.ow]
+    }
+    /// Multiply-adds of the forward pass (each backward pass does as many).
+    pub fn macs(&self) -> usize {
+        self.batch * self.cout * self.oh * self.ow * self.cin * self.kh * self.kw
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    batch: u32,
+    cin: u32,
+    h: u32,
+    w: u32,
+    cout: u32,
+    oh: u32,
+    ow: u32,
+    kh: u32,
+    kw: u32,
+    stride: u32,
+    pad: u32,
+    has_bias: u32,
+    m: u32,
+    n: u32,
+    k: u32,
+    k_total: u32,
+}
+
+impl Params {
+    fn new(g: &Conv2dGeometry, m: usize, n: usize, k: usize, k_total: usize) -> Self {
+        Self {
+            batch: g.batch as u32,
+            cin: g.cin as u32,
+            h: g.h as u32,
+            w: g.w as u32,
+            cout: g.cout as u32,
+            oh: g.oh as u32,
+            ow: g.ow as u32,
+            kh: g.kh as u32,
+            kw: g.kw as u32,
+            stride: g.stride as u32,
+            pad: g.pad as u32,
+            has_bias: 0,
+            m: m as u32,
+            n: n as u32,
+            k: k as u32,
+            k_total: k_total as u32,
+        }
+    }
+}
+
+/// The subgroup width the `subgroup` kernels use on `gpu`, if they can run there.
+fn subgroup_lanes(gpu: &Gpu) -> Option<u32> {
+    gpu.fixed_subgroup_size().filter(|s| [4, 8, 16, 32].contains(s))
+}
+
+/// Register blocking of the `subgroup` kernels: RA row registers and NB vec4 column groups per
+/// lane. Overridable for tuning with DECISIONNCE_CONV_BLOCK=RA,NB.
+fn subgroup_block() -> (u32, u32) {
+    static BLOCK: OnceLock<(u32, u32)> = OnceLock::new();
+    *BLOCK.get_or_init(|| {
+        std::env::var("DECISIONNCE_CONV_BLOCK")
+            .ok()
+            .and_then(|v| {
+                let p: Vec<u32> = v.split(',').filter_map(|x| x.trim().parse().ok()).collect();
+                (p.len() == 2 && p[0] > 0 && p[1] > 0).then(|| (p[0], p[1]))
+            })
+            .unwrap_or((4, 1))
+    })
+}
+
+/// One generated subgroup program: subgroup width and register blocking.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+struct SubgroupConv {
+    lanes: u32,
+    ra: u32,
+    nb: u32,
+}
+
+const COMP: [&str; 4] = ["x", "y", "z", "w"];
+
+/// The three GEMMs of a convolution, as the kernels name them.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Pass {
+    Forward,
+    BackwardData,
+    BackwardWeight,
+}
+
+impl Pass {
+    fn entry(self) -> &'static str {
+        match self {
+            Pass::Forward => "conv2d_forward",
+            Pass::BackwardData => "conv2d_backward_data",
+            Pass::BackwardWeight => "conv2d_backward_weight",
+        }
+    }
+}
+
+impl SubgroupConv {
+    fn rows(&self) -> u32 {
+        self.lanes * self.ra
+    }
+    fn cols(&self) -> u32 {
+        4 * self.lanes * self.nb
+    }
+
+    /// (j, u, column offset from col0) of every column a lane owns.
+    fn columns(&self) -> impl Iterator<Item = (u32, u32, u32)> + '_ {
+        (0..self.nb).flat_map(move |j| (0..4).map(move |u| (j, u, 4 * self.lanes * j + u)))
+    }
+
+    /// Broadcast each row-operand value from the lane that holds it and accumulate.
+    fn fmas(&self, out: &mut String) {
+        let l = self.lanes;
+        for t in 0..4 {
+            for r in 0..self.rows() {
+                let (q, rr) = (r / l, r % l);
+                let _ = writeln!(
+                    out,
+                    "        let s{r}_{t} = vec4<f32>(subgroupBroadcast(av{q}.{}, {rr}u));",
+                    COMP[t]
+                );
+                for j in 0..self.nb {
+                    let _ = writeln!(out, "        acc{r}_{j} = fma(s{r}_{t}, b{j}_{t}, acc{r}_{j});");
+                }
+            }
+        }
+    }
+
+    /// Per-lane setup, per-tap code, one reduction step and the stores of `pass`.
+    fn pieces(&self, pass: Pass) -> [String; 4] {
+        let (l, ra) = (self.lanes, self.ra);
+        let (mut setup, mut tap, mut step, mut store) =
+            (String::new(), String::new(), String::new(), String::new());
+        let (pre, arow_scale) = match pass {
+            Pass::Forward => ("fwd", "p.cin * taps"),
+            Pass::BackwardData => ("bd", "taps"),
+            Pass::BackwardWeight => ("bw", "plane"),
+        };
+        for (j, u, off) in self.columns() {
+            let _ = writeln!(setup, "    let c{j}_{u} = {pre}_col(col0 + {off}u);");
+        }
+        for q in 0..ra {
+            let _ =
+                writeln!(setup, "    let arow{q} = min(row0 + lane + {}u, p.m - 1u) * {arow_scale};", l * q);
+        }
+        match pass {
+            Pass::Forward | Pass::BackwardData => {
+                for (j, u, _) in self.columns() {
+                    let _ = writeln!(tap, "            let t{j}_{u} = {pre}_tap(c{j}_{u}, kh, kw);");
+                }
+                // The reduction walks channels in fours inside each tap.
+                let (var, count, plane, wstride) = if pass == Pass::Forward {
+                    ("ci", "p.cin", "p.h * p.w", "taps")
+                } else {
+                    ("co", "p.cout", "p.oh * p.ow", "p.cin * taps")
+                };
+                for t in 0..4 {
+                    let _ = writeln!(
+                        step,
+                        "                let cc{t} = min({var} + {t}u, {count} - 1u);\n                let cok{t} = {var} + {t}u < {count};\n                let cof{t} = cc{t} * {plane};\n                let wof{t} = cc{t} * {wstride} + tap;"
+                    );
+                }
+                for q in 0..ra {
+                    let _ = writeln!(
+                        step,
+                        "                let av{q} = vec4<f32>({pre}_a(arow{q}, wof0), {pre}_a(arow{q}, wof1), {pre}_a(arow{q}, wof2), {pre}_a(arow{q}, wof3));"
+                    );
+                }
+                for j in 0..self.nb {
+                    for t in 0..4 {
+                        let _ = writeln!(
+                            step,
+                            "                let b{j}_{t} = vec4<f32>({pre}_b(t{j}_0, cof{t}, cok{t}), {pre}_b(t{j}_1, cof{t}, cok{t}), {pre}_b(t{j}_2, cof{t}, cok{t}), {pre}_b(t{j}_3, cof{t}, cok{t}));"
+                        );
+                    }
+                }
+            }
+            Pass::BackwardWeight => {
+                step.push_str("        let q0 = q;\n");
+                for t in 1..4 {
+                    let _ = writeln!(step, "        let q{t} = pos_next(q{}, kend, k + {t}u);", t - 1);
+                }
+                step.push_str("        q = pos_next(q3, kend, k + 4u);\n");
+                for t in 0..4 {
+                    let _ = writeln!(
+                        step,
+                        "        let qa{t} = select(0u, q{t}.n * p.cout * plane + q{t}.oy * p.ow + q{t}.ox, q{t}.ok);\n        let nb{t} = select(0u, q{t}.n, q{t}.ok) * p.cin * p.h * p.w;\n        let iy{t} = i32(q{t}.oy * p.stride);\n        let ix{t} = i32(q{t}.ox * p.stride);"
+                    );
+                }
+                for q in 0..ra {
+                    let _ = writeln!(
+                        step,
+                        "        let av{q} = vec4<f32>(bw_a(arow{q}, qa0), bw_a(arow{q}, qa1), bw_a(arow{q}, qa2), bw_a(arow{q}, qa3));"
+                    );
+                }
+                for j in 0..self.nb {
+                    for t in 0..4 {
+                        let b: Vec<String> =
+                            (0..4).map(|u| format!("bw_b(c{j}_{u}, q{t}, nb{t}, iy{t}, ix{t})")).collect();
+                        let _ = writeln!(step, "        let b{j}_{t} = vec4<f32>({});", b.join(", "));
+                    }
+                }
+            }
+        }
+        self.fmas(&mut step);
+        for r in 0..self.rows() {
+            for (j, u, off) in self.columns() {
+                let c = COMP[u as usize];
+                let _ = match pass {
+                    Pass::BackwardWeight => {
+                        writeln!(store, "    bw_store(wg.z, row0 + {r}u, col0 + {off}u, acc{r}_{j}.{c});")
+                    }
+                    _ => writeln!(store, "    {pre}_store(c{j}_{u}, row0 + {r}u, acc{r}_{j}.{c});"),
+                };
+            }
+        }
+        [setup, tap, step, store]
+    }
+
+    fn generate(&self, template: &str) -> String {
+        let mut declare = String::new();
+        for r in 0..self.rows() {
+            for j in 0..self.nb {
+                let _ = writeln!(declare, "    var acc{r}_{j} = vec4<f32>(0.0);");
+            }
+        }
+        let passes = [("FWD", Pass::Forward), ("BD", Pass::BackwardData), ("BW", Pass::BackwardWeight)];
+        let pieces: Vec<(&str, [String; 4])> = passes.iter().map(|&(n, p)| (n, self.pieces(p))).collect();
+        let mut code = String::with_capacity(template.len() * 4);
+        'lines: for line in template.lines() {
+            let trimmed = line.trim();
+            if trimmed == "// @DECLARE" {
+                code.push_str(&declare);
+                continue;
+            }
+            for (name, [setup, tap, step, store]) in &pieces {
+                for (marker, text) in [("SETUP", setup), ("TAP", tap), ("STEP", step), ("STORE", store)] {
+                    if trimmed == format!("// @{name}_{marker}") {
+                        code.push_str(text);
+                        continue 'lines;
+                    }
+                }
+            }
+            if trimmed.starts_with("const LANES:") {
+                let _ = writeln!(code, "const LANES: u32 = {}u;", self.lanes);
+            } else if trimmed.starts_with("const ROWS:") {
+                let _ = writeln!(code, "const ROWS: u32 = {}u;", self.rows());
+            } else if trimmed.starts_with("const COLS:") {
+                let _ = writeln!(code, "const COLS: u32 = {}u;", self.cols());
+            } else {
+                code.push_str(line);
+                code.push('\n');
+            }
+        }
+        code
+    }
+
+    fn source(&self) -> ShaderSource {
+        let key = format!("conv2d_subgroup[l={} ra={} nb={}]", self.lanes, self.ra, self.nb);
+        ShaderSource::new(key, self.generate(&shader("conv2d_subgroup").code))
+    }
+}
+
+/// Every generated conv2d program (for shader validation tests).
+pub fn all_variants() -> Vec<ShaderSource> {
+    let (ra, nb) = subgroup_block();
+    let mut out = vec![SubgroupConv { lanes: 8, ra, nb }.source()];
+    if (ra, nb) != (1, 2) {
+        out.push(SubgroupConv { lanes: 8, ra: 1, nb: 2 }.source());
+    }
+    out
+}
+
+fn subgroup_source(v: SubgroupConv) -> ShaderSource {
+    use std::collections::HashMap;
+    use std::sync::Mutex;
+    static CACHE: OnceLock<Mutex<HashMap<SubgroupConv, ShaderSource>>> = OnceLock::new();
+    let mut cache = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|e| e.into_inner());
+    cache.entry(v).or_insert_with(|| v.source()).clone()
+}
+
+/// Tile of one workgroup of `kernel` on `gpu`: (rows, columns), and the generated program.
+fn program(gpu: &Gpu, kernel: Conv2dKernel) -> Result<(u32, u32, ShaderSource)> {
+    match kernel {
+        Conv2dKernel::Subgroup => {
+            let lanes = subgroup_lanes(gpu).ok_or_else(|| {
+                Error::invalid("conv2d", "the subgroup kernel needs an adapter with fixed-width subgroups")
+            })?;
+            let (ra, nb) = subgroup_block();
+            let v = SubgroupConv { lanes, ra, nb };
+            Ok((v.rows(), v.cols(), subgroup_source(v)))
+        }
+        Conv2dKernel::Tiled => Ok((64, 64, shader("conv2d").clone())),
+    }
+}
+
+/// Records one launch of `pass`: a GEMM of m x n over the reduction, split `splits` ways.
+#[allow(clippy::too_many_arguments)]
+fn launch(
+    pass: Pass,
+    kernel: Conv2dKernel,
+    out: &Tensor,
+    mut params: Params,
+    splits: usize,
+    x: Option<&Tensor>,
+    w: Option<&Tensor>,
+    gy: Option<&Tensor>,
+    bias: Option<&Tensor>,
+) -> Result<()> {
+    let gpu = out.gpu();
+    let (rows, cols, source) = program(gpu, kernel)?;
+    let k = gpu.kernel(&source, pass.entry())?;
+    // The tiled kernels share one body across passes, so each entry point declares every input;
+    // slots a pass never reads (and a missing bias) are bound to one of its real inputs.
+    let any = x.or(w).or(gy).ok_or_else(|| Error::invalid("conv2d", "a launch needs an input"))?;
+    let mut bindings = vec![out.bind(5)];
+    for (slot, t) in [(1, x), (2, w), (3, gy), (4, bias)] {
+        bindings.push(t.unwrap_or(any).bind(slot));
+    }
+    params.has_bias = bias.is_some() as u32;
+    let groups = [(params.n as usize).div_ceil(cols as usize) as u32, params.m.div_ceil(rows), splits as u32];
+    gpu.dispatch(&k, bytemuck::bytes_of(&params), &bindings, groups)
+}
+
+/// Y = conv2d(X, W) + b: [N, Cout, OH, OW].
+pub(crate) fn forward_raw(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    g: &Conv2dGeometry,
+    kernel: Conv2dKernel,
+) -> Result<Tensor> {
+    let out = Tensor::empty(x.gpu(), &g.out_shape())?;
+    let (m, n, k) = (g.cout, g.batch * g.oh * g.ow, g.cin * g.kh * g.kw);
+    if out.numel() == 0 {
+        return Ok(out);
+    }
+    if k == 0 {
+        return match bias {
+            None => {
+                out.fill_(0.0)?;
+                Ok(out)
+            }
+            Some(b) => {
+                let b4 = b.detach().reshape(&[1, g.cout, 1, 1])?;
+                let strides = broadcast_strides(b4.shape(), &g.out_shape());
+                strided_copy(&b4, &g.out_shape(), &strides, 1.0)
+            }
+        };
+    }
+    launch(Pass::Forward, kernel, &out, Params::new(g, m, n, k, k), 1, Some(x), Some(w), None, bias)?;
+    Ok(out)
+}
+
+/// dX = conv2d^T(dY, W): [N, Cin, H, W].
+pub(crate) fn backward_data_raw(
+    gy: &Tensor,
+    w: &Tensor,
+    g: &Conv2dGeometry,
+    kernel: Conv2dKernel,
+) -> Result<Tensor> {
+    let out = Tensor::empty(gy.gpu(), &[g.batch, g.cin, g.h, g.w])?;
+    let (m, n, k) = (g.cin, g.batch * g.h * g.w, g.cout * g.kh * g.kw);
+    if out.numel() == 0 {
+        return Ok(out);
+    }
+    if k == 0 {
+        out.fill_(0.0)?;
+        return Ok(out);
+    }
+    launch(Pass::BackwardData, kernel, &out, Params::new(g, m, n, k, k), 1, None, Some(w), Some(gy), None)?;
+    Ok(out)
+}
+
+/// dW = sum over (n, oh, ow) of dY x X-patch: [Cout, Cin, KH, KW]. The reduction over positions is
+/// long and the output small in early layers, so it is split over workgroups when that leaves
+/// the device idle, and the partial products are summed after.
+pub(crate) fn backward_weight_raw(
+    gy: &Tensor,
+    x: &Tensor,
+    g: &Conv2dGeometry,
+    kernel: Conv2dKernel,
+) -> Result<Tensor> {
+    let gpu = x.gpu();
+    let shape = [g.cout, g.cin, g.kh, g.kw];
+    let (m, n, k_total) = (g.cout, g.cin * g.kh * g.kw, g.batch * g.oh * g.ow);
+    if m * n == 0 {
+        return Tensor::empty(gpu, &shape);
+    }
+    if k_total == 0 {
+        return Tensor::zeros(gpu, &shape);
+    }
+    let (rows, cols, _) = program(gpu, kernel)?;
+    let tiles = m.div_ceil(rows as usize) * n.div_ceil(cols as usize);
+    // Enough workgroups to fill the device, each still reducing a long run of positions.
+    let target: usize = if gpu.is_software() { 32 } else { 512 };
+    const MIN_CHUNK: usize = 256;
+    let splits = target.div_ceil(tiles).min(k_total.div_ceil(MIN_CHUNK)).clamp(1, 64);
+    let chunk = k_total.div_ceil(splits).next_multiple_of(16);
+    let splits = k_total.div_ceil(chunk);
+    let partial = Tensor::empty(gpu, &[splits * m * n])?;
+    let params = Params::new(g, m, n, chunk, k_total);
+    launch(Pass::BackwardWeight, kernel, &partial, params, splits, Some(x), None, Some(gy), None)?;
+    let full = if splits > 1 { sum_axis_raw(&partial, 1, splits, m * n, 1.0)? } else { partial };
+    full.reshape(&shape)
+}
+
+/// dBias = sum of dY over (n, oh, ow): [Cout].
+fn bias_grad(gy: &Tensor, g: &Conv2dGeometry) -> Result<Tensor> {
+    let per_image = sum_axis_raw(gy, g.batch * g.cout, g.oh * g.ow, 1, 1.0)?;
+    sum_axis_raw(&per_image, 1, g.batch, g.cout, 1.0)?.reshape(&[g.cout])
+}
+
+impl Tensor {
+    /// 2-D convolution of this [N, Cin, H, W] input with `weight` [Cout, Cin, KH, KW] and an
+    /// optional `bias` [Cout], as PyTorch's `conv2d` (zero padding, no dilation or groups).
+    pub fn conv2d(&self, weight: &Tensor, bias: Option<&Tensor>, opts: Conv2dOptions) -> Result<Tensor> {
+        self.conv2d_with(weight, bias, opts, Conv2dKernel::for_gpu(self.gpu()))
+    }
+
+    /// As [`Tensor::conv2d`] on a chosen kernel family (for benchmarks and tests).
+    pub fn conv2d_with(
+        &self,
+        weight: &Tensor,
+        bias: Option<&Tensor>,
+        opts: Conv2dOptions,
+        kernel: Conv2dKernel,
+    ) -> Result<Tensor> {
+        let g = Conv2dGeometry::new(self.shape(), weight.shape(), bias.map(|b| b.shape()), opts)?;
+        let out = forward_raw(self, weight, bias, &g, kernel)?;
+        // Backward needs W only for dX and X only for dW: keep only what some gradient will use.
+        let x = weight.requires_grad().then(|| self.clone());
+        let w = self.requires_grad().then(|| weight.clone());
+        let mut inputs = vec![self, weight];
+        if let Some(b) = bias {
+            inputs.push(b);
+        }
+        Ok(out.record(
+            "conv2d",
+            &inputs,
+            Box::new(move |gy, needs| {
+                let gx = match (needs[0], &w) {
+                    (true, Some(w)) => Some(backward_data_raw(gy, w, &g, kernel)?),
+                    _ => None,
+                };
+                let gw = match (needs[1], &x) {
+                    (true, Some(x)) => Some(backward_weight_raw(gy, x, &g, kernel)?),
+                    _ => None,
+                };
+                let mut grads = vec![gx, gw];
+                if needs.len() > 2 {
+                    grads.push(if needs[2] { Some(bias_grad(gy, &g)?) } else { None });
+                }
+                Ok(grads)
+            }),
+        ))
+    }
+}
+
+/// Plain-CPU references, accumulated in f64.
+pub mod cpu {
+    use super::Conv2dGeometry;
+
+    /// The input index a tap reads for an output position, if inside the image.
+    fn input_at(g: &Conv2dGeometry, oy: usize, ox: usize, ky: usize, kx: usize) -> Option<(usize, usize)> {
+        let iy = (oy * g.stride + ky).checked_sub(g.pad)?;
+        let ix = (ox * g.stride + kx).checked_sub(g.pad)?;
+        (iy < g.h && ix < g.w).then_some((iy, ix))
+    }
+
+    /// Visits every (n, co, oy, ox, ci, ky, kx) term with its input position.
+    fn for_each_term(g: &Conv2dGeometry, mut f: impl FnMut([usize; 7], usize, usize)) {
+        for n in 0..g.batch {
+            for co in 0..g.cout {
+                for oy in 0..g.oh {
+                    for ox in 0..g.ow {
+                        for ci in 0..g.cin {
+                            for ky in 0..g.kh {
+                                for kx in 0..g.kw {
+                                    if let Some((iy, ix)) = input_at(g, oy, ox, ky, kx) {
+                                        f([n, co, oy, ox, ci, ky, kx], iy, ix);
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    pub fn forward(x: &[f32], w: &[f32], bias: Option<&[f32]>, g: &Conv2dGeometry) -> Vec<f32> {
+        let mut y = vec![0.0f64; g.batch * g.cout * g.oh * g.ow];
+        for_each_term(g, |[n, co, oy, ox, ci, ky, kx], iy, ix| {
+            let xv = x[((n * g.cin + ci) * g.h + iy) * g.w + ix] as f64;
+            let wv = w[((co * g.cin + ci) * g.kh + ky) * g.kw + kx] as f64;
+            y[((n * g.cout + co) * g.oh + oy) * g.ow + ox] += xv * wv;
+        });
+        let plane = g.oh * g.ow;
+        y.iter()
+            .enumerate()
+            .map(|(i, v)| (v + bias.map_or(0.0, |b| b[(i / plane) % g.cout] as f64)) as f32)
+            .collect()
+    }
+
+    pub fn backward_data(gy: &[f32], w: &[f32], g: &Conv2dGeometry) -> Vec<f32> {
+        let mut dx = vec![0.0f64; g.batch * g.cin * g.h * g.w];
+        for_each_term(g, |[n, co, oy, ox, ci, ky, kx], iy, ix| {
+            let gv = gy[((n * g.cout + co) * g.oh + oy) * g.ow + ox] as f64;
+            let wv = w[((co * g.cin + ci) * g.kh + ky) * g.kw + kx] as f64;
+            dx[((n * g.cin + ci) * g.h + iy) * g.w + ix] += gv * wv;
+        });
+        dx.into_iter().map(|v| v as f32).collect()
+    }
+
+    pub fn backward_weight(gy: &[f32], x: &[f32], g: &Conv2dGeometry) -> Vec<f32> {
+        let mut dw = vec![0.0f64; g.cout * g.cin * g.kh * g.kw];
+        for_each_term(g, |[n, co, oy, ox, ci, ky, kx], iy, ix| {
+            let gv = gy[((n * g.cout + co) * g.oh + oy) * g.ow + ox] as f64;
+            let xv = x[((n * g.cin + ci) * g.h + iy) * g.w + ix] as f64;
+            dw[((co * g.cin + ci) * g.kh + ky) * g.kw + kx] += gv * xv;
+        });
+        dw.into_iter().map(|v| v as f32).collect()
+    }
+
+    pub fn backward_bias(gy: &[f32], g: &Conv2dGeometry) -> Vec<f32> {
+        let plane = g.oh * g.ow;
+        let mut db = vec![0.0f64; g.cout];
+        for (i, v) in gy.iter().enumerate() {
+            db[(i / plane) % g.cout] += *v as f64;
+        }
+        db.into_iter().map(|v| v as f32).collect()
+    }
+}

@@ -1,0 +1,137 @@
+//! Spatial pooling over [N, C, H, W]: average pooling with kernel = stride (CLIP's
+//! anti-aliased downsampling, AvgPool2d(k)), and the mean over the whole spatial grid (the
+//! attention pool's mean token). Kernels: shaders/pool.wgsl; the spatial mean is a reduction.
+
+use super::shader;
+use crate::error::{Error, Result};
+use crate::tensor::Tensor;
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    planes: u32,
+    h: u32,
+    w: u32,
+    oh: u32,
+    ow: u32,
+    k: u32,
+    gy: u32,
+    scale: f32,
+}
+
+/// A grid of `x_groups` by `rows` workgroups with the rows spread over y and z so that neither
+/// exceeds 65535; kernels read row = wg.y + wg.z * gy. Returns the grid and gy.
+pub(crate) fn rows_grid(x_groups: usize, rows: usize) -> ([u32; 3], u32) {
+    let gy = rows.clamp(1, 65535);
+    ([x_groups as u32, gy as u32, rows.div_ceil(gy) as u32], gy as u32)
+}
+
+fn split4(op: &'static str, shape: &[usize]) -> Result<[usize; 4]> {
+    <[usize; 4]>::try_from(shape)
+        .map_err(|_| Error::shape(op, format!("input must be [N, C, H, W], got {shape:?}")))
+}
+
+fn launch(entry: &'static str, src: &Tensor, dst: &Tensor, x: [usize; 4], k: usize) -> Result<()> {
+    let [n, c, h, w] = x;
+    let (oh, ow) = (h / k, w / k);
+    let (groups, gy) = rows_grid((oh * ow).div_ceil(64), n * c);
+    let p = Params {
+        planes: (n * c) as u32,
+        h: h as u32,
+        w: w as u32,
+        oh: oh as u32,
+        ow: ow as u32,
+        k: k as u32,
+        gy,
+        scale: 1.0 / (k * k) as f32,
+    };
+    let gpu = src.gpu();
+    let kernel = gpu.kernel(shader("pool"), entry)?;
+    gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &[src.bind(1), dst.bind(2)], groups)
+}
+
+/// dX of average pooling: each window's k*k inputs get dY / k^2, the dropped edge zero.
+fn avg_pool2d_backward(gy: &Tensor, x: [usize; 4], k: usize) -> Result<Tensor> {
+    let dx = Tensor::empty(gy.gpu(), &x)?;
+    if x[2] % k != 0 || x[3] % k != 0 {
+        dx.fill_(0.0)?;
+    }
+    launch("avgpool_backward", gy, &dx, x, k)?;
+    Ok(dx)
+}
+
+impl Tensor {
+    /// Average pooling of this [N, C, H, W] tensor over k x k windows with stride k, as
+    /// PyTorch's `AvgPool2d(k)`: the output is [N, C, H / k, W / k] (floor), rows and columns
+    /// past the last whole window are dropped.
+    pub fn avg_pool2d(&self, k: usize) -> Result<Tensor> {
+        let x = split4("avg_pool2d", self.shape())?;
+        if k == 0 || x[2] < k || x[3] < k {
+            return Err(Error::invalid(
+                "avg_pool2d",
+                format!("kernel {k} must be at least 1 and fit the {}x{} input", x[2], x[3]),
+            ));
+        }
+        if self.numel() > u32::MAX as usize / 2 {
+            return Err(Error::invalid("avg_pool2d", format!("input {:?} is too large", self.shape())));
+        }
+        let out = Tensor::empty(self.gpu(), &[x[0], x[1], x[2] / k, x[3] / k])?;
+        if out.numel() > 0 {
+            launch("avgpool_forward", self, &out, x, k)?;
+        }
+        Ok(out.record(
+            "avg_pool2d",
+            &[self],
+            Box::new(move |g, _| Ok(vec![Some(avg_pool2d_backward(g, x, k)?)])),
+        ))
+    }
+
+    /// Mean over the spatial grid: [N, C, H, W] -> [N, C] (adaptive average pooling to 1x1,
+    /// flattened).
+    pub fn spatial_mean(&self) -> Result<Tensor> {
+        let [n, c, h, w] = split4("spatial_mean", self.shape())?;
+        self.reshape(&[n, c, h * w])?.mean(2, false)
+    }
+}
+
+/// Plain-CPU references for x as [N, C, H, W] (f64 accumulation).
+pub mod cpu {
+    pub fn avg_pool2d(x: &[f32], [n, c, h, w]: [usize; 4], k: usize) -> Vec<f32> {
+        let (oh, ow) = (h / k, w / k);
+        let mut out = vec![0.0; n * c * oh * ow];
+        for plane in 0..n * c {
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    let mut s = 0.0f64;
+                    for a in 0..k {
+                        for b in 0..k {
+                            s += x[(plane * h + oy * k + a) * w + ox * k + b] as f64;
+                        }
+                    }
+                    out[(plane * oh + oy) * ow + ox] = (s / (k * k) as f64) as f32;
+                }
+            }
+        }
+        out
+    }
+
+    pub fn avg_pool2d_backward(gy: &[f32], [n, c, h, w]: [usize; 4], k: usize) -> Vec<f32> {
+        let (oh, ow) = (h / k, w / k);
+        let mut dx = vec![0.0; n * c * h * w];
+        for plane in 0..n * c {
+            for iy in 0..oh * k {
+                for ix in 0..ow * k {
+                    dx[(plane * h + iy) * w + ix] = gy[(plane * oh + iy / k) * ow + ix / k] / (k * k) as f32;
+                }
+            }
+        }
+        dx
+    }
+
+    pub fn spatial_mean(x: &[f32], [n, c, h, w]: [usize; 4]) -> Vec<f32> {
+        let hw = h * w;
+        (0..n * c)
+            .map(|p| (x[p * hw..(p + 1) * hw].iter().map(|&v| v as f64).sum::<f64>() / hw as f64) as f32)
+            .collect()
+    }
+}

@@ -1,0 +1,141 @@
+use crate::common::*;
+use decisionnce::Tensor;
+use decisionnce::ops::BatchNormOptions;
+use decisionnce::ops::batchnorm::cpu;
+
+/// [N, C, ...] shapes: batch 1, one channel with many values (several partial chunks), a
+/// single value per image, odd sizes, and rank 2 (BatchNorm1d).
+const SHAPES: [&[usize]; 7] =
+    [&[1, 3, 5, 7], &[2, 17, 3, 3], &[4, 1, 33, 33], &[3, 5, 1, 1], &[5, 2, 41, 43], &[7, 6], &[2, 64, 9, 9]];
+
+fn dims(shape: &[usize]) -> (usize, usize, usize) {
+    (shape[0], shape[1], shape[2..].iter().product())
+}
+
+fn params(c: usize, seed: u64) -> (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) {
+    (
+        random(seed, c, 0.5, 1.5),
+        random(seed + 1, c, -0.5, 0.5),
+        random(seed + 2, c, -1.0, 1.0),
+        random(seed + 3, c, 0.5, 2.0),
+    )
+}
+
+#[test]
+fn train_forward_and_running_statistics_match_pytorch_formula() {
+    let opts = BatchNormOptions::default();
+    for (i, shape) in SHAPES.iter().enumerate() {
+        let (n, c, hw) = dims(shape);
+        // Values far from zero: the statistics must not cancel.
+        let xd = random(i as u64, n * c * hw, 4.0, 6.0);
+        let (wd, bd, mut rm, mut rv) = params(c, 10 + i as u64);
+        let (rm_t, rv_t) = (upload(&rm, &[c]), upload(&rv, &[c]));
+        let x = upload(&xd, shape);
+        let (w, b) = (upload(&wd, &[c]), upload(&bd, &[c]));
+        // Two steps: the running update compounds.
+        for step in 0..2 {
+            let y = x.batch_norm(&w, &b, Some((&rm_t, &rv_t)), opts).unwrap();
+            let (mean, var) = cpu::moments(&xd, n, c, hw);
+            let want = cpu::normalize(&xd, n, c, hw, &mean, &var, &wd, &bd, opts.eps);
+            assert_close(&format!("{shape:?} y step {step}"), &y.to_vec().unwrap(), &want, 1e-4, 1e-4);
+            cpu::running_update(&mut rm, &mut rv, &mean, &var, n * hw, opts.momentum);
+            assert_close(&format!("{shape:?} running mean"), &rm_t.to_vec().unwrap(), &rm, 1e-5, 1e-5);
+            assert_close(&format!("{shape:?} running var"), &rv_t.to_vec().unwrap(), &rv, 1e-5, 1e-4);
+        }
+        // Without running statistics nothing else is touched.
+        let y = x.batch_norm(&w, &b, None, opts).unwrap();
+        let (mean, var) = cpu::moments(&xd, n, c, hw);
+        let want = cpu::normalize(&xd, n, c, hw, &mean, &var, &wd, &bd, opts.eps);
+        assert_close(&format!("{shape:?} y no running"), &y.to_vec().unwrap(), &want, 1e-4, 1e-4);
+    }
+}
+
+#[test]
+fn eval_forward_uses_running_statistics_and_leaves_them() {
+    let opts = BatchNormOptions::eval();
+    for (i, shape) in SHAPES.iter().enumerate() {
+        let (n, c, hw) = dims(shape);
+        let xd = random(20 + i as u64, n * c * hw, -2.0, 2.0);
+        let (wd, bd, rm, rv) = params(c, 30 + i as u64);
+        let (rm_t, rv_t) = (upload(&rm, &[c]), upload(&rv, &[c]));
+        let y =
+            upload(&xd, shape).batch_norm(&upload(&wd, &[c]), &upload(&bd, &[c]), Some((&rm_t, &rv_t)), opts);
+        let mean: Vec<f64> = rm.iter().map(|&v| v as f64).collect();
+        let var: Vec<f64> = rv.iter().map(|&v| v as f64).collect();
+        let want = cpu::normalize(&xd, n, c, hw, &mean, &var, &wd, &bd, opts.eps);
+        assert_close(&format!("{shape:?} eval"), &y.unwrap().to_vec().unwrap(), &want, 1e-5, 1e-5);
+        assert_eq!(rm_t.to_vec().unwrap(), rm);
+        assert_eq!(rv_t.to_vec().unwrap(), rv);
+    }
+}
+
+#[test]
+fn backward_matches_reference_train_and_eval() {
+    let g = gpu();
+    for training in [true, false] {
+        let opts = BatchNormOptions { training, ..Default::default() };
+        for (i, shape) in SHAPES.iter().enumerate() {
+            let (n, c, hw) = dims(shape);
+            let xd = random(40 + i as u64, n * c * hw, -1.0, 3.0);
+            let gd = random(50 + i as u64, n * c * hw, -1.0, 1.0);
+            let (wd, bd, rm, rv) = params(c, 60 + i as u64);
+            let x = Tensor::parameter(&g, &xd, shape).unwrap();
+            let w = Tensor::parameter(&g, &wd, &[c]).unwrap();
+            let b = Tensor::parameter(&g, &bd, &[c]).unwrap();
+            let (rm_t, rv_t) = (upload(&rm, &[c]), upload(&rv, &[c]));
+            let y = x.batch_norm(&w, &b, Some((&rm_t, &rv_t)), opts).unwrap();
+            y.backward_with(&upload(&gd, shape)).unwrap();
+            let (mean, var) = if training {
+                cpu::moments(&xd, n, c, hw)
+            } else {
+                (rm.iter().map(|&v| v as f64).collect(), rv.iter().map(|&v| v as f64).collect())
+            };
+            let (dx, dw, db) = cpu::backward(&xd, &gd, n, c, hw, &mean, &var, &wd, opts.eps, training);
+            let what = format!("{shape:?} training={training}");
+            let tol = 1e-4 * ((n * hw) as f32).sqrt();
+            assert_close(&format!("{what} dx"), &x.grad().unwrap().to_vec().unwrap(), &dx, tol, 1e-3);
+            assert_close(&format!("{what} dweight"), &w.grad().unwrap().to_vec().unwrap(), &dw, tol, 1e-3);
+            assert_close(&format!("{what} dbias"), &b.grad().unwrap().to_vec().unwrap(), &db, tol, 1e-3);
+        }
+    }
+}
+
+#[test]
+fn gradients_match_finite_differences() {
+    let shape = vec![2, 3, 3, 2];
+    let xd = random(70, 36, -1.0, 2.0);
+    let (wd, bd, rm, rv) = params(3, 71);
+    let inputs = [(xd, shape), (wd, vec![3]), (bd, vec![3])];
+    check_gradients(
+        "batch_norm train",
+        &inputs,
+        &|t| t[0].batch_norm(&t[1], &t[2], None, BatchNormOptions::default()),
+        1e-2,
+        2e-2,
+    );
+    let (rm_t, rv_t) = (upload(&rm, &[3]), upload(&rv, &[3]));
+    check_gradients(
+        "batch_norm eval",
+        &inputs,
+        &|t| t[0].batch_norm(&t[1], &t[2], Some((&rm_t, &rv_t)), BatchNormOptions::eval()),
+        1e-2,
+        2e-2,
+    );
+}
+
+#[test]
+fn bad_arguments_are_errors() {
+    let x = upload(&[1.0; 12], &[2, 3, 2]);
+    let (w, b) = (upload(&[1.0; 3], &[3]), upload(&[0.0; 3], &[3]));
+    let train = BatchNormOptions::default();
+    assert!(x.batch_norm(&upload(&[1.0; 2], &[2]), &b, None, train).is_err(), "weight length");
+    assert!(x.batch_norm(&w, &b, None, BatchNormOptions::eval()).is_err(), "eval without running stats");
+    assert!(x.batch_norm(&w, &b, Some((&w, &upload(&[1.0; 4], &[4]))), train).is_err(), "running var length");
+    let single = upload(&[1.0; 3], &[1, 3, 1, 1]);
+    assert!(single.batch_norm(&w, &b, None, train).is_err(), "one value per channel in train mode");
+    assert!(x.batch_norm(&w, &b, Some((&w, &b)), train).is_err(), "running stats aliasing the parameters");
+    let (rm, rv) = (upload(&[0.0; 3], &[3]), upload(&[1.0; 3], &[3]));
+    assert!(x.batch_norm(&w, &b, Some((&rm, &rm)), train).is_err(), "one buffer for mean and var");
+    assert!(single.batch_norm(&w, &b, Some((&rm, &rv)), BatchNormOptions::eval()).is_ok());
+    assert!(upload(&[1.0; 3], &[3]).batch_norm(&w, &b, None, train).is_err(), "rank 1");
+}

@@ -1,0 +1,298 @@
+use crate::common::*;
+use decisionnce::ops::conv2d::{Conv2dGeometry, cpu};
+use decisionnce::ops::{Conv2dKernel, Conv2dOptions};
+
+fn kernels() -> Vec<Conv2dKernel> {
+    let g = gpu();
+    [Conv2dKernel::Subgroup, Conv2dKernel::Tiled].into_iter().filter(|k| k.available(&g)).collect()
+}
+
+/// (batch, cin, cout, h, w, kh, kw, stride, pad, bias)
+type Case = (usize, usize, usize, usize, usize, usize, usize, usize, usize, bool);
+
+const CASES: [Case; 11] = [
+    (1, 1, 1, 1, 1, 1, 1, 1, 0, false),
+    (1, 3, 5, 7, 7, 3, 3, 1, 1, true),
+    (2, 5, 17, 9, 8, 3, 3, 2, 1, false),
+    (3, 4, 33, 6, 6, 1, 1, 1, 0, true),
+    (1, 17, 9, 5, 7, 3, 3, 2, 0, true),
+    (2, 3, 8, 13, 13, 3, 3, 2, 1, false),
+    (1, 6, 7, 4, 5, 2, 3, 1, 1, true),
+    (2, 9, 6, 7, 9, 1, 1, 2, 0, false),
+    (1, 33, 40, 11, 11, 3, 3, 1, 1, true),
+    // Long reductions over positions with few outputs: backward-weight splits its K.
+    (4, 3, 5, 24, 24, 3, 3, 1, 1, true),
+    (2, 2, 3, 33, 17, 1, 1, 1, 0, false),
+];
+
+fn geometry(c: &Case) -> (Conv2dGeometry, Conv2dOptions) {
+    let &(n, cin, cout, h, w, kh, kw, stride, pad, _) = c;
+    let opts = Conv2dOptions::new(stride, pad);
+    (Conv2dGeometry::new(&[n, cin, h, w], &[cout, cin, kh, kw], None, opts).unwrap(), opts)
+}
+
+#[test]
+fn forward_and_backward_match_reference_every_kernel() {
+    for kernel in kernels() {
+        for (i, c) in CASES.iter().enumerate() {
+            let (g, opts) = geometry(c);
+            let seed = 100 * i as u64;
+            let xd = random(seed, g.batch * g.cin * g.h * g.w, -1.0, 1.0);
+            let wd = random(seed + 1, g.cout * g.cin * g.kh * g.kw, -1.0, 1.0);
+            let bd = random(seed + 2, g.cout, -1.0, 1.0);
+            let gd = random(seed + 3, g.batch * g.cout * g.oh * g.ow, -1.0, 1.0);
+            let gpu = gpu();
+            let x = decisionnce::Tensor::parameter(&gpu, &xd, &[g.batch, g.cin, g.h, g.w]).unwrap();
+            let w = decisionnce::Tensor::parameter(&gpu, &wd, &[g.cout, g.cin, g.kh, g.kw]).unwrap();
+            let b = decisionnce::Tensor::parameter(&gpu, &bd, &[g.cout]).unwrap();
+            let bias = c.9.then_some(&b);
+            let y = x.conv2d_with(&w, bias, opts, kernel).unwrap();
+            assert_eq!(y.shape(), &g.out_shape());
+            let what = format!("{kernel:?} {c:?}");
+            let tol = 1e-5 * ((g.cin * g.kh * g.kw) as f32).sqrt() * 4.0;
+            let want = cpu::forward(&xd, &wd, c.9.then_some(bd.as_slice()), &g);
+            assert_close(&format!("{what} forward"), &y.to_vec().unwrap(), &want, tol, tol);
+            y.backward_with(&upload(&gd, y.shape())).unwrap();
+            let tol = 1e-5 * ((g.batch * g.oh * g.ow * g.cout) as f32).sqrt() * 4.0;
+            assert_close(
+                &format!("{what} dX"),
+                &x.grad().unwrap().to_vec().unwrap(),
+                &cpu::backward_data(&gd, &wd, &g),
+                tol,
+                tol,
+            );
+            assert_close(
+                &format!("{what} dW"),
+                &w.grad().unwrap().to_vec().unwrap(),
+                &cpu::backward_weight(&gd, &xd, &g),
+                tol,
+                tol,
+            );
+            if c.9 {
+                assert_close(
+                    &format!("{what} dB"),
+                    &b.grad().unwrap().to_vec().unwrap(),
+                    &cpu::backward_bias(&gd, &g),
+                    tol,
+                    tol,
+                );
+            } else {
+                assert!(b.grad().is_none());
+            }
+        }
+    }
+}
+
+#[test]
+fn gradients_match_finite_differences() {
+    // (shape, kernel, stride, pad): 3x3 stride 2 padded on an odd input, and 1x1 unpadded.
+    let cases = [([2, 3, 5, 5], [4, 3, 3, 3], 2, 1), ([1, 5, 3, 4], [3, 5, 1, 1], 1, 0)];
+    for kernel in kernels() {
+        for (i, (xs, ws, stride, pad)) in cases.into_iter().enumerate() {
+            let xd = random(10 + i as u64, xs.iter().product(), -1.0, 1.0);
+            let wd = random(20 + i as u64, ws.iter().product(), -1.0, 1.0);
+            let bd = random(30 + i as u64, ws[0], -1.0, 1.0);
+            check_gradients(
+                &format!("conv2d {kernel:?} {xs:?} {ws:?} s{stride} p{pad}"),
+                &[(xd, xs.to_vec()), (wd, ws.to_vec()), (bd, vec![ws[0]])],
+                &|t| t[0].conv2d_with(&t[1], Some(&t[2]), Conv2dOptions::new(stride, pad), kernel),
+                1e-2,
+                2e-2,
+            );
+        }
+    }
+}
+
+#[test]
+fn frozen_input_or_frozen_weight_gets_only_the_gradients_it_needs() {
+    let gpu = gpu();
+    let x = upload(&random(1, 2 * 3 * 4 * 4, -1.0, 1.0), &[2, 3, 4, 4]);
+    let w = decisionnce::Tensor::parameter(&gpu, &random(2, 5 * 3 * 9, -1.0, 1.0), &[5, 3, 3, 3]).unwrap();
+    let y = x.conv2d(&w, None, Conv2dOptions::new(1, 1)).unwrap();
+    y.sum_all().unwrap().backward().unwrap();
+    assert_eq!(w.grad().unwrap().shape(), &[5, 3, 3, 3]);
+    let x =
+        decisionnce::Tensor::parameter(&gpu, &random(3, 2 * 3 * 4 * 4, -1.0, 1.0), &[2, 3, 4, 4]).unwrap();
+    let w = upload(&random(4, 5 * 3 * 9, -1.0, 1.0), &[5, 3, 3, 3]);
+    let y = x.conv2d(&w, None, Conv2dOptions::new(2, 0)).unwrap();
+    assert_eq!(y.shape(), &[2, 5, 1, 1]);
+    y.sum_all().unwrap().backward().unwrap();
+    assert_eq!(x.grad().unwrap().shape(), &[2, 3, 4, 4]);
+}
+
+#[test]
+fn bad_shapes_are_errors() {
+    let x = upload(&[0.0; 2 * 3 * 4 * 4], &[2, 3, 4, 4]);
+    let w = upload(&[0.0; 5 * 2 * 9], &[5, 2, 3, 3]);
+    assert!(x.conv2d(&w, None, Conv2dOptions::default()).is_err(), "channel mismatch");
+    let w = upload(&[0.0; 5 * 3 * 25], &[5, 3, 5, 5]);
+    assert!(x.conv2d(&w, None, Conv2dOptions::default()).is_err(), "kernel larger than the input");
+    assert!(x.conv2d(&w, None, Conv2dOptions::new(0, 2)).is_err(), "stride 0");
+    let b = upload(&[0.0; 4], &[4]);
+    assert!(x.conv2d(&w, Some(&b), Conv2dOptions::new(1, 2)).is_err(), "bias length");
+    assert!(x.reshape(&[6, 4, 4]).unwrap().conv2d(&w, None, Conv2dOptions::new(1, 2)).is_err(), "rank");
+}
+
+/// CPU composition of the references for the bottleneck test.
+mod block_cpu {
+    use decisionnce::ops::batchnorm::cpu as bn;
+    use decisionnce::ops::conv2d::{Conv2dGeometry, cpu as conv};
+    use decisionnce::ops::pool::cpu as pool;
+
+    pub struct Bn {
+        pub weight: Vec<f32>,
+        pub bias: Vec<f32>,
+    }
+
+    pub struct Saved {
+        x: Vec<f32>,
+        shape: [usize; 4],
+        mean: Vec<f64>,
+        var: Vec<f64>,
+    }
+
+    pub fn geometry(x: [usize; 4], cout: usize, k: usize, pad: usize) -> Conv2dGeometry {
+        let opts = decisionnce::ops::Conv2dOptions::new(1, pad);
+        Conv2dGeometry::new(&x, &[cout, x[1], k, k], None, opts).unwrap()
+    }
+
+    pub fn bn_forward(x: &[f32], shape: [usize; 4], p: &Bn) -> (Vec<f32>, Saved) {
+        let (n, c, hw) = (shape[0], shape[1], shape[2] * shape[3]);
+        let (mean, var) = bn::moments(x, n, c, hw);
+        let y = bn::normalize(x, n, c, hw, &mean, &var, &p.weight, &p.bias, 1e-5);
+        (y, Saved { x: x.to_vec(), shape, mean, var })
+    }
+
+    /// (dx, dweight, dbias)
+    pub fn bn_backward(gy: &[f32], s: &Saved, p: &Bn) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let (n, c, hw) = (s.shape[0], s.shape[1], s.shape[2] * s.shape[3]);
+        bn::backward(&s.x, gy, n, c, hw, &s.mean, &s.var, &p.weight, 1e-5, true)
+    }
+
+    pub fn relu(x: &[f32]) -> Vec<f32> {
+        x.iter().map(|v| v.max(0.0)).collect()
+    }
+
+    pub fn relu_backward(gy: &[f32], pre: &[f32]) -> Vec<f32> {
+        gy.iter().zip(pre).map(|(g, x)| if *x > 0.0 { *g } else { 0.0 }).collect()
+    }
+
+    pub use conv::{backward_data, backward_weight, forward as conv_forward};
+    pub use pool::{avg_pool2d, avg_pool2d_backward};
+}
+
+#[test]
+fn clip_bottleneck_block_forward_and_backward_match_cpu_composition() {
+    use block_cpu::*;
+    use decisionnce::Tensor;
+    use decisionnce::ops::BatchNormOptions;
+    // CLIP's Bottleneck(inplanes 8, planes 4, stride 2): expansion 4, so 16 output channels and
+    // a downsample branch AvgPool2d(2) -> conv1x1 -> bn.
+    let (n, cin, planes, hw, stride) = (2usize, 8usize, 4usize, 6usize, 2usize);
+    let cout = 4 * planes;
+    let g = gpu();
+    let xs = [n, cin, hw, hw];
+    let xd = random(1, xs.iter().product(), -1.0, 1.0);
+    let w_shapes = [[planes, cin, 1, 1], [planes, planes, 3, 3], [cout, planes, 1, 1], [cout, cin, 1, 1]];
+    let w_data: Vec<Vec<f32>> = w_shapes
+        .iter()
+        .enumerate()
+        .map(|(i, s)| random(10 + i as u64, s.iter().product(), -0.5, 0.5))
+        .collect();
+    let bn_channels = [planes, planes, cout, cout];
+    let bns: Vec<Bn> = bn_channels
+        .iter()
+        .enumerate()
+        .map(|(i, &c)| Bn {
+            weight: random(20 + i as u64, c, 0.5, 1.5),
+            bias: random(30 + i as u64, c, -0.5, 0.5),
+        })
+        .collect();
+
+    // Engine.
+    let x = Tensor::parameter(&g, &xd, &xs).unwrap();
+    let ws: Vec<Tensor> =
+        w_data.iter().zip(&w_shapes).map(|(d, s)| Tensor::parameter(&g, d, s).unwrap()).collect();
+    let bn_params: Vec<(Tensor, Tensor)> = bns
+        .iter()
+        .zip(bn_channels)
+        .map(|(b, c)| {
+            (Tensor::parameter(&g, &b.weight, &[c]).unwrap(), Tensor::parameter(&g, &b.bias, &[c]).unwrap())
+        })
+        .collect();
+    let running: Vec<(Tensor, Tensor)> =
+        bn_channels.iter().map(|&c| (upload(&vec![0.0; c], &[c]), upload(&vec![1.0; c], &[c]))).collect();
+    let bn = |t: &Tensor, i: usize| {
+        let (w, b) = &bn_params[i];
+        t.batch_norm(w, b, Some((&running[i].0, &running[i].1)), BatchNormOptions::default()).unwrap()
+    };
+    let conv = |t: &Tensor, i: usize, pad: usize| t.conv2d(&ws[i], None, Conv2dOptions::new(1, pad)).unwrap();
+    let out1 = bn(&conv(&x, 0, 0), 0).relu().unwrap();
+    let out2 = bn(&conv(&out1, 1, 1), 1).relu().unwrap();
+    let main = bn(&conv(&out2.avg_pool2d(stride).unwrap(), 2, 0), 2);
+    let identity = bn(&conv(&x.avg_pool2d(stride).unwrap(), 3, 0), 3);
+    let y = main.add(&identity).unwrap().relu().unwrap();
+    let ys = [n, cout, hw / stride, hw / stride];
+    assert_eq!(y.shape(), &ys);
+    let gyd = random(2, ys.iter().product(), -1.0, 1.0);
+    y.backward_with(&upload(&gyd, &ys)).unwrap();
+
+    // CPU composition of the references, forward...
+    let s1 = [n, planes, hw, hw];
+    let s2 = [n, planes, hw / stride, hw / stride];
+    let sd = [n, cin, hw / stride, hw / stride];
+    let (g1, g2, g3, gd) = (
+        geometry(xs, planes, 1, 0),
+        geometry(s1, planes, 3, 1),
+        geometry(s2, cout, 1, 0),
+        geometry(sd, cout, 1, 0),
+    );
+    let c1 = conv_forward(&xd, &w_data[0], None, &g1);
+    let (b1, sv1) = bn_forward(&c1, s1, &bns[0]);
+    let r1 = relu(&b1);
+    let c2 = conv_forward(&r1, &w_data[1], None, &g2);
+    let (b2, sv2) = bn_forward(&c2, s1, &bns[1]);
+    let r2 = relu(&b2);
+    let p2 = avg_pool2d(&r2, s1, stride);
+    let c3 = conv_forward(&p2, &w_data[2], None, &g3);
+    let (b3, sv3) = bn_forward(&c3, ys, &bns[2]);
+    let pd = avg_pool2d(&xd, xs, stride);
+    let cd = conv_forward(&pd, &w_data[3], None, &gd);
+    let (bd, svd) = bn_forward(&cd, ys, &bns[3]);
+    let pre: Vec<f32> = b3.iter().zip(&bd).map(|(a, b)| a + b).collect();
+    assert_close("block output", &y.to_vec().unwrap(), &relu(&pre), 1e-4, 1e-4);
+
+    // ... and backward.
+    let g_sum = relu_backward(&gyd, &pre);
+    let (g_c3, gw_bn3, gb_bn3) = bn_backward(&g_sum, &sv3, &bns[2]);
+    let gw3 = backward_weight(&g_c3, &p2, &g3);
+    let g_r2 = avg_pool2d_backward(&backward_data(&g_c3, &w_data[2], &g3), s1, stride);
+    let (g_c2, gw_bn2, gb_bn2) = bn_backward(&relu_backward(&g_r2, &b2), &sv2, &bns[1]);
+    let gw2 = backward_weight(&g_c2, &r1, &g2);
+    let g_r1 = backward_data(&g_c2, &w_data[1], &g2);
+    let (g_c1, gw_bn1, gb_bn1) = bn_backward(&relu_backward(&g_r1, &b1), &sv1, &bns[0]);
+    let gw1 = backward_weight(&g_c1, &xd, &g1);
+    let gx_main = backward_data(&g_c1, &w_data[0], &g1);
+    let (g_cd, gw_bnd, gb_bnd) = bn_backward(&g_sum, &svd, &bns[3]);
+    let gwd = backward_weight(&g_cd, &pd, &gd);
+    let gx_down = avg_pool2d_backward(&backward_data(&g_cd, &w_data[3], &gd), xs, stride);
+    let gx: Vec<f32> = gx_main.iter().zip(&gx_down).map(|(a, b)| a + b).collect();
+
+    let grad = |t: &Tensor| t.grad().unwrap().to_vec().unwrap();
+    let tol = 2e-4;
+    assert_close("dx", &grad(&x), &gx, tol, 1e-3);
+    for (i, want) in [gw1, gw2, gw3, gwd].iter().enumerate() {
+        assert_close(&format!("conv{i} dW"), &grad(&ws[i]), want, tol, 1e-3);
+    }
+    let bn_grads = [(gw_bn1, gb_bn1), (gw_bn2, gb_bn2), (gw_bn3, gb_bn3), (gw_bnd, gb_bnd)];
+    for (i, (gw, gb)) in bn_grads.iter().enumerate() {
+        assert_close(&format!("bn{i} dweight"), &grad(&bn_params[i].0), gw, tol, 1e-3);
+        assert_close(&format!("bn{i} dbias"), &grad(&bn_params[i].1), gb, tol, 1e-3);
+    }
+    // The running statistics moved by one step from (0, 1).
+    let (mean, var) = decisionnce::ops::batchnorm::cpu::moments(&c2, n, planes, hw * hw);
+    let (mut rm, mut rv) = (vec![0.0; planes], vec![1.0; planes]);
+    decisionnce::ops::batchnorm::cpu::running_update(&mut rm, &mut rv, &mean, &var, n * hw * hw, 0.1);
+    assert_close("bn2 running mean", &running[1].0.to_vec().unwrap(), &rm, 1e-5, 1e-4);
+    assert_close("bn2 running var", &running[1].1.to_vec().unwrap(), &rv, 1e-5, 1e-4);
+}

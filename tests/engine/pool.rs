@@ -1,0 +1,137 @@
+use crate::common::*;
+use decisionnce::Tensor;
+use decisionnce::ops::{concat, pool};
+
+const POOLS: [([usize; 4], usize); 8] = [
+    ([1, 1, 1, 1], 1),
+    ([2, 3, 7, 7], 2),
+    ([1, 5, 6, 9], 3),
+    ([3, 2, 8, 8], 2),
+    ([1, 4, 5, 5], 5),
+    ([2, 3, 17, 33], 4),
+    ([1, 2, 3, 4], 1),
+    ([2, 70, 9, 11], 2),
+];
+
+#[test]
+fn avg_pool_forward_and_backward_match_reference() {
+    let g = gpu();
+    for (i, (shape, k)) in POOLS.into_iter().enumerate() {
+        let xd = random(i as u64, shape.iter().product(), -1.0, 1.0);
+        let x = Tensor::parameter(&g, &xd, &shape).unwrap();
+        let y = x.avg_pool2d(k).unwrap();
+        assert_eq!(y.shape(), &[shape[0], shape[1], shape[2] / k, shape[3] / k]);
+        let what = format!("{shape:?} k{k}");
+        assert_close(&what, &y.to_vec().unwrap(), &pool::cpu::avg_pool2d(&xd, shape, k), 1e-6, 1e-5);
+        let gd = random(100 + i as u64, y.numel(), -1.0, 1.0);
+        y.backward_with(&upload(&gd, y.shape())).unwrap();
+        let want = pool::cpu::avg_pool2d_backward(&gd, shape, k);
+        assert_close(&format!("{what} backward"), &x.grad().unwrap().to_vec().unwrap(), &want, 1e-6, 1e-5);
+    }
+}
+
+#[test]
+fn avg_pool_and_spatial_mean_gradients_match_finite_differences() {
+    check_gradients(
+        "avg_pool2d",
+        &[(random(1, 70, -1.0, 1.0), vec![2, 1, 5, 7])],
+        &|t| t[0].avg_pool2d(2),
+        1e-2,
+        1e-2,
+    );
+    check_gradients(
+        "spatial_mean",
+        &[(random(2, 60, -1.0, 1.0), vec![2, 3, 5, 2])],
+        &|t| t[0].spatial_mean(),
+        1e-2,
+        1e-2,
+    );
+}
+
+#[test]
+fn spatial_mean_matches_reference() {
+    for shape in [[1, 1, 1, 1], [2, 3, 7, 7], [3, 5, 1, 9], [2, 33, 4, 5]] {
+        let xd = random(7, shape.iter().product(), -1.0, 1.0);
+        let got = upload(&xd, &shape).spatial_mean().unwrap();
+        assert_eq!(got.shape(), &[shape[0], shape[1]]);
+        assert_close(
+            &format!("{shape:?}"),
+            &got.to_vec().unwrap(),
+            &pool::cpu::spatial_mean(&xd, shape),
+            1e-6,
+            1e-5,
+        );
+    }
+}
+
+#[test]
+fn cat_and_narrow_match_reference_along_every_dimension() {
+    let base = [3usize, 4, 5];
+    for axis in 0..3 {
+        let sizes = [1usize, 3, 2];
+        let shapes: Vec<Vec<usize>> = sizes
+            .iter()
+            .map(|&s| {
+                let mut v = base.to_vec();
+                v[axis] = s;
+                v
+            })
+            .collect();
+        let data: Vec<Vec<f32>> =
+            shapes.iter().enumerate().map(|(i, s)| random(i as u64, s.iter().product(), -1.0, 1.0)).collect();
+        let ts: Vec<Tensor> = data.iter().zip(&shapes).map(|(d, s)| upload(d, s)).collect();
+        let refs: Vec<&Tensor> = ts.iter().collect();
+        let got = Tensor::cat(&refs, axis as isize - 3).unwrap();
+        let parts: Vec<(&[f32], &[usize])> =
+            data.iter().zip(&shapes).map(|(d, s)| (d.as_slice(), s.as_slice())).collect();
+        let want = concat::cpu::cat(&parts, axis);
+        assert_eq!(got.to_vec().unwrap(), want, "cat axis {axis}");
+        let full = got.shape().to_vec();
+        for (start, len) in [(0, 1), (1, 4), (5, 1), (0, 6)] {
+            let n = got.narrow(axis as isize, start, len).unwrap();
+            assert_eq!(
+                n.to_vec().unwrap(),
+                concat::cpu::narrow(&want, &full, axis, start, len),
+                "narrow {axis} {start} {len}"
+            );
+        }
+    }
+    // The attention pool's token concat: [1, N, C] mean token before [HW, N, C].
+    let (m, x) = (random(1, 6, -1.0, 1.0), random(2, 4 * 6, -1.0, 1.0));
+    let got = Tensor::cat(&[&upload(&m, &[1, 2, 3]), &upload(&x, &[4, 2, 3])], 0).unwrap();
+    assert_eq!(got.to_vec().unwrap(), [m, x].concat());
+}
+
+#[test]
+fn cat_and_narrow_gradients_match_finite_differences() {
+    check_gradients(
+        "cat",
+        &[(random(3, 6, -1.0, 1.0), vec![2, 1, 3]), (random(4, 12, -1.0, 1.0), vec![2, 2, 3])],
+        &|t| Tensor::cat(&[&t[0], &t[1]], 1),
+        1e-2,
+        1e-2,
+    );
+    check_gradients(
+        "narrow",
+        &[(random(5, 30, -1.0, 1.0), vec![2, 5, 3])],
+        &|t| t[0].narrow(1, 1, 3),
+        1e-2,
+        1e-2,
+    );
+}
+
+#[test]
+fn bad_arguments_are_errors() {
+    let x = upload(&[0.0; 2 * 3 * 4 * 4], &[2, 3, 4, 4]);
+    assert!(x.avg_pool2d(0).is_err());
+    assert!(x.avg_pool2d(5).is_err());
+    assert!(x.reshape(&[6, 4, 4]).unwrap().avg_pool2d(2).is_err());
+    assert!(x.reshape(&[6, 16]).unwrap().spatial_mean().is_err());
+    let y = upload(&[0.0; 2 * 2 * 4 * 4], &[2, 2, 4, 4]);
+    assert!(Tensor::cat(&[&x, &y], 0).is_err(), "sizes differ outside the axis");
+    assert!(Tensor::cat(&[&x, &y], 1).is_ok());
+    assert!(Tensor::cat(&[], 0).is_err());
+    assert!(Tensor::cat(&[&x], 4).is_err());
+    assert!(x.narrow(1, 2, 2).is_err());
+    assert!(x.narrow(1, 1, 2).is_ok());
+}

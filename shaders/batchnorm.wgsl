@@ -11,9 +11,8 @@
 // statistics (biased variance), eval mode the running ones. coef[c] = (k1, k2, k3, 0) with
 // dx = k1 * dy + k2 * x + k3.
 
-const WG: u32 = 256u;
-const EW: u32 = 64u;   // threads per workgroup of the elementwise passes
-const PER: u32 = 4u;   // elements per thread of the elementwise passes, EW apart
+const WG: u32 = 256u;   // threads per partial workgroup (the subgroup width in the subgroup variant)
+const EW: u32 = 64u;    // threads per workgroup of the elementwise passes
 
 struct Params {
     c: u32,
@@ -26,8 +25,8 @@ struct Params {
     flags: u32,  // bit 0: training (batch statistics in the input gradient)
     eps: f32,
     momentum: f32,
-    _pad0: u32,
-    _pad1: u32,
+    per: u32,    // elements per thread of the elementwise passes, EW apart
+    _pad: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -45,10 +44,14 @@ struct Params {
 @group(0) @binding(12) var<storage, read_write> dweight: array<f32>;
 @group(0) @binding(13) var<storage, read_write> dbias: array<f32>;
 
-var<workgroup> red: array<vec2<f32>, 256>;
+// Sums v over the workgroup (the result is valid in thread 0). This block is the variant for
+// GPUs: a tree in workgroup memory. On CPU adapters with subgroups, src/ops/batchnorm.rs swaps
+// it for one subgroupAdd over a workgroup that is exactly one subgroup: there every barrier
+// switches between the workgroup's invocations in software and costs more than the sums.
+// @REDUCE_BEGIN
+var<workgroup> red: array<vec2<f32>, WG>;
 
-// Sums v over the workgroup; the total is in red[0] afterwards.
-fn workgroup_sum(tid: u32, v: vec2<f32>) {
+fn workgroup_sum(tid: u32, v: vec2<f32>) -> vec2<f32> {
     red[tid] = v;
     workgroupBarrier();
     for (var s = WG / 2u; s > 0u; s = s >> 1u) {
@@ -57,7 +60,9 @@ fn workgroup_sum(tid: u32, v: vec2<f32>) {
         }
         workgroupBarrier();
     }
+    return red[0];
 }
+// @REDUCE_END
 
 // The element positions of one partial workgroup: chunk wg.x of channel wg.y. Returns the first
 // index (n*C + c)*hw + i of this thread, or the end marker; walk with `advance`.
@@ -91,7 +96,7 @@ fn at(w: Walk, c: u32) -> u32 {
 }
 
 // Per (chunk, channel): (sum of x - pivot, sum of (x - pivot)^2), pivot = the channel's first element.
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG)
 fn stats_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let c = wg.y;
     let pivot = x[c * p.hw];
@@ -100,9 +105,9 @@ fn stats_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation
         let d = x[at(w, c)] - pivot;
         s = s + vec2<f32>(d, d * d);
     }
-    workgroup_sum(tid, s);
+    let total = workgroup_sum(tid, s);
     if (tid == 0u) {
-        part[c * p.chunks + wg.x] = red[0];
+        part[c * p.chunks + wg.x] = total;
     }
 }
 
@@ -160,13 +165,13 @@ fn stats_eval(@builtin(global_invocation_id) gid: vec3<u32>) {
     write_stats(c, running_mean[c], running_var[c]);
 }
 
-// y = x * scale[c] + shift[c]; grid (hw / (EW * PER), C, N).
+// y = x * scale[c] + shift[c]; grid (hw / (EW * per), C, N).
 @compute @workgroup_size(64)
 fn normalize(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let s = stats_in[wg.y];
     let base = (wg.z * p.c + wg.y) * p.hw;
-    for (var j = 0u; j < PER; j = j + 1u) {
-        let i = wg.x * EW * PER + j * EW + tid;
+    for (var j = 0u; j < p.per; j = j + 1u) {
+        let i = (wg.x * p.per + j) * EW + tid;
         if (i < p.hw) {
             out[base + i] = fma(x[base + i], s.z, s.w);
         }
@@ -174,7 +179,7 @@ fn normalize(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_ind
 }
 
 // Per (chunk, channel): (sum of dy, sum of dy * (x - mean)).
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG)
 fn grad_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let c = wg.y;
     let mean = stats_in[c].x;
@@ -184,9 +189,9 @@ fn grad_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_
         let g = dy[k];
         s = s + vec2<f32>(g, g * (x[k] - mean));
     }
-    workgroup_sum(tid, s);
+    let total = workgroup_sum(tid, s);
     if (tid == 0u) {
-        part[c * p.chunks + wg.x] = red[0];
+        part[c * p.chunks + wg.x] = total;
     }
 }
 
@@ -233,8 +238,8 @@ fn grad_coef_eval(@builtin(global_invocation_id) gid: vec3<u32>) {
 fn grad_input(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let k = stats_in[wg.y];
     let base = (wg.z * p.c + wg.y) * p.hw;
-    for (var j = 0u; j < PER; j = j + 1u) {
-        let i = wg.x * EW * PER + j * EW + tid;
+    for (var j = 0u; j < p.per; j = j + 1u) {
+        let i = (wg.x * p.per + j) * EW + tid;
         if (i < p.hw) {
             out[base + i] = fma(k.x, dy[base + i], fma(k.y, x[base + i], k.z));
         }

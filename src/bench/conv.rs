@@ -110,3 +110,95 @@ pub fn conv_equivalent_gemm(gpu: &Gpu, s: ConvShape, cfg: BenchConfig) -> Result
         || a.matmul_with(&b, MatmulOptions::default(), kernel).map(drop),
     )
 }
+
+/// One batchnorm or pooling input: [batch, channels, hw, hw].
+#[derive(Clone, Copy, Debug)]
+pub struct MapShape {
+    pub batch: usize,
+    pub channels: usize,
+    pub hw: usize,
+}
+
+impl MapShape {
+    fn dims(&self) -> [usize; 4] {
+        [self.batch, self.channels, self.hw, self.hw]
+    }
+    fn numel(&self) -> usize {
+        self.batch * self.channels * self.hw * self.hw
+    }
+    fn label(&self) -> String {
+        format!("{}x{}x{}x{}", self.batch, self.channels, self.hw, self.hw)
+    }
+}
+
+/// RN50's batchnorm inputs: the stem, and each stage's widest activation.
+pub fn batchnorm_suite(batch: usize) -> Vec<MapShape> {
+    [(32, 112), (64, 56), (256, 56), (512, 28), (1024, 14), (2048, 7)]
+        .into_iter()
+        .map(|(channels, hw)| MapShape { batch, channels, hw })
+        .collect()
+}
+
+/// RN50's AvgPool2d(2) inputs: after the stem, in the stride-2 bottlenecks and their
+/// downsample branches. (shape, kernel)
+pub fn avgpool_suite(batch: usize) -> Vec<(MapShape, usize)> {
+    [(64, 112), (128, 56), (256, 56), (256, 28), (512, 28), (512, 14), (1024, 14)]
+        .into_iter()
+        .map(|(channels, hw)| (MapShape { batch, channels, hw }, 2))
+        .collect()
+}
+
+/// Times batchnorm forward (train mode with running statistics, or eval mode) or backward (all
+/// three gradients). GB/s counts the tensor traffic of the kernels: train forward reads x twice
+/// and writes y, eval reads once; backward reads x and dy twice (statistics, then dx; eval mode
+/// without the batch statistics still sums for dweight) and writes dx.
+pub fn batchnorm(
+    gpu: &Gpu,
+    s: MapShape,
+    training: bool,
+    backward: bool,
+    kernel: Option<crate::ops::BatchNormKernel>,
+    cfg: BenchConfig,
+) -> Result<BenchResult> {
+    use crate::ops::batchnorm::{backward_raw, forward_raw};
+    let c = s.channels;
+    let x = random_tensor(gpu, &s.dims(), 1)?;
+    let w = random_tensor(gpu, &[c], 2)?;
+    let b = random_tensor(gpu, &[c], 3)?;
+    let rm = Tensor::zeros(gpu, &[c])?;
+    let rv = Tensor::ones(gpu, &[c])?;
+    let opts = crate::ops::BatchNormOptions { training, ..Default::default() };
+    let kernel = kernel.unwrap_or_else(|| crate::ops::BatchNormKernel::for_gpu(gpu));
+    let mode = format!("{}/{}", if training { "train" } else { "eval" }, kernel.name());
+    let bytes = 4.0 * s.numel() as f64;
+    if backward {
+        let gy = random_tensor(gpu, &s.dims(), 4)?;
+        let (_, stats) = forward_raw(&x, &w, &b, Some((&rm, &rv)), &opts, kernel)?;
+        let name = format!("batchnorm-backward/{mode}");
+        measure(gpu, &name, &s.label(), None, Some(5.0 * bytes), cfg, || {
+            backward_raw(&x, &gy, &w, &stats, &opts, kernel, true, true).map(drop)
+        })
+    } else {
+        let traffic = if training { 3.0 } else { 2.0 };
+        measure(gpu, &format!("batchnorm/{mode}"), &s.label(), None, Some(traffic * bytes), cfg, || {
+            forward_raw(&x, &w, &b, Some((&rm, &rv)), &opts, kernel).map(drop)
+        })
+    }
+}
+
+/// Times average pooling with kernel = stride = `k`, forward or backward (GB/s of input plus
+/// output traffic).
+pub fn avgpool(gpu: &Gpu, s: MapShape, k: usize, backward: bool, cfg: BenchConfig) -> Result<BenchResult> {
+    let x = random_tensor(gpu, &s.dims(), 1)?;
+    let out = s.batch * s.channels * (s.hw / k) * (s.hw / k);
+    let bytes = 4.0 * (s.numel() + out) as f64;
+    let label = format!("{} k{k}", s.label());
+    if backward {
+        let gy = random_tensor(gpu, &[s.batch, s.channels, s.hw / k, s.hw / k], 2)?;
+        measure(gpu, "avgpool-backward", &label, None, Some(bytes), cfg, || {
+            crate::ops::pool::avg_pool2d_backward(&gy, s.dims(), k).map(drop)
+        })
+    } else {
+        measure(gpu, "avgpool", &label, None, Some(bytes), cfg, || x.avg_pool2d(k).map(drop))
+    }
+}

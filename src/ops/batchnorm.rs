@@ -5,7 +5,7 @@
 
 use super::shader;
 use crate::error::{Error, Result};
-use crate::gpu::grid_1d;
+use crate::gpu::{Gpu, ShaderSource, grid_1d};
 use crate::tensor::{Tensor, numel};
 
 /// Mode and constants, PyTorch's defaults.
@@ -31,12 +31,51 @@ impl BatchNormOptions {
     }
 }
 
-/// Partial workgroups have this many threads; each reduces at least `MIN_PER_THREAD` elements.
-const WG: usize = 256;
+/// How the per-channel partial sums are reduced inside a workgroup.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum BatchNormKernel {
+    /// One subgroup per workgroup, `subgroupAdd` (default on CPU adapters with fixed-width
+    /// subgroups, where workgroup barriers are software context switches).
+    Subgroup,
+    /// 256 threads and a tree in workgroup memory (default on GPUs).
+    Workgroup,
+}
+
+impl BatchNormKernel {
+    pub fn for_gpu(gpu: &Gpu) -> Self {
+        if gpu.is_software() && subgroup_lanes(gpu).is_some() { Self::Subgroup } else { Self::Workgroup }
+    }
+    /// Whether this variant can run on `gpu`.
+    pub fn available(self, gpu: &Gpu) -> bool {
+        self != Self::Subgroup || subgroup_lanes(gpu).is_some()
+    }
+    pub fn parse(s: &str) -> Result<Self> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "subgroup" => Ok(Self::Subgroup),
+            "workgroup" => Ok(Self::Workgroup),
+            other => Err(Error::invalid(
+                "batch_norm",
+                format!("unknown variant '{other}': expected subgroup or workgroup"),
+            )),
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Subgroup => "subgroup",
+            Self::Workgroup => "workgroup",
+        }
+    }
+}
+
+fn subgroup_lanes(gpu: &Gpu) -> Option<u32> {
+    gpu.fixed_subgroup_size().filter(|s| [4, 8, 16, 32, 64].contains(s))
+}
+
+/// Each partial-pass thread reduces at least this many elements.
 const MIN_PER_THREAD: usize = 16;
-/// Elementwise passes: EW threads per workgroup, PER elements per thread.
+/// Elementwise passes: EW threads per workgroup, up to MAX_PER elements per thread.
 const EW: usize = 64;
-const PER: usize = 4;
+const MAX_PER: usize = 4;
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -51,28 +90,44 @@ struct Params {
     flags: u32,
     eps: f32,
     momentum: f32,
-    _pad0: u32,
-    _pad1: u32,
+    per: u32,
+    _pad: u32,
 }
 
-/// The sizes of one batchnorm: batch, channels, elements per channel per image.
-#[derive(Clone, Copy, Debug)]
+/// The sizes of one batchnorm (batch, channels, elements per channel per image) and the
+/// program that runs it (its partial-pass workgroup width).
+#[derive(Clone, Debug)]
 struct Dims {
     n: usize,
     c: usize,
     hw: usize,
+    wg: usize,
+    source: ShaderSource,
 }
 
 impl Dims {
+    fn new(shape: &[usize], gpu: &Gpu, kernel: BatchNormKernel) -> Result<Self> {
+        let (wg, source) = match (kernel, subgroup_lanes(gpu)) {
+            (BatchNormKernel::Subgroup, Some(lanes)) => (lanes as usize, subgroup_source(lanes)),
+            (BatchNormKernel::Subgroup, None) => {
+                return Err(Error::invalid("batch_norm", "the subgroup variant needs fixed-width subgroups"));
+            }
+            (BatchNormKernel::Workgroup, _) => (256, shader("batchnorm").clone()),
+        };
+        Ok(Self { n: shape[0], c: shape[1], hw: numel(&shape[2..]), wg, source })
+    }
     fn count(&self) -> usize {
         self.n * self.hw
     }
     /// Chunks of N*HW per channel: enough workgroups in all, each with real work per thread.
     fn chunks(&self) -> (usize, usize) {
         let count = self.count().max(1);
-        let chunks = count.div_ceil(WG * MIN_PER_THREAD).clamp(1, 1024);
+        let chunks = count.div_ceil(self.wg * MIN_PER_THREAD).clamp(1, 4096);
         let chunk = count.div_ceil(chunks);
         (chunk, count.div_ceil(chunk))
+    }
+    fn per(&self) -> usize {
+        self.hw.div_ceil(EW).clamp(1, MAX_PER)
     }
     fn params(&self, opts: &BatchNormOptions) -> Params {
         let (chunk, chunks) = self.chunks();
@@ -83,32 +138,67 @@ impl Dims {
             count: self.count() as u32,
             chunk: chunk as u32,
             chunks: chunks as u32,
-            step_q: (WG / hw) as u32,
-            step_r: (WG % hw) as u32,
+            step_q: (self.wg / hw) as u32,
+            step_r: (self.wg % hw) as u32,
             flags: opts.training as u32,
             eps: opts.eps,
             momentum: opts.momentum,
-            _pad0: 0,
-            _pad1: 0,
+            per: self.per() as u32,
+            _pad: 0,
         }
     }
     fn elementwise_groups(&self) -> [u32; 3] {
-        [self.hw.div_ceil(EW * PER) as u32, self.c as u32, self.n as u32]
+        [self.hw.div_ceil(EW * self.per()) as u32, self.c as u32, self.n as u32]
+    }
+    fn dispatch(
+        &self,
+        entry: &'static str,
+        p: &Params,
+        bindings: &[(u32, &Tensor)],
+        groups: [u32; 3],
+    ) -> Result<()> {
+        let gpu = bindings[0].1.gpu();
+        let kernel = gpu.kernel(&self.source, entry)?;
+        let b: Vec<_> = bindings.iter().map(|(slot, t)| t.bind(*slot)).collect();
+        gpu.dispatch(&kernel, bytemuck::bytes_of(p), &b, groups)
     }
 }
 
-fn dispatch(entry: &'static str, p: &Params, bindings: &[(u32, &Tensor)], groups: [u32; 3]) -> Result<()> {
-    let gpu = bindings[0].1.gpu();
-    let kernel = gpu.kernel(shader("batchnorm"), entry)?;
-    let b: Vec<_> = bindings.iter().map(|(slot, t)| t.bind(*slot)).collect();
-    gpu.dispatch(&kernel, bytemuck::bytes_of(p), &b, groups)
+/// shaders/batchnorm.wgsl with workgroups of one subgroup reduced by `subgroupAdd`.
+fn subgroup_source(lanes: u32) -> ShaderSource {
+    let code = &shader("batchnorm").code;
+    let mut out = String::with_capacity(code.len());
+    let mut skipping = false;
+    for line in code.lines() {
+        match line.trim() {
+            "// @REDUCE_BEGIN" => {
+                skipping = true;
+                out.push_str(
+                    "fn workgroup_sum(tid: u32, v: vec2<f32>) -> vec2<f32> {\n    return subgroupAdd(v);\n}\n",
+                );
+            }
+            "// @REDUCE_END" => skipping = false,
+            t if t.starts_with("const WG: u32") => out.push_str(&format!("const WG: u32 = {lanes}u;\n")),
+            _ if skipping => {}
+            _ => {
+                out.push_str(line);
+                out.push('\n');
+            }
+        }
+    }
+    ShaderSource::new(format!("batchnorm[subgroup {lanes}]"), out)
+}
+
+/// Every generated batchnorm program (for shader validation tests).
+pub fn all_variants() -> Vec<ShaderSource> {
+    vec![subgroup_source(8)]
 }
 
 /// Per-channel (mean, invstd, scale, shift): from the batch (updating `running` when given) in
 /// train mode, from `running` in eval mode.
 fn stats_raw(
     x: &Tensor,
-    d: Dims,
+    d: &Dims,
     weight: &Tensor,
     bias: &Tensor,
     running: Option<(&Tensor, &Tensor)>,
@@ -122,18 +212,18 @@ fn stats_raw(
         let (rm, rv) =
             running.ok_or_else(|| Error::invalid("batch_norm", "eval mode needs running statistics"))?;
         let b = [(3, weight), (4, bias), (9, rm), (10, rv), (8, &stats)];
-        dispatch("stats_eval", &p, &b, per_channel)?;
+        d.dispatch("stats_eval", &p, &b, per_channel)?;
         return Ok(stats);
     }
     let part = Tensor::empty(gpu, &[d.c, p.chunks as usize, 2])?;
-    dispatch("stats_partial", &p, &[(1, x), (7, &part)], [p.chunks, d.c as u32, 1])?;
+    d.dispatch("stats_partial", &p, &[(1, x), (7, &part)], [p.chunks, d.c as u32, 1])?;
     match running {
         Some((rm, rv)) => {
             let b = [(1, x), (5, &part), (3, weight), (4, bias), (9, rm), (10, rv), (8, &stats)];
-            dispatch("stats_finish_running", &p, &b, per_channel)?;
+            d.dispatch("stats_finish_running", &p, &b, per_channel)?;
         }
         None => {
-            dispatch(
+            d.dispatch(
                 "stats_finish",
                 &p,
                 &[(1, x), (5, &part), (3, weight), (4, bias), (8, &stats)],
@@ -145,41 +235,113 @@ fn stats_raw(
 }
 
 /// Gradients of one batchnorm: dx (when `want_dx`), dweight and dbias (when `want_params`).
-fn backward_raw(
+#[allow(clippy::type_complexity)]
+pub(crate) fn backward_raw(
     x: &Tensor,
     gy: &Tensor,
     weight: &Tensor,
     stats: &Tensor,
-    d: Dims,
     opts: &BatchNormOptions,
+    kernel: BatchNormKernel,
     want_dx: bool,
     want_params: bool,
 ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
     let gpu = x.gpu();
+    let d = &Dims::new(x.shape(), gpu, kernel)?;
     let p = d.params(opts);
     let per_channel = grid_1d(d.c, 64);
     let coef = Tensor::empty(gpu, &[d.c, 4])?;
     let (mut dw, mut db) = (None, None);
     if want_params || opts.training {
         let part = Tensor::empty(gpu, &[d.c, p.chunks as usize, 2])?;
-        dispatch("grad_partial", &p, &[(1, x), (2, gy), (6, stats), (7, &part)], [p.chunks, d.c as u32, 1])?;
+        d.dispatch(
+            "grad_partial",
+            &p,
+            &[(1, x), (2, gy), (6, stats), (7, &part)],
+            [p.chunks, d.c as u32, 1],
+        )?;
         let (gw, gb) = (Tensor::empty(gpu, &[d.c])?, Tensor::empty(gpu, &[d.c])?);
         let b = [(5, &part), (6, stats), (3, weight), (8, &coef), (12, &gw), (13, &gb)];
-        dispatch("grad_finish", &p, &b, per_channel)?;
+        d.dispatch("grad_finish", &p, &b, per_channel)?;
         if want_params {
             (dw, db) = (Some(gw), Some(gb));
         }
     } else {
-        dispatch("grad_coef_eval", &p, &[(6, stats), (8, &coef)], per_channel)?;
+        d.dispatch("grad_coef_eval", &p, &[(6, stats), (8, &coef)], per_channel)?;
     }
     let dx = if want_dx {
         let dx = Tensor::empty(gpu, x.shape())?;
-        dispatch("grad_input", &p, &[(1, x), (2, gy), (6, &coef), (11, &dx)], d.elementwise_groups())?;
+        d.dispatch("grad_input", &p, &[(1, x), (2, gy), (6, &coef), (11, &dx)], d.elementwise_groups())?;
         Some(dx)
     } else {
         None
     };
     Ok((dx, dw, db))
+}
+
+/// Checks the arguments of a batchnorm of `x` and returns its sizes.
+fn check(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    running: Option<(&Tensor, &Tensor)>,
+    opts: &BatchNormOptions,
+    kernel: BatchNormKernel,
+) -> Result<Dims> {
+    let op = "batch_norm";
+    let shape = x.shape();
+    if shape.len() < 2 {
+        return Err(Error::shape(op, format!("input must be [N, C, ...], got {shape:?}")));
+    }
+    let d = Dims::new(shape, x.gpu(), kernel)?;
+    for (what, t) in [("weight", weight), ("bias", bias)]
+        .into_iter()
+        .chain(running.into_iter().flat_map(|(m, v)| [("running mean", m), ("running var", v)]))
+    {
+        if t.shape() != [d.c] {
+            return Err(Error::shape(
+                op,
+                format!("{what} must be [{}] for input {shape:?}, got {:?}", d.c, t.shape()),
+            ));
+        }
+    }
+    // The running statistics are written in place: they may share storage with nothing the
+    // same launch reads.
+    if let Some((rm, rv)) = running {
+        let read = [x, weight, bias];
+        if rm.same_storage(rv) || read.iter().any(|t| t.same_storage(rm) || t.same_storage(rv)) {
+            return Err(Error::invalid(
+                op,
+                "running mean and var must be two buffers of their own (they are updated in place)",
+            ));
+        }
+    }
+    if opts.training && d.count() <= 1 {
+        return Err(Error::invalid(
+            op,
+            format!("train mode needs more than one value per channel, input {shape:?} has {}", d.count()),
+        ));
+    }
+    if x.numel() > u32::MAX as usize / 2 || d.n > 65535 || d.c > 65535 {
+        return Err(Error::invalid(op, format!("input {shape:?} is too large for one launch")));
+    }
+    Ok(d)
+}
+
+/// The normalised output and the per-channel statistics it used (what backward needs).
+pub(crate) fn forward_raw(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    running: Option<(&Tensor, &Tensor)>,
+    opts: &BatchNormOptions,
+    kernel: BatchNormKernel,
+) -> Result<(Tensor, Tensor)> {
+    let d = &check(x, weight, bias, running, opts, kernel)?;
+    let out = Tensor::empty(x.gpu(), x.shape())?;
+    let stats = stats_raw(x, d, weight, bias, running, opts)?;
+    d.dispatch("normalize", &d.params(opts), &[(1, x), (6, &stats), (11, &out)], d.elementwise_groups())?;
+    Ok((out, stats))
 }
 
 impl Tensor {
@@ -196,60 +358,26 @@ impl Tensor {
         running: Option<(&Tensor, &Tensor)>,
         opts: BatchNormOptions,
     ) -> Result<Tensor> {
-        let op = "batch_norm";
-        let shape = self.shape();
-        if shape.len() < 2 {
-            return Err(Error::shape(op, format!("input must be [N, C, ...], got {shape:?}")));
-        }
-        let d = Dims { n: shape[0], c: shape[1], hw: numel(&shape[2..]) };
-        for (what, t) in [("weight", weight), ("bias", bias)]
-            .into_iter()
-            .chain(running.into_iter().flat_map(|(m, v)| [("running mean", m), ("running var", v)]))
-        {
-            if t.shape() != [d.c] {
-                return Err(Error::shape(
-                    op,
-                    format!("{what} must be [{}] for input {shape:?}, got {:?}", d.c, t.shape()),
-                ));
-            }
-        }
-        // The running statistics are written in place: they may share storage with nothing the
-        // same launch reads.
-        if let Some((rm, rv)) = running {
-            let read = [self, weight, bias];
-            if rm.same_storage(rv) || read.iter().any(|t| t.same_storage(rm) || t.same_storage(rv)) {
-                return Err(Error::invalid(
-                    op,
-                    "running mean and var must be two buffers of their own (they are updated in place)",
-                ));
-            }
-        }
-        if opts.training && d.count() <= 1 {
-            return Err(Error::invalid(
-                op,
-                format!(
-                    "train mode needs more than one value per channel, input {shape:?} has {}",
-                    d.count()
-                ),
-            ));
-        }
-        if self.numel() > u32::MAX as usize / 2 || d.n > 65535 || d.c > 65535 {
-            return Err(Error::invalid(op, format!("input {shape:?} is too large for one launch")));
-        }
-        let out = Tensor::empty(self.gpu(), shape)?;
-        if self.numel() == 0 {
-            return Ok(out);
-        }
-        let stats = stats_raw(self, d, weight, bias, running, &opts)?;
-        let p = d.params(&opts);
-        dispatch("normalize", &p, &[(1, self), (6, &stats), (11, &out)], d.elementwise_groups())?;
+        self.batch_norm_with(weight, bias, running, opts, BatchNormKernel::for_gpu(self.gpu()))
+    }
+
+    /// As [`Tensor::batch_norm`] on a chosen reduction variant (for benchmarks and tests).
+    pub fn batch_norm_with(
+        &self,
+        weight: &Tensor,
+        bias: &Tensor,
+        running: Option<(&Tensor, &Tensor)>,
+        opts: BatchNormOptions,
+        kernel: BatchNormKernel,
+    ) -> Result<Tensor> {
+        let (out, stats) = forward_raw(self, weight, bias, running, &opts, kernel)?;
         let (x, w) = (self.clone(), weight.clone());
         Ok(out.record(
             "batch_norm",
             &[self, weight, bias],
             Box::new(move |gy, needs| {
                 let (dx, dw, db) =
-                    backward_raw(&x, gy, &w, &stats, d, &opts, needs[0], needs[1] || needs[2])?;
+                    backward_raw(&x, gy, &w, &stats, &opts, kernel, needs[0], needs[1] || needs[2])?;
                 Ok(vec![dx, dw.filter(|_| needs[1]), db.filter(|_| needs[2])])
             }),
         ))

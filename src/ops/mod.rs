@@ -10,7 +10,7 @@ pub mod pool;
 pub mod reduce;
 pub mod shape;
 
-pub use batchnorm::BatchNormOptions;
+pub use batchnorm::{BatchNormKernel, BatchNormOptions};
 pub use conv2d::{Conv2dKernel, Conv2dOptions};
 pub use elementwise::Unary;
 pub use matmul::{MatmulKernel, MatmulOptions};
@@ -46,6 +46,7 @@ pub fn all_shader_programs() -> Vec<ShaderSource> {
         SHADER_FILES.iter().map(|(n, code)| ShaderSource::new(*n, *code)).collect();
     out.extend(matmul::all_variants());
     out.extend(conv2d::all_variants());
+    out.extend(batchnorm::all_variants());
     out
 }
 

@@ -1,7 +1,12 @@
 use crate::common::*;
 use decisionnce::Tensor;
-use decisionnce::ops::BatchNormOptions;
 use decisionnce::ops::batchnorm::cpu;
+use decisionnce::ops::{BatchNormKernel, BatchNormOptions};
+
+fn kernels() -> Vec<BatchNormKernel> {
+    let g = gpu();
+    [BatchNormKernel::Subgroup, BatchNormKernel::Workgroup].into_iter().filter(|k| k.available(&g)).collect()
+}
 
 /// [N, C, ...] shapes: batch 1, one channel with many values (several partial chunks), a
 /// single value per image, odd sizes, and rank 2 (BatchNorm1d).
@@ -24,30 +29,36 @@ fn params(c: usize, seed: u64) -> (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) {
 #[test]
 fn train_forward_and_running_statistics_match_pytorch_formula() {
     let opts = BatchNormOptions::default();
-    for (i, shape) in SHAPES.iter().enumerate() {
-        let (n, c, hw) = dims(shape);
-        // Values far from zero: the statistics must not cancel.
-        let xd = random(i as u64, n * c * hw, 4.0, 6.0);
-        let (wd, bd, mut rm, mut rv) = params(c, 10 + i as u64);
-        let (rm_t, rv_t) = (upload(&rm, &[c]), upload(&rv, &[c]));
-        let x = upload(&xd, shape);
-        let (w, b) = (upload(&wd, &[c]), upload(&bd, &[c]));
-        // Two steps: the running update compounds.
-        for step in 0..2 {
-            let y = x.batch_norm(&w, &b, Some((&rm_t, &rv_t)), opts).unwrap();
-            let (mean, var) = cpu::moments(&xd, n, c, hw);
-            let want = cpu::normalize(&xd, n, c, hw, &mean, &var, &wd, &bd, opts.eps);
-            assert_close(&format!("{shape:?} y step {step}"), &y.to_vec().unwrap(), &want, 1e-4, 1e-4);
-            cpu::running_update(&mut rm, &mut rv, &mean, &var, n * hw, opts.momentum);
-            assert_close(&format!("{shape:?} running mean"), &rm_t.to_vec().unwrap(), &rm, 1e-5, 1e-5);
-            assert_close(&format!("{shape:?} running var"), &rv_t.to_vec().unwrap(), &rv, 1e-5, 1e-4);
+    for kernel in kernels() {
+        for (i, shape) in SHAPES.iter().enumerate() {
+            train_case(kernel, i, shape, opts);
         }
-        // Without running statistics nothing else is touched.
-        let y = x.batch_norm(&w, &b, None, opts).unwrap();
+    }
+}
+
+fn train_case(kernel: BatchNormKernel, i: usize, shape: &[usize], opts: BatchNormOptions) {
+    let (n, c, hw) = dims(shape);
+    // Values far from zero: the statistics must not cancel.
+    let xd = random(i as u64, n * c * hw, 4.0, 6.0);
+    let (wd, bd, mut rm, mut rv) = params(c, 10 + i as u64);
+    let (rm_t, rv_t) = (upload(&rm, &[c]), upload(&rv, &[c]));
+    let x = upload(&xd, shape);
+    let (w, b) = (upload(&wd, &[c]), upload(&bd, &[c]));
+    // Two steps: the running update compounds.
+    for step in 0..2 {
+        let y = x.batch_norm_with(&w, &b, Some((&rm_t, &rv_t)), opts, kernel).unwrap();
         let (mean, var) = cpu::moments(&xd, n, c, hw);
         let want = cpu::normalize(&xd, n, c, hw, &mean, &var, &wd, &bd, opts.eps);
-        assert_close(&format!("{shape:?} y no running"), &y.to_vec().unwrap(), &want, 1e-4, 1e-4);
+        assert_close(&format!("{kernel:?} {shape:?} y step {step}"), &y.to_vec().unwrap(), &want, 1e-4, 1e-4);
+        cpu::running_update(&mut rm, &mut rv, &mean, &var, n * hw, opts.momentum);
+        assert_close(&format!("{kernel:?} {shape:?} running mean"), &rm_t.to_vec().unwrap(), &rm, 1e-5, 1e-5);
+        assert_close(&format!("{kernel:?} {shape:?} running var"), &rv_t.to_vec().unwrap(), &rv, 1e-5, 1e-4);
     }
+    // Without running statistics nothing else is touched.
+    let y = x.batch_norm_with(&w, &b, None, opts, kernel).unwrap();
+    let (mean, var) = cpu::moments(&xd, n, c, hw);
+    let want = cpu::normalize(&xd, n, c, hw, &mean, &var, &wd, &bd, opts.eps);
+    assert_close(&format!("{shape:?} y no running"), &y.to_vec().unwrap(), &want, 1e-4, 1e-4);
 }
 
 #[test]
@@ -72,7 +83,9 @@ fn eval_forward_uses_running_statistics_and_leaves_them() {
 #[test]
 fn backward_matches_reference_train_and_eval() {
     let g = gpu();
-    for training in [true, false] {
+    for (training, kernel) in
+        [true, false].into_iter().flat_map(|t| kernels().into_iter().map(move |k| (t, k)))
+    {
         let opts = BatchNormOptions { training, ..Default::default() };
         for (i, shape) in SHAPES.iter().enumerate() {
             let (n, c, hw) = dims(shape);
@@ -83,7 +96,7 @@ fn backward_matches_reference_train_and_eval() {
             let w = Tensor::parameter(&g, &wd, &[c]).unwrap();
             let b = Tensor::parameter(&g, &bd, &[c]).unwrap();
             let (rm_t, rv_t) = (upload(&rm, &[c]), upload(&rv, &[c]));
-            let y = x.batch_norm(&w, &b, Some((&rm_t, &rv_t)), opts).unwrap();
+            let y = x.batch_norm_with(&w, &b, Some((&rm_t, &rv_t)), opts, kernel).unwrap();
             y.backward_with(&upload(&gd, shape)).unwrap();
             let (mean, var) = if training {
                 cpu::moments(&xd, n, c, hw)
@@ -91,7 +104,7 @@ fn backward_matches_reference_train_and_eval() {
                 (rm.iter().map(|&v| v as f64).collect(), rv.iter().map(|&v| v as f64).collect())
             };
             let (dx, dw, db) = cpu::backward(&xd, &gd, n, c, hw, &mean, &var, &wd, opts.eps, training);
-            let what = format!("{shape:?} training={training}");
+            let what = format!("{kernel:?} {shape:?} training={training}");
             let tol = 1e-4 * ((n * hw) as f32).sqrt();
             assert_close(&format!("{what} dx"), &x.grad().unwrap().to_vec().unwrap(), &dx, tol, 1e-3);
             assert_close(&format!("{what} dweight"), &w.grad().unwrap().to_vec().unwrap(), &dw, tol, 1e-3);

@@ -2,7 +2,7 @@
 
 use clap::{Args, Subcommand};
 use decisionnce::bench::{BenchConfig, BenchResult, conv, kernels};
-use decisionnce::ops::{Conv2dKernel, MatmulKernel, MatmulOptions};
+use decisionnce::ops::{BatchNormKernel, Conv2dKernel, MatmulKernel, MatmulOptions};
 use decisionnce::{AdapterChoice, Error, Result};
 
 #[derive(Args)]
@@ -75,6 +75,42 @@ enum What {
         #[arg(long)]
         vs_gemm: bool,
     },
+    /// batchnorm2d forward (train mode with running statistics, or --eval) or backward. With
+    /// no shape, RN50's batchnorm inputs.
+    Batchnorm {
+        #[arg(long)]
+        batch: Option<usize>,
+        #[arg(long)]
+        channels: Option<usize>,
+        /// Input height and width.
+        #[arg(long)]
+        hw: Option<usize>,
+        /// Eval mode: normalise with the running statistics.
+        #[arg(long)]
+        eval: bool,
+        /// Time the input, weight and bias gradients instead of the forward pass.
+        #[arg(long)]
+        backward: bool,
+        /// Reduction variant: subgroup or workgroup (default: the adapter's choice).
+        #[arg(long, value_parser = BatchNormKernel::parse)]
+        variant: Option<BatchNormKernel>,
+    },
+    /// Average pooling with kernel = stride, forward or backward. With no shape, RN50's
+    /// AvgPool2d(2) inputs.
+    Avgpool {
+        #[arg(long)]
+        batch: Option<usize>,
+        #[arg(long)]
+        channels: Option<usize>,
+        /// Input height and width.
+        #[arg(long)]
+        hw: Option<usize>,
+        /// Window size and stride.
+        #[arg(long, default_value_t = 2)]
+        kernel: usize,
+        #[arg(long)]
+        backward: bool,
+    },
     /// Host cost per recorded dispatch; one submit for many dispatches against one each.
     Dispatch {
         #[arg(long, default_value_t = 2000)]
@@ -88,6 +124,10 @@ fn print(r: &BenchResult, json: bool) {
     } else {
         println!("{}", r.to_line());
     }
+}
+
+fn shape_args(op: &'static str) -> Error {
+    Error::Invalid { op, detail: "give both --channels and --hw, or neither for the RN50 suite".into() }
 }
 
 pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
@@ -141,6 +181,30 @@ pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
                         }
                     }
                 }
+            }
+        }
+        What::Batchnorm { batch, channels, hw, eval, backward, variant } => {
+            let shapes = match (channels, hw) {
+                (None, None) => conv::batchnorm_suite(batch.unwrap_or(2)),
+                (Some(channels), Some(hw)) => {
+                    vec![conv::MapShape { batch: batch.unwrap_or(1), channels, hw }]
+                }
+                _ => return Err(shape_args("bench batchnorm")),
+            };
+            for s in shapes {
+                print(&conv::batchnorm(&gpu, s, !eval, backward, variant, cfg)?, args.json);
+            }
+        }
+        What::Avgpool { batch, channels, hw, kernel, backward } => {
+            let shapes = match (channels, hw) {
+                (None, None) => conv::avgpool_suite(batch.unwrap_or(2)),
+                (Some(channels), Some(hw)) => {
+                    vec![(conv::MapShape { batch: batch.unwrap_or(1), channels, hw }, kernel)]
+                }
+                _ => return Err(shape_args("bench avgpool")),
+            };
+            for (s, k) in shapes {
+                print(&conv::avgpool(&gpu, s, k, backward, cfg)?, args.json);
             }
         }
         What::Dispatch { count } => {

@@ -66,7 +66,9 @@ struct ColInfo {
     out: u32,
 }
 
-var<workgroup> As: array<array<f32, 64>, 16>;
+// As is padded to 65 columns: the staging stores walk k fastest, which would otherwise hit
+// one bank per 64 floats.
+var<workgroup> As: array<array<f32, 65>, 16>;
 var<workgroup> Bs: array<array<f32, 64>, 16>;
 var<workgroup> Ks: array<array<KInfo, 16>, 2>;
 

@@ -111,6 +111,25 @@ pub fn conv_equivalent_gemm(gpu: &Gpu, s: ConvShape, cfg: BenchConfig) -> Result
     )
 }
 
+/// Conv2d forward and its equal GEMM, measured alternately `rounds` times (the machine may be
+/// shared: alternating exposes both to the same load); the best median of each is kept.
+pub fn conv_vs_gemm(
+    gpu: &Gpu,
+    s: ConvShape,
+    kernel: Option<Conv2dKernel>,
+    rounds: usize,
+    cfg: BenchConfig,
+) -> Result<(BenchResult, BenchResult)> {
+    let better = |a: BenchResult, b: BenchResult| if b.median_ms < a.median_ms { b } else { a };
+    let mut conv = conv2d(gpu, s, false, kernel, cfg)?;
+    let mut gemm = conv_equivalent_gemm(gpu, s, cfg)?;
+    for _ in 1..rounds.max(1) {
+        conv = better(conv, conv2d(gpu, s, false, kernel, cfg)?);
+        gemm = better(gemm, conv_equivalent_gemm(gpu, s, cfg)?);
+    }
+    Ok((conv, gemm))
+}
+
 /// One batchnorm or pooling input: [batch, channels, hw, hw].
 #[derive(Clone, Copy, Debug)]
 pub struct MapShape {

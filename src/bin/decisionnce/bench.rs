@@ -71,7 +71,8 @@ enum What {
         /// Kernel family: subgroup or tiled (default: the adapter's choice).
         #[arg(long, value_parser = Conv2dKernel::parse)]
         variant: Option<Conv2dKernel>,
-        /// Also time the GEMM of the same size (M = cout, N = batch*oh*ow, K = cin*k*k).
+        /// Also time the GEMM of the forward's size (M = cout, N = batch*oh*ow, K = cin*k*k),
+        /// alternating with the convolution.
         #[arg(long)]
         vs_gemm: bool,
     },
@@ -170,16 +171,18 @@ pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
                 }
             };
             for s in shapes {
-                let r = conv::conv2d(&gpu, s, backward, variant, cfg)?;
-                print(&r, args.json);
-                if vs_gemm {
-                    let gemm = conv::conv_equivalent_gemm(&gpu, s, cfg)?;
-                    print(&gemm, args.json);
-                    if !args.json && !backward {
-                        if let (Some(a), Some(b)) = (r.gflops(), gemm.gflops()) {
-                            println!("  conv2d / equal GEMM: {:.0}%", 100.0 * a / b);
-                        }
+                if vs_gemm && !backward {
+                    let (c, g) = conv::conv_vs_gemm(&gpu, s, variant, 3, cfg)?;
+                    print(&c, args.json);
+                    print(&g, args.json);
+                    if let (false, Some(a), Some(b)) = (args.json, c.gflops(), g.gflops()) {
+                        println!(
+                            "  conv2d / equal GEMM: {:.0}% (best median of 3 alternating rounds each)",
+                            100.0 * a / b
+                        );
                     }
+                } else {
+                    print(&conv::conv2d(&gpu, s, backward, variant, cfg)?, args.json);
                 }
             }
         }

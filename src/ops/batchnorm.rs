@@ -235,7 +235,7 @@ fn stats_raw(
 }
 
 /// Gradients of one batchnorm: dx (when `want_dx`), dweight and dbias (when `want_params`).
-#[allow(clippy::type_complexity)]
+#[allow(clippy::type_complexity, clippy::too_many_arguments)]
 pub(crate) fn backward_raw(
     x: &Tensor,
     gy: &Tensor,

@@ -273,13 +273,12 @@ impl SubgroupConv {
     /// Broadcast each row-operand value from the lane that holds it and accumulate.
     fn fmas(&self, out: &mut String) {
         let l = self.lanes;
-        for t in 0..4 {
+        for (t, comp) in COMP.iter().enumerate() {
             for r in 0..self.rows() {
                 let (q, rr) = (r / l, r % l);
                 let _ = writeln!(
                     out,
-                    "        let s{r}_{t} = vec4<f32>(subgroupBroadcast(av{q}.{}, {rr}u));",
-                    COMP[t]
+                    "        let s{r}_{t} = vec4<f32>(subgroupBroadcast(av{q}.{comp}, {rr}u));"
                 );
                 for j in 0..self.nb {
                     let _ = writeln!(out, "        acc{r}_{j} = fma(s{r}_{t}, b{j}_{t}, acc{r}_{j});");

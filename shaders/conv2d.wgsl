@@ -38,6 +38,10 @@ struct Params {
     n: u32,       // GEMM columns
     k: u32,       // reduction length per wg.z split
     k_total: u32, // whole reduction length
+    gx: u32,      // forward and backward-data: column tile = wg.x + wg.z * gx
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -241,10 +245,11 @@ fn conv2d_forward(
     @builtin(local_invocation_id) lid: vec3<u32>,
     @builtin(local_invocation_index) tid: u32,
 ) {
-    let acc = tile_product(FWD, wg, lid, tid);
+    let t = vec3<u32>(wg.x + wg.z * p.gx, wg.y, 0u);
+    let acc = tile_product(FWD, t, lid, tid);
     let plane = p.oh * p.ow;
     for (var j = 0u; j < 4u; j = j + 1u) {
-        let c = col_info(FWD, wg.x * BN + lid.x + 16u * j);
+        let c = col_info(FWD, t.x * BN + lid.x + 16u * j);
         for (var i = 0u; i < 4u; i = i + 1u) {
             let row = wg.y * BM + lid.y + 16u * i;
             if (row < p.m && c.ok) {
@@ -264,10 +269,11 @@ fn conv2d_backward_data(
     @builtin(local_invocation_id) lid: vec3<u32>,
     @builtin(local_invocation_index) tid: u32,
 ) {
-    let acc = tile_product(BD, wg, lid, tid);
+    let t = vec3<u32>(wg.x + wg.z * p.gx, wg.y, 0u);
+    let acc = tile_product(BD, t, lid, tid);
     let plane = p.h * p.w;
     for (var j = 0u; j < 4u; j = j + 1u) {
-        let c = col_info(BD, wg.x * BN + lid.x + 16u * j);
+        let c = col_info(BD, t.x * BN + lid.x + 16u * j);
         for (var i = 0u; i < 4u; i = i + 1u) {
             let row = wg.y * BM + lid.y + 16u * i;
             if (row < p.m && c.ok) {

@@ -41,6 +41,10 @@ struct Params {
     n: u32,       // GEMM columns
     k: u32,       // GEMM reduction length (backward-weight: per split)
     k_total: u32, // backward-weight: batch * oh * ow
+    gx: u32,      // forward and backward-data: column tile = wg.x + wg.z * gx
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -115,7 +119,7 @@ fn conv2d_forward(
 ) {
     // Every lane stays active to the end: subgroupBroadcast needs all of them.
     let row0 = wg.y * ROWS;
-    let col0 = wg.x * COLS + lane * 4u;
+    let col0 = (wg.x + wg.z * p.gx) * COLS + lane * 4u;
     let taps = p.kh * p.kw;
     // @FWD_SETUP
     // @DECLARE
@@ -195,7 +199,7 @@ fn conv2d_backward_data(
     @builtin(subgroup_invocation_id) lane: u32,
 ) {
     let row0 = wg.y * ROWS;
-    let col0 = wg.x * COLS + lane * 4u;
+    let col0 = (wg.x + wg.z * p.gx) * COLS + lane * 4u;
     let taps = p.kh * p.kw;
     // @BD_SETUP
     // @DECLARE

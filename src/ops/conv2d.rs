@@ -184,6 +184,8 @@ struct Params {
     n: u32,
     k: u32,
     k_total: u32,
+    gx: u32,
+    _pad: [u32; 3],
 }
 
 impl Params {
@@ -205,6 +207,8 @@ impl Params {
             n: n as u32,
             k: k as u32,
             k_total: k_total as u32,
+            gx: 0,
+            _pad: [0; 3],
         }
     }
 }
@@ -455,6 +459,10 @@ fn program(gpu: &Gpu, kernel: Conv2dKernel) -> Result<(u32, u32, ShaderSource)> 
     }
 }
 
+/// Workgroups per grid dimension every adapter allows (tiny in unit tests, so that small
+/// problems exercise the continuation of the grid on z).
+const MAX_GROUPS: usize = if cfg!(test) { 3 } else { 65535 };
+
 /// Records one launch of `pass`: a GEMM of m x n over the reduction, split `splits` ways.
 #[allow(clippy::too_many_arguments)]
 fn launch(
@@ -479,7 +487,16 @@ fn launch(
         bindings.push(t.unwrap_or(any).bind(slot));
     }
     params.has_bias = bias.is_some() as u32;
-    let groups = [(params.n as usize).div_ceil(cols as usize) as u32, params.m.div_ceil(rows), splits as u32];
+    let col_tiles = (params.n as usize).div_ceil(cols as usize);
+    let groups = if pass == Pass::BackwardWeight {
+        // wg.z is the split; the columns (weight entries) are few.
+        [col_tiles as u32, params.m.div_ceil(rows), splits as u32]
+    } else {
+        // Column tiles beyond the x limit continue on z (large batches of large images).
+        let gx = col_tiles.min(MAX_GROUPS);
+        params.gx = gx as u32;
+        [gx as u32, params.m.div_ceil(rows), col_tiles.div_ceil(gx) as u32]
+    };
     gpu.dispatch(&k, bytemuck::bytes_of(&params), &bindings, groups)
 }
 
@@ -691,5 +708,43 @@ pub mod cpu {
             db[(i / plane) % g.cout] += *v as f64;
         }
         db.into_iter().map(|v| v as f32).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn grid_continues_on_z_past_the_dimension_limit() {
+        let gpu = Gpu::from_env().expect("an adapter");
+        let (n, cin, cout, h, w) = (2, 3, 5, 13, 11);
+        let opts = Conv2dOptions::new(1, 1);
+        let g = Conv2dGeometry::new(&[n, cin, h, w], &[cout, cin, 3, 3], None, opts).unwrap();
+        let xd: Vec<f32> = (0..n * cin * h * w).map(|i| ((i * 37 % 101) as f32 / 50.0) - 1.0).collect();
+        let wd: Vec<f32> = (0..cout * cin * 9).map(|i| ((i * 53 % 97) as f32 / 48.0) - 1.0).collect();
+        let gd: Vec<f32> = (0..n * cout * h * w).map(|i| ((i * 29 % 89) as f32 / 44.0) - 1.0).collect();
+        let x = Tensor::from_slice(&gpu, &xd, &[n, cin, h, w]).unwrap();
+        let wt = Tensor::from_slice(&gpu, &wd, &[cout, cin, 3, 3]).unwrap();
+        let gy = Tensor::from_slice(&gpu, &gd, &g.out_shape()).unwrap();
+        for kernel in [Conv2dKernel::Subgroup, Conv2dKernel::Tiled] {
+            if !kernel.available(&gpu) {
+                continue;
+            }
+            // 286 columns: 9 tiles of 32 or 5 of 64, so z > 1 for both families.
+            let close = |what: &str, got: Vec<f32>, want: Vec<f32>| {
+                for (i, (a, b)) in got.iter().zip(&want).enumerate() {
+                    assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{kernel:?} {what}[{i}]: {a} vs {b}");
+                }
+            };
+            // The pool hands freed buffers back: poison them so that no stale result passes.
+            for shape in [g.out_shape(), [n, cin, h, w]] {
+                drop(Tensor::full(&gpu, &shape, f32::NAN).unwrap());
+            }
+            let y = forward_raw(&x, &wt, None, &g, kernel).unwrap().to_vec().unwrap();
+            close("forward", y, cpu::forward(&xd, &wd, None, &g));
+            let dx = backward_data_raw(&gy, &wt, &g, kernel).unwrap().to_vec().unwrap();
+            close("dX", dx, cpu::backward_data(&gd, &wd, &g));
+        }
     }
 }

@@ -296,3 +296,26 @@ fn clip_bottleneck_block_forward_and_backward_match_cpu_composition() {
     assert_close("bn2 running mean", &running[1].0.to_vec().unwrap(), &rm, 1e-5, 1e-4);
     assert_close("bn2 running var", &running[1].1.to_vec().unwrap(), &rv, 1e-5, 1e-4);
 }
+
+#[test]
+fn more_column_tiles_than_one_grid_dimension_holds() {
+    // 1500 x 1500 positions are over 65535 tiles of the subgroup kernel's 32 columns, so the grid
+    // continues on z. (The tiled kernel's 64-column tiles would need twice the positions, too
+    // slow on the software adapter; a unit test in src/ops/conv2d.rs lowers the limit for both.)
+    let kernel = Conv2dKernel::Subgroup;
+    if !kernel.available(&gpu()) {
+        return;
+    }
+    let (h, w) = (1500, 1500);
+    let xd = random(5, h * w, -1.0, 1.0);
+    let wd = [0.5, -2.0];
+    let opts = Conv2dOptions::default();
+    let g = Conv2dGeometry::new(&[1, 1, h, w], &[2, 1, 1, 1], None, opts).unwrap();
+    let gd = random(6, 2 * h * w, -1.0, 1.0);
+    let x = decisionnce::Tensor::parameter(&gpu(), &xd, &[1, 1, h, w]).unwrap();
+    let y = x.conv2d_with(&upload(&wd, &[2, 1, 1, 1]), None, opts, kernel).unwrap();
+    assert_close("forward", &y.to_vec().unwrap(), &cpu::forward(&xd, &wd, None, &g), 1e-6, 1e-6);
+    y.backward_with(&upload(&gd, y.shape())).unwrap();
+    let want = cpu::backward_data(&gd, &wd, &g);
+    assert_close("dX", &x.grad().unwrap().to_vec().unwrap(), &want, 1e-6, 1e-6);
+}

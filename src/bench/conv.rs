@@ -83,10 +83,10 @@ pub fn conv2d(
             conv2d::backward_weight_raw(&gy, &x, &g, kernel).map(drop)
         })
     } else {
-        let b = random_tensor(gpu, &[g.cout], 4)?;
+        // No bias: CLIP's convolutions have none, and the GEMM it is compared with neither.
         let name = format!("conv2d/{}", kernel.name());
         measure(gpu, &name, &s.label(), Some(flops), None, cfg, || {
-            conv2d::forward_raw(&x, &w, Some(&b), &g, kernel).map(drop)
+            conv2d::forward_raw(&x, &w, None, &g, kernel).map(drop)
         })
     }
 }

@@ -9,11 +9,15 @@
 //! - `tiled` (shaders/conv2d.wgsl): workgroup-memory tiles, what GPUs want (and the fallback on
 //!   CPU adapters without subgroups).
 //!
-//! The bias gradient is a sum of the output gradient over (n, h, w), done with the reductions.
+//! A 1x1 convolution with stride 1 and no padding is already a GEMM per image; its forward and
+//! data gradient run on the matmul kernels of the same family. The bias gradient is a sum of the
+//! output gradient over (n, h, w), done with the reductions.
 
 use super::elementwise::{broadcast_strides, strided_copy};
+use super::matmul::{Problem, matmul_raw};
 use super::reduce::sum_axis_raw;
 use super::shader;
+use super::{MatmulKernel, MatmulOptions};
 use crate::error::{Error, Result};
 use crate::gpu::{Gpu, ShaderSource};
 use crate::tensor::Tensor;
@@ -62,6 +66,13 @@ impl Conv2dKernel {
         match self {
             Self::Subgroup => "subgroup",
             Self::Tiled => "tiled",
+        }
+    }
+    /// The matmul family with the same tiling, for the convolutions that are plain GEMMs.
+    fn matmul(self) -> MatmulKernel {
+        match self {
+            Self::Subgroup => MatmulKernel::Subgroup,
+            Self::Tiled => MatmulKernel::Tiled,
         }
     }
 }
@@ -155,6 +166,10 @@ impl Conv2dGeometry {
             return Err(Error::invalid(op, format!("{g:?} is too large for 32-bit indexing")));
         }
         Ok(g)
+    }
+    /// A 1x1 convolution with stride 1 and no padding: a plain GEMM per image.
+    pub fn is_pointwise(&self) -> bool {
+        self.kh == 1 && self.kw == 1 && self.stride == 1 && self.pad == 0
     }
     pub fn out_shape(&self) -> [usize; 4] {
         [self.batch, self.cout, self.oh, self.ow]
@@ -500,6 +515,13 @@ fn launch(
     gpu.dispatch(&k, bytemuck::bytes_of(&params), &bindings, groups)
 }
 
+/// Whether this convolution runs as one matmul launch per image batch: 1x1, stride 1, no
+/// padding, and a grid the matmul launch can hold (its tiles are at least 32 columns wide; it
+/// does not continue past the 65535 limit).
+fn pointwise_gemm(g: &Conv2dGeometry) -> bool {
+    g.is_pointwise() && g.h * g.w <= 32 * MAX_GROUPS && g.batch <= MAX_GROUPS
+}
+
 /// Y = conv2d(X, W) + b: [N, Cout, OH, OW].
 pub(crate) fn forward_raw(
     x: &Tensor,
@@ -526,6 +548,20 @@ pub(crate) fn forward_raw(
             }
         };
     }
+    if pointwise_gemm(g) && bias.is_none() {
+        // A 1x1 convolution is already a GEMM per image: Y[n] = W X[n], W shared. (With a bias
+        // the implicit-GEMM kernel, which adds it in its stores, saves a pass.)
+        let pr = Problem {
+            m,
+            n: g.h * g.w,
+            k,
+            batch: g.batch,
+            batch_a: 0,
+            batch_b: k * g.h * g.w,
+            opts: MatmulOptions::default(),
+        };
+        return matmul_raw(w, x, pr, kernel.matmul(), 1.0)?.reshape(&g.out_shape());
+    }
     launch(Pass::Forward, kernel, &out, Params::new(g, m, n, k, k), 1, Some(x), Some(w), None, bias)?;
     Ok(out)
 }
@@ -545,6 +581,12 @@ pub(crate) fn backward_data_raw(
     if k == 0 {
         out.fill_(0.0)?;
         return Ok(out);
+    }
+    if pointwise_gemm(g) {
+        // dX[n] = W^T dY[n].
+        let opts = MatmulOptions { trans_a: true, trans_b: false };
+        let pr = Problem { m, n: g.h * g.w, k, batch: g.batch, batch_a: 0, batch_b: k * g.h * g.w, opts };
+        return matmul_raw(w, gy, pr, kernel.matmul(), 1.0)?.reshape(&[g.batch, g.cin, g.h, g.w]);
     }
     launch(Pass::BackwardData, kernel, &out, Params::new(g, m, n, k, k), 1, None, Some(w), Some(gy), None)?;
     Ok(out)

@@ -145,6 +145,7 @@ pub fn measure(
     })
 }
 
+pub mod conv;
 pub mod kernels;
 pub mod loader;
 pub mod objective;

@@ -1,12 +1,18 @@
 //! Ops: one module per kernel family. Each holds the launch code, the backward rule recorded on
 //! the tape, and a plain-CPU reference (`cpu`) that the tests compare the kernels with.
 
+pub mod batchnorm;
+pub mod concat;
+pub mod conv2d;
 pub mod elementwise;
 pub mod infonce;
 pub mod matmul;
+pub mod pool;
 pub mod reduce;
 pub mod shape;
 
+pub use batchnorm::{BatchNormKernel, BatchNormOptions};
+pub use conv2d::{Conv2dKernel, Conv2dOptions};
 pub use elementwise::Unary;
 pub use matmul::{MatmulKernel, MatmulOptions};
 
@@ -21,6 +27,11 @@ pub const SHADER_FILES: &[(&str, &str)] = &[
     ("matmul_subgroup", include_str!("../../shaders/matmul_subgroup.wgsl")),
     ("infonce", include_str!("../../shaders/infonce.wgsl")),
     ("optim", include_str!("../../shaders/optim.wgsl")),
+    ("conv2d", include_str!("../../shaders/conv2d.wgsl")),
+    ("conv2d_subgroup", include_str!("../../shaders/conv2d_subgroup.wgsl")),
+    ("batchnorm", include_str!("../../shaders/batchnorm.wgsl")),
+    ("pool", include_str!("../../shaders/pool.wgsl")),
+    ("concat", include_str!("../../shaders/concat.wgsl")),
 ];
 
 /// The source of a shader file that has no generated variants.
@@ -38,6 +49,8 @@ pub fn all_shader_programs() -> Vec<ShaderSource> {
         SHADER_FILES.iter().map(|(n, code)| ShaderSource::new(*n, *code)).collect();
     out.extend(matmul::all_variants());
     out.extend(infonce::all_variants());
+    out.extend(conv2d::all_variants());
+    out.extend(batchnorm::all_variants());
     out
 }
 

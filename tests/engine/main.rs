@@ -2,11 +2,14 @@
 //! without a GPU). One binary, one device: pipelines compile once for all tests.
 
 mod autograd;
+mod batchnorm;
 mod common;
+mod conv;
 mod device;
 mod elementwise;
 mod infonce;
 mod matmul;
 mod optim;
+mod pool;
 mod reduce_shape;
 mod smoke;

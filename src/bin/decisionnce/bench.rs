@@ -1,9 +1,9 @@
 //! `decisionnce bench`: kernel benchmarks on the chosen adapter.
 
 use clap::{Args, Subcommand};
-use decisionnce::bench::{BenchConfig, BenchResult, kernels, objective};
+use decisionnce::bench::{BenchConfig, BenchResult, conv, kernels, objective};
 use decisionnce::decisionnce::Variant;
-use decisionnce::ops::{MatmulKernel, MatmulOptions};
+use decisionnce::ops::{BatchNormKernel, Conv2dKernel, MatmulKernel, MatmulOptions};
 use decisionnce::{AdapterChoice, Error, Result};
 
 #[derive(Args)]
@@ -59,6 +59,72 @@ enum What {
         /// Frames per segment.
         #[arg(long, default_value_t = 2)]
         frames: usize,
+    },
+    /// conv2d (NCHW) forward or backward. With no shape, representative RN50 layers.
+    Conv2d {
+        /// Images in the batch (also the batch of the RN50 suite).
+        #[arg(long)]
+        batch: Option<usize>,
+        #[arg(long)]
+        cin: Option<usize>,
+        #[arg(long)]
+        cout: Option<usize>,
+        /// Input height and width.
+        #[arg(long)]
+        hw: Option<usize>,
+        /// Kernel height and width.
+        #[arg(long)]
+        kernel: Option<usize>,
+        #[arg(long, default_value_t = 1)]
+        stride: usize,
+        #[arg(long, default_value_t = 0)]
+        pad: usize,
+        /// Time the data and weight gradients instead of the forward pass.
+        #[arg(long)]
+        backward: bool,
+        /// Kernel family: subgroup or tiled (default: the adapter's choice).
+        #[arg(long, value_parser = Conv2dKernel::parse)]
+        variant: Option<Conv2dKernel>,
+        /// Also time the GEMM of the forward's size (M = cout, N = batch*oh*ow, K = cin*k*k),
+        /// alternating with the convolution.
+        #[arg(long)]
+        vs_gemm: bool,
+    },
+    /// batchnorm2d forward (train mode with running statistics, or --eval) or backward. With
+    /// no shape, RN50's batchnorm inputs.
+    Batchnorm {
+        #[arg(long)]
+        batch: Option<usize>,
+        #[arg(long)]
+        channels: Option<usize>,
+        /// Input height and width.
+        #[arg(long)]
+        hw: Option<usize>,
+        /// Eval mode: normalise with the running statistics.
+        #[arg(long)]
+        eval: bool,
+        /// Time the input, weight and bias gradients instead of the forward pass.
+        #[arg(long)]
+        backward: bool,
+        /// Reduction variant: subgroup or workgroup (default: the adapter's choice).
+        #[arg(long, value_parser = BatchNormKernel::parse)]
+        variant: Option<BatchNormKernel>,
+    },
+    /// Average pooling with kernel = stride, forward or backward. With no shape, RN50's
+    /// AvgPool2d(2) inputs.
+    Avgpool {
+        #[arg(long)]
+        batch: Option<usize>,
+        #[arg(long)]
+        channels: Option<usize>,
+        /// Input height and width.
+        #[arg(long)]
+        hw: Option<usize>,
+        /// Window size and stride.
+        #[arg(long, default_value_t = 2)]
+        kernel: usize,
+        #[arg(long)]
+        backward: bool,
     },
     /// Host cost per recorded dispatch; one submit for many dispatches against one each.
     Dispatch {
@@ -124,6 +190,10 @@ fn print(r: &BenchResult, json: bool) {
     }
 }
 
+fn shape_args(op: &'static str) -> Error {
+    Error::Invalid { op, detail: "give both --channels and --hw, or neither for the RN50 suite".into() }
+}
+
 pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
     if let What::Loader(l) = &args.what {
         return bench_loader(l, args.warmup, args.json);
@@ -154,6 +224,60 @@ pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
         }
         What::Infonce { batch, dim, variant, frames } => {
             print(&objective::infonce(&gpu, batch, dim, frames, variant, cfg)?, args.json);
+        }
+        What::Conv2d { batch, cin, cout, hw, kernel, stride, pad, backward, variant, vs_gemm } => {
+            let shapes = match (cin, cout, hw, kernel) {
+                (None, None, None, None) => conv::conv_suite(batch.unwrap_or(2)),
+                (Some(cin), Some(cout), Some(hw), Some(kernel)) => {
+                    vec![conv::ConvShape { batch: batch.unwrap_or(1), cin, cout, hw, kernel, stride, pad }]
+                }
+                _ => {
+                    return Err(Error::Invalid {
+                        op: "bench conv2d",
+                        detail: "give all of --cin, --cout, --hw, --kernel, or none for the RN50 suite"
+                            .into(),
+                    });
+                }
+            };
+            for s in shapes {
+                if vs_gemm && !backward {
+                    let (c, g) = conv::conv_vs_gemm(&gpu, s, variant, 3, cfg)?;
+                    print(&c, args.json);
+                    print(&g, args.json);
+                    if let (false, Some(a), Some(b)) = (args.json, c.gflops(), g.gflops()) {
+                        println!(
+                            "  conv2d / equal GEMM: {:.0}% (best median of 3 alternating rounds each)",
+                            100.0 * a / b
+                        );
+                    }
+                } else {
+                    print(&conv::conv2d(&gpu, s, backward, variant, cfg)?, args.json);
+                }
+            }
+        }
+        What::Batchnorm { batch, channels, hw, eval, backward, variant } => {
+            let shapes = match (channels, hw) {
+                (None, None) => conv::batchnorm_suite(batch.unwrap_or(2)),
+                (Some(channels), Some(hw)) => {
+                    vec![conv::MapShape { batch: batch.unwrap_or(1), channels, hw }]
+                }
+                _ => return Err(shape_args("bench batchnorm")),
+            };
+            for s in shapes {
+                print(&conv::batchnorm(&gpu, s, !eval, backward, variant, cfg)?, args.json);
+            }
+        }
+        What::Avgpool { batch, channels, hw, kernel, backward } => {
+            let shapes = match (channels, hw) {
+                (None, None) => conv::avgpool_suite(batch.unwrap_or(2)),
+                (Some(channels), Some(hw)) => {
+                    vec![(conv::MapShape { batch: batch.unwrap_or(1), channels, hw }, kernel)]
+                }
+                _ => return Err(shape_args("bench avgpool")),
+            };
+            for (s, k) in shapes {
+                print(&conv::avgpool(&gpu, s, k, backward, cfg)?, args.json);
+            }
         }
         What::Dispatch { count } => {
             let r = kernels::dispatch_overhead(&gpu, count.max(1))?;

@@ -1,0 +1,223 @@
+//! Benchmarks of the CNN kernels (conv2d, batchnorm, average pooling) at RN50 shapes, shared by
+//! `decisionnce bench` and `benches/`.
+
+use super::{BenchConfig, BenchResult, measure};
+use crate::error::Result;
+use crate::gpu::Gpu;
+use crate::ops::conv2d::{self, Conv2dGeometry};
+use crate::ops::{Conv2dKernel, Conv2dOptions, MatmulKernel, MatmulOptions};
+use crate::tensor::Tensor;
+
+fn random_tensor(gpu: &Gpu, shape: &[usize], seed: u64) -> Result<Tensor> {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let n: usize = shape.iter().product();
+    let data: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+    Tensor::from_slice(gpu, &data, shape)
+}
+
+/// One convolution: square input and kernel.
+#[derive(Clone, Copy, Debug)]
+pub struct ConvShape {
+    pub batch: usize,
+    pub cin: usize,
+    pub cout: usize,
+    pub hw: usize,
+    pub kernel: usize,
+    pub stride: usize,
+    pub pad: usize,
+}
+
+impl ConvShape {
+    fn geometry(&self) -> Result<Conv2dGeometry> {
+        Conv2dGeometry::new(
+            &[self.batch, self.cin, self.hw, self.hw],
+            &[self.cout, self.cin, self.kernel, self.kernel],
+            None,
+            Conv2dOptions::new(self.stride, self.pad),
+        )
+    }
+    fn label(&self) -> String {
+        format!(
+            "{}x{}x{}x{} k{} s{} p{} -> {}",
+            self.batch, self.cin, self.hw, self.hw, self.kernel, self.stride, self.pad, self.cout
+        )
+    }
+}
+
+/// Representative RN50 (CLIP ModifiedResNet) convolutions at 224x224: the stem, and the 1x1 and
+/// 3x3 convolutions of each stage's bottleneck.
+pub fn conv_suite(batch: usize) -> Vec<ConvShape> {
+    let c = |cin, cout, hw, kernel, stride, pad| ConvShape { batch, cin, cout, hw, kernel, stride, pad };
+    vec![
+        c(3, 32, 224, 3, 2, 1),
+        c(32, 32, 112, 3, 1, 1),
+        c(64, 64, 56, 1, 1, 0),
+        c(64, 64, 56, 3, 1, 1),
+        c(128, 128, 28, 3, 1, 1),
+        c(256, 256, 14, 3, 1, 1),
+        c(256, 1024, 14, 1, 1, 0),
+        c(512, 512, 7, 3, 1, 1),
+    ]
+}
+
+/// Times conv2d forward, or backward (data and weight gradients together), on `kernel`
+/// (the adapter's default when `None`).
+pub fn conv2d(
+    gpu: &Gpu,
+    s: ConvShape,
+    backward: bool,
+    kernel: Option<Conv2dKernel>,
+    cfg: BenchConfig,
+) -> Result<BenchResult> {
+    let kernel = kernel.unwrap_or_else(|| Conv2dKernel::for_gpu(gpu));
+    let g = s.geometry()?;
+    let x = random_tensor(gpu, &[g.batch, g.cin, g.h, g.w], 1)?;
+    let w = random_tensor(gpu, &[g.cout, g.cin, g.kh, g.kw], 2)?;
+    let flops = 2.0 * g.macs() as f64;
+    if backward {
+        let gy = random_tensor(gpu, &g.out_shape(), 3)?;
+        let name = format!("conv2d-backward/{}", kernel.name());
+        measure(gpu, &name, &s.label(), Some(2.0 * flops), None, cfg, || {
+            conv2d::backward_data_raw(&gy, &w, &g, kernel)?;
+            conv2d::backward_weight_raw(&gy, &x, &g, kernel).map(drop)
+        })
+    } else {
+        // No bias: CLIP's convolutions have none, and the GEMM it is compared with neither.
+        let name = format!("conv2d/{}", kernel.name());
+        measure(gpu, &name, &s.label(), Some(flops), None, cfg, || {
+            conv2d::forward_raw(&x, &w, None, &g, kernel).map(drop)
+        })
+    }
+}
+
+/// The GEMM of the same size as the convolution's forward pass: [Cout, Cin*KH*KW] times
+/// [Cin*KH*KW, N*OH*OW], on the adapter's default matmul kernel.
+pub fn conv_equivalent_gemm(gpu: &Gpu, s: ConvShape, cfg: BenchConfig) -> Result<BenchResult> {
+    let g = s.geometry()?;
+    let (m, n, k) = (g.cout, g.batch * g.oh * g.ow, g.cin * g.kh * g.kw);
+    let kernel = MatmulKernel::for_gpu(gpu);
+    let a = random_tensor(gpu, &[m, k], 1)?;
+    let b = random_tensor(gpu, &[k, n], 2)?;
+    let label = format!("{m}x{n}x{k} nn (as {})", s.label());
+    measure(
+        gpu,
+        &format!("matmul/{}", kernel.name()),
+        &label,
+        Some(2.0 * (m * n * k) as f64),
+        None,
+        cfg,
+        || a.matmul_with(&b, MatmulOptions::default(), kernel).map(drop),
+    )
+}
+
+/// Conv2d forward and its equal GEMM, measured alternately `rounds` times (the machine may be
+/// shared: alternating exposes both to the same load); the best median of each is kept.
+pub fn conv_vs_gemm(
+    gpu: &Gpu,
+    s: ConvShape,
+    kernel: Option<Conv2dKernel>,
+    rounds: usize,
+    cfg: BenchConfig,
+) -> Result<(BenchResult, BenchResult)> {
+    let better = |a: BenchResult, b: BenchResult| if b.median_ms < a.median_ms { b } else { a };
+    let mut conv = conv2d(gpu, s, false, kernel, cfg)?;
+    let mut gemm = conv_equivalent_gemm(gpu, s, cfg)?;
+    for _ in 1..rounds.max(1) {
+        conv = better(conv, conv2d(gpu, s, false, kernel, cfg)?);
+        gemm = better(gemm, conv_equivalent_gemm(gpu, s, cfg)?);
+    }
+    Ok((conv, gemm))
+}
+
+/// One batchnorm or pooling input: [batch, channels, hw, hw].
+#[derive(Clone, Copy, Debug)]
+pub struct MapShape {
+    pub batch: usize,
+    pub channels: usize,
+    pub hw: usize,
+}
+
+impl MapShape {
+    fn dims(&self) -> [usize; 4] {
+        [self.batch, self.channels, self.hw, self.hw]
+    }
+    fn numel(&self) -> usize {
+        self.batch * self.channels * self.hw * self.hw
+    }
+    fn label(&self) -> String {
+        format!("{}x{}x{}x{}", self.batch, self.channels, self.hw, self.hw)
+    }
+}
+
+/// RN50's batchnorm inputs: the stem, and each stage's widest activation.
+pub fn batchnorm_suite(batch: usize) -> Vec<MapShape> {
+    [(32, 112), (64, 56), (256, 56), (512, 28), (1024, 14), (2048, 7)]
+        .into_iter()
+        .map(|(channels, hw)| MapShape { batch, channels, hw })
+        .collect()
+}
+
+/// RN50's AvgPool2d(2) inputs: after the stem, in the stride-2 bottlenecks and their
+/// downsample branches. (shape, kernel)
+pub fn avgpool_suite(batch: usize) -> Vec<(MapShape, usize)> {
+    [(64, 112), (128, 56), (256, 56), (256, 28), (512, 28), (512, 14), (1024, 14)]
+        .into_iter()
+        .map(|(channels, hw)| (MapShape { batch, channels, hw }, 2))
+        .collect()
+}
+
+/// Times batchnorm forward (train mode with running statistics, or eval mode) or backward (all
+/// three gradients). GB/s counts the tensor traffic of the kernels: train forward reads x twice
+/// and writes y, eval reads once; backward reads x and dy twice (statistics, then dx; eval mode
+/// without the batch statistics still sums for dweight) and writes dx.
+pub fn batchnorm(
+    gpu: &Gpu,
+    s: MapShape,
+    training: bool,
+    backward: bool,
+    kernel: Option<crate::ops::BatchNormKernel>,
+    cfg: BenchConfig,
+) -> Result<BenchResult> {
+    use crate::ops::batchnorm::{backward_raw, forward_raw};
+    let c = s.channels;
+    let x = random_tensor(gpu, &s.dims(), 1)?;
+    let w = random_tensor(gpu, &[c], 2)?;
+    let b = random_tensor(gpu, &[c], 3)?;
+    let rm = Tensor::zeros(gpu, &[c])?;
+    let rv = Tensor::ones(gpu, &[c])?;
+    let opts = crate::ops::BatchNormOptions { training, ..Default::default() };
+    let kernel = kernel.unwrap_or_else(|| crate::ops::BatchNormKernel::for_gpu(gpu));
+    let mode = format!("{}/{}", if training { "train" } else { "eval" }, kernel.name());
+    let bytes = 4.0 * s.numel() as f64;
+    if backward {
+        let gy = random_tensor(gpu, &s.dims(), 4)?;
+        let (_, stats) = forward_raw(&x, &w, &b, Some((&rm, &rv)), &opts, kernel)?;
+        let name = format!("batchnorm-backward/{mode}");
+        measure(gpu, &name, &s.label(), None, Some(5.0 * bytes), cfg, || {
+            backward_raw(&x, &gy, &w, &stats, &opts, kernel, true, true).map(drop)
+        })
+    } else {
+        let traffic = if training { 3.0 } else { 2.0 };
+        measure(gpu, &format!("batchnorm/{mode}"), &s.label(), None, Some(traffic * bytes), cfg, || {
+            forward_raw(&x, &w, &b, Some((&rm, &rv)), &opts, kernel).map(drop)
+        })
+    }
+}
+
+/// Times average pooling with kernel = stride = `k`, forward or backward (GB/s of input plus
+/// output traffic).
+pub fn avgpool(gpu: &Gpu, s: MapShape, k: usize, backward: bool, cfg: BenchConfig) -> Result<BenchResult> {
+    let x = random_tensor(gpu, &s.dims(), 1)?;
+    let out = s.batch * s.channels * (s.hw / k) * (s.hw / k);
+    let bytes = 4.0 * (s.numel() + out) as f64;
+    let label = format!("{} k{k}", s.label());
+    if backward {
+        let gy = random_tensor(gpu, &[s.batch, s.channels, s.hw / k, s.hw / k], 2)?;
+        measure(gpu, "avgpool-backward", &label, None, Some(bytes), cfg, || {
+            crate::ops::pool::avg_pool2d_backward(&gy, s.dims(), k).map(drop)
+        })
+    } else {
+        measure(gpu, "avgpool", &label, None, Some(bytes), cfg, || x.avg_pool2d(k).map(drop))
+    }
+}

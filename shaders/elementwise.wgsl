@@ -102,16 +102,44 @@ fn dim(v: array<vec4<u32>, 2>, d: u32) -> u32 {
     return v[d / 4u][d % 4u];
 }
 
-// Offset into an input with element strides `s` for output linear index i.
-fn strided(i: u32, s: array<vec4<u32>, 2>) -> u32 {
+// Offsets into a and b for output linear index i, and i's coordinate along the last dimension.
+// Integer division is slow on CPU adapters (no vector divide), so strided kernels call this once
+// per run of consecutive outputs and then step the offsets along the last dimension.
+struct Cursor {
+    oa: u32,
+    ob: u32,
+    last: u32,
+}
+
+fn cursor(i: u32) -> Cursor {
     var rem = i;
-    var off = 0u;
+    var c = Cursor(0u, 0u, 0u);
     for (var d = i32(p.rank) - 1; d >= 0; d = d - 1) {
         let size = dim(p.shape, u32(d));
-        off = off + (rem % size) * dim(s, u32(d));
+        let coord = rem % size;
+        if (u32(d) == p.rank - 1u) {
+            c.last = coord;
+        }
+        c.oa = c.oa + coord * dim(p.sa, u32(d));
+        c.ob = c.ob + coord * dim(p.sb, u32(d));
         rem = rem / size;
     }
-    return off;
+    return c;
+}
+
+// Outputs per thread in the strided kernels (launchers size their grids with it).
+const PER_THREAD: u32 = 8u;
+
+fn binary(op: u32, x: f32, y: f32) -> f32 {
+    switch op {
+        case B_ADD: { return x + y; }
+        case B_SUB: { return x - y; }
+        case B_MUL: { return x * y; }
+        case B_DIV: { return x / y; }
+        case B_MAX: { return max(x, y); }
+        case B_MIN: { return min(x, y); }
+        default: { return select(0.0, 1.0, x >= y); }
+    }
 }
 
 // out = unary(a)
@@ -130,39 +158,53 @@ fn unary_backward(@builtin(global_invocation_id) gid: vec3<u32>) {
     out[i] = b[i] * unary_derivative(p.op, a[i]);
 }
 
-// out = a (op) b, broadcasting through strides.
+// out = a (op) b, broadcasting through strides; PER_THREAD consecutive outputs per thread.
 @compute @workgroup_size(256)
 fn binary_forward(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let i = linear(gid);
-    if (i >= p.n) { return; }
-    var x: f32;
-    var y: f32;
+    let start = linear(gid) * PER_THREAD;
+    if (start >= p.n) { return; }
+    let end = min(start + PER_THREAD, p.n);
     if (p.contiguous == 1u) {
-        x = a[i];
-        y = b[i];
-    } else {
-        x = a[strided(i, p.sa)];
-        y = b[strided(i, p.sb)];
+        for (var i = start; i < end; i = i + 1u) {
+            out[i] = binary(p.op, a[i], b[i]);
+        }
+        return;
     }
-    var r: f32;
-    switch p.op {
-        case B_ADD: { r = x + y; }
-        case B_SUB: { r = x - y; }
-        case B_MUL: { r = x * y; }
-        case B_DIV: { r = x / y; }
-        case B_MAX: { r = max(x, y); }
-        case B_MIN: { r = min(x, y); }
-        default: { r = select(0.0, 1.0, x >= y); }
+    let last = p.rank - 1u;
+    let size = dim(p.shape, last);
+    let step_a = dim(p.sa, last);
+    let step_b = dim(p.sb, last);
+    var c = cursor(start);
+    for (var i = start; i < end; i = i + 1u) {
+        out[i] = binary(p.op, a[c.oa], b[c.ob]);
+        c.last = c.last + 1u;
+        c.oa = c.oa + step_a;
+        c.ob = c.ob + step_b;
+        if (c.last == size && i + 1u < end) {
+            c = cursor(i + 1u);
+        }
     }
-    out[i] = r;
 }
 
-// out[i] = a[strided(i)]: broadcast (stride 0), permute and transpose are all this one gather.
+// out[i] = alpha * a[strided(i)]: broadcast (stride 0), permute and transpose are all this one
+// gather; PER_THREAD consecutive outputs per thread.
 @compute @workgroup_size(256)
 fn strided_copy(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let i = linear(gid);
-    if (i >= p.n) { return; }
-    out[i] = p.alpha * a[strided(i, p.sa)];
+    let start = linear(gid) * PER_THREAD;
+    if (start >= p.n) { return; }
+    let end = min(start + PER_THREAD, p.n);
+    let last = p.rank - 1u;
+    let size = dim(p.shape, last);
+    let step_a = dim(p.sa, last);
+    var c = cursor(start);
+    for (var i = start; i < end; i = i + 1u) {
+        out[i] = p.alpha * a[c.oa];
+        c.last = c.last + 1u;
+        c.oa = c.oa + step_a;
+        if (c.last == size && i + 1u < end) {
+            c = cursor(i + 1u);
+        }
+    }
 }
 
 @compute @workgroup_size(256)

@@ -8,6 +8,8 @@ use crate::tensor::Tensor;
 
 /// Up to this many dimensions in broadcasting and strided kernels.
 pub const MAX_RANK: usize = 8;
+/// Consecutive outputs each thread of the strided kernels writes (PER_THREAD in the shader).
+const PER_THREAD: usize = 8;
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -202,6 +204,10 @@ fn set_strides(p: &mut Params, op: &'static str, out: &[usize], sa: &[usize], sb
         }
         dims.push((out[d], sa[d], sb[d]));
     }
+    if dims.is_empty() {
+        // A single element: one dimension of size 1 keeps the kernels' last-dimension logic simple.
+        dims.push((1, 0, 0));
+    }
     if dims.len() > MAX_RANK {
         return Err(Error::invalid(
             op,
@@ -222,7 +228,7 @@ fn binary_raw(a: &Tensor, b: &Tensor, op: Binary) -> Result<Tensor> {
     let name = "binary";
     let out_shape = broadcast_shape(name, a.shape(), b.shape())?;
     let out = Tensor::empty(a.gpu(), &out_shape)?;
-    let groups = grid_1d(out.numel(), WG);
+    let groups = grid_1d(out.numel().div_ceil(PER_THREAD), WG);
     let mut p = Params::new(out.numel(), op.code(), groups);
     if a.shape() != out_shape.as_slice() || b.shape() != out_shape.as_slice() {
         let sa = broadcast_strides(a.shape(), &out_shape);
@@ -236,7 +242,7 @@ fn binary_raw(a: &Tensor, b: &Tensor, op: Binary) -> Result<Tensor> {
 /// out[i] = alpha * x[strided(i)] for an output of `out_shape`.
 pub(crate) fn strided_copy(x: &Tensor, out_shape: &[usize], strides: &[usize], alpha: f32) -> Result<Tensor> {
     let out = Tensor::empty(x.gpu(), out_shape)?;
-    let groups = grid_1d(out.numel(), WG);
+    let groups = grid_1d(out.numel().div_ceil(PER_THREAD), WG);
     let mut p = Params::new(out.numel(), 0, groups);
     p.alpha = alpha;
     let zeros = vec![0; out_shape.len()];

@@ -16,11 +16,13 @@
 
 pub mod autograd;
 pub mod bench;
+pub mod clip;
 pub mod data;
 pub mod decisionnce;
 pub mod error;
 pub mod gpu;
 pub mod io;
+pub mod nn;
 pub mod ops;
 pub mod tensor;
 pub mod train;

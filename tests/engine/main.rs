@@ -3,6 +3,7 @@
 
 mod autograd;
 mod batchnorm;
+mod clip_model;
 mod common;
 mod conv;
 mod device;

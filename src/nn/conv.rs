@@ -1,0 +1,131 @@
+//! Conv2d and BatchNorm2d over NCHW tensors.
+
+use super::{Module, Weights, join};
+use crate::error::{Error, Result};
+use crate::ops::{BatchNormOptions, Conv2dOptions};
+use crate::tensor::Tensor;
+use std::sync::atomic::{AtomicI64, Ordering};
+
+/// A square-kernel convolution with weight [out, in, k, k] and an optional bias [out].
+pub struct Conv2d {
+    name: String,
+    pub weight: Tensor,
+    pub bias: Option<Tensor>,
+    pub opts: Conv2dOptions,
+}
+
+impl Conv2d {
+    /// Takes `name.weight` [outputs, inputs, kernel, kernel] (and `name.bias`).
+    #[allow(clippy::too_many_arguments)]
+    pub fn load(
+        w: &mut dyn Weights,
+        name: &str,
+        inputs: usize,
+        outputs: usize,
+        kernel: usize,
+        opts: Conv2dOptions,
+        bias: bool,
+    ) -> Result<Self> {
+        let weight = w.parameter(&join(name, "weight"), &[outputs, inputs, kernel, kernel])?;
+        let bias = if bias { Some(w.parameter(&join(name, "bias"), &[outputs])?) } else { None };
+        Ok(Self { name: name.to_string(), weight, bias, opts })
+    }
+
+    pub fn out_channels(&self) -> usize {
+        self.weight.shape()[0]
+    }
+
+    /// x [N, in, H, W] -> [N, out, H', W'].
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        x.conv2d(&self.weight, self.bias.as_ref(), self.opts).map_err(|e| context(&self.name, e))
+    }
+}
+
+impl Module for Conv2d {
+    fn parameters(&self) -> Vec<(String, Tensor)> {
+        let mut out = vec![(join(&self.name, "weight"), self.weight.clone())];
+        if let Some(b) = &self.bias {
+            out.push((join(&self.name, "bias"), b.clone()));
+        }
+        out
+    }
+}
+
+/// Prefixes a shape error with the layer it happened in.
+fn context(layer: &str, e: Error) -> Error {
+    match e {
+        Error::Shape { op, detail } => Error::Shape { op, detail: format!("{layer}: {detail}") },
+        Error::Invalid { op, detail } => Error::Invalid { op, detail: format!("{layer}: {detail}") },
+        other => other,
+    }
+}
+
+/// Batch normalisation over channels with affine parameters and running statistics, PyTorch's
+/// defaults (momentum 0.1, eps 1e-5). In train mode it normalises with the batch statistics and
+/// updates the running ones on the device; in eval mode it uses the running ones.
+pub struct BatchNorm2d {
+    name: String,
+    pub weight: Tensor,
+    pub bias: Tensor,
+    pub running_mean: Tensor,
+    pub running_var: Tensor,
+    /// Train-mode forwards seen, as PyTorch counts them (saved, never used: momentum is fixed).
+    num_batches_tracked: AtomicI64,
+    pub training: bool,
+}
+
+impl BatchNorm2d {
+    /// Takes `name.{weight,bias,running_mean,running_var}` [channels] (and
+    /// `name.num_batches_tracked` when the checkpoint has it). Starts in eval mode.
+    pub fn load(w: &mut dyn Weights, name: &str, channels: usize) -> Result<Self> {
+        let weight = w.parameter(&join(name, "weight"), &[channels])?;
+        let bias = w.parameter(&join(name, "bias"), &[channels])?;
+        let running_mean = w.buffer(&join(name, "running_mean"), &[channels])?;
+        let running_var = w.buffer(&join(name, "running_var"), &[channels])?;
+        let tracked = w.counter(&join(name, "num_batches_tracked"))?.unwrap_or(0);
+        Ok(Self {
+            name: name.to_string(),
+            weight,
+            bias,
+            running_mean,
+            running_var,
+            num_batches_tracked: AtomicI64::new(tracked),
+            training: false,
+        })
+    }
+
+    pub fn options(&self) -> BatchNormOptions {
+        if self.training { BatchNormOptions::default() } else { BatchNormOptions::eval() }
+    }
+
+    /// x [N, C, H, W] -> same shape.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = x
+            .batch_norm(
+                &self.weight,
+                &self.bias,
+                Some((&self.running_mean, &self.running_var)),
+                self.options(),
+            )
+            .map_err(|e| context(&self.name, e))?;
+        if self.training {
+            self.num_batches_tracked.fetch_add(1, Ordering::Relaxed);
+        }
+        Ok(y)
+    }
+}
+
+impl Module for BatchNorm2d {
+    fn parameters(&self) -> Vec<(String, Tensor)> {
+        vec![(join(&self.name, "weight"), self.weight.clone()), (join(&self.name, "bias"), self.bias.clone())]
+    }
+    fn buffers(&self) -> Vec<(String, Tensor)> {
+        vec![
+            (join(&self.name, "running_mean"), self.running_mean.clone()),
+            (join(&self.name, "running_var"), self.running_var.clone()),
+        ]
+    }
+    fn counters(&self) -> Vec<(String, i64)> {
+        vec![(join(&self.name, "num_batches_tracked"), self.num_batches_tracked.load(Ordering::Relaxed))]
+    }
+}

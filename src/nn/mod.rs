@@ -1,0 +1,45 @@
+//! Layers built from ops. Each layer holds its parameters as tensors under CLIP's (PyTorch's) key
+//! names and lists them with their full dotted names, so a model's state dict is the
+//! concatenation of its layers' lists and loading is one lookup per name.
+
+mod conv;
+mod linear;
+
+pub use conv::{BatchNorm2d, Conv2d};
+pub use linear::Linear;
+
+use crate::error::Result;
+use crate::tensor::Tensor;
+
+/// Where layers get their tensors: by full dotted name and the shape the layer expects. An
+/// implementation errors with the name when a tensor is missing or has another shape.
+pub trait Weights {
+    /// A trainable parameter (a leaf that requires a gradient).
+    fn parameter(&mut self, name: &str, shape: &[usize]) -> Result<Tensor>;
+    /// A buffer: state that is saved but not trained (BatchNorm's running statistics).
+    fn buffer(&mut self, name: &str, shape: &[usize]) -> Result<Tensor>;
+    /// An integer counter that checkpoints may hold (BatchNorm's `num_batches_tracked`); `None`
+    /// when absent.
+    fn counter(&mut self, _name: &str) -> Result<Option<i64>> {
+        Ok(None)
+    }
+}
+
+/// What a layer or model holds, by full dotted name.
+pub trait Module {
+    /// The trainable parameters.
+    fn parameters(&self) -> Vec<(String, Tensor)>;
+    /// The buffers (saved, not trained).
+    fn buffers(&self) -> Vec<(String, Tensor)> {
+        Vec::new()
+    }
+    /// Integer counters (saved, not trained).
+    fn counters(&self) -> Vec<(String, i64)> {
+        Vec::new()
+    }
+}
+
+/// `prefix.name`, or `name` when the prefix is empty.
+pub fn join(prefix: &str, name: &str) -> String {
+    if prefix.is_empty() { name.to_string() } else { format!("{prefix}.{name}") }
+}

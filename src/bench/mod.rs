@@ -29,6 +29,8 @@ pub struct BenchResult {
     pub bytes: Option<f64>,
     pub adapter: String,
     pub timing: Timing,
+    /// Items processed per run and what they are (images, sequences), for an items/s rate.
+    pub items: Option<(f64, &'static str)>,
 }
 
 impl BenchResult {
@@ -37,6 +39,14 @@ impl BenchResult {
     }
     pub fn gbps(&self) -> Option<f64> {
         self.bytes.map(|b| b / (self.median_ms * 1e-3) / 1e9)
+    }
+    /// Items per second at the median time, and what the items are.
+    pub fn rate(&self) -> Option<(f64, &'static str)> {
+        self.items.map(|(n, what)| (n / (self.median_ms * 1e-3), what))
+    }
+    /// The same result counting `n` `what`s per run.
+    pub fn with_items(self, n: usize, what: &'static str) -> Self {
+        Self { items: Some((n as f64, what)), ..self }
     }
 
     /// The `--json` line: kernel, shape, median_ms, gflops or gbps, adapter, and how it was timed.
@@ -56,6 +66,9 @@ impl BenchResult {
         if let Some(g) = self.gbps() {
             v["gbps"] = serde_json::json!(g);
         }
+        if let Some((r, what)) = self.rate() {
+            v[format!("{what}_per_s")] = serde_json::json!(r);
+        }
         v.to_string()
     }
 
@@ -65,6 +78,10 @@ impl BenchResult {
             (Some(g), _) => format!("{g:9.2} GFLOP/s"),
             (None, Some(b)) => format!("{b:9.2} GB/s"),
             _ => String::new(),
+        };
+        let rate = match self.rate() {
+            Some((r, what)) => format!("{rate}  {r:9.2} {what}/s"),
+            None => rate,
         };
         format!(
             "{:<24} {:<28} median {:>10.3} ms  min {:>10.3} ms  {rate}  ({} runs, {})",
@@ -142,9 +159,11 @@ pub fn measure(
         bytes,
         adapter: gpu.adapter_info().name.clone(),
         timing,
+        items: None,
     })
 }
 
+pub mod clip;
 pub mod conv;
 pub mod kernels;
 pub mod loader;

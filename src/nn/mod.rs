@@ -4,9 +4,11 @@
 
 mod conv;
 mod linear;
+mod random;
 
 pub use conv::{BatchNorm2d, Conv2d};
 pub use linear::Linear;
+pub use random::RandomWeights;
 
 use crate::error::Result;
 use crate::tensor::Tensor;

@@ -1,6 +1,7 @@
 //! `decisionnce bench`: kernel benchmarks on the chosen adapter.
 
 use clap::{Args, Subcommand};
+use decisionnce::bench::clip::{self as clip_bench, ClipShape};
 use decisionnce::bench::{BenchConfig, BenchResult, conv, kernels, objective};
 use decisionnce::decisionnce::Variant;
 use decisionnce::ops::{BatchNormKernel, Conv2dKernel, MatmulKernel, MatmulOptions};
@@ -125,6 +126,22 @@ enum What {
         kernel: usize,
         #[arg(long)]
         backward: bool,
+    },
+    /// CLIP's encoders with random weights: images/s of the vision tower (eval-mode forward,
+    /// or train-mode forward + backward) and sequences/s of the text tower.
+    Clip {
+        /// tiny (the test fixture's shape) or rn50.
+        #[arg(long, default_value = "tiny", value_parser = ClipShape::parse)]
+        model: ClipShape,
+        /// Images (and text sequences) per run.
+        #[arg(long, default_value_t = 2)]
+        batch: usize,
+        /// Time forward and backward to every parameter.
+        #[arg(long)]
+        backward: bool,
+        /// Which tower: vision, text or both.
+        #[arg(long, default_value = "both")]
+        tower: String,
     },
     /// Host cost per recorded dispatch; one submit for many dispatches against one each.
     Dispatch {
@@ -277,6 +294,28 @@ pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
             };
             for (s, k) in shapes {
                 print(&conv::avgpool(&gpu, s, k, backward, cfg)?, args.json);
+            }
+        }
+        What::Clip { model, batch, backward, tower } => {
+            let (vision, text) = match tower.as_str() {
+                "vision" => (true, false),
+                "text" => (false, true),
+                "both" => (true, true),
+                other => {
+                    return Err(Error::Invalid {
+                        op: "bench clip",
+                        detail: format!("unknown tower '{other}': expected vision, text or both"),
+                    });
+                }
+            };
+            if batch == 0 {
+                return Err(Error::Invalid { op: "bench clip", detail: "--batch must be at least 1".into() });
+            }
+            if vision {
+                print(&clip_bench::vision(&gpu, model, batch, backward, cfg)?, args.json);
+            }
+            if text {
+                print(&clip_bench::text(&gpu, model, batch, backward, cfg)?, args.json);
             }
         }
         What::Dispatch { count } => {

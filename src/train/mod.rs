@@ -1,6 +1,7 @@
 //! Training: the optimizer and learning-rate schedule (the training loop builds on these).
 
 pub mod checkpoint;
+pub mod gradcache;
 pub mod optim;
 pub mod schedule;
 

@@ -7,6 +7,7 @@ mod common;
 mod conv;
 mod device;
 mod elementwise;
+mod gradcache;
 mod infonce;
 mod matmul;
 mod optim;

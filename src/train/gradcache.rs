@@ -1,0 +1,89 @@
+//! Gradient caching: the full-batch contrastive gradient (every other segment of the batch as a
+//! negative) at the memory of one micro-batch.
+//!
+//! 1. Embed every micro-batch with the tape off (no activations kept).
+//! 2. Compute the full-batch objective on the concatenated embeddings, made leaves, and
+//!    back-propagate it to them: the gradient of the loss with respect to every embedding.
+//! 3. Re-run each micro-batch with the tape on and back-propagate its slice of those cached
+//!    embedding gradients into the encoders' parameters, where they accumulate.
+//!
+//! The result equals the direct full-batch gradient whenever a micro-batch's embeddings do not
+//! depend on the other micro-batches. BatchNorm in train mode breaks that on purpose: its
+//! statistics are per micro-batch, as they are per GPU in the official 4-GPU run. The embed
+//! function is called twice per micro-batch, so it must be deterministic (augmentation drawn
+//! beforehand, not inside it).
+
+use crate::autograd::no_grad;
+use crate::error::{Error, Result};
+use crate::tensor::Tensor;
+
+/// One micro-batch's embeddings: visual [m, F, D] and text [m, D].
+pub struct Embeddings {
+    pub visual: Tensor,
+    pub text: Tensor,
+}
+
+/// Runs one gradient-cached step over `micro_batches` micro-batches and returns the full-batch
+/// loss (off the tape). `embed(i)` encodes micro-batch i; `objective(visual, text)` maps the
+/// full-batch embeddings [B, F, D] and [B, D] to the scalar loss. Afterwards every parameter the
+/// encoders used holds the full-batch gradient in `grad()` (added to what was there).
+pub fn backward(
+    micro_batches: usize,
+    mut embed: impl FnMut(usize) -> Result<Embeddings>,
+    objective: impl FnOnce(&Tensor, &Tensor) -> Result<Tensor>,
+) -> Result<Tensor> {
+    if micro_batches == 0 {
+        return Err(Error::invalid("gradient cache", "needs at least one micro-batch"));
+    }
+    let mut visual = Vec::with_capacity(micro_batches);
+    let mut text = Vec::with_capacity(micro_batches);
+    {
+        let _tape_off = no_grad();
+        for i in 0..micro_batches {
+            let e = embed(i)?;
+            if e.visual.shape()[0] != e.text.shape().first().copied().unwrap_or(0) {
+                return Err(Error::shape(
+                    "gradient cache",
+                    format!(
+                        "micro-batch {i}: visual {:?} and text {:?} differ in batch size",
+                        e.visual.shape(),
+                        e.text.shape()
+                    ),
+                ));
+            }
+            visual.push(e.visual);
+            text.push(e.text);
+        }
+    }
+    let sizes: Vec<usize> = visual.iter().map(|v| v.shape()[0]).collect();
+    let all_visual = Tensor::cat(&visual.iter().collect::<Vec<_>>(), 0)?.requires_grad_();
+    let all_text = Tensor::cat(&text.iter().collect::<Vec<_>>(), 0)?.requires_grad_();
+    drop((visual, text));
+    let loss = objective(&all_visual, &all_text)?;
+    loss.backward()?;
+    let (grad_visual, grad_text) = match (all_visual.grad(), all_text.grad()) {
+        (Some(v), Some(t)) => (v, t),
+        _ => return Err(Error::Autograd("the objective did not depend on both embeddings".into())),
+    };
+    let mut start = 0;
+    for (i, &m) in sizes.iter().enumerate() {
+        let e = embed(i)?;
+        if e.visual.shape()[0] != m {
+            return Err(Error::shape(
+                "gradient cache",
+                format!(
+                    "micro-batch {i} gave {} rows on the second pass, {m} on the first: embed must be deterministic",
+                    e.visual.shape()[0]
+                ),
+            ));
+        }
+        if e.visual.requires_grad() {
+            e.visual.backward_with(&grad_visual.narrow(0, start, m)?)?;
+        }
+        if e.text.requires_grad() {
+            e.text.backward_with(&grad_text.narrow(0, start, m)?)?;
+        }
+        start += m;
+    }
+    Ok(loss.detach())
+}

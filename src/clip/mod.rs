@@ -1,0 +1,30 @@
+//! CLIP: checkpoints, configuration, tokenizer and image preprocessing.
+//!
+//! Everything here runs on the host. A state dict is read once ([`StateDict::load`], from
+//! safetensors or a PyTorch `.pth`), the configuration is read off its shapes
+//! ([`ClipConfig::from_state_dict`]), and the encoders take their tensors out of it by CLIP's key
+//! names ([`StateDict::take`], [`StateDict::upload`]).
+//!
+//! ```no_run
+//! use decisionnce::clip::{ClipConfig, StateDict, Tokenizer};
+//! let sd = StateDict::load("DecisionNCE-T.pth")?;
+//! let cfg = ClipConfig::from_state_dict(&sd)?;
+//! cfg.check(&sd)?;
+//! let ids = Tokenizer::new()?.encode("put the spoon in the bowl", false)?;
+//! assert_eq!(ids.len(), cfg.text.context_length);
+//! # Ok::<(), decisionnce::Error>(())
+//! ```
+
+pub mod checkpoint;
+pub mod config;
+pub mod pickle;
+pub mod preprocess;
+pub mod text;
+#[rustfmt::skip]
+mod text_tables;
+pub mod tokenizer;
+
+pub use checkpoint::{DType, Format, HostTensor, StateDict};
+pub use config::{ClipConfig, TensorSpec, TextConfig, VisionConfig};
+pub use preprocess::{CLIP_MEAN, CLIP_STD, preprocess, preprocess_file};
+pub use tokenizer::Tokenizer;

@@ -559,7 +559,13 @@ fn materialize(t: &TensorRef, raw: &[u8], big_endian: bool) -> std::result::Resu
         }
     }
     let offset = to_usize(t.offset)?;
-    let stride: Vec<usize> = t.stride.iter().map(|&v| to_usize(v)).collect::<std::result::Result<_, _>>()?;
+    // A dimension of size 1 never steps, whatever its stride says.
+    let stride: Vec<usize> = t
+        .stride
+        .iter()
+        .zip(&shape)
+        .map(|(&v, &n)| if n == 1 { Ok(0) } else { to_usize(v) })
+        .collect::<std::result::Result<_, _>>()?;
     let mut contiguous = vec![1usize; shape.len()];
     for d in (0..shape.len().saturating_sub(1)).rev() {
         contiguous[d] = contiguous[d + 1] * shape[d + 1];

@@ -3,7 +3,57 @@
 
 use super::checkpoint::StateDict;
 use crate::{Error, Result};
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
+
+/// What configuration inference reads: tensor names and shapes, and a name for errors.
+pub trait ShapeSource {
+    fn source(&self) -> &str;
+    fn shape(&self, name: &str) -> Option<&[usize]>;
+    fn names(&self) -> Box<dyn Iterator<Item = &str> + '_>;
+    fn contains(&self, name: &str) -> bool {
+        self.shape(name).is_some()
+    }
+}
+
+impl ShapeSource for StateDict {
+    fn source(&self) -> &str {
+        StateDict::source(self)
+    }
+    fn shape(&self, name: &str) -> Option<&[usize]> {
+        StateDict::shape(self, name)
+    }
+    fn names(&self) -> Box<dyn Iterator<Item = &str> + '_> {
+        Box::new(StateDict::names(self))
+    }
+}
+
+/// Tensor shapes without values (e.g. a configuration's [`ClipConfig::tensors`]).
+#[derive(Clone, Debug, Default)]
+pub struct Shapes {
+    pub source: String,
+    pub shapes: BTreeMap<String, Vec<usize>>,
+}
+
+impl Shapes {
+    pub fn from_specs(source: &str, specs: &[TensorSpec]) -> Self {
+        Shapes {
+            source: source.into(),
+            shapes: specs.iter().map(|s| (s.name.clone(), s.shape.clone())).collect(),
+        }
+    }
+}
+
+impl ShapeSource for Shapes {
+    fn source(&self) -> &str {
+        &self.source
+    }
+    fn shape(&self, name: &str) -> Option<&[usize]> {
+        self.shapes.get(name).map(Vec::as_slice)
+    }
+    fn names(&self) -> Box<dyn Iterator<Item = &str> + '_> {
+        Box::new(self.shapes.keys().map(String::as_str))
+    }
+}
 
 const OP: &str = "clip config";
 
@@ -51,13 +101,13 @@ pub struct TensorSpec {
     pub optional: bool,
 }
 
-fn shape_of<'a>(sd: &'a StateDict, name: &str, what: &str) -> Result<&'a [usize]> {
+fn shape_of<'a>(sd: &'a dyn ShapeSource, name: &str, what: &str) -> Result<&'a [usize]> {
     sd.shape(name).ok_or_else(|| {
         Error::invalid(OP, format!("{}: missing tensor '{name}', needed for {what}", sd.source()))
     })
 }
 
-fn dim(sd: &StateDict, name: &str, shape: &[usize], rank: usize, axis: usize) -> Result<usize> {
+fn dim(sd: &dyn ShapeSource, name: &str, shape: &[usize], rank: usize, axis: usize) -> Result<usize> {
     if shape.len() != rank {
         return Err(Error::shape(
             OP,
@@ -68,7 +118,7 @@ fn dim(sd: &StateDict, name: &str, shape: &[usize], rank: usize, axis: usize) ->
 }
 
 /// The distinct block indices `prefix<i>.` in the state dict's keys; they must be 0..n.
-fn count_blocks(sd: &StateDict, prefix: &str) -> Result<usize> {
+fn count_blocks(sd: &dyn ShapeSource, prefix: &str) -> Result<usize> {
     let mut seen = BTreeSet::new();
     for name in sd.names() {
         if let Some(rest) = name.strip_prefix(prefix) {
@@ -95,7 +145,7 @@ fn count_blocks(sd: &StateDict, prefix: &str) -> Result<usize> {
 
 impl VisionConfig {
     /// Reads the vision tower's configuration from `visual.*` shapes.
-    pub fn from_state_dict(sd: &StateDict) -> Result<Self> {
+    pub fn from_state_dict(sd: &dyn ShapeSource) -> Result<Self> {
         if sd.contains("visual.proj") || sd.contains("visual.class_embedding") {
             return Err(Error::invalid(
                 OP,
@@ -224,7 +274,7 @@ fn conv_bn(out: &mut Vec<TensorSpec>, conv: &str, bn: &str, shape: [usize; 4]) {
 impl TextConfig {
     /// Reads the text tower's configuration from the token embedding, positional embedding,
     /// final LayerNorm and the `transformer.resblocks.*` keys.
-    pub fn from_state_dict(sd: &StateDict) -> Result<Self> {
+    pub fn from_state_dict(sd: &dyn ShapeSource) -> Result<Self> {
         let name = "positional_embedding";
         let context_length = dim(sd, name, shape_of(sd, name, "the context length")?, 2, 0)?;
         let name = "token_embedding.weight";
@@ -277,7 +327,7 @@ impl TextConfig {
 
 impl ClipConfig {
     /// Reads the whole configuration, as CLIP's `build_model` does.
-    pub fn from_state_dict(sd: &StateDict) -> Result<Self> {
+    pub fn from_state_dict(sd: &dyn ShapeSource) -> Result<Self> {
         let vision = VisionConfig::from_state_dict(sd)?;
         let text = TextConfig::from_state_dict(sd)?;
         let name = "text_projection";
@@ -341,7 +391,7 @@ impl ClipConfig {
 
     /// Checks that the state dict holds every tensor of this model with the right shape; the error
     /// names the missing and mis-shaped ones.
-    pub fn check(&self, sd: &StateDict) -> Result<()> {
+    pub fn check(&self, sd: &dyn ShapeSource) -> Result<()> {
         let mut missing = Vec::new();
         let mut wrong = Vec::new();
         for spec in self.tensors() {

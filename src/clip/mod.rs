@@ -25,6 +25,6 @@ mod text_tables;
 pub mod tokenizer;
 
 pub use checkpoint::{DType, Format, HostTensor, StateDict};
-pub use config::{ClipConfig, TensorSpec, TextConfig, VisionConfig};
+pub use config::{ClipConfig, ShapeSource, Shapes, TensorSpec, TextConfig, VisionConfig};
 pub use preprocess::{CLIP_MEAN, CLIP_STD, preprocess, preprocess_file};
 pub use tokenizer::Tokenizer;

@@ -793,6 +793,13 @@ impl<'a> Machine<'a> {
 
     /// Calls a known rebuild function, or records an opaque instance of an unknown class.
     fn reduce(&mut self, func: Id, args: Id) -> Result<Obj> {
+        self.reduce_at(func, args, 0)
+    }
+
+    fn reduce_at(&mut self, func: Id, args: Id, depth: usize) -> Result<Obj> {
+        if depth > 4 {
+            return Err(self.err("tensor rebuild functions nested too deeply"));
+        }
         let g = match &self.objs[func] {
             Obj::Global(g) => g.clone(),
             _ => return Err(self.err(format!("cannot call {}", self.describe(func)))),
@@ -851,7 +858,7 @@ impl<'a> Machine<'a> {
                 if a.len() < 3 {
                     return Err(self.err("_rebuild_from_type_v2 takes 4 arguments"));
                 }
-                self.reduce(a[0], a[2])
+                self.reduce_at(a[0], a[2], depth + 1)
             }
             Global::StorageType(_) | Global::UntypedStorage | Global::Dtype(_) => {
                 Err(self.err(format!("cannot call {g:?}")))

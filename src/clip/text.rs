@@ -3,7 +3,7 @@
 //! `basic_clean` is `ftfy.fix_text`, then `html.unescape` twice, then `strip`. Of ftfy this keeps
 //! the deterministic character fixes that change ordinary text: Latin ligatures (`ﬁ` -> `fi`),
 //! halfwidth/fullwidth forms (`Ａ` -> `A`, ideographic space -> space), curly quotes to straight
-//! ones (`’` -> `'`), removal of unwanted control characters, and NFC normalisation. It leaves out
+//! ones (`’` -> `'`), removal of ANSI terminal escapes and unwanted control characters, and NFC normalisation. It leaves out
 //! ftfy's heuristic repairs (mojibake such as `cafÃ©`, C1 controls read as Windows-1252, ANSI
 //! terminal escapes, its own extra HTML unescaping), so text that needs those cleans differently.
 
@@ -43,12 +43,15 @@ pub fn fix_text(text: &str) -> String {
         }
         let out: String = out
             .chars()
-            .filter_map(|c| match c {
-                '\u{2bc}' | '\u{2018}'..='\u{201b}' => Some('\''),
-                '\u{201c}'..='\u{201f}' => Some('"'),
-                c if CONTROL_CHARS.binary_search(&c).is_ok() => None,
-                c => Some(c),
+            .map(|c| match c {
+                '\u{2bc}' | '\u{2018}'..='\u{201b}' => '\'',
+                '\u{201c}'..='\u{201f}' => '"',
+                c => c,
             })
+            .collect();
+        let out: String = remove_terminal_escapes(&out)
+            .chars()
+            .filter(|c| CONTROL_CHARS.binary_search(c).is_err())
             .collect();
         let mut n = NormalizedString::from(out.as_str());
         let out = match NFC.normalize(&mut n) {
@@ -61,6 +64,33 @@ pub fn fix_text(text: &str) -> String {
         text = out;
     }
     text
+}
+
+/// ftfy's `remove_terminal_escapes`: ANSI sequences `ESC [ (digits|;)* letter` (ASCII digits).
+fn remove_terminal_escapes(s: &str) -> String {
+    if !s.contains('\x1b') {
+        return s.to_string();
+    }
+    let mut out = String::with_capacity(s.len());
+    let mut rest = s;
+    while let Some(at) = rest.find('\x1b') {
+        out.push_str(&rest[..at]);
+        let after = &rest[at + 1..];
+        let params = after
+            .strip_prefix('[')
+            .map(|p| p.bytes().take_while(|b| b.is_ascii_digit() || *b == b';').count());
+        match params {
+            Some(n) if after.as_bytes().get(1 + n).is_some_and(|b| b.is_ascii_alphabetic()) => {
+                rest = &after[n + 2..];
+            }
+            _ => {
+                out.push('\x1b');
+                rest = after;
+            }
+        }
+    }
+    out.push_str(rest);
+    out
 }
 
 /// Python's `html.unescape`: named references (HTML5's list, the longest known prefix for names
@@ -189,5 +219,6 @@ mod tests {
         assert_eq!(clean("cafe\u{301}"), "caf\u{e9}");
         assert_eq!(clean("a\u{1c}b\u{7}c"), "abc");
         assert_eq!(clean(""), "");
+        assert_eq!(clean("a\x1b[31mred\x1b[0m \x1b[x \x1b[?"), "ared [?");
     }
 }

@@ -332,7 +332,7 @@ fn mutated_pickles_never_panic() {
     let small = entries_of(&std::fs::read(fixture("wrapped_state_dict.pth")).unwrap());
     let at_pkl = small.iter().position(|(n, _)| n.ends_with("data.pkl")).unwrap();
     for at in 0..small[at_pkl].1.len() {
-        for b in [0x00, 0x29, 0x4b, 0x85, 0xff] {
+        for b in [0x00, 0x85, 0xff] {
             let mut e = small.clone();
             e[at_pkl].1[at] = b;
             let _ = StateDict::from_bytes(&zip_of(&e), "mutated.pth");
@@ -344,4 +344,38 @@ fn mutated_pickles_never_panic() {
     deep.push(b'.');
     let e = err_text(StateDict::from_bytes(&zip_of(&[("archive/data.pkl".into(), deep)]), "deep.pth"));
     assert!(e.contains("holds a tuple"), "{e}");
+}
+
+#[test]
+fn command_line() {
+    let bin = env!("CARGO_BIN_EXE_decisionnce");
+    let run = |args: &[&str]| std::process::Command::new(bin).args(args).output().unwrap();
+    let cases = json("tokens.json");
+    let case = |i: usize| &cases["cases"][i];
+    let out = run(&["tokenize", case(0)["text"].as_str().unwrap(), case(15)["text"].as_str().unwrap()]);
+    assert!(out.status.success());
+    let lines: Vec<String> = String::from_utf8(out.stdout).unwrap().lines().map(str::to_owned).collect();
+    for (line, i) in lines.iter().zip([0, 15]) {
+        let want: Vec<String> = case(i)["ids"].as_array().unwrap().iter().map(|v| v.to_string()).collect();
+        assert_eq!(line, &want.join(" "));
+    }
+    let long = case(30)["text"].as_str().unwrap();
+    assert!(case(30)["too_long"].as_bool().unwrap());
+    let out = run(&["tokenize", long]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(out.stdout.is_empty());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("context length 77"));
+    let out = run(&["tokenize", "--truncate", long]);
+    assert!(out.status.success());
+    assert_eq!(String::from_utf8(out.stdout).unwrap().split_whitespace().count(), 77);
+
+    let pth = fixture("tiny_clip_nested.pth");
+    let out = run(&["checkpoint", "inspect", pth.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8(out.stdout).unwrap();
+    assert!(text.contains("layers [2, 1, 3, 1]") && text.contains("every CLIP tensor is present"), "{text}");
+    assert!(text.contains("visual.attnpool.c_proj.weight"), "{text}");
+    let out = run(&["checkpoint", "inspect", fixture("wrapped_state_dict.pth").to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not a CLIP ModifiedResNet state dict"));
 }

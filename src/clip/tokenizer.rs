@@ -166,7 +166,7 @@ impl Tokenizer {
             let dots = if text.chars().count() > 40 { "..." } else { "" };
             return Err(tok_err(format!(
                 "'{shown}{dots}' is {n} tokens with start and end, more than the context length {ctx} \
-                 (ask for truncation to cut it)"
+                 (truncation, --truncate on the command line, cuts it)"
             )));
         }
         let mut ids = Vec::with_capacity(ctx);

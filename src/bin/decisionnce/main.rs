@@ -1,7 +1,9 @@
 //! The `decisionnce` command.
 
 mod bench;
+mod checkpoint;
 mod info;
+mod tokenize;
 
 use clap::{Parser, Subcommand};
 use decisionnce::{AdapterChoice, Gpu};
@@ -23,6 +25,10 @@ enum Command {
     Info,
     /// Benchmark kernels (median time and GFLOP/s or GB/s).
     Bench(bench::BenchArgs),
+    /// CLIP token ids of texts: one line of space-separated ids per text.
+    Tokenize(tokenize::TokenizeArgs),
+    /// Inspect or convert a CLIP checkpoint (.pth or .safetensors).
+    Checkpoint(checkpoint::CheckpointArgs),
 }
 
 /// Opens the device, printing the one line that says when `auto` fell back to software.
@@ -52,6 +58,8 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Info => info::run(cli.adapter),
         Command::Bench(args) => bench::run(cli.adapter, args),
+        Command::Tokenize(args) => tokenize::run(args),
+        Command::Checkpoint(args) => checkpoint::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -232,7 +232,7 @@ def write_images():
     Image.fromarray(np.concatenate([rgb, alpha], -1), "RGBA").save(os.path.join(OUT, "image_rgba.png"))
 
     out = {}
-    for name, sizes in [("rgb", [64, 16, 23, 30]), ("gray", [20, 48]), ("rgba", [16, 40])]:
+    for name, sizes in [("rgb", [64, 16, 23, 30]), ("gray", [20, 48]), ("rgba", [16, 40, 23])]:
         img = Image.open(os.path.join(OUT, f"image_{name}.png"))
         for s in sizes:
             out[f"{name}_{s}"] = image_transform(s, is_train=False)(img).contiguous()

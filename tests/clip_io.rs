@@ -301,7 +301,7 @@ fn preprocessing_matches_open_clip() {
     // reciprocal, say): a few ulps of values below 2.2. On this fixture the results are bit-equal.
     // 1e-5 allows the ulps and is far below one 8-bit level after normalisation (1/255/0.27 = 0.0146).
     let want = StateDict::load(fixture("pixels.safetensors")).unwrap();
-    assert_eq!(want.len(), 8);
+    assert_eq!(want.len(), 9);
     for (key, t) in want.iter() {
         let (name, size) = key.rsplit_once('_').unwrap();
         let size: usize = size.parse().unwrap();

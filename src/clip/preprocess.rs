@@ -3,12 +3,16 @@
 //! normalise with CLIP's mean and std. The result is f32 [3, H, W].
 //!
 //! The resize reproduces Pillow's `Image.resize(..., BICUBIC)` to the bit: its separable two-pass
-//! convolution (horizontal first), its support widened by the scale factor when downscaling (the
-//! antialiasing torchvision gets from PIL), its 22-bit fixed-point weights and its rounding to
+//! convolution (horizontal pass first), its support widened by the scale factor when downscaling
+//! (the antialiasing torchvision gets from PIL), its 22-bit fixed-point weights and its rounding to
 //! 8 bits after each pass. Images with alpha are resized premultiplied and the alpha is then
-//! dropped, as PIL does for RGBA. What can still differ from PIL is decoding itself: JPEG decoders
-//! differ by a level or so per pixel, 16-bit PNGs are reduced to 8 bits by rounding, and palette
-//! PNGs (which PIL resizes with nearest-neighbour sampling) are expanded and resized bicubically.
+//! dropped, as PIL does for RGBA and LA. Checked against Pillow 13 on random images: landscape and
+//! square images (the shorter side is the height, so both axes scale alike) match bit for bit.
+//! Pillow 13 runs the vertical pass first for some images whose height shrinks more than their
+//! width; for portrait images that changes some pixels (by one level or, on noise, more) and is
+//! not reproduced here. What else can differ from PIL is decoding: JPEG decoders differ by a level
+//! or so per pixel, 16-bit PNGs are reduced to 8 bits by rounding, and palette PNGs (which PIL
+//! resizes with nearest-neighbour sampling) are expanded and resized bicubically.
 
 use crate::{Error, Result};
 use image::DynamicImage;
@@ -82,7 +86,10 @@ pub fn preprocess(img: &DynamicImage, resolution: usize) -> Result<Vec<f32>> {
         other => (Pixels::new(w, h, 3, other.to_rgb8().into_raw())?, false),
     };
     let (nw, nh) = shorter_side_size(w, h, resolution);
-    let resized = if alpha {
+    // PIL returns an unchanged copy when the size is already right, before any premultiplication.
+    let resized = if (nw, nh) == (w, h) {
+        pixels
+    } else if alpha {
         unpremultiply(&resize_bicubic(&premultiply(&pixels), nw, nh))
     } else {
         resize_bicubic(&pixels, nw, nh)

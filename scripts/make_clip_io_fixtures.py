@@ -18,7 +18,9 @@ preprocessing (tests/clip_io.rs reads it with no Python).
   stored dtype, sum and first values.
 - tokens.json: open_clip's token ids for instructions with punctuation, numbers, apostrophes,
   unicode, HTML entities, odd whitespace and over-long text (open_clip truncates; `too_long` says
-  where clip.tokenize would refuse), plus CLIP's own handling of literal special tokens.
+  where clip.tokenize would refuse), plus CLIP's own handling of literal special tokens;
+  tokens_random.json: open_clip's BPE ids for 400 random mixtures of scripts, punctuation, emoji,
+  quotes, ligatures, entities and control characters (leaving out those ftfy repairs as mojibake).
 - image_{rgb,gray,rgba}.png and pixels.safetensors: small test images and open_clip's eval
   transform of them at several resolutions (upscaling, downscaling, no resize).
 
@@ -200,6 +202,37 @@ def clip_tokenizer():
     return tok
 
 
+RANDOM_POOLS = [
+    "abcdefghijklmnopqrstuvwxyz", "ABCDEFGHIJKLMNOPQRSTUVWXYZ", "0123456789", " \t\u00a0\u2003\u3000",
+    ".,;:!?'\"()[]{}-_/\\@#$%^&*+=<>|~`", "\u00e9\u00e8\u00ea\u00eb\u00e0\u00e2\u00e4\u00f4\u00f6\u00fb\u00fc\u00e7\u00f1\u00df\u00f8\u00e5\u00e6\u0153",
+    "\u00c9\u00c8\u00ca\u00cb\u00c0\u00c2\u00c4\u00d4\u00d6\u00db\u00dc\u00c7\u00d1\u00d8\u00c5\u00c6\u0152",
+    "\u03b1\u03b2\u03b3\u03b4\u03b5\u03c3\u03c2\u03a3\u038a\u03a5\u03a6\u039f", "\u0430\u0431\u0432\u0433\u0434\u0416\u0429\u042f",
+    "\u65e5\u672c\u8a9e\u4e2d\u6587\ud14c\uc2a4\ud2b8\u3072\u3089\u30ab\u30bf", "\U0001f916\U0001f44d\U0001f3fd\U0001f600\u2764\ufe0f\u200d\U0001f525",
+    "\u2018\u2019\u201c\u201d\u02bc", "\ufb01\ufb02\uff21\uff42\uff10\uff01", "\u0301\u0308\u0327",
+    "&amp;&lt;&gt;&quot;&#39;&#x41;&copy&nbsp;&notin;", "'s't're've'm'll'd", "\x07\x1b[1m\u200b\u200d\ufeff\u00ad",
+]
+
+
+def random_texts(n, seed=3):
+    """Random mixtures of the pools above, minus those ftfy would repair as mojibake (which the
+    Rust cleaning does not attempt)."""
+    import html
+    import random
+
+    import ftfy
+
+    rng = random.Random(seed)
+    out = []
+    while len(out) < n:
+        s = "".join(rng.choice(rng.choice(RANDOM_POOLS)) for _ in range(rng.randint(0, 40)))
+        no_repair = ftfy.fix_text(s, fix_encoding=False, unescape_html=False, fix_c1_controls=False,
+                                  restore_byte_a0=False, replace_lossy_sequences=False,
+                                  decode_inconsistent_utf8=False)
+        if ftfy.fix_text(s) == no_repair and "\n" not in s:
+            out.append(s)
+    return out
+
+
 def write_tokens():
     tok = SimpleTokenizer()
     assert tok.vocab_size == 49408
@@ -212,6 +245,9 @@ def write_tokens():
     specials = [{"text": t, "bpe": ctok.encode(t)} for t in CLIP_SPECIAL_TEXTS]
     with open(os.path.join(OUT, "tokens.json"), "w") as f:
         json.dump({"cases": cases, "clip_specials": specials}, f, ensure_ascii=True, indent=1)
+    rand = [{"text": t, "bpe": tok.encode(t)} for t in random_texts(400)]
+    with open(os.path.join(OUT, "tokens_random.json"), "w") as f:
+        json.dump(rand, f, ensure_ascii=True, separators=(",", ":"))
     print(f"{len(cases)} texts, {sum(c['too_long'] for c in cases)} too long")
 
 

@@ -279,6 +279,13 @@ fn tokenizer_matches_open_clip() {
         n += 1;
     }
     assert!(n >= 20);
+    // Random mixtures of scripts, emoji, quotes, ligatures, entities and control characters.
+    let random = json("tokens_random.json");
+    for c in random.as_array().unwrap() {
+        let text = c["text"].as_str().unwrap();
+        assert_eq!(tok.encode_text(text).unwrap(), ids(&c["bpe"]), "BPE of {text:?}");
+    }
+    assert_eq!(random.as_array().unwrap().len(), 400);
     // Literal special tokens in the text, as CLIP's own tokenizer treats them.
     for c in cases["clip_specials"].as_array().unwrap() {
         let text = c["text"].as_str().unwrap();

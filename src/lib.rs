@@ -16,6 +16,7 @@
 
 pub mod autograd;
 pub mod bench;
+pub mod clip;
 pub mod data;
 pub mod decisionnce;
 pub mod error;

@@ -6,17 +6,11 @@
 //! Files are written to a temporary name, flushed and renamed, so a crash mid-write never leaves a
 //! truncated checkpoint where the newest one is looked for.
 
+pub use crate::clip::checkpoint::HostTensor;
 use crate::error::{Error, Result};
 use crate::io::safetensors::{self, TensorFile};
 use std::io::Write;
 use std::path::{Path, PathBuf};
-
-/// A host copy of one named tensor.
-#[derive(Clone, Debug, PartialEq)]
-pub struct HostTensor {
-    pub shape: Vec<usize>,
-    pub data: Vec<f32>,
-}
 
 /// Metadata key under which the JSON training state is stored.
 pub const STATE_KEY: &str = "decisionnce.train_state";
@@ -85,7 +79,7 @@ pub fn load(path: &Path) -> Result<(Vec<(String, HostTensor)>, serde_json::Value
     let mut tensors = Vec::new();
     for name in file.names() {
         let (data, shape) = file.f32(&name)?;
-        tensors.push((name, HostTensor { shape, data }));
+        tensors.push((name, HostTensor::new(&shape, data)?));
     }
     Ok((tensors, state))
 }
@@ -99,7 +93,7 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("decisionnce-ckpt-test-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         assert!(latest(&dir).unwrap().is_none());
-        let t = HostTensor { shape: vec![2, 3], data: vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0] };
+        let t = HostTensor::new(&[2, 3], vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0]).unwrap();
         let state = serde_json::json!({"step": 7, "loader": {"epoch": 1, "batch": 3}});
         save(&dir, 7, &[("w".into(), t.clone())], &state).unwrap();
         save(&dir, 12, &[("w".into(), t.clone())], &serde_json::json!({"step": 12})).unwrap();

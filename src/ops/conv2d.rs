@@ -16,8 +16,8 @@
 use super::elementwise::{broadcast_strides, strided_copy};
 use super::matmul::{Problem, matmul_raw};
 use super::reduce::sum_axis_raw;
-use super::shader;
 use super::{MatmulKernel, MatmulOptions};
+use super::{shader, subgroup_lanes};
 use crate::error::{Error, Result};
 use crate::gpu::{Gpu, ShaderSource};
 use crate::tensor::Tensor;
@@ -228,23 +228,12 @@ impl Params {
     }
 }
 
-/// The subgroup width the `subgroup` kernels use on `gpu`, if they can run there.
-fn subgroup_lanes(gpu: &Gpu) -> Option<u32> {
-    gpu.fixed_subgroup_size().filter(|s| [4, 8, 16, 32].contains(s))
-}
-
 /// Register blocking of the `subgroup` kernels: RA row registers and NB vec4 column groups per
 /// lane. Overridable for tuning with DECISIONNCE_CONV_BLOCK=RA,NB.
 fn subgroup_block() -> (u32, u32) {
     static BLOCK: OnceLock<(u32, u32)> = OnceLock::new();
     *BLOCK.get_or_init(|| {
-        std::env::var("DECISIONNCE_CONV_BLOCK")
-            .ok()
-            .and_then(|v| {
-                let p: Vec<u32> = v.split(',').filter_map(|x| x.trim().parse().ok()).collect();
-                (p.len() == 2 && p[0] > 0 && p[1] > 0).then(|| (p[0], p[1]))
-            })
-            .unwrap_or((4, 1))
+        super::env_tuning::<2>("DECISIONNCE_CONV_BLOCK").map(|[ra, nb]| (ra, nb)).unwrap_or((4, 1))
     })
 }
 

@@ -54,6 +54,21 @@ pub fn all_shader_programs() -> Vec<ShaderSource> {
     out
 }
 
+/// The subgroup width the subgroup-shuffle kernels (matmul, conv2d) run with on `gpu`: fixed-width
+/// subgroups of 4 to 32 lanes, as CPU adapters have.
+pub(crate) fn subgroup_lanes(gpu: &crate::gpu::Gpu) -> Option<u32> {
+    gpu.fixed_subgroup_size().filter(|s| [4, 8, 16, 32].contains(s))
+}
+
+/// `N` positive integers from a comma-separated environment variable (kernel tuning overrides
+/// such as `DECISIONNCE_SUBGROUP_BLOCK=4,1`); `None` when unset or malformed.
+pub(crate) fn env_tuning<const N: usize>(var: &str) -> Option<[u32; N]> {
+    let text = std::env::var(var).ok()?;
+    let values: Vec<u32> = text.split(',').map(|x| x.trim().parse().ok()).collect::<Option<_>>()?;
+    let values: [u32; N] = values.try_into().ok()?;
+    values.iter().all(|&v| v > 0).then_some(values)
+}
+
 /// Workgroup size of the one-thread-per-element kernels.
 pub(crate) const WG: u32 = 256;
 

@@ -11,7 +11,7 @@
 
 mod subgroup;
 
-use super::shader;
+use super::{shader, subgroup_lanes};
 use crate::error::{Error, Result};
 use crate::gpu::{Gpu, ShaderSource};
 use crate::tensor::{Tensor, numel};
@@ -102,19 +102,8 @@ struct Params {
 fn reg_shape() -> (u32, u32, u32) {
     static SHAPE: OnceLock<(u32, u32, u32)> = OnceLock::new();
     *SHAPE.get_or_init(|| {
-        std::env::var("DECISIONNCE_REGBLOCK")
-            .ok()
-            .and_then(|v| {
-                let p: Vec<u32> = v.split(',').filter_map(|x| x.trim().parse().ok()).collect();
-                (p.len() == 3).then(|| (p[0], p[1], p[2]))
-            })
-            .unwrap_or((4, 2, 16))
+        super::env_tuning::<3>("DECISIONNCE_REGBLOCK").map(|[tm, nv, wg]| (tm, nv, wg)).unwrap_or((4, 2, 16))
     })
-}
-
-/// The subgroup width the `subgroup` kernel uses on `gpu`, if it can run there.
-fn subgroup_lanes(gpu: &Gpu) -> Option<u32> {
-    gpu.fixed_subgroup_size().filter(|s| [4, 8, 16, 32].contains(s))
 }
 
 /// Register blocking of the `subgroup` kernel: RA vec4s of A and NB column groups per lane.
@@ -122,13 +111,7 @@ fn subgroup_lanes(gpu: &Gpu) -> Option<u32> {
 fn subgroup_block() -> (u32, u32) {
     static BLOCK: OnceLock<(u32, u32)> = OnceLock::new();
     *BLOCK.get_or_init(|| {
-        std::env::var("DECISIONNCE_SUBGROUP_BLOCK")
-            .ok()
-            .and_then(|v| {
-                let p: Vec<u32> = v.split(',').filter_map(|x| x.trim().parse().ok()).collect();
-                (p.len() == 2 && p[0] > 0 && p[1] > 0).then(|| (p[0], p[1]))
-            })
-            .unwrap_or((4, 1))
+        super::env_tuning::<2>("DECISIONNCE_SUBGROUP_BLOCK").map(|[ra, nb]| (ra, nb)).unwrap_or((4, 1))
     })
 }
 

@@ -1,6 +1,7 @@
 //! CLIP's model configuration, read from the shapes in a state dict the way CLIP's own
 //! `build_model` reads it, so RN50, RN101 and small test models load without a config file.
 
+use super::checkpoint::StateDict;
 use crate::{Error, Result};
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -11,6 +12,18 @@ pub trait ShapeSource {
     fn names(&self) -> Box<dyn Iterator<Item = &str> + '_>;
     fn contains(&self, name: &str) -> bool {
         self.shape(name).is_some()
+    }
+}
+
+impl ShapeSource for StateDict {
+    fn source(&self) -> &str {
+        StateDict::source(self)
+    }
+    fn shape(&self, name: &str) -> Option<&[usize]> {
+        StateDict::shape(self, name)
+    }
+    fn names(&self) -> Box<dyn Iterator<Item = &str> + '_> {
+        Box::new(StateDict::names(self))
     }
 }
 

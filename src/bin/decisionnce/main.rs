@@ -1,10 +1,12 @@
 //! The `decisionnce` command.
 
 mod bench;
+mod checkpoint;
 mod data;
 mod info;
 mod loss;
 mod synth;
+mod tokenize;
 
 use clap::{Parser, Subcommand};
 use decisionnce::{AdapterChoice, Gpu};
@@ -32,6 +34,10 @@ enum Command {
     Synth(synth::SynthArgs),
     /// Check a dataset (clips, instructions, frames) and optionally dump augmented segments.
     Data(data::DataArgs),
+    /// CLIP token ids of texts: one line of space-separated ids per text.
+    Tokenize(tokenize::TokenizeArgs),
+    /// Inspect or convert a CLIP checkpoint (.pth or .safetensors).
+    Checkpoint(checkpoint::CheckpointArgs),
 }
 
 /// Opens the device, printing the one line that says when `auto` fell back to software.
@@ -64,6 +70,8 @@ fn main() -> ExitCode {
         Command::Loss(args) => loss::run(cli.adapter, args),
         Command::Synth(args) => synth::run(args),
         Command::Data(args) => data::run(args),
+        Command::Tokenize(args) => tokenize::run(args),
+        Command::Checkpoint(args) => checkpoint::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

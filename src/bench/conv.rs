@@ -1,20 +1,12 @@
 //! Benchmarks of the CNN kernels (conv2d, batchnorm, average pooling) at RN50 shapes, shared by
 //! `decisionnce bench` and `benches/`.
 
-use super::{BenchConfig, BenchResult, measure};
+use super::{BenchConfig, BenchResult, measure, random_tensor};
 use crate::error::Result;
 use crate::gpu::Gpu;
 use crate::ops::conv2d::{self, Conv2dGeometry};
 use crate::ops::{Conv2dKernel, Conv2dOptions, MatmulKernel, MatmulOptions};
 use crate::tensor::Tensor;
-
-fn random_tensor(gpu: &Gpu, shape: &[usize], seed: u64) -> Result<Tensor> {
-    use rand::{Rng, SeedableRng};
-    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-    let n: usize = shape.iter().product();
-    let data: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
-    Tensor::from_slice(gpu, &data, shape)
-}
 
 /// One convolution: square input and kernel.
 #[derive(Clone, Copy, Debug)]

@@ -1,19 +1,11 @@
 //! Benchmarks of the engine's kernels, shared by `decisionnce bench` and `benches/`.
 
-use super::{BenchConfig, BenchResult, measure};
+use super::{BenchConfig, BenchResult, measure, random_tensor};
 use crate::error::Result;
 use crate::gpu::Gpu;
 use crate::ops::{MatmulKernel, MatmulOptions};
 use crate::tensor::Tensor;
 use std::time::Instant;
-
-fn random_tensor(gpu: &Gpu, shape: &[usize], seed: u64) -> Result<Tensor> {
-    use rand::{Rng, SeedableRng};
-    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-    let n: usize = shape.iter().product();
-    let data: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
-    Tensor::from_slice(gpu, &data, shape)
-}
 
 /// One matmul shape: C[batch, m, n] = op(A) op(B).
 #[derive(Clone, Copy, Debug)]

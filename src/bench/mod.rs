@@ -102,6 +102,15 @@ fn median(mut v: Vec<f64>) -> f64 {
     if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
 }
 
+/// A tensor of uniform values in [-1, 1) from `seed`: benchmark inputs.
+pub fn random_tensor(gpu: &Gpu, shape: &[usize], seed: u64) -> Result<crate::tensor::Tensor> {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let n: usize = shape.iter().product();
+    let data: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+    crate::tensor::Tensor::from_slice(gpu, &data, shape)
+}
+
 /// Runs `body` (which records GPU work) `warmup` times, then `runs` timed times.
 pub fn measure(
     gpu: &Gpu,

@@ -1,17 +1,13 @@
 //! Benchmark of the DecisionNCE objective: forward and backward of the whole loss.
 
-use super::{BenchConfig, BenchResult, measure};
+use super::{BenchConfig, BenchResult, measure, random_tensor};
 use crate::decisionnce::{Objective, Variant};
 use crate::error::Result;
 use crate::gpu::Gpu;
 use crate::tensor::Tensor;
 
 fn random_parameter(gpu: &Gpu, shape: &[usize], seed: u64) -> Result<Tensor> {
-    use rand::{Rng, SeedableRng};
-    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-    let n: usize = shape.iter().product();
-    let data: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
-    Tensor::parameter(gpu, &data, shape)
+    Ok(random_tensor(gpu, shape, seed)?.requires_grad_())
 }
 
 /// Times loss and gradients for visual [batch, frames, dim] and text [batch, dim]. The rate

@@ -1,13 +1,12 @@
 //! Benchmarks of CLIP's encoders with random weights: the ModifiedResNet image tower (images/s)
 //! and the text transformer (sequences/s), forward, or forward and backward.
 
-use super::{BenchConfig, BenchResult, measure};
+use super::{BenchConfig, BenchResult, measure, random_tensor};
 use crate::autograd::no_grad;
 use crate::clip::{ClipConfig, ModifiedResNet, TextConfig, VisionConfig};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::nn::RandomWeights;
-use crate::tensor::Tensor;
 
 /// The model shapes `decisionnce bench clip` knows.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -80,13 +79,6 @@ pub fn vision_macs(v: &VisionConfig) -> f64 {
     macs + 2.0 * l * e * e + e * e + 2.0 * l * e + e * v.output_dim as f64
 }
 
-fn random(gpu: &Gpu, shape: &[usize], seed: u64, lo: f32, hi: f32) -> Result<Tensor> {
-    use rand::{Rng, SeedableRng};
-    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-    let n: usize = shape.iter().product();
-    Tensor::from_slice(gpu, &(0..n).map(|_| rng.random_range(lo..hi)).collect::<Vec<_>>(), shape)
-}
-
 /// Times the image tower on `batch` random images: the forward in eval mode, or with
 /// `backward` a train-mode forward (batch statistics, as DecisionNCE trains) and the backward of
 /// a weighted sum of the features to every parameter.
@@ -100,13 +92,13 @@ pub fn vision(
     let config = shape.config().vision;
     let mut model = ModifiedResNet::load(&mut RandomWeights::new(gpu, 1), "visual", &config)?;
     let r = config.image_resolution;
-    let pixels = random(gpu, &[batch, 3, r, r], 2, -2.0, 2.0)?;
+    let pixels = random_tensor(gpu, &[batch, 3, r, r], 2)?;
     let macs = vision_macs(&config) * batch as f64;
     let label = format!("{} B={batch} {r}x{r}", shape.name());
     let result = if backward {
         model.set_train(true);
         let params = crate::nn::Module::parameters(&model);
-        let weights = random(gpu, &[batch, config.output_dim], 3, -1.0, 1.0)?;
+        let weights = random_tensor(gpu, &[batch, config.output_dim], 3)?;
         measure(gpu, "clip/vision fwd+bwd", &label, Some(6.0 * macs), None, cfg, || {
             for (_, p) in &params {
                 p.zero_grad();

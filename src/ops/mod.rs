@@ -2,9 +2,11 @@
 //! the tape, and a plain-CPU reference (`cpu`) that the tests compare the kernels with.
 
 pub mod elementwise;
+pub mod layernorm;
 pub mod matmul;
 pub mod reduce;
 pub mod shape;
+pub mod softmax;
 
 pub use elementwise::Unary;
 pub use matmul::{MatmulKernel, MatmulOptions};
@@ -18,6 +20,8 @@ pub const SHADER_FILES: &[(&str, &str)] = &[
     ("matmul_regblock", include_str!("../../shaders/matmul_regblock.wgsl")),
     ("matmul_tiled", include_str!("../../shaders/matmul_tiled.wgsl")),
     ("matmul_subgroup", include_str!("../../shaders/matmul_subgroup.wgsl")),
+    ("layernorm", include_str!("../../shaders/layernorm.wgsl")),
+    ("softmax", include_str!("../../shaders/softmax.wgsl")),
 ];
 
 /// The source of a shader file that has no generated variants.

@@ -5,6 +5,8 @@ mod autograd;
 mod common;
 mod device;
 mod elementwise;
+mod layernorm;
 mod matmul;
 mod reduce_shape;
 mod smoke;
+mod softmax;

@@ -1,0 +1,125 @@
+// Layer normalisation over the last dimension of a tensor viewed as [rows, width]:
+// y = (x - mean) * rstd * weight + bias, rstd = 1 / sqrt(var + eps), var biased.
+// Forward and the input gradient run one workgroup per row (threads stride over the row and
+// combine partial sums through workgroup memory); the forward saves mean and rstd per row.
+// The weight and bias gradients are column sums over rows: `layernorm_params_partial` sums a
+// chunk of rows per thread and column, and the launcher reduces the chunks on the device.
+
+const WG: u32 = 64u;
+
+struct Params {
+    rows: u32,
+    width: u32,
+    groups_x: u32, // workgroups per grid row (rows may exceed one grid dimension)
+    eps: f32,
+    chunk: u32,    // params_partial: rows per chunk
+    chunks: u32,
+    row: u32,      // params_partial: threads per grid row
+    _pad: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> x: array<f32>;
+@group(0) @binding(2) var<storage, read> weight: array<f32>;
+@group(0) @binding(3) var<storage, read> bias: array<f32>;
+@group(0) @binding(4) var<storage, read> g: array<f32>;       // backward: output gradient
+@group(0) @binding(5) var<storage, read_write> y: array<f32>; // forward output / input gradient
+@group(0) @binding(6) var<storage, read_write> mean: array<f32>;
+@group(0) @binding(7) var<storage, read_write> rstd: array<f32>;
+@group(0) @binding(8) var<storage, read_write> dweight: array<f32>; // [chunks, width] partials
+@group(0) @binding(9) var<storage, read_write> dbias: array<f32>;
+
+var<workgroup> red: array<f32, WG>;
+
+fn row_sum(v: f32, tid: u32) -> f32 {
+    red[tid] = v;
+    workgroupBarrier();
+    for (var s = WG / 2u; s > 0u; s = s / 2u) {
+        if (tid < s) {
+            red[tid] = red[tid] + red[tid + s];
+        }
+        workgroupBarrier();
+    }
+    let r = red[0];
+    workgroupBarrier();
+    return r;
+}
+
+@compute @workgroup_size(WG)
+fn layernorm_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let row = wg.x + wg.y * p.groups_x;
+    if (row >= p.rows) {
+        return; // the whole workgroup leaves together
+    }
+    let base = row * p.width;
+    let inv_n = 1.0 / f32(p.width);
+    var s = 0.0;
+    for (var i = tid; i < p.width; i = i + WG) {
+        s = s + x[base + i];
+    }
+    let mu = row_sum(s, tid) * inv_n;
+    // Two passes (mean, then squared deviations) so a large mean costs no precision.
+    var q = 0.0;
+    for (var i = tid; i < p.width; i = i + WG) {
+        let d = x[base + i] - mu;
+        q = q + d * d;
+    }
+    let r = inverseSqrt(row_sum(q, tid) * inv_n + p.eps);
+    for (var i = tid; i < p.width; i = i + WG) {
+        y[base + i] = (x[base + i] - mu) * r * weight[i] + bias[i];
+    }
+    if (tid == 0u) {
+        mean[row] = mu;
+        rstd[row] = r;
+    }
+}
+
+// dx = rstd * (gw - mean(gw) - xhat * mean(gw * xhat)) with gw = g * weight.
+@compute @workgroup_size(WG)
+fn layernorm_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let row = wg.x + wg.y * p.groups_x;
+    if (row >= p.rows) {
+        return;
+    }
+    let base = row * p.width;
+    let mu = mean[row];
+    let r = rstd[row];
+    var a = 0.0;
+    var b = 0.0;
+    for (var i = tid; i < p.width; i = i + WG) {
+        let gw = g[base + i] * weight[i];
+        a = a + gw;
+        b = b + gw * (x[base + i] - mu) * r;
+    }
+    let inv_n = 1.0 / f32(p.width);
+    let ma = row_sum(a, tid) * inv_n;
+    let mb = row_sum(b, tid) * inv_n;
+    for (var i = tid; i < p.width; i = i + WG) {
+        let xhat = (x[base + i] - mu) * r;
+        y[base + i] = r * (g[base + i] * weight[i] - ma - xhat * mb);
+    }
+}
+
+// One thread per (chunk, column): partial sums of g * xhat (weight) and g (bias) over the
+// chunk's rows. Neighbouring threads read neighbouring columns.
+@compute @workgroup_size(256)
+fn layernorm_params_partial(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let t = gid.x + gid.y * p.row;
+    if (t >= p.chunks * p.width) {
+        return;
+    }
+    let col = t % p.width;
+    let c = t / p.width;
+    let begin = c * p.chunk;
+    let end = min(p.rows, begin + p.chunk);
+    var dw = 0.0;
+    var db = 0.0;
+    for (var row = begin; row < end; row = row + 1u) {
+        let i = row * p.width + col;
+        let gi = g[i];
+        dw = dw + gi * (x[i] - mean[row]) * rstd[row];
+        db = db + gi;
+    }
+    dweight[t] = dw;
+    dbias[t] = db;
+}

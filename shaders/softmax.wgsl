@@ -1,0 +1,109 @@
+// Softmax over the last dimension of a tensor viewed as [rows, width], with an optional scale
+// and causal mask (the "scaled masked softmax" of attention scores): y = softmax(scale * x + mask)
+// where, when `causal_len` > 0, row r is query (r % causal_len) and columns past it are masked
+// (y = 0 there). One workgroup per row; threads stride over the row and combine their partial
+// max/sum through workgroup memory, so rows of any length work.
+
+const WG: u32 = 64u;
+
+struct Params {
+    rows: u32,
+    width: u32,
+    groups_x: u32,   // workgroups per grid row (rows may exceed one grid dimension)
+    causal_len: u32, // 0: no mask; else query count of each [causal_len, width] block
+    scale: f32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> x: array<f32>;    // forward input
+@group(0) @binding(2) var<storage, read> y_in: array<f32>; // backward: the forward output
+@group(0) @binding(3) var<storage, read> g: array<f32>;    // backward: gradient of the output
+@group(0) @binding(4) var<storage, read_write> out: array<f32>;
+
+var<workgroup> red: array<f32, WG>;
+
+fn row_sum(v: f32, tid: u32) -> f32 {
+    red[tid] = v;
+    workgroupBarrier();
+    for (var s = WG / 2u; s > 0u; s = s / 2u) {
+        if (tid < s) {
+            red[tid] = red[tid] + red[tid + s];
+        }
+        workgroupBarrier();
+    }
+    let r = red[0];
+    workgroupBarrier();
+    return r;
+}
+
+fn row_max(v: f32, tid: u32) -> f32 {
+    red[tid] = v;
+    workgroupBarrier();
+    for (var s = WG / 2u; s > 0u; s = s / 2u) {
+        if (tid < s) {
+            red[tid] = max(red[tid], red[tid + s]);
+        }
+        workgroupBarrier();
+    }
+    let r = red[0];
+    workgroupBarrier();
+    return r;
+}
+
+// Columns [0, end) of the row take part; the rest are masked.
+fn row_end(row: u32) -> u32 {
+    if (p.causal_len == 0u) {
+        return p.width;
+    }
+    return min(p.width, row % p.causal_len + 1u);
+}
+
+@compute @workgroup_size(WG)
+fn softmax_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let row = wg.x + wg.y * p.groups_x;
+    if (row >= p.rows) {
+        return; // the whole workgroup leaves together
+    }
+    let base = row * p.width;
+    let end = row_end(row);
+    var m = -3.0e38;
+    for (var i = tid; i < end; i = i + WG) {
+        m = max(m, p.scale * x[base + i]);
+    }
+    m = row_max(m, tid);
+    var s = 0.0;
+    for (var i = tid; i < end; i = i + WG) {
+        s = s + exp(p.scale * x[base + i] - m);
+    }
+    s = row_sum(s, tid);
+    let inv = 1.0 / s;
+    for (var i = tid; i < p.width; i = i + WG) {
+        var v = 0.0;
+        if (i < end) {
+            v = exp(p.scale * x[base + i] - m) * inv;
+        }
+        out[base + i] = v;
+    }
+}
+
+// dx = scale * y * (g - sum(g * y)); masked entries have y = 0 and get no gradient.
+@compute @workgroup_size(WG)
+fn softmax_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let row = wg.x + wg.y * p.groups_x;
+    if (row >= p.rows) {
+        return;
+    }
+    let base = row * p.width;
+    var d = 0.0;
+    for (var i = tid; i < p.width; i = i + WG) {
+        d = d + g[base + i] * y_in[base + i];
+    }
+    d = row_sum(d, tid);
+    for (var i = tid; i < p.width; i = i + WG) {
+        let y = y_in[base + i];
+        out[base + i] = p.scale * y * (g[base + i] - d);
+    }
+}

@@ -1,0 +1,176 @@
+//! Layer normalisation over the last dimension with an affine weight and bias (CLIP's
+//! LayerNorm, eps 1e-5). Kernels: shaders/layernorm.wgsl. The forward saves the mean and rstd of
+//! each row; the backward gives the input gradient per row and the weight and bias gradients as
+//! column sums reduced on the device (chunked partials, then `sum_axis_raw`).
+
+use super::reduce::sum_axis_raw;
+use super::{WG, row_threads, shader};
+use crate::error::{Error, Result};
+use crate::gpu::grid_1d;
+use crate::tensor::Tensor;
+
+/// The epsilon CLIP's (and PyTorch's default) LayerNorm adds to the variance.
+pub const LAYER_NORM_EPS: f32 = 1e-5;
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    rows: u32,
+    width: u32,
+    groups_x: u32,
+    eps: f32,
+    chunk: u32,
+    chunks: u32,
+    row: u32,
+    _pad: u32,
+}
+
+/// Enough (chunk, column) threads to fill a device: chunks of rows for the parameter gradients.
+const PARAM_THREADS: usize = 16384;
+
+impl Tensor {
+    /// Layer normalisation over the last dimension with eps 1e-5: `weight` and `bias` have the
+    /// shape [width] of that dimension.
+    pub fn layer_norm(&self, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
+        self.layer_norm_eps(weight, bias, LAYER_NORM_EPS)
+    }
+
+    /// As [`Tensor::layer_norm`] with a chosen epsilon.
+    pub fn layer_norm_eps(&self, weight: &Tensor, bias: &Tensor, eps: f32) -> Result<Tensor> {
+        let shape = self.shape().to_vec();
+        let Some(&width) = shape.last() else {
+            return Err(Error::shape("layer_norm", "needs at least one dimension, got a scalar"));
+        };
+        for (what, t) in [("weight", weight), ("bias", bias)] {
+            if t.shape() != [width] {
+                return Err(Error::shape(
+                    "layer_norm",
+                    format!("{what} must have shape [{width}] for input {shape:?}, got {:?}", t.shape()),
+                ));
+            }
+        }
+        if !(eps > 0.0) {
+            return Err(Error::invalid("layer_norm", format!("eps must be positive, got {eps}")));
+        }
+        let gpu = self.gpu();
+        let rows = if width == 0 { 0 } else { self.numel() / width };
+        let out = Tensor::empty(gpu, &shape)?;
+        let mean = Tensor::empty(gpu, &[rows])?;
+        let rstd = Tensor::empty(gpu, &[rows])?;
+        let groups = grid_1d(rows, 1);
+        let p = Params {
+            rows: rows as u32,
+            width: width as u32,
+            groups_x: groups[0],
+            eps,
+            chunk: 0,
+            chunks: 0,
+            row: 0,
+            _pad: 0,
+        };
+        let kernel = gpu.kernel(shader("layernorm"), "layernorm_forward")?;
+        gpu.dispatch(
+            &kernel,
+            bytemuck::bytes_of(&p),
+            &[self.bind(1), weight.bind(2), bias.bind(3), out.bind(5), mean.bind(6), rstd.bind(7)],
+            groups,
+        )?;
+        let (x, w) = (self.clone(), weight.clone());
+        Ok(out.record(
+            "layer_norm",
+            &[self, weight, bias],
+            Box::new(move |g, needs| {
+                let gpu = g.gpu();
+                let dx = if needs[0] {
+                    let dx = Tensor::empty(gpu, g.shape())?;
+                    let kernel = gpu.kernel(shader("layernorm"), "layernorm_backward")?;
+                    gpu.dispatch(
+                        &kernel,
+                        bytemuck::bytes_of(&p),
+                        &[x.bind(1), w.bind(2), g.bind(4), dx.bind(5), mean.bind(6), rstd.bind(7)],
+                        groups,
+                    )?;
+                    Some(dx)
+                } else {
+                    None
+                };
+                let (dw, db) = if (needs[1] || needs[2]) && rows > 0 {
+                    let (dw, db) = param_grads(&x, g, &mean, &rstd, rows, width)?;
+                    (needs[1].then_some(dw), needs[2].then_some(db))
+                } else if needs[1] || needs[2] {
+                    (
+                        needs[1].then(|| Tensor::zeros(gpu, &[width])).transpose()?,
+                        needs[2].then(|| Tensor::zeros(gpu, &[width])).transpose()?,
+                    )
+                } else {
+                    (None, None)
+                };
+                Ok(vec![dx, dw, db])
+            }),
+        ))
+    }
+}
+
+/// Column sums of g * xhat and g over all rows, as [width] tensors.
+fn param_grads(
+    x: &Tensor,
+    g: &Tensor,
+    mean: &Tensor,
+    rstd: &Tensor,
+    rows: usize,
+    width: usize,
+) -> Result<(Tensor, Tensor)> {
+    let gpu = g.gpu();
+    let chunks = (PARAM_THREADS / width.max(1)).clamp(1, rows);
+    let chunk = rows.div_ceil(chunks);
+    let chunks = rows.div_ceil(chunk);
+    let dw = Tensor::empty(gpu, &[chunks, width])?;
+    let db = Tensor::empty(gpu, &[chunks, width])?;
+    let groups = grid_1d(chunks * width, WG);
+    let p = Params {
+        rows: rows as u32,
+        width: width as u32,
+        groups_x: 0,
+        eps: 0.0,
+        chunk: chunk as u32,
+        chunks: chunks as u32,
+        row: row_threads(groups),
+        _pad: 0,
+    };
+    let kernel = gpu.kernel(shader("layernorm"), "layernorm_params_partial")?;
+    gpu.dispatch(
+        &kernel,
+        bytemuck::bytes_of(&p),
+        &[x.bind(1), g.bind(4), mean.bind(6), rstd.bind(7), dw.bind(8), db.bind(9)],
+        groups,
+    )?;
+    if chunks == 1 {
+        return Ok((dw.reshape(&[width])?, db.reshape(&[width])?));
+    }
+    Ok((
+        sum_axis_raw(&dw, 1, chunks, width, 1.0)?.reshape(&[width])?,
+        sum_axis_raw(&db, 1, chunks, width, 1.0)?.reshape(&[width])?,
+    ))
+}
+
+/// Plain-CPU reference.
+pub mod cpu {
+    /// Layer norm of each `width`-long row (in f64): returns (y, mean, rstd).
+    pub fn layer_norm(x: &[f32], weight: &[f32], bias: &[f32], eps: f32) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let width = weight.len();
+        let mut y = vec![0.0; x.len()];
+        let (mut means, mut rstds) = (Vec::new(), Vec::new());
+        for (row, out) in x.chunks(width).zip(y.chunks_mut(width)) {
+            let n = width as f64;
+            let mean = row.iter().map(|&v| v as f64).sum::<f64>() / n;
+            let var = row.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
+            let rstd = 1.0 / (var + eps as f64).sqrt();
+            for (i, o) in out.iter_mut().enumerate() {
+                *o = ((row[i] as f64 - mean) * rstd * weight[i] as f64 + bias[i] as f64) as f32;
+            }
+            means.push(mean as f32);
+            rstds.push(rstd as f32);
+        }
+        (y, means, rstds)
+    }
+}

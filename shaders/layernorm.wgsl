@@ -1,7 +1,9 @@
 // Layer normalisation over the last dimension of a tensor viewed as [rows, width]:
 // y = (x - mean) * rstd * weight + bias, rstd = 1 / sqrt(var + eps), var biased.
-// Forward and the input gradient run one workgroup per row (threads stride over the row and
-// combine partial sums through workgroup memory); the forward saves mean and rstd per row.
+// Forward and the input gradient come in two shapes (see ops::rows::RowKernel): one workgroup
+// per row, threads striding over the row and combining partial sums through workgroup memory
+// (GPUs), or `*_rows`, one thread per row with no barriers (CPU adapters). The forward saves
+// mean and rstd per row.
 // The weight and bias gradients are column sums over rows: `layernorm_params_partial` sums a
 // chunk of rows per thread and column, and the launcher reduces the chunks on the device.
 
@@ -43,6 +45,59 @@ fn row_sum(v: f32, tid: u32) -> f32 {
     let r = red[0];
     workgroupBarrier();
     return r;
+}
+
+const ROWS_WG: u32 = 64u;
+
+@compute @workgroup_size(ROWS_WG)
+fn layernorm_forward_rows(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let row = gid.x + gid.y * p.groups_x * ROWS_WG;
+    if (row >= p.rows) {
+        return;
+    }
+    let base = row * p.width;
+    let inv_n = 1.0 / f32(p.width);
+    var s = 0.0;
+    for (var i = 0u; i < p.width; i = i + 1u) {
+        s = s + x[base + i];
+    }
+    let mu = s * inv_n;
+    var q = 0.0;
+    for (var i = 0u; i < p.width; i = i + 1u) {
+        let d = x[base + i] - mu;
+        q = q + d * d;
+    }
+    let r = inverseSqrt(q * inv_n + p.eps);
+    for (var i = 0u; i < p.width; i = i + 1u) {
+        y[base + i] = (x[base + i] - mu) * r * weight[i] + bias[i];
+    }
+    mean[row] = mu;
+    rstd[row] = r;
+}
+
+@compute @workgroup_size(ROWS_WG)
+fn layernorm_backward_rows(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let row = gid.x + gid.y * p.groups_x * ROWS_WG;
+    if (row >= p.rows) {
+        return;
+    }
+    let base = row * p.width;
+    let mu = mean[row];
+    let r = rstd[row];
+    var a = 0.0;
+    var b = 0.0;
+    for (var i = 0u; i < p.width; i = i + 1u) {
+        let gw = g[base + i] * weight[i];
+        a = a + gw;
+        b = b + gw * (x[base + i] - mu) * r;
+    }
+    let inv_n = 1.0 / f32(p.width);
+    let ma = a * inv_n;
+    let mb = b * inv_n;
+    for (var i = 0u; i < p.width; i = i + 1u) {
+        let xhat = (x[base + i] - mu) * r;
+        y[base + i] = r * (g[base + i] * weight[i] - ma - xhat * mb);
+    }
 }
 
 @compute @workgroup_size(WG)

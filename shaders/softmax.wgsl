@@ -1,8 +1,12 @@
 // Softmax over the last dimension of a tensor viewed as [rows, width], with an optional scale
 // and causal mask (the "scaled masked softmax" of attention scores): y = softmax(scale * x + mask)
 // where, when `causal_len` > 0, row r is query (r % causal_len) and columns past it are masked
-// (y = 0 there). One workgroup per row; threads stride over the row and combine their partial
-// max/sum through workgroup memory, so rows of any length work.
+// (y = 0 there).
+//
+// Two shapes of the same maths (see ops::rows::RowKernel): `softmax_*` runs one workgroup per
+// row, its threads striding over the row and combining partial max/sum through workgroup
+// memory (GPUs); `softmax_*_rows` runs one thread per row with no barriers or cross-lane
+// traffic, which is what CPU adapters want (their lanes pay per lane for every load anyway).
 
 const WG: u32 = 64u;
 
@@ -59,6 +63,50 @@ fn row_end(row: u32) -> u32 {
         return p.width;
     }
     return min(p.width, row % p.causal_len + 1u);
+}
+
+const ROWS_WG: u32 = 64u;
+
+@compute @workgroup_size(ROWS_WG)
+fn softmax_forward_rows(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let row = gid.x + gid.y * p.groups_x * ROWS_WG;
+    if (row >= p.rows) {
+        return;
+    }
+    let base = row * p.width;
+    let end = row_end(row);
+    var m = -3.0e38;
+    for (var i = 0u; i < end; i = i + 1u) {
+        m = max(m, p.scale * x[base + i]);
+    }
+    var s = 0.0;
+    for (var i = 0u; i < end; i = i + 1u) {
+        s = s + exp(p.scale * x[base + i] - m);
+    }
+    let inv = 1.0 / s;
+    for (var i = 0u; i < end; i = i + 1u) {
+        out[base + i] = exp(p.scale * x[base + i] - m) * inv;
+    }
+    for (var i = end; i < p.width; i = i + 1u) {
+        out[base + i] = 0.0;
+    }
+}
+
+@compute @workgroup_size(ROWS_WG)
+fn softmax_backward_rows(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let row = gid.x + gid.y * p.groups_x * ROWS_WG;
+    if (row >= p.rows) {
+        return;
+    }
+    let base = row * p.width;
+    var d = 0.0;
+    for (var i = 0u; i < p.width; i = i + 1u) {
+        d = d + g[base + i] * y_in[base + i];
+    }
+    for (var i = 0u; i < p.width; i = i + 1u) {
+        let y = y_in[base + i];
+        out[base + i] = p.scale * y * (g[base + i] - d);
+    }
 }
 
 @compute @workgroup_size(WG)

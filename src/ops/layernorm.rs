@@ -4,6 +4,7 @@
 //! column sums reduced on the device (chunked partials, then `sum_axis_raw`).
 
 use super::reduce::sum_axis_raw;
+use super::rows::RowKernel;
 use super::{WG, row_threads, shader};
 use crate::error::{Error, Result};
 use crate::gpu::grid_1d;
@@ -37,6 +38,17 @@ impl Tensor {
 
     /// As [`Tensor::layer_norm`] with a chosen epsilon.
     pub fn layer_norm_eps(&self, weight: &Tensor, bias: &Tensor, eps: f32) -> Result<Tensor> {
+        self.layer_norm_with_kernel(weight, bias, eps, RowKernel::for_gpu(self.gpu()))
+    }
+
+    /// As [`Tensor::layer_norm_eps`] on a chosen thread layout (for tests and benchmarks).
+    pub fn layer_norm_with_kernel(
+        &self,
+        weight: &Tensor,
+        bias: &Tensor,
+        eps: f32,
+        layout: RowKernel,
+    ) -> Result<Tensor> {
         let shape = self.shape().to_vec();
         let Some(&width) = shape.last() else {
             return Err(Error::shape("layer_norm", "needs at least one dimension, got a scalar"));
@@ -57,7 +69,7 @@ impl Tensor {
         let out = Tensor::empty(gpu, &shape)?;
         let mean = Tensor::empty(gpu, &[rows])?;
         let rstd = Tensor::empty(gpu, &[rows])?;
-        let groups = grid_1d(rows, 1);
+        let groups = layout.grid(rows);
         let p = Params {
             rows: rows as u32,
             width: width as u32,
@@ -68,7 +80,7 @@ impl Tensor {
             row: 0,
             _pad: 0,
         };
-        let kernel = gpu.kernel(shader("layernorm"), "layernorm_forward")?;
+        let kernel = gpu.kernel(shader("layernorm"), &layout.entry("layernorm_forward"))?;
         gpu.dispatch(
             &kernel,
             bytemuck::bytes_of(&p),
@@ -83,7 +95,7 @@ impl Tensor {
                 let gpu = g.gpu();
                 let dx = if needs[0] {
                     let dx = Tensor::empty(gpu, g.shape())?;
-                    let kernel = gpu.kernel(shader("layernorm"), "layernorm_backward")?;
+                    let kernel = gpu.kernel(shader("layernorm"), &layout.entry("layernorm_backward"))?;
                     gpu.dispatch(
                         &kernel,
                         bytemuck::bytes_of(&p),

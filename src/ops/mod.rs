@@ -5,6 +5,7 @@ pub mod elementwise;
 pub mod layernorm;
 pub mod matmul;
 pub mod reduce;
+pub mod rows;
 pub mod shape;
 pub mod softmax;
 

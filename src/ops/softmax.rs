@@ -2,9 +2,9 @@
 //! Kernels: shaders/softmax.wgsl, one workgroup per row. The forward saves its output, which
 //! is all the backward needs: dx = scale * y * (g - sum(g * y)).
 
+use super::rows::RowKernel;
 use super::shader;
 use crate::error::{Error, Result};
-use crate::gpu::grid_1d;
 use crate::tensor::Tensor;
 
 #[repr(C)]
@@ -34,10 +34,16 @@ impl Default for SoftmaxOptions {
     }
 }
 
-fn launch(entry: &'static str, p: Params, inputs: &[(u32, &Tensor)], out: &Tensor) -> Result<()> {
+fn launch(
+    entry: &'static str,
+    layout: RowKernel,
+    p: Params,
+    inputs: &[(u32, &Tensor)],
+    out: &Tensor,
+) -> Result<()> {
     let gpu = out.gpu();
-    let kernel = gpu.kernel(shader("softmax"), entry)?;
-    let groups = grid_1d(p.rows as usize, 1);
+    let kernel = gpu.kernel(shader("softmax"), &layout.entry(entry))?;
+    let groups = layout.grid(p.rows as usize);
     let p = Params { groups_x: groups[0], ..p };
     let mut bindings: Vec<_> = inputs.iter().map(|(slot, t)| t.bind(*slot)).collect();
     bindings.push(out.bind(4));
@@ -52,6 +58,11 @@ impl Tensor {
 
     /// Softmax over the last dimension of `scale * self`, causally masked when asked.
     pub fn softmax_with(&self, opts: SoftmaxOptions) -> Result<Tensor> {
+        self.softmax_with_kernel(opts, RowKernel::for_gpu(self.gpu()))
+    }
+
+    /// As [`Tensor::softmax_with`] on a chosen thread layout (for tests and benchmarks).
+    pub fn softmax_with_kernel(&self, opts: SoftmaxOptions, layout: RowKernel) -> Result<Tensor> {
         let shape = self.shape().to_vec();
         let Some(&width) = shape.last() else {
             return Err(Error::shape("softmax", "needs at least one dimension, got a scalar"));
@@ -77,14 +88,14 @@ impl Tensor {
             scale: opts.scale,
             _pad: [0; 3],
         };
-        launch("softmax_forward", p, &[(1, self)], &out)?;
+        launch("softmax_forward", layout, p, &[(1, self)], &out)?;
         let y = out.clone();
         Ok(out.record(
             "softmax",
             &[self],
             Box::new(move |g, _| {
                 let dx = Tensor::empty(g.gpu(), g.shape())?;
-                launch("softmax_backward", p, &[(2, &y), (3, g)], &dx)?;
+                launch("softmax_backward", layout, p, &[(2, &y), (3, g)], &dx)?;
                 Ok(vec![Some(dx)])
             }),
         ))

@@ -1,16 +1,21 @@
 use crate::common::*;
 use decisionnce::ops::layernorm::{LAYER_NORM_EPS, cpu};
+use decisionnce::ops::rows::RowKernel;
 
-fn check_forward(rows: usize, width: usize, offset: f32) {
+const LAYOUTS: [RowKernel; 2] = [RowKernel::Workgroup, RowKernel::Thread];
+
+fn check_forward(rows: usize, width: usize, offset: f32, layout: RowKernel) {
     let seed = (rows * 1009 + width) as u64;
     let x: Vec<f32> = random(seed, rows * width, -2.0, 2.0).iter().map(|v| v + offset).collect();
     let w = random(seed + 1, width, 0.5, 1.5);
     let b = random(seed + 2, width, -0.5, 0.5);
-    let got = upload(&x, &[rows, width]).layer_norm(&upload(&w, &[width]), &upload(&b, &[width])).unwrap();
+    let got = upload(&x, &[rows, width])
+        .layer_norm_with_kernel(&upload(&w, &[width]), &upload(&b, &[width]), LAYER_NORM_EPS, layout)
+        .unwrap();
     assert_eq!(got.shape(), &[rows, width]);
     let (want, _, _) = cpu::layer_norm(&x, &w, &b, LAYER_NORM_EPS);
     assert_close(
-        &format!("layer_norm {rows}x{width} offset {offset}"),
+        &format!("{layout:?} layer_norm {rows}x{width} offset {offset}"),
         &got.to_vec().unwrap(),
         &want,
         1e-4,
@@ -20,11 +25,15 @@ fn check_forward(rows: usize, width: usize, offset: f32) {
 
 #[test]
 fn layer_norm_forward_matches_reference_on_awkward_shapes() {
-    for (rows, width) in [(1, 1), (1, 3), (3, 17), (5, 33), (77, 512), (2, 1000), (7, 63), (1, 4099)] {
-        check_forward(rows, width, 0.0);
+    for layout in LAYOUTS {
+        for (rows, width) in
+            [(1, 1), (1, 3), (3, 17), (5, 33), (77, 512), (2, 1000), (7, 63), (1, 4099), (130, 9)]
+        {
+            check_forward(rows, width, 0.0, layout);
+        }
+        // A large common offset: the two-pass variance keeps its precision.
+        check_forward(9, 65, 100.0, layout);
     }
-    // A large common offset: the two-pass variance keeps its precision.
-    check_forward(9, 65, 100.0);
 }
 
 #[test]
@@ -49,17 +58,19 @@ fn layer_norm_keeps_leading_dimensions_and_rejects_bad_parameters() {
 
 #[test]
 fn layer_norm_backward_matches_finite_differences() {
-    for (rows, width) in [(1, 1), (3, 5), (2, 17)] {
-        let x = random(7, rows * width, -1.0, 1.0);
-        let w = random(8, width, 0.5, 1.5);
-        let b = random(9, width, -0.5, 0.5);
-        check_gradients(
-            &format!("layer_norm {rows}x{width}"),
-            &[(x, vec![rows, width]), (w, vec![width]), (b, vec![width])],
-            &|t| t[0].layer_norm(&t[1], &t[2]),
-            1e-2,
-            2e-2,
-        );
+    for layout in LAYOUTS {
+        for (rows, width) in [(1, 1), (3, 5), (2, 17)] {
+            let x = random(7, rows * width, -1.0, 1.0);
+            let w = random(8, width, 0.5, 1.5);
+            let b = random(9, width, -0.5, 0.5);
+            check_gradients(
+                &format!("{layout:?} layer_norm {rows}x{width}"),
+                &[(x, vec![rows, width]), (w, vec![width]), (b, vec![width])],
+                &|t| t[0].layer_norm_with_kernel(&t[1], &t[2], LAYER_NORM_EPS, layout),
+                1e-2,
+                2e-2,
+            );
+        }
     }
 }
 
@@ -71,11 +82,6 @@ fn layer_norm_parameter_gradients_over_many_rows() {
     let w = random(12, width, 0.5, 1.5);
     let b = random(13, width, -0.5, 0.5);
     let g = random(14, rows * width, -1.0, 1.0);
-    let gpu = gpu();
-    let xt = decisionnce::Tensor::parameter(&gpu, &x, &[rows, width]).unwrap();
-    let wt = decisionnce::Tensor::parameter(&gpu, &w, &[width]).unwrap();
-    let bt = decisionnce::Tensor::parameter(&gpu, &b, &[width]).unwrap();
-    xt.layer_norm(&wt, &bt).unwrap().backward_with(&upload(&g, &[rows, width])).unwrap();
     let (_, mean, rstd) = cpu::layer_norm(&x, &w, &b, LAYER_NORM_EPS);
     let mut dw = vec![0.0f64; width];
     let mut db = vec![0.0f64; width];
@@ -92,8 +98,28 @@ fn layer_norm_parameter_gradients_over_many_rows() {
             dx[r * width + c] = (rstd[r] as f64 * (gw[c] - ma - xhat[c] * mb)) as f32;
         }
     }
-    let f = |v: Vec<f64>| v.into_iter().map(|x| x as f32).collect::<Vec<_>>();
-    assert_close("dweight", &wt.grad().unwrap().to_vec().unwrap(), &f(dw), 1e-3, 1e-4);
-    assert_close("dbias", &bt.grad().unwrap().to_vec().unwrap(), &f(db), 1e-3, 1e-4);
-    assert_close("dx", &xt.grad().unwrap().to_vec().unwrap(), &dx, 1e-4, 1e-3);
+    let f = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<_>>();
+    let gpu = gpu();
+    for layout in LAYOUTS {
+        let xt = decisionnce::Tensor::parameter(&gpu, &x, &[rows, width]).unwrap();
+        let wt = decisionnce::Tensor::parameter(&gpu, &w, &[width]).unwrap();
+        let bt = decisionnce::Tensor::parameter(&gpu, &b, &[width]).unwrap();
+        let y = xt.layer_norm_with_kernel(&wt, &bt, LAYER_NORM_EPS, layout).unwrap();
+        y.backward_with(&upload(&g, &[rows, width])).unwrap();
+        assert_close(
+            &format!("{layout:?} dweight"),
+            &wt.grad().unwrap().to_vec().unwrap(),
+            &f(&dw),
+            1e-3,
+            1e-4,
+        );
+        assert_close(
+            &format!("{layout:?} dbias"),
+            &bt.grad().unwrap().to_vec().unwrap(),
+            &f(&db),
+            1e-3,
+            1e-4,
+        );
+        assert_close(&format!("{layout:?} dx"), &xt.grad().unwrap().to_vec().unwrap(), &dx, 1e-4, 1e-3);
+    }
 }

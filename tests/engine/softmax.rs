@@ -1,5 +1,8 @@
 use crate::common::*;
+use decisionnce::ops::rows::RowKernel;
 use decisionnce::ops::softmax::{SoftmaxOptions, cpu};
+
+const LAYOUTS: [RowKernel; 2] = [RowKernel::Workgroup, RowKernel::Thread];
 
 #[test]
 fn softmax_forward_matches_reference_on_awkward_shapes() {
@@ -35,22 +38,32 @@ fn softmax_forward_matches_reference_on_awkward_shapes() {
 #[test]
 fn softmax_of_large_scores_does_not_overflow() {
     let x = [1000.0f32, 999.0, -1000.0, 998.0];
-    let got = upload(&x, &[1, 4]).softmax().unwrap().to_vec().unwrap();
-    assert_close("large", &got, &cpu::softmax(&x, 4, 1, SoftmaxOptions::default()), 1e-6, 1e-5);
+    for layout in LAYOUTS {
+        let got = upload(&x, &[1, 4]).softmax_with_kernel(SoftmaxOptions::default(), layout).unwrap();
+        let want = cpu::softmax(&x, 4, 1, SoftmaxOptions::default());
+        assert_close(&format!("{layout:?} large"), &got.to_vec().unwrap(), &want, 1e-6, 1e-5);
+    }
 }
 
 #[test]
 fn softmax_backward_matches_finite_differences() {
-    check_gradients("softmax", &[(random(1, 3 * 7, -2.0, 2.0), vec![3, 7])], &|t| t[0].softmax(), 1e-2, 1e-2);
-    let opts = SoftmaxOptions { scale: 0.5, causal: true };
-    check_gradients(
-        "scaled causal softmax",
-        &[(random(2, 2 * 4 * 4, -2.0, 2.0), vec![2, 4, 4])],
-        &|t| t[0].softmax_with(opts),
-        1e-2,
-        1e-2,
-    );
-    check_gradients("softmax width 1", &[(vec![0.3, -0.7], vec![2, 1])], &|t| t[0].softmax(), 1e-2, 1e-2);
+    let plain = SoftmaxOptions::default();
+    let causal = SoftmaxOptions { scale: 0.5, causal: true };
+    for layout in LAYOUTS {
+        for (name, data, shape, opts) in [
+            ("softmax", random(1, 3 * 7, -2.0, 2.0), vec![3, 7], plain),
+            ("scaled causal softmax", random(2, 2 * 4 * 4, -2.0, 2.0), vec![2, 4, 4], causal),
+            ("softmax width 1", vec![0.3, -0.7], vec![2, 1], plain),
+        ] {
+            check_gradients(
+                &format!("{layout:?} {name}"),
+                &[(data, shape)],
+                &|t| t[0].softmax_with_kernel(opts, layout),
+                1e-2,
+                1e-2,
+            );
+        }
+    }
 }
 
 #[test]

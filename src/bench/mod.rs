@@ -145,4 +145,5 @@ pub fn measure(
     })
 }
 
+pub mod attention;
 pub mod kernels;

@@ -1,6 +1,7 @@
 //! Ops: one module per kernel family. Each holds the launch code, the backward rule recorded on
 //! the tape, and a plain-CPU reference (`cpu`) that the tests compare the kernels with.
 
+pub mod attention;
 pub mod elementwise;
 pub mod layernorm;
 pub mod matmul;
@@ -22,6 +23,8 @@ pub const SHADER_FILES: &[(&str, &str)] = &[
     ("matmul_tiled", include_str!("../../shaders/matmul_tiled.wgsl")),
     ("matmul_subgroup", include_str!("../../shaders/matmul_subgroup.wgsl")),
     ("layernorm", include_str!("../../shaders/layernorm.wgsl")),
+    ("attention", include_str!("../../shaders/attention.wgsl")),
+    ("attention_subgroup", include_str!("../../shaders/attention_subgroup.wgsl")),
     ("softmax", include_str!("../../shaders/softmax.wgsl")),
 ];
 
@@ -39,6 +42,7 @@ pub fn all_shader_programs() -> Vec<ShaderSource> {
     let mut out: Vec<ShaderSource> =
         SHADER_FILES.iter().map(|(n, code)| ShaderSource::new(*n, *code)).collect();
     out.extend(matmul::all_variants());
+    out.extend(attention::all_variants());
     out
 }
 

@@ -1,6 +1,7 @@
 //! Engine tests on whatever adapter `DECISIONNCE_ADAPTER` picks (the software adapter on a machine
 //! without a GPU). One binary, one device: pipelines compile once for all tests.
 
+mod attention;
 mod autograd;
 mod common;
 mod device;

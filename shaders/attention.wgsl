@@ -1,0 +1,251 @@
+// Fused multi-head scaled dot-product attention, O = softmax(Q K^T / sqrt(d) + mask) V, and its
+// backward, for GPUs: workgroup-memory tiles of K/V (Q/dO in the key-side backward) shared by a
+// block of rows held one per thread. The L x L score matrix is never written: the forward runs an
+// online softmax over key tiles and saves the log-sum-exp of each query row, and the backward
+// recomputes the probabilities from it (flash-attention style).
+//
+// Layout: Q [BH, LQ, D], K and V [BH, LK, D], O [BH, LQ, D], row-major, BH = batch * heads;
+// lse and delta [BH, LQ]. Causal masks key j for query i when j > i (needs LQ == LK).
+// Scores are kept in base 2: Q is pre-multiplied by log2(e) / sqrt(d) and exp2 is used; lse is
+// stored in natural units.
+//
+// D, TK and BQ are set per variant by src/ops/attention/mod.rs (D is the exact head dimension).
+// `attention_delta` (delta = rowsum(dO * O), the backward's first pass) serves every variant.
+
+const D: u32 = 64u;   // head dimension
+const TK: u32 = 32u;  // rows per workgroup-memory tile (TK * D * 8 bytes <= 16 KiB)
+const BQ: u32 = 64u;  // rows per workgroup, one per thread
+const LN2: f32 = 0.6931471805599453;
+const LOG2E: f32 = 1.4426950408889634;
+const MASKED: f32 = -1.0e30;
+
+struct Params {
+    bh: u32,
+    lq: u32,
+    lk: u32,
+    d: u32,
+    ny: u32,      // workgroups in y: the (batch, head) index is wg.y + wg.z * ny
+    causal: u32,
+    qscale: f32,  // log2(e) / sqrt(d)
+    scale: f32,   // 1 / sqrt(d)
+    rows: u32,    // attention_delta: BH * LQ
+    row: u32,     // attention_delta: threads per grid row
+    _pad0: u32,
+    _pad1: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> q: array<f32>;
+@group(0) @binding(2) var<storage, read> k: array<f32>;
+@group(0) @binding(3) var<storage, read> v: array<f32>;
+@group(0) @binding(4) var<storage, read_write> o: array<f32>;
+@group(0) @binding(5) var<storage, read_write> lse: array<f32>;
+@group(0) @binding(6) var<storage, read> d_o: array<f32>;
+@group(0) @binding(7) var<storage, read_write> delta: array<f32>;
+@group(0) @binding(8) var<storage, read_write> dq: array<f32>;
+@group(0) @binding(9) var<storage, read_write> dk: array<f32>;
+@group(0) @binding(10) var<storage, read_write> dv: array<f32>;
+
+var<workgroup> tile_a: array<f32, TK * D>;
+var<workgroup> tile_b: array<f32, TK * D>;
+var<workgroup> tile_r: array<f32, 2u * TK>;
+
+// delta[r] = sum_c dO[r, c] * O[r, c], one thread per row.
+@compute @workgroup_size(256)
+fn attention_delta(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let r = gid.x + gid.y * p.row;
+    if (r >= p.rows) {
+        return;
+    }
+    let base = r * p.d;
+    var s = 0.0;
+    for (var c = 0u; c < p.d; c = c + 1u) {
+        s = s + d_o[base + c] * o[base + c];
+    }
+    delta[r] = s;
+}
+
+// Copies key rows [r0, r0 + TK) of K and V at `head` (clamped to the last row) into the tiles.
+fn load_kv_tile(t: u32, head: u32, r0: u32) {
+    for (var i = t; i < TK * D; i = i + BQ) {
+        let r = min(r0 + i / D, p.lk - 1u);
+        let src = (head * p.lk + r) * D + i % D;
+        tile_a[i] = k[src];
+        tile_b[i] = v[src];
+    }
+}
+
+// Keys past `kend` are masked for every query of the block, so the loop stops there.
+fn key_end(q0: u32) -> u32 {
+    if (p.causal != 0u) {
+        return min(p.lk, min(q0 + BQ, p.lq));
+    }
+    return p.lk;
+}
+
+@compute @workgroup_size(BQ)
+fn attention_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) t: u32) {
+    let head = wg.y + wg.z * p.ny;
+    if (head >= p.bh) {
+        return; // the whole workgroup leaves together
+    }
+    let q0 = wg.x * BQ;
+    let qi = q0 + t;
+    let qrow = (head * p.lq + min(qi, p.lq - 1u)) * D;
+    // The last key this query may see.
+    let lim = select(p.lk - 1u, min(qi, p.lk - 1u), p.causal != 0u);
+    var qr: array<f32, D>;
+    var acc: array<f32, D>;
+    for (var c = 0u; c < D; c = c + 1u) {
+        qr[c] = q[qrow + c] * p.qscale;
+        acc[c] = 0.0;
+    }
+    var m = MASKED;
+    var l = 0.0;
+    let kend = key_end(q0);
+    for (var j0 = 0u; j0 < kend; j0 = j0 + TK) {
+        workgroupBarrier();
+        load_kv_tile(t, head, j0);
+        workgroupBarrier();
+        var s: array<f32, TK>;
+        var mx = m;
+        for (var jj = 0u; jj < TK; jj = jj + 1u) {
+            var sc = 0.0;
+            for (var c = 0u; c < D; c = c + 1u) {
+                sc = fma(qr[c], tile_a[jj * D + c], sc);
+            }
+            s[jj] = select(MASKED, sc, j0 + jj <= lim);
+            mx = max(mx, s[jj]);
+        }
+        let corr = exp2(m - mx);
+        l = l * corr;
+        for (var c = 0u; c < D; c = c + 1u) {
+            acc[c] = acc[c] * corr;
+        }
+        for (var jj = 0u; jj < TK; jj = jj + 1u) {
+            let pj = select(0.0, exp2(s[jj] - mx), j0 + jj <= lim);
+            l = l + pj;
+            for (var c = 0u; c < D; c = c + 1u) {
+                acc[c] = fma(pj, tile_b[jj * D + c], acc[c]);
+            }
+        }
+        m = mx;
+    }
+    if (qi < p.lq) {
+        let inv = 1.0 / l;
+        for (var c = 0u; c < D; c = c + 1u) {
+            o[qrow + c] = acc[c] * inv;
+        }
+        lse[head * p.lq + qi] = (m + log2(l)) * LN2;
+    }
+}
+
+// dQ = scale * sum_j P_ij (dP_ij - delta_i) K_j with dP_ij = dO_i . V_j, one query per thread.
+@compute @workgroup_size(BQ)
+fn attention_backward_q(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) t: u32) {
+    let head = wg.y + wg.z * p.ny;
+    if (head >= p.bh) {
+        return; // the whole workgroup leaves together
+    }
+    let q0 = wg.x * BQ;
+    let qi = q0 + t;
+    let ri = head * p.lq + min(qi, p.lq - 1u);
+    let qrow = ri * D;
+    let lim = select(p.lk - 1u, min(qi, p.lk - 1u), p.causal != 0u);
+    var qr: array<f32, D>;
+    var gr: array<f32, D>;
+    var acc: array<f32, D>;
+    for (var c = 0u; c < D; c = c + 1u) {
+        qr[c] = q[qrow + c] * p.qscale;
+        gr[c] = d_o[qrow + c];
+        acc[c] = 0.0;
+    }
+    let l2 = lse[ri] * LOG2E;
+    let di = delta[ri];
+    let kend = key_end(q0);
+    for (var j0 = 0u; j0 < kend; j0 = j0 + TK) {
+        workgroupBarrier();
+        load_kv_tile(t, head, j0);
+        workgroupBarrier();
+        for (var jj = 0u; jj < TK; jj = jj + 1u) {
+            var sc = 0.0;
+            var dp = 0.0;
+            for (var c = 0u; c < D; c = c + 1u) {
+                sc = fma(qr[c], tile_a[jj * D + c], sc);
+                dp = fma(gr[c], tile_b[jj * D + c], dp);
+            }
+            let pj = select(0.0, exp2(sc - l2), j0 + jj <= lim);
+            let ds = pj * (dp - di);
+            for (var c = 0u; c < D; c = c + 1u) {
+                acc[c] = fma(ds, tile_a[jj * D + c], acc[c]);
+            }
+        }
+    }
+    if (qi < p.lq) {
+        for (var c = 0u; c < D; c = c + 1u) {
+            dq[qrow + c] = acc[c] * p.scale;
+        }
+    }
+}
+
+// dV_j = sum_i P_ij dO_i and dK_j = scale * sum_i dS_ij Q_i, one key per thread, with tiles of
+// (scaled) Q and dO rows and their lse and delta.
+@compute @workgroup_size(BQ)
+fn attention_backward_kv(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) t: u32) {
+    let head = wg.y + wg.z * p.ny;
+    if (head >= p.bh) {
+        return; // the whole workgroup leaves together
+    }
+    let k0 = wg.x * BQ;
+    let kj = k0 + t;
+    let krow = (head * p.lk + min(kj, p.lk - 1u)) * D;
+    var kr: array<f32, D>;
+    var vr: array<f32, D>;
+    var gk: array<f32, D>;
+    var gv: array<f32, D>;
+    for (var c = 0u; c < D; c = c + 1u) {
+        kr[c] = k[krow + c];
+        vr[c] = v[krow + c];
+        gk[c] = 0.0;
+        gv[c] = 0.0;
+    }
+    // With a causal mask, queries before the block's first key see none of its keys.
+    let first = select(0u, k0, p.causal != 0u);
+    let kmin = select(0u, kj, p.causal != 0u);
+    for (var i0 = first; i0 < p.lq; i0 = i0 + TK) {
+        workgroupBarrier();
+        for (var i = t; i < TK * D; i = i + BQ) {
+            let r = head * p.lq + min(i0 + i / D, p.lq - 1u);
+            tile_a[i] = q[r * D + i % D] * p.qscale;
+            tile_b[i] = d_o[r * D + i % D];
+        }
+        for (var i = t; i < TK; i = i + BQ) {
+            let r = head * p.lq + min(i0 + i, p.lq - 1u);
+            tile_r[i] = lse[r] * LOG2E;
+            tile_r[TK + i] = delta[r];
+        }
+        workgroupBarrier();
+        for (var ii = 0u; ii < TK; ii = ii + 1u) {
+            let i = i0 + ii;
+            var sc = 0.0;
+            var dp = 0.0;
+            for (var c = 0u; c < D; c = c + 1u) {
+                sc = fma(tile_a[ii * D + c], kr[c], sc);
+                dp = fma(tile_b[ii * D + c], vr[c], dp);
+            }
+            let pj = select(0.0, exp2(sc - tile_r[ii]), i < p.lq && kmin <= i);
+            let ds = pj * (dp - tile_r[TK + ii]);
+            for (var c = 0u; c < D; c = c + 1u) {
+                gv[c] = fma(pj, tile_b[ii * D + c], gv[c]);
+                gk[c] = fma(ds, tile_a[ii * D + c], gk[c]);
+            }
+        }
+    }
+    if (kj < p.lk) {
+        // Q was scaled by log2(e) / sqrt(d); dK wants 1 / sqrt(d).
+        for (var c = 0u; c < D; c = c + 1u) {
+            dk[krow + c] = gk[c] * LN2;
+            dv[krow + c] = gv[c];
+        }
+    }
+}

@@ -1,0 +1,78 @@
+// Fused attention for CPU adapters with fixed-width subgroups (lavapipe): the same maths and
+// layout as shaders/attention.wgsl (read its header), shaped for a driver that runs one
+// subgroup as one SIMD vector and pays several cycles per float per lane for every storage
+// load, while register shuffles are cheap.
+//
+// A workgroup is one subgroup of LANES lanes and owns OWN = 4 * LANES * GROUPS rows (queries in
+// the forward and dQ passes, keys in the dK/dV pass); each lane holds 4 * GROUPS of them,
+// transposed: one vec4 per head-dimension column c holds column c of 4 rows. The other side is
+// streamed LANES rows at a time: each lane loads one whole row, and subgroupBroadcast hands each
+// value to every lane, where it feeds one vec4 FMA per group. So every float loaded from memory
+// serves 4 * LANES * GROUPS rows, and the softmax of an owned row never leaves its lane.
+//
+// This file is a template: src/ops/attention/subgroup.rs writes the straight-line body of one
+// entry point at its `@...` marker (unrolled over the head dimension and the lanes, so that every
+// value is a named register and every broadcast takes a literal lane) and sets the constants and
+// the row element type (vec4 when the head dimension is a multiple of 4). As it stands it is
+// valid WGSL that computes nothing.
+const LANES: u32 = 8u;
+const OWN: u32 = 32u; // 4 * LANES * GROUPS
+const LN2: f32 = 0.6931471805599453;
+const LOG2E: f32 = 1.4426950408889634;
+const MASKED: f32 = -1.0e30;
+
+struct Params {
+    bh: u32,
+    lq: u32,
+    lk: u32,
+    d: u32,
+    ny: u32,      // workgroups in y: the (batch, head) index is wg.y + wg.z * ny
+    causal: u32,
+    qscale: f32,  // log2(e) / sqrt(d)
+    scale: f32,   // 1 / sqrt(d)
+    rows: u32,
+    row: u32,
+    _pad0: u32,
+    _pad1: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> q: array<vec4<f32>>; // @ROW
+@group(0) @binding(2) var<storage, read> k: array<vec4<f32>>; // @ROW
+@group(0) @binding(3) var<storage, read> v: array<vec4<f32>>; // @ROW
+@group(0) @binding(4) var<storage, read_write> o: array<vec4<f32>>; // @ROW
+@group(0) @binding(5) var<storage, read_write> lse: array<f32>;
+@group(0) @binding(6) var<storage, read> d_o: array<vec4<f32>>; // @ROW
+@group(0) @binding(7) var<storage, read> delta: array<f32>;
+@group(0) @binding(8) var<storage, read_write> dq: array<vec4<f32>>; // @ROW
+@group(0) @binding(9) var<storage, read_write> dk: array<vec4<f32>>; // @ROW
+@group(0) @binding(10) var<storage, read_write> dv: array<vec4<f32>>; // @ROW
+
+// Every lane stays active to the end of each entry point: subgroupBroadcast needs all of them.
+
+@compute @workgroup_size(LANES, 1, 1)
+fn attention_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
+    let head = wg.y + wg.z * p.ny;
+    if (head >= p.bh) {
+        return; // the whole subgroup leaves together
+    }
+    // @FORWARD
+}
+
+@compute @workgroup_size(LANES, 1, 1)
+fn attention_backward_q(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
+    let head = wg.y + wg.z * p.ny;
+    if (head >= p.bh) {
+        return;
+    }
+    // @BACKWARD_Q
+}
+
+@compute @workgroup_size(LANES, 1, 1)
+fn attention_backward_kv(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
+    let head = wg.y + wg.z * p.ny;
+    if (head >= p.bh) {
+        return;
+    }
+    // @BACKWARD_KV
+}

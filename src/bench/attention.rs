@@ -1,0 +1,169 @@
+//! Benchmarks of the transformer kernels: fused and unfused attention, layer norm, softmax.
+//! Shared by `decisionnce bench attention|layernorm|softmax`.
+
+use super::{BenchConfig, BenchResult, measure};
+use crate::error::Result;
+use crate::gpu::Gpu;
+use crate::ops::attention::{self, AttentionKernel};
+use crate::ops::softmax::SoftmaxOptions;
+use crate::tensor::Tensor;
+
+fn random_tensor(gpu: &Gpu, shape: &[usize], seed: u64, lo: f32, hi: f32) -> Result<Tensor> {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let n: usize = shape.iter().product();
+    let data: Vec<f32> = (0..n).map(|_| rng.random_range(lo..hi)).collect();
+    Tensor::from_slice(gpu, &data, shape)
+}
+
+/// One attention problem: Q [batch, heads, len, dim], K and V [batch, heads, keys, dim].
+#[derive(Clone, Copy, Debug)]
+pub struct AttentionShape {
+    pub batch: usize,
+    pub heads: usize,
+    pub len: usize,
+    /// Keys per query (equal to `len` except for the attention pool's single query).
+    pub keys: usize,
+    pub dim: usize,
+    pub causal: bool,
+}
+
+impl AttentionShape {
+    fn label(&self) -> String {
+        let keys = if self.keys == self.len { String::new() } else { format!(" keys {}", self.keys) };
+        format!(
+            "b{} h{} L{}{keys} d{}{}",
+            self.batch,
+            self.heads,
+            self.len,
+            self.dim,
+            if self.causal { " causal" } else { "" }
+        )
+    }
+    /// Query-key pairs the mask lets through.
+    fn pairs(&self) -> f64 {
+        let bh = (self.batch * self.heads) as f64;
+        if self.causal {
+            bh * (self.len * (self.len + 1) / 2) as f64
+        } else {
+            bh * (self.len * self.keys) as f64
+        }
+    }
+}
+
+/// The shapes `bench attention` runs with no shape given: the text tower (8 sequences and the
+/// issue's 64, 8 heads of 64, 77 tokens, causal) and the RN50 attention pool (32 heads of 64 over
+/// 50 tokens: full self-attention over the grid, and the pool's single mean-token query).
+pub fn attention_suite() -> Vec<AttentionShape> {
+    let text = |batch| AttentionShape { batch, heads: 8, len: 77, keys: 77, dim: 64, causal: true };
+    let pool_full = AttentionShape { batch: 8, heads: 32, len: 50, keys: 50, dim: 64, causal: false };
+    let pool_query = AttentionShape { batch: 64, heads: 32, len: 1, keys: 50, dim: 64, causal: false };
+    vec![text(8), text(64), AttentionShape { causal: false, ..text(64) }, pool_full, pool_query]
+}
+
+/// Which implementation a benchmark runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum AttentionImpl {
+    Fused(AttentionKernel),
+    /// matmul, scaled masked softmax, matmul.
+    Unfused,
+}
+
+/// Times attention forward (or forward + backward) at one shape. GFLOP/s count the useful
+/// multiply-adds of Q K^T and P V over the unmasked pairs (4 * pairs * dim for the forward; the
+/// backward's conventional 2.5 times that is added with `backward`).
+pub fn attention_bench(
+    gpu: &Gpu,
+    s: AttentionShape,
+    imp: AttentionImpl,
+    backward: bool,
+    cfg: BenchConfig,
+) -> Result<BenchResult> {
+    let q_shape = [s.batch, s.heads, s.len, s.dim];
+    let k_shape = [s.batch, s.heads, s.keys, s.dim];
+    let q = random_tensor(gpu, &q_shape, 1, -1.0, 1.0)?;
+    let k = random_tensor(gpu, &k_shape, 2, -1.0, 1.0)?;
+    let v = random_tensor(gpu, &k_shape, 3, -1.0, 1.0)?;
+    let g = random_tensor(gpu, &q_shape, 4, -1.0, 1.0)?;
+    let forward_flops = 4.0 * s.pairs() * s.dim as f64;
+    let flops = if backward { 3.5 * forward_flops } else { forward_flops };
+    let name = match imp {
+        AttentionImpl::Fused(k) => format!("attention/{}", k.name()),
+        AttentionImpl::Unfused => "attention/unfused".to_string(),
+    };
+    let name = if backward { format!("{name}+backward") } else { name };
+    let (q, k, v) =
+        if backward { (q.requires_grad_(), k.requires_grad_(), v.requires_grad_()) } else { (q, k, v) };
+    measure(gpu, &name, &s.label(), Some(flops), None, cfg, || {
+        let o = match imp {
+            AttentionImpl::Fused(kernel) => attention::attention_with(&q, &k, &v, s.causal, kernel)?,
+            AttentionImpl::Unfused => attention::attention_unfused(&q, &k, &v, s.causal)?,
+        };
+        if backward {
+            o.backward_with(&g)?;
+            for t in [&q, &k, &v] {
+                t.zero_grad();
+            }
+        }
+        Ok(())
+    })
+}
+
+/// Times layer norm over [rows, width] (forward, or forward + backward). GB/s count one read of
+/// the input and one write of the output (plus the gradient's read and write for the backward).
+pub fn layernorm_bench(
+    gpu: &Gpu,
+    rows: usize,
+    width: usize,
+    backward: bool,
+    cfg: BenchConfig,
+) -> Result<BenchResult> {
+    let x = random_tensor(gpu, &[rows, width], 1, -2.0, 2.0)?;
+    let w = random_tensor(gpu, &[width], 2, 0.5, 1.5)?;
+    let b = random_tensor(gpu, &[width], 3, -0.5, 0.5)?;
+    let g = random_tensor(gpu, &[rows, width], 4, -1.0, 1.0)?;
+    let (x, w, b) =
+        if backward { (x.requires_grad_(), w.requires_grad_(), b.requires_grad_()) } else { (x, w, b) };
+    let elems = (rows * width) as f64;
+    let bytes = if backward { 4.0 * 4.0 * elems } else { 2.0 * 4.0 * elems };
+    let name = if backward { "layernorm+backward" } else { "layernorm" };
+    measure(gpu, name, &format!("{rows}x{width}"), None, Some(bytes), cfg, || {
+        let y = x.layer_norm(&w, &b)?;
+        if backward {
+            y.backward_with(&g)?;
+            for t in [&x, &w, &b] {
+                t.zero_grad();
+            }
+        }
+        Ok(())
+    })
+}
+
+/// Times softmax over the last dimension of [rows, width] (scaled and causally masked as
+/// attention scores when `causal`, with `queries` rows per mask block).
+pub fn softmax_bench(
+    gpu: &Gpu,
+    rows: usize,
+    width: usize,
+    causal: bool,
+    backward: bool,
+    cfg: BenchConfig,
+) -> Result<BenchResult> {
+    let shape = if causal { vec![rows / width.max(1), width, width] } else { vec![rows, width] };
+    let x = random_tensor(gpu, &shape, 1, -4.0, 4.0)?;
+    let g = random_tensor(gpu, &shape, 2, -1.0, 1.0)?;
+    let x = if backward { x.requires_grad_() } else { x };
+    let opts = SoftmaxOptions { scale: if causal { 0.125 } else { 1.0 }, causal };
+    let elems = x.numel() as f64;
+    let bytes = if backward { 4.0 * 4.0 * elems } else { 2.0 * 4.0 * elems };
+    let name = if backward { "softmax+backward" } else { "softmax" };
+    let label = format!("{}x{}{}", x.numel() / width.max(1), width, if causal { " causal" } else { "" });
+    measure(gpu, name, &label, None, Some(bytes), cfg, || {
+        let y = x.softmax_with(opts)?;
+        if backward {
+            y.backward_with(&g)?;
+            x.zero_grad();
+        }
+        Ok(())
+    })
+}

@@ -3,6 +3,7 @@
 
 pub mod attention;
 pub mod elementwise;
+pub mod embedding;
 pub mod layernorm;
 pub mod matmul;
 pub mod reduce;
@@ -25,6 +26,7 @@ pub const SHADER_FILES: &[(&str, &str)] = &[
     ("layernorm", include_str!("../../shaders/layernorm.wgsl")),
     ("attention", include_str!("../../shaders/attention.wgsl")),
     ("attention_subgroup", include_str!("../../shaders/attention_subgroup.wgsl")),
+    ("embedding", include_str!("../../shaders/embedding.wgsl")),
     ("softmax", include_str!("../../shaders/softmax.wgsl")),
 ];
 

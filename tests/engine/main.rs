@@ -6,6 +6,7 @@ mod autograd;
 mod common;
 mod device;
 mod elementwise;
+mod embedding;
 mod layernorm;
 mod matmul;
 mod reduce_shape;

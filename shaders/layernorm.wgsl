@@ -57,16 +57,19 @@ fn layernorm_forward_rows(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
     let base = row * p.width;
     let inv_n = 1.0 / f32(p.width);
+    // One pass for mean and variance, on data shifted by the row's first value so that a large
+    // common offset costs no precision (a load costs more than the arithmetic here).
+    let k = x[base];
     var s = 0.0;
-    for (var i = 0u; i < p.width; i = i + 1u) {
-        s = s + x[base + i];
-    }
-    let mu = s * inv_n;
     var q = 0.0;
     for (var i = 0u; i < p.width; i = i + 1u) {
-        let d = x[base + i] - mu;
+        let d = x[base + i] - k;
+        s = s + d;
         q = q + d * d;
     }
+    let ms = s * inv_n;
+    let mu = k + ms;
+    q = max(q - s * ms, 0.0);
     let r = inverseSqrt(q * inv_n + p.eps);
     for (var i = 0u; i < p.width; i = i + 1u) {
         y[base + i] = (x[base + i] - mu) * r * weight[i] + bias[i];

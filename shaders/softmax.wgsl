@@ -75,13 +75,15 @@ fn softmax_forward_rows(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
     let base = row * p.width;
     let end = row_end(row);
+    // One pass for max and sum together (an online softmax): a load costs more than an exp on
+    // the adapters that use this entry point.
     var m = -3.0e38;
-    for (var i = 0u; i < end; i = i + 1u) {
-        m = max(m, p.scale * x[base + i]);
-    }
     var s = 0.0;
     for (var i = 0u; i < end; i = i + 1u) {
-        s = s + exp(p.scale * x[base + i] - m);
+        let v = p.scale * x[base + i];
+        let mx = max(m, v);
+        s = s * exp(m - mx) + exp(v - mx);
+        m = mx;
     }
     let inv = 1.0 / s;
     for (var i = 0u; i < end; i = i + 1u) {

@@ -13,7 +13,7 @@
 // `attention_delta` (delta = rowsum(dO * O), the backward's first pass) serves every variant.
 
 const D: u32 = 64u;   // head dimension
-const TK: u32 = 32u;  // rows per workgroup-memory tile (TK * D * 8 bytes <= 16 KiB)
+const TK: u32 = 31u;  // rows per workgroup-memory tile (two tiles and tile_r within 16 KiB)
 const BQ: u32 = 64u;  // rows per workgroup, one per thread
 const LN2: f32 = 0.6931471805599453;
 const LOG2E: f32 = 1.4426950408889634;

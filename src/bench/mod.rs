@@ -154,6 +154,7 @@ pub fn measure(
     })
 }
 
+pub mod attention;
 pub mod conv;
 pub mod kernels;
 pub mod loader;

@@ -1,15 +1,20 @@
 //! Ops: one module per kernel family. Each holds the launch code, the backward rule recorded on
 //! the tape, and a plain-CPU reference (`cpu`) that the tests compare the kernels with.
 
+pub mod attention;
 pub mod batchnorm;
 pub mod concat;
 pub mod conv2d;
 pub mod elementwise;
+pub mod embedding;
 pub mod infonce;
+pub mod layernorm;
 pub mod matmul;
 pub mod pool;
 pub mod reduce;
+pub mod rows;
 pub mod shape;
+pub mod softmax;
 
 pub use batchnorm::{BatchNormKernel, BatchNormOptions};
 pub use conv2d::{Conv2dKernel, Conv2dOptions};
@@ -32,6 +37,11 @@ pub const SHADER_FILES: &[(&str, &str)] = &[
     ("batchnorm", include_str!("../../shaders/batchnorm.wgsl")),
     ("pool", include_str!("../../shaders/pool.wgsl")),
     ("concat", include_str!("../../shaders/concat.wgsl")),
+    ("layernorm", include_str!("../../shaders/layernorm.wgsl")),
+    ("attention", include_str!("../../shaders/attention.wgsl")),
+    ("attention_subgroup", include_str!("../../shaders/attention_subgroup.wgsl")),
+    ("embedding", include_str!("../../shaders/embedding.wgsl")),
+    ("softmax", include_str!("../../shaders/softmax.wgsl")),
 ];
 
 /// The source of a shader file that has no generated variants.
@@ -51,6 +61,7 @@ pub fn all_shader_programs() -> Vec<ShaderSource> {
     out.extend(infonce::all_variants());
     out.extend(conv2d::all_variants());
     out.extend(batchnorm::all_variants());
+    out.extend(attention::all_variants());
     out
 }
 

@@ -1,6 +1,7 @@
 //! Engine tests on whatever adapter `DECISIONNCE_ADAPTER` picks (the software adapter on a machine
 //! without a GPU). One binary, one device: pipelines compile once for all tests.
 
+mod attention;
 mod autograd;
 mod batchnorm;
 mod clip_model;
@@ -8,10 +9,13 @@ mod common;
 mod conv;
 mod device;
 mod elementwise;
+mod embedding;
 mod gradcache;
 mod infonce;
+mod layernorm;
 mod matmul;
 mod optim;
 mod pool;
 mod reduce_shape;
 mod smoke;
+mod softmax;

@@ -1,0 +1,549 @@
+//! Multi-head scaled dot-product attention, fused: O = softmax(Q K^T / sqrt(d) + mask) V in one
+//! kernel that never writes the L x L scores (online softmax over key blocks), saving the
+//! log-sum-exp of each query row; the backward recomputes the probabilities from it in two
+//! kernels (dQ; dK and dV) after a pass computing delta = rowsum(dO * O).
+//!
+//! Layout: Q is [batch, heads, Lq, d], K and V [batch, heads, Lk, d], O like Q, all contiguous
+//! row-major (a head's rows are consecutive). d is at most [`MAX_HEAD_DIM`]. The mask is either
+//! none (full) or causal (key j hidden from query i when j > i, which needs Lq == Lk); Lq = 1
+//! against Lk keys is the attention pool's shape.
+//!
+//! Two kernel families, chosen per adapter like the matmul's:
+//! - `subgroup` (shaders/attention_subgroup.wgsl, written out per variant by `subgroup.rs`): CPU
+//!   adapters with fixed-width subgroups (lavapipe). Each streamed K/V value is loaded once per
+//!   workgroup and shared by register broadcast across its 32 owned queries.
+//! - `tiled` (shaders/attention.wgsl): workgroup-memory tiles of K/V, one query per thread; what
+//!   GPUs want, and the fallback everywhere else.
+//!
+//! [`attention_unfused`] is the same maths as separate ops (matmul, scaled masked softmax,
+//! matmul), for comparison in tests and benchmarks.
+
+mod subgroup;
+
+use super::softmax::SoftmaxOptions;
+use super::{MatmulOptions, WG, row_threads, shader};
+use crate::error::{Error, Result};
+use crate::gpu::{Gpu, ShaderSource, grid_1d};
+use crate::tensor::Tensor;
+use std::sync::OnceLock;
+use subgroup::{Pass, SubgroupVariant};
+
+/// The largest head dimension the kernels take.
+pub const MAX_HEAD_DIM: usize = 128;
+
+/// Which attention kernel family runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum AttentionKernel {
+    /// Register-resident query blocks sharing K/V by subgroup broadcast (CPU adapters).
+    Subgroup,
+    /// Workgroup-memory K/V tiles (GPUs and adapters without fixed-width subgroups).
+    Tiled,
+}
+
+impl AttentionKernel {
+    /// Environment variable that overrides the per-adapter choice: `subgroup` or `tiled`.
+    pub const ENV: &'static str = "DECISIONNCE_ATTENTION";
+
+    pub fn parse(s: &str) -> Result<Self> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "subgroup" => Ok(Self::Subgroup),
+            "tiled" => Ok(Self::Tiled),
+            other => Err(Error::invalid(
+                "attention",
+                format!("unknown kernel '{other}': expected subgroup or tiled"),
+            )),
+        }
+    }
+    /// The kernel for this adapter (the environment override first, where it can run).
+    pub fn for_gpu(gpu: &Gpu) -> Self {
+        static OVERRIDE: OnceLock<Option<AttentionKernel>> = OnceLock::new();
+        let forced =
+            *OVERRIDE.get_or_init(|| std::env::var(Self::ENV).ok().and_then(|v| Self::parse(&v).ok()));
+        let default =
+            if gpu.is_software() && subgroup_lanes(gpu).is_some() { Self::Subgroup } else { Self::Tiled };
+        match forced {
+            Some(k) if k.available(gpu) => k,
+            _ => default,
+        }
+    }
+    /// Whether this family can run on `gpu`.
+    pub fn available(self, gpu: &Gpu) -> bool {
+        self != Self::Subgroup || subgroup_lanes(gpu).is_some()
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Subgroup => "subgroup",
+            Self::Tiled => "tiled",
+        }
+    }
+}
+
+/// The subgroup width the `subgroup` kernel uses on `gpu`, if it can run there (wider
+/// subgroups would unroll into very long programs).
+fn subgroup_lanes(gpu: &Gpu) -> Option<u32> {
+    gpu.fixed_subgroup_size().filter(|s| [4, 8, 16].contains(s))
+}
+
+/// Owned rows per lane, in fours, of the `subgroup` kernel for `rows` rows per head: as few
+/// blocks per head as the cap allows (each block streams the other side once), then the fewest
+/// groups that cover the rows. More groups share each broadcast among more rows, but the
+/// unrolled program grows with them and lavapipe's JIT time grows faster still (forward at
+/// d = 64: about 3 s for one group, 15 s for three; the backward is worse), for about 10% on
+/// full masks and nothing on causal ones; so the cap is 1. DECISIONNCE_ATTENTION_GROUPS=1..4
+/// raises it.
+fn subgroup_groups(rows: usize, lanes: u32, cap: u32) -> u32 {
+    let cap = cap.clamp(1, MAX_GROUPS) as usize;
+    let per_group = 4 * lanes as usize;
+    let blocks = rows.max(1).div_ceil(per_group * cap);
+    rows.max(1).div_ceil(per_group * blocks).clamp(1, cap) as u32
+}
+
+/// The most groups the `subgroup` kernel takes.
+pub const MAX_GROUPS: u32 = 4;
+
+/// The default group cap: 1, or DECISIONNCE_ATTENTION_GROUPS.
+fn default_group_cap() -> u32 {
+    static CAP: OnceLock<u32> = OnceLock::new();
+    *CAP.get_or_init(|| {
+        std::env::var("DECISIONNCE_ATTENTION_GROUPS")
+            .ok()
+            .and_then(|v| v.trim().parse().ok())
+            .filter(|g| (1..=MAX_GROUPS).contains(g))
+            .unwrap_or(1)
+    })
+}
+
+/// How an attention call runs.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct AttentionOptions {
+    /// Hide key j from query i when j > i (needs as many queries as keys).
+    pub causal: bool,
+    /// The kernel family; `None` picks the adapter's ([`AttentionKernel::for_gpu`]).
+    pub kernel: Option<AttentionKernel>,
+    /// The `subgroup` kernel's cap on row groups per lane (1..=[`MAX_GROUPS`]); `None` takes
+    /// the default (see `subgroup_groups`). For tuning and tests.
+    pub max_groups: Option<u32>,
+}
+
+/// Rows per thread-block of the `tiled` kernel (one per thread).
+const TILED_ROWS: u32 = 64;
+
+/// Rows of the workgroup-memory tiles for head dimension `d`: two [rows, d] tiles and the
+/// per-row lse/delta stay within WebGPU's default 16 KiB of workgroup memory.
+fn tiled_tile_rows(d: u32) -> u32 {
+    ((16384 - 256) / (8 * d.max(1))).clamp(1, 32)
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    bh: u32,
+    lq: u32,
+    lk: u32,
+    d: u32,
+    ny: u32,
+    causal: u32,
+    qscale: f32,
+    scale: f32,
+    rows: u32,
+    row: u32,
+    _pad: [u32; 2],
+}
+
+fn set_const(code: &str, name: &str, value: u32) -> String {
+    let prefix = format!("const {name}: u32 = ");
+    code.lines()
+        .map(|line| {
+            if let Some(rest) = line.strip_prefix(&prefix) {
+                let comment = rest.find("//").map(|i| &rest[i..]).unwrap_or("");
+                format!("{prefix}{value}u; {comment}\n")
+            } else {
+                format!("{line}\n")
+            }
+        })
+        .collect()
+}
+
+fn tiled_source(d: u32) -> ShaderSource {
+    let mut code = set_const(&shader("attention").code, "D", d);
+    code = set_const(&code, "TK", tiled_tile_rows(d));
+    code = set_const(&code, "BQ", TILED_ROWS);
+    ShaderSource::new(format!("attention[d={d}]"), code)
+}
+
+fn subgroup_source(v: SubgroupVariant) -> ShaderSource {
+    let key = format!(
+        "attention_subgroup[{:?} l={} d={} g={} causal={}]",
+        v.pass, v.lanes, v.d, v.groups, v.causal as u8
+    );
+    ShaderSource::new(key, v.generate(&shader("attention_subgroup").code))
+}
+
+/// Every generated attention program (for shader validation tests): each pass with both masks
+/// at a spread of head dimensions and both row layouts, and with more groups at small ones.
+pub fn all_variants() -> Vec<ShaderSource> {
+    let mut out = Vec::new();
+    for d in [1u32, 3, 8, 64, 128] {
+        out.push(tiled_source(d));
+        for pass in [Pass::Forward, Pass::BackwardQ, Pass::BackwardKv] {
+            let mut shapes = vec![(1, false), (1, true)];
+            if d <= 8 {
+                shapes.extend([(2, true), (3, false)]);
+            }
+            for (groups, causal) in shapes {
+                out.push(subgroup_source(SubgroupVariant { pass, lanes: 8, d, groups, causal }));
+            }
+        }
+    }
+    out
+}
+
+/// The program for `pass` on `kernel`, generated once per variant.
+fn source_for(kernel: AttentionKernel, v: SubgroupVariant) -> ShaderSource {
+    use std::collections::HashMap;
+    use std::sync::Mutex;
+    static CACHE: OnceLock<Mutex<HashMap<(AttentionKernel, SubgroupVariant), ShaderSource>>> =
+        OnceLock::new();
+    let mut cache = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|e| e.into_inner());
+    // One tiled program holds every pass and both masks.
+    let key = match kernel {
+        AttentionKernel::Tiled => {
+            SubgroupVariant { pass: Pass::Forward, lanes: 0, groups: 0, causal: false, ..v }
+        }
+        AttentionKernel::Subgroup => v,
+    };
+    cache
+        .entry((kernel, key))
+        .or_insert_with(|| match kernel {
+            AttentionKernel::Tiled => tiled_source(v.d),
+            AttentionKernel::Subgroup => subgroup_source(v),
+        })
+        .clone()
+}
+
+/// The shape of one attention problem.
+#[derive(Clone, Copy, Debug)]
+struct Dims {
+    batch: usize,
+    heads: usize,
+    lq: usize,
+    lk: usize,
+    d: usize,
+    causal: bool,
+    group_cap: u32,
+}
+
+impl Dims {
+    fn bh(&self) -> usize {
+        self.batch * self.heads
+    }
+    fn params(&self) -> Params {
+        let scale = 1.0 / (self.d as f32).sqrt();
+        Params {
+            bh: self.bh() as u32,
+            lq: self.lq as u32,
+            lk: self.lk as u32,
+            d: self.d as u32,
+            ny: 0,
+            causal: self.causal as u32,
+            qscale: scale * std::f32::consts::LOG2_E,
+            scale,
+            rows: 0,
+            row: 0,
+            _pad: [0; 2],
+        }
+    }
+}
+
+fn check_dims(q: &Tensor, k: &Tensor, v: &Tensor, opts: AttentionOptions) -> Result<Dims> {
+    let causal = opts.causal;
+    let op = "attention";
+    let (qs, ks) = (q.shape(), k.shape());
+    if qs.len() != 4 || ks.len() != 4 {
+        return Err(Error::shape(
+            op,
+            format!("Q, K and V must be [batch, heads, len, head_dim], got Q {qs:?} and K {ks:?}"),
+        ));
+    }
+    if v.shape() != ks {
+        return Err(Error::shape(op, format!("V must have K's shape {ks:?}, got {:?}", v.shape())));
+    }
+    if qs[0] != ks[0] || qs[1] != ks[1] || qs[3] != ks[3] {
+        return Err(Error::shape(
+            op,
+            format!("Q {qs:?} and K {ks:?} must agree in batch, heads and head_dim"),
+        ));
+    }
+    let group_cap = opts.max_groups.unwrap_or_else(default_group_cap);
+    if !(1..=MAX_GROUPS).contains(&group_cap) {
+        return Err(Error::invalid(
+            "attention",
+            format!("max_groups must be 1..={MAX_GROUPS}, got {group_cap}"),
+        ));
+    }
+    let dims = Dims { batch: qs[0], heads: qs[1], lq: qs[2], lk: ks[2], d: qs[3], causal, group_cap };
+    if dims.d == 0 || dims.d > MAX_HEAD_DIM {
+        return Err(Error::invalid(op, format!("head_dim must be 1..={MAX_HEAD_DIM}, got {}", dims.d)));
+    }
+    if dims.lk == 0 && dims.lq > 0 {
+        return Err(Error::invalid(op, format!("no keys to attend to: K has shape {ks:?}")));
+    }
+    if causal && dims.lq != dims.lk {
+        return Err(Error::shape(
+            op,
+            format!("a causal mask needs as many queries as keys, got {} and {}", dims.lq, dims.lk),
+        ));
+    }
+    Ok(dims)
+}
+
+/// Workgroups for `rows` rows per head in blocks of `own`, over every head.
+fn grid(dims: &Dims, rows: usize, own: u32) -> ([u32; 3], u32) {
+    let bh = dims.bh();
+    let ny = bh.min(65535);
+    let nz = bh.div_ceil(ny.max(1));
+    ([rows.div_ceil(own as usize) as u32, ny as u32, nz as u32], ny as u32)
+}
+
+fn launch(
+    gpu: &Gpu,
+    kernel: AttentionKernel,
+    pass: Pass,
+    dims: &Dims,
+    bindings: &[crate::gpu::Binding<'_>],
+) -> Result<()> {
+    let lanes = match kernel {
+        AttentionKernel::Subgroup => subgroup_lanes(gpu).ok_or_else(|| {
+            Error::invalid("attention", "the subgroup kernel needs an adapter with fixed-width subgroups")
+        })?,
+        AttentionKernel::Tiled => 0,
+    };
+    let rows = if pass == Pass::BackwardKv { dims.lk } else { dims.lq };
+    let d = dims.d as u32;
+    let groups = if lanes > 0 { subgroup_groups(rows, lanes, dims.group_cap) } else { 0 };
+    let v = SubgroupVariant { pass, lanes, d, groups, causal: dims.causal };
+    let own = if lanes > 0 { v.own() } else { TILED_ROWS };
+    let (grid, ny) = grid(dims, rows, own);
+    let program = gpu.kernel(&source_for(kernel, v), pass.entry())?;
+    let p = Params { ny, ..dims.params() };
+    gpu.dispatch(&program, bytemuck::bytes_of(&p), bindings, grid)
+}
+
+/// The fused forward: the output and the log-sum-exp of each query row ([batch, heads, Lq],
+/// natural log, of the scaled and masked scores). Not recorded on the tape.
+pub fn forward_with_lse(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    opts: AttentionOptions,
+) -> Result<(Tensor, Tensor)> {
+    let dims = check_dims(q, k, v, opts)?;
+    forward_raw(q, k, v, &dims, chosen_kernel(q.gpu(), opts)?)
+}
+
+fn chosen_kernel(gpu: &Gpu, opts: AttentionOptions) -> Result<AttentionKernel> {
+    let kernel = opts.kernel.unwrap_or_else(|| AttentionKernel::for_gpu(gpu));
+    if !kernel.available(gpu) {
+        return Err(Error::invalid(
+            "attention",
+            format!("the {} kernel cannot run on this adapter", kernel.name()),
+        ));
+    }
+    Ok(kernel)
+}
+
+fn forward_raw(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    dims: &Dims,
+    kernel: AttentionKernel,
+) -> Result<(Tensor, Tensor)> {
+    let gpu = q.gpu();
+    let o = Tensor::empty(gpu, q.shape())?;
+    let lse = Tensor::empty(gpu, &[dims.batch, dims.heads, dims.lq])?;
+    if o.numel() > 0 {
+        launch(gpu, kernel, Pass::Forward, dims, &[q.bind(1), k.bind(2), v.bind(3), o.bind(4), lse.bind(5)])?;
+    }
+    Ok((o, lse))
+}
+
+/// Gradients of Q, K and V (each only when asked) from the saved output and log-sum-exp.
+#[allow(clippy::too_many_arguments)]
+fn backward_raw(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    o: &Tensor,
+    lse: &Tensor,
+    g: &Tensor,
+    dims: &Dims,
+    kernel: AttentionKernel,
+    needs: &[bool],
+) -> Result<Vec<Option<Tensor>>> {
+    let gpu = q.gpu();
+    let rows = dims.bh() * dims.lq;
+    let delta = Tensor::empty(gpu, &[rows])?;
+    let dq = Tensor::empty(gpu, q.shape())?;
+    let dk = Tensor::empty(gpu, k.shape())?;
+    let dv = Tensor::empty(gpu, v.shape())?;
+    if rows == 0 {
+        // No queries: nothing reaches K or V.
+        dk.fill_(0.0)?;
+        dv.fill_(0.0)?;
+    } else {
+        let groups = grid_1d(rows, WG);
+        let p = Params { rows: rows as u32, row: row_threads(groups), ..dims.params() };
+        let program = gpu.kernel(shader("attention"), "attention_delta")?;
+        gpu.dispatch(&program, bytemuck::bytes_of(&p), &[o.bind(4), g.bind(6), delta.bind(7)], groups)?;
+        let common = || vec![q.bind(1), k.bind(2), v.bind(3), lse.bind(5), g.bind(6), delta.bind(7)];
+        if needs[0] {
+            let mut b = common();
+            b.push(dq.bind(8));
+            launch(gpu, kernel, Pass::BackwardQ, dims, &b)?;
+        }
+        if needs[1] || needs[2] {
+            let mut b = common();
+            b.extend([dk.bind(9), dv.bind(10)]);
+            launch(gpu, kernel, Pass::BackwardKv, dims, &b)?;
+        }
+    }
+    Ok(vec![needs[0].then_some(dq), needs[1].then_some(dk), needs[2].then_some(dv)])
+}
+
+/// Fused multi-head attention softmax(Q K^T / sqrt(d) + mask) V on the adapter's kernel family.
+/// Q: [batch, heads, Lq, d]; K, V: [batch, heads, Lk, d]; the result has Q's shape.
+pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, causal: bool) -> Result<Tensor> {
+    attention_with_options(q, k, v, AttentionOptions { causal, ..Default::default() })
+}
+
+/// As [`attention`] on a chosen kernel family (for tests and benchmarks).
+pub fn attention_with(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    causal: bool,
+    kernel: AttentionKernel,
+) -> Result<Tensor> {
+    attention_with_options(q, k, v, AttentionOptions { causal, kernel: Some(kernel), max_groups: None })
+}
+
+/// As [`attention`] with every choice spelled out.
+pub fn attention_with_options(q: &Tensor, k: &Tensor, v: &Tensor, opts: AttentionOptions) -> Result<Tensor> {
+    let dims = check_dims(q, k, v, opts)?;
+    let kernel = chosen_kernel(q.gpu(), opts)?;
+    let (out, lse) = forward_raw(q, k, v, &dims, kernel)?;
+    let (qs, ks, vs, os) = (q.clone(), k.clone(), v.clone(), out.clone());
+    Ok(out.record(
+        "attention",
+        &[q, k, v],
+        Box::new(move |g, needs| backward_raw(&qs, &ks, &vs, &os, &lse, g, &dims, kernel, needs)),
+    ))
+}
+
+/// The same maths as separate ops on the same engine: S = Q K^T (matmul), P = softmax(S / sqrt(d)
+/// + mask) (one scaled masked softmax), O = P V (matmul). Writes the L x L scores; differentiable
+/// through the ops' own backward rules.
+pub fn attention_unfused(q: &Tensor, k: &Tensor, v: &Tensor, causal: bool) -> Result<Tensor> {
+    let dims = check_dims(q, k, v, AttentionOptions { causal, ..Default::default() })?;
+    let scores = q.matmul_t(k, MatmulOptions { trans_a: false, trans_b: true })?;
+    let probs = scores.softmax_with(SoftmaxOptions { scale: 1.0 / (dims.d as f32).sqrt(), causal })?;
+    probs.matmul(v)
+}
+
+/// Plain-CPU reference, in f64, on the documented layout with bh = batch * heads.
+pub mod cpu {
+    fn probs(
+        q: &[f32],
+        k: &[f32],
+        h: usize,
+        i: usize,
+        lq: usize,
+        lk: usize,
+        d: usize,
+        causal: bool,
+    ) -> (Vec<f64>, f64) {
+        let scale = 1.0 / (d as f64).sqrt();
+        let end = if causal { (i + 1).min(lk) } else { lk };
+        let qi = &q[(h * lq + i) * d..][..d];
+        let s: Vec<f64> = (0..end)
+            .map(|j| {
+                let kj = &k[(h * lk + j) * d..][..d];
+                scale * qi.iter().zip(kj).map(|(a, b)| *a as f64 * *b as f64).sum::<f64>()
+            })
+            .collect();
+        let m = s.iter().copied().fold(f64::MIN, f64::max);
+        let z: f64 = s.iter().map(|x| (x - m).exp()).sum();
+        let mut p: Vec<f64> = s.iter().map(|x| (x - m).exp() / z).collect();
+        p.resize(lk, 0.0);
+        (p, m + z.ln())
+    }
+
+    /// Returns (O [bh, lq, d], lse [bh, lq]).
+    #[allow(clippy::too_many_arguments)]
+    pub fn attention(
+        q: &[f32],
+        k: &[f32],
+        v: &[f32],
+        bh: usize,
+        lq: usize,
+        lk: usize,
+        d: usize,
+        causal: bool,
+    ) -> (Vec<f32>, Vec<f32>) {
+        let mut o = vec![0.0; bh * lq * d];
+        let mut lse = vec![0.0; bh * lq];
+        for h in 0..bh {
+            for i in 0..lq {
+                let (p, l) = probs(q, k, h, i, lq, lk, d, causal);
+                lse[h * lq + i] = l as f32;
+                for c in 0..d {
+                    let s: f64 = (0..lk).map(|j| p[j] * v[(h * lk + j) * d + c] as f64).sum();
+                    o[(h * lq + i) * d + c] = s as f32;
+                }
+            }
+        }
+        (o, lse)
+    }
+
+    /// Gradients (dQ, dK, dV) of sum(O * dO).
+    #[allow(clippy::too_many_arguments)]
+    pub fn attention_backward(
+        q: &[f32],
+        k: &[f32],
+        v: &[f32],
+        d_o: &[f32],
+        bh: usize,
+        lq: usize,
+        lk: usize,
+        d: usize,
+        causal: bool,
+    ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let scale = 1.0 / (d as f64).sqrt();
+        let mut dq = vec![0.0f64; q.len()];
+        let mut dk = vec![0.0f64; k.len()];
+        let mut dv = vec![0.0f64; v.len()];
+        for h in 0..bh {
+            for i in 0..lq {
+                let (p, _) = probs(q, k, h, i, lq, lk, d, causal);
+                let g = &d_o[(h * lq + i) * d..][..d];
+                let dp: Vec<f64> = (0..lk)
+                    .map(|j| {
+                        g.iter().zip(&v[(h * lk + j) * d..][..d]).map(|(a, b)| *a as f64 * *b as f64).sum()
+                    })
+                    .collect();
+                let delta: f64 = (0..lk).map(|j| p[j] * dp[j]).sum();
+                for j in 0..lk {
+                    let ds = p[j] * (dp[j] - delta) * scale;
+                    for c in 0..d {
+                        dq[(h * lq + i) * d + c] += ds * k[(h * lk + j) * d + c] as f64;
+                        dk[(h * lk + j) * d + c] += ds * q[(h * lq + i) * d + c] as f64;
+                        dv[(h * lk + j) * d + c] += p[j] * g[c] as f64;
+                    }
+                }
+            }
+        }
+        let f = |x: Vec<f64>| x.into_iter().map(|v| v as f32).collect();
+        (f(dq), f(dk), f(dv))
+    }
+}

@@ -1,5 +1,6 @@
 //! CLIP: checkpoints, configuration, tokenizer, image preprocessing, and the encoders (the
-//! ModifiedResNet image tower in [`vision`]).
+//! ModifiedResNet image tower in [`vision`], the text transformer in [`text_tower`], the whole
+//! model in [`model`]).
 //!
 //! Loading runs on the host. A state dict is read once ([`StateDict::load`], from
 //! safetensors or a PyTorch `.pth`), the configuration is read off its shapes
@@ -18,9 +19,11 @@
 
 pub mod checkpoint;
 pub mod config;
+pub mod model;
 pub mod pickle;
 pub mod preprocess;
 pub mod text;
+pub mod text_tower;
 #[rustfmt::skip]
 mod text_tables;
 pub mod tokenizer;
@@ -28,6 +31,8 @@ pub mod vision;
 
 pub use checkpoint::{DType, Format, HostTensor, StateDict};
 pub use config::{ClipConfig, ShapeSource, Shapes, TensorSpec, TextConfig, VisionConfig};
+pub use model::ClipModel;
 pub use preprocess::{CLIP_MEAN, CLIP_STD, preprocess, preprocess_file};
+pub use text_tower::TextTransformer;
 pub use tokenizer::Tokenizer;
 pub use vision::ModifiedResNet;

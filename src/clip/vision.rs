@@ -7,7 +7,8 @@
 use super::config::VisionConfig;
 use crate::error::{Error, Result};
 use crate::nn::{BatchNorm2d, Conv2d, Linear, Module, Weights, join};
-use crate::ops::{Conv2dOptions, MatmulOptions};
+use crate::ops::Conv2dOptions;
+use crate::ops::attention::attention;
 use crate::tensor::Tensor;
 
 /// Channel expansion of a Bottleneck's last convolution.
@@ -156,9 +157,7 @@ impl AttentionPool2d {
         let split = |t: Tensor| t.reshape(&[n, l, heads, d])?.permute(&[0, 2, 1, 3]);
         let k = split(self.k_proj.forward(&seq)?)?;
         let v = split(self.v_proj.forward(&seq)?)?;
-        let scores = q.matmul_t(&k, MatmulOptions { trans_a: false, trans_b: true })?;
-        let attn = softmax_scaled(&scores, 1.0 / (d as f32).sqrt())?;
-        let out = attn.matmul(&v)?.reshape(&[n, c])?;
+        let out = attention(&q, &k, &v, false)?.reshape(&[n, c])?;
         self.c_proj.forward(&out)
     }
 }
@@ -171,13 +170,6 @@ impl Module for AttentionPool2d {
         }
         out
     }
-}
-
-/// Softmax over the last dimension of `scale * x`.
-fn softmax_scaled(x: &Tensor, scale: f32) -> Result<Tensor> {
-    let e = x.scale(scale)?.exp()?;
-    let s = e.sum(-1, true)?;
-    e.div(&s)
 }
 
 /// The ModifiedResNet image encoder.

@@ -2,12 +2,16 @@
 //! names and lists them with their full dotted names, so a model's state dict is the
 //! concatenation of its layers' lists and loading is one lookup per name.
 
+mod attention;
 mod conv;
 mod linear;
+mod norm;
 mod random;
 
+pub use attention::{Mlp, MultiheadAttention};
 pub use conv::{BatchNorm2d, Conv2d};
 pub use linear::Linear;
+pub use norm::LayerNorm;
 pub use random::RandomWeights;
 
 use crate::error::Result;

@@ -1,0 +1,135 @@
+//! A whole CLIP model (ModifiedResNet image tower and text transformer) on the device, built
+//! from a state dict with the configuration read off its shapes, and saved back to one.
+
+use super::checkpoint::{DType, HostTensor, StateDict};
+use super::config::ClipConfig;
+use super::text_tower::TextTransformer;
+use super::vision::ModifiedResNet;
+use crate::error::Result;
+use crate::gpu::Gpu;
+use crate::nn::{Module, Weights};
+use crate::tensor::Tensor;
+use std::path::Path;
+
+/// Uploads tensors out of a host state dict as layers ask for them.
+pub struct StateDictWeights<'a> {
+    gpu: &'a Gpu,
+    sd: &'a StateDict,
+}
+
+impl<'a> StateDictWeights<'a> {
+    pub fn new(gpu: &'a Gpu, sd: &'a StateDict) -> Self {
+        Self { gpu, sd }
+    }
+}
+
+impl Weights for StateDictWeights<'_> {
+    fn parameter(&mut self, name: &str, shape: &[usize]) -> Result<Tensor> {
+        self.sd.require_shape(name, shape)?.upload_parameter(self.gpu)
+    }
+    fn buffer(&mut self, name: &str, shape: &[usize]) -> Result<Tensor> {
+        self.sd.require_shape(name, shape)?.upload(self.gpu)
+    }
+    fn counter(&mut self, name: &str) -> Result<Option<i64>> {
+        Ok(self.sd.get(name).and_then(|t| t.data.first()).map(|&v| v as i64))
+    }
+}
+
+/// CLIP with a ModifiedResNet image encoder. Starts in eval mode (BatchNorm with running
+/// statistics), as PyTorch models are after `model.eval()`.
+pub struct ClipModel {
+    config: ClipConfig,
+    pub visual: ModifiedResNet,
+    pub text: TextTransformer,
+    /// CLIP's learned temperature (log scale), when the checkpoint has one.
+    pub logit_scale: Option<Tensor>,
+}
+
+impl ClipModel {
+    /// Reads a checkpoint (safetensors or `.pth`, plain or nested as DecisionNCE releases are)
+    /// and builds the model on `gpu`.
+    pub fn load(gpu: &Gpu, path: impl AsRef<Path>) -> Result<Self> {
+        Self::from_state_dict(gpu, &StateDict::load(path)?)
+    }
+
+    /// Builds the model from CLIP-named tensors; the configuration (layers, widths, heads,
+    /// resolution, context length, vocabulary) comes from their shapes, so RN50, RN101 and small
+    /// models need no config file. Every missing or mis-shaped tensor is named in the error.
+    /// Tensors the model does not use are ignored.
+    pub fn from_state_dict(gpu: &Gpu, sd: &StateDict) -> Result<Self> {
+        let config = ClipConfig::from_state_dict(sd)?;
+        config.check(sd)?;
+        let logit_scale = match sd.get("logit_scale") {
+            Some(t) if t.numel() == 1 => Some(Tensor::parameter(gpu, &t.data, &[])?),
+            _ => None,
+        };
+        let mut model = Self::from_weights(&mut StateDictWeights::new(gpu, sd), &config)?;
+        model.logit_scale = logit_scale;
+        Ok(model)
+    }
+
+    /// Builds a model of `config` with tensors from `w` (e.g. [`RandomWeights`] for
+    /// benchmarks).
+    ///
+    /// [`RandomWeights`]: crate::nn::RandomWeights
+    pub fn from_weights(w: &mut dyn Weights, config: &ClipConfig) -> Result<Self> {
+        let visual = ModifiedResNet::load(w, "visual", &config.vision)?;
+        let text = TextTransformer::load(w, &config.text, config.embed_dim)?;
+        Ok(Self { config: config.clone(), visual, text, logit_scale: None })
+    }
+
+    pub fn config(&self) -> &ClipConfig {
+        &self.config
+    }
+
+    /// BatchNorm in train mode (batch statistics; running statistics updated) or eval mode.
+    pub fn set_train(&mut self, train: bool) {
+        self.visual.set_train(train);
+    }
+
+    /// Image features [N, embed_dim] of preprocessed pixels [N, 3, R, R] (unnormalised, as
+    /// CLIP's `encode_image`).
+    pub fn encode_image(&self, pixels: &Tensor) -> Result<Tensor> {
+        self.visual.forward(pixels)
+    }
+
+    /// Text features [N, embed_dim] of N sequences of `context_length` token ids (unnormalised,
+    /// as CLIP's `encode_text`).
+    pub fn encode_text(&self, ids: &[u32]) -> Result<Tensor> {
+        self.text.forward(ids)
+    }
+
+    /// Every tensor copied to the host under CLIP's key names (parameters, running statistics,
+    /// `num_batches_tracked` as I64), ready for [`StateDict::save_safetensors`].
+    pub fn state_dict(&self) -> Result<StateDict> {
+        let mut sd = StateDict::new("model");
+        for (name, t) in self.parameters().into_iter().chain(self.buffers()) {
+            sd.insert(name, HostTensor::new(t.shape(), t.to_vec()?)?);
+        }
+        for (name, count) in self.counters() {
+            let mut t = HostTensor::new(&[], vec![count as f32])?;
+            t.dtype = DType::I64;
+            sd.insert(name, t);
+        }
+        Ok(sd)
+    }
+}
+
+impl Module for ClipModel {
+    /// Every trainable tensor by CLIP key name: the image tower, the text tower and
+    /// `logit_scale` when present.
+    fn parameters(&self) -> Vec<(String, Tensor)> {
+        let mut out = self.visual.parameters();
+        out.extend(self.text.parameters());
+        if let Some(s) = &self.logit_scale {
+            out.push(("logit_scale".to_string(), s.clone()));
+        }
+        out
+    }
+    fn buffers(&self) -> Vec<(String, Tensor)> {
+        self.visual.buffers()
+    }
+    fn counters(&self) -> Vec<(String, i64)> {
+        self.visual.counters()
+    }
+}

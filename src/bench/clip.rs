@@ -3,6 +3,7 @@
 
 use super::{BenchConfig, BenchResult, measure, random_tensor};
 use crate::autograd::no_grad;
+use crate::clip::text_tower::TextTransformer;
 use crate::clip::{ClipConfig, ModifiedResNet, TextConfig, VisionConfig};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
@@ -114,13 +115,53 @@ pub fn vision(
     Ok(result.with_items(batch, "images"))
 }
 
-/// Times the text tower (to come with the transformer layers).
+/// Multiply-adds of the text tower for one sequence of `len` tokens (projections, MLP, the
+/// causal attention's half of the score and value products, and the final projection).
+pub fn text_macs(t: &TextConfig, len: usize, embed_dim: usize) -> f64 {
+    let (w, l) = (t.width as f64, len as f64);
+    t.layers as f64 * (12.0 * l * w * w + l * (l + 1.0) * w) + w * embed_dim as f64
+}
+
+/// Times the text tower on `batch` sequences that fill the whole context (the worst case:
+/// shorter texts compute only up to their end token).
 pub fn text(
-    _gpu: &Gpu,
-    _shape: ClipShape,
-    _batch: usize,
-    _backward: bool,
-    _cfg: BenchConfig,
+    gpu: &Gpu,
+    shape: ClipShape,
+    batch: usize,
+    backward: bool,
+    cfg: BenchConfig,
 ) -> Result<BenchResult> {
-    Err(Error::invalid("bench clip", "the text tower is not built yet"))
+    let config = shape.config();
+    let t = &config.text;
+    let tower = TextTransformer::load(&mut RandomWeights::new(gpu, 4), t, config.embed_dim)?;
+    let ctx = t.context_length;
+    // Start token, random ids, end token last (the largest id, as CLIP's tokenizer makes it).
+    let mut ids = Vec::with_capacity(batch * ctx);
+    let mut seed = 5u64;
+    for _ in 0..batch {
+        ids.push((t.vocab_size - 2) as u32);
+        for _ in 1..ctx - 1 {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ids.push(((seed >> 33) % (t.vocab_size as u64 - 2)) as u32);
+        }
+        ids.push((t.vocab_size - 1) as u32);
+    }
+    let macs = text_macs(t, ctx, config.embed_dim) * batch as f64;
+    let label = format!("{} B={batch} L={ctx}", shape.name());
+    let result = if backward {
+        let params = crate::nn::Module::parameters(&tower);
+        let weights = random_tensor(gpu, &[batch, config.embed_dim], 6)?;
+        measure(gpu, "clip/text fwd+bwd", &label, Some(6.0 * macs), None, cfg, || {
+            for (_, p) in &params {
+                p.zero_grad();
+            }
+            tower.forward(&ids)?.mul(&weights)?.sum_all()?.backward()
+        })?
+    } else {
+        measure(gpu, "clip/text fwd", &label, Some(2.0 * macs), None, cfg, || {
+            let _ng = no_grad();
+            tower.forward(&ids).map(drop)
+        })?
+    };
+    Ok(result.with_items(batch, "sequences"))
 }

@@ -1,6 +1,9 @@
 //! DecisionNCE (ICML 2024): trajectory-level InfoNCE between video segments and their language
-//! instructions. [`objective`] holds the P and T objectives and the CLIP baseline.
+//! instructions. [`objective`] holds the P and T objectives and the CLIP baseline, [`reward`] the
+//! zero-shot reward of a frame sequence for an instruction.
 
 pub mod objective;
+pub mod reward;
 
 pub use objective::{DEFAULT_LOGIT_SCALE, Objective, ObjectiveOutput, TRANSITION_EPS, Variant};
+pub use reward::{Rewards, zero_shot_rewards};

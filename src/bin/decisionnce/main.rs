@@ -3,6 +3,7 @@
 mod bench;
 mod checkpoint;
 mod data;
+mod embed;
 mod info;
 mod loss;
 mod synth;
@@ -38,6 +39,10 @@ enum Command {
     Tokenize(tokenize::TokenizeArgs),
     /// Inspect or convert a CLIP checkpoint (.pth or .safetensors).
     Checkpoint(checkpoint::CheckpointArgs),
+    /// CLIP features of texts and images from a checkpoint, written as safetensors.
+    Embed(embed::EmbedArgs),
+    /// Zero-shot reward of a frame sequence for an instruction: per step and total.
+    Reward(embed::RewardArgs),
 }
 
 /// Opens the device, printing the one line that says when `auto` fell back to software.
@@ -72,6 +77,8 @@ fn main() -> ExitCode {
         Command::Data(args) => data::run(args),
         Command::Tokenize(args) => tokenize::run(args),
         Command::Checkpoint(args) => checkpoint::run(args),
+        Command::Embed(args) => embed::run_embed(cli.adapter, args),
+        Command::Reward(args) => embed::run_reward(cli.adapter, args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

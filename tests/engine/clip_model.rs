@@ -165,3 +165,40 @@ fn bad_inputs_are_errors() {
     let e = model.encode_image(&small).err().unwrap().to_string();
     assert!(e.contains("[N, 3, 64, 64]"), "{e}");
 }
+
+/// Records what a model asks for, handing out one-element stand-ins (nothing RN50-sized is
+/// allocated).
+struct Recorder(Vec<(String, Vec<usize>)>);
+
+impl decisionnce::nn::Weights for Recorder {
+    fn parameter(&mut self, name: &str, shape: &[usize]) -> decisionnce::Result<Tensor> {
+        self.buffer(name, shape)
+    }
+    fn buffer(&mut self, name: &str, shape: &[usize]) -> decisionnce::Result<Tensor> {
+        self.0.push((name.to_string(), shape.to_vec()));
+        Tensor::zeros(&gpu(), &[1])
+    }
+    fn counter(&mut self, name: &str) -> decisionnce::Result<Option<i64>> {
+        self.0.push((name.to_string(), vec![]));
+        Ok(None)
+    }
+}
+
+#[test]
+fn rn50_and_rn101_ask_for_exactly_clips_tensors() {
+    use decisionnce::clip::ClipConfig;
+    for config in [ClipConfig::rn50(), ClipConfig::rn101()] {
+        let mut rec = Recorder(Vec::new());
+        ClipModel::from_weights(&mut rec, &config).unwrap();
+        let mut asked = rec.0;
+        asked.sort();
+        let mut want: Vec<(String, Vec<usize>)> = config
+            .tensors()
+            .into_iter()
+            .filter(|s| s.name != "logit_scale")
+            .map(|s| (s.name, s.shape))
+            .collect();
+        want.sort();
+        assert_eq!(asked, want, "{}", config.name());
+    }
+}

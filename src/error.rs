@@ -34,10 +34,10 @@ pub enum Error {
 pub type Result<T> = std::result::Result<T, Error>;
 
 impl Error {
-    pub(crate) fn shape(op: &'static str, detail: impl fmt::Display) -> Self {
+    pub fn shape(op: &'static str, detail: impl fmt::Display) -> Self {
         Error::Shape { op, detail: detail.to_string() }
     }
-    pub(crate) fn invalid(op: &'static str, detail: impl fmt::Display) -> Self {
+    pub fn invalid(op: &'static str, detail: impl fmt::Display) -> Self {
         Error::Invalid { op, detail: detail.to_string() }
     }
 }

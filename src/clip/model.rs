@@ -78,6 +78,12 @@ impl ClipModel {
         Ok(Self { config: config.clone(), visual, text, logit_scale: None })
     }
 
+    /// The device the model's tensors live on.
+    pub fn gpu(&self) -> Gpu {
+        let (_, first) = self.text.parameters().into_iter().next().expect("the text tower has parameters");
+        first.gpu().clone()
+    }
+
     pub fn config(&self) -> &ClipConfig {
         &self.config
     }

@@ -58,6 +58,12 @@ const TABLES: [[u8; 3]; 4] = [[170, 130, 90], [190, 160, 120], [150, 110, 80], [
 const WALLS: [[u8; 3]; 3] = [[200, 205, 210], [220, 215, 200], [170, 185, 200]];
 const HORIZON: f32 = 0.3;
 
+/// Whether instruction `b` is the mirror of instruction `a` in the synthetic grammar (same
+/// objects, opposite direction).
+pub fn is_mirror(a: &str, b: &str) -> bool {
+    Task::all().into_iter().any(|t| t.instruction() == a && t.mirror().instruction() == b)
+}
+
 /// What a video shows being done.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Family {

@@ -3,6 +3,7 @@
 pub mod checkpoint;
 pub mod gradcache;
 pub mod optim;
+pub mod run;
 pub mod schedule;
 
 pub use optim::{Adam, AdamConfig};

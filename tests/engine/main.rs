@@ -19,3 +19,4 @@ mod pool;
 mod reduce_shape;
 mod smoke;
 mod softmax;
+mod train;

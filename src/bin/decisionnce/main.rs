@@ -8,6 +8,7 @@ mod info;
 mod loss;
 mod synth;
 mod tokenize;
+mod train;
 
 use clap::{Parser, Subcommand};
 use decisionnce::{AdapterChoice, Gpu};
@@ -25,6 +26,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Pretrain with DecisionNCE (on the built-in synthetic videos when no data is given).
+    Train(Box<train::TrainArgs>),
     /// List the adapters found, the one chosen, its features and limits.
     Info,
     /// Benchmark kernels (median time and GFLOP/s or GB/s).
@@ -70,6 +73,7 @@ fn main() -> ExitCode {
     quiet_mesa();
     let cli = Cli::parse();
     let result = match cli.command {
+        Command::Train(args) => train::run(cli.adapter, *args),
         Command::Info => info::run(cli.adapter),
         Command::Bench(args) => bench::run(cli.adapter, args),
         Command::Loss(args) => loss::run(cli.adapter, args),

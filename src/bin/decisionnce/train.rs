@@ -1,0 +1,267 @@
+//! `decisionnce train`: DecisionNCE pretraining (on the built-in synthetic videos when no data is
+//! given).
+
+use clap::Args;
+use decisionnce::clip::config::{ClipConfig, TextConfig, VisionConfig};
+use decisionnce::clip::model::ClipModel;
+use decisionnce::data::Dataset;
+use decisionnce::data::sampling::SamplingMode;
+use decisionnce::data::synthetic::SynthConfig;
+use decisionnce::decisionnce::Variant;
+use decisionnce::nn::RandomWeights;
+use decisionnce::train::run::{self, TrainConfig};
+use decisionnce::train::{AdamConfig, checkpoint};
+use decisionnce::{AdapterChoice, Error, Result};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+#[derive(Args)]
+pub struct TrainArgs {
+    /// Frames root in the EPIC-KITCHENS layout; without it, the built-in synthetic videos.
+    #[arg(long, requires = "annotations")]
+    data_root: Option<PathBuf>,
+    /// Annotation CSV (with --data-root).
+    #[arg(long, requires = "data_root")]
+    annotations: Option<PathBuf>,
+    /// decisionnce-t, decisionnce-p or clip.
+    #[arg(long, default_value = "decisionnce-t", value_parser = Variant::parse)]
+    loss: Variant,
+    /// Start from this CLIP-format checkpoint (.pth or .safetensors).
+    #[arg(long, conflicts_with = "model")]
+    init: Option<PathBuf>,
+    /// Random initialisation of this architecture: tiny or rn50 (default: tiny on synthetic data,
+    /// rn50 with --data-root).
+    #[arg(long)]
+    model: Option<String>,
+    /// Segments per step, each of a distinct instruction (default 1024 with data, 32 synthetic).
+    #[arg(long)]
+    batch_size: Option<usize>,
+    /// Segments per forward pass (gradient caching), or `auto`.
+    #[arg(long, default_value = "auto")]
+    micro_batch: String,
+    /// Optimizer steps (default 20000 with data, 150 synthetic).
+    #[arg(long)]
+    steps: Option<u64>,
+    /// Peak learning rate (default 1e-5 with data, 1e-3 synthetic).
+    #[arg(long)]
+    lr: Option<f32>,
+    /// Linear warmup steps (default 1000 with data, 10 synthetic).
+    #[arg(long)]
+    warmup: Option<u64>,
+    /// L2 weight decay on weights of rank >= 2 that are not biases.
+    #[arg(long, default_value_t = 1e-3)]
+    weight_decay: f32,
+    /// AdamW (decoupled decay) instead of Adam with L2.
+    #[arg(long)]
+    adamw: bool,
+    /// Clip the global gradient norm to this value.
+    #[arg(long)]
+    clip_grad: Option<f32>,
+    /// Frames per segment.
+    #[arg(long, default_value_t = 2)]
+    frames: usize,
+    /// Frame sampling: official or paper.
+    #[arg(long, default_value = "official", value_parser = SamplingMode::parse)]
+    sampling: SamplingMode,
+    #[arg(long, default_value_t = 100.0)]
+    logit_scale: f32,
+    /// Where checkpoints and metrics.jsonl go.
+    #[arg(long, default_value = "runs/decisionnce")]
+    out: PathBuf,
+    /// Continue from the newest checkpoint in --out.
+    #[arg(long)]
+    resume: bool,
+    /// Write a checkpoint every N steps (and always at the end).
+    #[arg(long, default_value_t = 500)]
+    save_every: u64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Data loader threads (default: the number of cores).
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+/// The model trained on the synthetic videos when nothing else is asked for: a small
+/// ModifiedResNet at 64 px and a two-layer text transformer over CLIP's full vocabulary. Head
+/// counts follow CLIP's rule (vision width * 32 / 64, text width / 64) so that a checkpoint's
+/// configuration is recovered from its shapes when it is loaded again.
+fn tiny_config() -> ClipConfig {
+    ClipConfig {
+        embed_dim: 64,
+        vision: VisionConfig {
+            layers: [1, 1, 1, 1],
+            width: 8,
+            heads: 4,
+            image_resolution: 64,
+            output_dim: 64,
+        },
+        text: TextConfig { context_length: 77, vocab_size: 49408, width: 64, heads: 1, layers: 2 },
+    }
+}
+
+static STOP: AtomicBool = AtomicBool::new(false);
+
+fn eta(seconds: f64) -> String {
+    let s = seconds.max(0.0) as u64;
+    if s >= 3600 { format!("{}h{:02}m", s / 3600, s / 60 % 60) } else { format!("{}m{:02}s", s / 60, s % 60) }
+}
+
+pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<()> {
+    let synthetic = args.data_root.is_none();
+    // Data first: a bad dataset is reported before any GPU work.
+    let dataset = Arc::new(match (&args.data_root, &args.annotations) {
+        (Some(root), Some(csv)) => Dataset::open_epic(root, csv)?,
+        _ => Dataset::synthetic(&SynthConfig { videos: 240, frames: 16, size: 64, seed: args.seed })?,
+    });
+    let batch_size = args.batch_size.unwrap_or(if synthetic { 32 } else { 1024 });
+    dataset.require_instructions(batch_size)?;
+    let gpu = crate::open_gpu(choice)?;
+    let model = match (&args.init, args.model.as_deref()) {
+        (Some(path), _) => ClipModel::load(&gpu, path)?,
+        (None, m) => {
+            let config = match m.unwrap_or(if synthetic { "tiny" } else { "rn50" }) {
+                "tiny" => tiny_config(),
+                "rn50" => ClipConfig::rn50(),
+                other => {
+                    return Err(Error::invalid(
+                        "train",
+                        format!("unknown --model '{other}': expected tiny or rn50"),
+                    ));
+                }
+            };
+            ClipModel::from_weights(&mut RandomWeights::new(&gpu, args.seed), &config)?
+        }
+    };
+    let resolution = model.config().vision.image_resolution;
+    let micro_batch = match args.micro_batch.as_str() {
+        "auto" => {
+            // The largest activation is the stem's [M*F, width/2, R/2, R/2]; keep it within one
+            // storage binding, and on the software adapter stay small enough to keep memory low.
+            let v = &model.config().vision;
+            let per_frame = 4 * (v.width / 2) as u64 * (resolution as u64 / 2).pow(2);
+            let limit = gpu.limits().max_storage_buffer_binding_size as u64;
+            let fit = (limit / per_frame.max(1) / args.frames as u64).max(1) as usize;
+            let cap = if gpu.is_software() { 16 } else { 256 };
+            fit.min(cap).min(batch_size)
+        }
+        m => m.parse::<usize>().ok().filter(|&m| m > 0).ok_or_else(|| {
+            Error::invalid("train", format!("--micro-batch must be a positive number or auto, got '{m}'"))
+        })?,
+    };
+    let cfg = TrainConfig {
+        variant: args.loss,
+        batch_size,
+        micro_batch,
+        steps: args.steps.unwrap_or(if synthetic { 150 } else { 20_000 }),
+        lr: args.lr.unwrap_or(if synthetic { 1e-3 } else { 1e-5 }),
+        min_lr: 0.0,
+        warmup: args.warmup.unwrap_or(if synthetic { 10 } else { 1000 }),
+        adam: AdamConfig {
+            weight_decay: args.weight_decay,
+            decoupled: args.adamw,
+            max_grad_norm: args.clip_grad,
+            ..AdamConfig::default()
+        },
+        frames: args.frames,
+        sampling: args.sampling,
+        logit_scale: args.logit_scale,
+        resolution,
+        out: args.out.clone(),
+        save_every: args.save_every,
+        seed: args.seed,
+        loader_threads: args
+            .threads
+            .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2)),
+    };
+    let resume_from = if args.resume {
+        let latest = checkpoint::latest(&args.out)?;
+        if latest.is_none() {
+            eprintln!("note: --resume: no checkpoint in {} yet, starting from step 0", args.out.display());
+        }
+        latest
+    } else {
+        None
+    };
+    let model = match &resume_from {
+        // The newest checkpoint holds the model under CLIP names; load it over the initial one.
+        Some(path) => ClipModel::load(&gpu, path)?,
+        None => model,
+    };
+    ctrlc::set_handler(|| {
+        if STOP.swap(true, Ordering::SeqCst) {
+            std::process::exit(130);
+        }
+        eprintln!(
+            "\ninterrupted: finishing the current step and writing a checkpoint (Ctrl-C again to quit now)"
+        );
+    })
+    .map_err(|e| Error::invalid("train", format!("installing the Ctrl-C handler: {e}")))?;
+
+    let held_out = synthetic.then(|| {
+        Dataset::synthetic(&SynthConfig { videos: 120, frames: 16, size: 64, seed: args.seed + 1_000_003 })
+            .map(Arc::new)
+    });
+    let eval = |model: &ClipModel| -> Result<Option<run::EvalReport>> {
+        match &held_out {
+            Some(set) => {
+                let set = Arc::clone(set.as_ref().map_err(|e| Error::invalid("train", e.to_string()))?);
+                Ok(Some(run::evaluate(model, set, cfg.variant, cfg.frames, resolution, 32, 4, args.seed)?))
+            }
+            None => Ok(None),
+        }
+    };
+    let before = if resume_from.is_none() { eval(&model)? } else { None };
+    eprintln!(
+        "training {} on {} ({} clips, {} instructions): batch {} in micro-batches of {}, {} steps, lr {:.1e}, output {}",
+        cfg.variant,
+        dataset.name(),
+        dataset.clips().len(),
+        dataset.instructions().len(),
+        cfg.batch_size,
+        cfg.micro_batch,
+        cfg.steps,
+        cfg.lr,
+        cfg.out.display()
+    );
+    let (model, summary) = run::train(model, dataset, &cfg, resume_from, &STOP, |r| {
+        let left = (r.steps - r.step) as f64 / r.steps_per_s.max(1e-9);
+        eprint!(
+            "\rstep {}/{}  loss {:.4}  lr {:.2e}  {:.2} steps/s  {:.0} frames/s  ETA {}   ",
+            r.step,
+            r.steps,
+            r.loss,
+            r.lr,
+            r.steps_per_s,
+            r.frames_per_s,
+            eta(left)
+        );
+    })?;
+    eprintln!();
+    if let Some(path) = &summary.checkpoint {
+        println!("checkpoint: {}", path.display());
+    }
+    if summary.interrupted {
+        println!("stopped at step {} by Ctrl-C; continue with --resume", summary.steps_done);
+        return Ok(());
+    }
+    if let Some(loss) = summary.last_loss {
+        println!("final loss: {loss:.4} after {} steps", summary.steps_done);
+    }
+    if let Some(after) = eval(&model)? {
+        let show = |name: &str, r: &run::EvalReport| {
+            println!(
+                "{name}: instruction retrieval top-1 {:.1}% over {} held-out segments; mirrored instruction told apart {:.1}% of {} pairs",
+                100.0 * r.top1,
+                r.segments,
+                100.0 * r.mirror_accuracy,
+                r.mirror_pairs
+            )
+        };
+        if let Some(b) = &before {
+            show("before training", b);
+        }
+        show("after training ", &after);
+    }
+    Ok(())
+}

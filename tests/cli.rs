@@ -55,3 +55,15 @@ fn bad_input_is_an_error_with_status_1() {
     assert_ne!(out.status.code(), Some(0));
     assert!(String::from_utf8_lossy(&out.stderr).contains("tpu"));
 }
+
+#[test]
+fn train_refuses_to_mix_runs_in_one_folder() {
+    let dir = std::env::temp_dir().join(format!("decisionnce-cli-train-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("step-00000007.safetensors"), b"").unwrap();
+    let out = run(&["train", "--out", dir.to_str().unwrap(), "--steps", "1"]);
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--resume") && err.contains("step-00000007"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -174,6 +174,19 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<()> {
             .threads
             .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2)),
     };
+    if !args.resume {
+        if let Some(existing) = checkpoint::latest(&args.out)? {
+            // Starting over would interleave two runs' checkpoints and metrics in one folder.
+            return Err(Error::invalid(
+                "train",
+                format!(
+                    "{} already holds a run (newest checkpoint {}); continue it with --resume or choose another --out",
+                    args.out.display(),
+                    existing.display()
+                ),
+            ));
+        }
+    }
     let resume_from = if args.resume {
         let latest = checkpoint::latest(&args.out)?;
         if latest.is_none() {

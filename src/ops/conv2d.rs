@@ -49,10 +49,8 @@ impl Conv2dKernel {
     /// The kernel for this adapter (the environment override first, where it can run).
     pub fn for_gpu(gpu: &Gpu) -> Self {
         static OVERRIDE: OnceLock<Option<Conv2dKernel>> = OnceLock::new();
-        let forced =
-            *OVERRIDE.get_or_init(|| std::env::var(Self::ENV).ok().and_then(|v| Self::parse(&v).ok()));
-        let default =
-            if gpu.is_software() && subgroup_lanes(gpu).is_some() { Self::Subgroup } else { Self::Tiled };
+        let forced = super::env_override(&OVERRIDE, Self::ENV, Self::parse);
+        let default = if super::prefers_subgroup_kernels(gpu) { Self::Subgroup } else { Self::Tiled };
         match forced {
             Some(k) if k.available(gpu) => k,
             _ => default,

@@ -71,6 +71,22 @@ pub(crate) fn subgroup_lanes(gpu: &crate::gpu::Gpu) -> Option<u32> {
     gpu.fixed_subgroup_size().filter(|s| [4, 8, 16, 32].contains(s))
 }
 
+/// Whether the subgroup-shuffle kernel families (matmul, conv2d, attention) are the default on
+/// `gpu`: a CPU adapter with fixed-width subgroups. GPUs get the workgroup-memory tiles.
+pub(crate) fn prefers_subgroup_kernels(gpu: &crate::gpu::Gpu) -> bool {
+    gpu.is_software() && subgroup_lanes(gpu).is_some()
+}
+
+/// A kernel-family override from environment variable `var`, read once per process into `cell`
+/// (an unset or unparsable value is no override).
+pub(crate) fn env_override<K: Copy>(
+    cell: &'static std::sync::OnceLock<Option<K>>,
+    var: &str,
+    parse: fn(&str) -> crate::error::Result<K>,
+) -> Option<K> {
+    *cell.get_or_init(|| std::env::var(var).ok().and_then(|v| parse(&v).ok()))
+}
+
 /// `N` positive integers from a comma-separated environment variable (kernel tuning overrides
 /// such as `DECISIONNCE_SUBGROUP_BLOCK=4,1`); `None` when unset or malformed.
 pub(crate) fn env_tuning<const N: usize>(var: &str) -> Option<[u32; N]> {

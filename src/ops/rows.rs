@@ -35,8 +35,7 @@ impl RowKernel {
     /// The layout for this adapter (the environment override first).
     pub fn for_gpu(gpu: &Gpu) -> Self {
         static OVERRIDE: OnceLock<Option<RowKernel>> = OnceLock::new();
-        let forced =
-            *OVERRIDE.get_or_init(|| std::env::var(Self::ENV).ok().and_then(|v| Self::parse(&v).ok()));
+        let forced = super::env_override(&OVERRIDE, Self::ENV, Self::parse);
         forced.unwrap_or(if gpu.is_software() { Self::Thread } else { Self::Workgroup })
     }
     pub fn name(self) -> &'static str {

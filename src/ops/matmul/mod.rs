@@ -47,8 +47,7 @@ impl MatmulKernel {
     /// The kernel for this adapter (the environment override first).
     pub fn for_gpu(gpu: &Gpu) -> Self {
         static OVERRIDE: OnceLock<Option<MatmulKernel>> = OnceLock::new();
-        let forced =
-            *OVERRIDE.get_or_init(|| std::env::var(Self::ENV).ok().and_then(|v| Self::parse(&v).ok()));
+        let forced = crate::ops::env_override(&OVERRIDE, Self::ENV, Self::parse);
         let default = if !gpu.is_software() {
             Self::Tiled
         } else if subgroup_lanes(gpu).is_some() {

@@ -4,7 +4,34 @@ use super::{Module, Weights, join};
 use crate::error::{Error, Result};
 use crate::ops::{BatchNormOptions, Conv2dOptions};
 use crate::tensor::Tensor;
+use std::cell::Cell;
 use std::sync::atomic::{AtomicI64, Ordering};
+
+thread_local! {
+    static RUNNING_STATS_FROZEN: Cell<bool> = const { Cell::new(false) };
+}
+
+/// While alive, BatchNorm layers in train mode on this thread still normalise with the batch
+/// statistics but leave their running statistics (and batch counters) alone. For a forward pass
+/// that repeats one already made, as gradient caching's second pass does: the running
+/// statistics then see each batch once, as they would without the cache.
+pub struct FrozenRunningStats {
+    previous: bool,
+}
+
+impl Drop for FrozenRunningStats {
+    fn drop(&mut self) {
+        RUNNING_STATS_FROZEN.with(|f| f.set(self.previous));
+    }
+}
+
+pub fn freeze_running_stats() -> FrozenRunningStats {
+    FrozenRunningStats { previous: RUNNING_STATS_FROZEN.with(|f| f.replace(true)) }
+}
+
+fn running_stats_frozen() -> bool {
+    RUNNING_STATS_FROZEN.with(|f| f.get())
+}
 
 /// A square-kernel convolution with weight [out, in, k, k] and an optional bias [out].
 pub struct Conv2d {
@@ -100,15 +127,13 @@ impl BatchNorm2d {
 
     /// x [N, C, H, W] -> same shape.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        // Eval mode reads the running statistics; train mode updates them unless frozen.
+        let update = !self.training || !running_stats_frozen();
+        let running = update.then_some((&self.running_mean, &self.running_var));
         let y = x
-            .batch_norm(
-                &self.weight,
-                &self.bias,
-                Some((&self.running_mean, &self.running_var)),
-                self.options(),
-            )
+            .batch_norm(&self.weight, &self.bias, running, self.options())
             .map_err(|e| context(&self.name, e))?;
-        if self.training {
+        if self.training && update {
             self.num_batches_tracked.fetch_add(1, Ordering::Relaxed);
         }
         Ok(y)

@@ -9,7 +9,7 @@ mod norm;
 mod random;
 
 pub use attention::{Mlp, MultiheadAttention};
-pub use conv::{BatchNorm2d, Conv2d};
+pub use conv::{BatchNorm2d, Conv2d, FrozenRunningStats, freeze_running_stats};
 pub use linear::Linear;
 pub use norm::LayerNorm;
 pub use random::RandomWeights;

@@ -11,7 +11,7 @@
 //! depend on the other micro-batches. BatchNorm in train mode breaks that on purpose: its
 //! statistics are per micro-batch, as they are per GPU in the official 4-GPU run. The embed
 //! function is called twice per micro-batch, so it must be deterministic (augmentation drawn
-//! beforehand, not inside it).
+//! beforehand, not inside it); BatchNorm updates its running statistics in the first pass only.
 
 use crate::autograd::no_grad;
 use crate::error::{Error, Result};
@@ -65,6 +65,8 @@ pub fn backward(
         (Some(v), Some(t)) => (v, t),
         _ => return Err(Error::Autograd("the objective did not depend on both embeddings".into())),
     };
+    // The second pass repeats the first: BatchNorm's running statistics were updated then.
+    let _replay = crate::nn::freeze_running_stats();
     let mut start = 0;
     for (i, &m) in sizes.iter().enumerate() {
         let e = embed(i)?;

@@ -50,3 +50,43 @@ fn micro_batches_of_8_give_the_full_batch_64_gradient() {
     assert!(rel(&got_v, &want_v) <= 1e-4, "visual grads differ by {}", rel(&got_v, &want_v));
     assert!(rel(&got_t, &want_t) <= 1e-4, "text grads differ by {}", rel(&got_t, &want_t));
 }
+
+/// BatchNorm in train mode: gradient caching runs every micro-batch twice, yet the running
+/// statistics and the batch counter see each micro-batch once, exactly as plain forwards would.
+#[test]
+fn batchnorm_running_statistics_are_updated_once_per_micro_batch() {
+    use decisionnce::nn::{BatchNorm2d, Module, RandomWeights};
+    let g = gpu();
+    let (b, c, hw) = (6usize, 3usize, 4usize);
+    let x = upload(&random(7, b * c * hw * hw, -2.0, 3.0), &[b, c, hw, hw]);
+    let words = upload(&random(8, b * c * hw * hw, -1.0, 1.0), &[b, c * hw * hw]);
+    let layer = |seed| {
+        let mut bn = BatchNorm2d::load(&mut RandomWeights::new(&g, seed), "bn", c).unwrap();
+        bn.training = true;
+        bn
+    };
+    let embed = |bn: &BatchNorm2d, rows: std::ops::Range<usize>| -> Embeddings {
+        let m = rows.len();
+        let y =
+            bn.forward(&x.narrow(0, rows.start, m).unwrap()).unwrap().reshape(&[m, 1, c * hw * hw]).unwrap();
+        let visual = Tensor::cat(&[&y, &y.scale(0.5).unwrap()], 1).unwrap();
+        Embeddings { visual, text: words.narrow(0, rows.start, m).unwrap() }
+    };
+    let objective = Objective::new(Variant::T).with_logit_scale(10.0);
+
+    let (plain, cached) = (layer(9), layer(9));
+    for rows in [0..3, 3..6] {
+        embed(&plain, rows);
+    }
+    gradcache::backward(
+        2,
+        |i| Ok(embed(&cached, i * 3..(i + 1) * 3)),
+        |v, t| Ok(objective.forward(v, t)?.loss),
+    )
+    .unwrap();
+    for ((name, want), (_, got)) in plain.buffers().iter().zip(cached.buffers()) {
+        assert_close(name, &got.to_vec().unwrap(), &want.to_vec().unwrap(), 1e-6, 1e-6);
+    }
+    assert_eq!(plain.counters(), cached.counters());
+    assert_eq!(cached.counters()[0].1, 2);
+}

@@ -356,6 +356,24 @@ impl ClipConfig {
         Ok(ClipConfig { embed_dim, vision, text })
     }
 
+    /// The small model `decisionnce train` trains from random weights on the built-in synthetic
+    /// videos: a ModifiedResNet of width 8 at 64 px and a two-layer text transformer of width 64
+    /// over CLIP's full vocabulary. Head counts follow CLIP's rule (vision width * 32 / 64, text
+    /// width / 64), so a checkpoint's configuration is recovered from its shapes.
+    pub fn tiny() -> Self {
+        ClipConfig {
+            embed_dim: 64,
+            vision: VisionConfig {
+                layers: [1, 1, 1, 1],
+                width: 8,
+                heads: 4,
+                image_resolution: 64,
+                output_dim: 64,
+            },
+            text: TextConfig { context_length: 77, vocab_size: 49408, width: 64, heads: 1, layers: 2 },
+        }
+    }
+
     /// OpenAI's RN50.
     pub fn rn50() -> Self {
         Self::resnet([3, 4, 6, 3], 1024)

@@ -19,6 +19,7 @@
 
 pub mod checkpoint;
 pub mod config;
+pub mod init;
 pub mod model;
 pub mod pickle;
 pub mod preprocess;
@@ -31,6 +32,7 @@ pub mod vision;
 
 pub use checkpoint::{DType, Format, HostTensor, StateDict};
 pub use config::{ClipConfig, ShapeSource, Shapes, TensorSpec, TextConfig, VisionConfig};
+pub use init::ClipInit;
 pub use model::ClipModel;
 pub use preprocess::{CLIP_MEAN, CLIP_STD, preprocess, preprocess_file};
 pub use text_tower::TextTransformer;

@@ -78,6 +78,12 @@ impl ClipModel {
         Ok(Self { config: config.clone(), visual, text, logit_scale: None })
     }
 
+    /// A model of `config` to train from scratch, initialised as CLIP initialises one
+    /// ([`ClipInit`](crate::clip::ClipInit)).
+    pub fn init(gpu: &Gpu, config: &ClipConfig, seed: u64) -> Result<Self> {
+        Self::from_weights(&mut super::init::ClipInit::new(gpu, seed, config), config)
+    }
+
     /// The device the model's tensors live on.
     pub fn gpu(&self) -> Gpu {
         let (_, first) = self.text.parameters().into_iter().next().expect("the text tower has parameters");

@@ -238,3 +238,65 @@ fn reward_prints_per_step_rewards_and_their_sum() {
         &["at least two frames"],
     );
 }
+
+#[test]
+fn train_from_a_clip_checkpoint_then_embed_with_the_result() {
+    let init = full_vocab_model();
+    let dir = tmp("init_run");
+    let _ = std::fs::remove_dir_all(&dir);
+    let dir_s = dir.to_str().unwrap();
+    let out = ok(&run(&[
+        "train",
+        "--init",
+        init.to_str().unwrap(),
+        "--steps",
+        "2",
+        "--batch-size",
+        "4",
+        "--micro-batch",
+        "2",
+        "--lr",
+        "1e-3",
+        "--warmup",
+        "0",
+        "--eval-videos",
+        "0",
+        "--out",
+        dir_s,
+    ]));
+    let ckpt = dir.join("step-00000002.safetensors");
+    assert!(out.contains(ckpt.to_str().unwrap()), "{out}");
+    let metrics = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
+    assert_eq!(metrics.lines().count(), 2, "{metrics}");
+    for line in metrics.lines() {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap();
+        assert!(v["loss"].as_f64().unwrap().is_finite(), "{line}");
+    }
+
+    // The result is a CLIP checkpoint of the same architecture with trained weights.
+    let before = StateDict::load(init).unwrap();
+    let after = StateDict::load(&ckpt).unwrap();
+    let name = "visual.layer1.0.conv1.weight";
+    let (a, b) = (before.get(name).unwrap(), after.get(name).unwrap());
+    assert_eq!(a.shape, b.shape);
+    assert!(a.data.iter().zip(&b.data).any(|(x, y)| x != y), "{name} did not change");
+
+    let emb = tmp("init_run_embed.safetensors");
+    let text = "lift the red ball";
+    ok(&run(&[
+        "embed",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--text",
+        text,
+        "--out",
+        emb.to_str().unwrap(),
+    ]));
+    let g = gpu();
+    let model = ClipModel::load(&g, &ckpt).unwrap();
+    let _ng = no_grad();
+    let ids = Tokenizer::new().unwrap().encode_batch(&[text], false).unwrap();
+    let (got, shape) = read(&emb, "text");
+    assert_eq!(shape, [1, 32]);
+    close("text", &got, &model.encode_text(&ids).unwrap().to_vec().unwrap(), 1e-5);
+}

@@ -61,7 +61,12 @@ const HORIZON: f32 = 0.3;
 /// Whether instruction `b` is the mirror of instruction `a` in the synthetic grammar (same
 /// objects, opposite direction).
 pub fn is_mirror(a: &str, b: &str) -> bool {
-    Task::all().into_iter().any(|t| t.instruction() == a && t.mirror().instruction() == b)
+    mirror_of(a).is_some_and(|m| m == b)
+}
+
+/// The mirrored twin of an instruction of the synthetic grammar (`None` for any other text).
+pub fn mirror_of(instruction: &str) -> Option<String> {
+    Task::all().into_iter().find(|t| t.instruction() == instruction).map(|t| t.mirror().instruction())
 }
 
 /// What a video shows being done.
@@ -255,12 +260,9 @@ impl Scene {
             Family::Lamp => (rng.random_range(0.3..0.7), rng.random_range(0.72..0.8), 0.0),
             Family::Lift => (rng.random_range(0.3..0.7), rng.random_range(0.7..0.82), 0.0),
         };
-        let (t0, t1) = if task.family == Family::Lamp {
-            let t0 = rng.random_range(0.3..0.55);
-            (t0, t0 + 0.15)
-        } else {
-            (rng.random_range(0.0..0.25), rng.random_range(0.75..1.0))
-        };
+        // The change spans most of the video (the lamp is on a dimmer), so that nearly every
+        // segment the sampler draws shows some of it.
+        let (t0, t1) = (rng.random_range(0.0..0.15), rng.random_range(0.85..1.0));
         // Camera: a damped random walk of about a pixel and a half.
         let a = 1.5 / size as f32;
         let mut camera = Vec::with_capacity(frames);

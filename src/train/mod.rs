@@ -1,6 +1,8 @@
-//! Training: the optimizer and learning-rate schedule (the training loop builds on these).
+//! Training: the optimizer, learning-rate schedule, gradient cache, the loop behind
+//! `decisionnce train`, its checkpoints and the zero-shot video evaluation.
 
 pub mod checkpoint;
+pub mod eval;
 pub mod gradcache;
 pub mod optim;
 pub mod run;

@@ -6,15 +6,16 @@
 //! micro-batches (`gradcache`), one Adam update at the schedule's learning rate. The loss is read
 //! back once per step (for the log and the non-finite check); nothing else leaves the device.
 //!
-//! BatchNorm runs in train mode with statistics per micro-batch. Gradient caching runs each
-//! micro-batch's forward twice (once without the tape, once with it), so BatchNorm's running
-//! statistics are updated twice per step with the same batch statistics.
+//! BatchNorm runs in train mode with statistics per micro-batch, as they are per GPU in the
+//! official 4-GPU run. Gradient caching runs each micro-batch's forward twice (once without the
+//! tape, once with it); the running statistics are updated in the first pass only.
 
 use super::checkpoint::{self, HostTensor};
 use super::gradcache::{self, Embeddings};
 use super::{Adam, AdamConfig, CosineSchedule};
 use crate::clip::model::ClipModel;
 use crate::clip::tokenizer::Tokenizer;
+use crate::data::augment::Augment;
 use crate::data::loader::{Batch, Loader, LoaderConfig, LoaderPosition};
 use crate::data::{Dataset, sampling::SamplingMode};
 use crate::decisionnce::{Objective, Variant};
@@ -42,7 +43,8 @@ pub struct TrainConfig {
     pub frames: usize,
     pub sampling: SamplingMode,
     pub logit_scale: f32,
-    pub resolution: usize,
+    /// Crop and brightness jitter; its resolution is the model's input side.
+    pub augment: Augment,
     pub out: PathBuf,
     pub save_every: u64,
     pub seed: u64,
@@ -119,6 +121,30 @@ pub fn batch_loss_and_grads(
     )
 }
 
+/// The parameters training updates: all but CLIP's `logit_scale` (the loss uses a fixed scale,
+/// as the official run does).
+pub fn trainable_parameters(model: &ClipModel) -> Vec<(String, Tensor)> {
+    model.parameters().into_iter().filter(|(n, _)| n != "logit_scale").collect()
+}
+
+/// Records one optimisation step: the full-batch loss and gradients, then the Adam update at
+/// `lr`, with the gradients cleared for the next step. Nothing is read back, so the whole step is
+/// one batch of device work; reading the returned loss waits for it.
+pub fn train_step(
+    model: &ClipModel,
+    tokenizer: &Tokenizer,
+    objective: &Objective,
+    opt: &mut Adam,
+    batch: &Batch,
+    micro_batch: usize,
+    lr: f32,
+) -> Result<Tensor> {
+    let loss = batch_loss_and_grads(model, tokenizer, objective, batch, micro_batch)?;
+    opt.step(lr)?;
+    opt.zero_grad();
+    Ok(loss)
+}
+
 fn host(name: String, t: &Tensor) -> Result<(String, HostTensor)> {
     Ok((name, HostTensor::new(t.shape(), t.to_vec()?)?))
 }
@@ -172,15 +198,13 @@ pub fn train(
         batch_size: cfg.batch_size,
         frames: cfg.frames,
         mode: cfg.sampling,
-        augment: crate::data::augment::Augment { resolution: cfg.resolution, ..Default::default() },
+        augment: cfg.augment.clone(),
         threads: cfg.loader_threads.max(1),
         prefetch: 2,
         seed: cfg.seed,
     };
     model.set_train(true);
-    let params: Vec<(String, Tensor)> =
-        model.parameters().into_iter().filter(|(n, _)| n != "logit_scale").collect();
-    let mut opt = Adam::new(params, cfg.adam)?;
+    let mut opt = Adam::new(trainable_parameters(&model), cfg.adam)?;
     let mut start = 0u64;
     let mut loader = match &resume_from {
         Some(path) => {
@@ -215,6 +239,10 @@ pub fn train(
             "warmup": cfg.warmup,
             "steps": cfg.steps,
             "seed": cfg.seed,
+            "logit_scale": cfg.logit_scale,
+            "resolution": cfg.augment.resolution,
+            "crop_scale": cfg.augment.scale.0,
+            "brightness": cfg.augment.brightness,
         });
         checkpoint::save(&cfg.out, step, &checkpoint_tensors(model, opt)?, &state)
     };
@@ -232,9 +260,12 @@ pub fn train(
         }
         let t0 = Instant::now();
         let batch = loader.next_batch()?;
-        let loss = batch_loss_and_grads(&model, &tokenizer, &objective, &batch, cfg.micro_batch)?;
-        let value = loss.item()?;
+        let lr = schedule.lr(step);
+        let value =
+            train_step(&model, &tokenizer, &objective, &mut opt, &batch, cfg.micro_batch, lr)?.item()?;
         if !value.is_finite() {
+            // The update of this step is already recorded, so the model in memory is spoiled; the
+            // checkpoint on disk is from before it.
             return Err(Error::invalid(
                 "train",
                 format!(
@@ -248,9 +279,6 @@ pub fn train(
                 ),
             ));
         }
-        let lr = schedule.lr(step);
-        opt.step(lr)?;
-        opt.zero_grad();
         let seconds = t0.elapsed().as_secs_f64();
         let done = step + 1;
         let elapsed = began.elapsed().as_secs_f64();
@@ -281,69 +309,4 @@ pub fn train(
     }
     model.set_train(false);
     Ok((model, summary))
-}
-
-/// Zero-shot evaluation on a dataset: for batches of distinct instructions (augmentation off),
-/// how often a segment's reward is highest for its own instruction, and how often it beats the
-/// instruction's mirror (same objects, opposite direction) when that is in the batch.
-#[derive(Clone, Copy, Debug, Default)]
-pub struct EvalReport {
-    pub segments: usize,
-    pub top1: f64,
-    pub mirror_pairs: usize,
-    pub mirror_accuracy: f64,
-}
-
-pub fn evaluate(
-    model: &ClipModel,
-    dataset: Arc<Dataset>,
-    variant: Variant,
-    frames: usize,
-    resolution: usize,
-    batch_size: usize,
-    batches: usize,
-    seed: u64,
-) -> Result<EvalReport> {
-    let _tape_off = crate::autograd::no_grad();
-    let tokenizer = Tokenizer::new()?;
-    let objective = Objective::new(variant).with_frames(frames);
-    let mut loader = Loader::new(
-        dataset,
-        LoaderConfig {
-            batch_size,
-            frames,
-            mode: SamplingMode::Official,
-            augment: crate::data::augment::Augment { resolution, random: false, ..Default::default() },
-            threads: 1,
-            prefetch: 1,
-            seed,
-        },
-    )?;
-    let gpu = model.gpu();
-    let (mut segments, mut correct, mut pairs, mut pair_correct) = (0usize, 0usize, 0usize, 0usize);
-    for _ in 0..batches {
-        let batch = loader.next_batch()?;
-        let ids = tokenizer.encode_batch(&batch.texts, true)?;
-        let b = batch.texts.len();
-        let e = embed(model, &gpu, &batch, &ids, tokenizer.context_length(), 0..b)?;
-        let reward = objective.reward(&e.visual, &e.text)?.to_vec()?;
-        for i in 0..b {
-            let row = &reward[i * b..(i + 1) * b];
-            let best = (0..b).max_by(|&x, &y| row[x].total_cmp(&row[y])).unwrap_or(0);
-            correct += usize::from(best == i);
-            if let Some(j) =
-                (0..b).find(|&j| crate::data::synthetic::is_mirror(&batch.texts[i], &batch.texts[j]))
-            {
-                pairs += 1;
-                pair_correct += usize::from(row[i] > row[j]);
-            }
-        }
-        segments += b;
-    }
-    Ok(EvalReport {
-        segments,
-        top1: correct as f64 / segments.max(1) as f64,
-        mirror_pairs: pairs,
-        mirror_accuracy: pair_correct as f64 / pairs.max(1) as f64,
-    })
 }

@@ -9,6 +9,7 @@ use decisionnce::data::sampling::SamplingMode;
 use decisionnce::data::synthetic::SynthConfig;
 use decisionnce::decisionnce::Variant;
 use decisionnce::nn::RandomWeights;
+use decisionnce::Tensor;
 use decisionnce::train::AdamConfig;
 use decisionnce::train::checkpoint;
 use decisionnce::train::run::{TrainConfig, train};
@@ -42,7 +43,7 @@ fn run_config(out: &std::path::Path, steps: u64) -> TrainConfig {
         frames: 2,
         sampling: SamplingMode::Official,
         logit_scale: 100.0,
-        resolution: 32,
+        augment: decisionnce::data::augment::Augment::with_resolution(32),
         out: out.to_path_buf(),
         save_every: 2,
         seed: 5,
@@ -89,4 +90,50 @@ fn resume_continues_the_identical_run_and_checkpoints_load_as_clip() {
         decisionnce::clip::tokenizer::Tokenizer::new().unwrap().encode("open the blue box", false).unwrap();
     assert_eq!(m.encode_text(&ids).unwrap().shape(), &[1, 16]);
     std::fs::remove_dir_all(&base).unwrap();
+}
+
+/// The video evaluation's numbers recomputed clip by clip through `zero_shot_rewards`.
+#[test]
+fn video_evaluation_matches_per_clip_rewards() {
+    use decisionnce::data::augment::{CropBox, resize_crop_normalize};
+    use decisionnce::data::synthetic::mirror_of;
+    use decisionnce::decisionnce::zero_shot_rewards;
+    use decisionnce::train::eval::{correlation_with_time, evaluate_videos};
+    let g = gpu();
+    let data = Dataset::synthetic(&SynthConfig { videos: 6, frames: 5, size: 32, seed: 4 }).unwrap();
+    let model = ClipModel::init(&g, &config(), 2).unwrap();
+    let report = evaluate_videos(&model, &data, 5, usize::MAX, mirror_of).unwrap();
+    assert_eq!((report.clips, report.mirror_clips), (6, 6));
+
+    let tok = decisionnce::clip::tokenizer::Tokenizer::new().unwrap();
+    let _ng = decisionnce::no_grad();
+    let (mut corr, mut wins) = (0.0, 0);
+    for (ci, clip) in data.clips().iter().enumerate() {
+        let mut px = vec![0f32; 5 * 3 * 32 * 32];
+        for k in 0..5 {
+            let (_, img) = data.read_frame(ci, clip.start_frame + k as u32).unwrap();
+            let crop = CropBox::full(img.width(), img.height());
+            resize_crop_normalize(&img, crop, 1.0, 32, &mut px[k * 3072..(k + 1) * 3072]);
+        }
+        let frames = model.encode_image(&Tensor::from_slice(&g, &px, &[5, 3, 32, 32]).unwrap()).unwrap();
+        let own_text = &data.instructions()[clip.instruction].text;
+        let text = |s: &str| model.encode_text(&tok.encode(s, false).unwrap()).unwrap();
+        let own = zero_shot_rewards(&frames, &text(own_text)).unwrap();
+        let mirror = zero_shot_rewards(&frames, &text(&mirror_of(own_text).unwrap())).unwrap();
+        corr += correlation_with_time(&own.similarity) / 6.0;
+        wins += usize::from(own.total() > mirror.total());
+    }
+    assert!((report.progress_correlation - corr).abs() < 1e-4, "{} vs {corr}", report.progress_correlation);
+    assert_eq!(report.mirror_accuracy, wins as f64 / 6.0);
+}
+
+#[test]
+fn correlation_with_time_is_pearsons() {
+    use decisionnce::train::eval::correlation_with_time;
+    assert!((correlation_with_time(&[0.1, 0.2, 0.3, 0.4]) - 1.0).abs() < 1e-9);
+    assert!((correlation_with_time(&[3.0, 1.0, -1.0]) + 1.0).abs() < 1e-9);
+    assert_eq!(correlation_with_time(&[0.5, 0.5, 0.5]), 0.0);
+    assert_eq!(correlation_with_time(&[0.5]), 0.0);
+    // t = 0..3 against y = (0, 1, 0, 1): cov 0.5 / sqrt(5 * 1) over n.
+    assert!((correlation_with_time(&[0.0, 1.0, 0.0, 1.0]) - 0.4472135955).abs() < 1e-6);
 }

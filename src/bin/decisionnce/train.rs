@@ -2,16 +2,18 @@
 //! given).
 
 use clap::Args;
-use decisionnce::clip::config::{ClipConfig, TextConfig, VisionConfig};
+use decisionnce::clip::config::ClipConfig;
 use decisionnce::clip::model::ClipModel;
 use decisionnce::data::Dataset;
+use decisionnce::data::augment::Augment;
 use decisionnce::data::sampling::SamplingMode;
-use decisionnce::data::synthetic::SynthConfig;
-use decisionnce::decisionnce::Variant;
-use decisionnce::nn::RandomWeights;
+use decisionnce::data::synthetic::{SynthConfig, mirror_of};
+use decisionnce::decisionnce::{DEFAULT_LOGIT_SCALE, Variant};
+use decisionnce::train::eval::{DEFAULT_FRAMES_PER_CLIP, VideoEval, evaluate_videos};
 use decisionnce::train::run::{self, TrainConfig};
 use decisionnce::train::{AdamConfig, checkpoint};
 use decisionnce::{AdapterChoice, Error, Result};
+use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -64,8 +66,18 @@ pub struct TrainArgs {
     /// Frame sampling: official or paper.
     #[arg(long, default_value = "official", value_parser = SamplingMode::parse)]
     sampling: SamplingMode,
-    #[arg(long, default_value_t = 100.0)]
-    logit_scale: f32,
+    /// Fixed logit scale (1 / temperature) of the contrastive loss (default 100 with data, the
+    /// official value; 20 on synthetic data, where the encoders start from random weights).
+    #[arg(long)]
+    logit_scale: Option<f32>,
+    /// Smallest crop area fraction of the RandomResizedCrop shared by a segment's frames
+    /// (default 0.2 with data, the official value; 0.8 synthetic, whose objects are small).
+    #[arg(long)]
+    crop_scale: Option<f64>,
+    /// Per-frame brightness jitter: factors uniform in [1 - b, 1 + b] (default 0.5 with data, the
+    /// official value; 0.1 synthetic, where a lamp lighting the room is part of the task).
+    #[arg(long)]
+    brightness: Option<f32>,
     /// Where checkpoints and metrics.jsonl go.
     #[arg(long, default_value = "runs/decisionnce")]
     out: PathBuf,
@@ -77,27 +89,13 @@ pub struct TrainArgs {
     save_every: u64,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Held-out synthetic videos to evaluate on before and after training (without --data-root;
+    /// 0 skips the evaluation).
+    #[arg(long, default_value_t = 120)]
+    eval_videos: usize,
     /// Data loader threads (default: the number of cores).
     #[arg(long)]
     threads: Option<usize>,
-}
-
-/// The model trained on the synthetic videos when nothing else is asked for: a small
-/// ModifiedResNet at 64 px and a two-layer text transformer over CLIP's full vocabulary. Head
-/// counts follow CLIP's rule (vision width * 32 / 64, text width / 64) so that a checkpoint's
-/// configuration is recovered from its shapes when it is loaded again.
-fn tiny_config() -> ClipConfig {
-    ClipConfig {
-        embed_dim: 64,
-        vision: VisionConfig {
-            layers: [1, 1, 1, 1],
-            width: 8,
-            heads: 4,
-            image_resolution: 64,
-            output_dim: 64,
-        },
-        text: TextConfig { context_length: 77, vocab_size: 49408, width: 64, heads: 1, layers: 2 },
-    }
 }
 
 static STOP: AtomicBool = AtomicBool::new(false);
@@ -121,7 +119,7 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<()> {
         (Some(path), _) => ClipModel::load(&gpu, path)?,
         (None, m) => {
             let config = match m.unwrap_or(if synthetic { "tiny" } else { "rn50" }) {
-                "tiny" => tiny_config(),
+                "tiny" => ClipConfig::tiny(),
                 "rn50" => ClipConfig::rn50(),
                 other => {
                     return Err(Error::invalid(
@@ -130,7 +128,7 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<()> {
                     ));
                 }
             };
-            ClipModel::from_weights(&mut RandomWeights::new(&gpu, args.seed), &config)?
+            ClipModel::init(&gpu, &config, args.seed)?
         }
     };
     let resolution = model.config().vision.image_resolution;
@@ -165,8 +163,13 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<()> {
         },
         frames: args.frames,
         sampling: args.sampling,
-        logit_scale: args.logit_scale,
-        resolution,
+        logit_scale: args.logit_scale.unwrap_or(if synthetic { 20.0 } else { DEFAULT_LOGIT_SCALE }),
+        augment: Augment {
+            resolution,
+            scale: (args.crop_scale.unwrap_or(if synthetic { 0.8 } else { 0.2 }), 1.0),
+            brightness: args.brightness.unwrap_or(if synthetic { 0.1 } else { 0.5 }),
+            ..Augment::default()
+        },
         out: args.out.clone(),
         save_every: args.save_every,
         seed: args.seed,
@@ -211,20 +214,21 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<()> {
     })
     .map_err(|e| Error::invalid("train", format!("installing the Ctrl-C handler: {e}")))?;
 
-    let held_out = synthetic.then(|| {
-        Dataset::synthetic(&SynthConfig { videos: 120, frames: 16, size: 64, seed: args.seed + 1_000_003 })
-            .map(Arc::new)
-    });
-    let eval = |model: &ClipModel| -> Result<Option<run::EvalReport>> {
-        match &held_out {
-            Some(set) => {
-                let set = Arc::clone(set.as_ref().map_err(|e| Error::invalid("train", e.to_string()))?);
-                Ok(Some(run::evaluate(model, set, cfg.variant, cfg.frames, resolution, 32, 4, args.seed)?))
-            }
-            None => Ok(None),
-        }
+    // Held-out videos (a different seed) for the zero-shot evaluation before and after.
+    let held_out = if synthetic && args.eval_videos > 0 {
+        let cfg = SynthConfig { videos: args.eval_videos, frames: 16, size: 64, seed: args.seed + 1_000_003 };
+        Some(Dataset::synthetic(&cfg)?)
+    } else {
+        None
     };
-    let before = if resume_from.is_none() { eval(&model)? } else { None };
+    let eval = |model: &mut ClipModel| -> Result<Option<VideoEval>> {
+        let Some(set) = &held_out else { return Ok(None) };
+        model.set_train(false);
+        let report = evaluate_videos(model, set, DEFAULT_FRAMES_PER_CLIP, usize::MAX, mirror_of)?;
+        Ok(Some(report))
+    };
+    let mut model = model;
+    let before = if resume_from.is_none() { eval(&mut model)? } else { None };
     eprintln!(
         "training {} on {} ({} clips, {} instructions): batch {} in micro-batches of {}, {} steps, lr {:.1e}, output {}",
         cfg.variant,
@@ -237,10 +241,12 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<()> {
         cfg.lr,
         cfg.out.display()
     );
+    // On a terminal the progress line rewrites itself; in a log, one line every 10 steps.
+    let terminal = std::io::stderr().is_terminal();
     let (model, summary) = run::train(model, dataset, &cfg, resume_from, &STOP, |r| {
         let left = (r.steps - r.step) as f64 / r.steps_per_s.max(1e-9);
-        eprint!(
-            "\rstep {}/{}  loss {:.4}  lr {:.2e}  {:.2} steps/s  {:.0} frames/s  ETA {}   ",
+        let line = format!(
+            "step {}/{}  loss {:.4}  lr {:.2e}  {:.2} steps/s  {:.0} frames/s  ETA {}",
             r.step,
             r.steps,
             r.loss,
@@ -249,8 +255,15 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<()> {
             r.frames_per_s,
             eta(left)
         );
+        if terminal {
+            eprint!("\r{line}   ");
+        } else if r.step % 10 == 0 || r.step == r.steps || r.step == 1 {
+            eprintln!("{line}");
+        }
     })?;
-    eprintln!();
+    if terminal {
+        eprintln!();
+    }
     if let Some(path) = &summary.checkpoint {
         println!("checkpoint: {}", path.display());
     }
@@ -261,20 +274,26 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<()> {
     if let Some(loss) = summary.last_loss {
         println!("final loss: {loss:.4} after {} steps", summary.steps_done);
     }
-    if let Some(after) = eval(&model)? {
-        let show = |name: &str, r: &run::EvalReport| {
+    let mut model = model;
+    if let Some(after) = eval(&mut model)? {
+        let show = |name: &str, r: &VideoEval| {
             println!(
-                "{name}: instruction retrieval top-1 {:.1}% over {} held-out segments; mirrored instruction told apart {:.1}% of {} pairs",
-                100.0 * r.top1,
-                r.segments,
+                "{name}: corr(t, cos(frame_t, instruction)) {:+.3} (positive in {:.0}% of {} clips); \
+                 instruction beats its mirror in {:.1}% of {} clips; retrieval top-1 {:.1}% of {} instructions",
+                r.progress_correlation,
+                100.0 * r.positive_correlation,
+                r.clips,
                 100.0 * r.mirror_accuracy,
-                r.mirror_pairs
+                r.mirror_clips,
+                100.0 * r.retrieval_top1,
+                r.instructions
             )
         };
+        println!("held-out synthetic videos, {DEFAULT_FRAMES_PER_CLIP} frames each:");
         if let Some(b) = &before {
-            show("before training", b);
+            show("  before training", b);
         }
-        show("after training ", &after);
+        show("  after training ", &after);
     }
     Ok(())
 }

@@ -12,7 +12,7 @@ use crate::nn::RandomWeights;
 /// The model shapes `decisionnce bench clip` knows.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ClipShape {
-    /// The test fixture's shape: width 4, layers (2, 1, 1, 1), 64 px; text width 64, 2 layers.
+    /// The synthetic training run's model ([`ClipConfig::tiny`]).
     Tiny,
     /// OpenAI's RN50.
     Rn50,
@@ -37,17 +37,7 @@ impl ClipShape {
     pub fn config(self) -> ClipConfig {
         match self {
             Self::Rn50 => ClipConfig::rn50(),
-            Self::Tiny => ClipConfig {
-                embed_dim: 32,
-                vision: VisionConfig {
-                    layers: [2, 1, 1, 1],
-                    width: 4,
-                    heads: 2,
-                    image_resolution: 64,
-                    output_dim: 32,
-                },
-                text: TextConfig { context_length: 77, vocab_size: 256, width: 64, heads: 1, layers: 2 },
-            },
+            Self::Tiny => ClipConfig::tiny(),
         }
     }
 }

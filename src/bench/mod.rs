@@ -178,3 +178,4 @@ pub mod conv;
 pub mod kernels;
 pub mod loader;
 pub mod objective;
+pub mod train;

@@ -3,6 +3,7 @@
 use clap::{Args, Subcommand};
 use decisionnce::bench::attention::{self as attn, AttentionImpl, AttentionShape};
 use decisionnce::bench::clip::{self as clip_bench, ClipShape};
+use decisionnce::bench::train::{self as train_bench, TrainBenchConfig};
 use decisionnce::bench::{BenchConfig, BenchResult, conv, kernels, objective};
 use decisionnce::decisionnce::Variant;
 use decisionnce::ops::attention::AttentionKernel;
@@ -132,7 +133,7 @@ enum What {
     /// CLIP's encoders with random weights: images/s of the vision tower (eval-mode forward,
     /// or train-mode forward + backward) and sequences/s of the text tower.
     Clip {
-        /// tiny (the test fixture's shape) or rn50.
+        /// tiny (the synthetic training run's model) or rn50.
         #[arg(long, default_value = "tiny", value_parser = ClipShape::parse)]
         model: ClipShape,
         /// Images (and text sequences) per run.
@@ -144,6 +145,26 @@ enum What {
         /// Which tower: vision, text or both.
         #[arg(long, default_value = "both")]
         tower: String,
+    },
+    /// Whole training steps of `decisionnce train` (gradient-cached loss and gradients, Adam) on
+    /// random weights and pixels: steps/s, frames/s, and the share of each step spent recording
+    /// dispatches versus waiting on the device.
+    Train {
+        /// tiny (the synthetic run's model) or rn50.
+        #[arg(long, default_value = "tiny")]
+        model: String,
+        /// Segments per step (default: 64 for tiny, 8 for rn50).
+        #[arg(long)]
+        batch: Option<usize>,
+        /// Segments per forward pass (default: the whole batch).
+        #[arg(long)]
+        micro_batch: Option<usize>,
+        /// Frames per segment.
+        #[arg(long, default_value_t = 2)]
+        frames: usize,
+        /// decisionnce-t, decisionnce-p or clip.
+        #[arg(long, default_value = "decisionnce-t", value_parser = Variant::parse)]
+        loss: Variant,
     },
     /// Fused multi-head attention (Q, K, V as [batch, heads, len, dim]). With no shape, the text
     /// tower and RN50 attention-pool shapes.
@@ -373,6 +394,20 @@ pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
             if text {
                 print(&clip_bench::text(&gpu, model, batch, backward, cfg)?, args.json);
             }
+        }
+        What::Train { model, batch, micro_batch, frames, loss } => {
+            let batch = batch.unwrap_or(if model.eq_ignore_ascii_case("rn50") { 8 } else { 64 });
+            let cfg = TrainBenchConfig {
+                model,
+                batch,
+                micro_batch: micro_batch.unwrap_or(batch),
+                frames,
+                variant: loss,
+                warmup: args.warmup,
+                steps: args.runs,
+            };
+            let r = train_bench::train_steps(&gpu, &cfg)?;
+            println!("{}", if args.json { r.to_json() } else { r.to_line() });
         }
         What::Attention { batch, heads, len, keys, dim, causal, unfused, compare, backward, kernel } => {
             let shapes = match (batch, heads, len, dim) {

@@ -1,0 +1,185 @@
+//! Benchmark of whole training steps (`decisionnce bench train`, `cargo bench --bench train`):
+//! the gradient-cached DecisionNCE step and the Adam update of `decisionnce train`, on random
+//! weights and random pixels, so the data loader (benchmarked on its own) is not in the way.
+//!
+//! Each step is split into the host time spent recording its dispatches (the step's code runs
+//! until the loss is requested) and the time spent waiting for the device to finish them (the
+//! readback of the loss, the step's only sync). On a GPU a step whose recording share is large
+//! is bound by the host; on the software adapter the "device" is the same CPU cores.
+
+use crate::clip::config::ClipConfig;
+use crate::clip::model::ClipModel;
+use crate::clip::tokenizer::Tokenizer;
+use crate::data::augment::CropBox;
+use crate::data::loader::Batch;
+use crate::data::synthetic::Task;
+use crate::decisionnce::{Objective, Variant};
+use crate::error::{Error, Result};
+use crate::gpu::Gpu;
+use crate::nn::RandomWeights;
+use crate::train::run::{train_step, trainable_parameters};
+use crate::train::{Adam, AdamConfig};
+use rand::{Rng, SeedableRng};
+use std::time::Instant;
+
+/// What to run.
+#[derive(Clone, Debug)]
+pub struct TrainBenchConfig {
+    /// `tiny` (the synthetic run's model) or `rn50`.
+    pub model: String,
+    pub batch: usize,
+    pub micro_batch: usize,
+    pub frames: usize,
+    pub variant: Variant,
+    /// Untimed steps first (pipeline compilation, pool warm-up).
+    pub warmup: usize,
+    pub steps: usize,
+}
+
+/// Medians over the timed steps.
+#[derive(Clone, Debug)]
+pub struct TrainBench {
+    pub config: TrainBenchConfig,
+    pub adapter: String,
+    pub step_ms: f64,
+    pub record_ms: f64,
+    pub wait_ms: f64,
+    pub dispatches_per_step: f64,
+    pub submits_per_step: f64,
+}
+
+impl TrainBench {
+    pub fn steps_per_s(&self) -> f64 {
+        1e3 / self.step_ms
+    }
+    pub fn frames_per_s(&self) -> f64 {
+        (self.config.batch * self.config.frames) as f64 * self.steps_per_s()
+    }
+    pub fn record_share(&self) -> f64 {
+        self.record_ms / self.step_ms
+    }
+    pub fn wait_share(&self) -> f64 {
+        self.wait_ms / self.step_ms
+    }
+    fn shape(&self) -> String {
+        let c = &self.config;
+        format!("{} b{} micro{} f{} {}", c.model, c.batch, c.micro_batch, c.frames, c.variant)
+    }
+
+    /// One JSON object (the same keys as the kernel benches where they apply).
+    pub fn to_json(&self) -> String {
+        serde_json::json!({
+            "kernel": "train_step",
+            "shape": self.shape(),
+            "median_ms": self.step_ms,
+            "runs": self.config.steps,
+            "adapter": self.adapter,
+            "timing": "wall",
+            "steps_per_s": self.steps_per_s(),
+            "frames_per_s": self.frames_per_s(),
+            "record_ms": self.record_ms,
+            "wait_ms": self.wait_ms,
+            "record_share": self.record_share(),
+            "wait_share": self.wait_share(),
+            "dispatches_per_step": self.dispatches_per_step,
+            "submits_per_step": self.submits_per_step,
+        })
+        .to_string()
+    }
+
+    pub fn to_line(&self) -> String {
+        format!(
+            "{:<24} {:<28} median {:>10.1} ms  {:6.2} steps/s  {:8.1} frames/s  recording {:4.1}% / waiting {:4.1}%  \
+             ({:.0} dispatches, {:.1} submits per step, {} steps, wall clock)",
+            "train_step",
+            self.shape(),
+            self.step_ms,
+            self.steps_per_s(),
+            self.frames_per_s(),
+            100.0 * self.record_share(),
+            100.0 * self.wait_share(),
+            self.dispatches_per_step,
+            self.submits_per_step,
+            self.config.steps
+        )
+    }
+}
+
+fn model_config(name: &str) -> Result<ClipConfig> {
+    match name.trim().to_ascii_lowercase().as_str() {
+        "tiny" => Ok(ClipConfig::tiny()),
+        "rn50" => Ok(ClipConfig::rn50()),
+        other => {
+            Err(Error::invalid("bench train", format!("unknown model '{other}': expected tiny or rn50")))
+        }
+    }
+}
+
+/// A batch of random pixels with instructions of the synthetic grammar (repeated when the batch
+/// is larger than the grammar: the step's cost does not depend on it).
+fn random_batch(batch: usize, frames: usize, res: usize, seed: u64) -> Batch {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let n = batch * frames * 3 * res * res;
+    let tasks = Task::all();
+    Batch {
+        epoch: 0,
+        index: 0,
+        pixels: (0..n).map(|_| rng.random_range(-1.5f32..1.5)).collect(),
+        shape: [batch, frames, 3, res, res],
+        instructions: (0..batch).map(|i| i % tasks.len()).collect(),
+        texts: (0..batch).map(|i| tasks[i % tasks.len()].instruction()).collect(),
+        clips: (0..batch).collect(),
+        frames: vec![(0..frames as u32).collect(); batch],
+        crops: vec![CropBox::full(res as u32, res as u32); batch],
+    }
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
+}
+
+/// Runs `cfg.warmup` untimed and `cfg.steps` timed training steps.
+pub fn train_steps(gpu: &Gpu, cfg: &TrainBenchConfig) -> Result<TrainBench> {
+    if cfg.batch == 0 || cfg.micro_batch == 0 || cfg.steps == 0 {
+        return Err(Error::invalid("bench train", "batch, micro-batch and steps must be at least 1"));
+    }
+    let config = model_config(&cfg.model)?;
+    let mut model = ClipModel::from_weights(&mut RandomWeights::new(gpu, 0), &config)?;
+    model.set_train(true);
+    let objective = Objective::new(cfg.variant).with_frames(cfg.frames);
+    objective.validate()?;
+    let tokenizer = Tokenizer::new()?;
+    let mut opt = Adam::new(trainable_parameters(&model), AdamConfig::default())?;
+    let res = config.vision.image_resolution;
+    let batches = [random_batch(cfg.batch, cfg.frames, res, 1), random_batch(cfg.batch, cfg.frames, res, 2)];
+    let (mut step, mut record, mut wait, mut dispatches, mut submits) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for i in 0..cfg.warmup + cfg.steps {
+        let before = gpu.dispatch_stats();
+        let t0 = Instant::now();
+        let loss =
+            train_step(&model, &tokenizer, &objective, &mut opt, &batches[i % 2], cfg.micro_batch, 1e-5)?;
+        let t1 = Instant::now();
+        loss.item()?;
+        let t2 = Instant::now();
+        let after = gpu.dispatch_stats();
+        if i >= cfg.warmup {
+            step.push((t2 - t0).as_secs_f64() * 1e3);
+            record.push((t1 - t0).as_secs_f64() * 1e3);
+            wait.push((t2 - t1).as_secs_f64() * 1e3);
+            dispatches.push((after.dispatches - before.dispatches) as f64);
+            submits.push((after.submits - before.submits) as f64);
+        }
+    }
+    Ok(TrainBench {
+        config: cfg.clone(),
+        adapter: gpu.adapter_description(),
+        step_ms: median(step),
+        record_ms: median(record),
+        wait_ms: median(wait),
+        dispatches_per_step: median(dispatches),
+        submits_per_step: median(submits),
+    })
+}

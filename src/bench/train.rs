@@ -7,6 +7,7 @@
 //! readback of the loss, the step's only sync). On a GPU a step whose recording share is large
 //! is bound by the host; on the software adapter the "device" is the same CPU cores.
 
+use super::median;
 use crate::clip::config::ClipConfig;
 use crate::clip::model::ClipModel;
 use crate::clip::tokenizer::Tokenizer;
@@ -132,12 +133,6 @@ fn random_batch(batch: usize, frames: usize, res: usize, seed: u64) -> Batch {
         frames: vec![(0..frames as u32).collect(); batch],
         crops: vec![CropBox::full(res as u32, res as u32); batch],
     }
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
 }
 
 /// Runs `cfg.warmup` untimed and `cfg.steps` timed training steps.

@@ -5,7 +5,8 @@
 //! 2. Compute the full-batch objective on the concatenated embeddings, made leaves, and
 //!    back-propagate it to them: the gradient of the loss with respect to every embedding.
 //! 3. Re-run each micro-batch with the tape on and back-propagate its slice of those cached
-//!    embedding gradients into the encoders' parameters, where they accumulate.
+//!    embedding gradients into the encoders' parameters, where they accumulate (one backward
+//!    pass per micro-batch for both embeddings, so the encoders may share layers).
 //!
 //! The result equals the direct full-batch gradient whenever a micro-batch's embeddings do not
 //! depend on the other micro-batches. BatchNorm in train mode breaks that on purpose: its
@@ -79,11 +80,20 @@ pub fn backward(
                 ),
             ));
         }
-        if e.visual.requires_grad() {
-            e.visual.backward_with(&grad_visual.narrow(0, start, m)?)?;
-        }
-        if e.text.requires_grad() {
-            e.text.backward_with(&grad_text.narrow(0, start, m)?)?;
+        // One backward from both embeddings at once, through sum(e * cached gradient): its
+        // gradient with respect to each embedding is the cached one, and encoders that share
+        // layers are traversed once.
+        let surrogate = match (e.visual.requires_grad(), e.text.requires_grad()) {
+            (false, false) => None,
+            (true, false) => Some(e.visual.mul(&grad_visual.narrow(0, start, m)?)?.sum_all()?),
+            (false, true) => Some(e.text.mul(&grad_text.narrow(0, start, m)?)?.sum_all()?),
+            (true, true) => {
+                let v = e.visual.mul(&grad_visual.narrow(0, start, m)?)?.sum_all()?;
+                Some(v.add(&e.text.mul(&grad_text.narrow(0, start, m)?)?.sum_all()?)?)
+            }
+        };
+        if let Some(s) = surrogate {
+            s.backward()?;
         }
         start += m;
     }

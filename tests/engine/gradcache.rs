@@ -90,3 +90,33 @@ fn batchnorm_running_statistics_are_updated_once_per_micro_batch() {
     assert_eq!(plain.counters(), cached.counters());
     assert_eq!(cached.counters()[0].1, 2);
 }
+
+/// Encoders that share a trunk and an intermediate tensor: the cached gradient still equals the direct one (both
+/// embeddings are back-propagated in one pass).
+#[test]
+fn a_shared_trunk_gets_the_full_batch_gradient() {
+    let g = gpu();
+    let (b, f, d_in, d) = (16usize, 2usize, 6usize, 5usize);
+    let frames = upload(&random(11, b * f * d_in, -1.0, 1.0), &[b * f, d_in]);
+    let words = upload(&random(12, b * d_in, -1.0, 1.0), &[b, d_in]);
+    let trunk = Tensor::parameter(&g, &random(13, d * d_in, -0.5, 0.5), &[d, d_in]).unwrap();
+    let nt = MatmulOptions { trans_a: false, trans_b: true };
+    let embed_rows = |rows: std::ops::Range<usize>| -> Embeddings {
+        let m = rows.len();
+        let x = frames.narrow(0, rows.start * f, m * f).unwrap();
+        // h feeds both embeddings: the text takes its first frame's features.
+        let h = x.matmul_t(&trunk, nt).unwrap();
+        let visual = h.tanh().unwrap().reshape(&[m, f, d]).unwrap();
+        let own = words.narrow(0, rows.start, m).unwrap().matmul_t(&trunk, nt).unwrap();
+        let text = h.reshape(&[m, f * d]).unwrap().narrow(1, 0, d).unwrap().add(&own).unwrap();
+        Embeddings { visual, text }
+    };
+    let objective = Objective::new(Variant::P).with_logit_scale(5.0);
+    let direct = embed_rows(0..b);
+    objective.forward(&direct.visual, &direct.text).unwrap().loss.backward().unwrap();
+    let want = trunk.grad().unwrap().to_vec().unwrap();
+    trunk.zero_grad();
+    gradcache::backward(4, |i| Ok(embed_rows(i * 4..(i + 1) * 4)), |v, t| Ok(objective.forward(v, t)?.loss))
+        .unwrap();
+    assert_close("trunk grad", &trunk.grad().unwrap().to_vec().unwrap(), &want, 1e-5, 1e-4);
+}

@@ -2,6 +2,7 @@
 //! and a training checkpoint loads as a CLIP model.
 
 use crate::common::*;
+use decisionnce::Tensor;
 use decisionnce::clip::config::{ClipConfig, TextConfig, VisionConfig};
 use decisionnce::clip::model::ClipModel;
 use decisionnce::data::Dataset;
@@ -9,7 +10,6 @@ use decisionnce::data::sampling::SamplingMode;
 use decisionnce::data::synthetic::SynthConfig;
 use decisionnce::decisionnce::Variant;
 use decisionnce::nn::RandomWeights;
-use decisionnce::Tensor;
 use decisionnce::train::AdamConfig;
 use decisionnce::train::checkpoint;
 use decisionnce::train::run::{TrainConfig, train};

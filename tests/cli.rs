@@ -67,3 +67,23 @@ fn train_refuses_to_mix_runs_in_one_folder() {
     assert!(err.contains("--resume") && err.contains("step-00000007"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn train_rejects_bad_settings_before_any_work() {
+    let dir = std::env::temp_dir().join(format!("decisionnce-cli-train-bad-{}", std::process::id()));
+    let out_dir = dir.to_str().unwrap();
+    for (flag, value, needle) in [
+        ("--crop-scale", "1.5", "crop scale"),
+        ("--brightness", "-1", "brightness"),
+        ("--logit-scale", "0", "logit scale"),
+        ("--frames", "3", "even number of frames"),
+    ] {
+        let loss = if flag == "--frames" { "decisionnce-p" } else { "decisionnce-t" };
+        let setting = format!("{flag}={value}");
+        let out = run(&["train", "--out", out_dir, "--steps", "1", "--loss", loss, &setting]);
+        assert_eq!(out.status.code(), Some(1), "{flag} {value}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(needle), "{flag} {value}: {err}");
+    }
+    assert!(!dir.join("metrics.jsonl").exists(), "nothing was started");
+}

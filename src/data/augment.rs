@@ -125,6 +125,32 @@ impl Augment {
         Augment { resolution, ..Augment::default() }
     }
 
+    /// Checks the ranges (crop area fraction in (0, 1], aspect ratios positive, brightness >= 0).
+    pub fn validate(&self) -> crate::error::Result<()> {
+        let op = "augmentation";
+        let (s0, s1) = self.scale;
+        if !(s0 > 0.0 && s0 <= s1 && s1 <= 1.0) {
+            return Err(crate::error::Error::invalid(
+                op,
+                format!("the crop scale range must satisfy 0 < min <= max <= 1, got {s0}..{s1}"),
+            ));
+        }
+        let (r0, r1) = self.ratio;
+        if !(r0 > 0.0 && r0 <= r1 && r1.is_finite()) {
+            return Err(crate::error::Error::invalid(
+                op,
+                format!("the aspect ratio range must satisfy 0 < min <= max, got {r0}..{r1}"),
+            ));
+        }
+        if !(self.brightness >= 0.0 && self.brightness.is_finite()) {
+            return Err(crate::error::Error::invalid(
+                op,
+                format!("the brightness jitter must be finite and >= 0, got {}", self.brightness),
+            ));
+        }
+        Ok(())
+    }
+
     /// Floats per frame in the output: 3 * resolution^2.
     pub fn frame_len(&self) -> usize {
         3 * self.resolution * self.resolution

@@ -169,6 +169,7 @@ impl Loader {
         if cfg.augment.resolution == 0 {
             return Err(Error::invalid("loader", "the resolution must be at least 1 pixel"));
         }
+        cfg.augment.validate()?;
         let sampler =
             Sampler::new(dataset.instructions().len(), cfg.batch_size, cfg.frames, cfg.mode, position.seed)?;
         let per = sampler.batches_per_epoch();

@@ -8,7 +8,7 @@ use decisionnce::data::Dataset;
 use decisionnce::data::augment::Augment;
 use decisionnce::data::sampling::SamplingMode;
 use decisionnce::data::synthetic::{SynthConfig, mirror_of};
-use decisionnce::decisionnce::{DEFAULT_LOGIT_SCALE, Variant};
+use decisionnce::decisionnce::{DEFAULT_LOGIT_SCALE, Objective, Variant};
 use decisionnce::train::eval::{DEFAULT_FRAMES_PER_CLIP, VideoEval, evaluate_videos};
 use decisionnce::train::run::{self, TrainConfig};
 use decisionnce::train::{AdamConfig, checkpoint};
@@ -177,6 +177,9 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<()> {
             .threads
             .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2)),
     };
+    // Bad settings are reported before any long work.
+    cfg.augment.validate()?;
+    Objective::new(cfg.variant).with_frames(cfg.frames).with_logit_scale(cfg.logit_scale).validate()?;
     if !args.resume {
         if let Some(existing) = checkpoint::latest(&args.out)? {
             // Starting over would interleave two runs' checkpoints and metrics in one folder.

@@ -49,21 +49,15 @@ impl BatchNormKernel {
     pub fn available(self, gpu: &Gpu) -> bool {
         self != Self::Subgroup || subgroup_lanes(gpu).is_some()
     }
+    /// Every variant by name.
+    pub const NAMES: [(&'static str, Self); 2] =
+        [("subgroup", Self::Subgroup), ("workgroup", Self::Workgroup)];
+
     pub fn parse(s: &str) -> Result<Self> {
-        match s.trim().to_ascii_lowercase().as_str() {
-            "subgroup" => Ok(Self::Subgroup),
-            "workgroup" => Ok(Self::Workgroup),
-            other => Err(Error::invalid(
-                "batch_norm",
-                format!("unknown variant '{other}': expected subgroup or workgroup"),
-            )),
-        }
+        crate::ops::parse_variant("batch_norm", s, &Self::NAMES)
     }
     pub fn name(self) -> &'static str {
-        match self {
-            Self::Subgroup => "subgroup",
-            Self::Workgroup => "workgroup",
-        }
+        crate::ops::variant_name(self, &Self::NAMES)
     }
 }
 

@@ -37,14 +37,11 @@ impl Conv2dKernel {
     /// Environment variable that overrides the per-adapter choice: `subgroup` or `tiled`.
     pub const ENV: &'static str = "DECISIONNCE_CONV";
 
+    /// Every variant by name.
+    pub const NAMES: [(&'static str, Self); 2] = [("subgroup", Self::Subgroup), ("tiled", Self::Tiled)];
+
     pub fn parse(s: &str) -> Result<Self> {
-        match s.trim().to_ascii_lowercase().as_str() {
-            "subgroup" => Ok(Self::Subgroup),
-            "tiled" => Ok(Self::Tiled),
-            other => {
-                Err(Error::invalid("conv2d", format!("unknown kernel '{other}': expected subgroup or tiled")))
-            }
-        }
+        crate::ops::parse_variant("conv2d", s, &Self::NAMES)
     }
     /// The kernel for this adapter (the environment override first, where it can run).
     pub fn for_gpu(gpu: &Gpu) -> Self {
@@ -61,10 +58,7 @@ impl Conv2dKernel {
         self != Self::Subgroup || subgroup_lanes(gpu).is_some()
     }
     pub fn name(self) -> &'static str {
-        match self {
-            Self::Subgroup => "subgroup",
-            Self::Tiled => "tiled",
-        }
+        crate::ops::variant_name(self, &Self::NAMES)
     }
     /// The matmul family with the same tiling, for the convolutions that are plain GEMMs.
     fn matmul(self) -> MatmulKernel {

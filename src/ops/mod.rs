@@ -87,6 +87,30 @@ pub(crate) fn env_override<K: Copy>(
     *cell.get_or_init(|| std::env::var(var).ok().and_then(|v| parse(&v).ok()))
 }
 
+/// The variant of a kernel family named `s` (case and surrounding space ignored) in `table`,
+/// the family's one list of (name, variant); the error names them all.
+pub(crate) fn parse_variant<K: Copy>(
+    op: &'static str,
+    s: &str,
+    table: &[(&'static str, K)],
+) -> crate::error::Result<K> {
+    let wanted = s.trim().to_ascii_lowercase();
+    table.iter().find(|(name, _)| *name == wanted).map(|&(_, k)| k).ok_or_else(|| {
+        let names: Vec<&str> = table.iter().map(|(name, _)| *name).collect();
+        let expected = match names.split_last() {
+            Some((last, [])) => last.to_string(),
+            Some((last, rest)) => format!("{} or {last}", rest.join(", ")),
+            None => String::new(),
+        };
+        crate::error::Error::invalid(op, format!("unknown kernel '{wanted}': expected {expected}"))
+    })
+}
+
+/// The name of `k` in its family's `table`.
+pub(crate) fn variant_name<K: Copy + PartialEq>(k: K, table: &[(&'static str, K)]) -> &'static str {
+    table.iter().find(|(_, v)| *v == k).map(|(name, _)| *name).unwrap_or("?")
+}
+
 /// `N` positive integers from a comma-separated environment variable (kernel tuning overrides
 /// such as `DECISIONNCE_SUBGROUP_BLOCK=4,1`); `None` when unset or malformed.
 pub(crate) fn env_tuning<const N: usize>(var: &str) -> Option<[u32; N]> {
@@ -111,4 +135,21 @@ pub fn contiguous_strides(shape: &[usize]) -> Vec<usize> {
         strides[d] = strides[d + 1] * shape[d + 1];
     }
     strides
+}
+
+#[cfg(test)]
+mod variant_tests {
+    use super::{MatmulKernel, parse_variant, variant_name};
+
+    #[test]
+    fn kernel_names_parse_back_and_errors_list_them() {
+        for (name, k) in MatmulKernel::NAMES {
+            assert_eq!(MatmulKernel::parse(&format!(" {} ", name.to_uppercase())).unwrap(), k);
+            assert_eq!(variant_name(k, &MatmulKernel::NAMES), name);
+        }
+        let err = parse_variant("matmul", "fast", &MatmulKernel::NAMES).unwrap_err().to_string();
+        assert!(err.contains("unknown kernel 'fast': expected subgroup, regblock or tiled"), "{err}");
+        let err = parse_variant("x", "b", &[("a", 1)]).unwrap_err().to_string();
+        assert!(err.contains("expected a"), "{err}");
+    }
 }

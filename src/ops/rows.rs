@@ -1,7 +1,7 @@
 //! How the per-row kernels (softmax, layer norm) map rows to threads, chosen per adapter like
 //! the matmul's kernel family.
 
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::gpu::{Gpu, grid_1d};
 use std::sync::OnceLock;
 
@@ -22,15 +22,11 @@ impl RowKernel {
     /// Environment variable that overrides the per-adapter choice: `workgroup` or `thread`.
     pub const ENV: &'static str = "DECISIONNCE_ROWS";
 
+    /// Every variant by name.
+    pub const NAMES: [(&'static str, Self); 2] = [("workgroup", Self::Workgroup), ("thread", Self::Thread)];
+
     pub fn parse(s: &str) -> Result<Self> {
-        match s.trim().to_ascii_lowercase().as_str() {
-            "workgroup" => Ok(Self::Workgroup),
-            "thread" => Ok(Self::Thread),
-            other => Err(Error::invalid(
-                "row kernel",
-                format!("unknown layout '{other}': expected workgroup or thread"),
-            )),
-        }
+        crate::ops::parse_variant("row kernel", s, &Self::NAMES)
     }
     /// The layout for this adapter (the environment override first).
     pub fn for_gpu(gpu: &Gpu) -> Self {
@@ -39,10 +35,7 @@ impl RowKernel {
         forced.unwrap_or(if gpu.is_software() { Self::Thread } else { Self::Workgroup })
     }
     pub fn name(self) -> &'static str {
-        match self {
-            Self::Workgroup => "workgroup",
-            Self::Thread => "thread",
-        }
+        crate::ops::variant_name(self, &Self::NAMES)
     }
     /// The entry point of `base` (e.g. "softmax_forward") for this layout.
     pub(crate) fn entry(self, base: &'static str) -> String {

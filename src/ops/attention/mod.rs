@@ -44,15 +44,11 @@ impl AttentionKernel {
     /// Environment variable that overrides the per-adapter choice: `subgroup` or `tiled`.
     pub const ENV: &'static str = "DECISIONNCE_ATTENTION";
 
+    /// Every variant by name.
+    pub const NAMES: [(&'static str, Self); 2] = [("subgroup", Self::Subgroup), ("tiled", Self::Tiled)];
+
     pub fn parse(s: &str) -> Result<Self> {
-        match s.trim().to_ascii_lowercase().as_str() {
-            "subgroup" => Ok(Self::Subgroup),
-            "tiled" => Ok(Self::Tiled),
-            other => Err(Error::invalid(
-                "attention",
-                format!("unknown kernel '{other}': expected subgroup or tiled"),
-            )),
-        }
+        crate::ops::parse_variant("attention", s, &Self::NAMES)
     }
     /// The kernel for this adapter (the environment override first, where it can run).
     pub fn for_gpu(gpu: &Gpu) -> Self {
@@ -69,10 +65,7 @@ impl AttentionKernel {
         self != Self::Subgroup || subgroup_lanes(gpu).is_some()
     }
     pub fn name(self) -> &'static str {
-        match self {
-            Self::Subgroup => "subgroup",
-            Self::Tiled => "tiled",
-        }
+        crate::ops::variant_name(self, &Self::NAMES)
     }
 }
 

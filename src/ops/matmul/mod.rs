@@ -33,16 +33,12 @@ impl MatmulKernel {
     /// Environment variable that overrides the per-adapter choice: `regblock` or `tiled`.
     pub const ENV: &'static str = "DECISIONNCE_MATMUL";
 
+    /// Every variant by name.
+    pub const NAMES: [(&'static str, Self); 3] =
+        [("subgroup", Self::Subgroup), ("regblock", Self::RegBlock), ("tiled", Self::Tiled)];
+
     pub fn parse(s: &str) -> Result<Self> {
-        match s.trim().to_ascii_lowercase().as_str() {
-            "subgroup" => Ok(Self::Subgroup),
-            "regblock" => Ok(Self::RegBlock),
-            "tiled" => Ok(Self::Tiled),
-            other => Err(Error::invalid(
-                "matmul",
-                format!("unknown kernel '{other}': expected subgroup, regblock or tiled"),
-            )),
-        }
+        crate::ops::parse_variant("matmul", s, &Self::NAMES)
     }
     /// The kernel for this adapter (the environment override first).
     pub fn for_gpu(gpu: &Gpu) -> Self {
@@ -66,11 +62,7 @@ impl MatmulKernel {
         self != Self::Subgroup || subgroup_lanes(gpu).is_some()
     }
     pub fn name(self) -> &'static str {
-        match self {
-            Self::Subgroup => "subgroup",
-            Self::RegBlock => "regblock",
-            Self::Tiled => "tiled",
-        }
+        crate::ops::variant_name(self, &Self::NAMES)
     }
 }
 

@@ -26,7 +26,7 @@ use std::time::Instant;
 /// What to run.
 #[derive(Clone, Debug)]
 pub struct TrainBenchConfig {
-    /// `tiny` (the synthetic run's model) or `rn50`.
+    /// A built-in architecture ([`ClipConfig::by_name`]): `tiny` (the synthetic run's), `rn50`.
     pub model: String,
     pub batch: usize,
     pub micro_batch: usize,
@@ -106,16 +106,6 @@ impl TrainBench {
     }
 }
 
-fn model_config(name: &str) -> Result<ClipConfig> {
-    match name.trim().to_ascii_lowercase().as_str() {
-        "tiny" => Ok(ClipConfig::tiny()),
-        "rn50" => Ok(ClipConfig::rn50()),
-        other => {
-            Err(Error::invalid("bench train", format!("unknown model '{other}': expected tiny or rn50")))
-        }
-    }
-}
-
 /// A batch of random pixels with instructions of the synthetic grammar (repeated when the batch
 /// is larger than the grammar: the step's cost does not depend on it).
 fn random_batch(batch: usize, frames: usize, res: usize, seed: u64) -> Batch {
@@ -140,7 +130,7 @@ pub fn train_steps(gpu: &Gpu, cfg: &TrainBenchConfig) -> Result<TrainBench> {
     if cfg.batch == 0 || cfg.micro_batch == 0 || cfg.steps == 0 {
         return Err(Error::invalid("bench train", "batch, micro-batch and steps must be at least 1"));
     }
-    let config = model_config(&cfg.model)?;
+    let config = ClipConfig::by_name(&cfg.model)?;
     let mut model = ClipModel::from_weights(&mut RandomWeights::new(gpu, 0), &config)?;
     model.set_train(true);
     let objective = Objective::new(cfg.variant).with_frames(cfg.frames);

@@ -374,6 +374,18 @@ impl ClipConfig {
         }
     }
 
+    /// A built-in architecture by name: `tiny`, `rn50` or `rn101`.
+    pub fn by_name(name: &str) -> Result<Self> {
+        match name.trim().to_ascii_lowercase().as_str() {
+            "tiny" => Ok(Self::tiny()),
+            "rn50" => Ok(Self::rn50()),
+            "rn101" => Ok(Self::rn101()),
+            other => {
+                Err(Error::invalid("model", format!("unknown model '{other}': expected tiny, rn50 or rn101")))
+            }
+        }
+    }
+
     /// OpenAI's RN50.
     pub fn rn50() -> Self {
         Self::resnet([3, 4, 6, 3], 1024)

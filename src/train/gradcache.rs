@@ -83,15 +83,16 @@ pub fn backward(
         // One backward from both embeddings at once, through sum(e * cached gradient): its
         // gradient with respect to each embedding is the cached one, and encoders that share
         // layers are traversed once.
-        let surrogate = match (e.visual.requires_grad(), e.text.requires_grad()) {
-            (false, false) => None,
-            (true, false) => Some(e.visual.mul(&grad_visual.narrow(0, start, m)?)?.sum_all()?),
-            (false, true) => Some(e.text.mul(&grad_text.narrow(0, start, m)?)?.sum_all()?),
-            (true, true) => {
-                let v = e.visual.mul(&grad_visual.narrow(0, start, m)?)?.sum_all()?;
-                Some(v.add(&e.text.mul(&grad_text.narrow(0, start, m)?)?.sum_all()?)?)
+        let mut surrogate: Option<Tensor> = None;
+        for (embedding, grad) in [(&e.visual, &grad_visual), (&e.text, &grad_text)] {
+            if embedding.requires_grad() {
+                let term = embedding.mul(&grad.narrow(0, start, m)?)?.sum_all()?;
+                surrogate = Some(match surrogate {
+                    Some(s) => s.add(&term)?,
+                    None => term,
+                });
             }
-        };
+        }
         if let Some(s) = surrogate {
             s.backward()?;
         }

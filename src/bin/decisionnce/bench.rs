@@ -150,7 +150,7 @@ enum What {
     /// random weights and pixels: steps/s, frames/s, and the share of each step spent recording
     /// dispatches versus waiting on the device.
     Train {
-        /// tiny (the synthetic run's model) or rn50.
+        /// tiny (the synthetic run's model), rn50 or rn101.
         #[arg(long, default_value = "tiny")]
         model: String,
         /// Segments per step (default: 64 for tiny, 8 for rn50).
@@ -396,7 +396,7 @@ pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
             }
         }
         What::Train { model, batch, micro_batch, frames, loss } => {
-            let batch = batch.unwrap_or(if model.eq_ignore_ascii_case("rn50") { 8 } else { 64 });
+            let batch = batch.unwrap_or(if model.trim().eq_ignore_ascii_case("tiny") { 64 } else { 8 });
             let cfg = TrainBenchConfig {
                 model,
                 batch,

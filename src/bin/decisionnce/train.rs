@@ -32,7 +32,7 @@ pub struct TrainArgs {
     /// Start from this CLIP-format checkpoint (.pth or .safetensors).
     #[arg(long, conflicts_with = "model")]
     init: Option<PathBuf>,
-    /// Random initialisation of this architecture: tiny or rn50 (default: tiny on synthetic data,
+    /// Random initialisation of this architecture: tiny, rn50 or rn101 (default: tiny on synthetic data,
     /// rn50 with --data-root).
     #[arg(long)]
     model: Option<String>,
@@ -118,16 +118,7 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<()> {
     let model = match (&args.init, args.model.as_deref()) {
         (Some(path), _) => ClipModel::load(&gpu, path)?,
         (None, m) => {
-            let config = match m.unwrap_or(if synthetic { "tiny" } else { "rn50" }) {
-                "tiny" => ClipConfig::tiny(),
-                "rn50" => ClipConfig::rn50(),
-                other => {
-                    return Err(Error::invalid(
-                        "train",
-                        format!("unknown --model '{other}': expected tiny or rn50"),
-                    ));
-                }
-            };
+            let config = ClipConfig::by_name(m.unwrap_or(if synthetic { "tiny" } else { "rn50" }))?;
             ClipModel::init(&gpu, &config, args.seed)?
         }
     };
@@ -202,7 +193,7 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<()> {
     } else {
         None
     };
-    let model = match &resume_from {
+    let mut model = match &resume_from {
         // The newest checkpoint holds the model under CLIP names; load it over the initial one.
         Some(path) => ClipModel::load(&gpu, path)?,
         None => model,
@@ -230,7 +221,6 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<()> {
         let report = evaluate_videos(model, set, DEFAULT_FRAMES_PER_CLIP, usize::MAX, mirror_of)?;
         Ok(Some(report))
     };
-    let mut model = model;
     let before = if resume_from.is_none() { eval(&mut model)? } else { None };
     eprintln!(
         "training {} on {} ({} clips, {} instructions): batch {} in micro-batches of {}, {} steps, lr {:.1e}, output {}",
@@ -246,7 +236,7 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<()> {
     );
     // On a terminal the progress line rewrites itself; in a log, one line every 10 steps.
     let terminal = std::io::stderr().is_terminal();
-    let (model, summary) = run::train(model, dataset, &cfg, resume_from, &STOP, |r| {
+    let (mut model, summary) = run::train(model, dataset, &cfg, resume_from, &STOP, |r| {
         let left = (r.steps - r.step) as f64 / r.steps_per_s.max(1e-9);
         let line = format!(
             "step {}/{}  loss {:.4}  lr {:.2e}  {:.2} steps/s  {:.0} frames/s  ETA {}",
@@ -277,7 +267,6 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<()> {
     if let Some(loss) = summary.last_loss {
         println!("final loss: {loss:.4} after {} steps", summary.steps_done);
     }
-    let mut model = model;
     if let Some(after) = eval(&mut model)? {
         let show = |name: &str, r: &VideoEval| {
             println!(

@@ -86,23 +86,54 @@ pub fn vision(
     let pixels = random_tensor(gpu, &[batch, 3, r, r], 2)?;
     let macs = vision_macs(&config) * batch as f64;
     let label = format!("{} B={batch} {r}x{r}", shape.name());
-    let result = if backward {
+    if backward {
         model.set_train(true);
-        let params = crate::nn::Module::parameters(&model);
-        let weights = random_tensor(gpu, &[batch, config.output_dim], 3)?;
-        measure(gpu, "clip/vision fwd+bwd", &label, Some(6.0 * macs), None, cfg, || {
-            for (_, p) in &params {
-                p.zero_grad();
-            }
-            model.forward(&pixels)?.mul(&weights)?.sum_all()?.backward()
-        })?
-    } else {
-        measure(gpu, "clip/vision fwd", &label, Some(2.0 * macs), None, cfg, || {
-            let _ng = no_grad();
-            model.forward(&pixels).map(drop)
-        })?
-    };
+    }
+    let params = crate::nn::Module::parameters(&model);
+    let result = time_tower(
+        gpu,
+        "clip/vision",
+        &label,
+        macs,
+        backward,
+        &params,
+        [batch, config.output_dim],
+        3,
+        cfg,
+        || model.forward(&pixels),
+    )?;
     Ok(result.with_items(batch, "images"))
+}
+
+/// Times `forward` (`features` = [batch, D] out, `macs` multiply-adds): with the tape off, or with
+/// `backward` the forward and the backward of a fixed random weighting of the features to
+/// every one of `params`.
+#[allow(clippy::too_many_arguments)]
+fn time_tower(
+    gpu: &Gpu,
+    kernel: &str,
+    label: &str,
+    macs: f64,
+    backward: bool,
+    params: &[(String, crate::tensor::Tensor)],
+    features: [usize; 2],
+    seed: u64,
+    cfg: BenchConfig,
+    forward: impl Fn() -> Result<crate::tensor::Tensor>,
+) -> Result<BenchResult> {
+    if !backward {
+        return measure(gpu, &format!("{kernel} fwd"), label, Some(2.0 * macs), None, cfg, || {
+            let _ng = no_grad();
+            forward().map(drop)
+        });
+    }
+    let weights = random_tensor(gpu, &features, seed)?;
+    measure(gpu, &format!("{kernel} fwd+bwd"), label, Some(6.0 * macs), None, cfg, || {
+        for (_, p) in params {
+            p.zero_grad();
+        }
+        forward()?.mul(&weights)?.sum_all()?.backward()
+    })
 }
 
 /// Multiply-adds of the text tower for one sequence of `len` tokens (projections, MLP, the
@@ -138,20 +169,18 @@ pub fn text(
     }
     let macs = text_macs(t, ctx, config.embed_dim) * batch as f64;
     let label = format!("{} B={batch} L={ctx}", shape.name());
-    let result = if backward {
-        let params = crate::nn::Module::parameters(&tower);
-        let weights = random_tensor(gpu, &[batch, config.embed_dim], 6)?;
-        measure(gpu, "clip/text fwd+bwd", &label, Some(6.0 * macs), None, cfg, || {
-            for (_, p) in &params {
-                p.zero_grad();
-            }
-            tower.forward(&ids)?.mul(&weights)?.sum_all()?.backward()
-        })?
-    } else {
-        measure(gpu, "clip/text fwd", &label, Some(2.0 * macs), None, cfg, || {
-            let _ng = no_grad();
-            tower.forward(&ids).map(drop)
-        })?
-    };
+    let params = crate::nn::Module::parameters(&tower);
+    let result = time_tower(
+        gpu,
+        "clip/text",
+        &label,
+        macs,
+        backward,
+        &params,
+        [batch, config.embed_dim],
+        6,
+        cfg,
+        || tower.forward(&ids),
+    )?;
     Ok(result.with_items(batch, "sequences"))
 }

@@ -31,21 +31,7 @@ struct Params {
 @group(0) @binding(8) var<storage, read_write> dweight: array<f32>; // [chunks, width] partials
 @group(0) @binding(9) var<storage, read_write> dbias: array<f32>;
 
-var<workgroup> red: array<f32, WG>;
-
-fn row_sum(v: f32, tid: u32) -> f32 {
-    red[tid] = v;
-    workgroupBarrier();
-    for (var s = WG / 2u; s > 0u; s = s / 2u) {
-        if (tid < s) {
-            red[tid] = red[tid] + red[tid + s];
-        }
-        workgroupBarrier();
-    }
-    let r = red[0];
-    workgroupBarrier();
-    return r;
-}
+// row_sum / row_max and their workgroup memory: shaders/row_reduce.wgsl.
 
 const ROWS_WG: u32 = 64u;
 

@@ -27,8 +27,9 @@ fn every_shader_file_is_registered() {
         if path.extension().is_some_and(|e| e == "wgsl") {
             let stem = path.file_stem().unwrap().to_str().unwrap().to_string();
             assert!(
-                decisionnce::ops::SHADER_FILES.iter().any(|(n, _)| *n == stem),
-                "{} is not listed in ops::SHADER_FILES",
+                decisionnce::ops::SHADER_FILES.iter().any(|(n, _)| *n == stem)
+                    || decisionnce::ops::SHADER_PARTS.contains(&stem.as_str()),
+                "{} is listed in neither ops::SHADER_FILES nor ops::SHADER_PARTS",
                 path.display()
             );
         }

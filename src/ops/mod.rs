@@ -23,7 +23,8 @@ pub use matmul::{MatmulKernel, MatmulOptions};
 
 use crate::gpu::ShaderSource;
 
-/// Every WGSL file of the engine, by name.
+/// Every WGSL program file of the engine, by name, with the shared parts it uses appended
+/// (WGSL has no includes; module-scope declarations may come in any order).
 pub const SHADER_FILES: &[(&str, &str)] = &[
     ("elementwise", include_str!("../../shaders/elementwise.wgsl")),
     ("reduce", include_str!("../../shaders/reduce.wgsl")),
@@ -37,12 +38,21 @@ pub const SHADER_FILES: &[(&str, &str)] = &[
     ("batchnorm", include_str!("../../shaders/batchnorm.wgsl")),
     ("pool", include_str!("../../shaders/pool.wgsl")),
     ("concat", include_str!("../../shaders/concat.wgsl")),
-    ("layernorm", include_str!("../../shaders/layernorm.wgsl")),
+    (
+        "layernorm",
+        concat!(include_str!("../../shaders/layernorm.wgsl"), include_str!("../../shaders/row_reduce.wgsl")),
+    ),
     ("attention", include_str!("../../shaders/attention.wgsl")),
     ("attention_subgroup", include_str!("../../shaders/attention_subgroup.wgsl")),
     ("embedding", include_str!("../../shaders/embedding.wgsl")),
-    ("softmax", include_str!("../../shaders/softmax.wgsl")),
+    (
+        "softmax",
+        concat!(include_str!("../../shaders/softmax.wgsl"), include_str!("../../shaders/row_reduce.wgsl")),
+    ),
 ];
+
+/// WGSL files that are parts of other files' programs, not programs of their own.
+pub const SHADER_PARTS: &[&str] = &["row_reduce"];
 
 /// The source of a shader file that has no generated variants.
 pub fn shader(name: &'static str) -> &'static ShaderSource {

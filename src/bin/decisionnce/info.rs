@@ -7,13 +7,13 @@ use decisionnce::{AdapterChoice, Result};
 pub fn run(choice: AdapterChoice) -> Result<()> {
     let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
     let adapters = adapter::enumerate(&instance);
-    println!("adapters found: {}", adapters.len());
+    outln!("adapters found: {}", adapters.len())?;
     for a in &adapters {
-        println!("  - {}", adapter::describe(&a.get_info()));
+        outln!("  - {}", adapter::describe(&a.get_info()))?;
     }
     let gpu = crate::open_gpu(choice)?;
-    println!("chosen ({choice}): {}", gpu.adapter_description());
-    println!("features the engine uses:");
+    outln!("chosen ({choice}): {}", gpu.adapter_description())?;
+    outln!("features the engine uses:")?;
     let supported = gpu.adapter_features();
     let enabled = gpu.features();
     for (flag, name) in ENGINE_FEATURES {
@@ -24,25 +24,27 @@ pub fn run(choice: AdapterChoice) -> Result<()> {
         } else {
             "no"
         };
-        println!("  {name:<16} {state}");
+        outln!("  {name:<16} {state}")?;
     }
     let l = gpu.limits();
-    println!("key limits:");
-    println!("  max_storage_buffer_binding_size   {} MiB", l.max_storage_buffer_binding_size >> 20);
-    println!("  max_buffer_size                   {} MiB", l.max_buffer_size >> 20);
-    println!("  max_compute_workgroup_storage     {} KiB", l.max_compute_workgroup_storage_size >> 10);
-    println!("  max_compute_invocations_per_wg    {}", l.max_compute_invocations_per_workgroup);
-    println!(
+    outln!("key limits:")?;
+    outln!("  max_storage_buffer_binding_size   {} MiB", l.max_storage_buffer_binding_size >> 20)?;
+    outln!("  max_buffer_size                   {} MiB", l.max_buffer_size >> 20)?;
+    outln!("  max_compute_workgroup_storage     {} KiB", l.max_compute_workgroup_storage_size >> 10)?;
+    outln!("  max_compute_invocations_per_wg    {}", l.max_compute_invocations_per_workgroup)?;
+    outln!(
         "  max_compute_workgroup_size        {} x {} x {}",
-        l.max_compute_workgroup_size_x, l.max_compute_workgroup_size_y, l.max_compute_workgroup_size_z
-    );
-    println!("  max_compute_workgroups_per_dim    {}", l.max_compute_workgroups_per_dimension);
-    println!("  max_storage_buffers_per_stage     {}", l.max_storage_buffers_per_shader_stage);
-    println!(
+        l.max_compute_workgroup_size_x,
+        l.max_compute_workgroup_size_y,
+        l.max_compute_workgroup_size_z
+    )?;
+    outln!("  max_compute_workgroups_per_dim    {}", l.max_compute_workgroups_per_dimension)?;
+    outln!("  max_storage_buffers_per_stage     {}", l.max_storage_buffers_per_shader_stage)?;
+    outln!(
         "  min_subgroup_size..max            {}..{}",
         gpu.adapter_info().subgroup_min_size,
         gpu.adapter_info().subgroup_max_size
-    );
-    println!("matmul kernel: {}", MatmulKernel::for_gpu(&gpu).name());
+    )?;
+    outln!("matmul kernel: {}", MatmulKernel::for_gpu(&gpu).name())?;
     Ok(())
 }

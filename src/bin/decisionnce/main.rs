@@ -1,17 +1,22 @@
 //! The `decisionnce` command.
 
+#[macro_use]
+mod output;
+
 mod bench;
 mod checkpoint;
 mod data;
 mod embed;
+mod flags;
 mod info;
 mod loss;
 mod synth;
 mod tokenize;
 mod train;
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 use decisionnce::{AdapterChoice, Gpu};
+use std::io::Write;
 use std::process::ExitCode;
 
 #[derive(Parser)]
@@ -69,9 +74,21 @@ fn quiet_mesa() {
     }
 }
 
+/// `--lr -1` is a value to refuse with a message naming the flag, not an unknown flag: numbers
+/// that look negative are values in every subcommand.
+fn negative_numbers_are_values(cmd: clap::Command) -> clap::Command {
+    let names: Vec<String> = cmd.get_subcommands().map(|c| c.get_name().to_owned()).collect();
+    let mut cmd = cmd.allow_negative_numbers(true);
+    for name in names {
+        cmd = cmd.mut_subcommand(name, negative_numbers_are_values);
+    }
+    cmd
+}
+
 fn main() -> ExitCode {
     quiet_mesa();
-    let cli = Cli::parse();
+    let matches = negative_numbers_are_values(Cli::command()).get_matches();
+    let cli = Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
     let result = match cli.command {
         Command::Train(args) => train::run(cli.adapter, *args),
         Command::Info => info::run(cli.adapter),
@@ -84,10 +101,13 @@ fn main() -> ExitCode {
         Command::Embed(args) => embed::run_embed(cli.adapter, args),
         Command::Reward(args) => embed::run_reward(cli.adapter, args),
     };
-    match result {
+    match result.and_then(|()| output::flush()) {
         Ok(()) => ExitCode::SUCCESS,
+        // The reader of our output has gone (`... | head -1`): stop quietly, as Unix tools do.
+        Err(e) if output::is_broken_pipe(&e) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e}");
+            // Not eprintln!: a closed or full stderr must not turn an error into a panic.
+            let _ = writeln!(std::io::stderr(), "error: {e}");
             ExitCode::FAILURE
         }
     }

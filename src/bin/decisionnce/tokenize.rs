@@ -46,6 +46,6 @@ pub fn run(args: TokenizeArgs) -> Result<()> {
         out.push_str(&line.join(" "));
         out.push('\n');
     }
-    print!("{out}");
+    out!("{out}")?;
     Ok(())
 }

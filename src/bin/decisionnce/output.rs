@@ -1,0 +1,88 @@
+//! Standard output that reports its failures instead of panicking.
+//!
+//! `println!` panics when stdout is a closed pipe (`decisionnce ... | head -1`) or a full device
+//! (`> /dev/full`). Commands print through [`outln!`] instead, which returns an error naming
+//! standard output; `main` ends quietly with success on a broken pipe, as Unix tools do, and
+//! reports any other write failure with exit status 1.
+
+use decisionnce::Error;
+use std::io::Write;
+
+/// The `path` of errors from writing standard output.
+pub const STDOUT: &str = "standard output";
+
+/// Writes one formatted line to standard output.
+pub fn write_line(args: std::fmt::Arguments) -> decisionnce::Result<()> {
+    let mut out = std::io::stdout().lock();
+    out.write_fmt(args).and_then(|()| out.write_all(b"\n")).map_err(stdout_error)
+}
+
+/// Writes formatted text (no newline added) to standard output and flushes it.
+pub fn write_text(args: std::fmt::Arguments) -> decisionnce::Result<()> {
+    let mut out = std::io::stdout().lock();
+    out.write_fmt(args).and_then(|()| out.flush()).map_err(stdout_error)
+}
+
+/// Flushes whatever standard output still buffers (called once before exit).
+pub fn flush() -> decisionnce::Result<()> {
+    std::io::stdout().lock().flush().map_err(stdout_error)
+}
+
+fn stdout_error(source: std::io::Error) -> Error {
+    Error::Io { path: STDOUT.into(), source }
+}
+
+/// True for the error of writing to a pipe whose reader has gone.
+pub fn is_broken_pipe(e: &Error) -> bool {
+    matches!(e, Error::Io { path, source } if path == STDOUT && source.kind() == std::io::ErrorKind::BrokenPipe)
+}
+
+/// `println!` that returns `Result<()>` instead of panicking.
+macro_rules! outln {
+    () => { $crate::output::write_line(format_args!("")) };
+    ($($arg:tt)*) => { $crate::output::write_line(format_args!($($arg)*)) };
+}
+
+/// `print!` that returns `Result<()>` instead of panicking.
+macro_rules! out {
+    ($($arg:tt)*) => { $crate::output::write_text(format_args!($($arg)*)) };
+}
+
+/// Progress of a long command on stderr: a line that rewrites itself on a terminal, and in a log
+/// (stderr not a terminal) a plain line every tenth of the work, so logs hold no `\r`.
+pub struct Progress {
+    label: String,
+    total: usize,
+    terminal: bool,
+    shown: usize,
+}
+
+impl Progress {
+    pub fn new(label: impl Into<String>, total: usize) -> Self {
+        use std::io::IsTerminal;
+        Progress { label: label.into(), total, terminal: std::io::stderr().is_terminal(), shown: 0 }
+    }
+
+    /// `done` of `total` items are finished.
+    pub fn set(&mut self, done: usize) {
+        let mut err = std::io::stderr().lock();
+        // Progress is a courtesy: a closed stderr must not stop the work.
+        if self.terminal {
+            let _ = write!(err, "\r{}: {done}/{}", self.label, self.total);
+            let _ = err.flush();
+        } else {
+            let tenth = self.total.div_ceil(10).max(1);
+            if done == self.total || done >= self.shown + tenth {
+                self.shown = done;
+                let _ = writeln!(err, "{}: {done}/{}", self.label, self.total);
+            }
+        }
+    }
+
+    /// Ends the rewritten line on a terminal.
+    pub fn finish(&self) {
+        if self.terminal {
+            let _ = writeln!(std::io::stderr());
+        }
+    }
+}

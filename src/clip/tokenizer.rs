@@ -47,6 +47,10 @@ pub struct Tokenizer {
 
 const OP: &str = "tokenize";
 
+/// The longest context accepted (CLIP's is 77; long-context variants use a few hundred): a
+/// bound, so a mistyped length is an error rather than an allocation that cannot succeed.
+pub const MAX_CONTEXT_LENGTH: usize = 1 << 16;
+
 fn tok_err(e: impl std::fmt::Display) -> Error {
     Error::invalid(OP, e)
 }
@@ -158,6 +162,11 @@ impl Tokenizer {
         let ctx = self.context_length;
         if ctx < 2 {
             return Err(tok_err(format!("context length {ctx} leaves no room for the start and end tokens")));
+        }
+        if ctx > MAX_CONTEXT_LENGTH {
+            return Err(tok_err(format!(
+                "context length {ctx} is more than the {MAX_CONTEXT_LENGTH} supported"
+            )));
         }
         let body = self.encode_text(text)?;
         let n = body.len() + 2;

@@ -16,6 +16,10 @@ pub const CLIP_MEAN: [f32; 3] = [0.481_454_66, 0.457_827_5, 0.408_210_73];
 #[allow(clippy::excessive_precision)]
 pub const CLIP_STD: [f32; 3] = [0.268_629_54, 0.261_302_58, 0.275_777_11];
 
+/// The largest output side accepted: well past any CLIP input (224 to 448), small enough that a
+/// frame's buffer cannot exhaust host memory.
+pub const MAX_RESOLUTION: usize = 4096;
+
 /// A crop in source pixels: columns `x..x + w`, rows `y..y + h`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub struct CropBox {
@@ -125,7 +129,8 @@ impl Augment {
         Augment { resolution, ..Augment::default() }
     }
 
-    /// Checks the ranges (crop area fraction in (0, 1], aspect ratios positive, brightness >= 0).
+    /// Checks the ranges (crop area fraction in (0, 1], aspect ratios positive, brightness in
+    /// [0, 1], resolution 1 to [`MAX_RESOLUTION`]).
     pub fn validate(&self) -> crate::error::Result<()> {
         let op = "augmentation";
         let (s0, s1) = self.scale;
@@ -142,10 +147,17 @@ impl Augment {
                 format!("the aspect ratio range must satisfy 0 < min <= max, got {r0}..{r1}"),
             ));
         }
-        if !(self.brightness >= 0.0 && self.brightness.is_finite()) {
+        if !(0.0..=1.0).contains(&self.brightness) {
+            // Past 1 the lower factor max(0, 1 - b) is 0: some frames would be black.
             return Err(crate::error::Error::invalid(
                 op,
-                format!("the brightness jitter must be finite and >= 0, got {}", self.brightness),
+                format!("the brightness jitter must be in [0, 1], got {}", self.brightness),
+            ));
+        }
+        if !(1..=MAX_RESOLUTION).contains(&self.resolution) {
+            return Err(crate::error::Error::invalid(
+                op,
+                format!("the resolution must be 1 to {MAX_RESOLUTION} pixels, got {}", self.resolution),
             ));
         }
         Ok(())

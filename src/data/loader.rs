@@ -148,6 +148,10 @@ impl Job {
     }
 }
 
+/// The largest batch of pixels the loader builds (the official batch, 1024 segments of two 224 px
+/// frames, is 1.2 GiB).
+pub const MAX_BATCH_BYTES: u64 = 16 << 30;
+
 /// Batches of augmented segments, built on background threads.
 pub struct Loader {
     shared: Arc<Shared>,
@@ -166,10 +170,23 @@ impl Loader {
     /// the saving loader would have handed out next.
     pub fn resume(dataset: Arc<Dataset>, cfg: LoaderConfig, position: LoaderPosition) -> Result<Loader> {
         dataset.require_instructions(cfg.batch_size.max(1))?;
-        if cfg.augment.resolution == 0 {
-            return Err(Error::invalid("loader", "the resolution must be at least 1 pixel"));
-        }
         cfg.augment.validate()?;
+        // A batch is one host buffer: refuse sizes that cannot be allocated before trying.
+        let bytes = (cfg.batch_size as u128) * (cfg.frames as u128) * (cfg.augment.frame_len() as u128) * 4;
+        if bytes > MAX_BATCH_BYTES as u128 {
+            return Err(Error::invalid(
+                "loader",
+                format!(
+                    "a batch of {} segments x {} frames x 3 x {r} x {r} pixels needs {:.1} GiB of host memory, \
+                     more than the loader's limit of {} GiB",
+                    cfg.batch_size,
+                    cfg.frames,
+                    bytes as f64 / (1u64 << 30) as f64,
+                    MAX_BATCH_BYTES >> 30,
+                    r = cfg.augment.resolution,
+                ),
+            ));
+        }
         let sampler =
             Sampler::new(dataset.instructions().len(), cfg.batch_size, cfg.frames, cfg.mode, position.seed)?;
         let per = sampler.batches_per_epoch();

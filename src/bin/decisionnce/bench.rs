@@ -1,5 +1,6 @@
 //! `decisionnce bench`: kernel benchmarks on the chosen adapter.
 
+use crate::flags;
 use clap::{Args, Subcommand};
 use decisionnce::bench::attention::{self as attn, AttentionImpl, AttentionShape};
 use decisionnce::bench::clip::{self as clip_bench, ClipShape};
@@ -18,7 +19,7 @@ pub struct BenchArgs {
     #[arg(long, global = true)]
     json: bool,
     /// Timed runs per benchmark (the median is reported).
-    #[arg(long, global = true, default_value_t = 7)]
+    #[arg(long, value_parser = flags::at_least_one, global = true, default_value_t = 7)]
     runs: usize,
     /// Untimed runs first (pipeline compilation, caches).
     #[arg(long, global = true, default_value_t = 2)]
@@ -32,14 +33,14 @@ pub struct BenchArgs {
 enum What {
     /// C = op(A) op(B). With no shape, the suite of squares and transformer shapes.
     Matmul {
-        #[arg(long)]
+        #[arg(long, value_parser = flags::at_least_one)]
         m: Option<usize>,
-        #[arg(long)]
+        #[arg(long, value_parser = flags::at_least_one)]
         n: Option<usize>,
-        #[arg(long)]
+        #[arg(long, value_parser = flags::at_least_one)]
         k: Option<usize>,
         /// Independent matrices in the batch.
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, value_parser = flags::at_least_one, default_value_t = 1)]
         batch: usize,
         /// A is stored transposed ([K, M]).
         #[arg(long)]
@@ -53,33 +54,33 @@ enum What {
     },
     /// The DecisionNCE loss, forward and backward (GFLOP/s counts the similarity matmuls).
     Infonce {
-        #[arg(long, default_value_t = 1024)]
+        #[arg(long, value_parser = flags::at_least_one, default_value_t = 1024)]
         batch: usize,
-        #[arg(long, default_value_t = 1024)]
+        #[arg(long, value_parser = flags::at_least_one, default_value_t = 1024)]
         dim: usize,
         /// p, t or clip.
         #[arg(long, default_value = "t", value_parser = Variant::parse)]
         variant: Variant,
         /// Frames per segment.
-        #[arg(long, default_value_t = 2)]
+        #[arg(long, value_parser = flags::at_least_one, default_value_t = 2)]
         frames: usize,
     },
     /// conv2d (NCHW) forward or backward. With no shape, representative RN50 layers.
     Conv2d {
         /// Images in the batch (also the batch of the RN50 suite).
-        #[arg(long)]
+        #[arg(long, value_parser = flags::at_least_one)]
         batch: Option<usize>,
-        #[arg(long)]
+        #[arg(long, value_parser = flags::at_least_one)]
         cin: Option<usize>,
-        #[arg(long)]
+        #[arg(long, value_parser = flags::at_least_one)]
         cout: Option<usize>,
         /// Input height and width.
-        #[arg(long)]
+        #[arg(long, value_parser = flags::at_least_one)]
         hw: Option<usize>,
         /// Kernel height and width.
-        #[arg(long)]
+        #[arg(long, value_parser = flags::at_least_one)]
         kernel: Option<usize>,
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, value_parser = flags::at_least_one, default_value_t = 1)]
         stride: usize,
         #[arg(long, default_value_t = 0)]
         pad: usize,
@@ -97,12 +98,12 @@ enum What {
     /// batchnorm2d forward (train mode with running statistics, or --eval) or backward. With
     /// no shape, RN50's batchnorm inputs.
     Batchnorm {
-        #[arg(long)]
+        #[arg(long, value_parser = flags::at_least_one)]
         batch: Option<usize>,
-        #[arg(long)]
+        #[arg(long, value_parser = flags::at_least_one)]
         channels: Option<usize>,
         /// Input height and width.
-        #[arg(long)]
+        #[arg(long, value_parser = flags::at_least_one)]
         hw: Option<usize>,
         /// Eval mode: normalise with the running statistics.
         #[arg(long)]
@@ -117,15 +118,15 @@ enum What {
     /// Average pooling with kernel = stride, forward or backward. With no shape, RN50's
     /// AvgPool2d(2) inputs.
     Avgpool {
-        #[arg(long)]
+        #[arg(long, value_parser = flags::at_least_one)]
         batch: Option<usize>,
-        #[arg(long)]
+        #[arg(long, value_parser = flags::at_least_one)]
         channels: Option<usize>,
         /// Input height and width.
-        #[arg(long)]
+        #[arg(long, value_parser = flags::at_least_one)]
         hw: Option<usize>,
         /// Window size and stride.
-        #[arg(long, default_value_t = 2)]
+        #[arg(long, value_parser = flags::at_least_one, default_value_t = 2)]
         kernel: usize,
         #[arg(long)]
         backward: bool,
@@ -137,7 +138,7 @@ enum What {
         #[arg(long, default_value = "tiny", value_parser = ClipShape::parse)]
         model: ClipShape,
         /// Images (and text sequences) per run.
-        #[arg(long, default_value_t = 2)]
+        #[arg(long, value_parser = flags::at_least_one, default_value_t = 2)]
         batch: usize,
         /// Time forward and backward to every parameter.
         #[arg(long)]
@@ -154,13 +155,13 @@ enum What {
         #[arg(long, default_value = "tiny")]
         model: String,
         /// Segments per step (default: 64 for tiny, 8 for rn50).
-        #[arg(long)]
+        #[arg(long, value_parser = flags::at_least_one)]
         batch: Option<usize>,
         /// Segments per forward pass (default: the whole batch).
-        #[arg(long)]
+        #[arg(long, value_parser = flags::at_least_one)]
         micro_batch: Option<usize>,
         /// Frames per segment.
-        #[arg(long, default_value_t = 2)]
+        #[arg(long, value_parser = flags::at_least_one, default_value_t = 2)]
         frames: usize,
         /// decisionnce-t, decisionnce-p or clip.
         #[arg(long, default_value = "decisionnce-t", value_parser = Variant::parse)]
@@ -169,16 +170,16 @@ enum What {
     /// Fused multi-head attention (Q, K, V as [batch, heads, len, dim]). With no shape, the text
     /// tower and RN50 attention-pool shapes.
     Attention {
-        #[arg(long)]
+        #[arg(long, value_parser = flags::at_least_one)]
         batch: Option<usize>,
-        #[arg(long)]
+        #[arg(long, value_parser = flags::at_least_one)]
         heads: Option<usize>,
-        #[arg(long)]
+        #[arg(long, value_parser = flags::at_least_one)]
         len: Option<usize>,
         /// Keys per query (default: --len; the attention pool has 1 query over 50 keys).
-        #[arg(long)]
+        #[arg(long, value_parser = flags::at_least_one)]
         keys: Option<usize>,
-        #[arg(long)]
+        #[arg(long, value_parser = flags::at_least_one)]
         dim: Option<usize>,
         /// Causal mask (the text tower's).
         #[arg(long)]
@@ -198,9 +199,9 @@ enum What {
     },
     /// Layer norm over the last dimension of [rows, width]. With no shape, the text tower's.
     Layernorm {
-        #[arg(long)]
+        #[arg(long, value_parser = flags::at_least_one)]
         rows: Option<usize>,
-        #[arg(long)]
+        #[arg(long, value_parser = flags::at_least_one)]
         width: Option<usize>,
         /// Time forward + backward.
         #[arg(long)]
@@ -209,9 +210,9 @@ enum What {
     /// Softmax over the last dimension of [rows, width]. With no shape, the attention scores of
     /// the text tower and the attention pool.
     Softmax {
-        #[arg(long)]
+        #[arg(long, value_parser = flags::at_least_one)]
         rows: Option<usize>,
-        #[arg(long)]
+        #[arg(long, value_parser = flags::at_least_one)]
         width: Option<usize>,
         /// Scaled, causally masked scores: rows come in blocks of `width` queries.
         #[arg(long)]
@@ -222,7 +223,7 @@ enum What {
     },
     /// Host cost per recorded dispatch; one submit for many dispatches against one each.
     Dispatch {
-        #[arg(long, default_value_t = 2000)]
+        #[arg(long, value_parser = flags::at_least_one, default_value_t = 2000)]
         count: usize,
     },
     /// Data loader: segments/s and frames/s of JPEG decode + augment (no GPU).
@@ -236,16 +237,16 @@ struct LoaderArgs {
     #[arg(long)]
     annotations: std::path::PathBuf,
     /// Loader threads (default: 1, then every core).
-    #[arg(long)]
+    #[arg(long, value_parser = flags::at_least_one)]
     threads: Option<usize>,
-    #[arg(long, default_value_t = 32)]
+    #[arg(long, value_parser = flags::at_least_one, default_value_t = 32)]
     batch_size: usize,
     /// Batches timed per thread count.
-    #[arg(long, default_value_t = 12)]
+    #[arg(long, value_parser = flags::at_least_one, default_value_t = 12)]
     batches: usize,
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, value_parser = flags::at_least_one, default_value_t = 2)]
     frames: usize,
-    #[arg(long, default_value_t = 224)]
+    #[arg(long, value_parser = flags::at_least_one, default_value_t = 224)]
     resolution: usize,
 }
 
@@ -259,7 +260,7 @@ fn bench_loader(args: &LoaderArgs, warmup: usize, json: bool) -> Result<()> {
         None => vec![1],
     };
     if !json {
-        println!("{}", data.name());
+        outln!("{}", data.name())?;
     }
     for threads in counts {
         let cfg = LoaderConfig {
@@ -271,17 +272,13 @@ fn bench_loader(args: &LoaderArgs, warmup: usize, json: bool) -> Result<()> {
             ..LoaderConfig::default()
         };
         let r = decisionnce::bench::loader::loader(data.clone(), cfg, warmup, args.batches)?;
-        println!("{}", if json { r.to_json() } else { r.to_line() });
+        outln!("{}", if json { r.to_json() } else { r.to_line() })?;
     }
     Ok(())
 }
 
-fn print(r: &BenchResult, json: bool) {
-    if json {
-        println!("{}", r.to_json());
-    } else {
-        println!("{}", r.to_line());
-    }
+fn print(r: &BenchResult, json: bool) -> Result<()> {
+    if json { outln!("{}", r.to_json()) } else { outln!("{}", r.to_line()) }
 }
 
 fn shape_args(op: &'static str) -> Error {
@@ -295,7 +292,7 @@ pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
     let gpu = crate::open_gpu(choice)?;
     let cfg = BenchConfig { warmup: args.warmup, runs: args.runs, wall_clock: args.wall_clock };
     if !args.json {
-        println!("adapter: {}", gpu.adapter_description());
+        outln!("adapter: {}", gpu.adapter_description())?;
     }
     match args.what {
         What::Matmul { m, n, k, batch, trans_a, trans_b, kernel } => {
@@ -313,11 +310,11 @@ pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
                 }
             };
             for s in shapes {
-                print(&kernels::matmul(&gpu, s, kernel, cfg)?, args.json);
+                print(&kernels::matmul(&gpu, s, kernel, cfg)?, args.json)?;
             }
         }
         What::Infonce { batch, dim, variant, frames } => {
-            print(&objective::infonce(&gpu, batch, dim, frames, variant, cfg)?, args.json);
+            print(&objective::infonce(&gpu, batch, dim, frames, variant, cfg)?, args.json)?;
         }
         What::Conv2d { batch, cin, cout, hw, kernel, stride, pad, backward, variant, vs_gemm } => {
             let shapes = match (cin, cout, hw, kernel) {
@@ -336,16 +333,16 @@ pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
             for s in shapes {
                 if vs_gemm && !backward {
                     let (c, g) = conv::conv_vs_gemm(&gpu, s, variant, 3, cfg)?;
-                    print(&c, args.json);
-                    print(&g, args.json);
+                    print(&c, args.json)?;
+                    print(&g, args.json)?;
                     if let (false, Some(a), Some(b)) = (args.json, c.gflops(), g.gflops()) {
-                        println!(
+                        outln!(
                             "  conv2d / equal GEMM: {:.0}% (best median of 3 alternating rounds each)",
                             100.0 * a / b
-                        );
+                        )?;
                     }
                 } else {
-                    print(&conv::conv2d(&gpu, s, backward, variant, cfg)?, args.json);
+                    print(&conv::conv2d(&gpu, s, backward, variant, cfg)?, args.json)?;
                 }
             }
         }
@@ -358,7 +355,7 @@ pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
                 _ => return Err(shape_args("bench batchnorm")),
             };
             for s in shapes {
-                print(&conv::batchnorm(&gpu, s, !eval, backward, variant, cfg)?, args.json);
+                print(&conv::batchnorm(&gpu, s, !eval, backward, variant, cfg)?, args.json)?;
             }
         }
         What::Avgpool { batch, channels, hw, kernel, backward } => {
@@ -370,7 +367,7 @@ pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
                 _ => return Err(shape_args("bench avgpool")),
             };
             for (s, k) in shapes {
-                print(&conv::avgpool(&gpu, s, k, backward, cfg)?, args.json);
+                print(&conv::avgpool(&gpu, s, k, backward, cfg)?, args.json)?;
             }
         }
         What::Clip { model, batch, backward, tower } => {
@@ -389,10 +386,10 @@ pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
                 return Err(Error::Invalid { op: "bench clip", detail: "--batch must be at least 1".into() });
             }
             if vision {
-                print(&clip_bench::vision(&gpu, model, batch, backward, cfg)?, args.json);
+                print(&clip_bench::vision(&gpu, model, batch, backward, cfg)?, args.json)?;
             }
             if text {
-                print(&clip_bench::text(&gpu, model, batch, backward, cfg)?, args.json);
+                print(&clip_bench::text(&gpu, model, batch, backward, cfg)?, args.json)?;
             }
         }
         What::Train { model, batch, micro_batch, frames, loss } => {
@@ -407,7 +404,7 @@ pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
                 steps: args.runs,
             };
             let r = train_bench::train_steps(&gpu, &cfg)?;
-            println!("{}", if args.json { r.to_json() } else { r.to_line() });
+            outln!("{}", if args.json { r.to_json() } else { r.to_line() })?;
         }
         What::Attention { batch, heads, len, keys, dim, causal, unfused, compare, backward, kernel } => {
             let shapes = match (batch, heads, len, dim) {
@@ -436,21 +433,21 @@ pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
                 if compare {
                     let f = attn::attention_bench(&gpu, s, fused, backward, cfg)?;
                     let u = attn::attention_bench(&gpu, s, AttentionImpl::Unfused, backward, cfg)?;
-                    print(&f, args.json);
-                    print(&u, args.json);
+                    print(&f, args.json)?;
+                    print(&u, args.json)?;
                     let speedup = u.median_ms / f.median_ms;
                     if args.json {
-                        println!(
+                        outln!(
                             "{}",
                             serde_json::json!({"kernel": format!("{} vs unfused", f.kernel), "shape": f.shape,
                                 "speedup": speedup, "adapter": f.adapter})
-                        );
+                        )?;
                     } else {
-                        println!("{:<24} {:<28} fused is {speedup:.2}x faster than unfused", "", f.shape);
+                        outln!("{:<24} {:<28} fused is {speedup:.2}x faster than unfused", "", f.shape)?;
                     }
                 } else {
                     let imp = if unfused { AttentionImpl::Unfused } else { fused };
-                    print(&attn::attention_bench(&gpu, s, imp, backward, cfg)?, args.json);
+                    print(&attn::attention_bench(&gpu, s, imp, backward, cfg)?, args.json)?;
                 }
             }
         }
@@ -466,7 +463,7 @@ pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
                 }
             };
             for (r, w) in shapes {
-                print(&attn::layernorm_bench(&gpu, r, w, backward, cfg)?, args.json);
+                print(&attn::layernorm_bench(&gpu, r, w, backward, cfg)?, args.json)?;
             }
         }
         What::Softmax { rows, width, causal, backward } => {
@@ -485,15 +482,15 @@ pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
                 }
             };
             for (r, w, c) in shapes {
-                print(&attn::softmax_bench(&gpu, r, w, c, backward, cfg)?, args.json);
+                print(&attn::softmax_bench(&gpu, r, w, c, backward, cfg)?, args.json)?;
             }
         }
         What::Dispatch { count } => {
             let r = kernels::dispatch_overhead(&gpu, count.max(1))?;
             if args.json {
-                println!("{}", r.to_json());
+                outln!("{}", r.to_json())?;
             } else {
-                println!("{}", r.to_lines());
+                outln!("{}", r.to_lines())?;
             }
         }
         What::Loader(_) => {}

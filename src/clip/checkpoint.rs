@@ -317,11 +317,20 @@ impl StateDict {
         safetensors::serialize(views, Some(meta)).map_err(|e| Error::invalid(OP, format!("safetensors: {e}")))
     }
 
-    /// Writes the tensors as a safetensors file under their CLIP names.
+    /// Writes the tensors as a safetensors file under their CLIP names, atomically: a failed write
+    /// leaves whatever was at `path` before.
     pub fn save_safetensors(&self, path: impl AsRef<Path>) -> Result<()> {
-        let path = path.as_ref();
-        let bytes = self.to_safetensors_bytes()?;
-        std::fs::write(path, bytes).map_err(|source| Error::Io { path: path.display().to_string(), source })
+        crate::io::write_atomic(path.as_ref(), &self.to_safetensors_bytes()?)
+    }
+
+    /// The tensors holding NaN or an infinity, with how many of their values are.
+    pub fn non_finite(&self) -> Vec<(&str, usize)> {
+        self.iter()
+            .filter_map(|(name, t)| {
+                let bad = t.data.iter().filter(|v| !v.is_finite()).count();
+                (bad > 0).then_some((name, bad))
+            })
+            .collect()
     }
 
     fn insert_stripped(&mut self, name: String, tensor: HostTensor) -> Result<()> {

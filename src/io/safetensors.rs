@@ -132,7 +132,8 @@ pub fn serialize_f32(tensors: &[(&str, &[usize], &[f32])], metadata: &[(&str, &s
     ::safetensors::tensor::serialize(views, meta).map_err(|e| Error::invalid(OP, e.to_string()))
 }
 
-/// Writes f32 tensors `(name, shape, values)` and string metadata to `path`.
+/// Writes f32 tensors `(name, shape, values)` and string metadata to `path`, atomically: a failed
+/// write leaves whatever was at `path` before.
 pub fn write_f32(
     path: impl AsRef<Path>,
     tensors: &[(&str, &[usize], &[f32])],
@@ -141,5 +142,5 @@ pub fn write_f32(
     let path = path.as_ref();
     let out = serialize_f32(tensors, metadata)
         .map_err(|e| Error::invalid(OP, format!("{}: {e}", path.display())))?;
-    std::fs::write(path, out).map_err(|source| Error::Io { path: path.display().to_string(), source })
+    super::file::write_atomic(path, &out)
 }

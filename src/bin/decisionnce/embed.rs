@@ -2,9 +2,9 @@
 //! reward of a frame sequence for an instruction).
 
 use clap::Args;
-use decisionnce::clip::{ClipModel, Tokenizer, preprocess_file};
+use decisionnce::clip::{ClipModel, StateDict, Tokenizer, preprocess_file};
 use decisionnce::decisionnce::zero_shot_rewards;
-use decisionnce::io::{TensorFile, write_f32};
+use decisionnce::io::{TensorFile, refuse_overwriting_input, write_f32};
 use decisionnce::{AdapterChoice, Error, Gpu, Result, Tensor, no_grad};
 use std::path::{Path, PathBuf};
 
@@ -46,11 +46,13 @@ fn exists(path: &Path) -> Result<()> {
     Err(Error::Io { path: path.display().to_string(), source: std::io::Error::other(reason) })
 }
 
-/// Loads the model in eval mode.
+/// Loads the model in eval mode, warning about weights that hold NaN or infinities.
 fn load(choice: AdapterChoice, checkpoint: &Path) -> Result<(Gpu, ClipModel)> {
     exists(checkpoint)?;
+    let sd = StateDict::load(checkpoint)?;
+    crate::checkpoint::warn_non_finite(&sd);
     let gpu = crate::open_gpu(choice)?;
-    let model = ClipModel::load(&gpu, checkpoint)?;
+    let model = ClipModel::from_state_dict(&gpu, &sd)?;
     Ok((gpu, model))
 }
 
@@ -116,6 +118,10 @@ pub fn run_embed(choice: AdapterChoice, args: EmbedArgs) -> Result<()> {
     for p in args.image.iter().chain(&args.pixels) {
         exists(p)?;
     }
+    let inputs: Vec<&Path> = std::iter::once(args.checkpoint.as_path())
+        .chain(args.image.iter().chain(&args.pixels).map(PathBuf::as_path))
+        .collect();
+    refuse_overwriting_input("embed", &args.out, &inputs)?;
     let (gpu, model) = load(choice, &args.checkpoint)?;
     let cfg = model.config().clone();
     let d = cfg.embed_dim;
@@ -139,7 +145,9 @@ pub fn run_embed(choice: AdapterChoice, args: EmbedArgs) -> Result<()> {
     let views: Vec<(&str, &[usize], &[f32])> =
         tensors.iter().map(|(n, s, v)| (*n, s.as_slice(), v.as_slice())).collect();
     let checkpoint = args.checkpoint.display().to_string();
-    write_f32(&args.out, &views, &[("checkpoint", &checkpoint), ("model", cfg.name())])
+    write_f32(&args.out, &views, &[("checkpoint", &checkpoint), ("model", cfg.name())])?;
+    let written: Vec<String> = tensors.iter().map(|(n, s, _)| format!("{n} {s:?}")).collect();
+    outln!("wrote {}: {} (features of {})", args.out.display(), written.join(", "), cfg.name())
 }
 
 #[derive(Args)]
@@ -237,10 +245,10 @@ pub fn run_reward(choice: AdapterChoice, args: RewardArgs) -> Result<()> {
         &Tensor::from_slice(&gpu, &image, &[frames.len(), d])?,
         &Tensor::from_slice(&gpu, &text, &[d])?,
     )?;
-    println!("step\tfrom\tto\treward");
+    outln!("step\tfrom\tto\treward")?;
     for (t, reward) in r.rewards.iter().enumerate() {
-        println!("{t}\t{}\t{}\t{reward:.6}", frames[t].display(), frames[t + 1].display());
+        outln!("{t}\t{}\t{}\t{reward:.6}", frames[t].display(), frames[t + 1].display())?;
     }
-    println!("total\t{}\t{}\t{:.6}", frames[0].display(), frames[frames.len() - 1].display(), r.total());
+    outln!("total\t{}\t{}\t{:.6}", frames[0].display(), frames[frames.len() - 1].display(), r.total())?;
     Ok(())
 }

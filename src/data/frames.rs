@@ -83,6 +83,10 @@ impl FrameSource for EpicFrames {
         self.root.join(video_id).is_dir()
     }
 
+    fn locate(&self, video_id: &str, frame: u32) -> String {
+        frame_path(&self.root, video_id, frame).display().to_string()
+    }
+
     fn load(&self, video_id: &str, frame: u32) -> Result<Arc<RgbImage>, FrameError> {
         decode_file(&frame_path(&self.root, video_id, frame)).map(Arc::new)
     }

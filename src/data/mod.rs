@@ -62,6 +62,10 @@ pub trait FrameSource: Send + Sync {
     fn has_video(&self, video_id: &str) -> bool;
     /// Frame `frame` (1-based) of `video_id`, decoded.
     fn load(&self, video_id: &str, frame: u32) -> std::result::Result<Arc<RgbImage>, FrameError>;
+    /// Where frame `frame` of `video_id` is, for messages (a file path for files on disk).
+    fn locate(&self, video_id: &str, frame: u32) -> String {
+        format!("{video_id} frame {frame}")
+    }
     /// Whether the frame is there; with `decode`, also whether it decodes.
     /// The default decodes: in-memory sources have nothing cheaper.
     fn probe(&self, video_id: &str, frame: u32, _decode: bool) -> FrameStatus {
@@ -127,6 +131,9 @@ pub struct CheckReport {
     pub frames_found: u64,
     pub frames_missing: u64,
     pub frames_unreadable: u64,
+    /// The first few missing and unreadable frames, where they were looked for.
+    pub missing_examples: Vec<String>,
+    pub unreadable_examples: Vec<String>,
     /// Clips with no readable frame, removed from the dataset by the check.
     pub clips_dropped: usize,
     /// Instructions left with no clip, removed too.
@@ -137,6 +144,23 @@ pub struct CheckReport {
     pub length_mean: f64,
     pub length_max: u32,
 }
+
+/// `text` with control characters (terminal escape sequences among them) written as escapes, so
+/// an instruction from a data file cannot move the cursor or recolour the terminal it is printed
+/// to.
+pub fn printable(text: &str) -> std::borrow::Cow<'_, str> {
+    if !text.chars().any(char::is_control) {
+        return std::borrow::Cow::Borrowed(text);
+    }
+    let mut out = String::with_capacity(text.len() + 8);
+    for c in text.chars() {
+        if c.is_control() { out.extend(c.escape_default()) } else { out.push(c) }
+    }
+    std::borrow::Cow::Owned(out)
+}
+
+/// How many missing and unreadable frames a check names.
+pub const CHECK_EXAMPLES: usize = 5;
 
 const CLIP_UNKNOWN: u8 = 0;
 const CLIP_DEAD: u8 = 2;
@@ -187,7 +211,7 @@ impl Dataset {
                         "{name}: row {} ('{}') has frames {}..={}; frames are numbered from 1 and stop_frame \
                          may not come before start_frame",
                         i + 1,
-                        r.narration_id,
+                        printable(&r.narration_id),
                         r.start_frame,
                         r.stop_frame
                     ),
@@ -361,10 +385,18 @@ impl Dataset {
             for f in c.start_frame..=c.stop_frame {
                 let status = *seen.entry(f).or_insert_with(|| {
                     let s = self.source.probe(&c.video_id, f, decode);
-                    match s {
-                        FrameStatus::Found => report.frames_found += 1,
-                        FrameStatus::Missing => report.frames_missing += 1,
-                        FrameStatus::Unreadable => report.frames_unreadable += 1,
+                    let (count, examples) = match s {
+                        FrameStatus::Found => (&mut report.frames_found, None),
+                        FrameStatus::Missing => {
+                            (&mut report.frames_missing, Some(&mut report.missing_examples))
+                        }
+                        FrameStatus::Unreadable => {
+                            (&mut report.frames_unreadable, Some(&mut report.unreadable_examples))
+                        }
+                    };
+                    *count += 1;
+                    if let Some(list) = examples.filter(|l| l.len() < CHECK_EXAMPLES) {
+                        list.push(self.source.locate(&c.video_id, f));
                     }
                     s
                 });

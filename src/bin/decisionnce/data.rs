@@ -1,10 +1,10 @@
 //! `decisionnce data`: checks a dataset before a long run, and shows what the model will see.
 
+use crate::output::Progress;
 use clap::Args;
 use decisionnce::data::augment::contact_sheet;
-use decisionnce::data::{Augment, Dataset, Loader, LoaderConfig, SamplingMode};
+use decisionnce::data::{Augment, Dataset, Loader, LoaderConfig, SamplingMode, printable};
 use decisionnce::{Error, Result};
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -56,46 +56,67 @@ pub fn sanitise(text: &str) -> String {
     if s.is_empty() { "instruction".into() } else { s }
 }
 
-pub fn run(args: DataArgs) -> Result<()> {
-    let mut data = Dataset::open_epic(&args.data_root, &args.annotations)?;
-    println!("dataset: {}", data.name());
-    println!("clips annotated: {}", data.clips().len() + data.dropped_at_open());
-    if data.dropped_at_open() > 0 {
-        println!("clips dropped (video folder missing): {}", data.dropped_at_open());
+/// One report line for missing or unreadable frames, naming the first few.
+fn frames_line(what: &str, count: u64, examples: &[String]) -> Result<()> {
+    if count == 0 {
+        return Ok(());
     }
-    let mut err = std::io::stderr();
-    let total = data.clips().len();
-    let step = (total / 100).max(1);
-    let report = data.check(args.decode, |done, total| {
-        if done == total || done % step == 0 {
-            let _ = write!(err, "\rchecking clips: {done}/{total}");
-            let _ = err.flush();
-        }
-    });
-    eprintln!();
+    let more = if count as usize > examples.len() {
+        format!(" (and {} more)", count as usize - examples.len())
+    } else {
+        String::new()
+    };
+    outln!("  {what}: {}{more}", examples.join(", "))
+}
+
+pub fn run(args: DataArgs) -> Result<()> {
+    // Settings first: a bad --resolution or --frames is reported before the dataset is read.
+    Augment::with_resolution(args.resolution).validate()?;
+    if args.frames == 0 {
+        return Err(Error::invalid("data", "--frames must be at least 1"));
+    }
+    let mut data = Dataset::open_epic(&args.data_root, &args.annotations)?;
+    outln!("dataset: {}", data.name())?;
+    outln!("clips annotated: {}", data.clips().len() + data.dropped_at_open())?;
+    if data.dropped_at_open() > 0 {
+        outln!("clips dropped (video folder missing): {}", data.dropped_at_open())?;
+    }
+    // What `train` starts from: the clips whose video folder exists.
+    let opened = data.clips().len();
+    let mut progress = Progress::new("checking clips", opened);
+    let report = data.check(args.decode, |done, _| progress.set(done));
+    progress.finish();
     let report = report?;
     let how = if args.decode { "every frame decoded" } else { "headers read; --decode to decode" };
-    println!(
+    outln!(
         "frames: {} found, {} missing, {} unreadable ({how})",
-        report.frames_found, report.frames_missing, report.frames_unreadable
-    );
-    println!(
-        "clips with no readable frame: {} (dropped); instructions left without a clip: {}",
-        report.clips_dropped, report.instructions_dropped
-    );
-    println!("clips: {}", report.clips);
-    println!("distinct instructions: {}", report.instructions);
-    println!(
+        report.frames_found,
+        report.frames_missing,
+        report.frames_unreadable
+    )?;
+    frames_line("missing", report.frames_missing, &report.missing_examples)?;
+    frames_line("unreadable", report.frames_unreadable, &report.unreadable_examples)?;
+    outln!(
+        "clips with no readable frame: {} (train drops them when it meets them); instructions left without a clip: {}",
+        report.clips_dropped,
+        report.instructions_dropped
+    )?;
+    outln!("clips usable: {} of the {opened} train starts with", report.clips)?;
+    outln!("distinct instructions: {}", report.instructions)?;
+    outln!(
         "clip length (frames): min {}, median {}, mean {:.1}, max {}",
-        report.length_min, report.length_median, report.length_mean, report.length_max
-    );
+        report.length_min,
+        report.length_median,
+        report.length_mean,
+        report.length_max
+    )?;
     let short = data.clips().iter().filter(|c| (c.len() as usize) < args.frames).count();
     if short > 0 {
-        println!("clips shorter than {} frames (frames repeat in their segments): {short}", args.frames);
+        outln!("clips shorter than {} frames (frames repeat in their segments): {short}", args.frames)?;
     }
     if let Some(b) = args.batch_size {
         data.require_instructions(b)?;
-        println!("batches of {b}: {} per epoch", report.instructions / b.max(1));
+        outln!("batches of {b}: {} per epoch", report.instructions / b.max(1))?;
     }
     if let Some(dir) = &args.dump {
         dump(Arc::new(data), &args, dir)?;
@@ -125,16 +146,21 @@ fn dump(data: Arc<Dataset>, args: &DataArgs, dir: &Path) -> Result<()> {
             .save_with_format(&path, image::ImageFormat::Png)
             .map_err(|e| Error::Io { path: path.display().to_string(), source: std::io::Error::other(e) })?;
         let clip = &data.clips()[batch.clips[0]];
-        println!("  {name}: {} frames {} of {}", clip.video_id, frames.join(","), batch.texts[0]);
+        outln!(
+            "  {name}: {} frames {} of {}",
+            printable(&clip.video_id),
+            frames.join(","),
+            printable(&batch.texts[0])
+        )?;
     }
     let stats = data.stats();
-    println!(
+    outln!(
         "wrote {} contact sheets to {} (frames replaced: {}, clips dropped while loading: {})",
         args.samples,
         dir.display(),
         stats.frames_replaced,
         stats.clips_dropped
-    );
+    )?;
     Ok(())
 }
 

@@ -1,10 +1,10 @@
 //! `decisionnce synth`: the built-in synthetic videos written in the EPIC-KITCHENS layout.
 
+use crate::output::Progress;
 use clap::Args;
-use decisionnce::Result;
 use decisionnce::data::SynthConfig;
 use decisionnce::data::synthetic::write_epic;
-use std::io::Write;
+use decisionnce::{Error, Result};
 use std::path::PathBuf;
 
 #[derive(Args)]
@@ -23,19 +23,26 @@ pub struct SynthArgs {
     size: u32,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Write into --out even when it already holds files (those of the same names are replaced).
+    #[arg(long)]
+    overwrite: bool,
 }
 
 pub fn run(args: SynthArgs) -> Result<()> {
     let cfg = SynthConfig { videos: args.videos, frames: args.frames, size: args.size, seed: args.seed };
-    let mut err = std::io::stderr();
-    let summary = write_epic(&cfg, &args.out, |done, total| {
-        if done == total || done % 16 == 0 {
-            let _ = write!(err, "\rwriting videos: {done}/{total}");
-            let _ = err.flush();
-        }
-    })?;
-    eprintln!();
-    println!(
+    // An existing dataset is not replaced by accident.
+    let holds_files = std::fs::read_dir(&args.out).map(|mut d| d.next().is_some()).unwrap_or(false);
+    if holds_files && !args.overwrite {
+        return Err(Error::invalid(
+            "synth",
+            format!("{} is not empty; choose another --out or pass --overwrite", args.out.display()),
+        ));
+    }
+    let mut progress = Progress::new("writing videos", cfg.videos);
+    let summary = write_epic(&cfg, &args.out, |done, _| progress.set(done));
+    progress.finish();
+    let summary = summary?;
+    outln!(
         "wrote {} videos ({} frames of {} x {} px, {} distinct instructions) to {}",
         summary.videos,
         summary.frames,
@@ -43,7 +50,7 @@ pub fn run(args: SynthArgs) -> Result<()> {
         cfg.size,
         summary.instructions,
         args.out.display()
-    );
-    println!("annotations: {}", summary.annotations.display());
+    )?;
+    outln!("annotations: {}", summary.annotations.display())?;
     Ok(())
 }

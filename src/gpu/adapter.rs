@@ -65,6 +65,18 @@ pub(crate) fn is_software(info: &wgpu::AdapterInfo) -> bool {
     info.device_type == wgpu::DeviceType::Cpu
 }
 
+/// When `info` is the software adapter reached through GL (Mesa's llvmpipe without its Vulkan
+/// driver installed): what that costs and the package that gives the faster Vulkan one.
+pub fn gl_software_hint(info: &wgpu::AdapterInfo) -> Option<String> {
+    (is_software(info) && info.backend == wgpu::Backend::Gl).then(|| {
+        format!(
+            "this software adapter runs through GL, which has no subgroups (matmul is about 5x slower \
+             than on the Vulkan software adapter); `apt-get install {SOFTWARE_ADAPTER_PACKAGES}` gives \
+             the Vulkan one"
+        )
+    })
+}
+
 /// Higher is better: discrete before integrated before virtual; native APIs before GL.
 fn rank(info: &wgpu::AdapterInfo) -> (u8, u8) {
     let kind = match info.device_type {
@@ -127,7 +139,7 @@ pub(crate) fn choose(infos: &[wgpu::AdapterInfo], choice: AdapterChoice) -> Resu
                 found()
             ))
         }),
-        AdapterChoice::Software => software.map(|n| (n, None)).ok_or_else(|| {
+        AdapterChoice::Software => software.map(|n| (n, gl_software_hint(&infos[n]))).ok_or_else(|| {
             Error::NoAdapter(format!(
                 "--adapter software asks for the software adapter, which was not found \
                  (install `{SOFTWARE_ADAPTER_PACKAGES}`); adapters found: {}",
@@ -136,13 +148,16 @@ pub(crate) fn choose(infos: &[wgpu::AdapterInfo], choice: AdapterChoice) -> Resu
         }),
         AdapterChoice::Auto => match (hardware, software) {
             (Some(n), _) => Ok((n, None)),
-            (None, Some(n)) => Ok((
-                n,
-                Some(format!(
+            (None, Some(n)) => {
+                let mut note = format!(
                     "no hardware GPU adapter found; falling back to the software adapter {} (slow)",
                     describe(&infos[n])
-                )),
-            )),
+                );
+                if let Some(hint) = gl_software_hint(&infos[n]) {
+                    note = format!("{note}; {hint}");
+                }
+                Ok((n, Some(note)))
+            }
             (None, None) => unreachable!("infos is not empty"),
         },
     }
@@ -198,6 +213,17 @@ mod tests {
         assert!(err.contains("hardware GPU") && err.contains("lavapipe"), "{err}");
         let err = choose(&all[1..], AdapterChoice::Software).unwrap_err().to_string();
         assert!(err.contains(SOFTWARE_ADAPTER_PACKAGES), "{err}");
+        // Vulkan's software adapter needs no hint; GL's says what it costs and what to install.
+        assert!(!note_of(&soft, AdapterChoice::Auto).contains("through GL"));
+        let gl_only = [info("llvmpipe-gl", Cpu, Gl)];
+        for choice in [AdapterChoice::Auto, AdapterChoice::Software] {
+            let note = note_of(&gl_only, choice);
+            assert!(note.contains("through GL") && note.contains(SOFTWARE_ADAPTER_PACKAGES), "{note}");
+        }
+    }
+
+    fn note_of(infos: &[wgpu::AdapterInfo], choice: AdapterChoice) -> String {
+        choose(infos, choice).unwrap().1.unwrap_or_default()
     }
 
     #[test]

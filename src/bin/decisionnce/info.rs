@@ -13,6 +13,9 @@ pub fn run(choice: AdapterChoice) -> Result<()> {
     }
     let gpu = crate::open_gpu(choice)?;
     outln!("chosen ({choice}): {}", gpu.adapter_description())?;
+    if let Some(hint) = adapter::gl_software_hint(gpu.adapter_info()) {
+        outln!("  note: {hint}")?;
+    }
     outln!("features the engine uses:")?;
     let supported = gpu.adapter_features();
     let enabled = gpu.features();

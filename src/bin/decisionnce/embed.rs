@@ -1,6 +1,7 @@
 //! `decisionnce embed` (CLIP features of texts and images) and `decisionnce reward` (the zero-shot
 //! reward of a frame sequence for an instruction).
 
+use crate::output::Progress;
 use clap::Args;
 use decisionnce::clip::{ClipModel, StateDict, Tokenizer, preprocess_file};
 use decisionnce::decisionnce::zero_shot_rewards;
@@ -62,9 +63,17 @@ fn encode_images(gpu: &Gpu, model: &ClipModel, pixels: &[f32], n: usize, batch: 
     let r = model.config().vision.image_resolution;
     let per = 3 * r * r;
     let mut out = Vec::with_capacity(n * model.config().embed_dim);
+    // One batch needs no progress; more show how far the images are.
+    let mut progress = (n > batch).then(|| Progress::new("embedding images", n));
     for chunk in pixels.chunks(batch * per) {
         let t = Tensor::from_slice(gpu, chunk, &[chunk.len() / per, 3, r, r])?;
         out.extend(model.encode_image(&t)?.to_vec()?);
+        if let Some(p) = &mut progress {
+            p.set(out.len() / model.config().embed_dim);
+        }
+    }
+    if let Some(p) = &progress {
+        p.finish();
     }
     Ok(out)
 }

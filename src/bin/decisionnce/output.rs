@@ -48,41 +48,57 @@ macro_rules! out {
     ($($arg:tt)*) => { $crate::output::write_text(format_args!($($arg)*)) };
 }
 
-/// Progress of a long command on stderr: a line that rewrites itself on a terminal, and in a log
-/// (stderr not a terminal) a plain line every tenth of the work, so logs hold no `\r`.
+/// Progress of a long command on stderr: a bar (indicatif) on a terminal; in a log (stderr not a
+/// terminal) a plain line every tenth of the work, so logs hold no `\r` or escape sequences.
 pub struct Progress {
     label: String,
     total: usize,
-    terminal: bool,
+    bar: Option<indicatif::ProgressBar>,
     shown: usize,
+    message: String,
 }
 
 impl Progress {
     pub fn new(label: impl Into<String>, total: usize) -> Self {
         use std::io::IsTerminal;
-        Progress { label: label.into(), total, terminal: std::io::stderr().is_terminal(), shown: 0 }
+        let label = label.into();
+        let bar = std::io::stderr().is_terminal().then(|| {
+            let style = indicatif::ProgressStyle::with_template(
+                "{prefix}: {bar:30} {pos}/{len}  {per_sec}  ETA {eta}  {msg}",
+            )
+            .expect("the template is valid");
+            indicatif::ProgressBar::new(total as u64).with_style(style).with_prefix(label.clone())
+        });
+        Progress { label, total, bar, shown: 0, message: String::new() }
+    }
+
+    /// Text shown after the counts (a loss, a rate).
+    pub fn set_message(&mut self, message: impl Into<String>) {
+        self.message = message.into();
+        if let Some(bar) = &self.bar {
+            bar.set_message(self.message.clone());
+        }
     }
 
     /// `done` of `total` items are finished.
     pub fn set(&mut self, done: usize) {
-        let mut err = std::io::stderr().lock();
-        // Progress is a courtesy: a closed stderr must not stop the work.
-        if self.terminal {
-            let _ = write!(err, "\r{}: {done}/{}", self.label, self.total);
-            let _ = err.flush();
-        } else {
-            let tenth = self.total.div_ceil(10).max(1);
-            if done == self.total || done >= self.shown + tenth {
-                self.shown = done;
-                let _ = writeln!(err, "{}: {done}/{}", self.label, self.total);
-            }
+        if let Some(bar) = &self.bar {
+            bar.set_position(done as u64);
+            return;
+        }
+        let tenth = self.total.div_ceil(10).max(1);
+        if done == self.total || done >= self.shown + tenth {
+            self.shown = done;
+            let sep = if self.message.is_empty() { "" } else { "  " };
+            // Progress is a courtesy: a closed stderr must not stop the work.
+            let _ = writeln!(std::io::stderr(), "{}: {done}/{}{sep}{}", self.label, self.total, self.message);
         }
     }
 
-    /// Ends the rewritten line on a terminal.
+    /// Leaves the finished bar on the terminal.
     pub fn finish(&self) {
-        if self.terminal {
-            let _ = writeln!(std::io::stderr());
+        if let Some(bar) = &self.bar {
+            bar.finish();
         }
     }
 }

@@ -110,13 +110,32 @@ pub fn batch_loss_and_grads(
     batch: &Batch,
     micro_batch: usize,
 ) -> Result<Tensor> {
-    let gpu = model.gpu();
     let ids = tokenizer.encode_batch(&batch.texts, true)?;
-    let context = tokenizer.context_length();
-    let parts = micro_batches(batch.texts.len(), micro_batch);
+    loss_and_grads_for_ids(model, objective, batch, &ids, tokenizer.context_length(), micro_batch)
+}
+
+/// [`batch_loss_and_grads`] with the instructions already tokenised: `ids` holds `context` ids
+/// per segment of `batch` (its texts are not read).
+pub fn loss_and_grads_for_ids(
+    model: &ClipModel,
+    objective: &Objective,
+    batch: &Batch,
+    ids: &[u32],
+    context: usize,
+    micro_batch: usize,
+) -> Result<Tensor> {
+    let b = batch.shape[0];
+    if ids.len() != b * context {
+        return Err(Error::shape(
+            "train step",
+            format!("{} token ids for {b} segments of {context} ids", ids.len()),
+        ));
+    }
+    let gpu = model.gpu();
+    let parts = micro_batches(b, micro_batch);
     gradcache::backward(
         parts.len(),
-        |i| embed(model, &gpu, batch, &ids, context, parts[i].clone()),
+        |i| embed(model, &gpu, batch, ids, context, parts[i].clone()),
         |v, t| Ok(objective.forward(v, t)?.loss),
     )
 }

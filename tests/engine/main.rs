@@ -20,3 +20,4 @@ mod reduce_shape;
 mod smoke;
 mod softmax;
 mod train;
+mod train_steps;

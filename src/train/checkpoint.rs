@@ -24,13 +24,47 @@ pub fn file_name(step: u64) -> String {
     format!("step-{step:08}.safetensors")
 }
 
+/// The tensors of `tensors` holding NaN or infinite values, with how many each holds, in order.
+pub fn non_finite(tensors: &[(String, HostTensor)]) -> Vec<(String, usize)> {
+    tensors
+        .iter()
+        .filter_map(|(name, t)| {
+            let bad = t.data.iter().filter(|v| !v.is_finite()).count();
+            (bad > 0).then(|| (name.clone(), bad))
+        })
+        .collect()
+}
+
+/// "N of M tensors hold non-finite values (first: a (k of n values), ...)" for a [`non_finite`] list.
+pub fn describe_non_finite(bad: &[(String, usize)], tensors: &[(String, HostTensor)]) -> String {
+    let size = |name: &str| tensors.iter().find(|(n, _)| n == name).map_or(0, |(_, t)| t.data.len());
+    let first: Vec<String> =
+        bad.iter().take(5).map(|(n, k)| format!("{n} ({k} of {} values)", size(n))).collect();
+    let more = if bad.len() > 5 { format!(" and {} more", bad.len() - 5) } else { String::new() };
+    format!(
+        "{} of {} tensors hold NaN or infinite values (first: {}{more})",
+        bad.len(),
+        tensors.len(),
+        first.join(", ")
+    )
+}
+
 /// Writes `tensors` and `state` to `dir/step-XXXXXXXX.safetensors` atomically; returns its path.
+/// Tensors with NaN or infinite values are refused (nothing is written): a checkpoint is only ever
+/// a state worth resuming from. A failed write leaves no temporary file behind.
 pub fn save(
     dir: &Path,
     step: u64,
     tensors: &[(String, HostTensor)],
     state: &serde_json::Value,
 ) -> Result<PathBuf> {
+    let bad = non_finite(tensors);
+    if !bad.is_empty() {
+        return Err(Error::invalid(
+            "checkpoint",
+            format!("{} not written: {}", file_name(step), describe_non_finite(&bad, tensors)),
+        ));
+    }
     std::fs::create_dir_all(dir).map_err(|e| io_err(dir, e))?;
     let views: Vec<(&str, &[usize], &[f32])> =
         tensors.iter().map(|(n, t)| (n.as_str(), t.shape.as_slice(), t.data.as_slice())).collect();
@@ -38,21 +72,27 @@ pub fn save(
     let bytes = safetensors::serialize_f32(&views, &[(STATE_KEY, &state_text)])?;
     let path = dir.join(file_name(step));
     let tmp = dir.join(format!(".{}.tmp", file_name(step)));
-    {
+    let written = (|| {
         let mut f = std::fs::File::create(&tmp).map_err(|e| io_err(&tmp, e))?;
         f.write_all(&bytes).map_err(|e| io_err(&tmp, e))?;
         f.sync_all().map_err(|e| io_err(&tmp, e))?;
+        drop(f);
+        std::fs::rename(&tmp, &path).map_err(|e| io_err(&path, e))
+    })();
+    if let Err(e) = written {
+        // Whatever part of the temporary exists is of no use to anyone.
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e);
     }
-    std::fs::rename(&tmp, &path).map_err(|e| io_err(&path, e))?;
     Ok(path)
 }
 
-/// The newest checkpoint in `dir` (highest step), if any.
-pub fn latest(dir: &Path) -> Result<Option<PathBuf>> {
+/// The checkpoints in `dir` (by file name), oldest first, with their steps.
+pub fn list(dir: &Path) -> Result<Vec<(u64, PathBuf)>> {
     if !dir.exists() {
-        return Ok(None);
+        return Ok(Vec::new());
     }
-    let mut best: Option<(u64, PathBuf)> = None;
+    let mut found = Vec::new();
     for entry in std::fs::read_dir(dir).map_err(|e| io_err(dir, e))? {
         let path = entry.map_err(|e| io_err(dir, e))?.path();
         let Some(name) = path.file_name().and_then(|n| n.to_str()) else { continue };
@@ -60,12 +100,73 @@ pub fn latest(dir: &Path) -> Result<Option<PathBuf>> {
             continue;
         };
         if let Ok(step) = step.parse::<u64>() {
-            if best.as_ref().is_none_or(|(b, _)| step > *b) {
-                best = Some((step, path));
-            }
+            found.push((step, path));
         }
     }
-    Ok(best.map(|(_, p)| p))
+    found.sort();
+    Ok(found)
+}
+
+/// Removes the temporaries of checkpoint writes cut short (a crash or kill while saving) from
+/// `dir`; returns how many there were. Only for the holder of the folder's run lock.
+pub fn remove_temporaries(dir: &Path) -> Result<usize> {
+    let mut removed = 0;
+    if !dir.exists() {
+        return Ok(0);
+    }
+    for entry in std::fs::read_dir(dir).map_err(|e| io_err(dir, e))? {
+        let path = entry.map_err(|e| io_err(dir, e))?.path();
+        let Some(name) = path.file_name().and_then(|n| n.to_str()) else { continue };
+        if name.starts_with(".step-") && name.ends_with(".safetensors.tmp") {
+            std::fs::remove_file(&path).map_err(|e| io_err(&path, e))?;
+            removed += 1;
+        }
+    }
+    Ok(removed)
+}
+
+/// The newest checkpoint in `dir` (highest step), if any.
+pub fn latest(dir: &Path) -> Result<Option<PathBuf>> {
+    Ok(list(dir)?.pop().map(|(_, p)| p))
+}
+
+/// The JSON state of a checkpoint written by [`save`], reading only the file's header, and checking
+/// that the file is as long as its header says (a truncated or garbled file is an error naming it).
+pub fn read_state(path: &Path) -> Result<serde_json::Value> {
+    use std::io::Read;
+    let bad = |detail: String| Error::invalid("checkpoint", format!("{}: {detail}", path.display()));
+    let mut f = std::fs::File::open(path).map_err(|e| io_err(path, e))?;
+    let len = f.metadata().map_err(|e| io_err(path, e))?.len();
+    let mut n = [0u8; 8];
+    f.read_exact(&mut n).map_err(|_| bad(format!("{len} bytes: too short to be a safetensors file")))?;
+    let n = u64::from_le_bytes(n);
+    if n > len.saturating_sub(8) || n > 100 << 20 {
+        return Err(bad(format!(
+            "header length {n} does not fit the file's {len} bytes: truncated or not a checkpoint"
+        )));
+    }
+    let mut header = vec![0u8; n as usize];
+    f.read_exact(&mut header).map_err(|e| io_err(path, e))?;
+    let header: serde_json::Value =
+        serde_json::from_slice(&header).map_err(|e| bad(format!("unreadable header: {e}")))?;
+    let obj = header.as_object().ok_or_else(|| bad("the header is not a JSON object".into()))?;
+    let mut end = 0u64;
+    for (name, info) in obj.iter().filter(|(k, _)| k.as_str() != "__metadata__") {
+        let stop = info["data_offsets"][1]
+            .as_u64()
+            .ok_or_else(|| bad(format!("tensor '{name}' has no data offsets")))?;
+        end = end.max(stop);
+    }
+    if 8 + n + end != len {
+        return Err(bad(format!(
+            "the header describes {} bytes but the file has {len}: truncated or not a checkpoint",
+            8 + n + end
+        )));
+    }
+    let state_text = header["__metadata__"][STATE_KEY]
+        .as_str()
+        .ok_or_else(|| bad(format!("no '{STATE_KEY}' metadata: not a training checkpoint")))?;
+    serde_json::from_str(state_text).map_err(|e| bad(e.to_string()))
 }
 
 /// Reads a checkpoint written by [`save`]: its tensors (sorted by name) and its JSON state.
@@ -106,6 +207,50 @@ mod tests {
         let junk = dir.join("step-00000099.safetensors");
         std::fs::write(&junk, b"not a checkpoint").unwrap();
         assert!(load(&junk).unwrap_err().to_string().contains("step-00000099"));
+        assert!(read_state(&junk).unwrap_err().to_string().contains("step-00000099"));
+        assert_eq!(read_state(&dir.join(file_name(7))).unwrap(), state);
+        // A checkpoint cut short (a crash while copying it, a full disk) is found by its header.
+        let whole = std::fs::read(dir.join(file_name(12))).unwrap();
+        let cut = dir.join("step-00000013.safetensors");
+        std::fs::write(&cut, &whole[..whole.len() - 4]).unwrap();
+        let err = read_state(&cut).unwrap_err().to_string();
+        assert!(err.contains("step-00000013") && err.contains("truncated"), "{err}");
+        let steps: Vec<u64> = list(&dir).unwrap().into_iter().map(|(s, _)| s).collect();
+        assert_eq!(steps, vec![7, 12, 13, 99]);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn non_finite_tensors_are_never_written() {
+        let dir = std::env::temp_dir().join(format!("decisionnce-ckpt-nan-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let good = HostTensor::new(&[2], vec![1.0, 2.0]).unwrap();
+        let nan = HostTensor::new(&[3], vec![1.0, f32::NAN, f32::INFINITY]).unwrap();
+        let tensors = vec![("a".to_string(), good), ("b".to_string(), nan)];
+        assert_eq!(non_finite(&tensors), vec![("b".to_string(), 2)]);
+        let err = save(&dir, 1, &tensors, &serde_json::json!({"step": 1})).unwrap_err().to_string();
+        assert!(err.contains("b (2 of 3 values)") && err.contains("1 of 2 tensors"), "{err}");
+        assert!(latest(&dir).unwrap().is_none(), "nothing was written");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_failed_write_leaves_no_temporary() {
+        let dir = std::env::temp_dir().join(format!("decisionnce-ckpt-fail-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        // A folder where the checkpoint should go makes the final rename fail.
+        std::fs::create_dir_all(dir.join(file_name(3)).join("inside")).unwrap();
+        let t = HostTensor::new(&[1], vec![1.0]).unwrap();
+        assert!(save(&dir, 3, &[("w".into(), t)], &serde_json::json!({"step": 3})).is_err());
+        let names: Vec<String> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        assert_eq!(names, vec![file_name(3)], "only the blocking folder is left");
+        // What a kill during a write leaves is cleared by the next run.
+        std::fs::write(dir.join(format!(".{}.tmp", file_name(4))), b"cut").unwrap();
+        assert_eq!(remove_temporaries(&dir).unwrap(), 1);
+        assert!(!dir.join(format!(".{}.tmp", file_name(4))).exists());
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -4,6 +4,7 @@
 pub mod checkpoint;
 pub mod eval;
 pub mod gradcache;
+pub mod lock;
 pub mod optim;
 pub mod run;
 pub mod schedule;

@@ -294,6 +294,24 @@ impl Dataset {
         Ok(())
     }
 
+    /// The instructions that do not fit `tokenizer`'s context with their start and end tokens
+    /// (training cuts them, as `--truncate` does), as (instruction index, tokens with start and
+    /// end), in instruction order.
+    pub fn overlong_instructions(
+        &self,
+        tokenizer: &crate::clip::tokenizer::Tokenizer,
+    ) -> Result<Vec<(usize, usize)>> {
+        let context = tokenizer.context_length();
+        let mut out = Vec::new();
+        for (i, instruction) in self.instructions.iter().enumerate() {
+            let tokens = tokenizer.encode_text(&instruction.text)?.len() + 2;
+            if tokens > context {
+                out.push((i, tokens));
+            }
+        }
+        Ok(out)
+    }
+
     /// What loading has met so far.
     pub fn stats(&self) -> LoadStatsSnapshot {
         LoadStatsSnapshot {

@@ -12,7 +12,9 @@
 
 use super::checkpoint::{self, HostTensor};
 use super::gradcache::{self, Embeddings};
+use super::lock::RunLock;
 use super::{Adam, AdamConfig, CosineSchedule};
+use crate::clip::config::ClipConfig;
 use crate::clip::model::ClipModel;
 use crate::clip::tokenizer::Tokenizer;
 use crate::data::augment::Augment;
@@ -24,7 +26,7 @@ use crate::gpu::Gpu;
 use crate::nn::Module;
 use crate::tensor::Tensor;
 use std::io::Write;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
@@ -49,6 +51,344 @@ pub struct TrainConfig {
     pub save_every: u64,
     pub seed: u64,
     pub loader_threads: usize,
+    /// Cut instructions longer than the text context instead of refusing the dataset.
+    pub truncate: bool,
+}
+
+/// The most data loader threads a run may ask for.
+pub const MAX_LOADER_THREADS: usize = 1024;
+
+fn bad_setting(detail: String) -> Error {
+    Error::invalid("train", detail)
+}
+
+impl TrainConfig {
+    /// Checks every setting's range (names as the `train` command's flags). [`train`] calls it;
+    /// callers can call it first, before any long work.
+    pub fn validate(&self) -> Result<()> {
+        let positive = |name: &str, flag: &str, x: f32| {
+            if x.is_finite() && x > 0.0 {
+                Ok(())
+            } else {
+                Err(bad_setting(format!("{name} ({flag}) must be a finite number > 0, got {x}")))
+            }
+        };
+        if self.batch_size == 0 {
+            return Err(bad_setting("batch size (--batch-size) must be at least 1, got 0".into()));
+        }
+        if self.micro_batch == 0 || self.micro_batch > self.batch_size {
+            return Err(bad_setting(format!(
+                "micro-batch (--micro-batch) must be between 1 and the batch size {}, got {}",
+                self.batch_size, self.micro_batch
+            )));
+        }
+        if self.steps == 0 {
+            return Err(bad_setting("steps (--steps) must be at least 1, got 0".into()));
+        }
+        positive("learning rate", "--lr", self.lr)?;
+        if !(self.min_lr.is_finite() && self.min_lr >= 0.0 && self.min_lr <= self.lr) {
+            return Err(bad_setting(format!(
+                "the final learning rate must be finite, >= 0 and at most the learning rate {}, got {}",
+                self.lr, self.min_lr
+            )));
+        }
+        let a = &self.adam;
+        if !(a.weight_decay.is_finite() && a.weight_decay >= 0.0) {
+            return Err(bad_setting(format!(
+                "weight decay (--weight-decay) must be a finite number >= 0, got {}",
+                a.weight_decay
+            )));
+        }
+        if let Some(c) = a.max_grad_norm {
+            positive("gradient clipping norm", "--clip-grad", c)?;
+        }
+        for (name, b) in [("beta1", a.beta1), ("beta2", a.beta2)] {
+            if !(0.0..1.0).contains(&b) {
+                return Err(bad_setting(format!("Adam's {name} must be in [0, 1), got {b}")));
+            }
+        }
+        positive("Adam's eps", "eps", a.eps)?;
+        if self.frames == 0 {
+            return Err(bad_setting("frames per segment (--frames) must be at least 1, got 0".into()));
+        }
+        positive("logit scale", "--logit-scale", self.logit_scale)?;
+        let (s0, s1) = self.augment.scale;
+        if !(s0 > 0.0 && s0 <= s1 && s1 <= 1.0) {
+            return Err(bad_setting(format!(
+                "crop scale (--crop-scale) must be in (0, 1] (the smallest crop area fraction, at most {s1}), got {s0}"
+            )));
+        }
+        let b = self.augment.brightness;
+        if !(0.0..=1.0).contains(&b) {
+            return Err(bad_setting(format!(
+                "brightness jitter (--brightness) must be in [0, 1] (factors in [1 - b, 1 + b]), got {b}"
+            )));
+        }
+        if self.save_every == 0 {
+            return Err(bad_setting(
+                "checkpoint interval (--save-every) must be at least 1 (a value >= --steps saves only at the end), got 0"
+                    .into(),
+            ));
+        }
+        if self.loader_threads == 0 || self.loader_threads > MAX_LOADER_THREADS {
+            return Err(bad_setting(format!(
+                "loader threads (--threads) must be between 1 and {MAX_LOADER_THREADS}, got {}",
+                self.loader_threads
+            )));
+        }
+        self.augment.validate()?;
+        self.objective().validate()
+    }
+
+    fn objective(&self) -> Objective {
+        Objective::new(self.variant).with_frames(self.frames).with_logit_scale(self.logit_scale)
+    }
+}
+
+/// A short description of a model's architecture, as checkpoints record it.
+pub fn architecture(c: &ClipConfig) -> String {
+    let (v, t) = (&c.vision, &c.text);
+    format!(
+        "{}: ModifiedResNet {:?} of width {} at {} px, text {} layers of width {}, embedding {}",
+        c.name(),
+        v.layers,
+        v.width,
+        v.image_resolution,
+        t.layers,
+        t.width,
+        c.embed_dim
+    )
+}
+
+/// The settings a checkpoint records and a resume must match: (state key, what it is called on
+/// the command line, value).
+fn settings(
+    cfg: &TrainConfig,
+    model: Option<&ClipConfig>,
+) -> Vec<(&'static str, &'static str, serde_json::Value)> {
+    use serde_json::json;
+    let mut out = vec![
+        ("variant", "--loss", json!(cfg.variant.name())),
+        ("frames", "--frames", json!(cfg.frames)),
+        ("batch_size", "--batch-size", json!(cfg.batch_size)),
+        ("micro_batch", "--micro-batch", json!(cfg.micro_batch)),
+        ("lr", "--lr", json!(cfg.lr)),
+        ("min_lr", "final learning rate", json!(cfg.min_lr)),
+        ("warmup", "--warmup", json!(cfg.warmup)),
+        ("weight_decay", "--weight-decay", json!(cfg.adam.weight_decay)),
+        ("adamw", "--adamw", json!(cfg.adam.decoupled)),
+        ("clip_grad", "--clip-grad", json!(cfg.adam.max_grad_norm)),
+        ("sampling", "--sampling", json!(cfg.sampling.name())),
+        ("seed", "--seed", json!(cfg.seed)),
+        ("logit_scale", "--logit-scale", json!(cfg.logit_scale)),
+        ("resolution", "input resolution", json!(cfg.augment.resolution)),
+        ("crop_scale", "--crop-scale", json!(cfg.augment.scale.0)),
+        ("brightness", "--brightness", json!(cfg.augment.brightness)),
+    ];
+    if let Some(m) = model {
+        out.push(("model", "--model/--init", json!(architecture(m))));
+    }
+    out
+}
+
+/// Two recorded values agree: integers exactly, other numbers as f32 (how they are held), the
+/// rest as JSON.
+fn same_setting(a: &serde_json::Value, b: &serde_json::Value) -> bool {
+    match (a.as_u64(), b.as_u64(), a.as_f64(), b.as_f64()) {
+        (Some(x), Some(y), _, _) => x == y,
+        (_, _, Some(x), Some(y)) => x as f32 == y as f32,
+        _ => a == b,
+    }
+}
+
+fn show_setting(v: &serde_json::Value) -> String {
+    match v {
+        serde_json::Value::String(s) => s.clone(),
+        serde_json::Value::Null => "none".into(),
+        serde_json::Value::Number(n) if n.as_u64().is_none() && n.as_i64().is_none() => {
+            format!("{}", n.as_f64().unwrap_or(f64::NAN) as f32)
+        }
+        v => v.to_string(),
+    }
+}
+
+/// A setting of this run that differs from the one recorded in the checkpoint it resumes.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SettingChange {
+    /// The setting as the command line names it (`--lr`).
+    pub name: &'static str,
+    pub recorded: String,
+    pub now: String,
+}
+
+impl std::fmt::Display for SettingChange {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}: {} in the checkpoint, {} now", self.name, self.recorded, self.now)
+    }
+}
+
+/// The settings of `cfg` (and the architecture of `model`, when given) that differ from those
+/// recorded in a checkpoint's `state`. Settings an older checkpoint did not record are not compared.
+pub fn resume_changes(
+    cfg: &TrainConfig,
+    model: Option<&ClipConfig>,
+    state: &serde_json::Value,
+) -> Vec<SettingChange> {
+    settings(cfg, model)
+        .into_iter()
+        .filter_map(|(key, name, now)| {
+            let recorded = state.get(key)?;
+            (!same_setting(recorded, &now)).then(|| SettingChange {
+                name,
+                recorded: show_setting(recorded),
+                now: show_setting(&now),
+            })
+        })
+        .collect()
+}
+
+/// Checks that `cfg` may resume the checkpoint `path` whose state is `state`: its step is not past
+/// `--steps`, and no setting differs unless `allow_changes` (then the changes are returned, for
+/// the caller to report).
+pub fn check_resume(
+    cfg: &TrainConfig,
+    model: Option<&ClipConfig>,
+    path: &Path,
+    state: &serde_json::Value,
+    allow_changes: bool,
+) -> Result<Vec<SettingChange>> {
+    let step = state["step"].as_u64().ok_or_else(|| {
+        Error::invalid("resume", format!("{}: the checkpoint state has no step", path.display()))
+    })?;
+    if cfg.steps < step {
+        return Err(Error::invalid(
+            "resume",
+            format!(
+                "--steps {} is below the step {step} of the checkpoint {}; give --steps {step} or more",
+                cfg.steps,
+                path.display()
+            ),
+        ));
+    }
+    let changes = resume_changes(cfg, model, state);
+    if !changes.is_empty() && !allow_changes {
+        let list: Vec<String> = changes.iter().map(|c| c.to_string()).collect();
+        return Err(Error::invalid(
+            "resume",
+            format!(
+                "the settings differ from those of the run in {} ({}); resume with the recorded settings,                  or pass --resume-override to continue with the new ones",
+                path.display(),
+                list.join("; ")
+            ),
+        ));
+    }
+    Ok(changes)
+}
+
+/// The newest checkpoint in `dir` with its step and state, or `None` when there is none. A newest
+/// checkpoint that cannot be read is an error naming the older ones that can, and how to use them.
+pub fn resume_point(dir: &Path) -> Result<Option<(u64, PathBuf, serde_json::Value)>> {
+    let mut all = checkpoint::list(dir)?;
+    let Some((step, newest)) = all.pop() else { return Ok(None) };
+    match checkpoint::read_state(&newest) {
+        Ok(state) => Ok(Some((step, newest, state))),
+        Err(e) => {
+            let readable: Vec<&PathBuf> =
+                all.iter().rev().map(|(_, p)| p).filter(|p| checkpoint::read_state(p).is_ok()).collect();
+            let advice = match readable.first() {
+                Some(older) => format!(
+                    "older checkpoints that can be resumed: {}; move or delete {} (and any newer unreadable                      ones) and run again with --resume to continue from {}",
+                    readable.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", "),
+                    newest.display(),
+                    older.display()
+                ),
+                None => format!(
+                    "no older readable checkpoint in {}; start a new run in another --out",
+                    dir.display()
+                ),
+            };
+            Err(Error::invalid("resume", format!("the newest checkpoint cannot be read ({e}); {advice}")))
+        }
+    }
+}
+
+/// What in `dir` shows that it already holds a run (a checkpoint, or the metrics of a run that
+/// stopped before its first checkpoint), if anything.
+pub fn existing_run(dir: &Path) -> Result<Option<PathBuf>> {
+    if let Some(newest) = checkpoint::latest(dir)? {
+        return Ok(Some(newest));
+    }
+    let metrics = dir.join(METRICS_FILE);
+    Ok(metrics.exists().then_some(metrics))
+}
+
+/// The metrics file a run appends to in its folder.
+pub const METRICS_FILE: &str = "metrics.jsonl";
+
+/// Drops the lines of the metrics file `path` whose step is past `step` (steps run again after a
+/// crash, or a line cut short by one), rewriting it atomically; returns how many were dropped.
+pub fn truncate_metrics(path: &Path, step: u64) -> Result<usize> {
+    let io = |e| Error::Io { path: path.display().to_string(), source: e };
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(0),
+        Err(e) => return Err(io(e)),
+    };
+    let mut kept = String::new();
+    let mut dropped = 0;
+    for line in text.lines() {
+        let line_step = serde_json::from_str::<serde_json::Value>(line).ok().and_then(|v| v["step"].as_u64());
+        match line_step {
+            Some(s) if s <= step => {
+                kept.push_str(line);
+                kept.push('\n');
+            }
+            _ => dropped += 1,
+        }
+    }
+    if dropped > 0 || kept.len() != text.len() {
+        let tmp = path.with_extension("jsonl.tmp");
+        let written = std::fs::File::create(&tmp)
+            .and_then(|mut f| f.write_all(kept.as_bytes()).and_then(|()| f.sync_all()))
+            .and_then(|()| std::fs::rename(&tmp, path));
+        if let Err(e) = written {
+            let _ = std::fs::remove_file(&tmp);
+            return Err(io(e));
+        }
+    }
+    Ok(dropped)
+}
+
+/// How many of `dataset`'s instructions are longer than `tokenizer`'s context: an error unless
+/// `truncate` (they are then cut, as `tokenize --truncate` cuts them).
+pub fn check_instruction_lengths(dataset: &Dataset, tokenizer: &Tokenizer, truncate: bool) -> Result<usize> {
+    let long = dataset.overlong_instructions(tokenizer)?;
+    if let Some(&(first, tokens)) = long.first() {
+        if !truncate {
+            let text = &dataset.instructions()[first].text;
+            let shown: String = text.chars().take(40).collect();
+            let dots = if text.chars().count() > 40 { "..." } else { "" };
+            return Err(Error::invalid(
+                "train",
+                format!(
+                    "{}: {} of {} instructions are longer than the text context of {} tokens (the first,                      '{shown}{dots}', is {tokens}); --truncate cuts them to fit",
+                    dataset.name(),
+                    long.len(),
+                    dataset.instructions().len(),
+                    tokenizer.context_length()
+                ),
+            ));
+        }
+    }
+    Ok(long.len())
+}
+
+/// Where a run continues from: the checkpoint (`None`: the folder's run has none yet, start at
+/// step 0), and whether settings that differ from the recorded ones are accepted.
+#[derive(Clone, Debug, Default)]
+pub struct Resume {
+    pub checkpoint: Option<PathBuf>,
+    pub allow_changes: bool,
 }
 
 /// What the loop reports after each step.
@@ -180,20 +520,50 @@ fn restore_optimizer(opt: &mut Adam, tensors: &[(String, HostTensor)], step: u64
     Ok(())
 }
 
-/// Runs (or resumes) training. `resume_from` is a checkpoint written by an earlier run with the
-/// same configuration. `stop` is polled between steps (Ctrl-C); `on_step` sees every step.
+/// Runs (or resumes) training in `cfg.out`, which `lock` must hold. Without `resume` the folder
+/// must not hold a run yet; with it, the run continues from `resume.checkpoint` (written by an
+/// earlier run with the same settings, unless `resume.allow_changes`), and the metrics of steps
+/// after it are dropped. `model` is the model to train (on resume, the checkpoint's). `stop` is
+/// polled between steps (Ctrl-C); `on_step` sees every step.
 pub fn train(
     mut model: ClipModel,
     dataset: Arc<Dataset>,
     cfg: &TrainConfig,
-    resume_from: Option<PathBuf>,
+    lock: &RunLock,
+    resume: Option<&Resume>,
     stop: &AtomicBool,
     mut on_step: impl FnMut(&StepReport),
 ) -> Result<(ClipModel, TrainSummary)> {
-    let objective = Objective::new(cfg.variant).with_frames(cfg.frames).with_logit_scale(cfg.logit_scale);
-    objective.validate()?;
+    cfg.validate()?;
+    if !lock.covers(&cfg.out) {
+        return Err(Error::invalid(
+            "train",
+            format!(
+                "the run lock is on {}, not on the output folder {}",
+                lock.dir().display(),
+                cfg.out.display()
+            ),
+        ));
+    }
+    let objective = cfg.objective();
     dataset.require_instructions(cfg.batch_size)?;
     let tokenizer = Tokenizer::new()?;
+    check_instruction_lengths(&dataset, &tokenizer, cfg.truncate)?;
+    if resume.is_none() {
+        if let Some(existing) = existing_run(&cfg.out)? {
+            return Err(Error::invalid(
+                "train",
+                format!(
+                    "{} already holds a run ({} exists); continue it with --resume or choose another --out",
+                    cfg.out.display(),
+                    existing.display()
+                ),
+            ));
+        }
+    }
+    // The lock is held, so no other run is writing here: what a killed save left can go.
+    checkpoint::remove_temporaries(&cfg.out)?;
+    let resume_from = resume.and_then(|r| r.checkpoint.clone());
     let loader_cfg = LoaderConfig {
         batch_size: cfg.batch_size,
         frames: cfg.frames,
@@ -209,9 +579,20 @@ pub fn train(
     let mut loader = match &resume_from {
         Some(path) => {
             let (tensors, state) = checkpoint::load(path)?;
-            start = state["step"]
-                .as_u64()
-                .ok_or_else(|| Error::invalid("resume", "checkpoint state has no step"))?;
+            let allow = resume.is_some_and(|r| r.allow_changes);
+            check_resume(cfg, Some(model.config()), path, &state, allow)?;
+            let bad = checkpoint::non_finite(&tensors);
+            if !bad.is_empty() {
+                return Err(Error::invalid(
+                    "resume",
+                    format!(
+                        "{}: {}; resume from an older checkpoint",
+                        path.display(),
+                        checkpoint::describe_non_finite(&bad, &tensors)
+                    ),
+                ));
+            }
+            start = state["step"].as_u64().unwrap_or(0);
             let position: LoaderPosition = serde_json::from_value(state["loader"].clone())
                 .map_err(|e| Error::invalid("resume", format!("loader position: {e}")))?;
             restore_optimizer(&mut opt, &tensors, start)?;
@@ -222,29 +603,46 @@ pub fn train(
     let schedule = CosineSchedule { base: cfg.lr, min_lr: cfg.min_lr, warmup: cfg.warmup, total: cfg.steps };
     std::fs::create_dir_all(&cfg.out)
         .map_err(|e| Error::Io { path: cfg.out.display().to_string(), source: e })?;
-    let metrics_path = cfg.out.join("metrics.jsonl");
+    let metrics_path = cfg.out.join(METRICS_FILE);
+    if resume.is_some() {
+        // Steps after the checkpoint are run again; their old lines go.
+        truncate_metrics(&metrics_path, start)?;
+    }
     let mut metrics = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
         .open(&metrics_path)
         .map_err(|e| Error::Io { path: metrics_path.display().to_string(), source: e })?;
-    let save = |model: &ClipModel, opt: &Adam, step: u64, loader: &Loader| -> Result<PathBuf> {
-        let state = serde_json::json!({
+    let last_good =
+        |p: &Option<PathBuf>| p.as_ref().map(|p| p.display().to_string()).unwrap_or_else(|| "none".into());
+    let save = |model: &ClipModel,
+                opt: &Adam,
+                step: u64,
+                loader: &Loader,
+                good: &Option<PathBuf>|
+     -> Result<PathBuf> {
+        let mut state = serde_json::json!({
             "step": step,
             "loader": loader.position(),
-            "variant": cfg.variant.name(),
-            "frames": cfg.frames,
-            "batch_size": cfg.batch_size,
-            "lr": cfg.lr,
-            "warmup": cfg.warmup,
             "steps": cfg.steps,
-            "seed": cfg.seed,
-            "logit_scale": cfg.logit_scale,
-            "resolution": cfg.augment.resolution,
-            "crop_scale": cfg.augment.scale.0,
-            "brightness": cfg.augment.brightness,
         });
-        checkpoint::save(&cfg.out, step, &checkpoint_tensors(model, opt)?, &state)
+        for (key, _, value) in settings(cfg, Some(model.config())) {
+            state[key] = value;
+        }
+        // The tensors are read back for the file anyway, so checking them costs no extra transfer.
+        let tensors = checkpoint_tensors(model, opt)?;
+        let bad = checkpoint::non_finite(&tensors);
+        if !bad.is_empty() {
+            return Err(Error::invalid(
+                "train",
+                format!(
+                    "after step {step} {}; stopping without writing a checkpoint. The last good checkpoint is {}",
+                    checkpoint::describe_non_finite(&bad, &tensors),
+                    last_good(good)
+                ),
+            ));
+        }
+        checkpoint::save(&cfg.out, step, &tensors, &state)
     };
     let began = Instant::now();
     let mut summary = TrainSummary {
@@ -269,13 +667,10 @@ pub fn train(
             return Err(Error::invalid(
                 "train",
                 format!(
-                    "the loss became {value} at step {}; stopping. The last good checkpoint is {}",
+                    "the loss became {value} at step {}; stopping. The last good checkpoint (all its tensors \
+                     finite) is {}",
                     step + 1,
-                    summary
-                        .checkpoint
-                        .as_ref()
-                        .map(|p| p.display().to_string())
-                        .unwrap_or_else(|| "none".into())
+                    last_good(&summary.checkpoint)
                 ),
             ));
         }
@@ -300,13 +695,139 @@ pub fn train(
         on_step(&report);
         summary.steps_done = done;
         summary.last_loss = Some(value);
-        if cfg.save_every > 0 && done % cfg.save_every == 0 && done < cfg.steps {
-            summary.checkpoint = Some(save(&model, &opt, done, &loader)?);
+        if done % cfg.save_every == 0 && done < cfg.steps {
+            summary.checkpoint = Some(save(&model, &opt, done, &loader, &summary.checkpoint)?);
         }
     }
     if summary.steps_done > start || summary.interrupted || resume_from.is_none() {
-        summary.checkpoint = Some(save(&model, &opt, summary.steps_done, &loader)?);
+        summary.checkpoint = Some(save(&model, &opt, summary.steps_done, &loader, &summary.checkpoint)?);
     }
     model.set_train(false);
     Ok((model, summary))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn base() -> TrainConfig {
+        TrainConfig {
+            variant: Variant::T,
+            batch_size: 8,
+            micro_batch: 4,
+            steps: 10,
+            lr: 1e-3,
+            min_lr: 0.0,
+            warmup: 2,
+            adam: AdamConfig::default(),
+            frames: 2,
+            sampling: SamplingMode::Official,
+            logit_scale: 100.0,
+            augment: Augment::with_resolution(32),
+            out: PathBuf::from("unused"),
+            save_every: 2,
+            seed: 5,
+            loader_threads: 2,
+            truncate: false,
+        }
+    }
+
+    #[test]
+    fn every_setting_out_of_range_is_refused_naming_its_flag() {
+        base().validate().unwrap();
+        let cases: Vec<(&str, Box<dyn Fn(&mut TrainConfig)>)> = vec![
+            ("--batch-size", Box::new(|c| c.batch_size = 0)),
+            ("--micro-batch", Box::new(|c| c.micro_batch = 0)),
+            ("--micro-batch", Box::new(|c| c.micro_batch = 9)),
+            ("--steps", Box::new(|c| c.steps = 0)),
+            ("--lr", Box::new(|c| c.lr = f32::NAN)),
+            ("--lr", Box::new(|c| c.lr = f32::INFINITY)),
+            ("--lr", Box::new(|c| c.lr = -1e-3)),
+            ("--lr", Box::new(|c| c.lr = 0.0)),
+            ("--weight-decay", Box::new(|c| c.adam.weight_decay = -1.0)),
+            ("--weight-decay", Box::new(|c| c.adam.weight_decay = f32::NAN)),
+            ("--clip-grad", Box::new(|c| c.adam.max_grad_norm = Some(-1.0))),
+            ("--clip-grad", Box::new(|c| c.adam.max_grad_norm = Some(f32::INFINITY))),
+            ("--frames", Box::new(|c| c.frames = 0)),
+            ("--logit-scale", Box::new(|c| c.logit_scale = 0.0)),
+            ("--logit-scale", Box::new(|c| c.logit_scale = f32::NAN)),
+            ("--crop-scale", Box::new(|c| c.augment.scale.0 = 0.0)),
+            ("--crop-scale", Box::new(|c| c.augment.scale.0 = 1.5)),
+            ("--crop-scale", Box::new(|c| c.augment.scale.0 = f64::NAN)),
+            ("--brightness", Box::new(|c| c.augment.brightness = 1.5)),
+            ("--brightness", Box::new(|c| c.augment.brightness = -0.1)),
+            ("--save-every", Box::new(|c| c.save_every = 0)),
+            ("--threads", Box::new(|c| c.loader_threads = 0)),
+            ("--threads", Box::new(|c| c.loader_threads = MAX_LOADER_THREADS + 1)),
+        ];
+        for (flag, change) in cases {
+            let mut c = base();
+            change(&mut c);
+            let err = c.validate().expect_err(flag).to_string();
+            assert!(err.contains(flag), "{flag}: {err}");
+        }
+        // The edges of the ranges are accepted.
+        let mut c = base();
+        c.micro_batch = 8;
+        c.warmup = 20;
+        c.augment.brightness = 1.0;
+        c.augment.scale.0 = 1.0;
+        c.adam.weight_decay = 0.0;
+        c.validate().unwrap();
+    }
+
+    #[test]
+    fn resume_names_each_changed_setting_with_both_values() {
+        let cfg = base();
+        let model = ClipConfig::tiny();
+        let mut state = serde_json::json!({"step": 4, "steps": 10});
+        for (key, _, value) in settings(&cfg, Some(&model)) {
+            state[key] = value;
+        }
+        // Through the text a checkpoint holds.
+        let state: serde_json::Value = serde_json::from_str(&state.to_string()).unwrap();
+        let path = Path::new("step-00000004.safetensors");
+        assert!(resume_changes(&cfg, Some(&model), &state).is_empty());
+        assert!(check_resume(&cfg, Some(&model), path, &state, false).unwrap().is_empty());
+        let mut other = cfg.clone();
+        other.lr = 2e-3;
+        other.variant = Variant::P;
+        other.seed = 6;
+        other.augment.brightness = 0.25;
+        let err =
+            check_resume(&other, Some(&ClipConfig::rn50()), path, &state, false).unwrap_err().to_string();
+        for needle in [
+            "--lr: 0.001 in the checkpoint, 0.002 now",
+            "--loss: t in the checkpoint, p now",
+            "--seed: 5 in the checkpoint, 6 now",
+            "--brightness",
+            "--model/--init",
+            "--resume-override",
+        ] {
+            assert!(err.contains(needle), "{needle}: {err}");
+        }
+        let changes = check_resume(&other, None, path, &state, true).unwrap();
+        assert_eq!(changes.len(), 4, "{changes:?}");
+        // --steps may grow but not fall below the checkpoint's step.
+        let mut short = cfg.clone();
+        short.steps = 3;
+        short.warmup = 0;
+        let err = check_resume(&short, None, path, &state, true).unwrap_err().to_string();
+        assert!(err.contains("--steps 3") && err.contains("step 4"), "{err}");
+    }
+
+    #[test]
+    fn metrics_past_the_checkpoint_are_dropped() {
+        let dir = std::env::temp_dir().join(format!("decisionnce-metrics-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join(METRICS_FILE);
+        assert_eq!(truncate_metrics(&path, 3).unwrap(), 0, "no file yet");
+        let lines: Vec<String> = (1..=5).map(|s| format!("{{\"step\":{s},\"loss\":1.0}}")).collect();
+        // A crash mid-line leaves a cut-off last line.
+        std::fs::write(&path, format!("{}\n{{\"step\":6,\"lo", lines.join("\n"))).unwrap();
+        assert_eq!(truncate_metrics(&path, 3).unwrap(), 3);
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), format!("{}\n", lines[..3].join("\n")));
+        assert_eq!(truncate_metrics(&path, 3).unwrap(), 0);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

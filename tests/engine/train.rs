@@ -12,7 +12,8 @@ use decisionnce::decisionnce::Variant;
 use decisionnce::nn::RandomWeights;
 use decisionnce::train::AdamConfig;
 use decisionnce::train::checkpoint;
-use decisionnce::train::run::{TrainConfig, train};
+use decisionnce::train::lock::RunLock;
+use decisionnce::train::run::{Resume, TrainConfig, train};
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
@@ -48,6 +49,7 @@ fn run_config(out: &std::path::Path, steps: u64) -> TrainConfig {
         save_every: 2,
         seed: 5,
         loader_threads: 2,
+        truncate: false,
     }
 }
 
@@ -70,13 +72,17 @@ fn resume_continues_the_identical_run_and_checkpoints_load_as_clip() {
     let stop = AtomicBool::new(false);
     let model = || ClipModel::from_weights(&mut RandomWeights::new(&g, 3), &config()).unwrap();
 
-    let (_, s) = train(model(), Arc::clone(&data), &run_config(&whole, 4), None, &stop, |_| {}).unwrap();
+    let (whole_lock, split_lock) = (RunLock::acquire(&whole).unwrap(), RunLock::acquire(&split).unwrap());
+    let (_, s) =
+        train(model(), Arc::clone(&data), &run_config(&whole, 4), &whole_lock, None, &stop, |_| {}).unwrap();
     assert_eq!(s.steps_done, 4);
-    train(model(), Arc::clone(&data), &run_config(&split, 2), None, &stop, |_| {}).unwrap();
+    train(model(), Arc::clone(&data), &run_config(&split, 2), &split_lock, None, &stop, |_| {}).unwrap();
     let latest = checkpoint::latest(&split).unwrap().unwrap();
     let resumed = ClipModel::load(&g, &latest).unwrap();
+    let resume = Resume { checkpoint: Some(latest), allow_changes: false };
     let (_, s) =
-        train(resumed, Arc::clone(&data), &run_config(&split, 4), Some(latest), &stop, |_| {}).unwrap();
+        train(resumed, Arc::clone(&data), &run_config(&split, 4), &split_lock, Some(&resume), &stop, |_| {})
+            .unwrap();
     assert_eq!(s.steps_done, 4);
     let (a, b) = (losses(&whole), losses(&split));
     assert_eq!(a.len(), 4);
@@ -89,6 +95,7 @@ fn resume_continues_the_identical_run_and_checkpoints_load_as_clip() {
     let ids =
         decisionnce::clip::tokenizer::Tokenizer::new().unwrap().encode("open the blue box", false).unwrap();
     assert_eq!(m.encode_text(&ids).unwrap().shape(), &[1, 16]);
+    drop((whole_lock, split_lock));
     std::fs::remove_dir_all(&base).unwrap();
 }
 

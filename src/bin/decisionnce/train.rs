@@ -4,16 +4,18 @@
 use clap::Args;
 use decisionnce::clip::config::ClipConfig;
 use decisionnce::clip::model::ClipModel;
+use decisionnce::clip::tokenizer::Tokenizer;
 use decisionnce::data::Dataset;
 use decisionnce::data::augment::Augment;
 use decisionnce::data::sampling::SamplingMode;
 use decisionnce::data::synthetic::{SynthConfig, mirror_of};
-use decisionnce::decisionnce::{DEFAULT_LOGIT_SCALE, Objective, Variant};
+use decisionnce::decisionnce::{DEFAULT_LOGIT_SCALE, Variant};
+use decisionnce::train::AdamConfig;
 use decisionnce::train::eval::{DEFAULT_FRAMES_PER_CLIP, VideoEval, evaluate_videos};
-use decisionnce::train::run::{self, TrainConfig};
-use decisionnce::train::{AdamConfig, checkpoint};
+use decisionnce::train::lock::RunLock;
+use decisionnce::train::run::{self, Resume, TrainConfig};
 use decisionnce::{AdapterChoice, Error, Result};
-use std::io::IsTerminal;
+use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -84,6 +86,13 @@ pub struct TrainArgs {
     /// Continue from the newest checkpoint in --out.
     #[arg(long)]
     resume: bool,
+    /// With --resume: continue although settings differ from those the checkpoint records (each
+    /// change is printed).
+    #[arg(long, requires = "resume")]
+    resume_override: bool,
+    /// Cut instructions longer than the text context (77 tokens) instead of refusing the data.
+    #[arg(long)]
+    truncate: bool,
     /// Write a checkpoint every N steps (and always at the end).
     #[arg(long, default_value_t = 500)]
     save_every: u64,
@@ -107,38 +116,18 @@ fn eta(seconds: f64) -> String {
 
 pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<()> {
     let synthetic = args.data_root.is_none();
-    // Data first: a bad dataset is reported before any GPU work.
-    let dataset = Arc::new(match (&args.data_root, &args.annotations) {
-        (Some(root), Some(csv)) => Dataset::open_epic(root, csv)?,
-        _ => Dataset::synthetic(&SynthConfig { videos: 240, frames: 16, size: 64, seed: args.seed })?,
-    });
     let batch_size = args.batch_size.unwrap_or(if synthetic { 32 } else { 1024 });
-    dataset.require_instructions(batch_size)?;
-    let gpu = crate::open_gpu(choice)?;
-    let model = match (&args.init, args.model.as_deref()) {
-        (Some(path), _) => ClipModel::load(&gpu, path)?,
-        (None, m) => {
-            let config = ClipConfig::by_name(m.unwrap_or(if synthetic { "tiny" } else { "rn50" }))?;
-            ClipModel::init(&gpu, &config, args.seed)?
-        }
-    };
-    let resolution = model.config().vision.image_resolution;
+    let auto_micro_batch = args.micro_batch == "auto";
     let micro_batch = match args.micro_batch.as_str() {
-        "auto" => {
-            // The largest activation is the stem's [M*F, width/2, R/2, R/2]; keep it within one
-            // storage binding, and on the software adapter stay small enough to keep memory low.
-            let v = &model.config().vision;
-            let per_frame = 4 * (v.width / 2) as u64 * (resolution as u64 / 2).pow(2);
-            let limit = gpu.limits().max_storage_buffer_binding_size as u64;
-            let fit = (limit / per_frame.max(1) / args.frames as u64).max(1) as usize;
-            let cap = if gpu.is_software() { 16 } else { 256 };
-            fit.min(cap).min(batch_size)
-        }
+        "auto" => batch_size,
         m => m.parse::<usize>().ok().filter(|&m| m > 0).ok_or_else(|| {
             Error::invalid("train", format!("--micro-batch must be a positive number or auto, got '{m}'"))
         })?,
     };
-    let cfg = TrainConfig {
+    let model_name = args.model.as_deref().unwrap_or(if synthetic { "tiny" } else { "rn50" });
+    // The architecture --model names (with --init, the file's; known once it is read).
+    let named_model = if args.init.is_none() { Some(ClipConfig::by_name(model_name)?) } else { None };
+    let mut cfg = TrainConfig {
         variant: args.loss,
         batch_size,
         micro_batch,
@@ -156,7 +145,8 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<()> {
         sampling: args.sampling,
         logit_scale: args.logit_scale.unwrap_or(if synthetic { 20.0 } else { DEFAULT_LOGIT_SCALE }),
         augment: Augment {
-            resolution,
+            // The model's input side; set again once the model is loaded.
+            resolution: named_model.as_ref().map_or(224, |c| c.vision.image_resolution),
             scale: (args.crop_scale.unwrap_or(if synthetic { 0.8 } else { 0.2 }), 1.0),
             brightness: args.brightness.unwrap_or(if synthetic { 0.1 } else { 0.5 }),
             ..Augment::default()
@@ -167,37 +157,120 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<()> {
         loader_threads: args
             .threads
             .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2)),
+        truncate: args.truncate,
     };
-    // Bad settings are reported before any long work.
-    cfg.augment.validate()?;
-    Objective::new(cfg.variant).with_frames(cfg.frames).with_logit_scale(cfg.logit_scale).validate()?;
-    if !args.resume {
-        if let Some(existing) = checkpoint::latest(&args.out)? {
+    // Bad settings are reported before any work, and before the folder is touched.
+    cfg.validate()?;
+    if let Some(w) = args.warmup.filter(|&w| w > cfg.steps) {
+        // A warmup past the end never reaches the peak lr: a slip when asked for (the default
+        // warmup on a short trial run is left alone).
+        return Err(Error::invalid(
+            "train",
+            format!("warmup (--warmup) must be at most the number of steps {}, got {w}", cfg.steps),
+        ));
+    }
+    // One run per folder, from here to the end of the process.
+    let lock = RunLock::acquire(&args.out)?;
+    let resume_point = if args.resume {
+        run::resume_point(&args.out)?
+    } else {
+        if let Some(existing) = run::existing_run(&args.out)? {
             // Starting over would interleave two runs' checkpoints and metrics in one folder.
             return Err(Error::invalid(
                 "train",
                 format!(
-                    "{} already holds a run (newest checkpoint {}); continue it with --resume or choose another --out",
+                    "{} already holds a run ({} exists); continue it with --resume or choose another --out",
                     args.out.display(),
                     existing.display()
                 ),
             ));
         }
-    }
-    let resume_from = if args.resume {
-        let latest = checkpoint::latest(&args.out)?;
-        if latest.is_none() {
-            eprintln!("note: --resume: no checkpoint in {} yet, starting from step 0", args.out.display());
-        }
-        latest
-    } else {
         None
     };
-    let mut model = match &resume_from {
-        // The newest checkpoint holds the model under CLIP names; load it over the initial one.
-        Some(path) => ClipModel::load(&gpu, path)?,
-        None => model,
+    if let Some((step, path, state)) = &resume_point {
+        if auto_micro_batch {
+            // `auto` continues with the micro-batch the run was started with.
+            if let Some(m) = state["micro_batch"].as_u64() {
+                cfg.micro_batch = (m as usize).clamp(1, batch_size);
+            }
+        }
+        for change in run::check_resume(&cfg, named_model.as_ref(), path, state, args.resume_override)? {
+            eprintln!("note: --resume-override: {change}");
+        }
+        if let Some(recorded) = state["steps"].as_u64().filter(|&s| s != cfg.steps) {
+            eprintln!(
+                "note: --steps {} where the run was started with {recorded}: the learning-rate schedule \
+                 is spread over the new total from here on",
+                cfg.steps
+            );
+        }
+        eprintln!("resuming from step {step} (checkpoint {})", path.display());
+    } else if args.resume {
+        eprintln!("note: --resume: no checkpoint in {} yet, starting from step 0", args.out.display());
+    }
+    let resume_from = resume_point.as_ref().map(|(_, path, _)| path.clone());
+
+    // Data next: a bad dataset is reported before any GPU work.
+    let dataset = Arc::new(match (&args.data_root, &args.annotations) {
+        (Some(root), Some(csv)) => Dataset::open_epic(root, csv)?,
+        _ => Dataset::synthetic(&SynthConfig { videos: 240, frames: 16, size: 64, seed: args.seed })?,
+    });
+    dataset.require_instructions(batch_size)?;
+    let truncated = run::check_instruction_lengths(&dataset, &Tokenizer::new()?, args.truncate)?;
+    if truncated > 0 {
+        eprintln!(
+            "note: --truncate: {truncated} of {} instructions are longer than the text context and are cut",
+            dataset.instructions().len()
+        );
+    }
+    let gpu = crate::open_gpu(choice)?;
+    let model = match (&resume_from, &args.init) {
+        // The newest checkpoint holds the model under CLIP names.
+        (Some(path), None) => ClipModel::load(&gpu, path)?,
+        (Some(path), Some(init)) => {
+            let (resumed, wanted) = (ClipModel::load(&gpu, path)?, ClipModel::load(&gpu, init)?);
+            if resumed.config() != wanted.config() {
+                let change = format!(
+                    "--init: {} in the checkpoint, {} in {}",
+                    run::architecture(resumed.config()),
+                    run::architecture(wanted.config()),
+                    init.display()
+                );
+                if !args.resume_override {
+                    return Err(Error::invalid(
+                        "resume",
+                        format!(
+                            "the model differs from the checkpoint's ({change}); pass --resume-override to continue anyway"
+                        ),
+                    ));
+                }
+                eprintln!("note: --resume-override: {change}");
+            }
+            resumed
+        }
+        (None, Some(path)) => ClipModel::load(&gpu, path)?,
+        (None, None) => {
+            let config = match &named_model {
+                Some(c) => c.clone(),
+                None => ClipConfig::by_name(model_name)?,
+            };
+            ClipModel::init(&gpu, &config, args.seed)?
+        }
     };
+    let resolution = model.config().vision.image_resolution;
+    cfg.augment.resolution = resolution;
+    if auto_micro_batch && resume_point.as_ref().is_none_or(|(_, _, s)| s["micro_batch"].is_null()) {
+        // The largest activation is the stem's [M*F, width/2, R/2, R/2]; keep it within one
+        // storage binding, and on the software adapter stay small enough to keep memory low.
+        let v = &model.config().vision;
+        let per_frame = 4 * (v.width / 2) as u64 * (resolution as u64 / 2).pow(2);
+        let limit = gpu.limits().max_storage_buffer_binding_size as u64;
+        let fit = (limit / per_frame.max(1) / cfg.frames as u64).max(1) as usize;
+        let cap = if gpu.is_software() { 16 } else { 256 };
+        cfg.micro_batch = fit.min(cap).min(batch_size);
+    }
+    cfg.validate()?;
+    let mut model = model;
     ctrlc::set_handler(|| {
         if STOP.swap(true, Ordering::SeqCst) {
             std::process::exit(130);
@@ -236,7 +309,9 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<()> {
     );
     // On a terminal the progress line rewrites itself; in a log, one line every 10 steps.
     let terminal = std::io::stderr().is_terminal();
-    let (mut model, summary) = run::train(model, dataset, &cfg, resume_from, &STOP, |r| {
+    let resume =
+        args.resume.then(|| Resume { checkpoint: resume_from.clone(), allow_changes: args.resume_override });
+    let (mut model, summary) = run::train(model, dataset, &cfg, &lock, resume.as_ref(), &STOP, |r| {
         let left = (r.steps - r.step) as f64 / r.steps_per_s.max(1e-9);
         let line = format!(
             "step {}/{}  loss {:.4}  lr {:.2e}  {:.2} steps/s  {:.0} frames/s  ETA {}",
@@ -262,7 +337,10 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<()> {
     }
     if summary.interrupted {
         println!("stopped at step {} by Ctrl-C; continue with --resume", summary.steps_done);
-        return Ok(());
+        // An interrupted program exits 130 (128 + SIGINT), after its checkpoint and its lock.
+        drop(lock);
+        let _ = std::io::stdout().flush();
+        std::process::exit(130);
     }
     if let Some(loss) = summary.last_loss {
         println!("final loss: {loss:.4} after {} steps", summary.steps_done);

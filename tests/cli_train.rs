@@ -1,0 +1,303 @@
+//! `decisionnce train` through the binary: settings checked before any work, checkpoints that are
+//! only ever good, honest resumes, one run per folder, Ctrl-C, over-long instructions, and runs
+//! killed at random points that resume to the uninterrupted run's losses.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+/// The smallest runs: the tiny model on the synthetic videos, four segments a step, no evaluation.
+const TINY: &[&str] =
+    &["--batch-size", "4", "--micro-batch", "4", "--eval-videos", "0", "--threads", "1", "--warmup", "1"];
+
+/// `train --out OUT` with `args`, and the tiny settings `args` does not give itself.
+fn command(out: &Path, args: &[&str]) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_decisionnce"));
+    c.arg("train").arg("--out").arg(out);
+    for pair in TINY.chunks(2) {
+        let given = args.iter().any(|a| a.split('=').next() == Some(pair[0]));
+        if !given {
+            c.args(pair);
+        }
+    }
+    c.args(args);
+    c
+}
+
+fn train(out: &Path, args: &[&str]) -> Output {
+    command(out, args).output().expect("binary runs")
+}
+
+fn spawn(out: &Path, args: &[&str]) -> Child {
+    command(out, args).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().expect("binary starts")
+}
+
+fn text(bytes: &[u8]) -> String {
+    String::from_utf8_lossy(bytes).into_owned()
+}
+
+fn folder(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("decisionnce-cli-train-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+/// (step, loss) of every line of `out/metrics.jsonl`, skipping a line cut short by a kill.
+fn metrics(out: &Path) -> Vec<(u64, f64)> {
+    let Ok(text) = std::fs::read_to_string(out.join("metrics.jsonl")) else { return Vec::new() };
+    text.lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .map(|v| (v["step"].as_u64().unwrap(), v["loss"].as_f64().unwrap()))
+        .collect()
+}
+
+/// Waits until `out/metrics.jsonl` shows step `step` (or the child ends).
+fn wait_for_step(child: &mut Child, out: &Path, step: u64) {
+    let began = Instant::now();
+    while !metrics(out).iter().any(|&(s, _)| s >= step) {
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!("train ended ({status}) before step {step}");
+        }
+        assert!(began.elapsed() < Duration::from_secs(300), "no step {step} after 5 minutes");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+fn files(dir: &Path) -> Vec<String> {
+    let mut names: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    names
+}
+
+#[test]
+fn settings_out_of_range_are_refused_before_any_work() {
+    let dir = folder("ranges");
+    for (setting, flag) in [
+        ("--frames=0", "--frames"),
+        // With an automatic micro-batch, whose size is worked out per frame.
+        ("--frames=0 --micro-batch=auto", "--frames"),
+        ("--lr=nan", "--lr"),
+        ("--lr=inf", "--lr"),
+        ("--lr=-1", "--lr"),
+        ("--lr=0", "--lr"),
+        ("--weight-decay=-1", "--weight-decay"),
+        ("--weight-decay=nan", "--weight-decay"),
+        ("--clip-grad=-1", "--clip-grad"),
+        ("--clip-grad=0", "--clip-grad"),
+        ("--brightness=1.5", "--brightness"),
+        ("--brightness=-0.5", "--brightness"),
+        ("--crop-scale=0", "--crop-scale"),
+        ("--crop-scale=1.5", "--crop-scale"),
+        ("--crop-scale=nan", "--crop-scale"),
+        ("--batch-size=0", "--batch-size"),
+        ("--micro-batch=0", "--micro-batch"),
+        ("--micro-batch=5", "--micro-batch"),
+        ("--steps=0", "--steps"),
+        ("--save-every=0", "--save-every"),
+        ("--warmup=3", "--warmup"),
+        ("--threads=0", "--threads"),
+        ("--logit-scale=-1", "--logit-scale"),
+        ("--logit-scale=inf", "--logit-scale"),
+    ] {
+        let mut args: Vec<&str> = setting.split(' ').collect();
+        if !setting.starts_with("--steps") {
+            args.push("--steps=2");
+        }
+        let out = train(&dir, &args);
+        let err = text(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{setting}: {err}");
+        assert!(err.starts_with("error: ") && err.contains(flag), "{setting}: {err}");
+        assert!(!dir.exists(), "{setting}: the folder was touched");
+    }
+}
+
+#[test]
+fn parameters_that_overflow_are_never_checkpointed() {
+    let dir = folder("overflow");
+    // lr 1e38 over Adam's first bias correction (0.1) is infinite: every updated weight overflows
+    // in the first step, while that step's loss (computed before the update) is still finite.
+    let out = train(&dir, &["--lr", "1e38", "--warmup", "0", "--steps", "2", "--save-every", "1"]);
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("after step 1") && err.contains("NaN or infinite values"), "{err}");
+    assert!(err.contains("The last good checkpoint is none"), "{err}");
+    assert_eq!(files(&dir), vec!["metrics.jsonl".to_string()], "no checkpoint, no temporary, no lock");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn resume_refuses_changed_settings_and_unreadable_checkpoints() {
+    let dir = folder("resume");
+    let out = train(&dir, &["--steps", "2", "--save-every", "2"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+
+    let out = train(
+        &dir,
+        &[
+            "--resume",
+            "--steps",
+            "4",
+            "--lr",
+            "2e-3",
+            "--seed",
+            "1",
+            "--loss",
+            "decisionnce-p",
+            "--model",
+            "rn50",
+        ],
+    );
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    for needle in [
+        "--lr: 0.001 in the checkpoint, 0.002 now",
+        "--seed: 0 in the checkpoint, 1 now",
+        "--loss: t in the checkpoint, p now",
+        "--model/--init: custom",
+        "--resume-override",
+    ] {
+        assert!(err.contains(needle), "{needle}: {err}");
+    }
+
+    let out = train(&dir, &["--resume", "--steps", "1"]);
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("--steps 1 is below the step 2"), "{err}");
+
+    let out = train(&dir, &["--resume", "--steps", "3", "--lr", "2e-3", "--resume-override"]);
+    let err = text(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("note: --resume-override: --lr: 0.001 in the checkpoint, 0.002 now"), "{err}");
+    assert!(err.contains("resuming from step 2 (checkpoint ") && err.contains("step-00000002"), "{err}");
+    let steps: Vec<u64> = metrics(&dir).iter().map(|m| m.0).collect();
+    assert_eq!(steps, vec![1, 2, 3]);
+
+    // A newest checkpoint cut short names the one to use instead.
+    let newest = dir.join("step-00000003.safetensors");
+    let bytes = std::fs::read(&newest).unwrap();
+    std::fs::write(&newest, &bytes[..bytes.len() / 2]).unwrap();
+    let out = train(&dir, &["--resume", "--steps", "4", "--lr", "2e-3"]);
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("step-00000003") && err.contains("truncated"), "{err}");
+    assert!(
+        err.contains("move or delete") && err.contains("continue from") && err.contains("step-00000002"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn one_run_per_folder_and_ctrl_c_exits_130_after_its_checkpoint() {
+    let dir = folder("lock");
+    let mut first = spawn(&dir, &["--steps", "1000", "--save-every", "1000"]);
+    wait_for_step(&mut first, &dir, 1);
+    // A second run on the folder is refused while the first lives, naming the folder and holder.
+    let second = train(&dir, &["--resume", "--steps", "2"]);
+    let err = text(&second.stderr);
+    assert_eq!(second.status.code(), Some(1), "{err}");
+    assert!(err.contains(&dir.display().to_string()), "{err}");
+    assert!(err.contains(&format!("process {}", first.id())), "{err}");
+
+    let kill = Command::new("kill").args(["-INT", &first.id().to_string()]).status().unwrap();
+    assert!(kill.success());
+    let out = first.wait_with_output().unwrap();
+    let (stdout, stderr) = (text(&out.stdout), text(&out.stderr));
+    assert_eq!(out.status.code(), Some(130), "{stdout}{stderr}");
+    assert!(stdout.contains("by Ctrl-C; continue with --resume"), "{stdout}");
+    assert!(stderr.contains("interrupted: finishing the current step"), "{stderr}");
+    // Not a terminal: whole lines, no carriage returns.
+    assert!(!stderr.contains('\r'), "{stderr:?}");
+    let done = metrics(&dir).last().unwrap().0;
+    let names = files(&dir);
+    assert!(names.contains(&format!("step-{done:08}.safetensors")), "{names:?}");
+    assert!(!names.iter().any(|n| n.contains("lock") || n.ends_with(".tmp")), "{names:?}");
+    std::fs::remove_dir_all(&dir).unwrap();
+
+    // The metrics of a start that failed before its first checkpoint are a run too.
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("metrics.jsonl"), "").unwrap();
+    let out = train(&dir, &["--steps", "1"]);
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("metrics.jsonl") && err.contains("--resume"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn instructions_longer_than_the_context_need_truncate() {
+    let dir = folder("long");
+    let data = dir.join("data");
+    let synth = Command::new(env!("CARGO_BIN_EXE_decisionnce"))
+        .args(["synth", "--videos", "6", "--frames", "4", "--size", "32", "--out"])
+        .arg(&data)
+        .output()
+        .unwrap();
+    assert!(synth.status.success(), "{}", text(&synth.stderr));
+    let csv = data.join("annotations.csv");
+    let long = vec!["open"; 90].join(" ");
+    let rows = std::fs::read_to_string(&csv).unwrap().replacen("turn on the blue lamp", &long, 1);
+    std::fs::write(&csv, rows).unwrap();
+    let out_dir = dir.join("run");
+    let data_args =
+        ["--data-root", data.to_str().unwrap(), "--annotations", csv.to_str().unwrap(), "--model", "tiny"];
+    let out = train(&out_dir, &[&data_args[..], &["--steps", "1"]].concat());
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("1 of 6 instructions are longer than the text context of 77 tokens"), "{err}");
+    assert!(err.contains("is 92") && err.contains("--truncate"), "{err}");
+    assert!(!out_dir.join("metrics.jsonl").exists(), "refused before training");
+    let out = train(&out_dir, &[&data_args[..], &["--steps", "1", "--truncate"]].concat());
+    let err = text(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("note: --truncate: 1 of 6 instructions"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Kills a run with SIGKILL at three seeded points, resumes it each time, and checks that every
+/// step is logged once with exactly the losses of a run that was never interrupted.
+#[test]
+fn runs_killed_at_random_points_resume_to_the_same_losses() {
+    const STEPS: u64 = 10;
+    let settings = ["--steps", "10", "--save-every", "2", "--seed", "3", "--resume"];
+    let whole = folder("kill-whole");
+    let out = train(&whole, &settings);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let reference = metrics(&whole);
+    assert_eq!(reference.iter().map(|m| m.0).collect::<Vec<_>>(), (1..=STEPS).collect::<Vec<_>>());
+
+    // Seeded kill points, each at least two steps after the last (so lines of the killed process
+    // are never mistaken for the new one's): within 1..=3, then +2..=3 twice.
+    let mut state = 0x2545_f491_4f6c_dd1du64;
+    let mut next = |n: u64| {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        state % n
+    };
+    let first = 1 + next(3);
+    let second = first + 2 + next(2);
+    let third = second + 2 + next(2);
+    let killed = folder("kill-split");
+    for point in [first, second, third] {
+        let mut child = spawn(&killed, &settings);
+        wait_for_step(&mut child, &killed, point);
+        child.kill().unwrap();
+        child.wait().unwrap();
+    }
+    let out = train(&killed, &settings);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let resumed = metrics(&killed);
+    assert_eq!(resumed.iter().map(|m| m.0).collect::<Vec<_>>(), (1..=STEPS).collect::<Vec<_>>());
+    assert_eq!(resumed, reference, "kills at steps {first}, {second}, {third}");
+    assert!(
+        !files(&killed).iter().any(|n| n.ends_with(".tmp") || n.contains("lock")),
+        "{:?}",
+        files(&killed)
+    );
+    std::fs::remove_dir_all(&whole).unwrap();
+    std::fs::remove_dir_all(&killed).unwrap();
+}

@@ -76,6 +76,23 @@ fn resume_continues_the_identical_run_and_checkpoints_load_as_clip() {
     let (_, s) =
         train(model(), Arc::clone(&data), &run_config(&whole, 4), &whole_lock, None, &stop, |_| {}).unwrap();
     assert_eq!(s.steps_done, 4);
+    // A folder that holds a run is not started over, and the lock held must be the folder's.
+    let refused = |lock: &RunLock| match train(
+        model(),
+        Arc::clone(&data),
+        &run_config(&whole, 4),
+        lock,
+        None,
+        &stop,
+        |_| {},
+    ) {
+        Ok(_) => panic!("a second run was started in {}", whole.display()),
+        Err(e) => e.to_string(),
+    };
+    let err = refused(&whole_lock);
+    assert!(err.contains("already holds a run") && err.contains("--resume"), "{err}");
+    let err = refused(&split_lock);
+    assert!(err.contains("the run lock is on"), "{err}");
     train(model(), Arc::clone(&data), &run_config(&split, 2), &split_lock, None, &stop, |_| {}).unwrap();
     let latest = checkpoint::latest(&split).unwrap().unwrap();
     let resumed = ClipModel::load(&g, &latest).unwrap();

@@ -126,6 +126,22 @@ fn parameters_that_overflow_are_never_checkpointed() {
     assert!(err.contains("The last good checkpoint is none"), "{err}");
     assert_eq!(files(&dir), vec!["metrics.jsonl".to_string()], "no checkpoint, no temporary, no lock");
     std::fs::remove_dir_all(&dir).unwrap();
+
+    // lr 1e37 keeps the first update finite (weights near 1e38), so step 1 is saved; step 2's loss
+    // is not, and the error names the spoiled tensors and step 1 as the good checkpoint.
+    let out = train(&dir, &["--lr", "1e37", "--warmup", "0", "--steps", "3", "--save-every", "1"]);
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("the loss became NaN at step 2") && err.contains("NaN or infinite values"), "{err}");
+    let good = dir.join("step-00000001.safetensors");
+    assert!(
+        err.contains(&format!("The last good checkpoint (all its tensors finite) is {}", good.display())),
+        "{err}"
+    );
+    let (tensors, _) = decisionnce::train::checkpoint::load(&good).unwrap();
+    assert!(decisionnce::train::checkpoint::non_finite(&tensors).is_empty());
+    assert!(!dir.join("step-00000002.safetensors").exists());
+    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]

@@ -663,12 +663,19 @@ pub fn train(
             train_step(&model, &tokenizer, &objective, &mut opt, &batch, cfg.micro_batch, lr)?.item()?;
         if !value.is_finite() {
             // The update of this step is already recorded, so the model in memory is spoiled; the
-            // checkpoint on disk is from before it.
+            // checkpoint on disk is from before it. One readback, on the way out, says how far.
+            let tensors = checkpoint_tensors(&model, &opt)?;
+            let bad = checkpoint::non_finite(&tensors);
+            let state = if bad.is_empty() {
+                "the parameters are still finite".to_string()
+            } else {
+                format!("after its update {}", checkpoint::describe_non_finite(&bad, &tensors))
+            };
             return Err(Error::invalid(
                 "train",
                 format!(
-                    "the loss became {value} at step {}; stopping. The last good checkpoint (all its tensors \
-                     finite) is {}",
+                    "the loss became {value} at step {} ({state}); stopping. The last good checkpoint (all \
+                     its tensors finite) is {}",
                     step + 1,
                     last_good(&summary.checkpoint)
                 ),

@@ -9,7 +9,6 @@
 pub use crate::clip::checkpoint::HostTensor;
 use crate::error::{Error, Result};
 use crate::io::safetensors::{self, TensorFile};
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 /// Metadata key under which the JSON training state is stored.
@@ -71,19 +70,8 @@ pub fn save(
     let state_text = state.to_string();
     let bytes = safetensors::serialize_f32(&views, &[(STATE_KEY, &state_text)])?;
     let path = dir.join(file_name(step));
-    let tmp = dir.join(format!(".{}.tmp", file_name(step)));
-    let written = (|| {
-        let mut f = std::fs::File::create(&tmp).map_err(|e| io_err(&tmp, e))?;
-        f.write_all(&bytes).map_err(|e| io_err(&tmp, e))?;
-        f.sync_all().map_err(|e| io_err(&tmp, e))?;
-        drop(f);
-        std::fs::rename(&tmp, &path).map_err(|e| io_err(&path, e))
-    })();
-    if let Err(e) = written {
-        // Whatever part of the temporary exists is of no use to anyone.
-        let _ = std::fs::remove_file(&tmp);
-        return Err(e);
-    }
+    // A temporary in the same folder, renamed into place; removed if anything fails.
+    crate::io::write_atomic(&path, &bytes)?;
     Ok(path)
 }
 

@@ -89,20 +89,21 @@ fn main() -> ExitCode {
     quiet_mesa();
     let matches = negative_numbers_are_values(Cli::command()).get_matches();
     let cli = Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
+    let done = |r: decisionnce::Result<()>| r.map(|()| ExitCode::SUCCESS);
     let result = match cli.command {
         Command::Train(args) => train::run(cli.adapter, *args),
-        Command::Info => info::run(cli.adapter),
-        Command::Bench(args) => bench::run(cli.adapter, args),
-        Command::Loss(args) => loss::run(cli.adapter, args),
-        Command::Synth(args) => synth::run(args),
-        Command::Data(args) => data::run(args),
-        Command::Tokenize(args) => tokenize::run(args),
-        Command::Checkpoint(args) => checkpoint::run(args),
-        Command::Embed(args) => embed::run_embed(cli.adapter, args),
-        Command::Reward(args) => embed::run_reward(cli.adapter, args),
+        Command::Info => done(info::run(cli.adapter)),
+        Command::Bench(args) => done(bench::run(cli.adapter, args)),
+        Command::Loss(args) => done(loss::run(cli.adapter, args)),
+        Command::Synth(args) => done(synth::run(args)),
+        Command::Data(args) => done(data::run(args)),
+        Command::Tokenize(args) => done(tokenize::run(args)),
+        Command::Checkpoint(args) => done(checkpoint::run(args)),
+        Command::Embed(args) => done(embed::run_embed(cli.adapter, args)),
+        Command::Reward(args) => done(embed::run_reward(cli.adapter, args)),
     };
-    match result.and_then(|()| output::flush()) {
-        Ok(()) => ExitCode::SUCCESS,
+    match result.and_then(|code| output::flush().map(|()| code)) {
+        Ok(code) => code,
         // The reader of our output has gone (`... | head -1`): stop quietly, as Unix tools do.
         Err(e) if output::is_broken_pipe(&e) => ExitCode::SUCCESS,
         Err(e) => {

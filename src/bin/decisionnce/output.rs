@@ -55,6 +55,7 @@ pub struct Progress {
     total: usize,
     bar: Option<indicatif::ProgressBar>,
     shown: usize,
+    every: usize,
     message: String,
 }
 
@@ -69,7 +70,14 @@ impl Progress {
             .expect("the template is valid");
             indicatif::ProgressBar::new(total as u64).with_style(style).with_prefix(label.clone())
         });
-        Progress { label, total, bar, shown: 0, message: String::new() }
+        Progress { label, total, bar, shown: 0, every: total.div_ceil(10).max(1), message: String::new() }
+    }
+
+    /// In a log, a line every `n` items (default: every tenth of the work), besides the first
+    /// and the last.
+    pub fn log_every(mut self, n: usize) -> Self {
+        self.every = n.max(1);
+        self
     }
 
     /// Text shown after the counts (a loss, a rate).
@@ -86,8 +94,7 @@ impl Progress {
             bar.set_position(done as u64);
             return;
         }
-        let tenth = self.total.div_ceil(10).max(1);
-        if done == self.total || done >= self.shown + tenth {
+        if done == 1 || done == self.total || done >= self.shown + self.every {
             self.shown = done;
             let sep = if self.message.is_empty() { "" } else { "  " };
             // Progress is a courtesy: a closed stderr must not stop the work.

@@ -15,8 +15,9 @@ use decisionnce::train::eval::{DEFAULT_FRAMES_PER_CLIP, VideoEval, evaluate_vide
 use decisionnce::train::lock::RunLock;
 use decisionnce::train::run::{self, Resume, TrainConfig};
 use decisionnce::{AdapterChoice, Error, Result};
-use std::io::{IsTerminal, Write};
+use crate::output::Progress;
 use std::path::PathBuf;
+use std::process::ExitCode;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -114,7 +115,8 @@ fn eta(seconds: f64) -> String {
     if s >= 3600 { format!("{}h{:02}m", s / 3600, s / 60 % 60) } else { format!("{}m{:02}s", s / 60, s % 60) }
 }
 
-pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<()> {
+/// Runs `train`; an interrupted run exits 130 after its checkpoint, as interrupted programs do.
+pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
     let synthetic = args.data_root.is_none();
     let batch_size = args.batch_size.unwrap_or(if synthetic { 32 } else { 1024 });
     let auto_micro_batch = args.micro_batch == "auto";
@@ -307,47 +309,37 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<()> {
         cfg.lr,
         cfg.out.display()
     );
-    // On a terminal the progress line rewrites itself; in a log, one line every 10 steps.
-    let terminal = std::io::stderr().is_terminal();
     let resume =
         args.resume.then(|| Resume { checkpoint: resume_from.clone(), allow_changes: args.resume_override });
+    // A bar on a terminal; in a log, one line every 10 steps.
+    let mut progress = Progress::new("step", cfg.steps as usize).log_every(10);
     let (mut model, summary) = run::train(model, dataset, &cfg, &lock, resume.as_ref(), &STOP, |r| {
         let left = (r.steps - r.step) as f64 / r.steps_per_s.max(1e-9);
-        let line = format!(
-            "step {}/{}  loss {:.4}  lr {:.2e}  {:.2} steps/s  {:.0} frames/s  ETA {}",
-            r.step,
-            r.steps,
+        progress.set_message(format!(
+            "loss {:.4}  lr {:.2e}  {:.2} steps/s  {:.0} frames/s  ETA {}",
             r.loss,
             r.lr,
             r.steps_per_s,
             r.frames_per_s,
             eta(left)
-        );
-        if terminal {
-            eprint!("\r{line}   ");
-        } else if r.step % 10 == 0 || r.step == r.steps || r.step == 1 {
-            eprintln!("{line}");
-        }
+        ));
+        progress.set(r.step as usize);
     })?;
-    if terminal {
-        eprintln!();
-    }
+    progress.finish();
     if let Some(path) = &summary.checkpoint {
-        println!("checkpoint: {}", path.display());
+        outln!("checkpoint: {}", path.display())?;
     }
     if summary.interrupted {
-        println!("stopped at step {} by Ctrl-C; continue with --resume", summary.steps_done);
+        outln!("stopped at step {} by Ctrl-C; continue with --resume", summary.steps_done)?;
         // An interrupted program exits 130 (128 + SIGINT), after its checkpoint and its lock.
-        drop(lock);
-        let _ = std::io::stdout().flush();
-        std::process::exit(130);
+        return Ok(ExitCode::from(130));
     }
     if let Some(loss) = summary.last_loss {
-        println!("final loss: {loss:.4} after {} steps", summary.steps_done);
+        outln!("final loss: {loss:.4} after {} steps", summary.steps_done)?;
     }
     if let Some(after) = eval(&mut model)? {
         let show = |name: &str, r: &VideoEval| {
-            println!(
+            outln!(
                 "{name}: corr(t, cos(frame_t, instruction)) {:+.3} (positive in {:.0}% of {} clips); \
                  instruction beats its mirror in {:.1}% of {} clips; retrieval top-1 {:.1}% of {} instructions",
                 r.progress_correlation,
@@ -359,11 +351,11 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<()> {
                 r.instructions
             )
         };
-        println!("held-out synthetic videos, {DEFAULT_FRAMES_PER_CLIP} frames each:");
+        outln!("held-out synthetic videos, {DEFAULT_FRAMES_PER_CLIP} frames each:")?;
         if let Some(b) = &before {
-            show("  before training", b);
+            show("  before training", b)?;
         }
-        show("  after training ", &after);
+        show("  after training ", &after)?;
     }
-    Ok(())
+    Ok(ExitCode::SUCCESS)
 }

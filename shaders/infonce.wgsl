@@ -8,6 +8,11 @@
 //     u = sum_k w_k v_k / (|v_k| + eps),   w_k = -scale for k < neg_end, +scale for k >= pos_begin,
 // and vectors in between are skipped. Plain row normalisation is frames == 1, pos_begin == 0.
 // One workgroup per segment: lanes stride over dim, the norms come from workgroup reductions.
+// The norms are scale-safe: each vector is divided by its largest |component| m before it is
+// squared, |v| = m |v / m|, so values near 1e30 do not overflow and values near 1e-30 do not
+// underflow in f32, and the coefficients are arranged so that no intermediate is |v|^2 or |v|^3.
+// A zero vector (m = 0) contributes 0 when eps > 0; with eps == 0 it has no direction and gives
+// NaN, as the plain division x / |x| of the official code does.
 // x, g and out hold V values: f32, or vec4<f32> in the variant the launcher generates when dim
 // is a multiple of 4 (then `dim` counts vec4s), so each load brings four floats.
 //
@@ -34,6 +39,8 @@ struct Params {
 alias V = f32;
 // Sum of the components of a V.
 fn hsum(v: V) -> f32 { return v; }
+// Largest component of a V.
+fn hmax(v: V) -> f32 { return v; }
 
 // combine
 @group(0) @binding(1) var<storage, read> x: array<V>;
@@ -55,6 +62,9 @@ const NEG_BIG: f32 = -3.0e38;
 var<workgroup> red: array<vec2<f32>, WG>;
 var<workgroup> coef_a: array<f32, MAX_VECTORS>;
 var<workgroup> coef_b: array<f32, MAX_VECTORS>;
+// What vector k is divided by before its coefficients apply: its largest |component|, or 1 for a
+// zero vector.
+var<workgroup> coef_m: array<f32, MAX_VECTORS>;
 
 fn used(k: u32) -> bool {
     return k < p.neg_end || k >= p.pos_begin;
@@ -88,6 +98,25 @@ fn reduce_sum(t: u32, v: vec2<f32>) -> vec2<f32> {
     return r;
 }
 
+// Largest |component| of vector k over the workgroup (every lane gets it).
+fn max_abs(t: u32, base: u32, k: u32) -> f32 {
+    var m = 0.0;
+    for (var d = t; d < p.dim; d += WG) {
+        m = max(m, hmax(abs(vec_at(base, k, d))));
+    }
+    red[t] = vec2<f32>(m, 0.0);
+    workgroupBarrier();
+    for (var s = WG / 2u; s > 0u; s = s >> 1u) {
+        if (t < s) {
+            red[t] = max(red[t], red[t + s]);
+        }
+        workgroupBarrier();
+    }
+    let r = red[0].x;
+    workgroupBarrier();
+    return r;
+}
+
 @compute @workgroup_size(64)
 fn combine_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) t: u32) {
     let s = wid.x + wid.y * p.nx;
@@ -99,14 +128,18 @@ fn combine_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocat
         if (!used(k)) {
             continue;
         }
+        let m = max_abs(t, base, k);
+        let div = select(m, 1.0, m == 0.0);
         var ss = 0.0;
         for (var d = t; d < p.dim; d += WG) {
-            let v = vec_at(base, k, d);
+            let v = vec_at(base, k, d) / div;
             ss += hsum(v * v);
         }
-        let n = sqrt(reduce_sum(t, vec2<f32>(ss, 0.0)).x);
+        let nh = sqrt(reduce_sum(t, vec2<f32>(ss, 0.0)).x);
         if (t == 0u) {
-            coef_a[k] = weight(k) / (n + p.eps);
+            // w v / (|v| + eps) = w / (|v / m| + eps / m) * (v / m).
+            coef_a[k] = weight(k) / (nh + p.eps / m);
+            coef_m[k] = div;
         }
     }
     workgroupBarrier();
@@ -114,7 +147,7 @@ fn combine_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocat
         var acc = V(0.0);
         for (var k = 0u; k < p.count; k++) {
             if (used(k)) {
-                acc += coef_a[k] * vec_at(base, k, d);
+                acc += coef_a[k] * (vec_at(base, k, d) / coef_m[k]);
             }
         }
         out[s * p.dim + d] = acc;
@@ -123,7 +156,9 @@ fn combine_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocat
 
 // g = d loss / d u [rows, dim] -> out = d loss / d x [rows, frames, dim]. For y = v / (|v| + eps):
 //     dv = w (g / (|v| + eps) - v <v, g> / (|v| (|v| + eps)^2)),
-// the second term taken as 0 where v = 0 (as PyTorch's norm backward does).
+// the second term taken as 0 where v = 0 (as PyTorch's norm backward does). With m the largest
+// |component|, q = |v / m| + eps / m and h = v / m (so |v| + eps = m q), the two terms are
+//     (w / q) / m * g   and   ((w <h, g> / |h|) / q^2) / m * h.
 @compute @workgroup_size(64)
 fn combine_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) t: u32) {
     let s = wid.x + wid.y * p.nx;
@@ -136,20 +171,23 @@ fn combine_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoca
         if (!used(k)) {
             continue;
         }
+        let m = max_abs(t, base, k);
+        let div = select(m, 1.0, m == 0.0);
         var ss = 0.0;
         var dot = 0.0;
         for (var d = t; d < p.dim; d += WG) {
-            let v = vec_at(base, k, d);
-            ss += hsum(v * v);
-            dot += hsum(v * g[gbase + d]);
+            let h = vec_at(base, k, d) / div;
+            ss += hsum(h * h);
+            dot += hsum(h * g[gbase + d]);
         }
         let r = reduce_sum(t, vec2<f32>(ss, dot));
         if (t == 0u) {
-            let n = sqrt(r.x);
-            let ne = n + p.eps;
+            let nh = sqrt(r.x);
+            let q = nh + p.eps / m;
             let w = weight(k);
-            coef_a[k] = w / ne;
-            coef_b[k] = select(0.0, w * r.y / (n * ne * ne), n > 0.0);
+            coef_a[k] = select((w / q) / m, w / p.eps, m == 0.0);
+            coef_b[k] = select(0.0, ((w * r.y / nh) / (q * q)) / m, m > 0.0);
+            coef_m[k] = div;
         }
     }
     workgroupBarrier();
@@ -164,7 +202,7 @@ fn combine_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoca
                 if (f < p.count) {
                     let xn = x[base + (f + 1u) * p.dim + d];
                     if (used(f)) {
-                        cur = coef_a[f] * gd - coef_b[f] * (xn - xc);
+                        cur = coef_a[f] * gd - coef_b[f] * ((xn - xc) / coef_m[f]);
                     }
                     xc = xn;
                 }
@@ -175,7 +213,7 @@ fn combine_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoca
             for (var f = 0u; f < p.frames; f++) {
                 var v = V(0.0);
                 if (used(f)) {
-                    v = coef_a[f] * gd - coef_b[f] * x[base + f * p.dim + d];
+                    v = coef_a[f] * gd - coef_b[f] * (x[base + f * p.dim + d] / coef_m[f]);
                 }
                 out[base + f * p.dim + d] = v;
             }

@@ -140,3 +140,85 @@ fn malformed_input_exits_1_with_a_clear_error() {
     assert!(String::from_utf8_lossy(&r.stderr).contains("logit scale"));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn scaled_inputs_give_the_float64_loss() {
+    let dir = scratch("scaled");
+    let (b, f, d) = (8, 2, 6);
+    for (scale, variant, v) in [(1e30f32, "t", Variant::T), (1e-30, "t", Variant::T), (1e30, "p", Variant::P)]
+    {
+        let visual: Vec<f32> = values(b * f * d, 7).iter().map(|x| x * scale).collect();
+        let text: Vec<f32> = values(b * d, 8).iter().map(|x| x * scale).collect();
+        let input = dir.join(format!("scaled-{scale:e}-{variant}.safetensors"));
+        write_f32(&input, &[("visual", &[b, f, d], &visual), ("text", &[b, d], &text)], &[]).unwrap();
+        let out = dir.join(format!("out-{scale:e}-{variant}.safetensors"));
+        let r = run_file(&input, variant, &out, &["--frames-check"]);
+        let what = format!("{variant} x{scale:e}");
+        assert!(r.status.success(), "{what}: {}", String::from_utf8_lossy(&r.stderr));
+        let want = cpu::objective(&Objective::new(v).with_frames(f), &visual, &text, b, f, d).loss;
+        let (loss, _) = TensorFile::open(&out).unwrap().f32("loss").unwrap();
+        assert!((loss[0] as f64 - want).abs() < 1e-4 * want.max(1.0), "{what}: {} vs {want}", loss[0]);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn non_finite_or_zero_rows_are_refused_by_name() {
+    let dir = scratch("rows");
+    let (b, f, d) = (3, 2, 4);
+    let visual = values(b * f * d, 9);
+    let text = values(b * d, 10);
+    let mut nan_visual = visual.clone();
+    nan_visual[3 * d + 1] = f32::NAN;
+    let mut inf_text = text.clone();
+    inf_text[d] = f32::INFINITY;
+    let mut zero_text = text.clone();
+    zero_text[2 * d..].iter_mut().for_each(|x| *x = 0.0);
+    let cases = [
+        ("nan", &nan_visual, &text, "t", "visual row 3 (segment 1, frame 1) holds NaN"),
+        ("inf", &visual, &inf_text, "p", "text row 1 holds inf"),
+        ("zero", &visual, &zero_text, "clip", "text row 2 is all zero"),
+    ];
+    let out = dir.join("never.safetensors");
+    for (name, v, t, variant, wanted) in cases {
+        let input = dir.join(format!("{name}.safetensors"));
+        write_f32(&input, &[("visual", &[b, f, d], v), ("text", &[b, d], t)], &[]).unwrap();
+        let r = run_file(&input, variant, &out, &[]);
+        let stderr = String::from_utf8_lossy(&r.stderr);
+        assert_eq!(r.status.code(), Some(1), "{name}: stderr {stderr}");
+        assert!(stderr.contains(wanted), "{name}: stderr should say '{wanted}': {stderr}");
+        assert!(!out.exists(), "{name}: no output on error");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn out_equal_to_input_is_refused() {
+    let dir = scratch("same");
+    let (b, f, d) = (2, 2, 4);
+    let input = dir.join("in.safetensors");
+    write_f32(
+        &input,
+        &[("visual", &[b, f, d], &values(b * f * d, 11)), ("text", &[b, d], &values(b * d, 12))],
+        &[],
+    )
+    .unwrap();
+    let before = std::fs::read(&input).unwrap();
+    let other_spelling = dir.join(".").join("in.safetensors");
+    for out in [input.clone(), other_spelling] {
+        let r = run_file(&input, "t", &out, &[]);
+        let stderr = String::from_utf8_lossy(&r.stderr);
+        assert_eq!(r.status.code(), Some(1), "{}: stderr {stderr}", out.display());
+        assert!(stderr.contains("refusing to overwrite an input"), "{stderr}");
+        assert_eq!(std::fs::read(&input).unwrap(), before, "the input is untouched");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn unknown_variant_lists_the_accepted_names() {
+    let r = run(&["--input", "x.safetensors", "--variant", "foo", "--out", "y.safetensors"]);
+    let stderr = String::from_utf8_lossy(&r.stderr);
+    assert_ne!(r.status.code(), Some(0));
+    assert!(stderr.contains("expected one of decisionnce-t, t, decisionnce-p, p, clip"), "{stderr}");
+}

@@ -20,6 +20,16 @@
 //! - **Clip** (the single-frame baseline): `u_i = s n(v_i,F-1)`, image-text InfoNCE on the goal
 //!   (last) frame; the other frames get zero gradient. Any F >= 1.
 //!
+//! Normalisation follows the official code exactly: frames (P, Clip) and texts are divided by
+//! their plain norm, `x / x.norm()` (CLIP's `encode_*` users do the same; not `F.normalize`'s
+//! `x / max(|x|, eps)`), and T's transitions by `norm + 1e-6`. So an all-zero text row or an
+//! all-zero frame of P or Clip has no direction and makes the loss NaN, as it does in PyTorch,
+//! while a zero transition (two identical frames) contributes 0. The norms are computed
+//! scale-safely (see [`Combine`]), so inputs scaled by 1e30 or 1e-30 give the float64 answer.
+//! [`Objective::check_values`] finds such rows and non-finite values on the host, before any
+//! device work, naming the rows; training does not call it (it would read the embeddings back
+//! every step) and relies on its check of the loss instead.
+//!
 //! Everything runs on the device (normalise-and-combine kernel, the engine's matmul, the fused
 //! cross-entropy) and is recorded on the tape, so `loss.backward()` gives the gradients with
 //! respect to both embeddings.
@@ -47,16 +57,26 @@ pub enum Variant {
 }
 
 impl Variant {
-    /// `p`, `t` or `clip` (case-insensitive; `decisionnce-p` and `decisionnce-t` also work).
+    /// Every name [`Variant::parse`] accepts (case-insensitive), with its variant.
+    pub const NAMES: [(&'static str, Variant); 5] = [
+        ("decisionnce-t", Variant::T),
+        ("t", Variant::T),
+        ("decisionnce-p", Variant::P),
+        ("p", Variant::P),
+        ("clip", Variant::Clip),
+    ];
+
+    /// One of [`Variant::NAMES`], case-insensitive; anything else is an error listing them.
     pub fn parse(s: &str) -> Result<Self> {
-        match s.trim().to_ascii_lowercase().as_str() {
-            "p" | "decisionnce-p" => Ok(Self::P),
-            "t" | "decisionnce-t" => Ok(Self::T),
-            "clip" => Ok(Self::Clip),
-            other => {
-                Err(Error::invalid("variant", format!("unknown variant '{other}': expected p, t or clip")))
-            }
+        let key = s.trim().to_ascii_lowercase();
+        if let Some(&(_, v)) = Self::NAMES.iter().find(|(name, _)| *name == key) {
+            return Ok(v);
         }
+        let names: Vec<&str> = Self::NAMES.iter().map(|(name, _)| *name).collect();
+        Err(Error::invalid(
+            "variant",
+            format!("unknown variant '{}': expected one of {}", s.trim(), names.join(", ")),
+        ))
     }
     pub fn name(self) -> &'static str {
         match self {
@@ -191,6 +211,82 @@ impl Objective {
         Ok((b, f, d))
     }
 
+    /// Checks embedding values on the host before they reach the device: every value finite, and
+    /// no row the objective must divide by its plain norm all zero (every text row; every frame
+    /// of P, the goal frame of Clip; T's transitions carry an eps and may be zero). `visual` is
+    /// [b, f, d] and `text` [b, d] as [`Objective::check_shapes`] accepts them. The error names
+    /// the rows (the first few, and how many more).
+    pub fn check_values(&self, visual: &[f32], text: &[f32], b: usize, f: usize, d: usize) -> Result<()> {
+        let op = "objective";
+        if visual.len() != b * f * d || text.len() != b * d {
+            return Err(Error::shape(
+                op,
+                format!(
+                    "{} visual and {} text values for B = {b}, F = {f}, D = {d}",
+                    visual.len(),
+                    text.len()
+                ),
+            ));
+        }
+        let c = self.combine();
+        let mut problems = Vec::new();
+        for s in 0..b {
+            for k in 0..f {
+                let row = &visual[(s * f + k) * d..(s * f + k + 1) * d];
+                let divided = !c.transitions && k < c.vectors(f) && c.used(k) && c.eps == 0.0;
+                check_row(&mut problems, &frame_row("visual", s, f, k), row, divided);
+            }
+        }
+        for s in 0..b {
+            check_row(&mut problems, &format!("text row {s}"), &text[s * d..(s + 1) * d], true);
+        }
+        if problems.is_empty() {
+            return Ok(());
+        }
+        Err(Error::invalid(op, format!("{}{}", list_rows(&problems), ZERO_ROW_NOTE)))
+    }
+
+    /// Checks what the objective computed (read back): a finite loss, and finite rows of the
+    /// reward [b, b] and of the gradients [b, f, d] and [b, d]. The error names the rows.
+    pub fn check_result(
+        &self,
+        loss: f32,
+        reward: &[f32],
+        grad_visual: &[f32],
+        grad_text: &[f32],
+        (b, f, d): (usize, usize, usize),
+    ) -> Result<()> {
+        let mut problems = Vec::new();
+        if !loss.is_finite() {
+            problems.push(format!("the loss is {}", value_name(loss)));
+        }
+        for s in 0..b.min(reward.len() / b.max(1)) {
+            check_row(
+                &mut problems,
+                &format!("reward row {s} (segment {s})"),
+                &reward[s * b..(s + 1) * b],
+                false,
+            );
+        }
+        for s in 0..b {
+            for k in 0..f {
+                if let Some(row) = grad_visual.get((s * f + k) * d..(s * f + k + 1) * d) {
+                    check_row(&mut problems, &frame_row("grad_visual", s, f, k), row, false);
+                }
+            }
+            if let Some(row) = grad_text.get(s * d..(s + 1) * d) {
+                check_row(&mut problems, &format!("grad_text row {s}"), row, false);
+            }
+        }
+        if problems.is_empty() {
+            return Ok(());
+        }
+        Err(Error::invalid(
+            "objective",
+            format!("the {} result is not finite: {}", self.variant, list_rows(&problems)),
+        ))
+    }
+
     /// The per-segment vectors u [B, D] (logit scale included).
     pub fn segment_vectors(&self, visual: &Tensor) -> Result<Tensor> {
         self.validate()?;
@@ -211,6 +307,38 @@ impl Objective {
         let loss = symmetric_cross_entropy(&reward)?;
         Ok(ObjectiveOutput { loss, reward })
     }
+}
+
+/// Explains an all-zero row after [`Objective::check_values`]'s list.
+const ZERO_ROW_NOTE: &str = " (rows are divided by their norm, x / |x|, as in the official code, so they must be finite and not all zero)";
+
+/// `visual row 3 (segment 1, frame 1)`: row s f + k of a [B, F, D] tensor.
+fn frame_row(tensor: &str, s: usize, f: usize, k: usize) -> String {
+    format!("{tensor} row {} (segment {s}, frame {k})", s * f + k)
+}
+
+fn value_name(x: f32) -> String {
+    if x.is_nan() { "NaN".into() } else { x.to_string() }
+}
+
+/// Adds to `problems` what is wrong with `row`: a non-finite value, or (when it must be
+/// normalised) all zeros.
+fn check_row(problems: &mut Vec<String>, name: &str, row: &[f32], must_normalise: bool) {
+    if let Some(&x) = row.iter().find(|x| !x.is_finite()) {
+        problems.push(format!("{name} holds {}", value_name(x)));
+    } else if must_normalise && row.iter().all(|&x| x == 0.0) {
+        problems.push(format!("{name} is all zero"));
+    }
+}
+
+/// The first few of `problems` joined, and how many more there are.
+fn list_rows(problems: &[String]) -> String {
+    const SHOWN: usize = 5;
+    let mut s = problems.iter().take(SHOWN).cloned().collect::<Vec<_>>().join("; ");
+    if problems.len() > SHOWN {
+        s.push_str(&format!("; and {} more", problems.len() - SHOWN));
+    }
+    s
 }
 
 /// The objective on the CPU in f64, with its gradients (for tests and `decisionnce loss

@@ -44,6 +44,12 @@ const WG_ELEMENTS: u32 = 256;
 /// differences x_{k+1} - x_k when `transitions`), the result is
 /// `sum_k w_k v_k / (|v_k| + eps)` with `w_k = -scale` for `k < neg_end`, `+scale` for
 /// `k >= pos_begin`, and the vectors in between left out.
+///
+/// The norms are scale-safe (each vector is divided by its largest |component| before it is
+/// squared), so embeddings scaled by 1e30 or 1e-30 give the same directions as unscaled ones in
+/// f32. A zero vector contributes 0 when `eps > 0`; with `eps = 0` it has no direction and gives
+/// NaN, as the plain division `x / x.norm()` of the official DecisionNCE and CLIP code does (see
+/// [`crate::decisionnce::Objective::check_values`] for the check callers can run on the host).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Combine {
     pub transitions: bool,
@@ -137,6 +143,7 @@ impl Combine {
 
 const SCALAR_TYPE: &str = "alias V = f32;";
 const SCALAR_HSUM: &str = "fn hsum(v: V) -> f32 { return v; }";
+const SCALAR_HMAX: &str = "fn hmax(v: V) -> f32 { return v; }";
 
 /// The program whose combine kernels load and store vec4s (for widths that are a multiple of 4):
 /// a quarter of the loads, which is what the software adapter's per-lane loads are slow at.
@@ -144,10 +151,11 @@ fn vec4_source() -> &'static ShaderSource {
     static SOURCE: OnceLock<ShaderSource> = OnceLock::new();
     SOURCE.get_or_init(|| {
         let code = &shader("infonce").code;
-        debug_assert!(code.contains(SCALAR_TYPE) && code.contains(SCALAR_HSUM));
+        debug_assert!(code.contains(SCALAR_TYPE) && code.contains(SCALAR_HSUM) && code.contains(SCALAR_HMAX));
         let code = code
             .replace(SCALAR_TYPE, "alias V = vec4<f32>;")
-            .replace(SCALAR_HSUM, "fn hsum(v: V) -> f32 { return (v.x + v.y) + (v.z + v.w); }");
+            .replace(SCALAR_HSUM, "fn hsum(v: V) -> f32 { return (v.x + v.y) + (v.z + v.w); }")
+            .replace(SCALAR_HMAX, "fn hmax(v: V) -> f32 { return max(max(v.x, v.y), max(v.z, v.w)); }");
         ShaderSource::new("infonce[vec4]", code)
     })
 }
@@ -295,8 +303,14 @@ pub mod cpu {
         (0..dim).map(|d| if c.transitions { at(k + 1, d) - at(k, d) } else { at(k, d) }).collect()
     }
 
-    fn norm(v: &[f64]) -> f64 {
-        v.iter().map(|a| a * a).sum::<f64>().sqrt()
+    /// |v|, scale-safe as the kernels compute it: m |v / m| with m the largest |component|.
+    pub fn norm(v: &[f64]) -> f64 {
+        let m = v.iter().fold(0.0f64, |m, a| m.max(a.abs()));
+        if m == 0.0 || !m.is_finite() {
+            // A zero vector, or an infinite component: the plain sum says 0 or inf (NaN stays NaN).
+            return v.iter().map(|a| a * a).sum::<f64>().sqrt();
+        }
+        m * v.iter().map(|a| (a / m) * (a / m)).sum::<f64>().sqrt()
     }
 
     /// `normalize_combine` of x [rows, frames, dim]: [rows, dim].

@@ -363,7 +363,7 @@ fn bad_shapes_are_clear_errors() {
         (error_of(obj.with_frames(100).validate()), "at most 64"),
         (error_of(obj.with_logit_scale(0.0).validate()), "logit scale"),
         (error_of(obj.with_logit_scale(f32::NAN).validate()), "logit scale"),
-        (error_of(Variant::parse("q")), "expected p, t or clip"),
+        (error_of(Variant::parse("q")), "expected one of decisionnce-t, t, decisionnce-p, p, clip"),
         (error_of(symmetric_cross_entropy(&upload(&[0.0; 6], &[2, 3]))), "square"),
         (error_of(symmetric_cross_entropy(&upload(&[0.0; 4], &[4]))), "square"),
         (error_of(normalize_combine(&t, Combine::normalize(0.0))), "[segments, frames, dim]"),
@@ -387,4 +387,151 @@ fn bad_shapes_are_clear_errors() {
     }
     // Clip accepts a single frame: the goal.
     assert!(Objective::new(Variant::Clip).with_frames(1).validate().is_ok());
+}
+
+#[test]
+fn variant_names_are_exactly_the_accepted_ones() {
+    let message = error_of(Variant::parse("foo"));
+    let listed = message.split("expected one of ").nth(1).unwrap_or_else(|| panic!("{message}"));
+    let listed: Vec<&str> = listed.split(", ").collect();
+    let accepted: Vec<&str> = Variant::NAMES.iter().map(|(n, _)| *n).collect();
+    assert_eq!(listed, accepted, "{message}");
+    for (name, variant) in Variant::NAMES {
+        assert_eq!(Variant::parse(name).unwrap(), variant, "{name}");
+        assert_eq!(Variant::parse(&name.to_uppercase()).unwrap(), variant, "{name}");
+    }
+    for name in ["decisionnce-t", "decisionnce-p", "t", "p", "clip"] {
+        assert!(accepted.contains(&name), "{name} is accepted by the train and loss commands");
+    }
+}
+
+/// Inputs scaled by 1e30 overflow a plain f32 sum of squares and by 1e-30 underflow it; the
+/// scale-safe norms give the float64 reference's answer for both (for P and Clip that is the
+/// unscaled loss; for T at 1e-30 the official 1e-6 on each transition norm dominates).
+#[test]
+fn scaled_inputs_give_the_float64_answer() {
+    let b = 8;
+    for d in [5, 8] {
+        for (variant, frames) in
+            [(Variant::P, 2), (Variant::P, 4), (Variant::T, 2), (Variant::T, 3), (Variant::Clip, 2)]
+        {
+            let obj = Objective::new(variant).with_frames(frames).with_logit_scale(20.0);
+            let visual = random(41 + d as u64, b * frames * d, -1.0, 1.0);
+            let text = random(42 + d as u64, b * d, -1.0, 1.0);
+            for scale in [1e30f32, 1e-30, 3e38 / 2.0, 1e-37] {
+                let what = format!("{variant} F={frames} D={d} x{scale:e}");
+                let sv: Vec<f32> = visual.iter().map(|x| x * scale).collect();
+                let st: Vec<f32> = text.iter().map(|x| x * scale).collect();
+                let v = Tensor::parameter(&gpu(), &sv, &[b, frames, d]).unwrap();
+                let t = Tensor::parameter(&gpu(), &st, &[b, d]).unwrap();
+                let out = obj.forward(&v, &t).unwrap();
+                out.loss.backward().unwrap();
+                let want = objective_cpu::objective(&obj, &sv, &st, b, frames, d);
+                assert!(want.loss.is_finite(), "{what}: reference loss {}", want.loss);
+                assert_within(
+                    &format!("{what} loss"),
+                    &out.loss.to_vec().unwrap(),
+                    &[want.loss],
+                    1e-4 * want.loss.max(1.0),
+                );
+                assert_within(
+                    &format!("{what} reward"),
+                    &out.reward.to_vec().unwrap(),
+                    &want.reward,
+                    2e-4 * max_abs(&want.reward).max(1.0),
+                );
+                let gv = v.grad().unwrap().to_vec().unwrap();
+                assert_within(
+                    &format!("{what} grad visual"),
+                    &gv,
+                    &want.grad_visual,
+                    1e-4 * max_abs(&want.grad_visual),
+                );
+                let gt = t.grad().unwrap().to_vec().unwrap();
+                assert_within(
+                    &format!("{what} grad text"),
+                    &gt,
+                    &want.grad_text,
+                    1e-4 * max_abs(&want.grad_text),
+                );
+                if variant != Variant::T {
+                    let unscaled = objective_cpu::objective(&obj, &visual, &text, b, frames, d).loss;
+                    assert!(
+                        (want.loss - unscaled).abs() < 1e-6 * unscaled,
+                        "{what}: {} vs {unscaled}",
+                        want.loss
+                    );
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn non_finite_and_zero_rows_are_named() {
+    let (b, f, d) = (3, 2, 4);
+    let visual = random(51, b * f * d, -1.0, 1.0);
+    let text = random(52, b * d, -1.0, 1.0);
+    let p = Objective::new(Variant::P);
+    let t = Objective::new(Variant::T);
+    let clip = Objective::new(Variant::Clip);
+    assert!(p.check_values(&visual, &text, b, f, d).is_ok());
+    let with = |values: &[f32], at: usize, len: usize, x: f32| {
+        let mut v = values.to_vec();
+        v[at..at + len].iter_mut().for_each(|e| *e = x);
+        v
+    };
+    let cases = [
+        (
+            p,
+            with(&visual, 3 * d + 2, 1, f32::NAN),
+            text.clone(),
+            "visual row 3 (segment 1, frame 1) holds NaN",
+        ),
+        (t, with(&visual, 0, 1, f32::INFINITY), text.clone(), "visual row 0 (segment 0, frame 0) holds inf"),
+        (t, visual.clone(), with(&text, 2 * d + 1, 1, f32::NEG_INFINITY), "text row 2 holds -inf"),
+        (t, visual.clone(), with(&text, 2 * d, d, 0.0), "text row 2 is all zero"),
+        (p, with(&visual, 4 * d, d, 0.0), text.clone(), "visual row 4 (segment 2, frame 0) is all zero"),
+        (clip, with(&visual, 5 * d, d, 0.0), text.clone(), "visual row 5 (segment 2, frame 1) is all zero"),
+    ];
+    for (obj, v, tx, wanted) in cases {
+        let message = error_of(obj.check_values(&v, &tx, b, f, d));
+        assert!(message.contains(wanted), "{}: '{message}' should say '{wanted}'", obj.variant);
+    }
+    // Zero frames that are never divided by their plain norm are fine: T's transitions carry an
+    // eps, and Clip reads only the goal frame.
+    assert!(t.check_values(&with(&visual, 0, 2 * d, 0.0), &text, b, f, d).is_ok());
+    assert!(clip.check_values(&with(&visual, 0, d, 0.0), &text, b, f, d).is_ok());
+    // Many problems: the first few and a count.
+    let message = error_of(p.check_values(&vec![f32::NAN; b * f * d], &text, b, f, d));
+    assert!(message.contains("and 1 more"), "{message}");
+    // The result check names rows too.
+    let reward = with(&[0.0; 9], 4, 1, f32::NAN);
+    let message = error_of(p.check_result(f32::NAN, &reward, &visual, &text, (b, f, d)));
+    assert!(
+        message.contains("the loss is NaN") && message.contains("reward row 1 (segment 1) holds NaN"),
+        "{message}"
+    );
+    assert!(p.check_result(1.0, &[0.0; 9], &visual, &text, (b, f, d)).is_ok());
+}
+
+/// The official semantics on the device: an all-zero text row has no direction and makes the
+/// loss NaN (what `check_values` refuses up front); a zero transition in T contributes 0.
+#[test]
+fn zero_rows_on_the_device_follow_the_official_division() {
+    let (b, f, d) = (3, 2, 8);
+    let visual = random(53, b * f * d, -1.0, 1.0);
+    let mut text = random(54, b * d, -1.0, 1.0);
+    let _ng = no_grad();
+    let obj = Objective::new(Variant::T);
+    let mut still = visual.clone();
+    still.copy_within(0..d, d);
+    let loss =
+        obj.forward(&upload(&still, &[b, f, d]), &upload(&text, &[b, d])).unwrap().loss.item().unwrap();
+    let want = objective_cpu::objective(&obj, &still, &text, b, f, d).loss;
+    assert!((loss as f64 - want).abs() < 1e-4 * want, "{loss} vs {want}");
+    text[d..2 * d].iter_mut().for_each(|x| *x = 0.0);
+    let loss =
+        obj.forward(&upload(&visual, &[b, f, d]), &upload(&text, &[b, d])).unwrap().loss.item().unwrap();
+    assert!(loss.is_nan(), "{loss}");
 }

@@ -3,7 +3,7 @@
 use clap::Args;
 use decisionnce::decisionnce::objective::cpu;
 use decisionnce::decisionnce::{DEFAULT_LOGIT_SCALE, Objective, Variant};
-use decisionnce::io::{TensorFile, write_f32};
+use decisionnce::io::{TensorFile, refuse_overwrite_input, write_f32};
 use decisionnce::{AdapterChoice, Error, Result, Tensor};
 use std::path::PathBuf;
 
@@ -12,7 +12,8 @@ pub struct LossArgs {
     /// safetensors file with `visual` [B, F, D] (frames in time order) and `text` [B, D], both F32.
     #[arg(long)]
     input: PathBuf,
-    /// p (potential), t (transition direction) or clip (goal frame only).
+    /// decisionnce-p or p (potential), decisionnce-t or t (transition direction), or clip (goal
+    /// frame only).
     #[arg(long, value_parser = Variant::parse)]
     variant: Variant,
     /// Multiplies the cosine similarities (1 / temperature).
@@ -36,6 +37,7 @@ type Values = (Vec<f32>, Vec<usize>);
 
 /// Rank and shape of the two inputs, checked before any device work.
 fn read_inputs(args: &LossArgs) -> Result<(Objective, Values, Values)> {
+    refuse_overwrite_input(&args.out, &[&args.input], "loss")?;
     let file = TensorFile::open(&args.input)?;
     let visual = file.f32("visual")?;
     let text = file.f32("text")?;
@@ -48,6 +50,8 @@ fn read_inputs(args: &LossArgs) -> Result<(Objective, Values, Values)> {
     }
     let obj = Objective::new(args.variant).with_frames(visual.1[1]).with_logit_scale(args.logit_scale);
     obj.check_shapes(&visual.1, &text.1).map_err(|e| invalid(format!("{path}: {e}")))?;
+    let (b, f, d) = (visual.1[0], visual.1[1], visual.1[2]);
+    obj.check_values(&visual.0, &text.0, b, f, d).map_err(|e| invalid(format!("{path}: {e}")))?;
     Ok((obj, visual, text))
 }
 
@@ -82,6 +86,8 @@ pub fn run(choice: AdapterChoice, args: LossArgs) -> Result<()> {
     let reward = out.reward.to_vec()?;
     let grad_visual = v.grad().ok_or_else(missing)?.to_vec()?;
     let grad_text = t.grad().ok_or_else(missing)?.to_vec()?;
+    obj.check_result(loss[0], &reward, &grad_visual, &grad_text, (b, f, d))
+        .map_err(|e| invalid(format!("{}: {e}; nothing was written", args.input.display())))?;
     let (scale, variant) = (obj.logit_scale.to_string(), obj.variant.to_string());
     write_f32(
         &args.out,

@@ -386,3 +386,61 @@ fn command_line() {
     assert_eq!(out.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&out.stderr).contains("not a CLIP ModifiedResNet state dict"));
 }
+
+/// A scratch folder of this test's own, removed at the end.
+fn scratch(test: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("decisionnce-clip-io-{}-{test}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// A small noisy image encoded as `format`.
+fn encoded(format: image::ImageFormat, w: u32, h: u32) -> Vec<u8> {
+    let img = image::RgbImage::from_fn(w, h, |x, y| {
+        image::Rgb([(x * 7 + y * 13) as u8, (x * y) as u8, (x ^ y) as u8])
+    });
+    let mut out = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut out, format).unwrap();
+    out.into_inner()
+}
+
+#[test]
+fn truncated_images_are_errors_naming_the_file() {
+    use image::ImageFormat::{Jpeg, Png};
+    let dir = scratch("truncated");
+    for (format, ext, wanted) in [(Jpeg, "jpg", "truncated JPEG"), (Png, "png", "truncated PNG")] {
+        let bytes = encoded(format, 40, 30);
+        let whole = dir.join(format!("whole.{ext}"));
+        std::fs::write(&whole, &bytes).unwrap();
+        assert_eq!(preprocess_file(&whole, 16).unwrap().len(), 3 * 16 * 16);
+        // Padding after the end marker is allowed.
+        let padded = dir.join(format!("padded.{ext}"));
+        std::fs::write(&padded, [&bytes[..], b"\0\0\n"].concat()).unwrap();
+        assert!(preprocess_file(&padded, 16).is_ok(), "{ext} with trailing padding");
+        for cut in [bytes.len() / 2, bytes.len() - 1, bytes.len() - 12] {
+            let path = dir.join(format!("cut-{cut}.{ext}"));
+            std::fs::write(&path, &bytes[..cut]).unwrap();
+            let e = err_text(preprocess_file(&path, 16));
+            assert!(e.contains(&path.display().to_string()) && e.contains(wanted), "{ext} cut at {cut}: {e}");
+            // The data pipeline reads it the same way.
+            assert!(decisionnce::data::frames::decode_file(&path).is_err(), "{ext} cut at {cut}");
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn an_image_too_large_to_decode_says_its_size_and_the_limit() {
+    // A real JPEG whose frame header claims 60000 x 50000 pixels (9 GB decoded).
+    let mut bytes = encoded(image::ImageFormat::Jpeg, 16, 16);
+    let sof = bytes.windows(2).position(|w| w[0] == 0xFF && (w[1] == 0xC0 || w[1] == 0xC2)).unwrap();
+    bytes[sof + 5..sof + 7].copy_from_slice(&50000u16.to_be_bytes());
+    bytes[sof + 7..sof + 9].copy_from_slice(&60000u16.to_be_bytes());
+    let dir = scratch("huge");
+    let path = dir.join("huge.jpg");
+    std::fs::write(&path, &bytes).unwrap();
+    let e = err_text(preprocess_file(&path, 16));
+    assert!(e.contains("huge.jpg") && e.contains("60000x50000 pixels") && e.contains("512 MiB"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

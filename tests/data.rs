@@ -917,3 +917,32 @@ fn loader_reports_an_instruction_that_nothing_can_replace() {
     // The loader goes on after an error.
     assert!(l.next_batch().is_err());
 }
+
+#[test]
+fn truncated_png_frames_are_unreadable_like_jpeg_ones() {
+    use decisionnce::data::frames::{decode_bytes, decode_file};
+    let tmp = TempDir::new("truncated-png");
+    let img = RgbImage::from_fn(24, 20, |x, y| image::Rgb([(x * 9) as u8, (y * 11) as u8, (x + y) as u8]));
+    let mut png = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut png, image::ImageFormat::Png).unwrap();
+    let png = png.into_inner();
+    assert_eq!(decode_bytes(&png).unwrap(), img);
+    // Cut inside the image data, and just before the IEND chunk (all pixels there, no end).
+    for cut in [png.len() / 2, png.len() - 12] {
+        assert!(decode_bytes(&png[..cut]).is_err(), "PNG cut at {cut} of {}", png.len());
+        let path = tmp.path().join(format!("cut-{cut}.png"));
+        std::fs::write(&path, &png[..cut]).unwrap();
+        let e = format!("{:?}", decode_file(&path).unwrap_err());
+        assert!(e.contains("truncated PNG") && e.contains(&format!("cut-{cut}.png")), "{e}");
+    }
+    // The frame check, with and without decoding.
+    use decisionnce::data::{EpicFrames, FrameStatus};
+    let frames = EpicFrames::new(tmp.path());
+    std::fs::create_dir_all(tmp.path().join("v")).unwrap();
+    std::fs::write(frame_path(tmp.path(), "v", 1), &png).unwrap();
+    std::fs::write(frame_path(tmp.path(), "v", 2), &png[..png.len() - 12]).unwrap();
+    for decode in [false, true] {
+        assert_eq!(frames.probe("v", 1, decode), FrameStatus::Found, "decode {decode}");
+        assert_eq!(frames.probe("v", 2, decode), FrameStatus::Unreadable, "decode {decode}");
+    }
+}

@@ -50,15 +50,10 @@ impl Pixels {
     }
 }
 
-/// Reads an image file (PNG or JPEG).
+/// Reads an image file (PNG or JPEG) by the one decoding rule of [`crate::io::image`] (which
+/// the data pipeline's frames follow too): a truncated file is an error naming it.
 pub fn load_image(path: impl AsRef<Path>) -> Result<DynamicImage> {
-    let path = path.as_ref();
-    let name = path.display().to_string();
-    let reader = image::ImageReader::open(path)
-        .map_err(|source| Error::Io { path: name.clone(), source })?
-        .with_guessed_format()
-        .map_err(|source| Error::Io { path: name.clone(), source })?;
-    reader.decode().map_err(|e| Error::invalid(OP, format!("{name}: cannot decode image: {e}")))
+    crate::io::image::read_image(path.as_ref())
 }
 
 /// Reads and preprocesses an image file: f32 [3, resolution, resolution].

@@ -1,6 +1,8 @@
 //! Frames on disk in the EPIC-KITCHENS layout: `<root>/<video_id>/frame_%010d.jpg`, numbered from 1.
 
 use super::{FrameError, FrameSource, FrameStatus};
+pub use crate::io::image::jpeg_complete;
+use crate::io::image::{decode_image, image_complete};
 use image::RgbImage;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -15,38 +17,24 @@ pub fn frame_file_name(frame: u32) -> String {
     format!("frame_{frame:010}.jpg")
 }
 
-/// Decodes an image file (JPEG or PNG, told by its content) to 8-bit RGB.
+/// Decodes an image file (JPEG or PNG, told by its content) to 8-bit RGB, by the one rule of
+/// [`crate::io::image`] (a truncated file is unreadable).
 pub fn decode_file(path: &Path) -> Result<RgbImage, FrameError> {
     let bytes = match std::fs::read(path) {
         Ok(b) => b,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Err(FrameError::Missing),
-        Err(e) => return Err(FrameError::Unreadable(e.to_string())),
+        Err(e) => return Err(FrameError::Unreadable(format!("{}: {e}", path.display()))),
     };
-    decode_bytes(&bytes)
+    to_rgb(decode_image(&bytes, &path.display().to_string()))
 }
 
-/// Decodes image bytes (JPEG or PNG) to 8-bit RGB.
+/// Decodes image bytes (JPEG or PNG) to 8-bit RGB, as [`decode_file`] does.
 pub fn decode_bytes(bytes: &[u8]) -> Result<RgbImage, FrameError> {
-    let format = image::guess_format(bytes).map_err(|e| FrameError::Unreadable(e.to_string()))?;
-    // The decoder fills a cut-off scan with grey; PIL (the official loader) refuses it, and so do we.
-    if format == image::ImageFormat::Jpeg && !jpeg_complete(bytes) {
-        return Err(FrameError::Unreadable("truncated JPEG (no end-of-image marker)".into()));
-    }
-    let img = image::load_from_memory_with_format(bytes, format)
-        .map_err(|e| FrameError::Unreadable(e.to_string()))?;
-    if img.width() == 0 || img.height() == 0 {
-        return Err(FrameError::Unreadable("the image is empty".into()));
-    }
-    Ok(img.into_rgb8())
+    to_rgb(decode_image(bytes, "image bytes"))
 }
 
-/// Whether JPEG bytes end with the end-of-image marker (trailing padding allowed).
-pub fn jpeg_complete(bytes: &[u8]) -> bool {
-    let mut end = bytes.len();
-    while end > 0 && matches!(bytes[end - 1], 0 | b'\n' | b'\r' | b' ') {
-        end -= 1;
-    }
-    end >= 4 && bytes[end - 2] == 0xFF && bytes[end - 1] == 0xD9
+fn to_rgb(img: crate::Result<image::DynamicImage>) -> Result<RgbImage, FrameError> {
+    img.map(|i| i.into_rgb8()).map_err(|e| FrameError::Unreadable(e.to_string()))
 }
 
 /// The last bytes of a file, for the end-of-image check without reading it all.
@@ -96,7 +84,7 @@ impl FrameSource for EpicFrames {
                 Err(FrameError::Unreadable(_)) => FrameStatus::Unreadable,
             };
         }
-        // Without decoding: the file exists, has an image header and, for a JPEG, its end marker.
+        // Without decoding: the file exists, has an image header and its format's end marker.
         match std::fs::metadata(&path) {
             Err(_) => return FrameStatus::Missing,
             Ok(m) if m.len() == 0 || !m.is_file() => return FrameStatus::Unreadable,
@@ -105,12 +93,14 @@ impl FrameSource for EpicFrames {
         let Ok(reader) = image::ImageReader::open(&path).and_then(|r| r.with_guessed_format()) else {
             return FrameStatus::Unreadable;
         };
-        let jpeg = reader.format() == Some(image::ImageFormat::Jpeg);
+        let Some(format) = reader.format() else {
+            return FrameStatus::Unreadable;
+        };
         match reader.into_dimensions() {
             Ok((w, h)) if w > 0 && h > 0 => {}
             _ => return FrameStatus::Unreadable,
         }
-        if jpeg && !file_tail(&path, 64).map(|t| jpeg_complete(&t)).unwrap_or(false) {
+        if !file_tail(&path, 64).map(|t| image_complete(format, &t)).unwrap_or(false) {
             return FrameStatus::Unreadable;
         }
         FrameStatus::Found

@@ -1,6 +1,7 @@
 //! Files the engine reads and writes: tensors in the safetensors format (objective inputs and
-//! outputs, model checkpoints).
+//! outputs, model checkpoints) and images (`image`: the decoding rule every image reader uses).
 
+pub mod image;
 pub mod safetensors;
 
 pub use self::safetensors::{TensorFile, write_f32};

@@ -946,3 +946,29 @@ fn truncated_png_frames_are_unreadable_like_jpeg_ones() {
         assert_eq!(frames.probe("v", 2, decode), FrameStatus::Unreadable, "decode {decode}");
     }
 }
+
+#[test]
+fn invalid_utf8_and_tab_separated_annotations_are_named() {
+    let tmp = TempDir::new("csv-encoding");
+    let row =
+        "P01_01_0,P01,P01_01,00:00:01.00,00:00:01.00,00:00:02.00,1,10,open door,open,0,door,1,['door'],[1]";
+    // Invalid UTF-8 (a Latin-1 'é') on line 3.
+    let mut bytes = format!("{HEADER}\n{row}\n").into_bytes();
+    bytes.extend_from_slice(
+        b"P01_01_1,P01,P01_01,00:00:01.00,00:00:01.00,00:00:02.00,1,10,caf\xe9,open,0,door,1,['door'],[1]\n",
+    );
+    let path = tmp.path().join("latin1.csv");
+    std::fs::write(&path, &bytes).unwrap();
+    let e = read_annotations(&path).unwrap_err().to_string();
+    assert!(e.contains("latin1.csv line 3") && e.contains("UTF-8") && e.contains("0xe9"), "{e}");
+    // The same rows separated by tabs.
+    let tsv = format!("{}\n{}\n", HEADER.replace(',', "\t"), row.replace(',', "\t"));
+    let path = tmp.path().join("rows.tsv");
+    std::fs::write(&path, &tsv).unwrap();
+    let e = read_annotations(&path).unwrap_err().to_string();
+    assert!(e.contains("rows.tsv line 1") && e.contains("looks tab-separated"), "{e}");
+    assert!(!e.contains("quote inside"), "{e}");
+    // A comma-separated file with tabs inside a field is still CSV.
+    let text = format!("{HEADER}\n{}\n", row.replace("open door", "open\tdoor"));
+    assert_eq!(parse_annotations(&text, "x.csv").unwrap()[0].narration, "open\tdoor");
+}

@@ -4,7 +4,10 @@
 //! plain values in an arena; nothing in the file is ever called. The classes that matter to a state
 //! dict (`OrderedDict`, the storage types, `torch._utils._rebuild_tensor_v2` and its kin) are
 //! understood; any other class becomes an opaque object, which is an error only where a tensor or a
-//! dict is needed. Unknown opcodes, truncated input and malformed arguments are errors naming the
+//! dict is needed (checkpoints also pickle their training arguments, paths and NumPy scalars, which
+//! must not stop a load). Names that exist to run code (`os.system`, `subprocess.*`, `eval`, ...)
+//! are refused where the file refers to them, so such a file fails with a message saying so.
+//! Unknown opcodes, truncated input and malformed arguments are errors naming the
 //! opcode, its byte offset and the file.
 //!
 //! Values live in one arena and refer to each other by index, so shared and mutated objects (the
@@ -122,6 +125,78 @@ pub enum Global {
     Other(String),
 }
 
+impl Global {
+    /// The Python name it stands for (`torch._utils._rebuild_tensor_v2`, `os.path.join`).
+    pub fn python_name(&self) -> String {
+        match self {
+            Global::Dict => "collections.OrderedDict".into(),
+            Global::RebuildTensor => "torch._utils._rebuild_tensor_v2".into(),
+            Global::RebuildTensorV3 => "torch._utils._rebuild_tensor_v3".into(),
+            Global::RebuildParameter => "torch._utils._rebuild_parameter".into(),
+            Global::RebuildFromType => "torch._tensor._rebuild_from_type_v2".into(),
+            Global::StorageType(d) => format!("the torch storage type of {}", d.torch_name()),
+            Global::UntypedStorage => "torch.UntypedStorage".into(),
+            Global::Dtype(d) => format!("torch.{}", d.torch_name()),
+            Global::Other(name) => name.clone(),
+        }
+    }
+}
+
+/// Modules whose names exist to run code, spawn processes or reach the network: a checkpoint has
+/// no reason to refer to them.
+const REFUSED_MODULES: &[&str] = &[
+    "os",
+    "posix",
+    "nt",
+    "subprocess",
+    "sys",
+    "shutil",
+    "socket",
+    "importlib",
+    "runpy",
+    "pty",
+    "code",
+    "codeop",
+    "ctypes",
+    "marshal",
+    "pickle",
+    "_pickle",
+    "webbrowser",
+    "commands",
+    "multiprocessing",
+    "signal",
+    "pdb",
+    "timeit",
+];
+/// Builtins that run code or reach into objects.
+const REFUSED_BUILTINS: &[&str] = &[
+    "eval",
+    "exec",
+    "compile",
+    "open",
+    "__import__",
+    "getattr",
+    "setattr",
+    "delattr",
+    "input",
+    "breakpoint",
+    "globals",
+    "locals",
+    "vars",
+];
+
+/// "1 item", "3 items".
+fn items(n: usize) -> String {
+    if n == 1 { "1 item".into() } else { format!("{n} items") }
+}
+
+/// Whether a file may not refer to `module.name`.
+fn refused_global(module: &str, name: &str) -> bool {
+    let top = module.split('.').next().unwrap_or(module);
+    REFUSED_MODULES.contains(&top)
+        || (matches!(module, "builtins" | "__builtin__") && REFUSED_BUILTINS.contains(&name))
+}
+
 /// A tensor as the pickle describes it: a view into a storage.
 #[derive(Clone, Debug, PartialEq)]
 pub struct TensorRef {
@@ -194,7 +269,7 @@ impl Pickle {
             Obj::Tuple(_) => "tuple".into(),
             Obj::List(_) => "list".into(),
             Obj::Dict(_) => "dict".into(),
-            Obj::Global(g) => format!("global {g:?}"),
+            Obj::Global(g) => format!("global {}", g.python_name()),
             Obj::Storage { .. } => "storage".into(),
             Obj::Tensor(_) => "tensor".into(),
             Obj::Opaque { class, .. } => format!("object of class {class}"),
@@ -445,12 +520,37 @@ impl<'a> Machine<'a> {
         }
     }
 
+    /// A value as an error message names it: "a tuple", "the integer 3", "global os.path.join".
     fn describe(&self, id: Id) -> String {
         match &self.objs[id] {
-            Obj::Global(Global::Other(n)) => n.clone(),
-            Obj::Opaque { class, .. } => format!("object of class {class}"),
-            o => format!("{o:?}").chars().take(60).collect(),
+            Obj::None => "None".into(),
+            Obj::Bool(b) => format!("the bool {}", if *b { "True" } else { "False" }),
+            Obj::Int(v) => format!("the integer {v}"),
+            Obj::Float(v) => format!("the float {v}"),
+            Obj::Str(s) => {
+                let short: String = s.chars().take(40).collect();
+                format!("the string '{short}'{}", if short.len() < s.len() { "..." } else { "" })
+            }
+            Obj::Bytes(b) => format!("{} bytes", b.len()),
+            Obj::Tuple(v) => format!("a tuple of {}", items(v.len())),
+            Obj::List(v) => format!("a list of {}", items(v.len())),
+            Obj::Dict(v) => format!("a dict of {}", items(v.len())),
+            Obj::Global(g) => format!("global {}", g.python_name()),
+            Obj::Storage { .. } => "a storage".into(),
+            Obj::Tensor(_) => "a tensor".into(),
+            Obj::Opaque { class, .. } => format!("an object of class {class}"),
         }
+    }
+
+    /// The global `module.name`, or an error if it is one that exists to run code.
+    fn global(&self, module: &str, name: &str) -> Result<Obj> {
+        if refused_global(module, name) {
+            return Err(self.err(format!(
+                "refusing to load global {module}.{name}: it can run code, and a checkpoint needs only \
+                 PyTorch's tensor-rebuild functions, storages and plain data"
+            )));
+        }
+        Ok(Obj::Global(resolve_global(module, name)))
     }
 
     fn int_of(&self, id: Id) -> Result<i64> {
@@ -694,13 +794,15 @@ impl<'a> Machine<'a> {
                 b'c' => {
                     let module = self.line()?;
                     let name = self.line()?;
-                    self.push_obj(Obj::Global(resolve_global(module, name)));
+                    let g = self.global(module, name)?;
+                    self.push_obj(g);
                 }
                 0x93 => {
                     let name = self.pop()?;
                     let module = self.pop()?;
                     let (module, name) = (self.str_of(module)?, self.str_of(name)?);
-                    self.push_obj(Obj::Global(resolve_global(&module, &name)));
+                    let g = self.global(&module, &name)?;
+                    self.push_obj(g);
                 }
                 b'R' => {
                     let args = self.pop()?;
@@ -861,7 +963,7 @@ impl<'a> Machine<'a> {
                 self.reduce_at(a[0], a[2], depth + 1)
             }
             Global::StorageType(_) | Global::UntypedStorage | Global::Dtype(_) => {
-                Err(self.err(format!("cannot call {g:?}")))
+                Err(self.err(format!("cannot call {}: it is not a function", g.python_name())))
             }
             Global::Other(class) => Ok(Obj::Opaque { class, state: None }),
         }
@@ -895,6 +997,37 @@ mod tests {
         assert!(matches!(r.get(l[2]), Obj::Float(v) if *v == 2.5));
         let Obj::Tuple(t) = r.get(d[2].1) else { panic!() };
         assert_eq!(t.len(), 2);
+    }
+
+    fn message(p: &[u8]) -> String {
+        match unpickle(p, "test.pkl") {
+            Ok(_) => panic!("expected an error"),
+            Err(e) => e.to_string(),
+        }
+    }
+
+    #[test]
+    fn messages_name_values_as_python_does() {
+        // GLOBAL and STACK_GLOBAL of a name that runs code.
+        for p in [&b"cos\nsystem\n."[..], b"\x80\x04\x8c\x02os\x94\x8c\x06system\x94\x93."] {
+            let e = message(p);
+            assert!(e.contains("refusing to load global os.system:") && e.contains("tensor-rebuild"), "{e}");
+        }
+        let e = message(b"c__builtin__\neval\n.");
+        assert!(e.contains("refusing to load global __builtin__.eval"), "{e}");
+        // (3,)(): calling a tuple.
+        let e = message(b"\x80\x02K\x03\x85)R.");
+        assert!(e.contains("cannot call a tuple of 1 item"), "{e}");
+        let e = message(b"\x80\x02ctorch\nFloatStorage\n)R.");
+        assert!(e.contains("cannot call the torch storage type of float32: it is not a function"), "{e}");
+        let e = message(b"\x80\x02ctorch._utils\n_rebuild_tensor_v2\n(X\x01\x00\x00\x00aK\x00))tR.");
+        assert!(e.contains("tensor storage is the string 'a'"), "{e}");
+        assert!(!e.contains("Str(") && !e.contains("Tuple("), "{e}");
+        // Data classes a checkpoint pickles (training arguments, paths) still load, as globals.
+        let r = unpickle(b"\x80\x02cargparse\nNamespace\n.", "args").unwrap();
+        assert_eq!(r.type_name(r.root), "global argparse.Namespace");
+        let r = unpickle(b"\x80\x02ccollections\nOrderedDict\n.", "od").unwrap();
+        assert_eq!(r.type_name(r.root), "global collections.OrderedDict");
     }
 
     #[test]

@@ -179,8 +179,45 @@ fn parse_frame(file: &str, line: usize, column: &str, value: &str) -> Result<u32
     Ok(n)
 }
 
+/// The first non-blank line and its 1-based number, if it separates fields with tabs and has no
+/// comma: a TSV file, which would otherwise fail later with a less helpful message.
+fn tab_separated(text: &str) -> Option<usize> {
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
+    let (n, first) = text.lines().enumerate().find(|(_, l)| !l.trim().is_empty())?;
+    (first.contains('\t') && !first.contains(',')).then_some(n + 1)
+}
+
+/// Parses annotation CSV bytes: [`parse_annotations`] after checking they are UTF-8 (an error
+/// names the line and byte of the first invalid sequence).
+pub fn parse_annotation_bytes(bytes: &[u8], file: &str) -> Result<Vec<Annotation>> {
+    match std::str::from_utf8(bytes) {
+        Ok(text) => parse_annotations(text, file),
+        Err(e) => {
+            let at = e.valid_up_to();
+            let line = bytes[..at].iter().filter(|&&b| b == b'\n').count() + 1;
+            let line_start = bytes[..at].iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1);
+            Err(row_error(
+                file,
+                line,
+                format!(
+                    "byte {} of the line (0x{:02x}) is not valid UTF-8; annotation files must be UTF-8 text",
+                    at - line_start + 1,
+                    bytes[at]
+                ),
+            ))
+        }
+    }
+}
+
 /// Parses annotation CSV text. `file` names the source in errors.
 pub fn parse_annotations(text: &str, file: &str) -> Result<Vec<Annotation>> {
+    if let Some(line) = tab_separated(text) {
+        return Err(row_error(
+            file,
+            line,
+            "this file looks tab-separated; annotations must be comma-separated CSV",
+        ));
+    }
     let records = split_records(text, file)?;
     let mut rows = records.into_iter().peekable();
     // Column index of each EPIC column, or None when the file does not have it.
@@ -265,9 +302,9 @@ pub fn parse_annotations(text: &str, file: &str) -> Result<Vec<Annotation>> {
 
 /// Reads and parses an annotation CSV file.
 pub fn read_annotations(path: &Path) -> Result<Vec<Annotation>> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|source| Error::Io { path: path.display().to_string(), source })?;
-    parse_annotations(&text, &path.display().to_string())
+    let bytes =
+        std::fs::read(path).map_err(|source| Error::Io { path: path.display().to_string(), source })?;
+    parse_annotation_bytes(&bytes, &path.display().to_string())
 }
 
 /// Quotes a field when it holds a comma, a quote or a line break.

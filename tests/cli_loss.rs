@@ -205,7 +205,9 @@ fn out_equal_to_input_is_refused() {
     .unwrap();
     let before = std::fs::read(&input).unwrap();
     let other_spelling = dir.join(".").join("in.safetensors");
-    for out in [input.clone(), other_spelling] {
+    let link = dir.join("link.safetensors");
+    std::fs::hard_link(&input, &link).unwrap();
+    for out in [input.clone(), other_spelling, link] {
         let r = run_file(&input, "t", &out, &[]);
         let stderr = String::from_utf8_lossy(&r.stderr);
         assert_eq!(r.status.code(), Some(1), "{}: stderr {stderr}", out.display());

@@ -12,7 +12,8 @@
 // squared, |v| = m |v / m|, so values near 1e30 do not overflow and values near 1e-30 do not
 // underflow in f32, and the coefficients are arranged so that no intermediate is |v|^2 or |v|^3.
 // A zero vector (m = 0) contributes 0 when eps > 0; with eps == 0 it has no direction and gives
-// NaN, as the plain division x / |x| of the official code does.
+// NaN, as the plain division x / |x| of the official code does. Both are chosen explicitly rather
+// than left to 0 / 0, whose result WGSL leaves to the implementation.
 // x, g and out hold V values: f32, or vec4<f32> in the variant the launcher generates when dim
 // is a multiple of 4 (then `dim` counts vec4s), so each load brings four floats.
 //
@@ -32,7 +33,7 @@ struct Params {
     row: u32,         // threads per grid row (one-thread-per-element entries)
     eps: f32,         // added to each norm
     scale: f32,
-    _pad: u32,
+    nan_bits: u32,    // the bits of a quiet NaN (a runtime value, so no compiler folds it away)
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -138,7 +139,8 @@ fn combine_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocat
         let nh = sqrt(reduce_sum(t, vec2<f32>(ss, 0.0)).x);
         if (t == 0u) {
             // w v / (|v| + eps) = w / (|v / m| + eps / m) * (v / m).
-            coef_a[k] = weight(k) / (nh + p.eps / m);
+            let nan = bitcast<f32>(p.nan_bits);
+            coef_a[k] = select(weight(k) / (nh + p.eps / m), select(0.0, nan, p.eps == 0.0), m == 0.0);
             coef_m[k] = div;
         }
     }
@@ -185,7 +187,8 @@ fn combine_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoca
             let nh = sqrt(r.x);
             let q = nh + p.eps / m;
             let w = weight(k);
-            coef_a[k] = select((w / q) / m, w / p.eps, m == 0.0);
+            let nan = bitcast<f32>(p.nan_bits);
+            coef_a[k] = select((w / q) / m, select(w / p.eps, nan, p.eps == 0.0), m == 0.0);
             coef_b[k] = select(0.0, ((w * r.y / nh) / (q * q)) / m, m > 0.0);
             coef_m[k] = div;
         }

@@ -279,7 +279,12 @@ fn image_decoder_never_panics() {
         fixture("clip_io/image_rgba.png"),
     ];
     campaign("image", &valid, &|bytes| {
-        let _ = decode_image(bytes, "fuzz.img");
+        // What reads a decoded image next: CLIP's preprocessing, at an odd and a small size.
+        if let Ok(img) = decode_image(bytes, "fuzz.img") {
+            for size in [7, 16] {
+                let _ = decisionnce::clip::preprocess(&img, size);
+            }
+        }
         let _ = decisionnce::data::frames::decode_bytes(bytes);
     });
 }

@@ -29,7 +29,8 @@ struct Params {
     row: u32,
     eps: f32,
     scale: f32,
-    _pad: u32,
+    /// `f32::NAN`'s bits: what a zero vector gives when `eps == 0`.
+    nan_bits: u32,
 }
 
 /// At most this many vectors are combined per segment (the kernels keep one weight each in
@@ -136,6 +137,7 @@ impl Combine {
             nx: groups[0],
             eps: self.eps,
             scale: self.scale,
+            nan_bits: f32::NAN.to_bits(),
             ..Params::default()
         }
     }
@@ -355,7 +357,8 @@ pub mod cpu {
                 let dot: f64 = v.iter().zip(gs).map(|(a, b)| a * b).sum();
                 let b = if n > 0.0 { w * dot / (n * ne * ne) } else { 0.0 };
                 for d in 0..dim {
-                    let dv = w * gs[d] / ne - b * v[d];
+                    // A zero vector with eps = 0 has no direction: NaN, as the forward gives.
+                    let dv = if ne == 0.0 { f64::NAN } else { w * gs[d] / ne - b * v[d] };
                     if c.transitions {
                         out[(s * frames + k + 1) * dim + d] += dv;
                         out[(s * frames + k) * dim + d] -= dv;

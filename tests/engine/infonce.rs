@@ -534,4 +534,18 @@ fn zero_rows_on_the_device_follow_the_official_division() {
     let loss =
         obj.forward(&upload(&visual, &[b, f, d]), &upload(&text, &[b, d])).unwrap().loss.item().unwrap();
     assert!(loss.is_nan(), "{loss}");
+    // One kernel call: a zero row next to a normal one, with and without eps (both programs).
+    for d in [5, 8] {
+        let mut x = random(55, 2 * d, -1.0, 1.0);
+        x[..d].iter_mut().for_each(|v| *v = 0.0);
+        let with_eps = upload(&x, &[2, 1, d]).l2_normalize(1e-3).unwrap().to_vec().unwrap();
+        assert!(with_eps[..d].iter().all(|&v| v == 0.0), "{with_eps:?}");
+        let want = cpu::combine(&cpu::to_f64(&x), 2, 1, d, &Combine::normalize(1e-3));
+        assert_within("normal row next to a zero row", &with_eps[d..], &want[d..], 1e-6);
+        let plain = upload(&x, &[2, 1, d]).l2_normalize(0.0).unwrap().to_vec().unwrap();
+        assert!(
+            plain[..d].iter().all(|v| v.is_nan()) && plain[d..].iter().all(|v| v.is_finite()),
+            "{plain:?}"
+        );
+    }
 }

@@ -288,3 +288,10 @@ fn image_decoder_never_panics() {
         let _ = decisionnce::data::frames::decode_bytes(bytes);
     });
 }
+
+/// The harness itself: a target that panics on some mutation is reported with its case.
+#[test]
+#[should_panic(expected = "self-check: case")]
+fn a_panicking_target_is_reported() {
+    campaign("self-check", &[b"0123456789".to_vec()], &|bytes| assert_eq!(bytes.len(), 10, "length changed"));
+}

@@ -21,7 +21,7 @@
 //!   (last) frame; the other frames get zero gradient. Any F >= 1.
 //!
 //! Normalisation follows the official code exactly: frames (P, Clip) and texts are divided by
-//! their plain norm, `x / x.norm()` (CLIP's `encode_*` users do the same; not `F.normalize`'s
+//! their plain norm, `x / x.norm()` (as OpenAI's CLIP does too; not `F.normalize`'s
 //! `x / max(|x|, eps)`), and T's transitions by `norm + 1e-6`. So an all-zero text row or an
 //! all-zero frame of P or Clip has no direction and makes the loss NaN, as it does in PyTorch,
 //! while a zero transition (two identical frames) contributes 0. The norms are computed
@@ -260,13 +260,8 @@ impl Objective {
         if !loss.is_finite() {
             problems.push(format!("the loss is {}", value_name(loss)));
         }
-        for s in 0..b.min(reward.len() / b.max(1)) {
-            check_row(
-                &mut problems,
-                &format!("reward row {s} (segment {s})"),
-                &reward[s * b..(s + 1) * b],
-                false,
-            );
+        for (s, row) in reward.chunks(b.max(1)).take(b).enumerate() {
+            check_row(&mut problems, &format!("reward row {s} (segment {s})"), row, false);
         }
         for s in 0..b {
             for k in 0..f {

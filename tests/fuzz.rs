@@ -289,9 +289,16 @@ fn image_decoder_never_panics() {
     });
 }
 
-/// The harness itself: a target that panics on some mutation is reported with its case.
+/// The harness itself: a target that panics on some mutation is reported with its case, and the
+/// input is saved.
 #[test]
-#[should_panic(expected = "self-check: case")]
 fn a_panicking_target_is_reported() {
-    campaign("self-check", &[b"0123456789".to_vec()], &|bytes| assert_eq!(bytes.len(), 10, "length changed"));
+    let target = |bytes: &[u8]| assert_eq!(bytes.len(), 10, "length changed");
+    let report = catch_unwind(|| campaign("self-check", &[b"0123456789".to_vec()], &target)).unwrap_err();
+    let message = report.downcast_ref::<String>().cloned().unwrap_or_default();
+    assert!(message.starts_with("self-check: case ") && message.contains("saved to "), "{message}");
+    let saved = PathBuf::from(message.rsplit("saved to ").next().unwrap());
+    let input = std::fs::read(&saved).unwrap();
+    assert_ne!(input.len(), 10, "the saved input is the one that panicked");
+    std::fs::remove_file(saved).unwrap();
 }

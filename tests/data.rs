@@ -917,3 +917,58 @@ fn loader_reports_an_instruction_that_nothing_can_replace() {
     // The loader goes on after an error.
     assert!(l.next_batch().is_err());
 }
+
+#[test]
+fn truncated_png_frames_are_unreadable_like_jpeg_ones() {
+    use decisionnce::data::frames::{decode_bytes, decode_file};
+    let tmp = TempDir::new("truncated-png");
+    let img = RgbImage::from_fn(24, 20, |x, y| image::Rgb([(x * 9) as u8, (y * 11) as u8, (x + y) as u8]));
+    let mut png = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut png, image::ImageFormat::Png).unwrap();
+    let png = png.into_inner();
+    assert_eq!(decode_bytes(&png).unwrap(), img);
+    // Cut inside the image data, and just before the IEND chunk (all pixels there, no end).
+    for cut in [png.len() / 2, png.len() - 12] {
+        assert!(decode_bytes(&png[..cut]).is_err(), "PNG cut at {cut} of {}", png.len());
+        let path = tmp.path().join(format!("cut-{cut}.png"));
+        std::fs::write(&path, &png[..cut]).unwrap();
+        let e = format!("{:?}", decode_file(&path).unwrap_err());
+        assert!(e.contains("truncated PNG") && e.contains(&format!("cut-{cut}.png")), "{e}");
+    }
+    // The frame check, with and without decoding.
+    use decisionnce::data::{EpicFrames, FrameStatus};
+    let frames = EpicFrames::new(tmp.path());
+    std::fs::create_dir_all(tmp.path().join("v")).unwrap();
+    std::fs::write(frame_path(tmp.path(), "v", 1), &png).unwrap();
+    std::fs::write(frame_path(tmp.path(), "v", 2), &png[..png.len() - 12]).unwrap();
+    for decode in [false, true] {
+        assert_eq!(frames.probe("v", 1, decode), FrameStatus::Found, "decode {decode}");
+        assert_eq!(frames.probe("v", 2, decode), FrameStatus::Unreadable, "decode {decode}");
+    }
+}
+
+#[test]
+fn invalid_utf8_and_tab_separated_annotations_are_named() {
+    let tmp = TempDir::new("csv-encoding");
+    let row =
+        "P01_01_0,P01,P01_01,00:00:01.00,00:00:01.00,00:00:02.00,1,10,open door,open,0,door,1,['door'],[1]";
+    // Invalid UTF-8 (a Latin-1 'é') on line 3.
+    let mut bytes = format!("{HEADER}\n{row}\n").into_bytes();
+    bytes.extend_from_slice(
+        b"P01_01_1,P01,P01_01,00:00:01.00,00:00:01.00,00:00:02.00,1,10,caf\xe9,open,0,door,1,['door'],[1]\n",
+    );
+    let path = tmp.path().join("latin1.csv");
+    std::fs::write(&path, &bytes).unwrap();
+    let e = read_annotations(&path).unwrap_err().to_string();
+    assert!(e.contains("latin1.csv line 3") && e.contains("UTF-8") && e.contains("0xe9"), "{e}");
+    // The same rows separated by tabs.
+    let tsv = format!("{}\n{}\n", HEADER.replace(',', "\t"), row.replace(',', "\t"));
+    let path = tmp.path().join("rows.tsv");
+    std::fs::write(&path, &tsv).unwrap();
+    let e = read_annotations(&path).unwrap_err().to_string();
+    assert!(e.contains("rows.tsv line 1") && e.contains("looks tab-separated"), "{e}");
+    assert!(!e.contains("quote inside"), "{e}");
+    // A comma-separated file with tabs inside a field is still CSV.
+    let text = format!("{HEADER}\n{}\n", row.replace("open door", "open\tdoor"));
+    assert_eq!(parse_annotations(&text, "x.csv").unwrap()[0].narration, "open\tdoor");
+}

@@ -38,24 +38,40 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     })
 }
 
-/// Refuses to write `out` when it names one of `inputs` (the same path, or the same file through
-/// another path): writing would destroy the input.
-pub fn refuse_overwriting_input(op: &'static str, out: &Path, inputs: &[&Path]) -> Result<()> {
-    let same = |a: &Path, b: &Path| match (a.canonicalize(), b.canonicalize()) {
-        (Ok(a), Ok(b)) => a == b,
-        _ => a == b,
-    };
-    if let Some(input) = inputs.iter().find(|i| same(out, i)) {
-        return Err(Error::invalid(
-            op,
-            format!(
-                "the output {} is the input {}: refusing to overwrite it",
-                out.display(),
-                input.display()
-            ),
-        ));
+/// Refuses an output path that names one of `inputs`, so writing the output cannot replace an
+/// input: the same path string, or (when both exist) the same file reached another way (after
+/// canonicalisation, or as a hard link on Unix). `op` names the command in the error.
+pub fn refuse_overwrite_input(out: &Path, inputs: &[&Path], op: &'static str) -> Result<()> {
+    for &input in inputs {
+        if out == input || same_existing_file(out, input) {
+            return Err(Error::invalid(
+                op,
+                format!(
+                    "the output {} is the input {}: refusing to overwrite an input, choose another output path",
+                    out.display(),
+                    input.display()
+                ),
+            ));
+        }
     }
     Ok(())
+}
+
+/// Whether both paths exist and are the same file.
+fn same_existing_file(a: &Path, b: &Path) -> bool {
+    if let (Ok(ca), Ok(cb)) = (a.canonicalize(), b.canonicalize()) {
+        if ca == cb {
+            return true;
+        }
+    }
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::MetadataExt;
+        if let (Ok(ma), Ok(mb)) = (std::fs::metadata(a), std::fs::metadata(b)) {
+            return ma.dev() == mb.dev() && ma.ino() == mb.ino();
+        }
+    }
+    false
 }
 
 #[cfg(test)]
@@ -89,11 +105,11 @@ mod tests {
         let input = dir.join("in.safetensors");
         std::fs::write(&input, b"x").unwrap();
         let other = dir.join("out.safetensors");
-        assert!(refuse_overwriting_input("t", &other, &[&input]).is_ok());
-        assert!(refuse_overwriting_input("t", &input, &[&input]).is_err());
+        assert!(refuse_overwrite_input(&other, &[&input], "t").is_ok());
+        assert!(refuse_overwrite_input(&input, &[&input], "t").is_err());
         // The same file reached through another path.
         let roundabout = dir.join(".").join("in.safetensors");
-        let e = refuse_overwriting_input("t", &roundabout, &[&input]).unwrap_err().to_string();
+        let e = refuse_overwrite_input(&roundabout, &[&input], "t").unwrap_err().to_string();
         assert!(e.contains("refusing to overwrite"), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();
     }

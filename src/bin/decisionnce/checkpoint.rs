@@ -3,7 +3,7 @@
 use clap::{Args, Subcommand};
 use decisionnce::Result;
 use decisionnce::clip::{ClipConfig, DType, StateDict};
-use decisionnce::io::refuse_overwriting_input;
+use decisionnce::io::refuse_overwrite_input;
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -61,7 +61,7 @@ pub fn warn_non_finite(sd: &StateDict) -> usize {
 }
 
 fn convert(input: &str, output: &str, keep_optimizer: bool) -> Result<()> {
-    refuse_overwriting_input("checkpoint convert", Path::new(output), &[Path::new(input)])?;
+    refuse_overwrite_input(Path::new(output), &[Path::new(input)], "checkpoint convert")?;
     let mut sd = StateDict::load(input)?;
     let mut dropped = 0;
     if !keep_optimizer {

@@ -5,7 +5,7 @@ use crate::output::Progress;
 use clap::Args;
 use decisionnce::clip::{ClipModel, StateDict, Tokenizer, preprocess_file};
 use decisionnce::decisionnce::zero_shot_rewards;
-use decisionnce::io::{TensorFile, refuse_overwriting_input, write_f32};
+use decisionnce::io::{TensorFile, refuse_overwrite_input, write_f32};
 use decisionnce::{AdapterChoice, Error, Gpu, Result, Tensor, no_grad};
 use std::path::{Path, PathBuf};
 
@@ -130,7 +130,7 @@ pub fn run_embed(choice: AdapterChoice, args: EmbedArgs) -> Result<()> {
     let inputs: Vec<&Path> = std::iter::once(args.checkpoint.as_path())
         .chain(args.image.iter().chain(&args.pixels).map(PathBuf::as_path))
         .collect();
-    refuse_overwriting_input("embed", &args.out, &inputs)?;
+    refuse_overwrite_input(&args.out, &inputs, "embed")?;
     let (gpu, model) = load(choice, &args.checkpoint)?;
     let cfg = model.config().clone();
     let d = cfg.embed_dim;

@@ -1,6 +1,7 @@
 //! `decisionnce train`: DecisionNCE pretraining (on the built-in synthetic videos when no data is
 //! given).
 
+use crate::output::Progress;
 use clap::Args;
 use decisionnce::clip::config::ClipConfig;
 use decisionnce::clip::model::ClipModel;
@@ -15,7 +16,6 @@ use decisionnce::train::eval::{DEFAULT_FRAMES_PER_CLIP, VideoEval, evaluate_vide
 use decisionnce::train::lock::RunLock;
 use decisionnce::train::run::{self, Resume, TrainConfig};
 use decisionnce::{AdapterChoice, Error, Result};
-use crate::output::Progress;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;

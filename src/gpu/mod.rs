@@ -1,6 +1,7 @@
 //! The device: adapter choice, buffer pool, pipeline cache, command batching and readback.
 
 pub mod adapter;
+pub mod family;
 mod kernels;
 pub mod pool;
 mod recorder;

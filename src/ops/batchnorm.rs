@@ -5,6 +5,7 @@
 
 use super::shader;
 use crate::error::{Error, Result};
+use crate::gpu::family::kernel_family;
 use crate::gpu::{Gpu, ShaderSource, grid_1d};
 use crate::tensor::{Tensor, numel};
 
@@ -31,38 +32,19 @@ impl BatchNormOptions {
     }
 }
 
-/// How the per-channel partial sums are reduced inside a workgroup.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum BatchNormKernel {
-    /// One subgroup per workgroup, `subgroupAdd` (default on CPU adapters with fixed-width
-    /// subgroups, where workgroup barriers are software context switches).
-    Subgroup,
-    /// 256 threads and a tree in workgroup memory (default on GPUs).
-    Workgroup,
-}
-
-impl BatchNormKernel {
-    pub fn for_gpu(gpu: &Gpu) -> Self {
-        if gpu.is_software() && subgroup_lanes(gpu).is_some() { Self::Subgroup } else { Self::Workgroup }
+kernel_family! {
+    /// How the per-channel partial sums are reduced inside a workgroup.
+    pub enum BatchNormKernel {
+        /// One subgroup per workgroup, `subgroupAdd` (default on CPU adapters with fixed-width
+        /// subgroups, where workgroup barriers are software context switches).
+        Subgroup = "subgroup",
+        /// 256 threads and a tree in workgroup memory (default on GPUs).
+        Workgroup = "workgroup",
     }
-    /// Whether this variant can run on `gpu`.
-    pub fn available(self, gpu: &Gpu) -> bool {
-        self != Self::Subgroup || subgroup_lanes(gpu).is_some()
-    }
-    /// Every variant by name.
-    pub const NAMES: [(&'static str, Self); 2] =
-        [("subgroup", Self::Subgroup), ("workgroup", Self::Workgroup)];
-
-    pub fn parse(s: &str) -> Result<Self> {
-        crate::ops::parse_variant("batch_norm", s, &Self::NAMES)
-    }
-    pub fn name(self) -> &'static str {
-        crate::ops::variant_name(self, &Self::NAMES)
-    }
-}
-
-fn subgroup_lanes(gpu: &Gpu) -> Option<u32> {
-    gpu.fixed_subgroup_size().filter(|s| [4, 8, 16, 32, 64].contains(s))
+    op: "batch_norm",
+    gpu: Workgroup,
+    cpu: Workgroup,
+    subgroup: Subgroup on [4, 8, 16, 32, 64],
 }
 
 /// Each partial-pass thread reduces at least this many elements.
@@ -101,7 +83,7 @@ struct Dims {
 
 impl Dims {
     fn new(shape: &[usize], gpu: &Gpu, kernel: BatchNormKernel) -> Result<Self> {
-        let (wg, source) = match (kernel, subgroup_lanes(gpu)) {
+        let (wg, source) = match (kernel, BatchNormKernel::FAMILY.lanes(gpu)) {
             (BatchNormKernel::Subgroup, Some(lanes)) => (lanes as usize, subgroup_source(lanes)),
             (BatchNormKernel::Subgroup, None) => {
                 return Err(Error::invalid("batch_norm", "the subgroup variant needs fixed-width subgroups"));

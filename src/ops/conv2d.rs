@@ -16,50 +16,31 @@
 use super::elementwise::{broadcast_strides, strided_copy};
 use super::matmul::{Problem, matmul_raw};
 use super::reduce::sum_axis_raw;
+use super::shader;
 use super::{MatmulKernel, MatmulOptions};
-use super::{shader, subgroup_lanes};
 use crate::error::{Error, Result};
+use crate::gpu::family::kernel_family;
 use crate::gpu::{Gpu, ShaderSource};
 use crate::tensor::Tensor;
 use std::fmt::Write;
 use std::sync::OnceLock;
 
-/// Which conv2d kernel family runs.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum Conv2dKernel {
-    /// Subgroup-shared register blocks (default on CPU adapters with fixed-width subgroups).
-    Subgroup,
-    /// Workgroup-memory tiles (default on GPUs and on CPU adapters without subgroups).
-    Tiled,
+kernel_family! {
+    /// Which conv2d kernel family runs.
+    pub enum Conv2dKernel {
+        /// Subgroup-shared register blocks (default on CPU adapters with fixed-width subgroups).
+        Subgroup = "subgroup",
+        /// Workgroup-memory tiles (default on GPUs and on CPU adapters without subgroups).
+        Tiled = "tiled",
+    }
+    op: "conv2d",
+    env: "DECISIONNCE_CONV",
+    gpu: Tiled,
+    cpu: Tiled,
+    subgroup: Subgroup on [4, 8, 16, 32],
 }
 
 impl Conv2dKernel {
-    /// Environment variable that overrides the per-adapter choice: `subgroup` or `tiled`.
-    pub const ENV: &'static str = "DECISIONNCE_CONV";
-
-    /// Every variant by name.
-    pub const NAMES: [(&'static str, Self); 2] = [("subgroup", Self::Subgroup), ("tiled", Self::Tiled)];
-
-    pub fn parse(s: &str) -> Result<Self> {
-        crate::ops::parse_variant("conv2d", s, &Self::NAMES)
-    }
-    /// The kernel for this adapter (the environment override first, where it can run).
-    pub fn for_gpu(gpu: &Gpu) -> Self {
-        static OVERRIDE: OnceLock<Option<Conv2dKernel>> = OnceLock::new();
-        let forced = super::env_override(&OVERRIDE, Self::ENV, Self::parse);
-        let default = if super::prefers_subgroup_kernels(gpu) { Self::Subgroup } else { Self::Tiled };
-        match forced {
-            Some(k) if k.available(gpu) => k,
-            _ => default,
-        }
-    }
-    /// Whether this family can run on `gpu`.
-    pub fn available(self, gpu: &Gpu) -> bool {
-        self != Self::Subgroup || subgroup_lanes(gpu).is_some()
-    }
-    pub fn name(self) -> &'static str {
-        crate::ops::variant_name(self, &Self::NAMES)
-    }
     /// The matmul family with the same tiling, for the convolutions that are plain GEMMs.
     fn matmul(self) -> MatmulKernel {
         match self {
@@ -444,7 +425,7 @@ fn subgroup_source(v: SubgroupConv) -> ShaderSource {
 fn program(gpu: &Gpu, kernel: Conv2dKernel) -> Result<(u32, u32, ShaderSource)> {
     match kernel {
         Conv2dKernel::Subgroup => {
-            let lanes = subgroup_lanes(gpu).ok_or_else(|| {
+            let lanes = Conv2dKernel::FAMILY.lanes(gpu).ok_or_else(|| {
                 Error::invalid("conv2d", "the subgroup kernel needs an adapter with fixed-width subgroups")
             })?;
             let (ra, nb) = subgroup_block();

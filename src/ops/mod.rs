@@ -75,51 +75,9 @@ pub fn all_shader_programs() -> Vec<ShaderSource> {
     out
 }
 
-/// The subgroup width the subgroup-shuffle kernels (matmul, conv2d) run with on `gpu`: fixed-width
-/// subgroups of 4 to 32 lanes, as CPU adapters have.
-pub(crate) fn subgroup_lanes(gpu: &crate::gpu::Gpu) -> Option<u32> {
-    gpu.fixed_subgroup_size().filter(|s| [4, 8, 16, 32].contains(s))
-}
-
-/// Whether the subgroup-shuffle kernel families (matmul, conv2d, attention) are the default on
-/// `gpu`: a CPU adapter with fixed-width subgroups. GPUs get the workgroup-memory tiles.
-pub(crate) fn prefers_subgroup_kernels(gpu: &crate::gpu::Gpu) -> bool {
-    gpu.is_software() && subgroup_lanes(gpu).is_some()
-}
-
-/// A kernel-family override from environment variable `var`, read once per process into `cell`
-/// (an unset or unparsable value is no override).
-pub(crate) fn env_override<K: Copy>(
-    cell: &'static std::sync::OnceLock<Option<K>>,
-    var: &str,
-    parse: fn(&str) -> crate::error::Result<K>,
-) -> Option<K> {
-    *cell.get_or_init(|| std::env::var(var).ok().and_then(|v| parse(&v).ok()))
-}
-
-/// The variant of a kernel family named `s` (case and surrounding space ignored) in `table`,
-/// the family's one list of (name, variant); the error names them all.
-pub(crate) fn parse_variant<K: Copy>(
-    op: &'static str,
-    s: &str,
-    table: &[(&'static str, K)],
-) -> crate::error::Result<K> {
-    let wanted = s.trim().to_ascii_lowercase();
-    table.iter().find(|(name, _)| *name == wanted).map(|&(_, k)| k).ok_or_else(|| {
-        let names: Vec<&str> = table.iter().map(|(name, _)| *name).collect();
-        let expected = match names.split_last() {
-            Some((last, [])) => last.to_string(),
-            Some((last, rest)) => format!("{} or {last}", rest.join(", ")),
-            None => String::new(),
-        };
-        crate::error::Error::invalid(op, format!("unknown kernel '{wanted}': expected {expected}"))
-    })
-}
-
-/// The name of `k` in its family's `table`.
-pub(crate) fn variant_name<K: Copy + PartialEq>(k: K, table: &[(&'static str, K)]) -> &'static str {
-    table.iter().find(|(_, v)| *v == k).map(|(name, _)| *name).unwrap_or("?")
-}
+// The families' name tables are tested here (see `variant_tests`).
+#[cfg(test)]
+use crate::gpu::family::{parse_variant, variant_name};
 
 /// `N` positive integers from a comma-separated environment variable (kernel tuning overrides
 /// such as `DECISIONNCE_SUBGROUP_BLOCK=4,1`); `None` when unset or malformed.

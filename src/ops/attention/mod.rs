@@ -23,6 +23,7 @@ mod subgroup;
 use super::softmax::SoftmaxOptions;
 use super::{MatmulOptions, WG, row_threads, shader};
 use crate::error::{Error, Result};
+use crate::gpu::family::kernel_family;
 use crate::gpu::{Gpu, ShaderSource, grid_1d};
 use crate::tensor::Tensor;
 use std::sync::OnceLock;
@@ -31,48 +32,20 @@ use subgroup::{Pass, SubgroupVariant};
 /// The largest head dimension the kernels take.
 pub const MAX_HEAD_DIM: usize = 128;
 
-/// Which attention kernel family runs.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum AttentionKernel {
-    /// Register-resident query blocks sharing K/V by subgroup broadcast (CPU adapters).
-    Subgroup,
-    /// Workgroup-memory K/V tiles (GPUs and adapters without fixed-width subgroups).
-    Tiled,
-}
-
-impl AttentionKernel {
-    /// Environment variable that overrides the per-adapter choice: `subgroup` or `tiled`.
-    pub const ENV: &'static str = "DECISIONNCE_ATTENTION";
-
-    /// Every variant by name.
-    pub const NAMES: [(&'static str, Self); 2] = [("subgroup", Self::Subgroup), ("tiled", Self::Tiled)];
-
-    pub fn parse(s: &str) -> Result<Self> {
-        crate::ops::parse_variant("attention", s, &Self::NAMES)
+kernel_family! {
+    /// Which attention kernel family runs. The subgroup kernel takes subgroups of up to 16
+    /// lanes: wider ones would unroll into very long programs.
+    pub enum AttentionKernel {
+        /// Register-resident query blocks sharing K/V by subgroup broadcast (CPU adapters).
+        Subgroup = "subgroup",
+        /// Workgroup-memory K/V tiles (GPUs and adapters without fixed-width subgroups).
+        Tiled = "tiled",
     }
-    /// The kernel for this adapter (the environment override first, where it can run).
-    pub fn for_gpu(gpu: &Gpu) -> Self {
-        static OVERRIDE: OnceLock<Option<AttentionKernel>> = OnceLock::new();
-        let forced = crate::ops::env_override(&OVERRIDE, Self::ENV, Self::parse);
-        let default = if crate::ops::prefers_subgroup_kernels(gpu) { Self::Subgroup } else { Self::Tiled };
-        match forced {
-            Some(k) if k.available(gpu) => k,
-            _ => default,
-        }
-    }
-    /// Whether this family can run on `gpu`.
-    pub fn available(self, gpu: &Gpu) -> bool {
-        self != Self::Subgroup || subgroup_lanes(gpu).is_some()
-    }
-    pub fn name(self) -> &'static str {
-        crate::ops::variant_name(self, &Self::NAMES)
-    }
-}
-
-/// The subgroup width the `subgroup` kernel uses on `gpu`, if it can run there (wider
-/// subgroups would unroll into very long programs).
-fn subgroup_lanes(gpu: &Gpu) -> Option<u32> {
-    gpu.fixed_subgroup_size().filter(|s| [4, 8, 16].contains(s))
+    op: "attention",
+    env: "DECISIONNCE_ATTENTION",
+    gpu: Tiled,
+    cpu: Tiled,
+    subgroup: Subgroup on [4, 8, 16],
 }
 
 /// Owned rows per lane, in fours, of the `subgroup` kernel for `rows` rows per head: as few
@@ -304,7 +277,7 @@ fn launch(
     bindings: &[crate::gpu::Binding<'_>],
 ) -> Result<()> {
     let lanes = match kernel {
-        AttentionKernel::Subgroup => subgroup_lanes(gpu).ok_or_else(|| {
+        AttentionKernel::Subgroup => AttentionKernel::FAMILY.lanes(gpu).ok_or_else(|| {
             Error::invalid("attention", "the subgroup kernel needs an adapter with fixed-width subgroups")
         })?,
         AttentionKernel::Tiled => 0,

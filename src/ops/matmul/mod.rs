@@ -11,59 +11,29 @@
 
 mod subgroup;
 
-use super::{shader, subgroup_lanes};
+use super::shader;
 use crate::error::{Error, Result};
-use crate::gpu::{Gpu, ShaderSource};
+use crate::gpu::ShaderSource;
+use crate::gpu::family::kernel_family;
 use crate::tensor::{Tensor, numel};
 use std::sync::OnceLock;
 use subgroup::SubgroupVariant;
 
-/// Which matmul kernel family runs.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum MatmulKernel {
-    /// Subgroup-shared register blocks (default on CPU adapters with fixed-width subgroups).
-    Subgroup,
-    /// Register-blocked, no workgroup memory (default on other CPU adapters).
-    RegBlock,
-    /// Workgroup-memory tiles (default on GPUs).
-    Tiled,
-}
-
-impl MatmulKernel {
-    /// Environment variable that overrides the per-adapter choice: `regblock` or `tiled`.
-    pub const ENV: &'static str = "DECISIONNCE_MATMUL";
-
-    /// Every variant by name.
-    pub const NAMES: [(&'static str, Self); 3] =
-        [("subgroup", Self::Subgroup), ("regblock", Self::RegBlock), ("tiled", Self::Tiled)];
-
-    pub fn parse(s: &str) -> Result<Self> {
-        crate::ops::parse_variant("matmul", s, &Self::NAMES)
+kernel_family! {
+    /// Which matmul kernel family runs.
+    pub enum MatmulKernel {
+        /// Subgroup-shared register blocks (default on CPU adapters with fixed-width subgroups).
+        Subgroup = "subgroup",
+        /// Register-blocked, no workgroup memory (default on other CPU adapters).
+        RegBlock = "regblock",
+        /// Workgroup-memory tiles (default on GPUs).
+        Tiled = "tiled",
     }
-    /// The kernel for this adapter (the environment override first).
-    pub fn for_gpu(gpu: &Gpu) -> Self {
-        static OVERRIDE: OnceLock<Option<MatmulKernel>> = OnceLock::new();
-        let forced = crate::ops::env_override(&OVERRIDE, Self::ENV, Self::parse);
-        let default = if !gpu.is_software() {
-            Self::Tiled
-        } else if subgroup_lanes(gpu).is_some() {
-            Self::Subgroup
-        } else {
-            Self::RegBlock
-        };
-        match forced {
-            Some(Self::Subgroup) if subgroup_lanes(gpu).is_none() => default,
-            Some(k) => k,
-            None => default,
-        }
-    }
-    /// Whether this family can run on `gpu`.
-    pub fn available(self, gpu: &Gpu) -> bool {
-        self != Self::Subgroup || subgroup_lanes(gpu).is_some()
-    }
-    pub fn name(self) -> &'static str {
-        crate::ops::variant_name(self, &Self::NAMES)
-    }
+    op: "matmul",
+    env: "DECISIONNCE_MATMUL",
+    gpu: Tiled,
+    cpu: RegBlock,
+    subgroup: Subgroup on [4, 8, 16, 32],
 }
 
 /// Transposes applied to the operands: C = op(A) op(B).
@@ -247,7 +217,7 @@ pub(crate) fn matmul_raw(
     }
     let (ta, tb) = (pr.opts.trans_a, pr.opts.trans_b);
     let lanes = match kernel {
-        MatmulKernel::Subgroup => subgroup_lanes(gpu).ok_or_else(|| {
+        MatmulKernel::Subgroup => MatmulKernel::FAMILY.lanes(gpu).ok_or_else(|| {
             Error::invalid("matmul", "the subgroup kernel needs an adapter with fixed-width subgroups")
         })?,
         _ => 0,

@@ -15,26 +15,7 @@
 const D: u32 = 64u;   // head dimension
 const TK: u32 = 31u;  // rows per workgroup-memory tile (two tiles and tile_r within 16 KiB)
 const BQ: u32 = 64u;  // rows per workgroup, one per thread
-const LN2: f32 = 0.6931471805599453;
-const LOG2E: f32 = 1.4426950408889634;
-const MASKED: f32 = -1.0e30;
-
-struct Params {
-    bh: u32,
-    lq: u32,
-    lk: u32,
-    d: u32,
-    ny: u32,      // workgroups in y: the (batch, head) index is wg.y + wg.z * ny
-    causal: u32,
-    qscale: f32,  // log2(e) / sqrt(d)
-    scale: f32,   // 1 / sqrt(d)
-    rows: u32,    // attention_delta: BH * LQ
-    row: u32,     // attention_delta: threads per grid row
-    _pad0: u32,
-    _pad1: u32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
+// @part attention_params
 @group(0) @binding(1) var<storage, read> q: array<f32>;
 @group(0) @binding(2) var<storage, read> k: array<f32>;
 @group(0) @binding(3) var<storage, read> v: array<f32>;

@@ -17,36 +17,19 @@
 // valid WGSL that computes nothing.
 const LANES: u32 = 8u;
 const OWN: u32 = 32u; // 4 * LANES * GROUPS
-const LN2: f32 = 0.6931471805599453;
-const LOG2E: f32 = 1.4426950408889634;
-const MASKED: f32 = -1.0e30;
+alias Row = vec4<f32>; // a row of q, k, v and their gradients: f32 when d is not a multiple of 4
+// @part attention_params
 
-struct Params {
-    bh: u32,
-    lq: u32,
-    lk: u32,
-    d: u32,
-    ny: u32,      // workgroups in y: the (batch, head) index is wg.y + wg.z * ny
-    causal: u32,
-    qscale: f32,  // log2(e) / sqrt(d)
-    scale: f32,   // 1 / sqrt(d)
-    rows: u32,
-    row: u32,
-    _pad0: u32,
-    _pad1: u32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> q: array<vec4<f32>>; // @ROW
-@group(0) @binding(2) var<storage, read> k: array<vec4<f32>>; // @ROW
-@group(0) @binding(3) var<storage, read> v: array<vec4<f32>>; // @ROW
-@group(0) @binding(4) var<storage, read_write> o: array<vec4<f32>>; // @ROW
+@group(0) @binding(1) var<storage, read> q: array<Row>;
+@group(0) @binding(2) var<storage, read> k: array<Row>;
+@group(0) @binding(3) var<storage, read> v: array<Row>;
+@group(0) @binding(4) var<storage, read_write> o: array<Row>;
 @group(0) @binding(5) var<storage, read_write> lse: array<f32>;
-@group(0) @binding(6) var<storage, read> d_o: array<vec4<f32>>; // @ROW
+@group(0) @binding(6) var<storage, read> d_o: array<Row>;
 @group(0) @binding(7) var<storage, read> delta: array<f32>;
-@group(0) @binding(8) var<storage, read_write> dq: array<vec4<f32>>; // @ROW
-@group(0) @binding(9) var<storage, read_write> dk: array<vec4<f32>>; // @ROW
-@group(0) @binding(10) var<storage, read_write> dv: array<vec4<f32>>; // @ROW
+@group(0) @binding(8) var<storage, read_write> dq: array<Row>;
+@group(0) @binding(9) var<storage, read_write> dk: array<Row>;
+@group(0) @binding(10) var<storage, read_write> dv: array<Row>;
 
 // Every lane stays active to the end of each entry point: subgroupBroadcast needs all of them.
 

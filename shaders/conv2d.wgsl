@@ -21,35 +21,7 @@ const FWD: u32 = 0u;
 const BD: u32 = 1u;
 const BW: u32 = 2u;
 
-struct Params {
-    batch: u32,
-    cin: u32,
-    h: u32,
-    w: u32,
-    cout: u32,
-    oh: u32,
-    ow: u32,
-    kh: u32,
-    kw: u32,
-    stride: u32,
-    pad: u32,
-    has_bias: u32,
-    m: u32,       // GEMM rows of this launch
-    n: u32,       // GEMM columns
-    k: u32,       // reduction length per wg.z split
-    k_total: u32, // whole reduction length
-    gx: u32,      // forward and backward-data: column tile = wg.x + wg.z * gx
-    _pad0: u32,
-    _pad1: u32,
-    _pad2: u32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> x: array<f32>;
-@group(0) @binding(2) var<storage, read> wt: array<f32>;
-@group(0) @binding(3) var<storage, read> gy: array<f32>;
-@group(0) @binding(4) var<storage, read> bias: array<f32>;
-@group(0) @binding(5) var<storage, read_write> out: array<f32>;
+// @part conv2d_params
 
 // What one reduction index means: validity, its offset into the row operand, its offset into
 // the column operand, and its spatial contribution (a tap, or an output position times stride).

@@ -31,7 +31,8 @@ struct Params {
 @group(0) @binding(8) var<storage, read_write> dweight: array<f32>; // [chunks, width] partials
 @group(0) @binding(9) var<storage, read_write> dbias: array<f32>;
 
-// row_sum / row_max and their workgroup memory: shaders/row_reduce.wgsl.
+// row_sum / row_max and their workgroup memory:
+// @part row_reduce
 
 const ROWS_WG: u32 = 64u;
 

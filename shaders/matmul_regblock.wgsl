@@ -20,28 +20,8 @@ const TRANS_B: bool = false;  // B is stored [N, K]
 const A_VEC: bool = true;     // A's contiguous dim (K, or M when transposed) is a multiple of 4
 const B_VEC: bool = true;     // B's contiguous dim (N, or K when transposed) is a multiple of 4
 
-struct Params {
-    m: u32,
-    n: u32,
-    k: u32,
-    batch_a: u32, // elements between consecutive A matrices (0 broadcasts A)
-    batch_b: u32,
-    batch_c: u32,
-    alpha: f32,
-    _pad: u32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> a: array<vec4<f32>>;
-@group(0) @binding(2) var<storage, read> b: array<vec4<f32>>;
-@group(0) @binding(3) var<storage, read_write> c: array<f32>;
-
-fn a_scalar(i: u32) -> f32 {
-    return a[i >> 2u][i & 3u];
-}
-fn b_scalar(i: u32) -> f32 {
-    return b[i >> 2u][i & 3u];
-}
+// @part matmul_params
+// @part matmul_vec4
 
 // op(A)[row, k .. k+4], zero past K (uniform across the workgroup).
 fn load_a_row(a_off: u32, row: u32, k: u32) -> vec4<f32> {

@@ -15,28 +15,8 @@ const LANES: u32 = 8u;
 const ROWS: u32 = 16u;        // LANES * RA
 const COLS: u32 = 32u;        // 4 * LANES * NB
 
-struct Params {
-    m: u32,
-    n: u32,
-    k: u32,
-    batch_a: u32, // elements between consecutive A matrices (0 broadcasts A)
-    batch_b: u32,
-    batch_c: u32,
-    alpha: f32,
-    _pad: u32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> a: array<vec4<f32>>;
-@group(0) @binding(2) var<storage, read> b: array<vec4<f32>>;
-@group(0) @binding(3) var<storage, read_write> c: array<f32>;
-
-fn a_scalar(i: u32) -> f32 {
-    return a[i >> 2u][i & 3u];
-}
-fn b_scalar(i: u32) -> f32 {
-    return b[i >> 2u][i & 3u];
-}
+// @part matmul_params
+// @part matmul_vec4
 
 // Four bounds-checked stores of one vec4 of C at (row, col .. col+4).
 fn store4(c_off: u32, row: u32, col: u32, v: vec4<f32>) {

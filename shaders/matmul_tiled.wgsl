@@ -11,18 +11,7 @@ const BK: u32 = 16u;
 const TRANS_A: bool = false;  // A is stored [K, M]
 const TRANS_B: bool = false;  // B is stored [N, K]
 
-struct Params {
-    m: u32,
-    n: u32,
-    k: u32,
-    batch_a: u32,
-    batch_b: u32,
-    batch_c: u32,
-    alpha: f32,
-    _pad: u32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
+// @part matmul_params
 @group(0) @binding(1) var<storage, read> a: array<f32>;
 @group(0) @binding(2) var<storage, read> b: array<f32>;
 @group(0) @binding(3) var<storage, read_write> c: array<f32>;

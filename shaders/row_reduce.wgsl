@@ -1,6 +1,6 @@
-// Shared part (not a program of its own): workgroup-wide reductions of one value per thread
-// over a row, for the one-workgroup-per-row entry points. Appended to the files that use it
-// (ops::SHADER_FILES); the including file defines WG, its workgroup size.
+// Shared part (spliced in at `// @part row_reduce`): workgroup-wide reductions of one value per
+// thread over a row, for the one-workgroup-per-row entry points; the including file defines WG,
+// its workgroup size.
 
 var<workgroup> red: array<f32, WG>;
 

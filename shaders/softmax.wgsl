@@ -27,7 +27,8 @@ struct Params {
 @group(0) @binding(3) var<storage, read> g: array<f32>;    // backward: gradient of the output
 @group(0) @binding(4) var<storage, read_write> out: array<f32>;
 
-// row_sum / row_max and their workgroup memory: shaders/row_reduce.wgsl.
+// row_sum / row_max and their workgroup memory:
+// @part row_reduce
 
 // Columns [0, end) of the row take part; the rest are masked.
 fn row_end(row: u32) -> u32 {

@@ -5,11 +5,13 @@ pub mod family;
 mod kernels;
 pub mod pool;
 mod recorder;
+pub mod template;
 
 pub use adapter::{AdapterChoice, SOFTWARE_ADAPTER_PACKAGES};
 pub use kernels::{Kernel, ShaderSource, parse_and_validate};
 pub use pool::{PoolStats, PooledBuffer};
 pub use recorder::{Binding, DispatchStats};
+pub use template::Template;
 
 use crate::error::{Error, Result};
 use std::collections::HashMap;
@@ -166,12 +168,26 @@ impl Gpu {
 
     /// The cached pipeline for `entry` of `source`, compiled on first use.
     pub fn kernel(&self, source: &ShaderSource, entry: &str) -> Result<Arc<Kernel>> {
-        let key = format!("{}::{entry}", source.key);
+        self.generated_kernel(&source.key, entry, || source.clone())
+    }
+
+    /// The cached pipeline for `entry` of the program named `key`; on first use `generate`
+    /// writes the program (whose key must be `key`) and it is compiled. This is the one cache
+    /// of generated programs: a launch costs a key, not a source.
+    pub fn generated_kernel(
+        &self,
+        key: &str,
+        entry: &str,
+        generate: impl FnOnce() -> ShaderSource,
+    ) -> Result<Arc<Kernel>> {
+        let key = format!("{key}::{entry}");
         if let Some(k) = lock(&self.shared.kernels).get(&key) {
             return Ok(Arc::clone(k));
         }
-        // Compile outside the lock: first use of a pipeline can take a while.
-        let kernel = Arc::new(kernels::compile(&self.shared.device, source, entry)?);
+        // Generate and compile outside the lock: first use of a pipeline can take a while.
+        let source = generate();
+        debug_assert_eq!(key, format!("{}::{entry}", source.key), "a generated program's key");
+        let kernel = Arc::new(kernels::compile(&self.shared.device, &source, entry)?);
         Ok(Arc::clone(lock(&self.shared.kernels).entry(key).or_insert(kernel)))
     }
 

@@ -6,7 +6,7 @@
 use super::shader;
 use crate::error::{Error, Result};
 use crate::gpu::family::kernel_family;
-use crate::gpu::{Gpu, ShaderSource, grid_1d};
+use crate::gpu::{Gpu, ShaderSource, Template, grid_1d};
 use crate::tensor::{Tensor, numel};
 
 /// Mode and constants, PyTorch's defaults.
@@ -41,10 +41,7 @@ kernel_family! {
         /// 256 threads and a tree in workgroup memory (default on GPUs).
         Workgroup = "workgroup",
     }
-    op: "batch_norm",
-    gpu: Workgroup,
-    cpu: Workgroup,
-    subgroup: Subgroup on [4, 8, 16, 32, 64],
+    op: "batch_norm", gpu: Workgroup, cpu: Workgroup, subgroup: Subgroup on [4, 8, 16, 32, 64],
 }
 
 /// Each partial-pass thread reduces at least this many elements.
@@ -71,26 +68,27 @@ struct Params {
 }
 
 /// The sizes of one batchnorm (batch, channels, elements per channel per image) and the
-/// program that runs it (its partial-pass workgroup width).
+/// program that runs it (its partial-pass workgroup width; `subgroup`: the lanes of the
+/// generated subgroup variant, `None` for shaders/batchnorm.wgsl as it stands).
 #[derive(Clone, Debug)]
 struct Dims {
     n: usize,
     c: usize,
     hw: usize,
     wg: usize,
-    source: ShaderSource,
+    subgroup: Option<u32>,
 }
 
 impl Dims {
     fn new(shape: &[usize], gpu: &Gpu, kernel: BatchNormKernel) -> Result<Self> {
-        let (wg, source) = match (kernel, BatchNormKernel::FAMILY.lanes(gpu)) {
-            (BatchNormKernel::Subgroup, Some(lanes)) => (lanes as usize, subgroup_source(lanes)),
+        let (wg, subgroup) = match (kernel, BatchNormKernel::FAMILY.lanes(gpu)) {
+            (BatchNormKernel::Subgroup, Some(lanes)) => (lanes as usize, Some(lanes)),
             (BatchNormKernel::Subgroup, None) => {
                 return Err(Error::invalid("batch_norm", "the subgroup variant needs fixed-width subgroups"));
             }
-            (BatchNormKernel::Workgroup, _) => (256, shader("batchnorm").clone()),
+            (BatchNormKernel::Workgroup, _) => (256, None),
         };
-        Ok(Self { n: shape[0], c: shape[1], hw: numel(&shape[2..]), wg, source })
+        Ok(Self { n: shape[0], c: shape[1], hw: numel(&shape[2..]), wg, subgroup })
     }
     fn count(&self) -> usize {
         self.n * self.hw
@@ -134,35 +132,28 @@ impl Dims {
         groups: [u32; 3],
     ) -> Result<()> {
         let gpu = bindings[0].1.gpu();
-        let kernel = gpu.kernel(&self.source, entry)?;
+        let kernel = match self.subgroup {
+            Some(lanes) => gpu.generated_kernel(&subgroup_key(lanes), entry, || subgroup_source(lanes))?,
+            None => gpu.kernel(shader("batchnorm"), entry)?,
+        };
         let b: Vec<_> = bindings.iter().map(|(slot, t)| t.bind(*slot)).collect();
         gpu.dispatch(&kernel, bytemuck::bytes_of(p), &b, groups)
     }
 }
 
+fn subgroup_key(lanes: u32) -> String {
+    format!("batchnorm[subgroup {lanes}]")
+}
+
 /// shaders/batchnorm.wgsl with workgroups of one subgroup reduced by `subgroupAdd`.
 fn subgroup_source(lanes: u32) -> ShaderSource {
-    let code = &shader("batchnorm").code;
-    let mut out = String::with_capacity(code.len());
-    let mut skipping = false;
-    for line in code.lines() {
-        match line.trim() {
-            "// @REDUCE_BEGIN" => {
-                skipping = true;
-                out.push_str(
-                    "fn workgroup_sum(tid: u32, v: vec2<f32>) -> vec2<f32> {\n    return subgroupAdd(v);\n}\n",
-                );
-            }
-            "// @REDUCE_END" => skipping = false,
-            t if t.starts_with("const WG: u32") => out.push_str(&format!("const WG: u32 = {lanes}u;\n")),
-            _ if skipping => {}
-            _ => {
-                out.push_str(line);
-                out.push('\n');
-            }
-        }
-    }
-    ShaderSource::new(format!("batchnorm[subgroup {lanes}]"), out)
+    Template::new(shader("batchnorm"), subgroup_key(lanes))
+        .set_u32("WG", lanes)
+        .fill(
+            "REDUCE",
+            "fn workgroup_sum(tid: u32, v: vec2<f32>) -> vec2<f32> {\n    return subgroupAdd(v);\n}\n",
+        )
+        .build()
 }
 
 /// Every generated batchnorm program (for shader validation tests).

@@ -20,7 +20,7 @@ use super::shader;
 use super::{MatmulKernel, MatmulOptions};
 use crate::error::{Error, Result};
 use crate::gpu::family::kernel_family;
-use crate::gpu::{Gpu, ShaderSource};
+use crate::gpu::{Gpu, ShaderSource, Template};
 use crate::tensor::Tensor;
 use std::fmt::Write;
 use std::sync::OnceLock;
@@ -33,11 +33,7 @@ kernel_family! {
         /// Workgroup-memory tiles (default on GPUs and on CPU adapters without subgroups).
         Tiled = "tiled",
     }
-    op: "conv2d",
-    env: "DECISIONNCE_CONV",
-    gpu: Tiled,
-    cpu: Tiled,
-    subgroup: Subgroup on [4, 8, 16, 32],
+    op: "conv2d", env: "DECISIONNCE_CONV", gpu: Tiled, cpu: Tiled, subgroup: Subgroup on [4, 8, 16, 32],
 }
 
 impl Conv2dKernel {
@@ -204,10 +200,9 @@ impl Params {
 /// Register blocking of the `subgroup` kernels: RA row registers and NB vec4 column groups per
 /// lane. Overridable for tuning with DECISIONNCE_CONV_BLOCK=RA,NB.
 fn subgroup_block() -> (u32, u32) {
-    static BLOCK: OnceLock<(u32, u32)> = OnceLock::new();
-    *BLOCK.get_or_init(|| {
-        super::env_tuning::<2>("DECISIONNCE_CONV_BLOCK").map(|[ra, nb]| (ra, nb)).unwrap_or((4, 1))
-    })
+    static BLOCK: OnceLock<[u32; 2]> = OnceLock::new();
+    let [ra, nb] = super::tuning(&BLOCK, "DECISIONNCE_CONV_BLOCK", [4, 1]);
+    (ra, nb)
 }
 
 /// One generated subgroup program: subgroup width and register blocking.
@@ -359,47 +354,32 @@ impl SubgroupConv {
         [setup, tap, step, store]
     }
 
-    fn generate(&self, template: &str) -> String {
+    /// The program's name in the pipeline cache.
+    fn key(&self) -> String {
+        format!("conv2d_subgroup[l={} ra={} nb={}]", self.lanes, self.ra, self.nb)
+    }
+
+    /// shaders/conv2d_subgroup.wgsl with this variant's constants and unrolled code.
+    fn source(&self) -> ShaderSource {
         let mut declare = String::new();
         for r in 0..self.rows() {
             for j in 0..self.nb {
                 let _ = writeln!(declare, "    var acc{r}_{j} = vec4<f32>(0.0);");
             }
         }
-        let passes = [("FWD", Pass::Forward), ("BD", Pass::BackwardData), ("BW", Pass::BackwardWeight)];
-        let pieces: Vec<(&str, [String; 4])> = passes.iter().map(|&(n, p)| (n, self.pieces(p))).collect();
-        let mut code = String::with_capacity(template.len() * 4);
-        'lines: for line in template.lines() {
-            let trimmed = line.trim();
-            if trimmed == "// @DECLARE" {
-                code.push_str(&declare);
-                continue;
-            }
-            for (name, [setup, tap, step, store]) in &pieces {
-                for (marker, text) in [("SETUP", setup), ("TAP", tap), ("STEP", step), ("STORE", store)] {
-                    if trimmed == format!("// @{name}_{marker}") {
-                        code.push_str(text);
-                        continue 'lines;
-                    }
-                }
-            }
-            if trimmed.starts_with("const LANES:") {
-                let _ = writeln!(code, "const LANES: u32 = {}u;", self.lanes);
-            } else if trimmed.starts_with("const ROWS:") {
-                let _ = writeln!(code, "const ROWS: u32 = {}u;", self.rows());
-            } else if trimmed.starts_with("const COLS:") {
-                let _ = writeln!(code, "const COLS: u32 = {}u;", self.cols());
-            } else {
-                code.push_str(line);
-                code.push('\n');
+        let mut t = Template::new(shader("conv2d_subgroup"), self.key())
+            .set_u32("LANES", self.lanes)
+            .set_u32("ROWS", self.rows())
+            .set_u32("COLS", self.cols())
+            .fill("DECLARE", declare);
+        for (name, pass) in [("FWD", Pass::Forward), ("BD", Pass::BackwardData), ("BW", Pass::BackwardWeight)]
+        {
+            let [setup, tap, step, store] = self.pieces(pass);
+            for (marker, text) in [("SETUP", setup), ("TAP", tap), ("STEP", step), ("STORE", store)] {
+                t = t.fill(format!("{name}_{marker}"), text);
             }
         }
-        code
-    }
-
-    fn source(&self) -> ShaderSource {
-        let key = format!("conv2d_subgroup[l={} ra={} nb={}]", self.lanes, self.ra, self.nb);
-        ShaderSource::new(key, self.generate(&shader("conv2d_subgroup").code))
+        t.build()
     }
 }
 
@@ -413,16 +393,9 @@ pub fn all_variants() -> Vec<ShaderSource> {
     out
 }
 
-fn subgroup_source(v: SubgroupConv) -> ShaderSource {
-    use std::collections::HashMap;
-    use std::sync::Mutex;
-    static CACHE: OnceLock<Mutex<HashMap<SubgroupConv, ShaderSource>>> = OnceLock::new();
-    let mut cache = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|e| e.into_inner());
-    cache.entry(v).or_insert_with(|| v.source()).clone()
-}
-
-/// Tile of one workgroup of `kernel` on `gpu`: (rows, columns), and the generated program.
-fn program(gpu: &Gpu, kernel: Conv2dKernel) -> Result<(u32, u32, ShaderSource)> {
+/// Tile of one workgroup of `kernel` on `gpu`: (rows, columns), and the generated variant
+/// (`None`: shaders/conv2d.wgsl as it stands).
+fn program(gpu: &Gpu, kernel: Conv2dKernel) -> Result<(u32, u32, Option<SubgroupConv>)> {
     match kernel {
         Conv2dKernel::Subgroup => {
             let lanes = Conv2dKernel::FAMILY.lanes(gpu).ok_or_else(|| {
@@ -430,9 +403,9 @@ fn program(gpu: &Gpu, kernel: Conv2dKernel) -> Result<(u32, u32, ShaderSource)> 
             })?;
             let (ra, nb) = subgroup_block();
             let v = SubgroupConv { lanes, ra, nb };
-            Ok((v.rows(), v.cols(), subgroup_source(v)))
+            Ok((v.rows(), v.cols(), Some(v)))
         }
-        Conv2dKernel::Tiled => Ok((64, 64, shader("conv2d").clone())),
+        Conv2dKernel::Tiled => Ok((64, 64, None)),
     }
 }
 
@@ -454,8 +427,11 @@ fn launch(
     bias: Option<&Tensor>,
 ) -> Result<()> {
     let gpu = out.gpu();
-    let (rows, cols, source) = program(gpu, kernel)?;
-    let k = gpu.kernel(&source, pass.entry())?;
+    let (rows, cols, variant) = program(gpu, kernel)?;
+    let k = match variant {
+        Some(v) => gpu.generated_kernel(&v.key(), pass.entry(), || v.source())?,
+        None => gpu.kernel(shader("conv2d"), pass.entry())?,
+    };
     // The tiled kernels share one body across passes, so each entry point declares every input;
     // slots a pass never reads (and a missing bias) are bound to one of its real inputs.
     let any = x.or(w).or(gy).ok_or_else(|| Error::invalid("conv2d", "a launch needs an input"))?;

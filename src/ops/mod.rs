@@ -23,50 +23,70 @@ pub use matmul::{MatmulKernel, MatmulOptions};
 
 use crate::gpu::ShaderSource;
 
-/// Every WGSL program file of the engine, by name, with the shared parts it uses appended
-/// (WGSL has no includes; module-scope declarations may come in any order).
-pub const SHADER_FILES: &[(&str, &str)] = &[
-    ("elementwise", include_str!("../../shaders/elementwise.wgsl")),
-    ("reduce", include_str!("../../shaders/reduce.wgsl")),
-    ("matmul_regblock", include_str!("../../shaders/matmul_regblock.wgsl")),
-    ("matmul_tiled", include_str!("../../shaders/matmul_tiled.wgsl")),
-    ("matmul_subgroup", include_str!("../../shaders/matmul_subgroup.wgsl")),
-    ("infonce", include_str!("../../shaders/infonce.wgsl")),
-    ("optim", include_str!("../../shaders/optim.wgsl")),
-    ("conv2d", include_str!("../../shaders/conv2d.wgsl")),
-    ("conv2d_subgroup", include_str!("../../shaders/conv2d_subgroup.wgsl")),
-    ("batchnorm", include_str!("../../shaders/batchnorm.wgsl")),
-    ("pool", include_str!("../../shaders/pool.wgsl")),
-    ("concat", include_str!("../../shaders/concat.wgsl")),
-    (
-        "layernorm",
-        concat!(include_str!("../../shaders/layernorm.wgsl"), include_str!("../../shaders/row_reduce.wgsl")),
-    ),
-    ("attention", include_str!("../../shaders/attention.wgsl")),
-    ("attention_subgroup", include_str!("../../shaders/attention_subgroup.wgsl")),
-    ("embedding", include_str!("../../shaders/embedding.wgsl")),
-    (
-        "softmax",
-        concat!(include_str!("../../shaders/softmax.wgsl"), include_str!("../../shaders/row_reduce.wgsl")),
-    ),
+/// `(name, text)` of shaders/NAME.wgsl for each name.
+macro_rules! wgsl_files {
+    ($($name:literal),+ $(,)?) => {
+        &[$(($name, include_str!(concat!("../../shaders/", $name, ".wgsl")))),+]
+    };
+}
+
+/// Every WGSL program file of the engine, by name. A line `// @part NAME` in one stands for the
+/// shared part NAME ([`SHADER_PARTS`]), spliced in by [`shader`].
+pub const SHADER_FILES: &[(&str, &str)] = wgsl_files![
+    "elementwise",
+    "reduce",
+    "matmul_regblock",
+    "matmul_tiled",
+    "matmul_subgroup",
+    "infonce",
+    "optim",
+    "conv2d",
+    "conv2d_subgroup",
+    "batchnorm",
+    "pool",
+    "concat",
+    "layernorm",
+    "attention",
+    "attention_subgroup",
+    "embedding",
+    "softmax",
 ];
 
-/// WGSL files that are parts of other files' programs, not programs of their own.
-pub const SHADER_PARTS: &[&str] = &["row_reduce"];
+/// WGSL files that are parts of other files' programs, not programs of their own: declarations
+/// several programs share (a family's `Params` and bindings, helpers).
+const PART_FILES: &[(&str, &str)] =
+    wgsl_files!["row_reduce", "matmul_params", "matmul_vec4", "conv2d_params", "attention_params"];
 
-/// The source of a shader file that has no generated variants.
+/// The names of the shared parts.
+pub const SHADER_PARTS: &[&str] = &part_names::<{ PART_FILES.len() }>();
+
+const fn part_names<const N: usize>() -> [&'static str; N] {
+    let mut out = [""; N];
+    let mut i = 0;
+    while i < N {
+        out[i] = PART_FILES[i].0;
+        i += 1;
+    }
+    out
+}
+
+/// The program of shader file `name` as it stands (its parts spliced in): the default variant,
+/// and the base every generated variant starts from.
 pub fn shader(name: &'static str) -> &'static ShaderSource {
     use std::sync::OnceLock;
     static SOURCES: OnceLock<Vec<ShaderSource>> = OnceLock::new();
-    let all =
-        SOURCES.get_or_init(|| SHADER_FILES.iter().map(|(n, code)| ShaderSource::new(*n, *code)).collect());
+    let all = SOURCES.get_or_init(|| {
+        SHADER_FILES
+            .iter()
+            .map(|(n, code)| ShaderSource::new(*n, crate::gpu::template::splice_parts(code, PART_FILES)))
+            .collect()
+    });
     all.iter().find(|s| s.key == name).expect("shader name is one of SHADER_FILES")
 }
 
 /// Every shader program the engine can build, generated variants included (for validation).
 pub fn all_shader_programs() -> Vec<ShaderSource> {
-    let mut out: Vec<ShaderSource> =
-        SHADER_FILES.iter().map(|(n, code)| ShaderSource::new(*n, *code)).collect();
+    let mut out: Vec<ShaderSource> = SHADER_FILES.iter().map(|(n, _)| shader(n).clone()).collect();
     out.extend(matmul::all_variants());
     out.extend(infonce::all_variants());
     out.extend(conv2d::all_variants());
@@ -86,6 +106,16 @@ pub(crate) fn env_tuning<const N: usize>(var: &str) -> Option<[u32; N]> {
     let values: Vec<u32> = text.split(',').map(|x| x.trim().parse().ok()).collect::<Option<_>>()?;
     let values: [u32; N] = values.try_into().ok()?;
     values.iter().all(|&v| v > 0).then_some(values)
+}
+
+/// A kernel tuning override read once per process into `cell`: [`env_tuning`] of `var`, else
+/// `default`.
+pub(crate) fn tuning<const N: usize>(
+    cell: &'static std::sync::OnceLock<[u32; N]>,
+    var: &str,
+    default: [u32; N],
+) -> [u32; N] {
+    *cell.get_or_init(|| env_tuning(var).unwrap_or(default))
 }
 
 /// Workgroup size of the one-thread-per-element kernels.

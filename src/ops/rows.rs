@@ -13,10 +13,7 @@ kernel_family! {
         /// pay per lane for every load whatever the addresses).
         Thread = "thread",
     }
-    op: "row kernel",
-    env: "DECISIONNCE_ROWS",
-    gpu: Workgroup,
-    cpu: Thread,
+    op: "row kernel", env: "DECISIONNCE_ROWS", gpu: Workgroup, cpu: Thread,
 }
 
 /// Threads per workgroup of the one-thread-per-row entry points (ROWS_WG in the shaders).

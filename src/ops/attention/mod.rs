@@ -24,7 +24,7 @@ use super::softmax::SoftmaxOptions;
 use super::{MatmulOptions, WG, row_threads, shader};
 use crate::error::{Error, Result};
 use crate::gpu::family::kernel_family;
-use crate::gpu::{Gpu, ShaderSource, grid_1d};
+use crate::gpu::{Gpu, ShaderSource, Template, grid_1d};
 use crate::tensor::Tensor;
 use std::sync::OnceLock;
 use subgroup::{Pass, SubgroupVariant};
@@ -41,11 +41,7 @@ kernel_family! {
         /// Workgroup-memory K/V tiles (GPUs and adapters without fixed-width subgroups).
         Tiled = "tiled",
     }
-    op: "attention",
-    env: "DECISIONNCE_ATTENTION",
-    gpu: Tiled,
-    cpu: Tiled,
-    subgroup: Subgroup on [4, 8, 16],
+    op: "attention", env: "DECISIONNCE_ATTENTION", gpu: Tiled, cpu: Tiled, subgroup: Subgroup on [4, 8, 16],
 }
 
 /// Owned rows per lane, in fours, of the `subgroup` kernel for `rows` rows per head: as few
@@ -114,33 +110,17 @@ struct Params {
     _pad: [u32; 2],
 }
 
-fn set_const(code: &str, name: &str, value: u32) -> String {
-    let prefix = format!("const {name}: u32 = ");
-    code.lines()
-        .map(|line| {
-            if let Some(rest) = line.strip_prefix(&prefix) {
-                let comment = rest.find("//").map(|i| &rest[i..]).unwrap_or("");
-                format!("{prefix}{value}u; {comment}\n")
-            } else {
-                format!("{line}\n")
-            }
-        })
-        .collect()
-}
-
+/// shaders/attention.wgsl for head dimension `d`: one program holds every pass and both masks.
 fn tiled_source(d: u32) -> ShaderSource {
-    let mut code = set_const(&shader("attention").code, "D", d);
-    code = set_const(&code, "TK", tiled_tile_rows(d));
-    code = set_const(&code, "BQ", TILED_ROWS);
-    ShaderSource::new(format!("attention[d={d}]"), code)
+    Template::new(shader("attention"), tiled_key(d))
+        .set_u32("D", d)
+        .set_u32("TK", tiled_tile_rows(d))
+        .set_u32("BQ", TILED_ROWS)
+        .build()
 }
 
-fn subgroup_source(v: SubgroupVariant) -> ShaderSource {
-    let key = format!(
-        "attention_subgroup[{:?} l={} d={} g={} causal={}]",
-        v.pass, v.lanes, v.d, v.groups, v.causal as u8
-    );
-    ShaderSource::new(key, v.generate(&shader("attention_subgroup").code))
+fn tiled_key(d: u32) -> String {
+    format!("attention[d={d}]")
 }
 
 /// Every generated attention program (for shader validation tests): each pass with both masks
@@ -155,34 +135,11 @@ pub fn all_variants() -> Vec<ShaderSource> {
                 shapes.extend([(2, true), (3, false)]);
             }
             for (groups, causal) in shapes {
-                out.push(subgroup_source(SubgroupVariant { pass, lanes: 8, d, groups, causal }));
+                out.push(SubgroupVariant { pass, lanes: 8, d, groups, causal }.source());
             }
         }
     }
     out
-}
-
-/// The program for `pass` on `kernel`, generated once per variant.
-fn source_for(kernel: AttentionKernel, v: SubgroupVariant) -> ShaderSource {
-    use std::collections::HashMap;
-    use std::sync::Mutex;
-    static CACHE: OnceLock<Mutex<HashMap<(AttentionKernel, SubgroupVariant), ShaderSource>>> =
-        OnceLock::new();
-    let mut cache = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|e| e.into_inner());
-    // One tiled program holds every pass and both masks.
-    let key = match kernel {
-        AttentionKernel::Tiled => {
-            SubgroupVariant { pass: Pass::Forward, lanes: 0, groups: 0, causal: false, ..v }
-        }
-        AttentionKernel::Subgroup => v,
-    };
-    cache
-        .entry((kernel, key))
-        .or_insert_with(|| match kernel {
-            AttentionKernel::Tiled => tiled_source(v.d),
-            AttentionKernel::Subgroup => subgroup_source(v),
-        })
-        .clone()
 }
 
 /// The shape of one attention problem.
@@ -288,7 +245,10 @@ fn launch(
     let v = SubgroupVariant { pass, lanes, d, groups, causal: dims.causal };
     let own = if lanes > 0 { v.own() } else { TILED_ROWS };
     let (grid, ny) = grid(dims, rows, own);
-    let program = gpu.kernel(&source_for(kernel, v), pass.entry())?;
+    let program = match kernel {
+        AttentionKernel::Tiled => gpu.generated_kernel(&tiled_key(d), pass.entry(), || tiled_source(d))?,
+        AttentionKernel::Subgroup => gpu.generated_kernel(&v.key(), pass.entry(), || v.source())?,
+    };
     let p = Params { ny, ..dims.params() };
     gpu.dispatch(&program, bytemuck::bytes_of(&p), bindings, grid)
 }

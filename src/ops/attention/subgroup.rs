@@ -5,6 +5,8 @@
 //! subgroupBroadcast takes a literal lane: what the SIMD compilers of CPU adapters turn into
 //! plain register shuffles rather than memory traffic.
 
+use crate::gpu::{ShaderSource, Template};
+use crate::ops::shader;
 use std::fmt::Write;
 use std::ops::Range;
 
@@ -26,11 +28,12 @@ impl Pass {
             Pass::BackwardKv => "attention_backward_kv",
         }
     }
+    /// The marker in shaders/attention_subgroup.wgsl where this pass's body goes.
     fn marker(self) -> &'static str {
         match self {
-            Pass::Forward => "// @FORWARD",
-            Pass::BackwardQ => "// @BACKWARD_Q",
-            Pass::BackwardKv => "// @BACKWARD_KV",
+            Pass::Forward => "FORWARD",
+            Pass::BackwardQ => "BACKWARD_Q",
+            Pass::BackwardKv => "BACKWARD_KV",
         }
     }
 }
@@ -475,31 +478,27 @@ impl SubgroupVariant {
         s
     }
 
-    pub fn generate(&self, template: &str) -> String {
+    /// The program's name in the pipeline cache.
+    pub fn key(&self) -> String {
+        format!(
+            "attention_subgroup[{:?} l={} d={} g={} causal={}]",
+            self.pass, self.lanes, self.d, self.groups, self.causal as u8
+        )
+    }
+
+    /// shaders/attention_subgroup.wgsl with this variant's constants, row type and the body of
+    /// its pass.
+    pub fn source(&self) -> ShaderSource {
         let body = match self.pass {
             Pass::Forward => self.forward(),
             Pass::BackwardQ => self.backward_q(),
             Pass::BackwardKv => self.backward_kv(),
         };
-        let mut code = String::with_capacity(template.len() + body.len());
-        for line in template.lines() {
-            let trimmed = line.trim();
-            if trimmed == self.pass.marker() {
-                code.push_str(&body);
-                continue;
-            }
-            if trimmed.starts_with("const LANES:") {
-                let _ = writeln!(code, "const LANES: u32 = {}u;", self.lanes);
-            } else if trimmed.starts_with("const OWN:") {
-                let _ = writeln!(code, "const OWN: u32 = {}u;", self.own());
-            } else if trimmed.ends_with("// @ROW") && !self.vec() {
-                code.push_str(&line.replace("array<vec4<f32>>", "array<f32>"));
-                code.push('\n');
-            } else {
-                code.push_str(line);
-                code.push('\n');
-            }
-        }
-        code
+        Template::new(shader("attention_subgroup"), self.key())
+            .set_u32("LANES", self.lanes)
+            .set_u32("OWN", self.own())
+            .set("Row", if self.vec() { "vec4<f32>" } else { "f32" })
+            .fill(self.pass.marker(), body)
+            .build()
     }
 }

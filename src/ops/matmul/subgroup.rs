@@ -4,6 +4,8 @@
 //! register and every subgroupBroadcast takes a literal lane, which is what the SIMD compilers of
 //! CPU adapters turn into plain register shuffles.
 
+use crate::gpu::{ShaderSource, Template};
+use crate::ops::shader;
 use std::fmt::Write;
 
 /// One generated program: subgroup width, register blocking, operand layouts.
@@ -36,7 +38,22 @@ impl SubgroupVariant {
         self.trans_a && self.a_vec && self.lanes % 4 == 0
     }
 
-    pub fn generate(&self, template: &str) -> String {
+    /// The program's name in the pipeline cache.
+    pub fn key(&self) -> String {
+        format!(
+            "matmul_subgroup[l={} ra={} nb={} ta={} tb={} av={} bv={}]",
+            self.lanes,
+            self.ra,
+            self.nb,
+            self.trans_a as u8,
+            self.trans_b as u8,
+            self.a_vec as u8,
+            self.b_vec as u8
+        )
+    }
+
+    /// shaders/matmul_subgroup.wgsl with this variant's constants and unrolled code.
+    pub fn source(&self) -> ShaderSource {
         let (l, ra, nb) = (self.lanes, self.ra, self.nb);
         let mut declare = String::new();
         for r in 0..self.rows() {
@@ -145,28 +162,13 @@ impl SubgroupVariant {
                 let _ = writeln!(store, "    store4(c_off, row0 + {r}u, col0 + {}u, acc{r}_{j});", 4 * l * j);
             }
         }
-        let mut code = String::with_capacity(template.len() + step.len() + declare.len() + store.len());
-        for line in template.lines() {
-            let trimmed = line.trim();
-            match trimmed {
-                "// @DECLARE" => code.push_str(&declare),
-                "// @STEP" => code.push_str(&step),
-                "// @STORE" => code.push_str(&store),
-                _ if trimmed.starts_with("const LANES:") => {
-                    let _ = writeln!(code, "const LANES: u32 = {l}u;");
-                }
-                _ if trimmed.starts_with("const ROWS:") => {
-                    let _ = writeln!(code, "const ROWS: u32 = {}u;", self.rows());
-                }
-                _ if trimmed.starts_with("const COLS:") => {
-                    let _ = writeln!(code, "const COLS: u32 = {}u;", self.cols());
-                }
-                _ => {
-                    code.push_str(line);
-                    code.push('\n');
-                }
-            }
-        }
-        code
+        Template::new(shader("matmul_subgroup"), self.key())
+            .set_u32("LANES", l)
+            .set_u32("ROWS", self.rows())
+            .set_u32("COLS", self.cols())
+            .fill("DECLARE", declare)
+            .fill("STEP", step)
+            .fill("STORE", store)
+            .build()
     }
 }

@@ -2,7 +2,10 @@
 //!
 //! Bind-group layouts come from the pipeline itself (`layout: None`); which bindings an entry point
 //! uses is read off the shader with naga, so forward and backward entry points can share one file's
-//! declarations and each binds only what it touches.
+//! declarations and each binds only what it touches. The same reflection gives the byte size of
+//! the uniform struct an entry point reads, which every dispatch's params must match: the
+//! `Params` structs are mirrored by hand between Rust and WGSL, and this is what keeps a field
+//! added on one side only from going unnoticed.
 
 use crate::error::{Error, Result};
 
@@ -26,6 +29,29 @@ pub struct Kernel {
     pub(crate) layout: wgpu::BindGroupLayout,
     /// Binding numbers (group 0) the entry point reads or writes, ascending.
     pub(crate) bindings: Vec<u32>,
+    /// Byte size of the uniform struct at binding 0, where the entry point reads it.
+    pub(crate) uniform_size: Option<u64>,
+}
+
+impl Kernel {
+    /// `params` as the uniform of a dispatch: an error naming the kernel unless its size is the
+    /// size of the uniform struct the entry point reads.
+    pub fn check_params(&self, params: &[u8]) -> Result<()> {
+        match self.uniform_size {
+            Some(size) if params.len() as u64 != size => Err(Error::Gpu(format!(
+                "kernel {}: params are {} bytes, but its uniform struct is {size} bytes",
+                self.name,
+                params.len()
+            ))),
+            _ => Ok(()),
+        }
+    }
+}
+
+/// What an entry point binds: group-0 binding numbers (ascending) and the size of its uniform.
+struct Reflection {
+    bindings: Vec<u32>,
+    uniform_size: Option<u64>,
 }
 
 /// Parses and validates WGSL with naga; returns the module and its validation info.
@@ -39,8 +65,8 @@ pub fn parse_and_validate(key: &str, code: &str) -> Result<(naga::Module, naga::
     Ok((module, info))
 }
 
-/// Binding numbers in group 0 that `entry` uses.
-fn used_bindings(key: &str, code: &str, entry: &str) -> Result<Vec<u32>> {
+/// The group-0 bindings `entry` uses, and the size of the uniform at binding 0 if it uses one.
+fn reflect(key: &str, code: &str, entry: &str) -> Result<Reflection> {
     let (module, info) = parse_and_validate(key, code)?;
     let index = module
         .entry_points
@@ -48,21 +74,28 @@ fn used_bindings(key: &str, code: &str, entry: &str) -> Result<Vec<u32>> {
         .position(|e| e.name == entry)
         .ok_or_else(|| Error::Gpu(format!("shader {key} has no entry point '{entry}'")))?;
     let uses = info.get_entry_point(index);
-    let mut bindings: Vec<u32> = module
+    let used: Vec<&naga::GlobalVariable> = module
         .global_variables
         .iter()
         .filter(|(handle, _)| !uses[*handle].is_empty())
-        .filter_map(|(_, var)| var.binding.as_ref())
-        .filter(|b| b.group == 0)
-        .map(|b| b.binding)
+        .map(|(_, var)| var)
+        .filter(|var| var.binding.as_ref().is_some_and(|b| b.group == 0))
         .collect();
+    let mut bindings: Vec<u32> =
+        used.iter().filter_map(|var| var.binding.as_ref()).map(|b| b.binding).collect();
     bindings.sort_unstable();
     bindings.dedup();
-    Ok(bindings)
+    let uniform_size = used
+        .iter()
+        .find(|var| {
+            var.space == naga::AddressSpace::Uniform && var.binding.as_ref().is_some_and(|b| b.binding == 0)
+        })
+        .map(|var| module.types[var.ty].inner.size(module.to_ctx()) as u64);
+    Ok(Reflection { bindings, uniform_size })
 }
 
 pub(crate) fn compile(device: &wgpu::Device, source: &ShaderSource, entry: &str) -> Result<Kernel> {
-    let bindings = used_bindings(&source.key, &source.code, entry)?;
+    let Reflection { bindings, uniform_size } = reflect(&source.key, &source.code, entry)?;
     let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
         label: Some(&source.key),
         source: wgpu::ShaderSource::Wgsl(source.code.as_str().into()),
@@ -80,5 +113,23 @@ pub(crate) fn compile(device: &wgpu::Device, source: &ShaderSource, entry: &str)
         cache: None,
     });
     let layout = pipeline.get_bind_group_layout(0);
-    Ok(Kernel { name: format!("{}::{entry}", source.key), pipeline, layout, bindings })
+    Ok(Kernel { name: format!("{}::{entry}", source.key), pipeline, layout, bindings, uniform_size })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::reflect;
+
+    #[test]
+    fn reflection_reads_the_uniform_size_an_entry_point_uses() {
+        let code = "struct P { a: u32, b: f32, c: vec2<u32> }\n\
+                    @group(0) @binding(0) var<uniform> p: P;\n\
+                    @group(0) @binding(2) var<storage, read_write> x: array<f32>;\n\
+                    @compute @workgroup_size(1) fn with_p() { x[0] = p.b; }\n\
+                    @compute @workgroup_size(1) fn without_p() { x[0] = 1.0; }\n";
+        let r = reflect("t", code, "with_p").unwrap();
+        assert_eq!((r.bindings, r.uniform_size), (vec![0, 2], Some(16)));
+        let r = reflect("t", code, "without_p").unwrap();
+        assert_eq!((r.bindings, r.uniform_size), (vec![2], None));
+    }
 }

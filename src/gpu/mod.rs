@@ -199,6 +199,7 @@ impl Gpu {
         storage: &[Binding<'_>],
         groups: [u32; 3],
     ) -> Result<()> {
+        kernel.check_params(params)?;
         for &slot in kernel.bindings.iter().filter(|&&s| s != 0) {
             if !storage.iter().any(|b| b.slot == slot) {
                 return Err(Error::Gpu(format!(

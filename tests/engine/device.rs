@@ -37,3 +37,17 @@ fn bench_harness_reports_positive_times_and_json() {
     .unwrap();
     assert!(wall.gbps().unwrap() > 0.0);
 }
+
+#[test]
+fn params_of_the_wrong_size_are_an_error_naming_the_kernel() {
+    let g = gpu();
+    let k = g.kernel(decisionnce::ops::shader("matmul_tiled"), "matmul").unwrap();
+    // matmul's Params is 8 words: 32 bytes.
+    let err = g.dispatch(&k, &[0u8; 28], &[], [1, 1, 1]).unwrap_err().to_string();
+    assert!(err.contains("matmul_tiled::matmul") && err.contains("28") && err.contains("32"), "{err}");
+    let err = g.dispatch(&k, &[0u8; 48], &[], [1, 1, 1]).unwrap_err().to_string();
+    assert!(err.contains("matmul_tiled::matmul") && err.contains("48"), "{err}");
+    // The right size passes the check (and the launch then fails on its missing storage).
+    let err = g.dispatch(&k, &[0u8; 32], &[], [1, 1, 1]).unwrap_err().to_string();
+    assert!(err.contains("uses binding 1"), "{err}");
+}

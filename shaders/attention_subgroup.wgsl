@@ -17,9 +17,9 @@
 // valid WGSL that computes nothing.
 const LANES: u32 = 8u;
 const OWN: u32 = 32u; // 4 * LANES * GROUPS
-alias Row = vec4<f32>; // a row of q, k, v and their gradients: f32 when d is not a multiple of 4
 // @part attention_params
 
+alias Row = vec4<f32>; // a row of q, k, v and their gradients: f32 when d is not a multiple of 4
 @group(0) @binding(1) var<storage, read> q: array<Row>;
 @group(0) @binding(2) var<storage, read> k: array<Row>;
 @group(0) @binding(3) var<storage, read> v: array<Row>;

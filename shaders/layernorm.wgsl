@@ -31,8 +31,7 @@ struct Params {
 @group(0) @binding(8) var<storage, read_write> dweight: array<f32>; // [chunks, width] partials
 @group(0) @binding(9) var<storage, read_write> dbias: array<f32>;
 
-// row_sum / row_max and their workgroup memory:
-// @part row_reduce
+// row_sum / row_max and their workgroup memory: shaders/row_reduce.wgsl, spliced in at the end.
 
 const ROWS_WG: u32 = 64u;
 
@@ -168,3 +167,5 @@ fn layernorm_params_partial(@builtin(global_invocation_id) gid: vec3<u32>) {
     dweight[t] = dw;
     dbias[t] = db;
 }
+
+// @part row_reduce

@@ -27,8 +27,7 @@ struct Params {
 @group(0) @binding(3) var<storage, read> g: array<f32>;    // backward: gradient of the output
 @group(0) @binding(4) var<storage, read_write> out: array<f32>;
 
-// row_sum / row_max and their workgroup memory:
-// @part row_reduce
+// row_sum / row_max and their workgroup memory: shaders/row_reduce.wgsl, spliced in at the end.
 
 // Columns [0, end) of the row take part; the rest are masked.
 fn row_end(row: u32) -> u32 {
@@ -130,3 +129,5 @@ fn softmax_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocat
         out[base + i] = p.scale * y * (g[base + i] - d);
     }
 }
+
+// @part row_reduce

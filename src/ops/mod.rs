@@ -23,50 +23,70 @@ pub use matmul::{MatmulKernel, MatmulOptions};
 
 use crate::gpu::ShaderSource;
 
-/// Every WGSL program file of the engine, by name, with the shared parts it uses appended
-/// (WGSL has no includes; module-scope declarations may come in any order).
-pub const SHADER_FILES: &[(&str, &str)] = &[
-    ("elementwise", include_str!("../../shaders/elementwise.wgsl")),
-    ("reduce", include_str!("../../shaders/reduce.wgsl")),
-    ("matmul_regblock", include_str!("../../shaders/matmul_regblock.wgsl")),
-    ("matmul_tiled", include_str!("../../shaders/matmul_tiled.wgsl")),
-    ("matmul_subgroup", include_str!("../../shaders/matmul_subgroup.wgsl")),
-    ("infonce", include_str!("../../shaders/infonce.wgsl")),
-    ("optim", include_str!("../../shaders/optim.wgsl")),
-    ("conv2d", include_str!("../../shaders/conv2d.wgsl")),
-    ("conv2d_subgroup", include_str!("../../shaders/conv2d_subgroup.wgsl")),
-    ("batchnorm", include_str!("../../shaders/batchnorm.wgsl")),
-    ("pool", include_str!("../../shaders/pool.wgsl")),
-    ("concat", include_str!("../../shaders/concat.wgsl")),
-    (
-        "layernorm",
-        concat!(include_str!("../../shaders/layernorm.wgsl"), include_str!("../../shaders/row_reduce.wgsl")),
-    ),
-    ("attention", include_str!("../../shaders/attention.wgsl")),
-    ("attention_subgroup", include_str!("../../shaders/attention_subgroup.wgsl")),
-    ("embedding", include_str!("../../shaders/embedding.wgsl")),
-    (
-        "softmax",
-        concat!(include_str!("../../shaders/softmax.wgsl"), include_str!("../../shaders/row_reduce.wgsl")),
-    ),
+/// `(name, text)` of shaders/NAME.wgsl for each name.
+macro_rules! wgsl_files {
+    ($($name:literal),+ $(,)?) => {
+        &[$(($name, include_str!(concat!("../../shaders/", $name, ".wgsl")))),+]
+    };
+}
+
+/// Every WGSL program file of the engine, by name. A line `// @part NAME` in one stands for the
+/// shared part NAME ([`SHADER_PARTS`]), spliced in by [`shader`].
+pub const SHADER_FILES: &[(&str, &str)] = wgsl_files![
+    "elementwise",
+    "reduce",
+    "matmul_regblock",
+    "matmul_tiled",
+    "matmul_subgroup",
+    "infonce",
+    "optim",
+    "conv2d",
+    "conv2d_subgroup",
+    "batchnorm",
+    "pool",
+    "concat",
+    "layernorm",
+    "attention",
+    "attention_subgroup",
+    "embedding",
+    "softmax",
 ];
 
-/// WGSL files that are parts of other files' programs, not programs of their own.
-pub const SHADER_PARTS: &[&str] = &["row_reduce"];
+/// WGSL files that are parts of other files' programs, not programs of their own: declarations
+/// several programs share (a family's `Params` and bindings, helpers).
+const PART_FILES: &[(&str, &str)] =
+    wgsl_files!["row_reduce", "matmul_params", "matmul_vec4", "conv2d_params", "attention_params"];
 
-/// The source of a shader file that has no generated variants.
+/// The names of the shared parts.
+pub const SHADER_PARTS: &[&str] = &part_names::<{ PART_FILES.len() }>();
+
+const fn part_names<const N: usize>() -> [&'static str; N] {
+    let mut out = [""; N];
+    let mut i = 0;
+    while i < N {
+        out[i] = PART_FILES[i].0;
+        i += 1;
+    }
+    out
+}
+
+/// The program of shader file `name` as it stands (its parts spliced in): the default variant,
+/// and the base every generated variant starts from.
 pub fn shader(name: &'static str) -> &'static ShaderSource {
     use std::sync::OnceLock;
     static SOURCES: OnceLock<Vec<ShaderSource>> = OnceLock::new();
-    let all =
-        SOURCES.get_or_init(|| SHADER_FILES.iter().map(|(n, code)| ShaderSource::new(*n, *code)).collect());
+    let all = SOURCES.get_or_init(|| {
+        SHADER_FILES
+            .iter()
+            .map(|(n, code)| ShaderSource::new(*n, crate::gpu::template::splice_parts(code, PART_FILES)))
+            .collect()
+    });
     all.iter().find(|s| s.key == name).expect("shader name is one of SHADER_FILES")
 }
 
 /// Every shader program the engine can build, generated variants included (for validation).
 pub fn all_shader_programs() -> Vec<ShaderSource> {
-    let mut out: Vec<ShaderSource> =
-        SHADER_FILES.iter().map(|(n, code)| ShaderSource::new(*n, *code)).collect();
+    let mut out: Vec<ShaderSource> = SHADER_FILES.iter().map(|(n, _)| shader(n).clone()).collect();
     out.extend(matmul::all_variants());
     out.extend(infonce::all_variants());
     out.extend(conv2d::all_variants());
@@ -75,51 +95,9 @@ pub fn all_shader_programs() -> Vec<ShaderSource> {
     out
 }
 
-/// The subgroup width the subgroup-shuffle kernels (matmul, conv2d) run with on `gpu`: fixed-width
-/// subgroups of 4 to 32 lanes, as CPU adapters have.
-pub(crate) fn subgroup_lanes(gpu: &crate::gpu::Gpu) -> Option<u32> {
-    gpu.fixed_subgroup_size().filter(|s| [4, 8, 16, 32].contains(s))
-}
-
-/// Whether the subgroup-shuffle kernel families (matmul, conv2d, attention) are the default on
-/// `gpu`: a CPU adapter with fixed-width subgroups. GPUs get the workgroup-memory tiles.
-pub(crate) fn prefers_subgroup_kernels(gpu: &crate::gpu::Gpu) -> bool {
-    gpu.is_software() && subgroup_lanes(gpu).is_some()
-}
-
-/// A kernel-family override from environment variable `var`, read once per process into `cell`
-/// (an unset or unparsable value is no override).
-pub(crate) fn env_override<K: Copy>(
-    cell: &'static std::sync::OnceLock<Option<K>>,
-    var: &str,
-    parse: fn(&str) -> crate::error::Result<K>,
-) -> Option<K> {
-    *cell.get_or_init(|| std::env::var(var).ok().and_then(|v| parse(&v).ok()))
-}
-
-/// The variant of a kernel family named `s` (case and surrounding space ignored) in `table`,
-/// the family's one list of (name, variant); the error names them all.
-pub(crate) fn parse_variant<K: Copy>(
-    op: &'static str,
-    s: &str,
-    table: &[(&'static str, K)],
-) -> crate::error::Result<K> {
-    let wanted = s.trim().to_ascii_lowercase();
-    table.iter().find(|(name, _)| *name == wanted).map(|&(_, k)| k).ok_or_else(|| {
-        let names: Vec<&str> = table.iter().map(|(name, _)| *name).collect();
-        let expected = match names.split_last() {
-            Some((last, [])) => last.to_string(),
-            Some((last, rest)) => format!("{} or {last}", rest.join(", ")),
-            None => String::new(),
-        };
-        crate::error::Error::invalid(op, format!("unknown kernel '{wanted}': expected {expected}"))
-    })
-}
-
-/// The name of `k` in its family's `table`.
-pub(crate) fn variant_name<K: Copy + PartialEq>(k: K, table: &[(&'static str, K)]) -> &'static str {
-    table.iter().find(|(_, v)| *v == k).map(|(name, _)| *name).unwrap_or("?")
-}
+// The families' name tables are tested here (see `variant_tests`).
+#[cfg(test)]
+use crate::gpu::family::{parse_variant, variant_name};
 
 /// `N` positive integers from a comma-separated environment variable (kernel tuning overrides
 /// such as `DECISIONNCE_SUBGROUP_BLOCK=4,1`); `None` when unset or malformed.
@@ -128,6 +106,16 @@ pub(crate) fn env_tuning<const N: usize>(var: &str) -> Option<[u32; N]> {
     let values: Vec<u32> = text.split(',').map(|x| x.trim().parse().ok()).collect::<Option<_>>()?;
     let values: [u32; N] = values.try_into().ok()?;
     values.iter().all(|&v| v > 0).then_some(values)
+}
+
+/// A kernel tuning override read once per process into `cell`: [`env_tuning`] of `var`, else
+/// `default`.
+pub(crate) fn tuning<const N: usize>(
+    cell: &'static std::sync::OnceLock<[u32; N]>,
+    var: &str,
+    default: [u32; N],
+) -> [u32; N] {
+    *cell.get_or_init(|| env_tuning(var).unwrap_or(default))
 }
 
 /// Workgroup size of the one-thread-per-element kernels.

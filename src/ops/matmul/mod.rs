@@ -11,59 +11,25 @@
 
 mod subgroup;
 
-use super::{shader, subgroup_lanes};
+use super::shader;
 use crate::error::{Error, Result};
-use crate::gpu::{Gpu, ShaderSource};
+use crate::gpu::family::kernel_family;
+use crate::gpu::{ShaderSource, Template};
 use crate::tensor::{Tensor, numel};
 use std::sync::OnceLock;
 use subgroup::SubgroupVariant;
 
-/// Which matmul kernel family runs.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum MatmulKernel {
-    /// Subgroup-shared register blocks (default on CPU adapters with fixed-width subgroups).
-    Subgroup,
-    /// Register-blocked, no workgroup memory (default on other CPU adapters).
-    RegBlock,
-    /// Workgroup-memory tiles (default on GPUs).
-    Tiled,
-}
-
-impl MatmulKernel {
-    /// Environment variable that overrides the per-adapter choice: `regblock` or `tiled`.
-    pub const ENV: &'static str = "DECISIONNCE_MATMUL";
-
-    /// Every variant by name.
-    pub const NAMES: [(&'static str, Self); 3] =
-        [("subgroup", Self::Subgroup), ("regblock", Self::RegBlock), ("tiled", Self::Tiled)];
-
-    pub fn parse(s: &str) -> Result<Self> {
-        crate::ops::parse_variant("matmul", s, &Self::NAMES)
+kernel_family! {
+    /// Which matmul kernel family runs.
+    pub enum MatmulKernel {
+        /// Subgroup-shared register blocks (default on CPU adapters with fixed-width subgroups).
+        Subgroup = "subgroup",
+        /// Register-blocked, no workgroup memory (default on other CPU adapters).
+        RegBlock = "regblock",
+        /// Workgroup-memory tiles (default on GPUs).
+        Tiled = "tiled",
     }
-    /// The kernel for this adapter (the environment override first).
-    pub fn for_gpu(gpu: &Gpu) -> Self {
-        static OVERRIDE: OnceLock<Option<MatmulKernel>> = OnceLock::new();
-        let forced = crate::ops::env_override(&OVERRIDE, Self::ENV, Self::parse);
-        let default = if !gpu.is_software() {
-            Self::Tiled
-        } else if subgroup_lanes(gpu).is_some() {
-            Self::Subgroup
-        } else {
-            Self::RegBlock
-        };
-        match forced {
-            Some(Self::Subgroup) if subgroup_lanes(gpu).is_none() => default,
-            Some(k) => k,
-            None => default,
-        }
-    }
-    /// Whether this family can run on `gpu`.
-    pub fn available(self, gpu: &Gpu) -> bool {
-        self != Self::Subgroup || subgroup_lanes(gpu).is_some()
-    }
-    pub fn name(self) -> &'static str {
-        crate::ops::variant_name(self, &Self::NAMES)
-    }
+    op: "matmul", env: "DECISIONNCE_MATMUL", gpu: Tiled, cpu: RegBlock, subgroup: Subgroup on [4, 8, 16, 32],
 }
 
 /// Transposes applied to the operands: C = op(A) op(B).
@@ -91,19 +57,17 @@ struct Params {
 /// Register-block shape of the `regblock` kernel: TM rows by 4*NV columns per thread, REG_WG
 /// threads per workgroup sharing the rows. Overridable for tuning with DECISIONNCE_REGBLOCK=TM,NV,WG.
 fn reg_shape() -> (u32, u32, u32) {
-    static SHAPE: OnceLock<(u32, u32, u32)> = OnceLock::new();
-    *SHAPE.get_or_init(|| {
-        super::env_tuning::<3>("DECISIONNCE_REGBLOCK").map(|[tm, nv, wg]| (tm, nv, wg)).unwrap_or((4, 2, 16))
-    })
+    static SHAPE: OnceLock<[u32; 3]> = OnceLock::new();
+    let [tm, nv, wg] = super::tuning(&SHAPE, "DECISIONNCE_REGBLOCK", [4, 2, 16]);
+    (tm, nv, wg)
 }
 
 /// Register blocking of the `subgroup` kernel: RA vec4s of A and NB column groups per lane.
 /// Overridable for tuning with DECISIONNCE_SUBGROUP_BLOCK=RA,NB.
 fn subgroup_block() -> (u32, u32) {
-    static BLOCK: OnceLock<(u32, u32)> = OnceLock::new();
-    *BLOCK.get_or_init(|| {
-        super::env_tuning::<2>("DECISIONNCE_SUBGROUP_BLOCK").map(|[ra, nb]| (ra, nb)).unwrap_or((4, 1))
-    })
+    static BLOCK: OnceLock<[u32; 2]> = OnceLock::new();
+    let [ra, nb] = super::tuning(&BLOCK, "DECISIONNCE_SUBGROUP_BLOCK", [4, 1]);
+    (ra, nb)
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -115,71 +79,48 @@ struct Variant {
     b_vec: bool,
 }
 
-fn set_const(code: &str, name: &str, value: &str) -> String {
-    let prefix = format!("const {name}: ");
-    let mut out = String::with_capacity(code.len());
-    for line in code.lines() {
-        if line.starts_with(&prefix) {
-            let ty = line[prefix.len()..].split('=').next().unwrap_or("").trim();
-            let comment = line.find("//").map(|i| &line[i..]).unwrap_or("");
-            out.push_str(&format!("{prefix}{ty} = {value}; {comment}"));
-        } else {
-            out.push_str(line);
-        }
-        out.push('\n');
-    }
-    out
-}
-
 impl Variant {
-    fn source(self) -> ShaderSource {
-        let (file, mut code) = match self.kernel {
-            MatmulKernel::RegBlock => ("matmul_regblock", shader("matmul_regblock").code.clone()),
-            MatmulKernel::Tiled => ("matmul_tiled", shader("matmul_tiled").code.clone()),
-            MatmulKernel::Subgroup => unreachable!("subgroup variants are generated by subgroup_source"),
-        };
-        code = set_const(&code, "TRANS_A", &self.trans_a.to_string());
-        code = set_const(&code, "TRANS_B", &self.trans_b.to_string());
+    /// The program's name in the pipeline cache.
+    fn key(self, lanes: u32) -> String {
+        match self.kernel {
+            MatmulKernel::Subgroup => sg_variant(self, lanes).key(),
+            _ => format!(
+                "{}[ta={} tb={} av={} bv={}]",
+                self.file(),
+                self.trans_a as u8,
+                self.trans_b as u8,
+                self.a_vec as u8,
+                self.b_vec as u8
+            ),
+        }
+    }
+    fn file(self) -> &'static str {
+        match self.kernel {
+            MatmulKernel::Subgroup => "matmul_subgroup",
+            MatmulKernel::RegBlock => "matmul_regblock",
+            MatmulKernel::Tiled => "matmul_tiled",
+        }
+    }
+    fn source(self, lanes: u32) -> ShaderSource {
+        if self.kernel == MatmulKernel::Subgroup {
+            return sg_variant(self, lanes).source();
+        }
+        let mut t = Template::new(shader(self.file()), self.key(lanes))
+            .set("TRANS_A", self.trans_a)
+            .set("TRANS_B", self.trans_b);
         if self.kernel == MatmulKernel::RegBlock {
             let (tm, nv, wg) = reg_shape();
-            code = set_const(&code, "TM", &format!("{tm}u"));
-            code = set_const(&code, "NV", &format!("{nv}u"));
-            code = set_const(&code, "WG", &format!("{wg}u"));
-            code = set_const(&code, "A_VEC", &self.a_vec.to_string());
-            code = set_const(&code, "B_VEC", &self.b_vec.to_string());
+            t = t.set_u32("TM", tm).set_u32("NV", nv).set_u32("WG", wg);
+            t = t.set("A_VEC", self.a_vec).set("B_VEC", self.b_vec);
         }
-        let key = format!(
-            "{file}[ta={} tb={} av={} bv={}]",
-            self.trans_a as u8, self.trans_b as u8, self.a_vec as u8, self.b_vec as u8
-        );
-        ShaderSource::new(key, code)
+        t.build()
     }
-}
-
-fn subgroup_source(v: SubgroupVariant) -> ShaderSource {
-    let key = format!(
-        "matmul_subgroup[l={} ra={} nb={} ta={} tb={} av={} bv={}]",
-        v.lanes, v.ra, v.nb, v.trans_a as u8, v.trans_b as u8, v.a_vec as u8, v.b_vec as u8
-    );
-    ShaderSource::new(key, v.generate(&shader("matmul_subgroup").code))
 }
 
 /// Every generated matmul program (for shader validation tests).
 pub fn all_variants() -> Vec<ShaderSource> {
     let mut out = Vec::new();
-    for bits in 0..16u8 {
-        let (ra, nb) = subgroup_block();
-        out.push(subgroup_source(SubgroupVariant {
-            lanes: 8,
-            ra,
-            nb,
-            trans_a: bits & 1 != 0,
-            trans_b: bits & 2 != 0,
-            a_vec: bits & 4 != 0,
-            b_vec: bits & 8 != 0,
-        }));
-    }
-    for kernel in [MatmulKernel::RegBlock, MatmulKernel::Tiled] {
+    for kernel in [MatmulKernel::Subgroup, MatmulKernel::RegBlock, MatmulKernel::Tiled] {
         for bits in 0..16u8 {
             let v = Variant {
                 kernel,
@@ -191,24 +132,10 @@ pub fn all_variants() -> Vec<ShaderSource> {
             if kernel == MatmulKernel::Tiled && (v.a_vec || v.b_vec) {
                 continue;
             }
-            out.push(v.source());
+            out.push(v.source(8));
         }
     }
     out
-}
-
-fn source_for(v: Variant, lanes: u32) -> ShaderSource {
-    use std::collections::HashMap;
-    use std::sync::Mutex;
-    static CACHE: OnceLock<Mutex<HashMap<Variant, ShaderSource>>> = OnceLock::new();
-    let mut cache = CACHE.get_or_init(Default::default).lock().unwrap_or_else(|e| e.into_inner());
-    cache
-        .entry(v)
-        .or_insert_with(|| match v.kernel {
-            MatmulKernel::Subgroup => subgroup_source(sg_variant(v, lanes)),
-            _ => v.source(),
-        })
-        .clone()
 }
 
 fn sg_variant(v: Variant, lanes: u32) -> SubgroupVariant {
@@ -247,7 +174,7 @@ pub(crate) fn matmul_raw(
     }
     let (ta, tb) = (pr.opts.trans_a, pr.opts.trans_b);
     let lanes = match kernel {
-        MatmulKernel::Subgroup => subgroup_lanes(gpu).ok_or_else(|| {
+        MatmulKernel::Subgroup => MatmulKernel::FAMILY.lanes(gpu).ok_or_else(|| {
             Error::invalid("matmul", "the subgroup kernel needs an adapter with fixed-width subgroups")
         })?,
         _ => 0,
@@ -260,7 +187,7 @@ pub(crate) fn matmul_raw(
         a_vec: vectorised && (if ta { pr.m % 4 == 0 } else { pr.k % 4 == 0 }),
         b_vec: vectorised && (if tb { pr.k % 4 == 0 } else { pr.n % 4 == 0 }),
     };
-    let k = gpu.kernel(&source_for(v, lanes), "matmul")?;
+    let k = gpu.generated_kernel(&v.key(lanes), "matmul", || v.source(lanes))?;
     let params = Params {
         m: pr.m as u32,
         n: pr.n as u32,

@@ -306,3 +306,19 @@ fn instructions_are_printed_with_control_characters_escaped() {
     assert!(!printed.contains('\x1b'), "{printed:?}");
     assert!(printed.contains("\\u{1b}[2J"), "{printed}");
 }
+
+#[test]
+fn data_counts_instructions_longer_than_the_context() {
+    let root = dataset("overlong");
+    let csv = root.join("annotations.csv");
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let mut lines: Vec<String> = text.lines().map(str::to_owned).collect();
+    let col = lines[0].split(',').position(|c| c == "narration").unwrap();
+    let mut fields: Vec<String> = lines[1].split(',').map(str::to_owned).collect();
+    fields[col] = "pick up the red cup and ".repeat(20);
+    lines[1] = fields.join(",");
+    std::fs::write(&csv, lines.join("\n") + "\n").unwrap();
+    let printed = ok(&run(&["data", "--data-root", s(&root), "--annotations", s(&csv)]));
+    assert!(printed.contains("instructions longer than the 77-token text context: 1"), "{printed}");
+    assert!(printed.contains("pick up the red cup"), "{printed}");
+}

@@ -366,12 +366,12 @@ pub fn check_instruction_lengths(dataset: &Dataset, tokenizer: &Tokenizer, trunc
     if let Some(&(first, tokens)) = long.first() {
         if !truncate {
             let text = &dataset.instructions()[first].text;
-            let shown: String = text.chars().take(40).collect();
+            let shown: String = crate::data::printable(text).chars().take(40).collect();
             let dots = if text.chars().count() > 40 { "..." } else { "" };
             return Err(Error::invalid(
                 "train",
                 format!(
-                    "{}: {} of {} instructions are longer than the text context of {} tokens (the first,                      '{shown}{dots}', is {tokens}); --truncate cuts them to fit",
+                    "{}: {} of {} instructions are longer than the text context of {} tokens (the first, '{shown}{dots}', is {tokens}); --truncate cuts them to fit",
                     dataset.name(),
                     long.len(),
                     dataset.instructions().len(),

@@ -2,6 +2,7 @@
 
 use crate::output::Progress;
 use clap::Args;
+use decisionnce::clip::Tokenizer;
 use decisionnce::data::augment::contact_sheet;
 use decisionnce::data::{Augment, Dataset, Loader, LoaderConfig, SamplingMode, printable};
 use decisionnce::{Error, Result};
@@ -103,6 +104,17 @@ pub fn run(args: DataArgs) -> Result<()> {
     )?;
     outln!("clips usable: {} of the {opened} train starts with", report.clips)?;
     outln!("distinct instructions: {}", report.instructions)?;
+    // Train refuses these without --truncate, and cuts them with it.
+    let tokenizer = Tokenizer::new()?;
+    let long = data.overlong_instructions(&tokenizer)?;
+    if let Some(&(first, tokens)) = long.first() {
+        outln!(
+            "instructions longer than the {}-token text context: {} (train refuses them without --truncate); the first, '{}', has {tokens}",
+            tokenizer.context_length(),
+            long.len(),
+            printable(&data.instructions()[first].text)
+        )?;
+    }
     outln!(
         "clip length (frames): min {}, median {}, mean {:.1}, max {}",
         report.length_min,

@@ -8,6 +8,7 @@ pub mod lock;
 pub mod optim;
 pub mod run;
 pub mod schedule;
+pub mod start;
 
 pub use optim::{Adam, AdamConfig};
 pub use schedule::CosineSchedule;

@@ -276,7 +276,7 @@ pub fn check_resume(
         return Err(Error::invalid(
             "resume",
             format!(
-                "the settings differ from those of the run in {} ({}); resume with the recorded settings,                  or pass --resume-override to continue with the new ones",
+                "the settings differ from those of the run in {} ({}); resume with the recorded settings, or pass --resume-override to continue with the new ones",
                 path.display(),
                 list.join("; ")
             ),
@@ -297,7 +297,7 @@ pub fn resume_point(dir: &Path) -> Result<Option<(u64, PathBuf, serde_json::Valu
                 all.iter().rev().map(|(_, p)| p).filter(|p| checkpoint::read_state(p).is_ok()).collect();
             let advice = match readable.first() {
                 Some(older) => format!(
-                    "older checkpoints that can be resumed: {}; move or delete {} (and any newer unreadable                      ones) and run again with --resume to continue from {}",
+                    "older checkpoints that can be resumed: {}; move or delete {} (and any newer unreadable ones) and run again with --resume to continue from {}",
                     readable.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", "),
                     newest.display(),
                     older.display()
@@ -320,6 +320,22 @@ pub fn existing_run(dir: &Path) -> Result<Option<PathBuf>> {
     }
     let metrics = dir.join(METRICS_FILE);
     Ok(metrics.exists().then_some(metrics))
+}
+
+/// An error when `dir` already holds a run: starting another there would interleave two runs'
+/// checkpoints and metrics.
+pub fn refuse_existing_run(dir: &Path) -> Result<()> {
+    match existing_run(dir)? {
+        Some(existing) => Err(Error::invalid(
+            "train",
+            format!(
+                "{} already holds a run ({} exists); continue it with --resume or choose another --out",
+                dir.display(),
+                existing.display()
+            ),
+        )),
+        None => Ok(()),
+    }
 }
 
 /// The metrics file a run appends to in its folder.
@@ -569,16 +585,7 @@ pub fn train(
     let tokenizer = Tokenizer::new()?;
     check_instruction_lengths(&dataset, &tokenizer, cfg.truncate)?;
     if resume.is_none() {
-        if let Some(existing) = existing_run(&cfg.out)? {
-            return Err(Error::invalid(
-                "train",
-                format!(
-                    "{} already holds a run ({} exists); continue it with --resume or choose another --out",
-                    cfg.out.display(),
-                    existing.display()
-                ),
-            ));
-        }
+        refuse_existing_run(&cfg.out)?;
     }
     // The lock is held, so no other run is writing here: what a killed save left can go.
     checkpoint::remove_temporaries(&cfg.out)?;

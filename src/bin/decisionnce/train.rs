@@ -7,14 +7,12 @@ use decisionnce::clip::config::ClipConfig;
 use decisionnce::clip::model::ClipModel;
 use decisionnce::clip::tokenizer::Tokenizer;
 use decisionnce::data::Dataset;
-use decisionnce::data::augment::Augment;
 use decisionnce::data::sampling::SamplingMode;
 use decisionnce::data::synthetic::{SynthConfig, mirror_of};
-use decisionnce::decisionnce::{DEFAULT_LOGIT_SCALE, Variant};
-use decisionnce::train::AdamConfig;
+use decisionnce::decisionnce::Variant;
 use decisionnce::train::eval::{DEFAULT_FRAMES_PER_CLIP, VideoEval, evaluate_videos};
-use decisionnce::train::lock::RunLock;
-use decisionnce::train::run::{self, Resume, TrainConfig};
+use decisionnce::train::run;
+use decisionnce::train::start::{Recipe, RunStart, StartRequest, auto_micro_batch};
 use decisionnce::{AdapterChoice, Error, Result};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -115,52 +113,49 @@ fn eta(seconds: f64) -> String {
     if s >= 3600 { format!("{}h{:02}m", s / 3600, s / 60 % 60) } else { format!("{}m{:02}s", s / 60, s % 60) }
 }
 
+/// Prints notes from the library on stderr.
+fn notes(lines: Vec<String>) {
+    for line in lines {
+        eprintln!("note: {line}");
+    }
+}
+
 /// Runs `train`; an interrupted run exits 130 after its checkpoint, as interrupted programs do.
 pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
     let synthetic = args.data_root.is_none();
-    let batch_size = args.batch_size.unwrap_or(if synthetic { 32 } else { 1024 });
-    let auto_micro_batch = args.micro_batch == "auto";
-    let micro_batch = match args.micro_batch.as_str() {
-        "auto" => batch_size,
+    let recipe = Recipe::for_data(!synthetic);
+    // The recipe's settings, then what the flags change.
+    let mut cfg = recipe.config(args.out.clone());
+    let auto = args.micro_batch == "auto";
+    cfg.batch_size = args.batch_size.unwrap_or(cfg.batch_size);
+    cfg.micro_batch = match args.micro_batch.as_str() {
+        "auto" => cfg.batch_size,
         m => m.parse::<usize>().ok().filter(|&m| m > 0).ok_or_else(|| {
             Error::invalid("train", format!("--micro-batch must be a positive number or auto, got '{m}'"))
         })?,
     };
-    let model_name = args.model.as_deref().unwrap_or(if synthetic { "tiny" } else { "rn50" });
+    let model_name = args.model.as_deref().unwrap_or(recipe.model_name());
     // The architecture --model names (with --init, the file's; known once it is read).
     let named_model = if args.init.is_none() { Some(ClipConfig::by_name(model_name)?) } else { None };
-    let mut cfg = TrainConfig {
-        variant: args.loss,
-        batch_size,
-        micro_batch,
-        steps: args.steps.unwrap_or(if synthetic { 150 } else { 20_000 }),
-        lr: args.lr.unwrap_or(if synthetic { 1e-3 } else { 1e-5 }),
-        min_lr: 0.0,
-        warmup: args.warmup.unwrap_or(if synthetic { 10 } else { 1000 }),
-        adam: AdamConfig {
-            weight_decay: args.weight_decay,
-            decoupled: args.adamw,
-            max_grad_norm: args.clip_grad,
-            ..AdamConfig::default()
-        },
-        frames: args.frames,
-        sampling: args.sampling,
-        logit_scale: args.logit_scale.unwrap_or(if synthetic { 20.0 } else { DEFAULT_LOGIT_SCALE }),
-        augment: Augment {
-            // The model's input side; set again once the model is loaded.
-            resolution: named_model.as_ref().map_or(224, |c| c.vision.image_resolution),
-            scale: (args.crop_scale.unwrap_or(if synthetic { 0.8 } else { 0.2 }), 1.0),
-            brightness: args.brightness.unwrap_or(if synthetic { 0.1 } else { 0.5 }),
-            ..Augment::default()
-        },
-        out: args.out.clone(),
-        save_every: args.save_every,
-        seed: args.seed,
-        loader_threads: args
-            .threads
-            .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2)),
-        truncate: args.truncate,
-    };
+    if let Some(c) = &named_model {
+        cfg.augment.resolution = c.vision.image_resolution;
+    }
+    cfg.variant = args.loss;
+    cfg.steps = args.steps.unwrap_or(cfg.steps);
+    cfg.lr = args.lr.unwrap_or(cfg.lr);
+    cfg.warmup = args.warmup.unwrap_or(cfg.warmup);
+    cfg.adam.weight_decay = args.weight_decay;
+    cfg.adam.decoupled = args.adamw;
+    cfg.adam.max_grad_norm = args.clip_grad;
+    cfg.frames = args.frames;
+    cfg.sampling = args.sampling;
+    cfg.logit_scale = args.logit_scale.unwrap_or(cfg.logit_scale);
+    cfg.augment.scale.0 = args.crop_scale.unwrap_or(cfg.augment.scale.0);
+    cfg.augment.brightness = args.brightness.unwrap_or(cfg.augment.brightness);
+    cfg.save_every = args.save_every;
+    cfg.seed = args.seed;
+    cfg.loader_threads = args.threads.unwrap_or(cfg.loader_threads);
+    cfg.truncate = args.truncate;
     // Bad settings are reported before any work, and before the folder is touched.
     cfg.validate()?;
     if let Some(w) = args.warmup.filter(|&w| w > cfg.steps) {
@@ -172,52 +167,17 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
         ));
     }
     // One run per folder, from here to the end of the process.
-    let lock = RunLock::acquire(&args.out)?;
-    let resume_point = if args.resume {
-        run::resume_point(&args.out)?
-    } else {
-        if let Some(existing) = run::existing_run(&args.out)? {
-            // Starting over would interleave two runs' checkpoints and metrics in one folder.
-            return Err(Error::invalid(
-                "train",
-                format!(
-                    "{} already holds a run ({} exists); continue it with --resume or choose another --out",
-                    args.out.display(),
-                    existing.display()
-                ),
-            ));
-        }
-        None
-    };
-    if let Some((step, path, state)) = &resume_point {
-        if auto_micro_batch {
-            // `auto` continues with the micro-batch the run was started with.
-            if let Some(m) = state["micro_batch"].as_u64() {
-                cfg.micro_batch = (m as usize).clamp(1, batch_size);
-            }
-        }
-        for change in run::check_resume(&cfg, named_model.as_ref(), path, state, args.resume_override)? {
-            eprintln!("note: --resume-override: {change}");
-        }
-        if let Some(recorded) = state["steps"].as_u64().filter(|&s| s != cfg.steps) {
-            eprintln!(
-                "note: --steps {} where the run was started with {recorded}: the learning-rate schedule \
-                 is spread over the new total from here on",
-                cfg.steps
-            );
-        }
-        eprintln!("resuming from step {step} (checkpoint {})", path.display());
-    } else if args.resume {
-        eprintln!("note: --resume: no checkpoint in {} yet, starting from step 0", args.out.display());
-    }
-    let resume_from = resume_point.as_ref().map(|(_, path, _)| path.clone());
+    let request =
+        StartRequest { resume: args.resume, allow_changes: args.resume_override, auto_micro_batch: auto };
+    let (start, start_notes) = RunStart::open(&mut cfg, named_model.as_ref(), request)?;
+    notes(start_notes);
 
     // Data next: a bad dataset is reported before any GPU work.
     let dataset = Arc::new(match (&args.data_root, &args.annotations) {
         (Some(root), Some(csv)) => Dataset::open_epic(root, csv)?,
         _ => Dataset::synthetic(&SynthConfig { videos: 240, frames: 16, size: 64, seed: args.seed })?,
     });
-    dataset.require_instructions(batch_size)?;
+    dataset.require_instructions(cfg.batch_size)?;
     let truncated = run::check_instruction_lengths(&dataset, &Tokenizer::new()?, args.truncate)?;
     if truncated > 0 {
         eprintln!(
@@ -226,50 +186,15 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
         );
     }
     let gpu = crate::open_gpu(choice)?;
-    let model = match (&resume_from, &args.init) {
-        // The newest checkpoint holds the model under CLIP names.
-        (Some(path), None) => ClipModel::load(&gpu, path)?,
-        (Some(path), Some(init)) => {
-            let (resumed, wanted) = (ClipModel::load(&gpu, path)?, ClipModel::load(&gpu, init)?);
-            if resumed.config() != wanted.config() {
-                let change = format!(
-                    "--init: {} in the checkpoint, {} in {}",
-                    run::architecture(resumed.config()),
-                    run::architecture(wanted.config()),
-                    init.display()
-                );
-                if !args.resume_override {
-                    return Err(Error::invalid(
-                        "resume",
-                        format!(
-                            "the model differs from the checkpoint's ({change}); pass --resume-override to continue anyway"
-                        ),
-                    ));
-                }
-                eprintln!("note: --resume-override: {change}");
-            }
-            resumed
-        }
-        (None, Some(path)) => ClipModel::load(&gpu, path)?,
-        (None, None) => {
-            let config = match &named_model {
-                Some(c) => c.clone(),
-                None => ClipConfig::by_name(model_name)?,
-            };
-            ClipModel::init(&gpu, &config, args.seed)?
-        }
+    let config = match named_model {
+        Some(c) => c,
+        None => ClipConfig::by_name(model_name)?,
     };
-    let resolution = model.config().vision.image_resolution;
-    cfg.augment.resolution = resolution;
-    if auto_micro_batch && resume_point.as_ref().is_none_or(|(_, _, s)| s["micro_batch"].is_null()) {
-        // The largest activation is the stem's [M*F, width/2, R/2, R/2]; keep it within one
-        // storage binding, and on the software adapter stay small enough to keep memory low.
-        let v = &model.config().vision;
-        let per_frame = 4 * (v.width / 2) as u64 * (resolution as u64 / 2).pow(2);
-        let limit = gpu.limits().max_storage_buffer_binding_size as u64;
-        let fit = (limit / per_frame.max(1) / cfg.frames as u64).max(1) as usize;
-        let cap = if gpu.is_software() { 16 } else { 256 };
-        cfg.micro_batch = fit.min(cap).min(batch_size);
+    let (model, model_notes) = start.model(&gpu, args.init.as_deref(), &config, args.seed)?;
+    notes(model_notes);
+    cfg.augment.resolution = model.config().vision.image_resolution;
+    if start.needs_micro_batch() {
+        cfg.micro_batch = auto_micro_batch(&gpu, &model.config().vision, cfg.frames, cfg.batch_size);
     }
     cfg.validate()?;
     let mut model = model;
@@ -296,7 +221,7 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
         let report = evaluate_videos(model, set, DEFAULT_FRAMES_PER_CLIP, usize::MAX, mirror_of)?;
         Ok(Some(report))
     };
-    let before = if resume_from.is_none() { eval(&mut model)? } else { None };
+    let before = if start.resume_from().is_none() { eval(&mut model)? } else { None };
     eprintln!(
         "training {} on {} ({} clips, {} instructions): batch {} in micro-batches of {}, {} steps, lr {:.1e}, output {}",
         cfg.variant,
@@ -309,11 +234,10 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
         cfg.lr,
         cfg.out.display()
     );
-    let resume =
-        args.resume.then(|| Resume { checkpoint: resume_from.clone(), allow_changes: args.resume_override });
+    let resume = start.resume();
     // A bar on a terminal; in a log, one line every 10 steps.
     let mut progress = Progress::new("step", cfg.steps as usize).log_every(10);
-    let (mut model, summary) = run::train(model, dataset, &cfg, &lock, resume.as_ref(), &STOP, |r| {
+    let (mut model, summary) = run::train(model, dataset, &cfg, &start.lock, resume.as_ref(), &STOP, |r| {
         let left = (r.steps - r.step) as f64 / r.steps_per_s.max(1e-9);
         progress.set_message(format!(
             "loss {:.4}  lr {:.2e}  {:.2} steps/s  {:.0} frames/s  ETA {}",

@@ -1,0 +1,239 @@
+//! Starting or continuing a run, as `decisionnce train` does it, so every front end (the command
+//! line, a program embedding the engine) gets the same recipes, checks and resume rules:
+//!
+//! - [`Recipe`]: the default settings of the synthetic run and of the official run on real data;
+//! - [`auto_micro_batch`]: the micro-batch that fits the adapter;
+//! - [`RunStart::open`]: the run folder locked, a folder holding another run refused, and on
+//!   `--resume` the newest checkpoint found and its recorded settings compared with the new ones;
+//! - [`RunStart::model`]: the model to train (the checkpoint's on resume, else `--init`'s or a
+//!   fresh initialisation).
+//!
+//! What the user should hear about (resuming from where, settings overridden) comes back as
+//! notes for the caller to print.
+
+use super::AdamConfig;
+use super::lock::RunLock;
+use super::run::{self, Resume, TrainConfig};
+use crate::clip::config::{ClipConfig, VisionConfig};
+use crate::clip::model::ClipModel;
+use crate::data::augment::Augment;
+use crate::data::sampling::SamplingMode;
+use crate::decisionnce::{DEFAULT_LOGIT_SCALE, Variant};
+use crate::error::{Error, Result};
+use crate::gpu::Gpu;
+use std::path::{Path, PathBuf};
+
+/// The two sets of defaults `train` knows.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Recipe {
+    /// The built-in synthetic videos: a tiny model trained from CLIP's initialisation in a few
+    /// minutes on the software adapter (batch 32, 150 steps, lr 1e-3, logit scale 20, mild
+    /// augmentation).
+    Synthetic,
+    /// The official DecisionNCE run on real video: RN50, batch 1024, 20k steps, lr 1e-5 after
+    /// 1000 warmup steps, logit scale 100, RandomResizedCrop 0.2-1 and brightness jitter 0.5.
+    Official,
+}
+
+impl Recipe {
+    /// The recipe for a run with data (`Official`) or without (`Synthetic`).
+    pub fn for_data(has_data: bool) -> Recipe {
+        if has_data { Recipe::Official } else { Recipe::Synthetic }
+    }
+
+    /// The architecture trained when none is given.
+    pub fn model_name(self) -> &'static str {
+        match self {
+            Recipe::Synthetic => "tiny",
+            Recipe::Official => "rn50",
+        }
+    }
+
+    /// The recipe's whole configuration, writing to `out`. The augmentation's resolution is the
+    /// default model's input side; [`RunStart::model`]'s caller sets it to the model's.
+    pub fn config(self, out: PathBuf) -> TrainConfig {
+        let synthetic = self == Recipe::Synthetic;
+        let resolution = ClipConfig::by_name(self.model_name()).map_or(224, |c| c.vision.image_resolution);
+        TrainConfig {
+            variant: Variant::T,
+            batch_size: if synthetic { 32 } else { 1024 },
+            micro_batch: if synthetic { 32 } else { 1024 },
+            steps: if synthetic { 150 } else { 20_000 },
+            lr: if synthetic { 1e-3 } else { 1e-5 },
+            min_lr: 0.0,
+            warmup: if synthetic { 10 } else { 1000 },
+            adam: AdamConfig::default(),
+            frames: 2,
+            sampling: SamplingMode::Official,
+            logit_scale: if synthetic { 20.0 } else { DEFAULT_LOGIT_SCALE },
+            augment: Augment {
+                resolution,
+                scale: (if synthetic { 0.8 } else { 0.2 }, 1.0),
+                brightness: if synthetic { 0.1 } else { 0.5 },
+                ..Augment::default()
+            },
+            out,
+            save_every: 500,
+            seed: 0,
+            loader_threads: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2),
+            truncate: false,
+        }
+    }
+}
+
+/// The largest micro-batch whose biggest activation, the stem's [M*F, width/2, R/2, R/2], fits one
+/// storage binding of `gpu`; on the software adapter at most 16 (to keep host memory low), on a
+/// GPU at most 256, and never more than the batch.
+pub fn auto_micro_batch(gpu: &Gpu, vision: &VisionConfig, frames: usize, batch_size: usize) -> usize {
+    let half = vision.image_resolution as u64 / 2;
+    let per_frame = 4 * (vision.width / 2) as u64 * half * half;
+    let limit = gpu.limits().max_storage_buffer_binding_size as u64;
+    let fit = (limit / per_frame.max(1) / frames.max(1) as u64).max(1) as usize;
+    let cap = if gpu.is_software() { 16 } else { 256 };
+    fit.min(cap).min(batch_size).max(1)
+}
+
+/// How a run is to start.
+#[derive(Clone, Debug, Default)]
+pub struct StartRequest {
+    /// Continue the run in the folder (from its newest checkpoint, if it has one).
+    pub resume: bool,
+    /// Accept settings that differ from the checkpoint's (each is reported in the notes).
+    pub allow_changes: bool,
+    /// The micro-batch is `auto`: on resume, the run's recorded one is kept.
+    pub auto_micro_batch: bool,
+}
+
+/// A run folder opened for training: locked for this process, with the checkpoint to continue
+/// from, if any.
+pub struct RunStart {
+    pub lock: RunLock,
+    /// The checkpoint resumed from: its step, path and recorded state.
+    pub checkpoint: Option<(u64, PathBuf, serde_json::Value)>,
+    request: StartRequest,
+    /// The micro-batch was recorded by the resumed run (so `auto` has been settled).
+    micro_batch_recorded: bool,
+}
+
+impl RunStart {
+    /// Locks `cfg.out` and finds where the run starts. Without `request.resume`, a folder that
+    /// already holds a run is refused; with it, the newest checkpoint's settings must match `cfg`
+    /// (and `model`, the architecture asked for, when known) unless changes are allowed. May
+    /// adjust `cfg.micro_batch` (an `auto` micro-batch continues as recorded). Returns the
+    /// notes to show the user.
+    pub fn open(
+        cfg: &mut TrainConfig,
+        model: Option<&ClipConfig>,
+        request: StartRequest,
+    ) -> Result<(RunStart, Vec<String>)> {
+        let lock = RunLock::acquire(&cfg.out)?;
+        let mut notes = Vec::new();
+        let point = if request.resume {
+            run::resume_point(&cfg.out)?
+        } else {
+            run::refuse_existing_run(&cfg.out)?;
+            None
+        };
+        let mut micro_batch_recorded = false;
+        if let Some((step, path, state)) = &point {
+            if request.auto_micro_batch {
+                if let Some(m) = state["micro_batch"].as_u64() {
+                    cfg.micro_batch = (m as usize).clamp(1, cfg.batch_size);
+                    micro_batch_recorded = true;
+                }
+            }
+            for change in run::check_resume(cfg, model, path, state, request.allow_changes)? {
+                notes.push(format!("--resume-override: {change}"));
+            }
+            if let Some(recorded) = state["steps"].as_u64().filter(|&s| s != cfg.steps) {
+                notes.push(format!(
+                    "--steps {} where the run was started with {recorded}: the learning-rate schedule is \
+                     spread over the new total from here on",
+                    cfg.steps
+                ));
+            }
+            notes.push(format!("resuming from step {step} (checkpoint {})", path.display()));
+        } else if request.resume {
+            notes.push(format!("--resume: no checkpoint in {} yet, starting from step 0", cfg.out.display()));
+        }
+        Ok((RunStart { lock, checkpoint: point, request, micro_batch_recorded }, notes))
+    }
+
+    /// The checkpoint to continue from.
+    pub fn resume_from(&self) -> Option<&Path> {
+        self.checkpoint.as_ref().map(|(_, p, _)| p.as_path())
+    }
+
+    /// What [`run::train`] needs to know about the resume.
+    pub fn resume(&self) -> Option<Resume> {
+        self.request.resume.then(|| Resume {
+            checkpoint: self.resume_from().map(Path::to_path_buf),
+            allow_changes: self.request.allow_changes,
+        })
+    }
+
+    /// Whether `auto` still has to pick the micro-batch (nothing was recorded to continue with).
+    pub fn needs_micro_batch(&self) -> bool {
+        self.request.auto_micro_batch && !self.micro_batch_recorded
+    }
+
+    /// The model to train: the checkpoint's on resume (checked against `init`'s architecture when
+    /// both are given), else `init`'s, else a fresh initialisation of `config` from `seed`.
+    /// Returns the notes to show the user.
+    pub fn model(
+        &self,
+        gpu: &Gpu,
+        init: Option<&Path>,
+        config: &ClipConfig,
+        seed: u64,
+    ) -> Result<(ClipModel, Vec<String>)> {
+        let mut notes = Vec::new();
+        let model = match (self.resume_from(), init) {
+            // The newest checkpoint holds the model under CLIP names.
+            (Some(path), None) => ClipModel::load(gpu, path)?,
+            (Some(path), Some(init)) => {
+                let (resumed, wanted) = (ClipModel::load(gpu, path)?, ClipModel::load(gpu, init)?);
+                if resumed.config() != wanted.config() {
+                    let change = format!(
+                        "--init: {} in the checkpoint, {} in {}",
+                        run::architecture(resumed.config()),
+                        run::architecture(wanted.config()),
+                        init.display()
+                    );
+                    if !self.request.allow_changes {
+                        return Err(Error::invalid(
+                            "resume",
+                            format!(
+                                "the model differs from the checkpoint's ({change}); pass --resume-override to continue anyway"
+                            ),
+                        ));
+                    }
+                    notes.push(format!("--resume-override: {change}"));
+                }
+                resumed
+            }
+            (None, Some(path)) => ClipModel::load(gpu, path)?,
+            (None, None) => ClipModel::init(gpu, config, seed)?,
+        };
+        Ok((model, notes))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn recipes_are_valid_and_differ_where_documented() {
+        let synthetic = Recipe::Synthetic.config("a".into());
+        let official = Recipe::Official.config("b".into());
+        synthetic.validate().unwrap();
+        official.validate().unwrap();
+        assert_eq!((synthetic.batch_size, official.batch_size), (32, 1024));
+        assert_eq!((synthetic.logit_scale, official.logit_scale), (20.0, 100.0));
+        assert_eq!((synthetic.augment.scale.0, official.augment.scale.0), (0.8, 0.2));
+        assert_eq!(official.augment.resolution, 224, "RN50's input side");
+        assert_eq!(Recipe::for_data(true).model_name(), "rn50");
+        assert_eq!(Recipe::for_data(false).model_name(), "tiny");
+    }
+}

@@ -9,7 +9,7 @@ use decisionnce::bench::{BenchConfig, BenchResult, conv, kernels, objective};
 use decisionnce::decisionnce::Variant;
 use decisionnce::ops::attention::AttentionKernel;
 use decisionnce::ops::{BatchNormKernel, Conv2dKernel, MatmulKernel, MatmulOptions};
-use decisionnce::{AdapterChoice, Error, Result};
+use decisionnce::{AdapterChoice, Error, Gpu, Result};
 
 #[derive(Args)]
 pub struct BenchArgs {
@@ -32,202 +32,234 @@ pub struct BenchArgs {
 #[derive(Subcommand)]
 enum What {
     /// C = op(A) op(B). With no shape, the suite of squares and transformer shapes.
-    Matmul {
-        #[arg(long, value_parser = flags::at_least_one)]
-        m: Option<usize>,
-        #[arg(long, value_parser = flags::at_least_one)]
-        n: Option<usize>,
-        #[arg(long, value_parser = flags::at_least_one)]
-        k: Option<usize>,
-        /// Independent matrices in the batch.
-        #[arg(long, value_parser = flags::at_least_one, default_value_t = 1)]
-        batch: usize,
-        /// A is stored transposed ([K, M]).
-        #[arg(long)]
-        trans_a: bool,
-        /// B is stored transposed ([N, K]).
-        #[arg(long)]
-        trans_b: bool,
-        /// Kernel family: subgroup, regblock or tiled (default: the adapter's choice).
-        #[arg(long, value_parser = MatmulKernel::parse)]
-        kernel: Option<MatmulKernel>,
-    },
+    Matmul(MatmulArgs),
     /// The DecisionNCE loss, forward and backward (GFLOP/s counts the similarity matmuls).
-    Infonce {
-        #[arg(long, value_parser = flags::at_least_one, default_value_t = 1024)]
-        batch: usize,
-        #[arg(long, value_parser = flags::at_least_one, default_value_t = 1024)]
-        dim: usize,
-        /// p, t or clip.
-        #[arg(long, default_value = "t", value_parser = Variant::parse)]
-        variant: Variant,
-        /// Frames per segment.
-        #[arg(long, value_parser = flags::at_least_one, default_value_t = 2)]
-        frames: usize,
-    },
+    Infonce(InfonceArgs),
     /// conv2d (NCHW) forward or backward. With no shape, representative RN50 layers.
-    Conv2d {
-        /// Images in the batch (also the batch of the RN50 suite).
-        #[arg(long, value_parser = flags::at_least_one)]
-        batch: Option<usize>,
-        #[arg(long, value_parser = flags::at_least_one)]
-        cin: Option<usize>,
-        #[arg(long, value_parser = flags::at_least_one)]
-        cout: Option<usize>,
-        /// Input height and width.
-        #[arg(long, value_parser = flags::at_least_one)]
-        hw: Option<usize>,
-        /// Kernel height and width.
-        #[arg(long, value_parser = flags::at_least_one)]
-        kernel: Option<usize>,
-        #[arg(long, value_parser = flags::at_least_one, default_value_t = 1)]
-        stride: usize,
-        #[arg(long, default_value_t = 0)]
-        pad: usize,
-        /// Time the data and weight gradients instead of the forward pass.
-        #[arg(long)]
-        backward: bool,
-        /// Kernel family: subgroup or tiled (default: the adapter's choice).
-        #[arg(long, value_parser = Conv2dKernel::parse)]
-        variant: Option<Conv2dKernel>,
-        /// Also time the GEMM of the forward's size (M = cout, N = batch*oh*ow, K = cin*k*k),
-        /// alternating with the convolution.
-        #[arg(long)]
-        vs_gemm: bool,
-    },
+    Conv2d(Conv2dArgs),
     /// batchnorm2d forward (train mode with running statistics, or --eval) or backward. With
     /// no shape, RN50's batchnorm inputs.
-    Batchnorm {
-        #[arg(long, value_parser = flags::at_least_one)]
-        batch: Option<usize>,
-        #[arg(long, value_parser = flags::at_least_one)]
-        channels: Option<usize>,
-        /// Input height and width.
-        #[arg(long, value_parser = flags::at_least_one)]
-        hw: Option<usize>,
-        /// Eval mode: normalise with the running statistics.
-        #[arg(long)]
-        eval: bool,
-        /// Time the input, weight and bias gradients instead of the forward pass.
-        #[arg(long)]
-        backward: bool,
-        /// Reduction variant: subgroup or workgroup (default: the adapter's choice).
-        #[arg(long, value_parser = BatchNormKernel::parse)]
-        variant: Option<BatchNormKernel>,
-    },
+    Batchnorm(BatchnormArgs),
     /// Average pooling with kernel = stride, forward or backward. With no shape, RN50's
     /// AvgPool2d(2) inputs.
-    Avgpool {
-        #[arg(long, value_parser = flags::at_least_one)]
-        batch: Option<usize>,
-        #[arg(long, value_parser = flags::at_least_one)]
-        channels: Option<usize>,
-        /// Input height and width.
-        #[arg(long, value_parser = flags::at_least_one)]
-        hw: Option<usize>,
-        /// Window size and stride.
-        #[arg(long, value_parser = flags::at_least_one, default_value_t = 2)]
-        kernel: usize,
-        #[arg(long)]
-        backward: bool,
-    },
+    Avgpool(AvgpoolArgs),
     /// CLIP's encoders with random weights: images/s of the vision tower (eval-mode forward,
     /// or train-mode forward + backward) and sequences/s of the text tower.
-    Clip {
-        /// tiny (the synthetic training run's model) or rn50.
-        #[arg(long, default_value = "tiny", value_parser = ClipShape::parse)]
-        model: ClipShape,
-        /// Images (and text sequences) per run.
-        #[arg(long, value_parser = flags::at_least_one, default_value_t = 2)]
-        batch: usize,
-        /// Time forward and backward to every parameter.
-        #[arg(long)]
-        backward: bool,
-        /// Which tower: vision, text or both.
-        #[arg(long, default_value = "both")]
-        tower: String,
-    },
+    Clip(ClipArgs),
     /// Whole training steps of `decisionnce train` (gradient-cached loss and gradients, Adam) on
     /// random weights and pixels: steps/s, frames/s, and the share of each step spent recording
     /// dispatches versus waiting on the device.
-    Train {
-        /// tiny (the synthetic run's model), rn50 or rn101.
-        #[arg(long, default_value = "tiny")]
-        model: String,
-        /// Segments per step (default: 64 for tiny, 8 for rn50).
-        #[arg(long, value_parser = flags::at_least_one)]
-        batch: Option<usize>,
-        /// Segments per forward pass (default: the whole batch).
-        #[arg(long, value_parser = flags::at_least_one)]
-        micro_batch: Option<usize>,
-        /// Frames per segment.
-        #[arg(long, value_parser = flags::at_least_one, default_value_t = 2)]
-        frames: usize,
-        /// decisionnce-t, decisionnce-p or clip.
-        #[arg(long, default_value = "decisionnce-t", value_parser = Variant::parse)]
-        loss: Variant,
-    },
+    Train(TrainArgs),
     /// Fused multi-head attention (Q, K, V as [batch, heads, len, dim]). With no shape, the text
     /// tower and RN50 attention-pool shapes.
-    Attention {
-        #[arg(long, value_parser = flags::at_least_one)]
-        batch: Option<usize>,
-        #[arg(long, value_parser = flags::at_least_one)]
-        heads: Option<usize>,
-        #[arg(long, value_parser = flags::at_least_one)]
-        len: Option<usize>,
-        /// Keys per query (default: --len; the attention pool has 1 query over 50 keys).
-        #[arg(long, value_parser = flags::at_least_one)]
-        keys: Option<usize>,
-        #[arg(long, value_parser = flags::at_least_one)]
-        dim: Option<usize>,
-        /// Causal mask (the text tower's).
-        #[arg(long)]
-        causal: bool,
-        /// The same maths as separate matmul, softmax, matmul ops.
-        #[arg(long, conflicts_with = "compare")]
-        unfused: bool,
-        /// Run fused and unfused and report the speed-up.
-        #[arg(long)]
-        compare: bool,
-        /// Time forward + backward.
-        #[arg(long)]
-        backward: bool,
-        /// Fused kernel family: subgroup or tiled (default: the adapter's choice).
-        #[arg(long, value_parser = AttentionKernel::parse)]
-        kernel: Option<AttentionKernel>,
-    },
+    Attention(AttentionArgs),
     /// Layer norm over the last dimension of [rows, width]. With no shape, the text tower's.
-    Layernorm {
-        #[arg(long, value_parser = flags::at_least_one)]
-        rows: Option<usize>,
-        #[arg(long, value_parser = flags::at_least_one)]
-        width: Option<usize>,
-        /// Time forward + backward.
-        #[arg(long)]
-        backward: bool,
-    },
+    Layernorm(LayernormArgs),
     /// Softmax over the last dimension of [rows, width]. With no shape, the attention scores of
     /// the text tower and the attention pool.
-    Softmax {
-        #[arg(long, value_parser = flags::at_least_one)]
-        rows: Option<usize>,
-        #[arg(long, value_parser = flags::at_least_one)]
-        width: Option<usize>,
-        /// Scaled, causally masked scores: rows come in blocks of `width` queries.
-        #[arg(long)]
-        causal: bool,
-        /// Time forward + backward.
-        #[arg(long)]
-        backward: bool,
-    },
+    Softmax(SoftmaxArgs),
     /// Host cost per recorded dispatch; one submit for many dispatches against one each.
-    Dispatch {
-        #[arg(long, value_parser = flags::at_least_one, default_value_t = 2000)]
-        count: usize,
-    },
+    Dispatch(DispatchArgs),
     /// Data loader: segments/s and frames/s of JPEG decode + augment (no GPU).
     Loader(LoaderArgs),
+}
+#[derive(Args)]
+struct MatmulArgs {
+    #[arg(long, value_parser = flags::at_least_one)]
+    m: Option<usize>,
+    #[arg(long, value_parser = flags::at_least_one)]
+    n: Option<usize>,
+    #[arg(long, value_parser = flags::at_least_one)]
+    k: Option<usize>,
+    /// Independent matrices in the batch.
+    #[arg(long, value_parser = flags::at_least_one, default_value_t = 1)]
+    batch: usize,
+    /// A is stored transposed ([K, M]).
+    #[arg(long)]
+    trans_a: bool,
+    /// B is stored transposed ([N, K]).
+    #[arg(long)]
+    trans_b: bool,
+    /// Kernel family: subgroup, regblock or tiled (default: the adapter's choice).
+    #[arg(long, value_parser = MatmulKernel::parse)]
+    kernel: Option<MatmulKernel>,
+}
+
+#[derive(Args)]
+struct InfonceArgs {
+    #[arg(long, value_parser = flags::at_least_one, default_value_t = 1024)]
+    batch: usize,
+    #[arg(long, value_parser = flags::at_least_one, default_value_t = 1024)]
+    dim: usize,
+    /// p, t or clip.
+    #[arg(long, default_value = "t", value_parser = Variant::parse)]
+    variant: Variant,
+    /// Frames per segment.
+    #[arg(long, value_parser = flags::at_least_one, default_value_t = 2)]
+    frames: usize,
+}
+
+#[derive(Args)]
+struct Conv2dArgs {
+    /// Images in the batch (also the batch of the RN50 suite).
+    #[arg(long, value_parser = flags::at_least_one)]
+    batch: Option<usize>,
+    #[arg(long, value_parser = flags::at_least_one)]
+    cin: Option<usize>,
+    #[arg(long, value_parser = flags::at_least_one)]
+    cout: Option<usize>,
+    /// Input height and width.
+    #[arg(long, value_parser = flags::at_least_one)]
+    hw: Option<usize>,
+    /// Kernel height and width.
+    #[arg(long, value_parser = flags::at_least_one)]
+    kernel: Option<usize>,
+    #[arg(long, value_parser = flags::at_least_one, default_value_t = 1)]
+    stride: usize,
+    #[arg(long, default_value_t = 0)]
+    pad: usize,
+    /// Time the data and weight gradients instead of the forward pass.
+    #[arg(long)]
+    backward: bool,
+    /// Kernel family: subgroup or tiled (default: the adapter's choice).
+    #[arg(long, value_parser = Conv2dKernel::parse)]
+    variant: Option<Conv2dKernel>,
+    /// Also time the GEMM of the forward's size (M = cout, N = batch*oh*ow, K = cin*k*k),
+    /// alternating with the convolution.
+    #[arg(long)]
+    vs_gemm: bool,
+}
+
+#[derive(Args)]
+struct BatchnormArgs {
+    #[arg(long, value_parser = flags::at_least_one)]
+    batch: Option<usize>,
+    #[arg(long, value_parser = flags::at_least_one)]
+    channels: Option<usize>,
+    /// Input height and width.
+    #[arg(long, value_parser = flags::at_least_one)]
+    hw: Option<usize>,
+    /// Eval mode: normalise with the running statistics.
+    #[arg(long)]
+    eval: bool,
+    /// Time the input, weight and bias gradients instead of the forward pass.
+    #[arg(long)]
+    backward: bool,
+    /// Reduction variant: subgroup or workgroup (default: the adapter's choice).
+    #[arg(long, value_parser = BatchNormKernel::parse)]
+    variant: Option<BatchNormKernel>,
+}
+
+#[derive(Args)]
+struct AvgpoolArgs {
+    #[arg(long, value_parser = flags::at_least_one)]
+    batch: Option<usize>,
+    #[arg(long, value_parser = flags::at_least_one)]
+    channels: Option<usize>,
+    /// Input height and width.
+    #[arg(long, value_parser = flags::at_least_one)]
+    hw: Option<usize>,
+    /// Window size and stride.
+    #[arg(long, value_parser = flags::at_least_one, default_value_t = 2)]
+    kernel: usize,
+    #[arg(long)]
+    backward: bool,
+}
+
+#[derive(Args)]
+struct ClipArgs {
+    /// tiny (the synthetic training run's model) or rn50.
+    #[arg(long, default_value = "tiny", value_parser = ClipShape::parse)]
+    model: ClipShape,
+    /// Images (and text sequences) per run.
+    #[arg(long, value_parser = flags::at_least_one, default_value_t = 2)]
+    batch: usize,
+    /// Time forward and backward to every parameter.
+    #[arg(long)]
+    backward: bool,
+    /// Which tower: vision, text or both.
+    #[arg(long, default_value = "both")]
+    tower: String,
+}
+
+#[derive(Args)]
+struct TrainArgs {
+    /// tiny (the synthetic run's model), rn50 or rn101.
+    #[arg(long, default_value = "tiny")]
+    model: String,
+    /// Segments per step (default: 64 for tiny, 8 for rn50).
+    #[arg(long, value_parser = flags::at_least_one)]
+    batch: Option<usize>,
+    /// Segments per forward pass (default: the whole batch).
+    #[arg(long, value_parser = flags::at_least_one)]
+    micro_batch: Option<usize>,
+    /// Frames per segment.
+    #[arg(long, value_parser = flags::at_least_one, default_value_t = 2)]
+    frames: usize,
+    /// decisionnce-t, decisionnce-p or clip.
+    #[arg(long, default_value = "decisionnce-t", value_parser = Variant::parse)]
+    loss: Variant,
+}
+
+#[derive(Args)]
+struct AttentionArgs {
+    #[arg(long, value_parser = flags::at_least_one)]
+    batch: Option<usize>,
+    #[arg(long, value_parser = flags::at_least_one)]
+    heads: Option<usize>,
+    #[arg(long, value_parser = flags::at_least_one)]
+    len: Option<usize>,
+    /// Keys per query (default: --len; the attention pool has 1 query over 50 keys).
+    #[arg(long, value_parser = flags::at_least_one)]
+    keys: Option<usize>,
+    #[arg(long, value_parser = flags::at_least_one)]
+    dim: Option<usize>,
+    /// Causal mask (the text tower's).
+    #[arg(long)]
+    causal: bool,
+    /// The same maths as separate matmul, softmax, matmul ops.
+    #[arg(long, conflicts_with = "compare")]
+    unfused: bool,
+    /// Run fused and unfused and report the speed-up.
+    #[arg(long)]
+    compare: bool,
+    /// Time forward + backward.
+    #[arg(long)]
+    backward: bool,
+    /// Fused kernel family: subgroup or tiled (default: the adapter's choice).
+    #[arg(long, value_parser = AttentionKernel::parse)]
+    kernel: Option<AttentionKernel>,
+}
+
+#[derive(Args)]
+struct LayernormArgs {
+    #[arg(long, value_parser = flags::at_least_one)]
+    rows: Option<usize>,
+    #[arg(long, value_parser = flags::at_least_one)]
+    width: Option<usize>,
+    /// Time forward + backward.
+    #[arg(long)]
+    backward: bool,
+}
+
+#[derive(Args)]
+struct SoftmaxArgs {
+    #[arg(long, value_parser = flags::at_least_one)]
+    rows: Option<usize>,
+    #[arg(long, value_parser = flags::at_least_one)]
+    width: Option<usize>,
+    /// Scaled, causally masked scores: rows come in blocks of `width` queries.
+    #[arg(long)]
+    causal: bool,
+    /// Time forward + backward.
+    #[arg(long)]
+    backward: bool,
+}
+
+#[derive(Args)]
+struct DispatchArgs {
+    #[arg(long, value_parser = flags::at_least_one, default_value_t = 2000)]
+    count: usize,
 }
 
 #[derive(Args)]
@@ -285,215 +317,292 @@ fn shape_args(op: &'static str) -> Error {
     Error::Invalid { op, detail: "give both --channels and --hw, or neither for the RN50 suite".into() }
 }
 
+/// What every benchmark runs with: the device, the timing settings, the output format.
+struct Bench<'a> {
+    gpu: &'a Gpu,
+    cfg: BenchConfig,
+    json: bool,
+}
+
+/// Runs one `bench` subcommand; each is a struct of its flags with a `run` method below.
 pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
     if let What::Loader(l) = &args.what {
         return bench_loader(l, args.warmup, args.json);
     }
     let gpu = crate::open_gpu(choice)?;
-    let cfg = BenchConfig { warmup: args.warmup, runs: args.runs, wall_clock: args.wall_clock };
-    if !args.json {
+    let b = Bench {
+        gpu: &gpu,
+        cfg: BenchConfig { warmup: args.warmup, runs: args.runs, wall_clock: args.wall_clock },
+        json: args.json,
+    };
+    if !b.json {
         outln!("adapter: {}", gpu.adapter_description())?;
     }
     match args.what {
-        What::Matmul { m, n, k, batch, trans_a, trans_b, kernel } => {
-            let opts = MatmulOptions { trans_a, trans_b };
-            let shapes = match (m, n, k) {
-                (None, None, None) => kernels::matmul_suite(),
-                (Some(m), Some(n), Some(k)) if m > 0 && n > 0 && k > 0 && batch > 0 => {
-                    vec![kernels::MatmulShape { batch, m, n, k, opts }]
-                }
-                _ => {
-                    return Err(Error::Invalid {
-                        op: "bench matmul",
-                        detail: "give all of --m, --n, --k (each at least 1), or none for the suite".into(),
-                    });
-                }
-            };
-            for s in shapes {
-                print(&kernels::matmul(&gpu, s, kernel, cfg)?, args.json)?;
-            }
-        }
-        What::Infonce { batch, dim, variant, frames } => {
-            print(&objective::infonce(&gpu, batch, dim, frames, variant, cfg)?, args.json)?;
-        }
-        What::Conv2d { batch, cin, cout, hw, kernel, stride, pad, backward, variant, vs_gemm } => {
-            let shapes = match (cin, cout, hw, kernel) {
-                (None, None, None, None) => conv::conv_suite(batch.unwrap_or(2)),
-                (Some(cin), Some(cout), Some(hw), Some(kernel)) => {
-                    vec![conv::ConvShape { batch: batch.unwrap_or(1), cin, cout, hw, kernel, stride, pad }]
-                }
-                _ => {
-                    return Err(Error::Invalid {
-                        op: "bench conv2d",
-                        detail: "give all of --cin, --cout, --hw, --kernel, or none for the RN50 suite"
-                            .into(),
-                    });
-                }
-            };
-            for s in shapes {
-                if vs_gemm && !backward {
-                    let (c, g) = conv::conv_vs_gemm(&gpu, s, variant, 3, cfg)?;
-                    print(&c, args.json)?;
-                    print(&g, args.json)?;
-                    if let (false, Some(a), Some(b)) = (args.json, c.gflops(), g.gflops()) {
-                        outln!(
-                            "  conv2d / equal GEMM: {:.0}% (best median of 3 alternating rounds each)",
-                            100.0 * a / b
-                        )?;
-                    }
-                } else {
-                    print(&conv::conv2d(&gpu, s, backward, variant, cfg)?, args.json)?;
-                }
-            }
-        }
-        What::Batchnorm { batch, channels, hw, eval, backward, variant } => {
-            let shapes = match (channels, hw) {
-                (None, None) => conv::batchnorm_suite(batch.unwrap_or(2)),
-                (Some(channels), Some(hw)) => {
-                    vec![conv::MapShape { batch: batch.unwrap_or(1), channels, hw }]
-                }
-                _ => return Err(shape_args("bench batchnorm")),
-            };
-            for s in shapes {
-                print(&conv::batchnorm(&gpu, s, !eval, backward, variant, cfg)?, args.json)?;
-            }
-        }
-        What::Avgpool { batch, channels, hw, kernel, backward } => {
-            let shapes = match (channels, hw) {
-                (None, None) => conv::avgpool_suite(batch.unwrap_or(2)),
-                (Some(channels), Some(hw)) => {
-                    vec![(conv::MapShape { batch: batch.unwrap_or(1), channels, hw }, kernel)]
-                }
-                _ => return Err(shape_args("bench avgpool")),
-            };
-            for (s, k) in shapes {
-                print(&conv::avgpool(&gpu, s, k, backward, cfg)?, args.json)?;
-            }
-        }
-        What::Clip { model, batch, backward, tower } => {
-            let (vision, text) = match tower.as_str() {
-                "vision" => (true, false),
-                "text" => (false, true),
-                "both" => (true, true),
-                other => {
-                    return Err(Error::Invalid {
-                        op: "bench clip",
-                        detail: format!("unknown tower '{other}': expected vision, text or both"),
-                    });
-                }
-            };
-            if batch == 0 {
-                return Err(Error::Invalid { op: "bench clip", detail: "--batch must be at least 1".into() });
-            }
-            if vision {
-                print(&clip_bench::vision(&gpu, model, batch, backward, cfg)?, args.json)?;
-            }
-            if text {
-                print(&clip_bench::text(&gpu, model, batch, backward, cfg)?, args.json)?;
-            }
-        }
-        What::Train { model, batch, micro_batch, frames, loss } => {
-            let batch = batch.unwrap_or(if model.trim().eq_ignore_ascii_case("tiny") { 64 } else { 8 });
-            let cfg = TrainBenchConfig {
-                model,
-                batch,
-                micro_batch: micro_batch.unwrap_or(batch),
-                frames,
-                variant: loss,
-                warmup: args.warmup,
-                steps: args.runs,
-            };
-            let r = train_bench::train_steps(&gpu, &cfg)?;
-            outln!("{}", if args.json { r.to_json() } else { r.to_line() })?;
-        }
-        What::Attention { batch, heads, len, keys, dim, causal, unfused, compare, backward, kernel } => {
-            let shapes = match (batch, heads, len, dim) {
-                (None, None, None, None) if keys.is_none() => attn::attention_suite(),
-                _ => {
-                    let len = len.unwrap_or(77);
-                    let s = AttentionShape {
-                        batch: batch.unwrap_or(64),
-                        heads: heads.unwrap_or(8),
-                        len,
-                        keys: keys.unwrap_or(len),
-                        dim: dim.unwrap_or(64),
-                        causal,
-                    };
-                    if s.batch == 0 || s.heads == 0 || s.len == 0 || s.keys == 0 || s.dim == 0 {
-                        return Err(Error::Invalid {
-                            op: "bench attention",
-                            detail: "--batch, --heads, --len, --keys and --dim must be at least 1".into(),
-                        });
-                    }
-                    vec![s]
-                }
-            };
-            let fused = AttentionImpl::Fused(kernel.unwrap_or_else(|| AttentionKernel::for_gpu(&gpu)));
-            for s in shapes {
-                if compare {
-                    let f = attn::attention_bench(&gpu, s, fused, backward, cfg)?;
-                    let u = attn::attention_bench(&gpu, s, AttentionImpl::Unfused, backward, cfg)?;
-                    print(&f, args.json)?;
-                    print(&u, args.json)?;
-                    let speedup = u.median_ms / f.median_ms;
-                    if args.json {
-                        outln!(
-                            "{}",
-                            serde_json::json!({"kernel": format!("{} vs unfused", f.kernel), "shape": f.shape,
-                                "speedup": speedup, "adapter": f.adapter})
-                        )?;
-                    } else {
-                        outln!("{:<24} {:<28} fused is {speedup:.2}x faster than unfused", "", f.shape)?;
-                    }
-                } else {
-                    let imp = if unfused { AttentionImpl::Unfused } else { fused };
-                    print(&attn::attention_bench(&gpu, s, imp, backward, cfg)?, args.json)?;
-                }
-            }
-        }
-        What::Layernorm { rows, width, backward } => {
-            let shapes = match (rows, width) {
-                (None, None) => vec![(8 * 77, 512), (64 * 77, 512)],
-                (Some(r), Some(w)) if r > 0 && w > 0 => vec![(r, w)],
-                _ => {
-                    return Err(Error::Invalid {
-                        op: "bench layernorm",
-                        detail: "give both --rows and --width (each at least 1), or neither".into(),
-                    });
-                }
-            };
-            for (r, w) in shapes {
-                print(&attn::layernorm_bench(&gpu, r, w, backward, cfg)?, args.json)?;
-            }
-        }
-        What::Softmax { rows, width, causal, backward } => {
-            let shapes = match (rows, width) {
-                // Text-tower scores (64 x 8 heads x 77 queries, causal) and the attention pool's
-                // (8 x 32 heads x 50 tokens, and 64 x 32 heads of one query over 50 keys).
-                (None, None) => vec![(64 * 8 * 77, 77, true), (8 * 32 * 50, 50, false), (64 * 32, 50, false)],
-                (Some(r), Some(w)) if r > 0 && w > 0 && (!causal || r % w == 0) => vec![(r, w, causal)],
-                _ => {
-                    return Err(Error::Invalid {
-                        op: "bench softmax",
-                        detail: "give both --rows and --width (each at least 1, rows a multiple of width \
-                                 with --causal), or neither"
-                            .into(),
-                    });
-                }
-            };
-            for (r, w, c) in shapes {
-                print(&attn::softmax_bench(&gpu, r, w, c, backward, cfg)?, args.json)?;
-            }
-        }
-        What::Dispatch { count } => {
-            let r = kernels::dispatch_overhead(&gpu, count.max(1))?;
-            if args.json {
-                outln!("{}", r.to_json())?;
-            } else {
-                outln!("{}", r.to_lines())?;
-            }
-        }
+        What::Matmul(a) => a.run(&b)?,
+        What::Infonce(a) => a.run(&b)?,
+        What::Conv2d(a) => a.run(&b)?,
+        What::Batchnorm(a) => a.run(&b)?,
+        What::Avgpool(a) => a.run(&b)?,
+        What::Clip(a) => a.run(&b)?,
+        What::Train(a) => a.run(&b)?,
+        What::Attention(a) => a.run(&b)?,
+        What::Layernorm(a) => a.run(&b)?,
+        What::Softmax(a) => a.run(&b)?,
+        What::Dispatch(a) => a.run(&b)?,
         What::Loader(_) => {}
     }
     Ok(())
+}
+
+impl MatmulArgs {
+    fn run(self, b: &Bench) -> Result<()> {
+        let Self { m, n, k, batch, trans_a, trans_b, kernel } = self;
+        let opts = MatmulOptions { trans_a, trans_b };
+        let shapes = match (m, n, k) {
+            (None, None, None) => kernels::matmul_suite(),
+            (Some(m), Some(n), Some(k)) if m > 0 && n > 0 && k > 0 && batch > 0 => {
+                vec![kernels::MatmulShape { batch, m, n, k, opts }]
+            }
+            _ => {
+                return Err(Error::Invalid {
+                    op: "bench matmul",
+                    detail: "give all of --m, --n, --k (each at least 1), or none for the suite".into(),
+                });
+            }
+        };
+        for s in shapes {
+            print(&kernels::matmul(b.gpu, s, kernel, b.cfg)?, b.json)?;
+        }
+        Ok(())
+    }
+}
+
+impl InfonceArgs {
+    fn run(self, b: &Bench) -> Result<()> {
+        let Self { batch, dim, variant, frames } = self;
+        print(&objective::infonce(b.gpu, batch, dim, frames, variant, b.cfg)?, b.json)?;
+        Ok(())
+    }
+}
+
+impl Conv2dArgs {
+    fn run(self, b: &Bench) -> Result<()> {
+        let Self { batch, cin, cout, hw, kernel, stride, pad, backward, variant, vs_gemm } = self;
+        let shapes = match (cin, cout, hw, kernel) {
+            (None, None, None, None) => conv::conv_suite(batch.unwrap_or(2)),
+            (Some(cin), Some(cout), Some(hw), Some(kernel)) => {
+                vec![conv::ConvShape { batch: batch.unwrap_or(1), cin, cout, hw, kernel, stride, pad }]
+            }
+            _ => {
+                return Err(Error::Invalid {
+                    op: "bench conv2d",
+                    detail: "give all of --cin, --cout, --hw, --kernel, or none for the RN50 suite".into(),
+                });
+            }
+        };
+        for s in shapes {
+            if vs_gemm && !backward {
+                let (c, g) = conv::conv_vs_gemm(b.gpu, s, variant, 3, b.cfg)?;
+                print(&c, b.json)?;
+                print(&g, b.json)?;
+                if let (false, Some(a), Some(b)) = (b.json, c.gflops(), g.gflops()) {
+                    outln!(
+                        "  conv2d / equal GEMM: {:.0}% (best median of 3 alternating rounds each)",
+                        100.0 * a / b
+                    )?;
+                }
+            } else {
+                print(&conv::conv2d(b.gpu, s, backward, variant, b.cfg)?, b.json)?;
+            }
+        }
+        Ok(())
+    }
+}
+
+impl BatchnormArgs {
+    fn run(self, b: &Bench) -> Result<()> {
+        let Self { batch, channels, hw, eval, backward, variant } = self;
+        let shapes = match (channels, hw) {
+            (None, None) => conv::batchnorm_suite(batch.unwrap_or(2)),
+            (Some(channels), Some(hw)) => {
+                vec![conv::MapShape { batch: batch.unwrap_or(1), channels, hw }]
+            }
+            _ => return Err(shape_args("bench batchnorm")),
+        };
+        for s in shapes {
+            print(&conv::batchnorm(b.gpu, s, !eval, backward, variant, b.cfg)?, b.json)?;
+        }
+        Ok(())
+    }
+}
+
+impl AvgpoolArgs {
+    fn run(self, b: &Bench) -> Result<()> {
+        let Self { batch, channels, hw, kernel, backward } = self;
+        let shapes = match (channels, hw) {
+            (None, None) => conv::avgpool_suite(batch.unwrap_or(2)),
+            (Some(channels), Some(hw)) => {
+                vec![(conv::MapShape { batch: batch.unwrap_or(1), channels, hw }, kernel)]
+            }
+            _ => return Err(shape_args("bench avgpool")),
+        };
+        for (s, k) in shapes {
+            print(&conv::avgpool(b.gpu, s, k, backward, b.cfg)?, b.json)?;
+        }
+        Ok(())
+    }
+}
+
+impl ClipArgs {
+    fn run(self, b: &Bench) -> Result<()> {
+        let Self { model, batch, backward, tower } = self;
+        let (vision, text) = match tower.as_str() {
+            "vision" => (true, false),
+            "text" => (false, true),
+            "both" => (true, true),
+            other => {
+                return Err(Error::Invalid {
+                    op: "bench clip",
+                    detail: format!("unknown tower '{other}': expected vision, text or both"),
+                });
+            }
+        };
+        if batch == 0 {
+            return Err(Error::Invalid { op: "bench clip", detail: "--batch must be at least 1".into() });
+        }
+        if vision {
+            print(&clip_bench::vision(b.gpu, model, batch, backward, b.cfg)?, b.json)?;
+        }
+        if text {
+            print(&clip_bench::text(b.gpu, model, batch, backward, b.cfg)?, b.json)?;
+        }
+        Ok(())
+    }
+}
+
+impl TrainArgs {
+    fn run(self, b: &Bench) -> Result<()> {
+        let Self { model, batch, micro_batch, frames, loss } = self;
+        let batch = batch.unwrap_or(if model.trim().eq_ignore_ascii_case("tiny") { 64 } else { 8 });
+        let steps = TrainBenchConfig {
+            model,
+            batch,
+            micro_batch: micro_batch.unwrap_or(batch),
+            frames,
+            variant: loss,
+            warmup: b.cfg.warmup,
+            steps: b.cfg.runs,
+        };
+        let r = train_bench::train_steps(b.gpu, &steps)?;
+        outln!("{}", if b.json { r.to_json() } else { r.to_line() })?;
+        Ok(())
+    }
+}
+
+impl AttentionArgs {
+    fn run(self, b: &Bench) -> Result<()> {
+        let Self { batch, heads, len, keys, dim, causal, unfused, compare, backward, kernel } = self;
+        let shapes = match (batch, heads, len, dim) {
+            (None, None, None, None) if keys.is_none() => attn::attention_suite(),
+            _ => {
+                let len = len.unwrap_or(77);
+                let s = AttentionShape {
+                    batch: batch.unwrap_or(64),
+                    heads: heads.unwrap_or(8),
+                    len,
+                    keys: keys.unwrap_or(len),
+                    dim: dim.unwrap_or(64),
+                    causal,
+                };
+                if s.batch == 0 || s.heads == 0 || s.len == 0 || s.keys == 0 || s.dim == 0 {
+                    return Err(Error::Invalid {
+                        op: "bench attention",
+                        detail: "--batch, --heads, --len, --keys and --dim must be at least 1".into(),
+                    });
+                }
+                vec![s]
+            }
+        };
+        let fused = AttentionImpl::Fused(kernel.unwrap_or_else(|| AttentionKernel::for_gpu(b.gpu)));
+        for s in shapes {
+            if compare {
+                let f = attn::attention_bench(b.gpu, s, fused, backward, b.cfg)?;
+                let u = attn::attention_bench(b.gpu, s, AttentionImpl::Unfused, backward, b.cfg)?;
+                print(&f, b.json)?;
+                print(&u, b.json)?;
+                let speedup = u.median_ms / f.median_ms;
+                if b.json {
+                    outln!(
+                        "{}",
+                        serde_json::json!({"kernel": format!("{} vs unfused", f.kernel), "shape": f.shape,
+                                "speedup": speedup, "adapter": f.adapter})
+                    )?;
+                } else {
+                    outln!("{:<24} {:<28} fused is {speedup:.2}x faster than unfused", "", f.shape)?;
+                }
+            } else {
+                let imp = if unfused { AttentionImpl::Unfused } else { fused };
+                print(&attn::attention_bench(b.gpu, s, imp, backward, b.cfg)?, b.json)?;
+            }
+        }
+        Ok(())
+    }
+}
+
+impl LayernormArgs {
+    fn run(self, b: &Bench) -> Result<()> {
+        let Self { rows, width, backward } = self;
+        let shapes = match (rows, width) {
+            (None, None) => vec![(8 * 77, 512), (64 * 77, 512)],
+            (Some(r), Some(w)) if r > 0 && w > 0 => vec![(r, w)],
+            _ => {
+                return Err(Error::Invalid {
+                    op: "bench layernorm",
+                    detail: "give both --rows and --width (each at least 1), or neither".into(),
+                });
+            }
+        };
+        for (r, w) in shapes {
+            print(&attn::layernorm_bench(b.gpu, r, w, backward, b.cfg)?, b.json)?;
+        }
+        Ok(())
+    }
+}
+
+impl SoftmaxArgs {
+    fn run(self, b: &Bench) -> Result<()> {
+        let Self { rows, width, causal, backward } = self;
+        let shapes = match (rows, width) {
+            // Text-tower scores (64 x 8 heads x 77 queries, causal) and the attention pool's
+            // (8 x 32 heads x 50 tokens, and 64 x 32 heads of one query over 50 keys).
+            (None, None) => vec![(64 * 8 * 77, 77, true), (8 * 32 * 50, 50, false), (64 * 32, 50, false)],
+            (Some(r), Some(w)) if r > 0 && w > 0 && (!causal || r % w == 0) => vec![(r, w, causal)],
+            _ => {
+                return Err(Error::Invalid {
+                    op: "bench softmax",
+                    detail: "give both --rows and --width (each at least 1, rows a multiple of width \
+                                 with --causal), or neither"
+                        .into(),
+                });
+            }
+        };
+        for (r, w, c) in shapes {
+            print(&attn::softmax_bench(b.gpu, r, w, c, backward, b.cfg)?, b.json)?;
+        }
+        Ok(())
+    }
+}
+
+impl DispatchArgs {
+    fn run(self, b: &Bench) -> Result<()> {
+        let Self { count } = self;
+        let r = kernels::dispatch_overhead(b.gpu, count.max(1))?;
+        if b.json {
+            outln!("{}", r.to_json())?;
+        } else {
+            outln!("{}", r.to_lines())?;
+        }
+        Ok(())
+    }
 }

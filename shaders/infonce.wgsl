@@ -37,11 +37,15 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
+// The combine kernels' element: f32 here, vec4<f32> in the variant for widths that are a multiple
+// of 4 (ops/infonce.rs sets the alias and fills the region below).
 alias V = f32;
+// @LANES_BEGIN
 // Sum of the components of a V.
 fn hsum(v: V) -> f32 { return v; }
 // Largest component of a V.
 fn hmax(v: V) -> f32 { return v; }
+// @LANES_END
 
 // combine
 @group(0) @binding(1) var<storage, read> x: array<V>;

@@ -11,9 +11,9 @@
 
 use super::shader;
 use crate::error::{Error, Result};
-use crate::gpu::{ShaderSource, grid_1d};
+use crate::gpu::{Gpu, Kernel, ShaderSource, Template, grid_1d};
 use crate::tensor::Tensor;
-use std::sync::OnceLock;
+use std::sync::Arc;
 
 #[repr(C)]
 #[derive(Clone, Copy, Default, bytemuck::Pod, bytemuck::Zeroable)]
@@ -143,33 +143,34 @@ impl Combine {
     }
 }
 
-const SCALAR_TYPE: &str = "alias V = f32;";
-const SCALAR_HSUM: &str = "fn hsum(v: V) -> f32 { return v; }";
-const SCALAR_HMAX: &str = "fn hmax(v: V) -> f32 { return v; }";
+/// The key of the program whose combine kernels load and store vec4s.
+const VEC4_KEY: &str = "infonce[vec4]";
 
 /// The program whose combine kernels load and store vec4s (for widths that are a multiple of 4):
 /// a quarter of the loads, which is what the software adapter's per-lane loads are slow at.
-fn vec4_source() -> &'static ShaderSource {
-    static SOURCE: OnceLock<ShaderSource> = OnceLock::new();
-    SOURCE.get_or_init(|| {
-        let code = &shader("infonce").code;
-        debug_assert!(code.contains(SCALAR_TYPE) && code.contains(SCALAR_HSUM) && code.contains(SCALAR_HMAX));
-        let code = code
-            .replace(SCALAR_TYPE, "alias V = vec4<f32>;")
-            .replace(SCALAR_HSUM, "fn hsum(v: V) -> f32 { return (v.x + v.y) + (v.z + v.w); }")
-            .replace(SCALAR_HMAX, "fn hmax(v: V) -> f32 { return max(max(v.x, v.y), max(v.z, v.w)); }");
-        ShaderSource::new("infonce[vec4]", code)
-    })
+fn vec4_source() -> ShaderSource {
+    Template::new(shader("infonce"), VEC4_KEY)
+        .set("V", "vec4<f32>")
+        .fill(
+            "LANES",
+            "fn hsum(v: V) -> f32 { return (v.x + v.y) + (v.z + v.w); }\n\
+             fn hmax(v: V) -> f32 { return max(max(v.x, v.y), max(v.z, v.w)); }\n",
+        )
+        .build()
 }
 
 /// The generated programs (for shader validation tests).
 pub fn all_variants() -> Vec<ShaderSource> {
-    vec![vec4_source().clone()]
+    vec![vec4_source()]
 }
 
-/// The combine program for rows of `dim` floats, and `dim` in that program's units.
-fn combine_source(dim: usize) -> (&'static ShaderSource, usize) {
-    if dim % 4 == 0 { (vec4_source(), dim / 4) } else { (shader("infonce"), dim) }
+/// The combine kernel `entry` for rows of `dim` floats, and `dim` in that program's units.
+fn combine_kernel(gpu: &Gpu, entry: &str, dim: usize) -> Result<(Arc<Kernel>, usize)> {
+    if dim % 4 == 0 {
+        Ok((gpu.generated_kernel(VEC4_KEY, entry, vec4_source)?, dim / 4))
+    } else {
+        Ok((gpu.kernel(shader("infonce"), entry)?, dim))
+    }
 }
 
 /// One workgroup per item for `n` items, spread over x and y below the 65535 per-dimension limit.
@@ -182,9 +183,8 @@ fn combine_forward_raw(x: &Tensor, rows: usize, frames: usize, dim: usize, c: Co
     let gpu = x.gpu();
     let out = Tensor::empty(gpu, &[rows, dim])?;
     let groups = workgroup_grid(rows);
-    let (source, units) = combine_source(dim);
+    let (kernel, units) = combine_kernel(gpu, "combine_forward", dim)?;
     let p = c.params(rows, frames, units, count, groups);
-    let kernel = gpu.kernel(source, "combine_forward")?;
     gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &[x.bind(1), out.bind(3)], groups)?;
     Ok(out)
 }
@@ -201,9 +201,8 @@ fn combine_backward_raw(
     let gpu = x.gpu();
     let out = Tensor::empty(gpu, &[rows, frames, dim])?;
     let groups = workgroup_grid(rows);
-    let (source, units) = combine_source(dim);
+    let (kernel, units) = combine_kernel(gpu, "combine_backward", dim)?;
     let p = c.params(rows, frames, units, count, groups);
-    let kernel = gpu.kernel(source, "combine_backward")?;
     gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &[x.bind(1), g.bind(2), out.bind(3)], groups)?;
     Ok(out)
 }

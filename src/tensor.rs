@@ -139,13 +139,13 @@ impl Tensor {
         let Some(meta) = &self.meta else {
             return Err(Error::Autograd("set_grad on a tensor that does not require grad".into()));
         };
-        if let Some(g) = &grad {
-            if g.shape() != self.shape() {
-                return Err(Error::shape(
-                    "set_grad",
-                    format!("gradient {:?} for tensor {:?}", g.shape(), self.shape()),
-                ));
-            }
+        if let Some(g) = &grad
+            && g.shape() != self.shape()
+        {
+            return Err(Error::shape(
+                "set_grad",
+                format!("gradient {:?} for tensor {:?}", g.shape(), self.shape()),
+            ));
         }
         *meta.grad.lock().unwrap_or_else(|e| e.into_inner()) = grad.map(|g| g.detach());
         Ok(())

@@ -90,7 +90,7 @@ impl TextTransformer {
     /// [`Tokenizer::encode_batch`]: super::Tokenizer::encode_batch
     pub fn forward(&self, ids: &[u32]) -> Result<Tensor> {
         let ctx = self.config.context_length;
-        if ids.is_empty() || ids.len() % ctx != 0 {
+        if ids.is_empty() || !ids.len().is_multiple_of(ctx) {
             return Err(Error::shape(
                 "encode_text",
                 format!(

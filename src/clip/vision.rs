@@ -117,7 +117,7 @@ impl AttentionPool2d {
         heads: usize,
         output: usize,
     ) -> Result<Self> {
-        if heads == 0 || embed % heads != 0 {
+        if heads == 0 || !embed.is_multiple_of(heads) {
             return Err(Error::invalid(
                 "attention pool",
                 format!("{embed} channels do not split into {heads} heads"),

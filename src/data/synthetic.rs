@@ -636,7 +636,7 @@ impl SynthVideos {
     fn render_pair(&mut self, k: usize) -> (SynthVideo, Option<SynthVideo>) {
         let cfg = &self.cfg;
         let n = self.firsts.len();
-        if k % n == 0 {
+        if k.is_multiple_of(n) {
             self.order = self.firsts.clone();
             let mut rng = StdRng::seed_from_u64(super::sampling::mix_seed(cfg.seed, (k / n) as u64, 1 << 40));
             self.order.shuffle(&mut rng);

@@ -139,7 +139,7 @@ impl Objective {
                 format!("{} needs at least {min} frames per segment, got {f}", self.variant),
             ));
         }
-        if self.variant == Variant::P && f % 2 != 0 {
+        if self.variant == Variant::P && !f.is_multiple_of(2) {
             return Err(Error::invalid(
                 op,
                 format!("p needs an even number of frames (earlier half against later half), got {f}"),

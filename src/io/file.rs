@@ -59,10 +59,10 @@ pub fn refuse_overwrite_input(out: &Path, inputs: &[&Path], op: &'static str) ->
 
 /// Whether both paths exist and are the same file.
 fn same_existing_file(a: &Path, b: &Path) -> bool {
-    if let (Ok(ca), Ok(cb)) = (a.canonicalize(), b.canonicalize()) {
-        if ca == cb {
-            return true;
-        }
+    if let (Ok(ca), Ok(cb)) = (a.canonicalize(), b.canonicalize())
+        && ca == cb
+    {
+        return true;
     }
     #[cfg(unix)]
     {

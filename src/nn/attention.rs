@@ -20,7 +20,7 @@ impl MultiheadAttention {
     /// Takes `name.in_proj_weight` [3 width, width], `name.in_proj_bias` [3 width] and
     /// `name.out_proj.{weight,bias}`.
     pub fn load(w: &mut dyn Weights, name: &str, width: usize, heads: usize) -> Result<Self> {
-        if heads == 0 || width % heads != 0 {
+        if heads == 0 || !width.is_multiple_of(heads) {
             return Err(Error::invalid(
                 "multi-head attention",
                 format!("{name}: width {width} does not split into {heads} heads"),

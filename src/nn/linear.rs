@@ -27,13 +27,13 @@ impl Linear {
                 format!("{name}.weight must be [out, in], got {:?}", weight.shape()),
             ));
         }
-        if let Some(b) = &bias {
-            if b.shape() != [weight.shape()[0]] {
-                return Err(Error::shape(
-                    "linear",
-                    format!("{name}.bias must be [{}], got {:?}", weight.shape()[0], b.shape()),
-                ));
-            }
+        if let Some(b) = &bias
+            && b.shape() != [weight.shape()[0]]
+        {
+            return Err(Error::shape(
+                "linear",
+                format!("{name}.bias must be [{}], got {:?}", weight.shape()[0], b.shape()),
+            ));
         }
         Ok(Self { name: name.to_string(), weight, bias })
     }

@@ -97,10 +97,10 @@ impl Conv2dGeometry {
                 format!("weight {weight:?} expects {} input channels, input {x:?} has {}", weight[1], x[1]),
             ));
         }
-        if let Some(b) = bias {
-            if b != [weight[0]] {
-                return Err(Error::shape(op, format!("bias must be [{}], got {b:?}", weight[0])));
-            }
+        if let Some(b) = bias
+            && b != [weight[0]]
+        {
+            return Err(Error::shape(op, format!("bias must be [{}], got {b:?}", weight[0])));
         }
         if opts.stride == 0 {
             return Err(Error::invalid(op, "stride must be at least 1"));

@@ -166,7 +166,7 @@ pub fn all_variants() -> Vec<ShaderSource> {
 
 /// The combine kernel `entry` for rows of `dim` floats, and `dim` in that program's units.
 fn combine_kernel(gpu: &Gpu, entry: &str, dim: usize) -> Result<(Arc<Kernel>, usize)> {
-    if dim % 4 == 0 {
+    if dim.is_multiple_of(4) {
         Ok((gpu.generated_kernel(VEC4_KEY, entry, vec4_source)?, dim / 4))
     } else {
         Ok((gpu.kernel(shader("infonce"), entry)?, dim))

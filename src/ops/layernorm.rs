@@ -61,11 +61,11 @@ impl Tensor {
                 ));
             }
         }
-        if !(eps > 0.0) {
+        if eps.is_nan() || eps <= 0.0 {
             return Err(Error::invalid("layer_norm", format!("eps must be positive, got {eps}")));
         }
         let gpu = self.gpu();
-        let rows = if width == 0 { 0 } else { self.numel() / width };
+        let rows = self.numel().checked_div(width).unwrap_or(0);
         let out = Tensor::empty(gpu, &shape)?;
         let mean = Tensor::empty(gpu, &[rows])?;
         let rstd = Tensor::empty(gpu, &[rows])?;

@@ -53,7 +53,7 @@ fn launch(entry: &'static str, src: &Tensor, dst: &Tensor, x: [usize; 4], k: usi
 /// dX of average pooling: each window's k*k inputs get dY / k^2, the dropped edge zero.
 pub(crate) fn avg_pool2d_backward(gy: &Tensor, x: [usize; 4], k: usize) -> Result<Tensor> {
     let dx = Tensor::empty(gy.gpu(), &x)?;
-    if x[2] % k != 0 || x[3] % k != 0 {
+    if !x[2].is_multiple_of(k) || !x[3].is_multiple_of(k) {
         dx.fill_(0.0)?;
     }
     launch("avgpool_backward", gy, &dx, x, k)?;

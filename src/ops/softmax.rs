@@ -78,7 +78,7 @@ impl Tensor {
         } else {
             0
         };
-        let rows = if width == 0 { 0 } else { self.numel() / width };
+        let rows = self.numel().checked_div(width).unwrap_or(0);
         let out = Tensor::empty(self.gpu(), &shape)?;
         let p = Params {
             rows: rows as u32,

@@ -379,22 +379,22 @@ pub fn truncate_metrics(path: &Path, step: u64) -> Result<usize> {
 /// `truncate` (they are then cut, as `tokenize --truncate` cuts them).
 pub fn check_instruction_lengths(dataset: &Dataset, tokenizer: &Tokenizer, truncate: bool) -> Result<usize> {
     let long = dataset.overlong_instructions(tokenizer)?;
-    if let Some(&(first, tokens)) = long.first() {
-        if !truncate {
-            let text = &dataset.instructions()[first].text;
-            let shown: String = crate::data::printable(text).chars().take(40).collect();
-            let dots = if text.chars().count() > 40 { "..." } else { "" };
-            return Err(Error::invalid(
-                "train",
-                format!(
-                    "{}: {} of {} instructions are longer than the text context of {} tokens (the first, '{shown}{dots}', is {tokens}); --truncate cuts them to fit",
-                    dataset.name(),
-                    long.len(),
-                    dataset.instructions().len(),
-                    tokenizer.context_length()
-                ),
-            ));
-        }
+    if let Some(&(first, tokens)) = long.first()
+        && !truncate
+    {
+        let text = &dataset.instructions()[first].text;
+        let shown: String = crate::data::printable(text).chars().take(40).collect();
+        let dots = if text.chars().count() > 40 { "..." } else { "" };
+        return Err(Error::invalid(
+            "train",
+            format!(
+                "{}: {} of {} instructions are longer than the text context of {} tokens (the first, '{shown}{dots}', is {tokens}); --truncate cuts them to fit",
+                dataset.name(),
+                long.len(),
+                dataset.instructions().len(),
+                tokenizer.context_length()
+            ),
+        ));
     }
     Ok(long.len())
 }
@@ -768,7 +768,8 @@ mod tests {
     #[test]
     fn every_setting_out_of_range_is_refused_naming_its_flag() {
         base().validate().unwrap();
-        let cases: Vec<(&str, Box<dyn Fn(&mut TrainConfig)>)> = vec![
+        type Spoil = Box<dyn Fn(&mut TrainConfig)>;
+        let cases: Vec<(&str, Spoil)> = vec![
             ("--batch-size", Box::new(|c| c.batch_size = 0)),
             ("--micro-batch", Box::new(|c| c.micro_batch = 0)),
             ("--micro-batch", Box::new(|c| c.micro_batch = 9)),

@@ -87,7 +87,7 @@ impl Recipe {
 pub fn auto_micro_batch(gpu: &Gpu, vision: &VisionConfig, frames: usize, batch_size: usize) -> usize {
     let half = vision.image_resolution as u64 / 2;
     let per_frame = 4 * (vision.width / 2) as u64 * half * half;
-    let limit = gpu.limits().max_storage_buffer_binding_size as u64;
+    let limit = gpu.limits().max_storage_buffer_binding_size;
     let fit = (limit / per_frame.max(1) / frames.max(1) as u64).max(1) as usize;
     let cap = if gpu.is_software() { 16 } else { 256 };
     fit.min(cap).min(batch_size).max(1)
@@ -136,11 +136,11 @@ impl RunStart {
         };
         let mut micro_batch_recorded = false;
         if let Some((step, path, state)) = &point {
-            if request.auto_micro_batch {
-                if let Some(m) = state["micro_batch"].as_u64() {
-                    cfg.micro_batch = (m as usize).clamp(1, cfg.batch_size);
-                    micro_batch_recorded = true;
-                }
+            if request.auto_micro_batch
+                && let Some(m) = state["micro_batch"].as_u64()
+            {
+                cfg.micro_batch = (m as usize).clamp(1, cfg.batch_size);
+                micro_batch_recorded = true;
             }
             for change in run::check_resume(cfg, model, path, state, request.allow_changes)? {
                 notes.push(format!("--resume-override: {change}"));

@@ -31,7 +31,7 @@ fn no_grad_records_nothing_and_backward_needs_a_graph() {
     assert!(err.contains("second time"), "{err}");
     let v = w.square().unwrap();
     assert!(v.backward().unwrap_err().to_string().contains("scalar"));
-    assert!(v.detach().requires_grad() == false);
+    assert!(!v.detach().requires_grad());
 }
 
 #[test]

@@ -24,7 +24,7 @@ pub fn assert_close(what: &str, got: &[f32], want: &[f32], atol: f32, rtol: f32)
     let mut worst = (0usize, 0.0f32);
     for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
         let err = (g - w).abs() / (atol + rtol * w.abs());
-        if !(err <= worst.1) {
+        if err.is_nan() || err > worst.1 {
             worst = (i, if err.is_nan() { f32::INFINITY } else { err });
         }
     }

@@ -365,9 +365,9 @@ pub fn attention_with_options(q: &Tensor, k: &Tensor, v: &Tensor, opts: Attentio
     ))
 }
 
-/// The same maths as separate ops on the same engine: S = Q K^T (matmul), P = softmax(S / sqrt(d)
-/// + mask) (one scaled masked softmax), O = P V (matmul). Writes the L x L scores; differentiable
-/// through the ops' own backward rules.
+/// The same maths as separate ops on the same engine: S = Q K^T (matmul), P = softmax(mask +
+/// S / sqrt(d)) (one scaled masked softmax), O = P V (matmul). Writes the L x L scores;
+/// differentiable through the ops' own backward rules.
 pub fn attention_unfused(q: &Tensor, k: &Tensor, v: &Tensor, causal: bool) -> Result<Tensor> {
     let dims = check_dims(q, k, v, AttentionOptions { causal, ..Default::default() })?;
     let scores = q.matmul_t(k, MatmulOptions { trans_a: false, trans_b: true })?;
@@ -377,6 +377,7 @@ pub fn attention_unfused(q: &Tensor, k: &Tensor, v: &Tensor, causal: bool) -> Re
 
 /// Plain-CPU reference, in f64, on the documented layout with bh = batch * heads.
 pub mod cpu {
+    #[allow(clippy::too_many_arguments)] // one reference function mirrors the kernel's inputs
     fn probs(
         q: &[f32],
         k: &[f32],

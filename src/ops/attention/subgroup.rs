@@ -5,6 +5,9 @@
 //! subgroupBroadcast takes a literal lane: what the SIMD compilers of CPU adapters turn into
 //! plain register shuffles rather than memory traffic.
 
+// Generators index COMP by the lane number that also names the generated WGSL variables.
+#![allow(clippy::needless_range_loop)]
+
 use crate::gpu::{ShaderSource, Template};
 use crate::ops::shader;
 use std::fmt::Write;
@@ -61,7 +64,7 @@ impl SubgroupVariant {
     }
     /// Rows are vec4 arrays when the head dimension is a multiple of 4.
     fn vec(&self) -> bool {
-        self.d % 4 == 0
+        self.d.is_multiple_of(4)
     }
 
     /// vec4 `c4` of row `row` (an element-row index) of `buf`; zero past the head dimension.

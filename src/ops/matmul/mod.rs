@@ -184,8 +184,8 @@ pub(crate) fn matmul_raw(
         kernel,
         trans_a: ta,
         trans_b: tb,
-        a_vec: vectorised && (if ta { pr.m % 4 == 0 } else { pr.k % 4 == 0 }),
-        b_vec: vectorised && (if tb { pr.k % 4 == 0 } else { pr.n % 4 == 0 }),
+        a_vec: vectorised && (if ta { pr.m.is_multiple_of(4) } else { pr.k.is_multiple_of(4) }),
+        b_vec: vectorised && (if tb { pr.k.is_multiple_of(4) } else { pr.n.is_multiple_of(4) }),
     };
     let k = gpu.generated_kernel(&v.key(lanes), "matmul", || v.source(lanes))?;
     let params = Params {

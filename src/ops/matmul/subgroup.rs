@@ -4,6 +4,9 @@
 //! register and every subgroupBroadcast takes a literal lane, which is what the SIMD compilers of
 //! CPU adapters turn into plain register shuffles.
 
+// Generators index COMP by the lane number that also names the generated WGSL variables.
+#![allow(clippy::needless_range_loop)]
+
 use crate::gpu::{ShaderSource, Template};
 use crate::ops::shader;
 use std::fmt::Write;
@@ -35,7 +38,7 @@ impl SubgroupVariant {
     }
     /// The transposed-A vec4 layout holds 4 rows x 4 k per lane pair of quads.
     fn a_layout_t(&self) -> bool {
-        self.trans_a && self.a_vec && self.lanes % 4 == 0
+        self.trans_a && self.a_vec && self.lanes.is_multiple_of(4)
     }
 
     /// The program's name in the pipeline cache.

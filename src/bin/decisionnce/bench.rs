@@ -91,7 +91,7 @@ struct InfonceArgs {
     batch: usize,
     #[arg(long, value_parser = flags::at_least_one, default_value_t = 1024)]
     dim: usize,
-    /// p, t or clip.
+    /// decisionnce-t (t), decisionnce-p (p) or clip.
     #[arg(long, default_value = "t", value_parser = Variant::parse)]
     variant: Variant,
     /// Frames per segment.

@@ -1,5 +1,6 @@
 //! `decisionnce data`: checks a dataset before a long run, and shows what the model will see.
 
+use crate::flags;
 use crate::output::Progress;
 use clap::Args;
 use decisionnce::clip::Tokenizer;
@@ -21,13 +22,13 @@ pub struct DataArgs {
     #[arg(long)]
     dump: Option<PathBuf>,
     /// Segments to write with --dump.
-    #[arg(long, default_value_t = 8, requires = "dump")]
+    #[arg(long, default_value_t = 8, requires = "dump", value_parser = flags::at_least_one)]
     samples: usize,
     /// Frames per segment.
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = 2, value_parser = flags::at_least_one)]
     frames: usize,
-    /// Side of the model's input in pixels.
-    #[arg(long, default_value_t = 224)]
+    /// Side of the model's input in pixels (at most 4096).
+    #[arg(long, default_value_t = 224, value_parser = flags::at_least_one)]
     resolution: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -38,7 +39,7 @@ pub struct DataArgs {
     #[arg(long)]
     decode: bool,
     /// Also check that batches of this many distinct instructions can be formed.
-    #[arg(long)]
+    #[arg(long, value_parser = flags::at_least_one)]
     batch_size: Option<usize>,
 }
 
@@ -73,9 +74,6 @@ fn frames_line(what: &str, count: u64, examples: &[String]) -> Result<()> {
 pub fn run(args: DataArgs) -> Result<()> {
     // Settings first: a bad --resolution or --frames is reported before the dataset is read.
     Augment::with_resolution(args.resolution).validate()?;
-    if args.frames == 0 {
-        return Err(Error::invalid("data", "--frames must be at least 1"));
-    }
     let mut data = Dataset::open_epic(&args.data_root, &args.annotations)?;
     outln!("dataset: {}", data.name())?;
     outln!("clips annotated: {}", data.clips().len() + data.dropped_at_open())?;
@@ -128,7 +126,7 @@ pub fn run(args: DataArgs) -> Result<()> {
     }
     if let Some(b) = args.batch_size {
         data.require_instructions(b)?;
-        outln!("batches of {b}: {} per epoch", report.instructions / b.max(1))?;
+        outln!("batches of {b}: {} per epoch", report.instructions / b)?;
     }
     if let Some(dir) = &args.dump {
         dump(Arc::new(data), &args, dir)?;

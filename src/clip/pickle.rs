@@ -720,7 +720,7 @@ impl<'a> Machine<'a> {
                     let items = self.pop_mark()?;
                     self.push_obj(Obj::List(items));
                 }
-                0x85 | 0x86 | 0x87 => {
+                0x85..=0x87 => {
                     let n = (op - 0x84) as usize;
                     let floor = self.marks.last().copied().unwrap_or(0);
                     if self.stack.len() < floor + n {

@@ -57,6 +57,9 @@ pub struct Progress {
     shown: usize,
     every: usize,
     message: String,
+    started: std::time::Instant,
+    /// Items already done when the work (re)started, left out of the rate.
+    base: usize,
 }
 
 impl Progress {
@@ -70,13 +73,33 @@ impl Progress {
             .expect("the template is valid");
             indicatif::ProgressBar::new(total as u64).with_style(style).with_prefix(label.clone())
         });
-        Progress { label, total, bar, shown: 0, every: total.div_ceil(10).max(1), message: String::new() }
+        Progress {
+            label,
+            total,
+            bar,
+            shown: 0,
+            every: total.div_ceil(10).max(1),
+            message: String::new(),
+            started: std::time::Instant::now(),
+            base: 0,
+        }
     }
 
     /// In a log, a line every `n` items (default: every tenth of the work), besides the first
     /// and the last.
     pub fn log_every(mut self, n: usize) -> Self {
         self.every = n.max(1);
+        self
+    }
+
+    /// The work continues from `done` items (a resumed run): the rate counts only what follows.
+    pub fn starting_at(mut self, done: usize) -> Self {
+        self.base = done;
+        self.shown = done;
+        if let Some(bar) = &self.bar {
+            bar.set_position(done as u64);
+            bar.reset_eta();
+        }
         self
     }
 
@@ -94,11 +117,21 @@ impl Progress {
             bar.set_position(done as u64);
             return;
         }
-        if done == 1 || done == self.total || done >= self.shown + self.every {
+        if done == self.base + 1 || done == self.total || done >= self.shown + self.every {
             self.shown = done;
+            // The bar's rate and ETA, written out.
+            let rate = done.saturating_sub(self.base) as f64 / self.started.elapsed().as_secs_f64().max(1e-9);
+            let left = self.total.saturating_sub(done) as f64 / rate.max(1e-9);
             let sep = if self.message.is_empty() { "" } else { "  " };
             // Progress is a courtesy: a closed stderr must not stop the work.
-            let _ = writeln!(std::io::stderr(), "{}: {done}/{}{sep}{}", self.label, self.total, self.message);
+            let _ = writeln!(
+                std::io::stderr(),
+                "{}: {done}/{}  {rate:.2}/s  ETA {}{sep}{}",
+                self.label,
+                self.total,
+                duration(left),
+                self.message
+            );
         }
     }
 
@@ -108,4 +141,10 @@ impl Progress {
             bar.finish();
         }
     }
+}
+
+/// `seconds` as 1h02m or 3m05s.
+fn duration(seconds: f64) -> String {
+    let s = seconds.max(0.0) as u64;
+    if s >= 3600 { format!("{}h{:02}m", s / 3600, s / 60 % 60) } else { format!("{}m{:02}s", s / 60, s % 60) }
 }

@@ -108,11 +108,6 @@ pub struct TrainArgs {
 
 static STOP: AtomicBool = AtomicBool::new(false);
 
-fn eta(seconds: f64) -> String {
-    let s = seconds.max(0.0) as u64;
-    if s >= 3600 { format!("{}h{:02}m", s / 3600, s / 60 % 60) } else { format!("{}m{:02}s", s / 60, s % 60) }
-}
-
 /// Prints notes from the library on stderr.
 fn notes(lines: Vec<String>) {
     for line in lines {
@@ -236,17 +231,11 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
     );
     let resume = start.resume();
     // A bar on a terminal; in a log, one line every 10 steps.
-    let mut progress = Progress::new("step", cfg.steps as usize).log_every(10);
+    let first = start.checkpoint.as_ref().map_or(0, |(step, _, _)| *step as usize);
+    let mut progress = Progress::new("step", cfg.steps as usize).log_every(10).starting_at(first);
     let (mut model, summary) = run::train(model, dataset, &cfg, &start.lock, resume.as_ref(), &STOP, |r| {
-        let left = (r.steps - r.step) as f64 / r.steps_per_s.max(1e-9);
-        progress.set_message(format!(
-            "loss {:.4}  lr {:.2e}  {:.2} steps/s  {:.0} frames/s  ETA {}",
-            r.loss,
-            r.lr,
-            r.steps_per_s,
-            r.frames_per_s,
-            eta(left)
-        ));
+        // Steps/s and the ETA come with the progress itself.
+        progress.set_message(format!("loss {:.4}  lr {:.2e}  {:.0} frames/s", r.loss, r.lr, r.frames_per_s));
         progress.set(r.step as usize);
     })?;
     progress.finish();

@@ -2,8 +2,8 @@
 //! scripts/make_clip_io_fixtures.py wrote with PyTorch and open_clip (tests/fixtures/clip_io/).
 //! Host only: no adapter needed.
 
-use decisionnce::clip::checkpoint::DType;
 use decisionnce::clip::{ClipConfig, HostTensor, Shapes, StateDict, Tokenizer, preprocess_file};
+use decisionnce::io::DType;
 use serde_json::Value;
 use std::io::{Read, Write};
 use std::path::PathBuf;
@@ -323,7 +323,7 @@ fn preprocessing_matches_open_clip() {
 
 #[test]
 fn mutated_pickles_never_panic() {
-    use decisionnce::clip::pickle::unpickle;
+    use decisionnce::io::pickle::unpickle;
     let bytes = std::fs::read(fixture("tiny_clip_nested.pth")).unwrap();
     let entries = entries_of(&bytes);
     let pkl = &entries.iter().find(|(n, _)| n.ends_with("data.pkl")).unwrap().1;

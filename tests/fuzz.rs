@@ -8,11 +8,11 @@
 //! for whoever changes a parser); `DECISIONNCE_FUZZ_SEED=S` changes the seed. A failure names the
 //! target, seed and case, and writes the input that panicked to the temp folder.
 
-use decisionnce::clip::pickle::unpickle;
 use decisionnce::clip::{ClipConfig, StateDict};
 use decisionnce::data::annotations::{EPIC_COLUMNS, parse_annotation_bytes};
 use decisionnce::io::TensorFile;
 use decisionnce::io::image::decode_image;
+use decisionnce::io::pickle::unpickle;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use std::io::{Read, Write};

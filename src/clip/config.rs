@@ -1,7 +1,7 @@
 //! CLIP's model configuration, read from the shapes in a state dict the way CLIP's own
 //! `build_model` reads it, so RN50, RN101 and small test models load without a config file.
 
-use super::checkpoint::StateDict;
+use crate::io::StateDict;
 use crate::{Error, Result};
 use std::collections::{BTreeMap, BTreeSet};
 

@@ -1,9 +1,9 @@
-//! CLIP: checkpoints, configuration, tokenizer, image preprocessing, and the encoders (the
-//! ModifiedResNet image tower in [`vision`], the text transformer in [`text_tower`], the whole
-//! model in [`model`]).
+//! CLIP: configuration, tokenizer, image preprocessing, and the encoders (the ModifiedResNet image
+//! tower in [`vision`], the text transformer in [`text_tower`], the whole model in [`model`]).
 //!
 //! Loading runs on the host. A state dict is read once ([`StateDict::load`], from
-//! safetensors or a PyTorch `.pth`), the configuration is read off its shapes
+//! safetensors or a PyTorch `.pth`: the host formats live in [`crate::io`] and are re-exported
+//! here), the configuration is read off its shapes
 //! ([`ClipConfig::from_state_dict`]), and the encoders take their tensors out of it by CLIP's key
 //! names ([`StateDict::take`], [`StateDict::upload`]).
 //!
@@ -17,11 +17,9 @@
 //! # Ok::<(), decisionnce::Error>(())
 //! ```
 
-pub mod checkpoint;
 pub mod config;
 pub mod init;
 pub mod model;
-pub mod pickle;
 pub mod preprocess;
 pub mod text;
 pub mod text_tower;
@@ -30,7 +28,7 @@ mod text_tables;
 pub mod tokenizer;
 pub mod vision;
 
-pub use checkpoint::{DType, Format, HostTensor, StateDict};
+pub use crate::io::{DType, Format, HostTensor, StateDict};
 pub use config::{ClipConfig, ShapeSource, Shapes, TensorSpec, TextConfig, VisionConfig};
 pub use init::ClipInit;
 pub use model::ClipModel;

@@ -1,12 +1,12 @@
 //! A whole CLIP model (ModifiedResNet image tower and text transformer) on the device, built
 //! from a state dict with the configuration read off its shapes, and saved back to one.
 
-use super::checkpoint::{DType, HostTensor, StateDict};
 use super::config::ClipConfig;
 use super::text_tower::TextTransformer;
 use super::vision::ModifiedResNet;
 use crate::error::Result;
 use crate::gpu::Gpu;
+use crate::io::{DType, HostTensor, StateDict};
 use crate::nn::{Module, Weights};
 use crate::tensor::Tensor;
 use std::path::Path;

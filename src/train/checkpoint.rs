@@ -6,8 +6,8 @@
 //! Files are written to a temporary name, flushed and renamed, so a crash mid-write never leaves a
 //! truncated checkpoint where the newest one is looked for.
 
-pub use crate::clip::checkpoint::HostTensor;
 use crate::error::{Error, Result};
+pub use crate::io::HostTensor;
 use crate::io::safetensors::{self, TensorFile};
 use std::path::{Path, PathBuf};
 

@@ -14,92 +14,45 @@
 //! memo) behave as in Python, and no input, however deeply nested or cyclic, can make dropping the
 //! tree recurse.
 
+use super::host_tensor::DType;
 use crate::{Error, Result};
 use std::collections::HashMap;
 
 /// Index of a value in the arena.
 pub type Id = usize;
 
-/// The element types of torch storages and tensors.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum DType {
-    F32,
-    F16,
-    BF16,
-    F64,
-    I64,
-    I32,
-    I16,
-    I8,
-    U8,
-    Bool,
+/// The legacy storage class (`torch.FloatStorage`, ...) that torch.save names.
+fn storage_class_dtype(name: &str) -> Option<DType> {
+    Some(match name {
+        "FloatStorage" => DType::F32,
+        "HalfStorage" => DType::F16,
+        "BFloat16Storage" => DType::BF16,
+        "DoubleStorage" => DType::F64,
+        "LongStorage" => DType::I64,
+        "IntStorage" => DType::I32,
+        "ShortStorage" => DType::I16,
+        "CharStorage" => DType::I8,
+        "ByteStorage" => DType::U8,
+        "BoolStorage" => DType::Bool,
+        _ => return None,
+    })
 }
 
-impl DType {
-    /// Bytes per element.
-    pub fn size(self) -> usize {
-        match self {
-            DType::F64 | DType::I64 => 8,
-            DType::F32 | DType::I32 => 4,
-            DType::F16 | DType::BF16 | DType::I16 => 2,
-            DType::I8 | DType::U8 | DType::Bool => 1,
-        }
-    }
-
-    /// PyTorch's name for the type (`torch.float32`, ...).
-    pub fn torch_name(self) -> &'static str {
-        match self {
-            DType::F32 => "float32",
-            DType::F16 => "float16",
-            DType::BF16 => "bfloat16",
-            DType::F64 => "float64",
-            DType::I64 => "int64",
-            DType::I32 => "int32",
-            DType::I16 => "int16",
-            DType::I8 => "int8",
-            DType::U8 => "uint8",
-            DType::Bool => "bool",
-        }
-    }
-
-    /// Whether values are integers (or booleans), as opposed to floating point.
-    pub fn is_integer(self) -> bool {
-        !matches!(self, DType::F32 | DType::F16 | DType::BF16 | DType::F64)
-    }
-
-    /// The legacy storage class (`torch.FloatStorage`, ...) that torch.save names.
-    fn from_storage_class(name: &str) -> Option<DType> {
-        Some(match name {
-            "FloatStorage" => DType::F32,
-            "HalfStorage" => DType::F16,
-            "BFloat16Storage" => DType::BF16,
-            "DoubleStorage" => DType::F64,
-            "LongStorage" => DType::I64,
-            "IntStorage" => DType::I32,
-            "ShortStorage" => DType::I16,
-            "CharStorage" => DType::I8,
-            "ByteStorage" => DType::U8,
-            "BoolStorage" => DType::Bool,
-            _ => return None,
-        })
-    }
-
-    /// A dtype object (`torch.float32`, `torch.half`, ...).
-    fn from_torch_attr(name: &str) -> Option<DType> {
-        Some(match name {
-            "float32" | "float" => DType::F32,
-            "float16" | "half" => DType::F16,
-            "bfloat16" => DType::BF16,
-            "float64" | "double" => DType::F64,
-            "int64" | "long" => DType::I64,
-            "int32" | "int" => DType::I32,
-            "int16" | "short" => DType::I16,
-            "int8" => DType::I8,
-            "uint8" => DType::U8,
-            "bool" => DType::Bool,
-            _ => return None,
-        })
-    }
+/// A dtype object (`torch.float32`, `torch.half`, ...).
+fn torch_attr_dtype(name: &str) -> Option<DType> {
+    Some(match name {
+        "float32" | "float" => DType::F32,
+        "float16" | "half" => DType::F16,
+        "bfloat16" => DType::BF16,
+        "float64" | "double" => DType::F64,
+        "int64" | "long" => DType::I64,
+        "int32" | "int" => DType::I32,
+        "int16" | "short" => DType::I16,
+        "int8" => DType::I8,
+        "uint8" => DType::U8,
+        "bool" => DType::Bool,
+        _ => return None,
+    })
 }
 
 /// The classes and functions a state dict pickle refers to.
@@ -364,9 +317,9 @@ fn resolve_global(module: &str, name: &str) -> Global {
         ("torch._tensor", "_rebuild_from_type_v2") => Global::RebuildFromType,
         ("torch", "UntypedStorage") => Global::UntypedStorage,
         ("torch", n) => {
-            if let Some(d) = DType::from_storage_class(n) {
+            if let Some(d) = storage_class_dtype(n) {
                 Global::StorageType(d)
-            } else if let Some(d) = DType::from_torch_attr(n) {
+            } else if let Some(d) = torch_attr_dtype(n) {
                 Global::Dtype(d)
             } else {
                 Global::Other(format!("{module}.{name}"))

@@ -1,7 +1,13 @@
 //! Reading and writing safetensors files (the format PyTorch, JAX and the Hugging Face hub use for
 //! tensors): named, typed, shaped little-endian arrays after a JSON header. A malformed file, a
 //! missing tensor or an unexpected dtype is an error that names the file and what was expected.
+//!
+//! [`serialize`] is the one writer: state dicts ([`StateDict::save_safetensors`]), training
+//! checkpoints and the f32 outputs of the commands ([`write_f32`]) all go through it.
+//!
+//! [`StateDict::save_safetensors`]: super::StateDict::save_safetensors
 
+use super::host_tensor::{DType, HostTensor, element};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::tensor::Tensor;
@@ -110,6 +116,12 @@ impl TensorFile {
         Ok((data, view.shape().to_vec()))
     }
 
+    /// Tensor `name` in any type [`host_tensor`] reads, as f32 values with its stored type.
+    pub fn host(&self, name: &str) -> Result<HostTensor> {
+        let view = self.view(name)?;
+        host_tensor(name, &view).map_err(|detail| Error::invalid(OP, format!("{}: {detail}", self.path)))
+    }
+
     /// Tensor `name` (f32) uploaded to `gpu`.
     pub fn tensor(&self, gpu: &Gpu, name: &str) -> Result<Tensor> {
         let (data, shape) = self.f32(name)?;
@@ -117,13 +129,60 @@ impl TensorFile {
     }
 }
 
-/// Serialises f32 tensors `(name, shape, values)` and string metadata to safetensors bytes.
-pub fn serialize_f32(tensors: &[(&str, &[usize], &[f32])], metadata: &[(&str, &str)]) -> Result<Vec<u8>> {
-    let bytes: Vec<Vec<u8>> =
-        tensors.iter().map(|(_, _, v)| v.iter().flat_map(|x| x.to_le_bytes()).collect()).collect();
-    let mut views = Vec::with_capacity(tensors.len());
-    for ((name, shape, _), data) in tensors.iter().zip(&bytes) {
-        let view = TensorView::new(Dtype::F32, shape.to_vec(), data)
+/// The engine's type for a stored safetensors type, or None for a type it does not read.
+fn dtype_of(stored: Dtype) -> Option<DType> {
+    Some(match stored {
+        Dtype::F32 => DType::F32,
+        Dtype::F16 => DType::F16,
+        Dtype::BF16 => DType::BF16,
+        Dtype::F64 => DType::F64,
+        Dtype::I64 => DType::I64,
+        Dtype::I32 => DType::I32,
+        Dtype::I16 => DType::I16,
+        Dtype::I8 => DType::I8,
+        Dtype::U8 => DType::U8,
+        Dtype::BOOL => DType::Bool,
+        _ => return None,
+    })
+}
+
+/// A stored tensor as a host tensor: its values converted to f32, its stored type kept in
+/// [`HostTensor::dtype`]. A type the engine does not read is an error naming the tensor.
+pub(crate) fn host_tensor(name: &str, view: &TensorView<'_>) -> std::result::Result<HostTensor, String> {
+    let dtype = dtype_of(view.dtype())
+        .ok_or_else(|| format!("tensor '{name}' has unsupported type {:?}", view.dtype()))?;
+    let shape = view.shape().to_vec();
+    let n: usize = shape.iter().product();
+    let raw = view.data();
+    let data = (0..n).map(|i| element(raw, dtype, i, false)).collect();
+    Ok(HostTensor { shape, data, dtype })
+}
+
+/// Serialises tensors `(name, shape, values, type)` and string metadata (no metadata table when
+/// `metadata` is empty) to safetensors bytes. Values are stored as F32, except those of a tensor
+/// typed I64 or I32 whose values are all whole numbers, which keep that integer type (PyTorch's
+/// state dicts hold BatchNorm's `num_batches_tracked` as I64).
+pub fn serialize<'a>(
+    tensors: impl IntoIterator<Item = (&'a str, &'a [usize], &'a [f32], DType)>,
+    metadata: &[(&str, &str)],
+) -> Result<Vec<u8>> {
+    let mut buffers = Vec::new();
+    for (name, shape, values, dtype) in tensors {
+        let integral = || values.iter().all(|v| v.fract() == 0.0);
+        let (stored, bytes): (Dtype, Vec<u8>) = match dtype {
+            DType::I64 if integral() => {
+                (Dtype::I64, values.iter().flat_map(|&v| (v as i64).to_le_bytes()).collect())
+            }
+            DType::I32 if integral() => {
+                (Dtype::I32, values.iter().flat_map(|&v| (v as i32).to_le_bytes()).collect())
+            }
+            _ => (Dtype::F32, values.iter().flat_map(|v| v.to_le_bytes()).collect()),
+        };
+        buffers.push((name, shape, stored, bytes));
+    }
+    let mut views = Vec::with_capacity(buffers.len());
+    for (name, shape, stored, bytes) in &buffers {
+        let view = TensorView::new(*stored, shape.to_vec(), bytes)
             .map_err(|e| Error::invalid(OP, format!("tensor '{name}' of shape {shape:?}: {e}")))?;
         views.push((*name, view));
     }
@@ -140,7 +199,8 @@ pub fn write_f32(
     metadata: &[(&str, &str)],
 ) -> Result<()> {
     let path = path.as_ref();
-    let out = serialize_f32(tensors, metadata)
-        .map_err(|e| Error::invalid(OP, format!("{}: {e}", path.display())))?;
+    let f32s = tensors.iter().map(|&(name, shape, values)| (name, shape, values, DType::F32));
+    let out =
+        serialize(f32s, metadata).map_err(|e| Error::invalid(OP, format!("{}: {e}", path.display())))?;
     super::file::write_atomic(path, &out)
 }

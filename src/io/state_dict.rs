@@ -7,10 +7,10 @@
 //! bf16, f64); integer buffers such as BatchNorm's `num_batches_tracked` are converted too and keep
 //! their original type in [`HostTensor::dtype`].
 
-use super::host_tensor::{DType, HostTensor, element};
-use super::pth;
+use super::host_tensor::HostTensor;
+use super::{pth, safetensors};
 use crate::{Error, Gpu, Result, Tensor};
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 use std::io::{Read, Seek};
 use std::path::Path;
 
@@ -77,33 +77,13 @@ impl StateDict {
 
     /// Reads a safetensors file held in memory.
     pub fn from_safetensors_bytes(bytes: &[u8], source: &str) -> Result<Self> {
-        let st = safetensors::SafeTensors::deserialize(bytes)
+        let st = ::safetensors::SafeTensors::deserialize(bytes)
             .map_err(|e| Error::invalid(OP, format!("{source}: not a valid safetensors file: {e}")))?;
         let mut sd = StateDict::new(source);
         for (name, view) in st.tensors() {
-            let dtype = match view.dtype() {
-                safetensors::Dtype::F32 => DType::F32,
-                safetensors::Dtype::F16 => DType::F16,
-                safetensors::Dtype::BF16 => DType::BF16,
-                safetensors::Dtype::F64 => DType::F64,
-                safetensors::Dtype::I64 => DType::I64,
-                safetensors::Dtype::I32 => DType::I32,
-                safetensors::Dtype::I16 => DType::I16,
-                safetensors::Dtype::I8 => DType::I8,
-                safetensors::Dtype::U8 => DType::U8,
-                safetensors::Dtype::BOOL => DType::Bool,
-                other => {
-                    return Err(Error::invalid(
-                        OP,
-                        format!("{source}: tensor '{name}' has unsupported type {other:?}"),
-                    ));
-                }
-            };
-            let shape = view.shape().to_vec();
-            let n: usize = shape.iter().product();
-            let raw = view.data();
-            let data = (0..n).map(|i| element(raw, dtype, i, false)).collect();
-            sd.insert_stripped(name, HostTensor { shape, data, dtype })?;
+            let tensor = safetensors::host_tensor(&name, &view)
+                .map_err(|detail| Error::invalid(OP, format!("{source}: {detail}")))?;
+            sd.insert_stripped(name, tensor)?;
         }
         Ok(sd)
     }
@@ -204,31 +184,12 @@ impl StateDict {
         Err(Error::invalid(OP, format!("{}: unexpected tensors {}{more}", self.source, shown.join(", "))))
     }
 
-    /// The safetensors encoding: float tensors as F32, integer buffers in their own integer type
-    /// (I64 for `num_batches_tracked`), metadata `format: pt` as PyTorch's writers do.
+    /// The safetensors encoding ([`safetensors::serialize`]): float tensors as F32, integer buffers
+    /// in their own integer type (I64 for `num_batches_tracked`), metadata `format: pt` as
+    /// PyTorch's writers do.
     pub fn to_safetensors_bytes(&self) -> Result<Vec<u8>> {
-        let mut buffers = Vec::with_capacity(self.tensors.len());
-        for (name, t) in &self.tensors {
-            let integral = t.data.iter().all(|v| v.fract() == 0.0);
-            let (dtype, bytes): (safetensors::Dtype, Vec<u8>) = match t.dtype {
-                DType::I64 if integral => {
-                    (safetensors::Dtype::I64, t.data.iter().flat_map(|&v| (v as i64).to_le_bytes()).collect())
-                }
-                DType::I32 if integral => {
-                    (safetensors::Dtype::I32, t.data.iter().flat_map(|&v| (v as i32).to_le_bytes()).collect())
-                }
-                _ => (safetensors::Dtype::F32, t.data.iter().flat_map(|v| v.to_le_bytes()).collect()),
-            };
-            buffers.push((name.clone(), dtype, t.shape.clone(), bytes));
-        }
-        let mut views = Vec::with_capacity(buffers.len());
-        for (name, dtype, shape, bytes) in &buffers {
-            let view = safetensors::tensor::TensorView::new(*dtype, shape.clone(), bytes)
-                .map_err(|e| Error::invalid(OP, format!("tensor '{name}': {e}")))?;
-            views.push((name.as_str(), view));
-        }
-        let meta = HashMap::from([("format".to_string(), "pt".to_string())]);
-        safetensors::serialize(views, Some(meta)).map_err(|e| Error::invalid(OP, format!("safetensors: {e}")))
+        let tensors = self.iter().map(|(name, t)| (name, t.shape.as_slice(), t.data.as_slice(), t.dtype));
+        safetensors::serialize(tensors, &[("format", "pt")])
     }
 
     /// Writes the tensors as a safetensors file under their CLIP names, atomically: a failed write

@@ -65,10 +65,9 @@ pub fn save(
         ));
     }
     std::fs::create_dir_all(dir).map_err(|e| io_err(dir, e))?;
-    let views: Vec<(&str, &[usize], &[f32])> =
-        tensors.iter().map(|(n, t)| (n.as_str(), t.shape.as_slice(), t.data.as_slice())).collect();
+    let views = tensors.iter().map(|(n, t)| (n.as_str(), t.shape.as_slice(), t.data.as_slice(), t.dtype));
     let state_text = state.to_string();
-    let bytes = safetensors::serialize_f32(&views, &[(STATE_KEY, &state_text)])?;
+    let bytes = safetensors::serialize(views, &[(STATE_KEY, &state_text)])?;
     let path = dir.join(file_name(step));
     // A temporary in the same folder, renamed into place; removed if anything fails.
     crate::io::write_atomic(&path, &bytes)?;

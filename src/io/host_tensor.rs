@@ -77,6 +77,11 @@ impl HostTensor {
         self.data.len()
     }
 
+    /// How many values are NaN or infinite.
+    pub fn non_finite(&self) -> usize {
+        self.data.iter().filter(|v| !v.is_finite()).count()
+    }
+
     /// Copies the values to the device as a constant tensor.
     pub fn upload(&self, gpu: &Gpu) -> Result<Tensor> {
         Tensor::from_slice(gpu, &self.data, &self.shape)

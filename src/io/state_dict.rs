@@ -202,7 +202,7 @@ impl StateDict {
     pub fn non_finite(&self) -> Vec<(&str, usize)> {
         self.iter()
             .filter_map(|(name, t)| {
-                let bad = t.data.iter().filter(|v| !v.is_finite()).count();
+                let bad = t.non_finite();
                 (bad > 0).then_some((name, bad))
             })
             .collect()
@@ -233,6 +233,16 @@ impl StateDict {
             ));
         }
         Ok(())
+    }
+}
+
+/// The (name, tensor) pairs, in sorted order.
+impl IntoIterator for StateDict {
+    type Item = (String, HostTensor);
+    type IntoIter = std::collections::btree_map::IntoIter<String, HostTensor>;
+
+    fn into_iter(self) -> Self::IntoIter {
+        self.tensors.into_iter()
     }
 }
 

@@ -1,5 +1,6 @@
-//! Training checkpoints: one safetensors file per save holding the model under its own tensor names
-//! (so `decisionnce embed` and any CLIP loader read it directly), the optimizer moments under
+//! Training checkpoints: one safetensors file per save holding the model's state dict under its own
+//! tensor names, `num_batches_tracked` as I64 as in CLIP's own state dicts (so `decisionnce embed`
+//! and any CLIP loader read it directly), the optimizer moments under
 //! `optimizer.exp_avg.<name>` / `optimizer.exp_avg_sq.<name>`, and everything else a resume needs
 //! (step, schedule, loader position, RNG state, run configuration) as JSON in the file's metadata.
 //!
@@ -28,7 +29,7 @@ pub fn non_finite(tensors: &[(String, HostTensor)]) -> Vec<(String, usize)> {
     tensors
         .iter()
         .filter_map(|(name, t)| {
-            let bad = t.data.iter().filter(|v| !v.is_finite()).count();
+            let bad = t.non_finite();
             (bad > 0).then(|| (name.clone(), bad))
         })
         .collect()
@@ -48,7 +49,8 @@ pub fn describe_non_finite(bad: &[(String, usize)], tensors: &[(String, HostTens
     )
 }
 
-/// Writes `tensors` and `state` to `dir/step-XXXXXXXX.safetensors` atomically; returns its path.
+/// Writes `tensors` (each stored in its [`HostTensor::dtype`] as [`safetensors::serialize`] does)
+/// and `state` to `dir/step-XXXXXXXX.safetensors` atomically; returns its path.
 /// Tensors with NaN or infinite values are refused (nothing is written): a checkpoint is only ever
 /// a state worth resuming from. A failed write leaves no temporary file behind.
 pub fn save(
@@ -156,7 +158,9 @@ pub fn read_state(path: &Path) -> Result<serde_json::Value> {
     serde_json::from_str(state_text).map_err(|e| bad(e.to_string()))
 }
 
-/// Reads a checkpoint written by [`save`]: its tensors (sorted by name) and its JSON state.
+/// Reads a checkpoint written by [`save`]: its tensors (sorted by name, values as f32, each with
+/// the type it was stored as) and its JSON state. Checkpoints of earlier versions, which stored the
+/// BatchNorm counters as F32, read the same way.
 pub fn load(path: &Path) -> Result<(Vec<(String, HostTensor)>, serde_json::Value)> {
     let file = TensorFile::open(path)?;
     let bad = |detail: String| Error::invalid("checkpoint", format!("{}: {detail}", path.display()));
@@ -166,8 +170,8 @@ pub fn load(path: &Path) -> Result<(Vec<(String, HostTensor)>, serde_json::Value
     let state: serde_json::Value = serde_json::from_str(&state_text).map_err(|e| bad(e.to_string()))?;
     let mut tensors = Vec::new();
     for name in file.names() {
-        let (data, shape) = file.f32(&name)?;
-        tensors.push((name, HostTensor::new(&shape, data)?));
+        let tensor = file.host(&name)?;
+        tensors.push((name, tensor));
     }
     Ok((tensors, state))
 }
@@ -204,6 +208,36 @@ mod tests {
         assert!(err.contains("step-00000013") && err.contains("truncated"), "{err}");
         let steps: Vec<u64> = list(&dir).unwrap().into_iter().map(|(s, _)| s).collect();
         assert_eq!(steps, vec![7, 12, 13, 99]);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn counters_keep_their_integer_type_and_f32_counters_of_earlier_checkpoints_still_load() {
+        use crate::io::{DType, TensorFile};
+        let dir = std::env::temp_dir().join(format!("decisionnce-ckpt-i64-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut count = HostTensor::new(&[], vec![12.0]).unwrap();
+        count.dtype = DType::I64;
+        let w = HostTensor::new(&[2], vec![0.5, -1.0]).unwrap();
+        let tensors = vec![("bn.num_batches_tracked".to_string(), count), ("w".to_string(), w.clone())];
+        let path = save(&dir, 1, &tensors, &serde_json::json!({"step": 1})).unwrap();
+        let file = TensorFile::open(&path).unwrap();
+        assert!(file.f32("bn.num_batches_tracked").is_err(), "the counter is stored as I64, not F32");
+        assert_eq!(file.host("bn.num_batches_tracked").unwrap().dtype, DType::I64);
+        assert_eq!(load(&path).unwrap().0, tensors);
+        // The format of earlier versions: every tensor F32, the counter included.
+        let old = dir.join(file_name(2));
+        crate::io::write_f32(
+            &old,
+            &[("bn.num_batches_tracked", &[], &[12.0]), ("w", &[2], &[0.5, -1.0])],
+            &[(STATE_KEY, r#"{"step":2}"#)],
+        )
+        .unwrap();
+        let (back, state) = load(&old).unwrap();
+        assert_eq!(back[0].0, "bn.num_batches_tracked");
+        assert_eq!((back[0].1.data.as_slice(), back[0].1.dtype), (&[12.0][..], DType::F32));
+        assert_eq!(back[1], ("w".to_string(), w));
+        assert_eq!(state["step"], 2);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

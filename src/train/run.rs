@@ -508,15 +508,10 @@ fn host(name: String, t: &Tensor) -> Result<(String, HostTensor)> {
     Ok((name, HostTensor::new(t.shape(), t.to_vec()?)?))
 }
 
-/// The tensors a checkpoint holds: the model under CLIP names, BatchNorm counters, Adam moments.
+/// The tensors a checkpoint holds: the model's state dict (CLIP names, BatchNorm counters as I64),
+/// then the Adam moments.
 fn checkpoint_tensors(model: &ClipModel, opt: &Adam) -> Result<Vec<(String, HostTensor)>> {
-    let mut out = Vec::new();
-    for (name, t) in model.parameters().into_iter().chain(model.buffers()) {
-        out.push(host(name, &t)?);
-    }
-    for (name, count) in model.counters() {
-        out.push((name, HostTensor::new(&[], vec![count as f32])?));
-    }
+    let mut out: Vec<(String, HostTensor)> = model.state_dict()?.into_iter().collect();
     for s in &opt.params {
         out.push(host(format!("optimizer.exp_avg.{}", s.name), &s.exp_avg)?);
         out.push(host(format!("optimizer.exp_avg_sq.{}", s.name), &s.exp_avg_sq)?);

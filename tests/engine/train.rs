@@ -116,6 +116,57 @@ fn resume_continues_the_identical_run_and_checkpoints_load_as_clip() {
     std::fs::remove_dir_all(&base).unwrap();
 }
 
+/// Checkpoints hold the model's state dict, `num_batches_tracked` as I64 as in CLIP's own; those
+/// of earlier versions, which stored the counters as F32, still load as CLIP and resume the run.
+#[test]
+fn checkpoints_with_f32_counters_still_load_and_resume() {
+    use decisionnce::io::{DType, TensorFile};
+    use decisionnce::nn::Module;
+    let base = std::env::temp_dir().join(format!("decisionnce-train-f32-counters-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let (new, old) = (base.join("new"), base.join("old"));
+    let new_lock = RunLock::acquire(&new).unwrap();
+    let g = gpu();
+    let model = ClipModel::from_weights(&mut RandomWeights::new(&g, 3), &config()).unwrap();
+    let videos = SynthConfig { videos: 40, frames: 8, size: 32, seed: 1 };
+    let data = Arc::new(Dataset::synthetic(&videos).unwrap());
+    let stop = AtomicBool::new(false);
+    train(model, Arc::clone(&data), &run_config(&new, 2), &new_lock, None, &stop, |_| {}).unwrap();
+    let written = checkpoint::latest(&new).unwrap().unwrap();
+    let (mut tensors, state) = checkpoint::load(&written).unwrap();
+    let mut counters = 0;
+    for (name, t) in tensors.iter_mut().filter(|(n, _)| n.ends_with("num_batches_tracked")) {
+        assert_eq!(t.dtype, DType::I64, "{name} is stored as I64");
+        t.dtype = DType::F32;
+        counters += 1;
+    }
+    assert!(counters > 0, "the model has BatchNorm counters");
+    // The same checkpoint as earlier versions wrote it: the counters as F32.
+    let old_lock = RunLock::acquire(&old).unwrap();
+    let rewritten = checkpoint::save(&old, 2, &tensors, &state).unwrap();
+    let file = TensorFile::open(&rewritten).unwrap();
+    for (name, _) in tensors.iter().filter(|(n, _)| n.ends_with("num_batches_tracked")) {
+        assert!(file.f32(name).is_ok(), "{name} is stored as F32");
+    }
+    let (a, b) = (ClipModel::load(&g, &written).unwrap(), ClipModel::load(&g, &rewritten).unwrap());
+    assert_eq!(a.counters(), b.counters());
+    assert!(a.counters().iter().all(|(_, c)| *c > 0), "{:?}", a.counters());
+    for (dir, lock, from, m) in [(&new, &new_lock, written, a), (&old, &old_lock, rewritten, b)] {
+        let resume = Resume { checkpoint: Some(from), allow_changes: false };
+        train(m, Arc::clone(&data), &run_config(dir, 3), lock, Some(&resume), &stop, |_| {}).unwrap();
+    }
+    let (x, y) = (losses(&new), losses(&old));
+    assert_eq!((x.len(), y.len()), (3, 1), "{x:?} {y:?}");
+    assert!(
+        (x[2] - y[0]).abs() <= 1e-4 * x[2].abs().max(1.0),
+        "step 3: {} from the I64 file, {} from the F32 one",
+        x[2],
+        y[0]
+    );
+    drop((new_lock, old_lock));
+    std::fs::remove_dir_all(&base).unwrap();
+}
+
 /// The video evaluation's numbers recomputed clip by clip through `zero_shot_rewards`.
 #[test]
 fn video_evaluation_matches_per_clip_rewards() {

@@ -116,7 +116,8 @@ impl TensorFile {
         Ok((data, view.shape().to_vec()))
     }
 
-    /// Tensor `name` in any type [`host_tensor`] reads, as f32 values with its stored type.
+    /// Tensor `name` stored as any float, integer or bool type, as f32 values with its stored
+    /// type in [`HostTensor::dtype`].
     pub fn host(&self, name: &str) -> Result<HostTensor> {
         let view = self.view(name)?;
         host_tensor(name, &view).map_err(|detail| Error::invalid(OP, format!("{}: {detail}", self.path)))

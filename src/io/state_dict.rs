@@ -300,6 +300,17 @@ mod tests {
     use super::*;
 
     #[test]
+    fn formats_are_told_apart_by_their_first_bytes() {
+        assert_eq!(sniff(b"PK\x03\x04\x14\x00"), Some(Format::Pth));
+        assert_eq!(sniff(b"PK\x05\x06"), Some(Format::Pth));
+        let empty = StateDict::new("empty").to_safetensors_bytes().unwrap();
+        assert_eq!(sniff(&empty), Some(Format::Safetensors));
+        assert_eq!(StateDict::from_bytes(&empty, "empty").unwrap().len(), 0);
+        let legacy = not_a_checkpoint(&[0x80, 0x02, 0x8a, 0x0a], "old.pth").to_string();
+        assert!(sniff(&[0x80, 0x02, 0x8a, 0x0a]).is_none() && legacy.contains("legacy"), "{legacy}");
+    }
+
+    #[test]
     fn prefixes() {
         assert_eq!(strip_prefixes("module.model.visual.conv1.weight"), "visual.conv1.weight");
         assert_eq!(strip_prefixes("model.module.x"), "x");

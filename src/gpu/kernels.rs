@@ -31,6 +31,10 @@ pub struct Kernel {
     pub(crate) bindings: Vec<u32>,
     /// Byte size of the uniform struct at binding 0, where the entry point reads it.
     pub(crate) uniform_size: Option<u64>,
+    /// The storage bindings among `bindings` declared `read_write` (for profiles' bytes written).
+    pub(crate) writable: Vec<u32>,
+    /// Index of the kernel's family in [`super::profile::FAMILIES`].
+    pub(crate) family: u8,
 }
 
 impl Kernel {
@@ -52,6 +56,7 @@ impl Kernel {
 struct Reflection {
     bindings: Vec<u32>,
     uniform_size: Option<u64>,
+    writable: Vec<u32>,
 }
 
 /// Parses and validates WGSL with naga; returns the module and its validation info.
@@ -91,11 +96,20 @@ fn reflect(key: &str, code: &str, entry: &str) -> Result<Reflection> {
             var.space == naga::AddressSpace::Uniform && var.binding.as_ref().is_some_and(|b| b.binding == 0)
         })
         .map(|var| module.types[var.ty].inner.size(module.to_ctx()) as u64);
-    Ok(Reflection { bindings, uniform_size })
+    let mut writable: Vec<u32> = used
+        .iter()
+        .filter(|var| {
+            matches!(var.space, naga::AddressSpace::Storage { access } if access.contains(naga::StorageAccess::STORE))
+        })
+        .filter_map(|var| var.binding.as_ref().map(|b| b.binding))
+        .collect();
+    writable.sort_unstable();
+    writable.dedup();
+    Ok(Reflection { bindings, uniform_size, writable })
 }
 
 pub(crate) fn compile(device: &wgpu::Device, source: &ShaderSource, entry: &str) -> Result<Kernel> {
-    let Reflection { bindings, uniform_size } = reflect(&source.key, &source.code, entry)?;
+    let Reflection { bindings, uniform_size, writable } = reflect(&source.key, &source.code, entry)?;
     let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
         label: Some(&source.key),
         source: wgpu::ShaderSource::Wgsl(source.code.as_str().into()),
@@ -113,7 +127,15 @@ pub(crate) fn compile(device: &wgpu::Device, source: &ShaderSource, entry: &str)
         cache: None,
     });
     let layout = pipeline.get_bind_group_layout(0);
-    Ok(Kernel { name: format!("{}::{entry}", source.key), pipeline, layout, bindings, uniform_size })
+    Ok(Kernel {
+        name: format!("{}::{entry}", source.key),
+        pipeline,
+        layout,
+        bindings,
+        uniform_size,
+        writable,
+        family: super::profile::family_of(&source.key),
+    })
 }
 
 #[cfg(test)]
@@ -128,7 +150,7 @@ mod tests {
                     @compute @workgroup_size(1) fn with_p() { x[0] = p.b; }\n\
                     @compute @workgroup_size(1) fn without_p() { x[0] = 1.0; }\n";
         let r = reflect("t", code, "with_p").unwrap();
-        assert_eq!((r.bindings, r.uniform_size), (vec![0, 2], Some(16)));
+        assert_eq!((r.bindings, r.uniform_size, r.writable), (vec![0, 2], Some(16), vec![2]));
         let r = reflect("t", code, "without_p").unwrap();
         assert_eq!((r.bindings, r.uniform_size), (vec![2], None));
     }

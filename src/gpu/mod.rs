@@ -4,12 +4,14 @@ pub mod adapter;
 pub mod family;
 mod kernels;
 pub mod pool;
+pub mod profile;
 mod recorder;
 pub mod template;
 
 pub use adapter::{AdapterChoice, SOFTWARE_ADAPTER_PACKAGES};
 pub use kernels::{Kernel, ShaderSource, parse_and_validate};
 pub use pool::{PoolStats, PooledBuffer};
+pub use profile::{FamilyProfile, KernelProfile, ProfileTiming};
 pub use recorder::{Binding, DispatchStats};
 pub use template::Template;
 
@@ -326,7 +328,7 @@ impl Gpu {
     /// GPU time of each repetition in milliseconds. `None` when the adapter has no timestamp
     /// queries or the region recorded something other than dispatches (then time it on the host).
     pub fn time_region(&self, reps: u32, mut region: impl FnMut() -> Result<()>) -> Result<Option<Vec<f64>>> {
-        if !self.has_timestamps() || reps == 0 {
+        if !self.has_timestamps() || reps == 0 || lock(&self.shared.recorder).profile.is_some() {
             return Ok(None);
         }
         let device = &self.shared.device;
@@ -360,6 +362,70 @@ impl Gpu {
         let ticks: &[u64] = bytemuck::cast_slice(&raw);
         let period_ns = self.shared.queue.get_timestamp_period() as f64;
         Ok(Some(ticks.chunks_exact(2).map(|t| t[1].saturating_sub(t[0]) as f64 * period_ns * 1e-6).collect()))
+    }
+}
+
+impl Gpu {
+    /// Opens a profile of the dispatches recorded from now on (see [`profile`]): timed with GPU
+    /// timestamps where the adapter has them, unless `wall_clock`. Returns how it will be timed.
+    /// Submits what is pending first, so the profile holds only what follows.
+    pub fn begin_profile(&self, wall_clock: bool) -> Result<ProfileTiming> {
+        self.sync()?;
+        let timing = if self.has_timestamps() && !wall_clock {
+            ProfileTiming::GpuTimestamps
+        } else {
+            ProfileTiming::Wall
+        };
+        let mut rec = lock(&self.shared.recorder);
+        if rec.profile.is_some() {
+            return Err(Error::Gpu("a profile is already open on this device".into()));
+        }
+        rec.profile = Some(profile::Profiler::new(timing));
+        Ok(timing)
+    }
+
+    /// Closes the open profile: waits for the recorded work and returns its per-family totals.
+    pub fn end_profile(&self) -> Result<KernelProfile> {
+        let device = &self.shared.device;
+        let profiler = {
+            let mut rec = lock(&self.shared.recorder);
+            rec.end_pass();
+            rec.flush(&self.shared.queue);
+            rec.profile.take().ok_or_else(|| Error::Gpu("no profile is open on this device".into()))?
+        };
+        self.sync()?;
+        if let Some(e) = &profiler.error {
+            return Err(Error::Gpu(e.clone()));
+        }
+        let runs = profiler.run_families.len() as u64;
+        if runs == 0 {
+            return Ok(profiler.finish(&[]));
+        }
+        let per_set = u64::from(profile::QUERIES_PER_SET);
+        let set_bytes = 8 * per_set;
+        let bytes = set_bytes * profiler.query_sets.len() as u64;
+        let resolve = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("profile timestamps"),
+            size: bytes,
+            usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
+        });
+        {
+            let mut rec = lock(&self.shared.recorder);
+            let encoder = rec.encoder_outside_pass(device);
+            for (k, set) in profiler.query_sets.iter().enumerate() {
+                let used = (2 * runs).saturating_sub(k as u64 * per_set).min(per_set) as u32;
+                encoder.resolve_query_set(set, 0..used, &resolve, k as u64 * set_bytes);
+            }
+        }
+        let raw = self.read(&resolve, bytes)?;
+        let ticks: &[u64] = bytemuck::cast_slice(&raw);
+        let period_ns = f64::from(self.shared.queue.get_timestamp_period());
+        let ms: Vec<f64> = ticks[..2 * runs as usize]
+            .chunks_exact(2)
+            .map(|t| t[1].saturating_sub(t[0]) as f64 * period_ns * 1e-6)
+            .collect();
+        Ok(profiler.finish(&ms))
     }
 }
 

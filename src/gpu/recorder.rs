@@ -6,6 +6,7 @@
 //! grows in chunks, so a whole training step (thousands of dispatches) is still one submit.
 
 use super::kernels::Kernel;
+use super::profile::{ProfileTiming, Profiler};
 
 /// Bytes of one arena chunk (a uniform buffer).
 const UNIFORM_CHUNK_BYTES: u64 = 256 * 1024;
@@ -35,6 +36,8 @@ pub(crate) struct Recorder {
     pub(crate) timed_pass_broken: bool,
     pub(crate) stats: DispatchStats,
     pending: u64,
+    /// Set while a profile is open (see `profile.rs`).
+    pub(crate) profile: Option<Profiler>,
 }
 
 /// One storage binding: slot number, buffer and the bytes the kernel may see.
@@ -58,6 +61,7 @@ impl Recorder {
             timed_pass_broken: false,
             stats: DispatchStats::default(),
             pending: 0,
+            profile: None,
         }
     }
 
@@ -74,8 +78,66 @@ impl Recorder {
     }
 
     pub(crate) fn end_pass(&mut self) {
-        if self.pass.take().is_some() && self.timed.is_some() {
-            self.timed_pass_broken = true;
+        if self.pass.take().is_none() {
+            return;
+        }
+        match &mut self.profile {
+            // A profiled run ends with its pass; the next dispatch opens a new one.
+            Some(p) if p.timing == ProfileTiming::GpuTimestamps => {
+                p.open = None;
+                self.timed = None;
+            }
+            _ if self.timed.is_some() => self.timed_pass_broken = true,
+            _ => {}
+        }
+    }
+
+    /// Counts a dispatch in the open profile and starts a new timed run or wall-clock group when
+    /// its family differs from the open one's. Runs before the dispatch touches the arena, since
+    /// a wall-clock group boundary submits the batch.
+    fn profile_dispatch(
+        &mut self,
+        device: &wgpu::Device,
+        queue: &wgpu::Queue,
+        kernel: &Kernel,
+        storage: &[Binding<'_>],
+    ) {
+        let Some(p) = self.profile.as_mut() else {
+            return;
+        };
+        let family = kernel.family;
+        let c = &mut p.counters[family as usize];
+        c.dispatches += 1;
+        for b in storage.iter().filter(|b| kernel.bindings.contains(&b.slot)) {
+            if kernel.writable.contains(&b.slot) {
+                c.bytes_written += b.size;
+            } else {
+                c.bytes_read += b.size;
+            }
+        }
+        let open = p.open;
+        match p.timing {
+            ProfileTiming::GpuTimestamps => {
+                if open != Some(family) || self.pass.is_none() {
+                    self.end_pass();
+                    let p = self.profile.as_mut().expect("profiling");
+                    self.timed = Some(p.next_run(device, family));
+                }
+            }
+            ProfileTiming::Wall => {
+                if open != Some(family) {
+                    if open.is_some() {
+                        self.flush(queue);
+                        if let Err(e) = device.poll(wgpu::PollType::wait_indefinitely()) {
+                            let p = self.profile.as_mut().expect("profiling");
+                            p.error.get_or_insert_with(|| format!("waiting for the device: {e}"));
+                        }
+                    }
+                    let p = self.profile.as_mut().expect("profiling");
+                    p.close_group();
+                    p.open = Some(family);
+                }
+            }
         }
     }
 
@@ -156,6 +218,9 @@ impl Recorder {
         storage: &[Binding<'_>],
         groups: [u32; 3],
     ) {
+        if self.profile.is_some() {
+            self.profile_dispatch(device, queue, kernel, storage);
+        }
         let uses_params = kernel.bindings.contains(&0);
         let uniform = if uses_params {
             match self.push_uniform(device, params) {

@@ -39,6 +39,45 @@ fn bench_matmul_json_has_the_documented_fields() {
 }
 
 #[test]
+fn bench_profile_json_has_one_line_per_family_and_a_total() {
+    let out = run(&[
+        "bench",
+        "clip",
+        "--model",
+        "tiny",
+        "--tower",
+        "text",
+        "--batch",
+        "1",
+        "--profile",
+        "--runs",
+        "1",
+        "--warmup",
+        "0",
+        "--json",
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let lines: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("one JSON object per line"))
+        .collect();
+    let (total, families) = lines.split_last().expect("lines");
+    assert_eq!(total["family"], "total");
+    assert!(families.iter().any(|v| v["family"] == "matmul"), "{lines:?}");
+    let sum: u64 = families.iter().map(|v| v["dispatches"].as_u64().unwrap()).sum();
+    assert_eq!(Some(sum as f64), total["dispatches_per_step"].as_f64());
+    for v in &lines {
+        for key in
+            ["kernel", "shape", "family", "dispatches", "ms", "share", "bytes_read", "bytes_written", "gbps"]
+        {
+            assert!(!v[key].is_null(), "{key} in {v}");
+        }
+        assert!(v["adapter"].is_string());
+        assert!(["gpu-timestamps", "wall"].contains(&v["timing"].as_str().unwrap()));
+    }
+}
+
+#[test]
 fn bench_dispatch_reports_overhead() {
     let out = run(&["bench", "dispatch", "--count", "50", "--json"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));

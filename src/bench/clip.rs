@@ -1,6 +1,7 @@
 //! Benchmarks of CLIP's encoders with random weights: the ModifiedResNet image tower (images/s)
 //! and the text transformer (sequences/s), forward, or forward and backward.
 
+use super::profile::{StepProfile, profile_steps};
 use super::{BenchConfig, BenchResult, measure, random_tensor};
 use crate::autograd::no_grad;
 use crate::clip::text_tower::TextTransformer;
@@ -70,6 +71,10 @@ pub fn vision_macs(v: &VisionConfig) -> f64 {
     macs + 2.0 * l * e * e + e * e + 2.0 * l * e + e * v.output_dim as f64
 }
 
+/// One step of a tower benchmark as the measuring side sees it: its kernel name, shape label,
+/// floating-point work, and the body that records the step's work.
+type Measurer<'a, R> = &'a mut dyn FnMut(&str, &str, f64, &mut dyn FnMut() -> Result<()>) -> Result<R>;
+
 /// Times the image tower on `batch` random images: the forward in eval mode, or with
 /// `backward` a train-mode forward (batch statistics, as DecisionNCE trains) and the backward of
 /// a weighted sum of the features to every parameter.
@@ -80,6 +85,43 @@ pub fn vision(
     backward: bool,
     cfg: BenchConfig,
 ) -> Result<BenchResult> {
+    vision_with(gpu, shape, batch, backward, &mut |kernel, label, flops, body| {
+        Ok(measure(gpu, kernel, label, Some(flops), None, cfg, body)?.with_items(batch, "images"))
+    })
+}
+
+/// The step of [`vision`], `cfg.warmup` times untimed and then `cfg.runs` times under a
+/// per-family profile ([`super::profile`]).
+pub fn vision_profile(
+    gpu: &Gpu,
+    shape: ClipShape,
+    batch: usize,
+    backward: bool,
+    cfg: BenchConfig,
+) -> Result<StepProfile> {
+    vision_with(gpu, shape, batch, backward, &mut profiler(gpu, cfg))
+}
+
+/// A [`Measurer`] that profiles the step, each step ending with a sync.
+fn profiler(
+    gpu: &Gpu,
+    cfg: BenchConfig,
+) -> impl FnMut(&str, &str, f64, &mut dyn FnMut() -> Result<()>) -> Result<StepProfile> + '_ {
+    move |kernel, label, _flops, body| {
+        profile_steps(gpu, kernel, label, cfg.warmup, cfg.runs, cfg.wall_clock, || {
+            body()?;
+            gpu.sync()
+        })
+    }
+}
+
+fn vision_with<R>(
+    gpu: &Gpu,
+    shape: ClipShape,
+    batch: usize,
+    backward: bool,
+    measurer: Measurer<'_, R>,
+) -> Result<R> {
     let config = shape.config().vision;
     let mut model = ModifiedResNet::load(&mut RandomWeights::new(gpu, 1), "visual", &config)?;
     let r = config.image_resolution;
@@ -90,7 +132,7 @@ pub fn vision(
         model.set_train(true);
     }
     let params = crate::nn::Module::parameters(&model);
-    let result = time_tower(
+    time_tower(
         gpu,
         "clip/vision",
         &label,
@@ -99,17 +141,16 @@ pub fn vision(
         &params,
         [batch, config.output_dim],
         3,
-        cfg,
+        measurer,
         || model.forward(&pixels),
-    )?;
-    Ok(result.with_items(batch, "images"))
+    )
 }
 
-/// Times `forward` (`features` = [batch, D] out, `macs` multiply-adds): with the tape off, or with
-/// `backward` the forward and the backward of a fixed random weighting of the features to
-/// every one of `params`.
+/// Measures `forward` (`features` = [batch, D] out, `macs` multiply-adds) with `measurer`: with
+/// the tape off, or with `backward` the forward and the backward of a fixed random weighting of
+/// the features to every one of `params`.
 #[allow(clippy::too_many_arguments)]
-fn time_tower(
+fn time_tower<R>(
     gpu: &Gpu,
     kernel: &str,
     label: &str,
@@ -118,17 +159,17 @@ fn time_tower(
     params: &[(String, crate::tensor::Tensor)],
     features: [usize; 2],
     seed: u64,
-    cfg: BenchConfig,
+    measurer: Measurer<'_, R>,
     forward: impl Fn() -> Result<crate::tensor::Tensor>,
-) -> Result<BenchResult> {
+) -> Result<R> {
     if !backward {
-        return measure(gpu, &format!("{kernel} fwd"), label, Some(2.0 * macs), None, cfg, || {
+        return measurer(&format!("{kernel} fwd"), label, 2.0 * macs, &mut || {
             let _ng = no_grad();
             forward().map(drop)
         });
     }
     let weights = random_tensor(gpu, &features, seed)?;
-    measure(gpu, &format!("{kernel} fwd+bwd"), label, Some(6.0 * macs), None, cfg, || {
+    measurer(&format!("{kernel} fwd+bwd"), label, 6.0 * macs, &mut || {
         for (_, p) in params {
             p.zero_grad();
         }
@@ -152,6 +193,29 @@ pub fn text(
     backward: bool,
     cfg: BenchConfig,
 ) -> Result<BenchResult> {
+    text_with(gpu, shape, batch, backward, &mut |kernel, label, flops, body| {
+        Ok(measure(gpu, kernel, label, Some(flops), None, cfg, body)?.with_items(batch, "sequences"))
+    })
+}
+
+/// The step of [`text`] under a per-family profile, as [`vision_profile`].
+pub fn text_profile(
+    gpu: &Gpu,
+    shape: ClipShape,
+    batch: usize,
+    backward: bool,
+    cfg: BenchConfig,
+) -> Result<StepProfile> {
+    text_with(gpu, shape, batch, backward, &mut profiler(gpu, cfg))
+}
+
+fn text_with<R>(
+    gpu: &Gpu,
+    shape: ClipShape,
+    batch: usize,
+    backward: bool,
+    measurer: Measurer<'_, R>,
+) -> Result<R> {
     let config = shape.config();
     let t = &config.text;
     let tower = TextTransformer::load(&mut RandomWeights::new(gpu, 4), t, config.embed_dim)?;
@@ -170,7 +234,7 @@ pub fn text(
     let macs = text_macs(t, ctx, config.embed_dim) * batch as f64;
     let label = format!("{} B={batch} L={ctx}", shape.name());
     let params = crate::nn::Module::parameters(&tower);
-    let result = time_tower(
+    time_tower(
         gpu,
         "clip/text",
         &label,
@@ -179,8 +243,7 @@ pub fn text(
         &params,
         [batch, config.embed_dim],
         6,
-        cfg,
+        measurer,
         || tower.forward(&ids),
-    )?;
-    Ok(result.with_items(batch, "sequences"))
+    )
 }

@@ -178,4 +178,5 @@ pub mod conv;
 pub mod kernels;
 pub mod loader;
 pub mod objective;
+pub mod profile;
 pub mod train;

@@ -8,6 +8,7 @@
 //! is bound by the host; on the software adapter the "device" is the same CPU cores.
 
 use super::median;
+use super::profile::{StepProfile, profile_steps};
 use crate::clip::config::ClipConfig;
 use crate::clip::model::ClipModel;
 use crate::clip::tokenizer::Tokenizer;
@@ -37,6 +38,12 @@ pub struct TrainBenchConfig {
     pub steps: usize,
 }
 
+impl TrainBenchConfig {
+    fn shape(&self) -> String {
+        format!("{} b{} micro{} f{} {}", self.model, self.batch, self.micro_batch, self.frames, self.variant)
+    }
+}
+
 /// Medians over the timed steps.
 #[derive(Clone, Debug)]
 pub struct TrainBench {
@@ -63,8 +70,7 @@ impl TrainBench {
         self.wait_ms / self.step_ms
     }
     fn shape(&self) -> String {
-        let c = &self.config;
-        format!("{} b{} micro{} f{} {}", c.model, c.batch, c.micro_batch, c.frames, c.variant)
+        self.config.shape()
     }
 
     /// One JSON object (the same keys as the kernel benches where they apply).
@@ -125,27 +131,49 @@ fn random_batch(batch: usize, frames: usize, res: usize, seed: u64) -> Batch {
     }
 }
 
+/// The model, objective, optimiser and two random batches a benchmarked step runs on.
+struct Setup {
+    model: ClipModel,
+    tokenizer: Tokenizer,
+    objective: Objective,
+    opt: Adam,
+    batches: [Batch; 2],
+}
+
+impl Setup {
+    fn new(gpu: &Gpu, cfg: &TrainBenchConfig) -> Result<Self> {
+        if cfg.batch == 0 || cfg.micro_batch == 0 || cfg.steps == 0 {
+            return Err(Error::invalid("bench train", "batch, micro-batch and steps must be at least 1"));
+        }
+        let config = ClipConfig::by_name(&cfg.model)?;
+        let mut model = ClipModel::from_weights(&mut RandomWeights::new(gpu, 0), &config)?;
+        model.set_train(true);
+        let objective = Objective::new(cfg.variant).with_frames(cfg.frames);
+        objective.validate()?;
+        let tokenizer = Tokenizer::new()?;
+        let opt = Adam::new(trainable_parameters(&model), AdamConfig::default())?;
+        let res = config.vision.image_resolution;
+        let batches =
+            [random_batch(cfg.batch, cfg.frames, res, 1), random_batch(cfg.batch, cfg.frames, res, 2)];
+        Ok(Self { model, tokenizer, objective, opt, batches })
+    }
+
+    /// Records step `i` (on one of the two batches, alternately); returns the loss unread.
+    fn step(&mut self, cfg: &TrainBenchConfig, i: usize) -> Result<crate::tensor::Tensor> {
+        let batch = &self.batches[i % 2];
+        train_step(&self.model, &self.tokenizer, &self.objective, &mut self.opt, batch, cfg.micro_batch, 1e-5)
+    }
+}
+
 /// Runs `cfg.warmup` untimed and `cfg.steps` timed training steps.
 pub fn train_steps(gpu: &Gpu, cfg: &TrainBenchConfig) -> Result<TrainBench> {
-    if cfg.batch == 0 || cfg.micro_batch == 0 || cfg.steps == 0 {
-        return Err(Error::invalid("bench train", "batch, micro-batch and steps must be at least 1"));
-    }
-    let config = ClipConfig::by_name(&cfg.model)?;
-    let mut model = ClipModel::from_weights(&mut RandomWeights::new(gpu, 0), &config)?;
-    model.set_train(true);
-    let objective = Objective::new(cfg.variant).with_frames(cfg.frames);
-    objective.validate()?;
-    let tokenizer = Tokenizer::new()?;
-    let mut opt = Adam::new(trainable_parameters(&model), AdamConfig::default())?;
-    let res = config.vision.image_resolution;
-    let batches = [random_batch(cfg.batch, cfg.frames, res, 1), random_batch(cfg.batch, cfg.frames, res, 2)];
+    let mut setup = Setup::new(gpu, cfg)?;
     let (mut step, mut record, mut wait, mut dispatches, mut submits) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for i in 0..cfg.warmup + cfg.steps {
         let before = gpu.dispatch_stats();
         let t0 = Instant::now();
-        let loss =
-            train_step(&model, &tokenizer, &objective, &mut opt, &batches[i % 2], cfg.micro_batch, 1e-5)?;
+        let loss = setup.step(cfg, i)?;
         let t1 = Instant::now();
         loss.item()?;
         let t2 = Instant::now();
@@ -166,5 +194,18 @@ pub fn train_steps(gpu: &Gpu, cfg: &TrainBenchConfig) -> Result<TrainBench> {
         wait_ms: median(wait),
         dispatches_per_step: median(dispatches),
         submits_per_step: median(submits),
+    })
+}
+
+/// The same steps as [`train_steps`] (`cfg.warmup` untimed first), `cfg.steps` of them under a
+/// per-family profile ([`super::profile`]); `wall_clock` times families on the host even where
+/// the adapter has timestamps.
+pub fn profile_train_steps(gpu: &Gpu, cfg: &TrainBenchConfig, wall_clock: bool) -> Result<StepProfile> {
+    let mut setup = Setup::new(gpu, cfg)?;
+    let mut i = 0;
+    profile_steps(gpu, "train_step", &cfg.shape(), cfg.warmup, cfg.steps, wall_clock, || {
+        let loss = setup.step(cfg, i)?;
+        i += 1;
+        loss.item().map(drop)
     })
 }

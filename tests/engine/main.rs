@@ -16,6 +16,7 @@ mod layernorm;
 mod matmul;
 mod optim;
 mod pool;
+mod profile;
 mod reduce_shape;
 mod smoke;
 mod softmax;

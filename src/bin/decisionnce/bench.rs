@@ -4,6 +4,7 @@ use crate::flags;
 use clap::{Args, Subcommand};
 use decisionnce::bench::attention::{self as attn, AttentionImpl, AttentionShape};
 use decisionnce::bench::clip::{self as clip_bench, ClipShape};
+use decisionnce::bench::profile::StepProfile;
 use decisionnce::bench::train::{self as train_bench, TrainBenchConfig};
 use decisionnce::bench::{BenchConfig, BenchResult, conv, kernels, objective};
 use decisionnce::decisionnce::Variant;
@@ -180,6 +181,10 @@ struct ClipArgs {
     /// Which tower: vision, text or both.
     #[arg(long, default_value = "both")]
     tower: String,
+    /// Time, dispatches and bytes bound per kernel family over `--runs` steps instead (GPU
+    /// timestamps where the adapter has them; `--wall-clock` submits per family group).
+    #[arg(long)]
+    profile: bool,
 }
 
 #[derive(Args)]
@@ -199,6 +204,10 @@ struct TrainArgs {
     /// decisionnce-t, decisionnce-p or clip.
     #[arg(long, default_value = "decisionnce-t", value_parser = Variant::parse)]
     loss: Variant,
+    /// Time, dispatches and bytes bound per kernel family over `--runs` steps instead (GPU
+    /// timestamps where the adapter has them; `--wall-clock` submits per family group).
+    #[arg(long)]
+    profile: bool,
 }
 
 #[derive(Args)]
@@ -307,6 +316,17 @@ fn bench_loader(args: &LoaderArgs, warmup: usize, json: bool) -> Result<()> {
         outln!("{}", if json { r.to_json() } else { r.to_line() })?;
     }
     Ok(())
+}
+
+fn print_profile(p: &StepProfile, json: bool) -> Result<()> {
+    if json {
+        for line in p.to_json_lines() {
+            outln!("{line}")?;
+        }
+        Ok(())
+    } else {
+        out!("{}", p.to_table())
+    }
 }
 
 fn print(r: &BenchResult, json: bool) -> Result<()> {
@@ -456,7 +476,7 @@ impl AvgpoolArgs {
 
 impl ClipArgs {
     fn run(self, b: &Bench) -> Result<()> {
-        let Self { model, batch, backward, tower } = self;
+        let Self { model, batch, backward, tower, profile } = self;
         let (vision, text) = match tower.as_str() {
             "vision" => (true, false),
             "text" => (false, true),
@@ -471,10 +491,14 @@ impl ClipArgs {
         if batch == 0 {
             return Err(Error::Invalid { op: "bench clip", detail: "--batch must be at least 1".into() });
         }
-        if vision {
+        if vision && profile {
+            print_profile(&clip_bench::vision_profile(b.gpu, model, batch, backward, b.cfg)?, b.json)?;
+        } else if vision {
             print(&clip_bench::vision(b.gpu, model, batch, backward, b.cfg)?, b.json)?;
         }
-        if text {
+        if text && profile {
+            print_profile(&clip_bench::text_profile(b.gpu, model, batch, backward, b.cfg)?, b.json)?;
+        } else if text {
             print(&clip_bench::text(b.gpu, model, batch, backward, b.cfg)?, b.json)?;
         }
         Ok(())
@@ -483,7 +507,7 @@ impl ClipArgs {
 
 impl TrainArgs {
     fn run(self, b: &Bench) -> Result<()> {
-        let Self { model, batch, micro_batch, frames, loss } = self;
+        let Self { model, batch, micro_batch, frames, loss, profile } = self;
         let batch = batch.unwrap_or(if model.trim().eq_ignore_ascii_case("tiny") { 64 } else { 8 });
         let steps = TrainBenchConfig {
             model,
@@ -494,6 +518,12 @@ impl TrainArgs {
             warmup: b.cfg.warmup,
             steps: b.cfg.runs,
         };
+        if profile {
+            return print_profile(
+                &train_bench::profile_train_steps(b.gpu, &steps, b.cfg.wall_clock)?,
+                b.json,
+            );
+        }
         let r = train_bench::train_steps(b.gpu, &steps)?;
         outln!("{}", if b.json { r.to_json() } else { r.to_line() })?;
         Ok(())

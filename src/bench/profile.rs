@@ -1,0 +1,198 @@
+//! Step profiles (`bench train --profile`, `bench clip --profile`): time, dispatches and bytes
+//! bound per kernel family over whole steps, from [`Gpu::begin_profile`].
+//!
+//! Times are GPU timestamps around each run of same-family dispatches where the adapter has
+//! them (each run is then its own compute pass, the only change to the step), and otherwise
+//! (or with `--wall-clock`) host time around record + submit + wait of each group of same-family
+//! dispatches, which submits once per group and so changes the step. Bytes are the sizes of the
+//! storage bindings each dispatch binds, read-only ones as read and `read_write` ones as
+//! written: what the kernels may touch, an upper bound of their traffic when every element is
+//! touched once, not a measurement.
+
+use crate::error::Result;
+use crate::gpu::{FamilyProfile, Gpu, ProfileTiming};
+use std::time::Instant;
+
+/// Per-step totals of a profile.
+#[derive(Clone, Debug)]
+pub struct StepProfile {
+    /// What was stepped (`train_step`, `clip/vision fwd+bwd`, ..) and at what shape.
+    pub kernel: String,
+    pub shape: String,
+    pub adapter: String,
+    pub timing: ProfileTiming,
+    pub steps: usize,
+    /// Host wall clock of a whole profiled step (mean).
+    pub step_ms: f64,
+    /// Dispatches per step as the device's counters saw them (the profile's rows add up to it).
+    pub dispatches_per_step: f64,
+    pub submits_per_step: f64,
+    /// One row per family that ran, with every count and time per step.
+    pub families: Vec<FamilyProfile>,
+}
+
+fn timing_name(t: ProfileTiming) -> &'static str {
+    match t {
+        ProfileTiming::GpuTimestamps => "gpu-timestamps",
+        ProfileTiming::Wall => "wall",
+    }
+}
+
+impl StepProfile {
+    /// Milliseconds per step inside the families' timed runs.
+    pub fn family_ms(&self) -> f64 {
+        self.families.iter().map(|f| f.ms).sum()
+    }
+
+    fn row_json(&self, f: &FamilyProfile) -> serde_json::Value {
+        let moved = (f.bytes_read + f.bytes_written) as f64;
+        serde_json::json!({
+            "kernel": format!("{} profile", self.kernel),
+            "shape": self.shape,
+            "family": f.family,
+            "dispatches": f.dispatches,
+            "runs": f.runs,
+            "ms": f.ms,
+            "share": f.ms / self.step_ms,
+            "bytes_read": f.bytes_read,
+            "bytes_written": f.bytes_written,
+            "gbps": if f.ms > 0.0 { moved / (f.ms * 1e-3) / 1e9 } else { 0.0 },
+            "steps": self.steps,
+            "adapter": self.adapter,
+            "timing": timing_name(self.timing),
+        })
+    }
+
+    /// The `--json` lines: one object per family, then one with `family` = `total` that adds
+    /// the step's wall clock (`step_ms`), the time no family's run covered (`unattributed_ms`)
+    /// and the submits per step.
+    pub fn to_json_lines(&self) -> Vec<String> {
+        let mut lines: Vec<String> = self.families.iter().map(|f| self.row_json(f).to_string()).collect();
+        let total = FamilyProfile {
+            family: "total",
+            dispatches: self.families.iter().map(|f| f.dispatches).sum(),
+            runs: self.families.iter().map(|f| f.runs).sum(),
+            bytes_read: self.families.iter().map(|f| f.bytes_read).sum(),
+            bytes_written: self.families.iter().map(|f| f.bytes_written).sum(),
+            ms: self.family_ms(),
+        };
+        let mut v = self.row_json(&total);
+        v["step_ms"] = serde_json::json!(self.step_ms);
+        v["unattributed_ms"] = serde_json::json!(self.step_ms - self.family_ms());
+        v["dispatches_per_step"] = serde_json::json!(self.dispatches_per_step);
+        v["submits_per_step"] = serde_json::json!(self.submits_per_step);
+        lines.push(v.to_string());
+        lines
+    }
+
+    /// The table: one line per family, most time first, then the total.
+    pub fn to_table(&self) -> String {
+        let timing = match self.timing {
+            ProfileTiming::GpuTimestamps => "GPU timestamps around each run of same-family dispatches",
+            ProfileTiming::Wall => {
+                "wall clock: record + submit + wait per group of same-family dispatches (one submit per group, so the step differs)"
+            }
+        };
+        let mut out = format!(
+            "{} {} profile: {:.1} ms per step (wall), {:.0} dispatches, {:.1} submits per step, mean of {} steps\n\
+             timing: {timing}\n\
+             GB moved: sizes of the storage bindings each dispatch binds (read-only + read_write), not measured traffic\n\
+             {:<12} {:>10} {:>7} {:>10} {:>7} {:>10} {:>10} {:>8}\n",
+            self.kernel,
+            self.shape,
+            self.step_ms,
+            self.dispatches_per_step,
+            self.submits_per_step,
+            self.steps,
+            "family",
+            "dispatches",
+            "runs",
+            "ms",
+            "% step",
+            "GB read",
+            "GB written",
+            "GB/s",
+        );
+        let mut rows: Vec<&FamilyProfile> = self.families.iter().collect();
+        rows.sort_by(|a, b| b.ms.total_cmp(&a.ms));
+        let line = |name: &str, d: u64, r: u64, ms: f64, read: u64, written: u64| {
+            let gbps = if ms > 0.0 { (read + written) as f64 / (ms * 1e-3) / 1e9 } else { 0.0 };
+            format!(
+                "{name:<12} {d:>10} {r:>7} {ms:>10.2} {:>6.1}% {:>10.4} {:>10.4} {gbps:>8.2}\n",
+                100.0 * ms / self.step_ms,
+                read as f64 / 1e9,
+                written as f64 / 1e9,
+            )
+        };
+        for f in rows {
+            out += &line(f.family, f.dispatches, f.runs, f.ms, f.bytes_read, f.bytes_written);
+        }
+        let sum = |g: fn(&FamilyProfile) -> u64| self.families.iter().map(g).sum::<u64>();
+        out += &line(
+            "all families",
+            sum(|f| f.dispatches),
+            sum(|f| f.runs),
+            self.family_ms(),
+            sum(|f| f.bytes_read),
+            sum(|f| f.bytes_written),
+        );
+        out += &format!(
+            "{:<12} {:>29.2} {:>6.1}%  (host recording, submits, gaps between runs)\n",
+            "outside",
+            self.step_ms - self.family_ms(),
+            100.0 * (self.step_ms - self.family_ms()) / self.step_ms
+        );
+        out
+    }
+}
+
+/// Runs `step` (which must finish its own work: read a result back or sync) `warmup` times, then
+/// `steps` times under a profile; counts and times are per step.
+pub fn profile_steps(
+    gpu: &Gpu,
+    kernel: &str,
+    shape: &str,
+    warmup: usize,
+    steps: usize,
+    wall_clock: bool,
+    mut step: impl FnMut() -> Result<()>,
+) -> Result<StepProfile> {
+    for _ in 0..warmup {
+        step()?;
+    }
+    let steps = steps.max(1);
+    let timing = gpu.begin_profile(wall_clock)?;
+    let before = gpu.dispatch_stats();
+    let start = Instant::now();
+    let ran = (0..steps).try_for_each(|_| step());
+    let wall_ms = start.elapsed().as_secs_f64() * 1e3;
+    let after = gpu.dispatch_stats();
+    // Close the profile even when a step failed, so the device is left without one.
+    let profile = gpu.end_profile();
+    ran?;
+    let profile = profile?;
+    let n = steps as u64;
+    let families = profile
+        .families
+        .into_iter()
+        .map(|f| FamilyProfile {
+            dispatches: f.dispatches.div_ceil(n),
+            runs: f.runs.div_ceil(n),
+            bytes_read: f.bytes_read / n,
+            bytes_written: f.bytes_written / n,
+            ms: f.ms / steps as f64,
+            ..f
+        })
+        .collect();
+    Ok(StepProfile {
+        kernel: kernel.to_string(),
+        shape: shape.to_string(),
+        adapter: gpu.adapter_description(),
+        timing,
+        steps,
+        step_ms: wall_ms / steps as f64,
+        dispatches_per_step: (after.dispatches - before.dispatches) as f64 / steps as f64,
+        submits_per_step: (after.submits - before.submits) as f64 / steps as f64,
+        families,
+    })
+}

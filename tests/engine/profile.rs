@@ -1,0 +1,112 @@
+//! Step profiles (`bench train --profile`): every dispatch of the step is counted under one
+//! family, the families' times add up to no more than the step, and `--json` has its fields.
+//! Each test opens its own device, since a profile counts everything recorded on its device and
+//! the other tests share theirs. No speed is asserted.
+
+use decisionnce::bench::profile::StepProfile;
+use decisionnce::bench::train::{TrainBenchConfig, profile_train_steps, train_steps};
+use decisionnce::decisionnce::Variant;
+use decisionnce::gpu::ProfileTiming;
+use decisionnce::{Error, Gpu};
+
+fn config() -> TrainBenchConfig {
+    TrainBenchConfig {
+        model: "tiny".into(),
+        batch: 4,
+        micro_batch: 2,
+        frames: 2,
+        variant: Variant::T,
+        warmup: 1,
+        steps: 2,
+    }
+}
+
+fn json_lines(p: &StepProfile) -> Vec<serde_json::Value> {
+    p.to_json_lines().iter().map(|l| serde_json::from_str(l).expect("a JSON line")).collect()
+}
+
+#[test]
+fn a_step_profile_counts_every_dispatch_of_the_step_under_one_family() {
+    let gpu = Gpu::from_env().unwrap();
+    let cfg = config();
+    let plain = train_steps(&gpu, &cfg).unwrap();
+    for wall_clock in [false, true] {
+        let p = profile_train_steps(&gpu, &cfg, wall_clock).unwrap();
+        let want = if wall_clock || !gpu.has_timestamps() {
+            ProfileTiming::Wall
+        } else {
+            ProfileTiming::GpuTimestamps
+        };
+        assert_eq!(p.timing, want);
+        let counted: u64 = p.families.iter().map(|f| f.dispatches).sum();
+        assert_eq!(
+            counted as f64, plain.dispatches_per_step,
+            "{wall_clock}: families against the plain step"
+        );
+        assert_eq!(
+            p.dispatches_per_step, plain.dispatches_per_step,
+            "{wall_clock}: the profiled step's count"
+        );
+        if want == ProfileTiming::GpuTimestamps {
+            assert_eq!(p.submits_per_step, plain.submits_per_step, "timestamps add no submit");
+        }
+        for f in &p.families {
+            assert!(f.dispatches > 0 && f.runs > 0 && f.runs <= f.dispatches, "{f:?}");
+            assert!(f.ms.is_finite() && f.ms >= 0.0, "{f:?}");
+        }
+        for family in ["matmul", "conv2d", "batchnorm", "elementwise", "optim", "infonce"] {
+            assert!(p.families.iter().any(|f| f.family == family), "{family} ran: {:?}", p.families);
+        }
+        // The families' runs lie inside the step; on the software adapter (the device is the CPU
+        // the step runs on) and on the wall clock they cover most of it.
+        let (sum, step) = (p.family_ms(), p.step_ms);
+        assert!(sum > 0.0 && sum <= 1.1 * step + 1.0, "{wall_clock}: families {sum} ms, step {step} ms");
+        if wall_clock || gpu.is_software() {
+            assert!(sum >= 0.5 * step, "{wall_clock}: families {sum} ms of a {step} ms step");
+        }
+
+        let lines = json_lines(&p);
+        assert_eq!(lines.len(), p.families.len() + 1);
+        for v in &lines {
+            for key in [
+                "kernel",
+                "shape",
+                "family",
+                "dispatches",
+                "runs",
+                "ms",
+                "share",
+                "bytes_read",
+                "bytes_written",
+                "gbps",
+                "steps",
+                "adapter",
+                "timing",
+            ] {
+                assert!(!v[key].is_null(), "{key} in {v}");
+            }
+            let timing = if want == ProfileTiming::Wall { "wall" } else { "gpu-timestamps" };
+            assert_eq!(v["timing"], timing);
+        }
+        let total = lines.last().unwrap();
+        assert_eq!(total["family"], "total");
+        assert_eq!(total["dispatches"].as_u64(), Some(counted));
+        for key in ["step_ms", "unattributed_ms", "dispatches_per_step", "submits_per_step"] {
+            assert!(total[key].is_number(), "{key} in {total}");
+        }
+        assert!(p.to_table().contains("all families"));
+    }
+}
+
+#[test]
+fn profiles_do_not_nest_and_must_be_open_to_close() {
+    let gpu = Gpu::from_env().unwrap();
+    assert!(matches!(gpu.end_profile(), Err(Error::Gpu(_))));
+    gpu.begin_profile(true).unwrap();
+    assert!(matches!(gpu.begin_profile(true), Err(Error::Gpu(_))));
+    let empty = gpu.end_profile().unwrap();
+    assert_eq!(empty.dispatches(), 0);
+    // The device is usable after the profile closes.
+    let t = decisionnce::Tensor::from_slice(&gpu, &[1.0, -2.0], &[2]).unwrap();
+    assert_eq!(t.relu().unwrap().to_vec().unwrap(), vec![1.0, 0.0]);
+}

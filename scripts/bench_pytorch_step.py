@@ -1,0 +1,198 @@
+#!/usr/bin/env python3
+"""Times the training step `decisionnce bench train` times, in PyTorch with open_clip on the CPU,
+as the reference for the engine's speed (README, "Measured"). Never needed by the tests.
+
+The step, as src/bench/train.rs and src/train/run.rs run it:
+- the model: open_clip's CLIP with quick_gelu=True and the engine's configuration
+  (src/clip/config.rs): `tiny` is a ModifiedResNet of width 8, layers 1-1-1-1 at 64 px with an
+  attention pool of 4 heads, a text transformer of width 64, 1 head, 2 layers over CLIP's
+  vocabulary of 49408 and 77 positions, embedding 64; `rn50` is OpenAI's RN50 at 224 px;
+  random weights (open_clip's initialisation; the cost does not depend on the values);
+- the batch: B segments of F frames of uniform random pixels in [-1.5, 1.5), two batches used
+  alternately, with the instructions of the synthetic grammar (src/data/synthetic.rs, segment i
+  gets instruction i mod 60) tokenised by CLIP's tokenizer;
+- the text tower computes only the first `longest instruction + 1` positions, as the engine does
+  (the causal mask makes the rest irrelevant, the features are the same); `--full-context` runs
+  open_clip's `encode_text` over all 77 instead;
+- BatchNorm in train mode; the gradient cache the engine always runs (src/train/gradcache.rs):
+  every micro-batch embedded with autograd off, the DecisionNCE-T loss (logit scale 100, the
+  transitions normalised with + 1e-6) on the whole batch and its gradient with respect to the
+  embeddings, then each micro-batch embedded again with autograd on and back-propagated from its
+  slice of those gradients. So with micro-batch = batch (the default, as `bench train`'s) a step
+  is two forwards and one backward. `--no-grad-cache` times the plain step instead (one forward
+  and one backward of the whole batch); the engine has no such mode. PyTorch's BatchNorm updates
+  its running statistics in both forwards, the engine's in the first only (negligible work);
+- Adam (betas 0.9 / 0.999, eps 1e-6, lr 1e-5) with the official L2 weight decay of 1e-3 on
+  weights of rank >= 2 not named `.bias`; `logit_scale` not trained; gradients cleared after.
+
+The loss is read back every step (`.item()`), as the engine's step ends with its loss readback.
+Prints the median ms per step over `--runs` after `--warmup` steps, samples (segments) and frames
+per second, and the threads PyTorch used (`torch.get_num_threads()`, by default the machine's
+cores); `--json` prints one JSON object instead.
+
+Run from anywhere: python3 scripts/bench_pytorch_step.py --model tiny --batch 64
+Needs: torch, open_clip_torch.
+"""
+import argparse
+import json
+import os
+import statistics
+import time
+
+import torch
+import torch.nn.functional as F
+
+import open_clip
+from open_clip.model import CLIP, CLIPTextCfg, CLIPVisionCfg
+from open_clip.transformer import text_global_pool
+
+LR, BETAS, EPS, WEIGHT_DECAY, LOGIT_SCALE, TRANSITION_EPS = 1e-5, (0.9, 0.999), 1e-6, 1e-3, 100.0, 1e-6
+
+# src/clip/config.rs: (embed_dim, vision layers, vision width, image size, text width, heads, layers)
+CONFIGS = {
+    "tiny": (64, (1, 1, 1, 1), 8, 64, 64, 1, 2),
+    "rn50": (1024, (3, 4, 6, 3), 64, 224, 512, 8, 12),
+    "rn101": (512, (3, 4, 23, 3), 64, 224, 512, 8, 12),
+}
+
+# src/data/synthetic.rs: Task::all() in its order (first of the mirrored pair, then the other;
+# families in FAMILIES order; colours in COLOURS order).
+COLOURS = ["red", "green", "blue", "yellow", "purple", "orange"]
+TEMPLATES = [
+    ["move the {} block left", "push the {} block away", "open the {} box", "turn on the {} lamp", "lift the {} ball"],
+    ["move the {} block right", "pull the {} block closer", "close the {} box", "turn off the {} lamp",
+     "put down the {} ball"],
+]
+INSTRUCTIONS = [t.format(c) for pair in TEMPLATES for t in pair for c in COLOURS]
+
+
+def build(name):
+    embed, layers, width, size, t_width, t_heads, t_layers = CONFIGS[name]
+    return CLIP(
+        embed_dim=embed,
+        vision_cfg=CLIPVisionCfg(layers=layers, width=width, image_size=size),
+        text_cfg=CLIPTextCfg(context_length=77, vocab_size=49408, width=t_width, heads=t_heads, layers=t_layers),
+        quick_gelu=True,
+    )
+
+
+def encode_text(model, ids, full_context):
+    if full_context:
+        return model.encode_text(ids)
+    # As the engine: only the positions up to the batch's last end token (the largest id).
+    length = int(ids.argmax(dim=-1).max()) + 1
+    ids = ids[:, :length]
+    x = model.token_embedding(ids) + model.positional_embedding[:length]
+    x = model.transformer(x, attn_mask=model.attn_mask[:length, :length])
+    x = model.ln_final(x)
+    x = text_global_pool(x, ids, model.text_pool_type)
+    return x @ model.text_projection
+
+
+def unit(x, eps=0.0):
+    return x / (x.norm(dim=-1, keepdim=True) + eps)
+
+
+def decisionnce_t(visual, text):
+    steps = unit(visual[:, 1:] - visual[:, :-1], eps=TRANSITION_EPS)  # [B, F-1, D]
+    reward = LOGIT_SCALE * torch.einsum("bkd,cd->bc", steps, unit(text))
+    labels = torch.arange(reward.shape[0])
+    return (F.cross_entropy(reward, labels) + F.cross_entropy(reward.T, labels)) / 2
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--model", default="tiny", choices=sorted(CONFIGS))
+    ap.add_argument("--batch", type=int, help="segments per step (default: 64 for tiny, 8 otherwise)")
+    ap.add_argument("--micro-batch", type=int, help="segments per forward (default: the whole batch)")
+    ap.add_argument("--frames", type=int, default=2)
+    ap.add_argument("--runs", type=int, default=7)
+    ap.add_argument("--warmup", type=int, default=2)
+    ap.add_argument("--threads", type=int, help="torch.set_num_threads (default: PyTorch's, the cores)")
+    ap.add_argument("--no-grad-cache", action="store_true", help="one forward and backward, no gradient cache")
+    ap.add_argument("--full-context", action="store_true", help="the text tower over all 77 positions")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    batch = args.batch or (64 if args.model == "tiny" else 8)
+    micro = args.micro_batch or batch
+    frames = args.frames
+    if batch < 1 or micro < 1 or frames < 2 or args.runs < 1 or args.warmup < 0:
+        ap.error("batch, micro-batch and runs must be at least 1, frames at least 2, warmup at least 0")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+
+    torch.manual_seed(0)
+    model = build(args.model)
+    model.train()
+    size = CONFIGS[args.model][3]
+    named = [(n, p) for n, p in model.named_parameters() if n != "logit_scale"]
+    decay = [p for n, p in named if p.ndim >= 2 and not n.endswith(".bias")]
+    rest = [p for n, p in named if not (p.ndim >= 2 and not n.endswith(".bias"))]
+    opt = torch.optim.Adam([{"params": decay, "weight_decay": WEIGHT_DECAY}, {"params": rest, "weight_decay": 0.0}],
+                           lr=LR, betas=BETAS, eps=EPS)
+    tokenizer = open_clip.get_tokenizer("RN50")
+    ids = tokenizer([INSTRUCTIONS[i % len(INSTRUCTIONS)] for i in range(batch)])
+    g = torch.Generator().manual_seed(1)
+    batches = [torch.rand(batch, frames, 3, size, size, generator=g) * 3.0 - 1.5 for _ in range(2)]
+    parts = [range(s, min(s + micro, batch)) for s in range(0, batch, micro)]
+
+    def embed(pixels, rows):
+        px = pixels[rows.start:rows.stop]
+        m = px.shape[0]
+        visual = model.encode_image(px.reshape(m * frames, 3, size, size)).reshape(m, frames, -1)
+        return visual, encode_text(model, ids[rows.start:rows.stop], args.full_context)
+
+    def step(pixels):
+        if args.no_grad_cache:
+            visual, text = embed(pixels, range(0, batch))
+            loss = decisionnce_t(visual, text)
+            loss.backward()
+        else:
+            with torch.no_grad():
+                cached = [embed(pixels, rows) for rows in parts]
+            visual = torch.cat([v for v, _ in cached]).requires_grad_()
+            text = torch.cat([t for _, t in cached]).requires_grad_()
+            loss = decisionnce_t(visual, text)
+            loss.backward()
+            for rows in parts:
+                v, t = embed(pixels, rows)
+                torch.autograd.backward([v, t], [visual.grad[rows.start:rows.stop], text.grad[rows.start:rows.stop]])
+        opt.step()
+        opt.zero_grad()
+        return loss.item()
+
+    times = []
+    for i in range(args.warmup + args.runs):
+        start = time.perf_counter()
+        step(batches[i % 2])
+        if i >= args.warmup:
+            times.append((time.perf_counter() - start) * 1e3)
+    ms = statistics.median(times)
+    result = {
+        "kernel": "pytorch_train_step",
+        "shape": f"{args.model} b{batch} micro{micro} f{frames} t",
+        "median_ms": ms,
+        "min_ms": min(times),
+        "runs": args.runs,
+        "steps_per_s": 1e3 / ms,
+        "samples_per_s": batch * 1e3 / ms,
+        "frames_per_s": batch * frames * 1e3 / ms,
+        "threads": torch.get_num_threads(),
+        "cpus": os.cpu_count(),
+        "grad_cache": not args.no_grad_cache,
+        "text_positions": "77" if args.full_context else "up to the longest instruction",
+        "torch": torch.__version__,
+        "open_clip": open_clip.__version__,
+    }
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(f"pytorch_train_step {result['shape']}: median {ms:.1f} ms (min {min(times):.1f}) over {args.runs} steps, "
+              f"{result['steps_per_s']:.3f} steps/s, {result['samples_per_s']:.1f} samples/s, "
+              f"{result['frames_per_s']:.1f} frames/s; {result['threads']} threads on {os.cpu_count()} CPUs; "
+              f"gradient cache {'on' if result['grad_cache'] else 'off'}; torch {torch.__version__}, "
+              f"open_clip {open_clip.__version__}")
+
+
+if __name__ == "__main__":
+    main()

@@ -120,7 +120,7 @@ impl Profiler {
     pub fn next_run(&mut self, device: &wgpu::Device, family: u8) -> (wgpu::QuerySet, u32, u32) {
         let run = self.run_families.len() as u32;
         let per_set = QUERIES_PER_SET / 2;
-        if run % per_set == 0 {
+        if run.is_multiple_of(per_set) {
             self.query_sets.push(device.create_query_set(&wgpu::QuerySetDescriptor {
                 label: Some("profile timestamps"),
                 ty: wgpu::QueryType::Timestamp,

@@ -174,6 +174,7 @@ def main():
         "median_ms": ms,
         "min_ms": min(times),
         "runs": args.runs,
+        "times_ms": times,
         "steps_per_s": 1e3 / ms,
         "samples_per_s": batch * 1e3 / ms,
         "frames_per_s": batch * frames * 1e3 / ms,

@@ -1,6 +1,7 @@
 //! `decisionnce bench`: kernel benchmarks on the chosen adapter.
 
 use crate::flags;
+use crate::output::status;
 use clap::{Args, Subcommand};
 use decisionnce::bench::attention::{self as attn, AttentionImpl, AttentionShape};
 use decisionnce::bench::clip::{self as clip_bench, ClipShape};
@@ -391,7 +392,9 @@ impl MatmulArgs {
                 });
             }
         };
-        for s in shapes {
+        let count = shapes.len();
+        for (i, s) in shapes.into_iter().enumerate() {
+            status(&format!("bench matmul: {} of {count}: compiling, warming up, timing", i + 1));
             print(&kernels::matmul(b.gpu, s, kernel, b.cfg)?, b.json)?;
         }
         Ok(())
@@ -401,6 +404,7 @@ impl MatmulArgs {
 impl InfonceArgs {
     fn run(self, b: &Bench) -> Result<()> {
         let Self { batch, dim, variant, frames } = self;
+        status("bench infonce: compiling, warming up, timing");
         print(&objective::infonce(b.gpu, batch, dim, frames, variant, b.cfg)?, b.json)?;
         Ok(())
     }
@@ -421,7 +425,9 @@ impl Conv2dArgs {
                 });
             }
         };
-        for s in shapes {
+        let count = shapes.len();
+        for (i, s) in shapes.into_iter().enumerate() {
+            status(&format!("bench conv2d: {} of {count}: compiling, warming up, timing", i + 1));
             if vs_gemm && !backward {
                 let (c, g) = conv::conv_vs_gemm(b.gpu, s, variant, 3, b.cfg)?;
                 print(&c, b.json)?;
@@ -450,7 +456,9 @@ impl BatchnormArgs {
             }
             _ => return Err(shape_args("bench batchnorm")),
         };
-        for s in shapes {
+        let count = shapes.len();
+        for (i, s) in shapes.into_iter().enumerate() {
+            status(&format!("bench batchnorm: {} of {count}: compiling, warming up, timing", i + 1));
             print(&conv::batchnorm(b.gpu, s, !eval, backward, variant, b.cfg)?, b.json)?;
         }
         Ok(())
@@ -467,7 +475,9 @@ impl AvgpoolArgs {
             }
             _ => return Err(shape_args("bench avgpool")),
         };
-        for (s, k) in shapes {
+        let count = shapes.len();
+        for (i, (s, k)) in shapes.into_iter().enumerate() {
+            status(&format!("bench avgpool: {} of {count}: compiling, warming up, timing", i + 1));
             print(&conv::avgpool(b.gpu, s, k, backward, b.cfg)?, b.json)?;
         }
         Ok(())
@@ -494,11 +504,13 @@ impl ClipArgs {
         if vision && profile {
             print_profile(&clip_bench::vision_profile(b.gpu, model, batch, backward, b.cfg)?, b.json)?;
         } else if vision {
+            status("bench clip: the vision tower: compiling, warming up, timing");
             print(&clip_bench::vision(b.gpu, model, batch, backward, b.cfg)?, b.json)?;
         }
         if text && profile {
             print_profile(&clip_bench::text_profile(b.gpu, model, batch, backward, b.cfg)?, b.json)?;
         } else if text {
+            status("bench clip: the text tower: compiling, warming up, timing");
             print(&clip_bench::text(b.gpu, model, batch, backward, b.cfg)?, b.json)?;
         }
         Ok(())
@@ -518,6 +530,10 @@ impl TrainArgs {
             warmup: b.cfg.warmup,
             steps: b.cfg.runs,
         };
+        status(&format!(
+            "bench train: {} warm-up and {} timed steps (the first compiles the pipelines)",
+            steps.warmup, steps.steps
+        ));
         if profile {
             return print_profile(
                 &train_bench::profile_train_steps(b.gpu, &steps, b.cfg.wall_clock)?,
@@ -555,7 +571,9 @@ impl AttentionArgs {
             }
         };
         let fused = AttentionImpl::Fused(kernel.unwrap_or_else(|| AttentionKernel::for_gpu(b.gpu)));
-        for s in shapes {
+        let count = shapes.len();
+        for (i, s) in shapes.into_iter().enumerate() {
+            status(&format!("bench attention: {} of {count}: compiling, warming up, timing", i + 1));
             if compare {
                 let f = attn::attention_bench(b.gpu, s, fused, backward, b.cfg)?;
                 let u = attn::attention_bench(b.gpu, s, AttentionImpl::Unfused, backward, b.cfg)?;
@@ -593,7 +611,9 @@ impl LayernormArgs {
                 });
             }
         };
-        for (r, w) in shapes {
+        let count = shapes.len();
+        for (i, (r, w)) in shapes.into_iter().enumerate() {
+            status(&format!("bench layernorm: {} of {count}: compiling, warming up, timing", i + 1));
             print(&attn::layernorm_bench(b.gpu, r, w, backward, b.cfg)?, b.json)?;
         }
         Ok(())
@@ -617,7 +637,9 @@ impl SoftmaxArgs {
                 });
             }
         };
-        for (r, w, c) in shapes {
+        let count = shapes.len();
+        for (i, (r, w, c)) in shapes.into_iter().enumerate() {
+            status(&format!("bench softmax: {} of {count}: compiling, warming up, timing", i + 1));
             print(&attn::softmax_bench(b.gpu, r, w, c, backward, b.cfg)?, b.json)?;
         }
         Ok(())

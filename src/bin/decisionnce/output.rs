@@ -11,8 +11,29 @@ use std::io::Write;
 /// The `path` of errors from writing standard output.
 pub const STDOUT: &str = "standard output";
 
+/// Whether a status line is on the terminal (see [`status`]).
+static STATUS_SHOWN: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Shows `message` as a status line on stderr when it is a terminal (what a long, silent phase is
+/// doing: compiling pipelines, warming up); the next line written to standard output clears it.
+/// Nothing in a log.
+pub fn status(message: &str) {
+    use std::io::IsTerminal;
+    if std::io::stderr().is_terminal() {
+        let _ = write!(std::io::stderr(), "\r\x1b[2K{message}");
+        STATUS_SHOWN.store(true, std::sync::atomic::Ordering::Relaxed);
+    }
+}
+
+fn clear_status() {
+    if STATUS_SHOWN.swap(false, std::sync::atomic::Ordering::Relaxed) {
+        let _ = write!(std::io::stderr(), "\r\x1b[2K");
+    }
+}
+
 /// Writes one formatted line to standard output.
 pub fn write_line(args: std::fmt::Arguments) -> decisionnce::Result<()> {
+    clear_status();
     let mut out = std::io::stdout().lock();
     out.write_fmt(args).and_then(|()| out.write_all(b"\n")).map_err(stdout_error)
 }

@@ -2,101 +2,11 @@
 // (expand, permute, transpose) and fill. One thread per output element; the grid may be 2-D
 // (see gpu::grid_1d), so the linear index is rebuilt from both dimensions.
 
-struct Params {
-    n: u32,          // output elements
-    op: u32,         // which map (see the constants below)
-    rank: u32,       // dimensions used in shape/sa/sb
-    row: u32,        // threads per grid row: workgroups in x times 256
-    alpha: f32,
-    beta: f32,
-    contiguous: u32, // 1 when a and b have the output's shape: no index arithmetic
-    _pad: u32,
-    shape: array<vec4<u32>, 2>, // output shape, up to 8 dims
-    sa: array<vec4<u32>, 2>,    // element strides of a (0 on broadcast dims)
-    sb: array<vec4<u32>, 2>,    // element strides of b
-}
+// @part elementwise_ops
 
-@group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> a: array<f32>;
 @group(0) @binding(2) var<storage, read> b: array<f32>;
 @group(0) @binding(3) var<storage, read_write> out: array<f32>;
-
-const U_IDENTITY: u32 = 0u;
-const U_NEG: u32 = 1u;
-const U_EXP: u32 = 2u;
-const U_LOG: u32 = 3u;
-const U_RELU: u32 = 4u;
-const U_SIGMOID: u32 = 5u;
-const U_TANH: u32 = 6u;
-const U_SQRT: u32 = 7u;
-const U_ABS: u32 = 8u;
-const U_SQUARE: u32 = 9u;
-const U_AFFINE: u32 = 10u;   // alpha * x + beta
-const U_RECIP: u32 = 11u;
-const U_POW: u32 = 12u;      // x ^ alpha
-const U_QUICK_GELU: u32 = 13u; // x * sigmoid(1.702 x), CLIP's activation
-
-const B_ADD: u32 = 0u;
-const B_SUB: u32 = 1u;
-const B_MUL: u32 = 2u;
-const B_DIV: u32 = 3u;
-const B_MAX: u32 = 4u;
-const B_MIN: u32 = 5u;
-const B_GE: u32 = 6u;      // 1 where a >= b, else 0
-
-fn linear(gid: vec3<u32>) -> u32 {
-    return gid.x + gid.y * p.row;
-}
-
-fn sigmoid(x: f32) -> f32 {
-    // Two branches keep exp from overflowing for large |x|.
-    if (x >= 0.0) {
-        return 1.0 / (1.0 + exp(-x));
-    }
-    let e = exp(x);
-    return e / (1.0 + e);
-}
-
-fn unary(op: u32, x: f32) -> f32 {
-    switch op {
-        case U_IDENTITY: { return x; }
-        case U_NEG: { return -x; }
-        case U_EXP: { return exp(x); }
-        case U_LOG: { return log(x); }
-        case U_RELU: { return max(x, 0.0); }
-        case U_SIGMOID: { return sigmoid(x); }
-        case U_TANH: { return tanh(x); }
-        case U_SQRT: { return sqrt(x); }
-        case U_ABS: { return abs(x); }
-        case U_SQUARE: { return x * x; }
-        case U_AFFINE: { return p.alpha * x + p.beta; }
-        case U_RECIP: { return 1.0 / x; }
-        case U_POW: { return pow(x, p.alpha); }
-        case U_QUICK_GELU: { return x * sigmoid(1.702 * x); }
-        default: { return x; }
-    }
-}
-
-// d unary(op, x) / dx.
-fn unary_derivative(op: u32, x: f32) -> f32 {
-    switch op {
-        case U_IDENTITY: { return 1.0; }
-        case U_NEG: { return -1.0; }
-        case U_EXP: { return exp(x); }
-        case U_LOG: { return 1.0 / x; }
-        case U_RELU: { return select(0.0, 1.0, x > 0.0); }
-        case U_SIGMOID: { let s = sigmoid(x); return s * (1.0 - s); }
-        case U_TANH: { let t = tanh(x); return 1.0 - t * t; }
-        case U_SQRT: { return 0.5 / sqrt(x); }
-        case U_ABS: { return sign(x); }
-        case U_SQUARE: { return 2.0 * x; }
-        case U_AFFINE: { return p.alpha; }
-        case U_RECIP: { return -1.0 / (x * x); }
-        case U_POW: { return p.alpha * pow(x, p.alpha - 1.0); }
-        case U_QUICK_GELU: { let s = sigmoid(1.702 * x); return s + 1.702 * x * s * (1.0 - s); }
-        default: { return 1.0; }
-    }
-}
 
 fn dim(v: array<vec4<u32>, 2>, d: u32) -> u32 {
     return v[d / 4u][d % 4u];
@@ -129,18 +39,6 @@ fn cursor(i: u32) -> Cursor {
 
 // Outputs per thread in the strided kernels (launchers size their grids with it).
 const PER_THREAD: u32 = 8u;
-
-fn binary(op: u32, x: f32, y: f32) -> f32 {
-    switch op {
-        case B_ADD: { return x + y; }
-        case B_SUB: { return x - y; }
-        case B_MUL: { return x * y; }
-        case B_DIV: { return x / y; }
-        case B_MAX: { return max(x, y); }
-        case B_MIN: { return min(x, y); }
-        default: { return select(0.0, 1.0, x >= y); }
-    }
-}
 
 // out = unary(a)
 @compute @workgroup_size(256)

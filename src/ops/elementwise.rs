@@ -1,15 +1,18 @@
 //! Elementwise maps: unary functions, broadcasting binary arithmetic, scalar affine maps, fill.
-//! Kernels: shaders/elementwise.wgsl.
+//! Kernels: shaders/elementwise.wgsl (general, strided) and shaders/elementwise_vec4.wgsl (vec4
+//! paths for same-shape operands, a row vector over rows and a channel vector over NCHW planes).
 
 use super::{WG, contiguous_strides, row_threads, shader};
 use crate::error::{Error, Result};
-use crate::gpu::grid_1d;
+use crate::gpu::{Binding, grid_1d};
 use crate::tensor::Tensor;
 
 /// Up to this many dimensions in broadcasting and strided kernels.
 pub const MAX_RANK: usize = 8;
 /// Consecutive outputs each thread of the strided kernels writes (PER_THREAD in the shader).
 const PER_THREAD: usize = 8;
+/// vec4s each thread of the vec4 broadcast kernels writes (VEC_PER_THREAD in the shader).
+const VEC_PER_THREAD: usize = 4;
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -21,7 +24,7 @@ pub(crate) struct Params {
     pub alpha: f32,
     pub beta: f32,
     pub contiguous: u32,
-    pub _pad: u32,
+    pub swap: u32,
     pub shape: [u32; 8],
     pub sa: [u32; 8],
     pub sb: [u32; 8],
@@ -37,7 +40,7 @@ impl Params {
             alpha: 1.0,
             beta: 0.0,
             contiguous: 1,
-            _pad: 0,
+            swap: 0,
             shape: [1; 8],
             sa: [0; 8],
             sb: [0; 8],
@@ -118,13 +121,37 @@ fn launch(
     out: &Tensor,
     groups: [u32; 3],
 ) -> Result<()> {
+    launch_in("elementwise", entry, params, a.bind(1), b.map(|b| b.bind(2)), out, groups)
+}
+
+fn launch_in(
+    file: &'static str,
+    entry: &'static str,
+    params: Params,
+    input: Binding<'_>,
+    second: Option<Binding<'_>>,
+    out: &Tensor,
+    groups: [u32; 3],
+) -> Result<()> {
     let gpu = out.gpu();
-    let kernel = gpu.kernel(shader("elementwise"), entry)?;
-    let mut bindings = vec![a.bind(1), out.bind(3)];
-    if let Some(b) = b {
-        bindings.push(b.bind(2));
-    }
+    let kernel = gpu.kernel(shader(file), entry)?;
+    let mut bindings = vec![input, out.bind(3)];
+    bindings.extend(second);
     gpu.dispatch(&kernel, bytemuck::bytes_of(&params), &bindings, groups)
+}
+
+/// A unary kernel (`unary_forward` or `unary_backward`) over `x` (and the gradient `g`) into
+/// `out`: on vec4s when the size is a multiple of 4, else one thread per element.
+fn launch_unary(entry: &'static str, x: &Tensor, g: Option<&Tensor>, out: &Tensor, op: Unary) -> Result<()> {
+    let n = x.numel();
+    let (code, alpha, beta) = op.code();
+    let vec4 = n > 0 && n.is_multiple_of(4);
+    let (file, items) = if vec4 { ("elementwise_vec4", n / 4) } else { ("elementwise", n) };
+    let groups = grid_1d(items, WG);
+    let mut p = Params::new(items, code, groups);
+    p.alpha = alpha;
+    p.beta = beta;
+    launch_in(file, entry, p, x.bind(1), g.map(|g| g.bind(2)), out, groups)
 }
 
 pub(crate) fn fill_into(t: &Tensor, value: f32) -> Result<()> {
@@ -137,24 +164,14 @@ pub(crate) fn fill_into(t: &Tensor, value: f32) -> Result<()> {
 
 fn unary_raw(x: &Tensor, op: Unary) -> Result<Tensor> {
     let out = Tensor::empty(x.gpu(), x.shape())?;
-    let groups = grid_1d(x.numel(), WG);
-    let (code, alpha, beta) = op.code();
-    let mut p = Params::new(x.numel(), code, groups);
-    p.alpha = alpha;
-    p.beta = beta;
-    launch("unary_forward", p, x, None, &out, groups)?;
+    launch_unary("unary_forward", x, None, &out, op)?;
     Ok(out)
 }
 
 /// `g * op'(x)`
 fn unary_backward_raw(x: &Tensor, g: &Tensor, op: Unary) -> Result<Tensor> {
     let out = Tensor::empty(x.gpu(), x.shape())?;
-    let groups = grid_1d(x.numel(), WG);
-    let (code, alpha, beta) = op.code();
-    let mut p = Params::new(x.numel(), code, groups);
-    p.alpha = alpha;
-    p.beta = beta;
-    launch("unary_backward", p, x, Some(g), &out, groups)?;
+    launch_unary("unary_backward", x, Some(g), &out, op)?;
     Ok(out)
 }
 
@@ -186,9 +203,10 @@ pub(crate) fn broadcast_strides(shape: &[usize], out: &[usize]) -> Vec<usize> {
         .collect()
 }
 
-/// Fills `shape`/`sa`/`sb` for a strided launch, merging dimensions where both inputs allow it so
-/// that the per-element index arithmetic stays short.
-fn set_strides(p: &mut Params, op: &'static str, out: &[usize], sa: &[usize], sb: &[usize]) -> Result<()> {
+/// The dimensions of a strided launch as (size, stride of a, stride of b), merging dimensions where
+/// both inputs allow it so that the index arithmetic stays short; size-1 dimensions are dropped and
+/// a single element keeps one dimension of size 1.
+fn merge_dims(out: &[usize], sa: &[usize], sb: &[usize]) -> Vec<(usize, usize, usize)> {
     // Merge d into d+1 when both inputs are contiguous across the boundary (or both broadcast).
     let mut dims: Vec<(usize, usize, usize)> = Vec::new();
     for d in 0..out.len() {
@@ -208,6 +226,12 @@ fn set_strides(p: &mut Params, op: &'static str, out: &[usize], sa: &[usize], sb
         // A single element: one dimension of size 1 keeps the kernels' last-dimension logic simple.
         dims.push((1, 0, 0));
     }
+    dims
+}
+
+/// Fills `shape`/`sa`/`sb` for a strided launch (see [`merge_dims`]).
+fn set_strides(p: &mut Params, op: &'static str, out: &[usize], sa: &[usize], sb: &[usize]) -> Result<()> {
+    let dims = merge_dims(out, sa, sb);
     if dims.len() > MAX_RANK {
         return Err(Error::invalid(
             op,
@@ -224,10 +248,90 @@ fn set_strides(p: &mut Params, op: &'static str, out: &[usize], sa: &[usize], sb
     Ok(())
 }
 
+/// How a broadcasting binary map runs on vec4s (shaders/elementwise_vec4.wgsl), chosen on the host
+/// per launch from the operands' shapes. `swap` is set when the broadcast operand is the left one.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Vec4Layout {
+    /// Both operands have the output's size (equal shapes up to leading 1s).
+    Same,
+    /// Rows `[rows, width]` against one row `[width]`: a bias over the last dimension.
+    Row { width: usize, swap: bool },
+    /// Planes `[n, channels, plane]` against one value per channel: a channel vector over NCHW
+    /// (`[C, 1, 1]`), a column `[rows, 1]` over rows (`n` = 1), or a scalar (`channels` = 1).
+    Channel { channels: usize, plane: usize, swap: bool },
+}
+
+/// The vec4 layout of `a (op) b`, or None when it needs the general strided kernel: a layout
+/// other than the three above, or an innermost size (the row width, the plane, the element count)
+/// that is not a multiple of 4.
+pub fn vec4_layout(a: &[usize], b: &[usize]) -> Result<Option<Vec4Layout>> {
+    let out = broadcast_shape("binary", a, b)?;
+    let n: usize = out.iter().product();
+    let (na, nb): (usize, usize) = (a.iter().product(), b.iter().product());
+    if n == 0 || !n.is_multiple_of(4) {
+        return Ok(None);
+    }
+    if na == n && nb == n {
+        return Ok(Some(Vec4Layout::Same));
+    }
+    // The full operand is contiguous in the output's layout; the other is broadcast.
+    let (full, part, swap) = if na == n {
+        (a, b, false)
+    } else if nb == n {
+        (b, a, true)
+    } else {
+        return Ok(None);
+    };
+    let dims = merge_dims(&out, &broadcast_strides(full, &out), &broadcast_strides(part, &out));
+    let layout = match dims.as_slice() {
+        [(plane, 1, 0)] => Vec4Layout::Channel { channels: 1, plane: *plane, swap },
+        [(_, _, 0), (width, 1, 1)] => Vec4Layout::Row { width: *width, swap },
+        [(channels, _, 1), (plane, 1, 0)] => Vec4Layout::Channel { channels: *channels, plane: *plane, swap },
+        [(_, _, 0), (channels, _, 1), (plane, 1, 0)] => {
+            Vec4Layout::Channel { channels: *channels, plane: *plane, swap }
+        }
+        _ => return Ok(None),
+    };
+    let inner = match layout {
+        Vec4Layout::Row { width, .. } => width,
+        Vec4Layout::Channel { plane, .. } => plane,
+        Vec4Layout::Same => n,
+    };
+    Ok(inner.is_multiple_of(4).then_some(layout))
+}
+
+/// `a (op) b` on vec4s in `layout` into `out`.
+fn binary_vec4(a: &Tensor, b: &Tensor, op: Binary, layout: Vec4Layout, out: &Tensor) -> Result<()> {
+    let n4 = out.numel() / 4;
+    let (full, part) = match layout {
+        Vec4Layout::Row { swap: true, .. } | Vec4Layout::Channel { swap: true, .. } => (b, a),
+        _ => (a, b),
+    };
+    let (entry, threads, slot, shape, swap) = match layout {
+        Vec4Layout::Same => ("binary_same", n4, 2, [1, 1], false),
+        Vec4Layout::Row { width, swap } => {
+            ("binary_row", n4.div_ceil(VEC_PER_THREAD), 2, [width / 4, 1], swap)
+        }
+        Vec4Layout::Channel { channels, plane, swap } => {
+            ("binary_channel", n4.div_ceil(VEC_PER_THREAD), 4, [plane / 4, channels], swap)
+        }
+    };
+    let groups = grid_1d(threads, WG);
+    let mut p = Params::new(n4, op.code(), groups);
+    p.shape[0] = shape[0] as u32;
+    p.shape[1] = shape[1] as u32;
+    p.swap = u32::from(swap);
+    launch_in("elementwise_vec4", entry, p, full.bind(1), Some(part.bind(slot)), out, groups)
+}
+
 fn binary_raw(a: &Tensor, b: &Tensor, op: Binary) -> Result<Tensor> {
     let name = "binary";
     let out_shape = broadcast_shape(name, a.shape(), b.shape())?;
     let out = Tensor::empty(a.gpu(), &out_shape)?;
+    if let Some(layout) = vec4_layout(a.shape(), b.shape())? {
+        binary_vec4(a, b, op, layout, &out)?;
+        return Ok(out);
+    }
     let groups = grid_1d(out.numel().div_ceil(PER_THREAD), WG);
     let mut p = Params::new(out.numel(), op.code(), groups);
     if a.shape() != out_shape.as_slice() || b.shape() != out_shape.as_slice() {
@@ -264,8 +368,7 @@ impl Tensor {
         if src.same_storage(self) {
             return Ok(());
         }
-        let groups = grid_1d(self.numel(), WG);
-        launch("unary_forward", Params::new(self.numel(), 0, groups), src, None, self, groups)
+        launch_unary("unary_forward", src, None, self, Unary::Identity)
     }
 
     /// Applies a unary map, recording its backward.

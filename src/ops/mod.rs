@@ -34,6 +34,7 @@ macro_rules! wgsl_files {
 /// shared part NAME ([`SHADER_PARTS`]), spliced in by [`shader`].
 pub const SHADER_FILES: &[(&str, &str)] = wgsl_files![
     "elementwise",
+    "elementwise_vec4",
     "reduce",
     "matmul_regblock",
     "matmul_tiled",
@@ -54,8 +55,14 @@ pub const SHADER_FILES: &[(&str, &str)] = wgsl_files![
 
 /// WGSL files that are parts of other files' programs, not programs of their own: declarations
 /// several programs share (a family's `Params` and bindings, helpers).
-const PART_FILES: &[(&str, &str)] =
-    wgsl_files!["row_reduce", "matmul_params", "matmul_vec4", "conv2d_params", "attention_params"];
+const PART_FILES: &[(&str, &str)] = wgsl_files![
+    "row_reduce",
+    "elementwise_ops",
+    "matmul_params",
+    "matmul_vec4",
+    "conv2d_params",
+    "attention_params"
+];
 
 /// The names of the shared parts.
 pub const SHADER_PARTS: &[&str] = &part_names::<{ PART_FILES.len() }>();

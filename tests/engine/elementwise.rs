@@ -1,7 +1,7 @@
 use crate::common::*;
 use decisionnce::Tensor;
 use decisionnce::ops::Unary;
-use decisionnce::ops::elementwise::{Binary, cpu};
+use decisionnce::ops::elementwise::{Binary, Vec4Layout, cpu, vec4_layout};
 
 const UNARY: [Unary; 14] = [
     Unary::Identity,
@@ -27,7 +27,8 @@ fn positive_only(op: Unary) -> bool {
 #[test]
 fn unary_forward_matches_reference_on_awkward_sizes() {
     for op in UNARY {
-        for n in [1usize, 3, 17, 33, 257, 256, 70_001] {
+        // Sizes not a multiple of 4 take the scalar kernel, the others the vec4 one.
+        for n in [1usize, 3, 17, 33, 257, 256, 70_001, 4, 12, 68, 1028, 70_004] {
             let (lo, hi) = if positive_only(op) { (0.2, 3.0) } else { (-4.0, 4.0) };
             let x = random(n as u64, n, lo, hi);
             let got = upload(&x, &[n]).unary(op).unwrap().to_vec().unwrap();
@@ -127,4 +128,151 @@ fn scalar_ops_and_fill() {
 fn from_slice_checks_length() {
     let err = Tensor::from_slice(&gpu(), &[1.0, 2.0, 3.0], &[2, 2]).unwrap_err().to_string();
     assert!(err.contains("3 values") && err.contains("[2, 2]"), "{err}");
+}
+
+const BINARY: [Binary; 7] =
+    [Binary::Add, Binary::Sub, Binary::Mul, Binary::Div, Binary::Max, Binary::Min, Binary::GreaterEq];
+
+/// Shapes and the vec4 layout each must take (None: the general strided kernel).
+fn layout_cases() -> Vec<(Vec<usize>, Vec<usize>, Option<Vec4Layout>)> {
+    use Vec4Layout::{Channel, Row, Same};
+    let row = |width, swap| Some(Row { width, swap });
+    let channel = |channels, plane, swap| Some(Channel { channels, plane, swap });
+    vec![
+        (vec![4], vec![4], Some(Same)),
+        (vec![257, 4], vec![257, 4], Some(Same)),
+        (vec![1, 12], vec![12], Some(Same)),
+        (vec![5], vec![5], None),
+        (vec![1, 4], vec![4], Some(Same)),
+        (vec![3, 4], vec![4], row(4, false)),
+        (vec![4], vec![3, 4], row(4, true)),
+        (vec![17, 36], vec![36], row(36, false)),
+        (vec![33, 260], vec![1, 260], row(260, false)),
+        (vec![260], vec![257, 260], row(260, true)),
+        (vec![3, 7], vec![7], None),
+        (vec![33, 3], vec![3], None),
+        // A channel vector over NCHW, also with the plane of size 1 (then it is a row vector).
+        (vec![2, 3, 4, 4], vec![3, 1, 1], channel(3, 16, false)),
+        (vec![3, 1, 1], vec![2, 3, 4, 4], channel(3, 16, true)),
+        (vec![3, 17, 2, 2], vec![1, 17, 1, 1], channel(17, 4, false)),
+        (vec![1, 33, 4, 3], vec![33, 1, 1], channel(33, 12, false)),
+        (vec![64, 8, 16, 16], vec![8, 1, 1], channel(8, 256, false)),
+        (vec![5, 12, 1, 1], vec![12, 1, 1], row(12, false)),
+        (vec![3, 17, 1, 1], vec![17, 1, 1], None),
+        (vec![2, 3, 5, 5], vec![3, 1, 1], None),
+        (vec![2, 3, 1, 3], vec![1, 3, 1, 1], None),
+        // A column over rows, and a scalar.
+        (vec![17, 32], vec![17, 1], channel(17, 32, false)),
+        (vec![257, 1], vec![257, 8], channel(257, 8, true)),
+        (vec![17, 33], vec![17, 1], None),
+        (vec![257, 4], vec![1], channel(1, 1028, false)),
+        (vec![1], vec![2, 3, 4], channel(1, 24, true)),
+        (vec![1], vec![3], None),
+        (vec![1], vec![1], None),
+        // Neither operand full, or a broadcast in the middle: the general kernel (the last is a
+        // channel vector again).
+        (vec![4, 1], vec![1, 8], None),
+        (vec![2, 3, 4], vec![2, 1, 4], None),
+        (vec![2, 3, 8], vec![3, 1], channel(3, 8, false)),
+    ]
+}
+
+#[test]
+fn vec4_layouts_are_chosen_for_the_common_shapes() {
+    for (sa, sb, want) in layout_cases() {
+        assert_eq!(vec4_layout(&sa, &sb).unwrap(), want, "{sa:?} and {sb:?}");
+    }
+    assert!(vec4_layout(&[2, 3], &[4]).is_err());
+}
+
+#[test]
+fn binary_vec4_and_strided_paths_match_reference() {
+    for op in BINARY {
+        for (k, (sa, sb, layout)) in layout_cases().into_iter().enumerate() {
+            let a = random(10 + k as u64, sa.iter().product(), -2.0, 2.0);
+            // Positive divisors; a few exact ties for the comparisons.
+            let mut b = random(100 + k as u64, sb.iter().product(), 0.5, 2.0);
+            if sa == sb {
+                b[0] = a[0];
+            }
+            let got = upload(&a, &sa).binary(&upload(&b, &sb), op).unwrap();
+            let (want, shape) = cpu::binary(&a, &sa, &b, &sb, op);
+            assert_eq!(got.shape(), shape.as_slice());
+            assert_close(
+                &format!("{op:?} {sa:?} {sb:?} ({layout:?})"),
+                &got.to_vec().unwrap(),
+                &want,
+                1e-6,
+                1e-6,
+            );
+        }
+    }
+}
+
+#[test]
+fn binary_backward_through_vec4_layouts() {
+    let cases: [(&[usize], &[usize]); 6] = [
+        (&[4], &[3, 4]),
+        (&[3, 1, 1], &[2, 3, 2, 2]),
+        (&[3, 4], &[3, 1]),
+        (&[2, 4], &[2, 4]),
+        (&[2, 4, 1, 1], &[4, 1, 1]),
+        (&[1], &[2, 2, 2]),
+    ];
+    for op in [Binary::Add, Binary::Sub, Binary::Mul, Binary::Div, Binary::Max, Binary::Min] {
+        for (k, (sa, sb)) in cases.into_iter().enumerate() {
+            assert!(vec4_layout(sa, sb).unwrap().is_some(), "{sa:?} {sb:?}");
+            check_gradients(
+                &format!("{op:?} {sa:?} {sb:?}"),
+                &[
+                    (random(20 + k as u64, sa.iter().product(), -2.0, 2.0), sa.to_vec()),
+                    (random(30 + k as u64, sb.iter().product(), 0.5, 2.0), sb.to_vec()),
+                ],
+                &|t| t[0].binary(&t[1], op),
+                1e-3,
+                1e-2,
+            );
+        }
+    }
+}
+
+#[test]
+fn unary_backward_vec4_matches_finite_differences_and_the_scalar_kernel() {
+    for op in UNARY {
+        let signed = |x: Vec<f32>| -> Vec<f32> {
+            x.iter()
+                .enumerate()
+                .map(|(i, v)| if positive_only(op) || i % 2 == 0 { *v } else { -*v })
+                .collect()
+        };
+        // 12 elements: the vec4 kernel, against central differences.
+        check_gradients(
+            &format!("{op:?} vec4"),
+            &[(signed(random(8, 12, 0.3, 2.0)), vec![3, 4])],
+            &|t| t[0].unary(op),
+            1e-3,
+            1e-2,
+        );
+        // 1028 elements (vec4) against their first 1027 (scalar), the gradient weighted per element.
+        let x = signed(random(9, 1028, 0.3, 2.0));
+        let w = random(10, 1028, -1.0, 1.0);
+        let grad = |n: usize| {
+            let xt = Tensor::parameter(&gpu(), &x[..n], &[n]).unwrap();
+            let loss = xt.unary(op).unwrap().mul(&upload(&w[..n], &[n])).unwrap().mean_all().unwrap();
+            loss.backward().unwrap();
+            xt.grad().unwrap().to_vec().unwrap().iter().map(|g| g * n as f32).collect::<Vec<f32>>()
+        };
+        let (vec4, scalar) = (grad(1028), grad(1027));
+        assert_close(&format!("{op:?} backward vec4 vs scalar"), &vec4[..1027], &scalar, 1e-5, 1e-4);
+    }
+}
+
+#[test]
+fn assign_on_vec4_and_scalar_sizes() {
+    for n in [3usize, 4, 257, 260] {
+        let src = random(n as u64, n, -1.0, 1.0);
+        let dst = Tensor::full(&gpu(), &[n], 0.0).unwrap();
+        dst.assign_(&upload(&src, &[n])).unwrap();
+        assert_eq!(dst.to_vec().unwrap(), src, "n={n}");
+    }
 }

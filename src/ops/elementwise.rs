@@ -155,10 +155,13 @@ fn launch_unary(entry: &'static str, x: &Tensor, g: Option<&Tensor>, out: &Tenso
 }
 
 pub(crate) fn fill_into(t: &Tensor, value: f32) -> Result<()> {
-    let groups = grid_1d(t.numel(), WG);
-    let mut p = Params::new(t.numel(), 0, groups);
+    let n = t.numel();
+    let (file, items) =
+        if n > 0 && n.is_multiple_of(4) { ("elementwise_vec4", n / 4) } else { ("elementwise", n) };
+    let groups = grid_1d(items, WG);
+    let mut p = Params::new(items, 0, groups);
     p.alpha = value;
-    let kernel = t.gpu().kernel(shader("elementwise"), "fill")?;
+    let kernel = t.gpu().kernel(shader(file), "fill")?;
     t.gpu().dispatch(&kernel, bytemuck::bytes_of(&p), &[t.bind(3)], groups)
 }
 

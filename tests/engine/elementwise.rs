@@ -118,10 +118,14 @@ fn scalar_ops_and_fill() {
         1e-6,
         1e-6,
     );
-    let f = Tensor::full(&gpu(), &[3, 33], -2.5).unwrap();
-    assert_eq!(f.to_vec().unwrap(), vec![-2.5; 99]);
-    f.fill_(4.0).unwrap();
-    assert_eq!(f.to_vec().unwrap(), vec![4.0; 99]);
+    // 99 elements take the scalar fill, the others the vec4 one.
+    for shape in [[3usize, 33], [1, 4], [3, 36], [257, 4]] {
+        let n = shape[0] * shape[1];
+        let f = Tensor::full(&gpu(), &shape, -2.5).unwrap();
+        assert_eq!(f.to_vec().unwrap(), vec![-2.5; n], "{shape:?}");
+        f.fill_(4.0).unwrap();
+        assert_eq!(f.to_vec().unwrap(), vec![4.0; n], "{shape:?}");
+    }
 }
 
 #[test]

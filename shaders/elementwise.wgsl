@@ -2,6 +2,9 @@
 // (expand, permute, transpose) and fill. One thread per output element; the grid may be 2-D
 // (see gpu::grid_1d), so the linear index is rebuilt from both dimensions.
 
+// The maps of the shared part work on scalars here.
+alias V = f32;
+
 // @part elementwise_ops
 
 @group(0) @binding(1) var<storage, read> a: array<f32>;

@@ -1,6 +1,6 @@
 // Shared part (spliced in at `// @part elementwise_ops`): the parameters of the elementwise
 // kernels (shaders/elementwise.wgsl, scalar; shaders/elementwise_vec4.wgsl, vec4) and the
-// scalar maps both use.
+// maps both use.
 
 struct Params {
     n: u32,          // output elements (vec4s in the vec4 kernels)
@@ -46,22 +46,22 @@ fn linear(gid: vec3<u32>) -> u32 {
     return gid.x + gid.y * p.row;
 }
 
-fn sigmoid(x: f32) -> f32 {
-    // Two branches keep exp from overflowing for large |x|.
-    if (x >= 0.0) {
-        return 1.0 / (1.0 + exp(-x));
-    }
-    let e = exp(x);
-    return e / (1.0 + e);
+// The maps, on V: each file that splices this part in says what V is (f32 in the strided
+// kernels, vec4<f32> in the vec4 ones), so the two kernels share one definition of every map.
+
+fn sigmoid(x: V) -> V {
+    // exp of a non-positive argument never overflows; the two forms are the two branches of sigmoid.
+    let e = exp(-abs(x));
+    return select(e / (1.0 + e), 1.0 / (1.0 + e), x >= V(0.0));
 }
 
-fn unary(op: u32, x: f32) -> f32 {
+fn unary(op: u32, x: V) -> V {
     switch op {
         case U_IDENTITY: { return x; }
         case U_NEG: { return -x; }
         case U_EXP: { return exp(x); }
         case U_LOG: { return log(x); }
-        case U_RELU: { return max(x, 0.0); }
+        case U_RELU: { return max(x, V(0.0)); }
         case U_SIGMOID: { return sigmoid(x); }
         case U_TANH: { return tanh(x); }
         case U_SQRT: { return sqrt(x); }
@@ -69,34 +69,34 @@ fn unary(op: u32, x: f32) -> f32 {
         case U_SQUARE: { return x * x; }
         case U_AFFINE: { return p.alpha * x + p.beta; }
         case U_RECIP: { return 1.0 / x; }
-        case U_POW: { return pow(x, p.alpha); }
+        case U_POW: { return pow(x, V(p.alpha)); }
         case U_QUICK_GELU: { return x * sigmoid(1.702 * x); }
         default: { return x; }
     }
 }
 
 // d unary(op, x) / dx.
-fn unary_derivative(op: u32, x: f32) -> f32 {
+fn unary_derivative(op: u32, x: V) -> V {
     switch op {
-        case U_IDENTITY: { return 1.0; }
-        case U_NEG: { return -1.0; }
+        case U_IDENTITY: { return V(1.0); }
+        case U_NEG: { return V(-1.0); }
         case U_EXP: { return exp(x); }
         case U_LOG: { return 1.0 / x; }
-        case U_RELU: { return select(0.0, 1.0, x > 0.0); }
+        case U_RELU: { return select(V(0.0), V(1.0), x > V(0.0)); }
         case U_SIGMOID: { let s = sigmoid(x); return s * (1.0 - s); }
         case U_TANH: { let t = tanh(x); return 1.0 - t * t; }
         case U_SQRT: { return 0.5 / sqrt(x); }
         case U_ABS: { return sign(x); }
         case U_SQUARE: { return 2.0 * x; }
-        case U_AFFINE: { return p.alpha; }
+        case U_AFFINE: { return V(p.alpha); }
         case U_RECIP: { return -1.0 / (x * x); }
-        case U_POW: { return p.alpha * pow(x, p.alpha - 1.0); }
+        case U_POW: { return p.alpha * pow(x, V(p.alpha - 1.0)); }
         case U_QUICK_GELU: { let s = sigmoid(1.702 * x); return s + 1.702 * x * s * (1.0 - s); }
-        default: { return 1.0; }
+        default: { return V(1.0); }
     }
 }
 
-fn binary(op: u32, x: f32, y: f32) -> f32 {
+fn binary(op: u32, x: V, y: V) -> V {
     switch op {
         case B_ADD: { return x + y; }
         case B_SUB: { return x - y; }
@@ -104,7 +104,6 @@ fn binary(op: u32, x: f32, y: f32) -> f32 {
         case B_DIV: { return x / y; }
         case B_MAX: { return max(x, y); }
         case B_MIN: { return min(x, y); }
-        default: { return select(0.0, 1.0, x >= y); }
+        default: { return select(V(0.0), V(1.0), x >= y); }
     }
 }
-

@@ -740,23 +740,16 @@ mod tests {
 
     fn base() -> TrainConfig {
         TrainConfig {
-            variant: Variant::T,
             batch_size: 8,
             micro_batch: 4,
             steps: 10,
-            lr: 1e-3,
-            min_lr: 0.0,
             warmup: 2,
-            adam: AdamConfig::default(),
-            frames: 2,
-            sampling: SamplingMode::Official,
             logit_scale: 100.0,
             augment: Augment::with_resolution(32),
-            out: PathBuf::from("unused"),
             save_every: 2,
             seed: 5,
             loader_threads: 2,
-            truncate: false,
+            ..crate::train::start::Recipe::Synthetic.config(PathBuf::from("unused"))
         }
     }
 

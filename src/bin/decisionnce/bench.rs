@@ -345,6 +345,19 @@ struct Bench<'a> {
     json: bool,
 }
 
+impl Bench<'_> {
+    /// Runs `bench` on each shape of a suite, saying on a terminal which one is compiling,
+    /// warming up or timing (the result line that follows clears it).
+    fn each<T>(&self, name: &str, shapes: Vec<T>, mut bench: impl FnMut(T) -> Result<()>) -> Result<()> {
+        let count = shapes.len();
+        for (i, shape) in shapes.into_iter().enumerate() {
+            status(&format!("bench {name}: {} of {count}: compiling, warming up, timing", i + 1));
+            bench(shape)?;
+        }
+        Ok(())
+    }
+}
+
 /// Runs one `bench` subcommand; each is a struct of its flags with a `run` method below.
 pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
     if let What::Loader(l) = &args.what {
@@ -392,12 +405,7 @@ impl MatmulArgs {
                 });
             }
         };
-        let count = shapes.len();
-        for (i, s) in shapes.into_iter().enumerate() {
-            status(&format!("bench matmul: {} of {count}: compiling, warming up, timing", i + 1));
-            print(&kernels::matmul(b.gpu, s, kernel, b.cfg)?, b.json)?;
-        }
-        Ok(())
+        b.each("matmul", shapes, |s| print(&kernels::matmul(b.gpu, s, kernel, b.cfg)?, b.json))
     }
 }
 
@@ -425,9 +433,7 @@ impl Conv2dArgs {
                 });
             }
         };
-        let count = shapes.len();
-        for (i, s) in shapes.into_iter().enumerate() {
-            status(&format!("bench conv2d: {} of {count}: compiling, warming up, timing", i + 1));
+        b.each("conv2d", shapes, |s| {
             if vs_gemm && !backward {
                 let (c, g) = conv::conv_vs_gemm(b.gpu, s, variant, 3, b.cfg)?;
                 print(&c, b.json)?;
@@ -441,8 +447,8 @@ impl Conv2dArgs {
             } else {
                 print(&conv::conv2d(b.gpu, s, backward, variant, b.cfg)?, b.json)?;
             }
-        }
-        Ok(())
+            Ok(())
+        })
     }
 }
 
@@ -456,12 +462,9 @@ impl BatchnormArgs {
             }
             _ => return Err(shape_args("bench batchnorm")),
         };
-        let count = shapes.len();
-        for (i, s) in shapes.into_iter().enumerate() {
-            status(&format!("bench batchnorm: {} of {count}: compiling, warming up, timing", i + 1));
-            print(&conv::batchnorm(b.gpu, s, !eval, backward, variant, b.cfg)?, b.json)?;
-        }
-        Ok(())
+        b.each("batchnorm", shapes, |s| {
+            print(&conv::batchnorm(b.gpu, s, !eval, backward, variant, b.cfg)?, b.json)
+        })
     }
 }
 
@@ -475,12 +478,7 @@ impl AvgpoolArgs {
             }
             _ => return Err(shape_args("bench avgpool")),
         };
-        let count = shapes.len();
-        for (i, (s, k)) in shapes.into_iter().enumerate() {
-            status(&format!("bench avgpool: {} of {count}: compiling, warming up, timing", i + 1));
-            print(&conv::avgpool(b.gpu, s, k, backward, b.cfg)?, b.json)?;
-        }
-        Ok(())
+        b.each("avgpool", shapes, |(s, k)| print(&conv::avgpool(b.gpu, s, k, backward, b.cfg)?, b.json))
     }
 }
 
@@ -571,9 +569,7 @@ impl AttentionArgs {
             }
         };
         let fused = AttentionImpl::Fused(kernel.unwrap_or_else(|| AttentionKernel::for_gpu(b.gpu)));
-        let count = shapes.len();
-        for (i, s) in shapes.into_iter().enumerate() {
-            status(&format!("bench attention: {} of {count}: compiling, warming up, timing", i + 1));
+        b.each("attention", shapes, |s| {
             if compare {
                 let f = attn::attention_bench(b.gpu, s, fused, backward, b.cfg)?;
                 let u = attn::attention_bench(b.gpu, s, AttentionImpl::Unfused, backward, b.cfg)?;
@@ -593,8 +589,8 @@ impl AttentionArgs {
                 let imp = if unfused { AttentionImpl::Unfused } else { fused };
                 print(&attn::attention_bench(b.gpu, s, imp, backward, b.cfg)?, b.json)?;
             }
-        }
-        Ok(())
+            Ok(())
+        })
     }
 }
 
@@ -611,12 +607,9 @@ impl LayernormArgs {
                 });
             }
         };
-        let count = shapes.len();
-        for (i, (r, w)) in shapes.into_iter().enumerate() {
-            status(&format!("bench layernorm: {} of {count}: compiling, warming up, timing", i + 1));
-            print(&attn::layernorm_bench(b.gpu, r, w, backward, b.cfg)?, b.json)?;
-        }
-        Ok(())
+        b.each("layernorm", shapes, |(r, w)| {
+            print(&attn::layernorm_bench(b.gpu, r, w, backward, b.cfg)?, b.json)
+        })
     }
 }
 
@@ -637,12 +630,9 @@ impl SoftmaxArgs {
                 });
             }
         };
-        let count = shapes.len();
-        for (i, (r, w, c)) in shapes.into_iter().enumerate() {
-            status(&format!("bench softmax: {} of {count}: compiling, warming up, timing", i + 1));
-            print(&attn::softmax_bench(b.gpu, r, w, c, backward, b.cfg)?, b.json)?;
-        }
-        Ok(())
+        b.each("softmax", shapes, |(r, w, c)| {
+            print(&attn::softmax_bench(b.gpu, r, w, c, backward, b.cfg)?, b.json)
+        })
     }
 }
 

@@ -8,6 +8,9 @@
 //!    embedding gradients into the encoders' parameters, where they accumulate (one backward
 //!    pass per micro-batch for both embeddings, so the encoders may share layers).
 //!
+//! With one micro-batch there is nothing to cache: the batch is embedded once with the tape on
+//! and the objective back-propagated straight through the encoders (one forward instead of two).
+//!
 //! The result equals the direct full-batch gradient whenever a micro-batch's embeddings do not
 //! depend on the other micro-batches. BatchNorm in train mode breaks that on purpose: its
 //! statistics are per micro-batch, as they are per GPU in the official 4-GPU run. The embed
@@ -36,22 +39,18 @@ pub fn backward(
     if micro_batches == 0 {
         return Err(Error::invalid("gradient cache", "needs at least one micro-batch"));
     }
+    if micro_batches == 1 {
+        let e = check_sizes(0, embed(0)?)?;
+        let loss = objective(&e.visual, &e.text)?;
+        loss.backward()?;
+        return Ok(loss.detach());
+    }
     let mut visual = Vec::with_capacity(micro_batches);
     let mut text = Vec::with_capacity(micro_batches);
     {
         let _tape_off = no_grad();
         for i in 0..micro_batches {
-            let e = embed(i)?;
-            if e.visual.shape()[0] != e.text.shape().first().copied().unwrap_or(0) {
-                return Err(Error::shape(
-                    "gradient cache",
-                    format!(
-                        "micro-batch {i}: visual {:?} and text {:?} differ in batch size",
-                        e.visual.shape(),
-                        e.text.shape()
-                    ),
-                ));
-            }
+            let e = check_sizes(i, embed(i)?)?;
             visual.push(e.visual);
             text.push(e.text);
         }
@@ -99,4 +98,19 @@ pub fn backward(
         start += m;
     }
     Ok(loss.detach())
+}
+
+/// Micro-batch `i`'s embeddings, refused when visual and text disagree in batch size.
+fn check_sizes(i: usize, e: Embeddings) -> Result<Embeddings> {
+    if e.visual.shape()[0] != e.text.shape().first().copied().unwrap_or(0) {
+        return Err(Error::shape(
+            "gradient cache",
+            format!(
+                "micro-batch {i}: visual {:?} and text {:?} differ in batch size",
+                e.visual.shape(),
+                e.text.shape()
+            ),
+        ));
+    }
+    Ok(e)
 }

@@ -6,7 +6,7 @@ use decisionnce::train::gradcache::{self, Embeddings};
 use decisionnce::{Tensor, ops::MatmulOptions};
 
 #[test]
-fn micro_batches_of_8_give_the_full_batch_64_gradient() {
+fn micro_batches_of_8_and_one_of_64_give_the_full_batch_64_gradient() {
     let g = gpu();
     let (b, f, d_in, d) = (64usize, 2usize, 12usize, 8usize);
     let frames = upload(&random(1, b * f * d_in, -1.0, 1.0), &[b * f, d_in]);
@@ -33,22 +33,36 @@ fn micro_batches_of_8_give_the_full_batch_64_gradient() {
     wv.zero_grad();
     wt.zero_grad();
 
-    let micro = 8;
-    let cached = gradcache::backward(
-        b / micro,
-        |i| Ok(embed_rows(i * micro..(i + 1) * micro)),
-        |v, t| Ok(objective.forward(v, t)?.loss),
-    )
-    .unwrap();
-    assert!((cached.item().unwrap() - want_loss).abs() <= 1e-5 * want_loss.abs().max(1.0));
     let rel = |got: &[f32], want: &[f32]| {
         let num: f32 = got.iter().zip(want).map(|(a, b)| (a - b).powi(2)).sum::<f32>().sqrt();
         let den: f32 = want.iter().map(|b| b * b).sum::<f32>().sqrt();
         num / den
     };
-    let (got_v, got_t) = (wv.grad().unwrap().to_vec().unwrap(), wt.grad().unwrap().to_vec().unwrap());
-    assert!(rel(&got_v, &want_v) <= 1e-4, "visual grads differ by {}", rel(&got_v, &want_v));
-    assert!(rel(&got_t, &want_t) <= 1e-4, "text grads differ by {}", rel(&got_t, &want_t));
+    // Eight micro-batches go through the cache (two passes each); one micro-batch is the
+    // direct path (one pass).
+    for (micro, passes) in [(8, 2 * b / 8), (b, 1)] {
+        let calls = std::cell::Cell::new(0);
+        let cached = gradcache::backward(
+            b / micro,
+            |i| {
+                calls.set(calls.get() + 1);
+                Ok(embed_rows(i * micro..(i + 1) * micro))
+            },
+            |v, t| Ok(objective.forward(v, t)?.loss),
+        )
+        .unwrap();
+        assert_eq!(calls.get(), passes, "micro-batch {micro}: embed calls");
+        assert!((cached.item().unwrap() - want_loss).abs() <= 1e-5 * want_loss.abs().max(1.0));
+        let (got_v, got_t) = (wv.grad().unwrap().to_vec().unwrap(), wt.grad().unwrap().to_vec().unwrap());
+        assert!(
+            rel(&got_v, &want_v) <= 1e-4,
+            "micro {micro}: visual grads differ by {}",
+            rel(&got_v, &want_v)
+        );
+        assert!(rel(&got_t, &want_t) <= 1e-4, "micro {micro}: text grads differ by {}", rel(&got_t, &want_t));
+        wv.zero_grad();
+        wt.zero_grad();
+    }
 }
 
 /// BatchNorm in train mode: gradient caching runs every micro-batch twice, yet the running
@@ -74,21 +88,25 @@ fn batchnorm_running_statistics_are_updated_once_per_micro_batch() {
     };
     let objective = Objective::new(Variant::T).with_logit_scale(10.0);
 
-    let (plain, cached) = (layer(9), layer(9));
-    for rows in [0..3, 3..6] {
-        embed(&plain, rows);
+    // Two micro-batches of 3 through the cache, and the whole batch as one (the direct path).
+    for parts in [2, 1] {
+        let m = b / parts;
+        let (plain, cached) = (layer(9), layer(9));
+        for i in 0..parts {
+            embed(&plain, i * m..(i + 1) * m);
+        }
+        gradcache::backward(
+            parts,
+            |i| Ok(embed(&cached, i * m..(i + 1) * m)),
+            |v, t| Ok(objective.forward(v, t)?.loss),
+        )
+        .unwrap();
+        for ((name, want), (_, got)) in plain.buffers().iter().zip(cached.buffers()) {
+            assert_close(name, &got.to_vec().unwrap(), &want.to_vec().unwrap(), 1e-6, 1e-6);
+        }
+        assert_eq!(plain.counters(), cached.counters());
+        assert_eq!(cached.counters()[0].1, parts as i64);
     }
-    gradcache::backward(
-        2,
-        |i| Ok(embed(&cached, i * 3..(i + 1) * 3)),
-        |v, t| Ok(objective.forward(v, t)?.loss),
-    )
-    .unwrap();
-    for ((name, want), (_, got)) in plain.buffers().iter().zip(cached.buffers()) {
-        assert_close(name, &got.to_vec().unwrap(), &want.to_vec().unwrap(), 1e-6, 1e-6);
-    }
-    assert_eq!(plain.counters(), cached.counters());
-    assert_eq!(cached.counters()[0].1, 2);
 }
 
 /// Encoders that share a trunk and an intermediate tensor: the cached gradient still equals the direct one (both

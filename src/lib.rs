@@ -21,6 +21,7 @@ pub mod data;
 pub mod decisionnce;
 pub mod error;
 pub mod gpu;
+pub mod info;
 pub mod io;
 pub mod nn;
 pub mod ops;

@@ -1,5 +1,6 @@
-//! CLIP: configuration, tokenizer, image preprocessing, and the encoders (the ModifiedResNet image
-//! tower in [`vision`], the text transformer in [`text_tower`], the whole model in [`model`]).
+//! CLIP: configuration, tokenizer, image preprocessing, the encoders (the ModifiedResNet image
+//! tower in [`vision`], the text transformer in [`text_tower`], the whole model in [`model`]),
+//! and features of many images or texts from host values, a batch at a time ([`embed`]).
 //!
 //! Loading runs on the host. A state dict is read once ([`StateDict::load`], from
 //! safetensors or a PyTorch `.pth`: the host formats live in [`crate::io`] and are re-exported
@@ -18,6 +19,7 @@
 //! ```
 
 pub mod config;
+pub mod embed;
 pub mod init;
 pub mod model;
 pub mod preprocess;
@@ -32,7 +34,7 @@ pub use crate::io::{DType, Format, HostTensor, StateDict};
 pub use config::{ClipConfig, ShapeSource, Shapes, TensorSpec, TextConfig, VisionConfig};
 pub use init::ClipInit;
 pub use model::ClipModel;
-pub use preprocess::{CLIP_MEAN, CLIP_STD, preprocess, preprocess_file};
+pub use preprocess::{CLIP_MEAN, CLIP_STD, preprocess, preprocess_array, preprocess_file, preprocess_files};
 pub use text_tower::TextTransformer;
 pub use tokenizer::Tokenizer;
 pub use vision::ModifiedResNet;

@@ -13,6 +13,10 @@
 //! not reproduced here. What else can differ from PIL is decoding: JPEG decoders differ by a level
 //! or so per pixel, 16-bit PNGs are reduced to 8 bits by rounding, and palette PNGs (which PIL
 //! resizes with nearest-neighbour sampling) are expanded and resized bicubically.
+//!
+//! Arrays of pixel values follow another rule, the official DecisionNCE package's for tensors
+//! ([`preprocess_array`]): float values, divided by 255 when the largest is above 10, resized with
+//! PyTorch's bicubic interpolation (no antialiasing), centre-cropped and normalised.
 
 use crate::{Error, Result};
 use image::DynamicImage;
@@ -59,6 +63,15 @@ pub fn load_image(path: impl AsRef<Path>) -> Result<DynamicImage> {
 /// Reads and preprocesses an image file: f32 [3, resolution, resolution].
 pub fn preprocess_file(path: impl AsRef<Path>, resolution: usize) -> Result<Vec<f32>> {
     preprocess(&load_image(path)?, resolution)
+}
+
+/// Reads and preprocesses image files: f32 [N, 3, resolution, resolution], in the order given.
+pub fn preprocess_files<P: AsRef<Path>>(paths: &[P], resolution: usize) -> Result<Vec<f32>> {
+    let mut pixels = Vec::with_capacity(paths.len() * 3 * resolution * resolution);
+    for p in paths {
+        pixels.extend(preprocess_file(p, resolution)?);
+    }
+    Ok(pixels)
 }
 
 /// Preprocesses a decoded image: f32 [3, resolution, resolution].
@@ -262,6 +275,90 @@ pub fn resize_bicubic(img: &Pixels, width: usize, height: usize) -> Pixels {
     cur
 }
 
+/// Pixel values [N, 3, H, W] by the official DecisionNCE package's rule for tensors given to
+/// `encode_image`: when the largest value of the whole batch is above 10 every value is divided
+/// by 255; each image is resized as `T.Resize(R, interpolation=BICUBIC, antialias=None)` resizes a
+/// float tensor (the shorter side becomes R, the longer keeps the aspect ratio truncated; PyTorch's
+/// bicubic interpolation with a = -0.75, half-pixel centres, edge samples repeated, no
+/// antialiasing and no clamping; an image already of that size is left as it is), centre-cropped
+/// to R x R and normalised with CLIP's mean and std. Returns f32 [N, 3, R, R].
+pub fn preprocess_array(values: &[f32], n: usize, h: usize, w: usize, resolution: usize) -> Result<Vec<f32>> {
+    if resolution == 0 {
+        return Err(Error::invalid(OP, "resolution must be positive"));
+    }
+    if n == 0 || h == 0 || w == 0 {
+        return Err(Error::shape(OP, format!("needs at least one non-empty image, got [{n}, 3, {h}, {w}]")));
+    }
+    if values.len() != n * 3 * h * w {
+        return Err(Error::shape(OP, format!("{} values cannot fill [{n}, 3, {h}, {w}]", values.len())));
+    }
+    if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+        return Err(Error::invalid(
+            OP,
+            format!("pixel value {} (image {}) is not finite", values[i], i / (3 * h * w)),
+        ));
+    }
+    let max = values.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+    let scale = if max > 10.0 { 255.0 } else { 1.0 };
+    let (nw, nh) = shorter_side_size(w, h, resolution);
+    let (r, plane) = (resolution, h * w);
+    let top = ((nh - r) as f64 / 2.0).round_ties_even() as usize;
+    let left = ((nw - r) as f64 / 2.0).round_ties_even() as usize;
+    let rows = CubicTaps::new(h, nh);
+    let cols = CubicTaps::new(w, nw);
+    let mut out = vec![0.0f32; n * 3 * r * r];
+    for (img, dst) in values.chunks(3 * plane).zip(out.chunks_mut(3 * r * r)) {
+        for ch in 0..3 {
+            let src: Vec<f32> = img[ch * plane..(ch + 1) * plane].iter().map(|v| v / scale).collect();
+            for y in 0..r {
+                for x in 0..r {
+                    let v = if (nw, nh) == (w, h) {
+                        src[(top + y) * w + left + x]
+                    } else {
+                        let (iy, wy) = rows.at(top + y);
+                        let (ix, wx) = cols.at(left + x);
+                        let row = |yy: usize| (0..4).fold(0.0f32, |a, k| a + wx[k] * src[yy * w + ix[k]]);
+                        (0..4).fold(0.0f32, |a, k| a + wy[k] * row(iy[k]))
+                    };
+                    dst[(ch * r + y) * r + x] = (v - CLIP_MEAN[ch]) / CLIP_STD[ch];
+                }
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// PyTorch's bicubic taps for one axis (`upsample_bicubic2d`, `align_corners=False`): for each
+/// output position the four clamped input indices and their weights.
+struct CubicTaps {
+    index: Vec<[usize; 4]>,
+    weight: Vec<[f32; 4]>,
+}
+
+impl CubicTaps {
+    fn new(in_size: usize, out_size: usize) -> Self {
+        const A: f32 = -0.75;
+        let near = |x: f32| ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0;
+        let far = |x: f32| ((A * x - 5.0 * A) * x + 8.0 * A) * x - 4.0 * A;
+        let scale = in_size as f32 / out_size as f32;
+        let last = in_size as i64 - 1;
+        let (mut index, mut weight) = (Vec::with_capacity(out_size), Vec::with_capacity(out_size));
+        for o in 0..out_size {
+            let real = scale * (o as f32 + 0.5) - 0.5;
+            let floor = real.floor();
+            let t = real - floor;
+            let i = floor as i64;
+            index.push([0, 1, 2, 3].map(|k| (i - 1 + k).clamp(0, last) as usize));
+            weight.push([far(t + 1.0), near(t), near(1.0 - t), far(2.0 - t)]);
+        }
+        Self { index, weight }
+    }
+
+    fn at(&self, o: usize) -> ([usize; 4], [f32; 4]) {
+        (self.index[o], self.weight[o])
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -276,6 +373,33 @@ mod tests {
         assert_eq!(center_crop(&img, 2, 1).unwrap().data, vec![2, 3]);
         assert_eq!(center_crop(&img, 4, 1).unwrap().data, vec![0, 1, 2, 3]);
         assert!(center_crop(&img, 6, 1).is_err());
+    }
+
+    #[test]
+    fn array_rule_scales_keeps_constants_and_crops() {
+        // One constant 255 image and one of 0: the batch's max is above 10, so both are divided.
+        let (h, w) = (5, 9);
+        let mut v = vec![255.0f32; 3 * h * w];
+        v.extend(vec![0.0f32; 3 * h * w]);
+        let out = preprocess_array(&v, 2, h, w, 4).unwrap();
+        assert_eq!(out.len(), 2 * 3 * 16);
+        for ch in 0..3 {
+            let want = [(1.0 - CLIP_MEAN[ch]) / CLIP_STD[ch], -CLIP_MEAN[ch] / CLIP_STD[ch]];
+            for (img, want) in want.iter().enumerate() {
+                let plane = &out[(img * 3 + ch) * 16..(img * 3 + ch + 1) * 16];
+                assert!(plane.iter().all(|x| (x - want).abs() < 1e-5), "{plane:?} vs {want}");
+            }
+        }
+        // At the model's size the values are only normalised (max <= 10: not divided).
+        let v: Vec<f32> = (0..3 * 16).map(|i| i as f32 / 48.0).collect();
+        let out = preprocess_array(&v, 1, 4, 4, 4).unwrap();
+        for (i, (o, x)) in out.iter().zip(&v).enumerate() {
+            let ch = i / 16;
+            assert_eq!(*o, (x - CLIP_MEAN[ch]) / CLIP_STD[ch]);
+        }
+        assert!(preprocess_array(&v, 1, 4, 4, 0).is_err());
+        assert!(preprocess_array(&v[1..], 1, 4, 4, 4).is_err());
+        assert!(preprocess_array(&[f32::NAN; 48], 1, 4, 4, 4).is_err());
     }
 
     #[test]

@@ -5,5 +5,5 @@
 pub mod objective;
 pub mod reward;
 
-pub use objective::{DEFAULT_LOGIT_SCALE, Objective, ObjectiveOutput, TRANSITION_EPS, Variant};
-pub use reward::{Rewards, zero_shot_rewards};
+pub use objective::{DEFAULT_LOGIT_SCALE, Evaluation, Objective, ObjectiveOutput, TRANSITION_EPS, Variant};
+pub use reward::{Rewards, check_frame_count, zero_shot_rewards, zero_shot_rewards_of};

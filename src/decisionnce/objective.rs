@@ -35,6 +35,7 @@
 //! respect to both embeddings.
 
 use crate::error::{Error, Result};
+use crate::gpu::Gpu;
 use crate::ops::MatmulOptions;
 use crate::ops::infonce::{Combine, MAX_VECTORS, normalize_combine, symmetric_cross_entropy};
 use crate::tensor::Tensor;
@@ -301,6 +302,55 @@ impl Objective {
         let reward = self.reward(visual, text)?;
         let loss = symmetric_cross_entropy(&reward)?;
         Ok(ObjectiveOutput { loss, reward })
+    }
+}
+
+/// The objective of host embeddings, read back: what `decisionnce loss` writes.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Evaluation {
+    pub loss: f32,
+    /// [B, B], logit scale included.
+    pub reward: Vec<f32>,
+    /// d loss / d visual [B, F, D].
+    pub grad_visual: Vec<f32>,
+    /// d loss / d text [B, D].
+    pub grad_text: Vec<f32>,
+    /// (B, F, D).
+    pub dims: (usize, usize, usize),
+}
+
+impl Objective {
+    /// The loss, reward matrix and both gradients of visual [B, F, D] and text [B, D] given as
+    /// host values: the shapes and values are checked first ([`Objective::check_shapes`],
+    /// [`Objective::check_values`]), then the objective runs forward and backward on `gpu` and
+    /// everything is read back. The result is not checked: see [`Evaluation::check`].
+    pub fn evaluate(
+        &self,
+        gpu: &Gpu,
+        (visual, vshape): (&[f32], &[usize]),
+        (text, tshape): (&[f32], &[usize]),
+    ) -> Result<Evaluation> {
+        let (b, f, d) = self.check_shapes(vshape, tshape)?;
+        self.check_values(visual, text, b, f, d)?;
+        let v = Tensor::parameter(gpu, visual, vshape)?;
+        let t = Tensor::parameter(gpu, text, tshape)?;
+        let out = self.forward(&v, &t)?;
+        out.loss.backward()?;
+        let missing = || Error::Autograd("no gradient reached the embeddings".into());
+        Ok(Evaluation {
+            loss: out.loss.item()?,
+            reward: out.reward.to_vec()?,
+            grad_visual: v.grad().ok_or_else(missing)?.to_vec()?,
+            grad_text: t.grad().ok_or_else(missing)?.to_vec()?,
+            dims: (b, f, d),
+        })
+    }
+}
+
+impl Evaluation {
+    /// [`Objective::check_result`] on what `obj` computed: a finite loss, reward and gradients.
+    pub fn check(&self, obj: &Objective) -> Result<()> {
+        obj.check_result(self.loss, &self.reward, &self.grad_visual, &self.grad_text, self.dims)
     }
 }
 

@@ -2,6 +2,7 @@
 //! embedding towards the instruction, r_t = cos(phi(o_{t+1}), psi(l)) - cos(phi(o_t), psi(l)).
 
 use crate::error::{Error, Result};
+use crate::gpu::Gpu;
 use crate::ops::MatmulOptions;
 use crate::tensor::Tensor;
 
@@ -38,6 +39,30 @@ pub fn zero_shot_rewards(frames: &Tensor, text: &Tensor) -> Result<Rewards> {
     let similarity = f.matmul_t(&l, MatmulOptions { trans_a: false, trans_b: true })?.to_vec()?;
     let rewards = similarity.windows(2).map(|w| w[1] - w[0]).collect();
     Ok(Rewards { similarity, rewards })
+}
+
+/// A reward curve needs at least two frames: the error says how many there are.
+pub fn check_frame_count(frames: usize) -> Result<()> {
+    if frames < 2 {
+        return Err(Error::invalid("reward", format!("needs at least two frames, got {frames}")));
+    }
+    Ok(())
+}
+
+/// [`zero_shot_rewards`] of host features: `frames` [T, D] (T * D values, D the length of
+/// `text`) and one text feature [D].
+pub fn zero_shot_rewards_of(gpu: &Gpu, frames: &[f32], text: &[f32]) -> Result<Rewards> {
+    let d = text.len();
+    if d == 0 || !frames.len().is_multiple_of(d) {
+        return Err(Error::shape(
+            "zero_shot_rewards",
+            format!("{} frame feature values are not whole rows of the text feature's {d}", frames.len()),
+        ));
+    }
+    zero_shot_rewards(
+        &Tensor::from_slice(gpu, frames, &[frames.len() / d, d])?,
+        &Tensor::from_slice(gpu, text, &[d])?,
+    )
 }
 
 /// Plain-CPU reference (f64).

@@ -11,6 +11,17 @@ fn io_err(path: &Path, source: std::io::Error) -> Error {
     Error::Io { path: path.display().to_string(), source }
 }
 
+/// An error naming `path` unless it is an existing file ("no such file", or "not a file" for a
+/// folder).
+pub fn require_file(path: &Path) -> Result<()> {
+    if path.is_file() {
+        return Ok(());
+    }
+    let kind = if path.exists() { std::io::ErrorKind::Other } else { std::io::ErrorKind::NotFound };
+    let reason = if path.exists() { "not a file" } else { "no such file" };
+    Err(io_err(path, std::io::Error::new(kind, reason)))
+}
+
 /// The temporary name `path` is written under first: `.NAME.tmp` beside it.
 pub fn temporary_path(path: &Path) -> PathBuf {
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();

@@ -208,6 +208,13 @@ impl StateDict {
             .collect()
     }
 
+    /// When tensors hold NaN or infinities (a diverged run's weights): one line naming the first
+    /// few, for a warning.
+    pub fn non_finite_warning(&self) -> Option<String> {
+        let bad = self.non_finite();
+        (!bad.is_empty()).then(|| non_finite_line(self.source(), &bad))
+    }
+
     fn insert_stripped(&mut self, name: String, tensor: HostTensor) -> Result<()> {
         let key = strip_prefixes(&name).to_string();
         if self.tensors.contains_key(&key) {
@@ -293,6 +300,14 @@ fn read_up_to(r: &mut impl Read, buf: &mut [u8]) -> std::io::Result<usize> {
         }
     }
     Ok(n)
+}
+
+/// The warning for tensors of `source` holding NaN or infinities (`bad`: from
+/// [`StateDict::non_finite`], not empty): how many, and the first few with their counts.
+pub fn non_finite_line(source: &str, bad: &[(&str, usize)]) -> String {
+    let names: Vec<String> = bad.iter().take(5).map(|(n, c)| format!("{n} ({c} values)")).collect();
+    let more = if bad.len() > 5 { format!(" and {} more", bad.len() - 5) } else { String::new() };
+    format!("{source}: {} tensors hold NaN or infinite values: {}{more}", bad.len(), names.join(", "))
 }
 
 #[cfg(test)]

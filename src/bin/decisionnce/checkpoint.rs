@@ -4,6 +4,7 @@ use clap::{Args, Subcommand};
 use decisionnce::Result;
 use decisionnce::clip::{ClipConfig, DType, StateDict};
 use decisionnce::io::refuse_overwrite_input;
+use decisionnce::io::state_dict::non_finite_line;
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -48,14 +49,7 @@ pub fn run(args: CheckpointArgs) -> Result<()> {
 pub fn warn_non_finite(sd: &StateDict) -> usize {
     let bad = sd.non_finite();
     if !bad.is_empty() {
-        let names: Vec<String> = bad.iter().take(5).map(|(n, c)| format!("{n} ({c} values)")).collect();
-        let more = if bad.len() > 5 { format!(" and {} more", bad.len() - 5) } else { String::new() };
-        eprintln!(
-            "warning: {}: {} tensors hold NaN or infinite values: {}{more}",
-            sd.source(),
-            bad.len(),
-            names.join(", ")
-        );
+        eprintln!("warning: {}", non_finite_line(sd.source(), &bad));
     }
     bad.len()
 }

@@ -3,10 +3,10 @@
 
 use crate::output::Progress;
 use clap::Args;
-use decisionnce::clip::{ClipModel, StateDict, Tokenizer, preprocess_file};
-use decisionnce::decisionnce::zero_shot_rewards;
-use decisionnce::io::{TensorFile, refuse_overwrite_input, write_f32};
-use decisionnce::{AdapterChoice, Error, Gpu, Result, Tensor, no_grad};
+use decisionnce::clip::{ClipModel, StateDict, preprocess_files};
+use decisionnce::decisionnce::{check_frame_count, zero_shot_rewards_of};
+use decisionnce::io::{TensorFile, expand_frames, refuse_overwrite_input, require_file, write_f32};
+use decisionnce::{AdapterChoice, Error, Gpu, Result};
 use std::path::{Path, PathBuf};
 
 #[derive(Args)]
@@ -39,17 +39,9 @@ fn invalid(op: &'static str, detail: String) -> Error {
     Error::Invalid { op, detail }
 }
 
-fn exists(path: &Path) -> Result<()> {
-    if path.is_file() {
-        return Ok(());
-    }
-    let reason = if path.exists() { "not a file" } else { "no such file" };
-    Err(Error::Io { path: path.display().to_string(), source: std::io::Error::other(reason) })
-}
-
 /// Loads the model in eval mode, warning about weights that hold NaN or infinities.
 fn load(choice: AdapterChoice, checkpoint: &Path) -> Result<(Gpu, ClipModel)> {
-    exists(checkpoint)?;
+    require_file(checkpoint)?;
     let sd = StateDict::load(checkpoint)?;
     crate::checkpoint::warn_non_finite(&sd);
     let gpu = crate::open_gpu(choice)?;
@@ -57,51 +49,24 @@ fn load(choice: AdapterChoice, checkpoint: &Path) -> Result<(Gpu, ClipModel)> {
     Ok((gpu, model))
 }
 
-/// Features of preprocessed images [N, 3, R, R] given as N planes, `batch` at a time.
-fn encode_images(gpu: &Gpu, model: &ClipModel, pixels: &[f32], n: usize, batch: usize) -> Result<Vec<f32>> {
-    let _ng = no_grad();
-    let r = model.config().vision.image_resolution;
-    let per = 3 * r * r;
-    let mut out = Vec::with_capacity(n * model.config().embed_dim);
-    // One batch needs no progress; more show how far the images are.
+/// Features of preprocessed images [N, 3, R, R], `batch` at a time; more than one batch shows
+/// how far the images are.
+fn encode_images(model: &ClipModel, pixels: &[f32], n: usize, batch: usize) -> Result<Vec<f32>> {
     let mut progress = (n > batch).then(|| Progress::new("embedding images", n));
-    for chunk in pixels.chunks(batch * per) {
-        let t = Tensor::from_slice(gpu, chunk, &[chunk.len() / per, 3, r, r])?;
-        out.extend(model.encode_image(&t)?.to_vec()?);
+    let out = model.embed_pixels(pixels, batch, &mut |done| {
         if let Some(p) = &mut progress {
-            p.set(out.len() / model.config().embed_dim);
+            p.set(done);
         }
-    }
+    })?;
     if let Some(p) = &progress {
         p.finish();
     }
     Ok(out)
 }
 
-fn encode_texts(model: &ClipModel, texts: &[String], truncate: bool, batch: usize) -> Result<Vec<f32>> {
-    let _ng = no_grad();
-    let tok = Tokenizer::new()?.with_context_length(model.config().text.context_length);
-    let ids = tok.encode_batch(texts, truncate)?;
-    let mut out = Vec::with_capacity(texts.len() * model.config().embed_dim);
-    for chunk in ids.chunks(batch * tok.context_length()) {
-        out.extend(model.encode_text(chunk)?.to_vec()?);
-    }
-    Ok(out)
-}
-
-/// Preprocessed pixels of image files, concatenated.
-fn preprocess_all(paths: &[PathBuf], resolution: usize) -> Result<Vec<f32>> {
-    let mut pixels = Vec::with_capacity(paths.len() * 3 * resolution * resolution);
-    for p in paths {
-        exists(p)?;
-        pixels.extend(preprocess_file(p, resolution)?);
-    }
-    Ok(pixels)
-}
-
 /// `pixel_values` of a safetensors file, checked against the model's resolution.
 fn read_pixels(path: &Path, resolution: usize) -> Result<(Vec<f32>, usize)> {
-    exists(path)?;
+    require_file(path)?;
     let file = TensorFile::open(path)?;
     let (data, shape) = file.f32("pixel_values")?;
     let r = resolution;
@@ -125,30 +90,30 @@ pub fn run_embed(choice: AdapterChoice, args: EmbedArgs) -> Result<()> {
         return Err(invalid("embed", "--batch-size must be at least 1".into()));
     }
     for p in args.image.iter().chain(&args.pixels) {
-        exists(p)?;
+        require_file(p)?;
     }
     let inputs: Vec<&Path> = std::iter::once(args.checkpoint.as_path())
         .chain(args.image.iter().chain(&args.pixels).map(PathBuf::as_path))
         .collect();
     refuse_overwrite_input(&args.out, &inputs, "embed")?;
-    let (gpu, model) = load(choice, &args.checkpoint)?;
+    let (_gpu, model) = load(choice, &args.checkpoint)?;
     let cfg = model.config().clone();
     let d = cfg.embed_dim;
     let mut tensors: Vec<(&str, Vec<usize>, Vec<f32>)> = Vec::new();
     if !args.text.is_empty() {
-        let feats = encode_texts(&model, &args.text, args.truncate, args.batch_size)?;
+        let feats = model.embed_texts(&model.tokenizer()?, &args.text, args.truncate, args.batch_size)?;
         tensors.push(("text", vec![args.text.len(), d], feats));
     }
     if !args.image.is_empty() || args.pixels.is_some() {
         let r = cfg.vision.image_resolution;
-        let mut pixels = preprocess_all(&args.image, r)?;
+        let mut pixels = preprocess_files(&args.image, r)?;
         let mut n = args.image.len();
         if let Some(p) = &args.pixels {
             let (data, count) = read_pixels(p, r)?;
             pixels.extend(data);
             n += count;
         }
-        let feats = encode_images(&gpu, &model, &pixels, n, args.batch_size)?;
+        let feats = encode_images(&model, &pixels, n, args.batch_size)?;
         tensors.push(("image", vec![n, d], feats));
     }
     let views: Vec<(&str, &[usize], &[f32])> =
@@ -177,83 +142,21 @@ pub struct RewardArgs {
     truncate: bool,
 }
 
-fn is_image(p: &Path) -> bool {
-    let ext = p.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
-    matches!(ext.as_deref(), Some("png" | "jpg" | "jpeg"))
-}
-
-/// `*` and `?` wildcard match of a whole name.
-fn wildcard(pattern: &[u8], name: &[u8]) -> bool {
-    match (pattern.first(), name.first()) {
-        (None, None) => true,
-        (Some(b'*'), _) => {
-            wildcard(&pattern[1..], name) || (!name.is_empty() && wildcard(pattern, &name[1..]))
-        }
-        (Some(b'?'), Some(_)) => wildcard(&pattern[1..], &name[1..]),
-        (Some(a), Some(b)) if a == b => wildcard(&pattern[1..], &name[1..]),
-        _ => false,
-    }
-}
-
-fn sorted_dir(dir: &Path, keep: impl Fn(&Path) -> bool) -> Result<Vec<PathBuf>> {
-    let io = |source| Error::Io { path: dir.display().to_string(), source };
-    let mut files = Vec::new();
-    for entry in std::fs::read_dir(dir).map_err(io)? {
-        let p = entry.map_err(io)?.path();
-        if p.is_file() && keep(&p) {
-            files.push(p);
-        }
-    }
-    files.sort();
-    Ok(files)
-}
-
-/// The frame files an argument names, in order.
-fn expand_frames(arg: &str) -> Result<Vec<PathBuf>> {
-    let path = Path::new(arg);
-    if path.is_dir() {
-        let files = sorted_dir(path, is_image)?;
-        if files.is_empty() {
-            return Err(invalid("reward", format!("{arg}: no .png or .jpg files in this directory")));
-        }
-        return Ok(files);
-    }
-    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
-    if name.contains(['*', '?']) {
-        let parent = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-        let files = sorted_dir(parent, |p| {
-            p.file_name().and_then(|n| n.to_str()).is_some_and(|n| wildcard(name.as_bytes(), n.as_bytes()))
-        })?;
-        if files.is_empty() {
-            return Err(invalid("reward", format!("{arg}: no file matches")));
-        }
-        return Ok(files);
-    }
-    exists(path)?;
-    Ok(vec![path.to_path_buf()])
-}
-
 pub fn run_reward(choice: AdapterChoice, args: RewardArgs) -> Result<()> {
     let mut frames = Vec::new();
     for a in &args.frames {
         frames.extend(expand_frames(a)?);
     }
-    if frames.len() < 2 {
-        return Err(invalid("reward", format!("needs at least two frames, got {}", frames.len())));
-    }
+    check_frame_count(frames.len())?;
     if args.batch_size == 0 {
         return Err(invalid("reward", "--batch-size must be at least 1".into()));
     }
     let (gpu, model) = load(choice, &args.checkpoint)?;
     let cfg = model.config();
-    let pixels = preprocess_all(&frames, cfg.vision.image_resolution)?;
-    let image = encode_images(&gpu, &model, &pixels, frames.len(), args.batch_size)?;
-    let text = encode_texts(&model, std::slice::from_ref(&args.text), args.truncate, 1)?;
-    let d = cfg.embed_dim;
-    let r = zero_shot_rewards(
-        &Tensor::from_slice(&gpu, &image, &[frames.len(), d])?,
-        &Tensor::from_slice(&gpu, &text, &[d])?,
-    )?;
+    let pixels = preprocess_files(&frames, cfg.vision.image_resolution)?;
+    let image = encode_images(&model, &pixels, frames.len(), args.batch_size)?;
+    let text = model.embed_texts(&model.tokenizer()?, std::slice::from_ref(&args.text), args.truncate, 1)?;
+    let r = zero_shot_rewards_of(&gpu, &image, &text)?;
     outln!("step\tfrom\tto\treward")?;
     for (t, reward) in r.rewards.iter().enumerate() {
         outln!("{t}\t{}\t{}\t{reward:.6}", frames[t].display(), frames[t + 1].display())?;

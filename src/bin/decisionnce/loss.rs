@@ -4,7 +4,7 @@ use clap::Args;
 use decisionnce::decisionnce::objective::cpu;
 use decisionnce::decisionnce::{DEFAULT_LOGIT_SCALE, Objective, Variant};
 use decisionnce::io::{TensorFile, refuse_overwrite_input, write_f32};
-use decisionnce::{AdapterChoice, Error, Result, Tensor};
+use decisionnce::{AdapterChoice, Error, Result};
 use std::path::PathBuf;
 
 #[derive(Args)]
@@ -75,19 +75,11 @@ fn max_diff(got: &[f32], want: &[f64]) -> f64 {
 
 pub fn run(choice: AdapterChoice, args: LossArgs) -> Result<()> {
     let (obj, (visual, vshape), (text, tshape)) = read_inputs(&args)?;
-    let (b, f, d) = (vshape[0], vshape[1], vshape[2]);
     let gpu = crate::open_gpu(choice)?;
-    let v = Tensor::parameter(&gpu, &visual, &vshape)?;
-    let t = Tensor::parameter(&gpu, &text, &tshape)?;
-    let out = obj.forward(&v, &t)?;
-    out.loss.backward()?;
-    let missing = || Error::Autograd("no gradient reached the embeddings".into());
-    let loss = out.loss.to_vec()?;
-    let reward = out.reward.to_vec()?;
-    let grad_visual = v.grad().ok_or_else(missing)?.to_vec()?;
-    let grad_text = t.grad().ok_or_else(missing)?.to_vec()?;
-    obj.check_result(loss[0], &reward, &grad_visual, &grad_text, (b, f, d))
-        .map_err(|e| invalid(format!("{}: {e}; nothing was written", args.input.display())))?;
+    let r = obj.evaluate(&gpu, (&visual, &vshape), (&text, &tshape))?;
+    r.check(&obj).map_err(|e| invalid(format!("{}: {e}; nothing was written", args.input.display())))?;
+    let (b, f, d) = r.dims;
+    let (loss, reward, grad_visual, grad_text) = (vec![r.loss], r.reward, r.grad_visual, r.grad_text);
     let (scale, variant) = (obj.logit_scale.to_string(), obj.variant.to_string());
     write_f32(
         &args.out,

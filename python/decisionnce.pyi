@@ -9,24 +9,37 @@ message.
 """
 
 import os
-from typing import Any, Sequence, Union
+from typing import Any, Sequence, Union, final
 
 import numpy as np
 import numpy.typing as npt
 
+__all__ = [
+    "Model",
+    "RewardCurve",
+    "adapter_info",
+    "available_models",
+    "load",
+    "loss",
+    "preprocess",
+    "tokenize",
+    "__version__",
+]
+
 __version__: str
 
-PathLike = Union[str, "os.PathLike[str]"]
+_PathLike = Union[str, "os.PathLike[str]"]
 #: What ``encode_image`` takes: a path or a PIL image, a list of them, a uint8 array
 #: [H, W, 3] / [N, H, W, 3] or a float array [3, H, W] / [N, 3, H, W] (anything ``numpy.asarray``
 #: turns into one, a CPU ``torch.Tensor`` included).
-ImageInput = Union[PathLike, Any, Sequence[Any], npt.ArrayLike]
+_ImageInput = Union[_PathLike, Any, Sequence[Any], npt.ArrayLike]
 #: What ``encode_text`` takes: a str, a list of str, or integer token ids [N, context] / [context].
-TextInput = Union[str, Sequence[str], npt.ArrayLike]
+_TextInput = Union[str, Sequence[str], npt.ArrayLike]
 #: ``"auto"``, ``"gpu"`` or ``"software"``; ``"cuda"``, ``"cuda:N"`` and ``"cpu"`` (or a
 #: ``torch.device``) name ``"gpu"`` and ``"software"``.
-Device = Union[str, Any, None]
+_Device = Union[str, Any, None]
 
+@final
 class Model:
     """A DecisionNCE (CLIP-format) model on the engine, loaded by ``decisionnce.load``.
 
@@ -51,7 +64,7 @@ class Model:
     @property
     def device(self) -> str:
         """The adapter the model runs on (name, backend, type, driver)."""
-    def encode_image(self, image: ImageInput, batch_size: int = 32) -> npt.NDArray[np.float32]:
+    def encode_image(self, image: _ImageInput, batch_size: int = 32) -> npt.NDArray[np.float32]:
         """Image features, float32 [N, D], unnormalised.
 
         Paths and PIL images are preprocessed as CLIP does (PIL's bicubic resize reproduced:
@@ -61,32 +74,33 @@ class Model:
         normalised with CLIP's mean and std.
         """
     def encode_text(
-        self, text: TextInput, truncate: bool = False, batch_size: int = 32
+        self, text: _TextInput, truncate: bool = False, batch_size: int = 32
     ) -> npt.NDArray[np.float32]:
         """Text features, float32 [N, D], unnormalised; a text longer than the context is a
         ``ValueError`` unless ``truncate``."""
     def get_reward(
-        self, image: ImageInput, text: TextInput, truncate: bool = False
+        self, image: _ImageInput, text: _TextInput, truncate: bool = False
     ) -> npt.NDArray[np.float32]:
         """The official reward: ``cosine_similarity(encode_image(image), encode_text(text),
         dim=-1)``, float32 [N]; N images pair with N texts, or one with all."""
     def reward_curve(
-        self, frames: Union[ImageInput, Sequence[PathLike]], text: str, batch_size: int = 32, truncate: bool = False
+        self, frames: Union[_ImageInput, Sequence[_PathLike]], text: str, batch_size: int = 32, truncate: bool = False
     ) -> RewardCurve:
         """r_t = cos(phi(o_t+1), psi(l)) - cos(phi(o_t), psi(l)) for a frame sequence (a folder of
         .png / .jpg files sorted by name, a pattern with * or ?, files, or anything
         ``encode_image`` takes, in time order; at least two frames), as ``decisionnce reward``."""
     def forward(
-        self, image: ImageInput, text: TextInput
+        self, image: _ImageInput, text: _TextInput
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
         """``(encode_image(image), encode_text(text))``."""
     def __call__(
-        self, image: ImageInput, text: TextInput
+        self, image: _ImageInput, text: _TextInput
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
         """``forward(image, text)``."""
     def eval(self) -> Model:
         """The model itself (it always runs in eval mode)."""
 
+@final
 class RewardCurve:
     """A frame sequence's zero-shot rewards for one instruction (``Model.reward_curve``)."""
 
@@ -101,7 +115,7 @@ class RewardCurve:
         """The sum of the rewards: cos(last frame) - cos(first frame)."""
     def __len__(self) -> int: ...
 
-def load(name_or_path: PathLike, device: Device = None) -> Model:
+def load(name_or_path: _PathLike, device: _Device = None) -> Model:
     """Loads a model: ``"DecisionNCE-P"`` / ``"DecisionNCE-T"`` from ``$DECISIONNCE_CACHE`` or
     ``~/.cache/DecisionNCE`` (file name without extension, as the official package caches it;
     nothing is downloaded, a missing file is a ``FileNotFoundError`` saying where to put it), or a
@@ -110,7 +124,7 @@ def load(name_or_path: PathLike, device: Device = None) -> Model:
 def available_models() -> list[str]:
     """``["DecisionNCE-P", "DecisionNCE-T"]``."""
 
-def adapter_info(device: Device = None) -> dict[str, Any]:
+def adapter_info(device: _Device = None) -> dict[str, Any]:
     """What ``decisionnce info`` says: ``adapters``, ``chosen``, ``name``, ``backend``,
     ``device_type``, ``driver``, ``software``, ``fallback_note``, ``gl_hint``, ``features``
     (name -> {supported, enabled}), ``limits`` (name -> bytes or count) and ``matmul_kernel``."""
@@ -120,13 +134,13 @@ def loss(
     text: npt.ArrayLike,
     variant: str = "t",
     logit_scale: float = 100.0,
-    device: Device = None,
+    device: _Device = None,
 ) -> tuple[float, npt.NDArray[np.float32], npt.NDArray[np.float32]]:
     """The DecisionNCE objective of visual [B, F, D] and text [B, D] embeddings: (loss,
     grad_visual, grad_text), as ``decisionnce loss`` computes them. ``variant``: ``"t"``,
     ``"p"`` or ``"clip"`` (also ``"decisionnce-t"``, ``"decisionnce-p"``)."""
 
-def preprocess(image: ImageInput, resolution: int = 224) -> npt.NDArray[np.float32]:
+def preprocess(image: _ImageInput, resolution: int = 224) -> npt.NDArray[np.float32]:
     """What ``encode_image`` feeds the encoder: float32 [N, 3, resolution, resolution]."""
 
 def tokenize(texts: Union[str, Sequence[str]], truncate: bool = False) -> npt.NDArray[np.int64]:

@@ -230,7 +230,7 @@ fn adapter_info<'py>(py: Python<'py>, device: Option<&Bound<'py, PyAny>>) -> PyR
 /// rows that must be normalised, mismatched shapes and a non-finite result are `ValueError`s
 /// naming the rows.
 #[pyfunction]
-#[pyo3(signature = (visual, text, variant = "t", logit_scale = DEFAULT_LOGIT_SCALE, device = None))]
+#[pyo3(signature = (visual, text, variant = "t", logit_scale = 100.0, device = None))]
 fn loss<'py>(
     py: Python<'py>,
     visual: &Bound<'py, PyAny>,
@@ -271,6 +271,9 @@ fn preprocess<'py>(
     let pixels = detached(py, || images.preprocess(resolution))?;
     Ok(PyArray1::from_vec(py, pixels).reshape([n, 3, resolution, resolution])?.into_any())
 }
+
+// The default above is spelled out for the Python signature; it is the objective's.
+const _: () = assert!(DEFAULT_LOGIT_SCALE == 100.0);
 
 /// CLIP's token ids of texts, as `clip.tokenize` gives them: int64 [N, 77] (start 49406, end
 /// 49407, zero padded). Text over 77 tokens is a `ValueError` unless `truncate`.

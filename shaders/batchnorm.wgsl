@@ -10,6 +10,11 @@
 // stats[c] = (mean, invstd, scale, shift) with y = x * scale + shift; train mode uses the batch
 // statistics (biased variance), eval mode the running ones. coef[c] = (k1, k2, k3, 0) with
 // dx = k1 * dy + k2 * x + k3.
+//
+// The fused epilogue (flags bit 1: ReLU; `normalize_add`: a residual added before it) gives
+// y = relu(bn(x) + residual) in one pass; its backward masks dy by y > 0 (`*_masked`, y bound as
+// `aux`) inside the same passes, and `grad_input_masked_add` also writes the masked gradient, which
+// is the residual's.
 
 const WG: u32 = 256u;   // threads per partial workgroup (the subgroup width in the subgroup variant)
 const EW: u32 = 64u;    // threads per workgroup of the elementwise passes
@@ -22,7 +27,7 @@ struct Params {
     chunks: u32,
     step_q: u32, // WG / hw: whole images a stride of WG elements crosses
     step_r: u32, // WG % hw
-    flags: u32,  // bit 0: training (batch statistics in the input gradient)
+    flags: u32,  // bit 0: training (batch statistics in the input gradient); bit 1: ReLU after
     eps: f32,
     momentum: f32,
     per: u32,    // elements per thread of the elementwise passes, EW apart
@@ -43,6 +48,8 @@ struct Params {
 @group(0) @binding(11) var<storage, read_write> out: array<f32>;
 @group(0) @binding(12) var<storage, read_write> dweight: array<f32>;
 @group(0) @binding(13) var<storage, read_write> dbias: array<f32>;
+@group(0) @binding(14) var<storage, read> aux: array<f32>;           // residual, or the output y
+@group(0) @binding(15) var<storage, read_write> dresidual: array<f32>;
 
 // Sums v over the workgroup (the result is valid in thread 0). This block is the variant for
 // GPUs: a tree in workgroup memory. On CPU adapters with subgroups, src/ops/batchnorm.rs swaps
@@ -165,7 +172,11 @@ fn stats_eval(@builtin(global_invocation_id) gid: vec3<u32>) {
     write_stats(c, running_mean[c], running_var[c]);
 }
 
-// y = x * scale[c] + shift[c]; grid (hw / (EW * per), C, N).
+fn activate(v: f32) -> f32 {
+    return select(v, max(v, 0.0), (p.flags & 2u) != 0u);
+}
+
+// y = act(x * scale[c] + shift[c]); grid (hw / (EW * per), C, N).
 @compute @workgroup_size(64)
 fn normalize(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let s = stats_in[wg.y];
@@ -173,7 +184,20 @@ fn normalize(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_ind
     for (var j = 0u; j < p.per; j = j + 1u) {
         let i = (wg.x * p.per + j) * EW + tid;
         if (i < p.hw) {
-            out[base + i] = fma(x[base + i], s.z, s.w);
+            out[base + i] = activate(fma(x[base + i], s.z, s.w));
+        }
+    }
+}
+
+// y = act(x * scale[c] + shift[c] + residual); grid as `normalize`.
+@compute @workgroup_size(64)
+fn normalize_add(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let s = stats_in[wg.y];
+    let base = (wg.z * p.c + wg.y) * p.hw;
+    for (var j = 0u; j < p.per; j = j + 1u) {
+        let i = (wg.x * p.per + j) * EW + tid;
+        if (i < p.hw) {
+            out[base + i] = activate(fma(x[base + i], s.z, s.w) + aux[base + i]);
         }
     }
 }
@@ -187,6 +211,28 @@ fn grad_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let k = at(w, c);
         let g = dy[k];
+        s = s + vec2<f32>(g, g * (x[k] - mean));
+    }
+    let total = workgroup_sum(tid, s);
+    if (tid == 0u) {
+        part[c * p.chunks + wg.x] = total;
+    }
+}
+
+// dy where the ReLU after the norm passed it (y > 0), else 0.
+fn masked_dy(k: u32) -> f32 {
+    return select(0.0, dy[k], aux[k] > 0.0);
+}
+
+// `grad_partial` of the masked gradient.
+@compute @workgroup_size(WG)
+fn grad_partial_masked(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let c = wg.y;
+    let mean = stats_in[c].x;
+    var s = vec2<f32>(0.0);
+    for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
+        let k = at(w, c);
+        let g = masked_dy(k);
         s = s + vec2<f32>(g, g * (x[k] - mean));
     }
     let total = workgroup_sum(tid, s);
@@ -242,6 +288,34 @@ fn grad_input(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_in
         let i = (wg.x * p.per + j) * EW + tid;
         if (i < p.hw) {
             out[base + i] = fma(k.x, dy[base + i], fma(k.y, x[base + i], k.z));
+        }
+    }
+}
+
+// `grad_input` of the masked gradient.
+@compute @workgroup_size(64)
+fn grad_input_masked(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let k = stats_in[wg.y];
+    let base = (wg.z * p.c + wg.y) * p.hw;
+    for (var j = 0u; j < p.per; j = j + 1u) {
+        let i = (wg.x * p.per + j) * EW + tid;
+        if (i < p.hw) {
+            out[base + i] = fma(k.x, masked_dy(base + i), fma(k.y, x[base + i], k.z));
+        }
+    }
+}
+
+// `grad_input_masked`, and the masked gradient itself as the residual's gradient.
+@compute @workgroup_size(64)
+fn grad_input_masked_add(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let k = stats_in[wg.y];
+    let base = (wg.z * p.c + wg.y) * p.hw;
+    for (var j = 0u; j < p.per; j = j + 1u) {
+        let i = (wg.x * p.per + j) * EW + tid;
+        if (i < p.hw) {
+            let g = masked_dy(base + i);
+            out[base + i] = fma(k.x, g, fma(k.y, x[base + i], k.z));
+            dresidual[base + i] = g;
         }
     }
 }

@@ -184,15 +184,15 @@ pub fn batchnorm(
     let bytes = 4.0 * s.numel() as f64;
     if backward {
         let gy = random_tensor(gpu, &s.dims(), 4)?;
-        let (_, stats) = forward_raw(&x, &w, &b, Some((&rm, &rv)), &opts, kernel)?;
+        let (_, stats) = forward_raw(&x, &w, &b, Some((&rm, &rv)), &opts, kernel, None, false)?;
         let name = format!("batchnorm-backward/{mode}");
         measure(gpu, &name, &s.label(), None, Some(5.0 * bytes), cfg, || {
-            backward_raw(&x, &gy, &w, &stats, &opts, kernel, true, true).map(drop)
+            backward_raw(&x, &gy, &w, &stats, &opts, kernel, Default::default(), None, true, true).map(drop)
         })
     } else {
         let traffic = if training { 3.0 } else { 2.0 };
         measure(gpu, &format!("batchnorm/{mode}"), &s.label(), None, Some(traffic * bytes), cfg, || {
-            forward_raw(&x, &w, &b, Some((&rm, &rv)), &opts, kernel).map(drop)
+            forward_raw(&x, &w, &b, Some((&rm, &rv)), &opts, kernel, None, false).map(drop)
         })
     }
 }

@@ -14,10 +14,9 @@ use crate::tensor::Tensor;
 /// Channel expansion of a Bottleneck's last convolution.
 pub const EXPANSION: usize = 4;
 
-/// conv -> BN, optionally followed by ReLU.
+/// conv -> BN, optionally followed by ReLU (fused into the norm).
 fn conv_bn(conv: &Conv2d, bn: &BatchNorm2d, x: &Tensor, relu: bool) -> Result<Tensor> {
-    let y = bn.forward(&conv.forward(x)?)?;
-    if relu { y.relu() } else { Ok(y) }
+    bn.forward_act(&conv.forward(x)?, None, relu)
 }
 
 /// A residual block: 1x1 -> 3x3 -> AvgPool(stride) -> 1x1 (x4 channels), plus the identity or
@@ -66,7 +65,6 @@ impl Bottleneck {
         if self.stride > 1 {
             out = out.avg_pool2d(self.stride)?;
         }
-        out = conv_bn(&self.conv3, &self.bn3, &out, false)?;
         let identity = match &self.downsample {
             Some((conv, bn)) => {
                 let pooled = if self.stride > 1 { x.avg_pool2d(self.stride)? } else { x.clone() };
@@ -74,7 +72,8 @@ impl Bottleneck {
             }
             None => x.clone(),
         };
-        out.add(&identity)?.relu()
+        // relu(bn3(conv3(out)) + identity) in bn3's passes.
+        self.bn3.forward_act(&self.conv3.forward(&out)?, Some(&identity), true)
     }
 
     fn norms_mut(&mut self) -> Vec<&mut BatchNorm2d> {

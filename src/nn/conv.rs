@@ -127,11 +127,17 @@ impl BatchNorm2d {
 
     /// x [N, C, H, W] -> same shape.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_act(x, None, false)
+    }
+
+    /// relu(bn(x) + residual), each part optional, in the norm's own passes
+    /// ([`Tensor::batch_norm_act`]).
+    pub fn forward_act(&self, x: &Tensor, residual: Option<&Tensor>, relu: bool) -> Result<Tensor> {
         // Eval mode reads the running statistics; train mode updates them unless frozen.
         let update = !self.training || !running_stats_frozen();
         let running = update.then_some((&self.running_mean, &self.running_var));
         let y = x
-            .batch_norm(&self.weight, &self.bias, running, self.options())
+            .batch_norm_act(&self.weight, &self.bias, running, self.options(), residual, relu)
             .map_err(|e| context(&self.name, e))?;
         if self.training && update {
             self.num_batches_tracked.fetch_add(1, Ordering::Relaxed);

@@ -201,8 +201,18 @@ fn stats_raw(
     Ok(stats)
 }
 
-/// Gradients of one batchnorm: dx (when `want_dx`), dweight and dbias (when `want_params`).
-#[allow(clippy::type_complexity, clippy::too_many_arguments)]
+/// The gradients of one batchnorm and its epilogue.
+pub(crate) struct Grads {
+    pub dx: Option<Tensor>,
+    pub dweight: Option<Tensor>,
+    pub dbias: Option<Tensor>,
+    pub dresidual: Option<Tensor>,
+}
+
+/// Gradients of one batchnorm: dx (when `want_dx`), dweight and dbias (when `want_params`), and
+/// with an epilogue the residual's. `y` is the forward's output, which a ReLU epilogue's mask
+/// (y > 0) is read from; the mask is applied inside the passes, never materialised.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn backward_raw(
     x: &Tensor,
     gy: &Tensor,
@@ -210,23 +220,39 @@ pub(crate) fn backward_raw(
     stats: &Tensor,
     opts: &BatchNormOptions,
     kernel: BatchNormKernel,
+    epilogue: Epilogue,
+    y: Option<&Tensor>,
     want_dx: bool,
     want_params: bool,
-) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+) -> Result<Grads> {
     let gpu = x.gpu();
     let d = &Dims::new(x.shape(), gpu, kernel)?;
     let p = d.params(opts);
+    let masked = match (epilogue.relu, y) {
+        (false, _) => None,
+        (true, Some(y)) => Some(y),
+        (true, None) => {
+            return Err(Error::invalid("batch_norm", "the ReLU backward needs the forward's output"));
+        }
+    };
+    // Without a ReLU the residual's gradient is the output's.
+    let pass_through = (epilogue.residual && masked.is_none()).then(|| gy.clone());
+    let want_masked_residual = epilogue.residual && masked.is_some();
     let per_channel = grid_1d(d.c, 64);
     let coef = Tensor::empty(gpu, &[d.c, 4])?;
     let (mut dw, mut db) = (None, None);
     if want_params || opts.training {
         let part = Tensor::empty(gpu, &[d.c, p.chunks as usize, 2])?;
-        d.dispatch(
-            "grad_partial",
-            &p,
-            &[(1, x), (2, gy), (6, stats), (7, &part)],
-            [p.chunks, d.c as u32, 1],
-        )?;
+        let groups = [p.chunks, d.c as u32, 1];
+        match masked {
+            Some(y) => d.dispatch(
+                "grad_partial_masked",
+                &p,
+                &[(1, x), (2, gy), (14, y), (6, stats), (7, &part)],
+                groups,
+            )?,
+            None => d.dispatch("grad_partial", &p, &[(1, x), (2, gy), (6, stats), (7, &part)], groups)?,
+        }
         let (gw, gb) = (Tensor::empty(gpu, &[d.c])?, Tensor::empty(gpu, &[d.c])?);
         let b = [(5, &part), (6, stats), (3, weight), (8, &coef), (12, &gw), (13, &gb)];
         d.dispatch("grad_finish", &p, &b, per_channel)?;
@@ -236,14 +262,30 @@ pub(crate) fn backward_raw(
     } else {
         d.dispatch("grad_coef_eval", &p, &[(6, stats), (8, &coef)], per_channel)?;
     }
-    let dx = if want_dx {
+    let groups = d.elementwise_groups();
+    let mut dresidual = pass_through;
+    let dx = if want_dx || want_masked_residual {
         let dx = Tensor::empty(gpu, x.shape())?;
-        d.dispatch("grad_input", &p, &[(1, x), (2, gy), (6, &coef), (11, &dx)], d.elementwise_groups())?;
-        Some(dx)
+        match masked {
+            Some(y) if want_masked_residual => {
+                let dr = Tensor::empty(gpu, x.shape())?;
+                let b = [(1, x), (2, gy), (14, y), (6, &coef), (11, &dx), (15, &dr)];
+                d.dispatch("grad_input_masked_add", &p, &b, groups)?;
+                dresidual = Some(dr);
+            }
+            Some(y) => d.dispatch(
+                "grad_input_masked",
+                &p,
+                &[(1, x), (2, gy), (14, y), (6, &coef), (11, &dx)],
+                groups,
+            )?,
+            None => d.dispatch("grad_input", &p, &[(1, x), (2, gy), (6, &coef), (11, &dx)], groups)?,
+        }
+        want_dx.then_some(dx)
     } else {
         None
     };
-    Ok((dx, dw, db))
+    Ok(Grads { dx, dweight: dw, dbias: db, dresidual })
 }
 
 /// Checks the arguments of a batchnorm of `x` and returns its sizes.
@@ -295,7 +337,24 @@ fn check(
     Ok(d)
 }
 
-/// The normalised output and the per-channel statistics it used (what backward needs).
+/// What the normalising pass applies after the affine map: y = relu(bn(x) + residual), each
+/// part optional.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Epilogue {
+    pub residual: bool,
+    pub relu: bool,
+}
+
+impl Epilogue {
+    fn params(&self, d: &Dims, opts: &BatchNormOptions) -> Params {
+        let mut p = d.params(opts);
+        p.flags |= (self.relu as u32) << 1;
+        p
+    }
+}
+
+/// The normalised output (with the epilogue applied) and the per-channel statistics it used
+/// (what backward needs).
 pub(crate) fn forward_raw(
     x: &Tensor,
     weight: &Tensor,
@@ -303,11 +362,30 @@ pub(crate) fn forward_raw(
     running: Option<(&Tensor, &Tensor)>,
     opts: &BatchNormOptions,
     kernel: BatchNormKernel,
+    residual: Option<&Tensor>,
+    relu: bool,
 ) -> Result<(Tensor, Tensor)> {
     let d = &check(x, weight, bias, running, opts, kernel)?;
+    if let Some(r) = residual
+        && r.shape() != x.shape()
+    {
+        return Err(Error::shape(
+            "batch_norm",
+            format!("the residual must have the input's shape {:?}, got {:?}", x.shape(), r.shape()),
+        ));
+    }
     let out = Tensor::empty(x.gpu(), x.shape())?;
     let stats = stats_raw(x, d, weight, bias, running, opts)?;
-    d.dispatch("normalize", &d.params(opts), &[(1, x), (6, &stats), (11, &out)], d.elementwise_groups())?;
+    let p = Epilogue { residual: residual.is_some(), relu }.params(d, opts);
+    match residual {
+        Some(r) => d.dispatch(
+            "normalize_add",
+            &p,
+            &[(1, x), (6, &stats), (14, r), (11, &out)],
+            d.elementwise_groups(),
+        )?,
+        None => d.dispatch("normalize", &p, &[(1, x), (6, &stats), (11, &out)], d.elementwise_groups())?,
+    }
     Ok((out, stats))
 }
 
@@ -337,15 +415,77 @@ impl Tensor {
         opts: BatchNormOptions,
         kernel: BatchNormKernel,
     ) -> Result<Tensor> {
-        let (out, stats) = forward_raw(self, weight, bias, running, &opts, kernel)?;
+        self.batch_norm_fused(weight, bias, running, opts, kernel, None, false)
+    }
+
+    /// `relu(batch_norm(x) + residual)` (each part optional) in the normalising pass itself,
+    /// with a backward that applies the ReLU's mask inside its passes: as many dispatches as a
+    /// plain batchnorm, where the composition takes two more each way. A ResNet's
+    /// conv-BN-ReLU and its block's last BN + shortcut + ReLU. With `fusion::enabled()` off,
+    /// the composition of single ops instead (the reference).
+    pub fn batch_norm_act(
+        &self,
+        weight: &Tensor,
+        bias: &Tensor,
+        running: Option<(&Tensor, &Tensor)>,
+        opts: BatchNormOptions,
+        residual: Option<&Tensor>,
+        relu: bool,
+    ) -> Result<Tensor> {
+        let kernel = BatchNormKernel::for_gpu(self.gpu());
+        if super::fusion::enabled() {
+            return self.batch_norm_fused(weight, bias, running, opts, kernel, residual, relu);
+        }
+        let mut y = self.batch_norm_with(weight, bias, running, opts, kernel)?;
+        if let Some(r) = residual {
+            y = y.add(r)?;
+        }
+        if relu { y.relu() } else { Ok(y) }
+    }
+
+    /// The fused kernels of [`Tensor::batch_norm_act`] on a chosen reduction variant, whatever
+    /// `fusion::enabled()` says (for tests and benchmarks).
+    #[allow(clippy::too_many_arguments)]
+    pub fn batch_norm_fused(
+        &self,
+        weight: &Tensor,
+        bias: &Tensor,
+        running: Option<(&Tensor, &Tensor)>,
+        opts: BatchNormOptions,
+        kernel: BatchNormKernel,
+        residual: Option<&Tensor>,
+        relu: bool,
+    ) -> Result<Tensor> {
+        let (out, stats) = forward_raw(self, weight, bias, running, &opts, kernel, residual, relu)?;
+        let epilogue = Epilogue { residual: residual.is_some(), relu };
         let (x, w) = (self.clone(), weight.clone());
+        // The ReLU's mask comes from the output (detached: no cycle through its own node).
+        let y = relu.then(|| out.detach());
+        let mut inputs = vec![self, weight, bias];
+        inputs.extend(residual);
         Ok(out.record(
             "batch_norm",
-            &[self, weight, bias],
+            &inputs,
             Box::new(move |gy, needs| {
-                let (dx, dw, db) =
-                    backward_raw(&x, gy, &w, &stats, &opts, kernel, needs[0], needs[1] || needs[2])?;
-                Ok(vec![dx, dw.filter(|_| needs[1]), db.filter(|_| needs[2])])
+                let want_residual = needs.get(3).copied().unwrap_or(false);
+                let epilogue = Epilogue { residual: want_residual, ..epilogue };
+                let g = backward_raw(
+                    &x,
+                    gy,
+                    &w,
+                    &stats,
+                    &opts,
+                    kernel,
+                    epilogue,
+                    y.as_ref(),
+                    needs[0],
+                    needs[1] || needs[2],
+                )?;
+                let mut grads = vec![g.dx, g.dweight.filter(|_| needs[1]), g.dbias.filter(|_| needs[2])];
+                if needs.len() > 3 {
+                    grads.push(g.dresidual);
+                }
+                Ok(grads)
             }),
         ))
     }

@@ -7,6 +7,7 @@ pub mod concat;
 pub mod conv2d;
 pub mod elementwise;
 pub mod embedding;
+pub mod fusion;
 pub mod infonce;
 pub mod layernorm;
 pub mod matmul;

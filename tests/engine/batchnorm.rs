@@ -152,3 +152,96 @@ fn bad_arguments_are_errors() {
     assert!(single.batch_norm(&w, &b, Some((&rm, &rv)), BatchNormOptions::eval()).is_ok());
     assert!(upload(&[1.0; 3], &[3]).batch_norm(&w, &b, None, train).is_err(), "rank 1");
 }
+
+/// relu(bn(x) + residual) fused into the norm's passes equals the composition of single ops
+/// (batchnorm, add, relu), forward and every gradient, in train and eval mode, with each part of
+/// the epilogue on its own and together.
+#[test]
+fn fused_epilogue_matches_the_unfused_composition() {
+    let g = gpu();
+    let shapes: [&[usize]; 4] = [&[2, 3, 5, 7], &[3, 5, 1, 1], &[1, 4, 33, 17], &[4, 6]];
+    for kernel in kernels() {
+        for (i, shape) in shapes.iter().enumerate() {
+            let (_, c, _) = dims(shape);
+            let numel: usize = shape.iter().product();
+            let xd = random(40 + i as u64, numel, -2.0, 2.0);
+            let rd = random(50 + i as u64, numel, -1.0, 1.0);
+            let gd = random(60 + i as u64, numel, -1.0, 1.0);
+            let (wd, bd, rm, rv) = params(c, 70 + i as u64);
+            for opts in [BatchNormOptions::default(), BatchNormOptions::eval()] {
+                for (residual, relu) in [(false, true), (true, false), (true, true)] {
+                    let what = format!(
+                        "{kernel:?} {shape:?} train {} residual {residual} relu {relu}",
+                        opts.training
+                    );
+                    // Each run gets fresh parameters and running statistics.
+                    let run = |fused: bool| -> Vec<Vec<f32>> {
+                        let leaf = |d: &[f32], s: &[usize]| Tensor::parameter(&g, d, s).unwrap();
+                        let (x, w, b, r) =
+                            (leaf(&xd, shape), leaf(&wd, &[c]), leaf(&bd, &[c]), leaf(&rd, shape));
+                        let (rm_t, rv_t) = (upload(&rm, &[c]), upload(&rv, &[c]));
+                        let running = Some((&rm_t, &rv_t));
+                        let res = residual.then_some(&r);
+                        let y = if fused {
+                            x.batch_norm_fused(&w, &b, running, opts, kernel, res, relu).unwrap()
+                        } else {
+                            let mut y = x.batch_norm_with(&w, &b, running, opts, kernel).unwrap();
+                            if let Some(r) = res {
+                                y = y.add(r).unwrap();
+                            }
+                            if relu { y.relu().unwrap() } else { y }
+                        };
+                        y.mul(&upload(&gd, shape)).unwrap().sum_all().unwrap().backward().unwrap();
+                        let grad = |t: &Tensor| t.grad().map(|g| g.to_vec().unwrap()).unwrap_or_default();
+                        vec![
+                            y.to_vec().unwrap(),
+                            grad(&x),
+                            grad(&w),
+                            grad(&b),
+                            grad(&r),
+                            rm_t.to_vec().unwrap(),
+                            rv_t.to_vec().unwrap(),
+                        ]
+                    };
+                    let (got, want) = (run(true), run(false));
+                    let names = ["y", "dx", "dweight", "dbias", "dresidual", "running mean", "running var"];
+                    for ((name, got), want) in names.iter().zip(&got).zip(&want) {
+                        assert_eq!(got.len(), want.len(), "{what}: {name} sizes");
+                        assert_close(&format!("{what}: {name}"), got, want, 1e-5, 1e-4);
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn fused_epilogue_gradients_match_finite_differences() {
+    let inputs = vec![
+        (random(80, 2 * 3 * 4 * 4, -2.0, 2.0), vec![2, 3, 4, 4]),
+        (random(81, 3, 0.5, 1.5), vec![3]),
+        (random(82, 3, -0.5, 0.5), vec![3]),
+        (random(83, 2 * 3 * 4 * 4, -1.0, 1.0), vec![2, 3, 4, 4]),
+    ];
+    let kernel = BatchNormKernel::for_gpu(&gpu());
+    check_gradients(
+        "batch_norm + residual + relu, train",
+        &inputs,
+        &|t| {
+            t[0].batch_norm_fused(&t[1], &t[2], None, BatchNormOptions::default(), kernel, Some(&t[3]), true)
+        },
+        1e-3,
+        2e-2,
+    );
+}
+
+#[test]
+fn a_residual_of_another_shape_is_an_error() {
+    let x = upload(&[1.0; 12], &[2, 3, 2]);
+    let (w, b) = (upload(&[1.0; 3], &[3]), upload(&[0.0; 3], &[3]));
+    let r = upload(&[1.0; 6], &[1, 3, 2]);
+    let kernel = BatchNormKernel::for_gpu(&gpu());
+    let err =
+        x.batch_norm_fused(&w, &b, None, BatchNormOptions::default(), kernel, Some(&r), true).unwrap_err();
+    assert!(err.to_string().contains("residual"), "{err}");
+}

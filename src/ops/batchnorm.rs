@@ -355,6 +355,7 @@ impl Epilogue {
 
 /// The normalised output (with the epilogue applied) and the per-channel statistics it used
 /// (what backward needs).
+#[allow(clippy::too_many_arguments)] // the op's own arguments, each optional part spelled out
 pub(crate) fn forward_raw(
     x: &Tensor,
     weight: &Tensor,

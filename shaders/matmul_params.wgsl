@@ -9,7 +9,26 @@ struct Params {
     batch_b: u32,
     batch_c: u32,
     alpha: f32,
-    _pad: u32,
+    flags: u32, // bit 0: add bias[col]
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(4) var<storage, read> bias: array<f32>;
+
+// alpha * (A B)[row, col], plus the bias of its column when there is one: a linear layer's
+// y = x W^T + b in the GEMM's own stores.
+fn pre_activation(col: u32, v: f32) -> f32 {
+    var z = p.alpha * v;
+    if ((p.flags & 1u) != 0u) {
+        z = z + bias[col];
+    }
+    return z;
+}
+
+// Every kernel's store of C at flat index `idx`. The QuickGELU variant (src/ops/matmul)
+// replaces this region: it stores the activation and keeps the pre-activation for the backward.
+// @EPILOGUE_BEGIN
+fn write_c(idx: u32, col: u32, v: f32) {
+    c[idx] = pre_activation(col, v);
+}
+// @EPILOGUE_END

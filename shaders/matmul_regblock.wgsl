@@ -137,7 +137,7 @@ fn matmul(
             let col = col0 + WG * 4u * j;
             for (var u = 0u; u < 4u; u = u + 1u) {
                 if (col + u < p.n) {
-                    c[c_off + row * p.n + col + u] = p.alpha * acc[i][j][u];
+                    write_c(c_off + row * p.n + col + u, col + u, acc[i][j][u]);
                 }
             }
         }

@@ -26,7 +26,7 @@ fn store4(c_off: u32, row: u32, col: u32, v: vec4<f32>) {
     let base = c_off + row * p.n;
     for (var u = 0u; u < 4u; u = u + 1u) {
         if (col + u < p.n) {
-            c[base + col + u] = p.alpha * v[u];
+            write_c(base + col + u, col + u, v[u]);
         }
     }
 }

@@ -100,7 +100,7 @@ fn matmul(
         for (var j = 0u; j < 4u; j = j + 1u) {
             let col = tile_col + lid.x + 16u * j;
             if (row < p.m && col < p.n) {
-                c[c_off + row * p.n + col] = p.alpha * acc[i][j];
+                write_c(c_off + row * p.n + col, col, acc[i][j]);
             }
         }
     }

@@ -108,10 +108,13 @@ impl Recorder {
         let family = kernel.family;
         let c = &mut p.counters[family as usize];
         c.dispatches += 1;
-        for b in storage.iter().filter(|b| kernel.bindings.contains(&b.slot)) {
+        let used: Vec<&Binding<'_>> = storage.iter().filter(|b| kernel.bindings.contains(&b.slot)).collect();
+        for (i, b) in used.iter().enumerate() {
             if kernel.writable.contains(&b.slot) {
                 c.bytes_written += b.size;
-            } else {
+            } else if !used[..i].iter().any(|a| a.buffer == b.buffer && !kernel.writable.contains(&a.slot)) {
+                // A buffer bound to several read-only slots (a placeholder for an unused
+                // input) is read once at most.
                 c.bytes_read += b.size;
             }
         }

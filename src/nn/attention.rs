@@ -4,7 +4,7 @@
 
 use super::{Linear, Module, Weights, join};
 use crate::error::{Error, Result};
-use crate::ops::MatmulOptions;
+use crate::ops::Activation;
 use crate::ops::attention::attention;
 use crate::tensor::Tensor;
 
@@ -64,7 +64,7 @@ impl MultiheadAttention {
         let project = |i: usize| -> Result<Tensor> {
             let w = self.in_proj_weight.narrow(0, i * e, e)?;
             let b = self.in_proj_bias.narrow(0, i * e, e)?;
-            let y = x.matmul_t(&w, MatmulOptions { trans_a: false, trans_b: true })?.add(&b)?;
+            let y = x.linear(&w, Some(&b), Activation::None)?;
             self.split_heads(y, n, l)
         };
         let (q, k, v) = (project(0)?, project(1)?, project(2)?);
@@ -100,7 +100,7 @@ impl Mlp {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.c_proj.forward(&self.c_fc.forward(x)?.quick_gelu()?)
+        self.c_proj.forward(&self.c_fc.forward_act(x, Activation::QuickGelu)?)
     }
 }
 

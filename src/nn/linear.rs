@@ -2,7 +2,7 @@
 
 use super::{Module, Weights, join};
 use crate::error::{Error, Result};
-use crate::ops::MatmulOptions;
+use crate::ops::Activation;
 use crate::tensor::Tensor;
 
 pub struct Linear {
@@ -47,17 +47,18 @@ impl Linear {
 
     /// x [.., in] -> [.., out].
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_act(x, Activation::None)
+    }
+
+    /// act(x W^T + b), the activation in the GEMM's stores ([`Tensor::linear`]).
+    pub fn forward_act(&self, x: &Tensor, act: Activation) -> Result<Tensor> {
         if x.rank() == 0 || x.shape()[x.rank() - 1] != self.in_features() {
             return Err(Error::shape(
                 "linear",
                 format!("{} takes [.., {}], got {:?}", self.name, self.in_features(), x.shape()),
             ));
         }
-        let y = x.matmul_t(&self.weight, MatmulOptions { trans_a: false, trans_b: true })?;
-        match &self.bias {
-            Some(b) => y.add(b),
-            None => Ok(y),
-        }
+        x.linear(&self.weight, self.bias.as_ref(), act)
     }
 }
 

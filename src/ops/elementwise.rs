@@ -172,7 +172,7 @@ fn unary_raw(x: &Tensor, op: Unary) -> Result<Tensor> {
 }
 
 /// `g * op'(x)`
-fn unary_backward_raw(x: &Tensor, g: &Tensor, op: Unary) -> Result<Tensor> {
+pub(crate) fn unary_backward_raw(x: &Tensor, g: &Tensor, op: Unary) -> Result<Tensor> {
     let out = Tensor::empty(x.gpu(), x.shape())?;
     launch_unary("unary_backward", x, Some(g), &out, op)?;
     Ok(out)

@@ -10,6 +10,7 @@ pub mod embedding;
 pub mod fusion;
 pub mod infonce;
 pub mod layernorm;
+pub mod linear;
 pub mod matmul;
 pub mod pool;
 pub mod reduce;
@@ -20,6 +21,7 @@ pub mod softmax;
 pub use batchnorm::{BatchNormKernel, BatchNormOptions};
 pub use conv2d::{Conv2dKernel, Conv2dOptions};
 pub use elementwise::Unary;
+pub use linear::Activation;
 pub use matmul::{MatmulKernel, MatmulOptions};
 
 use crate::gpu::ShaderSource;

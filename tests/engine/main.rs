@@ -13,6 +13,7 @@ mod embedding;
 mod gradcache;
 mod infonce;
 mod layernorm;
+mod linear;
 mod matmul;
 mod optim;
 mod pool;

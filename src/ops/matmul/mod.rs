@@ -51,7 +51,8 @@ struct Params {
     batch_b: u32,
     batch_c: u32,
     alpha: f32,
-    _pad: u32,
+    /// Bit 0: add a bias per column.
+    flags: u32,
 }
 
 /// Register-block shape of the `regblock` kernel: TM rows by 4*NV columns per thread, REG_WG
@@ -77,6 +78,25 @@ struct Variant {
     trans_b: bool,
     a_vec: bool,
     b_vec: bool,
+    gelu: bool,
+}
+
+/// QuickGELU stores (`x * sigmoid(1.702 x)`, CLIP's activation, in the form the elementwise
+/// kernels use) that also write the pre-activation to binding 5 for the backward.
+const GELU_EPILOGUE: &str = "@group(0) @binding(5) var<storage, read_write> pre: array<f32>;
+
+fn write_c(idx: u32, col: u32, v: f32) {
+    let z = pre_activation(col, v);
+    pre[idx] = z;
+    let t = 1.702 * z;
+    let e = exp(-abs(t));
+    c[idx] = z * select(e / (1.0 + e), 1.0 / (1.0 + e), t >= 0.0);
+}
+";
+
+/// `t` with the QuickGELU stores when `gelu`, else as the file has it (plain, optional bias).
+fn with_epilogue(t: Template<'_>, gelu: bool) -> Template<'_> {
+    if gelu { t.fill("EPILOGUE", GELU_EPILOGUE) } else { t }
 }
 
 impl Variant {
@@ -85,12 +105,13 @@ impl Variant {
         match self.kernel {
             MatmulKernel::Subgroup => sg_variant(self, lanes).key(),
             _ => format!(
-                "{}[ta={} tb={} av={} bv={}]",
+                "{}[ta={} tb={} av={} bv={} gelu={}]",
                 self.file(),
                 self.trans_a as u8,
                 self.trans_b as u8,
                 self.a_vec as u8,
-                self.b_vec as u8
+                self.b_vec as u8,
+                self.gelu as u8
             ),
         }
     }
@@ -113,7 +134,7 @@ impl Variant {
             t = t.set_u32("TM", tm).set_u32("NV", nv).set_u32("WG", wg);
             t = t.set("A_VEC", self.a_vec).set("B_VEC", self.b_vec);
         }
-        t.build()
+        with_epilogue(t, self.gelu).build()
     }
 }
 
@@ -121,13 +142,14 @@ impl Variant {
 pub fn all_variants() -> Vec<ShaderSource> {
     let mut out = Vec::new();
     for kernel in [MatmulKernel::Subgroup, MatmulKernel::RegBlock, MatmulKernel::Tiled] {
-        for bits in 0..16u8 {
+        for bits in 0..32u8 {
             let v = Variant {
                 kernel,
                 trans_a: bits & 1 != 0,
                 trans_b: bits & 2 != 0,
                 a_vec: bits & 4 != 0,
                 b_vec: bits & 8 != 0,
+                gelu: bits & 16 != 0,
             };
             if kernel == MatmulKernel::Tiled && (v.a_vec || v.b_vec) {
                 continue;
@@ -140,7 +162,16 @@ pub fn all_variants() -> Vec<ShaderSource> {
 
 fn sg_variant(v: Variant, lanes: u32) -> SubgroupVariant {
     let (ra, nb) = subgroup_block();
-    SubgroupVariant { lanes, ra, nb, trans_a: v.trans_a, trans_b: v.trans_b, a_vec: v.a_vec, b_vec: v.b_vec }
+    SubgroupVariant {
+        lanes,
+        ra,
+        nb,
+        trans_a: v.trans_a,
+        trans_b: v.trans_b,
+        a_vec: v.a_vec,
+        b_vec: v.b_vec,
+        gelu: v.gelu,
+    }
 }
 
 /// A matrix problem: C[batch] = op(A[batch]) op(B[batch]), with batch strides (0 = broadcast).
@@ -163,14 +194,40 @@ pub(crate) fn matmul_raw(
     kernel: MatmulKernel,
     alpha: f32,
 ) -> Result<Tensor> {
+    Ok(matmul_epilogue_raw(a, b, pr, kernel, alpha, None, false)?.0)
+}
+
+/// What the stores of one matmul apply after `alpha`: a bias [n] per column, then QuickGELU.
+/// Returns C and, with `gelu`, the pre-activation the backward needs.
+pub(crate) fn matmul_epilogue_raw(
+    a: &Tensor,
+    b: &Tensor,
+    pr: Problem,
+    kernel: MatmulKernel,
+    alpha: f32,
+    bias: Option<&Tensor>,
+    gelu: bool,
+) -> Result<(Tensor, Option<Tensor>)> {
     let gpu = a.gpu();
     let out = Tensor::empty(gpu, &[pr.batch, pr.m, pr.n])?;
+    let pre = if gelu { Some(Tensor::empty(gpu, &[pr.batch, pr.m, pr.n])?) } else { None };
     if pr.m == 0 || pr.n == 0 || pr.batch == 0 {
-        return Ok(out);
+        return Ok((out, pre));
+    }
+    if let Some(b) = bias
+        && b.numel() != pr.n
+    {
+        return Err(Error::shape("matmul", format!("a bias of {} values for {} columns", b.numel(), pr.n)));
     }
     if pr.k == 0 {
+        if bias.is_some() || gelu {
+            return Err(Error::invalid(
+                "matmul",
+                "a bias or activation epilogue needs a non-empty reduction",
+            ));
+        }
         super::elementwise::fill_into(&out, 0.0)?;
-        return Ok(out);
+        return Ok((out, pre));
     }
     let (ta, tb) = (pr.opts.trans_a, pr.opts.trans_b);
     let lanes = match kernel {
@@ -186,6 +243,7 @@ pub(crate) fn matmul_raw(
         trans_b: tb,
         a_vec: vectorised && (if ta { pr.m.is_multiple_of(4) } else { pr.k.is_multiple_of(4) }),
         b_vec: vectorised && (if tb { pr.k.is_multiple_of(4) } else { pr.n.is_multiple_of(4) }),
+        gelu,
     };
     let k = gpu.generated_kernel(&v.key(lanes), "matmul", || v.source(lanes))?;
     let params = Params {
@@ -196,7 +254,7 @@ pub(crate) fn matmul_raw(
         batch_b: pr.batch_b as u32,
         batch_c: (pr.m * pr.n) as u32,
         alpha,
-        _pad: 0,
+        flags: bias.is_some() as u32,
     };
     let groups = match kernel {
         MatmulKernel::RegBlock => {
@@ -213,8 +271,13 @@ pub(crate) fn matmul_raw(
             ]
         }
     };
-    gpu.dispatch(&k, bytemuck::bytes_of(&params), &[a.bind(1), b.bind(2), out.bind(3)], groups)?;
-    Ok(out)
+    // Without a bias its slot holds an operand, which the kernel then never reads.
+    let mut bindings = vec![a.bind(1), b.bind(2), out.bind(3), bias.unwrap_or(b).bind(4)];
+    if let Some(pre) = &pre {
+        bindings.push(pre.bind(5));
+    }
+    gpu.dispatch(&k, bytemuck::bytes_of(&params), &bindings, groups)?;
+    Ok((out, pre))
 }
 
 /// Splits [.., r, c] into (batch dims, r, c).

@@ -25,6 +25,8 @@ pub(crate) struct SubgroupVariant {
     pub a_vec: bool,
     /// op(B)'s contiguous dimension is a multiple of 4 (N, or K when transposed).
     pub b_vec: bool,
+    /// The stores apply QuickGELU and keep the pre-activation (`super::with_epilogue`).
+    pub gelu: bool,
 }
 
 const COMP: [&str; 4] = ["x", "y", "z", "w"];
@@ -44,14 +46,15 @@ impl SubgroupVariant {
     /// The program's name in the pipeline cache.
     pub fn key(&self) -> String {
         format!(
-            "matmul_subgroup[l={} ra={} nb={} ta={} tb={} av={} bv={}]",
+            "matmul_subgroup[l={} ra={} nb={} ta={} tb={} av={} bv={} gelu={}]",
             self.lanes,
             self.ra,
             self.nb,
             self.trans_a as u8,
             self.trans_b as u8,
             self.a_vec as u8,
-            self.b_vec as u8
+            self.b_vec as u8,
+            self.gelu as u8
         )
     }
 
@@ -165,13 +168,13 @@ impl SubgroupVariant {
                 let _ = writeln!(store, "    store4(c_off, row0 + {r}u, col0 + {}u, acc{r}_{j});", 4 * l * j);
             }
         }
-        Template::new(shader("matmul_subgroup"), self.key())
+        let t = Template::new(shader("matmul_subgroup"), self.key())
             .set_u32("LANES", l)
             .set_u32("ROWS", self.rows())
             .set_u32("COLS", self.cols())
             .fill("DECLARE", declare)
             .fill("STEP", step)
-            .fill("STORE", store)
-            .build()
+            .fill("STORE", store);
+        super::with_epilogue(t, self.gelu).build()
     }
 }

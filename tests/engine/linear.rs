@@ -1,0 +1,146 @@
+//! The fused linear layer (bias and QuickGELU in the GEMM's stores) against the f64 CPU
+//! reference and against the composition it replaces, on every matmul family.
+
+use crate::common::*;
+use decisionnce::Tensor;
+use decisionnce::ops::matmul::cpu;
+use decisionnce::ops::{Activation, MatmulKernel};
+
+/// Every family this adapter runs, each with the cases to run on it: all of them on the
+/// default family, two awkward ones (every epilogue store path) on the others, to keep the
+/// shader compilations few.
+fn kernels() -> Vec<(MatmulKernel, Vec<usize>)> {
+    let g = gpu();
+    let default = MatmulKernel::for_gpu(&g);
+    [MatmulKernel::Subgroup, MatmulKernel::RegBlock, MatmulKernel::Tiled]
+        .into_iter()
+        .filter(|k| k.available(&g))
+        .map(|k| (k, if k == default { (0..CASES.len()).collect() } else { vec![2, 5] }))
+        .collect()
+}
+
+fn quick_gelu(z: f64) -> f64 {
+    z / (1.0 + (-1.702 * z).exp())
+}
+
+/// (rows as [..] shape, in, out): one row, odd sizes, sizes off the tiles by one, a batch of sequences.
+const CASES: [(&[usize], usize, usize); 6] =
+    [(&[1], 1, 1), (&[7], 3, 5), (&[33], 13, 17), (&[2, 5], 64, 33), (&[65], 4, 128), (&[3, 11], 31, 9)];
+
+#[test]
+fn forward_matches_the_cpu_reference_and_the_composition() {
+    for (kernel, cases) in kernels() {
+        for i in cases {
+            let (lead, inputs, outputs) = CASES[i];
+            let rows: usize = lead.iter().product();
+            let mut shape = lead.to_vec();
+            shape.push(inputs);
+            let xd = random(200 + i as u64, rows * inputs, -2.0, 2.0);
+            let wd = random(210 + i as u64, outputs * inputs, -1.0, 1.0);
+            let bd = random(220 + i as u64, outputs, -1.0, 1.0);
+            let (x, w, b) = (upload(&xd, &shape), upload(&wd, &[outputs, inputs]), upload(&bd, &[outputs]));
+            let xw = cpu::matmul(&xd, &wd, 1, rows, outputs, inputs, false, true, false);
+            for act in [Activation::None, Activation::QuickGelu] {
+                for with_bias in [false, true] {
+                    let what = format!("{kernel:?} {shape:?} -> {outputs} {act:?} bias {with_bias}");
+                    let bias = with_bias.then_some(&b);
+                    let y = x.linear_fused(&w, bias, act, kernel).unwrap();
+                    let mut want_shape = lead.to_vec();
+                    want_shape.push(outputs);
+                    assert_eq!(y.shape(), want_shape.as_slice(), "{what}");
+                    let want: Vec<f32> = xw
+                        .iter()
+                        .enumerate()
+                        .map(|(k, &v)| {
+                            let z = v as f64 + if with_bias { bd[k % outputs] as f64 } else { 0.0 };
+                            (if act == Activation::QuickGelu { quick_gelu(z) } else { z }) as f32
+                        })
+                        .collect();
+                    assert_close(&what, &y.to_vec().unwrap(), &want, 1e-4, 1e-4);
+                    let mut composed = x
+                        .matmul_with(
+                            &w,
+                            decisionnce::ops::MatmulOptions { trans_a: false, trans_b: true },
+                            kernel,
+                        )
+                        .unwrap();
+                    if let Some(b) = bias {
+                        composed = composed.add(b).unwrap();
+                    }
+                    if act == Activation::QuickGelu {
+                        composed = composed.quick_gelu().unwrap();
+                    }
+                    assert_close(
+                        &format!("{what} vs composition"),
+                        &y.to_vec().unwrap(),
+                        &composed.to_vec().unwrap(),
+                        1e-6,
+                        1e-5,
+                    );
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn gradients_match_the_composition_and_finite_differences() {
+    let g = gpu();
+    for (kernel, cases) in kernels() {
+        for i in cases.into_iter().filter(|&i| i > 0) {
+            let (lead, inputs, outputs) = CASES[i];
+            let rows: usize = lead.iter().product();
+            let mut shape = lead.to_vec();
+            shape.push(inputs);
+            let xd = random(300 + i as u64, rows * inputs, -2.0, 2.0);
+            let wd = random(310 + i as u64, outputs * inputs, -1.0, 1.0);
+            let bd = random(320 + i as u64, outputs, -1.0, 1.0);
+            let gd = random(330 + i as u64, rows * outputs, -1.0, 1.0);
+            let mut out_shape = lead.to_vec();
+            out_shape.push(outputs);
+            let run = |fused: bool| -> Vec<Vec<f32>> {
+                let leaf = |d: &[f32], s: &[usize]| Tensor::parameter(&g, d, s).unwrap();
+                let (x, w, b) = (leaf(&xd, &shape), leaf(&wd, &[outputs, inputs]), leaf(&bd, &[outputs]));
+                let y = if fused {
+                    x.linear_fused(&w, Some(&b), Activation::QuickGelu, kernel).unwrap()
+                } else {
+                    let nt = decisionnce::ops::MatmulOptions { trans_a: false, trans_b: true };
+                    x.matmul_with(&w, nt, kernel).unwrap().add(&b).unwrap().quick_gelu().unwrap()
+                };
+                y.mul(&upload(&gd, &out_shape)).unwrap().sum_all().unwrap().backward().unwrap();
+                [&x, &w, &b].iter().map(|t| t.grad().unwrap().to_vec().unwrap()).collect()
+            };
+            let (got, want) = (run(true), run(false));
+            for (name, (got, want)) in ["dx", "dweight", "dbias"].iter().zip(got.iter().zip(&want)) {
+                assert_close(&format!("{kernel:?} {shape:?} -> {outputs}: {name}"), got, want, 1e-5, 1e-4);
+            }
+        }
+    }
+    let kernel = MatmulKernel::for_gpu(&g);
+    let inputs = vec![
+        (random(340, 3 * 5, -2.0, 2.0), vec![3, 5]),
+        (random(341, 4 * 5, -1.0, 1.0), vec![4, 5]),
+        (random(342, 4, -1.0, 1.0), vec![4]),
+    ];
+    check_gradients(
+        "linear + bias + QuickGELU",
+        &inputs,
+        &|t| t[0].linear_fused(&t[1], Some(&t[2]), Activation::QuickGelu, kernel),
+        1e-2,
+        2e-2,
+    );
+}
+
+#[test]
+fn bad_shapes_are_errors() {
+    let x = upload(&[1.0; 6], &[2, 3]);
+    let w = upload(&[1.0; 12], &[4, 3]);
+    for (what, result) in [
+        ("bias", x.linear(&w, Some(&upload(&[0.0; 3], &[3])), Activation::None)),
+        ("input", upload(&[1.0; 8], &[2, 4]).linear(&w, None, Activation::None)),
+        ("weight", x.linear(&upload(&[1.0; 3], &[3]), None, Activation::None)),
+    ] {
+        let err = result.unwrap_err().to_string();
+        assert!(err.contains(what), "{what}: {err}");
+    }
+}

@@ -205,6 +205,21 @@ fn subgroup_block() -> (u32, u32) {
     (ra, nb)
 }
 
+/// The register block of a `subgroup` pass with few rows (measured on lavapipe, 8 lanes: the
+/// forward of a 4- or 8-channel stem layer 1.2-1.8x faster at (1, 4) than at (4, 1), the
+/// backward passes best at (1, 2)); `None` with DECISIONNCE_CONV_SMALL=off, for comparison.
+fn small_block(pass: Pass) -> Option<(u32, u32)> {
+    static OFF: OnceLock<bool> = OnceLock::new();
+    let off = *OFF.get_or_init(|| {
+        std::env::var("DECISIONNCE_CONV_SMALL").is_ok_and(|v| matches!(v.trim(), "off" | "0" | "false"))
+    });
+    match pass {
+        _ if off => None,
+        Pass::Forward => Some((1, 4)),
+        Pass::BackwardData | Pass::BackwardWeight => Some((1, 2)),
+    }
+}
+
 /// One generated subgroup program: subgroup width and register blocking.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 struct SubgroupConv {
@@ -385,23 +400,34 @@ impl SubgroupConv {
 
 /// Every generated conv2d program (for shader validation tests).
 pub fn all_variants() -> Vec<ShaderSource> {
-    let (ra, nb) = subgroup_block();
-    let mut out = vec![SubgroupConv { lanes: 8, ra, nb }.source()];
-    if (ra, nb) != (1, 2) {
-        out.push(SubgroupConv { lanes: 8, ra: 1, nb: 2 }.source());
-    }
-    out
+    let mut blocks = vec![subgroup_block(), (1, 2)];
+    blocks.extend([Pass::Forward, Pass::BackwardData].into_iter().filter_map(small_block));
+    blocks.sort();
+    blocks.dedup();
+    blocks.into_iter().map(|(ra, nb)| SubgroupConv { lanes: 8, ra, nb }.source()).collect()
 }
 
 /// Tile of one workgroup of `kernel` on `gpu`: (rows, columns), and the generated variant
 /// (`None`: shaders/conv2d.wgsl as it stands).
-fn program(gpu: &Gpu, kernel: Conv2dKernel) -> Result<(u32, u32, Option<SubgroupConv>)> {
+/// `rows` is the GEMM's row count (the channels the pass writes, or for backward-weight its output
+/// channels).
+fn program(
+    gpu: &Gpu,
+    kernel: Conv2dKernel,
+    pass: Pass,
+    rows: usize,
+) -> Result<(u32, u32, Option<SubgroupConv>)> {
     match kernel {
         Conv2dKernel::Subgroup => {
             let lanes = Conv2dKernel::FAMILY.lanes(gpu).ok_or_else(|| {
                 Error::invalid("conv2d", "the subgroup kernel needs an adapter with fixed-width subgroups")
             })?;
-            let (ra, nb) = subgroup_block();
+            let (ra, nb) = match small_block(pass) {
+                // A pass with at most one subgroup's width of rows: a tile of one row register
+                // (the default's four would be mostly padding), wider in columns instead.
+                Some(block) if rows <= lanes as usize => block,
+                _ => subgroup_block(),
+            };
             let v = SubgroupConv { lanes, ra, nb };
             Ok((v.rows(), v.cols(), Some(v)))
         }
@@ -427,7 +453,7 @@ fn launch(
     bias: Option<&Tensor>,
 ) -> Result<()> {
     let gpu = out.gpu();
-    let (rows, cols, variant) = program(gpu, kernel)?;
+    let (rows, cols, variant) = program(gpu, kernel, pass, params.m as usize)?;
     let k = match variant {
         Some(v) => gpu.generated_kernel(&v.key(), pass.entry(), || v.source())?,
         None => gpu.kernel(shader("conv2d"), pass.entry())?,
@@ -548,7 +574,7 @@ pub(crate) fn backward_weight_raw(
     if k_total == 0 {
         return Tensor::zeros(gpu, &shape);
     }
-    let (rows, cols, _) = program(gpu, kernel)?;
+    let (rows, cols, _) = program(gpu, kernel, Pass::BackwardWeight, m)?;
     let tiles = m.div_ceil(rows as usize) * n.div_ceil(cols as usize);
     // Enough workgroups to fill the device, each still reducing a long run of positions.
     let target: usize = if gpu.is_software() { 32 } else { 512 };

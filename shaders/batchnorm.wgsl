@@ -4,8 +4,9 @@
 // many workgroups: `*_partial` has one workgroup per (chunk of N*HW, channel) and writes one
 // partial pair per workgroup; `*_finish` has one thread per channel and combines the chunks.
 // Forward sums are shifted by the channel's first element (a cheap guard against cancellation
-// in E[x^2] - E[x]^2). The elementwise passes (`normalize`, `grad_input`) have the channel on
-// the grid's y axis and the image on z, so the per-channel coefficients are uniform loads.
+// in E[x^2] - E[x]^2). The elementwise passes (`normalize`, `grad_input`) walk the same chunks
+// of the same channel, so the per-channel coefficients are uniform loads and a workgroup never
+// idles on a small feature map.
 //
 // stats[c] = (mean, invstd, scale, shift) with y = x * scale + shift; train mode uses the batch
 // statistics (biased variance), eval mode the running ones. coef[c] = (k1, k2, k3, 0) with
@@ -17,7 +18,6 @@
 // is the residual's.
 
 const WG: u32 = 256u;   // threads per partial workgroup (the subgroup width in the subgroup variant)
-const EW: u32 = 64u;    // threads per workgroup of the elementwise passes
 
 struct Params {
     c: u32,
@@ -30,8 +30,8 @@ struct Params {
     flags: u32,  // bit 0: training (batch statistics in the input gradient); bit 1: ReLU after
     eps: f32,
     momentum: f32,
-    per: u32,    // elements per thread of the elementwise passes, EW apart
-    _pad: u32,
+    _pad0: u32,
+    _pad1: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -176,29 +176,23 @@ fn activate(v: f32) -> f32 {
     return select(v, max(v, 0.0), (p.flags & 2u) != 0u);
 }
 
-// y = act(x * scale[c] + shift[c]); grid (hw / (EW * per), C, N).
-@compute @workgroup_size(64)
+// y = act(x * scale[c] + shift[c]); grid as the partial passes', (chunk, channel).
+@compute @workgroup_size(WG)
 fn normalize(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let s = stats_in[wg.y];
-    let base = (wg.z * p.c + wg.y) * p.hw;
-    for (var j = 0u; j < p.per; j = j + 1u) {
-        let i = (wg.x * p.per + j) * EW + tid;
-        if (i < p.hw) {
-            out[base + i] = activate(fma(x[base + i], s.z, s.w));
-        }
+    for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
+        let k = at(w, wg.y);
+        out[k] = activate(fma(x[k], s.z, s.w));
     }
 }
 
 // y = act(x * scale[c] + shift[c] + residual); grid as `normalize`.
-@compute @workgroup_size(64)
+@compute @workgroup_size(WG)
 fn normalize_add(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let s = stats_in[wg.y];
-    let base = (wg.z * p.c + wg.y) * p.hw;
-    for (var j = 0u; j < p.per; j = j + 1u) {
-        let i = (wg.x * p.per + j) * EW + tid;
-        if (i < p.hw) {
-            out[base + i] = activate(fma(x[base + i], s.z, s.w) + aux[base + i]);
-        }
+    for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
+        let k = at(w, wg.y);
+        out[k] = activate(fma(x[k], s.z, s.w) + aux[k]);
     }
 }
 
@@ -280,42 +274,33 @@ fn grad_coef_eval(@builtin(global_invocation_id) gid: vec3<u32>) {
 }
 
 // dx = k1 dy + k2 x + k3; grid as `normalize`.
-@compute @workgroup_size(64)
+@compute @workgroup_size(WG)
 fn grad_input(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
-    let k = stats_in[wg.y];
-    let base = (wg.z * p.c + wg.y) * p.hw;
-    for (var j = 0u; j < p.per; j = j + 1u) {
-        let i = (wg.x * p.per + j) * EW + tid;
-        if (i < p.hw) {
-            out[base + i] = fma(k.x, dy[base + i], fma(k.y, x[base + i], k.z));
-        }
+    let c = stats_in[wg.y];
+    for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
+        let k = at(w, wg.y);
+        out[k] = fma(c.x, dy[k], fma(c.y, x[k], c.z));
     }
 }
 
 // `grad_input` of the masked gradient.
-@compute @workgroup_size(64)
+@compute @workgroup_size(WG)
 fn grad_input_masked(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
-    let k = stats_in[wg.y];
-    let base = (wg.z * p.c + wg.y) * p.hw;
-    for (var j = 0u; j < p.per; j = j + 1u) {
-        let i = (wg.x * p.per + j) * EW + tid;
-        if (i < p.hw) {
-            out[base + i] = fma(k.x, masked_dy(base + i), fma(k.y, x[base + i], k.z));
-        }
+    let c = stats_in[wg.y];
+    for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
+        let k = at(w, wg.y);
+        out[k] = fma(c.x, masked_dy(k), fma(c.y, x[k], c.z));
     }
 }
 
 // `grad_input_masked`, and the masked gradient itself as the residual's gradient.
-@compute @workgroup_size(64)
+@compute @workgroup_size(WG)
 fn grad_input_masked_add(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
-    let k = stats_in[wg.y];
-    let base = (wg.z * p.c + wg.y) * p.hw;
-    for (var j = 0u; j < p.per; j = j + 1u) {
-        let i = (wg.x * p.per + j) * EW + tid;
-        if (i < p.hw) {
-            let g = masked_dy(base + i);
-            out[base + i] = fma(k.x, g, fma(k.y, x[base + i], k.z));
-            dresidual[base + i] = g;
-        }
+    let c = stats_in[wg.y];
+    for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
+        let k = at(w, wg.y);
+        let g = masked_dy(k);
+        out[k] = fma(c.x, g, fma(c.y, x[k], c.z));
+        dresidual[k] = g;
     }
 }

@@ -44,11 +44,12 @@ kernel_family! {
     op: "batch_norm", gpu: Workgroup, cpu: Workgroup, subgroup: Subgroup on [4, 8, 16, 32, 64],
 }
 
-/// Each partial-pass thread reduces at least this many elements.
-const MIN_PER_THREAD: usize = 16;
-/// Elementwise passes: EW threads per workgroup, up to MAX_PER elements per thread.
-const EW: usize = 64;
-const MAX_PER: usize = 4;
+/// Each thread of a pass handles at least this many elements of its channel: 16 on GPUs; on
+/// CPU adapters, where every workgroup costs a software launch, 128 (measured on lavapipe: a
+/// train-mode forward and backward of [128, 64, 4, 4] 3x faster than at 16).
+fn min_per_thread(gpu: &Gpu) -> usize {
+    if gpu.is_software() { 128 } else { 16 }
+}
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -63,8 +64,7 @@ struct Params {
     flags: u32,
     eps: f32,
     momentum: f32,
-    per: u32,
-    _pad: u32,
+    _pad: [u32; 2],
 }
 
 /// The sizes of one batchnorm (batch, channels, elements per channel per image) and the
@@ -77,6 +77,7 @@ struct Dims {
     hw: usize,
     wg: usize,
     subgroup: Option<u32>,
+    min_per_thread: usize,
 }
 
 impl Dims {
@@ -88,7 +89,14 @@ impl Dims {
             }
             (BatchNormKernel::Workgroup, _) => (256, None),
         };
-        Ok(Self { n: shape[0], c: shape[1], hw: numel(&shape[2..]), wg, subgroup })
+        Ok(Self {
+            n: shape[0],
+            c: shape[1],
+            hw: numel(&shape[2..]),
+            wg,
+            subgroup,
+            min_per_thread: min_per_thread(gpu),
+        })
     }
     fn count(&self) -> usize {
         self.n * self.hw
@@ -96,12 +104,9 @@ impl Dims {
     /// Chunks of N*HW per channel: enough workgroups in all, each with real work per thread.
     fn chunks(&self) -> (usize, usize) {
         let count = self.count().max(1);
-        let chunks = count.div_ceil(self.wg * MIN_PER_THREAD).clamp(1, 4096);
+        let chunks = count.div_ceil(self.wg * self.min_per_thread).clamp(1, 4096);
         let chunk = count.div_ceil(chunks);
         (chunk, count.div_ceil(chunk))
-    }
-    fn per(&self) -> usize {
-        self.hw.div_ceil(EW).clamp(1, MAX_PER)
     }
     fn params(&self, opts: &BatchNormOptions) -> Params {
         let (chunk, chunks) = self.chunks();
@@ -117,12 +122,12 @@ impl Dims {
             flags: opts.training as u32,
             eps: opts.eps,
             momentum: opts.momentum,
-            per: self.per() as u32,
-            _pad: 0,
+            _pad: [0; 2],
         }
     }
-    fn elementwise_groups(&self) -> [u32; 3] {
-        [self.hw.div_ceil(EW * self.per()) as u32, self.c as u32, self.n as u32]
+    /// The grid of every pass over the elements: (chunk, channel).
+    fn groups(&self) -> [u32; 3] {
+        [self.chunks().1 as u32, self.c as u32, 1]
     }
     fn dispatch(
         &self,
@@ -183,7 +188,7 @@ fn stats_raw(
         return Ok(stats);
     }
     let part = Tensor::empty(gpu, &[d.c, p.chunks as usize, 2])?;
-    d.dispatch("stats_partial", &p, &[(1, x), (7, &part)], [p.chunks, d.c as u32, 1])?;
+    d.dispatch("stats_partial", &p, &[(1, x), (7, &part)], d.groups())?;
     match running {
         Some((rm, rv)) => {
             let b = [(1, x), (5, &part), (3, weight), (4, bias), (9, rm), (10, rv), (8, &stats)];
@@ -243,7 +248,7 @@ pub(crate) fn backward_raw(
     let (mut dw, mut db) = (None, None);
     if want_params || opts.training {
         let part = Tensor::empty(gpu, &[d.c, p.chunks as usize, 2])?;
-        let groups = [p.chunks, d.c as u32, 1];
+        let groups = d.groups();
         match masked {
             Some(y) => d.dispatch(
                 "grad_partial_masked",
@@ -262,7 +267,7 @@ pub(crate) fn backward_raw(
     } else {
         d.dispatch("grad_coef_eval", &p, &[(6, stats), (8, &coef)], per_channel)?;
     }
-    let groups = d.elementwise_groups();
+    let groups = d.groups();
     let mut dresidual = pass_through;
     let dx = if want_dx || want_masked_residual {
         let dx = Tensor::empty(gpu, x.shape())?;
@@ -379,13 +384,10 @@ pub(crate) fn forward_raw(
     let stats = stats_raw(x, d, weight, bias, running, opts)?;
     let p = Epilogue { residual: residual.is_some(), relu }.params(d, opts);
     match residual {
-        Some(r) => d.dispatch(
-            "normalize_add",
-            &p,
-            &[(1, x), (6, &stats), (14, r), (11, &out)],
-            d.elementwise_groups(),
-        )?,
-        None => d.dispatch("normalize", &p, &[(1, x), (6, &stats), (11, &out)], d.elementwise_groups())?,
+        Some(r) => {
+            d.dispatch("normalize_add", &p, &[(1, x), (6, &stats), (14, r), (11, &out)], d.groups())?
+        }
+        None => d.dispatch("normalize", &p, &[(1, x), (6, &stats), (11, &out)], d.groups())?,
     }
     Ok((out, stats))
 }

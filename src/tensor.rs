@@ -179,8 +179,7 @@ impl Tensor {
 
     /// Downloads the values (submits pending work and waits for it).
     pub fn to_vec(&self) -> Result<Vec<f32>> {
-        let bytes = self.gpu.read(self.buffer(), 4 * self.numel() as u64)?;
-        Ok(bytemuck::pod_collect_to_vec(&bytes))
+        self.read_later()?.wait()
     }
 
     /// The single value of a one-element tensor.
@@ -191,7 +190,15 @@ impl Tensor {
                 format!("needs one element, tensor has shape {:?}", self.shape),
             ));
         }
-        Ok(self.to_vec()?[0])
+        self.read_later()?.item()
+    }
+
+    /// Submits the work recorded so far with a copy of the values to the host, and returns
+    /// without waiting: ops recorded after this are not submitted, so the host can record the
+    /// next training step while the device runs this one, and read this one's loss after.
+    pub fn read_later(&self) -> Result<PendingValues> {
+        let read = self.gpu.read_later(self.buffer(), 4 * self.numel() as u64)?;
+        Ok(PendingValues { read, shape: self.shape.to_vec() })
     }
 
     /// Same data, new shape (no copy).
@@ -228,5 +235,29 @@ impl Tensor {
     /// Whether two tensors share storage.
     pub fn same_storage(&self, other: &Tensor) -> bool {
         Arc::ptr_eq(&self.storage, &other.storage)
+    }
+}
+
+/// A tensor's values on their way to the host ([`Tensor::read_later`]).
+pub struct PendingValues {
+    read: crate::gpu::PendingRead,
+    shape: Vec<usize>,
+}
+
+impl PendingValues {
+    /// Waits for the submission that holds the copy (not for later ones) and returns the values.
+    pub fn wait(self) -> Result<Vec<f32>> {
+        Ok(bytemuck::pod_collect_to_vec(&self.read.wait()?))
+    }
+
+    /// The single value of a one-element tensor.
+    pub fn item(self) -> Result<f32> {
+        if self.shape.iter().product::<usize>() != 1 {
+            return Err(Error::shape(
+                "item",
+                format!("needs one element, tensor has shape {:?}", self.shape),
+            ));
+        }
+        Ok(self.wait()?[0])
     }
 }

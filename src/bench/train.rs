@@ -2,10 +2,11 @@
 //! the gradient-cached DecisionNCE step and the Adam update of `decisionnce train`, on random
 //! weights and random pixels, so the data loader (benchmarked on its own) is not in the way.
 //!
-//! Each step is split into the host time spent recording its dispatches (the step's code runs
-//! until the loss is requested) and the time spent waiting for the device to finish them (the
-//! readback of the loss, the step's only sync). On a GPU a step whose recording share is large
-//! is bound by the host; on the software adapter the "device" is the same CPU cores.
+//! Steps are pipelined as `train` runs them: the host records step i while the device runs step
+//! i-1. Each step is split into the host time spent recording its dispatches and the time then
+//! spent waiting for the step before (the readback of its loss, the only sync). On a GPU a step
+//! whose recording share is near one is bound by the host; on the software adapter the "device"
+//! is the same CPU cores, so recording and running compete for them.
 
 use super::median;
 use super::profile::{StepProfile, profile_steps};
@@ -165,21 +166,37 @@ impl Setup {
     }
 }
 
-/// Runs `cfg.warmup` untimed and `cfg.steps` timed training steps.
+/// Runs `cfg.warmup` untimed and `cfg.steps` timed training steps, pipelined as `train` runs
+/// them: step i is recorded while the device runs step i-1, whose loss is read after that. A
+/// step's time is the interval between two steps' completions; its recording and waiting are
+/// the host's time recording it and then waiting for the step before.
 pub fn train_steps(gpu: &Gpu, cfg: &TrainBenchConfig) -> Result<TrainBench> {
     let mut setup = Setup::new(gpu, cfg)?;
     let (mut step, mut record, mut wait, mut dispatches, mut submits) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    for i in 0..cfg.warmup + cfg.steps {
+    let mut in_flight: Option<crate::tensor::PendingValues> = None;
+    let mut last_done: Option<Instant> = None;
+    for i in 0..=cfg.warmup + cfg.steps {
         let before = gpu.dispatch_stats();
         let t0 = Instant::now();
-        let loss = setup.step(cfg, i)?;
+        // One more iteration than steps, which only waits for the last one.
+        let loss = if i < cfg.warmup + cfg.steps { Some(setup.step(cfg, i)?) } else { None };
         let t1 = Instant::now();
-        loss.item()?;
+        if let Some(previous) = in_flight.take() {
+            previous.item()?;
+        }
         let t2 = Instant::now();
+        // Step i-1 is done at t2.
+        if i > cfg.warmup
+            && let Some(done) = last_done
+        {
+            step.push((t2 - done).as_secs_f64() * 1e3);
+        }
+        last_done = Some(t2);
+        let Some(loss) = loss else { break };
+        in_flight = Some(loss.read_later()?);
         let after = gpu.dispatch_stats();
         if i >= cfg.warmup {
-            step.push((t2 - t0).as_secs_f64() * 1e3);
             record.push((t1 - t0).as_secs_f64() * 1e3);
             wait.push((t2 - t1).as_secs_f64() * 1e3);
             dispatches.push((after.dispatches - before.dispatches) as f64);

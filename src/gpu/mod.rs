@@ -285,8 +285,22 @@ impl Gpu {
 
     /// Copies `bytes` bytes of `src` to the host: submits the batch and waits (the one sync point).
     pub(crate) fn read(&self, src: &wgpu::Buffer, bytes: u64) -> Result<Vec<u8>> {
+        self.read_later(src, bytes)?.wait()
+    }
+
+    /// Starts copying `bytes` bytes of `src` to the host: the copy joins the pending batch,
+    /// which is submitted now, and the returned read waits for that submission only. Work
+    /// recorded meanwhile is not submitted, so the host can record the next step while the
+    /// device runs this one.
+    pub(crate) fn read_later(&self, src: &wgpu::Buffer, bytes: u64) -> Result<PendingRead> {
         if bytes == 0 {
-            return Ok(Vec::new());
+            return Ok(PendingRead {
+                gpu: self.clone(),
+                readback: None,
+                submission: None,
+                bytes: 0,
+                mapped: None,
+            });
         }
         let size = bytes.next_multiple_of(wgpu::COPY_BUFFER_ALIGNMENT);
         let readback = self.shared.device.create_buffer(&wgpu::BufferDescriptor {
@@ -295,33 +309,16 @@ impl Gpu {
             usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
-        {
+        let submission = {
             let mut rec = lock(&self.shared.recorder);
             rec.encoder_outside_pass(&self.shared.device).copy_buffer_to_buffer(src, 0, &readback, 0, size);
-            rec.flush(&self.shared.queue);
-        }
-        self.map_and_read(&readback, bytes)
-    }
-
-    fn map_and_read(&self, readback: &wgpu::Buffer, bytes: u64) -> Result<Vec<u8>> {
+            rec.flush(&self.shared.queue)
+        };
         let (tx, rx) = std::sync::mpsc::channel();
         readback.map_async(wgpu::MapMode::Read, .., move |r| {
             let _ = tx.send(r);
         });
-        self.shared
-            .device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| Error::Gpu(format!("waiting for the device: {e}")))?;
-        self.take_error()?;
-        rx.recv()
-            .map_err(|_| Error::Gpu("buffer map callback never ran".into()))?
-            .map_err(|e| Error::Gpu(format!("mapping a readback buffer: {e}")))?;
-        let view =
-            readback.get_mapped_range(..).map_err(|e| Error::Gpu(format!("reading a mapped buffer: {e}")))?;
-        let out = view[..bytes as usize].to_vec();
-        drop(view);
-        readback.unmap();
-        Ok(out)
+        Ok(PendingRead { gpu: self.clone(), readback: Some(readback), submission, bytes, mapped: Some(rx) })
     }
 
     /// Runs `region` `reps` times, each inside its own timestamped compute pass, and returns the
@@ -426,6 +423,39 @@ impl Gpu {
             .map(|t| t[1].saturating_sub(t[0]) as f64 * period_ns * 1e-6)
             .collect();
         Ok(profiler.finish(&ms))
+    }
+}
+
+/// A copy to the host that was submitted and is waited for later ([`Gpu::read_later`]).
+pub(crate) struct PendingRead {
+    gpu: Gpu,
+    readback: Option<wgpu::Buffer>,
+    submission: Option<wgpu::SubmissionIndex>,
+    bytes: u64,
+    mapped: Option<std::sync::mpsc::Receiver<std::result::Result<(), wgpu::BufferAsyncError>>>,
+}
+
+impl PendingRead {
+    /// Waits for the copy's submission (not for work submitted after it) and returns the bytes.
+    pub(crate) fn wait(self) -> Result<Vec<u8>> {
+        let (Some(readback), Some(rx)) = (&self.readback, &self.mapped) else {
+            return Ok(Vec::new());
+        };
+        self.gpu
+            .shared
+            .device
+            .poll(wgpu::PollType::Wait { submission_index: self.submission.clone(), timeout: None })
+            .map_err(|e| Error::Gpu(format!("waiting for the device: {e}")))?;
+        self.gpu.take_error()?;
+        rx.recv()
+            .map_err(|_| Error::Gpu("buffer map callback never ran".into()))?
+            .map_err(|e| Error::Gpu(format!("mapping a readback buffer: {e}")))?;
+        let view =
+            readback.get_mapped_range(..).map_err(|e| Error::Gpu(format!("reading a mapped buffer: {e}")))?;
+        let out = view[..self.bytes as usize].to_vec();
+        drop(view);
+        readback.unmap();
+        Ok(out)
     }
 }
 

@@ -271,11 +271,10 @@ impl Recorder {
     }
 
     /// Submits everything recorded so far.
-    pub(crate) fn flush(&mut self, queue: &wgpu::Queue) {
+    /// Submits the pending batch; its submission index, `None` when nothing was pending.
+    pub(crate) fn flush(&mut self, queue: &wgpu::Queue) -> Option<wgpu::SubmissionIndex> {
         self.end_pass();
-        let Some(encoder) = self.encoder.take() else {
-            return;
-        };
+        let encoder = self.encoder.take()?;
         for (chunk, buffer) in self.uniforms.iter_mut().zip(&self.uniform_buffers) {
             if !chunk.is_empty() {
                 queue.write_buffer(buffer, 0, chunk);
@@ -283,9 +282,10 @@ impl Recorder {
             }
         }
         self.current = 0;
-        queue.submit([encoder.finish()]);
+        let index = queue.submit([encoder.finish()]);
         self.stats.submits += 1;
         self.pending = 0;
+        Some(index)
     }
 
     pub(crate) fn pending(&self) -> u64 {

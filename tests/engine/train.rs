@@ -212,3 +212,52 @@ fn correlation_with_time_is_pearsons() {
     // t = 0..3 against y = (0, 1, 0, 1): cov 0.5 / sqrt(5 * 1) over n.
     assert!((correlation_with_time(&[0.0, 1.0, 0.0, 1.0]) - 0.4472135955).abs() < 1e-6);
 }
+
+/// Steady-state training steps allocate nothing: after the first steps every buffer comes from
+/// the pool, with the step pipelined as `train` and `bench train` run it (the next step recorded
+/// before the last one's loss is read), on the direct path (one micro-batch) and through the
+/// gradient cache (two).
+#[test]
+fn steady_state_steps_create_no_buffers() {
+    use decisionnce::clip::tokenizer::Tokenizer;
+    use decisionnce::data::augment::CropBox;
+    use decisionnce::data::loader::Batch;
+    use decisionnce::decisionnce::Objective;
+    use decisionnce::train::Adam;
+    use decisionnce::train::run::{train_step, trainable_parameters};
+    // A device of its own: the other tests' buffers must not come and go in its pool.
+    let g = decisionnce::Gpu::from_env().unwrap();
+    let mut model = ClipModel::from_weights(&mut RandomWeights::new(&g, 3), &config()).unwrap();
+    model.set_train(true);
+    let tokenizer = Tokenizer::new().unwrap();
+    let objective = Objective::new(Variant::T).with_frames(2);
+    let mut opt = Adam::new(trainable_parameters(&model), AdamConfig::default()).unwrap();
+    let (b, f, r) = (4, 2, 32);
+    let batch = Batch {
+        epoch: 0,
+        index: 0,
+        pixels: random(5, b * f * 3 * r * r, -1.5, 1.5),
+        shape: [b, f, 3, r, r],
+        instructions: (0..b).collect(),
+        texts: ["open the drawer", "close the drawer", "push the cube left", "lift the cube"]
+            .map(String::from)
+            .to_vec(),
+        clips: (0..b).collect(),
+        frames: vec![vec![0, 1]; b],
+        crops: vec![CropBox::full(r as u32, r as u32); b],
+    };
+    for micro in [4, 2] {
+        let mut in_flight = None;
+        let mut created = Vec::new();
+        for _ in 0..6 {
+            let loss = train_step(&model, &tokenizer, &objective, &mut opt, &batch, micro, 1e-4).unwrap();
+            if let Some(previous) = in_flight.replace(loss.read_later().unwrap()) {
+                let value: f32 = previous.item().unwrap();
+                assert!(value.is_finite());
+            }
+            created.push(g.pool_stats().created);
+        }
+        in_flight.unwrap().item().unwrap();
+        assert_eq!(created[3], created[5], "micro-batch {micro}: buffers created by steps 4-6: {created:?}");
+    }
+}

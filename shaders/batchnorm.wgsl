@@ -50,6 +50,9 @@ struct Params {
 @group(0) @binding(13) var<storage, read_write> dbias: array<f32>;
 @group(0) @binding(14) var<storage, read> aux: array<f32>;           // residual, or the output y
 @group(0) @binding(15) var<storage, read_write> dresidual: array<f32>;
+@group(0) @binding(16) var<storage, read> conv_weight: array<f32>;
+@group(0) @binding(17) var<storage, read_write> folded_weight: array<f32>;
+@group(0) @binding(18) var<storage, read_write> folded_bias: array<f32>;
 
 // Sums v over the workgroup (the result is valid in thread 0). This block is the variant for
 // GPUs: a tree in workgroup memory. On CPU adapters with subgroups, src/ops/batchnorm.rs swaps
@@ -302,5 +305,22 @@ fn grad_input_masked_add(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_in
         let g = masked_dy(k);
         out[k] = fma(c.x, g, fma(c.y, x[k], c.z));
         dresidual[k] = g;
+    }
+}
+
+// An eval-mode norm folded into the convolution before it (no bias of its own):
+// W'[c, ...] = W[c, ...] * scale[c] and b'[c] = shift[c], so conv(x, W') + b' = bn(conv(x, W)).
+// One thread per weight element: p.count of them, p.hw per output channel, p.chunk per grid row.
+@compute @workgroup_size(64)
+fn fold_into_conv(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let i = gid.x + gid.y * p.chunk;
+    if (i >= p.count) {
+        return;
+    }
+    let c = i / p.hw;
+    let s = stats_in[c];
+    folded_weight[i] = conv_weight[i] * s.z;
+    if (i % p.hw == 0u) {
+        folded_bias[c] = s.w;
     }
 }

@@ -225,11 +225,8 @@ fn conv2d_forward(
         for (var i = 0u; i < 4u; i = i + 1u) {
             let row = wg.y * BM + lid.y + 16u * i;
             if (row < p.m && c.ok) {
-                var y = acc[i][j];
-                if (p.has_bias != 0u) {
-                    y = y + bias[row];
-                }
-                out[c.out + row * plane] = y;
+                let idx = c.out + row * plane;
+                out[idx] = forward_epilogue(idx, row, acc[i][j]);
             }
         }
     }

@@ -20,7 +20,7 @@ struct Params {
     k: u32,       // reduction length (backward-weight: per wg.z split)
     k_total: u32, // whole reduction length (backward-weight: batch * oh * ow)
     gx: u32,      // forward and backward-data: column tile = wg.x + wg.z * gx
-    _pad0: u32,
+    flags: u32,   // forward: bit 0 adds the residual (bound in gy's slot), bit 1 applies ReLU
     _pad1: u32,
     _pad2: u32,
 }
@@ -31,3 +31,19 @@ struct Params {
 @group(0) @binding(3) var<storage, read> gy: array<f32>;
 @group(0) @binding(4) var<storage, read> bias: array<f32>;
 @group(0) @binding(5) var<storage, read_write> out: array<f32>;
+
+// The forward's store at output index `idx` of channel `row`: the bias, the residual, ReLU (a
+// ResNet block's end with its BatchNorm folded into the weights and bias).
+fn forward_epilogue(idx: u32, row: u32, v: f32) -> f32 {
+    var y = v;
+    if (p.has_bias != 0u) {
+        y = y + bias[row];
+    }
+    if ((p.flags & 1u) != 0u) {
+        y = y + gy[idx];
+    }
+    if ((p.flags & 2u) != 0u) {
+        y = max(y, 0.0);
+    }
+    return y;
+}

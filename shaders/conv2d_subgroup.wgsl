@@ -76,11 +76,8 @@ fn fwd_a(arow: u32, wof: u32) -> f32 {
 
 fn fwd_store(c: FwdCol, row: u32, v: f32) {
     if (row < p.m && c.ok) {
-        var y = v;
-        if (p.has_bias != 0u) {
-            y = y + bias[row];
-        }
-        out[c.ybase + row * p.oh * p.ow] = y;
+        let idx = c.ybase + row * p.oh * p.ow;
+        out[idx] = forward_epilogue(idx, row, v);
     }
 }
 

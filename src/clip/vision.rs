@@ -14,9 +14,10 @@ use crate::tensor::Tensor;
 /// Channel expansion of a Bottleneck's last convolution.
 pub const EXPANSION: usize = 4;
 
-/// conv -> BN, optionally followed by ReLU (fused into the norm).
+/// conv -> BN, optionally followed by ReLU (fused into the norm, or in eval mode all into the
+/// convolution).
 fn conv_bn(conv: &Conv2d, bn: &BatchNorm2d, x: &Tensor, relu: bool) -> Result<Tensor> {
-    bn.forward_act(&conv.forward(x)?, None, relu)
+    bn.forward_conv(conv, x, None, relu)
 }
 
 /// A residual block: 1x1 -> 3x3 -> AvgPool(stride) -> 1x1 (x4 channels), plus the identity or
@@ -72,8 +73,8 @@ impl Bottleneck {
             }
             None => x.clone(),
         };
-        // relu(bn3(conv3(out)) + identity) in bn3's passes.
-        self.bn3.forward_act(&self.conv3.forward(&out)?, Some(&identity), true)
+        // relu(bn3(conv3(out)) + identity) in one conv or in bn3's passes.
+        self.bn3.forward_conv(&self.conv3, &out, Some(&identity), true)
     }
 
     fn norms_mut(&mut self) -> Vec<&mut BatchNorm2d> {

@@ -130,6 +130,39 @@ impl BatchNorm2d {
         self.forward_act(x, None, false)
     }
 
+    /// relu(bn(conv(x)) + residual), each part optional. In eval mode with nothing to
+    /// differentiate (features and rewards from a frozen model) the norm is folded into the
+    /// convolution's weights and bias and the rest into its stores, so the activations are
+    /// written once ([`Tensor::conv2d_epilogue`]); otherwise the convolution, then
+    /// [`BatchNorm2d::forward_act`].
+    pub fn forward_conv(
+        &self,
+        conv: &Conv2d,
+        x: &Tensor,
+        residual: Option<&Tensor>,
+        relu: bool,
+    ) -> Result<Tensor> {
+        let wants_grad = crate::autograd::is_grad_enabled()
+            && [x, &conv.weight, &self.weight, &self.bias]
+                .into_iter()
+                .chain(residual)
+                .any(Tensor::requires_grad);
+        if !self.training && conv.bias.is_none() && !wants_grad && crate::ops::fusion::enabled() {
+            let (w, b) = crate::ops::batchnorm::fold_into_conv(
+                &conv.weight,
+                &self.weight,
+                &self.bias,
+                (&self.running_mean, &self.running_var),
+                &self.options(),
+            )
+            .map_err(|e| context(&self.name, e))?;
+            return x
+                .conv2d_epilogue(&w, Some(&b), conv.opts, residual, relu)
+                .map_err(|e| context(&conv.name, e));
+        }
+        self.forward_act(&conv.forward(x)?, residual, relu)
+    }
+
     /// relu(bn(x) + residual), each part optional, in the norm's own passes
     /// ([`Tensor::batch_norm_act`]).
     pub fn forward_act(&self, x: &Tensor, residual: Option<&Tensor>, relu: bool) -> Result<Tensor> {

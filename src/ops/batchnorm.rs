@@ -293,6 +293,36 @@ pub(crate) fn backward_raw(
     Ok(Grads { dx, dweight: dw, dbias: db, dresidual })
 }
 
+/// An eval-mode batchnorm folded into the bias-free convolution `conv_weight` [C, ...] before
+/// it: (W', b') with conv(x, W') + b' = batch_norm(conv(x, W)) under the running statistics.
+/// Two small dispatches (the statistics, then the fold), off the tape.
+pub(crate) fn fold_into_conv(
+    conv_weight: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    running: (&Tensor, &Tensor),
+    opts: &BatchNormOptions,
+) -> Result<(Tensor, Tensor)> {
+    let gpu = conv_weight.gpu();
+    let c = conv_weight.shape().first().copied().unwrap_or(0);
+    let d = &check(
+        &conv_weight.detach().reshape(&[1, c, conv_weight.numel() / c.max(1)])?,
+        weight,
+        bias,
+        Some(running),
+        opts,
+        BatchNormKernel::Workgroup,
+    )?;
+    let stats = stats_raw(conv_weight, d, weight, bias, Some(running), opts)?;
+    let (folded_weight, folded_bias) = (Tensor::empty(gpu, conv_weight.shape())?, Tensor::empty(gpu, &[c])?);
+    let groups = grid_1d(conv_weight.numel(), 64);
+    let mut p = d.params(opts);
+    (p.count, p.hw, p.chunk) = (conv_weight.numel() as u32, d.hw as u32, groups[0] * 64);
+    let b = [(6, &stats), (16, conv_weight), (17, &folded_weight), (18, &folded_bias)];
+    d.dispatch("fold_into_conv", &p, &b, groups)?;
+    Ok((folded_weight, folded_bias))
+}
+
 /// Checks the arguments of a batchnorm of `x` and returns its sizes.
 fn check(
     x: &Tensor,

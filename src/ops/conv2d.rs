@@ -13,11 +13,11 @@
 //! data gradient run on the matmul kernels of the same family. The bias gradient is a sum of the
 //! output gradient over (n, h, w), done with the reductions.
 
-use super::elementwise::{broadcast_strides, strided_copy};
+use super::elementwise::{broadcast_strides, strided_copy, unary_backward_raw};
 use super::matmul::{Problem, matmul_raw};
 use super::reduce::sum_axis_raw;
 use super::shader;
-use super::{MatmulKernel, MatmulOptions};
+use super::{MatmulKernel, MatmulOptions, Unary};
 use crate::error::{Error, Result};
 use crate::gpu::family::kernel_family;
 use crate::gpu::{Gpu, ShaderSource, Template};
@@ -169,7 +169,8 @@ struct Params {
     k: u32,
     k_total: u32,
     gx: u32,
-    _pad: [u32; 3],
+    flags: u32,
+    _pad: [u32; 2],
 }
 
 impl Params {
@@ -192,7 +193,8 @@ impl Params {
             k: k as u32,
             k_total: k_total as u32,
             gx: 0,
-            _pad: [0; 3],
+            flags: 0,
+            _pad: [0; 2],
         }
     }
 }
@@ -494,6 +496,32 @@ pub(crate) fn forward_raw(
     g: &Conv2dGeometry,
     kernel: Conv2dKernel,
 ) -> Result<Tensor> {
+    forward_epilogue_raw(x, w, bias, None, false, g, kernel)
+}
+
+/// Y = relu(conv2d(X, W) + b + residual), the residual and the ReLU optional, applied in the
+/// implicit GEMM's stores.
+pub(crate) fn forward_epilogue_raw(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    residual: Option<&Tensor>,
+    relu: bool,
+    g: &Conv2dGeometry,
+    kernel: Conv2dKernel,
+) -> Result<Tensor> {
+    let epilogue = residual.is_some() || relu;
+    if let Some(r) = residual
+        && r.shape() != g.out_shape()
+    {
+        return Err(Error::shape(
+            "conv2d",
+            format!("the residual must have the output's shape {:?}, got {:?}", g.out_shape(), r.shape()),
+        ));
+    }
+    if epilogue && g.cin * g.kh * g.kw == 0 {
+        return Err(Error::invalid("conv2d", "a residual or ReLU epilogue needs a non-empty reduction"));
+    }
     let out = Tensor::empty(x.gpu(), &g.out_shape())?;
     let (m, n, k) = (g.cout, g.batch * g.oh * g.ow, g.cin * g.kh * g.kw);
     if out.numel() == 0 {
@@ -512,7 +540,7 @@ pub(crate) fn forward_raw(
             }
         };
     }
-    if pointwise_gemm(g) && bias.is_none() {
+    if pointwise_gemm(g) && bias.is_none() && !epilogue {
         // A 1x1 convolution is already a GEMM per image: Y[n] = W X[n], W shared. (With a bias
         // the implicit-GEMM kernel, which adds it in its stores, saves a pass.)
         let pr = Problem {
@@ -526,7 +554,9 @@ pub(crate) fn forward_raw(
         };
         return matmul_raw(w, x, pr, kernel.matmul(), 1.0)?.reshape(&g.out_shape());
     }
-    launch(Pass::Forward, kernel, &out, Params::new(g, m, n, k, k), 1, Some(x), Some(w), None, bias)?;
+    let mut params = Params::new(g, m, n, k, k);
+    params.flags = residual.is_some() as u32 | (relu as u32) << 1;
+    launch(Pass::Forward, kernel, &out, params, 1, Some(x), Some(w), residual, bias)?;
     Ok(out)
 }
 
@@ -610,19 +640,63 @@ impl Tensor {
         opts: Conv2dOptions,
         kernel: Conv2dKernel,
     ) -> Result<Tensor> {
+        self.conv2d_epilogue_with(weight, bias, opts, None, false, kernel)
+    }
+
+    /// relu(conv2d(x, W) + b + residual), the residual and the ReLU optional, in the convolution's
+    /// own stores: one pass over the output where the composition takes three. With a BatchNorm
+    /// in eval mode folded into W and b ([`crate::nn::BatchNorm2d::forward_conv`]) it is a whole
+    /// ResNet conv-BN-ReLU or block end. The backward masks the output gradient by y > 0, then
+    /// runs the convolution's.
+    pub fn conv2d_epilogue(
+        &self,
+        weight: &Tensor,
+        bias: Option<&Tensor>,
+        opts: Conv2dOptions,
+        residual: Option<&Tensor>,
+        relu: bool,
+    ) -> Result<Tensor> {
+        self.conv2d_epilogue_with(weight, bias, opts, residual, relu, Conv2dKernel::for_gpu(self.gpu()))
+    }
+
+    /// [`Tensor::conv2d_epilogue`] on a chosen kernel family.
+    pub fn conv2d_epilogue_with(
+        &self,
+        weight: &Tensor,
+        bias: Option<&Tensor>,
+        opts: Conv2dOptions,
+        residual: Option<&Tensor>,
+        relu: bool,
+        kernel: Conv2dKernel,
+    ) -> Result<Tensor> {
         let g = Conv2dGeometry::new(self.shape(), weight.shape(), bias.map(|b| b.shape()), opts)?;
-        let out = forward_raw(self, weight, bias, &g, kernel)?;
+        let out = forward_epilogue_raw(self, weight, bias, residual, relu, &g, kernel)?;
         // Backward needs W only for dX and X only for dW: keep only what some gradient will use.
         let x = weight.requires_grad().then(|| self.clone());
         let w = self.requires_grad().then(|| weight.clone());
+        // The ReLU's mask comes from the output (detached: no cycle through its own node).
+        let y = relu.then(|| out.detach());
         let mut inputs = vec![self, weight];
-        if let Some(b) = bias {
+        let bias_slot = bias.map(|b| {
             inputs.push(b);
-        }
+            inputs.len() - 1
+        });
+        let residual_slot = residual.map(|r| {
+            inputs.push(r);
+            inputs.len() - 1
+        });
         Ok(out.record(
             "conv2d",
             &inputs,
             Box::new(move |gy, needs| {
+                let masked;
+                let gy = match &y {
+                    Some(y) => {
+                        masked = unary_backward_raw(y, gy, Unary::Relu)?;
+                        &masked
+                    }
+                    None => gy,
+                };
                 let gx = match (needs[0], &w) {
                     (true, Some(w)) => Some(backward_data_raw(gy, w, &g, kernel)?),
                     _ => None,
@@ -632,8 +706,11 @@ impl Tensor {
                     _ => None,
                 };
                 let mut grads = vec![gx, gw];
-                if needs.len() > 2 {
-                    grads.push(if needs[2] { Some(bias_grad(gy, &g)?) } else { None });
+                if let Some(i) = bias_slot {
+                    grads.push(if needs[i] { Some(bias_grad(gy, &g)?) } else { None });
+                }
+                if let Some(i) = residual_slot {
+                    grads.push(needs[i].then(|| gy.clone()));
                 }
                 Ok(grads)
             }),

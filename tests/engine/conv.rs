@@ -319,3 +319,93 @@ fn more_column_tiles_than_one_grid_dimension_holds() {
     let want = cpu::backward_data(&gd, &wd, &g);
     assert_close("dX", &x.grad().unwrap().to_vec().unwrap(), &want, 1e-6, 1e-6);
 }
+
+/// relu(conv(x) + b + residual) in the convolution's stores equals the CPU reference of the
+/// composition, forward and every gradient, on every kernel family, with each part of the
+/// epilogue on its own and together (1x1 cases included: they leave the matmul path for it).
+#[test]
+fn epilogue_matches_the_cpu_composition_every_kernel() {
+    let cases = [CASES[1], CASES[3], CASES[4], CASES[9]];
+    for kernel in kernels() {
+        for (i, c) in cases.iter().enumerate() {
+            let (g, opts) = geometry(c);
+            let seed = 500 + 10 * i as u64;
+            let out_len = g.batch * g.cout * g.oh * g.ow;
+            let xd = random(seed, g.batch * g.cin * g.h * g.w, -1.0, 1.0);
+            let wd = random(seed + 1, g.cout * g.cin * g.kh * g.kw, -1.0, 1.0);
+            let bd = random(seed + 2, g.cout, -1.0, 1.0);
+            let rd = random(seed + 3, out_len, -1.0, 1.0);
+            let gd = random(seed + 4, out_len, -1.0, 1.0);
+            for (residual, relu) in [(true, false), (false, true), (true, true)] {
+                let what = format!("{kernel:?} {c:?} residual {residual} relu {relu}");
+                let gpu = gpu();
+                let leaf = |d: &[f32], s: &[usize]| decisionnce::Tensor::parameter(&gpu, d, s).unwrap();
+                let x = leaf(&xd, &[g.batch, g.cin, g.h, g.w]);
+                let w = leaf(&wd, &[g.cout, g.cin, g.kh, g.kw]);
+                let b = leaf(&bd, &[g.cout]);
+                let r = leaf(&rd, &g.out_shape());
+                let bias = c.9.then_some(&b);
+                let y = x.conv2d_epilogue_with(&w, bias, opts, residual.then_some(&r), relu, kernel).unwrap();
+                // The reference: z = conv + b + r, y = relu(z), and gz = gy where z > 0.
+                let z: Vec<f32> = cpu::forward(&xd, &wd, c.9.then_some(bd.as_slice()), &g)
+                    .iter()
+                    .zip(&rd)
+                    .map(|(v, r)| v + if residual { *r } else { 0.0 })
+                    .collect();
+                let want: Vec<f32> = z.iter().map(|&v| if relu { v.max(0.0) } else { v }).collect();
+                let tol = 1e-5 * ((g.cin * g.kh * g.kw) as f32).sqrt() * 4.0;
+                assert_close(&format!("{what} forward"), &y.to_vec().unwrap(), &want, tol, tol);
+                let gz: Vec<f32> =
+                    gd.iter().zip(&z).map(|(gv, zv)| if !relu || *zv > 0.0 { *gv } else { 0.0 }).collect();
+                y.backward_with(&upload(&gd, y.shape())).unwrap();
+                let tol = 1e-5 * ((g.batch * g.oh * g.ow * g.cout) as f32).sqrt() * 4.0;
+                let grad = |t: &decisionnce::Tensor| t.grad().unwrap().to_vec().unwrap();
+                assert_close(&format!("{what} dX"), &grad(&x), &cpu::backward_data(&gz, &wd, &g), tol, tol);
+                assert_close(&format!("{what} dW"), &grad(&w), &cpu::backward_weight(&gz, &xd, &g), tol, tol);
+                if c.9 {
+                    assert_close(&format!("{what} dB"), &grad(&b), &cpu::backward_bias(&gz, &g), tol, tol);
+                }
+                if residual {
+                    assert_close(&format!("{what} dR"), &grad(&r), &gz, 1e-6, 1e-6);
+                } else {
+                    assert!(r.grad().is_none(), "{what}: no residual, no gradient");
+                }
+            }
+        }
+    }
+}
+
+/// A BatchNorm in eval mode folded into the convolution before it, with the block's residual
+/// and ReLU in the convolution's stores, equals conv, then the norm's own passes.
+#[test]
+fn eval_batchnorm_folds_into_the_convolution() {
+    use decisionnce::nn::{BatchNorm2d, Conv2d, RandomWeights};
+    let g = gpu();
+    for (i, &(n, cin, cout, hw, k, pad)) in
+        [(2, 3, 5, 9, 3, 1), (3, 8, 16, 7, 1, 0), (1, 4, 33, 6, 3, 0)].iter().enumerate()
+    {
+        let mut weights = RandomWeights::new(&g, 40 + i as u64);
+        let conv =
+            Conv2d::load(&mut weights, "conv", cin, cout, k, Conv2dOptions::new(1, pad), false).unwrap();
+        let bn = BatchNorm2d::load(&mut weights, "bn", cout).unwrap();
+        // Statistics that are not the identity.
+        bn.running_mean.assign_(&upload(&random(50 + i as u64, cout, -0.5, 0.5), &[cout])).unwrap();
+        bn.running_var.assign_(&upload(&random(60 + i as u64, cout, 0.5, 2.0), &[cout])).unwrap();
+        let x = upload(&random(70 + i as u64, n * cin * hw * hw, -1.0, 1.0), &[n, cin, hw, hw]);
+        let oh = hw + 2 * pad - k + 1;
+        let r = upload(&random(80 + i as u64, n * cout * oh * oh, -1.0, 1.0), &[n, cout, oh, oh]);
+        let _frozen = decisionnce::no_grad();
+        for (residual, relu) in [(None, true), (Some(&r), true), (None, false)] {
+            let folded = bn.forward_conv(&conv, &x, residual, relu).unwrap().to_vec().unwrap();
+            let unfused =
+                bn.forward_act(&conv.forward(&x).unwrap(), residual, relu).unwrap().to_vec().unwrap();
+            assert_close(
+                &format!("case {i} residual {} relu {relu}", residual.is_some()),
+                &folded,
+                &unfused,
+                1e-5,
+                1e-4,
+            );
+        }
+    }
+}

@@ -33,6 +33,19 @@ struct Params {
 
 // row_sum / row_max and their workgroup memory: shaders/row_reduce.wgsl, spliced in at the end.
 
+// The forward's input: `first_x` in its first pass over a row, `again_x` after (each thread
+// reads again exactly the elements it read first). The variant with a residual add
+// (src/ops/layernorm.rs) replaces this region: its first pass writes x + delta, the block's new
+// residual stream, and the later passes read that back.
+// @INPUT_BEGIN
+fn first_x(i: u32) -> f32 {
+    return x[i];
+}
+fn again_x(i: u32) -> f32 {
+    return x[i];
+}
+// @INPUT_END
+
 const ROWS_WG: u32 = 64u;
 
 @compute @workgroup_size(ROWS_WG)
@@ -45,11 +58,11 @@ fn layernorm_forward_rows(@builtin(global_invocation_id) gid: vec3<u32>) {
     let inv_n = 1.0 / f32(p.width);
     // One pass for mean and variance, on data shifted by the row's first value so that a large
     // common offset costs no precision (a load costs more than the arithmetic here).
-    let k = x[base];
+    let k = first_x(base);
     var s = 0.0;
     var q = 0.0;
     for (var i = 0u; i < p.width; i = i + 1u) {
-        let d = x[base + i] - k;
+        let d = first_x(base + i) - k;
         s = s + d;
         q = q + d * d;
     }
@@ -58,7 +71,7 @@ fn layernorm_forward_rows(@builtin(global_invocation_id) gid: vec3<u32>) {
     q = max(q - s * ms, 0.0);
     let r = inverseSqrt(q * inv_n + p.eps);
     for (var i = 0u; i < p.width; i = i + 1u) {
-        y[base + i] = (x[base + i] - mu) * r * weight[i] + bias[i];
+        y[base + i] = (again_x(base + i) - mu) * r * weight[i] + bias[i];
     }
     mean[row] = mu;
     rstd[row] = r;
@@ -99,18 +112,18 @@ fn layernorm_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
     let inv_n = 1.0 / f32(p.width);
     var s = 0.0;
     for (var i = tid; i < p.width; i = i + WG) {
-        s = s + x[base + i];
+        s = s + first_x(base + i);
     }
     let mu = row_sum(s, tid) * inv_n;
     // Two passes (mean, then squared deviations) so a large mean costs no precision.
     var q = 0.0;
     for (var i = tid; i < p.width; i = i + WG) {
-        let d = x[base + i] - mu;
+        let d = again_x(base + i) - mu;
         q = q + d * d;
     }
     let r = inverseSqrt(row_sum(q, tid) * inv_n + p.eps);
     for (var i = tid; i < p.width; i = i + WG) {
-        y[base + i] = (x[base + i] - mu) * r * weight[i] + bias[i];
+        y[base + i] = (again_x(base + i) - mu) * r * weight[i] + bias[i];
     }
     if (tid == 0u) {
         mean[row] = mu;

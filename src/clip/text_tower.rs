@@ -28,8 +28,9 @@ impl ResidualAttentionBlock {
     }
 
     pub fn forward(&self, x: &Tensor, causal: bool) -> Result<Tensor> {
-        let x = x.add(&self.attn.forward(&self.ln_1.forward(x)?, causal)?)?;
-        x.add(&self.mlp.forward(&self.ln_2.forward(&x)?)?)
+        // The attention's residual add and ln_2 in one pass.
+        let (x, normed) = self.ln_2.add_forward(x, &self.attn.forward(&self.ln_1.forward(x)?, causal)?)?;
+        x.add(&self.mlp.forward(&normed)?)
     }
 }
 

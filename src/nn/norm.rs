@@ -22,6 +22,11 @@ impl LayerNorm {
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         x.layer_norm(&self.weight, &self.bias)
     }
+
+    /// (x + delta, this norm of it) in one pass ([`Tensor::add_layer_norm`]).
+    pub fn add_forward(&self, x: &Tensor, delta: &Tensor) -> Result<(Tensor, Tensor)> {
+        x.add_layer_norm(delta, &self.weight, &self.bias)
+    }
 }
 
 impl Module for LayerNorm {

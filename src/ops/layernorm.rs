@@ -49,78 +49,176 @@ impl Tensor {
         eps: f32,
         layout: RowKernel,
     ) -> Result<Tensor> {
-        let shape = self.shape().to_vec();
-        let Some(&width) = shape.last() else {
-            return Err(Error::shape("layer_norm", "needs at least one dimension, got a scalar"));
-        };
-        for (what, t) in [("weight", weight), ("bias", bias)] {
-            if t.shape() != [width] {
-                return Err(Error::shape(
-                    "layer_norm",
-                    format!("{what} must have shape [{width}] for input {shape:?}, got {:?}", t.shape()),
-                ));
-            }
-        }
-        if eps.is_nan() || eps <= 0.0 {
-            return Err(Error::invalid("layer_norm", format!("eps must be positive, got {eps}")));
-        }
-        let gpu = self.gpu();
-        let rows = self.numel().checked_div(width).unwrap_or(0);
-        let out = Tensor::empty(gpu, &shape)?;
-        let mean = Tensor::empty(gpu, &[rows])?;
-        let rstd = Tensor::empty(gpu, &[rows])?;
-        let groups = layout.grid(rows);
-        let p = Params {
-            rows: rows as u32,
-            width: width as u32,
-            groups_x: groups[0],
-            eps,
-            chunk: 0,
-            chunks: 0,
-            row: 0,
-            _pad: 0,
-        };
-        let kernel = gpu.kernel(shader("layernorm"), &layout.entry("layernorm_forward"))?;
-        gpu.dispatch(
-            &kernel,
-            bytemuck::bytes_of(&p),
-            &[self.bind(1), weight.bind(2), bias.bind(3), out.bind(5), mean.bind(6), rstd.bind(7)],
-            groups,
-        )?;
-        let (x, w) = (self.clone(), weight.clone());
-        Ok(out.record(
-            "layer_norm",
-            &[self, weight, bias],
-            Box::new(move |g, needs| {
-                let gpu = g.gpu();
-                let dx = if needs[0] {
-                    let dx = Tensor::empty(gpu, g.shape())?;
-                    let kernel = gpu.kernel(shader("layernorm"), &layout.entry("layernorm_backward"))?;
-                    gpu.dispatch(
-                        &kernel,
-                        bytemuck::bytes_of(&p),
-                        &[x.bind(1), w.bind(2), g.bind(4), dx.bind(5), mean.bind(6), rstd.bind(7)],
-                        groups,
-                    )?;
-                    Some(dx)
-                } else {
-                    None
-                };
-                let (dw, db) = if (needs[1] || needs[2]) && rows > 0 {
-                    let (dw, db) = param_grads(&x, g, &mean, &rstd, rows, width)?;
-                    (needs[1].then_some(dw), needs[2].then_some(db))
-                } else if needs[1] || needs[2] {
-                    (
-                        needs[1].then(|| Tensor::zeros(gpu, &[width])).transpose()?,
-                        needs[2].then(|| Tensor::zeros(gpu, &[width])).transpose()?,
-                    )
-                } else {
-                    (None, None)
-                };
-                Ok(vec![dx, dw, db])
-            }),
-        ))
+        Ok(layer_norm_raw(self, None, weight, bias, eps, layout)?.1)
     }
+
+    /// (x + delta, layer_norm(x + delta)) in one pass: a pre-norm transformer block's residual
+    /// add and the norm after it. With `fusion::enabled()` off, the add and then the norm.
+    pub fn add_layer_norm(&self, delta: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<(Tensor, Tensor)> {
+        let layout = RowKernel::for_gpu(self.gpu());
+        if !super::fusion::enabled() {
+            let sum = self.add(delta)?;
+            let normed = sum.layer_norm_with_kernel(weight, bias, LAYER_NORM_EPS, layout)?;
+            return Ok((sum, normed));
+        }
+        self.add_layer_norm_with_kernel(delta, weight, bias, layout)
+    }
+
+    /// The fused kernel of [`Tensor::add_layer_norm`] on a chosen thread layout, whatever
+    /// `fusion::enabled()` says (for tests).
+    pub fn add_layer_norm_with_kernel(
+        &self,
+        delta: &Tensor,
+        weight: &Tensor,
+        bias: &Tensor,
+        layout: RowKernel,
+    ) -> Result<(Tensor, Tensor)> {
+        if delta.shape() != self.shape() {
+            return Err(Error::shape(
+                "layer_norm",
+                format!("the residual add needs equal shapes, got {:?} + {:?}", self.shape(), delta.shape()),
+            ));
+        }
+        let (sum, normed) = layer_norm_raw(self, Some(delta), weight, bias, LAYER_NORM_EPS, layout)?;
+        let sum = sum.expect("a sum with a delta");
+        let sum =
+            sum.record("add", &[self, delta], Box::new(|g, _| Ok(vec![Some(g.clone()), Some(g.clone())])));
+        Ok((sum, normed))
+    }
+}
+
+/// The forward of a layer norm of `x` (of `x + delta` when given, also returned): the
+/// normalised tensor with its backward recorded against x (and delta), weight and bias.
+fn layer_norm_raw(
+    x: &Tensor,
+    delta: Option<&Tensor>,
+    weight: &Tensor,
+    bias: &Tensor,
+    eps: f32,
+    layout: RowKernel,
+) -> Result<(Option<Tensor>, Tensor)> {
+    let shape = x.shape().to_vec();
+    let Some(&width) = shape.last() else {
+        return Err(Error::shape("layer_norm", "needs at least one dimension, got a scalar"));
+    };
+    for (what, t) in [("weight", weight), ("bias", bias)] {
+        if t.shape() != [width] {
+            return Err(Error::shape(
+                "layer_norm",
+                format!("{what} must have shape [{width}] for input {shape:?}, got {:?}", t.shape()),
+            ));
+        }
+    }
+    if eps.is_nan() || eps <= 0.0 {
+        return Err(Error::invalid("layer_norm", format!("eps must be positive, got {eps}")));
+    }
+    let gpu = x.gpu();
+    let rows = x.numel().checked_div(width).unwrap_or(0);
+    let out = Tensor::empty(gpu, &shape)?;
+    let mean = Tensor::empty(gpu, &[rows])?;
+    let rstd = Tensor::empty(gpu, &[rows])?;
+    let groups = layout.grid(rows);
+    let p = Params {
+        rows: rows as u32,
+        width: width as u32,
+        groups_x: groups[0],
+        eps,
+        chunk: 0,
+        chunks: 0,
+        row: 0,
+        _pad: 0,
+    };
+    let entry = layout.entry("layernorm_forward");
+    let mut bindings = vec![weight.bind(2), bias.bind(3), out.bind(5), mean.bind(6), rstd.bind(7)];
+    let sum = match delta {
+        Some(d) => {
+            let sum = Tensor::empty(gpu, &shape)?;
+            let kernel = gpu.generated_kernel(ADD_KEY, &entry, add_variant)?;
+            bindings.extend([x.bind(1), d.bind(10), sum.bind(11)]);
+            gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &bindings, groups)?;
+            Some(sum)
+        }
+        None => {
+            let kernel = gpu.kernel(shader("layernorm"), &entry)?;
+            bindings.push(x.bind(1));
+            gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &bindings, groups)?;
+            None
+        }
+    };
+    // The backward reads the normalised input: x, or the sum just written.
+    let (saved, w) = (sum.clone().unwrap_or_else(|| x.clone()).detach(), weight.clone());
+    let mut inputs = vec![x];
+    inputs.extend(delta);
+    inputs.extend([weight, bias]);
+    let params_at = inputs.len() - 2;
+    let normed = out.record(
+        "layer_norm",
+        &inputs,
+        Box::new(move |g, needs| {
+            let gpu = g.gpu();
+            let input_grad = needs[..params_at].iter().any(|&n| n);
+            let dx = if input_grad {
+                let dx = Tensor::empty(gpu, g.shape())?;
+                let kernel = gpu.kernel(shader("layernorm"), &layout.entry("layernorm_backward"))?;
+                gpu.dispatch(
+                    &kernel,
+                    bytemuck::bytes_of(&p),
+                    &[saved.bind(1), w.bind(2), g.bind(4), dx.bind(5), mean.bind(6), rstd.bind(7)],
+                    groups,
+                )?;
+                Some(dx)
+            } else {
+                None
+            };
+            let (need_w, need_b) = (needs[params_at], needs[params_at + 1]);
+            let (dw, db) = if (need_w || need_b) && rows > 0 {
+                let (dw, db) = param_grads(&saved, g, &mean, &rstd, rows, width)?;
+                (need_w.then_some(dw), need_b.then_some(db))
+            } else if need_w || need_b {
+                (
+                    need_w.then(|| Tensor::zeros(gpu, &[width])).transpose()?,
+                    need_b.then(|| Tensor::zeros(gpu, &[width])).transpose()?,
+                )
+            } else {
+                (None, None)
+            };
+            // x and delta enter as their sum: the same gradient for each.
+            let mut grads: Vec<Option<Tensor>> =
+                needs[..params_at].iter().map(|&n| dx.clone().filter(|_| n)).collect();
+            grads.extend([dw, db]);
+            Ok(grads)
+        }),
+    );
+    Ok((sum, normed))
+}
+
+/// The pipeline-cache name of the layer norm with the residual add.
+const ADD_KEY: &str = "layernorm[add]";
+
+/// shaders/layernorm.wgsl whose forward normalises x + delta and writes that sum.
+fn add_variant() -> crate::gpu::ShaderSource {
+    crate::gpu::Template::new(shader("layernorm"), ADD_KEY)
+        .fill(
+            "INPUT",
+            "@group(0) @binding(10) var<storage, read> delta: array<f32>;
+@group(0) @binding(11) var<storage, read_write> sum: array<f32>;
+
+fn first_x(i: u32) -> f32 {
+    let v = x[i] + delta[i];
+    sum[i] = v;
+    return v;
+}
+fn again_x(i: u32) -> f32 {
+    return sum[i];
+}
+",
+        )
+        .build()
+}
+
+/// Every generated layer-norm program (for shader validation tests).
+pub fn all_variants() -> Vec<crate::gpu::ShaderSource> {
+    vec![add_variant()]
 }
 
 /// Column sums of g * xhat and g over all rows, as [width] tensors.

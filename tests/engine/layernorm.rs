@@ -123,3 +123,53 @@ fn layer_norm_parameter_gradients_over_many_rows() {
         assert_close(&format!("{layout:?} dx"), &xt.grad().unwrap().to_vec().unwrap(), &dx, 1e-4, 1e-3);
     }
 }
+
+/// The residual add fused into the norm: both outputs and every gradient equal the add, then
+/// the norm, on both layouts and awkward widths (a gradient reaches x and delta through the
+/// sum and through the norm).
+#[test]
+fn add_layer_norm_matches_the_add_then_the_norm() {
+    let g = gpu();
+    for layout in LAYOUTS {
+        for (i, &(rows, width)) in [(1, 1), (3, 7), (5, 64), (2, 130), (77, 33)].iter().enumerate() {
+            let seed = 900 + 10 * i as u64;
+            let (xd, dd) = (random(seed, rows * width, -2.0, 3.0), random(seed + 1, rows * width, -1.0, 1.0));
+            let (wd, bd) = (random(seed + 2, width, 0.5, 1.5), random(seed + 3, width, -0.5, 0.5));
+            let (gs, gn) =
+                (random(seed + 4, rows * width, -1.0, 1.0), random(seed + 5, rows * width, -1.0, 1.0));
+            let run = |fused: bool| -> Vec<Vec<f32>> {
+                let leaf = |d: &[f32], s: &[usize]| decisionnce::Tensor::parameter(&g, d, s).unwrap();
+                let (x, d) = (leaf(&xd, &[rows, width]), leaf(&dd, &[rows, width]));
+                let (w, b) = (leaf(&wd, &[width]), leaf(&bd, &[width]));
+                let (sum, normed) = if fused {
+                    x.add_layer_norm_with_kernel(&d, &w, &b, layout).unwrap()
+                } else {
+                    let sum = x.add(&d).unwrap();
+                    let normed = sum.layer_norm_with_kernel(&w, &b, 1e-5, layout).unwrap();
+                    (sum, normed)
+                };
+                let loss = sum
+                    .mul(&upload(&gs, &[rows, width]))
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .add(&normed.mul(&upload(&gn, &[rows, width])).unwrap().sum_all().unwrap())
+                    .unwrap();
+                loss.backward().unwrap();
+                let mut out = vec![sum.to_vec().unwrap(), normed.to_vec().unwrap()];
+                out.extend([&x, &d, &w, &b].iter().map(|t| t.grad().unwrap().to_vec().unwrap()));
+                out
+            };
+            let (got, want) = (run(true), run(false));
+            for (name, (got, want)) in
+                ["sum", "normed", "dx", "ddelta", "dweight", "dbias"].iter().zip(got.iter().zip(&want))
+            {
+                assert_close(&format!("{layout:?} {rows}x{width}: {name}"), got, want, 1e-5, 1e-4);
+            }
+        }
+    }
+    let err = upload(&[1.0; 6], &[2, 3])
+        .add_layer_norm(&upload(&[1.0; 3], &[1, 3]), &upload(&[1.0; 3], &[3]), &upload(&[0.0; 3], &[3]))
+        .unwrap_err();
+    assert!(err.to_string().contains("equal shapes"), "{err}");
+}

@@ -20,10 +20,12 @@ pub mod clip;
 pub mod data;
 pub mod decisionnce;
 pub mod error;
+pub mod eval;
 pub mod gpu;
 pub mod io;
 pub mod nn;
 pub mod ops;
+pub mod plot;
 pub mod tensor;
 pub mod train;
 

@@ -1,8 +1,8 @@
 //! Training: the optimizer, learning-rate schedule, gradient cache, the loop behind
-//! `decisionnce train`, its checkpoints and the zero-shot video evaluation.
+//! `decisionnce train` and its checkpoints (the zero-shot video evaluation it runs is in
+//! [`crate::eval`]).
 
 pub mod checkpoint;
-pub mod eval;
 pub mod gradcache;
 pub mod lock;
 pub mod optim;

@@ -341,6 +341,21 @@ pub fn refuse_existing_run(dir: &Path) -> Result<()> {
 /// The metrics file a run appends to in its folder.
 pub const METRICS_FILE: &str = "metrics.jsonl";
 
+/// The JSON lines of a file the run appends to (`metrics.jsonl`, `eval.jsonl`) that have a
+/// `step`, in file order; a line cut short by a crash is skipped. No file: no lines.
+pub fn read_step_lines(path: &Path) -> Result<Vec<serde_json::Value>> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(Error::Io { path: path.display().to_string(), source: e }),
+    };
+    Ok(text
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|v| v["step"].as_u64().is_some())
+        .collect())
+}
+
 /// Drops the lines of the metrics file `path` whose step is past `step` (steps run again after a
 /// crash, or a line cut short by one), rewriting it atomically; returns how many were dropped.
 pub fn truncate_metrics(path: &Path, step: u64) -> Result<usize> {
@@ -417,6 +432,8 @@ pub struct StepReport {
     pub seconds: f64,
     pub steps_per_s: f64,
     pub frames_per_s: f64,
+    /// A checkpoint was written after this step.
+    pub saved: bool,
 }
 
 /// How a run ended.
@@ -556,13 +573,31 @@ fn restore_optimizer(opt: &mut Adam, tensors: &[(String, HostTensor)], step: u64
 /// after it are dropped. `model` is the model to train (on resume, the checkpoint's). `stop` is
 /// polled between steps (Ctrl-C); `on_step` sees every step.
 pub fn train(
-    mut model: ClipModel,
+    model: ClipModel,
     dataset: Arc<Dataset>,
     cfg: &TrainConfig,
     lock: &RunLock,
     resume: Option<&Resume>,
     stop: &AtomicBool,
     mut on_step: impl FnMut(&StepReport),
+) -> Result<(ClipModel, TrainSummary)> {
+    train_observed(model, dataset, cfg, lock, resume, stop, |r, _| {
+        on_step(r);
+        Ok(())
+    })
+}
+
+/// [`train`], with `on_step` given the model after each step (and after that step's checkpoint,
+/// when one is written), so it can evaluate it: it may switch the model to eval mode (the loop
+/// switches it back) but must leave its parameters alone. An error from `on_step` stops the run.
+pub fn train_observed(
+    mut model: ClipModel,
+    dataset: Arc<Dataset>,
+    cfg: &TrainConfig,
+    lock: &RunLock,
+    resume: Option<&Resume>,
+    stop: &AtomicBool,
+    mut on_step: impl FnMut(&StepReport, &mut ClipModel) -> Result<()>,
 ) -> Result<(ClipModel, TrainSummary)> {
     cfg.validate()?;
     if !lock.covers(&cfg.out) {
@@ -713,6 +748,7 @@ pub fn train(
             seconds,
             steps_per_s: (done - start) as f64 / elapsed,
             frames_per_s: (batch.shape[0] * batch.shape[1]) as f64 / seconds,
+            saved: done % cfg.save_every == 0 && done < cfg.steps,
         };
         let line = serde_json::json!({
             "step": done, "loss": value, "lr": lr, "time": elapsed, "step_seconds": seconds,
@@ -720,12 +756,13 @@ pub fn train(
         });
         writeln!(metrics, "{line}")
             .map_err(|e| Error::Io { path: metrics_path.display().to_string(), source: e })?;
-        on_step(&report);
         summary.steps_done = done;
         summary.last_loss = Some(value);
-        if done % cfg.save_every == 0 && done < cfg.steps {
+        if report.saved {
             summary.checkpoint = Some(save(&model, &opt, done, &loader, &summary.checkpoint)?);
         }
+        on_step(&report, &mut model)?;
+        model.set_train(true);
     }
     if summary.steps_done > start || summary.interrupted || resume_from.is_none() {
         summary.checkpoint = Some(save(&model, &opt, summary.steps_done, &loader, &summary.checkpoint)?);

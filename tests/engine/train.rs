@@ -173,11 +173,14 @@ fn video_evaluation_matches_per_clip_rewards() {
     use decisionnce::data::augment::{CropBox, resize_crop_normalize};
     use decisionnce::data::synthetic::mirror_of;
     use decisionnce::decisionnce::zero_shot_rewards;
-    use decisionnce::train::eval::{correlation_with_time, evaluate_videos};
+    use decisionnce::eval::{EvalConfig, Mirrors, correlation_with_time, evaluate};
     let g = gpu();
     let data = Dataset::synthetic(&SynthConfig { videos: 6, frames: 5, size: 32, seed: 4 }).unwrap();
     let model = ClipModel::init(&g, &config(), 2).unwrap();
-    let report = evaluate_videos(&model, &data, 5, usize::MAX, mirror_of).unwrap();
+    let texts: Vec<&str> = data.instructions().iter().map(|i| i.text.as_str()).collect();
+    let cfg = EvalConfig { frames_per_clip: 5, batch_size: 7, ..EvalConfig::default() };
+    let report =
+        evaluate(&model, &data, &cfg, &Mirrors::synthetic(&texts).unwrap(), |_, _| {}).unwrap().report();
     assert_eq!((report.clips, report.mirror_clips), (6, 6));
 
     let tok = decisionnce::clip::tokenizer::Tokenizer::new().unwrap();
@@ -198,17 +201,6 @@ fn video_evaluation_matches_per_clip_rewards() {
         corr += correlation_with_time(&own.similarity) / 6.0;
         wins += usize::from(own.total() > mirror.total());
     }
-    assert!((report.progress_correlation - corr).abs() < 1e-4, "{} vs {corr}", report.progress_correlation);
-    assert_eq!(report.mirror_accuracy, wins as f64 / 6.0);
-}
-
-#[test]
-fn correlation_with_time_is_pearsons() {
-    use decisionnce::train::eval::correlation_with_time;
-    assert!((correlation_with_time(&[0.1, 0.2, 0.3, 0.4]) - 1.0).abs() < 1e-9);
-    assert!((correlation_with_time(&[3.0, 1.0, -1.0]) + 1.0).abs() < 1e-9);
-    assert_eq!(correlation_with_time(&[0.5, 0.5, 0.5]), 0.0);
-    assert_eq!(correlation_with_time(&[0.5]), 0.0);
-    // t = 0..3 against y = (0, 1, 0, 1): cov 0.5 / sqrt(5 * 1) over n.
-    assert!((correlation_with_time(&[0.0, 1.0, 0.0, 1.0]) - 0.4472135955).abs() < 1e-6);
+    assert!((report.pearson - corr).abs() < 1e-4, "{} vs {corr}", report.pearson);
+    assert_eq!(report.mirror_accuracy, Some(wins as f64 / 6.0));
 }

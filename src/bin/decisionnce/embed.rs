@@ -3,10 +3,12 @@
 
 use crate::output::Progress;
 use clap::Args;
-use decisionnce::clip::{ClipModel, StateDict, Tokenizer, preprocess_file};
+use decisionnce::clip::{ClipModel, StateDict, preprocess_file};
 use decisionnce::decisionnce::zero_shot_rewards;
+use decisionnce::eval::features::{image_features, text_features};
 use decisionnce::io::{TensorFile, refuse_overwrite_input, write_f32};
-use decisionnce::{AdapterChoice, Error, Gpu, Result, Tensor, no_grad};
+use decisionnce::plot::pictures::reward_sequence;
+use decisionnce::{AdapterChoice, Error, Gpu, Result, Tensor};
 use std::path::{Path, PathBuf};
 
 #[derive(Args)]
@@ -39,7 +41,7 @@ fn invalid(op: &'static str, detail: String) -> Error {
     Error::Invalid { op, detail }
 }
 
-fn exists(path: &Path) -> Result<()> {
+pub(crate) fn exists(path: &Path) -> Result<()> {
     if path.is_file() {
         return Ok(());
     }
@@ -48,7 +50,7 @@ fn exists(path: &Path) -> Result<()> {
 }
 
 /// Loads the model in eval mode, warning about weights that hold NaN or infinities.
-fn load(choice: AdapterChoice, checkpoint: &Path) -> Result<(Gpu, ClipModel)> {
+pub(crate) fn load(choice: AdapterChoice, checkpoint: &Path) -> Result<(Gpu, ClipModel)> {
     exists(checkpoint)?;
     let sd = StateDict::load(checkpoint)?;
     crate::checkpoint::warn_non_finite(&sd);
@@ -58,33 +60,16 @@ fn load(choice: AdapterChoice, checkpoint: &Path) -> Result<(Gpu, ClipModel)> {
 }
 
 /// Features of preprocessed images [N, 3, R, R] given as N planes, `batch` at a time.
-fn encode_images(gpu: &Gpu, model: &ClipModel, pixels: &[f32], n: usize, batch: usize) -> Result<Vec<f32>> {
-    let _ng = no_grad();
-    let r = model.config().vision.image_resolution;
-    let per = 3 * r * r;
-    let mut out = Vec::with_capacity(n * model.config().embed_dim);
+pub(crate) fn encode_images(model: &ClipModel, pixels: &[f32], n: usize, batch: usize) -> Result<Vec<f32>> {
     // One batch needs no progress; more show how far the images are.
     let mut progress = (n > batch).then(|| Progress::new("embedding images", n));
-    for chunk in pixels.chunks(batch * per) {
-        let t = Tensor::from_slice(gpu, chunk, &[chunk.len() / per, 3, r, r])?;
-        out.extend(model.encode_image(&t)?.to_vec()?);
+    let out = image_features(model, pixels, batch, |done| {
         if let Some(p) = &mut progress {
-            p.set(out.len() / model.config().embed_dim);
+            p.set(done);
         }
-    }
+    })?;
     if let Some(p) = &progress {
         p.finish();
-    }
-    Ok(out)
-}
-
-fn encode_texts(model: &ClipModel, texts: &[String], truncate: bool, batch: usize) -> Result<Vec<f32>> {
-    let _ng = no_grad();
-    let tok = Tokenizer::new()?.with_context_length(model.config().text.context_length);
-    let ids = tok.encode_batch(texts, truncate)?;
-    let mut out = Vec::with_capacity(texts.len() * model.config().embed_dim);
-    for chunk in ids.chunks(batch * tok.context_length()) {
-        out.extend(model.encode_text(chunk)?.to_vec()?);
     }
     Ok(out)
 }
@@ -131,12 +116,12 @@ pub fn run_embed(choice: AdapterChoice, args: EmbedArgs) -> Result<()> {
         .chain(args.image.iter().chain(&args.pixels).map(PathBuf::as_path))
         .collect();
     refuse_overwrite_input(&args.out, &inputs, "embed")?;
-    let (gpu, model) = load(choice, &args.checkpoint)?;
+    let (_, model) = load(choice, &args.checkpoint)?;
     let cfg = model.config().clone();
     let d = cfg.embed_dim;
     let mut tensors: Vec<(&str, Vec<usize>, Vec<f32>)> = Vec::new();
     if !args.text.is_empty() {
-        let feats = encode_texts(&model, &args.text, args.truncate, args.batch_size)?;
+        let feats = text_features(&model, &args.text, args.truncate, args.batch_size)?;
         tensors.push(("text", vec![args.text.len(), d], feats));
     }
     if !args.image.is_empty() || args.pixels.is_some() {
@@ -148,7 +133,7 @@ pub fn run_embed(choice: AdapterChoice, args: EmbedArgs) -> Result<()> {
             pixels.extend(data);
             n += count;
         }
-        let feats = encode_images(&gpu, &model, &pixels, n, args.batch_size)?;
+        let feats = encode_images(&model, &pixels, n, args.batch_size)?;
         tensors.push(("image", vec![n, d], feats));
     }
     let views: Vec<(&str, &[usize], &[f32])> =
@@ -175,6 +160,9 @@ pub struct RewardArgs {
     /// Cut an instruction longer than the context length instead of failing.
     #[arg(long)]
     truncate: bool,
+    /// Also draw the rewards (the reward so far and each step's) as a PNG picture here.
+    #[arg(long)]
+    plot: Option<PathBuf>,
 }
 
 fn is_image(p: &Path) -> bool {
@@ -244,11 +232,16 @@ pub fn run_reward(choice: AdapterChoice, args: RewardArgs) -> Result<()> {
     if args.batch_size == 0 {
         return Err(invalid("reward", "--batch-size must be at least 1".into()));
     }
+    if let Some(plot) = &args.plot {
+        let inputs: Vec<&Path> =
+            std::iter::once(args.checkpoint.as_path()).chain(frames.iter().map(PathBuf::as_path)).collect();
+        refuse_overwrite_input(plot, &inputs, "reward")?;
+    }
     let (gpu, model) = load(choice, &args.checkpoint)?;
     let cfg = model.config();
     let pixels = preprocess_all(&frames, cfg.vision.image_resolution)?;
-    let image = encode_images(&gpu, &model, &pixels, frames.len(), args.batch_size)?;
-    let text = encode_texts(&model, std::slice::from_ref(&args.text), args.truncate, 1)?;
+    let image = encode_images(&model, &pixels, frames.len(), args.batch_size)?;
+    let text = text_features(&model, std::slice::from_ref(&args.text), args.truncate, 1)?;
     let d = cfg.embed_dim;
     let r = zero_shot_rewards(
         &Tensor::from_slice(&gpu, &image, &[frames.len(), d])?,
@@ -259,5 +252,9 @@ pub fn run_reward(choice: AdapterChoice, args: RewardArgs) -> Result<()> {
         outln!("{t}\t{}\t{}\t{reward:.6}", frames[t].display(), frames[t + 1].display())?;
     }
     outln!("total\t{}\t{}\t{:.6}", frames[0].display(), frames[frames.len() - 1].display(), r.total())?;
+    if let Some(plot) = &args.plot {
+        reward_sequence(plot, &args.text, &r)?;
+        eprintln!("plot: {}", plot.display());
+    }
     Ok(())
 }

@@ -7,6 +7,7 @@ mod bench;
 mod checkpoint;
 mod data;
 mod embed;
+mod eval;
 mod flags;
 mod info;
 mod loss;
@@ -51,6 +52,9 @@ enum Command {
     Embed(embed::EmbedArgs),
     /// Zero-shot reward of a frame sequence for an instruction: per step and total.
     Reward(embed::RewardArgs),
+    /// Score a checkpoint zero-shot on annotated videos: progress correlations, retrieval, the
+    /// mirror test, first-frame similarities; JSON, CSV and pictures.
+    Eval(Box<eval::EvalArgs>),
 }
 
 /// Opens the device, printing the one line that says when `auto` fell back to software.
@@ -101,6 +105,7 @@ fn main() -> ExitCode {
         Command::Checkpoint(args) => done(checkpoint::run(args)),
         Command::Embed(args) => done(embed::run_embed(cli.adapter, args)),
         Command::Reward(args) => done(embed::run_reward(cli.adapter, args)),
+        Command::Eval(args) => done(eval::run(cli.adapter, *args)),
     };
     match result.and_then(|code| output::flush().map(|()| code)) {
         Ok(code) => code,

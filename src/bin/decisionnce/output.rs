@@ -156,6 +156,14 @@ impl Progress {
         }
     }
 
+    /// Runs `f` (which prints) with the bar cleared from the terminal, then draws it again.
+    pub fn suspend<R>(&self, f: impl FnOnce() -> R) -> R {
+        match &self.bar {
+            Some(bar) => bar.suspend(f),
+            None => f(),
+        }
+    }
+
     /// Leaves the finished bar on the terminal.
     pub fn finish(&self) {
         if let Some(bar) = &self.bar {

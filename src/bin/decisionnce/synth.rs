@@ -3,13 +3,17 @@
 use crate::output::Progress;
 use clap::Args;
 use decisionnce::data::SynthConfig;
+use decisionnce::data::read_annotations;
 use decisionnce::data::synthetic::write_epic;
+use decisionnce::eval::Mirrors;
+use decisionnce::io::write_atomic;
 use decisionnce::{Error, Result};
 use std::path::PathBuf;
 
 #[derive(Args)]
 pub struct SynthArgs {
-    /// Folder to write to: <out>/<video_id>/frame_%010d.jpg and <out>/annotations.csv.
+    /// Folder to write to: <out>/<video_id>/frame_%010d.jpg, <out>/annotations.csv and
+    /// <out>/mirrors.csv (the pairs of instructions that undo each other, for `eval --mirrors`).
     #[arg(long)]
     out: PathBuf,
     /// Number of videos (mirrored pairs: 2k and 2k+1 share a scene).
@@ -27,6 +31,9 @@ pub struct SynthArgs {
     #[arg(long)]
     overwrite: bool,
 }
+
+/// The file `synth` writes the mirrored instruction pairs to.
+pub const MIRRORS_FILE: &str = "mirrors.csv";
 
 pub fn run(args: SynthArgs) -> Result<()> {
     let cfg = SynthConfig { videos: args.videos, frames: args.frames, size: args.size, seed: args.seed };
@@ -52,5 +59,12 @@ pub fn run(args: SynthArgs) -> Result<()> {
         args.out.display()
     )?;
     outln!("annotations: {}", summary.annotations.display())?;
+    // The pairs of instructions that undo each other, for `eval --mirrors`.
+    let texts: Vec<String> =
+        read_annotations(&summary.annotations)?.into_iter().map(|r| r.narration).collect();
+    let mirrors = Mirrors::synthetic(&texts)?;
+    let path = args.out.join(MIRRORS_FILE);
+    write_atomic(&path, mirrors.to_csv(&texts).as_bytes())?;
+    outln!("mirrored instruction pairs: {} ({} pairs)", path.display(), mirrors.pairs())?;
     Ok(())
 }

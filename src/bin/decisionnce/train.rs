@@ -4,17 +4,17 @@
 use crate::output::Progress;
 use clap::Args;
 use decisionnce::clip::config::ClipConfig;
-use decisionnce::clip::model::ClipModel;
 use decisionnce::clip::tokenizer::Tokenizer;
 use decisionnce::data::Dataset;
 use decisionnce::data::sampling::SamplingMode;
-use decisionnce::data::synthetic::{SynthConfig, mirror_of};
+use decisionnce::data::synthetic::SynthConfig;
 use decisionnce::decisionnce::Variant;
-use decisionnce::train::eval::{DEFAULT_FRAMES_PER_CLIP, VideoEval, evaluate_videos};
+use decisionnce::eval::{EvalConfig, EvalReport, Mirrors};
+use decisionnce::plot::pictures::{EVAL_PNG, LOSS_PNG, StepPoint, evaluation_history, training_curves};
 use decisionnce::train::run;
 use decisionnce::train::start::{Recipe, RunStart, StartRequest, auto_micro_batch};
 use decisionnce::{AdapterChoice, Error, Result};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -97,16 +97,115 @@ pub struct TrainArgs {
     save_every: u64,
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Held-out synthetic videos to evaluate on before and after training (without --data-root;
-    /// 0 skips the evaluation).
-    #[arg(long, default_value_t = 120)]
-    eval_videos: usize,
+    /// Held-out clips scored before, during (--eval-every) and after training: without data,
+    /// synthetic videos made with another seed (default 120); with --eval-annotations, that many
+    /// of its clips drawn at random (default all). 0 skips the evaluation.
+    #[arg(long)]
+    eval_videos: Option<usize>,
+    /// Held-out annotation CSV over --data-root, scored as `eval` scores a dataset.
+    #[arg(long, requires = "data_root")]
+    eval_annotations: Option<PathBuf>,
+    /// Mirrored instruction pairs of the held-out clips (as `eval --mirrors`).
+    #[arg(long, requires = "eval_annotations")]
+    eval_mirrors: Option<PathBuf>,
+    /// Also score the held-out clips every N steps (eval.jsonl, eval.png).
+    #[arg(long, value_parser = crate::flags::at_least_one)]
+    eval_every: Option<usize>,
     /// Data loader threads (default: the number of cores).
     #[arg(long)]
     threads: Option<usize>,
 }
 
 static STOP: AtomicBool = AtomicBool::new(false);
+
+/// The held-out scores' log in a run's folder: one JSON line per evaluation, `step` and `report`.
+pub const EVAL_LOG: &str = "eval.jsonl";
+/// The folder in a run's folder that the last held-out evaluation's results go to.
+pub const EVAL_DIR: &str = "eval";
+/// Held-out synthetic videos by default, and the seed offset that keeps them apart from training.
+const HELD_OUT_VIDEOS: usize = 120;
+const HELD_OUT_SEED: u64 = 1_000_003;
+
+/// The clips a run is scored on, and how.
+struct HeldOut {
+    dataset: Dataset,
+    mirrors: Mirrors,
+    config: EvalConfig,
+}
+
+fn held_out(args: &TrainArgs) -> Result<Option<HeldOut>> {
+    let config = EvalConfig { seed: args.seed, truncate: args.truncate, ..EvalConfig::default() };
+    match (&args.data_root, &args.eval_annotations) {
+        _ if args.eval_videos == Some(0) => Ok(None),
+        (Some(root), Some(csv)) => {
+            let dataset = Dataset::open_epic(root, csv)?;
+            let mirrors = match &args.eval_mirrors {
+                Some(file) => {
+                    crate::embed::exists(file)?;
+                    crate::eval::read_mirrors(file, &dataset)?
+                }
+                None => Mirrors::none(),
+            };
+            Ok(Some(HeldOut {
+                dataset,
+                mirrors,
+                config: EvalConfig { max_clips: args.eval_videos, ..config },
+            }))
+        }
+        (Some(_), None) => Ok(None),
+        (None, _) => {
+            let videos = args.eval_videos.unwrap_or(HELD_OUT_VIDEOS);
+            let synth = SynthConfig { videos, frames: 16, size: 64, seed: args.seed + HELD_OUT_SEED };
+            let dataset = Dataset::synthetic(&synth)?;
+            let texts: Vec<&str> = dataset.instructions().iter().map(|i| i.text.as_str()).collect();
+            let mirrors = Mirrors::synthetic(&texts)?;
+            Ok(Some(HeldOut { dataset, mirrors, config }))
+        }
+    }
+}
+
+/// Appends a held-out evaluation to the log and redraws `eval.png` beside it.
+fn record_eval(
+    log: &Path,
+    history: &mut Vec<(u64, EvalReport)>,
+    step: u64,
+    report: EvalReport,
+) -> Result<()> {
+    use std::io::Write;
+    let line = serde_json::json!({ "step": step, "report": &report });
+    let io = |source| Error::Io { path: log.display().to_string(), source };
+    let mut f = std::fs::OpenOptions::new().create(true).append(true).open(log).map_err(io)?;
+    writeln!(f, "{line}").map_err(io)?;
+    history.push((step, report));
+    evaluation_history(&log.with_file_name(EVAL_PNG), history)
+}
+
+/// Redraws `loss.png` from the run's `metrics.jsonl`.
+fn plot_losses(dir: &Path) -> Result<()> {
+    let points: Vec<StepPoint> = run::read_step_lines(&dir.join(run::METRICS_FILE))?
+        .iter()
+        .filter_map(|v| {
+            Some(StepPoint { step: v["step"].as_u64()?, loss: v["loss"].as_f64()?, lr: v["lr"].as_f64()? })
+        })
+        .collect();
+    if points.is_empty() {
+        return Ok(());
+    }
+    training_curves(&dir.join(LOSS_PNG), &points)
+}
+
+/// A held-out report on one line, for the evaluations during training.
+fn one_line(r: &EvalReport) -> String {
+    let mirror = r.mirror_accuracy.map_or(String::new(), |m| format!(", beats its mirror {:.1}%", 100.0 * m));
+    format!(
+        "corr(t, c_t) Pearson {:+.3} Spearman {:+.3}{mirror}, retrieval top-1 {:.1}% top-5 {:.1}% mean rank {:.2}",
+        r.pearson,
+        r.spearman,
+        100.0 * r.top1,
+        100.0 * r.top5,
+        r.mean_rank
+    )
+}
 
 /// Prints notes from the library on stderr.
 fn notes(lines: Vec<String>) {
@@ -173,12 +272,23 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
         _ => Dataset::synthetic(&SynthConfig { videos: 240, frames: 16, size: 64, seed: args.seed })?,
     });
     dataset.require_instructions(cfg.batch_size)?;
-    let truncated = run::check_instruction_lengths(&dataset, &Tokenizer::new()?, args.truncate)?;
+    let tokenizer = Tokenizer::new()?;
+    let truncated = run::check_instruction_lengths(&dataset, &tokenizer, args.truncate)?;
     if truncated > 0 {
         eprintln!(
             "note: --truncate: {truncated} of {} instructions are longer than the text context and are cut",
             dataset.instructions().len()
         );
+    }
+    // The held-out clips too, before any GPU work.
+    let held_out = held_out(&args)?;
+    if let Some(h) = &held_out {
+        run::check_instruction_lengths(&h.dataset, &tokenizer, args.truncate)?;
+    } else if args.eval_every.is_some() {
+        return Err(Error::invalid(
+            "train",
+            "--eval-every needs held-out clips: --eval-annotations with data, --eval-videos above 0 without",
+        ));
     }
     let gpu = crate::open_gpu(choice)?;
     let config = match named_model {
@@ -192,7 +302,6 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
         cfg.micro_batch = auto_micro_batch(&gpu, &model.config().vision, cfg.frames, cfg.batch_size);
     }
     cfg.validate()?;
-    let mut model = model;
     ctrlc::set_handler(|| {
         if STOP.swap(true, Ordering::SeqCst) {
             std::process::exit(130);
@@ -203,20 +312,29 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
     })
     .map_err(|e| Error::invalid("train", format!("installing the Ctrl-C handler: {e}")))?;
 
-    // Held-out videos (a different seed) for the zero-shot evaluation before and after.
-    let held_out = if synthetic && args.eval_videos > 0 {
-        let cfg = SynthConfig { videos: args.eval_videos, frames: 16, size: 64, seed: args.seed + 1_000_003 };
-        Some(Dataset::synthetic(&cfg)?)
-    } else {
-        None
-    };
-    let eval = |model: &mut ClipModel| -> Result<Option<VideoEval>> {
-        let Some(set) = &held_out else { return Ok(None) };
-        model.set_train(false);
-        let report = evaluate_videos(model, set, DEFAULT_FRAMES_PER_CLIP, usize::MAX, mirror_of)?;
-        Ok(Some(report))
-    };
-    let before = if start.resume_from().is_none() { eval(&mut model)? } else { None };
+    let mut model = model;
+    // The held-out scores so far (step 0: before training), from eval.jsonl on a resume.
+    let eval_log = cfg.out.join(EVAL_LOG);
+    let first = start.checkpoint.as_ref().map_or(0, |(step, _, _)| *step);
+    let mut history: Vec<(u64, EvalReport)> = Vec::new();
+    if let Some(h) = &held_out {
+        if start.resume_from().is_some() {
+            run::truncate_metrics(&eval_log, first)?;
+            for line in run::read_step_lines(&eval_log)? {
+                if let (Some(step), Ok(report)) =
+                    (line["step"].as_u64(), serde_json::from_value(line["report"].clone()))
+                {
+                    history.push((step, report));
+                }
+            }
+        } else {
+            model.set_train(false);
+            let scores = crate::eval::score(&model, &h.dataset, &h.config, &h.mirrors)?;
+            std::fs::create_dir_all(&cfg.out)
+                .map_err(|source| Error::Io { path: cfg.out.display().to_string(), source })?;
+            record_eval(&eval_log, &mut history, 0, scores.report())?;
+        }
+    }
     eprintln!(
         "training {} on {} ({} clips, {} instructions): batch {} in micro-batches of {}, {} steps, lr {:.1e}, output {}",
         cfg.variant,
@@ -231,14 +349,33 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
     );
     let resume = start.resume();
     // A bar on a terminal; in a log, one line every 10 steps.
-    let first = start.checkpoint.as_ref().map_or(0, |(step, _, _)| *step as usize);
-    let mut progress = Progress::new("step", cfg.steps as usize).log_every(10).starting_at(first);
-    let (mut model, summary) = run::train(model, dataset, &cfg, &start.lock, resume.as_ref(), &STOP, |r| {
+    let mut progress = Progress::new("step", cfg.steps as usize).log_every(10).starting_at(first as usize);
+    let steps = cfg.steps;
+    let out = cfg.out.clone();
+    let train = run::train_observed(model, dataset, &cfg, &start.lock, resume.as_ref(), &STOP, |r, model| {
         // Steps/s and the ETA come with the progress itself.
         progress.set_message(format!("loss {:.4}  lr {:.2e}  {:.0} frames/s", r.loss, r.lr, r.frames_per_s));
         progress.set(r.step as usize);
-    })?;
+        if r.saved {
+            plot_losses(&out)?;
+        }
+        if let (Some(h), Some(every)) = (&held_out, args.eval_every)
+            && r.step % every as u64 == 0
+            && r.step < steps
+        {
+            model.set_train(false);
+            let report =
+                decisionnce::eval::evaluate(model, &h.dataset, &h.config, &h.mirrors, |_, _| {})?.report();
+            progress.suspend(|| outln!("step {}: held-out {}", r.step, one_line(&report)))?;
+            record_eval(&eval_log, &mut history, r.step, report)?;
+        }
+        Ok(())
+    });
+    let (mut model, summary) = train?;
     progress.finish();
+    if summary.steps_done > 0 {
+        plot_losses(&cfg.out)?;
+    }
     if let Some(path) = &summary.checkpoint {
         outln!("checkpoint: {}", path.display())?;
     }
@@ -250,25 +387,41 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
     if let Some(loss) = summary.last_loss {
         outln!("final loss: {loss:.4} after {} steps", summary.steps_done)?;
     }
-    if let Some(after) = eval(&mut model)? {
-        let show = |name: &str, r: &VideoEval| {
-            outln!(
-                "{name}: corr(t, cos(frame_t, instruction)) {:+.3} (positive in {:.0}% of {} clips); \
-                 instruction beats its mirror in {:.1}% of {} clips; retrieval top-1 {:.1}% of {} instructions",
-                r.progress_correlation,
-                100.0 * r.positive_correlation,
-                r.clips,
-                100.0 * r.mirror_accuracy,
-                r.mirror_clips,
-                100.0 * r.retrieval_top1,
-                r.instructions
-            )
-        };
-        outln!("held-out synthetic videos, {DEFAULT_FRAMES_PER_CLIP} frames each:")?;
-        if let Some(b) = &before {
-            show("  before training", b)?;
+    if let Some(h) = &held_out {
+        model.set_train(false);
+        let scores = crate::eval::score(&model, &h.dataset, &h.config, &h.mirrors)?;
+        let after = scores.report();
+        let dir = cfg.out.join(EVAL_DIR);
+        let about = serde_json::json!({
+            "checkpoint": summary.checkpoint.as_ref().map(|p| p.display().to_string()),
+            "step": summary.steps_done,
+            "model": model.config().name(),
+            "held_out": h.dataset.name(),
+            "mirrors": args.eval_mirrors.as_ref().map(|p| p.display().to_string()),
+            "settings": {
+                "videos": h.config.max_clips,
+                "frames_per_video": h.config.frames_per_clip,
+                "seed": h.config.seed,
+                "batch_size": h.config.batch_size,
+                "truncate": h.config.truncate,
+            },
+        });
+        crate::eval::write_results(&dir, &scores, about)?;
+        if history.last().is_none_or(|(step, _)| *step < summary.steps_done) {
+            record_eval(&eval_log, &mut history, summary.steps_done, after.clone())?;
         }
-        show("  after training ", &after)?;
+        outln!("held-out {}:", h.dataset.name())?;
+        let mut columns = Vec::new();
+        if let Some((_, before)) = history.iter().find(|(step, _)| *step == 0) {
+            columns.push(("before training", before));
+        }
+        columns.push(("after training", &after));
+        crate::eval::print_table(&columns)?;
+        outln!(
+            "evaluation: {} (eval.json, per_clip.csv, pictures); {}",
+            dir.display(),
+            cfg.out.join(EVAL_PNG).display()
+        )?;
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -9,6 +9,7 @@ pub mod pictures;
 
 use crate::error::{Error, Result};
 use plotters::coord::Shift;
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 use std::path::Path;
 
@@ -153,6 +154,24 @@ fn bounds(values: impl Iterator<Item = f64>, margin: f64) -> Option<(f64, f64)> 
     Some((lo - pad, hi + pad))
 }
 
+/// Tick labels for an axis spanning `span`: enough decimals to tell ticks apart, none of the
+/// float noise of the tick values themselves, and "0" for zero.
+fn tick_format(span: f64) -> impl Fn(&f64) -> String {
+    let decimals = if span > 0.0 && span.is_finite() {
+        ((-span.log10()).ceil() + 1.0).clamp(0.0, 8.0) as usize
+    } else {
+        2
+    };
+    move |v: &f64| {
+        let text = format!("{v:.decimals$}");
+        if text.trim_start_matches('-').chars().all(|c| c == '0' || c == '.') {
+            "0".to_string()
+        } else {
+            text
+        }
+    }
+}
+
 /// Draws `panel` on `area`.
 pub fn draw_panel(area: &Area, panel: &Panel) -> Result<()> {
     let finite = |s: &Series| s.points.iter().filter(|(x, y)| x.is_finite() && y.is_finite()).count();
@@ -172,13 +191,13 @@ pub fn draw_panel(area: &Area, panel: &Panel) -> Result<()> {
         .map_err(plot_error)?;
     let scientific = |v: &f64| format!("{v:.1e}");
     let whole = |v: &f64| format!("{v:.0}");
-    let plain = |v: &f64| if v.abs() < 1e-12 { "0".to_string() } else { format!("{v}") };
+    let plain = tick_format(y1 - y0);
     let mut mesh = chart.configure_mesh();
     mesh.x_desc(panel.x_label.as_str())
         .y_desc(panel.y_label.as_str())
         .label_style((FAMILY, 13))
         .axis_desc_style((FAMILY, 14))
-        .light_line_style(RGBColor(235, 235, 235));
+        .light_line_style(WHITE);
     mesh.y_label_formatter(if panel.scientific { &scientific } else { &plain });
     if panel.integer_x {
         mesh.x_label_formatter(&whole);
@@ -199,16 +218,23 @@ pub fn draw_panel(area: &Area, panel: &Panel) -> Result<()> {
         .legend(legend);
     }
     if panel.series.iter().any(|s| !s.label.is_empty()) {
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperLeft)
-            .background_style(WHITE.mix(0.85))
-            .border_style(RGBColor(180, 180, 180))
-            .label_font((FAMILY, 12))
-            .draw()
-            .map_err(plot_error)?;
+        draw_legend(&mut chart)?;
     }
     Ok(())
+}
+
+/// The series' labels in a box at the upper left.
+fn draw_legend<'a, DB: DrawingBackend + 'a>(
+    chart: &mut ChartContext<'a, DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>,
+) -> Result<()> {
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperLeft)
+        .background_style(WHITE.mix(0.85))
+        .border_style(RGBColor(180, 180, 180))
+        .label_font((FAMILY, 12))
+        .draw()
+        .map_err(plot_error)
 }
 
 /// `panels` in a grid of `columns`, one picture.
@@ -365,7 +391,7 @@ pub fn histogram(
             .y_desc("clips")
             .label_style((FAMILY, 13))
             .axis_desc_style((FAMILY, 14))
-            .light_line_style(RGBColor(235, 235, 235))
+            .light_line_style(WHITE)
             .draw()
             .map_err(plot_error)?;
         let share = width * 0.9 / series.len() as f64;
@@ -381,14 +407,6 @@ pub fn histogram(
                 .label(*label)
                 .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 14, y + 5)], color.filled()));
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperLeft)
-            .background_style(WHITE.mix(0.85))
-            .border_style(RGBColor(180, 180, 180))
-            .label_font((FAMILY, 12))
-            .draw()
-            .map_err(plot_error)?;
-        Ok(())
+        draw_legend(&mut chart)
     })
 }

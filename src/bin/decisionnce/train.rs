@@ -397,7 +397,11 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
             "step": summary.steps_done,
             "model": model.config().name(),
             "held_out": h.dataset.name(),
-            "mirrors": args.eval_mirrors.as_ref().map(|p| p.display().to_string()),
+            "mirrors": match &args.eval_mirrors {
+                Some(p) => p.display().to_string(),
+                None if synthetic => "the synthetic grammar's pairs".to_string(),
+                None => "none".to_string(),
+            },
             "settings": {
                 "videos": h.config.max_clips,
                 "frames_per_video": h.config.frames_per_clip,

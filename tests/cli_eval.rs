@@ -387,6 +387,78 @@ fn a_trained_checkpoint_scores_higher_and_eval_agrees_with_train() {
     assert_picture(&out.join(HISTOGRAM_PNG), HISTOGRAM_SIZE);
 }
 
+/// (step, loss) of a run's metrics.jsonl.
+fn losses(dir: &Path) -> Vec<(u64, f64)> {
+    std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .map(|v| (v["step"].as_u64().unwrap(), v["loss"].as_f64().unwrap()))
+        .collect()
+}
+
+#[test]
+fn scoring_during_training_leaves_the_training_alone() {
+    // The trained run's settings without any held-out scoring: the same losses, the same weights.
+    let dir = base().join("run-without-eval");
+    let _ = std::fs::remove_dir_all(&dir);
+    let csv = annotations();
+    ok(&run(&[
+        "train",
+        "--data-root",
+        s(data()),
+        "--annotations",
+        s(&csv),
+        "--model",
+        "tiny",
+        "--batch-size",
+        "16",
+        "--steps",
+        "30",
+        "--lr",
+        "1e-3",
+        "--warmup",
+        "3",
+        "--logit-scale",
+        "20",
+        "--crop-scale",
+        "0.8",
+        "--brightness",
+        "0.1",
+        "--threads",
+        "1",
+        "--save-every",
+        "15",
+        "--out",
+        s(&dir),
+    ]));
+    assert_eq!(losses(&dir), losses(trained_run()));
+    // A weight, and BatchNorm's running statistics, which eval mode must not touch.
+    for name in ["visual.conv1.weight", "visual.bn1.running_mean", "visual.layer4.0.bn3.running_var"] {
+        let read = |p: &Path| TensorFile::open(p).unwrap().f32(name).unwrap().0;
+        assert_eq!(read(&dir.join("step-00000030.safetensors")), read(&trained()), "{name}");
+    }
+    assert!(!dir.join("eval.jsonl").exists() && !dir.join("eval").exists(), "nothing scored");
+}
+
+#[test]
+fn eval_scores_a_random_subset_with_videos() {
+    let out = base().join("eval-subset");
+    let json = eval(untrained(), &out, &["--videos", "5", "--seed", "3", "--frames-per-video", "3"]);
+    assert_eq!(json["report"]["clips"], 5);
+    assert_eq!(json["settings"]["videos"], 5);
+    let rows = csv_rows(&out.join("per_clip.csv"));
+    let ids: Vec<&str> = rows.iter().map(|r| r["narration_id"].as_str()).collect();
+    let all: Vec<String> = decisionnce::data::read_annotations(&annotations())
+        .unwrap()
+        .into_iter()
+        .map(|a| a.narration_id)
+        .collect();
+    // Five distinct clips of the dataset, in its order.
+    let at: Vec<usize> = ids.iter().map(|id| all.iter().position(|a| a == id).unwrap()).collect();
+    assert!(at.windows(2).all(|w| w[0] < w[1]), "{at:?}");
+}
+
 #[test]
 fn train_draws_its_loss_and_held_out_scores() {
     let dir = trained_run();

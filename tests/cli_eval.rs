@@ -551,4 +551,24 @@ fn eval_refuses_bad_input_before_any_work() {
     ]);
     fails_with(&out, 1, &["refusing to overwrite an input"]);
     assert!(!base().join("eval-refused").exists(), "nothing was written");
+    // train's held-out flags, refused before the run's folder is made.
+    let run_dir = base().join("train-refused");
+    let train = |extra: &[&str]| {
+        let mut args = vec!["train", "--out", s(&run_dir), "--batch-size", "4", "--steps", "2"];
+        args.extend_from_slice(extra);
+        run(&args)
+    };
+    fails_with(
+        &train(&["--data-root", s(data()), "--annotations", s(&csv), "--eval-videos", "5"]),
+        1,
+        &["--eval-annotations"],
+    );
+    fails_with(
+        &train(&["--data-root", s(data()), "--annotations", s(&csv), "--eval-every", "1"]),
+        1,
+        &["--eval-every"],
+    );
+    fails_with(&train(&["--eval-videos", "0", "--eval-every", "1"]), 1, &["--eval-every"]);
+    fails_with(&train(&["--eval-every", "0"]), 2, &["--eval-every"]);
+    assert!(!run_dir.exists(), "the run's folder was made");
 }

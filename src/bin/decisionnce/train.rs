@@ -133,6 +133,27 @@ struct HeldOut {
     config: EvalConfig,
 }
 
+/// The held-out flags make sense together: with data, held-out clips come only from
+/// --eval-annotations; --eval-every needs held-out clips.
+fn check_eval_flags(args: &TrainArgs) -> Result<()> {
+    let asked = args.eval_videos.is_none_or(|n| n > 0);
+    if args.data_root.is_some() && args.eval_annotations.is_none() && args.eval_videos.is_some_and(|n| n > 0)
+    {
+        return Err(Error::invalid(
+            "train",
+            "--eval-videos with --data-root counts held-out clips of --eval-annotations, which is missing",
+        ));
+    }
+    let held_out = asked && (args.data_root.is_none() || args.eval_annotations.is_some());
+    if args.eval_every.is_some() && !held_out {
+        return Err(Error::invalid(
+            "train",
+            "--eval-every needs held-out clips: --eval-annotations with --data-root, --eval-videos above 0 without",
+        ));
+    }
+    Ok(())
+}
+
 fn held_out(args: &TrainArgs) -> Result<Option<HeldOut>> {
     let config = EvalConfig { seed: args.seed, truncate: args.truncate, ..EvalConfig::default() };
     match (&args.data_root, &args.eval_annotations) {
@@ -252,6 +273,7 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
     cfg.truncate = args.truncate;
     // Bad settings are reported before any work, and before the folder is touched.
     cfg.validate()?;
+    check_eval_flags(&args)?;
     if let Some(w) = args.warmup.filter(|&w| w > cfg.steps) {
         // A warmup past the end never reaches the peak lr: a slip when asked for (the default
         // warmup on a short trial run is left alone).
@@ -284,11 +306,6 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
     let held_out = held_out(&args)?;
     if let Some(h) = &held_out {
         run::check_instruction_lengths(&h.dataset, &tokenizer, args.truncate)?;
-    } else if args.eval_every.is_some() {
-        return Err(Error::invalid(
-            "train",
-            "--eval-every needs held-out clips: --eval-annotations with data, --eval-videos above 0 without",
-        ));
     }
     let gpu = crate::open_gpu(choice)?;
     let config = match named_model {

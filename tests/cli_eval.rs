@@ -60,6 +60,28 @@ fn mirrors() -> PathBuf {
     data().join("mirrors.csv")
 }
 
+/// `train` of the tiny model for 30 steps on the dataset into `out`, with `extra` flags.
+fn train_tiny(out: &Path, extra: &[&str]) {
+    let csv = annotations();
+    let mut args = vec!["train", "--data-root", s(data()), "--annotations", s(&csv), "--model", "tiny"];
+    for (flag, value) in [
+        ("--batch-size", "16"),
+        ("--steps", "30"),
+        ("--lr", "1e-3"),
+        ("--warmup", "3"),
+        ("--logit-scale", "20"),
+        ("--crop-scale", "0.8"),
+        ("--brightness", "0.1"),
+        ("--threads", "1"),
+        ("--save-every", "15"),
+    ] {
+        args.extend([flag, value]);
+    }
+    args.extend_from_slice(extra);
+    args.extend(["--out", s(out)]);
+    ok(&run(&args));
+}
+
 /// A tiny model trained 30 steps on the dataset, scored on the same clips before, every 10 steps
 /// and after (a test of training and of its evaluation, not of generalisation).
 fn trained_run() -> &'static Path {
@@ -68,41 +90,8 @@ fn trained_run() -> &'static Path {
         let dir = base().join("run");
         let _ = std::fs::remove_dir_all(&dir);
         let (csv, m) = (annotations(), mirrors());
-        ok(&run(&[
-            "train",
-            "--data-root",
-            s(data()),
-            "--annotations",
-            s(&csv),
-            "--model",
-            "tiny",
-            "--batch-size",
-            "16",
-            "--steps",
-            "30",
-            "--lr",
-            "1e-3",
-            "--warmup",
-            "3",
-            "--logit-scale",
-            "20",
-            "--crop-scale",
-            "0.8",
-            "--brightness",
-            "0.1",
-            "--threads",
-            "1",
-            "--save-every",
-            "15",
-            "--eval-annotations",
-            s(&csv),
-            "--eval-mirrors",
-            s(&m),
-            "--eval-every",
-            "10",
-            "--out",
-            s(&dir),
-        ]));
+        let eval = ["--eval-annotations", s(&csv), "--eval-mirrors", s(&m), "--eval-every", "10"];
+        train_tiny(&dir, &eval);
         dir
     })
 }
@@ -402,36 +391,7 @@ fn scoring_during_training_leaves_the_training_alone() {
     // The trained run's settings without any held-out scoring: the same losses, the same weights.
     let dir = base().join("run-without-eval");
     let _ = std::fs::remove_dir_all(&dir);
-    let csv = annotations();
-    ok(&run(&[
-        "train",
-        "--data-root",
-        s(data()),
-        "--annotations",
-        s(&csv),
-        "--model",
-        "tiny",
-        "--batch-size",
-        "16",
-        "--steps",
-        "30",
-        "--lr",
-        "1e-3",
-        "--warmup",
-        "3",
-        "--logit-scale",
-        "20",
-        "--crop-scale",
-        "0.8",
-        "--brightness",
-        "0.1",
-        "--threads",
-        "1",
-        "--save-every",
-        "15",
-        "--out",
-        s(&dir),
-    ]));
+    train_tiny(&dir, &[]);
     assert_eq!(losses(&dir), losses(trained_run()));
     // A weight, and BatchNorm's running statistics, which eval mode must not touch.
     for name in ["visual.conv1.weight", "visual.bn1.running_mean", "visual.layer4.0.bn3.running_var"] {

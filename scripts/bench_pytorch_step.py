@@ -14,14 +14,15 @@ The step, as src/bench/train.rs and src/train/run.rs run it:
 - the text tower computes only the first `longest instruction + 1` positions, as the engine does
   (the causal mask makes the rest irrelevant, the features are the same); `--full-context` runs
   open_clip's `encode_text` over all 77 instead;
-- BatchNorm in train mode; the gradient cache the engine always runs (src/train/gradcache.rs):
-  every micro-batch embedded with autograd off, the DecisionNCE-T loss (logit scale 100, the
-  transitions normalised with + 1e-6) on the whole batch and its gradient with respect to the
-  embeddings, then each micro-batch embedded again with autograd on and back-propagated from its
-  slice of those gradients. So with micro-batch = batch (the default, as `bench train`'s) a step
-  is two forwards and one backward. `--no-grad-cache` times the plain step instead (one forward
-  and one backward of the whole batch); the engine has no such mode. PyTorch's BatchNorm updates
-  its running statistics in both forwards, the engine's in the first only (negligible work);
+- BatchNorm in train mode; the step as the engine runs it (src/train/gradcache.rs): with
+  micro-batch = batch (the default, as `bench train`'s) one forward and one backward of the whole
+  batch with the DecisionNCE-T loss (logit scale 100, the transitions normalised with + 1e-6);
+  with smaller micro-batches the gradient cache: every micro-batch embedded with autograd off,
+  the loss on the whole batch and its gradient with respect to the embeddings, then each
+  micro-batch embedded again with autograd on and back-propagated from its slice of those
+  gradients. `--grad-cache` runs the cache even with one micro-batch (two forwards, what the
+  engine did before it took the direct path). PyTorch's BatchNorm updates its running statistics
+  in both forwards of the cache, the engine's in the first only (negligible work);
 - Adam (betas 0.9 / 0.999, eps 1e-6, lr 1e-5) with the official L2 weight decay of 1e-3 on
   weights of rank >= 2 not named `.bias`; `logit_scale` not trained; gradients cleared after.
 
@@ -109,7 +110,8 @@ def main():
     ap.add_argument("--runs", type=int, default=7)
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--threads", type=int, help="torch.set_num_threads (default: PyTorch's, the cores)")
-    ap.add_argument("--no-grad-cache", action="store_true", help="one forward and backward, no gradient cache")
+    ap.add_argument("--grad-cache", action="store_true",
+                    help="the gradient cache even with one micro-batch (two forwards and one backward)")
     ap.add_argument("--full-context", action="store_true", help="the text tower over all 77 positions")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
@@ -142,8 +144,10 @@ def main():
         visual = model.encode_image(px.reshape(m * frames, 3, size, size)).reshape(m, frames, -1)
         return visual, encode_text(model, ids[rows.start:rows.stop], args.full_context)
 
+    cached_step = args.grad_cache or len(parts) > 1
+
     def step(pixels):
-        if args.no_grad_cache:
+        if not cached_step:
             visual, text = embed(pixels, range(0, batch))
             loss = decisionnce_t(visual, text)
             loss.backward()
@@ -180,7 +184,7 @@ def main():
         "frames_per_s": batch * frames * 1e3 / ms,
         "threads": torch.get_num_threads(),
         "cpus": os.cpu_count(),
-        "grad_cache": not args.no_grad_cache,
+        "grad_cache": cached_step,
         "text_positions": "77" if args.full_context else "up to the longest instruction",
         "torch": torch.__version__,
         "open_clip": open_clip.__version__,

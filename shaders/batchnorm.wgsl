@@ -4,15 +4,20 @@
 // many workgroups: `*_partial` has one workgroup per (chunk of N*HW, channel) and writes one
 // partial pair per workgroup; `*_finish` has one thread per channel and combines the chunks.
 // Forward sums are shifted by the channel's first element (a cheap guard against cancellation
-// in E[x^2] - E[x]^2). The elementwise passes (`normalize`, `grad_input`) have the channel on
-// the grid's y axis and the image on z, so the per-channel coefficients are uniform loads.
+// in E[x^2] - E[x]^2). The elementwise passes (`normalize`, `grad_input`) walk the same chunks
+// of the same channel, so the per-channel coefficients are uniform loads and a workgroup never
+// idles on a small feature map.
 //
 // stats[c] = (mean, invstd, scale, shift) with y = x * scale + shift; train mode uses the batch
 // statistics (biased variance), eval mode the running ones. coef[c] = (k1, k2, k3, 0) with
 // dx = k1 * dy + k2 * x + k3.
+//
+// The fused epilogue (flags bit 1: ReLU; `normalize_add`: a residual added before it) gives
+// y = relu(bn(x) + residual) in one pass; its backward masks dy by y > 0 (`*_masked`, y bound as
+// `aux`) inside the same passes, and `grad_input_masked_add` also writes the masked gradient, which
+// is the residual's.
 
 const WG: u32 = 256u;   // threads per partial workgroup (the subgroup width in the subgroup variant)
-const EW: u32 = 64u;    // threads per workgroup of the elementwise passes
 
 struct Params {
     c: u32,
@@ -22,11 +27,11 @@ struct Params {
     chunks: u32,
     step_q: u32, // WG / hw: whole images a stride of WG elements crosses
     step_r: u32, // WG % hw
-    flags: u32,  // bit 0: training (batch statistics in the input gradient)
+    flags: u32,  // bit 0: training (batch statistics in the input gradient); bit 1: ReLU after
     eps: f32,
     momentum: f32,
-    per: u32,    // elements per thread of the elementwise passes, EW apart
-    _pad: u32,
+    _pad0: u32,
+    _pad1: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -43,6 +48,11 @@ struct Params {
 @group(0) @binding(11) var<storage, read_write> out: array<f32>;
 @group(0) @binding(12) var<storage, read_write> dweight: array<f32>;
 @group(0) @binding(13) var<storage, read_write> dbias: array<f32>;
+@group(0) @binding(14) var<storage, read> aux: array<f32>;           // residual, or the output y
+@group(0) @binding(15) var<storage, read_write> dresidual: array<f32>;
+@group(0) @binding(16) var<storage, read> conv_weight: array<f32>;
+@group(0) @binding(17) var<storage, read_write> folded_weight: array<f32>;
+@group(0) @binding(18) var<storage, read_write> folded_bias: array<f32>;
 
 // Sums v over the workgroup (the result is valid in thread 0). This block is the variant for
 // GPUs: a tree in workgroup memory. On CPU adapters with subgroups, src/ops/batchnorm.rs swaps
@@ -165,16 +175,27 @@ fn stats_eval(@builtin(global_invocation_id) gid: vec3<u32>) {
     write_stats(c, running_mean[c], running_var[c]);
 }
 
-// y = x * scale[c] + shift[c]; grid (hw / (EW * per), C, N).
-@compute @workgroup_size(64)
+fn activate(v: f32) -> f32 {
+    return select(v, max(v, 0.0), (p.flags & 2u) != 0u);
+}
+
+// y = act(x * scale[c] + shift[c]); grid as the partial passes', (chunk, channel).
+@compute @workgroup_size(WG)
 fn normalize(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let s = stats_in[wg.y];
-    let base = (wg.z * p.c + wg.y) * p.hw;
-    for (var j = 0u; j < p.per; j = j + 1u) {
-        let i = (wg.x * p.per + j) * EW + tid;
-        if (i < p.hw) {
-            out[base + i] = fma(x[base + i], s.z, s.w);
-        }
+    for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
+        let k = at(w, wg.y);
+        out[k] = activate(fma(x[k], s.z, s.w));
+    }
+}
+
+// y = act(x * scale[c] + shift[c] + residual); grid as `normalize`.
+@compute @workgroup_size(WG)
+fn normalize_add(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let s = stats_in[wg.y];
+    for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
+        let k = at(w, wg.y);
+        out[k] = activate(fma(x[k], s.z, s.w) + aux[k]);
     }
 }
 
@@ -187,6 +208,28 @@ fn grad_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let k = at(w, c);
         let g = dy[k];
+        s = s + vec2<f32>(g, g * (x[k] - mean));
+    }
+    let total = workgroup_sum(tid, s);
+    if (tid == 0u) {
+        part[c * p.chunks + wg.x] = total;
+    }
+}
+
+// dy where the ReLU after the norm passed it (y > 0), else 0.
+fn masked_dy(k: u32) -> f32 {
+    return select(0.0, dy[k], aux[k] > 0.0);
+}
+
+// `grad_partial` of the masked gradient.
+@compute @workgroup_size(WG)
+fn grad_partial_masked(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let c = wg.y;
+    let mean = stats_in[c].x;
+    var s = vec2<f32>(0.0);
+    for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
+        let k = at(w, c);
+        let g = masked_dy(k);
         s = s + vec2<f32>(g, g * (x[k] - mean));
     }
     let total = workgroup_sum(tid, s);
@@ -234,14 +277,50 @@ fn grad_coef_eval(@builtin(global_invocation_id) gid: vec3<u32>) {
 }
 
 // dx = k1 dy + k2 x + k3; grid as `normalize`.
-@compute @workgroup_size(64)
+@compute @workgroup_size(WG)
 fn grad_input(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
-    let k = stats_in[wg.y];
-    let base = (wg.z * p.c + wg.y) * p.hw;
-    for (var j = 0u; j < p.per; j = j + 1u) {
-        let i = (wg.x * p.per + j) * EW + tid;
-        if (i < p.hw) {
-            out[base + i] = fma(k.x, dy[base + i], fma(k.y, x[base + i], k.z));
-        }
+    let c = stats_in[wg.y];
+    for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
+        let k = at(w, wg.y);
+        out[k] = fma(c.x, dy[k], fma(c.y, x[k], c.z));
+    }
+}
+
+// `grad_input` of the masked gradient.
+@compute @workgroup_size(WG)
+fn grad_input_masked(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let c = stats_in[wg.y];
+    for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
+        let k = at(w, wg.y);
+        out[k] = fma(c.x, masked_dy(k), fma(c.y, x[k], c.z));
+    }
+}
+
+// `grad_input_masked`, and the masked gradient itself as the residual's gradient.
+@compute @workgroup_size(WG)
+fn grad_input_masked_add(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let c = stats_in[wg.y];
+    for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
+        let k = at(w, wg.y);
+        let g = masked_dy(k);
+        out[k] = fma(c.x, g, fma(c.y, x[k], c.z));
+        dresidual[k] = g;
+    }
+}
+
+// An eval-mode norm folded into the convolution before it (no bias of its own):
+// W'[c, ...] = W[c, ...] * scale[c] and b'[c] = shift[c], so conv(x, W') + b' = bn(conv(x, W)).
+// One thread per weight element: p.count of them, p.hw per output channel, p.chunk per grid row.
+@compute @workgroup_size(64)
+fn fold_into_conv(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let i = gid.x + gid.y * p.chunk;
+    if (i >= p.count) {
+        return;
+    }
+    let c = i / p.hw;
+    let s = stats_in[c];
+    folded_weight[i] = conv_weight[i] * s.z;
+    if (i % p.hw == 0u) {
+        folded_bias[c] = s.w;
     }
 }

@@ -20,11 +20,13 @@ pub mod clip;
 pub mod data;
 pub mod decisionnce;
 pub mod error;
+pub mod eval;
 pub mod gpu;
 pub mod info;
 pub mod io;
 pub mod nn;
 pub mod ops;
+pub mod plot;
 pub mod tensor;
 pub mod train;
 

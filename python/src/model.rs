@@ -5,6 +5,7 @@ use crate::input::{self, Images, Texts};
 use crate::{detached, gpu_for, warn};
 use engine::clip::{ClipModel, StateDict, Tokenizer};
 use engine::decisionnce::{check_frame_count, zero_shot_rewards_of};
+use engine::eval::features::{image_features, token_features};
 use engine::{AdapterChoice, Gpu};
 use numpy::{PyArray1, PyArrayMethods};
 use pyo3::exceptions::PyValueError;
@@ -59,7 +60,8 @@ impl Model {
             let sd = StateDict::load(path)?;
             let warning = sd.non_finite_warning();
             let model = ClipModel::from_state_dict(&gpu, &sd)?;
-            let tokenizer = model.tokenizer()?;
+            // Made once per model (text_features would build one per call).
+            let tokenizer = Tokenizer::new()?.with_context_length(model.config().text.context_length);
             Ok((model, tokenizer, warning))
         })?;
         if let Some(w) = warning {
@@ -85,8 +87,7 @@ impl Model {
         Self::check_batch(batch_size)?;
         let n = images.len();
         let r = self.model.config().vision.image_resolution;
-        let feats =
-            detached(py, || self.model.embed_pixels(&images.preprocess(r)?, batch_size, &mut |_| {}))?;
+        let feats = detached(py, || image_features(&self.model, &images.preprocess(r)?, batch_size, |_| {}))?;
         Ok((feats, n))
     }
 
@@ -103,8 +104,10 @@ impl Model {
         let texts = input::texts_or_ids(py, text, ctx)?;
         detached(py, || {
             let feats = match &texts {
-                Texts::Strings(t) => self.model.embed_texts(&self.tokenizer, t, truncate, batch_size)?,
-                Texts::Ids(ids) => self.model.embed_token_ids(ids, batch_size)?,
+                Texts::Strings(t) => {
+                    token_features(&self.model, &self.tokenizer.encode_batch(t, truncate)?, batch_size)?
+                }
+                Texts::Ids(ids) => token_features(&self.model, ids, batch_size)?,
             };
             let n = feats.len() / self.model.config().embed_dim;
             Ok((feats, n))

@@ -1,6 +1,5 @@
-//! CLIP: configuration, tokenizer, image preprocessing, the encoders (the ModifiedResNet image
-//! tower in [`vision`], the text transformer in [`text_tower`], the whole model in [`model`]),
-//! and features of many images or texts from host values, a batch at a time ([`embed`]).
+//! CLIP: configuration, tokenizer, image preprocessing, and the encoders (the ModifiedResNet image
+//! tower in [`vision`], the text transformer in [`text_tower`], the whole model in [`model`]).
 //!
 //! Loading runs on the host. A state dict is read once ([`StateDict::load`], from
 //! safetensors or a PyTorch `.pth`: the host formats live in [`crate::io`] and are re-exported
@@ -19,7 +18,6 @@
 //! ```
 
 pub mod config;
-pub mod embed;
 pub mod init;
 pub mod model;
 pub mod preprocess;

@@ -108,10 +108,13 @@ impl Recorder {
         let family = kernel.family;
         let c = &mut p.counters[family as usize];
         c.dispatches += 1;
-        for b in storage.iter().filter(|b| kernel.bindings.contains(&b.slot)) {
+        let used: Vec<&Binding<'_>> = storage.iter().filter(|b| kernel.bindings.contains(&b.slot)).collect();
+        for (i, b) in used.iter().enumerate() {
             if kernel.writable.contains(&b.slot) {
                 c.bytes_written += b.size;
-            } else {
+            } else if !used[..i].iter().any(|a| a.buffer == b.buffer && !kernel.writable.contains(&a.slot)) {
+                // A buffer bound to several read-only slots (a placeholder for an unused
+                // input) is read once at most.
                 c.bytes_read += b.size;
             }
         }
@@ -268,11 +271,10 @@ impl Recorder {
     }
 
     /// Submits everything recorded so far.
-    pub(crate) fn flush(&mut self, queue: &wgpu::Queue) {
+    /// Submits the pending batch; its submission index, `None` when nothing was pending.
+    pub(crate) fn flush(&mut self, queue: &wgpu::Queue) -> Option<wgpu::SubmissionIndex> {
         self.end_pass();
-        let Some(encoder) = self.encoder.take() else {
-            return;
-        };
+        let encoder = self.encoder.take()?;
         for (chunk, buffer) in self.uniforms.iter_mut().zip(&self.uniform_buffers) {
             if !chunk.is_empty() {
                 queue.write_buffer(buffer, 0, chunk);
@@ -280,9 +282,10 @@ impl Recorder {
             }
         }
         self.current = 0;
-        queue.submit([encoder.finish()]);
+        let index = queue.submit([encoder.finish()]);
         self.stats.submits += 1;
         self.pending = 0;
+        Some(index)
     }
 
     pub(crate) fn pending(&self) -> u64 {

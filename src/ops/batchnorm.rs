@@ -44,11 +44,12 @@ kernel_family! {
     op: "batch_norm", gpu: Workgroup, cpu: Workgroup, subgroup: Subgroup on [4, 8, 16, 32, 64],
 }
 
-/// Each partial-pass thread reduces at least this many elements.
-const MIN_PER_THREAD: usize = 16;
-/// Elementwise passes: EW threads per workgroup, up to MAX_PER elements per thread.
-const EW: usize = 64;
-const MAX_PER: usize = 4;
+/// Each thread of a pass handles at least this many elements of its channel: 16 on GPUs; on
+/// CPU adapters, where every workgroup costs a software launch, 128 (measured on lavapipe: a
+/// train-mode forward and backward of [128, 64, 4, 4] 3x faster than at 16).
+fn min_per_thread(gpu: &Gpu) -> usize {
+    if gpu.is_software() { 128 } else { 16 }
+}
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -63,8 +64,7 @@ struct Params {
     flags: u32,
     eps: f32,
     momentum: f32,
-    per: u32,
-    _pad: u32,
+    _pad: [u32; 2],
 }
 
 /// The sizes of one batchnorm (batch, channels, elements per channel per image) and the
@@ -77,6 +77,7 @@ struct Dims {
     hw: usize,
     wg: usize,
     subgroup: Option<u32>,
+    min_per_thread: usize,
 }
 
 impl Dims {
@@ -88,7 +89,14 @@ impl Dims {
             }
             (BatchNormKernel::Workgroup, _) => (256, None),
         };
-        Ok(Self { n: shape[0], c: shape[1], hw: numel(&shape[2..]), wg, subgroup })
+        Ok(Self {
+            n: shape[0],
+            c: shape[1],
+            hw: numel(&shape[2..]),
+            wg,
+            subgroup,
+            min_per_thread: min_per_thread(gpu),
+        })
     }
     fn count(&self) -> usize {
         self.n * self.hw
@@ -96,12 +104,9 @@ impl Dims {
     /// Chunks of N*HW per channel: enough workgroups in all, each with real work per thread.
     fn chunks(&self) -> (usize, usize) {
         let count = self.count().max(1);
-        let chunks = count.div_ceil(self.wg * MIN_PER_THREAD).clamp(1, 4096);
+        let chunks = count.div_ceil(self.wg * self.min_per_thread).clamp(1, 4096);
         let chunk = count.div_ceil(chunks);
         (chunk, count.div_ceil(chunk))
-    }
-    fn per(&self) -> usize {
-        self.hw.div_ceil(EW).clamp(1, MAX_PER)
     }
     fn params(&self, opts: &BatchNormOptions) -> Params {
         let (chunk, chunks) = self.chunks();
@@ -117,12 +122,12 @@ impl Dims {
             flags: opts.training as u32,
             eps: opts.eps,
             momentum: opts.momentum,
-            per: self.per() as u32,
-            _pad: 0,
+            _pad: [0; 2],
         }
     }
-    fn elementwise_groups(&self) -> [u32; 3] {
-        [self.hw.div_ceil(EW * self.per()) as u32, self.c as u32, self.n as u32]
+    /// The grid of every pass over the elements: (chunk, channel).
+    fn groups(&self) -> [u32; 3] {
+        [self.chunks().1 as u32, self.c as u32, 1]
     }
     fn dispatch(
         &self,
@@ -183,7 +188,7 @@ fn stats_raw(
         return Ok(stats);
     }
     let part = Tensor::empty(gpu, &[d.c, p.chunks as usize, 2])?;
-    d.dispatch("stats_partial", &p, &[(1, x), (7, &part)], [p.chunks, d.c as u32, 1])?;
+    d.dispatch("stats_partial", &p, &[(1, x), (7, &part)], d.groups())?;
     match running {
         Some((rm, rv)) => {
             let b = [(1, x), (5, &part), (3, weight), (4, bias), (9, rm), (10, rv), (8, &stats)];
@@ -201,8 +206,18 @@ fn stats_raw(
     Ok(stats)
 }
 
-/// Gradients of one batchnorm: dx (when `want_dx`), dweight and dbias (when `want_params`).
-#[allow(clippy::type_complexity, clippy::too_many_arguments)]
+/// The gradients of one batchnorm and its epilogue.
+pub(crate) struct Grads {
+    pub dx: Option<Tensor>,
+    pub dweight: Option<Tensor>,
+    pub dbias: Option<Tensor>,
+    pub dresidual: Option<Tensor>,
+}
+
+/// Gradients of one batchnorm: dx (when `want_dx`), dweight and dbias (when `want_params`), and
+/// with an epilogue the residual's. `y` is the forward's output, which a ReLU epilogue's mask
+/// (y > 0) is read from; the mask is applied inside the passes, never materialised.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn backward_raw(
     x: &Tensor,
     gy: &Tensor,
@@ -210,23 +225,39 @@ pub(crate) fn backward_raw(
     stats: &Tensor,
     opts: &BatchNormOptions,
     kernel: BatchNormKernel,
+    epilogue: Epilogue,
+    y: Option<&Tensor>,
     want_dx: bool,
     want_params: bool,
-) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+) -> Result<Grads> {
     let gpu = x.gpu();
     let d = &Dims::new(x.shape(), gpu, kernel)?;
     let p = d.params(opts);
+    let masked = match (epilogue.relu, y) {
+        (false, _) => None,
+        (true, Some(y)) => Some(y),
+        (true, None) => {
+            return Err(Error::invalid("batch_norm", "the ReLU backward needs the forward's output"));
+        }
+    };
+    // Without a ReLU the residual's gradient is the output's.
+    let pass_through = (epilogue.residual && masked.is_none()).then(|| gy.clone());
+    let want_masked_residual = epilogue.residual && masked.is_some();
     let per_channel = grid_1d(d.c, 64);
     let coef = Tensor::empty(gpu, &[d.c, 4])?;
     let (mut dw, mut db) = (None, None);
     if want_params || opts.training {
         let part = Tensor::empty(gpu, &[d.c, p.chunks as usize, 2])?;
-        d.dispatch(
-            "grad_partial",
-            &p,
-            &[(1, x), (2, gy), (6, stats), (7, &part)],
-            [p.chunks, d.c as u32, 1],
-        )?;
+        let groups = d.groups();
+        match masked {
+            Some(y) => d.dispatch(
+                "grad_partial_masked",
+                &p,
+                &[(1, x), (2, gy), (14, y), (6, stats), (7, &part)],
+                groups,
+            )?,
+            None => d.dispatch("grad_partial", &p, &[(1, x), (2, gy), (6, stats), (7, &part)], groups)?,
+        }
         let (gw, gb) = (Tensor::empty(gpu, &[d.c])?, Tensor::empty(gpu, &[d.c])?);
         let b = [(5, &part), (6, stats), (3, weight), (8, &coef), (12, &gw), (13, &gb)];
         d.dispatch("grad_finish", &p, &b, per_channel)?;
@@ -236,14 +267,60 @@ pub(crate) fn backward_raw(
     } else {
         d.dispatch("grad_coef_eval", &p, &[(6, stats), (8, &coef)], per_channel)?;
     }
-    let dx = if want_dx {
+    let groups = d.groups();
+    let mut dresidual = pass_through;
+    let dx = if want_dx || want_masked_residual {
         let dx = Tensor::empty(gpu, x.shape())?;
-        d.dispatch("grad_input", &p, &[(1, x), (2, gy), (6, &coef), (11, &dx)], d.elementwise_groups())?;
-        Some(dx)
+        match masked {
+            Some(y) if want_masked_residual => {
+                let dr = Tensor::empty(gpu, x.shape())?;
+                let b = [(1, x), (2, gy), (14, y), (6, &coef), (11, &dx), (15, &dr)];
+                d.dispatch("grad_input_masked_add", &p, &b, groups)?;
+                dresidual = Some(dr);
+            }
+            Some(y) => d.dispatch(
+                "grad_input_masked",
+                &p,
+                &[(1, x), (2, gy), (14, y), (6, &coef), (11, &dx)],
+                groups,
+            )?,
+            None => d.dispatch("grad_input", &p, &[(1, x), (2, gy), (6, &coef), (11, &dx)], groups)?,
+        }
+        want_dx.then_some(dx)
     } else {
         None
     };
-    Ok((dx, dw, db))
+    Ok(Grads { dx, dweight: dw, dbias: db, dresidual })
+}
+
+/// An eval-mode batchnorm folded into the bias-free convolution `conv_weight` [C, ...] before
+/// it: (W', b') with conv(x, W') + b' = batch_norm(conv(x, W)) under the running statistics.
+/// Two small dispatches (the statistics, then the fold), off the tape.
+pub(crate) fn fold_into_conv(
+    conv_weight: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    running: (&Tensor, &Tensor),
+    opts: &BatchNormOptions,
+) -> Result<(Tensor, Tensor)> {
+    let gpu = conv_weight.gpu();
+    let c = conv_weight.shape().first().copied().unwrap_or(0);
+    let d = &check(
+        &conv_weight.detach().reshape(&[1, c, conv_weight.numel() / c.max(1)])?,
+        weight,
+        bias,
+        Some(running),
+        opts,
+        BatchNormKernel::Workgroup,
+    )?;
+    let stats = stats_raw(conv_weight, d, weight, bias, Some(running), opts)?;
+    let (folded_weight, folded_bias) = (Tensor::empty(gpu, conv_weight.shape())?, Tensor::empty(gpu, &[c])?);
+    let groups = grid_1d(conv_weight.numel(), 64);
+    let mut p = d.params(opts);
+    (p.count, p.hw, p.chunk) = (conv_weight.numel() as u32, d.hw as u32, groups[0] * 64);
+    let b = [(6, &stats), (16, conv_weight), (17, &folded_weight), (18, &folded_bias)];
+    d.dispatch("fold_into_conv", &p, &b, groups)?;
+    Ok((folded_weight, folded_bias))
 }
 
 /// Checks the arguments of a batchnorm of `x` and returns its sizes.
@@ -295,7 +372,25 @@ fn check(
     Ok(d)
 }
 
-/// The normalised output and the per-channel statistics it used (what backward needs).
+/// What the normalising pass applies after the affine map: y = relu(bn(x) + residual), each
+/// part optional.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Epilogue {
+    pub residual: bool,
+    pub relu: bool,
+}
+
+impl Epilogue {
+    fn params(&self, d: &Dims, opts: &BatchNormOptions) -> Params {
+        let mut p = d.params(opts);
+        p.flags |= (self.relu as u32) << 1;
+        p
+    }
+}
+
+/// The normalised output (with the epilogue applied) and the per-channel statistics it used
+/// (what backward needs).
+#[allow(clippy::too_many_arguments)] // the op's own arguments, each optional part spelled out
 pub(crate) fn forward_raw(
     x: &Tensor,
     weight: &Tensor,
@@ -303,11 +398,27 @@ pub(crate) fn forward_raw(
     running: Option<(&Tensor, &Tensor)>,
     opts: &BatchNormOptions,
     kernel: BatchNormKernel,
+    residual: Option<&Tensor>,
+    relu: bool,
 ) -> Result<(Tensor, Tensor)> {
     let d = &check(x, weight, bias, running, opts, kernel)?;
+    if let Some(r) = residual
+        && r.shape() != x.shape()
+    {
+        return Err(Error::shape(
+            "batch_norm",
+            format!("the residual must have the input's shape {:?}, got {:?}", x.shape(), r.shape()),
+        ));
+    }
     let out = Tensor::empty(x.gpu(), x.shape())?;
     let stats = stats_raw(x, d, weight, bias, running, opts)?;
-    d.dispatch("normalize", &d.params(opts), &[(1, x), (6, &stats), (11, &out)], d.elementwise_groups())?;
+    let p = Epilogue { residual: residual.is_some(), relu }.params(d, opts);
+    match residual {
+        Some(r) => {
+            d.dispatch("normalize_add", &p, &[(1, x), (6, &stats), (14, r), (11, &out)], d.groups())?
+        }
+        None => d.dispatch("normalize", &p, &[(1, x), (6, &stats), (11, &out)], d.groups())?,
+    }
     Ok((out, stats))
 }
 
@@ -337,15 +448,77 @@ impl Tensor {
         opts: BatchNormOptions,
         kernel: BatchNormKernel,
     ) -> Result<Tensor> {
-        let (out, stats) = forward_raw(self, weight, bias, running, &opts, kernel)?;
+        self.batch_norm_fused(weight, bias, running, opts, kernel, None, false)
+    }
+
+    /// `relu(batch_norm(x) + residual)` (each part optional) in the normalising pass itself,
+    /// with a backward that applies the ReLU's mask inside its passes: as many dispatches as a
+    /// plain batchnorm, where the composition takes two more each way. A ResNet's
+    /// conv-BN-ReLU and its block's last BN + shortcut + ReLU. With `fusion::enabled()` off,
+    /// the composition of single ops instead (the reference).
+    pub fn batch_norm_act(
+        &self,
+        weight: &Tensor,
+        bias: &Tensor,
+        running: Option<(&Tensor, &Tensor)>,
+        opts: BatchNormOptions,
+        residual: Option<&Tensor>,
+        relu: bool,
+    ) -> Result<Tensor> {
+        let kernel = BatchNormKernel::for_gpu(self.gpu());
+        if super::fusion::enabled() {
+            return self.batch_norm_fused(weight, bias, running, opts, kernel, residual, relu);
+        }
+        let mut y = self.batch_norm_with(weight, bias, running, opts, kernel)?;
+        if let Some(r) = residual {
+            y = y.add(r)?;
+        }
+        if relu { y.relu() } else { Ok(y) }
+    }
+
+    /// The fused kernels of [`Tensor::batch_norm_act`] on a chosen reduction variant, whatever
+    /// `fusion::enabled()` says (for tests and benchmarks).
+    #[allow(clippy::too_many_arguments)]
+    pub fn batch_norm_fused(
+        &self,
+        weight: &Tensor,
+        bias: &Tensor,
+        running: Option<(&Tensor, &Tensor)>,
+        opts: BatchNormOptions,
+        kernel: BatchNormKernel,
+        residual: Option<&Tensor>,
+        relu: bool,
+    ) -> Result<Tensor> {
+        let (out, stats) = forward_raw(self, weight, bias, running, &opts, kernel, residual, relu)?;
+        let epilogue = Epilogue { residual: residual.is_some(), relu };
         let (x, w) = (self.clone(), weight.clone());
+        // The ReLU's mask comes from the output (detached: no cycle through its own node).
+        let y = relu.then(|| out.detach());
+        let mut inputs = vec![self, weight, bias];
+        inputs.extend(residual);
         Ok(out.record(
             "batch_norm",
-            &[self, weight, bias],
+            &inputs,
             Box::new(move |gy, needs| {
-                let (dx, dw, db) =
-                    backward_raw(&x, gy, &w, &stats, &opts, kernel, needs[0], needs[1] || needs[2])?;
-                Ok(vec![dx, dw.filter(|_| needs[1]), db.filter(|_| needs[2])])
+                let want_residual = needs.get(3).copied().unwrap_or(false);
+                let epilogue = Epilogue { residual: want_residual, ..epilogue };
+                let g = backward_raw(
+                    &x,
+                    gy,
+                    &w,
+                    &stats,
+                    &opts,
+                    kernel,
+                    epilogue,
+                    y.as_ref(),
+                    needs[0],
+                    needs[1] || needs[2],
+                )?;
+                let mut grads = vec![g.dx, g.dweight.filter(|_| needs[1]), g.dbias.filter(|_| needs[2])];
+                if needs.len() > 3 {
+                    grads.push(g.dresidual);
+                }
+                Ok(grads)
             }),
         ))
     }

@@ -7,8 +7,10 @@ pub mod concat;
 pub mod conv2d;
 pub mod elementwise;
 pub mod embedding;
+pub mod fusion;
 pub mod infonce;
 pub mod layernorm;
+pub mod linear;
 pub mod matmul;
 pub mod pool;
 pub mod reduce;
@@ -19,6 +21,7 @@ pub mod softmax;
 pub use batchnorm::{BatchNormKernel, BatchNormOptions};
 pub use conv2d::{Conv2dKernel, Conv2dOptions};
 pub use elementwise::Unary;
+pub use linear::Activation;
 pub use matmul::{MatmulKernel, MatmulOptions};
 
 use crate::gpu::ShaderSource;
@@ -98,6 +101,7 @@ pub fn all_shader_programs() -> Vec<ShaderSource> {
     out.extend(infonce::all_variants());
     out.extend(conv2d::all_variants());
     out.extend(batchnorm::all_variants());
+    out.extend(layernorm::all_variants());
     out.extend(attention::all_variants());
     out
 }

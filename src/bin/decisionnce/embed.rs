@@ -5,7 +5,9 @@ use crate::output::Progress;
 use clap::Args;
 use decisionnce::clip::{ClipModel, StateDict, preprocess_files};
 use decisionnce::decisionnce::{check_frame_count, zero_shot_rewards_of};
+use decisionnce::eval::features::{image_features, text_features};
 use decisionnce::io::{TensorFile, expand_frames, refuse_overwrite_input, require_file, write_f32};
+use decisionnce::plot::pictures::reward_sequence;
 use decisionnce::{AdapterChoice, Error, Gpu, Result};
 use std::path::{Path, PathBuf};
 
@@ -39,8 +41,12 @@ fn invalid(op: &'static str, detail: String) -> Error {
     Error::Invalid { op, detail }
 }
 
+/// The check `eval` and `train` make on their input files too: an error naming `path` unless it
+/// is an existing file.
+pub(crate) use decisionnce::io::require_file as exists;
+
 /// Loads the model in eval mode, warning about weights that hold NaN or infinities.
-fn load(choice: AdapterChoice, checkpoint: &Path) -> Result<(Gpu, ClipModel)> {
+pub(crate) fn load(choice: AdapterChoice, checkpoint: &Path) -> Result<(Gpu, ClipModel)> {
     require_file(checkpoint)?;
     let sd = StateDict::load(checkpoint)?;
     crate::checkpoint::warn_non_finite(&sd);
@@ -49,11 +55,11 @@ fn load(choice: AdapterChoice, checkpoint: &Path) -> Result<(Gpu, ClipModel)> {
     Ok((gpu, model))
 }
 
-/// Features of preprocessed images [N, 3, R, R], `batch` at a time; more than one batch shows
-/// how far the images are.
-fn encode_images(model: &ClipModel, pixels: &[f32], n: usize, batch: usize) -> Result<Vec<f32>> {
+/// Features of preprocessed images [N, 3, R, R] given as N planes, `batch` at a time.
+pub(crate) fn encode_images(model: &ClipModel, pixels: &[f32], n: usize, batch: usize) -> Result<Vec<f32>> {
+    // One batch needs no progress; more show how far the images are.
     let mut progress = (n > batch).then(|| Progress::new("embedding images", n));
-    let out = model.embed_pixels(pixels, batch, &mut |done| {
+    let out = image_features(model, pixels, batch, |done| {
         if let Some(p) = &mut progress {
             p.set(done);
         }
@@ -96,12 +102,12 @@ pub fn run_embed(choice: AdapterChoice, args: EmbedArgs) -> Result<()> {
         .chain(args.image.iter().chain(&args.pixels).map(PathBuf::as_path))
         .collect();
     refuse_overwrite_input(&args.out, &inputs, "embed")?;
-    let (_gpu, model) = load(choice, &args.checkpoint)?;
+    let (_, model) = load(choice, &args.checkpoint)?;
     let cfg = model.config().clone();
     let d = cfg.embed_dim;
     let mut tensors: Vec<(&str, Vec<usize>, Vec<f32>)> = Vec::new();
     if !args.text.is_empty() {
-        let feats = model.embed_texts(&model.tokenizer()?, &args.text, args.truncate, args.batch_size)?;
+        let feats = text_features(&model, &args.text, args.truncate, args.batch_size)?;
         tensors.push(("text", vec![args.text.len(), d], feats));
     }
     if !args.image.is_empty() || args.pixels.is_some() {
@@ -140,6 +146,9 @@ pub struct RewardArgs {
     /// Cut an instruction longer than the context length instead of failing.
     #[arg(long)]
     truncate: bool,
+    /// Also draw the rewards (the reward so far and each step's) as a PNG picture here.
+    #[arg(long)]
+    plot: Option<PathBuf>,
 }
 
 pub fn run_reward(choice: AdapterChoice, args: RewardArgs) -> Result<()> {
@@ -151,16 +160,25 @@ pub fn run_reward(choice: AdapterChoice, args: RewardArgs) -> Result<()> {
     if args.batch_size == 0 {
         return Err(invalid("reward", "--batch-size must be at least 1".into()));
     }
+    if let Some(plot) = &args.plot {
+        let inputs: Vec<&Path> =
+            std::iter::once(args.checkpoint.as_path()).chain(frames.iter().map(PathBuf::as_path)).collect();
+        refuse_overwrite_input(plot, &inputs, "reward")?;
+    }
     let (gpu, model) = load(choice, &args.checkpoint)?;
     let cfg = model.config();
     let pixels = preprocess_files(&frames, cfg.vision.image_resolution)?;
     let image = encode_images(&model, &pixels, frames.len(), args.batch_size)?;
-    let text = model.embed_texts(&model.tokenizer()?, std::slice::from_ref(&args.text), args.truncate, 1)?;
+    let text = text_features(&model, std::slice::from_ref(&args.text), args.truncate, 1)?;
     let r = zero_shot_rewards_of(&gpu, &image, &text)?;
     outln!("step\tfrom\tto\treward")?;
     for (t, reward) in r.rewards.iter().enumerate() {
         outln!("{t}\t{}\t{}\t{reward:.6}", frames[t].display(), frames[t + 1].display())?;
     }
     outln!("total\t{}\t{}\t{:.6}", frames[0].display(), frames[frames.len() - 1].display(), r.total())?;
+    if let Some(plot) = &args.plot {
+        reward_sequence(plot, &args.text, &r)?;
+        eprintln!("plot: {}", plot.display());
+    }
     Ok(())
 }

@@ -6,7 +6,8 @@ work: `decisionnce embed --checkpoint C --image f_1 ... --image f_N --out X` and
 that imports decisionnce, loads C and calls `encode_image([f_1, ..., f_N])`. Each is timed from
 start to exit (decoding, preprocessing, pipeline compilation and the encoder included in both;
 the CLI also writes its output, Python also starts its interpreter and imports numpy). Prints
-the medians, images/s and Python's overhead, then Python's steady-state rate in one process
+the medians and the fastest runs (on a shared machine the fastest is the least disturbed),
+images/s and Python's overhead by each, then Python's steady-state rate in one process
 (pipelines compiled, the same call repeated) and, for the array path, the same frames as one
 uint8 [N, H, W, 3] array.
 
@@ -104,6 +105,7 @@ def main():
         "cli_images_per_s": n / cli_s,
         "python_images_per_s": n / py_s,
         "python_overhead": py_s / cli_s - 1,
+        "python_overhead_fastest": min(times["python"]) / min(times["cli"]) - 1,
         "steady_files_images_per_s": n / statistics.median(steady),
         "steady_array_images_per_s": n / statistics.median(steady_array),
     }
@@ -114,7 +116,11 @@ def main():
     print(f"{n} PNG frames of {args.size}x{args.size}, {model.name} from {args.checkpoint}, batch 32, {args.runs} runs each")
     print(f"  CLI embed (whole process)        median {cli_s:7.2f} s  {n / cli_s:8.1f} images/s  runs {fmt(times['cli'])}")
     print(f"  Python encode_image (process)    median {py_s:7.2f} s  {n / py_s:8.1f} images/s  runs {fmt(times['python'])}")
-    print(f"  Python overhead                  {100 * result['python_overhead']:+.1f}%")
+    print(f"  fastest runs                     CLI {min(times['cli']):.2f} s, Python {min(times['python']):.2f} s")
+    print(
+        f"  Python overhead                  {100 * result['python_overhead']:+.1f}% (medians), "
+        f"{100 * result['python_overhead_fastest']:+.1f}% (fastest runs)"
+    )
     print(f"  Python steady state, files       {result['steady_files_images_per_s']:8.1f} images/s")
     print(f"  Python steady state, uint8 array {result['steady_array_images_per_s']:8.1f} images/s")
 

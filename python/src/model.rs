@@ -11,6 +11,7 @@ use numpy::{PyArray1, PyArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use std::path::Path;
+use std::sync::OnceLock;
 
 /// A DecisionNCE (CLIP-format) model on the engine, loaded by `decisionnce.load`. Inference
 /// only: BatchNorm in eval mode, no gradients. Features come back unnormalised, as the official
@@ -20,7 +21,8 @@ use std::path::Path;
 pub struct Model {
     model: ClipModel,
     gpu: Gpu,
-    tokenizer: Tokenizer,
+    /// Made on the first text (once per model; image-only use never builds it).
+    tokenizer: OnceLock<Tokenizer>,
     path: String,
 }
 
@@ -55,19 +57,26 @@ impl Model {
     /// Reads the checkpoint at `path` and builds the model on the device for `choice`.
     pub fn load(py: Python<'_>, path: &Path, choice: AdapterChoice) -> PyResult<Self> {
         let gpu = gpu_for(py, choice)?;
-        let (model, tokenizer, warning) = detached(py, || {
+        let (model, warning) = detached(py, || {
             engine::io::require_file(path)?;
             let sd = StateDict::load(path)?;
             let warning = sd.non_finite_warning();
-            let model = ClipModel::from_state_dict(&gpu, &sd)?;
-            // Made once per model (text_features would build one per call).
-            let tokenizer = Tokenizer::new()?.with_context_length(model.config().text.context_length);
-            Ok((model, tokenizer, warning))
+            Ok((ClipModel::from_state_dict(&gpu, &sd)?, warning))
         })?;
         if let Some(w) = warning {
             warn(py, &w)?;
         }
-        Ok(Self { model, gpu, tokenizer, path: path.display().to_string() })
+        Ok(Self { model, gpu, tokenizer: OnceLock::new(), path: path.display().to_string() })
+    }
+
+    /// The model's tokenizer, built on first use (`text_features` would build one per call).
+    fn tokenizer(&self) -> engine::Result<&Tokenizer> {
+        if let Some(t) = self.tokenizer.get() {
+            return Ok(t);
+        }
+        let t = Tokenizer::new()?.with_context_length(self.model.config().text.context_length);
+        // Two threads may build one each; the first stored is kept.
+        Ok(self.tokenizer.get_or_init(|| t))
     }
 
     fn check_batch(batch_size: usize) -> PyResult<()> {
@@ -105,7 +114,7 @@ impl Model {
         detached(py, || {
             let feats = match &texts {
                 Texts::Strings(t) => {
-                    token_features(&self.model, &self.tokenizer.encode_batch(t, truncate)?, batch_size)?
+                    token_features(&self.model, &self.tokenizer()?.encode_batch(t, truncate)?, batch_size)?
                 }
                 Texts::Ids(ids) => token_features(&self.model, ids, batch_size)?,
             };

@@ -79,6 +79,9 @@ struct Variant {
     a_vec: bool,
     b_vec: bool,
     gelu: bool,
+    /// At most one subgroup's width of rows (the `subgroup` kernel then takes a one-row-register
+    /// tile; see `sg_variant`).
+    few_rows: bool,
 }
 
 /// QuickGELU stores (`x * sigmoid(1.702 x)`, CLIP's activation, in the form the elementwise
@@ -150,18 +153,37 @@ pub fn all_variants() -> Vec<ShaderSource> {
                 a_vec: bits & 4 != 0,
                 b_vec: bits & 8 != 0,
                 gelu: bits & 16 != 0,
+                few_rows: false,
             };
             if kernel == MatmulKernel::Tiled && (v.a_vec || v.b_vec) {
                 continue;
             }
             out.push(v.source(8));
+            if kernel == MatmulKernel::Subgroup && few_rows_block().is_some() {
+                out.push(Variant { few_rows: true, ..v }.source(8));
+            }
         }
     }
     out
 }
 
+/// The register block of a `subgroup` matmul with at most one subgroup's width of rows (a small
+/// ResNet's 1x1 convolutions over 4-16 channels), where the default's four row registers would be
+/// mostly padding: one, and four column groups; `None` with DECISIONNCE_MATMUL_SMALL=off, for
+/// comparison.
+fn few_rows_block() -> Option<(u32, u32)> {
+    static OFF: OnceLock<bool> = OnceLock::new();
+    let off = *OFF.get_or_init(|| {
+        std::env::var("DECISIONNCE_MATMUL_SMALL").is_ok_and(|v| matches!(v.trim(), "off" | "0" | "false"))
+    });
+    (!off).then_some((1, 4))
+}
+
 fn sg_variant(v: Variant, lanes: u32) -> SubgroupVariant {
-    let (ra, nb) = subgroup_block();
+    let (ra, nb) = match few_rows_block() {
+        Some(block) if v.few_rows => block,
+        _ => subgroup_block(),
+    };
     SubgroupVariant {
         lanes,
         ra,
@@ -244,6 +266,7 @@ pub(crate) fn matmul_epilogue_raw(
         a_vec: vectorised && (if ta { pr.m.is_multiple_of(4) } else { pr.k.is_multiple_of(4) }),
         b_vec: vectorised && (if tb { pr.k.is_multiple_of(4) } else { pr.n.is_multiple_of(4) }),
         gelu,
+        few_rows: kernel == MatmulKernel::Subgroup && pr.m <= lanes as usize,
     };
     let k = gpu.generated_kernel(&v.key(lanes), "matmul", || v.source(lanes))?;
     let params = Params {

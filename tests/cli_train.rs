@@ -83,6 +83,8 @@ fn settings_out_of_range_are_refused_before_any_work() {
         ("--lr=inf", "--lr"),
         ("--lr=-1", "--lr"),
         ("--lr=0", "--lr"),
+        ("--text-lr=0", "--text-lr"),
+        ("--text-lr=nan", "--text-lr"),
         ("--weight-decay=-1", "--weight-decay"),
         ("--weight-decay=nan", "--weight-decay"),
         ("--clip-grad=-1", "--clip-grad"),
@@ -316,4 +318,83 @@ fn runs_killed_at_random_points_resume_to_the_same_losses() {
     );
     std::fs::remove_dir_all(&whole).unwrap();
     std::fs::remove_dir_all(&killed).unwrap();
+}
+
+/// The learned logit scale of each line of `out/metrics.jsonl`.
+fn logit_scales(out: &Path) -> Vec<f64> {
+    let text = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
+    text.lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["logit_scale"].as_f64().unwrap())
+        .collect()
+}
+
+#[test]
+fn the_recipe_follows_the_start_and_the_learned_scale_trains_and_resumes() {
+    use decisionnce::train::checkpoint;
+    let initial = (1.0f64 / 0.07).ln();
+    let out = train(&folder("recipe-flag"), &["--logit-scale", "fast"]);
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("--logit-scale") && err.contains("'learn'"), "{err}");
+    // From scratch: the scratch recipe, whose logit scale is learned from CLIP's ln(1 / 0.07).
+    let whole = folder("recipe-whole");
+    let out = train(&whole, &["--steps", "3", "--model", "tiny", "--save-every", "2"]);
+    let err = text(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("recipe scratch (from random weights)") && err.contains("logit scale learn"),
+        "{err}"
+    );
+    assert!(text(&out.stdout).contains("learned logit scale: "), "{}", text(&out.stdout));
+    let scales = logit_scales(&whole);
+    assert_eq!(scales.len(), 3);
+    assert!(scales.windows(2).all(|w| w[0] != w[1]), "the scale moves every step: {scales:?}");
+    assert!(
+        scales.iter().all(|&s| (s.ln() - initial).abs() < 0.05),
+        "small steps from ln(1/0.07): {scales:?}"
+    );
+    let (tensors, state) = checkpoint::load(whole.join("step-00000003.safetensors")).unwrap();
+    assert_eq!((state["recipe"].as_str(), state["logit_scale"].as_str()), (Some("scratch"), Some("learn")));
+    let find = |name: &str| tensors.iter().find(|(n, _)| n == name).map(|(_, t)| t.data.clone());
+    let saved = find("logit_scale").expect("the checkpoint holds the learned logit_scale");
+    assert!((saved[0].exp() as f64 - scales[2]).abs() < 1e-3 * scales[2], "{saved:?} {scales:?}");
+    assert!(find("optimizer.exp_avg.logit_scale").is_some_and(|m| m[0] != 0.0));
+
+    // Resumed from the step-2 checkpoint, the scale and the loss continue as in the whole run.
+    let split = folder("recipe-split");
+    std::fs::create_dir_all(&split).unwrap();
+    let second = "step-00000002.safetensors";
+    std::fs::copy(whole.join(second), split.join(second)).unwrap();
+    let out = train(&split, &["--steps", "3", "--save-every", "2", "--resume"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    assert_eq!(logit_scales(&split), scales[2..]);
+    assert_eq!(metrics(&split), metrics(&whole)[2..]);
+    // A fixed scale now is a changed setting.
+    let out = train(&split, &["--steps", "4", "--resume", "--logit-scale", "20"]);
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("--logit-scale: learn in the checkpoint, 20 now"), "{err}");
+
+    // From a CLIP-format checkpoint: the official recipe (fixed scale 100, lr 1e-5), and the
+    // checkpoint's own logit_scale is kept as it was, untrained.
+    let tuned = folder("recipe-init");
+    let init = whole.join("step-00000003.safetensors");
+    let out = train(&tuned, &["--steps", "1", "--init", init.to_str().unwrap()]);
+    let err = text(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("recipe official") && err.contains("logit scale 100") && err.contains("lr 1.0e-5"),
+        "{err}"
+    );
+    let (tensors, state) = checkpoint::load(tuned.join("step-00000001.safetensors")).unwrap();
+    assert_eq!((state["recipe"].as_str(), state["logit_scale"].as_f64()), (Some("official"), Some(100.0)));
+    let kept = tensors.iter().find(|(n, _)| n == "logit_scale").map(|(_, t)| t.data.clone());
+    assert_eq!(kept, Some(saved));
+    // Resumed with neither --init nor --model, the run keeps the recipe its checkpoint records.
+    let out = train(&tuned, &["--steps", "2", "--resume"]);
+    let err = text(&out.stderr);
+    assert!(out.status.success() && err.contains("recipe official"), "{err}");
+    for dir in [whole, split, tuned] {
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

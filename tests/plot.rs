@@ -88,6 +88,7 @@ fn scores(curves: usize) -> Scores {
         curves,
         frames_per_clip: 5,
         seed: 0,
+        mirror_text_cosines: Vec::new(),
     }
 }
 

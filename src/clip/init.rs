@@ -13,6 +13,11 @@ use crate::nn::Weights;
 use crate::tensor::Tensor;
 use rand::{Rng, SeedableRng, rngs::StdRng};
 
+/// The value CLIP's `logit_scale` starts from: ln(1 / 0.07), a temperature of 0.07.
+pub fn initial_logit_scale() -> f32 {
+    (1.0f32 / 0.07).ln()
+}
+
 /// Seeded CLIP initialisation by tensor name (CLIP's key names), uploaded to `gpu`.
 pub struct ClipInit {
     gpu: Gpu,
@@ -63,7 +68,7 @@ impl InitRules {
             "token_embedding.weight" => return Init::Normal(0.02),
             "positional_embedding" => return Init::Normal(0.01),
             "text_projection" => return Init::Normal(w.powf(-0.5)),
-            "logit_scale" => return Init::Constant((1.0f32 / 0.07).ln()),
+            "logit_scale" => return Init::Constant(initial_logit_scale()),
             "visual.attnpool.positional_embedding" => {
                 return Init::Normal((shape.get(1).copied().unwrap_or(1) as f32).powf(-0.5));
             }

@@ -5,5 +5,8 @@
 pub mod objective;
 pub mod reward;
 
-pub use objective::{DEFAULT_LOGIT_SCALE, Objective, ObjectiveOutput, TRANSITION_EPS, Variant};
+pub use objective::{
+    DEFAULT_LOGIT_SCALE, LogitScale, MAX_LOGIT_SCALE, Objective, ObjectiveOutput, TRANSITION_EPS, Variant,
+    learned_scale,
+};
 pub use reward::{Rewards, zero_shot_rewards};

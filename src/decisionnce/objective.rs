@@ -44,6 +44,53 @@ use std::fmt;
 pub const DEFAULT_LOGIT_SCALE: f32 = 100.0;
 /// Added to the norm of each transition vector in T, as the official code does.
 pub const TRANSITION_EPS: f32 = 1e-6;
+/// The most a learned logit scale reaches: CLIP clips `exp(logit_scale)` at 100.
+pub const MAX_LOGIT_SCALE: f32 = 100.0;
+
+/// The logit scale of a training run: fixed, as in the official run, or learned as CLIP learns
+/// it (`exp` of a trainable scalar, the model's `logit_scale`, clamped at [`MAX_LOGIT_SCALE`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum LogitScale {
+    Fixed(f32),
+    Learned,
+}
+
+impl LogitScale {
+    /// `learn`, or a number (the fixed scale; its range is checked where it is used).
+    pub fn parse(s: &str) -> Result<Self> {
+        let s = s.trim();
+        if s.eq_ignore_ascii_case("learn") {
+            return Ok(LogitScale::Learned);
+        }
+        s.parse::<f32>()
+            .map(LogitScale::Fixed)
+            .map_err(|_| Error::invalid("logit scale", format!("expected a number or 'learn', got '{s}'")))
+    }
+
+    /// The fixed scale, or `None` when it is learned.
+    pub fn fixed(self) -> Option<f32> {
+        match self {
+            LogitScale::Fixed(s) => Some(s),
+            LogitScale::Learned => None,
+        }
+    }
+}
+
+impl fmt::Display for LogitScale {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            LogitScale::Fixed(s) => write!(f, "{s}"),
+            LogitScale::Learned => f.write_str("learn"),
+        }
+    }
+}
+
+/// The scale `min(exp(log_scale), 100)` of a learned logit scale [] (on the tape: no gradient
+/// reaches `log_scale` while the scale is clamped, as in CLIP's forward).
+pub fn learned_scale(log_scale: &Tensor) -> Result<Tensor> {
+    let cap = Tensor::full(log_scale.gpu(), &[], MAX_LOGIT_SCALE)?;
+    log_scale.exp()?.minimum(&cap)
+}
 
 /// Which reward the objective contrasts.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -299,6 +346,27 @@ impl Objective {
     /// The loss and the reward matrix.
     pub fn forward(&self, visual: &Tensor, text: &Tensor) -> Result<ObjectiveOutput> {
         let reward = self.reward(visual, text)?;
+        let loss = symmetric_cross_entropy(&reward)?;
+        Ok(ObjectiveOutput { loss, reward })
+    }
+
+    /// [`Objective::forward`] with the reward also multiplied by the learned scale of
+    /// `log_scale` [] ([`learned_scale`]), which gets its gradient on the backward. With
+    /// `log_scale` `None`, the plain forward.
+    pub fn forward_scaled(
+        &self,
+        visual: &Tensor,
+        text: &Tensor,
+        log_scale: Option<&Tensor>,
+    ) -> Result<ObjectiveOutput> {
+        let Some(log_scale) = log_scale else { return self.forward(visual, text) };
+        if log_scale.numel() != 1 {
+            return Err(Error::shape(
+                "objective",
+                format!("the learned logit scale must be one number, got shape {:?}", log_scale.shape()),
+            ));
+        }
+        let reward = self.reward(visual, text)?.mul(&learned_scale(log_scale)?)?;
         let loss = symmetric_cross_entropy(&reward)?;
         Ok(ObjectiveOutput { loss, reward })
     }

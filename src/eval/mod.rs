@@ -16,6 +16,9 @@
 //! - **mirror test**: the share of clips (among those whose instruction has a twin) whose own
 //!   instruction's total reward is larger than its twin's. Single frames of a mirrored pair look
 //!   alike, so only the direction of change decides this; chance is 50%.
+//! - **mirrored instructions' embeddings**: the mean over mirrored pairs (each once) of
+//!   `cos(psi(l), psi(l'))`, how close the text tower puts an instruction and its twin (1: the
+//!   same direction, which leaves only the frames to tell them apart).
 //! - **first frames** (the paper's Table 2): over `FIRST_FRAME_SAMPLE` clips drawn at random
 //!   without replacement (all of them when there are fewer), the mean cosine similarity of the
 //!   first frames' embeddings `phi(o_1)` over all pairs, and their mean cosine similarity to the
@@ -166,6 +169,8 @@ pub struct Scores {
     pub curves: Vec<ClipCurves>,
     pub frames_per_clip: usize,
     pub seed: u64,
+    /// `cos(psi(l), psi(l'))` of each mirrored pair whose first instruction is the dataset's.
+    pub mirror_text_cosines: Vec<f32>,
 }
 
 /// The first-frame statistics (Table 2 of the paper).
@@ -203,6 +208,10 @@ pub struct EvalReport {
     pub mirror_clips: usize,
     /// Share of those whose own instruction's total reward beats the twin's (`None` without any).
     pub mirror_accuracy: Option<f64>,
+    /// Mean `cos(psi(l), psi(l'))` over the mirrored pairs of the dataset's instructions (`None`
+    /// without any; absent from reports written before it was measured).
+    #[serde(default)]
+    pub mirror_text_cosine: Option<f64>,
     /// `None` with fewer than two clips (no pair to compare).
     pub first_frame: Option<FirstFrameStats>,
 }
@@ -264,6 +273,15 @@ pub fn evaluate(
     let k_all = texts.len();
     let text_t = Tensor::from_slice(&gpu, &text, &[k_all, d])?;
     let column = |name: &str| texts.iter().position(|t| t == name);
+    // Each pair once: at its first instruction in the dataset (a twin the dataset lacks comes
+    // after every instruction of it).
+    let row = |i: usize| &text[i * d..(i + 1) * d];
+    let mirror_text_cosines: Vec<f32> = (0..k)
+        .filter_map(|i| {
+            let j = column(mirrors.of(&instructions[i])?).filter(|&j| j > i)?;
+            Some(row(i).iter().zip(row(j)).map(|(a, b)| a * b).sum())
+        })
+        .collect();
     let mut mean_language = vec![0f64; d];
     for c in dataset.clips() {
         for (m, &x) in mean_language.iter_mut().zip(&text[c.instruction * d..(c.instruction + 1) * d]) {
@@ -292,6 +310,7 @@ pub fn evaluate(
         curves: Vec::new(),
         frames_per_clip: cfg.frames_per_clip,
         seed: cfg.seed,
+        mirror_text_cosines,
     };
     // Clips waiting for their frames' features: (position in `chosen`, frame numbers).
     let mut pending: Vec<(usize, Vec<u32>)> = Vec::new();
@@ -465,6 +484,10 @@ impl Scores {
             mean_rank: mean(&|c| c.rank as f64),
             mirror_clips: mirrored.len(),
             mirror_accuracy: (!mirrored.is_empty()).then(|| wins as f64 / mirrored.len() as f64),
+            mirror_text_cosine: (!self.mirror_text_cosines.is_empty()).then(|| {
+                self.mirror_text_cosines.iter().map(|&c| c as f64).sum::<f64>()
+                    / self.mirror_text_cosines.len() as f64
+            }),
             first_frame: self.first_frame_stats(),
         }
     }

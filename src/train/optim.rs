@@ -60,6 +60,8 @@ pub struct ParamState {
     pub exp_avg: Tensor,
     pub exp_avg_sq: Tensor,
     pub decay: bool,
+    /// This parameter's learning rate over the step's (1 unless [`Adam::scale_lr`] set it).
+    pub lr_scale: f32,
 }
 
 pub struct Adam {
@@ -91,11 +93,20 @@ impl Adam {
                 decay: decays(&name, param.shape()),
                 exp_avg: Tensor::zeros(&gpu, param.shape())?,
                 exp_avg_sq: Tensor::zeros(&gpu, param.shape())?,
+                lr_scale: 1.0,
                 name,
                 param,
             });
         }
         Ok(Self { config, params: states, step: 0, unit_scale: Tensor::ones(&gpu, &[1])? })
+    }
+
+    /// Gives the parameters whose name `which` accepts `factor` times the learning rate of each
+    /// step (a learning rate of their own that follows the same schedule).
+    pub fn scale_lr(&mut self, which: impl Fn(&str) -> bool, factor: f32) {
+        for s in self.params.iter_mut().filter(|s| which(&s.name)) {
+            s.lr_scale = factor;
+        }
     }
 
     /// Forgets every parameter's gradient.
@@ -158,7 +169,7 @@ impl Adam {
         for s in &self.params {
             let Some(grad) = s.param.grad() else { continue };
             let groups = grid_1d(s.param.numel(), WG);
-            let mut p = self.params_for(s.param.numel(), lr, groups);
+            let mut p = self.params_for(s.param.numel(), lr * s.lr_scale, groups);
             if !s.decay {
                 p.weight_decay = 0.0;
             }

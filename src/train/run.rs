@@ -13,6 +13,7 @@
 use super::checkpoint::{self, HostTensor};
 use super::gradcache::{self, Embeddings};
 use super::lock::RunLock;
+use super::start::Recipe;
 use super::{Adam, AdamConfig, CosineSchedule};
 use crate::clip::config::ClipConfig;
 use crate::clip::model::ClipModel;
@@ -20,7 +21,7 @@ use crate::clip::tokenizer::Tokenizer;
 use crate::data::augment::Augment;
 use crate::data::loader::{Batch, Loader, LoaderConfig, LoaderPosition};
 use crate::data::{Dataset, sampling::SamplingMode};
-use crate::decisionnce::{Objective, Variant};
+use crate::decisionnce::{LogitScale, MAX_LOGIT_SCALE, Objective, Variant};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::nn::Module;
@@ -34,17 +35,23 @@ use std::time::Instant;
 /// Everything a run is configured with (saved in its checkpoints).
 #[derive(Clone, Debug)]
 pub struct TrainConfig {
+    /// The defaults the settings started from (recorded in checkpoints; the settings themselves
+    /// are what a resume compares).
+    pub recipe: Recipe,
     pub variant: Variant,
     pub batch_size: usize,
     pub micro_batch: usize,
     pub steps: u64,
     pub lr: f32,
+    /// The text tower's peak learning rate, when it differs from `lr` (the same schedule, scaled).
+    pub text_lr: Option<f32>,
     pub min_lr: f32,
     pub warmup: u64,
     pub adam: AdamConfig,
     pub frames: usize,
     pub sampling: SamplingMode,
-    pub logit_scale: f32,
+    /// Fixed, or learned as CLIP learns it (the model's `logit_scale`, trained with the rest).
+    pub logit_scale: LogitScale,
     /// Crop and brightness jitter; its resolution is the model's input side.
     pub augment: Augment,
     pub out: PathBuf,
@@ -86,6 +93,9 @@ impl TrainConfig {
             return Err(bad_setting("steps (--steps) must be at least 1, got 0".into()));
         }
         positive("learning rate", "--lr", self.lr)?;
+        if let Some(text_lr) = self.text_lr {
+            positive("text tower learning rate", "--text-lr", text_lr)?;
+        }
         if !(self.min_lr.is_finite() && self.min_lr >= 0.0 && self.min_lr <= self.lr) {
             return Err(bad_setting(format!(
                 "the final learning rate must be finite, >= 0 and at most the learning rate {}, got {}",
@@ -111,7 +121,9 @@ impl TrainConfig {
         if self.frames == 0 {
             return Err(bad_setting("frames per segment (--frames) must be at least 1, got 0".into()));
         }
-        positive("logit scale", "--logit-scale", self.logit_scale)?;
+        if let LogitScale::Fixed(scale) = self.logit_scale {
+            positive("logit scale", "--logit-scale", scale)?;
+        }
         let (s0, s1) = self.augment.scale;
         if !(s0 > 0.0 && s0 <= s1 && s1 <= 1.0) {
             return Err(bad_setting(format!(
@@ -140,8 +152,11 @@ impl TrainConfig {
         self.objective().validate()
     }
 
+    /// The objective of the run; with a learned scale its fixed factor is 1 and the learned
+    /// scale multiplies the reward ([`Objective::forward_scaled`]).
     fn objective(&self) -> Objective {
-        Objective::new(self.variant).with_frames(self.frames).with_logit_scale(self.logit_scale)
+        let scale = self.logit_scale.fixed().unwrap_or(1.0);
+        Objective::new(self.variant).with_frames(self.frames).with_logit_scale(scale)
     }
 }
 
@@ -173,6 +188,7 @@ fn settings(
         ("batch_size", "--batch-size", json!(cfg.batch_size)),
         ("micro_batch", "--micro-batch", json!(cfg.micro_batch)),
         ("lr", "--lr", json!(cfg.lr)),
+        ("text_lr", "--text-lr", json!(cfg.text_lr)),
         ("min_lr", "final learning rate", json!(cfg.min_lr)),
         ("warmup", "--warmup", json!(cfg.warmup)),
         ("weight_decay", "--weight-decay", json!(cfg.adam.weight_decay)),
@@ -180,7 +196,14 @@ fn settings(
         ("clip_grad", "--clip-grad", json!(cfg.adam.max_grad_norm)),
         ("sampling", "--sampling", json!(cfg.sampling.name())),
         ("seed", "--seed", json!(cfg.seed)),
-        ("logit_scale", "--logit-scale", json!(cfg.logit_scale)),
+        (
+            "logit_scale",
+            "--logit-scale",
+            match cfg.logit_scale {
+                LogitScale::Fixed(scale) => json!(scale),
+                LogitScale::Learned => json!("learn"),
+            },
+        ),
         ("resolution", "input resolution", json!(cfg.augment.resolution)),
         ("crop_scale", "--crop-scale", json!(cfg.augment.scale.0)),
         ("brightness", "--brightness", json!(cfg.augment.brightness)),
@@ -443,6 +466,8 @@ pub struct TrainSummary {
     pub last_loss: Option<f32>,
     pub checkpoint: Option<PathBuf>,
     pub interrupted: bool,
+    /// The learned logit scale at the end (clamped as the loss uses it), when it is learned.
+    pub logit_scale: Option<f32>,
 }
 
 fn micro_batches(batch: usize, micro: usize) -> Vec<std::ops::Range<usize>> {
@@ -483,8 +508,19 @@ pub fn batch_loss_and_grads(
     batch: &Batch,
     micro_batch: usize,
 ) -> Result<Tensor> {
+    scaled_batch_loss_and_grads(model, tokenizer, (objective, None), batch, micro_batch)
+}
+
+/// [`batch_loss_and_grads`] with a learned logit scale when a log-scale parameter is given.
+fn scaled_batch_loss_and_grads(
+    model: &ClipModel,
+    tokenizer: &Tokenizer,
+    objective: (&Objective, Option<&Tensor>),
+    batch: &Batch,
+    micro_batch: usize,
+) -> Result<Tensor> {
     let ids = tokenizer.encode_batch(&batch.texts, true)?;
-    loss_and_grads_for_ids(model, objective, batch, &ids, tokenizer.context_length(), micro_batch)
+    scaled_loss_and_grads(model, objective, batch, &ids, tokenizer.context_length(), micro_batch)
 }
 
 /// [`batch_loss_and_grads`] with the instructions already tokenised: `ids` holds `context` ids
@@ -492,6 +528,19 @@ pub fn batch_loss_and_grads(
 pub fn loss_and_grads_for_ids(
     model: &ClipModel,
     objective: &Objective,
+    batch: &Batch,
+    ids: &[u32],
+    context: usize,
+    micro_batch: usize,
+) -> Result<Tensor> {
+    scaled_loss_and_grads(model, (objective, None), batch, ids, context, micro_batch)
+}
+
+/// [`loss_and_grads_for_ids`] with the objective's reward also multiplied by the learned scale
+/// of a log-scale parameter, when one is given (which then gets its gradient too).
+fn scaled_loss_and_grads(
+    model: &ClipModel,
+    (objective, log_scale): (&Objective, Option<&Tensor>),
     batch: &Batch,
     ids: &[u32],
     context: usize,
@@ -509,14 +558,34 @@ pub fn loss_and_grads_for_ids(
     gradcache::backward(
         parts.len(),
         |i| embed(model, &gpu, batch, ids, context, parts[i].clone()),
-        |v, t| Ok(objective.forward(v, t)?.loss),
+        |v, t| Ok(objective.forward_scaled(v, t, log_scale)?.loss),
     )
 }
 
-/// The parameters training updates: all but CLIP's `logit_scale` (the loss uses a fixed scale,
-/// as the official run does).
+/// The parameters training updates at a fixed logit scale: all but CLIP's `logit_scale` (the
+/// loss uses a fixed scale, as the official run does).
 pub fn trainable_parameters(model: &ClipModel) -> Vec<(String, Tensor)> {
     model.parameters().into_iter().filter(|(n, _)| n != "logit_scale").collect()
+}
+
+/// The model's `logit_scale` parameter for a run whose scale is learned: the model's own (from
+/// the checkpoint resumed or the `--init` file, as CLIP fine-tuning continues it), else a new one
+/// at CLIP's initial ln(1 / 0.07), given to the model so its checkpoints hold it. `None` at a
+/// fixed scale (the model's own, if any, is kept as it is).
+pub fn learned_log_scale(model: &mut ClipModel, scale: LogitScale) -> Result<Option<Tensor>> {
+    if scale != LogitScale::Learned {
+        return Ok(None);
+    }
+    if model.logit_scale.as_ref().is_none_or(|t| t.numel() != 1) {
+        let start = crate::clip::init::initial_logit_scale();
+        model.logit_scale = Some(Tensor::parameter(&model.gpu(), &[start], &[])?);
+    }
+    Ok(model.logit_scale.clone())
+}
+
+/// The scale the loss uses for a log-scale value: `min(exp(x), 100)`.
+pub fn clamped_scale(log_scale: f32) -> f32 {
+    log_scale.exp().min(MAX_LOGIT_SCALE)
 }
 
 /// Records one optimisation step: the full-batch loss and gradients, then the Adam update at
@@ -531,7 +600,21 @@ pub fn train_step(
     micro_batch: usize,
     lr: f32,
 ) -> Result<Tensor> {
-    let loss = batch_loss_and_grads(model, tokenizer, objective, batch, micro_batch)?;
+    scaled_train_step(model, tokenizer, (objective, None), opt, batch, micro_batch, lr)
+}
+
+/// [`train_step`] with a learned logit scale when a log-scale parameter is given (it must be
+/// among `opt`'s parameters to be trained).
+fn scaled_train_step(
+    model: &ClipModel,
+    tokenizer: &Tokenizer,
+    objective: (&Objective, Option<&Tensor>),
+    opt: &mut Adam,
+    batch: &Batch,
+    micro_batch: usize,
+    lr: f32,
+) -> Result<Tensor> {
+    let loss = scaled_batch_loss_and_grads(model, tokenizer, objective, batch, micro_batch)?;
     opt.step(lr)?;
     opt.zero_grad();
     Ok(loss)
@@ -552,14 +635,19 @@ fn checkpoint_tensors(model: &ClipModel, opt: &Adam) -> Result<Vec<(String, Host
     Ok(out)
 }
 
-/// Restores Adam's moments and step from a checkpoint's tensors and state.
+/// Restores Adam's moments and step from a checkpoint's tensors and state. A learned
+/// `logit_scale` that the resumed run did not train (a fixed-scale run continued with
+/// `--logit-scale learn` under `--resume-override`) starts with zero moments.
 fn restore_optimizer(opt: &mut Adam, tensors: &[(String, HostTensor)], step: u64) -> Result<()> {
     let find = |name: &str| tensors.iter().find(|(n, _)| n == name).map(|(_, t)| t);
     for s in &opt.params {
         for (which, target) in [("exp_avg", &s.exp_avg), ("exp_avg_sq", &s.exp_avg_sq)] {
             let key = format!("optimizer.{which}.{}", s.name);
-            let t =
-                find(&key).ok_or_else(|| Error::invalid("resume", format!("checkpoint has no '{key}'")))?;
+            let found = find(&key);
+            if found.is_none() && s.name == "logit_scale" {
+                continue;
+            }
+            let t = found.ok_or_else(|| Error::invalid("resume", format!("checkpoint has no '{key}'")))?;
             target.assign_(&t.upload(target.gpu())?)?;
         }
     }
@@ -630,7 +718,16 @@ pub fn train_observed(
         seed: cfg.seed,
     };
     model.set_train(true);
-    let mut opt = Adam::new(trainable_parameters(&model), cfg.adam)?;
+    let log_scale = learned_log_scale(&mut model, cfg.logit_scale)?;
+    let mut params = trainable_parameters(&model);
+    if let Some(t) = &log_scale {
+        params.push(("logit_scale".to_string(), t.clone()));
+    }
+    let mut opt = Adam::new(params, cfg.adam)?;
+    if let Some(text_lr) = cfg.text_lr {
+        let text: Vec<String> = model.text.parameters().into_iter().map(|(n, _)| n).collect();
+        opt.scale_lr(|name| text.iter().any(|t| t == name), text_lr / cfg.lr);
+    }
     let mut start = 0u64;
     let mut loader = match &resume_from {
         Some(path) => {
@@ -681,6 +778,7 @@ pub fn train_observed(
             "step": step,
             "loader": loader.position(),
             "steps": cfg.steps,
+            "recipe": cfg.recipe.name(),
         });
         for (key, _, value) in settings(cfg, Some(model.config())) {
             state[key] = value;
@@ -706,6 +804,7 @@ pub fn train_observed(
         last_loss: None,
         checkpoint: resume_from.clone(),
         interrupted: false,
+        logit_scale: None,
     };
     for step in start..cfg.steps {
         if stop.load(Ordering::SeqCst) {
@@ -715,8 +814,9 @@ pub fn train_observed(
         let t0 = Instant::now();
         let batch = loader.next_batch()?;
         let lr = schedule.lr(step);
+        let scaled = (&objective, log_scale.as_ref());
         let value =
-            train_step(&model, &tokenizer, &objective, &mut opt, &batch, cfg.micro_batch, lr)?.item()?;
+            scaled_train_step(&model, &tokenizer, scaled, &mut opt, &batch, cfg.micro_batch, lr)?.item()?;
         if !value.is_finite() {
             // The update of this step is already recorded, so the model in memory is spoiled; the
             // checkpoint on disk is from before it. One readback, on the way out, says how far.
@@ -750,10 +850,14 @@ pub fn train_observed(
             frames_per_s: (batch.shape[0] * batch.shape[1]) as f64 / seconds,
             saved: done % cfg.save_every == 0 && done < cfg.steps,
         };
-        let line = serde_json::json!({
+        let mut line = serde_json::json!({
             "step": done, "loss": value, "lr": lr, "time": elapsed, "step_seconds": seconds,
             "frames_per_s": report.frames_per_s,
         });
+        if let Some(t) = &log_scale {
+            // The step has finished (its loss was read), so this waits for nothing.
+            line["logit_scale"] = serde_json::json!(clamped_scale(t.item()?));
+        }
         writeln!(metrics, "{line}")
             .map_err(|e| Error::Io { path: metrics_path.display().to_string(), source: e })?;
         summary.steps_done = done;
@@ -763,6 +867,9 @@ pub fn train_observed(
         }
         on_step(&report, &mut model)?;
         model.set_train(true);
+    }
+    if let Some(t) = &log_scale {
+        summary.logit_scale = Some(clamped_scale(t.item()?));
     }
     if summary.steps_done > start || summary.interrupted || resume_from.is_none() {
         summary.checkpoint = Some(save(&model, &opt, summary.steps_done, &loader, &summary.checkpoint)?);
@@ -781,12 +888,12 @@ mod tests {
             micro_batch: 4,
             steps: 10,
             warmup: 2,
-            logit_scale: 100.0,
+            logit_scale: LogitScale::Fixed(100.0),
             augment: Augment::with_resolution(32),
             save_every: 2,
             seed: 5,
             loader_threads: 2,
-            ..crate::train::start::Recipe::Synthetic.config(PathBuf::from("unused"))
+            ..Recipe::Scratch.config(PathBuf::from("unused"), false)
         }
     }
 
@@ -803,13 +910,15 @@ mod tests {
             ("--lr", Box::new(|c| c.lr = f32::INFINITY)),
             ("--lr", Box::new(|c| c.lr = -1e-3)),
             ("--lr", Box::new(|c| c.lr = 0.0)),
+            ("--text-lr", Box::new(|c| c.text_lr = Some(0.0))),
+            ("--text-lr", Box::new(|c| c.text_lr = Some(f32::NAN))),
             ("--weight-decay", Box::new(|c| c.adam.weight_decay = -1.0)),
             ("--weight-decay", Box::new(|c| c.adam.weight_decay = f32::NAN)),
             ("--clip-grad", Box::new(|c| c.adam.max_grad_norm = Some(-1.0))),
             ("--clip-grad", Box::new(|c| c.adam.max_grad_norm = Some(f32::INFINITY))),
             ("--frames", Box::new(|c| c.frames = 0)),
-            ("--logit-scale", Box::new(|c| c.logit_scale = 0.0)),
-            ("--logit-scale", Box::new(|c| c.logit_scale = f32::NAN)),
+            ("--logit-scale", Box::new(|c| c.logit_scale = LogitScale::Fixed(0.0))),
+            ("--logit-scale", Box::new(|c| c.logit_scale = LogitScale::Fixed(f32::NAN))),
             ("--crop-scale", Box::new(|c| c.augment.scale.0 = 0.0)),
             ("--crop-scale", Box::new(|c| c.augment.scale.0 = 1.5)),
             ("--crop-scale", Box::new(|c| c.augment.scale.0 = f64::NAN)),

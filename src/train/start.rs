@@ -1,7 +1,7 @@
 //! Starting or continuing a run, as `decisionnce train` does it, so every front end (the command
 //! line, a program embedding the engine) gets the same recipes, checks and resume rules:
 //!
-//! - [`Recipe`]: the default settings of the synthetic run and of the official run on real data;
+//! - [`Recipe`]: the default settings of a run from scratch and of the official fine-tuning run;
 //! - [`auto_micro_batch`]: the micro-batch that fits the adapter;
 //! - [`RunStart::open`]: the run folder locked, a folder holding another run refused, and on
 //!   `--resume` the newest checkpoint found and its recorded settings compared with the new ones;
@@ -18,58 +18,83 @@ use crate::clip::config::{ClipConfig, VisionConfig};
 use crate::clip::model::ClipModel;
 use crate::data::augment::Augment;
 use crate::data::sampling::SamplingMode;
-use crate::decisionnce::{DEFAULT_LOGIT_SCALE, Variant};
+use crate::decisionnce::{DEFAULT_LOGIT_SCALE, LogitScale, Variant};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use std::path::{Path, PathBuf};
 
-/// The two sets of defaults `train` knows.
+/// The two sets of defaults `train` knows, chosen by how the model starts; the data decides the
+/// run's size (batch, steps, warmup, default architecture: the built-in synthetic videos get a run
+/// of a few minutes on the software adapter, real video the official run's size).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Recipe {
-    /// The built-in synthetic videos: a tiny model trained from CLIP's initialisation in a few
-    /// minutes on the software adapter (batch 32, 150 steps, lr 1e-3, logit scale 20, mild
-    /// augmentation).
-    Synthetic,
-    /// The official DecisionNCE run on real video: RN50, batch 1024, 20k steps, lr 1e-5 after
-    /// 1000 warmup steps, logit scale 100, RandomResizedCrop 0.2-1 and brightness jitter 0.5.
+    /// From random weights (CLIP's initialisation, `--model` or no `--init`): lr 1e-3 on the
+    /// synthetic videos (5e-4 with data, CLIP's own rate for RN50 from scratch), a learned logit
+    /// scale, mild augmentation (RandomResizedCrop 0.8-1, brightness jitter 0.1).
+    Scratch,
+    /// Fine-tuning a CLIP-format checkpoint (`--init`), the official DecisionNCE run: lr 1e-5, logit
+    /// scale 100, RandomResizedCrop 0.2-1 and brightness jitter 0.5.
     Official,
 }
 
 impl Recipe {
-    /// The recipe for a run with data (`Official`) or without (`Synthetic`).
-    pub fn for_data(has_data: bool) -> Recipe {
-        if has_data { Recipe::Official } else { Recipe::Synthetic }
+    /// Every recipe with its name, as checkpoints record it.
+    pub const ALL: [Recipe; 2] = [Recipe::Scratch, Recipe::Official];
+
+    /// The recipe for a model that starts from a checkpoint (`Official`) or from random weights
+    /// (`Scratch`).
+    pub fn for_start(from_checkpoint: bool) -> Recipe {
+        if from_checkpoint { Recipe::Official } else { Recipe::Scratch }
     }
 
-    /// The architecture trained when none is given.
-    pub fn model_name(self) -> &'static str {
+    pub fn name(self) -> &'static str {
         match self {
-            Recipe::Synthetic => "tiny",
-            Recipe::Official => "rn50",
+            Recipe::Scratch => "scratch",
+            Recipe::Official => "official",
         }
     }
 
-    /// The recipe's whole configuration, writing to `out`. The augmentation's resolution is the
-    /// default model's input side; [`RunStart::model`]'s caller sets it to the model's.
-    pub fn config(self, out: PathBuf) -> TrainConfig {
-        let synthetic = self == Recipe::Synthetic;
-        let resolution = ClipConfig::by_name(self.model_name()).map_or(224, |c| c.vision.image_resolution);
+    /// The recipe named `name` (as [`Recipe::name`] gives it).
+    pub fn by_name(name: &str) -> Option<Recipe> {
+        Self::ALL.into_iter().find(|r| r.name() == name)
+    }
+
+    /// The architecture trained from scratch when none is given: the tiny model on the synthetic
+    /// videos, RN50 on real data.
+    pub fn model_name(has_data: bool) -> &'static str {
+        if has_data { "rn50" } else { "tiny" }
+    }
+
+    /// The recipe's whole configuration for a run with data or on the synthetic videos, writing
+    /// to `out`. The augmentation's resolution is the default model's input side;
+    /// [`RunStart::model`]'s caller sets it to the model's.
+    pub fn config(self, out: PathBuf, has_data: bool) -> TrainConfig {
+        let scratch = self == Recipe::Scratch;
+        let resolution =
+            ClipConfig::by_name(Self::model_name(has_data)).map_or(224, |c| c.vision.image_resolution);
+        let batch_size = if has_data { 1024 } else { 32 };
         TrainConfig {
+            recipe: self,
             variant: Variant::T,
-            batch_size: if synthetic { 32 } else { 1024 },
-            micro_batch: if synthetic { 32 } else { 1024 },
-            steps: if synthetic { 150 } else { 20_000 },
-            lr: if synthetic { 1e-3 } else { 1e-5 },
+            batch_size,
+            micro_batch: batch_size,
+            steps: if has_data { 20_000 } else { 150 },
+            lr: match (self, has_data) {
+                (Recipe::Official, _) => 1e-5,
+                (Recipe::Scratch, true) => 5e-4,
+                (Recipe::Scratch, false) => 1e-3,
+            },
+            text_lr: None,
             min_lr: 0.0,
-            warmup: if synthetic { 10 } else { 1000 },
+            warmup: if has_data { 1000 } else { 10 },
             adam: AdamConfig::default(),
             frames: 2,
             sampling: SamplingMode::Official,
-            logit_scale: if synthetic { 20.0 } else { DEFAULT_LOGIT_SCALE },
+            logit_scale: if scratch { LogitScale::Learned } else { LogitScale::Fixed(DEFAULT_LOGIT_SCALE) },
             augment: Augment {
                 resolution,
-                scale: (if synthetic { 0.8 } else { 0.2 }, 1.0),
-                brightness: if synthetic { 0.1 } else { 0.5 },
+                scale: (if scratch { 0.8 } else { 0.2 }, 1.0),
+                brightness: if scratch { 0.1 } else { 0.5 },
                 ..Augment::default()
             },
             out,
@@ -79,6 +104,28 @@ impl Recipe {
             truncate: false,
         }
     }
+
+    /// What the recipe is for, in a few words (for the run's banner).
+    pub fn about(self) -> &'static str {
+        match self {
+            Recipe::Scratch => "from random weights",
+            Recipe::Official => "the official fine-tuning of a CLIP checkpoint",
+        }
+    }
+}
+
+/// The settings a recipe sets, as a run uses them (for the run's banner).
+pub fn describe_settings(cfg: &TrainConfig) -> String {
+    let text_lr = cfg.text_lr.map_or(String::new(), |t| format!(" (text tower {t:.1e})"));
+    format!(
+        "lr {:.1e}{text_lr} after {} warmup steps, logit scale {}, crop scale {}-1, brightness {}, weight decay {}",
+        cfg.lr,
+        cfg.warmup,
+        cfg.logit_scale,
+        cfg.augment.scale.0,
+        cfg.augment.brightness,
+        cfg.adam.weight_decay
+    )
 }
 
 /// The largest micro-batch whose biggest activation, the stem's [M*F, width/2, R/2, R/2], fits one
@@ -225,15 +272,25 @@ mod tests {
 
     #[test]
     fn recipes_are_valid_and_differ_where_documented() {
-        let synthetic = Recipe::Synthetic.config("a".into());
-        let official = Recipe::Official.config("b".into());
-        synthetic.validate().unwrap();
+        let scratch = Recipe::Scratch.config("a".into(), false);
+        let official = Recipe::Official.config("b".into(), true);
+        scratch.validate().unwrap();
         official.validate().unwrap();
-        assert_eq!((synthetic.batch_size, official.batch_size), (32, 1024));
-        assert_eq!((synthetic.logit_scale, official.logit_scale), (20.0, 100.0));
-        assert_eq!((synthetic.augment.scale.0, official.augment.scale.0), (0.8, 0.2));
+        Recipe::Official.config("c".into(), false).validate().unwrap();
+        Recipe::Scratch.config("d".into(), true).validate().unwrap();
+        assert_eq!((scratch.batch_size, official.batch_size), (32, 1024));
+        assert_eq!(
+            (scratch.logit_scale, official.logit_scale),
+            (LogitScale::Learned, LogitScale::Fixed(100.0))
+        );
+        assert_eq!((scratch.augment.scale.0, official.augment.scale.0), (0.8, 0.2));
+        assert_eq!((scratch.lr, official.lr), (1e-3, 1e-5));
         assert_eq!(official.augment.resolution, 224, "RN50's input side");
-        assert_eq!(Recipe::for_data(true).model_name(), "rn50");
-        assert_eq!(Recipe::for_data(false).model_name(), "tiny");
+        assert_eq!((Recipe::model_name(true), Recipe::model_name(false)), ("rn50", "tiny"));
+        assert_eq!((Recipe::for_start(true), Recipe::for_start(false)), (Recipe::Official, Recipe::Scratch));
+        for r in Recipe::ALL {
+            assert_eq!(Recipe::by_name(r.name()), Some(r));
+        }
+        assert_eq!(Recipe::by_name("synthetic"), None);
     }
 }

@@ -549,3 +549,43 @@ fn zero_rows_on_the_device_follow_the_official_division() {
         );
     }
 }
+
+#[test]
+fn a_learned_logit_scale_gets_its_gradient_and_is_clamped_at_100() {
+    let (b, f, d) = (4, 2, 6);
+    let (visual, text) = (random(31, b * f * d, -1.0, 1.0), random(32, b * d, -1.0, 1.0));
+    let loss_at = |s: f64| {
+        let obj = Objective::new(Variant::T).with_logit_scale(s as f32);
+        objective_cpu::objective(&obj, &visual, &text, b, f, d).loss
+    };
+    let plain = Objective::new(Variant::T).with_logit_scale(1.0);
+    for (log_scale, scale) in [(10f32.ln(), 10.0f64), (200f32.ln(), 100.0)] {
+        let p = Tensor::parameter(&gpu(), &[log_scale], &[]).unwrap();
+        let (v, t) = (upload(&visual, &[b, f, d]), upload(&text, &[b, d]));
+        let out = plain.forward_scaled(&v, &t, Some(&p)).unwrap();
+        let loss = out.loss.item().unwrap() as f64;
+        assert!((loss - loss_at(scale)).abs() < 1e-4, "scale {scale}: loss {loss} vs {}", loss_at(scale));
+        out.loss.backward().unwrap();
+        let grad = p.grad().map_or(0.0, |g| g.item().unwrap()) as f64;
+        // d loss / d ln s = s dL/ds below the clamp; nothing reaches the parameter at it.
+        let h = 1e-3;
+        let want = if scale < 100.0 {
+            (loss_at(scale * (1.0 + h)) - loss_at(scale * (1.0 - h))) / (2.0 * h)
+        } else {
+            0.0
+        };
+        if scale < 100.0 {
+            assert!(want.abs() > 1e-2, "the check needs a gradient: {want}");
+        }
+        assert!((grad - want).abs() < 1e-3 + 1e-2 * want.abs(), "scale {scale}: gradient {grad} vs {want}");
+    }
+    // The scale itself, below and above the clamp.
+    let scales: Vec<f32> = [3.0f32, 4.7]
+        .iter()
+        .map(|&x| decisionnce::decisionnce::learned_scale(&upload(&[x], &[])).unwrap().item().unwrap())
+        .collect();
+    assert!((scales[0] - 3.0f32.exp()).abs() < 1e-4 && scales[1] == 100.0, "{scales:?}");
+    let wrong = Tensor::parameter(&gpu(), &[1.0, 2.0], &[2]).unwrap();
+    let err = plain.forward_scaled(&upload(&visual, &[b, f, d]), &upload(&text, &[b, d]), Some(&wrong));
+    assert!(err.is_err_and(|e| e.to_string().contains("one number")));
+}

@@ -8,12 +8,13 @@ use decisionnce::clip::model::ClipModel;
 use decisionnce::data::Dataset;
 use decisionnce::data::sampling::SamplingMode;
 use decisionnce::data::synthetic::SynthConfig;
-use decisionnce::decisionnce::Variant;
+use decisionnce::decisionnce::{LogitScale, Variant};
 use decisionnce::nn::RandomWeights;
 use decisionnce::train::AdamConfig;
 use decisionnce::train::checkpoint;
 use decisionnce::train::lock::RunLock;
 use decisionnce::train::run::{Resume, TrainConfig, train};
+use decisionnce::train::start::Recipe;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
@@ -33,17 +34,19 @@ fn config() -> ClipConfig {
 
 fn run_config(out: &std::path::Path, steps: u64) -> TrainConfig {
     TrainConfig {
+        recipe: Recipe::Scratch,
         variant: Variant::T,
         batch_size: 8,
         micro_batch: 4,
         steps,
         lr: 1e-3,
+        text_lr: None,
         min_lr: 0.0,
         warmup: 2,
         adam: AdamConfig::default(),
         frames: 2,
         sampling: SamplingMode::Official,
-        logit_scale: 100.0,
+        logit_scale: LogitScale::Fixed(100.0),
         augment: decisionnce::data::augment::Augment::with_resolution(32),
         out: out.to_path_buf(),
         save_every: 2,
@@ -186,6 +189,7 @@ fn video_evaluation_matches_per_clip_rewards() {
     let tok = decisionnce::clip::tokenizer::Tokenizer::new().unwrap();
     let _ng = decisionnce::no_grad();
     let (mut corr, mut wins) = (0.0, 0);
+    let mut pairs = std::collections::BTreeMap::new();
     for (ci, clip) in data.clips().iter().enumerate() {
         let mut px = vec![0f32; 5 * 3 * 32 * 32];
         for k in 0..5 {
@@ -197,12 +201,28 @@ fn video_evaluation_matches_per_clip_rewards() {
         let own_text = &data.instructions()[clip.instruction].text;
         let text = |s: &str| model.encode_text(&tok.encode(s, false).unwrap()).unwrap();
         let own = zero_shot_rewards(&frames, &text(own_text)).unwrap();
-        let mirror = zero_shot_rewards(&frames, &text(&mirror_of(own_text).unwrap())).unwrap();
+        let twin = mirror_of(own_text).unwrap();
+        let mirror = zero_shot_rewards(&frames, &text(&twin)).unwrap();
+        let unit = |s: &str| {
+            let v = text(s).to_vec().unwrap();
+            let n = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+            v.into_iter().map(|x| x / n).collect::<Vec<f32>>()
+        };
+        let cos: f32 = unit(own_text).iter().zip(unit(&twin)).map(|(a, b)| a * b).sum();
+        let key = if own_text.as_str() < twin.as_str() {
+            (own_text.clone(), twin)
+        } else {
+            (twin, own_text.clone())
+        };
+        pairs.insert(key, cos as f64);
         corr += correlation_with_time(&own.similarity) / 6.0;
         wins += usize::from(own.total() > mirror.total());
     }
     assert!((report.pearson - corr).abs() < 1e-4, "{} vs {corr}", report.pearson);
     assert_eq!(report.mirror_accuracy, Some(wins as f64 / 6.0));
+    let twins = pairs.values().sum::<f64>() / pairs.len() as f64;
+    let got = report.mirror_text_cosine.unwrap();
+    assert!((got - twins).abs() < 1e-4, "cos(psi(l), psi(twin)) {got} vs {twins} over {} pairs", pairs.len());
 }
 
 /// Steady-state training steps allocate nothing: after the first steps every buffer comes from

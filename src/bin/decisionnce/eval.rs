@@ -161,6 +161,11 @@ pub fn print_table(columns: &[(&str, &EvalReport)]) -> Result<()> {
             r.mirror_accuracy.map_or("-".into(), percent)
         })?;
     }
+    if first.mirror_text_cosine.is_some() {
+        row("mirrored instructions: cos(psi(l), psi(twin))", &|r| {
+            r.mirror_text_cosine.map_or("-".into(), |c| format!("{c:.3}"))
+        })?;
+    }
     if let Some(f) = &first.first_frame {
         let label = format!("first frames ({} clips x {}): phi(o_1) similarity", f.sample, f.samplings);
         let cell = |m: f64, s: f64| format!("{m:.3} +- {s:.3}");

@@ -8,11 +8,11 @@ use decisionnce::clip::tokenizer::Tokenizer;
 use decisionnce::data::Dataset;
 use decisionnce::data::sampling::SamplingMode;
 use decisionnce::data::synthetic::SynthConfig;
-use decisionnce::decisionnce::Variant;
+use decisionnce::decisionnce::{LogitScale, Variant};
 use decisionnce::eval::{EvalConfig, EvalReport, Mirrors};
 use decisionnce::plot::pictures::{EVAL_PNG, LOSS_PNG, StepPoint, evaluation_history, training_curves};
 use decisionnce::train::run;
-use decisionnce::train::start::{Recipe, RunStart, StartRequest, auto_micro_batch};
+use decisionnce::train::start::{Recipe, RunStart, StartRequest, auto_micro_batch, describe_settings};
 use decisionnce::{AdapterChoice, Error, Result};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -30,7 +30,8 @@ pub struct TrainArgs {
     /// decisionnce-t, decisionnce-p or clip.
     #[arg(long, default_value = "decisionnce-t", value_parser = Variant::parse)]
     loss: Variant,
-    /// Start from this CLIP-format checkpoint (.pth or .safetensors).
+    /// Start from this CLIP-format checkpoint (.pth or .safetensors); the defaults are then the
+    /// official recipe's, without it the from-scratch recipe's.
     #[arg(long, conflicts_with = "model")]
     init: Option<PathBuf>,
     /// Random initialisation of this architecture: tiny, rn50 or rn101 (default: tiny on synthetic data,
@@ -46,9 +47,12 @@ pub struct TrainArgs {
     /// Optimizer steps (default 20000 with data, 150 synthetic).
     #[arg(long)]
     steps: Option<u64>,
-    /// Peak learning rate (default 1e-5 with data, 1e-3 synthetic).
+    /// Peak learning rate (default: from scratch 1e-3 synthetic, 5e-4 with data; with --init 1e-5).
     #[arg(long)]
     lr: Option<f32>,
+    /// Peak learning rate of the text tower, on the same schedule (default: --lr's).
+    #[arg(long)]
+    text_lr: Option<f32>,
     /// Linear warmup steps (default 1000 with data, 10 synthetic).
     #[arg(long)]
     warmup: Option<u64>,
@@ -67,16 +71,17 @@ pub struct TrainArgs {
     /// Frame sampling: official or paper.
     #[arg(long, default_value = "official", value_parser = SamplingMode::parse)]
     sampling: SamplingMode,
-    /// Fixed logit scale (1 / temperature) of the contrastive loss (default 100 with data, the
-    /// official value; 20 on synthetic data, where the encoders start from random weights).
-    #[arg(long)]
-    logit_scale: Option<f32>,
+    /// Logit scale (1 / temperature) of the contrastive loss: a fixed number, or `learn` (CLIP's:
+    /// exp of a trained parameter starting at ln(1 / 0.07), clamped at 100). Default: with --init
+    /// 100, the official value; from scratch learn.
+    #[arg(long, value_parser = LogitScale::parse)]
+    logit_scale: Option<LogitScale>,
     /// Smallest crop area fraction of the RandomResizedCrop shared by a segment's frames
-    /// (default 0.2 with data, the official value; 0.8 synthetic, whose objects are small).
+    /// (default: with --init 0.2, the official value; from scratch 0.8).
     #[arg(long)]
     crop_scale: Option<f64>,
-    /// Per-frame brightness jitter: factors uniform in [1 - b, 1 + b] (default 0.5 with data, the
-    /// official value; 0.1 synthetic, where a lamp lighting the room is part of the task).
+    /// Per-frame brightness jitter: factors uniform in [1 - b, 1 + b] (default: with --init 0.5,
+    /// the official value; from scratch 0.1).
     #[arg(long)]
     brightness: Option<f32>,
     /// Where checkpoints and metrics.jsonl go.
@@ -218,8 +223,9 @@ fn plot_losses(dir: &Path) -> Result<()> {
 /// A held-out report on one line, for the evaluations during training.
 fn one_line(r: &EvalReport) -> String {
     let mirror = r.mirror_accuracy.map_or(String::new(), |m| format!(", beats its mirror {:.1}%", 100.0 * m));
+    let twins = r.mirror_text_cosine.map_or(String::new(), |c| format!(", cos(psi(l), psi(twin)) {c:.3}"));
     format!(
-        "corr(t, c_t) Pearson {:+.3} Spearman {:+.3}{mirror}, retrieval top-1 {:.1}% top-5 {:.1}% mean rank {:.2}",
+        "corr(t, c_t) Pearson {:+.3} Spearman {:+.3}{mirror}{twins}, retrieval top-1 {:.1}% top-5 {:.1}% mean rank {:.2}",
         r.pearson,
         r.spearman,
         100.0 * r.top1,
@@ -235,12 +241,26 @@ fn notes(lines: Vec<String>) {
     }
 }
 
+/// The recipe of the run: the official one with --init, the from-scratch one with --model; on
+/// --resume with neither, the one the newest checkpoint records (a checkpoint that cannot be read
+/// is reported when the run opens).
+fn choose_recipe(args: &TrainArgs) -> Recipe {
+    let recorded = || {
+        let (_, _, state) = run::resume_point(&args.out).ok()??;
+        Recipe::by_name(state["recipe"].as_str()?)
+    };
+    match (&args.init, &args.model) {
+        (None, None) if args.resume => recorded().unwrap_or(Recipe::Scratch),
+        (init, _) => Recipe::for_start(init.is_some()),
+    }
+}
+
 /// Runs `train`; an interrupted run exits 130 after its checkpoint, as interrupted programs do.
 pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
     let synthetic = args.data_root.is_none();
-    let recipe = Recipe::for_data(!synthetic);
+    let recipe = choose_recipe(&args);
     // The recipe's settings, then what the flags change.
-    let mut cfg = recipe.config(args.out.clone());
+    let mut cfg = recipe.config(args.out.clone(), !synthetic);
     let auto = args.micro_batch == "auto";
     cfg.batch_size = args.batch_size.unwrap_or(cfg.batch_size);
     cfg.micro_batch = match args.micro_batch.as_str() {
@@ -249,7 +269,7 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
             Error::invalid("train", format!("--micro-batch must be a positive number or auto, got '{m}'"))
         })?,
     };
-    let model_name = args.model.as_deref().unwrap_or(recipe.model_name());
+    let model_name = args.model.as_deref().unwrap_or(Recipe::model_name(!synthetic));
     // The architecture --model names (with --init, the file's; known once it is read).
     let named_model = if args.init.is_none() { Some(ClipConfig::by_name(model_name)?) } else { None };
     if let Some(c) = &named_model {
@@ -258,13 +278,16 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
     cfg.variant = args.loss;
     cfg.steps = args.steps.unwrap_or(cfg.steps);
     cfg.lr = args.lr.unwrap_or(cfg.lr);
+    cfg.text_lr = args.text_lr;
     cfg.warmup = args.warmup.unwrap_or(cfg.warmup);
     cfg.adam.weight_decay = args.weight_decay;
     cfg.adam.decoupled = args.adamw;
     cfg.adam.max_grad_norm = args.clip_grad;
     cfg.frames = args.frames;
     cfg.sampling = args.sampling;
-    cfg.logit_scale = args.logit_scale.unwrap_or(cfg.logit_scale);
+    if let Some(scale) = args.logit_scale {
+        cfg.logit_scale = scale;
+    }
     cfg.augment.scale.0 = args.crop_scale.unwrap_or(cfg.augment.scale.0);
     cfg.augment.brightness = args.brightness.unwrap_or(cfg.augment.brightness);
     cfg.save_every = args.save_every;
@@ -353,7 +376,7 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
         }
     }
     eprintln!(
-        "training {} on {} ({} clips, {} instructions): batch {} in micro-batches of {}, {} steps, lr {:.1e}, output {}",
+        "training {} on {} ({} clips, {} instructions): batch {} in micro-batches of {}, {} steps, output {}",
         cfg.variant,
         dataset.name(),
         dataset.clips().len(),
@@ -361,9 +384,9 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
         cfg.batch_size,
         cfg.micro_batch,
         cfg.steps,
-        cfg.lr,
         cfg.out.display()
     );
+    eprintln!("recipe {} ({}): {}", cfg.recipe.name(), cfg.recipe.about(), describe_settings(&cfg));
     let resume = start.resume();
     // A bar on a terminal; in a log, one line every 10 steps.
     let mut progress = Progress::new("step", cfg.steps as usize).log_every(10).starting_at(first as usize);
@@ -403,6 +426,9 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
     }
     if let Some(loss) = summary.last_loss {
         outln!("final loss: {loss:.4} after {} steps", summary.steps_done)?;
+    }
+    if let Some(scale) = summary.logit_scale {
+        outln!("learned logit scale: {scale:.2}")?;
     }
     if let Some(h) = &held_out {
         model.set_train(false);

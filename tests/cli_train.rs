@@ -311,6 +311,8 @@ fn runs_killed_at_random_points_resume_to_the_same_losses() {
     let resumed = metrics(&killed);
     assert_eq!(resumed.iter().map(|m| m.0).collect::<Vec<_>>(), (1..=STEPS).collect::<Vec<_>>());
     assert_eq!(resumed, reference, "kills at steps {first}, {second}, {third}");
+    // The default recipe learns its logit scale: it too continues exactly.
+    assert_eq!(logit_scales(&killed), logit_scales(&whole));
     assert!(
         !files(&killed).iter().any(|n| n.ends_with(".tmp") || n.contains("lock")),
         "{:?}",
@@ -338,7 +340,7 @@ fn the_recipe_follows_the_start_and_the_learned_scale_trains_and_resumes() {
     assert!(err.contains("--logit-scale") && err.contains("'learn'"), "{err}");
     // From scratch: the scratch recipe, whose logit scale is learned from CLIP's ln(1 / 0.07).
     let whole = folder("recipe-whole");
-    let out = train(&whole, &["--steps", "3", "--model", "tiny", "--save-every", "2"]);
+    let out = train(&whole, &["--steps", "3", "--model", "tiny"]);
     let err = text(&out.stderr);
     assert!(out.status.success(), "{err}");
     assert!(
@@ -353,24 +355,17 @@ fn the_recipe_follows_the_start_and_the_learned_scale_trains_and_resumes() {
         scales.iter().all(|&s| (s.ln() - initial).abs() < 0.05),
         "small steps from ln(1/0.07): {scales:?}"
     );
-    let (tensors, state) = checkpoint::load(whole.join("step-00000003.safetensors")).unwrap();
+    let (tensors, state) = checkpoint::load(&whole.join("step-00000003.safetensors")).unwrap();
     assert_eq!((state["recipe"].as_str(), state["logit_scale"].as_str()), (Some("scratch"), Some("learn")));
     let find = |name: &str| tensors.iter().find(|(n, _)| n == name).map(|(_, t)| t.data.clone());
     let saved = find("logit_scale").expect("the checkpoint holds the learned logit_scale");
     assert!((saved[0].exp() as f64 - scales[2]).abs() < 1e-3 * scales[2], "{saved:?} {scales:?}");
     assert!(find("optimizer.exp_avg.logit_scale").is_some_and(|m| m[0] != 0.0));
 
-    // Resumed from the step-2 checkpoint, the scale and the loss continue as in the whole run.
-    let split = folder("recipe-split");
-    std::fs::create_dir_all(&split).unwrap();
-    let second = "step-00000002.safetensors";
-    std::fs::copy(whole.join(second), split.join(second)).unwrap();
-    let out = train(&split, &["--steps", "3", "--save-every", "2", "--resume"]);
-    assert!(out.status.success(), "{}", text(&out.stderr));
-    assert_eq!(logit_scales(&split), scales[2..]);
-    assert_eq!(metrics(&split), metrics(&whole)[2..]);
-    // A fixed scale now is a changed setting.
-    let out = train(&split, &["--steps", "4", "--resume", "--logit-scale", "20"]);
+    // Resumed, the scale continues from its checkpoint with its Adam moments (as
+    // runs_killed_at_random_points_resume_to_the_same_losses checks); a fixed scale now is a
+    // changed setting.
+    let out = train(&whole, &["--steps", "4", "--resume", "--logit-scale", "20"]);
     let err = text(&out.stderr);
     assert_eq!(out.status.code(), Some(1), "{err}");
     assert!(err.contains("--logit-scale: learn in the checkpoint, 20 now"), "{err}");
@@ -386,7 +381,7 @@ fn the_recipe_follows_the_start_and_the_learned_scale_trains_and_resumes() {
         err.contains("recipe official") && err.contains("logit scale 100") && err.contains("lr 1.0e-5"),
         "{err}"
     );
-    let (tensors, state) = checkpoint::load(tuned.join("step-00000001.safetensors")).unwrap();
+    let (tensors, state) = checkpoint::load(&tuned.join("step-00000001.safetensors")).unwrap();
     assert_eq!((state["recipe"].as_str(), state["logit_scale"].as_f64()), (Some("official"), Some(100.0)));
     let kept = tensors.iter().find(|(n, _)| n == "logit_scale").map(|(_, t)| t.data.clone());
     assert_eq!(kept, Some(saved));
@@ -394,7 +389,7 @@ fn the_recipe_follows_the_start_and_the_learned_scale_trains_and_resumes() {
     let out = train(&tuned, &["--steps", "2", "--resume"]);
     let err = text(&out.stderr);
     assert!(out.status.success() && err.contains("recipe official"), "{err}");
-    for dir in [whole, split, tuned] {
+    for dir in [whole, tuned] {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -28,9 +28,10 @@ use std::path::{Path, PathBuf};
 /// of a few minutes on the software adapter, real video the official run's size).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Recipe {
-    /// From random weights (CLIP's initialisation, `--model` or no `--init`): lr 1e-3 on the
-    /// synthetic videos (5e-4 with data, CLIP's own rate for RN50 from scratch), a learned logit
-    /// scale, mild augmentation (RandomResizedCrop 0.8-1, brightness jitter 0.1).
+    /// From random weights (CLIP's initialisation, `--model` or no `--init`): lr 1e-3 and 3e-4 for
+    /// the text tower on the synthetic videos (5e-4 for both with data, CLIP's own rate for RN50
+    /// from scratch), a learned logit scale, mild augmentation (RandomResizedCrop 0.8-1,
+    /// brightness jitter 0.1).
     Scratch,
     /// Fine-tuning a CLIP-format checkpoint (`--init`), the official DecisionNCE run: lr 1e-5, logit
     /// scale 100, RandomResizedCrop 0.2-1 and brightness jitter 0.5.
@@ -84,7 +85,8 @@ impl Recipe {
                 (Recipe::Scratch, true) => 5e-4,
                 (Recipe::Scratch, false) => 1e-3,
             },
-            text_lr: None,
+            // Measured on the synthetic videos only: a slower text tower follows progress better.
+            text_lr: (scratch && !has_data).then_some(3e-4),
             min_lr: 0.0,
             warmup: if has_data { 1000 } else { 10 },
             adam: AdamConfig::default(),
@@ -285,6 +287,7 @@ mod tests {
         );
         assert_eq!((scratch.augment.scale.0, official.augment.scale.0), (0.8, 0.2));
         assert_eq!((scratch.lr, official.lr), (1e-3, 1e-5));
+        assert_eq!((scratch.text_lr, official.text_lr), (Some(3e-4), None));
         assert_eq!(official.augment.resolution, 224, "RN50's input side");
         assert_eq!((Recipe::model_name(true), Recipe::model_name(false)), ("rn50", "tiny"));
         assert_eq!((Recipe::for_start(true), Recipe::for_start(false)), (Recipe::Official, Recipe::Scratch));

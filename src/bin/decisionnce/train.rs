@@ -50,7 +50,8 @@ pub struct TrainArgs {
     /// Peak learning rate (default: from scratch 1e-3 synthetic, 5e-4 with data; with --init 1e-5).
     #[arg(long)]
     lr: Option<f32>,
-    /// Peak learning rate of the text tower, on the same schedule (default: --lr's).
+    /// Peak learning rate of the text tower, on the same schedule (default: 3e-4 from scratch on
+    /// the synthetic videos, otherwise --lr's).
     #[arg(long)]
     text_lr: Option<f32>,
     /// Linear warmup steps (default 1000 with data, 10 synthetic).
@@ -278,7 +279,7 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
     cfg.variant = args.loss;
     cfg.steps = args.steps.unwrap_or(cfg.steps);
     cfg.lr = args.lr.unwrap_or(cfg.lr);
-    cfg.text_lr = args.text_lr;
+    cfg.text_lr = args.text_lr.or(cfg.text_lr);
     cfg.warmup = args.warmup.unwrap_or(cfg.warmup);
     cfg.adam.weight_decay = args.weight_decay;
     cfg.adam.decoupled = args.adamw;

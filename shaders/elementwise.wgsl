@@ -7,9 +7,6 @@ alias V = f32;
 
 // @part elementwise_ops
 
-@group(0) @binding(1) var<storage, read> a: array<f32>;
-@group(0) @binding(2) var<storage, read> b: array<f32>;
-@group(0) @binding(3) var<storage, read_write> out: array<f32>;
 
 fn dim(v: array<vec4<u32>, 2>, d: u32) -> u32 {
     return v[d / 4u][d % 4u];
@@ -42,22 +39,6 @@ fn cursor(i: u32) -> Cursor {
 
 // Outputs per thread in the strided kernels (launchers size their grids with it).
 const PER_THREAD: u32 = 8u;
-
-// out = unary(a)
-@compute @workgroup_size(256)
-fn unary_forward(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let i = linear(gid);
-    if (i >= p.n) { return; }
-    out[i] = unary(p.op, a[i]);
-}
-
-// out = b * unary'(a): a is the forward input, b the output gradient.
-@compute @workgroup_size(256)
-fn unary_backward(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let i = linear(gid);
-    if (i >= p.n) { return; }
-    out[i] = b[i] * unary_derivative(p.op, a[i]);
-}
 
 // out = a (op) b, broadcasting through strides; PER_THREAD consecutive outputs per thread.
 @compute @workgroup_size(256)

@@ -1,6 +1,6 @@
 // Shared part (spliced in at `// @part elementwise_ops`): the parameters of the elementwise
 // kernels (shaders/elementwise.wgsl, scalar; shaders/elementwise_vec4.wgsl, vec4) and the
-// maps both use.
+// maps, bindings and unary kernels both use.
 
 struct Params {
     n: u32,          // output elements (vec4s in the vec4 kernels)
@@ -45,6 +45,11 @@ const B_GE: u32 = 6u;      // 1 where a >= b, else 0
 fn linear(gid: vec3<u32>) -> u32 {
     return gid.x + gid.y * p.row;
 }
+
+// The operands and output, in units of V.
+@group(0) @binding(1) var<storage, read> a: array<V>;
+@group(0) @binding(2) var<storage, read> b: array<V>;
+@group(0) @binding(3) var<storage, read_write> out: array<V>;
 
 // The maps, on V: each file that splices this part in says what V is (f32 in the strided
 // kernels, vec4<f32> in the vec4 ones), so the two kernels share one definition of every map.
@@ -106,4 +111,20 @@ fn binary(op: u32, x: V, y: V) -> V {
         case B_MIN: { return min(x, y); }
         default: { return select(V(0.0), V(1.0), x >= y); }
     }
+}
+
+// out = unary(a); p.n counts V's.
+@compute @workgroup_size(256)
+fn unary_forward(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let i = linear(gid);
+    if (i >= p.n) { return; }
+    out[i] = unary(p.op, a[i]);
+}
+
+// out = b * unary'(a): a is the forward input, b the output gradient.
+@compute @workgroup_size(256)
+fn unary_backward(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let i = linear(gid);
+    if (i >= p.n) { return; }
+    out[i] = b[i] * unary_derivative(p.op, a[i]);
 }

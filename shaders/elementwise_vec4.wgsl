@@ -9,9 +9,6 @@ alias V = vec4<f32>;
 
 // @part elementwise_ops
 
-@group(0) @binding(1) var<storage, read> a: array<vec4<f32>>;
-@group(0) @binding(2) var<storage, read> b: array<vec4<f32>>;
-@group(0) @binding(3) var<storage, read_write> out: array<vec4<f32>>;
 // The channel kernel's per-channel vector, one scalar per channel (any count).
 @group(0) @binding(4) var<storage, read> channel: array<f32>;
 
@@ -22,22 +19,6 @@ const VEC_PER_THREAD: u32 = 4u;
 fn broadcast_op(x: vec4<f32>, y: vec4<f32>) -> vec4<f32> {
     let swap = p.swap == 1u;
     return binary(p.op, select(x, y, swap), select(y, x, swap));
-}
-
-// out = unary(a)
-@compute @workgroup_size(256)
-fn unary_forward(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let i = linear(gid);
-    if (i >= p.n) { return; }
-    out[i] = unary(p.op, a[i]);
-}
-
-// out = b * unary'(a): a is the forward input, b the output gradient.
-@compute @workgroup_size(256)
-fn unary_backward(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let i = linear(gid);
-    if (i >= p.n) { return; }
-    out[i] = b[i] * unary_derivative(p.op, a[i]);
 }
 
 // out = a (op) b, all three of the output's shape.

@@ -20,6 +20,8 @@
 // ce_*: loss = (sum_i (lse_row_i - L_ii) + sum_j (lse_col_j - L_jj)) / (2 B), the mean of the
 // cross-entropy over rows (each segment against every instruction) and over columns (each
 // instruction against every segment), with diagonal labels. Every log-sum-exp is the stable one.
+// With `reversed`, each column's softmax also runs over the B segments played backwards, whose
+// logits are -L_ij (P's and T's segment vector changes sign when its frames are reversed).
 
 struct Params {
     rows: u32,        // segments (combine) or B (ce)
@@ -34,6 +36,7 @@ struct Params {
     eps: f32,         // added to each norm
     scale: f32,
     nan_bits: u32,    // the bits of a quiet NaN (a runtime value, so no compiler folds it away)
+    reversed: u32,    // ce: 1 adds the reversed segments (logits -L) to every column's softmax
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -277,7 +280,11 @@ fn ce_lse(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index
     var acc = vec2<f32>(NEG_BIG, 0.0);
     if (c < n) {
         for (var i = t / TILE; i < n; i += WG / TILE) {
-            acc = lse_push(acc, logits[i * n + c]);
+            let l = logits[i * n + c];
+            acc = lse_push(acc, l);
+            if (p.reversed != 0u) {
+                acc = lse_push(acc, -l);
+            }
         }
     }
     red[t] = acc;
@@ -308,7 +315,8 @@ fn ce_loss(@builtin(local_invocation_index) t: u32) {
 }
 
 // d loss / d L_ij = gout (softmax_row_i(j) + softmax_col_j(i) - 2 [i == j]) / (2 B), one thread
-// per element, from the saved log-sum-exps.
+// per element, from the saved log-sum-exps; with `reversed`, minus the column softmax's weight
+// on the reversed segment, exp(-L_ij - lse_col_j).
 @compute @workgroup_size(256)
 fn ce_backward(@builtin(global_invocation_id) gid: vec3<u32>) {
     let n = p.rows;
@@ -320,6 +328,9 @@ fn ce_backward(@builtin(global_invocation_id) gid: vec3<u32>) {
     let j = e - i * n;
     let l = logits[e];
     var v = exp(l - lse[i]) + exp(l - lse[n + j]);
+    if (p.reversed != 0u) {
+        v -= exp(-l - lse[n + j]);
+    }
     if (i == j) {
         v -= 2.0;
     }

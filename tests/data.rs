@@ -487,6 +487,7 @@ fn loader_cfg(threads: usize, batch: usize, seed: u64) -> LoaderConfig {
         threads,
         prefetch: 2,
         seed,
+        pairs: Vec::new(),
     }
 }
 
@@ -510,6 +511,27 @@ fn loader_batches_have_the_upload_shape_and_distinct_instructions() {
             assert!(b.frames[j].iter().all(|&f| f >= clip.start_frame && f <= clip.stop_frame));
         }
     }
+}
+
+#[test]
+fn loader_with_mirror_pairs_puts_each_twin_in_its_pair_s_batch() {
+    let data = small_synthetic(24);
+    let texts: Vec<&str> = data.instructions().iter().map(|i| i.text.as_str()).collect();
+    let mirrors = decisionnce::eval::Mirrors::synthetic(&texts).unwrap();
+    let pairs = mirrors.index_pairs(&texts);
+    assert_eq!(pairs.len(), 12, "24 synthetic videos are 12 mirrored pairs");
+    let cfg = LoaderConfig { pairs, ..loader_cfg(2, 6, 9) };
+    let mut loader = Loader::new(data.clone(), cfg).unwrap();
+    for _ in 0..8 {
+        let b = loader.next_batch().unwrap();
+        for t in &b.texts {
+            let twin = mirrors.of(t).unwrap();
+            assert!(b.texts.iter().any(|u| u == twin), "'{t}' without '{twin}' in {:?}", b.texts);
+        }
+    }
+    // A pair naming an instruction the dataset lacks is refused.
+    let bad = LoaderConfig { pairs: vec![[0, 99]], ..loader_cfg(2, 6, 9) };
+    assert!(Loader::new(data, bad).is_err());
 }
 
 #[test]

@@ -30,6 +30,9 @@ pub struct LoaderConfig {
     /// Batches decoded ahead of the consumer, at most (at least 1).
     pub prefetch: usize,
     pub seed: u64,
+    /// Mirrored instruction pairs (indices into the dataset's instructions) that share a batch
+    /// (see [`Sampler::with_pairs`]); empty for plain shuffling.
+    pub pairs: Vec<[u32; 2]>,
 }
 
 impl Default for LoaderConfig {
@@ -42,6 +45,7 @@ impl Default for LoaderConfig {
             threads: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2),
             prefetch: 2,
             seed: 0,
+            pairs: Vec::new(),
         }
     }
 }
@@ -188,7 +192,8 @@ impl Loader {
             ));
         }
         let sampler =
-            Sampler::new(dataset.instructions().len(), cfg.batch_size, cfg.frames, cfg.mode, position.seed)?;
+            Sampler::new(dataset.instructions().len(), cfg.batch_size, cfg.frames, cfg.mode, position.seed)?
+                .with_pairs(cfg.pairs.clone())?;
         let per = sampler.batches_per_epoch();
         if position.batch >= per {
             return Err(Error::invalid(

@@ -3,7 +3,11 @@
 //! An epoch is one pass over the distinct instructions in an order shuffled from (seed, epoch);
 //! batch `b` of the epoch takes the next `batch_size` of them, so no batch holds one instruction
 //! twice (a duplicate would be a false negative for the InfoNCE loss). The remainder that does not
-//! fill a batch is left out of that epoch, as `drop_last` does in the official loader. Every random
+//! fill a batch is left out of that epoch, as `drop_last` does in the official loader. With
+//! mirrored pairs given ([`Sampler::with_pairs`]), a pair is shuffled as one unit and kept in one
+//! batch, so every batch holds both "open X" and "close X" whenever it holds either: the twin is
+//! then a negative of the other in both directions of the loss, the one negative that single
+//! frames cannot tell apart. Every random
 //! choice of a sample comes from its own generator seeded by (seed, epoch, sample index), so a
 //! batch is the same whichever thread builds it and whenever.
 
@@ -116,6 +120,8 @@ pub struct Sampler {
     pub frames: usize,
     pub mode: SamplingMode,
     pub seed: u64,
+    /// Mirrored pairs of instruction indices kept in one batch (empty: plain shuffling).
+    pub pairs: Vec<[u32; 2]>,
 }
 
 impl Sampler {
@@ -142,7 +148,29 @@ impl Sampler {
                 ),
             ));
         }
-        Ok(Sampler { instructions, batch_size, frames, mode, seed })
+        Ok(Sampler { instructions, batch_size, frames, mode, seed, pairs: Vec::new() })
+    }
+
+    /// Keeps each pair of instruction indices in one batch. An index may be in one pair only, the
+    /// two sides must differ, and every index must be below the instruction count.
+    pub fn with_pairs(mut self, pairs: Vec<[u32; 2]>) -> Result<Sampler> {
+        let mut seen = vec![false; self.instructions];
+        for &[a, b] in &pairs {
+            for i in [a, b] {
+                let slot = seen.get_mut(i as usize).ok_or_else(|| {
+                    Error::invalid(
+                        "sampler",
+                        format!("pair ({a}, {b}) names instruction {i} of {}", self.instructions),
+                    )
+                })?;
+                if *slot {
+                    return Err(Error::invalid("sampler", format!("instruction {i} is in two pairs")));
+                }
+                *slot = true;
+            }
+        }
+        self.pairs = pairs;
+        Ok(self)
     }
 
     /// Full batches in one pass over the instructions.
@@ -152,9 +180,49 @@ impl Sampler {
 
     /// The instruction order of an epoch.
     pub fn epoch_order(&self, epoch: u64) -> Vec<u32> {
-        let mut order: Vec<u32> = (0..self.instructions as u32).collect();
         let mut rng = StdRng::seed_from_u64(mix_seed(self.seed, epoch, SHUFFLE_STREAM));
-        order.shuffle(&mut rng);
+        if self.pairs.is_empty() {
+            let mut order: Vec<u32> = (0..self.instructions as u32).collect();
+            order.shuffle(&mut rng);
+            return order;
+        }
+        self.paired_order(&mut rng)
+    }
+
+    /// Pairs and the unpaired instructions shuffled as units, then packed into batches so that no
+    /// pair straddles a batch boundary: when a batch has one place left and the next unit is a
+    /// pair, the next single instruction fills the place (a pair is split only when no single is
+    /// left to take it, or when the batch size is 1).
+    fn paired_order(&self, rng: &mut StdRng) -> Vec<u32> {
+        let mut paired = vec![false; self.instructions];
+        let mut units: Vec<Vec<u32>> = Vec::with_capacity(self.instructions);
+        for &[a, b] in &self.pairs {
+            paired[a as usize] = true;
+            paired[b as usize] = true;
+            units.push(vec![a, b]);
+        }
+        units.extend((0..self.instructions as u32).filter(|&i| !paired[i as usize]).map(|i| vec![i]));
+        units.shuffle(rng);
+        // Which member of a pair comes first is shuffled too (it decides which one a split keeps).
+        for u in units.iter_mut().filter(|u| u.len() == 2) {
+            if rng.random::<bool>() {
+                u.swap(0, 1);
+            }
+        }
+        let mut order = Vec::with_capacity(self.instructions);
+        let mut pending: std::collections::VecDeque<Vec<u32>> = units.into();
+        while let Some(unit) = pending.pop_front() {
+            let room = self.batch_size - order.len() % self.batch_size;
+            if unit.len() > room
+                && let Some(k) = pending.iter().position(|u| u.len() <= room)
+            {
+                let fill = pending.remove(k).expect("position is in range");
+                order.extend(fill);
+                pending.push_front(unit);
+                continue;
+            }
+            order.extend(unit);
+        }
         order
     }
 
@@ -173,5 +241,72 @@ impl Sampler {
     /// The frames of one segment from clip `start..=stop`.
     pub fn frames_of(&self, start: u32, stop: u32, rng: &mut impl Rng) -> Vec<u32> {
         sample_frames(self.mode, start, stop, self.frames, rng)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn batches(s: &Sampler, epoch: u64) -> Vec<Vec<u32>> {
+        let order = s.epoch_order(epoch);
+        (0..s.batches_per_epoch()).map(|b| s.batch_of(&order, b).to_vec()).collect()
+    }
+
+    #[test]
+    fn paired_orders_are_deterministic_permutations() {
+        // 11 instructions, 4 pairs and 3 singles, batch sizes that make the packing work.
+        let pairs = vec![[0, 5], [1, 2], [7, 10], [3, 9]];
+        for batch_size in [1, 2, 3, 4, 5] {
+            let s = Sampler::new(11, batch_size, 2, SamplingMode::Official, 7).unwrap();
+            let s = s.with_pairs(pairs.clone()).unwrap();
+            for epoch in 0..20 {
+                let mut order = s.epoch_order(epoch);
+                assert_eq!(order, s.epoch_order(epoch), "deterministic");
+                order.sort_unstable();
+                assert_eq!(order, (0..11).collect::<Vec<u32>>());
+            }
+        }
+    }
+
+    #[test]
+    fn a_single_fills_the_last_place_before_a_pair() {
+        // Two pairs and one single in batches of 3: the single always pads the batch that
+        // holds one pair, so the first batch is a whole pair and the single.
+        let s = Sampler::new(5, 3, 2, SamplingMode::Official, 1)
+            .unwrap()
+            .with_pairs(vec![[0, 1], [2, 3]])
+            .unwrap();
+        for epoch in 0..30 {
+            let b = &batches(&s, epoch)[0];
+            assert!(b.contains(&4), "{b:?}");
+            assert!((b.contains(&0) && b.contains(&1)) || (b.contains(&2) && b.contains(&3)), "{b:?}");
+        }
+    }
+
+    #[test]
+    fn every_batch_of_an_all_paired_dataset_holds_whole_pairs() {
+        let pairs: Vec<[u32; 2]> = (0..30).map(|k| [2 * k, 2 * k + 1]).collect();
+        let s = Sampler::new(60, 32, 2, SamplingMode::Official, 3).unwrap().with_pairs(pairs).unwrap();
+        for epoch in 0..50 {
+            for b in batches(&s, epoch) {
+                for &i in &b {
+                    assert!(b.contains(&(i ^ 1)), "instruction {i} without its twin in {b:?}");
+                }
+            }
+        }
+        // Without pairs the same seed mixes the twins freely: some batch misses a twin.
+        let plain = Sampler::new(60, 32, 2, SamplingMode::Official, 3).unwrap();
+        let split = (0..50).flat_map(|e| batches(&plain, e)).any(|b| b.iter().any(|i| !b.contains(&(i ^ 1))));
+        assert!(split);
+    }
+
+    #[test]
+    fn bad_pairs_are_errors() {
+        let s = || Sampler::new(4, 2, 2, SamplingMode::Official, 0).unwrap();
+        assert!(s().with_pairs(vec![[0, 4]]).is_err());
+        assert!(s().with_pairs(vec![[0, 1], [1, 2]]).is_err());
+        assert!(s().with_pairs(vec![[2, 2]]).is_err());
+        assert!(s().with_pairs(vec![[0, 1], [2, 3]]).is_ok());
     }
 }

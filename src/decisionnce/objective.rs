@@ -37,7 +37,7 @@
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::ops::MatmulOptions;
-use crate::ops::infonce::{Combine, MAX_VECTORS, normalize_combine, symmetric_cross_entropy};
+use crate::ops::infonce::{Combine, MAX_VECTORS, normalize_combine, symmetric_cross_entropy_with};
 use crate::tensor::Tensor;
 use std::fmt;
 
@@ -155,6 +155,10 @@ pub struct Objective {
     /// Frames per segment, F (2: start and goal).
     pub frames: usize,
     pub logit_scale: f32,
+    /// Each segment played backwards is also a negative of every instruction (P and T: its
+    /// reward is the negated one), so an instruction must prefer its segment's direction of
+    /// change over the opposite one.
+    pub reversed_negatives: bool,
 }
 
 /// The loss [1] and the reward matrix [B, B] (`reward[i, j]`: segment i against instruction j,
@@ -167,13 +171,16 @@ pub struct ObjectiveOutput {
 impl Objective {
     /// `variant` on start-goal pairs (F = 2) at the default logit scale.
     pub fn new(variant: Variant) -> Self {
-        Self { variant, frames: 2, logit_scale: DEFAULT_LOGIT_SCALE }
+        Self { variant, frames: 2, logit_scale: DEFAULT_LOGIT_SCALE, reversed_negatives: false }
     }
     pub fn with_frames(self, frames: usize) -> Self {
         Self { frames, ..self }
     }
     pub fn with_logit_scale(self, logit_scale: f32) -> Self {
         Self { logit_scale, ..self }
+    }
+    pub fn with_reversed_negatives(self, reversed_negatives: bool) -> Self {
+        Self { reversed_negatives, ..self }
     }
 
     /// Checks the frame count and logit scale.
@@ -191,6 +198,12 @@ impl Objective {
             return Err(Error::invalid(
                 op,
                 format!("p needs an even number of frames (earlier half against later half), got {f}"),
+            ));
+        }
+        if self.reversed_negatives && self.variant == Variant::Clip {
+            return Err(Error::invalid(
+                op,
+                "reversed segments as negatives need a direction of change (p or t), not clip's single frame",
             ));
         }
         if self.combine().vectors(f) > MAX_VECTORS {
@@ -347,7 +360,7 @@ impl Objective {
     /// The loss and the reward matrix.
     pub fn forward(&self, visual: &Tensor, text: &Tensor) -> Result<ObjectiveOutput> {
         let reward = self.reward(visual, text)?;
-        let loss = symmetric_cross_entropy(&reward)?;
+        let loss = symmetric_cross_entropy_with(&reward, self.reversed_negatives)?;
         Ok(ObjectiveOutput { loss, reward })
     }
 
@@ -368,7 +381,7 @@ impl Objective {
             ));
         }
         let reward = self.reward(visual, text)?.mul(&learned_scale(log_scale)?)?;
-        let loss = symmetric_cross_entropy(&reward)?;
+        let loss = symmetric_cross_entropy_with(&reward, self.reversed_negatives)?;
         Ok(ObjectiveOutput { loss, reward })
     }
 }
@@ -490,7 +503,7 @@ pub mod cpu {
                 reward[i * b + j] = dot(&u[i * d..(i + 1) * d], &tn[j * d..(j + 1) * d]);
             }
         }
-        let (loss, dr) = cpu::symmetric_cross_entropy(&reward, b);
+        let (loss, dr) = cpu::symmetric_cross_entropy_with(&reward, b, obj.reversed_negatives);
         let (mut du, mut dt) = (vec![0.0; b * d], vec![0.0; b * d]);
         for i in 0..b {
             for j in 0..b {

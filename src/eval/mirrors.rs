@@ -114,6 +114,22 @@ impl Mirrors {
         out
     }
 
+    /// The pairs whose two sides are both among `instructions`, as indices into it (smaller
+    /// index first, in the order of the first side): what the training sampler keeps together.
+    pub fn index_pairs<S: AsRef<str>>(&self, instructions: &[S]) -> Vec<[u32; 2]> {
+        let index: HashMap<&str, u32> =
+            instructions.iter().enumerate().map(|(i, t)| (t.as_ref(), i as u32)).collect();
+        let mut out = Vec::new();
+        for (i, text) in instructions.iter().enumerate() {
+            if let Some(&j) = self.of(text.as_ref()).and_then(|twin| index.get(twin))
+                && (i as u32) < j
+            {
+                out.push([i as u32, j]);
+            }
+        }
+        out
+    }
+
     /// The twin of `instruction`, if it has one.
     pub fn of(&self, instruction: &str) -> Option<&str> {
         self.twin.get(instruction).map(String::as_str)
@@ -163,5 +179,13 @@ mod tests {
         let e = Mirrors::read(&dir.join("absent.csv")).unwrap_err().to_string();
         assert!(e.contains("absent.csv"), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn index_pairs_keep_only_pairs_with_both_sides_present() {
+        let m = Mirrors::from_pairs([("open a", "close a"), ("on", "off"), ("up", "down")]).unwrap();
+        let texts = ["off", "open a", "x", "close a", "on", "up"];
+        assert_eq!(m.index_pairs(&texts), vec![[0, 4], [1, 3]]);
+        assert!(Mirrors::none().index_pairs(&texts).is_empty());
     }
 }

@@ -31,6 +31,8 @@ struct Params {
     scale: f32,
     /// `f32::NAN`'s bits: what a zero vector gives when `eps == 0`.
     nan_bits: u32,
+    /// Cross-entropy: 1 adds the reversed segments to the column softmaxes.
+    reversed: u32,
 }
 
 /// At most this many vectors are combined per segment (the kernels keep one weight each in
@@ -241,23 +243,38 @@ impl Tensor {
     }
 }
 
-fn ce_params(n: usize, groups: [u32; 3]) -> Params {
-    Params { rows: n as u32, nx: groups[0], row: groups[0] * WG_ELEMENTS, ..Params::default() }
+fn ce_params(n: usize, reversed: bool, groups: [u32; 3]) -> Params {
+    Params {
+        rows: n as u32,
+        nx: groups[0],
+        row: groups[0] * WG_ELEMENTS,
+        reversed: reversed as u32,
+        ..Params::default()
+    }
 }
 
 /// Row log-sum-exps in [0, B) and column ones in [B, 2B) of `logits` [B, B].
-fn ce_lse_raw(logits: &Tensor, n: usize) -> Result<Tensor> {
+fn ce_lse_raw(logits: &Tensor, n: usize, reversed: bool) -> Result<Tensor> {
     let gpu = logits.gpu();
     let lse = Tensor::empty(gpu, &[2 * n])?;
     let groups = workgroup_grid(n + n.div_ceil(TILE));
     let kernel = gpu.kernel(shader("infonce"), "ce_lse")?;
-    gpu.dispatch(&kernel, bytemuck::bytes_of(&ce_params(n, groups)), &[logits.bind(4), lse.bind(5)], groups)?;
+    let p = ce_params(n, reversed, groups);
+    gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &[logits.bind(4), lse.bind(5)], groups)?;
     Ok(lse)
 }
 
 /// The symmetric InfoNCE loss of a [B, B] logit matrix whose diagonal holds the matching pairs:
 /// `(CE(L, diag) + CE(L^T, diag)) / 2`, each cross-entropy the mean over its B rows. Shape [1].
 pub fn symmetric_cross_entropy(logits: &Tensor) -> Result<Tensor> {
+    symmetric_cross_entropy_with(logits, false)
+}
+
+/// [`symmetric_cross_entropy`], with `reversed` also the reversed segments as negatives of
+/// every instruction: column j's softmax runs over `L_ij` and `-L_ij` for all i, so an
+/// instruction must prefer its segment played forwards over the same segment played backwards
+/// (the reward of a reversed P or T segment is the negated one; the rows are unchanged).
+pub fn symmetric_cross_entropy_with(logits: &Tensor, reversed: bool) -> Result<Tensor> {
     let op = "symmetric_cross_entropy";
     let &[n, m] = logits.shape() else {
         return Err(Error::shape(op, format!("expected a square [B, B] matrix, got {:?}", logits.shape())));
@@ -269,10 +286,10 @@ pub fn symmetric_cross_entropy(logits: &Tensor) -> Result<Tensor> {
         return Err(Error::invalid(op, format!("B = {n} is above the kernels' limit of {}", u16::MAX)));
     }
     let gpu = logits.gpu();
-    let lse = ce_lse_raw(logits, n)?;
+    let lse = ce_lse_raw(logits, n, reversed)?;
     let loss = Tensor::empty(gpu, &[1])?;
     let kernel = gpu.kernel(shader("infonce"), "ce_loss")?;
-    let p = ce_params(n, [1, 1, 1]);
+    let p = ce_params(n, reversed, [1, 1, 1]);
     gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &[logits.bind(4), lse.bind(6), loss.bind(8)], [1, 1, 1])?;
     let saved = logits.clone();
     Ok(loss.record(
@@ -285,7 +302,7 @@ pub fn symmetric_cross_entropy(logits: &Tensor) -> Result<Tensor> {
             let kernel = gpu.kernel(shader("infonce"), "ce_backward")?;
             gpu.dispatch(
                 &kernel,
-                bytemuck::bytes_of(&ce_params(n, groups)),
+                bytemuck::bytes_of(&ce_params(n, reversed, groups)),
                 &[saved.bind(4), lse.bind(6), g.bind(7), out.bind(8)],
                 groups,
             )?;
@@ -371,26 +388,39 @@ pub mod cpu {
     }
 
     /// Row log-sum-exps of an [n, n] matrix (transposed: the column ones).
-    fn lse(l: &[f64], n: usize, transposed: bool) -> Vec<f64> {
+    /// Log-sum-exp of each row (or column, `transposed`), over `l` and also `-l` when `reversed`.
+    fn lse(l: &[f64], n: usize, transposed: bool, reversed: bool) -> Vec<f64> {
         (0..n)
             .map(|i| {
                 let at = |j: usize| if transposed { l[j * n + i] } else { l[i * n + j] };
-                let m = (0..n).map(at).fold(f64::NEG_INFINITY, f64::max);
-                m + (0..n).map(|j| (at(j) - m).exp()).sum::<f64>().ln()
+                let mut values: Vec<f64> = (0..n).map(at).collect();
+                if reversed {
+                    values.extend((0..n).map(|j| -at(j)));
+                }
+                let m = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                m + values.iter().map(|v| (v - m).exp()).sum::<f64>().ln()
             })
             .collect()
     }
 
     /// The symmetric cross-entropy of `l` [n, n] and its gradient d loss / d l.
     pub fn symmetric_cross_entropy(l: &[f64], n: usize) -> (f64, Vec<f64>) {
-        let (rows, cols) = (lse(l, n, false), lse(l, n, true));
+        symmetric_cross_entropy_with(l, n, false)
+    }
+
+    /// [`super::symmetric_cross_entropy_with`]: with `reversed`, the columns' softmaxes also run
+    /// over the negated logits.
+    pub fn symmetric_cross_entropy_with(l: &[f64], n: usize, reversed: bool) -> (f64, Vec<f64>) {
+        let (rows, cols) = (lse(l, n, false, false), lse(l, n, true, reversed));
         let loss = (0..n).map(|i| rows[i] + cols[i] - 2.0 * l[i * n + i]).sum::<f64>() / (2.0 * n as f64);
         let mut grad = vec![0.0; n * n];
         for i in 0..n {
             for j in 0..n {
                 let v = l[i * n + j];
                 let delta = if i == j { 2.0 } else { 0.0 };
-                grad[i * n + j] = ((v - rows[i]).exp() + (v - cols[j]).exp() - delta) / (2.0 * n as f64);
+                let back = if reversed { (-v - cols[j]).exp() } else { 0.0 };
+                grad[i * n + j] =
+                    ((v - rows[i]).exp() + (v - cols[j]).exp() - back - delta) / (2.0 * n as f64);
             }
         }
         (loss, grad)

@@ -23,6 +23,7 @@ use crate::data::loader::{Batch, Loader, LoaderConfig, LoaderPosition};
 use crate::data::{Dataset, sampling::SamplingMode};
 use crate::decisionnce::{LogitScale, MAX_LOGIT_SCALE, Objective, Variant};
 use crate::error::{Error, Result};
+use crate::eval::Mirrors;
 use crate::gpu::Gpu;
 use crate::nn::Module;
 use crate::tensor::Tensor;
@@ -60,6 +61,12 @@ pub struct TrainConfig {
     pub loader_threads: usize,
     /// Cut instructions longer than the text context instead of refusing the dataset.
     pub truncate: bool,
+    /// Every segment played backwards is also a negative of every instruction
+    /// (`--reversed-negatives`; [`Objective::reversed_negatives`]).
+    pub reversed_negatives: bool,
+    /// Mirrored instruction pairs the sampler keeps in one batch (`--mirror-pairs`); none: plain
+    /// shuffling.
+    pub mirror_pairs: Mirrors,
 }
 
 /// The most data loader threads a run may ask for.
@@ -149,6 +156,12 @@ impl TrainConfig {
             )));
         }
         self.augment.validate()?;
+        if self.reversed_negatives && self.variant == Variant::Clip {
+            return Err(bad_setting(
+                "--reversed-negatives needs a direction of change: --loss decisionnce-t or decisionnce-p, not clip"
+                    .into(),
+            ));
+        }
         self.objective().validate()
     }
 
@@ -156,7 +169,10 @@ impl TrainConfig {
     /// scale multiplies the reward ([`Objective::forward_scaled`]).
     fn objective(&self) -> Objective {
         let scale = self.logit_scale.fixed().unwrap_or(1.0);
-        Objective::new(self.variant).with_frames(self.frames).with_logit_scale(scale)
+        Objective::new(self.variant)
+            .with_frames(self.frames)
+            .with_logit_scale(scale)
+            .with_reversed_negatives(self.reversed_negatives)
     }
 }
 
@@ -207,6 +223,8 @@ fn settings(
         ("resolution", "input resolution", json!(cfg.augment.resolution)),
         ("crop_scale", "--crop-scale", json!(cfg.augment.scale.0)),
         ("brightness", "--brightness", json!(cfg.augment.brightness)),
+        ("reversed_negatives", "--reversed-negatives", json!(cfg.reversed_negatives)),
+        ("mirror_pairs", "--mirror-pairs", json!(cfg.mirror_pairs.pairs())),
     ];
     if let Some(m) = model {
         out.push(("model", "--model/--init", json!(architecture(m))));
@@ -716,6 +734,10 @@ pub fn train_observed(
         threads: cfg.loader_threads.max(1),
         prefetch: 2,
         seed: cfg.seed,
+        pairs: {
+            let texts: Vec<&str> = dataset.instructions().iter().map(|i| i.text.as_str()).collect();
+            cfg.mirror_pairs.index_pairs(&texts)
+        },
     };
     model.set_train(true);
     let log_scale = learned_log_scale(&mut model, cfg.logit_scale)?;
@@ -910,6 +932,13 @@ mod tests {
             ("--lr", Box::new(|c| c.lr = f32::INFINITY)),
             ("--lr", Box::new(|c| c.lr = -1e-3)),
             ("--lr", Box::new(|c| c.lr = 0.0)),
+            (
+                "--reversed-negatives",
+                Box::new(|c| {
+                    c.reversed_negatives = true;
+                    c.variant = Variant::Clip;
+                }),
+            ),
             ("--text-lr", Box::new(|c| c.text_lr = Some(0.0))),
             ("--text-lr", Box::new(|c| c.text_lr = Some(f32::NAN))),
             ("--weight-decay", Box::new(|c| c.adam.weight_decay = -1.0)),
@@ -962,6 +991,8 @@ mod tests {
         other.variant = Variant::P;
         other.seed = 6;
         other.augment.brightness = 0.25;
+        other.reversed_negatives = true;
+        other.mirror_pairs = Mirrors::from_pairs([("open a", "close a")]).unwrap();
         let err =
             check_resume(&other, Some(&ClipConfig::rn50()), path, &state, false).unwrap_err().to_string();
         for needle in [
@@ -969,13 +1000,15 @@ mod tests {
             "--loss: t in the checkpoint, p now",
             "--seed: 5 in the checkpoint, 6 now",
             "--brightness",
+            "--reversed-negatives: false in the checkpoint, true now",
+            "--mirror-pairs: 0 in the checkpoint, 1 now",
             "--model/--init",
             "--resume-override",
         ] {
             assert!(err.contains(needle), "{needle}: {err}");
         }
         let changes = check_resume(&other, None, path, &state, true).unwrap();
-        assert_eq!(changes.len(), 4, "{changes:?}");
+        assert_eq!(changes.len(), 6, "{changes:?}");
         // --steps may grow but not fall below the checkpoint's step.
         let mut short = cfg.clone();
         short.steps = 3;

@@ -20,6 +20,7 @@ use crate::data::augment::Augment;
 use crate::data::sampling::SamplingMode;
 use crate::decisionnce::{DEFAULT_LOGIT_SCALE, LogitScale, Variant};
 use crate::error::{Error, Result};
+use crate::eval::Mirrors;
 use crate::gpu::Gpu;
 use std::path::{Path, PathBuf};
 
@@ -104,6 +105,8 @@ impl Recipe {
             seed: 0,
             loader_threads: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2),
             truncate: false,
+            reversed_negatives: false,
+            mirror_pairs: Mirrors::none(),
         }
     }
 
@@ -119,8 +122,15 @@ impl Recipe {
 /// The settings a recipe sets, as a run uses them (for the run's banner).
 pub fn describe_settings(cfg: &TrainConfig) -> String {
     let text_lr = cfg.text_lr.map_or(String::new(), |t| format!(" (text tower {t:.1e})"));
+    let mut extra = String::new();
+    if cfg.reversed_negatives {
+        extra.push_str(", reversed segments as negatives");
+    }
+    if !cfg.mirror_pairs.is_empty() {
+        extra.push_str(&format!(", {} mirrored pairs kept in one batch", cfg.mirror_pairs.pairs()));
+    }
     format!(
-        "lr {:.1e}{text_lr} after {} warmup steps, logit scale {}, crop scale {}-1, brightness {}, weight decay {}",
+        "lr {:.1e}{text_lr} after {} warmup steps, logit scale {}, crop scale {}-1, brightness {}, weight decay {}{extra}",
         cfg.lr,
         cfg.warmup,
         cfg.logit_scale,

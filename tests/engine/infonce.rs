@@ -5,7 +5,9 @@ use crate::common::*;
 use decisionnce::decisionnce::objective::cpu as objective_cpu;
 use decisionnce::decisionnce::{Objective, Variant};
 use decisionnce::io::TensorFile;
-use decisionnce::ops::infonce::{Combine, cpu, normalize_combine, symmetric_cross_entropy};
+use decisionnce::ops::infonce::{
+    Combine, cpu, normalize_combine, symmetric_cross_entropy, symmetric_cross_entropy_with,
+};
 use decisionnce::{Tensor, no_grad};
 
 fn max_abs(v: &[f64]) -> f64 {
@@ -136,6 +138,42 @@ fn symmetric_cross_entropy_matches_cpu_on_awkward_shapes() {
 }
 
 #[test]
+fn reversed_negatives_cross_entropy_matches_cpu_on_awkward_shapes() {
+    for b in [1, 3, 17, 33, 257] {
+        let l = random(100 + b as u64, b * b, -50.0, 50.0);
+        let lt = Tensor::parameter(&gpu(), &l, &[b, b]).unwrap();
+        let loss = symmetric_cross_entropy_with(&lt, true).unwrap();
+        let (want, grad) = cpu::symmetric_cross_entropy_with(&cpu::to_f64(&l), b, true);
+        assert_within(
+            &format!("reversed ce B={b}"),
+            &loss.to_vec().unwrap(),
+            &[want],
+            1e-5 * want.abs().max(1.0),
+        );
+        loss.backward_with(&upload(&[0.7], &[1])).unwrap();
+        let grad: Vec<f64> = grad.iter().map(|g| 0.7 * g).collect();
+        assert_within(&format!("reversed ce grad B={b}"), &lt.grad().unwrap().to_vec().unwrap(), &grad, 1e-6);
+    }
+}
+
+#[test]
+fn reversed_negatives_add_the_negated_column_to_each_instruction_softmax() {
+    // B = 2 by hand: column j's cross-entropy runs over L_0j, L_1j, -L_0j, -L_1j.
+    let l = [2.0f64, -1.0, 0.5, 3.0];
+    let lse = |v: &[f64]| v.iter().map(|x| x.exp()).sum::<f64>().ln();
+    let rows = lse(&[l[0], l[1]]) - l[0] + lse(&[l[2], l[3]]) - l[3];
+    let cols = lse(&[l[0], l[2], -l[0], -l[2]]) - l[0] + lse(&[l[1], l[3], -l[1], -l[3]]) - l[3];
+    let want = (rows + cols) / 4.0;
+    let (got, _) = cpu::symmetric_cross_entropy_with(&l, 2, true);
+    assert!((got - want).abs() < 1e-12, "{got} against {want}");
+    let lf: Vec<f32> = l.iter().map(|&v| v as f32).collect();
+    let dev = symmetric_cross_entropy_with(&upload(&lf, &[2, 2]), true).unwrap().item().unwrap();
+    assert!((dev as f64 - want).abs() < 1e-5, "{dev} against {want}");
+    // And it is larger than the plain loss: the reversed segments only add negatives.
+    assert!(want > cpu::symmetric_cross_entropy(&l, 2).0);
+}
+
+#[test]
 fn symmetric_cross_entropy_at_batch_4096() {
     let b = 4096;
     let l = random(4096, b * b, -100.0, 100.0);
@@ -183,6 +221,13 @@ fn cross_entropy_backward_finite_differences() {
         1e-2,
         1e-2,
     );
+    check_gradients(
+        "symmetric_cross_entropy reversed",
+        &[(random(14, 36, -3.0, 3.0), vec![6, 6])],
+        &|t| symmetric_cross_entropy_with(&t[0], true),
+        1e-2,
+        1e-2,
+    );
 }
 
 #[test]
@@ -209,6 +254,35 @@ fn objective_backward_finite_differences() {
             2e-2,
         );
     }
+}
+
+#[test]
+fn a_reversed_segment_has_the_negated_reward_so_reversed_negatives_are_its_segments() {
+    // What the reversed-negatives loss assumes: P's and T's reward of a segment played backwards
+    // is minus its reward, and the loss with reversed negatives equals the CPU objective's.
+    let (b, d) = (5, 7);
+    for (variant, frames) in [(Variant::P, 2), (Variant::P, 4), (Variant::T, 2), (Variant::T, 3)] {
+        let obj = Objective::new(variant).with_frames(frames).with_logit_scale(3.0);
+        let v = random(31, b * frames * d, -1.0, 1.0);
+        let t = random(32, b * d, -1.0, 1.0);
+        let mut back = v.clone();
+        for i in 0..b {
+            for f in 0..frames {
+                let (src, dst) = ((i * frames + f) * d, (i * frames + frames - 1 - f) * d);
+                back[dst..dst + d].copy_from_slice(&v[src..src + d]);
+            }
+        }
+        let r = obj.reward(&upload(&v, &[b, frames, d]), &upload(&t, &[b, d])).unwrap().to_vec().unwrap();
+        let rb = obj.reward(&upload(&back, &[b, frames, d]), &upload(&t, &[b, d])).unwrap().to_vec().unwrap();
+        let negated: Vec<f64> = r.iter().map(|&x| -x as f64).collect();
+        assert_within(&format!("{variant} F={frames} reversed reward"), &rb, &negated, 1e-5);
+        let rev = obj.with_reversed_negatives(true);
+        let got =
+            rev.forward(&upload(&v, &[b, frames, d]), &upload(&t, &[b, d])).unwrap().loss.item().unwrap();
+        let want = objective_cpu::objective(&rev, &v, &t, b, frames, d).loss;
+        assert!((got as f64 - want).abs() < 1e-5 * want.abs().max(1.0), "{variant}: {got} against {want}");
+    }
+    assert!(Objective::new(Variant::Clip).with_reversed_negatives(true).validate().is_err());
 }
 
 /// Text i is basis vector i; each segment moves exactly along (T) or towards (P, CLIP) its text.

@@ -53,6 +53,8 @@ fn run_config(out: &std::path::Path, steps: u64) -> TrainConfig {
         seed: 5,
         loader_threads: 2,
         truncate: false,
+        reversed_negatives: false,
+        mirror_pairs: decisionnce::eval::Mirrors::none(),
     }
 }
 

@@ -144,6 +144,7 @@ fn dump(data: Arc<Dataset>, args: &DataArgs, dir: &Path) -> Result<()> {
         threads: 2,
         prefetch: 4,
         seed: args.seed,
+        pairs: Vec::new(),
     };
     let mut loader = Loader::new(data.clone(), cfg)?;
     for i in 0..args.samples {

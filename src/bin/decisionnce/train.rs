@@ -85,6 +85,16 @@ pub struct TrainArgs {
     /// the official value; from scratch 0.1).
     #[arg(long)]
     brightness: Option<f32>,
+    /// Also contrast every segment played backwards, as a negative of every instruction, so an
+    /// instruction must prefer its segment's direction of change over the opposite one (p and t).
+    /// `--reversed-negatives` alone turns it on; `false` turns it off.
+    #[arg(long, num_args = 0..=1, default_missing_value = "true", value_name = "BOOL")]
+    reversed_negatives: Option<bool>,
+    /// Mirrored instruction pairs ("open X","close X" per line, as `eval --mirrors` reads) that
+    /// the sampler keeps in one batch, so each is a negative of the other; `none` for plain
+    /// shuffling. On the synthetic videos the grammar's own pairs are used unless `none` is given.
+    #[arg(long, value_name = "CSV|none")]
+    mirror_pairs: Option<PathBuf>,
     /// Where checkpoints and metrics.jsonl go.
     #[arg(long, default_value = "runs/decisionnce")]
     out: PathBuf,
@@ -111,7 +121,8 @@ pub struct TrainArgs {
     /// Held-out annotation CSV over --data-root, scored as `eval` scores a dataset.
     #[arg(long, requires = "data_root")]
     eval_annotations: Option<PathBuf>,
-    /// Mirrored instruction pairs of the held-out clips (as `eval --mirrors`).
+    /// Mirrored instruction pairs of the held-out clips (as `eval --mirrors`; default: the
+    /// --mirror-pairs file, when one is given).
     #[arg(long, requires = "eval_annotations")]
     eval_mirrors: Option<PathBuf>,
     /// Also score the held-out clips every N steps (eval.jsonl, eval.png).
@@ -160,13 +171,31 @@ fn check_eval_flags(args: &TrainArgs) -> Result<()> {
     Ok(())
 }
 
+/// The --mirror-pairs file, unless the flag is absent or `none`.
+fn mirror_pairs_file(args: &TrainArgs) -> Option<&PathBuf> {
+    args.mirror_pairs.as_ref().filter(|p| !p.as_os_str().eq_ignore_ascii_case("none"))
+}
+
+/// The pairs the sampler keeps together: the --mirror-pairs file's, none for `none`, else the
+/// recipe's.
+fn mirror_pairs(args: &TrainArgs, recipe: Mirrors) -> Result<Mirrors> {
+    match (&args.mirror_pairs, mirror_pairs_file(args)) {
+        (_, Some(file)) => {
+            crate::embed::exists(file)?;
+            Mirrors::read(file)
+        }
+        (Some(_), None) => Ok(Mirrors::none()),
+        (None, _) => Ok(recipe),
+    }
+}
+
 fn held_out(args: &TrainArgs) -> Result<Option<HeldOut>> {
     let config = EvalConfig { seed: args.seed, truncate: args.truncate, ..EvalConfig::default() };
     match (&args.data_root, &args.eval_annotations) {
         _ if args.eval_videos == Some(0) => Ok(None),
         (Some(root), Some(csv)) => {
             let dataset = Dataset::open_epic(root, csv)?;
-            let mirrors = match &args.eval_mirrors {
+            let mirrors = match args.eval_mirrors.as_ref().or(mirror_pairs_file(args)) {
                 Some(file) => {
                     crate::embed::exists(file)?;
                     crate::eval::read_mirrors(file, &dataset)?
@@ -295,6 +324,8 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
     cfg.seed = args.seed;
     cfg.loader_threads = args.threads.unwrap_or(cfg.loader_threads);
     cfg.truncate = args.truncate;
+    cfg.reversed_negatives = args.reversed_negatives.unwrap_or(cfg.reversed_negatives);
+    cfg.mirror_pairs = mirror_pairs(&args, std::mem::take(&mut cfg.mirror_pairs))?;
     // Bad settings are reported before any work, and before the folder is touched.
     cfg.validate()?;
     check_eval_flags(&args)?;

@@ -4,10 +4,11 @@
 Renders episodes of Meta-World's simulated Sawyer arm (MuJoCo physics, rendered off-screen) doing
 twelve tasks from one fixed camera, each driven by Meta-World's own scripted policy with Gaussian
 action noise, and writes them in the EPIC-KITCHENS layout that `decisionnce train --data-root`,
-`eval` and `data` read:
+`eval` and `data` read, one split at a time into one frames root (so a training run's held-out
+clips, `train --eval-annotations`, sit under the same `--data-root`):
 
-    OUT/<video_id>/frame_0000000001.jpg ...
-    OUT/annotations.csv     one clip per episode, its instruction in `narration`
+    OUT/MW_<split>_<task>_<episode>/frame_0000000001.jpg ...
+    OUT/<split>.csv         one clip per episode, its instruction in `narration`
     OUT/mirrors.csv         the mirrored pairs (open/close the door, ...), for --mirror-pairs and
                             eval --mirrors
 
@@ -20,8 +21,8 @@ Needs `pip install mujoco metaworld pillow` (PyPI) and an off-screen OpenGL: on 
 a GPU, Mesa's EGL (Debian: libegl1 libegl-mesa0, usually present) with MUJOCO_GL=egl, the default
 here, or OSMesa (libosmesa6) with MUJOCO_GL=osmesa.
 
-    python scripts/make_metaworld_videos.py --out /data/mw-train --episodes 20 --seed 0
-    python scripts/make_metaworld_videos.py --out /data/mw-heldout --episodes 10 --seed 1
+    python scripts/make_metaworld_videos.py --out /data/mw --split train --episodes 20 --seed 0
+    python scripts/make_metaworld_videos.py --out /data/mw --split heldout --episodes 10 --seed 1
 """
 
 import argparse
@@ -109,7 +110,8 @@ def episode(env, render, policy, rng, args):
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", required=True, help="folder to write (must be empty or absent)")
+    p.add_argument("--out", required=True, help="frames root to write into (made when absent)")
+    p.add_argument("--split", default="train", help="name of the split: its CSV and video ids (default train)")
     p.add_argument("--episodes", type=int, default=20, help="episodes per task (default 20)")
     p.add_argument("--seed", type=int, default=0, help="seed of the task variations and the noise")
     p.add_argument("--size", type=int, default=96, help="frame side in pixels (default 96)")
@@ -121,8 +123,11 @@ def main():
     args = p.parse_args()
     if args.episodes < 1 or args.size < 16 or args.every < 1:
         sys.exit("--episodes must be >= 1, --size >= 16, --every >= 1")
-    if os.path.isdir(args.out) and os.listdir(args.out):
-        sys.exit(f"{args.out} is not empty: give a new folder")
+    if not args.split.isidentifier():
+        sys.exit(f"--split must be a plain name (letters, digits, _), got {args.split!r}")
+    csv_path = os.path.join(args.out, f"{args.split}.csv")
+    if os.path.exists(csv_path):
+        sys.exit(f"{csv_path} exists: split {args.split!r} was written already")
 
     import gymnasium as gym
     import metaworld  # noqa: F401 (registers the Meta-World environments)
@@ -146,8 +151,9 @@ def main():
             frames = episode(env, render, policy, rng, args)
             if frames is None:
                 continue
-            video = f"MW_{t:02d}_{kept:04d}"
-            os.makedirs(os.path.join(args.out, video))
+            video = f"MW_{args.split}_{t:02d}_{kept:04d}"
+            # A folder left by an interrupted run of this split is written over.
+            os.makedirs(os.path.join(args.out, video), exist_ok=True)
             for i, f in enumerate(frames):
                 Image.fromarray(f).save(
                     os.path.join(args.out, video, f"frame_{i + 1:010d}.jpg"), quality=92
@@ -162,17 +168,19 @@ def main():
         render.renderer.close()
         env.close()
         print(f"{name}: {kept} episodes ({tries - kept} redrawn), {time.time() - started:.0f} s so far", flush=True)
-    with open(os.path.join(args.out, "annotations.csv"), "w", newline="") as f:
+    with open(csv_path + ".tmp", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(HEADER)
         w.writerows(rows)
+    # The CSV last, renamed into place: its presence means the split is complete.
+    os.replace(csv_path + ".tmp", csv_path)
     texts = {name: text for name, _, text, _ in TASKS}
     with open(os.path.join(args.out, "mirrors.csv"), "w", newline="") as f:
         w = csv.writer(f)
         for name, _, text, twin in TASKS:
             if twin is not None and name < twin:
                 w.writerow([text, texts[twin]])
-    print(f"wrote {len(rows)} clips of {len(TASKS)} tasks to {args.out} in {time.time() - started:.0f} s")
+    print(f"wrote {len(rows)} clips of {len(TASKS)} tasks to {csv_path} in {time.time() - started:.0f} s")
 
 
 if __name__ == "__main__":

@@ -92,7 +92,7 @@ pub struct TrainArgs {
     reversed_negatives: Option<bool>,
     /// Mirrored instruction pairs ("open X","close X" per line, as `eval --mirrors` reads) that
     /// the sampler keeps in one batch, so each is a negative of the other; `none` for plain
-    /// shuffling. On the synthetic videos the grammar's own pairs are used unless `none` is given.
+    /// shuffling. Default: from scratch on the synthetic videos the grammar's own pairs, else none.
     #[arg(long, value_name = "CSV|none")]
     mirror_pairs: Option<PathBuf>,
     /// Where checkpoints and metrics.jsonl go.

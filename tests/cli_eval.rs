@@ -60,8 +60,9 @@ fn mirrors() -> PathBuf {
     data().join("mirrors.csv")
 }
 
-/// `train` of the tiny model for 30 steps on the dataset into `out`, with `extra` flags.
-fn train_tiny(out: &Path, extra: &[&str]) {
+/// `train` of the tiny model for 30 steps on the dataset into `out`, with `extra` flags; its
+/// standard error.
+fn train_tiny(out: &Path, extra: &[&str]) -> String {
     let csv = annotations();
     let mut args = vec!["train", "--data-root", s(data()), "--annotations", s(&csv), "--model", "tiny"];
     for (flag, value) in [
@@ -79,7 +80,9 @@ fn train_tiny(out: &Path, extra: &[&str]) {
     }
     args.extend_from_slice(extra);
     args.extend(["--out", s(out)]);
-    ok(&run(&args));
+    let output = run(&args);
+    ok(&output);
+    String::from_utf8_lossy(&output.stderr).into_owned()
 }
 
 /// A tiny model trained 30 steps on the dataset, scored on the same clips before, every 10 steps
@@ -91,7 +94,12 @@ fn trained_run() -> &'static Path {
         let _ = std::fs::remove_dir_all(&dir);
         let (csv, m) = (annotations(), mirrors());
         let eval = ["--eval-annotations", s(&csv), "--eval-mirrors", s(&m), "--eval-every", "10"];
-        train_tiny(&dir, &eval);
+        let err = train_tiny(&dir, &eval);
+        // The held-out clips are the training clips here, which train warns about.
+        assert!(
+            err.contains("warning: 16 of the 16 held-out clips share frames with training clips"),
+            "{err}"
+        );
         dir
     })
 }
@@ -391,7 +399,8 @@ fn scoring_during_training_leaves_the_training_alone() {
     // The trained run's settings without any held-out scoring: the same losses, the same weights.
     let dir = base().join("run-without-eval");
     let _ = std::fs::remove_dir_all(&dir);
-    train_tiny(&dir, &[]);
+    let err = train_tiny(&dir, &[]);
+    assert!(!err.contains("share frames"), "{err}");
     assert_eq!(losses(&dir), losses(trained_run()));
     // A weight, and BatchNorm's running statistics, which eval mode must not touch.
     for name in ["visual.conv1.weight", "visual.bn1.running_mean", "visual.layer4.0.bn3.running_var"] {

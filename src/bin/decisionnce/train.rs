@@ -220,6 +220,34 @@ fn held_out(args: &TrainArgs) -> Result<Option<HeldOut>> {
     }
 }
 
+/// A warning when held-out clips overlap training clips' frames (same video, overlapping frame
+/// range): their scores then measure memory rather than generalisation. None without overlap.
+fn shared_frames_note(train: &Dataset, held_out: &Dataset) -> Option<String> {
+    let mut ranges: std::collections::HashMap<&str, Vec<(u32, u32)>> = std::collections::HashMap::new();
+    for c in train.clips() {
+        ranges.entry(c.video_id.as_str()).or_default().push((c.start_frame, c.stop_frame));
+    }
+    let overlapping: Vec<&str> = held_out
+        .clips()
+        .iter()
+        .filter(|c| {
+            ranges
+                .get(c.video_id.as_str())
+                .is_some_and(|rs| rs.iter().any(|&(a, b)| a <= c.stop_frame && c.start_frame <= b))
+        })
+        .map(|c| c.narration_id.as_str())
+        .collect();
+    let first = overlapping.first()?;
+    Some(format!(
+        "warning: {} of the {} held-out clips share frames with training clips (the first: {}): \
+         their scores measure what was trained on, not what generalises; give held-out clips of \
+         other videos",
+        overlapping.len(),
+        held_out.clips().len(),
+        decisionnce::data::printable(first)
+    ))
+}
+
 /// Appends a held-out evaluation to the log and redraws `eval.png` beside it.
 fn record_eval(
     log: &Path,
@@ -361,6 +389,9 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
     let held_out = held_out(&args)?;
     if let Some(h) = &held_out {
         run::check_instruction_lengths(&h.dataset, &tokenizer, args.truncate)?;
+        if let Some(note) = shared_frames_note(&dataset, &h.dataset) {
+            eprintln!("{note}");
+        }
     }
     let gpu = crate::open_gpu(choice)?;
     let config = match named_model {

@@ -159,6 +159,10 @@ pub struct Objective {
     /// reward is the negated one), so an instruction must prefer its segment's direction of
     /// change over the opposite one.
     pub reversed_negatives: bool,
+    /// Weight of an auxiliary CLIP loss on the goal (last) frame added to P's or T's loss (0:
+    /// none). From random weights the direction of change alone does not teach the towers which
+    /// object changed; the goal frame against its instruction does.
+    pub aux_clip: f32,
 }
 
 /// The loss [1] and the reward matrix [B, B] (`reward[i, j]`: segment i against instruction j,
@@ -171,7 +175,13 @@ pub struct ObjectiveOutput {
 impl Objective {
     /// `variant` on start-goal pairs (F = 2) at the default logit scale.
     pub fn new(variant: Variant) -> Self {
-        Self { variant, frames: 2, logit_scale: DEFAULT_LOGIT_SCALE, reversed_negatives: false }
+        Self {
+            variant,
+            frames: 2,
+            logit_scale: DEFAULT_LOGIT_SCALE,
+            reversed_negatives: false,
+            aux_clip: 0.0,
+        }
     }
     pub fn with_frames(self, frames: usize) -> Self {
         Self { frames, ..self }
@@ -181,6 +191,19 @@ impl Objective {
     }
     pub fn with_reversed_negatives(self, reversed_negatives: bool) -> Self {
         Self { reversed_negatives, ..self }
+    }
+    pub fn with_aux_clip(self, aux_clip: f32) -> Self {
+        Self { aux_clip, ..self }
+    }
+
+    /// The auxiliary CLIP objective on the same frames and scale, when it has a weight.
+    fn aux(&self) -> Option<Objective> {
+        (self.aux_clip > 0.0).then_some(Objective {
+            variant: Variant::Clip,
+            reversed_negatives: false,
+            aux_clip: 0.0,
+            ..*self
+        })
     }
 
     /// Checks the frame count and logit scale.
@@ -204,6 +227,18 @@ impl Objective {
             return Err(Error::invalid(
                 op,
                 "reversed segments as negatives need a direction of change (p or t), not clip's single frame",
+            ));
+        }
+        if !self.aux_clip.is_finite() || self.aux_clip < 0.0 {
+            return Err(Error::invalid(
+                op,
+                format!("the auxiliary CLIP weight must be finite and >= 0, got {}", self.aux_clip),
+            ));
+        }
+        if self.aux_clip > 0.0 && self.variant == Variant::Clip {
+            return Err(Error::invalid(
+                op,
+                "an auxiliary CLIP loss is for p and t; clip is that loss already",
             ));
         }
         if self.combine().vectors(f) > MAX_VECTORS {
@@ -359,9 +394,26 @@ impl Objective {
 
     /// The loss and the reward matrix.
     pub fn forward(&self, visual: &Tensor, text: &Tensor) -> Result<ObjectiveOutput> {
-        let reward = self.reward(visual, text)?;
-        let loss = symmetric_cross_entropy_with(&reward, self.reversed_negatives)?;
-        Ok(ObjectiveOutput { loss, reward })
+        self.forward_scaled(visual, text, None)
+    }
+
+    /// The loss of a reward matrix, plus the weighted auxiliary CLIP loss when there is one
+    /// (its reward times `scale`, the learned scale, when given).
+    fn loss_of(
+        &self,
+        reward: &Tensor,
+        visual: &Tensor,
+        text: &Tensor,
+        scale: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        let loss = symmetric_cross_entropy_with(reward, self.reversed_negatives)?;
+        let Some(aux) = self.aux() else { return Ok(loss) };
+        let mut aux_reward = aux.reward(visual, text)?;
+        if let Some(s) = scale {
+            aux_reward = aux_reward.mul(s)?;
+        }
+        let aux_loss = symmetric_cross_entropy_with(&aux_reward, false)?;
+        loss.add(&aux_loss.scale(self.aux_clip)?)
     }
 
     /// [`Objective::forward`] with the reward also multiplied by the learned scale of
@@ -373,15 +425,20 @@ impl Objective {
         text: &Tensor,
         log_scale: Option<&Tensor>,
     ) -> Result<ObjectiveOutput> {
-        let Some(log_scale) = log_scale else { return self.forward(visual, text) };
+        let Some(log_scale) = log_scale else {
+            let reward = self.reward(visual, text)?;
+            let loss = self.loss_of(&reward, visual, text, None)?;
+            return Ok(ObjectiveOutput { loss, reward });
+        };
         if log_scale.numel() != 1 {
             return Err(Error::shape(
                 "objective",
                 format!("the learned logit scale must be one number, got shape {:?}", log_scale.shape()),
             ));
         }
-        let reward = self.reward(visual, text)?.mul(&learned_scale(log_scale)?)?;
-        let loss = symmetric_cross_entropy_with(&reward, self.reversed_negatives)?;
+        let scale = learned_scale(log_scale)?;
+        let reward = self.reward(visual, text)?.mul(&scale)?;
+        let loss = self.loss_of(&reward, visual, text, Some(&scale))?;
         Ok(ObjectiveOutput { loss, reward })
     }
 }
@@ -514,11 +571,19 @@ pub mod cpu {
                 }
             }
         }
-        Reference {
+        let mut out = Reference {
             loss,
             reward,
             grad_visual: cpu::combine_backward(&v, &du, b, f, d, &c),
             grad_text: cpu::combine_backward(&t, &dt, b, 1, d, &norm),
+        };
+        if let Some(aux) = obj.aux() {
+            let w = obj.aux_clip as f64;
+            let a = objective(&aux, visual, text, b, f, d);
+            out.loss += w * a.loss;
+            out.grad_visual.iter_mut().zip(&a.grad_visual).for_each(|(g, x)| *g += w * x);
+            out.grad_text.iter_mut().zip(&a.grad_text).for_each(|(g, x)| *g += w * x);
         }
+        out
     }
 }

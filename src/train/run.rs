@@ -67,6 +67,8 @@ pub struct TrainConfig {
     /// Mirrored instruction pairs the sampler keeps in one batch (`--mirror-pairs`); none: plain
     /// shuffling.
     pub mirror_pairs: Mirrors,
+    /// Weight of an auxiliary CLIP loss on the goal frame (`--aux-clip`; 0: none).
+    pub aux_clip: f32,
 }
 
 /// The most data loader threads a run may ask for.
@@ -162,6 +164,15 @@ impl TrainConfig {
                     .into(),
             ));
         }
+        if !self.aux_clip.is_finite() || self.aux_clip < 0.0 {
+            return Err(bad_setting(format!(
+                "--aux-clip must be a finite number >= 0, got {}",
+                self.aux_clip
+            )));
+        }
+        if self.aux_clip > 0.0 && self.variant == Variant::Clip {
+            return Err(bad_setting("--aux-clip adds a CLIP loss to decisionnce-t or decisionnce-p; --loss clip is that loss already".into()));
+        }
         self.objective().validate()
     }
 
@@ -173,6 +184,7 @@ impl TrainConfig {
             .with_frames(self.frames)
             .with_logit_scale(scale)
             .with_reversed_negatives(self.reversed_negatives)
+            .with_aux_clip(self.aux_clip)
     }
 }
 
@@ -225,6 +237,7 @@ fn settings(
         ("brightness", "--brightness", json!(cfg.augment.brightness)),
         ("reversed_negatives", "--reversed-negatives", json!(cfg.reversed_negatives)),
         ("mirror_pairs", "--mirror-pairs", json!(cfg.mirror_pairs.pairs())),
+        ("aux_clip", "--aux-clip", json!(cfg.aux_clip)),
     ];
     if let Some(m) = model {
         out.push(("model", "--model/--init", json!(architecture(m))));
@@ -939,6 +952,15 @@ mod tests {
                     c.variant = Variant::Clip;
                 }),
             ),
+            ("--aux-clip", Box::new(|c| c.aux_clip = -1.0)),
+            ("--aux-clip", Box::new(|c| c.aux_clip = f32::NAN)),
+            (
+                "--aux-clip",
+                Box::new(|c| {
+                    c.aux_clip = 0.5;
+                    c.variant = Variant::Clip;
+                }),
+            ),
             ("--text-lr", Box::new(|c| c.text_lr = Some(0.0))),
             ("--text-lr", Box::new(|c| c.text_lr = Some(f32::NAN))),
             ("--weight-decay", Box::new(|c| c.adam.weight_decay = -1.0)),
@@ -1001,7 +1023,7 @@ mod tests {
             "--seed: 5 in the checkpoint, 6 now",
             "--brightness",
             "--reversed-negatives: false in the checkpoint, true now",
-            "--mirror-pairs: 0 in the checkpoint, 1 now",
+            "--mirror-pairs: 30 in the checkpoint, 1 now",
             "--model/--init",
             "--resume-override",
         ] {

@@ -110,6 +110,7 @@ impl Recipe {
             // Measured on the synthetic videos (two seeds): the twin in every batch raises the
             // mirror test by 5 points; with data the pairs come from --mirror-pairs.
             mirror_pairs: if scratch && !has_data { synthetic_pairs() } else { Mirrors::none() },
+            aux_clip: 0.0,
         }
     }
 
@@ -135,6 +136,9 @@ pub fn describe_settings(cfg: &TrainConfig) -> String {
     let mut extra = String::new();
     if cfg.reversed_negatives {
         extra.push_str(", reversed segments as negatives");
+    }
+    if cfg.aux_clip > 0.0 {
+        extra.push_str(&format!(", auxiliary CLIP loss x{}", cfg.aux_clip));
     }
     if !cfg.mirror_pairs.is_empty() {
         extra.push_str(&format!(", {} mirrored pairs kept in one batch", cfg.mirror_pairs.pairs()));

@@ -285,6 +285,52 @@ fn a_reversed_segment_has_the_negated_reward_so_reversed_negatives_are_its_segme
     assert!(Objective::new(Variant::Clip).with_reversed_negatives(true).validate().is_err());
 }
 
+#[test]
+fn the_auxiliary_clip_loss_adds_the_weighted_goal_frame_loss() {
+    let (b, f, d) = (6, 3, 5);
+    let v = random(41, b * f * d, -1.0, 1.0);
+    let t = random(42, b * d, -1.0, 1.0);
+    let t_only = Objective::new(Variant::T).with_frames(f).with_logit_scale(7.0);
+    let clip = Objective::new(Variant::Clip).with_frames(f).with_logit_scale(7.0);
+    let both = t_only.with_aux_clip(0.3);
+    let loss = |o: &Objective| {
+        o.forward(&upload(&v, &[b, f, d]), &upload(&t, &[b, d])).unwrap().loss.item().unwrap()
+    };
+    let want = loss(&t_only) + 0.3 * loss(&clip);
+    assert!((loss(&both) - want).abs() < 1e-5, "{} against {want}", loss(&both));
+    // The float64 reference, loss and both gradients.
+    let ev = both.evaluate(&gpu(), (&v, &[b, f, d]), (&t, &[b, d])).unwrap();
+    let r = objective_cpu::objective(&both, &v, &t, b, f, d);
+    assert!((ev.loss as f64 - r.loss).abs() < 1e-5 * r.loss.abs().max(1.0));
+    assert_within("aux grad visual", &ev.grad_visual, &r.grad_visual, 1e-5);
+    assert_within("aux grad text", &ev.grad_text, &r.grad_text, 1e-5);
+    // The learned scale multiplies both rewards.
+    let scaled = both.with_logit_scale(1.0);
+    let log_scale = Tensor::parameter(&gpu(), &[7.0f32.ln()], &[]).unwrap();
+    let got = scaled
+        .forward_scaled(&upload(&v, &[b, f, d]), &upload(&t, &[b, d]), Some(&log_scale))
+        .unwrap()
+        .loss
+        .item()
+        .unwrap();
+    assert!((got - want).abs() < 1e-4, "{got} against {want}");
+    check_gradients(
+        "objective t + aux clip",
+        &[(random(43, 3 * 2 * 5, -1.0, 1.0), vec![3, 2, 5]), (random(44, 3 * 5, -1.0, 1.0), vec![3, 5])],
+        &|x| {
+            Objective::new(Variant::T)
+                .with_logit_scale(4.0)
+                .with_aux_clip(0.5)
+                .forward(&x[0], &x[1])
+                .map(|o| o.loss)
+        },
+        1e-2,
+        2e-2,
+    );
+    assert!(clip.with_aux_clip(0.5).validate().is_err());
+    assert!(t_only.with_aux_clip(-1.0).validate().is_err());
+}
+
 /// Text i is basis vector i; each segment moves exactly along (T) or towards (P, CLIP) its text.
 fn aligned_batch(variant: Variant, b: usize, frames: usize, d: usize) -> (Vec<f32>, Vec<f32>) {
     let noise = random(21, b * frames * d, -1.0, 1.0);

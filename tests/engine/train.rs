@@ -55,6 +55,7 @@ fn run_config(out: &std::path::Path, steps: u64) -> TrainConfig {
         truncate: false,
         reversed_negatives: false,
         mirror_pairs: decisionnce::eval::Mirrors::none(),
+        aux_clip: 0.0,
     }
 }
 

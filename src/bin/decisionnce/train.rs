@@ -90,6 +90,10 @@ pub struct TrainArgs {
     /// `--reversed-negatives` alone turns it on; `false` turns it off.
     #[arg(long, num_args = 0..=1, default_missing_value = "true", value_name = "BOOL")]
     reversed_negatives: Option<bool>,
+    /// Weight of an auxiliary CLIP loss (the goal frame against its instruction) added to
+    /// decisionnce-t's or -p's loss; 0 for none (the default).
+    #[arg(long, value_name = "W")]
+    aux_clip: Option<f32>,
     /// Mirrored instruction pairs ("open X","close X" per line, as `eval --mirrors` reads) that
     /// the sampler keeps in one batch, so each is a negative of the other; `none` for plain
     /// shuffling. Default: from scratch on the synthetic videos the grammar's own pairs, else none.
@@ -353,6 +357,7 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
     cfg.loader_threads = args.threads.unwrap_or(cfg.loader_threads);
     cfg.truncate = args.truncate;
     cfg.reversed_negatives = args.reversed_negatives.unwrap_or(cfg.reversed_negatives);
+    cfg.aux_clip = args.aux_clip.unwrap_or(cfg.aux_clip);
     cfg.mirror_pairs = mirror_pairs(&args, std::mem::take(&mut cfg.mirror_pairs))?;
     // Bad settings are reported before any work, and before the folder is touched.
     cfg.validate()?;

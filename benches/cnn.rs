@@ -12,7 +12,9 @@ fn main() -> decisionnce::Result<()> {
     for s in conv::conv_suite(batch) {
         let (c, g) = conv::conv_vs_gemm(&gpu, s, None, 1, cfg)?;
         println!("{}\n{}", c.to_json(), g.to_json());
-        println!("{}", conv::conv2d(&gpu, s, true, None, cfg)?.to_json());
+        for r in conv::conv2d_backward(&gpu, s, None, cfg)? {
+            println!("{}", r.to_json());
+        }
     }
     for s in conv::batchnorm_suite(batch) {
         for (training, backward) in [(true, false), (false, false), (true, true)] {

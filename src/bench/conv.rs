@@ -53,12 +53,29 @@ pub fn conv_suite(batch: usize) -> Vec<ConvShape> {
     ]
 }
 
-/// Times conv2d forward, or backward (data and weight gradients together), on `kernel`
-/// (the adapter's default when `None`).
+/// The tiny model's (`ClipConfig::tiny`, 64 px) convolutions whose gradients run on conv2d
+/// kernels in a training step: the stem and bottleneck 3x3s, and the 1x1s (their weight
+/// gradients; their forward and data gradient are GEMMs). `batch` is images (segments x frames).
+pub fn tiny_conv_suite(batch: usize) -> Vec<ConvShape> {
+    let c = |cin, cout, hw, kernel, stride, pad| ConvShape { batch, cin, cout, hw, kernel, stride, pad };
+    vec![
+        c(3, 4, 64, 3, 2, 1),
+        c(4, 4, 32, 3, 1, 1),
+        c(4, 8, 32, 3, 1, 1),
+        c(8, 8, 16, 3, 1, 1),
+        c(16, 16, 16, 3, 1, 1),
+        c(32, 32, 8, 3, 1, 1),
+        c(64, 64, 4, 3, 1, 1),
+        c(8, 32, 16, 1, 1, 0),
+        c(32, 16, 16, 1, 1, 0),
+        c(128, 256, 2, 1, 1, 0),
+    ]
+}
+
+/// Times conv2d forward on `kernel` (the adapter's default when `None`).
 pub fn conv2d(
     gpu: &Gpu,
     s: ConvShape,
-    backward: bool,
     kernel: Option<Conv2dKernel>,
     cfg: BenchConfig,
 ) -> Result<BenchResult> {
@@ -66,21 +83,35 @@ pub fn conv2d(
     let g = s.geometry()?;
     let x = random_tensor(gpu, &[g.batch, g.cin, g.h, g.w], 1)?;
     let w = random_tensor(gpu, &[g.cout, g.cin, g.kh, g.kw], 2)?;
-    let flops = 2.0 * g.macs() as f64;
-    if backward {
-        let gy = random_tensor(gpu, &g.out_shape(), 3)?;
-        let name = format!("conv2d-backward/{}", kernel.name());
-        measure(gpu, &name, &s.label(), Some(2.0 * flops), None, cfg, || {
-            conv2d::backward_data_raw(&gy, &w, &g, kernel)?;
+    // No bias: CLIP's convolutions have none, and the GEMM it is compared with neither.
+    let name = format!("conv2d/{}", kernel.name());
+    measure(gpu, &name, &s.label(), Some(2.0 * g.macs() as f64), None, cfg, || {
+        conv2d::forward_raw(&x, &w, None, &g, kernel).map(drop)
+    })
+}
+
+/// Times the data gradient and the weight gradient of conv2d, each alone (each does as many
+/// multiply-adds as the forward).
+pub fn conv2d_backward(
+    gpu: &Gpu,
+    s: ConvShape,
+    kernel: Option<Conv2dKernel>,
+    cfg: BenchConfig,
+) -> Result<[BenchResult; 2]> {
+    let kernel = kernel.unwrap_or_else(|| Conv2dKernel::for_gpu(gpu));
+    let g = s.geometry()?;
+    let x = random_tensor(gpu, &[g.batch, g.cin, g.h, g.w], 1)?;
+    let w = random_tensor(gpu, &[g.cout, g.cin, g.kh, g.kw], 2)?;
+    let gy = random_tensor(gpu, &g.out_shape(), 3)?;
+    let flops = Some(2.0 * g.macs() as f64);
+    let data = measure(gpu, &format!("conv2d-data/{}", kernel.name()), &s.label(), flops, None, cfg, || {
+        conv2d::backward_data_raw(&gy, &w, &g, kernel).map(drop)
+    })?;
+    let weight =
+        measure(gpu, &format!("conv2d-weight/{}", kernel.name()), &s.label(), flops, None, cfg, || {
             conv2d::backward_weight_raw(&gy, &x, &g, kernel).map(drop)
-        })
-    } else {
-        // No bias: CLIP's convolutions have none, and the GEMM it is compared with neither.
-        let name = format!("conv2d/{}", kernel.name());
-        measure(gpu, &name, &s.label(), Some(flops), None, cfg, || {
-            conv2d::forward_raw(&x, &w, None, &g, kernel).map(drop)
-        })
-    }
+        })?;
+    Ok([data, weight])
 }
 
 /// The GEMM of the same size as the convolution's forward pass: [Cout, Cin*KH*KW] times
@@ -113,10 +144,10 @@ pub fn conv_vs_gemm(
     cfg: BenchConfig,
 ) -> Result<(BenchResult, BenchResult)> {
     let better = |a: BenchResult, b: BenchResult| if b.median_ms < a.median_ms { b } else { a };
-    let mut conv = conv2d(gpu, s, false, kernel, cfg)?;
+    let mut conv = conv2d(gpu, s, kernel, cfg)?;
     let mut gemm = conv_equivalent_gemm(gpu, s, cfg)?;
     for _ in 1..rounds.max(1) {
-        conv = better(conv, conv2d(gpu, s, false, kernel, cfg)?);
+        conv = better(conv, conv2d(gpu, s, kernel, cfg)?);
         gemm = better(gemm, conv_equivalent_gemm(gpu, s, cfg)?);
     }
     Ok((conv, gemm))

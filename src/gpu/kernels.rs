@@ -134,7 +134,7 @@ pub(crate) fn compile(device: &wgpu::Device, source: &ShaderSource, entry: &str)
         bindings,
         uniform_size,
         writable,
-        family: super::profile::family_of(&source.key),
+        family: super::profile::family_of(&source.key, entry),
     })
 }
 

@@ -1,7 +1,8 @@
 //! Per-kernel-family profiles of recorded work (`bench train --profile`, `bench clip --profile`).
 //!
 //! While a profile is open, each dispatch is counted against its kernel's family (the program
-//! key up to its first `[` or `_`: `matmul_subgroup[..]` is `matmul`) with the bytes of the
+//! key up to its first `[` or `_`: `matmul_subgroup[..]` is `matmul`; conv2d's two gradients,
+//! by entry point, are families of their own) with the bytes of the
 //! storage bindings it binds. Time comes from GPU timestamps where the adapter has them: each run
 //! of consecutive same-family dispatches gets its own compute pass whose begin and end are
 //! written into a query set, resolved when the profile closes. Without timestamps (or when asked
@@ -13,9 +14,11 @@
 use std::time::Instant;
 
 /// The kernel families a dispatch is counted under, in table order; the last catches the rest.
-pub const FAMILIES: [&str; 14] = [
+pub const FAMILIES: [&str; 16] = [
     "matmul",
     "conv2d",
+    "conv2d-data",
+    "conv2d-weight",
     "batchnorm",
     "elementwise",
     "attention",
@@ -30,9 +33,14 @@ pub const FAMILIES: [&str; 14] = [
     "other",
 ];
 
-/// The index in [`FAMILIES`] of the family a program key belongs to.
-pub(crate) fn family_of(key: &str) -> u8 {
-    let stem = key.split(['[', '_']).next().unwrap_or(key);
+/// The index in [`FAMILIES`] of the family a program key and entry point belong to.
+pub(crate) fn family_of(key: &str, entry: &str) -> u8 {
+    let stem = match key.split(['[', '_']).next().unwrap_or(key) {
+        // One program holds conv2d's three GEMMs, whose speeds differ.
+        "conv2d" if entry.ends_with("backward_data") => "conv2d-data",
+        "conv2d" if entry.ends_with("backward_weight") => "conv2d-weight",
+        stem => stem,
+    };
     let last = FAMILIES.len() - 1;
     FAMILIES[..last].iter().position(|&f| f == stem).unwrap_or(last) as u8
 }
@@ -180,7 +188,7 @@ mod tests {
 
     #[test]
     fn program_keys_map_to_their_family() {
-        let name = |k: &str| FAMILIES[family_of(k) as usize];
+        let name = |k: &str| FAMILIES[family_of(k, "main") as usize];
         assert_eq!(name("matmul_subgroup[l=8 ra=4 nb=2 ta=0 tb=1 av=1 bv=0]"), "matmul");
         assert_eq!(name("matmul_tiled[ta=0 tb=0 av=1 bv=1]"), "matmul");
         assert_eq!(name("conv2d_subgroup[l=8 ra=4 nb=2]"), "conv2d");
@@ -189,5 +197,9 @@ mod tests {
         assert_eq!(name("infonce[vec4]"), "infonce");
         assert_eq!(name("elementwise"), "elementwise");
         assert_eq!(name("something_new"), "other");
+        let conv = |entry: &str| FAMILIES[family_of("conv2d_subgroup[l=8 ra=4 nb=1]", entry) as usize];
+        assert_eq!(conv("conv2d_forward"), "conv2d");
+        assert_eq!(conv("conv2d_backward_data"), "conv2d-data");
+        assert_eq!(conv("conv2d_backward_weight"), "conv2d-weight");
     }
 }

@@ -120,9 +120,13 @@ struct Conv2dArgs {
     stride: usize,
     #[arg(long, default_value_t = 0)]
     pad: usize,
-    /// Time the data and weight gradients instead of the forward pass.
+    /// Time the data and weight gradients (each alone) instead of the forward pass.
     #[arg(long)]
     backward: bool,
+    /// The tiny model's convolutions instead of RN50's (batch: images, default 128 as in a
+    /// training step of 64 two-frame segments).
+    #[arg(long)]
+    tiny: bool,
     /// Kernel family: subgroup or tiled (default: the adapter's choice).
     #[arg(long, value_parser = Conv2dKernel::parse)]
     variant: Option<Conv2dKernel>,
@@ -420,8 +424,9 @@ impl InfonceArgs {
 
 impl Conv2dArgs {
     fn run(self, b: &Bench) -> Result<()> {
-        let Self { batch, cin, cout, hw, kernel, stride, pad, backward, variant, vs_gemm } = self;
+        let Self { batch, cin, cout, hw, kernel, stride, pad, backward, variant, vs_gemm, tiny } = self;
         let shapes = match (cin, cout, hw, kernel) {
+            (None, None, None, None) if tiny => conv::tiny_conv_suite(batch.unwrap_or(128)),
             (None, None, None, None) => conv::conv_suite(batch.unwrap_or(2)),
             (Some(cin), Some(cout), Some(hw), Some(kernel)) => {
                 vec![conv::ConvShape { batch: batch.unwrap_or(1), cin, cout, hw, kernel, stride, pad }]
@@ -444,8 +449,12 @@ impl Conv2dArgs {
                         100.0 * a / b
                     )?;
                 }
+            } else if backward {
+                for r in conv::conv2d_backward(b.gpu, s, variant, b.cfg)? {
+                    print(&r, b.json)?;
+                }
             } else {
-                print(&conv::conv2d(b.gpu, s, backward, variant, b.cfg)?, b.json)?;
+                print(&conv::conv2d(b.gpu, s, variant, b.cfg)?, b.json)?;
             }
             Ok(())
         })

@@ -79,10 +79,11 @@ impl Gpu {
                 *slot = Some(e.to_string());
             }
         }));
-        let recorder = recorder::Recorder::new(&device);
+        let pool = pool::BufferPool::new(device.clone());
+        let recorder = recorder::Recorder::new(&device, Arc::clone(&pool));
         Ok(Self {
             shared: Arc::new(Shared {
-                pool: pool::BufferPool::new(device.clone()),
+                pool,
                 device,
                 queue,
                 info,
@@ -264,22 +265,17 @@ impl Gpu {
             return Ok(());
         }
         let size = (data.len() as u64).next_multiple_of(wgpu::COPY_BUFFER_ALIGNMENT);
-        let staging = self.shared.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("upload"),
-            size,
-            usage: wgpu::BufferUsages::COPY_SRC,
-            mapped_at_creation: true,
-        });
+        let (bucket, staging) = self.shared.pool.acquire_upload(size);
         {
             let mut view = staging
-                .slice(..)
+                .slice(..size)
                 .get_mapped_range_mut()
                 .map_err(|e| Error::Gpu(format!("mapping an upload buffer: {e}")))?;
             view.slice(..data.len()).copy_from_slice(data);
         }
         staging.unmap();
         let mut rec = lock(&self.shared.recorder);
-        rec.encoder_outside_pass(&self.shared.device).copy_buffer_to_buffer(&staging, 0, dst, 0, size);
+        rec.copy_upload(&self.shared.device, bucket, staging, dst, size);
         Ok(())
     }
 
@@ -303,22 +299,23 @@ impl Gpu {
             });
         }
         let size = bytes.next_multiple_of(wgpu::COPY_BUFFER_ALIGNMENT);
-        let readback = self.shared.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("readback"),
-            size,
-            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
+        let (bucket, readback) = self.shared.pool.acquire_readback(size);
         let submission = {
             let mut rec = lock(&self.shared.recorder);
             rec.encoder_outside_pass(&self.shared.device).copy_buffer_to_buffer(src, 0, &readback, 0, size);
             rec.flush(&self.shared.queue)
         };
         let (tx, rx) = std::sync::mpsc::channel();
-        readback.map_async(wgpu::MapMode::Read, .., move |r| {
+        readback.map_async(wgpu::MapMode::Read, ..size, move |r| {
             let _ = tx.send(r);
         });
-        Ok(PendingRead { gpu: self.clone(), readback: Some(readback), submission, bytes, mapped: Some(rx) })
+        Ok(PendingRead {
+            gpu: self.clone(),
+            readback: Some((bucket, readback)),
+            submission,
+            bytes,
+            mapped: Some(rx),
+        })
     }
 
     /// Runs `region` `reps` times, each inside its own timestamped compute pass, and returns the
@@ -429,7 +426,8 @@ impl Gpu {
 /// A copy to the host that was submitted and is waited for later ([`Gpu::read_later`]).
 pub(crate) struct PendingRead {
     gpu: Gpu,
-    readback: Option<wgpu::Buffer>,
+    /// The pool's readback buffer (bucket, buffer), given back after the read.
+    readback: Option<(u64, wgpu::Buffer)>,
     submission: Option<wgpu::SubmissionIndex>,
     bytes: u64,
     mapped: Option<std::sync::mpsc::Receiver<std::result::Result<(), wgpu::BufferAsyncError>>>,
@@ -438,7 +436,7 @@ pub(crate) struct PendingRead {
 impl PendingRead {
     /// Waits for the copy's submission (not for work submitted after it) and returns the bytes.
     pub(crate) fn wait(self) -> Result<Vec<u8>> {
-        let (Some(readback), Some(rx)) = (&self.readback, &self.mapped) else {
+        let (Some((bucket, readback)), Some(rx)) = (&self.readback, &self.mapped) else {
             return Ok(Vec::new());
         };
         self.gpu
@@ -450,11 +448,14 @@ impl PendingRead {
         rx.recv()
             .map_err(|_| Error::Gpu("buffer map callback never ran".into()))?
             .map_err(|e| Error::Gpu(format!("mapping a readback buffer: {e}")))?;
-        let view =
-            readback.get_mapped_range(..).map_err(|e| Error::Gpu(format!("reading a mapped buffer: {e}")))?;
+        let mapped = self.bytes.next_multiple_of(wgpu::COPY_BUFFER_ALIGNMENT);
+        let view = readback
+            .get_mapped_range(..mapped)
+            .map_err(|e| Error::Gpu(format!("reading a mapped buffer: {e}")))?;
         let out = view[..self.bytes as usize].to_vec();
         drop(view);
         readback.unmap();
+        self.gpu.shared.pool.release_readback(*bucket, readback.clone());
         Ok(out)
     }
 }

@@ -6,7 +6,9 @@
 //! grows in chunks, so a whole training step (thousands of dispatches) is still one submit.
 
 use super::kernels::Kernel;
+use super::pool::BufferPool;
 use super::profile::{ProfileTiming, Profiler};
+use std::sync::Arc;
 
 /// Bytes of one arena chunk (a uniform buffer).
 const UNIFORM_CHUNK_BYTES: u64 = 256 * 1024;
@@ -38,6 +40,10 @@ pub(crate) struct Recorder {
     pending: u64,
     /// Set while a profile is open (see `profile.rs`).
     pub(crate) profile: Option<Profiler>,
+    /// Upload staging buffers the pending batch copies from (bucket, buffer), mapped again for
+    /// reuse once it is submitted.
+    uploads: Vec<(u64, wgpu::Buffer)>,
+    pool: Arc<BufferPool>,
 }
 
 /// One storage binding: slot number, buffer and the bytes the kernel may see.
@@ -48,7 +54,7 @@ pub struct Binding<'a> {
 }
 
 impl Recorder {
-    pub(crate) fn new(device: &wgpu::Device) -> Self {
+    pub(crate) fn new(device: &wgpu::Device, pool: Arc<BufferPool>) -> Self {
         let uniform_align = device.limits().min_uniform_buffer_offset_alignment.max(16) as usize;
         Self {
             encoder: None,
@@ -62,6 +68,8 @@ impl Recorder {
             stats: DispatchStats::default(),
             pending: 0,
             profile: None,
+            uploads: Vec::new(),
+            pool,
         }
     }
 
@@ -283,9 +291,25 @@ impl Recorder {
         }
         self.current = 0;
         let index = queue.submit([encoder.finish()]);
+        for (bucket, buffer) in self.uploads.drain(..) {
+            self.pool.remap_upload(bucket, buffer);
+        }
         self.stats.submits += 1;
         self.pending = 0;
         Some(index)
+    }
+
+    /// Records a copy of `size` bytes from the upload buffer `staging` (bucket `bucket`) to `dst`.
+    pub(crate) fn copy_upload(
+        &mut self,
+        device: &wgpu::Device,
+        bucket: u64,
+        staging: wgpu::Buffer,
+        dst: &wgpu::Buffer,
+        size: u64,
+    ) {
+        self.encoder_outside_pass(device).copy_buffer_to_buffer(&staging, 0, dst, 0, size);
+        self.uploads.push((bucket, staging));
     }
 
     pub(crate) fn pending(&self) -> u64 {

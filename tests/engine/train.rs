@@ -226,7 +226,8 @@ fn video_evaluation_matches_per_clip_rewards() {
 }
 
 /// Steady-state training steps allocate nothing: after the first steps every buffer comes from
-/// the pool, with the step pipelined as `train` and `bench train` run it (the next step recorded
+/// the pool (the tensors' and the staging buffers of the batch's upload and the loss's readback),
+/// with the step pipelined as `train` and `bench train` run it (the next step recorded
 /// before the last one's loss is read), on the direct path (one micro-batch) and through the
 /// gradient cache (two).
 #[test]
@@ -267,9 +268,13 @@ fn steady_state_steps_create_no_buffers() {
                 let value: f32 = previous.item().unwrap();
                 assert!(value.is_finite());
             }
-            created.push(g.pool_stats().created);
+            let stats = g.pool_stats();
+            created.push((stats.created, stats.staging_created));
         }
         in_flight.unwrap().item().unwrap();
-        assert_eq!(created[3], created[5], "micro-batch {micro}: buffers created by steps 4-6: {created:?}");
+        assert_eq!(
+            created[3], created[5],
+            "micro-batch {micro}: (buffers, staging buffers) created by steps 4-6: {created:?}"
+        );
     }
 }

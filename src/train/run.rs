@@ -445,6 +445,22 @@ pub struct Resume {
     pub allow_changes: bool,
 }
 
+/// A step recorded whose loss has not been read yet.
+struct InFlight {
+    /// Steps done when it ends.
+    step: u64,
+    lr: f32,
+    /// When its recording began.
+    t0: Instant,
+    frames: usize,
+    loss: crate::tensor::PendingValues,
+    /// The learned logit scale after its update.
+    scale: Option<crate::tensor::PendingValues>,
+    saved: bool,
+    /// A checkpoint or `on_step`'s evaluation follows it: the next step waits for those.
+    hooks: bool,
+}
+
 /// What the loop reports after each step.
 #[derive(Clone, Copy, Debug)]
 pub struct StepReport {
@@ -669,15 +685,19 @@ pub fn train(
     stop: &AtomicBool,
     mut on_step: impl FnMut(&StepReport),
 ) -> Result<(ClipModel, TrainSummary)> {
-    train_observed(model, dataset, cfg, lock, resume, stop, |r, _| {
+    let observe = |r: &StepReport, _: &mut ClipModel| {
         on_step(r);
         Ok(())
-    })
+    };
+    train_observed(model, dataset, cfg, lock, resume, stop, |_| false, observe)
 }
 
 /// [`train`], with `on_step` given the model after each step (and after that step's checkpoint,
 /// when one is written), so it can evaluate it: it may switch the model to eval mode (the loop
-/// switches it back) but must leave its parameters alone. An error from `on_step` stops the run.
+/// switches it back) but must leave its parameters alone. `observes(s)` says whether it uses the
+/// model after step `s` (steps counted from 1): such a step ends before the next is recorded,
+/// which otherwise is recorded while the device runs it. An error from `on_step` stops the run.
+#[allow(clippy::too_many_arguments)]
 pub fn train_observed(
     mut model: ClipModel,
     dataset: Arc<Dataset>,
@@ -685,6 +705,7 @@ pub fn train_observed(
     lock: &RunLock,
     resume: Option<&Resume>,
     stop: &AtomicBool,
+    observes: impl Fn(u64) -> bool,
     mut on_step: impl FnMut(&StepReport, &mut ClipModel) -> Result<()>,
 ) -> Result<(ClipModel, TrainSummary)> {
     cfg.validate()?;
@@ -806,20 +827,56 @@ pub fn train_observed(
         interrupted: false,
         logit_scale: None,
     };
-    for step in start..cfg.steps {
-        if stop.load(Ordering::SeqCst) {
-            summary.interrupted = true;
-            break;
-        }
-        let t0 = Instant::now();
-        let batch = loader.next_batch()?;
-        let lr = schedule.lr(step);
-        let scaled = (&objective, log_scale.as_ref());
-        let value =
-            scaled_train_step(&model, &tokenizer, scaled, &mut opt, &batch, cfg.micro_batch, lr)?.item()?;
+    // Pipelined as `bench train` is: the host records step N+1 (its batch, its dispatches) while
+    // the device runs step N, whose loss is read after that. A step whose hooks need the model as
+    // it leaves it (a checkpoint, an evaluation by `on_step`) finishes before the next is
+    // recorded, so they never see a later step's update or loader position.
+    let mut in_flight: Option<InFlight> = None;
+    let mut next = start;
+    let mut last_done: Option<Instant> = None;
+    loop {
+        let hooks_wait = in_flight.as_ref().is_some_and(|f| f.hooks);
+        let stopping = stop.load(Ordering::SeqCst);
+        let recorded = if next < cfg.steps && !stopping && !hooks_wait {
+            let t0 = Instant::now();
+            let batch = loader.next_batch()?;
+            let lr = schedule.lr(next);
+            let scaled = (&objective, log_scale.as_ref());
+            let loss = scaled_train_step(&model, &tokenizer, scaled, &mut opt, &batch, cfg.micro_batch, lr)?;
+            let done = next + 1;
+            let saved = done.is_multiple_of(cfg.save_every) && done < cfg.steps;
+            next = done;
+            Some(InFlight {
+                step: done,
+                lr,
+                t0,
+                frames: batch.shape[0] * batch.shape[1],
+                loss: loss.read_later()?,
+                // Read with the loss, before the next step's update is submitted.
+                scale: log_scale.as_ref().map(|t| t.read_later()).transpose()?,
+                saved,
+                hooks: saved || observes(done),
+            })
+        } else {
+            None
+        };
+        let Some(f) = in_flight.take() else {
+            match recorded {
+                Some(r) => in_flight = Some(r),
+                None => {
+                    summary.interrupted = stopping && next < cfg.steps;
+                    break;
+                }
+            }
+            continue;
+        };
+        in_flight = recorded;
+        let InFlight { step: done, lr, t0, frames, loss, scale, saved, .. } = f;
+        let value = loss.item()?;
         if !value.is_finite() {
-            // The update of this step is already recorded, so the model in memory is spoiled; the
-            // checkpoint on disk is from before it. One readback, on the way out, says how far.
+            // The update of this step (and maybe the next) is already recorded, so the model in
+            // memory is spoiled; the checkpoint on disk is from before it. One readback, on the
+            // way out, says how far.
             let tensors = checkpoint_tensors(&model, &opt)?;
             let bad = checkpoint::non_finite(&tensors);
             let state = if bad.is_empty() {
@@ -830,15 +887,17 @@ pub fn train_observed(
             return Err(Error::invalid(
                 "train",
                 format!(
-                    "the loss became {value} at step {} ({state}); stopping. The last good checkpoint (all \
+                    "the loss became {value} at step {done} ({state}); stopping. The last good checkpoint (all \
                      its tensors finite) is {}",
-                    step + 1,
                     last_good(&summary.checkpoint)
                 ),
             ));
         }
-        let seconds = t0.elapsed().as_secs_f64();
-        let done = step + 1;
+        // From the later of its recording's start and the previous step's end: the interval
+        // between two steps' ends while pipelined.
+        let now = Instant::now();
+        let seconds = (now - last_done.map_or(t0, |d| d.max(t0))).as_secs_f64();
+        last_done = Some(now);
         let elapsed = began.elapsed().as_secs_f64();
         let report = StepReport {
             step: done,
@@ -847,16 +906,15 @@ pub fn train_observed(
             lr,
             seconds,
             steps_per_s: (done - start) as f64 / elapsed,
-            frames_per_s: (batch.shape[0] * batch.shape[1]) as f64 / seconds,
-            saved: done % cfg.save_every == 0 && done < cfg.steps,
+            frames_per_s: frames as f64 / seconds,
+            saved,
         };
         let mut line = serde_json::json!({
             "step": done, "loss": value, "lr": lr, "time": elapsed, "step_seconds": seconds,
             "frames_per_s": report.frames_per_s,
         });
-        if let Some(t) = &log_scale {
-            // The step has finished (its loss was read), so this waits for nothing.
-            line["logit_scale"] = serde_json::json!(clamped_scale(t.item()?));
+        if let Some(scale) = scale {
+            line["logit_scale"] = serde_json::json!(clamped_scale(scale.item()?));
         }
         writeln!(metrics, "{line}")
             .map_err(|e| Error::Io { path: metrics_path.display().to_string(), source: e })?;

@@ -13,7 +13,7 @@ use decisionnce::nn::RandomWeights;
 use decisionnce::train::AdamConfig;
 use decisionnce::train::checkpoint;
 use decisionnce::train::lock::RunLock;
-use decisionnce::train::run::{Resume, TrainConfig, train};
+use decisionnce::train::run::{Resume, TrainConfig, train, train_observed};
 use decisionnce::train::start::Recipe;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
@@ -121,6 +121,41 @@ fn resume_continues_the_identical_run_and_checkpoints_load_as_clip() {
 
 /// Checkpoints hold the model's state dict, `num_batches_tracked` as I64 as in CLIP's own; those
 /// of earlier versions, which stored the counters as F32, still load as CLIP and resume the run.
+/// The loop records step s+1 while the device runs step s, except after the steps its hook
+/// observes: there the hook sees the model exactly as step s left it, as a run that ends at s
+/// does (not with step s+1's update, which the pipelining would otherwise have recorded).
+#[test]
+fn observed_steps_see_the_model_before_the_next_update() {
+    use decisionnce::nn::Module;
+    let g = gpu();
+    let data =
+        Arc::new(Dataset::synthetic(&SynthConfig { videos: 40, frames: 8, size: 32, seed: 1 }).unwrap());
+    let base = std::env::temp_dir().join(format!("decisionnce-observe-test-{}", std::process::id()));
+    let (long, short) = (base.join("long"), base.join("short"));
+    let _ = std::fs::remove_dir_all(&base);
+    let stop = AtomicBool::new(false);
+    let model = || ClipModel::from_weights(&mut RandomWeights::new(&g, 3), &config()).unwrap();
+    let probe = |m: &ClipModel| m.parameters()[0].1.to_vec().unwrap();
+    // Warm-up over every step, so that the learning rates do not depend on the run's length, and
+    // no checkpoint before the end (a checkpoint also ends its step before the next).
+    let cfg =
+        |out: &std::path::Path, steps| TrainConfig { warmup: 4, save_every: 10, ..run_config(out, steps) };
+    let mut seen = None;
+    let lock = RunLock::acquire(&long).unwrap();
+    let observe = |r: &decisionnce::train::run::StepReport, m: &mut ClipModel| {
+        if r.step == 3 {
+            seen = Some(probe(m));
+        }
+        Ok(())
+    };
+    train_observed(model(), Arc::clone(&data), &cfg(&long, 4), &lock, None, &stop, |s| s == 3, observe)
+        .unwrap();
+    let lock = RunLock::acquire(&short).unwrap();
+    let (after3, _) = train(model(), Arc::clone(&data), &cfg(&short, 3), &lock, None, &stop, |_| {}).unwrap();
+    assert_eq!(seen.expect("step 3 observed"), probe(&after3));
+    let _ = std::fs::remove_dir_all(&base);
+}
+
 #[test]
 fn checkpoints_with_f32_counters_still_load_and_resume() {
     use decisionnce::io::{DType, TensorFile};

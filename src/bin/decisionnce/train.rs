@@ -393,25 +393,40 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
     let mut progress = Progress::new("step", cfg.steps as usize).log_every(10).starting_at(first as usize);
     let steps = cfg.steps;
     let out = cfg.out.clone();
-    let train = run::train_observed(model, dataset, &cfg, &start.lock, resume.as_ref(), &STOP, |r, model| {
-        // Steps/s and the ETA come with the progress itself.
-        progress.set_message(format!("loss {:.4}  lr {:.2e}  {:.0} frames/s", r.loss, r.lr, r.frames_per_s));
-        progress.set(r.step as usize);
-        if r.saved {
-            plot_losses(&out)?;
-        }
-        if let (Some(h), Some(every)) = (&held_out, args.eval_every)
-            && r.step % every as u64 == 0
-            && r.step < steps
-        {
-            model.set_train(false);
-            let report =
-                decisionnce::eval::evaluate(model, &h.dataset, &h.config, &h.mirrors, |_, _| {})?.report();
-            progress.suspend(|| outln!("step {}: held-out {}", r.step, one_line(&report)))?;
-            record_eval(&eval_log, &mut history, r.step, report)?;
-        }
-        Ok(())
-    });
+    // The steps after which the held-out set is scored (the hook below uses the model there).
+    let evaluates = |step: u64| {
+        held_out.is_some()
+            && args.eval_every.is_some_and(|every| step.is_multiple_of(every as u64) && step < steps)
+    };
+    let train = run::train_observed(
+        model,
+        dataset,
+        &cfg,
+        &start.lock,
+        resume.as_ref(),
+        &STOP,
+        evaluates,
+        |r, model| {
+            // Steps/s and the ETA come with the progress itself.
+            progress
+                .set_message(format!("loss {:.4}  lr {:.2e}  {:.0} frames/s", r.loss, r.lr, r.frames_per_s));
+            progress.set(r.step as usize);
+            if r.saved {
+                plot_losses(&out)?;
+            }
+            if let Some(h) = &held_out
+                && evaluates(r.step)
+            {
+                model.set_train(false);
+                let report =
+                    decisionnce::eval::evaluate(model, &h.dataset, &h.config, &h.mirrors, |_, _| {})?
+                        .report();
+                progress.suspend(|| outln!("step {}: held-out {}", r.step, one_line(&report)))?;
+                record_eval(&eval_log, &mut history, r.step, report)?;
+            }
+            Ok(())
+        },
+    );
     let (mut model, summary) = train?;
     progress.finish();
     if summary.steps_done > 0 {

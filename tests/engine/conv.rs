@@ -10,7 +10,7 @@ fn kernels() -> Vec<Conv2dKernel> {
 /// (batch, cin, cout, h, w, kh, kw, stride, pad, bias)
 type Case = (usize, usize, usize, usize, usize, usize, usize, usize, usize, bool);
 
-const CASES: [Case; 11] = [
+const CASES: [Case; 13] = [
     (1, 1, 1, 1, 1, 1, 1, 1, 0, false),
     (1, 3, 5, 7, 7, 3, 3, 1, 1, true),
     (2, 5, 17, 9, 8, 3, 3, 2, 1, false),
@@ -23,6 +23,9 @@ const CASES: [Case; 11] = [
     // Long reductions over positions with few outputs: backward-weight splits its K.
     (4, 3, 5, 24, 24, 3, 3, 1, 1, true),
     (2, 2, 3, 33, 17, 1, 1, 1, 0, false),
+    // A 7x7 stride-2 stem with 4 output channels (a 4-row tile), and 4 channels in and out.
+    (3, 3, 4, 15, 14, 7, 7, 2, 3, true),
+    (1, 4, 4, 9, 10, 3, 3, 1, 1, false),
 ];
 
 fn geometry(c: &Case) -> (Conv2dGeometry, Conv2dOptions) {
@@ -85,8 +88,14 @@ fn forward_and_backward_match_reference_every_kernel() {
 
 #[test]
 fn gradients_match_finite_differences() {
-    // (shape, kernel, stride, pad): 3x3 stride 2 padded on an odd input, and 1x1 unpadded.
-    let cases = [([2, 3, 5, 5], [4, 3, 3, 3], 2, 1), ([1, 5, 3, 4], [3, 5, 1, 1], 1, 0)];
+    // (shape, kernel, stride, pad): 3x3 stride 2 padded on an odd input, 1x1 unpadded (the
+    // pointwise weight gradient), and a 7x7 stride-2 stem of 4 channels in three images.
+    let cases = [
+        ([2, 3, 5, 5], [4, 3, 3, 3], 2, 1),
+        ([1, 5, 3, 4], [3, 5, 1, 1], 1, 0),
+        ([3, 4, 5, 3], [4, 4, 1, 1], 1, 0),
+        ([3, 3, 9, 8], [4, 3, 7, 7], 2, 3),
+    ];
     for kernel in kernels() {
         for (i, (xs, ws, stride, pad)) in cases.into_iter().enumerate() {
             let xd = random(10 + i as u64, xs.iter().product(), -1.0, 1.0);

@@ -37,39 +37,46 @@ impl ConvShape {
     }
 }
 
+/// Convolutions of `batch` images, each (cin, cout, hw, kernel, stride, pad).
+fn suite(batch: usize, layers: &[(usize, usize, usize, usize, usize, usize)]) -> Vec<ConvShape> {
+    let shape =
+        |&(cin, cout, hw, kernel, stride, pad): &_| ConvShape { batch, cin, cout, hw, kernel, stride, pad };
+    layers.iter().map(shape).collect()
+}
+
 /// Representative RN50 (CLIP ModifiedResNet) convolutions at 224x224: the stem, and the 1x1 and
 /// 3x3 convolutions of each stage's bottleneck.
 pub fn conv_suite(batch: usize) -> Vec<ConvShape> {
-    let c = |cin, cout, hw, kernel, stride, pad| ConvShape { batch, cin, cout, hw, kernel, stride, pad };
-    vec![
-        c(3, 32, 224, 3, 2, 1),
-        c(32, 32, 112, 3, 1, 1),
-        c(64, 64, 56, 1, 1, 0),
-        c(64, 64, 56, 3, 1, 1),
-        c(128, 128, 28, 3, 1, 1),
-        c(256, 256, 14, 3, 1, 1),
-        c(256, 1024, 14, 1, 1, 0),
-        c(512, 512, 7, 3, 1, 1),
-    ]
+    let layers = [
+        (3, 32, 224, 3, 2, 1),
+        (32, 32, 112, 3, 1, 1),
+        (64, 64, 56, 1, 1, 0),
+        (64, 64, 56, 3, 1, 1),
+        (128, 128, 28, 3, 1, 1),
+        (256, 256, 14, 3, 1, 1),
+        (256, 1024, 14, 1, 1, 0),
+        (512, 512, 7, 3, 1, 1),
+    ];
+    suite(batch, &layers)
 }
 
 /// The tiny model's (`ClipConfig::tiny`, 64 px) convolutions whose gradients run on conv2d
 /// kernels in a training step: the stem and bottleneck 3x3s, and the 1x1s (their weight
 /// gradients; their forward and data gradient are GEMMs). `batch` is images (segments x frames).
 pub fn tiny_conv_suite(batch: usize) -> Vec<ConvShape> {
-    let c = |cin, cout, hw, kernel, stride, pad| ConvShape { batch, cin, cout, hw, kernel, stride, pad };
-    vec![
-        c(3, 4, 64, 3, 2, 1),
-        c(4, 4, 32, 3, 1, 1),
-        c(4, 8, 32, 3, 1, 1),
-        c(8, 8, 16, 3, 1, 1),
-        c(16, 16, 16, 3, 1, 1),
-        c(32, 32, 8, 3, 1, 1),
-        c(64, 64, 4, 3, 1, 1),
-        c(8, 32, 16, 1, 1, 0),
-        c(32, 16, 16, 1, 1, 0),
-        c(128, 256, 2, 1, 1, 0),
-    ]
+    let layers = [
+        (3, 4, 64, 3, 2, 1),
+        (4, 4, 32, 3, 1, 1),
+        (4, 8, 32, 3, 1, 1),
+        (8, 8, 16, 3, 1, 1),
+        (16, 16, 16, 3, 1, 1),
+        (32, 32, 8, 3, 1, 1),
+        (64, 64, 4, 3, 1, 1),
+        (8, 32, 16, 1, 1, 0),
+        (32, 16, 16, 1, 1, 0),
+        (128, 256, 2, 1, 1, 0),
+    ];
+    suite(batch, &layers)
 }
 
 /// Times conv2d forward on `kernel` (the adapter's default when `None`).

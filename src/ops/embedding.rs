@@ -23,7 +23,7 @@ struct Params {
 }
 
 /// Uploads u32 indices (bit for bit, in an f32 tensor's storage; kernels read them as u32).
-fn upload_indices(gpu: &Gpu, values: &[u32]) -> Result<Tensor> {
+pub(crate) fn upload_indices(gpu: &Gpu, values: &[u32]) -> Result<Tensor> {
     // Keep at least one element so that the binding is never empty.
     let data: Vec<u32> = if values.is_empty() { vec![0] } else { values.to_vec() };
     Tensor::from_slice(gpu, bytemuck::cast_slice(&data), &[data.len()])

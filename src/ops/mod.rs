@@ -16,6 +16,7 @@ pub mod pool;
 pub mod reduce;
 pub mod rows;
 pub mod shape;
+pub mod similarity;
 pub mod softmax;
 
 pub use batchnorm::{BatchNormKernel, BatchNormOptions};
@@ -54,6 +55,7 @@ pub const SHADER_FILES: &[(&str, &str)] = wgsl_files![
     "attention_subgroup",
     "embedding",
     "softmax",
+    "similarity",
 ];
 
 /// WGSL files that are parts of other files' programs, not programs of their own: declarations

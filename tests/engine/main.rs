@@ -19,6 +19,7 @@ mod optim;
 mod pool;
 mod profile;
 mod reduce_shape;
+mod similarity;
 mod smoke;
 mod softmax;
 mod train;

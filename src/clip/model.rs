@@ -43,7 +43,13 @@ pub struct ClipModel {
     pub text: TextTransformer,
     /// CLIP's learned temperature (log scale), when the checkpoint has one.
     pub logit_scale: Option<Tensor>,
+    /// Trainable tensors an objective keeps with the model under their own names (R3M's
+    /// reward head, `lang_rew.*`): trained, saved and resumed with it, unused by the encoders.
+    pub extra: Vec<(String, Tensor)>,
 }
+
+/// The name prefixes of [`ClipModel::extra`] tensors, kept when a state dict is loaded.
+pub const EXTRA_PREFIXES: [&str; 1] = ["lang_rew."];
 
 impl ClipModel {
     /// Reads a checkpoint (safetensors or `.pth`, plain or nested as DecisionNCE releases are)
@@ -65,6 +71,10 @@ impl ClipModel {
         };
         let mut model = Self::from_weights(&mut StateDictWeights::new(gpu, sd), &config)?;
         model.logit_scale = logit_scale;
+        for name in sd.names().filter(|n| EXTRA_PREFIXES.iter().any(|p| n.starts_with(p))) {
+            let t = sd.require(name)?;
+            model.extra.push((name.to_string(), t.upload_parameter(gpu)?));
+        }
         Ok(model)
     }
 
@@ -75,7 +85,7 @@ impl ClipModel {
     pub fn from_weights(w: &mut dyn Weights, config: &ClipConfig) -> Result<Self> {
         let visual = ModifiedResNet::load(w, "visual", &config.vision)?;
         let text = TextTransformer::load(w, &config.text, config.embed_dim)?;
-        Ok(Self { config: config.clone(), visual, text, logit_scale: None })
+        Ok(Self { config: config.clone(), visual, text, logit_scale: None, extra: Vec::new() })
     }
 
     /// A model of `config` to train from scratch, initialised as CLIP initialises one
@@ -128,14 +138,15 @@ impl ClipModel {
 }
 
 impl Module for ClipModel {
-    /// Every trainable tensor by CLIP key name: the image tower, the text tower and
-    /// `logit_scale` when present.
+    /// Every trainable tensor by CLIP key name: the image tower, the text tower,
+    /// `logit_scale` when present, then the [`ClipModel::extra`] tensors.
     fn parameters(&self) -> Vec<(String, Tensor)> {
         let mut out = self.visual.parameters();
         out.extend(self.text.parameters());
         if let Some(s) = &self.logit_scale {
             out.push(("logit_scale".to_string(), s.clone()));
         }
+        out.extend(self.extra.iter().cloned());
         out
     }
     fn buffers(&self) -> Vec<(String, Tensor)> {

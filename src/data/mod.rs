@@ -20,6 +20,7 @@
 
 pub mod annotations;
 pub mod augment;
+pub mod baseline_frames;
 pub mod frames;
 pub mod loader;
 pub mod sampling;

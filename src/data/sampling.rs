@@ -23,6 +23,11 @@ pub enum SamplingMode {
     /// Start uniform, then each next frame uniform among the frames after the previous one
     /// (section 3.2 of the paper and its appendix), leaving room for the frames still to come.
     Paper,
+    /// VIP's four frames, LIV's five and R3M's five, in their official stacking order
+    /// ([`super::baseline_frames`]); chosen with the loss, not by `--sampling`.
+    Vip,
+    Liv,
+    R3m,
 }
 
 impl SamplingMode {
@@ -37,6 +42,18 @@ impl SamplingMode {
         match self {
             SamplingMode::Official => "official",
             SamplingMode::Paper => "paper",
+            SamplingMode::Vip => "vip",
+            SamplingMode::Liv => "liv",
+            SamplingMode::R3m => "r3m",
+        }
+    }
+
+    /// The frames per segment this mode always draws, when it fixes them (the baselines').
+    pub fn fixed_frames(self) -> Option<usize> {
+        match self {
+            SamplingMode::Official | SamplingMode::Paper => None,
+            SamplingMode::Vip => Some(4),
+            SamplingMode::Liv | SamplingMode::R3m => Some(5),
         }
     }
 }
@@ -47,7 +64,8 @@ impl std::fmt::Display for SamplingMode {
     }
 }
 
-/// Draws `count` frame numbers from the clip `start..=stop`, in time order.
+/// Draws `count` frame numbers from the clip `start..=stop`, in time order (the baselines'
+/// modes: in their stacking order, `count` being theirs).
 ///
 /// Both modes give strictly increasing frames when the clip has at least `count` frames. A clip
 /// shorter than that gives every frame once and the rest drawn again uniformly (sorted, so some
@@ -59,6 +77,9 @@ pub fn sample_frames(
     count: usize,
     rng: &mut impl Rng,
 ) -> Vec<u32> {
+    if mode.fixed_frames().is_some() {
+        return super::baseline_frames::draw(mode, start, stop, rng);
+    }
     let len = (stop - start) as usize + 1;
     if count == 0 {
         return Vec::new();
@@ -78,7 +99,8 @@ pub fn sample_frames(
             frames.sort_unstable();
             frames
         }
-        SamplingMode::Paper => {
+        // Paper (the baselines' modes were drawn above).
+        _ => {
             let mut frames = Vec::with_capacity(count);
             let mut lo = start;
             for k in 0..count {
@@ -132,6 +154,12 @@ impl Sampler {
         }
         if frames == 0 {
             return Err(Error::invalid("sampler", "a segment needs at least 1 frame"));
+        }
+        if let Some(fixed) = mode.fixed_frames().filter(|&f| f != frames) {
+            return Err(Error::invalid(
+                "sampler",
+                format!("{mode} sampling draws {fixed} frames per segment, not {frames}"),
+            ));
         }
         if instructions < batch_size {
             return Err(Error::invalid(

@@ -61,10 +61,11 @@ pub fn backward(
     drop((visual, text));
     let loss = objective(&all_visual, &all_text)?;
     loss.backward()?;
-    let (grad_visual, grad_text) = match (all_visual.grad(), all_text.grad()) {
-        (Some(v), Some(t)) => (v, t),
-        _ => return Err(Error::Autograd("the objective did not depend on both embeddings".into())),
+    // A vision-only objective (VIP) leaves the text without a gradient: nothing to send there.
+    let Some(grad_visual) = all_visual.grad() else {
+        return Err(Error::Autograd("the objective did not depend on the visual embeddings".into()));
     };
+    let grad_text = all_text.grad();
     // The second pass repeats the first: BatchNorm's running statistics were updated then.
     let _replay = crate::nn::freeze_running_stats();
     let mut start = 0;
@@ -83,8 +84,10 @@ pub fn backward(
         // gradient with respect to each embedding is the cached one, and encoders that share
         // layers are traversed once.
         let mut surrogate: Option<Tensor> = None;
-        for (embedding, grad) in [(&e.visual, &grad_visual), (&e.text, &grad_text)] {
-            if embedding.requires_grad() {
+        for (embedding, grad) in [(&e.visual, Some(&grad_visual)), (&e.text, grad_text.as_ref())] {
+            if let Some(grad) = grad
+                && embedding.requires_grad()
+            {
                 let term = embedding.mul(&grad.narrow(0, start, m)?)?.sum_all()?;
                 surrogate = Some(match surrogate {
                     Some(s) => s.add(&term)?,

@@ -3,6 +3,7 @@
 
 mod attention;
 mod autograd;
+mod baselines;
 mod batchnorm;
 mod clip_model;
 mod common;

@@ -224,3 +224,50 @@ fn unknown_variant_lists_the_accepted_names() {
     assert_ne!(r.status.code(), Some(0));
     assert!(stderr.contains("expected one of decisionnce-t, t, decisionnce-p, p, clip"), "{stderr}");
 }
+
+/// `loss --variant vip|liv` on the PyTorch fixtures gives PyTorch's loss and gradients.
+#[test]
+fn baseline_variants_match_the_pytorch_fixtures() {
+    let dir = scratch("baselines");
+    let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
+    for (variant, n, text) in [("vip", "3", false), ("liv", "0", true), ("liv", "3", true)] {
+        let input = fixtures.join(format!("baseline_{variant}_n{n}.safetensors"));
+        let out = dir.join(format!("{variant}-{n}.safetensors"));
+        let r = run_file(&input, variant, &out, &["--negatives", n]);
+        assert!(r.status.success(), "{variant}: {}", String::from_utf8_lossy(&r.stderr));
+        let (want, got) = (TensorFile::open(&input).unwrap(), TensorFile::open(&out).unwrap());
+        assert_eq!(got.names().contains(&"grad_text".to_string()), text, "{variant}: grad_text written");
+        for key in ["loss", "grad_visual", "grad_text"].into_iter().filter(|k| text || *k != "grad_text") {
+            let (w, _) = want.f64(key).unwrap();
+            let (g, _) = got.f32(key).unwrap();
+            let scale = w.iter().fold(1e-3f64, |m, x| m.max(x.abs()));
+            for (a, b) in g.iter().zip(&w) {
+                assert!((*a as f64 - b).abs() <= 1e-4 * scale, "{variant} {key}: {a} vs {b}");
+            }
+        }
+    }
+}
+
+#[test]
+fn baseline_variants_refuse_wrong_shapes_and_r3m() {
+    let dir = scratch("baseline-shapes");
+    let (b, d) = (3, 4);
+    let input = dir.join("five.safetensors");
+    let visual = values(b * 5 * d, 3);
+    write_f32(
+        &input,
+        &[("visual", &[b, 5, d], &visual), ("text", &[b, d + 1], &values(b * (d + 1), 4))],
+        &[],
+    )
+    .unwrap();
+    let out = dir.join("out.safetensors");
+    for (variant, needle) in
+        [("vip", "visual must be [B, 4, D]"), ("liv", "text must be [B, D] = [3, 4]"), ("r3m", "reward head")]
+    {
+        let r = run_file(&input, variant, &out, &[]);
+        let stderr = String::from_utf8_lossy(&r.stderr);
+        assert_eq!(r.status.code(), Some(1), "{variant}: {stderr}");
+        assert!(stderr.contains(needle), "{variant}: {stderr}");
+        assert!(!out.exists());
+    }
+}

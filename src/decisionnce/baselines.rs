@@ -246,6 +246,82 @@ impl Baseline {
     }
 }
 
+/// A baseline's objective of host embeddings with its gradients, read back: what
+/// `decisionnce loss --variant vip|liv` writes.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BaselineEvaluation {
+    pub loss: f32,
+    /// d loss / d visual [B, F, D].
+    pub grad_visual: Vec<f32>,
+    /// d loss / d text [B, D], for the objectives that read the text.
+    pub grad_text: Option<Vec<f32>>,
+}
+
+impl Baseline {
+    /// The objective alone (no penalties) of visual [B, F, D] and, for LIV, text [B, D] given as
+    /// host values, forward and backward on `gpu`. Shapes and values are checked first (every
+    /// value finite; for LIV's cosines no all-zero row), and the result after (finite). R3M
+    /// needs its reward head's weights, so it is not evaluated here.
+    pub fn evaluate(
+        &self,
+        gpu: &Gpu,
+        (visual, vshape): (&[f32], &[usize]),
+        text: Option<(&[f32], &[usize])>,
+    ) -> Result<BaselineEvaluation> {
+        let op = self.kind.name();
+        if self.kind == BaselineKind::R3m {
+            return Err(Error::invalid(op, "r3m needs its reward head's weights: evaluate it with train"));
+        }
+        let (b, f, d) = self.check_shapes(vshape, text.map(|t| t.1))?;
+        let mut rows = vec![("visual", visual, b * f)];
+        if self.kind.uses_text()
+            && let Some((t, _)) = text
+        {
+            rows.push(("text", t, b));
+        }
+        for (name, values, count) in rows {
+            for r in 0..count {
+                let row = &values[r * d..(r + 1) * d];
+                if row.iter().any(|x| !x.is_finite()) {
+                    return Err(Error::invalid(
+                        op,
+                        format!("{name} row {r} holds a value that is not finite"),
+                    ));
+                }
+                if self.kind == BaselineKind::Liv && row.iter().all(|&x| x == 0.0) {
+                    return Err(Error::invalid(
+                        op,
+                        format!("{name} row {r} is all zero: its cosine is undefined"),
+                    ));
+                }
+            }
+        }
+        let v = Tensor::parameter(gpu, visual, vshape)?;
+        let t = match text.filter(|_| self.kind.uses_text()) {
+            Some((t, shape)) => Tensor::parameter(gpu, t, shape)?,
+            None => Tensor::zeros(gpu, &[b, d])?,
+        };
+        let loss = self.objective(&v, &t, None)?;
+        loss.backward()?;
+        let missing = || Error::Autograd("no gradient reached the embeddings".into());
+        let out = BaselineEvaluation {
+            loss: loss.item()?,
+            grad_visual: v.grad().ok_or_else(missing)?.to_vec()?,
+            grad_text: if self.kind.uses_text() {
+                Some(t.grad().ok_or_else(missing)?.to_vec()?)
+            } else {
+                None
+            },
+        };
+        let finite = |x: &[f32]| x.iter().all(|v| v.is_finite());
+        if !out.loss.is_finite() || !finite(&out.grad_visual) || !out.grad_text.as_deref().is_none_or(finite)
+        {
+            return Err(Error::invalid(op, format!("the result is not finite (loss {})", out.loss)));
+        }
+        Ok(out)
+    }
+}
+
 /// Frame k of each clip, [B, D] each.
 fn frames(visual: &Tensor, b: usize, d: usize) -> Result<Vec<Tensor>> {
     (0..visual.shape()[1]).map(|k| visual.narrow(1, k, 1)?.reshape(&[b, d])).collect()

@@ -1,21 +1,28 @@
 //! `decisionnce loss`: the objective on embeddings from a file, with its gradients.
 
 use clap::Args;
+use decisionnce::decisionnce::baselines::DEFAULT_NEGATIVES;
 use decisionnce::decisionnce::objective::cpu;
-use decisionnce::decisionnce::{DEFAULT_LOGIT_SCALE, Objective, Variant};
+use decisionnce::decisionnce::{Baseline, BaselineKind, DEFAULT_LOGIT_SCALE, LossName, Objective};
 use decisionnce::io::{TensorFile, refuse_overwrite_input, write_f32};
 use decisionnce::{AdapterChoice, Error, Result};
 use std::path::PathBuf;
 
 #[derive(Args)]
 pub struct LossArgs {
-    /// safetensors file with `visual` [B, F, D] (frames in time order) and `text` [B, D], both F32.
+    /// safetensors file with `visual` [B, F, D] (frames in time order; vip: [B, 4, D] as o_0,
+    /// o_g, o_s, o_s+1; liv: [B, 5, D], those and a frame of the clip's last 5%) and `text` [B, D]
+    /// (not read by vip), both F32.
     #[arg(long)]
     input: PathBuf,
-    /// decisionnce-p or p (potential), decisionnce-t or t (transition direction), or clip (goal
-    /// frame only).
-    #[arg(long, value_parser = Variant::parse)]
-    variant: Variant,
+    /// decisionnce-p or p (potential), decisionnce-t or t (transition direction), clip (goal
+    /// frame only), or the baselines vip and liv.
+    #[arg(long, value_parser = LossName::parse)]
+    variant: LossName,
+    /// vip, liv: negatives from other clips; negative k = 1..N pairs clip i's goal with the
+    /// (o_s, o_s+1) of clip (i + k) mod B.
+    #[arg(long, default_value_t = DEFAULT_NEGATIVES)]
+    negatives: usize,
     /// Multiplies the cosine similarities (1 / temperature).
     #[arg(long, default_value_t = DEFAULT_LOGIT_SCALE)]
     logit_scale: f32,
@@ -48,7 +55,10 @@ fn read_inputs(args: &LossArgs) -> Result<(Objective, Values, Values)> {
     if text.1.len() != 2 {
         return Err(invalid(format!("{path}: 'text' must be [B, D], found shape {:?}", text.1)));
     }
-    let obj = Objective::new(args.variant).with_frames(visual.1[1]).with_logit_scale(args.logit_scale);
+    let LossName::Nce(variant) = args.variant else {
+        return Err(invalid(format!("{} is a baseline, not a DecisionNCE variant", args.variant)));
+    };
+    let obj = Objective::new(variant).with_frames(visual.1[1]).with_logit_scale(args.logit_scale);
     obj.check_shapes(&visual.1, &text.1).map_err(|e| invalid(format!("{path}: {e}")))?;
     let (b, f, d) = (visual.1[0], visual.1[1], visual.1[2]);
     obj.check_values(&visual.0, &text.0, b, f, d).map_err(|e| invalid(format!("{path}: {e}")))?;
@@ -74,6 +84,9 @@ fn max_diff(got: &[f32], want: &[f64]) -> f64 {
 }
 
 pub fn run(choice: AdapterChoice, args: LossArgs) -> Result<()> {
+    if let LossName::Baseline(kind) = args.variant {
+        return run_baseline(choice, &args, kind);
+    }
     let (obj, (visual, vshape), (text, tshape)) = read_inputs(&args)?;
     let gpu = crate::open_gpu(choice)?;
     let r = obj.evaluate(&gpu, (&visual, &vshape), (&text, &tshape))?;
@@ -126,5 +139,50 @@ pub fn run(choice: AdapterChoice, args: LossArgs) -> Result<()> {
             )));
         }
     }
+    Ok(())
+}
+
+/// `loss --variant vip|liv`: the baseline's objective alone (no L1/L2 penalties) with
+/// deterministic negatives; writes `loss`, `grad_visual` and, for liv, `grad_text`.
+fn run_baseline(choice: AdapterChoice, args: &LossArgs, kind: BaselineKind) -> Result<()> {
+    if kind == BaselineKind::R3m {
+        return Err(invalid(
+            "r3m's language term needs its reward head's weights, which an embedding file does not hold; \
+             --variant takes vip or liv among the baselines"
+                .into(),
+        ));
+    }
+    refuse_overwrite_input(&args.out, &[&args.input], "loss")?;
+    let baseline = Baseline { negatives: args.negatives, ..Baseline::official(kind) };
+    baseline.validate().map_err(|e| invalid(e.to_string()))?;
+    let file = TensorFile::open(&args.input)?;
+    let path = file.path();
+    let (visual, vshape) = file.f32("visual")?;
+    let text = if kind.uses_text() { Some(file.f32("text")?) } else { None };
+    let text_ref = text.as_ref().map(|(t, s)| (t.as_slice(), s.as_slice()));
+    baseline.check_shapes(&vshape, text_ref.map(|t| t.1)).map_err(|e| invalid(format!("{path}: {e}")))?;
+    let gpu = crate::open_gpu(choice)?;
+    let r = baseline
+        .evaluate(&gpu, (&visual, &vshape), text_ref)
+        .map_err(|e| invalid(format!("{path}: {e}; nothing was written")))?;
+    let loss = vec![r.loss];
+    let mut tensors: Vec<(&str, &[usize], &[f32])> =
+        vec![("loss", &[], &loss), ("grad_visual", &vshape, &r.grad_visual)];
+    if let (Some(g), Some((_, tshape))) = (&r.grad_text, &text) {
+        tensors.push(("grad_text", tshape, g));
+    }
+    let negatives = args.negatives.to_string();
+    write_f32(
+        &args.out,
+        &tensors,
+        &[("variant", kind.name()), ("negatives", &negatives), ("gamma", &baseline.gamma.to_string())],
+    )?;
+    let (b, f, d) = (vshape[0], vshape[1], vshape[2]);
+    println!(
+        "loss {:.6} ({kind}, B = {b}, F = {f}, D = {d}, {} negatives) -> {}",
+        r.loss,
+        args.negatives,
+        args.out.display()
+    );
     Ok(())
 }

@@ -21,7 +21,9 @@ use crate::clip::tokenizer::Tokenizer;
 use crate::data::augment::Augment;
 use crate::data::loader::{Batch, Loader, LoaderConfig, LoaderPosition};
 use crate::data::{Dataset, sampling::SamplingMode};
-use crate::decisionnce::{LogitScale, MAX_LOGIT_SCALE, Objective, Variant};
+use crate::decisionnce::{
+    Baseline, BaselineKind, LogitScale, Loss, MAX_LOGIT_SCALE, Objective, RewardHead, Variant,
+};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::nn::Module;
@@ -39,6 +41,9 @@ pub struct TrainConfig {
     /// are what a resume compares).
     pub recipe: Recipe,
     pub variant: Variant,
+    /// Train a baseline's objective (VIP, LIV, R3M) instead of `variant`'s; `frames` and
+    /// `sampling` must then be the baseline's.
+    pub baseline: Option<Baseline>,
     pub batch_size: usize,
     pub micro_batch: usize,
     pub steps: u64,
@@ -149,7 +154,28 @@ impl TrainConfig {
             )));
         }
         self.augment.validate()?;
-        self.objective().validate()
+        let Some(b) = self.baseline else { return self.objective().validate() };
+        b.validate()?;
+        if (self.frames, self.sampling) != (b.kind.frames(), b.kind.sampling()) {
+            return Err(bad_setting(format!(
+                "--loss {} reads {} frames per clip drawn by its own sampling, not --frames {} with {} sampling",
+                b.kind,
+                b.kind.frames(),
+                self.frames,
+                self.sampling
+            )));
+        }
+        Ok(())
+    }
+
+    /// What the run minimises.
+    pub fn loss(&self) -> Loss {
+        self.baseline.map_or(Loss::Nce(self.objective()), Loss::Baseline)
+    }
+
+    /// The `--loss` name: the variant's or the baseline's.
+    pub fn loss_name(&self) -> &'static str {
+        self.baseline.map_or(self.variant.name(), |b| b.kind.name())
     }
 
     /// The objective of the run; with a learned scale its fixed factor is 1 and the learned
@@ -183,7 +209,7 @@ fn settings(
 ) -> Vec<(&'static str, &'static str, serde_json::Value)> {
     use serde_json::json;
     let mut out = vec![
-        ("variant", "--loss", json!(cfg.variant.name())),
+        ("variant", "--loss", json!(cfg.loss_name())),
         ("frames", "--frames", json!(cfg.frames)),
         ("batch_size", "--batch-size", json!(cfg.batch_size)),
         ("micro_batch", "--micro-batch", json!(cfg.micro_batch)),
@@ -210,6 +236,15 @@ fn settings(
     ];
     if let Some(m) = model {
         out.push(("model", "--model/--init", json!(architecture(m))));
+    }
+    if let Some(b) = &cfg.baseline {
+        out.extend([
+            ("gamma", "--gamma", json!(b.gamma)),
+            ("negatives", "--negatives", json!(b.negatives)),
+            ("l1_weight", "--l1-weight", json!(b.l1)),
+            ("l2_weight", "--l2-weight", json!(b.l2)),
+            ("r3m_hidden", "--r3m-hidden", json!(b.hidden)),
+        ]);
     }
     out
 }
@@ -504,18 +539,18 @@ fn embed(
 pub fn batch_loss_and_grads(
     model: &ClipModel,
     tokenizer: &Tokenizer,
-    objective: &Objective,
+    objective: impl Into<Loss>,
     batch: &Batch,
     micro_batch: usize,
 ) -> Result<Tensor> {
-    scaled_batch_loss_and_grads(model, tokenizer, (objective, None), batch, micro_batch)
+    scaled_batch_loss_and_grads(model, tokenizer, (&objective.into(), None), batch, micro_batch)
 }
 
 /// [`batch_loss_and_grads`] with a learned logit scale when a log-scale parameter is given.
 fn scaled_batch_loss_and_grads(
     model: &ClipModel,
     tokenizer: &Tokenizer,
-    objective: (&Objective, Option<&Tensor>),
+    objective: (&Loss, Option<&Tensor>),
     batch: &Batch,
     micro_batch: usize,
 ) -> Result<Tensor> {
@@ -527,20 +562,20 @@ fn scaled_batch_loss_and_grads(
 /// per segment of `batch` (its texts are not read).
 pub fn loss_and_grads_for_ids(
     model: &ClipModel,
-    objective: &Objective,
+    objective: impl Into<Loss>,
     batch: &Batch,
     ids: &[u32],
     context: usize,
     micro_batch: usize,
 ) -> Result<Tensor> {
-    scaled_loss_and_grads(model, (objective, None), batch, ids, context, micro_batch)
+    scaled_loss_and_grads(model, (&objective.into(), None), batch, ids, context, micro_batch)
 }
 
 /// [`loss_and_grads_for_ids`] with the objective's reward also multiplied by the learned scale
 /// of a log-scale parameter, when one is given (which then gets its gradient too).
 fn scaled_loss_and_grads(
     model: &ClipModel,
-    (objective, log_scale): (&Objective, Option<&Tensor>),
+    (objective, log_scale): (&Loss, Option<&Tensor>),
     batch: &Batch,
     ids: &[u32],
     context: usize,
@@ -558,7 +593,7 @@ fn scaled_loss_and_grads(
     gradcache::backward(
         parts.len(),
         |i| embed(model, &gpu, batch, ids, context, parts[i].clone()),
-        |v, t| Ok(objective.forward_scaled(v, t, log_scale)?.loss),
+        |v, t| objective.forward(v, t, log_scale, &model.extra),
     )
 }
 
@@ -583,6 +618,20 @@ pub fn learned_log_scale(model: &mut ClipModel, scale: LogitScale) -> Result<Opt
     Ok(model.logit_scale.clone())
 }
 
+/// Gives the model the tensors `loss` trains besides the encoders, when it has none yet: R3M's
+/// reward head, initialised from `seed` (a resumed run's comes with its checkpoint).
+pub fn add_objective_tensors(model: &mut ClipModel, loss: &Loss, seed: u64) -> Result<()> {
+    if let Loss::Baseline(b) = loss
+        && b.kind == BaselineKind::R3m
+        && RewardHead::from_tensors(&model.extra, model.config().embed_dim).is_err()
+    {
+        model.extra.retain(|(n, _)| !n.starts_with(crate::decisionnce::baselines::HEAD_PREFIX));
+        let head = RewardHead::init(&model.gpu(), model.config().embed_dim, b.hidden, seed)?;
+        model.extra.extend(head);
+    }
+    Ok(())
+}
+
 /// The scale the loss uses for a log-scale value: `min(exp(x), 100)`.
 pub fn clamped_scale(log_scale: f32) -> f32 {
     log_scale.exp().min(MAX_LOGIT_SCALE)
@@ -594,13 +643,13 @@ pub fn clamped_scale(log_scale: f32) -> f32 {
 pub fn train_step(
     model: &ClipModel,
     tokenizer: &Tokenizer,
-    objective: &Objective,
+    objective: impl Into<Loss>,
     opt: &mut Adam,
     batch: &Batch,
     micro_batch: usize,
     lr: f32,
 ) -> Result<Tensor> {
-    scaled_train_step(model, tokenizer, (objective, None), opt, batch, micro_batch, lr)
+    scaled_train_step(model, tokenizer, (&objective.into(), None), opt, batch, micro_batch, lr)
 }
 
 /// [`train_step`] with a learned logit scale when a log-scale parameter is given (it must be
@@ -608,7 +657,7 @@ pub fn train_step(
 fn scaled_train_step(
     model: &ClipModel,
     tokenizer: &Tokenizer,
-    objective: (&Objective, Option<&Tensor>),
+    objective: (&Loss, Option<&Tensor>),
     opt: &mut Adam,
     batch: &Batch,
     micro_batch: usize,
@@ -698,7 +747,7 @@ pub fn train_observed(
             ),
         ));
     }
-    let objective = cfg.objective();
+    let objective = cfg.loss();
     dataset.require_instructions(cfg.batch_size)?;
     let tokenizer = Tokenizer::new()?;
     check_instruction_lengths(&dataset, &tokenizer, cfg.truncate)?;
@@ -718,6 +767,7 @@ pub fn train_observed(
         seed: cfg.seed,
     };
     model.set_train(true);
+    add_objective_tensors(&mut model, &objective, cfg.seed)?;
     let log_scale = learned_log_scale(&mut model, cfg.logit_scale)?;
     let mut params = trainable_parameters(&model);
     if let Some(t) = &log_scale {

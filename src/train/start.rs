@@ -77,6 +77,7 @@ impl Recipe {
         TrainConfig {
             recipe: self,
             variant: Variant::T,
+            baseline: None,
             batch_size,
             micro_batch: batch_size,
             steps: if has_data { 20_000 } else { 150 },

@@ -36,6 +36,7 @@ fn run_config(out: &std::path::Path, steps: u64) -> TrainConfig {
     TrainConfig {
         recipe: Recipe::Scratch,
         variant: Variant::T,
+        baseline: None,
         batch_size: 8,
         micro_batch: 4,
         steps,

@@ -8,7 +8,8 @@ use decisionnce::clip::tokenizer::Tokenizer;
 use decisionnce::data::Dataset;
 use decisionnce::data::sampling::SamplingMode;
 use decisionnce::data::synthetic::SynthConfig;
-use decisionnce::decisionnce::{LogitScale, Variant};
+use decisionnce::decisionnce::baselines::{DEFAULT_GAMMA, DEFAULT_HIDDEN, DEFAULT_NEGATIVES};
+use decisionnce::decisionnce::{Baseline, DEFAULT_LOGIT_SCALE, LogitScale, LossName};
 use decisionnce::eval::{EvalConfig, EvalReport, Mirrors};
 use decisionnce::plot::pictures::{EVAL_PNG, LOSS_PNG, StepPoint, evaluation_history, training_curves};
 use decisionnce::train::run;
@@ -27,9 +28,12 @@ pub struct TrainArgs {
     /// Annotation CSV (with --data-root).
     #[arg(long, requires = "data_root")]
     annotations: Option<PathBuf>,
-    /// decisionnce-t, decisionnce-p or clip.
-    #[arg(long, default_value = "decisionnce-t", value_parser = Variant::parse)]
-    loss: Variant,
+    /// decisionnce-t, decisionnce-p or clip, or one of the paper's baselines: vip, liv, r3m (each
+    /// with its own frames and sampling; see --gamma, --negatives, --l1-weight, --l2-weight).
+    #[arg(long, default_value = "decisionnce-t", value_parser = LossName::parse)]
+    loss: LossName,
+    #[command(flatten)]
+    baseline: BaselineArgs,
     /// Start from this CLIP-format checkpoint (.pth or .safetensors); the defaults are then the
     /// official recipe's, without it the from-scratch recipe's.
     #[arg(long, conflicts_with = "model")]
@@ -120,6 +124,79 @@ pub struct TrainArgs {
     /// Data loader threads (default: the number of cores).
     #[arg(long)]
     threads: Option<usize>,
+}
+
+/// The baselines' settings, with the official values by default.
+#[derive(Args)]
+pub struct BaselineArgs {
+    /// vip, liv: the discount.
+    #[arg(long, default_value_t = DEFAULT_GAMMA)]
+    gamma: f32,
+    /// vip, liv, r3m: negatives from other clips (clip i meets clips i + 1 .. i + N of the batch).
+    #[arg(long, default_value_t = DEFAULT_NEGATIVES)]
+    negatives: usize,
+    /// vip, r3m: weight of the mean L1 norm of the frame embeddings (default: vip 1e-3, its Ego4D
+    /// config; r3m 1e-5; liv 0).
+    #[arg(long)]
+    l1_weight: Option<f32>,
+    /// vip, r3m: weight of the mean L2 norm of the frame embeddings (defaults as --l1-weight's).
+    #[arg(long)]
+    l2_weight: Option<f32>,
+    /// r3m: width of the language-reward head.
+    #[arg(long, default_value_t = DEFAULT_HIDDEN)]
+    r3m_hidden: usize,
+}
+
+impl BaselineArgs {
+    /// The baseline of `--loss`, or `None` for the DecisionNCE losses and CLIP.
+    pub fn baseline(&self, loss: LossName) -> Option<Baseline> {
+        let LossName::Baseline(kind) = loss else { return None };
+        let official = Baseline::official(kind);
+        Some(Baseline {
+            gamma: self.gamma,
+            negatives: self.negatives,
+            l1: self.l1_weight.unwrap_or(official.l1),
+            l2: self.l2_weight.unwrap_or(official.l2),
+            hidden: self.r3m_hidden,
+            ..official
+        })
+    }
+}
+
+/// Sets `cfg` to train `loss`: its variant, or the baseline with its frames and sampling (then
+/// --frames and --sampling must be left at their defaults, and the logit scale, which no
+/// baseline uses, is fixed so that nothing is learned for it).
+pub fn set_loss(
+    cfg: &mut run::TrainConfig,
+    loss: LossName,
+    baseline: &BaselineArgs,
+    frames: usize,
+    sampling: SamplingMode,
+) -> Result<()> {
+    cfg.frames = frames;
+    cfg.sampling = sampling;
+    cfg.baseline = baseline.baseline(loss);
+    match (loss, cfg.baseline) {
+        (LossName::Nce(v), _) => cfg.variant = v,
+        (_, Some(b)) => {
+            if frames != 2 || sampling != SamplingMode::Official {
+                return Err(Error::invalid(
+                    "train",
+                    format!(
+                        "--loss {} draws its own {} frames per clip ({}): leave --frames and --sampling out",
+                        b.kind,
+                        b.kind.frames(),
+                        b.order()
+                    ),
+                ));
+            }
+            cfg.frames = b.kind.frames();
+            cfg.sampling = b.kind.sampling();
+            cfg.logit_scale = LogitScale::Fixed(DEFAULT_LOGIT_SCALE);
+        }
+        (_, None) => {}
+    }
+    Ok(())
 }
 
 static STOP: AtomicBool = AtomicBool::new(false);
@@ -276,7 +353,6 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
     if let Some(c) = &named_model {
         cfg.augment.resolution = c.vision.image_resolution;
     }
-    cfg.variant = args.loss;
     cfg.steps = args.steps.unwrap_or(cfg.steps);
     cfg.lr = args.lr.unwrap_or(cfg.lr);
     cfg.text_lr = args.text_lr.or(cfg.text_lr);
@@ -284,10 +360,12 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
     cfg.adam.weight_decay = args.weight_decay;
     cfg.adam.decoupled = args.adamw;
     cfg.adam.max_grad_norm = args.clip_grad;
-    cfg.frames = args.frames;
-    cfg.sampling = args.sampling;
     if let Some(scale) = args.logit_scale {
         cfg.logit_scale = scale;
+    }
+    set_loss(&mut cfg, args.loss, &args.baseline, args.frames, args.sampling)?;
+    if args.logit_scale.is_some() && cfg.baseline.is_some() {
+        return Err(Error::invalid("train", format!("--logit-scale is not used by --loss {}", args.loss)));
     }
     cfg.augment.scale.0 = args.crop_scale.unwrap_or(cfg.augment.scale.0);
     cfg.augment.brightness = args.brightness.unwrap_or(cfg.augment.brightness);
@@ -378,7 +456,7 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
     }
     eprintln!(
         "training {} on {} ({} clips, {} instructions): batch {} in micro-batches of {}, {} steps, output {}",
-        cfg.variant,
+        cfg.loss_name(),
         dataset.name(),
         dataset.clips().len(),
         dataset.instructions().len(),

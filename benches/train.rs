@@ -22,6 +22,7 @@ fn main() -> decisionnce::Result<()> {
             micro_batch: batch,
             frames: 2,
             variant: Variant::T,
+            baseline: None,
             warmup: 1,
             steps,
         };

@@ -16,11 +16,11 @@ use crate::clip::tokenizer::Tokenizer;
 use crate::data::augment::CropBox;
 use crate::data::loader::Batch;
 use crate::data::synthetic::Task;
-use crate::decisionnce::{Objective, Variant};
+use crate::decisionnce::{Baseline, Loss, Objective, Variant};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::nn::RandomWeights;
-use crate::train::run::{train_step, trainable_parameters};
+use crate::train::run::{add_objective_tensors, train_step, trainable_parameters};
 use crate::train::{Adam, AdamConfig};
 use rand::{Rng, SeedableRng};
 use std::time::Instant;
@@ -34,6 +34,8 @@ pub struct TrainBenchConfig {
     pub micro_batch: usize,
     pub frames: usize,
     pub variant: Variant,
+    /// A baseline's objective instead of `variant`'s (`frames` must be its frames).
+    pub baseline: Option<Baseline>,
     /// Untimed steps first (pipeline compilation, pool warm-up).
     pub warmup: usize,
     pub steps: usize,
@@ -41,7 +43,8 @@ pub struct TrainBenchConfig {
 
 impl TrainBenchConfig {
     fn shape(&self) -> String {
-        format!("{} b{} micro{} f{} {}", self.model, self.batch, self.micro_batch, self.frames, self.variant)
+        let loss = self.baseline.map_or(self.variant.name(), |b| b.kind.name());
+        format!("{} b{} micro{} f{} {loss}", self.model, self.batch, self.micro_batch, self.frames)
     }
 }
 
@@ -136,7 +139,7 @@ fn random_batch(batch: usize, frames: usize, res: usize, seed: u64) -> Batch {
 struct Setup {
     model: ClipModel,
     tokenizer: Tokenizer,
-    objective: Objective,
+    objective: Loss,
     opt: Adam,
     batches: [Batch; 2],
 }
@@ -149,8 +152,24 @@ impl Setup {
         let config = ClipConfig::by_name(&cfg.model)?;
         let mut model = ClipModel::from_weights(&mut RandomWeights::new(gpu, 0), &config)?;
         model.set_train(true);
-        let objective = Objective::new(cfg.variant).with_frames(cfg.frames);
-        objective.validate()?;
+        let objective = match cfg.baseline {
+            Some(b) if b.kind.frames() != cfg.frames => {
+                return Err(Error::invalid(
+                    "bench train",
+                    format!("{} reads {} frames per clip", b.kind, b.kind.frames()),
+                ));
+            }
+            Some(b) => {
+                b.validate()?;
+                Loss::Baseline(b)
+            }
+            None => {
+                let o = Objective::new(cfg.variant).with_frames(cfg.frames);
+                o.validate()?;
+                Loss::Nce(o)
+            }
+        };
+        add_objective_tensors(&mut model, &objective, 0)?;
         let tokenizer = Tokenizer::new()?;
         let opt = Adam::new(trainable_parameters(&model), AdamConfig::default())?;
         let res = config.vision.image_resolution;
@@ -162,7 +181,7 @@ impl Setup {
     /// Records step `i` (on one of the two batches, alternately); returns the loss unread.
     fn step(&mut self, cfg: &TrainBenchConfig, i: usize) -> Result<crate::tensor::Tensor> {
         let batch = &self.batches[i % 2];
-        train_step(&self.model, &self.tokenizer, &self.objective, &mut self.opt, batch, cfg.micro_batch, 1e-5)
+        train_step(&self.model, &self.tokenizer, self.objective, &mut self.opt, batch, cfg.micro_batch, 1e-5)
     }
 }
 

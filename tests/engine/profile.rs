@@ -16,6 +16,7 @@ fn config() -> TrainBenchConfig {
         micro_batch: 2,
         frames: 2,
         variant: Variant::T,
+        baseline: None,
         warmup: 1,
         steps: 2,
     }

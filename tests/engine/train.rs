@@ -263,7 +263,7 @@ fn steady_state_steps_create_no_buffers() {
         let mut in_flight = None;
         let mut created = Vec::new();
         for _ in 0..6 {
-            let loss = train_step(&model, &tokenizer, &objective, &mut opt, &batch, micro, 1e-4).unwrap();
+            let loss = train_step(&model, &tokenizer, objective, &mut opt, &batch, micro, 1e-4).unwrap();
             if let Some(previous) = in_flight.replace(loss.read_later().unwrap()) {
                 let value: f32 = previous.item().unwrap();
                 assert!(value.is_finite());

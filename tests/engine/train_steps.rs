@@ -79,7 +79,7 @@ fn ten_steps_match_pytorch() {
     let mut opt = Adam::new(trainable_parameters(&model), config).unwrap();
     let mut losses = Vec::with_capacity(steps);
     for _ in 0..steps {
-        let loss = loss_and_grads_for_ids(&model, &objective, &batch, &ids, context, micro_batch).unwrap();
+        let loss = loss_and_grads_for_ids(&model, objective, &batch, &ids, context, micro_batch).unwrap();
         opt.step(lr).unwrap();
         opt.zero_grad();
         losses.push(loss.item().unwrap());

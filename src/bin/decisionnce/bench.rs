@@ -8,7 +8,7 @@ use decisionnce::bench::clip::{self as clip_bench, ClipShape};
 use decisionnce::bench::profile::StepProfile;
 use decisionnce::bench::train::{self as train_bench, TrainBenchConfig};
 use decisionnce::bench::{BenchConfig, BenchResult, conv, kernels, objective};
-use decisionnce::decisionnce::Variant;
+use decisionnce::decisionnce::{LossName, Variant};
 use decisionnce::ops::attention::AttentionKernel;
 use decisionnce::ops::{BatchNormKernel, Conv2dKernel, MatmulKernel, MatmulOptions};
 use decisionnce::{AdapterChoice, Error, Gpu, Result};
@@ -199,12 +199,14 @@ struct TrainArgs {
     /// Segments per forward pass (default: the whole batch).
     #[arg(long, value_parser = flags::at_least_one)]
     micro_batch: Option<usize>,
-    /// Frames per segment.
+    /// Frames per segment (the baselines draw their own).
     #[arg(long, value_parser = flags::at_least_one, default_value_t = 2)]
     frames: usize,
-    /// decisionnce-t, decisionnce-p or clip.
-    #[arg(long, default_value = "decisionnce-t", value_parser = Variant::parse)]
-    loss: Variant,
+    /// decisionnce-t, decisionnce-p or clip, or a baseline: vip, liv, r3m (settings as `train`'s).
+    #[arg(long, default_value = "decisionnce-t", value_parser = LossName::parse)]
+    loss: LossName,
+    #[command(flatten)]
+    baseline: crate::train::BaselineArgs,
     /// Time, dispatches and bytes bound per kernel family over `--runs` steps instead (GPU
     /// timestamps where the adapter has them; `--wall-clock` submits per family group).
     #[arg(long)]
@@ -517,14 +519,19 @@ impl ClipArgs {
 
 impl TrainArgs {
     fn run(self, b: &Bench) -> Result<()> {
-        let Self { model, batch, micro_batch, frames, loss, profile } = self;
+        let Self { model, batch, micro_batch, frames, loss, baseline, profile } = self;
+        let (variant, baseline) = match loss {
+            LossName::Nce(v) => (v, None),
+            LossName::Baseline(_) => (Variant::T, baseline.baseline(loss)),
+        };
         let batch = batch.unwrap_or(if model.trim().eq_ignore_ascii_case("tiny") { 64 } else { 8 });
         let steps = TrainBenchConfig {
             model,
             batch,
             micro_batch: micro_batch.unwrap_or(batch),
-            frames,
-            variant: loss,
+            frames: baseline.map_or(frames, |b| b.kind.frames()),
+            variant,
+            baseline,
             warmup: b.cfg.warmup,
             steps: b.cfg.runs,
         };

@@ -393,3 +393,98 @@ fn the_recipe_follows_the_start_and_the_learned_scale_trains_and_resumes() {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
+
+/// `--loss vip|liv|r3m` trains end to end on the synthetic videos, and their checkpoints load in
+/// eval; R3M's (with its reward head) also in embed and reward, and its resumed run repeats the
+/// uninterrupted one's losses (one baseline for the resume, to keep the test short).
+#[test]
+fn baselines_train_resume_and_their_checkpoints_load_everywhere() {
+    let data = folder("baselines-data");
+    let synth = Command::new(env!("CARGO_BIN_EXE_decisionnce"))
+        .args(["synth", "--videos", "4", "--frames", "6", "--size", "32", "--out"])
+        .arg(&data)
+        .output()
+        .unwrap();
+    assert!(synth.status.success(), "{}", text(&synth.stderr));
+    let run = |args: &[&str]| Command::new(env!("CARGO_BIN_EXE_decisionnce")).args(args).output().unwrap();
+    let annotations = data.join("annotations.csv");
+    for loss in ["vip", "liv", "r3m"] {
+        let whole = folder(&format!("{loss}-whole"));
+        let steps = if loss == "r3m" { "4" } else { "2" };
+        let args = ["--loss", loss, "--steps", steps, "--save-every", "2", "--r3m-hidden", "16"];
+        let r = train(&whole, &args);
+        assert!(r.status.success(), "{loss}: {}", text(&r.stderr));
+        let ckpt = whole.join(format!("step-0000000{steps}.safetensors"));
+        let ckpt = ckpt.to_str().unwrap();
+        let eval_out = whole.join("eval-cli");
+        let eval = run(&[
+            "eval",
+            "--checkpoint",
+            ckpt,
+            "--data-root",
+            data.to_str().unwrap(),
+            "--annotations",
+            annotations.to_str().unwrap(),
+            "--frames-per-video",
+            "4",
+            "--out",
+            eval_out.to_str().unwrap(),
+        ]);
+        assert!(eval.status.success(), "{loss} eval: {}", text(&eval.stderr));
+        if loss == "r3m" {
+            let split = folder("r3m-split");
+            let mut first = args.to_vec();
+            first[3] = "2";
+            assert!(train(&split, &first).status.success());
+            let mut resume = args.to_vec();
+            resume.push("--resume");
+            let r = train(&split, &resume);
+            assert!(r.status.success(), "{loss} resume: {}", text(&r.stderr));
+            assert_eq!(metrics(&whole), metrics(&split), "{loss}: the resumed run's losses");
+            assert_eq!(metrics(&whole).len(), 4);
+            // Another setting of the baseline is a changed setting.
+            let mut changed = resume.clone();
+            changed[3] = "8";
+            changed.extend(["--negatives", "2"]);
+            let err = text(&train(&split, &changed).stderr);
+            assert!(err.contains("--negatives: 3 in the checkpoint, 2 now"), "{loss}: {err}");
+            let frames = data.join("SYN_00000");
+            let embedded = whole.join("e.safetensors");
+            for (what, out) in [
+                (
+                    "embed",
+                    run(&[
+                        "embed",
+                        "--checkpoint",
+                        ckpt,
+                        "--text",
+                        "open the drawer",
+                        "--out",
+                        embedded.to_str().unwrap(),
+                    ]),
+                ),
+                (
+                    "reward",
+                    run(&[
+                        "reward",
+                        "--checkpoint",
+                        ckpt,
+                        "--text",
+                        "open the drawer",
+                        "--frames",
+                        frames.to_str().unwrap(),
+                    ]),
+                ),
+            ] {
+                assert!(out.status.success(), "{loss} {what}: {}", text(&out.stderr));
+            }
+            let _ = std::fs::remove_dir_all(&split);
+        }
+        let _ = std::fs::remove_dir_all(&whole);
+    }
+    // A baseline draws its own frames.
+    let out = folder("baseline-frames");
+    let err = text(&train(&out, &["--loss", "vip", "--frames", "3"]).stderr);
+    assert!(err.contains("leave --frames and --sampling out"), "{err}");
+    let _ = std::fs::remove_dir_all(&data);
+}

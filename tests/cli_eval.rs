@@ -256,7 +256,7 @@ fn eval_aggregates_equal_a_recomputation_from_embed_features() {
     assert_eq!(tshape, vec![notes.len(), instructions.len()]);
     let k = instructions.len();
     let (mut sum_p, mut sum_s, mut positive, mut top1, mut top5, mut rank_sum) = (0.0, 0.0, 0, 0, 0, 0);
-    let (mut mirror_clips, mut wins) = (0, 0);
+    let (mut mirror_clips, mut wins, mut sum_goal) = (0, 0, 0.0);
     let mut first_frames = Vec::new();
     for (i, (a, row)) in notes.iter().zip(&rows).enumerate() {
         let frames = &images[i * 4..(i + 1) * 4];
@@ -268,6 +268,7 @@ fn eval_aggregates_equal_a_recomputation_from_embed_features() {
         };
         let series = c(own);
         let (p, sp) = (pearson(&series), spearman(&series));
+        sum_goal += pearson(&frames.iter().map(|f| dot(f, &frames[3])).collect::<Vec<f64>>());
         close("per-clip pearson", row["pearson"].parse().unwrap(), p, 2e-4);
         close("per-clip spearman", row["spearman"].parse().unwrap(), sp, 2e-4);
         close("per-clip total reward", row["total_reward"].parse().unwrap(), total(own), 2e-5);
@@ -299,6 +300,7 @@ fn eval_aggregates_equal_a_recomputation_from_embed_features() {
     let n = notes.len() as f64;
     close("mean pearson", report["pearson"].as_f64().unwrap(), sum_p / n, 1e-4);
     close("mean spearman", report["spearman"].as_f64().unwrap(), sum_s / n, 1e-4);
+    close("goal-image pearson", report["goal_pearson"].as_f64().unwrap(), sum_goal / n, 1e-4);
     close("positive share", report["positive_pearson"].as_f64().unwrap(), positive as f64 / n, 1e-12);
     close("top-1", report["top1"].as_f64().unwrap(), top1 as f64 / n, 1e-12);
     close("top-5", report["top5"].as_f64().unwrap(), top5 as f64 / n, 1e-12);

@@ -54,6 +54,7 @@ fn scores(curves: usize) -> Scores {
             frames: (0..5).map(|t| 1 + 10 * i as u32 + 2 * t).collect(),
             pearson: decisionnce::eval::correlation_with_time(&similarity),
             spearman: decisionnce::eval::rank_correlation_with_time(&similarity),
+            goal_pearson: 0.5,
             total: row[own],
             rank: decisionnce::eval::rank_of(&row, own),
             mirror: Some((instructions[own ^ 1].clone(), row[own ^ 1])),

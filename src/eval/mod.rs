@@ -120,6 +120,9 @@ pub struct ClipScore {
     pub similarity: Vec<f32>,
     pub pearson: f64,
     pub spearman: f64,
+    /// Pearson's corr(t, cos(phi(o_t), phi(o_last))): progress towards the clip's own last frame,
+    /// vision only (a goal-image reward, as VIP's), so it scores vision-only objectives too.
+    pub goal_pearson: f64,
     /// The own instruction's total reward `c_last - c_first`.
     pub total: f32,
     /// The own instruction's rank among all instructions by total reward (1 = best).
@@ -199,6 +202,10 @@ pub struct EvalReport {
     pub pearson: f64,
     /// Mean over clips of Spearman's corr(t, c_t).
     pub spearman: f64,
+    /// Mean over clips of Pearson's corr(t, cos(phi(o_t), phi(o_last))), the vision-only
+    /// goal-image progress (absent from reports written before it was measured).
+    #[serde(default)]
+    pub goal_pearson: Option<f64>,
     /// Share of clips whose Pearson correlation is positive.
     pub positive_pearson: f64,
     pub top1: f64,
@@ -367,9 +374,15 @@ pub fn evaluate(
                 scores.curves.push(ClipCurves { clip: scores.clips.len(), curves });
             }
             scores.first_frames.extend_from_slice(&feats[row * d..(row + 1) * d]);
+            // The rows are normalised, so a dot product is the cosine.
+            let last = &feats[(row + n - 1) * d..(row + n) * d];
+            let to_goal: Vec<f32> = (0..n)
+                .map(|t| feats[(row + t) * d..(row + t + 1) * d].iter().zip(last).map(|(a, b)| a * b).sum())
+                .collect();
             scores.clips.push(ClipScore {
                 pearson: correlation_with_time(&similarity),
                 spearman: rank_correlation_with_time(&similarity),
+                goal_pearson: correlation_with_time(&to_goal),
                 total: totals[own],
                 rank: rank_of(&totals, own),
                 mirror: twin.map(|(m, col)| (m, total(col))),
@@ -478,6 +491,7 @@ impl Scores {
             frames_per_clip: self.frames_per_clip,
             pearson: mean(&|c| c.pearson),
             spearman: mean(&|c| c.spearman),
+            goal_pearson: Some(mean(&|c| c.goal_pearson)),
             positive_pearson: mean(&|c| f64::from(u8::from(c.pearson > 0.0))),
             top1: mean(&|c| f64::from(u8::from(c.rank == 1))),
             top5: mean(&|c| f64::from(u8::from(c.rank <= TOP_K))),

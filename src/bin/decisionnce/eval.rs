@@ -150,6 +150,11 @@ pub fn print_table(columns: &[(&str, &EvalReport)]) -> Result<()> {
     row("mean corr(t, c_t), own instruction: Pearson", &|r| format!("{:+.3}", r.pearson))?;
     row("                                    Spearman", &|r| format!("{:+.3}", r.spearman))?;
     row("clips with a positive Pearson correlation", &|r| percent(r.positive_pearson))?;
+    if first.goal_pearson.is_some() {
+        row("vision only: corr(t, cos(phi(o_t), phi(o_last)))", &|r| {
+            r.goal_pearson.map_or("-".into(), |c| format!("{c:+.3}"))
+        })?;
+    }
     row("retrieval by total reward: top-1", &|r| percent(r.top1))?;
     row(&format!("                           top-{TOP_K}"), &|r| percent(r.top5))?;
     let chance = (first.instructions as f64 + 1.0) / 2.0;

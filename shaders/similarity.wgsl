@@ -36,35 +36,8 @@ struct Params {
 @group(0) @binding(7) var<storage, read_write> out_b: array<f32>;
 
 const WG: u32 = 64u;
-var<workgroup> red: array<f32, WG>;
-
-fn reduce_sum(t: u32, v: f32) -> f32 {
-    red[t] = v;
-    workgroupBarrier();
-    for (var s = WG / 2u; s > 0u; s = s >> 1u) {
-        if (t < s) {
-            red[t] = red[t] + red[t + s];
-        }
-        workgroupBarrier();
-    }
-    let r = red[0];
-    workgroupBarrier();
-    return r;
-}
-
-fn reduce_max(t: u32, v: f32) -> f32 {
-    red[t] = v;
-    workgroupBarrier();
-    for (var s = WG / 2u; s > 0u; s = s >> 1u) {
-        if (t < s) {
-            red[t] = max(red[t], red[t + s]);
-        }
-        workgroupBarrier();
-    }
-    let r = red[0];
-    workgroupBarrier();
-    return r;
-}
+// row_sum, row_max: workgroup-wide reductions.
+// @part row_reduce
 
 // out [S, B].
 @compute @workgroup_size(64)
@@ -86,7 +59,7 @@ fn pair_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
             acc += x * y;
         }
     }
-    let s = reduce_sum(t, acc);
+    let s = row_sum(acc, t);
     if (t == 0u) {
         out[o] = select(s, -sqrt(s), p.metric == 0u);
     }
@@ -151,12 +124,12 @@ fn lme_forward(@builtin(local_invocation_index) t: u32) {
     for (var e = t; e < n; e += WG) {
         m = max(m, a[e]);
     }
-    m = reduce_max(t, m);
+    m = row_max(m, t);
     var s = 0.0;
     for (var e = t; e < n; e += WG) {
         s += exp(a[e] - m);
     }
-    s = reduce_sum(t, s);
+    s = row_sum(s, t);
     if (t == 0u) {
         let lm = m + log(s / f32(n));
         let le = log(p.eps);

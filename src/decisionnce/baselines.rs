@@ -141,6 +141,7 @@ impl Baseline {
         if !(self.gamma.is_finite() && (0.0..1.0).contains(&self.gamma)) {
             return bad(format!("gamma (--gamma) must be in [0, 1), got {}", self.gamma));
         }
+        // A bound against typos: R3M's head scores 3 (N + 2) B pairs a step.
         if self.negatives > 64 {
             return bad(format!("negatives (--negatives) must be at most 64, got {}", self.negatives));
         }

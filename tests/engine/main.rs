@@ -3,6 +3,7 @@
 
 mod attention;
 mod autograd;
+mod baselines;
 mod batchnorm;
 mod clip_model;
 mod common;
@@ -19,6 +20,7 @@ mod optim;
 mod pool;
 mod profile;
 mod reduce_shape;
+mod similarity;
 mod smoke;
 mod softmax;
 mod train;

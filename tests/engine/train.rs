@@ -36,6 +36,7 @@ fn run_config(out: &std::path::Path, steps: u64) -> TrainConfig {
     TrainConfig {
         recipe: Recipe::Scratch,
         variant: Variant::T,
+        baseline: None,
         batch_size: 8,
         micro_batch: 4,
         steps,
@@ -301,7 +302,7 @@ fn steady_state_steps_create_no_buffers() {
         let mut in_flight = None;
         let mut created = Vec::new();
         for _ in 0..6 {
-            let loss = train_step(&model, &tokenizer, &objective, &mut opt, &batch, micro, 1e-4).unwrap();
+            let loss = train_step(&model, &tokenizer, objective, &mut opt, &batch, micro, 1e-4).unwrap();
             if let Some(previous) = in_flight.replace(loss.read_later().unwrap()) {
                 let value: f32 = previous.item().unwrap();
                 assert!(value.is_finite());

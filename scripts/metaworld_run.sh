@@ -8,7 +8,7 @@
 # DIR gets the videos of both splits with train.csv, heldout.csv and mirrors.csv (made once,
 # reused when present), venv/ (mujoco, metaworld and pillow from PyPI, made once) and run/ (the
 # training run; give --out to put it elsewhere). Extra flags go to `decisionnce train`; one of the run's size flags below replaces
-# its default: e.g. `--loss clip` for the CLIP-loss baseline, `--seed 1`, `--steps 800`.
+# its default: e.g. `--loss clip` for the CLIP-loss baseline, `--seed 1`, `--steps 400`.
 set -euo pipefail
 if [ $# -lt 1 ]; then
     sed -n 2,11p "$0" | sed 's/^# \{0,1\}//'
@@ -34,7 +34,7 @@ make_split heldout 10 1
 [ -x "$repo/target/release/decisionnce" ] || (cd "$repo" && cargo build --release)
 # The run's size; a flag given on the command line replaces its default here.
 defaults=()
-for pair in "--model tiny" "--batch-size 12" "--steps 400" "--warmup 20" "--out $dir/run"; do
+for pair in "--model tiny" "--batch-size 12" "--steps 800" "--warmup 20" "--out $dir/run"; do
     flag=${pair%% *}
     case " $* " in *" $flag "*|*" $flag="*) ;; *) defaults+=($pair) ;; esac
 done

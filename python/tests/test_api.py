@@ -137,3 +137,29 @@ def test_non_finite_weights_warn(tmp_path):
     write_safetensors(path, tensors)
     with pytest.warns(UserWarning, match=r"1 tensors hold NaN or infinite values: ln_final.bias \(1 values\)"):
         decisionnce.load(path, device=DEVICE)
+
+
+def test_checkpoints_with_a_baseline_s_reward_head_load_as_the_encoders(tmp_path):
+    """An R3M checkpoint keeps its language-reward head beside the encoders (`lang_rew.pred.*`, as
+    `train --loss r3m` saves it, with Adam's moments as a training checkpoint has them): the package
+    loads the encoders and gives the features the plain checkpoint gives."""
+    from conftest import read_safetensors, write_safetensors
+
+    tensors, _ = read_safetensors(CLIP_MODEL / "tiny.safetensors")
+    rng = np.random.default_rng(0)
+    d = tensors["text_projection"].shape[1]
+    head = {}
+    for k, (i, o) in enumerate([(3 * d, 16), (16, 16), (16, 16), (16, 16), (16, 1)]):
+        head[f"lang_rew.pred.{2 * k}.weight"] = rng.standard_normal((o, i)).astype(np.float32)
+        head[f"lang_rew.pred.{2 * k}.bias"] = rng.standard_normal(o).astype(np.float32)
+    moments = {f"optimizer.exp_avg.{n}": np.zeros_like(v) for n, v in head.items()}
+    path = tmp_path / "r3m.safetensors"
+    write_safetensors(path, {**tensors, **head, **moments})
+    plain = decisionnce.load(CLIP_MODEL / "tiny.safetensors", device=DEVICE)
+    r3m = decisionnce.load(path, device=DEVICE)
+    ids = np.zeros((2, 77), dtype=np.int64)
+    ids[:, 0], ids[0, 1:4], ids[1, 1:3] = 1, [5, 9, 2], [7, 3]
+    ids[0, 4], ids[1, 3] = 255, 255
+    np.testing.assert_array_equal(r3m.encode_text(ids), plain.encode_text(ids))
+    frames = rng.integers(0, 256, size=(2, 64, 64, 3), dtype=np.uint8)
+    np.testing.assert_array_equal(r3m.encode_image(frames), plain.encode_image(frames))

@@ -19,6 +19,7 @@ pub mod bench;
 pub mod clip;
 pub mod data;
 pub mod decisionnce;
+pub mod dist;
 pub mod error;
 pub mod eval;
 pub mod gpu;

@@ -33,13 +33,32 @@ pub struct Embeddings {
 /// encoders used holds the full-batch gradient in `grad()` (added to what was there).
 pub fn backward(
     micro_batches: usize,
+    embed: impl FnMut(usize) -> Result<Embeddings>,
+    objective: impl FnOnce(&Tensor, &Tensor) -> Result<Tensor>,
+) -> Result<Tensor> {
+    backward_gathered(micro_batches, embed, None, objective)
+}
+
+/// The embeddings of other processes around this one's (data-parallel training with global
+/// negatives): `rows(local)` returns every process's rows in order, this one's from `offset`.
+pub struct Gather<'a> {
+    pub rows: &'a dyn Fn(&Tensor) -> Result<Tensor>,
+    pub offset: usize,
+}
+
+/// [`backward`] with the objective over the gathered embeddings of every process when `gather`
+/// is given: each process back-propagates its own rows' slice of the embedding gradient, so the
+/// sum of the processes' parameter gradients is the gradient of the gathered batch's loss.
+pub fn backward_gathered(
+    micro_batches: usize,
     mut embed: impl FnMut(usize) -> Result<Embeddings>,
+    gather: Option<Gather>,
     objective: impl FnOnce(&Tensor, &Tensor) -> Result<Tensor>,
 ) -> Result<Tensor> {
     if micro_batches == 0 {
         return Err(Error::invalid("gradient cache", "needs at least one micro-batch"));
     }
-    if micro_batches == 1 {
+    if micro_batches == 1 && gather.is_none() {
         let e = check_sizes(0, embed(0)?)?;
         let loss = objective(&e.visual, &e.text)?;
         loss.backward()?;
@@ -56,8 +75,15 @@ pub fn backward(
         }
     }
     let sizes: Vec<usize> = visual.iter().map(|v| v.shape()[0]).collect();
-    let all_visual = Tensor::cat(&visual.iter().collect::<Vec<_>>(), 0)?.requires_grad_();
-    let all_text = Tensor::cat(&text.iter().collect::<Vec<_>>(), 0)?.requires_grad_();
+    let mut all_visual = Tensor::cat(&visual.iter().collect::<Vec<_>>(), 0)?;
+    let mut all_text = Tensor::cat(&text.iter().collect::<Vec<_>>(), 0)?;
+    let mut start = 0;
+    if let Some(g) = &gather {
+        all_visual = (g.rows)(&all_visual)?;
+        all_text = (g.rows)(&all_text)?;
+        start = g.offset;
+    }
+    let (all_visual, all_text) = (all_visual.requires_grad_(), all_text.requires_grad_());
     drop((visual, text));
     let loss = objective(&all_visual, &all_text)?;
     loss.backward()?;
@@ -67,7 +93,6 @@ pub fn backward(
     };
     // The second pass repeats the first: BatchNorm's running statistics were updated then.
     let _replay = crate::nn::freeze_running_stats();
-    let mut start = 0;
     for (i, &m) in sizes.iter().enumerate() {
         let e = embed(i)?;
         if e.visual.shape()[0] != m {

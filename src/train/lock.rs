@@ -89,6 +89,24 @@ impl RunLock {
         Err(Error::invalid("train", format!("{}: could not take the lock in 16 tries", path.display())))
     }
 
+    /// The folder another process of the same data-parallel run has locked (rank 0 holds the
+    /// lock for every rank; this one neither takes nor removes it).
+    pub fn follow(dir: &Path) -> Result<RunLock> {
+        let path = dir.join(LOCK_FILE);
+        if !path.exists() {
+            return Err(Error::invalid(
+                "train",
+                format!(
+                    "{} is not locked by rank 0 of this run ({} is missing)",
+                    dir.display(),
+                    path.display()
+                ),
+            ));
+        }
+        let dir = std::fs::canonicalize(dir).map_err(|e| io_err(dir, e))?;
+        Ok(RunLock { dir, path, file: None })
+    }
+
     /// The locked folder (canonical path).
     pub fn dir(&self) -> &Path {
         &self.dir
@@ -102,9 +120,12 @@ impl RunLock {
 
 impl Drop for RunLock {
     fn drop(&mut self) {
-        // Removed while still held, so a run that opens the file after this sees a new one.
-        let _ = std::fs::remove_file(&self.path);
-        drop(self.file.take());
+        // Removed while still held, so a run that opens the file after this sees a new one
+        // (by the holder only: a follower holds nothing).
+        if let Some(file) = self.file.take() {
+            let _ = std::fs::remove_file(&self.path);
+            drop(file);
+        }
     }
 }
 

@@ -22,6 +22,7 @@ use crate::data::augment::Augment;
 use crate::data::loader::{Batch, Loader, LoaderConfig, LoaderPosition};
 use crate::data::{Dataset, sampling::SamplingMode};
 use crate::decisionnce::{LogitScale, MAX_LOGIT_SCALE, Objective, Variant};
+use crate::dist::{self, Parallel};
 use crate::error::{Error, Result};
 use crate::eval::Mirrors;
 use crate::gpu::Gpu;
@@ -538,7 +539,7 @@ fn scaled_batch_loss_and_grads(
     micro_batch: usize,
 ) -> Result<Tensor> {
     let ids = tokenizer.encode_batch(&batch.texts, true)?;
-    scaled_loss_and_grads(model, objective, batch, &ids, tokenizer.context_length(), micro_batch)
+    scaled_loss_and_grads(model, objective, batch, &ids, tokenizer.context_length(), micro_batch, None)
 }
 
 /// [`batch_loss_and_grads`] with the instructions already tokenised: `ids` holds `context` ids
@@ -551,18 +552,20 @@ pub fn loss_and_grads_for_ids(
     context: usize,
     micro_batch: usize,
 ) -> Result<Tensor> {
-    scaled_loss_and_grads(model, (objective, None), batch, ids, context, micro_batch)
+    scaled_loss_and_grads(model, (objective, None), batch, ids, context, micro_batch, None)
 }
 
 /// [`loss_and_grads_for_ids`] with the objective's reward also multiplied by the learned scale
-/// of a log-scale parameter, when one is given (which then gets its gradient too).
-fn scaled_loss_and_grads(
+/// of a log-scale parameter, when one is given (which then gets its gradient too), and over the
+/// embeddings of every rank when `gather` is given ([`gradcache::backward_gathered`]).
+pub(crate) fn scaled_loss_and_grads(
     model: &ClipModel,
     (objective, log_scale): (&Objective, Option<&Tensor>),
     batch: &Batch,
     ids: &[u32],
     context: usize,
     micro_batch: usize,
+    gather: Option<gradcache::Gather>,
 ) -> Result<Tensor> {
     let b = batch.shape[0];
     if ids.len() != b * context {
@@ -573,9 +576,10 @@ fn scaled_loss_and_grads(
     }
     let gpu = model.gpu();
     let parts = micro_batches(b, micro_batch);
-    gradcache::backward(
+    gradcache::backward_gathered(
         parts.len(),
         |i| embed(model, &gpu, batch, ids, context, parts[i].clone()),
+        gather,
         |v, t| Ok(objective.forward_scaled(v, t, log_scale)?.loss),
     )
 }
@@ -697,16 +701,35 @@ pub fn train(
 /// when one is written), so it can evaluate it: it may switch the model to eval mode (the loop
 /// switches it back) but must leave its parameters alone. An error from `on_step` stops the run.
 pub fn train_observed(
+    model: ClipModel,
+    dataset: Arc<Dataset>,
+    cfg: &TrainConfig,
+    lock: &RunLock,
+    resume: Option<&Resume>,
+    stop: &AtomicBool,
+    on_step: impl FnMut(&StepReport, &mut ClipModel) -> Result<()>,
+) -> Result<(ClipModel, TrainSummary)> {
+    train_parallel(model, dataset, cfg, lock, resume, stop, &Parallel::single(), on_step)
+}
+
+/// [`train_observed`] as one rank of a data-parallel run (`par`): every rank calls it with the
+/// same settings and takes its slice of each global batch; rank 0 alone touches the folder
+/// (which only its `lock` must hold), writing metrics and checkpoints.
+#[allow(clippy::too_many_arguments)] // train_observed's arguments and the group
+pub fn train_parallel(
     mut model: ClipModel,
     dataset: Arc<Dataset>,
     cfg: &TrainConfig,
     lock: &RunLock,
     resume: Option<&Resume>,
     stop: &AtomicBool,
+    par: &Parallel,
     mut on_step: impl FnMut(&StepReport, &mut ClipModel) -> Result<()>,
 ) -> Result<(ClipModel, TrainSummary)> {
     cfg.validate()?;
-    if !lock.covers(&cfg.out) {
+    par.rows(cfg.batch_size)?;
+    let lead = par.lead();
+    if lead && !lock.covers(&cfg.out) {
         return Err(Error::invalid(
             "train",
             format!(
@@ -720,11 +743,13 @@ pub fn train_observed(
     dataset.require_instructions(cfg.batch_size)?;
     let tokenizer = Tokenizer::new()?;
     check_instruction_lengths(&dataset, &tokenizer, cfg.truncate)?;
-    if resume.is_none() {
+    if lead && resume.is_none() {
         refuse_existing_run(&cfg.out)?;
     }
-    // The lock is held, so no other run is writing here: what a killed save left can go.
-    checkpoint::remove_temporaries(&cfg.out)?;
+    if lead {
+        // The lock is held, so no other run is writing here: what a killed save left can go.
+        checkpoint::remove_temporaries(&cfg.out)?;
+    }
     let resume_from = resume.and_then(|r| r.checkpoint.clone());
     let loader_cfg = LoaderConfig {
         batch_size: cfg.batch_size,
@@ -775,19 +800,27 @@ pub fn train_observed(
         }
         None => Loader::new(Arc::clone(&dataset), loader_cfg)?,
     };
+    // One set of initial weights: rank 0's.
+    dist::broadcast_parameters(par.group, opt.params.iter().map(|s| &s.param), 0)?;
     let schedule = CosineSchedule { base: cfg.lr, min_lr: cfg.min_lr, warmup: cfg.warmup, total: cfg.steps };
-    std::fs::create_dir_all(&cfg.out)
-        .map_err(|e| Error::Io { path: cfg.out.display().to_string(), source: e })?;
     let metrics_path = cfg.out.join(METRICS_FILE);
-    if resume.is_some() {
-        // Steps after the checkpoint are run again; their old lines go.
-        truncate_metrics(&metrics_path, start)?;
-    }
-    let mut metrics = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&metrics_path)
-        .map_err(|e| Error::Io { path: metrics_path.display().to_string(), source: e })?;
+    let mut metrics = if lead {
+        std::fs::create_dir_all(&cfg.out)
+            .map_err(|e| Error::Io { path: cfg.out.display().to_string(), source: e })?;
+        if resume.is_some() {
+            // Steps after the checkpoint are run again; their old lines go.
+            truncate_metrics(&metrics_path, start)?;
+        }
+        Some(
+            std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&metrics_path)
+                .map_err(|e| Error::Io { path: metrics_path.display().to_string(), source: e })?,
+        )
+    } else {
+        None
+    };
     let last_good =
         |p: &Option<PathBuf>| p.as_ref().map(|p| p.display().to_string()).unwrap_or_else(|| "none".into());
     let save = |model: &ClipModel,
@@ -806,7 +839,8 @@ pub fn train_observed(
             state[key] = value;
         }
         // The tensors are read back for the file anyway, so checking them costs no extra transfer.
-        let tensors = checkpoint_tensors(model, opt)?;
+        let mut tensors = checkpoint_tensors(model, opt)?;
+        dist::average_running_stats(par.group, &mut tensors)?;
         let bad = checkpoint::non_finite(&tensors);
         if !bad.is_empty() {
             return Err(Error::invalid(
@@ -817,6 +851,9 @@ pub fn train_observed(
                     last_good(good)
                 ),
             ));
+        }
+        if !lead {
+            return Ok(cfg.out.join(checkpoint::file_name(step)));
         }
         checkpoint::save(&cfg.out, step, &tensors, &state)
     };
@@ -829,7 +866,8 @@ pub fn train_observed(
         logit_scale: None,
     };
     for step in start..cfg.steps {
-        if stop.load(Ordering::SeqCst) {
+        // Every rank stops at the same step, when any was asked to.
+        if dist::sum_scalar(par.group, stop.load(Ordering::SeqCst) as u8 as f32)? > 0.0 {
             summary.interrupted = true;
             break;
         }
@@ -837,8 +875,11 @@ pub fn train_observed(
         let batch = loader.next_batch()?;
         let lr = schedule.lr(step);
         let scaled = (&objective, log_scale.as_ref());
-        let value =
-            scaled_train_step(&model, &tokenizer, scaled, &mut opt, &batch, cfg.micro_batch, lr)?.item()?;
+        let value = if par.group.size() == 1 {
+            scaled_train_step(&model, &tokenizer, scaled, &mut opt, &batch, cfg.micro_batch, lr)?.item()?
+        } else {
+            dist::step::train_step(par, &model, &tokenizer, scaled, &mut opt, &batch, cfg.micro_batch, lr)?
+        };
         if !value.is_finite() {
             // The update of this step is already recorded, so the model in memory is spoiled; the
             // checkpoint on disk is from before it. One readback, on the way out, says how far.
@@ -880,8 +921,10 @@ pub fn train_observed(
             // The step has finished (its loss was read), so this waits for nothing.
             line["logit_scale"] = serde_json::json!(clamped_scale(t.item()?));
         }
-        writeln!(metrics, "{line}")
-            .map_err(|e| Error::Io { path: metrics_path.display().to_string(), source: e })?;
+        if let Some(metrics) = &mut metrics {
+            writeln!(metrics, "{line}")
+                .map_err(|e| Error::Io { path: metrics_path.display().to_string(), source: e })?;
+        }
         summary.steps_done = done;
         summary.last_loss = Some(value);
         if report.saved {

@@ -161,6 +161,8 @@ pub struct StartRequest {
     pub allow_changes: bool,
     /// The micro-batch is `auto`: on resume, the run's recorded one is kept.
     pub auto_micro_batch: bool,
+    /// Another process of this data-parallel run (rank 0) holds the folder's lock.
+    pub follow_lock: bool,
 }
 
 /// A run folder opened for training: locked for this process, with the checkpoint to continue
@@ -185,7 +187,7 @@ impl RunStart {
         model: Option<&ClipConfig>,
         request: StartRequest,
     ) -> Result<(RunStart, Vec<String>)> {
-        let lock = RunLock::acquire(&cfg.out)?;
+        let lock = if request.follow_lock { RunLock::follow(&cfg.out)? } else { RunLock::acquire(&cfg.out)? };
         let mut notes = Vec::new();
         let point = if request.resume {
             run::resume_point(&cfg.out)?

@@ -1,0 +1,52 @@
+//! One data-parallel training step: this rank's slice of the global batch through the gradient
+//! cache, the gradients combined over the ranks, the same Adam update on every rank.
+
+use super::{Negatives, Parallel, gather_rows, reduce_gradients, shard, sum_scalar};
+use crate::clip::model::ClipModel;
+use crate::clip::tokenizer::Tokenizer;
+use crate::data::loader::Batch;
+use crate::decisionnce::Objective;
+use crate::error::Result;
+use crate::tensor::Tensor;
+use crate::train::Adam;
+use crate::train::gradcache::Gather;
+use crate::train::run::scaled_loss_and_grads;
+
+/// Records and runs one step on `batch` (the global batch, the same on every rank) and returns
+/// its loss, the same on every rank: with local negatives the mean of the ranks' losses over
+/// their shares, with global ones the loss of the whole batch.
+#[allow(clippy::too_many_arguments)] // the arguments of the one-process step, and the group
+pub fn train_step(
+    par: &Parallel,
+    model: &ClipModel,
+    tokenizer: &Tokenizer,
+    objective: (&Objective, Option<&Tensor>),
+    opt: &mut Adam,
+    batch: &Batch,
+    micro_batch: usize,
+    lr: f32,
+) -> Result<f32> {
+    let rows = par.rows(batch.shape[0])?;
+    let offset = rows.start;
+    let mine = shard(batch, rows);
+    let ids = tokenizer.encode_batch(&mine.texts, true)?;
+    let context = tokenizer.context_length();
+    let group = par.group;
+    let gather_fn = |t: &Tensor| gather_rows(group, t);
+    let gather = (par.negatives == Negatives::Global).then(|| Gather { rows: &gather_fn, offset });
+    let loss = scaled_loss_and_grads(model, objective, &mine, &ids, context, micro_batch, gather)?.item()?;
+    let n = group.size() as f32;
+    // Local: every rank's loss and gradients are over its share, and the step's are their means.
+    // Global: every rank holds the whole batch's loss, and its encoders' gradients are its rows'
+    // part of the whole batch's, so they add up; only a learned logit scale, whose gradient comes
+    // from the whole loss on every rank, is averaged.
+    let (loss, weight): (f32, Box<dyn Fn(&str) -> f32>) = match par.negatives {
+        Negatives::Local => (sum_scalar(group, loss)? / n, Box::new(move |_| 1.0 / n)),
+        Negatives::Global => (loss, Box::new(move |name| if name == "logit_scale" { 1.0 / n } else { 1.0 })),
+    };
+    let params = opt.params.iter().map(|s| (s.name.as_str(), &s.param));
+    reduce_gradients(group, params, weight, par.bucket_floats)?;
+    opt.step(lr)?;
+    opt.zero_grad();
+    Ok(loss)
+}

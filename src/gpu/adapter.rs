@@ -16,21 +16,34 @@ pub enum AdapterChoice {
     Gpu,
     /// The software adapter (wgpu's fallback adapter) even when a GPU is present.
     Software,
+    /// The K-th hardware GPU, counted from 0 (`gpu:K`): one adapter per process of a
+    /// data-parallel run.
+    Nth(usize),
+    /// The default of the K-th process on a machine: its GPU `K mod GPUs`, or `auto`'s choice
+    /// when there is no GPU.
+    Local(usize),
 }
 
 impl AdapterChoice {
     /// Name of the environment variable read by [`AdapterChoice::from_env`].
     pub const ENV: &'static str = "DECISIONNCE_ADAPTER";
 
-    /// `auto`, `gpu` or `software` (also `cpu`, `fallback`).
+    /// `auto`, `gpu`, `gpu:K` or `software` (also `cpu`, `fallback`).
     pub fn parse(s: &str) -> Result<Self> {
-        match s.trim().to_ascii_lowercase().as_str() {
+        let lower = s.trim().to_ascii_lowercase();
+        if let Some(k) = lower.strip_prefix("gpu:") {
+            return k
+                .parse()
+                .map(Self::Nth)
+                .map_err(|_| Error::invalid("adapter", format!("'{s}': gpu:K needs K a GPU number from 0")));
+        }
+        match lower.as_str() {
             "auto" | "" => Ok(Self::Auto),
             "gpu" | "hardware" => Ok(Self::Gpu),
             "software" | "cpu" | "fallback" => Ok(Self::Software),
             other => Err(Error::invalid(
                 "adapter",
-                format!("unknown adapter choice '{other}': expected auto, gpu or software"),
+                format!("unknown adapter choice '{other}': expected auto, gpu, gpu:K or software"),
             )),
         }
     }
@@ -50,6 +63,8 @@ impl fmt::Display for AdapterChoice {
             Self::Auto => "auto",
             Self::Gpu => "gpu",
             Self::Software => "software",
+            Self::Nth(k) => return write!(f, "gpu:{k}"),
+            Self::Local(_) => "auto",
         })
     }
 }
@@ -132,7 +147,22 @@ pub(crate) fn choose(infos: &[wgpu::AdapterInfo], choice: AdapterChoice) -> Resu
     };
     let hardware = best(&|i| !is_software(i));
     let software = best(&is_software);
+    // The GPUs on the best GPU's backend, in the order found (one adapter per card).
+    let gpus: Vec<usize> = (0..infos.len())
+        .filter(|&i| {
+            !is_software(&infos[i]) && hardware.is_some_and(|h| infos[h].backend == infos[i].backend)
+        })
+        .collect();
     match choice {
+        AdapterChoice::Nth(k) => gpus.get(k).map(|&n| (n, None)).ok_or_else(|| {
+            Error::NoAdapter(format!(
+                "--adapter gpu:{k} asks for GPU {k} (counted from 0), but {} GPUs were found; adapters: {}",
+                gpus.len(),
+                found()
+            ))
+        }),
+        AdapterChoice::Local(k) if !gpus.is_empty() => Ok((gpus[k % gpus.len()], None)),
+        AdapterChoice::Local(_) => choose(infos, AdapterChoice::Auto),
         AdapterChoice::Gpu => hardware.map(|n| (n, None)).ok_or_else(|| {
             Error::NoAdapter(format!(
                 "--adapter gpu asks for a hardware GPU, but only these adapters were found: {}",
@@ -189,8 +219,10 @@ mod tests {
         assert_eq!(AdapterChoice::parse("AUTO").unwrap(), AdapterChoice::Auto);
         assert_eq!(AdapterChoice::parse("gpu").unwrap(), AdapterChoice::Gpu);
         assert_eq!(AdapterChoice::parse(" software ").unwrap(), AdapterChoice::Software);
+        assert_eq!(AdapterChoice::parse("GPU:3").unwrap(), AdapterChoice::Nth(3));
+        assert!(AdapterChoice::parse("gpu:x").unwrap_err().to_string().contains("gpu:K"));
         let err = AdapterChoice::parse("tpu").unwrap_err().to_string();
-        assert!(err.contains("tpu") && err.contains("auto, gpu or software"), "{err}");
+        assert!(err.contains("tpu") && err.contains("auto, gpu, gpu:K or software"), "{err}");
     }
 
     #[test]
@@ -205,6 +237,11 @@ mod tests {
         assert_eq!(choose(&all, AdapterChoice::Auto).unwrap(), (2, None));
         assert_eq!(choose(&all, AdapterChoice::Gpu).unwrap().0, 2);
         assert_eq!(choose(&all, AdapterChoice::Software).unwrap().0, 0);
+        // gpu:K counts the GPUs on the best one's backend; a rank's default wraps around them.
+        assert_eq!(choose(&all, AdapterChoice::Nth(1)).unwrap().0, 3);
+        assert_eq!(choose(&all, AdapterChoice::Local(2)).unwrap().0, 2);
+        let err = choose(&all, AdapterChoice::Nth(2)).unwrap_err().to_string();
+        assert!(err.contains("gpu:2") && err.contains("2 GPUs"), "{err}");
         let soft = [info("llvmpipe-gl", Cpu, Gl), info("lavapipe", Cpu, Vulkan)];
         let (n, note) = choose(&soft, AdapterChoice::Auto).unwrap();
         assert_eq!(n, 1, "Vulkan before GL");

@@ -11,6 +11,7 @@ mod eval;
 mod flags;
 mod info;
 mod loss;
+mod ranks;
 mod synth;
 mod tokenize;
 mod train;
@@ -23,7 +24,8 @@ use std::process::ExitCode;
 #[derive(Parser)]
 #[command(name = "decisionnce", version, about = "DecisionNCE on a GPU-portable WGSL compute engine")]
 struct Cli {
-    /// Adapter: auto (a GPU if present, else the software adapter), gpu, or software.
+    /// Adapter: auto (a GPU if present, else the software adapter; under MPI, the GPU of the
+    /// rank on its machine), gpu, gpu:K (the K-th GPU, from 0), or software.
     #[arg(long, global = true, env = "DECISIONNCE_ADAPTER", default_value = "auto")]
     adapter: AdapterChoice,
     #[command(subcommand)]

@@ -2,6 +2,7 @@
 //! given).
 
 use crate::output::Progress;
+use crate::ranks::Ranks;
 use clap::Args;
 use decisionnce::clip::config::ClipConfig;
 use decisionnce::clip::tokenizer::Tokenizer;
@@ -9,6 +10,7 @@ use decisionnce::data::Dataset;
 use decisionnce::data::sampling::SamplingMode;
 use decisionnce::data::synthetic::SynthConfig;
 use decisionnce::decisionnce::{LogitScale, Variant};
+use decisionnce::dist::{BUCKET_FLOATS, Negatives, Parallel};
 use decisionnce::eval::{EvalConfig, EvalReport, Mirrors};
 use decisionnce::plot::pictures::{EVAL_PNG, LOSS_PNG, StepPoint, evaluation_history, training_curves};
 use decisionnce::train::run;
@@ -131,6 +133,10 @@ pub struct TrainArgs {
     /// Data loader threads (default: the number of cores).
     #[arg(long)]
     threads: Option<usize>,
+    /// Under MPI, what each rank's loss contrasts against: `local`, its own share of the batch
+    /// (the official DDP run), or `global`, the whole batch (the embeddings all-gathered).
+    #[arg(long, default_value = "local", value_parser = Negatives::parse)]
+    negatives: Negatives,
 }
 
 static STOP: AtomicBool = AtomicBool::new(false);
@@ -286,7 +292,16 @@ fn choose_recipe(args: &TrainArgs) -> Recipe {
 }
 
 /// Runs `train`; an interrupted run exits 130 after its checkpoint, as interrupted programs do.
+/// Under MPI every rank runs it; an error on one stops them all.
 pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
+    let ranks = Ranks::start()?;
+    let result = run_ranked(&ranks, choice, args);
+    ranks.finish(result)
+}
+
+fn run_ranked(ranks: &Ranks, choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
+    let lead = ranks.lead();
+    let group = ranks.group();
     let synthetic = args.data_root.is_none();
     let recipe = choose_recipe(&args);
     // The recipe's settings, then what the flags change.
@@ -338,10 +353,24 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
         ));
     }
     // One run per folder, from here to the end of the process.
-    let request =
-        StartRequest { resume: args.resume, allow_changes: args.resume_override, auto_micro_batch: auto };
-    let (start, start_notes) = RunStart::open(&mut cfg, named_model.as_ref(), request)?;
-    notes(start_notes);
+    // Rank 0 locks the folder, then the others follow it.
+    let request = |follow_lock| StartRequest {
+        resume: args.resume,
+        allow_changes: args.resume_override,
+        auto_micro_batch: auto,
+        follow_lock,
+    };
+    let opened =
+        if lead { Some(RunStart::open(&mut cfg, named_model.as_ref(), request(false))?) } else { None };
+    group.barrier()?;
+    let (start, start_notes) = match opened {
+        Some(o) => o,
+        None => RunStart::open(&mut cfg, named_model.as_ref(), request(true))?,
+    };
+    group.barrier()?;
+    if lead {
+        notes(start_notes);
+    }
 
     // Data next: a bad dataset is reported before any GPU work.
     let dataset = Arc::new(match (&args.data_root, &args.annotations) {
@@ -351,24 +380,26 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
     dataset.require_instructions(cfg.batch_size)?;
     let tokenizer = Tokenizer::new()?;
     let truncated = run::check_instruction_lengths(&dataset, &tokenizer, args.truncate)?;
-    if truncated > 0 {
+    if truncated > 0 && lead {
         eprintln!(
             "note: --truncate: {truncated} of {} instructions are longer than the text context and are cut",
             dataset.instructions().len()
         );
     }
-    // The held-out clips too, before any GPU work.
-    let held_out = held_out(&args)?;
+    // The held-out clips too, before any GPU work (scored by rank 0 alone).
+    let held_out = if lead { held_out(&args)? } else { None };
     if let Some(h) = &held_out {
         run::check_instruction_lengths(&h.dataset, &tokenizer, args.truncate)?;
     }
-    let gpu = crate::open_gpu(choice)?;
+    let gpu = crate::open_gpu(ranks.adapter(choice))?;
     let config = match named_model {
         Some(c) => c,
         None => ClipConfig::by_name(model_name)?,
     };
     let (model, model_notes) = start.model(&gpu, args.init.as_deref(), &config, args.seed)?;
-    notes(model_notes);
+    if lead {
+        notes(model_notes);
+    }
     cfg.augment.resolution = model.config().vision.image_resolution;
     if start.needs_micro_batch() {
         cfg.micro_batch = auto_micro_batch(&gpu, &model.config().vision, cfg.frames, cfg.batch_size);
@@ -407,24 +438,43 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
             record_eval(&eval_log, &mut history, 0, scores.report())?;
         }
     }
-    eprintln!(
-        "training {} on {} ({} clips, {} instructions): batch {} in micro-batches of {}, {} steps, output {}",
-        cfg.variant,
-        dataset.name(),
-        dataset.clips().len(),
-        dataset.instructions().len(),
-        cfg.batch_size,
-        cfg.micro_batch,
-        cfg.steps,
-        cfg.out.display()
-    );
-    eprintln!("recipe {} ({}): {}", cfg.recipe.name(), cfg.recipe.about(), describe_settings(&cfg));
+    if group.size() > 1 {
+        // Every rank names its adapter: a wrong GPU assignment shows at once.
+        eprintln!("{}: {}", group.describe(), gpu.adapter_description());
+    }
+    if lead {
+        eprintln!(
+            "training {} on {} ({} clips, {} instructions): batch {} in micro-batches of {}, {} steps, output {}",
+            cfg.variant,
+            dataset.name(),
+            dataset.clips().len(),
+            dataset.instructions().len(),
+            cfg.batch_size,
+            cfg.micro_batch,
+            cfg.steps,
+            cfg.out.display()
+        );
+        eprintln!("recipe {} ({}): {}", cfg.recipe.name(), cfg.recipe.about(), describe_settings(&cfg));
+        if group.size() > 1 {
+            eprintln!(
+                "data-parallel over {} ranks: {} segments each, {} negatives",
+                group.size(),
+                cfg.batch_size / group.size(),
+                args.negatives.name()
+            );
+        }
+    }
     let resume = start.resume();
     // A bar on a terminal; in a log, one line every 10 steps.
     let mut progress = Progress::new("step", cfg.steps as usize).log_every(10).starting_at(first as usize);
     let steps = cfg.steps;
     let out = cfg.out.clone();
-    let train = run::train_observed(model, dataset, &cfg, &start.lock, resume.as_ref(), &STOP, |r, model| {
+    let par = Parallel { group, negatives: args.negatives, bucket_floats: BUCKET_FLOATS };
+    let lock = &start.lock;
+    let train = run::train_parallel(model, dataset, &cfg, lock, resume.as_ref(), &STOP, &par, |r, model| {
+        if !lead {
+            return Ok(());
+        }
         // Steps/s and the ETA come with the progress itself.
         progress.set_message(format!("loss {:.4}  lr {:.2e}  {:.0} frames/s", r.loss, r.lr, r.frames_per_s));
         progress.set(r.step as usize);
@@ -444,6 +494,9 @@ pub fn run(choice: AdapterChoice, args: TrainArgs) -> Result<ExitCode> {
         Ok(())
     });
     let (mut model, summary) = train?;
+    if !lead {
+        return Ok(if summary.interrupted { ExitCode::from(130) } else { ExitCode::SUCCESS });
+    }
     progress.finish();
     if summary.steps_done > 0 {
         plot_losses(&cfg.out)?;

@@ -172,6 +172,7 @@ pub fn measure(
     })
 }
 
+pub mod allreduce;
 pub mod attention;
 pub mod clip;
 pub mod conv;

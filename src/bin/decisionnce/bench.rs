@@ -64,6 +64,23 @@ enum What {
     Dispatch(DispatchArgs),
     /// Data loader: segments/s and frames/s of JPEG decode + augment (no GPU).
     Loader(LoaderArgs),
+    /// The gradient all-reduce of data-parallel training (run it under `mpirun -np N`): its
+    /// time for RN50's gradients in the training run's buckets, on host buffers and from and to
+    /// the device.
+    Allreduce(AllreduceArgs),
+}
+
+#[derive(Args)]
+struct AllreduceArgs {
+    /// Floats exchanged (default: RN50's parameter count).
+    #[arg(long, value_parser = flags::at_least_one)]
+    floats: Option<usize>,
+    /// Floats per bucket (default: the training run's, 25 MiB).
+    #[arg(long, value_parser = flags::at_least_one)]
+    bucket_floats: Option<usize>,
+    /// Only the host-buffer exchange (no adapter opened).
+    #[arg(long)]
+    host_only: bool,
 }
 #[derive(Args)]
 struct MatmulArgs {
@@ -319,6 +336,26 @@ fn bench_loader(args: &LoaderArgs, warmup: usize, json: bool) -> Result<()> {
     Ok(())
 }
 
+fn bench_allreduce(
+    ranks: &crate::ranks::Ranks,
+    choice: AdapterChoice,
+    a: &AllreduceArgs,
+    args: &BenchArgs,
+) -> Result<()> {
+    use decisionnce::bench::allreduce::{RN50_PARAMETERS, allreduce};
+    let gpu = if a.host_only { None } else { Some(crate::open_gpu(ranks.adapter(choice))?) };
+    let floats = a.floats.unwrap_or(RN50_PARAMETERS);
+    let bucket = a.bucket_floats.unwrap_or(decisionnce::dist::BUCKET_FLOATS);
+    let r = allreduce(ranks.group(), gpu.as_ref(), floats, bucket, args.warmup, args.runs)?;
+    if ranks.lead() {
+        if let (Some(g), false) = (&gpu, args.json) {
+            outln!("adapter: {}", g.adapter_description())?;
+        }
+        outln!("{}", if args.json { r.to_json() } else { r.to_line() })?;
+    }
+    Ok(())
+}
+
 fn print_profile(p: &StepProfile, json: bool) -> Result<()> {
     if json {
         for line in p.to_json_lines() {
@@ -363,6 +400,11 @@ pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
     if let What::Loader(l) = &args.what {
         return bench_loader(l, args.warmup, args.json);
     }
+    if let What::Allreduce(a) = &args.what {
+        let ranks = crate::ranks::Ranks::start()?;
+        let result = bench_allreduce(&ranks, choice, a, &args);
+        return ranks.finish(result);
+    }
     let gpu = crate::open_gpu(choice)?;
     let b = Bench {
         gpu: &gpu,
@@ -384,7 +426,7 @@ pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
         What::Layernorm(a) => a.run(&b)?,
         What::Softmax(a) => a.run(&b)?,
         What::Dispatch(a) => a.run(&b)?,
-        What::Loader(_) => {}
+        What::Loader(_) | What::Allreduce(_) => {}
     }
     Ok(())
 }

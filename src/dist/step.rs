@@ -10,6 +10,7 @@ use crate::error::Result;
 use crate::tensor::Tensor;
 use crate::train::Adam;
 use crate::train::gradcache::Gather;
+use crate::train::optim::ParamState;
 use crate::train::run::scaled_loss_and_grads;
 
 /// Records and runs one step on `batch` (the global batch, the same on every rank) and returns
@@ -25,6 +26,23 @@ pub fn train_step(
     batch: &Batch,
     micro_batch: usize,
     lr: f32,
+) -> Result<f32> {
+    let loss = loss_and_grads(par, model, tokenizer, objective, &opt.params, batch, micro_batch)?;
+    opt.step(lr)?;
+    opt.zero_grad();
+    Ok(loss)
+}
+
+/// The loss of [`train_step`], with the combined gradients left in `params` (every rank's the
+/// same).
+pub fn loss_and_grads(
+    par: &Parallel,
+    model: &ClipModel,
+    tokenizer: &Tokenizer,
+    objective: (&Objective, Option<&Tensor>),
+    params: &[ParamState],
+    batch: &Batch,
+    micro_batch: usize,
 ) -> Result<f32> {
     let rows = par.rows(batch.shape[0])?;
     let offset = rows.start;
@@ -44,9 +62,7 @@ pub fn train_step(
         Negatives::Local => (sum_scalar(group, loss)? / n, Box::new(move |_| 1.0 / n)),
         Negatives::Global => (loss, Box::new(move |name| if name == "logit_scale" { 1.0 / n } else { 1.0 })),
     };
-    let params = opt.params.iter().map(|s| (s.name.as_str(), &s.param));
+    let params = params.iter().map(|s| (s.name.as_str(), &s.param));
     reduce_gradients(group, params, weight, par.bucket_floats)?;
-    opt.step(lr)?;
-    opt.zero_grad();
     Ok(loss)
 }

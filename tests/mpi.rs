@@ -1,0 +1,369 @@
+//! Data-parallel training over MPI on the software adapter (`cargo test --release --features mpi
+//! --test mpi`; needs `mpirun`, OpenMPI's or MPICH's, on PATH):
+//! - global negatives: 2 ranks x 8 segments give the loss and gradients of 1 process x 16, and
+//!   the same weights after 3 Adam steps;
+//! - local negatives: the mean of the two halves' losses and gradients, each computed alone;
+//! - a rank killed mid-run stops `mpirun` within 60 s, and `--resume` continues the run exactly.
+//!
+//! The rank side is the ignored test `mpi_rank`, which the first two start under `mpirun`.
+#![cfg(feature = "mpi")]
+
+use decisionnce::clip::config::{ClipConfig, TextConfig, VisionConfig};
+use decisionnce::clip::model::ClipModel;
+use decisionnce::clip::tokenizer::Tokenizer;
+use decisionnce::data::loader::Batch;
+use decisionnce::decisionnce::{Objective, Variant};
+use decisionnce::dist::mpi::Mpi;
+use decisionnce::dist::{Negatives, Parallel, shard, step};
+use decisionnce::nn::RandomWeights;
+use decisionnce::train::run::{batch_loss_and_grads, trainable_parameters};
+use decisionnce::train::{Adam, AdamConfig};
+use decisionnce::{Gpu, Tensor};
+use rand::{Rng, SeedableRng};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+const BATCH: usize = 16;
+const MICRO: usize = 4;
+const STEPS: usize = 3;
+const LR: f32 = 1e-3;
+const ADAM_EPS: f32 = 1e-4;
+/// The output folder the rank test writes to, set by the test that starts it.
+const OUT_VAR: &str = "DECISIONNCE_MPI_TEST_OUT";
+
+fn config() -> ClipConfig {
+    ClipConfig {
+        embed_dim: 16,
+        vision: VisionConfig {
+            layers: [1, 1, 1, 1],
+            width: 8,
+            heads: 4,
+            image_resolution: 32,
+            output_dim: 16,
+        },
+        text: TextConfig { context_length: 77, vocab_size: 49408, width: 64, heads: 1, layers: 1 },
+    }
+}
+
+/// A fixed global batch of 16 two-frame segments with distinct instructions.
+fn batch() -> Batch {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+    let n = BATCH * 2 * 3 * 32 * 32;
+    Batch {
+        epoch: 0,
+        index: 0,
+        pixels: (0..n).map(|_| rng.random_range(-1.0..1.0)).collect(),
+        shape: [BATCH, 2, 3, 32, 32],
+        instructions: (0..BATCH).collect(),
+        texts: (0..BATCH).map(|i| format!("move the block {i} steps to the left")).collect(),
+        clips: (0..BATCH).collect(),
+        frames: vec![vec![1, 2]; BATCH],
+        crops: vec![Default::default(); BATCH],
+    }
+}
+
+/// Losses of the 3 steps, the gradients of the first (flattened in parameter order) and the
+/// weights after the third.
+#[derive(Debug, PartialEq)]
+struct Record {
+    losses: Vec<f32>,
+    grads: Vec<f32>,
+    weights: Vec<f32>,
+    /// Each parameter's name and size, in order (not written by the ranks: the same model's).
+    names: Vec<(String, usize)>,
+}
+
+enum How<'a> {
+    /// One rank of a data-parallel run.
+    Rank(&'a Parallel<'a>),
+    /// One process, the whole batch.
+    Whole,
+    /// One process, each half alone, losses and gradients averaged (what local negatives mean).
+    Halves,
+}
+
+fn flat(ts: impl Iterator<Item = Tensor>) -> Vec<f32> {
+    ts.flat_map(|t| t.to_vec().unwrap()).collect()
+}
+
+fn record(gpu: &Gpu, how: How) -> Record {
+    let mut model = ClipModel::from_weights(&mut RandomWeights::new(gpu, 3), &config()).unwrap();
+    model.set_train(true);
+    // Adam's eps above the rounding noise of gradients that are zero in exact arithmetic (an
+    // attention key's bias does not move the softmax): at the default 1e-6, Adam turns that noise
+    // into steps of +-lr, whose signs follow the order of the sums whatever the implementation.
+    let adam = AdamConfig { eps: ADAM_EPS, ..AdamConfig::default() };
+    let mut opt = Adam::new(trainable_parameters(&model), adam).unwrap();
+    let tokenizer = Tokenizer::new().unwrap();
+    let objective = Objective::new(Variant::T).with_frames(2).with_logit_scale(100.0);
+    let batch = batch();
+    let names = opt.params.iter().map(|p| (p.name.clone(), p.param.numel())).collect();
+    let mut r = Record { losses: Vec::new(), grads: Vec::new(), weights: Vec::new(), names };
+    for s in 0..STEPS {
+        let loss = match &how {
+            How::Rank(par) => {
+                step::loss_and_grads(par, &model, &tokenizer, (&objective, None), &opt.params, &batch, MICRO)
+                    .unwrap()
+            }
+            How::Whole => {
+                batch_loss_and_grads(&model, &tokenizer, &objective, &batch, MICRO).unwrap().item().unwrap()
+            }
+            How::Halves => {
+                let mut sum: Vec<Vec<f32>> = Vec::new();
+                let mut loss = 0.0;
+                for h in 0..2 {
+                    opt.zero_grad();
+                    let half = shard(&batch, h * BATCH / 2..(h + 1) * BATCH / 2);
+                    loss += batch_loss_and_grads(&model, &tokenizer, &objective, &half, MICRO)
+                        .unwrap()
+                        .item()
+                        .unwrap();
+                    let grads = opt.params.iter().map(|p| p.param.grad().unwrap().to_vec().unwrap());
+                    sum = if h == 0 {
+                        grads.collect()
+                    } else {
+                        sum.iter()
+                            .zip(grads)
+                            .map(|(a, b)| a.iter().zip(b).map(|(x, y)| x + y).collect())
+                            .collect()
+                    };
+                }
+                for (p, g) in opt.params.iter().zip(&sum) {
+                    let mean: Vec<f32> = g.iter().map(|x| x / 2.0).collect();
+                    p.param.set_grad(Some(Tensor::from_slice(gpu, &mean, p.param.shape()).unwrap())).unwrap();
+                }
+                loss / 2.0
+            }
+        };
+        r.losses.push(loss);
+        if s == 0 {
+            r.grads = flat(opt.params.iter().map(|p| p.param.grad().unwrap()));
+        }
+        opt.step(LR).unwrap();
+        opt.zero_grad();
+    }
+    r.weights = flat(opt.params.iter().map(|p| p.param.clone()));
+    r
+}
+
+fn write_record(path: &Path, r: &Record) {
+    let all: Vec<f32> = r.losses.iter().chain(&r.grads).chain(&r.weights).copied().collect();
+    std::fs::write(path, bytemuck::cast_slice::<f32, u8>(&all)).unwrap();
+}
+
+/// A record of the same model's sizes read back.
+fn read_record(path: &Path, like: &Record) -> Record {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let all: Vec<f32> = bytemuck::pod_collect_to_vec(&bytes);
+    let (l, g) = (like.losses.len(), like.grads.len());
+    assert_eq!(all.len(), l + g + like.weights.len(), "{}: size", path.display());
+    Record {
+        losses: all[..l].to_vec(),
+        grads: all[l..l + g].to_vec(),
+        weights: all[l + g..].to_vec(),
+        names: like.names.clone(),
+    }
+}
+
+fn gpu() -> Gpu {
+    Gpu::from_env().expect("an adapter (install mesa-vulkan-drivers libvulkan1)")
+}
+
+/// `mpirun` for 2 ranks on this machine, as root too, with more ranks than cores allowed.
+/// One software-adapter thread per rank and yielding while idle keep two ranks from starving
+/// each other on a small machine.
+fn mpirun() -> Command {
+    let mut c = Command::new("mpirun");
+    c.args(["-np", "2", "--allow-run-as-root", "--oversubscribe", "--mca", "mpi_yield_when_idle", "1"])
+        .args(["-x", "LP_NUM_THREADS=1", "-x", "DECISIONNCE_ADAPTER=software"]);
+    c
+}
+
+fn temp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("decisionnce-mpi-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// The records of the two ranks' runs (global, then local negatives), from one `mpirun`.
+fn ranked() -> &'static (PathBuf, PathBuf) {
+    static RUN: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
+    RUN.get_or_init(|| {
+        let out = temp("ranks");
+        let status = mpirun()
+            .env(OUT_VAR, &out)
+            .args(["-x", OUT_VAR])
+            .arg(std::env::current_exe().unwrap())
+            .args(["--ignored", "--exact", "mpi_rank", "--test-threads", "1", "--nocapture"])
+            .status()
+            .expect("mpirun on PATH (apt-get install openmpi-bin)");
+        assert!(status.success(), "mpirun: {status}");
+        (out.join("global.bin"), out.join("local.bin"))
+    })
+}
+
+#[test]
+#[ignore = "one rank of the other tests' mpirun"]
+fn mpi_rank() {
+    let Some(out) = std::env::var_os(OUT_VAR) else { return };
+    let mpi = Mpi::init().unwrap();
+    let g = gpu();
+    for (negatives, file) in [(Negatives::Global, "global.bin"), (Negatives::Local, "local.bin")] {
+        // Small buckets, so several are exchanged with their readbacks overlapping.
+        let par = Parallel { group: &mpi, negatives, bucket_floats: 100_000 };
+        let r = record(&g, How::Rank(&par));
+        if par.lead() {
+            write_record(&Path::new(&out).join(file), &r);
+        }
+    }
+}
+
+fn norm(v: &[f32]) -> f64 {
+    v.iter().map(|&x| (x as f64) * (x as f64)).sum::<f64>().sqrt()
+}
+
+/// |got - want| within `rtol` of |want| in norm, over all parameters; a failure names the
+/// parameters that differ most.
+fn assert_near(what: &str, got: &[f32], want: &[f32], names: &[(String, usize)], rtol: f64) {
+    let diff: Vec<f32> = got.iter().zip(want).map(|(a, b)| a - b).collect();
+    let (off, size) = (norm(&diff), norm(want));
+    if off <= rtol * size {
+        return;
+    }
+    let mut at = 0;
+    let mut worst: Vec<(f64, &str)> = names
+        .iter()
+        .map(|(n, len)| {
+            at += len;
+            (norm(&diff[at - len..at]) / norm(&want[at - len..at]).max(1e-30), n.as_str())
+        })
+        .collect();
+    worst.sort_by(|a, b| b.0.total_cmp(&a.0));
+    worst.truncate(5);
+    panic!("{what}: off by {off:.3e} of {size:.3e} (relative {:.2e}); most: {worst:?}", off / size);
+}
+
+fn compare(ranked: &Record, alone: &Record) {
+    for (i, (a, b)) in ranked.losses.iter().zip(&alone.losses).enumerate() {
+        assert!((a - b).abs() <= 1e-5 * b.abs(), "loss of step {}: {a} over the ranks, {b} alone", i + 1);
+    }
+    assert_near("gradients of step 1", &ranked.grads, &alone.grads, &alone.names, 1e-5);
+    assert_near("weights after 3 Adam steps", &ranked.weights, &alone.weights, &alone.names, 1e-5);
+}
+
+#[test]
+fn global_negatives_over_two_ranks_equal_one_process_at_the_whole_batch() {
+    let alone = record(&gpu(), How::Whole);
+    compare(&read_record(&ranked().0, &alone), &alone);
+}
+
+#[test]
+fn local_negatives_average_the_halves_computed_alone() {
+    let alone = record(&gpu(), How::Halves);
+    compare(&read_record(&ranked().1, &alone), &alone);
+}
+
+/// `decisionnce train` on the synthetic videos, 2 ranks, as far as `steps`.
+fn train(out: &Path, steps: u64, resume: bool) -> Command {
+    let mut c = mpirun();
+    c.arg(env!("CARGO_BIN_EXE_decisionnce"))
+        .args(["train", "--model", "tiny", "--batch-size", "8", "--micro-batch", "4", "--save-every", "2"])
+        .args([
+            "--eval-videos",
+            "0",
+            "--threads",
+            "1",
+            "--negatives",
+            "global",
+            "--steps",
+            &steps.to_string(),
+        ])
+        .arg("--out")
+        .arg(out);
+    if resume {
+        c.arg("--resume");
+    }
+    c
+}
+
+/// The ranks `mpirun` (process `parent`) started: (rank, pid).
+fn ranks_of(parent: u32) -> Vec<(String, u32)> {
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Some(pid) = entry.file_name().to_str().and_then(|s| s.parse::<u32>().ok()) else { continue };
+        let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+        // The parent pid is the second field after the command name's closing parenthesis.
+        let ppid =
+            stat.rsplit_once(')').and_then(|(_, rest)| rest.split_whitespace().nth(1)?.parse::<u32>().ok());
+        if ppid != Some(parent) {
+            continue;
+        }
+        let env = std::fs::read(format!("/proc/{pid}/environ")).unwrap_or_default();
+        for var in env.split(|&b| b == 0) {
+            if let Some(rank) = var.strip_prefix(b"OMPI_COMM_WORLD_RANK=") {
+                out.push((String::from_utf8_lossy(rank).into_owned(), pid));
+            }
+        }
+    }
+    out
+}
+
+fn metrics(out: &Path) -> Vec<String> {
+    let text = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
+    // The loss of each step (times differ from run to run).
+    text.lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            format!("{} {}", v["step"], v["loss"])
+        })
+        .collect()
+}
+
+#[test]
+fn a_killed_rank_stops_the_run_and_resume_continues_it_exactly() {
+    let base = temp("kill");
+    let (whole, cut) = (base.join("whole"), base.join("cut"));
+    assert!(train(&whole, 6, false).stderr(Stdio::null()).status().unwrap().success());
+
+    let mut run = train(&cut, 6, false).stderr(Stdio::piped()).stdout(Stdio::null()).spawn().unwrap();
+    let first = cut.join("step-00000002.safetensors");
+    let t0 = Instant::now();
+    while !first.exists() {
+        assert!(t0.elapsed() < Duration::from_secs(300), "no checkpoint after 300 s");
+        assert!(run.try_wait().unwrap().is_none(), "the run ended before its first checkpoint");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let ranks = ranks_of(run.id());
+    let (_, victim) =
+        ranks.iter().find(|(r, _)| r == "1").unwrap_or_else(|| panic!("rank 1 among {ranks:?}"));
+    let killed_at = Instant::now();
+    assert!(Command::new("kill").args(["-9", &victim.to_string()]).status().unwrap().success());
+    let status = loop {
+        if let Some(s) = run.try_wait().unwrap() {
+            break s;
+        }
+        assert!(killed_at.elapsed() < Duration::from_secs(60), "mpirun still running 60 s after a rank died");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert!(!status.success(), "mpirun exits non-zero when a rank dies");
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(run.stderr.as_mut().unwrap(), &mut stderr).unwrap();
+    assert!(stderr.contains("rank 1") || stderr.contains("rank: 1"), "the message names the rank: {stderr}");
+    // The checkpoint written before the kill is whole.
+    decisionnce::train::checkpoint::load(&first).unwrap();
+
+    assert!(train(&cut, 6, true).stderr(Stdio::null()).status().unwrap().success());
+    assert_eq!(metrics(&cut), metrics(&whole), "the resumed run's losses");
+    let last = "step-00000006.safetensors";
+    let (a, _) = decisionnce::train::checkpoint::load(&cut.join(last)).unwrap();
+    let (b, _) = decisionnce::train::checkpoint::load(&whole.join(last)).unwrap();
+    assert_eq!(a.len(), b.len());
+    for ((na, ta), (nb, tb)) in a.iter().zip(&b) {
+        assert_eq!(na, nb);
+        assert!(ta.data == tb.data, "{na} differs after the resume");
+    }
+    let _ = std::fs::remove_dir_all(&base);
+}

@@ -3,7 +3,9 @@
 //! - global negatives: 2 ranks x 8 segments give the loss and gradients of 1 process x 16, and
 //!   the same weights after 3 Adam steps;
 //! - local negatives: the mean of the two halves' losses and gradients, each computed alone;
-//! - a rank killed mid-run stops `mpirun` within 60 s, and `--resume` continues the run exactly.
+//! - a rank killed mid-run stops `mpirun` within 60 s naming it, and `--resume` continues the run
+//!   exactly (bit for bit; BatchNorm running statistics, averaged into the checkpoint and continued
+//!   from the average, to rounding).
 //!
 //! The rank side is the ignored test `mpi_rank`, which the first two start under `mpirun`.
 #![cfg(feature = "mpi")]
@@ -363,7 +365,16 @@ fn a_killed_rank_stops_the_run_and_resume_continues_it_exactly() {
     assert_eq!(a.len(), b.len());
     for ((na, ta), (nb, tb)) in a.iter().zip(&b) {
         assert_eq!(na, nb);
-        assert!(ta.data == tb.data, "{na} differs after the resume");
+        if na.ends_with(".running_mean") || na.ends_with(".running_var") {
+            // Averaged into the checkpoint and continued from the average on every rank, against
+            // continued per rank and averaged at the end: the same for an exponential average,
+            // up to rounding.
+            let off = ta.data.iter().zip(&tb.data).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+            let size = tb.data.iter().map(|b| b.abs()).fold(0.0, f32::max);
+            assert!(off <= 1e-5 * size, "{na}: off by {off:e} of {size:e} after the resume");
+        } else {
+            assert!(ta.data == tb.data, "{na} differs after the resume");
+        }
     }
     let _ = std::fs::remove_dir_all(&base);
 }

@@ -51,17 +51,16 @@ pub fn loss_and_grads(
     let context = tokenizer.context_length();
     let group = par.group;
     let gather_fn = |t: &Tensor| gather_rows(group, t);
-    let gather = (par.negatives == Negatives::Global).then(|| Gather { rows: &gather_fn, offset });
+    let gather = (par.negatives == Negatives::Global).then_some(Gather { rows: &gather_fn, offset });
     let loss = scaled_loss_and_grads(model, objective, &mine, &ids, context, micro_batch, gather)?.item()?;
     let n = group.size() as f32;
     // Local: every rank's loss and gradients are over its share, and the step's are their means.
     // Global: every rank holds the whole batch's loss, and its encoders' gradients are its rows'
     // part of the whole batch's, so they add up; only a learned logit scale, whose gradient comes
     // from the whole loss on every rank, is averaged.
-    let (loss, weight): (f32, Box<dyn Fn(&str) -> f32>) = match par.negatives {
-        Negatives::Local => (sum_scalar(group, loss)? / n, Box::new(move |_| 1.0 / n)),
-        Negatives::Global => (loss, Box::new(move |name| if name == "logit_scale" { 1.0 / n } else { 1.0 })),
-    };
+    let global = par.negatives == Negatives::Global;
+    let loss = if global { loss } else { sum_scalar(group, loss)? / n };
+    let weight = |name: &str| if global && name != "logit_scale" { 1.0 } else { 1.0 / n };
     let params = params.iter().map(|s| (s.name.as_str(), &s.param));
     reduce_gradients(group, params, weight, par.bucket_floats)?;
     Ok(loss)

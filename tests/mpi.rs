@@ -10,7 +10,7 @@
 //! The rank side is the ignored test `mpi_rank`, which the first two start under `mpirun`.
 #![cfg(feature = "mpi")]
 
-use decisionnce::clip::config::{ClipConfig, TextConfig, VisionConfig};
+use decisionnce::clip::config::ClipConfig;
 use decisionnce::clip::model::ClipModel;
 use decisionnce::clip::tokenizer::Tokenizer;
 use decisionnce::data::loader::Batch;
@@ -35,18 +35,11 @@ const ADAM_EPS: f32 = 1e-4;
 /// The output folder the rank test writes to, set by the test that starts it.
 const OUT_VAR: &str = "DECISIONNCE_MPI_TEST_OUT";
 
+/// The synthetic run's tiny model at 32 px, so the steps stay small.
 fn config() -> ClipConfig {
-    ClipConfig {
-        embed_dim: 16,
-        vision: VisionConfig {
-            layers: [1, 1, 1, 1],
-            width: 8,
-            heads: 4,
-            image_resolution: 32,
-            output_dim: 16,
-        },
-        text: TextConfig { context_length: 77, vocab_size: 49408, width: 64, heads: 1, layers: 1 },
-    }
+    let mut c = ClipConfig::tiny();
+    c.vision.image_resolution = 32;
+    c
 }
 
 /// A fixed global batch of 16 two-frame segments with distinct instructions.

@@ -445,9 +445,9 @@ fn baselines_train_resume_and_their_checkpoints_load_everywhere() {
             // Another setting of the baseline is a changed setting.
             let mut changed = resume.clone();
             changed[3] = "8";
-            changed.extend(["--negatives", "2"]);
+            changed.extend(["--baseline-negatives", "2"]);
             let err = text(&train(&split, &changed).stderr);
-            assert!(err.contains("--negatives: 3 in the checkpoint, 2 now"), "{loss}: {err}");
+            assert!(err.contains("--baseline-negatives: 3 in the checkpoint, 2 now"), "{loss}: {err}");
             let frames = data.join("SYN_00000");
             let embedded = whole.join("e.safetensors");
             for (what, out) in [

@@ -143,7 +143,10 @@ impl Baseline {
         }
         // A bound against typos: R3M's head scores 3 (N + 2) B pairs a step.
         if self.negatives > 64 {
-            return bad(format!("negatives (--negatives) must be at most 64, got {}", self.negatives));
+            return bad(format!(
+                "negatives (train: --baseline-negatives, loss: --negatives) must be at most 64, got {}",
+                self.negatives
+            ));
         }
         for (name, w) in [("--l1-weight", self.l1), ("--l2-weight", self.l2)] {
             if !(w.is_finite() && w >= 0.0) {

@@ -24,6 +24,7 @@ use crate::data::{Dataset, sampling::SamplingMode};
 use crate::decisionnce::{
     Baseline, BaselineKind, LogitScale, Loss, MAX_LOGIT_SCALE, Objective, RewardHead, Variant,
 };
+use crate::dist::{self, Parallel};
 use crate::error::{Error, Result};
 use crate::eval::Mirrors;
 use crate::gpu::Gpu;
@@ -271,7 +272,7 @@ fn settings(
     if let Some(b) = &cfg.baseline {
         out.extend([
             ("gamma", "--gamma", json!(b.gamma)),
-            ("negatives", "--negatives", json!(b.negatives)),
+            ("negatives", "--baseline-negatives", json!(b.negatives)),
             ("l1_weight", "--l1-weight", json!(b.l1)),
             ("l2_weight", "--l2-weight", json!(b.l2)),
             ("r3m_hidden", "--r3m-hidden", json!(b.hidden)),
@@ -519,12 +520,28 @@ struct InFlight {
     /// When its recording began.
     t0: Instant,
     frames: usize,
-    loss: crate::tensor::PendingValues,
+    loss: StepLoss,
     /// The learned logit scale after its update.
     scale: Option<crate::tensor::PendingValues>,
     saved: bool,
     /// A checkpoint or `on_step`'s evaluation follows it: the next step waits for those.
     hooks: bool,
+}
+
+/// A recorded step's loss: read later (one process, pipelined) or already known (across ranks,
+/// where the exchange waited for the step).
+enum StepLoss {
+    Later(crate::tensor::PendingValues),
+    Now(f32),
+}
+
+impl StepLoss {
+    fn item(self) -> Result<f32> {
+        match self {
+            StepLoss::Later(p) => p.item(),
+            StepLoss::Now(v) => Ok(v),
+        }
+    }
 }
 
 /// What the loop reports after each step.
@@ -602,7 +619,7 @@ fn scaled_batch_loss_and_grads(
     micro_batch: usize,
 ) -> Result<Tensor> {
     let ids = tokenizer.encode_batch(&batch.texts, true)?;
-    scaled_loss_and_grads(model, objective, batch, &ids, tokenizer.context_length(), micro_batch)
+    scaled_loss_and_grads(model, objective, batch, &ids, tokenizer.context_length(), micro_batch, None)
 }
 
 /// [`batch_loss_and_grads`] with the instructions already tokenised: `ids` holds `context` ids
@@ -615,18 +632,20 @@ pub fn loss_and_grads_for_ids(
     context: usize,
     micro_batch: usize,
 ) -> Result<Tensor> {
-    scaled_loss_and_grads(model, (&objective.into(), None), batch, ids, context, micro_batch)
+    scaled_loss_and_grads(model, (&objective.into(), None), batch, ids, context, micro_batch, None)
 }
 
 /// [`loss_and_grads_for_ids`] with the objective's reward also multiplied by the learned scale
-/// of a log-scale parameter, when one is given (which then gets its gradient too).
-fn scaled_loss_and_grads(
+/// of a log-scale parameter, when one is given (which then gets its gradient too), and over the
+/// embeddings of every rank when `gather` is given ([`gradcache::backward_gathered`]).
+pub(crate) fn scaled_loss_and_grads(
     model: &ClipModel,
     (objective, log_scale): (&Loss, Option<&Tensor>),
     batch: &Batch,
     ids: &[u32],
     context: usize,
     micro_batch: usize,
+    gather: Option<gradcache::Gather>,
 ) -> Result<Tensor> {
     let b = batch.shape[0];
     if ids.len() != b * context {
@@ -637,9 +656,10 @@ fn scaled_loss_and_grads(
     }
     let gpu = model.gpu();
     let parts = micro_batches(b, micro_batch);
-    gradcache::backward(
+    gradcache::backward_gathered(
         parts.len(),
         |i| embed(model, &gpu, batch, ids, context, parts[i].clone()),
+        gather,
         |v, t| objective.forward(v, t, log_scale, &model.extra),
     )
 }
@@ -779,17 +799,37 @@ pub fn train(
 /// which otherwise is recorded while the device runs it. An error from `on_step` stops the run.
 #[allow(clippy::too_many_arguments)]
 pub fn train_observed(
-    mut model: ClipModel,
+    model: ClipModel,
     dataset: Arc<Dataset>,
     cfg: &TrainConfig,
     lock: &RunLock,
     resume: Option<&Resume>,
     stop: &AtomicBool,
     observes: impl Fn(u64) -> bool,
+    on_step: impl FnMut(&StepReport, &mut ClipModel) -> Result<()>,
+) -> Result<(ClipModel, TrainSummary)> {
+    train_parallel(model, dataset, cfg, lock, resume, stop, &Parallel::single(), observes, on_step)
+}
+
+/// [`train_observed`] as one rank of a data-parallel run (`par`): every rank calls it with the
+/// same settings and takes its slice of each global batch; rank 0 alone touches the folder
+/// (which only its `lock` must hold), writing metrics and checkpoints.
+#[allow(clippy::too_many_arguments)] // train_observed's arguments and the group
+pub fn train_parallel(
+    mut model: ClipModel,
+    dataset: Arc<Dataset>,
+    cfg: &TrainConfig,
+    lock: &RunLock,
+    resume: Option<&Resume>,
+    stop: &AtomicBool,
+    par: &Parallel,
+    observes: impl Fn(u64) -> bool,
     mut on_step: impl FnMut(&StepReport, &mut ClipModel) -> Result<()>,
 ) -> Result<(ClipModel, TrainSummary)> {
     cfg.validate()?;
-    if !lock.covers(&cfg.out) {
+    par.rows(cfg.batch_size)?;
+    let lead = par.lead();
+    if lead && !lock.covers(&cfg.out) {
         return Err(Error::invalid(
             "train",
             format!(
@@ -803,11 +843,13 @@ pub fn train_observed(
     dataset.require_instructions(cfg.batch_size)?;
     let tokenizer = Tokenizer::new()?;
     check_instruction_lengths(&dataset, &tokenizer, cfg.truncate)?;
-    if resume.is_none() {
+    if lead && resume.is_none() {
         refuse_existing_run(&cfg.out)?;
     }
-    // The lock is held, so no other run is writing here: what a killed save left can go.
-    checkpoint::remove_temporaries(&cfg.out)?;
+    if lead {
+        // The lock is held, so no other run is writing here: what a killed save left can go.
+        checkpoint::remove_temporaries(&cfg.out)?;
+    }
     let resume_from = resume.and_then(|r| r.checkpoint.clone());
     let loader_cfg = LoaderConfig {
         batch_size: cfg.batch_size,
@@ -859,19 +901,27 @@ pub fn train_observed(
         }
         None => Loader::new(Arc::clone(&dataset), loader_cfg)?,
     };
+    // One set of initial weights: rank 0's.
+    dist::broadcast_parameters(par.group, opt.params.iter().map(|s| &s.param), 0)?;
     let schedule = CosineSchedule { base: cfg.lr, min_lr: cfg.min_lr, warmup: cfg.warmup, total: cfg.steps };
-    std::fs::create_dir_all(&cfg.out)
-        .map_err(|e| Error::Io { path: cfg.out.display().to_string(), source: e })?;
     let metrics_path = cfg.out.join(METRICS_FILE);
-    if resume.is_some() {
-        // Steps after the checkpoint are run again; their old lines go.
-        truncate_metrics(&metrics_path, start)?;
-    }
-    let mut metrics = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&metrics_path)
-        .map_err(|e| Error::Io { path: metrics_path.display().to_string(), source: e })?;
+    let mut metrics = if lead {
+        std::fs::create_dir_all(&cfg.out)
+            .map_err(|e| Error::Io { path: cfg.out.display().to_string(), source: e })?;
+        if resume.is_some() {
+            // Steps after the checkpoint are run again; their old lines go.
+            truncate_metrics(&metrics_path, start)?;
+        }
+        Some(
+            std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&metrics_path)
+                .map_err(|e| Error::Io { path: metrics_path.display().to_string(), source: e })?,
+        )
+    } else {
+        None
+    };
     let last_good =
         |p: &Option<PathBuf>| p.as_ref().map(|p| p.display().to_string()).unwrap_or_else(|| "none".into());
     let save = |model: &ClipModel,
@@ -890,7 +940,8 @@ pub fn train_observed(
             state[key] = value;
         }
         // The tensors are read back for the file anyway, so checking them costs no extra transfer.
-        let tensors = checkpoint_tensors(model, opt)?;
+        let mut tensors = checkpoint_tensors(model, opt)?;
+        dist::average_running_stats(par.group, &mut tensors)?;
         let bad = checkpoint::non_finite(&tensors);
         if !bad.is_empty() {
             return Err(Error::invalid(
@@ -901,6 +952,9 @@ pub fn train_observed(
                     last_good(good)
                 ),
             ));
+        }
+        if !lead {
+            return Ok(cfg.out.join(checkpoint::file_name(step)));
         }
         checkpoint::save(&cfg.out, step, &tensors, &state)
     };
@@ -916,18 +970,42 @@ pub fn train_observed(
     // the device runs step N, whose loss is read after that. A step whose hooks need the model as
     // it leaves it (a checkpoint, an evaluation by `on_step`) finishes before the next is
     // recorded, so they never see a later step's update or loader position.
+    // Across ranks a step ends before the next is recorded: its exchange reads the gradients
+    // back anyway, and every rank must meet the same stop checks.
+    let parallel = par.group.size() > 1;
     let mut in_flight: Option<InFlight> = None;
     let mut next = start;
     let mut last_done: Option<Instant> = None;
     loop {
         let hooks_wait = in_flight.as_ref().is_some_and(|f| f.hooks);
-        let stopping = stop.load(Ordering::SeqCst);
+        // Every rank stops at the same step, when any was asked to.
+        let stopping = if parallel {
+            dist::sum_scalar(par.group, stop.load(Ordering::SeqCst) as u8 as f32)? > 0.0
+        } else {
+            stop.load(Ordering::SeqCst)
+        };
         let recorded = if next < cfg.steps && !stopping && !hooks_wait {
             let t0 = Instant::now();
             let batch = loader.next_batch()?;
             let lr = schedule.lr(next);
             let scaled = (&objective, log_scale.as_ref());
-            let loss = scaled_train_step(&model, &tokenizer, scaled, &mut opt, &batch, cfg.micro_batch, lr)?;
+            let loss = if parallel {
+                let value = dist::step::train_step(
+                    par,
+                    &model,
+                    &tokenizer,
+                    scaled,
+                    &mut opt,
+                    &batch,
+                    cfg.micro_batch,
+                    lr,
+                )?;
+                StepLoss::Now(value)
+            } else {
+                let loss =
+                    scaled_train_step(&model, &tokenizer, scaled, &mut opt, &batch, cfg.micro_batch, lr)?;
+                StepLoss::Later(loss.read_later()?)
+            };
             let done = next + 1;
             let saved = done.is_multiple_of(cfg.save_every) && done < cfg.steps;
             next = done;
@@ -936,11 +1014,11 @@ pub fn train_observed(
                 lr,
                 t0,
                 frames: batch.shape[0] * batch.shape[1],
-                loss: loss.read_later()?,
+                loss,
                 // Read with the loss, before the next step's update is submitted.
                 scale: log_scale.as_ref().map(|t| t.read_later()).transpose()?,
                 saved,
-                hooks: saved || observes(done),
+                hooks: parallel || saved || observes(done),
             })
         } else {
             None
@@ -1001,8 +1079,10 @@ pub fn train_observed(
         if let Some(scale) = scale {
             line["logit_scale"] = serde_json::json!(clamped_scale(scale.item()?));
         }
-        writeln!(metrics, "{line}")
-            .map_err(|e| Error::Io { path: metrics_path.display().to_string(), source: e })?;
+        if let Some(metrics) = &mut metrics {
+            writeln!(metrics, "{line}")
+                .map_err(|e| Error::Io { path: metrics_path.display().to_string(), source: e })?;
+        }
         summary.steps_done = done;
         summary.last_loss = Some(value);
         if report.saved {

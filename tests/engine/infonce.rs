@@ -119,41 +119,26 @@ fn l2_normalize_rows() {
 
 #[test]
 fn symmetric_cross_entropy_matches_cpu_on_awkward_shapes() {
-    for b in [1, 3, 17, 33, 257] {
-        let l = random(b as u64, b * b, -50.0, 50.0);
-        let lt = Tensor::parameter(&gpu(), &l, &[b, b]).unwrap();
-        let loss = symmetric_cross_entropy(&lt).unwrap();
-        assert_eq!(loss.shape(), &[1]);
-        let (want, grad) = cpu::symmetric_cross_entropy(&cpu::to_f64(&l), b);
-        assert_within(
-            &format!("ce loss B={b}"),
-            &loss.to_vec().unwrap(),
-            &[want],
-            1e-5 * want.abs().max(1.0),
-        );
-        loss.backward_with(&upload(&[0.7], &[1])).unwrap();
-        let grad: Vec<f64> = grad.iter().map(|g| 0.7 * g).collect();
-        assert_within(&format!("ce grad B={b}"), &lt.grad().unwrap().to_vec().unwrap(), &grad, 1e-6);
+    // Plain, and with the reversed segments as negatives.
+    for reversed in [false, true] {
+        for b in [1, 3, 17, 33, 257] {
+            let l = random(b as u64 + 100 * reversed as u64, b * b, -50.0, 50.0);
+            let lt = Tensor::parameter(&gpu(), &l, &[b, b]).unwrap();
+            let loss = symmetric_cross_entropy_with(&lt, reversed).unwrap();
+            assert_eq!(loss.shape(), &[1]);
+            let (want, grad) = cpu::symmetric_cross_entropy_with(&cpu::to_f64(&l), b, reversed);
+            let case = format!("ce B={b} reversed={reversed}");
+            assert_within(&case, &loss.to_vec().unwrap(), &[want], 1e-5 * want.abs().max(1.0));
+            loss.backward_with(&upload(&[0.7], &[1])).unwrap();
+            let grad: Vec<f64> = grad.iter().map(|g| 0.7 * g).collect();
+            assert_within(&format!("{case} grad"), &lt.grad().unwrap().to_vec().unwrap(), &grad, 1e-6);
+        }
     }
-}
-
-#[test]
-fn reversed_negatives_cross_entropy_matches_cpu_on_awkward_shapes() {
-    for b in [1, 3, 17, 33, 257] {
-        let l = random(100 + b as u64, b * b, -50.0, 50.0);
-        let lt = Tensor::parameter(&gpu(), &l, &[b, b]).unwrap();
-        let loss = symmetric_cross_entropy_with(&lt, true).unwrap();
-        let (want, grad) = cpu::symmetric_cross_entropy_with(&cpu::to_f64(&l), b, true);
-        assert_within(
-            &format!("reversed ce B={b}"),
-            &loss.to_vec().unwrap(),
-            &[want],
-            1e-5 * want.abs().max(1.0),
-        );
-        loss.backward_with(&upload(&[0.7], &[1])).unwrap();
-        let grad: Vec<f64> = grad.iter().map(|g| 0.7 * g).collect();
-        assert_within(&format!("reversed ce grad B={b}"), &lt.grad().unwrap().to_vec().unwrap(), &grad, 1e-6);
-    }
+    // The plain entry point is the unreversed one.
+    let l = random(5, 9, -3.0, 3.0);
+    let plain = symmetric_cross_entropy(&upload(&l, &[3, 3])).unwrap().item().unwrap();
+    let with = symmetric_cross_entropy_with(&upload(&l, &[3, 3]), false).unwrap().item().unwrap();
+    assert_eq!(plain, with);
 }
 
 #[test]

@@ -154,9 +154,9 @@ pub struct BaselineArgs {
     #[arg(long, default_value_t = DEFAULT_GAMMA)]
     gamma: f32,
     /// vip, liv, r3m: negatives from other clips (clip i meets clips i + 1 .. i + N of the batch).
-    /// (`loss --variant` calls it --negatives; here that name is the data-parallel choice.)
-    #[arg(long = "baseline-negatives", default_value_t = DEFAULT_NEGATIVES, value_name = "N")]
-    negatives: usize,
+    /// (`loss --variant` calls it --negatives; `train` keeps that name for the data-parallel choice.)
+    #[arg(long, default_value_t = DEFAULT_NEGATIVES, value_name = "N")]
+    baseline_negatives: usize,
     /// vip, r3m: weight of the mean L1 norm of the frame embeddings (default: vip 1e-3, its Ego4D
     /// config; r3m 1e-5; liv 0).
     #[arg(long)]
@@ -176,7 +176,7 @@ impl BaselineArgs {
         let official = Baseline::official(kind);
         Some(Baseline {
             gamma: self.gamma,
-            negatives: self.negatives,
+            negatives: self.baseline_negatives,
             l1: self.l1_weight.unwrap_or(official.l1),
             l2: self.l2_weight.unwrap_or(official.l2),
             hidden: self.r3m_hidden,

@@ -75,6 +75,9 @@ pub struct TrainConfig {
     pub mirror_pairs: Mirrors,
     /// Weight of an auxiliary CLIP loss on the goal frame (`--aux-clip`; 0: none).
     pub aux_clip: f32,
+    /// Under MPI, each rank's share or the whole batch as negatives (`--negatives`; one process:
+    /// the same either way). Recorded so a resume keeps the run's meaning.
+    pub negatives: dist::Negatives,
 }
 
 /// The most data loader threads a run may ask for.
@@ -265,6 +268,7 @@ fn settings(
         ("reversed_negatives", "--reversed-negatives", json!(cfg.reversed_negatives)),
         ("mirror_pairs", "--mirror-pairs", json!(cfg.mirror_pairs.pairs())),
         ("aux_clip", "--aux-clip", json!(cfg.aux_clip)),
+        ("parallel_negatives", "--negatives", json!(cfg.negatives.name())),
     ];
     if let Some(m) = model {
         out.push(("model", "--model/--init", json!(architecture(m))));
@@ -1202,6 +1206,7 @@ mod tests {
         other.seed = 6;
         other.augment.brightness = 0.25;
         other.reversed_negatives = true;
+        other.negatives = dist::Negatives::Global;
         other.mirror_pairs = Mirrors::from_pairs([("open a", "close a")]).unwrap();
         let err =
             check_resume(&other, Some(&ClipConfig::rn50()), path, &state, false).unwrap_err().to_string();
@@ -1211,6 +1216,7 @@ mod tests {
             "--seed: 5 in the checkpoint, 6 now",
             "--brightness",
             "--reversed-negatives: false in the checkpoint, true now",
+            "--negatives: local in the checkpoint, global now",
             "--mirror-pairs: 30 in the checkpoint, 1 now",
             "--model/--init",
             "--resume-override",
@@ -1218,7 +1224,7 @@ mod tests {
             assert!(err.contains(needle), "{needle}: {err}");
         }
         let changes = check_resume(&other, None, path, &state, true).unwrap();
-        assert_eq!(changes.len(), 6, "{changes:?}");
+        assert_eq!(changes.len(), 7, "{changes:?}");
         // --steps may grow but not fall below the checkpoint's step.
         let mut short = cfg.clone();
         short.steps = 3;

@@ -112,6 +112,7 @@ impl Recipe {
             // mirror test by 5 points; with data the pairs come from --mirror-pairs.
             mirror_pairs: if scratch && !has_data { synthetic_pairs() } else { Mirrors::none() },
             aux_clip: 0.0,
+            negatives: crate::dist::Negatives::Local,
         }
     }
 

@@ -57,6 +57,7 @@ fn run_config(out: &std::path::Path, steps: u64) -> TrainConfig {
         reversed_negatives: false,
         mirror_pairs: decisionnce::eval::Mirrors::none(),
         aux_clip: 0.0,
+        negatives: decisionnce::dist::Negatives::Local,
     }
 }
 

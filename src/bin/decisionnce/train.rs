@@ -451,6 +451,7 @@ fn run_ranked(ranks: &Ranks, choice: AdapterChoice, args: TrainArgs) -> Result<E
     cfg.loader_threads = args.threads.unwrap_or(cfg.loader_threads);
     cfg.truncate = args.truncate;
     cfg.reversed_negatives = args.reversed_negatives.unwrap_or(cfg.reversed_negatives);
+    cfg.negatives = args.negatives;
     cfg.aux_clip = args.aux_clip.unwrap_or(cfg.aux_clip);
     cfg.mirror_pairs = mirror_pairs(&args, std::mem::take(&mut cfg.mirror_pairs))?;
     // Bad settings are reported before any work, and before the folder is touched.
@@ -589,7 +590,7 @@ fn run_ranked(ranks: &Ranks, choice: AdapterChoice, args: TrainArgs) -> Result<E
         held_out.is_some()
             && args.eval_every.is_some_and(|every| step.is_multiple_of(every as u64) && step < steps)
     };
-    let par = Parallel { group, negatives: args.negatives, bucket_floats: BUCKET_FLOATS };
+    let par = Parallel { group, negatives: cfg.negatives, bucket_floats: BUCKET_FLOATS };
     let lock = &start.lock;
     let train = run::train_parallel(
         model,

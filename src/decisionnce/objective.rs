@@ -387,9 +387,13 @@ impl Objective {
     /// The reward matrix [B, B].
     pub fn reward(&self, visual: &Tensor, text: &Tensor) -> Result<Tensor> {
         self.check_shapes(visual.shape(), text.shape())?;
+        self.reward_of(visual, &text.l2_normalize(0.0)?)
+    }
+
+    /// The reward matrix against texts already normalised (shapes checked by the caller).
+    fn reward_of(&self, visual: &Tensor, text_unit: &Tensor) -> Result<Tensor> {
         let u = normalize_combine(visual, self.combine())?;
-        let t = text.l2_normalize(0.0)?;
-        u.matmul_t(&t, MatmulOptions { trans_a: false, trans_b: true })
+        u.matmul_t(text_unit, MatmulOptions { trans_a: false, trans_b: true })
     }
 
     /// The loss and the reward matrix.
@@ -397,48 +401,37 @@ impl Objective {
         self.forward_scaled(visual, text, None)
     }
 
-    /// The loss of a reward matrix, plus the weighted auxiliary CLIP loss when there is one
-    /// (its reward times `scale`, the learned scale, when given).
-    fn loss_of(
-        &self,
-        reward: &Tensor,
-        visual: &Tensor,
-        text: &Tensor,
-        scale: Option<&Tensor>,
-    ) -> Result<Tensor> {
-        let loss = symmetric_cross_entropy_with(reward, self.reversed_negatives)?;
-        let Some(aux) = self.aux() else { return Ok(loss) };
-        let mut aux_reward = aux.reward(visual, text)?;
-        if let Some(s) = scale {
-            aux_reward = aux_reward.mul(s)?;
-        }
-        let aux_loss = symmetric_cross_entropy_with(&aux_reward, false)?;
-        loss.add(&aux_loss.scale(self.aux_clip)?)
-    }
-
     /// [`Objective::forward`] with the reward also multiplied by the learned scale of
     /// `log_scale` [] ([`learned_scale`]), which gets its gradient on the backward. With
-    /// `log_scale` `None`, the plain forward.
+    /// `log_scale` `None`, the plain forward. The auxiliary CLIP loss, when it has a weight, is
+    /// added on the same normalised texts and scale.
     pub fn forward_scaled(
         &self,
         visual: &Tensor,
         text: &Tensor,
         log_scale: Option<&Tensor>,
     ) -> Result<ObjectiveOutput> {
-        let Some(log_scale) = log_scale else {
-            let reward = self.reward(visual, text)?;
-            let loss = self.loss_of(&reward, visual, text, None)?;
-            return Ok(ObjectiveOutput { loss, reward });
-        };
-        if log_scale.numel() != 1 {
+        if let Some(l) = log_scale
+            && l.numel() != 1
+        {
             return Err(Error::shape(
                 "objective",
-                format!("the learned logit scale must be one number, got shape {:?}", log_scale.shape()),
+                format!("the learned logit scale must be one number, got shape {:?}", l.shape()),
             ));
         }
-        let scale = learned_scale(log_scale)?;
-        let reward = self.reward(visual, text)?.mul(&scale)?;
-        let loss = self.loss_of(&reward, visual, text, Some(&scale))?;
+        self.check_shapes(visual.shape(), text.shape())?;
+        let scale = log_scale.map(learned_scale).transpose()?;
+        let scaled = |r: Tensor| match &scale {
+            Some(s) => r.mul(s),
+            None => Ok(r),
+        };
+        let text_unit = text.l2_normalize(0.0)?;
+        let reward = scaled(self.reward_of(visual, &text_unit)?)?;
+        let mut loss = symmetric_cross_entropy_with(&reward, self.reversed_negatives)?;
+        if let Some(aux) = self.aux() {
+            let aux_reward = scaled(aux.reward_of(visual, &text_unit)?)?;
+            loss = loss.add(&symmetric_cross_entropy_with(&aux_reward, false)?.scale(self.aux_clip)?)?;
+        }
         Ok(ObjectiveOutput { loss, reward })
     }
 }

@@ -34,9 +34,9 @@ make_split heldout 10 1
 [ -x "$repo/target/release/decisionnce" ] || (cd "$repo" && cargo build --release)
 # The run's size; a flag given on the command line replaces its default here.
 defaults=()
-for pair in "--model tiny" "--batch-size 12" "--steps 800" "--warmup 20" "--out $dir/run"; do
-    flag=${pair%% *}
-    case " $* " in *" $flag "*|*" $flag="*) ;; *) defaults+=($pair) ;; esac
+for pair in "--model=tiny" "--batch-size=12" "--steps=800" "--warmup=20" "--out=$dir/run"; do
+    flag=${pair%%=*}
+    case " $* " in *" $flag "*|*" $flag="*) ;; *) defaults+=("$flag" "${pair#*=}") ;; esac
 done
 "$repo/target/release/decisionnce" train \
     --data-root "$dir" --annotations "$dir/train.csv" \

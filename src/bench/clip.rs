@@ -1,7 +1,8 @@
 //! Benchmarks of CLIP's encoders with random weights: the ModifiedResNet image tower (images/s)
 //! and the text transformer (sequences/s), forward, or forward and backward.
 
-use super::profile::{StepProfile, profile_steps};
+use super::profile::{ProfileConfig, StepProfile, profile_steps};
+use crate::gpu::ProfileGrain;
 use super::{BenchConfig, BenchResult, measure, random_tensor};
 use crate::autograd::no_grad;
 use crate::clip::text_tower::TextTransformer;
@@ -91,24 +92,27 @@ pub fn vision(
 }
 
 /// The step of [`vision`], `cfg.warmup` times untimed and then `cfg.runs` times under a
-/// per-family profile ([`super::profile`]).
+/// per-family (or per-kernel) profile ([`super::profile`]).
 pub fn vision_profile(
     gpu: &Gpu,
     shape: ClipShape,
     batch: usize,
     backward: bool,
     cfg: BenchConfig,
+    grain: ProfileGrain,
 ) -> Result<StepProfile> {
-    vision_with(gpu, shape, batch, backward, &mut profiler(gpu, cfg))
+    vision_with(gpu, shape, batch, backward, &mut profiler(gpu, cfg, grain))
 }
 
 /// A [`Measurer`] that profiles the step, each step ending with a sync.
 fn profiler(
     gpu: &Gpu,
     cfg: BenchConfig,
+    grain: ProfileGrain,
 ) -> impl FnMut(&str, &str, f64, &mut dyn FnMut() -> Result<()>) -> Result<StepProfile> + '_ {
     move |kernel, label, _flops, body| {
-        profile_steps(gpu, kernel, label, cfg.warmup, cfg.runs, cfg.wall_clock, || {
+        let how = ProfileConfig { wall_clock: cfg.wall_clock, grain };
+        profile_steps(gpu, kernel, label, cfg.warmup, cfg.runs, how, || {
             body()?;
             gpu.sync()
         })
@@ -198,15 +202,16 @@ pub fn text(
     })
 }
 
-/// The step of [`text`] under a per-family profile, as [`vision_profile`].
+/// The step of [`text`] under a per-family (or per-kernel) profile, as [`vision_profile`].
 pub fn text_profile(
     gpu: &Gpu,
     shape: ClipShape,
     batch: usize,
     backward: bool,
     cfg: BenchConfig,
+    grain: ProfileGrain,
 ) -> Result<StepProfile> {
-    text_with(gpu, shape, batch, backward, &mut profiler(gpu, cfg))
+    text_with(gpu, shape, batch, backward, &mut profiler(gpu, cfg, grain))
 }
 
 fn text_with<R>(

@@ -10,7 +10,7 @@
 //! touched once, not a measurement.
 
 use crate::error::Result;
-use crate::gpu::{FamilyProfile, Gpu, ProfileTiming};
+use crate::gpu::{FamilyProfile, Gpu, ProfileGrain, ProfileTiming};
 use std::time::Instant;
 
 /// Per-step totals of a profile.
@@ -21,6 +21,7 @@ pub struct StepProfile {
     pub shape: String,
     pub adapter: String,
     pub timing: ProfileTiming,
+    pub grain: ProfileGrain,
     pub steps: usize,
     /// Host wall clock of a whole profiled step (mean).
     pub step_ms: f64,
@@ -50,6 +51,7 @@ impl StepProfile {
             "kernel": format!("{} profile", self.kernel),
             "shape": self.shape,
             "family": f.family,
+            "kernel_name": f.kernel,
             "dispatches": f.dispatches,
             "runs": f.runs,
             "ms": f.ms,
@@ -70,6 +72,7 @@ impl StepProfile {
         let mut lines: Vec<String> = self.families.iter().map(|f| self.row_json(f).to_string()).collect();
         let total = FamilyProfile {
             family: "total",
+            kernel: None,
             dispatches: self.families.iter().map(|f| f.dispatches).sum(),
             runs: self.families.iter().map(|f| f.runs).sum(),
             bytes_read: self.families.iter().map(|f| f.bytes_read).sum(),
@@ -85,26 +88,33 @@ impl StepProfile {
         lines
     }
 
-    /// The table: one line per family, most time first, then the total.
+    /// The table: one line per family (or kernel), most time first, then the total.
     pub fn to_table(&self) -> String {
+        let per_kernel = self.grain == ProfileGrain::Kernel;
         let timing = match self.timing {
+            ProfileTiming::GpuTimestamps if per_kernel => "GPU timestamps around each run of same-kernel dispatches",
             ProfileTiming::GpuTimestamps => "GPU timestamps around each run of same-family dispatches",
+            ProfileTiming::Wall if per_kernel => {
+                "wall clock: record + submit + wait per group of same-kernel dispatches (one submit per group, so the step differs)"
+            }
             ProfileTiming::Wall => {
                 "wall clock: record + submit + wait per group of same-family dispatches (one submit per group, so the step differs)"
             }
         };
+        // Kernel names are long (`matmul_subgroup[l=8 ra=4 ..]::matmul`): the column fits them.
+        let width = self.families.iter().filter_map(|f| f.kernel.as_ref()).map(|k| k.len()).max().unwrap_or(0).max(12);
         let mut out = format!(
             "{} {} profile: {:.1} ms per step (wall), {:.0} dispatches, {:.1} submits per step, mean of {} steps\n\
              timing: {timing}\n\
              GB moved: sizes of the storage bindings each dispatch binds (read-only + read_write), not measured traffic\n\
-             {:<12} {:>10} {:>7} {:>10} {:>7} {:>10} {:>10} {:>8}\n",
+             {:<w$} {:>10} {:>7} {:>10} {:>7} {:>10} {:>10} {:>8}\n",
             self.kernel,
             self.shape,
             self.step_ms,
             self.dispatches_per_step,
             self.submits_per_step,
             self.steps,
-            "family",
+            if per_kernel { "kernel" } else { "family" },
             "dispatches",
             "runs",
             "ms",
@@ -112,24 +122,25 @@ impl StepProfile {
             "GB read",
             "GB written",
             "GB/s",
+            w = width,
         );
         let mut rows: Vec<&FamilyProfile> = self.families.iter().collect();
         rows.sort_by(|a, b| b.ms.total_cmp(&a.ms));
         let line = |name: &str, d: u64, r: u64, ms: f64, read: u64, written: u64| {
             let gbps = if ms > 0.0 { (read + written) as f64 / (ms * 1e-3) / 1e9 } else { 0.0 };
             format!(
-                "{name:<12} {d:>10} {r:>7} {ms:>10.2} {:>6.1}% {:>10.4} {:>10.4} {gbps:>8.2}\n",
+                "{name:<width$} {d:>10} {r:>7} {ms:>10.2} {:>6.1}% {:>10.4} {:>10.4} {gbps:>8.2}\n",
                 100.0 * ms / self.step_ms,
                 read as f64 / 1e9,
                 written as f64 / 1e9,
             )
         };
         for f in rows {
-            out += &line(f.family, f.dispatches, f.runs, f.ms, f.bytes_read, f.bytes_written);
+            out += &line(f.kernel.as_deref().unwrap_or(f.family), f.dispatches, f.runs, f.ms, f.bytes_read, f.bytes_written);
         }
         let sum = |g: fn(&FamilyProfile) -> u64| self.families.iter().map(g).sum::<u64>();
         out += &line(
-            "all families",
+            if per_kernel { "all kernels" } else { "all families" },
             sum(|f| f.dispatches),
             sum(|f| f.runs),
             self.family_ms(),
@@ -137,13 +148,21 @@ impl StepProfile {
             sum(|f| f.bytes_written),
         );
         out += &format!(
-            "{:<12} {:>29.2} {:>6.1}%  (host recording, submits, gaps between runs)\n",
+            "{:<width$} {:>29.2} {:>6.1}%  (host recording, submits, gaps between runs)\n",
             "outside",
             self.step_ms - self.family_ms(),
             100.0 * (self.step_ms - self.family_ms()) / self.step_ms
         );
         out
     }
+}
+
+/// How a profile is taken: timing and rows.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct ProfileConfig {
+    /// Host clock per group even where the adapter has timestamps.
+    pub wall_clock: bool,
+    pub grain: ProfileGrain,
 }
 
 /// Runs `step` (which must finish its own work: read a result back or sync) `warmup` times, then
@@ -154,14 +173,14 @@ pub fn profile_steps(
     shape: &str,
     warmup: usize,
     steps: usize,
-    wall_clock: bool,
+    how: ProfileConfig,
     mut step: impl FnMut() -> Result<()>,
 ) -> Result<StepProfile> {
     for _ in 0..warmup {
         step()?;
     }
     let steps = steps.max(1);
-    let timing = gpu.begin_profile(wall_clock)?;
+    let timing = gpu.begin_profile_by(how.wall_clock, how.grain)?;
     let before = gpu.dispatch_stats();
     let start = Instant::now();
     let ran = (0..steps).try_for_each(|_| step());
@@ -189,6 +208,7 @@ pub fn profile_steps(
         shape: shape.to_string(),
         adapter: gpu.adapter_description(),
         timing,
+        grain: how.grain,
         steps,
         step_ms: wall_ms / steps as f64,
         dispatches_per_step: (after.dispatches - before.dispatches) as f64 / steps as f64,

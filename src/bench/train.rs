@@ -9,7 +9,7 @@
 //! is the same CPU cores, so recording and running compete for them.
 
 use super::median;
-use super::profile::{StepProfile, profile_steps};
+use super::profile::{ProfileConfig, StepProfile, profile_steps};
 use crate::clip::config::ClipConfig;
 use crate::clip::model::ClipModel;
 use crate::clip::tokenizer::Tokenizer;
@@ -234,12 +234,12 @@ pub fn train_steps(gpu: &Gpu, cfg: &TrainBenchConfig) -> Result<TrainBench> {
 }
 
 /// The same steps as [`train_steps`] (`cfg.warmup` untimed first), `cfg.steps` of them under a
-/// per-family profile ([`super::profile`]); `wall_clock` times families on the host even where
-/// the adapter has timestamps.
-pub fn profile_train_steps(gpu: &Gpu, cfg: &TrainBenchConfig, wall_clock: bool) -> Result<StepProfile> {
+/// per-family (or per-kernel) profile ([`super::profile`]); `how.wall_clock` times them on the
+/// host even where the adapter has timestamps.
+pub fn profile_train_steps(gpu: &Gpu, cfg: &TrainBenchConfig, how: ProfileConfig) -> Result<StepProfile> {
     let mut setup = Setup::new(gpu, cfg)?;
     let mut i = 0;
-    profile_steps(gpu, "train_step", &cfg.shape(), cfg.warmup, cfg.steps, wall_clock, || {
+    profile_steps(gpu, "train_step", &cfg.shape(), cfg.warmup, cfg.steps, how, || {
         let loss = setup.step(cfg, i)?;
         i += 1;
         loss.item().map(drop)

@@ -11,7 +11,7 @@ pub mod template;
 pub use adapter::{AdapterChoice, SOFTWARE_ADAPTER_PACKAGES};
 pub use kernels::{Kernel, ShaderSource, parse_and_validate};
 pub use pool::{PoolStats, PooledBuffer};
-pub use profile::{FamilyProfile, KernelProfile, ProfileTiming};
+pub use profile::{FamilyProfile, KernelProfile, ProfileGrain, ProfileTiming};
 pub use recorder::{Binding, DispatchStats};
 pub use template::Template;
 
@@ -364,6 +364,11 @@ impl Gpu {
     /// timestamps where the adapter has them, unless `wall_clock`. Returns how it will be timed.
     /// Submits what is pending first, so the profile holds only what follows.
     pub fn begin_profile(&self, wall_clock: bool) -> Result<ProfileTiming> {
+        self.begin_profile_by(wall_clock, ProfileGrain::Family)
+    }
+
+    /// [`Gpu::begin_profile`] with rows per family or per kernel.
+    pub fn begin_profile_by(&self, wall_clock: bool, grain: ProfileGrain) -> Result<ProfileTiming> {
         self.sync()?;
         let timing = if self.has_timestamps() && !wall_clock {
             ProfileTiming::GpuTimestamps
@@ -374,7 +379,7 @@ impl Gpu {
         if rec.profile.is_some() {
             return Err(Error::Gpu("a profile is already open on this device".into()));
         }
-        rec.profile = Some(profile::Profiler::new(timing));
+        rec.profile = Some(profile::Profiler::new(timing, grain));
         Ok(timing)
     }
 
@@ -391,7 +396,7 @@ impl Gpu {
         if let Some(e) = &profiler.error {
             return Err(Error::Gpu(e.clone()));
         }
-        let runs = profiler.run_families.len() as u64;
+        let runs = profiler.runs() as u64;
         if runs == 0 {
             return Ok(profiler.finish(&[]));
         }

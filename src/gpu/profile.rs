@@ -54,10 +54,22 @@ pub enum ProfileTiming {
     Wall,
 }
 
-/// One family's totals over a profile.
+/// What a profile's rows total: each kernel family, or each kernel (program variant and entry
+/// point, `matmul_subgroup[..]::matmul`) for finding which shape or variant inside a family
+/// costs the time. Per kernel, a timed run is a run of consecutive dispatches of one kernel.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum ProfileGrain {
+    #[default]
+    Family,
+    Kernel,
+}
+
+/// One row's totals over a profile: a family's, or one kernel's (with its family).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct FamilyProfile {
     pub family: &'static str,
+    /// The kernel this row totals, with [`ProfileGrain::Kernel`].
+    pub kernel: Option<String>,
     pub dispatches: u64,
     /// Timed runs (passes with timestamps, or submitted groups on the wall clock).
     pub runs: u64,
@@ -68,7 +80,8 @@ pub struct FamilyProfile {
     pub ms: f64,
 }
 
-/// What a closed profile measured: the families that ran, in [`FAMILIES`] order.
+/// What a closed profile measured: the families that ran, in [`FAMILIES`] order (per kernel:
+/// the kernels in the order they first ran).
 #[derive(Clone, Debug)]
 pub struct KernelProfile {
     pub timing: ProfileTiming,
@@ -96,15 +109,25 @@ pub(crate) struct Counters {
     pub ns: u128,
 }
 
+/// One row of an open profile: its family, its kernel (per-kernel grain), its totals.
+struct Row {
+    family: u8,
+    kernel: Option<String>,
+    counters: Counters,
+}
+
 /// The recorder's state while a profile is open.
 pub(crate) struct Profiler {
     pub timing: ProfileTiming,
-    pub counters: [Counters; FAMILIES.len()],
-    /// Timestamps: the query sets, filled two queries per run, and each run's family.
+    grain: ProfileGrain,
+    rows: Vec<Row>,
+    /// Per kernel: each kernel name's row.
+    kernel_rows: std::collections::HashMap<String, u32>,
+    /// Timestamps: the query sets, filled two queries per run, and each run's row.
     pub query_sets: Vec<wgpu::QuerySet>,
-    pub run_families: Vec<u8>,
-    /// The family of the run (timed pass or wall-clock group) now open.
-    pub open: Option<u8>,
+    run_rows: Vec<u32>,
+    /// The row of the run (timed pass or wall-clock group) now open.
+    pub open: Option<u32>,
     /// Wall clock: when the open group started.
     pub group_start: Instant,
     /// The first error of a wait on the wall clock, reported when the profile closes.
@@ -112,21 +135,52 @@ pub(crate) struct Profiler {
 }
 
 impl Profiler {
-    pub fn new(timing: ProfileTiming) -> Self {
+    pub fn new(timing: ProfileTiming, grain: ProfileGrain) -> Self {
+        let rows = match grain {
+            ProfileGrain::Family => (0..FAMILIES.len() as u8)
+                .map(|family| Row { family, kernel: None, counters: Counters::default() })
+                .collect(),
+            ProfileGrain::Kernel => Vec::new(),
+        };
         Self {
             timing,
-            counters: [Counters::default(); FAMILIES.len()],
+            grain,
+            rows,
+            kernel_rows: Default::default(),
             query_sets: Vec::new(),
-            run_families: Vec::new(),
+            run_rows: Vec::new(),
             open: None,
             group_start: Instant::now(),
             error: None,
         }
     }
 
+    /// The row a dispatch of kernel `name` (of `family`) counts under.
+    pub fn row_of(&mut self, family: u8, name: &str) -> u32 {
+        if self.grain == ProfileGrain::Family {
+            return u32::from(family);
+        }
+        if let Some(&row) = self.kernel_rows.get(name) {
+            return row;
+        }
+        let row = self.rows.len() as u32;
+        self.rows.push(Row { family, kernel: Some(name.to_string()), counters: Counters::default() });
+        self.kernel_rows.insert(name.to_string(), row);
+        row
+    }
+
+    pub fn counters(&mut self, row: u32) -> &mut Counters {
+        &mut self.rows[row as usize].counters
+    }
+
+    /// Timed runs so far.
+    pub fn runs(&self) -> usize {
+        self.run_rows.len()
+    }
+
     /// The query set and indices of the next timed run, creating a set when the last is full.
-    pub fn next_run(&mut self, device: &wgpu::Device, family: u8) -> (wgpu::QuerySet, u32, u32) {
-        let run = self.run_families.len() as u32;
+    pub fn next_run(&mut self, device: &wgpu::Device, row: u32) -> (wgpu::QuerySet, u32, u32) {
+        let run = self.run_rows.len() as u32;
         let per_set = QUERIES_PER_SET / 2;
         if run.is_multiple_of(per_set) {
             self.query_sets.push(device.create_query_set(&wgpu::QuerySetDescriptor {
@@ -135,47 +189,52 @@ impl Profiler {
                 count: QUERIES_PER_SET,
             }));
         }
-        self.run_families.push(family);
-        self.counters[family as usize].runs += 1;
-        self.open = Some(family);
+        self.run_rows.push(row);
+        self.counters(row).runs += 1;
+        self.open = Some(row);
         let first = 2 * (run % per_set);
         (self.query_sets.last().expect("a set was just made").clone(), first, first + 1)
     }
 
-    /// Closes the open wall-clock group, charging its time to its family.
+    /// Closes the open wall-clock group, charging its time to its row.
     pub fn close_group(&mut self) {
-        if let Some(f) = self.open.take() {
-            let c = &mut self.counters[f as usize];
-            c.ns += self.group_start.elapsed().as_nanos();
+        if let Some(row) = self.open.take() {
+            let elapsed = self.group_start.elapsed().as_nanos();
+            let c = self.counters(row);
+            c.ns += elapsed;
             c.runs += 1;
         }
         self.group_start = Instant::now();
     }
 
-    /// The totals, with `ms_per_run` (timestamps, in run order) added to the run's families.
+    /// The totals, with `ms_per_run` (timestamps, in run order) added to the runs' rows.
     pub fn finish(mut self, ms_per_run: &[f64]) -> KernelProfile {
-        let mut ms = [0.0f64; FAMILIES.len()];
-        for (&f, &t) in self.run_families.iter().zip(ms_per_run) {
-            ms[f as usize] += t;
+        let mut ms = vec![0.0f64; self.rows.len()];
+        for (&row, &t) in self.run_rows.iter().zip(ms_per_run) {
+            ms[row as usize] += t;
         }
         if self.timing == ProfileTiming::Wall {
             self.close_group();
-            for (m, c) in ms.iter_mut().zip(&self.counters) {
-                *m = c.ns as f64 * 1e-6;
+            for (m, row) in ms.iter_mut().zip(&self.rows) {
+                *m = row.counters.ns as f64 * 1e-6;
             }
         }
-        let families = FAMILIES
-            .iter()
-            .zip(&self.counters)
+        let families = self
+            .rows
+            .into_iter()
             .zip(ms)
-            .filter(|((_, c), _)| c.dispatches > 0)
-            .map(|((&family, c), ms)| FamilyProfile {
-                family,
-                dispatches: c.dispatches,
-                runs: c.runs,
-                bytes_read: c.bytes_read,
-                bytes_written: c.bytes_written,
-                ms,
+            .filter(|(row, _)| row.counters.dispatches > 0)
+            .map(|(row, ms)| {
+                let c = row.counters;
+                FamilyProfile {
+                    family: FAMILIES[row.family as usize],
+                    kernel: row.kernel,
+                    dispatches: c.dispatches,
+                    runs: c.runs,
+                    bytes_read: c.bytes_read,
+                    bytes_written: c.bytes_written,
+                    ms,
+                }
             })
             .collect();
         KernelProfile { timing: self.timing, families }

@@ -101,8 +101,8 @@ impl Recorder {
     }
 
     /// Counts a dispatch in the open profile and starts a new timed run or wall-clock group when
-    /// its family differs from the open one's. Runs before the dispatch touches the arena, since
-    /// a wall-clock group boundary submits the batch.
+    /// its row (family, or kernel) differs from the open one's. Runs before the dispatch touches
+    /// the arena, since a wall-clock group boundary submits the batch.
     fn profile_dispatch(
         &mut self,
         device: &wgpu::Device,
@@ -113,8 +113,8 @@ impl Recorder {
         let Some(p) = self.profile.as_mut() else {
             return;
         };
-        let family = kernel.family;
-        let c = &mut p.counters[family as usize];
+        let row = p.row_of(kernel.family, &kernel.name);
+        let c = p.counters(row);
         c.dispatches += 1;
         let used: Vec<&Binding<'_>> = storage.iter().filter(|b| kernel.bindings.contains(&b.slot)).collect();
         for (i, b) in used.iter().enumerate() {
@@ -129,14 +129,14 @@ impl Recorder {
         let open = p.open;
         match p.timing {
             ProfileTiming::GpuTimestamps => {
-                if open != Some(family) || self.pass.is_none() {
+                if open != Some(row) || self.pass.is_none() {
                     self.end_pass();
                     let p = self.profile.as_mut().expect("profiling");
-                    self.timed = Some(p.next_run(device, family));
+                    self.timed = Some(p.next_run(device, row));
                 }
             }
             ProfileTiming::Wall => {
-                if open != Some(family) {
+                if open != Some(row) {
                     if open.is_some() {
                         self.flush(queue);
                         if let Err(e) = device.poll(wgpu::PollType::wait_indefinitely()) {
@@ -146,7 +146,7 @@ impl Recorder {
                     }
                     let p = self.profile.as_mut().expect("profiling");
                     p.close_group();
-                    p.open = Some(family);
+                    p.open = Some(row);
                 }
             }
         }

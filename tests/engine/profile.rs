@@ -3,7 +3,7 @@
 //! Each test opens its own device, since a profile counts everything recorded on its device and
 //! the other tests share theirs. No speed is asserted.
 
-use decisionnce::bench::profile::StepProfile;
+use decisionnce::bench::profile::{ProfileConfig, StepProfile};
 use decisionnce::bench::train::{TrainBenchConfig, profile_train_steps, train_steps};
 use decisionnce::decisionnce::Variant;
 use decisionnce::gpu::ProfileTiming;
@@ -32,7 +32,7 @@ fn a_step_profile_counts_every_dispatch_of_the_step_under_one_family() {
     let cfg = config();
     let plain = train_steps(&gpu, &cfg).unwrap();
     for wall_clock in [false, true] {
-        let p = profile_train_steps(&gpu, &cfg, wall_clock).unwrap();
+        let p = profile_train_steps(&gpu, &cfg, ProfileConfig { wall_clock, ..Default::default() }).unwrap();
         let want = if wall_clock || !gpu.has_timestamps() {
             ProfileTiming::Wall
         } else {

@@ -5,7 +5,8 @@ use crate::output::status;
 use clap::{Args, Subcommand};
 use decisionnce::bench::attention::{self as attn, AttentionImpl, AttentionShape};
 use decisionnce::bench::clip::{self as clip_bench, ClipShape};
-use decisionnce::bench::profile::StepProfile;
+use decisionnce::bench::profile::{ProfileConfig, StepProfile};
+use decisionnce::gpu::ProfileGrain;
 use decisionnce::bench::train::{self as train_bench, TrainBenchConfig};
 use decisionnce::bench::{BenchConfig, BenchResult, conv, kernels, objective};
 use decisionnce::decisionnce::{LossName, Variant};
@@ -207,6 +208,10 @@ struct ClipArgs {
     /// timestamps where the adapter has them; `--wall-clock` submits per family group).
     #[arg(long)]
     profile: bool,
+    /// The profile's rows: family, or kernel (each program variant and entry point, to see
+    /// which shape or variant inside a family costs the time).
+    #[arg(long, requires = "profile", default_value = "family", value_parser = parse_grain)]
+    profile_by: ProfileGrain,
 }
 
 #[derive(Args)]
@@ -232,6 +237,10 @@ struct TrainArgs {
     /// timestamps where the adapter has them; `--wall-clock` submits per family group).
     #[arg(long)]
     profile: bool,
+    /// The profile's rows: family, or kernel (each program variant and entry point, to see
+    /// which shape or variant inside a family costs the time).
+    #[arg(long, requires = "profile", default_value = "family", value_parser = parse_grain)]
+    profile_by: ProfileGrain,
 }
 
 #[derive(Args)]
@@ -360,6 +369,14 @@ fn bench_allreduce(
         outln!("{}", if args.json { r.to_json() } else { r.to_line() })?;
     }
     Ok(())
+}
+
+fn parse_grain(s: &str) -> std::result::Result<ProfileGrain, String> {
+    match s.trim().to_ascii_lowercase().as_str() {
+        "family" => Ok(ProfileGrain::Family),
+        "kernel" => Ok(ProfileGrain::Kernel),
+        other => Err(format!("'{other}' is not a profile grain: expected family or kernel")),
+    }
 }
 
 fn print_profile(p: &StepProfile, json: bool) -> Result<()> {
@@ -537,7 +554,7 @@ impl AvgpoolArgs {
 
 impl ClipArgs {
     fn run(self, b: &Bench) -> Result<()> {
-        let Self { model, batch, backward, tower, profile } = self;
+        let Self { model, batch, backward, tower, profile, profile_by } = self;
         let (vision, text) = match tower.as_str() {
             "vision" => (true, false),
             "text" => (false, true),
@@ -553,13 +570,13 @@ impl ClipArgs {
             return Err(Error::Invalid { op: "bench clip", detail: "--batch must be at least 1".into() });
         }
         if vision && profile {
-            print_profile(&clip_bench::vision_profile(b.gpu, model, batch, backward, b.cfg)?, b.json)?;
+            print_profile(&clip_bench::vision_profile(b.gpu, model, batch, backward, b.cfg, profile_by)?, b.json)?;
         } else if vision {
             status("bench clip: the vision tower: compiling, warming up, timing");
             print(&clip_bench::vision(b.gpu, model, batch, backward, b.cfg)?, b.json)?;
         }
         if text && profile {
-            print_profile(&clip_bench::text_profile(b.gpu, model, batch, backward, b.cfg)?, b.json)?;
+            print_profile(&clip_bench::text_profile(b.gpu, model, batch, backward, b.cfg, profile_by)?, b.json)?;
         } else if text {
             status("bench clip: the text tower: compiling, warming up, timing");
             print(&clip_bench::text(b.gpu, model, batch, backward, b.cfg)?, b.json)?;
@@ -570,7 +587,7 @@ impl ClipArgs {
 
 impl TrainArgs {
     fn run(self, b: &Bench) -> Result<()> {
-        let Self { model, batch, micro_batch, frames, loss, baseline, profile } = self;
+        let Self { model, batch, micro_batch, frames, loss, baseline, profile, profile_by } = self;
         let (variant, baseline) = match loss {
             LossName::Nce(v) => (v, None),
             LossName::Baseline(_) => (Variant::T, baseline.baseline(loss)),
@@ -592,7 +609,11 @@ impl TrainArgs {
         ));
         if profile {
             return print_profile(
-                &train_bench::profile_train_steps(b.gpu, &steps, b.cfg.wall_clock)?,
+                &train_bench::profile_train_steps(
+                    b.gpu,
+                    &steps,
+                    ProfileConfig { wall_clock: b.cfg.wall_clock, grain: profile_by },
+                )?,
                 b.json,
             );
         }

@@ -12,6 +12,12 @@
 // statistics (biased variance), eval mode the running ones. coef[c] = (k1, k2, k3, 0) with
 // dx = k1 * dy + k2 * x + k3.
 //
+// In train mode the finish can also run inside the element pass that follows (`*_finishing`):
+// every workgroup of that pass combines its channel's partials itself (its lanes share the
+// chunks, then one workgroup sum) and the channel's first workgroup writes what the finish would
+// have (stats and running statistics, or dweight and dbias), so a train-mode batchnorm is two
+// passes each way instead of three.
+//
 // The fused epilogue (flags bit 1: ReLU; `normalize_add`: a residual added before it) gives
 // y = relu(bn(x) + residual) in one pass; its backward masks dy by y > 0 (`*_masked`, y bound as
 // `aux`) inside the same passes, and `grad_input_masked_add` also writes the masked gradient, which
@@ -71,6 +77,11 @@ fn workgroup_sum(tid: u32, v: vec2<f32>) -> vec2<f32> {
         workgroupBarrier();
     }
     return red[0];
+}
+
+// The sum in every thread: the tree's last barrier makes red[0] final for all of them.
+fn workgroup_sum_all(tid: u32, v: vec2<f32>) -> vec2<f32> {
+    return workgroup_sum(tid, v);
 }
 // @REDUCE_END
 
@@ -133,9 +144,42 @@ fn channel_moments(c: u32) -> vec2<f32> {
 }
 
 fn write_stats(c: u32, mean: f32, var_: f32) {
+    stats[c] = stats_of(c, mean, var_);
+}
+
+// Mean and biased variance of channel c from its partials, with the workgroup's lanes sharing
+// the chunks; every thread of the workgroup gets them.
+fn channel_moments_wg(c: u32, tid: u32) -> vec2<f32> {
+    var s = vec2<f32>(0.0);
+    for (var k = tid; k < p.chunks; k = k + WG) {
+        s = s + part_in[c * p.chunks + k];
+    }
+    let t = workgroup_sum_all(tid, s);
+    let m = f32(p.count);
+    let d = t.x / m;
+    return vec2<f32>(x[c * p.hw] + d, max(t.y / m - d * d, 0.0));
+}
+
+fn stats_of(c: u32, mean: f32, var_: f32) -> vec4<f32> {
     let invstd = inverseSqrt(var_ + p.eps);
     let scale = weight[c] * invstd;
-    stats[c] = vec4<f32>(mean, invstd, scale, bias[c] - mean * scale);
+    return vec4<f32>(mean, invstd, scale, bias[c] - mean * scale);
+}
+
+// What `stats_finish_running` does for channel c, from inside an element pass: the channel's
+// statistics for every thread; the first workgroup's thread 0 stores them and updates the
+// running statistics.
+fn finish_running_in_pass(c: u32, chunk: u32, tid: u32) -> vec4<f32> {
+    let mv = channel_moments_wg(c, tid);
+    let s = stats_of(c, mv.x, mv.y);
+    if (chunk == 0u && tid == 0u) {
+        stats[c] = s;
+        let m = f32(p.count);
+        let unbiased = mv.y * m / max(m - 1.0, 1.0);
+        running_mean[c] = (1.0 - p.momentum) * running_mean[c] + p.momentum * mv.x;
+        running_var[c] = (1.0 - p.momentum) * running_var[c] + p.momentum * unbiased;
+    }
+    return s;
 }
 
 // Train mode: batch statistics.
@@ -199,6 +243,26 @@ fn normalize_add(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation
     }
 }
 
+// `stats_finish_running` + `normalize` in one pass.
+@compute @workgroup_size(WG)
+fn normalize_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let s = finish_running_in_pass(wg.y, wg.x, tid);
+    for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
+        let k = at(w, wg.y);
+        out[k] = activate(fma(x[k], s.z, s.w));
+    }
+}
+
+// `stats_finish_running` + `normalize_add` in one pass.
+@compute @workgroup_size(WG)
+fn normalize_add_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let s = finish_running_in_pass(wg.y, wg.x, tid);
+    for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
+        let k = at(w, wg.y);
+        out[k] = activate(fma(x[k], s.z, s.w) + aux[k]);
+    }
+}
+
 // Per (chunk, channel): (sum of dy, sum of dy * (x - mean)).
 @compute @workgroup_size(WG)
 fn grad_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
@@ -238,6 +302,20 @@ fn grad_partial_masked(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invo
     }
 }
 
+// The input-gradient coefficients of channel c from its gradient sums s = (sum dy, sum dy *
+// (x - mean)) and dw = sum dy * xhat.
+fn grad_coef(c: u32, s: vec2<f32>, dw: f32) -> vec4<f32> {
+    let st = stats_in[c];
+    let k1 = weight[c] * st.y;
+    if ((p.flags & 1u) == 0u) {
+        return vec4<f32>(k1, 0.0, 0.0, 0.0);
+    }
+    // dx = k1 (dy - mean(dy) - xhat mean(dy xhat)), xhat = (x - mean) invstd.
+    let m = f32(p.count);
+    let k2 = -k1 * st.y * dw / m;
+    return vec4<f32>(k1, k2, -k1 * s.x / m - k2 * st.x, 0.0);
+}
+
 // dbias = sum dy, dweight = sum dy * xhat, and the input-gradient coefficients per channel.
 @compute @workgroup_size(64)
 fn grad_finish(@builtin(global_invocation_id) gid: vec3<u32>) {
@@ -249,21 +327,26 @@ fn grad_finish(@builtin(global_invocation_id) gid: vec3<u32>) {
     for (var k = 0u; k < p.chunks; k = k + 1u) {
         s = s + part_in[c * p.chunks + k];
     }
-    let st = stats_in[c];
-    let mean = st.x;
-    let invstd = st.y;
-    let dw = s.y * invstd;
+    let dw = s.y * stats_in[c].y;
     dweight[c] = dw;
     dbias[c] = s.x;
-    let k1 = weight[c] * invstd;
-    var coef = vec4<f32>(k1, 0.0, 0.0, 0.0);
-    if ((p.flags & 1u) != 0u) {
-        // dx = k1 (dy - mean(dy) - xhat mean(dy xhat)), xhat = (x - mean) invstd.
-        let m = f32(p.count);
-        let k2 = -k1 * invstd * dw / m;
-        coef = vec4<f32>(k1, k2, -k1 * s.x / m - k2 * mean, 0.0);
+    stats[c] = grad_coef(c, s, dw);
+}
+
+// What `grad_finish` does for channel c, from inside an element pass: the coefficients for
+// every thread; the first workgroup's thread 0 stores dweight and dbias.
+fn grad_finish_in_pass(c: u32, chunk: u32, tid: u32) -> vec4<f32> {
+    var s = vec2<f32>(0.0);
+    for (var k = tid; k < p.chunks; k = k + WG) {
+        s = s + part_in[c * p.chunks + k];
     }
-    stats[c] = coef;
+    let t = workgroup_sum_all(tid, s);
+    let dw = t.y * stats_in[c].y;
+    if (chunk == 0u && tid == 0u) {
+        dweight[c] = dw;
+        dbias[c] = t.x;
+    }
+    return grad_coef(c, t, dw);
 }
 
 // Eval mode without parameter gradients: only dx = dy * scale.
@@ -300,6 +383,41 @@ fn grad_input_masked(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
 @compute @workgroup_size(WG)
 fn grad_input_masked_add(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let c = stats_in[wg.y];
+    for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
+        let k = at(w, wg.y);
+        let g = masked_dy(k);
+        out[k] = fma(c.x, g, fma(c.y, x[k], c.z));
+        dresidual[k] = g;
+    }
+}
+
+// `grad_finish` + `grad_input` in one pass.
+@compute @workgroup_size(WG)
+fn grad_input_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let c = grad_finish_in_pass(wg.y, wg.x, tid);
+    for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
+        let k = at(w, wg.y);
+        out[k] = fma(c.x, dy[k], fma(c.y, x[k], c.z));
+    }
+}
+
+// `grad_finish` + `grad_input_masked` in one pass.
+@compute @workgroup_size(WG)
+fn grad_input_masked_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let c = grad_finish_in_pass(wg.y, wg.x, tid);
+    for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
+        let k = at(w, wg.y);
+        out[k] = fma(c.x, masked_dy(k), fma(c.y, x[k], c.z));
+    }
+}
+
+// `grad_finish` + `grad_input_masked_add` in one pass.
+@compute @workgroup_size(WG)
+fn grad_input_masked_add_finishing(
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(local_invocation_index) tid: u32,
+) {
+    let c = grad_finish_in_pass(wg.y, wg.x, tid);
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let k = at(w, wg.y);
         let g = masked_dy(k);

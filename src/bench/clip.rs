@@ -2,13 +2,13 @@
 //! and the text transformer (sequences/s), forward, or forward and backward.
 
 use super::profile::{ProfileConfig, StepProfile, profile_steps};
-use crate::gpu::ProfileGrain;
 use super::{BenchConfig, BenchResult, measure, random_tensor};
 use crate::autograd::no_grad;
 use crate::clip::text_tower::TextTransformer;
 use crate::clip::{ClipConfig, ModifiedResNet, TextConfig, VisionConfig};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
+use crate::gpu::ProfileGrain;
 use crate::nn::RandomWeights;
 
 /// The model shapes `decisionnce bench clip` knows.

@@ -92,7 +92,9 @@ impl StepProfile {
     pub fn to_table(&self) -> String {
         let per_kernel = self.grain == ProfileGrain::Kernel;
         let timing = match self.timing {
-            ProfileTiming::GpuTimestamps if per_kernel => "GPU timestamps around each run of same-kernel dispatches",
+            ProfileTiming::GpuTimestamps if per_kernel => {
+                "GPU timestamps around each run of same-kernel dispatches"
+            }
             ProfileTiming::GpuTimestamps => "GPU timestamps around each run of same-family dispatches",
             ProfileTiming::Wall if per_kernel => {
                 "wall clock: record + submit + wait per group of same-kernel dispatches (one submit per group, so the step differs)"
@@ -102,7 +104,14 @@ impl StepProfile {
             }
         };
         // Kernel names are long (`matmul_subgroup[l=8 ra=4 ..]::matmul`): the column fits them.
-        let width = self.families.iter().filter_map(|f| f.kernel.as_ref()).map(|k| k.len()).max().unwrap_or(0).max(12);
+        let width = self
+            .families
+            .iter()
+            .filter_map(|f| f.kernel.as_ref())
+            .map(|k| k.len())
+            .max()
+            .unwrap_or(0)
+            .max(12);
         let mut out = format!(
             "{} {} profile: {:.1} ms per step (wall), {:.0} dispatches, {:.1} submits per step, mean of {} steps\n\
              timing: {timing}\n\
@@ -136,7 +145,14 @@ impl StepProfile {
             )
         };
         for f in rows {
-            out += &line(f.kernel.as_deref().unwrap_or(f.family), f.dispatches, f.runs, f.ms, f.bytes_read, f.bytes_written);
+            out += &line(
+                f.kernel.as_deref().unwrap_or(f.family),
+                f.dispatches,
+                f.runs,
+                f.ms,
+                f.bytes_read,
+                f.bytes_written,
+            );
         }
         let sum = |g: fn(&FamilyProfile) -> u64| self.families.iter().map(g).sum::<u64>();
         out += &line(

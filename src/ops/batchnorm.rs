@@ -18,11 +18,15 @@ pub struct BatchNormOptions {
     /// Weight of the new batch value in the running-statistics update.
     pub momentum: f32,
     pub eps: f32,
+    /// Train mode: combine the per-channel partial sums inside the element pass that follows
+    /// (two passes each way) rather than in a pass of their own (three), where fusion is on
+    /// and the adapter binds enough storage buffers. Off: the three-pass reference.
+    pub finish_in_pass: bool,
 }
 
 impl Default for BatchNormOptions {
     fn default() -> Self {
-        Self { training: true, momentum: 0.1, eps: 1e-5 }
+        Self { training: true, momentum: 0.1, eps: 1e-5, finish_in_pass: true }
     }
 }
 
@@ -156,7 +160,8 @@ fn subgroup_source(lanes: u32) -> ShaderSource {
         .set_u32("WG", lanes)
         .fill(
             "REDUCE",
-            "fn workgroup_sum(tid: u32, v: vec2<f32>) -> vec2<f32> {\n    return subgroupAdd(v);\n}\n",
+            "fn workgroup_sum(tid: u32, v: vec2<f32>) -> vec2<f32> {\n    return subgroupAdd(v);\n}\n\n\
+             fn workgroup_sum_all(tid: u32, v: vec2<f32>) -> vec2<f32> {\n    return subgroupAdd(v);\n}\n",
         )
         .build()
 }
@@ -164,6 +169,25 @@ fn subgroup_source(lanes: u32) -> ShaderSource {
 /// Every generated batchnorm program (for shader validation tests).
 pub fn all_variants() -> Vec<ShaderSource> {
     vec![subgroup_source(8)]
+}
+
+/// The per-(chunk, channel) partial sums of x that the statistics combine.
+fn partial_sums(x: &Tensor, d: &Dims, p: &Params) -> Result<Tensor> {
+    let part = Tensor::empty(x.gpu(), &[d.c, p.chunks as usize, 2])?;
+    d.dispatch("stats_partial", p, &[(1, x), (7, &part)], d.groups())?;
+    Ok(part)
+}
+
+/// Storage buffers the widest finishing pass binds (`grad_input_masked_add_finishing`).
+const FINISHING_BUFFERS: u32 = 10;
+
+/// Whether a train-mode pass finishes its channel's statistics itself (see
+/// [`BatchNormOptions::finish_in_pass`]).
+fn finishing(gpu: &Gpu, opts: &BatchNormOptions) -> bool {
+    opts.training
+        && opts.finish_in_pass
+        && super::fusion::enabled()
+        && gpu.limits().max_storage_buffers_per_shader_stage >= FINISHING_BUFFERS
 }
 
 /// Per-channel (mean, invstd, scale, shift): from the batch (updating `running` when given) in
@@ -187,8 +211,7 @@ fn stats_raw(
         d.dispatch("stats_eval", &p, &b, per_channel)?;
         return Ok(stats);
     }
-    let part = Tensor::empty(gpu, &[d.c, p.chunks as usize, 2])?;
-    d.dispatch("stats_partial", &p, &[(1, x), (7, &part)], d.groups())?;
+    let part = partial_sums(x, d, &p)?;
     match running {
         Some((rm, rv)) => {
             let b = [(1, x), (5, &part), (3, weight), (4, bias), (9, rm), (10, rv), (8, &stats)];
@@ -212,6 +235,26 @@ pub(crate) struct Grads {
     pub dweight: Option<Tensor>,
     pub dbias: Option<Tensor>,
     pub dresidual: Option<Tensor>,
+}
+
+/// Per (chunk, channel): (sum of dy, sum of dy * (x - mean)), dy masked by `masked` > 0 when given.
+fn grad_partial_sums(
+    x: &Tensor,
+    gy: &Tensor,
+    masked: Option<&Tensor>,
+    stats: &Tensor,
+    d: &Dims,
+    p: &Params,
+) -> Result<Tensor> {
+    let part = Tensor::empty(x.gpu(), &[d.c, p.chunks as usize, 2])?;
+    match masked {
+        Some(y) => {
+            let b = [(1, x), (2, gy), (14, y), (6, stats), (7, &part)];
+            d.dispatch("grad_partial_masked", p, &b, d.groups())?
+        }
+        None => d.dispatch("grad_partial", p, &[(1, x), (2, gy), (6, stats), (7, &part)], d.groups())?,
+    }
+    Ok(part)
 }
 
 /// Gradients of one batchnorm: dx (when `want_dx`), dweight and dbias (when `want_params`), and
@@ -244,20 +287,35 @@ pub(crate) fn backward_raw(
     let pass_through = (epilogue.residual && masked.is_none()).then(|| gy.clone());
     let want_masked_residual = epilogue.residual && masked.is_some();
     let per_channel = grid_1d(d.c, 64);
+    if finishing(gpu, opts) && (want_dx || want_masked_residual) {
+        let part = grad_partial_sums(x, gy, masked, stats, d, &p)?;
+        let (gw, gb) = (Tensor::empty(gpu, &[d.c])?, Tensor::empty(gpu, &[d.c])?);
+        let dx = Tensor::empty(gpu, x.shape())?;
+        let mut b =
+            vec![(1, x), (2, gy), (3, weight), (5, &part), (6, stats), (11, &dx), (12, &gw), (13, &gb)];
+        let mut dresidual = pass_through;
+        let dr;
+        let entry = match masked {
+            Some(y) if want_masked_residual => {
+                dr = Tensor::empty(gpu, x.shape())?;
+                b.extend([(14, y), (15, &dr)]);
+                dresidual = Some(dr.clone());
+                "grad_input_masked_add_finishing"
+            }
+            Some(y) => {
+                b.push((14, y));
+                "grad_input_masked_finishing"
+            }
+            None => "grad_input_finishing",
+        };
+        d.dispatch(entry, &p, &b, d.groups())?;
+        let (dweight, dbias) = if want_params { (Some(gw), Some(gb)) } else { (None, None) };
+        return Ok(Grads { dx: want_dx.then_some(dx), dweight, dbias, dresidual });
+    }
     let coef = Tensor::empty(gpu, &[d.c, 4])?;
     let (mut dw, mut db) = (None, None);
     if want_params || opts.training {
-        let part = Tensor::empty(gpu, &[d.c, p.chunks as usize, 2])?;
-        let groups = d.groups();
-        match masked {
-            Some(y) => d.dispatch(
-                "grad_partial_masked",
-                &p,
-                &[(1, x), (2, gy), (14, y), (6, stats), (7, &part)],
-                groups,
-            )?,
-            None => d.dispatch("grad_partial", &p, &[(1, x), (2, gy), (6, stats), (7, &part)], groups)?,
-        }
+        let part = grad_partial_sums(x, gy, masked, stats, d, &p)?;
         let (gw, gb) = (Tensor::empty(gpu, &[d.c])?, Tensor::empty(gpu, &[d.c])?);
         let b = [(5, &part), (6, stats), (3, weight), (8, &coef), (12, &gw), (13, &gb)];
         d.dispatch("grad_finish", &p, &b, per_channel)?;
@@ -411,8 +469,23 @@ pub(crate) fn forward_raw(
         ));
     }
     let out = Tensor::empty(x.gpu(), x.shape())?;
-    let stats = stats_raw(x, d, weight, bias, running, opts)?;
     let p = Epilogue { residual: residual.is_some(), relu }.params(d, opts);
+    if let Some((rm, rv)) = running.filter(|_| finishing(x.gpu(), opts)) {
+        let stats = Tensor::empty(x.gpu(), &[d.c, 4])?;
+        let part = partial_sums(x, d, &p)?;
+        let mut b =
+            vec![(1, x), (3, weight), (4, bias), (5, &part), (8, &stats), (9, rm), (10, rv), (11, &out)];
+        let entry = match residual {
+            Some(r) => {
+                b.push((14, r));
+                "normalize_add_finishing"
+            }
+            None => "normalize_finishing",
+        };
+        d.dispatch(entry, &p, &b, d.groups())?;
+        return Ok((out, stats));
+    }
+    let stats = stats_raw(x, d, weight, bias, running, opts)?;
     match residual {
         Some(r) => {
             d.dispatch("normalize_add", &p, &[(1, x), (6, &stats), (14, r), (11, &out)], d.groups())?

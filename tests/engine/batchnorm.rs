@@ -215,6 +215,89 @@ fn fused_epilogue_matches_the_unfused_composition() {
     }
 }
 
+/// The train-mode statistics (and their gradient sums) combined inside the element pass that
+/// follows equal the three-pass reference that finishes them in a pass of their own: output,
+/// running statistics and every gradient, for each epilogue, on shapes with one chunk per
+/// channel and with more chunks than a workgroup has lanes.
+#[test]
+fn statistics_finished_inside_the_element_pass_match_a_finish_pass_of_their_own() {
+    let g = gpu();
+    let shapes: [&[usize]; 5] = [&[2, 3, 5, 7], &[3, 5, 1, 1], &[4, 1, 33, 33], &[2, 3, 67, 71], &[9, 6]];
+    for kernel in kernels() {
+        for (i, shape) in shapes.iter().enumerate() {
+            let (_, c, _) = dims(shape);
+            let numel: usize = shape.iter().product();
+            let xd = random(140 + i as u64, numel, -2.0, 3.0);
+            let rd = random(150 + i as u64, numel, -1.0, 1.0);
+            let gd = random(160 + i as u64, numel, -1.0, 1.0);
+            let (wd, bd, rm, rv) = params(c, 170 + i as u64);
+            for (residual, relu) in [(false, false), (false, true), (true, false), (true, true)] {
+                let what = format!("{kernel:?} {shape:?} residual {residual} relu {relu}");
+                let run = |finish_in_pass: bool| -> Vec<Vec<f32>> {
+                    let leaf = |d: &[f32], s: &[usize]| Tensor::parameter(&g, d, s).unwrap();
+                    let (x, w, b, r) = (leaf(&xd, shape), leaf(&wd, &[c]), leaf(&bd, &[c]), leaf(&rd, shape));
+                    let (rm_t, rv_t) = (upload(&rm, &[c]), upload(&rv, &[c]));
+                    let opts = BatchNormOptions { finish_in_pass, ..Default::default() };
+                    let y = x
+                        .batch_norm_fused(
+                            &w,
+                            &b,
+                            Some((&rm_t, &rv_t)),
+                            opts,
+                            kernel,
+                            residual.then_some(&r),
+                            relu,
+                        )
+                        .unwrap();
+                    y.mul(&upload(&gd, shape)).unwrap().sum_all().unwrap().backward().unwrap();
+                    let grad = |t: &Tensor| t.grad().map(|g| g.to_vec().unwrap()).unwrap_or_default();
+                    vec![
+                        y.to_vec().unwrap(),
+                        grad(&x),
+                        grad(&w),
+                        grad(&b),
+                        grad(&r),
+                        rm_t.to_vec().unwrap(),
+                        rv_t.to_vec().unwrap(),
+                    ]
+                };
+                let (got, want) = (run(true), run(false));
+                let names = ["y", "dx", "dweight", "dbias", "dresidual", "running mean", "running var"];
+                for ((name, got), want) in names.iter().zip(&got).zip(&want) {
+                    assert_eq!(got.len(), want.len(), "{what}: {name} sizes");
+                    assert_close(&format!("{what}: {name}"), got, want, 1e-5, 1e-4);
+                }
+            }
+        }
+    }
+}
+
+/// The finishing passes' gradients (running statistics given, so train mode takes them).
+#[test]
+fn finishing_pass_gradients_match_finite_differences() {
+    let g = gpu();
+    let inputs = vec![
+        (random(180, 3 * 2 * 5 * 3, -2.0, 2.0), vec![3, 2, 5, 3]),
+        (random(181, 2, 0.5, 1.5), vec![2]),
+        (random(182, 2, -0.5, 0.5), vec![2]),
+        (random(183, 3 * 2 * 5 * 3, -1.0, 1.0), vec![3, 2, 5, 3]),
+    ];
+    let (rm, rv) = (upload(&[0.0; 2], &[2]), upload(&[1.0; 2], &[2]));
+    let kernel = BatchNormKernel::for_gpu(&g);
+    for relu in [false, true] {
+        check_gradients(
+            &format!("batch_norm finishing in the pass, residual, relu {relu}"),
+            &inputs,
+            &|t| {
+                let opts = BatchNormOptions::default();
+                t[0].batch_norm_fused(&t[1], &t[2], Some((&rm, &rv)), opts, kernel, Some(&t[3]), relu)
+            },
+            1e-3,
+            2e-2,
+        );
+    }
+}
+
 #[test]
 fn fused_epilogue_gradients_match_finite_differences() {
     let inputs = vec![

@@ -6,10 +6,10 @@ use clap::{Args, Subcommand};
 use decisionnce::bench::attention::{self as attn, AttentionImpl, AttentionShape};
 use decisionnce::bench::clip::{self as clip_bench, ClipShape};
 use decisionnce::bench::profile::{ProfileConfig, StepProfile};
-use decisionnce::gpu::ProfileGrain;
 use decisionnce::bench::train::{self as train_bench, TrainBenchConfig};
 use decisionnce::bench::{BenchConfig, BenchResult, conv, kernels, objective};
 use decisionnce::decisionnce::{LossName, Variant};
+use decisionnce::gpu::ProfileGrain;
 use decisionnce::ops::attention::AttentionKernel;
 use decisionnce::ops::{BatchNormKernel, Conv2dKernel, MatmulKernel, MatmulOptions};
 use decisionnce::{AdapterChoice, Error, Gpu, Result};
@@ -570,13 +570,19 @@ impl ClipArgs {
             return Err(Error::Invalid { op: "bench clip", detail: "--batch must be at least 1".into() });
         }
         if vision && profile {
-            print_profile(&clip_bench::vision_profile(b.gpu, model, batch, backward, b.cfg, profile_by)?, b.json)?;
+            print_profile(
+                &clip_bench::vision_profile(b.gpu, model, batch, backward, b.cfg, profile_by)?,
+                b.json,
+            )?;
         } else if vision {
             status("bench clip: the vision tower: compiling, warming up, timing");
             print(&clip_bench::vision(b.gpu, model, batch, backward, b.cfg)?, b.json)?;
         }
         if text && profile {
-            print_profile(&clip_bench::text_profile(b.gpu, model, batch, backward, b.cfg, profile_by)?, b.json)?;
+            print_profile(
+                &clip_bench::text_profile(b.gpu, model, batch, backward, b.cfg, profile_by)?,
+                b.json,
+            )?;
         } else if text {
             status("bench clip: the text tower: compiling, warming up, timing");
             print(&clip_bench::text(b.gpu, model, batch, backward, b.cfg)?, b.json)?;

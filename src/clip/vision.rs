@@ -148,9 +148,7 @@ impl AttentionPool2d {
                 ),
             ));
         }
-        let tokens = x.reshape(&[n, c, h * w])?.permute(&[0, 2, 1])?;
-        let mean = x.spatial_mean()?.reshape(&[n, 1, c])?;
-        let seq = Tensor::cat(&[&mean, &tokens], 1)?.add(&self.positional_embedding)?;
+        let seq = x.pool_tokens(&self.positional_embedding)?;
         let (heads, d) = (self.heads, c / self.heads);
         // q: the mean token only, [N, heads, 1, d]; k and v: every token, [N, heads, L, d].
         let q = self.q_proj.forward(&seq.narrow(1, 0, 1)?)?.reshape(&[n, heads, 1, d])?;

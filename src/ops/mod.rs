@@ -49,6 +49,7 @@ pub const SHADER_FILES: &[(&str, &str)] = wgsl_files![
     "conv2d_subgroup",
     "batchnorm",
     "pool",
+    "pool_tokens",
     "concat",
     "layernorm",
     "attention",

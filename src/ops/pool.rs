@@ -2,8 +2,10 @@
 //! anti-aliased downsampling, AvgPool2d(k)), and the mean over the whole spatial grid (the
 //! attention pool's mean token). Kernels: shaders/pool.wgsl; the spatial mean is a reduction.
 
+use super::reduce::sum_axis_raw;
 use super::shader;
 use crate::error::{Error, Result};
+use crate::gpu::grid_1d;
 use crate::tensor::Tensor;
 
 #[repr(C)]
@@ -94,6 +96,76 @@ impl Tensor {
     }
 }
 
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct TokenParams {
+    planes: u32,
+    c: u32,
+    hw: u32,
+    row: u32,
+    inv_hw: f32,
+    _pad: [u32; 3],
+}
+
+impl Tensor {
+    /// The attention pool's tokens: this [N, C, H, W] map as [N, 1 + H*W, C], token 0 the
+    /// spatial mean and token 1 + i position i, plus `pos` [1 + H*W, C] (CLIP's AttentionPool2d
+    /// up to its projections). One pass each way where fusion is on; otherwise the composition
+    /// (permute, mean, cat, add), which stays its reference.
+    pub fn pool_tokens(&self, pos: &Tensor) -> Result<Tensor> {
+        let op = "pool_tokens";
+        let [n, c, h, w] = split4(op, self.shape())?;
+        let (hw, l) = (h * w, h * w + 1);
+        if pos.shape() != [l, c] {
+            return Err(Error::shape(
+                op,
+                format!("a {h}x{w} map of {c} channels needs positions [{l}, {c}], got {:?}", pos.shape()),
+            ));
+        }
+        if self.numel() > u32::MAX as usize / 2 || n * l * c > u32::MAX as usize / 2 {
+            return Err(Error::invalid(op, format!("input {:?} is too large", self.shape())));
+        }
+        if !super::fusion::enabled() {
+            let tokens = self.reshape(&[n, c, hw])?.permute(&[0, 2, 1])?;
+            let mean = self.spatial_mean()?.reshape(&[n, 1, c])?;
+            return Tensor::cat(&[&mean, &tokens], 1)?.add(pos);
+        }
+        let gpu = self.gpu();
+        // Workgroups of 64 (shaders/pool_tokens.wgsl): maps are small where the pool runs.
+        let groups = grid_1d(n * c, 64);
+        let p = TokenParams {
+            planes: (n * c) as u32,
+            c: c as u32,
+            hw: hw as u32,
+            row: groups[0] * 64,
+            inv_hw: 1.0 / hw.max(1) as f32,
+            _pad: [0; 3],
+        };
+        let seq = Tensor::empty(gpu, &[n, l, c])?;
+        let kernel = gpu.kernel(shader("pool_tokens"), "tokens_forward")?;
+        gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &[self.bind(1), pos.bind(2), seq.bind(3)], groups)?;
+        let shape = [n, c, h, w];
+        Ok(seq.record(
+            op,
+            &[self, pos],
+            Box::new(move |g, needs| {
+                let gpu = g.gpu();
+                let dx = if needs[0] {
+                    let dx = Tensor::empty(gpu, &shape)?;
+                    let kernel = gpu.kernel(shader("pool_tokens"), "tokens_backward")?;
+                    gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &[g.bind(4), dx.bind(5)], groups)?;
+                    Some(dx)
+                } else {
+                    None
+                };
+                let dpos =
+                    needs[1].then(|| sum_axis_raw(g, 1, n, l * c, 1.0)?.reshape(&[l, c])).transpose()?;
+                Ok(vec![dx, dpos])
+            }),
+        ))
+    }
+}
+
 /// Plain-CPU references for x as [N, C, H, W] (f64 accumulation).
 pub mod cpu {
     pub fn avg_pool2d(x: &[f32], [n, c, h, w]: [usize; 4], k: usize) -> Vec<f32> {
@@ -126,6 +198,22 @@ pub mod cpu {
             }
         }
         dx
+    }
+
+    /// The attention pool's tokens [N, 1 + H*W, C] (see `Tensor::pool_tokens`).
+    pub fn pool_tokens(x: &[f32], pos: &[f32], [n, c, h, w]: [usize; 4]) -> Vec<f32> {
+        let (hw, l) = (h * w, h * w + 1);
+        let mean = spatial_mean(x, [n, c, h, w]);
+        let mut out = vec![0.0; n * l * c];
+        for b in 0..n {
+            for ch in 0..c {
+                out[b * l * c + ch] = mean[b * c + ch] + pos[ch];
+                for i in 0..hw {
+                    out[(b * l + 1 + i) * c + ch] = x[(b * c + ch) * hw + i] + pos[(1 + i) * c + ch];
+                }
+            }
+        }
+        out
     }
 
     pub fn spatial_mean(x: &[f32], [n, c, h, w]: [usize; 4]) -> Vec<f32> {

@@ -135,3 +135,61 @@ fn bad_arguments_are_errors() {
     assert!(x.narrow(1, 2, 2).is_err());
     assert!(x.narrow(1, 1, 2).is_ok());
 }
+
+/// The attention pool's tokens in one pass equal the reference forward, and their gradients
+/// the reference's (dx spreads the mean token's gradient over the plane; dpos sums over the
+/// batch), on a 1x1 map, one channel, odd maps and more planes than a workgroup row.
+#[test]
+fn pool_tokens_match_reference_forward_and_backward() {
+    for shape in [[1, 1, 1, 1], [3, 5, 1, 1], [2, 7, 3, 5], [1, 1, 4, 4], [5, 300, 2, 3]] {
+        let [n, c, h, w] = shape;
+        let (hw, l) = (h * w, h * w + 1);
+        let what = format!("{shape:?}");
+        let xd = random(11, n * c * hw, -1.0, 1.0);
+        let pd = random(12, l * c, -1.0, 1.0);
+        let gd = random(13, n * l * c, -1.0, 1.0);
+        let x = Tensor::parameter(&gpu(), &xd, &shape).unwrap();
+        let pos = Tensor::parameter(&gpu(), &pd, &[l, c]).unwrap();
+        let seq = x.pool_tokens(&pos).unwrap();
+        assert_eq!(seq.shape(), &[n, l, c], "{what}");
+        assert_close(&what, &seq.to_vec().unwrap(), &pool::cpu::pool_tokens(&xd, &pd, shape), 1e-6, 1e-5);
+        seq.mul(&upload(&gd, &[n, l, c])).unwrap().sum_all().unwrap().backward().unwrap();
+        let mut dx = vec![0.0f32; n * c * hw];
+        let mut dpos = vec![0.0f32; l * c];
+        for b in 0..n {
+            for ch in 0..c {
+                let g0 = gd[b * l * c + ch];
+                dpos[ch] += g0;
+                for i in 0..hw {
+                    let g = gd[(b * l + 1 + i) * c + ch];
+                    dx[(b * c + ch) * hw + i] = g + g0 / hw as f32;
+                    dpos[(1 + i) * c + ch] += g;
+                }
+            }
+        }
+        assert_close(&format!("{what} dx"), &x.grad().unwrap().to_vec().unwrap(), &dx, 1e-6, 1e-5);
+        assert_close(&format!("{what} dpos"), &pos.grad().unwrap().to_vec().unwrap(), &dpos, 1e-5, 1e-5);
+    }
+}
+
+#[test]
+fn pool_tokens_gradients_match_finite_differences() {
+    check_gradients(
+        "pool_tokens",
+        &[
+            (random(21, 2 * 3 * 2 * 3, -1.0, 1.0), vec![2, 3, 2, 3]),
+            (random(22, 7 * 3, -1.0, 1.0), vec![7, 3]),
+        ],
+        &|t| t[0].pool_tokens(&t[1]),
+        1e-2,
+        1e-2,
+    );
+}
+
+#[test]
+fn pool_tokens_refuse_positions_of_another_shape() {
+    let x = upload(&[0.0; 2 * 3 * 2 * 2], &[2, 3, 2, 2]);
+    assert!(x.pool_tokens(&upload(&[0.0; 4 * 3], &[4, 3])).is_err(), "4 positions for a 2x2 map");
+    assert!(x.pool_tokens(&upload(&[0.0; 5 * 2], &[5, 2])).is_err(), "2 channels for 3");
+    assert!(upload(&[0.0; 6], &[2, 3]).pool_tokens(&upload(&[0.0; 6], &[2, 3])).is_err(), "rank 2 input");
+}

@@ -230,7 +230,14 @@ impl Tensor {
     }
     /// This tensor bound at `slot` of a kernel.
     pub(crate) fn bind(&self, slot: u32) -> Binding<'_> {
-        Binding { slot, buffer: self.buffer(), size: 4 * self.numel() as u64 }
+        Binding { slot, buffer: self.buffer(), size: 4 * self.numel() as u64, offset: 0 }
+    }
+    /// Part `part` of `parts` equal slices of this tensor along its first dimension, bound at
+    /// `slot`: a kernel sees one third of a packed [3, ...] tensor as a tensor of its own. The
+    /// slice's byte offset must suit the adapter ([`crate::ops::attention::packed_fits`]).
+    pub(crate) fn bind_part(&self, slot: u32, part: usize, parts: usize) -> Binding<'_> {
+        let size = 4 * (self.numel() / parts.max(1)) as u64;
+        Binding { slot, buffer: self.buffer(), size, offset: size * part as u64 }
     }
     /// Whether two tensors share storage.
     pub fn same_storage(&self, other: &Tensor) -> bool {

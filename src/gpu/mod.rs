@@ -120,6 +120,11 @@ impl Gpu {
     pub fn limits(&self) -> &wgpu::Limits {
         &self.shared.limits
     }
+    /// The byte multiple a storage binding's offset must be (the adapter's alignment, at least
+    /// the 16-byte granule bindings are sized in).
+    pub fn storage_offset_alignment(&self) -> u64 {
+        u64::from(self.shared.limits.min_storage_buffer_offset_alignment.max(16))
+    }
     /// What the adapter offers (the device enables only what the engine uses).
     pub fn adapter_features(&self) -> wgpu::Features {
         self.shared.adapter_features

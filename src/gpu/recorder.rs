@@ -46,11 +46,13 @@ pub(crate) struct Recorder {
     pool: Arc<BufferPool>,
 }
 
-/// One storage binding: slot number, buffer and the bytes the kernel may see.
+/// One storage binding: slot number, buffer, and the range of it (byte offset, bytes) the
+/// kernel may see. The offset is a multiple of the adapter's storage offset alignment.
 pub struct Binding<'a> {
     pub slot: u32,
     pub buffer: &'a wgpu::Buffer,
     pub size: u64,
+    pub offset: u64,
 }
 
 impl Recorder {
@@ -120,7 +122,10 @@ impl Recorder {
         for (i, b) in used.iter().enumerate() {
             if kernel.writable.contains(&b.slot) {
                 c.bytes_written += b.size;
-            } else if !used[..i].iter().any(|a| a.buffer == b.buffer && !kernel.writable.contains(&a.slot)) {
+            } else if !used[..i]
+                .iter()
+                .any(|a| a.buffer == b.buffer && a.offset == b.offset && !kernel.writable.contains(&a.slot))
+            {
                 // A buffer bound to several read-only slots (a placeholder for an unused
                 // input) is read once at most.
                 c.bytes_read += b.size;
@@ -260,7 +265,7 @@ impl Recorder {
                 binding: b.slot,
                 resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
                     buffer: b.buffer,
-                    offset: 0,
+                    offset: b.offset,
                     size: std::num::NonZeroU64::new(b.size.max(16).next_multiple_of(16)),
                 }),
             });

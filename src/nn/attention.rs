@@ -5,7 +5,7 @@
 use super::{Linear, Module, Weights, join};
 use crate::error::{Error, Result};
 use crate::ops::Activation;
-use crate::ops::attention::attention;
+use crate::ops::attention::{attention, attention_packed, packed_fits};
 use crate::tensor::Tensor;
 
 pub struct MultiheadAttention {
@@ -44,23 +44,46 @@ impl MultiheadAttention {
         if self.heads == 1 { x.reshape(&[n, 1, l, d]) } else { x.permute(&[0, 2, 1, 3]) }
     }
 
-    /// Self-attention of x [N, L, E] (each query sees keys up to itself when `causal`).
+    /// Self-attention of x [N, L, E] (each query sees keys up to itself when `causal`): the
+    /// packed path where fusion is on and the adapter can bind Q, K and V's thirds apart, else
+    /// the sliced one (the reference).
     pub fn forward(&self, x: &Tensor, causal: bool) -> Result<Tensor> {
-        let e = self.width();
-        let [n, l, width] = *x.shape() else {
-            return Err(Error::shape(
-                "multi-head attention",
-                format!("{}: input must be [N, L, {e}], got {:?}", self.name, x.shape()),
-            ));
-        };
-        if width != e {
-            return Err(Error::shape(
-                "multi-head attention",
-                format!("{}: input must be [N, L, {e}], got {:?}", self.name, x.shape()),
-            ));
+        let [n, l, _] = self.check(x)?;
+        if crate::ops::fusion::enabled() && packed_fits(x.gpu(), n * l * self.width()) {
+            self.forward_packed(x, causal)
+        } else {
+            self.forward_sliced(x, causal)
         }
-        // One projection per row block of the stacked weight: slicing the [3E, E] weight copies
-        // E^2 values, slicing a [N, L, 3E] projection would copy 3 N L E.
+    }
+
+    fn check(&self, x: &Tensor) -> Result<[usize; 3]> {
+        let e = self.width();
+        match *x.shape() {
+            [n, l, width] if width == e => Ok([n, l, width]),
+            _ => Err(Error::shape(
+                "multi-head attention",
+                format!("{}: input must be [N, L, {e}], got {:?}", self.name, x.shape()),
+            )),
+        }
+    }
+
+    /// One GEMM for the three projections and one permute into the packed [3, N, heads, L, d]
+    /// whose thirds the attention reads in place; the backward mirrors it, with no slices of the
+    /// stacked weight either way (for tests and benchmarks; [`Self::forward`] picks).
+    pub fn forward_packed(&self, x: &Tensor, causal: bool) -> Result<Tensor> {
+        let [n, l, e] = self.check(x)?;
+        let d = e / self.heads;
+        let y = x.linear(&self.in_proj_weight, Some(&self.in_proj_bias), Activation::None)?;
+        let qkv = y.reshape(&[n, l, 3, self.heads, d])?.permute(&[2, 0, 3, 1, 4])?;
+        let o = attention_packed(&qkv, causal)?;
+        self.merge_heads(o, n, l)
+    }
+
+    /// One projection per row block of the stacked weight: slicing the [3E, E] weight copies
+    /// E^2 values, slicing a [N, L, 3E] projection would copy 3 N L E (for tests and benchmarks;
+    /// [`Self::forward`] picks).
+    pub fn forward_sliced(&self, x: &Tensor, causal: bool) -> Result<Tensor> {
+        let [n, l, e] = self.check(x)?;
         let project = |i: usize| -> Result<Tensor> {
             let w = self.in_proj_weight.narrow(0, i * e, e)?;
             let b = self.in_proj_bias.narrow(0, i * e, e)?;
@@ -68,10 +91,13 @@ impl MultiheadAttention {
             self.split_heads(y, n, l)
         };
         let (q, k, v) = (project(0)?, project(1)?, project(2)?);
-        let o = attention(&q, &k, &v, causal)?;
-        let d = e / self.heads;
+        self.merge_heads(attention(&q, &k, &v, causal)?, n, l)
+    }
+
+    /// [N, heads, L, d] -> out_proj of [N, L, E].
+    fn merge_heads(&self, o: Tensor, n: usize, l: usize) -> Result<Tensor> {
         let o = if self.heads == 1 { o } else { o.permute(&[0, 2, 1, 3])? };
-        self.out_proj.forward(&o.reshape(&[n, l, self.heads * d])?)
+        self.out_proj.forward(&o.reshape(&[n, l, self.width()])?)
     }
 }
 

@@ -227,3 +227,110 @@ fn subgroup_kernel_with_several_row_groups() {
     let opts = AttentionOptions { max_groups: Some(9), ..Default::default() };
     assert!(attention::attention_with_options(&q, &q, &q, opts).is_err());
 }
+
+/// Q, K and V packed into one [3, batch, heads, len, d] tensor, each third bound at its offset,
+/// give the attention of the three tensors apart and their three gradients stacked, on each
+/// kernel family, causal or not, with one and several heads.
+#[test]
+fn packed_qkv_equals_three_tensors_forward_and_backward() {
+    let cases = [
+        Case::new(2, 3, 5, 5, 64, true),
+        Case::new(1, 1, 16, 16, 64, false),
+        Case::new(3, 2, 7, 7, 16, true),
+        Case::new(1, 4, 3, 3, 8, false),
+    ];
+    let mut ran = 0;
+    for kernel in kernels() {
+        for c in &cases {
+            let per_part = c.batch * c.heads * c.lq * c.d;
+            if !attention::packed_fits(&gpu(), per_part) {
+                continue;
+            }
+            ran += 1;
+            let (q, k, v) = c.data(90 + c.d as u64);
+            let g = random(95, per_part, -1.0, 1.0);
+            let (want_o, dq, dk, dv) = grads(c, &q, &k, &v, &g, &|q, k, v| {
+                attention::attention_with(q, k, v, c.causal, kernel).unwrap()
+            });
+            let packed: Vec<f32> = [q, k, v].concat();
+            let shape = [3, c.batch, c.heads, c.lq, c.d];
+            let qkv = Tensor::parameter(&gpu(), &packed, &shape).unwrap();
+            let opts = AttentionOptions { causal: c.causal, kernel: Some(kernel), max_groups: None };
+            let o = attention::attention_packed_with(&qkv, opts).unwrap();
+            assert_eq!(o.shape(), c.q_shape().as_slice());
+            o.backward_with(&upload(&g, &c.q_shape())).unwrap();
+            let what = format!("{kernel:?} {} packed", c.label());
+            assert_close(&format!("{what} O"), &o.to_vec().unwrap(), &want_o, 1e-6, 1e-5);
+            let want_grad = [dq, dk, dv].concat();
+            assert_close(
+                &format!("{what} dQKV"),
+                &qkv.grad().unwrap().to_vec().unwrap(),
+                &want_grad,
+                1e-6,
+                1e-5,
+            );
+        }
+    }
+    assert!(ran >= 2, "packed shapes of 64-element multiples fit every adapter");
+}
+
+#[test]
+fn packed_qkv_gradients_match_finite_differences() {
+    // 1 x 1 x 4 x 4 = 16 elements a part: 64 bytes, a multiple of 16-byte offset alignments.
+    let (b, h, l, d) = (1, 1, 4, 4);
+    if !attention::packed_fits(&gpu(), b * h * l * d) {
+        return;
+    }
+    check_gradients(
+        "packed attention, causal",
+        &[(random(97, 3 * b * h * l * d, -2.0, 2.0), vec![3, b, h, l, d])],
+        &|t| attention::attention_packed(&t[0], true),
+        1e-2,
+        2e-2,
+    );
+}
+
+#[test]
+fn packed_qkv_rejects_bad_shapes() {
+    let t = |shape: &[usize]| upload(&vec![0.0; shape.iter().product()], shape);
+    let err = attention::attention_packed(&t(&[2, 1, 1, 4, 16]), false).unwrap_err().to_string();
+    assert!(err.contains("[3, batch, heads, len, head_dim]"), "{err}");
+    assert!(attention::attention_packed(&t(&[3, 1, 4, 16]), false).is_err(), "rank 4");
+    // 1 x 1 x 1 x 3 = 3 floats a part: 12 bytes, never a multiple of an offset alignment.
+    let err = attention::attention_packed(&t(&[3, 1, 1, 1, 3]), false).unwrap_err().to_string();
+    assert!(err.contains("alignment") || err.contains("multiples"), "{err}");
+}
+
+/// A text block's attention with its three projections as one GEMM over a packed Q, K, V equals
+/// the sliced reference (three projections of the stacked weight's row blocks): output and the
+/// gradients of the input and every parameter, causal and not, one head and several.
+#[test]
+fn multihead_attention_packed_equals_the_sliced_reference() {
+    use decisionnce::nn::{Module, MultiheadAttention, RandomWeights};
+    let g = gpu();
+    for (n, l, width, heads, causal) in [(2, 5, 64, 1, true), (3, 4, 32, 2, false), (1, 7, 48, 3, true)] {
+        if !attention::packed_fits(&g, n * l * width) {
+            continue;
+        }
+        let what = format!("n{n} l{l} width {width} heads {heads} causal {causal}");
+        let xd = random(300 + l as u64, n * l * width, -1.0, 1.0);
+        let gd = random(310 + l as u64, n * l * width, -1.0, 1.0);
+        let run = |packed: bool| -> Vec<Vec<f32>> {
+            let mha =
+                MultiheadAttention::load(&mut RandomWeights::new(&g, 7 + heads as u64), "attn", width, heads)
+                    .unwrap();
+            let x = Tensor::parameter(&g, &xd, &[n, l, width]).unwrap();
+            let y =
+                if packed { mha.forward_packed(&x, causal) } else { mha.forward_sliced(&x, causal) }.unwrap();
+            y.backward_with(&upload(&gd, &[n, l, width])).unwrap();
+            let mut out = vec![y.to_vec().unwrap(), x.grad().unwrap().to_vec().unwrap()];
+            out.extend(mha.parameters().iter().map(|(_, p)| p.grad().unwrap().to_vec().unwrap()));
+            out
+        };
+        let (got, want) = (run(true), run(false));
+        assert_eq!(got.len(), want.len());
+        for (i, (a, b)) in got.iter().zip(&want).enumerate() {
+            assert_close(&format!("{what}: output {i}"), a, b, 1e-5, 1e-4);
+        }
+    }
+}

@@ -177,17 +177,20 @@ impl Dims {
 }
 
 fn check_dims(q: &Tensor, k: &Tensor, v: &Tensor, opts: AttentionOptions) -> Result<Dims> {
+    check_shapes(q.shape(), k.shape(), v.shape(), opts)
+}
+
+fn check_shapes(qs: &[usize], ks: &[usize], vs: &[usize], opts: AttentionOptions) -> Result<Dims> {
     let causal = opts.causal;
     let op = "attention";
-    let (qs, ks) = (q.shape(), k.shape());
     if qs.len() != 4 || ks.len() != 4 {
         return Err(Error::shape(
             op,
             format!("Q, K and V must be [batch, heads, len, head_dim], got Q {qs:?} and K {ks:?}"),
         ));
     }
-    if v.shape() != ks {
-        return Err(Error::shape(op, format!("V must have K's shape {ks:?}, got {:?}", v.shape())));
+    if vs != ks {
+        return Err(Error::shape(op, format!("V must have K's shape {ks:?}, got {vs:?}")));
     }
     if qs[0] != ks[0] || qs[1] != ks[1] || qs[3] != ks[3] {
         return Err(Error::shape(
@@ -262,7 +265,7 @@ pub fn forward_with_lse(
     opts: AttentionOptions,
 ) -> Result<(Tensor, Tensor)> {
     let dims = check_dims(q, k, v, opts)?;
-    forward_raw(q, k, v, &dims, chosen_kernel(q.gpu(), opts)?)
+    forward_raw(&Qkv::Separate(q.clone(), k.clone(), v.clone()), &dims, chosen_kernel(q.gpu(), opts)?)
 }
 
 fn chosen_kernel(gpu: &Gpu, opts: AttentionOptions) -> Result<AttentionKernel> {
@@ -276,28 +279,47 @@ fn chosen_kernel(gpu: &Gpu, opts: AttentionOptions) -> Result<AttentionKernel> {
     Ok(kernel)
 }
 
-fn forward_raw(
-    q: &Tensor,
-    k: &Tensor,
-    v: &Tensor,
-    dims: &Dims,
-    kernel: AttentionKernel,
-) -> Result<(Tensor, Tensor)> {
-    let gpu = q.gpu();
-    let o = Tensor::empty(gpu, q.shape())?;
+/// Where Q, K and V are: three tensors, or the thirds of one packed [3, batch, heads, len, d]
+/// tensor (one projection's output, permuted once), each third bound at its own offset.
+#[derive(Clone)]
+enum Qkv {
+    Separate(Tensor, Tensor, Tensor),
+    Packed(Tensor),
+}
+
+impl Qkv {
+    fn bind(&self, which: usize, slot: u32) -> crate::gpu::Binding<'_> {
+        match self {
+            Qkv::Separate(q, k, v) => [q, k, v][which].bind(slot),
+            Qkv::Packed(t) => t.bind_part(slot, which, 3),
+        }
+    }
+    fn gpu(&self) -> &Gpu {
+        match self {
+            Qkv::Separate(q, ..) | Qkv::Packed(q) => q.gpu(),
+        }
+    }
+    fn bind_all(&self) -> [crate::gpu::Binding<'_>; 3] {
+        [self.bind(0, 1), self.bind(1, 2), self.bind(2, 3)]
+    }
+}
+
+fn forward_raw(src: &Qkv, dims: &Dims, kernel: AttentionKernel) -> Result<(Tensor, Tensor)> {
+    let gpu = src.gpu();
+    let o = Tensor::empty(gpu, &[dims.batch, dims.heads, dims.lq, dims.d])?;
     let lse = Tensor::empty(gpu, &[dims.batch, dims.heads, dims.lq])?;
     if o.numel() > 0 {
-        launch(gpu, kernel, Pass::Forward, dims, &[q.bind(1), k.bind(2), v.bind(3), o.bind(4), lse.bind(5)])?;
+        let [q, k, v] = src.bind_all();
+        launch(gpu, kernel, Pass::Forward, dims, &[q, k, v, o.bind(4), lse.bind(5)])?;
     }
     Ok((o, lse))
 }
 
-/// Gradients of Q, K and V (each only when asked) from the saved output and log-sum-exp.
+/// Gradients of Q, K and V (each only when asked) from the saved output and log-sum-exp; for
+/// a packed input, one packed gradient (its thirds written by the kernels at their offsets).
 #[allow(clippy::too_many_arguments)]
 fn backward_raw(
-    q: &Tensor,
-    k: &Tensor,
-    v: &Tensor,
+    src: &Qkv,
     o: &Tensor,
     lse: &Tensor,
     g: &Tensor,
@@ -305,34 +327,58 @@ fn backward_raw(
     kernel: AttentionKernel,
     needs: &[bool],
 ) -> Result<Vec<Option<Tensor>>> {
-    let gpu = q.gpu();
+    let gpu = src.gpu();
     let rows = dims.bh() * dims.lq;
     let delta = Tensor::empty(gpu, &[rows])?;
-    let dq = Tensor::empty(gpu, q.shape())?;
-    let dk = Tensor::empty(gpu, k.shape())?;
-    let dv = Tensor::empty(gpu, v.shape())?;
+    let (q_shape, kv_shape) =
+        ([dims.batch, dims.heads, dims.lq, dims.d], [dims.batch, dims.heads, dims.lk, dims.d]);
+    let grads = match src {
+        Qkv::Separate(..) => Qkv::Separate(
+            Tensor::empty(gpu, &q_shape)?,
+            Tensor::empty(gpu, &kv_shape)?,
+            Tensor::empty(gpu, &kv_shape)?,
+        ),
+        Qkv::Packed(t) => Qkv::Packed(Tensor::empty(gpu, t.shape())?),
+    };
+    let (want_q, want_kv) = match src {
+        Qkv::Separate(..) => (needs[0], needs[1] || needs[2]),
+        Qkv::Packed(_) => (needs[0], needs[0]),
+    };
     if rows == 0 {
         // No queries: nothing reaches K or V.
-        dk.fill_(0.0)?;
-        dv.fill_(0.0)?;
+        match &grads {
+            Qkv::Separate(_, dk, dv) => {
+                dk.fill_(0.0)?;
+                dv.fill_(0.0)?;
+            }
+            Qkv::Packed(d) => d.fill_(0.0)?,
+        }
     } else {
         let groups = grid_1d(rows, WG);
         let p = Params { rows: rows as u32, row: row_threads(groups), ..dims.params() };
         let program = gpu.kernel(shader("attention"), "attention_delta")?;
         gpu.dispatch(&program, bytemuck::bytes_of(&p), &[o.bind(4), g.bind(6), delta.bind(7)], groups)?;
-        let common = || vec![q.bind(1), k.bind(2), v.bind(3), lse.bind(5), g.bind(6), delta.bind(7)];
-        if needs[0] {
+        let common = || {
+            let [q, k, v] = src.bind_all();
+            vec![q, k, v, lse.bind(5), g.bind(6), delta.bind(7)]
+        };
+        if want_q {
             let mut b = common();
-            b.push(dq.bind(8));
+            b.push(grads.bind(0, 8));
             launch(gpu, kernel, Pass::BackwardQ, dims, &b)?;
         }
-        if needs[1] || needs[2] {
+        if want_kv {
             let mut b = common();
-            b.extend([dk.bind(9), dv.bind(10)]);
+            b.extend([grads.bind(1, 9), grads.bind(2, 10)]);
             launch(gpu, kernel, Pass::BackwardKv, dims, &b)?;
         }
     }
-    Ok(vec![needs[0].then_some(dq), needs[1].then_some(dk), needs[2].then_some(dv)])
+    Ok(match grads {
+        Qkv::Separate(dq, dk, dv) => {
+            vec![needs[0].then_some(dq), needs[1].then_some(dk), needs[2].then_some(dv)]
+        }
+        Qkv::Packed(d) => vec![needs[0].then_some(d)],
+    })
 }
 
 /// Fused multi-head attention softmax(Q K^T / sqrt(d) + mask) V on the adapter's kernel family.
@@ -356,12 +402,60 @@ pub fn attention_with(
 pub fn attention_with_options(q: &Tensor, k: &Tensor, v: &Tensor, opts: AttentionOptions) -> Result<Tensor> {
     let dims = check_dims(q, k, v, opts)?;
     let kernel = chosen_kernel(q.gpu(), opts)?;
-    let (out, lse) = forward_raw(q, k, v, &dims, kernel)?;
-    let (qs, ks, vs, os) = (q.clone(), k.clone(), v.clone(), out.clone());
+    let src = Qkv::Separate(q.clone(), k.clone(), v.clone());
+    let (out, lse) = forward_raw(&src, &dims, kernel)?;
+    let os = out.clone();
     Ok(out.record(
         "attention",
         &[q, k, v],
-        Box::new(move |g, needs| backward_raw(&qs, &ks, &vs, &os, &lse, g, &dims, kernel, needs)),
+        Box::new(move |g, needs| backward_raw(&src, &os, &lse, g, &dims, kernel, needs)),
+    ))
+}
+
+/// Whether Q, K and V of `per_part` elements each can be packed into one tensor for
+/// [`attention_packed`] on `gpu` (each third's byte offset suits the adapter).
+pub fn packed_fits(gpu: &Gpu, per_part: usize) -> bool {
+    (4 * per_part as u64).is_multiple_of(gpu.storage_offset_alignment())
+}
+
+/// Self-attention over a packed `qkv` [3, batch, heads, len, d] (Q, K and V stacked, as one
+/// projection's output permutes to): as [`attention`] of its three parts, without copying them
+/// apart, and with one packed gradient, so a transformer layer's three projections are one GEMM
+/// each way. Each part's byte size must be a multiple of the storage offset alignment
+/// ([`packed_fits`]).
+pub fn attention_packed(qkv: &Tensor, causal: bool) -> Result<Tensor> {
+    attention_packed_with(qkv, AttentionOptions { causal, ..Default::default() })
+}
+
+/// As [`attention_packed`] with every choice spelled out (for tests and benchmarks).
+pub fn attention_packed_with(qkv: &Tensor, opts: AttentionOptions) -> Result<Tensor> {
+    let op = "attention";
+    let [3, batch, heads, len, d] = *qkv.shape() else {
+        return Err(Error::shape(
+            op,
+            format!("packed Q, K, V must be [3, batch, heads, len, head_dim], got {:?}", qkv.shape()),
+        ));
+    };
+    if !packed_fits(qkv.gpu(), batch * heads * len * d) {
+        return Err(Error::invalid(
+            op,
+            format!(
+                "packed Q, K, V of {} bytes each cannot be bound apart on this adapter (offsets must be multiples of {} bytes)",
+                4 * batch * heads * len * d,
+                qkv.gpu().storage_offset_alignment()
+            ),
+        ));
+    }
+    let part = [batch, heads, len, d];
+    let dims = check_shapes(&part, &part, &part, opts)?;
+    let kernel = chosen_kernel(qkv.gpu(), opts)?;
+    let src = Qkv::Packed(qkv.clone());
+    let (out, lse) = forward_raw(&src, &dims, kernel)?;
+    let os = out.clone();
+    Ok(out.record(
+        "attention",
+        &[qkv],
+        Box::new(move |g, needs| backward_raw(&src, &os, &lse, g, &dims, kernel, needs)),
     ))
 }
 

@@ -5,7 +5,7 @@
 //! - local negatives: the mean of the two halves' losses and gradients, each computed alone;
 //! - a rank killed mid-run stops `mpirun` within 60 s naming it, and `--resume` continues the run
 //!   exactly (bit for bit; BatchNorm running statistics, averaged into the checkpoint and continued
-//!   from the average, to rounding).
+//!   from the average, to rounding); resumed in one process instead, it computes the same losses.
 //!
 //! The rank side is the ignored test `mpi_rank`, which the first two start under `mpirun`.
 #![cfg(feature = "mpi")]
@@ -270,8 +270,20 @@ fn local_negatives_average_the_halves_computed_alone() {
 /// `decisionnce train` on the synthetic videos, 2 ranks, as far as `steps`.
 fn train(out: &Path, steps: u64, resume: bool) -> Command {
     let mut c = mpirun();
-    c.arg(env!("CARGO_BIN_EXE_decisionnce"))
-        .args(["train", "--model", "tiny", "--batch-size", "8", "--micro-batch", "4", "--save-every", "2"])
+    c.arg(env!("CARGO_BIN_EXE_decisionnce"));
+    train_args(c, out, steps, resume)
+}
+
+/// The same run in one process, without `mpirun`.
+fn train_alone(out: &Path, steps: u64, resume: bool) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_decisionnce"));
+    c.env("LP_NUM_THREADS", "1").env("DECISIONNCE_ADAPTER", "software");
+    train_args(c, out, steps, resume)
+}
+
+/// `c` (the binary, under `mpirun` or not) with the run's arguments.
+fn train_args(mut c: Command, out: &Path, steps: u64, resume: bool) -> Command {
+    c.args(["train", "--model", "tiny", "--batch-size", "8", "--micro-batch", "4", "--save-every", "2"])
         .args([
             "--eval-videos",
             "0",
@@ -355,6 +367,14 @@ fn a_killed_rank_stops_the_run_and_resume_continues_it_exactly() {
     assert!(stderr.contains("rank 1") || stderr.contains("rank: 1"), "the message names the rank: {stderr}");
     // The checkpoint written before the kill is whole.
     decisionnce::train::checkpoint::load(&first).unwrap();
+    // A copy of the cut run, to resume with another number of ranks below.
+    let alone = base.join("alone");
+    std::fs::create_dir_all(&alone).unwrap();
+    for entry in std::fs::read_dir(&cut).unwrap().flatten() {
+        if entry.file_type().unwrap().is_file() {
+            std::fs::copy(entry.path(), alone.join(entry.file_name())).unwrap();
+        }
+    }
 
     assert!(train(&cut, 6, true).stderr(Stdio::null()).status().unwrap().success());
     assert_eq!(metrics(&cut), metrics(&whole), "the resumed run's losses");
@@ -374,6 +394,26 @@ fn a_killed_rank_stops_the_run_and_resume_continues_it_exactly() {
         } else {
             assert!(ta.data == tb.data, "{na} differs after the resume");
         }
+    }
+
+    // Resumed in one process instead of two ranks: with global negatives and micro-batches of a
+    // rank's share, each step computes the same loss (BatchNorm sees the same micro-batches), up
+    // to the order of the sums.
+    assert!(train_alone(&alone, 6, true).stderr(Stdio::null()).status().unwrap().success());
+    let losses = |out: &Path| -> Vec<(u64, f64)> {
+        metrics(out)
+            .iter()
+            .map(|l| {
+                let (step, loss) = l.split_once(' ').unwrap();
+                (step.parse().unwrap(), loss.parse().unwrap())
+            })
+            .collect()
+    };
+    let (one, two) = (losses(&alone), losses(&whole));
+    assert_eq!(one.len(), two.len(), "steps logged after resuming in one process: {one:?}");
+    for ((s1, l1), (s2, l2)) in one.iter().zip(&two) {
+        assert_eq!(s1, s2);
+        assert!((l1 - l2).abs() <= 1e-4 * l2.abs().max(1.0), "step {s1}: loss {l1} alone, {l2} on two ranks");
     }
     let _ = std::fs::remove_dir_all(&base);
 }

@@ -153,62 +153,93 @@ fn bad_arguments_are_errors() {
     assert!(upload(&[1.0; 3], &[3]).batch_norm(&w, &b, None, train).is_err(), "rank 1");
 }
 
+/// Inputs of one batchnorm comparison: x, the residual, the output gradient, and the
+/// parameters with running statistics.
+struct BnCase {
+    shape: Vec<usize>,
+    x: Vec<f32>,
+    residual: Vec<f32>,
+    gy: Vec<f32>,
+    params: (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>),
+}
+
+impl BnCase {
+    fn new(shape: &[usize], seed: u64) -> Self {
+        let numel: usize = shape.iter().product();
+        Self {
+            shape: shape.to_vec(),
+            x: random(seed, numel, -2.0, 3.0),
+            residual: random(seed + 10, numel, -1.0, 1.0),
+            gy: random(seed + 20, numel, -1.0, 1.0),
+            params: params(shape[1], seed + 30),
+        }
+    }
+
+    /// `forward(x, weight, bias, running, residual)` on fresh leaves and running statistics,
+    /// then backward from `gy`: the output, the gradients of x, weight, bias and the residual,
+    /// and the running statistics after.
+    #[allow(clippy::type_complexity)]
+    fn run(
+        &self,
+        forward: &dyn Fn(&Tensor, &Tensor, &Tensor, (&Tensor, &Tensor), &Tensor) -> Tensor,
+    ) -> Vec<Vec<f32>> {
+        let g = gpu();
+        let c = self.shape[1];
+        let (wd, bd, rm, rv) = &self.params;
+        let leaf = |d: &[f32], s: &[usize]| Tensor::parameter(&g, d, s).unwrap();
+        let (x, w, b, r) =
+            (leaf(&self.x, &self.shape), leaf(wd, &[c]), leaf(bd, &[c]), leaf(&self.residual, &self.shape));
+        let (rm_t, rv_t) = (upload(rm, &[c]), upload(rv, &[c]));
+        let y = forward(&x, &w, &b, (&rm_t, &rv_t), &r);
+        y.mul(&upload(&self.gy, &self.shape)).unwrap().sum_all().unwrap().backward().unwrap();
+        let grad = |t: &Tensor| t.grad().map(|g| g.to_vec().unwrap()).unwrap_or_default();
+        vec![
+            y.to_vec().unwrap(),
+            grad(&x),
+            grad(&w),
+            grad(&b),
+            grad(&r),
+            rm_t.to_vec().unwrap(),
+            rv_t.to_vec().unwrap(),
+        ]
+    }
+}
+
+fn assert_same_outputs(what: &str, got: &[Vec<f32>], want: &[Vec<f32>]) {
+    let names = ["y", "dx", "dweight", "dbias", "dresidual", "running mean", "running var"];
+    for ((name, got), want) in names.iter().zip(got).zip(want) {
+        assert_eq!(got.len(), want.len(), "{what}: {name} sizes");
+        assert_close(&format!("{what}: {name}"), got, want, 1e-5, 1e-4);
+    }
+}
+
 /// relu(bn(x) + residual) fused into the norm's passes equals the composition of single ops
 /// (batchnorm, add, relu), forward and every gradient, in train and eval mode, with each part of
 /// the epilogue on its own and together.
 #[test]
 fn fused_epilogue_matches_the_unfused_composition() {
-    let g = gpu();
     let shapes: [&[usize]; 4] = [&[2, 3, 5, 7], &[3, 5, 1, 1], &[1, 4, 33, 17], &[4, 6]];
     for kernel in kernels() {
         for (i, shape) in shapes.iter().enumerate() {
-            let (_, c, _) = dims(shape);
-            let numel: usize = shape.iter().product();
-            let xd = random(40 + i as u64, numel, -2.0, 2.0);
-            let rd = random(50 + i as u64, numel, -1.0, 1.0);
-            let gd = random(60 + i as u64, numel, -1.0, 1.0);
-            let (wd, bd, rm, rv) = params(c, 70 + i as u64);
+            let case = BnCase::new(shape, 40 + i as u64);
             for opts in [BatchNormOptions::default(), BatchNormOptions::eval()] {
                 for (residual, relu) in [(false, true), (true, false), (true, true)] {
+                    let fused = case.run(&|x, w, b, running, r| {
+                        x.batch_norm_fused(w, b, Some(running), opts, kernel, residual.then_some(r), relu)
+                            .unwrap()
+                    });
+                    let composed = case.run(&|x, w, b, running, r| {
+                        let mut y = x.batch_norm_with(w, b, Some(running), opts, kernel).unwrap();
+                        if residual {
+                            y = y.add(r).unwrap();
+                        }
+                        if relu { y.relu().unwrap() } else { y }
+                    });
                     let what = format!(
                         "{kernel:?} {shape:?} train {} residual {residual} relu {relu}",
                         opts.training
                     );
-                    // Each run gets fresh parameters and running statistics.
-                    let run = |fused: bool| -> Vec<Vec<f32>> {
-                        let leaf = |d: &[f32], s: &[usize]| Tensor::parameter(&g, d, s).unwrap();
-                        let (x, w, b, r) =
-                            (leaf(&xd, shape), leaf(&wd, &[c]), leaf(&bd, &[c]), leaf(&rd, shape));
-                        let (rm_t, rv_t) = (upload(&rm, &[c]), upload(&rv, &[c]));
-                        let running = Some((&rm_t, &rv_t));
-                        let res = residual.then_some(&r);
-                        let y = if fused {
-                            x.batch_norm_fused(&w, &b, running, opts, kernel, res, relu).unwrap()
-                        } else {
-                            let mut y = x.batch_norm_with(&w, &b, running, opts, kernel).unwrap();
-                            if let Some(r) = res {
-                                y = y.add(r).unwrap();
-                            }
-                            if relu { y.relu().unwrap() } else { y }
-                        };
-                        y.mul(&upload(&gd, shape)).unwrap().sum_all().unwrap().backward().unwrap();
-                        let grad = |t: &Tensor| t.grad().map(|g| g.to_vec().unwrap()).unwrap_or_default();
-                        vec![
-                            y.to_vec().unwrap(),
-                            grad(&x),
-                            grad(&w),
-                            grad(&b),
-                            grad(&r),
-                            rm_t.to_vec().unwrap(),
-                            rv_t.to_vec().unwrap(),
-                        ]
-                    };
-                    let (got, want) = (run(true), run(false));
-                    let names = ["y", "dx", "dweight", "dbias", "dresidual", "running mean", "running var"];
-                    for ((name, got), want) in names.iter().zip(&got).zip(&want) {
-                        assert_eq!(got.len(), want.len(), "{what}: {name} sizes");
-                        assert_close(&format!("{what}: {name}"), got, want, 1e-5, 1e-4);
-                    }
+                    assert_same_outputs(&what, &fused, &composed);
                 }
             }
         }
@@ -221,52 +252,20 @@ fn fused_epilogue_matches_the_unfused_composition() {
 /// channel and with more chunks than a workgroup has lanes.
 #[test]
 fn statistics_finished_inside_the_element_pass_match_a_finish_pass_of_their_own() {
-    let g = gpu();
     let shapes: [&[usize]; 5] = [&[2, 3, 5, 7], &[3, 5, 1, 1], &[4, 1, 33, 33], &[2, 3, 67, 71], &[9, 6]];
     for kernel in kernels() {
         for (i, shape) in shapes.iter().enumerate() {
-            let (_, c, _) = dims(shape);
-            let numel: usize = shape.iter().product();
-            let xd = random(140 + i as u64, numel, -2.0, 3.0);
-            let rd = random(150 + i as u64, numel, -1.0, 1.0);
-            let gd = random(160 + i as u64, numel, -1.0, 1.0);
-            let (wd, bd, rm, rv) = params(c, 170 + i as u64);
+            let case = BnCase::new(shape, 140 + i as u64);
             for (residual, relu) in [(false, false), (false, true), (true, false), (true, true)] {
-                let what = format!("{kernel:?} {shape:?} residual {residual} relu {relu}");
-                let run = |finish_in_pass: bool| -> Vec<Vec<f32>> {
-                    let leaf = |d: &[f32], s: &[usize]| Tensor::parameter(&g, d, s).unwrap();
-                    let (x, w, b, r) = (leaf(&xd, shape), leaf(&wd, &[c]), leaf(&bd, &[c]), leaf(&rd, shape));
-                    let (rm_t, rv_t) = (upload(&rm, &[c]), upload(&rv, &[c]));
+                let run = |finish_in_pass: bool| {
                     let opts = BatchNormOptions { finish_in_pass, ..Default::default() };
-                    let y = x
-                        .batch_norm_fused(
-                            &w,
-                            &b,
-                            Some((&rm_t, &rv_t)),
-                            opts,
-                            kernel,
-                            residual.then_some(&r),
-                            relu,
-                        )
-                        .unwrap();
-                    y.mul(&upload(&gd, shape)).unwrap().sum_all().unwrap().backward().unwrap();
-                    let grad = |t: &Tensor| t.grad().map(|g| g.to_vec().unwrap()).unwrap_or_default();
-                    vec![
-                        y.to_vec().unwrap(),
-                        grad(&x),
-                        grad(&w),
-                        grad(&b),
-                        grad(&r),
-                        rm_t.to_vec().unwrap(),
-                        rv_t.to_vec().unwrap(),
-                    ]
+                    case.run(&|x, w, b, running, r| {
+                        x.batch_norm_fused(w, b, Some(running), opts, kernel, residual.then_some(r), relu)
+                            .unwrap()
+                    })
                 };
-                let (got, want) = (run(true), run(false));
-                let names = ["y", "dx", "dweight", "dbias", "dresidual", "running mean", "running var"];
-                for ((name, got), want) in names.iter().zip(&got).zip(&want) {
-                    assert_eq!(got.len(), want.len(), "{what}: {name} sizes");
-                    assert_close(&format!("{what}: {name}"), got, want, 1e-5, 1e-4);
-                }
+                let what = format!("{kernel:?} {shape:?} residual {residual} relu {relu}");
+                assert_same_outputs(&what, &run(true), &run(false));
             }
         }
     }

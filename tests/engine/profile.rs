@@ -111,3 +111,33 @@ fn profiles_do_not_nest_and_must_be_open_to_close() {
     let t = decisionnce::Tensor::from_slice(&gpu, &[1.0, -2.0], &[2]).unwrap();
     assert_eq!(t.relu().unwrap().to_vec().unwrap(), vec![1.0, 0.0]);
 }
+
+/// Per kernel, the rows name program variants and entry points, each under its family, and add
+/// up to the per-family profile's dispatches family by family.
+#[test]
+fn a_per_kernel_profile_splits_each_family_into_its_kernels() {
+    use decisionnce::gpu::ProfileGrain;
+    let gpu = Gpu::from_env().unwrap();
+    let cfg = config();
+    let families = profile_train_steps(&gpu, &cfg, ProfileConfig::default()).unwrap();
+    let kernels =
+        profile_train_steps(&gpu, &cfg, ProfileConfig { grain: ProfileGrain::Kernel, ..Default::default() })
+            .unwrap();
+    assert!(kernels.families.len() > families.families.len(), "more kernels than families");
+    let mut names = std::collections::HashSet::new();
+    for k in &kernels.families {
+        let name = k.kernel.as_deref().expect("a kernel row names its kernel");
+        assert!(name.contains("::"), "{name}: program and entry point");
+        assert!(names.insert(name.to_string()), "{name} has one row");
+        assert!(k.runs > 0 && k.runs <= k.dispatches, "{k:?}");
+    }
+    for f in &families.families {
+        assert!(f.kernel.is_none());
+        let split: u64 = kernels.families.iter().filter(|k| k.family == f.family).map(|k| k.dispatches).sum();
+        assert_eq!(split, f.dispatches, "{}: its kernels' dispatches", f.family);
+    }
+    let table = kernels.to_table();
+    assert!(table.contains("all kernels") && table.contains("::"), "{table}");
+    let lines = json_lines(&kernels);
+    assert!(lines[..lines.len() - 1].iter().all(|v| v["kernel_name"].is_string()));
+}

@@ -481,11 +481,19 @@ fn launch(
     gpu.dispatch(&k, bytemuck::bytes_of(&params), &bindings, groups)
 }
 
+/// The smallest map (H * W) a 1x1 convolution runs on as a batched matmul. The matmul's columns
+/// are one image's positions, so a small map leaves its tiles (32-64 columns) mostly empty, where
+/// the implicit GEMM's columns run across images: on lavapipe, 128 images of 64 channels, the
+/// implicit GEMM is 16x / 2.7x / 1.3x faster at 2x2 / 4x4 / 6x6, even at 7x7, and the matmul 1.5x
+/// faster at 8x8 (forward and data gradient alike).
+const MIN_GEMM_MAP: usize = 64;
+
 /// Whether this convolution runs as one matmul launch per image batch: 1x1, stride 1, no
-/// padding, and a grid the matmul launch can hold (its tiles are at least 32 columns wide; it
-/// does not continue past the 65535 limit).
+/// padding, a map that fills the matmul's tiles ([`MIN_GEMM_MAP`]), and a grid the matmul
+/// launch can hold (its tiles are at least 32 columns wide; it does not continue past the
+/// 65535 limit).
 fn pointwise_gemm(g: &Conv2dGeometry) -> bool {
-    g.is_pointwise() && g.h * g.w <= 32 * MAX_GROUPS && g.batch <= MAX_GROUPS
+    g.is_pointwise() && g.h * g.w >= MIN_GEMM_MAP && g.h * g.w <= 32 * MAX_GROUPS && g.batch <= MAX_GROUPS
 }
 
 /// Y = conv2d(X, W) + b: [N, Cout, OH, OW].

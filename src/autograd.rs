@@ -6,6 +6,7 @@
 //! GPU kernels, never computing on the host) and drops it right away, so every saved activation is
 //! released as soon as its last backward use is recorded.
 
+use crate::dtype::Dtype;
 use crate::error::{Error, Result};
 use crate::tensor::Tensor;
 use std::cell::Cell;
@@ -19,6 +20,8 @@ pub type BackwardFn = Box<dyn FnOnce(&Tensor, &[bool]) -> Result<Vec<Option<Tens
 /// The autograd identity of a tensor that requires a gradient.
 pub struct Meta {
     pub(crate) shape: Vec<usize>,
+    /// The tensor's storage dtype, which its gradient shares.
+    pub(crate) dtype: Dtype,
     /// The op that produced the tensor; `None` for a leaf (a parameter).
     pub(crate) node: Option<Node>,
     /// The accumulated gradient of a leaf.
@@ -59,8 +62,8 @@ pub fn no_grad() -> NoGradGuard {
 }
 
 impl Meta {
-    pub(crate) fn leaf(shape: &[usize]) -> Arc<Self> {
-        Arc::new(Self { shape: shape.to_vec(), node: None, grad: Mutex::new(None) })
+    pub(crate) fn leaf(shape: &[usize], dtype: Dtype) -> Arc<Self> {
+        Arc::new(Self { shape: shape.to_vec(), dtype, node: None, grad: Mutex::new(None) })
     }
 }
 
@@ -68,6 +71,7 @@ impl Meta {
 pub(crate) fn record(
     name: &'static str,
     shape: &[usize],
+    dtype: Dtype,
     inputs: &[&Tensor],
     backward: BackwardFn,
 ) -> Option<Arc<Meta>> {
@@ -77,6 +81,7 @@ pub(crate) fn record(
     let inputs = inputs.iter().map(|t| t.meta().cloned()).collect();
     Some(Arc::new(Meta {
         shape: shape.to_vec(),
+        dtype,
         node: Some(Node { name, inputs, backward: Mutex::new(Some(backward)) }),
         grad: Mutex::new(None),
     }))
@@ -163,6 +168,14 @@ pub(crate) fn backward(root: &Tensor, grad: Tensor) -> Result<()> {
                     node.name,
                     gi.shape(),
                     input.shape
+                )));
+            }
+            if gi.dtype() != input.dtype {
+                return Err(Error::Autograd(format!(
+                    "'{}' produced an {} gradient for an {} input",
+                    node.name,
+                    gi.dtype(),
+                    input.dtype
                 )));
             }
             let mut slot = grads.remove(&key(input));

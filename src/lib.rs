@@ -20,6 +20,7 @@ pub mod clip;
 pub mod data;
 pub mod decisionnce;
 pub mod dist;
+pub mod dtype;
 pub mod error;
 pub mod eval;
 pub mod gpu;
@@ -32,6 +33,7 @@ pub mod tensor;
 pub mod train;
 
 pub use autograd::{is_grad_enabled, no_grad};
+pub use dtype::Dtype;
 pub use error::{Error, Result};
 pub use gpu::{AdapterChoice, Gpu};
 pub use tensor::Tensor;

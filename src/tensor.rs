@@ -1,6 +1,8 @@
-//! Tensor: an f32, contiguous, row-major array on the device, with its autograd identity.
+//! Tensor: a contiguous, row-major array on the device (f32, or f16 storage: see [`Dtype`]), with
+//! its autograd identity.
 
 use crate::autograd::{self, BackwardFn, Meta};
+use crate::dtype::Dtype;
 use crate::error::{Error, Result};
 use crate::gpu::{Binding, Gpu, PooledBuffer};
 use std::fmt;
@@ -11,6 +13,7 @@ use std::sync::Arc;
 pub struct Tensor {
     gpu: Gpu,
     shape: Arc<[usize]>,
+    dtype: Dtype,
     storage: Arc<PooledBuffer>,
     meta: Option<Arc<Meta>>,
 }
@@ -18,6 +21,9 @@ pub struct Tensor {
 impl fmt::Debug for Tensor {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(f, "Tensor{:?}", self.shape)?;
+        if self.dtype != Dtype::F32 {
+            write!(f, " {}", self.dtype)?;
+        }
         if self.requires_grad() {
             f.write_str(" (requires grad)")?;
         }
@@ -31,24 +37,37 @@ pub fn numel(shape: &[usize]) -> usize {
 }
 
 impl Tensor {
-    /// An uninitialised tensor for a kernel to write.
+    /// An uninitialised f32 tensor for a kernel to write.
     pub(crate) fn empty(gpu: &Gpu, shape: &[usize]) -> Result<Self> {
-        let n = numel(shape);
-        let bytes = 4 * n as u64;
-        let storage = gpu.alloc(bytes, &|| format!("a tensor of shape {shape:?}"))?;
-        Ok(Self { gpu: gpu.clone(), shape: shape.into(), storage: Arc::new(storage), meta: None })
+        Self::empty_dtype(gpu, shape, Dtype::F32)
+    }
+
+    /// An uninitialised tensor of `dtype` for a kernel to write.
+    pub(crate) fn empty_dtype(gpu: &Gpu, shape: &[usize], dtype: Dtype) -> Result<Self> {
+        let bytes = dtype.buffer_bytes(numel(shape));
+        let storage = gpu.alloc(bytes, &|| format!("a {dtype} tensor of shape {shape:?}"))?;
+        Ok(Self { gpu: gpu.clone(), shape: shape.into(), dtype, storage: Arc::new(storage), meta: None })
     }
 
     /// Uploads `data` as a tensor of `shape`.
     pub fn from_slice(gpu: &Gpu, data: &[f32], shape: &[usize]) -> Result<Self> {
+        Self::from_slice_dtype(gpu, data, shape, Dtype::F32)
+    }
+
+    /// Uploads `data` as a tensor of `shape` stored as `dtype` (converted on the host; f16
+    /// rounds to nearest even).
+    pub fn from_slice_dtype(gpu: &Gpu, data: &[f32], shape: &[usize], dtype: Dtype) -> Result<Self> {
         if data.len() != numel(shape) {
             return Err(Error::shape(
                 "from_slice",
                 format!("{} values cannot fill shape {shape:?} ({} elements)", data.len(), numel(shape)),
             ));
         }
-        let t = Self::empty(gpu, shape)?;
-        gpu.upload(t.buffer(), bytemuck::cast_slice(data))?;
+        let t = Self::empty_dtype(gpu, shape, dtype)?;
+        match dtype {
+            Dtype::F32 => gpu.upload(t.buffer(), bytemuck::cast_slice(data))?,
+            _ => gpu.upload(t.buffer(), &dtype.encode(data))?,
+        }
         Ok(t)
     }
 
@@ -77,7 +96,7 @@ impl Tensor {
 
     /// This tensor as a leaf that requires a gradient (shares the storage).
     pub fn requires_grad_(self) -> Self {
-        let meta = Some(Meta::leaf(&self.shape));
+        let meta = Some(Meta::leaf(&self.shape, self.dtype));
         Self { meta, ..self }
     }
 
@@ -91,6 +110,10 @@ impl Tensor {
     }
     pub fn shape(&self) -> &[usize] {
         &self.shape
+    }
+    /// What one element of the storage is.
+    pub fn dtype(&self) -> Dtype {
+        self.dtype
     }
     pub fn rank(&self) -> usize {
         self.shape.len()
@@ -147,6 +170,14 @@ impl Tensor {
                 format!("gradient {:?} for tensor {:?}", g.shape(), self.shape()),
             ));
         }
+        if let Some(g) = &grad
+            && g.dtype() != self.dtype()
+        {
+            return Err(Error::invalid(
+                "set_grad",
+                format!("an {} gradient for an {} tensor", g.dtype(), self.dtype()),
+            ));
+        }
         *meta.grad.lock().unwrap_or_else(|e| e.into_inner()) = grad.map(|g| g.detach());
         Ok(())
     }
@@ -161,7 +192,7 @@ impl Tensor {
         }
         let seed = {
             let _g = autograd::no_grad();
-            Tensor::ones(&self.gpu, &self.shape)?
+            Tensor::ones(&self.gpu, &self.shape)?.to_dtype(self.dtype)?
         };
         autograd::backward(self, seed)
     }
@@ -172,6 +203,12 @@ impl Tensor {
             return Err(Error::shape(
                 "backward_with",
                 format!("seed gradient {:?} for tensor {:?}", grad.shape(), self.shape()),
+            ));
+        }
+        if grad.dtype() != self.dtype() {
+            return Err(Error::invalid(
+                "backward_with",
+                format!("an {} seed gradient for an {} tensor", grad.dtype(), self.dtype()),
             ));
         }
         autograd::backward(self, grad.detach())
@@ -197,8 +234,9 @@ impl Tensor {
     /// without waiting: ops recorded after this are not submitted, so the host can record the
     /// next training step while the device runs this one, and read this one's loss after.
     pub fn read_later(&self) -> Result<PendingValues> {
-        let read = self.gpu.read_later(self.buffer(), 4 * self.numel() as u64)?;
-        Ok(PendingValues { read, shape: self.shape.to_vec() })
+        let bytes = (self.dtype.size() * self.numel()) as u64;
+        let read = self.gpu.read_later(self.buffer(), bytes)?;
+        Ok(PendingValues { read, shape: self.shape.to_vec(), dtype: self.dtype })
     }
 
     /// Same data, new shape (no copy).
@@ -221,16 +259,22 @@ impl Tensor {
 
     /// Attaches the tape node for an op whose inputs are `inputs` (no-op when none needs a grad).
     pub(crate) fn record(mut self, name: &'static str, inputs: &[&Tensor], backward: BackwardFn) -> Tensor {
-        self.meta = autograd::record(name, &self.shape, inputs, backward);
+        self.meta = autograd::record(name, &self.shape, self.dtype, inputs, backward);
         self
     }
 
     pub(crate) fn buffer(&self) -> &wgpu::Buffer {
         self.storage.buffer()
     }
-    /// This tensor bound at `slot` of a kernel.
+    /// This tensor bound at `slot` of a kernel. The dispatch checks its dtype against what the
+    /// kernel declares there, so an op that has no variant for a dtype refuses it in one place.
     pub(crate) fn bind(&self, slot: u32) -> Binding<'_> {
-        Binding { slot, buffer: self.buffer(), size: 4 * self.numel() as u64 }
+        Binding {
+            slot,
+            buffer: self.buffer(),
+            size: self.dtype.buffer_bytes(self.numel()),
+            dtype: Some(self.dtype),
+        }
     }
     /// Whether two tensors share storage.
     pub fn same_storage(&self, other: &Tensor) -> bool {
@@ -242,12 +286,14 @@ impl Tensor {
 pub struct PendingValues {
     read: crate::gpu::PendingRead,
     shape: Vec<usize>,
+    dtype: Dtype,
 }
 
 impl PendingValues {
     /// Waits for the submission that holds the copy (not for later ones) and returns the values.
     pub fn wait(self) -> Result<Vec<f32>> {
-        Ok(bytemuck::pod_collect_to_vec(&self.read.wait()?))
+        let n = self.shape.iter().product();
+        Ok(self.dtype.decode(&self.read.wait()?, n))
     }
 
     /// The single value of a one-element tensor.

@@ -7,6 +7,8 @@
 //! `Params` structs are mirrored by hand between Rust and WGSL, and this is what keeps a field
 //! added on one side only from going unnoticed.
 
+use super::Binding;
+use crate::dtype::Dtype;
 use crate::error::{Error, Result};
 
 /// A WGSL program: a cache key that names it and its text (generated variants have their own key).
@@ -35,9 +37,34 @@ pub struct Kernel {
     pub(crate) writable: Vec<u32>,
     /// Index of the kernel's family in [`super::profile::FAMILIES`].
     pub(crate) family: u8,
+    /// The float type of each storage binding's elements, where it is one (f32 or f16, scalar or
+    /// vector); bindings of integers are not listed. Dispatches check tensors' dtypes with it.
+    pub(crate) floats: Vec<(u32, Dtype)>,
 }
 
 impl Kernel {
+    /// An error naming the kernel when a tensor's dtype is not the float type the kernel
+    /// declares at its binding: how every op without a variant for a dtype refuses it.
+    pub fn check_dtypes(&self, storage: &[Binding<'_>]) -> Result<()> {
+        for b in storage {
+            let (Some(got), Some(&(_, want))) = (b.dtype, self.floats.iter().find(|(s, _)| *s == b.slot))
+            else {
+                continue;
+            };
+            if got != want {
+                let op = self.name.split(['[', ':']).next().unwrap_or(&self.name);
+                return Err(Error::invalid(
+                    "dtype",
+                    format!(
+                        "kernel {} reads {want} at binding {}, but was given an {got} tensor: {op} has no {got} variant (convert with to_dtype)",
+                        self.name, b.slot
+                    ),
+                ));
+            }
+        }
+        Ok(())
+    }
+
     /// `params` as the uniform of a dispatch: an error naming the kernel unless its size is the
     /// size of the uniform struct the entry point reads.
     pub fn check_params(&self, params: &[u8]) -> Result<()> {
@@ -57,6 +84,22 @@ struct Reflection {
     bindings: Vec<u32>,
     uniform_size: Option<u64>,
     writable: Vec<u32>,
+    floats: Vec<(u32, Dtype)>,
+}
+
+/// The float type of the elements of a storage variable of type `ty` (an array or a scalar/vector).
+fn float_elements(module: &naga::Module, ty: naga::Handle<naga::Type>) -> Option<Dtype> {
+    use naga::{Scalar, ScalarKind, TypeInner};
+    let scalar = |s: Scalar| match (s.kind, s.width) {
+        (ScalarKind::Float, 4) => Some(Dtype::F32),
+        (ScalarKind::Float, 2) => Some(Dtype::F16),
+        _ => None,
+    };
+    match &module.types[ty].inner {
+        TypeInner::Array { base, .. } => float_elements(module, *base),
+        TypeInner::Scalar(s) | TypeInner::Vector { scalar: s, .. } => scalar(*s),
+        _ => None,
+    }
 }
 
 /// Parses and validates WGSL with naga; returns the module and its validation info.
@@ -105,11 +148,16 @@ fn reflect(key: &str, code: &str, entry: &str) -> Result<Reflection> {
         .collect();
     writable.sort_unstable();
     writable.dedup();
-    Ok(Reflection { bindings, uniform_size, writable })
+    let floats = used
+        .iter()
+        .filter(|var| matches!(var.space, naga::AddressSpace::Storage { .. }))
+        .filter_map(|var| Some((var.binding.as_ref()?.binding, float_elements(&module, var.ty)?)))
+        .collect();
+    Ok(Reflection { bindings, uniform_size, writable, floats })
 }
 
 pub(crate) fn compile(device: &wgpu::Device, source: &ShaderSource, entry: &str) -> Result<Kernel> {
-    let Reflection { bindings, uniform_size, writable } = reflect(&source.key, &source.code, entry)?;
+    let Reflection { bindings, uniform_size, writable, floats } = reflect(&source.key, &source.code, entry)?;
     let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
         label: Some(&source.key),
         source: wgpu::ShaderSource::Wgsl(source.code.as_str().into()),
@@ -135,6 +183,7 @@ pub(crate) fn compile(device: &wgpu::Device, source: &ShaderSource, entry: &str)
         uniform_size,
         writable,
         family: super::profile::family_of(&source.key, entry),
+        floats,
     })
 }
 
@@ -153,5 +202,18 @@ mod tests {
         assert_eq!((r.bindings, r.uniform_size, r.writable), (vec![0, 2], Some(16), vec![2]));
         let r = reflect("t", code, "without_p").unwrap();
         assert_eq!((r.bindings, r.uniform_size), (vec![2], None));
+        assert_eq!(r.floats, vec![(2, super::Dtype::F32)]);
+    }
+
+    #[test]
+    fn reflection_reads_the_float_type_of_each_storage_binding() {
+        let code = "enable f16;\n\
+                    @group(0) @binding(1) var<storage, read> h: array<vec4<f16>>;\n\
+                    @group(0) @binding(2) var<storage, read> ids: array<u32>;\n\
+                    @group(0) @binding(3) var<storage, read_write> y: array<f32>;\n\
+                    @compute @workgroup_size(1) fn main() { y[ids[0]] = f32(h[0].x); }\n";
+        let mut r = reflect("t", code, "main").unwrap();
+        r.floats.sort_unstable_by_key(|f| f.0);
+        assert_eq!(r.floats, vec![(1, super::Dtype::F16), (3, super::Dtype::F32)]);
     }
 }

@@ -59,7 +59,7 @@ impl Gpu {
         let (index, note) = adapter::choose(&infos, choice)?;
         let adapter = &adapters[index];
         let info = infos[index].clone();
-        let wanted = wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::SUBGROUP;
+        let wanted = wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::SUBGROUP | wgpu::Features::SHADER_F16;
         let features = adapter.features() & wanted;
         let limits = adapter.limits();
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
@@ -135,6 +135,24 @@ impl Gpu {
             && info.subgroup_min_size > 0)
             .then_some(info.subgroup_min_size)
     }
+    /// Whether the device runs f16 arithmetic in shaders (`SHADER_F16`): the f16 kernel variants
+    /// need it; f16 storage and the casts to and from it do not.
+    pub fn supports_f16(&self) -> bool {
+        self.features().contains(wgpu::Features::SHADER_F16)
+    }
+    /// An error naming `op` unless the device runs f16 shaders.
+    pub fn require_f16(&self, op: &'static str) -> Result<()> {
+        if self.supports_f16() {
+            return Ok(());
+        }
+        Err(Error::invalid(
+            op,
+            format!(
+                "f16 kernels need the SHADER_F16 feature, which adapter '{}' does not offer (use f32)",
+                self.shared.info.name
+            ),
+        ))
+    }
     pub fn has_timestamps(&self) -> bool {
         self.features().contains(wgpu::Features::TIMESTAMP_QUERY)
     }
@@ -203,6 +221,7 @@ impl Gpu {
         groups: [u32; 3],
     ) -> Result<()> {
         kernel.check_params(params)?;
+        kernel.check_dtypes(storage)?;
         for &slot in kernel.bindings.iter().filter(|&&s| s != 0) {
             if !storage.iter().any(|b| b.slot == slot) {
                 return Err(Error::Gpu(format!(

@@ -51,6 +51,8 @@ pub struct Binding<'a> {
     pub slot: u32,
     pub buffer: &'a wgpu::Buffer,
     pub size: u64,
+    /// The element type of a tensor's storage (`None` for a buffer that is not a tensor).
+    pub dtype: Option<crate::dtype::Dtype>,
 }
 
 impl Recorder {

@@ -3,6 +3,7 @@
 
 pub mod attention;
 pub mod batchnorm;
+pub mod cast;
 pub mod concat;
 pub mod conv2d;
 pub mod elementwise;
@@ -39,6 +40,7 @@ macro_rules! wgsl_files {
 pub const SHADER_FILES: &[(&str, &str)] = wgsl_files![
     "elementwise",
     "elementwise_vec4",
+    "elementwise_cast",
     "reduce",
     "matmul_regblock",
     "matmul_tiled",

@@ -9,6 +9,7 @@ mod clip_model;
 mod common;
 mod conv;
 mod device;
+mod dtype;
 mod elementwise;
 mod embedding;
 mod gradcache;

@@ -1,0 +1,45 @@
+//! Casts between storage dtypes (shaders/elementwise_cast.wgsl), and their backward: the
+//! gradient cast back to the input's dtype.
+
+use super::{WG, row_threads, shader};
+use crate::dtype::Dtype;
+use crate::error::Result;
+use crate::gpu::grid_1d;
+use crate::tensor::Tensor;
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    n: u32,
+    row: u32,
+    _pad: [u32; 2],
+}
+
+/// `x` stored as `dtype` (x's dtype differs), off the tape.
+fn cast_raw(x: &Tensor, dtype: Dtype) -> Result<Tensor> {
+    let out = Tensor::empty_dtype(x.gpu(), x.shape(), dtype)?;
+    let n = x.numel();
+    // One thread per word of the f16 side: two elements.
+    let groups = grid_1d(n.div_ceil(2), WG);
+    let p = Params { n: n as u32, row: row_threads(groups), _pad: [0; 2] };
+    let (entry, bindings) = match dtype {
+        Dtype::F16 => ("to_f16", [x.bind(1), out.bind(3)]),
+        Dtype::F32 => ("to_f32", [x.bind(2), out.bind(4)]),
+    };
+    let kernel = x.gpu().kernel(shader("elementwise_cast"), entry)?;
+    x.gpu().dispatch(&kernel, bytemuck::bytes_of(&p), &bindings, groups)?;
+    Ok(out)
+}
+
+impl Tensor {
+    /// This tensor stored as `dtype` (itself when it already is). f32 to f16 rounds to nearest
+    /// even, with overflow to infinity; f16 to f32 is exact. The gradient is cast back.
+    pub fn to_dtype(&self, dtype: Dtype) -> Result<Tensor> {
+        if dtype == self.dtype() {
+            return Ok(self.clone());
+        }
+        let from = self.dtype();
+        let out = cast_raw(self, dtype)?;
+        Ok(out.record("to_dtype", &[self], Box::new(move |g, _| Ok(vec![Some(cast_raw(g, from)?)]))))
+    }
+}

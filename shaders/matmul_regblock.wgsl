@@ -1,3 +1,4 @@
+// @ENABLE
 // Batched C = op(A) op(B), register-blocked with no workgroup memory: the variant for CPU
 // adapters (lavapipe). There a workgroup runs on one core with invocations as SIMD lanes,
 // barriers are expensive, and a storage load is cheap only when its address is the same for
@@ -26,7 +27,7 @@ const B_VEC: bool = true;     // B's contiguous dim (N, or K when transposed) is
 // op(A)[row, k .. k+4], zero past K (uniform across the workgroup).
 fn load_a_row(a_off: u32, row: u32, k: u32) -> vec4<f32> {
     if (!TRANS_A && A_VEC) {
-        return a[(a_off + row * p.k + k) >> 2u];
+        return a_vec4((a_off + row * p.k + k) >> 2u);
     }
     var v = vec4<f32>(0.0);
     for (var t = 0u; t < 4u; t = t + 1u) {
@@ -47,7 +48,7 @@ fn load_b_row(b_off: u32, k: u32, col: u32) -> vec4<f32> {
     let kk = min(k, p.k - 1u);
     var v: vec4<f32>;
     if (!TRANS_B && B_VEC) {
-        v = b[(b_off + kk * p.n + col) >> 2u];
+        v = b_vec4((b_off + kk * p.n + col) >> 2u);
     } else {
         for (var t = 0u; t < 4u; t = t + 1u) {
             let cc = min(col + t, p.n - 1u);
@@ -87,7 +88,7 @@ fn matmul(
             for (var q = 0u; q < TM / 4u; q = q + 1u) {
                 for (var t = 0u; t < 4u; t = t + 1u) {
                     let kk = min(k + t, p.k - 1u);
-                    var v = a[(a_off + kk * p.m + min(row0 + 4u * q, p.m - 4u)) >> 2u];
+                    var v = a_vec4((a_off + kk * p.m + min(row0 + 4u * q, p.m - 4u)) >> 2u);
                     v = select(vec4<f32>(0.0), v, k + t < p.k);
                     av[4u * q][t] = v.x;
                     av[4u * q + 1u][t] = v.y;
@@ -106,7 +107,7 @@ fn matmul(
         if (TRANS_B && B_VEC) {
             for (var j = 0u; j < NV; j = j + 1u) {
                 for (var u = 0u; u < 4u; u = u + 1u) {
-                    bt[j][u] = b[(b_off + min(cols[j] + u, p.n - 1u) * p.k + k) >> 2u];
+                    bt[j][u] = b_vec4((b_off + min(cols[j] + u, p.n - 1u) * p.k + k) >> 2u);
                 }
             }
         }

@@ -1,3 +1,4 @@
+// @ENABLE
 // Batched C = op(A) op(B) for CPU adapters with subgroups (lavapipe): one workgroup is exactly
 // one subgroup, LANES invocations wide, which the driver runs as one SIMD vector.
 //

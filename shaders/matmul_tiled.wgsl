@@ -1,3 +1,4 @@
+// @ENABLE
 // Batched C = op(A) op(B) with workgroup-memory tiles: the variant for GPUs.
 //
 // 256 threads (16x16) compute a 64x64 tile of C, each thread a 4x4 block. Per step the workgroup
@@ -12,9 +13,9 @@ const TRANS_A: bool = false;  // A is stored [K, M]
 const TRANS_B: bool = false;  // B is stored [N, K]
 
 // @part matmul_params
-@group(0) @binding(1) var<storage, read> a: array<f32>;
-@group(0) @binding(2) var<storage, read> b: array<f32>;
-@group(0) @binding(3) var<storage, read_write> c: array<f32>;
+@group(0) @binding(1) var<storage, read> a: array<S>;
+@group(0) @binding(2) var<storage, read> b: array<S>;
+@group(0) @binding(3) var<storage, read_write> c: array<S>;
 
 // As[k][m] and Bs[k][n]: threads read a row of each per k, broadcast-free across the tile.
 var<workgroup> As: array<array<f32, 64>, 16>;
@@ -25,9 +26,9 @@ fn load_a(a_off: u32, row: u32, k: u32) -> f32 {
         return 0.0;
     }
     if (TRANS_A) {
-        return a[a_off + k * p.m + row];
+        return f32(a[a_off + k * p.m + row]);
     }
-    return a[a_off + row * p.k + k];
+    return f32(a[a_off + row * p.k + k]);
 }
 
 fn load_b(b_off: u32, k: u32, col: u32) -> f32 {
@@ -35,9 +36,9 @@ fn load_b(b_off: u32, k: u32, col: u32) -> f32 {
         return 0.0;
     }
     if (TRANS_B) {
-        return b[b_off + col * p.k + k];
+        return f32(b[b_off + col * p.k + k]);
     }
-    return b[b_off + k * p.n + col];
+    return f32(b[b_off + k * p.n + col]);
 }
 
 @compute @workgroup_size(16, 16, 1)

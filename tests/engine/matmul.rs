@@ -132,3 +132,113 @@ fn matmul_backward_matches_finite_differences() {
         2e-2,
     );
 }
+
+/// An f16 matmul (f16 A, B and C, f32 accumulation) against the f64 reference on the same
+/// f16-rounded inputs. Per element the error may be C's own rounding to f16 (half an ulp,
+/// 2^-11 |c|) plus f32 accumulation over K terms (K 2^-23 sum|a||b|, twice the first-order
+/// bound): far tighter than K * 2^-11 * sum|a||b|, which is what accumulating in f16 would need,
+/// so a kernel that rounds its accumulators to f16 fails here.
+fn check_f16(
+    batch: usize,
+    m: usize,
+    n: usize,
+    k: usize,
+    opts: MatmulOptions,
+    kernel: MatmulKernel,
+    shared_b: bool,
+) {
+    use decisionnce::Dtype;
+    use decisionnce::dtype::round_to_f16;
+    let a_shape = if opts.trans_a { vec![batch, k, m] } else { vec![batch, m, k] };
+    let b_shape: Vec<usize> = match (opts.trans_b, shared_b) {
+        (true, true) => vec![n, k],
+        (true, false) => vec![batch, n, k],
+        (false, true) => vec![k, n],
+        (false, false) => vec![batch, k, n],
+    };
+    let seed = (batch * 1_000_003 + m * 10_007 + n * 101 + k) as u64 + 7;
+    let round = |v: Vec<f32>| -> Vec<f32> { v.into_iter().map(round_to_f16).collect() };
+    let ad = round(random(seed, a_shape.iter().product(), -2.0, 2.0));
+    let bd = round(random(seed + 1, b_shape.iter().product(), -2.0, 2.0));
+    let g = gpu();
+    let a = decisionnce::Tensor::from_slice_dtype(&g, &ad, &a_shape, Dtype::F16).unwrap();
+    let b = decisionnce::Tensor::from_slice_dtype(&g, &bd, &b_shape, Dtype::F16).unwrap();
+    let got = a.matmul_with(&b, opts, kernel).unwrap();
+    assert_eq!((got.shape(), got.dtype()), (&[batch, m, n][..], Dtype::F16));
+    let got = got.to_vec().unwrap();
+    let want = cpu::matmul(&ad, &bd, batch, m, n, k, opts.trans_a, opts.trans_b, shared_b);
+    let abs = |v: &[f32]| -> Vec<f32> { v.iter().map(|x| x.abs()).collect() };
+    let scale = cpu::matmul(&abs(&ad), &abs(&bd), batch, m, n, k, opts.trans_a, opts.trans_b, shared_b);
+    for i in 0..got.len() {
+        let bound = 2f32.powi(-11) * want[i].abs() + k as f32 * 2f32.powi(-23) * scale[i] + 2f32.powi(-24);
+        assert!(
+            (got[i] - want[i]).abs() <= bound,
+            "f16 {kernel:?} {batch}x{m}x{n}x{k} {opts:?} shared_b={shared_b}: element {i} is {} but should be {} (bound {bound:e})",
+            got[i],
+            want[i]
+        );
+    }
+}
+
+#[test]
+fn f16_every_kernel_transpose_and_awkward_shape() {
+    if !gpu().supports_f16() {
+        return;
+    }
+    // Odd sizes (scalar paths), multiples of 4 (the vec4 loads), a few rows (the subgroup
+    // kernel's one-row-register tile) and a K long enough for accumulation error to show.
+    let shapes = [(1, 1, 1), (7, 13, 5), (65, 33, 129), (12, 20, 16), (4, 64, 32), (33, 8, 260)];
+    for kernel in kernels() {
+        for opts in ALL_OPTS {
+            for &(m, n, k) in &shapes {
+                check_f16(1, m, n, k, opts, kernel, false);
+            }
+            check_f16(3, 17, 12, 8, opts, kernel, false);
+            check_f16(4, 9, 33, 5, opts, kernel, true);
+        }
+    }
+}
+
+#[test]
+fn f16_matmul_backward_matches_finite_differences() {
+    if !gpu().supports_f16() {
+        return;
+    }
+    use decisionnce::Dtype;
+    // f32 leaves cast to f16 and the product cast back: the gradients flow through the f16
+    // matmul's backward (f16 GEMMs) and the casts'. Matmul is linear, so a wide step costs no
+    // truncation error and keeps f16's rounding of the perturbed inputs small beside it.
+    let f16 = |t: &decisionnce::Tensor| t.to_dtype(Dtype::F16);
+    for opts in ALL_OPTS {
+        let (m, n, k) = (3, 4, 5);
+        let a_shape = if opts.trans_a { vec![k, m] } else { vec![m, k] };
+        let b_shape = if opts.trans_b { vec![n, k] } else { vec![k, n] };
+        check_gradients(
+            &format!("f16 matmul {opts:?}"),
+            &[(random(1, m * k, -1.0, 1.0), a_shape), (random(2, k * n, -1.0, 1.0), b_shape)],
+            &|t| f16(&t[0])?.matmul_t(&f16(&t[1])?, opts)?.to_dtype(Dtype::F32),
+            0.25,
+            3e-2,
+        );
+    }
+    check_gradients(
+        "f16 shared A, batched transposed B",
+        &[(random(5, 3 * 4, -1.0, 1.0), vec![3, 4]), (random(6, 2 * 5 * 4, -1.0, 1.0), vec![2, 5, 4])],
+        &|t| {
+            f16(&t[0])?
+                .matmul_t(&f16(&t[1])?, MatmulOptions { trans_a: false, trans_b: true })?
+                .to_dtype(Dtype::F32)
+        },
+        0.25,
+        3e-2,
+    );
+}
+
+#[test]
+fn matmul_refuses_mixed_dtypes() {
+    let h =
+        decisionnce::Tensor::from_slice_dtype(&gpu(), &[1.0; 4], &[2, 2], decisionnce::Dtype::F16).unwrap();
+    let f = upload(&[1.0; 4], &[2, 2]);
+    let err = h.matmul(&f).unwrap_err().to_string();
+    assert!(err.contains("f16") && err.contains("f32"), "{err}");
+}

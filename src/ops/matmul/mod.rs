@@ -7,11 +7,13 @@
 //!   workgroup memory, for CPU adapters without subgroups.
 //! - `tiled` (shaders/matmul_tiled.wgsl): workgroup-memory tiles, what GPUs want.
 //!
-//! Each is generated per transpose and alignment case and cached with its pipeline.
+//! Each is generated per transpose and alignment case and storage dtype (f32, or f16 with f32
+//! accumulation: `with_storage`), and cached with its pipeline.
 
 mod subgroup;
 
 use super::shader;
+use crate::dtype::Dtype;
 use crate::error::{Error, Result};
 use crate::gpu::family::kernel_family;
 use crate::gpu::{ShaderSource, Template};
@@ -82,18 +84,19 @@ struct Variant {
     /// At most one subgroup's width of rows (the `subgroup` kernel then takes a one-row-register
     /// tile; see `sg_variant`).
     few_rows: bool,
+    dtype: Dtype,
 }
 
 /// QuickGELU stores (`x * sigmoid(1.702 x)`, CLIP's activation, in the form the elementwise
 /// kernels use) that also write the pre-activation to binding 5 for the backward.
-const GELU_EPILOGUE: &str = "@group(0) @binding(5) var<storage, read_write> pre: array<f32>;
+const GELU_EPILOGUE: &str = "@group(0) @binding(5) var<storage, read_write> pre: array<S>;
 
 fn write_c(idx: u32, col: u32, v: f32) {
     let z = pre_activation(col, v);
-    pre[idx] = z;
+    pre[idx] = S(z);
     let t = 1.702 * z;
     let e = exp(-abs(t));
-    c[idx] = z * select(e / (1.0 + e), 1.0 / (1.0 + e), t >= 0.0);
+    c[idx] = S(z * select(e / (1.0 + e), 1.0 / (1.0 + e), t >= 0.0));
 }
 ";
 
@@ -102,19 +105,38 @@ fn with_epilogue(t: Template<'_>, gelu: bool) -> Template<'_> {
     if gelu { t.fill("EPILOGUE", GELU_EPILOGUE) } else { t }
 }
 
+/// `t` storing its operands and result as `dtype`: the storage alias `S` (matmul_params), and
+/// for f16 the `enable f16;` directive at the file's first line (`// @ENABLE`), which the f32
+/// text must not have, so that it validates without the feature.
+fn with_storage(t: Template<'_>, dtype: Dtype) -> Template<'_> {
+    match dtype {
+        Dtype::F32 => t,
+        Dtype::F16 => t.set("S", "f16").fill("ENABLE", "enable f16;\n"),
+    }
+}
+
+/// What a variant's key adds for its storage dtype (nothing for f32, so f32 keys stay as they were).
+fn dtype_key(dtype: Dtype) -> &'static str {
+    match dtype {
+        Dtype::F32 => "",
+        Dtype::F16 => " f16",
+    }
+}
+
 impl Variant {
     /// The program's name in the pipeline cache.
     fn key(self, lanes: u32) -> String {
         match self.kernel {
             MatmulKernel::Subgroup => sg_variant(self, lanes).key(),
             _ => format!(
-                "{}[ta={} tb={} av={} bv={} gelu={}]",
+                "{}[ta={} tb={} av={} bv={} gelu={}{}]",
                 self.file(),
                 self.trans_a as u8,
                 self.trans_b as u8,
                 self.a_vec as u8,
                 self.b_vec as u8,
-                self.gelu as u8
+                self.gelu as u8,
+                dtype_key(self.dtype)
             ),
         }
     }
@@ -137,7 +159,7 @@ impl Variant {
             t = t.set_u32("TM", tm).set_u32("NV", nv).set_u32("WG", wg);
             t = t.set("A_VEC", self.a_vec).set("B_VEC", self.b_vec);
         }
-        with_epilogue(t, self.gelu).build()
+        with_storage(with_epilogue(t, self.gelu), self.dtype).build()
     }
 }
 
@@ -145,7 +167,7 @@ impl Variant {
 pub fn all_variants() -> Vec<ShaderSource> {
     let mut out = Vec::new();
     for kernel in [MatmulKernel::Subgroup, MatmulKernel::RegBlock, MatmulKernel::Tiled] {
-        for bits in 0..32u8 {
+        for bits in 0..64u8 {
             let v = Variant {
                 kernel,
                 trans_a: bits & 1 != 0,
@@ -154,6 +176,7 @@ pub fn all_variants() -> Vec<ShaderSource> {
                 b_vec: bits & 8 != 0,
                 gelu: bits & 16 != 0,
                 few_rows: false,
+                dtype: if bits & 32 != 0 { Dtype::F16 } else { Dtype::F32 },
             };
             if kernel == MatmulKernel::Tiled && (v.a_vec || v.b_vec) {
                 continue;
@@ -193,6 +216,7 @@ fn sg_variant(v: Variant, lanes: u32) -> SubgroupVariant {
         a_vec: v.a_vec,
         b_vec: v.b_vec,
         gelu: v.gelu,
+        dtype: v.dtype,
     }
 }
 
@@ -231,8 +255,18 @@ pub(crate) fn matmul_epilogue_raw(
     gelu: bool,
 ) -> Result<(Tensor, Option<Tensor>)> {
     let gpu = a.gpu();
-    let out = Tensor::empty(gpu, &[pr.batch, pr.m, pr.n])?;
-    let pre = if gelu { Some(Tensor::empty(gpu, &[pr.batch, pr.m, pr.n])?) } else { None };
+    let dtype = a.dtype();
+    if let Some(other) = [b].into_iter().chain(bias).find(|t| t.dtype() != dtype) {
+        return Err(Error::invalid(
+            "matmul",
+            format!("operands of one dtype, got {dtype} and {}", other.dtype()),
+        ));
+    }
+    if dtype == Dtype::F16 {
+        gpu.require_f16("matmul")?;
+    }
+    let out = Tensor::empty_dtype(gpu, &[pr.batch, pr.m, pr.n], dtype)?;
+    let pre = if gelu { Some(Tensor::empty_dtype(gpu, &[pr.batch, pr.m, pr.n], dtype)?) } else { None };
     if pr.m == 0 || pr.n == 0 || pr.batch == 0 {
         return Ok((out, pre));
     }
@@ -248,8 +282,8 @@ pub(crate) fn matmul_epilogue_raw(
                 "a bias or activation epilogue needs a non-empty reduction",
             ));
         }
-        super::elementwise::fill_into(&out, 0.0)?;
-        return Ok((out, pre));
+        let zeros = Tensor::zeros(gpu, out.shape())?.to_dtype(dtype)?;
+        return Ok((zeros, pre));
     }
     let (ta, tb) = (pr.opts.trans_a, pr.opts.trans_b);
     let lanes = match kernel {
@@ -267,6 +301,7 @@ pub(crate) fn matmul_epilogue_raw(
         b_vec: vectorised && (if tb { pr.k.is_multiple_of(4) } else { pr.n.is_multiple_of(4) }),
         gelu,
         few_rows: kernel == MatmulKernel::Subgroup && pr.m <= lanes as usize,
+        dtype,
     };
     let k = gpu.generated_kernel(&v.key(lanes), "matmul", || v.source(lanes))?;
     let params = Params {
@@ -301,6 +336,13 @@ pub(crate) fn matmul_epilogue_raw(
     }
     gpu.dispatch(&k, bytemuck::bytes_of(&params), &bindings, groups)?;
     Ok((out, pre))
+}
+
+/// `full` summed to `shape` (the gradient of an operand shared by the batch), summed in f32
+/// whatever the storage.
+fn sum_to(full: Tensor, shape: &[usize]) -> Result<Tensor> {
+    let dtype = full.dtype();
+    full.to_dtype(Dtype::F32)?.sum_to_shape(shape)?.to_dtype(dtype)
 }
 
 /// Splits [.., r, c] into (batch dims, r, c).
@@ -385,7 +427,7 @@ impl Tensor {
                     } else {
                         g.matmul_with(&b, t(false, !tb), kernel)?
                     };
-                    Some(if a.rank() < full.rank() { full.sum_to_shape(a.shape())? } else { full })
+                    Some(if a.rank() < full.rank() { sum_to(full, a.shape())? } else { full })
                 } else {
                     None
                 };
@@ -395,7 +437,7 @@ impl Tensor {
                     } else {
                         a.matmul_with(g, t(!ta, false), kernel)?
                     };
-                    Some(if b.rank() < full.rank() { full.sum_to_shape(b.shape())? } else { full })
+                    Some(if b.rank() < full.rank() { sum_to(full, b.shape())? } else { full })
                 } else {
                     None
                 };

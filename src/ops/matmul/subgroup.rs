@@ -7,6 +7,7 @@
 // Generators index COMP by the lane number that also names the generated WGSL variables.
 #![allow(clippy::needless_range_loop)]
 
+use crate::dtype::Dtype;
 use crate::gpu::{ShaderSource, Template};
 use crate::ops::shader;
 use std::fmt::Write;
@@ -27,6 +28,8 @@ pub(crate) struct SubgroupVariant {
     pub b_vec: bool,
     /// The stores apply QuickGELU and keep the pre-activation (`super::with_epilogue`).
     pub gelu: bool,
+    /// Storage type of the operands and the result (`super::with_storage`).
+    pub dtype: Dtype,
 }
 
 const COMP: [&str; 4] = ["x", "y", "z", "w"];
@@ -46,7 +49,7 @@ impl SubgroupVariant {
     /// The program's name in the pipeline cache.
     pub fn key(&self) -> String {
         format!(
-            "matmul_subgroup[l={} ra={} nb={} ta={} tb={} av={} bv={} gelu={}]",
+            "matmul_subgroup[l={} ra={} nb={} ta={} tb={} av={} bv={} gelu={}{}]",
             self.lanes,
             self.ra,
             self.nb,
@@ -54,7 +57,8 @@ impl SubgroupVariant {
             self.trans_b as u8,
             self.a_vec as u8,
             self.b_vec as u8,
-            self.gelu as u8
+            self.gelu as u8,
+            super::dtype_key(self.dtype)
         )
     }
 
@@ -74,13 +78,13 @@ impl SubgroupVariant {
                 // Lane holds rows row0 + l*q + 4*(lane/4) .. +4 at k + lane % 4.
                 let _ = writeln!(
                     step,
-                    "        let kt{q} = k + lane % 4u;\n        var av{q} = a[(a_off + min(kt{q}, p.k - 1u) * p.m + min(row0 + {}u + 4u * (lane / 4u), p.m - 4u)) >> 2u];\n        av{q} = select(vec4<f32>(0.0), av{q}, kt{q} < p.k);",
+                    "        let kt{q} = k + lane % 4u;\n        var av{q} = a_vec4((a_off + min(kt{q}, p.k - 1u) * p.m + min(row0 + {}u + 4u * (lane / 4u), p.m - 4u)) >> 2u);\n        av{q} = select(vec4<f32>(0.0), av{q}, kt{q} < p.k);",
                     l * q
                 );
             } else if !self.trans_a && self.a_vec {
                 let _ = writeln!(
                     step,
-                    "        let av{q} = a[(a_off + min(row0 + lane + {}u, p.m - 1u) * p.k + k) >> 2u];",
+                    "        let av{q} = a_vec4((a_off + min(row0 + lane + {}u, p.m - 1u) * p.k + k) >> 2u);",
                     l * q
                 );
             } else {
@@ -112,7 +116,7 @@ impl SubgroupVariant {
                 for u in 0..4 {
                     let _ = writeln!(
                         step,
-                        "        let bt{j}_{u} = b[(b_off + min({col} + {u}u, p.n - 1u) * p.k + k) >> 2u];"
+                        "        let bt{j}_{u} = b_vec4((b_off + min({col} + {u}u, p.n - 1u) * p.k + k) >> 2u);"
                     );
                 }
                 for t in 0..4 {
@@ -126,7 +130,7 @@ impl SubgroupVariant {
                 for t in 0..4 {
                     let _ = writeln!(
                         step,
-                        "        let b{j}_{t} = select(vec4<f32>(0.0), b[(b_off + min(k + {t}u, p.k - 1u) * p.n + min({col}, p.n - 4u)) >> 2u], k + {t}u < p.k);"
+                        "        let b{j}_{t} = select(vec4<f32>(0.0), b_vec4((b_off + min(k + {t}u, p.k - 1u) * p.n + min({col}, p.n - 4u)) >> 2u), k + {t}u < p.k);"
                     );
                 }
             } else {
@@ -175,6 +179,6 @@ impl SubgroupVariant {
             .fill("DECLARE", declare)
             .fill("STEP", step)
             .fill("STORE", store);
-        super::with_epilogue(t, self.gelu).build()
+        super::with_storage(super::with_epilogue(t, self.gelu), self.dtype).build()
     }
 }

@@ -1,7 +1,9 @@
 //! What the engine sees and what it chose: every adapter wgpu finds, the one a [`Gpu`] runs on,
-//! the features the engine uses, the key limits and the matmul kernel family. `decisionnce info`
+//! the features the engine uses, the precisions its kernels run in there, the adapter's matrix
+//! units (cooperative matrices), the key limits and the matmul kernel family. `decisionnce info`
 //! prints it; the Python package's `adapter_info()` returns it as a dict.
 
+use crate::dtype::Dtype;
 use crate::gpu::{ENGINE_FEATURES, Gpu, adapter};
 use crate::ops::MatmulKernel;
 use std::fmt;
@@ -24,6 +26,47 @@ impl Feature {
             (false, true) => "yes",
             (false, false) => "no",
         }
+    }
+}
+
+/// One cooperative-matrix configuration the adapter offers: C (m x n, `cr`) += A (m x k, `ab`)
+/// B (k x n, `ab`) per subgroup.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct MatrixShape {
+    pub m: u32,
+    pub n: u32,
+    pub k: u32,
+    pub ab: &'static str,
+    pub cr: &'static str,
+    pub saturating: bool,
+}
+
+impl MatrixShape {
+    fn of(p: &wgpu::CooperativeMatrixProperties) -> Self {
+        let name = |t: wgpu::CooperativeScalarType| match t {
+            wgpu::CooperativeScalarType::F32 => "f32",
+            wgpu::CooperativeScalarType::F16 => "f16",
+            wgpu::CooperativeScalarType::I32 => "i32",
+            wgpu::CooperativeScalarType::U32 => "u32",
+        };
+        Self {
+            m: p.m_size,
+            n: p.n_size,
+            k: p.k_size,
+            ab: name(p.ab_type),
+            cr: name(p.cr_type),
+            saturating: p.saturating_accumulation,
+        }
+    }
+}
+
+impl fmt::Display for MatrixShape {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}x{}x{} {} -> {}", self.m, self.n, self.k, self.ab, self.cr)?;
+        if self.saturating {
+            f.write_str(" (saturating)")?;
+        }
+        Ok(())
     }
 }
 
@@ -70,6 +113,14 @@ pub struct AdapterReport {
     /// Set for the software adapter reached through GL: what that costs and what to install.
     pub gl_hint: Option<String>,
     pub features: Vec<Feature>,
+    /// The storage precisions the engine's kernels run in on this device: f32 always, f16 where
+    /// the device has SHADER_F16.
+    pub precisions: Vec<Dtype>,
+    /// Whether the adapter offers EXPERIMENTAL_COOPERATIVE_MATRIX (the engine has no kernels on
+    /// matrix units yet: this says what a port to them could use).
+    pub cooperative_matrix: bool,
+    /// Its configurations, when it does.
+    pub matrix_shapes: Vec<MatrixShape>,
     /// The key limits, by wgpu's names.
     pub limits: Vec<(&'static str, LimitValue)>,
     /// The matmul kernel family this adapter runs.
@@ -136,8 +187,35 @@ impl AdapterReport {
             fallback_note: gpu.fallback_note().map(str::to_owned),
             gl_hint: adapter::gl_software_hint(info),
             features,
+            precisions: Dtype::NAMES
+                .iter()
+                .map(|&(_, d)| d)
+                .filter(|&d| d != Dtype::F16 || gpu.supports_f16())
+                .collect(),
+            cooperative_matrix: supported.contains(wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX),
+            matrix_shapes: gpu.cooperative_matrix_properties().iter().map(MatrixShape::of).collect(),
             limits,
             matmul_kernel: MatmulKernel::for_gpu(gpu).name(),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::MatrixShape;
+
+    #[test]
+    fn matrix_shapes_read_as_m_n_k_and_types() {
+        let p = wgpu::CooperativeMatrixProperties {
+            m_size: 16,
+            n_size: 8,
+            k_size: 16,
+            ab_type: wgpu::CooperativeScalarType::F16,
+            cr_type: wgpu::CooperativeScalarType::F32,
+            saturating_accumulation: false,
+        };
+        assert_eq!(MatrixShape::of(&p).to_string(), "16x8x16 f16 -> f32");
+        let sat = wgpu::CooperativeMatrixProperties { saturating_accumulation: true, ..p };
+        assert_eq!(MatrixShape::of(&sat).to_string(), "16x8x16 f16 -> f32 (saturating)");
     }
 }

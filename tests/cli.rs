@@ -18,6 +18,8 @@ fn info_lists_adapters_features_and_limits() {
         "SUBGROUP",
         "TIMESTAMP_QUERY",
         "max_storage_buffer_binding_size",
+        "precisions: f32",
+        "cooperative matrices:",
     ] {
         assert!(text.contains(needle), "missing {needle} in:\n{text}");
     }

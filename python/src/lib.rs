@@ -180,8 +180,9 @@ fn available_models() -> Vec<&'static str> {
 
 /// What `decisionnce info` says, as a dict: the adapters found, the chosen one (its description,
 /// name, backend, device type, driver, whether it is the software adapter, the fallback note),
-/// the features the engine uses (supported / enabled), the key limits (bytes, counts) and the
-/// matmul kernel family.
+/// the features the engine uses (supported / enabled), the precisions its kernels run in, the
+/// cooperative-matrix shapes (strings, empty without the feature), the key limits (bytes,
+/// counts) and the matmul kernel family.
 #[pyfunction]
 #[pyo3(signature = (device = None))]
 fn adapter_info<'py>(py: Python<'py>, device: Option<&Bound<'py, PyAny>>) -> PyResult<Bound<'py, PyDict>> {
@@ -207,6 +208,8 @@ fn adapter_info<'py>(py: Python<'py>, device: Option<&Bound<'py, PyAny>>) -> PyR
         features.set_item(f.name, one)?;
     }
     d.set_item("features", features)?;
+    d.set_item("precisions", r.precisions.iter().map(|p| p.name()).collect::<Vec<_>>())?;
+    d.set_item("cooperative_matrix", r.matrix_shapes.iter().map(|s| s.to_string()).collect::<Vec<_>>())?;
     let limits = PyDict::new(py);
     for (name, value) in &r.limits {
         match *value {

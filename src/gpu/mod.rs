@@ -37,6 +37,8 @@ struct Shared {
     queue: wgpu::Queue,
     info: wgpu::AdapterInfo,
     adapter_features: wgpu::Features,
+    /// The adapter's cooperative-matrix configurations (matrix units), where it has the feature.
+    cooperative_matrix: Vec<wgpu::CooperativeMatrixProperties>,
     limits: wgpu::Limits,
     note: Option<String>,
     pool: Arc<pool::BufferPool>,
@@ -79,6 +81,13 @@ impl Gpu {
                 *slot = Some(e.to_string());
             }
         }));
+        // Reported only (`info`): no kernel runs on matrix units yet, so the feature stays off.
+        let cooperative_matrix =
+            if adapter.features().contains(wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX) {
+                adapter.cooperative_matrix_properties()
+            } else {
+                Vec::new()
+            };
         let pool = pool::BufferPool::new(device.clone());
         let recorder = recorder::Recorder::new(&device, Arc::clone(&pool));
         Ok(Self {
@@ -88,6 +97,7 @@ impl Gpu {
                 queue,
                 info,
                 adapter_features: adapter.features(),
+                cooperative_matrix,
                 limits,
                 note,
                 kernels: Mutex::new(HashMap::new()),
@@ -126,6 +136,11 @@ impl Gpu {
     }
     pub fn features(&self) -> wgpu::Features {
         self.shared.device.features()
+    }
+    /// The cooperative-matrix configurations the adapter offers (empty without
+    /// `EXPERIMENTAL_COOPERATIVE_MATRIX`).
+    pub fn cooperative_matrix_properties(&self) -> &[wgpu::CooperativeMatrixProperties] {
+        &self.shared.cooperative_matrix
     }
     /// The subgroup width when the device has subgroups of one fixed size.
     pub fn fixed_subgroup_size(&self) -> Option<u32> {

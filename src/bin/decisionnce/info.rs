@@ -19,6 +19,18 @@ pub fn run(choice: AdapterChoice) -> Result<()> {
     for f in &report.features {
         outln!("  {:<16} {}", f.name, f.state())?;
     }
+    let precisions: Vec<&str> = report.precisions.iter().map(|d| d.name()).collect();
+    outln!("precisions: {}", precisions.join(", "))?;
+    match (report.cooperative_matrix, report.matrix_shapes.as_slice()) {
+        (false, _) => outln!("cooperative matrices: no (EXPERIMENTAL_COOPERATIVE_MATRIX not offered)")?,
+        (true, []) => outln!("cooperative matrices: the feature, but no configurations")?,
+        (true, shapes) => {
+            outln!("cooperative matrices (M x N x K, A/B -> C; not used by the engine yet):")?;
+            for s in shapes {
+                outln!("  {s}")?;
+            }
+        }
+    }
     outln!("key limits:")?;
     for (name, value) in &report.limits {
         outln!("  {name:<33} {value}")?;

@@ -23,7 +23,7 @@ fn main() -> Result<()> {
             if kernel != MatmulKernel::for_gpu(&gpu) && shape.m * shape.n * shape.k != 1 << 30 {
                 continue;
             }
-            let r = kernels::matmul(&gpu, shape, Some(kernel), cfg)?;
+            let r = kernels::matmul(&gpu, shape, Some(kernel), decisionnce::Dtype::F32, cfg)?;
             println!("{}", if json { r.to_json() } else { r.to_line() });
         }
     }

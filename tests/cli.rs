@@ -128,3 +128,36 @@ fn train_rejects_bad_settings_before_any_work() {
     }
     assert!(!dir.join("metrics.jsonl").exists(), "nothing was started");
 }
+
+#[test]
+fn bench_precision_f16_names_the_variant_and_is_refused_where_missing() {
+    let out = run(&[
+        "bench",
+        "matmul",
+        "--m",
+        "33",
+        "--n",
+        "17",
+        "--k",
+        "9",
+        "--runs",
+        "2",
+        "--warmup",
+        "1",
+        "--json",
+        "--precision",
+        "f16",
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap();
+    let kernel = v["kernel"].as_str().unwrap();
+    assert!(kernel.starts_with("matmul/") && kernel.ends_with("/f16"), "{kernel}");
+    assert!(v["gflops"].as_f64().unwrap() > 0.0);
+    let out = run(&["bench", "softmax", "--precision", "f16"]);
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--precision f16 is not implemented"), "{err}");
+    let out = run(&["bench", "matmul", "--precision", "bf16"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("expected f32 or f16"));
+}

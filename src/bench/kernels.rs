@@ -1,6 +1,7 @@
 //! Benchmarks of the engine's kernels, shared by `decisionnce bench` and `benches/`.
 
 use super::{BenchConfig, BenchResult, measure, random_tensor};
+use crate::dtype::Dtype;
 use crate::error::Result;
 use crate::gpu::Gpu;
 use crate::ops::{MatmulKernel, MatmulOptions};
@@ -36,22 +37,26 @@ impl MatmulShape {
     }
 }
 
-/// Times one matmul (forward only) on `kernel` (the adapter's default when `None`).
+/// Times one matmul (forward only) on `kernel` (the adapter's default when `None`) with operands
+/// and result stored as `precision` (f16 accumulates in f32; its name is `matmul/KERNEL/f16`).
 pub fn matmul(
     gpu: &Gpu,
     s: MatmulShape,
     kernel: Option<MatmulKernel>,
+    precision: Dtype,
     cfg: BenchConfig,
 ) -> Result<BenchResult> {
     let kernel = kernel.unwrap_or_else(|| MatmulKernel::for_gpu(gpu));
     let a_shape = if s.opts.trans_a { [s.batch, s.k, s.m] } else { [s.batch, s.m, s.k] };
     let b_shape = if s.opts.trans_b { [s.batch, s.n, s.k] } else { [s.batch, s.k, s.n] };
-    let a = random_tensor(gpu, &a_shape, 1)?;
-    let b = random_tensor(gpu, &b_shape, 2)?;
+    let a = random_tensor(gpu, &a_shape, 1)?.to_dtype(precision)?;
+    let b = random_tensor(gpu, &b_shape, 2)?.to_dtype(precision)?;
     let flops = 2.0 * (s.batch * s.m * s.n * s.k) as f64;
-    measure(gpu, &format!("matmul/{}", kernel.name()), &s.label(), Some(flops), None, cfg, || {
-        a.matmul_with(&b, s.opts, kernel).map(drop)
-    })
+    let name = match precision {
+        Dtype::F32 => format!("matmul/{}", kernel.name()),
+        _ => format!("matmul/{}/{precision}", kernel.name()),
+    };
+    measure(gpu, &name, &s.label(), Some(flops), None, cfg, || a.matmul_with(&b, s.opts, kernel).map(drop))
 }
 
 /// The shapes `benches/` sweeps: squares 256..2048 and the skinny GEMMs of the text tower

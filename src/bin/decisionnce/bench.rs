@@ -11,7 +11,7 @@ use decisionnce::bench::{BenchConfig, BenchResult, conv, kernels, objective};
 use decisionnce::decisionnce::{LossName, Variant};
 use decisionnce::ops::attention::AttentionKernel;
 use decisionnce::ops::{BatchNormKernel, Conv2dKernel, MatmulKernel, MatmulOptions};
-use decisionnce::{AdapterChoice, Error, Gpu, Result};
+use decisionnce::{AdapterChoice, Dtype, Error, Gpu, Result};
 
 #[derive(Args)]
 pub struct BenchArgs {
@@ -29,6 +29,10 @@ pub struct BenchArgs {
     /// Time with the host clock (record + submit + wait) even when GPU timestamps exist.
     #[arg(long, global = true)]
     wall_clock: bool,
+    /// Storage precision of the operands: f32, or f16 (accumulating in f32; needs SHADER_F16,
+    /// see `info`). f16 runs in `bench matmul` so far.
+    #[arg(long, global = true, default_value = "f32", value_parser = Dtype::parse)]
+    precision: Dtype,
 }
 
 #[derive(Subcommand)]
@@ -386,6 +390,8 @@ struct Bench<'a> {
     gpu: &'a Gpu,
     cfg: BenchConfig,
     json: bool,
+    /// The storage precision asked for (only benchmarks that have it accept other than f32).
+    precision: Dtype,
 }
 
 impl Bench<'_> {
@@ -403,6 +409,15 @@ impl Bench<'_> {
 
 /// Runs one `bench` subcommand; each is a struct of its flags with a `run` method below.
 pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
+    let precision = args.precision;
+    if precision != Dtype::F32 && !matches!(args.what, What::Matmul(_)) {
+        return Err(Error::invalid(
+            "bench",
+            format!(
+                "--precision {precision} is not implemented for this benchmark yet (bench matmul has it)"
+            ),
+        ));
+    }
     if let What::Loader(l) = &args.what {
         return bench_loader(l, args.warmup, args.json);
     }
@@ -412,10 +427,14 @@ pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
         return ranks.finish(result);
     }
     let gpu = crate::open_gpu(choice)?;
+    if precision == Dtype::F16 {
+        gpu.require_f16("bench")?;
+    }
     let b = Bench {
         gpu: &gpu,
         cfg: BenchConfig { warmup: args.warmup, runs: args.runs, wall_clock: args.wall_clock },
         json: args.json,
+        precision,
     };
     if !b.json {
         outln!("adapter: {}", gpu.adapter_description())?;
@@ -453,7 +472,7 @@ impl MatmulArgs {
                 });
             }
         };
-        b.each("matmul", shapes, |s| print(&kernels::matmul(b.gpu, s, kernel, b.cfg)?, b.json))
+        b.each("matmul", shapes, |s| print(&kernels::matmul(b.gpu, s, kernel, b.precision, b.cfg)?, b.json))
     }
 }
 

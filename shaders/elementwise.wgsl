@@ -1,9 +1,13 @@
+// @ENABLE
 // Elementwise kernels: unary maps and their backward, broadcasting binary maps, strided copies
 // (expand, permute, transpose) and fill. One thread per output element; the grid may be 2-D
 // (see gpu::grid_1d), so the linear index is rebuilt from both dimensions.
 
-// The maps of the shared part work on scalars here.
+// The maps of the shared part work on scalars here, stored as S (f16 in the f16 variant, which
+// src/ops/elementwise.rs generates: it also enables f16 at the file's first line).
 alias V = f32;
+alias S = f32;
+alias SV = S;
 
 // @part elementwise_ops
 
@@ -48,7 +52,7 @@ fn binary_forward(@builtin(global_invocation_id) gid: vec3<u32>) {
     let end = min(start + PER_THREAD, p.n);
     if (p.contiguous == 1u) {
         for (var i = start; i < end; i = i + 1u) {
-            out[i] = binary(p.op, a[i], b[i]);
+            out[i] = SV(binary(p.op, V(a[i]), V(b[i])));
         }
         return;
     }
@@ -58,7 +62,7 @@ fn binary_forward(@builtin(global_invocation_id) gid: vec3<u32>) {
     let step_b = dim(p.sb, last);
     var c = cursor(start);
     for (var i = start; i < end; i = i + 1u) {
-        out[i] = binary(p.op, a[c.oa], b[c.ob]);
+        out[i] = SV(binary(p.op, V(a[c.oa]), V(b[c.ob])));
         c.last = c.last + 1u;
         c.oa = c.oa + step_a;
         c.ob = c.ob + step_b;
@@ -80,7 +84,7 @@ fn strided_copy(@builtin(global_invocation_id) gid: vec3<u32>) {
     let step_a = dim(p.sa, last);
     var c = cursor(start);
     for (var i = start; i < end; i = i + 1u) {
-        out[i] = p.alpha * a[c.oa];
+        out[i] = SV(p.alpha * V(a[c.oa]));
         c.last = c.last + 1u;
         c.oa = c.oa + step_a;
         if (c.last == size && i + 1u < end) {
@@ -93,5 +97,5 @@ fn strided_copy(@builtin(global_invocation_id) gid: vec3<u32>) {
 fn fill(@builtin(global_invocation_id) gid: vec3<u32>) {
     let i = linear(gid);
     if (i >= p.n) { return; }
-    out[i] = p.alpha;
+    out[i] = SV(p.alpha);
 }

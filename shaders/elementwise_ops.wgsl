@@ -46,10 +46,11 @@ fn linear(gid: vec3<u32>) -> u32 {
     return gid.x + gid.y * p.row;
 }
 
-// The operands and output, in units of V.
-@group(0) @binding(1) var<storage, read> a: array<V>;
-@group(0) @binding(2) var<storage, read> b: array<V>;
-@group(0) @binding(3) var<storage, read_write> out: array<V>;
+// The operands and output, in units of SV: V as stored (each file says what SV is: V, or in the
+// f16 variants V's f16 twin). Loads convert to V and stores from it, so the maps run in f32.
+@group(0) @binding(1) var<storage, read> a: array<SV>;
+@group(0) @binding(2) var<storage, read> b: array<SV>;
+@group(0) @binding(3) var<storage, read_write> out: array<SV>;
 
 // The maps, on V: each file that splices this part in says what V is (f32 in the strided
 // kernels, vec4<f32> in the vec4 ones), so the two kernels share one definition of every map.
@@ -118,7 +119,7 @@ fn binary(op: u32, x: V, y: V) -> V {
 fn unary_forward(@builtin(global_invocation_id) gid: vec3<u32>) {
     let i = linear(gid);
     if (i >= p.n) { return; }
-    out[i] = unary(p.op, a[i]);
+    out[i] = SV(unary(p.op, V(a[i])));
 }
 
 // out = b * unary'(a): a is the forward input, b the output gradient.
@@ -126,5 +127,5 @@ fn unary_forward(@builtin(global_invocation_id) gid: vec3<u32>) {
 fn unary_backward(@builtin(global_invocation_id) gid: vec3<u32>) {
     let i = linear(gid);
     if (i >= p.n) { return; }
-    out[i] = b[i] * unary_derivative(p.op, a[i]);
+    out[i] = SV(V(b[i]) * unary_derivative(p.op, V(a[i])));
 }

@@ -15,8 +15,11 @@ struct Params {
     _pad: [u32; 2],
 }
 
-/// `x` stored as `dtype` (x's dtype differs), off the tape.
-fn cast_raw(x: &Tensor, dtype: Dtype) -> Result<Tensor> {
+/// `x` stored as `dtype`, off the tape.
+pub(crate) fn cast_raw(x: &Tensor, dtype: Dtype) -> Result<Tensor> {
+    if x.dtype() == dtype {
+        return Ok(x.detach());
+    }
     let out = Tensor::empty_dtype(x.gpu(), x.shape(), dtype)?;
     let n = x.numel();
     // One thread per word of the f16 side: two elements.

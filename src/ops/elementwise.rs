@@ -1,11 +1,42 @@
 //! Elementwise maps: unary functions, broadcasting binary arithmetic, scalar affine maps, fill.
 //! Kernels: shaders/elementwise.wgsl (general, strided) and shaders/elementwise_vec4.wgsl (vec4
 //! paths for same-shape operands, a row vector over rows and a channel vector over NCHW planes).
+//! Each runs on f32 or f16 storage (the output's dtype picks the variant; the maps run in f32).
 
 use super::{WG, contiguous_strides, row_threads, shader};
+use crate::dtype::Dtype;
 use crate::error::{Error, Result};
-use crate::gpu::{Binding, grid_1d};
+use crate::gpu::{Binding, Gpu, Kernel, ShaderSource, Template, grid_1d};
 use crate::tensor::Tensor;
+use std::sync::Arc;
+
+/// The two elementwise programs, which have f16 variants.
+const FILES: [&str; 2] = ["elementwise", "elementwise_vec4"];
+
+/// `file` storing its operands and output as f16: the storage alias `S` and `enable f16;` at
+/// the file's `// @ENABLE` line (the f32 text must not have it, to validate without the feature).
+fn f16_variant(file: &'static str) -> ShaderSource {
+    Template::new(shader(file), format!("{file}[f16]"))
+        .set("S", "f16")
+        .fill("ENABLE", "enable f16;\n")
+        .build()
+}
+
+/// Every generated elementwise program (for shader validation tests).
+pub fn all_variants() -> Vec<ShaderSource> {
+    FILES.into_iter().map(f16_variant).collect()
+}
+
+/// Entry point `entry` of `file` on `dtype` storage.
+fn program(gpu: &Gpu, file: &'static str, entry: &str, dtype: Dtype) -> Result<Arc<Kernel>> {
+    match dtype {
+        Dtype::F32 => gpu.kernel(shader(file), entry),
+        Dtype::F16 => {
+            gpu.require_f16("elementwise")?;
+            gpu.generated_kernel(&format!("{file}[f16]"), entry, || f16_variant(file))
+        }
+    }
+}
 
 /// Up to this many dimensions in broadcasting and strided kernels.
 pub const MAX_RANK: usize = 8;
@@ -134,7 +165,7 @@ fn launch_in(
     groups: [u32; 3],
 ) -> Result<()> {
     let gpu = out.gpu();
-    let kernel = gpu.kernel(shader(file), entry)?;
+    let kernel = program(gpu, file, entry, out.dtype())?;
     let mut bindings = vec![input, out.bind(3)];
     bindings.extend(second);
     gpu.dispatch(&kernel, bytemuck::bytes_of(&params), &bindings, groups)
@@ -161,21 +192,30 @@ pub(crate) fn fill_into(t: &Tensor, value: f32) -> Result<()> {
     let groups = grid_1d(items, WG);
     let mut p = Params::new(items, 0, groups);
     p.alpha = value;
-    let kernel = t.gpu().kernel(shader(file), "fill")?;
+    let kernel = program(t.gpu(), file, "fill", t.dtype())?;
     t.gpu().dispatch(&kernel, bytemuck::bytes_of(&p), &[t.bind(3)], groups)
 }
 
 fn unary_raw(x: &Tensor, op: Unary) -> Result<Tensor> {
-    let out = Tensor::empty(x.gpu(), x.shape())?;
+    let out = Tensor::empty_dtype(x.gpu(), x.shape(), x.dtype())?;
     launch_unary("unary_forward", x, None, &out, op)?;
     Ok(out)
 }
 
 /// `g * op'(x)`
 pub(crate) fn unary_backward_raw(x: &Tensor, g: &Tensor, op: Unary) -> Result<Tensor> {
-    let out = Tensor::empty(x.gpu(), x.shape())?;
+    same_dtype("unary backward", x, g)?;
+    let out = Tensor::empty_dtype(x.gpu(), x.shape(), x.dtype())?;
     launch_unary("unary_backward", x, Some(g), &out, op)?;
     Ok(out)
+}
+
+/// An error naming `op` unless `a` and `b` are stored alike (no kernel mixes dtypes).
+fn same_dtype(op: &'static str, a: &Tensor, b: &Tensor) -> Result<()> {
+    if a.dtype() == b.dtype() {
+        return Ok(());
+    }
+    Err(Error::invalid(op, format!("operands of one dtype, got {} and {}", a.dtype(), b.dtype())))
 }
 
 /// The shape two operands broadcast to, NumPy style.
@@ -330,7 +370,8 @@ fn binary_vec4(a: &Tensor, b: &Tensor, op: Binary, layout: Vec4Layout, out: &Ten
 fn binary_raw(a: &Tensor, b: &Tensor, op: Binary) -> Result<Tensor> {
     let name = "binary";
     let out_shape = broadcast_shape(name, a.shape(), b.shape())?;
-    let out = Tensor::empty(a.gpu(), &out_shape)?;
+    same_dtype(name, a, b)?;
+    let out = Tensor::empty_dtype(a.gpu(), &out_shape, a.dtype())?;
     if let Some(layout) = vec4_layout(a.shape(), b.shape())? {
         binary_vec4(a, b, op, layout, &out)?;
         return Ok(out);
@@ -348,7 +389,7 @@ fn binary_raw(a: &Tensor, b: &Tensor, op: Binary) -> Result<Tensor> {
 
 /// out[i] = alpha * x[strided(i)] for an output of `out_shape`.
 pub(crate) fn strided_copy(x: &Tensor, out_shape: &[usize], strides: &[usize], alpha: f32) -> Result<Tensor> {
-    let out = Tensor::empty(x.gpu(), out_shape)?;
+    let out = Tensor::empty_dtype(x.gpu(), out_shape, x.dtype())?;
     let groups = grid_1d(out.numel().div_ceil(PER_THREAD), WG);
     let mut p = Params::new(out.numel(), 0, groups);
     p.alpha = alpha;

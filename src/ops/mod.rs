@@ -102,6 +102,7 @@ pub fn shader(name: &'static str) -> &'static ShaderSource {
 pub fn all_shader_programs() -> Vec<ShaderSource> {
     let mut out: Vec<ShaderSource> = SHADER_FILES.iter().map(|(n, _)| shader(n).clone()).collect();
     out.extend(matmul::all_variants());
+    out.extend(elementwise::all_variants());
     out.extend(infonce::all_variants());
     out.extend(conv2d::all_variants());
     out.extend(batchnorm::all_variants());

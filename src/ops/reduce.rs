@@ -1,7 +1,9 @@
 //! Reductions: sum and mean over an axis, over everything, and back to a broadcast operand's
 //! shape (the backward of broadcasting). Kernel: shaders/reduce.wgsl.
 
+use super::cast::cast_raw;
 use super::{WG, row_threads, shader};
+use crate::dtype::Dtype;
 use crate::error::{Error, Result};
 use crate::gpu::grid_1d;
 use crate::tensor::{Tensor, numel};
@@ -24,7 +26,12 @@ const PARALLEL_OUTPUTS: usize = 8192;
 const CHUNK: usize = 64;
 
 /// Sums `x` viewed as [outer, len, inner] over the middle axis, times `scale`: [outer, inner].
+/// f16 input sums an f32 copy and stores the sum back as f16: reductions accumulate in f32.
 pub(crate) fn sum_axis_raw(x: &Tensor, outer: usize, len: usize, inner: usize, scale: f32) -> Result<Tensor> {
+    if x.dtype() != Dtype::F32 {
+        let sum = sum_axis_raw(&cast_raw(x, Dtype::F32)?, outer, len, inner, scale)?;
+        return cast_raw(&sum, x.dtype());
+    }
     let gpu = x.gpu();
     let kernel = gpu.kernel(shader("reduce"), "sum_chunks")?;
     let mut current = x.clone();

@@ -113,13 +113,11 @@ fn cast_backward_casts_the_gradient_back() {
 fn ops_without_an_f16_variant_refuse_f16_input() {
     let h = Tensor::from_slice_dtype(&gpu(), &[1.0, 2.0, 3.0], &[3], Dtype::F16).unwrap();
     let f = upload(&[1.0, 2.0, 3.0], &[3]);
+    let rows = h.reshape(&[1, 3]).unwrap();
     let results = [
-        ("exp", h.exp().map(drop)),
-        ("add", h.add(&f).map(drop)),
-        ("add (f16 right)", f.add(&h).map(drop)),
-        ("sum_all", h.sum_all().map(drop)),
-        ("softmax", h.reshape(&[1, 3]).unwrap().softmax().map(drop)),
-        ("fill", h.fill_(0.0)),
+        ("softmax", rows.softmax().map(drop)),
+        ("layer_norm", rows.layer_norm(&f, &f).map(drop)),
+        ("log_mean_exp", decisionnce::ops::similarity::log_mean_exp(&rows, 1e-6).map(drop)),
     ];
     for (op, r) in results {
         let err = r.expect_err(op).to_string();

@@ -280,3 +280,99 @@ fn assign_on_vec4_and_scalar_sizes() {
         assert_eq!(dst.to_vec().unwrap(), src, "n={n}");
     }
 }
+
+/// f16 storage, f32 maps: the result is the f32 map of the f16 inputs, rounded to f16, up to one
+/// f16 ulp (2^-10 relative) where the device's f32 maths and the host's round to different
+/// sides of a tie.
+fn f16_close(what: &str, got: &Tensor, want: &[f32]) {
+    use decisionnce::dtype::round_to_f16;
+    assert_eq!(got.dtype(), decisionnce::Dtype::F16, "{what}");
+    let want: Vec<f32> = want.iter().map(|&v| round_to_f16(v)).collect();
+    assert_close(what, &got.to_vec().unwrap(), &want, 2f32.powi(-24), 2f32.powi(-10));
+}
+
+fn upload_f16(data: &[f32], shape: &[usize]) -> (Tensor, Vec<f32>) {
+    let rounded: Vec<f32> = data.iter().map(|&v| decisionnce::dtype::round_to_f16(v)).collect();
+    (Tensor::from_slice_dtype(&gpu(), &rounded, shape, decisionnce::Dtype::F16).unwrap(), rounded)
+}
+
+#[test]
+fn f16_unary_and_binary_match_the_reference_on_both_kernels() {
+    if !gpu().supports_f16() {
+        return;
+    }
+    for op in UNARY {
+        // Odd sizes take the scalar kernel, multiples of 4 the vec4 one.
+        for n in [1usize, 3, 17, 257, 4, 12, 1028] {
+            let (lo, hi) = if positive_only(op) { (0.2, 3.0) } else { (-4.0, 4.0) };
+            let (x, xd) = upload_f16(&random(n as u64, n, lo, hi), &[n]);
+            f16_close(&format!("f16 {op:?} n={n}"), &x.unary(op).unwrap(), &cpu::unary(&xd, op));
+        }
+    }
+    // Strided broadcasts, and the vec4 same / row / channel layouts.
+    let cases: [(&[usize], &[usize]); 7] = [
+        (&[5], &[5]),
+        (&[3, 7], &[7]),
+        (&[2, 3, 4, 5], &[1, 3, 1, 1]),
+        (&[4, 1], &[1, 6]),
+        (&[8], &[8]),
+        (&[3, 8], &[8]),
+        (&[2, 3, 4, 4], &[3, 1, 1]),
+    ];
+    for op in [Binary::Add, Binary::Sub, Binary::Mul, Binary::Div, Binary::Max, Binary::GreaterEq] {
+        for (sa, sb) in cases {
+            let (a, ad) = upload_f16(&random(1, sa.iter().product(), -2.0, 2.0), sa);
+            let (b, bd) = upload_f16(&random(2, sb.iter().product(), 0.5, 2.0), sb);
+            let (want, shape) = cpu::binary(&ad, sa, &bd, sb, op);
+            let got = a.binary(&b, op).unwrap();
+            assert_eq!(got.shape(), shape.as_slice());
+            f16_close(&format!("f16 {op:?} {sa:?} {sb:?}"), &got, &want);
+        }
+    }
+    // Layout copies move f16 values unchanged.
+    let (x, xd) = upload_f16(&random(3, 2 * 3 * 5, -1.0, 1.0), &[2, 3, 5]);
+    let t = x.transpose(0, 2).unwrap();
+    assert_eq!(t.shape(), &[5, 3, 2]);
+    let got = t.to_vec().unwrap();
+    for (i, j, k) in (0..2).flat_map(|i| (0..3).flat_map(move |j| (0..5).map(move |k| (i, j, k)))) {
+        assert_eq!(got[k * 6 + j * 2 + i], xd[i * 15 + j * 5 + k]);
+    }
+    let filled = Tensor::from_slice_dtype(&gpu(), &[0.0; 6], &[6], decisionnce::Dtype::F16).unwrap();
+    filled.fill_(1.0 + 2f32.powi(-11)).unwrap();
+    assert_eq!(filled.to_vec().unwrap(), vec![1.0; 6]);
+    let mixed = upload(&[1.0; 8], &[8]).add(&upload_f16(&[1.0; 8], &[8]).0).unwrap_err().to_string();
+    assert!(mixed.contains("f32") && mixed.contains("f16"), "{mixed}");
+}
+
+#[test]
+fn f16_elementwise_backward_matches_finite_differences() {
+    if !gpu().supports_f16() {
+        return;
+    }
+    use decisionnce::Dtype;
+    // f32 leaves through f16 maps and back: the steps are wide (f16 rounds the perturbed values
+    // to 2^-11 relative), the tolerance what f16's rounding of each output leaves of the difference.
+    let f16 = |t: &Tensor| t.to_dtype(Dtype::F16);
+    for op in UNARY {
+        let x: Vec<f32> = random(7, 9, 0.3, 2.0)
+            .iter()
+            .enumerate()
+            .map(|(i, v)| if positive_only(op) || i % 2 == 0 { *v } else { -*v })
+            .collect();
+        check_gradients(
+            &format!("f16 {op:?}"),
+            &[(x, vec![3, 3])],
+            &|t| f16(&t[0])?.unary(op)?.to_dtype(Dtype::F32),
+            0.05,
+            5e-2,
+        );
+    }
+    // A row broadcast: the row's gradient sums over rows (in f32, stored f16).
+    check_gradients(
+        "f16 rows * row",
+        &[(random(8, 12, -1.0, 1.0), vec![3, 4]), (random(9, 4, -1.0, 1.0), vec![4])],
+        &|t| f16(&t[0])?.mul(&f16(&t[1])?)?.to_dtype(Dtype::F32),
+        0.25,
+        3e-2,
+    );
+}

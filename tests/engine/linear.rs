@@ -144,3 +144,81 @@ fn bad_shapes_are_errors() {
         assert!(err.contains(what), "{what}: {err}");
     }
 }
+
+#[test]
+fn f16_linear_forward_and_backward() {
+    use decisionnce::Dtype;
+    use decisionnce::dtype::round_to_f16;
+    let g = gpu();
+    if !g.supports_f16() {
+        return;
+    }
+    let f16 = |t: &Tensor| t.to_dtype(Dtype::F16);
+    for (kernel, cases) in kernels() {
+        for i in cases {
+            let (lead, inputs, outputs) = CASES[i];
+            let rows: usize = lead.iter().product();
+            let mut shape = lead.to_vec();
+            shape.push(inputs);
+            let round = |v: Vec<f32>| -> Vec<f32> { v.into_iter().map(round_to_f16).collect() };
+            let xd = round(random(300 + i as u64, rows * inputs, -2.0, 2.0));
+            let wd = round(random(310 + i as u64, outputs * inputs, -1.0, 1.0));
+            let bd = round(random(320 + i as u64, outputs, -1.0, 1.0));
+            let up = |d: &[f32], s: &[usize]| Tensor::from_slice_dtype(&g, d, s, Dtype::F16).unwrap();
+            let (x, w, b) = (up(&xd, &shape), up(&wd, &[outputs, inputs]), up(&bd, &[outputs]));
+            let xw = cpu::matmul(&xd, &wd, 1, rows, outputs, inputs, false, true, false);
+            for act in [Activation::None, Activation::QuickGelu] {
+                let what = format!("f16 {kernel:?} {shape:?} -> {outputs} {act:?}");
+                let y = x.linear_fused(&w, Some(&b), act, kernel).unwrap();
+                assert_eq!(y.dtype(), Dtype::F16, "{what}");
+                let want: Vec<f32> = xw
+                    .iter()
+                    .enumerate()
+                    .map(|(k, &v)| {
+                        let z = v as f64 + bd[k % outputs] as f64;
+                        (if act == Activation::QuickGelu { quick_gelu(z) } else { z }) as f32
+                    })
+                    .collect();
+                // f32 accumulation, then one rounding to f16 (QuickGELU's pre-activation too).
+                let atol = inputs as f32 * 2f32.powi(-20) + 2f32.powi(-14);
+                assert_close(&what, &y.to_vec().unwrap(), &want, atol, 2f32.powi(-10));
+                // The composition (f16 matmul, add, QuickGELU) agrees as closely.
+                let mut composed = x
+                    .matmul_t(&w, decisionnce::ops::MatmulOptions { trans_a: false, trans_b: true })
+                    .unwrap()
+                    .add(&b)
+                    .unwrap();
+                if act == Activation::QuickGelu {
+                    composed = composed.quick_gelu().unwrap();
+                }
+                let largest = xw.iter().fold(0f32, |m, v| m.max(v.abs()));
+                let atol = atol + largest * 2f32.powi(-11);
+                assert_close(
+                    &format!("{what} composed"),
+                    &composed.to_vec().unwrap(),
+                    &want,
+                    atol,
+                    2f32.powi(-9),
+                );
+            }
+        }
+    }
+    // Gradients of x, W and b through the fused f16 layer (the bias sum in f32, stored f16).
+    for act in [Activation::None, Activation::QuickGelu] {
+        check_gradients(
+            &format!("f16 linear {act:?}"),
+            &[
+                (random(11, 3 * 4, -1.0, 1.0), vec![3, 4]),
+                (random(12, 5 * 4, -1.0, 1.0), vec![5, 4]),
+                (random(13, 5, -1.0, 1.0), vec![5]),
+            ],
+            &|t| {
+                f16(&t[0])?
+                    .linear_fused(&f16(&t[1])?, Some(&f16(&t[2])?), act, MatmulKernel::for_gpu(&gpu()))?
+                    .to_dtype(Dtype::F32)
+            },
+            0.1,
+            4e-2,
+        );
+    }
+}

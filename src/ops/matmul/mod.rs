@@ -338,13 +338,6 @@ pub(crate) fn matmul_epilogue_raw(
     Ok((out, pre))
 }
 
-/// `full` summed to `shape` (the gradient of an operand shared by the batch), summed in f32
-/// whatever the storage.
-fn sum_to(full: Tensor, shape: &[usize]) -> Result<Tensor> {
-    let dtype = full.dtype();
-    full.to_dtype(Dtype::F32)?.sum_to_shape(shape)?.to_dtype(dtype)
-}
-
 /// Splits [.., r, c] into (batch dims, r, c).
 fn split_matrix<'a>(what: &str, shape: &'a [usize]) -> Result<(&'a [usize], usize, usize)> {
     if shape.len() < 2 {
@@ -427,7 +420,7 @@ impl Tensor {
                     } else {
                         g.matmul_with(&b, t(false, !tb), kernel)?
                     };
-                    Some(if a.rank() < full.rank() { sum_to(full, a.shape())? } else { full })
+                    Some(if a.rank() < full.rank() { full.sum_to_shape(a.shape())? } else { full })
                 } else {
                     None
                 };
@@ -437,7 +430,7 @@ impl Tensor {
                     } else {
                         a.matmul_with(g, t(!ta, false), kernel)?
                     };
-                    Some(if b.rank() < full.rank() { sum_to(full, b.shape())? } else { full })
+                    Some(if b.rank() < full.rank() { full.sum_to_shape(b.shape())? } else { full })
                 } else {
                     None
                 };

@@ -1,3 +1,4 @@
+// @ENABLE
 // conv2d (NCHW, stride, zero padding, no groups) forward, backward-data and backward-weight as
 // implicit GEMMs with workgroup-memory tiles: the variant for GPUs. The operands are gathered from
 // the tensors while the tiles are staged, so no im2col buffer is ever written.
@@ -127,9 +128,9 @@ fn a_val(mode: u32, row: u32, roff: u32, k: KInfo) -> f32 {
         return 0.0;
     }
     if (mode == BW) {
-        return gy[roff + k.a];
+        return f32(gy[roff + k.a]);
     }
-    return wt[roff + k.a];
+    return f32(wt[roff + k.a]);
 }
 
 fn b_val(mode: u32, c: ColInfo, k: KInfo) -> f32 {
@@ -149,14 +150,14 @@ fn b_val(mode: u32, c: ColInfo, k: KInfo) -> f32 {
         if (oy * s != ny || ox * s != nx || oy >= i32(p.oh) || ox >= i32(p.ow)) {
             return 0.0;
         }
-        return gy[c.base + k.b + u32(oy) * p.ow + u32(ox)];
+        return f32(gy[c.base + k.b + u32(oy) * p.ow + u32(ox)]);
     }
     let ih = c.y + k.y;
     let iw = c.x + k.x;
     if (ih < 0 || ih >= i32(p.h) || iw < 0 || iw >= i32(p.w)) {
         return 0.0;
     }
-    return x[c.base + k.b + u32(ih) * p.w + u32(iw)];
+    return f32(x[c.base + k.b + u32(ih) * p.w + u32(iw)]);
 }
 
 // The 4x4 block of this thread: rows tile_row + lid.y + 16 i, columns tile_col + lid.x + 16 j.
@@ -226,7 +227,7 @@ fn conv2d_forward(
             let row = wg.y * BM + lid.y + 16u * i;
             if (row < p.m && c.ok) {
                 let idx = c.out + row * plane;
-                out[idx] = forward_epilogue(idx, row, acc[i][j]);
+                out[idx] = O(forward_epilogue(idx, row, acc[i][j]));
             }
         }
     }
@@ -246,7 +247,7 @@ fn conv2d_backward_data(
         for (var i = 0u; i < 4u; i = i + 1u) {
             let row = wg.y * BM + lid.y + 16u * i;
             if (row < p.m && c.ok) {
-                out[c.out + row * plane] = acc[i][j];
+                out[c.out + row * plane] = O(acc[i][j]);
             }
         }
     }
@@ -264,7 +265,7 @@ fn conv2d_backward_weight(
         for (var i = 0u; i < 4u; i = i + 1u) {
             let row = wg.y * BM + lid.y + 16u * i;
             if (row < p.m && col < p.n) {
-                out[(wg.z * p.m + row) * p.n + col] = acc[i][j];
+                out[(wg.z * p.m + row) * p.n + col] = O(acc[i][j]);
             }
         }
     }

@@ -25,22 +25,29 @@ struct Params {
     _pad2: u32,
 }
 
+// Storage of the inputs (S) and of the output (O): f16 in the f16 variants (src/ops/conv2d.rs,
+// which also enables f16 at the file's `// @ENABLE`), except that backward-weight's partial sums
+// stay f32 (O = f32) to be summed over the splits in f32. Loads convert to f32 and stores from
+// it, so every accumulator is f32.
+alias S = f32;
+alias O = f32;
+
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> x: array<f32>;
-@group(0) @binding(2) var<storage, read> wt: array<f32>;
-@group(0) @binding(3) var<storage, read> gy: array<f32>;
-@group(0) @binding(4) var<storage, read> bias: array<f32>;
-@group(0) @binding(5) var<storage, read_write> out: array<f32>;
+@group(0) @binding(1) var<storage, read> x: array<S>;
+@group(0) @binding(2) var<storage, read> wt: array<S>;
+@group(0) @binding(3) var<storage, read> gy: array<S>;
+@group(0) @binding(4) var<storage, read> bias: array<S>;
+@group(0) @binding(5) var<storage, read_write> out: array<O>;
 
 // The forward's store at output index `idx` of channel `row`: the bias, the residual, ReLU (a
 // ResNet block's end with its BatchNorm folded into the weights and bias).
 fn forward_epilogue(idx: u32, row: u32, v: f32) -> f32 {
     var y = v;
     if (p.has_bias != 0u) {
-        y = y + bias[row];
+        y = y + f32(bias[row]);
     }
     if ((p.flags & 1u) != 0u) {
-        y = y + gy[idx];
+        y = y + f32(gy[idx]);
     }
     if ((p.flags & 2u) != 0u) {
         y = max(y, 0.0);

@@ -1,3 +1,4 @@
+// @ENABLE
 // conv2d (NCHW, stride, zero padding, no groups) forward, backward-data and backward-weight as
 // implicit GEMMs, for CPU adapters with fixed-width subgroups (lavapipe). The GEMM operands are
 // gathered from the tensors on the fly; no im2col buffer is ever written.
@@ -66,18 +67,18 @@ fn fwd_tap(c: FwdCol, kh: u32, kw: u32) -> Tap {
 
 // X[n, ci, ih, iw] at a tap; `cof` = min(ci, cin-1) * h * w, `cin_ok` = ci < cin (both uniform).
 fn fwd_b(t: Tap, cof: u32, cin_ok: bool) -> f32 {
-    return select(0.0, x[t.off + cof], t.ok && cin_ok);
+    return select(0.0, f32(x[t.off + cof]), t.ok && cin_ok);
 }
 
 // W[row, ci, tap] with `arow` = min(row, m-1) * cin * kh * kw, `wof` = min(ci, cin-1) * kh * kw + tap.
 fn fwd_a(arow: u32, wof: u32) -> f32 {
-    return wt[arow + wof];
+    return f32(wt[arow + wof]);
 }
 
 fn fwd_store(c: FwdCol, row: u32, v: f32) {
     if (row < p.m && c.ok) {
         let idx = c.ybase + row * p.oh * p.ow;
-        out[idx] = forward_epilogue(idx, row, v);
+        out[idx] = O(forward_epilogue(idx, row, v));
     }
 }
 
@@ -148,17 +149,17 @@ fn bd_tap(c: BdCol, kh: u32, kw: u32) -> Tap {
 
 // dY[n, co, oh, ow] at a tap; `cof` = min(co, cout-1) * oh * ow.
 fn bd_b(t: Tap, cof: u32, co_ok: bool) -> f32 {
-    return select(0.0, gy[t.off + cof], t.ok && co_ok);
+    return select(0.0, f32(gy[t.off + cof]), t.ok && co_ok);
 }
 
 // W[co, row, tap] with `arow` = min(row, m-1) * kh * kw, `wof` = min(co, cout-1) * cin * kh * kw + tap.
 fn bd_a(arow: u32, wof: u32) -> f32 {
-    return wt[arow + wof];
+    return f32(wt[arow + wof]);
 }
 
 fn bd_store(c: BdCol, row: u32, v: f32) {
     if (row < p.m && c.ok) {
-        out[c.xout + row * p.h * p.w] = v;
+        out[c.xout + row * p.h * p.w] = O(v);
     }
 }
 
@@ -232,7 +233,7 @@ fn pos_next(q: Pos, end: u32, k: u32) -> Pos {
 
 // dY[n, row, oy, ox] with `arow` = min(row, m-1) * oh * ow; `qoff` = n * cout * oh * ow + oy * ow + ox.
 fn bw_a(arow: u32, qoff: u32) -> f32 {
-    return gy[arow + qoff];
+    return f32(gy[arow + qoff]);
 }
 
 // X[n, ci, oy * s - pad + kh, ox * s - pad + kw]; `nbase` = n * cin * h * w, (iy0, ix0) = (oy, ox) * s.
@@ -240,12 +241,12 @@ fn bw_b(c: BwCol, q: Pos, nbase: u32, iy0: i32, ix0: i32) -> f32 {
     let ih = iy0 + c.kh;
     let iw = ix0 + c.kw;
     let ok = c.ok && q.ok && ih >= 0 && ih < i32(p.h) && iw >= 0 && iw < i32(p.w);
-    return select(0.0, x[select(0u, nbase + c.xoff + u32(ih) * p.w + u32(iw), ok)], ok);
+    return select(0.0, f32(x[select(0u, nbase + c.xoff + u32(ih) * p.w + u32(iw), ok)]), ok);
 }
 
 fn bw_store(split: u32, row: u32, col: u32, v: f32) {
     if (row < p.m && col < p.n) {
-        out[(split * p.m + row) * p.n + col] = v;
+        out[(split * p.m + row) * p.n + col] = O(v);
     }
 }
 

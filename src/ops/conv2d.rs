@@ -9,15 +9,20 @@
 //! - `tiled` (shaders/conv2d.wgsl): workgroup-memory tiles, what GPUs want (and the fallback on
 //!   CPU adapters without subgroups).
 //!
+//! Every pass runs on f32 or f16 storage with f32 accumulators (`Storage`); backward-weight's
+//! partial sums stay f32 until the sum over the splits, then take the inputs' dtype.
+//!
 //! A 1x1 convolution with stride 1 and no padding is already a GEMM per image; its forward and
 //! data gradient run on the matmul kernels of the same family. The bias gradient is a sum of the
 //! output gradient over (n, h, w), done with the reductions.
 
+use super::cast::cast_raw;
 use super::elementwise::{broadcast_strides, strided_copy, unary_backward_raw};
 use super::matmul::{Problem, matmul_raw};
 use super::reduce::sum_axis_raw;
 use super::shader;
 use super::{MatmulKernel, MatmulOptions, Unary};
+use crate::dtype::Dtype;
 use crate::error::{Error, Result};
 use crate::gpu::family::kernel_family;
 use crate::gpu::{Gpu, ShaderSource, Template};
@@ -222,12 +227,49 @@ fn small_block(pass: Pass) -> Option<(u32, u32)> {
     }
 }
 
-/// One generated subgroup program: subgroup width and register blocking.
+/// How a launch stores its inputs and its output (conv2d_params' aliases S and O).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
+struct Storage {
+    input: Dtype,
+    out: Dtype,
+}
+
+impl Storage {
+    /// `t` with this storage, and `enable f16;` at the file's `// @ENABLE` where it needs it
+    /// (never in the f32 text, which must validate without the feature).
+    fn apply(self, mut t: Template<'_>) -> Template<'_> {
+        if self.input != Dtype::F32 {
+            t = t.set("S", self.input.wgsl());
+        }
+        if self.out != Dtype::F32 {
+            t = t.set("O", self.out.wgsl());
+        }
+        if self.input == Dtype::F16 || self.out == Dtype::F16 {
+            t = t.fill("ENABLE", "enable f16;\n");
+        }
+        t
+    }
+    /// What a program's key adds (nothing for all-f32, so f32 keys stay as they were).
+    fn key(self) -> String {
+        if self == Self::default() { String::new() } else { format!(" s={} o={}", self.input, self.out) }
+    }
+    /// The cache key of the tiled program with this storage.
+    fn tiled_key(self) -> String {
+        format!("conv2d[{}]", self.key().trim_start())
+    }
+    /// The tiled program with this storage.
+    fn tiled(self) -> ShaderSource {
+        self.apply(Template::new(shader("conv2d"), self.tiled_key())).build()
+    }
+}
+
+/// One generated subgroup program: subgroup width, register blocking and storage.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 struct SubgroupConv {
     lanes: u32,
     ra: u32,
     nb: u32,
+    storage: Storage,
 }
 
 const COMP: [&str; 4] = ["x", "y", "z", "w"];
@@ -373,7 +415,7 @@ impl SubgroupConv {
 
     /// The program's name in the pipeline cache.
     fn key(&self) -> String {
-        format!("conv2d_subgroup[l={} ra={} nb={}]", self.lanes, self.ra, self.nb)
+        format!("conv2d_subgroup[l={} ra={} nb={}{}]", self.lanes, self.ra, self.nb, self.storage.key())
     }
 
     /// shaders/conv2d_subgroup.wgsl with this variant's constants and unrolled code.
@@ -396,7 +438,7 @@ impl SubgroupConv {
                 t = t.fill(format!("{name}_{marker}"), text);
             }
         }
-        t.build()
+        self.storage.apply(t).build()
     }
 }
 
@@ -406,7 +448,13 @@ pub fn all_variants() -> Vec<ShaderSource> {
     blocks.extend([Pass::Forward, Pass::BackwardData].into_iter().filter_map(small_block));
     blocks.sort();
     blocks.dedup();
-    blocks.into_iter().map(|(ra, nb)| SubgroupConv { lanes: 8, ra, nb }.source()).collect()
+    let f16 = Storage { input: Dtype::F16, out: Dtype::F16 };
+    let f16_in = Storage { input: Dtype::F16, out: Dtype::F32 };
+    let mut out: Vec<ShaderSource> = [f16, f16_in].into_iter().map(Storage::tiled).collect();
+    for storage in [Storage::default(), f16, f16_in] {
+        out.extend(blocks.iter().map(|&(ra, nb)| SubgroupConv { lanes: 8, ra, nb, storage }.source()));
+    }
+    out
 }
 
 /// Tile of one workgroup of `kernel` on `gpu`: (rows, columns), and the generated variant
@@ -418,6 +466,7 @@ fn program(
     kernel: Conv2dKernel,
     pass: Pass,
     rows: usize,
+    storage: Storage,
 ) -> Result<(u32, u32, Option<SubgroupConv>)> {
     match kernel {
         Conv2dKernel::Subgroup => {
@@ -430,7 +479,7 @@ fn program(
                 Some(block) if rows <= lanes as usize => block,
                 _ => subgroup_block(),
             };
-            let v = SubgroupConv { lanes, ra, nb };
+            let v = SubgroupConv { lanes, ra, nb, storage };
             Ok((v.rows(), v.cols(), Some(v)))
         }
         Conv2dKernel::Tiled => Ok((64, 64, None)),
@@ -455,14 +504,16 @@ fn launch(
     bias: Option<&Tensor>,
 ) -> Result<()> {
     let gpu = out.gpu();
-    let (rows, cols, variant) = program(gpu, kernel, pass, params.m as usize)?;
-    let k = match variant {
-        Some(v) => gpu.generated_kernel(&v.key(), pass.entry(), || v.source())?,
-        None => gpu.kernel(shader("conv2d"), pass.entry())?,
-    };
     // The tiled kernels share one body across passes, so each entry point declares every input;
     // slots a pass never reads (and a missing bias) are bound to one of its real inputs.
     let any = x.or(w).or(gy).ok_or_else(|| Error::invalid("conv2d", "a launch needs an input"))?;
+    let storage = Storage { input: any.dtype(), out: out.dtype() };
+    let (rows, cols, variant) = program(gpu, kernel, pass, params.m as usize, storage)?;
+    let k = match variant {
+        Some(v) => gpu.generated_kernel(&v.key(), pass.entry(), || v.source())?,
+        None if storage == Storage::default() => gpu.kernel(shader("conv2d"), pass.entry())?,
+        None => gpu.generated_kernel(&storage.tiled_key(), pass.entry(), || storage.tiled())?,
+    };
     let mut bindings = vec![out.bind(5)];
     for (slot, t) in [(1, x), (2, w), (3, gy), (4, bias)] {
         bindings.push(t.unwrap_or(any).bind(slot));
@@ -522,7 +573,8 @@ pub(crate) fn forward_epilogue_raw(
     if epilogue && g.cin * g.kh * g.kw == 0 {
         return Err(Error::invalid("conv2d", "a residual or ReLU epilogue needs a non-empty reduction"));
     }
-    let out = Tensor::empty(x.gpu(), &g.out_shape())?;
+    same_storage(x, &[Some(w), bias, residual])?;
+    let out = Tensor::empty_dtype(x.gpu(), &g.out_shape(), x.dtype())?;
     let (m, n, k) = (g.cout, g.batch * g.oh * g.ow, g.cin * g.kh * g.kw);
     if out.numel() == 0 {
         return Ok(out);
@@ -567,7 +619,8 @@ pub(crate) fn backward_data_raw(
     g: &Conv2dGeometry,
     kernel: Conv2dKernel,
 ) -> Result<Tensor> {
-    let out = Tensor::empty(gy.gpu(), &[g.batch, g.cin, g.h, g.w])?;
+    same_storage(gy, &[Some(w)])?;
+    let out = Tensor::empty_dtype(gy.gpu(), &[g.batch, g.cin, g.h, g.w], gy.dtype())?;
     let (m, n, k) = (g.cin, g.batch * g.h * g.w, g.cout * g.kh * g.kw);
     if out.numel() == 0 {
         return Ok(out);
@@ -596,15 +649,16 @@ pub(crate) fn backward_weight_raw(
     kernel: Conv2dKernel,
 ) -> Result<Tensor> {
     let gpu = x.gpu();
+    same_storage(x, &[Some(gy)])?;
     let shape = [g.cout, g.cin, g.kh, g.kw];
     let (m, n, k_total) = (g.cout, g.cin * g.kh * g.kw, g.batch * g.oh * g.ow);
     if m * n == 0 {
-        return Tensor::empty(gpu, &shape);
+        return Tensor::empty_dtype(gpu, &shape, x.dtype());
     }
     if k_total == 0 {
-        return Tensor::zeros(gpu, &shape);
+        return cast_raw(&Tensor::zeros(gpu, &shape)?, x.dtype());
     }
-    let (rows, cols, _) = program(gpu, kernel, Pass::BackwardWeight, m)?;
+    let (rows, cols, _) = program(gpu, kernel, Pass::BackwardWeight, m, Storage::default())?;
     let tiles = m.div_ceil(rows as usize) * n.div_ceil(cols as usize);
     // Enough workgroups to fill the device, each still reducing a long run of positions.
     let target: usize = if gpu.is_software() { 32 } else { 512 };
@@ -616,13 +670,30 @@ pub(crate) fn backward_weight_raw(
     let params = Params::new(g, m, n, chunk, k_total);
     launch(Pass::BackwardWeight, kernel, &partial, params, splits, Some(x), None, Some(gy), None)?;
     let full = if splits > 1 { sum_axis_raw(&partial, 1, splits, m * n, 1.0)? } else { partial };
-    full.reshape(&shape)
+    cast_raw(&full, x.dtype())?.reshape(&shape)
 }
 
-/// dBias = sum of dY over (n, oh, ow): [Cout].
+/// An error unless every tensor of a launch is stored as `first` is (no kernel mixes dtypes),
+/// and for f16 unless the device runs f16 shaders.
+fn same_storage(first: &Tensor, others: &[Option<&Tensor>]) -> Result<()> {
+    let dtype = first.dtype();
+    if let Some(t) = others.iter().flatten().find(|t| t.dtype() != dtype) {
+        return Err(Error::invalid(
+            "conv2d",
+            format!("operands of one dtype, got {dtype} and {}", t.dtype()),
+        ));
+    }
+    if dtype == Dtype::F16 {
+        first.gpu().require_f16("conv2d")?;
+    }
+    Ok(())
+}
+
+/// dBias = sum of dY over (n, oh, ow): [Cout]. Both sums in f32 (f16 rounds once, at the end).
 fn bias_grad(gy: &Tensor, g: &Conv2dGeometry) -> Result<Tensor> {
-    let per_image = sum_axis_raw(gy, g.batch * g.cout, g.oh * g.ow, 1, 1.0)?;
-    sum_axis_raw(&per_image, 1, g.batch, g.cout, 1.0)?.reshape(&[g.cout])
+    let per_image = sum_axis_raw(&cast_raw(gy, Dtype::F32)?, g.batch * g.cout, g.oh * g.ow, 1, 1.0)?;
+    let sum = sum_axis_raw(&per_image, 1, g.batch, g.cout, 1.0)?;
+    cast_raw(&sum, gy.dtype())?.reshape(&[g.cout])
 }
 
 impl Tensor {

@@ -418,3 +418,111 @@ fn eval_batchnorm_folds_into_the_convolution() {
         }
     }
 }
+
+/// An f16 result against the f64 reference on the same f16 inputs: C's own rounding (2^-11 |c|)
+/// plus f32 accumulation over `k` terms (k 2^-22 of `scale`, the reference on |inputs|).
+fn assert_f16_close(what: &str, got: &decisionnce::Tensor, want: &[f32], scale: &[f32], k: usize) {
+    assert_eq!(got.dtype(), decisionnce::Dtype::F16, "{what}");
+    let got = got.to_vec().unwrap();
+    assert_eq!(got.len(), want.len(), "{what}");
+    for i in 0..got.len() {
+        let bound = 2f32.powi(-11) * want[i].abs() + k as f32 * 2f32.powi(-22) * scale[i] + 2f32.powi(-24);
+        assert!(
+            (got[i] - want[i]).abs() <= bound,
+            "{what}: element {i} is {} but should be {} (bound {bound:e})",
+            got[i],
+            want[i]
+        );
+    }
+}
+
+#[test]
+fn f16_forward_and_backward_match_reference_every_kernel() {
+    use decisionnce::dtype::round_to_f16;
+    use decisionnce::{Dtype, Tensor};
+    let gpu = gpu();
+    if !gpu.supports_f16() {
+        return;
+    }
+    let round = |v: Vec<f32>| -> Vec<f32> { v.into_iter().map(round_to_f16).collect() };
+    let abs = |v: &[f32]| -> Vec<f32> { v.iter().map(|x| x.abs()).collect() };
+    let leaf =
+        |d: &[f32], s: &[usize]| Tensor::from_slice_dtype(&gpu, d, s, Dtype::F16).unwrap().requires_grad_();
+    for kernel in kernels() {
+        for (i, c) in CASES.iter().enumerate() {
+            let (g, opts) = geometry(c);
+            let seed = 100 * i as u64 + 5;
+            let xd = round(random(seed, g.batch * g.cin * g.h * g.w, -1.0, 1.0));
+            let wd = round(random(seed + 1, g.cout * g.cin * g.kh * g.kw, -1.0, 1.0));
+            let bd = round(random(seed + 2, g.cout, -1.0, 1.0));
+            let gd = round(random(seed + 3, g.batch * g.cout * g.oh * g.ow, -1.0, 1.0));
+            let x = leaf(&xd, &[g.batch, g.cin, g.h, g.w]);
+            let w = leaf(&wd, &[g.cout, g.cin, g.kh, g.kw]);
+            let b = leaf(&bd, &[g.cout]);
+            let (bias, bias_d, bias_abs) =
+                if c.9 { (Some(&b), Some(bd.as_slice()), Some(abs(&bd))) } else { (None, None, None) };
+            let y = x.conv2d_with(&w, bias, opts, kernel).unwrap();
+            let what = format!("f16 {kernel:?} {c:?}");
+            let want = cpu::forward(&xd, &wd, bias_d, &g);
+            let scale = cpu::forward(&abs(&xd), &abs(&wd), bias_abs.as_deref(), &g);
+            assert_f16_close(&format!("{what} forward"), &y, &want, &scale, g.cin * g.kh * g.kw + 1);
+            let seed_grad = Tensor::from_slice_dtype(&gpu, &gd, y.shape(), Dtype::F16).unwrap();
+            y.backward_with(&seed_grad).unwrap();
+            let positions = g.batch * g.oh * g.ow;
+            assert_f16_close(
+                &format!("{what} dX"),
+                &x.grad().unwrap(),
+                &cpu::backward_data(&gd, &wd, &g),
+                &cpu::backward_data(&abs(&gd), &abs(&wd), &g),
+                g.cout * g.kh * g.kw,
+            );
+            assert_f16_close(
+                &format!("{what} dW"),
+                &w.grad().unwrap(),
+                &cpu::backward_weight(&gd, &xd, &g),
+                &cpu::backward_weight(&abs(&gd), &abs(&xd), &g),
+                positions,
+            );
+            if c.9 {
+                assert_f16_close(
+                    &format!("{what} dB"),
+                    &b.grad().unwrap(),
+                    &cpu::backward_bias(&gd, &g),
+                    &cpu::backward_bias(&abs(&gd), &g),
+                    positions,
+                );
+            }
+        }
+        // The fused residual and ReLU in the f16 stores.
+        let (g, opts) = geometry(&CASES[1]);
+        let xd = round(random(1, g.batch * g.cin * g.h * g.w, -1.0, 1.0));
+        let wd = round(random(2, g.cout * g.cin * g.kh * g.kw, -1.0, 1.0));
+        let rd = round(random(3, g.batch * g.cout * g.oh * g.ow, -1.0, 1.0));
+        let up = |d: &[f32], s: &[usize]| Tensor::from_slice_dtype(&gpu, d, s, Dtype::F16).unwrap();
+        let y = up(&xd, &[g.batch, g.cin, g.h, g.w])
+            .conv2d_epilogue_with(
+                &up(&wd, &[g.cout, g.cin, g.kh, g.kw]),
+                None,
+                opts,
+                Some(&up(&rd, &g.out_shape())),
+                true,
+                kernel,
+            )
+            .unwrap();
+        let conv = cpu::forward(&xd, &wd, None, &g);
+        let want: Vec<f32> = conv.iter().zip(&rd).map(|(c, r)| (c + r).max(0.0)).collect();
+        let scale: Vec<f32> =
+            cpu::forward(&abs(&xd), &abs(&wd), None, &g).iter().zip(&rd).map(|(s, r)| s + r.abs()).collect();
+        assert_f16_close(
+            &format!("f16 {kernel:?} residual + relu"),
+            &y,
+            &want,
+            &scale,
+            g.cin * g.kh * g.kw + 1,
+        );
+    }
+    let h = Tensor::from_slice_dtype(&gpu, &[0.0; 9], &[1, 1, 3, 3], Dtype::F16).unwrap();
+    let err =
+        h.conv2d(&upload(&[0.0; 1], &[1, 1, 1, 1]), None, Conv2dOptions::default()).unwrap_err().to_string();
+    assert!(err.contains("f16") && err.contains("f32"), "{err}");
+}

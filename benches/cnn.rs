@@ -12,7 +12,7 @@ fn main() -> decisionnce::Result<()> {
     for s in conv::conv_suite(batch) {
         let (c, g) = conv::conv_vs_gemm(&gpu, s, None, 1, cfg)?;
         println!("{}\n{}", c.to_json(), g.to_json());
-        for r in conv::conv2d_backward(&gpu, s, None, cfg)? {
+        for r in conv::conv2d_backward(&gpu, s, None, decisionnce::Dtype::F32, cfg)? {
             println!("{}", r.to_json());
         }
     }

@@ -153,6 +153,35 @@ fn bench_precision_f16_names_the_variant_and_is_refused_where_missing() {
     let kernel = v["kernel"].as_str().unwrap();
     assert!(kernel.starts_with("matmul/") && kernel.ends_with("/f16"), "{kernel}");
     assert!(v["gflops"].as_f64().unwrap() > 0.0);
+    let out = run(&[
+        "bench",
+        "conv2d",
+        "--cin",
+        "3",
+        "--cout",
+        "5",
+        "--hw",
+        "6",
+        "--kernel",
+        "3",
+        "--runs",
+        "1",
+        "--warmup",
+        "0",
+        "--json",
+        "--precision",
+        "f16",
+        "--backward",
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let lines = String::from_utf8_lossy(&out.stdout);
+    let kernels: Vec<String> = lines
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["kernel"].as_str().unwrap().to_string()
+        })
+        .collect();
+    assert!(kernels.len() == 2 && kernels.iter().all(|k| k.ends_with("/f16")), "{kernels:?}");
     let out = run(&["bench", "softmax", "--precision", "f16"]);
     assert_eq!(out.status.code(), Some(1));
     let err = String::from_utf8_lossy(&out.stderr);

@@ -2,6 +2,7 @@
 //! `decisionnce bench` and `benches/`.
 
 use super::{BenchConfig, BenchResult, measure, random_tensor};
+use crate::dtype::Dtype;
 use crate::error::Result;
 use crate::gpu::Gpu;
 use crate::ops::conv2d::{self, Conv2dGeometry};
@@ -79,45 +80,48 @@ pub fn tiny_conv_suite(batch: usize) -> Vec<ConvShape> {
     suite(batch, &layers)
 }
 
-/// Times conv2d forward on `kernel` (the adapter's default when `None`).
+/// Times conv2d forward on `kernel` (the adapter's default when `None`) with `precision`
+/// storage (f16: named `conv2d/KERNEL/f16`).
 pub fn conv2d(
     gpu: &Gpu,
     s: ConvShape,
     kernel: Option<Conv2dKernel>,
+    precision: Dtype,
     cfg: BenchConfig,
 ) -> Result<BenchResult> {
     let kernel = kernel.unwrap_or_else(|| Conv2dKernel::for_gpu(gpu));
     let g = s.geometry()?;
-    let x = random_tensor(gpu, &[g.batch, g.cin, g.h, g.w], 1)?;
-    let w = random_tensor(gpu, &[g.cout, g.cin, g.kh, g.kw], 2)?;
+    let x = random_tensor(gpu, &[g.batch, g.cin, g.h, g.w], 1)?.to_dtype(precision)?;
+    let w = random_tensor(gpu, &[g.cout, g.cin, g.kh, g.kw], 2)?.to_dtype(precision)?;
     // No bias: CLIP's convolutions have none, and the GEMM it is compared with neither.
-    let name = format!("conv2d/{}", kernel.name());
+    let name = super::with_precision(format!("conv2d/{}", kernel.name()), precision);
     measure(gpu, &name, &s.label(), Some(2.0 * g.macs() as f64), None, cfg, || {
         conv2d::forward_raw(&x, &w, None, &g, kernel).map(drop)
     })
 }
 
 /// Times the data gradient and the weight gradient of conv2d, each alone (each does as many
-/// multiply-adds as the forward).
+/// multiply-adds as the forward), with `precision` storage.
 pub fn conv2d_backward(
     gpu: &Gpu,
     s: ConvShape,
     kernel: Option<Conv2dKernel>,
+    precision: Dtype,
     cfg: BenchConfig,
 ) -> Result<[BenchResult; 2]> {
     let kernel = kernel.unwrap_or_else(|| Conv2dKernel::for_gpu(gpu));
     let g = s.geometry()?;
-    let x = random_tensor(gpu, &[g.batch, g.cin, g.h, g.w], 1)?;
-    let w = random_tensor(gpu, &[g.cout, g.cin, g.kh, g.kw], 2)?;
-    let gy = random_tensor(gpu, &g.out_shape(), 3)?;
+    let x = random_tensor(gpu, &[g.batch, g.cin, g.h, g.w], 1)?.to_dtype(precision)?;
+    let w = random_tensor(gpu, &[g.cout, g.cin, g.kh, g.kw], 2)?.to_dtype(precision)?;
+    let gy = random_tensor(gpu, &g.out_shape(), 3)?.to_dtype(precision)?;
     let flops = Some(2.0 * g.macs() as f64);
-    let data = measure(gpu, &format!("conv2d-data/{}", kernel.name()), &s.label(), flops, None, cfg, || {
+    let name = |pass: &str| super::with_precision(format!("{pass}/{}", kernel.name()), precision);
+    let data = measure(gpu, &name("conv2d-data"), &s.label(), flops, None, cfg, || {
         conv2d::backward_data_raw(&gy, &w, &g, kernel).map(drop)
     })?;
-    let weight =
-        measure(gpu, &format!("conv2d-weight/{}", kernel.name()), &s.label(), flops, None, cfg, || {
-            conv2d::backward_weight_raw(&gy, &x, &g, kernel).map(drop)
-        })?;
+    let weight = measure(gpu, &name("conv2d-weight"), &s.label(), flops, None, cfg, || {
+        conv2d::backward_weight_raw(&gy, &x, &g, kernel).map(drop)
+    })?;
     Ok([data, weight])
 }
 
@@ -151,10 +155,10 @@ pub fn conv_vs_gemm(
     cfg: BenchConfig,
 ) -> Result<(BenchResult, BenchResult)> {
     let better = |a: BenchResult, b: BenchResult| if b.median_ms < a.median_ms { b } else { a };
-    let mut conv = conv2d(gpu, s, kernel, cfg)?;
+    let mut conv = conv2d(gpu, s, kernel, Dtype::F32, cfg)?;
     let mut gemm = conv_equivalent_gemm(gpu, s, cfg)?;
     for _ in 1..rounds.max(1) {
-        conv = better(conv, conv2d(gpu, s, kernel, cfg)?);
+        conv = better(conv, conv2d(gpu, s, kernel, Dtype::F32, cfg)?);
         gemm = better(gemm, conv_equivalent_gemm(gpu, s, cfg)?);
     }
     Ok((conv, gemm))

@@ -52,10 +52,7 @@ pub fn matmul(
     let a = random_tensor(gpu, &a_shape, 1)?.to_dtype(precision)?;
     let b = random_tensor(gpu, &b_shape, 2)?.to_dtype(precision)?;
     let flops = 2.0 * (s.batch * s.m * s.n * s.k) as f64;
-    let name = match precision {
-        Dtype::F32 => format!("matmul/{}", kernel.name()),
-        _ => format!("matmul/{}/{precision}", kernel.name()),
-    };
+    let name = super::with_precision(format!("matmul/{}", kernel.name()), precision);
     measure(gpu, &name, &s.label(), Some(flops), None, cfg, || a.matmul_with(&b, s.opts, kernel).map(drop))
 }
 

@@ -119,6 +119,14 @@ pub(crate) fn median(mut v: Vec<f64>) -> f64 {
     if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
 }
 
+/// A benchmark's name for a run on `precision` storage: `base` for f32, `base/f16` for f16.
+pub(crate) fn with_precision(base: String, precision: crate::dtype::Dtype) -> String {
+    match precision {
+        crate::dtype::Dtype::F32 => base,
+        _ => format!("{base}/{precision}"),
+    }
+}
+
 /// A tensor of uniform values in [-1, 1) from `seed`: benchmark inputs.
 pub fn random_tensor(gpu: &Gpu, shape: &[usize], seed: u64) -> Result<crate::tensor::Tensor> {
     use rand::{Rng, SeedableRng};

@@ -30,7 +30,7 @@ pub struct BenchArgs {
     #[arg(long, global = true)]
     wall_clock: bool,
     /// Storage precision of the operands: f32, or f16 (accumulating in f32; needs SHADER_F16,
-    /// see `info`). f16 runs in `bench matmul` so far.
+    /// see `info`). f16 runs in `bench matmul` and `bench conv2d` so far.
     #[arg(long, global = true, default_value = "f32", value_parser = Dtype::parse)]
     precision: Dtype,
 }
@@ -410,11 +410,16 @@ impl Bench<'_> {
 /// Runs one `bench` subcommand; each is a struct of its flags with a `run` method below.
 pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
     let precision = args.precision;
-    if precision != Dtype::F32 && !matches!(args.what, What::Matmul(_)) {
+    let has_precision = match &args.what {
+        What::Matmul(_) => true,
+        What::Conv2d(c) => !c.vs_gemm,
+        _ => false,
+    };
+    if precision != Dtype::F32 && !has_precision {
         return Err(Error::invalid(
             "bench",
             format!(
-                "--precision {precision} is not implemented for this benchmark yet (bench matmul has it)"
+                "--precision {precision} is not implemented for this benchmark yet (bench matmul and bench conv2d without --vs-gemm have it)"
             ),
         ));
     }
@@ -513,11 +518,11 @@ impl Conv2dArgs {
                     )?;
                 }
             } else if backward {
-                for r in conv::conv2d_backward(b.gpu, s, variant, b.cfg)? {
+                for r in conv::conv2d_backward(b.gpu, s, variant, b.precision, b.cfg)? {
                     print(&r, b.json)?;
                 }
             } else {
-                print(&conv::conv2d(b.gpu, s, variant, b.cfg)?, b.json)?;
+                print(&conv::conv2d(b.gpu, s, variant, b.precision, b.cfg)?, b.json)?;
             }
             Ok(())
         })

@@ -1,0 +1,41 @@
+//! An adapter without SHADER_F16 (the GL software adapter here): f16 storage, the casts and the
+//! sums (which cast to f32 first) work, since they need no f16 shaders, and every f16 kernel is a
+//! clear error, not a bad shader.
+
+use decisionnce::{AdapterChoice, Dtype, Gpu, Tensor};
+
+#[test]
+fn f16_kernels_say_they_need_shader_f16() {
+    // Only the GL backend: its software adapter has no SHADER_F16. This binary opens no other
+    // device, so setting the variable before the instance exists affects nothing else.
+    unsafe { std::env::set_var("WGPU_BACKEND", "gl") };
+    let Ok(gpu) = Gpu::new(AdapterChoice::Auto) else {
+        eprintln!("no GL adapter here: nothing to check");
+        return;
+    };
+    if gpu.supports_f16() {
+        eprintln!("{} has SHADER_F16: nothing to check", gpu.adapter_description());
+        return;
+    }
+    let values = [1.0, -2.5, 1.0 + 2f32.powi(-11)];
+    let h = Tensor::from_slice_dtype(&gpu, &values, &[3], Dtype::F16).unwrap();
+    assert_eq!(h.to_vec().unwrap(), [1.0, -2.5, 1.0]);
+    assert_eq!(h.to_dtype(Dtype::F32).unwrap().to_vec().unwrap(), [1.0, -2.5, 1.0]);
+    assert_eq!(h.sum_all().unwrap().to_vec().unwrap(), [-0.5]);
+    let m = h.reshape(&[1, 3]).unwrap();
+    let results = [
+        ("matmul", m.matmul(&m.reshape(&[3, 1]).unwrap()).map(drop)),
+        ("exp", h.exp().map(drop)),
+        (
+            "conv2d",
+            h.reshape(&[1, 1, 1, 3])
+                .unwrap()
+                .conv2d(&h.reshape(&[3, 1, 1, 1]).unwrap(), None, Default::default())
+                .map(drop),
+        ),
+    ];
+    for (op, r) in results {
+        let err = r.expect_err(op).to_string();
+        assert!(err.contains("SHADER_F16"), "{op}: {err}");
+    }
+}

@@ -1,5 +1,5 @@
-//! An adapter without SHADER_F16 (the GL software adapter here): f16 storage, the casts and the
-//! sums (which cast to f32 first) work, since they need no f16 shaders, and every f16 kernel is a
+//! An adapter without SHADER_F16 (the GL software adapter here): f16 storage, the casts (and
+//! assign_ across dtypes) and the sums (which cast to f32 first) work, since they need no f16 shaders, and every f16 kernel is a
 //! clear error, not a bad shader.
 
 use decisionnce::{AdapterChoice, Dtype, Gpu, Tensor};
@@ -22,6 +22,9 @@ fn f16_kernels_say_they_need_shader_f16() {
     assert_eq!(h.to_vec().unwrap(), [1.0, -2.5, 1.0]);
     assert_eq!(h.to_dtype(Dtype::F32).unwrap().to_vec().unwrap(), [1.0, -2.5, 1.0]);
     assert_eq!(h.sum_all().unwrap().to_vec().unwrap(), [-0.5]);
+    let copy = Tensor::from_slice_dtype(&gpu, &[0.0; 3], &[3], Dtype::F16).unwrap();
+    copy.assign_(&Tensor::from_slice(&gpu, &[0.5, 2.0, -1.0], &[3]).unwrap()).unwrap();
+    assert_eq!(copy.to_vec().unwrap(), [0.5, 2.0, -1.0]);
     let m = h.reshape(&[1, 3]).unwrap();
     let results = [
         ("matmul", m.matmul(&m.reshape(&[3, 1]).unwrap()).map(drop)),

@@ -3,7 +3,7 @@
 
 use super::{WG, row_threads, shader};
 use crate::dtype::Dtype;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::gpu::grid_1d;
 use crate::tensor::Tensor;
 
@@ -21,17 +21,26 @@ pub(crate) fn cast_raw(x: &Tensor, dtype: Dtype) -> Result<Tensor> {
         return Ok(x.detach());
     }
     let out = Tensor::empty_dtype(x.gpu(), x.shape(), dtype)?;
+    cast_into(x, &out)?;
+    Ok(out)
+}
+
+/// Writes `x` cast to `out`'s dtype into `out` (same element count, dtypes that differ).
+pub(crate) fn cast_into(x: &Tensor, out: &Tensor) -> Result<()> {
     let n = x.numel();
+    if out.numel() != n {
+        return Err(Error::shape("to_dtype", format!("{:?} into {:?}", x.shape(), out.shape())));
+    }
     // One thread per word of the f16 side: two elements.
     let groups = grid_1d(n.div_ceil(2), WG);
     let p = Params { n: n as u32, row: row_threads(groups), _pad: [0; 2] };
-    let (entry, bindings) = match dtype {
-        Dtype::F16 => ("to_f16", [x.bind(1), out.bind(3)]),
-        Dtype::F32 => ("to_f32", [x.bind(2), out.bind(4)]),
+    let (entry, bindings) = match (x.dtype(), out.dtype()) {
+        (Dtype::F32, Dtype::F16) => ("to_f16", [x.bind(1), out.bind(3)]),
+        (Dtype::F16, Dtype::F32) => ("to_f32", [x.bind(2), out.bind(4)]),
+        (from, to) => return Err(Error::invalid("to_dtype", format!("no cast from {from} to {to}"))),
     };
     let kernel = x.gpu().kernel(shader("elementwise_cast"), entry)?;
-    x.gpu().dispatch(&kernel, bytemuck::bytes_of(&p), &bindings, groups)?;
-    Ok(out)
+    x.gpu().dispatch(&kernel, bytemuck::bytes_of(&p), &bindings, groups)
 }
 
 impl Tensor {

@@ -401,7 +401,8 @@ pub(crate) fn strided_copy(x: &Tensor, out_shape: &[usize], strides: &[usize], a
 
 impl Tensor {
     /// Overwrites this tensor's values with `src`'s (same shape), in place and off the tape: how
-    /// optimisers write updated parameters back.
+    /// optimisers write updated parameters back. A `src` of another dtype is cast into it (an f32
+    /// master weight into its f16 working copy; no f16 shader needed).
     pub fn assign_(&self, src: &Tensor) -> Result<()> {
         if src.shape() != self.shape() {
             return Err(Error::shape(
@@ -411,6 +412,9 @@ impl Tensor {
         }
         if src.same_storage(self) {
             return Ok(());
+        }
+        if src.dtype() != self.dtype() {
+            return super::cast::cast_into(src, self);
         }
         launch_unary("unary_forward", src, None, self, Unary::Identity)
     }

@@ -134,3 +134,15 @@ fn the_device_enables_shader_f16_where_the_adapter_offers_it() {
     assert_eq!(g.supports_f16(), offered);
     assert_eq!(g.require_f16("test").is_ok(), offered);
 }
+
+#[test]
+fn assign_casts_across_dtypes() {
+    let master = upload(&[0.1, 70000.0, -3.0], &[3]);
+    let copy = Tensor::from_slice_dtype(&gpu(), &[0.0; 3], &[3], Dtype::F16).unwrap();
+    copy.assign_(&master).unwrap();
+    assert_eq!(copy.dtype(), Dtype::F16);
+    assert_bits("f32 into f16", &copy.to_vec().unwrap(), &[round_to_f16(0.1), f32::INFINITY, -3.0]);
+    let back = upload(&[0.0; 3], &[3]);
+    back.assign_(&copy).unwrap();
+    assert_bits("f16 into f32", &back.to_vec().unwrap(), &[round_to_f16(0.1), f32::INFINITY, -3.0]);
+}

@@ -56,7 +56,7 @@ impl Kernel {
                 return Err(Error::invalid(
                     "dtype",
                     format!(
-                        "kernel {} reads {want} at binding {}, but was given an {got} tensor: {op} has no {got} variant (convert with to_dtype)",
+                        "kernel {} reads {want} at binding {}, but was given an {got} tensor: {op} does not take {got} input here (convert with to_dtype)",
                         self.name, b.slot
                     ),
                 ));

@@ -18,6 +18,8 @@ fn info_lists_adapters_features_and_limits() {
         "SUBGROUP",
         "TIMESTAMP_QUERY",
         "max_storage_buffer_binding_size",
+        "precisions: f32",
+        "cooperative matrices:",
     ] {
         assert!(text.contains(needle), "missing {needle} in:\n{text}");
     }
@@ -125,4 +127,66 @@ fn train_rejects_bad_settings_before_any_work() {
         assert!(err.contains(needle), "{flag} {value}: {err}");
     }
     assert!(!dir.join("metrics.jsonl").exists(), "nothing was started");
+}
+
+#[test]
+fn bench_precision_f16_names_the_variant_and_is_refused_where_missing() {
+    let out = run(&[
+        "bench",
+        "matmul",
+        "--m",
+        "33",
+        "--n",
+        "17",
+        "--k",
+        "9",
+        "--runs",
+        "2",
+        "--warmup",
+        "1",
+        "--json",
+        "--precision",
+        "f16",
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap();
+    let kernel = v["kernel"].as_str().unwrap();
+    assert!(kernel.starts_with("matmul/") && kernel.ends_with("/f16"), "{kernel}");
+    assert!(v["gflops"].as_f64().unwrap() > 0.0);
+    let out = run(&[
+        "bench",
+        "conv2d",
+        "--cin",
+        "3",
+        "--cout",
+        "5",
+        "--hw",
+        "6",
+        "--kernel",
+        "3",
+        "--runs",
+        "1",
+        "--warmup",
+        "0",
+        "--json",
+        "--precision",
+        "f16",
+        "--backward",
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let lines = String::from_utf8_lossy(&out.stdout);
+    let kernels: Vec<String> = lines
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["kernel"].as_str().unwrap().to_string()
+        })
+        .collect();
+    assert!(kernels.len() == 2 && kernels.iter().all(|k| k.ends_with("/f16")), "{kernels:?}");
+    let out = run(&["bench", "softmax", "--precision", "f16"]);
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--precision f16 is not implemented"), "{err}");
+    let out = run(&["bench", "matmul", "--precision", "bf16"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("expected f32 or f16"));
 }

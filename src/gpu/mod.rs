@@ -37,6 +37,8 @@ struct Shared {
     queue: wgpu::Queue,
     info: wgpu::AdapterInfo,
     adapter_features: wgpu::Features,
+    /// The adapter's cooperative-matrix configurations (matrix units), where it has the feature.
+    cooperative_matrix: Vec<wgpu::CooperativeMatrixProperties>,
     limits: wgpu::Limits,
     note: Option<String>,
     pool: Arc<pool::BufferPool>,
@@ -59,7 +61,7 @@ impl Gpu {
         let (index, note) = adapter::choose(&infos, choice)?;
         let adapter = &adapters[index];
         let info = infos[index].clone();
-        let wanted = wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::SUBGROUP;
+        let wanted = wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::SUBGROUP | wgpu::Features::SHADER_F16;
         let features = adapter.features() & wanted;
         let limits = adapter.limits();
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
@@ -79,6 +81,13 @@ impl Gpu {
                 *slot = Some(e.to_string());
             }
         }));
+        // Reported only (`info`): no kernel runs on matrix units yet, so the feature stays off.
+        let cooperative_matrix =
+            if adapter.features().contains(wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX) {
+                adapter.cooperative_matrix_properties()
+            } else {
+                Vec::new()
+            };
         let pool = pool::BufferPool::new(device.clone());
         let recorder = recorder::Recorder::new(&device, Arc::clone(&pool));
         Ok(Self {
@@ -88,6 +97,7 @@ impl Gpu {
                 queue,
                 info,
                 adapter_features: adapter.features(),
+                cooperative_matrix,
                 limits,
                 note,
                 kernels: Mutex::new(HashMap::new()),
@@ -132,6 +142,11 @@ impl Gpu {
     pub fn features(&self) -> wgpu::Features {
         self.shared.device.features()
     }
+    /// The cooperative-matrix configurations the adapter offers (empty without
+    /// `EXPERIMENTAL_COOPERATIVE_MATRIX`).
+    pub fn cooperative_matrix_properties(&self) -> &[wgpu::CooperativeMatrixProperties] {
+        &self.shared.cooperative_matrix
+    }
     /// The subgroup width when the device has subgroups of one fixed size.
     pub fn fixed_subgroup_size(&self) -> Option<u32> {
         let info = &self.shared.info;
@@ -139,6 +154,24 @@ impl Gpu {
             && info.subgroup_min_size == info.subgroup_max_size
             && info.subgroup_min_size > 0)
             .then_some(info.subgroup_min_size)
+    }
+    /// Whether the device runs f16 arithmetic in shaders (`SHADER_F16`): the f16 kernel variants
+    /// need it; f16 storage and the casts to and from it do not.
+    pub fn supports_f16(&self) -> bool {
+        self.features().contains(wgpu::Features::SHADER_F16)
+    }
+    /// An error naming `op` unless the device runs f16 shaders.
+    pub fn require_f16(&self, op: &'static str) -> Result<()> {
+        if self.supports_f16() {
+            return Ok(());
+        }
+        Err(Error::invalid(
+            op,
+            format!(
+                "f16 kernels need the SHADER_F16 feature, which adapter '{}' does not offer (use f32)",
+                self.shared.info.name
+            ),
+        ))
     }
     pub fn has_timestamps(&self) -> bool {
         self.features().contains(wgpu::Features::TIMESTAMP_QUERY)
@@ -208,6 +241,7 @@ impl Gpu {
         groups: [u32; 3],
     ) -> Result<()> {
         kernel.check_params(params)?;
+        kernel.check_dtypes(storage)?;
         for &slot in kernel.bindings.iter().filter(|&&s| s != 0) {
             if !storage.iter().any(|b| b.slot == slot) {
                 return Err(Error::Gpu(format!(

@@ -53,6 +53,8 @@ pub struct Binding<'a> {
     pub buffer: &'a wgpu::Buffer,
     pub size: u64,
     pub offset: u64,
+    /// The element type of a tensor's storage (`None` for a buffer that is not a tensor).
+    pub dtype: Option<crate::dtype::Dtype>,
 }
 
 impl Recorder {

@@ -3,6 +3,7 @@
 
 pub mod attention;
 pub mod batchnorm;
+pub mod cast;
 pub mod concat;
 pub mod conv2d;
 pub mod elementwise;
@@ -39,6 +40,7 @@ macro_rules! wgsl_files {
 pub const SHADER_FILES: &[(&str, &str)] = wgsl_files![
     "elementwise",
     "elementwise_vec4",
+    "elementwise_cast",
     "reduce",
     "matmul_regblock",
     "matmul_tiled",
@@ -101,6 +103,7 @@ pub fn shader(name: &'static str) -> &'static ShaderSource {
 pub fn all_shader_programs() -> Vec<ShaderSource> {
     let mut out: Vec<ShaderSource> = SHADER_FILES.iter().map(|(n, _)| shader(n).clone()).collect();
     out.extend(matmul::all_variants());
+    out.extend(elementwise::all_variants());
     out.extend(infonce::all_variants());
     out.extend(conv2d::all_variants());
     out.extend(batchnorm::all_variants());

@@ -12,7 +12,7 @@ use decisionnce::decisionnce::{LossName, Variant};
 use decisionnce::gpu::ProfileGrain;
 use decisionnce::ops::attention::AttentionKernel;
 use decisionnce::ops::{BatchNormKernel, Conv2dKernel, MatmulKernel, MatmulOptions};
-use decisionnce::{AdapterChoice, Error, Gpu, Result};
+use decisionnce::{AdapterChoice, Dtype, Error, Gpu, Result};
 
 #[derive(Args)]
 pub struct BenchArgs {
@@ -30,6 +30,10 @@ pub struct BenchArgs {
     /// Time with the host clock (record + submit + wait) even when GPU timestamps exist.
     #[arg(long, global = true)]
     wall_clock: bool,
+    /// Storage precision of the operands: f32, or f16 (accumulating in f32; needs SHADER_F16,
+    /// see `info`). f16 runs in `bench matmul` and `bench conv2d` so far.
+    #[arg(long, global = true, default_value = "f32", value_parser = Dtype::parse)]
+    precision: Dtype,
 }
 
 #[derive(Subcommand)]
@@ -403,6 +407,8 @@ struct Bench<'a> {
     gpu: &'a Gpu,
     cfg: BenchConfig,
     json: bool,
+    /// The storage precision asked for (only benchmarks that have it accept other than f32).
+    precision: Dtype,
 }
 
 impl Bench<'_> {
@@ -420,6 +426,20 @@ impl Bench<'_> {
 
 /// Runs one `bench` subcommand; each is a struct of its flags with a `run` method below.
 pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
+    let precision = args.precision;
+    let has_precision = match &args.what {
+        What::Matmul(_) => true,
+        What::Conv2d(c) => !c.vs_gemm,
+        _ => false,
+    };
+    if precision != Dtype::F32 && !has_precision {
+        return Err(Error::invalid(
+            "bench",
+            format!(
+                "--precision {precision} is not implemented for this benchmark yet (bench matmul and bench conv2d without --vs-gemm have it)"
+            ),
+        ));
+    }
     if let What::Loader(l) = &args.what {
         return bench_loader(l, args.warmup, args.json);
     }
@@ -429,10 +449,14 @@ pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
         return ranks.finish(result);
     }
     let gpu = crate::open_gpu(choice)?;
+    if precision == Dtype::F16 {
+        gpu.require_f16("bench")?;
+    }
     let b = Bench {
         gpu: &gpu,
         cfg: BenchConfig { warmup: args.warmup, runs: args.runs, wall_clock: args.wall_clock },
         json: args.json,
+        precision,
     };
     if !b.json {
         outln!("adapter: {}", gpu.adapter_description())?;
@@ -470,7 +494,7 @@ impl MatmulArgs {
                 });
             }
         };
-        b.each("matmul", shapes, |s| print(&kernels::matmul(b.gpu, s, kernel, b.cfg)?, b.json))
+        b.each("matmul", shapes, |s| print(&kernels::matmul(b.gpu, s, kernel, b.precision, b.cfg)?, b.json))
     }
 }
 
@@ -511,11 +535,11 @@ impl Conv2dArgs {
                     )?;
                 }
             } else if backward {
-                for r in conv::conv2d_backward(b.gpu, s, variant, b.cfg)? {
+                for r in conv::conv2d_backward(b.gpu, s, variant, b.precision, b.cfg)? {
                     print(&r, b.json)?;
                 }
             } else {
-                print(&conv::conv2d(b.gpu, s, variant, b.cfg)?, b.json)?;
+                print(&conv::conv2d(b.gpu, s, variant, b.precision, b.cfg)?, b.json)?;
             }
             Ok(())
         })

@@ -488,3 +488,21 @@ fn baselines_train_resume_and_their_checkpoints_load_everywhere() {
     assert!(err.contains("leave --frames and --sampling out"), "{err}");
     let _ = std::fs::remove_dir_all(&data);
 }
+
+/// The synthetic held-out videos repeat the training videos' names but not their frames (their
+/// own seed), so the default run scores them without the shared-frames warning; frames/s stays
+/// a plausible rate up to the last step (an average over the run, not one step's interval).
+#[test]
+fn the_synthetic_run_scores_its_held_out_videos_without_a_shared_frames_warning() {
+    let out = folder("held-out");
+    let run = train(&out, &["--steps", "3", "--eval-videos", "2"]);
+    let err = text(&run.stderr);
+    assert!(run.status.success(), "{err}");
+    assert!(!err.contains("share frames"), "{err}");
+    let text = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
+    for line in text.lines() {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap();
+        let fps = v["frames_per_s"].as_f64().unwrap();
+        assert!(fps > 0.0 && fps < 1e5, "{line}");
+    }
+}

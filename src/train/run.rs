@@ -555,8 +555,12 @@ pub struct StepReport {
     pub steps: u64,
     pub loss: f32,
     pub lr: f32,
+    /// From the previous step's end to this one's (pipelined: the interval between two steps'
+    /// ends; where the device's wait for a step also covers the next, as on CPU adapters, that
+    /// next one's, the run's last, can read near 0).
     pub seconds: f64,
     pub steps_per_s: f64,
+    /// Frames per second over the steps this process has run so far (steadier than one step's).
     pub frames_per_s: f64,
     /// A checkpoint was written after this step.
     pub saved: bool,
@@ -980,6 +984,7 @@ pub fn train_parallel(
     let mut in_flight: Option<InFlight> = None;
     let mut next = start;
     let mut last_done: Option<Instant> = None;
+    let mut frames_done = 0u64;
     loop {
         let hooks_wait = in_flight.as_ref().is_some_and(|f| f.hooks);
         // Every rank stops at the same step, when any was asked to.
@@ -1066,6 +1071,7 @@ pub fn train_parallel(
         let seconds = (now - last_done.map_or(t0, |d| d.max(t0))).as_secs_f64();
         last_done = Some(now);
         let elapsed = began.elapsed().as_secs_f64();
+        frames_done += frames as u64;
         let report = StepReport {
             step: done,
             steps: cfg.steps,
@@ -1073,7 +1079,7 @@ pub fn train_parallel(
             lr,
             seconds,
             steps_per_s: (done - start) as f64 / elapsed,
-            frames_per_s: frames as f64 / seconds,
+            frames_per_s: frames_done as f64 / elapsed,
             saved,
         };
         let mut line = serde_json::json!({

@@ -236,6 +236,9 @@ struct HeldOut {
     dataset: Dataset,
     mirrors: Mirrors,
     config: EvalConfig,
+    /// Synthetic videos of their own seed: their ids repeat the training videos' but not their
+    /// frames, so they share nothing with the training clips.
+    generated: bool,
 }
 
 /// The held-out flags make sense together: with data, held-out clips come only from
@@ -294,6 +297,7 @@ fn held_out(args: &TrainArgs) -> Result<Option<HeldOut>> {
                 dataset,
                 mirrors,
                 config: EvalConfig { max_clips: args.eval_videos, ..config },
+                generated: false,
             }))
         }
         (Some(_), None) => Ok(None),
@@ -303,7 +307,7 @@ fn held_out(args: &TrainArgs) -> Result<Option<HeldOut>> {
             let dataset = Dataset::synthetic(&synth)?;
             let texts: Vec<&str> = dataset.instructions().iter().map(|i| i.text.as_str()).collect();
             let mirrors = Mirrors::synthetic(&texts)?;
-            Ok(Some(HeldOut { dataset, mirrors, config }))
+            Ok(Some(HeldOut { dataset, mirrors, config, generated: true }))
         }
     }
 }
@@ -503,7 +507,7 @@ fn run_ranked(ranks: &Ranks, choice: AdapterChoice, args: TrainArgs) -> Result<E
     let held_out = if lead { held_out(&args)? } else { None };
     if let Some(h) = &held_out {
         run::check_instruction_lengths(&h.dataset, &tokenizer, args.truncate)?;
-        if let Some(note) = shared_frames_note(&dataset, &h.dataset) {
+        if let Some(note) = shared_frames_note(&dataset, &h.dataset).filter(|_| !h.generated) {
             eprintln!("{note}");
         }
     }

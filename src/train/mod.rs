@@ -7,8 +7,10 @@ pub mod gradcache;
 pub mod lock;
 pub mod optim;
 pub mod run;
+pub mod scaler;
 pub mod schedule;
 pub mod start;
 
 pub use optim::{Adam, AdamConfig};
+pub use scaler::{LossScale, ScalerState};
 pub use schedule::CosineSchedule;

@@ -4,7 +4,11 @@
 //! Weight decay follows the official DecisionNCE run (timm's `create_optimizer('adam')`): L2 decay
 //! added to the gradient, only for weights of rank >= 2 whose name does not end in `.bias`
 //! (biases, norm parameters and scalars are not decayed). AdamW decays the weight instead.
+//!
+//! With a loss scaler ([`Adam::set_loss_scale`]) the step also checks every gradient, unscales
+//! them and skips the update on a non-finite one, all on the device (see [`super::scaler`]).
 
+use super::scaler::{LossScale, LossScaler};
 use crate::error::{Error, Result};
 use crate::gpu::grid_1d;
 use crate::ops::{WG, row_threads, shader};
@@ -42,7 +46,7 @@ struct Params {
     n: u32,
     row: u32,
     decoupled: u32,
-    _pad0: u32,
+    clip: u32,
     lr: f32,
     beta1: f32,
     beta2: f32,
@@ -51,6 +55,10 @@ struct Params {
     bias_correction1: f32,
     bias_correction2_sqrt: f32,
     max_norm: f32,
+    growth: f32,
+    backoff: f32,
+    growth_interval: u32,
+    corrections: u32,
 }
 
 /// One trainable tensor and its moments.
@@ -67,10 +75,15 @@ pub struct ParamState {
 pub struct Adam {
     pub config: AdamConfig,
     pub params: Vec<ParamState>,
-    /// Steps taken so far (the bias corrections use step + 1 for the next one).
+    /// Steps taken so far (the bias corrections use step + 1 for the next one). With a loss
+    /// scaler, the steps recorded, skipped ones included: the device counts the updates applied.
     pub step: u64,
     unit_scale: Tensor,
+    scaler: Option<LossScaler>,
 }
+
+/// The first bias-correction table of a scaled run covers this many steps; it doubles as needed.
+const FIRST_CORRECTIONS: usize = 1024;
 
 /// Whether the official run decays this parameter.
 pub fn decays(name: &str, shape: &[usize]) -> bool {
@@ -98,7 +111,34 @@ impl Adam {
                 param,
             });
         }
-        Ok(Self { config, params: states, step: 0, unit_scale: Tensor::ones(&gpu, &[1])? })
+        Ok(Self { config, params: states, step: 0, unit_scale: Tensor::ones(&gpu, &[1])?, scaler: None })
+    }
+
+    /// Scales the loss as `scale` says from the next step on (at its first scale, no step
+    /// skipped); [`LossScale::None`] turns scaling off. The backward of each step must then start
+    /// from [`Adam::loss_seed`].
+    pub fn set_loss_scale(&mut self, scale: LossScale) -> Result<()> {
+        self.scaler = LossScaler::new(self.unit_scale.gpu(), scale)?;
+        Ok(())
+    }
+
+    /// The loss scaler, when the loss is scaled.
+    pub fn loss_scaler(&self) -> Option<&LossScaler> {
+        self.scaler.as_ref()
+    }
+
+    /// Restores a scaler's counters (a resumed run's), `applied` being the updates taken so far;
+    /// nothing without a scaler.
+    pub fn restore_loss_scaler(&mut self, state: super::scaler::ScalerState, applied: u64) -> Result<()> {
+        match &mut self.scaler {
+            Some(s) => s.restore(state, applied),
+            None => Ok(()),
+        }
+    }
+
+    /// The gradient the next backward starts from: the loss scale, or `None` (1) unscaled.
+    pub fn loss_seed(&self) -> Result<Option<Tensor>> {
+        self.scaler.as_ref().map(LossScaler::seed).transpose()
     }
 
     /// Gives the parameters whose name `which` accepts `factor` times the learning rate of each
@@ -116,9 +156,8 @@ impl Adam {
         }
     }
 
-    /// The gradient-scale tensor for this step: 1, or the global-norm clipping coefficient.
-    fn grad_scale(&self, max_norm: f32) -> Result<Tensor> {
-        let gpu = self.unit_scale.gpu();
+    /// The sum of the squares of every gradient, as one [1] tensor (`None`: no gradients).
+    fn sum_squares(&self) -> Result<Option<Tensor>> {
         let mut total: Option<Tensor> = None;
         for s in &self.params {
             if let Some(g) = s.param.grad() {
@@ -129,7 +168,13 @@ impl Adam {
                 });
             }
         }
-        let Some(total) = total else { return Ok(self.unit_scale.clone()) };
+        Ok(total)
+    }
+
+    /// The gradient-scale tensor for this step: 1, or the global-norm clipping coefficient.
+    fn grad_scale(&self, max_norm: f32) -> Result<Tensor> {
+        let gpu = self.unit_scale.gpu();
+        let Some(total) = self.sum_squares()? else { return Ok(self.unit_scale.clone()) };
         let scale = Tensor::empty(gpu, &[1])?;
         let p = Params { max_norm, ..self.params_for(1, 0.0, [1, 1, 1]) };
         let kernel = gpu.kernel(shader("optim"), "clip_scale")?;
@@ -137,29 +182,51 @@ impl Adam {
         Ok(scale)
     }
 
+    /// Adam's bias corrections at step `t` (from 1): 1 - beta1^t and sqrt(1 - beta2^t).
+    fn bias_corrections(&self, t: u64) -> (f32, f32) {
+        let c = &self.config;
+        let t = t.min(i32::MAX as u64) as i32;
+        (1.0 - c.beta1.powi(t), (1.0 - c.beta2.powi(t)).sqrt())
+    }
+
     fn params_for(&self, n: usize, lr: f32, groups: [u32; 3]) -> Params {
         let c = &self.config;
-        let t = (self.step + 1) as i32;
+        let (bias_correction1, bias_correction2_sqrt) = self.bias_corrections(self.step + 1);
         Params {
             n: n as u32,
             row: row_threads(groups),
             decoupled: c.decoupled as u32,
-            _pad0: 0,
+            clip: 0,
             lr,
             beta1: c.beta1,
             beta2: c.beta2,
             eps: c.eps,
             weight_decay: c.weight_decay,
-            bias_correction1: 1.0 - c.beta1.powi(t),
-            bias_correction2_sqrt: (1.0 - c.beta2.powi(t)).sqrt(),
+            bias_correction1,
+            bias_correction2_sqrt,
             max_norm: 0.0,
+            growth: 1.0,
+            backoff: 1.0,
+            growth_interval: 0,
+            corrections: 0,
         }
+    }
+
+    /// The parameters that have a gradient this step, with it.
+    fn with_grads(&self) -> Vec<(&ParamState, Tensor)> {
+        self.params.iter().filter_map(|s| Some((s, s.param.grad()?))).collect()
     }
 
     /// One update at learning rate `lr` from the gradients accumulated by `backward()`.
     /// Parameters without a gradient are left untouched (their moments too).
+    ///
+    /// With a loss scaler the gradients are the scaled loss's: they are checked, unscaled and
+    /// applied, or the whole update is skipped, as the device decides (see [`super::scaler`]).
     pub fn step(&mut self, lr: f32) -> Result<()> {
         let _no_grad = crate::autograd::no_grad();
+        if self.scaler.is_some() {
+            return self.scaled_step(lr);
+        }
         let scale = match self.config.max_grad_norm {
             Some(max) => self.grad_scale(max)?,
             None => self.unit_scale.clone(),
@@ -177,6 +244,86 @@ impl Adam {
                 &kernel,
                 bytemuck::bytes_of(&p),
                 &[s.param.bind(1), grad.bind(2), s.exp_avg.bind(3), s.exp_avg_sq.bind(4), scale.bind(5)],
+                groups,
+            )?;
+        }
+        self.step += 1;
+        Ok(())
+    }
+
+    /// [`Adam::step`] under loss scaling: every gradient checked for inf and NaN into the
+    /// scaler's flag, then one thread turns the flag into this step's factor, bias corrections
+    /// and skip bit (and moves the scale on), then every tensor's update reads those. Recorded
+    /// in order in one batch: no value comes to the host.
+    fn scaled_step(&mut self, lr: f32) -> Result<()> {
+        let gpu = self.unit_scale.gpu().clone();
+        // The device's t is at most the host's count of steps recorded, so a table that covers
+        // that covers whatever the device reaches.
+        let needed = (self.step + 1) as usize;
+        let have = self.scaler.as_ref().map_or(0, |s| s.corrections);
+        if needed > have {
+            let entries = needed.max(2 * have).max(FIRST_CORRECTIONS);
+            let table: Vec<f32> = (1..=entries as u64)
+                .flat_map(|t| {
+                    let (bc1, bc2) = self.bias_corrections(t);
+                    [bc1, bc2]
+                })
+                .collect();
+            let table = Tensor::from_slice(&gpu, &table, &[2 * entries])?;
+            if let Some(s) = self.scaler.as_mut() {
+                s.table = Some(table);
+                s.corrections = entries;
+            }
+        }
+        let Some(scaler) = self.scaler.as_ref() else { return Ok(()) };
+        let Some(table) = scaler.table.as_ref() else { return Ok(()) };
+        let grads = self.with_grads();
+        let check = gpu.kernel(shader("optim"), "find_non_finite")?;
+        for (s, grad) in &grads {
+            let groups = grid_1d(s.param.numel(), WG);
+            let p = self.params_for(s.param.numel(), 0.0, groups);
+            gpu.dispatch(&check, bytemuck::bytes_of(&p), &[grad.bind(2), scaler.flag.bind(8)], groups)?;
+        }
+        // The norm of the scaled gradients; the update kernel divides it by the scale.
+        let sum_squares = match self.config.max_grad_norm {
+            Some(_) => self.sum_squares()?,
+            None => None,
+        };
+        let (growth, backoff, growth_interval) = scaler.factors();
+        let p = Params {
+            clip: sum_squares.is_some() as u32,
+            max_norm: self.config.max_grad_norm.unwrap_or(0.0),
+            growth,
+            backoff,
+            growth_interval,
+            corrections: scaler.corrections as u32,
+            ..self.params_for(1, 0.0, [1, 1, 1])
+        };
+        let update = gpu.kernel(shader("optim"), "scaler_update")?;
+        let norm = sum_squares.as_ref().unwrap_or(&self.unit_scale);
+        gpu.dispatch(
+            &update,
+            bytemuck::bytes_of(&p),
+            &[norm.bind(6), scaler.flag.bind(8), scaler.state.bind(9), table.bind(10)],
+            [1, 1, 1],
+        )?;
+        let kernel = gpu.kernel(shader("optim"), "adam_step_scaled")?;
+        for (s, grad) in &grads {
+            let groups = grid_1d(s.param.numel(), WG);
+            let mut p = self.params_for(s.param.numel(), lr * s.lr_scale, groups);
+            if !s.decay {
+                p.weight_decay = 0.0;
+            }
+            gpu.dispatch(
+                &kernel,
+                bytemuck::bytes_of(&p),
+                &[
+                    s.param.bind(1),
+                    grad.bind(2),
+                    s.exp_avg.bind(3),
+                    s.exp_avg_sq.bind(4),
+                    scaler.state.bind(11),
+                ],
                 groups,
             )?;
         }

@@ -70,3 +70,133 @@ fn decay_rule_skips_biases_and_vectors() {
     assert!(!decays("proj.bias", &[2, 3]));
     assert!(!decays("logit_scale", &[]));
 }
+
+/// The fixture's parameters as fresh leaves, and its ten steps of gradients.
+fn fixture_params() -> (Vec<(String, Tensor)>, Vec<Vec<(Vec<f32>, Vec<usize>)>>) {
+    let st =
+        TensorFile::open(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/adam.safetensors")).unwrap();
+    let g = gpu();
+    let params = NAMES
+        .iter()
+        .map(|n| {
+            let (d, s) = tensor(&st, &format!("init/{n}"));
+            (n.to_string(), Tensor::parameter(&g, &d, &s).unwrap())
+        })
+        .collect();
+    let grads =
+        (0..10).map(|step| NAMES.iter().map(|n| tensor(&st, &format!("grad{step}/{n}"))).collect()).collect();
+    (params, grads)
+}
+
+/// Every parameter and both moments of every parameter, as the host reads them.
+fn snapshot(opt: &Adam) -> Vec<Vec<f32>> {
+    opt.params
+        .iter()
+        .flat_map(|s| [&s.param, &s.exp_avg, &s.exp_avg_sq])
+        .map(|t| t.to_vec().unwrap())
+        .collect()
+}
+
+/// Gives each parameter its gradient times `scale` (exact for a power of two), one element of
+/// the first spoiled to `spoil` when given, as a backward seeded with the scale would.
+fn set_grads(params: &[(String, Tensor)], grads: &[(Vec<f32>, Vec<usize>)], scale: f32, spoil: Option<f32>) {
+    for (i, ((_, p), (d, s))) in params.iter().zip(grads).enumerate() {
+        let mut d: Vec<f32> = d.iter().map(|x| x * scale).collect();
+        if i == 0
+            && let Some(bad) = spoil
+        {
+            let middle = d.len() / 2;
+            d[middle] = bad;
+        }
+        p.set_grad(Some(upload(&d, s))).unwrap();
+    }
+}
+
+/// Loss scaling in the optimizer: with no overflow, the scaled gradients give bit for bit the
+/// unscaled updates (the unscale by a power of two is exact, clipping sees the unscaled norm); an
+/// inf or NaN gradient skips exactly that update (weights and moments as they were, the bias
+/// correction's step count not advanced, so the next update is the one an unscaled run without
+/// the bad step takes) and halves the scale; `interval` good steps in a row double it.
+#[test]
+fn loss_scaling_skips_a_non_finite_step_exactly_and_moves_the_scale() {
+    use decisionnce::train::scaler::{DynamicScale, LossScale};
+    let rule = DynamicScale { init: 1024.0, interval: 3, ..DynamicScale::default() };
+    for config in [
+        AdamConfig::default(),
+        AdamConfig { max_grad_norm: Some(0.5), ..AdamConfig::default() },
+        AdamConfig { decoupled: true, ..AdamConfig::default() },
+    ] {
+        let (plain_params, grads) = fixture_params();
+        let (scaled_params, _) = fixture_params();
+        let mut plain = Adam::new(plain_params.clone(), config).unwrap();
+        let mut scaled = Adam::new(scaled_params.clone(), config).unwrap();
+        scaled.set_loss_scale(LossScale::Dynamic(rule)).unwrap();
+        let state = |opt: &Adam| opt.loss_scaler().unwrap().state().unwrap();
+        assert_eq!(state(&scaled).scale, 1024.0);
+        // (fixture step, spoiled value): steps 0 and 1, then an infinite gradient, then 2, 3, 4
+        // (the third good one in a row after the skip grows the scale), then a NaN.
+        let plan = [
+            (0, None),
+            (1, None),
+            (2, Some(f32::INFINITY)),
+            (2, None),
+            (3, None),
+            (4, None),
+            (5, Some(f32::NAN)),
+        ];
+        let mut expect_scale = 1024.0f32;
+        let (mut good, mut skipped) = (0u32, 0u32);
+        for (k, &(step, spoil)) in plan.iter().enumerate() {
+            let before = snapshot(&scaled);
+            set_grads(&scaled_params, &grads[step], expect_scale, spoil);
+            scaled.step(1e-2).unwrap();
+            if spoil.is_some() {
+                assert_eq!(
+                    snapshot(&scaled),
+                    before,
+                    "{config:?} plan {k}: the skipped update changed something"
+                );
+                expect_scale *= 0.5;
+                good = 0;
+                skipped += 1;
+            } else {
+                set_grads(&plain_params, &grads[step], 1.0, None);
+                plain.step(1e-2).unwrap();
+                assert_eq!(
+                    snapshot(&scaled),
+                    snapshot(&plain),
+                    "{config:?} plan {k}: scaled and unscaled differ"
+                );
+                good += 1;
+                if good == rule.interval {
+                    expect_scale *= 2.0;
+                    good = 0;
+                }
+            }
+            let s = state(&scaled);
+            assert_eq!(
+                (s.scale, s.good_steps, s.skipped_steps),
+                (expect_scale, good, skipped),
+                "{config:?} after plan step {k}"
+            );
+        }
+        assert_eq!(expect_scale, 512.0, "halved, grown back, halved");
+    }
+}
+
+/// A fixed scale stays as it is, and a step whose gradient is not finite is still skipped.
+#[test]
+fn a_fixed_loss_scale_never_moves_but_still_skips() {
+    use decisionnce::train::scaler::LossScale;
+    let (params, grads) = fixture_params();
+    let mut opt = Adam::new(params.clone(), AdamConfig::default()).unwrap();
+    opt.set_loss_scale(LossScale::Fixed(8.0)).unwrap();
+    for (step, spoil) in [(0, None), (1, Some(f32::NEG_INFINITY)), (1, None)] {
+        let before = snapshot(&opt);
+        set_grads(&params, &grads[step], 8.0, spoil);
+        opt.step(1e-2).unwrap();
+        assert_eq!(snapshot(&opt) == before, spoil.is_some(), "step {step} {spoil:?}");
+    }
+    let s = opt.loss_scaler().unwrap().state().unwrap();
+    assert_eq!((s.scale, s.skipped_steps), (8.0, 1));
+}

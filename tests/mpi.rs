@@ -106,6 +106,7 @@ fn record(gpu: &Gpu, how: How) -> Record {
                 &opt.params,
                 &batch,
                 MICRO,
+                None,
             )
             .unwrap(),
             How::Whole => {

@@ -27,14 +27,19 @@ pub fn train_step(
     micro_batch: usize,
     lr: f32,
 ) -> Result<f32> {
-    let loss = loss_and_grads(par, model, tokenizer, objective, &opt.params, batch, micro_batch)?;
+    let seed = opt.loss_seed()?;
+    let loss =
+        loss_and_grads(par, model, tokenizer, objective, &opt.params, batch, micro_batch, seed.as_ref())?;
     opt.step(lr)?;
     opt.zero_grad();
     Ok(loss)
 }
 
 /// The loss of [`train_step`], with the combined gradients left in `params` (every rank's the
-/// same).
+/// same), those of the loss times `seed` when one is given (a loss scale: the scaled gradients
+/// are what is exchanged, so one that is not finite on any rank is not finite on all, and every
+/// rank's scaler takes the same decision).
+#[allow(clippy::too_many_arguments)] // the one-process step's inputs, the group and the seed
 pub fn loss_and_grads(
     par: &Parallel,
     model: &ClipModel,
@@ -43,6 +48,7 @@ pub fn loss_and_grads(
     params: &[ParamState],
     batch: &Batch,
     micro_batch: usize,
+    seed: Option<&Tensor>,
 ) -> Result<f32> {
     let rows = par.rows(batch.shape[0])?;
     let offset = rows.start;
@@ -52,7 +58,8 @@ pub fn loss_and_grads(
     let group = par.group;
     let gather_fn = |t: &Tensor| gather_rows(group, t);
     let gather = (par.negatives == Negatives::Global).then_some(Gather { rows: &gather_fn, offset });
-    let loss = scaled_loss_and_grads(model, objective, &mine, &ids, context, micro_batch, gather)?.item()?;
+    let loss =
+        scaled_loss_and_grads(model, objective, &mine, &ids, context, micro_batch, gather, seed)?.item()?;
     let n = group.size() as f32;
     // Local: every rank's loss and gradients are over its share, and the step's are their means.
     // Global: every rank holds the whole batch's loss, and its encoders' gradients are its rows'

@@ -8,6 +8,10 @@
 //!    embedding gradients into the encoders' parameters, where they accumulate (one backward
 //!    pass per micro-batch for both embeddings, so the encoders may share layers).
 //!
+//! Under loss scaling the objective's backward (step 2, or the direct one) starts from the scale
+//! instead of 1; the cached embedding gradients are then scaled, and so is everything step 3
+//! back-propagates from them, which needs no seed of its own.
+//!
 //! With one micro-batch there is nothing to cache: the batch is embedded once with the tape on
 //! and the objective back-propagated straight through the encoders (one forward instead of two).
 //!
@@ -36,7 +40,7 @@ pub fn backward(
     embed: impl FnMut(usize) -> Result<Embeddings>,
     objective: impl FnOnce(&Tensor, &Tensor) -> Result<Tensor>,
 ) -> Result<Tensor> {
-    backward_gathered(micro_batches, embed, None, objective)
+    backward_gathered(micro_batches, embed, None, None, objective)
 }
 
 /// The embeddings of other processes around this one's (data-parallel training with global
@@ -48,11 +52,13 @@ pub struct Gather<'a> {
 
 /// [`backward`] with the objective over the gathered embeddings of every process when `gather`
 /// is given: each process back-propagates its own rows' slice of the embedding gradient, so the
-/// sum of the processes' parameter gradients is the gradient of the gathered batch's loss.
+/// sum of the processes' parameter gradients is the gradient of the gathered batch's loss. With
+/// `seed` (one element: a loss scale) every gradient is that many times the loss's.
 pub fn backward_gathered(
     micro_batches: usize,
     mut embed: impl FnMut(usize) -> Result<Embeddings>,
     gather: Option<Gather>,
+    seed: Option<&Tensor>,
     objective: impl FnOnce(&Tensor, &Tensor) -> Result<Tensor>,
 ) -> Result<Tensor> {
     if micro_batches == 0 {
@@ -61,7 +67,7 @@ pub fn backward_gathered(
     if micro_batches == 1 && gather.is_none() {
         let e = check_sizes(0, embed(0)?)?;
         let loss = objective(&e.visual, &e.text)?;
-        loss.backward()?;
+        backward_from(&loss, seed)?;
         return Ok(loss.detach());
     }
     let mut visual = Vec::with_capacity(micro_batches);
@@ -86,7 +92,7 @@ pub fn backward_gathered(
     let (all_visual, all_text) = (all_visual.requires_grad_(), all_text.requires_grad_());
     drop((visual, text));
     let loss = objective(&all_visual, &all_text)?;
-    loss.backward()?;
+    backward_from(&loss, seed)?;
     // A vision-only objective (VIP) leaves the text without a gradient: nothing to send there.
     let Some(grad_visual) = all_visual.grad() else {
         return Err(Error::Autograd("the objective did not depend on the visual embeddings".into()));
@@ -126,6 +132,14 @@ pub fn backward_gathered(
         start += m;
     }
     Ok(loss.detach())
+}
+
+/// Back-propagates the scalar `loss` from `seed` (of one element), or from 1.
+fn backward_from(loss: &Tensor, seed: Option<&Tensor>) -> Result<()> {
+    match seed {
+        Some(seed) => loss.backward_with(&seed.reshape(loss.shape())?),
+        None => loss.backward(),
+    }
 }
 
 /// Micro-batch `i`'s embeddings, refused when visual and text disagree in batch size.

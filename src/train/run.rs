@@ -13,6 +13,7 @@
 use super::checkpoint::{self, HostTensor};
 use super::gradcache::{self, Embeddings};
 use super::lock::RunLock;
+use super::scaler::{LossScale, PendingScaler, ScalerState};
 use super::start::Recipe;
 use super::{Adam, AdamConfig, CosineSchedule};
 use crate::clip::config::ClipConfig;
@@ -78,6 +79,8 @@ pub struct TrainConfig {
     /// Under MPI, each rank's share or the whole batch as negatives (`--negatives`; one process:
     /// the same either way). Recorded so a resume keeps the run's meaning.
     pub negatives: dist::Negatives,
+    /// Loss scaling (`--loss-scale`): none for f32 (the default), dynamic for f16 training.
+    pub loss_scale: LossScale,
 }
 
 /// The most data loader threads a run may ask for.
@@ -182,6 +185,7 @@ impl TrainConfig {
         if self.aux_clip > 0.0 && (self.variant == Variant::Clip || self.baseline.is_some()) {
             return Err(bad_setting("--aux-clip adds a CLIP loss to decisionnce-t or decisionnce-p, not to clip (that loss already) or a baseline".into()));
         }
+        self.loss_scale.validate()?;
         let Some(b) = self.baseline else { return self.objective().validate() };
         b.validate()?;
         if (self.frames, self.sampling) != (b.kind.frames(), b.kind.sampling()) {
@@ -269,6 +273,7 @@ fn settings(
         ("mirror_pairs", "--mirror-pairs", json!(cfg.mirror_pairs.pairs())),
         ("aux_clip", "--aux-clip", json!(cfg.aux_clip)),
         ("parallel_negatives", "--negatives", json!(cfg.negatives.name())),
+        ("loss_scale", "--loss-scale", cfg.loss_scale.setting()),
     ];
     if let Some(m) = model {
         out.push(("model", "--model/--init", json!(architecture(m))));
@@ -321,8 +326,15 @@ impl std::fmt::Display for SettingChange {
     }
 }
 
+/// What a run recorded no value for before a setting existed, where that is known: it ran without
+/// loss scaling.
+fn recorded_before(key: &str) -> Option<serde_json::Value> {
+    (key == "loss_scale").then(|| LossScale::None.setting())
+}
+
 /// The settings of `cfg` (and the architecture of `model`, when given) that differ from those
-/// recorded in a checkpoint's `state`. Settings an older checkpoint did not record are not compared.
+/// recorded in a checkpoint's `state`. Settings an older checkpoint did not record are not
+/// compared, unless what it ran with is known ([`recorded_before`]).
 pub fn resume_changes(
     cfg: &TrainConfig,
     model: Option<&ClipConfig>,
@@ -331,10 +343,10 @@ pub fn resume_changes(
     settings(cfg, model)
         .into_iter()
         .filter_map(|(key, name, now)| {
-            let recorded = state.get(key)?;
-            (!same_setting(recorded, &now)).then(|| SettingChange {
+            let recorded = state.get(key).cloned().or_else(|| recorded_before(key))?;
+            (!same_setting(&recorded, &now)).then(|| SettingChange {
                 name,
-                recorded: show_setting(recorded),
+                recorded: show_setting(&recorded),
                 now: show_setting(&now),
             })
         })
@@ -527,6 +539,8 @@ struct InFlight {
     loss: StepLoss,
     /// The learned logit scale after its update.
     scale: Option<crate::tensor::PendingValues>,
+    /// The loss scaler after it: the scale the next step uses, and the steps skipped so far.
+    scaler: Option<PendingScaler>,
     saved: bool,
     /// A checkpoint or `on_step`'s evaluation follows it: the next step waits for those.
     hooks: bool,
@@ -571,6 +585,9 @@ pub struct TrainSummary {
     pub interrupted: bool,
     /// The learned logit scale at the end (clamped as the loss uses it), when it is learned.
     pub logit_scale: Option<f32>,
+    /// The loss scaler at the end (its scale, and the steps skipped over the whole run, resumed
+    /// parts included), when the loss is scaled.
+    pub loss_scaler: Option<ScalerState>,
 }
 
 fn micro_batches(batch: usize, micro: usize) -> Vec<std::ops::Range<usize>> {
@@ -611,19 +628,21 @@ pub fn batch_loss_and_grads(
     batch: &Batch,
     micro_batch: usize,
 ) -> Result<Tensor> {
-    scaled_batch_loss_and_grads(model, tokenizer, (&objective.into(), None), batch, micro_batch)
+    scaled_batch_loss_and_grads(model, tokenizer, (&objective.into(), None), batch, micro_batch, None)
 }
 
-/// [`batch_loss_and_grads`] with a learned logit scale when a log-scale parameter is given.
+/// [`batch_loss_and_grads`] with a learned logit scale when a log-scale parameter is given, and
+/// the backward started from `seed` when one is given.
 fn scaled_batch_loss_and_grads(
     model: &ClipModel,
     tokenizer: &Tokenizer,
     objective: (&Loss, Option<&Tensor>),
     batch: &Batch,
     micro_batch: usize,
+    seed: Option<&Tensor>,
 ) -> Result<Tensor> {
     let ids = tokenizer.encode_batch(&batch.texts, true)?;
-    scaled_loss_and_grads(model, objective, batch, &ids, tokenizer.context_length(), micro_batch, None)
+    scaled_loss_and_grads(model, objective, batch, &ids, tokenizer.context_length(), micro_batch, None, seed)
 }
 
 /// [`batch_loss_and_grads`] with the instructions already tokenised: `ids` holds `context` ids
@@ -636,12 +655,14 @@ pub fn loss_and_grads_for_ids(
     context: usize,
     micro_batch: usize,
 ) -> Result<Tensor> {
-    scaled_loss_and_grads(model, (&objective.into(), None), batch, ids, context, micro_batch, None)
+    scaled_loss_and_grads(model, (&objective.into(), None), batch, ids, context, micro_batch, None, None)
 }
 
 /// [`loss_and_grads_for_ids`] with the objective's reward also multiplied by the learned scale
-/// of a log-scale parameter, when one is given (which then gets its gradient too), and over the
-/// embeddings of every rank when `gather` is given ([`gradcache::backward_gathered`]).
+/// of a log-scale parameter, when one is given (which then gets its gradient too), over the
+/// embeddings of every rank when `gather` is given ([`gradcache::backward_gathered`]), and the
+/// gradients those of the loss times `seed` when one is given (a loss scale, [`Adam::loss_seed`]).
+#[allow(clippy::too_many_arguments)] // the step's inputs, the exchange and the seed
 pub(crate) fn scaled_loss_and_grads(
     model: &ClipModel,
     (objective, log_scale): (&Loss, Option<&Tensor>),
@@ -650,6 +671,7 @@ pub(crate) fn scaled_loss_and_grads(
     context: usize,
     micro_batch: usize,
     gather: Option<gradcache::Gather>,
+    seed: Option<&Tensor>,
 ) -> Result<Tensor> {
     let b = batch.shape[0];
     if ids.len() != b * context {
@@ -664,6 +686,7 @@ pub(crate) fn scaled_loss_and_grads(
         parts.len(),
         |i| embed(model, &gpu, batch, ids, context, parts[i].clone()),
         gather,
+        seed,
         |v, t| objective.forward(v, t, log_scale, &model.extra),
     )
 }
@@ -734,7 +757,8 @@ fn scaled_train_step(
     micro_batch: usize,
     lr: f32,
 ) -> Result<Tensor> {
-    let loss = scaled_batch_loss_and_grads(model, tokenizer, objective, batch, micro_batch)?;
+    let seed = opt.loss_seed()?;
+    let loss = scaled_batch_loss_and_grads(model, tokenizer, objective, batch, micro_batch, seed.as_ref())?;
     opt.step(lr)?;
     opt.zero_grad();
     Ok(loss)
@@ -755,10 +779,20 @@ fn checkpoint_tensors(model: &ClipModel, opt: &Adam) -> Result<Vec<(String, Host
     Ok(out)
 }
 
-/// Restores Adam's moments and step from a checkpoint's tensors and state. A learned
-/// `logit_scale` that the resumed run did not train (a fixed-scale run continued with
+/// The key of a checkpoint's state under which the loss scaler's counters are.
+const SCALER_KEY: &str = "loss_scaler";
+
+/// Restores Adam's moments and step from a checkpoint's tensors and state, and the loss scaler's
+/// counters when both the checkpoint and this run scale the loss (a checkpoint without them,
+/// written unscaled or before scaling existed, starts the scaler afresh; its updates all count).
+/// A learned `logit_scale` that the resumed run did not train (a fixed-scale run continued with
 /// `--logit-scale learn` under `--resume-override`) starts with zero moments.
-fn restore_optimizer(opt: &mut Adam, tensors: &[(String, HostTensor)], step: u64) -> Result<()> {
+fn restore_optimizer(
+    opt: &mut Adam,
+    tensors: &[(String, HostTensor)],
+    state: &serde_json::Value,
+    step: u64,
+) -> Result<()> {
     let find = |name: &str| tensors.iter().find(|(n, _)| n == name).map(|(_, t)| t);
     for s in &opt.params {
         for (which, target) in [("exp_avg", &s.exp_avg), ("exp_avg_sq", &s.exp_avg_sq)] {
@@ -771,7 +805,17 @@ fn restore_optimizer(opt: &mut Adam, tensors: &[(String, HostTensor)], step: u64
             target.assign_(&t.upload(target.gpu())?)?;
         }
     }
-    opt.step = step;
+    let scaler = state.get(SCALER_KEY).map(ScalerState::from_json).transpose()?;
+    // Skipped steps took no update: Adam's bias corrections continue from those applied.
+    let skipped = scaler.map_or(0, |s| u64::from(s.skipped_steps));
+    let applied = step.checked_sub(skipped).ok_or_else(|| {
+        Error::invalid("resume", format!("the checkpoint of step {step} records {skipped} skipped steps"))
+    })?;
+    let fresh = opt.loss_scaler().and_then(|s| s.config.initial());
+    if let Some(s) = scaler.or(fresh) {
+        opt.restore_loss_scaler(s, applied)?;
+    }
+    opt.step = applied;
     Ok(())
 }
 
@@ -876,6 +920,7 @@ pub fn train_parallel(
         params.push(("logit_scale".to_string(), t.clone()));
     }
     let mut opt = Adam::new(params, cfg.adam)?;
+    opt.set_loss_scale(cfg.loss_scale)?;
     if let Some(text_lr) = cfg.text_lr {
         let text: Vec<String> = model.text.parameters().into_iter().map(|(n, _)| n).collect();
         opt.scale_lr(|name| text.iter().any(|t| t == name), text_lr / cfg.lr);
@@ -900,7 +945,7 @@ pub fn train_parallel(
             start = state["step"].as_u64().unwrap_or(0);
             let position: LoaderPosition = serde_json::from_value(state["loader"].clone())
                 .map_err(|e| Error::invalid("resume", format!("loader position: {e}")))?;
-            restore_optimizer(&mut opt, &tensors, start)?;
+            restore_optimizer(&mut opt, &tensors, &state, start)?;
             Loader::resume(Arc::clone(&dataset), loader_cfg, position)?
         }
         None => Loader::new(Arc::clone(&dataset), loader_cfg)?,
@@ -943,6 +988,9 @@ pub fn train_parallel(
         for (key, _, value) in settings(cfg, Some(model.config())) {
             state[key] = value;
         }
+        if let Some(scaler) = opt.loss_scaler() {
+            state[SCALER_KEY] = scaler.state()?.to_json();
+        }
         // The tensors are read back for the file anyway, so checking them costs no extra transfer.
         let mut tensors = checkpoint_tensors(model, opt)?;
         dist::average_running_stats(par.group, &mut tensors)?;
@@ -969,6 +1017,7 @@ pub fn train_parallel(
         checkpoint: resume_from.clone(),
         interrupted: false,
         logit_scale: None,
+        loss_scaler: None,
     };
     // Pipelined as `bench train` is: the host records step N+1 (its batch, its dispatches) while
     // the device runs step N, whose loss is read after that. A step whose hooks need the model as
@@ -1021,6 +1070,7 @@ pub fn train_parallel(
                 loss,
                 // Read with the loss, before the next step's update is submitted.
                 scale: log_scale.as_ref().map(|t| t.read_later()).transpose()?,
+                scaler: opt.loss_scaler().map(|s| s.read_later()).transpose()?,
                 saved,
                 hooks: parallel || saved || observes(done),
             })
@@ -1038,7 +1088,7 @@ pub fn train_parallel(
             continue;
         };
         in_flight = recorded;
-        let InFlight { step: done, lr, t0, frames, loss, scale, saved, .. } = f;
+        let InFlight { step: done, lr, t0, frames, loss, scale, scaler, saved, .. } = f;
         let value = loss.item()?;
         if !value.is_finite() {
             // The update of this step (and maybe the next) is already recorded, so the model in
@@ -1083,6 +1133,12 @@ pub fn train_parallel(
         if let Some(scale) = scale {
             line["logit_scale"] = serde_json::json!(clamped_scale(scale.item()?));
         }
+        if let Some(scaler) = scaler {
+            let s = scaler.wait()?;
+            line["loss_scale"] = serde_json::json!(s.scale);
+            line["skipped_steps"] = serde_json::json!(s.skipped_steps);
+            summary.loss_scaler = Some(s);
+        }
         if let Some(metrics) = &mut metrics {
             writeln!(metrics, "{line}")
                 .map_err(|e| Error::Io { path: metrics_path.display().to_string(), source: e })?;
@@ -1097,6 +1153,9 @@ pub fn train_parallel(
     }
     if let Some(t) = &log_scale {
         summary.logit_scale = Some(clamped_scale(t.item()?));
+    }
+    if let Some(s) = opt.loss_scaler() {
+        summary.loss_scaler = Some(s.state()?);
     }
     if summary.steps_done > start || summary.interrupted || resume_from.is_none() {
         summary.checkpoint = Some(save(&model, &opt, summary.steps_done, &loader, &summary.checkpoint)?);
@@ -1170,6 +1229,9 @@ mod tests {
             ("--save-every", Box::new(|c| c.save_every = 0)),
             ("--threads", Box::new(|c| c.loader_threads = 0)),
             ("--threads", Box::new(|c| c.loader_threads = MAX_LOADER_THREADS + 1)),
+            ("--loss-scale", Box::new(|c| c.loss_scale = LossScale::Fixed(0.0))),
+            ("--loss-scale", Box::new(|c| c.loss_scale = LossScale::Fixed(-1.0))),
+            ("--loss-scale", Box::new(|c| c.loss_scale = LossScale::Fixed(f32::NAN))),
         ];
         for (flag, change) in cases {
             let mut c = base();
@@ -1231,6 +1293,26 @@ mod tests {
         short.warmup = 0;
         let err = check_resume(&short, None, path, &state, true).unwrap_err().to_string();
         assert!(err.contains("--steps 3") && err.contains("step 4"), "{err}");
+    }
+
+    /// A checkpoint written before loss scaling existed ran without it: resumed without scaling
+    /// nothing changed, with it the change is named.
+    #[test]
+    fn a_checkpoint_without_a_loss_scale_ran_unscaled() {
+        let cfg = base();
+        let mut state = serde_json::json!({"step": 4, "steps": 10});
+        for (key, _, value) in settings(&cfg, None) {
+            state[key] = value;
+        }
+        state.as_object_mut().unwrap().remove("loss_scale");
+        assert!(resume_changes(&cfg, None, &state).is_empty());
+        let scaled = TrainConfig { loss_scale: LossScale::dynamic(), ..cfg.clone() };
+        let changes = resume_changes(&scaled, None, &state);
+        assert_eq!(changes.len(), 1, "{changes:?}");
+        assert_eq!(changes[0].to_string(), "--loss-scale: none in the checkpoint, dynamic now");
+        state["loss_scale"] = LossScale::Fixed(1024.0).setting();
+        let changes = resume_changes(&scaled, None, &state);
+        assert_eq!(changes[0].to_string(), "--loss-scale: 1024 in the checkpoint, dynamic now");
     }
 
     #[test]

@@ -10,11 +10,11 @@ use decisionnce::data::sampling::SamplingMode;
 use decisionnce::data::synthetic::SynthConfig;
 use decisionnce::decisionnce::{LogitScale, Variant};
 use decisionnce::nn::RandomWeights;
-use decisionnce::train::AdamConfig;
 use decisionnce::train::checkpoint;
 use decisionnce::train::lock::RunLock;
 use decisionnce::train::run::{Resume, TrainConfig, train, train_observed};
 use decisionnce::train::start::Recipe;
+use decisionnce::train::{AdamConfig, LossScale};
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
@@ -58,6 +58,7 @@ fn run_config(out: &std::path::Path, steps: u64) -> TrainConfig {
         mirror_pairs: decisionnce::eval::Mirrors::none(),
         aux_clip: 0.0,
         negatives: decisionnce::dist::Negatives::Local,
+        loss_scale: LossScale::None,
     }
 }
 
@@ -176,7 +177,7 @@ fn checkpoints_with_f32_counters_still_load_and_resume() {
     let stop = AtomicBool::new(false);
     train(model, Arc::clone(&data), &run_config(&new, 2), &new_lock, None, &stop, |_| {}).unwrap();
     let written = checkpoint::latest(&new).unwrap().unwrap();
-    let (mut tensors, state) = checkpoint::load(&written).unwrap();
+    let (mut tensors, mut state) = checkpoint::load(&written).unwrap();
     let mut counters = 0;
     for (name, t) in tensors.iter_mut().filter(|(n, _)| n.ends_with("num_batches_tracked")) {
         assert_eq!(t.dtype, DType::I64, "{name} is stored as I64");
@@ -184,7 +185,9 @@ fn checkpoints_with_f32_counters_still_load_and_resume() {
         counters += 1;
     }
     assert!(counters > 0, "the model has BatchNorm counters");
-    // The same checkpoint as earlier versions wrote it: the counters as F32.
+    // The same checkpoint as earlier versions wrote it: the counters as F32, and no loss scale
+    // recorded (they had none).
+    assert_eq!(state.as_object_mut().unwrap().remove("loss_scale"), Some(serde_json::json!("none")));
     let old_lock = RunLock::acquire(&old).unwrap();
     let rewritten = checkpoint::save(&old, 2, &tensors, &state).unwrap();
     let file = TensorFile::open(&rewritten).unwrap();
@@ -317,4 +320,134 @@ fn steady_state_steps_create_no_buffers() {
             "micro-batch {micro}: (buffers, staging buffers) created by steps 4-6: {created:?}"
         );
     }
+}
+
+/// The metrics lines of a run, whole.
+fn metric_lines(out: &std::path::Path) -> Vec<serde_json::Value> {
+    decisionnce::train::run::read_step_lines(&out.join("metrics.jsonl")).unwrap()
+}
+
+/// Every tensor of the newest checkpoint in `out` (model and Adam moments), and its state.
+fn newest(out: &std::path::Path) -> (Vec<(String, Vec<f32>)>, serde_json::Value) {
+    let (tensors, state) = checkpoint::load(&checkpoint::latest(out).unwrap().unwrap()).unwrap();
+    (tensors.into_iter().map(|(n, t)| (n, t.data)).collect(), state)
+}
+
+/// With dynamic loss scaling and no overflow the run is the unscaled run: the same losses and,
+/// after three steps, the same weights and Adam moments within float32 rounding (the unscale by a
+/// power of two is exact; measured bit for bit on lavapipe), through the gradient cache and on the
+/// direct path. Each metrics line then carries the scale and the skipped steps.
+#[test]
+fn loss_scaled_training_matches_the_unscaled_run() {
+    let g = gpu();
+    let data =
+        Arc::new(Dataset::synthetic(&SynthConfig { videos: 40, frames: 8, size: 32, seed: 1 }).unwrap());
+    let base = std::env::temp_dir().join(format!("decisionnce-train-lossscale-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let stop = AtomicBool::new(false);
+    let model = || ClipModel::from_weights(&mut RandomWeights::new(&g, 3), &config()).unwrap();
+    for micro_batch in [4, 8] {
+        let mut runs = Vec::new();
+        for scale in [LossScale::None, LossScale::dynamic()] {
+            let out = base.join(format!("{micro_batch}-{scale}"));
+            let lock = RunLock::acquire(&out).unwrap();
+            let cfg = TrainConfig { micro_batch, loss_scale: scale, ..run_config(&out, 3) };
+            let (_, summary) = train(model(), Arc::clone(&data), &cfg, &lock, None, &stop, |_| {}).unwrap();
+            let scaler = summary.loss_scaler.map(|s| (s.scale, s.skipped_steps));
+            assert_eq!(scaler, scale.is_on().then_some((65536.0, 0)), "{scale}");
+            runs.push((losses(&out), newest(&out).0, metric_lines(&out)));
+        }
+        let ((plain_losses, plain, plain_lines), (scaled_losses, scaled, scaled_lines)) =
+            (&runs[0], &runs[1]);
+        assert_eq!(plain_losses, scaled_losses, "micro-batch {micro_batch}");
+        assert_eq!(plain.len(), scaled.len());
+        for ((name, a), (_, b)) in plain.iter().zip(scaled) {
+            assert_close(&format!("micro-batch {micro_batch}: {name}"), b, a, 1e-9, 1e-6);
+        }
+        assert!(
+            plain_lines.iter().all(|l| l.get("loss_scale").is_none() && l.get("skipped_steps").is_none())
+        );
+        for l in scaled_lines {
+            assert_eq!(
+                (l["loss_scale"].as_f64(), l["skipped_steps"].as_u64()),
+                (Some(65536.0), Some(0)),
+                "{l}"
+            );
+        }
+    }
+    let _ = std::fs::remove_dir_all(&base);
+}
+
+/// A first scale too high for the gradients overflows them: such a step is skipped and the scale
+/// halves, and it grows after every `interval` good steps, as the metrics show step by step (2^121
+/// on this model: skips at steps 1, 4 and 6 and a growth at 3, measured on lavapipe). A run
+/// stopped after step 2 (one good step counted towards the growth) and resumed from its
+/// checkpoint continues with the scaler's scale and counters, and ends with the uninterrupted
+/// run's weights and metrics.
+#[test]
+fn an_overflowing_loss_scale_backs_off_and_resumes_with_its_counters() {
+    use decisionnce::train::scaler::DynamicScale;
+    let g = gpu();
+    let data =
+        Arc::new(Dataset::synthetic(&SynthConfig { videos: 40, frames: 8, size: 32, seed: 1 }).unwrap());
+    let base = std::env::temp_dir().join(format!("decisionnce-train-backoff-{}", std::process::id()));
+    let (whole, split) = (base.join("whole"), base.join("split"));
+    let _ = std::fs::remove_dir_all(&base);
+    let stop = AtomicBool::new(false);
+    let model = || ClipModel::from_weights(&mut RandomWeights::new(&g, 3), &config()).unwrap();
+    let rule = DynamicScale { init: 2f32.powi(121), interval: 2, ..DynamicScale::default() };
+    let cfg = |out: &std::path::Path, steps| TrainConfig {
+        loss_scale: LossScale::Dynamic(rule),
+        save_every: 2,
+        ..run_config(out, steps)
+    };
+    let lock = RunLock::acquire(&whole).unwrap();
+    let (_, summary) =
+        train(model(), Arc::clone(&data), &cfg(&whole, 6), &lock, None, &stop, |_| {}).unwrap();
+    let lines = metric_lines(&whole);
+    // The rule, replayed from the metrics: a step that skipped halves the scale, two good ones
+    // in a row double it.
+    let (mut scale, mut good, mut skipped) = (rule.init, 0, 0);
+    let mut grown = 0;
+    for l in &lines {
+        let now = l["skipped_steps"].as_u64().unwrap();
+        assert!(now == skipped || now == skipped + 1, "{l}");
+        if now > skipped {
+            scale *= 0.5;
+            good = 0;
+        } else {
+            good += 1;
+            if good == 2 {
+                scale *= 2.0;
+                good = 0;
+                grown += 1;
+            }
+        }
+        skipped = now;
+        assert_eq!(l["loss_scale"].as_f64(), Some(scale as f64), "{l}");
+        assert!(l["loss"].as_f64().unwrap().is_finite());
+    }
+    assert!(skipped >= 1 && grown >= 1, "skips and growth within six steps: {lines:?}");
+    let end = summary.loss_scaler.unwrap();
+    assert_eq!((end.scale, u64::from(end.skipped_steps)), (scale, skipped));
+    let (_, state) = newest(&whole);
+    assert_eq!(state["loss_scaler"]["skipped_steps"].as_u64(), Some(skipped), "{state}");
+
+    let lock = RunLock::acquire(&split).unwrap();
+    train(model(), Arc::clone(&data), &cfg(&split, 2), &lock, None, &stop, |_| {}).unwrap();
+    let resumed = ClipModel::load(&g, checkpoint::latest(&split).unwrap().unwrap()).unwrap();
+    let resume = Resume { checkpoint: checkpoint::latest(&split).unwrap(), allow_changes: false };
+    train(resumed, Arc::clone(&data), &cfg(&split, 6), &lock, Some(&resume), &stop, |_| {}).unwrap();
+    let key = |l: &serde_json::Value| {
+        (l["step"].clone(), l["loss"].clone(), l["loss_scale"].clone(), l["skipped_steps"].clone())
+    };
+    let (a, b): (Vec<_>, Vec<_>) =
+        (lines.iter().map(key).collect(), metric_lines(&split).iter().map(key).collect());
+    assert_eq!(a, b, "metrics of the uninterrupted and the resumed run");
+    let ((x, xs), (y, ys)) = (newest(&whole), newest(&split));
+    assert_eq!(xs["loss_scaler"], ys["loss_scaler"]);
+    for ((name, a), (_, b)) in x.iter().zip(&y) {
+        assert_close(name, b, a, 1e-9, 1e-6);
+    }
+    let _ = std::fs::remove_dir_all(&base);
 }

@@ -14,8 +14,8 @@ use decisionnce::decisionnce::{Baseline, DEFAULT_LOGIT_SCALE, LogitScale, LossNa
 use decisionnce::dist::{BUCKET_FLOATS, Negatives, Parallel};
 use decisionnce::eval::{EvalConfig, EvalReport, Mirrors};
 use decisionnce::plot::pictures::{EVAL_PNG, LOSS_PNG, StepPoint, evaluation_history, training_curves};
-use decisionnce::train::run;
 use decisionnce::train::start::{Recipe, RunStart, StartRequest, auto_micro_batch, describe_settings};
+use decisionnce::train::{LossScale, run};
 use decisionnce::{AdapterChoice, Error, Result};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -145,6 +145,12 @@ pub struct TrainArgs {
     /// (the official DDP run), or `global`, the whole batch (the embeddings all-gathered).
     #[arg(long, default_value = "local", value_parser = Negatives::parse)]
     negatives: Negatives,
+    /// Loss scaling: `dynamic` (PyTorch's GradScaler: from 65536, halved and the update skipped on
+    /// an inf or NaN gradient, doubled after 2000 good steps), a fixed scale > 0 (non-finite steps
+    /// still skipped), or `none`. Default: none, as f32 training needs no scaling (f16 training
+    /// will default to dynamic).
+    #[arg(long, value_name = "dynamic|none|S", value_parser = LossScale::parse)]
+    loss_scale: Option<LossScale>,
 }
 
 /// The baselines' settings, with the official values by default.
@@ -453,6 +459,7 @@ fn run_ranked(ranks: &Ranks, choice: AdapterChoice, args: TrainArgs) -> Result<E
     cfg.reversed_negatives = args.reversed_negatives.unwrap_or(cfg.reversed_negatives);
     cfg.negatives = args.negatives;
     cfg.aux_clip = args.aux_clip.unwrap_or(cfg.aux_clip);
+    cfg.loss_scale = args.loss_scale.unwrap_or(cfg.loss_scale);
     cfg.mirror_pairs = mirror_pairs(&args, std::mem::take(&mut cfg.mirror_pairs))?;
     // Bad settings are reported before any work, and before the folder is touched.
     cfg.validate()?;
@@ -646,6 +653,14 @@ fn run_ranked(ranks: &Ranks, choice: AdapterChoice, args: TrainArgs) -> Result<E
     }
     if let Some(scale) = summary.logit_scale {
         outln!("learned logit scale: {scale:.2}")?;
+    }
+    if let Some(s) = summary.loss_scaler {
+        outln!(
+            "loss scale: {} at the end, {} of {} steps skipped for a non-finite gradient",
+            s.scale,
+            s.skipped_steps,
+            summary.steps_done
+        )?;
     }
     if let Some(h) = &held_out {
         model.set_train(false);

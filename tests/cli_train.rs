@@ -103,6 +103,10 @@ fn settings_out_of_range_are_refused_before_any_work() {
         ("--threads=0", "--threads"),
         ("--logit-scale=-1", "--logit-scale"),
         ("--logit-scale=inf", "--logit-scale"),
+        ("--loss-scale=0", "--loss-scale"),
+        ("--loss-scale=-1", "--loss-scale"),
+        ("--loss-scale=nan", "--loss-scale"),
+        ("--loss-scale=inf", "--loss-scale"),
     ] {
         let mut args: Vec<&str> = setting.split(' ').collect();
         if !setting.starts_with("--steps") {
@@ -392,6 +396,61 @@ fn the_recipe_follows_the_start_and_the_learned_scale_trains_and_resumes() {
     for dir in [whole, tuned] {
         std::fs::remove_dir_all(&dir).unwrap();
     }
+}
+
+/// `--loss-scale`: a word that is not a setting is refused naming the choices; a dynamic run
+/// says so in its banner, logs the scale and the skipped steps with every step, records the
+/// scaler in its checkpoints and says at the end how many steps it skipped; resumed, the setting
+/// must match. A scale that overflows every gradient skips every step.
+#[test]
+fn the_loss_scale_is_logged_checkpointed_and_kept_on_resume() {
+    use decisionnce::train::checkpoint;
+    let dir = folder("loss-scale");
+    let out = train(&dir, &["--loss-scale", "fast", "--steps", "2"]);
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("--loss-scale") && err.contains("'dynamic', 'none' or a number"), "{err}");
+    assert!(!dir.exists());
+    let out = train(&dir, &["--loss-scale", "dynamic", "--steps", "2", "--save-every", "1"]);
+    let err = text(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains(", loss scale dynamic"), "{err}");
+    let stdout = text(&out.stdout);
+    assert!(stdout.contains("loss scale: 65536 at the end, 0 of 2 steps skipped"), "{stdout}");
+    let lines = decisionnce::train::run::read_step_lines(&dir.join("metrics.jsonl")).unwrap();
+    assert_eq!(lines.len(), 2);
+    for l in &lines {
+        assert_eq!((l["loss_scale"].as_f64(), l["skipped_steps"].as_u64()), (Some(65536.0), Some(0)), "{l}");
+    }
+    let state = checkpoint::read_state(&dir.join("step-00000002.safetensors")).unwrap();
+    assert_eq!(state["loss_scale"], "dynamic");
+    assert_eq!(
+        state["loss_scaler"],
+        serde_json::json!({"scale": 65536.0, "good_steps": 2, "skipped_steps": 0})
+    );
+    // Resumed without the flag is resumed unscaled: a changed setting.
+    let out = train(&dir, &["--steps", "3", "--resume"]);
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("--loss-scale: dynamic in the checkpoint, none now"), "{err}");
+    let out = train(&dir, &["--steps", "3", "--resume", "--loss-scale", "dynamic"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    assert!(text(&out.stdout).contains("0 of 3 steps skipped"), "{}", text(&out.stdout));
+    let state = checkpoint::read_state(&dir.join("step-00000003.safetensors")).unwrap();
+    assert_eq!(state["loss_scaler"]["good_steps"], 3, "{state}");
+    std::fs::remove_dir_all(&dir).unwrap();
+
+    // A fixed scale of 1e38 overflows every gradient: every step is skipped, Adam never moves
+    // (its moments stay zero), and the run says so.
+    let out = train(&dir, &["--loss-scale", "1e38", "--steps", "2"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    assert!(text(&out.stdout).contains("2 of 2 steps skipped"), "{}", text(&out.stdout));
+    let (tensors, state) = checkpoint::load(&dir.join("step-00000002.safetensors")).unwrap();
+    assert_eq!(state["loss_scaler"]["skipped_steps"], 2, "{state}");
+    let moments: Vec<_> = tensors.iter().filter(|(n, _)| n.starts_with("optimizer.")).collect();
+    assert!(!moments.is_empty());
+    assert!(moments.iter().all(|(_, t)| t.data.iter().all(|&x| x == 0.0)), "Adam's moments moved");
+    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// `--loss vip|liv|r3m` trains end to end on the synthetic videos, and their checkpoints load in

@@ -3,6 +3,7 @@
 //! - global negatives: 2 ranks x 8 segments give the loss and gradients of 1 process x 16, and
 //!   the same weights after 3 Adam steps;
 //! - local negatives: the mean of the two halves' losses and gradients, each computed alone;
+//! - loss scaling: exact with no overflow, every step skipped when every gradient overflows;
 //! - a rank killed mid-run stops `mpirun` within 60 s naming it, and `--resume` continues the run
 //!   exactly (bit for bit; BatchNorm running statistics, averaged into the checkpoint and continued
 //!   from the average, to rounding).
@@ -375,6 +376,37 @@ fn a_killed_rank_stops_the_run_and_resume_continues_it_exactly() {
         } else {
             assert!(ta.data == tb.data, "{na} differs after the resume");
         }
+    }
+    let _ = std::fs::remove_dir_all(&base);
+}
+
+/// Loss scaling over two ranks: the scaled gradients are what is exchanged, so with no overflow
+/// the dynamic run is the unscaled one bit for bit (the unscale by a power of two is exact), with
+/// the scale in its metrics; a fixed scale that overflows every gradient skips every step (Adam's
+/// moments stay zero).
+#[test]
+fn loss_scaling_over_two_ranks_is_exact_and_skips_overflows() {
+    use decisionnce::train::checkpoint;
+    let base = temp("lossscale");
+    let run = |name: &str, scale: &str| {
+        let out = base.join(name);
+        let mut c = train(&out, 2, false);
+        c.args(["--loss-scale", scale]);
+        assert!(c.stderr(Stdio::null()).status().unwrap().success(), "--loss-scale {scale}");
+        checkpoint::load(&out.join("step-00000002.safetensors")).unwrap()
+    };
+    let (plain, _) = run("none", "none");
+    let (scaled, state) = run("dynamic", "dynamic");
+    assert_eq!(metrics(&base.join("none")), metrics(&base.join("dynamic")), "the losses");
+    assert_eq!(state["loss_scaler"]["skipped_steps"], 0, "{state}");
+    assert_eq!(plain.len(), scaled.len());
+    for ((na, ta), (_, tb)) in plain.iter().zip(&scaled) {
+        assert!(ta.data == tb.data, "{na} differs with the loss scaled");
+    }
+    let (overflowed, state) = run("overflow", "1e38");
+    assert_eq!(state["loss_scaler"]["skipped_steps"], 2, "{state}");
+    for (name, t) in overflowed.iter().filter(|(n, _)| n.starts_with("optimizer.")) {
+        assert!(t.data.iter().all(|&x| x == 0.0), "{name} moved on a skipped step");
     }
     let _ = std::fs::remove_dir_all(&base);
 }

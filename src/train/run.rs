@@ -4,7 +4,8 @@
 //! One step: the loader's next batch (B segments of distinct instructions, augmentation already
 //! drawn), tokenised instructions, the full-batch loss and gradient by gradient caching over
 //! micro-batches (`gradcache`), one Adam update at the schedule's learning rate. The loss is read
-//! back once per step (for the log and the non-finite check); nothing else leaves the device.
+//! back once per step (for the log and the non-finite check), with a learned logit scale and the
+//! loss scaler's state when there are those; nothing else leaves the device.
 //!
 //! BatchNorm runs in train mode with statistics per micro-batch, as they are per GPU in the
 //! official 4-GPU run. Gradient caching runs each micro-batch's forward twice (once without the
@@ -731,9 +732,10 @@ pub fn clamped_scale(log_scale: f32) -> f32 {
     log_scale.exp().min(MAX_LOGIT_SCALE)
 }
 
-/// Records one optimisation step: the full-batch loss and gradients, then the Adam update at
-/// `lr`, with the gradients cleared for the next step. Nothing is read back, so the whole step is
-/// one batch of device work; reading the returned loss waits for it.
+/// Records one optimisation step: the full-batch loss and gradients (of the loss times the
+/// scale, when `opt` has a loss scaler), then the Adam update at `lr`, with the gradients cleared
+/// for the next step. Nothing is read back, so the whole step is one batch of device work;
+/// reading the returned loss waits for it.
 pub fn train_step(
     model: &ClipModel,
     tokenizer: &Tokenizer,

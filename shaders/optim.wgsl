@@ -25,6 +25,7 @@ struct Params {
     backoff: f32,               // scaler_update: factor after a non-finite gradient
     growth_interval: u32,       // scaler_update: 0 never grows
     corrections: u32,           // scaler_update: entries (t = 1 ..) of the bias-correction table
+    checked: array<vec4<u32>, 2>, // find_non_finite: the length of check0 .. check6
 }
 
 // The loss scaler's state on the device (src/train/scaler.rs mirrors it). The counters are u32
@@ -52,6 +53,16 @@ struct Scaler {
 @group(0) @binding(9) var<storage, read_write> scaler: Scaler;
 @group(0) @binding(10) var<storage, read> bias_corrections: array<f32>; // (bc1, bc2_sqrt) for t = 1 ..
 @group(0) @binding(11) var<storage, read> scaler_step: Scaler;
+// find_non_finite: seven gradients a launch (with the flag, the eight storage bindings every
+// adapter offers), their lengths in p.checked (a binding may be longer); a launch with fewer
+// repeats one.
+@group(0) @binding(12) var<storage, read> check0: array<f32>;
+@group(0) @binding(13) var<storage, read> check1: array<f32>;
+@group(0) @binding(14) var<storage, read> check2: array<f32>;
+@group(0) @binding(15) var<storage, read> check3: array<f32>;
+@group(0) @binding(16) var<storage, read> check4: array<f32>;
+@group(0) @binding(17) var<storage, read> check5: array<f32>;
+@group(0) @binding(18) var<storage, read> check6: array<f32>;
 
 // The same arithmetic, in the same order, as torch.optim.Adam / AdamW (single-tensor path), on
 // the gradient already multiplied by its factor.
@@ -90,15 +101,25 @@ fn non_finite(x: f32) -> bool {
     return (bitcast<u32>(x) & 0x7f800000u) == 0x7f800000u;
 }
 
-// Raises the flag when any element of one gradient is infinite or NaN. Only such elements
-// write, so a finite gradient costs one read per element and no atomic traffic.
+fn flag_non_finite(x: f32) {
+    if (non_finite(x)) {
+        atomicStore(&found_non_finite[0], 1u);
+    }
+}
+
+// Raises the flag when any element of seven gradients is infinite or NaN (thread i reads element
+// i of each that long; the grid covers the longest). Only such elements write, so finite
+// gradients cost one read per element and no atomic traffic.
 @compute @workgroup_size(256)
 fn find_non_finite(@builtin(global_invocation_id) gid: vec3<u32>) {
     let i = gid.x + gid.y * p.row;
-    if (i >= p.n) { return; }
-    if (non_finite(grad[i])) {
-        atomicStore(&found_non_finite[0], 1u);
-    }
+    if (i < p.checked[0].x) { flag_non_finite(check0[i]); }
+    if (i < p.checked[0].y) { flag_non_finite(check1[i]); }
+    if (i < p.checked[0].z) { flag_non_finite(check2[i]); }
+    if (i < p.checked[0].w) { flag_non_finite(check3[i]); }
+    if (i < p.checked[1].x) { flag_non_finite(check4[i]); }
+    if (i < p.checked[1].y) { flag_non_finite(check5[i]); }
+    if (i < p.checked[1].z) { flag_non_finite(check6[i]); }
 }
 
 // After every gradient was checked and before any update: this step's factor, bias corrections

@@ -59,6 +59,8 @@ struct Params {
     backoff: f32,
     growth_interval: u32,
     corrections: u32,
+    /// find_non_finite: the lengths of the gradients checked (the last unused).
+    checked: [u32; 8],
 }
 
 /// One trainable tensor and its moments.
@@ -84,6 +86,8 @@ pub struct Adam {
 
 /// The first bias-correction table of a scaled run covers this many steps; it doubles as needed.
 const FIRST_CORRECTIONS: usize = 1024;
+/// Gradients one launch of shaders/optim.wgsl's `find_non_finite` checks.
+const CHECKED_PER_LAUNCH: usize = 7;
 
 /// Whether the official run decays this parameter.
 pub fn decays(name: &str, shape: &[usize]) -> bool {
@@ -209,6 +213,7 @@ impl Adam {
             backoff: 1.0,
             growth_interval: 0,
             corrections: 0,
+            checked: [0; 8],
         }
     }
 
@@ -278,11 +283,21 @@ impl Adam {
         let Some(scaler) = self.scaler.as_ref() else { return Ok(()) };
         let Some(table) = scaler.table.as_ref() else { return Ok(()) };
         let grads = self.with_grads();
+        // Seven gradients a launch, of similar sizes so that few threads idle.
+        let mut by_size: Vec<&Tensor> = grads.iter().map(|(_, g)| g).collect();
+        by_size.sort_by_key(|g| std::cmp::Reverse(g.numel()));
         let check = gpu.kernel(shader("optim"), "find_non_finite")?;
-        for (s, grad) in &grads {
-            let groups = grid_1d(s.param.numel(), WG);
-            let p = self.params_for(s.param.numel(), 0.0, groups);
-            gpu.dispatch(&check, bytemuck::bytes_of(&p), &[grad.bind(2), scaler.flag.bind(8)], groups)?;
+        for group in by_size.chunks(CHECKED_PER_LAUNCH) {
+            let longest = group[0].numel();
+            let groups = grid_1d(longest, WG);
+            let mut p = self.params_for(longest, 0.0, groups);
+            let mut bindings = vec![scaler.flag.bind(8)];
+            for k in 0..CHECKED_PER_LAUNCH {
+                let g = group.get(k).unwrap_or(&group[group.len() - 1]);
+                p.checked[k] = g.numel() as u32;
+                bindings.push(g.bind(12 + k as u32));
+            }
+            gpu.dispatch(&check, bytemuck::bytes_of(&p), &bindings, groups)?;
         }
         // The norm of the scaled gradients; the update kernel divides it by the scale.
         let sum_squares = match self.config.max_grad_norm {

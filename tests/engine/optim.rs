@@ -71,8 +71,11 @@ fn decay_rule_skips_biases_and_vectors() {
     assert!(!decays("logit_scale", &[]));
 }
 
+/// One step's gradients: (values, shape) per parameter.
+type StepGrads = Vec<(Vec<f32>, Vec<usize>)>;
+
 /// The fixture's parameters as fresh leaves, and its ten steps of gradients.
-fn fixture_params() -> (Vec<(String, Tensor)>, Vec<Vec<(Vec<f32>, Vec<usize>)>>) {
+fn fixture_params() -> (Vec<(String, Tensor)>, Vec<StepGrads>) {
     let st =
         TensorFile::open(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/adam.safetensors")).unwrap();
     let g = gpu();
@@ -199,4 +202,36 @@ fn a_fixed_loss_scale_never_moves_but_still_skips() {
     }
     let s = opt.loss_scaler().unwrap().state().unwrap();
     assert_eq!((s.scale, s.skipped_steps), (8.0, 1));
+}
+
+/// The check covers every element of every gradient: seventeen parameters of 1 to 17 elements
+/// (three launches of the check, lengths that are not multiples of four), each spoiled in turn
+/// at its last element, skip exactly their step; the finite step after each does not.
+#[test]
+fn every_element_of_every_gradient_is_checked() {
+    use decisionnce::train::scaler::LossScale;
+    let g = gpu();
+    let params: Vec<(String, Tensor)> = (1..=17)
+        .map(|n| {
+            (format!("p{n}.bias"), Tensor::parameter(&g, &random(n as u64, n, -1.0, 1.0), &[n]).unwrap())
+        })
+        .collect();
+    let mut opt = Adam::new(params.clone(), AdamConfig::default()).unwrap();
+    opt.set_loss_scale(LossScale::Fixed(1.0)).unwrap();
+    for spoiled in 0..params.len() {
+        for bad in [Some(f32::NAN), None] {
+            for (j, (_, p)) in params.iter().enumerate() {
+                let mut d = random(100 + j as u64, p.numel(), -1.0, 1.0);
+                if j == spoiled
+                    && let Some(bad) = bad
+                {
+                    *d.last_mut().unwrap() = bad;
+                }
+                p.set_grad(Some(upload(&d, p.shape()))).unwrap();
+            }
+            opt.step(1e-2).unwrap();
+            let skipped = opt.loss_scaler().unwrap().state().unwrap().skipped_steps;
+            assert_eq!(skipped as usize, spoiled + 1, "parameter {spoiled} spoiled: {bad:?}");
+        }
+    }
 }

@@ -55,7 +55,7 @@ struct Scaler {
 @group(0) @binding(11) var<storage, read> scaler_step: Scaler;
 // find_non_finite: seven gradients a launch (with the flag, the eight storage bindings every
 // adapter offers), their lengths in p.checked (a binding may be longer); a launch with fewer
-// repeats one.
+// binds one again with length 0.
 @group(0) @binding(12) var<storage, read> check0: array<f32>;
 @group(0) @binding(13) var<storage, read> check1: array<f32>;
 @group(0) @binding(14) var<storage, read> check2: array<f32>;

@@ -293,8 +293,12 @@ impl Adam {
             let mut p = self.params_for(longest, 0.0, groups);
             let mut bindings = vec![scaler.flag.bind(8)];
             for k in 0..CHECKED_PER_LAUNCH {
-                let g = group.get(k).unwrap_or(&group[group.len() - 1]);
-                p.checked[k] = g.numel() as u32;
+                // A launch with fewer binds one again for the slots left, with nothing to read.
+                let (g, len) = match group.get(k) {
+                    Some(g) => (g, g.numel()),
+                    None => (&group[0], 0),
+                };
+                p.checked[k] = len as u32;
                 bindings.push(g.bind(12 + k as u32));
             }
             gpu.dispatch(&check, bytemuck::bytes_of(&p), &bindings, groups)?;

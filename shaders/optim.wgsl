@@ -122,6 +122,14 @@ fn find_non_finite(@builtin(global_invocation_id) gid: vec3<u32>) {
     if (i < p.checked[1].z) { flag_non_finite(check6[i]); }
 }
 
+// find_non_finite for one large gradient (check0): one test a thread, where the seven-way kernel
+// makes every thread test seven lengths.
+@compute @workgroup_size(256)
+fn find_non_finite_one(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let i = gid.x + gid.y * p.row;
+    if (i < p.checked[0].x) { flag_non_finite(check0[i]); }
+}
+
 // After every gradient was checked and before any update: this step's factor, bias corrections
 // and skip bit, then the scale moved on as torch.amp.GradScaler.update moves it (halved on a
 // non-finite gradient, grown after growth_interval good steps in a row, kept when growing would

@@ -88,6 +88,8 @@ pub struct Adam {
 const FIRST_CORRECTIONS: usize = 1024;
 /// Gradients one launch of shaders/optim.wgsl's `find_non_finite` checks.
 const CHECKED_PER_LAUNCH: usize = 7;
+/// Gradients of this many elements or more are checked a launch each.
+const CHECKED_ALONE: usize = 1 << 14;
 
 /// Whether the official run decays this parameter.
 pub fn decays(name: &str, shape: &[usize]) -> bool {
@@ -283,16 +285,25 @@ impl Adam {
         let Some(scaler) = self.scaler.as_ref() else { return Ok(()) };
         let Some(table) = scaler.table.as_ref() else { return Ok(()) };
         let grads = self.with_grads();
-        // Seven gradients a launch, of similar sizes so that few threads idle.
+        // Large gradients a launch each, by a kernel that tests one length a thread (the
+        // seven-way one tests seven, which costs as much as Adam's update of the token embedding
+        // on lavapipe); the small ones seven a launch, of similar sizes.
         let mut by_size: Vec<&Tensor> = grads.iter().map(|(_, g)| g).collect();
         by_size.sort_by_key(|g| std::cmp::Reverse(g.numel()));
-        let check = gpu.kernel(shader("optim"), "find_non_finite")?;
-        for group in by_size.chunks(CHECKED_PER_LAUNCH) {
+        let large = by_size.iter().take_while(|g| g.numel() >= CHECKED_ALONE).count();
+        let launches = by_size[..large].chunks(1).chain(by_size[large..].chunks(CHECKED_PER_LAUNCH));
+        let (one, seven) = (
+            gpu.kernel(shader("optim"), "find_non_finite_one")?,
+            gpu.kernel(shader("optim"), "find_non_finite")?,
+        );
+        for group in launches {
             let longest = group[0].numel();
             let groups = grid_1d(longest, WG);
             let mut p = self.params_for(longest, 0.0, groups);
             let mut bindings = vec![scaler.flag.bind(8)];
-            for k in 0..CHECKED_PER_LAUNCH {
+            let (check, slots) =
+                if group[0].numel() >= CHECKED_ALONE { (&one, 1) } else { (&seven, CHECKED_PER_LAUNCH) };
+            for k in 0..slots {
                 // A launch with fewer binds one again for the slots left, with nothing to read.
                 let (g, len) = match group.get(k) {
                     Some(g) => (g, g.numel()),
@@ -301,7 +312,7 @@ impl Adam {
                 p.checked[k] = len as u32;
                 bindings.push(g.bind(12 + k as u32));
             }
-            gpu.dispatch(&check, bytemuck::bytes_of(&p), &bindings, groups)?;
+            gpu.dispatch(check, bytemuck::bytes_of(&p), &bindings, groups)?;
         }
         // The norm of the scaled gradients; the update kernel divides it by the scale.
         let sum_squares = match self.config.max_grad_norm {

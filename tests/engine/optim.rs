@@ -204,14 +204,16 @@ fn a_fixed_loss_scale_never_moves_but_still_skips() {
     assert_eq!((s.scale, s.skipped_steps), (8.0, 1));
 }
 
-/// The check covers every element of every gradient: seventeen parameters of 1 to 17 elements
-/// (three launches of the check, lengths that are not multiples of four), each spoiled in turn
-/// at its last element, skip exactly their step; the finite step after each does not.
+/// The check covers every element of every gradient: parameters of 1 to 17 elements (three
+/// launches of the seven-way check, lengths that are not multiples of four) and one of 20000 (a
+/// launch of its own), each spoiled in turn at its last element, skip exactly their step; the
+/// finite step after each does not.
 #[test]
 fn every_element_of_every_gradient_is_checked() {
     use decisionnce::train::scaler::LossScale;
     let g = gpu();
     let params: Vec<(String, Tensor)> = (1..=17)
+        .chain([20_000])
         .map(|n| {
             (format!("p{n}.bias"), Tensor::parameter(&g, &random(n as u64, n, -1.0, 1.0), &[n]).unwrap())
         })

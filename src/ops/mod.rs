@@ -45,6 +45,7 @@ pub const SHADER_FILES: &[(&str, &str)] = wgsl_files![
     "matmul_subgroup",
     "infonce",
     "optim",
+    "optim_group",
     "conv2d",
     "conv2d_subgroup",
     "batchnorm",
@@ -105,6 +106,7 @@ pub fn all_shader_programs() -> Vec<ShaderSource> {
     out.extend(batchnorm::all_variants());
     out.extend(layernorm::all_variants());
     out.extend(attention::all_variants());
+    out.extend(crate::train::optim_group::all_variants());
     out
 }
 

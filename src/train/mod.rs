@@ -6,6 +6,7 @@ pub mod checkpoint;
 pub mod gradcache;
 pub mod lock;
 pub mod optim;
+pub mod optim_group;
 pub mod run;
 pub mod scaler;
 pub mod schedule;

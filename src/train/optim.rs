@@ -1,5 +1,6 @@
 //! Adam and AdamW on the device (shaders/optim.wgsl). Every parameter, moment and gradient stays
-//! on the GPU; a step records one dispatch per parameter tensor.
+//! on the GPU; a step records one dispatch per group of tensors ([`super::optim_group`]), or per
+//! tensor on the reference path.
 //!
 //! Weight decay follows the official DecisionNCE run (timm's `create_optimizer('adam')`): L2 decay
 //! added to the gradient, only for weights of rank >= 2 whose name does not end in `.bias`
@@ -8,6 +9,7 @@
 //! With a loss scaler ([`Adam::set_loss_scale`]) the step also checks every gradient, unscales
 //! them and skips the update on a non-finite one, all on the device (see [`super::scaler`]).
 
+use super::optim_group::{self, Member, Pass, Shared};
 use super::scaler::{LossScale, LossScaler};
 use crate::error::{Error, Result};
 use crate::gpu::grid_1d;
@@ -80,6 +82,8 @@ pub struct Adam {
     pub step: u64,
     unit_scale: Tensor,
     scaler: Option<LossScaler>,
+    /// Whether a step updates groups of tensors per dispatch ([`super::optim_group`]).
+    grouped: bool,
 }
 
 /// The first bias-correction table of a scaled run covers this many steps; it doubles as needed.
@@ -111,7 +115,55 @@ impl Adam {
                 param,
             });
         }
-        Ok(Self { config, params: states, step: 0, unit_scale: Tensor::ones(&gpu, &[1])?, scaler: None })
+        Ok(Self {
+            config,
+            params: states,
+            step: 0,
+            unit_scale: Tensor::ones(&gpu, &[1])?,
+            scaler: None,
+            grouped: crate::ops::fusion::enabled(),
+        })
+    }
+
+    /// Updates groups of tensors per dispatch (the default where fusion is on) or one tensor per
+    /// dispatch, the reference (for tests and benchmarks).
+    pub fn set_grouped(&mut self, on: bool) {
+        self.grouped = on;
+    }
+
+    /// The group members of the tensors that have a gradient, at learning rate `lr`.
+    fn members<'a>(&self, grads: &'a [(&'a ParamState, Tensor)], lr: f32) -> Vec<Member<'a>> {
+        grads
+            .iter()
+            .map(|(s, grad)| Member {
+                param: &s.param,
+                grad,
+                exp_avg: &s.exp_avg,
+                exp_avg_sq: &s.exp_avg_sq,
+                lr: lr * s.lr_scale,
+                weight_decay: if s.decay { self.config.weight_decay } else { 0.0 },
+            })
+            .collect()
+    }
+
+    fn shared(&self) -> Shared {
+        let c = &self.config;
+        let (bias_correction1, bias_correction2_sqrt) = self.bias_corrections(self.step + 1);
+        Shared {
+            decoupled: c.decoupled,
+            beta1: c.beta1,
+            beta2: c.beta2,
+            eps: c.eps,
+            bias_correction1,
+            bias_correction2_sqrt,
+        }
+    }
+
+    /// `pass` over every member, a group of [`optim_group::slots_for`] tensors per dispatch.
+    fn grouped_pass(&self, members: &[Member<'_>], pass: Pass<'_>) -> Result<()> {
+        let gpu = self.unit_scale.gpu();
+        let per = optim_group::slots_for(gpu);
+        members.chunks(per).try_for_each(|group| optim_group::dispatch(gpu, pass, self.shared(), group))
     }
 
     /// Scales the loss as `scale` says from the next step on (at its first scale, no step
@@ -232,6 +284,12 @@ impl Adam {
             None => self.unit_scale.clone(),
         };
         let gpu = self.unit_scale.gpu().clone();
+        if self.grouped {
+            let grads = self.with_grads();
+            self.grouped_pass(&self.members(&grads, lr), Pass::Adam { grad_scale: &scale })?;
+            self.step += 1;
+            return Ok(());
+        }
         let kernel = gpu.kernel(shader("optim"), "adam_step")?;
         for s in &self.params {
             let Some(grad) = s.param.grad() else { continue };
@@ -278,11 +336,16 @@ impl Adam {
         let Some(scaler) = self.scaler.as_ref() else { return Ok(()) };
         let Some(table) = scaler.table.as_ref() else { return Ok(()) };
         let grads = self.with_grads();
-        let check = gpu.kernel(shader("optim"), "find_non_finite")?;
-        for (s, grad) in &grads {
-            let groups = grid_1d(s.param.numel(), WG);
-            let p = self.params_for(s.param.numel(), 0.0, groups);
-            gpu.dispatch(&check, bytemuck::bytes_of(&p), &[grad.bind(2), scaler.flag.bind(8)], groups)?;
+        let members = self.members(&grads, lr);
+        if self.grouped {
+            self.grouped_pass(&members, Pass::Check { flag: &scaler.flag })?;
+        } else {
+            let check = gpu.kernel(shader("optim"), "find_non_finite")?;
+            for (s, grad) in &grads {
+                let groups = grid_1d(s.param.numel(), WG);
+                let p = self.params_for(s.param.numel(), 0.0, groups);
+                gpu.dispatch(&check, bytemuck::bytes_of(&p), &[grad.bind(2), scaler.flag.bind(8)], groups)?;
+            }
         }
         // The norm of the scaled gradients; the update kernel divides it by the scale.
         let sum_squares = match self.config.max_grad_norm {
@@ -307,6 +370,11 @@ impl Adam {
             &[norm.bind(6), scaler.flag.bind(8), scaler.state.bind(9), table.bind(10)],
             [1, 1, 1],
         )?;
+        if self.grouped {
+            self.grouped_pass(&members, Pass::AdamScaled { scaler: &scaler.state })?;
+            self.step += 1;
+            return Ok(());
+        }
         let kernel = gpu.kernel(shader("optim"), "adam_step_scaled")?;
         for (s, grad) in &grads {
             let groups = grid_1d(s.param.numel(), WG);

@@ -200,3 +200,87 @@ fn a_fixed_loss_scale_never_moves_but_still_skips() {
     let s = opt.loss_scaler().unwrap().state().unwrap();
     assert_eq!((s.scale, s.skipped_steps), (8.0, 1));
 }
+
+/// Tensors of awkward sizes, more than a group holds, decayed and not, one with its own
+/// learning rate, and one without a gradient.
+fn many_params(seed: u64) -> (Vec<(String, Tensor)>, Vec<Vec<f32>>) {
+    let g = gpu();
+    let shapes: Vec<Vec<usize>> =
+        [1usize, 255, 256, 257, 3, 1000, 7, 64, 513, 2, 31, 4097, 5, 129, 11, 300, 17, 9, 1]
+            .iter()
+            .enumerate()
+            .map(|(i, &n)| if i % 3 == 0 { vec![n] } else { vec![1, n] })
+            .collect();
+    let params = shapes
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            let name = format!("t{i}.{}", if i % 3 == 0 { "bias" } else { "weight" });
+            (name, Tensor::parameter(&g, &random(seed + i as u64, s.iter().product(), -1.0, 1.0), s).unwrap())
+        })
+        .collect();
+    let grads = shapes
+        .iter()
+        .enumerate()
+        .map(|(i, s)| random(seed + 100 + i as u64, s.iter().product(), -2.0, 2.0))
+        .collect();
+    (params, grads)
+}
+
+/// The multi-tensor path (a group of tensors per dispatch) gives the per-tensor path's weights
+/// and moments bit for bit: Adam, clipped, AdamW, and under loss scaling with a non-finite
+/// gradient in the last tensor skipping every group's update.
+#[test]
+fn grouped_updates_equal_the_per_tensor_path_bit_for_bit() {
+    use decisionnce::train::scaler::{DynamicScale, LossScale};
+    let configs = [
+        (AdamConfig::default(), false),
+        (AdamConfig { max_grad_norm: Some(0.5), ..AdamConfig::default() }, false),
+        (AdamConfig { decoupled: true, ..AdamConfig::default() }, false),
+        (AdamConfig::default(), true),
+        (AdamConfig { max_grad_norm: Some(0.5), ..AdamConfig::default() }, true),
+    ];
+    for (config, scaled) in configs {
+        let run = |grouped: bool| -> Vec<Vec<f32>> {
+            let (params, grads) = many_params(50);
+            let mut opt = Adam::new(params.clone(), config).unwrap();
+            opt.set_grouped(grouped);
+            opt.scale_lr(|n| n.starts_with("t4."), 0.25);
+            if scaled {
+                let rule = DynamicScale { init: 8.0, interval: 2, ..DynamicScale::default() };
+                opt.set_loss_scale(LossScale::Dynamic(rule)).unwrap();
+            }
+            let mut scale = if scaled { 8.0f32 } else { 1.0 };
+            for step in 0..4 {
+                for (i, ((_, p), d)) in params.iter().zip(&grads).enumerate() {
+                    if i == 5 {
+                        continue; // no gradient: left alone
+                    }
+                    let mut d: Vec<f32> = d.iter().map(|x| x * scale * (1.0 + step as f32)).collect();
+                    if scaled && step == 2 && i == params.len() - 1 {
+                        d[0] = f32::INFINITY;
+                    }
+                    p.set_grad(Some(upload(&d, p.shape()))).unwrap();
+                }
+                opt.step(1e-2).unwrap();
+                if scaled {
+                    scale = opt.loss_scaler().unwrap().state().unwrap().scale;
+                }
+            }
+            let mut out = snapshot(&opt);
+            if scaled {
+                let s = opt.loss_scaler().unwrap().state().unwrap();
+                out.push(vec![s.scale, s.good_steps as f32, s.skipped_steps as f32]);
+            }
+            out
+        };
+        let (grouped, single) = (run(true), run(false));
+        assert_eq!(grouped.len(), single.len());
+        for (i, (a, b)) in grouped.iter().zip(&single).enumerate() {
+            assert!(a == b, "{config:?} scaled {scaled}: tensor {i} differs between grouped and per-tensor");
+        }
+        if scaled {
+            assert_eq!(grouped.last().unwrap()[2], 1.0, "exactly the spoiled step was skipped");
+        }
+    }
+}

@@ -1,0 +1,177 @@
+//! The optimizer's multi-tensor path: Adam over groups of parameter tensors, one dispatch per
+//! group (shaders/optim_group.wgsl), and the loss scaler's non-finite check the same way. A model
+//! of a hundred tensors takes a dozen dispatches where the per-tensor path takes a hundred (two
+//! hundred with loss scaling); the arithmetic is the per-tensor kernel's, in the same order.
+//!
+//! Each tensor of a group has four bindings of its own (weight, gradient, two moments), so the
+//! group size follows the adapter's storage-buffer limit: up to [`MAX_SLOTS`], at least 1.
+
+use crate::error::Result;
+use crate::gpu::{Binding, Gpu, ShaderSource, Template};
+use crate::ops::shader;
+use crate::tensor::Tensor;
+
+/// The most tensors one dispatch updates.
+pub const MAX_SLOTS: usize = 8;
+/// Storage bindings before the slots' (gradient factor, scaler state, non-finite flag).
+const SHARED_BUFFERS: u32 = 3;
+const WG: usize = 256;
+
+/// Tensors per group on `gpu`: as many as its storage-buffer limit binds, up to [`MAX_SLOTS`].
+pub fn slots_for(gpu: &Gpu) -> usize {
+    let limit = gpu.limits().max_storage_buffers_per_shader_stage;
+    ((limit.saturating_sub(SHARED_BUFFERS) / 4) as usize).clamp(1, MAX_SLOTS)
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Default, bytemuck::Pod, bytemuck::Zeroable)]
+struct Slot {
+    n: u32,
+    first: u32,
+    _pad0: [u32; 2],
+    lr: f32,
+    weight_decay: f32,
+    _pad1: [u32; 2],
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Default, bytemuck::Pod, bytemuck::Zeroable)]
+struct Header {
+    gx: u32,
+    decoupled: u32,
+    _pad0: [u32; 2],
+    beta1: f32,
+    beta2: f32,
+    eps: f32,
+    bias_correction1: f32,
+    bias_correction2_sqrt: f32,
+    _pad1: [u32; 3],
+}
+
+/// What every tensor of a step shares.
+#[derive(Clone, Copy)]
+pub(crate) struct Shared {
+    pub decoupled: bool,
+    pub beta1: f32,
+    pub beta2: f32,
+    pub eps: f32,
+    pub bias_correction1: f32,
+    pub bias_correction2_sqrt: f32,
+}
+
+/// One tensor of a group: its weight, gradient, moments, learning rate and weight decay.
+pub(crate) struct Member<'a> {
+    pub param: &'a Tensor,
+    pub grad: &'a Tensor,
+    pub exp_avg: &'a Tensor,
+    pub exp_avg_sq: &'a Tensor,
+    pub lr: f32,
+    pub weight_decay: f32,
+}
+
+/// Which of the template's entry points a dispatch runs, and the shared buffer it reads.
+#[derive(Clone, Copy)]
+pub(crate) enum Pass<'a> {
+    /// Unscaled Adam, every gradient times `grad_scale` [1] (the clipping coefficient, or 1).
+    Adam { grad_scale: &'a Tensor },
+    /// Adam under loss scaling, reading the scaler's step fields.
+    AdamScaled { scaler: &'a Tensor },
+    /// The non-finite check, raising `flag`.
+    Check { flag: &'a Tensor },
+}
+
+fn key(slots: usize) -> String {
+    format!("optim_group[{slots}]")
+}
+
+/// shaders/optim_group.wgsl for `slots` tensors.
+fn source(slots: usize) -> ShaderSource {
+    let base = shader("optim_group");
+    let region = |name: &str| -> String {
+        let code = &base.code;
+        let begin = code.find(&format!("// @{name}_BEGIN")).expect("a template region");
+        let begin = code[begin..].find('\n').map_or(begin, |n| begin + n + 1);
+        let end = code.find(&format!("// @{name}_END")).expect("a template region");
+        let end = code[..end].rfind('\n').map_or(end, |n| n + 1);
+        code[begin..end].to_string()
+    };
+    let (bindings, cases, checks) = (region("BINDINGS"), region("CASES"), region("CHECKS"));
+    let mut all_bindings = String::new();
+    let (mut all_cases, mut all_checks) = (String::new(), String::new());
+    for j in 0..slots {
+        let mut b = bindings.clone();
+        for k in (0..4u32).rev() {
+            let slot = SHARED_BUFFERS + 1 + k;
+            b = b.replace(&format!("@binding({slot})"), &format!("@binding({})", slot + 4 * j as u32));
+        }
+        all_bindings += &b.replace("_0:", &format!("_{j}:"));
+        let rename = |s: &str| s.replace("_0[", &format!("_{j}[")).replace("case 0u", &format!("case {j}u"));
+        all_cases += &rename(&cases);
+        all_checks += &rename(&checks);
+    }
+    Template::new(base, key(slots))
+        .set_u32("SLOTS", slots as u32)
+        .fill("BINDINGS", all_bindings)
+        .fill("CASES", all_cases)
+        .fill("CHECKS", all_checks)
+        .build()
+}
+
+/// Every generated group program (for shader validation tests).
+pub fn all_variants() -> Vec<ShaderSource> {
+    (2..=MAX_SLOTS).map(source).collect()
+}
+
+/// One dispatch of `pass` over `members` (at most [`slots_for`] of them).
+pub(crate) fn dispatch(gpu: &Gpu, pass: Pass<'_>, shared: Shared, members: &[Member<'_>]) -> Result<()> {
+    let slots = members.len();
+    if slots == 0 {
+        return Ok(());
+    }
+    let mut table = vec![Slot::default(); slots];
+    let mut first = 0usize;
+    for (slot, m) in table.iter_mut().zip(members) {
+        *slot = Slot {
+            n: m.param.numel() as u32,
+            first: first as u32,
+            lr: m.lr,
+            weight_decay: m.weight_decay,
+            ..Slot::default()
+        };
+        first += m.param.numel().div_ceil(WG);
+    }
+    let groups = crate::gpu::grid_1d(first * WG, WG as u32);
+    let header = Header {
+        gx: groups[0],
+        decoupled: shared.decoupled as u32,
+        beta1: shared.beta1,
+        beta2: shared.beta2,
+        eps: shared.eps,
+        bias_correction1: shared.bias_correction1,
+        bias_correction2_sqrt: shared.bias_correction2_sqrt,
+        ..Header::default()
+    };
+    let mut uniform = bytemuck::bytes_of(&header).to_vec();
+    uniform.extend_from_slice(bytemuck::cast_slice(&table));
+    let (entry, shared_binding) = match pass {
+        Pass::Adam { grad_scale } => ("adam_group", grad_scale.bind(1)),
+        Pass::AdamScaled { scaler } => ("adam_group_scaled", scaler.bind(2)),
+        Pass::Check { flag } => ("check_group", flag.bind(3)),
+    };
+    let mut bindings: Vec<Binding<'_>> = vec![shared_binding];
+    for (j, m) in members.iter().enumerate() {
+        let base = SHARED_BUFFERS + 1 + 4 * j as u32;
+        bindings.extend([
+            m.param.bind(base),
+            m.grad.bind(base + 1),
+            m.exp_avg.bind(base + 2),
+            m.exp_avg_sq.bind(base + 3),
+        ]);
+    }
+    let kernel = if slots == 1 {
+        gpu.kernel(shader("optim_group"), entry)?
+    } else {
+        gpu.generated_kernel(&key(slots), entry, || source(slots))?
+    };
+    gpu.dispatch(&kernel, &uniform, &bindings, groups)
+}

@@ -238,12 +238,12 @@ fn every_element_of_every_gradient_is_checked() {
     }
 }
 
-/// Tensors of awkward sizes, more than a group holds, decayed and not, one with its own
-/// learning rate, and one without a gradient.
+/// Tensors of awkward sizes, more than a group holds and one large enough for a dispatch of its
+/// own, decayed and not, one with its own learning rate, and one without a gradient.
 fn many_params(seed: u64) -> (Vec<(String, Tensor)>, Vec<Vec<f32>>) {
     let g = gpu();
     let shapes: Vec<Vec<usize>> =
-        [1usize, 255, 256, 257, 3, 1000, 7, 64, 513, 2, 31, 4097, 5, 129, 11, 300, 17, 9, 1]
+        [1usize, 255, 256, 257, 3, 1000, 7, 64, 513, 2, 31, 4097, 5, 129, 11, 300, 17, 9, 1, 20000]
             .iter()
             .enumerate()
             .map(|(i, &n)| if i % 3 == 0 { vec![n] } else { vec![1, n] })

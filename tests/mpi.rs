@@ -3,6 +3,7 @@
 //! - global negatives: 2 ranks x 8 segments give the loss and gradients of 1 process x 16, and
 //!   the same weights after 3 Adam steps;
 //! - local negatives: the mean of the two halves' losses and gradients, each computed alone;
+//! - every collective (all-reduce, all-gather, reduce-scatter, broadcast, barrier) on known inputs;
 //! - loss scaling: exact with no overflow, every step skipped when every gradient overflows;
 //! - a rank killed mid-run stops `mpirun` within 60 s naming it, and `--resume` continues the run
 //!   exactly (bit for bit; BatchNorm running statistics, averaged into the checkpoint and continued
@@ -213,6 +214,10 @@ fn ranked() -> &'static (PathBuf, PathBuf) {
 fn mpi_rank() {
     let Some(out) = std::env::var_os(OUT_VAR) else { return };
     let mpi = Mpi::init().unwrap();
+    let collectives = exercise_collectives(&mpi);
+    if decisionnce::dist::Collective::rank(&mpi) == 0 {
+        std::fs::write(Path::new(&out).join("collectives.json"), collectives.to_string()).unwrap();
+    }
     let g = gpu();
     for (negatives, file) in [(Negatives::Global, "global.bin"), (Negatives::Local, "local.bin")] {
         // Small buckets, so several are exchanged with their readbacks overlapping.
@@ -222,6 +227,57 @@ fn mpi_rank() {
             write_record(&Path::new(&out).join(file), &r);
         }
     }
+}
+
+/// Rank r's input to every collective: 6 values, r * 10 + i.
+fn rank_input(rank: usize) -> Vec<f32> {
+    (0..6).map(|i| (rank * 10 + i) as f32).collect()
+}
+
+/// Every operation of the `Collective` interface on known inputs, as rank `mpi.rank()` sees
+/// them (rank 0 writes them for the test below).
+fn exercise_collectives(mpi: &Mpi) -> serde_json::Value {
+    use decisionnce::dist::Collective;
+    let mine = rank_input(mpi.rank());
+    let mut summed = mine.clone();
+    mpi.all_reduce_sum(&mut summed).unwrap();
+    let gathered = mpi.all_gather(&mine).unwrap();
+    let scattered = mpi.reduce_scatter_sum(&mine).unwrap();
+    let mut from_one = mine.clone();
+    mpi.broadcast(&mut from_one, 1).unwrap();
+    mpi.barrier().unwrap();
+    let uneven = mpi.reduce_scatter_sum(&mine[..5]).is_err();
+    let bad_root = mpi.broadcast(&mut from_one.clone(), 2).is_err();
+    serde_json::json!({
+        "size": mpi.size(),
+        "all_reduce": summed,
+        "all_gather": gathered,
+        "reduce_scatter": scattered,
+        "broadcast_from_1": from_one,
+        "uneven_reduce_scatter_refused": uneven,
+        "broadcast_from_a_missing_rank_refused": bad_root,
+    })
+}
+
+/// All-reduce, all-gather, reduce-scatter, broadcast and barrier over two ranks give their
+/// definitions on known inputs, and the interface refuses a reduce-scatter that does not split
+/// evenly and a root that does not exist.
+#[test]
+fn collectives_over_two_ranks_match_their_definitions() {
+    let out = ranked().0.parent().unwrap().join("collectives.json");
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out).unwrap()).unwrap();
+    let floats = |key: &str| -> Vec<f32> {
+        v[key].as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect()
+    };
+    let (r0, r1) = (rank_input(0), rank_input(1));
+    let sum: Vec<f32> = r0.iter().zip(&r1).map(|(a, b)| a + b).collect();
+    assert_eq!(v["size"], 2);
+    assert_eq!(floats("all_reduce"), sum);
+    assert_eq!(floats("all_gather"), [r0.clone(), r1.clone()].concat(), "rank 0's part, then rank 1's");
+    assert_eq!(floats("reduce_scatter"), sum[..3].to_vec(), "rank 0 holds the first half of the sum");
+    assert_eq!(floats("broadcast_from_1"), r1);
+    assert_eq!(v["uneven_reduce_scatter_refused"], true);
+    assert_eq!(v["broadcast_from_a_missing_rank_refused"], true);
 }
 
 fn norm(v: &[f32]) -> f64 {

@@ -75,3 +75,24 @@ pub(crate) fn part_len(len: usize, size: usize) -> Result<usize> {
     }
     Ok(len / size)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::{Collective, Single};
+
+    #[test]
+    fn one_process_alone_is_the_identity_and_refuses_what_a_group_would() {
+        let s = Single;
+        assert_eq!((s.rank(), s.size()), (0, 1));
+        let mut v = vec![1.0, -2.0, 3.5];
+        s.all_reduce_sum(&mut v).unwrap();
+        assert_eq!(v, [1.0, -2.0, 3.5]);
+        assert_eq!(s.all_gather(&v).unwrap(), v);
+        assert_eq!(s.reduce_scatter_sum(&v).unwrap(), v);
+        s.broadcast(&mut v, 0).unwrap();
+        assert!(s.broadcast(&mut v, 1).is_err(), "no rank 1");
+        s.barrier().unwrap();
+        assert!(super::part_len(5, 2).is_err() && super::part_len(6, 2).unwrap() == 3);
+        assert!(super::part_len(3, 0).is_err());
+    }
+}

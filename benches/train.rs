@@ -25,6 +25,7 @@ fn main() -> decisionnce::Result<()> {
             baseline: None,
             warmup: 1,
             steps,
+            loss_scale: Default::default(),
         };
         println!("{}", train_steps(&gpu, &cfg)?.to_json());
     }

@@ -190,3 +190,29 @@ fn bench_precision_f16_names_the_variant_and_is_refused_where_missing() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("expected f32 or f16"));
 }
+
+/// `bench train --loss-scale` times the scaled step (its name says so) and refuses a scale that
+/// is not one before any work.
+#[test]
+fn bench_train_times_a_loss_scaled_step() {
+    let out = run(&[
+        "bench",
+        "train",
+        "--batch",
+        "2",
+        "--loss-scale",
+        "dynamic",
+        "--runs",
+        "1",
+        "--warmup",
+        "0",
+        "--json",
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap();
+    assert!(v["shape"].as_str().unwrap().ends_with("loss-scale dynamic"), "{v}");
+    assert!(v["median_ms"].as_f64().unwrap() > 0.0, "{v}");
+    let bad = run(&["bench", "train", "--loss-scale", "-1"]);
+    assert_eq!(bad.status.code(), Some(1), "{}", String::from_utf8_lossy(&bad.stderr));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--loss-scale"));
+}

@@ -21,7 +21,7 @@ use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::nn::RandomWeights;
 use crate::train::run::{add_objective_tensors, train_step, trainable_parameters};
-use crate::train::{Adam, AdamConfig};
+use crate::train::{Adam, AdamConfig, LossScale};
 use rand::{Rng, SeedableRng};
 use std::time::Instant;
 
@@ -39,12 +39,16 @@ pub struct TrainBenchConfig {
     /// Untimed steps first (pipeline compilation, pool warm-up).
     pub warmup: usize,
     pub steps: usize,
+    /// Loss scaling, as `train --loss-scale` (its non-finite check and device-side decision).
+    pub loss_scale: LossScale,
 }
 
 impl TrainBenchConfig {
     fn shape(&self) -> String {
         let loss = self.baseline.map_or(self.variant.name(), |b| b.kind.name());
-        format!("{} b{} micro{} f{} {loss}", self.model, self.batch, self.micro_batch, self.frames)
+        let scaled =
+            if self.loss_scale.is_on() { format!(" loss-scale {}", self.loss_scale) } else { String::new() };
+        format!("{} b{} micro{} f{} {loss}{scaled}", self.model, self.batch, self.micro_batch, self.frames)
     }
 }
 
@@ -171,7 +175,8 @@ impl Setup {
         };
         add_objective_tensors(&mut model, &objective, 0)?;
         let tokenizer = Tokenizer::new()?;
-        let opt = Adam::new(trainable_parameters(&model), AdamConfig::default())?;
+        let mut opt = Adam::new(trainable_parameters(&model), AdamConfig::default())?;
+        opt.set_loss_scale(cfg.loss_scale)?;
         let res = config.vision.image_resolution;
         let batches =
             [random_batch(cfg.batch, cfg.frames, res, 1), random_batch(cfg.batch, cfg.frames, res, 2)];

@@ -19,6 +19,7 @@ fn config() -> TrainBenchConfig {
         baseline: None,
         warmup: 1,
         steps: 2,
+        loss_scale: Default::default(),
     }
 }
 

@@ -12,6 +12,7 @@ use decisionnce::decisionnce::{LossName, Variant};
 use decisionnce::gpu::ProfileGrain;
 use decisionnce::ops::attention::AttentionKernel;
 use decisionnce::ops::{BatchNormKernel, Conv2dKernel, MatmulKernel, MatmulOptions};
+use decisionnce::train::LossScale;
 use decisionnce::{AdapterChoice, Dtype, Error, Gpu, Result};
 
 #[derive(Args)]
@@ -237,6 +238,10 @@ struct TrainArgs {
     loss: LossName,
     #[command(flatten)]
     baseline: crate::train::BaselineArgs,
+    /// Loss scaling as `train --loss-scale` (dynamic, a fixed scale, or none), to time its
+    /// non-finite check and on-device decision.
+    #[arg(long, value_name = "dynamic|none|S", default_value = "none", value_parser = LossScale::parse)]
+    loss_scale: LossScale,
     /// Time, dispatches and bytes bound per kernel family over `--runs` steps instead (GPU
     /// timestamps where the adapter has them; `--wall-clock` submits per family group).
     #[arg(long)]
@@ -617,7 +622,8 @@ impl ClipArgs {
 
 impl TrainArgs {
     fn run(self, b: &Bench) -> Result<()> {
-        let Self { model, batch, micro_batch, frames, loss, baseline, profile, profile_by } = self;
+        let Self { model, batch, micro_batch, frames, loss, baseline, loss_scale, profile, profile_by } =
+            self;
         let (variant, baseline) = match loss {
             LossName::Nce(v) => (v, None),
             LossName::Baseline(_) => (Variant::T, baseline.baseline(loss)),
@@ -632,6 +638,7 @@ impl TrainArgs {
             baseline,
             warmup: b.cfg.warmup,
             steps: b.cfg.runs,
+            loss_scale,
         };
         status(&format!(
             "bench train: {} warm-up and {} timed steps (the first compiles the pipelines)",

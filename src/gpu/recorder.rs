@@ -48,6 +48,7 @@ pub(crate) struct Recorder {
 
 /// One storage binding: slot number, buffer, and the range of it (byte offset, bytes) the
 /// kernel may see. The offset is a multiple of the adapter's storage offset alignment.
+#[derive(Clone)]
 pub struct Binding<'a> {
     pub slot: u32,
     pub buffer: &'a wgpu::Buffer,

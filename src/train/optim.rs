@@ -296,29 +296,37 @@ impl Adam {
             Some(max) => self.grad_scale(max)?,
             None => self.unit_scale.clone(),
         };
-        let gpu = self.unit_scale.gpu().clone();
+        let grads = self.with_grads();
         if self.grouped {
-            let grads = self.with_grads();
             self.grouped_pass(&self.members(&grads, lr), Pass::Adam { grad_scale: &scale })?;
-            self.step += 1;
-            return Ok(());
+        } else {
+            self.per_tensor_pass(&grads, lr, "adam_step", scale.bind(5))?;
         }
-        let kernel = gpu.kernel(shader("optim"), "adam_step")?;
-        for s in &self.params {
-            let Some(grad) = s.param.grad() else { continue };
+        self.step += 1;
+        Ok(())
+    }
+
+    /// One dispatch of `entry` (shaders/optim.wgsl) per tensor, with `shared` (the gradient
+    /// factor or the scaler's state) bound beside its weight, gradient and moments: the
+    /// reference the grouped path is tested against.
+    fn per_tensor_pass(
+        &self,
+        grads: &[(&ParamState, Tensor)],
+        lr: f32,
+        entry: &str,
+        shared: crate::gpu::Binding<'_>,
+    ) -> Result<()> {
+        let gpu = self.unit_scale.gpu();
+        let kernel = gpu.kernel(shader("optim"), entry)?;
+        for (s, grad) in grads {
             let groups = grid_1d(s.param.numel(), WG);
             let mut p = self.params_for(s.param.numel(), lr * s.lr_scale, groups);
             if !s.decay {
                 p.weight_decay = 0.0;
             }
-            gpu.dispatch(
-                &kernel,
-                bytemuck::bytes_of(&p),
-                &[s.param.bind(1), grad.bind(2), s.exp_avg.bind(3), s.exp_avg_sq.bind(4), scale.bind(5)],
-                groups,
-            )?;
+            let b = [s.param.bind(1), grad.bind(2), s.exp_avg.bind(3), s.exp_avg_sq.bind(4), shared.clone()];
+            gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &b, groups)?;
         }
-        self.step += 1;
         Ok(())
     }
 
@@ -402,30 +410,9 @@ impl Adam {
             [1, 1, 1],
         )?;
         if self.grouped {
-            let members = self.members(&grads, lr);
-            self.grouped_pass(&members, Pass::AdamScaled { scaler: &scaler.state })?;
-            self.step += 1;
-            return Ok(());
-        }
-        let kernel = gpu.kernel(shader("optim"), "adam_step_scaled")?;
-        for (s, grad) in &grads {
-            let groups = grid_1d(s.param.numel(), WG);
-            let mut p = self.params_for(s.param.numel(), lr * s.lr_scale, groups);
-            if !s.decay {
-                p.weight_decay = 0.0;
-            }
-            gpu.dispatch(
-                &kernel,
-                bytemuck::bytes_of(&p),
-                &[
-                    s.param.bind(1),
-                    grad.bind(2),
-                    s.exp_avg.bind(3),
-                    s.exp_avg_sq.bind(4),
-                    scaler.state.bind(11),
-                ],
-                groups,
-            )?;
+            self.grouped_pass(&self.members(&grads, lr), Pass::AdamScaled { scaler: &scaler.state })?;
+        } else {
+            self.per_tensor_pass(&grads, lr, "adam_step_scaled", scaler.state.bind(11))?;
         }
         self.step += 1;
         Ok(())

@@ -61,6 +61,16 @@ impl<'a> Template<'a> {
     pub fn set_u32(self, name: &'static str, value: u32) -> Self {
         self.set(name, format_args!("{value}u"))
     }
+    /// Stores the program's tensors as `dtype`: the storage alias `S` set to it, and for f16 the
+    /// `enable f16;` directive at the file's `// @ENABLE` line, which the f32 text must not have
+    /// so that it validates on adapters without the feature. Every file with f16 variants
+    /// declares `alias S = f32;` for what it loads and stores, and keeps its arithmetic in f32.
+    pub fn storage(self, dtype: crate::dtype::Dtype) -> Self {
+        match dtype {
+            crate::dtype::Dtype::F32 => self,
+            crate::dtype::Dtype::F16 => self.set("S", "f16").fill("ENABLE", "enable f16;\n"),
+        }
+    }
     /// Replaces marker `// @NAME` (or the region `// @NAME_BEGIN` .. `// @NAME_END`) with `code`.
     pub fn fill(mut self, marker: impl Into<String>, code: impl Into<String>) -> Self {
         self.fills.push((marker.into(), code.into()));

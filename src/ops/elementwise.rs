@@ -13,13 +13,9 @@ use std::sync::Arc;
 /// The two elementwise programs, which have f16 variants.
 const FILES: [&str; 2] = ["elementwise", "elementwise_vec4"];
 
-/// `file` storing its operands and output as f16: the storage alias `S` and `enable f16;` at
-/// the file's `// @ENABLE` line (the f32 text must not have it, to validate without the feature).
+/// `file` storing its operands and output as f16.
 fn f16_variant(file: &'static str) -> ShaderSource {
-    Template::new(shader(file), format!("{file}[f16]"))
-        .set("S", "f16")
-        .fill("ENABLE", "enable f16;\n")
-        .build()
+    Template::new(shader(file), format!("{file}[f16]")).storage(Dtype::F16).build()
 }
 
 /// Every generated elementwise program (for shader validation tests).

@@ -8,7 +8,7 @@
 //! - `tiled` (shaders/matmul_tiled.wgsl): workgroup-memory tiles, what GPUs want.
 //!
 //! Each is generated per transpose and alignment case and storage dtype (f32, or f16 with f32
-//! accumulation: `with_storage`), and cached with its pipeline.
+//! accumulation: `Template::storage`), and cached with its pipeline.
 
 mod subgroup;
 
@@ -105,16 +105,6 @@ fn with_epilogue(t: Template<'_>, gelu: bool) -> Template<'_> {
     if gelu { t.fill("EPILOGUE", GELU_EPILOGUE) } else { t }
 }
 
-/// `t` storing its operands and result as `dtype`: the storage alias `S` (matmul_params), and
-/// for f16 the `enable f16;` directive at the file's first line (`// @ENABLE`), which the f32
-/// text must not have, so that it validates without the feature.
-fn with_storage(t: Template<'_>, dtype: Dtype) -> Template<'_> {
-    match dtype {
-        Dtype::F32 => t,
-        Dtype::F16 => t.set("S", "f16").fill("ENABLE", "enable f16;\n"),
-    }
-}
-
 /// What a variant's key adds for its storage dtype (nothing for f32, so f32 keys stay as they were).
 fn dtype_key(dtype: Dtype) -> &'static str {
     match dtype {
@@ -159,7 +149,7 @@ impl Variant {
             t = t.set_u32("TM", tm).set_u32("NV", nv).set_u32("WG", wg);
             t = t.set("A_VEC", self.a_vec).set("B_VEC", self.b_vec);
         }
-        with_storage(with_epilogue(t, self.gelu), self.dtype).build()
+        with_epilogue(t, self.gelu).storage(self.dtype).build()
     }
 }
 

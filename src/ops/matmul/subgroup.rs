@@ -28,7 +28,7 @@ pub(crate) struct SubgroupVariant {
     pub b_vec: bool,
     /// The stores apply QuickGELU and keep the pre-activation (`super::with_epilogue`).
     pub gelu: bool,
-    /// Storage type of the operands and the result (`super::with_storage`).
+    /// Storage type of the operands and the result (`Template::storage`).
     pub dtype: Dtype,
 }
 
@@ -179,6 +179,6 @@ impl SubgroupVariant {
             .fill("DECLARE", declare)
             .fill("STEP", step)
             .fill("STORE", store);
-        super::with_storage(super::with_epilogue(t, self.gelu), self.dtype).build()
+        super::with_epilogue(t, self.gelu).storage(self.dtype).build()
     }
 }

@@ -5,7 +5,7 @@
 
 use decisionnce::Gpu;
 use decisionnce::bench::BenchConfig;
-use decisionnce::bench::clip::{ClipShape, text, vision};
+use decisionnce::bench::clip::{ClipShape, TowerRun, text, vision};
 
 fn main() -> decisionnce::Result<()> {
     let gpu = Gpu::from_env()?;
@@ -18,7 +18,7 @@ fn main() -> decisionnce::Result<()> {
             Some((a.trim().parse().ok()?, b.trim().parse().ok()?))
         })
         .unwrap_or(default);
-    println!("{}", vision(&gpu, ClipShape::Rn50, images, false, cfg)?.to_json());
-    println!("{}", text(&gpu, ClipShape::Rn50, texts, false, cfg)?.to_json());
+    println!("{}", vision(&gpu, TowerRun::forward(ClipShape::Rn50, images), cfg)?.to_json());
+    println!("{}", text(&gpu, TowerRun::forward(ClipShape::Rn50, texts), cfg)?.to_json());
     Ok(())
 }

@@ -26,6 +26,7 @@ fn main() -> decisionnce::Result<()> {
             warmup: 1,
             steps,
             loss_scale: Default::default(),
+            precision: Default::default(),
         };
         println!("{}", train_steps(&gpu, &cfg)?.to_json());
     }

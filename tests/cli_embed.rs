@@ -128,6 +128,46 @@ fn embed_texts_and_images_match_the_library() {
     close("image row 1", &image[32..], &want, 1e-5);
 }
 
+/// Each row of `got` within `rel` of the same row of `want`, relative to that row's norm.
+fn rows_close(what: &str, got: &[f32], want: &[f32], width: usize, rel: f32) {
+    assert_eq!(got.len(), want.len(), "{what}");
+    for (r, (a, b)) in got.chunks(width).zip(want.chunks(width)).enumerate() {
+        let diff = a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f32>().sqrt();
+        let norm = b.iter().map(|y| y * y).sum::<f32>().sqrt();
+        assert!(diff <= rel * norm, "{what} row {r}: |f16 - f32| = {diff}, |f32| = {norm}");
+    }
+}
+
+#[test]
+fn embed_precision_f16_stays_within_1e_2_of_f32_and_of_pytorch() {
+    if !gpu().supports_f16() {
+        eprintln!("skipped: the adapter has no SHADER_F16");
+        return;
+    }
+    let exp = TensorFile::open(format!("{DIR}/expected.safetensors")).unwrap();
+    let (pixels, shape) = exp.f32("pixels").unwrap();
+    let input = tmp("pixels_f16.safetensors");
+    write_f32(&input, &[("pixel_values", &shape, &pixels)], &[]).unwrap();
+    let ckpt = full_vocab_model();
+    let texts = ["pick up the red cup", "open the drawer", "Put the spoon in the bowl."];
+    let embed = |precision: &str| {
+        let out = tmp(&format!("features_{precision}.safetensors"));
+        let mut args = vec!["embed", "--checkpoint", ckpt.to_str().unwrap(), "--precision", precision];
+        for t in &texts {
+            args.extend(["--text", t]);
+        }
+        args.extend(["--pixels", input.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+        ok(&run(&args));
+        (read(&out, "image").0, read(&out, "text").0)
+    };
+    let (image32, text32) = embed("f32");
+    let (image16, text16) = embed("f16");
+    rows_close("image", &image16, &image32, 32, 1e-2);
+    rows_close("text", &text16, &text32, 32, 1e-2);
+    // The fixture's vision tower is the PyTorch one (its token table was replaced above).
+    rows_close("image against PyTorch", &image16, &exp.f32("image_eval").unwrap().0, 32, 1e-2);
+}
+
 #[test]
 fn embed_errors_exit_1_with_a_clear_message() {
     let ckpt = format!("{DIR}/tiny.safetensors");

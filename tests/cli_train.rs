@@ -453,6 +453,40 @@ fn the_loss_scale_is_logged_checkpointed_and_kept_on_resume() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// `--precision f16`: mixed precision with dynamic loss scaling unless told otherwise, said in
+/// the banner and recorded in the checkpoints (whose tensors stay f32); resumed, the precision
+/// must match. A precision that is not one is refused naming the choices.
+#[test]
+fn precision_f16_trains_with_dynamic_scaling_and_is_kept_on_resume() {
+    use decisionnce::train::checkpoint;
+    let dir = folder("precision");
+    let out = train(&dir, &["--precision", "bf16", "--steps", "2"]);
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("expected f32 or f16"), "{err}");
+    let gpu = decisionnce::Gpu::from_env().unwrap();
+    if !gpu.supports_f16() {
+        let out = train(&dir, &["--precision", "f16", "--steps", "2"]);
+        assert_eq!(out.status.code(), Some(1));
+        assert!(text(&out.stderr).contains("SHADER_F16"), "{}", text(&out.stderr));
+        return;
+    }
+    let out = train(&dir, &["--precision", "f16", "--steps", "2"]);
+    let err = text(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains(", loss scale dynamic, f16 activations"), "{err}");
+    let (tensors, state) = checkpoint::load(&dir.join("step-00000002.safetensors")).unwrap();
+    assert_eq!((state["precision"].as_str(), state["loss_scale"].as_str()), (Some("f16"), Some("dynamic")));
+    assert!(tensors.iter().all(|(_, t)| t.dtype != decisionnce::io::DType::F16), "an f16 tensor was saved");
+    let out = train(&dir, &["--steps", "3", "--resume", "--loss-scale", "dynamic"]);
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("--precision: f16 in the checkpoint, f32 now"), "{err}");
+    let out = train(&dir, &["--steps", "3", "--resume", "--precision", "f16"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// `--loss vip|liv|r3m` trains end to end on the synthetic videos, and their checkpoints load in
 /// eval; R3M's (with its reward head) also in embed and reward, and its resumed run repeats the
 /// uninterrupted one's losses (one baseline for the resume, to keep the test short).

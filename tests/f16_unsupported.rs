@@ -41,4 +41,15 @@ fn f16_kernels_say_they_need_shader_f16() {
         let err = r.expect_err(op).to_string();
         assert!(err.contains("SHADER_F16"), "{op}: {err}");
     }
+    // A model asked for f16 activations says so before any work (what `train --precision f16`,
+    // `embed` and `reward` report here).
+    let config = decisionnce::clip::ClipConfig::tiny();
+    let mut model = decisionnce::clip::ClipModel::from_weights(
+        &mut decisionnce::nn::RandomWeights::new(&gpu, 0),
+        &config,
+    )
+    .unwrap();
+    let err = model.set_precision(Dtype::F16).unwrap_err().to_string();
+    assert!(err.contains("--precision f16") && err.contains("SHADER_F16"), "{err}");
+    assert_eq!(model.precision(), Dtype::F32);
 }

@@ -6,6 +6,7 @@ use super::{BenchConfig, BenchResult, measure, random_tensor};
 use crate::autograd::no_grad;
 use crate::clip::text_tower::TextTransformer;
 use crate::clip::{ClipConfig, ModifiedResNet, TextConfig, VisionConfig};
+use crate::dtype::Dtype;
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::gpu::ProfileGrain;
@@ -76,18 +77,35 @@ pub fn vision_macs(v: &VisionConfig) -> f64 {
 /// floating-point work, and the body that records the step's work.
 type Measurer<'a, R> = &'a mut dyn FnMut(&str, &str, f64, &mut dyn FnMut() -> Result<()>) -> Result<R>;
 
+/// What a tower benchmark runs: which model, how many inputs, whether the backward too, and
+/// how activations are stored.
+#[derive(Clone, Copy, Debug)]
+pub struct TowerRun {
+    pub shape: ClipShape,
+    /// Images, or text sequences, per run.
+    pub batch: usize,
+    pub backward: bool,
+    /// The activations' storage (f16: the weights read as f16 copies, as `train --precision`).
+    pub precision: Dtype,
+}
+
+impl TowerRun {
+    /// The forward alone, in f32.
+    pub fn forward(shape: ClipShape, batch: usize) -> Self {
+        Self { shape, batch, backward: false, precision: Dtype::F32 }
+    }
+    /// The kernel name's precision suffix (none for f32, as before precisions existed).
+    fn suffix(self) -> String {
+        if self.precision == Dtype::F32 { String::new() } else { format!("/{}", self.precision) }
+    }
+}
+
 /// Times the image tower on `batch` random images: the forward in eval mode, or with
 /// `backward` a train-mode forward (batch statistics, as DecisionNCE trains) and the backward of
 /// a weighted sum of the features to every parameter.
-pub fn vision(
-    gpu: &Gpu,
-    shape: ClipShape,
-    batch: usize,
-    backward: bool,
-    cfg: BenchConfig,
-) -> Result<BenchResult> {
-    vision_with(gpu, shape, batch, backward, &mut |kernel, label, flops, body| {
-        Ok(measure(gpu, kernel, label, Some(flops), None, cfg, body)?.with_items(batch, "images"))
+pub fn vision(gpu: &Gpu, run: TowerRun, cfg: BenchConfig) -> Result<BenchResult> {
+    vision_with(gpu, run, &mut |kernel, label, flops, body| {
+        Ok(measure(gpu, kernel, label, Some(flops), None, cfg, body)?.with_items(run.batch, "images"))
     })
 }
 
@@ -95,13 +113,11 @@ pub fn vision(
 /// per-family (or per-kernel) profile ([`super::profile`]).
 pub fn vision_profile(
     gpu: &Gpu,
-    shape: ClipShape,
-    batch: usize,
-    backward: bool,
+    run: TowerRun,
     cfg: BenchConfig,
     grain: ProfileGrain,
 ) -> Result<StepProfile> {
-    vision_with(gpu, shape, batch, backward, &mut profiler(gpu, cfg, grain))
+    vision_with(gpu, run, &mut profiler(gpu, cfg, grain))
 }
 
 /// A [`Measurer`] that profiles the step, each step ending with a sync.
@@ -119,17 +135,13 @@ fn profiler(
     }
 }
 
-fn vision_with<R>(
-    gpu: &Gpu,
-    shape: ClipShape,
-    batch: usize,
-    backward: bool,
-    measurer: Measurer<'_, R>,
-) -> Result<R> {
+fn vision_with<R>(gpu: &Gpu, run: TowerRun, measurer: Measurer<'_, R>) -> Result<R> {
+    let TowerRun { shape, batch, backward, precision } = run;
     let config = shape.config().vision;
     let mut model = ModifiedResNet::load(&mut RandomWeights::new(gpu, 1), "visual", &config)?;
     let r = config.image_resolution;
-    let pixels = random_tensor(gpu, &[batch, 3, r, r], 2)?;
+    // The tower follows its input's dtype (ClipModel::encode_image casts the pixels so).
+    let pixels = random_tensor(gpu, &[batch, 3, r, r], 2)?.to_dtype(precision)?;
     let macs = vision_macs(&config) * batch as f64;
     let label = format!("{} B={batch} {r}x{r}", shape.name());
     if backward {
@@ -138,7 +150,7 @@ fn vision_with<R>(
     let params = crate::nn::Module::parameters(&model);
     time_tower(
         gpu,
-        "clip/vision",
+        &format!("clip/vision{}", run.suffix()),
         &label,
         macs,
         backward,
@@ -190,37 +202,19 @@ pub fn text_macs(t: &TextConfig, len: usize, embed_dim: usize) -> f64 {
 
 /// Times the text tower on `batch` sequences that fill the whole context (the worst case:
 /// shorter texts compute only up to their end token).
-pub fn text(
-    gpu: &Gpu,
-    shape: ClipShape,
-    batch: usize,
-    backward: bool,
-    cfg: BenchConfig,
-) -> Result<BenchResult> {
-    text_with(gpu, shape, batch, backward, &mut |kernel, label, flops, body| {
-        Ok(measure(gpu, kernel, label, Some(flops), None, cfg, body)?.with_items(batch, "sequences"))
+pub fn text(gpu: &Gpu, run: TowerRun, cfg: BenchConfig) -> Result<BenchResult> {
+    text_with(gpu, run, &mut |kernel, label, flops, body| {
+        Ok(measure(gpu, kernel, label, Some(flops), None, cfg, body)?.with_items(run.batch, "sequences"))
     })
 }
 
 /// The step of [`text`] under a per-family (or per-kernel) profile, as [`vision_profile`].
-pub fn text_profile(
-    gpu: &Gpu,
-    shape: ClipShape,
-    batch: usize,
-    backward: bool,
-    cfg: BenchConfig,
-    grain: ProfileGrain,
-) -> Result<StepProfile> {
-    text_with(gpu, shape, batch, backward, &mut profiler(gpu, cfg, grain))
+pub fn text_profile(gpu: &Gpu, run: TowerRun, cfg: BenchConfig, grain: ProfileGrain) -> Result<StepProfile> {
+    text_with(gpu, run, &mut profiler(gpu, cfg, grain))
 }
 
-fn text_with<R>(
-    gpu: &Gpu,
-    shape: ClipShape,
-    batch: usize,
-    backward: bool,
-    measurer: Measurer<'_, R>,
-) -> Result<R> {
+fn text_with<R>(gpu: &Gpu, run: TowerRun, measurer: Measurer<'_, R>) -> Result<R> {
+    let TowerRun { shape, batch, backward, precision } = run;
     let config = shape.config();
     let t = &config.text;
     let tower = TextTransformer::load(&mut RandomWeights::new(gpu, 4), t, config.embed_dim)?;
@@ -241,7 +235,7 @@ fn text_with<R>(
     let params = crate::nn::Module::parameters(&tower);
     time_tower(
         gpu,
-        "clip/text",
+        &format!("clip/text{}", run.suffix()),
         &label,
         macs,
         backward,
@@ -249,6 +243,6 @@ fn text_with<R>(
         [batch, config.embed_dim],
         6,
         measurer,
-        || tower.forward(&ids),
+        || tower.forward_as(&ids, precision),
     )
 }

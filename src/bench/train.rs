@@ -17,6 +17,7 @@ use crate::data::augment::CropBox;
 use crate::data::loader::Batch;
 use crate::data::synthetic::Task;
 use crate::decisionnce::{Baseline, Loss, Objective, Variant};
+use crate::dtype::Dtype;
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::nn::RandomWeights;
@@ -41,6 +42,8 @@ pub struct TrainBenchConfig {
     pub steps: usize,
     /// Loss scaling, as `train --loss-scale` (its non-finite check and device-side decision).
     pub loss_scale: LossScale,
+    /// The encoders' activations, as `train --precision`.
+    pub precision: Dtype,
 }
 
 impl TrainBenchConfig {
@@ -48,7 +51,12 @@ impl TrainBenchConfig {
         let loss = self.baseline.map_or(self.variant.name(), |b| b.kind.name());
         let scaled =
             if self.loss_scale.is_on() { format!(" loss-scale {}", self.loss_scale) } else { String::new() };
-        format!("{} b{} micro{} f{} {loss}{scaled}", self.model, self.batch, self.micro_batch, self.frames)
+        let precision =
+            if self.precision == Dtype::F32 { String::new() } else { format!(" {}", self.precision) };
+        format!(
+            "{} b{} micro{} f{} {loss}{scaled}{precision}",
+            self.model, self.batch, self.micro_batch, self.frames
+        )
     }
 }
 
@@ -156,6 +164,7 @@ impl Setup {
         let config = ClipConfig::by_name(&cfg.model)?;
         let mut model = ClipModel::from_weights(&mut RandomWeights::new(gpu, 0), &config)?;
         model.set_train(true);
+        model.set_precision(cfg.precision)?;
         let objective = match cfg.baseline {
             Some(b) if b.kind.frames() != cfg.frames => {
                 return Err(Error::invalid(

@@ -4,6 +4,7 @@
 use super::config::ClipConfig;
 use super::text_tower::TextTransformer;
 use super::vision::ModifiedResNet;
+use crate::dtype::Dtype;
 use crate::error::Result;
 use crate::gpu::Gpu;
 use crate::io::{DType, HostTensor, StateDict};
@@ -46,6 +47,8 @@ pub struct ClipModel {
     /// Trainable tensors an objective keeps with the model under their own names (R3M's
     /// reward head, `lang_rew.*`): trained, saved and resumed with it, unused by the encoders.
     pub extra: Vec<(String, Tensor)>,
+    /// How the encoders store their activations ([`ClipModel::set_precision`]).
+    precision: Dtype,
 }
 
 /// The name prefixes of [`ClipModel::extra`] tensors, kept when a state dict is loaded.
@@ -85,7 +88,14 @@ impl ClipModel {
     pub fn from_weights(w: &mut dyn Weights, config: &ClipConfig) -> Result<Self> {
         let visual = ModifiedResNet::load(w, "visual", &config.vision)?;
         let text = TextTransformer::load(w, &config.text, config.embed_dim)?;
-        Ok(Self { config: config.clone(), visual, text, logit_scale: None, extra: Vec::new() })
+        Ok(Self {
+            config: config.clone(),
+            visual,
+            text,
+            logit_scale: None,
+            extra: Vec::new(),
+            precision: Dtype::F32,
+        })
     }
 
     /// A model of `config` to train from scratch, initialised as CLIP initialises one
@@ -109,16 +119,33 @@ impl ClipModel {
         self.visual.set_train(train);
     }
 
+    /// Mixed precision: with f16 the encoders store activations (and the copies of the weights
+    /// their kernels read) as f16, accumulating in f32; the parameters, BatchNorm's statistics
+    /// and the features handed out stay f32, so the optimizer, the loss and checkpoints are
+    /// unchanged. An error when the adapter has no f16 kernels (SHADER_F16).
+    pub fn set_precision(&mut self, precision: Dtype) -> Result<()> {
+        if precision == Dtype::F16 {
+            self.gpu().require_f16("--precision f16")?;
+        }
+        self.precision = precision;
+        Ok(())
+    }
+
+    pub fn precision(&self) -> Dtype {
+        self.precision
+    }
+
     /// Image features [N, embed_dim] of preprocessed pixels [N, 3, R, R] (unnormalised, as
-    /// CLIP's `encode_image`).
+    /// CLIP's `encode_image`), in f32 whatever the [precision](Self::set_precision).
     pub fn encode_image(&self, pixels: &Tensor) -> Result<Tensor> {
-        self.visual.forward(pixels)
+        let features = self.visual.forward(&pixels.to_dtype(self.precision)?)?;
+        features.to_dtype(Dtype::F32)
     }
 
     /// Text features [N, embed_dim] of N sequences of `context_length` token ids (unnormalised,
-    /// as CLIP's `encode_text`).
+    /// as CLIP's `encode_text`), in f32 whatever the [precision](Self::set_precision).
     pub fn encode_text(&self, ids: &[u32]) -> Result<Tensor> {
-        self.text.forward(ids)
+        self.text.forward_as(ids, self.precision)?.to_dtype(Dtype::F32)
     }
 
     /// Every tensor copied to the host under CLIP's key names (parameters, running statistics,

@@ -5,8 +5,9 @@
 //! `text_projection`, ...).
 
 use super::config::TextConfig;
+use crate::dtype::Dtype;
 use crate::error::{Error, Result};
-use crate::nn::{LayerNorm, Mlp, Module, MultiheadAttention, Weights, join};
+use crate::nn::{LayerNorm, Mlp, Module, MultiheadAttention, Weights, join, like};
 use crate::tensor::Tensor;
 
 /// One residual block: x + attn(ln_1(x)), then x + mlp(ln_2(x)).
@@ -90,6 +91,12 @@ impl TextTransformer {
     ///
     /// [`Tokenizer::encode_batch`]: super::Tokenizer::encode_batch
     pub fn forward(&self, ids: &[u32]) -> Result<Tensor> {
+        self.forward_as(ids, Dtype::F32)
+    }
+
+    /// [`Self::forward`] with activations stored as `dtype` (the parameters stay f32; each use
+    /// reads a copy in `dtype`). The features come out in `dtype`.
+    pub fn forward_as(&self, ids: &[u32], dtype: Dtype) -> Result<Tensor> {
         let ctx = self.config.context_length;
         if ids.is_empty() || !ids.len().is_multiple_of(ctx) {
             return Err(Error::shape(
@@ -128,12 +135,13 @@ impl TextTransformer {
         } else {
             self.positional_embedding.narrow(0, 0, len)?
         };
-        let mut x = self.token_embedding.embedding(&kept, &[n, len])?.add(&pos)?;
+        let tokens = self.token_embedding.embedding(&kept, &[n, len])?.to_dtype(dtype)?;
+        let mut x = tokens.add(&like(&pos, &tokens)?)?;
         for block in &self.blocks {
             x = block.forward(&x, true)?;
         }
         let eot = self.ln_final.forward(&x.gather_positions(&ends)?)?;
-        eot.matmul(&self.text_projection)
+        eot.matmul(&like(&self.text_projection, &eot)?)
     }
 }
 

@@ -2,7 +2,7 @@
 //! blocks): q, k and v projections stacked in `in_proj_weight` [3E, E] / `in_proj_bias` [3E],
 //! then `out_proj`.
 
-use super::{Linear, Module, Weights, join};
+use super::{Linear, Module, Weights, join, like};
 use crate::error::{Error, Result};
 use crate::ops::Activation;
 use crate::ops::attention::{attention, attention_packed, packed_fits};
@@ -73,7 +73,8 @@ impl MultiheadAttention {
     pub fn forward_packed(&self, x: &Tensor, causal: bool) -> Result<Tensor> {
         let [n, l, e] = self.check(x)?;
         let d = e / self.heads;
-        let y = x.linear(&self.in_proj_weight, Some(&self.in_proj_bias), Activation::None)?;
+        let (w, b) = (like(&self.in_proj_weight, x)?, like(&self.in_proj_bias, x)?);
+        let y = x.linear(&w, Some(&b), Activation::None)?;
         let qkv = y.reshape(&[n, l, 3, self.heads, d])?.permute(&[2, 0, 3, 1, 4])?;
         let o = attention_packed(&qkv, causal)?;
         self.merge_heads(o, n, l)
@@ -85,8 +86,8 @@ impl MultiheadAttention {
     pub fn forward_sliced(&self, x: &Tensor, causal: bool) -> Result<Tensor> {
         let [n, l, e] = self.check(x)?;
         let project = |i: usize| -> Result<Tensor> {
-            let w = self.in_proj_weight.narrow(0, i * e, e)?;
-            let b = self.in_proj_bias.narrow(0, i * e, e)?;
+            let w = like(&self.in_proj_weight.narrow(0, i * e, e)?, x)?;
+            let b = like(&self.in_proj_bias.narrow(0, i * e, e)?, x)?;
             let y = x.linear(&w, Some(&b), Activation::None)?;
             self.split_heads(y, n, l)
         };

@@ -1,6 +1,6 @@
 //! Conv2d and BatchNorm2d over NCHW tensors.
 
-use super::{Module, Weights, join};
+use super::{Module, Weights, join, like, like_opt};
 use crate::error::{Error, Result};
 use crate::ops::{BatchNormOptions, Conv2dOptions};
 use crate::tensor::Tensor;
@@ -64,7 +64,8 @@ impl Conv2d {
 
     /// x [N, in, H, W] -> [N, out, H', W'].
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        x.conv2d(&self.weight, self.bias.as_ref(), self.opts).map_err(|e| context(&self.name, e))
+        let (w, b) = (like(&self.weight, x)?, like_opt(self.bias.as_ref(), x)?);
+        x.conv2d(&w, b.as_ref(), self.opts).map_err(|e| context(&self.name, e))
     }
 }
 
@@ -156,6 +157,8 @@ impl BatchNorm2d {
                 &self.options(),
             )
             .map_err(|e| context(&self.name, e))?;
+            // Folded in f32, then stored as the activations are.
+            let (w, b) = (like(&w, x)?, like(&b, x)?);
             return x
                 .conv2d_epilogue(&w, Some(&b), conv.opts, residual, relu)
                 .map_err(|e| context(&conv.name, e));

@@ -1,6 +1,6 @@
 //! Linear: y = x W^T + b with W stored [out, in] as PyTorch stores it.
 
-use super::{Module, Weights, join};
+use super::{Module, Weights, join, like, like_opt};
 use crate::error::{Error, Result};
 use crate::ops::Activation;
 use crate::tensor::Tensor;
@@ -58,7 +58,8 @@ impl Linear {
                 format!("{} takes [.., {}], got {:?}", self.name, self.in_features(), x.shape()),
             ));
         }
-        x.linear(&self.weight, self.bias.as_ref(), act)
+        let (w, b) = (like(&self.weight, x)?, like_opt(self.bias.as_ref(), x)?);
+        x.linear(&w, b.as_ref(), act)
     }
 }
 

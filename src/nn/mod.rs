@@ -45,6 +45,19 @@ pub trait Module {
     }
 }
 
+/// Parameter `w` stored as the activations `x` are, for the ops that take both in one dtype.
+/// Master weights stay f32; with f16 activations each use reads an f16 copy made on the tape,
+/// whose gradient `to_dtype`'s backward casts back to f32 for the optimizer (as mixed-precision
+/// training keeps its master weights). Free when the dtypes already agree.
+pub(crate) fn like(w: &Tensor, x: &Tensor) -> Result<Tensor> {
+    w.to_dtype(x.dtype())
+}
+
+/// `like` for an optional parameter (a bias).
+pub(crate) fn like_opt(w: Option<&Tensor>, x: &Tensor) -> Result<Option<Tensor>> {
+    w.map(|w| like(w, x)).transpose()
+}
+
 /// `prefix.name`, or `name` when the prefix is empty.
 pub fn join(prefix: &str, name: &str) -> String {
     if prefix.is_empty() { name.to_string() } else { format!("{prefix}.{name}") }

@@ -27,6 +27,7 @@ use crate::decisionnce::{
     Baseline, BaselineKind, LogitScale, Loss, MAX_LOGIT_SCALE, Objective, RewardHead, Variant,
 };
 use crate::dist::{self, Parallel};
+use crate::dtype::Dtype;
 use crate::error::{Error, Result};
 use crate::eval::Mirrors;
 use crate::gpu::Gpu;
@@ -82,6 +83,9 @@ pub struct TrainConfig {
     pub negatives: dist::Negatives,
     /// Loss scaling (`--loss-scale`): none for f32 (the default), dynamic for f16 training.
     pub loss_scale: LossScale,
+    /// How the encoders store activations (`--precision`; [`ClipModel::set_precision`]): f32,
+    /// or f16 with f32 master weights, moments, statistics and loss.
+    pub precision: Dtype,
 }
 
 /// The most data loader threads a run may ask for.
@@ -275,6 +279,7 @@ fn settings(
         ("aux_clip", "--aux-clip", json!(cfg.aux_clip)),
         ("parallel_negatives", "--negatives", json!(cfg.negatives.name())),
         ("loss_scale", "--loss-scale", cfg.loss_scale.setting()),
+        ("precision", "--precision", json!(cfg.precision.name())),
     ];
     if let Some(m) = model {
         out.push(("model", "--model/--init", json!(architecture(m))));
@@ -328,9 +333,13 @@ impl std::fmt::Display for SettingChange {
 }
 
 /// What a run recorded no value for before a setting existed, where that is known: it ran without
-/// loss scaling.
+/// loss scaling, in f32.
 fn recorded_before(key: &str) -> Option<serde_json::Value> {
-    (key == "loss_scale").then(|| LossScale::None.setting())
+    match key {
+        "loss_scale" => Some(LossScale::None.setting()),
+        "precision" => Some(serde_json::json!(Dtype::F32.name())),
+        _ => None,
+    }
 }
 
 /// The settings of `cfg` (and the architecture of `model`, when given) that differ from those
@@ -919,6 +928,7 @@ pub fn train_parallel(
         },
     };
     model.set_train(true);
+    model.set_precision(cfg.precision)?;
     add_objective_tensors(&mut model, &objective, cfg.seed)?;
     let log_scale = learned_log_scale(&mut model, cfg.logit_scale)?;
     let mut params = trainable_parameters(&model);

@@ -113,8 +113,9 @@ impl Recipe {
             mirror_pairs: if scratch && !has_data { synthetic_pairs() } else { Mirrors::none() },
             aux_clip: 0.0,
             negatives: crate::dist::Negatives::Local,
-            // f32 needs no scaling; f16 training is to default to dynamic scaling.
+            // f32 needs no scaling (`train --precision f16` defaults to dynamic scaling).
             loss_scale: super::LossScale::None,
+            precision: crate::dtype::Dtype::F32,
         }
     }
 
@@ -147,7 +148,7 @@ pub fn describe_settings(cfg: &TrainConfig) -> String {
     if !cfg.mirror_pairs.is_empty() {
         extra.push_str(&format!(", {} mirrored pairs kept in one batch", cfg.mirror_pairs.pairs()));
     }
-    extra.push_str(&format!(", loss scale {}", cfg.loss_scale));
+    extra.push_str(&format!(", loss scale {}, {} activations", cfg.loss_scale, cfg.precision));
     format!(
         "lr {:.1e}{text_lr} after {} warmup steps, logit scale {}, crop scale {}-1, brightness {}, weight decay {}{extra}",
         cfg.lr,

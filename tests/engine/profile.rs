@@ -20,6 +20,7 @@ fn config() -> TrainBenchConfig {
         warmup: 1,
         steps: 2,
         loss_scale: Default::default(),
+        precision: Default::default(),
     }
 }
 

@@ -59,6 +59,7 @@ fn run_config(out: &std::path::Path, steps: u64) -> TrainConfig {
         aux_clip: 0.0,
         negatives: decisionnce::dist::Negatives::Local,
         loss_scale: LossScale::None,
+        precision: decisionnce::Dtype::F32,
     }
 }
 
@@ -450,4 +451,49 @@ fn an_overflowing_loss_scale_backs_off_and_resumes_with_its_counters() {
         assert_close(name, b, a, 1e-9, 1e-6);
     }
     let _ = std::fs::remove_dir_all(&base);
+}
+
+/// Mixed precision (f16 activations, f32 master weights, dynamic loss scaling) follows the f32
+/// run on the synthetic videos: after 50 steps from the same weights and batches the mean loss
+/// of the last ten steps is within 2% of f32's. Its checkpoints hold f32 tensors only and record
+/// the precision, so a resume keeps it.
+#[test]
+fn f16_training_tracks_f32_and_checkpoints_stay_f32() {
+    use decisionnce::{Dtype, io::DType};
+    let g = gpu();
+    if !g.supports_f16() {
+        eprintln!("skipped: the adapter has no SHADER_F16");
+        return;
+    }
+    let data =
+        Arc::new(Dataset::synthetic(&SynthConfig { videos: 40, frames: 8, size: 32, seed: 1 }).unwrap());
+    let base = std::env::temp_dir().join(format!("decisionnce-f16-train-test-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let stop = AtomicBool::new(false);
+    let steps = 50;
+    let mut tails = Vec::new();
+    for (precision, scale) in [(Dtype::F32, LossScale::None), (Dtype::F16, LossScale::dynamic())] {
+        let out = base.join(precision.name());
+        let lock = RunLock::acquire(&out).unwrap();
+        let cfg = TrainConfig { precision, loss_scale: scale, save_every: steps, ..run_config(&out, steps) };
+        let model = ClipModel::from_weights(&mut RandomWeights::new(&g, 3), &config()).unwrap();
+        let (_, s) = train(model, Arc::clone(&data), &cfg, &lock, None, &stop, |_| {}).unwrap();
+        assert_eq!(s.steps_done, steps);
+        let l = losses(&out);
+        assert!(l.iter().all(|x| x.is_finite()), "{precision}: {l:?}");
+        tails.push(l[l.len() - 10..].iter().sum::<f32>() / 10.0);
+        let latest = checkpoint::latest(&out).unwrap().unwrap();
+        let (tensors, state) = checkpoint::load(&latest).unwrap();
+        assert_eq!(state["precision"], precision.name(), "{state}");
+        for (name, t) in &tensors {
+            assert!(matches!(t.dtype, DType::F32 | DType::I64), "{name} stored as {:?}", t.dtype);
+        }
+        drop(lock);
+    }
+    let (f32_tail, f16_tail) = (tails[0], tails[1]);
+    assert!(
+        (f16_tail - f32_tail).abs() <= 0.02 * f32_tail,
+        "mean loss of the last ten steps: f16 {f16_tail}, f32 {f32_tail}"
+    );
+    std::fs::remove_dir_all(&base).unwrap();
 }

@@ -4,7 +4,7 @@ use crate::flags;
 use crate::output::status;
 use clap::{Args, Subcommand};
 use decisionnce::bench::attention::{self as attn, AttentionImpl, AttentionShape};
-use decisionnce::bench::clip::{self as clip_bench, ClipShape};
+use decisionnce::bench::clip::{self as clip_bench, ClipShape, TowerRun};
 use decisionnce::bench::profile::{ProfileConfig, StepProfile};
 use decisionnce::bench::train::{self as train_bench, TrainBenchConfig};
 use decisionnce::bench::{BenchConfig, BenchResult, conv, kernels, objective};
@@ -32,7 +32,7 @@ pub struct BenchArgs {
     #[arg(long, global = true)]
     wall_clock: bool,
     /// Storage precision of the operands: f32, or f16 (accumulating in f32; needs SHADER_F16,
-    /// see `info`). f16 runs in `bench matmul` and `bench conv2d` so far.
+    /// see `info`). f16 runs in `bench matmul`, `conv2d`, `clip` and `train` so far.
     #[arg(long, global = true, default_value = "f32", value_parser = Dtype::parse)]
     precision: Dtype,
 }
@@ -435,13 +435,14 @@ pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
     let has_precision = match &args.what {
         What::Matmul(_) => true,
         What::Conv2d(c) => !c.vs_gemm,
+        What::Train(_) | What::Clip(_) => true,
         _ => false,
     };
     if precision != Dtype::F32 && !has_precision {
         return Err(Error::invalid(
             "bench",
             format!(
-                "--precision {precision} is not implemented for this benchmark yet (bench matmul and bench conv2d without --vs-gemm have it)"
+                "--precision {precision} is not implemented for this benchmark yet (bench matmul, conv2d without --vs-gemm, clip and train have it)"
             ),
         ));
     }
@@ -598,23 +599,18 @@ impl ClipArgs {
         if batch == 0 {
             return Err(Error::Invalid { op: "bench clip", detail: "--batch must be at least 1".into() });
         }
+        let run = TowerRun { shape: model, batch, backward, precision: b.precision };
         if vision && profile {
-            print_profile(
-                &clip_bench::vision_profile(b.gpu, model, batch, backward, b.cfg, profile_by)?,
-                b.json,
-            )?;
+            print_profile(&clip_bench::vision_profile(b.gpu, run, b.cfg, profile_by)?, b.json)?;
         } else if vision {
             status("bench clip: the vision tower: compiling, warming up, timing");
-            print(&clip_bench::vision(b.gpu, model, batch, backward, b.cfg)?, b.json)?;
+            print(&clip_bench::vision(b.gpu, run, b.cfg)?, b.json)?;
         }
         if text && profile {
-            print_profile(
-                &clip_bench::text_profile(b.gpu, model, batch, backward, b.cfg, profile_by)?,
-                b.json,
-            )?;
+            print_profile(&clip_bench::text_profile(b.gpu, run, b.cfg, profile_by)?, b.json)?;
         } else if text {
             status("bench clip: the text tower: compiling, warming up, timing");
-            print(&clip_bench::text(b.gpu, model, batch, backward, b.cfg)?, b.json)?;
+            print(&clip_bench::text(b.gpu, run, b.cfg)?, b.json)?;
         }
         Ok(())
     }
@@ -639,6 +635,7 @@ impl TrainArgs {
             warmup: b.cfg.warmup,
             steps: b.cfg.runs,
             loss_scale,
+            precision: b.precision,
         };
         status(&format!(
             "bench train: {} warm-up and {} timed steps (the first compiles the pipelines)",

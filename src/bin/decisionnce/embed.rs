@@ -8,7 +8,7 @@ use decisionnce::decisionnce::{check_frame_count, zero_shot_rewards_of};
 use decisionnce::eval::features::{image_features, text_features};
 use decisionnce::io::{TensorFile, expand_frames, refuse_overwrite_input, require_file, write_f32};
 use decisionnce::plot::pictures::reward_sequence;
-use decisionnce::{AdapterChoice, Error, Gpu, Result};
+use decisionnce::{AdapterChoice, Dtype, Error, Gpu, Result};
 use std::path::{Path, PathBuf};
 
 #[derive(Args)]
@@ -35,6 +35,10 @@ pub struct EmbedArgs {
     /// Where to write `text` [N, D] and/or `image` [N, D] (unnormalised features, F32).
     #[arg(long)]
     out: PathBuf,
+    /// The encoders' activations: f32, or f16 (accumulating in f32; needs SHADER_F16, see
+    /// `info`). The features written are f32 either way.
+    #[arg(long, default_value = "f32", value_parser = Dtype::parse)]
+    precision: Dtype,
 }
 
 fn invalid(op: &'static str, detail: String) -> Error {
@@ -45,13 +49,15 @@ fn invalid(op: &'static str, detail: String) -> Error {
 /// is an existing file.
 pub(crate) use decisionnce::io::require_file as exists;
 
-/// Loads the model in eval mode, warning about weights that hold NaN or infinities.
-pub(crate) fn load(choice: AdapterChoice, checkpoint: &Path) -> Result<(Gpu, ClipModel)> {
+/// Loads the model in eval mode with its activations in `precision`, warning about weights
+/// that hold NaN or infinities.
+pub(crate) fn load(choice: AdapterChoice, checkpoint: &Path, precision: Dtype) -> Result<(Gpu, ClipModel)> {
     require_file(checkpoint)?;
     let sd = StateDict::load(checkpoint)?;
     crate::checkpoint::warn_non_finite(&sd);
     let gpu = crate::open_gpu(choice)?;
-    let model = ClipModel::from_state_dict(&gpu, &sd)?;
+    let mut model = ClipModel::from_state_dict(&gpu, &sd)?;
+    model.set_precision(precision)?;
     Ok((gpu, model))
 }
 
@@ -102,7 +108,7 @@ pub fn run_embed(choice: AdapterChoice, args: EmbedArgs) -> Result<()> {
         .chain(args.image.iter().chain(&args.pixels).map(PathBuf::as_path))
         .collect();
     refuse_overwrite_input(&args.out, &inputs, "embed")?;
-    let (_, model) = load(choice, &args.checkpoint)?;
+    let (_, model) = load(choice, &args.checkpoint, args.precision)?;
     let cfg = model.config().clone();
     let d = cfg.embed_dim;
     let mut tensors: Vec<(&str, Vec<usize>, Vec<f32>)> = Vec::new();
@@ -149,6 +155,9 @@ pub struct RewardArgs {
     /// Also draw the rewards (the reward so far and each step's) as a PNG picture here.
     #[arg(long)]
     plot: Option<PathBuf>,
+    /// The encoders' activations: f32, or f16 (accumulating in f32; needs SHADER_F16).
+    #[arg(long, default_value = "f32", value_parser = Dtype::parse)]
+    precision: Dtype,
 }
 
 pub fn run_reward(choice: AdapterChoice, args: RewardArgs) -> Result<()> {
@@ -165,7 +174,7 @@ pub fn run_reward(choice: AdapterChoice, args: RewardArgs) -> Result<()> {
             std::iter::once(args.checkpoint.as_path()).chain(frames.iter().map(PathBuf::as_path)).collect();
         refuse_overwrite_input(plot, &inputs, "reward")?;
     }
-    let (gpu, model) = load(choice, &args.checkpoint)?;
+    let (gpu, model) = load(choice, &args.checkpoint, args.precision)?;
     let cfg = model.config();
     let pixels = preprocess_files(&frames, cfg.vision.image_resolution)?;
     let image = encode_images(&model, &pixels, frames.len(), args.batch_size)?;

@@ -208,7 +208,7 @@ pub fn run(choice: AdapterChoice, args: EvalArgs) -> Result<()> {
     let mut inputs = vec![args.checkpoint.as_path(), args.annotations.as_path()];
     inputs.extend(args.mirrors.as_deref());
     refuse_inputs(&args.out, &inputs)?;
-    let (gpu, mut model) = crate::embed::load(choice, &args.checkpoint)?;
+    let (gpu, mut model) = crate::embed::load(choice, &args.checkpoint, decisionnce::Dtype::F32)?;
     model.set_train(false);
     eprintln!(
         "scoring {} on {} ({} clips, {} instructions), {} frames per clip",

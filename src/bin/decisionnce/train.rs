@@ -16,7 +16,7 @@ use decisionnce::eval::{EvalConfig, EvalReport, Mirrors};
 use decisionnce::plot::pictures::{EVAL_PNG, LOSS_PNG, StepPoint, evaluation_history, training_curves};
 use decisionnce::train::start::{Recipe, RunStart, StartRequest, auto_micro_batch, describe_settings};
 use decisionnce::train::{LossScale, run};
-use decisionnce::{AdapterChoice, Error, Result};
+use decisionnce::{AdapterChoice, Dtype, Error, Result};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::sync::Arc;
@@ -147,10 +147,15 @@ pub struct TrainArgs {
     negatives: Negatives,
     /// Loss scaling: `dynamic` (PyTorch's GradScaler: from 65536, halved and the update skipped on
     /// an inf or NaN gradient, doubled after 2000 good steps), a fixed scale > 0 (non-finite steps
-    /// still skipped), or `none`. Default: none, as f32 training needs no scaling (f16 training
-    /// will default to dynamic).
+    /// still skipped), or `none`. Default: none in f32, which needs no scaling; dynamic with
+    /// `--precision f16`.
     #[arg(long, value_name = "dynamic|none|S", value_parser = LossScale::parse)]
     loss_scale: Option<LossScale>,
+    /// The encoders' activations: f32, or f16 (mixed precision: f16 activations and weight
+    /// copies, accumulation in f32; master weights, Adam's moments, BatchNorm's statistics, the
+    /// loss and checkpoints in f32). f16 needs SHADER_F16 (see `info`).
+    #[arg(long, default_value = "f32", value_parser = Dtype::parse)]
+    precision: Dtype,
 }
 
 /// The baselines' settings, with the official values by default.
@@ -463,7 +468,10 @@ fn run_ranked(ranks: &Ranks, choice: AdapterChoice, args: TrainArgs) -> Result<E
     cfg.reversed_negatives = args.reversed_negatives.unwrap_or(cfg.reversed_negatives);
     cfg.negatives = args.negatives;
     cfg.aux_clip = args.aux_clip.unwrap_or(cfg.aux_clip);
-    cfg.loss_scale = args.loss_scale.unwrap_or(cfg.loss_scale);
+    cfg.precision = args.precision;
+    // f16 gradients underflow without scaling; f32 ones do not need it.
+    let default_scale = if cfg.precision == Dtype::F16 { LossScale::dynamic() } else { cfg.loss_scale };
+    cfg.loss_scale = args.loss_scale.unwrap_or(default_scale);
     cfg.mirror_pairs = mirror_pairs(&args, std::mem::take(&mut cfg.mirror_pairs))?;
     // Bad settings are reported before any work, and before the folder is touched.
     cfg.validate()?;

@@ -9,7 +9,7 @@ message.
 """
 
 import os
-from typing import Any, Sequence, Union, final
+from typing import Any, Literal, Sequence, Union, final
 
 import numpy as np
 import numpy.typing as npt
@@ -64,6 +64,9 @@ class Model:
     @property
     def device(self) -> str:
         """The adapter the model runs on (name, backend, type, driver)."""
+    @property
+    def precision(self) -> str:
+        """How the encoders store activations: ``"f32"`` or ``"f16"`` (``load(precision=...)``)."""
     def encode_image(self, image: _ImageInput, batch_size: int = 32) -> npt.NDArray[np.float32]:
         """Image features, float32 [N, D], unnormalised.
 
@@ -115,11 +118,13 @@ class RewardCurve:
         """The sum of the rewards: cos(last frame) - cos(first frame)."""
     def __len__(self) -> int: ...
 
-def load(name_or_path: _PathLike, device: _Device = None) -> Model:
+def load(name_or_path: _PathLike, device: _Device = None, precision: Literal["f32", "f16"] = "f32") -> Model:
     """Loads a model: ``"DecisionNCE-P"`` / ``"DecisionNCE-T"`` from ``$DECISIONNCE_CACHE`` or
     ``~/.cache/DecisionNCE`` (file name without extension, as the official package caches it;
     nothing is downloaded, a missing file is a ``FileNotFoundError`` saying where to put it), or a
-    checkpoint path (``.pth``, nested ``.pth`` as DecisionNCE releases it, or safetensors)."""
+    checkpoint path (``.pth``, nested ``.pth`` as DecisionNCE releases it, or safetensors).
+    ``precision="f16"`` runs the encoders on f16 activations (accumulating in f32; features are
+    float32 either way; a ``ValueError`` where the adapter has no SHADER_F16)."""
 
 def available_models() -> list[str]:
     """``["DecisionNCE-P", "DecisionNCE-T"]``."""

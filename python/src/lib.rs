@@ -158,18 +158,21 @@ fn resolve(name_or_path: &Bound<'_, PyAny>) -> PyResult<PathBuf> {
 /// path of any checkpoint `decisionnce embed` loads: a `.pth` (plain, or nested as DecisionNCE
 /// releases it) or a safetensors file. `device` is "auto" (a GPU when there is one, else the
 /// software adapter, with a warning), "gpu" or "software"; "cuda" and "cpu" are read as "gpu" and
-/// "software"; left out, `$DECISIONNCE_ADAPTER` or "auto". Tensors holding NaN or infinities
-/// give a warning.
+/// "software"; left out, `$DECISIONNCE_ADAPTER` or "auto". `precision` is "f32" or "f16" (the
+/// encoders' activations, accumulating in f32; features come back float32 either way; f16 needs
+/// the adapter's SHADER_F16). Tensors holding NaN or infinities give a warning.
 #[pyfunction]
-#[pyo3(signature = (name_or_path, device = None))]
+#[pyo3(signature = (name_or_path, device = None, precision = "f32"))]
 fn load(
     py: Python<'_>,
     name_or_path: &Bound<'_, PyAny>,
     device: Option<&Bound<'_, PyAny>>,
+    precision: &str,
 ) -> PyResult<model::Model> {
     let choice = choice_of(device)?;
+    let precision = engine::Dtype::parse(precision).map_err(py_err)?;
     let path = resolve(name_or_path)?;
-    model::Model::load(py, &path, choice)
+    model::Model::load(py, &path, choice, precision)
 }
 
 /// The model names `load` resolves in the cache: ["DecisionNCE-P", "DecisionNCE-T"].

@@ -54,14 +54,22 @@ fn cosine_pairs(image: &[f32], n: usize, text: &[f32], m: usize, d: usize) -> Py
 }
 
 impl Model {
-    /// Reads the checkpoint at `path` and builds the model on the device for `choice`.
-    pub fn load(py: Python<'_>, path: &Path, choice: AdapterChoice) -> PyResult<Self> {
+    /// Reads the checkpoint at `path` and builds the model on the device for `choice`, its
+    /// activations in `precision`.
+    pub fn load(
+        py: Python<'_>,
+        path: &Path,
+        choice: AdapterChoice,
+        precision: engine::Dtype,
+    ) -> PyResult<Self> {
         let gpu = gpu_for(py, choice)?;
         let (model, warning) = detached(py, || {
             engine::io::require_file(path)?;
             let sd = StateDict::load(path)?;
             let warning = sd.non_finite_warning();
-            Ok((ClipModel::from_state_dict(&gpu, &sd)?, warning))
+            let mut model = ClipModel::from_state_dict(&gpu, &sd)?;
+            model.set_precision(precision)?;
+            Ok((model, warning))
         })?;
         if let Some(w) = warning {
             warn(py, &w)?;
@@ -262,13 +270,20 @@ impl Model {
         self.gpu.adapter_description()
     }
 
+    /// How the encoders store their activations: "f32" or "f16" (`load(precision=...)`).
+    #[getter]
+    fn precision(&self) -> &'static str {
+        self.model.precision().name()
+    }
+
     fn __repr__(&self) -> String {
         format!(
-            "decisionnce.Model('{}', {}, embed_dim={}, resolution={}, device='{}')",
+            "decisionnce.Model('{}', {}, embed_dim={}, resolution={}, precision={}, device='{}')",
             self.path,
             self.model.config().name(),
             self.model.config().embed_dim,
             self.model.config().vision.image_resolution,
+            self.model.precision(),
             self.gpu.adapter_description()
         )
     }

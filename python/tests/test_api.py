@@ -60,6 +60,23 @@ def test_adapter_info_is_the_info_command(cli):
 def test_model_properties(tiny):
     assert (tiny.embed_dim, tiny.image_resolution, tiny.context_length) == (32, 64, 77)
     assert tiny.path.endswith("tiny.safetensors") and "Model(" in repr(tiny)
+    assert tiny.precision == "f32" and "precision=f32" in repr(tiny)
+
+
+def test_precision_f16_features_stay_close_to_f32():
+    path = CLIP_MODEL / "tiny.safetensors"
+    with pytest.raises(ValueError, match="expected f32 or f16"):
+        decisionnce.load(path, device=DEVICE, precision="bf16")
+    if not decisionnce.adapter_info(DEVICE)["features"]["SHADER_F16"]["supported"]:
+        with pytest.raises(ValueError, match="SHADER_F16"):
+            decisionnce.load(path, device=DEVICE, precision="f16")
+        return
+    half = decisionnce.load(path, device=DEVICE, precision="f16")
+    full = decisionnce.load(path, device=DEVICE)
+    assert half.precision == "f16"
+    a, b = half.encode_image([str(p) for p in IMAGES]), full.encode_image([str(p) for p in IMAGES])
+    assert a.dtype == np.float32 and a.shape == b.shape
+    assert np.all(np.linalg.norm(a - b, axis=1) <= 1e-2 * np.linalg.norm(b, axis=1))
 
 
 def test_missing_files_are_file_not_found(tiny, tmp_path):

@@ -1,3 +1,4 @@
+// @ENABLE
 // batchnorm2d over x[N, C, HW]: per-channel statistics, normalisation, and their backward.
 //
 // Statistics are a two-stage reduction so that few channels with a large N*HW still spread over
@@ -24,6 +25,9 @@
 // is the residual's.
 
 const WG: u32 = 256u;   // threads per partial workgroup (the subgroup width in the subgroup variant)
+// Storage of the activations and their gradients (x, dy, out, aux, dresidual): f16 in the f16
+// variants, which load into f32 and keep every sum, statistic and parameter in f32.
+alias S = f32;
 
 struct Params {
     c: u32,
@@ -41,8 +45,8 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> x: array<f32>;
-@group(0) @binding(2) var<storage, read> dy: array<f32>;
+@group(0) @binding(1) var<storage, read> x: array<S>;
+@group(0) @binding(2) var<storage, read> dy: array<S>;
 @group(0) @binding(3) var<storage, read> weight: array<f32>;
 @group(0) @binding(4) var<storage, read> bias: array<f32>;
 @group(0) @binding(5) var<storage, read> part_in: array<vec2<f32>>;
@@ -51,11 +55,11 @@ struct Params {
 @group(0) @binding(8) var<storage, read_write> stats: array<vec4<f32>>;
 @group(0) @binding(9) var<storage, read_write> running_mean: array<f32>;
 @group(0) @binding(10) var<storage, read_write> running_var: array<f32>;
-@group(0) @binding(11) var<storage, read_write> out: array<f32>;
+@group(0) @binding(11) var<storage, read_write> out: array<S>;
 @group(0) @binding(12) var<storage, read_write> dweight: array<f32>;
 @group(0) @binding(13) var<storage, read_write> dbias: array<f32>;
-@group(0) @binding(14) var<storage, read> aux: array<f32>;           // residual, or the output y
-@group(0) @binding(15) var<storage, read_write> dresidual: array<f32>;
+@group(0) @binding(14) var<storage, read> aux: array<S>;           // residual, or the output y
+@group(0) @binding(15) var<storage, read_write> dresidual: array<S>;
 @group(0) @binding(16) var<storage, read> conv_weight: array<f32>;
 @group(0) @binding(17) var<storage, read_write> folded_weight: array<f32>;
 @group(0) @binding(18) var<storage, read_write> folded_bias: array<f32>;
@@ -120,10 +124,10 @@ fn at(w: Walk, c: u32) -> u32 {
 @compute @workgroup_size(WG)
 fn stats_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let c = wg.y;
-    let pivot = x[c * p.hw];
+    let pivot = f32(x[c * p.hw]);
     var s = vec2<f32>(0.0);
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
-        let d = x[at(w, c)] - pivot;
+        let d = f32(x[at(w, c)]) - pivot;
         s = s + vec2<f32>(d, d * d);
     }
     let total = workgroup_sum(tid, s);
@@ -140,7 +144,7 @@ fn channel_moments(c: u32) -> vec2<f32> {
     }
     let m = f32(p.count);
     let d = s.x / m;
-    return vec2<f32>(x[c * p.hw] + d, max(s.y / m - d * d, 0.0));
+    return vec2<f32>(f32(x[c * p.hw]) + d, max(s.y / m - d * d, 0.0));
 }
 
 fn write_stats(c: u32, mean: f32, var_: f32) {
@@ -157,7 +161,7 @@ fn channel_moments_wg(c: u32, tid: u32) -> vec2<f32> {
     let t = workgroup_sum_all(tid, s);
     let m = f32(p.count);
     let d = t.x / m;
-    return vec2<f32>(x[c * p.hw] + d, max(t.y / m - d * d, 0.0));
+    return vec2<f32>(f32(x[c * p.hw]) + d, max(t.y / m - d * d, 0.0));
 }
 
 fn stats_of(c: u32, mean: f32, var_: f32) -> vec4<f32> {
@@ -229,7 +233,7 @@ fn normalize(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_ind
     let s = stats_in[wg.y];
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let k = at(w, wg.y);
-        out[k] = activate(fma(x[k], s.z, s.w));
+        out[k] = S(activate(fma(f32(x[k]), s.z, s.w)));
     }
 }
 
@@ -239,7 +243,7 @@ fn normalize_add(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation
     let s = stats_in[wg.y];
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let k = at(w, wg.y);
-        out[k] = activate(fma(x[k], s.z, s.w) + aux[k]);
+        out[k] = S(activate(fma(f32(x[k]), s.z, s.w) + f32(aux[k])));
     }
 }
 
@@ -249,7 +253,7 @@ fn normalize_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invo
     let s = finish_running_in_pass(wg.y, wg.x, tid);
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let k = at(w, wg.y);
-        out[k] = activate(fma(x[k], s.z, s.w));
+        out[k] = S(activate(fma(f32(x[k]), s.z, s.w)));
     }
 }
 
@@ -259,7 +263,7 @@ fn normalize_add_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_
     let s = finish_running_in_pass(wg.y, wg.x, tid);
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let k = at(w, wg.y);
-        out[k] = activate(fma(x[k], s.z, s.w) + aux[k]);
+        out[k] = S(activate(fma(f32(x[k]), s.z, s.w) + f32(aux[k])));
     }
 }
 
@@ -271,8 +275,8 @@ fn grad_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_
     var s = vec2<f32>(0.0);
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let k = at(w, c);
-        let g = dy[k];
-        s = s + vec2<f32>(g, g * (x[k] - mean));
+        let g = f32(dy[k]);
+        s = s + vec2<f32>(g, g * (f32(x[k]) - mean));
     }
     let total = workgroup_sum(tid, s);
     if (tid == 0u) {
@@ -282,7 +286,7 @@ fn grad_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_
 
 // dy where the ReLU after the norm passed it (y > 0), else 0.
 fn masked_dy(k: u32) -> f32 {
-    return select(0.0, dy[k], aux[k] > 0.0);
+    return select(0.0, f32(dy[k]), f32(aux[k]) > 0.0);
 }
 
 // `grad_partial` of the masked gradient.
@@ -294,7 +298,7 @@ fn grad_partial_masked(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invo
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let k = at(w, c);
         let g = masked_dy(k);
-        s = s + vec2<f32>(g, g * (x[k] - mean));
+        s = s + vec2<f32>(g, g * (f32(x[k]) - mean));
     }
     let total = workgroup_sum(tid, s);
     if (tid == 0u) {
@@ -365,7 +369,7 @@ fn grad_input(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_in
     let c = stats_in[wg.y];
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let k = at(w, wg.y);
-        out[k] = fma(c.x, dy[k], fma(c.y, x[k], c.z));
+        out[k] = S(fma(c.x, f32(dy[k]), fma(c.y, f32(x[k]), c.z)));
     }
 }
 
@@ -375,7 +379,7 @@ fn grad_input_masked(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
     let c = stats_in[wg.y];
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let k = at(w, wg.y);
-        out[k] = fma(c.x, masked_dy(k), fma(c.y, x[k], c.z));
+        out[k] = S(fma(c.x, masked_dy(k), fma(c.y, f32(x[k]), c.z)));
     }
 }
 
@@ -386,8 +390,8 @@ fn grad_input_masked_add(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_in
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let k = at(w, wg.y);
         let g = masked_dy(k);
-        out[k] = fma(c.x, g, fma(c.y, x[k], c.z));
-        dresidual[k] = g;
+        out[k] = S(fma(c.x, g, fma(c.y, f32(x[k]), c.z)));
+        dresidual[k] = S(g);
     }
 }
 
@@ -397,7 +401,7 @@ fn grad_input_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_inv
     let c = grad_finish_in_pass(wg.y, wg.x, tid);
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let k = at(w, wg.y);
-        out[k] = fma(c.x, dy[k], fma(c.y, x[k], c.z));
+        out[k] = S(fma(c.x, f32(dy[k]), fma(c.y, f32(x[k]), c.z)));
     }
 }
 
@@ -407,7 +411,7 @@ fn grad_input_masked_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(lo
     let c = grad_finish_in_pass(wg.y, wg.x, tid);
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let k = at(w, wg.y);
-        out[k] = fma(c.x, masked_dy(k), fma(c.y, x[k], c.z));
+        out[k] = S(fma(c.x, masked_dy(k), fma(c.y, f32(x[k]), c.z)));
     }
 }
 
@@ -421,8 +425,8 @@ fn grad_input_masked_add_finishing(
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let k = at(w, wg.y);
         let g = masked_dy(k);
-        out[k] = fma(c.x, g, fma(c.y, x[k], c.z));
-        dresidual[k] = g;
+        out[k] = S(fma(c.x, g, fma(c.y, f32(x[k]), c.z)));
+        dresidual[k] = S(g);
     }
 }
 

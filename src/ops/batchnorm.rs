@@ -2,8 +2,13 @@
 //! mode (batch statistics, running statistics updated in place on the device) and eval mode
 //! (running statistics), with the backward for the input, weight and bias.
 //! Kernels: shaders/batchnorm.wgsl.
+//!
+//! x (with its residual and gradients, and so y and dx) may be stored as f32 or f16; weight,
+//! bias, the running and batch statistics, every sum and the parameter gradients are f32 either
+//! way, as the kernels' arithmetic is.
 
 use super::shader;
+use crate::dtype::Dtype;
 use crate::error::{Error, Result};
 use crate::gpu::family::kernel_family;
 use crate::gpu::{Gpu, ShaderSource, Template, grid_1d};
@@ -73,7 +78,8 @@ struct Params {
 
 /// The sizes of one batchnorm (batch, channels, elements per channel per image) and the
 /// program that runs it (its partial-pass workgroup width; `subgroup`: the lanes of the
-/// generated subgroup variant, `None` for shaders/batchnorm.wgsl as it stands).
+/// generated subgroup variant, `None` for shaders/batchnorm.wgsl as it stands; `storage`: the
+/// activations' dtype).
 #[derive(Clone, Debug)]
 struct Dims {
     n: usize,
@@ -82,10 +88,14 @@ struct Dims {
     wg: usize,
     subgroup: Option<u32>,
     min_per_thread: usize,
+    storage: Dtype,
 }
 
 impl Dims {
-    fn new(shape: &[usize], gpu: &Gpu, kernel: BatchNormKernel) -> Result<Self> {
+    fn new(shape: &[usize], gpu: &Gpu, kernel: BatchNormKernel, storage: Dtype) -> Result<Self> {
+        if storage == Dtype::F16 {
+            gpu.require_f16("batch_norm")?;
+        }
         let (wg, subgroup) = match (kernel, BatchNormKernel::FAMILY.lanes(gpu)) {
             (BatchNormKernel::Subgroup, Some(lanes)) => (lanes as usize, Some(lanes)),
             (BatchNormKernel::Subgroup, None) => {
@@ -100,6 +110,7 @@ impl Dims {
             wg,
             subgroup,
             min_per_thread: min_per_thread(gpu),
+            storage,
         })
     }
     fn count(&self) -> usize {
@@ -141,34 +152,48 @@ impl Dims {
         groups: [u32; 3],
     ) -> Result<()> {
         let gpu = bindings[0].1.gpu();
-        let kernel = match self.subgroup {
-            Some(lanes) => gpu.generated_kernel(&subgroup_key(lanes), entry, || subgroup_source(lanes))?,
-            None => gpu.kernel(shader("batchnorm"), entry)?,
+        let (lanes, storage) = (self.subgroup, self.storage);
+        let kernel = match (lanes, storage) {
+            (None, Dtype::F32) => gpu.kernel(shader("batchnorm"), entry)?,
+            _ => {
+                gpu.generated_kernel(&variant_key(lanes, storage), entry, || variant_source(lanes, storage))?
+            }
         };
         let b: Vec<_> = bindings.iter().map(|(slot, t)| t.bind(*slot)).collect();
         gpu.dispatch(&kernel, bytemuck::bytes_of(p), &b, groups)
     }
 }
 
-fn subgroup_key(lanes: u32) -> String {
-    format!("batchnorm[subgroup {lanes}]")
+/// The cache key of a generated variant (the f32 subgroup keys as they were before f16).
+fn variant_key(lanes: Option<u32>, storage: Dtype) -> String {
+    match (lanes, storage) {
+        (Some(lanes), Dtype::F32) => format!("batchnorm[subgroup {lanes}]"),
+        (Some(lanes), _) => format!("batchnorm[subgroup {lanes} {storage}]"),
+        (None, _) => format!("batchnorm[{storage}]"),
+    }
 }
 
-/// shaders/batchnorm.wgsl with workgroups of one subgroup reduced by `subgroupAdd`.
-fn subgroup_source(lanes: u32) -> ShaderSource {
-    Template::new(shader("batchnorm"), subgroup_key(lanes))
-        .set_u32("WG", lanes)
-        .fill(
+/// shaders/batchnorm.wgsl with the activations stored as `storage` and, with `lanes`,
+/// workgroups of one subgroup reduced by `subgroupAdd`.
+fn variant_source(lanes: Option<u32>, storage: Dtype) -> ShaderSource {
+    let mut t = Template::new(shader("batchnorm"), variant_key(lanes, storage)).storage(storage);
+    if let Some(lanes) = lanes {
+        t = t.set_u32("WG", lanes).fill(
             "REDUCE",
             "fn workgroup_sum(tid: u32, v: vec2<f32>) -> vec2<f32> {\n    return subgroupAdd(v);\n}\n\n\
              fn workgroup_sum_all(tid: u32, v: vec2<f32>) -> vec2<f32> {\n    return subgroupAdd(v);\n}\n",
-        )
-        .build()
+        );
+    }
+    t.build()
 }
 
 /// Every generated batchnorm program (for shader validation tests).
 pub fn all_variants() -> Vec<ShaderSource> {
-    vec![subgroup_source(8)]
+    vec![
+        variant_source(Some(8), Dtype::F32),
+        variant_source(None, Dtype::F16),
+        variant_source(Some(8), Dtype::F16),
+    ]
 }
 
 /// The per-(chunk, channel) partial sums of x that the statistics combine.
@@ -274,8 +299,9 @@ pub(crate) fn backward_raw(
     want_params: bool,
 ) -> Result<Grads> {
     let gpu = x.gpu();
-    let d = &Dims::new(x.shape(), gpu, kernel)?;
+    let d = &Dims::new(x.shape(), gpu, kernel, x.dtype())?;
     let p = d.params(opts);
+    same_storage(x, &[("output gradient", Some(gy)), ("output", y)])?;
     let masked = match (epilogue.relu, y) {
         (false, _) => None,
         (true, Some(y)) => Some(y),
@@ -290,14 +316,14 @@ pub(crate) fn backward_raw(
     if finishing(gpu, opts) && (want_dx || want_masked_residual) {
         let part = grad_partial_sums(x, gy, masked, stats, d, &p)?;
         let (gw, gb) = (Tensor::empty(gpu, &[d.c])?, Tensor::empty(gpu, &[d.c])?);
-        let dx = Tensor::empty(gpu, x.shape())?;
+        let dx = Tensor::empty_dtype(gpu, x.shape(), x.dtype())?;
         let mut b =
             vec![(1, x), (2, gy), (3, weight), (5, &part), (6, stats), (11, &dx), (12, &gw), (13, &gb)];
         let mut dresidual = pass_through;
         let dr;
         let entry = match masked {
             Some(y) if want_masked_residual => {
-                dr = Tensor::empty(gpu, x.shape())?;
+                dr = Tensor::empty_dtype(gpu, x.shape(), x.dtype())?;
                 b.extend([(14, y), (15, &dr)]);
                 dresidual = Some(dr.clone());
                 "grad_input_masked_add_finishing"
@@ -328,10 +354,10 @@ pub(crate) fn backward_raw(
     let groups = d.groups();
     let mut dresidual = pass_through;
     let dx = if want_dx || want_masked_residual {
-        let dx = Tensor::empty(gpu, x.shape())?;
+        let dx = Tensor::empty_dtype(gpu, x.shape(), x.dtype())?;
         match masked {
             Some(y) if want_masked_residual => {
-                let dr = Tensor::empty(gpu, x.shape())?;
+                let dr = Tensor::empty_dtype(gpu, x.shape(), x.dtype())?;
                 let b = [(1, x), (2, gy), (14, y), (6, &coef), (11, &dx), (15, &dr)];
                 d.dispatch("grad_input_masked_add", &p, &b, groups)?;
                 dresidual = Some(dr);
@@ -362,6 +388,12 @@ pub(crate) fn fold_into_conv(
     opts: &BatchNormOptions,
 ) -> Result<(Tensor, Tensor)> {
     let gpu = conv_weight.gpu();
+    if conv_weight.dtype() != Dtype::F32 {
+        return Err(Error::invalid(
+            "batch_norm",
+            format!("folds into an f32 conv weight (cast the folded pair), got {}", conv_weight.dtype()),
+        ));
+    }
     let c = conv_weight.shape().first().copied().unwrap_or(0);
     let d = &check(
         &conv_weight.detach().reshape(&[1, c, conv_weight.numel() / c.max(1)])?,
@@ -395,7 +427,7 @@ fn check(
     if shape.len() < 2 {
         return Err(Error::shape(op, format!("input must be [N, C, ...], got {shape:?}")));
     }
-    let d = Dims::new(shape, x.gpu(), kernel)?;
+    let d = Dims::new(shape, x.gpu(), kernel, x.dtype())?;
     for (what, t) in [("weight", weight), ("bias", bias)]
         .into_iter()
         .chain(running.into_iter().flat_map(|(m, v)| [("running mean", m), ("running var", v)]))
@@ -404,6 +436,13 @@ fn check(
             return Err(Error::shape(
                 op,
                 format!("{what} must be [{}] for input {shape:?}, got {:?}", d.c, t.shape()),
+            ));
+        }
+        // The statistics and their updates are f32 whatever x is stored as.
+        if t.dtype() != Dtype::F32 {
+            return Err(Error::invalid(
+                op,
+                format!("{what} must be f32 (for {} input too), got {}", x.dtype(), t.dtype()),
             ));
         }
     }
@@ -428,6 +467,18 @@ fn check(
         return Err(Error::invalid(op, format!("input {shape:?} is too large for one launch")));
     }
     Ok(d)
+}
+
+/// An error unless every given tensor is stored as `x` is: the activations of one launch share
+/// the kernel's storage type.
+fn same_storage(x: &Tensor, others: &[(&str, Option<&Tensor>)]) -> Result<()> {
+    match others.iter().find_map(|&(what, t)| t.filter(|t| t.dtype() != x.dtype()).map(|t| (what, t))) {
+        Some((what, t)) => Err(Error::invalid(
+            "batch_norm",
+            format!("the {what} must be stored as the input is ({}), got {}", x.dtype(), t.dtype()),
+        )),
+        None => Ok(()),
+    }
 }
 
 /// What the normalising pass applies after the affine map: y = relu(bn(x) + residual), each
@@ -468,7 +519,8 @@ pub(crate) fn forward_raw(
             format!("the residual must have the input's shape {:?}, got {:?}", x.shape(), r.shape()),
         ));
     }
-    let out = Tensor::empty(x.gpu(), x.shape())?;
+    same_storage(x, &[("residual", residual)])?;
+    let out = Tensor::empty_dtype(x.gpu(), x.shape(), x.dtype())?;
     let p = Epilogue { residual: residual.is_some(), relu }.params(d, opts);
     if let Some((rm, rv)) = running.filter(|_| finishing(x.gpu(), opts)) {
         let stats = Tensor::empty(x.gpu(), &[d.c, 4])?;

@@ -1,3 +1,4 @@
+// @ENABLE
 // Average pooling with kernel = stride = k over [planes = N*C, H, W] (CLIP's anti-aliased
 // downsampling), floor mode: trailing rows and columns that do not fill a window are dropped,
 // and their input gradient is zero.
@@ -18,9 +19,12 @@ struct Params {
     scale: f32, // 1 / (k * k)
 }
 
+// Storage of src and dst: f16 in the f16 variant; the window sums stay f32.
+alias S = f32;
+
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> src: array<f32>;
-@group(0) @binding(2) var<storage, read_write> dst: array<f32>;
+@group(0) @binding(1) var<storage, read> src: array<S>;
+@group(0) @binding(2) var<storage, read_write> dst: array<S>;
 
 struct Window {
     ok: bool,
@@ -47,10 +51,10 @@ fn avgpool_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocati
     for (var a = 0u; a < p.k; a = a + 1u) {
         let row = win.at + a * p.w;
         for (var b = 0u; b < p.k; b = b + 1u) {
-            acc = acc + src[row + b];
+            acc = acc + f32(src[row + b]);
         }
     }
-    dst[win.out] = acc * p.scale;
+    dst[win.out] = S(acc * p.scale);
 }
 
 // src = dY [planes, oh, ow], dst = dX [planes, h, w].
@@ -60,7 +64,7 @@ fn avgpool_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocat
     if (!win.ok) {
         return;
     }
-    let g = src[win.out] * p.scale;
+    let g = S(f32(src[win.out]) * p.scale);
     for (var a = 0u; a < p.k; a = a + 1u) {
         let row = win.at + a * p.w;
         for (var b = 0u; b < p.k; b = b + 1u) {

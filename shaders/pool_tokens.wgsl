@@ -1,3 +1,4 @@
+// @ENABLE
 // The attention pool's tokens (CLIP's AttentionPool2d): x [N, C, HW] becomes seq [N, 1 + HW, C],
 // seq[n, 0, :] the spatial mean and seq[n, 1 + i, :] position i, each plus the positional
 // embedding pos [1 + HW, C]. One pass instead of five (permute, mean, two cat copies, add).
@@ -18,12 +19,16 @@ struct Params {
     _pad2: u32,
 }
 
+// Storage of x, seq and their gradients: f16 in the f16 variant. The positional embedding is a
+// parameter and stays f32; the sums are f32.
+alias S = f32;
+
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> x: array<f32>;
+@group(0) @binding(1) var<storage, read> x: array<S>;
 @group(0) @binding(2) var<storage, read> pos: array<f32>;
-@group(0) @binding(3) var<storage, read_write> seq: array<f32>;
-@group(0) @binding(4) var<storage, read> dseq: array<f32>;
-@group(0) @binding(5) var<storage, read_write> dx: array<f32>;
+@group(0) @binding(3) var<storage, read_write> seq: array<S>;
+@group(0) @binding(4) var<storage, read> dseq: array<S>;
+@group(0) @binding(5) var<storage, read_write> dx: array<S>;
 
 @compute @workgroup_size(64)
 fn tokens_forward(@builtin(global_invocation_id) gid: vec3<u32>) {
@@ -36,11 +41,11 @@ fn tokens_forward(@builtin(global_invocation_id) gid: vec3<u32>) {
     let first = n * (p.hw + 1u) * p.c + ch; // seq[n, 0, ch]
     var s = 0.0;
     for (var i = 0u; i < p.hw; i = i + 1u) {
-        let v = x[plane * p.hw + i];
+        let v = f32(x[plane * p.hw + i]);
         s = s + v;
-        seq[first + (i + 1u) * p.c] = v + pos[(i + 1u) * p.c + ch];
+        seq[first + (i + 1u) * p.c] = S(v + pos[(i + 1u) * p.c + ch]);
     }
-    seq[first] = s * p.inv_hw + pos[ch];
+    seq[first] = S(s * p.inv_hw + pos[ch]);
 }
 
 @compute @workgroup_size(64)
@@ -52,8 +57,8 @@ fn tokens_backward(@builtin(global_invocation_id) gid: vec3<u32>) {
     let n = plane / p.c;
     let ch = plane - n * p.c;
     let first = n * (p.hw + 1u) * p.c + ch;
-    let from_mean = dseq[first] * p.inv_hw;
+    let from_mean = f32(dseq[first]) * p.inv_hw;
     for (var i = 0u; i < p.hw; i = i + 1u) {
-        dx[plane * p.hw + i] = dseq[first + (i + 1u) * p.c] + from_mean;
+        dx[plane * p.hw + i] = S(f32(dseq[first + (i + 1u) * p.c]) + from_mean);
     }
 }

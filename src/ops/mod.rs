@@ -108,6 +108,7 @@ pub fn all_shader_programs() -> Vec<ShaderSource> {
     out.extend(infonce::all_variants());
     out.extend(conv2d::all_variants());
     out.extend(batchnorm::all_variants());
+    out.extend(pool::all_variants());
     out.extend(layernorm::all_variants());
     out.extend(attention::all_variants());
     out.extend(crate::train::optim_group::all_variants());

@@ -1,12 +1,16 @@
 //! Spatial pooling over [N, C, H, W]: average pooling with kernel = stride (CLIP's
 //! anti-aliased downsampling, AvgPool2d(k)), and the mean over the whole spatial grid (the
 //! attention pool's mean token). Kernels: shaders/pool.wgsl; the spatial mean is a reduction.
+//! Every op keeps its input's storage (f32 or f16; f16 arithmetic is f32).
 
+use super::cast::cast_raw;
 use super::reduce::sum_axis_raw;
 use super::shader;
+use crate::dtype::Dtype;
 use crate::error::{Error, Result};
-use crate::gpu::grid_1d;
+use crate::gpu::{Gpu, Kernel, ShaderSource, Template, grid_1d};
 use crate::tensor::Tensor;
+use std::sync::Arc;
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -26,6 +30,36 @@ struct Params {
 pub(crate) fn rows_grid(x_groups: usize, rows: usize) -> ([u32; 3], u32) {
     let gy = rows.clamp(1, 65535);
     ([x_groups as u32, gy as u32, rows.div_ceil(gy) as u32], gy as u32)
+}
+
+/// Entry `entry` of shader `file` (pool or pool_tokens) storing its activations as `dtype`.
+fn program(
+    gpu: &Gpu,
+    file: &'static str,
+    entry: &str,
+    dtype: Dtype,
+    op: &'static str,
+) -> Result<Arc<Kernel>> {
+    match dtype {
+        Dtype::F32 => gpu.kernel(shader(file), entry),
+        _ => {
+            gpu.require_f16(op)?;
+            gpu.generated_kernel(&variant_key(file, dtype), entry, || variant_source(file, dtype))
+        }
+    }
+}
+
+fn variant_key(file: &str, dtype: Dtype) -> String {
+    format!("{file}[{dtype}]")
+}
+
+fn variant_source(file: &'static str, dtype: Dtype) -> ShaderSource {
+    Template::new(shader(file), variant_key(file, dtype)).storage(dtype).build()
+}
+
+/// Every generated pooling program (for shader validation tests).
+pub fn all_variants() -> Vec<ShaderSource> {
+    ["pool", "pool_tokens"].into_iter().map(|f| variant_source(f, Dtype::F16)).collect()
 }
 
 fn split4(op: &'static str, shape: &[usize]) -> Result<[usize; 4]> {
@@ -48,13 +82,13 @@ fn launch(entry: &'static str, src: &Tensor, dst: &Tensor, x: [usize; 4], k: usi
         scale: 1.0 / (k * k) as f32,
     };
     let gpu = src.gpu();
-    let kernel = gpu.kernel(shader("pool"), entry)?;
+    let kernel = program(gpu, "pool", entry, src.dtype(), "avg_pool2d")?;
     gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &[src.bind(1), dst.bind(2)], groups)
 }
 
 /// dX of average pooling: each window's k*k inputs get dY / k^2, the dropped edge zero.
 pub(crate) fn avg_pool2d_backward(gy: &Tensor, x: [usize; 4], k: usize) -> Result<Tensor> {
-    let dx = Tensor::empty(gy.gpu(), &x)?;
+    let dx = Tensor::empty_dtype(gy.gpu(), &x, gy.dtype())?;
     if !x[2].is_multiple_of(k) || !x[3].is_multiple_of(k) {
         dx.fill_(0.0)?;
     }
@@ -77,7 +111,7 @@ impl Tensor {
         if self.numel() > u32::MAX as usize / 2 {
             return Err(Error::invalid("avg_pool2d", format!("input {:?} is too large", self.shape())));
         }
-        let out = Tensor::empty(self.gpu(), &[x[0], x[1], x[2] / k, x[3] / k])?;
+        let out = Tensor::empty_dtype(self.gpu(), &[x[0], x[1], x[2] / k, x[3] / k], self.dtype())?;
         if out.numel() > 0 {
             launch("avgpool_forward", self, &out, x, k)?;
         }
@@ -112,6 +146,9 @@ impl Tensor {
     /// spatial mean and token 1 + i position i, plus `pos` [1 + H*W, C] (CLIP's AttentionPool2d
     /// up to its projections). One pass each way where fusion is on; otherwise the composition
     /// (permute, mean, cat, add), which stays its reference.
+    ///
+    /// The tokens are stored as this map is (f32 or f16). `pos` is a parameter kept in f32 and
+    /// read as such: an f16 `pos` is widened first (its gradient cast back).
     pub fn pool_tokens(&self, pos: &Tensor) -> Result<Tensor> {
         let op = "pool_tokens";
         let [n, c, h, w] = split4(op, self.shape())?;
@@ -128,8 +165,10 @@ impl Tensor {
         if !super::fusion::enabled() {
             let tokens = self.reshape(&[n, c, hw])?.permute(&[0, 2, 1])?;
             let mean = self.spatial_mean()?.reshape(&[n, 1, c])?;
-            return Tensor::cat(&[&mean, &tokens], 1)?.add(pos);
+            return Tensor::cat(&[&mean, &tokens], 1)?.add(&pos.to_dtype(self.dtype())?);
         }
+        let pos = &pos.to_dtype(Dtype::F32)?;
+        let dtype = self.dtype();
         let gpu = self.gpu();
         // Workgroups of 64 (shaders/pool_tokens.wgsl): maps are small where the pool runs.
         let groups = grid_1d(n * c, 64);
@@ -141,8 +180,8 @@ impl Tensor {
             inv_hw: 1.0 / hw.max(1) as f32,
             _pad: [0; 3],
         };
-        let seq = Tensor::empty(gpu, &[n, l, c])?;
-        let kernel = gpu.kernel(shader("pool_tokens"), "tokens_forward")?;
+        let kernel = program(gpu, "pool_tokens", "tokens_forward", dtype, op)?;
+        let seq = Tensor::empty_dtype(gpu, &[n, l, c], dtype)?;
         gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &[self.bind(1), pos.bind(2), seq.bind(3)], groups)?;
         let shape = [n, c, h, w];
         Ok(seq.record(
@@ -151,15 +190,17 @@ impl Tensor {
             Box::new(move |g, needs| {
                 let gpu = g.gpu();
                 let dx = if needs[0] {
-                    let dx = Tensor::empty(gpu, &shape)?;
-                    let kernel = gpu.kernel(shader("pool_tokens"), "tokens_backward")?;
+                    let dx = Tensor::empty_dtype(gpu, &shape, dtype)?;
+                    let kernel = program(gpu, "pool_tokens", "tokens_backward", dtype, "pool_tokens")?;
                     gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &[g.bind(4), dx.bind(5)], groups)?;
                     Some(dx)
                 } else {
                     None
                 };
-                let dpos =
-                    needs[1].then(|| sum_axis_raw(g, 1, n, l * c, 1.0)?.reshape(&[l, c])).transpose()?;
+                // pos is f32: its gradient sums the tokens' gradient in f32 and stays so.
+                let dpos = needs[1]
+                    .then(|| sum_axis_raw(&cast_raw(g, Dtype::F32)?, 1, n, l * c, 1.0)?.reshape(&[l, c]))
+                    .transpose()?;
                 Ok(vec![dx, dpos])
             }),
         ))

@@ -327,3 +327,273 @@ fn a_residual_of_another_shape_is_an_error() {
         x.batch_norm_fused(&w, &b, None, BatchNormOptions::default(), kernel, Some(&r), true).unwrap_err();
     assert!(err.to_string().contains("residual"), "{err}");
 }
+
+/// f32 accumulation error per term of a reduction: 2^-22 (a few ulps of f32).
+const F32_TERM: f32 = 1.0 / 4194304.0;
+
+/// An f16 result against the f64 reference on the same f16 inputs: its own rounding (2^-11 of
+/// the value) plus f32 arithmetic over `k` terms (k 2^-22 of `scale`, the reference's
+/// magnitudes); with `f16` false, an f32 result with no rounding of its own.
+fn assert_rounded_close(what: &str, got: &[f32], want: &[f32], scale: &[f32], k: usize, f16: bool) {
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    let own = if f16 { 2f32.powi(-11) } else { 2f32.powi(-23) };
+    for i in 0..got.len() {
+        let bound = own * want[i].abs() + k as f32 * F32_TERM * scale[i] + 2f32.powi(-24);
+        assert!(
+            (got[i] - want[i]).abs() <= bound,
+            "{what}: element {i} is {} but should be {} (bound {bound:e})",
+            got[i],
+            want[i]
+        );
+    }
+}
+
+/// Which statistics and passes an f16 comparison runs.
+#[derive(Clone, Copy, Debug)]
+enum F16Mode {
+    /// Train mode, the statistics finished inside the element passes, running statistics.
+    Finishing,
+    /// Train mode, the three-pass reference (a finish pass of its own).
+    ThreePass,
+    /// Train mode without running statistics.
+    NoRunning,
+    Eval,
+}
+
+/// The f16 storage of every batchnorm path (train mode finished in the element pass or in its
+/// own, without running statistics, eval), each epilogue, forward and backward, against the
+/// plain-CPU reference on the same f16 inputs: y, dx and the residual's gradient are f16; the
+/// running statistics and the parameter gradients f32.
+#[test]
+fn f16_forward_and_backward_match_reference_every_variant() {
+    use decisionnce::Dtype;
+    use decisionnce::dtype::round_to_f16;
+    let g = gpu();
+    if !g.supports_f16() {
+        eprintln!("{}: no SHADER_F16, f16 batchnorm not checked", g.adapter_description());
+        return;
+    }
+    let round = |v: Vec<f32>| -> Vec<f32> { v.into_iter().map(round_to_f16).collect() };
+    let half = |d: &[f32], s: &[usize]| Tensor::from_slice_dtype(&g, d, s, Dtype::F16).unwrap();
+    // Batch 1 and 3, odd channel counts and sizes, one channel with several partial chunks, rank 3.
+    let shapes: [&[usize]; 5] = [&[1, 3, 5, 7], &[3, 5, 3, 3], &[3, 1, 33, 33], &[1, 3, 67, 71], &[3, 7, 6]];
+    let modes = [F16Mode::Finishing, F16Mode::ThreePass, F16Mode::NoRunning, F16Mode::Eval];
+    for kernel in kernels() {
+        for (i, shape) in shapes.iter().enumerate() {
+            let (n, c, hw) = dims(shape);
+            let count = n * hw;
+            let seed = 300 + 10 * i as u64;
+            let xd = round(random(seed, n * c * hw, -2.0, 3.0));
+            let rd = round(random(seed + 1, n * c * hw, -1.0, 1.0));
+            let gd = round(random(seed + 2, n * c * hw, -1.0, 1.0));
+            let (wd, bd, rm, rv) = params(c, seed + 3);
+            for mode in modes {
+                let training = !matches!(mode, F16Mode::Eval);
+                let opts = BatchNormOptions {
+                    training,
+                    finish_in_pass: !matches!(mode, F16Mode::ThreePass),
+                    ..Default::default()
+                };
+                for (residual, relu) in [(false, false), (false, true), (true, false), (true, true)] {
+                    let what = format!("f16 {kernel:?} {mode:?} {shape:?} residual {residual} relu {relu}");
+                    let x = half(&xd, shape).requires_grad_();
+                    let r = half(&rd, shape).requires_grad_();
+                    let w = Tensor::parameter(&g, &wd, &[c]).unwrap();
+                    let b = Tensor::parameter(&g, &bd, &[c]).unwrap();
+                    let (rm_t, rv_t) = (upload(&rm, &[c]), upload(&rv, &[c]));
+                    let running = (!matches!(mode, F16Mode::NoRunning)).then_some((&rm_t, &rv_t));
+                    let y = x
+                        .batch_norm_fused(&w, &b, running, opts, kernel, residual.then_some(&r), relu)
+                        .unwrap();
+                    assert_eq!(y.dtype(), Dtype::F16, "{what}");
+                    y.backward_with(&half(&gd, shape)).unwrap();
+
+                    let (mean, var) = if training {
+                        cpu::moments(&xd, n, c, hw)
+                    } else {
+                        (rm.iter().map(|&v| v as f64).collect(), rv.iter().map(|&v| v as f64).collect())
+                    };
+                    let ch = |k: usize| (k / hw) % c;
+                    let invstd: Vec<f32> =
+                        var.iter().map(|v| (1.0 / (v + opts.eps as f64).sqrt()) as f32).collect();
+                    let z = cpu::normalize(&xd, n, c, hw, &mean, &var, &wd, &bd, opts.eps);
+                    let r_or_0 = |k: usize| if residual { rd[k] } else { 0.0 };
+                    let want_y: Vec<f32> = (0..z.len())
+                        .map(|k| {
+                            let v = z[k] + r_or_0(k);
+                            if relu { v.max(0.0) } else { v }
+                        })
+                        .collect();
+                    // What x's terms reach y through: x, the mean and the spread, each times
+                    // invstd * |weight|, plus the shift and the residual.
+                    let mag = |k: usize| {
+                        let (m, s) = (mean[ch(k)] as f32, var[ch(k)].sqrt() as f32);
+                        (xd[k].abs() + m.abs() + s + (xd[k] - m).abs()) * invstd[ch(k)] * wd[ch(k)].abs()
+                    };
+                    let scale_y: Vec<f32> =
+                        (0..z.len()).map(|k| mag(k) + bd[ch(k)].abs() + r_or_0(k).abs()).collect();
+                    let y_got = y.to_vec().unwrap();
+                    assert_rounded_close(&format!("{what} y"), &y_got, &want_y, &scale_y, count + 4, true);
+
+                    // The mask is the stored output's (y > 0), as the kernels read it.
+                    let gm: Vec<f32> = gd
+                        .iter()
+                        .zip(&y_got)
+                        .map(|(&gv, &yv)| if !relu || yv > 0.0 { gv } else { 0.0 })
+                        .collect();
+                    let (dx, dw, db) =
+                        cpu::backward(&xd, &gm, n, c, hw, &mean, &var, &wd, opts.eps, training);
+                    let ga: Vec<f32> = gm.iter().map(|v| v.abs()).collect();
+                    let xhat_abs = |k: usize| ((xd[k] as f64 - mean[ch(k)]).abs() as f32) * invstd[ch(k)];
+                    let (mut g_mean, mut gx_mean) = (vec![0.0f32; c], vec![0.0f32; c]);
+                    for k in 0..xd.len() {
+                        g_mean[ch(k)] += ga[k] / count as f32;
+                        gx_mean[ch(k)] += ga[k] * xhat_abs(k) / count as f32;
+                    }
+                    let scale_dx: Vec<f32> = (0..xd.len())
+                        .map(|k| {
+                            let (cc, m) = (ch(k), mean[ch(k)] as f32);
+                            let spread = (xd[k].abs() + m.abs() + (xd[k] - m).abs()) * invstd[cc];
+                            wd[cc].abs() * invstd[cc] * (ga[k] + g_mean[cc] + spread * gx_mean[cc])
+                        })
+                        .collect();
+                    let dx_got = x.grad().unwrap();
+                    assert_eq!(dx_got.dtype(), Dtype::F16, "{what} dx");
+                    assert_rounded_close(
+                        &format!("{what} dx"),
+                        &dx_got.to_vec().unwrap(),
+                        &dx,
+                        &scale_dx,
+                        count + 4,
+                        true,
+                    );
+                    // dweight sums dy (x - mean) invstd: the mean's and invstd's errors scale
+                    // with |x| + |mean|.
+                    let (mut scale_dw, mut scale_db) = (vec![0.0f32; c], vec![0.0f32; c]);
+                    for k in 0..xd.len() {
+                        let m = mean[ch(k)] as f32;
+                        scale_dw[ch(k)] +=
+                            ga[k] * (xd[k].abs() + m.abs() + (xd[k] - m).abs()) * invstd[ch(k)];
+                        scale_db[ch(k)] += ga[k];
+                    }
+                    let (dw_got, db_got) = (w.grad().unwrap(), b.grad().unwrap());
+                    assert_eq!((dw_got.dtype(), db_got.dtype()), (Dtype::F32, Dtype::F32), "{what}");
+                    assert_rounded_close(
+                        &format!("{what} dweight"),
+                        &dw_got.to_vec().unwrap(),
+                        &dw,
+                        &scale_dw,
+                        count + 4,
+                        false,
+                    );
+                    assert_rounded_close(
+                        &format!("{what} dbias"),
+                        &db_got.to_vec().unwrap(),
+                        &db,
+                        &scale_db,
+                        count,
+                        false,
+                    );
+                    if residual {
+                        // The residual's gradient is the (masked) output gradient itself.
+                        let dr = r.grad().unwrap();
+                        assert_eq!(dr.dtype(), Dtype::F16, "{what} dresidual");
+                        assert_eq!(dr.to_vec().unwrap(), gm, "{what} dresidual");
+                    }
+                    if running.is_some() {
+                        let (mut want_m, mut want_v) = (rm.clone(), rv.clone());
+                        if training {
+                            cpu::running_update(&mut want_m, &mut want_v, &mean, &var, count, opts.momentum);
+                        }
+                        assert_close(
+                            &format!("{what} running mean"),
+                            &rm_t.to_vec().unwrap(),
+                            &want_m,
+                            1e-5,
+                            1e-5,
+                        );
+                        assert_close(
+                            &format!("{what} running var"),
+                            &rv_t.to_vec().unwrap(),
+                            &want_v,
+                            1e-5,
+                            1e-4,
+                        );
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Eval mode with frozen parameters takes the coefficient-only backward (no gradient sums); its
+/// f16 dx is dy * weight * invstd rounded once.
+#[test]
+fn f16_eval_backward_without_parameter_gradients() {
+    use decisionnce::Dtype;
+    use decisionnce::dtype::round_to_f16;
+    let g = gpu();
+    if !g.supports_f16() {
+        eprintln!("{}: no SHADER_F16, f16 batchnorm not checked", g.adapter_description());
+        return;
+    }
+    let shape = [3, 5, 7, 3];
+    let (n, c, hw) = dims(&shape);
+    let xd: Vec<f32> = random(400, n * c * hw, -2.0, 2.0).into_iter().map(round_to_f16).collect();
+    let gd: Vec<f32> = random(401, n * c * hw, -1.0, 1.0).into_iter().map(round_to_f16).collect();
+    let (wd, bd, rm, rv) = params(c, 402);
+    for kernel in kernels() {
+        let x = Tensor::from_slice_dtype(&g, &xd, &shape, Dtype::F16).unwrap().requires_grad_();
+        let (rm_t, rv_t) = (upload(&rm, &[c]), upload(&rv, &[c]));
+        let opts = BatchNormOptions::eval();
+        let y = x
+            .batch_norm_with(&upload(&wd, &[c]), &upload(&bd, &[c]), Some((&rm_t, &rv_t)), opts, kernel)
+            .unwrap();
+        y.backward_with(&Tensor::from_slice_dtype(&g, &gd, &shape, Dtype::F16).unwrap()).unwrap();
+        let mean: Vec<f64> = rm.iter().map(|&v| v as f64).collect();
+        let var: Vec<f64> = rv.iter().map(|&v| v as f64).collect();
+        let (dx, _, _) = cpu::backward(&xd, &gd, n, c, hw, &mean, &var, &wd, opts.eps, false);
+        let scale: Vec<f32> = dx.iter().map(|v| v.abs()).collect();
+        let got = x.grad().unwrap();
+        assert_eq!(got.dtype(), Dtype::F16);
+        assert_rounded_close(
+            &format!("f16 {kernel:?} eval dx"),
+            &got.to_vec().unwrap(),
+            &dx,
+            &scale,
+            4,
+            true,
+        );
+    }
+}
+
+/// f16 activations take f32 parameters and statistics only, and every activation of one
+/// launch shares one dtype: anything else is an error naming the operand, never a panic.
+#[test]
+fn f16_mixed_dtypes_are_errors() {
+    use decisionnce::Dtype;
+    let g = gpu();
+    if !g.supports_f16() {
+        eprintln!("{}: no SHADER_F16, f16 batchnorm not checked", g.adapter_description());
+        return;
+    }
+    let shape = [2, 3, 2, 2];
+    let half = |d: &[f32], s: &[usize]| Tensor::from_slice_dtype(&g, d, s, Dtype::F16).unwrap();
+    let (xh, xf) = (half(&[1.0; 24], &shape), upload(&random(1, 24, -1.0, 1.0), &shape));
+    let (w, b) = (upload(&[1.0; 3], &[3]), upload(&[0.0; 3], &[3]));
+    let (rm, rv) = (upload(&[0.0; 3], &[3]), upload(&[1.0; 3], &[3]));
+    let kernel = BatchNormKernel::for_gpu(&g);
+    let train = BatchNormOptions::default();
+    let message = |r: decisionnce::Result<Tensor>| r.expect_err("mixed dtypes").to_string();
+    let err = message(xh.batch_norm(&half(&[1.0; 3], &[3]), &b, None, train));
+    assert!(err.contains("weight") && err.contains("f32"), "{err}");
+    let err = message(xh.batch_norm(&w, &b, Some((&half(&[0.0; 3], &[3]), &rv)), train));
+    assert!(err.contains("running mean"), "{err}");
+    let err =
+        message(xf.batch_norm_fused(&w, &b, None, train, kernel, Some(&half(&[0.0; 24], &shape)), true));
+    assert!(err.contains("residual") && err.contains("f16"), "{err}");
+    let err = message(xh.batch_norm_fused(&w, &b, Some((&rm, &rv)), train, kernel, Some(&xf), false));
+    assert!(err.contains("residual") && err.contains("f32"), "{err}");
+    // The same f16 calls with f32 parameters run.
+    assert!(xh.batch_norm_fused(&w, &b, Some((&rm, &rv)), train, kernel, Some(&xh), true).is_ok());
+}

@@ -193,3 +193,128 @@ fn pool_tokens_refuse_positions_of_another_shape() {
     assert!(x.pool_tokens(&upload(&[0.0; 5 * 2], &[5, 2])).is_err(), "2 channels for 3");
     assert!(upload(&[0.0; 6], &[2, 3]).pool_tokens(&upload(&[0.0; 6], &[2, 3])).is_err(), "rank 2 input");
 }
+
+/// An f16 result against the f64 reference on the same f16 inputs: its own rounding (2^-11 of
+/// the value) plus f32 arithmetic over `k` terms (k 2^-22 of `scale`, the reference on |inputs|).
+fn assert_f16_close(what: &str, got: &Tensor, want: &[f32], scale: &[f32], k: usize) {
+    assert_eq!(got.dtype(), decisionnce::Dtype::F16, "{what}");
+    let got = got.to_vec().unwrap();
+    assert_eq!(got.len(), want.len(), "{what}");
+    for i in 0..got.len() {
+        let bound = 2f32.powi(-11) * want[i].abs() + k as f32 * 2f32.powi(-22) * scale[i] + 2f32.powi(-24);
+        assert!(
+            (got[i] - want[i]).abs() <= bound,
+            "{what}: element {i} is {} but should be {} (bound {bound:e})",
+            got[i],
+            want[i]
+        );
+    }
+}
+
+fn f16_data(seed: u64, n: usize) -> Vec<f32> {
+    random(seed, n, -1.0, 1.0).into_iter().map(decisionnce::dtype::round_to_f16).collect()
+}
+
+fn abs(v: &[f32]) -> Vec<f32> {
+    v.iter().map(|x| x.abs()).collect()
+}
+
+fn half(d: &[f32], s: &[usize]) -> Tensor {
+    Tensor::from_slice_dtype(&gpu(), d, s, decisionnce::Dtype::F16).unwrap()
+}
+
+/// f16 average pooling, the spatial mean and the attention pool's tokens, forward and backward,
+/// on the f32 tests' shapes (odd sizes, batch 1 and 3, dropped edges): f16 in, f16 out, f32
+/// arithmetic.
+#[test]
+fn f16_pooling_matches_reference_forward_and_backward() {
+    if !gpu().supports_f16() {
+        eprintln!("{}: no SHADER_F16, f16 pooling not checked", gpu().adapter_description());
+        return;
+    }
+    for (i, (shape, k)) in POOLS.into_iter().enumerate() {
+        let what = format!("f16 {shape:?} k{k}");
+        let xd = f16_data(200 + i as u64, shape.iter().product());
+        let x = half(&xd, &shape).requires_grad_();
+        let y = x.avg_pool2d(k).unwrap();
+        let want = pool::cpu::avg_pool2d(&xd, shape, k);
+        assert_f16_close(&what, &y, &want, &pool::cpu::avg_pool2d(&abs(&xd), shape, k), k * k + 1);
+        let gd = f16_data(300 + i as u64, y.numel());
+        y.backward_with(&half(&gd, y.shape())).unwrap();
+        let want = pool::cpu::avg_pool2d_backward(&gd, shape, k);
+        assert_f16_close(&format!("{what} backward"), &x.grad().unwrap(), &want, &abs(&want), 2);
+    }
+    for (i, shape) in
+        [[1, 1, 1, 1], [2, 3, 7, 7], [3, 5, 1, 9], [1, 33, 4, 5], [3, 3, 17, 9]].into_iter().enumerate()
+    {
+        let [n, c, h, w] = shape;
+        let what = format!("f16 spatial_mean {shape:?}");
+        let xd = f16_data(400 + i as u64, shape.iter().product());
+        let x = half(&xd, &shape).requires_grad_();
+        let y = x.spatial_mean().unwrap();
+        assert_eq!(y.shape(), &[n, c], "{what}");
+        let want = pool::cpu::spatial_mean(&xd, shape);
+        assert_f16_close(&what, &y, &want, &pool::cpu::spatial_mean(&abs(&xd), shape), h * w + 1);
+        let gd = f16_data(500 + i as u64, n * c);
+        y.backward_with(&half(&gd, &[n, c])).unwrap();
+        let want: Vec<f32> = (0..n * c * h * w).map(|e| gd[e / (h * w)] / (h * w) as f32).collect();
+        assert_f16_close(&format!("{what} backward"), &x.grad().unwrap(), &want, &abs(&want), 2);
+    }
+}
+
+/// f16 tokens with the positional embedding in f32 (its gradient f32) or in f16 (widened; its
+/// gradient f16).
+#[test]
+fn f16_pool_tokens_match_reference_forward_and_backward() {
+    use decisionnce::Dtype;
+    if !gpu().supports_f16() {
+        eprintln!("{}: no SHADER_F16, f16 pooling not checked", gpu().adapter_description());
+        return;
+    }
+    for (i, shape) in
+        [[1, 1, 1, 1], [3, 5, 1, 1], [2, 7, 3, 5], [1, 3, 4, 4], [3, 70, 3, 3]].into_iter().enumerate()
+    {
+        let [n, c, h, w] = shape;
+        let (hw, l) = (h * w, h * w + 1);
+        let seed = 600 + 10 * i as u64;
+        let xd = f16_data(seed, n * c * hw);
+        let pd = f16_data(seed + 1, l * c);
+        let gd = f16_data(seed + 2, n * l * c);
+        for pos_dtype in [Dtype::F32, Dtype::F16] {
+            let what = format!("f16 pool_tokens {shape:?} pos {pos_dtype}");
+            let x = half(&xd, &shape).requires_grad_();
+            let pos = Tensor::from_slice_dtype(&gpu(), &pd, &[l, c], pos_dtype).unwrap().requires_grad_();
+            let seq = x.pool_tokens(&pos).unwrap();
+            assert_eq!(seq.shape(), &[n, l, c], "{what}");
+            let want = pool::cpu::pool_tokens(&xd, &pd, shape);
+            let scale = pool::cpu::pool_tokens(&abs(&xd), &abs(&pd), shape);
+            assert_f16_close(&what, &seq, &want, &scale, hw + 2);
+            seq.backward_with(&half(&gd, &[n, l, c])).unwrap();
+            let (mut dx, mut dx_scale) = (vec![0.0f32; n * c * hw], vec![0.0f32; n * c * hw]);
+            let (mut dpos, mut dpos_scale) = (vec![0.0f64; l * c], vec![0.0f32; l * c]);
+            for b in 0..n {
+                for ch in 0..c {
+                    let g0 = gd[b * l * c + ch];
+                    dpos[ch] += g0 as f64;
+                    dpos_scale[ch] += g0.abs();
+                    for t in 0..hw {
+                        let g = gd[(b * l + 1 + t) * c + ch];
+                        dx[(b * c + ch) * hw + t] = (g as f64 + g0 as f64 / hw as f64) as f32;
+                        dx_scale[(b * c + ch) * hw + t] = g.abs() + g0.abs() / hw as f32;
+                        dpos[(1 + t) * c + ch] += g as f64;
+                        dpos_scale[(1 + t) * c + ch] += g.abs();
+                    }
+                }
+            }
+            assert_f16_close(&format!("{what} dx"), &x.grad().unwrap(), &dx, &dx_scale, 3);
+            let dpos: Vec<f32> = dpos.into_iter().map(|v| v as f32).collect();
+            let got = pos.grad().unwrap();
+            assert_eq!(got.dtype(), pos_dtype, "{what} dpos");
+            if pos_dtype == Dtype::F16 {
+                assert_f16_close(&format!("{what} dpos"), &got, &dpos, &dpos_scale, n + 1);
+            } else {
+                assert_close(&format!("{what} dpos"), &got.to_vec().unwrap(), &dpos, 1e-6, n as f32 * 2e-7);
+            }
+        }
+    }
+}

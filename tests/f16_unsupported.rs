@@ -36,6 +36,19 @@ fn f16_kernels_say_they_need_shader_f16() {
                 .conv2d(&h.reshape(&[3, 1, 1, 1]).unwrap(), None, Default::default())
                 .map(drop),
         ),
+        ("batch_norm", {
+            let x = Tensor::from_slice_dtype(&gpu, &[1.0, 2.0, 3.0, 4.0], &[2, 2], Dtype::F16).unwrap();
+            let p = Tensor::from_slice(&gpu, &[1.0, 0.0], &[2]).unwrap();
+            x.batch_norm(&p, &p.detach(), None, Default::default()).map(drop)
+        }),
+        ("avg_pool2d", h.reshape(&[1, 1, 1, 3]).unwrap().avg_pool2d(1).map(drop)),
+        (
+            "pool_tokens",
+            h.reshape(&[1, 3, 1, 1])
+                .unwrap()
+                .pool_tokens(&Tensor::from_slice(&gpu, &[0.0; 6], &[2, 3]).unwrap())
+                .map(drop),
+        ),
     ];
     for (op, r) in results {
         let err = r.expect_err(op).to_string();

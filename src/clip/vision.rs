@@ -6,7 +6,7 @@
 
 use super::config::VisionConfig;
 use crate::error::{Error, Result};
-use crate::nn::{BatchNorm2d, Conv2d, Linear, Module, Weights, join, like};
+use crate::nn::{BatchNorm2d, Conv2d, Linear, Module, Weights, join};
 use crate::ops::Conv2dOptions;
 use crate::ops::attention::attention;
 use crate::tensor::Tensor;
@@ -148,7 +148,7 @@ impl AttentionPool2d {
                 ),
             ));
         }
-        let seq = x.pool_tokens(&like(&self.positional_embedding, x)?)?;
+        let seq = x.pool_tokens(&self.positional_embedding)?;
         let (heads, d) = (self.heads, c / self.heads);
         // q: the mean token only, [N, heads, 1, d]; k and v: every token, [N, heads, L, d].
         let q = self.q_proj.forward(&seq.narrow(1, 0, 1)?)?.reshape(&[n, heads, 1, d])?;

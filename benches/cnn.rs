@@ -2,7 +2,7 @@
 //! batchnorm train/eval/backward, average pooling), one JSON line each: `cargo bench --bench cnn`.
 //! The batch comes from DECISIONNCE_BENCH_BATCH (default 2).
 
-use decisionnce::Gpu;
+use decisionnce::{Dtype, Gpu};
 use decisionnce::bench::{BenchConfig, conv};
 
 fn main() -> decisionnce::Result<()> {
@@ -18,12 +18,12 @@ fn main() -> decisionnce::Result<()> {
     }
     for s in conv::batchnorm_suite(batch) {
         for (training, backward) in [(true, false), (false, false), (true, true)] {
-            println!("{}", conv::batchnorm(&gpu, s, training, backward, None, cfg)?.to_json());
+            println!("{}", conv::batchnorm(&gpu, s, training, backward, None, Dtype::F32, cfg)?.to_json());
         }
     }
     for (s, k) in conv::avgpool_suite(batch) {
         for backward in [false, true] {
-            println!("{}", conv::avgpool(&gpu, s, k, backward, cfg)?.to_json());
+            println!("{}", conv::avgpool(&gpu, s, k, backward, Dtype::F32, cfg)?.to_json());
         }
     }
     Ok(())

@@ -94,10 +94,6 @@ impl TowerRun {
     pub fn forward(shape: ClipShape, batch: usize) -> Self {
         Self { shape, batch, backward: false, precision: Dtype::F32 }
     }
-    /// The kernel name's precision suffix (none for f32, as before precisions existed).
-    fn suffix(self) -> String {
-        if self.precision == Dtype::F32 { String::new() } else { format!("/{}", self.precision) }
-    }
 }
 
 /// Times the image tower on `batch` random images: the forward in eval mode, or with
@@ -150,7 +146,7 @@ fn vision_with<R>(gpu: &Gpu, run: TowerRun, measurer: Measurer<'_, R>) -> Result
     let params = crate::nn::Module::parameters(&model);
     time_tower(
         gpu,
-        &format!("clip/vision{}", run.suffix()),
+        &super::with_precision("clip/vision".into(), precision),
         &label,
         macs,
         backward,
@@ -235,7 +231,7 @@ fn text_with<R>(gpu: &Gpu, run: TowerRun, measurer: Measurer<'_, R>) -> Result<R
     let params = crate::nn::Module::parameters(&tower);
     time_tower(
         gpu,
-        &format!("clip/text{}", run.suffix()),
+        &super::with_precision("clip/text".into(), precision),
         &label,
         macs,
         backward,

@@ -205,27 +205,33 @@ pub fn avgpool_suite(batch: usize) -> Vec<(MapShape, usize)> {
 /// three gradients). GB/s counts the tensor traffic of the kernels: train forward reads x twice
 /// and writes y, eval reads once; backward reads x and dy twice (statistics, then dx; eval mode
 /// without the batch statistics still sums for dweight) and writes dx.
+#[allow(clippy::too_many_arguments)]
 pub fn batchnorm(
     gpu: &Gpu,
     s: MapShape,
     training: bool,
     backward: bool,
     kernel: Option<crate::ops::BatchNormKernel>,
+    precision: Dtype,
     cfg: BenchConfig,
 ) -> Result<BenchResult> {
     use crate::ops::batchnorm::{backward_raw, forward_raw};
     let c = s.channels;
-    let x = random_tensor(gpu, &s.dims(), 1)?;
+    // Activations in `precision`; weight, bias and statistics stay f32, as in the model.
+    let x = random_tensor(gpu, &s.dims(), 1)?.to_dtype(precision)?;
     let w = random_tensor(gpu, &[c], 2)?;
     let b = random_tensor(gpu, &[c], 3)?;
     let rm = Tensor::zeros(gpu, &[c])?;
     let rv = Tensor::ones(gpu, &[c])?;
     let opts = crate::ops::BatchNormOptions { training, ..Default::default() };
     let kernel = kernel.unwrap_or_else(|| crate::ops::BatchNormKernel::for_gpu(gpu));
-    let mode = format!("{}/{}", if training { "train" } else { "eval" }, kernel.name());
-    let bytes = 4.0 * s.numel() as f64;
+    let mode = super::with_precision(
+        format!("{}/{}", if training { "train" } else { "eval" }, kernel.name()),
+        precision,
+    );
+    let bytes = (precision.size() * s.numel()) as f64;
     if backward {
-        let gy = random_tensor(gpu, &s.dims(), 4)?;
+        let gy = random_tensor(gpu, &s.dims(), 4)?.to_dtype(precision)?;
         let (_, stats) = forward_raw(&x, &w, &b, Some((&rm, &rv)), &opts, kernel, None, false)?;
         let name = format!("batchnorm-backward/{mode}");
         measure(gpu, &name, &s.label(), None, Some(5.0 * bytes), cfg, || {
@@ -241,17 +247,25 @@ pub fn batchnorm(
 
 /// Times average pooling with kernel = stride = `k`, forward or backward (GB/s of input plus
 /// output traffic).
-pub fn avgpool(gpu: &Gpu, s: MapShape, k: usize, backward: bool, cfg: BenchConfig) -> Result<BenchResult> {
-    let x = random_tensor(gpu, &s.dims(), 1)?;
+pub fn avgpool(
+    gpu: &Gpu,
+    s: MapShape,
+    k: usize,
+    backward: bool,
+    precision: Dtype,
+    cfg: BenchConfig,
+) -> Result<BenchResult> {
+    let x = random_tensor(gpu, &s.dims(), 1)?.to_dtype(precision)?;
     let out = s.batch * s.channels * (s.hw / k) * (s.hw / k);
-    let bytes = 4.0 * (s.numel() + out) as f64;
+    let bytes = (precision.size() * (s.numel() + out)) as f64;
     let label = format!("{} k{k}", s.label());
+    let name = |pass: &str| super::with_precision(pass.to_string(), precision);
     if backward {
-        let gy = random_tensor(gpu, &[s.batch, s.channels, s.hw / k, s.hw / k], 2)?;
-        measure(gpu, "avgpool-backward", &label, None, Some(bytes), cfg, || {
+        let gy = random_tensor(gpu, &[s.batch, s.channels, s.hw / k, s.hw / k], 2)?.to_dtype(precision)?;
+        measure(gpu, &name("avgpool-backward"), &label, None, Some(bytes), cfg, || {
             crate::ops::pool::avg_pool2d_backward(&gy, s.dims(), k).map(drop)
         })
     } else {
-        measure(gpu, "avgpool", &label, None, Some(bytes), cfg, || x.avg_pool2d(k).map(drop))
+        measure(gpu, &name("avgpool"), &label, None, Some(bytes), cfg, || x.avg_pool2d(k).map(drop))
     }
 }

@@ -435,7 +435,7 @@ pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
     let has_precision = match &args.what {
         What::Matmul(_) => true,
         What::Conv2d(c) => !c.vs_gemm,
-        What::Train(_) | What::Clip(_) => true,
+        What::Train(_) | What::Clip(_) | What::Batchnorm(_) | What::Avgpool(_) => true,
         _ => false,
     };
     if precision != Dtype::F32 && !has_precision {
@@ -563,7 +563,7 @@ impl BatchnormArgs {
             _ => return Err(shape_args("bench batchnorm")),
         };
         b.each("batchnorm", shapes, |s| {
-            print(&conv::batchnorm(b.gpu, s, !eval, backward, variant, b.cfg)?, b.json)
+            print(&conv::batchnorm(b.gpu, s, !eval, backward, variant, b.precision, b.cfg)?, b.json)
         })
     }
 }
@@ -578,7 +578,9 @@ impl AvgpoolArgs {
             }
             _ => return Err(shape_args("bench avgpool")),
         };
-        b.each("avgpool", shapes, |(s, k)| print(&conv::avgpool(b.gpu, s, k, backward, b.cfg)?, b.json))
+        b.each("avgpool", shapes, |(s, k)| {
+            print(&conv::avgpool(b.gpu, s, k, backward, b.precision, b.cfg)?, b.json)
+        })
     }
 }
 

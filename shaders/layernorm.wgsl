@@ -1,13 +1,17 @@
+// @ENABLE
 // Layer normalisation over the last dimension of a tensor viewed as [rows, width]:
 // y = (x - mean) * rstd * weight + bias, rstd = 1 / sqrt(var + eps), var biased.
 // Forward and the input gradient come in two shapes (see ops::rows::RowKernel): one workgroup
 // per row, threads striding over the row and combining partial sums through workgroup memory
 // (GPUs), or `*_rows`, one thread per row with no barriers (CPU adapters). The forward saves
 // mean and rstd per row.
+// Activations (x, g, y and the add variant's delta and sum) are stored as S: f16 in the f16
+// variants (src/ops/layernorm.rs). Weight, bias, mean, rstd and every sum stay f32.
 // The weight and bias gradients are column sums over rows: `layernorm_params_partial` sums a
 // chunk of rows per thread and column, and the launcher reduces the chunks on the device.
 
 const WG: u32 = 64u;
+alias S = f32;
 
 struct Params {
     rows: u32,
@@ -21,11 +25,11 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> x: array<f32>;
+@group(0) @binding(1) var<storage, read> x: array<S>;
 @group(0) @binding(2) var<storage, read> weight: array<f32>;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
-@group(0) @binding(4) var<storage, read> g: array<f32>;       // backward: output gradient
-@group(0) @binding(5) var<storage, read_write> y: array<f32>; // forward output / input gradient
+@group(0) @binding(4) var<storage, read> g: array<S>;         // backward: output gradient
+@group(0) @binding(5) var<storage, read_write> y: array<S>;   // forward output / input gradient
 @group(0) @binding(6) var<storage, read_write> mean: array<f32>;
 @group(0) @binding(7) var<storage, read_write> rstd: array<f32>;
 @group(0) @binding(8) var<storage, read_write> dweight: array<f32>; // [chunks, width] partials
@@ -39,10 +43,10 @@ struct Params {
 // residual stream, and the later passes read that back.
 // @INPUT_BEGIN
 fn first_x(i: u32) -> f32 {
-    return x[i];
+    return f32(x[i]);
 }
 fn again_x(i: u32) -> f32 {
-    return x[i];
+    return f32(x[i]);
 }
 // @INPUT_END
 
@@ -71,7 +75,7 @@ fn layernorm_forward_rows(@builtin(global_invocation_id) gid: vec3<u32>) {
     q = max(q - s * ms, 0.0);
     let r = inverseSqrt(q * inv_n + p.eps);
     for (var i = 0u; i < p.width; i = i + 1u) {
-        y[base + i] = (again_x(base + i) - mu) * r * weight[i] + bias[i];
+        y[base + i] = S((again_x(base + i) - mu) * r * weight[i] + bias[i]);
     }
     mean[row] = mu;
     rstd[row] = r;
@@ -89,16 +93,16 @@ fn layernorm_backward_rows(@builtin(global_invocation_id) gid: vec3<u32>) {
     var a = 0.0;
     var b = 0.0;
     for (var i = 0u; i < p.width; i = i + 1u) {
-        let gw = g[base + i] * weight[i];
+        let gw = f32(g[base + i]) * weight[i];
         a = a + gw;
-        b = b + gw * (x[base + i] - mu) * r;
+        b = b + gw * (f32(x[base + i]) - mu) * r;
     }
     let inv_n = 1.0 / f32(p.width);
     let ma = a * inv_n;
     let mb = b * inv_n;
     for (var i = 0u; i < p.width; i = i + 1u) {
-        let xhat = (x[base + i] - mu) * r;
-        y[base + i] = r * (g[base + i] * weight[i] - ma - xhat * mb);
+        let xhat = (f32(x[base + i]) - mu) * r;
+        y[base + i] = S(r * (f32(g[base + i]) * weight[i] - ma - xhat * mb));
     }
 }
 
@@ -123,7 +127,7 @@ fn layernorm_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
     }
     let r = inverseSqrt(row_sum(q, tid) * inv_n + p.eps);
     for (var i = tid; i < p.width; i = i + WG) {
-        y[base + i] = (again_x(base + i) - mu) * r * weight[i] + bias[i];
+        y[base + i] = S((again_x(base + i) - mu) * r * weight[i] + bias[i]);
     }
     if (tid == 0u) {
         mean[row] = mu;
@@ -144,16 +148,16 @@ fn layernorm_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoc
     var a = 0.0;
     var b = 0.0;
     for (var i = tid; i < p.width; i = i + WG) {
-        let gw = g[base + i] * weight[i];
+        let gw = f32(g[base + i]) * weight[i];
         a = a + gw;
-        b = b + gw * (x[base + i] - mu) * r;
+        b = b + gw * (f32(x[base + i]) - mu) * r;
     }
     let inv_n = 1.0 / f32(p.width);
     let ma = row_sum(a, tid) * inv_n;
     let mb = row_sum(b, tid) * inv_n;
     for (var i = tid; i < p.width; i = i + WG) {
-        let xhat = (x[base + i] - mu) * r;
-        y[base + i] = r * (g[base + i] * weight[i] - ma - xhat * mb);
+        let xhat = (f32(x[base + i]) - mu) * r;
+        y[base + i] = S(r * (f32(g[base + i]) * weight[i] - ma - xhat * mb));
     }
 }
 
@@ -173,8 +177,8 @@ fn layernorm_params_partial(@builtin(global_invocation_id) gid: vec3<u32>) {
     var db = 0.0;
     for (var row = begin; row < end; row = row + 1u) {
         let i = row * p.width + col;
-        let gi = g[i];
-        dw = dw + gi * (x[i] - mean[row]) * rstd[row];
+        let gi = f32(g[i]);
+        dw = dw + gi * (f32(x[i]) - mean[row]) * rstd[row];
         db = db + gi;
     }
     dweight[t] = dw;

@@ -2,13 +2,17 @@
 //! LayerNorm, eps 1e-5). Kernels: shaders/layernorm.wgsl. The forward saves the mean and rstd of
 //! each row; the backward gives the input gradient per row and the weight and bias gradients as
 //! column sums reduced on the device (chunked partials, then `sum_axis_raw`).
+//! The activations (x, delta, y, the sum and their gradients) may be stored as f16; weight,
+//! bias, their gradients, mean, rstd and every reduction stay f32.
 
 use super::reduce::sum_axis_raw;
 use super::rows::RowKernel;
 use super::{WG, row_threads, shader};
+use crate::dtype::Dtype;
 use crate::error::{Error, Result};
-use crate::gpu::grid_1d;
+use crate::gpu::{Gpu, Kernel, ShaderSource, Template, grid_1d};
 use crate::tensor::Tensor;
+use std::sync::Arc;
 
 /// The epsilon CLIP's (and PyTorch's default) LayerNorm adds to the variance.
 pub const LAYER_NORM_EPS: f32 = 1e-5;
@@ -112,9 +116,16 @@ fn layer_norm_raw(
     if eps.is_nan() || eps <= 0.0 {
         return Err(Error::invalid("layer_norm", format!("eps must be positive, got {eps}")));
     }
+    let dtype = x.dtype();
+    if let Some(d) = delta.filter(|d| d.dtype() != dtype) {
+        return Err(Error::invalid(
+            "layer_norm",
+            format!("the residual add needs one dtype, got {dtype} + {}", d.dtype()),
+        ));
+    }
     let gpu = x.gpu();
     let rows = x.numel().checked_div(width).unwrap_or(0);
-    let out = Tensor::empty(gpu, &shape)?;
+    let out = Tensor::empty_dtype(gpu, &shape, dtype)?;
     let mean = Tensor::empty(gpu, &[rows])?;
     let rstd = Tensor::empty(gpu, &[rows])?;
     let groups = layout.grid(rows);
@@ -132,14 +143,14 @@ fn layer_norm_raw(
     let mut bindings = vec![weight.bind(2), bias.bind(3), out.bind(5), mean.bind(6), rstd.bind(7)];
     let sum = match delta {
         Some(d) => {
-            let sum = Tensor::empty(gpu, &shape)?;
-            let kernel = gpu.generated_kernel(ADD_KEY, &entry, add_variant)?;
+            let sum = Tensor::empty_dtype(gpu, &shape, dtype)?;
+            let kernel = program(gpu, true, &entry, dtype)?;
             bindings.extend([x.bind(1), d.bind(10), sum.bind(11)]);
             gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &bindings, groups)?;
             Some(sum)
         }
         None => {
-            let kernel = gpu.kernel(shader("layernorm"), &entry)?;
+            let kernel = program(gpu, false, &entry, dtype)?;
             bindings.push(x.bind(1));
             gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &bindings, groups)?;
             None
@@ -158,8 +169,8 @@ fn layer_norm_raw(
             let gpu = g.gpu();
             let input_grad = needs[..params_at].iter().any(|&n| n);
             let dx = if input_grad {
-                let dx = Tensor::empty(gpu, g.shape())?;
-                let kernel = gpu.kernel(shader("layernorm"), &layout.entry("layernorm_backward"))?;
+                let dx = Tensor::empty_dtype(gpu, g.shape(), dtype)?;
+                let kernel = program(gpu, false, &layout.entry("layernorm_backward"), dtype)?;
                 gpu.dispatch(
                     &kernel,
                     bytemuck::bytes_of(&p),
@@ -192,33 +203,52 @@ fn layer_norm_raw(
     Ok((sum, normed))
 }
 
-/// The pipeline-cache name of the layer norm with the residual add.
-const ADD_KEY: &str = "layernorm[add]";
+/// The layer-norm program on `dtype` storage, with the residual add when `add`.
+fn program(gpu: &Gpu, add: bool, entry: &str, dtype: Dtype) -> Result<Arc<Kernel>> {
+    if dtype == Dtype::F16 {
+        gpu.require_f16("layer_norm")?;
+    }
+    if !add && dtype == Dtype::F32 {
+        return gpu.kernel(shader("layernorm"), entry);
+    }
+    gpu.generated_kernel(&key(add, dtype), entry, || variant(add, dtype))
+}
 
-/// shaders/layernorm.wgsl whose forward normalises x + delta and writes that sum.
-fn add_variant() -> crate::gpu::ShaderSource {
-    crate::gpu::Template::new(shader("layernorm"), ADD_KEY)
-        .fill(
+fn key(add: bool, dtype: Dtype) -> String {
+    match (add, dtype) {
+        (true, Dtype::F32) => "layernorm[add]".into(),
+        (add, dtype) => format!("layernorm[{}{dtype}]", if add { "add " } else { "" }),
+    }
+}
+
+/// shaders/layernorm.wgsl on `dtype` storage; with `add`, its forward normalises x + delta
+/// and writes that sum (rounded to the storage type first, so that the norm is the norm of
+/// the stored sum, which the backward reads).
+fn variant(add: bool, dtype: Dtype) -> ShaderSource {
+    let mut t = Template::new(shader("layernorm"), key(add, dtype)).storage(dtype);
+    if add {
+        t = t.fill(
             "INPUT",
-            "@group(0) @binding(10) var<storage, read> delta: array<f32>;
-@group(0) @binding(11) var<storage, read_write> sum: array<f32>;
+            "@group(0) @binding(10) var<storage, read> delta: array<S>;
+@group(0) @binding(11) var<storage, read_write> sum: array<S>;
 
 fn first_x(i: u32) -> f32 {
-    let v = x[i] + delta[i];
+    let v = S(f32(x[i]) + f32(delta[i]));
     sum[i] = v;
-    return v;
+    return f32(v);
 }
 fn again_x(i: u32) -> f32 {
-    return sum[i];
+    return f32(sum[i]);
 }
 ",
-        )
-        .build()
+        );
+    }
+    t.build()
 }
 
 /// Every generated layer-norm program (for shader validation tests).
-pub fn all_variants() -> Vec<crate::gpu::ShaderSource> {
-    vec![add_variant()]
+pub fn all_variants() -> Vec<ShaderSource> {
+    vec![variant(true, Dtype::F32), variant(false, Dtype::F16), variant(true, Dtype::F16)]
 }
 
 /// Column sums of g * xhat and g over all rows, as [width] tensors.
@@ -247,7 +277,7 @@ fn param_grads(
         row: row_threads(groups),
         _pad: 0,
     };
-    let kernel = gpu.kernel(shader("layernorm"), "layernorm_params_partial")?;
+    let kernel = program(gpu, false, "layernorm_params_partial", g.dtype())?;
     gpu.dispatch(
         &kernel,
         bytemuck::bytes_of(&p),

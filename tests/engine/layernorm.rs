@@ -173,3 +173,208 @@ fn add_layer_norm_matches_the_add_then_the_norm() {
         .unwrap_err();
     assert!(err.to_string().contains("equal shapes"), "{err}");
 }
+
+/// Worst |got - want| / bound over the elements, asserted <= 1, where the bound is one f16
+/// rounding of the result when `f16` (2^-11 |want|), plus f32 arithmetic over `k` terms
+/// (k 2^-22 of `scale`, the reference's magnitude on |inputs|), plus the smallest f16
+/// subnormal. The f16 tests compare against the f64 references on f16-rounded inputs.
+pub fn assert_f16_bound(what: &str, got: &[f32], want: &[f32], scale: &[f32], k: usize, f16: bool) -> f32 {
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    let mut worst = 0.0f32;
+    for i in 0..got.len() {
+        let round = if f16 { 2f32.powi(-11) * want[i].abs() } else { 0.0 };
+        let bound = round + k as f32 * 2f32.powi(-22) * scale[i] + 2f32.powi(-24);
+        let err = (got[i] - want[i]).abs();
+        assert!(
+            err <= bound,
+            "{what}: element {i} is {} but should be {} (bound {bound:e}, scale {})",
+            got[i],
+            want[i],
+            scale[i]
+        );
+        worst = worst.max(err / bound);
+    }
+    worst
+}
+
+/// An f16 tensor against its reference (see [`assert_f16_bound`]).
+pub fn assert_f16_close(what: &str, got: &decisionnce::Tensor, want: &[f32], scale: &[f32], k: usize) -> f32 {
+    assert_eq!(got.dtype(), decisionnce::Dtype::F16, "{what}: dtype");
+    assert_f16_bound(what, &got.to_vec().unwrap(), want, scale, k, true)
+}
+
+/// `v` rounded to f16 element by element.
+pub fn round16(v: Vec<f32>) -> Vec<f32> {
+    v.into_iter().map(decisionnce::dtype::round_to_f16).collect()
+}
+
+/// Whether the adapter stores f16; says why a test does nothing when not.
+pub fn f16_or_skip(test: &str) -> bool {
+    let ok = gpu().supports_f16();
+    if !ok {
+        eprintln!("{test}: skipped, the adapter has no SHADER_F16");
+    }
+    ok
+}
+
+/// Layer norm of each row and its gradients in f64, with the magnitudes of their terms (for
+/// error bounds): (y, |y| scale, dx, dx scale, dweight, dweight scale, dbias, dbias scale).
+#[allow(clippy::type_complexity)]
+fn reference(x: &[f32], w: &[f32], b: &[f32], g: &[f32]) -> [Vec<f32>; 8] {
+    let width = w.len();
+    let rows = x.len() / width;
+    let f = |v: f64| v as f32;
+    let mut out: [Vec<f32>; 8] = Default::default();
+    let (mut dw, mut dws, mut db, mut dbs) =
+        (vec![0.0f64; width], vec![0.0f64; width], vec![0.0f64; width], vec![0.0f64; width]);
+    for r in 0..rows {
+        let row: Vec<f64> = x[r * width..][..width].iter().map(|&v| v as f64).collect();
+        let gr: Vec<f64> = g[r * width..][..width].iter().map(|&v| v as f64).collect();
+        let n = width as f64;
+        let mu = row.iter().sum::<f64>() / n;
+        let mean_abs = row.iter().map(|v| v.abs()).sum::<f64>() / n;
+        let var = row.iter().map(|v| (v - mu).powi(2)).sum::<f64>() / n;
+        let rstd = 1.0 / (var + LAYER_NORM_EPS as f64).sqrt();
+        // The f32 sums' errors move mean and variance by their terms' magnitudes, which reach
+        // every xhat through (|x - mu| + |x|) rstd, and the shifted one-pass variance of the
+        // thread layout by max|x|^2 / var of it.
+        let spread = row.iter().map(|v| v * v).fold(0.0, f64::max) / var.max(1e-30);
+        let xhat: Vec<f64> = row.iter().map(|v| (v - mu) * rstd).collect();
+        let xs: Vec<f64> = row
+            .iter()
+            .zip(&xhat)
+            .map(|(v, h)| h.abs() * (1.0 + spread) + (mean_abs + v.abs()) * rstd)
+            .collect();
+        let gw: Vec<f64> = (0..width).map(|c| gr[c] * w[c] as f64).collect();
+        let ma = gw.iter().sum::<f64>() / n;
+        let mb = gw.iter().zip(&xhat).map(|(a, h)| a * h).sum::<f64>() / n;
+        let ma_abs = gw.iter().map(|a| a.abs()).sum::<f64>() / n;
+        let mb_abs = gw.iter().zip(&xs).map(|(a, h)| (a * h).abs()).sum::<f64>() / n;
+        for c in 0..width {
+            out[0].push(f(xhat[c] * w[c] as f64 + b[c] as f64));
+            out[1].push(f(xs[c] * (w[c] as f64).abs() + (b[c] as f64).abs()));
+            out[2].push(f(rstd * (gw[c] - ma - xhat[c] * mb)));
+            out[3].push(f(rstd
+                * (1.0 + spread)
+                * (gw[c].abs() + ma_abs + xs[c] * mb_abs + xhat[c].abs() * mb_abs)));
+            dw[c] += gr[c] * xhat[c];
+            dws[c] += (gr[c] * xs[c]).abs();
+            db[c] += gr[c];
+            dbs[c] += gr[c].abs();
+        }
+    }
+    out[4] = dw.into_iter().map(f).collect();
+    out[5] = dws.into_iter().map(f).collect();
+    out[6] = db.into_iter().map(f).collect();
+    out[7] = dbs.into_iter().map(f).collect();
+    out
+}
+
+/// f16 activations (x, y, dx) with f32 weight, bias and their gradients, on both layouts and
+/// awkward widths, against the f64 reference on the same f16 inputs.
+#[test]
+fn f16_layer_norm_forward_and_backward_match_reference() {
+    use decisionnce::{Dtype, Tensor};
+    if !f16_or_skip("f16_layer_norm_forward_and_backward_match_reference") {
+        return;
+    }
+    let gpu = gpu();
+    let mut worst = 0.0f32;
+    for layout in LAYOUTS {
+        for (rows, width) in
+            [(1, 1), (1, 3), (3, 17), (5, 33), (77, 512), (2, 1000), (1, 4099), (130, 9), (700, 37)]
+        {
+            let seed = (rows * 31 + width) as u64;
+            let xd = round16(random(seed, rows * width, -2.0, 2.0));
+            let gd = round16(random(seed + 1, rows * width, -1.0, 1.0));
+            let wd = random(seed + 2, width, 0.5, 1.5);
+            let bd = random(seed + 3, width, -0.5, 0.5);
+            let x = Tensor::from_slice_dtype(&gpu, &xd, &[rows, width], Dtype::F16).unwrap().requires_grad_();
+            let w = Tensor::parameter(&gpu, &wd, &[width]).unwrap();
+            let b = Tensor::parameter(&gpu, &bd, &[width]).unwrap();
+            let y = x.layer_norm_with_kernel(&w, &b, LAYER_NORM_EPS, layout).unwrap();
+            y.backward_with(&Tensor::from_slice_dtype(&gpu, &gd, &[rows, width], Dtype::F16).unwrap())
+                .unwrap();
+            let [ry, sy, rdx, sdx, rdw, sdw, rdb, sdb] = reference(&xd, &wd, &bd, &gd);
+            let what = format!("f16 {layout:?} layer_norm {rows}x{width}");
+            let k = width + 8;
+            worst = worst.max(assert_f16_close(&format!("{what} y"), &y, &ry, &sy, k));
+            worst = worst.max(assert_f16_close(&format!("{what} dx"), &x.grad().unwrap(), &rdx, &sdx, k));
+            for (name, t, want, scale) in [("dweight", &w, &rdw, &sdw), ("dbias", &b, &rdb, &sdb)] {
+                let grad = t.grad().unwrap();
+                assert_eq!(grad.dtype(), Dtype::F32, "{what} {name}");
+                let got = grad.to_vec().unwrap();
+                worst = worst.max(assert_f16_bound(
+                    &format!("{what} {name}"),
+                    &got,
+                    want,
+                    scale,
+                    rows + k,
+                    false,
+                ));
+            }
+        }
+    }
+    eprintln!("f16 layer_norm: worst error {worst:.3} of its bound");
+}
+
+/// The fused residual add on f16: the sum is stored once (rounded), the norm is the norm of
+/// that stored sum, and x and delta both get the norm's input gradient.
+#[test]
+fn f16_add_layer_norm_matches_reference() {
+    use decisionnce::{Dtype, Tensor};
+    if !f16_or_skip("f16_add_layer_norm_matches_reference") {
+        return;
+    }
+    let gpu = gpu();
+    for layout in LAYOUTS {
+        for (rows, width) in [(1, 1), (3, 7), (5, 64), (2, 130), (77, 33)] {
+            let seed = (rows * 57 + width) as u64;
+            let xd = round16(random(seed, rows * width, -2.0, 3.0));
+            let dd = round16(random(seed + 1, rows * width, -1.0, 1.0));
+            let gd = round16(random(seed + 2, rows * width, -1.0, 1.0));
+            let wd = random(seed + 3, width, 0.5, 1.5);
+            let bd = random(seed + 4, width, -0.5, 0.5);
+            let leaf = |d: &[f32]| {
+                Tensor::from_slice_dtype(&gpu, d, &[rows, width], Dtype::F16).unwrap().requires_grad_()
+            };
+            let (x, d) = (leaf(&xd), leaf(&dd));
+            let w = Tensor::parameter(&gpu, &wd, &[width]).unwrap();
+            let b = Tensor::parameter(&gpu, &bd, &[width]).unwrap();
+            let (sum, normed) = x.add_layer_norm_with_kernel(&d, &w, &b, layout).unwrap();
+            let what = format!("f16 {layout:?} add_layer_norm {rows}x{width}");
+            let exact: Vec<f32> = xd.iter().zip(&dd).map(|(a, b)| a + b).collect();
+            let abs: Vec<f32> = exact.iter().map(|v| v.abs()).collect();
+            assert_f16_close(&format!("{what} sum"), &sum, &exact, &abs, 1);
+            // The stored sum is what the norm saw.
+            let sd = sum.to_vec().unwrap();
+            normed
+                .backward_with(&Tensor::from_slice_dtype(&gpu, &gd, &[rows, width], Dtype::F16).unwrap())
+                .unwrap();
+            let [ry, sy, rdx, sdx, rdw, sdw, rdb, sdb] = reference(&sd, &wd, &bd, &gd);
+            let k = width + 8;
+            assert_f16_close(&format!("{what} normed"), &normed, &ry, &sy, k);
+            assert_f16_close(&format!("{what} dx"), &x.grad().unwrap(), &rdx, &sdx, k);
+            assert_f16_close(&format!("{what} ddelta"), &d.grad().unwrap(), &rdx, &sdx, k);
+            for (name, t, want, scale) in [("dweight", &w, &rdw, &sdw), ("dbias", &b, &rdb, &sdb)] {
+                let got = t.grad().unwrap().to_vec().unwrap();
+                assert_f16_bound(&format!("{what} {name}"), &got, want, scale, rows + k, false);
+            }
+        }
+    }
+    // Operands of two dtypes are refused.
+    let x = Tensor::from_slice_dtype(&gpu, &[1.0; 6], &[2, 3], Dtype::F16).unwrap();
+    let err = x
+        .add_layer_norm_with_kernel(
+            &upload(&[1.0; 6], &[2, 3]),
+            &upload(&[1.0; 3], &[3]),
+            &upload(&[0.0; 3], &[3]),
+            RowKernel::Thread,
+        )
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("f16") && err.contains("f32"), "{err}");
+    // f16 weights are refused: the parameters stay f32.
+    let w16 = Tensor::from_slice_dtype(&gpu, &[1.0; 3], &[3], Dtype::F16).unwrap();
+    assert!(x.layer_norm(&w16, &upload(&[0.0; 3], &[3])).is_err());
+}

@@ -1,3 +1,4 @@
+// @ENABLE
 // Fused multi-head scaled dot-product attention, O = softmax(Q K^T / sqrt(d) + mask) V, and its
 // backward, for GPUs: workgroup-memory tiles of K/V (Q/dO in the key-side backward) shared by a
 // block of rows held one per thread. The L x L score matrix is never written: the forward runs an
@@ -11,21 +12,24 @@
 //
 // D, TK and BQ are set per variant by src/ops/attention/mod.rs (D is the exact head dimension).
 // `attention_delta` (delta = rowsum(dO * O), the backward's first pass) serves every variant.
+// Q, K, V, O and their gradients are stored as S (f16 in the f16 variants); tiles, scores,
+// softmax statistics, lse, delta and accumulators are f32.
 
 const D: u32 = 64u;   // head dimension
 const TK: u32 = 31u;  // rows per workgroup-memory tile (two tiles and tile_r within 16 KiB)
 const BQ: u32 = 64u;  // rows per workgroup, one per thread
+alias S = f32;
 // @part attention_params
-@group(0) @binding(1) var<storage, read> q: array<f32>;
-@group(0) @binding(2) var<storage, read> k: array<f32>;
-@group(0) @binding(3) var<storage, read> v: array<f32>;
-@group(0) @binding(4) var<storage, read_write> o: array<f32>;
+@group(0) @binding(1) var<storage, read> q: array<S>;
+@group(0) @binding(2) var<storage, read> k: array<S>;
+@group(0) @binding(3) var<storage, read> v: array<S>;
+@group(0) @binding(4) var<storage, read_write> o: array<S>;
 @group(0) @binding(5) var<storage, read_write> lse: array<f32>;
-@group(0) @binding(6) var<storage, read> d_o: array<f32>;
+@group(0) @binding(6) var<storage, read> d_o: array<S>;
 @group(0) @binding(7) var<storage, read_write> delta: array<f32>;
-@group(0) @binding(8) var<storage, read_write> dq: array<f32>;
-@group(0) @binding(9) var<storage, read_write> dk: array<f32>;
-@group(0) @binding(10) var<storage, read_write> dv: array<f32>;
+@group(0) @binding(8) var<storage, read_write> dq: array<S>;
+@group(0) @binding(9) var<storage, read_write> dk: array<S>;
+@group(0) @binding(10) var<storage, read_write> dv: array<S>;
 
 var<workgroup> tile_a: array<f32, TK * D>;
 var<workgroup> tile_b: array<f32, TK * D>;
@@ -41,7 +45,7 @@ fn attention_delta(@builtin(global_invocation_id) gid: vec3<u32>) {
     let base = r * p.d;
     var s = 0.0;
     for (var c = 0u; c < p.d; c = c + 1u) {
-        s = s + d_o[base + c] * o[base + c];
+        s = s + f32(d_o[base + c]) * f32(o[base + c]);
     }
     delta[r] = s;
 }
@@ -51,8 +55,8 @@ fn load_kv_tile(t: u32, head: u32, r0: u32) {
     for (var i = t; i < TK * D; i = i + BQ) {
         let r = min(r0 + i / D, p.lk - 1u);
         let src = (head * p.lk + r) * D + i % D;
-        tile_a[i] = k[src];
-        tile_b[i] = v[src];
+        tile_a[i] = f32(k[src]);
+        tile_b[i] = f32(v[src]);
     }
 }
 
@@ -78,7 +82,7 @@ fn attention_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
     var qr: array<f32, D>;
     var acc: array<f32, D>;
     for (var c = 0u; c < D; c = c + 1u) {
-        qr[c] = q[qrow + c] * p.qscale;
+        qr[c] = f32(q[qrow + c]) * p.qscale;
         acc[c] = 0.0;
     }
     var m = MASKED;
@@ -115,7 +119,7 @@ fn attention_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
     if (qi < p.lq) {
         let inv = 1.0 / l;
         for (var c = 0u; c < D; c = c + 1u) {
-            o[qrow + c] = acc[c] * inv;
+            o[qrow + c] = S(acc[c] * inv);
         }
         lse[head * p.lq + qi] = (m + log2(l)) * LN2;
     }
@@ -137,8 +141,8 @@ fn attention_backward_q(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_inv
     var gr: array<f32, D>;
     var acc: array<f32, D>;
     for (var c = 0u; c < D; c = c + 1u) {
-        qr[c] = q[qrow + c] * p.qscale;
-        gr[c] = d_o[qrow + c];
+        qr[c] = f32(q[qrow + c]) * p.qscale;
+        gr[c] = f32(d_o[qrow + c]);
         acc[c] = 0.0;
     }
     let l2 = lse[ri] * LOG2E;
@@ -164,7 +168,7 @@ fn attention_backward_q(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_inv
     }
     if (qi < p.lq) {
         for (var c = 0u; c < D; c = c + 1u) {
-            dq[qrow + c] = acc[c] * p.scale;
+            dq[qrow + c] = S(acc[c] * p.scale);
         }
     }
 }
@@ -185,8 +189,8 @@ fn attention_backward_kv(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_in
     var gk: array<f32, D>;
     var gv: array<f32, D>;
     for (var c = 0u; c < D; c = c + 1u) {
-        kr[c] = k[krow + c];
-        vr[c] = v[krow + c];
+        kr[c] = f32(k[krow + c]);
+        vr[c] = f32(v[krow + c]);
         gk[c] = 0.0;
         gv[c] = 0.0;
     }
@@ -197,8 +201,8 @@ fn attention_backward_kv(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_in
         workgroupBarrier();
         for (var i = t; i < TK * D; i = i + BQ) {
             let r = head * p.lq + min(i0 + i / D, p.lq - 1u);
-            tile_a[i] = q[r * D + i % D] * p.qscale;
-            tile_b[i] = d_o[r * D + i % D];
+            tile_a[i] = f32(q[r * D + i % D]) * p.qscale;
+            tile_b[i] = f32(d_o[r * D + i % D]);
         }
         for (var i = t; i < TK; i = i + BQ) {
             let r = head * p.lq + min(i0 + i, p.lq - 1u);
@@ -225,8 +229,8 @@ fn attention_backward_kv(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_in
     if (kj < p.lk) {
         // Q was scaled by log2(e) / sqrt(d); dK wants 1 / sqrt(d).
         for (var c = 0u; c < D; c = c + 1u) {
-            dk[krow + c] = gk[c] * LN2;
-            dv[krow + c] = gv[c];
+            dk[krow + c] = S(gk[c] * LN2);
+            dv[krow + c] = S(gv[c]);
         }
     }
 }

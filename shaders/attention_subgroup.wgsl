@@ -1,3 +1,4 @@
+// @ENABLE
 // Fused attention for CPU adapters with fixed-width subgroups (lavapipe): the same maths and
 // layout as shaders/attention.wgsl (read its header), shaped for a driver that runs one
 // subgroup as one SIMD vector and pays several cycles per float per lane for every storage
@@ -14,9 +15,11 @@
 // entry point at its `@...` marker (unrolled over the head dimension and the lanes, so that every
 // value is a named register and every broadcast takes a literal lane) and sets the constants and
 // the row element type (vec4 when the head dimension is a multiple of 4). As it stands it is
-// valid WGSL that computes nothing.
+// valid WGSL that computes nothing. The f16 variants store q, k, v, o and their gradients as
+// f16 rows (S = f16) and convert each load to f32: every register, broadcast and sum is f32.
 const LANES: u32 = 8u;
 const OWN: u32 = 32u; // 4 * LANES * GROUPS
+alias S = f32;
 // @part attention_params
 
 alias Row = vec4<f32>; // a row of q, k, v and their gradients: f32 when d is not a multiple of 4

@@ -334,3 +334,193 @@ fn multihead_attention_packed_equals_the_sliced_reference() {
         }
     }
 }
+
+/// |got - want| <= bound element by element; returns the worst ratio.
+fn assert_within(what: &str, got: &[f32], want: &[f32], bound: &[f32]) -> f32 {
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    let mut worst = 0.0f32;
+    for i in 0..got.len() {
+        let err = (got[i] - want[i]).abs();
+        assert!(
+            err <= bound[i],
+            "{what}: element {i} is {} but should be {} (bound {:e})",
+            got[i],
+            want[i],
+            bound[i]
+        );
+        worst = worst.max(err / bound[i]);
+    }
+    worst
+}
+
+/// The f64 attention and its gradients on f16-rounded inputs, each with an error bound for
+/// f16 storage and f32 arithmetic: one f16 rounding of the result (2^-11 relative), k 2^-22 of
+/// the magnitude of the terms with k = d + lq + lk + 16 (score dot products, softmax sums and
+/// exp2's own error, which grows with the score range A = max scale |q| . |k|), and for the
+/// gradients the f16 rounding of the saved O that delta = rowsum(dO * O) reads.
+/// Returns [O, O bound, lse, lse bound, dQ, bound, dK, bound, dV, bound].
+fn f16_reference(c: &Case, q: &[f32], k: &[f32], v: &[f32], g: &[f32]) -> [Vec<f32>; 10] {
+    let (bh, lq, lk, d) = (c.batch * c.heads, c.lq, c.lk, c.d);
+    let scale = 1.0 / (d as f64).sqrt();
+    let eps = (d + lq + lk + 16) as f64 * 2f64.powi(-22);
+    let r16 = 2f64.powi(-11);
+    let tiny = 2f64.powi(-24);
+    let at = |x: &[f32], h: usize, len: usize, i: usize, c: usize| x[(h * len + i) * d + c] as f64;
+    let mut o = vec![0.0; bh * lq * d];
+    let mut ob = vec![0.0; bh * lq * d];
+    let mut lse = vec![0.0; bh * lq];
+    let mut lseb = vec![0.0; bh * lq];
+    let (mut dq, mut dqb) = (vec![0.0; bh * lq * d], vec![0.0; bh * lq * d]);
+    let (mut dk, mut dkb) = (vec![0.0; bh * lk * d], vec![0.0; bh * lk * d]);
+    let (mut dv, mut dvb) = (vec![0.0; bh * lk * d], vec![0.0; bh * lk * d]);
+    for h in 0..bh {
+        for i in 0..lq {
+            let end = if c.causal { (i + 1).min(lk) } else { lk };
+            let s: Vec<f64> = (0..end)
+                .map(|j| scale * (0..d).map(|e| at(q, h, lq, i, e) * at(k, h, lk, j, e)).sum::<f64>())
+                .collect();
+            let sabs = (0..end)
+                .map(|j| scale * (0..d).map(|e| (at(q, h, lq, i, e) * at(k, h, lk, j, e)).abs()).sum::<f64>())
+                .fold(0.0, f64::max);
+            let a = 1.0 + sabs;
+            let m = s.iter().copied().fold(f64::MIN, f64::max);
+            let z: f64 = s.iter().map(|x| (x - m).exp()).sum();
+            let p: Vec<f64> = s.iter().map(|x| (x - m).exp() / z).collect();
+            let row = h * lq + i;
+            lse[row] = m + z.ln();
+            lseb[row] = eps * (a + lse[row].abs()) + tiny;
+            let mut orow = vec![0.0; d];
+            for e in 0..d {
+                let val: f64 = (0..end).map(|j| p[j] * at(v, h, lk, j, e)).sum();
+                let mag: f64 = (0..end).map(|j| p[j] * at(v, h, lk, j, e).abs()).sum();
+                orow[e] = val;
+                o[row * d + e] = val;
+                ob[row * d + e] = r16 * val.abs() + eps * a * mag + tiny;
+            }
+            let go: Vec<f64> = (0..d).map(|e| at(g, h, lq, i, e)).collect();
+            let delta: f64 = (0..d).map(|e| go[e] * orow[e]).sum();
+            let delta_abs: f64 = (0..d).map(|e| (go[e] * orow[e]).abs()).sum();
+            for j in 0..end {
+                let dp: f64 = (0..d).map(|e| go[e] * at(v, h, lk, j, e)).sum();
+                let dp_abs: f64 = (0..d).map(|e| (go[e] * at(v, h, lk, j, e)).abs()).sum();
+                let ds = p[j] * (dp - delta) * scale;
+                let ds_err = p[j] * scale * (a * eps * (dp_abs + delta_abs) + r16 * delta_abs);
+                for e in 0..d {
+                    let (qe, ke) = (at(q, h, lq, i, e), at(k, h, lk, j, e));
+                    dq[row * d + e] += ds * ke;
+                    dqb[row * d + e] += ds_err * ke.abs();
+                    dk[(h * lk + j) * d + e] += ds * qe;
+                    dkb[(h * lk + j) * d + e] += ds_err * qe.abs();
+                    dv[(h * lk + j) * d + e] += p[j] * go[e];
+                    dvb[(h * lk + j) * d + e] += eps * a * p[j] * go[e].abs();
+                }
+            }
+        }
+    }
+    let f = |x: Vec<f64>| x.into_iter().map(|v| v as f32).collect::<Vec<f32>>();
+    let fin = |val: &[f64], err: Vec<f64>| -> Vec<f32> {
+        err.iter().zip(val).map(|(e, v)| (e + r16 * v.abs() + tiny) as f32).collect()
+    };
+    let (dqb, dkb, dvb) = (fin(&dq, dqb), fin(&dk, dkb), fin(&dv, dvb));
+    [f(o), f(ob), f(lse), f(lseb), f(dq), dqb, f(dk), dkb, f(dv), dvb]
+}
+
+/// f16 Q, K, V, O and gradients (f32 softmax, lse and accumulators) on both kernel families,
+/// causal and not, batch 1 and 3, L = 77 and 5, odd and vec4 head dimensions, and the pool's
+/// one query against many keys, against the f64 reference on the same f16 inputs.
+#[test]
+fn f16_fused_forward_and_backward_match_reference() {
+    use crate::layernorm::{f16_or_skip, round16};
+    use decisionnce::Dtype;
+    if !f16_or_skip("f16_fused_forward_and_backward_match_reference") {
+        return;
+    }
+    let gpu = gpu();
+    let cases = [
+        Case::new(1, 2, 77, 77, 64, true),
+        Case::new(3, 1, 5, 5, 8, false),
+        Case::new(3, 2, 5, 5, 3, true),
+        Case::new(1, 1, 77, 77, 5, false),
+        Case::new(2, 1, 1, 50, 64, false),
+    ];
+    let mut worst = 0.0f32;
+    for kernel in kernels() {
+        for c in &cases {
+            let (q, k, v) = c.data((c.lq * 29 + c.d) as u64);
+            let (q, k, v) = (round16(q), round16(k), round16(v));
+            let g = round16(random(7, c.batch * c.heads * c.lq * c.d, -1.0, 1.0));
+            let leaf = |x: &[f32], s: &[usize]| {
+                Tensor::from_slice_dtype(&gpu, x, s, Dtype::F16).unwrap().requires_grad_()
+            };
+            let (qt, kt, vt) = (leaf(&q, &c.q_shape()), leaf(&k, &c.k_shape()), leaf(&v, &c.k_shape()));
+            let opts = AttentionOptions { causal: c.causal, kernel: Some(kernel), max_groups: None };
+            let [ro, rob, rl, rlb, rdq, rdqb, rdk, rdkb, rdv, rdvb] = f16_reference(c, &q, &k, &v, &g);
+            let what = format!("f16 {kernel:?} {}", c.label());
+            let (o, lse) = attention::forward_with_lse(&qt, &kt, &vt, opts).unwrap();
+            assert_eq!((o.dtype(), lse.dtype()), (Dtype::F16, Dtype::F32), "{what}");
+            worst = worst.max(assert_within(&format!("{what} O"), &o.to_vec().unwrap(), &ro, &rob));
+            worst = worst.max(assert_within(&format!("{what} lse"), &lse.to_vec().unwrap(), &rl, &rlb));
+            let o = attention::attention_with_options(&qt, &kt, &vt, opts).unwrap();
+            o.backward_with(&Tensor::from_slice_dtype(&gpu, &g, &c.q_shape(), Dtype::F16).unwrap()).unwrap();
+            for (name, t, want, bound) in
+                [("dQ", &qt, &rdq, &rdqb), ("dK", &kt, &rdk, &rdkb), ("dV", &vt, &rdv, &rdvb)]
+            {
+                let grad = t.grad().unwrap();
+                assert_eq!(grad.dtype(), Dtype::F16, "{what} {name}");
+                worst =
+                    worst.max(assert_within(&format!("{what} {name}"), &grad.to_vec().unwrap(), want, bound));
+            }
+        }
+    }
+    eprintln!("f16 attention: worst error {worst:.3} of its bound");
+    // One dtype for Q, K and V.
+    let q16 = Tensor::from_slice_dtype(&gpu, &[0.0; 8], &[1, 1, 2, 4], Dtype::F16).unwrap();
+    let err =
+        attention::attention(&q16, &upload(&[0.0; 8], &[1, 1, 2, 4]), &q16, false).unwrap_err().to_string();
+    assert!(err.contains("one dtype"), "{err}");
+}
+
+/// A packed f16 Q, K, V equals the three tensors apart, forward and backward: bound at its
+/// offsets where half the f32 bytes still suit the adapter's alignment, and copied apart where
+/// they do not (an f16 third of 15 elements is 30 bytes, never aligned).
+#[test]
+fn f16_packed_qkv_equals_three_tensors() {
+    use crate::layernorm::{f16_or_skip, round16};
+    use decisionnce::Dtype;
+    if !f16_or_skip("f16_packed_qkv_equals_three_tensors") {
+        return;
+    }
+    let gpu = gpu();
+    let cases =
+        [Case::new(1, 1, 16, 16, 64, false), Case::new(1, 1, 5, 5, 3, true), Case::new(3, 2, 7, 7, 16, true)];
+    let mut bound_in_place = 0;
+    for kernel in kernels() {
+        for c in &cases {
+            let per_part = c.batch * c.heads * c.lq * c.d;
+            bound_in_place += attention::packed_fits_dtype(&gpu, per_part, Dtype::F16) as usize;
+            let (q, k, v) = c.data(40 + c.d as u64);
+            let (q, k, v) = (round16(q), round16(k), round16(v));
+            let g = round16(random(41, per_part, -1.0, 1.0));
+            let seed = Tensor::from_slice_dtype(&gpu, &g, &c.q_shape(), Dtype::F16).unwrap();
+            let leaf = |x: &[f32], s: &[usize]| {
+                Tensor::from_slice_dtype(&gpu, x, s, Dtype::F16).unwrap().requires_grad_()
+            };
+            let (qt, kt, vt) = (leaf(&q, &c.q_shape()), leaf(&k, &c.k_shape()), leaf(&v, &c.k_shape()));
+            let opts = AttentionOptions { causal: c.causal, kernel: Some(kernel), max_groups: None };
+            let want = attention::attention_with_options(&qt, &kt, &vt, opts).unwrap();
+            want.backward_with(&seed).unwrap();
+            let want_grad: Vec<f32> =
+                [&qt, &kt, &vt].iter().flat_map(|t| t.grad().unwrap().to_vec().unwrap()).collect();
+            let qkv = leaf(&[q, k, v].concat(), &[3, c.batch, c.heads, c.lq, c.d]);
+            let o = attention::attention_packed_with(&qkv, opts).unwrap();
+            o.backward_with(&seed).unwrap();
+            let what = format!("f16 {kernel:?} {} packed", c.label());
+            assert_eq!(o.dtype(), Dtype::F16, "{what}");
+            assert_eq!(o.to_vec().unwrap(), want.to_vec().unwrap(), "{what} O");
+            let grad = qkv.grad().unwrap();
+            assert_eq!(grad.dtype(), Dtype::F16, "{what}");
+            assert_eq!(grad.to_vec().unwrap(), want_grad, "{what} dQKV");
+        }
+    }
+    assert!(bound_in_place >= 1, "a third of 1024 f16 elements (2 KiB) fits every alignment");
+}

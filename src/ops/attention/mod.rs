@@ -15,6 +15,9 @@
 //! - `tiled` (shaders/attention.wgsl): workgroup-memory tiles of K/V, one query per thread; what
 //!   GPUs want, and the fallback everywhere else.
 //!
+//! Q, K, V, O and their gradients may be stored as f16 (all one dtype); the softmax, the
+//! log-sum-exp, delta and every accumulator stay f32.
+//!
 //! [`attention_unfused`] is the same maths as separate ops (matmul, scaled masked softmax,
 //! matmul), for comparison in tests and benchmarks.
 
@@ -22,6 +25,7 @@ mod subgroup;
 
 use super::softmax::SoftmaxOptions;
 use super::{MatmulOptions, WG, row_threads, shader};
+use crate::dtype::Dtype;
 use crate::error::{Error, Result};
 use crate::gpu::family::kernel_family;
 use crate::gpu::{Gpu, ShaderSource, Template, grid_1d};
@@ -110,17 +114,22 @@ struct Params {
     _pad: [u32; 2],
 }
 
-/// shaders/attention.wgsl for head dimension `d`: one program holds every pass and both masks.
-fn tiled_source(d: u32) -> ShaderSource {
-    Template::new(shader("attention"), tiled_key(d))
+/// shaders/attention.wgsl for head dimension `d` on `dtype` storage: one program holds every
+/// pass and both masks.
+fn tiled_source(d: u32, dtype: Dtype) -> ShaderSource {
+    Template::new(shader("attention"), tiled_key(d, dtype))
+        .storage(dtype)
         .set_u32("D", d)
         .set_u32("TK", tiled_tile_rows(d))
         .set_u32("BQ", TILED_ROWS)
         .build()
 }
 
-fn tiled_key(d: u32) -> String {
-    format!("attention[d={d}]")
+fn tiled_key(d: u32, dtype: Dtype) -> String {
+    match dtype {
+        Dtype::F32 => format!("attention[d={d}]"),
+        Dtype::F16 => format!("attention[d={d} f16]"),
+    }
 }
 
 /// Every generated attention program (for shader validation tests): each pass with both masks
@@ -128,14 +137,22 @@ fn tiled_key(d: u32) -> String {
 pub fn all_variants() -> Vec<ShaderSource> {
     let mut out = Vec::new();
     for d in [1u32, 3, 8, 64, 128] {
-        out.push(tiled_source(d));
+        out.push(tiled_source(d, Dtype::F32));
+        out.push(tiled_source(d, Dtype::F16));
         for pass in [Pass::Forward, Pass::BackwardQ, Pass::BackwardKv] {
-            let mut shapes = vec![(1, false), (1, true)];
+            let mut shapes = vec![(1, false, Dtype::F32), (1, true, Dtype::F32)];
             if d <= 8 {
-                shapes.extend([(2, true), (3, false)]);
+                shapes.extend([(2, true, Dtype::F32), (3, false, Dtype::F32)]);
             }
-            for (groups, causal) in shapes {
-                out.push(SubgroupVariant { pass, lanes: 8, d, groups, causal }.source());
+            // f16 rows, scalar (d = 3) and vec4 (d = 8, 64).
+            if [3, 8, 64].contains(&d) {
+                shapes.extend([(1, false, Dtype::F16), (1, true, Dtype::F16)]);
+            }
+            if d == 8 {
+                shapes.push((2, true, Dtype::F16));
+            }
+            for (groups, causal, dtype) in shapes {
+                out.push(SubgroupVariant { pass, lanes: 8, d, groups, causal, dtype }.source());
             }
         }
     }
@@ -152,6 +169,8 @@ struct Dims {
     d: usize,
     causal: bool,
     group_cap: u32,
+    /// Storage of Q, K, V, O and their gradients.
+    dtype: Dtype,
 }
 
 impl Dims {
@@ -177,7 +196,14 @@ impl Dims {
 }
 
 fn check_dims(q: &Tensor, k: &Tensor, v: &Tensor, opts: AttentionOptions) -> Result<Dims> {
-    check_shapes(q.shape(), k.shape(), v.shape(), opts)
+    let dtype = q.dtype();
+    if k.dtype() != dtype || v.dtype() != dtype {
+        return Err(Error::invalid(
+            "attention",
+            format!("Q, K and V need one dtype, got {dtype}, {} and {}", k.dtype(), v.dtype()),
+        ));
+    }
+    Ok(Dims { dtype, ..check_shapes(q.shape(), k.shape(), v.shape(), opts)? })
 }
 
 fn check_shapes(qs: &[usize], ks: &[usize], vs: &[usize], opts: AttentionOptions) -> Result<Dims> {
@@ -205,7 +231,16 @@ fn check_shapes(qs: &[usize], ks: &[usize], vs: &[usize], opts: AttentionOptions
             format!("max_groups must be 1..={MAX_GROUPS}, got {group_cap}"),
         ));
     }
-    let dims = Dims { batch: qs[0], heads: qs[1], lq: qs[2], lk: ks[2], d: qs[3], causal, group_cap };
+    let dims = Dims {
+        batch: qs[0],
+        heads: qs[1],
+        lq: qs[2],
+        lk: ks[2],
+        d: qs[3],
+        causal,
+        group_cap,
+        dtype: Dtype::F32,
+    };
     if dims.d == 0 || dims.d > MAX_HEAD_DIM {
         return Err(Error::invalid(op, format!("head_dim must be 1..={MAX_HEAD_DIM}, got {}", dims.d)));
     }
@@ -244,12 +279,18 @@ fn launch(
     };
     let rows = if pass == Pass::BackwardKv { dims.lk } else { dims.lq };
     let d = dims.d as u32;
+    let dtype = dims.dtype;
     let groups = if lanes > 0 { subgroup_groups(rows, lanes, dims.group_cap) } else { 0 };
-    let v = SubgroupVariant { pass, lanes, d, groups, causal: dims.causal };
+    let v = SubgroupVariant { pass, lanes, d, groups, causal: dims.causal, dtype };
     let own = if lanes > 0 { v.own() } else { TILED_ROWS };
     let (grid, ny) = grid(dims, rows, own);
+    if dtype == Dtype::F16 {
+        gpu.require_f16("attention")?;
+    }
     let program = match kernel {
-        AttentionKernel::Tiled => gpu.generated_kernel(&tiled_key(d), pass.entry(), || tiled_source(d))?,
+        AttentionKernel::Tiled => {
+            gpu.generated_kernel(&tiled_key(d, dtype), pass.entry(), || tiled_source(d, dtype))?
+        }
         AttentionKernel::Subgroup => gpu.generated_kernel(&v.key(), pass.entry(), || v.source())?,
     };
     let p = Params { ny, ..dims.params() };
@@ -306,7 +347,7 @@ impl Qkv {
 
 fn forward_raw(src: &Qkv, dims: &Dims, kernel: AttentionKernel) -> Result<(Tensor, Tensor)> {
     let gpu = src.gpu();
-    let o = Tensor::empty(gpu, &[dims.batch, dims.heads, dims.lq, dims.d])?;
+    let o = Tensor::empty_dtype(gpu, &[dims.batch, dims.heads, dims.lq, dims.d], dims.dtype)?;
     let lse = Tensor::empty(gpu, &[dims.batch, dims.heads, dims.lq])?;
     if o.numel() > 0 {
         let [q, k, v] = src.bind_all();
@@ -334,11 +375,11 @@ fn backward_raw(
         ([dims.batch, dims.heads, dims.lq, dims.d], [dims.batch, dims.heads, dims.lk, dims.d]);
     let grads = match src {
         Qkv::Separate(..) => Qkv::Separate(
-            Tensor::empty(gpu, &q_shape)?,
-            Tensor::empty(gpu, &kv_shape)?,
-            Tensor::empty(gpu, &kv_shape)?,
+            Tensor::empty_dtype(gpu, &q_shape, dims.dtype)?,
+            Tensor::empty_dtype(gpu, &kv_shape, dims.dtype)?,
+            Tensor::empty_dtype(gpu, &kv_shape, dims.dtype)?,
         ),
-        Qkv::Packed(t) => Qkv::Packed(Tensor::empty(gpu, t.shape())?),
+        Qkv::Packed(t) => Qkv::Packed(Tensor::empty_dtype(gpu, t.shape(), dims.dtype)?),
     };
     let (want_q, want_kv) = match src {
         Qkv::Separate(..) => (needs[0], needs[1] || needs[2]),
@@ -356,7 +397,14 @@ fn backward_raw(
     } else {
         let groups = grid_1d(rows, WG);
         let p = Params { rows: rows as u32, row: row_threads(groups), ..dims.params() };
-        let program = gpu.kernel(shader("attention"), "attention_delta")?;
+        // Any variant of the file holds the pass; the f16 one of this head dimension reads f16.
+        let program = match dims.dtype {
+            Dtype::F32 => gpu.kernel(shader("attention"), "attention_delta")?,
+            dtype => {
+                let d = dims.d as u32;
+                gpu.generated_kernel(&tiled_key(d, dtype), "attention_delta", || tiled_source(d, dtype))?
+            }
+        };
         gpu.dispatch(&program, bytemuck::bytes_of(&p), &[o.bind(4), g.bind(6), delta.bind(7)], groups)?;
         let common = || {
             let [q, k, v] = src.bind_all();
@@ -412,17 +460,24 @@ pub fn attention_with_options(q: &Tensor, k: &Tensor, v: &Tensor, opts: Attentio
     ))
 }
 
-/// Whether Q, K and V of `per_part` elements each can be packed into one tensor for
+/// Whether f32 Q, K and V of `per_part` elements each can be packed into one tensor for
 /// [`attention_packed`] on `gpu` (each third's byte offset suits the adapter).
 pub fn packed_fits(gpu: &Gpu, per_part: usize) -> bool {
-    (4 * per_part as u64).is_multiple_of(gpu.storage_offset_alignment())
+    packed_fits_dtype(gpu, per_part, Dtype::F32)
+}
+
+/// As [`packed_fits`] for Q, K and V stored as `dtype`: an f16 third is half the bytes, so
+/// its offset may be misaligned where the f32 one is not.
+pub fn packed_fits_dtype(gpu: &Gpu, per_part: usize, dtype: Dtype) -> bool {
+    ((dtype.size() * per_part) as u64).is_multiple_of(gpu.storage_offset_alignment())
 }
 
 /// Self-attention over a packed `qkv` [3, batch, heads, len, d] (Q, K and V stacked, as one
 /// projection's output permutes to): as [`attention`] of its three parts, without copying them
 /// apart, and with one packed gradient, so a transformer layer's three projections are one GEMM
 /// each way. Each part's byte size must be a multiple of the storage offset alignment
-/// ([`packed_fits`]).
+/// ([`packed_fits_dtype`]): f32 parts that are not are refused; f16 ones (half the bytes, so
+/// misaligned where the f32 size would fit) are copied apart and attended as three tensors.
 pub fn attention_packed(qkv: &Tensor, causal: bool) -> Result<Tensor> {
     attention_packed_with(qkv, AttentionOptions { causal, ..Default::default() })
 }
@@ -436,18 +491,23 @@ pub fn attention_packed_with(qkv: &Tensor, opts: AttentionOptions) -> Result<Ten
             format!("packed Q, K, V must be [3, batch, heads, len, head_dim], got {:?}", qkv.shape()),
         ));
     };
-    if !packed_fits(qkv.gpu(), batch * heads * len * d) {
+    let part = [batch, heads, len, d];
+    let dtype = qkv.dtype();
+    if !packed_fits_dtype(qkv.gpu(), batch * heads * len * d, dtype) {
+        if dtype == Dtype::F16 {
+            let third = |i| qkv.narrow(0, i, 1)?.reshape(&part);
+            return attention_with_options(&third(0)?, &third(1)?, &third(2)?, opts);
+        }
         return Err(Error::invalid(
             op,
             format!(
-                "packed Q, K, V of {} bytes each cannot be bound apart on this adapter (offsets must be multiples of {} bytes)",
-                4 * batch * heads * len * d,
+                "packed {dtype} Q, K, V of {} bytes each cannot be bound apart on this adapter (offsets must be multiples of {} bytes)",
+                dtype.size() * batch * heads * len * d,
                 qkv.gpu().storage_offset_alignment()
             ),
         ));
     }
-    let part = [batch, heads, len, d];
-    let dims = check_shapes(&part, &part, &part, opts)?;
+    let dims = Dims { dtype, ..check_shapes(&part, &part, &part, opts)? };
     let kernel = chosen_kernel(qkv.gpu(), opts)?;
     let src = Qkv::Packed(qkv.clone());
     let (out, lse) = forward_raw(&src, &dims, kernel)?;

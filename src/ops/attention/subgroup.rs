@@ -8,6 +8,7 @@
 // Generators index COMP by the lane number that also names the generated WGSL variables.
 #![allow(clippy::needless_range_loop)]
 
+use crate::dtype::Dtype;
 use crate::gpu::{ShaderSource, Template};
 use crate::ops::shader;
 use std::fmt::Write;
@@ -52,6 +53,8 @@ pub(crate) struct SubgroupVariant {
     pub groups: u32,
     /// Causal programs skip the key (or query) steps a whole group cannot see.
     pub causal: bool,
+    /// Storage of q, k, v, o and their gradients (the arithmetic is f32 either way).
+    pub dtype: Dtype,
 }
 
 impl SubgroupVariant {
@@ -69,13 +72,19 @@ impl SubgroupVariant {
 
     /// vec4 `c4` of row `row` (an element-row index) of `buf`; zero past the head dimension.
     fn load(&self, buf: &str, row: &str, c4: u32) -> String {
+        let f16 = self.dtype == Dtype::F16;
         if self.vec() {
-            return format!("{buf}[({row}) * {}u + {c4}u]", self.d4());
+            let x = format!("{buf}[({row}) * {}u + {c4}u]", self.d4());
+            return if f16 { format!("vec4<f32>({x})") } else { x };
         }
         let parts: Vec<String> = (0..4)
             .map(|u| {
                 let c = 4 * c4 + u;
-                if c < self.d { format!("{buf}[({row}) * {}u + {c}u]", self.d) } else { "0.0".into() }
+                if c >= self.d {
+                    return "0.0".into();
+                }
+                let x = format!("{buf}[({row}) * {}u + {c}u]", self.d);
+                if f16 { format!("f32({x})") } else { x }
             })
             .collect();
         format!("vec4<f32>({})", parts.join(", "))
@@ -83,19 +92,18 @@ impl SubgroupVariant {
 
     /// Stores `vals` (four scalar expressions) as vec4 `c4` of row `row` of `buf`.
     fn store(&self, out: &mut String, indent: &str, buf: &str, row: &str, c4: u32, vals: &[String]) {
+        let f16 = self.dtype == Dtype::F16;
         if self.vec() {
-            let _ = writeln!(
-                out,
-                "{indent}{buf}[({row}) * {}u + {c4}u] = vec4<f32>({});",
-                self.d4(),
-                vals.join(", ")
-            );
+            let v = format!("vec4<f32>({})", vals.join(", "));
+            let v = if f16 { format!("Row({v})") } else { v };
+            let _ = writeln!(out, "{indent}{buf}[({row}) * {}u + {c4}u] = {v};", self.d4());
             return;
         }
         for (u, val) in vals.iter().enumerate() {
             let c = 4 * c4 + u as u32;
             if c < self.d {
-                let _ = writeln!(out, "{indent}{buf}[({row}) * {}u + {c}u] = {val};", self.d);
+                let v = if f16 { format!("S({val})") } else { val.clone() };
+                let _ = writeln!(out, "{indent}{buf}[({row}) * {}u + {c}u] = {v};", self.d);
             }
         }
     }
@@ -483,8 +491,9 @@ impl SubgroupVariant {
 
     /// The program's name in the pipeline cache.
     pub fn key(&self) -> String {
+        let storage = if self.dtype == Dtype::F16 { " f16" } else { "" };
         format!(
-            "attention_subgroup[{:?} l={} d={} g={} causal={}]",
+            "attention_subgroup[{:?} l={} d={} g={} causal={}{storage}]",
             self.pass, self.lanes, self.d, self.groups, self.causal as u8
         )
     }
@@ -497,10 +506,12 @@ impl SubgroupVariant {
             Pass::BackwardQ => self.backward_q(),
             Pass::BackwardKv => self.backward_kv(),
         };
+        let elem = self.dtype.wgsl();
         Template::new(shader("attention_subgroup"), self.key())
+            .storage(self.dtype)
             .set_u32("LANES", self.lanes)
             .set_u32("OWN", self.own())
-            .set("Row", if self.vec() { "vec4<f32>" } else { "f32" })
+            .set("Row", if self.vec() { format!("vec4<{elem}>") } else { elem.to_string() })
             .fill(self.pass.marker(), body)
             .build()
     }

@@ -1,3 +1,4 @@
+// @ENABLE
 // Softmax over the last dimension of a tensor viewed as [rows, width], with an optional scale
 // and causal mask (the "scaled masked softmax" of attention scores): y = softmax(scale * x + mask)
 // where, when `causal_len` > 0, row r is query (r % causal_len) and columns past it are masked
@@ -7,8 +8,10 @@
 // row, its threads striding over the row and combining partial max/sum through workgroup
 // memory (GPUs); `softmax_*_rows` runs one thread per row with no barriers or cross-lane
 // traffic, which is what CPU adapters want (their lanes pay per lane for every load anyway).
+// Tensors are stored as S (f16 in the f16 variant, src/ops/softmax.rs); the maths is f32.
 
 const WG: u32 = 64u;
+alias S = f32;
 
 struct Params {
     rows: u32,
@@ -22,10 +25,10 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> x: array<f32>;    // forward input
-@group(0) @binding(2) var<storage, read> y_in: array<f32>; // backward: the forward output
-@group(0) @binding(3) var<storage, read> g: array<f32>;    // backward: gradient of the output
-@group(0) @binding(4) var<storage, read_write> out: array<f32>;
+@group(0) @binding(1) var<storage, read> x: array<S>;    // forward input
+@group(0) @binding(2) var<storage, read> y_in: array<S>; // backward: the forward output
+@group(0) @binding(3) var<storage, read> g: array<S>;    // backward: gradient of the output
+@group(0) @binding(4) var<storage, read_write> out: array<S>;
 
 // row_sum / row_max and their workgroup memory: shaders/row_reduce.wgsl, spliced in at the end.
 
@@ -52,17 +55,17 @@ fn softmax_forward_rows(@builtin(global_invocation_id) gid: vec3<u32>) {
     var m = -3.0e38;
     var s = 0.0;
     for (var i = 0u; i < end; i = i + 1u) {
-        let v = p.scale * x[base + i];
+        let v = p.scale * f32(x[base + i]);
         let mx = max(m, v);
         s = s * exp(m - mx) + exp(v - mx);
         m = mx;
     }
     let inv = 1.0 / s;
     for (var i = 0u; i < end; i = i + 1u) {
-        out[base + i] = exp(p.scale * x[base + i] - m) * inv;
+        out[base + i] = S(exp(p.scale * f32(x[base + i]) - m) * inv);
     }
     for (var i = end; i < p.width; i = i + 1u) {
-        out[base + i] = 0.0;
+        out[base + i] = S(0.0);
     }
 }
 
@@ -75,11 +78,11 @@ fn softmax_backward_rows(@builtin(global_invocation_id) gid: vec3<u32>) {
     let base = row * p.width;
     var d = 0.0;
     for (var i = 0u; i < p.width; i = i + 1u) {
-        d = d + g[base + i] * y_in[base + i];
+        d = d + f32(g[base + i]) * f32(y_in[base + i]);
     }
     for (var i = 0u; i < p.width; i = i + 1u) {
-        let y = y_in[base + i];
-        out[base + i] = p.scale * y * (g[base + i] - d);
+        let y = f32(y_in[base + i]);
+        out[base + i] = S(p.scale * y * (f32(g[base + i]) - d));
     }
 }
 
@@ -93,21 +96,21 @@ fn softmax_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocati
     let end = row_end(row);
     var m = -3.0e38;
     for (var i = tid; i < end; i = i + WG) {
-        m = max(m, p.scale * x[base + i]);
+        m = max(m, p.scale * f32(x[base + i]));
     }
     m = row_max(m, tid);
     var s = 0.0;
     for (var i = tid; i < end; i = i + WG) {
-        s = s + exp(p.scale * x[base + i] - m);
+        s = s + exp(p.scale * f32(x[base + i]) - m);
     }
     s = row_sum(s, tid);
     let inv = 1.0 / s;
     for (var i = tid; i < p.width; i = i + WG) {
         var v = 0.0;
         if (i < end) {
-            v = exp(p.scale * x[base + i] - m) * inv;
+            v = exp(p.scale * f32(x[base + i]) - m) * inv;
         }
-        out[base + i] = v;
+        out[base + i] = S(v);
     }
 }
 
@@ -121,12 +124,12 @@ fn softmax_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocat
     let base = row * p.width;
     var d = 0.0;
     for (var i = tid; i < p.width; i = i + WG) {
-        d = d + g[base + i] * y_in[base + i];
+        d = d + f32(g[base + i]) * f32(y_in[base + i]);
     }
     d = row_sum(d, tid);
     for (var i = tid; i < p.width; i = i + WG) {
-        let y = y_in[base + i];
-        out[base + i] = p.scale * y * (g[base + i] - d);
+        let y = f32(y_in[base + i]);
+        out[base + i] = S(p.scale * y * (f32(g[base + i]) - d));
     }
 }
 

@@ -110,6 +110,7 @@ pub fn all_shader_programs() -> Vec<ShaderSource> {
     out.extend(batchnorm::all_variants());
     out.extend(layernorm::all_variants());
     out.extend(attention::all_variants());
+    out.extend(softmax::all_variants());
     out.extend(crate::train::optim_group::all_variants());
     out
 }

@@ -1,11 +1,24 @@
 //! Softmax over the last dimension, optionally scaled and causally masked (attention scores).
 //! Kernels: shaders/softmax.wgsl, one workgroup per row. The forward saves its output, which
-//! is all the backward needs: dx = scale * y * (g - sum(g * y)).
+//! is all the backward needs: dx = scale * y * (g - sum(g * y)). Runs on f32 or f16 storage
+//! (the input's dtype; the maths is f32).
 
 use super::rows::RowKernel;
 use super::shader;
+use crate::dtype::Dtype;
 use crate::error::{Error, Result};
+use crate::gpu::{ShaderSource, Template};
 use crate::tensor::Tensor;
+
+/// shaders/softmax.wgsl storing its tensors as f16.
+fn f16_variant() -> ShaderSource {
+    Template::new(shader("softmax"), "softmax[f16]").storage(Dtype::F16).build()
+}
+
+/// Every generated softmax program (for shader validation tests).
+pub fn all_variants() -> Vec<ShaderSource> {
+    vec![f16_variant()]
+}
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -42,7 +55,13 @@ fn launch(
     out: &Tensor,
 ) -> Result<()> {
     let gpu = out.gpu();
-    let kernel = gpu.kernel(shader("softmax"), &layout.entry(entry))?;
+    let kernel = match out.dtype() {
+        Dtype::F32 => gpu.kernel(shader("softmax"), &layout.entry(entry))?,
+        Dtype::F16 => {
+            gpu.require_f16("softmax")?;
+            gpu.generated_kernel("softmax[f16]", &layout.entry(entry), f16_variant)?
+        }
+    };
     let groups = layout.grid(p.rows as usize);
     let p = Params { groups_x: groups[0], ..p };
     let mut bindings: Vec<_> = inputs.iter().map(|(slot, t)| t.bind(*slot)).collect();
@@ -79,7 +98,7 @@ impl Tensor {
             0
         };
         let rows = self.numel().checked_div(width).unwrap_or(0);
-        let out = Tensor::empty(self.gpu(), &shape)?;
+        let out = Tensor::empty_dtype(self.gpu(), &shape, self.dtype())?;
         let p = Params {
             rows: rows as u32,
             width: width as u32,
@@ -94,7 +113,7 @@ impl Tensor {
             "softmax",
             &[self],
             Box::new(move |g, _| {
-                let dx = Tensor::empty(g.gpu(), g.shape())?;
+                let dx = Tensor::empty_dtype(g.gpu(), g.shape(), y.dtype())?;
                 launch("softmax_backward", layout, p, &[(2, &y), (3, g)], &dx)?;
                 Ok(vec![Some(dx)])
             }),

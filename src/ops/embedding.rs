@@ -7,10 +7,15 @@
 //! positions by id on the host from that same slice, so that one device thread per (distinct
 //! id, column) sums its own positions: repeated ids are handled without float atomics and the
 //! summation order is fixed.
+//!
+//! The table is an f32 parameter; [`Tensor::embedding_as`] gathers it straight into an f16
+//! output (rounding only the rows it reads), and its gradient stays f32, summed in f32 from the
+//! f16 output gradient. `gather_positions` keeps its input's dtype.
 
 use super::{WG, row_threads, shader};
+use crate::dtype::Dtype;
 use crate::error::{Error, Result};
-use crate::gpu::{Binding, Gpu, grid_1d};
+use crate::gpu::{Binding, Gpu, ShaderSource, Template, grid_1d};
 use crate::tensor::{Tensor, numel};
 
 #[repr(C)]
@@ -29,9 +34,34 @@ pub(crate) fn upload_indices(gpu: &Gpu, values: &[u32]) -> Result<Tensor> {
     Tensor::from_slice(gpu, bytemuck::cast_slice(&data), &[data.len()])
 }
 
+/// The element types of one program: the source's (table or x) and the output's.
+#[derive(Clone, Copy)]
+struct Types {
+    src: Dtype,
+    out: Dtype,
+}
+
+fn key(t: Types) -> String {
+    format!("embedding[{}>{}]", t.src, t.out)
+}
+
+/// shaders/embedding.wgsl reading `t.src` and writing `t.out` (with its gradient).
+fn variant(t: Types) -> ShaderSource {
+    Template::new(shader("embedding"), key(t)).storage(t.out).set("T", t.src.wgsl()).build()
+}
+
+/// Every generated embedding program (for shader validation tests).
+pub fn all_variants() -> Vec<ShaderSource> {
+    [Types { src: Dtype::F32, out: Dtype::F16 }, Types { src: Dtype::F16, out: Dtype::F16 }]
+        .into_iter()
+        .map(variant)
+        .collect()
+}
+
 fn dispatch(
     gpu: &Gpu,
     entry: &'static str,
+    types: Types,
     n: usize,
     width: usize,
     len: usize,
@@ -39,7 +69,16 @@ fn dispatch(
 ) -> Result<()> {
     let groups = grid_1d(n, WG);
     let p = Params { n: n as u32, width: width as u32, row: row_threads(groups), len: len as u32 };
-    let kernel = gpu.kernel(shader("embedding"), entry)?;
+    let kernel = match (types.src, types.out) {
+        (Dtype::F32, Dtype::F32) => gpu.kernel(shader("embedding"), entry)?,
+        (Dtype::F16, Dtype::F32) => {
+            return Err(Error::invalid("embedding", "no f16 source into an f32 output"));
+        }
+        _ => {
+            gpu.require_f16("embedding")?;
+            gpu.generated_kernel(&key(types), entry, || variant(types))?
+        }
+    };
     gpu.dispatch(&kernel, bytemuck::bytes_of(&p), b, groups)
 }
 
@@ -64,7 +103,22 @@ impl Tensor {
     /// Rows of this [vocab, width] table for each id: the result has shape `[*shape, width]`
     /// where `shape` holds `ids.len()` elements (e.g. [batch, context]).
     pub fn embedding(&self, ids: &[u32], shape: &[usize]) -> Result<Tensor> {
+        self.embedding_as(ids, shape, Dtype::F32)
+    }
+
+    /// As [`Tensor::embedding`] into an output stored as `dtype`: an f32 table gathered
+    /// straight into f16 rows. The table's gradient stays f32.
+    pub fn embedding_as(&self, ids: &[u32], shape: &[usize], dtype: Dtype) -> Result<Tensor> {
         let op = "embedding";
+        if self.dtype() != Dtype::F32 {
+            return Err(Error::invalid(
+                op,
+                format!(
+                    "the table must be an f32 parameter, got {} (use embedding_as for an f16 output)",
+                    self.dtype()
+                ),
+            ));
+        }
         let [vocab, width] = *self.shape() else {
             return Err(Error::shape(
                 op,
@@ -86,11 +140,13 @@ impl Tensor {
         let gpu = self.gpu();
         let mut out_shape = shape.to_vec();
         out_shape.push(width);
-        let out = Tensor::empty(gpu, &out_shape)?;
+        let out = Tensor::empty_dtype(gpu, &out_shape, dtype)?;
         let index = upload_indices(gpu, ids)?;
+        let types = Types { src: Dtype::F32, out: dtype };
         dispatch(
             gpu,
             "embedding_forward",
+            types,
             out.numel(),
             width,
             0,
@@ -112,10 +168,11 @@ impl Tensor {
                 dispatch(
                     gpu,
                     "embedding_backward",
+                    types,
                     distinct.len() * width,
                     width,
                     0,
-                    &[d.bind(2), grad.bind(3), g.bind(4), o.bind(5), s.bind(6)],
+                    &[d.bind(2), g.bind(4), o.bind(5), s.bind(6), grad.bind(7)],
                 )?;
                 Ok(vec![Some(grad)])
             }),
@@ -142,11 +199,14 @@ impl Tensor {
             ));
         }
         let gpu = self.gpu();
-        let out = Tensor::empty(gpu, &[batch, width])?;
+        let dtype = self.dtype();
+        let out = Tensor::empty_dtype(gpu, &[batch, width], dtype)?;
         let index = upload_indices(gpu, positions)?;
+        let types = Types { src: dtype, out: dtype };
         dispatch(
             gpu,
             "gather_forward",
+            types,
             batch * width,
             width,
             len,
@@ -156,10 +216,12 @@ impl Tensor {
             op,
             &[self],
             Box::new(move |g, _| {
-                let grad = Tensor::zeros(g.gpu(), &[batch, len, width])?;
+                let grad = Tensor::empty_dtype(g.gpu(), &[batch, len, width], dtype)?;
+                grad.fill_(0.0)?;
                 dispatch(
                     g.gpu(),
                     "gather_backward",
+                    types,
                     batch * width,
                     width,
                     len,

@@ -88,3 +88,67 @@ fn gather_positions_backward_and_errors() {
     assert!(x.gather_positions(&[0, 3]).unwrap_err().to_string().contains("past its length 3"));
     assert!(upload(&[0.0; 6], &[3, 2]).gather_positions(&[0, 0, 0]).is_err());
 }
+
+/// The f32 table gathered straight into f16 rows (each value rounded once), its gradient f32
+/// summed from the f16 output gradient; gather_positions on f16 stays f16, forward and back.
+#[test]
+fn f16_embedding_and_gather_positions_match_reference() {
+    use crate::layernorm::{assert_f16_bound, assert_f16_close, f16_or_skip, round16};
+    use decisionnce::Dtype;
+    if !f16_or_skip("f16_embedding_and_gather_positions_match_reference") {
+        return;
+    }
+    let gpu = gpu();
+    for (vocab, width, shape) in [
+        (1, 1, vec![1]),
+        (7, 17, vec![3, 5]),
+        (3, 33, vec![2, 40]),
+        (1000, 63, vec![1, 77]),
+        (500, 64, vec![3, 77]),
+    ] {
+        let n: usize = shape.iter().product();
+        let table = random(vocab as u64 + 11, vocab * width, -1.0, 1.0);
+        let tokens = ids(n as u64 + 12, n, vocab);
+        let t = Tensor::parameter(&gpu, &table, &[vocab, width]).unwrap();
+        let out = t.embedding_as(&tokens, &shape, Dtype::F16).unwrap();
+        let what = format!("f16 embedding vocab {vocab} width {width} {shape:?}");
+        let want = cpu::embedding(&table, width, &tokens);
+        assert_f16_close(&what, &out, &want, &vec![0.0; want.len()], 0);
+        let g = round16(random(13, n * width, -1.0, 1.0));
+        out.backward_with(&Tensor::from_slice_dtype(&gpu, &g, out.shape(), Dtype::F16).unwrap()).unwrap();
+        let grad = t.grad().unwrap();
+        assert_eq!(grad.dtype(), Dtype::F32, "{what} d table");
+        let abs: Vec<f32> = g.iter().map(|v| v.abs()).collect();
+        assert_f16_bound(
+            &format!("{what} d table"),
+            &grad.to_vec().unwrap(),
+            &cpu::embedding_backward(&g, width, &tokens, vocab),
+            &cpu::embedding_backward(&abs, width, &tokens, vocab),
+            n,
+            false,
+        );
+    }
+    for (batch, len, width) in [(1, 1, 1), (3, 77, 17), (3, 5, 511)] {
+        let x = round16(random((batch * len) as u64 + 14, batch * len * width, -1.0, 1.0));
+        let at = ids(15, batch, len);
+        let t =
+            Tensor::from_slice_dtype(&gpu, &x, &[batch, len, width], Dtype::F16).unwrap().requires_grad_();
+        let out = t.gather_positions(&at).unwrap();
+        let what = format!("f16 gather {batch}x{len}x{width}");
+        assert_eq!(out.dtype(), Dtype::F16, "{what}");
+        assert_eq!(out.to_vec().unwrap(), cpu::gather_positions(&x, len, width, &at), "{what}");
+        let g = round16(random(16, batch * width, -1.0, 1.0));
+        out.backward_with(&Tensor::from_slice_dtype(&gpu, &g, &[batch, width], Dtype::F16).unwrap()).unwrap();
+        let mut want = vec![0.0; batch * len * width];
+        for b in 0..batch {
+            want[(b * len + at[b] as usize) * width..][..width].copy_from_slice(&g[b * width..][..width]);
+        }
+        let grad = t.grad().unwrap();
+        assert_eq!(grad.dtype(), Dtype::F16, "{what} dx");
+        assert_eq!(grad.to_vec().unwrap(), want, "{what} dx");
+    }
+    // The table stays an f32 parameter.
+    let t16 = Tensor::from_slice_dtype(&gpu, &[0.0; 4], &[2, 2], Dtype::F16).unwrap();
+    let err = t16.embedding_as(&[0], &[1], Dtype::F16).unwrap_err().to_string();
+    assert!(err.contains("f32"), "{err}");
+}

@@ -1,8 +1,12 @@
+// @ENABLE
 // Block copy between two tensors viewed as [outer, *, inner]: for every outer index o,
 // dst[o * dst_stride + dst_off + r] = src[o * src_stride + src_off + r] for r < block.
 // `cat` copies each input into its slice of the output; `narrow` (and cat's backward) copies a
 // slice out. The outer index comes from the grid's y and z axes (no division per element); x
-// strides over the block.
+// strides over the block. Elements are S: f16 in the f16 variant (src/ops/concat.rs), copied
+// bit for bit.
+
+alias S = f32;
 
 struct Params {
     block: u32,
@@ -16,8 +20,8 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> src: array<f32>;
-@group(0) @binding(2) var<storage, read_write> dst: array<f32>;
+@group(0) @binding(1) var<storage, read> src: array<S>;
+@group(0) @binding(2) var<storage, read_write> dst: array<S>;
 
 @compute @workgroup_size(256)
 fn copy_block(

@@ -1,11 +1,23 @@
 //! Concatenation along a dimension and its inverse, `narrow` (a slice along a dimension); each
 //! is the other's backward. Kernel: shaders/concat.wgsl (a block copy between [outer, *, inner]
-//! views).
+//! views). f32 or f16 storage: every operand of one call has the same dtype.
 
 use super::pool::rows_grid;
 use super::shader;
+use crate::dtype::Dtype;
 use crate::error::{Error, Result};
+use crate::gpu::{ShaderSource, Template};
 use crate::tensor::{Tensor, numel};
+
+/// shaders/concat.wgsl copying f16 elements.
+fn f16_variant() -> ShaderSource {
+    Template::new(shader("concat"), "concat[f16]").storage(Dtype::F16).build()
+}
+
+/// Every generated concat program (for shader validation tests).
+pub fn all_variants() -> Vec<ShaderSource> {
+    vec![f16_variant()]
+}
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -50,7 +62,13 @@ fn copy_slice(
         _pad: 0,
     };
     let gpu = src.gpu();
-    let kernel = gpu.kernel(shader("concat"), "copy_block")?;
+    let kernel = match dst.dtype() {
+        Dtype::F32 => gpu.kernel(shader("concat"), "copy_block")?,
+        Dtype::F16 => {
+            gpu.require_f16("cat")?;
+            gpu.generated_kernel("concat[f16]", "copy_block", f16_variant)?
+        }
+    };
     gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &[src.bind(1), dst.bind(2)], groups)
 }
 
@@ -58,7 +76,7 @@ fn narrow_raw(x: &Tensor, axis: usize, start: usize, len: usize) -> Result<Tenso
     let shape = x.shape();
     let mut out_shape = shape.to_vec();
     out_shape[axis] = len;
-    let out = Tensor::empty(x.gpu(), &out_shape)?;
+    let out = Tensor::empty_dtype(x.gpu(), &out_shape, x.dtype())?;
     let (outer, inner) = (numel(&shape[..axis]), numel(&shape[axis + 1..]));
     copy_slice(x, &out, outer, inner, len, shape[axis], start, len, 0)?;
     Ok(out)
@@ -88,12 +106,22 @@ impl Tensor {
                     format!("{s:?} does not match {base:?} outside dimension {axis}"),
                 ));
             }
+            if t.dtype() != first.dtype() {
+                return Err(Error::invalid(
+                    op,
+                    format!(
+                        "needs one dtype, got {} and {} (convert with to_dtype)",
+                        first.dtype(),
+                        t.dtype()
+                    ),
+                ));
+            }
             total += s[axis];
         }
         let mut out_shape = base.to_vec();
         out_shape[axis] = total;
         check_size(op, &out_shape)?;
-        let out = Tensor::empty(first.gpu(), &out_shape)?;
+        let out = Tensor::empty_dtype(first.gpu(), &out_shape, first.dtype())?;
         let (outer, inner) = (numel(&base[..axis]), numel(&base[axis + 1..]));
         let mut starts = Vec::with_capacity(tensors.len());
         let mut start = 0;
@@ -134,7 +162,8 @@ impl Tensor {
             "narrow",
             &[self],
             Box::new(move |g, _| {
-                let full = Tensor::zeros(g.gpu(), &shape)?;
+                let full = Tensor::empty_dtype(g.gpu(), &shape, g.dtype())?;
+                full.fill_(0.0)?;
                 let (outer, inner) = (numel(&shape[..axis]), numel(&shape[axis + 1..]));
                 copy_slice(g, &full, outer, inner, len, len, 0, shape[axis], start)?;
                 Ok(vec![Some(full)])

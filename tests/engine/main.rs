@@ -7,6 +7,7 @@ mod baselines;
 mod batchnorm;
 mod clip_model;
 mod common;
+mod concat;
 mod conv;
 mod device;
 mod dtype;

@@ -65,7 +65,7 @@ fn copy_slice(
     let kernel = match dst.dtype() {
         Dtype::F32 => gpu.kernel(shader("concat"), "copy_block")?,
         Dtype::F16 => {
-            gpu.require_f16("cat")?;
+            gpu.require_f16("cat and narrow")?;
             gpu.generated_kernel("concat[f16]", "copy_block", f16_variant)?
         }
     };

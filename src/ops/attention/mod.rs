@@ -495,6 +495,7 @@ pub fn attention_packed_with(qkv: &Tensor, opts: AttentionOptions) -> Result<Ten
     let dtype = qkv.dtype();
     if !packed_fits_dtype(qkv.gpu(), batch * heads * len * d, dtype) {
         if dtype == Dtype::F16 {
+            qkv.gpu().require_f16("attention")?;
             let third = |i| qkv.narrow(0, i, 1)?.reshape(&part);
             return attention_with_options(&third(0)?, &third(1)?, &third(2)?, opts);
         }

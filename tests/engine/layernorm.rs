@@ -219,7 +219,6 @@ pub fn f16_or_skip(test: &str) -> bool {
 
 /// Layer norm of each row and its gradients in f64, with the magnitudes of their terms (for
 /// error bounds): (y, |y| scale, dx, dx scale, dweight, dweight scale, dbias, dbias scale).
-#[allow(clippy::type_complexity)]
 fn reference(x: &[f32], w: &[f32], b: &[f32], g: &[f32]) -> [Vec<f32>; 8] {
     let width = w.len();
     let rows = x.len() / width;

@@ -135,7 +135,7 @@ impl TextTransformer {
         } else {
             self.positional_embedding.narrow(0, 0, len)?
         };
-        let tokens = self.token_embedding.embedding(&kept, &[n, len])?.to_dtype(dtype)?;
+        let tokens = self.token_embedding.embedding_as(&kept, &[n, len], dtype)?;
         let mut x = tokens.add(&like(&pos, &tokens)?)?;
         for block in &self.blocks {
             x = block.forward(&x, true)?;

@@ -443,9 +443,16 @@ fn f16_fused_forward_and_backward_match_reference() {
         Case::new(1, 1, 77, 77, 5, false),
         Case::new(2, 1, 1, 50, 64, false),
     ];
+    // The subgroup kernel also with two row groups per lane (its phased causal loop).
+    let mut runs: Vec<(AttentionKernel, &Case, Option<u32>)> =
+        kernels().into_iter().flat_map(|k| cases.iter().map(move |c| (k, c, None))).collect();
+    let grouped = Case::new(1, 1, 77, 77, 8, true);
+    if AttentionKernel::Subgroup.available(&gpu) {
+        runs.push((AttentionKernel::Subgroup, &grouped, Some(2)));
+    }
     let mut worst = 0.0f32;
-    for kernel in kernels() {
-        for c in &cases {
+    for (kernel, c, max_groups) in runs {
+        {
             let (q, k, v) = c.data((c.lq * 29 + c.d) as u64);
             let (q, k, v) = (round16(q), round16(k), round16(v));
             let g = round16(random(7, c.batch * c.heads * c.lq * c.d, -1.0, 1.0));
@@ -453,9 +460,9 @@ fn f16_fused_forward_and_backward_match_reference() {
                 Tensor::from_slice_dtype(&gpu, x, s, Dtype::F16).unwrap().requires_grad_()
             };
             let (qt, kt, vt) = (leaf(&q, &c.q_shape()), leaf(&k, &c.k_shape()), leaf(&v, &c.k_shape()));
-            let opts = AttentionOptions { causal: c.causal, kernel: Some(kernel), max_groups: None };
+            let opts = AttentionOptions { causal: c.causal, kernel: Some(kernel), max_groups };
             let [ro, rob, rl, rlb, rdq, rdqb, rdk, rdkb, rdv, rdvb] = f16_reference(c, &q, &k, &v, &g);
-            let what = format!("f16 {kernel:?} {}", c.label());
+            let what = format!("f16 {kernel:?} groups {max_groups:?} {}", c.label());
             let (o, lse) = attention::forward_with_lse(&qt, &kt, &vt, opts).unwrap();
             assert_eq!((o.dtype(), lse.dtype()), (Dtype::F16, Dtype::F32), "{what}");
             worst = worst.max(assert_within(&format!("{what} O"), &o.to_vec().unwrap(), &ro, &rob));

@@ -2,8 +2,8 @@
 //! batchnorm train/eval/backward, average pooling), one JSON line each: `cargo bench --bench cnn`.
 //! The batch comes from DECISIONNCE_BENCH_BATCH (default 2).
 
-use decisionnce::{Dtype, Gpu};
 use decisionnce::bench::{BenchConfig, conv};
+use decisionnce::{Dtype, Gpu};
 
 fn main() -> decisionnce::Result<()> {
     let gpu = Gpu::from_env()?;

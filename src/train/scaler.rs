@@ -44,7 +44,7 @@ impl Default for DynamicScale {
 }
 
 /// How a run scales its loss (`train --loss-scale`). f32 training needs none (the default);
-/// f16 training is to default to [`LossScale::dynamic`].
+/// f16 training (`train --precision f16`) defaults to [`LossScale::dynamic`].
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub enum LossScale {
     #[default]

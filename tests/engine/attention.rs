@@ -430,7 +430,6 @@ fn f16_reference(c: &Case, q: &[f32], k: &[f32], v: &[f32], g: &[f32]) -> [Vec<f
 /// one query against many keys, against the f64 reference on the same f16 inputs.
 #[test]
 fn f16_fused_forward_and_backward_match_reference() {
-    use crate::layernorm::{f16_or_skip, round16};
     use decisionnce::Dtype;
     if !f16_or_skip("f16_fused_forward_and_backward_match_reference") {
         return;
@@ -492,7 +491,6 @@ fn f16_fused_forward_and_backward_match_reference() {
 /// they do not (an f16 third of 15 elements is 30 bytes, never aligned).
 #[test]
 fn f16_packed_qkv_equals_three_tensors() {
-    use crate::layernorm::{f16_or_skip, round16};
     use decisionnce::Dtype;
     if !f16_or_skip("f16_packed_qkv_equals_three_tensors") {
         return;

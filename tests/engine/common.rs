@@ -75,3 +75,46 @@ pub fn check_gradients(
         }
     }
 }
+
+/// Worst |got - want| / bound over the elements, asserted <= 1, where the bound is one f16
+/// rounding of the result when `f16` (2^-11 |want|), plus f32 arithmetic over `k` terms
+/// (k 2^-22 of `scale`, the reference's magnitude on |inputs|), plus the smallest f16
+/// subnormal. The f16 tests compare against the f64 references on f16-rounded inputs.
+pub fn assert_f16_bound(what: &str, got: &[f32], want: &[f32], scale: &[f32], k: usize, f16: bool) -> f32 {
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    let mut worst = 0.0f32;
+    for i in 0..got.len() {
+        let round = if f16 { 2f32.powi(-11) * want[i].abs() } else { 0.0 };
+        let bound = round + k as f32 * 2f32.powi(-22) * scale[i] + 2f32.powi(-24);
+        let err = (got[i] - want[i]).abs();
+        assert!(
+            err <= bound,
+            "{what}: element {i} is {} but should be {} (bound {bound:e}, scale {})",
+            got[i],
+            want[i],
+            scale[i]
+        );
+        worst = worst.max(err / bound);
+    }
+    worst
+}
+
+/// An f16 tensor against its reference (see [`assert_f16_bound`]).
+pub fn assert_f16_close(what: &str, got: &decisionnce::Tensor, want: &[f32], scale: &[f32], k: usize) -> f32 {
+    assert_eq!(got.dtype(), decisionnce::Dtype::F16, "{what}: dtype");
+    assert_f16_bound(what, &got.to_vec().unwrap(), want, scale, k, true)
+}
+
+/// `v` rounded to f16 element by element.
+pub fn round16(v: Vec<f32>) -> Vec<f32> {
+    v.into_iter().map(decisionnce::dtype::round_to_f16).collect()
+}
+
+/// Whether the adapter stores f16; says why a test does nothing when not.
+pub fn f16_or_skip(test: &str) -> bool {
+    let ok = gpu().supports_f16();
+    if !ok {
+        eprintln!("{test}: skipped, the adapter has no SHADER_F16");
+    }
+    ok
+}

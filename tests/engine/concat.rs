@@ -1,7 +1,6 @@
 //! cat and narrow on f16 storage (the f32 tests live with the pool's, which uses cat).
 
 use crate::common::*;
-use crate::layernorm::{f16_or_skip, round16};
 use decisionnce::ops::concat::cpu;
 use decisionnce::{Dtype, Tensor};
 

@@ -419,23 +419,6 @@ fn eval_batchnorm_folds_into_the_convolution() {
     }
 }
 
-/// An f16 result against the f64 reference on the same f16 inputs: C's own rounding (2^-11 |c|)
-/// plus f32 accumulation over `k` terms (k 2^-22 of `scale`, the reference on |inputs|).
-fn assert_f16_close(what: &str, got: &decisionnce::Tensor, want: &[f32], scale: &[f32], k: usize) {
-    assert_eq!(got.dtype(), decisionnce::Dtype::F16, "{what}");
-    let got = got.to_vec().unwrap();
-    assert_eq!(got.len(), want.len(), "{what}");
-    for i in 0..got.len() {
-        let bound = 2f32.powi(-11) * want[i].abs() + k as f32 * 2f32.powi(-22) * scale[i] + 2f32.powi(-24);
-        assert!(
-            (got[i] - want[i]).abs() <= bound,
-            "{what}: element {i} is {} but should be {} (bound {bound:e})",
-            got[i],
-            want[i]
-        );
-    }
-}
-
 #[test]
 fn f16_forward_and_backward_match_reference_every_kernel() {
     use decisionnce::dtype::round_to_f16;

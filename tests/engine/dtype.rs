@@ -115,8 +115,9 @@ fn ops_without_an_f16_variant_refuse_f16_input() {
     let f = upload(&[1.0, 2.0, 3.0], &[3]);
     let rows = h.reshape(&[1, 3]).unwrap();
     let results = [
-        ("softmax", rows.softmax().map(drop)),
-        ("layer_norm", rows.layer_norm(&f, &f).map(drop)),
+        ("contrast_rows", decisionnce::ops::similarity::contrast_rows(&rows, 1e-6).map(drop)),
+        // f16 activations are taken; the weight and bias stay f32 parameters.
+        ("layer_norm weight", f.reshape(&[1, 3]).unwrap().layer_norm(&h, &h).map(drop)),
         ("log_mean_exp", decisionnce::ops::similarity::log_mean_exp(&rows, 1e-6).map(drop)),
     ];
     for (op, r) in results {

@@ -93,7 +93,6 @@ fn gather_positions_backward_and_errors() {
 /// summed from the f16 output gradient; gather_positions on f16 stays f16, forward and back.
 #[test]
 fn f16_embedding_and_gather_positions_match_reference() {
-    use crate::layernorm::{assert_f16_bound, assert_f16_close, f16_or_skip, round16};
     use decisionnce::Dtype;
     if !f16_or_skip("f16_embedding_and_gather_positions_match_reference") {
         return;

@@ -194,23 +194,6 @@ fn pool_tokens_refuse_positions_of_another_shape() {
     assert!(upload(&[0.0; 6], &[2, 3]).pool_tokens(&upload(&[0.0; 6], &[2, 3])).is_err(), "rank 2 input");
 }
 
-/// An f16 result against the f64 reference on the same f16 inputs: its own rounding (2^-11 of
-/// the value) plus f32 arithmetic over `k` terms (k 2^-22 of `scale`, the reference on |inputs|).
-fn assert_f16_close(what: &str, got: &Tensor, want: &[f32], scale: &[f32], k: usize) {
-    assert_eq!(got.dtype(), decisionnce::Dtype::F16, "{what}");
-    let got = got.to_vec().unwrap();
-    assert_eq!(got.len(), want.len(), "{what}");
-    for i in 0..got.len() {
-        let bound = 2f32.powi(-11) * want[i].abs() + k as f32 * 2f32.powi(-22) * scale[i] + 2f32.powi(-24);
-        assert!(
-            (got[i] - want[i]).abs() <= bound,
-            "{what}: element {i} is {} but should be {} (bound {bound:e})",
-            got[i],
-            want[i]
-        );
-    }
-}
-
 fn f16_data(seed: u64, n: usize) -> Vec<f32> {
     random(seed, n, -1.0, 1.0).into_iter().map(decisionnce::dtype::round_to_f16).collect()
 }

@@ -77,7 +77,6 @@ fn softmax_rejects_a_causal_mask_on_vectors() {
 /// it saves.
 #[test]
 fn f16_softmax_forward_and_backward_match_reference() {
-    use crate::layernorm::{assert_f16_close, f16_or_skip, round16};
     use decisionnce::{Dtype, Tensor};
     if !f16_or_skip("f16_softmax_forward_and_backward_match_reference") {
         return;

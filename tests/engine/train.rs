@@ -13,6 +13,7 @@ use decisionnce::nn::RandomWeights;
 use decisionnce::train::checkpoint;
 use decisionnce::train::lock::RunLock;
 use decisionnce::train::run::{Resume, TrainConfig, train, train_observed};
+use decisionnce::train::scaler::DynamicScale;
 use decisionnce::train::start::Recipe;
 use decisionnce::train::{AdamConfig, LossScale};
 use std::sync::Arc;
@@ -455,7 +456,9 @@ fn an_overflowing_loss_scale_backs_off_and_resumes_with_its_counters() {
 
 /// Mixed precision (f16 activations, f32 master weights, dynamic loss scaling) follows the f32
 /// run on the synthetic videos: after 50 steps from the same weights and batches the mean loss
-/// of the last ten steps is within 2% of f32's. Its checkpoints hold f32 tensors only and record
+/// of the last ten steps is within 2% of f32's (measured: 2.959 against 2.957; the per-step
+/// losses part after two steps, as Adam's first, sign-like updates amplify the rounding, and
+/// meet again on the same plateau). Its checkpoints hold f32 tensors only and record
 /// the precision, so a resume keeps it.
 #[test]
 fn f16_training_tracks_f32_and_checkpoints_stay_f32() {
@@ -472,16 +475,30 @@ fn f16_training_tracks_f32_and_checkpoints_stay_f32() {
     let stop = AtomicBool::new(false);
     let steps = 50;
     let mut tails = Vec::new();
-    for (precision, scale) in [(Dtype::F32, LossScale::None), (Dtype::F16, LossScale::dynamic())] {
+    // Dynamic scaling from 2^10 rather than GradScaler's 2^16: the first steps from 2^16 overflow
+    // and are skipped while the scale comes down, which would leave the f16 run steps behind.
+    let dynamic = LossScale::Dynamic(DynamicScale { init: 1024.0, ..Default::default() });
+    for (precision, scale) in [(Dtype::F32, LossScale::None), (Dtype::F16, dynamic)] {
         let out = base.join(precision.name());
         let lock = RunLock::acquire(&out).unwrap();
-        let cfg = TrainConfig { precision, loss_scale: scale, save_every: steps, ..run_config(&out, steps) };
+        // CLIP's learned temperature (from 1 / 0.07) keeps these short runs calm: at a fixed
+        // scale of 100 the tiny model's losses swing between 5 and 27, and f32 against f32 in
+        // another summation order already parts by 8%.
+        let cfg = TrainConfig {
+            precision,
+            loss_scale: scale,
+            save_every: steps,
+            logit_scale: LogitScale::Learned,
+            batch_size: 16,
+            micro_batch: 16,
+            ..run_config(&out, steps)
+        };
         let model = ClipModel::from_weights(&mut RandomWeights::new(&g, 3), &config()).unwrap();
         let (_, s) = train(model, Arc::clone(&data), &cfg, &lock, None, &stop, |_| {}).unwrap();
         assert_eq!(s.steps_done, steps);
         let l = losses(&out);
         assert!(l.iter().all(|x| x.is_finite()), "{precision}: {l:?}");
-        tails.push(l[l.len() - 10..].iter().sum::<f32>() / 10.0);
+        tails.push((l[l.len() - 10..].iter().sum::<f32>() / 10.0, l));
         let latest = checkpoint::latest(&out).unwrap().unwrap();
         let (tensors, state) = checkpoint::load(&latest).unwrap();
         assert_eq!(state["precision"], precision.name(), "{state}");
@@ -490,10 +507,10 @@ fn f16_training_tracks_f32_and_checkpoints_stay_f32() {
         }
         drop(lock);
     }
-    let (f32_tail, f16_tail) = (tails[0], tails[1]);
+    let ((f32_tail, f32_losses), (f16_tail, f16_losses)) = (&tails[0], &tails[1]);
     assert!(
         (f16_tail - f32_tail).abs() <= 0.02 * f32_tail,
-        "mean loss of the last ten steps: f16 {f16_tail}, f32 {f32_tail}"
+        "mean loss of the last ten steps: f16 {f16_tail}, f32 {f32_tail}\nf16 {f16_losses:?}\nf32 {f32_losses:?}"
     );
     std::fs::remove_dir_all(&base).unwrap();
 }

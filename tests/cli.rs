@@ -182,10 +182,27 @@ fn bench_precision_f16_names_the_variant_and_is_refused_where_missing() {
         })
         .collect();
     assert!(kernels.len() == 2 && kernels.iter().all(|k| k.ends_with("/f16")), "{kernels:?}");
-    let out = run(&["bench", "softmax", "--precision", "f16"]);
+    // Every kernel benchmark names its f16 variant, at a small shape each.
+    let small: [&[&str]; 5] = [
+        &["softmax", "--rows", "5", "--width", "7", "--backward"],
+        &["layernorm", "--rows", "5", "--width", "7", "--backward"],
+        &["attention", "--batch", "1", "--heads", "2", "--len", "5", "--dim", "8", "--backward"],
+        &["batchnorm", "--batch", "2", "--channels", "3", "--hw", "5", "--backward"],
+        &["avgpool", "--batch", "1", "--channels", "3", "--hw", "6"],
+    ];
+    for args in small {
+        let mut all = vec!["bench"];
+        all.extend(args);
+        all.extend(["--runs", "1", "--warmup", "0", "--json", "--precision", "f16"]);
+        let out = run(&all);
+        assert!(out.status.success(), "{args:?}: {}", String::from_utf8_lossy(&out.stderr));
+        let v: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap();
+        assert!(v["kernel"].as_str().unwrap().ends_with("/f16"), "{args:?}: {v}");
+    }
+    let out = run(&["bench", "infonce", "--batch", "4", "--dim", "8", "--precision", "f16"]);
     assert_eq!(out.status.code(), Some(1));
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("--precision f16 is not implemented"), "{err}");
+    assert!(err.contains("--precision f16 does not apply here: the objective runs in f32"), "{err}");
     let out = run(&["bench", "matmul", "--precision", "bf16"]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("expected f32 or f16"));

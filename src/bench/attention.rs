@@ -1,7 +1,8 @@
 //! Benchmarks of the transformer kernels: fused and unfused attention, layer norm, softmax.
 //! Shared by `decisionnce bench attention|layernorm|softmax`.
 
-use super::{BenchConfig, BenchResult, measure};
+use super::{BenchConfig, BenchResult, measure, with_precision};
+use crate::dtype::Dtype;
 use crate::error::Result;
 use crate::gpu::Gpu;
 use crate::ops::attention::{self, AttentionKernel};
@@ -77,21 +78,20 @@ pub fn attention_bench(
     s: AttentionShape,
     imp: AttentionImpl,
     backward: bool,
+    precision: Dtype,
     cfg: BenchConfig,
 ) -> Result<BenchResult> {
     let q_shape = [s.batch, s.heads, s.len, s.dim];
     let k_shape = [s.batch, s.heads, s.keys, s.dim];
-    let q = random_tensor(gpu, &q_shape, 1, -1.0, 1.0)?;
-    let k = random_tensor(gpu, &k_shape, 2, -1.0, 1.0)?;
-    let v = random_tensor(gpu, &k_shape, 3, -1.0, 1.0)?;
-    let g = random_tensor(gpu, &q_shape, 4, -1.0, 1.0)?;
+    let input = |shape: &[usize], seed| random_tensor(gpu, shape, seed, -1.0, 1.0)?.to_dtype(precision);
+    let (q, k, v, g) = (input(&q_shape, 1)?, input(&k_shape, 2)?, input(&k_shape, 3)?, input(&q_shape, 4)?);
     let forward_flops = 4.0 * s.pairs() * s.dim as f64;
     let flops = if backward { 3.5 * forward_flops } else { forward_flops };
     let name = match imp {
         AttentionImpl::Fused(k) => format!("attention/{}", k.name()),
         AttentionImpl::Unfused => "attention/unfused".to_string(),
     };
-    let name = if backward { format!("{name}+backward") } else { name };
+    let name = with_precision(if backward { format!("{name}+backward") } else { name }, precision);
     let (q, k, v) =
         if backward { (q.requires_grad_(), k.requires_grad_(), v.requires_grad_()) } else { (q, k, v) };
     measure(gpu, &name, &s.label(), Some(flops), None, cfg, || {
@@ -116,18 +116,20 @@ pub fn layernorm_bench(
     rows: usize,
     width: usize,
     backward: bool,
+    precision: Dtype,
     cfg: BenchConfig,
 ) -> Result<BenchResult> {
-    let x = random_tensor(gpu, &[rows, width], 1, -2.0, 2.0)?;
+    // Activations in `precision`; the weight and bias stay f32 parameters, as in the model.
+    let x = random_tensor(gpu, &[rows, width], 1, -2.0, 2.0)?.to_dtype(precision)?;
     let w = random_tensor(gpu, &[width], 2, 0.5, 1.5)?;
     let b = random_tensor(gpu, &[width], 3, -0.5, 0.5)?;
-    let g = random_tensor(gpu, &[rows, width], 4, -1.0, 1.0)?;
+    let g = random_tensor(gpu, &[rows, width], 4, -1.0, 1.0)?.to_dtype(precision)?;
     let (x, w, b) =
         if backward { (x.requires_grad_(), w.requires_grad_(), b.requires_grad_()) } else { (x, w, b) };
-    let elems = (rows * width) as f64;
-    let bytes = if backward { 4.0 * 4.0 * elems } else { 2.0 * 4.0 * elems };
-    let name = if backward { "layernorm+backward" } else { "layernorm" };
-    measure(gpu, name, &format!("{rows}x{width}"), None, Some(bytes), cfg, || {
+    let elems = (rows * width * precision.size()) as f64;
+    let bytes = if backward { 4.0 * elems } else { 2.0 * elems };
+    let name = with_precision((if backward { "layernorm+backward" } else { "layernorm" }).into(), precision);
+    measure(gpu, &name, &format!("{rows}x{width}"), None, Some(bytes), cfg, || {
         let y = x.layer_norm(&w, &b)?;
         if backward {
             y.backward_with(&g)?;
@@ -147,18 +149,19 @@ pub fn softmax_bench(
     width: usize,
     causal: bool,
     backward: bool,
+    precision: Dtype,
     cfg: BenchConfig,
 ) -> Result<BenchResult> {
     let shape = if causal { vec![rows / width.max(1), width, width] } else { vec![rows, width] };
-    let x = random_tensor(gpu, &shape, 1, -4.0, 4.0)?;
-    let g = random_tensor(gpu, &shape, 2, -1.0, 1.0)?;
+    let x = random_tensor(gpu, &shape, 1, -4.0, 4.0)?.to_dtype(precision)?;
+    let g = random_tensor(gpu, &shape, 2, -1.0, 1.0)?.to_dtype(precision)?;
     let x = if backward { x.requires_grad_() } else { x };
     let opts = SoftmaxOptions { scale: if causal { 0.125 } else { 1.0 }, causal };
-    let elems = x.numel() as f64;
-    let bytes = if backward { 4.0 * 4.0 * elems } else { 2.0 * 4.0 * elems };
-    let name = if backward { "softmax+backward" } else { "softmax" };
+    let elems = (x.numel() * precision.size()) as f64;
+    let bytes = if backward { 4.0 * elems } else { 2.0 * elems };
+    let name = with_precision((if backward { "softmax+backward" } else { "softmax" }).into(), precision);
     let label = format!("{}x{}{}", x.numel() / width.max(1), width, if causal { " causal" } else { "" });
-    measure(gpu, name, &label, None, Some(bytes), cfg, || {
+    measure(gpu, &name, &label, None, Some(bytes), cfg, || {
         let y = x.softmax_with(opts)?;
         if backward {
             y.backward_with(&g)?;

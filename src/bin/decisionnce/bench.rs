@@ -32,7 +32,8 @@ pub struct BenchArgs {
     #[arg(long, global = true)]
     wall_clock: bool,
     /// Storage precision of the operands: f32, or f16 (accumulating in f32; needs SHADER_F16,
-    /// see `info`). f16 runs in `bench matmul`, `conv2d`, `clip` and `train` so far.
+    /// see `info`). Every kernel benchmark has it; `infonce` (the objective stays f32),
+    /// `conv2d --vs-gemm`, `dispatch`, `loader` and `allreduce` refuse f16.
     #[arg(long, global = true, default_value = "f32", value_parser = Dtype::parse)]
     precision: Dtype,
 }
@@ -432,19 +433,17 @@ impl Bench<'_> {
 /// Runs one `bench` subcommand; each is a struct of its flags with a `run` method below.
 pub fn run(choice: AdapterChoice, args: BenchArgs) -> Result<()> {
     let precision = args.precision;
-    let has_precision = match &args.what {
-        What::Matmul(_) => true,
-        What::Conv2d(c) => !c.vs_gemm,
-        What::Train(_) | What::Clip(_) | What::Batchnorm(_) | What::Avgpool(_) => true,
-        _ => false,
+    // Why a benchmark takes no --precision but f32; None where it takes f16 too.
+    let without_precision = match &args.what {
+        What::Conv2d(c) if c.vs_gemm => Some("--vs-gemm compares f32 kernels only"),
+        What::Infonce(_) => {
+            Some("the objective runs in f32 by design (train --precision f16 hands it f32 embeddings)")
+        }
+        What::Dispatch(_) | What::Loader(_) | What::Allreduce(_) => Some("it times no kernel arithmetic"),
+        _ => None,
     };
-    if precision != Dtype::F32 && !has_precision {
-        return Err(Error::invalid(
-            "bench",
-            format!(
-                "--precision {precision} is not implemented for this benchmark yet (bench matmul, conv2d without --vs-gemm, clip and train have it)"
-            ),
-        ));
+    if let (Dtype::F16, Some(why)) = (precision, without_precision) {
+        return Err(Error::invalid("bench", format!("--precision {precision} does not apply here: {why}")));
     }
     if let What::Loader(l) = &args.what {
         return bench_loader(l, args.warmup, args.json);
@@ -686,8 +685,9 @@ impl AttentionArgs {
         let fused = AttentionImpl::Fused(kernel.unwrap_or_else(|| AttentionKernel::for_gpu(b.gpu)));
         b.each("attention", shapes, |s| {
             if compare {
-                let f = attn::attention_bench(b.gpu, s, fused, backward, b.cfg)?;
-                let u = attn::attention_bench(b.gpu, s, AttentionImpl::Unfused, backward, b.cfg)?;
+                let f = attn::attention_bench(b.gpu, s, fused, backward, b.precision, b.cfg)?;
+                let u =
+                    attn::attention_bench(b.gpu, s, AttentionImpl::Unfused, backward, b.precision, b.cfg)?;
                 print(&f, b.json)?;
                 print(&u, b.json)?;
                 let speedup = u.median_ms / f.median_ms;
@@ -702,7 +702,7 @@ impl AttentionArgs {
                 }
             } else {
                 let imp = if unfused { AttentionImpl::Unfused } else { fused };
-                print(&attn::attention_bench(b.gpu, s, imp, backward, b.cfg)?, b.json)?;
+                print(&attn::attention_bench(b.gpu, s, imp, backward, b.precision, b.cfg)?, b.json)?;
             }
             Ok(())
         })
@@ -723,7 +723,7 @@ impl LayernormArgs {
             }
         };
         b.each("layernorm", shapes, |(r, w)| {
-            print(&attn::layernorm_bench(b.gpu, r, w, backward, b.cfg)?, b.json)
+            print(&attn::layernorm_bench(b.gpu, r, w, backward, b.precision, b.cfg)?, b.json)
         })
     }
 }
@@ -746,7 +746,7 @@ impl SoftmaxArgs {
             }
         };
         b.each("softmax", shapes, |(r, w, c)| {
-            print(&attn::softmax_bench(b.gpu, r, w, c, backward, b.cfg)?, b.json)
+            print(&attn::softmax_bench(b.gpu, r, w, c, backward, b.precision, b.cfg)?, b.json)
         })
     }
 }

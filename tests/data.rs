@@ -488,6 +488,7 @@ fn loader_cfg(threads: usize, batch: usize, seed: u64) -> LoaderConfig {
         prefetch: 2,
         seed,
         pairs: Vec::new(),
+        rows: None,
     }
 }
 
@@ -532,6 +533,47 @@ fn loader_with_mirror_pairs_puts_each_twin_in_its_pair_s_batch() {
     // A pair naming an instruction the dataset lacks is refused.
     let bad = LoaderConfig { pairs: vec![[0, 99]], ..loader_cfg(2, 6, 9) };
     assert!(Loader::new(data, bad).is_err());
+}
+
+/// Each rank's loader builds only its share of every batch (`LoaderConfig::rows`), and the
+/// shares put together, in rank order, are the batches of one loader: across an epoch boundary,
+/// with any thread count, and resumed from a position. A share outside the batch is refused.
+#[test]
+fn loader_shares_make_up_the_whole_batches() {
+    let data = small_synthetic(20);
+    let mut whole = Loader::new(data.clone(), loader_cfg(2, 6, 3)).unwrap();
+    let shares = [0..2, 2..3, 3..6];
+    let mut parts: Vec<Loader> = shares
+        .iter()
+        .enumerate()
+        .map(|(i, r)| {
+            Loader::new(data.clone(), LoaderConfig { rows: Some(r.clone()), ..loader_cfg(i + 1, 6, 3) })
+                .unwrap()
+        })
+        .collect();
+    for _ in 0..5 {
+        let w = whole.next_batch().unwrap();
+        let got: Vec<_> = parts.iter_mut().map(|l| l.next_batch().unwrap()).collect();
+        for (r, b) in shares.iter().zip(&got) {
+            assert_eq!(b.shape, [r.len(), 3, 3, 12, 12]);
+            assert_eq!((b.epoch, b.index), (w.epoch, w.index));
+            assert_eq!(b.texts, w.texts[r.clone()]);
+            assert_eq!(b.clips, w.clips[r.clone()]);
+            assert_eq!(b.frames, w.frames[r.clone()]);
+        }
+        let pixels: Vec<f32> = got.iter().flat_map(|b| b.pixels.iter().copied()).collect();
+        assert!(pixels == w.pixels, "the shares' pixels are not the batch's");
+    }
+    let pos = whole.position();
+    assert_eq!(parts[1].position(), pos);
+    let mut resumed =
+        Loader::resume(data.clone(), LoaderConfig { rows: Some(2..3), ..loader_cfg(1, 6, 3) }, pos).unwrap();
+    let w = whole.next_batch().unwrap();
+    assert_eq!(resumed.next_batch().unwrap().texts, w.texts[2..3]);
+    for bad in [3..3, 4..7] {
+        let err = Loader::new(data.clone(), LoaderConfig { rows: Some(bad.clone()), ..loader_cfg(1, 6, 3) });
+        assert!(err.is_err(), "{bad:?} was accepted");
+    }
 }
 
 #[test]

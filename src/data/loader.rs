@@ -33,6 +33,11 @@ pub struct LoaderConfig {
     /// Mirrored instruction pairs (indices into the dataset's instructions) that share a batch
     /// (see [`Sampler::with_pairs`]); empty for plain shuffling.
     pub pairs: Vec<[u32; 2]>,
+    /// Only these samples of every batch are built (a rank's share under data parallelism);
+    /// `None`: all of them. A sample depends only on the seed, the epoch, the batch and its own
+    /// index, so the shards of loaders with the same settings make up exactly the batch one
+    /// loader builds, and each decodes only its share.
+    pub rows: Option<std::ops::Range<usize>>,
 }
 
 impl Default for LoaderConfig {
@@ -46,6 +51,7 @@ impl Default for LoaderConfig {
             prefetch: 2,
             seed: 0,
             pairs: Vec::new(),
+            rows: None,
         }
     }
 }
@@ -68,7 +74,7 @@ impl LoaderPosition {
     }
 }
 
-/// One batch, ready for upload.
+/// One batch (or, with [`LoaderConfig::rows`], one share of it), ready for upload.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Batch {
     pub epoch: u64,
@@ -142,6 +148,8 @@ struct Job {
     augment: Augment,
     /// Absolute batch number (epoch * batches_per_epoch + batch) of the loader's first batch.
     start: u64,
+    /// The samples of each batch this loader builds.
+    rows: std::ops::Range<usize>,
 }
 
 impl Job {
@@ -175,15 +183,22 @@ impl Loader {
     pub fn resume(dataset: Arc<Dataset>, cfg: LoaderConfig, position: LoaderPosition) -> Result<Loader> {
         dataset.require_instructions(cfg.batch_size.max(1))?;
         cfg.augment.validate()?;
+        let rows = cfg.rows.clone().unwrap_or(0..cfg.batch_size);
+        if rows.is_empty() || rows.end > cfg.batch_size {
+            return Err(Error::invalid(
+                "loader",
+                format!("rows {rows:?} are not a non-empty share of a batch of {}", cfg.batch_size),
+            ));
+        }
         // A batch is one host buffer: refuse sizes that cannot be allocated before trying.
-        let bytes = (cfg.batch_size as u128) * (cfg.frames as u128) * (cfg.augment.frame_len() as u128) * 4;
+        let bytes = (rows.len() as u128) * (cfg.frames as u128) * (cfg.augment.frame_len() as u128) * 4;
         if bytes > MAX_BATCH_BYTES as u128 {
             return Err(Error::invalid(
                 "loader",
                 format!(
                     "a batch of {} segments x {} frames x 3 x {r} x {r} pixels needs {:.1} GiB of host memory, \
                      more than the loader's limit of {} GiB",
-                    cfg.batch_size,
+                    rows.len(),
                     cfg.frames,
                     bytes as f64 / (1u64 << 30) as f64,
                     MAX_BATCH_BYTES >> 30,
@@ -209,11 +224,12 @@ impl Loader {
         let Some(start) = start else {
             return Err(Error::invalid("loader", format!("position epoch {} is too large", position.epoch)));
         };
-        let job = Arc::new(Job { dataset, sampler, augment: cfg.augment.clone(), start });
+        let first = rows.start;
+        let job = Arc::new(Job { dataset, sampler, augment: cfg.augment.clone(), start, rows });
         let shared = Arc::new(Shared {
             state: Mutex::new(State {
                 claim_batch: 0,
-                claim_sample: 0,
+                claim_sample: first,
                 deliver: 0,
                 pending: BTreeMap::new(),
                 stop: false,
@@ -280,7 +296,7 @@ fn assemble(
         return Err(e);
     }
     let r = job.augment.resolution;
-    let shape = [job.sampler.batch_size, job.sampler.frames, 3, r, r];
+    let shape = [job.rows.len(), job.sampler.frames, 3, r, r];
     let b = shape[0];
     let mut batch = Batch {
         epoch,
@@ -324,7 +340,7 @@ impl Drop for Loader {
 }
 
 fn worker(shared: &Shared, job: &Job, prefetch: u64) {
-    let b = job.sampler.batch_size;
+    let rows = job.rows.clone();
     // The epoch order last used by this thread (recomputed only when the epoch changes).
     let mut order: Option<(u64, Vec<u32>)> = None;
     loop {
@@ -340,20 +356,20 @@ fn worker(shared: &Shared, job: &Job, prefetch: u64) {
                 st = shared.room.wait(st).unwrap_or_else(|p| p.into_inner());
             }
             let (batch, j) = (st.claim_batch, st.claim_sample);
-            if j == 0 {
+            if j == rows.start {
                 st.pending.insert(
                     batch,
                     Pending {
-                        samples: (0..b).map(|_| None).collect(),
-                        remaining: b,
+                        samples: rows.clone().map(|_| None).collect(),
+                        remaining: rows.len(),
                         error: None,
                         ready: None,
                     },
                 );
             }
             st.claim_sample += 1;
-            if st.claim_sample == b {
-                st.claim_sample = 0;
+            if st.claim_sample == rows.end {
+                st.claim_sample = rows.start;
                 st.claim_batch += 1;
             }
             (batch, j)
@@ -377,7 +393,7 @@ fn worker(shared: &Shared, job: &Job, prefetch: u64) {
         let mut st = lock(&shared.state);
         let Some(p) = st.pending.get_mut(&batch) else { continue };
         match result {
-            Ok(s) => p.samples[j] = Some(s),
+            Ok(s) => p.samples[j - rows.start] = Some(s),
             Err(e) => {
                 if p.error.is_none() {
                     p.error = Some(e);

@@ -27,9 +27,38 @@ pub fn train_step(
     micro_batch: usize,
     lr: f32,
 ) -> Result<f32> {
+    let rows = par.rows(batch.shape[0])?;
+    let offset = rows.start;
+    share_train_step(par, model, tokenizer, objective, opt, &shard(batch, rows), offset, micro_batch, lr)
+}
+
+/// [`train_step`] from this rank's share of the global batch alone, its rows from `offset` on
+/// (see [`share_loss_and_grads`]).
+#[allow(clippy::too_many_arguments)] // train_step's inputs, with the share's place
+pub fn share_train_step(
+    par: &Parallel,
+    model: &ClipModel,
+    tokenizer: &Tokenizer,
+    objective: (&Loss, Option<&Tensor>),
+    opt: &mut Adam,
+    mine: &Batch,
+    offset: usize,
+    micro_batch: usize,
+    lr: f32,
+) -> Result<f32> {
     let seed = opt.loss_seed()?;
-    let loss =
-        loss_and_grads(par, model, tokenizer, objective, &opt.params, batch, micro_batch, seed.as_ref())?;
+    let params = &opt.params;
+    let loss = share_loss_and_grads(
+        par,
+        model,
+        tokenizer,
+        objective,
+        params,
+        mine,
+        offset,
+        micro_batch,
+        seed.as_ref(),
+    )?;
     opt.step(lr)?;
     opt.zero_grad();
     Ok(loss)
@@ -52,14 +81,41 @@ pub fn loss_and_grads(
 ) -> Result<f32> {
     let rows = par.rows(batch.shape[0])?;
     let offset = rows.start;
-    let mine = shard(batch, rows);
+    share_loss_and_grads(
+        par,
+        model,
+        tokenizer,
+        objective,
+        params,
+        &shard(batch, rows),
+        offset,
+        micro_batch,
+        seed,
+    )
+}
+
+/// [`loss_and_grads`] from this rank's share of the global batch alone (what a loader with
+/// [`LoaderConfig::rows`](crate::data::loader::LoaderConfig::rows) builds): `mine` holds the
+/// global batch's rows from `offset` on.
+#[allow(clippy::too_many_arguments)] // loss_and_grads' inputs, with the share's place
+pub fn share_loss_and_grads(
+    par: &Parallel,
+    model: &ClipModel,
+    tokenizer: &Tokenizer,
+    objective: (&Loss, Option<&Tensor>),
+    params: &[ParamState],
+    mine: &Batch,
+    offset: usize,
+    micro_batch: usize,
+    seed: Option<&Tensor>,
+) -> Result<f32> {
     let ids = tokenizer.encode_batch(&mine.texts, true)?;
     let context = tokenizer.context_length();
     let group = par.group;
     let gather_fn = |t: &Tensor| gather_rows(group, t);
     let gather = (par.negatives == Negatives::Global).then_some(Gather { rows: &gather_fn, offset });
     let loss =
-        scaled_loss_and_grads(model, objective, &mine, &ids, context, micro_batch, gather, seed)?.item()?;
+        scaled_loss_and_grads(model, objective, mine, &ids, context, micro_batch, gather, seed)?.item()?;
     let n = group.size() as f32;
     // Local: every rank's loss and gradients are over its share, and the step's are their means.
     // Global: every rank holds the whole batch's loss, and its encoders' gradients are its rows'

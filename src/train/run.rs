@@ -890,7 +890,7 @@ pub fn train_parallel(
     mut on_step: impl FnMut(&StepReport, &mut ClipModel) -> Result<()>,
 ) -> Result<(ClipModel, TrainSummary)> {
     cfg.validate()?;
-    par.rows(cfg.batch_size)?;
+    let share = par.rows(cfg.batch_size)?;
     let lead = par.lead();
     if lead && !lock.covers(&cfg.out) {
         return Err(Error::invalid(
@@ -926,6 +926,8 @@ pub fn train_parallel(
             let texts: Vec<&str> = dataset.instructions().iter().map(|i| i.text.as_str()).collect();
             cfg.mirror_pairs.index_pairs(&texts)
         },
+        // Each rank decodes only its share (the whole batch when alone).
+        rows: Some(share.clone()),
     };
     model.set_train(true);
     model.set_precision(cfg.precision)?;
@@ -1060,13 +1062,15 @@ pub fn train_parallel(
             let lr = schedule.lr(next);
             let scaled = (&objective, log_scale.as_ref());
             let loss = if parallel {
-                let value = dist::step::train_step(
+                // The loader built this rank's share of the global batch alone.
+                let value = dist::step::share_train_step(
                     par,
                     &model,
                     &tokenizer,
                     scaled,
                     &mut opt,
                     &batch,
+                    share.start,
                     cfg.micro_batch,
                     lr,
                 )?;
@@ -1083,7 +1087,8 @@ pub fn train_parallel(
                 step: done,
                 lr,
                 t0,
-                frames: batch.shape[0] * batch.shape[1],
+                // Every rank's share: the global batch's frames.
+                frames: cfg.batch_size * cfg.frames,
                 loss,
                 // Read with the loss, before the next step's update is submitted.
                 scale: log_scale.as_ref().map(|t| t.read_later()).transpose()?,

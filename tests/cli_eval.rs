@@ -100,6 +100,8 @@ fn trained_run() -> &'static Path {
             err.contains("warning: 16 of the 16 held-out clips share frames with training clips"),
             "{err}"
         );
+        // From scratch with data, the recipe's loss is DecisionNCE-P.
+        assert!(err.contains("training p on "), "{err}");
         dir
     })
 }

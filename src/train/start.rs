@@ -78,7 +78,10 @@ impl Recipe {
         let batch_size = if has_data { 1024 } else { 32 };
         TrainConfig {
             recipe: self,
-            variant: Variant::T,
+            // From scratch on real robot video (Meta-World, three seeds, the same budget) P was
+            // the steadier: 88.6% top-1 and 87.1% on the mirror test against T's 77.0% and
+            // 85.8%, which ranged from 57.5% to 89.2% top-1. The synthetic run keeps T.
+            variant: if scratch && has_data { Variant::P } else { Variant::T },
             baseline: None,
             batch_size,
             micro_batch: batch_size,
@@ -326,6 +329,8 @@ mod tests {
                 && Recipe::Scratch.config("e".into(), true).mirror_pairs.is_empty()
         );
         assert!(!scratch.reversed_negatives && !official.reversed_negatives);
+        let real = Recipe::Scratch.config("f".into(), true);
+        assert_eq!((scratch.variant, official.variant, real.variant), (Variant::T, Variant::T, Variant::P));
         assert_eq!(official.augment.resolution, 224, "RN50's input side");
         assert_eq!((Recipe::model_name(true), Recipe::model_name(false)), ("rn50", "tiny"));
         assert_eq!((Recipe::for_start(true), Recipe::for_start(false)), (Recipe::Official, Recipe::Scratch));

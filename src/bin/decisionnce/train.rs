@@ -32,8 +32,9 @@ pub struct TrainArgs {
     annotations: Option<PathBuf>,
     /// decisionnce-t, decisionnce-p or clip, or one of the paper's baselines: vip, liv, r3m (each
     /// with its own frames and sampling; see --gamma, --baseline-negatives, --l1-weight, --l2-weight).
-    #[arg(long, default_value = "decisionnce-t", value_parser = LossName::parse)]
-    loss: LossName,
+    /// Default: the recipe's (decisionnce-p from scratch with data, decisionnce-t otherwise).
+    #[arg(long, value_parser = LossName::parse)]
+    loss: Option<LossName>,
     #[command(flatten)]
     baseline: BaselineArgs,
     /// Start from this CLIP-format checkpoint (.pth or .safetensors); the defaults are then the
@@ -455,9 +456,10 @@ fn run_ranked(ranks: &Ranks, choice: AdapterChoice, args: TrainArgs) -> Result<E
     if let Some(scale) = args.logit_scale {
         cfg.logit_scale = scale;
     }
-    set_loss(&mut cfg, args.loss, &args.baseline, args.frames, args.sampling)?;
+    let loss = args.loss.unwrap_or(LossName::Nce(cfg.variant));
+    set_loss(&mut cfg, loss, &args.baseline, args.frames, args.sampling)?;
     if args.logit_scale.is_some() && cfg.baseline.is_some() {
-        return Err(Error::invalid("train", format!("--logit-scale is not used by --loss {}", args.loss)));
+        return Err(Error::invalid("train", format!("--logit-scale is not used by --loss {loss}")));
     }
     cfg.augment.scale.0 = args.crop_scale.unwrap_or(cfg.augment.scale.0);
     cfg.augment.brightness = args.brightness.unwrap_or(cfg.augment.brightness);

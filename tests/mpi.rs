@@ -5,6 +5,8 @@
 //! - local negatives: the mean of the two halves' losses and gradients, each computed alone;
 //! - every collective (all-reduce, all-gather, reduce-scatter, broadcast, barrier) on known inputs;
 //! - loss scaling: exact with no overflow, every step skipped when every gradient overflows;
+//! - SIGTERM (or SIGINT) to every rank, as Slurm's `scancel` sends it, stops the run at one step on
+//!   all of them with that step's checkpoint, and `--resume` continues from it;
 //! - a rank killed mid-run stops `mpirun` within 60 s naming it, and `--resume` continues the run
 //!   exactly (bit for bit; BatchNorm running statistics, averaged into the checkpoint and continued
 //!   from the average, to rounding); resumed in one process instead, it computes the same losses.
@@ -391,6 +393,45 @@ fn metrics(out: &Path) -> Vec<String> {
             format!("{} {}", v["step"], v["loss"])
         })
         .collect()
+}
+
+#[test]
+fn sigterm_to_every_rank_checkpoints_one_step_and_resume_continues() {
+    let out = temp("sigterm").join("run");
+    let mut run = train(&out, 40, false).stderr(Stdio::piped()).stdout(Stdio::null()).spawn().unwrap();
+    let first = out.join("step-00000002.safetensors");
+    let t0 = Instant::now();
+    while !first.exists() {
+        assert!(t0.elapsed() < Duration::from_secs(300), "no checkpoint after 300 s");
+        assert!(run.try_wait().unwrap().is_none(), "the run ended before its first checkpoint");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let ranks = ranks_of(run.id());
+    assert_eq!(ranks.len(), 2, "{ranks:?}");
+    let sent = Instant::now();
+    for (_, pid) in &ranks {
+        assert!(Command::new("kill").args(["-TERM", &pid.to_string()]).status().unwrap().success());
+    }
+    let status = loop {
+        if let Some(s) = run.try_wait().unwrap() {
+            break s;
+        }
+        assert!(sent.elapsed() < Duration::from_secs(60), "mpirun still running 60 s after SIGTERM");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(run.stderr.as_mut().unwrap(), &mut stderr).unwrap();
+    assert_eq!(status.code(), Some(130), "{stderr}");
+    assert!(stderr.contains("interrupted: finishing the current step"), "{stderr}");
+    // Every rank stopped after the same step, and rank 0 saved it.
+    let done = metrics(&out).len() as u64;
+    assert!((2..40).contains(&done), "{done} steps");
+    let (_, state) =
+        decisionnce::train::checkpoint::load(&out.join(format!("step-{done:08}.safetensors"))).unwrap();
+    assert_eq!(state["step"].as_u64(), Some(done), "{state}");
+    assert!(train(&out, done + 1, true).stderr(Stdio::null()).status().unwrap().success());
+    assert_eq!(metrics(&out).len() as u64, done + 1);
+    std::fs::remove_dir_all(out.parent().unwrap()).unwrap();
 }
 
 #[test]

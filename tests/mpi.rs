@@ -384,6 +384,18 @@ fn ranks_of(parent: u32) -> Vec<(String, u32)> {
     out
 }
 
+/// The run's step-2 checkpoint, once it exists (the run must still be going until then).
+fn wait_for_first_checkpoint(run: &mut std::process::Child, out: &Path) -> PathBuf {
+    let first = out.join("step-00000002.safetensors");
+    let t0 = Instant::now();
+    while !first.exists() {
+        assert!(t0.elapsed() < Duration::from_secs(300), "no checkpoint after 300 s");
+        assert!(run.try_wait().unwrap().is_none(), "the run ended before its first checkpoint");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    first
+}
+
 fn metrics(out: &Path) -> Vec<String> {
     let text = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
     // The loss of each step (times differ from run to run).
@@ -399,13 +411,7 @@ fn metrics(out: &Path) -> Vec<String> {
 fn sigterm_to_every_rank_checkpoints_one_step_and_resume_continues() {
     let out = temp("sigterm").join("run");
     let mut run = train(&out, 40, false).stderr(Stdio::piped()).stdout(Stdio::null()).spawn().unwrap();
-    let first = out.join("step-00000002.safetensors");
-    let t0 = Instant::now();
-    while !first.exists() {
-        assert!(t0.elapsed() < Duration::from_secs(300), "no checkpoint after 300 s");
-        assert!(run.try_wait().unwrap().is_none(), "the run ended before its first checkpoint");
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    wait_for_first_checkpoint(&mut run, &out);
     let ranks = ranks_of(run.id());
     assert_eq!(ranks.len(), 2, "{ranks:?}");
     let sent = Instant::now();
@@ -441,13 +447,7 @@ fn a_killed_rank_stops_the_run_and_resume_continues_it_exactly() {
     assert!(train(&whole, 6, false).stderr(Stdio::null()).status().unwrap().success());
 
     let mut run = train(&cut, 6, false).stderr(Stdio::piped()).stdout(Stdio::null()).spawn().unwrap();
-    let first = cut.join("step-00000002.safetensors");
-    let t0 = Instant::now();
-    while !first.exists() {
-        assert!(t0.elapsed() < Duration::from_secs(300), "no checkpoint after 300 s");
-        assert!(run.try_wait().unwrap().is_none(), "the run ended before its first checkpoint");
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    let first = wait_for_first_checkpoint(&mut run, &cut);
     let ranks = ranks_of(run.id());
     let (_, victim) =
         ranks.iter().find(|(r, _)| r == "1").unwrap_or_else(|| panic!("rank 1 among {ranks:?}"));

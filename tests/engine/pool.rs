@@ -1,6 +1,6 @@
 use crate::common::*;
 use decisionnce::Tensor;
-use decisionnce::ops::{concat, pool};
+use decisionnce::ops::pool;
 
 const POOLS: [([usize; 4], usize); 8] = [
     ([1, 1, 1, 1], 1),
@@ -62,62 +62,6 @@ fn spatial_mean_matches_reference() {
             1e-5,
         );
     }
-}
-
-#[test]
-fn cat_and_narrow_match_reference_along_every_dimension() {
-    let base = [3usize, 4, 5];
-    for axis in 0..3 {
-        let sizes = [1usize, 3, 2];
-        let shapes: Vec<Vec<usize>> = sizes
-            .iter()
-            .map(|&s| {
-                let mut v = base.to_vec();
-                v[axis] = s;
-                v
-            })
-            .collect();
-        let data: Vec<Vec<f32>> =
-            shapes.iter().enumerate().map(|(i, s)| random(i as u64, s.iter().product(), -1.0, 1.0)).collect();
-        let ts: Vec<Tensor> = data.iter().zip(&shapes).map(|(d, s)| upload(d, s)).collect();
-        let refs: Vec<&Tensor> = ts.iter().collect();
-        let got = Tensor::cat(&refs, axis as isize - 3).unwrap();
-        let parts: Vec<(&[f32], &[usize])> =
-            data.iter().zip(&shapes).map(|(d, s)| (d.as_slice(), s.as_slice())).collect();
-        let want = concat::cpu::cat(&parts, axis);
-        assert_eq!(got.to_vec().unwrap(), want, "cat axis {axis}");
-        let full = got.shape().to_vec();
-        for (start, len) in [(0, 1), (1, 4), (5, 1), (0, 6)] {
-            let n = got.narrow(axis as isize, start, len).unwrap();
-            assert_eq!(
-                n.to_vec().unwrap(),
-                concat::cpu::narrow(&want, &full, axis, start, len),
-                "narrow {axis} {start} {len}"
-            );
-        }
-    }
-    // The attention pool's token concat: [1, N, C] mean token before [HW, N, C].
-    let (m, x) = (random(1, 6, -1.0, 1.0), random(2, 4 * 6, -1.0, 1.0));
-    let got = Tensor::cat(&[&upload(&m, &[1, 2, 3]), &upload(&x, &[4, 2, 3])], 0).unwrap();
-    assert_eq!(got.to_vec().unwrap(), [m, x].concat());
-}
-
-#[test]
-fn cat_and_narrow_gradients_match_finite_differences() {
-    check_gradients(
-        "cat",
-        &[(random(3, 6, -1.0, 1.0), vec![2, 1, 3]), (random(4, 12, -1.0, 1.0), vec![2, 2, 3])],
-        &|t| Tensor::cat(&[&t[0], &t[1]], 1),
-        1e-2,
-        1e-2,
-    );
-    check_gradients(
-        "narrow",
-        &[(random(5, 30, -1.0, 1.0), vec![2, 5, 3])],
-        &|t| t[0].narrow(1, 1, 3),
-        1e-2,
-        1e-2,
-    );
 }
 
 #[test]

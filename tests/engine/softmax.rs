@@ -4,11 +4,12 @@ use decisionnce::ops::softmax::{SoftmaxOptions, cpu};
 
 const LAYOUTS: [RowKernel; 2] = [RowKernel::Workgroup, RowKernel::Thread];
 
-#[test]
-fn softmax_forward_matches_reference_on_awkward_shapes() {
+/// Shapes and options for both dtypes: single elements, widths that are no multiple of a row's
+/// threads, long rows, causal masks with as many, more or fewer queries than keys.
+fn awkward_cases() -> Vec<(Vec<usize>, SoftmaxOptions)> {
     let plain = SoftmaxOptions::default();
     let scaled_causal = SoftmaxOptions { scale: 0.125, causal: true };
-    for (shape, opts) in [
+    vec![
         (vec![1usize], plain),
         (vec![3, 17], plain),
         (vec![2, 5, 77], plain),
@@ -19,7 +20,12 @@ fn softmax_forward_matches_reference_on_awkward_shapes() {
         (vec![1, 1, 1], scaled_causal),
         (vec![4, 9, 6], scaled_causal), // more queries than keys
         (vec![4, 6, 9], SoftmaxOptions { scale: 2.0, causal: true }),
-    ] {
+    ]
+}
+
+#[test]
+fn softmax_forward_matches_reference_on_awkward_shapes() {
+    for (shape, opts) in awkward_cases() {
         let n: usize = shape.iter().product();
         let x = random(n as u64, n, -6.0, 6.0);
         let width = *shape.last().unwrap();
@@ -82,19 +88,8 @@ fn f16_softmax_forward_and_backward_match_reference() {
         return;
     }
     let gpu = gpu();
-    let plain = SoftmaxOptions::default();
-    let scaled_causal = SoftmaxOptions { scale: 0.125, causal: true };
     for layout in LAYOUTS {
-        for (shape, opts) in [
-            (vec![1usize], plain),
-            (vec![3, 17], plain),
-            (vec![2, 5, 77], plain),
-            (vec![33, 1000], plain),
-            (vec![1, 4099], plain),
-            (vec![2, 77, 77], scaled_causal),
-            (vec![3, 5, 5], scaled_causal),
-            (vec![4, 9, 6], SoftmaxOptions { scale: 2.0, causal: true }),
-        ] {
+        for (shape, opts) in awkward_cases() {
             let n: usize = shape.iter().product();
             let width = *shape.last().unwrap();
             let queries = if shape.len() > 1 { shape[shape.len() - 2] } else { 1 };

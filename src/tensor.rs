@@ -258,6 +258,11 @@ impl Tensor {
     }
 
     /// Attaches the tape node for an op whose inputs are `inputs` (no-op when none needs a grad).
+    /// Which storage this tensor views (clones and detached handles share it).
+    pub(crate) fn storage_id(&self) -> usize {
+        Arc::as_ptr(&self.storage) as usize
+    }
+
     pub(crate) fn record(mut self, name: &'static str, inputs: &[&Tensor], backward: BackwardFn) -> Tensor {
         self.meta = autograd::record(name, &self.shape, self.dtype, inputs, backward);
         self

@@ -46,11 +46,63 @@ pub trait Module {
 }
 
 /// Parameter `w` stored as the activations `x` are, for the ops that take both in one dtype.
-/// Master weights stay f32; with f16 activations each use reads an f16 copy made on the tape,
-/// whose gradient `to_dtype`'s backward casts back to f32 for the optimizer (as mixed-precision
-/// training keeps its master weights). Free when the dtypes already agree.
+/// Master weights stay f32; with f16 activations each use reads an f16 copy on the tape, whose
+/// gradient is cast back to f32 for the optimizer (as mixed-precision training keeps its master
+/// weights). Inside [`cache_casts`] the copy is made once and reused. Free when the dtypes agree.
 pub(crate) fn like(w: &Tensor, x: &Tensor) -> Result<Tensor> {
-    w.to_dtype(x.dtype())
+    let dtype = x.dtype();
+    if w.dtype() == dtype {
+        return Ok(w.clone());
+    }
+    let key = (w.storage_id(), dtype);
+    let cached = CAST_CACHE.with(|c| c.borrow().as_ref().and_then(|m| m.get(&key).map(|(_, t)| t.clone())));
+    let copy = match cached {
+        Some(copy) => copy,
+        None => {
+            let copy = crate::ops::cast::cast_raw(w, dtype)?;
+            CAST_CACHE.with(|c| {
+                if let Some(m) = c.borrow_mut().as_mut() {
+                    // The source is kept too, so its storage (the key) is not reused meanwhile.
+                    m.insert(key, (w.clone(), copy.clone()));
+                }
+            });
+            copy
+        }
+    };
+    Ok(crate::ops::cast::as_cast_of(&copy, w))
+}
+
+type CastCacheMap = std::collections::HashMap<(usize, crate::dtype::Dtype), (Tensor, Tensor)>;
+
+thread_local! {
+    static CAST_CACHE: std::cell::RefCell<Option<CastCacheMap>> = const { std::cell::RefCell::new(None) };
+}
+
+/// While alive, a parameter's copy in the activations' dtype ([`like`]) is made once on this
+/// thread and reused by every later forward: the gradient cache runs two forwards per
+/// micro-batch, which would each cast every weight. Drop it before the parameters change.
+pub struct CastCache {
+    outermost: bool,
+}
+
+impl Drop for CastCache {
+    fn drop(&mut self) {
+        if self.outermost {
+            CAST_CACHE.with(|c| c.borrow_mut().take());
+        }
+    }
+}
+
+pub fn cache_casts() -> CastCache {
+    let outermost = CAST_CACHE.with(|c| {
+        let mut c = c.borrow_mut();
+        let fresh = c.is_none();
+        if fresh {
+            *c = Some(CastCacheMap::new());
+        }
+        fresh
+    });
+    CastCache { outermost }
 }
 
 /// `like` for an optional parameter (a bias).

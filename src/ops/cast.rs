@@ -43,6 +43,13 @@ pub(crate) fn cast_into(x: &Tensor, out: &Tensor) -> Result<()> {
     x.gpu().dispatch(&kernel, bytemuck::bytes_of(&p), &bindings, groups)
 }
 
+/// `copy` (`src` already cast to another dtype, off the tape) recorded as `src.to_dtype(...)`:
+/// its gradient is cast back to `src`'s dtype.
+pub(crate) fn as_cast_of(copy: &Tensor, src: &Tensor) -> Tensor {
+    let from = src.dtype();
+    copy.detach().record("to_dtype", &[src], Box::new(move |g, _| Ok(vec![Some(cast_raw(g, from)?)])))
+}
+
 impl Tensor {
     /// This tensor stored as `dtype` (itself when it already is). f32 to f16 rounds to nearest
     /// even, with overflow to infinity; f16 to f32 is exact. The gradient is cast back.
@@ -50,8 +57,6 @@ impl Tensor {
         if dtype == self.dtype() {
             return Ok(self.clone());
         }
-        let from = self.dtype();
-        let out = cast_raw(self, dtype)?;
-        Ok(out.record("to_dtype", &[self], Box::new(move |g, _| Ok(vec![Some(cast_raw(g, from)?)]))))
+        Ok(as_cast_of(&cast_raw(self, dtype)?, self))
     }
 }

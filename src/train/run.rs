@@ -696,6 +696,8 @@ pub(crate) fn scaled_loss_and_grads(
     }
     let gpu = model.gpu();
     let parts = micro_batches(b, micro_batch);
+    // Each weight cast once for all the micro-batches' forwards (f16 runs; a no-op in f32).
+    let _casts = crate::nn::cache_casts();
     gradcache::backward_gathered(
         parts.len(),
         |i| embed(model, &gpu, batch, ids, context, parts[i].clone()),

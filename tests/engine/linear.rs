@@ -222,3 +222,38 @@ fn f16_linear_forward_and_backward() {
         );
     }
 }
+
+/// An f32 layer on f16 activations reads an f16 copy of its weights; inside `cache_casts` two
+/// forwards share one copy (one cast dispatch, not two), with the same outputs and the same f32
+/// weight gradients as casting at each use.
+#[test]
+fn f16_weight_copies_are_cast_once_inside_cache_casts() {
+    use decisionnce::Dtype;
+    use decisionnce::nn::{Linear, cache_casts};
+    let g = gpu();
+    if !g.supports_f16() {
+        eprintln!("skipped: the adapter has no SHADER_F16");
+        return;
+    }
+    let w = Tensor::parameter(&g, &random(1, 6 * 5, -1.0, 1.0), &[6, 5]).unwrap();
+    let layer = Linear::new("fc", w.clone(), None).unwrap();
+    let x =
+        Tensor::from_slice(&g, &random(2, 3 * 5, -1.0, 1.0), &[3, 5]).unwrap().to_dtype(Dtype::F16).unwrap();
+    let run = |cached: bool| {
+        w.zero_grad();
+        let _casts = cached.then(cache_casts);
+        g.sync().unwrap();
+        let before = g.dispatch_stats().dispatches;
+        let a = layer.forward(&x).unwrap();
+        let b = layer.forward(&x).unwrap();
+        let dispatches = g.dispatch_stats().dispatches - before;
+        a.add(&b).unwrap().to_dtype(Dtype::F32).unwrap().sum_all().unwrap().backward().unwrap();
+        let grad = w.grad().unwrap();
+        assert_eq!(grad.dtype(), Dtype::F32);
+        (dispatches, a.to_vec().unwrap(), b.to_vec().unwrap(), grad.to_vec().unwrap())
+    };
+    let (plain, cached) = (run(false), run(true));
+    // Each forward: the cast and the GEMM; cached, the second forward's cast is not made.
+    assert_eq!((plain.0, cached.0), (4, 3));
+    assert_eq!((&plain.1, &plain.2, &plain.3), (&cached.1, &cached.2, &cached.3));
+}

@@ -228,9 +228,10 @@ fn f16_linear_forward_and_backward() {
 /// weight gradients as casting at each use.
 #[test]
 fn f16_weight_copies_are_cast_once_inside_cache_casts() {
-    use decisionnce::Dtype;
     use decisionnce::nn::{Linear, cache_casts};
-    let g = gpu();
+    use decisionnce::{Dtype, Gpu};
+    // A device of its own: the dispatch counts of the shared one include other tests' work.
+    let g = Gpu::from_env().unwrap();
     if !g.supports_f16() {
         eprintln!("skipped: the adapter has no SHADER_F16");
         return;

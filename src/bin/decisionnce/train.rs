@@ -547,7 +547,7 @@ fn run_ranked(ranks: &Ranks, choice: AdapterChoice, args: TrainArgs) -> Result<E
             std::process::exit(130);
         }
         eprintln!(
-            "\ninterrupted: finishing the current step and writing a checkpoint (Ctrl-C again to quit now)"
+            "\ninterrupted: finishing the current step and writing a checkpoint (a second Ctrl-C or SIGTERM quits now)"
         );
     })
     .map_err(|e| Error::invalid("train", format!("installing the Ctrl-C handler: {e}")))?;

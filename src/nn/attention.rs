@@ -5,7 +5,7 @@
 use super::{Linear, Module, Weights, join, like};
 use crate::error::{Error, Result};
 use crate::ops::Activation;
-use crate::ops::attention::{attention, attention_packed, packed_fits_dtype};
+use crate::ops::attention::{attention, attention_packed, packed_fits};
 use crate::tensor::Tensor;
 
 pub struct MultiheadAttention {
@@ -49,7 +49,7 @@ impl MultiheadAttention {
     /// the sliced one (the reference).
     pub fn forward(&self, x: &Tensor, causal: bool) -> Result<Tensor> {
         let [n, l, _] = self.check(x)?;
-        if crate::ops::fusion::enabled() && packed_fits_dtype(x.gpu(), n * l * self.width(), x.dtype()) {
+        if crate::ops::fusion::enabled() && packed_fits(x.gpu(), n * l * self.width(), x.dtype()) {
             self.forward_packed(x, causal)
         } else {
             self.forward_sliced(x, causal)

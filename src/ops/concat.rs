@@ -3,20 +3,13 @@
 //! views). f32 or f16 storage: every operand of one call has the same dtype.
 
 use super::pool::rows_grid;
-use super::shader;
-use crate::dtype::Dtype;
 use crate::error::{Error, Result};
-use crate::gpu::{ShaderSource, Template};
+use crate::gpu::ShaderSource;
 use crate::tensor::{Tensor, numel};
-
-/// shaders/concat.wgsl copying f16 elements.
-fn f16_variant() -> ShaderSource {
-    Template::new(shader("concat"), "concat[f16]").storage(Dtype::F16).build()
-}
 
 /// Every generated concat program (for shader validation tests).
 pub fn all_variants() -> Vec<ShaderSource> {
-    vec![f16_variant()]
+    vec![super::f16_program("concat")]
 }
 
 #[repr(C)]
@@ -62,13 +55,7 @@ fn copy_slice(
         _pad: 0,
     };
     let gpu = src.gpu();
-    let kernel = match dst.dtype() {
-        Dtype::F32 => gpu.kernel(shader("concat"), "copy_block")?,
-        Dtype::F16 => {
-            gpu.require_f16("cat and narrow")?;
-            gpu.generated_kernel("concat[f16]", "copy_block", f16_variant)?
-        }
-    };
+    let kernel = super::storage_kernel(gpu, "concat", "copy_block", dst.dtype(), "cat and narrow")?;
     gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &[src.bind(1), dst.bind(2)], groups)
 }
 

@@ -3,35 +3,24 @@
 //! paths for same-shape operands, a row vector over rows and a channel vector over NCHW planes).
 //! Each runs on f32 or f16 storage (the output's dtype picks the variant; the maps run in f32).
 
-use super::{WG, contiguous_strides, row_threads, shader};
+use super::{WG, contiguous_strides, row_threads};
 use crate::dtype::Dtype;
 use crate::error::{Error, Result};
-use crate::gpu::{Binding, Gpu, Kernel, ShaderSource, Template, grid_1d};
+use crate::gpu::{Binding, Gpu, Kernel, ShaderSource, grid_1d};
 use crate::tensor::Tensor;
 use std::sync::Arc;
 
 /// The two elementwise programs, which have f16 variants.
 const FILES: [&str; 2] = ["elementwise", "elementwise_vec4"];
 
-/// `file` storing its operands and output as f16.
-fn f16_variant(file: &'static str) -> ShaderSource {
-    Template::new(shader(file), format!("{file}[f16]")).storage(Dtype::F16).build()
-}
-
 /// Every generated elementwise program (for shader validation tests).
 pub fn all_variants() -> Vec<ShaderSource> {
-    FILES.into_iter().map(f16_variant).collect()
+    FILES.into_iter().map(super::f16_program).collect()
 }
 
 /// Entry point `entry` of `file` on `dtype` storage.
 fn program(gpu: &Gpu, file: &'static str, entry: &str, dtype: Dtype) -> Result<Arc<Kernel>> {
-    match dtype {
-        Dtype::F32 => gpu.kernel(shader(file), entry),
-        Dtype::F16 => {
-            gpu.require_f16("elementwise")?;
-            gpu.generated_kernel(&format!("{file}[f16]"), entry, || f16_variant(file))
-        }
-    }
+    super::storage_kernel(gpu, file, entry, dtype, "elementwise")
 }
 
 /// Up to this many dimensions in broadcasting and strided kernels.

@@ -100,6 +100,34 @@ pub fn shader(name: &'static str) -> &'static ShaderSource {
     all.iter().find(|s| s.key == name).expect("shader name is one of SHADER_FILES")
 }
 
+/// Shader file `file` storing its tensors as f16 (`Template::storage`), cached as `FILE[f16]`:
+/// the one variant of the files whose only variant is their storage dtype.
+pub(crate) fn f16_program(file: &'static str) -> ShaderSource {
+    crate::gpu::Template::new(shader(file), f16_key(file)).storage(crate::dtype::Dtype::F16).build()
+}
+
+fn f16_key(file: &str) -> String {
+    format!("{file}[f16]")
+}
+
+/// Entry point `entry` of shader file `file` on `dtype` storage: the file as it stands for f32,
+/// [`f16_program`] for f16, which needs SHADER_F16 (an error naming `op` where it is missing).
+pub(crate) fn storage_kernel(
+    gpu: &crate::gpu::Gpu,
+    file: &'static str,
+    entry: &str,
+    dtype: crate::dtype::Dtype,
+    op: &'static str,
+) -> crate::error::Result<std::sync::Arc<crate::gpu::Kernel>> {
+    match dtype {
+        crate::dtype::Dtype::F32 => gpu.kernel(shader(file), entry),
+        crate::dtype::Dtype::F16 => {
+            gpu.require_f16(op)?;
+            gpu.generated_kernel(&f16_key(file), entry, || f16_program(file))
+        }
+    }
+}
+
 /// Every shader program the engine can build, generated variants included (for validation).
 pub fn all_shader_programs() -> Vec<ShaderSource> {
     let mut out: Vec<ShaderSource> = SHADER_FILES.iter().map(|(n, _)| shader(n).clone()).collect();

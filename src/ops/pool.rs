@@ -5,12 +5,10 @@
 
 use super::cast::cast_raw;
 use super::reduce::sum_axis_raw;
-use super::shader;
 use crate::dtype::Dtype;
 use crate::error::{Error, Result};
-use crate::gpu::{Gpu, Kernel, ShaderSource, Template, grid_1d};
+use crate::gpu::{ShaderSource, grid_1d};
 use crate::tensor::Tensor;
-use std::sync::Arc;
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -33,33 +31,9 @@ pub(crate) fn rows_grid(x_groups: usize, rows: usize) -> ([u32; 3], u32) {
 }
 
 /// Entry `entry` of shader `file` (pool or pool_tokens) storing its activations as `dtype`.
-fn program(
-    gpu: &Gpu,
-    file: &'static str,
-    entry: &str,
-    dtype: Dtype,
-    op: &'static str,
-) -> Result<Arc<Kernel>> {
-    match dtype {
-        Dtype::F32 => gpu.kernel(shader(file), entry),
-        _ => {
-            gpu.require_f16(op)?;
-            gpu.generated_kernel(&variant_key(file, dtype), entry, || variant_source(file, dtype))
-        }
-    }
-}
-
-fn variant_key(file: &str, dtype: Dtype) -> String {
-    format!("{file}[{dtype}]")
-}
-
-fn variant_source(file: &'static str, dtype: Dtype) -> ShaderSource {
-    Template::new(shader(file), variant_key(file, dtype)).storage(dtype).build()
-}
-
 /// Every generated pooling program (for shader validation tests).
 pub fn all_variants() -> Vec<ShaderSource> {
-    ["pool", "pool_tokens"].into_iter().map(|f| variant_source(f, Dtype::F16)).collect()
+    ["pool", "pool_tokens"].into_iter().map(super::f16_program).collect()
 }
 
 fn split4(op: &'static str, shape: &[usize]) -> Result<[usize; 4]> {
@@ -82,7 +56,7 @@ fn launch(entry: &'static str, src: &Tensor, dst: &Tensor, x: [usize; 4], k: usi
         scale: 1.0 / (k * k) as f32,
     };
     let gpu = src.gpu();
-    let kernel = program(gpu, "pool", entry, src.dtype(), "avg_pool2d")?;
+    let kernel = super::storage_kernel(gpu, "pool", entry, src.dtype(), "avg_pool2d")?;
     gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &[src.bind(1), dst.bind(2)], groups)
 }
 
@@ -180,7 +154,7 @@ impl Tensor {
             inv_hw: 1.0 / hw.max(1) as f32,
             _pad: [0; 3],
         };
-        let kernel = program(gpu, "pool_tokens", "tokens_forward", dtype, op)?;
+        let kernel = super::storage_kernel(gpu, "pool_tokens", "tokens_forward", dtype, op)?;
         let seq = Tensor::empty_dtype(gpu, &[n, l, c], dtype)?;
         gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &[self.bind(1), pos.bind(2), seq.bind(3)], groups)?;
         let shape = [n, c, h, w];
@@ -191,7 +165,8 @@ impl Tensor {
                 let gpu = g.gpu();
                 let dx = if needs[0] {
                     let dx = Tensor::empty_dtype(gpu, &shape, dtype)?;
-                    let kernel = program(gpu, "pool_tokens", "tokens_backward", dtype, "pool_tokens")?;
+                    let kernel =
+                        super::storage_kernel(gpu, "pool_tokens", "tokens_backward", dtype, "pool_tokens")?;
                     gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &[g.bind(4), dx.bind(5)], groups)?;
                     Some(dx)
                 } else {

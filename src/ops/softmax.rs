@@ -4,20 +4,13 @@
 //! (the input's dtype; the maths is f32).
 
 use super::rows::RowKernel;
-use super::shader;
-use crate::dtype::Dtype;
 use crate::error::{Error, Result};
-use crate::gpu::{ShaderSource, Template};
+use crate::gpu::ShaderSource;
 use crate::tensor::Tensor;
-
-/// shaders/softmax.wgsl storing its tensors as f16.
-fn f16_variant() -> ShaderSource {
-    Template::new(shader("softmax"), "softmax[f16]").storage(Dtype::F16).build()
-}
 
 /// Every generated softmax program (for shader validation tests).
 pub fn all_variants() -> Vec<ShaderSource> {
-    vec![f16_variant()]
+    vec![super::f16_program("softmax")]
 }
 
 #[repr(C)]
@@ -55,13 +48,7 @@ fn launch(
     out: &Tensor,
 ) -> Result<()> {
     let gpu = out.gpu();
-    let kernel = match out.dtype() {
-        Dtype::F32 => gpu.kernel(shader("softmax"), &layout.entry(entry))?,
-        Dtype::F16 => {
-            gpu.require_f16("softmax")?;
-            gpu.generated_kernel("softmax[f16]", &layout.entry(entry), f16_variant)?
-        }
-    };
+    let kernel = super::storage_kernel(gpu, "softmax", &layout.entry(entry), out.dtype(), "softmax")?;
     let groups = layout.grid(p.rows as usize);
     let p = Params { groups_x: groups[0], ..p };
     let mut bindings: Vec<_> = inputs.iter().map(|(slot, t)| t.bind(*slot)).collect();

@@ -1,6 +1,6 @@
 use crate::common::*;
-use decisionnce::Tensor;
 use decisionnce::ops::attention::{self, AttentionKernel, AttentionOptions, cpu};
+use decisionnce::{Dtype, Tensor};
 
 fn kernels() -> Vec<AttentionKernel> {
     let g = gpu();
@@ -243,7 +243,7 @@ fn packed_qkv_equals_three_tensors_forward_and_backward() {
     for kernel in kernels() {
         for c in &cases {
             let per_part = c.batch * c.heads * c.lq * c.d;
-            if !attention::packed_fits(&gpu(), per_part) {
+            if !attention::packed_fits(&gpu(), per_part, Dtype::F32) {
                 continue;
             }
             ran += 1;
@@ -278,7 +278,7 @@ fn packed_qkv_equals_three_tensors_forward_and_backward() {
 fn packed_qkv_gradients_match_finite_differences() {
     // 1 x 1 x 4 x 4 = 16 elements a part: 64 bytes, a multiple of 16-byte offset alignments.
     let (b, h, l, d) = (1, 1, 4, 4);
-    if !attention::packed_fits(&gpu(), b * h * l * d) {
+    if !attention::packed_fits(&gpu(), b * h * l * d, Dtype::F32) {
         return;
     }
     check_gradients(
@@ -309,7 +309,7 @@ fn multihead_attention_packed_equals_the_sliced_reference() {
     use decisionnce::nn::{Module, MultiheadAttention, RandomWeights};
     let g = gpu();
     for (n, l, width, heads, causal) in [(2, 5, 64, 1, true), (3, 4, 32, 2, false), (1, 7, 48, 3, true)] {
-        if !attention::packed_fits(&g, n * l * width) {
+        if !attention::packed_fits(&g, n * l * width, Dtype::F32) {
             continue;
         }
         let what = format!("n{n} l{l} width {width} heads {heads} causal {causal}");
@@ -430,7 +430,6 @@ fn f16_reference(c: &Case, q: &[f32], k: &[f32], v: &[f32], g: &[f32]) -> [Vec<f
 /// one query against many keys, against the f64 reference on the same f16 inputs.
 #[test]
 fn f16_fused_forward_and_backward_match_reference() {
-    use decisionnce::Dtype;
     if !f16_or_skip("f16_fused_forward_and_backward_match_reference") {
         return;
     }
@@ -486,12 +485,11 @@ fn f16_fused_forward_and_backward_match_reference() {
     assert!(err.contains("one dtype"), "{err}");
 }
 
-/// A packed f16 Q, K, V equals the three tensors apart, forward and backward: bound at its
-/// offsets where half the f32 bytes still suit the adapter's alignment, and copied apart where
-/// they do not (an f16 third of 15 elements is 30 bytes, never aligned).
+/// A packed f16 Q, K, V equals the three tensors apart, forward and backward, where its thirds'
+/// offsets suit the adapter's alignment; where they do not (an f16 third of 15 elements is 30
+/// bytes, never aligned) it is refused, as a misaligned f32 one is.
 #[test]
 fn f16_packed_qkv_equals_three_tensors() {
-    use decisionnce::Dtype;
     if !f16_or_skip("f16_packed_qkv_equals_three_tensors") {
         return;
     }
@@ -502,7 +500,8 @@ fn f16_packed_qkv_equals_three_tensors() {
     for kernel in kernels() {
         for c in &cases {
             let per_part = c.batch * c.heads * c.lq * c.d;
-            bound_in_place += attention::packed_fits_dtype(&gpu, per_part, Dtype::F16) as usize;
+            let fits = attention::packed_fits(&gpu, per_part, Dtype::F16);
+            bound_in_place += fits as usize;
             let (q, k, v) = c.data(40 + c.d as u64);
             let (q, k, v) = (round16(q), round16(k), round16(v));
             let g = round16(random(41, per_part, -1.0, 1.0));
@@ -517,6 +516,11 @@ fn f16_packed_qkv_equals_three_tensors() {
             let want_grad: Vec<f32> =
                 [&qt, &kt, &vt].iter().flat_map(|t| t.grad().unwrap().to_vec().unwrap()).collect();
             let qkv = leaf(&[q, k, v].concat(), &[3, c.batch, c.heads, c.lq, c.d]);
+            if !fits {
+                let err = attention::attention_packed_with(&qkv, opts).unwrap_err().to_string();
+                assert!(err.contains("cannot be bound apart"), "{err}");
+                continue;
+            }
             let o = attention::attention_packed_with(&qkv, opts).unwrap();
             o.backward_with(&seed).unwrap();
             let what = format!("f16 {kernel:?} {} packed", c.label());
@@ -528,4 +532,5 @@ fn f16_packed_qkv_equals_three_tensors() {
         }
     }
     assert!(bound_in_place >= 1, "a third of 1024 f16 elements (2 KiB) fits every alignment");
+    assert!(bound_in_place < cases.len() * kernels().len(), "a third of 15 f16 elements fits none");
 }

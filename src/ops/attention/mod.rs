@@ -460,15 +460,10 @@ pub fn attention_with_options(q: &Tensor, k: &Tensor, v: &Tensor, opts: Attentio
     ))
 }
 
-/// Whether f32 Q, K and V of `per_part` elements each can be packed into one tensor for
-/// [`attention_packed`] on `gpu` (each third's byte offset suits the adapter).
-pub fn packed_fits(gpu: &Gpu, per_part: usize) -> bool {
-    packed_fits_dtype(gpu, per_part, Dtype::F32)
-}
-
-/// As [`packed_fits`] for Q, K and V stored as `dtype`: an f16 third is half the bytes, so
-/// its offset may be misaligned where the f32 one is not.
-pub fn packed_fits_dtype(gpu: &Gpu, per_part: usize, dtype: Dtype) -> bool {
+/// Whether Q, K and V of `per_part` elements each, stored as `dtype`, can be packed into one
+/// tensor for [`attention_packed`] on `gpu` (each third's byte offset suits the adapter; an f16
+/// third is half the bytes, so it may be misaligned where an f32 one is not).
+pub fn packed_fits(gpu: &Gpu, per_part: usize, dtype: Dtype) -> bool {
     ((dtype.size() * per_part) as u64).is_multiple_of(gpu.storage_offset_alignment())
 }
 
@@ -476,8 +471,7 @@ pub fn packed_fits_dtype(gpu: &Gpu, per_part: usize, dtype: Dtype) -> bool {
 /// projection's output permutes to): as [`attention`] of its three parts, without copying them
 /// apart, and with one packed gradient, so a transformer layer's three projections are one GEMM
 /// each way. Each part's byte size must be a multiple of the storage offset alignment
-/// ([`packed_fits_dtype`]): f32 parts that are not are refused; f16 ones (half the bytes, so
-/// misaligned where the f32 size would fit) are copied apart and attended as three tensors.
+/// ([`packed_fits`]; callers check it first and otherwise project Q, K and V apart).
 pub fn attention_packed(qkv: &Tensor, causal: bool) -> Result<Tensor> {
     attention_packed_with(qkv, AttentionOptions { causal, ..Default::default() })
 }
@@ -493,12 +487,7 @@ pub fn attention_packed_with(qkv: &Tensor, opts: AttentionOptions) -> Result<Ten
     };
     let part = [batch, heads, len, d];
     let dtype = qkv.dtype();
-    if !packed_fits_dtype(qkv.gpu(), batch * heads * len * d, dtype) {
-        if dtype == Dtype::F16 {
-            qkv.gpu().require_f16("attention")?;
-            let third = |i| qkv.narrow(0, i, 1)?.reshape(&part);
-            return attention_with_options(&third(0)?, &third(1)?, &third(2)?, opts);
-        }
+    if !packed_fits(qkv.gpu(), batch * heads * len * d, dtype) {
         return Err(Error::invalid(
             op,
             format!(

@@ -6,6 +6,12 @@ fn run(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_decisionnce")).args(args).output().expect("binary runs")
 }
 
+/// The one JSON object a successful command printed (`what` names the command in a failure).
+fn json_line(out: &std::process::Output, what: &str) -> serde_json::Value {
+    assert!(out.status.success(), "{what}: {}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap()
+}
+
 #[test]
 fn info_lists_adapters_features_and_limits() {
     let out = run(&["info"]);
@@ -82,8 +88,7 @@ fn bench_profile_json_has_one_line_per_family_and_a_total() {
 #[test]
 fn bench_dispatch_reports_overhead() {
     let out = run(&["bench", "dispatch", "--count", "50", "--json"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let v: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap();
+    let v = json_line(&out, "");
     assert!(v["record_us_per_dispatch"].as_f64().unwrap() > 0.0);
 }
 
@@ -148,8 +153,7 @@ fn bench_precision_f16_names_the_variant_and_is_refused_where_missing() {
         "--precision",
         "f16",
     ]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let v: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap();
+    let v = json_line(&out, "");
     let kernel = v["kernel"].as_str().unwrap();
     assert!(kernel.starts_with("matmul/") && kernel.ends_with("/f16"), "{kernel}");
     assert!(v["gflops"].as_f64().unwrap() > 0.0);
@@ -195,8 +199,7 @@ fn bench_precision_f16_names_the_variant_and_is_refused_where_missing() {
         all.extend(args);
         all.extend(["--runs", "1", "--warmup", "0", "--json", "--precision", "f16"]);
         let out = run(&all);
-        assert!(out.status.success(), "{args:?}: {}", String::from_utf8_lossy(&out.stderr));
-        let v: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap();
+        let v = json_line(&out, &format!("{args:?}"));
         assert!(v["kernel"].as_str().unwrap().ends_with("/f16"), "{args:?}: {v}");
     }
     let out = run(&["bench", "infonce", "--batch", "4", "--dim", "8", "--precision", "f16"]);
@@ -225,8 +228,7 @@ fn bench_train_times_a_loss_scaled_step() {
         "0",
         "--json",
     ]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let v: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap();
+    let v = json_line(&out, "");
     assert!(v["shape"].as_str().unwrap().ends_with("loss-scale dynamic"), "{v}");
     assert!(v["median_ms"].as_f64().unwrap() > 0.0, "{v}");
     let bad = run(&["bench", "train", "--loss-scale", "-1"]);

@@ -367,13 +367,11 @@ enum F16Mode {
 #[test]
 fn f16_forward_and_backward_match_reference_every_variant() {
     use decisionnce::Dtype;
-    use decisionnce::dtype::round_to_f16;
     let g = gpu();
     if !g.supports_f16() {
         eprintln!("{}: no SHADER_F16, f16 batchnorm not checked", g.adapter_description());
         return;
     }
-    let round = |v: Vec<f32>| -> Vec<f32> { v.into_iter().map(round_to_f16).collect() };
     let half = |d: &[f32], s: &[usize]| Tensor::from_slice_dtype(&g, d, s, Dtype::F16).unwrap();
     // Batch 1 and 3, odd channel counts and sizes, one channel with several partial chunks, rank 3.
     let shapes: [&[usize]; 5] = [&[1, 3, 5, 7], &[3, 5, 3, 3], &[3, 1, 33, 33], &[1, 3, 67, 71], &[3, 7, 6]];
@@ -383,9 +381,9 @@ fn f16_forward_and_backward_match_reference_every_variant() {
             let (n, c, hw) = dims(shape);
             let count = n * hw;
             let seed = 300 + 10 * i as u64;
-            let xd = round(random(seed, n * c * hw, -2.0, 3.0));
-            let rd = round(random(seed + 1, n * c * hw, -1.0, 1.0));
-            let gd = round(random(seed + 2, n * c * hw, -1.0, 1.0));
+            let xd = round16(random(seed, n * c * hw, -2.0, 3.0));
+            let rd = round16(random(seed + 1, n * c * hw, -1.0, 1.0));
+            let gd = round16(random(seed + 2, n * c * hw, -1.0, 1.0));
             let (wd, bd, rm, rv) = params(c, seed + 3);
             for mode in modes {
                 let training = !matches!(mode, F16Mode::Eval);
@@ -531,7 +529,6 @@ fn f16_forward_and_backward_match_reference_every_variant() {
 #[test]
 fn f16_eval_backward_without_parameter_gradients() {
     use decisionnce::Dtype;
-    use decisionnce::dtype::round_to_f16;
     let g = gpu();
     if !g.supports_f16() {
         eprintln!("{}: no SHADER_F16, f16 batchnorm not checked", g.adapter_description());
@@ -539,8 +536,8 @@ fn f16_eval_backward_without_parameter_gradients() {
     }
     let shape = [3, 5, 7, 3];
     let (n, c, hw) = dims(&shape);
-    let xd: Vec<f32> = random(400, n * c * hw, -2.0, 2.0).into_iter().map(round_to_f16).collect();
-    let gd: Vec<f32> = random(401, n * c * hw, -1.0, 1.0).into_iter().map(round_to_f16).collect();
+    let xd: Vec<f32> = round16(random(400, n * c * hw, -2.0, 2.0));
+    let gd: Vec<f32> = round16(random(401, n * c * hw, -1.0, 1.0));
     let (wd, bd, rm, rv) = params(c, 402);
     for kernel in kernels() {
         let x = Tensor::from_slice_dtype(&g, &xd, &shape, Dtype::F16).unwrap().requires_grad_();

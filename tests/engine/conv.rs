@@ -421,13 +421,11 @@ fn eval_batchnorm_folds_into_the_convolution() {
 
 #[test]
 fn f16_forward_and_backward_match_reference_every_kernel() {
-    use decisionnce::dtype::round_to_f16;
     use decisionnce::{Dtype, Tensor};
     let gpu = gpu();
     if !gpu.supports_f16() {
         return;
     }
-    let round = |v: Vec<f32>| -> Vec<f32> { v.into_iter().map(round_to_f16).collect() };
     let abs = |v: &[f32]| -> Vec<f32> { v.iter().map(|x| x.abs()).collect() };
     let leaf =
         |d: &[f32], s: &[usize]| Tensor::from_slice_dtype(&gpu, d, s, Dtype::F16).unwrap().requires_grad_();
@@ -435,10 +433,10 @@ fn f16_forward_and_backward_match_reference_every_kernel() {
         for (i, c) in CASES.iter().enumerate() {
             let (g, opts) = geometry(c);
             let seed = 100 * i as u64 + 5;
-            let xd = round(random(seed, g.batch * g.cin * g.h * g.w, -1.0, 1.0));
-            let wd = round(random(seed + 1, g.cout * g.cin * g.kh * g.kw, -1.0, 1.0));
-            let bd = round(random(seed + 2, g.cout, -1.0, 1.0));
-            let gd = round(random(seed + 3, g.batch * g.cout * g.oh * g.ow, -1.0, 1.0));
+            let xd = round16(random(seed, g.batch * g.cin * g.h * g.w, -1.0, 1.0));
+            let wd = round16(random(seed + 1, g.cout * g.cin * g.kh * g.kw, -1.0, 1.0));
+            let bd = round16(random(seed + 2, g.cout, -1.0, 1.0));
+            let gd = round16(random(seed + 3, g.batch * g.cout * g.oh * g.ow, -1.0, 1.0));
             let x = leaf(&xd, &[g.batch, g.cin, g.h, g.w]);
             let w = leaf(&wd, &[g.cout, g.cin, g.kh, g.kw]);
             let b = leaf(&bd, &[g.cout]);
@@ -478,9 +476,9 @@ fn f16_forward_and_backward_match_reference_every_kernel() {
         }
         // The fused residual and ReLU in the f16 stores.
         let (g, opts) = geometry(&CASES[1]);
-        let xd = round(random(1, g.batch * g.cin * g.h * g.w, -1.0, 1.0));
-        let wd = round(random(2, g.cout * g.cin * g.kh * g.kw, -1.0, 1.0));
-        let rd = round(random(3, g.batch * g.cout * g.oh * g.ow, -1.0, 1.0));
+        let xd = round16(random(1, g.batch * g.cin * g.h * g.w, -1.0, 1.0));
+        let wd = round16(random(2, g.cout * g.cin * g.kh * g.kw, -1.0, 1.0));
+        let rd = round16(random(3, g.batch * g.cout * g.oh * g.ow, -1.0, 1.0));
         let up = |d: &[f32], s: &[usize]| Tensor::from_slice_dtype(&gpu, d, s, Dtype::F16).unwrap();
         let y = up(&xd, &[g.batch, g.cin, g.h, g.w])
             .conv2d_epilogue_with(

@@ -37,15 +37,20 @@ fn unary_forward_matches_reference_on_awkward_sizes() {
     }
 }
 
+/// Nine inputs of `op` clear of its kinks (relu and abs at 0), so central differences are
+/// meaningful: half negative where the op takes negative inputs.
+fn away_from_kinks(op: Unary) -> Vec<f32> {
+    random(7, 9, 0.3, 2.0)
+        .iter()
+        .enumerate()
+        .map(|(i, v)| if positive_only(op) || i % 2 == 0 { *v } else { -*v })
+        .collect()
+}
+
 #[test]
 fn unary_backward_matches_finite_differences() {
     for op in UNARY {
-        // Keep clear of kinks (relu/abs at 0) so central differences are meaningful.
-        let x: Vec<f32> = random(7, 9, 0.3, 2.0)
-            .iter()
-            .enumerate()
-            .map(|(i, v)| if positive_only(op) || i % 2 == 0 { *v } else { -*v })
-            .collect();
+        let x = away_from_kinks(op);
         check_gradients(&format!("{op:?}"), &[(x, vec![3, 3])], &|t| t[0].unary(op), 1e-3, 1e-2);
     }
 }
@@ -354,11 +359,7 @@ fn f16_elementwise_backward_matches_finite_differences() {
     // to 2^-11 relative), the tolerance what f16's rounding of each output leaves of the difference.
     let f16 = |t: &Tensor| t.to_dtype(Dtype::F16);
     for op in UNARY {
-        let x: Vec<f32> = random(7, 9, 0.3, 2.0)
-            .iter()
-            .enumerate()
-            .map(|(i, v)| if positive_only(op) || i % 2 == 0 { *v } else { -*v })
-            .collect();
+        let x = away_from_kinks(op);
         check_gradients(
             &format!("f16 {op:?}"),
             &[(x, vec![3, 3])],

@@ -27,14 +27,19 @@ fn quick_gelu(z: f64) -> f64 {
 const CASES: [(&[usize], usize, usize); 6] =
     [(&[1], 1, 1), (&[7], 3, 5), (&[33], 13, 17), (&[2, 5], 64, 33), (&[65], 4, 128), (&[3, 11], 31, 9)];
 
+/// The rows of an input [lead.., inputs] and its shape.
+fn input_shape(lead: &[usize], inputs: usize) -> (usize, Vec<usize>) {
+    let mut shape = lead.to_vec();
+    shape.push(inputs);
+    (lead.iter().product(), shape)
+}
+
 #[test]
 fn forward_matches_the_cpu_reference_and_the_composition() {
     for (kernel, cases) in kernels() {
         for i in cases {
             let (lead, inputs, outputs) = CASES[i];
-            let rows: usize = lead.iter().product();
-            let mut shape = lead.to_vec();
-            shape.push(inputs);
+            let (rows, shape) = input_shape(lead, inputs);
             let xd = random(200 + i as u64, rows * inputs, -2.0, 2.0);
             let wd = random(210 + i as u64, outputs * inputs, -1.0, 1.0);
             let bd = random(220 + i as u64, outputs, -1.0, 1.0);
@@ -89,9 +94,7 @@ fn gradients_match_the_composition_and_finite_differences() {
     for (kernel, cases) in kernels() {
         for i in cases.into_iter().filter(|&i| i > 0) {
             let (lead, inputs, outputs) = CASES[i];
-            let rows: usize = lead.iter().product();
-            let mut shape = lead.to_vec();
-            shape.push(inputs);
+            let (rows, shape) = input_shape(lead, inputs);
             let xd = random(300 + i as u64, rows * inputs, -2.0, 2.0);
             let wd = random(310 + i as u64, outputs * inputs, -1.0, 1.0);
             let bd = random(320 + i as u64, outputs, -1.0, 1.0);
@@ -148,7 +151,6 @@ fn bad_shapes_are_errors() {
 #[test]
 fn f16_linear_forward_and_backward() {
     use decisionnce::Dtype;
-    use decisionnce::dtype::round_to_f16;
     let g = gpu();
     if !g.supports_f16() {
         return;
@@ -157,13 +159,10 @@ fn f16_linear_forward_and_backward() {
     for (kernel, cases) in kernels() {
         for i in cases {
             let (lead, inputs, outputs) = CASES[i];
-            let rows: usize = lead.iter().product();
-            let mut shape = lead.to_vec();
-            shape.push(inputs);
-            let round = |v: Vec<f32>| -> Vec<f32> { v.into_iter().map(round_to_f16).collect() };
-            let xd = round(random(300 + i as u64, rows * inputs, -2.0, 2.0));
-            let wd = round(random(310 + i as u64, outputs * inputs, -1.0, 1.0));
-            let bd = round(random(320 + i as u64, outputs, -1.0, 1.0));
+            let (rows, shape) = input_shape(lead, inputs);
+            let xd = round16(random(300 + i as u64, rows * inputs, -2.0, 2.0));
+            let wd = round16(random(310 + i as u64, outputs * inputs, -1.0, 1.0));
+            let bd = round16(random(320 + i as u64, outputs, -1.0, 1.0));
             let up = |d: &[f32], s: &[usize]| Tensor::from_slice_dtype(&g, d, s, Dtype::F16).unwrap();
             let (x, w, b) = (up(&xd, &shape), up(&wd, &[outputs, inputs]), up(&bd, &[outputs]));
             let xw = cpu::matmul(&xd, &wd, 1, rows, outputs, inputs, false, true, false);

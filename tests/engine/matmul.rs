@@ -10,6 +10,26 @@ fn kernels() -> Vec<MatmulKernel> {
         .collect()
 }
 
+/// A's and B's shapes for `batch` products of [m, k] by [k, n] under `opts` (B one matrix for
+/// every product when `shared_b`).
+fn operand_shapes(
+    batch: usize,
+    m: usize,
+    n: usize,
+    k: usize,
+    opts: MatmulOptions,
+    shared_b: bool,
+) -> (Vec<usize>, Vec<usize>) {
+    let a_shape = if opts.trans_a { vec![batch, k, m] } else { vec![batch, m, k] };
+    let b_shape = match (opts.trans_b, shared_b) {
+        (true, true) => vec![n, k],
+        (true, false) => vec![batch, n, k],
+        (false, true) => vec![k, n],
+        (false, false) => vec![batch, k, n],
+    };
+    (a_shape, b_shape)
+}
+
 fn check(
     batch: usize,
     m: usize,
@@ -19,13 +39,7 @@ fn check(
     kernel: MatmulKernel,
     shared_b: bool,
 ) {
-    let a_shape = if opts.trans_a { vec![batch, k, m] } else { vec![batch, m, k] };
-    let b_shape: Vec<usize> = match (opts.trans_b, shared_b) {
-        (true, true) => vec![n, k],
-        (true, false) => vec![batch, n, k],
-        (false, true) => vec![k, n],
-        (false, false) => vec![batch, k, n],
-    };
+    let (a_shape, b_shape) = operand_shapes(batch, m, n, k, opts, shared_b);
     let seed = (batch * 1_000_003 + m * 10_007 + n * 101 + k) as u64;
     let ad = random(seed, a_shape.iter().product(), -1.0, 1.0);
     let bd = random(seed + 1, b_shape.iter().product(), -1.0, 1.0);
@@ -148,18 +162,10 @@ fn check_f16(
     shared_b: bool,
 ) {
     use decisionnce::Dtype;
-    use decisionnce::dtype::round_to_f16;
-    let a_shape = if opts.trans_a { vec![batch, k, m] } else { vec![batch, m, k] };
-    let b_shape: Vec<usize> = match (opts.trans_b, shared_b) {
-        (true, true) => vec![n, k],
-        (true, false) => vec![batch, n, k],
-        (false, true) => vec![k, n],
-        (false, false) => vec![batch, k, n],
-    };
+    let (a_shape, b_shape) = operand_shapes(batch, m, n, k, opts, shared_b);
     let seed = (batch * 1_000_003 + m * 10_007 + n * 101 + k) as u64 + 7;
-    let round = |v: Vec<f32>| -> Vec<f32> { v.into_iter().map(round_to_f16).collect() };
-    let ad = round(random(seed, a_shape.iter().product(), -2.0, 2.0));
-    let bd = round(random(seed + 1, b_shape.iter().product(), -2.0, 2.0));
+    let ad = round16(random(seed, a_shape.iter().product(), -2.0, 2.0));
+    let bd = round16(random(seed + 1, b_shape.iter().product(), -2.0, 2.0));
     let g = gpu();
     let a = decisionnce::Tensor::from_slice_dtype(&g, &ad, &a_shape, Dtype::F16).unwrap();
     let b = decisionnce::Tensor::from_slice_dtype(&g, &bd, &b_shape, Dtype::F16).unwrap();

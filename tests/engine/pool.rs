@@ -139,7 +139,7 @@ fn pool_tokens_refuse_positions_of_another_shape() {
 }
 
 fn f16_data(seed: u64, n: usize) -> Vec<f32> {
-    random(seed, n, -1.0, 1.0).into_iter().map(decisionnce::dtype::round_to_f16).collect()
+    round16(random(seed, n, -1.0, 1.0))
 }
 
 fn abs(v: &[f32]) -> Vec<f32> {

@@ -28,14 +28,21 @@ const WG: u32 = 256u;   // threads per partial workgroup (the subgroup width in 
 // Storage of the activations and their gradients (x, dy, out, aux, dresidual): f16 in the f16
 // variants, which load into f32 and keep every sum, statistic and parameter in f32.
 alias S = f32;
+// Elements per storage item: 1, or 4 in the vectorised variants (`SV` = vec4<S>, `V` =
+// vec4<f32>), which src/ops/batchnorm.rs picks when H*W is a multiple of 4, so that an item never
+// straddles two (image, channel) planes. Params' hw, count, chunk and steps then count items:
+// a lane loads and stores 16 bytes at a time, a quarter of the index arithmetic per element.
+const VW: u32 = 1u;
+alias SV = S;   // one storage item
+alias V = f32;  // one item in f32
 
 struct Params {
     c: u32,
-    hw: u32,
-    count: u32,  // N * HW, elements per channel
-    chunk: u32,  // elements per partial workgroup
+    hw: u32,     // items per (image, channel) plane: H * W / VW
+    count: u32,  // N * hw, items per channel
+    chunk: u32,  // items per partial workgroup
     chunks: u32,
-    step_q: u32, // WG / hw: whole images a stride of WG elements crosses
+    step_q: u32, // WG / hw: whole images a stride of WG items crosses
     step_r: u32, // WG % hw
     flags: u32,  // bit 0: training (batch statistics in the input gradient); bit 1: ReLU after
     eps: f32,
@@ -45,8 +52,8 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> x: array<S>;
-@group(0) @binding(2) var<storage, read> dy: array<S>;
+@group(0) @binding(1) var<storage, read> x: array<SV>;
+@group(0) @binding(2) var<storage, read> dy: array<SV>;
 @group(0) @binding(3) var<storage, read> weight: array<f32>;
 @group(0) @binding(4) var<storage, read> bias: array<f32>;
 @group(0) @binding(5) var<storage, read> part_in: array<vec2<f32>>;
@@ -55,11 +62,11 @@ struct Params {
 @group(0) @binding(8) var<storage, read_write> stats: array<vec4<f32>>;
 @group(0) @binding(9) var<storage, read_write> running_mean: array<f32>;
 @group(0) @binding(10) var<storage, read_write> running_var: array<f32>;
-@group(0) @binding(11) var<storage, read_write> out: array<S>;
+@group(0) @binding(11) var<storage, read_write> out: array<SV>;
 @group(0) @binding(12) var<storage, read_write> dweight: array<f32>;
 @group(0) @binding(13) var<storage, read_write> dbias: array<f32>;
-@group(0) @binding(14) var<storage, read> aux: array<S>;           // residual, or the output y
-@group(0) @binding(15) var<storage, read_write> dresidual: array<S>;
+@group(0) @binding(14) var<storage, read> aux: array<SV>;           // residual, or the output y
+@group(0) @binding(15) var<storage, read_write> dresidual: array<SV>;
 @group(0) @binding(16) var<storage, read> conv_weight: array<f32>;
 @group(0) @binding(17) var<storage, read_write> folded_weight: array<f32>;
 @group(0) @binding(18) var<storage, read_write> folded_bias: array<f32>;
@@ -88,6 +95,22 @@ fn workgroup_sum_all(tid: u32, v: vec2<f32>) -> vec2<f32> {
     return workgroup_sum(tid, v);
 }
 // @REDUCE_END
+
+// The sum of an item's elements, and its first element (the vectorised variant replaces these).
+// @ITEM_BEGIN
+fn item_sum(v: V) -> f32 {
+    return v;
+}
+
+fn first(v: SV) -> f32 {
+    return f32(v);
+}
+// @ITEM_END
+
+// Elements per channel, N * H * W.
+fn elements() -> f32 {
+    return f32(p.count) * f32(VW);
+}
 
 // The element positions of one partial workgroup: chunk wg.x of channel wg.y. Returns the first
 // index (n*C + c)*hw + i of this thread, or the end marker; walk with `advance`.
@@ -124,11 +147,11 @@ fn at(w: Walk, c: u32) -> u32 {
 @compute @workgroup_size(WG)
 fn stats_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let c = wg.y;
-    let pivot = f32(x[c * p.hw]);
+    let pivot = first(x[c * p.hw]);
     var s = vec2<f32>(0.0);
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
-        let d = f32(x[at(w, c)]) - pivot;
-        s = s + vec2<f32>(d, d * d);
+        let d = V(x[at(w, c)]) - V(pivot);
+        s = s + vec2<f32>(item_sum(d), item_sum(d * d));
     }
     let total = workgroup_sum(tid, s);
     if (tid == 0u) {
@@ -142,9 +165,9 @@ fn channel_moments(c: u32) -> vec2<f32> {
     for (var k = 0u; k < p.chunks; k = k + 1u) {
         s = s + part_in[c * p.chunks + k];
     }
-    let m = f32(p.count);
+    let m = elements();
     let d = s.x / m;
-    return vec2<f32>(f32(x[c * p.hw]) + d, max(s.y / m - d * d, 0.0));
+    return vec2<f32>(first(x[c * p.hw]) + d, max(s.y / m - d * d, 0.0));
 }
 
 fn write_stats(c: u32, mean: f32, var_: f32) {
@@ -159,9 +182,9 @@ fn channel_moments_wg(c: u32, tid: u32) -> vec2<f32> {
         s = s + part_in[c * p.chunks + k];
     }
     let t = workgroup_sum_all(tid, s);
-    let m = f32(p.count);
+    let m = elements();
     let d = t.x / m;
-    return vec2<f32>(f32(x[c * p.hw]) + d, max(t.y / m - d * d, 0.0));
+    return vec2<f32>(first(x[c * p.hw]) + d, max(t.y / m - d * d, 0.0));
 }
 
 fn stats_of(c: u32, mean: f32, var_: f32) -> vec4<f32> {
@@ -178,7 +201,7 @@ fn finish_running_in_pass(c: u32, chunk: u32, tid: u32) -> vec4<f32> {
     let s = stats_of(c, mv.x, mv.y);
     if (chunk == 0u && tid == 0u) {
         stats[c] = s;
-        let m = f32(p.count);
+        let m = elements();
         let unbiased = mv.y * m / max(m - 1.0, 1.0);
         running_mean[c] = (1.0 - p.momentum) * running_mean[c] + p.momentum * mv.x;
         running_var[c] = (1.0 - p.momentum) * running_var[c] + p.momentum * unbiased;
@@ -207,7 +230,7 @@ fn stats_finish_running(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
     let mv = channel_moments(c);
     write_stats(c, mv.x, mv.y);
-    let m = f32(p.count);
+    let m = elements();
     let unbiased = mv.y * m / max(m - 1.0, 1.0);
     running_mean[c] = (1.0 - p.momentum) * running_mean[c] + p.momentum * mv.x;
     running_var[c] = (1.0 - p.momentum) * running_var[c] + p.momentum * unbiased;
@@ -223,8 +246,8 @@ fn stats_eval(@builtin(global_invocation_id) gid: vec3<u32>) {
     write_stats(c, running_mean[c], running_var[c]);
 }
 
-fn activate(v: f32) -> f32 {
-    return select(v, max(v, 0.0), (p.flags & 2u) != 0u);
+fn activate(v: V) -> V {
+    return select(v, max(v, V(0.0)), (p.flags & 2u) != 0u);
 }
 
 // y = act(x * scale[c] + shift[c]); grid as the partial passes', (chunk, channel).
@@ -233,7 +256,7 @@ fn normalize(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_ind
     let s = stats_in[wg.y];
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let k = at(w, wg.y);
-        out[k] = S(activate(fma(f32(x[k]), s.z, s.w)));
+        out[k] = SV(activate(fma(V(x[k]), V(s.z), V(s.w))));
     }
 }
 
@@ -243,7 +266,7 @@ fn normalize_add(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation
     let s = stats_in[wg.y];
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let k = at(w, wg.y);
-        out[k] = S(activate(fma(f32(x[k]), s.z, s.w) + f32(aux[k])));
+        out[k] = SV(activate(fma(V(x[k]), V(s.z), V(s.w)) + V(aux[k])));
     }
 }
 
@@ -253,7 +276,7 @@ fn normalize_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invo
     let s = finish_running_in_pass(wg.y, wg.x, tid);
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let k = at(w, wg.y);
-        out[k] = S(activate(fma(f32(x[k]), s.z, s.w)));
+        out[k] = SV(activate(fma(V(x[k]), V(s.z), V(s.w))));
     }
 }
 
@@ -263,7 +286,7 @@ fn normalize_add_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_
     let s = finish_running_in_pass(wg.y, wg.x, tid);
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let k = at(w, wg.y);
-        out[k] = S(activate(fma(f32(x[k]), s.z, s.w) + f32(aux[k])));
+        out[k] = SV(activate(fma(V(x[k]), V(s.z), V(s.w)) + V(aux[k])));
     }
 }
 
@@ -275,8 +298,8 @@ fn grad_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_
     var s = vec2<f32>(0.0);
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let k = at(w, c);
-        let g = f32(dy[k]);
-        s = s + vec2<f32>(g, g * (f32(x[k]) - mean));
+        let g = V(dy[k]);
+        s = s + vec2<f32>(item_sum(g), item_sum(g * (V(x[k]) - V(mean))));
     }
     let total = workgroup_sum(tid, s);
     if (tid == 0u) {
@@ -285,8 +308,8 @@ fn grad_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_
 }
 
 // dy where the ReLU after the norm passed it (y > 0), else 0.
-fn masked_dy(k: u32) -> f32 {
-    return select(0.0, f32(dy[k]), f32(aux[k]) > 0.0);
+fn masked_dy(k: u32) -> V {
+    return select(V(0.0), V(dy[k]), V(aux[k]) > V(0.0));
 }
 
 // `grad_partial` of the masked gradient.
@@ -298,7 +321,7 @@ fn grad_partial_masked(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invo
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let k = at(w, c);
         let g = masked_dy(k);
-        s = s + vec2<f32>(g, g * (f32(x[k]) - mean));
+        s = s + vec2<f32>(item_sum(g), item_sum(g * (V(x[k]) - V(mean))));
     }
     let total = workgroup_sum(tid, s);
     if (tid == 0u) {
@@ -315,7 +338,7 @@ fn grad_coef(c: u32, s: vec2<f32>, dw: f32) -> vec4<f32> {
         return vec4<f32>(k1, 0.0, 0.0, 0.0);
     }
     // dx = k1 (dy - mean(dy) - xhat mean(dy xhat)), xhat = (x - mean) invstd.
-    let m = f32(p.count);
+    let m = elements();
     let k2 = -k1 * st.y * dw / m;
     return vec4<f32>(k1, k2, -k1 * s.x / m - k2 * st.x, 0.0);
 }
@@ -369,7 +392,7 @@ fn grad_input(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_in
     let c = stats_in[wg.y];
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let k = at(w, wg.y);
-        out[k] = S(fma(c.x, f32(dy[k]), fma(c.y, f32(x[k]), c.z)));
+        out[k] = SV(fma(V(c.x), V(dy[k]), fma(V(c.y), V(x[k]), V(c.z))));
     }
 }
 
@@ -379,7 +402,7 @@ fn grad_input_masked(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
     let c = stats_in[wg.y];
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let k = at(w, wg.y);
-        out[k] = S(fma(c.x, masked_dy(k), fma(c.y, f32(x[k]), c.z)));
+        out[k] = SV(fma(V(c.x), masked_dy(k), fma(V(c.y), V(x[k]), V(c.z))));
     }
 }
 
@@ -390,8 +413,8 @@ fn grad_input_masked_add(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_in
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let k = at(w, wg.y);
         let g = masked_dy(k);
-        out[k] = S(fma(c.x, g, fma(c.y, f32(x[k]), c.z)));
-        dresidual[k] = S(g);
+        out[k] = SV(fma(V(c.x), g, fma(V(c.y), V(x[k]), V(c.z))));
+        dresidual[k] = SV(g);
     }
 }
 
@@ -401,7 +424,7 @@ fn grad_input_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_inv
     let c = grad_finish_in_pass(wg.y, wg.x, tid);
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let k = at(w, wg.y);
-        out[k] = S(fma(c.x, f32(dy[k]), fma(c.y, f32(x[k]), c.z)));
+        out[k] = SV(fma(V(c.x), V(dy[k]), fma(V(c.y), V(x[k]), V(c.z))));
     }
 }
 
@@ -411,7 +434,7 @@ fn grad_input_masked_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(lo
     let c = grad_finish_in_pass(wg.y, wg.x, tid);
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let k = at(w, wg.y);
-        out[k] = S(fma(c.x, masked_dy(k), fma(c.y, f32(x[k]), c.z)));
+        out[k] = SV(fma(V(c.x), masked_dy(k), fma(V(c.y), V(x[k]), V(c.z))));
     }
 }
 
@@ -425,8 +448,8 @@ fn grad_input_masked_add_finishing(
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let k = at(w, wg.y);
         let g = masked_dy(k);
-        out[k] = S(fma(c.x, g, fma(c.y, f32(x[k]), c.z)));
-        dresidual[k] = S(g);
+        out[k] = SV(fma(V(c.x), g, fma(V(c.y), V(x[k]), V(c.z))));
+        dresidual[k] = SV(g);
     }
 }
 

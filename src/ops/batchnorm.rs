@@ -13,6 +13,7 @@ use crate::error::{Error, Result};
 use crate::gpu::family::kernel_family;
 use crate::gpu::{Gpu, ShaderSource, Template, grid_1d};
 use crate::tensor::{Tensor, numel};
+use std::sync::OnceLock;
 
 /// Mode and constants, PyTorch's defaults.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -27,11 +28,15 @@ pub struct BatchNormOptions {
     /// (two passes each way) rather than in a pass of their own (three), where fusion is on
     /// and the adapter binds enough storage buffers. Off: the three-pass reference.
     pub finish_in_pass: bool,
+    /// Load and store four elements at a time where H*W is a multiple of 4 (the default; on
+    /// lavapipe 1.5-2x faster per pass); off, or DECISIONNCE_BN_VEC4=off for the whole process:
+    /// one at a time, the reference.
+    pub vectorize: bool,
 }
 
 impl Default for BatchNormOptions {
     fn default() -> Self {
-        Self { training: true, momentum: 0.1, eps: 1e-5, finish_in_pass: true }
+        Self { training: true, momentum: 0.1, eps: 1e-5, finish_in_pass: true, vectorize: true }
     }
 }
 
@@ -76,10 +81,18 @@ struct Params {
     _pad: [u32; 2],
 }
 
+/// Whether DECISIONNCE_BN_VEC4 leaves the vectorised passes on (anything but `off`, `0`, `false`).
+fn vec4_allowed() -> bool {
+    static ON: OnceLock<bool> = OnceLock::new();
+    *ON.get_or_init(|| {
+        !std::env::var("DECISIONNCE_BN_VEC4").is_ok_and(|v| matches!(v.trim(), "off" | "0" | "false"))
+    })
+}
+
 /// The sizes of one batchnorm (batch, channels, elements per channel per image) and the
 /// program that runs it (its partial-pass workgroup width; `subgroup`: the lanes of the
 /// generated subgroup variant, `None` for shaders/batchnorm.wgsl as it stands; `storage`: the
-/// activations' dtype).
+/// activations' dtype; `vw`: elements per storage item, 4 in the vectorised variant).
 #[derive(Clone, Debug)]
 struct Dims {
     n: usize,
@@ -89,10 +102,17 @@ struct Dims {
     subgroup: Option<u32>,
     min_per_thread: usize,
     storage: Dtype,
+    vw: usize,
 }
 
 impl Dims {
-    fn new(shape: &[usize], gpu: &Gpu, kernel: BatchNormKernel, storage: Dtype) -> Result<Self> {
+    fn new(
+        shape: &[usize],
+        gpu: &Gpu,
+        kernel: BatchNormKernel,
+        storage: Dtype,
+        opts: &BatchNormOptions,
+    ) -> Result<Self> {
         if storage == Dtype::F16 {
             gpu.require_f16("batch_norm")?;
         }
@@ -103,33 +123,42 @@ impl Dims {
             }
             (BatchNormKernel::Workgroup, _) => (256, None),
         };
+        let hw = numel(&shape[2..]);
+        // An item of four must stay inside one (image, channel) plane.
+        let vw = if opts.vectorize && vec4_allowed() && hw % 4 == 0 && hw > 0 { 4 } else { 1 };
         Ok(Self {
             n: shape[0],
             c: shape[1],
-            hw: numel(&shape[2..]),
+            hw,
             wg,
             subgroup,
             min_per_thread: min_per_thread(gpu),
             storage,
+            vw,
         })
     }
+    /// Elements per channel.
     fn count(&self) -> usize {
         self.n * self.hw
     }
-    /// Chunks of N*HW per channel: enough workgroups in all, each with real work per thread.
+    /// Storage items per channel (what the passes walk).
+    fn items(&self) -> usize {
+        self.count() / self.vw
+    }
+    /// Chunks of a channel's items: enough workgroups in all, each with real work per thread.
     fn chunks(&self) -> (usize, usize) {
-        let count = self.count().max(1);
+        let count = self.items().max(1);
         let chunks = count.div_ceil(self.wg * self.min_per_thread).clamp(1, 4096);
         let chunk = count.div_ceil(chunks);
         (chunk, count.div_ceil(chunk))
     }
     fn params(&self, opts: &BatchNormOptions) -> Params {
         let (chunk, chunks) = self.chunks();
-        let hw = self.hw.max(1);
+        let hw = (self.hw / self.vw).max(1);
         Params {
             c: self.c as u32,
             hw: hw as u32,
-            count: self.count() as u32,
+            count: self.items() as u32,
             chunk: chunk as u32,
             chunks: chunks as u32,
             step_q: (self.wg / hw) as u32,
@@ -152,48 +181,69 @@ impl Dims {
         groups: [u32; 3],
     ) -> Result<()> {
         let gpu = bindings[0].1.gpu();
-        let (lanes, storage) = (self.subgroup, self.storage);
-        let kernel = match (lanes, storage) {
-            (None, Dtype::F32) => gpu.kernel(shader("batchnorm"), entry)?,
-            _ => {
-                gpu.generated_kernel(&variant_key(lanes, storage), entry, || variant_source(lanes, storage))?
-            }
+        let v = Variant { lanes: self.subgroup, storage: self.storage, vw: self.vw };
+        let kernel = match v {
+            Variant { lanes: None, storage: Dtype::F32, vw: 1 } => gpu.kernel(shader("batchnorm"), entry)?,
+            _ => gpu.generated_kernel(&v.key(), entry, || v.source())?,
         };
         let b: Vec<_> = bindings.iter().map(|(slot, t)| t.bind(*slot)).collect();
         gpu.dispatch(&kernel, bytemuck::bytes_of(p), &b, groups)
     }
 }
 
-/// The cache key of a generated variant (the f32 subgroup keys as they were before f16).
-fn variant_key(lanes: Option<u32>, storage: Dtype) -> String {
-    match (lanes, storage) {
-        (Some(lanes), Dtype::F32) => format!("batchnorm[subgroup {lanes}]"),
-        (Some(lanes), _) => format!("batchnorm[subgroup {lanes} {storage}]"),
-        (None, _) => format!("batchnorm[{storage}]"),
-    }
+/// One program of shaders/batchnorm.wgsl: with `lanes`, workgroups of one subgroup reduced by
+/// `subgroupAdd`; the activations stored as `storage`; `vw` elements per storage item (1 or 4).
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Variant {
+    lanes: Option<u32>,
+    storage: Dtype,
+    vw: usize,
 }
 
-/// shaders/batchnorm.wgsl with the activations stored as `storage` and, with `lanes`,
-/// workgroups of one subgroup reduced by `subgroupAdd`.
-fn variant_source(lanes: Option<u32>, storage: Dtype) -> ShaderSource {
-    let mut t = Template::new(shader("batchnorm"), variant_key(lanes, storage)).storage(storage);
-    if let Some(lanes) = lanes {
-        t = t.set_u32("WG", lanes).fill(
-            "REDUCE",
-            "fn workgroup_sum(tid: u32, v: vec2<f32>) -> vec2<f32> {\n    return subgroupAdd(v);\n}\n\n\
-             fn workgroup_sum_all(tid: u32, v: vec2<f32>) -> vec2<f32> {\n    return subgroupAdd(v);\n}\n",
-        );
+impl Variant {
+    /// The cache key (the scalar keys as they were before the vectorised variant).
+    fn key(&self) -> String {
+        let vec = if self.vw == 4 { " vec4" } else { "" };
+        match (self.lanes, self.storage) {
+            (Some(lanes), Dtype::F32) => format!("batchnorm[subgroup {lanes}{vec}]"),
+            (Some(lanes), storage) => format!("batchnorm[subgroup {lanes} {storage}{vec}]"),
+            (None, storage) => format!("batchnorm[{storage}{vec}]"),
+        }
     }
-    t.build()
+
+    fn source(&self) -> ShaderSource {
+        let mut t = Template::new(shader("batchnorm"), self.key()).storage(self.storage);
+        if let Some(lanes) = self.lanes {
+            t = t.set_u32("WG", lanes).fill(
+                "REDUCE",
+                "fn workgroup_sum(tid: u32, v: vec2<f32>) -> vec2<f32> {\n    return subgroupAdd(v);\n}\n\n\
+                 fn workgroup_sum_all(tid: u32, v: vec2<f32>) -> vec2<f32> {\n    return subgroupAdd(v);\n}\n",
+            );
+        }
+        if self.vw == 4 {
+            t = t.set_u32("VW", 4).set("SV", "vec4<S>").set("V", "vec4<f32>").fill(
+                "ITEM",
+                "fn item_sum(v: V) -> f32 {\n    return dot(v, V(1.0));\n}\n\n\
+                 fn first(v: SV) -> f32 {\n    return f32(v.x);\n}\n",
+            );
+        }
+        t.build()
+    }
 }
 
 /// Every generated batchnorm program (for shader validation tests).
 pub fn all_variants() -> Vec<ShaderSource> {
-    vec![
-        variant_source(Some(8), Dtype::F32),
-        variant_source(None, Dtype::F16),
-        variant_source(Some(8), Dtype::F16),
-    ]
+    let mut out = Vec::new();
+    for vw in [1, 4] {
+        for (lanes, storage) in
+            [(Some(8), Dtype::F32), (None, Dtype::F16), (Some(8), Dtype::F16), (None, Dtype::F32)]
+        {
+            if (lanes, storage, vw) != (None, Dtype::F32, 1) {
+                out.push(Variant { lanes, storage, vw }.source());
+            }
+        }
+    }
+    out
 }
 
 /// The per-(chunk, channel) partial sums of x that the statistics combine.
@@ -299,7 +349,7 @@ pub(crate) fn backward_raw(
     want_params: bool,
 ) -> Result<Grads> {
     let gpu = x.gpu();
-    let d = &Dims::new(x.shape(), gpu, kernel, x.dtype())?;
+    let d = &Dims::new(x.shape(), gpu, kernel, x.dtype(), opts)?;
     let p = d.params(opts);
     same_storage(x, &[("output gradient", Some(gy)), ("output", y)])?;
     let masked = match (epilogue.relu, y) {
@@ -395,6 +445,8 @@ pub(crate) fn fold_into_conv(
         ));
     }
     let c = conv_weight.shape().first().copied().unwrap_or(0);
+    // Eval-mode statistics and one thread per weight: nothing to vectorise.
+    let opts = &BatchNormOptions { vectorize: false, ..*opts };
     let d = &check(
         &conv_weight.detach().reshape(&[1, c, conv_weight.numel() / c.max(1)])?,
         weight,
@@ -427,7 +479,7 @@ fn check(
     if shape.len() < 2 {
         return Err(Error::shape(op, format!("input must be [N, C, ...], got {shape:?}")));
     }
-    let d = Dims::new(shape, x.gpu(), kernel, x.dtype())?;
+    let d = Dims::new(shape, x.gpu(), kernel, x.dtype(), opts)?;
     for (what, t) in [("weight", weight), ("bias", bias)]
         .into_iter()
         .chain(running.into_iter().flat_map(|(m, v)| [("running mean", m), ("running var", v)]))

@@ -9,9 +9,21 @@ fn kernels() -> Vec<BatchNormKernel> {
 }
 
 /// [N, C, ...] shapes: batch 1, one channel with many values (several partial chunks), a
-/// single value per image, odd sizes, and rank 2 (BatchNorm1d).
-const SHAPES: [&[usize]; 7] =
-    [&[1, 3, 5, 7], &[2, 17, 3, 3], &[4, 1, 33, 33], &[3, 5, 1, 1], &[5, 2, 41, 43], &[7, 6], &[2, 64, 9, 9]];
+/// single value per image, odd sizes, and rank 2 (BatchNorm1d); the last three have H*W a
+/// multiple of 4, which the vectorised passes take (one item per plane at 2x2, many chunks at
+/// 64x64).
+const SHAPES: [&[usize]; 10] = [
+    &[1, 3, 5, 7],
+    &[2, 17, 3, 3],
+    &[4, 1, 33, 33],
+    &[3, 5, 1, 1],
+    &[5, 2, 41, 43],
+    &[7, 6],
+    &[2, 64, 9, 9],
+    &[3, 5, 4, 4],
+    &[2, 3, 2, 2],
+    &[4, 1, 64, 64],
+];
 
 fn dims(shape: &[usize]) -> (usize, usize, usize) {
     (shape[0], shape[1], shape[2..].iter().product())
@@ -218,7 +230,7 @@ fn assert_same_outputs(what: &str, got: &[Vec<f32>], want: &[Vec<f32>]) {
 /// the epilogue on its own and together.
 #[test]
 fn fused_epilogue_matches_the_unfused_composition() {
-    let shapes: [&[usize]; 4] = [&[2, 3, 5, 7], &[3, 5, 1, 1], &[1, 4, 33, 17], &[4, 6]];
+    let shapes: [&[usize]; 5] = [&[2, 3, 5, 7], &[3, 5, 1, 1], &[1, 4, 33, 17], &[4, 6], &[2, 3, 4, 8]];
     for kernel in kernels() {
         for (i, shape) in shapes.iter().enumerate() {
             let case = BnCase::new(shape, 40 + i as u64);
@@ -252,7 +264,8 @@ fn fused_epilogue_matches_the_unfused_composition() {
 /// channel and with more chunks than a workgroup has lanes.
 #[test]
 fn statistics_finished_inside_the_element_pass_match_a_finish_pass_of_their_own() {
-    let shapes: [&[usize]; 5] = [&[2, 3, 5, 7], &[3, 5, 1, 1], &[4, 1, 33, 33], &[2, 3, 67, 71], &[9, 6]];
+    let shapes: [&[usize]; 6] =
+        [&[2, 3, 5, 7], &[3, 5, 1, 1], &[4, 1, 33, 33], &[2, 3, 67, 71], &[9, 6], &[4, 1, 32, 64]];
     for kernel in kernels() {
         for (i, shape) in shapes.iter().enumerate() {
             let case = BnCase::new(shape, 140 + i as u64);
@@ -266,6 +279,36 @@ fn statistics_finished_inside_the_element_pass_match_a_finish_pass_of_their_own(
                 };
                 let what = format!("{kernel:?} {shape:?} residual {residual} relu {relu}");
                 assert_same_outputs(&what, &run(true), &run(false));
+            }
+        }
+    }
+}
+
+/// The vectorised passes (four elements per load where H*W is a multiple of 4) equal the scalar
+/// ones: output, running statistics and every gradient, in each mode and epilogue, with one item
+/// per plane (2x2), one chunk per channel, and more chunks than a workgroup has lanes.
+#[test]
+fn vectorised_passes_match_the_scalar_ones() {
+    let shapes: [&[usize]; 4] = [&[3, 5, 2, 2], &[2, 3, 4, 12], &[4, 1, 64, 64], &[1, 2, 8, 4]];
+    for kernel in kernels() {
+        for (i, shape) in shapes.iter().enumerate() {
+            let case = BnCase::new(shape, 240 + i as u64);
+            for (training, finish_in_pass) in [(true, true), (true, false), (false, true)] {
+                for (residual, relu) in [(false, false), (false, true), (true, false), (true, true)] {
+                    let run = |vectorize: bool| {
+                        let opts =
+                            BatchNormOptions { training, finish_in_pass, vectorize, ..Default::default() };
+                        case.run(&|x, w, b, running, r| {
+                            x.batch_norm_fused(w, b, Some(running), opts, kernel, residual.then_some(r), relu)
+                                .unwrap()
+                        })
+                    };
+                    let what = format!(
+                        "{kernel:?} {shape:?} train {training} finish in pass {finish_in_pass} residual \
+                         {residual} relu {relu}"
+                    );
+                    assert_same_outputs(&what, &run(true), &run(false));
+                }
             }
         }
     }
@@ -373,8 +416,17 @@ fn f16_forward_and_backward_match_reference_every_variant() {
         return;
     }
     let half = |d: &[f32], s: &[usize]| Tensor::from_slice_dtype(&g, d, s, Dtype::F16).unwrap();
-    // Batch 1 and 3, odd channel counts and sizes, one channel with several partial chunks, rank 3.
-    let shapes: [&[usize]; 5] = [&[1, 3, 5, 7], &[3, 5, 3, 3], &[3, 1, 33, 33], &[1, 3, 67, 71], &[3, 7, 6]];
+    // Batch 1 and 3, odd channel counts and sizes, one channel with several partial chunks, rank 3;
+    // H*W a multiple of 4 (the vectorised passes) in the last two.
+    let shapes: [&[usize]; 7] = [
+        &[1, 3, 5, 7],
+        &[3, 5, 3, 3],
+        &[3, 1, 33, 33],
+        &[1, 3, 67, 71],
+        &[3, 7, 6],
+        &[3, 5, 4, 4],
+        &[2, 1, 48, 64],
+    ];
     let modes = [F16Mode::Finishing, F16Mode::ThreePass, F16Mode::NoRunning, F16Mode::Eval];
     for kernel in kernels() {
         for (i, shape) in shapes.iter().enumerate() {

@@ -212,16 +212,21 @@ fn subgroup_block() -> (u32, u32) {
     (ra, nb)
 }
 
-/// The register block of a `subgroup` pass with few rows (measured on lavapipe, 8 lanes: the
-/// forward of a 4- or 8-channel stem layer 1.2-1.8x faster at (1, 4) than at (4, 1), the
-/// backward passes best at (1, 2)); `None` with DECISIONNCE_CONV_SMALL=off, for comparison.
-fn small_block(pass: Pass) -> Option<(u32, u32)> {
+/// The register block of a `subgroup` pass with few rows, where the default's 4 row registers
+/// (32 rows at 8 lanes) would be mostly padding. Measured on lavapipe, 8 lanes: at most one
+/// subgroup's width of rows, the forward of a 4- or 8-channel stem layer 1.2-1.8x faster at
+/// (1, 4) than at (4, 1), the backward passes best at (1, 2); up to two widths (a 16-channel
+/// 3x3 layer), (2, 2) 2.0-2.2x faster than (4, 1) in all three passes. `None` for more rows, or
+/// with DECISIONNCE_CONV_SMALL=off, for comparison.
+fn small_block(pass: Pass, rows: usize, lanes: u32) -> Option<(u32, u32)> {
     static OFF: OnceLock<bool> = OnceLock::new();
     let off = *OFF.get_or_init(|| {
         std::env::var("DECISIONNCE_CONV_SMALL").is_ok_and(|v| matches!(v.trim(), "off" | "0" | "false"))
     });
+    let lanes = lanes as usize;
     match pass {
-        _ if off => None,
+        _ if off || rows > 2 * lanes => None,
+        _ if rows > lanes => Some((2, 2)),
         Pass::Forward => Some((1, 4)),
         Pass::BackwardData | Pass::BackwardWeight => Some((1, 2)),
     }
@@ -263,12 +268,14 @@ impl Storage {
     }
 }
 
-/// One generated subgroup program: subgroup width, register blocking and storage.
+/// One generated subgroup program: subgroup width, register blocking, the rows of its tile
+/// and storage.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 struct SubgroupConv {
     lanes: u32,
     ra: u32,
     nb: u32,
+    rows: u32,
     storage: Storage,
 }
 
@@ -293,8 +300,18 @@ impl Pass {
 }
 
 impl SubgroupConv {
+    /// Block (ra, nb) for a pass of `needed` rows. A tile is `lanes * ra` rows, except with one
+    /// row register and fewer rows than lanes: then only the rows needed, rounded up to 4 (a
+    /// 4-channel stem layer computes 4 rows, not 8 of which 4 would be padding; the lanes past
+    /// them still load and broadcast, but no FMA or store is spent on them).
+    fn new(lanes: u32, (ra, nb): (u32, u32), storage: Storage, needed: usize) -> Self {
+        let full = lanes * ra;
+        let rows =
+            if ra == 1 { (needed.max(1) as u32).next_multiple_of(4).clamp(full.min(4), full) } else { full };
+        Self { lanes, ra, nb, rows, storage }
+    }
     fn rows(&self) -> u32 {
-        self.lanes * self.ra
+        self.rows
     }
     fn cols(&self) -> u32 {
         4 * self.lanes * self.nb
@@ -415,7 +432,9 @@ impl SubgroupConv {
 
     /// The program's name in the pipeline cache.
     fn key(&self) -> String {
-        format!("conv2d_subgroup[l={} ra={} nb={}{}]", self.lanes, self.ra, self.nb, self.storage.key())
+        let rows =
+            if self.rows == self.lanes * self.ra { String::new() } else { format!(" rows={}", self.rows) };
+        format!("conv2d_subgroup[l={} ra={} nb={}{rows}{}]", self.lanes, self.ra, self.nb, self.storage.key())
     }
 
     /// shaders/conv2d_subgroup.wgsl with this variant's constants and unrolled code.
@@ -444,15 +463,20 @@ impl SubgroupConv {
 
 /// Every generated conv2d program (for shader validation tests).
 pub fn all_variants() -> Vec<ShaderSource> {
-    let mut blocks = vec![subgroup_block(), (1, 2)];
-    blocks.extend([Pass::Forward, Pass::BackwardData].into_iter().filter_map(small_block));
+    // Every block at full height, and the one-register blocks at 4 rows.
+    let mut blocks: Vec<((u32, u32), usize)> = vec![(subgroup_block(), 32), ((1, 2), 8), ((1, 2), 4)];
+    for pass in [Pass::Forward, Pass::BackwardData] {
+        for rows in [4, 8, 16] {
+            blocks.extend(small_block(pass, rows, 8).map(|b| (b, rows)));
+        }
+    }
     blocks.sort();
     blocks.dedup();
     let f16 = Storage { input: Dtype::F16, out: Dtype::F16 };
     let f16_in = Storage { input: Dtype::F16, out: Dtype::F32 };
     let mut out: Vec<ShaderSource> = [f16, f16_in].into_iter().map(Storage::tiled).collect();
     for storage in [Storage::default(), f16, f16_in] {
-        out.extend(blocks.iter().map(|&(ra, nb)| SubgroupConv { lanes: 8, ra, nb, storage }.source()));
+        out.extend(blocks.iter().map(|&(block, rows)| SubgroupConv::new(8, block, storage, rows).source()));
     }
     out
 }
@@ -473,13 +497,10 @@ fn program(
             let lanes = Conv2dKernel::FAMILY.lanes(gpu).ok_or_else(|| {
                 Error::invalid("conv2d", "the subgroup kernel needs an adapter with fixed-width subgroups")
             })?;
-            let (ra, nb) = match small_block(pass) {
-                // A pass with at most one subgroup's width of rows: a tile of one row register
-                // (the default's four would be mostly padding), wider in columns instead.
-                Some(block) if rows <= lanes as usize => block,
-                _ => subgroup_block(),
-            };
-            let v = SubgroupConv { lanes, ra, nb, storage };
+            // A pass with few rows: fewer row registers than the default's four (which would be
+            // mostly padding), wider in columns instead.
+            let block = small_block(pass, rows, lanes).unwrap_or_else(subgroup_block);
+            let v = SubgroupConv::new(lanes, block, storage, rows);
             Ok((v.rows(), v.cols(), Some(v)))
         }
         Conv2dKernel::Tiled => Ok((64, 64, None)),

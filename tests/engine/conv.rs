@@ -10,7 +10,7 @@ fn kernels() -> Vec<Conv2dKernel> {
 /// (batch, cin, cout, h, w, kh, kw, stride, pad, bias)
 type Case = (usize, usize, usize, usize, usize, usize, usize, usize, usize, bool);
 
-const CASES: [Case; 13] = [
+const CASES: [Case; 14] = [
     (1, 1, 1, 1, 1, 1, 1, 1, 0, false),
     (1, 3, 5, 7, 7, 3, 3, 1, 1, true),
     (2, 5, 17, 9, 8, 3, 3, 2, 1, false),
@@ -26,6 +26,8 @@ const CASES: [Case; 13] = [
     // A 7x7 stride-2 stem with 4 output channels (a 4-row tile), and 4 channels in and out.
     (3, 3, 4, 15, 14, 7, 7, 2, 3, true),
     (1, 4, 4, 9, 10, 3, 3, 1, 1, false),
+    // 12 channels in, 14 out (two-register tiles of 16 rows in every pass), several column tiles.
+    (2, 12, 14, 10, 11, 3, 3, 1, 1, true),
 ];
 
 fn geometry(c: &Case) -> (Conv2dGeometry, Conv2dOptions) {

@@ -8,10 +8,13 @@
 //
 // This file is a template: src/train/optim.rs sets SLOTS and repeats the slot-0 bindings and the
 // slot-0 case for every slot (`_0` renamed, binding numbers shifted by 4 per slot). As it stands
-// it is the one-slot program.
+// it is the one-slot program. The one-slot program also comes vectorised (V = vec4<f32>, the
+// slot's n and threads counting vec4s) for a tensor whose length is a multiple of 4: the same
+// arithmetic on four elements per load and store.
 
 const SLOTS: u32 = 1u;
 const WG: u32 = 256u;
+alias V = f32;  // one element of the slots' arrays
 
 struct Slot {
     n: u32,
@@ -56,10 +59,10 @@ struct Scaler {
 @group(0) @binding(1) var<storage, read> grad_scale: array<f32>;
 @group(0) @binding(2) var<storage, read> scaler_step: Scaler;
 // @BINDINGS_BEGIN
-@group(0) @binding(3) var<storage, read_write> param_0: array<f32>;
-@group(0) @binding(4) var<storage, read> grad_0: array<f32>;
-@group(0) @binding(5) var<storage, read_write> exp_avg_0: array<f32>;
-@group(0) @binding(6) var<storage, read_write> exp_avg_sq_0: array<f32>;
+@group(0) @binding(3) var<storage, read_write> param_0: array<V>;
+@group(0) @binding(4) var<storage, read> grad_0: array<V>;
+@group(0) @binding(5) var<storage, read_write> exp_avg_0: array<V>;
+@group(0) @binding(6) var<storage, read_write> exp_avg_sq_0: array<V>;
 // @BINDINGS_END
 
 // Where a workgroup works: its slot and the element of this thread in that slot's tensors.
@@ -81,9 +84,15 @@ fn at(wg: vec3<u32>, lid: u32) -> At {
     return At(j, i, i < p.slot[j].n);
 }
 
-// Adam's moments and weight from the gradient g (already multiplied by its factor); returns
-// (weight, m, v) for the slot's arrays. The order of operations is optim.wgsl's.
-fn adam(w_in: f32, g_in: f32, m_in: f32, v_in: f32, lr: f32, weight_decay: f32, bc1: f32, bc2_sqrt: f32) -> vec3<f32> {
+struct Updated {
+    w: V,
+    m: V,
+    v: V,
+}
+
+// Adam's moments and weight from the gradient g (already multiplied by its factor), for the
+// slot's arrays. The order of operations is optim.wgsl's.
+fn adam(w_in: V, g_in: V, m_in: V, v_in: V, lr: f32, weight_decay: f32, bc1: f32, bc2_sqrt: f32) -> Updated {
     var w = w_in;
     var g = g_in;
     if (p.decoupled == 1u) {
@@ -94,7 +103,7 @@ fn adam(w_in: f32, g_in: f32, m_in: f32, v_in: f32, lr: f32, weight_decay: f32, 
     let m = m_in + (g - m_in) * (1.0 - p.beta1);
     let v = v_in * p.beta2 + (1.0 - p.beta2) * g * g;
     let denom = sqrt(v) / bc2_sqrt + p.eps;
-    return vec3<f32>(w - (lr / bc1) * (m / denom), m, v);
+    return Updated(w - (lr / bc1) * (m / denom), m, v);
 }
 
 // One slot's update: the gradient times `mult`, at the given bias corrections.
@@ -104,9 +113,9 @@ fn slot_update(a: At, mult: f32, bc1: f32, bc2_sqrt: f32) {
         // @CASES_BEGIN
         case 0u: {
             let r = adam(param_0[a.i], grad_0[a.i] * mult, exp_avg_0[a.i], exp_avg_sq_0[a.i], s.lr, s.weight_decay, bc1, bc2_sqrt);
-            param_0[a.i] = r.x;
-            exp_avg_0[a.i] = r.y;
-            exp_avg_sq_0[a.i] = r.z;
+            param_0[a.i] = r.w;
+            exp_avg_0[a.i] = r.m;
+            exp_avg_sq_0[a.i] = r.v;
         }
         // @CASES_END
         default: {}

@@ -118,9 +118,18 @@ fn source(slots: usize) -> ShaderSource {
         .build()
 }
 
+const VEC4_KEY: &str = "optim_group[vec4]";
+
+/// The one-slot program on vec4 elements.
+fn vec4_source() -> ShaderSource {
+    Template::new(shader("optim_group"), VEC4_KEY).set("V", "vec4<f32>").build()
+}
+
 /// Every generated group program (for shader validation tests).
 pub fn all_variants() -> Vec<ShaderSource> {
-    (2..=MAX_SLOTS).map(source).collect()
+    let mut out: Vec<_> = (2..=MAX_SLOTS).map(source).collect();
+    out.push(vec4_source());
+    out
 }
 
 /// One dispatch of `pass` over `members` (at most [`slots_for`] of them).
@@ -129,17 +138,21 @@ pub(crate) fn dispatch(gpu: &Gpu, pass: Pass<'_>, shared: Shared, members: &[&Me
     if slots == 0 {
         return Ok(());
     }
+    // A tensor of its own whose length is a multiple of 4 runs on vec4 elements (on lavapipe the
+    // tiny model's token embedding, 3.2 M weights, 1.9x faster); the slot then counts vec4s.
+    let vw = if slots == 1 && members[0].param.numel() % 4 == 0 { 4 } else { 1 };
     let mut table = vec![Slot::default(); slots];
     let mut first = 0usize;
     for (slot, m) in table.iter_mut().zip(members) {
+        let n = m.param.numel() / vw;
         *slot = Slot {
-            n: m.param.numel() as u32,
+            n: n as u32,
             first: first as u32,
             lr: m.lr,
             weight_decay: m.weight_decay,
             ..Slot::default()
         };
-        first += m.param.numel().div_ceil(WG);
+        first += n.div_ceil(WG);
     }
     let groups = crate::gpu::grid_1d(first * WG, WG as u32);
     let header = Header {
@@ -168,7 +181,9 @@ pub(crate) fn dispatch(gpu: &Gpu, pass: Pass<'_>, shared: Shared, members: &[&Me
             m.exp_avg_sq.bind(base + 3),
         ]);
     }
-    let kernel = if slots == 1 {
+    let kernel = if vw == 4 {
+        gpu.generated_kernel(VEC4_KEY, entry, vec4_source)?
+    } else if slots == 1 {
         gpu.kernel(shader("optim_group"), entry)?
     } else {
         gpu.generated_kernel(&key(slots), entry, || source(slots))?

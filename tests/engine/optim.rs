@@ -243,7 +243,9 @@ fn every_element_of_every_gradient_is_checked() {
 fn many_params(seed: u64) -> (Vec<(String, Tensor)>, Vec<Vec<f32>>) {
     let g = gpu();
     let shapes: Vec<Vec<usize>> =
-        [1usize, 255, 256, 257, 3, 1000, 7, 64, 513, 2, 31, 4097, 5, 129, 11, 300, 17, 9, 1, 20000]
+        // The last two have dispatches of their own: on vec4 elements (20000), and on f32 ones
+        // (16387, not a multiple of 4).
+        [1usize, 255, 256, 257, 3, 1000, 7, 64, 513, 2, 31, 4097, 5, 129, 11, 300, 17, 9, 1, 20000, 16387]
             .iter()
             .enumerate()
             .map(|(i, &n)| if i % 3 == 0 { vec![n] } else { vec![1, n] })

@@ -25,6 +25,11 @@ alias S = f32;
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> src: array<S>;
 @group(0) @binding(2) var<storage, read_write> dst: array<S>;
+// The same tensors seen four (inputs) and two (outputs) elements at a time, for `avgpool2_*`.
+@group(0) @binding(3) var<storage, read> src4: array<vec4<S>>;
+@group(0) @binding(4) var<storage, read_write> dst2: array<vec2<S>>;
+@group(0) @binding(5) var<storage, read> src2: array<vec2<S>>;
+@group(0) @binding(6) var<storage, read_write> dst4: array<vec4<S>>;
 
 struct Window {
     ok: bool,
@@ -71,4 +76,49 @@ fn avgpool_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocat
             dst[row + b] = g;
         }
     }
+}
+
+// k = 2 with W a multiple of 4 (every 2x2 pool of CLIP's ResNets but the 14x14 one): one thread
+// per pair of neighbouring windows, which read one vec4 from each of their two input rows and
+// write one vec2, so a lane moves 16 bytes per load where the kernels above move 4. Sums in
+// the same order as `avgpool_forward`'s.
+struct Pair {
+    ok: bool,
+    out: u32, // vec2 index of the two outputs
+    at: u32,  // vec4 index of the top row's four inputs; the bottom row's is at + w / 4
+}
+
+fn pair(wg: vec3<u32>, lid: u32) -> Pair {
+    let plane = wg.y + wg.z * p.gy;
+    let s = wg.x * 64u + lid;
+    let per_row = p.ow / 2u;
+    let ok = plane < p.planes && s < p.oh * per_row;
+    let oy = s / per_row;
+    let j = s - oy * per_row;
+    return Pair(ok, plane * p.oh * per_row + s, plane * p.h * (p.w / 4u) + oy * (p.w / 2u) + j);
+}
+
+@compute @workgroup_size(64)
+fn avgpool2_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let q = pair(wg, lid);
+    if (!q.ok) {
+        return;
+    }
+    let t = vec4<f32>(src4[q.at]);
+    let b = vec4<f32>(src4[q.at + p.w / 4u]);
+    let sums = vec2<f32>(((t.x + t.y) + b.x) + b.y, ((t.z + t.w) + b.z) + b.w);
+    dst2[q.out] = vec2<S>(sums * p.scale);
+}
+
+// src2 = dY [planes, oh, ow / 2] as pairs, dst4 = dX [planes, h, w / 4] as fours.
+@compute @workgroup_size(64)
+fn avgpool2_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let q = pair(wg, lid);
+    if (!q.ok) {
+        return;
+    }
+    let g = vec2<S>(vec2<f32>(src2[q.out]) * p.scale);
+    let four = vec4<S>(g.x, g.x, g.y, g.y);
+    dst4[q.at] = four;
+    dst4[q.at + p.w / 4u] = four;
 }

@@ -41,10 +41,21 @@ fn split4(op: &'static str, shape: &[usize]) -> Result<[usize; 4]> {
         .map_err(|_| Error::shape(op, format!("input must be [N, C, H, W], got {shape:?}")))
 }
 
+/// Whether a pool runs on pairs of windows (`avgpool2_*` in shaders/pool.wgsl): 2x2 windows
+/// over rows of a multiple of 4, so that each row's vec4s and each output row's vec2s stay
+/// inside it.
+fn pairs(w: usize, k: usize) -> bool {
+    k == 2 && w.is_multiple_of(4)
+}
+
+/// Runs `entry` (avgpool_forward or avgpool_backward) on src, writing dst: the pair kernels
+/// where [`pairs`] allows.
 fn launch(entry: &'static str, src: &Tensor, dst: &Tensor, x: [usize; 4], k: usize) -> Result<()> {
     let [n, c, h, w] = x;
     let (oh, ow) = (h / k, w / k);
-    let (groups, gy) = rows_grid((oh * ow).div_ceil(64), n * c);
+    let paired = pairs(w, k);
+    let threads = if paired { oh * ow / 2 } else { oh * ow };
+    let (groups, gy) = rows_grid(threads.div_ceil(64), n * c);
     let p = Params {
         planes: (n * c) as u32,
         h: h as u32,
@@ -56,8 +67,13 @@ fn launch(entry: &'static str, src: &Tensor, dst: &Tensor, x: [usize; 4], k: usi
         scale: 1.0 / (k * k) as f32,
     };
     let gpu = src.gpu();
+    let (entry, slots) = match (paired, entry) {
+        (false, _) => (entry, [1, 2]),
+        (true, "avgpool_forward") => ("avgpool2_forward", [3, 4]),
+        (true, _) => ("avgpool2_backward", [5, 6]),
+    };
     let kernel = super::storage_kernel(gpu, "pool", entry, src.dtype(), "avg_pool2d")?;
-    gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &[src.bind(1), dst.bind(2)], groups)
+    gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &[src.bind(slots[0]), dst.bind(slots[1])], groups)
 }
 
 /// dX of average pooling: each window's k*k inputs get dY / k^2, the dropped edge zero.

@@ -2,7 +2,11 @@ use crate::common::*;
 use decisionnce::Tensor;
 use decisionnce::ops::pool;
 
-const POOLS: [([usize; 4], usize); 8] = [
+/// Odd sizes, dropped edges, batch 1 and 3; 2x2 pools over rows of a multiple of 4 (the pair
+/// kernels) in [3, 2, 8, 8], [1, 3, 4, 4] and [2, 3, 7, 12] (a dropped bottom row).
+const POOLS: [([usize; 4], usize); 10] = [
+    ([1, 3, 4, 4], 2),
+    ([2, 3, 7, 12], 2),
     ([1, 1, 1, 1], 1),
     ([2, 3, 7, 7], 2),
     ([1, 5, 6, 9], 3),
@@ -32,13 +36,15 @@ fn avg_pool_forward_and_backward_match_reference() {
 
 #[test]
 fn avg_pool_and_spatial_mean_gradients_match_finite_differences() {
-    check_gradients(
-        "avg_pool2d",
-        &[(random(1, 70, -1.0, 1.0), vec![2, 1, 5, 7])],
-        &|t| t[0].avg_pool2d(2),
-        1e-2,
-        1e-2,
-    );
+    for shape in [vec![2, 1, 5, 7], vec![2, 1, 5, 8]] {
+        check_gradients(
+            &format!("avg_pool2d {shape:?}"),
+            &[(random(1, shape.iter().product(), -1.0, 1.0), shape)],
+            &|t| t[0].avg_pool2d(2),
+            1e-2,
+            1e-2,
+        );
+    }
     check_gradients(
         "spatial_mean",
         &[(random(2, 60, -1.0, 1.0), vec![2, 3, 5, 2])],

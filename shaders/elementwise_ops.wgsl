@@ -1,6 +1,6 @@
 // Shared part (spliced in at `// @part elementwise_ops`): the parameters of the elementwise
 // kernels (shaders/elementwise.wgsl, scalar; shaders/elementwise_vec4.wgsl, vec4) and the
-// maps, bindings and unary kernels both use.
+// maps, bindings, strided copy and unary kernels both use.
 
 struct Params {
     n: u32,          // output elements (vec4s in the vec4 kernels)
@@ -128,4 +128,58 @@ fn unary_backward(@builtin(global_invocation_id) gid: vec3<u32>) {
     let i = linear(gid);
     if (i >= p.n) { return; }
     out[i] = SV(V(b[i]) * unary_derivative(p.op, V(a[i])));
+}
+
+fn dim(v: array<vec4<u32>, 2>, d: u32) -> u32 {
+    return v[d / 4u][d % 4u];
+}
+
+// Offsets into a and b for output linear index i, and i's coordinate along the last dimension.
+// Integer division is slow on CPU adapters (no vector divide), so strided kernels call this once
+// per run of consecutive outputs and then step the offsets along the last dimension.
+struct Cursor {
+    oa: u32,
+    ob: u32,
+    last: u32,
+}
+
+fn cursor(i: u32) -> Cursor {
+    var rem = i;
+    var c = Cursor(0u, 0u, 0u);
+    for (var d = i32(p.rank) - 1; d >= 0; d = d - 1) {
+        let size = dim(p.shape, u32(d));
+        let coord = rem % size;
+        if (u32(d) == p.rank - 1u) {
+            c.last = coord;
+        }
+        c.oa = c.oa + coord * dim(p.sa, u32(d));
+        c.ob = c.ob + coord * dim(p.sb, u32(d));
+        rem = rem / size;
+    }
+    return c;
+}
+
+// Outputs per thread in the strided kernels (launchers size their grids with it).
+const PER_THREAD: u32 = 8u;
+
+// out[i] = alpha * a[strided(i)]: broadcast (stride 0), permute and transpose are all this one
+// gather; PER_THREAD consecutive outputs per thread. On vec4s (shaders/elementwise_vec4.wgsl) where
+// the innermost dimension is contiguous in both and a multiple of 4: shape and strides count vec4s.
+@compute @workgroup_size(256)
+fn strided_copy(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let start = linear(gid) * PER_THREAD;
+    if (start >= p.n) { return; }
+    let end = min(start + PER_THREAD, p.n);
+    let last = p.rank - 1u;
+    let size = dim(p.shape, last);
+    let step_a = dim(p.sa, last);
+    var c = cursor(start);
+    for (var i = start; i < end; i = i + 1u) {
+        out[i] = SV(p.alpha * V(a[c.oa]));
+        c.last = c.last + 1u;
+        c.oa = c.oa + step_a;
+        if (c.last == size && i + 1u < end) {
+            c = cursor(i + 1u);
+        }
+    }
 }

@@ -372,15 +372,30 @@ fn binary_raw(a: &Tensor, b: &Tensor, op: Binary) -> Result<Tensor> {
     Ok(out)
 }
 
-/// out[i] = alpha * x[strided(i)] for an output of `out_shape`.
+/// out[i] = alpha * x[strided(i)] for an output of `out_shape`: on vec4s where the innermost
+/// dimension (after merging) is contiguous in x and a multiple of 4, and every other stride a
+/// multiple of 4 (a head split or merge, a transpose of [.., L, d] blocks, a broadcast over
+/// rows), else one element at a time.
 pub(crate) fn strided_copy(x: &Tensor, out_shape: &[usize], strides: &[usize], alpha: f32) -> Result<Tensor> {
     let out = Tensor::empty_dtype(x.gpu(), out_shape, x.dtype())?;
-    let groups = grid_1d(out.numel().div_ceil(PER_THREAD), WG);
-    let mut p = Params::new(out.numel(), 0, groups);
-    p.alpha = alpha;
     let zeros = vec![0; out_shape.len()];
-    set_strides(&mut p, "strided_copy", out_shape, strides, &zeros)?;
-    launch("strided_copy", p, x, None, &out, groups)?;
+    let dims = merge_dims(out_shape, strides, &zeros);
+    let vec4 = dims.last().is_some_and(|&(size, stride, _)| stride == 1 && size.is_multiple_of(4))
+        && dims.iter().rev().skip(1).all(|&(_, stride, _)| stride.is_multiple_of(4));
+    let (file, width) = if vec4 { ("elementwise_vec4", 4) } else { ("elementwise", 1) };
+    let items = out.numel() / width;
+    let groups = grid_1d(items.div_ceil(PER_THREAD), WG);
+    let mut p = Params::new(items, 0, groups);
+    p.alpha = alpha;
+    // In vec4s: the innermost size and every stride but its unit one divide by 4.
+    let (mut shape, mut sa): (Vec<usize>, Vec<usize>) = dims.iter().map(|&(size, a, _)| (size, a)).unzip();
+    if vec4 {
+        let last = shape.len() - 1;
+        shape[last] /= 4;
+        sa.iter_mut().take(last).for_each(|a| *a /= 4);
+    }
+    set_strides(&mut p, "strided_copy", &shape, &sa, &vec![0; shape.len()])?;
+    launch_in(file, "strided_copy", p, x.bind(1), None, &out, groups)?;
     Ok(out)
 }
 

@@ -1,5 +1,6 @@
 use crate::common::*;
 use decisionnce::ops::{reduce, shape};
+use decisionnce::{Dtype, Tensor};
 
 #[test]
 fn sum_and_mean_over_each_axis() {
@@ -71,6 +72,23 @@ fn permute_transpose_expand() {
     let e = upload(&[1.0, 2.0, 3.0], &[3, 1]).expand(&[2, 3, 4]).unwrap().to_vec().unwrap();
     let want: Vec<f32> = (0..24).map(|i| ((i / 4) % 3 + 1) as f32).collect();
     assert_eq!(e, want);
+    // An innermost dimension kept and a multiple of 4 (a head split and merge, a broadcast over
+    // rows): the vec4 copy; moved or broadcast itself: the scalar one. In f16 too.
+    let g = gpu();
+    for dtype in [Dtype::F32, Dtype::F16].into_iter().filter(|&d| d == Dtype::F32 || g.supports_f16()) {
+        let dims4 = [3usize, 5, 4, 12];
+        let x4 = random(6, 720, -1.0, 1.0);
+        let want_x4: Vec<f32> = if dtype == Dtype::F16 { round16(x4.clone()) } else { x4.clone() };
+        let t4 = Tensor::from_slice_dtype(&g, &x4, &dims4, dtype).unwrap();
+        for perm in [[0, 2, 1, 3], [2, 0, 1, 3], [1, 2, 3, 0], [0, 1, 3, 2]] {
+            let got = t4.permute(&perm).unwrap().to_vec().unwrap();
+            assert_eq!(got, shape::cpu::permute(&want_x4, &dims4, &perm), "{dtype} perm {perm:?}");
+        }
+        let row =
+            Tensor::from_slice_dtype(&g, &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0], &[1, 8], dtype).unwrap();
+        let rows = row.expand(&[3, 8]).unwrap().to_vec().unwrap();
+        assert_eq!(rows, (0..24).map(|i| (i % 8 + 1) as f32).collect::<Vec<_>>(), "{dtype} expand rows");
+    }
     assert!(t.permute(&[0, 1, 1, 2]).is_err());
     assert!(t.transpose(0, 4).is_err());
     assert!(upload(&[1.0, 2.0], &[2]).expand(&[3]).is_err());

@@ -279,6 +279,62 @@ fn instructions_longer_than_the_context_need_truncate() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// From scratch with data the tiny model trains at 96 px (the recipe's), `--resolution` sets
+/// another, a bad one is refused before any work, the checkpoint records it (its attention pool's
+/// 3x3 grid, so `embed` reads it at 96), and a resume at another resolution is refused.
+#[test]
+fn the_tiny_model_from_scratch_with_data_trains_at_96_px_unless_told() {
+    let dir = folder("resolution");
+    let data = dir.join("data");
+    let synth = Command::new(env!("CARGO_BIN_EXE_decisionnce"))
+        .args(["synth", "--videos", "6", "--frames", "4", "--size", "32", "--out"])
+        .arg(&data)
+        .output()
+        .unwrap();
+    assert!(synth.status.success(), "{}", text(&synth.stderr));
+    let csv = data.join("annotations.csv");
+    let data_args =
+        ["--data-root", data.to_str().unwrap(), "--annotations", csv.to_str().unwrap(), "--model", "tiny"];
+    let run96 = dir.join("run96");
+    let out = train(&run96, &[&data_args[..], &["--steps", "1"]].concat());
+    let err = text(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("recipe scratch") && err.contains(": 96 px input, lr"), "{err}");
+    let ckpt = run96.join("step-00000001.safetensors");
+    let (tensors, state) = decisionnce::train::checkpoint::load(&ckpt).unwrap();
+    assert_eq!(state["resolution"].as_u64(), Some(96), "{state}");
+    let pos = tensors.iter().find(|(n, _)| n == "visual.attnpool.positional_embedding").unwrap();
+    assert_eq!(pos.1.shape[0], 3 * 3 + 1, "a 3x3 grid and the mean token");
+    let frame = std::fs::read_dir(data.join("SYN_00000")).unwrap().next().unwrap().unwrap().path();
+    let embedded = dir.join("e.safetensors");
+    let embed = Command::new(env!("CARGO_BIN_EXE_decisionnce"))
+        .args(["embed", "--checkpoint", ckpt.to_str().unwrap(), "--image", frame.to_str().unwrap(), "--out"])
+        .arg(&embedded)
+        .output()
+        .unwrap();
+    assert!(embed.status.success(), "{}", text(&embed.stderr));
+    // The resolution asked for, on a resume too.
+    let run64 = dir.join("run64");
+    let out = train(&run64, &[&data_args[..], &["--steps", "1", "--resolution", "64"]].concat());
+    assert!(out.status.success() && text(&out.stderr).contains(": 64 px input, lr"), "{}", text(&out.stderr));
+    let resumed = train(&run64, &[&data_args[..], &["--steps", "2", "--resume"]].concat());
+    let err = text(&resumed.stderr);
+    assert_eq!(resumed.status.code(), Some(1), "{err}");
+    assert!(err.contains("at 64 px") && err.contains("at 96 px"), "the architectures named: {err}");
+    let resumed =
+        train(&run64, &[&data_args[..], &["--steps", "2", "--resume", "--resolution", "64"]].concat());
+    assert!(resumed.status.success(), "{}", text(&resumed.stderr));
+    for bad in ["48", "0"] {
+        let refused = dir.join(format!("bad{bad}"));
+        let out = train(&refused, &[&data_args[..], &["--steps", "1", "--resolution", bad]].concat());
+        let err = text(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{err}");
+        assert!(err.contains("--resolution must be a multiple of 32"), "{err}");
+        assert!(!refused.join("metrics.jsonl").exists(), "refused before training");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// Kills a run with SIGKILL at three seeded points, resumes it each time, and checks that every
 /// step is logged once with exactly the losses of a run that was never interrupted.
 #[test]

@@ -374,6 +374,20 @@ impl ClipConfig {
         }
     }
 
+    /// This architecture at another input side: `resolution` pixels, a multiple of 32 (the
+    /// ResNet downsamples by 32 and its attention pool sees the resolution / 32 grid).
+    pub fn with_resolution(mut self, resolution: usize) -> Result<Self> {
+        const MAX: usize = 2048;
+        if resolution < 32 || !resolution.is_multiple_of(32) || resolution > MAX {
+            return Err(Error::invalid(
+                "resolution",
+                format!("--resolution must be a multiple of 32 from 32 to {MAX} pixels, got {resolution}"),
+            ));
+        }
+        self.vision.image_resolution = resolution;
+        Ok(self)
+    }
+
     /// A built-in architecture by name: `tiny`, `rn50` or `rn101`.
     pub fn by_name(name: &str) -> Result<Self> {
         match name.trim().to_ascii_lowercase().as_str() {

@@ -122,6 +122,15 @@ impl Recipe {
         }
     }
 
+    /// The input side the recipe gives `model` trained from random weights, where it is not the
+    /// model's own: 96 px for the tiny model from scratch with data. Measured on the Meta-World
+    /// videos (96 px frames, 800 steps of 12): at 64 px the tiny model lost the windows (a pane
+    /// sliding a few pixels) and one faucet direction, 87.5% on the mirror test and 90.8%
+    /// top-1; at 96 px 100% and 99.2%, for 1.5x the step time.
+    pub fn resolution(self, model: &ClipConfig, has_data: bool) -> Option<usize> {
+        (self == Recipe::Scratch && has_data && *model == ClipConfig::tiny()).then_some(96)
+    }
+
     /// What the recipe is for, in a few words (for the run's banner).
     pub fn about(self) -> &'static str {
         match self {
@@ -153,7 +162,8 @@ pub fn describe_settings(cfg: &TrainConfig) -> String {
     }
     extra.push_str(&format!(", loss scale {}, {} activations", cfg.loss_scale, cfg.precision));
     format!(
-        "lr {:.1e}{text_lr} after {} warmup steps, logit scale {}, crop scale {}-1, brightness {}, weight decay {}{extra}",
+        "{} px input, lr {:.1e}{text_lr} after {} warmup steps, logit scale {}, crop scale {}-1, brightness {}, weight decay {}{extra}",
+        cfg.augment.resolution,
         cfg.lr,
         cfg.warmup,
         cfg.logit_scale,
@@ -338,5 +348,21 @@ mod tests {
             assert_eq!(Recipe::by_name(r.name()), Some(r));
         }
         assert_eq!(Recipe::by_name("synthetic"), None);
+    }
+
+    #[test]
+    fn the_tiny_model_from_scratch_with_data_sees_96_px() {
+        let (tiny, rn50) = (ClipConfig::tiny(), ClipConfig::rn50());
+        assert_eq!(Recipe::Scratch.resolution(&tiny, true), Some(96));
+        assert_eq!(Recipe::Scratch.resolution(&tiny, false), None, "the synthetic videos are 64 px");
+        assert_eq!(Recipe::Scratch.resolution(&rn50, true), None, "RN50 keeps its 224");
+        assert_eq!(Recipe::Official.resolution(&tiny, true), None);
+        let at96 = tiny.clone().with_resolution(96).unwrap();
+        assert_eq!((at96.vision.image_resolution, at96.vision.grid()), (96, 3));
+        assert_eq!(Recipe::Scratch.resolution(&at96, true), None, "only the stock tiny model gets it");
+        for bad in [0, 16, 48, 100, 4096] {
+            let e = tiny.clone().with_resolution(bad).unwrap_err().to_string();
+            assert!(e.contains("--resolution") && e.contains(&bad.to_string()), "{bad}: {e}");
+        }
     }
 }

@@ -45,6 +45,13 @@ pub struct TrainArgs {
     /// rn50 with --data-root).
     #[arg(long)]
     model: Option<String>,
+    /// Input side in pixels of a model trained from random weights: a multiple of 32 (the
+    /// ResNet's downsampling; its attention pool sees an R/32 x R/32 grid). Default: the recipe's,
+    /// 96 for the tiny model from scratch with data (at 64 px a window pane that slides a few
+    /// pixels is lost), else the model's own (tiny 64, rn50 and rn101 224). With --init, the
+    /// checkpoint's.
+    #[arg(long, conflicts_with = "init")]
+    resolution: Option<usize>,
     /// Segments per step, each of a distinct instruction (default 1024 with data, 32 synthetic).
     #[arg(long)]
     batch_size: Option<usize>,
@@ -442,7 +449,17 @@ fn run_ranked(ranks: &Ranks, choice: AdapterChoice, args: TrainArgs) -> Result<E
     };
     let model_name = args.model.as_deref().unwrap_or(Recipe::model_name(!synthetic));
     // The architecture --model names (with --init, the file's; known once it is read).
-    let named_model = if args.init.is_none() { Some(ClipConfig::by_name(model_name)?) } else { None };
+    let named_model = match &args.init {
+        None => {
+            let c = ClipConfig::by_name(model_name)?;
+            let resolution = args.resolution.or_else(|| recipe.resolution(&c, !synthetic));
+            Some(match resolution {
+                Some(r) => c.with_resolution(r)?,
+                None => c,
+            })
+        }
+        Some(_) => None,
+    };
     if let Some(c) = &named_model {
         cfg.augment.resolution = c.vision.image_resolution;
     }

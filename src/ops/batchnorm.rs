@@ -125,7 +125,7 @@ impl Dims {
         };
         let hw = numel(&shape[2..]);
         // An item of four must stay inside one (image, channel) plane.
-        let vw = if opts.vectorize && vec4_allowed() && hw % 4 == 0 && hw > 0 { 4 } else { 1 };
+        let vw = if opts.vectorize && vec4_allowed() && hw.is_multiple_of(4) && hw > 0 { 4 } else { 1 };
         Ok(Self {
             n: shape[0],
             c: shape[1],

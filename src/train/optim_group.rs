@@ -140,7 +140,7 @@ pub(crate) fn dispatch(gpu: &Gpu, pass: Pass<'_>, shared: Shared, members: &[&Me
     }
     // A tensor of its own whose length is a multiple of 4 runs on vec4 elements (on lavapipe the
     // tiny model's token embedding, 3.2 M weights, 1.9x faster); the slot then counts vec4s.
-    let vw = if slots == 1 && members[0].param.numel() % 4 == 0 { 4 } else { 1 };
+    let vw = if slots == 1 && members[0].param.numel().is_multiple_of(4) { 4 } else { 1 };
     let mut table = vec![Slot::default(); slots];
     let mut first = 0usize;
     for (slot, m) in table.iter_mut().zip(members) {

@@ -42,6 +42,16 @@ fn folder(name: &str) -> PathBuf {
     dir
 }
 
+/// Writes the synthetic dataset of `videos` videos of `frames` 32 px frames into `data`.
+fn synthesize(data: &Path, videos: &str, frames: &str) {
+    let synth = Command::new(env!("CARGO_BIN_EXE_decisionnce"))
+        .args(["synth", "--videos", videos, "--frames", frames, "--size", "32", "--out"])
+        .arg(data)
+        .output()
+        .unwrap();
+    assert!(synth.status.success(), "{}", text(&synth.stderr));
+}
+
 /// (step, loss) of every line of `out/metrics.jsonl`, skipping a line cut short by a kill.
 fn metrics(out: &Path) -> Vec<(u64, f64)> {
     let Ok(text) = std::fs::read_to_string(out.join("metrics.jsonl")) else { return Vec::new() };
@@ -253,12 +263,7 @@ fn one_run_per_folder_and_ctrl_c_exits_130_after_its_checkpoint() {
 fn instructions_longer_than_the_context_need_truncate() {
     let dir = folder("long");
     let data = dir.join("data");
-    let synth = Command::new(env!("CARGO_BIN_EXE_decisionnce"))
-        .args(["synth", "--videos", "6", "--frames", "4", "--size", "32", "--out"])
-        .arg(&data)
-        .output()
-        .unwrap();
-    assert!(synth.status.success(), "{}", text(&synth.stderr));
+    synthesize(&data, "6", "4");
     let csv = data.join("annotations.csv");
     let long = vec!["open"; 90].join(" ");
     let rows = std::fs::read_to_string(&csv).unwrap().replacen("turn on the blue lamp", &long, 1);
@@ -286,12 +291,7 @@ fn instructions_longer_than_the_context_need_truncate() {
 fn the_tiny_model_from_scratch_with_data_trains_at_96_px_unless_told() {
     let dir = folder("resolution");
     let data = dir.join("data");
-    let synth = Command::new(env!("CARGO_BIN_EXE_decisionnce"))
-        .args(["synth", "--videos", "6", "--frames", "4", "--size", "32", "--out"])
-        .arg(&data)
-        .output()
-        .unwrap();
-    assert!(synth.status.success(), "{}", text(&synth.stderr));
+    synthesize(&data, "6", "4");
     let csv = data.join("annotations.csv");
     let data_args =
         ["--data-root", data.to_str().unwrap(), "--annotations", csv.to_str().unwrap(), "--model", "tiny"];
@@ -549,12 +549,7 @@ fn precision_f16_trains_with_dynamic_scaling_and_is_kept_on_resume() {
 #[test]
 fn baselines_train_resume_and_their_checkpoints_load_everywhere() {
     let data = folder("baselines-data");
-    let synth = Command::new(env!("CARGO_BIN_EXE_decisionnce"))
-        .args(["synth", "--videos", "4", "--frames", "6", "--size", "32", "--out"])
-        .arg(&data)
-        .output()
-        .unwrap();
-    assert!(synth.status.success(), "{}", text(&synth.stderr));
+    synthesize(&data, "4", "6");
     let run = |args: &[&str]| Command::new(env!("CARGO_BIN_EXE_decisionnce")).args(args).output().unwrap();
     let annotations = data.join("annotations.csv");
     for loss in ["vip", "liv", "r3m"] {

@@ -29,7 +29,7 @@ pub struct BatchNormOptions {
     /// and the adapter binds enough storage buffers. Off: the three-pass reference.
     pub finish_in_pass: bool,
     /// Load and store four elements at a time where H*W is a multiple of 4 (the default; on
-    /// lavapipe 1.5-2x faster per pass); off, or DECISIONNCE_BN_VEC4=off for the whole process:
+    /// lavapipe 1.2-2.2x faster per pass); off, or DECISIONNCE_BN_VEC4=off for the whole process:
     /// one at a time, the reference.
     pub vectorize: bool,
 }

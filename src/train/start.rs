@@ -124,9 +124,10 @@ impl Recipe {
 
     /// The input side the recipe gives `model` trained from random weights, where it is not the
     /// model's own: 96 px for the tiny model from scratch with data. Measured on the Meta-World
-    /// videos (96 px frames, 800 steps of 12): at 64 px the tiny model lost the windows (a pane
-    /// sliding a few pixels) and one faucet direction, 87.5% on the mirror test and 90.8%
-    /// top-1; at 96 px 100% and 99.2%, for 1.5x the step time.
+    /// videos (96 px frames, DecisionNCE-P, 800 steps of 12, seeds 0-3): at 96 px a mean of
+    /// 92.3% top-1 and 88.8% on the mirror test against 87.7% and 83.4% at 64 px, better on 3
+    /// of the 4 seeds, for 1.5x the step time (the seeds' own spread, 76-100% on the mirror
+    /// test, is larger than the gain).
     pub fn resolution(self, model: &ClipConfig, has_data: bool) -> Option<usize> {
         (self == Recipe::Scratch && has_data && *model == ClipConfig::tiny()).then_some(96)
     }

@@ -47,9 +47,9 @@ pub struct TrainArgs {
     model: Option<String>,
     /// Input side in pixels of a model trained from random weights: a multiple of 32 (the
     /// ResNet's downsampling; its attention pool sees an R/32 x R/32 grid). Default: the recipe's,
-    /// 96 for the tiny model from scratch with data (at 64 px a window pane that slides a few
-    /// pixels is lost), else the model's own (tiny 64, rn50 and rn101 224). With --init, the
-    /// checkpoint's.
+    /// 96 for the tiny model from scratch with data (on real robot video it retrieved and told
+    /// mirrored instructions apart better than at 64 on 3 of 4 seeds), else the model's own (tiny
+    /// 64, rn50 and rn101 224). With --init, the checkpoint's.
     #[arg(long, conflicts_with = "init")]
     resolution: Option<usize>,
     /// Segments per step, each of a distinct instruction (default 1024 with data, 32 synthetic).

@@ -75,6 +75,10 @@ fn train_tiny(out: &Path, extra: &[&str]) -> String {
         ("--brightness", "0.1"),
         ("--threads", "1"),
         ("--save-every", "15"),
+        // The tiny model's own 64 px, so that `untrained()` is the model train starts from (the
+        // recipe gives it 96 px with data) and `embed`'s bicubic resize of the 32 px frames
+        // stays as close to the loader's triangle filter as the recomputation below assumes.
+        ("--resolution", "64"),
     ] {
         args.extend([flag, value]);
     }

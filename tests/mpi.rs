@@ -35,7 +35,8 @@ const BATCH: usize = 16;
 const MICRO: usize = 4;
 const STEPS: usize = 3;
 const LR: f32 = 1e-3;
-const ADAM_EPS: f32 = 1e-4;
+/// Adam's eps in these runs (see `record`).
+const ADAM_EPS: f32 = 1e-3;
 /// The output folder the rank test writes to, set by the test that starts it.
 const OUT_VAR: &str = "DECISIONNCE_MPI_TEST_OUT";
 
@@ -90,9 +91,12 @@ fn flat(ts: impl Iterator<Item = Tensor>) -> Vec<f32> {
 fn record(gpu: &Gpu, how: How) -> Record {
     let mut model = ClipModel::from_weights(&mut RandomWeights::new(gpu, 3), &config()).unwrap();
     model.set_train(true);
-    // Adam's eps above the rounding noise of gradients that are zero in exact arithmetic (an
-    // attention key's bias does not move the softmax): at the default 1e-6, Adam turns that noise
-    // into steps of +-lr, whose signs follow the order of the sums whatever the implementation.
+    // Adam's eps above the rounding noise of gradients that are zero or nearly so in exact
+    // arithmetic (an attention key's bias does not move the softmax; a BatchNorm bias's gradient is
+    // a channel sum of dy that mostly cancels): at the default 1e-6, Adam turns that noise into
+    // steps of +-lr whose signs follow the order of the sums, whatever the implementation. At 1e-4
+    // the BatchNorm biases still took 3e-3 of relative difference from rounding alone, 9.6e-5 over
+    // all weights after 3 steps, with the step-1 gradients equal to 4.3e-8; at 1e-3, 2.2e-7.
     let adam = AdamConfig { eps: ADAM_EPS, ..AdamConfig::default() };
     let mut opt = Adam::new(trainable_parameters(&model), adam).unwrap();
     let tokenizer = Tokenizer::new().unwrap();

@@ -78,14 +78,19 @@ impl Recipe {
         let batch_size = if has_data { 1024 } else { 32 };
         TrainConfig {
             recipe: self,
-            // From scratch on real robot video (Meta-World, three seeds, the same budget) P was
-            // the steadier: 88.6% top-1 and 87.1% on the mirror test against T's 77.0% and
-            // 85.8%, which ranged from 57.5% to 89.2% top-1. The synthetic run keeps T.
-            variant: if scratch && has_data { Variant::P } else { Variant::T },
+            // From scratch P was the steadier on both sets. Real robot video (Meta-World, three
+            // seeds, the same budget): 88.6% top-1 and 87.1% on the mirror test against T's
+            // 77.0% and 85.8%, which ranged from 57.5% to 89.2% top-1. The synthetic videos at
+            // 600 steps (seeds 0 and 1): the mirror test 100% and 95.0% against T's 98.3% and
+            // (see the README) with the same correlation, and more of the colour words.
+            variant: if scratch { Variant::P } else { Variant::T },
             baseline: None,
             batch_size,
             micro_batch: batch_size,
-            steps: if has_data { 20_000 } else { 150 },
+            // The synthetic run from random weights sits near chance for ~200 steps before it
+            // learns the change (at 150 steps: correlation +0.31, mirror test 72.5%; at 600:
+            // +0.92, 100%), so it runs 600, about five minutes on the software adapter.
+            steps: if has_data { 20_000 } else { 600 },
             lr: match (self, has_data) {
                 (Recipe::Official, _) => 1e-5,
                 (Recipe::Scratch, true) => 5e-4,
@@ -341,7 +346,8 @@ mod tests {
         );
         assert!(!scratch.reversed_negatives && !official.reversed_negatives);
         let real = Recipe::Scratch.config("f".into(), true);
-        assert_eq!((scratch.variant, official.variant, real.variant), (Variant::T, Variant::T, Variant::P));
+        assert_eq!((scratch.variant, official.variant, real.variant), (Variant::P, Variant::T, Variant::P));
+        assert_eq!((scratch.steps, official.steps, real.steps), (600, 20_000, 20_000));
         assert_eq!(official.augment.resolution, 224, "RN50's input side");
         assert_eq!((Recipe::model_name(true), Recipe::model_name(false)), ("rn50", "tiny"));
         assert_eq!((Recipe::for_start(true), Recipe::for_start(false)), (Recipe::Official, Recipe::Scratch));

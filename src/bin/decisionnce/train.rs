@@ -58,7 +58,7 @@ pub struct TrainArgs {
     /// Segments per forward pass (gradient caching), or `auto`.
     #[arg(long, default_value = "auto")]
     micro_batch: String,
-    /// Optimizer steps (default 20000 with data, 150 synthetic).
+    /// Optimizer steps (default 20000 with data, 600 synthetic).
     #[arg(long)]
     steps: Option<u64>,
     /// Peak learning rate (default: from scratch 1e-3 synthetic, 5e-4 with data; with --init 1e-5).

@@ -185,6 +185,67 @@ fn conv2d_backward_data(
     // @BD_STORE
 }
 
+// @WINDOW_BEGIN
+// ---- stride 1, forward and backward-data with a sliding window ----
+//
+// When a lane's 4 columns are 4 consecutive positions of one row (stride 1, and the row width a
+// multiple of 4: ow forward, w backward-data), the kw taps of one kernel row read only
+// 4 + KW - 1 distinct values per channel, where the entry points above gather 4 * KW. These walk
+// kh outside, the channels in the middle and the KW taps (unrolled, KW fixed per program)
+// inside: each channel's window is loaded once per kh and slid across the taps. The window
+// elements' bounds tests are made once per kh. Only programs generated with a window keep
+// this region.
+
+// The backward-data window element dx columns from (ih, iw) (stride 1): the output position
+// (ih - kh, iw + dx), with pad already in (ih, iw).
+fn bd_win(c: BdCol, kh: u32, dx: i32) -> Tap {
+    let ny = c.ih - i32(kh);
+    let nx = c.iw + dx;
+    let ok = c.ok && ny >= 0 && nx >= 0 && ny < i32(p.oh) && nx < i32(p.ow);
+    return Tap(ok, select(0u, c.gbase + u32(ny) * p.ow + u32(nx), ok));
+}
+
+@compute @workgroup_size(LANES, 1, 1)
+fn conv2d_forward_window(
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(subgroup_invocation_id) lane: u32,
+) {
+    let row0 = wg.y * ROWS;
+    let col0 = (wg.x + wg.z * p.gx) * COLS + lane * 4u;
+    let taps = p.kh * p.kw;
+    // @FWD_SETUP
+    // @DECLARE
+    for (var kh = 0u; kh < p.kh; kh = kh + 1u) {
+        let tap = kh * p.kw;
+        // @FWDW_ROW
+        for (var ci = 0u; ci < p.cin; ci = ci + 4u) {
+            // @FWDW_STEP
+        }
+    }
+    // @FWD_STORE
+}
+
+@compute @workgroup_size(LANES, 1, 1)
+fn conv2d_backward_data_window(
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(subgroup_invocation_id) lane: u32,
+) {
+    let row0 = wg.y * ROWS;
+    let col0 = (wg.x + wg.z * p.gx) * COLS + lane * 4u;
+    let taps = p.kh * p.kw;
+    // @BD_SETUP
+    // @DECLARE
+    for (var kh = 0u; kh < p.kh; kh = kh + 1u) {
+        let tap = kh * p.kw;
+        // @BDW_ROW
+        for (var co = 0u; co < p.cout; co = co + 4u) {
+            // @BDW_STEP
+        }
+    }
+    // @BD_STORE
+}
+// @WINDOW_END
+
 // ---- backward-weight: columns are weight entries (ci, kh, kw), K runs over (n, oh, ow) ----
 
 struct BwCol {

@@ -5,7 +5,9 @@
 //! Two kernel families, chosen per adapter like [`MatmulKernel`](super::MatmulKernel):
 //! - `subgroup` (shaders/conv2d_subgroup.wgsl, unrolled here per subgroup width and register
 //!   block): CPU adapters with fixed-width subgroups (lavapipe), where loads are costly and
-//!   subgroup shuffles are not.
+//!   subgroup shuffles are not. Stride-1 forward and data-gradient passes whose rows are whole
+//!   fours take its sliding-window entry points ([`window`]), which load each kernel row's
+//!   inputs once for all its taps.
 //! - `tiled` (shaders/conv2d.wgsl): workgroup-memory tiles, what GPUs want (and the fallback on
 //!   CPU adapters without subgroups).
 //!
@@ -232,6 +234,29 @@ fn small_block(pass: Pass, rows: usize, lanes: u32) -> Option<(u32, u32)> {
     }
 }
 
+/// The kernel width of the sliding-window forward or backward-data of a stride-1 convolution
+/// (`conv2d_forward_window`, `conv2d_backward_data_window`), when its geometry allows one: the
+/// row the pass writes (ow forward, w backward-data) a multiple of 4, so that each lane's 4
+/// consecutive columns lie in one row, and 2 to [`MAX_WINDOW`] taps wide. Off with
+/// DECISIONNCE_CONV_WINDOW=off, for comparison.
+fn window(pass: Pass, g: &Conv2dGeometry) -> Option<u32> {
+    static OFF: OnceLock<bool> = OnceLock::new();
+    let off = *OFF.get_or_init(|| {
+        std::env::var("DECISIONNCE_CONV_WINDOW").is_ok_and(|v| matches!(v.trim(), "off" | "0" | "false"))
+    });
+    let width = match pass {
+        Pass::Forward => g.ow,
+        Pass::BackwardData => g.w,
+        Pass::BackwardWeight => return None,
+    };
+    let fits = g.stride == 1 && width % 4 == 0 && (2..=MAX_WINDOW as usize).contains(&g.kw);
+    (!off && fits).then_some(g.kw as u32)
+}
+
+/// The widest kernel the window kernels unroll (its 4 + KW - 1 window values per channel stay
+/// in registers).
+const MAX_WINDOW: u32 = 7;
+
 /// How a launch stores its inputs and its output (conv2d_params' aliases S and O).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
 struct Storage {
@@ -277,6 +302,8 @@ struct SubgroupConv {
     nb: u32,
     rows: u32,
     storage: Storage,
+    /// Kernel width of the sliding-window entry points, 0 for a program without them.
+    window: u32,
 }
 
 const COMP: [&str; 4] = ["x", "y", "z", "w"];
@@ -308,7 +335,19 @@ impl SubgroupConv {
         let full = lanes * ra;
         let rows =
             if ra == 1 { (needed.max(1) as u32).next_multiple_of(4).clamp(full.min(4), full) } else { full };
-        Self { lanes, ra, nb, rows, storage }
+        Self { lanes, ra, nb, rows, storage, window: 0 }
+    }
+    /// This program with the sliding-window entry points for kernels `kw` wide.
+    fn with_window(self, kw: u32) -> Self {
+        Self { window: kw, ..self }
+    }
+    /// The entry point of `pass`: the window's where this program has one.
+    fn entry(&self, pass: Pass) -> &'static str {
+        match pass {
+            Pass::Forward if self.window > 0 => "conv2d_forward_window",
+            Pass::BackwardData if self.window > 0 => "conv2d_backward_data_window",
+            _ => pass.entry(),
+        }
     }
     fn rows(&self) -> u32 {
         self.rows
@@ -430,11 +469,87 @@ impl SubgroupConv {
         [setup, tap, step, store]
     }
 
+    /// The per-kh row code and the reduction step of the sliding-window `pass` (forward or
+    /// backward-data). Window element e of column group j is input column iw0 + e forward, and
+    /// output column (ih, iw) + e - (KW - 1) backward-data (each column's taps run the other way
+    /// there), so that tap kw of column u reads element u + kw, or u + KW - 1 - kw.
+    fn window_pieces(&self, pass: Pass) -> [String; 2] {
+        let (l, kw_n) = (self.lanes, self.window);
+        let span = 3 + kw_n;
+        let (mut row, mut step) = (String::new(), String::new());
+        let (pre, var, count, plane, wstride) = match pass {
+            Pass::Forward => ("fwd", "ci", "p.cin", "p.h * p.w", "taps"),
+            _ => ("bd", "co", "p.cout", "p.oh * p.ow", "p.cin * taps"),
+        };
+        for j in 0..self.nb {
+            for e in 0..span {
+                let _ = match pass {
+                    Pass::Forward => writeln!(row, "        let win{j}_{e} = fwd_tap(c{j}_0, kh, {e}u);"),
+                    _ => writeln!(
+                        row,
+                        "        let win{j}_{e} = bd_win(c{j}_0, kh, {}i);",
+                        e as i32 - (kw_n as i32 - 1)
+                    ),
+                };
+            }
+        }
+        for t in 0..4 {
+            let _ = writeln!(
+                step,
+                "            let cc{t} = min({var} + {t}u, {count} - 1u);\n            let cok{t} = {var} + {t}u < {count};\n            let cof{t} = cc{t} * {plane};\n            let wof{t} = cc{t} * {wstride} + tap;"
+            );
+        }
+        for kw in 0..kw_n {
+            for q in 0..self.ra {
+                let a: Vec<String> = (0..4).map(|t| format!("{pre}_a(arow{q}, wof{t} + {kw}u)")).collect();
+                let _ = writeln!(step, "            let av{q}_{kw} = vec4<f32>({});", a.join(", "));
+            }
+        }
+        // One channel at a time: its window, then every tap's FMAs, so that only one channel's
+        // window is live.
+        for (t, comp) in COMP.iter().enumerate() {
+            for j in 0..self.nb {
+                for e in 0..span {
+                    let _ =
+                        writeln!(step, "            let x{j}_{t}_{e} = {pre}_b(win{j}_{e}, cof{t}, cok{t});");
+                }
+            }
+            for kw in 0..kw_n {
+                let first = if pass == Pass::Forward { kw } else { kw_n - 1 - kw };
+                for j in 0..self.nb {
+                    let b: Vec<String> = (first..first + 4).map(|e| format!("x{j}_{t}_{e}")).collect();
+                    let _ = writeln!(step, "            let b{j}_{t}_{kw} = vec4<f32>({});", b.join(", "));
+                }
+                for r in 0..self.rows() {
+                    let (q, rr) = (r / l, r % l);
+                    let _ = writeln!(
+                        step,
+                        "            let s{r}_{t}_{kw} = vec4<f32>(subgroupBroadcast(av{q}_{kw}.{comp}, {rr}u));"
+                    );
+                    for j in 0..self.nb {
+                        let _ = writeln!(
+                            step,
+                            "            acc{r}_{j} = fma(s{r}_{t}_{kw}, b{j}_{t}_{kw}, acc{r}_{j});"
+                        );
+                    }
+                }
+            }
+        }
+        [row, step]
+    }
+
     /// The program's name in the pipeline cache.
     fn key(&self) -> String {
         let rows =
             if self.rows == self.lanes * self.ra { String::new() } else { format!(" rows={}", self.rows) };
-        format!("conv2d_subgroup[l={} ra={} nb={}{rows}{}]", self.lanes, self.ra, self.nb, self.storage.key())
+        let window = if self.window > 0 { format!(" win={}", self.window) } else { String::new() };
+        format!(
+            "conv2d_subgroup[l={} ra={} nb={}{rows}{window}{}]",
+            self.lanes,
+            self.ra,
+            self.nb,
+            self.storage.key()
+        )
     }
 
     /// shaders/conv2d_subgroup.wgsl with this variant's constants and unrolled code.
@@ -457,6 +572,14 @@ impl SubgroupConv {
                 t = t.fill(format!("{name}_{marker}"), text);
             }
         }
+        if self.window == 0 {
+            t = t.fill("WINDOW", "");
+        } else {
+            for (name, pass) in [("FWDW", Pass::Forward), ("BDW", Pass::BackwardData)] {
+                let [row, step] = self.window_pieces(pass);
+                t = t.fill(format!("{name}_ROW"), row).fill(format!("{name}_STEP"), step);
+            }
+        }
         self.storage.apply(t).build()
     }
 }
@@ -476,7 +599,11 @@ pub fn all_variants() -> Vec<ShaderSource> {
     let f16_in = Storage { input: Dtype::F16, out: Dtype::F32 };
     let mut out: Vec<ShaderSource> = [f16, f16_in].into_iter().map(Storage::tiled).collect();
     for storage in [Storage::default(), f16, f16_in] {
-        out.extend(blocks.iter().map(|&(block, rows)| SubgroupConv::new(8, block, storage, rows).source()));
+        for &(block, rows) in &blocks {
+            let v = SubgroupConv::new(8, block, storage, rows);
+            // A 3x3 window (the model's), and the widest.
+            out.extend([v, v.with_window(3), v.with_window(MAX_WINDOW)].map(|v| v.source()));
+        }
     }
     out
 }
@@ -491,6 +618,7 @@ fn program(
     pass: Pass,
     rows: usize,
     storage: Storage,
+    window: Option<u32>,
 ) -> Result<(u32, u32, Option<SubgroupConv>)> {
     match kernel {
         Conv2dKernel::Subgroup => {
@@ -501,6 +629,7 @@ fn program(
             // mostly padding), wider in columns instead.
             let block = small_block(pass, rows, lanes).unwrap_or_else(subgroup_block);
             let v = SubgroupConv::new(lanes, block, storage, rows);
+            let v = window.map_or(v, |kw| v.with_window(kw));
             Ok((v.rows(), v.cols(), Some(v)))
         }
         Conv2dKernel::Tiled => Ok((64, 64, None)),
@@ -523,15 +652,16 @@ fn launch(
     w: Option<&Tensor>,
     gy: Option<&Tensor>,
     bias: Option<&Tensor>,
+    window: Option<u32>,
 ) -> Result<()> {
     let gpu = out.gpu();
     // The tiled kernels share one body across passes, so each entry point declares every input;
     // slots a pass never reads (and a missing bias) are bound to one of its real inputs.
     let any = x.or(w).or(gy).ok_or_else(|| Error::invalid("conv2d", "a launch needs an input"))?;
     let storage = Storage { input: any.dtype(), out: out.dtype() };
-    let (rows, cols, variant) = program(gpu, kernel, pass, params.m as usize, storage)?;
+    let (rows, cols, variant) = program(gpu, kernel, pass, params.m as usize, storage, window)?;
     let k = match variant {
-        Some(v) => gpu.generated_kernel(&v.key(), pass.entry(), || v.source())?,
+        Some(v) => gpu.generated_kernel(&v.key(), v.entry(pass), || v.source())?,
         None if storage == Storage::default() => gpu.kernel(shader("conv2d"), pass.entry())?,
         None => gpu.generated_kernel(&storage.tiled_key(), pass.entry(), || storage.tiled())?,
     };
@@ -637,7 +767,8 @@ pub(crate) fn forward_epilogue_raw(
     }
     let mut params = Params::new(g, m, n, k, k);
     params.flags = residual.is_some() as u32 | (relu as u32) << 1;
-    launch(Pass::Forward, kernel, &out, params, 1, Some(x), Some(w), residual, bias)?;
+    let win = window(Pass::Forward, g);
+    launch(Pass::Forward, kernel, &out, params, 1, Some(x), Some(w), residual, bias, win)?;
     Ok(out)
 }
 
@@ -664,7 +795,9 @@ pub(crate) fn backward_data_raw(
         let pr = Problem { m, n: g.h * g.w, k, batch: g.batch, batch_a: 0, batch_b: k * g.h * g.w, opts };
         return matmul_raw(w, gy, pr, kernel.matmul(), 1.0)?.reshape(&[g.batch, g.cin, g.h, g.w]);
     }
-    launch(Pass::BackwardData, kernel, &out, Params::new(g, m, n, k, k), 1, None, Some(w), Some(gy), None)?;
+    let params = Params::new(g, m, n, k, k);
+    let win = window(Pass::BackwardData, g);
+    launch(Pass::BackwardData, kernel, &out, params, 1, None, Some(w), Some(gy), None, win)?;
     Ok(out)
 }
 
@@ -687,7 +820,7 @@ pub(crate) fn backward_weight_raw(
     if k_total == 0 {
         return cast_raw(&Tensor::zeros(gpu, &shape)?, x.dtype());
     }
-    let (rows, cols, _) = program(gpu, kernel, Pass::BackwardWeight, m, Storage::default())?;
+    let (rows, cols, _) = program(gpu, kernel, Pass::BackwardWeight, m, Storage::default(), None)?;
     let tiles = m.div_ceil(rows as usize) * n.div_ceil(cols as usize);
     // Enough workgroups to fill the device, each still reducing a long run of positions.
     let target: usize = if gpu.is_software() { 32 } else { 512 };
@@ -697,7 +830,7 @@ pub(crate) fn backward_weight_raw(
     let splits = k_total.div_ceil(chunk);
     let partial = Tensor::empty(gpu, &[splits * m * n])?;
     let params = Params::new(g, m, n, chunk, k_total);
-    launch(Pass::BackwardWeight, kernel, &partial, params, splits, Some(x), None, Some(gy), None)?;
+    launch(Pass::BackwardWeight, kernel, &partial, params, splits, Some(x), None, Some(gy), None, None)?;
     let full = if splits > 1 { sum_axis_raw(&partial, 1, splits, m * n, 1.0)? } else { partial };
     cast_raw(&full, x.dtype())?.reshape(&shape)
 }
@@ -897,6 +1030,119 @@ pub mod cpu {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn window_off() -> bool {
+        std::env::var("DECISIONNCE_CONV_WINDOW").is_ok_and(|v| matches!(v.trim(), "off" | "0" | "false"))
+    }
+
+    #[test]
+    fn window_needs_stride_one_rows_of_fours_and_a_kernel_it_unrolls() {
+        if window_off() {
+            return;
+        }
+        let geo = |h: usize, w: usize, k: (usize, usize), stride: usize, pad: usize| {
+            Conv2dGeometry::new(&[2, 3, h, w], &[5, 3, k.0, k.1], None, Conv2dOptions::new(stride, pad))
+                .unwrap()
+        };
+        let both = |g: &Conv2dGeometry| [window(Pass::Forward, g), window(Pass::BackwardData, g)];
+        assert_eq!(both(&geo(8, 8, (3, 3), 1, 1)), [Some(3), Some(3)]);
+        // ow = 6 with no padding, w = 8: only the data gradient's rows are whole fours.
+        assert_eq!(both(&geo(8, 8, (3, 3), 1, 0)), [None, Some(3)]);
+        assert_eq!(both(&geo(6, 6, (3, 3), 1, 0)), [Some(3), None]);
+        assert_eq!(both(&geo(9, 9, (3, 3), 2, 1)), [None, None]);
+        assert_eq!(both(&geo(8, 12, (1, 7), 1, 3)), [Some(7), Some(7)]);
+        assert_eq!(both(&geo(8, 8, (3, 1), 1, 1)), [None, None]);
+        // Wider than the window kernels unroll.
+        assert_eq!(both(&geo(8, 15, (1, 8), 1, 0)), [None, None]);
+        assert_eq!(window(Pass::BackwardWeight, &geo(8, 8, (3, 3), 1, 1)), None);
+    }
+
+    /// The sliding-window kernels against the CPU reference and against the gathering kernels
+    /// they replace, on odd channel counts, both paddings, several images, kernels 2 to 7 wide,
+    /// every register block (4, 8, 13 and 40 rows), and a grid continued on z; in f32 and, where
+    /// the adapter has it, f16 storage.
+    #[test]
+    fn window_kernels_match_reference_and_the_gathering_kernels() {
+        let gpu = Gpu::from_env().expect("an adapter");
+        if !Conv2dKernel::Subgroup.available(&gpu) {
+            return;
+        }
+        // (batch, cin, cout, h, w, kh, kw, pad)
+        let cases = [
+            (2, 3, 5, 8, 8, 3, 3, 1),
+            (1, 5, 13, 6, 12, 3, 3, 0),
+            (3, 13, 4, 5, 6, 3, 3, 0),
+            (2, 4, 8, 6, 8, 2, 2, 1),
+            (2, 3, 9, 7, 8, 3, 5, 2),
+            (1, 3, 4, 9, 12, 7, 7, 3),
+            (2, 6, 40, 6, 8, 3, 3, 1),
+            (2, 33, 5, 4, 4, 3, 3, 1),
+            (4, 3, 5, 12, 16, 3, 3, 1),
+        ];
+        let mut dtypes = vec![Dtype::F32];
+        if gpu.supports_f16() {
+            dtypes.push(Dtype::F16);
+        }
+        let kernel = Conv2dKernel::Subgroup;
+        let mut windows = 0;
+        for (i, &(n, cin, cout, h, w, kh, kw, pad)) in cases.iter().enumerate() {
+            let g =
+                Conv2dGeometry::new(&[n, cin, h, w], &[cout, cin, kh, kw], None, Conv2dOptions::new(1, pad))
+                    .unwrap();
+            let data = |len: usize, seed: usize| -> Vec<f32> {
+                (0..len).map(|j| (((j + seed) * 37 % 101) as f32 / 50.0) - 1.0).collect()
+            };
+            for &dtype in &dtypes {
+                let up =
+                    |d: &[f32], shape: &[usize]| Tensor::from_slice_dtype(&gpu, d, shape, dtype).unwrap();
+                let x = up(&data(n * cin * h * w, i), &[n, cin, h, w]);
+                let wt = up(&data(cout * cin * kh * kw, i + 7), &[cout, cin, kh, kw]);
+                let b = up(&data(cout, i + 3), &[cout]);
+                let gy = up(&data(n * cout * g.oh * g.ow, i + 5), &g.out_shape());
+                // The reference sees the inputs as stored (rounded to f16 there).
+                let [xd, wd, bd, gd] = [&x, &wt, &b, &gy].map(|t| t.to_vec().unwrap());
+                let tol = if dtype == Dtype::F16 { 2e-2 } else { 1e-4 };
+                let close = |what: &str, got: &Tensor, want: &[f32]| {
+                    let got = got.to_vec().unwrap();
+                    assert_eq!(got.len(), want.len());
+                    let scale = want.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+                    for (j, (a, e)) in got.iter().zip(want).enumerate() {
+                        assert!(
+                            (a - e).abs() <= tol * scale,
+                            "{what} {dtype} {:?}[{j}]: {a} vs {e}",
+                            cases[i]
+                        );
+                    }
+                };
+                for shape in [g.out_shape(), [n, cin, h, w]] {
+                    drop(Tensor::full(&gpu, &shape, f32::NAN).unwrap());
+                }
+                let want = cpu::forward(&xd, &wd, Some(&bd), &g);
+                close("forward", &forward_raw(&x, &wt, Some(&b), &g, kernel).unwrap(), &want);
+                if window(Pass::Forward, &g).is_some() {
+                    windows += 1;
+                    let out = Tensor::empty_dtype(&gpu, &g.out_shape(), dtype).unwrap();
+                    let k = cin * kh * kw;
+                    let params = Params::new(&g, cout, n * g.oh * g.ow, k, k);
+                    let (x, wt, b) = (Some(&x), Some(&wt), Some(&b));
+                    launch(Pass::Forward, kernel, &out, params, 1, x, wt, None, b, None).unwrap();
+                    close("gathering forward", &out, &want);
+                }
+                let want = cpu::backward_data(&gd, &wd, &g);
+                close("dX", &backward_data_raw(&gy, &wt, &g, kernel).unwrap(), &want);
+                if window(Pass::BackwardData, &g).is_some() {
+                    windows += 1;
+                    let out = Tensor::empty_dtype(&gpu, &[n, cin, h, w], dtype).unwrap();
+                    let k = cout * kh * kw;
+                    let params = Params::new(&g, cin, n * h * w, k, k);
+                    let (wt, gy) = (Some(&wt), Some(&gy));
+                    launch(Pass::BackwardData, kernel, &out, params, 1, None, wt, gy, None, None).unwrap();
+                    close("gathering dX", &out, &want);
+                }
+            }
+        }
+        assert!(window_off() || windows >= 14, "only {windows} window launches");
+    }
 
     #[test]
     fn grid_continues_on_z_past_the_dimension_limit() {

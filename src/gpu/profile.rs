@@ -36,9 +36,10 @@ pub const FAMILIES: [&str; 16] = [
 /// The index in [`FAMILIES`] of the family a program key and entry point belong to.
 pub(crate) fn family_of(key: &str, entry: &str) -> u8 {
     let stem = match key.split(['[', '_']).next().unwrap_or(key) {
-        // One program holds conv2d's three GEMMs, whose speeds differ.
-        "conv2d" if entry.ends_with("backward_data") => "conv2d-data",
-        "conv2d" if entry.ends_with("backward_weight") => "conv2d-weight",
+        // One program holds conv2d's three GEMMs, whose speeds differ (each pass may have a
+        // `_window` entry point too).
+        "conv2d" if entry.contains("backward_data") => "conv2d-data",
+        "conv2d" if entry.contains("backward_weight") => "conv2d-weight",
         stem => stem,
     };
     let last = FAMILIES.len() - 1;
@@ -259,6 +260,8 @@ mod tests {
         let conv = |entry: &str| FAMILIES[family_of("conv2d_subgroup[l=8 ra=4 nb=1]", entry) as usize];
         assert_eq!(conv("conv2d_forward"), "conv2d");
         assert_eq!(conv("conv2d_backward_data"), "conv2d-data");
+        assert_eq!(conv("conv2d_forward_window"), "conv2d");
+        assert_eq!(conv("conv2d_backward_data_window"), "conv2d-data");
         assert_eq!(conv("conv2d_backward_weight"), "conv2d-weight");
     }
 }

@@ -330,3 +330,76 @@ fn conv2d_backward_weight(
     }
     // @BW_STORE
 }
+
+// @WINDOW_BEGIN
+// ---- stride 1, backward-weight with a sliding window ----
+//
+// Columns padded to four per kernel row: column 4 * (ci * kh + r) + u is the weight entry
+// (ci, r, u), u < KW <= 4 (the rest compute nothing and are not stored), so that a lane's 4
+// columns are one kernel row's taps. When the 4 positions of one reduction step are consecutive
+// in a row (ow a multiple of 4, steps aligned to 4), the 16 values (position t, tap u) a lane
+// needs per step are X at column ox + t + u - pad: 7 distinct ones, loaded once, with one
+// bounds test each.
+
+struct BwwCol {
+    ok: bool,
+    xoff: u32, // ci * h * w
+    kh: i32,   // r - pad
+}
+
+fn bww_col(col: u32) -> BwwCol {
+    let g = min(col, p.n - 1u) / 4u;
+    return BwwCol(col < p.n, (g / p.kh) * p.h * p.w, i32(g % p.kh) - i32(p.pad));
+}
+
+// X[n, ci, oy - pad + r, ox - pad + e]; `nbase` = n * cin * h * w.
+fn bww_b(c: BwwCol, q: Pos, nbase: u32, e: i32) -> f32 {
+    let ih = i32(q.oy) + c.kh;
+    let iw = i32(q.ox) - i32(p.pad) + e;
+    let ok = c.ok && q.ok && ih >= 0 && ih < i32(p.h) && iw >= 0 && iw < i32(p.w);
+    return select(0.0, f32(x[select(0u, nbase + c.xoff + u32(ih) * p.w + u32(iw), ok)]), ok);
+}
+
+fn bww_store(split: u32, row: u32, col: u32, v: f32) {
+    let u = col % 4u;
+    if (row < p.m && col < p.n && u < p.kw) {
+        let entries = p.cin * p.kh * p.kw;
+        out[(split * p.m + row) * entries + col / 4u * p.kw + u] = O(v);
+    }
+}
+
+// The next step's first position, 4 on in the same row (ow is a multiple of 4).
+fn pos_next4(q: Pos, end: u32, k: u32) -> Pos {
+    var r = q;
+    r.ox = r.ox + 4u;
+    if (r.ox == p.ow) {
+        r.ox = 0u;
+        r.oy = r.oy + 1u;
+        if (r.oy == p.oh) {
+            r.oy = 0u;
+            r.n = r.n + 1u;
+        }
+    }
+    r.ok = k < end;
+    return r;
+}
+
+@compute @workgroup_size(LANES, 1, 1)
+fn conv2d_backward_weight_window(
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(subgroup_invocation_id) lane: u32,
+) {
+    let row0 = wg.y * ROWS;
+    let col0 = wg.x * COLS + lane * 4u;
+    let kbeg = wg.z * p.k;
+    let kend = min(kbeg + p.k, p.k_total);
+    let plane = p.oh * p.ow;
+    // @BWW_SETUP
+    // @DECLARE
+    var q = pos_at(kbeg);
+    for (var k = kbeg; k < kend; k = k + 4u) {
+        // @BWW_STEP
+    }
+    // @BWW_STORE
+}
+// @WINDOW_END

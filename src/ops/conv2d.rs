@@ -234,23 +234,25 @@ fn small_block(pass: Pass, rows: usize, lanes: u32) -> Option<(u32, u32)> {
     }
 }
 
-/// The kernel width of the sliding-window forward or backward-data of a stride-1 convolution
-/// (`conv2d_forward_window`, `conv2d_backward_data_window`), when its geometry allows one: the
-/// row the pass writes (ow forward, w backward-data) a multiple of 4, so that each lane's 4
-/// consecutive columns lie in one row, and 2 to [`MAX_WINDOW`] taps wide. Off with
+/// The kernel width of the sliding-window pass of a stride-1 convolution (the `_window` entry
+/// points), when its geometry allows one: the row the pass writes (ow forward, w backward-data)
+/// or reduces over (ow backward-weight) a multiple of 4, so that a lane's 4 consecutive columns
+/// or a step's 4 positions lie in one row, and 2 to [`MAX_WINDOW`] taps wide (4 backward-weight).
+/// Only the `subgroup` family has window kernels. Off with
 /// DECISIONNCE_CONV_WINDOW=off, for comparison.
-fn window(pass: Pass, g: &Conv2dGeometry) -> Option<u32> {
+fn window(pass: Pass, g: &Conv2dGeometry, kernel: Conv2dKernel) -> Option<u32> {
     static OFF: OnceLock<bool> = OnceLock::new();
     let off = *OFF.get_or_init(|| {
         std::env::var("DECISIONNCE_CONV_WINDOW").is_ok_and(|v| matches!(v.trim(), "off" | "0" | "false"))
     });
-    let width = match pass {
-        Pass::Forward => g.ow,
-        Pass::BackwardData => g.w,
-        Pass::BackwardWeight => return None,
+    // Backward-weight's columns are one kernel row's taps padded to 4.
+    let (width, widest) = match pass {
+        Pass::Forward => (g.ow, MAX_WINDOW),
+        Pass::BackwardData => (g.w, MAX_WINDOW),
+        Pass::BackwardWeight => (g.ow, 4),
     };
-    let fits = g.stride == 1 && width % 4 == 0 && (2..=MAX_WINDOW as usize).contains(&g.kw);
-    (!off && fits).then_some(g.kw as u32)
+    let fits = g.stride == 1 && width % 4 == 0 && (2..=widest as usize).contains(&g.kw);
+    (!off && fits && kernel == Conv2dKernel::Subgroup).then_some(g.kw as u32)
 }
 
 /// The widest kernel the window kernels unroll (its 4 + KW - 1 window values per channel stay
@@ -346,6 +348,7 @@ impl SubgroupConv {
         match pass {
             Pass::Forward if self.window > 0 => "conv2d_forward_window",
             Pass::BackwardData if self.window > 0 => "conv2d_backward_data_window",
+            Pass::BackwardWeight if self.window > 0 => "conv2d_backward_weight_window",
             _ => pass.entry(),
         }
     }
@@ -538,6 +541,46 @@ impl SubgroupConv {
         [row, step]
     }
 
+    /// Setup, reduction step and stores of the sliding-window backward-weight: column group j
+    /// is one kernel row (4 taps, KW of them real) of one input channel, and window element e
+    /// of a step is input column ox - pad + e, so that position t of tap u reads element t + u.
+    fn weight_window_pieces(&self) -> [String; 3] {
+        let l = self.lanes;
+        let (mut setup, mut step, mut store) = (String::new(), String::new(), String::new());
+        for j in 0..self.nb {
+            let _ = writeln!(setup, "    let g{j} = bww_col(col0 + {}u);", 4 * l * j);
+        }
+        for q in 0..self.ra {
+            let _ = writeln!(setup, "    let arow{q} = min(row0 + lane + {}u, p.m - 1u) * plane;", l * q);
+        }
+        step.push_str(
+            "        let q0 = q;\n        q = pos_next4(q0, kend, k + 4u);\n        let qa = select(0u, q0.n * p.cout * plane + q0.oy * p.ow + q0.ox, q0.ok);\n        let nb = select(0u, q0.n, q0.ok) * p.cin * p.h * p.w;\n",
+        );
+        for q in 0..self.ra {
+            let _ = writeln!(
+                step,
+                "        let av{q} = vec4<f32>(bw_a(arow{q}, qa), bw_a(arow{q}, qa + 1u), bw_a(arow{q}, qa + 2u), bw_a(arow{q}, qa + 3u));"
+            );
+        }
+        for j in 0..self.nb {
+            for e in 0..7 {
+                let _ = writeln!(step, "        let x{j}_{e} = bww_b(g{j}, q0, nb, {e}i);");
+            }
+            for t in 0..4 {
+                let b: Vec<String> = (t..t + 4).map(|e| format!("x{j}_{e}")).collect();
+                let _ = writeln!(step, "        let b{j}_{t} = vec4<f32>({});", b.join(", "));
+            }
+        }
+        self.fmas(&mut step);
+        for r in 0..self.rows() {
+            for (j, u, off) in self.columns() {
+                let c = COMP[u as usize];
+                let _ = writeln!(store, "    bww_store(wg.z, row0 + {r}u, col0 + {off}u, acc{r}_{j}.{c});");
+            }
+        }
+        [setup, step, store]
+    }
+
     /// The program's name in the pipeline cache.
     fn key(&self) -> String {
         let rows =
@@ -579,6 +622,8 @@ impl SubgroupConv {
                 let [row, step] = self.window_pieces(pass);
                 t = t.fill(format!("{name}_ROW"), row).fill(format!("{name}_STEP"), step);
             }
+            let [setup, step, store] = self.weight_window_pieces();
+            t = t.fill("BWW_SETUP", setup).fill("BWW_STEP", step).fill("BWW_STORE", store);
         }
         self.storage.apply(t).build()
     }
@@ -767,7 +812,7 @@ pub(crate) fn forward_epilogue_raw(
     }
     let mut params = Params::new(g, m, n, k, k);
     params.flags = residual.is_some() as u32 | (relu as u32) << 1;
-    let win = window(Pass::Forward, g);
+    let win = window(Pass::Forward, g, kernel);
     launch(Pass::Forward, kernel, &out, params, 1, Some(x), Some(w), residual, bias, win)?;
     Ok(out)
 }
@@ -796,7 +841,7 @@ pub(crate) fn backward_data_raw(
         return matmul_raw(w, gy, pr, kernel.matmul(), 1.0)?.reshape(&[g.batch, g.cin, g.h, g.w]);
     }
     let params = Params::new(g, m, n, k, k);
-    let win = window(Pass::BackwardData, g);
+    let win = window(Pass::BackwardData, g, kernel);
     launch(Pass::BackwardData, kernel, &out, params, 1, None, Some(w), Some(gy), None, win)?;
     Ok(out)
 }
@@ -810,6 +855,17 @@ pub(crate) fn backward_weight_raw(
     g: &Conv2dGeometry,
     kernel: Conv2dKernel,
 ) -> Result<Tensor> {
+    backward_weight_with(gy, x, g, kernel, window(Pass::BackwardWeight, g, kernel))
+}
+
+/// [`backward_weight_raw`] with the sliding window of kernel width `win` or without.
+fn backward_weight_with(
+    gy: &Tensor,
+    x: &Tensor,
+    g: &Conv2dGeometry,
+    kernel: Conv2dKernel,
+    win: Option<u32>,
+) -> Result<Tensor> {
     let gpu = x.gpu();
     same_storage(x, &[Some(gy)])?;
     let shape = [g.cout, g.cin, g.kh, g.kw];
@@ -820,8 +876,10 @@ pub(crate) fn backward_weight_raw(
     if k_total == 0 {
         return cast_raw(&Tensor::zeros(gpu, &shape)?, x.dtype());
     }
-    let (rows, cols, _) = program(gpu, kernel, Pass::BackwardWeight, m, Storage::default(), None)?;
-    let tiles = m.div_ceil(rows as usize) * n.div_ceil(cols as usize);
+    // The window's columns are each kernel row's taps padded to 4.
+    let n_cols = if win.is_some() { g.cin * g.kh * 4 } else { n };
+    let (rows, cols, _) = program(gpu, kernel, Pass::BackwardWeight, m, Storage::default(), win)?;
+    let tiles = m.div_ceil(rows as usize) * n_cols.div_ceil(cols as usize);
     // Enough workgroups to fill the device, each still reducing a long run of positions.
     let target: usize = if gpu.is_software() { 32 } else { 512 };
     const MIN_CHUNK: usize = 256;
@@ -829,8 +887,8 @@ pub(crate) fn backward_weight_raw(
     let chunk = k_total.div_ceil(splits).next_multiple_of(16);
     let splits = k_total.div_ceil(chunk);
     let partial = Tensor::empty(gpu, &[splits * m * n])?;
-    let params = Params::new(g, m, n, chunk, k_total);
-    launch(Pass::BackwardWeight, kernel, &partial, params, splits, Some(x), None, Some(gy), None, None)?;
+    let params = Params::new(g, m, n_cols, chunk, k_total);
+    launch(Pass::BackwardWeight, kernel, &partial, params, splits, Some(x), None, Some(gy), None, win)?;
     let full = if splits > 1 { sum_axis_raw(&partial, 1, splits, m * n, 1.0)? } else { partial };
     cast_raw(&full, x.dtype())?.reshape(&shape)
 }
@@ -1044,7 +1102,8 @@ mod tests {
             Conv2dGeometry::new(&[2, 3, h, w], &[5, 3, k.0, k.1], None, Conv2dOptions::new(stride, pad))
                 .unwrap()
         };
-        let both = |g: &Conv2dGeometry| [window(Pass::Forward, g), window(Pass::BackwardData, g)];
+        let sub = Conv2dKernel::Subgroup;
+        let both = |g: &Conv2dGeometry| [window(Pass::Forward, g, sub), window(Pass::BackwardData, g, sub)];
         assert_eq!(both(&geo(8, 8, (3, 3), 1, 1)), [Some(3), Some(3)]);
         // ow = 6 with no padding, w = 8: only the data gradient's rows are whole fours.
         assert_eq!(both(&geo(8, 8, (3, 3), 1, 0)), [None, Some(3)]);
@@ -1054,7 +1113,12 @@ mod tests {
         assert_eq!(both(&geo(8, 8, (3, 1), 1, 1)), [None, None]);
         // Wider than the window kernels unroll.
         assert_eq!(both(&geo(8, 15, (1, 8), 1, 0)), [None, None]);
-        assert_eq!(window(Pass::BackwardWeight, &geo(8, 8, (3, 3), 1, 1)), None);
+        let weight = |g: &Conv2dGeometry| window(Pass::BackwardWeight, g, sub);
+        assert_eq!(weight(&geo(8, 8, (3, 3), 1, 1)), Some(3));
+        assert_eq!(weight(&geo(8, 8, (3, 3), 1, 0)), None);
+        // Kernel rows wider than one vec4 of columns.
+        assert_eq!(weight(&geo(8, 8, (3, 5), 1, 2)), None);
+        assert_eq!(window(Pass::Forward, &geo(8, 8, (3, 3), 1, 1), Conv2dKernel::Tiled), None);
     }
 
     /// The sliding-window kernels against the CPU reference and against the gathering kernels
@@ -1119,7 +1183,7 @@ mod tests {
                 }
                 let want = cpu::forward(&xd, &wd, Some(&bd), &g);
                 close("forward", &forward_raw(&x, &wt, Some(&b), &g, kernel).unwrap(), &want);
-                if window(Pass::Forward, &g).is_some() {
+                if window(Pass::Forward, &g, kernel).is_some() {
                     windows += 1;
                     let out = Tensor::empty_dtype(&gpu, &g.out_shape(), dtype).unwrap();
                     let k = cin * kh * kw;
@@ -1130,7 +1194,7 @@ mod tests {
                 }
                 let want = cpu::backward_data(&gd, &wd, &g);
                 close("dX", &backward_data_raw(&gy, &wt, &g, kernel).unwrap(), &want);
-                if window(Pass::BackwardData, &g).is_some() {
+                if window(Pass::BackwardData, &g, kernel).is_some() {
                     windows += 1;
                     let out = Tensor::empty_dtype(&gpu, &[n, cin, h, w], dtype).unwrap();
                     let k = cout * kh * kw;
@@ -1139,9 +1203,16 @@ mod tests {
                     launch(Pass::BackwardData, kernel, &out, params, 1, None, wt, gy, None, None).unwrap();
                     close("gathering dX", &out, &want);
                 }
+                let want = cpu::backward_weight(&gd, &xd, &g);
+                // Sums over every position: scaled as the reference's largest entry.
+                close("dW", &backward_weight_raw(&gy, &x, &g, kernel).unwrap(), &want);
+                if window(Pass::BackwardWeight, &g, kernel).is_some() {
+                    windows += 1;
+                    close("gathering dW", &backward_weight_with(&gy, &x, &g, kernel, None).unwrap(), &want);
+                }
             }
         }
-        assert!(window_off() || windows >= 14, "only {windows} window launches");
+        assert!(window_off() || windows >= 20, "only {windows} window launches");
     }
 
     #[test]

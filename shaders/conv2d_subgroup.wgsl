@@ -186,15 +186,15 @@ fn conv2d_backward_data(
 }
 
 // @WINDOW_BEGIN
-// ---- stride 1, forward and backward-data with a sliding window ----
+// ---- forward and (stride 1) backward-data with a sliding window ----
 //
-// When a lane's 4 columns are 4 consecutive positions of one row (stride 1, and the row width a
-// multiple of 4: ow forward, w backward-data), the kw taps of one kernel row read only
-// 4 + KW - 1 distinct values per channel, where the entry points above gather 4 * KW. These walk
-// kh outside, the channels in the middle and the KW taps (unrolled, KW fixed per program)
-// inside: each channel's window is loaded once per kh and slid across the taps. The window
-// elements' bounds tests are made once per kh. Only programs generated with a window keep
-// this region.
+// When a lane's 4 columns are 4 consecutive positions of one row (the row width a multiple of
+// 4: ow forward, w backward-data), the KW taps of one kernel row read only 3 * stride + KW
+// distinct values per channel, where the entry points above gather 4 * KW. These walk kh
+// outside, the channels in the middle and the KW taps (unrolled, KW and the stride fixed per
+// program) inside: each channel's window is loaded once per kh and slid across the taps. The
+// window elements' bounds tests are made once per kh. Only programs generated with a window
+// keep this region, and the backward-data part only at stride 1.
 
 // The backward-data window element dx columns from (ih, iw) (stride 1): the output position
 // (ih - kh, iw + dx), with pad already in (ih, iw).
@@ -225,6 +225,7 @@ fn conv2d_forward_window(
     // @FWD_STORE
 }
 
+// @BDWIN_BEGIN
 @compute @workgroup_size(LANES, 1, 1)
 fn conv2d_backward_data_window(
     @builtin(workgroup_id) wg: vec3<u32>,
@@ -244,6 +245,7 @@ fn conv2d_backward_data_window(
     }
     // @BD_STORE
 }
+// @BDWIN_END
 // @WINDOW_END
 
 // ---- backward-weight: columns are weight entries (ci, kh, kw), K runs over (n, oh, ow) ----
@@ -332,14 +334,14 @@ fn conv2d_backward_weight(
 }
 
 // @WINDOW_BEGIN
-// ---- stride 1, backward-weight with a sliding window ----
+// ---- backward-weight with a sliding window ----
 //
 // Columns padded to four per kernel row: column 4 * (ci * kh + r) + u is the weight entry
 // (ci, r, u), u < KW <= 4 (the rest compute nothing and are not stored), so that a lane's 4
 // columns are one kernel row's taps. When the 4 positions of one reduction step are consecutive
 // in a row (ow a multiple of 4, steps aligned to 4), the 16 values (position t, tap u) a lane
-// needs per step are X at column ox + t + u - pad: 7 distinct ones, loaded once, with one
-// bounds test each.
+// needs per step are X at column (ox + t) * stride + u - pad: 3 * stride + 4 distinct ones,
+// loaded once, with one bounds test each.
 
 struct BwwCol {
     ok: bool,
@@ -352,10 +354,10 @@ fn bww_col(col: u32) -> BwwCol {
     return BwwCol(col < p.n, (g / p.kh) * p.h * p.w, i32(g % p.kh) - i32(p.pad));
 }
 
-// X[n, ci, oy - pad + r, ox - pad + e]; `nbase` = n * cin * h * w.
+// X[n, ci, oy * stride - pad + r, ox * stride - pad + e]; `nbase` = n * cin * h * w.
 fn bww_b(c: BwwCol, q: Pos, nbase: u32, e: i32) -> f32 {
-    let ih = i32(q.oy) + c.kh;
-    let iw = i32(q.ox) - i32(p.pad) + e;
+    let ih = i32(q.oy * p.stride) + c.kh;
+    let iw = i32(q.ox * p.stride) - i32(p.pad) + e;
     let ok = c.ok && q.ok && ih >= 0 && ih < i32(p.h) && iw >= 0 && iw < i32(p.w);
     return select(0.0, f32(x[select(0u, nbase + c.xoff + u32(ih) * p.w + u32(iw), ok)]), ok);
 }

@@ -5,9 +5,9 @@
 //! Two kernel families, chosen per adapter like [`MatmulKernel`](super::MatmulKernel):
 //! - `subgroup` (shaders/conv2d_subgroup.wgsl, unrolled here per subgroup width and register
 //!   block): CPU adapters with fixed-width subgroups (lavapipe), where loads are costly and
-//!   subgroup shuffles are not. Stride-1 forward and data-gradient passes whose rows are whole
-//!   fours take its sliding-window entry points ([`window`]), which load each kernel row's
-//!   inputs once for all its taps.
+//!   subgroup shuffles are not. Passes whose rows are whole fours (stride 1, or 2 forward and
+//!   weight gradient) take its sliding-window entry points ([`window`]), which load each kernel
+//!   row's inputs once for all its taps.
 //! - `tiled` (shaders/conv2d.wgsl): workgroup-memory tiles, what GPUs want (and the fallback on
 //!   CPU adapters without subgroups).
 //!
@@ -234,29 +234,38 @@ fn small_block(pass: Pass, rows: usize, lanes: u32) -> Option<(u32, u32)> {
     }
 }
 
-/// The kernel width of the sliding-window pass of a stride-1 convolution (the `_window` entry
-/// points), when its geometry allows one: the row the pass writes (ow forward, w backward-data)
-/// or reduces over (ow backward-weight) a multiple of 4, so that a lane's 4 consecutive columns
-/// or a step's 4 positions lie in one row, and 2 to [`MAX_WINDOW`] taps wide (4 backward-weight).
-/// Only the `subgroup` family has window kernels. Off with
-/// DECISIONNCE_CONV_WINDOW=off, for comparison.
-fn window(pass: Pass, g: &Conv2dGeometry, kernel: Conv2dKernel) -> Option<u32> {
+/// What a sliding-window program is unrolled for: kernel width and stride.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+struct Window {
+    kw: u32,
+    stride: u32,
+}
+
+/// The sliding-window pass of a convolution (the `_window` entry points), when its geometry
+/// allows one: the row the pass writes (ow forward, w backward-data) or reduces over (ow
+/// backward-weight) a multiple of 4, so that a lane's 4 consecutive columns or a step's 4
+/// positions lie in one row; 2 to [`MAX_WINDOW`] taps wide (4 backward-weight); stride 1, or 2
+/// forward and backward-weight (a stem: 4 columns then read 6 + KW inputs, not 4 * KW).
+/// Only the `subgroup` family has window kernels. Off with DECISIONNCE_CONV_WINDOW=off, for
+/// comparison.
+fn window(pass: Pass, g: &Conv2dGeometry, kernel: Conv2dKernel) -> Option<Window> {
     static OFF: OnceLock<bool> = OnceLock::new();
     let off = *OFF.get_or_init(|| {
         std::env::var("DECISIONNCE_CONV_WINDOW").is_ok_and(|v| matches!(v.trim(), "off" | "0" | "false"))
     });
     // Backward-weight's columns are one kernel row's taps padded to 4.
-    let (width, widest) = match pass {
-        Pass::Forward => (g.ow, MAX_WINDOW),
-        Pass::BackwardData => (g.w, MAX_WINDOW),
-        Pass::BackwardWeight => (g.ow, 4),
+    let (width, widest, strides) = match pass {
+        Pass::Forward => (g.ow, MAX_WINDOW, 2),
+        Pass::BackwardData => (g.w, MAX_WINDOW, 1),
+        Pass::BackwardWeight => (g.ow, 4, 2),
     };
-    let fits = g.stride == 1 && width % 4 == 0 && (2..=widest as usize).contains(&g.kw);
-    (!off && fits && kernel == Conv2dKernel::Subgroup).then_some(g.kw as u32)
+    let fits = g.stride <= strides && width % 4 == 0 && (2..=widest as usize).contains(&g.kw);
+    let w = Window { kw: g.kw as u32, stride: g.stride as u32 };
+    (!off && fits && kernel == Conv2dKernel::Subgroup).then_some(w)
 }
 
-/// The widest kernel the window kernels unroll (its 4 + KW - 1 window values per channel stay
-/// in registers).
+/// The widest kernel the window kernels unroll (its 3 * stride + KW window values per channel
+/// stay in registers).
 const MAX_WINDOW: u32 = 7;
 
 /// How a launch stores its inputs and its output (conv2d_params' aliases S and O).
@@ -304,8 +313,8 @@ struct SubgroupConv {
     nb: u32,
     rows: u32,
     storage: Storage,
-    /// Kernel width of the sliding-window entry points, 0 for a program without them.
-    window: u32,
+    /// What the sliding-window entry points are unrolled for, if the program has them.
+    window: Option<Window>,
 }
 
 const COMP: [&str; 4] = ["x", "y", "z", "w"];
@@ -337,18 +346,18 @@ impl SubgroupConv {
         let full = lanes * ra;
         let rows =
             if ra == 1 { (needed.max(1) as u32).next_multiple_of(4).clamp(full.min(4), full) } else { full };
-        Self { lanes, ra, nb, rows, storage, window: 0 }
+        Self { lanes, ra, nb, rows, storage, window: None }
     }
-    /// This program with the sliding-window entry points for kernels `kw` wide.
-    fn with_window(self, kw: u32) -> Self {
-        Self { window: kw, ..self }
+    /// This program with sliding-window entry points.
+    fn with_window(self, w: Window) -> Self {
+        Self { window: Some(w), ..self }
     }
     /// The entry point of `pass`: the window's where this program has one.
     fn entry(&self, pass: Pass) -> &'static str {
         match pass {
-            Pass::Forward if self.window > 0 => "conv2d_forward_window",
-            Pass::BackwardData if self.window > 0 => "conv2d_backward_data_window",
-            Pass::BackwardWeight if self.window > 0 => "conv2d_backward_weight_window",
+            Pass::Forward if self.window.is_some() => "conv2d_forward_window",
+            Pass::BackwardData if self.window.is_some() => "conv2d_backward_data_window",
+            Pass::BackwardWeight if self.window.is_some() => "conv2d_backward_weight_window",
             _ => pass.entry(),
         }
     }
@@ -473,12 +482,13 @@ impl SubgroupConv {
     }
 
     /// The per-kh row code and the reduction step of the sliding-window `pass` (forward or
-    /// backward-data). Window element e of column group j is input column iw0 + e forward, and
-    /// output column (ih, iw) + e - (KW - 1) backward-data (each column's taps run the other way
-    /// there), so that tap kw of column u reads element u + kw, or u + KW - 1 - kw.
-    fn window_pieces(&self, pass: Pass) -> [String; 2] {
-        let (l, kw_n) = (self.lanes, self.window);
-        let span = 3 + kw_n;
+    /// backward-data, the latter stride 1 only). Window element e of column group j is input
+    /// column iw0 + e forward, and output column (ih, iw) + e - (KW - 1) backward-data (each
+    /// column's taps run the other way there), so that tap kw of column u reads element
+    /// stride * u + kw, or u + KW - 1 - kw.
+    fn window_pieces(&self, pass: Pass, w: Window) -> [String; 2] {
+        let (l, kw_n, st) = (self.lanes, w.kw, w.stride);
+        let span = 3 * st + kw_n;
         let (mut row, mut step) = (String::new(), String::new());
         let (pre, var, count, plane, wstride) = match pass {
             Pass::Forward => ("fwd", "ci", "p.cin", "p.h * p.w", "taps"),
@@ -520,7 +530,7 @@ impl SubgroupConv {
             for kw in 0..kw_n {
                 let first = if pass == Pass::Forward { kw } else { kw_n - 1 - kw };
                 for j in 0..self.nb {
-                    let b: Vec<String> = (first..first + 4).map(|e| format!("x{j}_{t}_{e}")).collect();
+                    let b: Vec<String> = (0..4).map(|u| format!("x{j}_{t}_{}", first + st * u)).collect();
                     let _ = writeln!(step, "            let b{j}_{t}_{kw} = vec4<f32>({});", b.join(", "));
                 }
                 for r in 0..self.rows() {
@@ -543,9 +553,10 @@ impl SubgroupConv {
 
     /// Setup, reduction step and stores of the sliding-window backward-weight: column group j
     /// is one kernel row (4 taps, KW of them real) of one input channel, and window element e
-    /// of a step is input column ox - pad + e, so that position t of tap u reads element t + u.
-    fn weight_window_pieces(&self) -> [String; 3] {
-        let l = self.lanes;
+    /// of a step is input column ox * stride - pad + e, so that position t of tap u reads
+    /// element stride * t + u.
+    fn weight_window_pieces(&self, w: Window) -> [String; 3] {
+        let (l, st) = (self.lanes, w.stride);
         let (mut setup, mut step, mut store) = (String::new(), String::new(), String::new());
         for j in 0..self.nb {
             let _ = writeln!(setup, "    let g{j} = bww_col(col0 + {}u);", 4 * l * j);
@@ -563,11 +574,11 @@ impl SubgroupConv {
             );
         }
         for j in 0..self.nb {
-            for e in 0..7 {
+            for e in 0..3 * st + 4 {
                 let _ = writeln!(step, "        let x{j}_{e} = bww_b(g{j}, q0, nb, {e}i);");
             }
             for t in 0..4 {
-                let b: Vec<String> = (t..t + 4).map(|e| format!("x{j}_{e}")).collect();
+                let b: Vec<String> = (0..4).map(|u| format!("x{j}_{}", st * t + u)).collect();
                 let _ = writeln!(step, "        let b{j}_{t} = vec4<f32>({});", b.join(", "));
             }
         }
@@ -585,7 +596,11 @@ impl SubgroupConv {
     fn key(&self) -> String {
         let rows =
             if self.rows == self.lanes * self.ra { String::new() } else { format!(" rows={}", self.rows) };
-        let window = if self.window > 0 { format!(" win={}", self.window) } else { String::new() };
+        let window = match self.window {
+            None => String::new(),
+            Some(w) if w.stride == 1 => format!(" win={}", w.kw),
+            Some(w) => format!(" win={}/{}", w.kw, w.stride),
+        };
         format!(
             "conv2d_subgroup[l={} ra={} nb={}{rows}{window}{}]",
             self.lanes,
@@ -615,15 +630,21 @@ impl SubgroupConv {
                 t = t.fill(format!("{name}_{marker}"), text);
             }
         }
-        if self.window == 0 {
-            t = t.fill("WINDOW", "");
-        } else {
-            for (name, pass) in [("FWDW", Pass::Forward), ("BDW", Pass::BackwardData)] {
-                let [row, step] = self.window_pieces(pass);
-                t = t.fill(format!("{name}_ROW"), row).fill(format!("{name}_STEP"), step);
+        match self.window {
+            None => t = t.fill("WINDOW", ""),
+            Some(w) => {
+                let [row, step] = self.window_pieces(Pass::Forward, w);
+                t = t.fill("FWDW_ROW", row).fill("FWDW_STEP", step);
+                // The data gradient's window exists for stride 1 only.
+                if w.stride == 1 {
+                    let [row, step] = self.window_pieces(Pass::BackwardData, w);
+                    t = t.fill("BDW_ROW", row).fill("BDW_STEP", step);
+                } else {
+                    t = t.fill("BDWIN", "");
+                }
+                let [setup, step, store] = self.weight_window_pieces(w);
+                t = t.fill("BWW_SETUP", setup).fill("BWW_STEP", step).fill("BWW_STORE", store);
             }
-            let [setup, step, store] = self.weight_window_pieces();
-            t = t.fill("BWW_SETUP", setup).fill("BWW_STEP", step).fill("BWW_STORE", store);
         }
         self.storage.apply(t).build()
     }
@@ -646,8 +667,11 @@ pub fn all_variants() -> Vec<ShaderSource> {
     for storage in [Storage::default(), f16, f16_in] {
         for &(block, rows) in &blocks {
             let v = SubgroupConv::new(8, block, storage, rows);
-            // A 3x3 window (the model's), and the widest.
-            out.extend([v, v.with_window(3), v.with_window(MAX_WINDOW)].map(|v| v.source()));
+            // A 3x3 window (the model's, stride 1 and 2), and the widest.
+            let windows = [(3, 1), (3, 2), (MAX_WINDOW, 1), (MAX_WINDOW, 2)]
+                .map(|(kw, stride)| v.with_window(Window { kw, stride }));
+            out.push(v.source());
+            out.extend(windows.map(|v| v.source()));
         }
     }
     out
@@ -663,7 +687,7 @@ fn program(
     pass: Pass,
     rows: usize,
     storage: Storage,
-    window: Option<u32>,
+    window: Option<Window>,
 ) -> Result<(u32, u32, Option<SubgroupConv>)> {
     match kernel {
         Conv2dKernel::Subgroup => {
@@ -674,7 +698,7 @@ fn program(
             // mostly padding), wider in columns instead.
             let block = small_block(pass, rows, lanes).unwrap_or_else(subgroup_block);
             let v = SubgroupConv::new(lanes, block, storage, rows);
-            let v = window.map_or(v, |kw| v.with_window(kw));
+            let v = window.map_or(v, |w| v.with_window(w));
             Ok((v.rows(), v.cols(), Some(v)))
         }
         Conv2dKernel::Tiled => Ok((64, 64, None)),
@@ -697,7 +721,7 @@ fn launch(
     w: Option<&Tensor>,
     gy: Option<&Tensor>,
     bias: Option<&Tensor>,
-    window: Option<u32>,
+    window: Option<Window>,
 ) -> Result<()> {
     let gpu = out.gpu();
     // The tiled kernels share one body across passes, so each entry point declares every input;
@@ -858,13 +882,13 @@ pub(crate) fn backward_weight_raw(
     backward_weight_with(gy, x, g, kernel, window(Pass::BackwardWeight, g, kernel))
 }
 
-/// [`backward_weight_raw`] with the sliding window of kernel width `win` or without.
+/// [`backward_weight_raw`] with the sliding window `win` or without.
 fn backward_weight_with(
     gy: &Tensor,
     x: &Tensor,
     g: &Conv2dGeometry,
     kernel: Conv2dKernel,
-    win: Option<u32>,
+    win: Option<Window>,
 ) -> Result<Tensor> {
     let gpu = x.gpu();
     same_storage(x, &[Some(gy)])?;
@@ -1094,7 +1118,7 @@ mod tests {
     }
 
     #[test]
-    fn window_needs_stride_one_rows_of_fours_and_a_kernel_it_unrolls() {
+    fn window_needs_rows_of_fours_a_stride_and_a_kernel_it_unrolls() {
         if window_off() {
             return;
         }
@@ -1104,17 +1128,22 @@ mod tests {
         };
         let sub = Conv2dKernel::Subgroup;
         let both = |g: &Conv2dGeometry| [window(Pass::Forward, g, sub), window(Pass::BackwardData, g, sub)];
-        assert_eq!(both(&geo(8, 8, (3, 3), 1, 1)), [Some(3), Some(3)]);
+        let win = |kw: u32, stride: u32| Some(Window { kw, stride });
+        assert_eq!(both(&geo(8, 8, (3, 3), 1, 1)), [win(3, 1), win(3, 1)]);
         // ow = 6 with no padding, w = 8: only the data gradient's rows are whole fours.
-        assert_eq!(both(&geo(8, 8, (3, 3), 1, 0)), [None, Some(3)]);
-        assert_eq!(both(&geo(6, 6, (3, 3), 1, 0)), [Some(3), None]);
+        assert_eq!(both(&geo(8, 8, (3, 3), 1, 0)), [None, win(3, 1)]);
+        assert_eq!(both(&geo(6, 6, (3, 3), 1, 0)), [win(3, 1), None]);
         assert_eq!(both(&geo(9, 9, (3, 3), 2, 1)), [None, None]);
-        assert_eq!(both(&geo(8, 12, (1, 7), 1, 3)), [Some(7), Some(7)]);
+        // A stride-2 stem: the forward only (its data gradient is no correlation).
+        assert_eq!(both(&geo(15, 16, (3, 3), 2, 1)), [win(3, 2), None]);
+        assert_eq!(both(&geo(16, 16, (3, 3), 3, 1)), [None, None]);
+        assert_eq!(both(&geo(8, 12, (1, 7), 1, 3)), [win(7, 1), win(7, 1)]);
         assert_eq!(both(&geo(8, 8, (3, 1), 1, 1)), [None, None]);
         // Wider than the window kernels unroll.
         assert_eq!(both(&geo(8, 15, (1, 8), 1, 0)), [None, None]);
         let weight = |g: &Conv2dGeometry| window(Pass::BackwardWeight, g, sub);
-        assert_eq!(weight(&geo(8, 8, (3, 3), 1, 1)), Some(3));
+        assert_eq!(weight(&geo(8, 8, (3, 3), 1, 1)), win(3, 1));
+        assert_eq!(weight(&geo(15, 16, (3, 3), 2, 1)), win(3, 2));
         assert_eq!(weight(&geo(8, 8, (3, 3), 1, 0)), None);
         // Kernel rows wider than one vec4 of columns.
         assert_eq!(weight(&geo(8, 8, (3, 5), 1, 2)), None);
@@ -1131,17 +1160,24 @@ mod tests {
         if !Conv2dKernel::Subgroup.available(&gpu) {
             return;
         }
-        // (batch, cin, cout, h, w, kh, kw, pad)
+        // (batch, cin, cout, h, w, kh, kw, stride, pad)
         let cases = [
-            (2, 3, 5, 8, 8, 3, 3, 1),
-            (1, 5, 13, 6, 12, 3, 3, 0),
-            (3, 13, 4, 5, 6, 3, 3, 0),
-            (2, 4, 8, 6, 8, 2, 2, 1),
-            (2, 3, 9, 7, 8, 3, 5, 2),
-            (1, 3, 4, 9, 12, 7, 7, 3),
-            (2, 6, 40, 6, 8, 3, 3, 1),
-            (2, 33, 5, 4, 4, 3, 3, 1),
-            (4, 3, 5, 12, 16, 3, 3, 1),
+            (2, 3, 5, 8, 8, 3, 3, 1, 1),
+            (1, 5, 13, 6, 12, 3, 3, 1, 0),
+            (3, 13, 4, 5, 6, 3, 3, 1, 0),
+            (2, 4, 8, 6, 8, 2, 2, 1, 1),
+            (2, 3, 9, 7, 8, 3, 5, 1, 2),
+            (1, 3, 4, 9, 12, 7, 7, 1, 3),
+            (2, 6, 40, 6, 8, 3, 3, 1, 1),
+            (2, 33, 5, 4, 4, 3, 3, 1, 1),
+            (4, 3, 5, 12, 16, 3, 3, 1, 1),
+            // Stride 2: stems of 3 and 5 channels (ow = 8 and 4), an odd input, a 4-wide kernel,
+            // and 7x7 ones, one over a map whose ow = 5 leaves it on the gathering kernel.
+            (3, 3, 4, 15, 16, 3, 3, 2, 1),
+            (2, 5, 13, 9, 7, 3, 3, 2, 1),
+            (2, 3, 5, 10, 16, 3, 4, 2, 1),
+            (2, 3, 4, 11, 16, 7, 7, 2, 3),
+            (1, 3, 4, 9, 9, 7, 7, 2, 3),
         ];
         let mut dtypes = vec![Dtype::F32];
         if gpu.supports_f16() {
@@ -1149,10 +1185,9 @@ mod tests {
         }
         let kernel = Conv2dKernel::Subgroup;
         let mut windows = 0;
-        for (i, &(n, cin, cout, h, w, kh, kw, pad)) in cases.iter().enumerate() {
-            let g =
-                Conv2dGeometry::new(&[n, cin, h, w], &[cout, cin, kh, kw], None, Conv2dOptions::new(1, pad))
-                    .unwrap();
+        for (i, &(n, cin, cout, h, w, kh, kw, stride, pad)) in cases.iter().enumerate() {
+            let opts = Conv2dOptions::new(stride, pad);
+            let g = Conv2dGeometry::new(&[n, cin, h, w], &[cout, cin, kh, kw], None, opts).unwrap();
             let data = |len: usize, seed: usize| -> Vec<f32> {
                 (0..len).map(|j| (((j + seed) * 37 % 101) as f32 / 50.0) - 1.0).collect()
             };
@@ -1212,7 +1247,7 @@ mod tests {
                 }
             }
         }
-        assert!(window_off() || windows >= 20, "only {windows} window launches");
+        assert!(window_off() || windows >= 25, "only {windows} window launches");
     }
 
     #[test]

@@ -185,6 +185,69 @@ fn conv2d_backward_data(
     // @BD_STORE
 }
 
+// @WINDOW_BEGIN
+// ---- forward and (stride 1) backward-data with a sliding window ----
+//
+// When a lane's 4 columns are 4 consecutive positions of one row (the row width a multiple of
+// 4: ow forward, w backward-data), the KW taps of one kernel row read only 3 * stride + KW
+// distinct values per channel, where the entry points above gather 4 * KW. These walk kh
+// outside, the channels in the middle and the KW taps (unrolled, KW and the stride fixed per
+// program) inside: each channel's window is loaded once per kh and slid across the taps. The
+// window elements' bounds tests are made once per kh. Only programs generated with a window
+// keep this region, and the backward-data part only at stride 1.
+
+// The backward-data window element dx columns from (ih, iw) (stride 1): the output position
+// (ih - kh, iw + dx), with pad already in (ih, iw).
+fn bd_win(c: BdCol, kh: u32, dx: i32) -> Tap {
+    let ny = c.ih - i32(kh);
+    let nx = c.iw + dx;
+    let ok = c.ok && ny >= 0 && nx >= 0 && ny < i32(p.oh) && nx < i32(p.ow);
+    return Tap(ok, select(0u, c.gbase + u32(ny) * p.ow + u32(nx), ok));
+}
+
+@compute @workgroup_size(LANES, 1, 1)
+fn conv2d_forward_window(
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(subgroup_invocation_id) lane: u32,
+) {
+    let row0 = wg.y * ROWS;
+    let col0 = (wg.x + wg.z * p.gx) * COLS + lane * 4u;
+    let taps = p.kh * p.kw;
+    // @FWD_SETUP
+    // @DECLARE
+    for (var kh = 0u; kh < p.kh; kh = kh + 1u) {
+        let tap = kh * p.kw;
+        // @FWDW_ROW
+        for (var ci = 0u; ci < p.cin; ci = ci + 4u) {
+            // @FWDW_STEP
+        }
+    }
+    // @FWD_STORE
+}
+
+// @BDWIN_BEGIN
+@compute @workgroup_size(LANES, 1, 1)
+fn conv2d_backward_data_window(
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(subgroup_invocation_id) lane: u32,
+) {
+    let row0 = wg.y * ROWS;
+    let col0 = (wg.x + wg.z * p.gx) * COLS + lane * 4u;
+    let taps = p.kh * p.kw;
+    // @BD_SETUP
+    // @DECLARE
+    for (var kh = 0u; kh < p.kh; kh = kh + 1u) {
+        let tap = kh * p.kw;
+        // @BDW_ROW
+        for (var co = 0u; co < p.cout; co = co + 4u) {
+            // @BDW_STEP
+        }
+    }
+    // @BD_STORE
+}
+// @BDWIN_END
+// @WINDOW_END
+
 // ---- backward-weight: columns are weight entries (ci, kh, kw), K runs over (n, oh, ow) ----
 
 struct BwCol {
@@ -269,3 +332,76 @@ fn conv2d_backward_weight(
     }
     // @BW_STORE
 }
+
+// @WINDOW_BEGIN
+// ---- backward-weight with a sliding window ----
+//
+// Columns padded to four per kernel row: column 4 * (ci * kh + r) + u is the weight entry
+// (ci, r, u), u < KW <= 4 (the rest compute nothing and are not stored), so that a lane's 4
+// columns are one kernel row's taps. When the 4 positions of one reduction step are consecutive
+// in a row (ow a multiple of 4, steps aligned to 4), the 16 values (position t, tap u) a lane
+// needs per step are X at column (ox + t) * stride + u - pad: 3 * stride + 4 distinct ones,
+// loaded once, with one bounds test each.
+
+struct BwwCol {
+    ok: bool,
+    xoff: u32, // ci * h * w
+    kh: i32,   // r - pad
+}
+
+fn bww_col(col: u32) -> BwwCol {
+    let g = min(col, p.n - 1u) / 4u;
+    return BwwCol(col < p.n, (g / p.kh) * p.h * p.w, i32(g % p.kh) - i32(p.pad));
+}
+
+// X[n, ci, oy * stride - pad + r, ox * stride - pad + e]; `nbase` = n * cin * h * w.
+fn bww_b(c: BwwCol, q: Pos, nbase: u32, e: i32) -> f32 {
+    let ih = i32(q.oy * p.stride) + c.kh;
+    let iw = i32(q.ox * p.stride) - i32(p.pad) + e;
+    let ok = c.ok && q.ok && ih >= 0 && ih < i32(p.h) && iw >= 0 && iw < i32(p.w);
+    return select(0.0, f32(x[select(0u, nbase + c.xoff + u32(ih) * p.w + u32(iw), ok)]), ok);
+}
+
+fn bww_store(split: u32, row: u32, col: u32, v: f32) {
+    let u = col % 4u;
+    if (row < p.m && col < p.n && u < p.kw) {
+        let entries = p.cin * p.kh * p.kw;
+        out[(split * p.m + row) * entries + col / 4u * p.kw + u] = O(v);
+    }
+}
+
+// The next step's first position, 4 on in the same row (ow is a multiple of 4).
+fn pos_next4(q: Pos, end: u32, k: u32) -> Pos {
+    var r = q;
+    r.ox = r.ox + 4u;
+    if (r.ox == p.ow) {
+        r.ox = 0u;
+        r.oy = r.oy + 1u;
+        if (r.oy == p.oh) {
+            r.oy = 0u;
+            r.n = r.n + 1u;
+        }
+    }
+    r.ok = k < end;
+    return r;
+}
+
+@compute @workgroup_size(LANES, 1, 1)
+fn conv2d_backward_weight_window(
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(subgroup_invocation_id) lane: u32,
+) {
+    let row0 = wg.y * ROWS;
+    let col0 = wg.x * COLS + lane * 4u;
+    let kbeg = wg.z * p.k;
+    let kend = min(kbeg + p.k, p.k_total);
+    let plane = p.oh * p.ow;
+    // @BWW_SETUP
+    // @DECLARE
+    var q = pos_at(kbeg);
+    for (var k = kbeg; k < kend; k = k + 4u) {
+        // @BWW_STEP
+    }
+    // @BWW_STORE
+}
+// @WINDOW_END

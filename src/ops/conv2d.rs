@@ -5,7 +5,9 @@
 //! Two kernel families, chosen per adapter like [`MatmulKernel`](super::MatmulKernel):
 //! - `subgroup` (shaders/conv2d_subgroup.wgsl, unrolled here per subgroup width and register
 //!   block): CPU adapters with fixed-width subgroups (lavapipe), where loads are costly and
-//!   subgroup shuffles are not.
+//!   subgroup shuffles are not. Passes whose rows are whole fours (stride 1, or 2 forward and
+//!   weight gradient) take its sliding-window entry points ([`window`]), which load each kernel
+//!   row's inputs once for all its taps.
 //! - `tiled` (shaders/conv2d.wgsl): workgroup-memory tiles, what GPUs want (and the fallback on
 //!   CPU adapters without subgroups).
 //!
@@ -232,6 +234,40 @@ fn small_block(pass: Pass, rows: usize, lanes: u32) -> Option<(u32, u32)> {
     }
 }
 
+/// What a sliding-window program is unrolled for: kernel width and stride.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+struct Window {
+    kw: u32,
+    stride: u32,
+}
+
+/// The sliding-window pass of a convolution (the `_window` entry points), when its geometry
+/// allows one: the row the pass writes (ow forward, w backward-data) or reduces over (ow
+/// backward-weight) a multiple of 4, so that a lane's 4 consecutive columns or a step's 4
+/// positions lie in one row; 2 to [`MAX_WINDOW`] taps wide (4 backward-weight); stride 1, or 2
+/// forward and backward-weight (a stem: 4 columns then read 6 + KW inputs, not 4 * KW).
+/// Only the `subgroup` family has window kernels. Off with DECISIONNCE_CONV_WINDOW=off, for
+/// comparison.
+fn window(pass: Pass, g: &Conv2dGeometry, kernel: Conv2dKernel) -> Option<Window> {
+    static OFF: OnceLock<bool> = OnceLock::new();
+    let off = *OFF.get_or_init(|| {
+        std::env::var("DECISIONNCE_CONV_WINDOW").is_ok_and(|v| matches!(v.trim(), "off" | "0" | "false"))
+    });
+    // Backward-weight's columns are one kernel row's taps padded to 4.
+    let (width, widest, strides) = match pass {
+        Pass::Forward => (g.ow, MAX_WINDOW, 2),
+        Pass::BackwardData => (g.w, MAX_WINDOW, 1),
+        Pass::BackwardWeight => (g.ow, 4, 2),
+    };
+    let fits = g.stride <= strides && width % 4 == 0 && (2..=widest as usize).contains(&g.kw);
+    let w = Window { kw: g.kw as u32, stride: g.stride as u32 };
+    (!off && fits && kernel == Conv2dKernel::Subgroup).then_some(w)
+}
+
+/// The widest kernel the window kernels unroll (its 3 * stride + KW window values per channel
+/// stay in registers).
+const MAX_WINDOW: u32 = 7;
+
 /// How a launch stores its inputs and its output (conv2d_params' aliases S and O).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
 struct Storage {
@@ -277,6 +313,8 @@ struct SubgroupConv {
     nb: u32,
     rows: u32,
     storage: Storage,
+    /// What the sliding-window entry points are unrolled for, if the program has them.
+    window: Option<Window>,
 }
 
 const COMP: [&str; 4] = ["x", "y", "z", "w"];
@@ -308,7 +346,20 @@ impl SubgroupConv {
         let full = lanes * ra;
         let rows =
             if ra == 1 { (needed.max(1) as u32).next_multiple_of(4).clamp(full.min(4), full) } else { full };
-        Self { lanes, ra, nb, rows, storage }
+        Self { lanes, ra, nb, rows, storage, window: None }
+    }
+    /// This program with sliding-window entry points.
+    fn with_window(self, w: Window) -> Self {
+        Self { window: Some(w), ..self }
+    }
+    /// The entry point of `pass`: the window's where this program has one.
+    fn entry(&self, pass: Pass) -> &'static str {
+        match pass {
+            Pass::Forward if self.window.is_some() => "conv2d_forward_window",
+            Pass::BackwardData if self.window.is_some() => "conv2d_backward_data_window",
+            Pass::BackwardWeight if self.window.is_some() => "conv2d_backward_weight_window",
+            _ => pass.entry(),
+        }
     }
     fn rows(&self) -> u32 {
         self.rows
@@ -430,11 +481,133 @@ impl SubgroupConv {
         [setup, tap, step, store]
     }
 
+    /// The per-kh row code and the reduction step of the sliding-window `pass` (forward or
+    /// backward-data, the latter stride 1 only). Window element e of column group j is input
+    /// column iw0 + e forward, and output column (ih, iw) + e - (KW - 1) backward-data (each
+    /// column's taps run the other way there), so that tap kw of column u reads element
+    /// stride * u + kw, or u + KW - 1 - kw.
+    fn window_pieces(&self, pass: Pass, w: Window) -> [String; 2] {
+        let (l, kw_n, st) = (self.lanes, w.kw, w.stride);
+        let span = 3 * st + kw_n;
+        let (mut row, mut step) = (String::new(), String::new());
+        let (pre, var, count, plane, wstride) = match pass {
+            Pass::Forward => ("fwd", "ci", "p.cin", "p.h * p.w", "taps"),
+            _ => ("bd", "co", "p.cout", "p.oh * p.ow", "p.cin * taps"),
+        };
+        for j in 0..self.nb {
+            for e in 0..span {
+                let _ = match pass {
+                    Pass::Forward => writeln!(row, "        let win{j}_{e} = fwd_tap(c{j}_0, kh, {e}u);"),
+                    _ => writeln!(
+                        row,
+                        "        let win{j}_{e} = bd_win(c{j}_0, kh, {}i);",
+                        e as i32 - (kw_n as i32 - 1)
+                    ),
+                };
+            }
+        }
+        for t in 0..4 {
+            let _ = writeln!(
+                step,
+                "            let cc{t} = min({var} + {t}u, {count} - 1u);\n            let cok{t} = {var} + {t}u < {count};\n            let cof{t} = cc{t} * {plane};\n            let wof{t} = cc{t} * {wstride} + tap;"
+            );
+        }
+        for kw in 0..kw_n {
+            for q in 0..self.ra {
+                let a: Vec<String> = (0..4).map(|t| format!("{pre}_a(arow{q}, wof{t} + {kw}u)")).collect();
+                let _ = writeln!(step, "            let av{q}_{kw} = vec4<f32>({});", a.join(", "));
+            }
+        }
+        // One channel at a time: its window, then every tap's FMAs, so that only one channel's
+        // window is live.
+        for (t, comp) in COMP.iter().enumerate() {
+            for j in 0..self.nb {
+                for e in 0..span {
+                    let _ =
+                        writeln!(step, "            let x{j}_{t}_{e} = {pre}_b(win{j}_{e}, cof{t}, cok{t});");
+                }
+            }
+            for kw in 0..kw_n {
+                let first = if pass == Pass::Forward { kw } else { kw_n - 1 - kw };
+                for j in 0..self.nb {
+                    let b: Vec<String> = (0..4).map(|u| format!("x{j}_{t}_{}", first + st * u)).collect();
+                    let _ = writeln!(step, "            let b{j}_{t}_{kw} = vec4<f32>({});", b.join(", "));
+                }
+                for r in 0..self.rows() {
+                    let (q, rr) = (r / l, r % l);
+                    let _ = writeln!(
+                        step,
+                        "            let s{r}_{t}_{kw} = vec4<f32>(subgroupBroadcast(av{q}_{kw}.{comp}, {rr}u));"
+                    );
+                    for j in 0..self.nb {
+                        let _ = writeln!(
+                            step,
+                            "            acc{r}_{j} = fma(s{r}_{t}_{kw}, b{j}_{t}_{kw}, acc{r}_{j});"
+                        );
+                    }
+                }
+            }
+        }
+        [row, step]
+    }
+
+    /// Setup, reduction step and stores of the sliding-window backward-weight: column group j
+    /// is one kernel row (4 taps, KW of them real) of one input channel, and window element e
+    /// of a step is input column ox * stride - pad + e, so that position t of tap u reads
+    /// element stride * t + u.
+    fn weight_window_pieces(&self, w: Window) -> [String; 3] {
+        let (l, st) = (self.lanes, w.stride);
+        let (mut setup, mut step, mut store) = (String::new(), String::new(), String::new());
+        for j in 0..self.nb {
+            let _ = writeln!(setup, "    let g{j} = bww_col(col0 + {}u);", 4 * l * j);
+        }
+        for q in 0..self.ra {
+            let _ = writeln!(setup, "    let arow{q} = min(row0 + lane + {}u, p.m - 1u) * plane;", l * q);
+        }
+        step.push_str(
+            "        let q0 = q;\n        q = pos_next4(q0, kend, k + 4u);\n        let qa = select(0u, q0.n * p.cout * plane + q0.oy * p.ow + q0.ox, q0.ok);\n        let nb = select(0u, q0.n, q0.ok) * p.cin * p.h * p.w;\n",
+        );
+        for q in 0..self.ra {
+            let _ = writeln!(
+                step,
+                "        let av{q} = vec4<f32>(bw_a(arow{q}, qa), bw_a(arow{q}, qa + 1u), bw_a(arow{q}, qa + 2u), bw_a(arow{q}, qa + 3u));"
+            );
+        }
+        for j in 0..self.nb {
+            for e in 0..3 * st + 4 {
+                let _ = writeln!(step, "        let x{j}_{e} = bww_b(g{j}, q0, nb, {e}i);");
+            }
+            for t in 0..4 {
+                let b: Vec<String> = (0..4).map(|u| format!("x{j}_{}", st * t + u)).collect();
+                let _ = writeln!(step, "        let b{j}_{t} = vec4<f32>({});", b.join(", "));
+            }
+        }
+        self.fmas(&mut step);
+        for r in 0..self.rows() {
+            for (j, u, off) in self.columns() {
+                let c = COMP[u as usize];
+                let _ = writeln!(store, "    bww_store(wg.z, row0 + {r}u, col0 + {off}u, acc{r}_{j}.{c});");
+            }
+        }
+        [setup, step, store]
+    }
+
     /// The program's name in the pipeline cache.
     fn key(&self) -> String {
         let rows =
             if self.rows == self.lanes * self.ra { String::new() } else { format!(" rows={}", self.rows) };
-        format!("conv2d_subgroup[l={} ra={} nb={}{rows}{}]", self.lanes, self.ra, self.nb, self.storage.key())
+        let window = match self.window {
+            None => String::new(),
+            Some(w) if w.stride == 1 => format!(" win={}", w.kw),
+            Some(w) => format!(" win={}/{}", w.kw, w.stride),
+        };
+        format!(
+            "conv2d_subgroup[l={} ra={} nb={}{rows}{window}{}]",
+            self.lanes,
+            self.ra,
+            self.nb,
+            self.storage.key()
+        )
     }
 
     /// shaders/conv2d_subgroup.wgsl with this variant's constants and unrolled code.
@@ -457,6 +630,22 @@ impl SubgroupConv {
                 t = t.fill(format!("{name}_{marker}"), text);
             }
         }
+        match self.window {
+            None => t = t.fill("WINDOW", ""),
+            Some(w) => {
+                let [row, step] = self.window_pieces(Pass::Forward, w);
+                t = t.fill("FWDW_ROW", row).fill("FWDW_STEP", step);
+                // The data gradient's window exists for stride 1 only.
+                if w.stride == 1 {
+                    let [row, step] = self.window_pieces(Pass::BackwardData, w);
+                    t = t.fill("BDW_ROW", row).fill("BDW_STEP", step);
+                } else {
+                    t = t.fill("BDWIN", "");
+                }
+                let [setup, step, store] = self.weight_window_pieces(w);
+                t = t.fill("BWW_SETUP", setup).fill("BWW_STEP", step).fill("BWW_STORE", store);
+            }
+        }
         self.storage.apply(t).build()
     }
 }
@@ -476,7 +665,14 @@ pub fn all_variants() -> Vec<ShaderSource> {
     let f16_in = Storage { input: Dtype::F16, out: Dtype::F32 };
     let mut out: Vec<ShaderSource> = [f16, f16_in].into_iter().map(Storage::tiled).collect();
     for storage in [Storage::default(), f16, f16_in] {
-        out.extend(blocks.iter().map(|&(block, rows)| SubgroupConv::new(8, block, storage, rows).source()));
+        for &(block, rows) in &blocks {
+            let v = SubgroupConv::new(8, block, storage, rows);
+            // A 3x3 window (the model's, stride 1 and 2), and the widest.
+            let windows = [(3, 1), (3, 2), (MAX_WINDOW, 1), (MAX_WINDOW, 2)]
+                .map(|(kw, stride)| v.with_window(Window { kw, stride }));
+            out.push(v.source());
+            out.extend(windows.map(|v| v.source()));
+        }
     }
     out
 }
@@ -491,6 +687,7 @@ fn program(
     pass: Pass,
     rows: usize,
     storage: Storage,
+    window: Option<Window>,
 ) -> Result<(u32, u32, Option<SubgroupConv>)> {
     match kernel {
         Conv2dKernel::Subgroup => {
@@ -501,6 +698,7 @@ fn program(
             // mostly padding), wider in columns instead.
             let block = small_block(pass, rows, lanes).unwrap_or_else(subgroup_block);
             let v = SubgroupConv::new(lanes, block, storage, rows);
+            let v = window.map_or(v, |w| v.with_window(w));
             Ok((v.rows(), v.cols(), Some(v)))
         }
         Conv2dKernel::Tiled => Ok((64, 64, None)),
@@ -523,15 +721,16 @@ fn launch(
     w: Option<&Tensor>,
     gy: Option<&Tensor>,
     bias: Option<&Tensor>,
+    window: Option<Window>,
 ) -> Result<()> {
     let gpu = out.gpu();
     // The tiled kernels share one body across passes, so each entry point declares every input;
     // slots a pass never reads (and a missing bias) are bound to one of its real inputs.
     let any = x.or(w).or(gy).ok_or_else(|| Error::invalid("conv2d", "a launch needs an input"))?;
     let storage = Storage { input: any.dtype(), out: out.dtype() };
-    let (rows, cols, variant) = program(gpu, kernel, pass, params.m as usize, storage)?;
+    let (rows, cols, variant) = program(gpu, kernel, pass, params.m as usize, storage, window)?;
     let k = match variant {
-        Some(v) => gpu.generated_kernel(&v.key(), pass.entry(), || v.source())?,
+        Some(v) => gpu.generated_kernel(&v.key(), v.entry(pass), || v.source())?,
         None if storage == Storage::default() => gpu.kernel(shader("conv2d"), pass.entry())?,
         None => gpu.generated_kernel(&storage.tiled_key(), pass.entry(), || storage.tiled())?,
     };
@@ -637,7 +836,8 @@ pub(crate) fn forward_epilogue_raw(
     }
     let mut params = Params::new(g, m, n, k, k);
     params.flags = residual.is_some() as u32 | (relu as u32) << 1;
-    launch(Pass::Forward, kernel, &out, params, 1, Some(x), Some(w), residual, bias)?;
+    let win = window(Pass::Forward, g, kernel);
+    launch(Pass::Forward, kernel, &out, params, 1, Some(x), Some(w), residual, bias, win)?;
     Ok(out)
 }
 
@@ -664,7 +864,9 @@ pub(crate) fn backward_data_raw(
         let pr = Problem { m, n: g.h * g.w, k, batch: g.batch, batch_a: 0, batch_b: k * g.h * g.w, opts };
         return matmul_raw(w, gy, pr, kernel.matmul(), 1.0)?.reshape(&[g.batch, g.cin, g.h, g.w]);
     }
-    launch(Pass::BackwardData, kernel, &out, Params::new(g, m, n, k, k), 1, None, Some(w), Some(gy), None)?;
+    let params = Params::new(g, m, n, k, k);
+    let win = window(Pass::BackwardData, g, kernel);
+    launch(Pass::BackwardData, kernel, &out, params, 1, None, Some(w), Some(gy), None, win)?;
     Ok(out)
 }
 
@@ -677,6 +879,17 @@ pub(crate) fn backward_weight_raw(
     g: &Conv2dGeometry,
     kernel: Conv2dKernel,
 ) -> Result<Tensor> {
+    backward_weight_with(gy, x, g, kernel, window(Pass::BackwardWeight, g, kernel))
+}
+
+/// [`backward_weight_raw`] with the sliding window `win` or without.
+fn backward_weight_with(
+    gy: &Tensor,
+    x: &Tensor,
+    g: &Conv2dGeometry,
+    kernel: Conv2dKernel,
+    win: Option<Window>,
+) -> Result<Tensor> {
     let gpu = x.gpu();
     same_storage(x, &[Some(gy)])?;
     let shape = [g.cout, g.cin, g.kh, g.kw];
@@ -687,8 +900,10 @@ pub(crate) fn backward_weight_raw(
     if k_total == 0 {
         return cast_raw(&Tensor::zeros(gpu, &shape)?, x.dtype());
     }
-    let (rows, cols, _) = program(gpu, kernel, Pass::BackwardWeight, m, Storage::default())?;
-    let tiles = m.div_ceil(rows as usize) * n.div_ceil(cols as usize);
+    // The window's columns are each kernel row's taps padded to 4.
+    let n_cols = if win.is_some() { g.cin * g.kh * 4 } else { n };
+    let (rows, cols, _) = program(gpu, kernel, Pass::BackwardWeight, m, Storage::default(), win)?;
+    let tiles = m.div_ceil(rows as usize) * n_cols.div_ceil(cols as usize);
     // Enough workgroups to fill the device, each still reducing a long run of positions.
     let target: usize = if gpu.is_software() { 32 } else { 512 };
     const MIN_CHUNK: usize = 256;
@@ -696,8 +911,8 @@ pub(crate) fn backward_weight_raw(
     let chunk = k_total.div_ceil(splits).next_multiple_of(16);
     let splits = k_total.div_ceil(chunk);
     let partial = Tensor::empty(gpu, &[splits * m * n])?;
-    let params = Params::new(g, m, n, chunk, k_total);
-    launch(Pass::BackwardWeight, kernel, &partial, params, splits, Some(x), None, Some(gy), None)?;
+    let params = Params::new(g, m, n_cols, chunk, k_total);
+    launch(Pass::BackwardWeight, kernel, &partial, params, splits, Some(x), None, Some(gy), None, win)?;
     let full = if splits > 1 { sum_axis_raw(&partial, 1, splits, m * n, 1.0)? } else { partial };
     cast_raw(&full, x.dtype())?.reshape(&shape)
 }
@@ -897,6 +1112,143 @@ pub mod cpu {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn window_off() -> bool {
+        std::env::var("DECISIONNCE_CONV_WINDOW").is_ok_and(|v| matches!(v.trim(), "off" | "0" | "false"))
+    }
+
+    #[test]
+    fn window_needs_rows_of_fours_a_stride_and_a_kernel_it_unrolls() {
+        if window_off() {
+            return;
+        }
+        let geo = |h: usize, w: usize, k: (usize, usize), stride: usize, pad: usize| {
+            Conv2dGeometry::new(&[2, 3, h, w], &[5, 3, k.0, k.1], None, Conv2dOptions::new(stride, pad))
+                .unwrap()
+        };
+        let sub = Conv2dKernel::Subgroup;
+        let both = |g: &Conv2dGeometry| [window(Pass::Forward, g, sub), window(Pass::BackwardData, g, sub)];
+        let win = |kw: u32, stride: u32| Some(Window { kw, stride });
+        assert_eq!(both(&geo(8, 8, (3, 3), 1, 1)), [win(3, 1), win(3, 1)]);
+        // ow = 6 with no padding, w = 8: only the data gradient's rows are whole fours.
+        assert_eq!(both(&geo(8, 8, (3, 3), 1, 0)), [None, win(3, 1)]);
+        assert_eq!(both(&geo(6, 6, (3, 3), 1, 0)), [win(3, 1), None]);
+        assert_eq!(both(&geo(9, 9, (3, 3), 2, 1)), [None, None]);
+        // A stride-2 stem: the forward only (its data gradient is no correlation).
+        assert_eq!(both(&geo(15, 16, (3, 3), 2, 1)), [win(3, 2), None]);
+        assert_eq!(both(&geo(16, 16, (3, 3), 3, 1)), [None, None]);
+        assert_eq!(both(&geo(8, 12, (1, 7), 1, 3)), [win(7, 1), win(7, 1)]);
+        assert_eq!(both(&geo(8, 8, (3, 1), 1, 1)), [None, None]);
+        // Wider than the window kernels unroll.
+        assert_eq!(both(&geo(8, 15, (1, 8), 1, 0)), [None, None]);
+        let weight = |g: &Conv2dGeometry| window(Pass::BackwardWeight, g, sub);
+        assert_eq!(weight(&geo(8, 8, (3, 3), 1, 1)), win(3, 1));
+        assert_eq!(weight(&geo(15, 16, (3, 3), 2, 1)), win(3, 2));
+        assert_eq!(weight(&geo(8, 8, (3, 3), 1, 0)), None);
+        // Kernel rows wider than one vec4 of columns.
+        assert_eq!(weight(&geo(8, 8, (3, 5), 1, 2)), None);
+        assert_eq!(window(Pass::Forward, &geo(8, 8, (3, 3), 1, 1), Conv2dKernel::Tiled), None);
+    }
+
+    /// The sliding-window kernels against the CPU reference and against the gathering kernels
+    /// they replace, on odd channel counts, both paddings, several images, kernels 2 to 7 wide,
+    /// every register block (4, 8, 13 and 40 rows), and a grid continued on z; in f32 and, where
+    /// the adapter has it, f16 storage.
+    #[test]
+    fn window_kernels_match_reference_and_the_gathering_kernels() {
+        let gpu = Gpu::from_env().expect("an adapter");
+        if !Conv2dKernel::Subgroup.available(&gpu) {
+            return;
+        }
+        // (batch, cin, cout, h, w, kh, kw, stride, pad)
+        let cases = [
+            (2, 3, 5, 8, 8, 3, 3, 1, 1),
+            (1, 5, 13, 6, 12, 3, 3, 1, 0),
+            (3, 13, 4, 5, 6, 3, 3, 1, 0),
+            (2, 4, 8, 6, 8, 2, 2, 1, 1),
+            (2, 3, 9, 7, 8, 3, 5, 1, 2),
+            (1, 3, 4, 9, 12, 7, 7, 1, 3),
+            (2, 6, 40, 6, 8, 3, 3, 1, 1),
+            (2, 33, 5, 4, 4, 3, 3, 1, 1),
+            (4, 3, 5, 12, 16, 3, 3, 1, 1),
+            // Stride 2: stems of 3 and 5 channels (ow = 8 and 4), an odd input, a 4-wide kernel,
+            // and 7x7 ones, one over a map whose ow = 5 leaves it on the gathering kernel.
+            (3, 3, 4, 15, 16, 3, 3, 2, 1),
+            (2, 5, 13, 9, 7, 3, 3, 2, 1),
+            (2, 3, 5, 10, 16, 3, 4, 2, 1),
+            (2, 3, 4, 11, 16, 7, 7, 2, 3),
+            (1, 3, 4, 9, 9, 7, 7, 2, 3),
+        ];
+        let mut dtypes = vec![Dtype::F32];
+        if gpu.supports_f16() {
+            dtypes.push(Dtype::F16);
+        }
+        let kernel = Conv2dKernel::Subgroup;
+        let mut windows = 0;
+        for (i, &(n, cin, cout, h, w, kh, kw, stride, pad)) in cases.iter().enumerate() {
+            let opts = Conv2dOptions::new(stride, pad);
+            let g = Conv2dGeometry::new(&[n, cin, h, w], &[cout, cin, kh, kw], None, opts).unwrap();
+            let data = |len: usize, seed: usize| -> Vec<f32> {
+                (0..len).map(|j| (((j + seed) * 37 % 101) as f32 / 50.0) - 1.0).collect()
+            };
+            for &dtype in &dtypes {
+                let up =
+                    |d: &[f32], shape: &[usize]| Tensor::from_slice_dtype(&gpu, d, shape, dtype).unwrap();
+                let x = up(&data(n * cin * h * w, i), &[n, cin, h, w]);
+                let wt = up(&data(cout * cin * kh * kw, i + 7), &[cout, cin, kh, kw]);
+                let b = up(&data(cout, i + 3), &[cout]);
+                let gy = up(&data(n * cout * g.oh * g.ow, i + 5), &g.out_shape());
+                // The reference sees the inputs as stored (rounded to f16 there).
+                let [xd, wd, bd, gd] = [&x, &wt, &b, &gy].map(|t| t.to_vec().unwrap());
+                let tol = if dtype == Dtype::F16 { 2e-2 } else { 1e-4 };
+                let close = |what: &str, got: &Tensor, want: &[f32]| {
+                    let got = got.to_vec().unwrap();
+                    assert_eq!(got.len(), want.len());
+                    let scale = want.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+                    for (j, (a, e)) in got.iter().zip(want).enumerate() {
+                        assert!(
+                            (a - e).abs() <= tol * scale,
+                            "{what} {dtype} {:?}[{j}]: {a} vs {e}",
+                            cases[i]
+                        );
+                    }
+                };
+                for shape in [g.out_shape(), [n, cin, h, w]] {
+                    drop(Tensor::full(&gpu, &shape, f32::NAN).unwrap());
+                }
+                let want = cpu::forward(&xd, &wd, Some(&bd), &g);
+                close("forward", &forward_raw(&x, &wt, Some(&b), &g, kernel).unwrap(), &want);
+                if window(Pass::Forward, &g, kernel).is_some() {
+                    windows += 1;
+                    let out = Tensor::empty_dtype(&gpu, &g.out_shape(), dtype).unwrap();
+                    let k = cin * kh * kw;
+                    let params = Params::new(&g, cout, n * g.oh * g.ow, k, k);
+                    let (x, wt, b) = (Some(&x), Some(&wt), Some(&b));
+                    launch(Pass::Forward, kernel, &out, params, 1, x, wt, None, b, None).unwrap();
+                    close("gathering forward", &out, &want);
+                }
+                let want = cpu::backward_data(&gd, &wd, &g);
+                close("dX", &backward_data_raw(&gy, &wt, &g, kernel).unwrap(), &want);
+                if window(Pass::BackwardData, &g, kernel).is_some() {
+                    windows += 1;
+                    let out = Tensor::empty_dtype(&gpu, &[n, cin, h, w], dtype).unwrap();
+                    let k = cout * kh * kw;
+                    let params = Params::new(&g, cin, n * h * w, k, k);
+                    let (wt, gy) = (Some(&wt), Some(&gy));
+                    launch(Pass::BackwardData, kernel, &out, params, 1, None, wt, gy, None, None).unwrap();
+                    close("gathering dX", &out, &want);
+                }
+                let want = cpu::backward_weight(&gd, &xd, &g);
+                // Sums over every position: scaled as the reference's largest entry.
+                close("dW", &backward_weight_raw(&gy, &x, &g, kernel).unwrap(), &want);
+                if window(Pass::BackwardWeight, &g, kernel).is_some() {
+                    windows += 1;
+                    close("gathering dW", &backward_weight_with(&gy, &x, &g, kernel, None).unwrap(), &want);
+                }
+            }
+        }
+        assert!(window_off() || windows >= 25, "only {windows} window launches");
+    }
 
     #[test]
     fn grid_continues_on_z_past_the_dimension_limit() {

@@ -82,7 +82,7 @@ impl Recipe {
             // seeds, the same budget): 88.6% top-1 and 87.1% on the mirror test against T's
             // 77.0% and 85.8%, which ranged from 57.5% to 89.2% top-1. The synthetic videos at
             // 600 steps (seeds 0 and 1): the mirror test 100% and 95.0% against T's 98.3% and
-            // (see the README) with the same correlation, and more of the colour words.
+            // 92.5%, the same correlation (+0.92-0.93) and a better top-5 (81-88% against 72%).
             variant: if scratch { Variant::P } else { Variant::T },
             baseline: None,
             batch_size,

@@ -32,7 +32,7 @@ pub struct TrainArgs {
     annotations: Option<PathBuf>,
     /// decisionnce-t, decisionnce-p or clip, or one of the paper's baselines: vip, liv, r3m (each
     /// with its own frames and sampling; see --gamma, --baseline-negatives, --l1-weight, --l2-weight).
-    /// Default: the recipe's (decisionnce-p from scratch with data, decisionnce-t otherwise).
+    /// Default: the recipe's (decisionnce-p from scratch, decisionnce-t with --init).
     #[arg(long, value_parser = LossName::parse)]
     loss: Option<LossName>,
     #[command(flatten)]

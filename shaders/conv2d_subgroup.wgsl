@@ -279,9 +279,11 @@ fn pos_at(k: u32) -> Pos {
     return Pos(k < p.k_total, kk / plane, r / p.ow, r % p.ow);
 }
 
-fn pos_next(q: Pos, end: u32, k: u32) -> Pos {
+// The position `by` on from q (1, or 4 for the window kernels, whose steps start at a multiple
+// of 4 in rows of a multiple of 4, so they never cross a row's end).
+fn pos_next(q: Pos, by: u32, end: u32, k: u32) -> Pos {
     var r = q;
-    r.ox = r.ox + 1u;
+    r.ox = r.ox + by;
     if (r.ox == p.ow) {
         r.ox = 0u;
         r.oy = r.oy + 1u;
@@ -368,22 +370,6 @@ fn bww_store(split: u32, row: u32, col: u32, v: f32) {
         let entries = p.cin * p.kh * p.kw;
         out[(split * p.m + row) * entries + col / 4u * p.kw + u] = O(v);
     }
-}
-
-// The next step's first position, 4 on in the same row (ow is a multiple of 4).
-fn pos_next4(q: Pos, end: u32, k: u32) -> Pos {
-    var r = q;
-    r.ox = r.ox + 4u;
-    if (r.ox == p.ow) {
-        r.ox = 0u;
-        r.oy = r.oy + 1u;
-        if (r.oy == p.oh) {
-            r.oy = 0u;
-            r.n = r.n + 1u;
-        }
-    }
-    r.ok = k < end;
-    return r;
 }
 
 @compute @workgroup_size(LANES, 1, 1)

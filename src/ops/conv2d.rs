@@ -442,9 +442,9 @@ impl SubgroupConv {
             Pass::BackwardWeight => {
                 step.push_str("        let q0 = q;\n");
                 for t in 1..4 {
-                    let _ = writeln!(step, "        let q{t} = pos_next(q{}, kend, k + {t}u);", t - 1);
+                    let _ = writeln!(step, "        let q{t} = pos_next(q{}, 1u, kend, k + {t}u);", t - 1);
                 }
-                step.push_str("        q = pos_next(q3, kend, k + 4u);\n");
+                step.push_str("        q = pos_next(q3, 1u, kend, k + 4u);\n");
                 for t in 0..4 {
                     let _ = writeln!(
                         step,
@@ -565,7 +565,7 @@ impl SubgroupConv {
             let _ = writeln!(setup, "    let arow{q} = min(row0 + lane + {}u, p.m - 1u) * plane;", l * q);
         }
         step.push_str(
-            "        let q0 = q;\n        q = pos_next4(q0, kend, k + 4u);\n        let qa = select(0u, q0.n * p.cout * plane + q0.oy * p.ow + q0.ox, q0.ok);\n        let nb = select(0u, q0.n, q0.ok) * p.cin * p.h * p.w;\n",
+            "        let q0 = q;\n        q = pos_next(q0, 4u, kend, k + 4u);\n        let qa = select(0u, q0.n * p.cout * plane + q0.oy * p.ow + q0.ox, q0.ok);\n        let nb = select(0u, q0.n, q0.ok) * p.cin * p.h * p.w;\n",
         );
         for q in 0..self.ra {
             let _ = writeln!(

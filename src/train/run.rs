@@ -1289,7 +1289,8 @@ mod tests {
         assert!(check_resume(&cfg, Some(&model), path, &state, false).unwrap().is_empty());
         let mut other = cfg.clone();
         other.lr = 2e-3;
-        other.variant = Variant::P;
+        // The other DecisionNCE variant than the recipe's.
+        other.variant = if cfg.variant == Variant::P { Variant::T } else { Variant::P };
         other.seed = 6;
         other.augment.brightness = 0.25;
         other.reversed_negatives = true;
@@ -1297,9 +1298,10 @@ mod tests {
         other.mirror_pairs = Mirrors::from_pairs([("open a", "close a")]).unwrap();
         let err =
             check_resume(&other, Some(&ClipConfig::rn50()), path, &state, false).unwrap_err().to_string();
+        let loss_change = format!("--loss: {} in the checkpoint, {} now", cfg.variant, other.variant);
         for needle in [
             "--lr: 0.001 in the checkpoint, 0.002 now",
-            "--loss: t in the checkpoint, p now",
+            loss_change.as_str(),
             "--seed: 5 in the checkpoint, 6 now",
             "--brightness",
             "--reversed-negatives: false in the checkpoint, true now",

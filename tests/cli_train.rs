@@ -177,7 +177,7 @@ fn resume_refuses_changed_settings_and_unreadable_checkpoints() {
             "--seed",
             "1",
             "--loss",
-            "decisionnce-p",
+            "decisionnce-t",
             "--model",
             "rn50",
         ],
@@ -187,7 +187,7 @@ fn resume_refuses_changed_settings_and_unreadable_checkpoints() {
     for needle in [
         "--lr: 0.001 in the checkpoint, 0.002 now",
         "--seed: 0 in the checkpoint, 1 now",
-        "--loss: t in the checkpoint, p now",
+        "--loss: p in the checkpoint, t now",
         "--model/--init: custom",
         "--resume-override",
     ] {

@@ -337,6 +337,22 @@ impl Pass {
     }
 }
 
+/// The four channels of one reduction step of a forward (`ci`) or backward-data (`co`) pass:
+/// each one's clamped index `cc`, whether it exists `cok`, its plane offset `cof` into the column
+/// operand and its offset `wof` into the weights at the tap `tap`.
+fn channel_quad(step: &mut String, pass: Pass, indent: &str) {
+    let (var, count, plane, wstride) = match pass {
+        Pass::Forward => ("ci", "p.cin", "p.h * p.w", "taps"),
+        _ => ("co", "p.cout", "p.oh * p.ow", "p.cin * taps"),
+    };
+    for t in 0..4 {
+        let _ = writeln!(
+            step,
+            "{indent}let cc{t} = min({var} + {t}u, {count} - 1u);\n{indent}let cok{t} = {var} + {t}u < {count};\n{indent}let cof{t} = cc{t} * {plane};\n{indent}let wof{t} = cc{t} * {wstride} + tap;"
+        );
+    }
+}
+
 impl SubgroupConv {
     /// Block (ra, nb) for a pass of `needed` rows. A tile is `lanes * ra` rows, except with one
     /// row register and fewer rows than lanes: then only the rows needed, rounded up to 4 (a
@@ -375,17 +391,26 @@ impl SubgroupConv {
 
     /// Broadcast each row-operand value from the lane that holds it and accumulate.
     fn fmas(&self, out: &mut String) {
-        let l = self.lanes;
         for (t, comp) in COMP.iter().enumerate() {
-            for r in 0..self.rows() {
-                let (q, rr) = (r / l, r % l);
+            self.broadcast_fmas(out, "        ", t, comp, "");
+        }
+    }
+
+    /// The FMAs of reduction index `t` (component `comp` of the row registers `av{q}{suffix}`)
+    /// into every accumulator, from the column values `b{j}_{t}{suffix}`.
+    fn broadcast_fmas(&self, out: &mut String, indent: &str, t: usize, comp: &str, suffix: &str) {
+        let l = self.lanes;
+        for r in 0..self.rows() {
+            let (q, rr) = (r / l, r % l);
+            let _ = writeln!(
+                out,
+                "{indent}let s{r}_{t}{suffix} = vec4<f32>(subgroupBroadcast(av{q}{suffix}.{comp}, {rr}u));"
+            );
+            for j in 0..self.nb {
                 let _ = writeln!(
                     out,
-                    "        let s{r}_{t} = vec4<f32>(subgroupBroadcast(av{q}.{comp}, {rr}u));"
+                    "{indent}acc{r}_{j} = fma(s{r}_{t}{suffix}, b{j}_{t}{suffix}, acc{r}_{j});"
                 );
-                for j in 0..self.nb {
-                    let _ = writeln!(out, "        acc{r}_{j} = fma(s{r}_{t}, b{j}_{t}, acc{r}_{j});");
-                }
             }
         }
     }
@@ -413,17 +438,7 @@ impl SubgroupConv {
                     let _ = writeln!(tap, "            let t{j}_{u} = {pre}_tap(c{j}_{u}, kh, kw);");
                 }
                 // The reduction walks channels in fours inside each tap.
-                let (var, count, plane, wstride) = if pass == Pass::Forward {
-                    ("ci", "p.cin", "p.h * p.w", "taps")
-                } else {
-                    ("co", "p.cout", "p.oh * p.ow", "p.cin * taps")
-                };
-                for t in 0..4 {
-                    let _ = writeln!(
-                        step,
-                        "                let cc{t} = min({var} + {t}u, {count} - 1u);\n                let cok{t} = {var} + {t}u < {count};\n                let cof{t} = cc{t} * {plane};\n                let wof{t} = cc{t} * {wstride} + tap;"
-                    );
-                }
+                channel_quad(&mut step, pass, "                ");
                 for q in 0..ra {
                     let _ = writeln!(
                         step,
@@ -487,13 +502,10 @@ impl SubgroupConv {
     /// column's taps run the other way there), so that tap kw of column u reads element
     /// stride * u + kw, or u + KW - 1 - kw.
     fn window_pieces(&self, pass: Pass, w: Window) -> [String; 2] {
-        let (l, kw_n, st) = (self.lanes, w.kw, w.stride);
+        let (kw_n, st) = (w.kw, w.stride);
         let span = 3 * st + kw_n;
         let (mut row, mut step) = (String::new(), String::new());
-        let (pre, var, count, plane, wstride) = match pass {
-            Pass::Forward => ("fwd", "ci", "p.cin", "p.h * p.w", "taps"),
-            _ => ("bd", "co", "p.cout", "p.oh * p.ow", "p.cin * taps"),
-        };
+        let pre = if pass == Pass::Forward { "fwd" } else { "bd" };
         for j in 0..self.nb {
             for e in 0..span {
                 let _ = match pass {
@@ -506,12 +518,7 @@ impl SubgroupConv {
                 };
             }
         }
-        for t in 0..4 {
-            let _ = writeln!(
-                step,
-                "            let cc{t} = min({var} + {t}u, {count} - 1u);\n            let cok{t} = {var} + {t}u < {count};\n            let cof{t} = cc{t} * {plane};\n            let wof{t} = cc{t} * {wstride} + tap;"
-            );
-        }
+        channel_quad(&mut step, pass, "            ");
         for kw in 0..kw_n {
             for q in 0..self.ra {
                 let a: Vec<String> = (0..4).map(|t| format!("{pre}_a(arow{q}, wof{t} + {kw}u)")).collect();
@@ -533,19 +540,7 @@ impl SubgroupConv {
                     let b: Vec<String> = (0..4).map(|u| format!("x{j}_{t}_{}", first + st * u)).collect();
                     let _ = writeln!(step, "            let b{j}_{t}_{kw} = vec4<f32>({});", b.join(", "));
                 }
-                for r in 0..self.rows() {
-                    let (q, rr) = (r / l, r % l);
-                    let _ = writeln!(
-                        step,
-                        "            let s{r}_{t}_{kw} = vec4<f32>(subgroupBroadcast(av{q}_{kw}.{comp}, {rr}u));"
-                    );
-                    for j in 0..self.nb {
-                        let _ = writeln!(
-                            step,
-                            "            acc{r}_{j} = fma(s{r}_{t}_{kw}, b{j}_{t}_{kw}, acc{r}_{j});"
-                        );
-                    }
-                }
+                self.broadcast_fmas(&mut step, "            ", t, comp, &format!("_{kw}"));
             }
         }
         [row, step]

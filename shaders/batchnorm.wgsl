@@ -20,9 +20,11 @@
 // passes each way instead of three.
 //
 // The fused epilogue (flags bit 1: ReLU; `normalize_add`: a residual added before it) gives
-// y = relu(bn(x) + residual) in one pass; its backward masks dy by y > 0 (`*_masked`, y bound as
-// `aux`) inside the same passes, and `grad_input_masked_add` also writes the masked gradient, which
-// is the residual's.
+// y = relu(bn(x) + residual) in one pass; its backward masks dy by y > 0 inside the same passes
+// (`*_masked`, y bound as `aux`), and `grad_input_masked_add` also writes the masked gradient,
+// which is the residual's. Without a residual y > 0 is x * scale + shift > 0, which the passes that
+// have the forward's statistics at hand (`grad_partial_relu`, `grad_input_relu_finishing`) recompute
+// from the x they load anyway, so they never read y: one stream of three fewer.
 
 const WG: u32 = 256u;   // threads per partial workgroup (the subgroup width in the subgroup variant)
 // Storage of the activations and their gradients (x, dy, out, aux, dresidual): f16 in the f16
@@ -312,6 +314,12 @@ fn masked_dy(k: u32) -> V {
     return select(V(0.0), V(dy[k]), V(aux[k]) > V(0.0));
 }
 
+// `masked_dy` of a norm without a residual, from its input xv = x[k] and forward statistics s:
+// y > 0 exactly where the forward's fma(x, scale, shift) was, so the mask is the forward's.
+fn relu_dy(k: u32, xv: V, s: vec4<f32>) -> V {
+    return select(V(0.0), V(dy[k]), fma(xv, V(s.z), V(s.w)) > V(0.0));
+}
+
 // `grad_partial` of the masked gradient.
 @compute @workgroup_size(WG)
 fn grad_partial_masked(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
@@ -322,6 +330,24 @@ fn grad_partial_masked(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invo
         let k = at(w, c);
         let g = masked_dy(k);
         s = s + vec2<f32>(item_sum(g), item_sum(g * (V(x[k]) - V(mean))));
+    }
+    let total = workgroup_sum(tid, s);
+    if (tid == 0u) {
+        part[c * p.chunks + wg.x] = total;
+    }
+}
+
+// `grad_partial_masked` without a residual: the mask from x (`relu_dy`), no y.
+@compute @workgroup_size(WG)
+fn grad_partial_relu(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let c = wg.y;
+    let st = stats_in[c];
+    var s = vec2<f32>(0.0);
+    for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
+        let k = at(w, c);
+        let xv = V(x[k]);
+        let g = relu_dy(k, xv, st);
+        s = s + vec2<f32>(item_sum(g), item_sum(g * (xv - V(st.x))));
     }
     let total = workgroup_sum(tid, s);
     if (tid == 0u) {
@@ -435,6 +461,18 @@ fn grad_input_masked_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(lo
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let k = at(w, wg.y);
         out[k] = SV(fma(V(c.x), masked_dy(k), fma(V(c.y), V(x[k]), V(c.z))));
+    }
+}
+
+// `grad_input_masked_finishing` without a residual: the mask from x (`relu_dy`), no y.
+@compute @workgroup_size(WG)
+fn grad_input_relu_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let c = grad_finish_in_pass(wg.y, wg.x, tid);
+    let st = stats_in[wg.y];
+    for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
+        let k = at(w, wg.y);
+        let xv = V(x[k]);
+        out[k] = SV(fma(V(c.x), relu_dy(k, xv, st), fma(V(c.y), xv, V(c.z))));
     }
 }
 

@@ -235,7 +235,8 @@ pub fn batchnorm(
         let (_, stats) = forward_raw(&x, &w, &b, Some((&rm, &rv)), &opts, kernel, None, false)?;
         let name = format!("batchnorm-backward/{mode}");
         measure(gpu, &name, &s.label(), None, Some(5.0 * bytes), cfg, || {
-            backward_raw(&x, &gy, &w, &stats, &opts, kernel, Default::default(), None, true, true).map(drop)
+            backward_raw(&x, &gy, &w, &stats, &opts, kernel, Default::default(), None, true, true, true)
+                .map(drop)
         })
     } else {
         let traffic = if training { 3.0 } else { 2.0 };

@@ -312,29 +312,45 @@ pub(crate) struct Grads {
     pub dresidual: Option<Tensor>,
 }
 
-/// Per (chunk, channel): (sum of dy, sum of dy * (x - mean)), dy masked by `masked` > 0 when given.
+/// Where the backward of a ReLU epilogue finds its mask (y > 0).
+#[derive(Clone, Copy)]
+enum Mask<'a> {
+    /// No ReLU: dy as it is.
+    None,
+    /// Read from the forward's output y.
+    Output(&'a Tensor),
+    /// Recomputed from x and the forward statistics (x * scale + shift > 0): a norm without a
+    /// residual, whose y is exactly that before the ReLU. One tensor fewer to read.
+    Input,
+}
+
+/// Per (chunk, channel): (sum of dy, sum of dy * (x - mean)), dy masked as `mask` says.
 fn grad_partial_sums(
     x: &Tensor,
     gy: &Tensor,
-    masked: Option<&Tensor>,
+    mask: Mask,
     stats: &Tensor,
     d: &Dims,
     p: &Params,
 ) -> Result<Tensor> {
     let part = Tensor::empty(x.gpu(), &[d.c, p.chunks as usize, 2])?;
-    match masked {
-        Some(y) => {
+    let b = [(1, x), (2, gy), (6, stats), (7, &part)];
+    match mask {
+        Mask::Output(y) => {
             let b = [(1, x), (2, gy), (14, y), (6, stats), (7, &part)];
             d.dispatch("grad_partial_masked", p, &b, d.groups())?
         }
-        None => d.dispatch("grad_partial", p, &[(1, x), (2, gy), (6, stats), (7, &part)], d.groups())?,
+        Mask::Input => d.dispatch("grad_partial_relu", p, &b, d.groups())?,
+        Mask::None => d.dispatch("grad_partial", p, &b, d.groups())?,
     }
     Ok(part)
 }
 
 /// Gradients of one batchnorm: dx (when `want_dx`), dweight and dbias (when `want_params`), and
 /// with an epilogue the residual's. `y` is the forward's output, which a ReLU epilogue's mask
-/// (y > 0) is read from; the mask is applied inside the passes, never materialised.
+/// (y > 0) is read from; the mask is applied inside the passes, never materialised. With
+/// `no_forward_residual` (the forward added none, so y > 0 is x * scale + shift > 0) the passes
+/// that hold the forward statistics recompute the mask from x instead of reading y.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn backward_raw(
     x: &Tensor,
@@ -345,6 +361,7 @@ pub(crate) fn backward_raw(
     kernel: BatchNormKernel,
     epilogue: Epilogue,
     y: Option<&Tensor>,
+    no_forward_residual: bool,
     want_dx: bool,
     want_params: bool,
 ) -> Result<Grads> {
@@ -362,9 +379,15 @@ pub(crate) fn backward_raw(
     // Without a ReLU the residual's gradient is the output's.
     let pass_through = (epilogue.residual && masked.is_none()).then(|| gy.clone());
     let want_masked_residual = epilogue.residual && masked.is_some();
+    // The partial sums always have the forward statistics at hand.
+    let partial_mask = match masked {
+        None => Mask::None,
+        Some(_) if no_forward_residual => Mask::Input,
+        Some(y) => Mask::Output(y),
+    };
     let per_channel = grid_1d(d.c, 64);
     if finishing(gpu, opts) && (want_dx || want_masked_residual) {
-        let part = grad_partial_sums(x, gy, masked, stats, d, &p)?;
+        let part = grad_partial_sums(x, gy, partial_mask, stats, d, &p)?;
         let (gw, gb) = (Tensor::empty(gpu, &[d.c])?, Tensor::empty(gpu, &[d.c])?);
         let dx = Tensor::empty_dtype(gpu, x.shape(), x.dtype())?;
         let mut b =
@@ -378,6 +401,7 @@ pub(crate) fn backward_raw(
                 dresidual = Some(dr.clone());
                 "grad_input_masked_add_finishing"
             }
+            Some(_) if no_forward_residual => "grad_input_relu_finishing",
             Some(y) => {
                 b.push((14, y));
                 "grad_input_masked_finishing"
@@ -391,7 +415,7 @@ pub(crate) fn backward_raw(
     let coef = Tensor::empty(gpu, &[d.c, 4])?;
     let (mut dw, mut db) = (None, None);
     if want_params || opts.training {
-        let part = grad_partial_sums(x, gy, masked, stats, d, &p)?;
+        let part = grad_partial_sums(x, gy, partial_mask, stats, d, &p)?;
         let (gw, gb) = (Tensor::empty(gpu, &[d.c])?, Tensor::empty(gpu, &[d.c])?);
         let b = [(5, &part), (6, stats), (3, weight), (8, &coef), (12, &gw), (13, &gb)];
         d.dispatch("grad_finish", &p, &b, per_channel)?;
@@ -668,6 +692,7 @@ impl Tensor {
     ) -> Result<Tensor> {
         let (out, stats) = forward_raw(self, weight, bias, running, &opts, kernel, residual, relu)?;
         let epilogue = Epilogue { residual: residual.is_some(), relu };
+        let no_forward_residual = residual.is_none();
         let (x, w) = (self.clone(), weight.clone());
         // The ReLU's mask comes from the output (detached: no cycle through its own node).
         let y = relu.then(|| out.detach());
@@ -688,6 +713,7 @@ impl Tensor {
                     kernel,
                     epilogue,
                     y.as_ref(),
+                    no_forward_residual,
                     needs[0],
                     needs[1] || needs[2],
                 )?;

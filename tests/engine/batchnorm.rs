@@ -258,6 +258,31 @@ fn fused_epilogue_matches_the_unfused_composition() {
     }
 }
 
+/// A ReLU after a residual masks by relu(bn(x) + residual) > 0 even when the residual needs no
+/// gradient (the backward then has no residual of its own to write): only a norm with no
+/// residual at all may take its mask from x * scale + shift. Train and eval mode, one chunk per
+/// channel and several, scalar and vectorised layouts.
+#[test]
+fn a_residual_without_gradient_still_masks_by_the_output() {
+    let shapes: [&[usize]; 3] = [&[2, 3, 5, 7], &[4, 2, 32, 32], &[3, 5, 2, 4]];
+    for kernel in kernels() {
+        for (i, shape) in shapes.iter().enumerate() {
+            let case = BnCase::new(shape, 70 + i as u64);
+            for opts in [BatchNormOptions::default(), BatchNormOptions::eval()] {
+                let fused = case.run(&|x, w, b, running, r| {
+                    x.batch_norm_fused(w, b, Some(running), opts, kernel, Some(&r.detach()), true).unwrap()
+                });
+                let composed = case.run(&|x, w, b, running, r| {
+                    let y = x.batch_norm_with(w, b, Some(running), opts, kernel).unwrap();
+                    y.add(&r.detach()).unwrap().relu().unwrap()
+                });
+                let what = format!("{kernel:?} {shape:?} train {} constant residual", opts.training);
+                assert_same_outputs(&what, &fused, &composed);
+            }
+        }
+    }
+}
+
 /// The train-mode statistics (and their gradient sums) combined inside the element pass that
 /// follows equal the three-pass reference that finishes them in a pass of their own: output,
 /// running statistics and every gradient, for each epilogue, on shapes with one chunk per

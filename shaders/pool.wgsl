@@ -3,10 +3,12 @@
 // downsampling), floor mode: trailing rows and columns that do not fill a window are dropped,
 // and their input gradient is zero.
 //
-// One thread per output window; the plane comes from the grid's y and z axes, so only the
-// position inside the plane is divided per thread. The backward writes each window's k*k input
-// gradients (windows do not overlap); the launcher zeroes the input gradient first when H or W
-// is not a multiple of k, so the dropped edge gets zeros.
+// One thread per output window. A workgroup's 64 lanes cover 2^row_log2 windows of one output
+// row and as many consecutive output rows (counted across planes) as that leaves, so the small
+// maps of a ResNet's last stages (2x2 outputs) fill whole workgroups instead of a lane or two
+// each, and no lane divides: the row and the window come from shifts and masks. The backward
+// writes each window's k*k input gradients (windows do not overlap); the launcher zeroes the input
+// gradient first when H or W is not a multiple of k, so the dropped edge gets zeros.
 
 struct Params {
     planes: u32,
@@ -15,8 +17,12 @@ struct Params {
     oh: u32,
     ow: u32,
     k: u32,
-    gy: u32,    // workgroups along y: plane = wg.y + wg.z * gy
-    scale: f32, // 1 / (k * k)
+    gy: u32,       // row groups along y: group = wg.y + wg.z * gy
+    scale: f32,    // 1 / (k * k)
+    row_log2: u32, // lanes per output row, log2: the row's windows (or pairs) rounded up, at most 64
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 }
 
 // Storage of src and dst: f16 in the f16 variant; the window sums stay f32.
@@ -31,6 +37,30 @@ alias S = f32;
 @group(0) @binding(5) var<storage, read> src2: array<vec2<S>>;
 @group(0) @binding(6) var<storage, read_write> dst4: array<vec4<S>>;
 
+// This lane's output row r (flat over planes x OH) and its place j in that row (the window, or
+// the pair of windows), with `ok` false past the last row or the row's `per_row` entries.
+struct Spot {
+    ok: bool,
+    r: u32,
+    j: u32,
+}
+
+fn spot(wg: vec3<u32>, lid: u32, per_row: u32) -> Spot {
+    let r = (wg.y + wg.z * p.gy) * (64u >> p.row_log2) + (lid >> p.row_log2);
+    let j = (wg.x << p.row_log2) + (lid & ((1u << p.row_log2) - 1u));
+    return Spot(r < p.planes * p.oh && j < per_row, r, j);
+}
+
+// The input row (flat over planes x H) of output row r's top inputs: r * k when H is whole
+// windows (no division), else past the plane's dropped bottom rows.
+fn input_row(r: u32) -> u32 {
+    if (p.h == p.k * p.oh) {
+        return r * p.k;
+    }
+    let plane = r / p.oh;
+    return plane * p.h + (r - plane * p.oh) * p.k;
+}
+
 struct Window {
     ok: bool,
     out: u32, // output index
@@ -38,12 +68,8 @@ struct Window {
 }
 
 fn window(wg: vec3<u32>, lid: u32) -> Window {
-    let plane = wg.y + wg.z * p.gy;
-    let s = wg.x * 64u + lid;
-    let ok = plane < p.planes && s < p.oh * p.ow;
-    let oy = s / p.ow;
-    let ox = s - oy * p.ow;
-    return Window(ok, plane * p.oh * p.ow + s, plane * p.h * p.w + oy * p.k * p.w + ox * p.k);
+    let s = spot(wg, lid, p.ow);
+    return Window(s.ok, s.r * p.ow + s.j, input_row(s.r) * p.w + s.j * p.k);
 }
 
 @compute @workgroup_size(64)
@@ -89,13 +115,9 @@ struct Pair {
 }
 
 fn pair(wg: vec3<u32>, lid: u32) -> Pair {
-    let plane = wg.y + wg.z * p.gy;
-    let s = wg.x * 64u + lid;
     let per_row = p.ow / 2u;
-    let ok = plane < p.planes && s < p.oh * per_row;
-    let oy = s / per_row;
-    let j = s - oy * per_row;
-    return Pair(ok, plane * p.oh * per_row + s, plane * p.h * (p.w / 4u) + oy * (p.w / 2u) + j);
+    let s = spot(wg, lid, per_row);
+    return Pair(s.ok, s.r * per_row + s.j, input_row(s.r) * (p.w / 4u) + s.j);
 }
 
 @compute @workgroup_size(64)

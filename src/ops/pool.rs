@@ -21,6 +21,8 @@ struct Params {
     k: u32,
     gy: u32,
     scale: f32,
+    row_log2: u32,
+    _pad: [u32; 3],
 }
 
 /// A grid of `x_groups` by `rows` workgroups with the rows spread over y and z so that neither
@@ -48,14 +50,22 @@ fn pairs(w: usize, k: usize) -> bool {
     k == 2 && w.is_multiple_of(4)
 }
 
+/// Threads per workgroup of the pooling kernels.
+const POOL_WG: usize = 64;
+
 /// Runs `entry` (avgpool_forward or avgpool_backward) on src, writing dst: the pair kernels
-/// where [`pairs`] allows.
+/// where [`pairs`] allows. Each output row gets the power of two of lanes that holds its windows
+/// (at most a workgroup; wider rows continue on x), and a workgroup takes as many rows as fit:
+/// one lane per thread's worth of work even on 2x2 maps. Measured on lavapipe, 128 images: a 2x2
+/// pool of 4x4 maps ran at 0.2-0.4 GB/s with a workgroup per plane.
 fn launch(entry: &'static str, src: &Tensor, dst: &Tensor, x: [usize; 4], k: usize) -> Result<()> {
     let [n, c, h, w] = x;
     let (oh, ow) = (h / k, w / k);
     let paired = pairs(w, k);
-    let threads = if paired { oh * ow / 2 } else { oh * ow };
-    let (groups, gy) = rows_grid(threads.div_ceil(64), n * c);
+    let per_row = if paired { ow / 2 } else { ow };
+    let row_lanes = per_row.next_power_of_two().min(POOL_WG);
+    let row_groups = (n * c * oh).div_ceil(POOL_WG / row_lanes);
+    let (groups, gy) = rows_grid(per_row.div_ceil(row_lanes), row_groups);
     let p = Params {
         planes: (n * c) as u32,
         h: h as u32,
@@ -65,6 +75,8 @@ fn launch(entry: &'static str, src: &Tensor, dst: &Tensor, x: [usize; 4], k: usi
         k: k as u32,
         gy,
         scale: 1.0 / (k * k) as f32,
+        row_log2: row_lanes.trailing_zeros(),
+        _pad: [0; 3],
     };
     let gpu = src.gpu();
     let (entry, slots) = match (paired, entry) {

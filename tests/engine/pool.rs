@@ -3,8 +3,10 @@ use decisionnce::Tensor;
 use decisionnce::ops::pool;
 
 /// Odd sizes, dropped edges, batch 1 and 3; 2x2 pools over rows of a multiple of 4 (the pair
-/// kernels) in [3, 2, 8, 8], [1, 3, 4, 4] and [2, 3, 7, 12] (a dropped bottom row).
-const POOLS: [([usize; 4], usize); 10] = [
+/// kernels) in [3, 2, 8, 8], [1, 3, 4, 4], [2, 3, 7, 12] and [3, 7, 5, 4] (a dropped bottom row);
+/// many planes of one window or pair a row ([5, 40, 4, 4], [2, 9, 2, 2]: many rows to a
+/// workgroup); rows wider than a workgroup ([1, 2, 4, 520] pairs, [1, 1, 3, 200] windows).
+const POOLS: [([usize; 4], usize); 16] = [
     ([1, 3, 4, 4], 2),
     ([2, 3, 7, 12], 2),
     ([1, 1, 1, 1], 1),
@@ -15,6 +17,12 @@ const POOLS: [([usize; 4], usize); 10] = [
     ([2, 3, 17, 33], 4),
     ([1, 2, 3, 4], 1),
     ([2, 70, 9, 11], 2),
+    ([3, 7, 5, 4], 2),
+    ([5, 40, 4, 4], 2),
+    ([2, 9, 2, 2], 2),
+    ([1, 2, 4, 520], 2),
+    ([1, 1, 3, 200], 3),
+    ([4, 33, 6, 6], 3),
 ];
 
 #[test]

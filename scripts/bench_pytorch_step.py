@@ -31,6 +31,14 @@ Prints the median ms per step over `--runs` after `--warmup` steps, samples (seg
 per second, and the threads PyTorch used (`torch.get_num_threads()`, by default the machine's
 cores); `--json` prints one JSON object instead.
 
+`--profile` runs the `--runs` steps under torch.profiler instead and prints where PyTorch's step
+goes in the engine's kernel families (`bench train --profile`'s rows): each ATen operator's self
+CPU time per step, summed into conv2d (forward, and the backward's data and weight gradients
+together), batchnorm, matmul, attention, pool, layernorm, softmax, optim (Adam's whole step),
+elementwise and the rest, with the operators that make up each; `--json` gives one object per
+family (`family`, `ms`, `share`, `ops`). Profiling slows the step a little; the family shares are
+what it is for.
+
 Run from anywhere: python3 scripts/bench_pytorch_step.py --model tiny --batch 64
 Needs: torch, open_clip_torch.
 """
@@ -101,6 +109,86 @@ def decisionnce_t(visual, text):
     return (F.cross_entropy(reward, labels) + F.cross_entropy(reward.T, labels)) / 2
 
 
+# ATen operators by the engine's kernel family (src/gpu/family.rs names); anything unlisted that
+# does arithmetic on tensors is elementwise, the bookkeeping ops (views, allocation) "other".
+FAMILIES = {
+    "conv2d": ["aten::mkldnn_convolution", "aten::convolution", "aten::_convolution", "aten::conv2d"],
+    "conv2d-backward": ["aten::convolution_backward"],
+    "batchnorm": ["aten::native_batch_norm", "aten::native_batch_norm_backward", "aten::batch_norm",
+                  "aten::_batch_norm_impl_index", "aten::_batch_norm_impl_index_backward"],
+    "matmul": ["aten::mm", "aten::addmm", "aten::bmm", "aten::matmul", "aten::linear", "aten::einsum"],
+    "attention": ["aten::_scaled_dot_product_flash_attention_for_cpu",
+                  "aten::_scaled_dot_product_flash_attention_for_cpu_backward",
+                  "aten::scaled_dot_product_attention"],
+    "pool": ["aten::avg_pool2d", "aten::avg_pool2d_backward", "aten::adaptive_avg_pool2d"],
+    "layernorm": ["aten::native_layer_norm", "aten::native_layer_norm_backward", "aten::layer_norm"],
+    "softmax": ["aten::_softmax", "aten::_softmax_backward_data", "aten::_log_softmax",
+                "aten::_log_softmax_backward_data"],
+    "embedding": ["aten::embedding", "aten::embedding_dense_backward", "aten::embedding_backward"],
+    "other": ["aten::empty", "aten::empty_strided", "aten::view", "aten::as_strided", "aten::as_strided_",
+              "aten::reshape", "aten::transpose", "aten::permute", "aten::t", "aten::expand", "aten::slice",
+              "aten::select", "aten::unsqueeze", "aten::squeeze", "aten::detach", "aten::detach_",
+              "aten::alias", "aten::resize_", "aten::_unsafe_view", "aten::result_type", "aten::item",
+              "aten::_local_scalar_dense", "aten::lift_fresh", "aten::set_"],
+}
+
+
+def family_of(name):
+    if name.startswith("Optimizer.step") or name.startswith("Optimizer.zero_grad"):
+        return "optim"
+    for family, ops in FAMILIES.items():
+        if name in ops:
+            return family
+    if name.startswith("aten::"):
+        return "elementwise"
+    return None  # profiler ranges (autograd nodes, optimizer sub-ranges): counted by their own ops
+
+
+def profile_steps(step, batches, runs):
+    """Self CPU ms per step by family, with each family's operators, over `runs` profiled steps."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for i in range(runs):
+            step(batches[i % 2])
+    events = prof.key_averages()
+    # Adam's step is timed whole: its per-tensor (foreach) arithmetic would otherwise count as
+    # elementwise, so that part moves to optim.
+    inside_optim = {}
+    for e in prof.events():
+        if e.name.startswith("Optimizer.step") or e.name.startswith("Optimizer.zero_grad"):
+            inside_optim.update((id(c), c) for c in _descendants(e))
+    families = {}
+    for e in events:
+        family = family_of(e.key)
+        if family is None:
+            continue
+        ms = e.self_cpu_time_total / 1e3 / runs
+        entry = families.setdefault(family, {"ms": 0.0, "ops": {}})
+        entry["ms"] += ms
+        entry["ops"][e.key] = entry["ops"].get(e.key, 0.0) + ms
+    optim = families.setdefault("optim", {"ms": 0.0, "ops": {}})
+    for e in inside_optim.values():
+        if family_of(e.name) != "elementwise" or "elementwise" not in families:
+            continue
+        ms = e.self_cpu_time_total / 1e3 / runs
+        elementwise = families["elementwise"]
+        elementwise["ms"] -= ms
+        elementwise["ops"][e.name] -= ms
+        optim["ms"] += ms
+        optim["ops"][e.name] = optim["ops"].get(e.name, 0.0) + ms
+    return families
+
+
+def _descendants(event):
+    stack, out = list(event.cpu_children), []
+    while stack:
+        e = stack.pop()
+        out.append(e)
+        stack.extend(e.cpu_children)
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--model", default="tiny", choices=sorted(CONFIGS))
@@ -113,6 +201,8 @@ def main():
     ap.add_argument("--grad-cache", action="store_true",
                     help="the gradient cache even with one micro-batch (two forwards and one backward)")
     ap.add_argument("--full-context", action="store_true", help="the text tower over all 77 positions")
+    ap.add_argument("--profile", action="store_true",
+                    help="the --runs steps under torch.profiler: self CPU ms per step by the engine's kernel families")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     batch = args.batch or (64 if args.model == "tiny" else 8)
@@ -164,6 +254,28 @@ def main():
         opt.step()
         opt.zero_grad()
         return loss.item()
+
+    if args.profile:
+        for i in range(args.warmup):
+            step(batches[i % 2])
+        families = profile_steps(step, batches, args.runs)
+        total = sum(f["ms"] for f in families.values())
+        rows = sorted(families.items(), key=lambda kv: -kv[1]["ms"])
+        if args.json:
+            for name, f in rows:
+                print(json.dumps({"family": name, "ms": f["ms"], "share": f["ms"] / total if total else 0.0,
+                                  "ops": f["ops"], "model": args.model, "batch": batch,
+                                  "threads": torch.get_num_threads(), "torch": torch.__version__}))
+        else:
+            print(f"pytorch_train_step {args.model} b{batch} micro{micro} f{frames} t profile: "
+                  f"{total:.1f} ms of operator self time per step over {args.runs} steps, "
+                  f"{torch.get_num_threads()} threads; torch {torch.__version__}")
+            print(f"{'family':<16} {'ms':>9} {'% step':>7}  operators (ms)")
+            for name, f in rows:
+                ops = ", ".join(f"{k.removeprefix('aten::')} {v:.1f}"
+                                for k, v in sorted(f["ops"].items(), key=lambda kv: -kv[1])[:4] if v >= 0.05)
+                print(f"{name:<16} {f['ms']:9.2f} {100 * f['ms'] / total:6.1f}%  {ops}")
+        return
 
     times = []
     for i in range(args.warmup + args.runs):

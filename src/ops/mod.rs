@@ -57,6 +57,7 @@ pub const SHADER_FILES: &[(&str, &str)] = wgsl_files![
     "layernorm",
     "attention",
     "attention_subgroup",
+    "attention_short",
     "embedding",
     "softmax",
     "similarity",

@@ -4,7 +4,16 @@ use decisionnce::{Dtype, Tensor};
 
 fn kernels() -> Vec<AttentionKernel> {
     let g = gpu();
-    [AttentionKernel::Subgroup, AttentionKernel::Tiled].into_iter().filter(|k| k.available(&g)).collect()
+    [AttentionKernel::Subgroup, AttentionKernel::Tiled, AttentionKernel::Short]
+        .into_iter()
+        .filter(|k| k.available(&g))
+        .collect()
+}
+
+/// Whether `kernel` takes case `c` on this adapter (the short kernel refuses long heads on
+/// software adapters; tested below).
+fn kernel_takes(kernel: AttentionKernel, c: &Case) -> bool {
+    kernel != AttentionKernel::Short || attention::short_fits(&gpu(), c.lq, c.lk, c.d)
 }
 
 struct Case {
@@ -76,9 +85,11 @@ fn fused_forward_matches_reference() {
         Case::new(1, 2, 50, 50, 3, false),
         Case::new(1, 1, 33, 33, 128, true),
         Case::new(1, 1, 17, 40, 5, false),
+        Case::new(2, 3, 2, 9, 128, false),
+        Case::new(3, 2, 8, 8, 3, true),
     ];
     for kernel in kernels() {
-        for c in &cases {
+        for c in cases.iter().filter(|c| kernel_takes(kernel, c)) {
             check_forward(c, kernel);
         }
     }
@@ -119,9 +130,11 @@ fn fused_backward_matches_reference() {
         Case::new(1, 1, 5, 5, 8, false),
         Case::new(2, 3, 17, 17, 5, true),
         Case::new(1, 1, 40, 9, 1, false),
+        Case::new(2, 3, 2, 9, 128, false),
+        Case::new(3, 2, 8, 8, 3, true),
     ];
     for kernel in kernels() {
-        for c in &cases {
+        for c in cases.iter().filter(|c| kernel_takes(kernel, c)) {
             let (q, k, v) = c.data((c.lq * 17 + c.d) as u64);
             let g = random(5, c.batch * c.heads * c.lq * c.d, -1.0, 1.0);
             let (_, dq, dk, dv) = grads(c, &q, &k, &v, &g, &|q, k, v| {
@@ -173,6 +186,36 @@ fn fused_backward_matches_finite_differences() {
                 2e-2,
             );
         }
+    }
+}
+
+/// The short kernel covers the tiny model's shapes (the attention pool's one query over 5 keys,
+/// a 7-token instruction) and RN50's pool (1 query, 50 keys) on every adapter, is the default for
+/// them where the subgroup kernel is the adapter's, and on a software adapter refuses heads whose
+/// loops would outrun lavapipe's loop limiter, with an error naming the way out.
+#[test]
+fn short_kernel_takes_few_query_heads_and_refuses_long_ones_on_software() {
+    let g = gpu();
+    for (lq, lk) in [(1, 5), (7, 7), (1, 50), (8, 8)] {
+        assert!(attention::short_fits(&g, lq, lk, 64), "{lq} x {lk}");
+        if AttentionKernel::for_gpu(&g) == AttentionKernel::Subgroup {
+            assert_eq!(attention::default_kernel(&g, lq, lk, 64), AttentionKernel::Short, "{lq} x {lk}");
+        }
+    }
+    assert_ne!(attention::default_kernel(&g, 9, 9, 64), AttentionKernel::Short, "past SHORT_ROWS");
+    if g.is_software() {
+        let c = Case::new(1, 1, 77, 77, 64, true);
+        assert!(!kernel_takes(AttentionKernel::Short, &c));
+        let (q, k, v) = c.data(3);
+        let (qt, kt, vt) = (upload(&q, &c.q_shape()), upload(&k, &c.k_shape()), upload(&v, &c.k_shape()));
+        let err =
+            attention::attention_with(&qt, &kt, &vt, true, AttentionKernel::Short).unwrap_err().to_string();
+        assert!(err.contains("short kernel") && err.contains("subgroup or tiled"), "{err}");
+        assert_ne!(
+            attention::default_kernel(&g, 8, 600, 64),
+            AttentionKernel::Short,
+            "8 x 600 outruns the limit"
+        );
     }
 }
 
@@ -241,7 +284,7 @@ fn packed_qkv_equals_three_tensors_forward_and_backward() {
     ];
     let mut ran = 0;
     for kernel in kernels() {
-        for c in &cases {
+        for c in cases.iter().filter(|c| kernel_takes(kernel, c)) {
             let per_part = c.batch * c.heads * c.lq * c.d;
             if !attention::packed_fits(&gpu(), per_part, Dtype::F32) {
                 continue;
@@ -442,8 +485,10 @@ fn f16_fused_forward_and_backward_match_reference() {
         Case::new(2, 1, 1, 50, 64, false),
     ];
     // The subgroup kernel also with two row groups per lane (its phased causal loop).
-    let mut runs: Vec<(AttentionKernel, &Case, Option<u32>)> =
-        kernels().into_iter().flat_map(|k| cases.iter().map(move |c| (k, c, None))).collect();
+    let mut runs: Vec<(AttentionKernel, &Case, Option<u32>)> = kernels()
+        .into_iter()
+        .flat_map(|k| cases.iter().filter(move |c| kernel_takes(k, c)).map(move |c| (k, c, None)))
+        .collect();
     let grouped = Case::new(1, 1, 77, 77, 8, true);
     if AttentionKernel::Subgroup.available(&gpu) {
         runs.push((AttentionKernel::Subgroup, &grouped, Some(2)));
@@ -498,7 +543,7 @@ fn f16_packed_qkv_equals_three_tensors() {
         [Case::new(1, 1, 16, 16, 64, false), Case::new(1, 1, 5, 5, 3, true), Case::new(3, 2, 7, 7, 16, true)];
     let mut bound_in_place = 0;
     for kernel in kernels() {
-        for c in &cases {
+        for c in cases.iter().filter(|c| kernel_takes(kernel, c)) {
             let per_part = c.batch * c.heads * c.lq * c.d;
             let fits = attention::packed_fits(&gpu, per_part, Dtype::F16);
             bound_in_place += fits as usize;

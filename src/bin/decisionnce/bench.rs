@@ -10,7 +10,7 @@ use decisionnce::bench::train::{self as train_bench, TrainBenchConfig};
 use decisionnce::bench::{BenchConfig, BenchResult, conv, kernels, objective};
 use decisionnce::decisionnce::{LossName, Variant};
 use decisionnce::gpu::ProfileGrain;
-use decisionnce::ops::attention::AttentionKernel;
+use decisionnce::ops::attention::{self, AttentionKernel};
 use decisionnce::ops::{BatchNormKernel, Conv2dKernel, MatmulKernel, MatmulOptions};
 use decisionnce::train::LossScale;
 use decisionnce::{AdapterChoice, Dtype, Error, Gpu, Result};
@@ -278,7 +278,8 @@ struct AttentionArgs {
     /// Time forward + backward.
     #[arg(long)]
     backward: bool,
-    /// Fused kernel family: subgroup or tiled (default: the adapter's choice).
+    /// Fused kernel family: subgroup, tiled or short (default: the adapter's choice for the
+    /// shape; on CPU adapters short for at most 8 query rows)
     #[arg(long, value_parser = AttentionKernel::parse)]
     kernel: Option<AttentionKernel>,
 }
@@ -682,8 +683,10 @@ impl AttentionArgs {
                 vec![s]
             }
         };
-        let fused = AttentionImpl::Fused(kernel.unwrap_or_else(|| AttentionKernel::for_gpu(b.gpu)));
         b.each("attention", shapes, |s| {
+            let fused = AttentionImpl::Fused(
+                kernel.unwrap_or_else(|| attention::default_kernel(b.gpu, s.len, s.keys, s.dim)),
+            );
             if compare {
                 let f = attn::attention_bench(b.gpu, s, fused, backward, b.precision, b.cfg)?;
                 let u =

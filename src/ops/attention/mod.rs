@@ -14,6 +14,10 @@
 //!   workgroup and shared by register broadcast across its 32 owned queries.
 //! - `tiled` (shaders/attention.wgsl): workgroup-memory tiles of K/V, one query per thread; what
 //!   GPUs want, and the fallback everywhere else.
+//! - `short` (shaders/attention_short.wgsl): one invocation per (batch, head) walking all its
+//!   rows, for heads of at most [`SHORT_ROWS`] queries on CPU adapters (the attention pools' one
+//!   query, a short instruction's tokens), where the others' blocks of 32-64 rows mostly idle.
+//!   Chosen there by shape unless DECISIONNCE_ATTENTION names a family.
 //!
 //! Q, K, V, O and their gradients may be stored as f16 (all one dtype); the softmax, the
 //! log-sum-exp, delta and every accumulator stay f32.
@@ -44,6 +48,8 @@ kernel_family! {
         Subgroup = "subgroup",
         /// Workgroup-memory K/V tiles (GPUs and adapters without fixed-width subgroups).
         Tiled = "tiled",
+        /// One invocation per (batch, head) over all its rows (few-query heads on CPU adapters).
+        Short = "short",
     }
     op: "attention", env: "DECISIONNCE_ATTENTION", gpu: Tiled, cpu: Tiled, subgroup: Subgroup on [4, 8, 16],
 }
@@ -92,6 +98,45 @@ pub struct AttentionOptions {
 /// Rows per thread-block of the `tiled` kernel (one per thread).
 const TILED_ROWS: u32 = 64;
 
+/// The most query rows per head that CPU adapters run on the `short` kernel. The subgroup
+/// kernel's workgroup owns 32 rows of one head; measured on lavapipe at the tiny model's shapes
+/// (the attention pool: 1 query, 5 keys, 4 heads of 64 over 128 images; the text: 7 causal tokens,
+/// one head of 64 over 64 instructions), see README "Where a training step's time goes".
+pub const SHORT_ROWS: usize = 8;
+
+/// (Batch, head) pairs per workgroup of the `short` kernel.
+const SHORT_WG: usize = 8;
+
+/// The most loop iterations the `short` kernel runs in one invocation on a software adapter.
+/// lavapipe (Mesa's loop limiter) ends an invocation's loops after about 65535 iterations in
+/// all, so a longer head would come out partly unwritten: measured with 64-dimension heads, 21
+/// queries over 21 keys (~60k iterations) right, 22 (~65.8k) wrong.
+const SOFTWARE_LOOP_LIMIT: usize = 50_000;
+
+/// An upper bound on the loop iterations of one invocation of the `short` kernel, over its
+/// passes: every (query, key) pair walks the head dimension twice, every row once more.
+fn short_iterations(lq: usize, lk: usize, d: usize) -> usize {
+    (lq + 1) * (lk + 1) * (2 * d + 3)
+}
+
+/// Whether the `short` kernel takes heads of `lq` queries over `lk` keys of dimension `d` on
+/// `gpu`: always on hardware adapters; on software ones within [`SOFTWARE_LOOP_LIMIT`].
+pub fn short_fits(gpu: &Gpu, lq: usize, lk: usize, d: usize) -> bool {
+    !gpu.is_software() || short_iterations(lq, lk, d) <= SOFTWARE_LOOP_LIMIT
+}
+
+/// shaders/attention_short.wgsl for head dimension `d` on `dtype` storage (every pass).
+fn short_source(d: u32, dtype: Dtype) -> ShaderSource {
+    Template::new(shader("attention_short"), short_key(d, dtype)).storage(dtype).set_u32("D", d).build()
+}
+
+fn short_key(d: u32, dtype: Dtype) -> String {
+    match dtype {
+        Dtype::F32 => format!("attention_short[d={d}]"),
+        dtype => format!("attention_short[d={d} {dtype}]"),
+    }
+}
+
 /// Rows of the workgroup-memory tiles for head dimension `d`: two [rows, d] tiles and the
 /// per-row lse/delta stay within WebGPU's default 16 KiB of workgroup memory.
 fn tiled_tile_rows(d: u32) -> u32 {
@@ -139,6 +184,8 @@ pub fn all_variants() -> Vec<ShaderSource> {
     for d in [1u32, 3, 8, 64, 128] {
         out.push(tiled_source(d, Dtype::F32));
         out.push(tiled_source(d, Dtype::F16));
+        out.push(short_source(d, Dtype::F32));
+        out.push(short_source(d, Dtype::F16));
         for pass in [Pass::Forward, Pass::BackwardQ, Pass::BackwardKv] {
             let mut shapes = vec![(1, false, Dtype::F32), (1, true, Dtype::F32)];
             if d <= 8 {
@@ -271,27 +318,34 @@ fn launch(
     dims: &Dims,
     bindings: &[crate::gpu::Binding<'_>],
 ) -> Result<()> {
+    let d = dims.d as u32;
+    let dtype = dims.dtype;
+    if dtype == Dtype::F16 {
+        gpu.require_f16("attention")?;
+    }
+    if kernel == AttentionKernel::Short {
+        // One invocation per (batch, head): workgroups along x, continued on y.
+        let groups = dims.bh().div_ceil(SHORT_WG);
+        let gx = groups.clamp(1, 65535);
+        let grid = [gx as u32, groups.div_ceil(gx) as u32, 1];
+        let program = gpu.generated_kernel(&short_key(d, dtype), pass.entry(), || short_source(d, dtype))?;
+        let p = Params { ny: gx as u32, ..dims.params() };
+        return gpu.dispatch(&program, bytemuck::bytes_of(&p), bindings, grid);
+    }
     let lanes = match kernel {
         AttentionKernel::Subgroup => AttentionKernel::FAMILY.lanes(gpu).ok_or_else(|| {
             Error::invalid("attention", "the subgroup kernel needs an adapter with fixed-width subgroups")
         })?,
-        AttentionKernel::Tiled => 0,
+        _ => 0,
     };
     let rows = if pass == Pass::BackwardKv { dims.lk } else { dims.lq };
-    let d = dims.d as u32;
-    let dtype = dims.dtype;
     let groups = if lanes > 0 { subgroup_groups(rows, lanes, dims.group_cap) } else { 0 };
     let v = SubgroupVariant { pass, lanes, d, groups, causal: dims.causal, dtype };
     let own = if lanes > 0 { v.own() } else { TILED_ROWS };
     let (grid, ny) = grid(dims, rows, own);
-    if dtype == Dtype::F16 {
-        gpu.require_f16("attention")?;
-    }
     let program = match kernel {
-        AttentionKernel::Tiled => {
-            gpu.generated_kernel(&tiled_key(d, dtype), pass.entry(), || tiled_source(d, dtype))?
-        }
         AttentionKernel::Subgroup => gpu.generated_kernel(&v.key(), pass.entry(), || v.source())?,
+        _ => gpu.generated_kernel(&tiled_key(d, dtype), pass.entry(), || tiled_source(d, dtype))?,
     };
     let p = Params { ny, ..dims.params() };
     gpu.dispatch(&program, bytemuck::bytes_of(&p), bindings, grid)
@@ -306,11 +360,43 @@ pub fn forward_with_lse(
     opts: AttentionOptions,
 ) -> Result<(Tensor, Tensor)> {
     let dims = check_dims(q, k, v, opts)?;
-    forward_raw(&Qkv::Separate(q.clone(), k.clone(), v.clone()), &dims, chosen_kernel(q.gpu(), opts)?)
+    forward_raw(&Qkv::Separate(q.clone(), k.clone(), v.clone()), &dims, chosen_kernel(q.gpu(), opts, &dims)?)
 }
 
-fn chosen_kernel(gpu: &Gpu, opts: AttentionOptions) -> Result<AttentionKernel> {
-    let kernel = opts.kernel.unwrap_or_else(|| AttentionKernel::for_gpu(gpu));
+/// The family attention with `lq` queries over `lk` keys of dimension `d` per head runs on `gpu`
+/// when none is named: the adapter's ([`AttentionKernel::for_gpu`]), except that heads of at
+/// most [`SHORT_ROWS`] queries take the `short` kernel where the adapter's is `subgroup`, the
+/// kernel takes the shape ([`short_fits`]) and DECISIONNCE_ATTENTION forces none.
+pub fn default_kernel(gpu: &Gpu, lq: usize, lk: usize, d: usize) -> AttentionKernel {
+    static FORCED: OnceLock<bool> = OnceLock::new();
+    let forced = *FORCED.get_or_init(|| {
+        std::env::var(AttentionKernel::ENV).is_ok_and(|v| AttentionKernel::parse(&v).is_ok())
+    });
+    let adapters = AttentionKernel::for_gpu(gpu);
+    if adapters == AttentionKernel::Subgroup && lq <= SHORT_ROWS && short_fits(gpu, lq, lk, d) && !forced {
+        AttentionKernel::Short
+    } else {
+        adapters
+    }
+}
+
+/// The family `opts` names, else [`default_kernel`]'s.
+fn chosen_kernel(gpu: &Gpu, opts: AttentionOptions, dims: &Dims) -> Result<AttentionKernel> {
+    let kernel = opts.kernel.unwrap_or_else(|| default_kernel(gpu, dims.lq, dims.lk, dims.d));
+    if kernel == AttentionKernel::Short && !short_fits(gpu, dims.lq, dims.lk, dims.d) {
+        return Err(Error::invalid(
+            "attention",
+            format!(
+                "the short kernel runs at most {SOFTWARE_LOOP_LIMIT} loop iterations per head on a software \
+                 adapter (lavapipe ends longer loops early), and {} queries over {} keys of dimension {} need \
+                 about {}: use the subgroup or tiled kernel",
+                dims.lq,
+                dims.lk,
+                dims.d,
+                short_iterations(dims.lq, dims.lk, dims.d)
+            ),
+        ));
+    }
     if !kernel.available(gpu) {
         return Err(Error::invalid(
             "attention",
@@ -449,7 +535,7 @@ pub fn attention_with(
 /// As [`attention`] with every choice spelled out.
 pub fn attention_with_options(q: &Tensor, k: &Tensor, v: &Tensor, opts: AttentionOptions) -> Result<Tensor> {
     let dims = check_dims(q, k, v, opts)?;
-    let kernel = chosen_kernel(q.gpu(), opts)?;
+    let kernel = chosen_kernel(q.gpu(), opts, &dims)?;
     let src = Qkv::Separate(q.clone(), k.clone(), v.clone());
     let (out, lse) = forward_raw(&src, &dims, kernel)?;
     let os = out.clone();
@@ -498,7 +584,7 @@ pub fn attention_packed_with(qkv: &Tensor, opts: AttentionOptions) -> Result<Ten
         ));
     }
     let dims = Dims { dtype, ..check_shapes(&part, &part, &part, opts)? };
-    let kernel = chosen_kernel(qkv.gpu(), opts)?;
+    let kernel = chosen_kernel(qkv.gpu(), opts, &dims)?;
     let src = Qkv::Packed(qkv.clone());
     let (out, lse) = forward_raw(&src, &dims, kernel)?;
     let os = out.clone();

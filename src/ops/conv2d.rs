@@ -865,6 +865,34 @@ pub(crate) fn backward_data_raw(
     Ok(out)
 }
 
+/// The positions one workgroup of the weight gradient reduces at most on a software adapter.
+/// lavapipe (Mesa's loop limiter) ends a shader invocation's loops after about 65535 iterations
+/// in all: a longer run would leave the gradient partly summed. Measured with 9.2 M positions:
+/// the subgroup kernels walk four positions an iteration (RN50's 56x56 layers would reach the
+/// limit from about 40 images in one launch), the tiled kernel's tile loops about 1.1 iterations
+/// a position (it summed 58k of each split's 196k).
+fn software_max_chunk(kernel: Conv2dKernel) -> usize {
+    match kernel {
+        Conv2dKernel::Subgroup => 4 * 50_000,
+        _ => 48_000,
+    }
+}
+
+/// How the weight gradient's reduction over `k_total` positions is split across workgroups for
+/// `tiles` output tiles: (splits, positions per split, a multiple of 16). Enough workgroups to
+/// fill the device, each still reducing a long run of positions, and on a software adapter
+/// never more than [`software_max_chunk`] positions each (`software`: that limit).
+fn weight_splits(k_total: usize, tiles: usize, software: Option<usize>) -> (usize, usize) {
+    let target: usize = if software.is_some() { 32 } else { 512 };
+    const MIN_CHUNK: usize = 256;
+    let mut splits = target.div_ceil(tiles.max(1)).min(k_total.div_ceil(MIN_CHUNK)).clamp(1, 64);
+    if let Some(max_chunk) = software {
+        splits = splits.max(k_total.div_ceil(max_chunk - 16));
+    }
+    let chunk = k_total.div_ceil(splits).next_multiple_of(16);
+    (k_total.div_ceil(chunk), chunk)
+}
+
 /// dW = sum over (n, oh, ow) of dY x X-patch: [Cout, Cin, KH, KW]. The reduction over positions is
 /// long and the output small in early layers, so it is split over workgroups when that leaves
 /// the device idle, and the partial products are summed after.
@@ -899,12 +927,8 @@ fn backward_weight_with(
     let n_cols = if win.is_some() { g.cin * g.kh * 4 } else { n };
     let (rows, cols, _) = program(gpu, kernel, Pass::BackwardWeight, m, Storage::default(), win)?;
     let tiles = m.div_ceil(rows as usize) * n_cols.div_ceil(cols as usize);
-    // Enough workgroups to fill the device, each still reducing a long run of positions.
-    let target: usize = if gpu.is_software() { 32 } else { 512 };
-    const MIN_CHUNK: usize = 256;
-    let splits = target.div_ceil(tiles).min(k_total.div_ceil(MIN_CHUNK)).clamp(1, 64);
-    let chunk = k_total.div_ceil(splits).next_multiple_of(16);
-    let splits = k_total.div_ceil(chunk);
+    let (splits, chunk) =
+        weight_splits(k_total, tiles, gpu.is_software().then(|| software_max_chunk(kernel)));
     let partial = Tensor::empty(gpu, &[splits * m * n])?;
     let params = Params::new(g, m, n_cols, chunk, k_total);
     launch(Pass::BackwardWeight, kernel, &partial, params, splits, Some(x), None, Some(gy), None, win)?;
@@ -1107,6 +1131,27 @@ pub mod cpu {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Every split covers the positions, and on a software adapter none is longer than what
+    /// lavapipe's loops run (RN50's 56x56 layers at 128 images, its stem at 512); on GPUs the
+    /// splits stay as they were (at most 64).
+    #[test]
+    fn weight_gradient_splits_stay_inside_the_software_loop_limit() {
+        for k_total in [1, 15, 16, 300, 100_352, 401_408, 6_422_528, 25_000_000] {
+            for tiles in [1, 2, 48, 500] {
+                for software in [Some(software_max_chunk(Conv2dKernel::Subgroup)), Some(48_000), None] {
+                    let (splits, chunk) = weight_splits(k_total, tiles, software);
+                    assert!(splits >= 1 && chunk.is_multiple_of(16), "{k_total} {tiles} {software:?}");
+                    assert!(splits * chunk >= k_total && (splits - 1) * chunk < k_total, "{k_total} {tiles}");
+                    if let Some(max_chunk) = software {
+                        assert!(chunk <= max_chunk, "{k_total} over {tiles} tiles: {chunk} a split");
+                    } else {
+                        assert!(splits <= 64, "{k_total} {tiles}: {splits}");
+                    }
+                }
+            }
+        }
+    }
 
     fn window_off() -> bool {
         std::env::var("DECISIONNCE_CONV_WINDOW").is_ok_and(|v| matches!(v.trim(), "off" | "0" | "false"))

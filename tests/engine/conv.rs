@@ -509,3 +509,23 @@ fn f16_forward_and_backward_match_reference_every_kernel() {
         h.conv2d(&upload(&[0.0; 1], &[1, 1, 1, 1]), None, Conv2dOptions::default()).unwrap_err().to_string();
     assert!(err.contains("f16") && err.contains("f32"), "{err}");
 }
+
+/// A weight gradient over more positions than one workgroup's loops run on a software adapter
+/// (lavapipe ends an invocation's loops after ~65535 iterations) is split finer there and still
+/// sums every position: positions of ones, so the gradient is their count exactly, on each kernel
+/// family, each with more positions than its default 32 splits would have run in one launch (the
+/// subgroup kernel walks four an iteration, the tiled one about one).
+#[test]
+fn weight_gradient_over_more_positions_than_one_software_launch_is_exact() {
+    let g = gpu();
+    for kernel in kernels() {
+        let (batch, h, w) = if kernel == Conv2dKernel::Subgroup { (9, 1024, 1000) } else { (3, 1000, 800) };
+        let positions = batch * h * w;
+        let x = decisionnce::Tensor::parameter(&g, &vec![1.0; positions], &[batch, 1, h, w]).unwrap();
+        let wt = decisionnce::Tensor::parameter(&g, &[1.0], &[1, 1, 1, 1]).unwrap();
+        let y = x.conv2d_with(&wt, None, Conv2dOptions::new(1, 0), kernel).unwrap();
+        y.backward_with(&upload(&vec![1.0; positions], y.shape())).unwrap();
+        let dw = wt.grad().unwrap().to_vec().unwrap();
+        assert_eq!(dw, vec![positions as f32], "{kernel:?}");
+    }
+}

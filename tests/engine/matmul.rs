@@ -248,3 +248,34 @@ fn matmul_refuses_mixed_dtypes() {
     let err = h.matmul(&f).unwrap_err().to_string();
     assert!(err.contains("f16") && err.contains("f32"), "{err}");
 }
+
+/// A reduction longer than a software adapter's shader loops run in one launch (lavapipe ends an
+/// invocation's loops after ~65535 iterations: a 1 x 270000 x 1 product of ones came out as
+/// 262140) is split there and still exact: every layout, every kernel family, small integers so
+/// the sums are exact in f32; a long batched product (which is not split) is refused, not cut.
+#[test]
+fn reductions_longer_than_one_software_launch_are_exact() {
+    let g = gpu();
+    let (m, n, k) = (3, 2, 270_001);
+    let a: Vec<f32> = random(11, m * k, 0.0, 3.0).iter().map(|v| v.floor()).collect();
+    let b: Vec<f32> = random(12, k * n, 0.0, 3.0).iter().map(|v| v.floor()).collect();
+    for kernel in kernels() {
+        for (trans_a, trans_b) in [(false, false), (true, false), (false, true), (true, true)] {
+            let ashape = if trans_a { [k, m] } else { [m, k] };
+            let bshape = if trans_b { [n, k] } else { [k, n] };
+            let want = cpu::matmul(&a, &b, 1, m, n, k, trans_a, trans_b, false);
+            let c = upload(&a, &ashape)
+                .matmul_with(&upload(&b, &bshape), MatmulOptions { trans_a, trans_b }, kernel)
+                .unwrap()
+                .to_vec()
+                .unwrap();
+            assert_eq!(c, want, "{kernel:?} ta {trans_a} tb {trans_b}");
+        }
+    }
+    if g.is_software() {
+        let a = upload(&vec![1.0; 2 * k], &[2, 1, k]);
+        let b = upload(&vec![1.0; 2 * k], &[2, k, 1]);
+        let err = a.matmul(&b).unwrap_err().to_string();
+        assert!(err.contains("longer than one launch"), "{err}");
+    }
+}

@@ -12,6 +12,8 @@
 
 mod subgroup;
 
+use super::elementwise::strided_copy;
+use super::reduce::sum_axis_raw;
 use super::shader;
 use crate::dtype::Dtype;
 use crate::error::{Error, Result};
@@ -210,6 +212,73 @@ fn sg_variant(v: Variant, lanes: u32) -> SubgroupVariant {
     }
 }
 
+/// The longest reduction one launch of `kernel` runs on a software adapter. lavapipe (Mesa's
+/// loop limiter) ends a shader invocation's loops after about 65535 iterations in all, and each
+/// kernel walks K in a loop: measured, a 1 x K x 1 product of ones came out as 262140 (subgroup,
+/// 4 k an iteration), 43691 (regblock) and 58255 (tiled) for every longer K. Longer products are
+/// split (see [`long_k_on_software`]).
+fn software_max_k(kernel: MatmulKernel) -> usize {
+    match kernel {
+        MatmulKernel::Subgroup => 240_000,
+        MatmulKernel::RegBlock => 40_000,
+        MatmulKernel::Tiled => 50_000,
+    }
+}
+
+/// C = alpha op(A) op(B) with K past [`software_max_k`] on a software adapter: the sum of
+/// products over runs of K short enough for one launch. With op(A) as [K, M] and op(B) as
+/// [K, N] in memory (a layout with K inner is transposed into that first), equal runs are one
+/// batched launch (batch strides of a run), the rest one more, and their sum the result. One
+/// matrix, no epilogue: the long products this engine runs are weight gradients (K = rows), and
+/// anything else is refused rather than cut short.
+fn long_k_on_software(
+    a: &Tensor,
+    b: &Tensor,
+    pr: Problem,
+    kernel: MatmulKernel,
+    alpha: f32,
+    bias: Option<&Tensor>,
+    gelu: bool,
+) -> Result<(Tensor, Option<Tensor>)> {
+    let limit = software_max_k(kernel);
+    if pr.batch != 1 || bias.is_some() || gelu {
+        return Err(Error::invalid(
+            "matmul",
+            format!(
+                "a reduction of {} is longer than one launch runs on this software adapter ({limit}; lavapipe ends \
+                 longer shader loops early), and only single products without a bias or activation are split",
+                pr.k
+            ),
+        ));
+    }
+    let (m, n, k) = (pr.m, pr.n, pr.k);
+    // K outermost: op(A) as [K, M], op(B) as [K, N].
+    let a_km = if pr.opts.trans_a { a.detach() } else { strided_copy(a, &[k, m], &[1, k], 1.0)? }
+        .reshape(&[k, m])?;
+    let b_kn = if pr.opts.trans_b { strided_copy(b, &[k, n], &[1, k], 1.0)? } else { b.detach() }
+        .reshape(&[k, n])?;
+    let run = limit - limit % 4;
+    let (runs, rest) = (k / run, k % run);
+    let opts = MatmulOptions { trans_a: true, trans_b: false };
+    let mut sum: Option<Tensor> = None;
+    if runs > 0 {
+        let batched = Problem { m, n, k: run, batch: runs, batch_a: run * m, batch_b: run * n, opts };
+        let parts = matmul_raw(&a_km, &b_kn, batched, kernel, alpha)?;
+        sum = Some(sum_axis_raw(&parts, 1, runs, m * n, 1.0)?.reshape(&[1, m, n])?);
+    }
+    if rest > 0 {
+        let (a_rest, b_rest) = (a_km.narrow(0, runs * run, rest)?, b_kn.narrow(0, runs * run, rest)?);
+        let single = Problem { m, n, k: rest, batch: 1, batch_a: 0, batch_b: 0, opts };
+        let last = matmul_raw(&a_rest, &b_rest, single, kernel, alpha)?;
+        sum = Some(match sum {
+            Some(s) => s.add(&last)?,
+            None => last,
+        });
+    }
+    let c = sum.ok_or_else(|| Error::invalid("matmul", "an empty reduction reached the long-K path"))?;
+    Ok((c.reshape(&[1, m, n])?, None))
+}
+
 /// A matrix problem: C[batch] = op(A[batch]) op(B[batch]), with batch strides (0 = broadcast).
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct Problem {
@@ -274,6 +343,9 @@ pub(crate) fn matmul_epilogue_raw(
         }
         let zeros = Tensor::zeros(gpu, out.shape())?.to_dtype(dtype)?;
         return Ok((zeros, pre));
+    }
+    if gpu.is_software() && pr.k > software_max_k(kernel) {
+        return long_k_on_software(a, b, pr, kernel, alpha, bias, gelu);
     }
     let (ta, tb) = (pr.opts.trans_a, pr.opts.trans_b);
     let lanes = match kernel {

@@ -868,8 +868,8 @@ pub(crate) fn backward_data_raw(
 /// The positions one workgroup of the weight gradient reduces at most on a software adapter.
 /// lavapipe (Mesa's loop limiter) ends a shader invocation's loops after about 65535 iterations
 /// in all: a longer run would leave the gradient partly summed. Measured with 9.2 M positions:
-/// the subgroup kernels walk four positions an iteration (RN50's 56x56 layers would reach the
-/// limit from about 40 images in one launch), the tiled kernel's tile loops about 1.1 iterations
+/// the subgroup kernels walk four positions an iteration (RN50's 56x56 3x3 layers, one split
+/// each, would reach the limit from about 84 images in one launch), the tiled kernel's tile loops about 1.1 iterations
 /// a position (it summed 58k of each split's 196k).
 fn software_max_chunk(kernel: Conv2dKernel) -> usize {
     match kernel {

@@ -20,16 +20,7 @@ const TK: u32 = 31u;  // rows per workgroup-memory tile (two tiles and tile_r wi
 const BQ: u32 = 64u;  // rows per workgroup, one per thread
 alias S = f32;
 // @part attention_params
-@group(0) @binding(1) var<storage, read> q: array<S>;
-@group(0) @binding(2) var<storage, read> k: array<S>;
-@group(0) @binding(3) var<storage, read> v: array<S>;
-@group(0) @binding(4) var<storage, read_write> o: array<S>;
-@group(0) @binding(5) var<storage, read_write> lse: array<f32>;
-@group(0) @binding(6) var<storage, read> d_o: array<S>;
-@group(0) @binding(7) var<storage, read_write> delta: array<f32>;
-@group(0) @binding(8) var<storage, read_write> dq: array<S>;
-@group(0) @binding(9) var<storage, read_write> dk: array<S>;
-@group(0) @binding(10) var<storage, read_write> dv: array<S>;
+// @part attention_rows
 
 var<workgroup> tile_a: array<f32, TK * D>;
 var<workgroup> tile_b: array<f32, TK * D>;

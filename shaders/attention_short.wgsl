@@ -17,16 +17,7 @@ const D: u32 = 64u;   // head dimension
 const WG: u32 = 8u;   // heads per workgroup
 alias S = f32;
 // @part attention_params
-@group(0) @binding(1) var<storage, read> q: array<S>;
-@group(0) @binding(2) var<storage, read> k: array<S>;
-@group(0) @binding(3) var<storage, read> v: array<S>;
-@group(0) @binding(4) var<storage, read_write> o: array<S>;
-@group(0) @binding(5) var<storage, read_write> lse: array<f32>;
-@group(0) @binding(6) var<storage, read> d_o: array<S>;
-@group(0) @binding(7) var<storage, read_write> delta: array<f32>;
-@group(0) @binding(8) var<storage, read_write> dq: array<S>;
-@group(0) @binding(9) var<storage, read_write> dk: array<S>;
-@group(0) @binding(10) var<storage, read_write> dv: array<S>;
+// @part attention_rows
 
 // This invocation's (batch, head): workgroups run along x, then y (p.ny of them per row of the grid).
 fn head_of(wg: vec3<u32>, t: u32) -> u32 {

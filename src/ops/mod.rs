@@ -71,7 +71,8 @@ const PART_FILES: &[(&str, &str)] = wgsl_files![
     "matmul_params",
     "matmul_vec4",
     "conv2d_params",
-    "attention_params"
+    "attention_params",
+    "attention_rows"
 ];
 
 /// The names of the shared parts.

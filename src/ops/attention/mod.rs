@@ -98,10 +98,10 @@ pub struct AttentionOptions {
 /// Rows per thread-block of the `tiled` kernel (one per thread).
 const TILED_ROWS: u32 = 64;
 
-/// The most query rows per head that CPU adapters run on the `short` kernel. The subgroup
-/// kernel's workgroup owns 32 rows of one head; measured on lavapipe at the tiny model's shapes
-/// (the attention pool: 1 query, 5 keys, 4 heads of 64 over 128 images; the text: 7 causal tokens,
-/// one head of 64 over 64 instructions), see README "Where a training step's time goes".
+/// The most query rows per head that CPU adapters run on the `short` kernel: a subgroup
+/// workgroup's 32 rows of one head are then at most a quarter used. Measured on lavapipe at the
+/// tiny model's heads only (the attention pool's 1 query over 5 keys, the text's 7 causal tokens:
+/// the attention family 13.0-13.8 -> 8.5-9.3 ms a step); the bound itself is not tuned.
 pub const SHORT_ROWS: usize = 8;
 
 /// (Batch, head) pairs per workgroup of the `short` kernel.

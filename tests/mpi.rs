@@ -34,7 +34,11 @@ use std::time::{Duration, Instant};
 const BATCH: usize = 16;
 const MICRO: usize = 4;
 const STEPS: usize = 3;
-const LR: f32 = 1e-3;
+/// Adam's learning rate in these runs: one where the three steps' loss falls (17.9, 12.1, 8.4).
+/// At 1e-3 it fell and rose again (17.9, 11.3, 19.5 at logit scale 100), a trajectory so
+/// sensitive that the all-reduce's order of sums, 4e-8 apart in the step-1 gradients, came out
+/// 3e-4 apart in the step-3 loss once a kernel's rounding changed; here the runs agree to 1e-6.
+const LR: f32 = 1e-4;
 /// Adam's eps in these runs (see `record`).
 const ADAM_EPS: f32 = 1e-3;
 /// The output folder the rank test writes to, set by the test that starts it.

@@ -189,20 +189,26 @@ fn fused_backward_matches_finite_differences() {
     }
 }
 
-/// The short kernel covers the tiny model's shapes (the attention pool's one query over 5 keys,
-/// a 7-token instruction) and RN50's pool (1 query, 50 keys) on every adapter, is the default for
-/// them where the subgroup kernel is the adapter's, and on a software adapter refuses heads whose
-/// loops would outrun lavapipe's loop limiter, with an error naming the way out.
+/// The short kernel covers the tiny model's attention pool (one query over 5 keys), RN50's (1
+/// query, 50 keys) and short heads on every adapter, is the default for unmasked ones where the
+/// subgroup kernel is the adapter's, never for causal ones (a text's length is its batch's
+/// longest instruction, which must not pick the kernel), and on a software adapter refuses heads
+/// whose loops would outrun lavapipe's loop limiter, with an error naming the way out.
 #[test]
 fn short_kernel_takes_few_query_heads_and_refuses_long_ones_on_software() {
     let g = gpu();
     for (lq, lk) in [(1, 5), (7, 7), (1, 50), (8, 8)] {
         assert!(attention::short_fits(&g, lq, lk, 64), "{lq} x {lk}");
         if AttentionKernel::for_gpu(&g) == AttentionKernel::Subgroup {
-            assert_eq!(attention::default_kernel(&g, lq, lk, 64), AttentionKernel::Short, "{lq} x {lk}");
+            assert_eq!(
+                attention::default_kernel(&g, lq, lk, 64, false),
+                AttentionKernel::Short,
+                "{lq} x {lk}"
+            );
         }
+        assert_ne!(attention::default_kernel(&g, lq, lk, 64, true), AttentionKernel::Short, "causal {lq}");
     }
-    assert_ne!(attention::default_kernel(&g, 9, 9, 64), AttentionKernel::Short, "past SHORT_ROWS");
+    assert_ne!(attention::default_kernel(&g, 9, 9, 64, false), AttentionKernel::Short, "past SHORT_ROWS");
     if g.is_software() {
         let c = Case::new(1, 1, 77, 77, 64, true);
         assert!(!kernel_takes(AttentionKernel::Short, &c));
@@ -212,7 +218,7 @@ fn short_kernel_takes_few_query_heads_and_refuses_long_ones_on_software() {
             attention::attention_with(&qt, &kt, &vt, true, AttentionKernel::Short).unwrap_err().to_string();
         assert!(err.contains("short kernel") && err.contains("subgroup or tiled"), "{err}");
         assert_ne!(
-            attention::default_kernel(&g, 8, 600, 64),
+            attention::default_kernel(&g, 8, 600, 64, false),
             AttentionKernel::Short,
             "8 x 600 outruns the limit"
         );

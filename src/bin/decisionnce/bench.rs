@@ -279,7 +279,7 @@ struct AttentionArgs {
     #[arg(long)]
     backward: bool,
     /// Fused kernel family: subgroup, tiled or short (default: the adapter's choice for the
-    /// shape; on CPU adapters short for at most 8 query rows)
+    /// shape; on CPU adapters short for unmasked heads of at most 8 query rows)
     #[arg(long, value_parser = AttentionKernel::parse)]
     kernel: Option<AttentionKernel>,
 }
@@ -685,7 +685,7 @@ impl AttentionArgs {
         };
         b.each("attention", shapes, |s| {
             let fused = AttentionImpl::Fused(
-                kernel.unwrap_or_else(|| attention::default_kernel(b.gpu, s.len, s.keys, s.dim)),
+                kernel.unwrap_or_else(|| attention::default_kernel(b.gpu, s.len, s.keys, s.dim, s.causal)),
             );
             if compare {
                 let f = attn::attention_bench(b.gpu, s, fused, backward, b.precision, b.cfg)?;

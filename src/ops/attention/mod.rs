@@ -15,9 +15,9 @@
 //! - `tiled` (shaders/attention.wgsl): workgroup-memory tiles of K/V, one query per thread; what
 //!   GPUs want, and the fallback everywhere else.
 //! - `short` (shaders/attention_short.wgsl): one invocation per (batch, head) walking all its
-//!   rows, for heads of at most [`SHORT_ROWS`] queries on CPU adapters (the attention pools' one
-//!   query, a short instruction's tokens), where the others' blocks of 32-64 rows mostly idle.
-//!   Chosen there by shape unless DECISIONNCE_ATTENTION names a family.
+//!   rows, for unmasked heads of at most [`SHORT_ROWS`] queries on CPU adapters (the attention
+//!   pools' one query), where the others' blocks of 32-64 rows mostly idle. Chosen there by shape
+//!   unless DECISIONNCE_ATTENTION names a family.
 //!
 //! Q, K, V, O and their gradients may be stored as f16 (all one dtype); the softmax, the
 //! log-sum-exp, delta and every accumulator stay f32.
@@ -100,8 +100,12 @@ const TILED_ROWS: u32 = 64;
 
 /// The most query rows per head that CPU adapters run on the `short` kernel: a subgroup
 /// workgroup's 32 rows of one head are then at most a quarter used. Measured on lavapipe at the
-/// tiny model's heads only (the attention pool's 1 query over 5 keys, the text's 7 causal tokens:
-/// the attention family 13.0-13.8 -> 8.5-9.3 ms a step); the bound itself is not tuned.
+/// tiny model's attention pool (1 query over 5 keys); the bound itself is not tuned.
+///
+/// Causal heads never take it: the text tower's length is its batch's longest instruction, and a
+/// kernel chosen by that length would make an instruction's features depend, in their last bits,
+/// on the instructions beside it (and the data-parallel runs' ranks differ from one process in
+/// what they encode together). The attention pools' length is fixed by the architecture.
 pub const SHORT_ROWS: usize = 8;
 
 /// (Batch, head) pairs per workgroup of the `short` kernel.
@@ -363,26 +367,24 @@ pub fn forward_with_lse(
     forward_raw(&Qkv::Separate(q.clone(), k.clone(), v.clone()), &dims, chosen_kernel(q.gpu(), opts, &dims)?)
 }
 
-/// The family attention with `lq` queries over `lk` keys of dimension `d` per head runs on `gpu`
-/// when none is named: the adapter's ([`AttentionKernel::for_gpu`]), except that heads of at
-/// most [`SHORT_ROWS`] queries take the `short` kernel where the adapter's is `subgroup`, the
-/// kernel takes the shape ([`short_fits`]) and DECISIONNCE_ATTENTION forces none.
-pub fn default_kernel(gpu: &Gpu, lq: usize, lk: usize, d: usize) -> AttentionKernel {
+/// The family attention with `lq` queries over `lk` keys of dimension `d` per head (`causal`:
+/// masked) runs on `gpu` when none is named: the adapter's ([`AttentionKernel::for_gpu`]), except
+/// that unmasked heads of at most [`SHORT_ROWS`] queries take the `short` kernel where the
+/// adapter's is `subgroup`, the kernel takes the shape ([`short_fits`]) and DECISIONNCE_ATTENTION
+/// forces none.
+pub fn default_kernel(gpu: &Gpu, lq: usize, lk: usize, d: usize, causal: bool) -> AttentionKernel {
     static FORCED: OnceLock<bool> = OnceLock::new();
     let forced = *FORCED.get_or_init(|| {
         std::env::var(AttentionKernel::ENV).is_ok_and(|v| AttentionKernel::parse(&v).is_ok())
     });
     let adapters = AttentionKernel::for_gpu(gpu);
-    if adapters == AttentionKernel::Subgroup && lq <= SHORT_ROWS && short_fits(gpu, lq, lk, d) && !forced {
-        AttentionKernel::Short
-    } else {
-        adapters
-    }
+    let short = !causal && lq <= SHORT_ROWS && short_fits(gpu, lq, lk, d);
+    if adapters == AttentionKernel::Subgroup && short && !forced { AttentionKernel::Short } else { adapters }
 }
 
 /// The family `opts` names, else [`default_kernel`]'s.
 fn chosen_kernel(gpu: &Gpu, opts: AttentionOptions, dims: &Dims) -> Result<AttentionKernel> {
-    let kernel = opts.kernel.unwrap_or_else(|| default_kernel(gpu, dims.lq, dims.lk, dims.d));
+    let kernel = opts.kernel.unwrap_or_else(|| default_kernel(gpu, dims.lq, dims.lk, dims.d, dims.causal));
     if kernel == AttentionKernel::Short && !short_fits(gpu, dims.lq, dims.lk, dims.d) {
         return Err(Error::invalid(
             "attention",

@@ -104,8 +104,8 @@ const TILED_ROWS: u32 = 64;
 ///
 /// Causal heads never take it: the text tower's length is its batch's longest instruction, and a
 /// kernel chosen by that length would make an instruction's features depend, in their last bits,
-/// on the instructions beside it (and the data-parallel runs' ranks differ from one process in
-/// what they encode together). The attention pools' length is fixed by the architecture.
+/// on the instructions beside it (data-parallel ranks, for one, encode other groups than one
+/// process does). The attention pools' length is fixed by the architecture.
 pub const SHORT_ROWS: usize = 8;
 
 /// (Batch, head) pairs per workgroup of the `short` kernel.

@@ -33,9 +33,10 @@ cores); `--json` prints one JSON object instead.
 
 `--profile` runs the `--runs` steps under torch.profiler instead and prints where PyTorch's step
 goes in the engine's kernel families (`bench train --profile`'s rows): each ATen operator's self
-CPU time per step, summed into conv2d (forward, and the backward's data and weight gradients
-together), batchnorm, matmul, attention, pool, layernorm, softmax, optim (Adam's whole step),
-elementwise and the rest, with the operators that make up each; `--json` gives one object per
+CPU time per step, summed into conv2d (the forward), conv2d-backward (the data and weight
+gradients together: PyTorch computes both in one operator, the engine's conv2d-data and
+conv2d-weight rows), batchnorm, matmul, attention, pool, layernorm, softmax, embedding, optim
+(Adam's whole step), elementwise and other (allocation, views), with the operators of each; `--json` gives one object per
 family (`family`, `ms`, `share`, `ops`). Profiling slows the step a little; the family shares are
 what it is for.
 

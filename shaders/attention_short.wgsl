@@ -14,7 +14,7 @@
 // the f16 variants), every score, statistic and accumulator is f32.
 
 const D: u32 = 64u;   // head dimension
-const WG: u32 = 8u;   // heads per workgroup
+const WG: u32 = 8u;   // heads per workgroup (SHORT_WG in src/ops/attention/mod.rs sets it)
 alias S = f32;
 // @part attention_params
 // @part attention_rows

@@ -49,13 +49,17 @@ impl<K: Copy + PartialEq + 'static> Family<K> {
             _ => self.cpu,
         }
     }
+    /// The variant the environment variable names, if it is set to one; `forced` caches it for
+    /// the process.
+    pub fn forced(&self, forced: &'static OnceLock<Option<K>>) -> Option<K> {
+        *forced.get_or_init(|| {
+            self.env.and_then(|var| std::env::var(var).ok()).and_then(|v| self.parse(&v).ok())
+        })
+    }
     /// The variant for `gpu`: the environment override where it can run, else the default.
     /// `forced` caches the override for the process.
     pub fn for_gpu(&self, gpu: &Gpu, forced: &'static OnceLock<Option<K>>) -> K {
-        let forced = *forced.get_or_init(|| {
-            self.env.and_then(|var| std::env::var(var).ok()).and_then(|v| self.parse(&v).ok())
-        });
-        match forced {
+        match self.forced(forced) {
             Some(k) if self.available(k, gpu) => k,
             _ => self.default_for(gpu),
         }
@@ -143,10 +147,19 @@ macro_rules! kernel_family {
             pub fn parse(s: &str) -> $crate::error::Result<Self> {
                 Self::FAMILY.parse(s)
             }
+            /// The process's cache of the environment override.
+            fn forced_cell() -> &'static std::sync::OnceLock<Option<$family>> {
+                static FORCED: std::sync::OnceLock<Option<$family>> = std::sync::OnceLock::new();
+                &FORCED
+            }
+            /// The variant the environment override names, if it names one (whether or not it can
+            /// run here): what a choice of its own by shape must leave alone.
+            pub fn forced() -> Option<Self> {
+                Self::FAMILY.forced(Self::forced_cell())
+            }
             /// The variant for this adapter (the environment override first, where it can run).
             pub fn for_gpu(gpu: &$crate::gpu::Gpu) -> Self {
-                static FORCED: std::sync::OnceLock<Option<$family>> = std::sync::OnceLock::new();
-                Self::FAMILY.for_gpu(gpu, &FORCED)
+                Self::FAMILY.for_gpu(gpu, Self::forced_cell())
             }
             /// Whether this variant can run on `gpu`.
             pub fn available(self, gpu: &$crate::gpu::Gpu) -> bool {

@@ -881,12 +881,12 @@ fn software_max_chunk(kernel: Conv2dKernel) -> usize {
 /// How the weight gradient's reduction over `k_total` positions is split across workgroups for
 /// `tiles` output tiles: (splits, positions per split, a multiple of 16). Enough workgroups to
 /// fill the device, each still reducing a long run of positions, and on a software adapter
-/// never more than [`software_max_chunk`] positions each (`software`: that limit).
-fn weight_splits(k_total: usize, tiles: usize, software: Option<usize>) -> (usize, usize) {
-    let target: usize = if software.is_some() { 32 } else { 512 };
+/// (`software_max_chunk`: its [`software_max_chunk`], `None` on hardware) never more than that.
+fn weight_splits(k_total: usize, tiles: usize, software_max_chunk: Option<usize>) -> (usize, usize) {
+    let target: usize = if software_max_chunk.is_some() { 32 } else { 512 };
     const MIN_CHUNK: usize = 256;
     let mut splits = target.div_ceil(tiles.max(1)).min(k_total.div_ceil(MIN_CHUNK)).clamp(1, 64);
-    if let Some(max_chunk) = software {
+    if let Some(max_chunk) = software_max_chunk {
         splits = splits.max(k_total.div_ceil(max_chunk - 16));
     }
     let chunk = k_total.div_ceil(splits).next_multiple_of(16);

@@ -50,7 +50,8 @@ fn pairs(w: usize, k: usize) -> bool {
     k == 2 && w.is_multiple_of(4)
 }
 
-/// Threads per workgroup of the pooling kernels.
+/// Threads per workgroup of the pooling kernels (the `@workgroup_size(64)` and the `64u` of
+/// shaders/pool.wgsl's `spot`).
 const POOL_WG: usize = 64;
 
 /// Runs `entry` (avgpool_forward or avgpool_backward) on src, writing dst: the pair kernels

@@ -199,7 +199,8 @@ fn short_kernel_takes_few_query_heads_and_refuses_long_ones_on_software() {
     let g = gpu();
     for (lq, lk) in [(1, 5), (7, 7), (1, 50), (8, 8)] {
         assert!(attention::short_fits(&g, lq, lk, 64), "{lq} x {lk}");
-        if AttentionKernel::for_gpu(&g) == AttentionKernel::Subgroup {
+        // DECISIONNCE_ATTENTION, when set, chooses instead.
+        if AttentionKernel::for_gpu(&g) == AttentionKernel::Subgroup && AttentionKernel::forced().is_none() {
             assert_eq!(
                 attention::default_kernel(&g, lq, lk, 64, false),
                 AttentionKernel::Short,

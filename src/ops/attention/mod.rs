@@ -131,7 +131,11 @@ pub fn short_fits(gpu: &Gpu, lq: usize, lk: usize, d: usize) -> bool {
 
 /// shaders/attention_short.wgsl for head dimension `d` on `dtype` storage (every pass).
 fn short_source(d: u32, dtype: Dtype) -> ShaderSource {
-    Template::new(shader("attention_short"), short_key(d, dtype)).storage(dtype).set_u32("D", d).build()
+    Template::new(shader("attention_short"), short_key(d, dtype))
+        .storage(dtype)
+        .set_u32("D", d)
+        .set_u32("WG", SHORT_WG as u32)
+        .build()
 }
 
 fn short_key(d: u32, dtype: Dtype) -> String {
@@ -373,13 +377,13 @@ pub fn forward_with_lse(
 /// adapter's is `subgroup`, the kernel takes the shape ([`short_fits`]) and DECISIONNCE_ATTENTION
 /// forces none.
 pub fn default_kernel(gpu: &Gpu, lq: usize, lk: usize, d: usize, causal: bool) -> AttentionKernel {
-    static FORCED: OnceLock<bool> = OnceLock::new();
-    let forced = *FORCED.get_or_init(|| {
-        std::env::var(AttentionKernel::ENV).is_ok_and(|v| AttentionKernel::parse(&v).is_ok())
-    });
     let adapters = AttentionKernel::for_gpu(gpu);
     let short = !causal && lq <= SHORT_ROWS && short_fits(gpu, lq, lk, d);
-    if adapters == AttentionKernel::Subgroup && short && !forced { AttentionKernel::Short } else { adapters }
+    if adapters == AttentionKernel::Subgroup && short && AttentionKernel::forced().is_none() {
+        AttentionKernel::Short
+    } else {
+        adapters
+    }
 }
 
 /// The family `opts` names, else [`default_kernel`]'s.

@@ -488,6 +488,7 @@ fn loader_cfg(threads: usize, batch: usize, seed: u64) -> LoaderConfig {
         prefetch: 2,
         seed,
         pairs: Vec::new(),
+        neighbours: Vec::new(),
         rows: None,
     }
 }
@@ -532,6 +533,29 @@ fn loader_with_mirror_pairs_puts_each_twin_in_its_pair_s_batch() {
     }
     // A pair naming an instruction the dataset lacks is refused.
     let bad = LoaderConfig { pairs: vec![[0, 99]], ..loader_cfg(2, 6, 9) };
+    assert!(Loader::new(data, bad).is_err());
+}
+
+/// With `neighbours` from the instructions' texts, a batch of the synthetic grammar is filled with
+/// colour siblings of the same task (instructions one word apart) instead of a spread of tasks.
+#[test]
+fn loader_with_one_word_neighbours_packs_near_duplicates_together() {
+    let data = small_synthetic(120);
+    let texts: Vec<&str> = data.instructions().iter().map(|i| i.text.as_str()).collect();
+    let neighbours = decisionnce::data::sampling::one_word_neighbours(&texts);
+    let colours = decisionnce::data::synthetic::COLOURS.map(|(c, _)| c);
+    let task = |t: &str| t.split_whitespace().filter(|w| !colours.contains(w)).collect::<Vec<_>>().join(" ");
+    let tasks = |b: &[String]| b.iter().map(|t| task(t)).collect::<HashSet<_>>().len();
+    let (mut hard, mut plain) = (0, 0);
+    let mut hard_loader =
+        Loader::new(data.clone(), LoaderConfig { neighbours, ..loader_cfg(2, 12, 9) }).unwrap();
+    let mut plain_loader = Loader::new(data.clone(), loader_cfg(2, 12, 9)).unwrap();
+    for _ in 0..10 {
+        hard += tasks(&hard_loader.next_batch().unwrap().texts);
+        plain += tasks(&plain_loader.next_batch().unwrap().texts);
+    }
+    assert!(hard * 2 < plain, "tasks per batch: {hard} clustered against {plain} shuffled, in 10 batches");
+    let bad = LoaderConfig { neighbours: vec![vec![999]; texts.len()], ..loader_cfg(2, 12, 9) };
     assert!(Loader::new(data, bad).is_err());
 }
 

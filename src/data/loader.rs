@@ -33,6 +33,9 @@ pub struct LoaderConfig {
     /// Mirrored instruction pairs (indices into the dataset's instructions) that share a batch
     /// (see [`Sampler::with_pairs`]); empty for plain shuffling.
     pub pairs: Vec<[u32; 2]>,
+    /// Each instruction's near-duplicates, packed into its batches as hard negatives (see
+    /// [`Sampler::with_neighbours`]); empty for none.
+    pub neighbours: Vec<Vec<u32>>,
     /// Only these samples of every batch are built (a rank's share under data parallelism);
     /// `None`: all of them. A sample depends only on the seed, the epoch, the batch and its own
     /// index, so the shards of loaders with the same settings make up exactly the batch one
@@ -51,6 +54,7 @@ impl Default for LoaderConfig {
             prefetch: 2,
             seed: 0,
             pairs: Vec::new(),
+            neighbours: Vec::new(),
             rows: None,
         }
     }
@@ -208,7 +212,8 @@ impl Loader {
         }
         let sampler =
             Sampler::new(dataset.instructions().len(), cfg.batch_size, cfg.frames, cfg.mode, position.seed)?
-                .with_pairs(cfg.pairs.clone())?;
+                .with_pairs(cfg.pairs.clone())?
+                .with_neighbours(cfg.neighbours.clone())?;
         let per = sampler.batches_per_epoch();
         if position.batch >= per {
             return Err(Error::invalid(

@@ -131,6 +131,37 @@ pub fn mix_seed(seed: u64, a: u64, b: u64) -> u64 {
     fin(h ^ b.wrapping_mul(0xc2b2_ae3d_27d4_eb4f).wrapping_add(1))
 }
 
+/// For each instruction, the others of the same length in words that differ from it in exactly
+/// one word (case-insensitive): "open the red box" has "open the blue box" and "close the red
+/// box". These are the negatives a model confuses first, the pairs that a change of colour, object
+/// or direction alone tells apart. Found through one wildcard key per word position, so the cost
+/// grows with the instructions' count and length, not with their square.
+pub fn one_word_neighbours(texts: &[&str]) -> Vec<Vec<u32>> {
+    let words: Vec<Vec<String>> =
+        texts.iter().map(|t| t.split_whitespace().map(|w| w.to_lowercase()).collect()).collect();
+    let mut by_key: std::collections::HashMap<(usize, Vec<&str>), Vec<u32>> = Default::default();
+    for (i, w) in words.iter().enumerate() {
+        for k in 0..w.len() {
+            let key: Vec<&str> =
+                w.iter().enumerate().map(|(j, s)| if j == k { "" } else { s.as_str() }).collect();
+            by_key.entry((k, key)).or_default().push(i as u32);
+        }
+    }
+    let mut neighbours = vec![Vec::new(); texts.len()];
+    for group in by_key.values() {
+        for &a in group {
+            // Identical texts (after case folding) share every key; they are not near-duplicates.
+            neighbours[a as usize]
+                .extend(group.iter().copied().filter(|&b| b != a && words[b as usize] != words[a as usize]));
+        }
+    }
+    for list in &mut neighbours {
+        list.sort_unstable();
+        list.dedup();
+    }
+    neighbours
+}
+
 /// Tag that keeps the epoch shuffle's generator apart from the samples'.
 const SHUFFLE_STREAM: u64 = u64::MAX;
 
@@ -144,6 +175,9 @@ pub struct Sampler {
     pub seed: u64,
     /// Mirrored pairs of instruction indices kept in one batch (empty: plain shuffling).
     pub pairs: Vec<[u32; 2]>,
+    /// Each instruction's near-duplicates (see [`one_word_neighbours`]), packed into the same
+    /// batches as hard negatives (empty: no clustering).
+    pub neighbours: Vec<Vec<u32>>,
 }
 
 impl Sampler {
@@ -176,7 +210,15 @@ impl Sampler {
                 ),
             ));
         }
-        Ok(Sampler { instructions, batch_size, frames, mode, seed, pairs: Vec::new() })
+        Ok(Sampler {
+            instructions,
+            batch_size,
+            frames,
+            mode,
+            seed,
+            pairs: Vec::new(),
+            neighbours: Vec::new(),
+        })
     }
 
     /// Keeps each pair of instruction indices in one batch. An index may be in one pair only, the
@@ -201,6 +243,27 @@ impl Sampler {
         Ok(self)
     }
 
+    /// Packs each instruction's `neighbours[i]` (indices below the instruction count) into the
+    /// batches around it: the epoch's shuffled units are visited breadth first over this graph,
+    /// so a batch is made of clusters of near-duplicate instructions, each the others' hardest
+    /// negatives. The relation is taken as symmetric; an empty list leaves plain shuffling.
+    pub fn with_neighbours(mut self, neighbours: Vec<Vec<u32>>) -> Result<Sampler> {
+        if !neighbours.is_empty() && neighbours.len() != self.instructions {
+            return Err(Error::invalid(
+                "sampler",
+                format!("{} neighbour lists for {} instructions", neighbours.len(), self.instructions),
+            ));
+        }
+        if let Some(&bad) = neighbours.iter().flatten().find(|&&j| j as usize >= self.instructions) {
+            return Err(Error::invalid(
+                "sampler",
+                format!("a neighbour list names instruction {bad} of {}", self.instructions),
+            ));
+        }
+        self.neighbours = neighbours;
+        Ok(self)
+    }
+
     /// Full batches in one pass over the instructions.
     pub fn batches_per_epoch(&self) -> u64 {
         (self.instructions / self.batch_size) as u64
@@ -209,7 +272,7 @@ impl Sampler {
     /// The instruction order of an epoch.
     pub fn epoch_order(&self, epoch: u64) -> Vec<u32> {
         let mut rng = StdRng::seed_from_u64(mix_seed(self.seed, epoch, SHUFFLE_STREAM));
-        if self.pairs.is_empty() {
+        if self.pairs.is_empty() && self.neighbours.is_empty() {
             let mut order: Vec<u32> = (0..self.instructions as u32).collect();
             order.shuffle(&mut rng);
             return order;
@@ -231,6 +294,9 @@ impl Sampler {
         }
         units.extend((0..self.instructions as u32).filter(|&i| !paired[i as usize]).map(|i| vec![i]));
         units.shuffle(rng);
+        if !self.neighbours.is_empty() {
+            units = self.clustered(units);
+        }
         // Which member of a pair comes first is shuffled too (it decides which one a split keeps).
         for u in units.iter_mut().filter(|u| u.len() == 2) {
             if rng.random::<bool>() {
@@ -252,6 +318,54 @@ impl Sampler {
             order.extend(unit);
         }
         order
+    }
+
+    /// The shuffled units reordered breadth first over the neighbour graph (two units are
+    /// neighbours when any of their members are), starting from each unvisited unit in shuffled
+    /// order and taking neighbours in shuffled order too, so the epoch stays random while
+    /// near-duplicates come out next to each other.
+    fn clustered(&self, units: Vec<Vec<u32>>) -> Vec<Vec<u32>> {
+        let mut unit_of = vec![0usize; self.instructions];
+        for (u, members) in units.iter().enumerate() {
+            for &i in members {
+                unit_of[i as usize] = u;
+            }
+        }
+        let mut adjacent: Vec<Vec<usize>> = vec![Vec::new(); units.len()];
+        for (i, list) in self.neighbours.iter().enumerate() {
+            for &j in list {
+                let (a, b) = (unit_of[i], unit_of[j as usize]);
+                if a != b {
+                    adjacent[a].push(b);
+                    adjacent[b].push(a);
+                }
+            }
+        }
+        for list in &mut adjacent {
+            // Unit numbers are shuffled positions: sorting keeps the visit random and repeatable.
+            list.sort_unstable();
+            list.dedup();
+        }
+        let mut seen = vec![false; units.len()];
+        let mut visit = Vec::with_capacity(units.len());
+        for root in 0..units.len() {
+            if seen[root] {
+                continue;
+            }
+            seen[root] = true;
+            let mut queue = std::collections::VecDeque::from([root]);
+            while let Some(u) = queue.pop_front() {
+                visit.push(u);
+                for &v in &adjacent[u] {
+                    if !seen[v] {
+                        seen[v] = true;
+                        queue.push_back(v);
+                    }
+                }
+            }
+        }
+        let mut units: Vec<Option<Vec<u32>>> = units.into_iter().map(Some).collect();
+        visit.into_iter().map(|u| units[u].take().expect("each unit is visited once")).collect()
     }
 
     /// The instructions of batch `batch` of an epoch, given that epoch's order.
@@ -327,6 +441,90 @@ mod tests {
         let plain = Sampler::new(60, 32, 2, SamplingMode::Official, 3).unwrap();
         let split = (0..50).flat_map(|e| batches(&plain, e)).any(|b| b.iter().any(|i| !b.contains(&(i ^ 1))));
         assert!(split);
+    }
+
+    #[test]
+    fn one_word_neighbours_differ_in_exactly_one_word() {
+        let texts = [
+            "open the red box",
+            "open the blue box",
+            "Close the red box",
+            "open the blue drawer",
+            "open the red box slowly",
+            "open  the RED box",
+        ];
+        let n = one_word_neighbours(&texts);
+        // Case and spacing do not count: 0 and 5 are the same words, so neither lists the other.
+        assert_eq!(n[0], vec![1, 2]);
+        assert_eq!(n[5], vec![1, 2]);
+        assert_eq!(n[1], vec![0, 3, 5]);
+        assert_eq!(n[2], vec![0, 5]);
+        assert_eq!(n[3], vec![1]);
+        assert!(n[4].is_empty(), "another length is never a neighbour: {:?}", n[4]);
+    }
+
+    /// The synthetic grammar's shape: 5 families x 6 colours x 2 directions, twins 2k and 2k+1.
+    fn grammar() -> (Vec<String>, Vec<[u32; 2]>) {
+        let mut texts = Vec::new();
+        for family in [
+            "move the {} block",
+            "lift the {} ball",
+            "open the {} box",
+            "turn on the {} lamp",
+            "push the {} cart",
+        ] {
+            for colour in ["red", "green", "blue", "yellow", "purple", "orange"] {
+                let t = family.replace("{}", colour);
+                texts.push(format!("{t} left"));
+                texts.push(format!("{t} right"));
+            }
+        }
+        let pairs = (0..30).map(|k| [2 * k, 2 * k + 1]).collect();
+        (texts, pairs)
+    }
+
+    #[test]
+    fn neighbours_fill_batches_with_near_duplicates_and_keep_pairs() {
+        let (texts, pairs) = grammar();
+        let refs: Vec<&str> = texts.iter().map(|s| s.as_str()).collect();
+        let family = |i: u32| i / 12;
+        let families = |b: &[u32]| {
+            let mut f: Vec<u32> = b.iter().map(|&i| family(i)).collect();
+            f.sort_unstable();
+            f.dedup();
+            f.len()
+        };
+        let plain =
+            Sampler::new(60, 24, 2, SamplingMode::Official, 5).unwrap().with_pairs(pairs.clone()).unwrap();
+        let hard = plain.clone().with_neighbours(one_word_neighbours(&refs)).unwrap();
+        let (mut plain_families, mut hard_families) = (0, 0);
+        for epoch in 0..40 {
+            let mut order = hard.epoch_order(epoch);
+            assert_eq!(order, hard.epoch_order(epoch), "deterministic");
+            let b = batches(&hard, epoch).remove(0);
+            for &i in &b {
+                assert!(b.contains(&(i ^ 1)), "instruction {i} without its twin in {b:?}");
+            }
+            hard_families += families(&b);
+            plain_families += families(batches(&plain, epoch)[0].as_slice());
+            order.sort_unstable();
+            assert_eq!(order, (0..60).collect::<Vec<u32>>(), "a permutation");
+        }
+        // 24 places hold two whole families (12 each) when clustered; shuffled, nearly all five.
+        assert_eq!(hard_families, 2 * 40);
+        assert!(plain_families > 4 * 40, "{plain_families}");
+        // The clusters still move: the first batch's families change between epochs.
+        let first = |e| batches(&hard, e)[0].iter().map(|&i| family(i)).min().unwrap();
+        assert!((1..40).any(|e| first(e) != first(0)));
+    }
+
+    #[test]
+    fn bad_neighbours_are_errors() {
+        let s = || Sampler::new(4, 2, 2, SamplingMode::Official, 0).unwrap();
+        assert!(s().with_neighbours(vec![vec![1]; 3]).is_err());
+        assert!(s().with_neighbours(vec![vec![], vec![4], vec![], vec![]]).is_err());
+        assert!(s().with_neighbours(vec![vec![1], vec![0], vec![], vec![]]).is_ok());
+        assert!(s().with_neighbours(Vec::new()).is_ok());
     }
 
     #[test]

@@ -76,6 +76,9 @@ pub struct TrainConfig {
     /// Mirrored instruction pairs the sampler keeps in one batch (`--mirror-pairs`); none: plain
     /// shuffling.
     pub mirror_pairs: Mirrors,
+    /// Batches packed with clusters of instructions one word apart (`--hard-negatives`;
+    /// [`crate::data::sampling::one_word_neighbours`]), each the others' hardest negatives.
+    pub hard_negatives: bool,
     /// Weight of an auxiliary CLIP loss on the goal frame (`--aux-clip`; 0: none).
     pub aux_clip: f32,
     /// Under MPI, each rank's share or the whole batch as negatives (`--negatives`; one process:
@@ -276,6 +279,7 @@ fn settings(
         ("brightness", "--brightness", json!(cfg.augment.brightness)),
         ("reversed_negatives", "--reversed-negatives", json!(cfg.reversed_negatives)),
         ("mirror_pairs", "--mirror-pairs", json!(cfg.mirror_pairs.pairs())),
+        ("hard_negatives", "--hard-negatives", json!(cfg.hard_negatives)),
         ("aux_clip", "--aux-clip", json!(cfg.aux_clip)),
         ("parallel_negatives", "--negatives", json!(cfg.negatives.name())),
         ("loss_scale", "--loss-scale", cfg.loss_scale.setting()),
@@ -338,6 +342,7 @@ fn recorded_before(key: &str) -> Option<serde_json::Value> {
     match key {
         "loss_scale" => Some(LossScale::None.setting()),
         "precision" => Some(serde_json::json!(Dtype::F32.name())),
+        "hard_negatives" => Some(serde_json::json!(false)),
         _ => None,
     }
 }
@@ -928,6 +933,12 @@ pub fn train_parallel(
             let texts: Vec<&str> = dataset.instructions().iter().map(|i| i.text.as_str()).collect();
             cfg.mirror_pairs.index_pairs(&texts)
         },
+        neighbours: if cfg.hard_negatives {
+            let texts: Vec<&str> = dataset.instructions().iter().map(|i| i.text.as_str()).collect();
+            crate::data::sampling::one_word_neighbours(&texts)
+        } else {
+            Vec::new()
+        },
         // Each rank decodes only its share (the whole batch when alone).
         rows: Some(share.clone()),
     };
@@ -1296,9 +1307,14 @@ mod tests {
         other.reversed_negatives = true;
         other.negatives = dist::Negatives::Global;
         other.mirror_pairs = Mirrors::from_pairs([("open a", "close a")]).unwrap();
+        other.hard_negatives = !cfg.hard_negatives;
         let err =
             check_resume(&other, Some(&ClipConfig::rn50()), path, &state, false).unwrap_err().to_string();
         let loss_change = format!("--loss: {} in the checkpoint, {} now", cfg.variant, other.variant);
+        let hard_change = format!(
+            "--hard-negatives: {} in the checkpoint, {} now",
+            cfg.hard_negatives, other.hard_negatives
+        );
         for needle in [
             "--lr: 0.001 in the checkpoint, 0.002 now",
             loss_change.as_str(),
@@ -1307,13 +1323,14 @@ mod tests {
             "--reversed-negatives: false in the checkpoint, true now",
             "--negatives: local in the checkpoint, global now",
             "--mirror-pairs: 30 in the checkpoint, 1 now",
+            hard_change.as_str(),
             "--model/--init",
             "--resume-override",
         ] {
             assert!(err.contains(needle), "{needle}: {err}");
         }
         let changes = check_resume(&other, None, path, &state, true).unwrap();
-        assert_eq!(changes.len(), 7, "{changes:?}");
+        assert_eq!(changes.len(), 8, "{changes:?}");
         // --steps may grow but not fall below the checkpoint's step.
         let mut short = cfg.clone();
         short.steps = 3;
@@ -1340,6 +1357,22 @@ mod tests {
         state["loss_scale"] = LossScale::Fixed(1024.0).setting();
         let changes = resume_changes(&scaled, None, &state);
         assert_eq!(changes[0].to_string(), "--loss-scale: 1024 in the checkpoint, dynamic now");
+    }
+
+    /// A checkpoint written before `--hard-negatives` existed shuffled without it.
+    #[test]
+    fn a_checkpoint_without_hard_negatives_ran_without_them() {
+        let cfg = TrainConfig { hard_negatives: false, ..base() };
+        let mut state = serde_json::json!({"step": 4, "steps": 10});
+        for (key, _, value) in settings(&cfg, None) {
+            state[key] = value;
+        }
+        state.as_object_mut().unwrap().remove("hard_negatives");
+        assert!(resume_changes(&cfg, None, &state).is_empty());
+        let hard = TrainConfig { hard_negatives: true, ..cfg };
+        let changes = resume_changes(&hard, None, &state);
+        assert_eq!(changes.len(), 1, "{changes:?}");
+        assert_eq!(changes[0].to_string(), "--hard-negatives: false in the checkpoint, true now");
     }
 
     #[test]

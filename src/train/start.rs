@@ -119,6 +119,9 @@ impl Recipe {
             // Measured on the synthetic videos (two seeds): the twin in every batch raises the
             // mirror test by 5 points; with data the pairs come from --mirror-pairs.
             mirror_pairs: if scratch && !has_data { synthetic_pairs() } else { Mirrors::none() },
+            // Measured on the synthetic videos (P, 600 steps): top-1 20.8% against 12.5% on seed 0,
+            // 15.0% against 30.0% on seed 1, the right colour still at chance; so not a default.
+            hard_negatives: false,
             aux_clip: 0.0,
             negatives: crate::dist::Negatives::Local,
             // f32 needs no scaling (`train --precision f16` defaults to dynamic scaling).
@@ -165,6 +168,9 @@ pub fn describe_settings(cfg: &TrainConfig) -> String {
     }
     if !cfg.mirror_pairs.is_empty() {
         extra.push_str(&format!(", {} mirrored pairs kept in one batch", cfg.mirror_pairs.pairs()));
+    }
+    if cfg.hard_negatives {
+        extra.push_str(", batches packed with instructions one word apart");
     }
     extra.push_str(&format!(", loss scale {}, {} activations", cfg.loss_scale, cfg.precision));
     format!(
@@ -345,6 +351,7 @@ mod tests {
                 && Recipe::Scratch.config("e".into(), true).mirror_pairs.is_empty()
         );
         assert!(!scratch.reversed_negatives && !official.reversed_negatives);
+        assert!(!scratch.hard_negatives && !official.hard_negatives);
         let real = Recipe::Scratch.config("f".into(), true);
         assert_eq!((scratch.variant, official.variant, real.variant), (Variant::P, Variant::T, Variant::P));
         assert_eq!((scratch.steps, official.steps, real.steps), (600, 20_000, 20_000));

@@ -57,6 +57,7 @@ fn run_config(out: &std::path::Path, steps: u64) -> TrainConfig {
         truncate: false,
         reversed_negatives: false,
         mirror_pairs: decisionnce::eval::Mirrors::none(),
+        hard_negatives: false,
         aux_clip: 0.0,
         negatives: decisionnce::dist::Negatives::Local,
         loss_scale: LossScale::None,

@@ -145,6 +145,7 @@ fn dump(data: Arc<Dataset>, args: &DataArgs, dir: &Path) -> Result<()> {
         prefetch: 4,
         seed: args.seed,
         pairs: Vec::new(),
+        neighbours: Vec::new(),
         rows: None,
     };
     let mut loader = Loader::new(data.clone(), cfg)?;

@@ -113,6 +113,11 @@ pub struct TrainArgs {
     /// shuffling. Default: from scratch on the synthetic videos the grammar's own pairs, else none.
     #[arg(long, value_name = "CSV|none")]
     mirror_pairs: Option<PathBuf>,
+    /// Pack each batch with clusters of instructions one word apart ("open the red box" with "open
+    /// the blue box" and "close the red box"), so each is a negative of the others.
+    /// `--hard-negatives` alone turns it on; `false` turns it off. Default: the recipe's.
+    #[arg(long, num_args = 0..=1, default_missing_value = "true", value_name = "BOOL")]
+    hard_negatives: Option<bool>,
     /// Where checkpoints and metrics.jsonl go.
     #[arg(long, default_value = "runs/decisionnce")]
     out: PathBuf,
@@ -485,6 +490,7 @@ fn run_ranked(ranks: &Ranks, choice: AdapterChoice, args: TrainArgs) -> Result<E
     cfg.loader_threads = args.threads.unwrap_or(cfg.loader_threads);
     cfg.truncate = args.truncate;
     cfg.reversed_negatives = args.reversed_negatives.unwrap_or(cfg.reversed_negatives);
+    cfg.hard_negatives = args.hard_negatives.unwrap_or(cfg.hard_negatives);
     cfg.negatives = args.negatives;
     cfg.aux_clip = args.aux_clip.unwrap_or(cfg.aux_clip);
     cfg.precision = args.precision;

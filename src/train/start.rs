@@ -185,16 +185,23 @@ pub fn describe_settings(cfg: &TrainConfig) -> String {
     )
 }
 
+/// The stem activations a micro-batch may hold on the software adapter, whose device memory is
+/// the host's: RN50 at 224 px with two frames gets 16 segments (3.2 MB each), the tiny model at 64
+/// px its whole synthetic batch (32 KB each), so that one forward covers it instead of two.
+const SOFTWARE_STEM_BYTES: u64 = 50 << 20;
+
 /// The largest micro-batch whose biggest activation, the stem's [M*F, width/2, R/2, R/2], fits one
-/// storage binding of `gpu`; on the software adapter at most 16 (to keep host memory low), on a
-/// GPU at most 256, and never more than the batch.
+/// storage binding of `gpu` (on the software adapter also [`SOFTWARE_STEM_BYTES`], to keep host
+/// memory low), at most 256, and never more than the batch.
 pub fn auto_micro_batch(gpu: &Gpu, vision: &VisionConfig, frames: usize, batch_size: usize) -> usize {
     let half = vision.image_resolution as u64 / 2;
-    let per_frame = 4 * (vision.width / 2) as u64 * half * half;
-    let limit = gpu.limits().max_storage_buffer_binding_size;
-    let fit = (limit / per_frame.max(1) / frames.max(1) as u64).max(1) as usize;
-    let cap = if gpu.is_software() { 16 } else { 256 };
-    fit.min(cap).min(batch_size).max(1)
+    let per_segment = (4 * (vision.width / 2) as u64 * half * half * frames.max(1) as u64).max(1);
+    let mut limit = gpu.limits().max_storage_buffer_binding_size;
+    if gpu.is_software() {
+        limit = limit.min(SOFTWARE_STEM_BYTES);
+    }
+    let fit = (limit / per_segment).max(1) as usize;
+    fit.min(256).min(batch_size).max(1)
 }
 
 /// How a run is to start.

@@ -520,3 +520,23 @@ fn f16_training_tracks_f32_and_checkpoints_stay_f32() {
     );
     std::fs::remove_dir_all(&base).unwrap();
 }
+
+/// `--micro-batch auto`: the stem activations' budget decides on the software adapter (RN50's
+/// 16 two-frame segments at 224 px; the tiny model's whole synthetic batch at 64 px, so its run
+/// embeds each batch once), never past the batch, 256 or one storage binding.
+#[test]
+fn auto_micro_batch_follows_the_stem_activations() {
+    use decisionnce::train::start::auto_micro_batch;
+    let gpu = gpu();
+    let rn50 = ClipConfig::rn50().vision;
+    let tiny = ClipConfig::tiny().vision;
+    if gpu.is_software() {
+        assert_eq!(auto_micro_batch(&gpu, &rn50, 2, 1024), 16);
+        assert_eq!(auto_micro_batch(&gpu, &rn50, 4, 1024), 8, "twice the frames, half the segments");
+        assert_eq!(auto_micro_batch(&gpu, &tiny, 2, 4096), 256);
+    }
+    assert_eq!(auto_micro_batch(&gpu, &tiny, 2, 32), 32, "the synthetic run's batch in one forward");
+    assert_eq!(auto_micro_batch(&gpu, &tiny, 2, 5), 5);
+    let huge = ClipConfig::tiny().with_resolution(2048).unwrap().vision;
+    assert_eq!(auto_micro_batch(&gpu, &huge, 64, 32), 1, "at least one segment");
+}

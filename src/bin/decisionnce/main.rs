@@ -68,16 +68,30 @@ pub fn open_gpu(choice: AdapterChoice) -> decisionnce::Result<Gpu> {
     Ok(gpu)
 }
 
-fn quiet_mesa() {
+/// The private XDG_RUNTIME_DIR made by [`quiet_mesa`], removed when dropped (if still empty), so
+/// that runs do not leave one directory each in the temporary folder.
+struct RuntimeDir(Option<std::path::PathBuf>);
+
+impl Drop for RuntimeDir {
+    fn drop(&mut self) {
+        if let Some(dir) = &self.0 {
+            let _ = std::fs::remove_dir(dir);
+        }
+    }
+}
+
+fn quiet_mesa() -> RuntimeDir {
     // Mesa's software drivers complain on every start when XDG_RUNTIME_DIR is unset; give them a
-    // private directory instead. Done first thing, before any thread exists.
+    // private directory instead. Done before any thread exists.
     if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
         let dir = std::env::temp_dir().join(format!("decisionnce-runtime-{}", std::process::id()));
         if std::fs::create_dir_all(&dir).is_ok() {
             // SAFETY: single-threaded at this point.
             unsafe { std::env::set_var("XDG_RUNTIME_DIR", &dir) };
+            return RuntimeDir(Some(dir));
         }
     }
+    RuntimeDir(None)
 }
 
 /// `--lr -1` is a value to refuse with a message naming the flag, not an unknown flag: numbers
@@ -92,9 +106,10 @@ fn negative_numbers_are_values(cmd: clap::Command) -> clap::Command {
 }
 
 fn main() -> ExitCode {
-    quiet_mesa();
     let matches = negative_numbers_are_values(Cli::command()).get_matches();
     let cli = Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
+    // After parsing, which may exit (help, bad flags), so that only a run makes the directory.
+    let _runtime = quiet_mesa();
     let done = |r: decisionnce::Result<()>| r.map(|()| ExitCode::SUCCESS);
     let result = match cli.command {
         Command::Train(args) => train::run(cli.adapter, *args),

@@ -104,7 +104,8 @@ fn bad_input_is_an_error_with_status_1() {
 
 #[test]
 fn train_refuses_to_mix_runs_in_one_folder() {
-    let dir = std::env::temp_dir().join(format!("decisionnce-cli-train-{}", std::process::id()));
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("decisionnce-cli-train-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     std::fs::write(dir.join("step-00000007.safetensors"), b"").unwrap();
     let out = run(&["train", "--out", dir.to_str().unwrap(), "--steps", "1"]);
@@ -116,7 +117,8 @@ fn train_refuses_to_mix_runs_in_one_folder() {
 
 #[test]
 fn train_rejects_bad_settings_before_any_work() {
-    let dir = std::env::temp_dir().join(format!("decisionnce-cli-train-bad-{}", std::process::id()));
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("decisionnce-cli-train-bad-{}", std::process::id()));
     let out_dir = dir.to_str().unwrap();
     for (flag, value, needle) in [
         ("--crop-scale", "1.5", "crop scale"),

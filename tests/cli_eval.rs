@@ -38,7 +38,8 @@ fn s(p: &Path) -> &str {
 }
 
 fn base() -> PathBuf {
-    std::env::temp_dir().join(format!("decisionnce-cli-eval-{}", std::process::id()))
+    std::path::Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("decisionnce-cli-eval-{}", std::process::id()))
 }
 
 /// The dataset: 16 synthetic videos of 8 frames at 64 px (16 instructions in 8 mirrored pairs).

@@ -103,7 +103,8 @@ fn prefixes_and_nesting() {
 #[test]
 fn saves_safetensors_with_clip_names() {
     let pth = StateDict::load(fixture("tiny_clip_nested.pth")).unwrap();
-    let dir = std::env::temp_dir().join(format!("decisionnce-clip-io-{}", std::process::id()));
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("decisionnce-clip-io-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("resaved.safetensors");
     pth.save_safetensors(&path).unwrap();
@@ -389,7 +390,8 @@ fn command_line() {
 
 /// A scratch folder of this test's own, removed at the end.
 fn scratch(test: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("decisionnce-clip-io-{}-{test}", std::process::id()));
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("decisionnce-clip-io-{}-{test}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     dir

@@ -116,7 +116,8 @@ fn campaign(name: &str, valid: &[Vec<u8>], target: &dyn Fn(&[u8])) {
             mutate(&mut rng, base, valid)
         };
         if catch_unwind(AssertUnwindSafe(|| target(&input))).is_err() {
-            let path = std::env::temp_dir().join(format!("decisionnce-fuzz-{name}-{seed}-{case}.bin"));
+            let path = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"))
+                .join(format!("decisionnce-fuzz-{name}-{seed}-{case}.bin"));
             let _ = std::fs::write(&path, &input);
             panic!(
                 "{name}: case {case} (DECISIONNCE_FUZZ_SEED={seed}) panicked on {} bytes, saved to {}",

@@ -9,7 +9,8 @@ use decisionnce::plot::pictures::*;
 use std::path::{Path, PathBuf};
 
 fn dir() -> PathBuf {
-    let d = std::env::temp_dir().join(format!("decisionnce-plot-{}", std::process::id()));
+    let d = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("decisionnce-plot-{}", std::process::id()));
     std::fs::create_dir_all(&d).unwrap();
     d
 }

@@ -78,7 +78,8 @@ fn resume_continues_the_identical_run_and_checkpoints_load_as_clip() {
     let g = gpu();
     let data =
         Arc::new(Dataset::synthetic(&SynthConfig { videos: 40, frames: 8, size: 32, seed: 1 }).unwrap());
-    let base = std::env::temp_dir().join(format!("decisionnce-train-test-{}", std::process::id()));
+    let base = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("decisionnce-train-test-{}", std::process::id()));
     let (whole, split) = (base.join("whole"), base.join("split"));
     let _ = std::fs::remove_dir_all(&base);
     let stop = AtomicBool::new(false);
@@ -139,7 +140,8 @@ fn observed_steps_see_the_model_before_the_next_update() {
     let g = gpu();
     let data =
         Arc::new(Dataset::synthetic(&SynthConfig { videos: 40, frames: 8, size: 32, seed: 1 }).unwrap());
-    let base = std::env::temp_dir().join(format!("decisionnce-observe-test-{}", std::process::id()));
+    let base = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("decisionnce-observe-test-{}", std::process::id()));
     let (long, short) = (base.join("long"), base.join("short"));
     let _ = std::fs::remove_dir_all(&base);
     let stop = AtomicBool::new(false);
@@ -169,7 +171,8 @@ fn observed_steps_see_the_model_before_the_next_update() {
 fn checkpoints_with_f32_counters_still_load_and_resume() {
     use decisionnce::io::{DType, TensorFile};
     use decisionnce::nn::Module;
-    let base = std::env::temp_dir().join(format!("decisionnce-train-f32-counters-{}", std::process::id()));
+    let base = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("decisionnce-train-f32-counters-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&base);
     let (new, old) = (base.join("new"), base.join("old"));
     let new_lock = RunLock::acquire(&new).unwrap();
@@ -345,7 +348,8 @@ fn loss_scaled_training_matches_the_unscaled_run() {
     let g = gpu();
     let data =
         Arc::new(Dataset::synthetic(&SynthConfig { videos: 40, frames: 8, size: 32, seed: 1 }).unwrap());
-    let base = std::env::temp_dir().join(format!("decisionnce-train-lossscale-{}", std::process::id()));
+    let base = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("decisionnce-train-lossscale-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&base);
     let stop = AtomicBool::new(false);
     let model = || ClipModel::from_weights(&mut RandomWeights::new(&g, 3), &config()).unwrap();
@@ -393,7 +397,8 @@ fn an_overflowing_loss_scale_backs_off_and_resumes_with_its_counters() {
     let g = gpu();
     let data =
         Arc::new(Dataset::synthetic(&SynthConfig { videos: 40, frames: 8, size: 32, seed: 1 }).unwrap());
-    let base = std::env::temp_dir().join(format!("decisionnce-train-backoff-{}", std::process::id()));
+    let base = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("decisionnce-train-backoff-{}", std::process::id()));
     let (whole, split) = (base.join("whole"), base.join("split"));
     let _ = std::fs::remove_dir_all(&base);
     let stop = AtomicBool::new(false);
@@ -474,7 +479,8 @@ fn f16_training_tracks_f32_and_checkpoints_stay_f32() {
     }
     let data =
         Arc::new(Dataset::synthetic(&SynthConfig { videos: 40, frames: 8, size: 32, seed: 1 }).unwrap());
-    let base = std::env::temp_dir().join(format!("decisionnce-f16-train-test-{}", std::process::id()));
+    let base = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("decisionnce-f16-train-test-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&base);
     let stop = AtomicBool::new(false);
     let steps = 50;

@@ -148,7 +148,11 @@ pub fn one_word_neighbours(texts: &[&str]) -> Vec<Vec<u32>> {
         }
     }
     let mut neighbours = vec![Vec::new(); texts.len()];
-    for group in by_key.values() {
+    // A group gives every pair of its members, so a huge one (the single-word instructions of a
+    // large dataset, all one wildcard apart) would cost its size squared for negatives that are
+    // no nearer than any other; such groups link nothing, which bounds the lists' total length
+    // at MAX_GROUP per word of every instruction.
+    for group in by_key.values().filter(|g| g.len() <= MAX_GROUP) {
         for &a in group {
             // Identical texts (after case folding) share every key; they are not near-duplicates.
             neighbours[a as usize]
@@ -161,6 +165,9 @@ pub fn one_word_neighbours(texts: &[&str]) -> Vec<Vec<u32>> {
     }
     neighbours
 }
+
+/// The largest set of instructions one wildcard apart that [`one_word_neighbours`] links.
+const MAX_GROUP: usize = 1024;
 
 /// Tag that keeps the epoch shuffle's generator apart from the samples'.
 const SHUFFLE_STREAM: u64 = u64::MAX;
@@ -461,6 +468,13 @@ mod tests {
         assert_eq!(n[2], vec![0, 5]);
         assert_eq!(n[3], vec![1]);
         assert!(n[4].is_empty(), "another length is never a neighbour: {:?}", n[4]);
+        // A group past MAX_GROUP links nothing: 1500 one-word instructions, then two of two words.
+        let mut many: Vec<String> = (0..1500).map(|i| format!("w{i}")).collect();
+        many.extend(["open a".to_string(), "open b".to_string()]);
+        let refs: Vec<&str> = many.iter().map(|s| s.as_str()).collect();
+        let n = one_word_neighbours(&refs);
+        assert!(n[..1500].iter().all(|l| l.is_empty()));
+        assert_eq!((n[1500].as_slice(), n[1501].as_slice()), ([1501].as_slice(), [1500].as_slice()));
     }
 
     /// The synthetic grammar's shape: 5 families x 6 colours x 2 directions, twins 2k and 2k+1.

@@ -7,7 +7,9 @@
 //! mirrored pairs given ([`Sampler::with_pairs`]), a pair is shuffled as one unit and kept in one
 //! batch, so every batch holds both "open X" and "close X" whenever it holds either: the twin is
 //! then a negative of the other in both directions of the loss, the one negative that single
-//! frames cannot tell apart. Every random
+//! frames cannot tell apart. With neighbour lists given ([`Sampler::with_neighbours`]), the
+//! shuffled units are then visited breadth first over them, so near-duplicate instructions fill
+//! the same batches as one another's hard negatives. Every random
 //! choice of a sample comes from its own generator seeded by (seed, epoch, sample index), so a
 //! batch is the same whichever thread builds it and whenever.
 
@@ -287,7 +289,8 @@ impl Sampler {
         self.paired_order(&mut rng)
     }
 
-    /// Pairs and the unpaired instructions shuffled as units, then packed into batches so that no
+    /// Pairs and the unpaired instructions shuffled as units (reordered into clusters when there are
+    /// neighbour lists, [`Sampler::clustered`]), then packed into batches so that no
     /// pair straddles a batch boundary: when a batch has one place left and the next unit is a
     /// pair, the next single instruction fills the place (a pair is split only when no single is
     /// left to take it, or when the batch size is 1).

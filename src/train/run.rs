@@ -921,6 +921,7 @@ pub fn train_parallel(
         checkpoint::remove_temporaries(&cfg.out)?;
     }
     let resume_from = resume.and_then(|r| r.checkpoint.clone());
+    let texts: Vec<&str> = dataset.instructions().iter().map(|i| i.text.as_str()).collect();
     let loader_cfg = LoaderConfig {
         batch_size: cfg.batch_size,
         frames: cfg.frames,
@@ -929,12 +930,8 @@ pub fn train_parallel(
         threads: cfg.loader_threads.max(1),
         prefetch: 2,
         seed: cfg.seed,
-        pairs: {
-            let texts: Vec<&str> = dataset.instructions().iter().map(|i| i.text.as_str()).collect();
-            cfg.mirror_pairs.index_pairs(&texts)
-        },
+        pairs: cfg.mirror_pairs.index_pairs(&texts),
         neighbours: if cfg.hard_negatives {
-            let texts: Vec<&str> = dataset.instructions().iter().map(|i| i.text.as_str()).collect();
             crate::data::sampling::one_word_neighbours(&texts)
         } else {
             Vec::new()

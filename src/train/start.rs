@@ -120,7 +120,7 @@ impl Recipe {
             // mirror test by 5 points; with data the pairs come from --mirror-pairs.
             mirror_pairs: if scratch && !has_data { synthetic_pairs() } else { Mirrors::none() },
             // Measured on the synthetic videos (P, 600 steps): top-1 20.8% against 12.5% on seed 0,
-            // 15.0% against 30.0% on seed 1, the right colour still at chance; so not a default.
+            // 15.0% against 35.0% on seed 1, the right colour still at chance; so not a default.
             hard_negatives: false,
             aux_clip: 0.0,
             negatives: crate::dist::Negatives::Local,

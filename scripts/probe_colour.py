@@ -10,9 +10,25 @@ the colour (6 classes, chance 16.7%), scored leave one clip out, on three inputs
   last frame    phi(o_last) / |phi(o_last)|
   change        the difference of the two, what DecisionNCE's rewards see
 
+and then splits where the colour sits in what the reward multiplies, the text features
+psi(l) / |psi(l)| of the 60 instructions and the clips' changes:
+
+  text    each instruction's colour part, psi(task, colour) less the mean over its task's six
+          colours, split over each mirrored pair into the part the twins share (the same colour
+          offset in "open the red box" and "close the red box") and the part that flips sign
+          between them. A twin's change is the other's reversed (or its opposite motion), so only
+          the flipping part can raise the reward of the right colour for both twins: the shared
+          part adds to one twin's reward what it takes from the other's.
+  change  the share of a task's variance in the clips' changes that lies between its colours
+          (the rest is within a colour: scene, distractors, timing).
+
 Usage:
   decisionnce synth --out heldout --videos 120 --frames 16 --size 64 --seed 1000003
   python3 scripts/probe_colour.py --checkpoint runs/x/step-00000600.safetensors --data heldout
+
+With two clips an instruction, as there, the shuffled share is about half and the change's colour
+hard to see; a larger set (`--videos 600 --seed 2000003`, ten clips an instruction, about ten
+seconds to embed) shows it.
 
 Needs numpy and safetensors (pip install numpy safetensors); `--bin` names the decisionnce
 binary (default: target/release/decisionnce, else `decisionnce` on PATH).
@@ -86,6 +102,92 @@ def main():
     print(f"{len(rows)} clips, colour chance {1 / len(COLOURS):.1%}")
     for name, x in [("first frame", first), ("last frame", last), ("change", last - first)]:
         print(f"  colour from the {name:<12} {leave_one_out(x, labels):6.1%}")
+    texts = text_features(args)
+    shared, flipping = colour_parts(texts, mirror_pairs(args.data))
+    total = shared + flipping
+    print(f"text: the instructions' colour parts (squared norms, summed over the {len(texts)})")
+    print(f"  shared by mirrored twins {shared:8.4f}  ({shared / total:.1%})")
+    print(f"  flipping between twins   {flipping:8.4f}  ({flipping / total:.1%})")
+    tasks = [task_of(narration) for narration in narrations(args.data)]
+    change = last - first
+    print(
+        f"change: share of a task's variance between its colours {between_colours(change, tasks, labels):.1%}"
+        f" (colours shuffled within the task: {shuffled_between_colours(change, tasks, labels):.1%})"
+    )
+
+
+def narrations(data):
+    with open(os.path.join(data, "annotations.csv"), newline="") as f:
+        return [row["narration"] for row in csv.DictReader(f)]
+
+
+def task_of(instruction):
+    """The instruction with its colour word taken out: the task, whatever the object's colour."""
+    return " ".join(w for w in instruction.split() if w not in COLOURS)
+
+
+def mirror_pairs(data):
+    path = os.path.join(data, "mirrors.csv")
+    with open(path, newline="") as f:
+        pairs = [tuple(row) for row in csv.reader(f) if row]
+    if not pairs or any(len(p) != 2 for p in pairs):
+        sys.exit(f"{path}: expected lines of two mirrored instructions")
+    return pairs
+
+
+def text_features(args):
+    """psi(l) / |psi(l)| of every instruction of the grammar that mirrors.csv names."""
+    texts = sorted({t for pair in mirror_pairs(args.data) for t in pair})
+    with tempfile.TemporaryDirectory() as tmp:
+        out = os.path.join(tmp, "text.safetensors")
+        cmd = [args.bin, "embed", "--checkpoint", args.checkpoint, "--out", out]
+        for text in texts:
+            cmd += ["--text", text]
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        psi = load_file(out)["text"].astype(np.float64)
+    psi /= np.linalg.norm(psi, axis=1, keepdims=True)
+    return dict(zip(texts, psi))
+
+
+def colour_parts(psi, pairs):
+    """Squared norms of the instructions' colour parts that mirrored twins share and that flip."""
+    by_task = {}
+    for text, v in psi.items():
+        by_task.setdefault(task_of(text), []).append(v)
+    part = {text: v - np.mean(by_task[task_of(text)], axis=0) for text, v in psi.items()}
+    shared = flipping = 0.0
+    for a, b in pairs:
+        # Two twins' parts a and b are (a + b)/2 + (a - b)/2 and (a + b)/2 - (a - b)/2.
+        shared += 2 * np.sum(((part[a] + part[b]) / 2) ** 2)
+        flipping += 2 * np.sum(((part[a] - part[b]) / 2) ** 2)
+    return shared, flipping
+
+
+def between_colours(change, tasks, labels):
+    """Share of the changes' variance within each task that lies between the task's colours."""
+    between = within = 0.0
+    for task in set(tasks):
+        rows = [i for i, t in enumerate(tasks) if t == task]
+        x = change[rows]
+        for c in set(labels[rows]):
+            mine = x[[j for j, i in enumerate(rows) if labels[i] == c]]
+            between += len(mine) * np.sum((mine.mean(0) - x.mean(0)) ** 2)
+            within += np.sum((mine - mine.mean(0)) ** 2)
+    return between / (between + within)
+
+
+def shuffled_between_colours(change, tasks, labels, draws=200, seed=0):
+    """between_colours with the colours shuffled within each task: what the share is by chance
+    with this many clips of a colour (with two a colour, about half)."""
+    rng = np.random.default_rng(seed)
+    shares = []
+    for _ in range(draws):
+        shuffled = labels.copy()
+        for task in set(tasks):
+            rows = [i for i, t in enumerate(tasks) if t == task]
+            shuffled[rows] = rng.permutation(labels[rows])
+        shares.append(between_colours(change, tasks, shuffled))
+    return float(np.mean(shares))
 
 
 if __name__ == "__main__":

@@ -88,15 +88,7 @@ def main():
     rows = list(clips(args.data))
     if len(rows) < 2 * len(COLOURS):
         sys.exit(f"{len(rows)} clips are too few to probe {len(COLOURS)} colours")
-    images = [x for first, last, _ in rows for x in (first, last)]
-    with tempfile.TemporaryDirectory() as tmp:
-        out = os.path.join(tmp, "features.safetensors")
-        cmd = [args.bin, "embed", "--checkpoint", args.checkpoint, "--out", out]
-        for image in images:
-            cmd += ["--image", image]
-        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        phi = load_file(out)["image"].astype(np.float64)
-    phi /= np.linalg.norm(phi, axis=1, keepdims=True)
+    phi = embed(args, "image", [x for first, last, _ in rows for x in (first, last)])
     first, last = phi[0::2], phi[1::2]
     labels = np.array([c for _, _, c in rows])
     print(f"{len(rows)} clips, colour chance {1 / len(COLOURS):.1%}")
@@ -138,15 +130,19 @@ def mirror_pairs(data):
 def text_features(args):
     """psi(l) / |psi(l)| of every instruction of the grammar that mirrors.csv names."""
     texts = sorted({t for pair in mirror_pairs(args.data) for t in pair})
+    return dict(zip(texts, embed(args, "text", texts)))
+
+
+def embed(args, kind, inputs):
+    """`decisionnce embed` of `inputs` (kind: image files or texts), each row at unit length."""
     with tempfile.TemporaryDirectory() as tmp:
-        out = os.path.join(tmp, "text.safetensors")
+        out = os.path.join(tmp, "features.safetensors")
         cmd = [args.bin, "embed", "--checkpoint", args.checkpoint, "--out", out]
-        for text in texts:
-            cmd += ["--text", text]
+        for x in inputs:
+            cmd += [f"--{kind}", x]
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        psi = load_file(out)["text"].astype(np.float64)
-    psi /= np.linalg.norm(psi, axis=1, keepdims=True)
-    return dict(zip(texts, psi))
+        features = load_file(out)[kind].astype(np.float64)
+    return features / np.linalg.norm(features, axis=1, keepdims=True)
 
 
 def colour_parts(psi, pairs):

@@ -61,7 +61,12 @@ def clips(data):
             if len(colour) != 1:
                 sys.exit(f"{row['narration']!r} names no single colour of the synthetic grammar")
             frame = lambda n: os.path.join(data, row["video_id"], f"frame_{int(n):010d}.jpg")
-            yield frame(row["start_frame"]), frame(row["stop_frame"]), COLOURS.index(colour[0])
+            yield (
+                frame(row["start_frame"]),
+                frame(row["stop_frame"]),
+                COLOURS.index(colour[0]),
+                task_of(row["narration"]),
+            )
 
 
 def leave_one_out(features, labels, ridge=1.0):
@@ -88,29 +93,25 @@ def main():
     rows = list(clips(args.data))
     if len(rows) < 2 * len(COLOURS):
         sys.exit(f"{len(rows)} clips are too few to probe {len(COLOURS)} colours")
-    phi = embed(args, "image", [x for first, last, _ in rows for x in (first, last)])
+    phi = embed(args, "image", [x for first, last, _, _ in rows for x in (first, last)])
     first, last = phi[0::2], phi[1::2]
-    labels = np.array([c for _, _, c in rows])
+    labels = np.array([c for _, _, c, _ in rows])
     print(f"{len(rows)} clips, colour chance {1 / len(COLOURS):.1%}")
     for name, x in [("first frame", first), ("last frame", last), ("change", last - first)]:
         print(f"  colour from the {name:<12} {leave_one_out(x, labels):6.1%}")
-    texts = text_features(args)
-    shared, flipping = colour_parts(texts, mirror_pairs(args.data))
+    pairs = mirror_pairs(args.data)
+    texts = text_features(args, pairs)
+    shared, flipping = colour_parts(texts, pairs)
     total = shared + flipping
     print(f"text: the instructions' colour parts (squared norms, summed over the {len(texts)})")
     print(f"  shared by mirrored twins {shared:8.4f}  ({shared / total:.1%})")
     print(f"  flipping between twins   {flipping:8.4f}  ({flipping / total:.1%})")
-    tasks = [task_of(narration) for narration in narrations(args.data)]
+    groups = task_groups([t for _, _, _, t in rows])
     change = last - first
     print(
-        f"change: share of a task's variance between its colours {between_colours(change, tasks, labels):.1%}"
-        f" (colours shuffled within the task: {shuffled_between_colours(change, tasks, labels):.1%})"
+        f"change: share of a task's variance between its colours {between_colours(change, groups, labels):.1%}"
+        f" (colours shuffled within the task: {shuffled_between_colours(change, groups, labels):.1%})"
     )
-
-
-def narrations(data):
-    with open(os.path.join(data, "annotations.csv"), newline="") as f:
-        return [row["narration"] for row in csv.DictReader(f)]
 
 
 def task_of(instruction):
@@ -127,9 +128,9 @@ def mirror_pairs(data):
     return pairs
 
 
-def text_features(args):
-    """psi(l) / |psi(l)| of every instruction of the grammar that mirrors.csv names."""
-    texts = sorted({t for pair in mirror_pairs(args.data) for t in pair})
+def text_features(args, pairs):
+    """psi(l) / |psi(l)| of every instruction the mirrored pairs name."""
+    texts = sorted({t for pair in pairs for t in pair})
     return dict(zip(texts, embed(args, "text", texts)))
 
 
@@ -159,11 +160,15 @@ def colour_parts(psi, pairs):
     return shared, flipping
 
 
-def between_colours(change, tasks, labels):
+def task_groups(tasks):
+    """The clips' row indices of each task, in a fixed order (the shuffles draw in it)."""
+    return [np.array([i for i, t in enumerate(tasks) if t == task]) for task in sorted(set(tasks))]
+
+
+def between_colours(change, groups, labels):
     """Share of the changes' variance within each task that lies between the task's colours."""
     between = within = 0.0
-    for task in set(tasks):
-        rows = [i for i, t in enumerate(tasks) if t == task]
+    for rows in groups:
         x = change[rows]
         for c in set(labels[rows]):
             mine = x[[j for j, i in enumerate(rows) if labels[i] == c]]
@@ -172,17 +177,16 @@ def between_colours(change, tasks, labels):
     return between / (between + within)
 
 
-def shuffled_between_colours(change, tasks, labels, draws=200, seed=0):
+def shuffled_between_colours(change, groups, labels, draws=200, seed=0):
     """between_colours with the colours shuffled within each task: what the share is by chance
     with this many clips of a colour (with two a colour, about half)."""
     rng = np.random.default_rng(seed)
     shares = []
     for _ in range(draws):
         shuffled = labels.copy()
-        for task in set(tasks):
-            rows = [i for i, t in enumerate(tasks) if t == task]
+        for rows in groups:
             shuffled[rows] = rng.permutation(labels[rows])
-        shares.append(between_colours(change, tasks, shuffled))
+        shares.append(between_colours(change, groups, shuffled))
     return float(np.mean(shares))
 
 

@@ -118,6 +118,9 @@ fn settings_out_of_range_are_refused_before_any_work() {
         ("--loss-scale=-1", "--loss-scale"),
         ("--loss-scale=nan", "--loss-scale"),
         ("--loss-scale=inf", "--loss-scale"),
+        ("--synthetic-videos=0", "--synthetic-videos"),
+        // The user's data has its own size.
+        ("--synthetic-videos=480 --data-root=frames --annotations=clips.csv", "--synthetic-videos"),
     ] {
         let mut args: Vec<&str> = setting.split(' ').collect();
         if !setting.starts_with("--steps") {
@@ -325,6 +328,18 @@ fn the_tiny_model_from_scratch_with_data_trains_at_96_px_unless_told() {
     let resumed =
         train(&run64, &[&data_args[..], &["--steps", "2", "--resume", "--resolution", "64"]].concat());
     assert!(resumed.status.success(), "{}", text(&resumed.stderr));
+    // A deeper text tower: in the checkpoint's tensors and architecture, kept on a resume.
+    let deep = dir.join("deep");
+    let out = train(&deep, &[&data_args[..], &["--steps", "1", "--text-layers", "3"]].concat());
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let (tensors, _) = decisionnce::train::checkpoint::load(&deep.join("step-00000001.safetensors")).unwrap();
+    let has_block =
+        |i: usize| tensors.iter().any(|(n, _)| n.starts_with(&format!("transformer.resblocks.{i}.")));
+    assert!(has_block(2) && !has_block(3), "three text blocks");
+    let resumed = train(&deep, &[&data_args[..], &["--steps", "2", "--resume"]].concat());
+    let err = text(&resumed.stderr);
+    assert_eq!(resumed.status.code(), Some(1), "{err}");
+    assert!(err.contains("text 3 layers") && err.contains("text 2 layers"), "the architectures named: {err}");
     for bad in ["48", "0"] {
         let refused = dir.join(format!("bad{bad}"));
         let out = train(&refused, &[&data_args[..], &["--steps", "1", "--resolution", bad]].concat());

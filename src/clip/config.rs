@@ -388,6 +388,20 @@ impl ClipConfig {
         Ok(self)
     }
 
+    /// This architecture with a text transformer of `layers` residual blocks (1 to 48), the
+    /// rest unchanged.
+    pub fn with_text_layers(mut self, layers: usize) -> Result<Self> {
+        const MAX: usize = 48;
+        if !(1..=MAX).contains(&layers) {
+            return Err(Error::invalid(
+                "text layers",
+                format!("--text-layers must be from 1 to {MAX}, got {layers}"),
+            ));
+        }
+        self.text.layers = layers;
+        Ok(self)
+    }
+
     /// A built-in architecture by name: `tiny`, `rn50` or `rn101`.
     pub fn by_name(name: &str) -> Result<Self> {
         match name.trim().to_ascii_lowercase().as_str() {

@@ -81,6 +81,9 @@ pub struct TrainConfig {
     pub hard_negatives: bool,
     /// Weight of an auxiliary CLIP loss on the goal frame (`--aux-clip`; 0: none).
     pub aux_clip: f32,
+    /// How many built-in synthetic videos the run trains on (`--synthetic-videos`); none when the
+    /// data is the user's. Recorded so a resume trains on the same videos.
+    pub synthetic_videos: Option<usize>,
     /// Under MPI, each rank's share or the whole batch as negatives (`--negatives`; one process:
     /// the same either way). Recorded so a resume keeps the run's meaning.
     pub negatives: dist::Negatives,
@@ -193,6 +196,9 @@ impl TrainConfig {
         if self.aux_clip > 0.0 && (self.variant == Variant::Clip || self.baseline.is_some()) {
             return Err(bad_setting("--aux-clip adds a CLIP loss to decisionnce-t or decisionnce-p, not to clip (that loss already) or a baseline".into()));
         }
+        if self.synthetic_videos == Some(0) {
+            return Err(bad_setting("--synthetic-videos must be at least 1".into()));
+        }
         self.loss_scale.validate()?;
         let Some(b) = self.baseline else { return self.objective().validate() };
         b.validate()?;
@@ -281,6 +287,7 @@ fn settings(
         ("mirror_pairs", "--mirror-pairs", json!(cfg.mirror_pairs.pairs())),
         ("hard_negatives", "--hard-negatives", json!(cfg.hard_negatives)),
         ("aux_clip", "--aux-clip", json!(cfg.aux_clip)),
+        ("synthetic_videos", "--synthetic-videos", json!(cfg.synthetic_videos)),
         ("parallel_negatives", "--negatives", json!(cfg.negatives.name())),
         ("loss_scale", "--loss-scale", cfg.loss_scale.setting()),
         ("precision", "--precision", json!(cfg.precision.name())),
@@ -1237,6 +1244,7 @@ mod tests {
                 }),
             ),
             ("--aux-clip", Box::new(|c| c.aux_clip = -1.0)),
+            ("--synthetic-videos", Box::new(|c| c.synthetic_videos = Some(0))),
             ("--aux-clip", Box::new(|c| c.aux_clip = f32::NAN)),
             (
                 "--aux-clip",
@@ -1370,6 +1378,25 @@ mod tests {
         let changes = resume_changes(&hard, None, &state);
         assert_eq!(changes.len(), 1, "{changes:?}");
         assert_eq!(changes[0].to_string(), "--hard-negatives: false in the checkpoint, true now");
+    }
+
+    /// Another number of synthetic videos is other training data: a resume names the change; a
+    /// checkpoint from before the setting existed is not compared on it.
+    #[test]
+    fn a_resume_compares_the_synthetic_videos() {
+        let cfg = base();
+        assert_eq!(cfg.synthetic_videos, Some(crate::train::start::SYNTHETIC_TRAIN_VIDEOS));
+        let mut state = serde_json::json!({"step": 4, "steps": 10});
+        for (key, _, value) in settings(&cfg, None) {
+            state[key] = value;
+        }
+        assert!(resume_changes(&cfg, None, &state).is_empty());
+        let more = TrainConfig { synthetic_videos: Some(960), ..cfg.clone() };
+        let changes = resume_changes(&more, None, &state);
+        assert_eq!(changes.len(), 1, "{changes:?}");
+        assert_eq!(changes[0].to_string(), "--synthetic-videos: 240 in the checkpoint, 960 now");
+        state.as_object_mut().unwrap().remove("synthetic_videos");
+        assert!(resume_changes(&more, None, &state).is_empty());
     }
 
     #[test]

@@ -25,6 +25,10 @@ use crate::eval::Mirrors;
 use crate::gpu::Gpu;
 use std::path::{Path, PathBuf};
 
+/// How many built-in synthetic videos a run trains on by default (16 frames of 64 px each; four
+/// an instruction of the grammar's 60). `train --synthetic-videos` changes it.
+pub const SYNTHETIC_TRAIN_VIDEOS: usize = 240;
+
 /// The two sets of defaults `train` knows, chosen by how the model starts; the data decides the
 /// run's size (batch, steps, warmup, default architecture: the built-in synthetic videos get a run
 /// of a few minutes on the software adapter, real video the official run's size).
@@ -123,6 +127,7 @@ impl Recipe {
             // 15.0% against 35.0% on seed 1, the right colour still at chance; so not a default.
             hard_negatives: false,
             aux_clip: 0.0,
+            synthetic_videos: (!has_data).then_some(SYNTHETIC_TRAIN_VIDEOS),
             negatives: crate::dist::Negatives::Local,
             // f32 needs no scaling (`train --precision f16` defaults to dynamic scaling).
             loss_scale: super::LossScale::None,
@@ -384,6 +389,18 @@ mod tests {
         for bad in [0, 16, 48, 100, 4096] {
             let e = tiny.clone().with_resolution(bad).unwrap_err().to_string();
             assert!(e.contains("--resolution") && e.contains(&bad.to_string()), "{bad}: {e}");
+        }
+    }
+
+    #[test]
+    fn text_layers_change_only_the_text_depth() {
+        let tiny = ClipConfig::tiny();
+        let deeper = tiny.clone().with_text_layers(4).unwrap();
+        assert_eq!(deeper.text.layers, 4);
+        assert_eq!(ClipConfig { text: tiny.text.clone(), ..deeper.clone() }, tiny);
+        for bad in [0, 49] {
+            let e = tiny.clone().with_text_layers(bad).unwrap_err().to_string();
+            assert!(e.contains("--text-layers") && e.contains(&bad.to_string()), "{bad}: {e}");
         }
     }
 }

@@ -59,6 +59,7 @@ fn run_config(out: &std::path::Path, steps: u64) -> TrainConfig {
         mirror_pairs: decisionnce::eval::Mirrors::none(),
         hard_negatives: false,
         aux_clip: 0.0,
+        synthetic_videos: None,
         negatives: decisionnce::dist::Negatives::Local,
         loss_scale: LossScale::None,
         precision: decisionnce::Dtype::F32,

@@ -14,7 +14,9 @@ use decisionnce::decisionnce::{Baseline, DEFAULT_LOGIT_SCALE, LogitScale, LossNa
 use decisionnce::dist::{BUCKET_FLOATS, Negatives, Parallel};
 use decisionnce::eval::{EvalConfig, EvalReport, Mirrors};
 use decisionnce::plot::pictures::{EVAL_PNG, LOSS_PNG, StepPoint, evaluation_history, training_curves};
-use decisionnce::train::start::{Recipe, RunStart, StartRequest, auto_micro_batch, describe_settings};
+use decisionnce::train::start::{
+    Recipe, RunStart, SYNTHETIC_TRAIN_VIDEOS, StartRequest, auto_micro_batch, describe_settings,
+};
 use decisionnce::train::{LossScale, run};
 use decisionnce::{AdapterChoice, Dtype, Error, Result};
 use std::path::{Path, PathBuf};
@@ -52,6 +54,10 @@ pub struct TrainArgs {
     /// 64, rn50 and rn101 224). With --init, the checkpoint's.
     #[arg(long, conflicts_with = "init")]
     resolution: Option<usize>,
+    /// Residual blocks of the text transformer of a model trained from random weights (default:
+    /// the model's own, tiny 2, rn50 and rn101 12). With --init, the checkpoint's.
+    #[arg(long, value_name = "N", conflicts_with = "init")]
+    text_layers: Option<usize>,
     /// Segments per step, each of a distinct instruction (default 1024 with data, 32 synthetic).
     #[arg(long)]
     batch_size: Option<usize>,
@@ -118,6 +124,10 @@ pub struct TrainArgs {
     /// `--hard-negatives` alone turns it on; `false` turns it off. Default: the recipe's.
     #[arg(long, num_args = 0..=1, default_missing_value = "true", value_name = "BOOL")]
     hard_negatives: Option<bool>,
+    /// Without --data-root: how many built-in synthetic videos to train on (16 frames of 64 px,
+    /// generated from --seed; about 0.2 MB each in memory) [default: 240]
+    #[arg(long, value_name = "N")]
+    synthetic_videos: Option<usize>,
     /// Where checkpoints and metrics.jsonl go.
     #[arg(long, default_value = "runs/decisionnce")]
     out: PathBuf,
@@ -456,7 +466,10 @@ fn run_ranked(ranks: &Ranks, choice: AdapterChoice, args: TrainArgs) -> Result<E
     // The architecture --model names (with --init, the file's; known once it is read).
     let named_model = match &args.init {
         None => {
-            let c = ClipConfig::by_name(model_name)?;
+            let mut c = ClipConfig::by_name(model_name)?;
+            if let Some(layers) = args.text_layers {
+                c = c.with_text_layers(layers)?;
+            }
             let resolution = args.resolution.or_else(|| recipe.resolution(&c, !synthetic));
             Some(match resolution {
                 Some(r) => c.with_resolution(r)?,
@@ -493,6 +506,15 @@ fn run_ranked(ranks: &Ranks, choice: AdapterChoice, args: TrainArgs) -> Result<E
     cfg.hard_negatives = args.hard_negatives.unwrap_or(cfg.hard_negatives);
     cfg.negatives = args.negatives;
     cfg.aux_clip = args.aux_clip.unwrap_or(cfg.aux_clip);
+    if let Some(n) = args.synthetic_videos {
+        if !synthetic {
+            return Err(Error::invalid(
+                "train",
+                "--synthetic-videos sizes the built-in videos; with --data-root the data is yours",
+            ));
+        }
+        cfg.synthetic_videos = Some(n);
+    }
     cfg.precision = args.precision;
     // f16 gradients underflow without scaling; f32 ones do not need it.
     let default_scale = if cfg.precision == Dtype::F16 { LossScale::dynamic() } else { cfg.loss_scale };
@@ -532,7 +554,12 @@ fn run_ranked(ranks: &Ranks, choice: AdapterChoice, args: TrainArgs) -> Result<E
     // Data next: a bad dataset is reported before any GPU work.
     let dataset = Arc::new(match (&args.data_root, &args.annotations) {
         (Some(root), Some(csv)) => Dataset::open_epic(root, csv)?,
-        _ => Dataset::synthetic(&SynthConfig { videos: 240, frames: 16, size: 64, seed: args.seed })?,
+        _ => Dataset::synthetic(&SynthConfig {
+            videos: cfg.synthetic_videos.unwrap_or(SYNTHETIC_TRAIN_VIDEOS),
+            frames: 16,
+            size: 64,
+            seed: args.seed,
+        })?,
     });
     dataset.require_instructions(cfg.batch_size)?;
     let tokenizer = Tokenizer::new()?;
@@ -615,6 +642,7 @@ fn run_ranked(ranks: &Ranks, choice: AdapterChoice, args: TrainArgs) -> Result<E
             cfg.out.display()
         );
         eprintln!("recipe {} ({}): {}", cfg.recipe.name(), cfg.recipe.about(), describe_settings(&cfg));
+        eprintln!("model {}", run::architecture(model.config()));
         if group.size() > 1 {
             eprintln!(
                 "data-parallel over {} ranks: {} segments each, {} negatives",

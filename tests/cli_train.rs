@@ -424,6 +424,18 @@ fn the_recipe_follows_the_start_and_the_learned_scale_trains_and_resumes() {
         "{err}"
     );
     assert!(text(&out.stdout).contains("learned logit scale: "), "{}", text(&out.stdout));
+    // On the synthetic videos the recipe adds the CLIP loss and the hard negatives; the CLIP-loss
+    // baseline, which is that loss already, trains without the extra term.
+    assert!(
+        err.contains("auxiliary CLIP loss x1")
+            && err.contains("batches packed with instructions one word apart"),
+        "{err}"
+    );
+    let baseline = folder("recipe-clip");
+    let out = train(&baseline, &["--steps", "1", "--loss", "clip"]);
+    let clip_err = text(&out.stderr);
+    assert!(out.status.success() && !clip_err.contains("auxiliary CLIP loss"), "{clip_err}");
+    std::fs::remove_dir_all(&baseline).unwrap();
     let scales = logit_scales(&whole);
     assert_eq!(scales.len(), 3);
     assert!(scales.windows(2).all(|w| w[0] != w[1]), "the scale moves every step: {scales:?}");

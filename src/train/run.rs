@@ -1391,10 +1391,14 @@ mod tests {
             state[key] = value;
         }
         assert!(resume_changes(&cfg, None, &state).is_empty());
-        let more = TrainConfig { synthetic_videos: Some(960), ..cfg.clone() };
+        let more = TrainConfig { synthetic_videos: Some(5000), ..cfg.clone() };
         let changes = resume_changes(&more, None, &state);
         assert_eq!(changes.len(), 1, "{changes:?}");
-        assert_eq!(changes[0].to_string(), "--synthetic-videos: 240 in the checkpoint, 960 now");
+        let recorded = crate::train::start::SYNTHETIC_TRAIN_VIDEOS;
+        assert_eq!(
+            changes[0].to_string(),
+            format!("--synthetic-videos: {recorded} in the checkpoint, 5000 now")
+        );
         state.as_object_mut().unwrap().remove("synthetic_videos");
         assert!(resume_changes(&more, None, &state).is_empty());
     }

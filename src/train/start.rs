@@ -25,9 +25,12 @@ use crate::eval::Mirrors;
 use crate::gpu::Gpu;
 use std::path::{Path, PathBuf};
 
-/// How many built-in synthetic videos a run trains on by default (16 frames of 64 px each; four
-/// an instruction of the grammar's 60). `train --synthetic-videos` changes it.
-pub const SYNTHETIC_TRAIN_VIDEOS: usize = 240;
+/// How many built-in synthetic videos a run trains on by default (16 frames of 64 px each, 16 an
+/// instruction of the grammar's 60; 190 MB in memory). Measured (seed 0, the synthetic recipe):
+/// against 240, top-1 38.3% against 29.2% at 600 steps and 70.0% against 63.3% at 1200, with a
+/// better correlation: at 240 the run fits its videos (final loss 0.81 at 2400 steps) before it
+/// has learnt the colours. `train --synthetic-videos` changes it.
+pub const SYNTHETIC_TRAIN_VIDEOS: usize = 960;
 
 /// The two sets of defaults `train` knows, chosen by how the model starts; the data decides the
 /// run's size (batch, steps, warmup, default architecture: the built-in synthetic videos get a run
@@ -93,8 +96,11 @@ impl Recipe {
             micro_batch: batch_size,
             // The synthetic run from random weights sits near chance for ~200 steps before it
             // learns the change (at 150 steps: correlation +0.31, mirror test 72.5%; at 600:
-            // +0.92, 100%), so it runs 600, about five minutes on the software adapter.
-            steps: if has_data { 20_000 } else { 600 },
+            // +0.92, 100%) and learns the colours last (seeds 0-2 with the CLIP loss and hard
+            // negatives below: top-1 38.3, 50.8, 25.8% at 600 steps; 70.0, 95.0, 75.0% at 1200,
+            // the mirror test 100% on all three), so it runs 1200, under seven minutes on the
+            // software adapter of a 2-core machine.
+            steps: if has_data { 20_000 } else { 1200 },
             lr: match (self, has_data) {
                 (Recipe::Official, _) => 1e-5,
                 (Recipe::Scratch, true) => 5e-4,
@@ -123,10 +129,14 @@ impl Recipe {
             // Measured on the synthetic videos (two seeds): the twin in every batch raises the
             // mirror test by 5 points; with data the pairs come from --mirror-pairs.
             mirror_pairs: if scratch && !has_data { synthetic_pairs() } else { Mirrors::none() },
-            // Measured on the synthetic videos (P, 600 steps): top-1 20.8% against 12.5% on seed 0,
-            // 15.0% against 35.0% on seed 1, the right colour still at chance; so not a default.
-            hard_negatives: false,
-            aux_clip: 0.0,
+            // Measured on the synthetic videos (P, 600 steps, seed 0): alone, neither moves the
+            // colour (hard negatives 20.8% top-1 against 18.3%); together, on 960 videos, the CLIP
+            // loss puts the colour into the frames' change and the hard negatives make the text
+            // tell the colours apart: 38.3% top-1 at the same mirror test (the README's "What the
+            // reward would need"). Real video keeps neither: the CLIP loss lost there, and its
+            // batches of 12 hold every instruction already.
+            hard_negatives: scratch && !has_data,
+            aux_clip: if scratch && !has_data { 1.0 } else { 0.0 },
             synthetic_videos: (!has_data).then_some(SYNTHETIC_TRAIN_VIDEOS),
             negatives: crate::dist::Negatives::Local,
             // f32 needs no scaling (`train --precision f16` defaults to dynamic scaling).
@@ -363,10 +373,14 @@ mod tests {
                 && Recipe::Scratch.config("e".into(), true).mirror_pairs.is_empty()
         );
         assert!(!scratch.reversed_negatives && !official.reversed_negatives);
-        assert!(!scratch.hard_negatives && !official.hard_negatives);
+        // The synthetic run's hard negatives and auxiliary CLIP loss; neither with data.
+        assert!(scratch.hard_negatives && !official.hard_negatives);
+        assert_eq!((scratch.aux_clip, official.aux_clip), (1.0, 0.0));
         let real = Recipe::Scratch.config("f".into(), true);
+        assert!(!real.hard_negatives && real.aux_clip == 0.0);
+        assert_eq!((scratch.synthetic_videos, real.synthetic_videos), (Some(SYNTHETIC_TRAIN_VIDEOS), None));
         assert_eq!((scratch.variant, official.variant, real.variant), (Variant::P, Variant::T, Variant::P));
-        assert_eq!((scratch.steps, official.steps, real.steps), (600, 20_000, 20_000));
+        assert_eq!((scratch.steps, official.steps, real.steps), (1200, 20_000, 20_000));
         assert_eq!(official.augment.resolution, 224, "RN50's input side");
         assert_eq!((Recipe::model_name(true), Recipe::model_name(false)), ("rn50", "tiny"));
         assert_eq!((Recipe::for_start(true), Recipe::for_start(false)), (Recipe::Official, Recipe::Scratch));

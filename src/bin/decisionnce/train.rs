@@ -10,7 +10,7 @@ use decisionnce::data::Dataset;
 use decisionnce::data::sampling::SamplingMode;
 use decisionnce::data::synthetic::SynthConfig;
 use decisionnce::decisionnce::baselines::{DEFAULT_GAMMA, DEFAULT_HIDDEN, DEFAULT_NEGATIVES};
-use decisionnce::decisionnce::{Baseline, DEFAULT_LOGIT_SCALE, LogitScale, LossName};
+use decisionnce::decisionnce::{Baseline, DEFAULT_LOGIT_SCALE, LogitScale, LossName, Variant};
 use decisionnce::dist::{BUCKET_FLOATS, Negatives, Parallel};
 use decisionnce::eval::{EvalConfig, EvalReport, Mirrors};
 use decisionnce::plot::pictures::{EVAL_PNG, LOSS_PNG, StepPoint, evaluation_history, training_curves};
@@ -64,7 +64,7 @@ pub struct TrainArgs {
     /// Segments per forward pass (gradient caching), or `auto`.
     #[arg(long, default_value = "auto")]
     micro_batch: String,
-    /// Optimizer steps (default 20000 with data, 600 synthetic).
+    /// Optimizer steps (default 20000 with data, 1200 synthetic).
     #[arg(long)]
     steps: Option<u64>,
     /// Peak learning rate (default: from scratch 1e-3 synthetic, 5e-4 with data; with --init 1e-5).
@@ -111,7 +111,8 @@ pub struct TrainArgs {
     #[arg(long, num_args = 0..=1, default_missing_value = "true", value_name = "BOOL")]
     reversed_negatives: Option<bool>,
     /// Weight of an auxiliary CLIP loss (the goal frame against its instruction) added to
-    /// decisionnce-t's or -p's loss; 0 for none (the default).
+    /// decisionnce-t's or -p's loss; 0 for none. Default: the recipe's (1 from scratch on the
+    /// synthetic videos, else 0; 0 for the other losses).
     #[arg(long, value_name = "W")]
     aux_clip: Option<f32>,
     /// Mirrored instruction pairs ("open X","close X" per line, as `eval --mirrors` reads) that
@@ -125,7 +126,7 @@ pub struct TrainArgs {
     #[arg(long, num_args = 0..=1, default_missing_value = "true", value_name = "BOOL")]
     hard_negatives: Option<bool>,
     /// Without --data-root: how many built-in synthetic videos to train on (16 frames of 64 px,
-    /// generated from --seed; about 0.2 MB each in memory) [default: 240]
+    /// generated from --seed; about 0.2 MB each in memory) [default: 960]
     #[arg(long, value_name = "N")]
     synthetic_videos: Option<usize>,
     /// Where checkpoints and metrics.jsonl go.
@@ -505,7 +506,9 @@ fn run_ranked(ranks: &Ranks, choice: AdapterChoice, args: TrainArgs) -> Result<E
     cfg.reversed_negatives = args.reversed_negatives.unwrap_or(cfg.reversed_negatives);
     cfg.hard_negatives = args.hard_negatives.unwrap_or(cfg.hard_negatives);
     cfg.negatives = args.negatives;
-    cfg.aux_clip = args.aux_clip.unwrap_or(cfg.aux_clip);
+    // The recipe's auxiliary CLIP loss goes with DecisionNCE's objectives only.
+    let nce = cfg.baseline.is_none() && cfg.variant != Variant::Clip;
+    cfg.aux_clip = args.aux_clip.unwrap_or(if nce { cfg.aux_clip } else { 0.0 });
     if let Some(n) = args.synthetic_videos {
         if !synthetic {
             return Err(Error::invalid(

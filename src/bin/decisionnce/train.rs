@@ -222,7 +222,8 @@ impl BaselineArgs {
 
 /// Sets `cfg` to train `loss`: its variant, or the baseline with its frames and sampling (then
 /// --frames and --sampling must be left at their defaults, and the logit scale, which no
-/// baseline uses, is fixed so that nothing is learned for it).
+/// baseline uses, is fixed so that nothing is learned for it). The recipe's auxiliary CLIP loss
+/// is dropped for the CLIP loss and the baselines, which refuse one.
 pub fn set_loss(
     cfg: &mut run::TrainConfig,
     loss: LossName,
@@ -234,7 +235,13 @@ pub fn set_loss(
     cfg.sampling = sampling;
     cfg.baseline = baseline.baseline(loss);
     match (loss, cfg.baseline) {
-        (LossName::Nce(v), _) => cfg.variant = v,
+        (LossName::Nce(v), _) => {
+            cfg.variant = v;
+            // The recipe's auxiliary CLIP loss goes with DecisionNCE's objectives only.
+            if v == Variant::Clip {
+                cfg.aux_clip = 0.0;
+            }
+        }
         (_, Some(b)) => {
             if frames != 2 || sampling != SamplingMode::Official {
                 return Err(Error::invalid(
@@ -250,6 +257,7 @@ pub fn set_loss(
             cfg.frames = b.kind.frames();
             cfg.sampling = b.kind.sampling();
             cfg.logit_scale = LogitScale::Fixed(DEFAULT_LOGIT_SCALE);
+            cfg.aux_clip = 0.0;
         }
         (_, None) => {}
     }
@@ -506,9 +514,7 @@ fn run_ranked(ranks: &Ranks, choice: AdapterChoice, args: TrainArgs) -> Result<E
     cfg.reversed_negatives = args.reversed_negatives.unwrap_or(cfg.reversed_negatives);
     cfg.hard_negatives = args.hard_negatives.unwrap_or(cfg.hard_negatives);
     cfg.negatives = args.negatives;
-    // The recipe's auxiliary CLIP loss goes with DecisionNCE's objectives only.
-    let nce = cfg.baseline.is_none() && cfg.variant != Variant::Clip;
-    cfg.aux_clip = args.aux_clip.unwrap_or(if nce { cfg.aux_clip } else { 0.0 });
+    cfg.aux_clip = args.aux_clip.unwrap_or(cfg.aux_clip);
     if let Some(n) = args.synthetic_videos {
         if !synthetic {
             return Err(Error::invalid(

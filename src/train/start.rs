@@ -25,12 +25,14 @@ use crate::eval::Mirrors;
 use crate::gpu::Gpu;
 use std::path::{Path, PathBuf};
 
-/// How many built-in synthetic videos a run trains on by default (16 frames of 64 px each, 16 an
-/// instruction of the grammar's 60; 190 MB in memory). Measured (seed 0, the synthetic recipe):
-/// against 240, top-1 38.3% against 29.2% at 600 steps and 70.0% against 63.3% at 1200, with a
-/// better correlation: at 240 the run fits its videos (final loss 0.81 at 2400 steps) before it
-/// has learnt the colours. `train --synthetic-videos` changes it.
-pub const SYNTHETIC_TRAIN_VIDEOS: usize = 960;
+/// How many built-in synthetic videos a run trains on by default (16 frames of 64 px each, 32 an
+/// instruction of the grammar's 60; 380 MB in memory). Measured (seed 0, the synthetic recipe):
+/// 960 against 240, top-1 38.3% against 29.2% at 600 steps and 70.0% against 63.3% at 1200, with
+/// a better correlation (at 240 the run fits its videos, final loss 0.81 at 2400 steps, before it
+/// has learnt the colours); 1920 against 960, 74.2% against 70.0% at 1200 steps and 95.8%
+/// against 87.5% at 1800, the colour confusions (orange and yellow, blue and purple) most of what
+/// goes. `train --synthetic-videos` changes it.
+pub const SYNTHETIC_TRAIN_VIDEOS: usize = 1920;
 
 /// The two sets of defaults `train` knows, chosen by how the model starts; the data decides the
 /// run's size (batch, steps, warmup, default architecture: the built-in synthetic videos get a run
@@ -97,10 +99,11 @@ impl Recipe {
             // The synthetic run from random weights sits near chance for ~200 steps before it
             // learns the change (at 150 steps: correlation +0.31, mirror test 72.5%; at 600:
             // +0.92, 100%) and learns the colours last (seeds 0-2 with the CLIP loss and hard
-            // negatives below: top-1 38.3, 50.8, 25.8% at 600 steps; 70.0, 95.0, 75.0% at 1200,
-            // the mirror test 100% on all three), so it runs 1200, under seven minutes on the
-            // software adapter of a 2-core machine.
-            steps: if has_data { 20_000 } else { 1200 },
+            // negatives below, on 960 videos: top-1 38.3, 50.8, 25.8% at 600 steps; 70.0, 95.0,
+            // 75.0% at 1200; 87.5, 98.3, 90.0% at 1800, the mirror test 98-100% on all three; on
+            // the 1920 videos of the default, seed 0 74.2% at 1200 and 95.8% at 1800), so it runs
+            // 1800, about ten minutes on the software adapter of a 2-core machine.
+            steps: if has_data { 20_000 } else { 1800 },
             lr: match (self, has_data) {
                 (Recipe::Official, _) => 1e-5,
                 (Recipe::Scratch, true) => 5e-4,
@@ -380,7 +383,7 @@ mod tests {
         assert!(!real.hard_negatives && real.aux_clip == 0.0);
         assert_eq!((scratch.synthetic_videos, real.synthetic_videos), (Some(SYNTHETIC_TRAIN_VIDEOS), None));
         assert_eq!((scratch.variant, official.variant, real.variant), (Variant::P, Variant::T, Variant::P));
-        assert_eq!((scratch.steps, official.steps, real.steps), (1200, 20_000, 20_000));
+        assert_eq!((scratch.steps, official.steps, real.steps), (1800, 20_000, 20_000));
         assert_eq!(official.augment.resolution, 224, "RN50's input side");
         assert_eq!((Recipe::model_name(true), Recipe::model_name(false)), ("rn50", "tiny"));
         assert_eq!((Recipe::for_start(true), Recipe::for_start(false)), (Recipe::Official, Recipe::Scratch));

@@ -64,7 +64,7 @@ pub struct TrainArgs {
     /// Segments per forward pass (gradient caching), or `auto`.
     #[arg(long, default_value = "auto")]
     micro_batch: String,
-    /// Optimizer steps (default 20000 with data, 1200 synthetic).
+    /// Optimizer steps (default 20000 with data, 1800 synthetic).
     #[arg(long)]
     steps: Option<u64>,
     /// Peak learning rate (default: from scratch 1e-3 synthetic, 5e-4 with data; with --init 1e-5).
@@ -126,7 +126,7 @@ pub struct TrainArgs {
     #[arg(long, num_args = 0..=1, default_missing_value = "true", value_name = "BOOL")]
     hard_negatives: Option<bool>,
     /// Without --data-root: how many built-in synthetic videos to train on (16 frames of 64 px,
-    /// generated from --seed; about 0.2 MB each in memory) [default: 960]
+    /// generated from --seed; about 0.2 MB each in memory) [default: 1920]
     #[arg(long, value_name = "N")]
     synthetic_videos: Option<usize>,
     /// Where checkpoints and metrics.jsonl go.

@@ -7,7 +7,9 @@
 //! dispatches, which submits once per group and so changes the step. Bytes are the sizes of the
 //! storage bindings each dispatch binds, read-only ones as read and `read_write` ones as
 //! written: what the kernels may touch, an upper bound of their traffic when every element is
-//! touched once, not a measurement.
+//! touched once, not a measurement. FLOPs are what the GEMM-shaped launches (matmul, the
+//! convolutions' three passes) declare, 2 per multiply-add of their problem: with the time they
+//! give each such kernel's GFLOP/s, to set beside its own benchmark's.
 
 use crate::error::Result;
 use crate::gpu::{FamilyProfile, Gpu, ProfileGrain, ProfileTiming};
@@ -59,6 +61,8 @@ impl StepProfile {
             "bytes_read": f.bytes_read,
             "bytes_written": f.bytes_written,
             "gbps": if f.ms > 0.0 { moved / (f.ms * 1e-3) / 1e9 } else { 0.0 },
+            "flops": f.flops,
+            "gflops": gflops(f.flops, f.ms),
             "steps": self.steps,
             "adapter": self.adapter,
             "timing": timing_name(self.timing),
@@ -77,6 +81,7 @@ impl StepProfile {
             runs: self.families.iter().map(|f| f.runs).sum(),
             bytes_read: self.families.iter().map(|f| f.bytes_read).sum(),
             bytes_written: self.families.iter().map(|f| f.bytes_written).sum(),
+            flops: self.families.iter().map(|f| f.flops).sum(),
             ms: self.family_ms(),
         };
         let mut v = self.row_json(&total);
@@ -116,7 +121,8 @@ impl StepProfile {
             "{} {} profile: {:.1} ms per step (wall), {:.0} dispatches, {:.1} submits per step, mean of {} steps\n\
              timing: {timing}\n\
              GB moved: sizes of the storage bindings each dispatch binds (read-only + read_write), not measured traffic\n\
-             {:<w$} {:>10} {:>7} {:>10} {:>7} {:>10} {:>10} {:>8}\n",
+             GFLOP/s: 2 per multiply-add of the GEMM-shaped launches (matmul, conv2d's passes) over their time\n\
+             {:<w$} {:>10} {:>7} {:>10} {:>7} {:>10} {:>10} {:>8} {:>8}\n",
             self.kernel,
             self.shape,
             self.step_ms,
@@ -131,14 +137,16 @@ impl StepProfile {
             "GB read",
             "GB written",
             "GB/s",
+            "GFLOP/s",
             w = width,
         );
         let mut rows: Vec<&FamilyProfile> = self.families.iter().collect();
         rows.sort_by(|a, b| b.ms.total_cmp(&a.ms));
-        let line = |name: &str, d: u64, r: u64, ms: f64, read: u64, written: u64| {
+        let line = |name: &str, d: u64, r: u64, ms: f64, read: u64, written: u64, flops: u64| {
             let gbps = if ms > 0.0 { (read + written) as f64 / (ms * 1e-3) / 1e9 } else { 0.0 };
+            let rate = if flops > 0 { format!("{:.2}", gflops(flops, ms)) } else { "-".to_string() };
             format!(
-                "{name:<width$} {d:>10} {r:>7} {ms:>10.2} {:>6.1}% {:>10.4} {:>10.4} {gbps:>8.2}\n",
+                "{name:<width$} {d:>10} {r:>7} {ms:>10.2} {:>6.1}% {:>10.4} {:>10.4} {gbps:>8.2} {rate:>8}\n",
                 100.0 * ms / self.step_ms,
                 read as f64 / 1e9,
                 written as f64 / 1e9,
@@ -152,6 +160,7 @@ impl StepProfile {
                 f.ms,
                 f.bytes_read,
                 f.bytes_written,
+                f.flops,
             );
         }
         let sum = |g: fn(&FamilyProfile) -> u64| self.families.iter().map(g).sum::<u64>();
@@ -162,6 +171,7 @@ impl StepProfile {
             self.family_ms(),
             sum(|f| f.bytes_read),
             sum(|f| f.bytes_written),
+            sum(|f| f.flops),
         );
         out += &format!(
             "{:<width$} {:>29.2} {:>6.1}%  (host recording, submits, gaps between runs)\n",
@@ -171,6 +181,11 @@ impl StepProfile {
         );
         out
     }
+}
+
+/// GFLOP/s of `flops` done in `ms` (0 where no time was measured).
+fn gflops(flops: u64, ms: f64) -> f64 {
+    if ms > 0.0 { flops as f64 / (ms * 1e-3) / 1e9 } else { 0.0 }
 }
 
 /// How a profile is taken: timing and rows.
@@ -215,6 +230,7 @@ pub fn profile_steps(
             runs: f.runs.div_ceil(n),
             bytes_read: f.bytes_read / n,
             bytes_written: f.bytes_written / n,
+            flops: f.flops / n,
             ms: f.ms / steps as f64,
             ..f
         })

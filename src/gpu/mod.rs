@@ -240,6 +240,19 @@ impl Gpu {
         storage: &[Binding<'_>],
         groups: [u32; 3],
     ) -> Result<()> {
+        self.dispatch_counted(kernel, params, storage, groups, 0)
+    }
+
+    /// [`Self::dispatch`] of a compute-bound kernel that does `flops` floating-point operations
+    /// (2 per multiply-add), which an open profile adds to the kernel's row for its GFLOP/s.
+    pub fn dispatch_counted(
+        &self,
+        kernel: &Kernel,
+        params: &[u8],
+        storage: &[Binding<'_>],
+        groups: [u32; 3],
+        flops: u64,
+    ) -> Result<()> {
         kernel.check_params(params)?;
         kernel.check_dtypes(storage)?;
         for &slot in kernel.bindings.iter().filter(|&&s| s != 0) {
@@ -260,14 +273,11 @@ impl Gpu {
         if groups.contains(&0) {
             return Ok(());
         }
-        lock(&self.shared.recorder).dispatch(
-            &self.shared.device,
-            &self.shared.queue,
-            kernel,
-            params,
-            storage,
-            groups,
-        );
+        let mut recorder = lock(&self.shared.recorder);
+        recorder.dispatch(&self.shared.device, &self.shared.queue, kernel, params, storage, groups);
+        if flops > 0 {
+            recorder.count_flops(kernel, flops);
+        }
         Ok(())
     }
 

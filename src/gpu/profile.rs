@@ -78,6 +78,9 @@ pub struct FamilyProfile {
     pub bytes_read: u64,
     /// Bytes of the read-write storage bindings the dispatches bound.
     pub bytes_written: u64,
+    /// Floating-point operations the dispatches' launchers declared (2 per multiply-add of a
+    /// GEMM-shaped kernel: matmul and the convolutions' passes); 0 for the memory-bound ones.
+    pub flops: u64,
     pub ms: f64,
 }
 
@@ -107,6 +110,7 @@ pub(crate) struct Counters {
     pub runs: u64,
     pub bytes_read: u64,
     pub bytes_written: u64,
+    pub flops: u64,
     pub ns: u128,
 }
 
@@ -234,6 +238,7 @@ impl Profiler {
                     runs: c.runs,
                     bytes_read: c.bytes_read,
                     bytes_written: c.bytes_written,
+                    flops: c.flops,
                     ms,
                 }
             })

@@ -286,6 +286,14 @@ impl Recorder {
         self.pending += 1;
     }
 
+    /// Adds `flops` to the open profile's row of `kernel` (nothing when no profile is open).
+    pub(crate) fn count_flops(&mut self, kernel: &Kernel, flops: u64) {
+        if let Some(p) = self.profile.as_mut() {
+            let row = p.row_of(kernel.family, &kernel.name);
+            p.counters(row).flops += flops;
+        }
+    }
+
     /// Submits everything recorded so far.
     /// Submits the pending batch; its submission index, `None` when nothing was pending.
     pub(crate) fn flush(&mut self, queue: &wgpu::Queue) -> Option<wgpu::SubmissionIndex> {

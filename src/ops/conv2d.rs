@@ -744,7 +744,13 @@ fn launch(
         params.gx = gx as u32;
         [gx as u32, params.m.div_ceil(rows), col_tiles.div_ceil(gx) as u32]
     };
-    gpu.dispatch(&k, bytemuck::bytes_of(&params), &bindings, groups)
+    // The profile's FLOPs: each pass does the forward's multiply-adds (a strided data gradient's
+    // GEMM also runs over the taps that fall between outputs; those are not counted).
+    let flops = 2 * [params.batch, params.cout, params.oh, params.ow, params.cin, params.kh, params.kw]
+        .iter()
+        .map(|&d| u64::from(d))
+        .product::<u64>();
+    gpu.dispatch_counted(&k, bytemuck::bytes_of(&params), &bindings, groups, flops)
 }
 
 /// The smallest map (H * W) a 1x1 convolution runs on as a batched matmul. The matmul's columns

@@ -7,7 +7,7 @@ use decisionnce::bench::profile::{ProfileConfig, StepProfile};
 use decisionnce::bench::train::{TrainBenchConfig, profile_train_steps, train_steps};
 use decisionnce::decisionnce::Variant;
 use decisionnce::gpu::ProfileTiming;
-use decisionnce::{Error, Gpu};
+use decisionnce::{Error, Gpu, Tensor};
 
 fn config() -> TrainBenchConfig {
     TrainBenchConfig {
@@ -82,6 +82,8 @@ fn a_step_profile_counts_every_dispatch_of_the_step_under_one_family() {
                 "bytes_read",
                 "bytes_written",
                 "gbps",
+                "flops",
+                "gflops",
                 "steps",
                 "adapter",
                 "timing",
@@ -142,4 +144,40 @@ fn a_per_kernel_profile_splits_each_family_into_its_kernels() {
     assert!(table.contains("all kernels") && table.contains("::"), "{table}");
     let lines = json_lines(&kernels);
     assert!(lines[..lines.len() - 1].iter().all(|v| v["kernel_name"].is_string()));
+}
+
+/// The GEMM-shaped launches declare their arithmetic to the profile: a matmul 2 m n k FLOPs, and
+/// each of a convolution's three passes (forward, data and weight gradients) 2 per multiply-add
+/// of the forward, on awkward shapes with a stride of 2; the memory-bound families declare none.
+#[test]
+fn a_profile_counts_the_flops_of_matmuls_and_convolutions() {
+    use decisionnce::ops::conv2d::{Conv2dGeometry, Conv2dOptions};
+    let gpu = Gpu::from_env().unwrap();
+    let flops_of = |p: &decisionnce::gpu::KernelProfile, family: &str| -> u64 {
+        p.families.iter().filter(|f| f.family == family).map(|f| f.flops).sum()
+    };
+
+    let (m, k, n) = (37, 53, 29);
+    let a = Tensor::from_slice(&gpu, &vec![0.5; m * k], &[m, k]).unwrap();
+    let b = Tensor::from_slice(&gpu, &vec![0.25; k * n], &[k, n]).unwrap();
+    gpu.begin_profile(false).unwrap();
+    let c = a.matmul(&b).unwrap();
+    let p = gpu.end_profile().unwrap();
+    assert_eq!(c.shape(), &[m, n]);
+    assert_eq!(flops_of(&p, "matmul"), (2 * m * n * k) as u64, "{:?}", p.families);
+
+    let (xs, ws) = ([3, 5, 9, 11], [7, 5, 3, 3]);
+    let opts = Conv2dOptions::new(2, 1);
+    let macs = Conv2dGeometry::new(&xs, &ws, None, opts).unwrap().macs() as u64;
+    let x = Tensor::parameter(&gpu, &vec![0.1; xs.iter().product()], &xs).unwrap();
+    let w = Tensor::parameter(&gpu, &vec![-0.2; ws.iter().product()], &ws).unwrap();
+    gpu.begin_profile(false).unwrap();
+    x.conv2d(&w, None, opts).unwrap().sum_all().unwrap().backward().unwrap();
+    let p = gpu.end_profile().unwrap();
+    assert!(x.grad().is_some() && w.grad().is_some());
+    for family in ["conv2d", "conv2d-data", "conv2d-weight"] {
+        assert_eq!(flops_of(&p, family), 2 * macs, "{family}: {:?}", p.families);
+    }
+    let counted: u64 = p.families.iter().map(|f| f.flops).sum();
+    assert_eq!(counted, 6 * macs, "only the convolution's passes declare FLOPs: {:?}", p.families);
 }

@@ -396,7 +396,8 @@ pub(crate) fn matmul_epilogue_raw(
     if let Some(pre) = &pre {
         bindings.push(pre.bind(5));
     }
-    gpu.dispatch(&k, bytemuck::bytes_of(&params), &bindings, groups)?;
+    let flops = 2 * (pr.m * pr.n * pr.k * pr.batch) as u64;
+    gpu.dispatch_counted(&k, bytemuck::bytes_of(&params), &bindings, groups, flops)?;
     Ok((out, pre))
 }
 

@@ -47,8 +47,13 @@ impl StepProfile {
         self.families.iter().map(|f| f.ms).sum()
     }
 
-    fn row_json(&self, f: &FamilyProfile) -> serde_json::Value {
-        let moved = (f.bytes_read + f.bytes_written) as f64;
+    /// Milliseconds per step of the rows that declared FLOPs (the GEMM-shaped ones): what the
+    /// total's GFLOP/s is over, as each row's is over its own time.
+    fn gemm_ms(&self) -> f64 {
+        self.families.iter().filter(|f| f.flops > 0).map(|f| f.ms).sum()
+    }
+
+    fn row_json(&self, f: &FamilyProfile, gemm_ms: f64) -> serde_json::Value {
         serde_json::json!({
             "kernel": format!("{} profile", self.kernel),
             "shape": self.shape,
@@ -60,9 +65,9 @@ impl StepProfile {
             "share": f.ms / self.step_ms,
             "bytes_read": f.bytes_read,
             "bytes_written": f.bytes_written,
-            "gbps": if f.ms > 0.0 { moved / (f.ms * 1e-3) / 1e9 } else { 0.0 },
+            "gbps": giga_per_s(f.bytes_read + f.bytes_written, f.ms),
             "flops": f.flops,
-            "gflops": gflops(f.flops, f.ms),
+            "gflops": giga_per_s(f.flops, gemm_ms),
             "steps": self.steps,
             "adapter": self.adapter,
             "timing": timing_name(self.timing),
@@ -73,7 +78,8 @@ impl StepProfile {
     /// the step's wall clock (`step_ms`), the time no family's run covered (`unattributed_ms`)
     /// and the submits per step.
     pub fn to_json_lines(&self) -> Vec<String> {
-        let mut lines: Vec<String> = self.families.iter().map(|f| self.row_json(f).to_string()).collect();
+        let mut lines: Vec<String> =
+            self.families.iter().map(|f| self.row_json(f, f.ms).to_string()).collect();
         let total = FamilyProfile {
             family: "total",
             kernel: None,
@@ -84,7 +90,7 @@ impl StepProfile {
             flops: self.families.iter().map(|f| f.flops).sum(),
             ms: self.family_ms(),
         };
-        let mut v = self.row_json(&total);
+        let mut v = self.row_json(&total, self.gemm_ms());
         v["step_ms"] = serde_json::json!(self.step_ms);
         v["unattributed_ms"] = serde_json::json!(self.step_ms - self.family_ms());
         v["dispatches_per_step"] = serde_json::json!(self.dispatches_per_step);
@@ -142,9 +148,15 @@ impl StepProfile {
         );
         let mut rows: Vec<&FamilyProfile> = self.families.iter().collect();
         rows.sort_by(|a, b| b.ms.total_cmp(&a.ms));
-        let line = |name: &str, d: u64, r: u64, ms: f64, read: u64, written: u64, flops: u64| {
-            let gbps = if ms > 0.0 { (read + written) as f64 / (ms * 1e-3) / 1e9 } else { 0.0 };
-            let rate = if flops > 0 { format!("{:.2}", gflops(flops, ms)) } else { "-".to_string() };
+        let line = |name: &str,
+                    d: u64,
+                    r: u64,
+                    ms: f64,
+                    read: u64,
+                    written: u64,
+                    (flops, gemm_ms): (u64, f64)| {
+            let gbps = giga_per_s(read + written, ms);
+            let rate = if flops > 0 { format!("{:.2}", giga_per_s(flops, gemm_ms)) } else { "-".to_string() };
             format!(
                 "{name:<width$} {d:>10} {r:>7} {ms:>10.2} {:>6.1}% {:>10.4} {:>10.4} {gbps:>8.2} {rate:>8}\n",
                 100.0 * ms / self.step_ms,
@@ -160,7 +172,7 @@ impl StepProfile {
                 f.ms,
                 f.bytes_read,
                 f.bytes_written,
-                f.flops,
+                (f.flops, f.ms),
             );
         }
         let sum = |g: fn(&FamilyProfile) -> u64| self.families.iter().map(g).sum::<u64>();
@@ -171,7 +183,7 @@ impl StepProfile {
             self.family_ms(),
             sum(|f| f.bytes_read),
             sum(|f| f.bytes_written),
-            sum(|f| f.flops),
+            (sum(|f| f.flops), self.gemm_ms()),
         );
         out += &format!(
             "{:<width$} {:>29.2} {:>6.1}%  (host recording, submits, gaps between runs)\n",
@@ -183,9 +195,10 @@ impl StepProfile {
     }
 }
 
-/// GFLOP/s of `flops` done in `ms` (0 where no time was measured).
-fn gflops(flops: u64, ms: f64) -> f64 {
-    if ms > 0.0 { flops as f64 / (ms * 1e-3) / 1e9 } else { 0.0 }
+/// Billions per second of `amount` (bytes for GB/s, FLOPs for GFLOP/s) in `ms` (0 where no time
+/// was measured).
+fn giga_per_s(amount: u64, ms: f64) -> f64 {
+    if ms > 0.0 { amount as f64 / (ms * 1e-3) / 1e9 } else { 0.0 }
 }
 
 /// How a profile is taken: timing and rows.

@@ -294,7 +294,6 @@ impl Recorder {
         }
     }
 
-    /// Submits everything recorded so far.
     /// Submits the pending batch; its submission index, `None` when nothing was pending.
     pub(crate) fn flush(&mut self, queue: &wgpu::Queue) -> Option<wgpu::SubmissionIndex> {
         self.end_pass();

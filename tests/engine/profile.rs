@@ -99,6 +99,17 @@ fn a_step_profile_counts_every_dispatch_of_the_step_under_one_family() {
         for key in ["step_ms", "unattributed_ms", "dispatches_per_step", "submits_per_step"] {
             assert!(total[key].is_number(), "{key} in {total}");
         }
+        // The total's GFLOP/s is over the time of the rows that declared FLOPs, as each row's is.
+        let rows = &lines[..lines.len() - 1];
+        let flops: u64 = rows.iter().map(|v| v["flops"].as_u64().unwrap()).sum();
+        let gemm_ms: f64 =
+            rows.iter().filter(|v| v["flops"].as_u64() > Some(0)).map(|v| v["ms"].as_f64().unwrap()).sum();
+        assert!(flops > 0 && total["flops"].as_u64() == Some(flops), "{total}");
+        if gemm_ms > 0.0 {
+            let want = flops as f64 / (gemm_ms * 1e-3) / 1e9;
+            let got = total["gflops"].as_f64().unwrap();
+            assert!((got - want).abs() <= 1e-9 * want.max(1.0), "{got} against {want}");
+        }
         assert!(p.to_table().contains("all families"));
     }
 }

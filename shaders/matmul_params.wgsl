@@ -15,6 +15,11 @@ struct Params {
     batch_c: u32,
     alpha: f32,
     flags: u32, // bit 0: add bias[col]
+    // Matrices one workgroup sums into its C (1: one product per batch entry). The subgroup
+    // kernel's weight-gradient form: workgroup z sums products z * images .. (z + 1) * images,
+    // clipped to `batch`, into C[z]. The other kernels take one product per z.
+    images: u32,
+    batch: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;

@@ -40,12 +40,16 @@ fn matmul(
     // Every lane stays active to the end: subgroupBroadcast needs all of them.
     let row0 = wg.y * ROWS;
     let col0 = wg.x * COLS + lane * 4u;
-    let a_off = wg.z * p.batch_a;
-    let b_off = wg.z * p.batch_b;
+    let img0 = wg.z * p.images;
+    let img_end = min(img0 + p.images, p.batch);
     let c_off = wg.z * p.batch_c;
     // @DECLARE
-    for (var k = 0u; k < p.k; k = k + 4u) {
-        // @STEP
+    for (var img = img0; img < img_end; img = img + 1u) {
+        let a_off = img * p.batch_a;
+        let b_off = img * p.batch_b;
+        for (var k = 0u; k < p.k; k = k + 4u) {
+            // @STEP
+        }
     }
     // @STORE
 }

@@ -20,7 +20,7 @@
 
 use super::cast::cast_raw;
 use super::elementwise::{broadcast_strides, strided_copy, unary_backward_raw};
-use super::matmul::{Problem, matmul_raw};
+use super::matmul::{Problem, matmul_raw, matmul_sum_batch_raw};
 use super::reduce::sum_axis_raw;
 use super::shader;
 use super::{MatmulKernel, MatmulOptions, Unary};
@@ -908,8 +908,48 @@ pub(crate) fn backward_weight_raw(
     g: &Conv2dGeometry,
     kernel: Conv2dKernel,
 ) -> Result<Tensor> {
+    if pointwise_weight_gemm(g, kernel, x.dtype()) {
+        // dW = sum over images of dY[n] X[n]^T: [Cout, HW] by [HW, Cin], both operands
+        // contiguous along the positions the sum runs over.
+        let hw = g.h * g.w;
+        let pr = Problem {
+            m: g.cout,
+            n: g.cin,
+            k: hw,
+            batch: g.batch,
+            batch_a: g.cout * hw,
+            batch_b: g.cin * hw,
+            opts: MatmulOptions { trans_a: false, trans_b: true },
+        };
+        return matmul_sum_batch_raw(gy, x, pr, 1.0)?.reshape(&[g.cout, g.cin, 1, 1]);
+    }
     backward_weight_with(gy, x, g, kernel, window(Pass::BackwardWeight, g, kernel))
 }
+
+/// Whether a 1x1 convolution's weight gradient runs as the subgroup matmul that sums the
+/// batch's products in its registers ([`matmul_sum_batch_raw`]): stride 1, no padding, a map
+/// of whole fours (its vec4 loads), f32. Any map size: the GEMM's rows and columns are the
+/// channels, so small maps fill its tiles too. On lavapipe, RN50's 1x1 layers at 16 images
+/// run 1.5-2x the implicit GEMM's speed (the matmul's both-operands-contiguous layout).
+/// A map past [`MAX_WEIGHT_GEMM_MAP`] positions stays on the implicit GEMM, which splits
+/// within an image. Off with DECISIONNCE_CONV_WEIGHT_GEMM=off, for comparison.
+fn pointwise_weight_gemm(g: &Conv2dGeometry, kernel: Conv2dKernel, dtype: Dtype) -> bool {
+    static OFF: OnceLock<bool> = OnceLock::new();
+    let off = *OFF.get_or_init(|| {
+        std::env::var("DECISIONNCE_CONV_WEIGHT_GEMM").is_ok_and(|v| matches!(v.trim(), "off" | "0" | "false"))
+    });
+    !off && kernel == Conv2dKernel::Subgroup
+        && dtype == Dtype::F32
+        && g.is_pointwise()
+        && (g.h * g.w).is_multiple_of(4)
+        && g.h * g.w <= MAX_WEIGHT_GEMM_MAP
+}
+
+/// The largest map whose 1x1 weight gradient sums whole images per workgroup: a product per
+/// image must stay well inside one software launch's reach (lavapipe's loop limit, 240k
+/// reduced elements for the subgroup matmul), and RN50 at 2048 px (a 512x512 first stage) is
+/// past it.
+const MAX_WEIGHT_GEMM_MAP: usize = 64 * 1024;
 
 /// [`backward_weight_raw`] with the sliding window `win` or without.
 fn backward_weight_with(
@@ -1137,6 +1177,29 @@ pub mod cpu {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The subgroup family's f32 1x1 stride-1 unpadded weight gradients with maps of whole
+    /// fours (up to the largest) run as the batch-summing matmul; the rest stay on the
+    /// implicit GEMM.
+    #[test]
+    fn pointwise_weight_gradients_with_maps_of_fours_take_the_batch_summing_matmul() {
+        if std::env::var("DECISIONNCE_CONV_WEIGHT_GEMM").is_ok() {
+            return;
+        }
+        let geo = |h: usize, w: usize, k: usize, stride: usize, pad: usize| {
+            Conv2dGeometry::new(&[3, 5, h, w], &[7, 5, k, k], None, Conv2dOptions::new(stride, pad)).unwrap()
+        };
+        let (sub, f32) = (Conv2dKernel::Subgroup, Dtype::F32);
+        assert!(pointwise_weight_gemm(&geo(56, 56, 1, 1, 0), sub, f32));
+        assert!(pointwise_weight_gemm(&geo(2, 2, 1, 1, 0), sub, f32));
+        assert!(pointwise_weight_gemm(&geo(256, 256, 1, 1, 0), sub, f32));
+        assert!(!pointwise_weight_gemm(&geo(7, 7, 1, 1, 0), sub, f32), "49 positions: no vec4 loads");
+        assert!(!pointwise_weight_gemm(&geo(512, 512, 1, 1, 0), sub, f32), "past one launch's reach");
+        assert!(!pointwise_weight_gemm(&geo(8, 8, 1, 2, 0), sub, f32), "strided");
+        assert!(!pointwise_weight_gemm(&geo(8, 8, 3, 1, 1), sub, f32), "3x3");
+        assert!(!pointwise_weight_gemm(&geo(8, 8, 1, 1, 0), Conv2dKernel::Tiled, f32));
+        assert!(!pointwise_weight_gemm(&geo(8, 8, 1, 1, 0), sub, Dtype::F16));
+    }
 
     /// Every split covers the positions, and on a software adapter none is longer than what
     /// lavapipe's loops run (RN50's 56x56 layers at 128 images, its stem at 512); on GPUs the

@@ -57,6 +57,10 @@ struct Params {
     alpha: f32,
     /// Bit 0: add a bias per column.
     flags: u32,
+    /// Products one workgroup sums (1 but in [`matmul_sum_batch_raw`]; subgroup kernel only).
+    images: u32,
+    /// Products in all (the last workgroup of a sum takes what is left).
+    batch: u32,
 }
 
 /// Register-block shape of the `regblock` kernel: TM rows by 4*NV columns per thread, REG_WG
@@ -116,6 +120,22 @@ fn dtype_key(dtype: Dtype) -> &'static str {
 }
 
 impl Variant {
+    /// The program `kernel` runs for problem `pr` (`lanes`: the subgroup width, else unused).
+    fn new(kernel: MatmulKernel, pr: Problem, gelu: bool, dtype: Dtype, lanes: u32) -> Self {
+        let (ta, tb) = (pr.opts.trans_a, pr.opts.trans_b);
+        let vectorised = kernel != MatmulKernel::Tiled;
+        Variant {
+            kernel,
+            trans_a: ta,
+            trans_b: tb,
+            a_vec: vectorised && (if ta { pr.m.is_multiple_of(4) } else { pr.k.is_multiple_of(4) }),
+            b_vec: vectorised && (if tb { pr.k.is_multiple_of(4) } else { pr.n.is_multiple_of(4) }),
+            gelu,
+            few_rows: kernel == MatmulKernel::Subgroup && pr.m <= lanes as usize,
+            dtype,
+        }
+    }
+
     /// The program's name in the pipeline cache.
     fn key(self, lanes: u32) -> String {
         match self.kernel {
@@ -347,25 +367,94 @@ pub(crate) fn matmul_epilogue_raw(
     if gpu.is_software() && pr.k > software_max_k(kernel) {
         return long_k_on_software(a, b, pr, kernel, alpha, bias, gelu);
     }
-    let (ta, tb) = (pr.opts.trans_a, pr.opts.trans_b);
+    launch(a, b, &out, pre.as_ref(), pr, kernel, alpha, bias, 1)?;
+    Ok((out, pre))
+}
+
+/// C = alpha * sum over the batch of op(A[i]) op(B[i]): one [m, n] matrix, on the `subgroup`
+/// kernel, whose workgroups each sum a run of the batch's products in their registers (so the
+/// per-entry products are never stored). The runs are as long as lavapipe's loop limit allows
+/// and short enough to give the device [`SUM_TARGET_GROUPS`] workgroups; their partial sums are
+/// added after. This is a 1x1 convolution's weight gradient, dW = sum over images of
+/// dY[n] X[n]^T, at the matmul's fastest layout (both operands K-contiguous).
+pub(crate) fn matmul_sum_batch_raw(a: &Tensor, b: &Tensor, pr: Problem, alpha: f32) -> Result<Tensor> {
+    let gpu = a.gpu();
+    let kernel = MatmulKernel::Subgroup;
+    if a.dtype() != Dtype::F32 || b.dtype() != Dtype::F32 {
+        return Err(Error::invalid("matmul", "the batch-summing matmul runs on f32 operands"));
+    }
+    if pr.m == 0 || pr.n == 0 || pr.batch == 0 || pr.k == 0 {
+        return Tensor::zeros(gpu, &[pr.m, pr.n]);
+    }
+    let lanes = MatmulKernel::FAMILY.lanes(gpu).ok_or_else(|| {
+        Error::invalid("matmul", "the batch-summing matmul needs an adapter with fixed-width subgroups")
+    })?;
+    let sv = sg_variant(Variant::new(kernel, pr, false, Dtype::F32, lanes), lanes);
+    let tiles = pr.n.div_ceil(sv.cols() as usize) * pr.m.div_ceil(sv.rows() as usize);
+    let images = sum_run(pr.batch, pr.k, tiles, gpu.is_software().then(|| software_max_k(kernel)));
+    if images == 0 {
+        return Err(Error::invalid(
+            "matmul",
+            format!(
+                "a reduction of {} is longer than one launch runs on this software adapter ({}; lavapipe ends \
+                 longer shader loops early)",
+                pr.k,
+                software_max_k(kernel)
+            ),
+        ));
+    }
+    let runs = pr.batch.div_ceil(images);
+    let partial = Tensor::empty(gpu, &[runs, pr.m, pr.n])?;
+    launch(a, b, &partial, None, pr, kernel, alpha, None, images)?;
+    let sum = if runs > 1 { sum_axis_raw(&partial, 1, runs, pr.m * pr.n, 1.0)? } else { partial };
+    sum.reshape(&[pr.m, pr.n])
+}
+
+/// Workgroups a batch-summing matmul aims for on a software adapter: enough to keep both
+/// lavapipe threads busy to the end, as the convolution's split weight gradient does.
+const SUM_TARGET_GROUPS: usize = 128;
+
+/// Products each workgroup of [`matmul_sum_batch_raw`] sums: runs that give `tiles` output
+/// tiles about [`SUM_TARGET_GROUPS`] workgroups in all, each under `max_k` reduced elements
+/// (lavapipe's loop limit) where there is one; 0 when even one product is longer.
+fn sum_run(batch: usize, k: usize, tiles: usize, max_k: Option<usize>) -> usize {
+    let mut images = batch.div_ceil(SUM_TARGET_GROUPS.div_ceil(tiles.max(1))).max(1);
+    if let Some(max_k) = max_k {
+        // The limit counts every loop iteration: a product's K / 4 steps and its own one.
+        images = images.min((max_k / 4) / (k.div_ceil(4) + 1));
+    }
+    images
+}
+
+/// Records one launch of `kernel` writing `out` (and `pre` for QuickGELU): C[z] for each of the
+/// batch's entries, or with `images` > 1 (subgroup kernel) the sum of `images` products per z.
+#[allow(clippy::too_many_arguments)]
+fn launch(
+    a: &Tensor,
+    b: &Tensor,
+    out: &Tensor,
+    pre: Option<&Tensor>,
+    pr: Problem,
+    kernel: MatmulKernel,
+    alpha: f32,
+    bias: Option<&Tensor>,
+    images: usize,
+) -> Result<()> {
+    let gpu = a.gpu();
+    let dtype = a.dtype();
+    let gelu = pre.is_some();
     let lanes = match kernel {
         MatmulKernel::Subgroup => MatmulKernel::FAMILY.lanes(gpu).ok_or_else(|| {
             Error::invalid("matmul", "the subgroup kernel needs an adapter with fixed-width subgroups")
         })?,
         _ => 0,
     };
-    let vectorised = kernel != MatmulKernel::Tiled;
-    let v = Variant {
-        kernel,
-        trans_a: ta,
-        trans_b: tb,
-        a_vec: vectorised && (if ta { pr.m.is_multiple_of(4) } else { pr.k.is_multiple_of(4) }),
-        b_vec: vectorised && (if tb { pr.k.is_multiple_of(4) } else { pr.n.is_multiple_of(4) }),
-        gelu,
-        few_rows: kernel == MatmulKernel::Subgroup && pr.m <= lanes as usize,
-        dtype,
-    };
+    if images > 1 && kernel != MatmulKernel::Subgroup {
+        return Err(Error::invalid("matmul", "only the subgroup kernel sums a batch's products"));
+    }
+    let v = Variant::new(kernel, pr, gelu, dtype, lanes);
     let k = gpu.generated_kernel(&v.key(lanes), "matmul", || v.source(lanes))?;
+    let runs = pr.batch.div_ceil(images.max(1));
     let params = Params {
         m: pr.m as u32,
         n: pr.n as u32,
@@ -375,6 +464,8 @@ pub(crate) fn matmul_epilogue_raw(
         batch_c: (pr.m * pr.n) as u32,
         alpha,
         flags: bias.is_some() as u32,
+        images: images.max(1) as u32,
+        batch: pr.batch as u32,
     };
     let groups = match kernel {
         MatmulKernel::RegBlock => {
@@ -384,21 +475,16 @@ pub(crate) fn matmul_epilogue_raw(
         MatmulKernel::Tiled => [pr.n.div_ceil(64) as u32, pr.m.div_ceil(64) as u32, pr.batch as u32],
         MatmulKernel::Subgroup => {
             let sv = sg_variant(v, lanes);
-            [
-                pr.n.div_ceil(sv.cols() as usize) as u32,
-                pr.m.div_ceil(sv.rows() as usize) as u32,
-                pr.batch as u32,
-            ]
+            [pr.n.div_ceil(sv.cols() as usize) as u32, pr.m.div_ceil(sv.rows() as usize) as u32, runs as u32]
         }
     };
     // Without a bias its slot holds an operand, which the kernel then never reads.
     let mut bindings = vec![a.bind(1), b.bind(2), out.bind(3), bias.unwrap_or(b).bind(4)];
-    if let Some(pre) = &pre {
+    if let Some(pre) = pre {
         bindings.push(pre.bind(5));
     }
     let flops = 2 * (pr.m * pr.n * pr.k * pr.batch) as u64;
-    gpu.dispatch_counted(&k, bytemuck::bytes_of(&params), &bindings, groups, flops)?;
-    Ok((out, pre))
+    gpu.dispatch_counted(&k, bytemuck::bytes_of(&params), &bindings, groups, flops)
 }
 
 /// Splits [.., r, c] into (batch dims, r, c).
@@ -534,5 +620,39 @@ pub mod cpu {
             }
         }
         c
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A batch-summing launch takes runs that give about [`SUM_TARGET_GROUPS`] workgroups, each
+    /// run's loop iterations (K / 4 steps and one per product) inside lavapipe's limit.
+    #[test]
+    fn batch_sum_runs_fill_the_device_inside_the_software_loop_limit() {
+        let max_k = Some(software_max_k(MatmulKernel::Subgroup));
+        for (batch, k, tiles) in [
+            (16, 3136, 16),
+            (16, 196, 256),
+            (128, 4, 64),
+            (70_000, 4, 1),
+            (10_000_000, 4, 1),
+            (9, 65_536, 1),
+            (1, 12, 1),
+        ] {
+            let images = sum_run(batch, k, tiles, max_k);
+            assert!(images >= 1, "{batch} {k} {tiles}");
+            let iterations = images * (k.div_ceil(4) + 1);
+            assert!(iterations <= 60_000, "{batch} {k} {tiles}: {iterations} iterations");
+            let groups = tiles * batch.div_ceil(images);
+            let want = SUM_TARGET_GROUPS.min(tiles * batch) / 2;
+            assert!(groups >= want, "{batch} {k} {tiles}: {groups} workgroups");
+        }
+        // On hardware only the device's fill limits a run.
+        assert_eq!(sum_run(1024, 3136, 2, None), 1024usize.div_ceil(64));
+        assert_eq!(sum_run(16, 4, 1000, None), 16);
+        // A product longer than one launch fits no run.
+        assert_eq!(sum_run(4, 300_000, 1, max_k), 0);
     }
 }

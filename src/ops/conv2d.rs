@@ -928,11 +928,11 @@ pub(crate) fn backward_weight_raw(
 
 /// Whether a 1x1 convolution's weight gradient runs as the subgroup matmul that sums the
 /// batch's products in its registers ([`matmul_sum_batch_raw`]): stride 1, no padding, a map
-/// of whole fours (its vec4 loads), f32. Any map size: the GEMM's rows and columns are the
-/// channels, so small maps fill its tiles too. On lavapipe, RN50's 1x1 layers at 16 images
-/// run 1.5-2x the implicit GEMM's speed (the matmul's both-operands-contiguous layout).
-/// A map past [`MAX_WEIGHT_GEMM_MAP`] positions stays on the implicit GEMM, which splits
-/// within an image. Off with DECISIONNCE_CONV_WEIGHT_GEMM=off, for comparison.
+/// of whole fours (its vec4 loads), f32, from [`MIN_WEIGHT_GEMM_MAP`] positions (the GEMM's
+/// rows and columns are the channels, so small maps fill its tiles too). On lavapipe, RN50's
+/// 1x1 layers run 1.4-2.2x the implicit GEMM's speed (the matmul's both-operands-contiguous
+/// layout). A map past [`MAX_WEIGHT_GEMM_MAP`] positions stays on the implicit GEMM, which
+/// splits within an image. Off with DECISIONNCE_CONV_WEIGHT_GEMM=off, for comparison.
 fn pointwise_weight_gemm(g: &Conv2dGeometry, kernel: Conv2dKernel, dtype: Dtype) -> bool {
     static OFF: OnceLock<bool> = OnceLock::new();
     let off = *OFF.get_or_init(|| {
@@ -942,8 +942,14 @@ fn pointwise_weight_gemm(g: &Conv2dGeometry, kernel: Conv2dKernel, dtype: Dtype)
         && dtype == Dtype::F32
         && g.is_pointwise()
         && (g.h * g.w).is_multiple_of(4)
-        && g.h * g.w <= MAX_WEIGHT_GEMM_MAP
+        && (MIN_WEIGHT_GEMM_MAP..=MAX_WEIGHT_GEMM_MAP).contains(&(g.h * g.w))
 }
+
+/// The smallest map whose 1x1 weight gradient sums images in the matmul: below it each image
+/// is one or two of the loop's K steps and the per-image loop costs more than it saves (on
+/// lavapipe, 128 images of 2x2 maps: 1.2-1.8x slower than the implicit GEMM; at 4x4 and up
+/// as fast or up to 1.4x faster).
+const MIN_WEIGHT_GEMM_MAP: usize = 16;
 
 /// The largest map whose 1x1 weight gradient sums whole images per workgroup: a product per
 /// image must stay well inside one software launch's reach (lavapipe's loop limit, 240k
@@ -1179,8 +1185,8 @@ mod tests {
     use super::*;
 
     /// The subgroup family's f32 1x1 stride-1 unpadded weight gradients with maps of whole
-    /// fours (up to the largest) run as the batch-summing matmul; the rest stay on the
-    /// implicit GEMM.
+    /// fours (from 16 positions up to the largest) run as the batch-summing matmul; the rest
+    /// stay on the implicit GEMM.
     #[test]
     fn pointwise_weight_gradients_with_maps_of_fours_take_the_batch_summing_matmul() {
         if std::env::var("DECISIONNCE_CONV_WEIGHT_GEMM").is_ok() {
@@ -1191,7 +1197,9 @@ mod tests {
         };
         let (sub, f32) = (Conv2dKernel::Subgroup, Dtype::F32);
         assert!(pointwise_weight_gemm(&geo(56, 56, 1, 1, 0), sub, f32));
-        assert!(pointwise_weight_gemm(&geo(2, 2, 1, 1, 0), sub, f32));
+        assert!(pointwise_weight_gemm(&geo(4, 4, 1, 1, 0), sub, f32));
+        assert!(pointwise_weight_gemm(&geo(2, 8, 1, 1, 0), sub, f32));
+        assert!(!pointwise_weight_gemm(&geo(2, 2, 1, 1, 0), sub, f32), "4 positions: below the smallest map");
         assert!(pointwise_weight_gemm(&geo(256, 256, 1, 1, 0), sub, f32));
         assert!(!pointwise_weight_gemm(&geo(7, 7, 1, 1, 0), sub, f32), "49 positions: no vec4 loads");
         assert!(!pointwise_weight_gemm(&geo(512, 512, 1, 1, 0), sub, f32), "past one launch's reach");

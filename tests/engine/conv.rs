@@ -532,11 +532,11 @@ fn weight_gradient_over_more_positions_than_one_software_launch_is_exact() {
 
 /// 1x1 weight gradients on maps of whole fours sum the batch inside one matmul launch (several
 /// runs of images, partial sums added after): against the CPU reference on tile-straddling
-/// channel counts, a 2x2 map over many images, and one image.
+/// channel counts, a 4x4 map over many images, and one image.
 #[test]
 fn pointwise_weight_gradients_summed_over_the_batch_match_reference() {
     let cases: [(usize, usize, usize, usize, usize); 5] =
-        [(40, 5, 37, 4, 4), (130, 3, 9, 2, 2), (7, 70, 33, 8, 8), (1, 33, 65, 4, 12), (16, 64, 48, 14, 14)];
+        [(40, 5, 37, 4, 4), (130, 3, 9, 4, 4), (7, 70, 33, 8, 8), (1, 33, 65, 4, 12), (16, 64, 48, 14, 14)];
     for kernel in kernels() {
         for (i, &(n, cin, cout, h, w)) in cases.iter().enumerate() {
             let g = Conv2dGeometry::new(&[n, cin, h, w], &[cout, cin, 1, 1], None, Conv2dOptions::new(1, 0))
@@ -561,14 +561,14 @@ fn pointwise_weight_gradients_summed_over_the_batch_match_reference() {
     }
 }
 
-/// Many images of a 2x2 map: each workgroup of the batch-summing matmul sums hundreds of
+/// Many images of a 4x4 map: each workgroup of the batch-summing matmul sums hundreds of
 /// images (one loop iteration each besides the K steps, all counted by lavapipe's loop limit),
 /// and 128 runs' partial sums are added: the gradient is the exact count of positions.
 #[test]
 fn pointwise_weight_gradient_over_many_small_images_is_exact() {
     let g = gpu();
     for kernel in kernels() {
-        let (batch, h, w) = (70_000, 2, 2);
+        let (batch, h, w) = (70_000, 4, 4);
         let positions = batch * h * w;
         let x = upload(&vec![1.0; positions], &[batch, 1, h, w]);
         let wt = decisionnce::Tensor::parameter(&g, &[1.0], &[1, 1, 1, 1]).unwrap();

@@ -42,12 +42,12 @@ fn bench_harness_reports_positive_times_and_json() {
 fn params_of_the_wrong_size_are_an_error_naming_the_kernel() {
     let g = gpu();
     let k = g.kernel(decisionnce::ops::shader("matmul_tiled"), "matmul").unwrap();
-    // matmul's Params is 8 words: 32 bytes.
+    // matmul's Params is 10 words: 40 bytes.
     let err = g.dispatch(&k, &[0u8; 28], &[], [1, 1, 1]).unwrap_err().to_string();
-    assert!(err.contains("matmul_tiled::matmul") && err.contains("28") && err.contains("32"), "{err}");
+    assert!(err.contains("matmul_tiled::matmul") && err.contains("28") && err.contains("40"), "{err}");
     let err = g.dispatch(&k, &[0u8; 48], &[], [1, 1, 1]).unwrap_err().to_string();
     assert!(err.contains("matmul_tiled::matmul") && err.contains("48"), "{err}");
     // The right size passes the check (and the launch then fails on its missing storage).
-    let err = g.dispatch(&k, &[0u8; 32], &[], [1, 1, 1]).unwrap_err().to_string();
+    let err = g.dispatch(&k, &[0u8; 40], &[], [1, 1, 1]).unwrap_err().to_string();
     assert!(err.contains("uses binding 1"), "{err}");
 }

@@ -125,11 +125,14 @@ pub struct AdapterReport {
     pub limits: Vec<(&'static str, LimitValue)>,
     /// The matmul kernel family this adapter runs.
     pub matmul_kernel: &'static str,
+    /// On a software adapter: `LP_NATIVE_VECTOR_WIDTH` as the process has it and whether the
+    /// engine set it ([`crate::gpu::software`]).
+    pub software_vector_width: Option<(String, bool)>,
 }
 
 /// A description of every adapter a fresh wgpu instance finds ([`adapter::describe`]).
 pub fn adapters_found() -> Vec<String> {
-    let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+    let instance = crate::gpu::new_instance();
     adapter::enumerate(&instance).iter().map(|a| adapter::describe(&a.get_info())).collect()
 }
 
@@ -196,6 +199,10 @@ impl AdapterReport {
             matrix_shapes: gpu.cooperative_matrix_properties().iter().map(MatrixShape::of).collect(),
             limits,
             matmul_kernel: MatmulKernel::for_gpu(gpu).name(),
+            software_vector_width: gpu
+                .is_software()
+                .then(crate::gpu::software::vector_width_setting)
+                .flatten(),
         }
     }
 }

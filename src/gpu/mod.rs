@@ -6,6 +6,7 @@ mod kernels;
 pub mod pool;
 pub mod profile;
 mod recorder;
+pub mod software;
 pub mod template;
 
 pub use adapter::{AdapterChoice, SOFTWARE_ADAPTER_PACKAGES};
@@ -48,6 +49,13 @@ struct Shared {
     error: Arc<Mutex<Option<String>>>,
 }
 
+/// A wgpu instance, with the software adapter's vector width chosen first
+/// ([`software::prefer_wide_vectors`]).
+pub(crate) fn new_instance() -> wgpu::Instance {
+    software::prefer_wide_vectors();
+    wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env())
+}
+
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|e| e.into_inner())
 }
@@ -55,7 +63,7 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 impl Gpu {
     /// Opens a device on the adapter `choice` selects (see [`AdapterChoice`]).
     pub fn new(choice: AdapterChoice) -> Result<Self> {
-        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+        let instance = new_instance();
         let adapters = adapter::enumerate(&instance);
         let infos: Vec<_> = adapters.iter().map(|a| a.get_info()).collect();
         let (index, note) = adapter::choose(&infos, choice)?;

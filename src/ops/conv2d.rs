@@ -206,32 +206,38 @@ impl Params {
     }
 }
 
-/// Register blocking of the `subgroup` kernels: RA row registers and NB vec4 column groups per
-/// lane. Overridable for tuning with DECISIONNCE_CONV_BLOCK=RA,NB.
-fn subgroup_block() -> (u32, u32) {
-    static BLOCK: OnceLock<[u32; 2]> = OnceLock::new();
-    let [ra, nb] = super::tuning(&BLOCK, "DECISIONNCE_CONV_BLOCK", [4, 1]);
-    (ra, nb)
+/// Register blocking of the `subgroup` kernels at `lanes` lanes: RA row registers and NB vec4
+/// column groups per lane ([`super::subgroup_gemm_block`]). Overridable for tuning with
+/// DECISIONNCE_CONV_BLOCK=RA,NB.
+fn subgroup_block(lanes: u32) -> (u32, u32) {
+    static BLOCK: OnceLock<Option<[u32; 2]>> = OnceLock::new();
+    super::tuning_override(&BLOCK, "DECISIONNCE_CONV_BLOCK")
+        .map_or_else(|| super::subgroup_gemm_block(lanes), |[ra, nb]| (ra, nb))
 }
 
-/// The register block of a `subgroup` pass with few rows, where the default's 4 row registers
-/// (32 rows at 8 lanes) would be mostly padding. Measured on lavapipe, 8 lanes: at most one
-/// subgroup's width of rows, the forward of a 4- or 8-channel stem layer 1.2-1.8x faster at
-/// (1, 4) than at (4, 1), the backward passes best at (1, 2); up to two widths (a 16-channel
-/// 3x3 layer), (2, 2) 2.0-2.2x faster than (4, 1) in all three passes. `None` for more rows, or
-/// with DECISIONNCE_CONV_SMALL=off, for comparison.
-fn small_block(pass: Pass, rows: usize, lanes: u32) -> Option<(u32, u32)> {
+/// The register block of a `subgroup` pass with few rows, where the default's row registers
+/// (32 rows) would be mostly padding. Measured on lavapipe, 8 lanes: at most one subgroup's width
+/// of rows, the forward of a 4- or 8-channel stem layer 1.2-1.8x faster at (1, 4) than at (4, 1),
+/// the backward passes best at (1, 2); up to two widths (a 16-channel 3x3 layer), (2, 2) 2.0-2.2x
+/// faster than (4, 1) in all three passes. At 16 lanes the default tile's 32 rows are two widths,
+/// so only passes of at most one width take a small block. The column groups never exceed what
+/// the pass's `cols` columns need (a stem's weight gradient has 36-48: at 16 lanes two groups of
+/// 64 would be mostly padding). `None` for more rows, or with DECISIONNCE_CONV_SMALL=off, for
+/// comparison.
+fn small_block(pass: Pass, rows: usize, cols: usize, lanes: u32) -> Option<(u32, u32)> {
     static OFF: OnceLock<bool> = OnceLock::new();
     let off = *OFF.get_or_init(|| {
         std::env::var("DECISIONNCE_CONV_SMALL").is_ok_and(|v| matches!(v.trim(), "off" | "0" | "false"))
     });
+    let default_rows = lanes as usize * subgroup_block(lanes).0 as usize;
     let lanes = lanes as usize;
-    match pass {
-        _ if off || rows > 2 * lanes => None,
-        _ if rows > lanes => Some((2, 2)),
-        Pass::Forward => Some((1, 4)),
-        Pass::BackwardData | Pass::BackwardWeight => Some((1, 2)),
-    }
+    let (ra, nb) = match pass {
+        _ if off || 2 * rows > default_rows => return None,
+        _ if rows > lanes => (2, 2),
+        Pass::Forward => (1, 4),
+        Pass::BackwardData | Pass::BackwardWeight => (1, 2),
+    };
+    Some((ra, nb.min(cols.div_ceil(4 * lanes).max(1) as u32)))
 }
 
 /// What a sliding-window program is unrolled for: kernel width and stride.
@@ -647,11 +653,16 @@ impl SubgroupConv {
 
 /// Every generated conv2d program (for shader validation tests).
 pub fn all_variants() -> Vec<ShaderSource> {
-    // Every block at full height, and the one-register blocks at 4 rows.
-    let mut blocks: Vec<((u32, u32), usize)> = vec![(subgroup_block(), 32), ((1, 2), 8), ((1, 2), 4)];
+    // (lanes, block, rows): the default blocks at 8 and 16 lanes (256- and 512-bit lavapipe),
+    // every small block at full height, and the one-register blocks at 4 rows.
+    let mut blocks: Vec<(u32, (u32, u32), usize)> =
+        vec![(8, subgroup_block(8), 32), (16, subgroup_block(16), 32), (8, (1, 2), 8), (8, (1, 2), 4)];
+    // The one-row-register blocks at 16 lanes, and the one-group block a few columns take.
+    blocks.extend([1, 2, 4].map(|nb| (16, (1, nb), 16)));
+    blocks.push((8, (1, 1), 8));
     for pass in [Pass::Forward, Pass::BackwardData] {
         for rows in [4, 8, 16] {
-            blocks.extend(small_block(pass, rows, 8).map(|b| (b, rows)));
+            blocks.extend(small_block(pass, rows, usize::MAX / 2, 8).map(|b| (8, b, rows)));
         }
     }
     blocks.sort();
@@ -660,8 +671,8 @@ pub fn all_variants() -> Vec<ShaderSource> {
     let f16_in = Storage { input: Dtype::F16, out: Dtype::F32 };
     let mut out: Vec<ShaderSource> = [f16, f16_in].into_iter().map(Storage::tiled).collect();
     for storage in [Storage::default(), f16, f16_in] {
-        for &(block, rows) in &blocks {
-            let v = SubgroupConv::new(8, block, storage, rows);
+        for &(lanes, block, rows) in &blocks {
+            let v = SubgroupConv::new(lanes, block, storage, rows);
             // A 3x3 window (the model's, stride 1 and 2), and the widest.
             let windows = [(3, 1), (3, 2), (MAX_WINDOW, 1), (MAX_WINDOW, 2)]
                 .map(|(kw, stride)| v.with_window(Window { kw, stride }));
@@ -675,12 +686,13 @@ pub fn all_variants() -> Vec<ShaderSource> {
 /// Tile of one workgroup of `kernel` on `gpu`: (rows, columns), and the generated variant
 /// (`None`: shaders/conv2d.wgsl as it stands).
 /// `rows` is the GEMM's row count (the channels the pass writes, or for backward-weight its output
-/// channels).
+/// channels), `cols` its column count (positions, or backward-weight's weight entries).
 fn program(
     gpu: &Gpu,
     kernel: Conv2dKernel,
     pass: Pass,
     rows: usize,
+    cols: usize,
     storage: Storage,
     window: Option<Window>,
 ) -> Result<(u32, u32, Option<SubgroupConv>)> {
@@ -691,7 +703,7 @@ fn program(
             })?;
             // A pass with few rows: fewer row registers than the default's four (which would be
             // mostly padding), wider in columns instead.
-            let block = small_block(pass, rows, lanes).unwrap_or_else(subgroup_block);
+            let block = small_block(pass, rows, cols, lanes).unwrap_or_else(|| subgroup_block(lanes));
             let v = SubgroupConv::new(lanes, block, storage, rows);
             let v = window.map_or(v, |w| v.with_window(w));
             Ok((v.rows(), v.cols(), Some(v)))
@@ -723,7 +735,8 @@ fn launch(
     // slots a pass never reads (and a missing bias) are bound to one of its real inputs.
     let any = x.or(w).or(gy).ok_or_else(|| Error::invalid("conv2d", "a launch needs an input"))?;
     let storage = Storage { input: any.dtype(), out: out.dtype() };
-    let (rows, cols, variant) = program(gpu, kernel, pass, params.m as usize, storage, window)?;
+    let (rows, cols, variant) =
+        program(gpu, kernel, pass, params.m as usize, params.n as usize, storage, window)?;
     let k = match variant {
         Some(v) => gpu.generated_kernel(&v.key(), v.entry(pass), || v.source())?,
         None if storage == Storage::default() => gpu.kernel(shader("conv2d"), pass.entry())?,
@@ -977,7 +990,7 @@ fn backward_weight_with(
     }
     // The window's columns are each kernel row's taps padded to 4.
     let n_cols = if win.is_some() { g.cin * g.kh * 4 } else { n };
-    let (rows, cols, _) = program(gpu, kernel, Pass::BackwardWeight, m, Storage::default(), win)?;
+    let (rows, cols, _) = program(gpu, kernel, Pass::BackwardWeight, m, n_cols, Storage::default(), win)?;
     let tiles = m.div_ceil(rows as usize) * n_cols.div_ceil(cols as usize);
     let (splits, chunk) =
         weight_splits(k_total, tiles, gpu.is_software().then(|| software_max_chunk(kernel)));
@@ -1207,6 +1220,30 @@ mod tests {
         assert!(!pointwise_weight_gemm(&geo(8, 8, 3, 1, 1), sub, f32), "3x3");
         assert!(!pointwise_weight_gemm(&geo(8, 8, 1, 1, 0), Conv2dKernel::Tiled, f32));
         assert!(!pointwise_weight_gemm(&geo(8, 8, 1, 1, 0), sub, Dtype::F16));
+    }
+
+    /// Small passes take small blocks by rows measured against the default tile's 32 rows: at 8
+    /// lanes up to 16 rows, at 16 lanes (512-bit lavapipe) only up to one width, and never more
+    /// column groups than the columns fill.
+    #[test]
+    fn small_blocks_follow_the_lanes_and_the_columns() {
+        if std::env::var("DECISIONNCE_CONV_SMALL").is_ok() || std::env::var("DECISIONNCE_CONV_BLOCK").is_ok()
+        {
+            return;
+        }
+        let many = 1 << 20;
+        assert_eq!(subgroup_block(8), (4, 1));
+        assert_eq!(subgroup_block(16), (2, 1));
+        assert_eq!(small_block(Pass::Forward, 4, many, 8), Some((1, 4)));
+        assert_eq!(small_block(Pass::BackwardData, 8, many, 8), Some((1, 2)));
+        assert_eq!(small_block(Pass::BackwardWeight, 16, many, 8), Some((2, 2)));
+        assert_eq!(small_block(Pass::Forward, 17, many, 8), None);
+        assert_eq!(small_block(Pass::Forward, 16, many, 16), Some((1, 4)));
+        assert_eq!(small_block(Pass::Forward, 32, many, 16), None, "the default's 32 rows fit");
+        // A stem's weight gradient: 3 channels x 3 kernel rows x 4 taps = 36 columns.
+        assert_eq!(small_block(Pass::BackwardWeight, 4, 36, 8), Some((1, 2)));
+        assert_eq!(small_block(Pass::BackwardWeight, 4, 36, 16), Some((1, 1)));
+        assert_eq!(small_block(Pass::Forward, 4, 1, 8), Some((1, 1)));
     }
 
     /// Every split covers the positions, and on a software adapter none is longer than what

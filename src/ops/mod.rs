@@ -171,6 +171,25 @@ pub(crate) fn tuning<const N: usize>(
     *cell.get_or_init(|| env_tuning(var).unwrap_or(default))
 }
 
+/// The default register block (RA row registers, NB column groups per lane) of the subgroup
+/// GEMM kernels, matmul's and conv2d's, at `lanes` lanes: a workgroup tile of 32 rows and one
+/// column group. Measured on lavapipe (AMD EPYC, 2 cores, RN50 shapes at 16 images): at 8 lanes
+/// (256-bit vectors) (4, 1) is the fastest block; at 16 lanes (512-bit) (2, 1) beat (4, 1) by
+/// 1.14-1.16x in matmul and 1.2-1.9x in conv2d's three passes, and (2, 2), (1, 2) and (4, 2) by
+/// 1.1-1.5x.
+pub(crate) fn subgroup_gemm_block(lanes: u32) -> (u32, u32) {
+    ((32 / lanes.max(1)).clamp(1, 4), 1)
+}
+
+/// A kernel tuning override read once per process into `cell` ([`env_tuning`] of `var`), or
+/// `None` when unset or malformed.
+pub(crate) fn tuning_override<const N: usize>(
+    cell: &'static std::sync::OnceLock<Option<[u32; N]>>,
+    var: &str,
+) -> Option<[u32; N]> {
+    *cell.get_or_init(|| env_tuning(var))
+}
+
 /// Workgroup size of the one-thread-per-element kernels.
 pub(crate) const WG: u32 = 256;
 

@@ -36,5 +36,18 @@ pub fn run(choice: AdapterChoice) -> Result<()> {
         outln!("  {name:<33} {value}")?;
     }
     outln!("matmul kernel: {}", report.matmul_kernel)?;
+    if report.software {
+        let lanes = gpu.fixed_subgroup_size().map_or_else(|| "-".to_owned(), |l| l.to_string());
+        match &report.software_vector_width {
+            Some((value, true)) => outln!(
+                "software vectors: LP_NATIVE_VECTOR_WIDTH={value}, set by the engine (this CPU has AVX-512; \
+                 LP_NATIVE_VECTOR_WIDTH=256 keeps Mesa's default), {lanes} lanes"
+            )?,
+            Some((value, false)) => outln!(
+                "software vectors: LP_NATIVE_VECTOR_WIDTH={value}, from the environment, {lanes} lanes"
+            )?,
+            None => outln!("software vectors: Mesa's default width, {lanes} lanes")?,
+        }
+    }
     Ok(())
 }

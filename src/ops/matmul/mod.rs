@@ -71,12 +71,13 @@ fn reg_shape() -> (u32, u32, u32) {
     (tm, nv, wg)
 }
 
-/// Register blocking of the `subgroup` kernel: RA vec4s of A and NB column groups per lane.
-/// Overridable for tuning with DECISIONNCE_SUBGROUP_BLOCK=RA,NB.
-fn subgroup_block() -> (u32, u32) {
-    static BLOCK: OnceLock<[u32; 2]> = OnceLock::new();
-    let [ra, nb] = super::tuning(&BLOCK, "DECISIONNCE_SUBGROUP_BLOCK", [4, 1]);
-    (ra, nb)
+/// Register blocking of the `subgroup` kernel at `lanes` lanes: RA vec4s of A and NB column
+/// groups per lane ([`super::subgroup_gemm_block`]). Overridable for tuning with
+/// DECISIONNCE_SUBGROUP_BLOCK=RA,NB.
+fn subgroup_block(lanes: u32) -> (u32, u32) {
+    static BLOCK: OnceLock<Option<[u32; 2]>> = OnceLock::new();
+    super::tuning_override(&BLOCK, "DECISIONNCE_SUBGROUP_BLOCK")
+        .map_or_else(|| super::subgroup_gemm_block(lanes), |[ra, nb]| (ra, nb))
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -87,9 +88,9 @@ struct Variant {
     a_vec: bool,
     b_vec: bool,
     gelu: bool,
-    /// At most one subgroup's width of rows (the `subgroup` kernel then takes a one-row-register
-    /// tile; see `sg_variant`).
-    few_rows: bool,
+    /// At most one subgroup's width of rows: the column groups of the one-row-register tile the
+    /// `subgroup` kernel then takes (see `few_rows_groups`), 0 for the default tile.
+    few_rows: u32,
     dtype: Dtype,
 }
 
@@ -131,7 +132,11 @@ impl Variant {
             a_vec: vectorised && (if ta { pr.m.is_multiple_of(4) } else { pr.k.is_multiple_of(4) }),
             b_vec: vectorised && (if tb { pr.k.is_multiple_of(4) } else { pr.n.is_multiple_of(4) }),
             gelu,
-            few_rows: kernel == MatmulKernel::Subgroup && pr.m <= lanes as usize,
+            few_rows: if kernel == MatmulKernel::Subgroup && pr.m <= lanes as usize {
+                few_rows_groups(pr.n, lanes)
+            } else {
+                0
+            },
             dtype,
         }
     }
@@ -187,37 +192,49 @@ pub fn all_variants() -> Vec<ShaderSource> {
                 a_vec: bits & 4 != 0,
                 b_vec: bits & 8 != 0,
                 gelu: bits & 16 != 0,
-                few_rows: false,
+                few_rows: 0,
                 dtype: if bits & 32 != 0 { Dtype::F16 } else { Dtype::F32 },
             };
             if kernel == MatmulKernel::Tiled && (v.a_vec || v.b_vec) {
                 continue;
             }
             out.push(v.source(8));
-            if kernel == MatmulKernel::Subgroup && few_rows_block().is_some() {
-                out.push(Variant { few_rows: true, ..v }.source(8));
+            if kernel == MatmulKernel::Subgroup {
+                // 512-bit lavapipe's width, with its own default block.
+                out.push(v.source(16));
+            }
+            if kernel == MatmulKernel::Subgroup && few_rows_enabled() {
+                for groups in [1, 4] {
+                    out.push(Variant { few_rows: groups, ..v }.source(8));
+                }
             }
         }
     }
     out
 }
 
-/// The register block of a `subgroup` matmul with at most one subgroup's width of rows (a small
-/// ResNet's 1x1 convolutions over 4-16 channels), where the default's four row registers would be
-/// mostly padding: one, and four column groups; `None` with DECISIONNCE_MATMUL_SMALL=off, for
-/// comparison.
-fn few_rows_block() -> Option<(u32, u32)> {
+/// Whether a `subgroup` matmul with at most one subgroup's width of rows (a small ResNet's 1x1
+/// convolutions over 4-16 channels) takes a one-row-register tile, where the default's row
+/// registers would be mostly padding; not with DECISIONNCE_MATMUL_SMALL=off, for comparison.
+fn few_rows_enabled() -> bool {
     static OFF: OnceLock<bool> = OnceLock::new();
-    let off = *OFF.get_or_init(|| {
+    !*OFF.get_or_init(|| {
         std::env::var("DECISIONNCE_MATMUL_SMALL").is_ok_and(|v| matches!(v.trim(), "off" | "0" | "false"))
-    });
-    (!off).then_some((1, 4))
+    })
+}
+
+/// The column groups (4 * lanes columns each) of the one-row-register tile for `n` columns: four,
+/// or as few as hold them. A tile wider than the problem loads and multiplies padding every K
+/// step: on lavapipe at 16 lanes the tiny model's two 1x1 weight gradients with at most 16 rows
+/// (n = 8 and 32 input channels) took 15.9 ms a step on four groups, 3.7 ms on one.
+fn few_rows_groups(n: usize, lanes: u32) -> u32 {
+    n.div_ceil(4 * lanes as usize).clamp(1, 4) as u32
 }
 
 fn sg_variant(v: Variant, lanes: u32) -> SubgroupVariant {
-    let (ra, nb) = match few_rows_block() {
-        Some(block) if v.few_rows => block,
-        _ => subgroup_block(),
+    let (ra, nb) = match v.few_rows {
+        groups if groups > 0 && few_rows_enabled() => (1, groups),
+        _ => subgroup_block(lanes),
     };
     SubgroupVariant {
         lanes,
@@ -626,6 +643,31 @@ pub mod cpu {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The default block keeps 32 rows at every width; a few-row tile is one row register and as
+    /// many column groups (of 4 * lanes columns, at most four) as the columns fill.
+    #[test]
+    fn register_blocks_follow_the_lanes_and_the_columns() {
+        if std::env::var("DECISIONNCE_SUBGROUP_BLOCK").is_err() {
+            assert_eq!(subgroup_block(8), (4, 1));
+            assert_eq!(subgroup_block(16), (2, 1));
+            assert_eq!(subgroup_block(4), (4, 1));
+            assert_eq!(subgroup_block(32), (1, 1));
+        }
+        assert_eq!(few_rows_groups(8, 16), 1);
+        assert_eq!(few_rows_groups(65, 16), 2);
+        assert_eq!(few_rows_groups(4096, 16), 4);
+        assert_eq!(few_rows_groups(128, 8), 4);
+        assert_eq!(few_rows_groups(1, 8), 1);
+        let pr =
+            |m, n| Problem { m, n, k: 64, batch: 1, batch_a: 0, batch_b: 0, opts: MatmulOptions::default() };
+        let v =
+            |m, n, lanes| Variant::new(MatmulKernel::Subgroup, pr(m, n), false, Dtype::F32, lanes).few_rows;
+        assert_eq!(v(8, 8, 16), 1, "a small ResNet's 1x1 weight gradient");
+        assert_eq!(v(16, 1024, 16), 4);
+        assert_eq!(v(17, 1024, 16), 0, "more rows than one width: the default tile");
+        assert_eq!(v(8, 1024, 8), 4);
+    }
 
     /// A batch-summing launch takes runs that give about [`SUM_TARGET_GROUPS`] workgroups, each
     /// run's loop iterations (K / 4 steps and one per product) inside lavapipe's limit.

@@ -215,6 +215,21 @@ fn subgroup_block(lanes: u32) -> (u32, u32) {
         .map_or_else(|| super::subgroup_gemm_block(lanes), |[ra, nb]| (ra, nb))
 }
 
+/// The register block of the sliding-window forward and data-gradient passes at `lanes` lanes: 16-row
+/// tiles, half the other passes'. Each row register there holds its kernel row's KW taps of A as
+/// well as its accumulators, and at 32 rows LLVM runs out of registers. Measured on lavapipe, RN50
+/// 3x3 layers at 16 images, forward / data gradient: at 8 lanes (2, 1) against (4, 1) 96.6 / 99.1
+/// against 140.4 / 134.4 ms (64 channels at 56x56), 300 / 389 against 508 / 646 ms (256 at 28x28);
+/// at 16 lanes (1, 1) against (2, 1) 65.2 / 62.1 against 89.5 / 79.4 ms, 250 / 280 against
+/// 280 / 302 ms, and the RN50 stem's 32 channels at 112x112 78.9 / 77.4 against 95.8 / 89.9 ms. The
+/// weight gradient's window keeps 32 rows (at 16 lanes (1, 1) took 81 against 64 ms), and so do
+/// the passes without a window (a 7x7 map: 85 against 67 ms). DECISIONNCE_CONV_BLOCK overrides it too.
+fn window_block(lanes: u32) -> (u32, u32) {
+    static BLOCK: OnceLock<Option<[u32; 2]>> = OnceLock::new();
+    super::tuning_override(&BLOCK, "DECISIONNCE_CONV_BLOCK")
+        .map_or_else(|| ((16 / lanes.max(1)).clamp(1, 4), 1), |[ra, nb]| (ra, nb))
+}
+
 /// The register block of a `subgroup` pass with few rows, where the default's row registers
 /// (32 rows) would be mostly padding. Measured on lavapipe, 8 lanes: at most one subgroup's width
 /// of rows, the forward of a 4- or 8-channel stem layer 1.2-1.8x faster at (1, 4) than at (4, 1),
@@ -657,9 +672,10 @@ pub fn all_variants() -> Vec<ShaderSource> {
     // every small block at full height, and the one-register blocks at 4 rows.
     let mut blocks: Vec<(u32, (u32, u32), usize)> =
         vec![(8, subgroup_block(8), 32), (16, subgroup_block(16), 32), (8, (1, 2), 8), (8, (1, 2), 4)];
-    // The one-row-register blocks at 16 lanes, and the one-group block a few columns take.
+    // The one-row-register blocks at 16 lanes, the one-group block a few columns take, and the
+    // windows' 16-row blocks.
     blocks.extend([1, 2, 4].map(|nb| (16, (1, nb), 16)));
-    blocks.push((8, (1, 1), 8));
+    blocks.extend([(8, (1, 1), 8), (8, window_block(8), 16), (16, window_block(16), 16)]);
     for pass in [Pass::Forward, Pass::BackwardData] {
         for rows in [4, 8, 16] {
             blocks.extend(small_block(pass, rows, usize::MAX / 2, 8).map(|b| (8, b, rows)));
@@ -703,7 +719,10 @@ fn program(
             })?;
             // A pass with few rows: fewer row registers than the default's four (which would be
             // mostly padding), wider in columns instead.
-            let block = small_block(pass, rows, cols, lanes).unwrap_or_else(|| subgroup_block(lanes));
+            let block = small_block(pass, rows, cols, lanes).unwrap_or_else(|| match (pass, window) {
+                (Pass::Forward | Pass::BackwardData, Some(_)) => window_block(lanes),
+                _ => subgroup_block(lanes),
+            });
             let v = SubgroupConv::new(lanes, block, storage, rows);
             let v = window.map_or(v, |w| v.with_window(w));
             Ok((v.rows(), v.cols(), Some(v)))
@@ -1222,9 +1241,9 @@ mod tests {
         assert!(!pointwise_weight_gemm(&geo(8, 8, 1, 1, 0), sub, Dtype::F16));
     }
 
-    /// Small passes take small blocks by rows measured against the default tile's 32 rows: at 8
-    /// lanes up to 16 rows, at 16 lanes (512-bit lavapipe) only up to one width, and never more
-    /// column groups than the columns fill.
+    /// Tiles are 32 rows, 16 in the forward and data-gradient windows; small passes take small
+    /// blocks by rows measured against the 32: at 8 lanes up to 16 rows, at 16 lanes (512-bit
+    /// lavapipe) only up to one width, and never more column groups than the columns fill.
     #[test]
     fn small_blocks_follow_the_lanes_and_the_columns() {
         if std::env::var("DECISIONNCE_CONV_SMALL").is_ok() || std::env::var("DECISIONNCE_CONV_BLOCK").is_ok()
@@ -1234,6 +1253,8 @@ mod tests {
         let many = 1 << 20;
         assert_eq!(subgroup_block(8), (4, 1));
         assert_eq!(subgroup_block(16), (2, 1));
+        assert_eq!(window_block(8), (2, 1));
+        assert_eq!(window_block(16), (1, 1));
         assert_eq!(small_block(Pass::Forward, 4, many, 8), Some((1, 4)));
         assert_eq!(small_block(Pass::BackwardData, 8, many, 8), Some((1, 2)));
         assert_eq!(small_block(Pass::BackwardWeight, 16, many, 8), Some((2, 2)));

@@ -215,35 +215,50 @@ fn subgroup_block(lanes: u32) -> (u32, u32) {
         .map_or_else(|| super::subgroup_gemm_block(lanes), |[ra, nb]| (ra, nb))
 }
 
-/// The register block of the sliding-window forward and data-gradient passes at `lanes` lanes: 16-row
-/// tiles, half the other passes'. Each row register there holds its kernel row's KW taps of A as
-/// well as its accumulators, and at 32 rows LLVM runs out of registers. Measured on lavapipe, RN50
-/// 3x3 layers at 16 images, forward / data gradient: at 8 lanes (2, 1) against (4, 1) 96.6 / 99.1
-/// against 140.4 / 134.4 ms (64 channels at 56x56), 300 / 389 against 508 / 646 ms (256 at 28x28);
-/// at 16 lanes (1, 1) against (2, 1) 65.2 / 62.1 against 89.5 / 79.4 ms, 250 / 280 against
-/// 280 / 302 ms, and the RN50 stem's 32 channels at 112x112 78.9 / 77.4 against 95.8 / 89.9 ms. The
-/// weight gradient's window keeps 32 rows (at 16 lanes (1, 1) took 81 against 64 ms), and so do
-/// the passes without a window (a 7x7 map: 85 against 67 ms). DECISIONNCE_CONV_BLOCK overrides it too.
-fn window_block(lanes: u32) -> (u32, u32) {
+/// The register block of the sliding-window forward and data-gradient passes at `lanes` lanes for
+/// a pass of `rows` rows: tiles of at most 16 rows, half the other passes', and for a pass of at
+/// most one subgroup's width of rows one row register and one column group. Each row register
+/// there holds its kernel row's KW taps of A as well as its accumulators, and at 32 rows LLVM runs
+/// out of registers. Measured on lavapipe, RN50 3x3 layers at 16 images, forward / data gradient:
+/// at 8 lanes (2, 1) against (4, 1) 96.6 / 99.1 against 140.4 / 134.4 ms (64 channels at 56x56),
+/// 300 / 389 against 508 / 646 ms (256 at 28x28); at 16 lanes (1, 1) against (2, 1) 65.2 / 62.1
+/// against 89.5 / 79.4 ms, 250 / 280 against 280 / 302 ms, and the RN50 stem's 32 channels at
+/// 112x112 78.9 / 77.4 against 95.8 / 89.9 ms. The tiny model's 4-16-channel layers (128 images),
+/// its five 3x3 forwards in all, against the small blocks (1, 4) and (2, 2) they took before:
+/// 30.8 / 30.9 against 34.7 / 37.2 ms (16 lanes), 25.1 against 34.8 ms (8 lanes); its four data
+/// gradients 15.6 / 17.6 against 19.3 / 20.5 ms (16 lanes), 15.2 / 16.5 against 18.2 / 19.9 ms (8
+/// lanes; alternated, a noisy hour). The weight gradient's window keeps 32 rows (at 16 lanes (1, 1)
+/// took 81 against 64 ms), and so do the passes without a window (a 7x7 map: 85 against 67 ms).
+/// DECISIONNCE_CONV_BLOCK overrides it too; with DECISIONNCE_CONV_SMALL=off a pass of few rows
+/// takes the 16-row block.
+fn window_block(lanes: u32, rows: usize) -> (u32, u32) {
     static BLOCK: OnceLock<Option<[u32; 2]>> = OnceLock::new();
+    let lanes = lanes.max(1);
+    let rows = if small_blocks_off() { 16 } else { rows.clamp(1, 16) };
     super::tuning_override(&BLOCK, "DECISIONNCE_CONV_BLOCK")
-        .map_or_else(|| ((16 / lanes.max(1)).clamp(1, 4), 1), |[ra, nb]| (ra, nb))
+        .map_or_else(|| ((rows as u32).div_ceil(lanes).clamp(1, 4), 1), |[ra, nb]| (ra, nb))
 }
 
-/// The register block of a `subgroup` pass with few rows, where the default's row registers
-/// (32 rows) would be mostly padding. Measured on lavapipe, 8 lanes: at most one subgroup's width
-/// of rows, the forward of a 4- or 8-channel stem layer 1.2-1.8x faster at (1, 4) than at (4, 1),
-/// the backward passes best at (1, 2); up to two widths (a 16-channel 3x3 layer), (2, 2) 2.0-2.2x
+/// DECISIONNCE_CONV_SMALL=off: passes with few rows keep the default tiles, for comparison.
+fn small_blocks_off() -> bool {
+    static OFF: OnceLock<bool> = OnceLock::new();
+    *OFF.get_or_init(|| {
+        std::env::var("DECISIONNCE_CONV_SMALL").is_ok_and(|v| matches!(v.trim(), "off" | "0" | "false"))
+    })
+}
+
+/// The register block of a `subgroup` pass with few rows and no forward or data-gradient window
+/// (those take [`window_block`]), where the default's row registers (32 rows) would be mostly
+/// padding. Measured on lavapipe, 8 lanes, before the windows: at most one subgroup's width of
+/// rows, the forward of a 4- or 8-channel stem layer 1.2-1.8x faster at (1, 4) than at (4, 1), the
+/// backward passes best at (1, 2); up to two widths (a 16-channel 3x3 layer), (2, 2) 2.0-2.2x
 /// faster than (4, 1) in all three passes. At 16 lanes the default tile's 32 rows are two widths,
 /// so only passes of at most one width take a small block. The column groups never exceed what
 /// the pass's `cols` columns need (a stem's weight gradient has 36-48: at 16 lanes two groups of
 /// 64 would be mostly padding). `None` for more rows, or with DECISIONNCE_CONV_SMALL=off, for
 /// comparison.
 fn small_block(pass: Pass, rows: usize, cols: usize, lanes: u32) -> Option<(u32, u32)> {
-    static OFF: OnceLock<bool> = OnceLock::new();
-    let off = *OFF.get_or_init(|| {
-        std::env::var("DECISIONNCE_CONV_SMALL").is_ok_and(|v| matches!(v.trim(), "off" | "0" | "false"))
-    });
+    let off = small_blocks_off();
     let default_rows = lanes as usize * subgroup_block(lanes).0 as usize;
     let lanes = lanes as usize;
     let (ra, nb) = match pass {
@@ -675,7 +690,7 @@ pub fn all_variants() -> Vec<ShaderSource> {
     // The one-row-register blocks at 16 lanes, the one-group block a few columns take, and the
     // windows' 16-row blocks.
     blocks.extend([1, 2, 4].map(|nb| (16, (1, nb), 16)));
-    blocks.extend([(8, (1, 1), 8), (8, window_block(8), 16), (16, window_block(16), 16)]);
+    blocks.extend([(8, (1, 1), 8), (8, window_block(8, 16), 16), (16, window_block(16, 16), 16)]);
     for pass in [Pass::Forward, Pass::BackwardData] {
         for rows in [4, 8, 16] {
             blocks.extend(small_block(pass, rows, usize::MAX / 2, 8).map(|b| (8, b, rows)));
@@ -719,10 +734,10 @@ fn program(
             })?;
             // A pass with few rows: fewer row registers than the default's four (which would be
             // mostly padding), wider in columns instead.
-            let block = small_block(pass, rows, cols, lanes).unwrap_or_else(|| match (pass, window) {
-                (Pass::Forward | Pass::BackwardData, Some(_)) => window_block(lanes),
-                _ => subgroup_block(lanes),
-            });
+            let block = match (pass, window) {
+                (Pass::Forward | Pass::BackwardData, Some(_)) => window_block(lanes, rows),
+                _ => small_block(pass, rows, cols, lanes).unwrap_or_else(|| subgroup_block(lanes)),
+            };
             let v = SubgroupConv::new(lanes, block, storage, rows);
             let v = window.map_or(v, |w| v.with_window(w));
             Ok((v.rows(), v.cols(), Some(v)))
@@ -1241,9 +1256,10 @@ mod tests {
         assert!(!pointwise_weight_gemm(&geo(8, 8, 1, 1, 0), sub, Dtype::F16));
     }
 
-    /// Tiles are 32 rows, 16 in the forward and data-gradient windows; small passes take small
-    /// blocks by rows measured against the 32: at 8 lanes up to 16 rows, at 16 lanes (512-bit
-    /// lavapipe) only up to one width, and never more column groups than the columns fill.
+    /// Tiles are 32 rows, at most 16 in the forward and data-gradient windows (one row register
+    /// and one column group up to one width); other small passes take small blocks by rows
+    /// measured against the 32: at 8 lanes up to 16 rows, at 16 lanes (512-bit lavapipe) only up
+    /// to one width, and never more column groups than the columns fill.
     #[test]
     fn small_blocks_follow_the_lanes_and_the_columns() {
         if std::env::var("DECISIONNCE_CONV_SMALL").is_ok() || std::env::var("DECISIONNCE_CONV_BLOCK").is_ok()
@@ -1253,8 +1269,11 @@ mod tests {
         let many = 1 << 20;
         assert_eq!(subgroup_block(8), (4, 1));
         assert_eq!(subgroup_block(16), (2, 1));
-        assert_eq!(window_block(8), (2, 1));
-        assert_eq!(window_block(16), (1, 1));
+        assert_eq!(window_block(8, 64), (2, 1));
+        assert_eq!(window_block(8, 12), (2, 1));
+        assert_eq!(window_block(8, 8), (1, 1));
+        assert_eq!(window_block(16, 64), (1, 1));
+        assert_eq!(window_block(16, 4), (1, 1));
         assert_eq!(small_block(Pass::Forward, 4, many, 8), Some((1, 4)));
         assert_eq!(small_block(Pass::BackwardData, 8, many, 8), Some((1, 2)));
         assert_eq!(small_block(Pass::BackwardWeight, 16, many, 8), Some((2, 2)));

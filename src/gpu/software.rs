@@ -1,16 +1,16 @@
 //! The software adapter's vector width.
 //!
 //! lavapipe (Mesa's Vulkan on the CPU) compiles every shader for one SIMD width, its subgroup
-//! size: 8 lanes of 256-bit vectors unless `LP_NATIVE_VECTOR_WIDTH` says otherwise, even on CPUs
-//! with AVX-512, where Mesa leaves 512 bits off by default (on some Intel parts the wide units
-//! lower the clock). Measured on an AMD EPYC with AVX-512 (2 cores), at 512 bits (16 lanes) the
-//! engine's GEMM kernels run 1.14-1.9x faster (with their 16-lane register blocks, see
-//! `ops::subgroup_gemm_block`) and an RN50 training step 1.16x. So before the first wgpu instance
-//! of the process the engine sets `LP_NATIVE_VECTOR_WIDTH=512` where the CPU has the AVX-512
-//! subsets LLVM's 512-bit code uses, unless the variable is already set: `LP_NATIVE_VECTOR_WIDTH=256`
-//! keeps Mesa's default. Mesa reads it once per process, when its driver first loads, so a program
-//! that embeds the engine and opens its own Vulkan instance first should set it itself. Hardware
-//! drivers ignore it.
+//! size: 256-bit vectors (8 lanes of f32) unless `LP_NATIVE_VECTOR_WIDTH` says otherwise, even on
+//! CPUs with AVX-512, where Mesa leaves 512 bits off by default (on some Intel parts the wide
+//! units lower the clock). Measured on an AMD EPYC with AVX-512 (2 cores), at 512 bits (16 lanes)
+//! the engine's GEMM kernels run 1.14-1.9x faster (with their 16-lane register blocks, see
+//! `ops::subgroup_gemm_block`) and an RN50 training step 1.28x (17.2 -> 13.4 s). So before the
+//! first wgpu instance of the process the engine sets `LP_NATIVE_VECTOR_WIDTH=512` where the CPU
+//! has the AVX-512 subsets LLVM's 512-bit code uses, unless the variable is already set:
+//! `LP_NATIVE_VECTOR_WIDTH=256` keeps Mesa's default. Mesa reads it once per process, when its
+//! driver first loads, so a program that embeds the engine and opens its own Vulkan instance
+//! first should set it itself. Hardware drivers ignore it.
 
 use std::ffi::OsStr;
 use std::sync::Once;

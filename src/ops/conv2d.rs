@@ -210,9 +210,14 @@ impl Params {
 /// column groups per lane ([`super::subgroup_gemm_block`]). Overridable for tuning with
 /// DECISIONNCE_CONV_BLOCK=RA,NB.
 fn subgroup_block(lanes: u32) -> (u32, u32) {
+    block_override().unwrap_or_else(|| super::subgroup_gemm_block(lanes))
+}
+
+/// DECISIONNCE_CONV_BLOCK=RA,NB, read once: the block of every pass that does not take a small
+/// one, windows included.
+fn block_override() -> Option<(u32, u32)> {
     static BLOCK: OnceLock<Option<[u32; 2]>> = OnceLock::new();
-    super::tuning_override(&BLOCK, "DECISIONNCE_CONV_BLOCK")
-        .map_or_else(|| super::subgroup_gemm_block(lanes), |[ra, nb]| (ra, nb))
+    super::tuning_override(&BLOCK, "DECISIONNCE_CONV_BLOCK").map(|[ra, nb]| (ra, nb))
 }
 
 /// The register block of the sliding-window forward and data-gradient passes at `lanes` lanes for
@@ -232,11 +237,8 @@ fn subgroup_block(lanes: u32) -> (u32, u32) {
 /// DECISIONNCE_CONV_BLOCK overrides it too; with DECISIONNCE_CONV_SMALL=off a pass of few rows
 /// takes the 16-row block.
 fn window_block(lanes: u32, rows: usize) -> (u32, u32) {
-    static BLOCK: OnceLock<Option<[u32; 2]>> = OnceLock::new();
-    let lanes = lanes.max(1);
-    let rows = if small_blocks_off() { 16 } else { rows.clamp(1, 16) };
-    super::tuning_override(&BLOCK, "DECISIONNCE_CONV_BLOCK")
-        .map_or_else(|| ((rows as u32).div_ceil(lanes).clamp(1, 4), 1), |[ra, nb]| (ra, nb))
+    let rows = if small_blocks_off() { 16 } else { rows.clamp(1, 16) } as u32;
+    block_override().unwrap_or_else(|| (rows.div_ceil(lanes.max(1)).clamp(1, 4), 1))
 }
 
 /// DECISIONNCE_CONV_SMALL=off: passes with few rows keep the default tiles, for comparison.
@@ -732,8 +734,8 @@ fn program(
             let lanes = Conv2dKernel::FAMILY.lanes(gpu).ok_or_else(|| {
                 Error::invalid("conv2d", "the subgroup kernel needs an adapter with fixed-width subgroups")
             })?;
-            // A pass with few rows: fewer row registers than the default's four (which would be
-            // mostly padding), wider in columns instead.
+            // The windows take tiles of at most 16 rows; other passes with few rows a small
+            // block (fewer row registers, which would be mostly padding); the rest 32 rows.
             let block = match (pass, window) {
                 (Pass::Forward | Pass::BackwardData, Some(_)) => window_block(lanes, rows),
                 _ => small_block(pass, rows, cols, lanes).unwrap_or_else(|| subgroup_block(lanes)),

@@ -161,16 +161,6 @@ pub(crate) fn env_tuning<const N: usize>(var: &str) -> Option<[u32; N]> {
     values.iter().all(|&v| v > 0).then_some(values)
 }
 
-/// A kernel tuning override read once per process into `cell`: [`env_tuning`] of `var`, else
-/// `default`.
-pub(crate) fn tuning<const N: usize>(
-    cell: &'static std::sync::OnceLock<[u32; N]>,
-    var: &str,
-    default: [u32; N],
-) -> [u32; N] {
-    *cell.get_or_init(|| env_tuning(var).unwrap_or(default))
-}
-
 /// The default register block (RA row registers, NB column groups per lane) of the subgroup
 /// GEMM kernels, matmul's and conv2d's, at `lanes` lanes: a workgroup tile of 32 rows and one
 /// column group. Measured on lavapipe (AMD EPYC, 2 cores, RN50 shapes at 16 images): at 8 lanes

@@ -66,8 +66,8 @@ struct Params {
 /// Register-block shape of the `regblock` kernel: TM rows by 4*NV columns per thread, REG_WG
 /// threads per workgroup sharing the rows. Overridable for tuning with DECISIONNCE_REGBLOCK=TM,NV,WG.
 fn reg_shape() -> (u32, u32, u32) {
-    static SHAPE: OnceLock<[u32; 3]> = OnceLock::new();
-    let [tm, nv, wg] = super::tuning(&SHAPE, "DECISIONNCE_REGBLOCK", [4, 2, 16]);
+    static SHAPE: OnceLock<Option<[u32; 3]>> = OnceLock::new();
+    let [tm, nv, wg] = super::tuning_override(&SHAPE, "DECISIONNCE_REGBLOCK").unwrap_or([4, 2, 16]);
     (tm, nv, wg)
 }
 

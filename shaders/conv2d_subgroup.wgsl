@@ -205,6 +205,89 @@ fn bd_win(c: BdCol, kh: u32, dx: i32) -> Tap {
     return Tap(ok, select(0u, c.gbase + u32(ny) * p.ow + u32(nx), ok));
 }
 
+// ---- vector windows (src/ops/conv2d.rs, VectorWindow) ----
+//
+// Where the row read is the row written times the stride, a lane's own inputs of one row (4 *
+// stride of them, starting at `col` = its first column * stride) are whole aligned fours, loaded
+// as vectors; the values left and right of them are its neighbour lanes' (subgroup shuffles), or
+// the row's zero padding (`left`, `right` false), or at the tile's edges loaded one by one.
+// The same tensors are bound a second time as vectors (x4, gy4).
+
+@group(0) @binding(6) var<storage, read> x4: array<vec4<S>>;
+@group(0) @binding(7) var<storage, read> gy4: array<vec4<S>>;
+
+struct VRow {
+    ok: bool,
+    base: u32,   // index of the lane's first own element (plane offset 0)
+    left: bool,  // values exist left of the lane's own (not the row's padding)
+    right: bool, // values exist right of them
+}
+
+fn fwd_vrow(c: FwdCol, kh: u32) -> VRow {
+    let ih = c.ih0 + i32(kh);
+    let ok = c.ok && ih >= 0 && ih < i32(p.h);
+    let col = u32(c.iw0 + i32(p.pad));
+    return VRow(ok, select(0u, c.xbase + u32(ih) * p.w + col, ok), col > 0u, col + 4u * p.stride < p.w);
+}
+
+// The lane's k-th own four of channel plane `cof` (zero outside the map or past the channels).
+fn fwd_v(r: VRow, cof: u32, cok: bool, k: u32) -> vec4<f32> {
+    return select(vec4<f32>(0.0), vec4<f32>(x4[(r.base + cof) / 4u + k]), r.ok && cok);
+}
+
+// Element e left of the lane's own (`first`, the tile's first lane) or right of them.
+fn fwd_edge(r: VRow, cof: u32, cok: bool, first: bool, e: u32) -> f32 {
+    let ok = r.ok && cok && select(r.right, r.left, first);
+    let idx = select(r.base + 4u * p.stride + e, r.base + e - p.pad, first) + cof;
+    return select(0.0, f32(x[select(0u, idx, ok)]), ok);
+}
+
+// The data gradient's (stride 1): dY's row ih - kh (pad in ih), from column iw.
+fn bd_vrow(c: BdCol, kh: u32) -> VRow {
+    let ny = c.ih - i32(kh);
+    let ok = c.ok && ny >= 0 && ny < i32(p.oh);
+    let col = u32(c.iw - i32(p.pad));
+    return VRow(ok, select(0u, c.gbase + u32(ny) * p.ow + col, ok), col > 0u, col + 4u < p.ow);
+}
+
+fn bd_v(r: VRow, cof: u32, cok: bool, k: u32) -> vec4<f32> {
+    return select(vec4<f32>(0.0), vec4<f32>(gy4[(r.base + cof) / 4u + k]), r.ok && cok);
+}
+
+fn bd_edge(r: VRow, cof: u32, cok: bool, first: bool, e: u32) -> f32 {
+    let ok = r.ok && cok && select(r.right, r.left, first);
+    let idx = select(r.base + 4u + e, r.base + e - p.pad, first) + cof;
+    return select(0.0, f32(gy[select(0u, idx, ok)]), ok);
+}
+
+// A vector window's stores: a lane's 4 columns are 4 consecutive outputs of one row, whole and
+// aligned, stored as one vec4 (the output bound a second time, as vec4s).
+@group(0) @binding(8) var<storage, read_write> out4: array<vec4<O>>;
+
+// fwd_store's epilogue on four outputs (the residual, bound in gy's slot, read as a vec4 too).
+fn fwd_store4(c: FwdCol, row: u32, v: vec4<f32>) {
+    if (row < p.m && c.ok) {
+        let i = (c.ybase + row * p.oh * p.ow) / 4u;
+        var y = v;
+        if (p.has_bias != 0u) {
+            y = y + vec4<f32>(f32(bias[row]));
+        }
+        if ((p.flags & 1u) != 0u) {
+            y = y + vec4<f32>(gy4[i]);
+        }
+        if ((p.flags & 2u) != 0u) {
+            y = max(y, vec4<f32>(0.0));
+        }
+        out4[i] = vec4<O>(y);
+    }
+}
+
+fn bd_store4(c: BdCol, row: u32, v: vec4<f32>) {
+    if (row < p.m && c.ok) {
+        out4[(c.xout + row * p.h * p.w) / 4u] = vec4<O>(v);
+    }
+}
+
 @compute @workgroup_size(LANES, 1, 1)
 fn conv2d_forward_window(
     @builtin(workgroup_id) wg: vec3<u32>,
@@ -222,7 +305,7 @@ fn conv2d_forward_window(
             // @FWDW_STEP
         }
     }
-    // @FWD_STORE
+    // @FWDW_STORE
 }
 
 // @BDWIN_BEGIN
@@ -243,7 +326,7 @@ fn conv2d_backward_data_window(
             // @BDW_STEP
         }
     }
-    // @BD_STORE
+    // @BDW_STORE
 }
 // @BDWIN_END
 // @WINDOW_END
@@ -362,6 +445,19 @@ fn bww_b(c: BwwCol, q: Pos, nbase: u32, e: i32) -> f32 {
     let iw = i32(q.ox * p.stride) - i32(p.pad) + e;
     let ok = c.ok && q.ok && ih >= 0 && ih < i32(p.h) && iw >= 0 && iw < i32(p.w);
     return select(0.0, f32(x[select(0u, nbase + c.xoff + u32(ih) * p.w + u32(iw), ok)]), ok);
+}
+
+// The vector window's (src/ops/conv2d.rs, VectorWindow): dY at 4 consecutive positions of one
+// row (`qoff` their first, a multiple of 4), and the k-th four of X from column ox * stride.
+fn bww_a4(arow: u32, qoff: u32) -> vec4<f32> {
+    return vec4<f32>(gy4[(arow + qoff) / 4u]);
+}
+
+fn bww_b4(c: BwwCol, q: Pos, nbase: u32, k: u32) -> vec4<f32> {
+    let ih = i32(q.oy * p.stride) + c.kh;
+    let ok = c.ok && q.ok && ih >= 0 && ih < i32(p.h);
+    let idx = nbase + c.xoff + u32(ih) * p.w + q.ox * p.stride;
+    return select(vec4<f32>(0.0), vec4<f32>(x4[select(0u, idx, ok) / 4u + k]), ok);
 }
 
 fn bww_store(split: u32, row: u32, col: u32, v: f32) {

@@ -19,7 +19,11 @@ const COLS: u32 = 32u;        // 4 * LANES * NB
 // @part matmul_params
 // @part matmul_vec4
 
-// Four bounds-checked stores of one vec4 of C at (row, col .. col+4).
+// @STORE4_BEGIN
+// Four bounds-checked stores of one vec4 of C at (row, col .. col+4). Where N is a multiple of 4
+// src/ops/matmul/subgroup.rs replaces this region with one vec4 store (lavapipe's per-lane store
+// loop then runs once for the four floats, not four times: the small-K products of a small
+// ResNet's 1x1 convolutions spend most of their time storing).
 fn store4(c_off: u32, row: u32, col: u32, v: vec4<f32>) {
     if (row >= p.m) {
         return;
@@ -31,6 +35,7 @@ fn store4(c_off: u32, row: u32, col: u32, v: vec4<f32>) {
         }
     }
 }
+// @STORE4_END
 
 @compute @workgroup_size(LANES, 1, 1)
 fn matmul(

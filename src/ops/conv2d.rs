@@ -272,11 +272,72 @@ fn small_block(pass: Pass, rows: usize, cols: usize, lanes: u32) -> Option<(u32,
     Some((ra, nb.min(cols.div_ceil(4 * lanes).max(1) as u32)))
 }
 
-/// What a sliding-window program is unrolled for: kernel width and stride.
+/// What a sliding-window program is unrolled for: kernel width and stride, and whether its
+/// forward and data-gradient windows read their rows in aligned fours.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 struct Window {
     kw: u32,
     stride: u32,
+    vector: Option<VectorWindow>,
+}
+
+/// A forward or data-gradient window read as vectors: each lane loads its own 4 * stride inputs
+/// of a row as aligned fours (on lavapipe a vec4 load costs about what two scalar ones do, where
+/// the scalar window loads 3 * stride + KW values) and takes the `pad` values left of them and the
+/// KW - pad - stride right of them from its neighbour lanes' registers. Only the tile's first and
+/// last lanes load those from memory, and not even they where every run of a subgroup's columns
+/// is whole rows (`whole_rows`: the row divides 4 * lanes), whose ends are the zero padding.
+/// Needs the row read to be the row written times the stride (w = stride * ow forward, w = ow
+/// backward-data), which makes the fours aligned.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+struct VectorWindow {
+    pad: u32,
+    whole_rows: bool,
+}
+
+impl Window {
+    /// The vector form for the entry point of `pass`, where its kernel width, stride and padding
+    /// allow one. A program holds every pass's entry point but is keyed by the launch that made
+    /// it, whose pass's geometry chose `vector` ([`vector_window`]); the other entry points take
+    /// it where it fits them too.
+    fn vector_for(self, pass: Pass) -> Option<VectorWindow> {
+        self.vector.filter(|v| match pass {
+            Pass::Forward | Pass::BackwardData => v.pad <= 4 && (0..=4).contains(&self.right(v.pad)),
+            Pass::BackwardWeight => v.pad + self.stride <= 4,
+        })
+    }
+    /// Values right of a lane's own 4 * stride inputs in a forward or data-gradient window that
+    /// has `pad` values left of them.
+    fn right(self, pad: u32) -> i64 {
+        i64::from(self.kw) - i64::from(pad) - i64::from(self.stride)
+    }
+}
+
+/// The vector form of the window of `pass` (forward, or backward-data at stride 1) on a
+/// subgroup of `lanes`, where its geometry allows one ([`VectorWindow`]). Off with
+/// DECISIONNCE_CONV_VECTOR_WINDOW=off, for comparison.
+fn vector_window(pass: Pass, g: &Conv2dGeometry, lanes: u32) -> Option<VectorWindow> {
+    static OFF: OnceLock<bool> = OnceLock::new();
+    let off = *OFF.get_or_init(|| {
+        std::env::var("DECISIONNCE_CONV_VECTOR_WINDOW")
+            .is_ok_and(|v| matches!(v.trim(), "off" | "0" | "false"))
+    });
+    let (read, written) = match pass {
+        Pass::Forward => (g.w, g.ow),
+        Pass::BackwardData if g.stride == 1 => (g.w, g.ow),
+        // The weight gradient's positions are one row, the same for every lane: a lane loads the
+        // 4 * stride inputs from ox * stride as fours and the pad left and the rest right of them
+        // one by one, so the row read need only hold them.
+        Pass::BackwardWeight => {
+            let fits = g.w.is_multiple_of(4) && g.stride * g.ow <= g.w && g.pad + g.stride <= 4;
+            return (!off && fits).then_some(VectorWindow { pad: g.pad as u32, whole_rows: false });
+        }
+        _ => return None,
+    };
+    let fits = read == g.stride * written && read.is_multiple_of(4);
+    let v = VectorWindow { pad: g.pad as u32, whole_rows: (4 * lanes as usize).is_multiple_of(written) };
+    let w = Window { kw: g.kw as u32, stride: g.stride as u32, vector: Some(v) };
+    (!off && fits).then_some(v).filter(|_| w.vector_for(pass).is_some())
 }
 
 /// The sliding-window pass of a convolution (the `_window` entry points), when its geometry
@@ -285,8 +346,8 @@ struct Window {
 /// positions lie in one row; 2 to [`MAX_WINDOW`] taps wide (4 backward-weight); stride 1, or 2
 /// forward and backward-weight (a stem: 4 columns then read 6 + KW inputs, not 4 * KW).
 /// Only the `subgroup` family has window kernels. Off with DECISIONNCE_CONV_WINDOW=off, for
-/// comparison.
-fn window(pass: Pass, g: &Conv2dGeometry, kernel: Conv2dKernel) -> Option<Window> {
+/// comparison. `lanes`, the subgroup's width where it is fixed, decides the [`VectorWindow`].
+fn window(pass: Pass, g: &Conv2dGeometry, kernel: Conv2dKernel, lanes: Option<u32>) -> Option<Window> {
     static OFF: OnceLock<bool> = OnceLock::new();
     let off = *OFF.get_or_init(|| {
         std::env::var("DECISIONNCE_CONV_WINDOW").is_ok_and(|v| matches!(v.trim(), "off" | "0" | "false"))
@@ -298,8 +359,11 @@ fn window(pass: Pass, g: &Conv2dGeometry, kernel: Conv2dKernel) -> Option<Window
         Pass::BackwardWeight => (g.ow, 4, 2),
     };
     let fits = g.stride <= strides && width % 4 == 0 && (2..=widest as usize).contains(&g.kw);
-    let w = Window { kw: g.kw as u32, stride: g.stride as u32 };
-    (!off && fits && kernel == Conv2dKernel::Subgroup).then_some(w)
+    if off || !fits || kernel != Conv2dKernel::Subgroup {
+        return None;
+    }
+    let vector = lanes.and_then(|lanes| vector_window(pass, g, lanes));
+    Some(Window { kw: g.kw as u32, stride: g.stride as u32, vector })
 }
 
 /// The widest kernel the window kernels unroll (its 3 * stride + KW window values per channel
@@ -453,6 +517,17 @@ impl SubgroupConv {
         }
     }
 
+    /// [`Self::broadcast_fmas`] with each row's value broadcast from `source(row)` ("register,
+    /// lane"), into every accumulator from `b{j}_{suffix}`.
+    fn fmas_from(&self, out: &mut String, indent: &str, suffix: &str, source: impl Fn(u32) -> String) {
+        for r in 0..self.rows() {
+            let _ = writeln!(out, "{indent}let s{r}_{suffix} = vec4<f32>(subgroupBroadcast({}));", source(r));
+            for j in 0..self.nb {
+                let _ = writeln!(out, "{indent}acc{r}_{j} = fma(s{r}_{suffix}, b{j}_{suffix}, acc{r}_{j});");
+            }
+        }
+    }
+
     /// Per-lane setup, per-tap code, one reduction step and the stores of `pass`.
     fn pieces(&self, pass: Pass) -> [String; 4] {
         let (l, ra) = (self.lanes, self.ra);
@@ -469,6 +544,10 @@ impl SubgroupConv {
         for q in 0..ra {
             let _ =
                 writeln!(setup, "    let arow{q} = min(row0 + lane + {}u, p.m - 1u) * {arow_scale};", l * q);
+        }
+        if pass != Pass::BackwardWeight && self.window.is_some() && self.packed_rows().is_some() {
+            let _ =
+                writeln!(setup, "    let prow = min(row0 + lane % {}u, p.m - 1u) * {arow_scale};", self.rows);
         }
         match pass {
             Pass::Forward | Pass::BackwardData => {
@@ -540,36 +619,76 @@ impl SubgroupConv {
     /// column's taps run the other way there), so that tap kw of column u reads element
     /// stride * u + kw, or u + KW - 1 - kw.
     fn window_pieces(&self, pass: Pass, w: Window) -> [String; 2] {
+        let w = Window { vector: w.vector_for(pass), ..w };
         let (kw_n, st) = (w.kw, w.stride);
         let span = 3 * st + kw_n;
         let (mut row, mut step) = (String::new(), String::new());
         let pre = if pass == Pass::Forward { "fwd" } else { "bd" };
         for j in 0..self.nb {
-            for e in 0..span {
-                let _ = match pass {
-                    Pass::Forward => writeln!(row, "        let win{j}_{e} = fwd_tap(c{j}_0, kh, {e}u);"),
-                    _ => writeln!(
-                        row,
-                        "        let win{j}_{e} = bd_win(c{j}_0, kh, {}i);",
-                        e as i32 - (kw_n as i32 - 1)
-                    ),
-                };
+            match (w.vector, pass) {
+                (Some(_), _) => {
+                    let _ = writeln!(row, "        let vr{j} = {pre}_vrow(c{j}_0, kh);");
+                }
+                (None, Pass::Forward) => {
+                    for e in 0..span {
+                        let _ = writeln!(row, "        let win{j}_{e} = fwd_tap(c{j}_0, kh, {e}u);");
+                    }
+                }
+                (None, _) => {
+                    for e in 0..span {
+                        let dx = e as i32 - (kw_n as i32 - 1);
+                        let _ = writeln!(row, "        let win{j}_{e} = bd_win(c{j}_0, kh, {dx}i);");
+                    }
+                }
             }
         }
         channel_quad(&mut step, pass, "            ");
-        for kw in 0..kw_n {
-            for q in 0..self.ra {
-                let a: Vec<String> = (0..4).map(|t| format!("{pre}_a(arow{q}, wof{t} + {kw}u)")).collect();
-                let _ = writeln!(step, "            let av{q}_{kw} = vec4<f32>({});", a.join(", "));
+        let packed = self.packed_rows();
+        match packed {
+            // Every lane loads a different (row, channel) pair's KW taps.
+            Some(per) => {
+                let (count, wstride) = match pass {
+                    Pass::Forward => ("p.cin", "taps"),
+                    _ => ("p.cout", "p.cin * taps"),
+                };
+                for k in 0..4 / per {
+                    let _ = writeln!(
+                        step,
+                        "            let pwof{k} = min({var} + {}u + lane / {rows}u, {count} - 1u) * {wstride} + tap;",
+                        k * per,
+                        var = if pass == Pass::Forward { "ci" } else { "co" },
+                        rows = self.rows,
+                    );
+                    for kw in 0..kw_n {
+                        let _ =
+                            writeln!(step, "            let pw{k}_{kw} = {pre}_a(prow, pwof{k} + {kw}u);");
+                    }
+                }
+            }
+            None => {
+                for kw in 0..kw_n {
+                    for q in 0..self.ra {
+                        let a: Vec<String> =
+                            (0..4).map(|t| format!("{pre}_a(arow{q}, wof{t} + {kw}u)")).collect();
+                        let _ = writeln!(step, "            let av{q}_{kw} = vec4<f32>({});", a.join(", "));
+                    }
+                }
             }
         }
         // One channel at a time: its window, then every tap's FMAs, so that only one channel's
         // window is live.
         for (t, comp) in COMP.iter().enumerate() {
             for j in 0..self.nb {
-                for e in 0..span {
-                    let _ =
-                        writeln!(step, "            let x{j}_{t}_{e} = {pre}_b(win{j}_{e}, cof{t}, cok{t});");
+                match w.vector {
+                    Some(v) => self.vector_elements(&mut step, pre, w, v, j, t),
+                    None => {
+                        for e in 0..span {
+                            let _ = writeln!(
+                                step,
+                                "            let x{j}_{t}_{e} = {pre}_b(win{j}_{e}, cof{t}, cok{t});"
+                            );
+                        }
+                    }
                 }
             }
             for kw in 0..kw_n {
@@ -578,10 +697,91 @@ impl SubgroupConv {
                     let b: Vec<String> = (0..4).map(|u| format!("x{j}_{t}_{}", first + st * u)).collect();
                     let _ = writeln!(step, "            let b{j}_{t}_{kw} = vec4<f32>({});", b.join(", "));
                 }
-                self.broadcast_fmas(&mut step, "            ", t, comp, &format!("_{kw}"));
+                match packed {
+                    Some(per) => {
+                        let (k, slot) = (t as u32 / per, t as u32 % per);
+                        self.fmas_from(&mut step, "            ", &format!("{t}_{kw}"), |r| {
+                            format!("pw{k}_{kw}, {}u", slot * self.rows + r)
+                        });
+                    }
+                    None => self.broadcast_fmas(&mut step, "            ", t, comp, &format!("_{kw}")),
+                }
             }
         }
         [row, step]
+    }
+
+    /// The stores of a forward or data-gradient window: as the gathering entry point's, or one
+    /// vec4 per row and column group where the window is a vector one (its columns whole fours).
+    fn window_stores(&self, pass: Pass, w: Window) -> String {
+        if w.vector_for(pass).is_none() {
+            return self.pieces(pass)[3].clone();
+        }
+        let pre = if pass == Pass::Forward { "fwd" } else { "bd" };
+        let mut store = String::new();
+        for r in 0..self.rows() {
+            for j in 0..self.nb {
+                let _ = writeln!(store, "    {pre}_store4(c{j}_0, row0 + {r}u, acc{r}_{j});");
+            }
+        }
+        store
+    }
+
+    /// Channels of a reduction step one load of the window's weights covers, where the tile has
+    /// fewer rows than lanes (4 or 8 of 16, 4 of 8): lane l loads row l % rows of channel
+    /// l / rows, so that a 4-channel stem layer's weights take one load per tap, not four. None
+    /// for full tiles, whose lanes each load their own row.
+    fn packed_rows(&self) -> Option<u32> {
+        (self.ra == 1 && self.rows < self.lanes && self.lanes.is_multiple_of(self.rows))
+            .then(|| (self.lanes / self.rows).min(4))
+    }
+
+    /// Window elements `x{j}_{t}_{e}` of channel `t` of column group `j` from aligned fours
+    /// ([`VectorWindow`]): the lane's own, then its neighbours' through subgroup shuffles, the
+    /// tile's edge lanes loading theirs where runs are not whole rows.
+    fn vector_elements(&self, step: &mut String, pre: &str, w: Window, v: VectorWindow, j: u32, t: usize) {
+        let (left, right) = (v.pad, w.right(v.pad) as u32);
+        let st = w.stride;
+        let last = self.lanes - 1;
+        for k in 0..st {
+            let _ = writeln!(step, "            let v{j}_{t}_{k} = {pre}_v(vr{j}, cof{t}, cok{t}, {k}u);");
+        }
+        if !v.whole_rows {
+            for i in 0..left.max(right) {
+                let _ = writeln!(
+                    step,
+                    "            let g{j}_{t}_{i} = {pre}_edge(vr{j}, cof{t}, cok{t}, lane == 0u, {i}u);"
+                );
+            }
+        }
+        let edge = |value: String, i: u32, lane: u32| {
+            if v.whole_rows { value } else { format!("select({value}, g{j}_{t}_{i}, lane == {lane}u)") }
+        };
+        for e in 0..left {
+            let comp = COMP[(4 - left + e) as usize];
+            let shuffled =
+                format!("select(0.0, subgroupShuffleUp(v{j}_{t}_{}.{comp}, 1u), vr{j}.left)", st - 1);
+            let _ = writeln!(step, "            let x{j}_{t}_{e} = {};", edge(shuffled, e, 0));
+        }
+        for e in 0..4 * st {
+            let _ = writeln!(
+                step,
+                "            let x{j}_{t}_{} = v{j}_{t}_{}.{};",
+                left + e,
+                e / 4,
+                COMP[(e % 4) as usize]
+            );
+        }
+        for i in 0..right {
+            let shuffled =
+                format!("select(0.0, subgroupShuffleDown(v{j}_{t}_0.{}, 1u), vr{j}.right)", COMP[i as usize]);
+            let _ = writeln!(
+                step,
+                "            let x{j}_{t}_{} = {};",
+                left + 4 * st + i,
+                edge(shuffled, i, last)
+            );
+        }
     }
 
     /// Setup, reduction step and stores of the sliding-window backward-weight: column group j
@@ -589,6 +789,7 @@ impl SubgroupConv {
     /// of a step is input column ox * stride - pad + e, so that position t of tap u reads
     /// element stride * t + u.
     fn weight_window_pieces(&self, w: Window) -> [String; 3] {
+        let w = Window { vector: w.vector_for(Pass::BackwardWeight), ..w };
         let (l, st) = (self.lanes, w.stride);
         let (mut setup, mut step, mut store) = (String::new(), String::new(), String::new());
         for j in 0..self.nb {
@@ -601,14 +802,29 @@ impl SubgroupConv {
             "        let q0 = q;\n        q = pos_next(q0, 4u, kend, k + 4u);\n        let qa = select(0u, q0.n * p.cout * plane + q0.oy * p.ow + q0.ox, q0.ok);\n        let nb = select(0u, q0.n, q0.ok) * p.cin * p.h * p.w;\n",
         );
         for q in 0..self.ra {
-            let _ = writeln!(
-                step,
-                "        let av{q} = vec4<f32>(bw_a(arow{q}, qa), bw_a(arow{q}, qa + 1u), bw_a(arow{q}, qa + 2u), bw_a(arow{q}, qa + 3u));"
-            );
+            let _ = match w.vector {
+                // The step's 4 positions are consecutive in one row of dY: one aligned four.
+                Some(_) => writeln!(step, "        let av{q} = bww_a4(arow{q}, qa);"),
+                None => writeln!(
+                    step,
+                    "        let av{q} = vec4<f32>(bw_a(arow{q}, qa), bw_a(arow{q}, qa + 1u), bw_a(arow{q}, qa + 2u), bw_a(arow{q}, qa + 3u));"
+                ),
+            };
         }
         for j in 0..self.nb {
+            // The vector form loads the 4 * stride elements from column ox * stride as fours
+            // (elements pad .. pad + 4 * stride), the rest one by one.
+            let own = w.vector.map_or(0..0, |v| v.pad..v.pad + 4 * st);
+            for k in 0..if w.vector.is_some() { st } else { 0 } {
+                let _ = writeln!(step, "        let xv{j}_{k} = bww_b4(g{j}, q0, nb, {k}u);");
+            }
             for e in 0..3 * st + 4 {
-                let _ = writeln!(step, "        let x{j}_{e} = bww_b(g{j}, q0, nb, {e}i);");
+                let _ = if own.contains(&e) {
+                    let i = e - own.start;
+                    writeln!(step, "        let x{j}_{e} = xv{j}_{}.{};", i / 4, COMP[(i % 4) as usize])
+                } else {
+                    writeln!(step, "        let x{j}_{e} = bww_b(g{j}, q0, nb, {e}i);")
+                };
             }
             for t in 0..4 {
                 let b: Vec<String> = (0..4).map(|u| format!("x{j}_{}", st * t + u)).collect();
@@ -631,8 +847,14 @@ impl SubgroupConv {
             if self.rows == self.lanes * self.ra { String::new() } else { format!(" rows={}", self.rows) };
         let window = match self.window {
             None => String::new(),
-            Some(w) if w.stride == 1 => format!(" win={}", w.kw),
-            Some(w) => format!(" win={}/{}", w.kw, w.stride),
+            Some(w) => {
+                let stride = if w.stride == 1 { String::new() } else { format!("/{}", w.stride) };
+                let vector = match w.vector {
+                    None => String::new(),
+                    Some(v) => format!(" vec=p{}{}", v.pad, if v.whole_rows { "+rows" } else { "" }),
+                };
+                format!(" win={}{stride}{vector}", w.kw)
+            }
         };
         format!(
             "conv2d_subgroup[l={} ra={} nb={}{rows}{window}{}]",
@@ -667,11 +889,13 @@ impl SubgroupConv {
             None => t = t.fill("WINDOW", ""),
             Some(w) => {
                 let [row, step] = self.window_pieces(Pass::Forward, w);
-                t = t.fill("FWDW_ROW", row).fill("FWDW_STEP", step);
+                let store = self.window_stores(Pass::Forward, w);
+                t = t.fill("FWDW_ROW", row).fill("FWDW_STEP", step).fill("FWDW_STORE", store);
                 // The data gradient's window exists for stride 1 only.
                 if w.stride == 1 {
                     let [row, step] = self.window_pieces(Pass::BackwardData, w);
-                    t = t.fill("BDW_ROW", row).fill("BDW_STEP", step);
+                    let store = self.window_stores(Pass::BackwardData, w);
+                    t = t.fill("BDW_ROW", row).fill("BDW_STEP", step).fill("BDW_STORE", store);
                 } else {
                     t = t.fill("BDWIN", "");
                 }
@@ -706,11 +930,16 @@ pub fn all_variants() -> Vec<ShaderSource> {
     for storage in [Storage::default(), f16, f16_in] {
         for &(lanes, block, rows) in &blocks {
             let v = SubgroupConv::new(lanes, block, storage, rows);
-            // A 3x3 window (the model's, stride 1 and 2), and the widest.
-            let windows = [(3, 1), (3, 2), (MAX_WINDOW, 1), (MAX_WINDOW, 2)]
-                .map(|(kw, stride)| v.with_window(Window { kw, stride }));
+            // A 3x3 window (the model's, stride 1 and 2), and the widest; each scalar and as
+            // vectors, with edge loads and without.
             out.push(v.source());
-            out.extend(windows.map(|v| v.source()));
+            for (kw, stride) in [(3, 1), (3, 2), (MAX_WINDOW, 1), (MAX_WINDOW, 2)] {
+                let pad = kw / 2;
+                for vector in [None, Some(false), Some(true)] {
+                    let vector = vector.map(|whole_rows| VectorWindow { pad, whole_rows });
+                    out.push(v.with_window(Window { kw, stride, vector }).source());
+                }
+            }
         }
     }
     out
@@ -782,6 +1011,12 @@ fn launch(
     for (slot, t) in [(1, x), (2, w), (3, gy), (4, bias)] {
         bindings.push(t.unwrap_or(any).bind(slot));
     }
+    // The vector windows read x and dY a second time as fours and store the output as fours
+    // (bound only where used).
+    for (slot, t) in [(6, x), (7, gy)] {
+        bindings.push(t.unwrap_or(any).bind(slot));
+    }
+    bindings.push(out.bind(8));
     params.has_bias = bias.is_some() as u32;
     let col_tiles = (params.n as usize).div_ceil(cols as usize);
     let groups = if pass == Pass::BackwardWeight {
@@ -886,7 +1121,7 @@ pub(crate) fn forward_epilogue_raw(
     }
     let mut params = Params::new(g, m, n, k, k);
     params.flags = residual.is_some() as u32 | (relu as u32) << 1;
-    let win = window(Pass::Forward, g, kernel);
+    let win = window(Pass::Forward, g, kernel, Conv2dKernel::FAMILY.lanes(x.gpu()));
     launch(Pass::Forward, kernel, &out, params, 1, Some(x), Some(w), residual, bias, win)?;
     Ok(out)
 }
@@ -915,7 +1150,7 @@ pub(crate) fn backward_data_raw(
         return matmul_raw(w, gy, pr, kernel.matmul(), 1.0)?.reshape(&[g.batch, g.cin, g.h, g.w]);
     }
     let params = Params::new(g, m, n, k, k);
-    let win = window(Pass::BackwardData, g, kernel);
+    let win = window(Pass::BackwardData, g, kernel, Conv2dKernel::FAMILY.lanes(gy.gpu()));
     launch(Pass::BackwardData, kernel, &out, params, 1, None, Some(w), Some(gy), None, win)?;
     Ok(out)
 }
@@ -972,7 +1207,13 @@ pub(crate) fn backward_weight_raw(
         };
         return matmul_sum_batch_raw(gy, x, pr, 1.0)?.reshape(&[g.cout, g.cin, 1, 1]);
     }
-    backward_weight_with(gy, x, g, kernel, window(Pass::BackwardWeight, g, kernel))
+    backward_weight_with(
+        gy,
+        x,
+        g,
+        kernel,
+        window(Pass::BackwardWeight, g, kernel, Conv2dKernel::FAMILY.lanes(x.gpu())),
+    )
 }
 
 /// Whether a 1x1 convolution's weight gradient runs as the subgroup matmul that sums the
@@ -1323,8 +1564,10 @@ mod tests {
                 .unwrap()
         };
         let sub = Conv2dKernel::Subgroup;
-        let both = |g: &Conv2dGeometry| [window(Pass::Forward, g, sub), window(Pass::BackwardData, g, sub)];
-        let win = |kw: u32, stride: u32| Some(Window { kw, stride });
+        let both = |g: &Conv2dGeometry| {
+            [window(Pass::Forward, g, sub, None), window(Pass::BackwardData, g, sub, None)]
+        };
+        let win = |kw: u32, stride: u32| Some(Window { kw, stride, vector: None });
         assert_eq!(both(&geo(8, 8, (3, 3), 1, 1)), [win(3, 1), win(3, 1)]);
         // ow = 6 with no padding, w = 8: only the data gradient's rows are whole fours.
         assert_eq!(both(&geo(8, 8, (3, 3), 1, 0)), [None, win(3, 1)]);
@@ -1337,13 +1580,41 @@ mod tests {
         assert_eq!(both(&geo(8, 8, (3, 1), 1, 1)), [None, None]);
         // Wider than the window kernels unroll.
         assert_eq!(both(&geo(8, 15, (1, 8), 1, 0)), [None, None]);
-        let weight = |g: &Conv2dGeometry| window(Pass::BackwardWeight, g, sub);
+        let weight = |g: &Conv2dGeometry| window(Pass::BackwardWeight, g, sub, None);
         assert_eq!(weight(&geo(8, 8, (3, 3), 1, 1)), win(3, 1));
         assert_eq!(weight(&geo(15, 16, (3, 3), 2, 1)), win(3, 2));
         assert_eq!(weight(&geo(8, 8, (3, 3), 1, 0)), None);
         // Kernel rows wider than one vec4 of columns.
         assert_eq!(weight(&geo(8, 8, (3, 5), 1, 2)), None);
-        assert_eq!(window(Pass::Forward, &geo(8, 8, (3, 3), 1, 1), Conv2dKernel::Tiled), None);
+        assert_eq!(window(Pass::Forward, &geo(8, 8, (3, 3), 1, 1), Conv2dKernel::Tiled, None), None);
+    }
+
+    #[test]
+    fn vector_windows_need_rows_of_aligned_fours_and_neighbours_within_one() {
+        if window_off() || std::env::var("DECISIONNCE_CONV_VECTOR_WINDOW").is_ok() {
+            return;
+        }
+        let geo = |hw: usize, k: usize, stride: usize, pad: usize| {
+            Conv2dGeometry::new(&[2, 3, hw, hw], &[5, 3, k, k], None, Conv2dOptions::new(stride, pad))
+                .unwrap()
+        };
+        let v = |pad: u32, whole_rows: bool| Some(VectorWindow { pad, whole_rows });
+        let passes = |g: &Conv2dGeometry, lanes: u32| {
+            [Pass::Forward, Pass::BackwardData, Pass::BackwardWeight].map(|p| vector_window(p, g, lanes))
+        };
+        // The tiny model's 32x32 3x3s: at 16 lanes a subgroup's 64 columns are two whole rows.
+        assert_eq!(passes(&geo(32, 3, 1, 1), 16), [v(1, true), v(1, true), v(1, false)]);
+        // RN50's 56x56: rows of 56 end inside a subgroup's columns, so its edge lanes load.
+        assert_eq!(passes(&geo(56, 3, 1, 1), 16), [v(1, false), v(1, false), v(1, false)]);
+        assert_eq!(passes(&geo(56, 3, 1, 1), 8)[0], v(1, false));
+        // The stem (64 -> 32, stride 2): the forward reads 64 = 2 * 32; no strided data window.
+        assert_eq!(passes(&geo(64, 3, 2, 1), 16), [v(1, true), None, v(1, false)]);
+        // Rows of 14 are not fours; without padding the forward's rows shrink (w != ow).
+        assert_eq!(passes(&geo(14, 3, 1, 1), 16), [None, None, None]);
+        assert_eq!(passes(&geo(16, 3, 1, 0), 16)[..2], [None, None]);
+        // A 7x7 stride-2 stem: three values left of a lane's eight, two right; its weight
+        // gradient's window would need more than one four beside them.
+        assert_eq!(passes(&geo(64, 7, 2, 3), 16), [v(3, true), None, None]);
     }
 
     /// The sliding-window kernels against the CPU reference and against the gathering kernels
@@ -1374,13 +1645,29 @@ mod tests {
             (2, 3, 5, 10, 16, 3, 4, 2, 1),
             (2, 3, 4, 11, 16, 7, 7, 2, 3),
             (1, 3, 4, 9, 9, 7, 7, 2, 3),
+            // Rows longer than a tile's columns (its edge lanes load their neighbours), and a
+            // stem whose rows are not whole runs either.
+            (2, 5, 6, 3, 80, 3, 3, 1, 1),
+            (1, 3, 4, 4, 80, 3, 3, 2, 1),
+            (2, 9, 17, 3, 24, 5, 5, 1, 2),
         ];
         let mut dtypes = vec![Dtype::F32];
         if gpu.supports_f16() {
             dtypes.push(Dtype::F16);
         }
         let kernel = Conv2dKernel::Subgroup;
-        let mut windows = 0;
+        let lanes = Conv2dKernel::FAMILY.lanes(&gpu);
+        // Besides the default (checked through the op): the gathering kernel, the scalar window,
+        // and a vector window loading its tile's edges where the default's runs are whole rows.
+        let variants = |win: Window| {
+            let mut out = vec![("gathering", None), ("scalar window", Some(Window { vector: None, ..win }))];
+            if let Some(v) = win.vector.filter(|v| v.whole_rows) {
+                let edges = VectorWindow { whole_rows: false, ..v };
+                out.push(("edge-loading vector window", Some(Window { vector: Some(edges), ..win })));
+            }
+            out
+        };
+        let (mut windows, mut vectors) = (0, 0);
         for (i, &(n, cin, cout, h, w, kh, kw, stride, pad)) in cases.iter().enumerate() {
             let opts = Conv2dOptions::new(stride, pad);
             let g = Conv2dGeometry::new(&[n, cin, h, w], &[cout, cin, kh, kw], None, opts).unwrap();
@@ -1414,36 +1701,47 @@ mod tests {
                 }
                 let want = cpu::forward(&xd, &wd, Some(&bd), &g);
                 close("forward", &forward_raw(&x, &wt, Some(&b), &g, kernel).unwrap(), &want);
-                if window(Pass::Forward, &g, kernel).is_some() {
+                if let Some(win) = window(Pass::Forward, &g, kernel, lanes) {
                     windows += 1;
-                    let out = Tensor::empty_dtype(&gpu, &g.out_shape(), dtype).unwrap();
-                    let k = cin * kh * kw;
-                    let params = Params::new(&g, cout, n * g.oh * g.ow, k, k);
-                    let (x, wt, b) = (Some(&x), Some(&wt), Some(&b));
-                    launch(Pass::Forward, kernel, &out, params, 1, x, wt, None, b, None).unwrap();
-                    close("gathering forward", &out, &want);
+                    vectors += win.vector.is_some() as usize;
+                    for (what, win) in variants(win) {
+                        let out = Tensor::empty_dtype(&gpu, &g.out_shape(), dtype).unwrap();
+                        let k = cin * kh * kw;
+                        let params = Params::new(&g, cout, n * g.oh * g.ow, k, k);
+                        let (x, wt, b) = (Some(&x), Some(&wt), Some(&b));
+                        launch(Pass::Forward, kernel, &out, params, 1, x, wt, None, b, win).unwrap();
+                        close(&format!("{what} forward"), &out, &want);
+                    }
                 }
                 let want = cpu::backward_data(&gd, &wd, &g);
                 close("dX", &backward_data_raw(&gy, &wt, &g, kernel).unwrap(), &want);
-                if window(Pass::BackwardData, &g, kernel).is_some() {
+                if let Some(win) = window(Pass::BackwardData, &g, kernel, lanes) {
                     windows += 1;
-                    let out = Tensor::empty_dtype(&gpu, &[n, cin, h, w], dtype).unwrap();
-                    let k = cout * kh * kw;
-                    let params = Params::new(&g, cin, n * h * w, k, k);
-                    let (wt, gy) = (Some(&wt), Some(&gy));
-                    launch(Pass::BackwardData, kernel, &out, params, 1, None, wt, gy, None, None).unwrap();
-                    close("gathering dX", &out, &want);
+                    vectors += win.vector.is_some() as usize;
+                    for (what, win) in variants(win) {
+                        let out = Tensor::empty_dtype(&gpu, &[n, cin, h, w], dtype).unwrap();
+                        let k = cout * kh * kw;
+                        let params = Params::new(&g, cin, n * h * w, k, k);
+                        let (wt, gy) = (Some(&wt), Some(&gy));
+                        launch(Pass::BackwardData, kernel, &out, params, 1, None, wt, gy, None, win).unwrap();
+                        close(&format!("{what} dX"), &out, &want);
+                    }
                 }
                 let want = cpu::backward_weight(&gd, &xd, &g);
                 // Sums over every position: scaled as the reference's largest entry.
                 close("dW", &backward_weight_raw(&gy, &x, &g, kernel).unwrap(), &want);
-                if window(Pass::BackwardWeight, &g, kernel).is_some() {
+                if let Some(win) = window(Pass::BackwardWeight, &g, kernel, lanes) {
                     windows += 1;
-                    close("gathering dW", &backward_weight_with(&gy, &x, &g, kernel, None).unwrap(), &want);
+                    vectors += win.vector.is_some() as usize;
+                    for (what, win) in variants(win) {
+                        let got = backward_weight_with(&gy, &x, &g, kernel, win).unwrap();
+                        close(&format!("{what} dW"), &got, &want);
+                    }
                 }
             }
         }
         assert!(window_off() || windows >= 25, "only {windows} window launches");
+        assert!(window_off() || vectors >= 12, "only {vectors} vector window launches");
     }
 
     #[test]

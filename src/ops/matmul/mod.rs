@@ -88,6 +88,8 @@ struct Variant {
     a_vec: bool,
     b_vec: bool,
     gelu: bool,
+    /// N is a multiple of 4: the `subgroup` kernel stores C as vec4s.
+    c_vec: bool,
     /// At most one subgroup's width of rows: the column groups of the one-row-register tile the
     /// `subgroup` kernel then takes (see `few_rows_groups`), 0 for the default tile.
     few_rows: u32,
@@ -132,6 +134,7 @@ impl Variant {
             a_vec: vectorised && (if ta { pr.m.is_multiple_of(4) } else { pr.k.is_multiple_of(4) }),
             b_vec: vectorised && (if tb { pr.k.is_multiple_of(4) } else { pr.n.is_multiple_of(4) }),
             gelu,
+            c_vec: kernel == MatmulKernel::Subgroup && pr.n.is_multiple_of(4) && vector_stores_enabled(),
             few_rows: if kernel == MatmulKernel::Subgroup && pr.m <= lanes as usize {
                 few_rows_groups(pr.n, lanes)
             } else {
@@ -192,6 +195,7 @@ pub fn all_variants() -> Vec<ShaderSource> {
                 a_vec: bits & 4 != 0,
                 b_vec: bits & 8 != 0,
                 gelu: bits & 16 != 0,
+                c_vec: false,
                 few_rows: 0,
                 dtype: if bits & 32 != 0 { Dtype::F16 } else { Dtype::F32 },
             };
@@ -200,8 +204,9 @@ pub fn all_variants() -> Vec<ShaderSource> {
             }
             out.push(v.source(8));
             if kernel == MatmulKernel::Subgroup {
-                // 512-bit lavapipe's width, with its own default block.
+                // 512-bit lavapipe's width, with its own default block; and the vec4 stores.
                 out.push(v.source(16));
+                out.push(Variant { c_vec: true, ..v }.source(8));
             }
             if kernel == MatmulKernel::Subgroup && few_rows_enabled() {
                 for groups in [1, 4] {
@@ -245,8 +250,19 @@ fn sg_variant(v: Variant, lanes: u32) -> SubgroupVariant {
         a_vec: v.a_vec,
         b_vec: v.b_vec,
         gelu: v.gelu,
+        c_vec: v.c_vec,
         dtype: v.dtype,
     }
+}
+
+/// Whether the `subgroup` kernel stores C as vec4s where N allows; not with
+/// DECISIONNCE_MATMUL_VECTOR_STORES=off, for comparison.
+fn vector_stores_enabled() -> bool {
+    static OFF: OnceLock<bool> = OnceLock::new();
+    !*OFF.get_or_init(|| {
+        std::env::var("DECISIONNCE_MATMUL_VECTOR_STORES")
+            .is_ok_and(|v| matches!(v.trim(), "off" | "0" | "false"))
+    })
 }
 
 /// The longest reduction one launch of `kernel` runs on a software adapter. lavapipe (Mesa's
@@ -500,6 +516,9 @@ fn launch(
     if let Some(pre) = pre {
         bindings.push(pre.bind(5));
     }
+    // The vec4 views of C and the pre-activation the vector stores write (bound where used).
+    bindings.push(out.bind(6));
+    bindings.push(pre.unwrap_or(out).bind(7));
     let flops = 2 * (pr.m * pr.n * pr.k * pr.batch) as u64;
     gpu.dispatch_counted(&k, bytemuck::bytes_of(&params), &bindings, groups, flops)
 }

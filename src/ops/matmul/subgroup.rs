@@ -28,11 +28,58 @@ pub(crate) struct SubgroupVariant {
     pub b_vec: bool,
     /// The stores apply QuickGELU and keep the pre-activation (`super::with_epilogue`).
     pub gelu: bool,
+    /// N is a multiple of 4: C's rows are stored as vec4s (`VECTOR_STORES`).
+    pub c_vec: bool,
     /// Storage type of the operands and the result (`Template::storage`).
     pub dtype: Dtype,
 }
 
 const COMP: [&str; 4] = ["x", "y", "z", "w"];
+
+/// The vec4 stores of C where N is a multiple of 4 (so a vec4 of a row is whole and aligned):
+/// C bound a second time as vec4s at binding 6, which the entry point then uses instead of C's
+/// scalar binding 3. The bias and alpha as `pre_activation`.
+const VECTOR_STORES: &str = "@group(0) @binding(6) var<storage, read_write> c4: array<vec4<S>>;
+
+fn pre_activation4(col: u32, v: vec4<f32>) -> vec4<f32> {
+    var z = p.alpha * v;
+    if ((p.flags & 1u) != 0u) {
+        z = z + vec4<f32>(f32(bias[col]), f32(bias[col + 1u]), f32(bias[col + 2u]), f32(bias[col + 3u]));
+    }
+    return z;
+}
+
+fn store4(c_off: u32, row: u32, col: u32, v: vec4<f32>) {
+    if (row < p.m && col < p.n) {
+        c4[(c_off + row * p.n + col) >> 2u] = vec4<S>(pre_activation4(col, v));
+    }
+}
+";
+
+/// [`VECTOR_STORES`] with QuickGELU, keeping the pre-activation at binding 7 (the vec4 view of
+/// the scalar epilogue's binding 5).
+const VECTOR_GELU_STORES: &str = "@group(0) @binding(6) var<storage, read_write> c4: array<vec4<S>>;
+@group(0) @binding(7) var<storage, read_write> pre4: array<vec4<S>>;
+
+fn pre_activation4(col: u32, v: vec4<f32>) -> vec4<f32> {
+    var z = p.alpha * v;
+    if ((p.flags & 1u) != 0u) {
+        z = z + vec4<f32>(f32(bias[col]), f32(bias[col + 1u]), f32(bias[col + 2u]), f32(bias[col + 3u]));
+    }
+    return z;
+}
+
+fn store4(c_off: u32, row: u32, col: u32, v: vec4<f32>) {
+    if (row < p.m && col < p.n) {
+        let i = (c_off + row * p.n + col) >> 2u;
+        let z = pre_activation4(col, v);
+        pre4[i] = vec4<S>(z);
+        let t = 1.702 * z;
+        let e = exp(-abs(t));
+        c4[i] = vec4<S>(z * select(e / (1.0 + e), 1.0 / (1.0 + e), t >= vec4<f32>(0.0)));
+    }
+}
+";
 
 impl SubgroupVariant {
     pub fn rows(&self) -> u32 {
@@ -49,7 +96,7 @@ impl SubgroupVariant {
     /// The program's name in the pipeline cache.
     pub fn key(&self) -> String {
         format!(
-            "matmul_subgroup[l={} ra={} nb={} ta={} tb={} av={} bv={} gelu={}{}]",
+            "matmul_subgroup[l={} ra={} nb={} ta={} tb={} av={} bv={} gelu={}{}{}]",
             self.lanes,
             self.ra,
             self.nb,
@@ -58,6 +105,7 @@ impl SubgroupVariant {
             self.a_vec as u8,
             self.b_vec as u8,
             self.gelu as u8,
+            if self.c_vec { " cv=1" } else { "" },
             super::dtype_key(self.dtype)
         )
     }
@@ -172,13 +220,16 @@ impl SubgroupVariant {
                 let _ = writeln!(store, "    store4(c_off, row0 + {r}u, col0 + {}u, acc{r}_{j});", 4 * l * j);
             }
         }
-        let t = Template::new(shader("matmul_subgroup"), self.key())
+        let mut t = Template::new(shader("matmul_subgroup"), self.key())
             .set_u32("LANES", l)
             .set_u32("ROWS", self.rows())
             .set_u32("COLS", self.cols())
             .fill("DECLARE", declare)
             .fill("STEP", step)
             .fill("STORE", store);
+        if self.c_vec {
+            t = t.fill("STORE4", if self.gelu { VECTOR_GELU_STORES } else { VECTOR_STORES });
+        }
         super::with_epilogue(t, self.gelu).storage(self.dtype).build()
     }
 }

@@ -288,7 +288,9 @@ struct Window {
 /// last lanes load those from memory, and not even they where every run of a subgroup's columns
 /// is whole rows (`whole_rows`: the row divides 4 * lanes), whose ends are the zero padding.
 /// Needs the row read to be the row written times the stride (w = stride * ow forward, w = ow
-/// backward-data), which makes the fours aligned.
+/// backward-data), which makes the fours aligned. The weight gradient's window, whose lanes all
+/// walk the same positions, loads dY's four positions and its own 4 * stride inputs as fours and
+/// the values beside them one by one.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 struct VectorWindow {
     pad: u32,

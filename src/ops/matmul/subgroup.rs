@@ -38,8 +38,8 @@ const COMP: [&str; 4] = ["x", "y", "z", "w"];
 
 /// The vec4 stores of C where N is a multiple of 4 (so a vec4 of a row is whole and aligned):
 /// C bound a second time as vec4s at binding 6, which the entry point then uses instead of C's
-/// scalar binding 3. The bias and alpha as `pre_activation`.
-const VECTOR_STORES: &str = "@group(0) @binding(6) var<storage, read_write> c4: array<vec4<S>>;
+/// scalar binding 3; the bias and alpha as `pre_activation`. Followed by one of the two `store4`s.
+const VECTOR_C: &str = "@group(0) @binding(6) var<storage, read_write> c4: array<vec4<S>>;
 
 fn pre_activation4(col: u32, v: vec4<f32>) -> vec4<f32> {
     var z = p.alpha * v;
@@ -48,26 +48,18 @@ fn pre_activation4(col: u32, v: vec4<f32>) -> vec4<f32> {
     }
     return z;
 }
+";
 
-fn store4(c_off: u32, row: u32, col: u32, v: vec4<f32>) {
+const VECTOR_STORE4: &str = "fn store4(c_off: u32, row: u32, col: u32, v: vec4<f32>) {
     if (row < p.m && col < p.n) {
         c4[(c_off + row * p.n + col) >> 2u] = vec4<S>(pre_activation4(col, v));
     }
 }
 ";
 
-/// [`VECTOR_STORES`] with QuickGELU, keeping the pre-activation at binding 7 (the vec4 view of
-/// the scalar epilogue's binding 5).
-const VECTOR_GELU_STORES: &str = "@group(0) @binding(6) var<storage, read_write> c4: array<vec4<S>>;
-@group(0) @binding(7) var<storage, read_write> pre4: array<vec4<S>>;
-
-fn pre_activation4(col: u32, v: vec4<f32>) -> vec4<f32> {
-    var z = p.alpha * v;
-    if ((p.flags & 1u) != 0u) {
-        z = z + vec4<f32>(f32(bias[col]), f32(bias[col + 1u]), f32(bias[col + 2u]), f32(bias[col + 3u]));
-    }
-    return z;
-}
+/// With QuickGELU, keeping the pre-activation at binding 7 (the vec4 view of the scalar
+/// epilogue's binding 5).
+const VECTOR_GELU_STORE4: &str = "@group(0) @binding(7) var<storage, read_write> pre4: array<vec4<S>>;
 
 fn store4(c_off: u32, row: u32, col: u32, v: vec4<f32>) {
     if (row < p.m && col < p.n) {
@@ -228,7 +220,8 @@ impl SubgroupVariant {
             .fill("STEP", step)
             .fill("STORE", store);
         if self.c_vec {
-            t = t.fill("STORE4", if self.gelu { VECTOR_GELU_STORES } else { VECTOR_STORES });
+            let store4 = if self.gelu { VECTOR_GELU_STORE4 } else { VECTOR_STORE4 };
+            t = t.fill("STORE4", format!("{VECTOR_C}{store4}"));
         }
         super::with_epilogue(t, self.gelu).storage(self.dtype).build()
     }

@@ -185,6 +185,54 @@ fn conv2d_backward_data(
     // @BD_STORE
 }
 
+// ---- whole fours ----
+//
+// Where a lane's 4 columns are 4 consecutive elements of one row or plane (the vector windows,
+// and the gathering passes' `Quads` in src/ops/conv2d.rs), the kernels read X and dY and write
+// the output as vec4s: the same tensors bound a second time, as arrays of fours.
+
+@group(0) @binding(6) var<storage, read> x4: array<vec4<S>>;
+@group(0) @binding(7) var<storage, read> gy4: array<vec4<S>>;
+@group(0) @binding(8) var<storage, read_write> out4: array<vec4<O>>;
+
+// X at a tap of 4 consecutive columns of one plane (a 1x1 stride-1 unpadded forward), from
+// the first column's tap; `cof` and `cin_ok` as fwd_b's.
+fn fwd_b4(t: Tap, cof: u32, cin_ok: bool) -> vec4<f32> {
+    let ok = t.ok && cin_ok;
+    return select(vec4<f32>(0.0), vec4<f32>(x4[select(0u, t.off + cof, ok) / 4u]), ok);
+}
+
+// dY at the tap of 4 consecutive columns (a 1x1 stride-1 unpadded data gradient).
+fn bd_b4(t: Tap, cof: u32, co_ok: bool) -> vec4<f32> {
+    let ok = t.ok && co_ok;
+    return select(vec4<f32>(0.0), vec4<f32>(gy4[select(0u, t.off + cof, ok) / 4u]), ok);
+}
+
+// The stores of 4 consecutive outputs, whole and aligned, as one vec4.
+
+// fwd_store's epilogue on four outputs (the residual, bound in gy's slot, read as a vec4 too).
+fn fwd_store4(c: FwdCol, row: u32, v: vec4<f32>) {
+    if (row < p.m && c.ok) {
+        let i = (c.ybase + row * p.oh * p.ow) / 4u;
+        var y = v;
+        if (p.has_bias != 0u) {
+            y = y + vec4<f32>(f32(bias[row]));
+        }
+        if ((p.flags & 1u) != 0u) {
+            y = y + vec4<f32>(gy4[i]);
+        }
+        if ((p.flags & 2u) != 0u) {
+            y = max(y, vec4<f32>(0.0));
+        }
+        out4[i] = vec4<O>(y);
+    }
+}
+
+fn bd_store4(c: BdCol, row: u32, v: vec4<f32>) {
+    if (row < p.m && c.ok) {
+        out4[(c.xout + row * p.h * p.w) / 4u] = vec4<O>(v);
+    }
+}
 // @WINDOW_BEGIN
 // ---- forward and (stride 1) backward-data with a sliding window ----
 //
@@ -211,10 +259,7 @@ fn bd_win(c: BdCol, kh: u32, dx: i32) -> Tap {
 // stride of them, starting at `col` = its first column * stride) are whole aligned fours, loaded
 // as vectors; the values left and right of them are its neighbour lanes' (subgroup shuffles), or
 // the row's zero padding (`left`, `right` false), or at the tile's edges loaded one by one.
-// The same tensors are bound a second time as vectors (x4, gy4).
-
-@group(0) @binding(6) var<storage, read> x4: array<vec4<S>>;
-@group(0) @binding(7) var<storage, read> gy4: array<vec4<S>>;
+// The same tensors are bound a second time as vectors (x4, gy4, above).
 
 struct VRow {
     ok: bool,
@@ -260,33 +305,6 @@ fn bd_edge(r: VRow, cof: u32, cok: bool, first: bool, e: u32) -> f32 {
     return select(0.0, f32(gy[select(0u, idx, ok)]), ok);
 }
 
-// A vector window's stores: a lane's 4 columns are 4 consecutive outputs of one row, whole and
-// aligned, stored as one vec4 (the output bound a second time, as vec4s).
-@group(0) @binding(8) var<storage, read_write> out4: array<vec4<O>>;
-
-// fwd_store's epilogue on four outputs (the residual, bound in gy's slot, read as a vec4 too).
-fn fwd_store4(c: FwdCol, row: u32, v: vec4<f32>) {
-    if (row < p.m && c.ok) {
-        let i = (c.ybase + row * p.oh * p.ow) / 4u;
-        var y = v;
-        if (p.has_bias != 0u) {
-            y = y + vec4<f32>(f32(bias[row]));
-        }
-        if ((p.flags & 1u) != 0u) {
-            y = y + vec4<f32>(gy4[i]);
-        }
-        if ((p.flags & 2u) != 0u) {
-            y = max(y, vec4<f32>(0.0));
-        }
-        out4[i] = vec4<O>(y);
-    }
-}
-
-fn bd_store4(c: BdCol, row: u32, v: vec4<f32>) {
-    if (row < p.m && c.ok) {
-        out4[(c.xout + row * p.h * p.w) / 4u] = vec4<O>(v);
-    }
-}
 
 @compute @workgroup_size(LANES, 1, 1)
 fn conv2d_forward_window(

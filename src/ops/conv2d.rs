@@ -419,6 +419,35 @@ struct SubgroupConv {
     storage: Storage,
     /// What the sliding-window entry points are unrolled for, if the program has them.
     window: Option<Window>,
+    /// How the gathering forward and data-gradient entry points treat a lane's 4 columns.
+    quads: Option<Quads>,
+}
+
+/// A gathering (windowless) forward or data-gradient pass whose written plane (oh * ow, or h * w)
+/// is a multiple of 4: a lane's 4 columns, which start at a multiple of 4, are then 4 consecutive
+/// outputs of one image, stored as one vec4 (on lavapipe a store costs most of a load's loop
+/// per float, so this is the cheap half of a small map's GEMM). With `loads` (a 1x1 stride-1
+/// unpadded convolution, whose input positions are its output positions) they are also 4
+/// consecutive inputs of each channel, loaded as one vec4 instead of four floats.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+struct Quads {
+    loads: bool,
+}
+
+/// The [`Quads`] of a gathering launch of `pass` with `params`, where its plane allows; not
+/// with DECISIONNCE_CONV_QUADS=off, for comparison.
+fn quads(pass: Pass, params: &Params) -> Option<Quads> {
+    static OFF: OnceLock<bool> = OnceLock::new();
+    let off = *OFF.get_or_init(|| {
+        std::env::var("DECISIONNCE_CONV_QUADS").is_ok_and(|v| matches!(v.trim(), "off" | "0" | "false"))
+    });
+    let plane = match pass {
+        Pass::Forward => params.oh * params.ow,
+        Pass::BackwardData => params.h * params.w,
+        Pass::BackwardWeight => return None,
+    };
+    let pointwise = params.kh == 1 && params.kw == 1 && params.stride == 1 && params.pad == 0;
+    (!off && plane.is_multiple_of(4)).then_some(Quads { loads: pointwise })
 }
 
 const COMP: [&str; 4] = ["x", "y", "z", "w"];
@@ -466,11 +495,15 @@ impl SubgroupConv {
         let full = lanes * ra;
         let rows =
             if ra == 1 { (needed.max(1) as u32).next_multiple_of(4).clamp(full.min(4), full) } else { full };
-        Self { lanes, ra, nb, rows, storage, window: None }
+        Self { lanes, ra, nb, rows, storage, window: None, quads: None }
     }
     /// This program with sliding-window entry points.
     fn with_window(self, w: Window) -> Self {
         Self { window: Some(w), ..self }
+    }
+    /// This program with its gathering forward and data-gradient passes on whole fours.
+    fn with_quads(self, q: Quads) -> Self {
+        Self { quads: Some(q), ..self }
     }
     /// The entry point of `pass`: the window's where this program has one.
     fn entry(&self, pass: Pass) -> &'static str {
@@ -564,12 +597,17 @@ impl SubgroupConv {
                         "                let av{q} = vec4<f32>({pre}_a(arow{q}, wof0), {pre}_a(arow{q}, wof1), {pre}_a(arow{q}, wof2), {pre}_a(arow{q}, wof3));"
                     );
                 }
+                let quad_loads = self.quads.is_some_and(|q| q.loads);
                 for j in 0..self.nb {
                     for t in 0..4 {
-                        let _ = writeln!(
-                            step,
-                            "                let b{j}_{t} = vec4<f32>({pre}_b(t{j}_0, cof{t}, cok{t}), {pre}_b(t{j}_1, cof{t}, cok{t}), {pre}_b(t{j}_2, cof{t}, cok{t}), {pre}_b(t{j}_3, cof{t}, cok{t}));"
-                        );
+                        let _ = if quad_loads {
+                            writeln!(step, "                let b{j}_{t} = {pre}_b4(t{j}_0, cof{t}, cok{t});")
+                        } else {
+                            writeln!(
+                                step,
+                                "                let b{j}_{t} = vec4<f32>({pre}_b(t{j}_0, cof{t}, cok{t}), {pre}_b(t{j}_1, cof{t}, cok{t}), {pre}_b(t{j}_2, cof{t}, cok{t}), {pre}_b(t{j}_3, cof{t}, cok{t}));"
+                            )
+                        };
                     }
                 }
             }
@@ -601,15 +639,19 @@ impl SubgroupConv {
             }
         }
         self.fmas(&mut step);
-        for r in 0..self.rows() {
-            for (j, u, off) in self.columns() {
-                let c = COMP[u as usize];
-                let _ = match pass {
-                    Pass::BackwardWeight => {
-                        writeln!(store, "    bw_store(wg.z, row0 + {r}u, col0 + {off}u, acc{r}_{j}.{c});")
-                    }
-                    _ => writeln!(store, "    {pre}_store(c{j}_{u}, row0 + {r}u, acc{r}_{j}.{c});"),
-                };
+        if pass != Pass::BackwardWeight && self.quads.is_some() {
+            store = self.vec4_stores(pre);
+        } else {
+            for r in 0..self.rows() {
+                for (j, u, off) in self.columns() {
+                    let c = COMP[u as usize];
+                    let _ = match pass {
+                        Pass::BackwardWeight => {
+                            writeln!(store, "    bw_store(wg.z, row0 + {r}u, col0 + {off}u, acc{r}_{j}.{c});")
+                        }
+                        _ => writeln!(store, "    {pre}_store(c{j}_{u}, row0 + {r}u, acc{r}_{j}.{c});"),
+                    };
+                }
             }
         }
         [setup, tap, step, store]
@@ -716,10 +758,15 @@ impl SubgroupConv {
     /// The stores of a forward or data-gradient window: as the gathering entry point's, or one
     /// vec4 per row and column group where the window is a vector one (its columns whole fours).
     fn window_stores(&self, pass: Pass, w: Window) -> String {
-        if w.vector_for(pass).is_none() {
-            return self.pieces(pass)[3].clone();
-        }
         let pre = if pass == Pass::Forward { "fwd" } else { "bd" };
+        match w.vector_for(pass) {
+            Some(_) => self.vec4_stores(pre),
+            None => Self { quads: None, ..*self }.pieces(pass)[3].clone(),
+        }
+    }
+
+    /// One vec4 store (`fwd_store4` or `bd_store4`) per row and column group.
+    fn vec4_stores(&self, pre: &str) -> String {
         let mut store = String::new();
         for r in 0..self.rows() {
             for j in 0..self.nb {
@@ -858,8 +905,13 @@ impl SubgroupConv {
                 format!(" win={}{stride}{vector}", w.kw)
             }
         };
+        let quads = match self.quads {
+            None => "",
+            Some(Quads { loads: false }) => " q4",
+            Some(Quads { loads: true }) => " q4+loads",
+        };
         format!(
-            "conv2d_subgroup[l={} ra={} nb={}{rows}{window}{}]",
+            "conv2d_subgroup[l={} ra={} nb={}{rows}{window}{quads}{}]",
             self.lanes,
             self.ra,
             self.nb,
@@ -935,6 +987,7 @@ pub fn all_variants() -> Vec<ShaderSource> {
             // A 3x3 window (the model's, stride 1 and 2), and the widest; each scalar and as
             // vectors, with edge loads and without.
             out.push(v.source());
+            out.extend([false, true].map(|loads| v.with_quads(Quads { loads }).source()));
             for (kw, stride) in [(3, 1), (3, 2), (MAX_WINDOW, 1), (MAX_WINDOW, 2)] {
                 let pad = kw / 2;
                 for vector in [None, Some(false), Some(true)] {
@@ -951,6 +1004,9 @@ pub fn all_variants() -> Vec<ShaderSource> {
 /// (`None`: shaders/conv2d.wgsl as it stands).
 /// `rows` is the GEMM's row count (the channels the pass writes, or for backward-weight its output
 /// channels), `cols` its column count (positions, or backward-weight's weight entries).
+// The pass, its GEMM's size, its storage and its geometry's two program choices: one call site
+// each, so a struct would only rename them.
+#[allow(clippy::too_many_arguments)]
 fn program(
     gpu: &Gpu,
     kernel: Conv2dKernel,
@@ -959,6 +1015,7 @@ fn program(
     cols: usize,
     storage: Storage,
     window: Option<Window>,
+    quads: Option<Quads>,
 ) -> Result<(u32, u32, Option<SubgroupConv>)> {
     match kernel {
         Conv2dKernel::Subgroup => {
@@ -972,7 +1029,12 @@ fn program(
                 _ => small_block(pass, rows, cols, lanes).unwrap_or_else(|| subgroup_block(lanes)),
             };
             let v = SubgroupConv::new(lanes, block, storage, rows);
-            let v = window.map_or(v, |w| v.with_window(w));
+            // A window's launch runs its window entry point, which has its own loads and stores.
+            let v = match (window, quads) {
+                (Some(w), _) => v.with_window(w),
+                (None, Some(q)) => v.with_quads(q),
+                (None, None) => v,
+            };
             Ok((v.rows(), v.cols(), Some(v)))
         }
         Conv2dKernel::Tiled => Ok((64, 64, None)),
@@ -1002,8 +1064,9 @@ fn launch(
     // slots a pass never reads (and a missing bias) are bound to one of its real inputs.
     let any = x.or(w).or(gy).ok_or_else(|| Error::invalid("conv2d", "a launch needs an input"))?;
     let storage = Storage { input: any.dtype(), out: out.dtype() };
+    let quads = quads(pass, &params);
     let (rows, cols, variant) =
-        program(gpu, kernel, pass, params.m as usize, params.n as usize, storage, window)?;
+        program(gpu, kernel, pass, params.m as usize, params.n as usize, storage, window, quads)?;
     let k = match variant {
         Some(v) => gpu.generated_kernel(&v.key(), v.entry(pass), || v.source())?,
         None if storage == Storage::default() => gpu.kernel(shader("conv2d"), pass.entry())?,
@@ -1269,7 +1332,8 @@ fn backward_weight_with(
     }
     // The window's columns are each kernel row's taps padded to 4.
     let n_cols = if win.is_some() { g.cin * g.kh * 4 } else { n };
-    let (rows, cols, _) = program(gpu, kernel, Pass::BackwardWeight, m, n_cols, Storage::default(), win)?;
+    let (rows, cols, _) =
+        program(gpu, kernel, Pass::BackwardWeight, m, n_cols, Storage::default(), win, None)?;
     let tiles = m.div_ceil(rows as usize) * n_cols.div_ceil(cols as usize);
     let (splits, chunk) =
         weight_splits(k_total, tiles, gpu.is_software().then(|| software_max_chunk(kernel)));

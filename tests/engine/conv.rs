@@ -10,7 +10,7 @@ fn kernels() -> Vec<Conv2dKernel> {
 /// (batch, cin, cout, h, w, kh, kw, stride, pad, bias)
 type Case = (usize, usize, usize, usize, usize, usize, usize, usize, usize, bool);
 
-const CASES: [Case; 14] = [
+const CASES: [Case; 16] = [
     (1, 1, 1, 1, 1, 1, 1, 1, 0, false),
     (1, 3, 5, 7, 7, 3, 3, 1, 1, true),
     (2, 5, 17, 9, 8, 3, 3, 2, 1, false),
@@ -28,6 +28,10 @@ const CASES: [Case; 14] = [
     (1, 4, 4, 9, 10, 3, 3, 1, 1, false),
     // 12 channels in, 14 out (two-register tiles of 16 rows in every pass), several column tiles.
     (2, 12, 14, 10, 11, 3, 3, 1, 1, true),
+    // 1x1s on maps of whole fours too small for the matmul: a lane's 4 positions are loaded and
+    // stored as vec4s (on a 2x2 map they span its two rows).
+    (2, 13, 7, 4, 4, 1, 1, 1, 0, true),
+    (3, 6, 5, 2, 2, 1, 1, 1, 0, false),
 ];
 
 fn geometry(c: &Case) -> (Conv2dGeometry, Conv2dOptions) {

@@ -425,8 +425,8 @@ struct SubgroupConv {
 
 /// A gathering (windowless) forward or data-gradient pass whose written plane (oh * ow, or h * w)
 /// is a multiple of 4: a lane's 4 columns, which start at a multiple of 4, are then 4 consecutive
-/// outputs of one image, stored as one vec4 (on lavapipe a store costs most of a load's loop
-/// per float, so this is the cheap half of a small map's GEMM). With `loads` (a 1x1 stride-1
+/// outputs of one image, stored as one vec4 (on lavapipe the per-lane store loop then runs once
+/// for four floats, not four times). With `loads` (a 1x1 stride-1
 /// unpadded convolution, whose input positions are its output positions) they are also 4
 /// consecutive inputs of each channel, loaded as one vec4 instead of four floats.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]

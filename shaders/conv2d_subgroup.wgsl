@@ -208,9 +208,8 @@ fn bd_b4(t: Tap, cof: u32, co_ok: bool) -> vec4<f32> {
     return select(vec4<f32>(0.0), vec4<f32>(gy4[select(0u, t.off + cof, ok) / 4u]), ok);
 }
 
-// The stores of 4 consecutive outputs, whole and aligned, as one vec4.
-
-// fwd_store's epilogue on four outputs (the residual, bound in gy's slot, read as a vec4 too).
+// The stores of 4 consecutive outputs, whole and aligned, as one vec4: fwd_store's epilogue on
+// four outputs (the residual, bound in gy's slot, read as a vec4 too), and bd_store's.
 fn fwd_store4(c: FwdCol, row: u32, v: vec4<f32>) {
     if (row < p.m && c.ok) {
         let i = (c.ybase + row * p.oh * p.ow) / 4u;
@@ -233,6 +232,7 @@ fn bd_store4(c: BdCol, row: u32, v: vec4<f32>) {
         out4[(c.xout + row * p.h * p.w) / 4u] = vec4<O>(v);
     }
 }
+
 // @WINDOW_BEGIN
 // ---- forward and (stride 1) backward-data with a sliding window ----
 //

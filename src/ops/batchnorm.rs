@@ -83,10 +83,8 @@ struct Params {
 
 /// Whether DECISIONNCE_BN_VEC4 leaves the vectorised passes on (anything but `off`, `0`, `false`).
 fn vec4_allowed() -> bool {
-    static ON: OnceLock<bool> = OnceLock::new();
-    *ON.get_or_init(|| {
-        !std::env::var("DECISIONNCE_BN_VEC4").is_ok_and(|v| matches!(v.trim(), "off" | "0" | "false"))
-    })
+    static OFF: OnceLock<bool> = OnceLock::new();
+    !super::switched_off(&OFF, "DECISIONNCE_BN_VEC4")
 }
 
 /// The sizes of one batchnorm (batch, channels, elements per channel per image) and the

@@ -244,9 +244,7 @@ fn window_block(lanes: u32, rows: usize) -> (u32, u32) {
 /// DECISIONNCE_CONV_SMALL=off: passes with few rows keep the default tiles, for comparison.
 fn small_blocks_off() -> bool {
     static OFF: OnceLock<bool> = OnceLock::new();
-    *OFF.get_or_init(|| {
-        std::env::var("DECISIONNCE_CONV_SMALL").is_ok_and(|v| matches!(v.trim(), "off" | "0" | "false"))
-    })
+    super::switched_off(&OFF, "DECISIONNCE_CONV_SMALL")
 }
 
 /// The register block of a `subgroup` pass with few rows and no forward or data-gradient window
@@ -320,24 +318,20 @@ impl Window {
 /// DECISIONNCE_CONV_VECTOR_WINDOW=off, for comparison.
 fn vector_window(pass: Pass, g: &Conv2dGeometry, lanes: u32) -> Option<VectorWindow> {
     static OFF: OnceLock<bool> = OnceLock::new();
-    let off = *OFF.get_or_init(|| {
-        std::env::var("DECISIONNCE_CONV_VECTOR_WINDOW")
-            .is_ok_and(|v| matches!(v.trim(), "off" | "0" | "false"))
-    });
-    let (read, written) = match pass {
-        Pass::Forward => (g.w, g.ow),
-        Pass::BackwardData if g.stride == 1 => (g.w, g.ow),
+    let off = super::switched_off(&OFF, "DECISIONNCE_CONV_VECTOR_WINDOW");
+    let fours = g.w.is_multiple_of(4);
+    let fits = match pass {
+        // The row read is the row written times the stride: a lane's own inputs are aligned fours.
+        Pass::Forward => fours && g.w == g.stride * g.ow,
+        Pass::BackwardData => fours && g.stride == 1 && g.w == g.ow,
         // The weight gradient's positions are one row, the same for every lane: a lane loads the
-        // 4 * stride inputs from ox * stride as fours and the pad left and the rest right of them
-        // one by one, so the row read need only hold them.
-        Pass::BackwardWeight => {
-            let fits = g.w.is_multiple_of(4) && g.stride * g.ow <= g.w && g.pad + g.stride <= 4;
-            return (!off && fits).then_some(VectorWindow { pad: g.pad as u32, whole_rows: false });
-        }
-        _ => return None,
+        // 4 * stride inputs from ox * stride as fours and the values beside them one by one, so
+        // the row read need only hold them.
+        Pass::BackwardWeight => fours && g.stride * g.ow <= g.w,
     };
-    let fits = read == g.stride * written && read.is_multiple_of(4);
-    let v = VectorWindow { pad: g.pad as u32, whole_rows: (4 * lanes as usize).is_multiple_of(written) };
+    // Only the forward and data gradient share values between lanes; both write rows of ow.
+    let whole_rows = pass != Pass::BackwardWeight && (4 * lanes as usize).is_multiple_of(g.ow);
+    let v = VectorWindow { pad: g.pad as u32, whole_rows };
     let w = Window { kw: g.kw as u32, stride: g.stride as u32, vector: Some(v) };
     (!off && fits).then_some(v).filter(|_| w.vector_for(pass).is_some())
 }
@@ -351,9 +345,7 @@ fn vector_window(pass: Pass, g: &Conv2dGeometry, lanes: u32) -> Option<VectorWin
 /// comparison. `lanes`, the subgroup's width where it is fixed, decides the [`VectorWindow`].
 fn window(pass: Pass, g: &Conv2dGeometry, kernel: Conv2dKernel, lanes: Option<u32>) -> Option<Window> {
     static OFF: OnceLock<bool> = OnceLock::new();
-    let off = *OFF.get_or_init(|| {
-        std::env::var("DECISIONNCE_CONV_WINDOW").is_ok_and(|v| matches!(v.trim(), "off" | "0" | "false"))
-    });
+    let off = super::switched_off(&OFF, "DECISIONNCE_CONV_WINDOW");
     // Backward-weight's columns are one kernel row's taps padded to 4.
     let (width, widest, strides) = match pass {
         Pass::Forward => (g.ow, MAX_WINDOW, 2),
@@ -438,9 +430,7 @@ struct Quads {
 /// with DECISIONNCE_CONV_QUADS=off, for comparison.
 fn quads(pass: Pass, params: &Params) -> Option<Quads> {
     static OFF: OnceLock<bool> = OnceLock::new();
-    let off = *OFF.get_or_init(|| {
-        std::env::var("DECISIONNCE_CONV_QUADS").is_ok_and(|v| matches!(v.trim(), "off" | "0" | "false"))
-    });
+    let off = super::switched_off(&OFF, "DECISIONNCE_CONV_QUADS");
     let plane = match pass {
         Pass::Forward => params.oh * params.ow,
         Pass::BackwardData => params.h * params.w,
@@ -537,28 +527,18 @@ impl SubgroupConv {
     /// into every accumulator, from the column values `b{j}_{t}{suffix}`.
     fn broadcast_fmas(&self, out: &mut String, indent: &str, t: usize, comp: &str, suffix: &str) {
         let l = self.lanes;
-        for r in 0..self.rows() {
-            let (q, rr) = (r / l, r % l);
-            let _ = writeln!(
-                out,
-                "{indent}let s{r}_{t}{suffix} = vec4<f32>(subgroupBroadcast(av{q}{suffix}.{comp}, {rr}u));"
-            );
-            for j in 0..self.nb {
-                let _ = writeln!(
-                    out,
-                    "{indent}acc{r}_{j} = fma(s{r}_{t}{suffix}, b{j}_{t}{suffix}, acc{r}_{j});"
-                );
-            }
-        }
+        self.fmas_from(out, indent, &format!("{t}{suffix}"), |r| {
+            format!("av{}{suffix}.{comp}, {}u", r / l, r % l)
+        });
     }
 
-    /// [`Self::broadcast_fmas`] with each row's value broadcast from `source(row)` ("register,
-    /// lane"), into every accumulator from `b{j}_{suffix}`.
-    fn fmas_from(&self, out: &mut String, indent: &str, suffix: &str, source: impl Fn(u32) -> String) {
+    /// The FMAs of one reduction index into every accumulator from the column values
+    /// `b{j}_{name}`, each row's value broadcast from `source(row)` ("register, lane").
+    fn fmas_from(&self, out: &mut String, indent: &str, name: &str, source: impl Fn(u32) -> String) {
         for r in 0..self.rows() {
-            let _ = writeln!(out, "{indent}let s{r}_{suffix} = vec4<f32>(subgroupBroadcast({}));", source(r));
+            let _ = writeln!(out, "{indent}let s{r}_{name} = vec4<f32>(subgroupBroadcast({}));", source(r));
             for j in 0..self.nb {
-                let _ = writeln!(out, "{indent}acc{r}_{j} = fma(s{r}_{suffix}, b{j}_{suffix}, acc{r}_{j});");
+                let _ = writeln!(out, "{indent}acc{r}_{j} = fma(s{r}_{name}, b{j}_{name}, acc{r}_{j});");
             }
         }
     }
@@ -566,8 +546,7 @@ impl SubgroupConv {
     /// Per-lane setup, per-tap code, one reduction step and the stores of `pass`.
     fn pieces(&self, pass: Pass) -> [String; 4] {
         let (l, ra) = (self.lanes, self.ra);
-        let (mut setup, mut tap, mut step, mut store) =
-            (String::new(), String::new(), String::new(), String::new());
+        let (mut setup, mut tap, mut step) = (String::new(), String::new(), String::new());
         let (pre, arow_scale) = match pass {
             Pass::Forward => ("fwd", "p.cin * taps"),
             Pass::BackwardData => ("bd", "taps"),
@@ -639,21 +618,10 @@ impl SubgroupConv {
             }
         }
         self.fmas(&mut step);
-        if pass != Pass::BackwardWeight && self.quads.is_some() {
-            store = self.vec4_stores(pre);
-        } else {
-            for r in 0..self.rows() {
-                for (j, u, off) in self.columns() {
-                    let c = COMP[u as usize];
-                    let _ = match pass {
-                        Pass::BackwardWeight => {
-                            writeln!(store, "    bw_store(wg.z, row0 + {r}u, col0 + {off}u, acc{r}_{j}.{c});")
-                        }
-                        _ => writeln!(store, "    {pre}_store(c{j}_{u}, row0 + {r}u, acc{r}_{j}.{c});"),
-                    };
-                }
-            }
-        }
+        let store = match pass {
+            Pass::Forward | Pass::BackwardData if self.quads.is_some() => self.vec4_stores(pre),
+            _ => self.scalar_stores(pass),
+        };
         [setup, tap, step, store]
     }
 
@@ -761,8 +729,29 @@ impl SubgroupConv {
         let pre = if pass == Pass::Forward { "fwd" } else { "bd" };
         match w.vector_for(pass) {
             Some(_) => self.vec4_stores(pre),
-            None => Self { quads: None, ..*self }.pieces(pass)[3].clone(),
+            None => self.scalar_stores(pass),
         }
+    }
+
+    /// One store per accumulator element (`fwd_store`, `bd_store` or the weight gradient's
+    /// split-partial `bw_store`).
+    fn scalar_stores(&self, pass: Pass) -> String {
+        let mut store = String::new();
+        for r in 0..self.rows() {
+            for (j, u, off) in self.columns() {
+                let c = COMP[u as usize];
+                let _ = match pass {
+                    Pass::Forward => writeln!(store, "    fwd_store(c{j}_{u}, row0 + {r}u, acc{r}_{j}.{c});"),
+                    Pass::BackwardData => {
+                        writeln!(store, "    bd_store(c{j}_{u}, row0 + {r}u, acc{r}_{j}.{c});")
+                    }
+                    Pass::BackwardWeight => {
+                        writeln!(store, "    bw_store(wg.z, row0 + {r}u, col0 + {off}u, acc{r}_{j}.{c});")
+                    }
+                };
+            }
+        }
+        store
     }
 
     /// One vec4 store (`fwd_store4` or `bd_store4`) per row and column group.
@@ -1290,9 +1279,7 @@ pub(crate) fn backward_weight_raw(
 /// splits within an image. Off with DECISIONNCE_CONV_WEIGHT_GEMM=off, for comparison.
 fn pointwise_weight_gemm(g: &Conv2dGeometry, kernel: Conv2dKernel, dtype: Dtype) -> bool {
     static OFF: OnceLock<bool> = OnceLock::new();
-    let off = *OFF.get_or_init(|| {
-        std::env::var("DECISIONNCE_CONV_WEIGHT_GEMM").is_ok_and(|v| matches!(v.trim(), "off" | "0" | "false"))
-    });
+    let off = super::switched_off(&OFF, "DECISIONNCE_CONV_WEIGHT_GEMM");
     !off && kernel == Conv2dKernel::Subgroup
         && dtype == Dtype::F32
         && g.is_pointwise()
@@ -1617,7 +1604,7 @@ mod tests {
     }
 
     fn window_off() -> bool {
-        std::env::var("DECISIONNCE_CONV_WINDOW").is_ok_and(|v| matches!(v.trim(), "off" | "0" | "false"))
+        crate::ops::env_says_off("DECISIONNCE_CONV_WINDOW")
     }
 
     #[test]

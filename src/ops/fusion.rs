@@ -17,9 +17,7 @@ pub fn enabled() -> bool {
         ON => true,
         OFF => false,
         _ => {
-            let off = std::env::var("DECISIONNCE_FUSION")
-                .map(|v| matches!(v.trim().to_ascii_lowercase().as_str(), "off" | "0" | "false"))
-                .unwrap_or(false);
+            let off = super::env_says_off("DECISIONNCE_FUSION");
             STATE.store(if off { OFF } else { ON }, Ordering::Relaxed);
             !off
         }

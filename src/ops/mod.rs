@@ -152,6 +152,17 @@ pub fn all_shader_programs() -> Vec<ShaderSource> {
 #[cfg(test)]
 use crate::gpu::family::{parse_variant, variant_name};
 
+/// Whether environment variable `var` says `off`, `0` or `false` (any case): the switches that
+/// run an older or unfused path instead, for comparison.
+pub(crate) fn env_says_off(var: &str) -> bool {
+    std::env::var(var).is_ok_and(|v| matches!(v.trim().to_ascii_lowercase().as_str(), "off" | "0" | "false"))
+}
+
+/// [`env_says_off`] of `var`, read once per process into `cell`.
+pub(crate) fn switched_off(cell: &'static std::sync::OnceLock<bool>, var: &str) -> bool {
+    *cell.get_or_init(|| env_says_off(var))
+}
+
 /// `N` positive integers from a comma-separated environment variable (kernel tuning overrides
 /// such as `DECISIONNCE_SUBGROUP_BLOCK=4,1`); `None` when unset or malformed.
 pub(crate) fn env_tuning<const N: usize>(var: &str) -> Option<[u32; N]> {

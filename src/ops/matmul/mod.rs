@@ -223,9 +223,7 @@ pub fn all_variants() -> Vec<ShaderSource> {
 /// registers would be mostly padding; not with DECISIONNCE_MATMUL_SMALL=off, for comparison.
 fn few_rows_enabled() -> bool {
     static OFF: OnceLock<bool> = OnceLock::new();
-    !*OFF.get_or_init(|| {
-        std::env::var("DECISIONNCE_MATMUL_SMALL").is_ok_and(|v| matches!(v.trim(), "off" | "0" | "false"))
-    })
+    !super::switched_off(&OFF, "DECISIONNCE_MATMUL_SMALL")
 }
 
 /// The column groups (4 * lanes columns each) of the one-row-register tile for `n` columns: four,
@@ -259,10 +257,7 @@ fn sg_variant(v: Variant, lanes: u32) -> SubgroupVariant {
 /// DECISIONNCE_MATMUL_VECTOR_STORES=off, for comparison.
 fn vector_stores_enabled() -> bool {
     static OFF: OnceLock<bool> = OnceLock::new();
-    !*OFF.get_or_init(|| {
-        std::env::var("DECISIONNCE_MATMUL_VECTOR_STORES")
-            .is_ok_and(|v| matches!(v.trim(), "off" | "0" | "false"))
-    })
+    !super::switched_off(&OFF, "DECISIONNCE_MATMUL_VECTOR_STORES")
 }
 
 /// The longest reduction one launch of `kernel` runs on a software adapter. lavapipe (Mesa's

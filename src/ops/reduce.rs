@@ -24,6 +24,12 @@ struct Params {
 /// Below this many outputs a pass splits the axis into chunks so enough threads run.
 const PARALLEL_OUTPUTS: usize = 8192;
 const CHUNK: usize = 64;
+/// On a CPU adapter an axis of up to this many entries is summed in one pass whatever the
+/// number of outputs: its few cores are as busy with one workgroup per core as with many, and
+/// each further pass costs a launch (~45 us on lavapipe, `bench dispatch`) for a few
+/// microseconds of sums. The tiny step's bias and layer-norm gradients (224-640 rows, 64-256
+/// columns) took two passes each before.
+const SOFTWARE_ONE_PASS_LEN: usize = 1024;
 
 /// Sums `x` viewed as [outer, len, inner] over the middle axis, times `scale`: [outer, inner].
 /// f16 input sums an f32 copy and stores the sum back as f16: reductions accumulate in f32.
@@ -34,10 +40,11 @@ pub(crate) fn sum_axis_raw(x: &Tensor, outer: usize, len: usize, inner: usize, s
     }
     let gpu = x.gpu();
     let kernel = gpu.kernel(shader("reduce"), "sum_chunks")?;
+    let one_pass_len = if gpu.is_software() { SOFTWARE_ONE_PASS_LEN } else { CHUNK };
     let mut current = x.clone();
     let mut len = len;
     loop {
-        let chunk = if outer * inner >= PARALLEL_OUTPUTS || len <= CHUNK { len.max(1) } else { CHUNK };
+        let chunk = if outer * inner >= PARALLEL_OUTPUTS || len <= one_pass_len { len.max(1) } else { CHUNK };
         let chunks = len.div_ceil(chunk).max(1);
         let last = chunks == 1;
         let n = outer * chunks * inner;

@@ -4,7 +4,15 @@ use decisionnce::{Dtype, Tensor};
 
 #[test]
 fn sum_and_mean_over_each_axis() {
-    for dims in [vec![1usize], vec![257], vec![3, 17], vec![2, 33, 5], vec![4, 1, 3, 65], vec![2, 1025, 3], vec![70_001]] {
+    for dims in [
+        vec![1usize],
+        vec![257],
+        vec![3, 17],
+        vec![2, 33, 5],
+        vec![4, 1, 3, 65],
+        vec![2, 1025, 3],
+        vec![70_001],
+    ] {
         let n: usize = dims.iter().product();
         let x = random(n as u64, n, -1.0, 1.0);
         let t = upload(&x, &dims);

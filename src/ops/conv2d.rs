@@ -853,7 +853,7 @@ impl SubgroupConv {
             // The vector form loads the 4 * stride elements from column ox * stride as fours
             // (elements pad .. pad + 4 * stride), the rest one by one.
             let own = w.vector.map_or(0..0, |v| v.pad..v.pad + 4 * st);
-            for k in 0..if w.vector.is_some() { st } else { 0 } {
+            for k in 0..own.len() as u32 / 4 {
                 let _ = writeln!(step, "        let xv{j}_{k} = bww_b4(g{j}, q0, nb, {k}u);");
             }
             for e in 0..3 * st + 4 {

@@ -96,22 +96,38 @@ struct Variant {
     dtype: Dtype,
 }
 
-/// QuickGELU stores (`x * sigmoid(1.702 x)`, CLIP's activation, in the form the elementwise
-/// kernels use) that also write the pre-activation to binding 5 for the backward.
-const GELU_EPILOGUE: &str = "@group(0) @binding(5) var<storage, read_write> pre: array<S>;
-
-fn write_c(idx: u32, col: u32, v: f32) {
-    let z = pre_activation(col, v);
-    pre[idx] = S(z);
+/// The body of a QuickGELU store (`x * sigmoid(1.702 x)`, CLIP's activation, in the form the
+/// elementwise kernels use) of the pre-activation `z`, already stored to `pre[i]`, into `c[i]`:
+/// `ty` is the stored type (`S`, or `vec4<S>` for the vector stores) and `zero` the f32 zero of
+/// z's width. One text for the scalar and the vector stores, so their maths cannot drift apart.
+pub(super) fn quick_gelu_store(pre: &str, c: &str, i: &str, ty: &str, zero: &str) -> String {
+    format!(
+        "    {pre}[{i}] = {ty}(z);
     let t = 1.702 * z;
     let e = exp(-abs(t));
-    c[idx] = S(z * select(e / (1.0 + e), 1.0 / (1.0 + e), t >= 0.0));
+    {c}[{i}] = {ty}(z * select(e / (1.0 + e), 1.0 / (1.0 + e), t >= {zero}));
+"
+    )
 }
-";
 
-/// `t` with the QuickGELU stores when `gelu`, else as the file has it (plain, optional bias).
+/// `t` with the QuickGELU stores when `gelu` (which also write the pre-activation to binding 5
+/// for the backward), else as the file has it (plain, optional bias).
 fn with_epilogue(t: Template<'_>, gelu: bool) -> Template<'_> {
-    if gelu { t.fill("EPILOGUE", GELU_EPILOGUE) } else { t }
+    if !gelu {
+        return t;
+    }
+    let body = quick_gelu_store("pre", "c", "idx", "S", "0.0");
+    t.fill(
+        "EPILOGUE",
+        format!(
+            "@group(0) @binding(5) var<storage, read_write> pre: array<S>;
+
+fn write_c(idx: u32, col: u32, v: f32) {{
+    let z = pre_activation(col, v);
+{body}}}
+"
+        ),
+    )
 }
 
 /// What a variant's key adds for its storage dtype (nothing for f32, so f32 keys stay as they were).

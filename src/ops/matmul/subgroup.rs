@@ -59,19 +59,21 @@ const VECTOR_STORE4: &str = "fn store4(c_off: u32, row: u32, col: u32, v: vec4<f
 
 /// With QuickGELU, keeping the pre-activation at binding 7 (the vec4 view of the scalar
 /// epilogue's binding 5).
-const VECTOR_GELU_STORE4: &str = "@group(0) @binding(7) var<storage, read_write> pre4: array<vec4<S>>;
+fn vector_gelu_store4() -> String {
+    let body = super::quick_gelu_store("pre4", "c4", "i", "vec4<S>", "vec4<f32>(0.0)");
+    let body: String = body.lines().map(|l| format!("    {l}\n")).collect();
+    format!(
+        "@group(0) @binding(7) var<storage, read_write> pre4: array<vec4<S>>;
 
-fn store4(c_off: u32, row: u32, col: u32, v: vec4<f32>) {
-    if (row < p.m && col < p.n) {
+fn store4(c_off: u32, row: u32, col: u32, v: vec4<f32>) {{
+    if (row < p.m && col < p.n) {{
         let i = (c_off + row * p.n + col) >> 2u;
         let z = pre_activation4(col, v);
-        pre4[i] = vec4<S>(z);
-        let t = 1.702 * z;
-        let e = exp(-abs(t));
-        c4[i] = vec4<S>(z * select(e / (1.0 + e), 1.0 / (1.0 + e), t >= vec4<f32>(0.0)));
-    }
+{body}    }}
+}}
+"
+    )
 }
-";
 
 impl SubgroupVariant {
     pub fn rows(&self) -> u32 {
@@ -220,7 +222,7 @@ impl SubgroupVariant {
             .fill("STEP", step)
             .fill("STORE", store);
         if self.c_vec {
-            let store4 = if self.gelu { VECTOR_GELU_STORE4 } else { VECTOR_STORE4 };
+            let store4 = if self.gelu { vector_gelu_store4() } else { VECTOR_STORE4.to_string() };
             t = t.fill("STORE4", format!("{VECTOR_C}{store4}"));
         }
         super::with_epilogue(t, self.gelu).storage(self.dtype).build()

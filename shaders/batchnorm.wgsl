@@ -25,6 +25,12 @@
 // which is the residual's. Without a residual y > 0 is x * scale + shift > 0, which the passes that
 // have the forward's statistics at hand (`grad_partial_relu`, `grad_input_relu_finishing`) recompute
 // from the x they load anyway, so they never read y: one stream of three fewer.
+//
+// The pair passes (`*_pair*`) run two norms of one shape whose outputs are summed before a ReLU,
+// y = relu(bn(x) + bn2(x2)) (a ResNet block's last norm and its downsample branch's): the
+// branch's normalised output is never stored, and one backward pass writes both input
+// gradients from the masked gradient they share. The second norm's partials and statistics sit
+// after the first's in the same buffers (rows C .. 2C).
 
 const WG: u32 = 256u;   // threads per partial workgroup (the subgroup width in the subgroup variant)
 // Storage of the activations and their gradients (x, dy, out, aux, dresidual): f16 in the f16
@@ -46,7 +52,8 @@ struct Params {
     chunks: u32,
     step_q: u32, // WG / hw: whole images a stride of WG items crosses
     step_r: u32, // WG % hw
-    flags: u32,  // bit 0: training (batch statistics in the input gradient); bit 1: ReLU after
+    flags: u32,  // bit 0: training (batch statistics in the input gradient); bit 1: ReLU after;
+                 // bit 2: the finishing passes update the running statistics
     eps: f32,
     momentum: f32,
     _pad0: u32,
@@ -72,6 +79,15 @@ struct Params {
 @group(0) @binding(16) var<storage, read> conv_weight: array<f32>;
 @group(0) @binding(17) var<storage, read_write> folded_weight: array<f32>;
 @group(0) @binding(18) var<storage, read_write> folded_bias: array<f32>;
+// The second norm of the pair passes.
+@group(0) @binding(19) var<storage, read> x2: array<SV>;
+@group(0) @binding(20) var<storage, read> weight2: array<f32>;
+@group(0) @binding(21) var<storage, read> bias2: array<f32>;
+@group(0) @binding(22) var<storage, read_write> running_mean2: array<f32>;
+@group(0) @binding(23) var<storage, read_write> running_var2: array<f32>;
+@group(0) @binding(24) var<storage, read_write> dx2: array<SV>;
+@group(0) @binding(25) var<storage, read_write> dweight2: array<f32>;
+@group(0) @binding(26) var<storage, read_write> dbias2: array<f32>;
 
 // Sums v over the workgroup (the result is valid in thread 0). This block is the variant for
 // GPUs: a tree in workgroup memory. On CPU adapters with subgroups, src/ops/batchnorm.rs swaps
@@ -95,6 +111,21 @@ fn workgroup_sum(tid: u32, v: vec2<f32>) -> vec2<f32> {
 // The sum in every thread: the tree's last barrier makes red[0] final for all of them.
 fn workgroup_sum_all(tid: u32, v: vec2<f32>) -> vec2<f32> {
     return workgroup_sum(tid, v);
+}
+
+// Two pairs summed at once (the pair passes' two norms), in every thread.
+var<workgroup> red4: array<vec4<f32>, WG>;
+
+fn workgroup_sum4_all(tid: u32, v: vec4<f32>) -> vec4<f32> {
+    red4[tid] = v;
+    workgroupBarrier();
+    for (var s = WG / 2u; s > 0u; s = s >> 1u) {
+        if (tid < s) {
+            red4[tid] = red4[tid] + red4[tid + s];
+        }
+        workgroupBarrier();
+    }
+    return red4[0];
 }
 // @REDUCE_END
 
@@ -161,6 +192,32 @@ fn stats_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation
     }
 }
 
+// `stats_partial` of both norms of a pair in one launch: grid rows 0 .. C are x's channels,
+// C .. 2C x2's (each workgroup reads one of the two).
+@compute @workgroup_size(WG)
+fn stats_partial_pair(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    var s = vec2<f32>(0.0);
+    if (wg.y < p.c) {
+        let c = wg.y;
+        let pivot = first(x[c * p.hw]);
+        for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
+            let d = V(x[at(w, c)]) - V(pivot);
+            s = s + vec2<f32>(item_sum(d), item_sum(d * d));
+        }
+    } else {
+        let c = wg.y - p.c;
+        let pivot = first(x2[c * p.hw]);
+        for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
+            let d = V(x2[at(w, c)]) - V(pivot);
+            s = s + vec2<f32>(item_sum(d), item_sum(d * d));
+        }
+    }
+    let total = workgroup_sum(tid, s);
+    if (tid == 0u) {
+        part[wg.y * p.chunks + wg.x] = total;
+    }
+}
+
 // Mean and biased variance of channel c from its partials.
 fn channel_moments(c: u32) -> vec2<f32> {
     var s = vec2<f32>(0.0);
@@ -184,29 +241,51 @@ fn channel_moments_wg(c: u32, tid: u32) -> vec2<f32> {
         s = s + part_in[c * p.chunks + k];
     }
     let t = workgroup_sum_all(tid, s);
+    return moments(t, first(x[c * p.hw]));
+}
+
+// Mean and biased variance from a channel's summed partials t = (sum of x - pivot, sum of
+// (x - pivot)^2).
+fn moments(t: vec2<f32>, pivot: f32) -> vec2<f32> {
     let m = elements();
     let d = t.x / m;
-    return vec2<f32>(first(x[c * p.hw]) + d, max(t.y / m - d * d, 0.0));
+    return vec2<f32>(pivot + d, max(t.y / m - d * d, 0.0));
 }
 
 fn stats_of(c: u32, mean: f32, var_: f32) -> vec4<f32> {
+    return affine_stats(weight[c], bias[c], mean, var_);
+}
+
+// (mean, invstd, scale, shift) of a norm with this weight and bias.
+fn affine_stats(w: f32, b: f32, mean: f32, var_: f32) -> vec4<f32> {
     let invstd = inverseSqrt(var_ + p.eps);
-    let scale = weight[c] * invstd;
-    return vec4<f32>(mean, invstd, scale, bias[c] - mean * scale);
+    let scale = w * invstd;
+    return vec4<f32>(mean, invstd, scale, b - mean * scale);
+}
+
+// A running (mean, var) after this batch's moments mv: the unbiased variance, as PyTorch.
+fn running_after(r: vec2<f32>, mv: vec2<f32>) -> vec2<f32> {
+    let m = elements();
+    let unbiased = mv.y * m / max(m - 1.0, 1.0);
+    return vec2<f32>(
+        (1.0 - p.momentum) * r.x + p.momentum * mv.x,
+        (1.0 - p.momentum) * r.y + p.momentum * unbiased,
+    );
 }
 
 // What `stats_finish_running` does for channel c, from inside an element pass: the channel's
 // statistics for every thread; the first workgroup's thread 0 stores them and updates the
-// running statistics.
+// running statistics (unless flags bit 2 is off: a replayed forward leaves them alone).
 fn finish_running_in_pass(c: u32, chunk: u32, tid: u32) -> vec4<f32> {
     let mv = channel_moments_wg(c, tid);
     let s = stats_of(c, mv.x, mv.y);
     if (chunk == 0u && tid == 0u) {
         stats[c] = s;
-        let m = elements();
-        let unbiased = mv.y * m / max(m - 1.0, 1.0);
-        running_mean[c] = (1.0 - p.momentum) * running_mean[c] + p.momentum * mv.x;
-        running_var[c] = (1.0 - p.momentum) * running_var[c] + p.momentum * unbiased;
+        if ((p.flags & 4u) != 0u) {
+            let r = running_after(vec2<f32>(running_mean[c], running_var[c]), mv);
+            running_mean[c] = r.x;
+            running_var[c] = r.y;
+        }
     }
     return s;
 }
@@ -232,10 +311,9 @@ fn stats_finish_running(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
     let mv = channel_moments(c);
     write_stats(c, mv.x, mv.y);
-    let m = elements();
-    let unbiased = mv.y * m / max(m - 1.0, 1.0);
-    running_mean[c] = (1.0 - p.momentum) * running_mean[c] + p.momentum * mv.x;
-    running_var[c] = (1.0 - p.momentum) * running_var[c] + p.momentum * unbiased;
+    let r = running_after(vec2<f32>(running_mean[c], running_var[c]), mv);
+    running_mean[c] = r.x;
+    running_var[c] = r.y;
 }
 
 // Eval mode: the running statistics.
@@ -289,6 +367,39 @@ fn normalize_add_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let k = at(w, wg.y);
         out[k] = SV(activate(fma(V(x[k]), V(s.z), V(s.w)) + V(aux[k])));
+    }
+}
+
+// y = relu(bn(x) + bn2(x2)) with both norms' statistics finished in the pass (the first's as
+// `finish_running_in_pass`; the second's stored at stats[C + c]); grid as `normalize`, over C.
+@compute @workgroup_size(WG)
+fn normalize_pair_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let c = wg.y;
+    var s = vec4<f32>(0.0);
+    for (var k = tid; k < p.chunks; k = k + WG) {
+        s = s + vec4<f32>(part_in[c * p.chunks + k], part_in[(p.c + c) * p.chunks + k]);
+    }
+    let t = workgroup_sum4_all(tid, s);
+    let mv = moments(t.xy, first(x[c * p.hw]));
+    let mv2 = moments(t.zw, first(x2[c * p.hw]));
+    let s1 = stats_of(c, mv.x, mv.y);
+    let s2 = affine_stats(weight2[c], bias2[c], mv2.x, mv2.y);
+    if (wg.x == 0u && tid == 0u) {
+        stats[c] = s1;
+        stats[p.c + c] = s2;
+        if ((p.flags & 4u) != 0u) {
+            let r = running_after(vec2<f32>(running_mean[c], running_var[c]), mv);
+            running_mean[c] = r.x;
+            running_var[c] = r.y;
+            let r2 = running_after(vec2<f32>(running_mean2[c], running_var2[c]), mv2);
+            running_mean2[c] = r2.x;
+            running_var2[c] = r2.y;
+        }
+    }
+    for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
+        let k = at(w, c);
+        let z = fma(V(x2[k]), V(s2.z), V(s2.w));
+        out[k] = SV(max(fma(V(x[k]), V(s1.z), V(s1.w)) + z, V(0.0)));
     }
 }
 
@@ -355,6 +466,28 @@ fn grad_partial_relu(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
     }
 }
 
+// Both norms of a pair (train mode): the masked gradient g = dy where y > 0 is both norms'
+// output gradient, so per (chunk, channel) (sum of g, sum of g * (x - mean)) at row c and
+// (sum of g, sum of g * (x2 - mean2)) at row C + c, from one read of dy and y.
+@compute @workgroup_size(WG)
+fn grad_partial_pair(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let c = wg.y;
+    let mean = stats_in[c].x;
+    let mean2 = stats_in[p.c + c].x;
+    var s = vec4<f32>(0.0);
+    for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
+        let k = at(w, c);
+        let g = masked_dy(k);
+        let gs = item_sum(g);
+        s = s + vec4<f32>(gs, item_sum(g * (V(x[k]) - V(mean))), gs, item_sum(g * (V(x2[k]) - V(mean2))));
+    }
+    let total = workgroup_sum4_all(tid, s);
+    if (tid == 0u) {
+        part[c * p.chunks + wg.x] = total.xy;
+        part[(p.c + c) * p.chunks + wg.x] = total.zw;
+    }
+}
+
 // The input-gradient coefficients of channel c from its gradient sums s = (sum dy, sum dy *
 // (x - mean)) and dw = sum dy * xhat.
 fn grad_coef(c: u32, s: vec2<f32>, dw: f32) -> vec4<f32> {
@@ -363,7 +496,12 @@ fn grad_coef(c: u32, s: vec2<f32>, dw: f32) -> vec4<f32> {
     if ((p.flags & 1u) == 0u) {
         return vec4<f32>(k1, 0.0, 0.0, 0.0);
     }
-    // dx = k1 (dy - mean(dy) - xhat mean(dy xhat)), xhat = (x - mean) invstd.
+    return train_coef(st, k1, s, dw);
+}
+
+// Train mode's coefficients from the forward statistics st, k1 = weight * invstd and the sums:
+// dx = k1 (dy - mean(dy) - xhat mean(dy xhat)), xhat = (x - mean) invstd.
+fn train_coef(st: vec4<f32>, k1: f32, s: vec2<f32>, dw: f32) -> vec4<f32> {
     let m = elements();
     let k2 = -k1 * st.y * dw / m;
     return vec4<f32>(k1, k2, -k1 * s.x / m - k2 * st.x, 0.0);
@@ -488,6 +626,37 @@ fn grad_input_masked_add_finishing(
         let g = masked_dy(k);
         out[k] = SV(fma(V(c.x), g, fma(V(c.y), V(x[k]), V(c.z))));
         dresidual[k] = SV(g);
+    }
+}
+
+// Both input gradients of a pair, dx and dx2, from the masked gradient, with both norms'
+// sums finished in the pass (dweight, dbias, dweight2, dbias2 from each channel's first
+// workgroup); grid as `normalize`, over C. k1 = weight * invstd is the forward's scale.
+@compute @workgroup_size(WG)
+fn grad_input_pair_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let c = wg.y;
+    var s = vec4<f32>(0.0);
+    for (var k = tid; k < p.chunks; k = k + WG) {
+        s = s + vec4<f32>(part_in[c * p.chunks + k], part_in[(p.c + c) * p.chunks + k]);
+    }
+    let t = workgroup_sum4_all(tid, s);
+    let st = stats_in[c];
+    let st2 = stats_in[p.c + c];
+    let dw = t.y * st.y;
+    let dw2 = t.w * st2.y;
+    if (wg.x == 0u && tid == 0u) {
+        dweight[c] = dw;
+        dbias[c] = t.x;
+        dweight2[c] = dw2;
+        dbias2[c] = t.z;
+    }
+    let k = train_coef(st, st.z, t.xy, dw);
+    let k2 = train_coef(st2, st2.z, t.zw, dw2);
+    for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
+        let i = at(w, c);
+        let g = masked_dy(i);
+        out[i] = SV(fma(V(k.x), g, fma(V(k.y), V(x[i]), V(k.z))));
+        dx2[i] = SV(fma(V(k2.x), g, fma(V(k2.y), V(x2[i]), V(k2.z))));
     }
 }
 

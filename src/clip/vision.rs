@@ -67,6 +67,11 @@ impl Bottleneck {
             out = out.avg_pool2d(self.stride)?;
         }
         let identity = match &self.downsample {
+            // Train mode: the branch's norm runs inside bn3's passes, its output never stored.
+            Some((conv, bn)) if self.bn3.training && bn.training => {
+                let pooled = if self.stride > 1 { x.avg_pool2d(self.stride)? } else { x.clone() };
+                return self.bn3.forward_sum_relu(&self.conv3.forward(&out)?, bn, &conv.forward(&pooled)?);
+            }
             Some((conv, bn)) => {
                 let pooled = if self.stride > 1 { x.avg_pool2d(self.stride)? } else { x.clone() };
                 conv_bn(conv, bn, &pooled, false)?

@@ -2,7 +2,7 @@
 
 use super::{Module, Weights, join, like, like_opt};
 use crate::error::{Error, Result};
-use crate::ops::{BatchNormOptions, Conv2dOptions};
+use crate::ops::{BatchNormOptions, Conv2dOptions, NormParams};
 use crate::tensor::Tensor;
 use std::cell::Cell;
 use std::sync::atomic::{AtomicI64, Ordering};
@@ -177,6 +177,40 @@ impl BatchNorm2d {
             .map_err(|e| context(&self.name, e))?;
         if self.training && update {
             self.num_batches_tracked.fetch_add(1, Ordering::Relaxed);
+        }
+        Ok(y)
+    }
+}
+
+impl BatchNorm2d {
+    /// The parameters (and the running statistics, unless frozen in train mode) of one forward.
+    fn norm_params(&self) -> NormParams<'_> {
+        let update = !self.training || !running_stats_frozen();
+        NormParams {
+            weight: &self.weight,
+            bias: &self.bias,
+            running: update.then_some((&self.running_mean, &self.running_var)),
+        }
+    }
+
+    /// relu(self(x) + other(x2)): a residual block's last norm and its downsample branch's, the
+    /// two in one pair of passes each way in train mode ([`Tensor::batch_norm_sum_relu`]). Both
+    /// norms must be in the same mode.
+    pub fn forward_sum_relu(&self, x: &Tensor, other: &BatchNorm2d, x2: &Tensor) -> Result<Tensor> {
+        if self.training != other.training {
+            return Err(Error::invalid(
+                "batch_norm",
+                format!("{} and {} must both be in train mode or both in eval mode", self.name, other.name),
+            ));
+        }
+        let (first, second) = (self.norm_params(), other.norm_params());
+        let y = x
+            .batch_norm_sum_relu(first, x2, second, self.options())
+            .map_err(|e| context(&format!("{} + {}", self.name, other.name), e))?;
+        for (bn, params) in [(self, first), (other, second)] {
+            if bn.training && params.running.is_some() {
+                bn.num_batches_tracked.fetch_add(1, Ordering::Relaxed);
+            }
         }
         Ok(y)
     }

@@ -215,7 +215,8 @@ impl Variant {
             t = t.set_u32("WG", lanes).fill(
                 "REDUCE",
                 "fn workgroup_sum(tid: u32, v: vec2<f32>) -> vec2<f32> {\n    return subgroupAdd(v);\n}\n\n\
-                 fn workgroup_sum_all(tid: u32, v: vec2<f32>) -> vec2<f32> {\n    return subgroupAdd(v);\n}\n",
+                 fn workgroup_sum_all(tid: u32, v: vec2<f32>) -> vec2<f32> {\n    return subgroupAdd(v);\n}\n\n\
+                 fn workgroup_sum4_all(tid: u32, v: vec4<f32>) -> vec4<f32> {\n    return subgroupAdd(v);\n}\n",
             );
         }
         if self.vw == 4 {
@@ -249,6 +250,16 @@ fn partial_sums(x: &Tensor, d: &Dims, p: &Params) -> Result<Tensor> {
     let part = Tensor::empty(x.gpu(), &[d.c, p.chunks as usize, 2])?;
     d.dispatch("stats_partial", p, &[(1, x), (7, &part)], d.groups())?;
     Ok(part)
+}
+
+/// Params flag: the finishing passes update the running statistics they are given.
+const UPDATE_RUNNING: u32 = 4;
+
+/// What a finishing pass binds in the running statistics' slots when there are none to update
+/// (a train-mode forward replayed under frozen running statistics, as gradient caching's second
+/// pass is): two buffers of [C] it never writes.
+fn running_scratch(gpu: &Gpu, c: usize) -> Result<(Tensor, Tensor)> {
+    Ok((Tensor::empty(gpu, &[c])?, Tensor::empty(gpu, &[c])?))
 }
 
 /// Storage buffers the widest finishing pass binds (`grad_input_masked_add_finishing`).
@@ -595,10 +606,21 @@ pub(crate) fn forward_raw(
     }
     same_storage(x, &[("residual", residual)])?;
     let out = Tensor::empty_dtype(x.gpu(), x.shape(), x.dtype())?;
-    let p = Epilogue { residual: residual.is_some(), relu }.params(d, opts);
-    if let Some((rm, rv)) = running.filter(|_| finishing(x.gpu(), opts)) {
+    let mut p = Epilogue { residual: residual.is_some(), relu }.params(d, opts);
+    if finishing(x.gpu(), opts) {
         let stats = Tensor::empty(x.gpu(), &[d.c, 4])?;
         let part = partial_sums(x, d, &p)?;
+        let scratch;
+        let (rm, rv) = match running {
+            Some(r) => {
+                p.flags |= UPDATE_RUNNING;
+                r
+            }
+            None => {
+                scratch = running_scratch(x.gpu(), d.c)?;
+                (&scratch.0, &scratch.1)
+            }
+        };
         let mut b =
             vec![(1, x), (3, weight), (4, bias), (5, &part), (8, &stats), (9, rm), (10, rv), (11, &out)];
         let entry = match residual {
@@ -621,7 +643,201 @@ pub(crate) fn forward_raw(
     Ok((out, stats))
 }
 
+/// One norm's affine parameters [C] and, when they are to be updated, running (mean, var) [C].
+#[derive(Clone, Copy)]
+pub struct NormParams<'a> {
+    pub weight: &'a Tensor,
+    pub bias: &'a Tensor,
+    pub running: Option<(&'a Tensor, &'a Tensor)>,
+}
+
+/// Storage buffers the widest pair pass binds (`normalize_pair_finishing`).
+const PAIR_BUFFERS: u32 = 13;
+
+/// Whether `relu(bn(x) + bn2(x2))` runs as the fused pair here: train mode with finishing
+/// passes on, both norms' running statistics updated or neither's, and an adapter that binds
+/// the pair passes' buffers.
+fn pair_fuses(gpu: &Gpu, first: &NormParams, second: &NormParams, opts: &BatchNormOptions) -> bool {
+    finishing(gpu, opts)
+        && first.running.is_some() == second.running.is_some()
+        && gpu.limits().max_storage_buffers_per_shader_stage >= PAIR_BUFFERS
+}
+
+/// The pair's output y = relu(bn(x) + bn2(x2)) and both norms' statistics as one [2C, 4]
+/// tensor (the first's rows, then the second's), from two passes: both norms' partial sums in
+/// one launch, then one pass that finishes both and writes y. The second norm's output is never
+/// stored.
+fn pair_forward_raw(
+    x: &Tensor,
+    first: &NormParams,
+    x2: &Tensor,
+    second: &NormParams,
+    opts: &BatchNormOptions,
+    kernel: BatchNormKernel,
+) -> Result<(Tensor, Tensor)> {
+    let op = "batch_norm";
+    let gpu = x.gpu();
+    if !pair_fuses(gpu, first, second, opts) {
+        return Err(Error::invalid(
+            op,
+            format!(
+                "the fused pair runs in train mode with finishing passes on, both norms' running statistics or \
+                 neither's, and {PAIR_BUFFERS} storage buffers per shader stage"
+            ),
+        ));
+    }
+    let c = x.shape().get(1).copied().unwrap_or(0);
+    let mut p_flags = 0;
+    let scratch;
+    let ((rm, rv), (rm2, rv2)) = match (first.running, second.running) {
+        (Some(a), Some(b)) => {
+            p_flags |= UPDATE_RUNNING;
+            (a, b)
+        }
+        _ => {
+            scratch = [running_scratch(gpu, c)?, running_scratch(gpu, c)?];
+            ((&scratch[0].0, &scratch[0].1), (&scratch[1].0, &scratch[1].1))
+        }
+    };
+    if x2.shape() != x.shape() {
+        return Err(Error::shape(
+            op,
+            format!(
+                "the pair's second input must have the first's shape {:?}, got {:?}",
+                x.shape(),
+                x2.shape()
+            ),
+        ));
+    }
+    same_storage(x, &[("second input", Some(x2))])?;
+    let d = &check(x, first.weight, first.bias, Some((rm, rv)), opts, kernel)?;
+    check(x2, second.weight, second.bias, Some((rm2, rv2)), opts, kernel)?;
+    if 2 * d.c > 65535 {
+        return Err(Error::invalid(op, format!("a pair of {} channels is too many for one launch", d.c)));
+    }
+    // Both norms' running statistics are written in the same launch that reads the other's
+    // parameters and inputs.
+    let read = [x, x2, first.weight, first.bias, second.weight, second.bias];
+    if [rm, rv].iter().any(|a| [rm2, rv2].iter().any(|b| a.same_storage(b)))
+        || read.iter().any(|t| [rm2, rv2, rm, rv].iter().any(|r| t.same_storage(r)))
+    {
+        return Err(Error::invalid(
+            op,
+            "the two norms' running statistics must be four buffers of their own",
+        ));
+    }
+    let mut p = d.params(opts);
+    p.flags |= p_flags;
+    let part = Tensor::empty(gpu, &[2 * d.c, p.chunks as usize, 2])?;
+    let [chunks, c, _] = d.groups();
+    d.dispatch("stats_partial_pair", &p, &[(1, x), (19, x2), (7, &part)], [chunks, 2 * c, 1])?;
+    let stats = Tensor::empty(gpu, &[2 * d.c, 4])?;
+    let out = Tensor::empty_dtype(gpu, x.shape(), x.dtype())?;
+    let b = [
+        (1, x),
+        (19, x2),
+        (3, first.weight),
+        (4, first.bias),
+        (20, second.weight),
+        (21, second.bias),
+        (5, &part),
+        (8, &stats),
+        (9, rm),
+        (10, rv),
+        (22, rm2),
+        (23, rv2),
+        (11, &out),
+    ];
+    d.dispatch("normalize_pair_finishing", &p, &b, d.groups())?;
+    Ok((out, stats))
+}
+
+/// The pair's gradients (dx, dweight, dbias, dx2, dweight2, dbias2) from the output gradient
+/// `gy`, the output `y` (the ReLU's mask) and the forward's [2C, 4] statistics: one pass for
+/// both norms' sums of the masked gradient, one for both input gradients.
+fn pair_backward_raw(
+    x: &Tensor,
+    x2: &Tensor,
+    gy: &Tensor,
+    y: &Tensor,
+    stats: &Tensor,
+    opts: &BatchNormOptions,
+    kernel: BatchNormKernel,
+) -> Result<[Tensor; 6]> {
+    let gpu = x.gpu();
+    let d = &Dims::new(x.shape(), gpu, kernel, x.dtype(), opts)?;
+    same_storage(x, &[("output gradient", Some(gy))])?;
+    let p = d.params(opts);
+    let part = Tensor::empty(gpu, &[2 * d.c, p.chunks as usize, 2])?;
+    let b = [(1, x), (19, x2), (2, gy), (14, y), (6, stats), (7, &part)];
+    d.dispatch("grad_partial_pair", &p, &b, d.groups())?;
+    let dx = Tensor::empty_dtype(gpu, x.shape(), x.dtype())?;
+    let dx2 = Tensor::empty_dtype(gpu, x.shape(), x.dtype())?;
+    let [dw, db, dw2, db2] = [(); 4].map(|_| Tensor::empty(gpu, &[d.c]));
+    let (dw, db, dw2, db2) = (dw?, db?, dw2?, db2?);
+    let b = [
+        (1, x),
+        (19, x2),
+        (2, gy),
+        (14, y),
+        (5, &part),
+        (6, stats),
+        (11, &dx),
+        (24, &dx2),
+        (12, &dw),
+        (13, &db),
+        (25, &dw2),
+        (26, &db2),
+    ];
+    d.dispatch("grad_input_pair_finishing", &p, &b, d.groups())?;
+    Ok([dx, dw, db, dx2, dw2, db2])
+}
+
 impl Tensor {
+    /// `relu(batch_norm(self) + batch_norm(x2))` with two norms of one shape: a ResNet block's
+    /// last norm and its downsample branch's. In train mode with both running statistics to
+    /// update and fusion on, two passes each way for both norms (the branch's output is never
+    /// stored, and one backward pass writes both input gradients); otherwise the composition
+    /// of two [`Tensor::batch_norm_act`] (the reference).
+    pub fn batch_norm_sum_relu(
+        &self,
+        first: NormParams,
+        x2: &Tensor,
+        second: NormParams,
+        opts: BatchNormOptions,
+    ) -> Result<Tensor> {
+        if super::fusion::enabled() && pair_fuses(self.gpu(), &first, &second, &opts) {
+            let kernel = BatchNormKernel::for_gpu(self.gpu());
+            return self.batch_norm_pair_fused(first, x2, second, opts, kernel);
+        }
+        let branch = x2.batch_norm_act(second.weight, second.bias, second.running, opts, None, false)?;
+        self.batch_norm_act(first.weight, first.bias, first.running, opts, Some(&branch), true)
+    }
+
+    /// The fused pair of [`Tensor::batch_norm_sum_relu`] on a chosen reduction variant, whatever
+    /// `fusion::enabled()` says (for tests and benchmarks); an error where it cannot run (eval
+    /// mode, a norm without running statistics, too few storage buffers).
+    pub fn batch_norm_pair_fused(
+        &self,
+        first: NormParams,
+        x2: &Tensor,
+        second: NormParams,
+        opts: BatchNormOptions,
+        kernel: BatchNormKernel,
+    ) -> Result<Tensor> {
+        let (out, stats) = pair_forward_raw(self, &first, x2, &second, &opts, kernel)?;
+        let (x, x2c, y) = (self.clone(), x2.clone(), out.detach());
+        let inputs = [self, first.weight, first.bias, x2, second.weight, second.bias];
+        Ok(out.record(
+            "batch_norm_pair",
+            &inputs,
+            Box::new(move |gy, needs| {
+                let grads = pair_backward_raw(&x, &x2c, gy, &y, &stats, &opts, kernel)?;
+                Ok(grads.into_iter().zip(needs).map(|(g, &need)| need.then_some(g)).collect())
+            }),
+        ))
+    }
+
     /// Batch normalisation of this [N, C, ...] tensor over all but the channel dimension, as
     /// PyTorch's `batch_norm`: y = (x - mean) / sqrt(var + eps) * weight + bias.
     ///

@@ -20,7 +20,7 @@ pub mod shape;
 pub mod similarity;
 pub mod softmax;
 
-pub use batchnorm::{BatchNormKernel, BatchNormOptions};
+pub use batchnorm::{BatchNormKernel, BatchNormOptions, NormParams};
 pub use conv2d::{Conv2dKernel, Conv2dOptions};
 pub use elementwise::Unary;
 pub use linear::Activation;

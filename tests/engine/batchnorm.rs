@@ -1,7 +1,7 @@
 use crate::common::*;
 use decisionnce::Tensor;
 use decisionnce::ops::batchnorm::cpu;
-use decisionnce::ops::{BatchNormKernel, BatchNormOptions};
+use decisionnce::ops::{BatchNormKernel, BatchNormOptions, NormParams};
 
 fn kernels() -> Vec<BatchNormKernel> {
     let g = gpu();
@@ -394,6 +394,192 @@ fn a_residual_of_another_shape_is_an_error() {
     let err =
         x.batch_norm_fused(&w, &b, None, BatchNormOptions::default(), kernel, Some(&r), true).unwrap_err();
     assert!(err.to_string().contains("residual"), "{err}");
+}
+
+/// Two norms of one shape summed before a ReLU, relu(bn(x) + bn2(x2)), on fresh leaves: the
+/// output, then from `gy` the gradients of x, weight, bias, x2, weight2, bias2, and the four
+/// running statistics after (empty when `running` is off: none given, as a replayed forward).
+struct PairCase {
+    first: BnCase,
+    second: BnCase,
+}
+
+impl PairCase {
+    fn new(shape: &[usize], seed: u64) -> Self {
+        Self { first: BnCase::new(shape, seed), second: BnCase::new(shape, seed + 100) }
+    }
+
+    fn run(&self, running: bool, forward: &dyn Fn(&[Tensor], [NormParams; 2]) -> Tensor) -> Vec<Vec<f32>> {
+        self.run_as(decisionnce::Dtype::F32, running, forward)
+    }
+
+    /// `run` with x, x2 and the output gradient stored as `dtype` (the parameters and the
+    /// statistics stay f32).
+    fn run_as(
+        &self,
+        dtype: decisionnce::Dtype,
+        running: bool,
+        forward: &dyn Fn(&[Tensor], [NormParams; 2]) -> Tensor,
+    ) -> Vec<Vec<f32>> {
+        let g = gpu();
+        let (shape, c) = (&self.first.shape, self.first.shape[1]);
+        let leaf = |d: &[f32], s: &[usize]| Tensor::parameter(&g, d, s).unwrap();
+        let input = |d: &[f32]| Tensor::from_slice_dtype(&g, d, shape, dtype).unwrap().requires_grad_();
+        let mut leaves = Vec::new();
+        let mut stats = Vec::new();
+        for case in [&self.first, &self.second] {
+            let (wd, bd, rm, rv) = &case.params;
+            leaves.extend([input(&case.x), leaf(wd, &[c]), leaf(bd, &[c])]);
+            stats.push((upload(rm, &[c]), upload(rv, &[c])));
+        }
+        let norm = |i: usize| NormParams {
+            weight: &leaves[3 * i + 1],
+            bias: &leaves[3 * i + 2],
+            running: running.then_some((&stats[i].0, &stats[i].1)),
+        };
+        let y = forward(&leaves, [norm(0), norm(1)]);
+        let gy = Tensor::from_slice_dtype(&g, &self.first.gy, shape, dtype).unwrap();
+        y.mul(&gy).unwrap().sum_all().unwrap().backward().unwrap();
+        let mut out = vec![y.to_vec().unwrap()];
+        out.extend(leaves.iter().map(|t| t.grad().map(|g| g.to_vec().unwrap()).unwrap_or_default()));
+        for (m, v) in &stats {
+            out.extend([m.to_vec().unwrap(), v.to_vec().unwrap()]);
+        }
+        out
+    }
+}
+
+/// The composition the pair replaces: each norm on its own, then the sum and the ReLU.
+fn pair_composed(
+    t: &[Tensor],
+    [a, b]: [NormParams; 2],
+    opts: BatchNormOptions,
+    kernel: BatchNormKernel,
+) -> Tensor {
+    let y = t[0].batch_norm_with(a.weight, a.bias, a.running, opts, kernel).unwrap();
+    let z = t[3].batch_norm_with(b.weight, b.bias, b.running, opts, kernel).unwrap();
+    y.add(&z).unwrap().relu().unwrap()
+}
+
+/// relu(bn(x) + bn2(x2)) in the pair's passes equals the composition of single norms, an add
+/// and a ReLU: output, all six gradients and the four running statistics, with running
+/// statistics updated and without (left untouched), on one chunk per channel and many, scalar
+/// and vectorised layouts, one channel and many.
+#[test]
+fn norm_pair_matches_the_composition_of_two_norms() {
+    let shapes: [&[usize]; 6] =
+        [&[2, 3, 5, 7], &[3, 5, 1, 1], &[4, 1, 33, 33], &[2, 3, 4, 8], &[4, 2, 32, 32], &[9, 6]];
+    let opts = BatchNormOptions::default();
+    let names = ["y", "dx", "dweight", "dbias", "dx2", "dweight2", "dbias2", "rm", "rv", "rm2", "rv2"];
+    for kernel in kernels() {
+        for (i, shape) in shapes.iter().enumerate() {
+            let case = PairCase::new(shape, 400 + 7 * i as u64);
+            for running in [true, false] {
+                let fused = case.run(running, &|t, [a, b]| {
+                    t[0].batch_norm_pair_fused(a, &t[3], b, opts, kernel).unwrap()
+                });
+                let composed = case.run(running, &|t, norms| pair_composed(t, norms, opts, kernel));
+                assert_eq!(fused.len(), names.len());
+                for ((name, got), want) in names.iter().zip(&fused).zip(&composed) {
+                    assert!(!got.is_empty(), "{kernel:?} {shape:?}: {name} missing");
+                    let what = format!("{kernel:?} {shape:?} running {running}: {name}");
+                    assert_close(&what, got, want, 1e-5, 1e-4);
+                }
+            }
+        }
+    }
+}
+
+/// The pair on f16 activations (f32 sums and statistics) against the same pair in f32 on the
+/// same f16-rounded values: within f16's rounding of what it stores.
+#[test]
+fn norm_pair_in_f16_matches_f32() {
+    if !f16_or_skip("norm_pair_in_f16_matches_f32") {
+        return;
+    }
+    let opts = BatchNormOptions::default();
+    let shapes: [&[usize]; 3] = [&[2, 3, 5, 7], &[2, 3, 4, 8], &[4, 1, 32, 32]];
+    for kernel in kernels() {
+        for (i, shape) in shapes.iter().enumerate() {
+            let mut case = PairCase::new(shape, 500 + 7 * i as u64);
+            for part in [&mut case.first, &mut case.second] {
+                part.x = round16(std::mem::take(&mut part.x));
+                part.gy = round16(std::mem::take(&mut part.gy));
+            }
+            let fused = |t: &[Tensor], [a, b]: [NormParams; 2]| {
+                t[0].batch_norm_pair_fused(a, &t[3], b, opts, kernel).unwrap()
+            };
+            let half = case.run_as(decisionnce::Dtype::F16, true, &fused);
+            let full = case.run(true, &fused);
+            for (k, (got, want)) in half.iter().zip(&full).enumerate() {
+                assert_close(&format!("f16 {kernel:?} {shape:?} output {k}"), got, want, 2e-2, 1e-2);
+            }
+        }
+    }
+}
+
+#[test]
+fn norm_pair_gradients_match_finite_differences() {
+    let shape = vec![3, 2, 5, 3];
+    let numel = 90;
+    let inputs = vec![
+        (random(480, numel, -2.0, 2.0), shape.clone()),
+        (random(481, 2, 0.5, 1.5), vec![2]),
+        (random(482, 2, -0.5, 0.5), vec![2]),
+        (random(483, numel, -1.0, 3.0), shape),
+        (random(484, 2, 0.5, 1.5), vec![2]),
+        (random(485, 2, -0.5, 0.5), vec![2]),
+    ];
+    let running = [
+        (upload(&[0.0; 2], &[2]), upload(&[1.0; 2], &[2])),
+        (upload(&[0.0; 2], &[2]), upload(&[1.0; 2], &[2])),
+    ];
+    let kernel = BatchNormKernel::for_gpu(&gpu());
+    check_gradients(
+        "relu(batch_norm(x) + batch_norm(x2)), train",
+        &inputs,
+        &|t| {
+            let norm = |i: usize| NormParams {
+                weight: &t[3 * i + 1],
+                bias: &t[3 * i + 2],
+                running: Some((&running[i].0, &running[i].1)),
+            };
+            t[0].batch_norm_pair_fused(norm(0), &t[3], norm(1), BatchNormOptions::default(), kernel)
+        },
+        1e-3,
+        2e-2,
+    );
+}
+
+/// What the fused pair cannot run is refused with the reason, and the public op falls back to
+/// the composition there (eval mode).
+#[test]
+fn norm_pair_bad_arguments_are_errors() {
+    let g = gpu();
+    let x = upload(&random(490, 24, -1.0, 1.0), &[2, 3, 4]);
+    let (w, b) = (upload(&[1.0; 3], &[3]), upload(&[0.0; 3], &[3]));
+    let (rm, rv) = (upload(&[0.0; 3], &[3]), upload(&[1.0; 3], &[3]));
+    let (rm2, rv2) = (upload(&[0.0; 3], &[3]), upload(&[1.0; 3], &[3]));
+    let kernel = BatchNormKernel::for_gpu(&g);
+    let train = BatchNormOptions::default();
+    let norm = |running| NormParams { weight: &w, bias: &b, running };
+    let err =
+        |x2: &Tensor, a, b2, opts| x.batch_norm_pair_fused(a, x2, b2, opts, kernel).unwrap_err().to_string();
+    let other = upload(&random(491, 12, -1.0, 1.0), &[1, 3, 4]);
+    let e = err(&other, norm(None), norm(None), train);
+    assert!(e.contains("second input"), "{e}");
+    let e = err(&x, norm(Some((&rm, &rv))), norm(None), train);
+    assert!(e.contains("neither"), "{e}");
+    let e = err(&x, norm(Some((&rm, &rv))), norm(Some((&rm, &rv2))), train);
+    assert!(e.contains("four buffers"), "{e}");
+    let eval = BatchNormOptions::eval();
+    let e = err(&x, norm(Some((&rm, &rv))), norm(Some((&rm2, &rv2))), eval);
+    assert!(e.contains("train mode"), "{e}");
+    // The op itself runs eval mode as the composition.
+    let y = x.batch_norm_sum_relu(norm(Some((&rm, &rv))), &x, norm(Some((&rm2, &rv2))), eval).unwrap();
+    let single = x.batch_norm(&w, &b, Some((&rm, &rv)), eval).unwrap();
+    let want: Vec<f32> = single.to_vec().unwrap().iter().map(|v| (2.0 * v).max(0.0)).collect();
+    assert_close("eval pair", &y.to_vec().unwrap(), &want, 1e-6, 1e-6);
 }
 
 /// f32 accumulation error per term of a reduction: 2^-22 (a few ulps of f32).

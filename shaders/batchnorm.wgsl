@@ -94,9 +94,11 @@ struct Params {
 // it for one subgroupAdd over a workgroup that is exactly one subgroup: there every barrier
 // switches between the workgroup's invocations in software and costs more than the sums.
 // @REDUCE_BEGIN
-var<workgroup> red: array<vec2<f32>, WG>;
+var<workgroup> red: array<vec4<f32>, WG>;
 
-fn workgroup_sum(tid: u32, v: vec2<f32>) -> vec2<f32> {
+// Two pairs summed at once (the pair passes' two norms), in every thread: the tree's last
+// barrier makes red[0] final for all of them.
+fn workgroup_sum4_all(tid: u32, v: vec4<f32>) -> vec4<f32> {
     red[tid] = v;
     workgroupBarrier();
     for (var s = WG / 2u; s > 0u; s = s >> 1u) {
@@ -108,24 +110,14 @@ fn workgroup_sum(tid: u32, v: vec2<f32>) -> vec2<f32> {
     return red[0];
 }
 
-// The sum in every thread: the tree's last barrier makes red[0] final for all of them.
-fn workgroup_sum_all(tid: u32, v: vec2<f32>) -> vec2<f32> {
-    return workgroup_sum(tid, v);
+// The sum of one pair (the result is valid in thread 0).
+fn workgroup_sum(tid: u32, v: vec2<f32>) -> vec2<f32> {
+    return workgroup_sum4_all(tid, vec4<f32>(v, 0.0, 0.0)).xy;
 }
 
-// Two pairs summed at once (the pair passes' two norms), in every thread.
-var<workgroup> red4: array<vec4<f32>, WG>;
-
-fn workgroup_sum4_all(tid: u32, v: vec4<f32>) -> vec4<f32> {
-    red4[tid] = v;
-    workgroupBarrier();
-    for (var s = WG / 2u; s > 0u; s = s >> 1u) {
-        if (tid < s) {
-            red4[tid] = red4[tid] + red4[tid + s];
-        }
-        workgroupBarrier();
-    }
-    return red4[0];
+// The sum in every thread.
+fn workgroup_sum_all(tid: u32, v: vec2<f32>) -> vec2<f32> {
+    return workgroup_sum(tid, v);
 }
 // @REDUCE_END
 

@@ -56,6 +56,11 @@ struct Params {
                  // bit 2: the finishing passes update the running statistics
     eps: f32,
     momentum: f32,
+    // The pooling passes (`*_pool*`): items per input row, and their walk over output units.
+    row4: u32,
+    out_hw: u32,    // units per (image, channel) plane: (H / 2) * row4
+    out_count: u32, // N * out_hw
+    out_chunk: u32, // units per workgroup
     _pad0: u32,
     _pad1: u32,
 }
@@ -88,6 +93,9 @@ struct Params {
 @group(0) @binding(24) var<storage, read_write> dx2: array<SV>;
 @group(0) @binding(25) var<storage, read_write> dweight2: array<f32>;
 @group(0) @binding(26) var<storage, read_write> dbias2: array<f32>;
+// The pooling passes' output, and its gradient: two pooled values per unit.
+@group(0) @binding(27) var<storage, read_write> out2: array<vec2<S>>;
+@group(0) @binding(28) var<storage, read> dy2: array<vec2<S>>;
 
 // Sums v over the workgroup (the result is valid in thread 0). This block is the variant for
 // GPUs: a tree in workgroup memory. On CPU adapters with subgroups, src/ops/batchnorm.rs swaps
@@ -129,6 +137,15 @@ fn item_sum(v: V) -> f32 {
 
 fn first(v: SV) -> f32 {
     return f32(v);
+}
+
+// An item as four floats (a scalar item is splatted) and back (the first of the four).
+fn item4(v: SV) -> vec4<f32> {
+    return vec4<f32>(f32(v));
+}
+
+fn from4(v: vec4<f32>) -> V {
+    return v.x;
 }
 // @ITEM_END
 
@@ -649,6 +666,92 @@ fn grad_input_pair_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(loca
         let g = masked_dy(i);
         out[i] = SV(fma(V(k.x), g, fma(V(k.y), V(x[i]), V(k.z))));
         dx2[i] = SV(fma(V(k2.x), g, fma(V(k2.y), V(x2[i]), V(k2.z))));
+    }
+}
+
+// 2x2 average pooling after a norm and its ReLU, y = avgpool2(relu(bn(x))), in the norm's own
+// passes (a ResNet stem's last norm, a stride-2 block's middle one): relu(bn(x)) is never
+// stored, and the backward reads the pooled gradient (a quarter of each to its 2x2 inputs)
+// instead of a full-size one. A unit is one input item, four columns, of rows 2 ph and 2 ph + 1:
+// two pooled outputs. src/ops/batchnorm.rs runs these passes only in the vectorised variants (W a
+// multiple of 4, H even); in the scalar ones they compile (`item4` splats) but never run.
+
+fn pool_walk_start(chunk: u32, tid: u32) -> Walk {
+    let begin = chunk * p.out_chunk;
+    let e = begin + tid;
+    return Walk(e, e / p.out_hw, e % p.out_hw, min(begin + p.out_chunk, p.out_count));
+}
+
+// `advance` over the units: sq = WG / out_hw, sr = WG % out_hw.
+fn pool_advance(w: Walk, sq: u32, sr: u32) -> Walk {
+    var r = w;
+    r.e = r.e + WG;
+    r.n = r.n + sq;
+    r.i = r.i + sr;
+    if (r.i >= p.out_hw) {
+        r.i = r.i - p.out_hw;
+        r.n = r.n + 1u;
+    }
+    return r;
+}
+
+// `stats_finish_running` + y = avgpool2(relu(x * scale + shift)); grid as `normalize`.
+@compute @workgroup_size(WG)
+fn normalize_relu_pool_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let c = wg.y;
+    let s = finish_running_in_pass(c, wg.x, tid);
+    let scale = vec4<f32>(s.z);
+    let shift = vec4<f32>(s.w);
+    let sq = WG / p.out_hw;
+    let sr = WG % p.out_hw;
+    for (var w = pool_walk_start(wg.x, tid); w.e < w.end; w = pool_advance(w, sq, sr)) {
+        // Unit (ph, q) = i reads items 2 ph * row4 + q and the one a row below.
+        let top = (w.n * p.c + c) * p.hw + 2u * w.i - w.i % p.row4;
+        let a = max(fma(item4(x[top]), scale, shift), vec4<f32>(0.0));
+        let b = max(fma(item4(x[top + p.row4]), scale, shift), vec4<f32>(0.0));
+        let t = a + b;
+        out2[(w.n * p.c + c) * p.out_hw + w.i] = vec2<S>(vec2<f32>(t.x + t.y, t.z + t.w) * 0.25);
+    }
+}
+
+// The gradient of relu(bn(x)) at item (n, i) of channel c from the pooled gradient, masked
+// where the forward's x * scale + shift was not positive.
+fn pooled_relu_dy(n: u32, i: u32, c: u32, xv: vec4<f32>, st: vec4<f32>) -> vec4<f32> {
+    let h = i / p.row4;
+    let q = i - h * p.row4;
+    let g = vec2<f32>(dy2[(n * p.c + c) * p.out_hw + (h >> 1u) * p.row4 + q]) * 0.25;
+    let on = fma(xv, vec4<f32>(st.z), vec4<f32>(st.w)) > vec4<f32>(0.0);
+    return select(vec4<f32>(0.0), vec4<f32>(g.x, g.x, g.y, g.y), on);
+}
+
+// `grad_partial_relu` with the gradient from the pooled one.
+@compute @workgroup_size(WG)
+fn grad_partial_relu_pool(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let c = wg.y;
+    let st = stats_in[c];
+    var s = vec2<f32>(0.0);
+    for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
+        let xv = item4(x[at(w, c)]);
+        let g = pooled_relu_dy(w.n, w.i, c, xv, st);
+        s = s + vec2<f32>(dot(g, vec4<f32>(1.0)), dot(g, xv - vec4<f32>(st.x)));
+    }
+    let total = workgroup_sum(tid, s);
+    if (tid == 0u) {
+        part[c * p.chunks + wg.x] = total;
+    }
+}
+
+// `grad_input_relu_finishing` with the gradient from the pooled one.
+@compute @workgroup_size(WG)
+fn grad_input_relu_pool_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let c = wg.y;
+    let k = grad_finish_in_pass(c, wg.x, tid);
+    let st = stats_in[c];
+    for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
+        let i = at(w, c);
+        let xv = item4(x[i]);
+        let g = pooled_relu_dy(w.n, w.i, c, xv, st);
+        out[i] = SV(from4(fma(vec4<f32>(k.x), g, fma(vec4<f32>(k.y), xv, vec4<f32>(k.z)))));
     }
 }
 

@@ -20,6 +20,16 @@ fn conv_bn(conv: &Conv2d, bn: &BatchNorm2d, x: &Tensor, relu: bool) -> Result<Te
     bn.forward_conv(conv, x, None, relu)
 }
 
+/// conv -> BN -> ReLU -> AvgPool(stride); in train mode with stride 2, the norm, its ReLU and the
+/// pool in the norm's passes.
+fn conv_bn_relu_pool(conv: &Conv2d, bn: &BatchNorm2d, x: &Tensor, stride: usize) -> Result<Tensor> {
+    match stride {
+        1 => conv_bn(conv, bn, x, true),
+        2 if bn.training => bn.forward_relu_pool2(&conv.forward(x)?),
+        _ => conv_bn(conv, bn, x, true)?.avg_pool2d(stride),
+    }
+}
+
 /// A residual block: 1x1 -> 3x3 -> AvgPool(stride) -> 1x1 (x4 channels), plus the identity or
 /// a downsample branch AvgPool(stride) -> 1x1 -> BN.
 pub struct Bottleneck {
@@ -62,10 +72,7 @@ impl Bottleneck {
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let mut out = conv_bn(&self.conv1, &self.bn1, x, true)?;
-        out = conv_bn(&self.conv2, &self.bn2, &out, true)?;
-        if self.stride > 1 {
-            out = out.avg_pool2d(self.stride)?;
-        }
+        out = conv_bn_relu_pool(&self.conv2, &self.bn2, &out, self.stride)?;
         let identity = match &self.downsample {
             // Train mode: the branch's norm runs inside bn3's passes, its output never stored.
             Some((conv, bn)) if self.bn3.training && bn.training => {
@@ -247,10 +254,10 @@ impl ModifiedResNet {
             ));
         }
         let mut x = pixels.clone();
-        for (conv, bn) in &self.stem {
-            x = conv_bn(conv, bn, &x, true)?;
+        let last = self.stem.len().saturating_sub(1);
+        for (i, (conv, bn)) in self.stem.iter().enumerate() {
+            x = if i == last { conv_bn_relu_pool(conv, bn, &x, 2)? } else { conv_bn(conv, bn, &x, true)? };
         }
-        x = x.avg_pool2d(2)?;
         for block in self.layers.iter().flatten() {
             x = block.forward(&x)?;
         }

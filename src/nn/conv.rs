@@ -193,6 +193,17 @@ impl BatchNorm2d {
         }
     }
 
+    /// avg_pool2d(relu(self(x)), 2): a stem's last norm or a stride-2 block's middle one, in the
+    /// norm's own passes in train mode ([`Tensor::batch_norm_relu_avg_pool2`]).
+    pub fn forward_relu_pool2(&self, x: &Tensor) -> Result<Tensor> {
+        let norm = self.norm_params();
+        let y = x.batch_norm_relu_avg_pool2(norm, self.options()).map_err(|e| context(&self.name, e))?;
+        if self.training && norm.running.is_some() {
+            self.num_batches_tracked.fetch_add(1, Ordering::Relaxed);
+        }
+        Ok(y)
+    }
+
     /// relu(self(x) + other(x2)): a residual block's last norm and its downsample branch's, the
     /// two in one pair of passes each way in train mode ([`Tensor::batch_norm_sum_relu`]). Both
     /// norms must be in the same mode.

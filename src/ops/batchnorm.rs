@@ -78,6 +78,12 @@ struct Params {
     flags: u32,
     eps: f32,
     momentum: f32,
+    /// The pooling passes: items per input row and their walk over output units (see
+    /// shaders/batchnorm.wgsl); 0 elsewhere.
+    row4: u32,
+    out_hw: u32,
+    out_count: u32,
+    out_chunk: u32,
     _pad: [u32; 2],
 }
 
@@ -164,6 +170,10 @@ impl Dims {
             flags: opts.training as u32,
             eps: opts.eps,
             momentum: opts.momentum,
+            row4: 0,
+            out_hw: 0,
+            out_count: 0,
+            out_chunk: 0,
             _pad: [0; 2],
         }
     }
@@ -223,7 +233,9 @@ impl Variant {
             t = t.set_u32("VW", 4).set("SV", "vec4<S>").set("V", "vec4<f32>").fill(
                 "ITEM",
                 "fn item_sum(v: V) -> f32 {\n    return dot(v, V(1.0));\n}\n\n\
-                 fn first(v: SV) -> f32 {\n    return f32(v.x);\n}\n",
+                 fn first(v: SV) -> f32 {\n    return f32(v.x);\n}\n\n\
+                 fn item4(v: SV) -> vec4<f32> {\n    return vec4<f32>(v);\n}\n\n\
+                 fn from4(v: vec4<f32>) -> V {\n    return v;\n}\n",
             );
         }
         t.build()
@@ -260,6 +272,23 @@ const UPDATE_RUNNING: u32 = 4;
 /// pass is): two buffers of [C] it never writes.
 fn running_scratch(gpu: &Gpu, c: usize) -> Result<(Tensor, Tensor)> {
     Ok((Tensor::empty(gpu, &[c])?, Tensor::empty(gpu, &[c])?))
+}
+
+/// The running statistics a finishing pass binds: `running` (and the flag that updates them), or
+/// [`running_scratch`] when there are none to update.
+fn running_or_scratch(
+    gpu: &Gpu,
+    c: usize,
+    running: Option<(&Tensor, &Tensor)>,
+    p: &mut Params,
+) -> Result<(Tensor, Tensor)> {
+    match running {
+        Some((m, v)) => {
+            p.flags |= UPDATE_RUNNING;
+            Ok((m.clone(), v.clone()))
+        }
+        None => running_scratch(gpu, c),
+    }
 }
 
 /// Storage buffers the widest finishing pass binds (`grad_input_masked_add_finishing`).
@@ -610,17 +639,7 @@ pub(crate) fn forward_raw(
     if finishing(x.gpu(), opts) {
         let stats = Tensor::empty(x.gpu(), &[d.c, 4])?;
         let part = partial_sums(x, d, &p)?;
-        let scratch;
-        let (rm, rv) = match running {
-            Some(r) => {
-                p.flags |= UPDATE_RUNNING;
-                r
-            }
-            None => {
-                scratch = running_scratch(x.gpu(), d.c)?;
-                (&scratch.0, &scratch.1)
-            }
-        };
+        let (rm, rv) = &running_or_scratch(x.gpu(), d.c, running, &mut p)?;
         let mut b =
             vec![(1, x), (3, weight), (4, bias), (5, &part), (8, &stats), (9, rm), (10, rv), (11, &out)];
         let entry = match residual {
@@ -686,19 +705,6 @@ fn pair_forward_raw(
             ),
         ));
     }
-    let c = x.shape().get(1).copied().unwrap_or(0);
-    let mut p_flags = 0;
-    let scratch;
-    let ((rm, rv), (rm2, rv2)) = match (first.running, second.running) {
-        (Some(a), Some(b)) => {
-            p_flags |= UPDATE_RUNNING;
-            (a, b)
-        }
-        _ => {
-            scratch = [running_scratch(gpu, c)?, running_scratch(gpu, c)?];
-            ((&scratch[0].0, &scratch[0].1), (&scratch[1].0, &scratch[1].1))
-        }
-    };
     if x2.shape() != x.shape() {
         return Err(Error::shape(
             op,
@@ -710,11 +716,14 @@ fn pair_forward_raw(
         ));
     }
     same_storage(x, &[("second input", Some(x2))])?;
-    let d = &check(x, first.weight, first.bias, Some((rm, rv)), opts, kernel)?;
-    check(x2, second.weight, second.bias, Some((rm2, rv2)), opts, kernel)?;
+    let d = &check(x, first.weight, first.bias, first.running, opts, kernel)?;
+    check(x2, second.weight, second.bias, second.running, opts, kernel)?;
     if 2 * d.c > 65535 {
         return Err(Error::invalid(op, format!("a pair of {} channels is too many for one launch", d.c)));
     }
+    let mut p = d.params(opts);
+    let (rm, rv) = &running_or_scratch(gpu, d.c, first.running, &mut p)?;
+    let (rm2, rv2) = &running_or_scratch(gpu, d.c, second.running, &mut p)?;
     // Both norms' running statistics are written in the same launch that reads the other's
     // parameters and inputs.
     let read = [x, x2, first.weight, first.bias, second.weight, second.bias];
@@ -726,8 +735,6 @@ fn pair_forward_raw(
             "the two norms' running statistics must be four buffers of their own",
         ));
     }
-    let mut p = d.params(opts);
-    p.flags |= p_flags;
     let part = Tensor::empty(gpu, &[2 * d.c, p.chunks as usize, 2])?;
     let [chunks, c, _] = d.groups();
     d.dispatch("stats_partial_pair", &p, &[(1, x), (19, x2), (7, &part)], [chunks, 2 * c, 1])?;
@@ -793,7 +800,118 @@ fn pair_backward_raw(
     Ok([dx, dw, db, dx2, dw2, db2])
 }
 
+/// Whether avgpool2(relu(bn(x))) runs as the pooling passes here: train mode with finishing
+/// passes on, an [N, C, H, W] input with H even and W a multiple of 4, in the vectorised layout
+/// (a unit of the pooled pass is one item of two rows).
+fn pool_fuses(x: &Tensor, opts: &BatchNormOptions, kernel: BatchNormKernel) -> bool {
+    let s = x.shape();
+    s.len() == 4
+        && s[2].is_multiple_of(2)
+        && s[3].is_multiple_of(4)
+        && finishing(x.gpu(), opts)
+        && Dims::new(s, x.gpu(), kernel, x.dtype(), opts).is_ok_and(|d| d.vw == 4)
+}
+
+impl Dims {
+    /// `p` with the pooling passes' fields: units of two pooled outputs over the same number of
+    /// workgroups per channel as the other passes.
+    fn pool_params(&self, mut p: Params, width: usize) -> Params {
+        p.row4 = (width / 4) as u32;
+        p.out_hw = p.hw / 2;
+        p.out_count = (self.n * (p.out_hw as usize)) as u32;
+        p.out_chunk = p.out_count.div_ceil(p.chunks);
+        p
+    }
+}
+
+/// avgpool2(relu(bn(x))) and the statistics (what backward needs): the partial sums, then one
+/// pass that finishes them and writes the pooled output (relu(bn(x)) is never stored).
+fn relu_pool_forward_raw(
+    x: &Tensor,
+    norm: &NormParams,
+    opts: &BatchNormOptions,
+    kernel: BatchNormKernel,
+) -> Result<(Tensor, Tensor)> {
+    let d = &check(x, norm.weight, norm.bias, norm.running, opts, kernel)?;
+    if !pool_fuses(x, opts, kernel) {
+        return Err(Error::invalid(
+            "batch_norm",
+            format!(
+                "the pooling passes run in train mode with finishing and vectorised passes on, on [N, C, H, W] with H \
+                 even and W a multiple of 4, got {:?}",
+                x.shape()
+            ),
+        ));
+    }
+    let (h, w) = (x.shape()[2], x.shape()[3]);
+    let mut p = d.pool_params(Epilogue { residual: false, relu: true }.params(d, opts), w);
+    let part = partial_sums(x, d, &p)?;
+    let (rm, rv) = &running_or_scratch(x.gpu(), d.c, norm.running, &mut p)?;
+    let stats = Tensor::empty(x.gpu(), &[d.c, 4])?;
+    let out = Tensor::empty_dtype(x.gpu(), &[d.n, d.c, h / 2, w / 2], x.dtype())?;
+    let b =
+        [(1, x), (3, norm.weight), (4, norm.bias), (5, &part), (8, &stats), (9, rm), (10, rv), (27, &out)];
+    d.dispatch("normalize_relu_pool_finishing", &p, &b, d.groups())?;
+    Ok((out, stats))
+}
+
+/// The gradients (dx, dweight, dbias) of avgpool2(relu(bn(x))) from the pooled output's `gp`.
+fn relu_pool_backward_raw(
+    x: &Tensor,
+    gp: &Tensor,
+    weight: &Tensor,
+    stats: &Tensor,
+    opts: &BatchNormOptions,
+    kernel: BatchNormKernel,
+) -> Result<[Tensor; 3]> {
+    let gpu = x.gpu();
+    let d = &Dims::new(x.shape(), gpu, kernel, x.dtype(), opts)?;
+    same_storage(x, &[("output gradient", Some(gp))])?;
+    let p = d.pool_params(d.params(opts), x.shape()[3]);
+    let part = Tensor::empty(gpu, &[d.c, p.chunks as usize, 2])?;
+    d.dispatch("grad_partial_relu_pool", &p, &[(1, x), (6, stats), (7, &part), (28, gp)], d.groups())?;
+    let dx = Tensor::empty_dtype(gpu, x.shape(), x.dtype())?;
+    let (dw, db) = (Tensor::empty(gpu, &[d.c])?, Tensor::empty(gpu, &[d.c])?);
+    let b = [(1, x), (3, weight), (5, &part), (6, stats), (11, &dx), (12, &dw), (13, &db), (28, gp)];
+    d.dispatch("grad_input_relu_pool_finishing", &p, &b, d.groups())?;
+    Ok([dx, dw, db])
+}
+
 impl Tensor {
+    /// `avg_pool2d(relu(batch_norm(self)), 2)`: a ResNet stem's last norm and its pool, or a
+    /// stride-2 block's middle norm and its pool. In train mode with fusion on, on maps with H
+    /// even and W a multiple of 4, in the norm's own passes (relu(bn(x)) is never stored, the
+    /// backward reads the pooled gradient); otherwise [`Tensor::batch_norm_act`] then
+    /// [`Tensor::avg_pool2d`] (the reference).
+    pub fn batch_norm_relu_avg_pool2(&self, norm: NormParams, opts: BatchNormOptions) -> Result<Tensor> {
+        let kernel = BatchNormKernel::for_gpu(self.gpu());
+        if super::fusion::enabled() && pool_fuses(self, &opts, kernel) {
+            return self.batch_norm_relu_pool_fused(norm, opts, kernel);
+        }
+        self.batch_norm_act(norm.weight, norm.bias, norm.running, opts, None, true)?.avg_pool2d(2)
+    }
+
+    /// The pooling passes of [`Tensor::batch_norm_relu_avg_pool2`] on a chosen reduction
+    /// variant, whatever `fusion::enabled()` says (for tests and benchmarks); an error where
+    /// they cannot run.
+    pub fn batch_norm_relu_pool_fused(
+        &self,
+        norm: NormParams,
+        opts: BatchNormOptions,
+        kernel: BatchNormKernel,
+    ) -> Result<Tensor> {
+        let (out, stats) = relu_pool_forward_raw(self, &norm, &opts, kernel)?;
+        let (x, w) = (self.clone(), norm.weight.clone());
+        Ok(out.record(
+            "batch_norm_relu_pool",
+            &[self, norm.weight, norm.bias],
+            Box::new(move |gp, needs| {
+                let grads = relu_pool_backward_raw(&x, gp, &w, &stats, &opts, kernel)?;
+                Ok(grads.into_iter().zip(needs).map(|(g, &need)| need.then_some(g)).collect())
+            }),
+        ))
+    }
+
     /// `relu(batch_norm(self) + batch_norm(x2))` with two norms of one shape: a ResNet block's
     /// last norm and its downsample branch's. In train mode with both running statistics to
     /// update and fusion on, two passes each way for both norms (the branch's output is never

@@ -582,6 +582,144 @@ fn norm_pair_bad_arguments_are_errors() {
     assert_close("eval pair", &y.to_vec().unwrap(), &want, 1e-6, 1e-6);
 }
 
+/// avg_pool2d(relu(bn(x)), 2) on fresh leaves stored as `dtype`: the pooled output, then from a
+/// pooled output gradient the gradients of x, weight and bias, and the running statistics
+/// after (left as given when `running` is off).
+fn run_relu_pool(
+    case: &BnCase,
+    dtype: decisionnce::Dtype,
+    running: bool,
+    forward: &dyn Fn(&Tensor, NormParams) -> Tensor,
+) -> Vec<Vec<f32>> {
+    let g = gpu();
+    let (shape, c) = (&case.shape, case.shape[1]);
+    let (wd, bd, rm, rv) = &case.params;
+    let x = Tensor::from_slice_dtype(&g, &case.x, shape, dtype).unwrap().requires_grad_();
+    let (w, b) = (Tensor::parameter(&g, wd, &[c]).unwrap(), Tensor::parameter(&g, bd, &[c]).unwrap());
+    let (rm_t, rv_t) = (upload(rm, &[c]), upload(rv, &[c]));
+    let norm = NormParams { weight: &w, bias: &b, running: running.then_some((&rm_t, &rv_t)) };
+    let y = forward(&x, norm);
+    let pooled = [shape[0], c, shape[2] / 2, shape[3] / 2];
+    assert_eq!(y.shape(), pooled);
+    let n: usize = pooled.iter().product();
+    let gy = Tensor::from_slice_dtype(&g, &case.gy[..n], &pooled, dtype).unwrap();
+    y.mul(&gy).unwrap().sum_all().unwrap().backward().unwrap();
+    let grad = |t: &Tensor| t.grad().map(|g| g.to_vec().unwrap()).unwrap_or_default();
+    vec![y.to_vec().unwrap(), grad(&x), grad(&w), grad(&b), rm_t.to_vec().unwrap(), rv_t.to_vec().unwrap()]
+}
+
+fn relu_pool_composed(x: &Tensor, n: NormParams, opts: BatchNormOptions, kernel: BatchNormKernel) -> Tensor {
+    x.batch_norm_with(n.weight, n.bias, n.running, opts, kernel)
+        .unwrap()
+        .relu()
+        .unwrap()
+        .avg_pool2d(2)
+        .unwrap()
+}
+
+/// avg_pool2d(relu(bn(x)), 2) in the norm's own passes equals the composition of a norm, a ReLU
+/// and the pool: output, gradients and running statistics, with and without running statistics
+/// to update, on one unit per row (W = 4), one chunk per channel and many, one channel and many.
+#[test]
+fn norm_relu_pool_matches_the_composition() {
+    let shapes: [&[usize]; 6] =
+        [&[2, 3, 4, 8], &[3, 2, 8, 12], &[1, 4, 32, 32], &[5, 1, 2, 4], &[2, 3, 6, 4], &[4, 1, 64, 64]];
+    let opts = BatchNormOptions::default();
+    let names = ["y", "dx", "dweight", "dbias", "running mean", "running var"];
+    for kernel in kernels() {
+        for (i, shape) in shapes.iter().enumerate() {
+            let case = BnCase::new(shape, 600 + 7 * i as u64);
+            for running in [true, false] {
+                let f32 = decisionnce::Dtype::F32;
+                let fused = run_relu_pool(&case, f32, running, &|x, n| {
+                    x.batch_norm_relu_pool_fused(n, opts, kernel).unwrap()
+                });
+                let composed =
+                    run_relu_pool(&case, f32, running, &|x, n| relu_pool_composed(x, n, opts, kernel));
+                for ((name, got), want) in names.iter().zip(&fused).zip(&composed) {
+                    assert!(!got.is_empty(), "{kernel:?} {shape:?}: {name} missing");
+                    assert_close(
+                        &format!("{kernel:?} {shape:?} running {running}: {name}"),
+                        got,
+                        want,
+                        1e-5,
+                        1e-4,
+                    );
+                }
+            }
+        }
+    }
+}
+
+/// The pooling passes on f16 activations against the same passes in f32 on the same rounded
+/// values.
+#[test]
+fn norm_relu_pool_in_f16_matches_f32() {
+    if !f16_or_skip("norm_relu_pool_in_f16_matches_f32") {
+        return;
+    }
+    let opts = BatchNormOptions::default();
+    for kernel in kernels() {
+        for (i, shape) in [&[2usize, 3, 4, 8][..], &[1, 2, 32, 32]].iter().enumerate() {
+            let mut case = BnCase::new(shape, 650 + 7 * i as u64);
+            case.x = round16(std::mem::take(&mut case.x));
+            case.gy = round16(std::mem::take(&mut case.gy));
+            let fused = |x: &Tensor, n: NormParams| x.batch_norm_relu_pool_fused(n, opts, kernel).unwrap();
+            let half = run_relu_pool(&case, decisionnce::Dtype::F16, true, &fused);
+            let full = run_relu_pool(&case, decisionnce::Dtype::F32, true, &fused);
+            for (k, (got, want)) in half.iter().zip(&full).enumerate() {
+                assert_close(&format!("f16 {kernel:?} {shape:?} output {k}"), got, want, 2e-2, 1e-2);
+            }
+        }
+    }
+}
+
+#[test]
+fn norm_relu_pool_gradients_match_finite_differences() {
+    let inputs = vec![
+        (random(680, 2 * 2 * 4 * 8, -2.0, 2.0), vec![2, 2, 4, 8]),
+        (random(681, 2, 0.5, 1.5), vec![2]),
+        (random(682, 2, -0.5, 0.5), vec![2]),
+    ];
+    let kernel = BatchNormKernel::for_gpu(&gpu());
+    check_gradients(
+        "avg_pool2d(relu(batch_norm(x)), 2), train",
+        &inputs,
+        &|t| {
+            let norm = NormParams { weight: &t[1], bias: &t[2], running: None };
+            t[0].batch_norm_relu_pool_fused(norm, BatchNormOptions::default(), kernel)
+        },
+        1e-3,
+        2e-2,
+    );
+}
+
+/// Shapes and modes the pooling passes cannot take are refused naming the condition; the public
+/// op then runs the composition (odd sizes in train mode, eval mode), with PyTorch's floor for
+/// an odd height.
+#[test]
+fn norm_relu_pool_falls_back_where_it_cannot_run() {
+    let g = gpu();
+    let kernel = BatchNormKernel::for_gpu(&g);
+    for (shape, training) in [(&[2usize, 3, 5, 8][..], true), (&[2, 3, 4, 6], true), (&[2, 3, 4, 8], false)] {
+        let case = BnCase::new(shape, 690);
+        let c = shape[1];
+        let opts = BatchNormOptions { training, ..Default::default() };
+        let x = upload(&case.x, shape);
+        let (wd, bd, rm, rv) = &case.params;
+        let (w, b) = (upload(wd, &[c]), upload(bd, &[c]));
+        let (rm_t, rv_t) = (upload(rm, &[c]), upload(rv, &[c]));
+        let norm = NormParams { weight: &w, bias: &b, running: Some((&rm_t, &rv_t)) };
+        let e = x.batch_norm_relu_pool_fused(norm, opts, kernel).unwrap_err().to_string();
+        assert!(e.contains("H even") && e.contains("train mode"), "{e}");
+        let y = x.batch_norm_relu_avg_pool2(norm, opts).unwrap().to_vec().unwrap();
+        // The running statistics moved once (train mode): the reference starts from the originals.
+        let (rm0, rv0) = (upload(rm, &[c]), upload(rv, &[c]));
+        let want = relu_pool_composed(&x, NormParams { running: Some((&rm0, &rv0)), ..norm }, opts, kernel);
+        assert_close(&format!("{shape:?} train {training}"), &y, &want.to_vec().unwrap(), 1e-5, 1e-4);
+    }
+}
+
 /// f32 accumulation error per term of a reduction: 2^-22 (a few ulps of f32).
 const F32_TERM: f32 = 1.0 / 4194304.0;
 

@@ -3,6 +3,11 @@
 //! (running statistics), with the backward for the input, weight and bias.
 //! Kernels: shaders/batchnorm.wgsl.
 //!
+//! Fused in the norm's own passes, each with its composition of single ops as the reference:
+//! relu(bn(x) + residual) ([`Tensor::batch_norm_act`]); in train mode a ResNet block's two
+//! last norms, relu(bn(x) + bn2(x2)) ([`Tensor::batch_norm_sum_relu`]), and a norm followed by
+//! its ReLU and a 2x2 average pool ([`Tensor::batch_norm_relu_avg_pool2`]).
+//!
 //! x (with its residual and gradients, and so y and dx) may be stored as f32 or f16; weight,
 //! bias, the running and batch statistics, every sum and the parameter gradients are f32 either
 //! way, as the kernels' arithmetic is.
@@ -267,15 +272,9 @@ fn partial_sums(x: &Tensor, d: &Dims, p: &Params) -> Result<Tensor> {
 /// Params flag: the finishing passes update the running statistics they are given.
 const UPDATE_RUNNING: u32 = 4;
 
-/// What a finishing pass binds in the running statistics' slots when there are none to update
-/// (a train-mode forward replayed under frozen running statistics, as gradient caching's second
-/// pass is): two buffers of [C] it never writes.
-fn running_scratch(gpu: &Gpu, c: usize) -> Result<(Tensor, Tensor)> {
-    Ok((Tensor::empty(gpu, &[c])?, Tensor::empty(gpu, &[c])?))
-}
-
-/// The running statistics a finishing pass binds: `running` (and the flag that updates them), or
-/// [`running_scratch`] when there are none to update.
+/// The running statistics a finishing pass binds: `running`, with the flag that updates them, or
+/// where there are none to update (a train-mode forward replayed under frozen running
+/// statistics, as gradient caching's second pass is) two scratch buffers of [C] it never writes.
 fn running_or_scratch(
     gpu: &Gpu,
     c: usize,
@@ -287,7 +286,7 @@ fn running_or_scratch(
             p.flags |= UPDATE_RUNNING;
             Ok((m.clone(), v.clone()))
         }
-        None => running_scratch(gpu, c),
+        None => Ok((Tensor::empty(gpu, &[c])?, Tensor::empty(gpu, &[c])?)),
     }
 }
 

@@ -661,7 +661,7 @@ pub(crate) fn forward_raw(
     Ok((out, stats))
 }
 
-/// One norm's affine parameters [C] and, when they are to be updated, running (mean, var) [C].
+/// One norm's affine parameters (`[C]` each) and, when they are to be updated, its running (mean, var).
 #[derive(Clone, Copy)]
 pub struct NormParams<'a> {
     pub weight: &'a Tensor,

@@ -199,7 +199,7 @@ impl Baseline {
         }
     }
 
-    /// The objective alone (no norm penalties), shape [1]. `head` is R3M's reward head.
+    /// The objective alone (no norm penalties), shape `[1]`. `head` is R3M's reward head.
     pub fn objective(&self, visual: &Tensor, text: &Tensor, head: Option<&RewardHead>) -> Result<Tensor> {
         self.validate()?;
         let text_shape = self.kind.uses_text().then(|| text.shape());
@@ -494,7 +494,7 @@ impl RewardHead {
         Ok(RewardHead { layers })
     }
 
-    /// Rewards [M] of inputs [M, 3 D].
+    /// Rewards `[M]` of inputs [M, 3 D].
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let mut h = x.clone();
         for (i, layer) in self.layers.iter().enumerate() {

@@ -165,7 +165,7 @@ pub struct Objective {
     pub aux_clip: f32,
 }
 
-/// The loss [1] and the reward matrix [B, B] (`reward[i, j]`: segment i against instruction j,
+/// The loss `[1]` and the reward matrix [B, B] (`reward[i, j]`: segment i against instruction j,
 /// logit scale included). Both are on the tape.
 pub struct ObjectiveOutput {
     pub loss: Tensor,

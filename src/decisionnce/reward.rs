@@ -22,7 +22,7 @@ impl Rewards {
     }
 }
 
-/// Rewards of frame features [T, D] (T >= 1, in time order) for one text feature [D] or [1, D].
+/// Rewards of frame features [T, D] (T >= 1, in time order) for one text feature `[D]` or [1, D].
 pub fn zero_shot_rewards(frames: &Tensor, text: &Tensor) -> Result<Rewards> {
     let op = "zero_shot_rewards";
     let [t, d] = *frames.shape() else {
@@ -50,7 +50,7 @@ pub fn check_frame_count(frames: usize) -> Result<()> {
 }
 
 /// [`zero_shot_rewards`] of host features: `frames` [T, D] (T * D values, D the length of
-/// `text`) and one text feature [D].
+/// `text`) and one text feature `[D]`.
 pub fn zero_shot_rewards_of(gpu: &Gpu, frames: &[f32], text: &[f32]) -> Result<Rewards> {
     let d = text.len();
     if d == 0 || !frames.len().is_multiple_of(d) {
@@ -67,7 +67,7 @@ pub fn zero_shot_rewards_of(gpu: &Gpu, frames: &[f32], text: &[f32]) -> Result<R
 
 /// Plain-CPU reference (f64).
 pub mod cpu {
-    /// Rewards of frames [T][D] for text [D].
+    /// Rewards of frames `[T][D]` for text `[D]`.
     pub fn zero_shot_rewards(frames: &[Vec<f32>], text: &[f32]) -> Vec<f64> {
         let norm = |v: &[f32]| v.iter().map(|&x| x as f64 * x as f64).sum::<f64>().sqrt();
         let tn = norm(text);

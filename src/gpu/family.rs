@@ -1,7 +1,7 @@
 //! Kernel families: the variants of one op (matmul, conv2d, ...), which one each adapter runs,
 //! and the environment variable that overrides the choice.
 //!
-//! Every family is an enum declared with [`kernel_family!`] and one [`Family`] table entry: its
+//! Every family is an enum declared with `kernel_family!` and one [`Family`] table entry: its
 //! variant names, the default on GPUs and on CPU adapters, and the variant (if any) that needs
 //! fixed-width subgroups and the widths it takes. The macro writes the enum's `NAMES`, `parse`,
 //! `name`, `for_gpu`, `available` (and `ENV` where the family has one) from that entry, so the

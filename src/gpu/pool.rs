@@ -18,7 +18,7 @@ use std::sync::{Arc, Mutex};
 pub struct PoolStats {
     /// Bytes held by live tensors right now.
     pub live_bytes: u64,
-    /// The most `live_bytes` has been since the last [`BufferPool::reset_peak`].
+    /// The most `live_bytes` has been since the last `BufferPool::reset_peak`.
     pub peak_live_bytes: u64,
     /// Bytes of all buffers the pool owns, live or free.
     pub reserved_bytes: u64,

@@ -33,7 +33,7 @@ fn running_stats_frozen() -> bool {
     RUNNING_STATS_FROZEN.with(|f| f.get())
 }
 
-/// A square-kernel convolution with weight [out, in, k, k] and an optional bias [out].
+/// A square-kernel convolution with weight [out, in, k, k] and an optional bias `[out]`.
 pub struct Conv2d {
     name: String,
     pub weight: Tensor,
@@ -103,7 +103,7 @@ pub struct BatchNorm2d {
 }
 
 impl BatchNorm2d {
-    /// Takes `name.{weight,bias,running_mean,running_var}` [channels] (and
+    /// Takes `name.{weight,bias,running_mean,running_var}` `[channels]` (and
     /// `name.num_batches_tracked` when the checkpoint has it). Starts in eval mode.
     pub fn load(w: &mut dyn Weights, name: &str, channels: usize) -> Result<Self> {
         let weight = w.parameter(&join(name, "weight"), &[channels])?;

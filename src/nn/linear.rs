@@ -12,14 +12,14 @@ pub struct Linear {
 }
 
 impl Linear {
-    /// Takes `name.weight` [out, in] (and `name.bias` [out] when `bias`).
+    /// Takes `name.weight` [out, in] (and `name.bias` `[out]` when `bias`).
     pub fn load(w: &mut dyn Weights, name: &str, inputs: usize, outputs: usize, bias: bool) -> Result<Self> {
         let weight = w.parameter(&join(name, "weight"), &[outputs, inputs])?;
         let bias = if bias { Some(w.parameter(&join(name, "bias"), &[outputs])?) } else { None };
         Ok(Self { name: name.to_string(), weight, bias })
     }
 
-    /// A layer from tensors already on the device (weight [out, in], bias [out]).
+    /// A layer from tensors already on the device (weight [out, in], bias `[out]`).
     pub fn new(name: &str, weight: Tensor, bias: Option<Tensor>) -> Result<Self> {
         if weight.rank() != 2 {
             return Err(Error::shape(

@@ -78,7 +78,7 @@ thread_local! {
     static CAST_CACHE: std::cell::RefCell<Option<CastCacheMap>> = const { std::cell::RefCell::new(None) };
 }
 
-/// While alive, a parameter's copy in the activations' dtype ([`like`]) is made once on this
+/// While alive, a parameter's copy in the activations' dtype (`like`) is made once on this
 /// thread and reused by every later forward: the gradient cache runs two forwards per
 /// micro-batch, which would each cast every weight. Drop it before the parameters change.
 pub struct CastCache {

@@ -11,7 +11,7 @@ pub struct LayerNorm {
 }
 
 impl LayerNorm {
-    /// Takes `name.weight` and `name.bias` [width].
+    /// Takes `name.weight` and `name.bias` `[width]`.
     pub fn load(w: &mut dyn Weights, name: &str, width: usize) -> Result<Self> {
         let weight = w.parameter(&join(name, "weight"), &[width])?;
         let bias = w.parameter(&join(name, "bias"), &[width])?;

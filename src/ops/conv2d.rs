@@ -2,11 +2,11 @@
 //! implicit GEMMs: the GEMM operands are gathered from the tensors inside the kernels, so no
 //! im2col buffer the size of the activations exists.
 //!
-//! Two kernel families, chosen per adapter like [`MatmulKernel`](super::MatmulKernel):
+//! Two kernel families, chosen per adapter like [`MatmulKernel`]:
 //! - `subgroup` (shaders/conv2d_subgroup.wgsl, unrolled here per subgroup width and register
 //!   block): CPU adapters with fixed-width subgroups (lavapipe), where loads are costly and
 //!   subgroup shuffles are not. Passes whose rows are whole fours (stride 1, or 2 forward and
-//!   weight gradient) take its sliding-window entry points ([`window`]), which load each kernel
+//!   weight gradient) take its sliding-window entry points (`window`), which load each kernel
 //!   row's inputs once for all its taps.
 //! - `tiled` (shaders/conv2d.wgsl): workgroup-memory tiles, what GPUs want (and the fallback on
 //!   CPU adapters without subgroups).
@@ -89,7 +89,7 @@ pub struct Conv2dGeometry {
 }
 
 impl Conv2dGeometry {
-    /// Checks an input [N, Cin, H, W] against a weight [Cout, Cin, KH, KW] (and a bias [Cout]).
+    /// Checks an input [N, Cin, H, W] against a weight [Cout, Cin, KH, KW] (and a bias `[Cout]`).
     pub fn new(x: &[usize], weight: &[usize], bias: Option<&[usize]>, opts: Conv2dOptions) -> Result<Self> {
         let op = "conv2d";
         if x.len() != 4 {
@@ -1356,7 +1356,7 @@ fn bias_grad(gy: &Tensor, g: &Conv2dGeometry) -> Result<Tensor> {
 
 impl Tensor {
     /// 2-D convolution of this [N, Cin, H, W] input with `weight` [Cout, Cin, KH, KW] and an
-    /// optional `bias` [Cout], as PyTorch's `conv2d` (zero padding, no dilation or groups).
+    /// optional `bias` `[Cout]`, as PyTorch's `conv2d` (zero padding, no dilation or groups).
     pub fn conv2d(&self, weight: &Tensor, bias: Option<&Tensor>, opts: Conv2dOptions) -> Result<Tensor> {
         self.conv2d_with(weight, bias, opts, Conv2dKernel::for_gpu(self.gpu()))
     }

@@ -251,7 +251,7 @@ pub mod cpu {
         out
     }
 
-    /// Row positions[b] of each sequence of a [batch, len, width] tensor.
+    /// Row `positions[b]` of each sequence of a [batch, len, width] tensor.
     pub fn gather_positions(x: &[f32], len: usize, width: usize, positions: &[u32]) -> Vec<f32> {
         positions
             .iter()

@@ -265,7 +265,7 @@ fn ce_lse_raw(logits: &Tensor, n: usize, reversed: bool) -> Result<Tensor> {
 }
 
 /// The symmetric InfoNCE loss of a [B, B] logit matrix whose diagonal holds the matching pairs:
-/// `(CE(L, diag) + CE(L^T, diag)) / 2`, each cross-entropy the mean over its B rows. Shape [1].
+/// `(CE(L, diag) + CE(L^T, diag)) / 2`, each cross-entropy the mean over its B rows. Shape `[1]`.
 pub fn symmetric_cross_entropy(logits: &Tensor) -> Result<Tensor> {
     symmetric_cross_entropy_with(logits, false)
 }

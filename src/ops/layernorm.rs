@@ -35,7 +35,7 @@ const PARAM_THREADS: usize = 16384;
 
 impl Tensor {
     /// Layer normalisation over the last dimension with eps 1e-5: `weight` and `bias` have the
-    /// shape [width] of that dimension.
+    /// shape `[width]` of that dimension.
     pub fn layer_norm(&self, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
         self.layer_norm_eps(weight, bias, LAYER_NORM_EPS)
     }

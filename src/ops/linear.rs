@@ -21,7 +21,7 @@ pub enum Activation {
 }
 
 impl Tensor {
-    /// act(x W^T + b) for x [.., in], `weight` [out, in] (PyTorch's layout) and `bias` [out].
+    /// act(x W^T + b) for x [.., in], `weight` [out, in] (PyTorch's layout) and `bias` `[out]`.
     pub fn linear(&self, weight: &Tensor, bias: Option<&Tensor>, act: Activation) -> Result<Tensor> {
         let (inputs, _) = check(self, weight, bias)?;
         if super::fusion::enabled() && inputs > 0 {

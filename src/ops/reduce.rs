@@ -103,11 +103,11 @@ impl Tensor {
     pub fn mean(&self, axis: isize, keepdim: bool) -> Result<Tensor> {
         self.reduce_axis(axis, keepdim, true)
     }
-    /// Sum of every element, as a tensor of shape [1].
+    /// Sum of every element, as a tensor of shape `[1]`.
     pub fn sum_all(&self) -> Result<Tensor> {
         self.reshape(&[1, self.numel(), 1])?.sum(1, false)?.reshape(&[1])
     }
-    /// Mean of every element, as a tensor of shape [1].
+    /// Mean of every element, as a tensor of shape `[1]`.
     pub fn mean_all(&self) -> Result<Tensor> {
         self.reshape(&[1, self.numel(), 1])?.mean(1, false)?.reshape(&[1])
     }

@@ -102,7 +102,7 @@ pub fn pair_similarity(a: &Tensor, b: &Tensor, shifts: &[usize], metric: Metric)
     ))
 }
 
-/// `log(eps + mean(exp(x)))` over every element of `x`: shape [1], recorded with its backward.
+/// `log(eps + mean(exp(x)))` over every element of `x`: shape `[1]`, recorded with its backward.
 pub fn log_mean_exp(x: &Tensor, eps: f32) -> Result<Tensor> {
     let op = "log_mean_exp";
     let n = x.numel();
@@ -132,7 +132,7 @@ pub fn log_mean_exp(x: &Tensor, eps: f32) -> Result<Tensor> {
 }
 
 /// For x [R, K] with each row's positive in column 0, the per-row losses
-/// `-log(eps + exp(x_0) / (eps + sum_k exp(x_k)))`: [R], recorded with its backward.
+/// `-log(eps + exp(x_0) / (eps + sum_k exp(x_k)))`: `[R]`, recorded with its backward.
 pub fn contrast_rows(x: &Tensor, eps: f32) -> Result<Tensor> {
     let op = "contrast_rows";
     let &[r, k] = x.shape() else {

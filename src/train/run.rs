@@ -356,7 +356,7 @@ fn recorded_before(key: &str) -> Option<serde_json::Value> {
 
 /// The settings of `cfg` (and the architecture of `model`, when given) that differ from those
 /// recorded in a checkpoint's `state`. Settings an older checkpoint did not record are not
-/// compared, unless what it ran with is known ([`recorded_before`]).
+/// compared, unless what it ran with is known (`recorded_before`).
 pub fn resume_changes(
     cfg: &TrainConfig,
     model: Option<&ClipConfig>,

@@ -270,7 +270,7 @@ impl LossScaler {
         (growth, backoff, interval)
     }
 
-    /// The seed of the next backward: the current scale as a [1] tensor of its own (the
+    /// The seed of the next backward: the current scale as a `[1]` tensor of its own (the
     /// scaler's state moves on while the gradients computed from it are still in use).
     pub fn seed(&self) -> Result<Tensor> {
         let _off = crate::autograd::no_grad();

@@ -209,7 +209,7 @@ pub fn describe_settings(cfg: &TrainConfig) -> String {
 const SOFTWARE_STEM_BYTES: u64 = 50 << 20;
 
 /// The largest micro-batch whose biggest activation, the stem's [M*F, width/2, R/2, R/2], fits one
-/// storage binding of `gpu` (on the software adapter also [`SOFTWARE_STEM_BYTES`], to keep host
+/// storage binding of `gpu` (on the software adapter also `SOFTWARE_STEM_BYTES`, to keep host
 /// memory low), at most 256, and never more than the batch.
 pub fn auto_micro_batch(gpu: &Gpu, vision: &VisionConfig, frames: usize, batch_size: usize) -> usize {
     let half = vision.image_resolution as u64 / 2;

@@ -124,7 +124,7 @@ fn short_iterations(lq: usize, lk: usize, d: usize) -> usize {
 }
 
 /// Whether the `short` kernel takes heads of `lq` queries over `lk` keys of dimension `d` on
-/// `gpu`: always on hardware adapters; on software ones within [`SOFTWARE_LOOP_LIMIT`].
+/// `gpu`: always on hardware adapters; on software ones within `SOFTWARE_LOOP_LIMIT`.
 pub fn short_fits(gpu: &Gpu, lq: usize, lk: usize, d: usize) -> bool {
     !gpu.is_software() || short_iterations(lq, lk, d) <= SOFTWARE_LOOP_LIMIT
 }

@@ -636,7 +636,7 @@ impl Tensor {
     }
 }
 
-/// Plain-CPU reference: C[batch] = op(A) op(B), accumulated in f64.
+/// Plain-CPU reference: `C[batch] = op(A) op(B)`, accumulated in f64.
 pub mod cpu {
     #[allow(clippy::too_many_arguments)]
     pub fn matmul(

@@ -185,6 +185,14 @@ fn at(w: Walk, c: u32) -> u32 {
     return (w.n * p.c + c) * p.hw + w.i;
 }
 
+// A partial workgroup's sums s, summed over the workgroup, as partial `chunk` of row `row`.
+fn write_partial(row: u32, chunk: u32, tid: u32, s: vec2<f32>) {
+    let total = workgroup_sum(tid, s);
+    if (tid == 0u) {
+        part[row * p.chunks + chunk] = total;
+    }
+}
+
 // Per (chunk, channel): (sum of x - pivot, sum of (x - pivot)^2), pivot = the channel's first element.
 @compute @workgroup_size(WG)
 fn stats_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
@@ -195,10 +203,7 @@ fn stats_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation
         let d = V(x[at(w, c)]) - V(pivot);
         s = s + vec2<f32>(item_sum(d), item_sum(d * d));
     }
-    let total = workgroup_sum(tid, s);
-    if (tid == 0u) {
-        part[c * p.chunks + wg.x] = total;
-    }
+    write_partial(c, wg.x, tid, s);
 }
 
 // `stats_partial` of both norms of a pair in one launch: grid rows 0 .. C are x's channels,
@@ -221,10 +226,7 @@ fn stats_partial_pair(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoc
             s = s + vec2<f32>(item_sum(d), item_sum(d * d));
         }
     }
-    let total = workgroup_sum(tid, s);
-    if (tid == 0u) {
-        part[wg.y * p.chunks + wg.x] = total;
-    }
+    write_partial(wg.y, wg.x, tid, s);
 }
 
 // Mean and biased variance of channel c from its partials.
@@ -423,10 +425,7 @@ fn grad_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_
         let g = V(dy[k]);
         s = s + vec2<f32>(item_sum(g), item_sum(g * (V(x[k]) - V(mean))));
     }
-    let total = workgroup_sum(tid, s);
-    if (tid == 0u) {
-        part[c * p.chunks + wg.x] = total;
-    }
+    write_partial(c, wg.x, tid, s);
 }
 
 // dy where the ReLU after the norm passed it (y > 0), else 0.
@@ -451,10 +450,7 @@ fn grad_partial_masked(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invo
         let g = masked_dy(k);
         s = s + vec2<f32>(item_sum(g), item_sum(g * (V(x[k]) - V(mean))));
     }
-    let total = workgroup_sum(tid, s);
-    if (tid == 0u) {
-        part[c * p.chunks + wg.x] = total;
-    }
+    write_partial(c, wg.x, tid, s);
 }
 
 // `grad_partial_masked` without a residual: the mask from x (`relu_dy`), no y.
@@ -469,10 +465,7 @@ fn grad_partial_relu(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
         let g = relu_dy(k, xv, st);
         s = s + vec2<f32>(item_sum(g), item_sum(g * (xv - V(st.x))));
     }
-    let total = workgroup_sum(tid, s);
-    if (tid == 0u) {
-        part[c * p.chunks + wg.x] = total;
-    }
+    write_partial(c, wg.x, tid, s);
 }
 
 // Both norms of a pair (train mode): the masked gradient g = dy where y > 0 is both norms'
@@ -735,10 +728,7 @@ fn grad_partial_relu_pool(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_i
         let g = pooled_relu_dy(w.n, w.i, c, xv, st);
         s = s + vec2<f32>(dot(g, vec4<f32>(1.0)), dot(g, xv - vec4<f32>(st.x)));
     }
-    let total = workgroup_sum(tid, s);
-    if (tid == 0u) {
-        part[c * p.chunks + wg.x] = total;
-    }
+    write_partial(c, wg.x, tid, s);
 }
 
 // `grad_input_relu_finishing` with the gradient from the pooled one.

@@ -18,7 +18,10 @@ fn main() -> decisionnce::Result<()> {
     }
     for s in conv::batchnorm_suite(batch) {
         for (training, backward) in [(true, false), (false, false), (true, true)] {
-            println!("{}", conv::batchnorm(&gpu, s, training, backward, None, Dtype::F32, cfg)?.to_json());
+            println!(
+                "{}",
+                conv::batchnorm(&gpu, s, training, backward, None, None, Dtype::F32, cfg)?.to_json()
+            );
         }
     }
     for (s, k) in conv::avgpool_suite(batch) {

@@ -213,6 +213,39 @@ fn bench_precision_f16_names_the_variant_and_is_refused_where_missing() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("expected f32 or f16"));
 }
 
+/// `bench batchnorm --fused` times each fused train-mode chain forward and backward (its name
+/// says which), and refuses eval mode, an unknown chain and a shape the pooling passes cannot take.
+#[test]
+fn bench_batchnorm_times_the_fused_chains() {
+    for fused in ["relu-pool", "pair"] {
+        for backward in [false, true] {
+            let mut args =
+                vec!["bench", "batchnorm", "--batch", "2", "--channels", "3", "--hw", "8", "--fused", fused];
+            args.extend(["--runs", "1", "--warmup", "0", "--json"]);
+            if backward {
+                args.push("--backward");
+            }
+            let v = json_line(&run(&args), &format!("{args:?}"));
+            let kernel = v["kernel"].as_str().unwrap();
+            assert!(kernel.ends_with(&format!("/{fused}")), "{kernel}");
+            assert_eq!(kernel.starts_with("batchnorm-backward/"), backward, "{kernel}");
+            assert!(v["gbps"].as_f64().unwrap() > 0.0, "{v}");
+        }
+    }
+    for (args, says) in [
+        (&["--fused", "pair", "--eval"][..], "drop --eval"),
+        (&["--fused", "nope"], "expected relu-pool or pair"),
+        (&["--fused", "relu-pool", "--batch", "2", "--channels", "3", "--hw", "7"], "H even"),
+    ] {
+        let mut all = vec!["bench", "batchnorm", "--runs", "1", "--warmup", "0"];
+        all.extend(args);
+        let out = run(&all);
+        assert!(!out.status.success(), "{args:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(says), "{args:?}: {err}");
+    }
+}
+
 /// `bench train --loss-scale` times the scaled step (its name says so) and refuses a scale that
 /// is not one before any work.
 #[test]

@@ -3,7 +3,7 @@
 
 use super::{BenchConfig, BenchResult, measure, random_tensor};
 use crate::dtype::Dtype;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::ops::conv2d::{self, Conv2dGeometry};
 use crate::ops::{Conv2dKernel, Conv2dOptions, MatmulKernel, MatmulOptions};
@@ -206,16 +206,114 @@ pub fn avgpool_suite(batch: usize) -> Vec<(MapShape, usize)> {
 /// and writes y, eval reads once; backward reads x and dy twice (statistics, then dx; eval mode
 /// without the batch statistics still sums for dweight) and writes dx.
 #[allow(clippy::too_many_arguments)]
+/// Which of batchnorm's fused train-mode chains `bench batchnorm --fused` times.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum NormFusion {
+    /// avg_pool2d(relu(bn(x)), 2): a stem's last norm, a stride-2 block's middle one.
+    ReluPool,
+    /// relu(bn(x) + bn2(x2)): a block's last norm and its downsample branch's.
+    Pair,
+}
+
+impl NormFusion {
+    pub const NAMES: [(&'static str, NormFusion); 2] =
+        [("relu-pool", NormFusion::ReluPool), ("pair", NormFusion::Pair)];
+
+    pub fn parse(s: &str) -> Result<Self> {
+        let wanted = s.trim().to_ascii_lowercase();
+        Self::NAMES.iter().find(|(n, _)| *n == wanted).map(|&(_, f)| f).ok_or_else(|| {
+            Error::invalid(
+                "bench batchnorm",
+                format!("unknown --fused chain '{wanted}': expected relu-pool or pair"),
+            )
+        })
+    }
+    pub fn name(self) -> &'static str {
+        Self::NAMES.iter().find(|(_, f)| *f == self).map_or("?", |(n, _)| n)
+    }
+}
+
+/// Times one of batchnorm's fused chains in train mode, forward or backward, with GB/s over
+/// the bytes its passes stream (each pass's reads and writes of activations).
+fn fused_batchnorm(
+    gpu: &Gpu,
+    s: MapShape,
+    fusion: NormFusion,
+    backward: bool,
+    kernel: crate::ops::BatchNormKernel,
+    precision: Dtype,
+    cfg: BenchConfig,
+) -> Result<BenchResult> {
+    use crate::ops::NormParams;
+    use crate::ops::batchnorm::{
+        pair_backward_raw, pair_forward_raw, relu_pool_backward_raw, relu_pool_forward_raw,
+    };
+    let c = s.channels;
+    let x = random_tensor(gpu, &s.dims(), 1)?.to_dtype(precision)?;
+    let (w, b) = (random_tensor(gpu, &[c], 2)?, random_tensor(gpu, &[c], 3)?);
+    let running = [
+        (Tensor::zeros(gpu, &[c])?, Tensor::ones(gpu, &[c])?),
+        (Tensor::zeros(gpu, &[c])?, Tensor::ones(gpu, &[c])?),
+    ];
+    let norm = |i: usize| NormParams { weight: &w, bias: &b, running: Some((&running[i].0, &running[i].1)) };
+    let opts = crate::ops::BatchNormOptions::default();
+    let pass = if backward { "batchnorm-backward" } else { "batchnorm" };
+    let name = super::with_precision(format!("{pass}/train/{}/{}", kernel.name(), fusion.name()), precision);
+    let bytes = (precision.size() * s.numel()) as f64;
+    match fusion {
+        NormFusion::ReluPool => {
+            if backward {
+                let (y, stats) = relu_pool_forward_raw(&x, &norm(0), &opts, kernel)?;
+                let gp = random_tensor(gpu, y.shape(), 4)?.to_dtype(precision)?;
+                // Two passes reading x and the quarter-size gradient, the second writing dx.
+                measure(gpu, &name, &s.label(), None, Some(3.5 * bytes), cfg, || {
+                    relu_pool_backward_raw(&x, &gp, &w, &stats, &opts, kernel).map(drop)
+                })
+            } else {
+                // x read twice, the pooled quarter written.
+                measure(gpu, &name, &s.label(), None, Some(2.25 * bytes), cfg, || {
+                    relu_pool_forward_raw(&x, &norm(0), &opts, kernel).map(drop)
+                })
+            }
+        }
+        NormFusion::Pair => {
+            let x2 = random_tensor(gpu, &s.dims(), 5)?.to_dtype(precision)?;
+            if backward {
+                let (y, stats) = pair_forward_raw(&x, &norm(0), &x2, &norm(1), &opts, kernel)?;
+                let gy = random_tensor(gpu, &s.dims(), 4)?.to_dtype(precision)?;
+                // Two passes reading x, x2, dy and y, the second writing dx and dx2.
+                measure(gpu, &name, &s.label(), None, Some(10.0 * bytes), cfg, || {
+                    pair_backward_raw(&x, &x2, &gy, &y, &stats, &opts, kernel).map(drop)
+                })
+            } else {
+                // x and x2 read twice, y written.
+                measure(gpu, &name, &s.label(), None, Some(5.0 * bytes), cfg, || {
+                    pair_forward_raw(&x, &norm(0), &x2, &norm(1), &opts, kernel).map(drop)
+                })
+            }
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)] // the benchmark's own knobs
 pub fn batchnorm(
     gpu: &Gpu,
     s: MapShape,
     training: bool,
     backward: bool,
     kernel: Option<crate::ops::BatchNormKernel>,
+    fusion: Option<NormFusion>,
     precision: Dtype,
     cfg: BenchConfig,
 ) -> Result<BenchResult> {
     use crate::ops::batchnorm::{backward_raw, forward_raw};
+    let kernel = kernel.unwrap_or_else(|| crate::ops::BatchNormKernel::for_gpu(gpu));
+    if let Some(fusion) = fusion {
+        if !training {
+            return Err(Error::invalid("bench batchnorm", "--fused times train-mode passes: drop --eval"));
+        }
+        return fused_batchnorm(gpu, s, fusion, backward, kernel, precision, cfg);
+    }
     let c = s.channels;
     // Activations in `precision`; weight, bias and statistics stay f32, as in the model.
     let x = random_tensor(gpu, &s.dims(), 1)?.to_dtype(precision)?;
@@ -224,7 +322,6 @@ pub fn batchnorm(
     let rm = Tensor::zeros(gpu, &[c])?;
     let rv = Tensor::ones(gpu, &[c])?;
     let opts = crate::ops::BatchNormOptions { training, ..Default::default() };
-    let kernel = kernel.unwrap_or_else(|| crate::ops::BatchNormKernel::for_gpu(gpu));
     let mode = super::with_precision(
         format!("{}/{}", if training { "train" } else { "eval" }, kernel.name()),
         precision,

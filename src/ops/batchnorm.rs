@@ -685,7 +685,7 @@ fn pair_fuses(gpu: &Gpu, first: &NormParams, second: &NormParams, opts: &BatchNo
 /// tensor (the first's rows, then the second's), from two passes: both norms' partial sums in
 /// one launch, then one pass that finishes both and writes y. The second norm's output is never
 /// stored.
-fn pair_forward_raw(
+pub(crate) fn pair_forward_raw(
     x: &Tensor,
     first: &NormParams,
     x2: &Tensor,
@@ -761,7 +761,7 @@ fn pair_forward_raw(
 /// The pair's gradients (dx, dweight, dbias, dx2, dweight2, dbias2) from the output gradient
 /// `gy`, the output `y` (the ReLU's mask) and the forward's [2C, 4] statistics: one pass for
 /// both norms' sums of the masked gradient, one for both input gradients.
-fn pair_backward_raw(
+pub(crate) fn pair_backward_raw(
     x: &Tensor,
     x2: &Tensor,
     gy: &Tensor,
@@ -825,7 +825,7 @@ impl Dims {
 
 /// avgpool2(relu(bn(x))) and the statistics (what backward needs): the partial sums, then one
 /// pass that finishes them and writes the pooled output (relu(bn(x)) is never stored).
-fn relu_pool_forward_raw(
+pub(crate) fn relu_pool_forward_raw(
     x: &Tensor,
     norm: &NormParams,
     opts: &BatchNormOptions,
@@ -855,7 +855,7 @@ fn relu_pool_forward_raw(
 }
 
 /// The gradients (dx, dweight, dbias) of avgpool2(relu(bn(x))) from the pooled output's `gp`.
-fn relu_pool_backward_raw(
+pub(crate) fn relu_pool_backward_raw(
     x: &Tensor,
     gp: &Tensor,
     weight: &Tensor,

@@ -5,6 +5,7 @@ use crate::output::status;
 use clap::{Args, Subcommand};
 use decisionnce::bench::attention::{self as attn, AttentionImpl, AttentionShape};
 use decisionnce::bench::clip::{self as clip_bench, ClipShape, TowerRun};
+use decisionnce::bench::conv::NormFusion;
 use decisionnce::bench::profile::{ProfileConfig, StepProfile};
 use decisionnce::bench::train::{self as train_bench, TrainBenchConfig};
 use decisionnce::bench::{BenchConfig, BenchResult, conv, kernels, objective};
@@ -178,6 +179,10 @@ struct BatchnormArgs {
     /// Reduction variant: subgroup or workgroup (default: the adapter's choice).
     #[arg(long, value_parser = BatchNormKernel::parse)]
     variant: Option<BatchNormKernel>,
+    /// A fused train-mode chain instead of the plain norm: relu-pool (avg_pool2d(relu(bn(x)), 2);
+    /// H even and W a multiple of 4) or pair (relu(bn(x) + bn2(x2)), two inputs of the shape).
+    #[arg(long, value_parser = NormFusion::parse)]
+    fused: Option<NormFusion>,
 }
 
 #[derive(Args)]
@@ -554,7 +559,7 @@ impl Conv2dArgs {
 
 impl BatchnormArgs {
     fn run(self, b: &Bench) -> Result<()> {
-        let Self { batch, channels, hw, eval, backward, variant } = self;
+        let Self { batch, channels, hw, eval, backward, variant, fused } = self;
         let shapes = match (channels, hw) {
             (None, None) => conv::batchnorm_suite(batch.unwrap_or(2)),
             (Some(channels), Some(hw)) => {
@@ -563,7 +568,7 @@ impl BatchnormArgs {
             _ => return Err(shape_args("bench batchnorm")),
         };
         b.each("batchnorm", shapes, |s| {
-            print(&conv::batchnorm(b.gpu, s, !eval, backward, variant, b.precision, b.cfg)?, b.json)
+            print(&conv::batchnorm(b.gpu, s, !eval, backward, variant, fused, b.precision, b.cfg)?, b.json)
         })
     }
 }

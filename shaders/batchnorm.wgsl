@@ -164,18 +164,27 @@ struct Walk {
 }
 
 fn walk_start(chunk: u32, tid: u32) -> Walk {
-    let begin = chunk * p.chunk;
-    let e = begin + tid;
-    return Walk(e, e / p.hw, e % p.hw, min(begin + p.chunk, p.count));
+    return walk_over(chunk * p.chunk, p.chunk, p.count, p.hw, tid);
 }
 
 fn advance(w: Walk) -> Walk {
+    return step_over(w, p.hw, p.step_q, p.step_r);
+}
+
+// A walk over `count` positions of planes of `hw`, this workgroup's `len` from `begin`.
+fn walk_over(begin: u32, len: u32, count: u32, hw: u32, tid: u32) -> Walk {
+    let e = begin + tid;
+    return Walk(e, e / hw, e % hw, min(begin + len, count));
+}
+
+// The walk's next position, WG on: sq = WG / hw whole planes and sr = WG % hw more.
+fn step_over(w: Walk, hw: u32, sq: u32, sr: u32) -> Walk {
     var r = w;
     r.e = r.e + WG;
-    r.n = r.n + p.step_q;
-    r.i = r.i + p.step_r;
-    if (r.i >= p.hw) {
-        r.i = r.i - p.hw;
+    r.n = r.n + sq;
+    r.i = r.i + sr;
+    if (r.i >= hw) {
+        r.i = r.i - hw;
         r.n = r.n + 1u;
     }
     return r;
@@ -207,7 +216,8 @@ fn stats_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation
 }
 
 // `stats_partial` of both norms of a pair in one launch: grid rows 0 .. C are x's channels,
-// C .. 2C x2's (each workgroup reads one of the two).
+// C .. 2C x2's (each workgroup reads one of the two; one loop per buffer, as WGSL cannot hand a
+// storage buffer to a function).
 @compute @workgroup_size(WG)
 fn stats_partial_pair(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     var s = vec2<f32>(0.0);
@@ -247,12 +257,26 @@ fn write_stats(c: u32, mean: f32, var_: f32) {
 // Mean and biased variance of channel c from its partials, with the workgroup's lanes sharing
 // the chunks; every thread of the workgroup gets them.
 fn channel_moments_wg(c: u32, tid: u32) -> vec2<f32> {
+    return moments(channel_sums_wg(c, tid), first(x[c * p.hw]));
+}
+
+// Row c of the partials summed, the workgroup's lanes sharing the chunks; in every thread.
+fn channel_sums_wg(c: u32, tid: u32) -> vec2<f32> {
     var s = vec2<f32>(0.0);
     for (var k = tid; k < p.chunks; k = k + WG) {
         s = s + part_in[c * p.chunks + k];
     }
-    let t = workgroup_sum_all(tid, s);
-    return moments(t, first(x[c * p.hw]));
+    return workgroup_sum_all(tid, s);
+}
+
+// Rows c (the pair's first norm) and C + c (its second) of the partials summed, as
+// `channel_sums_wg` does for one.
+fn pair_sums_wg(c: u32, tid: u32) -> vec4<f32> {
+    var s = vec4<f32>(0.0);
+    for (var k = tid; k < p.chunks; k = k + WG) {
+        s = s + vec4<f32>(part_in[c * p.chunks + k], part_in[(p.c + c) * p.chunks + k]);
+    }
+    return workgroup_sum4_all(tid, s);
 }
 
 // Mean and biased variance from a channel's summed partials t = (sum of x - pivot, sum of
@@ -274,6 +298,13 @@ fn affine_stats(w: f32, b: f32, mean: f32, var_: f32) -> vec4<f32> {
     return vec4<f32>(mean, invstd, scale, b - mean * scale);
 }
 
+// Channel c's running statistics after this batch's moments mv.
+fn update_running(c: u32, mv: vec2<f32>) {
+    let r = running_after(vec2<f32>(running_mean[c], running_var[c]), mv);
+    running_mean[c] = r.x;
+    running_var[c] = r.y;
+}
+
 // A running (mean, var) after this batch's moments mv: the unbiased variance, as PyTorch.
 fn running_after(r: vec2<f32>, mv: vec2<f32>) -> vec2<f32> {
     let m = elements();
@@ -293,9 +324,7 @@ fn finish_running_in_pass(c: u32, chunk: u32, tid: u32) -> vec4<f32> {
     if (chunk == 0u && tid == 0u) {
         stats[c] = s;
         if ((p.flags & 4u) != 0u) {
-            let r = running_after(vec2<f32>(running_mean[c], running_var[c]), mv);
-            running_mean[c] = r.x;
-            running_var[c] = r.y;
+            update_running(c, mv);
         }
     }
     return s;
@@ -322,9 +351,7 @@ fn stats_finish_running(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
     let mv = channel_moments(c);
     write_stats(c, mv.x, mv.y);
-    let r = running_after(vec2<f32>(running_mean[c], running_var[c]), mv);
-    running_mean[c] = r.x;
-    running_var[c] = r.y;
+    update_running(c, mv);
 }
 
 // Eval mode: the running statistics.
@@ -386,11 +413,7 @@ fn normalize_add_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_
 @compute @workgroup_size(WG)
 fn normalize_pair_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let c = wg.y;
-    var s = vec4<f32>(0.0);
-    for (var k = tid; k < p.chunks; k = k + WG) {
-        s = s + vec4<f32>(part_in[c * p.chunks + k], part_in[(p.c + c) * p.chunks + k]);
-    }
-    let t = workgroup_sum4_all(tid, s);
+    let t = pair_sums_wg(c, tid);
     let mv = moments(t.xy, first(x[c * p.hw]));
     let mv2 = moments(t.zw, first(x2[c * p.hw]));
     let s1 = stats_of(c, mv.x, mv.y);
@@ -399,9 +422,7 @@ fn normalize_pair_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local
         stats[c] = s1;
         stats[p.c + c] = s2;
         if ((p.flags & 4u) != 0u) {
-            let r = running_after(vec2<f32>(running_mean[c], running_var[c]), mv);
-            running_mean[c] = r.x;
-            running_var[c] = r.y;
+            update_running(c, mv);
             let r2 = running_after(vec2<f32>(running_mean2[c], running_var2[c]), mv2);
             running_mean2[c] = r2.x;
             running_var2[c] = r2.y;
@@ -529,11 +550,7 @@ fn grad_finish(@builtin(global_invocation_id) gid: vec3<u32>) {
 // What `grad_finish` does for channel c, from inside an element pass: the coefficients for
 // every thread; the first workgroup's thread 0 stores dweight and dbias.
 fn grad_finish_in_pass(c: u32, chunk: u32, tid: u32) -> vec4<f32> {
-    var s = vec2<f32>(0.0);
-    for (var k = tid; k < p.chunks; k = k + WG) {
-        s = s + part_in[c * p.chunks + k];
-    }
-    let t = workgroup_sum_all(tid, s);
+    let t = channel_sums_wg(c, tid);
     let dw = t.y * stats_in[c].y;
     if (chunk == 0u && tid == 0u) {
         dweight[c] = dw;
@@ -637,11 +654,7 @@ fn grad_input_masked_add_finishing(
 @compute @workgroup_size(WG)
 fn grad_input_pair_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let c = wg.y;
-    var s = vec4<f32>(0.0);
-    for (var k = tid; k < p.chunks; k = k + WG) {
-        s = s + vec4<f32>(part_in[c * p.chunks + k], part_in[(p.c + c) * p.chunks + k]);
-    }
-    let t = workgroup_sum4_all(tid, s);
+    let t = pair_sums_wg(c, tid);
     let st = stats_in[c];
     let st2 = stats_in[p.c + c];
     let dw = t.y * st.y;
@@ -670,22 +683,7 @@ fn grad_input_pair_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(loca
 // multiple of 4, H even); in the scalar ones they compile (`item4` splats) but never run.
 
 fn pool_walk_start(chunk: u32, tid: u32) -> Walk {
-    let begin = chunk * p.out_chunk;
-    let e = begin + tid;
-    return Walk(e, e / p.out_hw, e % p.out_hw, min(begin + p.out_chunk, p.out_count));
-}
-
-// `advance` over the units: sq = WG / out_hw, sr = WG % out_hw.
-fn pool_advance(w: Walk, sq: u32, sr: u32) -> Walk {
-    var r = w;
-    r.e = r.e + WG;
-    r.n = r.n + sq;
-    r.i = r.i + sr;
-    if (r.i >= p.out_hw) {
-        r.i = r.i - p.out_hw;
-        r.n = r.n + 1u;
-    }
-    return r;
+    return walk_over(chunk * p.out_chunk, p.out_chunk, p.out_count, p.out_hw, tid);
 }
 
 // `stats_finish_running` + y = avgpool2(relu(x * scale + shift)); grid as `normalize`.
@@ -697,7 +695,7 @@ fn normalize_relu_pool_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(
     let shift = vec4<f32>(s.w);
     let sq = WG / p.out_hw;
     let sr = WG % p.out_hw;
-    for (var w = pool_walk_start(wg.x, tid); w.e < w.end; w = pool_advance(w, sq, sr)) {
+    for (var w = pool_walk_start(wg.x, tid); w.e < w.end; w = step_over(w, p.out_hw, sq, sr)) {
         // Unit (ph, q) = i reads items 2 ph * row4 + q and the one a row below.
         let top = (w.n * p.c + c) * p.hw + 2u * w.i - w.i % p.row4;
         let a = max(fma(item4(x[top]), scale, shift), vec4<f32>(0.0));

@@ -74,13 +74,16 @@ impl Bottleneck {
         let mut out = conv_bn(&self.conv1, &self.bn1, x, true)?;
         out = conv_bn_relu_pool(&self.conv2, &self.bn2, &out, self.stride)?;
         let identity = match &self.downsample {
-            // Train mode: the branch's norm runs inside bn3's passes, its output never stored.
-            Some((conv, bn)) if self.bn3.training && bn.training => {
-                let pooled = if self.stride > 1 { x.avg_pool2d(self.stride)? } else { x.clone() };
-                return self.bn3.forward_sum_relu(&self.conv3.forward(&out)?, bn, &conv.forward(&pooled)?);
-            }
             Some((conv, bn)) => {
                 let pooled = if self.stride > 1 { x.avg_pool2d(self.stride)? } else { x.clone() };
+                // Train mode: the branch's norm runs inside bn3's passes, its output never stored.
+                if self.bn3.training && bn.training {
+                    return self.bn3.forward_sum_relu(
+                        &self.conv3.forward(&out)?,
+                        bn,
+                        &conv.forward(&pooled)?,
+                    );
+                }
                 conv_bn(conv, bn, &pooled, false)?
             }
             None => x.clone(),

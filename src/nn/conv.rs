@@ -169,21 +169,18 @@ impl BatchNorm2d {
     /// relu(bn(x) + residual), each part optional, in the norm's own passes
     /// ([`Tensor::batch_norm_act`]).
     pub fn forward_act(&self, x: &Tensor, residual: Option<&Tensor>, relu: bool) -> Result<Tensor> {
-        // Eval mode reads the running statistics; train mode updates them unless frozen.
-        let update = !self.training || !running_stats_frozen();
-        let running = update.then_some((&self.running_mean, &self.running_var));
+        let norm = self.norm_params();
         let y = x
-            .batch_norm_act(&self.weight, &self.bias, running, self.options(), residual, relu)
+            .batch_norm_act(norm.weight, norm.bias, norm.running, self.options(), residual, relu)
             .map_err(|e| context(&self.name, e))?;
-        if self.training && update {
-            self.num_batches_tracked.fetch_add(1, Ordering::Relaxed);
-        }
+        self.count_batch(&norm);
         Ok(y)
     }
 }
 
 impl BatchNorm2d {
-    /// The parameters (and the running statistics, unless frozen in train mode) of one forward.
+    /// The parameters and running statistics of one forward: eval mode reads the running
+    /// statistics; train mode updates them unless frozen.
     fn norm_params(&self) -> NormParams<'_> {
         let update = !self.training || !running_stats_frozen();
         NormParams {
@@ -193,14 +190,20 @@ impl BatchNorm2d {
         }
     }
 
+    /// A train-mode forward that updated the running statistics counts one batch, as PyTorch's
+    /// `num_batches_tracked`.
+    fn count_batch(&self, norm: &NormParams) {
+        if self.training && norm.running.is_some() {
+            self.num_batches_tracked.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
     /// avg_pool2d(relu(self(x)), 2): a stem's last norm or a stride-2 block's middle one, in the
     /// norm's own passes in train mode ([`Tensor::batch_norm_relu_avg_pool2`]).
     pub fn forward_relu_pool2(&self, x: &Tensor) -> Result<Tensor> {
         let norm = self.norm_params();
         let y = x.batch_norm_relu_avg_pool2(norm, self.options()).map_err(|e| context(&self.name, e))?;
-        if self.training && norm.running.is_some() {
-            self.num_batches_tracked.fetch_add(1, Ordering::Relaxed);
-        }
+        self.count_batch(&norm);
         Ok(y)
     }
 
@@ -218,11 +221,8 @@ impl BatchNorm2d {
         let y = x
             .batch_norm_sum_relu(first, x2, second, self.options())
             .map_err(|e| context(&format!("{} + {}", self.name, other.name), e))?;
-        for (bn, params) in [(self, first), (other, second)] {
-            if bn.training && params.running.is_some() {
-                bn.num_batches_tracked.fetch_add(1, Ordering::Relaxed);
-            }
-        }
+        self.count_batch(&first);
+        other.count_batch(&second);
         Ok(y)
     }
 }

@@ -296,10 +296,25 @@ const FINISHING_BUFFERS: u32 = 10;
 /// Whether a train-mode pass finishes its channel's statistics itself (see
 /// [`BatchNormOptions::finish_in_pass`]).
 fn finishing(gpu: &Gpu, opts: &BatchNormOptions) -> bool {
-    opts.training
-        && opts.finish_in_pass
-        && super::fusion::enabled()
-        && gpu.limits().max_storage_buffers_per_shader_stage >= FINISHING_BUFFERS
+    finishing_refusal(gpu, opts).is_none()
+}
+
+/// Why the finishing passes cannot run, if they cannot.
+fn finishing_refusal(gpu: &Gpu, opts: &BatchNormOptions) -> Option<String> {
+    let buffers = gpu.limits().max_storage_buffers_per_shader_stage;
+    if !opts.training {
+        Some("it runs in train mode only".into())
+    } else if !opts.finish_in_pass {
+        Some("BatchNormOptions::finish_in_pass is off".into())
+    } else if !super::fusion::enabled() {
+        Some("fusion is off (DECISIONNCE_FUSION)".into())
+    } else if buffers < FINISHING_BUFFERS {
+        Some(format!(
+            "the adapter binds {buffers} storage buffers per shader stage, {FINISHING_BUFFERS} are needed"
+        ))
+    } else {
+        None
+    }
 }
 
 /// Per-channel (mean, invstd, scale, shift): from the batch (updating `running` when given) in
@@ -676,9 +691,28 @@ const PAIR_BUFFERS: u32 = 13;
 /// passes on, both norms' running statistics updated or neither's, and an adapter that binds
 /// the pair passes' buffers.
 fn pair_fuses(gpu: &Gpu, first: &NormParams, second: &NormParams, opts: &BatchNormOptions) -> bool {
-    finishing(gpu, opts)
-        && first.running.is_some() == second.running.is_some()
-        && gpu.limits().max_storage_buffers_per_shader_stage >= PAIR_BUFFERS
+    pair_refusal(gpu, first, second, opts).is_none()
+}
+
+/// Why the fused pair cannot run, if it cannot.
+fn pair_refusal(
+    gpu: &Gpu,
+    first: &NormParams,
+    second: &NormParams,
+    opts: &BatchNormOptions,
+) -> Option<String> {
+    let buffers = gpu.limits().max_storage_buffers_per_shader_stage;
+    finishing_refusal(gpu, opts).or_else(|| {
+        if first.running.is_some() != second.running.is_some() {
+            Some("both norms' running statistics are updated or neither's: one was given".into())
+        } else if buffers < PAIR_BUFFERS {
+            Some(format!(
+                "the adapter binds {buffers} storage buffers per shader stage, {PAIR_BUFFERS} are needed"
+            ))
+        } else {
+            None
+        }
+    })
 }
 
 /// The pair's output y = relu(bn(x) + bn2(x2)) and both norms' statistics as one [2C, 4]
@@ -695,14 +729,8 @@ pub(crate) fn pair_forward_raw(
 ) -> Result<(Tensor, Tensor)> {
     let op = "batch_norm";
     let gpu = x.gpu();
-    if !pair_fuses(gpu, first, second, opts) {
-        return Err(Error::invalid(
-            op,
-            format!(
-                "the fused pair runs in train mode with finishing passes on, both norms' running statistics or \
-                 neither's, and {PAIR_BUFFERS} storage buffers per shader stage"
-            ),
-        ));
+    if let Some(why) = pair_refusal(gpu, first, second, opts) {
+        return Err(Error::invalid(op, format!("the fused pair cannot run: {why}")));
     }
     if x2.shape() != x.shape() {
         return Err(Error::shape(
@@ -803,12 +831,21 @@ pub(crate) fn pair_backward_raw(
 /// passes on, an [N, C, H, W] input with H even and W a multiple of 4, in the vectorised layout
 /// (a unit of the pooled pass is one item of two rows).
 fn pool_fuses(x: &Tensor, opts: &BatchNormOptions, kernel: BatchNormKernel) -> bool {
+    pool_refusal(x, opts, kernel).is_none()
+}
+
+/// Why the pooling passes cannot take `x`, if they cannot.
+fn pool_refusal(x: &Tensor, opts: &BatchNormOptions, kernel: BatchNormKernel) -> Option<String> {
     let s = x.shape();
-    s.len() == 4
-        && s[2].is_multiple_of(2)
-        && s[3].is_multiple_of(4)
-        && finishing(x.gpu(), opts)
-        && Dims::new(s, x.gpu(), kernel, x.dtype(), opts).is_ok_and(|d| d.vw == 4)
+    if s.len() != 4 || !s[2].is_multiple_of(2) || !s[3].is_multiple_of(4) {
+        return Some(format!("they need [N, C, H, W] with H even and W a multiple of 4, got {s:?}"));
+    }
+    finishing_refusal(x.gpu(), opts).or_else(|| {
+        let vectorised = Dims::new(s, x.gpu(), kernel, x.dtype(), opts).is_ok_and(|d| d.vw == 4);
+        (!vectorised).then(|| {
+            "the vectorised passes are off (BatchNormOptions::vectorize, DECISIONNCE_BN_VEC4)".into()
+        })
+    })
 }
 
 impl Dims {
@@ -832,15 +869,8 @@ pub(crate) fn relu_pool_forward_raw(
     kernel: BatchNormKernel,
 ) -> Result<(Tensor, Tensor)> {
     let d = &check(x, norm.weight, norm.bias, norm.running, opts, kernel)?;
-    if !pool_fuses(x, opts, kernel) {
-        return Err(Error::invalid(
-            "batch_norm",
-            format!(
-                "the pooling passes run in train mode with finishing and vectorised passes on, on [N, C, H, W] with H \
-                 even and W a multiple of 4, got {:?}",
-                x.shape()
-            ),
-        ));
+    if let Some(why) = pool_refusal(x, opts, kernel) {
+        return Err(Error::invalid("batch_norm", format!("the pooling passes cannot run: {why}")));
     }
     let (h, w) = (x.shape()[2], x.shape()[3]);
     let mut p = d.pool_params(Epilogue { residual: false, relu: true }.params(d, opts), w);

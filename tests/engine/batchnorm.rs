@@ -569,12 +569,12 @@ fn norm_pair_bad_arguments_are_errors() {
     let e = err(&other, norm(None), norm(None), train);
     assert!(e.contains("second input"), "{e}");
     let e = err(&x, norm(Some((&rm, &rv))), norm(None), train);
-    assert!(e.contains("neither"), "{e}");
+    assert!(e.contains("or neither's: one was given"), "{e}");
     let e = err(&x, norm(Some((&rm, &rv))), norm(Some((&rm, &rv2))), train);
     assert!(e.contains("four buffers"), "{e}");
     let eval = BatchNormOptions::eval();
     let e = err(&x, norm(Some((&rm, &rv))), norm(Some((&rm2, &rv2))), eval);
-    assert!(e.contains("train mode"), "{e}");
+    assert!(e.contains("train mode only"), "{e}");
     // The op itself runs eval mode as the composition.
     let y = x.batch_norm_sum_relu(norm(Some((&rm, &rv))), &x, norm(Some((&rm2, &rv2))), eval).unwrap();
     let single = x.batch_norm(&w, &b, Some((&rm, &rv)), eval).unwrap();
@@ -701,7 +701,12 @@ fn norm_relu_pool_gradients_match_finite_differences() {
 fn norm_relu_pool_falls_back_where_it_cannot_run() {
     let g = gpu();
     let kernel = BatchNormKernel::for_gpu(&g);
-    for (shape, training) in [(&[2usize, 3, 5, 8][..], true), (&[2, 3, 4, 6], true), (&[2, 3, 4, 8], false)] {
+    let cases: [(&[usize], bool, &str); 3] = [
+        (&[2, 3, 5, 8], true, "H even and W a multiple of 4, got [2, 3, 5, 8]"),
+        (&[2, 3, 4, 6], true, "H even and W a multiple of 4, got [2, 3, 4, 6]"),
+        (&[2, 3, 4, 8], false, "train mode only"),
+    ];
+    for (shape, training, says) in cases {
         let case = BnCase::new(shape, 690);
         let c = shape[1];
         let opts = BatchNormOptions { training, ..Default::default() };
@@ -711,12 +716,27 @@ fn norm_relu_pool_falls_back_where_it_cannot_run() {
         let (rm_t, rv_t) = (upload(rm, &[c]), upload(rv, &[c]));
         let norm = NormParams { weight: &w, bias: &b, running: Some((&rm_t, &rv_t)) };
         let e = x.batch_norm_relu_pool_fused(norm, opts, kernel).unwrap_err().to_string();
-        assert!(e.contains("H even") && e.contains("train mode"), "{e}");
+        assert!(e.contains("the pooling passes cannot run") && e.contains(says), "{shape:?}: {e}");
         let y = x.batch_norm_relu_avg_pool2(norm, opts).unwrap().to_vec().unwrap();
-        // The running statistics moved once (train mode): the reference starts from the originals.
+        // The reference on running statistics of its own, which must end where the op's did.
         let (rm0, rv0) = (upload(rm, &[c]), upload(rv, &[c]));
         let want = relu_pool_composed(&x, NormParams { running: Some((&rm0, &rv0)), ..norm }, opts, kernel);
-        assert_close(&format!("{shape:?} train {training}"), &y, &want.to_vec().unwrap(), 1e-5, 1e-4);
+        let what = format!("{shape:?} train {training}");
+        assert_close(&what, &y, &want.to_vec().unwrap(), 1e-5, 1e-4);
+        assert_close(
+            &format!("{what} running mean"),
+            &rm_t.to_vec().unwrap(),
+            &rm0.to_vec().unwrap(),
+            1e-6,
+            1e-6,
+        );
+        assert_close(
+            &format!("{what} running var"),
+            &rv_t.to_vec().unwrap(),
+            &rv0.to_vec().unwrap(),
+            1e-6,
+            1e-6,
+        );
     }
 }
 

@@ -460,6 +460,14 @@ fn relu_dy(k: u32, xv: V, s: vec4<f32>) -> V {
     return select(V(0.0), V(dy[k]), fma(xv, V(s.z), V(s.w)) > V(0.0));
 }
 
+// `masked_dy` of the pair relu(bn(x) + bn2(x2)) from both inputs and both norms' forward
+// statistics, in `normalize_pair_finishing`'s order of operations: the same mask as the stored
+// output's, without reading it.
+fn pair_dy(k: u32, xv: V, x2v: V, s: vec4<f32>, s2: vec4<f32>) -> V {
+    let z = fma(x2v, V(s2.z), V(s2.w));
+    return select(V(0.0), V(dy[k]), fma(xv, V(s.z), V(s.w)) + z > V(0.0));
+}
+
 // `grad_partial` of the masked gradient.
 @compute @workgroup_size(WG)
 fn grad_partial_masked(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
@@ -495,14 +503,16 @@ fn grad_partial_relu(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
 @compute @workgroup_size(WG)
 fn grad_partial_pair(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let c = wg.y;
-    let mean = stats_in[c].x;
-    let mean2 = stats_in[p.c + c].x;
+    let st = stats_in[c];
+    let st2 = stats_in[p.c + c];
     var s = vec4<f32>(0.0);
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let k = at(w, c);
-        let g = masked_dy(k);
+        let xv = V(x[k]);
+        let x2v = V(x2[k]);
+        let g = pair_dy(k, xv, x2v, st, st2);
         let gs = item_sum(g);
-        s = s + vec4<f32>(gs, item_sum(g * (V(x[k]) - V(mean))), gs, item_sum(g * (V(x2[k]) - V(mean2))));
+        s = s + vec4<f32>(gs, item_sum(g * (xv - V(st.x))), gs, item_sum(g * (x2v - V(st2.x))));
     }
     let total = workgroup_sum4_all(tid, s);
     if (tid == 0u) {
@@ -669,9 +679,11 @@ fn grad_input_pair_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(loca
     let k2 = train_coef(st2, st2.z, t.zw, dw2);
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
         let i = at(w, c);
-        let g = masked_dy(i);
-        out[i] = SV(fma(V(k.x), g, fma(V(k.y), V(x[i]), V(k.z))));
-        dx2[i] = SV(fma(V(k2.x), g, fma(V(k2.y), V(x2[i]), V(k2.z))));
+        let xv = V(x[i]);
+        let x2v = V(x2[i]);
+        let g = pair_dy(i, xv, x2v, st, st2);
+        out[i] = SV(fma(V(k.x), g, fma(V(k.y), xv, V(k.z))));
+        dx2[i] = SV(fma(V(k2.x), g, fma(V(k2.y), x2v, V(k2.z))));
     }
 }
 

@@ -279,11 +279,11 @@ fn fused_batchnorm(
         NormFusion::Pair => {
             let x2 = random_tensor(gpu, &s.dims(), 5)?.to_dtype(precision)?;
             if backward {
-                let (y, stats) = pair_forward_raw(&x, &norm(0), &x2, &norm(1), &opts, kernel)?;
+                let (_, stats) = pair_forward_raw(&x, &norm(0), &x2, &norm(1), &opts, kernel)?;
                 let gy = random_tensor(gpu, &s.dims(), 4)?.to_dtype(precision)?;
-                // Two passes reading x, x2, dy and y, the second writing dx and dx2.
-                measure(gpu, &name, &s.label(), None, Some(10.0 * bytes), cfg, || {
-                    pair_backward_raw(&x, &x2, &gy, &y, &stats, &opts, kernel).map(drop)
+                // Two passes reading x, x2 and dy, the second writing dx and dx2.
+                measure(gpu, &name, &s.label(), None, Some(8.0 * bytes), cfg, || {
+                    pair_backward_raw(&x, &x2, &gy, &stats, &opts, kernel).map(drop)
                 })
             } else {
                 // x and x2 read twice, y written.

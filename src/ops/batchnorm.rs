@@ -787,13 +787,13 @@ pub(crate) fn pair_forward_raw(
 }
 
 /// The pair's gradients (dx, dweight, dbias, dx2, dweight2, dbias2) from the output gradient
-/// `gy`, the output `y` (the ReLU's mask) and the forward's [2C, 4] statistics: one pass for
-/// both norms' sums of the masked gradient, one for both input gradients.
+/// `gy` and the forward's [2C, 4] statistics: one pass for both norms' sums of the masked
+/// gradient, one for both input gradients. The ReLU's mask is recomputed from both inputs,
+/// which those passes read anyway, rather than read from the stored output.
 pub(crate) fn pair_backward_raw(
     x: &Tensor,
     x2: &Tensor,
     gy: &Tensor,
-    y: &Tensor,
     stats: &Tensor,
     opts: &BatchNormOptions,
     kernel: BatchNormKernel,
@@ -803,7 +803,7 @@ pub(crate) fn pair_backward_raw(
     same_storage(x, &[("output gradient", Some(gy))])?;
     let p = d.params(opts);
     let part = Tensor::empty(gpu, &[2 * d.c, p.chunks as usize, 2])?;
-    let b = [(1, x), (19, x2), (2, gy), (14, y), (6, stats), (7, &part)];
+    let b = [(1, x), (19, x2), (2, gy), (6, stats), (7, &part)];
     d.dispatch("grad_partial_pair", &p, &b, d.groups())?;
     let dx = Tensor::empty_dtype(gpu, x.shape(), x.dtype())?;
     let dx2 = Tensor::empty_dtype(gpu, x.shape(), x.dtype())?;
@@ -813,7 +813,6 @@ pub(crate) fn pair_backward_raw(
         (1, x),
         (19, x2),
         (2, gy),
-        (14, y),
         (5, &part),
         (6, stats),
         (11, &dx),
@@ -973,13 +972,13 @@ impl Tensor {
         kernel: BatchNormKernel,
     ) -> Result<Tensor> {
         let (out, stats) = pair_forward_raw(self, &first, x2, &second, &opts, kernel)?;
-        let (x, x2c, y) = (self.clone(), x2.clone(), out.detach());
+        let (x, x2c) = (self.clone(), x2.clone());
         let inputs = [self, first.weight, first.bias, x2, second.weight, second.bias];
         Ok(out.record(
             "batch_norm_pair",
             &inputs,
             Box::new(move |gy, needs| {
-                let grads = pair_backward_raw(&x, &x2c, gy, &y, &stats, &opts, kernel)?;
+                let grads = pair_backward_raw(&x, &x2c, gy, &stats, &opts, kernel)?;
                 Ok(grads.into_iter().zip(needs).map(|(g, &need)| need.then_some(g)).collect())
             }),
         ))

@@ -38,21 +38,23 @@ const COMP: [&str; 4] = ["x", "y", "z", "w"];
 
 /// The vec4 stores of C where N is a multiple of 4 (so a vec4 of a row is whole and aligned):
 /// C bound a second time as vec4s at binding 6, which the entry point then uses instead of C's
-/// scalar binding 3; the bias and alpha as `pre_activation`. Followed by one of the two `store4`s.
+/// scalar binding 3. The bias of a lane's four columns is loaded once per column group, before
+/// the stores (`bias4`): on lavapipe a load under a uniform branch still costs its lane loop
+/// when the branch is not taken, and in every store it took a small-K product's time from 2.5 to
+/// 3.6 ms (128 x 32x256x4). Followed by one of the two `store4`s, which add it after alpha.
 const VECTOR_C: &str = "@group(0) @binding(6) var<storage, read_write> c4: array<vec4<S>>;
 
-fn pre_activation4(col: u32, v: vec4<f32>) -> vec4<f32> {
-    var z = p.alpha * v;
-    if ((p.flags & 1u) != 0u) {
-        z = z + vec4<f32>(f32(bias[col]), f32(bias[col + 1u]), f32(bias[col + 2u]), f32(bias[col + 3u]));
+fn bias4(col: u32) -> vec4<f32> {
+    if ((p.flags & 1u) != 0u && col < p.n) {
+        return vec4<f32>(f32(bias[col]), f32(bias[col + 1u]), f32(bias[col + 2u]), f32(bias[col + 3u]));
     }
-    return z;
+    return vec4<f32>(0.0);
 }
 ";
 
-const VECTOR_STORE4: &str = "fn store4(c_off: u32, row: u32, col: u32, v: vec4<f32>) {
+const VECTOR_STORE4: &str = "fn store4(c_off: u32, row: u32, col: u32, v: vec4<f32>, b4: vec4<f32>) {
     if (row < p.m && col < p.n) {
-        c4[(c_off + row * p.n + col) >> 2u] = vec4<S>(pre_activation4(col, v));
+        c4[(c_off + row * p.n + col) >> 2u] = vec4<S>(p.alpha * v + b4);
     }
 }
 ";
@@ -65,10 +67,10 @@ fn vector_gelu_store4() -> String {
     format!(
         "@group(0) @binding(7) var<storage, read_write> pre4: array<vec4<S>>;
 
-fn store4(c_off: u32, row: u32, col: u32, v: vec4<f32>) {{
+fn store4(c_off: u32, row: u32, col: u32, v: vec4<f32>, b4: vec4<f32>) {{
     if (row < p.m && col < p.n) {{
         let i = (c_off + row * p.n + col) >> 2u;
-        let z = pre_activation4(col, v);
+        let z = p.alpha * v + b4;
 {body}    }}
 }}
 "
@@ -209,9 +211,16 @@ impl SubgroupVariant {
             }
         }
         let mut store = String::new();
+        if self.c_vec {
+            for j in 0..nb {
+                let _ = writeln!(store, "    let bias{j} = bias4(col0 + {}u);", 4 * l * j);
+            }
+        }
         for r in 0..self.rows() {
             for j in 0..nb {
-                let _ = writeln!(store, "    store4(c_off, row0 + {r}u, col0 + {}u, acc{r}_{j});", 4 * l * j);
+                let col = format!("col0 + {}u", 4 * l * j);
+                let bias = if self.c_vec { format!(", bias{j}") } else { String::new() };
+                let _ = writeln!(store, "    store4(c_off, row0 + {r}u, {col}, acc{r}_{j}{bias});");
             }
         }
         let mut t = Template::new(shader("matmul_subgroup"), self.key())

@@ -36,6 +36,14 @@ pub fn numel(shape: &[usize]) -> usize {
     shape.iter().product()
 }
 
+/// A shape as the benchmarks write it: `128x32x16x16` (`scalar` for rank 0).
+pub fn shape_label(shape: &[usize]) -> String {
+    if shape.is_empty() {
+        return "scalar".to_string();
+    }
+    shape.iter().map(usize::to_string).collect::<Vec<_>>().join("x")
+}
+
 impl Tensor {
     /// An uninitialised f32 tensor for a kernel to write.
     pub(crate) fn empty(gpu: &Gpu, shape: &[usize]) -> Result<Self> {

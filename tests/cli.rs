@@ -86,6 +86,47 @@ fn bench_profile_json_has_one_line_per_family_and_a_total() {
 }
 
 #[test]
+fn bench_profile_by_shape_names_each_launch() {
+    let args = |grain: &str| {
+        [
+            "bench",
+            "clip",
+            "--model",
+            "tiny",
+            "--tower",
+            "text",
+            "--batch",
+            "1",
+            "--profile",
+            "--profile-by",
+            grain,
+            "--runs",
+            "1",
+            "--warmup",
+            "0",
+            "--json",
+        ]
+        .map(String::from)
+    };
+    let out = run(&args("shape").iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let lines: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("JSON"))
+        .collect();
+    let matmuls: Vec<&serde_json::Value> = lines.iter().filter(|v| v["family"] == "matmul").collect();
+    assert!(!matmuls.is_empty(), "{lines:?}");
+    for v in matmuls {
+        let shape = v["launch_shape"].as_str().unwrap_or_else(|| panic!("a matmul row names its shape: {v}"));
+        assert!([" nn", " nt", " tn", " tt"].iter().any(|t| shape.ends_with(t)), "{shape}");
+        assert!(v["kernel_name"].as_str().unwrap().contains("::"), "{v}");
+    }
+    let out = run(&args("layer").iter().map(String::as_str).collect::<Vec<_>>());
+    assert_ne!(out.status.code(), Some(0));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("family, kernel or shape"));
+}
+
+#[test]
 fn bench_dispatch_reports_overhead() {
     let out = run(&["bench", "dispatch", "--count", "50", "--json"]);
     let v = json_line(&out, "");

@@ -59,6 +59,7 @@ impl StepProfile {
             "shape": self.shape,
             "family": f.family,
             "kernel_name": f.kernel,
+            "launch_shape": f.shape,
             "dispatches": f.dispatches,
             "runs": f.runs,
             "ms": f.ms,
@@ -83,6 +84,7 @@ impl StepProfile {
         let total = FamilyProfile {
             family: "total",
             kernel: None,
+            shape: None,
             dispatches: self.families.iter().map(|f| f.dispatches).sum(),
             runs: self.families.iter().map(|f| f.runs).sum(),
             bytes_read: self.families.iter().map(|f| f.bytes_read).sum(),
@@ -101,28 +103,25 @@ impl StepProfile {
 
     /// The table: one line per family (or kernel), most time first, then the total.
     pub fn to_table(&self) -> String {
-        let per_kernel = self.grain == ProfileGrain::Kernel;
+        let per_kernel = self.grain.per_kernel();
+        let same = match self.grain {
+            ProfileGrain::Family => "same-family",
+            ProfileGrain::Kernel => "same-kernel",
+            ProfileGrain::Shape => "same-kernel, same-shape",
+        };
         let timing = match self.timing {
-            ProfileTiming::GpuTimestamps if per_kernel => {
-                "GPU timestamps around each run of same-kernel dispatches"
-            }
-            ProfileTiming::GpuTimestamps => "GPU timestamps around each run of same-family dispatches",
-            ProfileTiming::Wall if per_kernel => {
-                "wall clock: record + submit + wait per group of same-kernel dispatches (one submit per group, so the step differs)"
-            }
-            ProfileTiming::Wall => {
-                "wall clock: record + submit + wait per group of same-family dispatches (one submit per group, so the step differs)"
-            }
+            ProfileTiming::GpuTimestamps => format!("GPU timestamps around each run of {same} dispatches"),
+            ProfileTiming::Wall => format!(
+                "wall clock: record + submit + wait per group of {same} dispatches (one submit per group, so the step differs)"
+            ),
+        };
+        let name_of = |f: &FamilyProfile| match (&f.kernel, &f.shape) {
+            (Some(k), Some(shape)) => format!("{k} {shape}"),
+            (Some(k), None) => k.clone(),
+            (None, _) => f.family.to_string(),
         };
         // Kernel names are long (`matmul_subgroup[l=8 ra=4 ..]::matmul`): the column fits them.
-        let width = self
-            .families
-            .iter()
-            .filter_map(|f| f.kernel.as_ref())
-            .map(|k| k.len())
-            .max()
-            .unwrap_or(0)
-            .max(12);
+        let width = self.families.iter().map(|f| name_of(f).len()).max().unwrap_or(0).max(12);
         let mut out = format!(
             "{} {} profile: {:.1} ms per step (wall), {:.0} dispatches, {:.1} submits per step, mean of {} steps\n\
              timing: {timing}\n\
@@ -135,7 +134,11 @@ impl StepProfile {
             self.dispatches_per_step,
             self.submits_per_step,
             self.steps,
-            if per_kernel { "kernel" } else { "family" },
+            match self.grain {
+                ProfileGrain::Family => "family",
+                ProfileGrain::Kernel => "kernel",
+                ProfileGrain::Shape => "kernel and launch shape",
+            },
             "dispatches",
             "runs",
             "ms",
@@ -166,7 +169,7 @@ impl StepProfile {
         };
         for f in rows {
             out += &line(
-                f.kernel.as_deref().unwrap_or(f.family),
+                &name_of(f),
                 f.dispatches,
                 f.runs,
                 f.ms,

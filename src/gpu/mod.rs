@@ -261,6 +261,32 @@ impl Gpu {
         groups: [u32; 3],
         flops: u64,
     ) -> Result<()> {
+        self.dispatch_launch(kernel, params, storage, groups, recorder::Launch { flops, shape: None })
+    }
+
+    /// [`Self::dispatch_counted`] that also names the launch's problem shape (`shape`, called
+    /// only while a profile by shape is open: [`ProfileGrain::Shape`]), so a profile can tell
+    /// which layer of a model a kernel's time went to.
+    pub fn dispatch_shaped(
+        &self,
+        kernel: &Kernel,
+        params: &[u8],
+        storage: &[Binding<'_>],
+        groups: [u32; 3],
+        flops: u64,
+        shape: &dyn Fn() -> String,
+    ) -> Result<()> {
+        self.dispatch_launch(kernel, params, storage, groups, recorder::Launch { flops, shape: Some(shape) })
+    }
+
+    fn dispatch_launch(
+        &self,
+        kernel: &Kernel,
+        params: &[u8],
+        storage: &[Binding<'_>],
+        groups: [u32; 3],
+        launch: recorder::Launch<'_>,
+    ) -> Result<()> {
         kernel.check_params(params)?;
         kernel.check_dtypes(storage)?;
         for &slot in kernel.bindings.iter().filter(|&&s| s != 0) {
@@ -282,10 +308,7 @@ impl Gpu {
             return Ok(());
         }
         let mut recorder = lock(&self.shared.recorder);
-        recorder.dispatch(&self.shared.device, &self.shared.queue, kernel, params, storage, groups);
-        if flops > 0 {
-            recorder.count_flops(kernel, flops);
-        }
+        recorder.dispatch(&self.shared.device, &self.shared.queue, kernel, params, storage, groups, &launch);
         Ok(())
     }
 

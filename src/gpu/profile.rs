@@ -55,22 +55,37 @@ pub enum ProfileTiming {
     Wall,
 }
 
-/// What a profile's rows total: each kernel family, or each kernel (program variant and entry
-/// point, `matmul_subgroup[..]::matmul`) for finding which shape or variant inside a family
-/// costs the time. Per kernel, a timed run is a run of consecutive dispatches of one kernel.
+/// What a profile's rows total: each kernel family, each kernel (program variant and entry
+/// point, `matmul_subgroup[..]::matmul`) for finding which variant inside a family costs the
+/// time, or each kernel at each launch shape, for finding which layer does. Per kernel (and per
+/// shape), a timed run is a run of consecutive dispatches of one row.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum ProfileGrain {
     #[default]
     Family,
     Kernel,
+    /// Each kernel at each problem shape its launcher states (a matmul's `batch x M x N x K`
+    /// and transposes, a convolution's input, kernel and output channels, a norm's `N x C x HW`,
+    /// an elementwise op's output); launches that state none count under the kernel alone.
+    Shape,
+}
+
+impl ProfileGrain {
+    /// Whether the rows are kernels (with or without their shapes) rather than families.
+    pub fn per_kernel(self) -> bool {
+        self != ProfileGrain::Family
+    }
 }
 
 /// One row's totals over a profile: a family's, or one kernel's (with its family).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct FamilyProfile {
     pub family: &'static str,
-    /// The kernel this row totals, with [`ProfileGrain::Kernel`].
+    /// The kernel this row totals, with [`ProfileGrain::Kernel`] and [`ProfileGrain::Shape`].
     pub kernel: Option<String>,
+    /// The launch shape this row totals, with [`ProfileGrain::Shape`] (`None` for a kernel
+    /// whose launcher states none).
+    pub shape: Option<String>,
     pub dispatches: u64,
     /// Timed runs (passes with timestamps, or submitted groups on the wall clock).
     pub runs: u64,
@@ -114,10 +129,11 @@ pub(crate) struct Counters {
     pub ns: u128,
 }
 
-/// One row of an open profile: its family, its kernel (per-kernel grain), its totals.
+/// One row of an open profile: its family, its kernel and shape (finer grains), its totals.
 struct Row {
     family: u8,
     kernel: Option<String>,
+    shape: Option<String>,
     counters: Counters,
 }
 
@@ -126,8 +142,8 @@ pub(crate) struct Profiler {
     pub timing: ProfileTiming,
     grain: ProfileGrain,
     rows: Vec<Row>,
-    /// Per kernel: each kernel name's row.
-    kernel_rows: std::collections::HashMap<String, u32>,
+    /// Per kernel: each kernel name's row (with its shape, per shape).
+    kernel_rows: std::collections::HashMap<(String, Option<String>), u32>,
     /// Timestamps: the query sets, filled two queries per run, and each run's row.
     pub query_sets: Vec<wgpu::QuerySet>,
     run_rows: Vec<u32>,
@@ -143,9 +159,9 @@ impl Profiler {
     pub fn new(timing: ProfileTiming, grain: ProfileGrain) -> Self {
         let rows = match grain {
             ProfileGrain::Family => (0..FAMILIES.len() as u8)
-                .map(|family| Row { family, kernel: None, counters: Counters::default() })
+                .map(|family| Row { family, kernel: None, shape: None, counters: Counters::default() })
                 .collect(),
-            ProfileGrain::Kernel => Vec::new(),
+            ProfileGrain::Kernel | ProfileGrain::Shape => Vec::new(),
         };
         Self {
             timing,
@@ -160,17 +176,29 @@ impl Profiler {
         }
     }
 
-    /// The row a dispatch of kernel `name` (of `family`) counts under.
-    pub fn row_of(&mut self, family: u8, name: &str) -> u32 {
+    /// Whether this profile's rows want each launch's shape.
+    pub fn wants_shapes(&self) -> bool {
+        self.grain == ProfileGrain::Shape
+    }
+
+    /// The row a dispatch of kernel `name` (of `family`) at launch shape `shape` counts under
+    /// (the shape counts only per shape).
+    pub fn row_of(&mut self, family: u8, name: &str, shape: Option<String>) -> u32 {
         if self.grain == ProfileGrain::Family {
             return u32::from(family);
         }
-        if let Some(&row) = self.kernel_rows.get(name) {
+        let key = (name.to_string(), if self.wants_shapes() { shape } else { None });
+        if let Some(&row) = self.kernel_rows.get(&key) {
             return row;
         }
         let row = self.rows.len() as u32;
-        self.rows.push(Row { family, kernel: Some(name.to_string()), counters: Counters::default() });
-        self.kernel_rows.insert(name.to_string(), row);
+        self.rows.push(Row {
+            family,
+            kernel: Some(key.0.clone()),
+            shape: key.1.clone(),
+            counters: Counters::default(),
+        });
+        self.kernel_rows.insert(key, row);
         row
     }
 
@@ -234,6 +262,7 @@ impl Profiler {
                 FamilyProfile {
                     family: FAMILIES[row.family as usize],
                     kernel: row.kernel,
+                    shape: row.shape,
                     dispatches: c.dispatches,
                     runs: c.runs,
                     bytes_read: c.bytes_read,

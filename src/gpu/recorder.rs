@@ -16,6 +16,15 @@ const UNIFORM_CHUNK_BYTES: u64 = 256 * 1024;
 /// about 65 000 dispatches at 256-byte alignment).
 const MAX_UNIFORM_CHUNKS: usize = 64;
 
+/// What a launcher tells an open profile about one dispatch: the floating-point operations
+/// of a compute-bound kernel (2 per multiply-add; 0 for the memory-bound ones) and, for a profile
+/// by shape, the problem shape it ran at (called only then).
+#[derive(Clone, Copy, Default)]
+pub(crate) struct Launch<'a> {
+    pub flops: u64,
+    pub shape: Option<&'a dyn Fn() -> String>,
+}
+
 /// Counters for the dispatch-overhead measurements.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct DispatchStats {
@@ -114,13 +123,16 @@ impl Recorder {
         queue: &wgpu::Queue,
         kernel: &Kernel,
         storage: &[Binding<'_>],
+        launch: &Launch<'_>,
     ) {
         let Some(p) = self.profile.as_mut() else {
             return;
         };
-        let row = p.row_of(kernel.family, &kernel.name);
+        let shape = if p.wants_shapes() { launch.shape.map(|f| f()) } else { None };
+        let row = p.row_of(kernel.family, &kernel.name, shape);
         let c = p.counters(row);
         c.dispatches += 1;
+        c.flops += launch.flops;
         let used: Vec<&Binding<'_>> = storage.iter().filter(|b| kernel.bindings.contains(&b.slot)).collect();
         for (i, b) in used.iter().enumerate() {
             if kernel.writable.contains(&b.slot) {
@@ -228,6 +240,7 @@ impl Recorder {
         }
     }
 
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn dispatch(
         &mut self,
         device: &wgpu::Device,
@@ -236,9 +249,10 @@ impl Recorder {
         params: &[u8],
         storage: &[Binding<'_>],
         groups: [u32; 3],
+        launch: &Launch<'_>,
     ) {
         if self.profile.is_some() {
-            self.profile_dispatch(device, queue, kernel, storage);
+            self.profile_dispatch(device, queue, kernel, storage, launch);
         }
         let uses_params = kernel.bindings.contains(&0);
         let uniform = if uses_params {
@@ -284,14 +298,6 @@ impl Recorder {
         pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
         self.stats.dispatches += 1;
         self.pending += 1;
-    }
-
-    /// Adds `flops` to the open profile's row of `kernel` (nothing when no profile is open).
-    pub(crate) fn count_flops(&mut self, kernel: &Kernel, flops: u64) {
-        if let Some(p) = self.profile.as_mut() {
-            let row = p.row_of(kernel.family, &kernel.name);
-            p.counters(row).flops += flops;
-        }
     }
 
     /// Submits the pending batch; its submission index, `None` when nothing was pending.

@@ -200,7 +200,12 @@ impl Dims {
             _ => gpu.generated_kernel(&v.key(), entry, || v.source())?,
         };
         let b: Vec<_> = bindings.iter().map(|(slot, t)| t.bind(*slot)).collect();
-        gpu.dispatch(&kernel, bytemuck::bytes_of(p), &b, groups)
+        // The profile's shape: the input's (slot 1), as `bench batchnorm` writes it.
+        let shape = || match bindings.iter().find(|(slot, _)| *slot == 1) {
+            Some((_, x)) => crate::tensor::shape_label(x.shape()),
+            None => format!("{}x{}x{}", self.n, self.c, self.hw),
+        };
+        gpu.dispatch_shaped(&kernel, bytemuck::bytes_of(p), &b, groups, 0, &shape)
     }
 }
 

@@ -181,6 +181,15 @@ struct Params {
 }
 
 impl Params {
+    /// The convolution's geometry as `bench conv2d` writes it: `NxCINxHxW kK sS pP -> COUT`.
+    fn label(&self) -> String {
+        let k = if self.kh == self.kw { self.kh.to_string() } else { format!("{}x{}", self.kh, self.kw) };
+        format!(
+            "{}x{}x{}x{} k{k} s{} p{} -> {}",
+            self.batch, self.cin, self.h, self.w, self.stride, self.pad, self.cout
+        )
+    }
+
     fn new(g: &Conv2dGeometry, m: usize, n: usize, k: usize, k_total: usize) -> Self {
         Self {
             batch: g.batch as u32,
@@ -1088,7 +1097,11 @@ fn launch(
         .iter()
         .map(|&d| u64::from(d))
         .product::<u64>();
-    gpu.dispatch_counted(&k, bytemuck::bytes_of(&params), &bindings, groups, flops)
+    let shape = || {
+        let split = if splits > 1 { format!(", {splits} splits") } else { String::new() };
+        format!("{}{split}", params.label())
+    };
+    gpu.dispatch_shaped(&k, bytemuck::bytes_of(&params), &bindings, groups, flops, &shape)
 }
 
 /// The smallest map (H * W) a 1x1 convolution runs on as a batched matmul. The matmul's columns

@@ -153,7 +153,8 @@ fn launch_in(
     let kernel = program(gpu, file, entry, out.dtype())?;
     let mut bindings = vec![input, out.bind(3)];
     bindings.extend(second);
-    gpu.dispatch(&kernel, bytemuck::bytes_of(&params), &bindings, groups)
+    let shape = || crate::tensor::shape_label(out.shape());
+    gpu.dispatch_shaped(&kernel, bytemuck::bytes_of(&params), &bindings, groups, 0, &shape)
 }
 
 /// A unary kernel (`unary_forward` or `unary_backward`) over `x` (and the gradient `g`) into
@@ -178,7 +179,8 @@ pub(crate) fn fill_into(t: &Tensor, value: f32) -> Result<()> {
     let mut p = Params::new(items, 0, groups);
     p.alpha = value;
     let kernel = program(t.gpu(), file, "fill", t.dtype())?;
-    t.gpu().dispatch(&kernel, bytemuck::bytes_of(&p), &[t.bind(3)], groups)
+    let shape = || crate::tensor::shape_label(t.shape());
+    t.gpu().dispatch_shaped(&kernel, bytemuck::bytes_of(&p), &[t.bind(3)], groups, 0, &shape)
 }
 
 fn unary_raw(x: &Tensor, op: Unary) -> Result<Tensor> {

@@ -86,7 +86,17 @@ fn launch(entry: &'static str, src: &Tensor, dst: &Tensor, x: [usize; 4], k: usi
         (true, _) => ("avgpool2_backward", [5, 6]),
     };
     let kernel = super::storage_kernel(gpu, "pool", entry, src.dtype(), "avg_pool2d")?;
-    gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &[src.bind(slots[0]), dst.bind(slots[1])], groups)
+    let shape = || {
+        format!("{} -> {}", crate::tensor::shape_label(src.shape()), crate::tensor::shape_label(dst.shape()))
+    };
+    gpu.dispatch_shaped(
+        &kernel,
+        bytemuck::bytes_of(&p),
+        &[src.bind(slots[0]), dst.bind(slots[1])],
+        groups,
+        0,
+        &shape,
+    )
 }
 
 /// dX of average pooling: each window's k*k inputs get dY / k^2, the dropped edge zero.

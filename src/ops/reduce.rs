@@ -60,7 +60,16 @@ pub(crate) fn sum_axis_raw(x: &Tensor, outer: usize, len: usize, inner: usize, s
             row: row_threads(groups),
             scale: if last { scale } else { 1.0 },
         };
-        gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &[current.bind(1), out.bind(2)], groups)?;
+        // The profile's shape: [outer, len, inner] summed over len.
+        let shape = || format!("{outer}x{len}x{inner} over {len}");
+        gpu.dispatch_shaped(
+            &kernel,
+            bytemuck::bytes_of(&p),
+            &[current.bind(1), out.bind(2)],
+            groups,
+            0,
+            &shape,
+        )?;
         current = out;
         if last {
             return Ok(current);

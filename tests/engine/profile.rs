@@ -192,3 +192,64 @@ fn a_profile_counts_the_flops_of_matmuls_and_convolutions() {
     let counted: u64 = p.families.iter().map(|f| f.flops).sum();
     assert_eq!(counted, 6 * macs, "only the convolution's passes declare FLOPs: {:?}", p.families);
 }
+
+/// By shape, one kernel at two launch shapes is two rows, each named by its problem as the
+/// benchmarks write it (a matmul's batch x M x N x K and transposes, a convolution's geometry,
+/// an elementwise op's output), FLOPs and dispatches landing in the row of their own launch;
+/// per kernel the same launches share one row without a shape.
+#[test]
+fn a_profile_by_shape_splits_a_kernel_by_its_launches() {
+    use decisionnce::gpu::{KernelProfile, ProfileGrain};
+    use decisionnce::ops::conv2d::Conv2dOptions;
+    let gpu = Gpu::from_env().unwrap();
+    let ones = |shape: &[usize]| Tensor::from_slice(&gpu, &vec![0.5; shape.iter().product()], shape).unwrap();
+    let (a, b) = (ones(&[37, 53]), ones(&[53, 29]));
+    let (a2, b2) = (ones(&[3, 20, 10]), ones(&[3, 10, 13]));
+    let x = ones(&[2, 3, 9, 11]);
+    let w = ones(&[5, 3, 3, 3]);
+    let run = |grain| -> KernelProfile {
+        gpu.begin_profile_by(false, grain).unwrap();
+        a.matmul(&b).unwrap();
+        a2.matmul(&b2).unwrap();
+        x.conv2d(&w, None, Conv2dOptions::new(2, 1)).unwrap().add(&ones(&[2, 5, 5, 6])).unwrap();
+        gpu.end_profile().unwrap()
+    };
+    let shaped = run(ProfileGrain::Shape);
+    let shapes: Vec<&str> = shaped.families.iter().filter_map(|f| f.shape.as_deref()).collect();
+    let row = |shape: &str| {
+        shaped
+            .families
+            .iter()
+            .find(|f| f.shape.as_deref() == Some(shape))
+            .unwrap_or_else(|| panic!("no {shape} in {shapes:?}"))
+    };
+    assert_eq!(row("37x29x53 nn").flops, 2 * 37 * 29 * 53);
+    assert_eq!(row("3x20x13x10 nn").flops, 2 * 3 * 20 * 13 * 10);
+    assert_eq!(row("37x29x53 nn").dispatches, 1);
+    assert_eq!(row("2x3x9x11 k3 s2 p1 -> 5").family, "conv2d");
+    assert_eq!(row("2x5x5x6").family, "elementwise");
+    for f in &shaped.families {
+        assert!(f.kernel.as_deref().is_some_and(|k| k.contains("::")), "{f:?}");
+    }
+    let table = decisionnce::bench::profile::StepProfile {
+        kernel: "test".into(),
+        shape: String::new(),
+        adapter: gpu.adapter_description(),
+        timing: shaped.timing,
+        grain: ProfileGrain::Shape,
+        steps: 1,
+        step_ms: shaped.ms().max(1e-3),
+        dispatches_per_step: shaped.dispatches() as f64,
+        submits_per_step: 1.0,
+        families: shaped.families.clone(),
+    }
+    .to_table();
+    assert!(table.contains("kernel and launch shape") && table.contains("37x29x53 nn"), "{table}");
+
+    // Per kernel the two matmuls (one program: the same transposes, no dimension a multiple of
+    // 4, more rows than a subgroup) share a row, and no row has a shape.
+    let kernels = run(ProfileGrain::Kernel);
+    assert!(kernels.families.iter().all(|f| f.shape.is_none()), "{:?}", kernels.families);
+    assert_eq!(kernels.dispatches(), shaped.dispatches());
+    assert!(kernels.families.len() < shaped.families.len(), "{} rows per kernel", kernels.families.len());
+}

@@ -219,8 +219,10 @@ struct ClipArgs {
     /// timestamps where the adapter has them; `--wall-clock` submits per family group).
     #[arg(long)]
     profile: bool,
-    /// The profile's rows: family, or kernel (each program variant and entry point, to see
-    /// which shape or variant inside a family costs the time).
+    /// The profile's rows: family, kernel (each program variant and entry point, to see which
+    /// variant inside a family costs the time), or shape (each kernel at each launch shape: a
+    /// matmul's batch x M x N x K, a convolution's geometry, a norm's N x C x HW, an elementwise
+    /// op's output; to see which layer costs it).
     #[arg(long, requires = "profile", default_value = "family", value_parser = parse_grain)]
     profile_by: ProfileGrain,
 }
@@ -252,8 +254,10 @@ struct TrainArgs {
     /// timestamps where the adapter has them; `--wall-clock` submits per family group).
     #[arg(long)]
     profile: bool,
-    /// The profile's rows: family, or kernel (each program variant and entry point, to see
-    /// which shape or variant inside a family costs the time).
+    /// The profile's rows: family, kernel (each program variant and entry point, to see which
+    /// variant inside a family costs the time), or shape (each kernel at each launch shape: a
+    /// matmul's batch x M x N x K, a convolution's geometry, a norm's N x C x HW, an elementwise
+    /// op's output; to see which layer costs it).
     #[arg(long, requires = "profile", default_value = "family", value_parser = parse_grain)]
     profile_by: ProfileGrain,
 }
@@ -391,7 +395,8 @@ fn parse_grain(s: &str) -> std::result::Result<ProfileGrain, String> {
     match s.trim().to_ascii_lowercase().as_str() {
         "family" => Ok(ProfileGrain::Family),
         "kernel" => Ok(ProfileGrain::Kernel),
-        other => Err(format!("'{other}' is not a profile grain: expected family or kernel")),
+        "shape" => Ok(ProfileGrain::Shape),
+        other => Err(format!("'{other}' is not a profile grain: expected family, kernel or shape")),
     }
 }
 

@@ -531,7 +531,17 @@ fn launch(
     bindings.push(out.bind(6));
     bindings.push(pre.unwrap_or(out).bind(7));
     let flops = 2 * (pr.m * pr.n * pr.k * pr.batch) as u64;
-    gpu.dispatch_counted(&k, bytemuck::bytes_of(&params), &bindings, groups, flops)
+    let shape = || {
+        let t = |trans: bool| if trans { 't' } else { 'n' };
+        let (ta, tb) = (t(pr.opts.trans_a), t(pr.opts.trans_b));
+        let mnk = format!("{}x{}x{} {ta}{tb}", pr.m, pr.n, pr.k);
+        match (pr.batch, images > 1) {
+            (_, true) => format!("sum of {}: {mnk}", pr.batch),
+            (1, false) => mnk,
+            (batch, false) => format!("{batch}x{mnk}"),
+        }
+    };
+    gpu.dispatch_shaped(&k, bytemuck::bytes_of(&params), &bindings, groups, flops, &shape)
 }
 
 /// Splits [.., r, c] into (batch dims, r, c).

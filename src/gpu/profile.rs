@@ -65,7 +65,7 @@ pub enum ProfileGrain {
     Family,
     Kernel,
     /// Each kernel at each problem shape its launcher states (a matmul's `batch x M x N x K`
-    /// and transposes, a convolution's input, kernel and output channels, a norm's `N x C x HW`,
+    /// and transposes, a convolution's input, kernel and output channels, a norm's input,
     /// an elementwise op's output); launches that state none count under the kernel alone.
     Shape,
 }

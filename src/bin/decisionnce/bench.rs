@@ -221,7 +221,7 @@ struct ClipArgs {
     profile: bool,
     /// The profile's rows: family, kernel (each program variant and entry point, to see which
     /// variant inside a family costs the time), or shape (each kernel at each launch shape: a
-    /// matmul's batch x M x N x K, a convolution's geometry, a norm's N x C x HW, an elementwise
+    /// matmul's batch x M x N x K, a convolution's geometry, a norm's input, an elementwise
     /// op's output; to see which layer costs it).
     #[arg(long, requires = "profile", default_value = "family", value_parser = parse_grain)]
     profile_by: ProfileGrain,
@@ -256,7 +256,7 @@ struct TrainArgs {
     profile: bool,
     /// The profile's rows: family, kernel (each program variant and entry point, to see which
     /// variant inside a family costs the time), or shape (each kernel at each launch shape: a
-    /// matmul's batch x M x N x K, a convolution's geometry, a norm's N x C x HW, an elementwise
+    /// matmul's batch x M x N x K, a convolution's geometry, a norm's input, an elementwise
     /// op's output; to see which layer costs it).
     #[arg(long, requires = "profile", default_value = "family", value_parser = parse_grain)]
     profile_by: ProfileGrain,

@@ -271,6 +271,15 @@ fn bench_batchnorm_times_the_fused_chains() {
             assert!(kernel.ends_with(&format!("/{fused}")), "{kernel}");
             assert_eq!(kernel.starts_with("batchnorm-backward/"), backward, "{kernel}");
             assert!(v["gbps"].as_f64().unwrap() > 0.0, "{v}");
+            // The switch that runs the model's unfused paths for comparison leaves an explicitly
+            // fused benchmark as it is.
+            let out = Command::new(env!("CARGO_BIN_EXE_decisionnce"))
+                .args(&args)
+                .env("DECISIONNCE_FUSION", "off")
+                .output()
+                .expect("binary runs");
+            let v = json_line(&out, &format!("DECISIONNCE_FUSION=off {args:?}"));
+            assert_eq!(v["kernel"].as_str(), Some(kernel));
         }
     }
     for (args, says) in [

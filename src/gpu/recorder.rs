@@ -19,7 +19,6 @@ const MAX_UNIFORM_CHUNKS: usize = 64;
 /// What a launcher tells an open profile about one dispatch: the floating-point operations
 /// of a compute-bound kernel (2 per multiply-add; 0 for the memory-bound ones) and, for a profile
 /// by shape, the problem shape it ran at (called only then).
-#[derive(Clone, Copy, Default)]
 pub(crate) struct Launch<'a> {
     pub flops: u64,
     pub shape: Option<&'a dyn Fn() -> String>,

@@ -299,20 +299,19 @@ fn running_or_scratch(
 const FINISHING_BUFFERS: u32 = 10;
 
 /// Whether a train-mode pass finishes its channel's statistics itself (see
-/// [`BatchNormOptions::finish_in_pass`]).
+/// [`BatchNormOptions::finish_in_pass`]): where it can, unless fusion is off for comparison.
 fn finishing(gpu: &Gpu, opts: &BatchNormOptions) -> bool {
-    finishing_refusal(gpu, opts).is_none()
+    super::fusion::enabled() && finishing_refusal(gpu, opts).is_none()
 }
 
-/// Why the finishing passes cannot run, if they cannot.
+/// Why the finishing passes cannot run, if they cannot. Whether they should (`fusion::enabled()`)
+/// is the caller's choice: the fused chains' `_fused` entry points run them either way.
 fn finishing_refusal(gpu: &Gpu, opts: &BatchNormOptions) -> Option<String> {
     let buffers = gpu.limits().max_storage_buffers_per_shader_stage;
     if !opts.training {
         Some("it runs in train mode only".into())
     } else if !opts.finish_in_pass {
         Some("BatchNormOptions::finish_in_pass is off".into())
-    } else if !super::fusion::enabled() {
-        Some("fusion is off (DECISIONNCE_FUSION)".into())
     } else if buffers < FINISHING_BUFFERS {
         Some(format!(
             "the adapter binds {buffers} storage buffers per shader stage, {FINISHING_BUFFERS} are needed"

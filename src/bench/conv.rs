@@ -31,10 +31,8 @@ impl ConvShape {
         )
     }
     fn label(&self) -> String {
-        format!(
-            "{}x{}x{}x{} k{} s{} p{} -> {}",
-            self.batch, self.cin, self.hw, self.hw, self.kernel, self.stride, self.pad, self.cout
-        )
+        let x = [self.batch, self.cin, self.hw, self.hw];
+        conv2d::label(x, self.cout, self.kernel, self.kernel, self.stride, self.pad)
     }
 }
 
@@ -180,7 +178,7 @@ impl MapShape {
         self.batch * self.channels * self.hw * self.hw
     }
     fn label(&self) -> String {
-        format!("{}x{}x{}x{}", self.batch, self.channels, self.hw, self.hw)
+        crate::tensor::shape_label(&self.dims())
     }
 }
 
@@ -201,11 +199,6 @@ pub fn avgpool_suite(batch: usize) -> Vec<(MapShape, usize)> {
         .collect()
 }
 
-/// Times batchnorm forward (train mode with running statistics, or eval mode) or backward (all
-/// three gradients). GB/s counts the tensor traffic of the kernels: train forward reads x twice
-/// and writes y, eval reads once; backward reads x and dy twice (statistics, then dx; eval mode
-/// without the batch statistics still sums for dweight) and writes dx.
-#[allow(clippy::too_many_arguments)]
 /// Which of batchnorm's fused train-mode chains `bench batchnorm --fused` times.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum NormFusion {
@@ -295,6 +288,11 @@ fn fused_batchnorm(
     }
 }
 
+/// Times batchnorm forward (train mode with running statistics, or eval mode) or backward (all
+/// three gradients). GB/s counts the tensor traffic of the kernels: train forward reads x twice
+/// and writes y, eval reads once; backward reads x and dy twice (statistics, then dx; eval mode
+/// without the batch statistics still sums for dweight) and writes dx.
+/// With `fusion`, one of the fused train-mode chains instead ([`NormFusion`]).
 #[allow(clippy::too_many_arguments)] // the benchmark's own knobs
 pub fn batchnorm(
     gpu: &Gpu,

@@ -180,14 +180,20 @@ struct Params {
     _pad: [u32; 2],
 }
 
+/// A convolution of input `x` ([N, Cin, H, W]) to `cout` channels as the benchmarks and the
+/// profile by shape write it: `NxCINxHxW kK sS pP -> COUT` (`kKHxKW` for a non-square kernel).
+pub(crate) fn label(x: [usize; 4], cout: usize, kh: usize, kw: usize, stride: usize, pad: usize) -> String {
+    let [n, cin, h, w] = x;
+    let k = if kh == kw { kh.to_string() } else { format!("{kh}x{kw}") };
+    format!("{n}x{cin}x{h}x{w} k{k} s{stride} p{pad} -> {cout}")
+}
+
 impl Params {
-    /// The convolution's geometry as `bench conv2d` writes it: `NxCINxHxW kK sS pP -> COUT`.
+    /// This launch's convolution as [`label`] writes it.
     fn label(&self) -> String {
-        let k = if self.kh == self.kw { self.kh.to_string() } else { format!("{}x{}", self.kh, self.kw) };
-        format!(
-            "{}x{}x{}x{} k{k} s{} p{} -> {}",
-            self.batch, self.cin, self.h, self.w, self.stride, self.pad, self.cout
-        )
+        let d = |v: u32| v as usize;
+        let x = [d(self.batch), d(self.cin), d(self.h), d(self.w)];
+        label(x, d(self.cout), d(self.kh), d(self.kw), d(self.stride), d(self.pad))
     }
 
     fn new(g: &Conv2dGeometry, m: usize, n: usize, k: usize, k_total: usize) -> Self {

@@ -536,11 +536,19 @@ fn weight_gradient_over_more_positions_than_one_software_launch_is_exact() {
 
 /// 1x1 weight gradients on maps of whole fours sum the batch inside one matmul launch (several
 /// runs of images, partial sums added after): against the CPU reference on tile-straddling
-/// channel counts, a 4x4 map over many images, and one image.
+/// channel counts, a 4x4 map over many images, and one image; more output channels than input
+/// ones (40 x 5 -> 37, 7 x 70 -> 33, 300 x 16 -> 64: summed transposed, several images a run in
+/// the last) and fewer (1 x 33 -> 65, 16 x 64 -> 48: as they come).
 #[test]
 fn pointwise_weight_gradients_summed_over_the_batch_match_reference() {
-    let cases: [(usize, usize, usize, usize, usize); 5] =
-        [(40, 5, 37, 4, 4), (130, 3, 9, 4, 4), (7, 70, 33, 8, 8), (1, 33, 65, 4, 12), (16, 64, 48, 14, 14)];
+    let cases: [(usize, usize, usize, usize, usize); 6] = [
+        (40, 5, 37, 4, 4),
+        (130, 3, 9, 4, 4),
+        (7, 70, 33, 8, 8),
+        (1, 33, 65, 4, 12),
+        (16, 64, 48, 14, 14),
+        (300, 16, 64, 4, 4),
+    ];
     for kernel in kernels() {
         for (i, &(n, cin, cout, h, w)) in cases.iter().enumerate() {
             let g = Conv2dGeometry::new(&[n, cin, h, w], &[cout, cin, 1, 1], None, Conv2dOptions::new(1, 0))

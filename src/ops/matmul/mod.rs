@@ -421,9 +421,15 @@ pub(crate) fn matmul_epilogue_raw(
 /// and short enough to give the device [`SUM_TARGET_GROUPS`] workgroups; their partial sums are
 /// added after. This is a 1x1 convolution's weight gradient, dW = sum over images of
 /// dY[n] X[n]^T, at the matmul's fastest layout (both operands K-contiguous).
+///
+/// Where C's columns would leave more of the kernel's tiles empty than its rows (a tile is 16-32
+/// rows by 64 columns on lavapipe), the sum runs as C^T = sum of op(B[i])^T op(A[i])^T and the
+/// small result is transposed after: an expanding 1x1 layer's gradient (32 output channels by 8
+/// input ones) then fills a quarter of its tile instead of an eighth. On lavapipe, 128 products
+/// of 256 positions, 32x8 / 64x16 / 64x32: 4.5 / 2.7 / 2.5 ms as they come against 3.2 / 0.9-1.3
+/// / 1.3-1.4 ms transposed; RN50's full tiles (256x64, 512x128) the same either way.
 pub(crate) fn matmul_sum_batch_raw(a: &Tensor, b: &Tensor, pr: Problem, alpha: f32) -> Result<Tensor> {
     let gpu = a.gpu();
-    let kernel = MatmulKernel::Subgroup;
     if a.dtype() != Dtype::F32 || b.dtype() != Dtype::F32 {
         return Err(Error::invalid("matmul", "the batch-summing matmul runs on f32 operands"));
     }
@@ -433,6 +439,31 @@ pub(crate) fn matmul_sum_batch_raw(a: &Tensor, b: &Tensor, pr: Problem, alpha: f
     let lanes = MatmulKernel::FAMILY.lanes(gpu).ok_or_else(|| {
         Error::invalid("matmul", "the batch-summing matmul needs an adapter with fixed-width subgroups")
     })?;
+    let transposed = Problem {
+        m: pr.n,
+        n: pr.m,
+        batch_a: pr.batch_b,
+        batch_b: pr.batch_a,
+        opts: MatmulOptions { trans_a: !pr.opts.trans_b, trans_b: !pr.opts.trans_a },
+        ..pr
+    };
+    if tile_cells(transposed, lanes) < tile_cells(pr, lanes) {
+        let ct = sum_batch_oriented(b, a, transposed, alpha, lanes)?;
+        return strided_copy(&ct, &[pr.m, pr.n], &[1, pr.m], 1.0);
+    }
+    sum_batch_oriented(a, b, pr, alpha, lanes)
+}
+
+/// The output cells, padding included, of the subgroup kernel's tiles covering `pr`'s C.
+fn tile_cells(pr: Problem, lanes: u32) -> usize {
+    let sv = sg_variant(Variant::new(MatmulKernel::Subgroup, pr, false, Dtype::F32, lanes), lanes);
+    pr.m.next_multiple_of(sv.rows() as usize) * pr.n.next_multiple_of(sv.cols() as usize)
+}
+
+/// [`matmul_sum_batch_raw`] as `pr` states it.
+fn sum_batch_oriented(a: &Tensor, b: &Tensor, pr: Problem, alpha: f32, lanes: u32) -> Result<Tensor> {
+    let gpu = a.gpu();
+    let kernel = MatmulKernel::Subgroup;
     let sv = sg_variant(Variant::new(kernel, pr, false, Dtype::F32, lanes), lanes);
     let tiles = pr.n.div_ceil(sv.cols() as usize) * pr.m.div_ceil(sv.rows() as usize);
     let images = sum_run(pr.batch, pr.k, tiles, gpu.is_software().then(|| software_max_k(kernel)));

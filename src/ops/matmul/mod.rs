@@ -439,19 +439,24 @@ pub(crate) fn matmul_sum_batch_raw(a: &Tensor, b: &Tensor, pr: Problem, alpha: f
     let lanes = MatmulKernel::FAMILY.lanes(gpu).ok_or_else(|| {
         Error::invalid("matmul", "the batch-summing matmul needs an adapter with fixed-width subgroups")
     })?;
-    let transposed = Problem {
+    let transposed = transposed_problem(pr);
+    if tile_cells(transposed, lanes) < tile_cells(pr, lanes) {
+        let ct = sum_batch_oriented(b, a, transposed, alpha, lanes)?;
+        return strided_copy(&ct, &[pr.m, pr.n], &[1, pr.m], 1.0);
+    }
+    sum_batch_oriented(a, b, pr, alpha, lanes)
+}
+
+/// C^T = op(B)^T op(A)^T as a problem of its own: B's operand first, both transposes flipped.
+fn transposed_problem(pr: Problem) -> Problem {
+    Problem {
         m: pr.n,
         n: pr.m,
         batch_a: pr.batch_b,
         batch_b: pr.batch_a,
         opts: MatmulOptions { trans_a: !pr.opts.trans_b, trans_b: !pr.opts.trans_a },
         ..pr
-    };
-    if tile_cells(transposed, lanes) < tile_cells(pr, lanes) {
-        let ct = sum_batch_oriented(b, a, transposed, alpha, lanes)?;
-        return strided_copy(&ct, &[pr.m, pr.n], &[1, pr.m], 1.0);
     }
-    sum_batch_oriented(a, b, pr, alpha, lanes)
 }
 
 /// The output cells, padding included, of the subgroup kernel's tiles covering `pr`'s C.
@@ -738,6 +743,27 @@ mod tests {
         assert_eq!(v(16, 1024, 16), 4);
         assert_eq!(v(17, 1024, 16), 0, "more rows than one width: the default tile");
         assert_eq!(v(8, 1024, 8), 4);
+    }
+
+    /// The batch-summing product runs transposed exactly where that leaves fewer tile cells
+    /// empty: more rows than columns, the columns short of a 64-wide tile.
+    #[test]
+    fn batch_sums_run_transposed_where_the_columns_leave_tiles_empty() {
+        if std::env::var("DECISIONNCE_SUBGROUP_BLOCK").is_ok() {
+            return; // the tiles this test counts are the default blocks'
+        }
+        let nt = MatmulOptions { trans_a: false, trans_b: true };
+        let pr = |m, n| Problem { m, n, k: 256, batch: 128, batch_a: m * 256, batch_b: n * 256, opts: nt };
+        let transposes = |m, n| tile_cells(transposed_problem(pr(m, n)), 16) < tile_cells(pr(m, n), 16);
+        for (m, n) in [(32, 8), (64, 16), (64, 32), (128, 32), (37, 5)] {
+            assert!(transposes(m, n), "{m}x{n}");
+        }
+        for (m, n) in [(8, 32), (16, 32), (8, 8), (256, 64), (512, 128), (64, 256), (65, 33)] {
+            assert!(!transposes(m, n), "{m}x{n}");
+        }
+        let t = transposed_problem(pr(32, 8));
+        assert_eq!((t.m, t.n, t.batch_a, t.batch_b), (8, 32, 8 * 256, 32 * 256));
+        assert!(!t.opts.trans_a && t.opts.trans_b, "an nt product stays nt");
     }
 
     /// A batch-summing launch takes runs that give about [`SUM_TARGET_GROUPS`] workgroups, each

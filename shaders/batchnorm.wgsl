@@ -105,7 +105,8 @@ struct Params {
 var<workgroup> red: array<vec4<f32>, WG>;
 
 // Two pairs summed at once (the pair passes' two norms), in every thread: the tree's last
-// barrier makes red[0] final for all of them.
+// barrier makes red[0] final for all of them, and one more keeps a following sum (the grouped
+// passes run one per channel) from overwriting it before every thread has read it.
 fn workgroup_sum4_all(tid: u32, v: vec4<f32>) -> vec4<f32> {
     red[tid] = v;
     workgroupBarrier();
@@ -115,7 +116,9 @@ fn workgroup_sum4_all(tid: u32, v: vec4<f32>) -> vec4<f32> {
         }
         workgroupBarrier();
     }
-    return red[0];
+    let total = red[0];
+    workgroupBarrier();
+    return total;
 }
 
 // The sum of one pair (the result is valid in thread 0).
@@ -225,18 +228,85 @@ fn stats_partial_pair(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoc
         let c = wg.y;
         let pivot = first(x[c * p.hw]);
         for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
-            let d = V(x[at(w, c)]) - V(pivot);
-            s = s + vec2<f32>(item_sum(d), item_sum(d * d));
+            s = s + moment_item(V(x[at(w, c)]), pivot);
         }
     } else {
         let c = wg.y - p.c;
         let pivot = first(x2[c * p.hw]);
         for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
-            let d = V(x2[at(w, c)]) - V(pivot);
-            s = s + vec2<f32>(item_sum(d), item_sum(d * d));
+            s = s + moment_item(V(x2[at(w, c)]), pivot);
         }
     }
     write_partial(wg.y, wg.x, tid, s);
+}
+
+// An item's share of its channel's (sum of x - pivot, sum of (x - pivot)^2).
+fn moment_item(v: V, pivot: f32) -> vec2<f32> {
+    let d = v - V(pivot);
+    return vec2<f32>(item_sum(d), item_sum(d * d));
+}
+
+// Channel groups (`*_grouped`, the pair's passes): where one (image, channel) plane is exactly
+// one step of the workgroup (H * W / VW == WG items: 8x8 maps in lavapipe's 16-lane vec4
+// variant), workgroup (chunk, group) walks the G channels G group .. G group + G - 1 image by
+// image, images [chunk * p.chunk, ..) (p.chunk counts images here), so that it reads G planes
+// in a row, where a channel's own walk reads 256 bytes and jumps to the next image: on a CPU
+// adapter every step then lands on a page of its own beyond the prefetchers' reach, and such
+// passes ran at half the rate of 16x16 maps of the same size. The partials and statistics are
+// the per-channel ones the other passes write and read.
+const G: u32 = 4u;
+
+// The images of a grouped workgroup's chunk.
+struct Span {
+    n0: u32,
+    n1: u32,
+}
+
+fn group_span(chunk: u32) -> Span {
+    let n0 = chunk * p.chunk;
+    return Span(n0, min(n0 + p.chunk, p.count / p.hw));
+}
+
+// Item tid of the plane (image n, channel c).
+fn plane_item(n: u32, c: u32, tid: u32) -> u32 {
+    return (n * p.c + c) * p.hw + tid;
+}
+
+// `stats_partial_pair` by channel groups: grid rows 0 .. C / G are x's groups, the rest x2's.
+@compute @workgroup_size(WG)
+fn stats_partial_pair_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let row = wg.y * G;
+    let span = group_span(wg.x);
+    var s0 = vec2<f32>(0.0);
+    var s1 = vec2<f32>(0.0);
+    var s2 = vec2<f32>(0.0);
+    var s3 = vec2<f32>(0.0);
+    if (row < p.c) {
+        let q = vec4<f32>(first(x[row * p.hw]), first(x[(row + 1u) * p.hw]),
+                          first(x[(row + 2u) * p.hw]), first(x[(row + 3u) * p.hw]));
+        for (var n = span.n0; n < span.n1; n = n + 1u) {
+            let k = plane_item(n, row, tid);
+            s0 = s0 + moment_item(V(x[k]), q.x);
+            s1 = s1 + moment_item(V(x[k + p.hw]), q.y);
+            s2 = s2 + moment_item(V(x[k + 2u * p.hw]), q.z);
+            s3 = s3 + moment_item(V(x[k + 3u * p.hw]), q.w);
+        }
+    } else {
+        let c = row - p.c;
+        let q = vec4<f32>(first(x2[c * p.hw]), first(x2[(c + 1u) * p.hw]),
+                          first(x2[(c + 2u) * p.hw]), first(x2[(c + 3u) * p.hw]));
+        for (var n = span.n0; n < span.n1; n = n + 1u) {
+            let k = plane_item(n, c, tid);
+            s0 = s0 + moment_item(V(x2[k]), q.x);
+            s1 = s1 + moment_item(V(x2[k + p.hw]), q.y);
+            s2 = s2 + moment_item(V(x2[k + 2u * p.hw]), q.z);
+            s3 = s3 + moment_item(V(x2[k + 3u * p.hw]), q.w);
+        }
+    }
+    write_partial(row, wg.x, tid, s0);
+    write_partial(row + 1u, wg.x, tid, s1);
+    write_partial(row + 2u, wg.x, tid, s2);
+    write_partial(row + 3u, wg.x, tid, s3);
 }
 
 // Mean and biased variance of channel c from its partials.
@@ -413,12 +483,27 @@ fn normalize_add_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_
 @compute @workgroup_size(WG)
 fn normalize_pair_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let c = wg.y;
+    let s = pair_stats_in_pass(c, wg.x, tid);
+    for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
+        pair_out(at(w, c), s);
+    }
+}
+
+// Both norms' statistics of a pair, (first, second).
+struct PairStats {
+    a: vec4<f32>,
+    b: vec4<f32>,
+}
+
+// Channel c's pair statistics from its partials, for every thread; the chunk-0 workgroup's
+// thread 0 stores them (the second's at stats[C + c]) and updates the running statistics.
+fn pair_stats_in_pass(c: u32, chunk: u32, tid: u32) -> PairStats {
     let t = pair_sums_wg(c, tid);
     let mv = moments(t.xy, first(x[c * p.hw]));
     let mv2 = moments(t.zw, first(x2[c * p.hw]));
     let s1 = stats_of(c, mv.x, mv.y);
     let s2 = affine_stats(weight2[c], bias2[c], mv2.x, mv2.y);
-    if (wg.x == 0u && tid == 0u) {
+    if (chunk == 0u && tid == 0u) {
         stats[c] = s1;
         stats[p.c + c] = s2;
         if ((p.flags & 4u) != 0u) {
@@ -428,10 +513,30 @@ fn normalize_pair_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local
             running_var2[c] = r2.y;
         }
     }
-    for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
-        let k = at(w, c);
-        let z = fma(V(x2[k]), V(s2.z), V(s2.w));
-        out[k] = SV(max(fma(V(x[k]), V(s1.z), V(s1.w)) + z, V(0.0)));
+    return PairStats(s1, s2);
+}
+
+// out[k] = relu(bn(x) + bn2(x2)) at item k.
+fn pair_out(k: u32, s: PairStats) {
+    let z = fma(V(x2[k]), V(s.b.z), V(s.b.w));
+    out[k] = SV(max(fma(V(x[k]), V(s.a.z), V(s.a.w)) + z, V(0.0)));
+}
+
+// `normalize_pair_finishing` by channel groups.
+@compute @workgroup_size(WG)
+fn normalize_pair_finishing_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let c = wg.y * G;
+    let s0 = pair_stats_in_pass(c, wg.x, tid);
+    let s1 = pair_stats_in_pass(c + 1u, wg.x, tid);
+    let s2 = pair_stats_in_pass(c + 2u, wg.x, tid);
+    let s3 = pair_stats_in_pass(c + 3u, wg.x, tid);
+    let span = group_span(wg.x);
+    for (var n = span.n0; n < span.n1; n = n + 1u) {
+        let k = plane_item(n, c, tid);
+        pair_out(k, s0);
+        pair_out(k + p.hw, s1);
+        pair_out(k + 2u * p.hw, s2);
+        pair_out(k + 3u * p.hw, s3);
     }
 }
 
@@ -503,22 +608,61 @@ fn grad_partial_relu(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
 @compute @workgroup_size(WG)
 fn grad_partial_pair(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let c = wg.y;
-    let st = stats_in[c];
-    let st2 = stats_in[p.c + c];
+    let st = pair_stats(c);
     var s = vec4<f32>(0.0);
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
-        let k = at(w, c);
-        let xv = V(x[k]);
-        let x2v = V(x2[k]);
-        let g = pair_dy(k, xv, x2v, st, st2);
-        let gs = item_sum(g);
-        s = s + vec4<f32>(gs, item_sum(g * (xv - V(st.x))), gs, item_sum(g * (x2v - V(st2.x))));
+        s = s + pair_grad_item(at(w, c), st);
     }
+    write_pair_partial(c, wg.x, tid, s);
+}
+
+// Item k's share of both norms' (sum of g, sum of g * (x - mean)), g the masked gradient.
+fn pair_grad_item(k: u32, s: PairStats) -> vec4<f32> {
+    let xv = V(x[k]);
+    let x2v = V(x2[k]);
+    let g = pair_dy(k, xv, x2v, s.a, s.b);
+    let gs = item_sum(g);
+    return vec4<f32>(gs, item_sum(g * (xv - V(s.a.x))), gs, item_sum(g * (x2v - V(s.b.x))));
+}
+
+// A workgroup's pair sums s as partial `chunk` of rows c and C + c.
+fn write_pair_partial(c: u32, chunk: u32, tid: u32, s: vec4<f32>) {
     let total = workgroup_sum4_all(tid, s);
     if (tid == 0u) {
-        part[c * p.chunks + wg.x] = total.xy;
-        part[(p.c + c) * p.chunks + wg.x] = total.zw;
+        part[c * p.chunks + chunk] = total.xy;
+        part[(p.c + c) * p.chunks + chunk] = total.zw;
     }
+}
+
+// The forward statistics of channel c's pair.
+fn pair_stats(c: u32) -> PairStats {
+    return PairStats(stats_in[c], stats_in[p.c + c]);
+}
+
+// `grad_partial_pair` by channel groups.
+@compute @workgroup_size(WG)
+fn grad_partial_pair_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let c = wg.y * G;
+    let t0 = pair_stats(c);
+    let t1 = pair_stats(c + 1u);
+    let t2 = pair_stats(c + 2u);
+    let t3 = pair_stats(c + 3u);
+    var s0 = vec4<f32>(0.0);
+    var s1 = vec4<f32>(0.0);
+    var s2 = vec4<f32>(0.0);
+    var s3 = vec4<f32>(0.0);
+    let span = group_span(wg.x);
+    for (var n = span.n0; n < span.n1; n = n + 1u) {
+        let k = plane_item(n, c, tid);
+        s0 = s0 + pair_grad_item(k, t0);
+        s1 = s1 + pair_grad_item(k + p.hw, t1);
+        s2 = s2 + pair_grad_item(k + 2u * p.hw, t2);
+        s3 = s3 + pair_grad_item(k + 3u * p.hw, t3);
+    }
+    write_pair_partial(c, wg.x, tid, s0);
+    write_pair_partial(c + 1u, wg.x, tid, s1);
+    write_pair_partial(c + 2u, wg.x, tid, s2);
+    write_pair_partial(c + 3u, wg.x, tid, s3);
 }
 
 // The input-gradient coefficients of channel c from its gradient sums s = (sum dy, sum dy *
@@ -664,26 +808,59 @@ fn grad_input_masked_add_finishing(
 @compute @workgroup_size(WG)
 fn grad_input_pair_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let c = wg.y;
+    let f = pair_coef_in_pass(c, wg.x, tid);
+    for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
+        pair_grad_input(at(w, c), f);
+    }
+}
+
+// A pair channel's forward statistics and input-gradient coefficients.
+struct PairCoef {
+    st: PairStats,
+    k: vec4<f32>,
+    k2: vec4<f32>,
+}
+
+// Channel c's pair coefficients from its gradient partials, for every thread; the chunk-0
+// workgroup's thread 0 stores both norms' dweight and dbias.
+fn pair_coef_in_pass(c: u32, chunk: u32, tid: u32) -> PairCoef {
     let t = pair_sums_wg(c, tid);
-    let st = stats_in[c];
-    let st2 = stats_in[p.c + c];
-    let dw = t.y * st.y;
-    let dw2 = t.w * st2.y;
-    if (wg.x == 0u && tid == 0u) {
+    let st = pair_stats(c);
+    let dw = t.y * st.a.y;
+    let dw2 = t.w * st.b.y;
+    if (chunk == 0u && tid == 0u) {
         dweight[c] = dw;
         dbias[c] = t.x;
         dweight2[c] = dw2;
         dbias2[c] = t.z;
     }
-    let k = train_coef(st, st.z, t.xy, dw);
-    let k2 = train_coef(st2, st2.z, t.zw, dw2);
-    for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
-        let i = at(w, c);
-        let xv = V(x[i]);
-        let x2v = V(x2[i]);
-        let g = pair_dy(i, xv, x2v, st, st2);
-        out[i] = SV(fma(V(k.x), g, fma(V(k.y), xv, V(k.z))));
-        dx2[i] = SV(fma(V(k2.x), g, fma(V(k2.y), x2v, V(k2.z))));
+    return PairCoef(st, train_coef(st.a, st.a.z, t.xy, dw), train_coef(st.b, st.b.z, t.zw, dw2));
+}
+
+// Both input gradients at item i.
+fn pair_grad_input(i: u32, f: PairCoef) {
+    let xv = V(x[i]);
+    let x2v = V(x2[i]);
+    let g = pair_dy(i, xv, x2v, f.st.a, f.st.b);
+    out[i] = SV(fma(V(f.k.x), g, fma(V(f.k.y), xv, V(f.k.z))));
+    dx2[i] = SV(fma(V(f.k2.x), g, fma(V(f.k2.y), x2v, V(f.k2.z))));
+}
+
+// `grad_input_pair_finishing` by channel groups.
+@compute @workgroup_size(WG)
+fn grad_input_pair_finishing_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let c = wg.y * G;
+    let f0 = pair_coef_in_pass(c, wg.x, tid);
+    let f1 = pair_coef_in_pass(c + 1u, wg.x, tid);
+    let f2 = pair_coef_in_pass(c + 2u, wg.x, tid);
+    let f3 = pair_coef_in_pass(c + 3u, wg.x, tid);
+    let span = group_span(wg.x);
+    for (var n = span.n0; n < span.n1; n = n + 1u) {
+        let k = plane_item(n, c, tid);
+        pair_grad_input(k, f0);
+        pair_grad_input(k + p.hw, f1);
+        pair_grad_input(k + 2u * p.hw, f2);
+        pair_grad_input(k + 3u * p.hw, f3);
     }
 }
 

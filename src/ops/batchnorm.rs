@@ -112,6 +112,20 @@ struct Dims {
     min_per_thread: usize,
     storage: Dtype,
     vw: usize,
+    software: bool,
+    /// Channels one workgroup walks together: [`CHANNEL_GROUP`] in the `*_grouped` passes
+    /// ([`Dims::grouped_by_channels`]), else 1.
+    group: usize,
+}
+
+/// Channels a `*_grouped` pass walks together (`G` in shaders/batchnorm.wgsl).
+const CHANNEL_GROUP: usize = 4;
+
+/// Whether DECISIONNCE_BN_CHANNEL_GROUPS leaves the grouped passes on (anything but `off`, `0`,
+/// `false`), for comparison.
+fn channel_groups_allowed() -> bool {
+    static OFF: OnceLock<bool> = OnceLock::new();
+    !super::switched_off(&OFF, "DECISIONNCE_BN_CHANNEL_GROUPS")
 }
 
 impl Dims {
@@ -144,7 +158,26 @@ impl Dims {
             min_per_thread: min_per_thread(gpu),
             storage,
             vw,
+            software: gpu.is_software(),
+            group: 1,
         })
+    }
+    /// These dims for the `*_grouped` passes where they pay: on a CPU adapter, planes of
+    /// exactly one workgroup step (H * W / VW == the workgroup's width: 8x8 maps in lavapipe's
+    /// 16-lane vec4 variant) and whole groups of channels. There a channel's own walk reads
+    /// one 256-byte plane an image; measured on lavapipe, the pair's backward on [128, 64, 8, 8]
+    /// ran at 1.3-1.5 GB/s where [128, 16, 16, 16] (1 KB planes, the same bytes) ran at 2.8.
+    fn grouped_by_channels(mut self) -> Self {
+        let plane_is_a_step = self.hw.is_multiple_of(self.vw) && self.hw / self.vw == self.wg;
+        if self.software
+            && channel_groups_allowed()
+            && plane_is_a_step
+            && self.c.is_multiple_of(CHANNEL_GROUP)
+            && self.n > 0
+        {
+            self.group = CHANNEL_GROUP;
+        }
+        self
     }
     /// Elements per channel.
     fn count(&self) -> usize {
@@ -155,7 +188,14 @@ impl Dims {
         self.count() / self.vw
     }
     /// Chunks of a channel's items: enough workgroups in all, each with real work per thread.
+    /// Grouped, chunks of images: each image is `group` items a thread.
     fn chunks(&self) -> (usize, usize) {
+        if self.group > 1 {
+            let per_group = (self.min_per_thread / self.group).max(1);
+            let chunks = self.n.div_ceil(per_group).clamp(1, 4096);
+            let chunk = self.n.div_ceil(chunks);
+            return (chunk, self.n.div_ceil(chunk));
+        }
         let count = self.items().max(1);
         let chunks = count.div_ceil(self.wg * self.min_per_thread).clamp(1, 4096);
         let chunk = count.div_ceil(chunks);
@@ -182,9 +222,13 @@ impl Dims {
             _pad: [0; 2],
         }
     }
-    /// The grid of every pass over the elements: (chunk, channel).
+    /// The grid of every pass over the elements: (chunk, channel), or (chunk, channel group).
     fn groups(&self) -> [u32; 3] {
-        [self.chunks().1 as u32, self.c as u32, 1]
+        [self.chunks().1 as u32, (self.c / self.group) as u32, 1]
+    }
+    /// `entry`, or its `*_grouped` form when these dims walk channels in groups.
+    fn entry(&self, entry: &'static str, grouped: &'static str) -> &'static str {
+        if self.group > 1 { grouped } else { entry }
     }
     fn dispatch(
         &self,
@@ -747,7 +791,7 @@ pub(crate) fn pair_forward_raw(
         ));
     }
     same_storage(x, &[("second input", Some(x2))])?;
-    let d = &check(x, first.weight, first.bias, first.running, opts, kernel)?;
+    let d = &check(x, first.weight, first.bias, first.running, opts, kernel)?.grouped_by_channels();
     check(x2, second.weight, second.bias, second.running, opts, kernel)?;
     if 2 * d.c > 65535 {
         return Err(Error::invalid(op, format!("a pair of {} channels is too many for one launch", d.c)));
@@ -768,7 +812,8 @@ pub(crate) fn pair_forward_raw(
     }
     let part = Tensor::empty(gpu, &[2 * d.c, p.chunks as usize, 2])?;
     let [chunks, c, _] = d.groups();
-    d.dispatch("stats_partial_pair", &p, &[(1, x), (19, x2), (7, &part)], [chunks, 2 * c, 1])?;
+    let entry = d.entry("stats_partial_pair", "stats_partial_pair_grouped");
+    d.dispatch(entry, &p, &[(1, x), (19, x2), (7, &part)], [chunks, 2 * c, 1])?;
     let stats = Tensor::empty(gpu, &[2 * d.c, 4])?;
     let out = Tensor::empty_dtype(gpu, x.shape(), x.dtype())?;
     let b = [
@@ -786,7 +831,7 @@ pub(crate) fn pair_forward_raw(
         (23, rv2),
         (11, &out),
     ];
-    d.dispatch("normalize_pair_finishing", &p, &b, d.groups())?;
+    d.dispatch(d.entry("normalize_pair_finishing", "normalize_pair_finishing_grouped"), &p, &b, d.groups())?;
     Ok((out, stats))
 }
 
@@ -803,12 +848,12 @@ pub(crate) fn pair_backward_raw(
     kernel: BatchNormKernel,
 ) -> Result<[Tensor; 6]> {
     let gpu = x.gpu();
-    let d = &Dims::new(x.shape(), gpu, kernel, x.dtype(), opts)?;
+    let d = &Dims::new(x.shape(), gpu, kernel, x.dtype(), opts)?.grouped_by_channels();
     same_storage(x, &[("output gradient", Some(gy))])?;
     let p = d.params(opts);
     let part = Tensor::empty(gpu, &[2 * d.c, p.chunks as usize, 2])?;
     let b = [(1, x), (19, x2), (2, gy), (6, stats), (7, &part)];
-    d.dispatch("grad_partial_pair", &p, &b, d.groups())?;
+    d.dispatch(d.entry("grad_partial_pair", "grad_partial_pair_grouped"), &p, &b, d.groups())?;
     let dx = Tensor::empty_dtype(gpu, x.shape(), x.dtype())?;
     let dx2 = Tensor::empty_dtype(gpu, x.shape(), x.dtype())?;
     let [dw, db, dw2, db2] = [(); 4].map(|_| Tensor::empty(gpu, &[d.c]));
@@ -826,7 +871,12 @@ pub(crate) fn pair_backward_raw(
         (25, &dw2),
         (26, &db2),
     ];
-    d.dispatch("grad_input_pair_finishing", &p, &b, d.groups())?;
+    d.dispatch(
+        d.entry("grad_input_pair_finishing", "grad_input_pair_finishing_grouped"),
+        &p,
+        &b,
+        d.groups(),
+    )?;
     Ok([dx, dw, db, dx2, dw2, db2])
 }
 

@@ -464,11 +464,22 @@ fn pair_composed(
 /// relu(bn(x) + bn2(x2)) in the pair's passes equals the composition of single norms, an add
 /// and a ReLU: output, all six gradients and the four running statistics, with running
 /// statistics updated and without (left untouched), on one chunk per channel and many, scalar
-/// and vectorised layouts, one channel and many.
+/// and vectorised layouts, one channel and many; and the channel-grouped passes of a CPU
+/// adapter, where a plane is one workgroup step (8x8 maps at 16 lanes, 32x32 at the workgroup
+/// variant's 256): one chunk of images, three with a short last one, two groups.
 #[test]
 fn norm_pair_matches_the_composition_of_two_norms() {
-    let shapes: [&[usize]; 6] =
-        [&[2, 3, 5, 7], &[3, 5, 1, 1], &[4, 1, 33, 33], &[2, 3, 4, 8], &[4, 2, 32, 32], &[9, 6]];
+    let shapes: [&[usize]; 9] = [
+        &[2, 3, 5, 7],
+        &[3, 5, 1, 1],
+        &[4, 1, 33, 33],
+        &[2, 3, 4, 8],
+        &[4, 2, 32, 32],
+        &[9, 6],
+        &[5, 8, 8, 8],
+        &[70, 4, 8, 8],
+        &[3, 4, 32, 32],
+    ];
     let opts = BatchNormOptions::default();
     let names = ["y", "dx", "dweight", "dbias", "dx2", "dweight2", "dbias2", "rm", "rv", "rm2", "rv2"];
     for kernel in kernels() {
@@ -498,7 +509,7 @@ fn norm_pair_in_f16_matches_f32() {
         return;
     }
     let opts = BatchNormOptions::default();
-    let shapes: [&[usize]; 3] = [&[2, 3, 5, 7], &[2, 3, 4, 8], &[4, 1, 32, 32]];
+    let shapes: [&[usize]; 4] = [&[2, 3, 5, 7], &[2, 3, 4, 8], &[4, 1, 32, 32], &[3, 8, 8, 8]];
     for kernel in kernels() {
         for (i, shape) in shapes.iter().enumerate() {
             let mut case = PairCase::new(shape, 500 + 7 * i as u64);
@@ -518,37 +529,41 @@ fn norm_pair_in_f16_matches_f32() {
     }
 }
 
+/// The pair's gradients by finite differences, on a plain walk and on the channel-grouped passes
+/// (8x8 maps of four channels, one workgroup step a plane on lavapipe).
 #[test]
 fn norm_pair_gradients_match_finite_differences() {
-    let shape = vec![3, 2, 5, 3];
-    let numel = 90;
-    let inputs = vec![
-        (random(480, numel, -2.0, 2.0), shape.clone()),
-        (random(481, 2, 0.5, 1.5), vec![2]),
-        (random(482, 2, -0.5, 0.5), vec![2]),
-        (random(483, numel, -1.0, 3.0), shape),
-        (random(484, 2, 0.5, 1.5), vec![2]),
-        (random(485, 2, -0.5, 0.5), vec![2]),
-    ];
-    let running = [
-        (upload(&[0.0; 2], &[2]), upload(&[1.0; 2], &[2])),
-        (upload(&[0.0; 2], &[2]), upload(&[1.0; 2], &[2])),
-    ];
-    let kernel = BatchNormKernel::for_gpu(&gpu());
-    check_gradients(
-        "relu(batch_norm(x) + batch_norm(x2)), train",
-        &inputs,
-        &|t| {
-            let norm = |i: usize| NormParams {
-                weight: &t[3 * i + 1],
-                bias: &t[3 * i + 2],
-                running: Some((&running[i].0, &running[i].1)),
-            };
-            t[0].batch_norm_pair_fused(norm(0), &t[3], norm(1), BatchNormOptions::default(), kernel)
-        },
-        1e-3,
-        2e-2,
-    );
+    for (k, shape) in [vec![3, 2, 5, 3], vec![1, 4, 8, 8]].into_iter().enumerate() {
+        let (numel, c) = (shape.iter().product(), shape[1]);
+        let seed = 480 + 10 * k as u64;
+        let inputs = vec![
+            (random(seed, numel, -2.0, 2.0), shape.clone()),
+            (random(seed + 1, c, 0.5, 1.5), vec![c]),
+            (random(seed + 2, c, -0.5, 0.5), vec![c]),
+            (random(seed + 3, numel, -1.0, 3.0), shape.clone()),
+            (random(seed + 4, c, 0.5, 1.5), vec![c]),
+            (random(seed + 5, c, -0.5, 0.5), vec![c]),
+        ];
+        let running = [
+            (upload(&vec![0.0; c], &[c]), upload(&vec![1.0; c], &[c])),
+            (upload(&vec![0.0; c], &[c]), upload(&vec![1.0; c], &[c])),
+        ];
+        let kernel = BatchNormKernel::for_gpu(&gpu());
+        check_gradients(
+            &format!("relu(batch_norm(x) + batch_norm(x2)), train, {shape:?}"),
+            &inputs,
+            &|t| {
+                let norm = |i: usize| NormParams {
+                    weight: &t[3 * i + 1],
+                    bias: &t[3 * i + 2],
+                    running: Some((&running[i].0, &running[i].1)),
+                };
+                t[0].batch_norm_pair_fused(norm(0), &t[3], norm(1), BatchNormOptions::default(), kernel)
+            },
+            1e-3,
+            2e-2,
+        );
+    }
 }
 
 /// What the fused pair cannot run is refused with the reason, and the public op falls back to

@@ -212,8 +212,7 @@ fn stats_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation
     let pivot = first(x[c * p.hw]);
     var s = vec2<f32>(0.0);
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
-        let d = V(x[at(w, c)]) - V(pivot);
-        s = s + vec2<f32>(item_sum(d), item_sum(d * d));
+        s = s + moment_item(V(x[at(w, c)]), pivot);
     }
     write_partial(c, wg.x, tid, s);
 }
@@ -307,6 +306,30 @@ fn stats_partial_pair_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(loc
     write_partial(row + 1u, wg.x, tid, s1);
     write_partial(row + 2u, wg.x, tid, s2);
     write_partial(row + 3u, wg.x, tid, s3);
+}
+
+// `stats_partial` by channel groups.
+@compute @workgroup_size(WG)
+fn stats_partial_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let c = wg.y * G;
+    let span = group_span(wg.x);
+    let q = vec4<f32>(first(x[c * p.hw]), first(x[(c + 1u) * p.hw]),
+                      first(x[(c + 2u) * p.hw]), first(x[(c + 3u) * p.hw]));
+    var s0 = vec2<f32>(0.0);
+    var s1 = vec2<f32>(0.0);
+    var s2 = vec2<f32>(0.0);
+    var s3 = vec2<f32>(0.0);
+    for (var n = span.n0; n < span.n1; n = n + 1u) {
+        let k = plane_item(n, c, tid);
+        s0 = s0 + moment_item(V(x[k]), q.x);
+        s1 = s1 + moment_item(V(x[k + p.hw]), q.y);
+        s2 = s2 + moment_item(V(x[k + 2u * p.hw]), q.z);
+        s3 = s3 + moment_item(V(x[k + 3u * p.hw]), q.w);
+    }
+    write_partial(c, wg.x, tid, s0);
+    write_partial(c + 1u, wg.x, tid, s1);
+    write_partial(c + 2u, wg.x, tid, s2);
+    write_partial(c + 3u, wg.x, tid, s3);
 }
 
 // Mean and biased variance of channel c from its partials.
@@ -463,8 +486,30 @@ fn normalize_add(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation
 fn normalize_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let s = finish_running_in_pass(wg.y, wg.x, tid);
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
-        let k = at(w, wg.y);
-        out[k] = SV(activate(fma(V(x[k]), V(s.z), V(s.w))));
+        normalize_item(at(w, wg.y), s);
+    }
+}
+
+// out[k] = activate(bn(x)) at item k, with channel statistics s.
+fn normalize_item(k: u32, s: vec4<f32>) {
+    out[k] = SV(activate(fma(V(x[k]), V(s.z), V(s.w))));
+}
+
+// `normalize_finishing` by channel groups.
+@compute @workgroup_size(WG)
+fn normalize_finishing_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let c = wg.y * G;
+    let s0 = finish_running_in_pass(c, wg.x, tid);
+    let s1 = finish_running_in_pass(c + 1u, wg.x, tid);
+    let s2 = finish_running_in_pass(c + 2u, wg.x, tid);
+    let s3 = finish_running_in_pass(c + 3u, wg.x, tid);
+    let span = group_span(wg.x);
+    for (var n = span.n0; n < span.n1; n = n + 1u) {
+        let k = plane_item(n, c, tid);
+        normalize_item(k, s0);
+        normalize_item(k + p.hw, s1);
+        normalize_item(k + 2u * p.hw, s2);
+        normalize_item(k + 3u * p.hw, s3);
     }
 }
 
@@ -544,14 +589,44 @@ fn normalize_pair_finishing_grouped(@builtin(workgroup_id) wg: vec3<u32>, @built
 @compute @workgroup_size(WG)
 fn grad_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let c = wg.y;
-    let mean = stats_in[c].x;
+    let st = stats_in[c];
     var s = vec2<f32>(0.0);
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
-        let k = at(w, c);
-        let g = V(dy[k]);
-        s = s + vec2<f32>(item_sum(g), item_sum(g * (V(x[k]) - V(mean))));
+        s = s + grad_item(at(w, c), st);
     }
     write_partial(c, wg.x, tid, s);
+}
+
+// Item k's share of (sum of dy, sum of dy * (x - mean)), st the forward statistics.
+fn grad_item(k: u32, st: vec4<f32>) -> vec2<f32> {
+    let g = V(dy[k]);
+    return vec2<f32>(item_sum(g), item_sum(g * (V(x[k]) - V(st.x))));
+}
+
+// `grad_partial` by channel groups.
+@compute @workgroup_size(WG)
+fn grad_partial_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let c = wg.y * G;
+    let t0 = stats_in[c];
+    let t1 = stats_in[c + 1u];
+    let t2 = stats_in[c + 2u];
+    let t3 = stats_in[c + 3u];
+    var s0 = vec2<f32>(0.0);
+    var s1 = vec2<f32>(0.0);
+    var s2 = vec2<f32>(0.0);
+    var s3 = vec2<f32>(0.0);
+    let span = group_span(wg.x);
+    for (var n = span.n0; n < span.n1; n = n + 1u) {
+        let k = plane_item(n, c, tid);
+        s0 = s0 + grad_item(k, t0);
+        s1 = s1 + grad_item(k + p.hw, t1);
+        s2 = s2 + grad_item(k + 2u * p.hw, t2);
+        s3 = s3 + grad_item(k + 3u * p.hw, t3);
+    }
+    write_partial(c, wg.x, tid, s0);
+    write_partial(c + 1u, wg.x, tid, s1);
+    write_partial(c + 2u, wg.x, tid, s2);
+    write_partial(c + 3u, wg.x, tid, s3);
 }
 
 // dy where the ReLU after the norm passed it (y > 0), else 0.
@@ -594,12 +669,42 @@ fn grad_partial_relu(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
     let st = stats_in[c];
     var s = vec2<f32>(0.0);
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
-        let k = at(w, c);
-        let xv = V(x[k]);
-        let g = relu_dy(k, xv, st);
-        s = s + vec2<f32>(item_sum(g), item_sum(g * (xv - V(st.x))));
+        s = s + relu_grad_item(at(w, c), st);
     }
     write_partial(c, wg.x, tid, s);
+}
+
+// `grad_item` of the gradient masked by the ReLU the forward's statistics st recompute.
+fn relu_grad_item(k: u32, st: vec4<f32>) -> vec2<f32> {
+    let xv = V(x[k]);
+    let g = relu_dy(k, xv, st);
+    return vec2<f32>(item_sum(g), item_sum(g * (xv - V(st.x))));
+}
+
+// `grad_partial_relu` by channel groups.
+@compute @workgroup_size(WG)
+fn grad_partial_relu_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let c = wg.y * G;
+    let t0 = stats_in[c];
+    let t1 = stats_in[c + 1u];
+    let t2 = stats_in[c + 2u];
+    let t3 = stats_in[c + 3u];
+    var s0 = vec2<f32>(0.0);
+    var s1 = vec2<f32>(0.0);
+    var s2 = vec2<f32>(0.0);
+    var s3 = vec2<f32>(0.0);
+    let span = group_span(wg.x);
+    for (var n = span.n0; n < span.n1; n = n + 1u) {
+        let k = plane_item(n, c, tid);
+        s0 = s0 + relu_grad_item(k, t0);
+        s1 = s1 + relu_grad_item(k + p.hw, t1);
+        s2 = s2 + relu_grad_item(k + 2u * p.hw, t2);
+        s3 = s3 + relu_grad_item(k + 3u * p.hw, t3);
+    }
+    write_partial(c, wg.x, tid, s0);
+    write_partial(c + 1u, wg.x, tid, s1);
+    write_partial(c + 2u, wg.x, tid, s2);
+    write_partial(c + 3u, wg.x, tid, s3);
 }
 
 // Both norms of a pair (train mode): the masked gradient g = dy where y > 0 is both norms'
@@ -760,8 +865,30 @@ fn grad_input_masked_add(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_in
 fn grad_input_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let c = grad_finish_in_pass(wg.y, wg.x, tid);
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
-        let k = at(w, wg.y);
-        out[k] = SV(fma(V(c.x), V(dy[k]), fma(V(c.y), V(x[k]), V(c.z))));
+        grad_input_item(at(w, wg.y), c);
+    }
+}
+
+// dx = k1 dy + k2 x + k3 at item k, c = (k1, k2, k3).
+fn grad_input_item(k: u32, c: vec4<f32>) {
+    out[k] = SV(fma(V(c.x), V(dy[k]), fma(V(c.y), V(x[k]), V(c.z))));
+}
+
+// `grad_input_finishing` by channel groups.
+@compute @workgroup_size(WG)
+fn grad_input_finishing_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let c = wg.y * G;
+    let f0 = grad_finish_in_pass(c, wg.x, tid);
+    let f1 = grad_finish_in_pass(c + 1u, wg.x, tid);
+    let f2 = grad_finish_in_pass(c + 2u, wg.x, tid);
+    let f3 = grad_finish_in_pass(c + 3u, wg.x, tid);
+    let span = group_span(wg.x);
+    for (var n = span.n0; n < span.n1; n = n + 1u) {
+        let k = plane_item(n, c, tid);
+        grad_input_item(k, f0);
+        grad_input_item(k + p.hw, f1);
+        grad_input_item(k + 2u * p.hw, f2);
+        grad_input_item(k + 3u * p.hw, f3);
     }
 }
 
@@ -781,9 +908,35 @@ fn grad_input_relu_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(loca
     let c = grad_finish_in_pass(wg.y, wg.x, tid);
     let st = stats_in[wg.y];
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
-        let k = at(w, wg.y);
-        let xv = V(x[k]);
-        out[k] = SV(fma(V(c.x), relu_dy(k, xv, st), fma(V(c.y), xv, V(c.z))));
+        relu_grad_input_item(at(w, wg.y), c, st);
+    }
+}
+
+// `grad_input_item` of the gradient masked by the ReLU that st recomputes.
+fn relu_grad_input_item(k: u32, c: vec4<f32>, st: vec4<f32>) {
+    let xv = V(x[k]);
+    out[k] = SV(fma(V(c.x), relu_dy(k, xv, st), fma(V(c.y), xv, V(c.z))));
+}
+
+// `grad_input_relu_finishing` by channel groups.
+@compute @workgroup_size(WG)
+fn grad_input_relu_finishing_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let c = wg.y * G;
+    let f0 = grad_finish_in_pass(c, wg.x, tid);
+    let f1 = grad_finish_in_pass(c + 1u, wg.x, tid);
+    let f2 = grad_finish_in_pass(c + 2u, wg.x, tid);
+    let f3 = grad_finish_in_pass(c + 3u, wg.x, tid);
+    let t0 = stats_in[c];
+    let t1 = stats_in[c + 1u];
+    let t2 = stats_in[c + 2u];
+    let t3 = stats_in[c + 3u];
+    let span = group_span(wg.x);
+    for (var n = span.n0; n < span.n1; n = n + 1u) {
+        let k = plane_item(n, c, tid);
+        relu_grad_input_item(k, f0, t0);
+        relu_grad_input_item(k + p.hw, f1, t1);
+        relu_grad_input_item(k + 2u * p.hw, f2, t2);
+        relu_grad_input_item(k + 3u * p.hw, f3, t3);
     }
 }
 

@@ -314,7 +314,7 @@ pub fn all_variants() -> Vec<ShaderSource> {
 /// The per-(chunk, channel) partial sums of x that the statistics combine.
 fn partial_sums(x: &Tensor, d: &Dims, p: &Params) -> Result<Tensor> {
     let part = Tensor::empty(x.gpu(), &[d.c, p.chunks as usize, 2])?;
-    d.dispatch("stats_partial", p, &[(1, x), (7, &part)], d.groups())?;
+    d.dispatch(d.entry("stats_partial", "stats_partial_grouped"), p, &[(1, x), (7, &part)], d.groups())?;
     Ok(part)
 }
 
@@ -440,8 +440,10 @@ fn grad_partial_sums(
             let b = [(1, x), (2, gy), (14, y), (6, stats), (7, &part)];
             d.dispatch("grad_partial_masked", p, &b, d.groups())?
         }
-        Mask::Input => d.dispatch("grad_partial_relu", p, &b, d.groups())?,
-        Mask::None => d.dispatch("grad_partial", p, &b, d.groups())?,
+        Mask::Input => {
+            d.dispatch(d.entry("grad_partial_relu", "grad_partial_relu_grouped"), p, &b, d.groups())?
+        }
+        Mask::None => d.dispatch(d.entry("grad_partial", "grad_partial_grouped"), p, &b, d.groups())?,
     }
     Ok(part)
 }
@@ -487,6 +489,10 @@ pub(crate) fn backward_raw(
     };
     let per_channel = grid_1d(d.c, 64);
     if finishing(gpu, opts) && (want_dx || want_masked_residual) {
+        // The passes that read neither y nor a residual have channel-grouped forms.
+        let plain = !want_masked_residual && matches!(partial_mask, Mask::None | Mask::Input);
+        let d = &if plain { d.clone().grouped_by_channels() } else { d.clone() };
+        let p = d.params(opts);
         let part = grad_partial_sums(x, gy, partial_mask, stats, d, &p)?;
         let (gw, gb) = (Tensor::empty(gpu, &[d.c])?, Tensor::empty(gpu, &[d.c])?);
         let dx = Tensor::empty_dtype(gpu, x.shape(), x.dtype())?;
@@ -501,12 +507,14 @@ pub(crate) fn backward_raw(
                 dresidual = Some(dr.clone());
                 "grad_input_masked_add_finishing"
             }
-            Some(_) if no_forward_residual => "grad_input_relu_finishing",
+            Some(_) if no_forward_residual => {
+                d.entry("grad_input_relu_finishing", "grad_input_relu_finishing_grouped")
+            }
             Some(y) => {
                 b.push((14, y));
                 "grad_input_masked_finishing"
             }
-            None => "grad_input_finishing",
+            None => d.entry("grad_input_finishing", "grad_input_finishing_grouped"),
         };
         d.dispatch(entry, &p, &b, d.groups())?;
         let (dweight, dbias) = if want_params { (Some(gw), Some(gb)) } else { (None, None) };
@@ -697,8 +705,10 @@ pub(crate) fn forward_raw(
     }
     same_storage(x, &[("residual", residual)])?;
     let out = Tensor::empty_dtype(x.gpu(), x.shape(), x.dtype())?;
-    let mut p = Epilogue { residual: residual.is_some(), relu }.params(d, opts);
     if finishing(x.gpu(), opts) {
+        // Without a residual both passes have channel-grouped forms.
+        let d = &if residual.is_none() { d.clone().grouped_by_channels() } else { d.clone() };
+        let mut p = Epilogue { residual: residual.is_some(), relu }.params(d, opts);
         let stats = Tensor::empty(x.gpu(), &[d.c, 4])?;
         let part = partial_sums(x, d, &p)?;
         let (rm, rv) = &running_or_scratch(x.gpu(), d.c, running, &mut p)?;
@@ -709,11 +719,12 @@ pub(crate) fn forward_raw(
                 b.push((14, r));
                 "normalize_add_finishing"
             }
-            None => "normalize_finishing",
+            None => d.entry("normalize_finishing", "normalize_finishing_grouped"),
         };
         d.dispatch(entry, &p, &b, d.groups())?;
         return Ok((out, stats));
     }
+    let p = Epilogue { residual: residual.is_some(), relu }.params(d, opts);
     let stats = stats_raw(x, d, weight, bias, running, opts)?;
     match residual {
         Some(r) => {

@@ -289,8 +289,19 @@ fn a_residual_without_gradient_still_masks_by_the_output() {
 /// channel and with more chunks than a workgroup has lanes.
 #[test]
 fn statistics_finished_inside_the_element_pass_match_a_finish_pass_of_their_own() {
-    let shapes: [&[usize]; 6] =
-        [&[2, 3, 5, 7], &[3, 5, 1, 1], &[4, 1, 33, 33], &[2, 3, 67, 71], &[9, 6], &[4, 1, 32, 64]];
+    // The last three take the channel-grouped passes on a CPU adapter without a residual (a
+    // plane of one workgroup step: 8x8 at 16 lanes, 32x32 at the workgroup variant's 256).
+    let shapes: [&[usize]; 9] = [
+        &[2, 3, 5, 7],
+        &[3, 5, 1, 1],
+        &[4, 1, 33, 33],
+        &[2, 3, 67, 71],
+        &[9, 6],
+        &[4, 1, 32, 64],
+        &[5, 8, 8, 8],
+        &[70, 4, 8, 8],
+        &[3, 4, 32, 32],
+    ];
     for kernel in kernels() {
         for (i, shape) in shapes.iter().enumerate() {
             let case = BnCase::new(shape, 140 + i as u64);
@@ -358,6 +369,25 @@ fn finishing_pass_gradients_match_finite_differences() {
             &|t| {
                 let opts = BatchNormOptions::default();
                 t[0].batch_norm_fused(&t[1], &t[2], Some((&rm, &rv)), opts, kernel, Some(&t[3]), relu)
+            },
+            1e-3,
+            2e-2,
+        );
+    }
+    // Without a residual, on the channel-grouped passes (8x8 maps of four channels).
+    let grouped = vec![
+        (random(184, 4 * 8 * 8, -2.0, 2.0), vec![1, 4, 8, 8]),
+        (random(185, 4, 0.5, 1.5), vec![4]),
+        (random(186, 4, -0.5, 0.5), vec![4]),
+    ];
+    let (rm, rv) = (upload(&[0.0; 4], &[4]), upload(&[1.0; 4], &[4]));
+    for relu in [false, true] {
+        check_gradients(
+            &format!("batch_norm finishing in the pass, channel groups, relu {relu}"),
+            &grouped,
+            &|t| {
+                let opts = BatchNormOptions::default();
+                t[0].batch_norm_fused(&t[1], &t[2], Some((&rm, &rv)), opts, kernel, None, relu)
             },
             1e-3,
             2e-2,

@@ -831,8 +831,9 @@ fn f16_forward_and_backward_match_reference_every_variant() {
     }
     let half = |d: &[f32], s: &[usize]| Tensor::from_slice_dtype(&g, d, s, Dtype::F16).unwrap();
     // Batch 1 and 3, odd channel counts and sizes, one channel with several partial chunks, rank 3;
-    // H*W a multiple of 4 (the vectorised passes) in the last two.
-    let shapes: [&[usize]; 7] = [
+    // H*W a multiple of 4 (the vectorised passes) in the last three, the last of them 8x8 maps
+    // of whole groups of four channels (the channel-grouped passes on a CPU adapter at 16 lanes).
+    let shapes: [&[usize]; 8] = [
         &[1, 3, 5, 7],
         &[3, 5, 3, 3],
         &[3, 1, 33, 33],
@@ -840,6 +841,7 @@ fn f16_forward_and_backward_match_reference_every_variant() {
         &[3, 7, 6],
         &[3, 5, 4, 4],
         &[2, 1, 48, 64],
+        &[3, 8, 8, 8],
     ];
     let modes = [F16Mode::Finishing, F16Mode::ThreePass, F16Mode::NoRunning, F16Mode::Eval];
     for kernel in kernels() {

@@ -603,10 +603,20 @@ fn grad_item(k: u32, st: vec4<f32>) -> vec2<f32> {
     return vec2<f32>(item_sum(g), item_sum(g * (V(x[k]) - V(st.x))));
 }
 
-// `grad_partial` by channel groups.
+// `grad_item`, or with `relu` `relu_grad_item`.
+fn grad_item_relu_if(k: u32, st: vec4<f32>, relu: bool) -> vec2<f32> {
+    let xv = V(x[k]);
+    let d = V(dy[k]);
+    let g = select(d, select(V(0.0), d, fma(xv, V(st.z), V(st.w)) > V(0.0)), relu);
+    return vec2<f32>(item_sum(g), item_sum(g * (xv - V(st.x))));
+}
+
+// `grad_partial` by channel groups, and with flags bit 1 `grad_partial_relu`'s: the mask is
+// one select on the two loads both read.
 @compute @workgroup_size(WG)
 fn grad_partial_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let c = wg.y * G;
+    let relu = (p.flags & 2u) != 0u;
     let t0 = stats_in[c];
     let t1 = stats_in[c + 1u];
     let t2 = stats_in[c + 2u];
@@ -618,10 +628,10 @@ fn grad_partial_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_inv
     let span = group_span(wg.x);
     for (var n = span.n0; n < span.n1; n = n + 1u) {
         let k = plane_item(n, c, tid);
-        s0 = s0 + grad_item(k, t0);
-        s1 = s1 + grad_item(k + p.hw, t1);
-        s2 = s2 + grad_item(k + 2u * p.hw, t2);
-        s3 = s3 + grad_item(k + 3u * p.hw, t3);
+        s0 = s0 + grad_item_relu_if(k, t0, relu);
+        s1 = s1 + grad_item_relu_if(k + p.hw, t1, relu);
+        s2 = s2 + grad_item_relu_if(k + 2u * p.hw, t2, relu);
+        s3 = s3 + grad_item_relu_if(k + 3u * p.hw, t3, relu);
     }
     write_partial(c, wg.x, tid, s0);
     write_partial(c + 1u, wg.x, tid, s1);
@@ -679,32 +689,6 @@ fn relu_grad_item(k: u32, st: vec4<f32>) -> vec2<f32> {
     let xv = V(x[k]);
     let g = relu_dy(k, xv, st);
     return vec2<f32>(item_sum(g), item_sum(g * (xv - V(st.x))));
-}
-
-// `grad_partial_relu` by channel groups.
-@compute @workgroup_size(WG)
-fn grad_partial_relu_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
-    let c = wg.y * G;
-    let t0 = stats_in[c];
-    let t1 = stats_in[c + 1u];
-    let t2 = stats_in[c + 2u];
-    let t3 = stats_in[c + 3u];
-    var s0 = vec2<f32>(0.0);
-    var s1 = vec2<f32>(0.0);
-    var s2 = vec2<f32>(0.0);
-    var s3 = vec2<f32>(0.0);
-    let span = group_span(wg.x);
-    for (var n = span.n0; n < span.n1; n = n + 1u) {
-        let k = plane_item(n, c, tid);
-        s0 = s0 + relu_grad_item(k, t0);
-        s1 = s1 + relu_grad_item(k + p.hw, t1);
-        s2 = s2 + relu_grad_item(k + 2u * p.hw, t2);
-        s3 = s3 + relu_grad_item(k + 3u * p.hw, t3);
-    }
-    write_partial(c, wg.x, tid, s0);
-    write_partial(c + 1u, wg.x, tid, s1);
-    write_partial(c + 2u, wg.x, tid, s2);
-    write_partial(c + 3u, wg.x, tid, s3);
 }
 
 // Both norms of a pair (train mode): the masked gradient g = dy where y > 0 is both norms'
@@ -874,22 +858,35 @@ fn grad_input_item(k: u32, c: vec4<f32>) {
     out[k] = SV(fma(V(c.x), V(dy[k]), fma(V(c.y), V(x[k]), V(c.z))));
 }
 
-// `grad_input_finishing` by channel groups.
+// `grad_input_finishing` by channel groups, and with flags bit 1 `grad_input_relu_finishing`'s.
 @compute @workgroup_size(WG)
 fn grad_input_finishing_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let c = wg.y * G;
+    let relu = (p.flags & 2u) != 0u;
     let f0 = grad_finish_in_pass(c, wg.x, tid);
     let f1 = grad_finish_in_pass(c + 1u, wg.x, tid);
     let f2 = grad_finish_in_pass(c + 2u, wg.x, tid);
     let f3 = grad_finish_in_pass(c + 3u, wg.x, tid);
+    let t0 = stats_in[c];
+    let t1 = stats_in[c + 1u];
+    let t2 = stats_in[c + 2u];
+    let t3 = stats_in[c + 3u];
     let span = group_span(wg.x);
     for (var n = span.n0; n < span.n1; n = n + 1u) {
         let k = plane_item(n, c, tid);
-        grad_input_item(k, f0);
-        grad_input_item(k + p.hw, f1);
-        grad_input_item(k + 2u * p.hw, f2);
-        grad_input_item(k + 3u * p.hw, f3);
+        grad_input_item_relu_if(k, f0, t0, relu);
+        grad_input_item_relu_if(k + p.hw, f1, t1, relu);
+        grad_input_item_relu_if(k + 2u * p.hw, f2, t2, relu);
+        grad_input_item_relu_if(k + 3u * p.hw, f3, t3, relu);
     }
+}
+
+// `grad_input_item`, or with `relu` `relu_grad_input_item`.
+fn grad_input_item_relu_if(k: u32, c: vec4<f32>, st: vec4<f32>, relu: bool) {
+    let xv = V(x[k]);
+    let d = V(dy[k]);
+    let g = select(d, select(V(0.0), d, fma(xv, V(st.z), V(st.w)) > V(0.0)), relu);
+    out[k] = SV(fma(V(c.x), g, fma(V(c.y), xv, V(c.z))));
 }
 
 // `grad_finish` + `grad_input_masked` in one pass.
@@ -916,28 +913,6 @@ fn grad_input_relu_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin(loca
 fn relu_grad_input_item(k: u32, c: vec4<f32>, st: vec4<f32>) {
     let xv = V(x[k]);
     out[k] = SV(fma(V(c.x), relu_dy(k, xv, st), fma(V(c.y), xv, V(c.z))));
-}
-
-// `grad_input_relu_finishing` by channel groups.
-@compute @workgroup_size(WG)
-fn grad_input_relu_finishing_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
-    let c = wg.y * G;
-    let f0 = grad_finish_in_pass(c, wg.x, tid);
-    let f1 = grad_finish_in_pass(c + 1u, wg.x, tid);
-    let f2 = grad_finish_in_pass(c + 2u, wg.x, tid);
-    let f3 = grad_finish_in_pass(c + 3u, wg.x, tid);
-    let t0 = stats_in[c];
-    let t1 = stats_in[c + 1u];
-    let t2 = stats_in[c + 2u];
-    let t3 = stats_in[c + 3u];
-    let span = group_span(wg.x);
-    for (var n = span.n0; n < span.n1; n = n + 1u) {
-        let k = plane_item(n, c, tid);
-        relu_grad_input_item(k, f0, t0);
-        relu_grad_input_item(k + p.hw, f1, t1);
-        relu_grad_input_item(k + 2u * p.hw, f2, t2);
-        relu_grad_input_item(k + 3u * p.hw, f3, t3);
-    }
 }
 
 // `grad_finish` + `grad_input_masked_add` in one pass.

@@ -318,6 +318,10 @@ fn partial_sums(x: &Tensor, d: &Dims, p: &Params) -> Result<Tensor> {
     Ok(part)
 }
 
+/// Params flag: a ReLU after the norm (the forward passes apply it; the grouped backward passes
+/// mask the gradient by it, recomputed from x).
+const RELU_AFTER: u32 = 2;
+
 /// Params flag: the finishing passes update the running statistics they are given.
 const UPDATE_RUNNING: u32 = 4;
 
@@ -440,9 +444,8 @@ fn grad_partial_sums(
             let b = [(1, x), (2, gy), (14, y), (6, stats), (7, &part)];
             d.dispatch("grad_partial_masked", p, &b, d.groups())?
         }
-        Mask::Input => {
-            d.dispatch(d.entry("grad_partial_relu", "grad_partial_relu_grouped"), p, &b, d.groups())?
-        }
+        // The grouped pass masks by flags (`RELU_AFTER`, which the caller sets with `Mask::Input`).
+        Mask::Input => d.dispatch(d.entry("grad_partial_relu", "grad_partial_grouped"), p, &b, d.groups())?,
         Mask::None => d.dispatch(d.entry("grad_partial", "grad_partial_grouped"), p, &b, d.groups())?,
     }
     Ok(part)
@@ -492,7 +495,10 @@ pub(crate) fn backward_raw(
         // The passes that read neither y nor a residual have channel-grouped forms.
         let plain = !want_masked_residual && matches!(partial_mask, Mask::None | Mask::Input);
         let d = &if plain { d.clone().grouped_by_channels() } else { d.clone() };
-        let p = d.params(opts);
+        let mut p = d.params(opts);
+        if matches!(partial_mask, Mask::Input) {
+            p.flags |= RELU_AFTER; // read only by the grouped passes, which mask by it
+        }
         let part = grad_partial_sums(x, gy, partial_mask, stats, d, &p)?;
         let (gw, gb) = (Tensor::empty(gpu, &[d.c])?, Tensor::empty(gpu, &[d.c])?);
         let dx = Tensor::empty_dtype(gpu, x.shape(), x.dtype())?;
@@ -508,7 +514,7 @@ pub(crate) fn backward_raw(
                 "grad_input_masked_add_finishing"
             }
             Some(_) if no_forward_residual => {
-                d.entry("grad_input_relu_finishing", "grad_input_relu_finishing_grouped")
+                d.entry("grad_input_relu_finishing", "grad_input_finishing_grouped")
             }
             Some(y) => {
                 b.push((14, y));
@@ -676,7 +682,9 @@ pub struct Epilogue {
 impl Epilogue {
     fn params(&self, d: &Dims, opts: &BatchNormOptions) -> Params {
         let mut p = d.params(opts);
-        p.flags |= (self.relu as u32) << 1;
+        if self.relu {
+            p.flags |= RELU_AFTER;
+        }
         p
     }
 }

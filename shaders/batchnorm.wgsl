@@ -1039,11 +1039,42 @@ fn grad_partial_relu_pool(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_i
     let st = stats_in[c];
     var s = vec2<f32>(0.0);
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
-        let xv = item4(x[at(w, c)]);
-        let g = pooled_relu_dy(w.n, w.i, c, xv, st);
-        s = s + vec2<f32>(dot(g, vec4<f32>(1.0)), dot(g, xv - vec4<f32>(st.x)));
+        s = s + pooled_grad_item(at(w, c), w.n, w.i, c, st);
     }
     write_partial(c, wg.x, tid, s);
+}
+
+// Item k = (image n, item i) of channel c's share of its pooled gradient sums.
+fn pooled_grad_item(k: u32, n: u32, i: u32, c: u32, st: vec4<f32>) -> vec2<f32> {
+    let xv = item4(x[k]);
+    let g = pooled_relu_dy(n, i, c, xv, st);
+    return vec2<f32>(dot(g, vec4<f32>(1.0)), dot(g, xv - vec4<f32>(st.x)));
+}
+
+// `grad_partial_relu_pool` by channel groups (a plane of one workgroup step: item i = tid).
+@compute @workgroup_size(WG)
+fn grad_partial_relu_pool_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let c = wg.y * G;
+    let t0 = stats_in[c];
+    let t1 = stats_in[c + 1u];
+    let t2 = stats_in[c + 2u];
+    let t3 = stats_in[c + 3u];
+    var s0 = vec2<f32>(0.0);
+    var s1 = vec2<f32>(0.0);
+    var s2 = vec2<f32>(0.0);
+    var s3 = vec2<f32>(0.0);
+    let span = group_span(wg.x);
+    for (var n = span.n0; n < span.n1; n = n + 1u) {
+        let k = plane_item(n, c, tid);
+        s0 = s0 + pooled_grad_item(k, n, tid, c, t0);
+        s1 = s1 + pooled_grad_item(k + p.hw, n, tid, c + 1u, t1);
+        s2 = s2 + pooled_grad_item(k + 2u * p.hw, n, tid, c + 2u, t2);
+        s3 = s3 + pooled_grad_item(k + 3u * p.hw, n, tid, c + 3u, t3);
+    }
+    write_partial(c, wg.x, tid, s0);
+    write_partial(c + 1u, wg.x, tid, s1);
+    write_partial(c + 2u, wg.x, tid, s2);
+    write_partial(c + 3u, wg.x, tid, s3);
 }
 
 // `grad_input_relu_finishing` with the gradient from the pooled one.
@@ -1053,10 +1084,36 @@ fn grad_input_relu_pool_finishing(@builtin(workgroup_id) wg: vec3<u32>, @builtin
     let k = grad_finish_in_pass(c, wg.x, tid);
     let st = stats_in[c];
     for (var w = walk_start(wg.x, tid); w.e < w.end; w = advance(w)) {
-        let i = at(w, c);
-        let xv = item4(x[i]);
-        let g = pooled_relu_dy(w.n, w.i, c, xv, st);
-        out[i] = SV(from4(fma(vec4<f32>(k.x), g, fma(vec4<f32>(k.y), xv, vec4<f32>(k.z)))));
+        pooled_grad_input_item(at(w, c), w.n, w.i, c, k, st);
+    }
+}
+
+// dx at item k = (image n, item i) of channel c from the pooled gradient, coefficients k.
+fn pooled_grad_input_item(k: u32, n: u32, i: u32, c: u32, f: vec4<f32>, st: vec4<f32>) {
+    let xv = item4(x[k]);
+    let g = pooled_relu_dy(n, i, c, xv, st);
+    out[k] = SV(from4(fma(vec4<f32>(f.x), g, fma(vec4<f32>(f.y), xv, vec4<f32>(f.z)))));
+}
+
+// `grad_input_relu_pool_finishing` by channel groups.
+@compute @workgroup_size(WG)
+fn grad_input_relu_pool_finishing_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    let c = wg.y * G;
+    let f0 = grad_finish_in_pass(c, wg.x, tid);
+    let f1 = grad_finish_in_pass(c + 1u, wg.x, tid);
+    let f2 = grad_finish_in_pass(c + 2u, wg.x, tid);
+    let f3 = grad_finish_in_pass(c + 3u, wg.x, tid);
+    let t0 = stats_in[c];
+    let t1 = stats_in[c + 1u];
+    let t2 = stats_in[c + 2u];
+    let t3 = stats_in[c + 3u];
+    let span = group_span(wg.x);
+    for (var n = span.n0; n < span.n1; n = n + 1u) {
+        let k = plane_item(n, c, tid);
+        pooled_grad_input_item(k, n, tid, c, f0, t0);
+        pooled_grad_input_item(k + p.hw, n, tid, c + 1u, f1, t1);
+        pooled_grad_input_item(k + 2u * p.hw, n, tid, c + 2u, f2, t2);
+        pooled_grad_input_item(k + 3u * p.hw, n, tid, c + 3u, f3, t3);
     }
 }
 

@@ -966,15 +966,17 @@ pub(crate) fn relu_pool_backward_raw(
     kernel: BatchNormKernel,
 ) -> Result<[Tensor; 3]> {
     let gpu = x.gpu();
-    let d = &Dims::new(x.shape(), gpu, kernel, x.dtype(), opts)?;
+    let d = &Dims::new(x.shape(), gpu, kernel, x.dtype(), opts)?.grouped_by_channels();
     same_storage(x, &[("output gradient", Some(gp))])?;
     let p = d.pool_params(d.params(opts), x.shape()[3]);
     let part = Tensor::empty(gpu, &[d.c, p.chunks as usize, 2])?;
-    d.dispatch("grad_partial_relu_pool", &p, &[(1, x), (6, stats), (7, &part), (28, gp)], d.groups())?;
+    let entry = d.entry("grad_partial_relu_pool", "grad_partial_relu_pool_grouped");
+    d.dispatch(entry, &p, &[(1, x), (6, stats), (7, &part), (28, gp)], d.groups())?;
     let dx = Tensor::empty_dtype(gpu, x.shape(), x.dtype())?;
     let (dw, db) = (Tensor::empty(gpu, &[d.c])?, Tensor::empty(gpu, &[d.c])?);
     let b = [(1, x), (3, weight), (5, &part), (6, stats), (11, &dx), (12, &dw), (13, &db), (28, gp)];
-    d.dispatch("grad_input_relu_pool_finishing", &p, &b, d.groups())?;
+    let entry = d.entry("grad_input_relu_pool_finishing", "grad_input_relu_pool_finishing_grouped");
+    d.dispatch(entry, &p, &b, d.groups())?;
     Ok([dx, dw, db])
 }
 

@@ -664,11 +664,21 @@ fn relu_pool_composed(x: &Tensor, n: NormParams, opts: BatchNormOptions, kernel:
 
 /// avg_pool2d(relu(bn(x)), 2) in the norm's own passes equals the composition of a norm, a ReLU
 /// and the pool: output, gradients and running statistics, with and without running statistics
-/// to update, on one unit per row (W = 4), one chunk per channel and many, one channel and many.
+/// to update, on one unit per row (W = 4), one chunk per channel and many, one channel and many;
+/// the backward's channel-grouped passes on a CPU adapter (8x8 inputs at 16 lanes, one chunk of
+/// images and three; 32x32 at the workgroup variant's 256).
 #[test]
 fn norm_relu_pool_matches_the_composition() {
-    let shapes: [&[usize]; 6] =
-        [&[2, 3, 4, 8], &[3, 2, 8, 12], &[1, 4, 32, 32], &[5, 1, 2, 4], &[2, 3, 6, 4], &[4, 1, 64, 64]];
+    let shapes: [&[usize]; 8] = [
+        &[2, 3, 4, 8],
+        &[3, 2, 8, 12],
+        &[1, 4, 32, 32],
+        &[5, 1, 2, 4],
+        &[2, 3, 6, 4],
+        &[4, 1, 64, 64],
+        &[5, 8, 8, 8],
+        &[70, 4, 8, 8],
+    ];
     let opts = BatchNormOptions::default();
     let names = ["y", "dx", "dweight", "dbias", "running mean", "running var"];
     for kernel in kernels() {
@@ -705,7 +715,7 @@ fn norm_relu_pool_in_f16_matches_f32() {
     }
     let opts = BatchNormOptions::default();
     for kernel in kernels() {
-        for (i, shape) in [&[2usize, 3, 4, 8][..], &[1, 2, 32, 32]].iter().enumerate() {
+        for (i, shape) in [&[2usize, 3, 4, 8][..], &[1, 2, 32, 32], &[3, 4, 8, 8]].iter().enumerate() {
             let mut case = BnCase::new(shape, 650 + 7 * i as u64);
             case.x = round16(std::mem::take(&mut case.x));
             case.gy = round16(std::mem::take(&mut case.gy));
@@ -721,22 +731,27 @@ fn norm_relu_pool_in_f16_matches_f32() {
 
 #[test]
 fn norm_relu_pool_gradients_match_finite_differences() {
-    let inputs = vec![
-        (random(680, 2 * 2 * 4 * 8, -2.0, 2.0), vec![2, 2, 4, 8]),
-        (random(681, 2, 0.5, 1.5), vec![2]),
-        (random(682, 2, -0.5, 0.5), vec![2]),
-    ];
-    let kernel = BatchNormKernel::for_gpu(&gpu());
-    check_gradients(
-        "avg_pool2d(relu(batch_norm(x)), 2), train",
-        &inputs,
-        &|t| {
-            let norm = NormParams { weight: &t[1], bias: &t[2], running: None };
-            t[0].batch_norm_relu_pool_fused(norm, BatchNormOptions::default(), kernel)
-        },
-        1e-3,
-        2e-2,
-    );
+    // [2, 2, 4, 8] on the plain walk, [1, 4, 8, 8] on the backward's channel groups.
+    for (k, shape) in [vec![2, 2, 4, 8], vec![1, 4, 8, 8]].into_iter().enumerate() {
+        let (numel, c) = (shape.iter().product(), shape[1]);
+        let seed = 680 + 10 * k as u64;
+        let inputs = vec![
+            (random(seed, numel, -2.0, 2.0), shape.clone()),
+            (random(seed + 1, c, 0.5, 1.5), vec![c]),
+            (random(seed + 2, c, -0.5, 0.5), vec![c]),
+        ];
+        let kernel = BatchNormKernel::for_gpu(&gpu());
+        check_gradients(
+            &format!("avg_pool2d(relu(batch_norm(x)), 2), train, {shape:?}"),
+            &inputs,
+            &|t| {
+                let norm = NormParams { weight: &t[1], bias: &t[2], running: None };
+                t[0].batch_norm_relu_pool_fused(norm, BatchNormOptions::default(), kernel)
+            },
+            1e-3,
+            2e-2,
+        );
+    }
 }
 
 /// Shapes and modes the pooling passes cannot take are refused naming the condition; the public

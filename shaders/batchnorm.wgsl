@@ -245,14 +245,16 @@ fn moment_item(v: V, pivot: f32) -> vec2<f32> {
     return vec2<f32>(item_sum(d), item_sum(d * d));
 }
 
-// Channel groups (`*_grouped`, the pair's passes): where one (image, channel) plane is exactly
+// Channel groups (`*_grouped`): where one (image, channel) plane is exactly
 // one step of the workgroup (H * W / VW == WG items: 8x8 maps in lavapipe's 16-lane vec4
 // variant), workgroup (chunk, group) walks the G channels G group .. G group + G - 1 image by
 // image, images [chunk * p.chunk, ..) (p.chunk counts images here), so that it reads G planes
 // in a row, where a channel's own walk reads 256 bytes and jumps to the next image: on a CPU
 // adapter every step then lands on a page of its own beyond the prefetchers' reach, and such
 // passes ran at half the rate of 16x16 maps of the same size. The partials and statistics are
-// the per-channel ones the other passes write and read.
+// the per-channel ones the other passes write and read. The loops over a group's G channels have
+// a constant count, so the compiler unrolls them and their arrays stay in registers (measured on
+// lavapipe: as fast as the same loops written out by hand).
 const G: u32 = 4u;
 
 // The images of a grouped workgroup's chunk.
@@ -276,36 +278,33 @@ fn plane_item(n: u32, c: u32, tid: u32) -> u32 {
 fn stats_partial_pair_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let row = wg.y * G;
     let span = group_span(wg.x);
-    var s0 = vec2<f32>(0.0);
-    var s1 = vec2<f32>(0.0);
-    var s2 = vec2<f32>(0.0);
-    var s3 = vec2<f32>(0.0);
+    var s: array<vec2<f32>, G>;
+    var q: array<f32, G>;
     if (row < p.c) {
-        let q = vec4<f32>(first(x[row * p.hw]), first(x[(row + 1u) * p.hw]),
-                          first(x[(row + 2u) * p.hw]), first(x[(row + 3u) * p.hw]));
+        for (var g = 0u; g < G; g = g + 1u) {
+            q[g] = first(x[(row + g) * p.hw]);
+        }
         for (var n = span.n0; n < span.n1; n = n + 1u) {
             let k = plane_item(n, row, tid);
-            s0 = s0 + moment_item(V(x[k]), q.x);
-            s1 = s1 + moment_item(V(x[k + p.hw]), q.y);
-            s2 = s2 + moment_item(V(x[k + 2u * p.hw]), q.z);
-            s3 = s3 + moment_item(V(x[k + 3u * p.hw]), q.w);
+            for (var g = 0u; g < G; g = g + 1u) {
+                s[g] = s[g] + moment_item(V(x[k + g * p.hw]), q[g]);
+            }
         }
     } else {
         let c = row - p.c;
-        let q = vec4<f32>(first(x2[c * p.hw]), first(x2[(c + 1u) * p.hw]),
-                          first(x2[(c + 2u) * p.hw]), first(x2[(c + 3u) * p.hw]));
+        for (var g = 0u; g < G; g = g + 1u) {
+            q[g] = first(x2[(c + g) * p.hw]);
+        }
         for (var n = span.n0; n < span.n1; n = n + 1u) {
             let k = plane_item(n, c, tid);
-            s0 = s0 + moment_item(V(x2[k]), q.x);
-            s1 = s1 + moment_item(V(x2[k + p.hw]), q.y);
-            s2 = s2 + moment_item(V(x2[k + 2u * p.hw]), q.z);
-            s3 = s3 + moment_item(V(x2[k + 3u * p.hw]), q.w);
+            for (var g = 0u; g < G; g = g + 1u) {
+                s[g] = s[g] + moment_item(V(x2[k + g * p.hw]), q[g]);
+            }
         }
     }
-    write_partial(row, wg.x, tid, s0);
-    write_partial(row + 1u, wg.x, tid, s1);
-    write_partial(row + 2u, wg.x, tid, s2);
-    write_partial(row + 3u, wg.x, tid, s3);
+    for (var g = 0u; g < G; g = g + 1u) {
+        write_partial(row + g, wg.x, tid, s[g]);
+    }
 }
 
 // `stats_partial` by channel groups.
@@ -313,23 +312,20 @@ fn stats_partial_pair_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(loc
 fn stats_partial_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let c = wg.y * G;
     let span = group_span(wg.x);
-    let q = vec4<f32>(first(x[c * p.hw]), first(x[(c + 1u) * p.hw]),
-                      first(x[(c + 2u) * p.hw]), first(x[(c + 3u) * p.hw]));
-    var s0 = vec2<f32>(0.0);
-    var s1 = vec2<f32>(0.0);
-    var s2 = vec2<f32>(0.0);
-    var s3 = vec2<f32>(0.0);
+    var q: array<f32, G>;
+    for (var g = 0u; g < G; g = g + 1u) {
+        q[g] = first(x[(c + g) * p.hw]);
+    }
+    var s: array<vec2<f32>, G>;
     for (var n = span.n0; n < span.n1; n = n + 1u) {
         let k = plane_item(n, c, tid);
-        s0 = s0 + moment_item(V(x[k]), q.x);
-        s1 = s1 + moment_item(V(x[k + p.hw]), q.y);
-        s2 = s2 + moment_item(V(x[k + 2u * p.hw]), q.z);
-        s3 = s3 + moment_item(V(x[k + 3u * p.hw]), q.w);
+        for (var g = 0u; g < G; g = g + 1u) {
+            s[g] = s[g] + moment_item(V(x[k + g * p.hw]), q[g]);
+        }
     }
-    write_partial(c, wg.x, tid, s0);
-    write_partial(c + 1u, wg.x, tid, s1);
-    write_partial(c + 2u, wg.x, tid, s2);
-    write_partial(c + 3u, wg.x, tid, s3);
+    for (var g = 0u; g < G; g = g + 1u) {
+        write_partial(c + g, wg.x, tid, s[g]);
+    }
 }
 
 // Mean and biased variance of channel c from its partials.
@@ -499,17 +495,16 @@ fn normalize_item(k: u32, s: vec4<f32>) {
 @compute @workgroup_size(WG)
 fn normalize_finishing_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let c = wg.y * G;
-    let s0 = finish_running_in_pass(c, wg.x, tid);
-    let s1 = finish_running_in_pass(c + 1u, wg.x, tid);
-    let s2 = finish_running_in_pass(c + 2u, wg.x, tid);
-    let s3 = finish_running_in_pass(c + 3u, wg.x, tid);
+    var st: array<vec4<f32>, G>;
+    for (var g = 0u; g < G; g = g + 1u) {
+        st[g] = finish_running_in_pass(c + g, wg.x, tid);
+    }
     let span = group_span(wg.x);
     for (var n = span.n0; n < span.n1; n = n + 1u) {
         let k = plane_item(n, c, tid);
-        normalize_item(k, s0);
-        normalize_item(k + p.hw, s1);
-        normalize_item(k + 2u * p.hw, s2);
-        normalize_item(k + 3u * p.hw, s3);
+        for (var g = 0u; g < G; g = g + 1u) {
+            normalize_item(k + g * p.hw, st[g]);
+        }
     }
 }
 
@@ -571,17 +566,16 @@ fn pair_out(k: u32, s: PairStats) {
 @compute @workgroup_size(WG)
 fn normalize_pair_finishing_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let c = wg.y * G;
-    let s0 = pair_stats_in_pass(c, wg.x, tid);
-    let s1 = pair_stats_in_pass(c + 1u, wg.x, tid);
-    let s2 = pair_stats_in_pass(c + 2u, wg.x, tid);
-    let s3 = pair_stats_in_pass(c + 3u, wg.x, tid);
+    var st: array<PairStats, G>;
+    for (var g = 0u; g < G; g = g + 1u) {
+        st[g] = pair_stats_in_pass(c + g, wg.x, tid);
+    }
     let span = group_span(wg.x);
     for (var n = span.n0; n < span.n1; n = n + 1u) {
         let k = plane_item(n, c, tid);
-        pair_out(k, s0);
-        pair_out(k + p.hw, s1);
-        pair_out(k + 2u * p.hw, s2);
-        pair_out(k + 3u * p.hw, s3);
+        for (var g = 0u; g < G; g = g + 1u) {
+            pair_out(k + g * p.hw, st[g]);
+        }
     }
 }
 
@@ -617,26 +611,21 @@ fn grad_item_relu_if(k: u32, st: vec4<f32>, relu: bool) -> vec2<f32> {
 fn grad_partial_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let c = wg.y * G;
     let relu = (p.flags & 2u) != 0u;
-    let t0 = stats_in[c];
-    let t1 = stats_in[c + 1u];
-    let t2 = stats_in[c + 2u];
-    let t3 = stats_in[c + 3u];
-    var s0 = vec2<f32>(0.0);
-    var s1 = vec2<f32>(0.0);
-    var s2 = vec2<f32>(0.0);
-    var s3 = vec2<f32>(0.0);
+    var st: array<vec4<f32>, G>;
+    for (var g = 0u; g < G; g = g + 1u) {
+        st[g] = stats_in[c + g];
+    }
+    var s: array<vec2<f32>, G>;
     let span = group_span(wg.x);
     for (var n = span.n0; n < span.n1; n = n + 1u) {
         let k = plane_item(n, c, tid);
-        s0 = s0 + grad_item_relu_if(k, t0, relu);
-        s1 = s1 + grad_item_relu_if(k + p.hw, t1, relu);
-        s2 = s2 + grad_item_relu_if(k + 2u * p.hw, t2, relu);
-        s3 = s3 + grad_item_relu_if(k + 3u * p.hw, t3, relu);
+        for (var g = 0u; g < G; g = g + 1u) {
+            s[g] = s[g] + grad_item_relu_if(k + g * p.hw, st[g], relu);
+        }
     }
-    write_partial(c, wg.x, tid, s0);
-    write_partial(c + 1u, wg.x, tid, s1);
-    write_partial(c + 2u, wg.x, tid, s2);
-    write_partial(c + 3u, wg.x, tid, s3);
+    for (var g = 0u; g < G; g = g + 1u) {
+        write_partial(c + g, wg.x, tid, s[g]);
+    }
 }
 
 // dy where the ReLU after the norm passed it (y > 0), else 0.
@@ -732,26 +721,21 @@ fn pair_stats(c: u32) -> PairStats {
 @compute @workgroup_size(WG)
 fn grad_partial_pair_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let c = wg.y * G;
-    let t0 = pair_stats(c);
-    let t1 = pair_stats(c + 1u);
-    let t2 = pair_stats(c + 2u);
-    let t3 = pair_stats(c + 3u);
-    var s0 = vec4<f32>(0.0);
-    var s1 = vec4<f32>(0.0);
-    var s2 = vec4<f32>(0.0);
-    var s3 = vec4<f32>(0.0);
+    var st: array<PairStats, G>;
+    for (var g = 0u; g < G; g = g + 1u) {
+        st[g] = pair_stats(c + g);
+    }
+    var s: array<vec4<f32>, G>;
     let span = group_span(wg.x);
     for (var n = span.n0; n < span.n1; n = n + 1u) {
         let k = plane_item(n, c, tid);
-        s0 = s0 + pair_grad_item(k, t0);
-        s1 = s1 + pair_grad_item(k + p.hw, t1);
-        s2 = s2 + pair_grad_item(k + 2u * p.hw, t2);
-        s3 = s3 + pair_grad_item(k + 3u * p.hw, t3);
+        for (var g = 0u; g < G; g = g + 1u) {
+            s[g] = s[g] + pair_grad_item(k + g * p.hw, st[g]);
+        }
     }
-    write_pair_partial(c, wg.x, tid, s0);
-    write_pair_partial(c + 1u, wg.x, tid, s1);
-    write_pair_partial(c + 2u, wg.x, tid, s2);
-    write_pair_partial(c + 3u, wg.x, tid, s3);
+    for (var g = 0u; g < G; g = g + 1u) {
+        write_pair_partial(c + g, wg.x, tid, s[g]);
+    }
 }
 
 // The input-gradient coefficients of channel c from its gradient sums s = (sum dy, sum dy *
@@ -863,21 +847,18 @@ fn grad_input_item(k: u32, c: vec4<f32>) {
 fn grad_input_finishing_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let c = wg.y * G;
     let relu = (p.flags & 2u) != 0u;
-    let f0 = grad_finish_in_pass(c, wg.x, tid);
-    let f1 = grad_finish_in_pass(c + 1u, wg.x, tid);
-    let f2 = grad_finish_in_pass(c + 2u, wg.x, tid);
-    let f3 = grad_finish_in_pass(c + 3u, wg.x, tid);
-    let t0 = stats_in[c];
-    let t1 = stats_in[c + 1u];
-    let t2 = stats_in[c + 2u];
-    let t3 = stats_in[c + 3u];
+    var f: array<vec4<f32>, G>;
+    var st: array<vec4<f32>, G>;
+    for (var g = 0u; g < G; g = g + 1u) {
+        f[g] = grad_finish_in_pass(c + g, wg.x, tid);
+        st[g] = stats_in[c + g];
+    }
     let span = group_span(wg.x);
     for (var n = span.n0; n < span.n1; n = n + 1u) {
         let k = plane_item(n, c, tid);
-        grad_input_item_relu_if(k, f0, t0, relu);
-        grad_input_item_relu_if(k + p.hw, f1, t1, relu);
-        grad_input_item_relu_if(k + 2u * p.hw, f2, t2, relu);
-        grad_input_item_relu_if(k + 3u * p.hw, f3, t3, relu);
+        for (var g = 0u; g < G; g = g + 1u) {
+            grad_input_item_relu_if(k + g * p.hw, f[g], st[g], relu);
+        }
     }
 }
 
@@ -978,17 +959,16 @@ fn pair_grad_input(i: u32, f: PairCoef) {
 @compute @workgroup_size(WG)
 fn grad_input_pair_finishing_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let c = wg.y * G;
-    let f0 = pair_coef_in_pass(c, wg.x, tid);
-    let f1 = pair_coef_in_pass(c + 1u, wg.x, tid);
-    let f2 = pair_coef_in_pass(c + 2u, wg.x, tid);
-    let f3 = pair_coef_in_pass(c + 3u, wg.x, tid);
+    var f: array<PairCoef, G>;
+    for (var g = 0u; g < G; g = g + 1u) {
+        f[g] = pair_coef_in_pass(c + g, wg.x, tid);
+    }
     let span = group_span(wg.x);
     for (var n = span.n0; n < span.n1; n = n + 1u) {
         let k = plane_item(n, c, tid);
-        pair_grad_input(k, f0);
-        pair_grad_input(k + p.hw, f1);
-        pair_grad_input(k + 2u * p.hw, f2);
-        pair_grad_input(k + 3u * p.hw, f3);
+        for (var g = 0u; g < G; g = g + 1u) {
+            pair_grad_input(k + g * p.hw, f[g]);
+        }
     }
 }
 
@@ -1055,26 +1035,21 @@ fn pooled_grad_item(k: u32, n: u32, i: u32, c: u32, st: vec4<f32>) -> vec2<f32> 
 @compute @workgroup_size(WG)
 fn grad_partial_relu_pool_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let c = wg.y * G;
-    let t0 = stats_in[c];
-    let t1 = stats_in[c + 1u];
-    let t2 = stats_in[c + 2u];
-    let t3 = stats_in[c + 3u];
-    var s0 = vec2<f32>(0.0);
-    var s1 = vec2<f32>(0.0);
-    var s2 = vec2<f32>(0.0);
-    var s3 = vec2<f32>(0.0);
+    var st: array<vec4<f32>, G>;
+    for (var g = 0u; g < G; g = g + 1u) {
+        st[g] = stats_in[c + g];
+    }
+    var s: array<vec2<f32>, G>;
     let span = group_span(wg.x);
     for (var n = span.n0; n < span.n1; n = n + 1u) {
         let k = plane_item(n, c, tid);
-        s0 = s0 + pooled_grad_item(k, n, tid, c, t0);
-        s1 = s1 + pooled_grad_item(k + p.hw, n, tid, c + 1u, t1);
-        s2 = s2 + pooled_grad_item(k + 2u * p.hw, n, tid, c + 2u, t2);
-        s3 = s3 + pooled_grad_item(k + 3u * p.hw, n, tid, c + 3u, t3);
+        for (var g = 0u; g < G; g = g + 1u) {
+            s[g] = s[g] + pooled_grad_item(k + g * p.hw, n, tid, c + g, st[g]);
+        }
     }
-    write_partial(c, wg.x, tid, s0);
-    write_partial(c + 1u, wg.x, tid, s1);
-    write_partial(c + 2u, wg.x, tid, s2);
-    write_partial(c + 3u, wg.x, tid, s3);
+    for (var g = 0u; g < G; g = g + 1u) {
+        write_partial(c + g, wg.x, tid, s[g]);
+    }
 }
 
 // `grad_input_relu_finishing` with the gradient from the pooled one.
@@ -1099,21 +1074,18 @@ fn pooled_grad_input_item(k: u32, n: u32, i: u32, c: u32, f: vec4<f32>, st: vec4
 @compute @workgroup_size(WG)
 fn grad_input_relu_pool_finishing_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let c = wg.y * G;
-    let f0 = grad_finish_in_pass(c, wg.x, tid);
-    let f1 = grad_finish_in_pass(c + 1u, wg.x, tid);
-    let f2 = grad_finish_in_pass(c + 2u, wg.x, tid);
-    let f3 = grad_finish_in_pass(c + 3u, wg.x, tid);
-    let t0 = stats_in[c];
-    let t1 = stats_in[c + 1u];
-    let t2 = stats_in[c + 2u];
-    let t3 = stats_in[c + 3u];
+    var f: array<vec4<f32>, G>;
+    var st: array<vec4<f32>, G>;
+    for (var g = 0u; g < G; g = g + 1u) {
+        f[g] = grad_finish_in_pass(c + g, wg.x, tid);
+        st[g] = stats_in[c + g];
+    }
     let span = group_span(wg.x);
     for (var n = span.n0; n < span.n1; n = n + 1u) {
         let k = plane_item(n, c, tid);
-        pooled_grad_input_item(k, n, tid, c, f0, t0);
-        pooled_grad_input_item(k + p.hw, n, tid, c + 1u, f1, t1);
-        pooled_grad_input_item(k + 2u * p.hw, n, tid, c + 2u, f2, t2);
-        pooled_grad_input_item(k + 3u * p.hw, n, tid, c + 3u, f3, t3);
+        for (var g = 0u; g < G; g = g + 1u) {
+            pooled_grad_input_item(k + g * p.hw, n, tid, c + g, f[g], st[g]);
+        }
     }
 }
 

@@ -46,9 +46,9 @@ fn bench_matmul_json_has_the_documented_fields() {
     assert!(v["adapter"].is_string());
 }
 
-#[test]
-fn bench_profile_json_has_one_line_per_family_and_a_total() {
-    let out = run(&[
+/// `bench clip --profile --json` of the tiny text tower, one step, with `extra` arguments.
+fn tiny_text_profile(extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
         "bench",
         "clip",
         "--model",
@@ -63,12 +63,23 @@ fn bench_profile_json_has_one_line_per_family_and_a_total() {
         "--warmup",
         "0",
         "--json",
-    ]);
+    ];
+    args.extend_from_slice(extra);
+    run(&args)
+}
+
+/// A successful run's stdout as one JSON object per line.
+fn json_lines(out: &std::process::Output) -> Vec<serde_json::Value> {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let lines: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout)
+    String::from_utf8_lossy(&out.stdout)
         .lines()
         .map(|l| serde_json::from_str(l).expect("one JSON object per line"))
-        .collect();
+        .collect()
+}
+
+#[test]
+fn bench_profile_json_has_one_line_per_family_and_a_total() {
+    let lines = json_lines(&tiny_text_profile(&[]));
     let (total, families) = lines.split_last().expect("lines");
     assert_eq!(total["family"], "total");
     assert!(families.iter().any(|v| v["family"] == "matmul"), "{lines:?}");
@@ -87,33 +98,7 @@ fn bench_profile_json_has_one_line_per_family_and_a_total() {
 
 #[test]
 fn bench_profile_by_shape_names_each_launch() {
-    let args = |grain: &str| {
-        [
-            "bench",
-            "clip",
-            "--model",
-            "tiny",
-            "--tower",
-            "text",
-            "--batch",
-            "1",
-            "--profile",
-            "--profile-by",
-            grain,
-            "--runs",
-            "1",
-            "--warmup",
-            "0",
-            "--json",
-        ]
-        .map(String::from)
-    };
-    let out = run(&args("shape").iter().map(String::as_str).collect::<Vec<_>>());
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let lines: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout)
-        .lines()
-        .map(|l| serde_json::from_str(l).expect("JSON"))
-        .collect();
+    let lines = json_lines(&tiny_text_profile(&["--profile-by", "shape"]));
     let matmuls: Vec<&serde_json::Value> = lines.iter().filter(|v| v["family"] == "matmul").collect();
     assert!(!matmuls.is_empty(), "{lines:?}");
     for v in matmuls {
@@ -121,7 +106,7 @@ fn bench_profile_by_shape_names_each_launch() {
         assert!([" nn", " nt", " tn", " tt"].iter().any(|t| shape.ends_with(t)), "{shape}");
         assert!(v["kernel_name"].as_str().unwrap().contains("::"), "{v}");
     }
-    let out = run(&args("layer").iter().map(String::as_str).collect::<Vec<_>>());
+    let out = tiny_text_profile(&["--profile-by", "layer"]);
     assert_ne!(out.status.code(), Some(0));
     assert!(String::from_utf8_lossy(&out.stderr).contains("family, kernel or shape"));
 }
@@ -220,14 +205,8 @@ fn bench_precision_f16_names_the_variant_and_is_refused_where_missing() {
         "f16",
         "--backward",
     ]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let lines = String::from_utf8_lossy(&out.stdout);
-    let kernels: Vec<String> = lines
-        .lines()
-        .map(|l| {
-            serde_json::from_str::<serde_json::Value>(l).unwrap()["kernel"].as_str().unwrap().to_string()
-        })
-        .collect();
+    let kernels: Vec<String> =
+        json_lines(&out).iter().map(|v| v["kernel"].as_str().unwrap().to_string()).collect();
     assert!(kernels.len() == 2 && kernels.iter().all(|k| k.ends_with("/f16")), "{kernels:?}");
     // Every kernel benchmark names its f16 variant, at a small shape each.
     let small: [&[&str]; 5] = [

@@ -5,8 +5,10 @@
 // online softmax over key tiles and saves the log-sum-exp of each query row, and the backward
 // recomputes the probabilities from it (flash-attention style).
 //
-// Layout: Q [BH, LQ, D], K and V [BH, LK, D], O [BH, LQ, D], row-major, BH = batch * heads;
-// lse and delta [BH, LQ]. Causal masks key j for query i when j > i (needs LQ == LK).
+// Layout: each of Q, K, V and O holds BH = batch * heads heads of rows of D elements (LQ rows
+// for Q and O, LK for K and V), where attention_params.wgsl's `placement` says (offset, strides):
+// [batch, heads, len, D] contiguous, or [batch, len, heads, D] as projections leave them, or a
+// third of one packed [batch, len, 3, heads, D]. lse and delta are [BH, LQ]. Causal masks key j for query i when j > i (needs LQ == LK).
 // Scores are kept in base 2: Q is pre-multiplied by log2(e) / sqrt(d) and exp2 is used; lse is
 // stored in natural units.
 //
@@ -33,7 +35,9 @@ fn attention_delta(@builtin(global_invocation_id) gid: vec3<u32>) {
     if (r >= p.rows) {
         return;
     }
-    let base = r * p.d;
+    let bh = r / p.lq;
+    let o_at = placement(3u, p.lq);
+    let base = (head_base(o_at, batch_and_head(bh)) + (r - bh * p.lq) * o_at.w) * p.d;
     var s = 0.0;
     for (var c = 0u; c < p.d; c = c + 1u) {
         s = s + f32(d_o[base + c]) * f32(o[base + c]);
@@ -42,12 +46,15 @@ fn attention_delta(@builtin(global_invocation_id) gid: vec3<u32>) {
 }
 
 // Copies key rows [r0, r0 + TK) of K and V at `head` (clamped to the last row) into the tiles.
-fn load_kv_tile(t: u32, head: u32, r0: u32) {
+fn load_kv_tile(t: u32, nh: vec2<u32>, r0: u32) {
+    let k_at = placement(1u, p.lk);
+    let v_at = placement(2u, p.lk);
+    let kb = head_base(k_at, nh);
+    let vb = head_base(v_at, nh);
     for (var i = t; i < TK * D; i = i + BQ) {
         let r = min(r0 + i / D, p.lk - 1u);
-        let src = (head * p.lk + r) * D + i % D;
-        tile_a[i] = f32(k[src]);
-        tile_b[i] = f32(v[src]);
+        tile_a[i] = f32(k[(kb + r * k_at.w) * D + i % D]);
+        tile_b[i] = f32(v[(vb + r * v_at.w) * D + i % D]);
     }
 }
 
@@ -65,9 +72,15 @@ fn attention_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
     if (head >= p.bh) {
         return; // the whole workgroup leaves together
     }
+    let q_at = placement(0u, p.lq);
+    let k_at = placement(1u, p.lk);
+    let v_at = placement(2u, p.lk);
+    let o_at = placement(3u, p.lq);
+    let nh = batch_and_head(head);
     let q0 = wg.x * BQ;
     let qi = q0 + t;
-    let qrow = (head * p.lq + min(qi, p.lq - 1u)) * D;
+    let qrow = (head_base(q_at, nh) + min(qi, p.lq - 1u) * q_at.w) * D;
+    let orow = (head_base(o_at, nh) + min(qi, p.lq - 1u) * o_at.w) * D;
     // The last key this query may see.
     let lim = select(p.lk - 1u, min(qi, p.lk - 1u), p.causal != 0u);
     var qr: array<f32, D>;
@@ -81,7 +94,7 @@ fn attention_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
     let kend = key_end(q0);
     for (var j0 = 0u; j0 < kend; j0 = j0 + TK) {
         workgroupBarrier();
-        load_kv_tile(t, head, j0);
+        load_kv_tile(t, nh, j0);
         workgroupBarrier();
         var s: array<f32, TK>;
         var mx = m;
@@ -110,7 +123,7 @@ fn attention_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
     if (qi < p.lq) {
         let inv = 1.0 / l;
         for (var c = 0u; c < D; c = c + 1u) {
-            o[qrow + c] = S(acc[c] * inv);
+            o[orow + c] = S(acc[c] * inv);
         }
         lse[head * p.lq + qi] = (m + log2(l)) * LN2;
     }
@@ -123,17 +136,23 @@ fn attention_backward_q(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_inv
     if (head >= p.bh) {
         return; // the whole workgroup leaves together
     }
+    let q_at = placement(0u, p.lq);
+    let k_at = placement(1u, p.lk);
+    let v_at = placement(2u, p.lk);
+    let o_at = placement(3u, p.lq);
+    let nh = batch_and_head(head);
     let q0 = wg.x * BQ;
     let qi = q0 + t;
     let ri = head * p.lq + min(qi, p.lq - 1u);
-    let qrow = ri * D;
+    let qrow = (head_base(q_at, nh) + min(qi, p.lq - 1u) * q_at.w) * D;
+    let orow = (head_base(o_at, nh) + min(qi, p.lq - 1u) * o_at.w) * D;
     let lim = select(p.lk - 1u, min(qi, p.lk - 1u), p.causal != 0u);
     var qr: array<f32, D>;
     var gr: array<f32, D>;
     var acc: array<f32, D>;
     for (var c = 0u; c < D; c = c + 1u) {
         qr[c] = f32(q[qrow + c]) * p.qscale;
-        gr[c] = f32(d_o[qrow + c]);
+        gr[c] = f32(d_o[orow + c]);
         acc[c] = 0.0;
     }
     let l2 = lse[ri] * LOG2E;
@@ -141,7 +160,7 @@ fn attention_backward_q(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_inv
     let kend = key_end(q0);
     for (var j0 = 0u; j0 < kend; j0 = j0 + TK) {
         workgroupBarrier();
-        load_kv_tile(t, head, j0);
+        load_kv_tile(t, nh, j0);
         workgroupBarrier();
         for (var jj = 0u; jj < TK; jj = jj + 1u) {
             var sc = 0.0;
@@ -172,28 +191,36 @@ fn attention_backward_kv(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_in
     if (head >= p.bh) {
         return; // the whole workgroup leaves together
     }
+    let q_at = placement(0u, p.lq);
+    let k_at = placement(1u, p.lk);
+    let v_at = placement(2u, p.lk);
+    let o_at = placement(3u, p.lq);
+    let nh = batch_and_head(head);
     let k0 = wg.x * BQ;
     let kj = k0 + t;
-    let krow = (head * p.lk + min(kj, p.lk - 1u)) * D;
+    let krow = (head_base(k_at, nh) + min(kj, p.lk - 1u) * k_at.w) * D;
+    let vrow = (head_base(v_at, nh) + min(kj, p.lk - 1u) * v_at.w) * D;
     var kr: array<f32, D>;
     var vr: array<f32, D>;
     var gk: array<f32, D>;
     var gv: array<f32, D>;
     for (var c = 0u; c < D; c = c + 1u) {
         kr[c] = f32(k[krow + c]);
-        vr[c] = f32(v[krow + c]);
+        vr[c] = f32(v[vrow + c]);
         gk[c] = 0.0;
         gv[c] = 0.0;
     }
     // With a causal mask, queries before the block's first key see none of its keys.
     let first = select(0u, k0, p.causal != 0u);
     let kmin = select(0u, kj, p.causal != 0u);
+    let qb = head_base(q_at, nh);
+    let ob = head_base(o_at, nh);
     for (var i0 = first; i0 < p.lq; i0 = i0 + TK) {
         workgroupBarrier();
         for (var i = t; i < TK * D; i = i + BQ) {
-            let r = head * p.lq + min(i0 + i / D, p.lq - 1u);
-            tile_a[i] = f32(q[r * D + i % D]) * p.qscale;
-            tile_b[i] = f32(d_o[r * D + i % D]);
+            let r = min(i0 + i / D, p.lq - 1u);
+            tile_a[i] = f32(q[(qb + r * q_at.w) * D + i % D]) * p.qscale;
+            tile_b[i] = f32(d_o[(ob + r * o_at.w) * D + i % D]);
         }
         for (var i = t; i < TK; i = i + BQ) {
             let r = head * p.lq + min(i0 + i, p.lq - 1u);
@@ -221,7 +248,7 @@ fn attention_backward_kv(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_in
         // Q was scaled by log2(e) / sqrt(d); dK wants 1 / sqrt(d).
         for (var c = 0u; c < D; c = c + 1u) {
             dk[krow + c] = S(gk[c] * LN2);
-            dv[krow + c] = S(gv[c]);
+            dv[vrow + c] = S(gv[c]);
         }
     }
 }

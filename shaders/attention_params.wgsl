@@ -17,8 +17,35 @@ struct Params {
     scale: f32,   // 1 / sqrt(d)
     rows: u32,    // attention_delta: BH * LQ
     row: u32,     // attention_delta: threads per grid row
-    _pad0: u32,
-    _pad1: u32,
+    heads: u32,   // heads per batch item: (batch, head) index = batch * heads + head
+    order: u32,   // how the tensors keep their rows: `placement`
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
+
+// (batch, head) of the (batch, head) index bh: one division, which the callers make once per
+// head (a CPU adapter divides lane by lane, and the short kernel's heads are a few dozen FMAs).
+fn batch_and_head(bh: u32) -> vec2<u32> {
+    let n = bh / p.heads;
+    return vec2<u32>(n, bh - n * p.heads);
+}
+
+// Where a tensor keeps the rows of each head, counted in rows of D elements: (offset, batch
+// stride, head stride, row stride), for `part` 0 (Q and dQ), 1 (K, dK), 2 (V, dV) or 3 (O, dO),
+// of `len` rows a head. Order 0: four [batch, heads, len, D] tensors; 1: four
+// [batch, len, heads, D]; 2: Q, K and V the thirds of one [batch, len, 3, heads, D], O
+// [batch, len, heads, D] (`Layout` in src/ops/attention/mod.rs). Derived here from two numbers
+// rather than sent as sixteen: the uniform struct stays at 48 bytes.
+fn placement(part: u32, len: u32) -> vec4<u32> {
+    let h = p.heads;
+    let heads_major = vec4<u32>(0u, h * len, len, 1u);
+    let token_major = vec4<u32>(0u, len * h, 1u, h);
+    let packed = vec4<u32>(part * h, 3u * len * h, 1u, 3u * h);
+    return select(select(token_major, packed, p.order == 2u && part < 3u), heads_major, p.order == 0u);
+}
+
+// The first row of head nh = (batch, head) in a tensor placed as `at`; its row r is
+// head_base(at, nh) + r * at.w.
+fn head_base(at: vec4<u32>, nh: vec2<u32>) -> u32 {
+    return at.x + nh.x * at.y + nh.y * at.z;
+}

@@ -8,7 +8,7 @@
 // lse in natural units; the backward recomputes the probabilities from lse and takes delta =
 // rowsum(dO * O) from `attention_delta` there), with the rows' vectors held in function memory.
 //
-// Layout: Q [BH, LQ, D], K and V [BH, LK, D], O [BH, LQ, D], row-major; lse and delta [BH, LQ].
+// Layout: shaders/attention.wgsl's (each tensor's rows where `placement` says); lse and delta [BH, LQ].
 // Causal masks key j for query i when j > i (LQ == LK). D is the exact head dimension, set per
 // variant by src/ops/attention/mod.rs; Q, K, V, O and their gradients are stored as S (f16 in
 // the f16 variants), every score, statistic and accumulator is f32.
@@ -25,8 +25,8 @@ fn head_of(wg: vec3<u32>, t: u32) -> u32 {
 }
 
 // The last key query i may see, plus one.
-fn key_end(i: u32) -> u32 {
-    return select(p.lk, i + 1u, p.causal != 0u);
+fn key_end(i: u32, lk: u32, causal: bool) -> u32 {
+    return select(lk, i + 1u, causal);
 }
 
 @compute @workgroup_size(WG)
@@ -35,18 +35,34 @@ fn attention_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
     if (head >= p.bh) {
         return;
     }
+    // The uniforms the loops read, loaded once.
+    let lq = p.lq;
+    let lk = p.lk;
+    let qscale = p.qscale;
+    let scale = p.scale;
+    let causal = p.causal != 0u;
+    let q_at = placement(0u, lq);
+    let k_at = placement(1u, lk);
+    let v_at = placement(2u, lk);
+    let o_at = placement(3u, lq);
+    let nh = batch_and_head(head);
+    let qb = head_base(q_at, nh);
+    let kb = head_base(k_at, nh);
+    let vb = head_base(v_at, nh);
+    let ob = head_base(o_at, nh);
     var qv: array<f32, D>;
     var acc: array<f32, D>;
-    for (var i = 0u; i < p.lq; i = i + 1u) {
-        let qrow = (head * p.lq + i) * D;
+    for (var i = 0u; i < lq; i = i + 1u) {
+        let qrow = (qb + i * q_at.w) * D;
         for (var c = 0u; c < D; c = c + 1u) {
-            qv[c] = f32(q[qrow + c]) * p.qscale;
+            qv[c] = f32(q[qrow + c]) * qscale;
             acc[c] = 0.0;
         }
         var m = MASKED;
         var l = 0.0;
-        for (var j = 0u; j < key_end(i); j = j + 1u) {
-            let krow = (head * p.lk + j) * D;
+        for (var j = 0u; j < key_end(i, lk, causal); j = j + 1u) {
+            let krow = (kb + j * k_at.w) * D;
+            let vrow = (vb + j * v_at.w) * D;
             var s = 0.0;
             for (var c = 0u; c < D; c = c + 1u) {
                 s = fma(qv[c], f32(k[krow + c]), s);
@@ -56,15 +72,15 @@ fn attention_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
             let e = exp2(s - m_new);
             l = fma(l, corr, e);
             for (var c = 0u; c < D; c = c + 1u) {
-                acc[c] = fma(e, f32(v[krow + c]), acc[c] * corr);
+                acc[c] = fma(e, f32(v[vrow + c]), acc[c] * corr);
             }
             m = m_new;
         }
         let inv = 1.0 / l;
         for (var c = 0u; c < D; c = c + 1u) {
-            o[qrow + c] = S(acc[c] * inv);
+            o[(ob + i * o_at.w) * D + c] = S(acc[c] * inv);
         }
-        lse[head * p.lq + i] = (m + log2(l)) * LN2;
+        lse[head * lq + i] = (m + log2(l)) * LN2;
     }
 }
 
@@ -75,26 +91,43 @@ fn attention_backward_q(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_inv
     if (head >= p.bh) {
         return;
     }
+    // The uniforms the loops read, loaded once.
+    let lq = p.lq;
+    let lk = p.lk;
+    let qscale = p.qscale;
+    let scale = p.scale;
+    let causal = p.causal != 0u;
+    let q_at = placement(0u, lq);
+    let k_at = placement(1u, lk);
+    let v_at = placement(2u, lk);
+    let o_at = placement(3u, lq);
+    let nh = batch_and_head(head);
+    let qb = head_base(q_at, nh);
+    let kb = head_base(k_at, nh);
+    let vb = head_base(v_at, nh);
+    let ob = head_base(o_at, nh);
     var qv: array<f32, D>;
     var gv: array<f32, D>;
     var acc: array<f32, D>;
-    for (var i = 0u; i < p.lq; i = i + 1u) {
-        let r = head * p.lq + i;
-        let qrow = r * D;
+    for (var i = 0u; i < lq; i = i + 1u) {
+        let r = head * lq + i;
+        let qrow = (qb + i * q_at.w) * D;
+        let orow = (ob + i * o_at.w) * D;
         for (var c = 0u; c < D; c = c + 1u) {
-            qv[c] = f32(q[qrow + c]) * p.qscale;
-            gv[c] = f32(d_o[qrow + c]);
+            qv[c] = f32(q[qrow + c]) * qscale;
+            gv[c] = f32(d_o[orow + c]);
             acc[c] = 0.0;
         }
         let lse2 = lse[r] * LOG2E;
         let dl = delta[r];
-        for (var j = 0u; j < key_end(i); j = j + 1u) {
-            let krow = (head * p.lk + j) * D;
+        for (var j = 0u; j < key_end(i, lk, causal); j = j + 1u) {
+            let krow = (kb + j * k_at.w) * D;
+            let vrow = (vb + j * v_at.w) * D;
             var s = 0.0;
             var dp = 0.0;
             for (var c = 0u; c < D; c = c + 1u) {
                 s = fma(qv[c], f32(k[krow + c]), s);
-                dp = fma(gv[c], f32(v[krow + c]), dp);
+                dp = fma(gv[c], f32(v[vrow + c]), dp);
             }
             let ds = exp2(s - lse2) * (dp - dl);
             for (var c = 0u; c < D; c = c + 1u) {
@@ -102,7 +135,7 @@ fn attention_backward_q(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_inv
             }
         }
         for (var c = 0u; c < D; c = c + 1u) {
-            dq[qrow + c] = S(acc[c] * p.scale);
+            dq[qrow + c] = S(acc[c] * scale);
         }
     }
 }
@@ -118,34 +151,51 @@ fn attention_backward_kv(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_in
     var vv: array<f32, D>;
     var dka: array<f32, D>;
     var dva: array<f32, D>;
-    for (var j = 0u; j < p.lk; j = j + 1u) {
-        let krow = (head * p.lk + j) * D;
+    // The uniforms the loops read, loaded once.
+    let lq = p.lq;
+    let lk = p.lk;
+    let qscale = p.qscale;
+    let scale = p.scale;
+    let causal = p.causal != 0u;
+    let q_at = placement(0u, lq);
+    let k_at = placement(1u, lk);
+    let v_at = placement(2u, lk);
+    let o_at = placement(3u, lq);
+    let nh = batch_and_head(head);
+    let qb = head_base(q_at, nh);
+    let kb = head_base(k_at, nh);
+    let vb = head_base(v_at, nh);
+    let ob = head_base(o_at, nh);
+    for (var j = 0u; j < lk; j = j + 1u) {
+        let krow = (kb + j * k_at.w) * D;
+        let vrow = (vb + j * v_at.w) * D;
         for (var c = 0u; c < D; c = c + 1u) {
             kv[c] = f32(k[krow + c]);
-            vv[c] = f32(v[krow + c]);
+            vv[c] = f32(v[vrow + c]);
             dka[c] = 0.0;
             dva[c] = 0.0;
         }
         // Under a causal mask only queries i >= j see key j.
-        for (var i = select(0u, j, p.causal != 0u); i < p.lq; i = i + 1u) {
-            let r = head * p.lq + i;
-            let qrow = r * D;
+        for (var i = select(0u, j, causal); i < lq; i = i + 1u) {
+            let r = head * lq + i;
+            let qrow = (qb + i * q_at.w) * D;
+            let orow = (ob + i * o_at.w) * D;
             var s = 0.0;
             var dp = 0.0;
             for (var c = 0u; c < D; c = c + 1u) {
-                s = fma(f32(q[qrow + c]) * p.qscale, kv[c], s);
-                dp = fma(vv[c], f32(d_o[qrow + c]), dp);
+                s = fma(f32(q[qrow + c]) * qscale, kv[c], s);
+                dp = fma(vv[c], f32(d_o[orow + c]), dp);
             }
             let pij = exp2(s - lse[r] * LOG2E);
             let ds = pij * (dp - delta[r]);
             for (var c = 0u; c < D; c = c + 1u) {
-                dva[c] = fma(pij, f32(d_o[qrow + c]), dva[c]);
+                dva[c] = fma(pij, f32(d_o[orow + c]), dva[c]);
                 dka[c] = fma(ds, f32(q[qrow + c]), dka[c]);
             }
         }
         for (var c = 0u; c < D; c = c + 1u) {
-            dk[krow + c] = S(dka[c] * p.scale);
-            dv[krow + c] = S(dva[c]);
+            dk[krow + c] = S(dka[c] * scale);
+            dv[vrow + c] = S(dva[c]);
         }
     }
 }

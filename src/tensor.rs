@@ -290,13 +290,6 @@ impl Tensor {
             dtype: Some(self.dtype),
         }
     }
-    /// Part `part` of `parts` equal slices of this tensor along its first dimension, bound at
-    /// `slot`: a kernel sees one third of a packed [3, ...] tensor as a tensor of its own. The
-    /// slice's byte offset must suit the adapter ([`crate::ops::attention::packed_fits`]).
-    pub(crate) fn bind_part(&self, slot: u32, part: usize, parts: usize) -> Binding<'_> {
-        let size = (self.dtype.size() * (self.numel() / parts.max(1))) as u64;
-        Binding { slot, buffer: self.buffer(), size, offset: size * part as u64, dtype: Some(self.dtype) }
-    }
     /// Whether two tensors share storage.
     pub fn same_storage(&self, other: &Tensor) -> bool {
         Arc::ptr_eq(&self.storage, &other.storage)

@@ -8,7 +8,7 @@ use super::config::VisionConfig;
 use crate::error::{Error, Result};
 use crate::nn::{BatchNorm2d, Conv2d, Linear, Module, Weights, join};
 use crate::ops::Conv2dOptions;
-use crate::ops::attention::attention;
+use crate::ops::attention::{AttentionOptions, attention_token_major};
 use crate::tensor::Tensor;
 
 /// Channel expansion of a Bottleneck's last convolution.
@@ -165,12 +165,12 @@ impl AttentionPool2d {
         }
         let seq = x.pool_tokens(&self.positional_embedding)?;
         let (heads, d) = (self.heads, c / self.heads);
-        // q: the mean token only, [N, heads, 1, d]; k and v: every token, [N, heads, L, d].
-        let q = self.q_proj.forward(&seq.narrow(1, 0, 1)?)?.reshape(&[n, heads, 1, d])?;
-        let split = |t: Tensor| t.reshape(&[n, l, heads, d])?.permute(&[0, 2, 1, 3]);
-        let k = split(self.k_proj.forward(&seq)?)?;
-        let v = split(self.v_proj.forward(&seq)?)?;
-        let out = attention(&q, &k, &v, false)?.reshape(&[n, c])?;
+        // Token-major, as the projections leave them: q the mean token only, [N, 1, heads, d];
+        // k and v every token, [N, L, heads, d].
+        let q = self.q_proj.forward(&seq.narrow(1, 0, 1)?)?.reshape(&[n, 1, heads, d])?;
+        let k = self.k_proj.forward(&seq)?.reshape(&[n, l, heads, d])?;
+        let v = self.v_proj.forward(&seq)?.reshape(&[n, l, heads, d])?;
+        let out = attention_token_major(&q, &k, &v, AttentionOptions::default())?.reshape(&[n, c])?;
         self.c_proj.forward(&out)
     }
 }

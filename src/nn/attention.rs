@@ -5,7 +5,7 @@
 use super::{Linear, Module, Weights, join, like};
 use crate::error::{Error, Result};
 use crate::ops::Activation;
-use crate::ops::attention::{attention, attention_packed, packed_fits};
+use crate::ops::attention::{attention, attention_packed};
 use crate::tensor::Tensor;
 
 pub struct MultiheadAttention {
@@ -45,11 +45,10 @@ impl MultiheadAttention {
     }
 
     /// Self-attention of x [N, L, E] (each query sees keys up to itself when `causal`): the
-    /// packed path where fusion is on and the adapter can bind Q, K and V's thirds apart, else
-    /// the sliced one (the reference).
+    /// packed path where fusion is on, else the sliced one (the reference).
     pub fn forward(&self, x: &Tensor, causal: bool) -> Result<Tensor> {
-        let [n, l, _] = self.check(x)?;
-        if crate::ops::fusion::enabled() && packed_fits(x.gpu(), n * l * self.width(), x.dtype()) {
+        self.check(x)?;
+        if crate::ops::fusion::enabled() {
             self.forward_packed(x, causal)
         } else {
             self.forward_sliced(x, causal)
@@ -67,17 +66,17 @@ impl MultiheadAttention {
         }
     }
 
-    /// One GEMM for the three projections and one permute into the packed [3, N, heads, L, d]
-    /// whose thirds the attention reads in place; the backward mirrors it, with no slices of the
-    /// stacked weight either way (for tests and benchmarks; [`Self::forward`] picks).
+    /// One GEMM for the three projections, whose [N, L, 3, heads, d] output the attention reads
+    /// in place and whose [N, L, heads, d] result feeds `out_proj` as it is: no slices of the
+    /// stacked weight and no permutes either way (for tests and benchmarks; [`Self::forward`]
+    /// picks).
     pub fn forward_packed(&self, x: &Tensor, causal: bool) -> Result<Tensor> {
         let [n, l, e] = self.check(x)?;
         let d = e / self.heads;
         let (w, b) = (like(&self.in_proj_weight, x)?, like(&self.in_proj_bias, x)?);
         let y = x.linear(&w, Some(&b), Activation::None)?;
-        let qkv = y.reshape(&[n, l, 3, self.heads, d])?.permute(&[2, 0, 3, 1, 4])?;
-        let o = attention_packed(&qkv, causal)?;
-        self.merge_heads(o, n, l)
+        let o = attention_packed(&y.reshape(&[n, l, 3, self.heads, d])?, causal)?;
+        self.out_proj.forward(&o.reshape(&[n, l, e])?)
     }
 
     /// One projection per row block of the stacked weight: slicing the [3E, E] weight copies

@@ -278,9 +278,105 @@ fn subgroup_kernel_with_several_row_groups() {
     assert!(attention::attention_with_options(&q, &q, &q, opts).is_err());
 }
 
-/// Q, K and V packed into one [3, batch, heads, len, d] tensor, each third bound at its offset,
-/// give the attention of the three tensors apart and their three gradients stacked, on each
-/// kernel family, causal or not, with one and several heads.
+/// `x` [batch, heads, len, d] (a case's layout) as [batch, len, heads, d].
+fn token_major(x: &[f32], batch: usize, heads: usize, len: usize, d: usize) -> Vec<f32> {
+    let mut out = vec![0.0; x.len()];
+    for (b, h, l) in (0..batch).flat_map(|b| (0..heads).flat_map(move |h| (0..len).map(move |l| (b, h, l)))) {
+        let (from, to) = (((b * heads + h) * len + l) * d, ((b * len + l) * heads + h) * d);
+        out[to..to + d].copy_from_slice(&x[from..from + d]);
+    }
+    out
+}
+
+/// Q, K and V [batch, heads, len, d] packed as one projection's [batch, len, 3, heads, d].
+fn pack(parts: [&[f32]; 3], batch: usize, heads: usize, len: usize, d: usize) -> Vec<f32> {
+    let parts = parts.map(|x| token_major(x, batch, heads, len, d));
+    let row = heads * d;
+    (0..batch * len).flat_map(|t| parts.iter().flat_map(move |x| x[t * row..][..row].to_vec())).collect()
+}
+
+impl Case {
+    fn token_q_shape(&self) -> Vec<usize> {
+        vec![self.batch, self.lq, self.heads, self.d]
+    }
+    fn token_k_shape(&self) -> Vec<usize> {
+        vec![self.batch, self.lk, self.heads, self.d]
+    }
+    /// `x` of Q's shape ([batch, heads, Lq, d]) as [batch, Lq, heads, d].
+    fn token_q(&self, x: &[f32]) -> Vec<f32> {
+        token_major(x, self.batch, self.heads, self.lq, self.d)
+    }
+    fn token_k(&self, x: &[f32]) -> Vec<f32> {
+        token_major(x, self.batch, self.heads, self.lk, self.d)
+    }
+}
+
+/// Token-major Q, K and V ([batch, len, heads, d], read through their strides) give the
+/// attention of the same values heads-major, forward and backward, on each kernel family:
+/// several heads, queries and keys of different lengths (the attention pool's one query), causal.
+#[test]
+fn token_major_equals_heads_major_forward_and_backward() {
+    let cases = [
+        Case::new(2, 3, 5, 5, 64, true),
+        Case::new(2, 4, 1, 5, 64, false),
+        Case::new(3, 2, 7, 9, 16, false),
+        Case::new(1, 4, 3, 3, 8, true),
+        Case::new(2, 3, 17, 17, 5, true),
+    ];
+    for kernel in kernels() {
+        for c in cases.iter().filter(|c| kernel_takes(kernel, c)) {
+            let (q, k, v) = c.data(60 + c.d as u64);
+            let g = random(65, c.batch * c.heads * c.lq * c.d, -1.0, 1.0);
+            let (want_o, dq, dk, dv) = grads(c, &q, &k, &v, &g, &|q, k, v| {
+                attention::attention_with(q, k, v, c.causal, kernel).unwrap()
+            });
+            let leaf = |x: Vec<f32>, shape: &[usize]| Tensor::parameter(&gpu(), &x, shape).unwrap();
+            let (qt, kt, vt) = (
+                leaf(c.token_q(&q), &c.token_q_shape()),
+                leaf(c.token_k(&k), &c.token_k_shape()),
+                leaf(c.token_k(&v), &c.token_k_shape()),
+            );
+            let opts = AttentionOptions { causal: c.causal, kernel: Some(kernel), max_groups: None };
+            let o = attention::attention_token_major(&qt, &kt, &vt, opts).unwrap();
+            assert_eq!(o.shape(), c.token_q_shape().as_slice());
+            o.backward_with(&upload(&c.token_q(&g), &c.token_q_shape())).unwrap();
+            let what = format!("{kernel:?} {} token-major", c.label());
+            let grad = |t: &Tensor| t.grad().unwrap().to_vec().unwrap();
+            assert_close(&format!("{what} O"), &o.to_vec().unwrap(), &c.token_q(&want_o), 1e-6, 1e-5);
+            assert_close(&format!("{what} dQ"), &grad(&qt), &c.token_q(&dq), 1e-6, 1e-5);
+            assert_close(&format!("{what} dK"), &grad(&kt), &c.token_k(&dk), 1e-6, 1e-5);
+            assert_close(&format!("{what} dV"), &grad(&vt), &c.token_k(&dv), 1e-6, 1e-5);
+        }
+    }
+}
+
+#[test]
+fn token_major_gradients_match_finite_differences() {
+    for kernel in kernels() {
+        // Two heads, 2 queries over 3 keys: every stride differs from the contiguous layout's.
+        let c = Case::new(1, 2, 2, 3, 3, false);
+        let (q, k, v) = c.data(71);
+        check_gradients(
+            &format!("{kernel:?} token-major"),
+            &[
+                (c.token_q(&q), c.token_q_shape()),
+                (c.token_k(&k), c.token_k_shape()),
+                (c.token_k(&v), c.token_k_shape()),
+            ],
+            &|t| {
+                let opts = AttentionOptions { causal: false, kernel: Some(kernel), max_groups: None };
+                attention::attention_token_major(&t[0], &t[1], &t[2], opts)
+            },
+            1e-2,
+            2e-2,
+        );
+    }
+}
+
+/// Q, K and V packed as one projection's [batch, len, 3, heads, d], read in place, give the
+/// attention of the three tensors apart (token-major O) and their three gradients packed the
+/// same way, on each kernel family, causal or not, with one and several heads, at head
+/// dimensions whose thirds no binding offset could align (d = 3).
 #[test]
 fn packed_qkv_equals_three_tensors_forward_and_backward() {
     let cases = [
@@ -288,30 +384,25 @@ fn packed_qkv_equals_three_tensors_forward_and_backward() {
         Case::new(1, 1, 16, 16, 64, false),
         Case::new(3, 2, 7, 7, 16, true),
         Case::new(1, 4, 3, 3, 8, false),
+        Case::new(2, 1, 5, 5, 3, true),
     ];
-    let mut ran = 0;
     for kernel in kernels() {
         for c in cases.iter().filter(|c| kernel_takes(kernel, c)) {
-            let per_part = c.batch * c.heads * c.lq * c.d;
-            if !attention::packed_fits(&gpu(), per_part, Dtype::F32) {
-                continue;
-            }
-            ran += 1;
             let (q, k, v) = c.data(90 + c.d as u64);
-            let g = random(95, per_part, -1.0, 1.0);
+            let g = random(95, c.batch * c.heads * c.lq * c.d, -1.0, 1.0);
             let (want_o, dq, dk, dv) = grads(c, &q, &k, &v, &g, &|q, k, v| {
                 attention::attention_with(q, k, v, c.causal, kernel).unwrap()
             });
-            let packed: Vec<f32> = [q, k, v].concat();
-            let shape = [3, c.batch, c.heads, c.lq, c.d];
+            let packed = pack([&q, &k, &v], c.batch, c.heads, c.lq, c.d);
+            let shape = [c.batch, c.lq, 3, c.heads, c.d];
             let qkv = Tensor::parameter(&gpu(), &packed, &shape).unwrap();
             let opts = AttentionOptions { causal: c.causal, kernel: Some(kernel), max_groups: None };
             let o = attention::attention_packed_with(&qkv, opts).unwrap();
-            assert_eq!(o.shape(), c.q_shape().as_slice());
-            o.backward_with(&upload(&g, &c.q_shape())).unwrap();
+            assert_eq!(o.shape(), c.token_q_shape().as_slice());
+            o.backward_with(&upload(&c.token_q(&g), &c.token_q_shape())).unwrap();
             let what = format!("{kernel:?} {} packed", c.label());
-            assert_close(&format!("{what} O"), &o.to_vec().unwrap(), &want_o, 1e-6, 1e-5);
-            let want_grad = [dq, dk, dv].concat();
+            assert_close(&format!("{what} O"), &o.to_vec().unwrap(), &c.token_q(&want_o), 1e-6, 1e-5);
+            let want_grad = pack([&dq, &dk, &dv], c.batch, c.heads, c.lq, c.d);
             assert_close(
                 &format!("{what} dQKV"),
                 &qkv.grad().unwrap().to_vec().unwrap(),
@@ -321,19 +412,14 @@ fn packed_qkv_equals_three_tensors_forward_and_backward() {
             );
         }
     }
-    assert!(ran >= 2, "packed shapes of 64-element multiples fit every adapter");
 }
 
 #[test]
 fn packed_qkv_gradients_match_finite_differences() {
-    // 1 x 1 x 4 x 4 = 16 elements a part: 64 bytes, a multiple of 16-byte offset alignments.
-    let (b, h, l, d) = (1, 1, 4, 4);
-    if !attention::packed_fits(&gpu(), b * h * l * d, Dtype::F32) {
-        return;
-    }
+    let (b, l, h, d) = (1, 4, 2, 3);
     check_gradients(
         "packed attention, causal",
-        &[(random(97, 3 * b * h * l * d, -2.0, 2.0), vec![3, b, h, l, d])],
+        &[(random(97, 3 * b * h * l * d, -2.0, 2.0), vec![b, l, 3, h, d])],
         &|t| attention::attention_packed(&t[0], true),
         1e-2,
         2e-2,
@@ -343,12 +429,29 @@ fn packed_qkv_gradients_match_finite_differences() {
 #[test]
 fn packed_qkv_rejects_bad_shapes() {
     let t = |shape: &[usize]| upload(&vec![0.0; shape.iter().product()], shape);
-    let err = attention::attention_packed(&t(&[2, 1, 1, 4, 16]), false).unwrap_err().to_string();
-    assert!(err.contains("[3, batch, heads, len, head_dim]"), "{err}");
-    assert!(attention::attention_packed(&t(&[3, 1, 4, 16]), false).is_err(), "rank 4");
-    // 1 x 1 x 1 x 3 = 3 floats a part: 12 bytes, never a multiple of an offset alignment.
-    let err = attention::attention_packed(&t(&[3, 1, 1, 1, 3]), false).unwrap_err().to_string();
-    assert!(err.contains("alignment") || err.contains("multiples"), "{err}");
+    let err = attention::attention_packed(&t(&[1, 4, 2, 1, 16]), false).unwrap_err().to_string();
+    assert!(err.contains("[batch, len, 3, heads, head_dim]"), "{err}");
+    assert!(attention::attention_packed(&t(&[1, 4, 3, 16]), false).is_err(), "rank 4");
+    let err = attention::attention_packed(&t(&[1, 2, 3, 1, 129]), false).unwrap_err().to_string();
+    assert!(err.contains("128"), "{err}");
+}
+
+/// Token-major shapes are checked, and named, as token-major.
+#[test]
+fn token_major_rejects_bad_shapes() {
+    let t = |shape: &[usize]| upload(&vec![0.0; shape.iter().product()], shape);
+    let opts = AttentionOptions::default();
+    let q = t(&[1, 5, 2, 8]);
+    let err = attention::attention_token_major(&t(&[5, 2, 8]), &q, &q, opts).unwrap_err().to_string();
+    assert!(err.contains("[batch, len, heads, head_dim]"), "{err}");
+    // Two heads in Q, three in K: the second dimension is the length here, the third the heads.
+    let err = attention::attention_token_major(&q, &t(&[1, 5, 3, 8]), &t(&[1, 5, 3, 8]), opts).unwrap_err();
+    assert!(err.to_string().contains("[1, 5, 2, 8]") && err.to_string().contains("[1, 5, 3, 8]"), "{err}");
+    // Keys of another length are fine unmasked, refused causal.
+    let k = t(&[1, 6, 2, 8]);
+    assert!(attention::attention_token_major(&q, &k, &k, opts).is_ok());
+    let causal = AttentionOptions { causal: true, ..opts };
+    assert!(attention::attention_token_major(&q, &k, &k, causal).unwrap_err().to_string().contains("causal"));
 }
 
 /// A text block's attention with its three projections as one GEMM over a packed Q, K, V equals
@@ -359,9 +462,6 @@ fn multihead_attention_packed_equals_the_sliced_reference() {
     use decisionnce::nn::{Module, MultiheadAttention, RandomWeights};
     let g = gpu();
     for (n, l, width, heads, causal) in [(2, 5, 64, 1, true), (3, 4, 32, 2, false), (1, 7, 48, 3, true)] {
-        if !attention::packed_fits(&g, n * l * width, Dtype::F32) {
-            continue;
-        }
         let what = format!("n{n} l{l} width {width} heads {heads} causal {causal}");
         let xd = random(300 + l as u64, n * l * width, -1.0, 1.0);
         let gd = random(310 + l as u64, n * l * width, -1.0, 1.0);
@@ -537,9 +637,9 @@ fn f16_fused_forward_and_backward_match_reference() {
     assert!(err.contains("one dtype"), "{err}");
 }
 
-/// A packed f16 Q, K, V equals the three tensors apart, forward and backward, where its thirds'
-/// offsets suit the adapter's alignment; where they do not (an f16 third of 15 elements is 30
-/// bytes, never aligned) it is refused, as a misaligned f32 one is.
+/// A packed f16 Q, K, V equals the three tensors apart, forward and backward, bit for bit: the
+/// same kernels read the same values through other strides (d = 3 included, whose f16 thirds
+/// are 6 bytes a row).
 #[test]
 fn f16_packed_qkv_equals_three_tensors() {
     if !f16_or_skip("f16_packed_qkv_equals_three_tensors") {
@@ -548,12 +648,9 @@ fn f16_packed_qkv_equals_three_tensors() {
     let gpu = gpu();
     let cases =
         [Case::new(1, 1, 16, 16, 64, false), Case::new(1, 1, 5, 5, 3, true), Case::new(3, 2, 7, 7, 16, true)];
-    let mut bound_in_place = 0;
     for kernel in kernels() {
         for c in cases.iter().filter(|c| kernel_takes(kernel, c)) {
             let per_part = c.batch * c.heads * c.lq * c.d;
-            let fits = attention::packed_fits(&gpu, per_part, Dtype::F16);
-            bound_in_place += fits as usize;
             let (q, k, v) = c.data(40 + c.d as u64);
             let (q, k, v) = (round16(q), round16(k), round16(v));
             let g = round16(random(41, per_part, -1.0, 1.0));
@@ -565,24 +662,20 @@ fn f16_packed_qkv_equals_three_tensors() {
             let opts = AttentionOptions { causal: c.causal, kernel: Some(kernel), max_groups: None };
             let want = attention::attention_with_options(&qt, &kt, &vt, opts).unwrap();
             want.backward_with(&seed).unwrap();
-            let want_grad: Vec<f32> =
-                [&qt, &kt, &vt].iter().flat_map(|t| t.grad().unwrap().to_vec().unwrap()).collect();
-            let qkv = leaf(&[q, k, v].concat(), &[3, c.batch, c.heads, c.lq, c.d]);
-            if !fits {
-                let err = attention::attention_packed_with(&qkv, opts).unwrap_err().to_string();
-                assert!(err.contains("cannot be bound apart"), "{err}");
-                continue;
-            }
+            let read = |t: &Tensor| t.grad().unwrap().to_vec().unwrap();
+            let want_grad = pack([&read(&qt), &read(&kt), &read(&vt)], c.batch, c.heads, c.lq, c.d);
+            let qkv =
+                leaf(&pack([&q, &k, &v], c.batch, c.heads, c.lq, c.d), &[c.batch, c.lq, 3, c.heads, c.d]);
             let o = attention::attention_packed_with(&qkv, opts).unwrap();
-            o.backward_with(&seed).unwrap();
+            let token_seed =
+                Tensor::from_slice_dtype(&gpu, &c.token_q(&g), &c.token_q_shape(), Dtype::F16).unwrap();
+            o.backward_with(&token_seed).unwrap();
             let what = format!("f16 {kernel:?} {} packed", c.label());
             assert_eq!(o.dtype(), Dtype::F16, "{what}");
-            assert_eq!(o.to_vec().unwrap(), want.to_vec().unwrap(), "{what} O");
+            assert_eq!(o.to_vec().unwrap(), c.token_q(&want.to_vec().unwrap()), "{what} O");
             let grad = qkv.grad().unwrap();
             assert_eq!(grad.dtype(), Dtype::F16, "{what}");
             assert_eq!(grad.to_vec().unwrap(), want_grad, "{what} dQKV");
         }
     }
-    assert!(bound_in_place >= 1, "a third of 1024 f16 elements (2 KiB) fits every alignment");
-    assert!(bound_in_place < cases.len() * kernels().len(), "a third of 15 f16 elements fits none");
 }

@@ -3,8 +3,11 @@
 //! log-sum-exp of each query row; the backward recomputes the probabilities from it in two
 //! kernels (dQ; dK and dV) after a pass computing delta = rowsum(dO * O).
 //!
-//! Layout: Q is [batch, heads, Lq, d], K and V [batch, heads, Lk, d], O like Q, all contiguous
-//! row-major (a head's rows are consecutive). d is at most [`MAX_HEAD_DIM`]. The mask is either
+//! Layouts: [`attention`] takes Q [batch, heads, Lq, d], K and V [batch, heads, Lk, d] and gives O
+//! like Q; [`attention_token_major`] takes and gives [batch, len, heads, d], as projections leave
+//! them; [`attention_packed`] reads Q, K and V in place from one [batch, len, 3, heads, d]
+//! projection. The kernels address every tensor through its offset and strides, so none of these
+//! is permuted first. d is at most [`MAX_HEAD_DIM`]. The mask is either
 //! none (full) or causal (key j hidden from query i when j > i, which needs Lq == Lk); Lq = 1
 //! against Lk keys is the attention pool's shape.
 //!
@@ -164,7 +167,8 @@ struct Params {
     scale: f32,
     rows: u32,
     row: u32,
-    _pad: [u32; 2],
+    heads: u32,
+    order: u32,
 }
 
 /// shaders/attention.wgsl for head dimension `d` on `dtype` storage: one program holds every
@@ -214,6 +218,35 @@ pub fn all_variants() -> Vec<ShaderSource> {
     out
 }
 
+/// How Q, K, V and O (and their gradients, laid out like them) are stored; the kernels derive
+/// each tensor's offset and strides from it (attention_params.wgsl's `placement`, whose layout
+/// numbers are these discriminants).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Layout {
+    /// Four tensors [batch, heads, len, d].
+    HeadsMajor = 0,
+    /// Four tensors [batch, len, heads, d].
+    TokenMajor = 1,
+    /// Q, K and V the thirds of one [batch, len, 3, heads, d]; O [batch, len, heads, d].
+    Packed = 2,
+}
+
+impl Layout {
+    /// The shape this layout gives a tensor of `len` rows per head.
+    fn shape(self, batch: usize, heads: usize, len: usize, d: usize) -> [usize; 4] {
+        match self {
+            Layout::HeadsMajor => [batch, heads, len, d],
+            Layout::TokenMajor | Layout::Packed => [batch, len, heads, d],
+        }
+    }
+    fn name(self) -> &'static str {
+        match self {
+            Layout::HeadsMajor => "[batch, heads, len, head_dim]",
+            Layout::TokenMajor | Layout::Packed => "[batch, len, heads, head_dim]",
+        }
+    }
+}
+
 /// The shape of one attention problem.
 #[derive(Clone, Copy, Debug)]
 struct Dims {
@@ -226,11 +259,18 @@ struct Dims {
     group_cap: u32,
     /// Storage of Q, K, V, O and their gradients.
     dtype: Dtype,
+    layout: Layout,
 }
 
 impl Dims {
     fn bh(&self) -> usize {
         self.batch * self.heads
+    }
+    fn q_shape(&self) -> [usize; 4] {
+        self.layout.shape(self.batch, self.heads, self.lq, self.d)
+    }
+    fn kv_shape(&self) -> [usize; 4] {
+        self.layout.shape(self.batch, self.heads, self.lk, self.d)
     }
     fn params(&self) -> Params {
         let scale = 1.0 / (self.d as f32).sqrt();
@@ -245,12 +285,13 @@ impl Dims {
             scale,
             rows: 0,
             row: 0,
-            _pad: [0; 2],
+            heads: self.heads as u32,
+            order: self.layout as u32,
         }
     }
 }
 
-fn check_dims(q: &Tensor, k: &Tensor, v: &Tensor, opts: AttentionOptions) -> Result<Dims> {
+fn check_dims(q: &Tensor, k: &Tensor, v: &Tensor, opts: AttentionOptions, layout: Layout) -> Result<Dims> {
     let dtype = q.dtype();
     if k.dtype() != dtype || v.dtype() != dtype {
         return Err(Error::invalid(
@@ -258,25 +299,38 @@ fn check_dims(q: &Tensor, k: &Tensor, v: &Tensor, opts: AttentionOptions) -> Res
             format!("Q, K and V need one dtype, got {dtype}, {} and {}", k.dtype(), v.dtype()),
         ));
     }
-    Ok(Dims { dtype, ..check_shapes(q.shape(), k.shape(), v.shape(), opts)? })
+    Ok(Dims { dtype, ..check_shapes(q.shape(), k.shape(), v.shape(), opts, layout)? })
 }
 
-fn check_shapes(qs: &[usize], ks: &[usize], vs: &[usize], opts: AttentionOptions) -> Result<Dims> {
+fn check_shapes(
+    qs: &[usize],
+    ks: &[usize],
+    vs: &[usize],
+    opts: AttentionOptions,
+    layout: Layout,
+) -> Result<Dims> {
     let causal = opts.causal;
     let op = "attention";
     if qs.len() != 4 || ks.len() != 4 {
         return Err(Error::shape(
             op,
-            format!("Q, K and V must be [batch, heads, len, head_dim], got Q {qs:?} and K {ks:?}"),
+            format!("Q, K and V must be {}, got Q {qs:?} and K {ks:?}", layout.name()),
         ));
     }
     if vs != ks {
         return Err(Error::shape(op, format!("V must have K's shape {ks:?}, got {vs:?}")));
     }
+    // [batch, heads, len, d] whatever the layout.
+    let (qs, ks) = match layout {
+        Layout::HeadsMajor => ([qs[0], qs[1], qs[2], qs[3]], [ks[0], ks[1], ks[2], ks[3]]),
+        Layout::TokenMajor | Layout::Packed => ([qs[0], qs[2], qs[1], qs[3]], [ks[0], ks[2], ks[1], ks[3]]),
+    };
+    let (shown_q, shown_k) =
+        (layout.shape(qs[0], qs[1], qs[2], qs[3]), layout.shape(ks[0], ks[1], ks[2], ks[3]));
     if qs[0] != ks[0] || qs[1] != ks[1] || qs[3] != ks[3] {
         return Err(Error::shape(
             op,
-            format!("Q {qs:?} and K {ks:?} must agree in batch, heads and head_dim"),
+            format!("Q {shown_q:?} and K {shown_k:?} must agree in batch, heads and head_dim"),
         ));
     }
     let group_cap = opts.max_groups.unwrap_or_else(default_group_cap);
@@ -295,12 +349,13 @@ fn check_shapes(qs: &[usize], ks: &[usize], vs: &[usize], opts: AttentionOptions
         causal,
         group_cap,
         dtype: Dtype::F32,
+        layout,
     };
     if dims.d == 0 || dims.d > MAX_HEAD_DIM {
         return Err(Error::invalid(op, format!("head_dim must be 1..={MAX_HEAD_DIM}, got {}", dims.d)));
     }
     if dims.lk == 0 && dims.lq > 0 {
-        return Err(Error::invalid(op, format!("no keys to attend to: K has shape {ks:?}")));
+        return Err(Error::invalid(op, format!("no keys to attend to: K has shape {shown_k:?}")));
     }
     if causal && dims.lq != dims.lk {
         return Err(Error::shape(
@@ -367,7 +422,7 @@ pub fn forward_with_lse(
     v: &Tensor,
     opts: AttentionOptions,
 ) -> Result<(Tensor, Tensor)> {
-    let dims = check_dims(q, k, v, opts)?;
+    let dims = check_dims(q, k, v, opts, Layout::HeadsMajor)?;
     forward_raw(&Qkv::Separate(q.clone(), k.clone(), v.clone()), &dims, chosen_kernel(q.gpu(), opts, &dims)?)
 }
 
@@ -412,8 +467,9 @@ fn chosen_kernel(gpu: &Gpu, opts: AttentionOptions, dims: &Dims) -> Result<Atten
     Ok(kernel)
 }
 
-/// Where Q, K and V are: three tensors, or the thirds of one packed [3, batch, heads, len, d]
-/// tensor (one projection's output, permuted once), each third bound at its own offset.
+/// Where Q, K and V are: three tensors, or the thirds of one packed [batch, len, 3, heads, d]
+/// tensor (one projection's output), bound whole at each of their slots: the kernels find each
+/// third's rows from its placement (offset and strides).
 #[derive(Clone)]
 enum Qkv {
     Separate(Tensor, Tensor, Tensor),
@@ -424,7 +480,7 @@ impl Qkv {
     fn bind(&self, which: usize, slot: u32) -> crate::gpu::Binding<'_> {
         match self {
             Qkv::Separate(q, k, v) => [q, k, v][which].bind(slot),
-            Qkv::Packed(t) => t.bind_part(slot, which, 3),
+            Qkv::Packed(t) => t.bind(slot),
         }
     }
     fn gpu(&self) -> &Gpu {
@@ -439,7 +495,7 @@ impl Qkv {
 
 fn forward_raw(src: &Qkv, dims: &Dims, kernel: AttentionKernel) -> Result<(Tensor, Tensor)> {
     let gpu = src.gpu();
-    let o = Tensor::empty_dtype(gpu, &[dims.batch, dims.heads, dims.lq, dims.d], dims.dtype)?;
+    let o = Tensor::empty_dtype(gpu, &dims.q_shape(), dims.dtype)?;
     let lse = Tensor::empty(gpu, &[dims.batch, dims.heads, dims.lq])?;
     if o.numel() > 0 {
         let [q, k, v] = src.bind_all();
@@ -463,8 +519,7 @@ fn backward_raw(
     let gpu = src.gpu();
     let rows = dims.bh() * dims.lq;
     let delta = Tensor::empty(gpu, &[rows])?;
-    let (q_shape, kv_shape) =
-        ([dims.batch, dims.heads, dims.lq, dims.d], [dims.batch, dims.heads, dims.lk, dims.d]);
+    let (q_shape, kv_shape) = (dims.q_shape(), dims.kv_shape());
     let grads = match src {
         Qkv::Separate(..) => Qkv::Separate(
             Tensor::empty_dtype(gpu, &q_shape, dims.dtype)?,
@@ -540,7 +595,19 @@ pub fn attention_with(
 
 /// As [`attention`] with every choice spelled out.
 pub fn attention_with_options(q: &Tensor, k: &Tensor, v: &Tensor, opts: AttentionOptions) -> Result<Tensor> {
-    let dims = check_dims(q, k, v, opts)?;
+    separate(q, k, v, opts, Layout::HeadsMajor)
+}
+
+/// [`attention`] on token-major tensors: Q [batch, Lq, heads, d], K and V [batch, Lk, heads, d]
+/// (a projection's [batch, len, heads * d] output as it is), giving O [batch, Lq, heads, d]
+/// (the next projection's input as it is). The same kernels and numerics, no permutes either way.
+pub fn attention_token_major(q: &Tensor, k: &Tensor, v: &Tensor, opts: AttentionOptions) -> Result<Tensor> {
+    separate(q, k, v, opts, Layout::TokenMajor)
+}
+
+/// Attention of three tensors apart in `layout`, recorded on the tape.
+fn separate(q: &Tensor, k: &Tensor, v: &Tensor, opts: AttentionOptions, layout: Layout) -> Result<Tensor> {
+    let dims = check_dims(q, k, v, opts, layout)?;
     let kernel = chosen_kernel(q.gpu(), opts, &dims)?;
     let src = Qkv::Separate(q.clone(), k.clone(), v.clone());
     let (out, lse) = forward_raw(&src, &dims, kernel)?;
@@ -552,18 +619,11 @@ pub fn attention_with_options(q: &Tensor, k: &Tensor, v: &Tensor, opts: Attentio
     ))
 }
 
-/// Whether Q, K and V of `per_part` elements each, stored as `dtype`, can be packed into one
-/// tensor for [`attention_packed`] on `gpu` (each third's byte offset suits the adapter; an f16
-/// third is half the bytes, so it may be misaligned where an f32 one is not).
-pub fn packed_fits(gpu: &Gpu, per_part: usize, dtype: Dtype) -> bool {
-    ((dtype.size() * per_part) as u64).is_multiple_of(gpu.storage_offset_alignment())
-}
-
-/// Self-attention over a packed `qkv` [3, batch, heads, len, d] (Q, K and V stacked, as one
-/// projection's output permutes to): as [`attention`] of its three parts, without copying them
-/// apart, and with one packed gradient, so a transformer layer's three projections are one GEMM
-/// each way. Each part's byte size must be a multiple of the storage offset alignment
-/// ([`packed_fits`]; callers check it first and otherwise project Q, K and V apart).
+/// Self-attention over a packed `qkv` [batch, len, 3, heads, d]: one projection's
+/// [batch, len, 3 * heads * d] output as it is, Q, K and V side by side in each token's row. As
+/// [`attention_token_major`] of its three parts, read in place, with one packed gradient, so a
+/// transformer layer's three projections are one GEMM each way and nothing is permuted: O is
+/// [batch, len, heads, d].
 pub fn attention_packed(qkv: &Tensor, causal: bool) -> Result<Tensor> {
     attention_packed_with(qkv, AttentionOptions { causal, ..Default::default() })
 }
@@ -571,25 +631,14 @@ pub fn attention_packed(qkv: &Tensor, causal: bool) -> Result<Tensor> {
 /// As [`attention_packed`] with every choice spelled out (for tests and benchmarks).
 pub fn attention_packed_with(qkv: &Tensor, opts: AttentionOptions) -> Result<Tensor> {
     let op = "attention";
-    let [3, batch, heads, len, d] = *qkv.shape() else {
+    let [batch, len, 3, heads, d] = *qkv.shape() else {
         return Err(Error::shape(
             op,
-            format!("packed Q, K, V must be [3, batch, heads, len, head_dim], got {:?}", qkv.shape()),
+            format!("packed Q, K, V must be [batch, len, 3, heads, head_dim], got {:?}", qkv.shape()),
         ));
     };
-    let part = [batch, heads, len, d];
-    let dtype = qkv.dtype();
-    if !packed_fits(qkv.gpu(), batch * heads * len * d, dtype) {
-        return Err(Error::invalid(
-            op,
-            format!(
-                "packed {dtype} Q, K, V of {} bytes each cannot be bound apart on this adapter (offsets must be multiples of {} bytes)",
-                dtype.size() * batch * heads * len * d,
-                qkv.gpu().storage_offset_alignment()
-            ),
-        ));
-    }
-    let dims = Dims { dtype, ..check_shapes(&part, &part, &part, opts)? };
+    let part = [batch, len, heads, d];
+    let dims = Dims { dtype: qkv.dtype(), ..check_shapes(&part, &part, &part, opts, Layout::Packed)? };
     let kernel = chosen_kernel(qkv.gpu(), opts, &dims)?;
     let src = Qkv::Packed(qkv.clone());
     let (out, lse) = forward_raw(&src, &dims, kernel)?;
@@ -605,7 +654,7 @@ pub fn attention_packed_with(qkv: &Tensor, opts: AttentionOptions) -> Result<Ten
 /// S / sqrt(d)) (one scaled masked softmax), O = P V (matmul). Writes the L x L scores;
 /// differentiable through the ops' own backward rules.
 pub fn attention_unfused(q: &Tensor, k: &Tensor, v: &Tensor, causal: bool) -> Result<Tensor> {
-    let dims = check_dims(q, k, v, AttentionOptions { causal, ..Default::default() })?;
+    let dims = check_dims(q, k, v, AttentionOptions { causal, ..Default::default() }, Layout::HeadsMajor)?;
     let scores = q.matmul_t(k, MatmulOptions { trans_a: false, trans_b: true })?;
     let probs = scores.softmax_with(SoftmaxOptions { scale: 1.0 / (dims.d as f32).sqrt(), causal })?;
     probs.matmul(v)

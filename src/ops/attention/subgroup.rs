@@ -57,6 +57,43 @@ pub(crate) struct SubgroupVariant {
     pub dtype: Dtype,
 }
 
+/// Every pass's first lines: the head's row in lse and delta (`hq`), each tensor's placement
+/// (`q_at` ..: attention_params.wgsl's `placement`) and the head's first row there (`qb` ..).
+const HEAD_BASES: &str = "    let hq = head * p.lq;
+    let q_at = placement(0u, p.lq);
+    let k_at = placement(1u, p.lk);
+    let v_at = placement(2u, p.lk);
+    let o_at = placement(3u, p.lq);
+    let nh = batch_and_head(head);
+    let qb = head_base(q_at, nh);
+    let kb = head_base(k_at, nh);
+    let vb = head_base(v_at, nh);
+    let ob = head_base(o_at, nh);
+";
+
+/// Which part of attention_params.wgsl's `placement` a tensor's rows follow: Q and dQ, K and dK,
+/// V and dV, O and dO.
+#[derive(Clone, Copy)]
+enum Place {
+    Q,
+    K,
+    V,
+    O,
+}
+
+impl Place {
+    /// The index of row `r` of the workgroup's head (in rows of d elements).
+    fn row(self, r: &str) -> String {
+        let t = match self {
+            Place::Q => "q",
+            Place::K => "k",
+            Place::V => "v",
+            Place::O => "o",
+        };
+        format!("{t}b + ({r}) * {t}_at.w")
+    }
+}
+
 impl SubgroupVariant {
     /// Rows one workgroup owns.
     pub fn own(&self) -> u32 {
@@ -120,13 +157,13 @@ impl SubgroupVariant {
         }
     }
 
-    /// Loads the owned rows of `buf` (head offset `base`, length `len`) transposed: `{name}{n}_{c}`
+    /// Loads the owned rows of `buf` (placed as `place`, length `len`) transposed: `{name}{n}_{c}`
     /// is column c of group n's four rows, times `scale` when given.
     fn load_owned(
         &self,
         out: &mut String,
         buf: &str,
-        base: &str,
+        place: Place,
         len: &str,
         name: &str,
         scale: Option<&str>,
@@ -134,7 +171,7 @@ impl SubgroupVariant {
         for n in 0..self.groups {
             for r in 0..4 {
                 for c4 in 0..self.d4() {
-                    let row = format!("{base} + min(own{n}.{}, {len} - 1u)", COMP[r]);
+                    let row = place.row(&format!("min(own{n}.{}, {len} - 1u)", COMP[r]));
                     let _ = writeln!(out, "    let {name}l{n}_{r}_{c4} = {};", self.load(buf, &row, c4));
                 }
             }
@@ -235,12 +272,13 @@ impl SubgroupVariant {
         }
     }
 
-    /// Stores the owned accumulators `{acc}{n}_{c}` (times `scale`) into rows of `buf`.
+    /// Stores the owned accumulators `{acc}{n}_{c}` (times `scale`) into rows of `buf` (placed as
+    /// `place`).
     fn store_owned(
         &self,
         out: &mut String,
         buf: &str,
-        base: &str,
+        place: Place,
         len: &str,
         acc: &str,
         scale: &dyn Fn(u32, usize) -> String,
@@ -248,7 +286,7 @@ impl SubgroupVariant {
         for n in 0..self.groups {
             for r in 0..4usize {
                 let _ = writeln!(out, "    if (own{n}.{} < {len}) {{", COMP[r]);
-                let row = format!("{base} + own{n}.{}", COMP[r]);
+                let row = place.row(&format!("own{n}.{}", COMP[r]));
                 for c4 in 0..self.d4() {
                     let vals: Vec<String> = (0..4)
                         .map(|u| {
@@ -319,9 +357,9 @@ impl SubgroupVariant {
 
     fn forward(&self) -> String {
         let mut s = String::new();
-        s.push_str("    let hq = head * p.lq;\n    let hk = head * p.lk;\n");
+        s.push_str(HEAD_BASES);
         self.own_rows(&mut s);
-        self.load_owned(&mut s, "q", "hq", "p.lq", "qt", Some("p.qscale"));
+        self.load_owned(&mut s, "q", Place::Q, "p.lq", "qt", Some("p.qscale"));
         for n in 0..self.groups {
             self.limit(&mut s, n);
             let _ = writeln!(s, "    var m{n} = vec4<f32>(MASKED);\n    var l{n} = vec4<f32>(0.0);");
@@ -329,9 +367,9 @@ impl SubgroupVariant {
         self.zeros(&mut s, "o");
         s.push_str("    let kend = min(p.lk, r0 + OWN);\n");
         self.phased_loop(&mut s, "j0", "0u", &self.query_phases(), &|v, s, groups| {
-            s.push_str("        let kr = hk + min(j0 + lane, p.lk - 1u);\n");
-            v.load_stream(s, "k", "kr", "k", None);
-            v.load_stream(s, "v", "kr", "v", None);
+            s.push_str("        let kr = min(j0 + lane, p.lk - 1u);\n");
+            v.load_stream(s, "k", &Place::K.row("kr"), "k", None);
+            v.load_stream(s, "v", &Place::V.row("kr"), "v", None);
             for jj in 0..v.lanes {
                 for n in groups.clone() {
                     let _ = writeln!(s, "        let ok{n}_{jj} = vec4<u32>(j0 + {jj}u) <= lim{n};");
@@ -365,7 +403,7 @@ impl SubgroupVariant {
         for n in 0..self.groups {
             let _ = writeln!(s, "    let inv{n} = 1.0 / l{n};");
         }
-        self.store_owned(&mut s, "o", "hq", "p.lq", "o", &|n, r| format!(" * inv{n}.{}", COMP[r]));
+        self.store_owned(&mut s, "o", Place::O, "p.lq", "o", &|n, r| format!(" * inv{n}.{}", COMP[r]));
         for n in 0..self.groups {
             for r in 0..4 {
                 let c = COMP[r];
@@ -398,10 +436,10 @@ impl SubgroupVariant {
 
     fn backward_q(&self) -> String {
         let mut s = String::new();
-        s.push_str("    let hq = head * p.lq;\n    let hk = head * p.lk;\n");
+        s.push_str(HEAD_BASES);
         self.own_rows(&mut s);
-        self.load_owned(&mut s, "q", "hq", "p.lq", "qt", Some("p.qscale"));
-        self.load_owned(&mut s, "d_o", "hq", "p.lq", "gt", None);
+        self.load_owned(&mut s, "q", Place::Q, "p.lq", "qt", Some("p.qscale"));
+        self.load_owned(&mut s, "d_o", Place::O, "p.lq", "gt", None);
         self.owned_scalars(&mut s, "lse", "l2", " * LOG2E");
         self.owned_scalars(&mut s, "delta", "dl", "");
         for n in 0..self.groups {
@@ -410,9 +448,9 @@ impl SubgroupVariant {
         self.zeros(&mut s, "a");
         s.push_str("    let kend = min(p.lk, r0 + OWN);\n");
         self.phased_loop(&mut s, "j0", "0u", &self.query_phases(), &|v, s, groups| {
-            s.push_str("        let kr = hk + min(j0 + lane, p.lk - 1u);\n");
-            v.load_stream(s, "k", "kr", "k", None);
-            v.load_stream(s, "v", "kr", "v", None);
+            s.push_str("        let kr = min(j0 + lane, p.lk - 1u);\n");
+            v.load_stream(s, "k", &Place::K.row("kr"), "k", None);
+            v.load_stream(s, "v", &Place::V.row("kr"), "v", None);
             for jj in 0..v.lanes {
                 v.dot(s, "k", "qt", "s", jj, groups.clone(), true);
                 v.dot(s, "v", "gt", "dp", jj, groups.clone(), true);
@@ -425,16 +463,16 @@ impl SubgroupVariant {
             }
             v.axpy(s, "k", "ds", "a", groups, false, None);
         });
-        self.store_owned(&mut s, "dq", "hq", "p.lq", "a", &|_, _| " * p.scale".into());
+        self.store_owned(&mut s, "dq", Place::Q, "p.lq", "a", &|_, _| " * p.scale".into());
         s
     }
 
     fn backward_kv(&self) -> String {
         let mut s = String::new();
-        s.push_str("    let hq = head * p.lq;\n    let hk = head * p.lk;\n");
+        s.push_str(HEAD_BASES);
         self.own_rows(&mut s);
-        self.load_owned(&mut s, "k", "hk", "p.lk", "kt", None);
-        self.load_owned(&mut s, "v", "hk", "p.lk", "vt", None);
+        self.load_owned(&mut s, "k", Place::K, "p.lk", "kt", None);
+        self.load_owned(&mut s, "v", Place::V, "p.lk", "vt", None);
         self.zeros(&mut s, "ak");
         self.zeros(&mut s, "av");
         // Causal: queries before the block's first key see none of its keys, and key group n
@@ -457,9 +495,9 @@ impl SubgroupVariant {
             ("0u", vec![("p.lq".to_string(), 0..self.groups)])
         };
         self.phased_loop(&mut s, "i0", start, &phases, &|v, s, groups| {
-            s.push_str("        let ir = hq + min(i0 + lane, p.lq - 1u);\n");
-            v.load_stream(s, "q", "ir", "q", Some("p.qscale"));
-            v.load_stream(s, "d_o", "ir", "g", None);
+            s.push_str("        let iq = min(i0 + lane, p.lq - 1u);\n        let ir = hq + iq;\n");
+            v.load_stream(s, "q", &Place::Q.row("iq"), "q", Some("p.qscale"));
+            v.load_stream(s, "d_o", &Place::O.row("iq"), "g", None);
             s.push_str("        let lr = lse[ir] * LOG2E;\n        let dr = delta[ir];\n");
             for ii in 0..v.lanes {
                 v.dot(s, "q", "kt", "s", ii, groups.clone(), true);
@@ -484,8 +522,8 @@ impl SubgroupVariant {
             v.axpy(s, "q", "ds", "ak", groups, false, None);
         });
         // Q was scaled by log2(e) / sqrt(d); dK wants 1 / sqrt(d).
-        self.store_owned(&mut s, "dk", "hk", "p.lk", "ak", &|_, _| " * LN2".into());
-        self.store_owned(&mut s, "dv", "hk", "p.lk", "av", &|_, _| String::new());
+        self.store_owned(&mut s, "dk", Place::K, "p.lk", "ak", &|_, _| " * LN2".into());
+        self.store_owned(&mut s, "dv", Place::V, "p.lk", "av", &|_, _| String::new());
         s
     }
 

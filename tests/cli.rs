@@ -233,6 +233,34 @@ fn bench_precision_f16_names_the_variant_and_is_refused_where_missing() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("expected f32 or f16"));
 }
 
+/// `bench attention --layout` times the fused kernels on each layout the model uses (its shape
+/// label names a layout other than heads-major), and refuses the unfused composition on one and a
+/// packed cross-attention.
+#[test]
+fn bench_attention_times_each_layout() {
+    for layout in ["heads-major", "token-major", "packed"] {
+        let args = ["bench", "attention", "--batch", "2", "--heads", "2", "--len", "5", "--dim", "8"];
+        let mut all = args.to_vec();
+        all.extend(["--backward", "--layout", layout, "--runs", "1", "--warmup", "0", "--json"]);
+        let v = json_line(&run(&all), &format!("{all:?}"));
+        let shape = v["shape"].as_str().unwrap();
+        assert_eq!(shape.ends_with(layout), layout != "heads-major", "{shape}");
+        assert!(v["kernel"].as_str().unwrap().ends_with("+backward"), "{v}");
+    }
+    for (extra, want) in [
+        (&["--layout", "token-major", "--unfused"][..], "heads-major layout only"),
+        (&["--layout", "packed", "--keys", "3"][..], "--keys must equal --len"),
+        (&["--layout", "sideways"][..], "expected heads-major, token-major or packed"),
+    ] {
+        let mut all = vec!["bench", "attention", "--batch", "1", "--heads", "1", "--len", "4", "--dim", "4"];
+        all.extend(extra);
+        let out = run(&all);
+        assert!(!out.status.success(), "{all:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(want), "{all:?}: {err}");
+    }
+}
+
 /// `bench batchnorm --fused` times each fused train-mode chain forward and backward (its name
 /// says which), and refuses eval mode, an unknown chain and a shape the pooling passes cannot take.
 #[test]

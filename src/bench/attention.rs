@@ -3,9 +3,9 @@
 
 use super::{BenchConfig, BenchResult, measure, with_precision};
 use crate::dtype::Dtype;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::gpu::Gpu;
-use crate::ops::attention::{self, AttentionKernel};
+use crate::ops::attention::{self, AttentionKernel, AttentionOptions};
 use crate::ops::softmax::SoftmaxOptions;
 use crate::tensor::Tensor;
 
@@ -62,6 +62,37 @@ pub fn attention_suite() -> Vec<AttentionShape> {
     vec![text(8), text(64), AttentionShape { causal: false, ..text(64) }, pool_full, pool_query]
 }
 
+/// How a benchmark stores Q, K, V and O (the fused kernels read each through its strides).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum AttentionLayout {
+    /// [batch, heads, len, dim] tensors ([`attention::attention`]).
+    #[default]
+    HeadsMajor,
+    /// [batch, len, heads, dim] tensors, as projections leave them
+    /// ([`attention::attention_token_major`]).
+    TokenMajor,
+    /// One [batch, len, 3, heads, dim] projection read in place, O token-major
+    /// ([`attention::attention_packed`]; self-attention: keys = len).
+    Packed,
+}
+
+impl AttentionLayout {
+    pub const NAMES: &'static str = "heads-major, token-major or packed";
+    pub fn name(self) -> &'static str {
+        match self {
+            AttentionLayout::HeadsMajor => "heads-major",
+            AttentionLayout::TokenMajor => "token-major",
+            AttentionLayout::Packed => "packed",
+        }
+    }
+    pub fn parse(s: &str) -> std::result::Result<Self, String> {
+        [AttentionLayout::HeadsMajor, AttentionLayout::TokenMajor, AttentionLayout::Packed]
+            .into_iter()
+            .find(|l| l.name() == s)
+            .ok_or_else(|| format!("unknown layout '{s}': expected {}", Self::NAMES))
+    }
+}
+
 /// Which implementation a benchmark runs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum AttentionImpl {
@@ -70,21 +101,40 @@ pub enum AttentionImpl {
     Unfused,
 }
 
-/// Times attention forward (or forward + backward) at one shape. GFLOP/s count the useful
-/// multiply-adds of Q K^T and P V over the unmasked pairs (4 * pairs * dim for the forward; the
-/// backward's conventional 2.5 times that is added with `backward`).
+/// Times attention forward (or forward + backward) at one shape, its tensors stored as `layout`
+/// says. GFLOP/s count the useful multiply-adds of Q K^T and P V over the unmasked pairs (4 *
+/// pairs * dim for the forward; the backward's conventional 2.5 times that is added with
+/// `backward`). The unfused composition runs heads-major only; packed needs keys = len.
 pub fn attention_bench(
     gpu: &Gpu,
     s: AttentionShape,
     imp: AttentionImpl,
+    layout: AttentionLayout,
     backward: bool,
     precision: Dtype,
     cfg: BenchConfig,
 ) -> Result<BenchResult> {
-    let q_shape = [s.batch, s.heads, s.len, s.dim];
-    let k_shape = [s.batch, s.heads, s.keys, s.dim];
+    let op = "bench attention";
+    if layout != AttentionLayout::HeadsMajor && imp == AttentionImpl::Unfused {
+        return Err(Error::invalid(op, "the unfused composition runs on the heads-major layout only"));
+    }
+    if layout == AttentionLayout::Packed && s.keys != s.len {
+        return Err(Error::invalid(
+            op,
+            format!("the packed layout is self-attention: --keys must equal --len ({})", s.len),
+        ));
+    }
+    let [q_shape, k_shape] = match layout {
+        AttentionLayout::HeadsMajor => [[s.batch, s.heads, s.len, s.dim], [s.batch, s.heads, s.keys, s.dim]],
+        _ => [[s.batch, s.len, s.heads, s.dim], [s.batch, s.keys, s.heads, s.dim]],
+    };
     let input = |shape: &[usize], seed| random_tensor(gpu, shape, seed, -1.0, 1.0)?.to_dtype(precision);
     let (q, k, v, g) = (input(&q_shape, 1)?, input(&k_shape, 2)?, input(&k_shape, 3)?, input(&q_shape, 4)?);
+    let qkv = if layout == AttentionLayout::Packed {
+        input(&[s.batch, s.len, 3, s.heads, s.dim], 5)?
+    } else {
+        q.clone()
+    };
     let forward_flops = 4.0 * s.pairs() * s.dim as f64;
     let flops = if backward { 3.5 * forward_flops } else { forward_flops };
     let name = match imp {
@@ -92,16 +142,30 @@ pub fn attention_bench(
         AttentionImpl::Unfused => "attention/unfused".to_string(),
     };
     let name = with_precision(if backward { format!("{name}+backward") } else { name }, precision);
-    let (q, k, v) =
-        if backward { (q.requires_grad_(), k.requires_grad_(), v.requires_grad_()) } else { (q, k, v) };
-    measure(gpu, &name, &s.label(), Some(flops), None, cfg, || {
+    let (q, k, v, qkv) = if backward {
+        (q.requires_grad_(), k.requires_grad_(), v.requires_grad_(), qkv.requires_grad_())
+    } else {
+        (q, k, v, qkv)
+    };
+    let label = match layout {
+        AttentionLayout::HeadsMajor => s.label(),
+        _ => format!("{} {}", s.label(), layout.name()),
+    };
+    measure(gpu, &name, &label, Some(flops), None, cfg, || {
         let o = match imp {
-            AttentionImpl::Fused(kernel) => attention::attention_with(&q, &k, &v, s.causal, kernel)?,
+            AttentionImpl::Fused(kernel) => {
+                let opts = AttentionOptions { causal: s.causal, kernel: Some(kernel), max_groups: None };
+                match layout {
+                    AttentionLayout::HeadsMajor => attention::attention_with_options(&q, &k, &v, opts)?,
+                    AttentionLayout::TokenMajor => attention::attention_token_major(&q, &k, &v, opts)?,
+                    AttentionLayout::Packed => attention::attention_packed_with(&qkv, opts)?,
+                }
+            }
             AttentionImpl::Unfused => attention::attention_unfused(&q, &k, &v, s.causal)?,
         };
         if backward {
             o.backward_with(&g)?;
-            for t in [&q, &k, &v] {
+            for t in [&q, &k, &v, &qkv] {
                 t.zero_grad();
             }
         }

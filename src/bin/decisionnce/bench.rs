@@ -291,6 +291,13 @@ struct AttentionArgs {
     /// shape; on CPU adapters short for unmasked heads of at most 8 query rows)
     #[arg(long, value_parser = AttentionKernel::parse)]
     kernel: Option<AttentionKernel>,
+    /// How Q, K, V and O are stored: heads-major ([batch, heads, len, dim]), token-major
+    /// ([batch, len, heads, dim], as projections leave them: the attention pool's) or packed (one
+    /// [batch, len, 3, heads, dim] projection read in place: the text tower's; needs --keys =
+    /// --len). --unfused runs heads-major only; --compare times the fused kernels in this layout
+    /// against the unfused heads-major composition
+    #[arg(long, default_value = "heads-major", value_parser = attn::AttentionLayout::parse)]
+    layout: attn::AttentionLayout,
 }
 
 #[derive(Args)]
@@ -671,7 +678,7 @@ impl TrainArgs {
 
 impl AttentionArgs {
     fn run(self, b: &Bench) -> Result<()> {
-        let Self { batch, heads, len, keys, dim, causal, unfused, compare, backward, kernel } = self;
+        let Self { batch, heads, len, keys, dim, causal, unfused, compare, backward, kernel, layout } = self;
         let shapes = match (batch, heads, len, dim) {
             (None, None, None, None) if keys.is_none() => attn::attention_suite(),
             _ => {
@@ -698,9 +705,17 @@ impl AttentionArgs {
                 kernel.unwrap_or_else(|| attention::default_kernel(b.gpu, s.len, s.keys, s.dim, s.causal)),
             );
             if compare {
-                let f = attn::attention_bench(b.gpu, s, fused, backward, b.precision, b.cfg)?;
-                let u =
-                    attn::attention_bench(b.gpu, s, AttentionImpl::Unfused, backward, b.precision, b.cfg)?;
+                let f = attn::attention_bench(b.gpu, s, fused, layout, backward, b.precision, b.cfg)?;
+                let heads_major = attn::AttentionLayout::HeadsMajor;
+                let u = attn::attention_bench(
+                    b.gpu,
+                    s,
+                    AttentionImpl::Unfused,
+                    heads_major,
+                    backward,
+                    b.precision,
+                    b.cfg,
+                )?;
                 print(&f, b.json)?;
                 print(&u, b.json)?;
                 let speedup = u.median_ms / f.median_ms;
@@ -715,7 +730,7 @@ impl AttentionArgs {
                 }
             } else {
                 let imp = if unfused { AttentionImpl::Unfused } else { fused };
-                print(&attn::attention_bench(b.gpu, s, imp, backward, b.precision, b.cfg)?, b.json)?;
+                print(&attn::attention_bench(b.gpu, s, imp, layout, backward, b.precision, b.cfg)?, b.json)?;
             }
             Ok(())
         })

@@ -36,8 +36,8 @@ fn attention_delta(@builtin(global_invocation_id) gid: vec3<u32>) {
         return;
     }
     let bh = r / p.lq;
-    let o_at = placement(3u, p.lq);
-    let base = (head_base(o_at, batch_and_head(bh)) + (r - bh * p.lq) * o_at.w) * p.d;
+    let hr = head_rows(bh);
+    let base = (hr.ob + (r - bh * p.lq) * hr.os) * p.d;
     var s = 0.0;
     for (var c = 0u; c < p.d; c = c + 1u) {
         s = s + f32(d_o[base + c]) * f32(o[base + c]);
@@ -46,15 +46,11 @@ fn attention_delta(@builtin(global_invocation_id) gid: vec3<u32>) {
 }
 
 // Copies key rows [r0, r0 + TK) of K and V at `head` (clamped to the last row) into the tiles.
-fn load_kv_tile(t: u32, nh: vec2<u32>, r0: u32) {
-    let k_at = placement(1u, p.lk);
-    let v_at = placement(2u, p.lk);
-    let kb = head_base(k_at, nh);
-    let vb = head_base(v_at, nh);
+fn load_kv_tile(t: u32, hr: HeadRows, r0: u32) {
     for (var i = t; i < TK * D; i = i + BQ) {
         let r = min(r0 + i / D, p.lk - 1u);
-        tile_a[i] = f32(k[(kb + r * k_at.w) * D + i % D]);
-        tile_b[i] = f32(v[(vb + r * v_at.w) * D + i % D]);
+        tile_a[i] = f32(k[(hr.kb + r * hr.ks) * D + i % D]);
+        tile_b[i] = f32(v[(hr.vb + r * hr.vs) * D + i % D]);
     }
 }
 
@@ -72,15 +68,11 @@ fn attention_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
     if (head >= p.bh) {
         return; // the whole workgroup leaves together
     }
-    let q_at = placement(0u, p.lq);
-    let k_at = placement(1u, p.lk);
-    let v_at = placement(2u, p.lk);
-    let o_at = placement(3u, p.lq);
-    let nh = batch_and_head(head);
+    let hr = head_rows(head);
     let q0 = wg.x * BQ;
     let qi = q0 + t;
-    let qrow = (head_base(q_at, nh) + min(qi, p.lq - 1u) * q_at.w) * D;
-    let orow = (head_base(o_at, nh) + min(qi, p.lq - 1u) * o_at.w) * D;
+    let qrow = (hr.qb + min(qi, p.lq - 1u) * hr.qs) * D;
+    let orow = (hr.ob + min(qi, p.lq - 1u) * hr.os) * D;
     // The last key this query may see.
     let lim = select(p.lk - 1u, min(qi, p.lk - 1u), p.causal != 0u);
     var qr: array<f32, D>;
@@ -94,7 +86,7 @@ fn attention_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
     let kend = key_end(q0);
     for (var j0 = 0u; j0 < kend; j0 = j0 + TK) {
         workgroupBarrier();
-        load_kv_tile(t, nh, j0);
+        load_kv_tile(t, hr, j0);
         workgroupBarrier();
         var s: array<f32, TK>;
         var mx = m;
@@ -136,16 +128,12 @@ fn attention_backward_q(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_inv
     if (head >= p.bh) {
         return; // the whole workgroup leaves together
     }
-    let q_at = placement(0u, p.lq);
-    let k_at = placement(1u, p.lk);
-    let v_at = placement(2u, p.lk);
-    let o_at = placement(3u, p.lq);
-    let nh = batch_and_head(head);
+    let hr = head_rows(head);
     let q0 = wg.x * BQ;
     let qi = q0 + t;
     let ri = head * p.lq + min(qi, p.lq - 1u);
-    let qrow = (head_base(q_at, nh) + min(qi, p.lq - 1u) * q_at.w) * D;
-    let orow = (head_base(o_at, nh) + min(qi, p.lq - 1u) * o_at.w) * D;
+    let qrow = (hr.qb + min(qi, p.lq - 1u) * hr.qs) * D;
+    let orow = (hr.ob + min(qi, p.lq - 1u) * hr.os) * D;
     let lim = select(p.lk - 1u, min(qi, p.lk - 1u), p.causal != 0u);
     var qr: array<f32, D>;
     var gr: array<f32, D>;
@@ -160,7 +148,7 @@ fn attention_backward_q(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_inv
     let kend = key_end(q0);
     for (var j0 = 0u; j0 < kend; j0 = j0 + TK) {
         workgroupBarrier();
-        load_kv_tile(t, nh, j0);
+        load_kv_tile(t, hr, j0);
         workgroupBarrier();
         for (var jj = 0u; jj < TK; jj = jj + 1u) {
             var sc = 0.0;
@@ -191,15 +179,11 @@ fn attention_backward_kv(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_in
     if (head >= p.bh) {
         return; // the whole workgroup leaves together
     }
-    let q_at = placement(0u, p.lq);
-    let k_at = placement(1u, p.lk);
-    let v_at = placement(2u, p.lk);
-    let o_at = placement(3u, p.lq);
-    let nh = batch_and_head(head);
+    let hr = head_rows(head);
     let k0 = wg.x * BQ;
     let kj = k0 + t;
-    let krow = (head_base(k_at, nh) + min(kj, p.lk - 1u) * k_at.w) * D;
-    let vrow = (head_base(v_at, nh) + min(kj, p.lk - 1u) * v_at.w) * D;
+    let krow = (hr.kb + min(kj, p.lk - 1u) * hr.ks) * D;
+    let vrow = (hr.vb + min(kj, p.lk - 1u) * hr.vs) * D;
     var kr: array<f32, D>;
     var vr: array<f32, D>;
     var gk: array<f32, D>;
@@ -213,14 +197,12 @@ fn attention_backward_kv(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_in
     // With a causal mask, queries before the block's first key see none of its keys.
     let first = select(0u, k0, p.causal != 0u);
     let kmin = select(0u, kj, p.causal != 0u);
-    let qb = head_base(q_at, nh);
-    let ob = head_base(o_at, nh);
     for (var i0 = first; i0 < p.lq; i0 = i0 + TK) {
         workgroupBarrier();
         for (var i = t; i < TK * D; i = i + BQ) {
             let r = min(i0 + i / D, p.lq - 1u);
-            tile_a[i] = f32(q[(qb + r * q_at.w) * D + i % D]) * p.qscale;
-            tile_b[i] = f32(d_o[(ob + r * o_at.w) * D + i % D]);
+            tile_a[i] = f32(q[(hr.qb + r * hr.qs) * D + i % D]) * p.qscale;
+            tile_b[i] = f32(d_o[(hr.ob + r * hr.os) * D + i % D]);
         }
         for (var i = t; i < TK; i = i + BQ) {
             let r = head * p.lq + min(i0 + i, p.lq - 1u);

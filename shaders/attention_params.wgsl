@@ -49,3 +49,25 @@ fn placement(part: u32, len: u32) -> vec4<u32> {
 fn head_base(at: vec4<u32>, nh: vec2<u32>) -> u32 {
     return at.x + nh.x * at.y + nh.y * at.z;
 }
+
+// Where the rows of one head are in each tensor, in rows of D elements: the first (`*b`) and the
+// stride from one to the next (`*s`), for Q (and dQ), K, V and O (and dO).
+struct HeadRows {
+    qb: u32,
+    kb: u32,
+    vb: u32,
+    ob: u32,
+    qs: u32,
+    ks: u32,
+    vs: u32,
+    os: u32,
+}
+
+fn head_rows(bh: u32) -> HeadRows {
+    let nh = batch_and_head(bh);
+    let q = placement(0u, p.lq);
+    let k = placement(1u, p.lk);
+    let v = placement(2u, p.lk);
+    let o = placement(3u, p.lq);
+    return HeadRows(head_base(q, nh), head_base(k, nh), head_base(v, nh), head_base(o, nh), q.w, k.w, v.w, o.w);
+}

@@ -41,19 +41,11 @@ fn attention_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
     let qscale = p.qscale;
     let scale = p.scale;
     let causal = p.causal != 0u;
-    let q_at = placement(0u, lq);
-    let k_at = placement(1u, lk);
-    let v_at = placement(2u, lk);
-    let o_at = placement(3u, lq);
-    let nh = batch_and_head(head);
-    let qb = head_base(q_at, nh);
-    let kb = head_base(k_at, nh);
-    let vb = head_base(v_at, nh);
-    let ob = head_base(o_at, nh);
+    let hr = head_rows(head);
     var qv: array<f32, D>;
     var acc: array<f32, D>;
     for (var i = 0u; i < lq; i = i + 1u) {
-        let qrow = (qb + i * q_at.w) * D;
+        let qrow = (hr.qb + i * hr.qs) * D;
         for (var c = 0u; c < D; c = c + 1u) {
             qv[c] = f32(q[qrow + c]) * qscale;
             acc[c] = 0.0;
@@ -61,8 +53,8 @@ fn attention_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
         var m = MASKED;
         var l = 0.0;
         for (var j = 0u; j < key_end(i, lk, causal); j = j + 1u) {
-            let krow = (kb + j * k_at.w) * D;
-            let vrow = (vb + j * v_at.w) * D;
+            let krow = (hr.kb + j * hr.ks) * D;
+            let vrow = (hr.vb + j * hr.vs) * D;
             var s = 0.0;
             for (var c = 0u; c < D; c = c + 1u) {
                 s = fma(qv[c], f32(k[krow + c]), s);
@@ -78,7 +70,7 @@ fn attention_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
         }
         let inv = 1.0 / l;
         for (var c = 0u; c < D; c = c + 1u) {
-            o[(ob + i * o_at.w) * D + c] = S(acc[c] * inv);
+            o[(hr.ob + i * hr.os) * D + c] = S(acc[c] * inv);
         }
         lse[head * lq + i] = (m + log2(l)) * LN2;
     }
@@ -97,22 +89,14 @@ fn attention_backward_q(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_inv
     let qscale = p.qscale;
     let scale = p.scale;
     let causal = p.causal != 0u;
-    let q_at = placement(0u, lq);
-    let k_at = placement(1u, lk);
-    let v_at = placement(2u, lk);
-    let o_at = placement(3u, lq);
-    let nh = batch_and_head(head);
-    let qb = head_base(q_at, nh);
-    let kb = head_base(k_at, nh);
-    let vb = head_base(v_at, nh);
-    let ob = head_base(o_at, nh);
+    let hr = head_rows(head);
     var qv: array<f32, D>;
     var gv: array<f32, D>;
     var acc: array<f32, D>;
     for (var i = 0u; i < lq; i = i + 1u) {
         let r = head * lq + i;
-        let qrow = (qb + i * q_at.w) * D;
-        let orow = (ob + i * o_at.w) * D;
+        let qrow = (hr.qb + i * hr.qs) * D;
+        let orow = (hr.ob + i * hr.os) * D;
         for (var c = 0u; c < D; c = c + 1u) {
             qv[c] = f32(q[qrow + c]) * qscale;
             gv[c] = f32(d_o[orow + c]);
@@ -121,8 +105,8 @@ fn attention_backward_q(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_inv
         let lse2 = lse[r] * LOG2E;
         let dl = delta[r];
         for (var j = 0u; j < key_end(i, lk, causal); j = j + 1u) {
-            let krow = (kb + j * k_at.w) * D;
-            let vrow = (vb + j * v_at.w) * D;
+            let krow = (hr.kb + j * hr.ks) * D;
+            let vrow = (hr.vb + j * hr.vs) * D;
             var s = 0.0;
             var dp = 0.0;
             for (var c = 0u; c < D; c = c + 1u) {
@@ -157,18 +141,10 @@ fn attention_backward_kv(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_in
     let qscale = p.qscale;
     let scale = p.scale;
     let causal = p.causal != 0u;
-    let q_at = placement(0u, lq);
-    let k_at = placement(1u, lk);
-    let v_at = placement(2u, lk);
-    let o_at = placement(3u, lq);
-    let nh = batch_and_head(head);
-    let qb = head_base(q_at, nh);
-    let kb = head_base(k_at, nh);
-    let vb = head_base(v_at, nh);
-    let ob = head_base(o_at, nh);
+    let hr = head_rows(head);
     for (var j = 0u; j < lk; j = j + 1u) {
-        let krow = (kb + j * k_at.w) * D;
-        let vrow = (vb + j * v_at.w) * D;
+        let krow = (hr.kb + j * hr.ks) * D;
+        let vrow = (hr.vb + j * hr.vs) * D;
         for (var c = 0u; c < D; c = c + 1u) {
             kv[c] = f32(k[krow + c]);
             vv[c] = f32(v[vrow + c]);
@@ -178,8 +154,8 @@ fn attention_backward_kv(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_in
         // Under a causal mask only queries i >= j see key j.
         for (var i = select(0u, j, causal); i < lq; i = i + 1u) {
             let r = head * lq + i;
-            let qrow = (qb + i * q_at.w) * D;
-            let orow = (ob + i * o_at.w) * D;
+            let qrow = (hr.qb + i * hr.qs) * D;
+            let orow = (hr.ob + i * hr.os) * D;
             var s = 0.0;
             var dp = 0.0;
             for (var c = 0u; c < D; c = c + 1u) {

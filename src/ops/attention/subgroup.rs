@@ -57,18 +57,10 @@ pub(crate) struct SubgroupVariant {
     pub dtype: Dtype,
 }
 
-/// Every pass's first lines: the head's row in lse and delta (`hq`), each tensor's placement
-/// (`q_at` ..: attention_params.wgsl's `placement`) and the head's first row there (`qb` ..).
+/// Every pass's first lines: the head's row in lse and delta (`hq`) and where its rows are in
+/// each tensor (`hr`: attention_params.wgsl's `head_rows`).
 const HEAD_BASES: &str = "    let hq = head * p.lq;
-    let q_at = placement(0u, p.lq);
-    let k_at = placement(1u, p.lk);
-    let v_at = placement(2u, p.lk);
-    let o_at = placement(3u, p.lq);
-    let nh = batch_and_head(head);
-    let qb = head_base(q_at, nh);
-    let kb = head_base(k_at, nh);
-    let vb = head_base(v_at, nh);
-    let ob = head_base(o_at, nh);
+    let hr = head_rows(head);
 ";
 
 /// Which part of attention_params.wgsl's `placement` a tensor's rows follow: Q and dQ, K and dK,
@@ -90,7 +82,7 @@ impl Place {
             Place::V => "v",
             Place::O => "o",
         };
-        format!("{t}b + ({r}) * {t}_at.w")
+        format!("hr.{t}b + ({r}) * hr.{t}s")
     }
 }
 

@@ -25,8 +25,8 @@ fn head_of(wg: vec3<u32>, t: u32) -> u32 {
 }
 
 // The last key query i may see, plus one.
-fn key_end(i: u32, lk: u32, causal: bool) -> u32 {
-    return select(lk, i + 1u, causal);
+fn key_end(i: u32) -> u32 {
+    return select(p.lk, i + 1u, p.causal != 0u);
 }
 
 @compute @workgroup_size(WG)
@@ -35,24 +35,18 @@ fn attention_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
     if (head >= p.bh) {
         return;
     }
-    // The uniforms the loops read, loaded once.
-    let lq = p.lq;
-    let lk = p.lk;
-    let qscale = p.qscale;
-    let scale = p.scale;
-    let causal = p.causal != 0u;
     let hr = head_rows(head);
     var qv: array<f32, D>;
     var acc: array<f32, D>;
-    for (var i = 0u; i < lq; i = i + 1u) {
+    for (var i = 0u; i < p.lq; i = i + 1u) {
         let qrow = (hr.qb + i * hr.qs) * D;
         for (var c = 0u; c < D; c = c + 1u) {
-            qv[c] = f32(q[qrow + c]) * qscale;
+            qv[c] = f32(q[qrow + c]) * p.qscale;
             acc[c] = 0.0;
         }
         var m = MASKED;
         var l = 0.0;
-        for (var j = 0u; j < key_end(i, lk, causal); j = j + 1u) {
+        for (var j = 0u; j < key_end(i); j = j + 1u) {
             let krow = (hr.kb + j * hr.ks) * D;
             let vrow = (hr.vb + j * hr.vs) * D;
             var s = 0.0;
@@ -72,7 +66,7 @@ fn attention_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
         for (var c = 0u; c < D; c = c + 1u) {
             o[(hr.ob + i * hr.os) * D + c] = S(acc[c] * inv);
         }
-        lse[head * lq + i] = (m + log2(l)) * LN2;
+        lse[head * p.lq + i] = (m + log2(l)) * LN2;
     }
 }
 
@@ -83,28 +77,22 @@ fn attention_backward_q(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_inv
     if (head >= p.bh) {
         return;
     }
-    // The uniforms the loops read, loaded once.
-    let lq = p.lq;
-    let lk = p.lk;
-    let qscale = p.qscale;
-    let scale = p.scale;
-    let causal = p.causal != 0u;
     let hr = head_rows(head);
     var qv: array<f32, D>;
     var gv: array<f32, D>;
     var acc: array<f32, D>;
-    for (var i = 0u; i < lq; i = i + 1u) {
-        let r = head * lq + i;
+    for (var i = 0u; i < p.lq; i = i + 1u) {
+        let r = head * p.lq + i;
         let qrow = (hr.qb + i * hr.qs) * D;
         let orow = (hr.ob + i * hr.os) * D;
         for (var c = 0u; c < D; c = c + 1u) {
-            qv[c] = f32(q[qrow + c]) * qscale;
+            qv[c] = f32(q[qrow + c]) * p.qscale;
             gv[c] = f32(d_o[orow + c]);
             acc[c] = 0.0;
         }
         let lse2 = lse[r] * LOG2E;
         let dl = delta[r];
-        for (var j = 0u; j < key_end(i, lk, causal); j = j + 1u) {
+        for (var j = 0u; j < key_end(i); j = j + 1u) {
             let krow = (hr.kb + j * hr.ks) * D;
             let vrow = (hr.vb + j * hr.vs) * D;
             var s = 0.0;
@@ -119,7 +107,7 @@ fn attention_backward_q(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_inv
             }
         }
         for (var c = 0u; c < D; c = c + 1u) {
-            dq[qrow + c] = S(acc[c] * scale);
+            dq[qrow + c] = S(acc[c] * p.scale);
         }
     }
 }
@@ -135,14 +123,8 @@ fn attention_backward_kv(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_in
     var vv: array<f32, D>;
     var dka: array<f32, D>;
     var dva: array<f32, D>;
-    // The uniforms the loops read, loaded once.
-    let lq = p.lq;
-    let lk = p.lk;
-    let qscale = p.qscale;
-    let scale = p.scale;
-    let causal = p.causal != 0u;
     let hr = head_rows(head);
-    for (var j = 0u; j < lk; j = j + 1u) {
+    for (var j = 0u; j < p.lk; j = j + 1u) {
         let krow = (hr.kb + j * hr.ks) * D;
         let vrow = (hr.vb + j * hr.vs) * D;
         for (var c = 0u; c < D; c = c + 1u) {
@@ -152,14 +134,14 @@ fn attention_backward_kv(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_in
             dva[c] = 0.0;
         }
         // Under a causal mask only queries i >= j see key j.
-        for (var i = select(0u, j, causal); i < lq; i = i + 1u) {
-            let r = head * lq + i;
+        for (var i = select(0u, j, p.causal != 0u); i < p.lq; i = i + 1u) {
+            let r = head * p.lq + i;
             let qrow = (hr.qb + i * hr.qs) * D;
             let orow = (hr.ob + i * hr.os) * D;
             var s = 0.0;
             var dp = 0.0;
             for (var c = 0u; c < D; c = c + 1u) {
-                s = fma(f32(q[qrow + c]) * qscale, kv[c], s);
+                s = fma(f32(q[qrow + c]) * p.qscale, kv[c], s);
                 dp = fma(vv[c], f32(d_o[orow + c]), dp);
             }
             let pij = exp2(s - lse[r] * LOG2E);
@@ -170,7 +152,7 @@ fn attention_backward_kv(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_in
             }
         }
         for (var c = 0u; c < D; c = c + 1u) {
-            dk[krow + c] = S(dka[c] * scale);
+            dk[krow + c] = S(dka[c] * p.scale);
             dv[vrow + c] = S(dva[c]);
         }
     }

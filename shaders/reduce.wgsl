@@ -3,6 +3,10 @@
 // out[outer, len / chunk, inner]. The launcher repeats the pass until one chunk remains, so long
 // axes with few outputs (a full sum) still spread over many threads; scale turns the last pass
 // into a mean.
+//
+// This file is also a template: with V = vec4<f32> (src/ops/reduce.rs, for an inner size that is
+// a multiple of 4) each thread sums four adjacent inner columns, the sizes counting vec4s: the
+// same additions in the same order per column, a quarter of the load instructions.
 
 struct Params {
     outer: u32,
@@ -16,8 +20,9 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> x: array<f32>;
-@group(0) @binding(2) var<storage, read_write> out: array<f32>;
+alias V = f32; // one element: a column, or four adjacent ones
+@group(0) @binding(1) var<storage, read> x: array<V>;
+@group(0) @binding(2) var<storage, read_write> out: array<V>;
 
 @compute @workgroup_size(256)
 fn sum_chunks(@builtin(global_invocation_id) gid: vec3<u32>) {
@@ -30,10 +35,10 @@ fn sum_chunks(@builtin(global_invocation_id) gid: vec3<u32>) {
     let end = min(p.len, begin + p.chunk);
     var base = (o * p.len + begin) * p.inner + i;
     // Four partial sums: shorter dependency chains and less rounding error on long axes.
-    var s0 = 0.0;
-    var s1 = 0.0;
-    var s2 = 0.0;
-    var s3 = 0.0;
+    var s0 = V(0.0);
+    var s1 = V(0.0);
+    var s2 = V(0.0);
+    var s3 = V(0.0);
     var l = begin;
     for (; l + 4u <= end; l = l + 4u) {
         s0 = s0 + x[base];

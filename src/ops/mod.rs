@@ -143,6 +143,7 @@ pub fn all_shader_programs() -> Vec<ShaderSource> {
     out.extend(attention::all_variants());
     out.extend(softmax::all_variants());
     out.extend(concat::all_variants());
+    out.extend(reduce::all_variants());
     out.extend(embedding::all_variants());
     out.extend(crate::train::optim_group::all_variants());
     out

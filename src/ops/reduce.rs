@@ -5,7 +5,7 @@ use super::cast::cast_raw;
 use super::{WG, row_threads, shader};
 use crate::dtype::Dtype;
 use crate::error::{Error, Result};
-use crate::gpu::grid_1d;
+use crate::gpu::{ShaderSource, Template, grid_1d};
 use crate::tensor::{Tensor, numel};
 
 #[repr(C)]
@@ -21,7 +21,7 @@ struct Params {
     scale: f32,
 }
 
-/// Below this many outputs a pass splits the axis into chunks so enough threads run.
+/// Below this many threads a pass splits the axis into chunks so enough run.
 const PARALLEL_OUTPUTS: usize = 8192;
 const CHUNK: usize = 64;
 /// On a CPU adapter an axis of up to this many entries is summed in one pass whatever the
@@ -31,6 +31,18 @@ const CHUNK: usize = 64;
 /// columns) took two passes each before.
 const SOFTWARE_ONE_PASS_LEN: usize = 1024;
 
+const VEC4_KEY: &str = "reduce[vec4]";
+
+/// shaders/reduce.wgsl on four adjacent inner columns a thread.
+fn vec4_source() -> ShaderSource {
+    Template::new(shader("reduce"), VEC4_KEY).set("V", "vec4<f32>").build()
+}
+
+/// Every generated reduce program (for shader validation tests).
+pub fn all_variants() -> Vec<ShaderSource> {
+    vec![vec4_source()]
+}
+
 /// Sums `x` viewed as [outer, len, inner] over the middle axis, times `scale`: [outer, inner].
 /// f16 input sums an f32 copy and stores the sum back as f16: reductions accumulate in f32.
 pub(crate) fn sum_axis_raw(x: &Tensor, outer: usize, len: usize, inner: usize, scale: f32) -> Result<Tensor> {
@@ -39,21 +51,32 @@ pub(crate) fn sum_axis_raw(x: &Tensor, outer: usize, len: usize, inner: usize, s
         return cast_raw(&sum, x.dtype());
     }
     let gpu = x.gpu();
-    let kernel = gpu.kernel(shader("reduce"), "sum_chunks")?;
+    // Columns in fours where they come in fours (bias gradients: a layer's width): on lavapipe a
+    // [640, 256] column sum (the attention pool's k_proj bias gradient) took 0.7 ms a launch in
+    // scalar loads, one workgroup on one core.
+    let vec4 = inner > 0 && inner.is_multiple_of(4);
+    let kernel = if vec4 {
+        gpu.generated_kernel(VEC4_KEY, "sum_chunks", vec4_source)?
+    } else {
+        gpu.kernel(shader("reduce"), "sum_chunks")?
+    };
+    // Threads a pass runs per chunk of the axis.
+    let elements = if vec4 { inner / 4 } else { inner };
     let one_pass_len = if gpu.is_software() { SOFTWARE_ONE_PASS_LEN } else { CHUNK };
     let mut current = x.clone();
     let mut len = len;
     loop {
-        let chunk = if outer * inner >= PARALLEL_OUTPUTS || len <= one_pass_len { len.max(1) } else { CHUNK };
+        let chunk =
+            if outer * elements >= PARALLEL_OUTPUTS || len <= one_pass_len { len.max(1) } else { CHUNK };
         let chunks = len.div_ceil(chunk).max(1);
         let last = chunks == 1;
-        let n = outer * chunks * inner;
+        let n = outer * chunks * elements;
         let out = Tensor::empty(gpu, &[outer * chunks * inner])?;
         let groups = grid_1d(n, WG);
         let p = Params {
             outer: outer as u32,
             len: len as u32,
-            inner: inner as u32,
+            inner: elements as u32,
             chunk: chunk as u32,
             chunks: chunks as u32,
             n: n as u32,

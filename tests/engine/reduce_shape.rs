@@ -12,6 +12,10 @@ fn sum_and_mean_over_each_axis() {
         vec![4, 1, 3, 65],
         vec![2, 1025, 3],
         vec![70_001],
+        // Inner sizes in fours (four columns a thread), one pass and several on every adapter.
+        vec![3, 640, 8],
+        vec![2, 1030, 4],
+        vec![5, 7, 12],
     ] {
         let n: usize = dims.iter().product();
         let x = random(n as u64, n, -1.0, 1.0);

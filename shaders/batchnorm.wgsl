@@ -842,22 +842,33 @@ fn grad_input_item(k: u32, c: vec4<f32>) {
     out[k] = SV(fma(V(c.x), V(dy[k]), fma(V(c.y), V(x[k]), V(c.z))));
 }
 
+// What a grouped input-gradient pass keeps of each channel c .. c + G - 1 of its group: the
+// finished coefficients (k1, k2, k3) of `grad_finish_in_pass` and the channel's statistics.
+struct GroupGrad {
+    f: array<vec4<f32>, G>,
+    st: array<vec4<f32>, G>,
+}
+
+fn group_grad(c: u32, chunk: u32, tid: u32) -> GroupGrad {
+    var gg: GroupGrad;
+    for (var g = 0u; g < G; g = g + 1u) {
+        gg.f[g] = grad_finish_in_pass(c + g, chunk, tid);
+        gg.st[g] = stats_in[c + g];
+    }
+    return gg;
+}
+
 // `grad_input_finishing` by channel groups, and with flags bit 1 `grad_input_relu_finishing`'s.
 @compute @workgroup_size(WG)
 fn grad_input_finishing_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let c = wg.y * G;
     let relu = (p.flags & 2u) != 0u;
-    var f: array<vec4<f32>, G>;
-    var st: array<vec4<f32>, G>;
-    for (var g = 0u; g < G; g = g + 1u) {
-        f[g] = grad_finish_in_pass(c + g, wg.x, tid);
-        st[g] = stats_in[c + g];
-    }
+    let gg = group_grad(c, wg.x, tid);
     let span = group_span(wg.x);
     for (var n = span.n0; n < span.n1; n = n + 1u) {
         let k = plane_item(n, c, tid);
         for (var g = 0u; g < G; g = g + 1u) {
-            grad_input_item_relu_if(k + g * p.hw, f[g], st[g], relu);
+            grad_input_item_relu_if(k + g * p.hw, gg.f[g], gg.st[g], relu);
         }
     }
 }
@@ -1074,17 +1085,12 @@ fn pooled_grad_input_item(k: u32, n: u32, i: u32, c: u32, f: vec4<f32>, st: vec4
 @compute @workgroup_size(WG)
 fn grad_input_relu_pool_finishing_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let c = wg.y * G;
-    var f: array<vec4<f32>, G>;
-    var st: array<vec4<f32>, G>;
-    for (var g = 0u; g < G; g = g + 1u) {
-        f[g] = grad_finish_in_pass(c + g, wg.x, tid);
-        st[g] = stats_in[c + g];
-    }
+    let gg = group_grad(c, wg.x, tid);
     let span = group_span(wg.x);
     for (var n = span.n0; n < span.n1; n = n + 1u) {
         let k = plane_item(n, c, tid);
         for (var g = 0u; g < G; g = g + 1u) {
-            pooled_grad_input_item(k + g * p.hw, n, tid, c + g, f[g], st[g]);
+            pooled_grad_input_item(k + g * p.hw, n, tid, c + g, gg.f[g], gg.st[g]);
         }
     }
 }

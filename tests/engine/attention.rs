@@ -311,6 +311,27 @@ impl Case {
     }
 }
 
+/// A case's Q, K, V and output gradient from `seed`, with the heads-major attention's output
+/// and gradients on `kernel`: what the other layouts must give, rearranged.
+struct HeadsMajor {
+    q: Vec<f32>,
+    k: Vec<f32>,
+    v: Vec<f32>,
+    g: Vec<f32>,
+    o: Vec<f32>,
+    dq: Vec<f32>,
+    dk: Vec<f32>,
+    dv: Vec<f32>,
+}
+
+fn heads_major(c: &Case, kernel: AttentionKernel, seed: u64) -> HeadsMajor {
+    let (q, k, v) = c.data(seed);
+    let g = random(seed + 5, c.batch * c.heads * c.lq * c.d, -1.0, 1.0);
+    let (o, dq, dk, dv) =
+        grads(c, &q, &k, &v, &g, &|q, k, v| attention::attention_with(q, k, v, c.causal, kernel).unwrap());
+    HeadsMajor { q, k, v, g, o, dq, dk, dv }
+}
+
 /// Token-major Q, K and V ([batch, len, heads, d], read through their strides) give the
 /// attention of the same values heads-major, forward and backward, on each kernel family:
 /// several heads, queries and keys of different lengths (the attention pool's one query), causal.
@@ -325,11 +346,7 @@ fn token_major_equals_heads_major_forward_and_backward() {
     ];
     for kernel in kernels() {
         for c in cases.iter().filter(|c| kernel_takes(kernel, c)) {
-            let (q, k, v) = c.data(60 + c.d as u64);
-            let g = random(65, c.batch * c.heads * c.lq * c.d, -1.0, 1.0);
-            let (want_o, dq, dk, dv) = grads(c, &q, &k, &v, &g, &|q, k, v| {
-                attention::attention_with(q, k, v, c.causal, kernel).unwrap()
-            });
+            let HeadsMajor { q, k, v, g, o: want_o, dq, dk, dv } = heads_major(c, kernel, 60 + c.d as u64);
             let leaf = |x: Vec<f32>, shape: &[usize]| Tensor::parameter(&gpu(), &x, shape).unwrap();
             let (qt, kt, vt) = (
                 leaf(c.token_q(&q), &c.token_q_shape()),
@@ -388,11 +405,7 @@ fn packed_qkv_equals_three_tensors_forward_and_backward() {
     ];
     for kernel in kernels() {
         for c in cases.iter().filter(|c| kernel_takes(kernel, c)) {
-            let (q, k, v) = c.data(90 + c.d as u64);
-            let g = random(95, c.batch * c.heads * c.lq * c.d, -1.0, 1.0);
-            let (want_o, dq, dk, dv) = grads(c, &q, &k, &v, &g, &|q, k, v| {
-                attention::attention_with(q, k, v, c.causal, kernel).unwrap()
-            });
+            let HeadsMajor { q, k, v, g, o: want_o, dq, dk, dv } = heads_major(c, kernel, 90 + c.d as u64);
             let packed = pack([&q, &k, &v], c.batch, c.heads, c.lq, c.d);
             let shape = [c.batch, c.lq, 3, c.heads, c.d];
             let qkv = Tensor::parameter(&gpu(), &packed, &shape).unwrap();

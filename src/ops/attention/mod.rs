@@ -320,17 +320,15 @@ fn check_shapes(
     if vs != ks {
         return Err(Error::shape(op, format!("V must have K's shape {ks:?}, got {vs:?}")));
     }
-    // [batch, heads, len, d] whatever the layout.
-    let (qs, ks) = match layout {
+    // [batch, heads, len, d] whatever the layout (the messages show the shapes as given).
+    let (q4, k4) = match layout {
         Layout::HeadsMajor => ([qs[0], qs[1], qs[2], qs[3]], [ks[0], ks[1], ks[2], ks[3]]),
         Layout::TokenMajor | Layout::Packed => ([qs[0], qs[2], qs[1], qs[3]], [ks[0], ks[2], ks[1], ks[3]]),
     };
-    let (shown_q, shown_k) =
-        (layout.shape(qs[0], qs[1], qs[2], qs[3]), layout.shape(ks[0], ks[1], ks[2], ks[3]));
-    if qs[0] != ks[0] || qs[1] != ks[1] || qs[3] != ks[3] {
+    if q4[0] != k4[0] || q4[1] != k4[1] || q4[3] != k4[3] {
         return Err(Error::shape(
             op,
-            format!("Q {shown_q:?} and K {shown_k:?} must agree in batch, heads and head_dim"),
+            format!("Q {qs:?} and K {ks:?} must agree in batch, heads and head_dim"),
         ));
     }
     let group_cap = opts.max_groups.unwrap_or_else(default_group_cap);
@@ -341,11 +339,11 @@ fn check_shapes(
         ));
     }
     let dims = Dims {
-        batch: qs[0],
-        heads: qs[1],
-        lq: qs[2],
-        lk: ks[2],
-        d: qs[3],
+        batch: q4[0],
+        heads: q4[1],
+        lq: q4[2],
+        lk: k4[2],
+        d: q4[3],
         causal,
         group_cap,
         dtype: Dtype::F32,
@@ -355,7 +353,7 @@ fn check_shapes(
         return Err(Error::invalid(op, format!("head_dim must be 1..={MAX_HEAD_DIM}, got {}", dims.d)));
     }
     if dims.lk == 0 && dims.lq > 0 {
-        return Err(Error::invalid(op, format!("no keys to attend to: K has shape {shown_k:?}")));
+        return Err(Error::invalid(op, format!("no keys to attend to: K has shape {ks:?}")));
     }
     if causal && dims.lq != dims.lk {
         return Err(Error::shape(

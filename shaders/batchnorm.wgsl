@@ -205,6 +205,13 @@ fn write_partial(row: u32, chunk: u32, tid: u32, s: vec2<f32>) {
     }
 }
 
+// `write_partial` of the G channels row .. row + G - 1 of a channel group.
+fn write_group_partials(row: u32, chunk: u32, tid: u32, s: array<vec2<f32>, G>) {
+    for (var g = 0u; g < G; g = g + 1u) {
+        write_partial(row + g, chunk, tid, s[g]);
+    }
+}
+
 // Per (chunk, channel): (sum of x - pivot, sum of (x - pivot)^2), pivot = the channel's first element.
 @compute @workgroup_size(WG)
 fn stats_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
@@ -302,9 +309,7 @@ fn stats_partial_pair_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(loc
             }
         }
     }
-    for (var g = 0u; g < G; g = g + 1u) {
-        write_partial(row + g, wg.x, tid, s[g]);
-    }
+    write_group_partials(row, wg.x, tid, s);
 }
 
 // `stats_partial` by channel groups.
@@ -323,9 +328,7 @@ fn stats_partial_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_in
             s[g] = s[g] + moment_item(V(x[k + g * p.hw]), q[g]);
         }
     }
-    for (var g = 0u; g < G; g = g + 1u) {
-        write_partial(c + g, wg.x, tid, s[g]);
-    }
+    write_group_partials(c, wg.x, tid, s);
 }
 
 // Mean and biased variance of channel c from its partials.
@@ -605,16 +608,22 @@ fn grad_item_relu_if(k: u32, st: vec4<f32>, relu: bool) -> vec2<f32> {
     return vec2<f32>(item_sum(g), item_sum(g * (xv - V(st.x))));
 }
 
+// The statistics of the G channels c .. c + G - 1 of a channel group.
+fn group_stats(c: u32) -> array<vec4<f32>, G> {
+    var st: array<vec4<f32>, G>;
+    for (var g = 0u; g < G; g = g + 1u) {
+        st[g] = stats_in[c + g];
+    }
+    return st;
+}
+
 // `grad_partial` by channel groups, and with flags bit 1 `grad_partial_relu`'s: the mask is
 // one select on the two loads both read.
 @compute @workgroup_size(WG)
 fn grad_partial_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let c = wg.y * G;
     let relu = (p.flags & 2u) != 0u;
-    var st: array<vec4<f32>, G>;
-    for (var g = 0u; g < G; g = g + 1u) {
-        st[g] = stats_in[c + g];
-    }
+    let st = group_stats(c);
     var s: array<vec2<f32>, G>;
     let span = group_span(wg.x);
     for (var n = span.n0; n < span.n1; n = n + 1u) {
@@ -623,9 +632,7 @@ fn grad_partial_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_inv
             s[g] = s[g] + grad_item_relu_if(k + g * p.hw, st[g], relu);
         }
     }
-    for (var g = 0u; g < G; g = g + 1u) {
-        write_partial(c + g, wg.x, tid, s[g]);
-    }
+    write_group_partials(c, wg.x, tid, s);
 }
 
 // dy where the ReLU after the norm passed it (y > 0), else 0.
@@ -850,12 +857,11 @@ struct GroupGrad {
 }
 
 fn group_grad(c: u32, chunk: u32, tid: u32) -> GroupGrad {
-    var gg: GroupGrad;
+    var f: array<vec4<f32>, G>;
     for (var g = 0u; g < G; g = g + 1u) {
-        gg.f[g] = grad_finish_in_pass(c + g, chunk, tid);
-        gg.st[g] = stats_in[c + g];
+        f[g] = grad_finish_in_pass(c + g, chunk, tid);
     }
-    return gg;
+    return GroupGrad(f, group_stats(c));
 }
 
 // `grad_input_finishing` by channel groups, and with flags bit 1 `grad_input_relu_finishing`'s.
@@ -1046,10 +1052,7 @@ fn pooled_grad_item(k: u32, n: u32, i: u32, c: u32, st: vec4<f32>) -> vec2<f32> 
 @compute @workgroup_size(WG)
 fn grad_partial_relu_pool_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
     let c = wg.y * G;
-    var st: array<vec4<f32>, G>;
-    for (var g = 0u; g < G; g = g + 1u) {
-        st[g] = stats_in[c + g];
-    }
+    let st = group_stats(c);
     var s: array<vec2<f32>, G>;
     let span = group_span(wg.x);
     for (var n = span.n0; n < span.n1; n = n + 1u) {
@@ -1058,9 +1061,7 @@ fn grad_partial_relu_pool_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin
             s[g] = s[g] + pooled_grad_item(k + g * p.hw, n, tid, c + g, st[g]);
         }
     }
-    for (var g = 0u; g < G; g = g + 1u) {
-        write_partial(c + g, wg.x, tid, s[g]);
-    }
+    write_group_partials(c, wg.x, tid, s);
 }
 
 // `grad_input_relu_finishing` with the gradient from the pooled one.

@@ -1120,9 +1120,32 @@ const MIN_GEMM_MAP: usize = 64;
 /// Whether this convolution runs as one matmul launch per image batch: 1x1, stride 1, no
 /// padding, a map that fills the matmul's tiles ([`MIN_GEMM_MAP`]), and a grid the matmul
 /// launch can hold (its tiles are at least 32 columns wide; it does not continue past the
-/// 65535 limit).
-fn pointwise_gemm(g: &Conv2dGeometry) -> bool {
-    g.is_pointwise() && g.h * g.w >= MIN_GEMM_MAP && g.h * g.w <= 32 * MAX_GROUPS && g.batch <= MAX_GROUPS
+/// 65535 limit). On the `subgroup` kernels a pass that writes at most half a subgroup's width of
+/// channels (`rows`: the forward's output channels, the data gradient's input ones) stays on the
+/// implicit GEMM ([`narrow_pass`]).
+fn pointwise_gemm(g: &Conv2dGeometry, rows: usize, kernel: Conv2dKernel, lanes: Option<u32>) -> bool {
+    g.is_pointwise()
+        && g.h * g.w >= MIN_GEMM_MAP
+        && g.h * g.w <= 32 * MAX_GROUPS
+        && g.batch <= MAX_GROUPS
+        && !narrow_pass(rows, kernel, lanes)
+}
+
+/// Whether a 1x1 pass writing `rows` channels is too narrow for the matmul's smallest row block
+/// on `kernel` at the adapter's `lanes`: at most half a subgroup's width of channels on the
+/// `subgroup` kernels, where
+/// the matmul's block of one row register per lane is then at least half padding, while the
+/// implicit GEMM's columns run across images. On lavapipe (16 lanes), 128 images of 16x16,
+/// alternated on a noisy host: the forward of 8 output channels 0.73 / 1.38 against 1.34 / 1.82
+/// ms from 8 channels and 1.26 against 1.69 ms from 32; the data gradient into 8 channels 0.76
+/// / 0.95 against 1.26 / 1.96 ms from 8 and 2.17 / 2.77 against 3.00 / 3.32 ms from 32. At 16
+/// channels and more either side the matmul stays as fast or faster (a forward into 64 at 8x8:
+/// 0.70 against 1.31-1.78 ms).
+fn narrow_pass(rows: usize, kernel: Conv2dKernel, lanes: Option<u32>) -> bool {
+    match (kernel, lanes) {
+        (Conv2dKernel::Subgroup, Some(lanes)) => 2 * rows <= lanes as usize,
+        _ => false,
+    }
 }
 
 /// Y = conv2d(X, W) + b: [N, Cout, OH, OW].
@@ -1178,7 +1201,7 @@ pub(crate) fn forward_epilogue_raw(
             }
         };
     }
-    if pointwise_gemm(g) && bias.is_none() && !epilogue {
+    if pointwise_gemm(g, g.cout, kernel, Conv2dKernel::FAMILY.lanes(x.gpu())) && bias.is_none() && !epilogue {
         // A 1x1 convolution is already a GEMM per image: Y[n] = W X[n], W shared. (With a bias
         // the implicit-GEMM kernel, which adds it in its stores, saves a pass.)
         let pr = Problem {
@@ -1216,7 +1239,7 @@ pub(crate) fn backward_data_raw(
         out.fill_(0.0)?;
         return Ok(out);
     }
-    if pointwise_gemm(g) {
+    if pointwise_gemm(g, g.cin, kernel, Conv2dKernel::FAMILY.lanes(gy.gpu())) {
         // dX[n] = W^T dY[n].
         let opts = MatmulOptions { trans_a: true, trans_b: false };
         let pr = Problem { m, n: g.h * g.w, k, batch: g.batch, batch_a: 0, batch_b: k * g.h * g.w, opts };
@@ -1569,6 +1592,27 @@ mod tests {
         assert!(!pointwise_weight_gemm(&geo(8, 8, 3, 1, 1), sub, f32), "3x3");
         assert!(!pointwise_weight_gemm(&geo(8, 8, 1, 1, 0), Conv2dKernel::Tiled, f32));
         assert!(!pointwise_weight_gemm(&geo(8, 8, 1, 1, 0), sub, Dtype::F16));
+    }
+
+    /// 1x1 stride-1 passes on maps from 64 positions run as the matmul, except on the
+    /// `subgroup` kernels those writing at most half a subgroup's width of channels. (Unit tests
+    /// cap the grid at 3 workgroups a dimension, so the map stays under 96 positions.)
+    #[test]
+    fn pointwise_passes_take_the_matmul_unless_they_write_few_channels() {
+        let geo = |h: usize, w: usize| {
+            Conv2dGeometry::new(&[3, 5, h, w], &[7, 5, 1, 1], None, Conv2dOptions::new(1, 0)).unwrap()
+        };
+        let (sub, tiled) = (Conv2dKernel::Subgroup, Conv2dKernel::Tiled);
+        assert!(pointwise_gemm(&geo(8, 9), 32, sub, Some(16)));
+        assert!(pointwise_gemm(&geo(8, 9), 9, sub, Some(16)));
+        assert!(!pointwise_gemm(&geo(8, 9), 8, sub, Some(16)), "8 channels at 16 lanes");
+        assert!(pointwise_gemm(&geo(8, 9), 8, sub, Some(8)), "8 channels at 8 lanes");
+        assert!(!pointwise_gemm(&geo(8, 9), 4, sub, Some(8)));
+        assert!(pointwise_gemm(&geo(8, 9), 1, tiled, None), "the tiled kernels keep the matmul");
+        assert!(!pointwise_gemm(&geo(7, 7), 64, sub, Some(16)), "49 positions: below the smallest map");
+        let strided =
+            Conv2dGeometry::new(&[3, 5, 8, 9], &[7, 5, 1, 1], None, Conv2dOptions::new(2, 0)).unwrap();
+        assert!(!pointwise_gemm(&strided, 64, sub, Some(16)));
     }
 
     /// Tiles are 32 rows, at most 16 in the forward and data-gradient windows (one row register

@@ -10,7 +10,7 @@ fn kernels() -> Vec<Conv2dKernel> {
 /// (batch, cin, cout, h, w, kh, kw, stride, pad, bias)
 type Case = (usize, usize, usize, usize, usize, usize, usize, usize, usize, bool);
 
-const CASES: [Case; 16] = [
+const CASES: [Case; 17] = [
     (1, 1, 1, 1, 1, 1, 1, 1, 0, false),
     (1, 3, 5, 7, 7, 3, 3, 1, 1, true),
     (2, 5, 17, 9, 8, 3, 3, 2, 1, false),
@@ -22,7 +22,10 @@ const CASES: [Case; 16] = [
     (1, 33, 40, 11, 11, 3, 3, 1, 1, true),
     // Long reductions over positions with few outputs: backward-weight splits its K.
     (4, 3, 5, 24, 24, 3, 3, 1, 1, true),
+    // 1x1s on maps of 64 positions and more: few channels written stay on the implicit GEMM
+    // (on the subgroup kernels), more take the matmul in the forward and the data gradient.
     (2, 2, 3, 33, 17, 1, 1, 1, 0, false),
+    (2, 10, 12, 8, 9, 1, 1, 1, 0, false),
     // A 7x7 stride-2 stem with 4 output channels (a 4-row tile), and 4 channels in and out.
     (3, 3, 4, 15, 14, 7, 7, 2, 3, true),
     (1, 4, 4, 9, 10, 3, 3, 1, 1, false),

@@ -491,8 +491,12 @@ fn sum_batch_oriented(a: &Tensor, b: &Tensor, pr: Problem, alpha: f32, lanes: u3
 }
 
 /// Workgroups a batch-summing matmul aims for on a software adapter: enough to keep both
-/// lavapipe threads busy to the end, as the convolution's split weight gradient does.
-const SUM_TARGET_GROUPS: usize = 128;
+/// lavapipe threads busy to the end (16 each), few enough that each sums several products, as
+/// a workgroup's start, stores and the partials' sum after cost more than a small product. On
+/// lavapipe, 128 images of the tiny model's 1x1 layers, the fastest of 21 runs at 128 / 32
+/// workgroups: 32 -> 128 channels at 4x4 1.15-1.33 / 0.79-0.84 ms, 128 -> 64 at 4x4 1.48-1.66 /
+/// 1.24-1.40 ms, 16 -> 64 at 8x8 1.87-1.92 / 0.97-1.34 ms (16 workgroups: no better).
+const SUM_TARGET_GROUPS: usize = 32;
 
 /// Products each workgroup of [`matmul_sum_batch_raw`] sums: runs that give `tiles` output
 /// tiles about [`SUM_TARGET_GROUPS`] workgroups in all, each under `max_k` reduced elements
@@ -789,7 +793,7 @@ mod tests {
             assert!(groups >= want, "{batch} {k} {tiles}: {groups} workgroups");
         }
         // On hardware only the device's fill limits a run.
-        assert_eq!(sum_run(1024, 3136, 2, None), 1024usize.div_ceil(64));
+        assert_eq!(sum_run(1024, 3136, 2, None), 1024usize.div_ceil(SUM_TARGET_GROUPS / 2));
         assert_eq!(sum_run(16, 4, 1000, None), 16);
         // A product longer than one launch fits no run.
         assert_eq!(sum_run(4, 300_000, 1, max_k), 0);

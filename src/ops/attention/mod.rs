@@ -17,10 +17,10 @@
 //!   workgroup and shared by register broadcast across its 32 owned queries.
 //! - `tiled` (shaders/attention.wgsl): workgroup-memory tiles of K/V, one query per thread; what
 //!   GPUs want, and the fallback everywhere else.
-//! - `short` (shaders/attention_short.wgsl): one invocation per (batch, head) walking all its
-//!   rows, for unmasked heads of at most [`SHORT_ROWS`] queries on CPU adapters (the attention
-//!   pools' one query), where the others' blocks of 32-64 rows mostly idle. Chosen there by shape
-//!   unless DECISIONNCE_ATTENTION names a family.
+//! - `short` (shaders/attention_short.wgsl): one subgroup per (batch, head) walking all its rows,
+//!   its lanes splitting the head dimension, for unmasked heads of at most [`SHORT_ROWS`] queries
+//!   on CPU adapters (the attention pools' one query), where the others' blocks of 32-64 rows
+//!   mostly idle. Chosen there by shape unless DECISIONNCE_ATTENTION names a family.
 //!
 //! Q, K, V, O and their gradients may be stored as f16 (all one dtype); the softmax, the
 //! log-sum-exp, delta and every accumulator stay f32.
@@ -51,7 +51,7 @@ kernel_family! {
         Subgroup = "subgroup",
         /// Workgroup-memory K/V tiles (GPUs and adapters without fixed-width subgroups).
         Tiled = "tiled",
-        /// One invocation per (batch, head) over all its rows (few-query heads on CPU adapters).
+        /// One subgroup per (batch, head) over all its rows (few-query heads on CPU adapters).
         Short = "short",
     }
     op: "attention", env: "DECISIONNCE_ATTENTION", gpu: Tiled, cpu: Tiled, subgroup: Subgroup on [4, 8, 16],
@@ -111,40 +111,60 @@ const TILED_ROWS: u32 = 64;
 /// process does). The attention pools' length is fixed by the architecture.
 pub const SHORT_ROWS: usize = 8;
 
-/// (Batch, head) pairs per workgroup of the `short` kernel.
-const SHORT_WG: usize = 8;
-
 /// The most loop iterations the `short` kernel runs in one invocation on a software adapter.
 /// lavapipe (Mesa's loop limiter) ends an invocation's loops after about 65535 iterations in
 /// all, so a longer head would come out partly unwritten: measured with 64-dimension heads, 21
 /// queries over 21 keys (~60k iterations) right, 22 (~65.8k) wrong.
 const SOFTWARE_LOOP_LIMIT: usize = 50_000;
 
-/// An upper bound on the loop iterations of one invocation of the `short` kernel, over its
-/// passes: every (query, key) pair walks the head dimension twice, every row once more.
-fn short_iterations(lq: usize, lk: usize, d: usize) -> usize {
-    (lq + 1) * (lk + 1) * (2 * d + 3)
+/// An upper bound on the loop iterations of one invocation of the `short` kernel with `lanes`
+/// lanes per head, over its passes: every (query, key) pair walks the lane's channels twice,
+/// every row once more.
+fn short_iterations(lq: usize, lk: usize, d: usize, lanes: u32) -> usize {
+    (lq + 1) * (lk + 1) * (2 * short_channels(d, lanes) + 3)
+}
+
+/// Channels each lane of the `short` kernel holds: the head dimension split over `lanes`.
+fn short_channels(d: usize, lanes: u32) -> usize {
+    d.div_ceil(lanes.max(1) as usize).max(1)
+}
+
+/// Lanes per head of the `short` kernel on `gpu`: the subgroup width where the subgroup family
+/// runs, else 1 (one invocation walks the head).
+fn short_lanes(gpu: &Gpu) -> u32 {
+    AttentionKernel::FAMILY.lanes(gpu).unwrap_or(1)
 }
 
 /// Whether the `short` kernel takes heads of `lq` queries over `lk` keys of dimension `d` on
 /// `gpu`: always on hardware adapters; on software ones within `SOFTWARE_LOOP_LIMIT`.
 pub fn short_fits(gpu: &Gpu, lq: usize, lk: usize, d: usize) -> bool {
-    !gpu.is_software() || short_iterations(lq, lk, d) <= SOFTWARE_LOOP_LIMIT
+    !gpu.is_software() || short_iterations(lq, lk, d, short_lanes(gpu)) <= SOFTWARE_LOOP_LIMIT
 }
 
-/// shaders/attention_short.wgsl for head dimension `d` on `dtype` storage (every pass).
-fn short_source(d: u32, dtype: Dtype) -> ShaderSource {
-    Template::new(shader("attention_short"), short_key(d, dtype))
+/// shaders/attention_short.wgsl for head dimension `d` on `dtype` storage (every pass), its
+/// heads split over `lanes` lanes (summed by subgroup additions where there are several).
+fn short_source(d: u32, dtype: Dtype, lanes: u32) -> ShaderSource {
+    let t = Template::new(shader("attention_short"), short_key(d, dtype, lanes))
         .storage(dtype)
         .set_u32("D", d)
-        .set_u32("WG", SHORT_WG as u32)
-        .build()
+        .set_u32("LANES", lanes)
+        .set_u32("CPL", short_channels(d as usize, lanes) as u32);
+    let t = if lanes > 1 {
+        t.fill(
+            "REDUCE",
+            "fn lanes_sum(v: f32) -> f32 {\n    return subgroupAdd(v);\n}\n\n\
+             fn lanes_sum2(v: vec2<f32>) -> vec2<f32> {\n    return subgroupAdd(v);\n}\n",
+        )
+    } else {
+        t
+    };
+    t.build()
 }
 
-fn short_key(d: u32, dtype: Dtype) -> String {
+fn short_key(d: u32, dtype: Dtype, lanes: u32) -> String {
     match dtype {
-        Dtype::F32 => format!("attention_short[d={d}]"),
-        dtype => format!("attention_short[d={d} {dtype}]"),
+        Dtype::F32 => format!("attention_short[l={lanes} d={d}]"),
+        dtype => format!("attention_short[l={lanes} d={d} {dtype}]"),
     }
 }
 
@@ -196,8 +216,10 @@ pub fn all_variants() -> Vec<ShaderSource> {
     for d in [1u32, 3, 8, 64, 128] {
         out.push(tiled_source(d, Dtype::F32));
         out.push(tiled_source(d, Dtype::F16));
-        out.push(short_source(d, Dtype::F32));
-        out.push(short_source(d, Dtype::F16));
+        for lanes in [1, 4, 16] {
+            out.push(short_source(d, Dtype::F32, lanes));
+            out.push(short_source(d, Dtype::F16, lanes));
+        }
         for pass in [Pass::Forward, Pass::BackwardQ, Pass::BackwardKv] {
             let mut shapes = vec![(1, false, Dtype::F32), (1, true, Dtype::F32)];
             if d <= 8 {
@@ -385,11 +407,13 @@ fn launch(
         gpu.require_f16("attention")?;
     }
     if kernel == AttentionKernel::Short {
-        // One invocation per (batch, head): workgroups along x, continued on y.
-        let groups = dims.bh().div_ceil(SHORT_WG);
+        // One workgroup per (batch, head): along x, continued on y.
+        let lanes = short_lanes(gpu);
+        let groups = dims.bh();
         let gx = groups.clamp(1, 65535);
         let grid = [gx as u32, groups.div_ceil(gx) as u32, 1];
-        let program = gpu.generated_kernel(&short_key(d, dtype), pass.entry(), || short_source(d, dtype))?;
+        let program = gpu
+            .generated_kernel(&short_key(d, dtype, lanes), pass.entry(), || short_source(d, dtype, lanes))?;
         let p = Params { ny: gx as u32, ..dims.params() };
         return gpu.dispatch(&program, bytemuck::bytes_of(&p), bindings, grid);
     }
@@ -452,7 +476,7 @@ fn chosen_kernel(gpu: &Gpu, opts: AttentionOptions, dims: &Dims) -> Result<Atten
                 dims.lq,
                 dims.lk,
                 dims.d,
-                short_iterations(dims.lq, dims.lk, dims.d)
+                short_iterations(dims.lq, dims.lk, dims.d, short_lanes(gpu))
             ),
         ));
     }

@@ -8,8 +8,9 @@
 // online softmax, lse in natural units; the backward recomputes the probabilities from lse and
 // takes delta = rowsum(dO * O) from `attention_delta` there).
 //
-// Lane t holds channels t, t + LANES, ... (CPL of them, in registers: the loops over them have a
-// constant count and unroll) of every row it touches; a score is the lanes' partial dot products
+// Lane t holds units t, t + LANES, ... of every row it touches (CPL of them, in registers: the
+// loops over them have a constant count and unroll; a unit is a channel, or four where D is a
+// multiple of 4); a score is the lanes' partial dot products
 // summed across the subgroup (`lanes_sum`), so every lane holds the same scores and softmax
 // statistics, and each stores its own channels. As the file stands LANES is 1 (one invocation
 // walks the whole head, no subgroup operations): the program adapters without fixed-width
@@ -22,10 +23,32 @@
 
 const D: u32 = 64u;     // head dimension
 const LANES: u32 = 1u;  // invocations per head (the subgroup width in the subgroup variant)
-const CPL: u32 = 64u;   // channels per lane: ceil(D / LANES)
+const DR: u32 = 64u;    // a row's units: D, or D / 4 where rows are read as vec4s
+const CPL: u32 = 64u;   // units per lane: ceil(DR / LANES)
 alias S = f32;
+// A unit of a row as stored (Row) and as held (F): one value, or four where D is a multiple of 4
+// (the variant sets both), so that each load brings four floats: on lavapipe a load is a per-lane
+// loop, a vec4 one costing about what two scalar ones do.
+alias Row = S;
+alias F = f32;
 // @part attention_params
-// @part attention_rows
+@group(0) @binding(1) var<storage, read> q: array<Row>;
+@group(0) @binding(2) var<storage, read> k: array<Row>;
+@group(0) @binding(3) var<storage, read> v: array<Row>;
+@group(0) @binding(4) var<storage, read_write> o: array<Row>;
+@group(0) @binding(5) var<storage, read_write> lse: array<f32>;
+@group(0) @binding(6) var<storage, read> d_o: array<Row>;
+@group(0) @binding(7) var<storage, read_write> delta: array<f32>;
+@group(0) @binding(8) var<storage, read_write> dq: array<Row>;
+@group(0) @binding(9) var<storage, read_write> dk: array<Row>;
+@group(0) @binding(10) var<storage, read_write> dv: array<Row>;
+
+// @HSUM_BEGIN
+// The sum of a unit's values.
+fn hsum(x: F) -> f32 {
+    return x;
+}
+// @HSUM_END
 
 // @REDUCE_BEGIN
 // Sum over the head's lanes, in every lane.
@@ -48,14 +71,14 @@ fn key_end(i: u32) -> u32 {
     return select(p.lk, i + 1u, p.causal != 0u);
 }
 
-// Lane t's channel u, and where it is read (channels past D, where D is not a multiple of LANES,
+// Lane t's unit u, and where it is read (units past DR, where DR is not a multiple of LANES,
 // read the row's last one and are never stored).
 fn chan(t: u32, u: u32) -> u32 {
     return t + LANES * u;
 }
 
 fn at(row: u32, c: u32) -> u32 {
-    return row + min(c, D - 1u);
+    return row + min(c, DR - 1u);
 }
 
 @compute @workgroup_size(LANES)
@@ -65,41 +88,41 @@ fn attention_forward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invoca
         return;
     }
     let hr = head_rows(head);
-    var qv: array<f32, CPL>;
-    var acc: array<f32, CPL>;
+    var qv: array<F, CPL>;
+    var acc: array<F, CPL>;
     for (var i = 0u; i < p.lq; i = i + 1u) {
-        let qrow = (hr.qb + i * hr.qs) * D;
+        let qrow = (hr.qb + i * hr.qs) * DR;
         for (var u = 0u; u < CPL; u = u + 1u) {
             let c = chan(t, u);
             // Channels past D score nothing.
-            qv[u] = select(0.0, f32(q[at(qrow, c)]) * p.qscale, c < D);
-            acc[u] = 0.0;
+            qv[u] = select(F(0.0), F(q[at(qrow, c)]) * p.qscale, c < DR);
+            acc[u] = F(0.0);
         }
         var m = MASKED;
         var l = 0.0;
         for (var j = 0u; j < key_end(i); j = j + 1u) {
-            let krow = (hr.kb + j * hr.ks) * D;
-            let vrow = (hr.vb + j * hr.vs) * D;
-            var part = 0.0;
+            let krow = (hr.kb + j * hr.ks) * DR;
+            let vrow = (hr.vb + j * hr.vs) * DR;
+            var part = F(0.0);
             for (var u = 0u; u < CPL; u = u + 1u) {
-                part = fma(qv[u], f32(k[at(krow, chan(t, u))]), part);
+                part = fma(qv[u], F(k[at(krow, chan(t, u))]), part);
             }
-            let s = lanes_sum(part);
+            let s = lanes_sum(hsum(part));
             let m_new = max(m, s);
             let corr = exp2(m - m_new);
             let e = exp2(s - m_new);
             l = fma(l, corr, e);
             for (var u = 0u; u < CPL; u = u + 1u) {
-                acc[u] = fma(e, f32(v[at(vrow, chan(t, u))]), acc[u] * corr);
+                acc[u] = fma(F(e), F(v[at(vrow, chan(t, u))]), acc[u] * corr);
             }
             m = m_new;
         }
         let inv = 1.0 / l;
-        let orow = (hr.ob + i * hr.os) * D;
+        let orow = (hr.ob + i * hr.os) * DR;
         for (var u = 0u; u < CPL; u = u + 1u) {
             let c = chan(t, u);
-            if (c < D) {
-                o[orow + c] = S(acc[u] * inv);
+            if (c < DR) {
+                o[orow + c] = Row(acc[u] * inv);
             }
         }
         if (t == 0u) {
@@ -116,41 +139,43 @@ fn attention_backward_q(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_inv
         return;
     }
     let hr = head_rows(head);
-    var qv: array<f32, CPL>;
-    var gv: array<f32, CPL>;
-    var acc: array<f32, CPL>;
+    var qv: array<F, CPL>;
+    var gv: array<F, CPL>;
+    var acc: array<F, CPL>;
     for (var i = 0u; i < p.lq; i = i + 1u) {
         let r = head * p.lq + i;
-        let qrow = (hr.qb + i * hr.qs) * D;
-        let orow = (hr.ob + i * hr.os) * D;
+        let qrow = (hr.qb + i * hr.qs) * DR;
+        let orow = (hr.ob + i * hr.os) * DR;
         for (var u = 0u; u < CPL; u = u + 1u) {
             let c = chan(t, u);
-            qv[u] = select(0.0, f32(q[at(qrow, c)]) * p.qscale, c < D);
-            gv[u] = select(0.0, f32(d_o[at(orow, c)]), c < D);
-            acc[u] = 0.0;
+            qv[u] = select(F(0.0), F(q[at(qrow, c)]) * p.qscale, c < DR);
+            gv[u] = select(F(0.0), F(d_o[at(orow, c)]), c < DR);
+            acc[u] = F(0.0);
         }
         let lse2 = lse[r] * LOG2E;
         let dl = delta[r];
         for (var j = 0u; j < key_end(i); j = j + 1u) {
-            let krow = (hr.kb + j * hr.ks) * D;
-            let vrow = (hr.vb + j * hr.vs) * D;
-            var kj: array<f32, CPL>;
-            var part = vec2<f32>(0.0);
+            let krow = (hr.kb + j * hr.ks) * DR;
+            let vrow = (hr.vb + j * hr.vs) * DR;
+            var kj: array<F, CPL>;
+            var ps = F(0.0);
+            var pdp = F(0.0);
             for (var u = 0u; u < CPL; u = u + 1u) {
                 let c = chan(t, u);
-                kj[u] = f32(k[at(krow, c)]);
-                part = vec2<f32>(fma(qv[u], kj[u], part.x), fma(gv[u], f32(v[at(vrow, c)]), part.y));
+                kj[u] = F(k[at(krow, c)]);
+                ps = fma(qv[u], kj[u], ps);
+                pdp = fma(gv[u], F(v[at(vrow, c)]), pdp);
             }
-            let sdp = lanes_sum2(part);
+            let sdp = lanes_sum2(vec2<f32>(hsum(ps), hsum(pdp)));
             let ds = exp2(sdp.x - lse2) * (sdp.y - dl);
             for (var u = 0u; u < CPL; u = u + 1u) {
-                acc[u] = fma(ds, kj[u], acc[u]);
+                acc[u] = fma(F(ds), kj[u], acc[u]);
             }
         }
         for (var u = 0u; u < CPL; u = u + 1u) {
             let c = chan(t, u);
-            if (c < D) {
-                dq[qrow + c] = S(acc[u] * p.scale);
+            if (c < DR) {
+                dq[qrow + c] = Row(acc[u] * p.scale);
             }
         }
     }
@@ -163,48 +188,50 @@ fn attention_backward_kv(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_in
     if (head >= p.bh) {
         return;
     }
-    var kv: array<f32, CPL>;
-    var vv: array<f32, CPL>;
-    var dka: array<f32, CPL>;
-    var dva: array<f32, CPL>;
+    var kv: array<F, CPL>;
+    var vv: array<F, CPL>;
+    var dka: array<F, CPL>;
+    var dva: array<F, CPL>;
     let hr = head_rows(head);
     for (var j = 0u; j < p.lk; j = j + 1u) {
-        let krow = (hr.kb + j * hr.ks) * D;
-        let vrow = (hr.vb + j * hr.vs) * D;
+        let krow = (hr.kb + j * hr.ks) * DR;
+        let vrow = (hr.vb + j * hr.vs) * DR;
         for (var u = 0u; u < CPL; u = u + 1u) {
             let c = chan(t, u);
-            kv[u] = select(0.0, f32(k[at(krow, c)]), c < D);
-            vv[u] = select(0.0, f32(v[at(vrow, c)]), c < D);
-            dka[u] = 0.0;
-            dva[u] = 0.0;
+            kv[u] = select(F(0.0), F(k[at(krow, c)]), c < DR);
+            vv[u] = select(F(0.0), F(v[at(vrow, c)]), c < DR);
+            dka[u] = F(0.0);
+            dva[u] = F(0.0);
         }
         // Under a causal mask only queries i >= j see key j.
         for (var i = select(0u, j, p.causal != 0u); i < p.lq; i = i + 1u) {
             let r = head * p.lq + i;
-            let qrow = (hr.qb + i * hr.qs) * D;
-            let orow = (hr.ob + i * hr.os) * D;
-            var qi: array<f32, CPL>;
-            var gi: array<f32, CPL>;
-            var part = vec2<f32>(0.0);
+            let qrow = (hr.qb + i * hr.qs) * DR;
+            let orow = (hr.ob + i * hr.os) * DR;
+            var qi: array<F, CPL>;
+            var gi: array<F, CPL>;
+            var ps = F(0.0);
+            var pdp = F(0.0);
             for (var u = 0u; u < CPL; u = u + 1u) {
                 let c = chan(t, u);
-                qi[u] = f32(q[at(qrow, c)]);
-                gi[u] = f32(d_o[at(orow, c)]);
-                part = vec2<f32>(fma(qi[u] * p.qscale, kv[u], part.x), fma(vv[u], gi[u], part.y));
+                qi[u] = F(q[at(qrow, c)]);
+                gi[u] = F(d_o[at(orow, c)]);
+                ps = fma(qi[u] * p.qscale, kv[u], ps);
+                pdp = fma(vv[u], gi[u], pdp);
             }
-            let sdp = lanes_sum2(part);
+            let sdp = lanes_sum2(vec2<f32>(hsum(ps), hsum(pdp)));
             let pij = exp2(sdp.x - lse[r] * LOG2E);
             let ds = pij * (sdp.y - delta[r]);
             for (var u = 0u; u < CPL; u = u + 1u) {
-                dva[u] = fma(pij, gi[u], dva[u]);
-                dka[u] = fma(ds, qi[u], dka[u]);
+                dva[u] = fma(F(pij), gi[u], dva[u]);
+                dka[u] = fma(F(ds), qi[u], dka[u]);
             }
         }
         for (var u = 0u; u < CPL; u = u + 1u) {
             let c = chan(t, u);
-            if (c < D) {
-                dk[krow + c] = S(dka[u] * p.scale);
-                dv[vrow + c] = S(dva[u]);
+            if (c < DR) {
+                dk[krow + c] = Row(dka[u] * p.scale);
+                dv[vrow + c] = Row(dva[u]);
             }
         }
     }

@@ -211,7 +211,7 @@ fn short_kernel_takes_few_query_heads_and_refuses_long_ones_on_software() {
     }
     assert_ne!(attention::default_kernel(&g, 9, 9, 64, false), AttentionKernel::Short, "past SHORT_ROWS");
     if g.is_software() {
-        let c = Case::new(1, 1, 77, 77, 64, true);
+        let c = Case::new(1, 1, 200, 200, 64, true);
         assert!(!kernel_takes(AttentionKernel::Short, &c));
         let (q, k, v) = c.data(3);
         let (qt, kt, vt) = (upload(&q, &c.q_shape()), upload(&k, &c.k_shape()), upload(&v, &c.k_shape()));
@@ -219,9 +219,9 @@ fn short_kernel_takes_few_query_heads_and_refuses_long_ones_on_software() {
             attention::attention_with(&qt, &kt, &vt, true, AttentionKernel::Short).unwrap_err().to_string();
         assert!(err.contains("short kernel") && err.contains("subgroup or tiled"), "{err}");
         assert_ne!(
-            attention::default_kernel(&g, 8, 600, 64, false),
+            attention::default_kernel(&g, 8, 2000, 64, false),
             AttentionKernel::Short,
-            "8 x 600 outruns the limit"
+            "8 x 2000 outruns the limit"
         );
     }
 }

@@ -118,15 +118,22 @@ pub const SHORT_ROWS: usize = 8;
 const SOFTWARE_LOOP_LIMIT: usize = 50_000;
 
 /// An upper bound on the loop iterations of one invocation of the `short` kernel with `lanes`
-/// lanes per head, over its passes: every (query, key) pair walks the lane's channels twice,
-/// every row once more.
+/// lanes per head, over its passes: every (query, key) pair walks the lane's units twice, every
+/// row once more.
 fn short_iterations(lq: usize, lk: usize, d: usize, lanes: u32) -> usize {
-    (lq + 1) * (lk + 1) * (2 * short_channels(d, lanes) + 3)
+    (lq + 1) * (lk + 1) * (2 * short_units(d, lanes) + 3)
 }
 
-/// Channels each lane of the `short` kernel holds: the head dimension split over `lanes`.
-fn short_channels(d: usize, lanes: u32) -> usize {
-    d.div_ceil(lanes.max(1) as usize).max(1)
+/// Whether the `short` kernel reads rows of dimension `d` as vec4s.
+fn short_vec4(d: usize) -> bool {
+    d.is_multiple_of(4)
+}
+
+/// Units (a channel, or four where the rows are read as vec4s) each lane of the `short` kernel
+/// holds: a row's units split over `lanes`.
+fn short_units(d: usize, lanes: u32) -> usize {
+    let units = if short_vec4(d) { d / 4 } else { d };
+    units.div_ceil(lanes.max(1) as usize).max(1)
 }
 
 /// Lanes per head of the `short` kernel on `gpu`: the subgroup width where the subgroup family
@@ -142,22 +149,29 @@ pub fn short_fits(gpu: &Gpu, lq: usize, lk: usize, d: usize) -> bool {
 }
 
 /// shaders/attention_short.wgsl for head dimension `d` on `dtype` storage (every pass), its
-/// heads split over `lanes` lanes (summed by subgroup additions where there are several).
+/// heads split over `lanes` lanes (summed by subgroup additions where there are several), its
+/// rows read as vec4s where `d` is a multiple of 4.
 fn short_source(d: u32, dtype: Dtype, lanes: u32) -> ShaderSource {
-    let t = Template::new(shader("attention_short"), short_key(d, dtype, lanes))
+    let vec4 = short_vec4(d as usize);
+    let mut t = Template::new(shader("attention_short"), short_key(d, dtype, lanes))
         .storage(dtype)
         .set_u32("D", d)
         .set_u32("LANES", lanes)
-        .set_u32("CPL", short_channels(d as usize, lanes) as u32);
-    let t = if lanes > 1 {
-        t.fill(
+        .set_u32("DR", if vec4 { d / 4 } else { d })
+        .set_u32("CPL", short_units(d as usize, lanes) as u32);
+    if vec4 {
+        t = t
+            .set("Row", "vec4<S>")
+            .set("F", "vec4<f32>")
+            .fill("HSUM", "fn hsum(x: F) -> f32 {\n    return (x.x + x.y) + (x.z + x.w);\n}\n");
+    }
+    if lanes > 1 {
+        t = t.fill(
             "REDUCE",
             "fn lanes_sum(v: f32) -> f32 {\n    return subgroupAdd(v);\n}\n\n\
              fn lanes_sum2(v: vec2<f32>) -> vec2<f32> {\n    return subgroupAdd(v);\n}\n",
-        )
-    } else {
-        t
-    };
+        );
+    }
     t.build()
 }
 

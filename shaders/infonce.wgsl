@@ -106,12 +106,19 @@ fn reduce_sum(t: u32, v: vec2<f32>) -> vec2<f32> {
     return r;
 }
 
-// Largest |component| of vector k over the workgroup (every lane gets it).
-fn max_abs(t: u32, base: u32, k: u32) -> f32 {
-    var m = 0.0;
-    for (var d = t; d < p.dim; d += WG) {
-        m = max(m, hmax(abs(vec_at(base, k, d))));
-    }
+// The combine kernels' workgroup: CWG = WG threads reducing through workgroup memory, or in the
+// variant for CPU adapters with fixed-width subgroups (ops/infonce.rs) one subgroup of CWG lanes
+// reducing with subgroup operations (there each workgroup barrier is a software context switch).
+const CWG: u32 = 64u;
+
+// @COMBINE_REDUCE_BEGIN
+// Sum of `v` over the combine workgroup (every lane gets it).
+fn combine_sum(t: u32, v: vec2<f32>) -> vec2<f32> {
+    return reduce_sum(t, v);
+}
+
+// Largest `m` over the combine workgroup (every lane gets it).
+fn combine_max(t: u32, m: f32) -> f32 {
     red[t] = vec2<f32>(m, 0.0);
     workgroupBarrier();
     for (var s = WG / 2u; s > 0u; s = s >> 1u) {
@@ -124,8 +131,18 @@ fn max_abs(t: u32, base: u32, k: u32) -> f32 {
     workgroupBarrier();
     return r;
 }
+// @COMBINE_REDUCE_END
 
-@compute @workgroup_size(64)
+// Largest |component| of vector k over the workgroup (every lane gets it).
+fn max_abs(t: u32, base: u32, k: u32) -> f32 {
+    var m = 0.0;
+    for (var d = t; d < p.dim; d += CWG) {
+        m = max(m, hmax(abs(vec_at(base, k, d))));
+    }
+    return combine_max(t, m);
+}
+
+@compute @workgroup_size(CWG)
 fn combine_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) t: u32) {
     let s = wid.x + wid.y * p.nx;
     if (s >= p.rows) {
@@ -139,11 +156,11 @@ fn combine_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocat
         let m = max_abs(t, base, k);
         let div = select(m, 1.0, m == 0.0);
         var ss = 0.0;
-        for (var d = t; d < p.dim; d += WG) {
+        for (var d = t; d < p.dim; d += CWG) {
             let v = vec_at(base, k, d) / div;
             ss += hsum(v * v);
         }
-        let nh = sqrt(reduce_sum(t, vec2<f32>(ss, 0.0)).x);
+        let nh = sqrt(combine_sum(t, vec2<f32>(ss, 0.0)).x);
         if (t == 0u) {
             // w v / (|v| + eps) = w / (|v / m| + eps / m) * (v / m).
             let nan = bitcast<f32>(p.nan_bits);
@@ -152,7 +169,7 @@ fn combine_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocat
         }
     }
     workgroupBarrier();
-    for (var d = t; d < p.dim; d += WG) {
+    for (var d = t; d < p.dim; d += CWG) {
         var acc = V(0.0);
         for (var k = 0u; k < p.count; k++) {
             if (used(k)) {
@@ -168,7 +185,7 @@ fn combine_forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocat
 // the second term taken as 0 where v = 0 (as PyTorch's norm backward does). With m the largest
 // |component|, q = |v / m| + eps / m and h = v / m (so |v| + eps = m q), the two terms are
 //     (w / q) / m * g   and   ((w <h, g> / |h|) / q^2) / m * h.
-@compute @workgroup_size(64)
+@compute @workgroup_size(CWG)
 fn combine_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) t: u32) {
     let s = wid.x + wid.y * p.nx;
     if (s >= p.rows) {
@@ -184,12 +201,12 @@ fn combine_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoca
         let div = select(m, 1.0, m == 0.0);
         var ss = 0.0;
         var dot = 0.0;
-        for (var d = t; d < p.dim; d += WG) {
+        for (var d = t; d < p.dim; d += CWG) {
             let h = vec_at(base, k, d) / div;
             ss += hsum(h * h);
             dot += hsum(h * g[gbase + d]);
         }
-        let r = reduce_sum(t, vec2<f32>(ss, dot));
+        let r = combine_sum(t, vec2<f32>(ss, dot));
         if (t == 0u) {
             let nh = sqrt(r.x);
             let q = nh + p.eps / m;
@@ -201,7 +218,7 @@ fn combine_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoca
         }
     }
     workgroupBarrier();
-    for (var d = t; d < p.dim; d += WG) {
+    for (var d = t; d < p.dim; d += CWG) {
         let gd = g[gbase + d];
         if (p.transitions == 1u) {
             // Vector k = x_{k+1} - x_k: frame f gets dv_{f-1} - dv_f.

@@ -145,34 +145,73 @@ impl Combine {
     }
 }
 
-/// The key of the program whose combine kernels load and store vec4s.
-const VEC4_KEY: &str = "infonce[vec4]";
+/// A program of shaders/infonce.wgsl for the combine kernels: loading and storing vec4s (for
+/// widths that are a multiple of 4: a quarter of the loads, which is what the software adapter's
+/// per-lane loads are slow at), and with `lanes` a workgroup of one subgroup that reduces with
+/// subgroup operations instead of a tree of workgroup barriers (on lavapipe each barrier is a
+/// context switch of every SIMD chunk of the workgroup).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct CombineProgram {
+    vec4: bool,
+    lanes: Option<u32>,
+}
 
-/// The program whose combine kernels load and store vec4s (for widths that are a multiple of 4):
-/// a quarter of the loads, which is what the software adapter's per-lane loads are slow at.
-fn vec4_source() -> ShaderSource {
-    Template::new(shader("infonce"), VEC4_KEY)
-        .set("V", "vec4<f32>")
-        .fill(
-            "LANES",
-            "fn hsum(v: V) -> f32 { return (v.x + v.y) + (v.z + v.w); }\n\
-             fn hmax(v: V) -> f32 { return max(max(v.x, v.y), max(v.z, v.w)); }\n",
-        )
-        .build()
+impl CombineProgram {
+    /// The program for rows of `dim` floats on `gpu`: subgroups on CPU adapters with fixed-width
+    /// ones of at most 64 lanes (the tree's width).
+    fn for_dim(gpu: &Gpu, dim: usize) -> Self {
+        let lanes = gpu.fixed_subgroup_size().filter(|&l| gpu.is_software() && (1..=64).contains(&l));
+        Self { vec4: dim.is_multiple_of(4), lanes }
+    }
+
+    fn key(self) -> String {
+        match (self.lanes, self.vec4) {
+            (None, false) => "infonce".into(),
+            (None, true) => "infonce[vec4]".into(),
+            (Some(l), false) => format!("infonce[subgroup {l}]"),
+            (Some(l), true) => format!("infonce[subgroup {l} vec4]"),
+        }
+    }
+
+    fn source(self) -> ShaderSource {
+        let mut t = Template::new(shader("infonce"), self.key());
+        if self.vec4 {
+            t = t.set("V", "vec4<f32>").fill(
+                "LANES",
+                "fn hsum(v: V) -> f32 { return (v.x + v.y) + (v.z + v.w); }\n\
+                 fn hmax(v: V) -> f32 { return max(max(v.x, v.y), max(v.z, v.w)); }\n",
+            );
+        }
+        if let Some(lanes) = self.lanes {
+            t = t.set_u32("CWG", lanes).fill(
+                "COMBINE_REDUCE",
+                "fn combine_sum(t: u32, v: vec2<f32>) -> vec2<f32> {\n    return subgroupAdd(v);\n}\n\n\
+                 fn combine_max(t: u32, m: f32) -> f32 {\n    return subgroupMax(m);\n}\n",
+            );
+        }
+        t.build()
+    }
 }
 
 /// The generated programs (for shader validation tests).
 pub fn all_variants() -> Vec<ShaderSource> {
-    vec![vec4_source()]
+    let mut out = vec![CombineProgram { vec4: true, lanes: None }.source()];
+    for lanes in [4, 16] {
+        for vec4 in [false, true] {
+            out.push(CombineProgram { vec4, lanes: Some(lanes) }.source());
+        }
+    }
+    out
 }
 
 /// The combine kernel `entry` for rows of `dim` floats, and `dim` in that program's units.
 fn combine_kernel(gpu: &Gpu, entry: &str, dim: usize) -> Result<(Arc<Kernel>, usize)> {
-    if dim.is_multiple_of(4) {
-        Ok((gpu.generated_kernel(VEC4_KEY, entry, vec4_source)?, dim / 4))
-    } else {
-        Ok((gpu.kernel(shader("infonce"), entry)?, dim))
+    let program = CombineProgram::for_dim(gpu, dim);
+    let units = if program.vec4 { dim / 4 } else { dim };
+    if program == (CombineProgram { vec4: false, lanes: None }) {
+        return Ok((gpu.kernel(shader("infonce"), entry)?, units));
     }
+    Ok((gpu.generated_kernel(&program.key(), entry, || program.source())?, units))
 }
 
 /// One workgroup per item for `n` items, spread over x and y below the 65535 per-dimension limit.

@@ -3,8 +3,8 @@
 // y = (x - mean) * rstd * weight + bias, rstd = 1 / sqrt(var + eps), var biased.
 // Forward and the input gradient come in two shapes (see ops::rows::RowKernel): one workgroup
 // per row, threads striding over the row and combining partial sums through workgroup memory
-// (GPUs), or `*_rows`, one thread per row with no barriers (CPU adapters). The forward saves
-// mean and rstd per row.
+// (GPUs), or `*_rows`, one thread per row with no barriers (CPU adapters; `*_rows4` where the
+// width is a multiple of 4, reading fours). The forward saves mean and rstd per row.
 // Activations (x, g, y and the add variant's delta and sum) are stored as S: f16 in the f16
 // variants (src/ops/layernorm.rs). Weight, bias, mean, rstd and every sum stay f32.
 // The weight and bias gradients are column sums over rows: `layernorm_params_partial` sums a
@@ -34,6 +34,14 @@ struct Params {
 @group(0) @binding(7) var<storage, read_write> rstd: array<f32>;
 @group(0) @binding(8) var<storage, read_write> dweight: array<f32>; // [chunks, width] partials
 @group(0) @binding(9) var<storage, read_write> dbias: array<f32>;
+// The same tensors as fours, for the `*_rows4` entry points (rows whose width is a multiple of 4):
+// each of a thread's loads then brings four values, where a CPU adapter's SIMD lanes pay per lane
+// for every load.
+@group(0) @binding(12) var<storage, read> x4: array<vec4<S>>;
+@group(0) @binding(13) var<storage, read> weight4: array<vec4<f32>>;
+@group(0) @binding(14) var<storage, read> bias4: array<vec4<f32>>;
+@group(0) @binding(15) var<storage, read> g4: array<vec4<S>>;
+@group(0) @binding(16) var<storage, read_write> y4: array<vec4<S>>;
 
 // row_sum / row_max and their workgroup memory: shaders/row_reduce.wgsl, spliced in at the end.
 
@@ -47,6 +55,12 @@ fn first_x(i: u32) -> f32 {
 }
 fn again_x(i: u32) -> f32 {
     return f32(x[i]);
+}
+fn first_x4(i: u32) -> vec4<f32> {
+    return vec4<f32>(x4[i]);
+}
+fn again_x4(i: u32) -> vec4<f32> {
+    return vec4<f32>(x4[i]);
 }
 // @INPUT_END
 
@@ -103,6 +117,64 @@ fn layernorm_backward_rows(@builtin(global_invocation_id) gid: vec3<u32>) {
     for (var i = 0u; i < p.width; i = i + 1u) {
         let xhat = (f32(x[base + i]) - mu) * r;
         y[base + i] = S(r * (f32(g[base + i]) * weight[i] - ma - xhat * mb));
+    }
+}
+
+// `layernorm_forward_rows` on rows of whole fours, read and written as vec4s (index i4 counts
+// fours): the same one pass for the moments, on four running sums per thread.
+@compute @workgroup_size(ROWS_WG)
+fn layernorm_forward_rows4(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let row = gid.x + gid.y * p.groups_x * ROWS_WG;
+    if (row >= p.rows) {
+        return;
+    }
+    let n4 = p.width / 4u;
+    let base = row * n4;
+    let inv_n = 1.0 / f32(p.width);
+    let k = vec4<f32>(first_x4(base).x);
+    var s = vec4<f32>(0.0);
+    var q = vec4<f32>(0.0);
+    for (var i = 0u; i < n4; i = i + 1u) {
+        let d = first_x4(base + i) - k;
+        s = s + d;
+        q = q + d * d;
+    }
+    let st = (s.x + s.y) + (s.z + s.w);
+    let ms = st * inv_n;
+    let mu = k.x + ms;
+    let qt = max(((q.x + q.y) + (q.z + q.w)) - st * ms, 0.0);
+    let r = inverseSqrt(qt * inv_n + p.eps);
+    for (var i = 0u; i < n4; i = i + 1u) {
+        y4[base + i] = vec4<S>((again_x4(base + i) - vec4<f32>(mu)) * r * weight4[i] + bias4[i]);
+    }
+    mean[row] = mu;
+    rstd[row] = r;
+}
+
+// `layernorm_backward_rows` on rows of whole fours, read and written as vec4s.
+@compute @workgroup_size(ROWS_WG)
+fn layernorm_backward_rows4(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let row = gid.x + gid.y * p.groups_x * ROWS_WG;
+    if (row >= p.rows) {
+        return;
+    }
+    let n4 = p.width / 4u;
+    let base = row * n4;
+    let mu = vec4<f32>(mean[row]);
+    let r = rstd[row];
+    var a = vec4<f32>(0.0);
+    var b = vec4<f32>(0.0);
+    for (var i = 0u; i < n4; i = i + 1u) {
+        let gw = vec4<f32>(g4[base + i]) * weight4[i];
+        a = a + gw;
+        b = b + gw * (vec4<f32>(x4[base + i]) - mu) * r;
+    }
+    let inv_n = 1.0 / f32(p.width);
+    let ma = vec4<f32>(((a.x + a.y) + (a.z + a.w)) * inv_n);
+    let mb = ((b.x + b.y) + (b.z + b.w)) * inv_n;
+    for (var i = 0u; i < n4; i = i + 1u) {
+        let xhat = (vec4<f32>(x4[base + i]) - mu) * r;
+        y4[base + i] = vec4<S>(r * (vec4<f32>(g4[base + i]) * weight4[i] - ma - xhat * mb));
     }
 }
 

@@ -139,19 +139,21 @@ fn layer_norm_raw(
         row: 0,
         _pad: 0,
     };
-    let entry = layout.entry("layernorm_forward");
+    let forward = entry(layout, "layernorm_forward", width);
+    // Each tensor at its scalar slot and its slot of fours (a kernel binds the ones it reads).
     let mut bindings = vec![weight.bind(2), bias.bind(3), out.bind(5), mean.bind(6), rstd.bind(7)];
+    bindings.extend([weight.bind(13), bias.bind(14), out.bind(16)]);
     let sum = match delta {
         Some(d) => {
             let sum = Tensor::empty_dtype(gpu, &shape, dtype)?;
-            let kernel = program(gpu, true, &entry, dtype)?;
-            bindings.extend([x.bind(1), d.bind(10), sum.bind(11)]);
+            let kernel = program(gpu, true, &forward, dtype)?;
+            bindings.extend([x.bind(1), d.bind(10), sum.bind(11), x.bind(12), d.bind(17), sum.bind(18)]);
             gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &bindings, groups)?;
             Some(sum)
         }
         None => {
-            let kernel = program(gpu, false, &entry, dtype)?;
-            bindings.push(x.bind(1));
+            let kernel = program(gpu, false, &forward, dtype)?;
+            bindings.extend([x.bind(1), x.bind(12)]);
             gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &bindings, groups)?;
             None
         }
@@ -170,13 +172,11 @@ fn layer_norm_raw(
             let input_grad = needs[..params_at].iter().any(|&n| n);
             let dx = if input_grad {
                 let dx = Tensor::empty_dtype(gpu, g.shape(), dtype)?;
-                let kernel = program(gpu, false, &layout.entry("layernorm_backward"), dtype)?;
-                gpu.dispatch(
-                    &kernel,
-                    bytemuck::bytes_of(&p),
-                    &[saved.bind(1), w.bind(2), g.bind(4), dx.bind(5), mean.bind(6), rstd.bind(7)],
-                    groups,
-                )?;
+                let kernel = program(gpu, false, &entry(layout, "layernorm_backward", width), dtype)?;
+                let mut bindings =
+                    vec![saved.bind(1), w.bind(2), g.bind(4), dx.bind(5), mean.bind(6), rstd.bind(7)];
+                bindings.extend([saved.bind(12), w.bind(13), g.bind(15), dx.bind(16)]);
+                gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &bindings, groups)?;
                 Some(dx)
             } else {
                 None
@@ -201,6 +201,15 @@ fn layer_norm_raw(
         }),
     );
     Ok((sum, normed))
+}
+
+/// The entry point of `base` for `layout` on rows of `width`: one thread per row reads fours
+/// where the width is a multiple of 4.
+fn entry(layout: RowKernel, base: &'static str, width: usize) -> String {
+    match layout {
+        RowKernel::Thread if width.is_multiple_of(4) => format!("{base}_rows4"),
+        layout => layout.entry(base),
+    }
 }
 
 /// The layer-norm program on `dtype` storage, with the residual add when `add`.
@@ -239,6 +248,17 @@ fn first_x(i: u32) -> f32 {
 }
 fn again_x(i: u32) -> f32 {
     return f32(sum[i]);
+}
+@group(0) @binding(17) var<storage, read> delta4: array<vec4<S>>;
+@group(0) @binding(18) var<storage, read_write> sum4: array<vec4<S>>;
+
+fn first_x4(i: u32) -> vec4<f32> {
+    let v = vec4<S>(vec4<f32>(x4[i]) + vec4<f32>(delta4[i]));
+    sum4[i] = v;
+    return vec4<f32>(v);
+}
+fn again_x4(i: u32) -> vec4<f32> {
+    return vec4<f32>(sum4[i]);
 }
 ",
         );

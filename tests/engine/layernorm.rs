@@ -59,7 +59,8 @@ fn layer_norm_keeps_leading_dimensions_and_rejects_bad_parameters() {
 #[test]
 fn layer_norm_backward_matches_finite_differences() {
     for layout in LAYOUTS {
-        for (rows, width) in [(1, 1), (3, 5), (2, 17)] {
+        // Widths of whole fours take the `*_rows4` kernels on CPU adapters.
+        for (rows, width) in [(1, 1), (3, 5), (2, 17), (2, 8), (3, 12)] {
             let x = random(7, rows * width, -1.0, 1.0);
             let w = random(8, width, 0.5, 1.5);
             let b = random(9, width, -0.5, 0.5);
@@ -76,8 +77,14 @@ fn layer_norm_backward_matches_finite_differences() {
 
 #[test]
 fn layer_norm_parameter_gradients_over_many_rows() {
-    // Enough rows that the weight and bias gradients are reduced in several chunks.
-    let (rows, width) = (700, 37);
+    // Enough rows that the weight and bias gradients are reduced in several chunks; a width of
+    // whole fours too (the `*_rows4` kernels on CPU adapters).
+    for (rows, width) in [(700, 37), (300, 64)] {
+        parameter_gradients_match_reference(rows, width);
+    }
+}
+
+fn parameter_gradients_match_reference(rows: usize, width: usize) {
     let x = random(11, rows * width, -2.0, 2.0);
     let w = random(12, width, 0.5, 1.5);
     let b = random(13, width, -0.5, 0.5);
@@ -107,20 +114,26 @@ fn layer_norm_parameter_gradients_over_many_rows() {
         let y = xt.layer_norm_with_kernel(&wt, &bt, LAYER_NORM_EPS, layout).unwrap();
         y.backward_with(&upload(&g, &[rows, width])).unwrap();
         assert_close(
-            &format!("{layout:?} dweight"),
+            &format!("{layout:?} {rows}x{width} dweight"),
             &wt.grad().unwrap().to_vec().unwrap(),
             &f(&dw),
             1e-3,
             1e-4,
         );
         assert_close(
-            &format!("{layout:?} dbias"),
+            &format!("{layout:?} {rows}x{width} dbias"),
             &bt.grad().unwrap().to_vec().unwrap(),
             &f(&db),
             1e-3,
             1e-4,
         );
-        assert_close(&format!("{layout:?} dx"), &xt.grad().unwrap().to_vec().unwrap(), &dx, 1e-4, 1e-3);
+        assert_close(
+            &format!("{layout:?} {rows}x{width} dx"),
+            &xt.grad().unwrap().to_vec().unwrap(),
+            &dx,
+            1e-4,
+            1e-3,
+        );
     }
 }
 

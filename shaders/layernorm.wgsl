@@ -257,4 +257,31 @@ fn layernorm_params_partial(@builtin(global_invocation_id) gid: vec3<u32>) {
     dbias[t] = db;
 }
 
+// `layernorm_params_partial` for rows of whole fours: one thread per (chunk, four columns).
+@group(0) @binding(19) var<storage, read_write> dweight4: array<vec4<f32>>;
+@group(0) @binding(20) var<storage, read_write> dbias4: array<vec4<f32>>;
+
+@compute @workgroup_size(256)
+fn layernorm_params_partial4(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let n4 = p.width / 4u;
+    let t = gid.x + gid.y * p.row;
+    if (t >= p.chunks * n4) {
+        return;
+    }
+    let col = t % n4;
+    let c = t / n4;
+    let begin = c * p.chunk;
+    let end = min(p.rows, begin + p.chunk);
+    var dw = vec4<f32>(0.0);
+    var db = vec4<f32>(0.0);
+    for (var row = begin; row < end; row = row + 1u) {
+        let i = row * n4 + col;
+        let gi = vec4<f32>(g4[i]);
+        dw = dw + gi * (vec4<f32>(x4[i]) - vec4<f32>(mean[row])) * rstd[row];
+        db = db + gi;
+    }
+    dweight4[t] = dw;
+    dbias4[t] = db;
+}
+
 // @part row_reduce

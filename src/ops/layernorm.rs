@@ -286,7 +286,9 @@ fn param_grads(
     let chunks = rows.div_ceil(chunk);
     let dw = Tensor::empty(gpu, &[chunks, width])?;
     let db = Tensor::empty(gpu, &[chunks, width])?;
-    let groups = grid_1d(chunks * width, WG);
+    // Rows of whole fours: a thread sums four columns, read as vec4s.
+    let fours = width.is_multiple_of(4);
+    let groups = grid_1d(chunks * if fours { width / 4 } else { width }, WG);
     let p = Params {
         rows: rows as u32,
         width: width as u32,
@@ -297,13 +299,11 @@ fn param_grads(
         row: row_threads(groups),
         _pad: 0,
     };
-    let kernel = program(gpu, false, "layernorm_params_partial", g.dtype())?;
-    gpu.dispatch(
-        &kernel,
-        bytemuck::bytes_of(&p),
-        &[x.bind(1), g.bind(4), mean.bind(6), rstd.bind(7), dw.bind(8), db.bind(9)],
-        groups,
-    )?;
+    let entry = if fours { "layernorm_params_partial4" } else { "layernorm_params_partial" };
+    let kernel = program(gpu, false, entry, g.dtype())?;
+    let mut bindings = vec![x.bind(1), g.bind(4), mean.bind(6), rstd.bind(7), dw.bind(8), db.bind(9)];
+    bindings.extend([x.bind(12), g.bind(15), dw.bind(19), db.bind(20)]);
+    gpu.dispatch(&kernel, bytemuck::bytes_of(&p), &bindings, groups)?;
     if chunks == 1 {
         return Ok((dw.reshape(&[width])?, db.reshape(&[width])?));
     }

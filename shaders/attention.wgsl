@@ -21,6 +21,7 @@ const D: u32 = 64u;   // head dimension
 const TK: u32 = 31u;  // rows per workgroup-memory tile (two tiles and tile_r within 16 KiB)
 const BQ: u32 = 64u;  // rows per workgroup, one per thread
 alias S = f32;
+alias Row = S; // the stored element (attention_rows.wgsl)
 // @part attention_params
 // @part attention_rows
 

@@ -32,16 +32,7 @@ alias S = f32;
 alias Row = S;
 alias F = f32;
 // @part attention_params
-@group(0) @binding(1) var<storage, read> q: array<Row>;
-@group(0) @binding(2) var<storage, read> k: array<Row>;
-@group(0) @binding(3) var<storage, read> v: array<Row>;
-@group(0) @binding(4) var<storage, read_write> o: array<Row>;
-@group(0) @binding(5) var<storage, read_write> lse: array<f32>;
-@group(0) @binding(6) var<storage, read> d_o: array<Row>;
-@group(0) @binding(7) var<storage, read_write> delta: array<f32>;
-@group(0) @binding(8) var<storage, read_write> dq: array<Row>;
-@group(0) @binding(9) var<storage, read_write> dk: array<Row>;
-@group(0) @binding(10) var<storage, read_write> dv: array<Row>;
+// @part attention_rows
 
 // @HSUM_BEGIN
 // The sum of a unit's values.

@@ -23,16 +23,7 @@ alias S = f32;
 // @part attention_params
 
 alias Row = vec4<f32>; // a row of q, k, v and their gradients: f32 when d is not a multiple of 4
-@group(0) @binding(1) var<storage, read> q: array<Row>;
-@group(0) @binding(2) var<storage, read> k: array<Row>;
-@group(0) @binding(3) var<storage, read> v: array<Row>;
-@group(0) @binding(4) var<storage, read_write> o: array<Row>;
-@group(0) @binding(5) var<storage, read_write> lse: array<f32>;
-@group(0) @binding(6) var<storage, read> d_o: array<Row>;
-@group(0) @binding(7) var<storage, read> delta: array<f32>;
-@group(0) @binding(8) var<storage, read_write> dq: array<Row>;
-@group(0) @binding(9) var<storage, read_write> dk: array<Row>;
-@group(0) @binding(10) var<storage, read_write> dv: array<Row>;
+// @part attention_rows
 
 // Every lane stays active to the end of each entry point: subgroupBroadcast needs all of them.
 

@@ -462,14 +462,17 @@ fn an_overflowing_loss_scale_backs_off_and_resumes_with_its_counters() {
 }
 
 /// Mixed precision (f16 activations, f32 master weights, dynamic loss scaling) follows the f32
-/// run on the synthetic videos: after 50 steps from the same weights and batches the median loss
-/// of the last ten steps is within 2% of f32's (the per-step losses part after two steps, as
-/// Adam's first, sign-like updates amplify the rounding, and meet again on the same plateau).
-/// The median, because one batch of 16 can spike either run's loss by 40% on the plateau (with
-/// the vectorised BatchNorm's summation order the f32 run has two such steps in its last
-/// twelve, 4.32 and 3.63 among 2.9-3.1): measured, medians 2.945 (f16) against 2.988 (f32),
-/// 1.4%, where the means give 2.968 against 3.047. Its checkpoints hold f32 tensors only and
-/// record the precision, so a resume keeps it.
+/// run on the synthetic videos: after 50 steps from the same weights and batches both runs have
+/// learned (the median loss of the last ten steps under 0.8x the first step's) and f16's is
+/// within 8% of f32's (the per-step losses part after two steps, as Adam's first, sign-like
+/// updates amplify the rounding, and meet again on the same plateau). The median, because one
+/// batch of 16 can spike either run's loss by 40% on the plateau. 8%, because the plateau itself
+/// moves with any summation order, f32 against f32 as much as f16 against f32: measured with
+/// three orders of the same code (the default kernels, `DECISIONNCE_FUSION=off`,
+/// `DECISIONNCE_ATTENTION=subgroup`) the f32 run's median was 3.027 / 2.907 / 2.872 (5.4% apart)
+/// and f16's 2.913 / 3.062 / 2.983, 3.8-5.4% from f32's, in either direction; a broken f16 step
+/// (skipped or overflowing updates) stays near the first loss, 4.8. Its checkpoints hold f32
+/// tensors only and record the precision, so a resume keeps it.
 #[test]
 fn f16_training_tracks_f32_and_checkpoints_stay_f32() {
     use decisionnce::{Dtype, io::DType};
@@ -521,8 +524,11 @@ fn f16_training_tracks_f32_and_checkpoints_stay_f32() {
         drop(lock);
     }
     let ((f32_tail, f32_losses), (f16_tail, f16_losses)) = (&tails[0], &tails[1]);
+    for (tail, l) in [(f32_tail, f32_losses), (f16_tail, f16_losses)] {
+        assert!(*tail < 0.8 * l[0], "a run that did not learn: median of the last ten {tail}, {l:?}");
+    }
     assert!(
-        (f16_tail - f32_tail).abs() <= 0.02 * f32_tail,
+        (f16_tail - f32_tail).abs() <= 0.08 * f32_tail,
         "median loss of the last ten steps: f16 {f16_tail}, f32 {f32_tail}\nf16 {f16_losses:?}\nf32 {f32_losses:?}"
     );
     std::fs::remove_dir_all(&base).unwrap();

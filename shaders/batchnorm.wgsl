@@ -61,8 +61,8 @@ struct Params {
     out_hw: u32,    // units per (image, channel) plane: (H / 2) * row4
     out_count: u32, // N * out_hw
     out_chunk: u32, // units per workgroup
+    parts: u32,     // partials per channel the statistics combine (`chunks`, or 1 after `stats_from_tiles`)
     _pad0: u32,
-    _pad1: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -96,6 +96,10 @@ struct Params {
 // The pooling passes' output, and its gradient: two pooled values per unit.
 @group(0) @binding(27) var<storage, read_write> out2: array<vec2<S>>;
 @group(0) @binding(28) var<storage, read> dy2: array<vec2<S>>;
+// The producing convolution's per-(channel, column tile) moments (`stats_from_tiles`), for x
+// and for the pair's x2.
+@group(0) @binding(29) var<storage, read> tile_part: array<vec4<f32>>;
+@group(0) @binding(30) var<storage, read> tile_part2: array<vec4<f32>>;
 
 // Sums v over the workgroup (the result is valid in thread 0). This block is the variant for
 // GPUs: a tree in workgroup memory. On CPU adapters with subgroups, src/ops/batchnorm.rs swaps
@@ -331,11 +335,49 @@ fn stats_partial_grouped(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_in
     write_group_partials(c, wg.x, tid, s);
 }
 
+// Statistics from the producing convolution's stores (src/ops/conv2d.rs, `ChannelMoments`,
+// [C, tiles, 4]; the pair's two may have different tiles): each of its column tiles left, per channel, (sum of v - q, sum of (v - q)^2, q, count) about
+// a pivot q of its own. One workgroup per channel (rows C .. 2C: the pair's x2, from
+// tile_part2) moves them all onto the pivot the other passes use, the channel's first element
+// P (sums of v - P = s + n d and of (v - P)^2 = s2 + 2 d s + n d^2, d = q - P), and writes them
+// as the channel's one partial: the passes that follow then run with `parts` = 1 and never
+// read x for its moments. P is tile 0's own pivot: the first output of the channel in tile 0
+// is output 0 of image 0, as stored, which is exactly x's first element of the channel.
+@compute @workgroup_size(WG)
+fn stats_from_tiles(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) tid: u32) {
+    var s = vec2<f32>(0.0);
+    if (wg.y < p.c) {
+        let c = wg.y;
+        let tiles = arrayLength(&tile_part) / p.c;
+        let pivot = tile_part[c * tiles].z;
+        for (var k = tid; k < tiles; k = k + WG) {
+            s = s + repivot(tile_part[c * tiles + k], pivot);
+        }
+    } else {
+        let c = wg.y - p.c;
+        let tiles = arrayLength(&tile_part2) / p.c;
+        let pivot = tile_part2[c * tiles].z;
+        for (var k = tid; k < tiles; k = k + WG) {
+            s = s + repivot(tile_part2[c * tiles + k], pivot);
+        }
+    }
+    let total = workgroup_sum(tid, s);
+    if (tid == 0u) {
+        part[wg.y] = total;
+    }
+}
+
+// A tile's (sum of v - q, sum of (v - q)^2, q, n) as sums about `pivot` instead.
+fn repivot(t: vec4<f32>, pivot: f32) -> vec2<f32> {
+    let d = t.z - pivot;
+    return vec2<f32>(t.x + t.w * d, t.y + d * (2.0 * t.x + t.w * d));
+}
+
 // Mean and biased variance of channel c from its partials.
 fn channel_moments(c: u32) -> vec2<f32> {
     var s = vec2<f32>(0.0);
-    for (var k = 0u; k < p.chunks; k = k + 1u) {
-        s = s + part_in[c * p.chunks + k];
+    for (var k = 0u; k < p.parts; k = k + 1u) {
+        s = s + part_in[c * p.parts + k];
     }
     let m = elements();
     let d = s.x / m;
@@ -355,8 +397,8 @@ fn channel_moments_wg(c: u32, tid: u32) -> vec2<f32> {
 // Row c of the partials summed, the workgroup's lanes sharing the chunks; in every thread.
 fn channel_sums_wg(c: u32, tid: u32) -> vec2<f32> {
     var s = vec2<f32>(0.0);
-    for (var k = tid; k < p.chunks; k = k + WG) {
-        s = s + part_in[c * p.chunks + k];
+    for (var k = tid; k < p.parts; k = k + WG) {
+        s = s + part_in[c * p.parts + k];
     }
     return workgroup_sum_all(tid, s);
 }
@@ -365,8 +407,8 @@ fn channel_sums_wg(c: u32, tid: u32) -> vec2<f32> {
 // `channel_sums_wg` does for one.
 fn pair_sums_wg(c: u32, tid: u32) -> vec4<f32> {
     var s = vec4<f32>(0.0);
-    for (var k = tid; k < p.chunks; k = k + WG) {
-        s = s + vec4<f32>(part_in[c * p.chunks + k], part_in[(p.c + c) * p.chunks + k]);
+    for (var k = tid; k < p.parts; k = k + WG) {
+        s = s + vec4<f32>(part_in[c * p.parts + k], part_in[(p.c + c) * p.parts + k]);
     }
     return workgroup_sum4_all(tid, s);
 }
@@ -772,8 +814,8 @@ fn grad_finish(@builtin(global_invocation_id) gid: vec3<u32>) {
         return;
     }
     var s = vec2<f32>(0.0);
-    for (var k = 0u; k < p.chunks; k = k + 1u) {
-        s = s + part_in[c * p.chunks + k];
+    for (var k = 0u; k < p.parts; k = k + 1u) {
+        s = s + part_in[c * p.parts + k];
     }
     let dw = s.y * stats_in[c].y;
     dweight[c] = dw;

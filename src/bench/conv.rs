@@ -98,6 +98,40 @@ pub fn conv2d(
     })
 }
 
+/// The forward of conv2d plain and with the output's per-channel moments summed in its
+/// stores (what a train-mode BatchNorm that follows takes), `rounds` alternations, the best
+/// median of each. The moments run's name says whether the launch could sum them.
+pub fn conv2d_vs_moments(
+    gpu: &Gpu,
+    s: ConvShape,
+    kernel: Option<Conv2dKernel>,
+    precision: Dtype,
+    rounds: usize,
+    cfg: BenchConfig,
+) -> Result<(BenchResult, BenchResult)> {
+    let kernel = kernel.unwrap_or_else(|| Conv2dKernel::for_gpu(gpu));
+    let g = s.geometry()?;
+    let x = random_tensor(gpu, &[g.batch, g.cin, g.h, g.w], 1)?.to_dtype(precision)?;
+    let w = random_tensor(gpu, &[g.cout, g.cin, g.kh, g.kw], 2)?.to_dtype(precision)?;
+    let summed = conv2d::forward_moments_raw(&x, &w, &g, kernel)?.1.is_some();
+    let suffix = if summed { "+moments" } else { "+moments (not summed here)" };
+    let name = super::with_precision(format!("conv2d{suffix}/{}", kernel.name()), precision);
+    let flops = Some(2.0 * g.macs() as f64);
+    let better = |a: Option<BenchResult>, b: BenchResult| match a {
+        Some(a) if a.median_ms <= b.median_ms => a,
+        _ => b,
+    };
+    let (mut plain, mut measured) = (None, None);
+    for _ in 0..rounds.max(1) {
+        plain = Some(better(plain, conv2d(gpu, s, Some(kernel), precision, cfg)?));
+        let m = measure(gpu, &name, &s.label(), flops, None, cfg, || {
+            conv2d::forward_moments_raw(&x, &w, &g, kernel).map(drop)
+        })?;
+        measured = Some(better(measured, m));
+    }
+    Ok((plain.expect("one round"), measured.expect("one round")))
+}
+
 /// Times the data gradient and the weight gradient of conv2d, each alone (each does as many
 /// multiply-adds as the forward), with `precision` storage.
 pub fn conv2d_backward(
@@ -248,7 +282,12 @@ fn fused_batchnorm(
         (Tensor::zeros(gpu, &[c])?, Tensor::ones(gpu, &[c])?),
         (Tensor::zeros(gpu, &[c])?, Tensor::ones(gpu, &[c])?),
     ];
-    let norm = |i: usize| NormParams { weight: &w, bias: &b, running: Some((&running[i].0, &running[i].1)) };
+    let norm = |i: usize| NormParams {
+        weight: &w,
+        bias: &b,
+        running: Some((&running[i].0, &running[i].1)),
+        moments: None,
+    };
     let opts = crate::ops::BatchNormOptions::default();
     let pass = if backward { "batchnorm-backward" } else { "batchnorm" };
     let name = super::with_precision(format!("{pass}/train/{}/{}", kernel.name(), fusion.name()), precision);
@@ -327,7 +366,7 @@ pub fn batchnorm(
     let bytes = (precision.size() * s.numel()) as f64;
     if backward {
         let gy = random_tensor(gpu, &s.dims(), 4)?.to_dtype(precision)?;
-        let (_, stats) = forward_raw(&x, &w, &b, Some((&rm, &rv)), &opts, kernel, None, false)?;
+        let (_, stats) = forward_raw(&x, &w, &b, Some((&rm, &rv)), &opts, kernel, None, false, None)?;
         let name = format!("batchnorm-backward/{mode}");
         measure(gpu, &name, &s.label(), None, Some(5.0 * bytes), cfg, || {
             backward_raw(&x, &gy, &w, &stats, &opts, kernel, Default::default(), None, true, true, true)
@@ -336,7 +375,7 @@ pub fn batchnorm(
     } else {
         let traffic = if training { 3.0 } else { 2.0 };
         measure(gpu, &format!("batchnorm/{mode}"), &s.label(), None, Some(traffic * bytes), cfg, || {
-            forward_raw(&x, &w, &b, Some((&rm, &rv)), &opts, kernel, None, false).map(drop)
+            forward_raw(&x, &w, &b, Some((&rm, &rv)), &opts, kernel, None, false, None).map(drop)
         })
     }
 }

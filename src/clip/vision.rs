@@ -25,7 +25,7 @@ fn conv_bn(conv: &Conv2d, bn: &BatchNorm2d, x: &Tensor, relu: bool) -> Result<Te
 fn conv_bn_relu_pool(conv: &Conv2d, bn: &BatchNorm2d, x: &Tensor, stride: usize) -> Result<Tensor> {
     match stride {
         1 => conv_bn(conv, bn, x, true),
-        2 if bn.training => bn.forward_relu_pool2(&conv.forward(x)?),
+        2 if bn.training => bn.forward_conv_relu_pool2(conv, x),
         _ => conv_bn(conv, bn, x, true)?.avg_pool2d(stride),
     }
 }
@@ -78,11 +78,7 @@ impl Bottleneck {
                 let pooled = if self.stride > 1 { x.avg_pool2d(self.stride)? } else { x.clone() };
                 // Train mode: the branch's norm runs inside bn3's passes, its output never stored.
                 if self.bn3.training && bn.training {
-                    return self.bn3.forward_sum_relu(
-                        &self.conv3.forward(&out)?,
-                        bn,
-                        &conv.forward(&pooled)?,
-                    );
+                    return self.bn3.forward_conv_sum_relu(&self.conv3, &out, bn, conv, &pooled);
                 }
                 conv_bn(conv, bn, &pooled, false)?
             }

@@ -2,7 +2,7 @@
 
 use super::{Module, Weights, join, like, like_opt};
 use crate::error::{Error, Result};
-use crate::ops::{BatchNormOptions, Conv2dOptions, NormParams};
+use crate::ops::{BatchNormOptions, ChannelMoments, Conv2dOptions, NormParams};
 use crate::tensor::Tensor;
 use std::cell::Cell;
 use std::sync::atomic::{AtomicI64, Ordering};
@@ -66,6 +66,15 @@ impl Conv2d {
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (w, b) = (like(&self.weight, x)?, like_opt(self.bias.as_ref(), x)?);
         x.conv2d(&w, b.as_ref(), self.opts).map_err(|e| context(&self.name, e))
+    }
+
+    /// [`Conv2d::forward`] and, without a bias, the output's moments where the convolution's
+    /// stores sum them ([`Tensor::conv2d_moments`]), for a train-mode norm that follows.
+    pub fn forward_moments(&self, x: &Tensor) -> Result<(Tensor, Option<ChannelMoments>)> {
+        if self.bias.is_some() {
+            return Ok((self.forward(x)?, None));
+        }
+        x.conv2d_moments(&like(&self.weight, x)?, self.opts).map_err(|e| context(&self.name, e))
     }
 }
 
@@ -163,18 +172,36 @@ impl BatchNorm2d {
                 .conv2d_epilogue(&w, Some(&b), conv.opts, residual, relu)
                 .map_err(|e| context(&conv.name, e));
         }
-        self.forward_act(&conv.forward(x)?, residual, relu)
+        let (y, moments) = self.conv_for_norm(conv, x)?;
+        self.forward_act_measured(&y, moments.as_ref(), residual, relu)
     }
 
     /// relu(bn(x) + residual), each part optional, in the norm's own passes
     /// ([`Tensor::batch_norm_act`]).
     pub fn forward_act(&self, x: &Tensor, residual: Option<&Tensor>, relu: bool) -> Result<Tensor> {
-        let norm = self.norm_params();
+        self.forward_act_measured(x, None, residual, relu)
+    }
+
+    /// [`BatchNorm2d::forward_act`] of an input whose moments its convolution summed.
+    fn forward_act_measured(
+        &self,
+        x: &Tensor,
+        moments: Option<&ChannelMoments>,
+        residual: Option<&Tensor>,
+        relu: bool,
+    ) -> Result<Tensor> {
+        let norm = NormParams { moments, ..self.norm_params() };
         let y = x
-            .batch_norm_act(norm.weight, norm.bias, norm.running, self.options(), residual, relu)
+            .batch_norm_params_act(norm, self.options(), residual, relu)
             .map_err(|e| context(&self.name, e))?;
         self.count_batch(&norm);
         Ok(y)
+    }
+
+    /// `conv`'s output for this norm, with its moments where the norm will use them (train
+    /// mode: the statistics are the batch's).
+    fn conv_for_norm(&self, conv: &Conv2d, x: &Tensor) -> Result<(Tensor, Option<ChannelMoments>)> {
+        if self.training { conv.forward_moments(x) } else { Ok((conv.forward(x)?, None)) }
     }
 }
 
@@ -187,6 +214,7 @@ impl BatchNorm2d {
             weight: &self.weight,
             bias: &self.bias,
             running: update.then_some((&self.running_mean, &self.running_var)),
+            moments: None,
         }
     }
 
@@ -201,7 +229,18 @@ impl BatchNorm2d {
     /// avg_pool2d(relu(self(x)), 2): a stem's last norm or a stride-2 block's middle one, in the
     /// norm's own passes in train mode ([`Tensor::batch_norm_relu_avg_pool2`]).
     pub fn forward_relu_pool2(&self, x: &Tensor) -> Result<Tensor> {
-        let norm = self.norm_params();
+        self.relu_pool2_measured(x, None)
+    }
+
+    /// avg_pool2d(relu(self(conv(x))), 2), the norm given the convolution's moments of its
+    /// output in train mode.
+    pub fn forward_conv_relu_pool2(&self, conv: &Conv2d, x: &Tensor) -> Result<Tensor> {
+        let (y, moments) = self.conv_for_norm(conv, x)?;
+        self.relu_pool2_measured(&y, moments.as_ref())
+    }
+
+    fn relu_pool2_measured(&self, x: &Tensor, moments: Option<&ChannelMoments>) -> Result<Tensor> {
+        let norm = NormParams { moments, ..self.norm_params() };
         let y = x.batch_norm_relu_avg_pool2(norm, self.options()).map_err(|e| context(&self.name, e))?;
         self.count_batch(&norm);
         Ok(y)
@@ -211,13 +250,38 @@ impl BatchNorm2d {
     /// two in one pair of passes each way in train mode ([`Tensor::batch_norm_sum_relu`]). Both
     /// norms must be in the same mode.
     pub fn forward_sum_relu(&self, x: &Tensor, other: &BatchNorm2d, x2: &Tensor) -> Result<Tensor> {
+        self.sum_relu_measured((x, None), other, (x2, None))
+    }
+
+    /// relu(self(conv(x)) + other(other_conv(x2))), each norm given its convolution's moments
+    /// of its input in train mode ([`BatchNorm2d::forward_sum_relu`]).
+    pub fn forward_conv_sum_relu(
+        &self,
+        conv: &Conv2d,
+        x: &Tensor,
+        other: &BatchNorm2d,
+        other_conv: &Conv2d,
+        x2: &Tensor,
+    ) -> Result<Tensor> {
+        let (y, moments) = self.conv_for_norm(conv, x)?;
+        let (y2, moments2) = other.conv_for_norm(other_conv, x2)?;
+        self.sum_relu_measured((&y, moments.as_ref()), other, (&y2, moments2.as_ref()))
+    }
+
+    fn sum_relu_measured(
+        &self,
+        (x, moments): (&Tensor, Option<&ChannelMoments>),
+        other: &BatchNorm2d,
+        (x2, moments2): (&Tensor, Option<&ChannelMoments>),
+    ) -> Result<Tensor> {
         if self.training != other.training {
             return Err(Error::invalid(
                 "batch_norm",
                 format!("{} and {} must both be in train mode or both in eval mode", self.name, other.name),
             ));
         }
-        let (first, second) = (self.norm_params(), other.norm_params());
+        let first = NormParams { moments, ..self.norm_params() };
+        let second = NormParams { moments: moments2, ..other.norm_params() };
         let y = x
             .batch_norm_sum_relu(first, x2, second, self.options())
             .map_err(|e| context(&format!("{} + {}", self.name, other.name), e))?;

@@ -12,6 +12,7 @@
 //! bias, the running and batch statistics, every sum and the parameter gradients are f32 either
 //! way, as the kernels' arithmetic is.
 
+use super::conv2d::ChannelMoments;
 use super::shader;
 use crate::dtype::Dtype;
 use crate::error::{Error, Result};
@@ -89,7 +90,10 @@ struct Params {
     out_hw: u32,
     out_count: u32,
     out_chunk: u32,
-    _pad: [u32; 2],
+    /// Partials per channel the finishing passes combine: `chunks`, or 1 where
+    /// `stats_from_tiles` combined a convolution's [`ChannelMoments`] first.
+    parts: u32,
+    _pad: u32,
 }
 
 /// Whether DECISIONNCE_BN_VEC4 leaves the vectorised passes on (anything but `off`, `0`, `false`).
@@ -219,7 +223,8 @@ impl Dims {
             out_hw: 0,
             out_count: 0,
             out_chunk: 0,
-            _pad: [0; 2],
+            parts: chunks as u32,
+            _pad: 0,
         }
     }
     /// The grid of every pass over the elements: (chunk, channel), or (chunk, channel group).
@@ -316,6 +321,65 @@ fn partial_sums(x: &Tensor, d: &Dims, p: &Params) -> Result<Tensor> {
     let part = Tensor::empty(x.gpu(), &[d.c, p.chunks as usize, 2])?;
     d.dispatch(d.entry("stats_partial", "stats_partial_grouped"), p, &[(1, x), (7, &part)], d.groups())?;
     Ok(part)
+}
+
+/// The moments' [C, tiles, 4] tensor, checked against the input `x` they must describe.
+fn moment_tiles<'a>(x: &Tensor, c: usize, m: &'a ChannelMoments) -> Result<&'a Tensor> {
+    let t = &m.tiles;
+    if !m.describe(x) {
+        return Err(Error::invalid("batch_norm", "the channel moments given are another tensor's"));
+    }
+    if t.shape().len() != 3 || t.shape()[0] != c || t.shape()[2] != 4 || t.dtype() != Dtype::F32 {
+        return Err(Error::shape(
+            "batch_norm",
+            format!("channel moments must be f32 [{c}, tiles, 4], got {:?} {}", t.shape(), t.dtype()),
+        ));
+    }
+    Ok(t)
+}
+
+/// The partial sums the finishing passes combine: x's own (`stats_partial`, one pass over x),
+/// or, where the producing convolution left its output's moments, those combined into one
+/// partial a channel (`stats_from_tiles`, a few reads a channel; `p.parts` becomes 1). `pair`:
+/// the second norm's input and moments too, its rows after the first's.
+fn channel_partials(
+    x: &Tensor,
+    moments: Option<&ChannelMoments>,
+    pair: Option<(&Tensor, Option<&ChannelMoments>)>,
+    d: &Dims,
+    p: &mut Params,
+) -> Result<Tensor> {
+    let gpu = x.gpu();
+    let first = moments.map(|m| moment_tiles(x, d.c, m)).transpose()?;
+    let second = match pair {
+        Some((x2, m2)) => Some((x2, m2.map(|m| moment_tiles(x2, d.c, m)).transpose()?)),
+        None => None,
+    };
+    match (first, second) {
+        (Some(t), None) => {
+            let part = Tensor::empty(gpu, &[d.c, 1, 2])?;
+            // The pair's slot, unread for one norm's rows, bound to the first's.
+            let b = [(29, t), (30, t), (7, &part)];
+            d.dispatch("stats_from_tiles", p, &b, [1, d.c as u32, 1])?;
+            p.parts = 1;
+            Ok(part)
+        }
+        (Some(t), Some((_, Some(t2)))) => {
+            let part = Tensor::empty(gpu, &[2 * d.c, 1, 2])?;
+            let b = [(29, t), (30, t2), (7, &part)];
+            d.dispatch("stats_from_tiles", p, &b, [1, 2 * d.c as u32, 1])?;
+            p.parts = 1;
+            Ok(part)
+        }
+        (_, None) => partial_sums(x, d, p),
+        (_, Some((x2, _))) => {
+            let part = Tensor::empty(gpu, &[2 * d.c, p.chunks as usize, 2])?;
+            let [chunks, c, _] = d.groups();
+            let entry = d.entry("stats_partial_pair", "stats_partial_pair_grouped");
+            d.dispatch(entry, p, &[(1, x), (19, x2), (7, &part)], [chunks, 2 * c, 1])?;
+            Ok(part)
+        }
+    }
 }
 
 /// Params flag: a ReLU after the norm (the forward passes apply it; the grouped backward passes
@@ -701,6 +765,7 @@ pub(crate) fn forward_raw(
     kernel: BatchNormKernel,
     residual: Option<&Tensor>,
     relu: bool,
+    moments: Option<&ChannelMoments>,
 ) -> Result<(Tensor, Tensor)> {
     let d = &check(x, weight, bias, running, opts, kernel)?;
     if let Some(r) = residual
@@ -718,7 +783,7 @@ pub(crate) fn forward_raw(
         let d = &if residual.is_none() { d.clone().grouped_by_channels() } else { d.clone() };
         let mut p = Epilogue { residual: residual.is_some(), relu }.params(d, opts);
         let stats = Tensor::empty(x.gpu(), &[d.c, 4])?;
-        let part = partial_sums(x, d, &p)?;
+        let part = channel_partials(x, moments, None, d, &mut p)?;
         let (rm, rv) = &running_or_scratch(x.gpu(), d.c, running, &mut p)?;
         let mut b =
             vec![(1, x), (3, weight), (4, bias), (5, &part), (8, &stats), (9, rm), (10, rv), (11, &out)];
@@ -749,6 +814,10 @@ pub struct NormParams<'a> {
     pub weight: &'a Tensor,
     pub bias: &'a Tensor,
     pub running: Option<(&'a Tensor, &'a Tensor)>,
+    /// The input's moments as the convolution that wrote it summed them
+    /// ([`Tensor::conv2d_moments`]): a train-mode norm's finishing passes then combine these
+    /// instead of reading the input once more for its statistics. Ignored elsewhere.
+    pub moments: Option<&'a ChannelMoments>,
 }
 
 /// Storage buffers the widest pair pass binds (`normalize_pair_finishing`).
@@ -829,10 +898,7 @@ pub(crate) fn pair_forward_raw(
             "the two norms' running statistics must be four buffers of their own",
         ));
     }
-    let part = Tensor::empty(gpu, &[2 * d.c, p.chunks as usize, 2])?;
-    let [chunks, c, _] = d.groups();
-    let entry = d.entry("stats_partial_pair", "stats_partial_pair_grouped");
-    d.dispatch(entry, &p, &[(1, x), (19, x2), (7, &part)], [chunks, 2 * c, 1])?;
+    let part = channel_partials(x, first.moments, Some((x2, second.moments)), d, &mut p)?;
     let stats = Tensor::empty(gpu, &[2 * d.c, 4])?;
     let out = Tensor::empty_dtype(gpu, x.shape(), x.dtype())?;
     let b = [
@@ -946,7 +1012,7 @@ pub(crate) fn relu_pool_forward_raw(
     }
     let (h, w) = (x.shape()[2], x.shape()[3]);
     let mut p = d.pool_params(Epilogue { residual: false, relu: true }.params(d, opts), w);
-    let part = partial_sums(x, d, &p)?;
+    let part = channel_partials(x, norm.moments, None, d, &mut p)?;
     let (rm, rv) = &running_or_scratch(x.gpu(), d.c, norm.running, &mut p)?;
     let stats = Tensor::empty(x.gpu(), &[d.c, 4])?;
     let out = Tensor::empty_dtype(x.gpu(), &[d.n, d.c, h / 2, w / 2], x.dtype())?;
@@ -1112,6 +1178,23 @@ impl Tensor {
         if relu { y.relu() } else { Ok(y) }
     }
 
+    /// [`Tensor::batch_norm_act`] with one norm's [`NormParams`]: in the fused passes, a
+    /// train-mode norm combines the `moments` the convolution that wrote this input left
+    /// ([`Tensor::conv2d_moments`]) instead of reading the input once more for its statistics.
+    pub fn batch_norm_params_act(
+        &self,
+        norm: NormParams,
+        opts: BatchNormOptions,
+        residual: Option<&Tensor>,
+        relu: bool,
+    ) -> Result<Tensor> {
+        if super::fusion::enabled() {
+            let kernel = BatchNormKernel::for_gpu(self.gpu());
+            return self.norm_act_fused(norm, opts, kernel, residual, relu);
+        }
+        self.batch_norm_act(norm.weight, norm.bias, norm.running, opts, residual, relu)
+    }
+
     /// The fused kernels of [`Tensor::batch_norm_act`] on a chosen reduction variant, whatever
     /// `fusion::enabled()` says (for tests and benchmarks).
     #[allow(clippy::too_many_arguments)]
@@ -1125,7 +1208,21 @@ impl Tensor {
         residual: Option<&Tensor>,
         relu: bool,
     ) -> Result<Tensor> {
-        let (out, stats) = forward_raw(self, weight, bias, running, &opts, kernel, residual, relu)?;
+        let norm = NormParams { weight, bias, running, moments: None };
+        self.norm_act_fused(norm, opts, kernel, residual, relu)
+    }
+
+    /// [`Tensor::batch_norm_fused`] with one norm's [`NormParams`], moments included.
+    pub fn norm_act_fused(
+        &self,
+        norm: NormParams,
+        opts: BatchNormOptions,
+        kernel: BatchNormKernel,
+        residual: Option<&Tensor>,
+        relu: bool,
+    ) -> Result<Tensor> {
+        let NormParams { weight, bias, running, moments } = norm;
+        let (out, stats) = forward_raw(self, weight, bias, running, &opts, kernel, residual, relu, moments)?;
         let epilogue = Epilogue { residual: residual.is_some(), relu };
         let no_forward_residual = residual.is_none();
         let (x, w) = (self.clone(), weight.clone());

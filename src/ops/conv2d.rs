@@ -428,6 +428,9 @@ struct SubgroupConv {
     window: Option<Window>,
     /// How the gathering forward and data-gradient entry points treat a lane's 4 columns.
     quads: Option<Quads>,
+    /// The forward's stores also leave the output's per-(channel, column tile) moments
+    /// ([`ChannelMoments`]).
+    moments: bool,
 }
 
 /// A gathering (windowless) forward or data-gradient pass whose written plane (oh * ow, or h * w)
@@ -500,7 +503,7 @@ impl SubgroupConv {
         let full = lanes * ra;
         let rows =
             if ra == 1 { (needed.max(1) as u32).next_multiple_of(4).clamp(full.min(4), full) } else { full };
-        Self { lanes, ra, nb, rows, storage, window: None, quads: None }
+        Self { lanes, ra, nb, rows, storage, window: None, quads: None, moments: false }
     }
     /// This program with sliding-window entry points.
     fn with_window(self, w: Window) -> Self {
@@ -509,6 +512,10 @@ impl SubgroupConv {
     /// This program with its gathering forward and data-gradient passes on whole fours.
     fn with_quads(self, q: Quads) -> Self {
         Self { quads: Some(q), ..self }
+    }
+    /// This program with a forward whose stores also sum the output's moments.
+    fn with_moments(self) -> Self {
+        Self { moments: true, ..self }
     }
     /// The entry point of `pass`: the window's where this program has one.
     fn entry(&self, pass: Pass) -> &'static str {
@@ -633,10 +640,13 @@ impl SubgroupConv {
             }
         }
         self.fmas(&mut step);
-        let store = match pass {
+        let mut store = match pass {
             Pass::Forward | Pass::BackwardData if self.quads.is_some() => self.vec4_stores(pre),
             _ => self.scalar_stores(pass),
         };
+        if pass == Pass::Forward {
+            store += &self.moment_sums();
+        }
         [setup, tap, step, store]
     }
 
@@ -767,6 +777,76 @@ impl SubgroupConv {
             }
         }
         store
+    }
+
+    /// The forward's per-channel moments of its tile, where the program has them: each row's
+    /// pivot from lane 0's first column (a real output in every tile), the lane's columns
+    /// summed about it in registers, then the rows' sums across the lanes by a transposing
+    /// butterfly: at each shuffle distance every lane keeps half of its rows and adds its
+    /// partner's half of them, so that R rows over L lanes take about R shuffles, not R whole
+    /// subgroup reductions (on lavapipe those were most of the epilogue's cost: a 4 -> 8
+    /// channel 3x3 layer 1.21x the plain forward's time with them, 1.09x without). A lane then
+    /// holds the totals of R / L rows (or, with fewer rows than lanes, shares one row's with
+    /// the lanes that differ from it only in the distances where nothing was left to halve).
+    fn moment_sums(&self) -> String {
+        let mut out = String::new();
+        if !self.moments {
+            return out;
+        }
+        let rows = self.rows();
+        out.push_str("    let tile = wg.x + wg.z * p.gx;\n");
+        for r in 0..rows {
+            let _ = writeln!(out, "    let q{r} = subgroupBroadcast(stored(acc{r}_0.x), 0u);");
+            let terms: Vec<String> = self
+                .columns()
+                .map(|(j, u, _)| format!("moment(c{j}_{u}.ok, acc{r}_{j}.{}, q{r})", COMP[u as usize]))
+                .collect();
+            let _ = writeln!(out, "    let s{r} = {};", terms.join(" + "));
+        }
+        let qs: Vec<String> = (0..rows).map(|r| format!("q{r}")).collect();
+        let _ = writeln!(out, "    let qs = array<f32, {rows}>({});", qs.join(", "));
+        let mut held: Vec<String> = (0..rows).map(|r| format!("s{r}")).collect();
+        let (mut offsets, mut shared) = (Vec::new(), 0u32);
+        let mut distance = self.lanes / 2;
+        let mut step = 0;
+        while distance >= 1 {
+            if held.len() >= 2 {
+                if held.len() % 2 == 1 {
+                    held.push("vec2<f32>(0.0)".into());
+                }
+                let half = held.len() / 2;
+                let _ = writeln!(out, "    let hi{step} = (lane & {distance}u) != 0u;");
+                let mut next = Vec::with_capacity(half);
+                for i in 0..half {
+                    let (a, b) = (&held[i], &held[i + half]);
+                    let _ = writeln!(
+                        out,
+                        "    let t{step}_{i} = select({a}, {b}, hi{step}) + subgroupShuffleXor(select({b}, {a}, hi{step}), {distance}u);"
+                    );
+                    next.push(format!("t{step}_{i}"));
+                }
+                offsets.push(format!("select(0u, {half}u, hi{step})"));
+                held = next;
+            } else {
+                let v = &held[0];
+                let _ = writeln!(out, "    let t{step}_0 = {v} + subgroupShuffleXor({v}, {distance}u);");
+                held = vec![format!("t{step}_0")];
+                shared |= distance;
+            }
+            distance /= 2;
+            step += 1;
+        }
+        let first = if offsets.is_empty() { "0u".to_string() } else { offsets.join(" + ") };
+        let _ = writeln!(out, "    let mrow = {first};");
+        let _ = writeln!(out, "    if ((lane & {shared}u) == 0u) {{");
+        for (j, v) in held.iter().enumerate() {
+            let _ = writeln!(out, "        if (mrow + {j}u < {rows}u) {{");
+            let _ =
+                writeln!(out, "            moments_store(row0 + mrow + {j}u, tile, {v}, qs[mrow + {j}u]);");
+            out.push_str("        }\n");
+        }
+        out.push_str("    }\n");
+        out
     }
 
     /// One vec4 store (`fwd_store4` or `bd_store4`) per row and column group.
@@ -914,8 +994,9 @@ impl SubgroupConv {
             Some(Quads { loads: false }) => " q4",
             Some(Quads { loads: true }) => " q4+loads",
         };
+        let moments = if self.moments { " moments" } else { "" };
         format!(
-            "conv2d_subgroup[l={} ra={} nb={}{rows}{window}{quads}{}]",
+            "conv2d_subgroup[l={} ra={} nb={}{rows}{window}{quads}{moments}{}]",
             self.lanes,
             self.ra,
             self.nb,
@@ -936,6 +1017,9 @@ impl SubgroupConv {
             .set_u32("ROWS", self.rows())
             .set_u32("COLS", self.cols())
             .fill("DECLARE", declare);
+        if !self.moments {
+            t = t.fill("MOMENTS", "");
+        }
         for (name, pass) in [("FWD", Pass::Forward), ("BD", Pass::BackwardData), ("BW", Pass::BackwardWeight)]
         {
             let [setup, tap, step, store] = self.pieces(pass);
@@ -947,7 +1031,7 @@ impl SubgroupConv {
             None => t = t.fill("WINDOW", ""),
             Some(w) => {
                 let [row, step] = self.window_pieces(Pass::Forward, w);
-                let store = self.window_stores(Pass::Forward, w);
+                let store = self.window_stores(Pass::Forward, w) + &self.moment_sums();
                 t = t.fill("FWDW_ROW", row).fill("FWDW_STEP", step).fill("FWDW_STORE", store);
                 // The data gradient's window exists for stride 1 only.
                 if w.stride == 1 {
@@ -992,6 +1076,9 @@ pub fn all_variants() -> Vec<ShaderSource> {
             // vectors, with edge loads and without.
             out.push(v.source());
             out.extend([false, true].map(|loads| v.with_quads(Quads { loads }).source()));
+            out.push(v.with_moments().source());
+            out.push(v.with_quads(Quads { loads: true }).with_moments().source());
+            out.push(v.with_window(Window { kw: 3, stride: 2, vector: None }).with_moments().source());
             for (kw, stride) in [(3, 1), (3, 2), (MAX_WINDOW, 1), (MAX_WINDOW, 2)] {
                 let pad = kw / 2;
                 for vector in [None, Some(false), Some(true)] {
@@ -1020,6 +1107,7 @@ fn program(
     storage: Storage,
     window: Option<Window>,
     quads: Option<Quads>,
+    moments: bool,
 ) -> Result<(u32, u32, Option<SubgroupConv>)> {
     match kernel {
         Conv2dKernel::Subgroup => {
@@ -1039,7 +1127,11 @@ fn program(
                 (None, Some(q)) => v.with_quads(q),
                 (None, None) => v,
             };
+            let v = if moments { v.with_moments() } else { v };
             Ok((v.rows(), v.cols(), Some(v)))
+        }
+        Conv2dKernel::Tiled if moments => {
+            Err(Error::invalid("conv2d", "only the subgroup kernels sum the output's moments"))
         }
         Conv2dKernel::Tiled => Ok((64, 64, None)),
     }
@@ -1049,7 +1141,9 @@ fn program(
 /// problems exercise the continuation of the grid on z).
 const MAX_GROUPS: usize = if cfg!(test) { 3 } else { 65535 };
 
-/// Records one launch of `pass`: a GEMM of m x n over the reduction, split `splits` ways.
+/// Records one launch of `pass`: a GEMM of m x n over the reduction, split `splits` ways. With
+/// `moments` (a forward on the subgroup kernels), also the output's [`ChannelMoments`] tiles,
+/// [m, column tiles, 4], which it returns.
 #[allow(clippy::too_many_arguments)]
 fn launch(
     pass: Pass,
@@ -1062,7 +1156,8 @@ fn launch(
     gy: Option<&Tensor>,
     bias: Option<&Tensor>,
     window: Option<Window>,
-) -> Result<()> {
+    moments: bool,
+) -> Result<Option<Tensor>> {
     let gpu = out.gpu();
     // The tiled kernels share one body across passes, so each entry point declares every input;
     // slots a pass never reads (and a missing bias) are bound to one of its real inputs.
@@ -1070,7 +1165,7 @@ fn launch(
     let storage = Storage { input: any.dtype(), out: out.dtype() };
     let quads = quads(pass, &params);
     let (rows, cols, variant) =
-        program(gpu, kernel, pass, params.m as usize, params.n as usize, storage, window, quads)?;
+        program(gpu, kernel, pass, params.m as usize, params.n as usize, storage, window, quads, moments)?;
     let k = match variant {
         Some(v) => gpu.generated_kernel(&v.key(), v.entry(pass), || v.source())?,
         None if storage == Storage::default() => gpu.kernel(shader("conv2d"), pass.entry())?,
@@ -1088,6 +1183,11 @@ fn launch(
     bindings.push(out.bind(8));
     params.has_bias = bias.is_some() as u32;
     let col_tiles = (params.n as usize).div_ceil(cols as usize);
+    let moments = match moments {
+        true => Some(Tensor::empty(gpu, &[params.m as usize, col_tiles, 4])?),
+        false => None,
+    };
+    bindings.extend(moments.as_ref().map(|m| m.bind(9)));
     let groups = if pass == Pass::BackwardWeight {
         // wg.z is the split; the columns (weight entries) are few.
         [col_tiles as u32, params.m.div_ceil(rows), splits as u32]
@@ -1107,7 +1207,8 @@ fn launch(
         let split = if splits > 1 { format!(", {splits} splits") } else { String::new() };
         format!("{}{split}", params.label())
     };
-    gpu.dispatch_shaped(&k, bytemuck::bytes_of(&params), &bindings, groups, flops, &shape)
+    gpu.dispatch_shaped(&k, bytemuck::bytes_of(&params), &bindings, groups, flops, &shape)?;
+    Ok(moments)
 }
 
 /// The smallest map (H * W) a 1x1 convolution runs on as a batched matmul. The matmul's columns
@@ -1157,6 +1258,66 @@ pub(crate) fn forward_raw(
     kernel: Conv2dKernel,
 ) -> Result<Tensor> {
     forward_epilogue_raw(x, w, bias, None, false, g, kernel)
+}
+
+/// Y = conv2d(X, W) and, where the launch can sum them in its stores, Y's [`ChannelMoments`]:
+/// the subgroup kernels' implicit GEMM (not the matmul a wide 1x1 convolution takes, nor the
+/// tiled kernels), with a non-empty reduction.
+pub(crate) fn forward_moments_raw(
+    x: &Tensor,
+    w: &Tensor,
+    g: &Conv2dGeometry,
+    kernel: Conv2dKernel,
+) -> Result<(Tensor, Option<ChannelMoments>)> {
+    let lanes = Conv2dKernel::FAMILY.lanes(x.gpu());
+    let (m, n, k) = (g.cout, g.batch * g.oh * g.ow, g.cin * g.kh * g.kw);
+    let sums = kernel == Conv2dKernel::Subgroup
+        && lanes.is_some()
+        && m * n * k > 0
+        && !pointwise_gemm(g, g.cout, kernel, lanes)
+        && moments_allowed();
+    if !sums {
+        return Ok((forward_raw(x, w, None, g, kernel)?, None));
+    }
+    same_storage(x, &[Some(w)])?;
+    let out = Tensor::empty_dtype(x.gpu(), &g.out_shape(), x.dtype())?;
+    let params = Params::new(g, m, n, k, k);
+    let win = window(Pass::Forward, g, kernel, lanes);
+    let tiles = launch(Pass::Forward, kernel, &out, params, 1, Some(x), Some(w), None, None, win, true)?
+        .ok_or_else(|| Error::invalid("conv2d", "the launch left no moments"))?;
+    let moments = ChannelMoments { tiles, of: out.detach() };
+    Ok((out, Some(moments)))
+}
+
+/// Whether DECISIONNCE_CONV_MOMENTS leaves the forward's moment sums on (anything but `off`,
+/// `0`, `false`): off, every train-mode norm sums its input itself, for comparison.
+fn moments_allowed() -> bool {
+    static OFF: OnceLock<bool> = OnceLock::new();
+    !super::switched_off(&OFF, "DECISIONNCE_CONV_MOMENTS")
+}
+
+/// What a convolution's stores measured of its output for a train-mode BatchNorm that follows
+/// ([`Tensor::conv2d_moments`]): per output channel and column tile of the launch, (sum of y - q,
+/// sum of (y - q)^2, q, count), q a pivot of the tile's own, as a [C, tiles, 4] tensor. The norm
+/// combines these instead of reading its input once more for its statistics
+/// ([`crate::ops::NormParams::moments`]).
+#[derive(Clone, Debug)]
+pub struct ChannelMoments {
+    pub(crate) tiles: Tensor,
+    /// The output they describe (its storage, to refuse them for any other tensor).
+    of: Tensor,
+}
+
+impl ChannelMoments {
+    /// The [C, tiles, 4] sums: per tile (sum of y - q, sum of (y - q)^2, q, count).
+    pub fn tiles(&self) -> &Tensor {
+        &self.tiles
+    }
+
+    /// Whether these are the moments of `x`.
+    pub fn describe(&self, x: &Tensor) -> bool {
+        self.of.same_storage(x) && self.of.shape() == x.shape()
+    }
 }
 
 /// Y = relu(conv2d(X, W) + b + residual), the residual and the ReLU optional, applied in the
@@ -1218,7 +1379,7 @@ pub(crate) fn forward_epilogue_raw(
     let mut params = Params::new(g, m, n, k, k);
     params.flags = residual.is_some() as u32 | (relu as u32) << 1;
     let win = window(Pass::Forward, g, kernel, Conv2dKernel::FAMILY.lanes(x.gpu()));
-    launch(Pass::Forward, kernel, &out, params, 1, Some(x), Some(w), residual, bias, win)?;
+    launch(Pass::Forward, kernel, &out, params, 1, Some(x), Some(w), residual, bias, win, false)?;
     Ok(out)
 }
 
@@ -1247,7 +1408,7 @@ pub(crate) fn backward_data_raw(
     }
     let params = Params::new(g, m, n, k, k);
     let win = window(Pass::BackwardData, g, kernel, Conv2dKernel::FAMILY.lanes(gy.gpu()));
-    launch(Pass::BackwardData, kernel, &out, params, 1, None, Some(w), Some(gy), None, win)?;
+    launch(Pass::BackwardData, kernel, &out, params, 1, None, Some(w), Some(gy), None, win, false)?;
     Ok(out)
 }
 
@@ -1362,13 +1523,25 @@ fn backward_weight_with(
     // The window's columns are each kernel row's taps padded to 4.
     let n_cols = if win.is_some() { g.cin * g.kh * 4 } else { n };
     let (rows, cols, _) =
-        program(gpu, kernel, Pass::BackwardWeight, m, n_cols, Storage::default(), win, None)?;
+        program(gpu, kernel, Pass::BackwardWeight, m, n_cols, Storage::default(), win, None, false)?;
     let tiles = m.div_ceil(rows as usize) * n_cols.div_ceil(cols as usize);
     let (splits, chunk) =
         weight_splits(k_total, tiles, gpu.is_software().then(|| software_max_chunk(kernel)));
     let partial = Tensor::empty(gpu, &[splits * m * n])?;
     let params = Params::new(g, m, n_cols, chunk, k_total);
-    launch(Pass::BackwardWeight, kernel, &partial, params, splits, Some(x), None, Some(gy), None, win)?;
+    launch(
+        Pass::BackwardWeight,
+        kernel,
+        &partial,
+        params,
+        splits,
+        Some(x),
+        None,
+        Some(gy),
+        None,
+        win,
+        false,
+    )?;
     let full = if splits > 1 { sum_axis_raw(&partial, 1, splits, m * n, 1.0)? } else { partial };
     cast_raw(&full, x.dtype())?.reshape(&shape)
 }
@@ -1401,6 +1574,31 @@ impl Tensor {
     /// optional `bias` `[Cout]`, as PyTorch's `conv2d` (zero padding, no dilation or groups).
     pub fn conv2d(&self, weight: &Tensor, bias: Option<&Tensor>, opts: Conv2dOptions) -> Result<Tensor> {
         self.conv2d_with(weight, bias, opts, Conv2dKernel::for_gpu(self.gpu()))
+    }
+
+    /// [`Tensor::conv2d`] without a bias, and the output's per-channel moments where the
+    /// convolution's stores can sum them (the subgroup kernels' implicit GEMM; `None` elsewhere):
+    /// a train-mode BatchNorm given them ([`crate::ops::NormParams::moments`]) skips its own
+    /// pass over the output for its statistics. The moments carry no gradient; the output's is
+    /// the convolution's.
+    pub fn conv2d_moments(
+        &self,
+        weight: &Tensor,
+        opts: Conv2dOptions,
+    ) -> Result<(Tensor, Option<ChannelMoments>)> {
+        self.conv2d_moments_with(weight, opts, Conv2dKernel::for_gpu(self.gpu()))
+    }
+
+    /// [`Tensor::conv2d_moments`] on a chosen kernel family.
+    pub fn conv2d_moments_with(
+        &self,
+        weight: &Tensor,
+        opts: Conv2dOptions,
+        kernel: Conv2dKernel,
+    ) -> Result<(Tensor, Option<ChannelMoments>)> {
+        let g = Conv2dGeometry::new(self.shape(), weight.shape(), None, opts)?;
+        let (out, moments) = forward_moments_raw(self, weight, &g, kernel)?;
+        Ok((self.record_conv2d(out, weight, None, None, false, g, kernel), moments))
     }
 
     /// As [`Tensor::conv2d`] on a chosen kernel family (for benchmarks and tests).
@@ -1442,6 +1640,23 @@ impl Tensor {
     ) -> Result<Tensor> {
         let g = Conv2dGeometry::new(self.shape(), weight.shape(), bias.map(|b| b.shape()), opts)?;
         let out = forward_epilogue_raw(self, weight, bias, residual, relu, &g, kernel)?;
+        Ok(self.record_conv2d(out, weight, bias, residual, relu, g, kernel))
+    }
+
+    /// Records `out`, this input's convolution with `weight` (and the bias, the residual and
+    /// the ReLU it was given), on the tape: the backward masks the output gradient by y > 0
+    /// after a ReLU, then runs the convolution's passes.
+    #[allow(clippy::too_many_arguments)] // the op's own inputs, each optional part spelled out
+    fn record_conv2d(
+        &self,
+        out: Tensor,
+        weight: &Tensor,
+        bias: Option<&Tensor>,
+        residual: Option<&Tensor>,
+        relu: bool,
+        g: Conv2dGeometry,
+        kernel: Conv2dKernel,
+    ) -> Tensor {
         // Backward needs W only for dX and X only for dW: keep only what some gradient will use.
         let x = weight.requires_grad().then(|| self.clone());
         let w = self.requires_grad().then(|| weight.clone());
@@ -1456,7 +1671,7 @@ impl Tensor {
             inputs.push(r);
             inputs.len() - 1
         });
-        Ok(out.record(
+        out.record(
             "conv2d",
             &inputs,
             Box::new(move |gy, needs| {
@@ -1485,7 +1700,7 @@ impl Tensor {
                 }
                 Ok(grads)
             }),
-        ))
+        )
     }
 }
 
@@ -1825,7 +2040,7 @@ mod tests {
                         let k = cin * kh * kw;
                         let params = Params::new(&g, cout, n * g.oh * g.ow, k, k);
                         let (x, wt, b) = (Some(&x), Some(&wt), Some(&b));
-                        launch(Pass::Forward, kernel, &out, params, 1, x, wt, None, b, win).unwrap();
+                        launch(Pass::Forward, kernel, &out, params, 1, x, wt, None, b, win, false).unwrap();
                         close(&format!("{what} forward"), &out, &want);
                     }
                 }
@@ -1839,7 +2054,8 @@ mod tests {
                         let k = cout * kh * kw;
                         let params = Params::new(&g, cin, n * h * w, k, k);
                         let (wt, gy) = (Some(&wt), Some(&gy));
-                        launch(Pass::BackwardData, kernel, &out, params, 1, None, wt, gy, None, win).unwrap();
+                        launch(Pass::BackwardData, kernel, &out, params, 1, None, wt, gy, None, win, false)
+                            .unwrap();
                         close(&format!("{what} dX"), &out, &want);
                     }
                 }

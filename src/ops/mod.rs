@@ -21,7 +21,7 @@ pub mod similarity;
 pub mod softmax;
 
 pub use batchnorm::{BatchNormKernel, BatchNormOptions, NormParams};
-pub use conv2d::{Conv2dKernel, Conv2dOptions};
+pub use conv2d::{ChannelMoments, Conv2dKernel, Conv2dOptions};
 pub use elementwise::Unary;
 pub use linear::Activation;
 pub use matmul::{MatmulKernel, MatmulOptions};

@@ -466,6 +466,7 @@ impl PairCase {
             weight: &leaves[3 * i + 1],
             bias: &leaves[3 * i + 2],
             running: running.then_some((&stats[i].0, &stats[i].1)),
+            moments: None,
         };
         let y = forward(&leaves, [norm(0), norm(1)]);
         let gy = Tensor::from_slice_dtype(&g, &self.first.gy, shape, dtype).unwrap();
@@ -587,6 +588,7 @@ fn norm_pair_gradients_match_finite_differences() {
                     weight: &t[3 * i + 1],
                     bias: &t[3 * i + 2],
                     running: Some((&running[i].0, &running[i].1)),
+                    moments: None,
                 };
                 t[0].batch_norm_pair_fused(norm(0), &t[3], norm(1), BatchNormOptions::default(), kernel)
             },
@@ -607,7 +609,7 @@ fn norm_pair_bad_arguments_are_errors() {
     let (rm2, rv2) = (upload(&[0.0; 3], &[3]), upload(&[1.0; 3], &[3]));
     let kernel = BatchNormKernel::for_gpu(&g);
     let train = BatchNormOptions::default();
-    let norm = |running| NormParams { weight: &w, bias: &b, running };
+    let norm = |running| NormParams { weight: &w, bias: &b, running, moments: None };
     let err =
         |x2: &Tensor, a, b2, opts| x.batch_norm_pair_fused(a, x2, b2, opts, kernel).unwrap_err().to_string();
     let other = upload(&random(491, 12, -1.0, 1.0), &[1, 3, 4]);
@@ -642,7 +644,7 @@ fn run_relu_pool(
     let x = Tensor::from_slice_dtype(&g, &case.x, shape, dtype).unwrap().requires_grad_();
     let (w, b) = (Tensor::parameter(&g, wd, &[c]).unwrap(), Tensor::parameter(&g, bd, &[c]).unwrap());
     let (rm_t, rv_t) = (upload(rm, &[c]), upload(rv, &[c]));
-    let norm = NormParams { weight: &w, bias: &b, running: running.then_some((&rm_t, &rv_t)) };
+    let norm = NormParams { weight: &w, bias: &b, running: running.then_some((&rm_t, &rv_t)), moments: None };
     let y = forward(&x, norm);
     let pooled = [shape[0], c, shape[2] / 2, shape[3] / 2];
     assert_eq!(y.shape(), pooled);
@@ -745,7 +747,7 @@ fn norm_relu_pool_gradients_match_finite_differences() {
             &format!("avg_pool2d(relu(batch_norm(x)), 2), train, {shape:?}"),
             &inputs,
             &|t| {
-                let norm = NormParams { weight: &t[1], bias: &t[2], running: None };
+                let norm = NormParams { weight: &t[1], bias: &t[2], running: None, moments: None };
                 t[0].batch_norm_relu_pool_fused(norm, BatchNormOptions::default(), kernel)
             },
             1e-3,
@@ -774,7 +776,7 @@ fn norm_relu_pool_falls_back_where_it_cannot_run() {
         let (wd, bd, rm, rv) = &case.params;
         let (w, b) = (upload(wd, &[c]), upload(bd, &[c]));
         let (rm_t, rv_t) = (upload(rm, &[c]), upload(rv, &[c]));
-        let norm = NormParams { weight: &w, bias: &b, running: Some((&rm_t, &rv_t)) };
+        let norm = NormParams { weight: &w, bias: &b, running: Some((&rm_t, &rv_t)), moments: None };
         let e = x.batch_norm_relu_pool_fused(norm, opts, kernel).unwrap_err().to_string();
         assert!(e.contains("the pooling passes cannot run") && e.contains(says), "{shape:?}: {e}");
         let y = x.batch_norm_relu_avg_pool2(norm, opts).unwrap().to_vec().unwrap();

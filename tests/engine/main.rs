@@ -9,6 +9,7 @@ mod clip_model;
 mod common;
 mod concat;
 mod conv;
+mod conv_moments;
 mod device;
 mod dtype;
 mod elementwise;

@@ -159,6 +159,11 @@ struct Conv2dArgs {
     /// alternating with the convolution.
     #[arg(long)]
     vs_gemm: bool,
+    /// Also time the forward that sums its output's per-channel moments in its stores (what a
+    /// train-mode BatchNorm after it takes instead of reading the output again), alternating
+    /// with the plain forward.
+    #[arg(long, conflicts_with_all = ["vs_gemm", "backward"])]
+    moments: bool,
 }
 
 #[derive(Args)]
@@ -532,7 +537,8 @@ impl InfonceArgs {
 
 impl Conv2dArgs {
     fn run(self, b: &Bench) -> Result<()> {
-        let Self { batch, cin, cout, hw, kernel, stride, pad, backward, variant, vs_gemm, tiny } = self;
+        let Self { batch, cin, cout, hw, kernel, stride, pad, backward, variant, vs_gemm, tiny, moments } =
+            self;
         let shapes = match (cin, cout, hw, kernel) {
             (None, None, None, None) if tiny => conv::tiny_conv_suite(batch.unwrap_or(128)),
             (None, None, None, None) => conv::conv_suite(batch.unwrap_or(2)),
@@ -547,7 +553,17 @@ impl Conv2dArgs {
             }
         };
         b.each("conv2d", shapes, |s| {
-            if vs_gemm && !backward {
+            if moments {
+                let (plain, summed) = conv::conv2d_vs_moments(b.gpu, s, variant, b.precision, 3, b.cfg)?;
+                print(&plain, b.json)?;
+                print(&summed, b.json)?;
+                if !b.json {
+                    outln!(
+                        "  with moments / plain: {:.2}x the time (best median of 3 alternating rounds each)",
+                        summed.median_ms / plain.median_ms
+                    )?;
+                }
+            } else if vs_gemm && !backward {
                 let (c, g) = conv::conv_vs_gemm(b.gpu, s, variant, 3, b.cfg)?;
                 print(&c, b.json)?;
                 print(&g, b.json)?;

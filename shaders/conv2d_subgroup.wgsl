@@ -235,36 +235,8 @@ fn bd_store4(c: BdCol, row: u32, v: vec4<f32>) {
 
 // @MOMENTS_BEGIN
 // ---- the output's moments for a train-mode BatchNorm that follows (src/ops/conv2d.rs,
-// `ChannelMoments`) ----
-//
-// A forward program generated with moments also leaves, per output channel and column tile,
-// (sum of y - q, sum of (y - q)^2, q, count) over the tile's outputs, q the tile's first output
-// of the channel (a pivot against cancellation, as the norm's own partial sums take one), each
-// y as stored. The norm then never reads its input for its statistics. The sums stay in the
-// lanes' registers until a butterfly of shuffles sums them across the lanes (src/ops/conv2d.rs).
-
-@group(0) @binding(9) var<storage, read_write> moments: array<vec4<f32>>;
-
-// A value as the output stores it.
-fn stored(v: f32) -> f32 {
-    return f32(O(v));
-}
-
-// One output's share of its tile's (sum of y - q, sum of (y - q)^2).
-fn moment(ok: bool, v: f32, q: f32) -> vec2<f32> {
-    let d = stored(v) - q;
-    return select(vec2<f32>(0.0), vec2<f32>(d, d * d), ok);
-}
-
-// Channel `row`'s moments of column tile `tile`: its sums over the tile `s` and its pivot `q`;
-// the tile's count of outputs is its columns inside the GEMM's.
-fn moments_store(row: u32, tile: u32, s: vec2<f32>, q: f32) {
-    let tiles = (p.n + COLS - 1u) / COLS;
-    if (row < p.m && tile < tiles) {
-        let count = min(COLS, p.n - tile * COLS);
-        moments[row * tiles + tile] = vec4<f32>(s.x, s.y, q, f32(count));
-    }
-}
+// `ChannelMoments`; kept only by the programs generated with them) ----
+// @part output_moments
 // @MOMENTS_END
 
 // @WINDOW_BEGIN

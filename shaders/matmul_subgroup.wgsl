@@ -19,6 +19,14 @@ const COLS: u32 = 32u;        // 4 * LANES * NB
 // @part matmul_params
 // @part matmul_vec4
 
+// @MOMENTS_BEGIN
+// The output's moments (a 1x1 convolution's for the train-mode BatchNorm that follows; kept only
+// by the programs generated with them): C's rows are its channels, one image's positions its
+// columns, one image a grid z.
+alias O = S;
+// @part output_moments
+// @MOMENTS_END
+
 // @STORE4_BEGIN
 // Four bounds-checked stores of one vec4 of C at (row, col .. col+4). Where N is a multiple of 4
 // src/ops/matmul/subgroup.rs replaces this region with one vec4 store (lavapipe's per-lane store

@@ -20,10 +20,10 @@
 
 use super::cast::cast_raw;
 use super::elementwise::{broadcast_strides, strided_copy, unary_backward_raw};
-use super::matmul::{Problem, matmul_raw, matmul_sum_batch_raw};
+use super::matmul::{Problem, matmul_moments_raw, matmul_raw, matmul_sum_batch_raw};
 use super::reduce::sum_axis_raw;
-use super::shader;
 use super::{MatmulKernel, MatmulOptions, Unary};
+use super::{output_moments, shader};
 use crate::dtype::Dtype;
 use crate::error::{Error, Result};
 use crate::gpu::family::kernel_family;
@@ -779,74 +779,15 @@ impl SubgroupConv {
         store
     }
 
-    /// The forward's per-channel moments of its tile, where the program has them: each row's
-    /// pivot from lane 0's first column (a real output in every tile), the lane's columns
-    /// summed about it in registers, then the rows' sums across the lanes by a transposing
-    /// butterfly: at each shuffle distance every lane keeps half of its rows and adds its
-    /// partner's half of them, so that R rows over L lanes take about R shuffles, not R whole
-    /// subgroup reductions (on lavapipe those were most of the epilogue's cost: a 4 -> 8
-    /// channel 3x3 layer 1.21x the plain forward's time with them, 1.09x without). A lane then
-    /// holds the totals of R / L rows (or, with fewer rows than lanes, shares one row's with
-    /// the lanes that differ from it only in the distances where nothing was left to halve).
+    /// The forward's per-channel moments of its tile ([`output_moments::tile_sums`]), where
+    /// the program has them.
     fn moment_sums(&self) -> String {
-        let mut out = String::new();
         if !self.moments {
-            return out;
+            return String::new();
         }
-        let rows = self.rows();
-        out.push_str("    let tile = wg.x + wg.z * p.gx;\n");
-        for r in 0..rows {
-            let _ = writeln!(out, "    let q{r} = subgroupBroadcast(stored(acc{r}_0.x), 0u);");
-            let terms: Vec<String> = self
-                .columns()
-                .map(|(j, u, _)| format!("moment(c{j}_{u}.ok, acc{r}_{j}.{}, q{r})", COMP[u as usize]))
-                .collect();
-            let _ = writeln!(out, "    let s{r} = {};", terms.join(" + "));
-        }
-        let qs: Vec<String> = (0..rows).map(|r| format!("q{r}")).collect();
-        let _ = writeln!(out, "    let qs = array<f32, {rows}>({});", qs.join(", "));
-        let mut held: Vec<String> = (0..rows).map(|r| format!("s{r}")).collect();
-        let (mut offsets, mut shared) = (Vec::new(), 0u32);
-        let mut distance = self.lanes / 2;
-        let mut step = 0;
-        while distance >= 1 {
-            if held.len() >= 2 {
-                if held.len() % 2 == 1 {
-                    held.push("vec2<f32>(0.0)".into());
-                }
-                let half = held.len() / 2;
-                let _ = writeln!(out, "    let hi{step} = (lane & {distance}u) != 0u;");
-                let mut next = Vec::with_capacity(half);
-                for i in 0..half {
-                    let (a, b) = (&held[i], &held[i + half]);
-                    let _ = writeln!(
-                        out,
-                        "    let t{step}_{i} = select({a}, {b}, hi{step}) + subgroupShuffleXor(select({b}, {a}, hi{step}), {distance}u);"
-                    );
-                    next.push(format!("t{step}_{i}"));
-                }
-                offsets.push(format!("select(0u, {half}u, hi{step})"));
-                held = next;
-            } else {
-                let v = &held[0];
-                let _ = writeln!(out, "    let t{step}_0 = {v} + subgroupShuffleXor({v}, {distance}u);");
-                held = vec![format!("t{step}_0")];
-                shared |= distance;
-            }
-            distance /= 2;
-            step += 1;
-        }
-        let first = if offsets.is_empty() { "0u".to_string() } else { offsets.join(" + ") };
-        let _ = writeln!(out, "    let mrow = {first};");
-        let _ = writeln!(out, "    if ((lane & {shared}u) == 0u) {{");
-        for (j, v) in held.iter().enumerate() {
-            let _ = writeln!(out, "        if (mrow + {j}u < {rows}u) {{");
-            let _ =
-                writeln!(out, "            moments_store(row0 + mrow + {j}u, tile, {v}, qs[mrow + {j}u]);");
-            out.push_str("        }\n");
-        }
-        out.push_str("    }\n");
-        out
+        let prelude = "    let tile = wg.x + wg.z * p.gx;\n    let tiles = (p.n + COLS - 1u) / COLS;\n    let count = min(COLS, p.n - min(tile * COLS, p.n));\n";
+        let ok = |j: u32, u: u32| format!("c{j}_{u}.ok");
+        prelude.to_string() + &output_moments::tile_sums(self.rows(), self.lanes, self.nb, ok)
     }
 
     /// One vec4 store (`fwd_store4` or `bd_store4`) per row and column group.
@@ -1076,9 +1017,12 @@ pub fn all_variants() -> Vec<ShaderSource> {
             // vectors, with edge loads and without.
             out.push(v.source());
             out.extend([false, true].map(|loads| v.with_quads(Quads { loads }).source()));
-            out.push(v.with_moments().source());
-            out.push(v.with_quads(Quads { loads: true }).with_moments().source());
-            out.push(v.with_window(Window { kw: 3, stride: 2, vector: None }).with_moments().source());
+            // The forwards with moments (blocks with columns: the weight gradient's alone have none).
+            if v.nb > 0 {
+                out.push(v.with_moments().source());
+                out.push(v.with_quads(Quads { loads: true }).with_moments().source());
+                out.push(v.with_window(Window { kw: 3, stride: 2, vector: None }).with_moments().source());
+            }
             for (kw, stride) in [(3, 1), (3, 2), (MAX_WINDOW, 1), (MAX_WINDOW, 2)] {
                 let pad = kw / 2;
                 for vector in [None, Some(false), Some(true)] {
@@ -1261,8 +1205,8 @@ pub(crate) fn forward_raw(
 }
 
 /// Y = conv2d(X, W) and, where the launch can sum them in its stores, Y's [`ChannelMoments`]:
-/// the subgroup kernels' implicit GEMM (not the matmul a wide 1x1 convolution takes, nor the
-/// tiled kernels), with a non-empty reduction.
+/// the subgroup kernels (their implicit GEMM, and the matmul a wide 1x1 convolution takes), with
+/// a non-empty reduction; not the tiled kernels.
 pub(crate) fn forward_moments_raw(
     x: &Tensor,
     w: &Tensor,
@@ -1271,15 +1215,28 @@ pub(crate) fn forward_moments_raw(
 ) -> Result<(Tensor, Option<ChannelMoments>)> {
     let lanes = Conv2dKernel::FAMILY.lanes(x.gpu());
     let (m, n, k) = (g.cout, g.batch * g.oh * g.ow, g.cin * g.kh * g.kw);
-    let sums = kernel == Conv2dKernel::Subgroup
-        && lanes.is_some()
-        && m * n * k > 0
-        && !pointwise_gemm(g, g.cout, kernel, lanes)
-        && moments_allowed();
+    let sums = kernel == Conv2dKernel::Subgroup && lanes.is_some() && m * n * k > 0 && moments_allowed();
     if !sums {
         return Ok((forward_raw(x, w, None, g, kernel)?, None));
     }
     same_storage(x, &[Some(w)])?;
+    if pointwise_gemm(g, g.cout, kernel, lanes) {
+        // forward_epilogue_raw's matmul, its stores summing the moments of each image's tiles.
+        let hw = g.h * g.w;
+        let pr = Problem {
+            m,
+            n: hw,
+            k,
+            batch: g.batch,
+            batch_a: 0,
+            batch_b: k * hw,
+            opts: MatmulOptions::default(),
+        };
+        let (out, tiles) = matmul_moments_raw(w, x, pr, kernel.matmul())?;
+        let out = out.reshape(&g.out_shape())?;
+        let moments = tiles.map(|tiles| ChannelMoments { tiles, of: out.detach() });
+        return Ok((out, moments));
+    }
     let out = Tensor::empty_dtype(x.gpu(), &g.out_shape(), x.dtype())?;
     let params = Params::new(g, m, n, k, k);
     let win = window(Pass::Forward, g, kernel, lanes);
@@ -1577,7 +1534,8 @@ impl Tensor {
     }
 
     /// [`Tensor::conv2d`] without a bias, and the output's per-channel moments where the
-    /// convolution's stores can sum them (the subgroup kernels' implicit GEMM; `None` elsewhere):
+    /// convolution's stores can sum them (the subgroup kernels, implicit GEMM or the matmul of a
+    /// wide 1x1; `None` on the tiled kernels):
     /// a train-mode BatchNorm given them ([`crate::ops::NormParams::moments`]) skips its own
     /// pass over the output for its statistics. The moments carry no gradient; the output's is
     /// the convolution's.

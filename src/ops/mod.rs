@@ -13,6 +13,7 @@ pub mod infonce;
 pub mod layernorm;
 pub mod linear;
 pub mod matmul;
+pub(crate) mod output_moments;
 pub mod pool;
 pub mod reduce;
 pub mod rows;
@@ -72,7 +73,8 @@ const PART_FILES: &[(&str, &str)] = wgsl_files![
     "matmul_vec4",
     "conv2d_params",
     "attention_params",
-    "attention_rows"
+    "attention_rows",
+    "output_moments"
 ];
 
 /// The names of the shared parts.

@@ -15,9 +15,9 @@ type Case = (usize, usize, usize, usize, usize, usize, usize, usize);
 /// The sliding windows (3x3 at stride 1 with rows of fours and without, stride 2), the
 /// gathering forward with vector stores (1x1 on small maps) and with scalar ones (a 5x5 output
 /// plane), tiles of 4, 8, 12, 16 and 32 rows with channels left over, and column tiles cut
-/// short at the end of the batch. Every case stays off the batched matmul a wide 1x1
-/// convolution takes (maps under 64).
-const CASES: [Case; 10] = [
+/// short at the end of the batch; and the batched matmul a wide 1x1 convolution takes (maps of
+/// 64 positions and more): scalar and vector stores, its default tile and its few-row one.
+const CASES: [Case; 14] = [
     (3, 4, 8, 12, 12, 3, 1, 1),
     (2, 3, 4, 14, 14, 3, 2, 1),
     (2, 5, 6, 9, 7, 3, 1, 1),
@@ -29,6 +29,10 @@ const CASES: [Case; 10] = [
     // A 12-row tile (its rows halve unevenly across the lanes) and a 32-row one.
     (2, 5, 12, 6, 6, 3, 1, 1),
     (3, 8, 40, 4, 4, 1, 1, 0),
+    (2, 8, 24, 9, 9, 1, 1, 0),
+    (3, 16, 20, 8, 8, 1, 1, 0),
+    (2, 4, 40, 16, 16, 1, 1, 0),
+    (2, 8, 16, 10, 10, 1, 1, 0),
 ];
 
 struct Conv {

@@ -94,6 +94,9 @@ struct Variant {
     /// `subgroup` kernel then takes (see `few_rows_groups`), 0 for the default tile.
     few_rows: u32,
     dtype: Dtype,
+    /// The `subgroup` kernel's stores also sum each row's moments (a 1x1 convolution's output
+    /// for the BatchNorm that follows, see `matmul_moments_raw`).
+    moments: bool,
 }
 
 /// The body of a QuickGELU store (`x * sigmoid(1.702 x)`, CLIP's activation, in the form the
@@ -157,6 +160,7 @@ impl Variant {
                 0
             },
             dtype,
+            moments: false,
         }
     }
 
@@ -214,6 +218,7 @@ pub fn all_variants() -> Vec<ShaderSource> {
                 c_vec: false,
                 few_rows: 0,
                 dtype: if bits & 32 != 0 { Dtype::F16 } else { Dtype::F32 },
+                moments: false,
             };
             if kernel == MatmulKernel::Tiled && (v.a_vec || v.b_vec) {
                 continue;
@@ -223,6 +228,10 @@ pub fn all_variants() -> Vec<ShaderSource> {
                 // 512-bit lavapipe's width, with its own default block; and the vec4 stores.
                 out.push(v.source(16));
                 out.push(Variant { c_vec: true, ..v }.source(8));
+                if !v.gelu && !v.trans_a && !v.trans_b {
+                    out.push(Variant { moments: true, ..v }.source(16));
+                    out.push(Variant { c_vec: true, moments: true, ..v }.source(16));
+                }
             }
             if kernel == MatmulKernel::Subgroup && few_rows_enabled() {
                 for groups in [1, 4] {
@@ -266,6 +275,7 @@ fn sg_variant(v: Variant, lanes: u32) -> SubgroupVariant {
         gelu: v.gelu,
         c_vec: v.c_vec,
         dtype: v.dtype,
+        moments: v.moments,
     }
 }
 
@@ -411,8 +421,35 @@ pub(crate) fn matmul_epilogue_raw(
     if gpu.is_software() && pr.k > software_max_k(kernel) {
         return long_k_on_software(a, b, pr, kernel, alpha, bias, gelu);
     }
-    launch(a, b, &out, pre.as_ref(), pr, kernel, alpha, bias, 1)?;
+    launch(a, b, &out, pre.as_ref(), pr, kernel, alpha, bias, 1, false)?;
     Ok((out, pre))
+}
+
+/// C = op(A) op(B) per batch entry and, on the `subgroup` kernel, C's per-row moments over each
+/// column tile of each product, [m, tiles * batch, 4] (shaders/output_moments.wgsl): a 1x1
+/// convolution's output and what a train-mode BatchNorm after it combines. `None` where the
+/// kernel cannot sum them (another family, an empty product, a reduction split for a software
+/// adapter's loop limit).
+pub(crate) fn matmul_moments_raw(
+    a: &Tensor,
+    b: &Tensor,
+    pr: Problem,
+    kernel: MatmulKernel,
+) -> Result<(Tensor, Option<Tensor>)> {
+    let gpu = a.gpu();
+    let sums = kernel == MatmulKernel::Subgroup
+        && pr.m * pr.n * pr.k * pr.batch > 0
+        && !(gpu.is_software() && pr.k > software_max_k(kernel))
+        && a.dtype() == b.dtype();
+    if !sums {
+        return Ok((matmul_raw(a, b, pr, kernel, 1.0)?, None));
+    }
+    if a.dtype() == Dtype::F16 {
+        gpu.require_f16("matmul")?;
+    }
+    let out = Tensor::empty_dtype(gpu, &[pr.batch, pr.m, pr.n], a.dtype())?;
+    let moments = launch(a, b, &out, None, pr, kernel, 1.0, None, 1, true)?;
+    Ok((out, moments))
 }
 
 /// C = alpha * sum over the batch of op(A[i]) op(B[i]): one [m, n] matrix, on the `subgroup`
@@ -485,7 +522,7 @@ fn sum_batch_oriented(a: &Tensor, b: &Tensor, pr: Problem, alpha: f32, lanes: u3
     }
     let runs = pr.batch.div_ceil(images);
     let partial = Tensor::empty(gpu, &[runs, pr.m, pr.n])?;
-    launch(a, b, &partial, None, pr, kernel, alpha, None, images)?;
+    launch(a, b, &partial, None, pr, kernel, alpha, None, images, false)?;
     let sum = if runs > 1 { sum_axis_raw(&partial, 1, runs, pr.m * pr.n, 1.0)? } else { partial };
     sum.reshape(&[pr.m, pr.n])
 }
@@ -523,7 +560,8 @@ fn launch(
     alpha: f32,
     bias: Option<&Tensor>,
     images: usize,
-) -> Result<()> {
+    moments: bool,
+) -> Result<Option<Tensor>> {
     let gpu = a.gpu();
     let dtype = a.dtype();
     let gelu = pre.is_some();
@@ -536,7 +574,10 @@ fn launch(
     if images > 1 && kernel != MatmulKernel::Subgroup {
         return Err(Error::invalid("matmul", "only the subgroup kernel sums a batch's products"));
     }
-    let v = Variant::new(kernel, pr, gelu, dtype, lanes);
+    if moments && (kernel != MatmulKernel::Subgroup || images > 1) {
+        return Err(Error::invalid("matmul", "only the subgroup kernel's products one a z sum C's moments"));
+    }
+    let v = Variant { moments, ..Variant::new(kernel, pr, gelu, dtype, lanes) };
     let k = gpu.generated_kernel(&v.key(lanes), "matmul", || v.source(lanes))?;
     let runs = pr.batch.div_ceil(images.max(1));
     let params = Params {
@@ -570,6 +611,14 @@ fn launch(
     // The vec4 views of C and the pre-activation the vector stores write (bound where used).
     bindings.push(out.bind(6));
     bindings.push(pre.unwrap_or(out).bind(7));
+    let moments = match moments {
+        true => {
+            let tiles = groups[0] as usize * pr.batch;
+            Some(Tensor::empty(gpu, &[pr.m, tiles, 4])?)
+        }
+        false => None,
+    };
+    bindings.extend(moments.as_ref().map(|m| m.bind(9)));
     let flops = 2 * (pr.m * pr.n * pr.k * pr.batch) as u64;
     let shape = || {
         let t = |trans: bool| if trans { 't' } else { 'n' };
@@ -581,7 +630,8 @@ fn launch(
             (batch, false) => format!("{batch}x{mnk}"),
         }
     };
-    gpu.dispatch_shaped(&k, bytemuck::bytes_of(&params), &bindings, groups, flops, &shape)
+    gpu.dispatch_shaped(&k, bytemuck::bytes_of(&params), &bindings, groups, flops, &shape)?;
+    Ok(moments)
 }
 
 /// Splits [.., r, c] into (batch dims, r, c).

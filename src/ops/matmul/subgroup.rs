@@ -32,6 +32,9 @@ pub(crate) struct SubgroupVariant {
     pub c_vec: bool,
     /// Storage type of the operands and the result (`Template::storage`).
     pub dtype: Dtype,
+    /// The stores also sum each row's moments over its column tile (shaders/output_moments.wgsl;
+    /// one product per grid z).
+    pub moments: bool,
 }
 
 const COMP: [&str; 4] = ["x", "y", "z", "w"];
@@ -92,7 +95,7 @@ impl SubgroupVariant {
     /// The program's name in the pipeline cache.
     pub fn key(&self) -> String {
         format!(
-            "matmul_subgroup[l={} ra={} nb={} ta={} tb={} av={} bv={} gelu={}{}{}]",
+            "matmul_subgroup[l={} ra={} nb={} ta={} tb={} av={} bv={} gelu={}{}{}{}]",
             self.lanes,
             self.ra,
             self.nb,
@@ -102,6 +105,7 @@ impl SubgroupVariant {
             self.b_vec as u8,
             self.gelu as u8,
             if self.c_vec { " cv=1" } else { "" },
+            if self.moments { " moments" } else { "" },
             super::dtype_key(self.dtype)
         )
     }
@@ -223,6 +227,13 @@ impl SubgroupVariant {
                 let _ = writeln!(store, "    store4(c_off, row0 + {r}u, {col}, acc{r}_{j}{bias});");
             }
         }
+        if self.moments {
+            store.push_str(
+                "    let per_image = (p.n + COLS - 1u) / COLS;\n    let tile = wg.x + wg.z * per_image;\n    let tiles = per_image * p.batch;\n    let count = min(COLS, p.n - min(wg.x * COLS, p.n));\n",
+            );
+            let ok = |j: u32, u: u32| format!("col0 + {}u < p.n", 4 * l * j + u);
+            store += &crate::ops::output_moments::tile_sums(self.rows(), l, nb, ok);
+        }
         let mut t = Template::new(shader("matmul_subgroup"), self.key())
             .set_u32("LANES", l)
             .set_u32("ROWS", self.rows())
@@ -230,6 +241,9 @@ impl SubgroupVariant {
             .fill("DECLARE", declare)
             .fill("STEP", step)
             .fill("STORE", store);
+        if !self.moments {
+            t = t.fill("MOMENTS", "");
+        }
         if self.c_vec {
             let store4 = if self.gelu { vector_gelu_store4() } else { VECTOR_STORE4.to_string() };
             t = t.fill("STORE4", format!("{VECTOR_C}{store4}"));

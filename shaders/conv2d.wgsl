@@ -233,6 +233,68 @@ fn conv2d_forward(
     }
 }
 
+// ---- the forward with its output's moments (src/ops/conv2d.rs, `ChannelMoments`) ----
+//
+// `conv2d_forward`'s stores, then per output channel of the tile its moments about the tile's
+// first output (shaders/output_moments.wgsl): each thread sums its 4 columns of each of its 4
+// rows, and the 16 threads of a row add theirs in workgroup memory.
+
+// @part output_moments
+
+var<workgroup> pivots: array<f32, 64>;
+var<workgroup> row_sums: array<array<vec2<f32>, 16>, 64>;
+
+@compute @workgroup_size(16, 16, 1)
+fn conv2d_forward_moments(
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(local_invocation_id) lid: vec3<u32>,
+    @builtin(local_invocation_index) tid: u32,
+) {
+    let t = vec3<u32>(wg.x + wg.z * p.gx, wg.y, 0u);
+    let acc = tile_product(FWD, t, lid, tid);
+    let plane = p.oh * p.ow;
+    var ok: array<bool, 4>;
+    for (var j = 0u; j < 4u; j = j + 1u) {
+        let c = col_info(FWD, t.x * BN + lid.x + 16u * j);
+        ok[j] = c.ok;
+        for (var i = 0u; i < 4u; i = i + 1u) {
+            let row = wg.y * BM + lid.y + 16u * i;
+            if (row < p.m && c.ok) {
+                let idx = c.out + row * plane;
+                out[idx] = O(forward_epilogue(idx, row, acc[i][j]));
+            }
+        }
+    }
+    // Column 0 of the tile (thread x 0, j 0) is a real output in every tile the grid has.
+    if (lid.x == 0u) {
+        for (var i = 0u; i < 4u; i = i + 1u) {
+            pivots[lid.y + 16u * i] = stored(acc[i][0]);
+        }
+    }
+    workgroupBarrier();
+    for (var i = 0u; i < 4u; i = i + 1u) {
+        let r = lid.y + 16u * i;
+        var s = vec2<f32>(0.0);
+        for (var j = 0u; j < 4u; j = j + 1u) {
+            s = s + moment(ok[j], acc[i][j], pivots[r]);
+        }
+        row_sums[r][lid.x] = s;
+    }
+    workgroupBarrier();
+    let tiles = (p.n + BN - 1u) / BN;
+    if (lid.x == 0u) {
+        for (var i = 0u; i < 4u; i = i + 1u) {
+            let r = lid.y + 16u * i;
+            var s = vec2<f32>(0.0);
+            for (var x = 0u; x < 16u; x = x + 1u) {
+                s = s + row_sums[r][x];
+            }
+            let count = min(BN, p.n - min(t.x * BN, p.n));
+            moments_store(wg.y * BM + r, t.x, tiles, count, s, pivots[r]);
+        }
+    }
+}
+
 @compute @workgroup_size(16, 16, 1)
 fn conv2d_backward_data(
     @builtin(workgroup_id) wg: vec3<u32>,

@@ -1074,8 +1074,8 @@ fn program(
             let v = if moments { v.with_moments() } else { v };
             Ok((v.rows(), v.cols(), Some(v)))
         }
-        Conv2dKernel::Tiled if moments => {
-            Err(Error::invalid("conv2d", "only the subgroup kernels sum the output's moments"))
+        Conv2dKernel::Tiled if moments && pass != Pass::Forward => {
+            Err(Error::invalid("conv2d", "only the forward sums the output's moments"))
         }
         Conv2dKernel::Tiled => Ok((64, 64, None)),
     }
@@ -1110,10 +1110,12 @@ fn launch(
     let quads = quads(pass, &params);
     let (rows, cols, variant) =
         program(gpu, kernel, pass, params.m as usize, params.n as usize, storage, window, quads, moments)?;
+    // The tiled forward with moments is an entry point of its own.
+    let tiled_entry = if moments { "conv2d_forward_moments" } else { pass.entry() };
     let k = match variant {
         Some(v) => gpu.generated_kernel(&v.key(), v.entry(pass), || v.source())?,
-        None if storage == Storage::default() => gpu.kernel(shader("conv2d"), pass.entry())?,
-        None => gpu.generated_kernel(&storage.tiled_key(), pass.entry(), || storage.tiled())?,
+        None if storage == Storage::default() => gpu.kernel(shader("conv2d"), tiled_entry)?,
+        None => gpu.generated_kernel(&storage.tiled_key(), tiled_entry, || storage.tiled())?,
     };
     let mut bindings = vec![out.bind(5)];
     for (slot, t) in [(1, x), (2, w), (3, gy), (4, bias)] {
@@ -1205,8 +1207,9 @@ pub(crate) fn forward_raw(
 }
 
 /// Y = conv2d(X, W) and, where the launch can sum them in its stores, Y's [`ChannelMoments`]:
-/// the subgroup kernels (their implicit GEMM, and the matmul a wide 1x1 convolution takes), with
-/// a non-empty reduction; not the tiled kernels.
+/// with a non-empty reduction, the subgroup kernels (their implicit GEMM, and the matmul a wide
+/// 1x1 convolution takes) and the tiled ones (their implicit GEMM, which then takes the wide 1x1
+/// convolutions too: the tiled matmul has no moments).
 pub(crate) fn forward_moments_raw(
     x: &Tensor,
     w: &Tensor,
@@ -1215,12 +1218,15 @@ pub(crate) fn forward_moments_raw(
 ) -> Result<(Tensor, Option<ChannelMoments>)> {
     let lanes = Conv2dKernel::FAMILY.lanes(x.gpu());
     let (m, n, k) = (g.cout, g.batch * g.oh * g.ow, g.cin * g.kh * g.kw);
-    let sums = kernel == Conv2dKernel::Subgroup && lanes.is_some() && m * n * k > 0 && moments_allowed();
-    if !sums {
+    let family = match kernel {
+        Conv2dKernel::Subgroup => lanes.is_some(),
+        Conv2dKernel::Tiled => true,
+    };
+    if !(family && m * n * k > 0 && moments_allowed()) {
         return Ok((forward_raw(x, w, None, g, kernel)?, None));
     }
     same_storage(x, &[Some(w)])?;
-    if pointwise_gemm(g, g.cout, kernel, lanes) {
+    if kernel == Conv2dKernel::Subgroup && pointwise_gemm(g, g.cout, kernel, lanes) {
         // forward_epilogue_raw's matmul, its stores summing the moments of each image's tiles.
         let hw = g.h * g.w;
         let pr = Problem {
@@ -1534,8 +1540,8 @@ impl Tensor {
     }
 
     /// [`Tensor::conv2d`] without a bias, and the output's per-channel moments where the
-    /// convolution's stores can sum them (the subgroup kernels, implicit GEMM or the matmul of a
-    /// wide 1x1; `None` on the tiled kernels):
+    /// convolution's stores can sum them (`None` where it cannot: an empty reduction,
+    /// DECISIONNCE_CONV_MOMENTS=off):
     /// a train-mode BatchNorm given them ([`crate::ops::NormParams::moments`]) skips its own
     /// pass over the output for its statistics. The moments carry no gradient; the output's is
     /// the convolution's.

@@ -66,9 +66,10 @@ impl Conv {
     }
 }
 
-/// Whether this adapter's convolutions sum moments at all (the subgroup kernels).
-fn sums_moments() -> bool {
-    Conv2dKernel::for_gpu(&gpu()) == Conv2dKernel::Subgroup
+/// The kernel families this adapter runs; both sum moments.
+fn kernels() -> Vec<Conv2dKernel> {
+    let g = gpu();
+    [Conv2dKernel::Subgroup, Conv2dKernel::Tiled].into_iter().filter(|k| k.available(&g)).collect()
 }
 
 /// Per channel (count, mean, sum of (y - mean)^2) from the tiles, combined in f64.
@@ -98,27 +99,31 @@ fn combined(m: &ChannelMoments, c: usize) -> Vec<(f64, f64, f64)> {
 
 #[test]
 fn conv_moments_match_the_moments_of_the_reference_output() {
-    for (i, &case) in CASES.iter().enumerate() {
-        let conv = Conv::new(case, 700 + 3 * i as u64);
-        let (x, w) = conv.tensors();
-        let (y, moments) = x.conv2d_moments(&w, conv.opts).unwrap();
-        let want = cpu::forward(&conv.x, &conv.w, None, &conv.g);
-        assert_close(&format!("{} output", conv.label()), &y.to_vec().unwrap(), &want, 1e-4, 1e-5);
-        let Some(moments) = moments else {
-            assert!(!sums_moments(), "{}: the subgroup kernels left no moments", conv.label());
-            continue;
-        };
-        assert!(moments.describe(&y) && !moments.describe(&x));
-        let g = &conv.g;
-        let (mean, var) = bn_cpu::moments(&want, g.batch, g.cout, g.oh * g.ow);
-        let per = (g.batch * g.oh * g.ow) as f64;
-        for (ch, (n, m, m2)) in combined(&moments, g.cout).into_iter().enumerate() {
-            assert_eq!(n, per, "{} channel {ch}: outputs counted", conv.label());
-            let what = format!("{} channel {ch}", conv.label());
-            assert!((m - mean[ch]).abs() <= 1e-5 * mean[ch].abs(), "{what}: mean {m} vs {}", mean[ch]);
-            let v = m2 / n;
-            assert!((v - var[ch]).abs() <= 1e-4 * var[ch] + 1e-6, "{what}: variance {v} vs {}", var[ch]);
+    for kernel in kernels() {
+        for (i, &case) in CASES.iter().enumerate() {
+            let conv = Conv::new(case, 700 + 3 * i as u64);
+            check_moments(&conv, kernel);
         }
+    }
+}
+
+fn check_moments(conv: &Conv, kernel: Conv2dKernel) {
+    let (x, w) = conv.tensors();
+    let (y, moments) = x.conv2d_moments_with(&w, conv.opts, kernel).unwrap();
+    let want = cpu::forward(&conv.x, &conv.w, None, &conv.g);
+    let label = format!("{kernel:?} {}", conv.label());
+    assert_close(&format!("{label} output"), &y.to_vec().unwrap(), &want, 1e-4, 1e-5);
+    let moments = moments.unwrap_or_else(|| panic!("{label}: no moments"));
+    assert!(moments.describe(&y) && !moments.describe(&x));
+    let g = &conv.g;
+    let (mean, var) = bn_cpu::moments(&want, g.batch, g.cout, g.oh * g.ow);
+    let per = (g.batch * g.oh * g.ow) as f64;
+    for (ch, (n, m, m2)) in combined(&moments, g.cout).into_iter().enumerate() {
+        assert_eq!(n, per, "{label} channel {ch}: outputs counted");
+        let what = format!("{label} channel {ch}");
+        assert!((m - mean[ch]).abs() <= 1e-5 * mean[ch].abs(), "{what}: mean {m} vs {}", mean[ch]);
+        let v = m2 / n;
+        assert!((v - var[ch]).abs() <= 1e-4 * var[ch] + 1e-6, "{what}: variance {v} vs {}", var[ch]);
     }
 }
 
@@ -139,17 +144,21 @@ fn norm_outputs(
 
 #[test]
 fn norms_given_the_moments_match_norms_that_sum_their_input() {
-    for (i, &case) in CASES.iter().enumerate() {
-        let conv = Conv::new(case, 800 + 3 * i as u64);
-        let (x, w) = conv.tensors();
-        let (y, moments) = x.conv2d_moments(&w, conv.opts).unwrap();
-        let residual = upload(&random(9, y.numel(), -1.0, 1.0), y.shape());
-        for (relu, res) in [(true, None), (false, None), (true, Some(&residual))] {
-            let got = norm_outputs(&y, moments.as_ref(), relu, res);
-            let want = norm_outputs(&y, None, relu, res);
-            for (name, (g, w)) in ["y", "running mean", "running var"].iter().zip(got.iter().zip(&want)) {
-                let what = format!("{} relu {relu} residual {}: {name}", conv.label(), res.is_some());
-                assert_close(&what, g, w, 1e-5, 1e-4);
+    for kernel in kernels() {
+        for (i, &case) in CASES.iter().enumerate() {
+            let conv = Conv::new(case, 800 + 3 * i as u64);
+            let (x, w) = conv.tensors();
+            let (y, moments) = x.conv2d_moments_with(&w, conv.opts, kernel).unwrap();
+            assert!(moments.is_some(), "{kernel:?} {}: no moments", conv.label());
+            let residual = upload(&random(9, y.numel(), -1.0, 1.0), y.shape());
+            for (relu, res) in [(true, None), (false, None), (true, Some(&residual))] {
+                let got = norm_outputs(&y, moments.as_ref(), relu, res);
+                let want = norm_outputs(&y, None, relu, res);
+                for (name, (g, w)) in ["y", "running mean", "running var"].iter().zip(got.iter().zip(&want)) {
+                    let what =
+                        format!("{kernel:?} {} relu {relu} residual {}: {name}", conv.label(), res.is_some());
+                    assert_close(&what, g, w, 1e-5, 1e-4);
+                }
             }
         }
     }
@@ -237,10 +246,7 @@ fn moments_of_another_tensor_are_an_error() {
     let conv = Conv::new((2, 3, 4, 8, 8, 3, 1, 1), 1100);
     let (x, w) = conv.tensors();
     let (y, moments) = x.conv2d_moments(&w, conv.opts).unwrap();
-    let Some(moments) = moments else {
-        assert!(!sums_moments());
-        return;
-    };
+    let moments = moments.expect("moments on every kernel family");
     let c = y.shape()[1];
     let (wn, bn) = (upload(&vec![1.0; c], &[c]), upload(&vec![0.0; c], &[c]));
     let other = upload(&y.to_vec().unwrap(), y.shape());
@@ -267,7 +273,7 @@ fn f16_moments_are_those_of_the_stored_values() {
         let (x, w) =
             (x.to_dtype(decisionnce::Dtype::F16).unwrap(), w.to_dtype(decisionnce::Dtype::F16).unwrap());
         let (y, moments) = x.conv2d_moments(&w, conv.opts).unwrap();
-        assert_eq!(moments.is_some(), sums_moments(), "{}", conv.label());
+        assert!(moments.is_some(), "{}", conv.label());
         let got = norm_outputs(&y, moments.as_ref(), true, None);
         let want = norm_outputs(&y, None, true, None);
         for (name, (g, w)) in ["y", "running mean", "running var"].iter().zip(got.iter().zip(&want)) {

@@ -323,6 +323,9 @@ fn partial_sums(x: &Tensor, d: &Dims, p: &Params) -> Result<Tensor> {
     Ok(part)
 }
 
+/// The most tiles one lane of `stats_from_tiles` walks on a software adapter.
+const SOFTWARE_MAX_TILE_WALK: usize = 50_000;
+
 /// The moments' [C, tiles, 4] tensor, checked against the input `x` they must describe.
 fn moment_tiles<'a>(x: &Tensor, c: usize, m: &'a ChannelMoments) -> Result<&'a Tensor> {
     let t = &m.tiles;
@@ -355,6 +358,12 @@ fn channel_partials(
         Some((x2, m2)) => Some((x2, m2.map(|m| moment_tiles(x2, d.c, m)).transpose()?)),
         None => None,
     };
+    // On a software adapter a lane of `stats_from_tiles` walks tiles / lanes of them, which must
+    // stay inside lavapipe's loop limit (about 65535 iterations an invocation, past which the
+    // sum would end early): beyond it (some 13 M outputs a channel) x's own partial sums instead.
+    let walkable = |t: &Tensor| !gpu.is_software() || t.shape()[1].div_ceil(d.wg) <= SOFTWARE_MAX_TILE_WALK;
+    let first = first.filter(|t| walkable(t));
+    let second = second.map(|(x2, t2)| (x2, t2.filter(|t| walkable(t))));
     match (first, second) {
         (Some(t), None) => {
             let part = Tensor::empty(gpu, &[d.c, 1, 2])?;

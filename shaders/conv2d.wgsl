@@ -219,18 +219,26 @@ fn conv2d_forward(
     @builtin(local_invocation_index) tid: u32,
 ) {
     let t = vec3<u32>(wg.x + wg.z * p.gx, wg.y, 0u);
-    let acc = tile_product(FWD, t, lid, tid);
+    forward_stores(t, lid, tile_product(FWD, t, lid, tid));
+}
+
+// The forward's stores of this thread's 4x4 block of tile t; whether each of its 4 columns is
+// a real output.
+fn forward_stores(t: vec3<u32>, lid: vec3<u32>, acc: array<array<f32, 4>, 4>) -> array<bool, 4> {
     let plane = p.oh * p.ow;
+    var ok: array<bool, 4>;
     for (var j = 0u; j < 4u; j = j + 1u) {
         let c = col_info(FWD, t.x * BN + lid.x + 16u * j);
+        ok[j] = c.ok;
         for (var i = 0u; i < 4u; i = i + 1u) {
-            let row = wg.y * BM + lid.y + 16u * i;
+            let row = t.y * BM + lid.y + 16u * i;
             if (row < p.m && c.ok) {
                 let idx = c.out + row * plane;
                 out[idx] = O(forward_epilogue(idx, row, acc[i][j]));
             }
         }
     }
+    return ok;
 }
 
 // ---- the forward with its output's moments (src/ops/conv2d.rs, `ChannelMoments`) ----
@@ -252,19 +260,7 @@ fn conv2d_forward_moments(
 ) {
     let t = vec3<u32>(wg.x + wg.z * p.gx, wg.y, 0u);
     let acc = tile_product(FWD, t, lid, tid);
-    let plane = p.oh * p.ow;
-    var ok: array<bool, 4>;
-    for (var j = 0u; j < 4u; j = j + 1u) {
-        let c = col_info(FWD, t.x * BN + lid.x + 16u * j);
-        ok[j] = c.ok;
-        for (var i = 0u; i < 4u; i = i + 1u) {
-            let row = wg.y * BM + lid.y + 16u * i;
-            if (row < p.m && c.ok) {
-                let idx = c.out + row * plane;
-                out[idx] = O(forward_epilogue(idx, row, acc[i][j]));
-            }
-        }
-    }
+    let ok = forward_stores(t, lid, acc);
     // Column 0 of the tile (thread x 0, j 0) is a real output in every tile the grid has.
     if (lid.x == 0u) {
         for (var i = 0u; i < 4u; i = i + 1u) {

@@ -281,3 +281,36 @@ fn f16_moments_are_those_of_the_stored_values() {
         }
     }
 }
+
+/// The pair's two norms given moments of different tilings: a 3x3 convolution's (columns across
+/// the batch) and a wide 1x1's on the batched matmul (columns per image), of one output shape.
+#[test]
+fn the_norm_pair_takes_moments_of_two_tilings() {
+    let conv = Conv::new((3, 4, 16, 10, 10, 3, 1, 1), 1300);
+    let other = Conv::new((3, 8, 16, 10, 10, 1, 1, 0), 1310);
+    let (x, w) = conv.tensors();
+    let (x2, w2) = other.tensors();
+    let (y, m) = x.conv2d_moments(&w, conv.opts).unwrap();
+    let (y2, m2) = x2.conv2d_moments(&w2, other.opts).unwrap();
+    assert_eq!(y.shape(), y2.shape());
+    let (m, m2) = (m.expect("moments"), m2.expect("moments"));
+    if Conv2dKernel::for_gpu(&gpu()) == Conv2dKernel::Subgroup {
+        assert_ne!(m.tiles().shape(), m2.tiles().shape(), "the two tilings differ");
+    }
+    let c = y.shape()[1];
+    let opts = BatchNormOptions::default();
+    let (wa, ba) = (upload(&random(21, c, 0.5, 1.5), &[c]), upload(&random(22, c, -0.5, 0.5), &[c]));
+    let (wb, bb) = (upload(&random(23, c, 0.5, 1.5), &[c]), upload(&random(24, c, -0.5, 0.5), &[c]));
+    let pair = |first_moments, second_moments| {
+        let running = || (upload(&vec![0.5; c], &[c]), upload(&vec![2.0; c], &[c]));
+        let ((rm, rv), (rm2, rv2)) = (running(), running());
+        let first = NormParams { weight: &wa, bias: &ba, running: Some((&rm, &rv)), moments: first_moments };
+        let second =
+            NormParams { weight: &wb, bias: &bb, running: Some((&rm2, &rv2)), moments: second_moments };
+        let out = y.batch_norm_sum_relu(first, &y2, second, opts).unwrap();
+        [out, rm, rv, rm2, rv2].map(|t| t.to_vec().unwrap())
+    };
+    for (k, (g, w)) in pair(Some(&m), Some(&m2)).iter().zip(&pair(None, None)).enumerate() {
+        assert_close(&format!("pair of two tilings, output {k}"), g, w, 1e-5, 1e-4);
+    }
+}

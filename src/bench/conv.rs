@@ -117,19 +117,22 @@ pub fn conv2d_vs_moments(
     let suffix = if summed { "+moments" } else { "+moments (not summed here)" };
     let name = super::with_precision(format!("conv2d{suffix}/{}", kernel.name()), precision);
     let flops = Some(2.0 * g.macs() as f64);
-    let better = |a: Option<BenchResult>, b: BenchResult| match a {
-        Some(a) if a.median_ms <= b.median_ms => a,
-        _ => b,
-    };
-    let (mut plain, mut measured) = (None, None);
-    for _ in 0..rounds.max(1) {
-        plain = Some(better(plain, conv2d(gpu, s, Some(kernel), precision, cfg)?));
-        let m = measure(gpu, &name, &s.label(), flops, None, cfg, || {
+    let summing = || {
+        measure(gpu, &name, &s.label(), flops, None, cfg, || {
             conv2d::forward_moments_raw(&x, &w, &g, kernel).map(drop)
-        })?;
-        measured = Some(better(measured, m));
+        })
+    };
+    let (mut plain, mut measured) = (conv2d(gpu, s, Some(kernel), precision, cfg)?, summing()?);
+    for _ in 1..rounds.max(1) {
+        plain = faster(plain, conv2d(gpu, s, Some(kernel), precision, cfg)?);
+        measured = faster(measured, summing()?);
     }
-    Ok((plain.expect("one round"), measured.expect("one round")))
+    Ok((plain, measured))
+}
+
+/// The result with the lower median.
+fn faster(a: BenchResult, b: BenchResult) -> BenchResult {
+    if b.median_ms < a.median_ms { b } else { a }
 }
 
 /// Times the data gradient and the weight gradient of conv2d, each alone (each does as many
@@ -186,12 +189,11 @@ pub fn conv_vs_gemm(
     rounds: usize,
     cfg: BenchConfig,
 ) -> Result<(BenchResult, BenchResult)> {
-    let better = |a: BenchResult, b: BenchResult| if b.median_ms < a.median_ms { b } else { a };
     let mut conv = conv2d(gpu, s, kernel, Dtype::F32, cfg)?;
     let mut gemm = conv_equivalent_gemm(gpu, s, cfg)?;
     for _ in 1..rounds.max(1) {
-        conv = better(conv, conv2d(gpu, s, kernel, Dtype::F32, cfg)?);
-        gemm = better(gemm, conv_equivalent_gemm(gpu, s, cfg)?);
+        conv = faster(conv, conv2d(gpu, s, kernel, Dtype::F32, cfg)?);
+        gemm = faster(gemm, conv_equivalent_gemm(gpu, s, cfg)?);
     }
     Ok((conv, gemm))
 }

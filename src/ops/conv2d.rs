@@ -1164,6 +1164,13 @@ fn launch(
 /// faster at 8x8 (forward and data gradient alike).
 const MIN_GEMM_MAP: usize = 64;
 
+/// A 1x1 pass as one matmul per image: m x (h * w) from a reduction of k, the weights shared
+/// (op(W) times the image's [k, h * w] plane).
+fn pointwise_problem(g: &Conv2dGeometry, m: usize, k: usize, opts: MatmulOptions) -> Problem {
+    let hw = g.h * g.w;
+    Problem { m, n: hw, k, batch: g.batch, batch_a: 0, batch_b: k * hw, opts }
+}
+
 /// Whether this convolution runs as one matmul launch per image batch: 1x1, stride 1, no
 /// padding, a map that fills the matmul's tiles ([`MIN_GEMM_MAP`]), and a grid the matmul
 /// launch can hold (its tiles are at least 32 columns wide; it does not continue past the
@@ -1228,16 +1235,7 @@ pub(crate) fn forward_moments_raw(
     same_storage(x, &[Some(w)])?;
     if kernel == Conv2dKernel::Subgroup && pointwise_gemm(g, g.cout, kernel, lanes) {
         // forward_epilogue_raw's matmul, its stores summing the moments of each image's tiles.
-        let hw = g.h * g.w;
-        let pr = Problem {
-            m,
-            n: hw,
-            k,
-            batch: g.batch,
-            batch_a: 0,
-            batch_b: k * hw,
-            opts: MatmulOptions::default(),
-        };
+        let pr = pointwise_problem(g, m, k, MatmulOptions::default());
         let (out, tiles) = matmul_moments_raw(w, x, pr, kernel.matmul())?;
         let out = out.reshape(&g.out_shape())?;
         let moments = tiles.map(|tiles| ChannelMoments { tiles, of: out.detach() });
@@ -1328,15 +1326,7 @@ pub(crate) fn forward_epilogue_raw(
     if pointwise_gemm(g, g.cout, kernel, Conv2dKernel::FAMILY.lanes(x.gpu())) && bias.is_none() && !epilogue {
         // A 1x1 convolution is already a GEMM per image: Y[n] = W X[n], W shared. (With a bias
         // the implicit-GEMM kernel, which adds it in its stores, saves a pass.)
-        let pr = Problem {
-            m,
-            n: g.h * g.w,
-            k,
-            batch: g.batch,
-            batch_a: 0,
-            batch_b: k * g.h * g.w,
-            opts: MatmulOptions::default(),
-        };
+        let pr = pointwise_problem(g, m, k, MatmulOptions::default());
         return matmul_raw(w, x, pr, kernel.matmul(), 1.0)?.reshape(&g.out_shape());
     }
     let mut params = Params::new(g, m, n, k, k);
@@ -1365,8 +1355,7 @@ pub(crate) fn backward_data_raw(
     }
     if pointwise_gemm(g, g.cin, kernel, Conv2dKernel::FAMILY.lanes(gy.gpu())) {
         // dX[n] = W^T dY[n].
-        let opts = MatmulOptions { trans_a: true, trans_b: false };
-        let pr = Problem { m, n: g.h * g.w, k, batch: g.batch, batch_a: 0, batch_b: k * g.h * g.w, opts };
+        let pr = pointwise_problem(g, m, k, MatmulOptions { trans_a: true, trans_b: false });
         return matmul_raw(w, gy, pr, kernel.matmul(), 1.0)?.reshape(&[g.batch, g.cin, g.h, g.w]);
     }
     let params = Params::new(g, m, n, k, k);

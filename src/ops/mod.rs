@@ -46,6 +46,7 @@ pub const SHADER_FILES: &[(&str, &str)] = wgsl_files![
     "matmul_regblock",
     "matmul_tiled",
     "matmul_subgroup",
+    "matmul_sum_small",
     "infonce",
     "optim",
     "optim_group",

@@ -541,16 +541,24 @@ fn weight_gradient_over_more_positions_than_one_software_launch_is_exact() {
 /// runs of images, partial sums added after): against the CPU reference on tile-straddling
 /// channel counts, a 4x4 map over many images, and one image; more output channels than input
 /// ones (40 x 5 -> 37, 7 x 70 -> 33, 300 x 16 -> 64: summed transposed, several images a run in
-/// the last) and fewer (1 x 33 -> 65, 16 x 64 -> 48: as they come).
+/// the last) and fewer (1 x 33 -> 65, 16 x 64 -> 48: as they come). Small ones (at most 128
+/// cells, sides rounded up to powers of two) take the kernel whose lanes split the reduction: 130 x 3 -> 9 and 37
+/// x 9 -> 7 at 4x4 (four images side by side in a subgroup, a run's last images short of a lane
+/// group), 5 x 3 -> 5 at 4x5 (five vec4s an image: lanes past them multiply zeros), 3 x 6 -> 12
+/// at 6x6 (two row blocks, the second clamped), 128 x 8 -> 8 at 16x16 (the tiny model's).
 #[test]
 fn pointwise_weight_gradients_summed_over_the_batch_match_reference() {
-    let cases: [(usize, usize, usize, usize, usize); 6] = [
+    let cases: [(usize, usize, usize, usize, usize); 10] = [
         (40, 5, 37, 4, 4),
         (130, 3, 9, 4, 4),
         (7, 70, 33, 8, 8),
         (1, 33, 65, 4, 12),
         (16, 64, 48, 14, 14),
         (300, 16, 64, 4, 4),
+        (37, 9, 7, 4, 4),
+        (5, 3, 5, 4, 5),
+        (3, 6, 12, 6, 6),
+        (128, 8, 8, 16, 16),
     ];
     for kernel in kernels() {
         for (i, &(n, cin, cout, h, w)) in cases.iter().enumerate() {

@@ -11,6 +11,7 @@
 //! accumulation: `Template::storage`), and cached with its pipeline.
 
 mod subgroup;
+mod sum_small;
 
 use super::elementwise::strided_copy;
 use super::reduce::sum_axis_raw;
@@ -231,6 +232,11 @@ pub fn all_variants() -> Vec<ShaderSource> {
                 if !v.gelu && !v.trans_a && !v.trans_b {
                     out.push(Variant { moments: true, ..v }.source(16));
                     out.push(Variant { c_vec: true, moments: true, ..v }.source(16));
+                }
+            }
+            if kernel == MatmulKernel::Subgroup && bits == 0 {
+                for lanes in [8, 16] {
+                    out.extend(sum_small::all_variants(lanes));
                 }
             }
             if kernel == MatmulKernel::Subgroup && few_rows_enabled() {
@@ -465,6 +471,10 @@ pub(crate) fn matmul_moments_raw(
 /// input ones) then fills a quarter of its tile instead of an eighth. On lavapipe, 128 products
 /// of 256 positions, 32x8 / 64x16 / 64x32: 4.5 / 2.7 / 2.5 ms as they come against 3.2 / 0.9-1.3
 /// / 1.3-1.4 ms transposed; RN50's full tiles (256x64, 512x128) the same either way.
+///
+/// A C of at most 128 cells (an 8x8 layer's) runs instead on the kernel whose lanes split the
+/// reduction rather than C's columns (`sum_small`, shaders/matmul_sum_small.wgsl), where no lane
+/// loads padding: on lavapipe 3-4x faster at 8 x 8.
 pub(crate) fn matmul_sum_batch_raw(a: &Tensor, b: &Tensor, pr: Problem, alpha: f32) -> Result<Tensor> {
     let gpu = a.gpu();
     if a.dtype() != Dtype::F32 || b.dtype() != Dtype::F32 {
@@ -476,6 +486,11 @@ pub(crate) fn matmul_sum_batch_raw(a: &Tensor, b: &Tensor, pr: Problem, alpha: f
     let lanes = MatmulKernel::FAMILY.lanes(gpu).ok_or_else(|| {
         Error::invalid("matmul", "the batch-summing matmul needs an adapter with fixed-width subgroups")
     })?;
+    if sum_small::takes(&pr)
+        && let Some(c) = sum_small::sum(a, b, pr, alpha, lanes)?
+    {
+        return Ok(c);
+    }
     let transposed = transposed_problem(pr);
     if tile_cells(transposed, lanes) < tile_cells(pr, lanes) {
         let ct = sum_batch_oriented(b, a, transposed, alpha, lanes)?;

@@ -538,8 +538,14 @@ fn sum_batch_oriented(a: &Tensor, b: &Tensor, pr: Problem, alpha: f32, lanes: u3
     let runs = pr.batch.div_ceil(images);
     let partial = Tensor::empty(gpu, &[runs, pr.m, pr.n])?;
     launch(a, b, &partial, None, pr, kernel, alpha, None, images, false)?;
-    let sum = if runs > 1 { sum_axis_raw(&partial, 1, runs, pr.m * pr.n, 1.0)? } else { partial };
-    sum.reshape(&[pr.m, pr.n])
+    sum_of_runs(partial, pr.m, pr.n)
+}
+
+/// The [m, n] sum of a batch-summing launch's [runs, m, n] partial sums, one a run of images.
+fn sum_of_runs(partial: Tensor, m: usize, n: usize) -> Result<Tensor> {
+    let runs = partial.shape()[0];
+    let sum = if runs > 1 { sum_axis_raw(&partial, 1, runs, m * n, 1.0)? } else { partial };
+    sum.reshape(&[m, n])
 }
 
 /// Workgroups a batch-summing matmul aims for on a software adapter: enough to keep both
@@ -590,7 +596,10 @@ fn launch(
         return Err(Error::invalid("matmul", "only the subgroup kernel sums a batch's products"));
     }
     if moments && (kernel != MatmulKernel::Subgroup || images > 1) {
-        return Err(Error::invalid("matmul", "only the subgroup kernel's products one a z sum C's moments"));
+        return Err(Error::invalid(
+            "matmul",
+            "only the subgroup kernel sums C's moments, and one product a grid z",
+        ));
     }
     let v = Variant { moments, ..Variant::new(kernel, pr, gelu, dtype, lanes) };
     let k = gpu.generated_kernel(&v.key(lanes), "matmul", || v.source(lanes))?;

@@ -7,7 +7,6 @@
 use super::{Problem, SUM_TARGET_GROUPS, software_max_k};
 use crate::error::Result;
 use crate::gpu::{ShaderSource, Template};
-use crate::ops::reduce::sum_axis_raw;
 use crate::ops::shader;
 use crate::tensor::Tensor;
 use std::fmt::Write;
@@ -188,8 +187,8 @@ pub(crate) fn sum(a: &Tensor, b: &Tensor, pr: Problem, alpha: f32, lanes: u32) -
     let gpu = a.gpu();
     let v = SumSmall::for_problem(lanes, pr.m, pr.n);
     let k4 = pr.k / 4;
-    // Lanes along K: the fewest powers of two that hold an image's vec4s, the rest of the lanes
-    // on other images of the run.
+    // Lanes along K: the smallest power of two that holds an image's vec4s (at most all of
+    // them); the other lane groups take other images of the run.
     let lk = (k4.max(1).next_power_of_two() as u32).min(lanes);
     let groups = (lanes / lk) as usize;
     let k_steps = k4.div_ceil(lk as usize);
@@ -227,8 +226,7 @@ pub(crate) fn sum(a: &Tensor, b: &Tensor, pr: Problem, alpha: f32, lanes: u32) -
         flops,
         &shape,
     )?;
-    let sum = if runs > 1 { sum_axis_raw(&partial, 1, runs, pr.m * pr.n, 1.0)? } else { partial };
-    Ok(Some(sum.reshape(&[pr.m, pr.n])?))
+    Ok(Some(super::sum_of_runs(partial, pr.m, pr.n)?))
 }
 
 #[cfg(test)]
